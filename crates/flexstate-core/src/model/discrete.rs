@@ -1,0 +1,45 @@
+//! Sampled-data model at a fixed rate: zero-order hold on the input (thesis §5.1; the
+//! observers and banks of later chapters run on this).
+//!
+//! Outputs are sampled, so C and D carry over unchanged. This module does not discretise
+//! noise; the Kalman design does that.
+
+use nalgebra::DMatrix;
+
+use super::error::{Bound, Result, check_range};
+use super::modal::ModalModel;
+use super::output::OutputModel;
+use crate::linalg::zoh;
+
+/// `x[k+1] = Ad·x[k] + Bd·u[k]`, `y[k] = C·x[k] + D·u[k]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DiscreteModel {
+    /// Sample rate, Hz.
+    pub sample_rate_hz: f64,
+    /// Ad = e^{A·T}.
+    pub ad: DMatrix<f64>,
+    /// Bd = ∫₀ᵀ e^{Aτ}dτ·B.
+    pub bd: DMatrix<f64>,
+    /// Stacked sensor outputs.
+    pub outputs: OutputModel,
+}
+
+impl DiscreteModel {
+    /// Discretises `model` at `sample_rate_hz` (1 Hz … 1 MHz) with output group `outputs`.
+    pub fn new(model: &ModalModel, sample_rate_hz: f64, outputs: OutputModel) -> Result<Self> {
+        check_range(
+            "sample_rate_hz",
+            sample_rate_hz,
+            Bound::Closed(1.0),
+            Bound::Closed(1e6),
+            "Hz",
+        )?;
+        let (ad, bd) = zoh(model.a(), model.b(), 1.0 / sample_rate_hz);
+        Ok(Self {
+            sample_rate_hz,
+            ad,
+            bd,
+            outputs,
+        })
+    }
+}

@@ -1,0 +1,27 @@
+//! The modeling core (thesis Chapter III and §4.2): from a robot description to a modal
+//! state-space model with sensor outputs.
+//!
+//! Pipeline: [`Robot`] (validated description) → [`tmm`] mode shapes of the clamped link →
+//! [`basis::ShapeFunctions`] → [`amm::MechanicalModel`] (M, C, K, Q) → [`ModalModel`]
+//! (Φ, ω², Ĉ, A, B, labels) → [`output`] rows (C, D) → [`DiscreteModel`] (ZOH).
+//! Nothing here does I/O or parsing.
+
+pub mod amm;
+pub mod basis;
+pub mod discrete;
+pub mod error;
+pub mod modal;
+pub mod output;
+pub mod robot;
+pub mod tmm;
+
+pub use amm::{MechanicalModel, RigidCoordinate};
+pub use basis::ShapeFunctions;
+pub use discrete::DiscreteModel;
+pub use error::{ModelError, Result};
+pub use modal::{ModalModel, ModeFrequency, ModeLabel};
+pub use output::{Measurement, OutputModel, OutputRow};
+pub use robot::{
+    ADXL325_NOISE_DENSITY, BasisSpec, BeltSpec, DriveSpec, LinkSpec, Robot, RobotSpec, RotaryInput,
+    Section, SensorKind, SensorSpec, TipSpec,
+};
