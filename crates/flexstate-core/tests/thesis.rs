@@ -1,0 +1,657 @@
+//! Thesis reproductions and independent checks of the modeling core.
+//!
+//! Modules:
+//! - `table2`: natural frequencies of Table 2 (TMM clamped link, AMM with each basis);
+//! - `section_3_6`: the full FLASHMan model's undamped and damped frequencies;
+//! - `reference_vectors`: shared/reference/flashman-vectors.md to many digits;
+//! - `independent`: AMM against exact transfer-matrix chains of the whole robot (gantry,
+//!   torque- and joint-driven rotary links) for geometries unlike FLASHMan;
+//! - `properties`: random robots across the allowed ranges either build a model that
+//!   satisfies the identities or fail with an error — never a panic;
+//! - `bad_input`: descriptions the core must refuse, with the field named.
+
+use std::f64::consts::TAU;
+
+use flexstate_core::model::tmm::{BeamSegment, Boundary, Chain, Element};
+use flexstate_core::model::*;
+
+/// Table 1 FLASHMan (payload 0.281 kg, γ = 0.0025) with a tip accelerometer.
+fn flashman(basis: BasisSpec, modes: usize, gamma: f64) -> RobotSpec {
+    RobotSpec {
+        name: "FLASHMan".into(),
+        link: LinkSpec {
+            length_m: 0.42,
+            section: Section::Rectangular {
+                width_m: 0.0381,
+                thickness_m: 0.00317,
+            },
+            youngs_modulus_pa: 7e10,
+            density_kg_m3: 2700.0,
+            structural_damping_s: gamma,
+        },
+        tip: TipSpec {
+            mass_kg: 0.281,
+            rotary_inertia_kg_m2: 0.0,
+        },
+        drive: DriveSpec::Gantry {
+            cart_mass_kg: 10.0,
+            cart_damping_n_s_m: 100.0,
+            belt: BeltSpec::Cables {
+                count: 7,
+                diameter_m: 3.81e-4,
+                modulus_pa: 2.05e11,
+                free_length_m: 0.75,
+            },
+        },
+        beam_modes: modes,
+        basis,
+        sensors: vec![],
+    }
+}
+
+const TMM: BasisSpec = BasisSpec::Tmm {
+    sweep_limit_hz: 1000.0,
+};
+
+fn poly(series_length: usize) -> BasisSpec {
+    BasisSpec::Polynomial {
+        series_length,
+        sweep_limit_hz: 1000.0,
+    }
+}
+
+fn model(spec: RobotSpec) -> ModalModel {
+    ModalModel::new(&Robot::new(spec).expect("valid robot")).expect("model builds")
+}
+
+fn rel(a: f64, b: f64) -> f64 {
+    (a / b - 1.0).abs()
+}
+
+/// Beam-mode frequencies (Hz) of the full model, in order.
+fn beam_modes_hz(m: &ModalModel) -> Vec<f64> {
+    m.frequencies()
+        .iter()
+        .filter(|f| matches!(f.label, ModeLabel::Beam(_)))
+        .map(|f| f.undamped_hz)
+        .collect()
+}
+
+mod table2 {
+    use super::*;
+
+    #[test]
+    fn tmm_clamped_link_gives_the_true_values() {
+        // 4.81 and 66.63 Hz, ±0.1 %.
+        let m = model(flashman(TMM, 2, 0.0025));
+        let f = m.clamped_frequencies_hz();
+        assert!(rel(f[0], 4.81) < 1e-3, "{f:?}");
+        assert!(rel(f[1], 66.63) < 1e-3, "{f:?}");
+    }
+
+    #[test]
+    fn polynomial_series_of_two_overestimates_the_second_mode() {
+        // 4.81 and 89.32 Hz, ±0.1 %.
+        let f = beam_modes_hz(&model(flashman(poly(2), 2, 0.0025)));
+        assert!(rel(f[0], 4.81) < 1e-3, "{f:?}");
+        assert!(rel(f[1], 89.32) < 1e-3, "{f:?}");
+    }
+
+    #[test]
+    fn polynomial_series_of_three_converges_from_above() {
+        // 4.81 and 66.9 Hz, ±0.1 %; upper-bound theorem: above the length-2 TMM model.
+        let f = beam_modes_hz(&model(flashman(poly(3), 2, 0.0025)));
+        assert!(rel(f[0], 4.81) < 1e-3, "{f:?}");
+        assert!(rel(f[1], 66.90) < 1e-3, "{f:?}");
+        let t = beam_modes_hz(&model(flashman(TMM, 2, 0.0025)));
+        assert!(f[1] > t[1]);
+    }
+
+    #[test]
+    fn tmm_basis_of_two_modes_is_accurate_without_extending_the_series() {
+        // 4.81 and 66.64 Hz, ±0.3 %.
+        let f = beam_modes_hz(&model(flashman(TMM, 2, 0.0025)));
+        assert!(rel(f[0], 4.81) < 3e-3, "{f:?}");
+        assert!(rel(f[1], 66.64) < 3e-3, "{f:?}");
+    }
+
+    #[test]
+    fn clamped_amm_with_tmm_basis_reproduces_tmm_exactly() {
+        // Exact eigenfunctions as basis: Rayleigh–Ritz returns the TMM frequencies (1e-9).
+        let robot = Robot::new(flashman(TMM, 3, 0.0025)).unwrap();
+        let m = ModalModel::new(&robot).unwrap();
+        let amm = ModalModel::clamped_amm_frequencies_hz(&robot, m.basis()).unwrap();
+        for (a, t) in amm.iter().zip(m.clamped_frequencies_hz()) {
+            assert!(rel(*a, t) < 1e-9, "{a} vs {t}");
+        }
+    }
+}
+
+mod section_3_6 {
+    use super::*;
+
+    #[test]
+    fn full_model_has_beam_drive_beam_modes_at_the_quoted_frequencies() {
+        // 4.81, 23.4 (belt/cart), 66.8 Hz undamped; 4.8 and 56.8 Hz damped beam modes (±0.5 %).
+        let f = model(flashman(TMM, 2, 0.0025)).frequencies().to_vec();
+        let labels: Vec<_> = f.iter().map(|m| m.label).collect();
+        assert_eq!(
+            labels,
+            vec![ModeLabel::Beam(1), ModeLabel::Drive, ModeLabel::Beam(2)]
+        );
+        for (got, want) in f.iter().map(|m| m.undamped_hz).zip([4.81, 23.4, 66.8]) {
+            assert!(rel(got, want) < 5e-3, "{got} vs {want}");
+        }
+        assert!(rel(f[0].damped_hz, 4.8) < 5e-3, "{}", f[0].damped_hz);
+        assert!(rel(f[2].damped_hz, 56.8) < 5e-3, "{}", f[2].damped_hz);
+        // γ = 0.0025 damps the second beam mode heavily (ζ ≈ γω/2 ≈ 0.52).
+        assert!(
+            rel(
+                f[2].damping_ratio.unwrap(),
+                0.0025 * TAU * f[2].undamped_hz / 2.0
+            ) < 0.01
+        );
+    }
+}
+
+mod reference_vectors {
+    //! shared/reference/flashman-vectors.md: Table 10 model (payload 0.281, γ = 0.0005).
+    use super::*;
+
+    fn table10() -> ModalModel {
+        // Belt from 7 cables (K_belt = 2.181376e5 N/m to the digits printed).
+        model(flashman(TMM, 2, 0.0005))
+    }
+
+    /// Agreement to the 9 significant digits printed (2e-8 relative), or absolutely for
+    /// entries far below the row's scale.
+    fn close(got: f64, want: f64, scale: f64) -> bool {
+        (got - want).abs() <= 2e-8 * want.abs() + 1e-12 * scale
+    }
+
+    #[test]
+    fn frequencies_and_modal_matrices() {
+        let m = table10();
+        for (g, w) in
+            m.omega_sq()
+                .iter()
+                .zip([913.378_941_551_9, 21_695.694_963_300_4, 175_975.404_823_133])
+        {
+            assert!(close(*g, w, w), "ω² {g} vs {w}");
+        }
+        let damped: Vec<f64> = m.frequencies().iter().map(|f| f.damped_hz).collect();
+        for (g, w) in damped
+            .iter()
+            .zip([4.809_868_87, 23.429_291_89, 66.396_443_44])
+        {
+            assert!(close(*g, w, w), "damped {g} vs {w}");
+        }
+        #[rustfmt::skip]
+        let chat = [
+            4.566_283_24e-01, -7.418_428_99e-03, -4.956_117_47e-04,
+            -7.418_428_99e-03, 9.947_824_95e+00, -6.012_886_80e-02,
+            -4.956_117_47e-04, -6.012_886_80e-02, 8.798_368_53e+01,
+        ];
+        for i in 0..3 {
+            for j in 0..3 {
+                let g = m.modal_damping()[(i, j)];
+                assert!(close(g, chat[3 * i + j], 88.0), "Ĉ[{i},{j}] {g}");
+            }
+        }
+        for (g, w) in
+            m.modal_input()
+                .iter()
+                .zip([566.423_383_77, 68_719.914_558_98, 4_591.052_486_43])
+        {
+            assert!(close(*g, w, w), "ΦᵀQ {g} vs {w}");
+        }
+    }
+
+    #[test]
+    fn physical_mode_shapes() {
+        let m = table10();
+        let rows: [(f64, [f64; 3]); 7] = [
+            (0.0, [0.002_596_63, 0.315_030_16, 0.021_046_59]),
+            (0.1, [0.144_086_97, 0.300_973_13, -1.635_541_86]),
+            (0.2, [0.517_561_93, 0.245_465_04, -3.773_907_25]),
+            (0.239, [0.709_677_97, 0.209_838_47, -4.015_148_37]),
+            (0.3, [1.047_239_39, 0.138_906_45, -3.427_253_35]),
+            (0.4122, [1.736_589_35, -0.025_294_24, 0.122_215_7]),
+            (0.42, [1.785_844_08, -0.037_438_66, 0.425_864_1]),
+        ];
+        for (y, want) in rows {
+            let g = m.displacement_row(y);
+            for i in 0..3 {
+                // printed to 8 decimals: agree to half a unit in the last place.
+                assert!(
+                    (g[i] - want[i]).abs() <= 5.1e-9,
+                    "g({y})[{i}] = {} vs {}",
+                    g[i],
+                    want[i]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn accelerometer_rows() {
+        let m = table10();
+        #[rustfmt::skip]
+        let rows: [(f64, [f64; 6], f64); 3] = [
+            (0.0, [-2.371_710_62e+00, -6.834_798_36e+03, -3.703_682_59e+03, 1.161_763_31e-03, -3.132_580_16e+00, -1.832_813_06e+00], 21_746.942_815_86),
+            (0.239, [-6.482_049_16e+02, -4.552_591_44e+03, 7.065_673_60e+05, -3.244_923_47e-01, -2.323_598_00e+00, 3.532_805_20e+02], -3_611.696_981_67),
+            (0.42, [-1.631_152_38e+03, 8.122_578_29e+02, -7.494_160_66e+04, -8.155_336_63e-01, 4.112_881_57e-01, -3.747_045_86e+01], 393.926_486_19),
+        ];
+        for (y, c, d) in rows {
+            let row = m.output_row(Measurement::Acceleration, y);
+            let scale = c.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+            for (j, want) in c.iter().enumerate() {
+                assert!(
+                    close(row.c[j], *want, scale),
+                    "C({y})[{j}] = {} vs {want}",
+                    row.c[j]
+                );
+            }
+            assert!(close(row.d, d, d.abs()), "D({y}) = {} vs {d}", row.d);
+        }
+    }
+
+    #[test]
+    fn zero_order_hold_at_one_kilohertz() {
+        let m = table10();
+        let dm = DiscreteModel::new(&m, 1000.0, m.outputs(&[])).unwrap();
+        #[rustfmt::skip]
+        let ad = [
+            9.995_434_15e-01, -2.672_484_55e-08, -1.409_894_11e-08, 9.996_195_32e-04, 3.689_431_56e-09, 2.372_237_80e-10,
+            -1.125_103_91e-09, 9.892_075_55e-01, -1.704_261_75e-06, 3.689_431_56e-09, 9.914_484_24e-04, 2.862_924_63e-08,
+            -7.317_884_40e-11, -2.101_154_02e-07, 9.157_756_27e-01, 2.372_237_80e-10, 2.862_924_63e-08, 9.294_440_28e-04,
+            -9.130_314_31e-01, -8.004_478_18e-05, -4.174_555_07e-05, 9.990_869_60e-01, 7.352_194_12e-06, 4.606_742_60e-07,
+            -3.369_849_10e-06, -2.151_016_26e+01, -5.038_043_21e-03, 7.352_194_12e-06, 9.793_448_01e-01, 5.539_150_49e-05,
+            -2.166_752_14e-07, -6.211_313_95e-04, -1.635_592_89e+02, 4.606_742_60e-07, 5.539_150_49e-05, 8.339_997_18e-01,
+        ];
+        for i in 0..6 {
+            for j in 0..6 {
+                let w = ad[6 * i + j];
+                assert!(
+                    close(dm.ad[(i, j)], w, 1.0),
+                    "Ad[{i},{j}] = {} vs {w}",
+                    dm.ad[(i, j)]
+                );
+            }
+        }
+        let bd = [
+            2.832_320_55e-04,
+            3.418_451_90e-02,
+            2.198_009_67e-03,
+            5.664_625_05e-01,
+            6.813_238_45e+01,
+            4.269_093_85,
+        ];
+        for (i, w) in bd.iter().enumerate() {
+            assert!(
+                close(dm.bd[(i, 0)], *w, 1.0),
+                "Bd[{i}] = {} vs {w}",
+                dm.bd[(i, 0)]
+            );
+        }
+    }
+}
+
+mod independent {
+    use super::*;
+
+    fn beam(link: &LinkSpec) -> Element {
+        Element::Beam(BeamSegment {
+            length_m: link.length_m,
+            mass_per_length_kg_m: link.mass_per_length_kg_m(),
+            flexural_rigidity_n_m2: link.flexural_rigidity_n_m2(),
+        })
+    }
+
+    fn steel_tube() -> LinkSpec {
+        LinkSpec {
+            length_m: 1.2,
+            section: Section::General {
+                area_m2: 2.4e-4,
+                area_moment_m4: 4.1e-8,
+            },
+            youngs_modulus_pa: 2.1e11,
+            density_kg_m3: 7850.0,
+            structural_damping_s: 0.0,
+        }
+    }
+
+    #[test]
+    fn gantry_amm_converges_to_the_exact_whole_robot_chain() {
+        // Sliding base (no rotation, no base shear) → belt spring → cart mass → link → payload.
+        // Four TMM basis functions: the three lowest modes within 1e-5 relative.
+        for (link, payload, cart, belt) in [
+            (steel_tube(), 3.0, 25.0, 4e6),
+            (flashman(TMM, 2, 0.0).link, 0.05, 4.0, 5e4),
+        ] {
+            let spec = RobotSpec {
+                name: "g".into(),
+                link,
+                tip: TipSpec {
+                    mass_kg: payload,
+                    rotary_inertia_kg_m2: 0.0,
+                },
+                drive: DriveSpec::Gantry {
+                    cart_mass_kg: cart,
+                    cart_damping_n_s_m: 0.0,
+                    belt: BeltSpec::Stiffness {
+                        stiffness_n_m: belt,
+                    },
+                },
+                beam_modes: 4,
+                basis: BasisSpec::Tmm {
+                    sweep_limit_hz: 5000.0,
+                },
+                sensors: vec![],
+            };
+            let amm = model(spec).natural_frequencies_hz();
+            let chain = Chain::new(
+                vec![
+                    Element::TranslationalSpring {
+                        stiffness_n_m: belt,
+                    },
+                    Element::PointMass {
+                        mass_kg: cart,
+                        rotary_inertia_kg_m2: 0.0,
+                    },
+                    beam(&link),
+                    Element::PointMass {
+                        mass_kg: payload,
+                        rotary_inertia_kg_m2: 0.0,
+                    },
+                ],
+                Boundary::Sliding,
+                Boundary::Free,
+            )
+            .unwrap();
+            let exact = chain.natural_frequencies(3, TAU * 5000.0).unwrap();
+            for (a, e) in amm.iter().zip(&exact) {
+                assert!(
+                    rel(*a, e / TAU) < 1e-5,
+                    "AMM {a} Hz vs exact {} Hz",
+                    e / TAU
+                );
+                assert!(*a >= e / TAU * (1.0 - 1e-12), "Ritz bound violated");
+            }
+        }
+    }
+
+    #[test]
+    fn rotary_links_converge_to_exact_hub_chains() {
+        let link = steel_tube();
+        for input in [
+            RotaryInput::Torque,
+            RotaryInput::MotorAngle {
+                joint_stiffness_n_m_rad: 800.0,
+            },
+        ] {
+            let spec = RobotSpec {
+                name: "r".into(),
+                link,
+                tip: TipSpec {
+                    mass_kg: 1.5,
+                    rotary_inertia_kg_m2: 2e-3,
+                },
+                drive: DriveSpec::Rotary {
+                    hub_inertia_kg_m2: 0.4,
+                    joint_damping_n_m_s_rad: 0.0,
+                    input,
+                },
+                beam_modes: 4,
+                basis: BasisSpec::Tmm {
+                    sweep_limit_hz: 5000.0,
+                },
+                sensors: vec![],
+            };
+            let m = model(spec);
+            let mut elements = Vec::new();
+            let base = match input {
+                RotaryInput::Torque => Boundary::Pinned,
+                RotaryInput::MotorAngle {
+                    joint_stiffness_n_m_rad,
+                } => {
+                    elements.push(Element::RotationalSpring {
+                        stiffness_n_m_rad: joint_stiffness_n_m_rad,
+                    });
+                    Boundary::Clamped
+                }
+            };
+            elements.extend([
+                Element::PointMass {
+                    mass_kg: 0.0,
+                    rotary_inertia_kg_m2: 0.4,
+                },
+                beam(&link),
+                Element::PointMass {
+                    mass_kg: 1.5,
+                    rotary_inertia_kg_m2: 2e-3,
+                },
+            ]);
+            let exact = Chain::new(elements, base, Boundary::Free)
+                .unwrap()
+                .natural_frequencies(3, TAU * 5000.0)
+                .unwrap();
+            let hz = m.natural_frequencies_hz();
+            let flexible: Vec<f64> = match input {
+                RotaryInput::Torque => {
+                    assert_eq!(m.labels()[0], ModeLabel::RigidBody);
+                    assert_eq!(hz[0], 0.0);
+                    assert!(m.frequencies()[0].damping_ratio.is_none());
+                    hz[1..].to_vec()
+                }
+                RotaryInput::MotorAngle { .. } => hz.clone(),
+            };
+            for (a, e) in flexible.iter().zip(&exact) {
+                assert!(
+                    rel(*a, e / TAU) < 1e-5,
+                    "{input:?}: AMM {a} Hz vs exact {} Hz",
+                    e / TAU
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn rotary_accelerometer_sees_tangential_acceleration() {
+        // C_acc = C_pos·A², D = C_pos·A·B also holds for the hub's r(y) = y (1e-12).
+        let link = steel_tube();
+        let spec = RobotSpec {
+            name: "r".into(),
+            link,
+            tip: TipSpec {
+                mass_kg: 1.5,
+                rotary_inertia_kg_m2: 0.0,
+            },
+            drive: DriveSpec::Rotary {
+                hub_inertia_kg_m2: 0.4,
+                joint_damping_n_m_s_rad: 2.0,
+                input: RotaryInput::Torque,
+            },
+            beam_modes: 2,
+            basis: BasisSpec::Tmm {
+                sweep_limit_hz: 1000.0,
+            },
+            sensors: vec![],
+        };
+        let m = model(spec);
+        let pos = m.output_row(Measurement::Position, 1.2);
+        let acc = m.output_row(Measurement::Acceleration, 1.2);
+        let c2 = &pos.c * m.a() * m.a();
+        assert!((&acc.c - &c2).norm() < 1e-12 * c2.norm());
+        assert!((acc.d - (&pos.c * m.a() * m.b())[0]).abs() < 1e-12 * acc.d.abs());
+        // A torque on a free hub: the rigid mode's input gain is 1/√J_total-ish, positive.
+        assert!(m.modal_input()[0] > 0.0);
+    }
+}
+
+mod bad_input {
+    use super::*;
+
+    #[test]
+    fn non_physical_values_name_their_field() {
+        type Mutation = Box<dyn Fn(&mut RobotSpec)>;
+        let cases: Vec<(Mutation, &str)> = vec![
+            (Box::new(|s| s.link.length_m = 0.0), "link.length_m"),
+            (
+                Box::new(|s| s.link.density_kg_m3 = -1.0),
+                "link.density_kg_m3",
+            ),
+            (
+                Box::new(|s| s.link.youngs_modulus_pa = f64::NAN),
+                "link.youngs_modulus_pa",
+            ),
+            (Box::new(|s| s.tip.mass_kg = -0.1), "tip.mass_kg"),
+            (
+                Box::new(|s| {
+                    s.link.section = Section::Rectangular {
+                        width_m: 0.03,
+                        thickness_m: 0.0,
+                    }
+                }),
+                "link.thickness_m",
+            ),
+            (Box::new(|s| s.beam_modes = 9), "basis.modes"),
+        ];
+        for (mutate, field) in cases {
+            let mut s = flashman(TMM, 2, 0.0025);
+            mutate(&mut s);
+            let e = Robot::new(s).unwrap_err().to_string();
+            assert!(e.contains(field), "expected {field} in: {e}");
+            assert!(
+                e.contains("allowed") || e.contains("finite"),
+                "no range in: {e}"
+            );
+        }
+    }
+
+    #[test]
+    fn fewer_roots_than_requested_below_the_sweep_limit() {
+        let mut s = flashman(
+            BasisSpec::Tmm {
+                sweep_limit_hz: 50.0,
+            },
+            2,
+            0.0025,
+        );
+        s.beam_modes = 2;
+        let e = ModalModel::new(&Robot::new(s).unwrap()).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                ModelError::TooFewRoots {
+                    found: 1,
+                    requested: 2,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(e.to_string().contains("sweep_limit_hz"));
+    }
+
+    #[test]
+    fn a_sample_rate_of_zero_is_refused() {
+        let m = model(flashman(TMM, 2, 0.0025));
+        let e = DiscreteModel::new(&m, 0.0, m.outputs(&[])).unwrap_err();
+        assert!(e.to_string().contains("sample_rate_hz"));
+    }
+}
+
+mod properties {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn robot_strategy() -> impl Strategy<Value = RobotSpec> {
+        (
+            (0.05f64..5.0, 0.005f64..0.2, 0.0005f64..0.02),
+            (1e9f64..3e11, 500.0f64..20_000.0, 0.0f64..0.01),
+            (0.0f64..50.0, 0.0f64..1e-2),
+            (0.1f64..500.0, 0.0f64..5_000.0, 1e2f64..1e8),
+            (0usize..3, 1usize..=4),
+        )
+            .prop_map(|(geo, mat, tip, drive, (kind, modes))| {
+                let (length_m, width_m, thickness_m) = geo;
+                let (e, rho, gamma) = mat;
+                let (m0, c0, k0) = drive;
+                let drive = match kind {
+                    0 => DriveSpec::Gantry {
+                        cart_mass_kg: m0,
+                        cart_damping_n_s_m: c0,
+                        belt: BeltSpec::Stiffness { stiffness_n_m: k0 },
+                    },
+                    1 => DriveSpec::Rotary {
+                        hub_inertia_kg_m2: m0 * 1e-2,
+                        joint_damping_n_m_s_rad: c0 * 1e-3,
+                        input: RotaryInput::Torque,
+                    },
+                    _ => DriveSpec::Rotary {
+                        hub_inertia_kg_m2: m0 * 1e-2,
+                        joint_damping_n_m_s_rad: c0 * 1e-3,
+                        input: RotaryInput::MotorAngle {
+                            joint_stiffness_n_m_rad: k0 * 1e-3,
+                        },
+                    },
+                };
+                RobotSpec {
+                    name: "random".into(),
+                    link: LinkSpec {
+                        length_m,
+                        section: Section::Rectangular {
+                            width_m,
+                            thickness_m,
+                        },
+                        youngs_modulus_pa: e,
+                        density_kg_m3: rho,
+                        structural_damping_s: gamma,
+                    },
+                    tip: TipSpec {
+                        mass_kg: tip.0,
+                        rotary_inertia_kg_m2: tip.1,
+                    },
+                    drive,
+                    beam_modes: modes,
+                    basis: BasisSpec::Tmm {
+                        sweep_limit_hz: 20_000.0,
+                    },
+                    sensors: vec![],
+                }
+            })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        #[test]
+        fn any_valid_robot_builds_a_consistent_model_or_says_why(spec in robot_strategy()) {
+            let robot = Robot::new(spec).expect("strategy stays inside the allowed ranges");
+            match ModalModel::new(&robot) {
+                Ok(m) => {
+                    // ΦᵀMΦ = I (1e-9), frequencies ascending, accelerometer identity (1e-9).
+                    let mm = m.mechanical();
+                    let id = m.phi().transpose() * &mm.mass * m.phi();
+                    let n = m.modes();
+                    prop_assert!((id - nalgebra::DMatrix::identity(n, n)).norm() < 1e-9);
+                    let hz = m.natural_frequencies_hz();
+                    prop_assert!(hz.windows(2).all(|w| w[0] <= w[1]));
+                    let l = m.link_length_m();
+                    let pos = m.output_row(Measurement::Position, l);
+                    let acc = m.output_row(Measurement::Acceleration, l);
+                    let c2 = &pos.c * m.a() * m.a();
+                    prop_assert!((&acc.c - &c2).norm() <= 1e-9 * c2.norm().max(1e-300));
+                    prop_assert_eq!(m.frequencies().len(), n);
+                }
+                Err(e) => {
+                    prop_assert!(
+                        matches!(e, ModelError::TooFewRoots { .. } | ModelError::SweepIntractable { .. }),
+                        "unexpected error {e}"
+                    );
+                }
+            }
+        }
+    }
+}
