@@ -1,0 +1,144 @@
+//! Wire and file formats: serde DTOs and their checked conversions into core types.
+//!
+//! Nothing here computes; it parses, converts and reports. Core types are never
+//! deserialized directly (nalgebra's serde trusts client-given dimensions).
+
+pub mod model;
+pub mod robot;
+
+use std::path::Path;
+
+use thiserror::Error;
+
+use flexstate_core::model::{ModelError, Robot};
+
+pub use model::ModelReport;
+pub use robot::RobotConfig;
+
+/// Largest robot file accepted, bytes.
+pub const MAX_CONFIG_BYTES: usize = 1 << 20;
+
+/// Why a configuration could not be used.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    /// The text is not valid TOML/JSON for the format (the message includes the location).
+    #[error("cannot parse {format}: {message}")]
+    Parse {
+        /// `TOML` or `JSON`.
+        format: &'static str,
+        /// The parser's message.
+        message: String,
+    },
+    /// Keys are missing, contradictory or used where they do not apply.
+    #[error("{field}: {reason}")]
+    Invalid {
+        /// Configuration path.
+        field: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The values describe no valid robot (ranges, sensors off the link, …).
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// The document is larger than `MAX_CONFIG_BYTES`.
+    #[error("configuration is {size} bytes; at most {max} are accepted")]
+    TooLarge {
+        /// Size given.
+        size: usize,
+        /// Limit.
+        max: usize,
+    },
+}
+
+/// Text format of a configuration document.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// TOML.
+    Toml,
+    /// JSON.
+    Json,
+}
+
+impl Format {
+    /// JSON for a `.json` extension, TOML otherwise.
+    pub fn from_path(path: &Path) -> Self {
+        match path.extension().and_then(|e| e.to_str()) {
+            Some(e) if e.eq_ignore_ascii_case("json") => Format::Json,
+            _ => Format::Toml,
+        }
+    }
+}
+
+/// Parses and validates a robot description.
+pub fn parse_robot(text: &str, format: Format) -> Result<Robot, ConfigError> {
+    if text.len() > MAX_CONFIG_BYTES {
+        return Err(ConfigError::TooLarge {
+            size: text.len(),
+            max: MAX_CONFIG_BYTES,
+        });
+    }
+    let config: RobotConfig = match format {
+        Format::Toml => toml::from_str(text).map_err(|e| ConfigError::Parse {
+            format: "TOML",
+            message: e.to_string(),
+        })?,
+        Format::Json => serde_json::from_str(text).map_err(|e| ConfigError::Parse {
+            format: "JSON",
+            message: e.to_string(),
+        })?,
+    };
+    Robot::try_from(config)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const FLASHMAN: &str = include_str!("../../examples/flashman.toml");
+
+    #[test]
+    fn flashman_example_parses_to_table1() {
+        let r = parse_robot(FLASHMAN, Format::Toml).unwrap();
+        assert_eq!(r.spec().name, "FLASHMan");
+        assert!((r.drive().drive_stiffness().unwrap() - 2.181376e5).abs() < 1.0);
+        assert_eq!(r.sensors().len(), 3);
+    }
+
+    #[test]
+    fn unknown_keys_are_rejected() {
+        let text = FLASHMAN.replace("length_m = 0.42", "length_m = 0.42\nlenght_m = 1.0");
+        let e = parse_robot(&text, Format::Toml).unwrap_err().to_string();
+        assert!(e.contains("lenght_m"), "{e}");
+    }
+
+    #[test]
+    fn section_must_be_given_one_way() {
+        let text = FLASHMAN.replace("width_m = 0.0381", "width_m = 0.0381\narea_m2 = 1e-4");
+        let e = parse_robot(&text, Format::Toml).unwrap_err().to_string();
+        assert!(e.starts_with("link:"), "{e}");
+    }
+
+    #[test]
+    fn gantry_without_cart_names_the_section() {
+        let text = FLASHMAN.replace("[cart]", "[unused]");
+        let e = parse_robot(&text, Format::Toml).unwrap_err().to_string();
+        assert!(e.contains("unused"), "{e}");
+    }
+
+    #[test]
+    fn range_errors_pass_through_with_the_key() {
+        let text = FLASHMAN.replace("mass_kg = 10.0", "mass_kg = -10.0");
+        let e = parse_robot(&text, Format::Toml).unwrap_err().to_string();
+        assert!(e.contains("cart.mass_kg") && e.contains("allowed"), "{e}");
+    }
+
+    #[test]
+    fn nan_in_toml_is_reported_not_propagated() {
+        let text = FLASHMAN.replace("density_kg_m3 = 2700.0", "density_kg_m3 = nan");
+        let e = parse_robot(&text, Format::Toml).unwrap_err().to_string();
+        assert!(
+            e.contains("link.density_kg_m3") && e.contains("finite"),
+            "{e}"
+        );
+    }
+}

@@ -1,0 +1,168 @@
+//! The derived-model report: what `flexstate model --json` prints (and, later,
+//! `GET /api/v1/robots/{id}/model` returns).
+//!
+//! Field names are a public contract (README, "Model JSON"): `natural_frequencies_hz`,
+//! `damped_frequencies_hz`, `damping_ratios`, `mode_labels`, `clamped_frequencies_hz`,
+//! `state_space` {`a`, `b`, `outputs`: [{`sensor`, `c`, `d`}]}. Matrices are lists of rows.
+
+use serde::Serialize;
+
+use flexstate_core::model::{
+    DiscreteModel, DriveSpec, ModalModel, ModelError, Robot, RotaryInput, SensorSpec,
+};
+use flexstate_core::nalgebra::DMatrix;
+
+/// Everything the modeling core derives from a robot description.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelReport {
+    /// Robot name.
+    pub robot: String,
+    /// `gantry` or `rotary`.
+    pub kind: &'static str,
+    /// What the input u is, in words.
+    pub input: &'static str,
+    /// Unit of u.
+    pub input_unit: &'static str,
+    /// `tmm` or `polynomial`.
+    pub basis: &'static str,
+    /// Number of shape functions.
+    pub basis_functions: usize,
+    /// State names in order: η₁…η_n then their rates.
+    pub state: Vec<String>,
+    /// Undamped natural frequencies, Hz, ascending.
+    pub natural_frequencies_hz: Vec<f64>,
+    /// Damped frequencies from the eigenvalues of A, Hz (0 when overdamped).
+    pub damped_frequencies_hz: Vec<f64>,
+    /// Damping ratios (`null` for a rigid-body mode).
+    pub damping_ratios: Vec<Option<f64>>,
+    /// `rigid_body`, `drive`, `beam_1`, `beam_2`, …
+    pub mode_labels: Vec<String>,
+    /// TMM frequencies of the link clamped at its base with its payload, Hz.
+    pub clamped_frequencies_hz: Vec<f64>,
+    /// The same clamped link through the assumed-modes model with this basis, Hz (how good
+    /// the basis is: Table 2).
+    pub clamped_amm_frequencies_hz: Vec<f64>,
+    /// Continuous state space.
+    pub state_space: StateSpaceReport,
+    /// Zero-order-hold model, when a sample rate was asked for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub discrete: Option<DiscreteReport>,
+}
+
+/// ż = A z + B u and one output row per sensor.
+#[derive(Debug, Clone, Serialize)]
+pub struct StateSpaceReport {
+    /// A (2n × 2n), rows.
+    pub a: Vec<Vec<f64>>,
+    /// B (2n × 1), rows.
+    pub b: Vec<Vec<f64>>,
+    /// Sensor outputs in configuration order.
+    pub outputs: Vec<OutputReport>,
+}
+
+/// y = c·z + d·u for one sensor.
+#[derive(Debug, Clone, Serialize)]
+pub struct OutputReport {
+    /// Sensor id.
+    pub sensor: String,
+    /// `accelerometer`, `strain` or `position`.
+    pub kind: &'static str,
+    /// Location along the link, m.
+    pub location_m: f64,
+    /// Measurement unit.
+    pub unit: &'static str,
+    /// C row (2n).
+    pub c: Vec<f64>,
+    /// D.
+    pub d: f64,
+}
+
+/// `x[k+1] = Ad·x[k] + Bd·u[k]`.
+#[derive(Debug, Clone, Serialize)]
+pub struct DiscreteReport {
+    /// Sample rate, Hz.
+    pub sample_rate_hz: f64,
+    /// Ad, rows.
+    pub ad: Vec<Vec<f64>>,
+    /// Bd, rows.
+    pub bd: Vec<Vec<f64>>,
+}
+
+fn rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
+    m.row_iter().map(|r| r.iter().copied().collect()).collect()
+}
+
+impl ModelReport {
+    /// Builds the model of `robot` and reports it; `sample_rate_hz` adds the ZOH model.
+    pub fn build(
+        robot: &Robot,
+        sample_rate_hz: Option<f64>,
+    ) -> Result<(Self, ModalModel), ModelError> {
+        let m = ModalModel::new(robot)?;
+        let freqs = m.frequencies();
+        let n = m.modes();
+        let outputs = robot
+            .sensors()
+            .iter()
+            .map(|s: &SensorSpec| {
+                let row = m.sensor_row(s);
+                OutputReport {
+                    sensor: s.id.clone(),
+                    kind: s.kind.name(),
+                    location_m: s.location_m,
+                    unit: s.kind.unit(),
+                    c: row.c.iter().copied().collect(),
+                    d: row.d,
+                }
+            })
+            .collect();
+        let discrete = match sample_rate_hz {
+            Some(rate) => {
+                let d = DiscreteModel::new(&m, rate, m.outputs(robot.sensors()))?;
+                Some(DiscreteReport {
+                    sample_rate_hz: rate,
+                    ad: rows(&d.ad),
+                    bd: rows(&d.bd),
+                })
+            }
+            None => None,
+        };
+        let (kind, input) = match robot.drive() {
+            DriveSpec::Gantry { .. } => ("gantry", "belt displacement"),
+            DriveSpec::Rotary {
+                input: RotaryInput::Torque,
+                ..
+            } => ("rotary", "hub torque"),
+            DriveSpec::Rotary { .. } => ("rotary", "motor angle"),
+        };
+        let basis = match robot.spec().basis {
+            flexstate_core::model::BasisSpec::Tmm { .. } => "tmm",
+            flexstate_core::model::BasisSpec::Polynomial { .. } => "polynomial",
+        };
+        let report = ModelReport {
+            robot: robot.spec().name.clone(),
+            kind,
+            input,
+            input_unit: m.input_unit(),
+            basis,
+            basis_functions: m.basis().len(),
+            state: (1..=n)
+                .map(|i| format!("eta_{i}"))
+                .chain((1..=n).map(|i| format!("eta_dot_{i}")))
+                .collect(),
+            natural_frequencies_hz: freqs.iter().map(|f| f.undamped_hz).collect(),
+            damped_frequencies_hz: freqs.iter().map(|f| f.damped_hz).collect(),
+            damping_ratios: freqs.iter().map(|f| f.damping_ratio).collect(),
+            mode_labels: freqs.iter().map(|f| f.label.key()).collect(),
+            clamped_frequencies_hz: m.clamped_frequencies_hz(),
+            clamped_amm_frequencies_hz: ModalModel::clamped_amm_frequencies_hz(robot, m.basis())?,
+            state_space: StateSpaceReport {
+                a: rows(m.a()),
+                b: rows(m.b()),
+                outputs,
+            },
+            discrete,
+        };
+        Ok((report, m))
+    }
+}

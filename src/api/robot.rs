@@ -1,0 +1,423 @@
+//! The robot configuration file format (TOML or JSON) and its checked conversion into the
+//! core's `Robot`.
+//!
+//! These DTOs only describe the wire/file shape: which sections and keys exist, which are
+//! required for which robot kind, and the defaults. Physical validation (ranges, sensors on
+//! the link, mode counts) happens once, in `flexstate_core::model::Robot::new`, whose errors
+//! name the same keys used here. Unknown keys are rejected so a typo never silently falls
+//! back to a default.
+
+use serde::Deserialize;
+
+use flexstate_core::model::{
+    ADXL325_NOISE_DENSITY, BasisSpec, BeltSpec, DriveSpec, LinkSpec, Robot, RobotSpec, RotaryInput,
+    Section, SensorKind, SensorSpec, TipSpec,
+};
+
+use super::ConfigError;
+
+/// Default strain-gauge noise density, 1/√Hz (a quarter bridge read by a 24-bit ADC).
+pub const DEFAULT_STRAIN_NOISE_DENSITY: f64 = 1e-7;
+/// Default position-sensor noise density, m/√Hz (a fine linear encoder).
+pub const DEFAULT_POSITION_NOISE_DENSITY: f64 = 1e-6;
+/// Default number of beam modes.
+pub const DEFAULT_BEAM_MODES: usize = 2;
+/// Default TMM sweep limit, Hz (Appendix B's F_Max).
+pub const DEFAULT_SWEEP_LIMIT_HZ: f64 = 1000.0;
+
+/// Which kind of robot the file describes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RobotKind {
+    /// Cart on a belt carrying a flexible link (needs `[cart]` and `[belt]`).
+    Gantry,
+    /// Flexible link on a rotating hub (needs `[hub]`).
+    Rotary,
+}
+
+/// A whole robot file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotConfig {
+    /// Human-readable name.
+    pub name: String,
+    /// `gantry` or `rotary`.
+    pub kind: RobotKind,
+    /// The flexible link.
+    pub link: LinkConfig,
+    /// The tip payload.
+    pub tip: TipConfig,
+    /// Gantry only: the cart.
+    pub cart: Option<CartConfig>,
+    /// Gantry only: the belt.
+    pub belt: Option<BeltConfig>,
+    /// Rotary only: the hub.
+    pub hub: Option<HubConfig>,
+    /// Shape functions and mode count.
+    #[serde(default)]
+    pub basis: BasisConfig,
+    /// Sensors in output order.
+    #[serde(default)]
+    pub sensors: Vec<SensorConfig>,
+}
+
+/// `[link]`: give `width_m` + `thickness_m`, or `area_m2` + `area_moment_m4`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinkConfig {
+    /// Length, m.
+    pub length_m: f64,
+    /// Rectangular section width, m.
+    pub width_m: Option<f64>,
+    /// Rectangular section thickness (bending direction), m.
+    pub thickness_m: Option<f64>,
+    /// General section area, m².
+    pub area_m2: Option<f64>,
+    /// General section area moment, m⁴.
+    pub area_moment_m4: Option<f64>,
+    /// Young's modulus, Pa.
+    pub youngs_modulus_pa: f64,
+    /// Density, kg/m³.
+    pub density_kg_m3: f64,
+    /// Structural damping coefficient γ (C = γK), s.
+    pub structural_damping_s: f64,
+}
+
+/// `[tip]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TipConfig {
+    /// Payload mass, kg.
+    pub mass_kg: f64,
+    /// Rotary inertia about the tip, kg·m² (default 0).
+    #[serde(default)]
+    pub rotary_inertia_kg_m2: f64,
+}
+
+/// `[cart]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CartConfig {
+    /// Cart mass, kg.
+    pub mass_kg: f64,
+    /// Viscous damping to the track, N·s/m.
+    pub damping_n_s_m: f64,
+}
+
+/// `[belt]`: `stiffness_n_m`, or the four cable keys (eq. 105–106).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BeltConfig {
+    /// K_belt, N/m.
+    pub stiffness_n_m: Option<f64>,
+    /// Number of steel cables.
+    pub cables: Option<usize>,
+    /// Cable diameter, m.
+    pub cable_diameter_m: Option<f64>,
+    /// Cable Young's modulus, Pa.
+    pub cable_modulus_pa: Option<f64>,
+    /// Free belt length, m.
+    pub free_length_m: Option<f64>,
+}
+
+/// What drives the hub.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HubInput {
+    /// A hub torque, N·m.
+    Torque,
+    /// The measured motor angle through a joint spring, rad.
+    MotorAngle,
+}
+
+/// `[hub]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HubConfig {
+    /// Hub inertia, kg·m².
+    pub inertia_kg_m2: f64,
+    /// Viscous joint damping, N·m·s/rad.
+    pub damping_n_m_s_rad: f64,
+    /// `torque` or `motor_angle`.
+    pub input: HubInput,
+    /// Joint stiffness, N·m/rad (required for `motor_angle`).
+    pub joint_stiffness_n_m_rad: Option<f64>,
+}
+
+/// Basis family.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BasisKind {
+    /// TMM mode shapes of the clamped link (default).
+    #[default]
+    Tmm,
+    /// Monomials (y/L)^{j+1}.
+    Polynomial,
+}
+
+/// `[basis]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BasisConfig {
+    /// `tmm` (default) or `polynomial`.
+    #[serde(default)]
+    pub kind: BasisKind,
+    /// Beam modes kept, 1–4 (default 2).
+    #[serde(default = "default_modes")]
+    pub modes: usize,
+    /// Polynomial series length (polynomial only).
+    pub series_length: Option<usize>,
+    /// TMM frequency sweep limit, Hz (default 1000).
+    #[serde(default = "default_sweep_limit")]
+    pub sweep_limit_hz: f64,
+}
+
+fn default_modes() -> usize {
+    DEFAULT_BEAM_MODES
+}
+
+fn default_sweep_limit() -> f64 {
+    DEFAULT_SWEEP_LIMIT_HZ
+}
+
+impl Default for BasisConfig {
+    fn default() -> Self {
+        Self {
+            kind: BasisKind::Tmm,
+            modes: DEFAULT_BEAM_MODES,
+            series_length: None,
+            sweep_limit_hz: DEFAULT_SWEEP_LIMIT_HZ,
+        }
+    }
+}
+
+/// Sensor kind names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SensorKindConfig {
+    /// Accelerometer, m/s².
+    Accelerometer,
+    /// Strain gauge.
+    Strain,
+    /// Position (encoder at 0), m.
+    Position,
+}
+
+/// `[[sensors]]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorConfig {
+    /// Unique id.
+    pub id: String,
+    /// `accelerometer`, `strain` or `position`.
+    pub kind: SensorKindConfig,
+    /// Distance from the link base, m.
+    pub location_m: f64,
+    /// Noise density in the measurement unit per √Hz (defaults: accelerometer 250 µg/√Hz
+    /// (ADXL325), strain 1e-7, position 1e-6 m).
+    pub noise_density: Option<f64>,
+    /// Strain only: distance from the neutral axis, m (default: half the thickness).
+    pub distance_from_neutral_axis_m: Option<f64>,
+}
+
+fn invalid(field: &str, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field: field.to_owned(),
+        reason: reason.into(),
+    }
+}
+
+impl TryFrom<RobotConfig> for Robot {
+    type Error = ConfigError;
+
+    fn try_from(c: RobotConfig) -> Result<Self, Self::Error> {
+        let l = &c.link;
+        let section = match (l.width_m, l.thickness_m, l.area_m2, l.area_moment_m4) {
+            (Some(width_m), Some(thickness_m), None, None) => Section::Rectangular {
+                width_m,
+                thickness_m,
+            },
+            (None, None, Some(area_m2), Some(area_moment_m4)) => Section::General {
+                area_m2,
+                area_moment_m4,
+            },
+            _ => {
+                return Err(invalid(
+                    "link",
+                    "give either width_m and thickness_m, or area_m2 and area_moment_m4",
+                ));
+            }
+        };
+        let link = LinkSpec {
+            length_m: l.length_m,
+            section,
+            youngs_modulus_pa: l.youngs_modulus_pa,
+            density_kg_m3: l.density_kg_m3,
+            structural_damping_s: l.structural_damping_s,
+        };
+        let drive = match c.kind {
+            RobotKind::Gantry => {
+                if c.hub.is_some() {
+                    return Err(invalid(
+                        "hub",
+                        "a gantry has no [hub]; use [cart] and [belt]",
+                    ));
+                }
+                let cart = c
+                    .cart
+                    .as_ref()
+                    .ok_or_else(|| invalid("cart", "a gantry needs a [cart] section"))?;
+                let belt = c
+                    .belt
+                    .as_ref()
+                    .ok_or_else(|| invalid("belt", "a gantry needs a [belt] section"))?;
+                let belt = match (
+                    belt.stiffness_n_m,
+                    belt.cables,
+                    belt.cable_diameter_m,
+                    belt.cable_modulus_pa,
+                    belt.free_length_m,
+                ) {
+                    (Some(stiffness_n_m), None, None, None, None) => {
+                        BeltSpec::Stiffness { stiffness_n_m }
+                    }
+                    (
+                        None,
+                        Some(count),
+                        Some(diameter_m),
+                        Some(modulus_pa),
+                        Some(free_length_m),
+                    ) => BeltSpec::Cables {
+                        count,
+                        diameter_m,
+                        modulus_pa,
+                        free_length_m,
+                    },
+                    _ => {
+                        return Err(invalid(
+                            "belt",
+                            "give either stiffness_n_m, or cables, cable_diameter_m, cable_modulus_pa and free_length_m",
+                        ));
+                    }
+                };
+                DriveSpec::Gantry {
+                    cart_mass_kg: cart.mass_kg,
+                    cart_damping_n_s_m: cart.damping_n_s_m,
+                    belt,
+                }
+            }
+            RobotKind::Rotary => {
+                if c.cart.is_some() || c.belt.is_some() {
+                    return Err(invalid(
+                        "cart",
+                        "a rotary robot has no [cart] or [belt]; use [hub]",
+                    ));
+                }
+                let hub = c
+                    .hub
+                    .as_ref()
+                    .ok_or_else(|| invalid("hub", "a rotary robot needs a [hub] section"))?;
+                let input = match (hub.input, hub.joint_stiffness_n_m_rad) {
+                    (HubInput::Torque, None) => RotaryInput::Torque,
+                    (HubInput::MotorAngle, Some(joint_stiffness_n_m_rad)) => {
+                        RotaryInput::MotorAngle {
+                            joint_stiffness_n_m_rad,
+                        }
+                    }
+                    (HubInput::Torque, Some(_)) => {
+                        return Err(invalid(
+                            "hub.joint_stiffness_n_m_rad",
+                            "only used with input = \"motor_angle\"",
+                        ));
+                    }
+                    (HubInput::MotorAngle, None) => {
+                        return Err(invalid(
+                            "hub.joint_stiffness_n_m_rad",
+                            "required with input = \"motor_angle\"",
+                        ));
+                    }
+                };
+                DriveSpec::Rotary {
+                    hub_inertia_kg_m2: hub.inertia_kg_m2,
+                    joint_damping_n_m_s_rad: hub.damping_n_m_s_rad,
+                    input,
+                }
+            }
+        };
+        let b = &c.basis;
+        let basis = match (b.kind, b.series_length) {
+            (BasisKind::Tmm, None) => BasisSpec::Tmm {
+                sweep_limit_hz: b.sweep_limit_hz,
+            },
+            (BasisKind::Tmm, Some(_)) => {
+                return Err(invalid(
+                    "basis.series_length",
+                    "only used with kind = \"polynomial\"",
+                ));
+            }
+            (BasisKind::Polynomial, Some(series_length)) => BasisSpec::Polynomial {
+                series_length,
+                sweep_limit_hz: b.sweep_limit_hz,
+            },
+            (BasisKind::Polynomial, None) => {
+                return Err(invalid(
+                    "basis.series_length",
+                    "required with kind = \"polynomial\"",
+                ));
+            }
+        };
+        let mut sensors = Vec::with_capacity(c.sensors.len());
+        for (i, s) in c.sensors.iter().enumerate() {
+            let kind = match s.kind {
+                SensorKindConfig::Accelerometer | SensorKindConfig::Position
+                    if s.distance_from_neutral_axis_m.is_some() =>
+                {
+                    return Err(invalid(
+                        &format!("sensors[{i}].distance_from_neutral_axis_m"),
+                        "only used by strain sensors",
+                    ));
+                }
+                SensorKindConfig::Accelerometer => SensorKind::Accelerometer,
+                SensorKindConfig::Position => SensorKind::Position,
+                SensorKindConfig::Strain => SensorKind::Strain {
+                    distance_from_neutral_axis_m: match s
+                        .distance_from_neutral_axis_m
+                        .or(section.half_thickness_m())
+                    {
+                        Some(v) => v,
+                        None => {
+                            return Err(invalid(
+                                &format!("sensors[{i}].distance_from_neutral_axis_m"),
+                                "required for a strain sensor on a link given by area and area moment",
+                            ));
+                        }
+                    },
+                },
+            };
+            let default_noise = match s.kind {
+                SensorKindConfig::Accelerometer => ADXL325_NOISE_DENSITY,
+                SensorKindConfig::Strain => DEFAULT_STRAIN_NOISE_DENSITY,
+                SensorKindConfig::Position => DEFAULT_POSITION_NOISE_DENSITY,
+            };
+            sensors.push(SensorSpec {
+                id: s.id.clone(),
+                kind,
+                location_m: s.location_m,
+                noise_density: s.noise_density.unwrap_or(default_noise),
+            });
+        }
+        let spec = RobotSpec {
+            name: c.name,
+            link,
+            tip: TipSpec {
+                mass_kg: c.tip.mass_kg,
+                rotary_inertia_kg_m2: c.tip.rotary_inertia_kg_m2,
+            },
+            drive,
+            beam_modes: b.modes,
+            basis,
+            sensors,
+        };
+        Ok(Robot::new(spec)?)
+    }
+}
