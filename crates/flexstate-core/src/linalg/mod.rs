@@ -1,13 +1,19 @@
 //! Numerical building blocks the crates lack or that we want under our own tests:
-//! quadrature, scalar root finding and zero-order-hold discretization.
+//! quadrature, scalar root finding and minimisation, zero-order-hold discretization and
+//! Lyapunov/Stein equations.
 //!
-//! Later issues add the DARE and the Stein/Lyapunov solvers here. Nothing in this module
-//! knows about robots.
+//! Later issues add the DARE here. Nothing in this module knows about robots.
 
+pub mod lyapunov;
+pub mod optimize;
 pub mod quadrature;
 pub mod roots;
 pub mod zoh;
 
+pub use lyapunov::{
+    LinalgError, LyapunovKind, LyapunovSolution, LyapunovSolver, lyapunov_continuous, stein,
+};
+pub use optimize::brent_minimize;
 pub use quadrature::GaussLegendre;
 pub use roots::{RootError, brent, sign_change_brackets};
 pub use zoh::zoh;
