@@ -2,8 +2,8 @@
 //!
 //! Implements Post (2013), *Robust state estimation for the control of flexible robotic
 //! manipulators*: the hybrid transfer-matrix / assumed-modes model of a flexible link on a
-//! drive (Chapter III) and its sensor outputs (§4.2). Later modules add analysis,
-//! estimation and control.
+//! drive (Chapter III), its sensor outputs (§4.2), and observability analysis with sensor
+//! placement (Chapter IV). Later modules add estimation and control.
 //!
 //! # Notation (as in the thesis)
 //! | symbol | meaning | unit |
@@ -26,6 +26,7 @@
 
 #![deny(clippy::print_stdout, clippy::print_stderr)]
 
+pub mod analysis;
 pub mod linalg;
 pub mod model;
 

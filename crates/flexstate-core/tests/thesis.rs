@@ -6,6 +6,9 @@
 //! - `reference_vectors`: shared/reference/flashman-vectors.md to many digits;
 //! - `independent`: AMM against exact transfer-matrix chains of the whole robot (gantry,
 //!   torque- and joint-driven rotary links) for geometries unlike FLASHMan;
+//! - `table5`: single-sensor placements of Table 5 (Table 3 parameters), both state rules;
+//! - `section_4_6`: the payload-induced loss of observability and the robust placement;
+//! - `gramians`: which gramians exist for which models;
 //! - `properties`: random robots across the allowed ranges either build a model that
 //!   satisfies the identities or fail with an error — never a panic;
 //! - `bad_input`: descriptions the core must refuse, with the field named.
@@ -653,5 +656,229 @@ mod properties {
                 }
             }
         }
+    }
+}
+
+/// Table 3: Table 1 with payload 0.291 kg and structural damping 0.0005.
+fn table3(payload_kg: f64) -> Robot {
+    let mut s = flashman(TMM, 2, 0.0005);
+    s.tip.mass_kg = payload_kg;
+    Robot::new(s).unwrap()
+}
+
+mod table5 {
+    //! Gramian used: continuous, AᵀW + WA = −CᵀC (Appendix C calls Matlab's `gram(sys,'o')`
+    //! on the continuous plant).
+    use super::*;
+    use flexstate_core::analysis::placement::*;
+    use flexstate_core::analysis::sweep::Probe;
+    use flexstate_core::analysis::{GramianKind, StateRule};
+
+    fn spec(fitness: Fitness, seed: u64) -> PlacementSpec {
+        PlacementSpec {
+            fitness,
+            sensors: 1,
+            probe: Probe {
+                measurement: Measurement::Acceleration,
+                noise_density: ADXL325_NOISE_DENSITY,
+            },
+            fixed: vec![],
+            gramian: GramianKind::Continuous,
+            noise_weighted: false,
+            payloads: None,
+            ga: GaSettings::table4(seed),
+            dense_points: 4201,
+        }
+    }
+
+    #[test]
+    fn quality_optimum_is_near_the_tip_at_0_4122_m() {
+        // ±1 mm, from the GA (refined) and from the dense sweep.
+        let (_, r) = place(&table3(0.291), &spec(Fitness::Quality, 1)).unwrap();
+        assert!(
+            (r.refined_positions_m[0] - 0.4122).abs() < 1e-3,
+            "{:?}",
+            r.refined_positions_m
+        );
+        let (dense, _) = r.dense.unwrap();
+        assert!((dense - 0.4122).abs() < 1e-3, "{dense}");
+    }
+
+    #[test]
+    fn per_state_maxima_by_the_physical_rule() {
+        // σ1, σ4 at the tip; σ3, σ6 at ≈ 0.239 m (±2 mm); σ2, σ5 (belt/cart) at the cart.
+        let (_, r) = place(&table3(0.291), &spec(Fitness::Quality, 1)).unwrap();
+        let p = &r.per_state.physical_m;
+        assert!(p[0] > 0.419 && p[3] > 0.419, "{p:?}");
+        assert!(
+            (p[2] - 0.2388).abs() < 2e-3 && (p[5] - 0.2388).abs() < 2e-3,
+            "{p:?}"
+        );
+        assert!(p[1] < 1e-3 && p[4] < 1e-3, "{p:?}");
+        // §4.4: one sensor per mode — tip, cart, mid-link (0.420, 0.005, 0.239 in the thesis).
+        let m = &r.per_mode_m;
+        assert!(
+            m[0] > 0.419 && m[1] < 5e-3 && (m[2] - 0.239).abs() < 2e-3,
+            "{m:?}"
+        );
+    }
+
+    #[test]
+    fn thesis_rule_reproduces_the_sigma5_artefact_near_one_centimetre() {
+        let (_, r) = place(&table3(0.291), &spec(Fitness::Quality, 1)).unwrap();
+        let t = &r.per_state.thesis_m;
+        assert!(
+            (t[4] - 0.0098).abs() < 2e-3,
+            "σ5 at {} (thesis: 0.0098 m)",
+            t[4]
+        );
+        assert!((t[2] - 0.2387).abs() < 2e-3 && t[0] > 0.419, "{t:?}");
+    }
+
+    #[test]
+    fn state_fitness_drives_the_search_to_that_states_maximum() {
+        let fitness = Fitness::State {
+            index: 2,
+            rule: StateRule::Physical,
+        };
+        let (_, r) = place(&table3(0.291), &spec(fitness, 4)).unwrap();
+        assert!(
+            (r.refined_positions_m[0] - 0.2388).abs() < 2e-3,
+            "{:?}",
+            r.refined_positions_m
+        );
+    }
+
+    #[test]
+    fn the_genetic_search_finds_the_dense_optimum_for_nine_of_ten_seeds() {
+        let robot = table3(0.291);
+        let dense = dense_search(
+            &PlacementProblem::new(&robot, &spec(Fitness::Quality, 0)).unwrap(),
+            4201,
+        )
+        .unwrap()
+        .0;
+        let hits = (1..=10)
+            .filter(|&seed| {
+                let s = spec(Fitness::Quality, seed);
+                let p = PlacementProblem::new(&robot, &s).unwrap();
+                let ga = genetic_search(&p, &s.ga).unwrap();
+                let (x, _) = refine(&p, &ga.best_positions_m, 0.0042);
+                (x[0] - dense).abs() < 1e-3
+            })
+            .count();
+        assert!(hits >= 9, "{hits}/10 seeds within 1 mm of {dense}");
+    }
+}
+
+mod section_4_6 {
+    use super::*;
+    use flexstate_core::analysis::GramianKind;
+    use flexstate_core::analysis::placement::*;
+    use flexstate_core::analysis::sweep::{ObservationSetup, Probe, nodal_points, sweep};
+
+    const ACCEL: Probe = Probe {
+        measurement: Measurement::Acceleration,
+        noise_density: ADXL325_NOISE_DENSITY,
+    };
+
+    fn spec(fitness: Fitness) -> PlacementSpec {
+        PlacementSpec {
+            fitness,
+            sensors: 1,
+            probe: ACCEL,
+            fixed: vec![],
+            gramian: GramianKind::Continuous,
+            noise_weighted: false,
+            // 0.131–0.431 kg in 10 g steps.
+            payloads: Some(PayloadSet::Range {
+                lo_kg: 0.131,
+                hi_kg: 0.431,
+                count: 31,
+            }),
+            ga: GaSettings::table4(11),
+            dense_points: 2101,
+        }
+    }
+
+    #[test]
+    fn a_heavier_payload_moves_the_second_mode_node_onto_the_nominal_optimum() {
+        let heavy = ModalModel::new(&table3(0.425)).unwrap();
+        let nodes = nodal_points(&heavy, Measurement::Acceleration);
+        let beam2 = nodes
+            .iter()
+            .find(|n| n.label == ModeLabel::Beam(2))
+            .unwrap();
+        let outer = *beam2.nodes_m.last().unwrap();
+        assert!((outer - 0.412).abs() < 1.5e-3, "node at {outer}");
+        // The nominal optimum loses most of its observation quality (×10 or worse).
+        let (_, nominal) = place(&table3(0.291), &spec(Fitness::Quality)).unwrap();
+        let y = nominal.refined_positions_m[0];
+        let q_nominal = nominal.refined_fitness;
+        let setup =
+            ObservationSetup::new(heavy, GramianKind::Continuous, &[], ACCEL, false).unwrap();
+        let q_heavy = sweep(&setup, &[y], None).unwrap().quality[0];
+        assert!(q_heavy < 0.1 * q_nominal, "Q {q_nominal:e} → {q_heavy:e}");
+    }
+
+    #[test]
+    fn robust_fitness_moves_the_optimum_outboard_and_keeps_worst_case_quality() {
+        let robot = table3(0.291);
+        let (_, nominal) = place(&robot, &spec(Fitness::Quality)).unwrap();
+        let (robust_problem, robust) = place(&robot, &spec(Fitness::RobustQuality)).unwrap();
+        let y_nominal = nominal.refined_positions_m[0];
+        let y_robust = robust.refined_positions_m[0];
+        assert!(y_robust > y_nominal, "{y_robust} vs {y_nominal}");
+        assert!((y_robust - 0.413).abs() < 1e-3, "{y_robust}");
+        let worst_nominal = robust_problem.fitness(&[y_nominal]);
+        let worst_robust = robust.refined_fitness;
+        assert!(
+            worst_robust > 10.0 * worst_nominal,
+            "{worst_robust:e} vs {worst_nominal:e}"
+        );
+    }
+
+    #[test]
+    fn appendix_c_bug_is_not_reproduced_every_plant_counts() {
+        // The robust fitness is the minimum over all perturbed plants, not plant 1's value.
+        let robot = table3(0.291);
+        let p = PlacementProblem::new(&robot, &spec(Fitness::RobustQuality)).unwrap();
+        let per_model = p.perturbed_quality(&[0.4125]);
+        let min = per_model.iter().copied().fold(f64::INFINITY, f64::min);
+        assert_eq!(p.fitness(&[0.4125]), min);
+        assert!(min < per_model[0], "plant 1 is not the worst here");
+    }
+}
+
+mod gramians {
+    use super::*;
+    use flexstate_core::analysis::{GramianKind, GramianSolver};
+
+    #[test]
+    fn torque_driven_hub_has_no_steady_state_gramian() {
+        let mut s = flashman(TMM, 2, 0.0005);
+        s.drive = DriveSpec::Rotary {
+            hub_inertia_kg_m2: 0.02,
+            joint_damping_n_m_s_rad: 0.0,
+            input: RotaryInput::Torque,
+        };
+        let m = model(s);
+        for kind in [
+            GramianKind::Continuous,
+            GramianKind::Discrete {
+                sample_rate_hz: 1000.0,
+            },
+        ] {
+            let e = GramianSolver::new(&m, kind).unwrap_err().to_string();
+            assert!(
+                e.contains("rigid-body") && e.contains("finite-horizon"),
+                "{e}"
+            );
+        }
+        let finite = GramianKind::FiniteHorizon {
+            sample_rate_hz: 1000.0,
+            samples: 5000,
+        };
+        assert!(GramianSolver::new(&m, finite).is_ok());
     }
 }

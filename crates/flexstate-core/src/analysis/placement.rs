@@ -1,0 +1,781 @@
+//! Sensor placement (thesis §4.4–4.6, Appendix C, Tables 4–5).
+//!
+//! A [`PlacementProblem`] turns a robot and a [`PlacementSpec`] into a fitness function of
+//! k probe positions:
+//! - `Fitness::Quality`: observation quality Q of the nominal model (eq. 161);
+//! - `Fitness::State`: one state's singular value by the chosen [`StateRule`];
+//! - `Fitness::RobustQuality`: the minimum of Q over models with perturbed payloads (an
+//!   explicit list, a range, or seeded Gaussian draws). Math note: Appendix C's robust loop
+//!   always evaluates plant 1 (`N_M_r{1}` inside `for l = 1:num_plants`) and overwrites
+//!   `temp_fitness(1)`; here every plant is evaluated and the worst one counts;
+//! - `Fitness::ResidualNode`: §4.6's use of modal occlusion against spillover — Q of the
+//!   design model times (1 − |s_r(y)|/max|s_r|) per sensor, where s_r is the shape of the
+//!   first beam mode *not* modelled: high where the design modes are seen and the residual
+//!   mode is not.
+//!
+//! [`genetic_search`] is the genetic algorithm of Figure 32 with Table 4's settings: rank
+//! (linearly) weighted parent selection without asexual reproduction, elites, crossover
+//! that takes most genes from the dominant parent, mutation biased to small changes (the
+//! real-coded analogue of Appendix C's preference for low-order bits), and a stop rule when
+//! the best fitness has not improved for a number of generations. It is seeded and
+//! reproducible. [`place`] then refines the best individual with bounded Brent searches and
+//! compares it with a dense sweep (single sensor), and reports the per-state optima
+//! (Table 5) and the one-sensor-per-mode placement of §4.4.
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::error::{AnalysisError, Result};
+use super::gramian::GramianKind;
+use super::quality::{StateRule, observation_quality, state_singular_values};
+use super::sweep::{ObservationSetup, Probe, grid};
+use crate::linalg::brent_minimize;
+use crate::model::{Measurement, ModalModel, ModeLabel, Robot, SensorSpec};
+
+/// Payload masses of the perturbed models of a robust fitness.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PayloadSet {
+    /// Exactly these masses, kg.
+    List(Vec<f64>),
+    /// `count` evenly spaced masses from `lo_kg` to `hi_kg`.
+    Range {
+        /// First mass, kg.
+        lo_kg: f64,
+        /// Last mass, kg.
+        hi_kg: f64,
+        /// Number of masses (≥ 2).
+        count: usize,
+    },
+    /// |nominal + N(0, std²)| drawn `count` times with `seed` (Appendix C's construction).
+    Gaussian {
+        /// Standard deviation, kg.
+        std_kg: f64,
+        /// Number of draws.
+        count: usize,
+        /// RNG seed.
+        seed: u64,
+    },
+}
+
+/// Largest number of perturbed models.
+pub const MAX_PERTURBED_MODELS: usize = 64;
+
+impl PayloadSet {
+    /// The masses, kg, for a robot whose nominal payload is `nominal_kg`.
+    pub fn masses(&self, nominal_kg: f64) -> Result<Vec<f64>> {
+        let v = match self {
+            PayloadSet::List(v) => v.clone(),
+            PayloadSet::Range {
+                lo_kg,
+                hi_kg,
+                count,
+            } => {
+                if *count < 2 {
+                    return Err(AnalysisError::invalid(
+                        "payloads",
+                        "a range needs at least 2 masses",
+                    ));
+                }
+                (0..*count)
+                    .map(|k| lo_kg + (hi_kg - lo_kg) * k as f64 / (*count - 1) as f64)
+                    .collect()
+            }
+            PayloadSet::Gaussian {
+                std_kg,
+                count,
+                seed,
+            } => {
+                if !(std_kg.is_finite() && *std_kg >= 0.0) {
+                    return Err(AnalysisError::invalid(
+                        "payloads",
+                        "the standard deviation must be ≥ 0",
+                    ));
+                }
+                let mut rng = ChaCha8Rng::seed_from_u64(*seed);
+                (0..*count)
+                    .map(|_| (nominal_kg + std_kg * standard_normal(&mut rng)).abs())
+                    .collect()
+            }
+        };
+        if v.is_empty() || v.len() > MAX_PERTURBED_MODELS {
+            return Err(AnalysisError::invalid(
+                "payloads",
+                format!(
+                    "{} masses given: allowed 1..={MAX_PERTURBED_MODELS}",
+                    v.len()
+                ),
+            ));
+        }
+        if let Some(bad) = v.iter().find(|m| !(m.is_finite() && **m >= 0.0)) {
+            return Err(AnalysisError::invalid(
+                "payloads",
+                format!("{bad} kg is not a valid mass"),
+            ));
+        }
+        Ok(v)
+    }
+}
+
+/// A standard normal draw (Box–Muller).
+fn standard_normal(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = 1.0 - rng.random::<f64>(); // (0, 1]
+    let u2: f64 = rng.random::<f64>();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// What a placement maximises.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Fitness {
+    /// Observation quality Q of the nominal model.
+    Quality,
+    /// The singular value of one state (0-based index) by a rule.
+    State {
+        /// State index, 0-based.
+        index: usize,
+        /// Attribution rule.
+        rule: StateRule,
+    },
+    /// Minimum Q over the perturbed models.
+    RobustQuality,
+    /// Q of the design model, discounted where the first unmodelled beam mode is seen.
+    ResidualNode,
+}
+
+/// Genetic-search settings (defaults: Table 4).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GaSettings {
+    /// Population size.
+    pub population: usize,
+    /// Maximum generations.
+    pub generations: usize,
+    /// Elites copied unchanged.
+    pub elites: usize,
+    /// Probability of a crossover event.
+    pub crossover_probability: f64,
+    /// Probability of mutation when there is no crossover.
+    pub mutation_probability: f64,
+    /// Stop when the best fitness has not improved for this many generations.
+    pub stall_generations: Option<usize>,
+    /// RNG seed.
+    pub seed: u64,
+}
+
+impl GaSettings {
+    /// Table 4: population 20, 100 generations, 2 elites, crossover 25 %, mutation 80 %;
+    /// stop after 30 generations without improvement.
+    pub fn table4(seed: u64) -> Self {
+        Self {
+            population: 20,
+            generations: 100,
+            elites: 2,
+            crossover_probability: 0.25,
+            mutation_probability: 0.8,
+            stall_generations: Some(30),
+            seed,
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        if !(4..=10_000).contains(&self.population) {
+            return Err(AnalysisError::invalid("ga.population", "allowed 4..=10000"));
+        }
+        if !(1..=100_000).contains(&self.generations) {
+            return Err(AnalysisError::invalid(
+                "ga.generations",
+                "allowed 1..=100000",
+            ));
+        }
+        if self.elites >= self.population {
+            return Err(AnalysisError::invalid(
+                "ga.elites",
+                "must be smaller than the population",
+            ));
+        }
+        for (name, p) in [
+            ("ga.crossover_probability", self.crossover_probability),
+            ("ga.mutation_probability", self.mutation_probability),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                return Err(AnalysisError::invalid(name, "allowed [0, 1]"));
+            }
+        }
+        if self.stall_generations == Some(0) {
+            return Err(AnalysisError::invalid(
+                "ga.stall_generations",
+                "must be ≥ 1",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Everything a user chooses about a placement.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlacementSpec {
+    /// What to maximise.
+    pub fitness: Fitness,
+    /// How many probes to place (1–8).
+    pub sensors: usize,
+    /// The kind of sensor placed.
+    pub probe: Probe,
+    /// Sensors that stay where they are (e.g. the cart encoder), part of every group.
+    pub fixed: Vec<SensorSpec>,
+    /// Which gramian.
+    pub gramian: GramianKind,
+    /// Weight outputs by their inverse noise density (eq. 170).
+    pub noise_weighted: bool,
+    /// Perturbed payloads (required for `RobustQuality`).
+    pub payloads: Option<PayloadSet>,
+    /// Genetic-search settings.
+    pub ga: GaSettings,
+    /// Points of the dense comparison sweep (single probe).
+    pub dense_points: usize,
+}
+
+/// Largest number of probes placed at once.
+pub const MAX_PROBES: usize = 8;
+
+/// The fitness function of a placement.
+#[derive(Debug, Clone)]
+pub struct PlacementProblem {
+    fitness: Fitness,
+    sensors: usize,
+    length_m: f64,
+    /// Nominal model first, then the perturbed ones (robust fitness).
+    setups: Vec<ObservationSetup>,
+    /// Payload of each setup, kg.
+    payloads_kg: Vec<f64>,
+    /// Residual-mode shape and its largest magnitude (ResidualNode).
+    residual: Option<(ModalModel, usize, f64)>,
+}
+
+impl PlacementProblem {
+    /// Builds all models and solvers; every fallible step happens here.
+    pub fn new(robot: &Robot, spec: &PlacementSpec) -> Result<Self> {
+        if !(1..=MAX_PROBES).contains(&spec.sensors) {
+            return Err(AnalysisError::invalid(
+                "sensors",
+                format!("{} is out of range: allowed 1..={MAX_PROBES}", spec.sensors),
+            ));
+        }
+        let nominal = ModalModel::new(robot)?;
+        let n = nominal.state_dim();
+        if let Fitness::State { index, .. } = spec.fitness
+            && index >= n
+        {
+            return Err(AnalysisError::invalid(
+                "fitness",
+                format!(
+                    "state {} does not exist: the model has states 1..={n}",
+                    index + 1
+                ),
+            ));
+        }
+        let setup = |m: ModalModel| {
+            ObservationSetup::new(
+                m,
+                spec.gramian,
+                &spec.fixed,
+                spec.probe,
+                spec.noise_weighted,
+            )
+        };
+        let mut payloads_kg = vec![robot.tip().mass_kg];
+        let mut setups = vec![setup(nominal.clone())?];
+        if spec.fitness == Fitness::RobustQuality {
+            let set = spec.payloads.as_ref().ok_or_else(|| {
+                AnalysisError::invalid("payloads", "robust-quality needs a set of payloads")
+            })?;
+            for m in set.masses(robot.tip().mass_kg)? {
+                setups.push(setup(ModalModel::new(&robot.with_tip_mass(m)?)?)?);
+                payloads_kg.push(m);
+            }
+        }
+        let residual = if spec.fitness == Fitness::ResidualNode {
+            let modes = robot.spec().beam_modes;
+            if modes >= crate::model::robot::MAX_BEAM_MODES {
+                return Err(AnalysisError::invalid(
+                    "fitness",
+                    "residual-node needs a model with at most 3 beam modes (the 4th is the residual)",
+                ));
+            }
+            let mut s = robot.spec().clone();
+            s.beam_modes = modes + 1;
+            let augmented = ModalModel::new(&Robot::new(s)?)?;
+            let index = augmented
+                .labels()
+                .iter()
+                .position(|l| *l == ModeLabel::Beam(modes + 1))
+                .ok_or_else(|| {
+                    AnalysisError::invalid("fitness", "the residual beam mode was not found")
+                })?;
+            let probe = spec.probe.measurement;
+            let max = grid(nominal.link_length_m(), 2001)
+                .into_iter()
+                .map(|y| residual_shape(&augmented, index, probe, y).abs())
+                .fold(0.0, f64::max);
+            Some((augmented, index, max.max(f64::MIN_POSITIVE)))
+        } else {
+            None
+        };
+        Ok(Self {
+            fitness: spec.fitness,
+            sensors: spec.sensors,
+            length_m: nominal.link_length_m(),
+            setups,
+            payloads_kg,
+            residual,
+        })
+    }
+
+    /// Number of probes.
+    pub fn sensors(&self) -> usize {
+        self.sensors
+    }
+
+    /// Link length, m (positions lie in [0, L]).
+    pub fn length_m(&self) -> f64 {
+        self.length_m
+    }
+
+    /// The nominal setup.
+    pub fn nominal(&self) -> &ObservationSetup {
+        &self.setups[0]
+    }
+
+    /// Payloads of the perturbed models (robust fitness), kg, without the nominal.
+    pub fn perturbed_payloads_kg(&self) -> &[f64] {
+        &self.payloads_kg[1..]
+    }
+
+    /// Observation quality of each perturbed model at `positions_m`.
+    pub fn perturbed_quality(&self, positions_m: &[f64]) -> Vec<f64> {
+        self.setups[1..]
+            .iter()
+            .map(|s| quality_of(s, positions_m))
+            .collect()
+    }
+
+    /// The fitness of probes at `positions_m` (higher is better).
+    pub fn fitness(&self, positions_m: &[f64]) -> f64 {
+        match self.fitness {
+            Fitness::Quality => quality_of(&self.setups[0], positions_m),
+            Fitness::State { index, rule } => self.setups[0]
+                .gramian(positions_m)
+                .map(|g| state_singular_values(&g.w, rule)[index])
+                .unwrap_or(0.0),
+            Fitness::RobustQuality => self.setups[1..]
+                .iter()
+                .map(|s| quality_of(s, positions_m))
+                .fold(f64::INFINITY, f64::min),
+            Fitness::ResidualNode => {
+                let q = quality_of(&self.setups[0], positions_m);
+                let (model, index, max) = self
+                    .residual
+                    .as_ref()
+                    .map_or((None, 0, 1.0), |(m, i, x)| (Some(m), *i, *x));
+                let probe = self.setups[0].probe().measurement;
+                positions_m.iter().fold(q, |acc, &y| {
+                    let seen =
+                        model.map_or(0.0, |m| residual_shape(m, index, probe, y).abs() / max);
+                    acc * (1.0 - seen.min(1.0))
+                })
+            }
+        }
+    }
+}
+
+/// Q at positions; a (never expected) solver failure scores 0 rather than aborting a search.
+fn quality_of(setup: &ObservationSetup, positions_m: &[f64]) -> f64 {
+    setup
+        .gramian(positions_m)
+        .map(|g| observation_quality(&g.w))
+        .unwrap_or(0.0)
+}
+
+fn residual_shape(model: &ModalModel, index: usize, measurement: Measurement, y: f64) -> f64 {
+    match measurement {
+        Measurement::Strain { .. } => model.curvature_row(y)[index],
+        _ => model.displacement_row(y)[index],
+    }
+}
+
+/// Outcome of a genetic search.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GaResult {
+    /// Best individual (positions ascending), m.
+    pub best_positions_m: Vec<f64>,
+    /// Its fitness.
+    pub best_fitness: f64,
+    /// Generations evaluated.
+    pub generations_run: usize,
+    /// Best fitness after each generation.
+    pub best_per_generation: Vec<f64>,
+    /// True if the stall rule ended the search before the generation limit.
+    pub stopped_by_stall: bool,
+}
+
+/// The genetic algorithm of §4.5 (see the module docs).
+pub fn genetic_search(problem: &PlacementProblem, settings: &GaSettings) -> Result<GaResult> {
+    settings.validate()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
+    let l = problem.length_m();
+    let k = problem.sensors();
+    let np = settings.population;
+    let canonical = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let mut pop: Vec<Vec<f64>> = (0..np)
+        .map(|_| canonical((0..k).map(|_| rng.random::<f64>() * l).collect()))
+        .collect();
+    // Rank weights: N, N−1, …, 1 (Appendix C's linear weighting).
+    let weights: Vec<f64> = (0..np).map(|r| (np - r) as f64).collect();
+    let total: f64 = weights.iter().sum();
+    let pick = |rng: &mut ChaCha8Rng| {
+        let mut u = rng.random::<f64>() * total;
+        for (i, w) in weights.iter().enumerate() {
+            if u < *w {
+                return i;
+            }
+            u -= w;
+        }
+        np - 1
+    };
+    let mut best_per_generation = Vec::with_capacity(settings.generations);
+    let mut best: (Vec<f64>, f64) = (pop[0].clone(), f64::NEG_INFINITY);
+    let mut stall = 0;
+    let mut stopped_by_stall = false;
+    for _ in 0..settings.generations {
+        let mut scored: Vec<(f64, Vec<f64>)> = pop
+            .drain(..)
+            .map(|ind| (problem.fitness(&ind), ind))
+            .collect();
+        scored.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let (top_fit, top) = (scored[0].0, scored[0].1.clone());
+        let improved = if best.1 == f64::NEG_INFINITY {
+            top_fit > f64::NEG_INFINITY
+        } else {
+            top_fit > best.1 + 1e-12 * best.1.abs()
+        };
+        if improved {
+            best = (top, top_fit);
+            stall = 0;
+        } else {
+            stall += 1;
+        }
+        best_per_generation.push(best.1);
+        if settings.stall_generations.is_some_and(|s| stall >= s) {
+            stopped_by_stall = true;
+            break;
+        }
+        let sorted: Vec<Vec<f64>> = scored.into_iter().map(|(_, ind)| ind).collect();
+        pop.extend(sorted.iter().take(settings.elites).cloned());
+        while pop.len() < np {
+            let (p1, p2) = (pick(&mut rng), pick(&mut rng));
+            if p1 == p2 {
+                continue; // no asexual reproduction
+            }
+            let dominant = &sorted[p1.min(p2)];
+            let recessive = &sorted[p1.max(p2)];
+            let child = if rng.random_bool(settings.crossover_probability) {
+                // Blend, with most of each gene from the dominant parent.
+                dominant
+                    .iter()
+                    .zip(recessive)
+                    .map(|(d, r)| d + rng.random::<f64>() * 0.5 * (r - d))
+                    .collect()
+            } else if rng.random_bool(settings.mutation_probability) {
+                // Change one gene (at least) by a log-uniform step from L down to 1e-6·L.
+                let gene = rng.random_range(0..k);
+                dominant
+                    .iter()
+                    .enumerate()
+                    .map(|(g, &x)| {
+                        if g == gene || rng.random_bool(1.0 / (k as f64 + 1.0)) {
+                            let step = l * 10f64.powf(-6.0 * rng.random::<f64>());
+                            let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+                            reflect(x + sign * step, l)
+                        } else {
+                            x
+                        }
+                    })
+                    .collect()
+            } else {
+                dominant.clone()
+            };
+            pop.push(canonical(child));
+        }
+    }
+    Ok(GaResult {
+        best_positions_m: best.0,
+        best_fitness: best.1,
+        generations_run: best_per_generation.len(),
+        best_per_generation,
+        stopped_by_stall,
+    })
+}
+
+/// Folds x back into [0, L].
+fn reflect(x: f64, l: f64) -> f64 {
+    let mut x = x;
+    for _ in 0..4 {
+        if x < 0.0 {
+            x = -x;
+        } else if x > l {
+            x = 2.0 * l - x;
+        } else {
+            return x;
+        }
+    }
+    x.clamp(0.0, l)
+}
+
+/// Coordinate-wise bounded Brent refinement of `positions_m` within ±`radius_m`
+/// (two passes). Never returns something worse than it was given.
+pub fn refine(problem: &PlacementProblem, positions_m: &[f64], radius_m: f64) -> (Vec<f64>, f64) {
+    let l = problem.length_m();
+    let mut x = positions_m.to_vec();
+    let mut fx = problem.fitness(&x);
+    for _ in 0..2 {
+        for g in 0..x.len() {
+            let (lo, hi) = ((x[g] - radius_m).max(0.0), (x[g] + radius_m).min(l));
+            let mut trial = x.clone();
+            let (xg, neg) = brent_minimize(
+                |y| {
+                    trial[g] = y;
+                    -problem.fitness(&trial)
+                },
+                lo,
+                hi,
+                1e-10,
+            );
+            if -neg > fx {
+                x[g] = xg;
+                fx = -neg;
+            }
+        }
+    }
+    x.sort_by(f64::total_cmp);
+    (x, fx)
+}
+
+/// The best of `points` evenly spaced single-probe positions, refined by Brent between its
+/// grid neighbours. `None` for more than one probe (a dense grid is combinatorial there).
+pub fn dense_search(problem: &PlacementProblem, points: usize) -> Option<(f64, f64)> {
+    if problem.sensors() != 1 {
+        return None;
+    }
+    let ys = grid(problem.length_m(), points.max(3));
+    let (ibest, _) = ys
+        .iter()
+        .enumerate()
+        .map(|(i, &y)| (i, problem.fitness(&[y])))
+        .fold((0, f64::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
+    let lo = ys[ibest.saturating_sub(1)];
+    let hi = ys[(ibest + 1).min(ys.len() - 1)];
+    let (y, neg) = brent_minimize(|y| -problem.fitness(&[y]), lo, hi, 1e-10);
+    let grid_best = problem.fitness(&[ys[ibest]]);
+    Some(if -neg >= grid_best {
+        (y, -neg)
+    } else {
+        (ys[ibest], grid_best)
+    })
+}
+
+/// Per-state optima of a single probe on the nominal model (Table 5), by both rules.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PerStateOptima {
+    /// Position of the maximum of each state's singular value, physical rule, m.
+    pub physical_m: Vec<f64>,
+    /// The same, thesis rule, m.
+    pub thesis_m: Vec<f64>,
+}
+
+/// Per-state optima on a `points` grid (physical rule refined by Brent; the thesis rule is
+/// discontinuous and reported at grid resolution).
+pub fn per_state_optima(setup: &ObservationSetup, points: usize) -> Result<PerStateOptima> {
+    let l = setup.model().link_length_m();
+    let ys = grid(l, points.max(3));
+    let s = super::sweep::sweep(setup, &ys, None)?;
+    let argmax = |v: &[f64]| {
+        v.iter()
+            .enumerate()
+            .fold(
+                (0, f64::NEG_INFINITY),
+                |a, (i, &x)| if x > a.1 { (i, x) } else { a },
+            )
+            .0
+    };
+    let physical_m = s
+        .per_state_physical
+        .iter()
+        .enumerate()
+        .map(|(state, v)| {
+            let i = argmax(v);
+            let (lo, hi) = (ys[i.saturating_sub(1)], ys[(i + 1).min(ys.len() - 1)]);
+            let f = |y: f64| {
+                setup
+                    .gramian(&[y])
+                    .map(|g| state_singular_values(&g.w, StateRule::Physical)[state])
+                    .unwrap_or(0.0)
+            };
+            let (y, neg) = brent_minimize(|y| -f(y), lo, hi, 1e-10);
+            if -neg >= v[i] { y } else { ys[i] }
+        })
+        .collect();
+    let thesis_m = s.per_state_thesis.iter().map(|v| ys[argmax(v)]).collect();
+    Ok(PerStateOptima {
+        physical_m,
+        thesis_m,
+    })
+}
+
+/// §4.4: one probe per mode, each at the maximum of its modal (position) state's singular
+/// value by the physical rule — positions in mode order.
+pub fn per_mode_placement(optima: &PerStateOptima, modes: usize) -> Vec<f64> {
+    optima.physical_m.iter().take(modes).copied().collect()
+}
+
+/// A placement and everything it was compared with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlacementReport {
+    /// The genetic search.
+    pub ga: GaResult,
+    /// GA best after bounded Brent refinement, m (ascending).
+    pub refined_positions_m: Vec<f64>,
+    /// Its fitness.
+    pub refined_fitness: f64,
+    /// Dense-sweep optimum (position m, fitness) for a single probe.
+    pub dense: Option<(f64, f64)>,
+    /// Table 5 per-state optima of a single probe on the nominal model.
+    pub per_state: PerStateOptima,
+    /// §4.4 one-probe-per-mode placement, m.
+    pub per_mode_m: Vec<f64>,
+}
+
+/// Refinement radius around the GA's best, as a fraction of the link length.
+const REFINE_RADIUS: f64 = 0.01;
+
+/// Runs the whole placement: GA, refinement, dense comparison and per-state optima.
+pub fn place(robot: &Robot, spec: &PlacementSpec) -> Result<(PlacementProblem, PlacementReport)> {
+    if !(3..=200_001).contains(&spec.dense_points) {
+        return Err(AnalysisError::invalid("dense_points", "allowed 3..=200001"));
+    }
+    let problem = PlacementProblem::new(robot, spec)?;
+    let ga = genetic_search(&problem, &spec.ga)?;
+    let (refined_positions_m, refined_fitness) = refine(
+        &problem,
+        &ga.best_positions_m,
+        REFINE_RADIUS * problem.length_m(),
+    );
+    let dense = dense_search(&problem, spec.dense_points);
+    let per_state = per_state_optima(problem.nominal(), spec.dense_points)?;
+    let per_mode_m = per_mode_placement(&per_state, problem.nominal().model().modes());
+    Ok((
+        problem,
+        PlacementReport {
+            ga,
+            refined_positions_m,
+            refined_fitness,
+            dense,
+            per_state,
+            per_mode_m,
+        },
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::robot::tests::flashman_spec;
+
+    #[test]
+    fn payload_sets_expand_and_validate() {
+        let r = PayloadSet::Range {
+            lo_kg: 0.131,
+            hi_kg: 0.431,
+            count: 4,
+        };
+        let m = r.masses(0.291).unwrap();
+        assert_eq!(m.len(), 4);
+        assert!((m[3] - 0.431).abs() < 1e-15 && (m[1] - 0.231).abs() < 1e-12);
+        let g = PayloadSet::Gaussian {
+            std_kg: 0.15,
+            count: 10,
+            seed: 7,
+        };
+        assert_eq!(g.masses(0.281).unwrap(), g.masses(0.281).unwrap());
+        assert!(g.masses(0.281).unwrap().iter().all(|&x| x >= 0.0));
+        assert!(PayloadSet::List(vec![]).masses(0.2).is_err());
+        assert!(PayloadSet::List(vec![f64::NAN]).masses(0.2).is_err());
+    }
+
+    #[test]
+    fn genetic_search_is_reproducible_and_monotone() {
+        let robot = Robot::new(flashman_spec()).unwrap();
+        let spec = PlacementSpec {
+            fitness: Fitness::Quality,
+            sensors: 1,
+            probe: Probe {
+                measurement: Measurement::Acceleration,
+                noise_density: crate::model::ADXL325_NOISE_DENSITY,
+            },
+            fixed: vec![],
+            gramian: GramianKind::Continuous,
+            noise_weighted: false,
+            payloads: None,
+            ga: GaSettings::table4(3),
+            dense_points: 201,
+        };
+        let p = PlacementProblem::new(&robot, &spec).unwrap();
+        let a = genetic_search(&p, &spec.ga).unwrap();
+        let b = genetic_search(&p, &spec.ga).unwrap();
+        assert_eq!(a, b);
+        assert!(a.best_per_generation.windows(2).all(|w| w[1] >= w[0]));
+        assert!(a.generations_run <= 100);
+        let (_, f) = refine(&p, &a.best_positions_m, 0.004);
+        assert!(f >= a.best_fitness);
+    }
+
+    #[test]
+    fn bad_settings_are_named() {
+        let mut s = GaSettings::table4(1);
+        s.elites = 20;
+        assert!(s.validate().unwrap_err().to_string().contains("ga.elites"));
+        let robot = Robot::new(flashman_spec()).unwrap();
+        let spec = PlacementSpec {
+            fitness: Fitness::RobustQuality,
+            sensors: 1,
+            probe: Probe {
+                measurement: Measurement::Acceleration,
+                noise_density: 1e-3,
+            },
+            fixed: vec![],
+            gramian: GramianKind::Continuous,
+            noise_weighted: false,
+            payloads: None,
+            ga: GaSettings::table4(1),
+            dense_points: 101,
+        };
+        assert!(
+            PlacementProblem::new(&robot, &spec)
+                .unwrap_err()
+                .to_string()
+                .contains("payloads")
+        );
+        let spec = PlacementSpec {
+            fitness: Fitness::State {
+                index: 6,
+                rule: StateRule::Physical,
+            },
+            ..spec
+        };
+        assert!(
+            PlacementProblem::new(&robot, &spec)
+                .unwrap_err()
+                .to_string()
+                .contains("state 7")
+        );
+    }
+}
