@@ -654,6 +654,9 @@ pub struct PlacementReport {
     pub per_mode_m: Vec<f64>,
 }
 
+/// Smallest grid for the per-state optima.
+const PER_STATE_POINTS: usize = 8401;
+
 /// Refinement radius around the GA's best, as a fraction of the link length.
 const REFINE_RADIUS: f64 = 0.01;
 
@@ -670,7 +673,9 @@ pub fn place(robot: &Robot, spec: &PlacementSpec) -> Result<(PlacementProblem, P
         REFINE_RADIUS * problem.length_m(),
     );
     let dense = dense_search(&problem, spec.dense_points);
-    let per_state = per_state_optima(problem.nominal(), spec.dense_points)?;
+    // The thesis rule jumps where singular values cross, and its σ5 artefact is narrower
+    // than 0.1 mm on FLASHMan: search per-state optima on a fine grid regardless.
+    let per_state = per_state_optima(problem.nominal(), spec.dense_points.max(PER_STATE_POINTS))?;
     let per_mode_m = per_mode_placement(&per_state, problem.nominal().model().modes());
     Ok((
         problem,
@@ -736,6 +741,50 @@ mod tests {
         assert!(a.generations_run <= 100);
         let (_, f) = refine(&p, &a.best_positions_m, 0.004);
         assert!(f >= a.best_fitness);
+    }
+
+    #[test]
+    fn residual_node_placement_hides_the_unmodelled_mode() {
+        // FLASHMan with two beam modes; the third is the residual. The best place sees the
+        // design modes well and sits where the third mode's shape is small.
+        let robot = Robot::new(flashman_spec()).unwrap();
+        let spec = PlacementSpec {
+            fitness: Fitness::ResidualNode,
+            sensors: 1,
+            probe: Probe {
+                measurement: Measurement::Acceleration,
+                noise_density: crate::model::ADXL325_NOISE_DENSITY,
+            },
+            fixed: vec![],
+            gramian: GramianKind::Continuous,
+            noise_weighted: false,
+            payloads: None,
+            ga: GaSettings::table4(2),
+            dense_points: 2101,
+        };
+        let (p, r) = place(&robot, &spec).unwrap();
+        let y = r.refined_positions_m[0];
+        let (model, index, max) = p.residual.as_ref().unwrap();
+        let seen = residual_shape(model, *index, Measurement::Acceleration, y).abs() / max;
+        assert!(
+            seen < 0.1,
+            "residual mode seen at {seen} of its peak at {y} m"
+        );
+        let q_best = quality_of(p.nominal(), &[y]);
+        let q_max = dense_search(
+            &PlacementProblem::new(
+                &robot,
+                &PlacementSpec {
+                    fitness: Fitness::Quality,
+                    ..spec
+                },
+            )
+            .unwrap(),
+            2101,
+        )
+        .unwrap()
+        .1;
+        assert!(q_best > 0.5 * q_max, "{q_best:e} vs {q_max:e}");
     }
 
     #[test]
