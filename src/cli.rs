@@ -1,8 +1,10 @@
-//! The command line: `flexstate model <robot.toml|json> [--json] [--sample-rate-hz R]`.
+//! The command line:
+//! - `flexstate model <robot.toml|json> [--json] [--sample-rate-hz R]`;
+//! - `flexstate placement <robot> --fitness quality|state:<i>|robust-quality|residual-node
+//!   [--payloads …] [--sensors k] [--seed n] [--json] [--svg FILE] …`.
 //!
-//! Parses arguments (clap), reads the file, calls the core and prints either a readable
-//! table or the JSON report of `api::model`. Later issues add `serve`, `demo`, `placement`,
-//! `simulate` and `design` here.
+//! Parses arguments (clap), reads the file, calls the core and prints either readable text
+//! or the JSON reports of `api`. Later issues add `serve`, `demo`, `simulate` and `design`.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -10,9 +12,12 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 use thiserror::Error;
 
+use flexstate_core::analysis::AnalysisError;
+use flexstate_core::analysis::placement::place;
 use flexstate_core::model::{ModalModel, Robot};
 
-use crate::api::{self, ConfigError, Format, ModelReport};
+use crate::api::{self, ConfigError, Format, ModelReport, PlacementOutput, PlacementRequest};
+use crate::report::plot::{PlotError, placement_svg};
 
 /// flexstate: flexible-state estimation, payload identification and vibration-damping
 /// control for lightweight flexible robots.
@@ -25,6 +30,8 @@ pub struct Cli {
 }
 
 /// Subcommands.
+// Built once per process from argv: the size difference between variants costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Build the low-order model of a robot and print its modes (and, with --json, its
@@ -39,7 +46,71 @@ pub enum Command {
         #[arg(long, value_name = "HZ")]
         sample_rate_hz: Option<f64>,
     },
+    /// Place sensors from observability-gramian quality (genetic search, refined and checked
+    /// against a dense sweep), and report per-state optima, nodes and the ellipsoid.
+    Placement(PlacementArgs),
 }
+
+/// Flags of `flexstate placement` (each maps onto a `PlacementRequest` field).
+#[derive(Debug, clap::Args)]
+pub struct PlacementArgs {
+    /// Robot description, TOML or JSON.
+    pub robot: PathBuf,
+    /// quality | state:<i> (1-based) | robust-quality | residual-node.
+    #[arg(long, default_value = "quality")]
+    pub fitness: String,
+    /// Payloads for robust-quality: <lo>..<hi>:<count>, <a>,<b>,… or gauss:<std>:<count>.
+    #[arg(long)]
+    pub payloads: Option<String>,
+    /// Number of sensors to place.
+    #[arg(long, default_value_t = 1)]
+    pub sensors: usize,
+    /// Kind of sensor placed: accelerometer | strain | position.
+    #[arg(long, default_value = "accelerometer")]
+    pub kind: String,
+    /// Strain only: distance from the neutral axis, m (default half the thickness).
+    #[arg(long)]
+    pub distance_from_neutral_axis_m: Option<f64>,
+    /// Configured sensor ids kept in every group (repeatable), e.g. the cart encoder.
+    #[arg(long = "fixed", value_name = "ID")]
+    pub fixed: Vec<String>,
+    /// continuous | discrete:<hz> | finite:<hz>:<samples>.
+    #[arg(long, default_value = "continuous")]
+    pub gramian: String,
+    /// State rule for state:<i>: physical | thesis.
+    #[arg(long, default_value = "physical")]
+    pub rule: String,
+    /// Weight outputs by inverse noise density (eq. 170).
+    #[arg(long)]
+    pub noise_weighted: bool,
+    /// Random seed of the genetic search (and of gauss: payloads).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// GA population (Table 4: 20).
+    #[arg(long)]
+    pub population: Option<usize>,
+    /// GA generations (Table 4: 100).
+    #[arg(long)]
+    pub generations: Option<usize>,
+    /// Stop after this many generations without improvement (default 30; 0 = never).
+    #[arg(long)]
+    pub stall: Option<usize>,
+    /// Points of the dense comparison sweep (default 2101).
+    #[arg(long)]
+    pub dense_points: Option<usize>,
+    /// Include a sweep with this many points in the JSON (and the plot).
+    #[arg(long)]
+    pub sweep_points: Option<usize>,
+    /// Print the JSON report.
+    #[arg(long)]
+    pub json: bool,
+    /// Write an SVG plot of the sweep here.
+    #[arg(long, value_name = "FILE")]
+    pub svg: Option<PathBuf>,
+}
+
+/// Sweep points used for a plot when none were asked for.
+const DEFAULT_PLOT_POINTS: usize = 841;
 
 /// What can go wrong running a command.
 #[derive(Debug, Error)]
@@ -67,6 +138,22 @@ pub enum CliError {
         path: PathBuf,
         /// Cause.
         cause: flexstate_core::model::ModelError,
+    },
+    /// The analysis failed or its settings are invalid.
+    #[error("{path}: {cause}")]
+    Analysis {
+        /// File.
+        path: PathBuf,
+        /// Cause.
+        cause: AnalysisError,
+    },
+    /// The plot could not be drawn or written.
+    #[error("cannot write the plot {path}: {cause}")]
+    Plot {
+        /// File.
+        path: PathBuf,
+        /// Cause.
+        cause: String,
     },
     /// JSON encoding failed.
     #[error("cannot encode JSON: {0}")]
@@ -118,7 +205,176 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
                 Ok(model_table(&r, &report, &model))
             }
         }
+        Command::Placement(args) => run_placement(args),
     }
+}
+
+fn run_placement(args: PlacementArgs) -> Result<String, CliError> {
+    let path = args.robot.clone();
+    let robot = load_robot(&path)?;
+    let request = PlacementRequest {
+        fitness: args.fitness,
+        payloads: args.payloads,
+        sensors: args.sensors,
+        kind: args.kind,
+        distance_from_neutral_axis_m: args.distance_from_neutral_axis_m,
+        noise_density: None,
+        fixed: args.fixed,
+        gramian: args.gramian,
+        rule: args.rule,
+        noise_weighted: args.noise_weighted,
+        seed: args.seed,
+        population: args.population,
+        generations: args.generations,
+        stall: args.stall,
+        dense_points: args.dense_points,
+        sweep_points: args.sweep_points,
+        observer_poles: None,
+    };
+    let analysis = |cause| CliError::Analysis {
+        path: path.clone(),
+        cause,
+    };
+    let spec = request.to_spec(&robot).map_err(|cause| CliError::Config {
+        path: path.clone(),
+        cause,
+    })?;
+    let (problem, report) = place(&robot, &spec).map_err(analysis)?;
+    let sweep_points = args
+        .sweep_points
+        .or(args.svg.as_ref().map(|_| DEFAULT_PLOT_POINTS));
+    let out = PlacementOutput::build(&robot, &request, &spec, &problem, &report, sweep_points)
+        .map_err(analysis)?;
+    if let Some(svg_path) = &args.svg {
+        let model = problem.nominal().model();
+        let n = model.modes();
+        let labels: Vec<String> = (0..2 * n)
+            .map(|i| {
+                let label = model.labels()[i % n].key();
+                if i < n {
+                    format!("σ{} (η{}, {label})", i + 1, i + 1)
+                } else {
+                    format!("σ{} (dη{}/dt, {label})", i + 1, i - n + 1)
+                }
+            })
+            .collect();
+        let plot_err = |cause: String| CliError::Plot {
+            path: svg_path.clone(),
+            cause,
+        };
+        let svg = placement_svg(&out, &labels).map_err(|e: PlotError| plot_err(e.to_string()))?;
+        std::fs::write(svg_path, svg).map_err(|e| plot_err(e.to_string()))?;
+    }
+    let mut text = if args.json {
+        serde_json::to_string_pretty(&out)? + "\n"
+    } else {
+        placement_text(&out)
+    };
+    if let (Some(p), false) = (&args.svg, args.json) {
+        let _ = writeln!(text, "plot written to {}", p.display());
+    }
+    Ok(text)
+}
+
+/// The readable form of a placement report.
+fn placement_text(o: &PlacementOutput) -> String {
+    let mut s = String::new();
+    let m = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:.4}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let fixed = if o.fixed.is_empty() {
+        String::new()
+    } else {
+        format!(" with fixed {}", o.fixed.join(", "))
+    };
+    let _ = writeln!(
+        s,
+        "{} — placing {} {}(s){fixed}; fitness {}; gramian {}",
+        o.robot,
+        o.best_positions_m.len(),
+        o.kind,
+        o.fitness,
+        o.gramian
+    );
+    let _ = writeln!(
+        s,
+        "best: {} m (fitness {:.6e})",
+        m(&o.best_positions_m),
+        o.best_fitness
+    );
+    let _ = writeln!(
+        s,
+        "  genetic search: {} m (fitness {:.6e}) after {} generations, seed {}{}",
+        m(&o.ga.best_positions_m),
+        o.ga.best_fitness,
+        o.ga.generations_run,
+        o.ga.seed,
+        if o.ga.stopped_by_stall {
+            ", stopped by the stall rule"
+        } else {
+            ""
+        }
+    );
+    if let (Some(d), Some(a)) = (&o.dense_sweep, o.agreement_m) {
+        let _ = writeln!(
+            s,
+            "  dense sweep ({} points): {:.4} m (fitness {:.6e}); GA and sweep agree to {:.3} mm",
+            d.points,
+            d.best_position_m,
+            d.best_fitness,
+            a * 1e3
+        );
+    }
+    let _ = writeln!(
+        s,
+        "per-state maxima, physical rule (σ1…): {} m",
+        m(&o.per_state_best_m.physical)
+    );
+    let _ = writeln!(
+        s,
+        "per-state maxima, thesis rule   (σ1…): {} m",
+        m(&o.per_state_best_m.thesis)
+    );
+    let _ = writeln!(
+        s,
+        "one sensor per mode (§4.4):            {} m",
+        m(&o.per_mode_placement_m)
+    );
+    for n in &o.nodes {
+        if !n.nodes_m.is_empty() {
+            let _ = writeln!(s, "  blind to {} at {} m", n.mode, m(&n.nodes_m));
+        }
+    }
+    if let Some(r) = &o.robust {
+        let worst = r
+            .quality_at_best
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min);
+        let _ = writeln!(
+            s,
+            "robust over {} payloads ({:.3}–{:.3} kg): worst-case Q {:.3e} at the best placement",
+            r.payloads_kg.len(),
+            r.payloads_kg.iter().copied().fold(f64::INFINITY, f64::min),
+            r.payloads_kg
+                .iter()
+                .copied()
+                .fold(f64::NEG_INFINITY, f64::max),
+            worst
+        );
+        if let (Some(y), Some(q)) = (r.nominal_optimum_m, &r.quality_at_nominal_optimum) {
+            let wn = q.iter().copied().fold(f64::INFINITY, f64::min);
+            let _ = writeln!(
+                s,
+                "  the nominal-Q optimum {y:.4} m has worst-case Q {wn:.3e} ({:.1}× lower)",
+                worst / wn.max(f64::MIN_POSITIVE)
+            );
+        }
+    }
+    s
 }
 
 /// The readable form of a model report.

@@ -2,7 +2,9 @@
 //!
 //! Modules:
 //! - `model`: `flexstate model` on the shipped examples (table and JSON), JSON input, and
-//!   bad input that must fail with a message naming the field.
+//!   bad input that must fail with a message naming the field;
+//! - `placement`: `flexstate placement` reproducing Table 5 and §4.6 from the command line,
+//!   the plot, and bad requests.
 
 use std::path::PathBuf;
 use std::process::{Command, Output};
@@ -185,5 +187,195 @@ mod model {
         let o = flexstate(&["model", f.path()]);
         assert!(!o.status.success());
         assert!(stderr(&o).contains("cannot parse TOML"), "{}", stderr(&o));
+    }
+}
+
+mod placement {
+    use super::*;
+    use serde_json::Value;
+
+    const TABLE3: &str = "examples/flashman-table3.toml";
+
+    fn json(args: &[&str]) -> Value {
+        let o = flexstate(args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        serde_json::from_str(&stdout(&o)).expect("valid JSON")
+    }
+
+    fn f(v: &Value) -> f64 {
+        v.as_f64().expect("number")
+    }
+
+    #[test]
+    fn quality_placement_reproduces_table5() {
+        let v = json(&["placement", TABLE3, "--json", "--seed", "5"]);
+        assert!(
+            (f(&v["best_position_m"]) - 0.4122).abs() < 1e-3,
+            "{}",
+            v["best_position_m"]
+        );
+        assert!((f(&v["dense_sweep"]["best_position_m"]) - 0.4122).abs() < 1e-3);
+        assert!(f(&v["agreement_m"]) < 1e-3);
+        let phys: Vec<f64> = v["per_state_best_m"]["physical"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(f)
+            .collect();
+        assert!(
+            phys[0] > 0.419 && phys[1] < 1e-3 && (phys[2] - 0.2388).abs() < 2e-3,
+            "{phys:?}"
+        );
+        let thesis: Vec<f64> = v["per_state_best_m"]["thesis"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(f)
+            .collect();
+        assert!((thesis[4] - 0.0098).abs() < 2e-3, "{thesis:?}");
+        let ga = &v["ga"];
+        let gens = ga["generations_run"].as_u64().unwrap() as usize;
+        assert_eq!(ga["best_per_generation"].as_array().unwrap().len(), gens);
+        assert!(v.get("sweep").is_none(), "no sweep unless asked");
+        assert_eq!(
+            v["ellipsoid_at_best"]["singular_values"]
+                .as_array()
+                .unwrap()
+                .len(),
+            6
+        );
+    }
+
+    #[test]
+    fn robust_placement_moves_outboard_and_says_how_much_it_keeps() {
+        let v = json(&[
+            "placement",
+            TABLE3,
+            "--json",
+            "--fitness",
+            "robust-quality",
+            "--payloads",
+            "0.131..0.431:31",
+        ]);
+        let best = f(&v["best_position_m"]);
+        assert!((best - 0.413).abs() < 1e-3, "{best}");
+        let r = &v["robust"];
+        assert_eq!(r["payloads_kg"].as_array().unwrap().len(), 31);
+        let worst = |a: &Value| {
+            a.as_array()
+                .unwrap()
+                .iter()
+                .map(f)
+                .fold(f64::INFINITY, f64::min)
+        };
+        assert!(worst(&r["quality_at_best"]) > 10.0 * worst(&r["quality_at_nominal_optimum"]));
+        assert!(f(&r["nominal_optimum_m"]) < best);
+    }
+
+    #[test]
+    fn sweep_and_plot_are_written_when_asked() {
+        let svg = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+            .join(format!("{}-placement.svg", std::process::id()));
+        let svg_arg = svg.to_str().unwrap().to_owned();
+        let v = json(&[
+            "placement",
+            TABLE3,
+            "--json",
+            "--sweep-points",
+            "101",
+            "--svg",
+            &svg_arg,
+        ]);
+        let sweep = &v["sweep"];
+        assert_eq!(sweep["positions_m"].as_array().unwrap().len(), 101);
+        assert_eq!(sweep["quality"].as_array().unwrap().len(), 101);
+        assert_eq!(sweep["per_state_physical"].as_array().unwrap().len(), 6);
+        assert_eq!(sweep["observer_gain_abs"].as_array().unwrap().len(), 6);
+        let text = std::fs::read_to_string(&svg).expect("svg written");
+        let _ = std::fs::remove_file(&svg);
+        assert!(text.starts_with("<svg"), "not an SVG");
+        for label in [
+            "sensor location along the link (m)",
+            "observation quality",
+            "σ1",
+        ] {
+            assert!(text.contains(label), "missing {label}");
+        }
+    }
+
+    #[test]
+    fn strain_gauge_with_the_cart_encoder_goes_to_the_root() {
+        // §4.4 Figures 30–31: with the cart position fixed, the strain gauge's best place is
+        // the beginning of the link.
+        let v = json(&[
+            "placement",
+            TABLE3,
+            "--json",
+            "--kind",
+            "strain",
+            "--fixed",
+            "cart",
+        ]);
+        assert!(f(&v["best_position_m"]) < 0.02, "{}", v["best_position_m"]);
+        assert_eq!(v["fixed"], serde_json::json!(["cart"]));
+    }
+
+    #[test]
+    fn two_sensors_beat_one() {
+        let one = json(&["placement", TABLE3, "--json"]);
+        let two = json(&["placement", TABLE3, "--json", "--sensors", "2"]);
+        assert_eq!(two["best_positions_m"].as_array().unwrap().len(), 2);
+        assert!(f(&two["best_fitness"]) > f(&one["best_fitness"]));
+        assert!(two["dense_sweep"].is_null());
+    }
+
+    #[test]
+    fn bad_requests_name_what_is_wrong() {
+        for (args, expect) in [
+            (vec!["--fitness", "state:9"], "state 9"),
+            (vec!["--fitness", "robust-quality"], "payloads"),
+            (vec!["--fitness", "best"], "fitness"),
+            (vec!["--fixed", "nope"], "no sensor 'nope'"),
+            (vec!["--gramian", "discrete:0"], "sample_rate_hz"),
+            (vec!["--sensors", "0"], "sensors"),
+            (vec!["--population", "1"], "ga.population"),
+        ] {
+            let mut all = vec!["placement", TABLE3];
+            all.extend(&args);
+            let o = flexstate(&all);
+            assert!(!o.status.success(), "{args:?} was accepted");
+            let e = stderr(&o);
+            assert!(e.contains(expect), "{args:?}: {e}");
+            assert!(!e.contains("panicked"), "{args:?}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_torque_driven_hub_needs_a_finite_horizon_gramian() {
+        let text =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/examples/rotary.toml"))
+                .unwrap()
+                .replace("input = \"motor_angle\"", "input = \"torque\"")
+                .replace("joint_stiffness_n_m_rad = 150.0", "");
+        let file = Scratch::new("torque.toml", &text);
+        let o = flexstate(&["placement", file.path()]);
+        assert!(!o.status.success());
+        assert!(
+            stderr(&o).contains("rigid-body") && stderr(&o).contains("finite-horizon"),
+            "{}",
+            stderr(&o)
+        );
+        let v = json(&[
+            "placement",
+            file.path(),
+            "--json",
+            "--gramian",
+            "finite:1000:2000",
+            "--dense-points",
+            "201",
+        ]);
+        let best = f(&v["best_position_m"]);
+        assert!((0.0..=0.8).contains(&best));
+        assert!(v["gramian"].as_str().unwrap().contains("finite-horizon"));
     }
 }

@@ -4,6 +4,7 @@
 //! deserialized directly (nalgebra's serde trusts client-given dimensions).
 
 pub mod model;
+pub mod placement;
 pub mod robot;
 
 use std::path::Path;
@@ -13,6 +14,7 @@ use thiserror::Error;
 use flexstate_core::model::{ModelError, Robot};
 
 pub use model::ModelReport;
+pub use placement::{PlacementOutput, PlacementRequest};
 pub use robot::RobotConfig;
 
 /// Largest robot file accepted, bytes.
