@@ -1,6 +1,7 @@
 //! SVG plots of placement sweeps: per-state singular values and observation quality along
 //! the link, the analogues of thesis Figures 23/25 and 27/37 (plotters, SVG backend).
 
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 use crate::api::placement::{PlacementOutput, SweepOutput};
@@ -31,8 +32,21 @@ const COLORS: [RGBColor; 8] = [
     RGBColor(127, 127, 127),
 ];
 
-/// Positive floor for log axes: zeros become `max·1e-14`.
-fn log_range(series: &[&[f64]]) -> (f64, f64) {
+const GREY: RGBColor = RGBColor(190, 190, 190);
+
+type Area<'b> = DrawingArea<SVGBackend<'b>, plotters::coord::Shift>;
+type LogChart<'a, 'b> =
+    ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, LogCoord<f64>>>;
+
+/// A log-y panel: (chart, lower bound used as the floor for zeros, upper bound).
+fn log_panel<'a, 'b>(
+    area: &'a Area<'b>,
+    caption: String,
+    y_desc: &str,
+    series: &[&[f64]],
+    x_max: f64,
+) -> Result<(LogChart<'a, 'b>, f64, f64), PlotError> {
+    // Zeros cannot sit on a log axis: the floor is 1e-14 of the largest value.
     let max = series
         .iter()
         .flat_map(|s| s.iter())
@@ -47,7 +61,73 @@ fn log_range(series: &[&[f64]]) -> (f64, f64) {
         .filter(|x| x.is_finite() && *x > 0.0)
         .fold(max, f64::min)
         .max(max * 1e-14);
-    (min * 0.5, max * 2.0)
+    let (lo, hi) = (min * 0.5, max * 2.0);
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(80)
+        .build_cartesian_2d(0.0..x_max, (lo..hi).log_scale())
+        .map_err(draw_err)?;
+    chart
+        .configure_mesh()
+        .x_desc("sensor location along the link (m)")
+        .y_desc(y_desc)
+        .y_label_formatter(&|v| format!("{v:.0e}"))
+        .draw()
+        .map_err(draw_err)?;
+    Ok((chart, lo, hi))
+}
+
+/// Draws y(x) with values below `floor` lifted onto it; optionally adds a legend entry.
+fn line<'a, 'b>(
+    chart: &mut LogChart<'a, 'b>,
+    xs: &[f64],
+    ys: &[f64],
+    floor: f64,
+    color: RGBColor,
+    width: u32,
+    label: Option<String>,
+) -> Result<(), PlotError> {
+    let style = color.stroke_width(width);
+    let series = chart
+        .draw_series(LineSeries::new(
+            xs.iter().zip(ys).map(|(&x, &y)| (x, y.max(floor))),
+            style,
+        ))
+        .map_err(draw_err)?;
+    if let Some(label) = label {
+        series
+            .label(label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+    }
+    Ok(())
+}
+
+/// Vertical markers at the chosen positions, and the legend box.
+fn finish<'a, 'b: 'a>(
+    chart: &mut LogChart<'a, 'b>,
+    at: &[f64],
+    lo: f64,
+    hi: f64,
+    color: RGBColor,
+    legend: SeriesLabelPosition,
+) -> Result<(), PlotError> {
+    for &x in at {
+        chart
+            .draw_series(LineSeries::new(
+                vec![(x, lo), (x, hi)],
+                color.stroke_width(1),
+            ))
+            .map_err(draw_err)?;
+    }
+    chart
+        .configure_series_labels()
+        .position(legend)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(draw_err)
 }
 
 /// Two panels: per-state singular values (physical rule) and Q (with the fitness and any
@@ -57,183 +137,98 @@ pub fn placement_svg(
     state_labels: &[String],
 ) -> Result<String, PlotError> {
     let sweep: &SweepOutput = report.sweep.as_ref().ok_or(PlotError::NoSweep)?;
+    let xs = &sweep.positions_m;
+    let x_max = xs.last().copied().unwrap_or(1.0);
+    let best = &report.best_positions_m;
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (900, 1000)).into_drawing_area();
         root.fill(&WHITE).map_err(draw_err)?;
         let (top, bottom) = root.split_vertically(500);
-        let x_max = sweep.positions_m.last().copied().unwrap_or(1.0);
-        let best = report.best_positions_m.clone();
 
-        // Panel 1: per-state singular values.
-        let series: Vec<&[f64]> = sweep
+        let states: Vec<&[f64]> = sweep
             .per_state_physical
             .iter()
             .map(|v| v.as_slice())
             .collect();
-        let (lo, hi) = log_range(&series);
-        let floor = lo;
-        let mut chart = ChartBuilder::on(&top)
-            .caption(
-                format!(
-                    "{}: per-state singular values of the observability gramian ({})",
-                    report.robot, report.kind
-                ),
-                ("sans-serif", 18),
-            )
-            .margin(12)
-            .x_label_area_size(45)
-            .y_label_area_size(80)
-            .build_cartesian_2d(0.0..x_max, (lo..hi).log_scale())
-            .map_err(draw_err)?;
-        chart
-            .configure_mesh()
-            .x_desc("sensor location along the link (m)")
-            .y_desc("σ_i = W_ii (physical rule)")
-            .y_label_formatter(&|v| format!("{v:.0e}"))
-            .draw()
-            .map_err(draw_err)?;
+        let caption = format!(
+            "{}: per-state singular values of the observability gramian ({})",
+            report.robot, report.kind
+        );
+        let (mut chart, lo, hi) =
+            log_panel(&top, caption, "σ_i = W_ii (physical rule)", &states, x_max)?;
         for (i, v) in sweep.per_state_physical.iter().enumerate() {
-            let color = COLORS[i % COLORS.len()];
             let label = state_labels
                 .get(i)
                 .cloned()
                 .unwrap_or_else(|| format!("z{}", i + 1));
-            chart
-                .draw_series(LineSeries::new(
-                    sweep
-                        .positions_m
-                        .iter()
-                        .zip(v)
-                        .map(|(&x, &y)| (x, y.max(floor))),
-                    color.stroke_width(2),
-                ))
-                .map_err(draw_err)?
-                .label(label)
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-                });
+            line(
+                &mut chart,
+                xs,
+                v,
+                lo,
+                COLORS[i % COLORS.len()],
+                2,
+                Some(label),
+            )?;
         }
-        for &b in &best {
-            chart
-                .draw_series(LineSeries::new(
-                    vec![(b, lo), (b, hi)],
-                    BLACK.stroke_width(1),
-                ))
-                .map_err(draw_err)?;
-        }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(draw_err)?;
+        finish(
+            &mut chart,
+            best,
+            lo,
+            hi,
+            BLACK,
+            SeriesLabelPosition::LowerRight,
+        )?;
 
-        // Panel 2: quality and fitness.
-        let mut q_series: Vec<&[f64]> = vec![sweep.quality.as_slice()];
-        if !sweep.fitness.is_empty() {
-            q_series.push(sweep.fitness.as_slice());
-        }
+        let mut qualities: Vec<&[f64]> = vec![sweep.quality.as_slice(), sweep.fitness.as_slice()];
         if let Some(p) = &sweep.perturbed_quality {
-            q_series.extend(p.iter().map(|v| v.as_slice()));
+            qualities.extend(p.iter().map(|v| v.as_slice()));
         }
-        let (lo, hi) = log_range(&q_series);
-        let floor = lo;
-        let mut chart = ChartBuilder::on(&bottom)
-            .caption(
-                format!(
-                    "observation quality Q = σmin/σmax; fitness {}; best at {}",
-                    report.fitness,
-                    fmt_positions(&best)
-                ),
-                ("sans-serif", 18),
-            )
-            .margin(12)
-            .x_label_area_size(45)
-            .y_label_area_size(80)
-            .build_cartesian_2d(0.0..x_max, (lo..hi).log_scale())
-            .map_err(draw_err)?;
-        chart
-            .configure_mesh()
-            .x_desc("sensor location along the link (m)")
-            .y_desc("Q (dimensionless)")
-            .y_label_formatter(&|v| format!("{v:.0e}"))
-            .draw()
-            .map_err(draw_err)?;
-        if let Some(p) = &sweep.perturbed_quality {
-            let grey = RGBColor(190, 190, 190);
-            for (k, v) in p.iter().enumerate() {
-                let s = chart
-                    .draw_series(LineSeries::new(
-                        sweep
-                            .positions_m
-                            .iter()
-                            .zip(v)
-                            .map(|(&x, &y)| (x, y.max(floor))),
-                        grey.stroke_width(1),
-                    ))
-                    .map_err(draw_err)?;
-                if k == 0 {
-                    s.label("Q of each perturbed payload")
-                        .legend(move |(x, y)| {
-                            PathElement::new(vec![(x, y), (x + 20, y)], grey.stroke_width(1))
-                        });
-                }
-            }
+        let positions = best
+            .iter()
+            .map(|x| format!("{x:.4} m"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        let caption = format!(
+            "observation quality Q = σmin/σmax; fitness {}; best at {positions}",
+            report.fitness
+        );
+        let (mut chart, lo, hi) =
+            log_panel(&bottom, caption, "Q (dimensionless)", &qualities, x_max)?;
+        for (k, v) in sweep.perturbed_quality.iter().flatten().enumerate() {
+            let label = (k == 0).then(|| "Q of each perturbed payload".to_string());
+            line(&mut chart, xs, v, lo, GREY, 1, label)?;
         }
-        chart
-            .draw_series(LineSeries::new(
-                sweep
-                    .positions_m
-                    .iter()
-                    .zip(&sweep.quality)
-                    .map(|(&x, &y)| (x, y.max(floor))),
-                BLACK.stroke_width(2),
-            ))
-            .map_err(draw_err)?
-            .label("Q, nominal model")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(2)));
+        line(
+            &mut chart,
+            xs,
+            &sweep.quality,
+            lo,
+            BLACK,
+            2,
+            Some("Q, nominal model".into()),
+        )?;
         if !sweep.fitness.is_empty() && report.fitness != "quality" {
-            let red = COLORS[3];
-            chart
-                .draw_series(LineSeries::new(
-                    sweep
-                        .positions_m
-                        .iter()
-                        .zip(&sweep.fitness)
-                        .map(|(&x, &y)| (x, y.max(floor))),
-                    red.stroke_width(2),
-                ))
-                .map_err(draw_err)?
-                .label(format!("fitness: {}", report.fitness))
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], red.stroke_width(2))
-                });
+            line(
+                &mut chart,
+                xs,
+                &sweep.fitness,
+                lo,
+                COLORS[3],
+                2,
+                Some(format!("fitness: {}", report.fitness)),
+            )?;
         }
-        for &b in &best {
-            chart
-                .draw_series(LineSeries::new(
-                    vec![(b, lo), (b, hi)],
-                    BLUE.stroke_width(1),
-                ))
-                .map_err(draw_err)?;
-        }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(draw_err)?;
+        finish(
+            &mut chart,
+            best,
+            lo,
+            hi,
+            BLUE,
+            SeriesLabelPosition::LowerLeft,
+        )?;
         root.present().map_err(draw_err)?;
     }
     Ok(svg)
-}
-
-fn fmt_positions(p: &[f64]) -> String {
-    p.iter()
-        .map(|x| format!("{x:.4} m"))
-        .collect::<Vec<_>>()
-        .join(", ")
 }

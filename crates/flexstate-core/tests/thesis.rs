@@ -18,38 +18,14 @@ use std::f64::consts::TAU;
 use flexstate_core::model::tmm::{BeamSegment, Boundary, Chain, Element};
 use flexstate_core::model::*;
 
-/// Table 1 FLASHMan (payload 0.281 kg, γ = 0.0025) with a tip accelerometer.
+/// Table 1 FLASHMan (payload 0.281 kg) with the given basis, mode count and γ, no sensors.
 fn flashman(basis: BasisSpec, modes: usize, gamma: f64) -> RobotSpec {
-    RobotSpec {
-        name: "FLASHMan".into(),
-        link: LinkSpec {
-            length_m: 0.42,
-            section: Section::Rectangular {
-                width_m: 0.0381,
-                thickness_m: 0.00317,
-            },
-            youngs_modulus_pa: 7e10,
-            density_kg_m3: 2700.0,
-            structural_damping_s: gamma,
-        },
-        tip: TipSpec {
-            mass_kg: 0.281,
-            rotary_inertia_kg_m2: 0.0,
-        },
-        drive: DriveSpec::Gantry {
-            cart_mass_kg: 10.0,
-            cart_damping_n_s_m: 100.0,
-            belt: BeltSpec::Cables {
-                count: 7,
-                diameter_m: 3.81e-4,
-                modulus_pa: 2.05e11,
-                free_length_m: 0.75,
-            },
-        },
-        beam_modes: modes,
-        basis,
-        sensors: vec![],
-    }
+    let mut s = presets::flashman_table1();
+    s.basis = basis;
+    s.beam_modes = modes;
+    s.link.structural_damping_s = gamma;
+    s.sensors.clear();
+    s
 }
 
 const TMM: BasisSpec = BasisSpec::Tmm {
@@ -163,7 +139,7 @@ mod reference_vectors {
 
     fn table10() -> ModalModel {
         // Belt from 7 cables (K_belt = 2.181376e5 N/m to the digits printed).
-        model(flashman(TMM, 2, 0.0005))
+        model(presets::flashman_table10())
     }
 
     /// Agreement to the 9 significant digits printed (2e-8 relative), or absolutely for
@@ -659,9 +635,9 @@ mod properties {
     }
 }
 
-/// Table 3: Table 1 with payload 0.291 kg and structural damping 0.0005.
+/// Table 3 (payload 0.291 kg, γ = 0.0005) with another payload.
 fn table3(payload_kg: f64) -> Robot {
-    let mut s = flashman(TMM, 2, 0.0005);
+    let mut s = presets::flashman_table3();
     s.tip.mass_kg = payload_kg;
     Robot::new(s).unwrap()
 }

@@ -695,6 +695,23 @@ mod tests {
     use super::*;
     use crate::model::robot::tests::flashman_spec;
 
+    fn accel_spec(fitness: Fitness, seed: u64, dense_points: usize) -> PlacementSpec {
+        PlacementSpec {
+            fitness,
+            sensors: 1,
+            probe: Probe {
+                measurement: Measurement::Acceleration,
+                noise_density: crate::model::ADXL325_NOISE_DENSITY,
+            },
+            fixed: vec![],
+            gramian: GramianKind::Continuous,
+            noise_weighted: false,
+            payloads: None,
+            ga: GaSettings::table4(seed),
+            dense_points,
+        }
+    }
+
     #[test]
     fn payload_sets_expand_and_validate() {
         let r = PayloadSet::Range {
@@ -719,20 +736,7 @@ mod tests {
     #[test]
     fn genetic_search_is_reproducible_and_monotone() {
         let robot = Robot::new(flashman_spec()).unwrap();
-        let spec = PlacementSpec {
-            fitness: Fitness::Quality,
-            sensors: 1,
-            probe: Probe {
-                measurement: Measurement::Acceleration,
-                noise_density: crate::model::ADXL325_NOISE_DENSITY,
-            },
-            fixed: vec![],
-            gramian: GramianKind::Continuous,
-            noise_weighted: false,
-            payloads: None,
-            ga: GaSettings::table4(3),
-            dense_points: 201,
-        };
+        let spec = accel_spec(Fitness::Quality, 3, 201);
         let p = PlacementProblem::new(&robot, &spec).unwrap();
         let a = genetic_search(&p, &spec.ga).unwrap();
         let b = genetic_search(&p, &spec.ga).unwrap();
@@ -748,20 +752,7 @@ mod tests {
         // FLASHMan with two beam modes; the third is the residual. The best place sees the
         // design modes well and sits where the third mode's shape is small.
         let robot = Robot::new(flashman_spec()).unwrap();
-        let spec = PlacementSpec {
-            fitness: Fitness::ResidualNode,
-            sensors: 1,
-            probe: Probe {
-                measurement: Measurement::Acceleration,
-                noise_density: crate::model::ADXL325_NOISE_DENSITY,
-            },
-            fixed: vec![],
-            gramian: GramianKind::Continuous,
-            noise_weighted: false,
-            payloads: None,
-            ga: GaSettings::table4(2),
-            dense_points: 2101,
-        };
+        let spec = accel_spec(Fitness::ResidualNode, 2, 2101);
         let (p, r) = place(&robot, &spec).unwrap();
         let y = r.refined_positions_m[0];
         let (model, index, max) = p.residual.as_ref().unwrap();
@@ -793,20 +784,7 @@ mod tests {
         s.elites = 20;
         assert!(s.validate().unwrap_err().to_string().contains("ga.elites"));
         let robot = Robot::new(flashman_spec()).unwrap();
-        let spec = PlacementSpec {
-            fitness: Fitness::RobustQuality,
-            sensors: 1,
-            probe: Probe {
-                measurement: Measurement::Acceleration,
-                noise_density: 1e-3,
-            },
-            fixed: vec![],
-            gramian: GramianKind::Continuous,
-            noise_weighted: false,
-            payloads: None,
-            ga: GaSettings::table4(1),
-            dense_points: 101,
-        };
+        let spec = accel_spec(Fitness::RobustQuality, 1, 101);
         assert!(
             PlacementProblem::new(&robot, &spec)
                 .unwrap_err()

@@ -12,6 +12,7 @@ pub mod discrete;
 pub mod error;
 pub mod modal;
 pub mod output;
+pub mod presets;
 pub mod robot;
 pub mod tmm;
 

@@ -596,43 +596,7 @@ pub(crate) mod tests {
 
     /// The FLASHMan description of thesis Table 1 / Appendix B.
     pub(crate) fn flashman_spec() -> RobotSpec {
-        RobotSpec {
-            name: "FLASHMan".into(),
-            link: LinkSpec {
-                length_m: 0.42,
-                section: Section::Rectangular {
-                    width_m: 0.0381,
-                    thickness_m: 0.00317,
-                },
-                youngs_modulus_pa: 7e10,
-                density_kg_m3: 2700.0,
-                structural_damping_s: 0.0025,
-            },
-            tip: TipSpec {
-                mass_kg: 0.281,
-                rotary_inertia_kg_m2: 0.0,
-            },
-            drive: DriveSpec::Gantry {
-                cart_mass_kg: 10.0,
-                cart_damping_n_s_m: 100.0,
-                belt: BeltSpec::Cables {
-                    count: 7,
-                    diameter_m: 3.81e-4,
-                    modulus_pa: 2.05e11,
-                    free_length_m: 0.75,
-                },
-            },
-            beam_modes: 2,
-            basis: BasisSpec::Tmm {
-                sweep_limit_hz: 1000.0,
-            },
-            sensors: vec![SensorSpec {
-                id: "tip".into(),
-                kind: SensorKind::Accelerometer,
-                location_m: 0.42,
-                noise_density: ADXL325_NOISE_DENSITY,
-            }],
-        }
+        crate::model::presets::flashman_table1()
     }
 
     #[test]
