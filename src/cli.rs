@@ -56,10 +56,10 @@ pub enum Command {
 pub struct PlacementArgs {
     /// Robot description, TOML or JSON.
     pub robot: PathBuf,
-    /// quality | state:<i> (1-based) | robust-quality | residual-node.
+    /// quality | state:I (1-based state index) | robust-quality | residual-node.
     #[arg(long, default_value = "quality")]
     pub fitness: String,
-    /// Payloads for robust-quality: <lo>..<hi>:<count>, <a>,<b>,… or gauss:<std>:<count>.
+    /// Payloads for robust-quality: LO..HI:COUNT, A,B,… (kg) or gauss:STD:COUNT.
     #[arg(long)]
     pub payloads: Option<String>,
     /// Number of sensors to place.
@@ -74,10 +74,10 @@ pub struct PlacementArgs {
     /// Configured sensor ids kept in every group (repeatable), e.g. the cart encoder.
     #[arg(long = "fixed", value_name = "ID")]
     pub fixed: Vec<String>,
-    /// continuous | discrete:<hz> | finite:<hz>:<samples>.
+    /// continuous | discrete:HZ | finite:HZ:SAMPLES.
     #[arg(long, default_value = "continuous")]
     pub gramian: String,
-    /// State rule for state:<i>: physical | thesis.
+    /// State rule for state:I: physical | thesis.
     #[arg(long, default_value = "physical")]
     pub rule: String,
     /// Weight outputs by inverse noise density (eq. 170).
