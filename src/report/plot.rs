@@ -130,8 +130,10 @@ fn finish<'a, 'b: 'a>(
         .map_err(draw_err)
 }
 
-/// Two panels: per-state singular values (physical rule) and Q (with the fitness and any
-/// perturbed models) against sensor location, with the best placement marked.
+/// Three panels against sensor location, best placement marked: per-state singular values
+/// by the physical rule (Figure 25's intent), by the thesis rule (Figure 23, with its jumps
+/// where singular values cross), and Q with the fitness and any perturbed models
+/// (Figures 27, 37).
 pub fn placement_svg(
     report: &PlacementOutput,
     state_labels: &[String],
@@ -142,44 +144,52 @@ pub fn placement_svg(
     let best = &report.best_positions_m;
     let mut svg = String::new();
     {
-        let root = SVGBackend::with_string(&mut svg, (900, 1000)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (900, 1500)).into_drawing_area();
         root.fill(&WHITE).map_err(draw_err)?;
-        let (top, bottom) = root.split_vertically(500);
+        let panels = root.split_evenly((3, 1));
 
-        let states: Vec<&[f64]> = sweep
-            .per_state_physical
-            .iter()
-            .map(|v| v.as_slice())
-            .collect();
-        let caption = format!(
-            "{}: per-state singular values of the observability gramian ({})",
-            report.robot, report.kind
-        );
-        let (mut chart, lo, hi) =
-            log_panel(&top, caption, "σ_i = W_ii (physical rule)", &states, x_max)?;
-        for (i, v) in sweep.per_state_physical.iter().enumerate() {
-            let label = state_labels
-                .get(i)
-                .cloned()
-                .unwrap_or_else(|| format!("z{}", i + 1));
-            line(
+        for (panel, values, rule) in [
+            (
+                &panels[0],
+                &sweep.per_state_physical,
+                "physical rule: σ_i = W_ii",
+            ),
+            (
+                &panels[1],
+                &sweep.per_state_thesis,
+                "thesis rule: largest singular-vector component",
+            ),
+        ] {
+            let states: Vec<&[f64]> = values.iter().map(|v| v.as_slice()).collect();
+            let caption = format!(
+                "{}: per-state singular values of the observability gramian ({})",
+                report.robot, report.kind
+            );
+            let (mut chart, lo, hi) = log_panel(panel, caption, rule, &states, x_max)?;
+            for (i, v) in values.iter().enumerate() {
+                let label = state_labels
+                    .get(i)
+                    .cloned()
+                    .unwrap_or_else(|| format!("z{}", i + 1));
+                line(
+                    &mut chart,
+                    xs,
+                    v,
+                    lo,
+                    COLORS[i % COLORS.len()],
+                    2,
+                    Some(label),
+                )?;
+            }
+            finish(
                 &mut chart,
-                xs,
-                v,
+                best,
                 lo,
-                COLORS[i % COLORS.len()],
-                2,
-                Some(label),
+                hi,
+                BLACK,
+                SeriesLabelPosition::LowerRight,
             )?;
         }
-        finish(
-            &mut chart,
-            best,
-            lo,
-            hi,
-            BLACK,
-            SeriesLabelPosition::LowerRight,
-        )?;
 
         let mut qualities: Vec<&[f64]> = vec![sweep.quality.as_slice(), sweep.fitness.as_slice()];
         if let Some(p) = &sweep.perturbed_quality {
@@ -195,7 +205,7 @@ pub fn placement_svg(
             report.fitness
         );
         let (mut chart, lo, hi) =
-            log_panel(&bottom, caption, "Q (dimensionless)", &qualities, x_max)?;
+            log_panel(&panels[2], caption, "Q (dimensionless)", &qualities, x_max)?;
         for (k, v) in sweep.perturbed_quality.iter().flatten().enumerate() {
             let label = (k == 0).then(|| "Q of each perturbed payload".to_string());
             line(&mut chart, xs, v, lo, GREY, 1, label)?;
