@@ -3,7 +3,8 @@
 //! Implements Post (2013), *Robust state estimation for the control of flexible robotic
 //! manipulators*: the hybrid transfer-matrix / assumed-modes model of a flexible link on a
 //! drive (Chapter III), its sensor outputs (§4.2), and observability analysis with sensor
-//! placement (Chapter IV). Later modules add estimation and control.
+//! placement (Chapter IV), and the first pieces of estimation and control (Chapter V):
+//! the DARE, discrete LQR, the linear observer and its Ackermann and Kalman gains.
 //!
 //! # Notation (as in the thesis)
 //! | symbol | meaning | unit |
@@ -27,6 +28,8 @@
 #![deny(clippy::print_stdout, clippy::print_stderr)]
 
 pub mod analysis;
+pub mod control;
+pub mod estimate;
 pub mod linalg;
 pub mod model;
 

@@ -9,6 +9,8 @@
 //! - `table5`: single-sensor placements of Table 5 (Table 3 parameters), both state rules;
 //! - `section_4_6`: the payload-induced loss of observability and the robust placement;
 //! - `gramians`: which gramians exist for which models;
+//! - `riccati_golden`: DARE, LQR and Kalman gains against SciPy (tests/golden/);
+//! - `observers`: observers track the plant, reject bad samples and allocate nothing per step;
 //! - `properties`: random robots across the allowed ranges either build a model that
 //!   satisfies the identities or fail with an error — never a panic;
 //! - `bad_input`: descriptions the core must refuse, with the field named.
@@ -856,5 +858,213 @@ mod gramians {
             samples: 5000,
         };
         assert!(GramianSolver::new(&m, finite).is_ok());
+    }
+}
+
+mod riccati_golden {
+    //! tests/golden/riccati_flashman.rs was produced by make_riccati_golden.py (SciPy's
+    //! solve_discrete_are) from the model the CLI prints; see the script's docstring.
+    use flexstate_core::linalg::dare;
+    use flexstate_core::nalgebra::DMatrix;
+
+    mod golden {
+        include!("golden/riccati_flashman.rs");
+    }
+
+    fn m(g: (usize, usize, &[f64])) -> DMatrix<f64> {
+        DMatrix::from_row_slice(g.0, g.1, g.2)
+    }
+
+    fn rel(a: &DMatrix<f64>, b: &DMatrix<f64>) -> f64 {
+        (a - b).norm() / b.norm()
+    }
+
+    #[test]
+    fn lqr_riccati_solution_and_gain_match_scipy() {
+        let s = dare(
+            &m(golden::AD),
+            &m(golden::BD),
+            &DMatrix::identity(6, 6),
+            &DMatrix::from_element(1, 1, 1e-6),
+        )
+        .unwrap();
+        assert!(s.residual < 1e-9, "residual {}", s.residual);
+        assert!(
+            rel(&s.x, &m(golden::X_LQR)) < 1e-7,
+            "X off by {}",
+            rel(&s.x, &m(golden::X_LQR))
+        );
+        assert!(
+            rel(&s.gain, &m(golden::K_LQR)) < 1e-7,
+            "K off by {}",
+            rel(&s.gain, &m(golden::K_LQR))
+        );
+    }
+
+    #[test]
+    fn kalman_covariance_and_gain_match_scipy() {
+        let c = m(golden::C);
+        let s = dare(
+            &m(golden::AD).transpose(),
+            &c.transpose(),
+            &m(golden::Q_KALMAN),
+            &m(golden::R_KALMAN),
+        )
+        .unwrap();
+        assert!(s.residual < 1e-9, "residual {}", s.residual);
+        assert!(
+            rel(&s.x, &m(golden::P_KALMAN)) < 1e-6,
+            "P off by {}",
+            rel(&s.x, &m(golden::P_KALMAN))
+        );
+        let p = &s.x;
+        let r = m(golden::R_KALMAN);
+        let l = p * c.transpose() * (&c * p * c.transpose() + r).try_inverse().unwrap();
+        assert!(
+            rel(&l, &m(golden::L_KALMAN)) < 1e-6,
+            "L off by {}",
+            rel(&l, &m(golden::L_KALMAN))
+        );
+    }
+}
+
+mod observers {
+    use super::*;
+    use flexstate_core::estimate::*;
+    use flexstate_core::nalgebra::{Complex, DMatrix, DVector};
+
+    fn plant() -> (Robot, DiscreteModel) {
+        let mut spec = presets::flashman_table10();
+        spec.sensors.push(SensorSpec {
+            id: "mid".into(),
+            kind: SensorKind::Accelerometer,
+            location_m: 0.239,
+            noise_density: ADXL325_NOISE_DENSITY,
+        });
+        let robot = Robot::new(spec).unwrap();
+        let m = ModalModel::new(&robot).unwrap();
+        let d = DiscreteModel::new(&m, 1000.0, m.outputs(robot.sensors())).unwrap();
+        (robot, d)
+    }
+
+    /// Runs the true plant (same model) from z0 under a smoothed 0.2 m belt move, feeding
+    /// the observer; returns the final estimation error norm relative to the state.
+    fn track(d: &DiscreteModel, obs: &mut LinearObserver, steps: usize) -> f64 {
+        let n = d.ad.nrows();
+        let mut z = DVector::from_element(n, 1e-4);
+        let mut y = vec![0.0; d.outputs.c.nrows()];
+        let mut err = f64::INFINITY;
+        for k in 0..steps {
+            let t = k as f64 / d.sample_rate_hz;
+            let u = 0.2 * (1.0 - (-5.0 * t).exp());
+            for (i, yi) in y.iter_mut().enumerate() {
+                *yi = (d.outputs.c.row(i) * &z)[0] + d.outputs.d[(i, 0)] * u;
+            }
+            obs.step(u, &y).unwrap();
+            let truth = match obs.form() {
+                ObserverForm::Current => z.clone(),
+                ObserverForm::Prediction => &d.ad * &z + &d.bd * u,
+            };
+            err = (obs.state() - &truth).norm() / truth.norm().max(1e-12);
+            z = &d.ad * &z + &d.bd * u;
+        }
+        err
+    }
+
+    #[test]
+    fn kalman_observers_converge_on_a_correct_model_in_both_forms() {
+        let (_, d) = plant();
+        let gains = KalmanDesign {
+            noise: NoiseModel {
+                input_std: 1e-4,
+                state_variance: 1e-12,
+            },
+        }
+        .gains(&d)
+        .unwrap();
+        assert!(gains.riccati.residual < 1e-9);
+        for (form, l) in [
+            (ObserverForm::Current, gains.current.clone()),
+            (ObserverForm::Prediction, gains.prediction.clone()),
+        ] {
+            let mut obs = LinearObserver::new(&d, l, form).unwrap();
+            let err = track(&d, &mut obs, 4000);
+            assert!(err < 1e-3, "{form:?}: relative error {err}");
+        }
+    }
+
+    #[test]
+    fn ackermann_places_discrete_observer_poles_for_one_accelerometer() {
+        let (_, d) = plant();
+        let c = DMatrix::from_row_slice(1, 6, d.outputs.c.row(0).transpose().as_slice());
+        let poles: Vec<Complex<f64>> = [0.90, 0.91, 0.92, 0.93, 0.94, 0.95]
+            .iter()
+            .map(|&p| Complex::new(p, 0.0))
+            .collect();
+        let l = ackermann_discrete(&d.ad, &c, &poles).unwrap();
+        let closed = &d.ad - &l * &c;
+        let mut eig: Vec<f64> = closed.complex_eigenvalues().iter().map(|z| z.re).collect();
+        eig.sort_by(f64::total_cmp);
+        for (got, want) in eig.iter().zip([0.90, 0.91, 0.92, 0.93, 0.94, 0.95]) {
+            assert!((got - want).abs() < 1e-6, "{eig:?}");
+        }
+        assert!(ackermann_discrete(&d.ad, &c, &[Complex::new(1.2, 0.0); 6]).is_err());
+    }
+
+    #[test]
+    fn non_finite_and_misshapen_samples_are_rejected_and_the_state_kept() {
+        let (_, d) = plant();
+        let l = DMatrix::from_element(6, 2, 1e-3);
+        let mut obs = LinearObserver::new(&d, l, ObserverForm::Current).unwrap();
+        obs.step(0.01, &[0.1, 0.2]).unwrap();
+        let before = obs.state().clone();
+        let e = obs.step(0.01, &[f64::NAN, 0.2]).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                ObserverError::NotFinite {
+                    what: "output",
+                    index: 0
+                }
+            ),
+            "{e}"
+        );
+        assert!(matches!(
+            obs.step(f64::INFINITY, &[0.1, 0.2]),
+            Err(ObserverError::NotFinite { what: "input", .. })
+        ));
+        assert!(matches!(
+            obs.step(0.0, &[0.1]),
+            Err(ObserverError::OutputCount {
+                expected: 2,
+                got: 1
+            })
+        ));
+        assert_eq!(obs.state(), &before);
+        assert!(LinearObserver::new(&d, DMatrix::zeros(6, 3), ObserverForm::Current).is_err());
+    }
+
+    #[test]
+    fn observer_step_allocates_nothing() {
+        let (_, d) = plant();
+        let mut obs = LinearObserver::new(
+            &d,
+            DMatrix::from_element(6, 2, 1e-3),
+            ObserverForm::Prediction,
+        )
+        .unwrap();
+        let y = [0.1, -0.2];
+        obs.step(0.0, &y).unwrap();
+        let info = allocation_counter::measure(|| {
+            for k in 0..1000 {
+                obs.step(k as f64 * 1e-6, &y).unwrap();
+            }
+        });
+        assert_eq!(info.count_total, 0, "allocations in 1000 observer steps");
+        // The counter does count: one boxed value is one allocation.
+        let probe = allocation_counter::measure(|| {
+            std::hint::black_box(Box::new(7u64));
+        });
+        assert_eq!(probe.count_total, 1);
     }
 }

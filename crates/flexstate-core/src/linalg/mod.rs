@@ -1,12 +1,12 @@
 //! Numerical building blocks the crates lack or that we want under our own tests:
-//! quadrature, scalar root finding and minimisation, zero-order-hold discretization and
-//! Lyapunov/Stein equations.
-//!
-//! Later issues add the DARE here. Nothing in this module knows about robots.
+//! quadrature, scalar root finding and minimisation, zero-order-hold discretization,
+//! Lyapunov/Stein equations and the discrete algebraic Riccati equation. Nothing in this
+//! module knows about robots.
 
 pub mod lyapunov;
 pub mod optimize;
 pub mod quadrature;
+pub mod riccati;
 pub mod roots;
 pub mod zoh;
 
@@ -15,5 +15,6 @@ pub use lyapunov::{
 };
 pub use optimize::brent_minimize;
 pub use quadrature::GaussLegendre;
+pub use riccati::{DareSolution, RiccatiError, dare};
 pub use roots::{RootError, brent, sign_change_brackets};
 pub use zoh::zoh;

@@ -1,0 +1,17 @@
+//! State estimation on the discrete model (thesis Chapter V).
+//!
+//! - [`observer`]: the common linear observer — prediction and current forms (Figure 45),
+//!   direct feedthrough D handled, several outputs, an allocation-free in-place `step`, and
+//!   rejection of non-finite samples that keeps the last good state;
+//! - [`design`]: observer gains — Ackermann pole placement for one output (eq. 165 in
+//!   discrete time) and the steady-state Kalman filter from the DARE, with Q and R from
+//!   physical noise (accelerometer noise density × √bandwidth, process noise on the input).
+//!
+//! Later work adds MIMO pole placement, the time-varying Kalman filter, the EKF, the
+//! sliding-mode observer and the multiple-model bank.
+
+pub mod design;
+pub mod observer;
+
+pub use design::{KalmanDesign, KalmanGains, NoiseModel, ackermann_discrete};
+pub use observer::{LinearObserver, ObserverError, ObserverForm};

@@ -1,0 +1,199 @@
+//! The linear observer in its two discrete forms (thesis Figure 45, eq. 166, 194–196):
+//!
+//! - prediction: ẑ[k+1] = Ad·ẑ[k] + Bd·u[k] + L·(y[k] − C·ẑ[k] − D·u[k]);
+//! - current: z̄[k] = Ad·ẑ[k−1] + Bd·u[k−1], then ẑ[k] = z̄[k] + L·(y[k] − C·z̄[k] − D·u[k]),
+//!   which uses the newest measurement in the estimate it returns.
+//!
+//! `LinearObserver::new` checks every dimension and allocates every buffer; `step` then works
+//! in place without allocating (a test counts allocations) and refuses a sample with
+//! non-finite values or the wrong output count, leaving the state as it was.
+
+use nalgebra::{DMatrix, DVector};
+use thiserror::Error;
+
+use crate::model::DiscreteModel;
+
+/// Which discrete form.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ObserverForm {
+    /// Estimate of z[k+1] from data up to k.
+    Prediction,
+    /// Estimate of z[k] from data up to k.
+    Current,
+}
+
+/// Why an observer could not be built or a sample was refused.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ObserverError {
+    /// A gain or model of the wrong shape.
+    #[error("observer dimensions: {0}")]
+    Dimension(String),
+    /// The sample has the wrong number of outputs.
+    #[error("expected {expected} outputs, got {got}")]
+    OutputCount {
+        /// Configured outputs.
+        expected: usize,
+        /// Given outputs.
+        got: usize,
+    },
+    /// The sample contains NaN or ±∞ (the state is kept).
+    #[error(
+        "non-finite {what} in the sample (index {index}); the sample was rejected and the estimate kept"
+    )]
+    NotFinite {
+        /// `input` or `output`.
+        what: &'static str,
+        /// Index of the bad value.
+        index: usize,
+    },
+}
+
+/// A linear observer with preallocated buffers.
+#[derive(Debug, Clone)]
+pub struct LinearObserver {
+    form: ObserverForm,
+    ad: DMatrix<f64>,
+    bd: DVector<f64>,
+    c: DMatrix<f64>,
+    d: DVector<f64>,
+    l: DMatrix<f64>,
+    z: DVector<f64>,
+    y_hat: DVector<f64>,
+    residual: DVector<f64>,
+    scratch: DVector<f64>,
+    last_u: f64,
+}
+
+impl LinearObserver {
+    /// Builds an observer of `model` (single input, all its outputs) with gain `l`
+    /// (states × outputs), starting at ẑ = 0.
+    pub fn new(
+        model: &DiscreteModel,
+        l: DMatrix<f64>,
+        form: ObserverForm,
+    ) -> Result<Self, ObserverError> {
+        let n = model.ad.nrows();
+        let p = model.outputs.c.nrows();
+        if model.bd.ncols() != 1 {
+            return Err(ObserverError::Dimension(format!(
+                "{} inputs; one is supported",
+                model.bd.ncols()
+            )));
+        }
+        if l.shape() != (n, p) {
+            return Err(ObserverError::Dimension(format!(
+                "L is {}×{}, expected {n}×{p}",
+                l.nrows(),
+                l.ncols()
+            )));
+        }
+        if l.iter().any(|x| !x.is_finite()) {
+            return Err(ObserverError::Dimension("L has non-finite entries".into()));
+        }
+        Ok(Self {
+            form,
+            ad: model.ad.clone(),
+            bd: model.bd.column(0).into_owned(),
+            c: model.outputs.c.clone(),
+            d: model.outputs.d.column(0).into_owned(),
+            l,
+            z: DVector::zeros(n),
+            y_hat: DVector::zeros(p),
+            residual: DVector::zeros(p),
+            scratch: DVector::zeros(n),
+            last_u: 0.0,
+        })
+    }
+
+    /// The form.
+    pub fn form(&self) -> ObserverForm {
+        self.form
+    }
+
+    /// The gain L.
+    pub fn gain(&self) -> &DMatrix<f64> {
+        &self.l
+    }
+
+    /// Current state estimate.
+    pub fn state(&self) -> &DVector<f64> {
+        &self.z
+    }
+
+    /// Output predicted for the last sample (C·z̄ + D·u).
+    pub fn predicted_output(&self) -> &DVector<f64> {
+        &self.y_hat
+    }
+
+    /// Residual y − ŷ of the last sample.
+    pub fn residual(&self) -> &DVector<f64> {
+        &self.residual
+    }
+
+    /// Sets the estimate (and the input held before the next sample).
+    pub fn reset(&mut self, z0: &DVector<f64>, u_prev: f64) -> Result<(), ObserverError> {
+        if z0.len() != self.z.len() {
+            return Err(ObserverError::Dimension(format!(
+                "state has {} entries, expected {}",
+                z0.len(),
+                self.z.len()
+            )));
+        }
+        self.z.copy_from(z0);
+        self.last_u = u_prev;
+        Ok(())
+    }
+
+    /// Processes input u[k] and measurement y[k] in place; allocation-free.
+    pub fn step(&mut self, u: f64, y: &[f64]) -> Result<(), ObserverError> {
+        if y.len() != self.y_hat.len() {
+            return Err(ObserverError::OutputCount {
+                expected: self.y_hat.len(),
+                got: y.len(),
+            });
+        }
+        if !u.is_finite() {
+            return Err(ObserverError::NotFinite {
+                what: "input",
+                index: 0,
+            });
+        }
+        if let Some(index) = y.iter().position(|v| !v.is_finite()) {
+            return Err(ObserverError::NotFinite {
+                what: "output",
+                index,
+            });
+        }
+        if self.form == ObserverForm::Current {
+            // z̄[k] = Ad·ẑ[k−1] + Bd·u[k−1]
+            self.scratch.gemv(1.0, &self.ad, &self.z, 0.0);
+            self.scratch.axpy(self.last_u, &self.bd, 1.0);
+            self.z.copy_from(&self.scratch);
+        }
+        // ŷ = C·z̄ + D·u; r = y − ŷ
+        self.y_hat.gemv(1.0, &self.c, &self.z, 0.0);
+        self.y_hat.axpy(u, &self.d, 1.0);
+        for (r, (yv, yh)) in self
+            .residual
+            .iter_mut()
+            .zip(y.iter().zip(self.y_hat.iter()))
+        {
+            *r = yv - yh;
+        }
+        match self.form {
+            ObserverForm::Current => {
+                // ẑ[k] = z̄[k] + L·r
+                self.z.gemv(1.0, &self.l, &self.residual, 1.0);
+            }
+            ObserverForm::Prediction => {
+                // ẑ[k+1] = Ad·ẑ[k] + Bd·u[k] + L·r
+                self.scratch.gemv(1.0, &self.ad, &self.z, 0.0);
+                self.scratch.axpy(u, &self.bd, 1.0);
+                self.scratch.gemv(1.0, &self.l, &self.residual, 1.0);
+                self.z.copy_from(&self.scratch);
+            }
+        }
+        self.last_u = u;
+        Ok(())
+    }
+}

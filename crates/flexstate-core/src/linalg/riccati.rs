@@ -1,0 +1,365 @@
+//! The discrete algebraic Riccati equation (DARE)
+//!
+//! ```text
+//! X = AᵀXA − AᵀXB (R + BᵀXB)⁻¹ BᵀXA + Q
+//! ```
+//!
+//! solved by the structured doubling algorithm (SDA; Chu, Fan, Lin & Wang 2004), which
+//! converges quadratically to the stabilising solution when (A, B) is stabilisable, (A, Q) is
+//! detectable and R > 0, then polished by Newton (Hewer 1971) steps through the Stein solver. Those conditions are checked first with PBH rank tests on the
+//! eigenvalues of A outside the open unit disc, and the failing one is named. The solution
+//! comes with its relative residual, the gain K = (R + BᵀXB)⁻¹BᵀXA and the closed-loop
+//! spectral radius of A − BK. Used for discrete LQR (`control`) and, through duality, the
+//! steady-state Kalman filter (`estimate`).
+//!
+//! Deliberately not here: the continuous ARE (every flexstate design runs at a sample
+//! rate) and time-varying Riccati recursions (the Kalman filter steps its own covariance).
+
+use nalgebra::{Complex, DMatrix};
+
+use super::lyapunov::LinalgError;
+
+/// Why a DARE has no stabilising solution (or could not be solved).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RiccatiError {
+    /// (A, B) is not stabilisable: a mode on or outside the unit circle cannot be moved.
+    #[error(
+        "(A, B) is not stabilisable: the mode at {re:.6} {sign} {im:.6}i (|λ| = {abs:.6}) is uncontrollable"
+    )]
+    NotStabilisable {
+        /// Real part of the eigenvalue.
+        re: f64,
+        /// `+` or `−`.
+        sign: char,
+        /// |imaginary part|.
+        im: f64,
+        /// |λ|.
+        abs: f64,
+    },
+    /// (A, Q) is not detectable: a mode on or outside the unit circle is not penalised/seen.
+    #[error(
+        "(A, Q) is not detectable: the mode at {re:.6} {sign} {im:.6}i (|λ| = {abs:.6}) is unobservable through Q"
+    )]
+    NotDetectable {
+        /// Real part of the eigenvalue.
+        re: f64,
+        /// `+` or `−`.
+        sign: char,
+        /// |imaginary part|.
+        im: f64,
+        /// |λ|.
+        abs: f64,
+    },
+    /// R is not symmetric positive definite, or shapes do not fit.
+    #[error("invalid Riccati data: {0}")]
+    Invalid(String),
+    /// The doubling iteration did not converge.
+    #[error("the doubling iteration did not converge in {0} steps")]
+    NoConvergence(usize),
+    /// A linear solve failed.
+    #[error(transparent)]
+    Linalg(#[from] LinalgError),
+}
+
+/// A stabilising DARE solution.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DareSolution {
+    /// X (symmetric positive semidefinite).
+    pub x: DMatrix<f64>,
+    /// K = (R + BᵀXB)⁻¹BᵀXA.
+    pub gain: DMatrix<f64>,
+    /// ‖residual‖_F / max(‖X‖_F, ‖Q‖_F).
+    pub residual: f64,
+    /// Spectral radius of A − BK (< 1).
+    pub closed_loop_radius: f64,
+    /// Doubling steps taken.
+    pub iterations: usize,
+}
+
+const MAX_DOUBLING_STEPS: usize = 100;
+
+fn signed(l: Complex<f64>) -> (f64, char, f64, f64) {
+    (
+        l.re,
+        if l.im < 0.0 { '−' } else { '+' },
+        l.im.abs(),
+        l.norm(),
+    )
+}
+
+/// PBH test: rank [A − λI, B] = n for every eigenvalue with |λ| ≥ 1 − margin (controllable
+/// side), or rank [A − λI; Q] = n (observable side, `transpose`).
+fn pbh_fails(a: &DMatrix<f64>, m: &DMatrix<f64>, transpose: bool) -> Option<Complex<f64>> {
+    let n = a.nrows();
+    let eig = a.complex_eigenvalues();
+    let scale = a.norm().max(m.norm()).max(1.0);
+    for l in eig.iter() {
+        if l.norm() < 1.0 - 1e-10 {
+            continue;
+        }
+        let ac: DMatrix<Complex<f64>> =
+            a.map(|x| Complex::new(x, 0.0)) - DMatrix::identity(n, n) * *l;
+        let mc = m.map(|x| Complex::new(x, 0.0));
+        let stacked = if transpose {
+            let mut s = DMatrix::zeros(n + mc.nrows(), n);
+            s.view_mut((0, 0), (n, n)).copy_from(&ac);
+            s.view_mut((n, 0), (mc.nrows(), n)).copy_from(&mc);
+            s
+        } else {
+            let mut s = DMatrix::zeros(n, n + mc.ncols());
+            s.view_mut((0, 0), (n, n)).copy_from(&ac);
+            s.view_mut((0, n), (n, mc.ncols())).copy_from(&mc);
+            s
+        };
+        let sv = stacked.singular_values();
+        let smallest = sv.iter().copied().fold(f64::INFINITY, f64::min);
+        if smallest <= 1e-10 * scale {
+            return Some(*l);
+        }
+    }
+    None
+}
+
+/// Solves the DARE for (A, B, Q, R); see the module docs.
+pub fn dare(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    r: &DMatrix<f64>,
+) -> Result<DareSolution, RiccatiError> {
+    let n = a.nrows();
+    let m = b.ncols();
+    if !a.is_square() || b.nrows() != n || q.shape() != (n, n) || r.shape() != (m, m) {
+        return Err(RiccatiError::Invalid(format!(
+            "A {}×{}, B {}×{}, Q {}×{}, R {}×{}",
+            a.nrows(),
+            a.ncols(),
+            b.nrows(),
+            b.ncols(),
+            q.nrows(),
+            q.ncols(),
+            r.nrows(),
+            r.ncols()
+        )));
+    }
+    for (name, mat) in [("A", a), ("B", b), ("Q", q), ("R", r)] {
+        if mat.iter().any(|x| !x.is_finite()) {
+            return Err(RiccatiError::Invalid(format!(
+                "{name} has non-finite entries"
+            )));
+        }
+    }
+    if (q - q.transpose()).norm() > 1e-12 * q.norm().max(1.0)
+        || q.symmetric_eigenvalues()
+            .iter()
+            .any(|&l| l < -1e-12 * q.norm())
+    {
+        return Err(RiccatiError::Invalid(
+            "Q must be symmetric positive semidefinite".into(),
+        ));
+    }
+    let r_chol = r
+        .clone()
+        .cholesky()
+        .ok_or_else(|| RiccatiError::Invalid("R must be symmetric positive definite".into()))?;
+    if let Some(l) = pbh_fails(a, b, false) {
+        let (re, sign, im, abs) = signed(l);
+        return Err(RiccatiError::NotStabilisable { re, sign, im, abs });
+    }
+    if let Some(l) = pbh_fails(a, q, true) {
+        let (re, sign, im, abs) = signed(l);
+        return Err(RiccatiError::NotDetectable { re, sign, im, abs });
+    }
+    // SDA: A₀ = A, G₀ = B R⁻¹ Bᵀ, H₀ = Q.
+    let mut ak = a.clone();
+    let mut gk = b * r_chol.solve(&b.transpose());
+    let mut hk = q.clone();
+    let id = DMatrix::<f64>::identity(n, n);
+    let mut iterations = 0;
+    loop {
+        iterations += 1;
+        if iterations > MAX_DOUBLING_STEPS {
+            return Err(RiccatiError::NoConvergence(MAX_DOUBLING_STEPS));
+        }
+        let w = &id + &gk * &hk;
+        let lu = w.lu();
+        // W⁻¹A_k and W⁻¹G_k
+        let w_a = lu.solve(&ak).ok_or(LinalgError::Singular {
+            equation: "doubling step",
+            reason: "I + G·H is singular".into(),
+        })?;
+        let w_g = lu.solve(&gk).ok_or(LinalgError::Singular {
+            equation: "doubling step",
+            reason: "I + G·H is singular".into(),
+        })?;
+        let a_next = &ak * &w_a;
+        let mut g_next = &gk + &ak * &w_g * ak.transpose();
+        let mut h_next = &hk + ak.transpose() * &hk * &w_a;
+        g_next = (&g_next + g_next.transpose()) * 0.5;
+        h_next = (&h_next + h_next.transpose()) * 0.5;
+        if h_next.iter().any(|x| !x.is_finite()) {
+            return Err(RiccatiError::NoConvergence(iterations));
+        }
+        let change = (&h_next - &hk).norm();
+        let done = change <= 1e-14 * h_next.norm() || a_next.norm() <= f64::EPSILON;
+        ak = a_next;
+        gk = g_next;
+        hk = h_next;
+        if done {
+            break;
+        }
+    }
+    // Polish with Newton (Hewer) steps: X ← solution of the closed-loop Stein equation
+    // X = (A − BK)ᵀX(A − BK) + Q + KᵀRK. Doubling leaves ~1e-9 relative error on badly
+    // scaled problems (cheap control, lightly damped modes); one or two steps reach ~1e-14.
+    let mut best = evaluate(a, b, q, r, hk)?;
+    for _ in 0..3 {
+        if best.2 <= 1e-14 {
+            break;
+        }
+        let closed = a - b * &best.1;
+        let rhs = q + best.1.transpose() * r * &best.1;
+        let Ok(step) = super::lyapunov::stein(&closed, &((&rhs + rhs.transpose()) * 0.5)) else {
+            break;
+        };
+        let candidate = evaluate(a, b, q, r, step.x)?;
+        if candidate.2 < best.2 {
+            best = candidate;
+        } else {
+            break;
+        }
+    }
+    let (x, gain, residual) = best;
+    let closed = a - b * &gain;
+    let closed_loop_radius = closed
+        .complex_eigenvalues()
+        .iter()
+        .map(|l| l.norm())
+        .fold(0.0, f64::max);
+    Ok(DareSolution {
+        x,
+        gain,
+        residual,
+        closed_loop_radius,
+        iterations,
+    })
+}
+
+/// (X, K, relative residual) for a candidate X.
+fn evaluate(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    r: &DMatrix<f64>,
+    x: DMatrix<f64>,
+) -> Result<(DMatrix<f64>, DMatrix<f64>, f64), RiccatiError> {
+    let x = (&x + x.transpose()) * 0.5;
+    let btx = b.transpose() * &x;
+    let s = r + &btx * b;
+    let gain = s
+        .cholesky()
+        .map(|c| c.solve(&(&btx * a)))
+        .ok_or_else(|| RiccatiError::Invalid("R + BᵀXB is not positive definite".into()))?;
+    let residual_m = a.transpose() * &x * a - &x - a.transpose() * &x * b * &gain + q;
+    let residual = residual_m.norm() / x.norm().max(q.norm()).max(f64::MIN_POSITIVE);
+    Ok((x, gain, residual))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// X from the Riccati difference equation iterated to convergence: an independent
+    /// (slow, linear-rate) reference.
+    fn riccati_iteration(
+        a: &DMatrix<f64>,
+        b: &DMatrix<f64>,
+        q: &DMatrix<f64>,
+        r: &DMatrix<f64>,
+    ) -> DMatrix<f64> {
+        let mut x = q.clone();
+        for _ in 0..200_000 {
+            let s = r + b.transpose() * &x * b;
+            let k = s.lu().solve(&(b.transpose() * &x * a)).unwrap();
+            let next = a.transpose() * &x * a - a.transpose() * &x * b * k + q;
+            if (&next - &x).norm() <= 1e-15 * next.norm() {
+                return next;
+            }
+            x = next;
+        }
+        x
+    }
+
+    #[test]
+    fn scalar_dare_has_the_closed_form_solution() {
+        // a = 1.2, b = 1, q = 1, r = 1: x² − (a² + q·r − r)x ... solve x = a²x − a²x²/(1+x) + 1.
+        let a = DMatrix::from_element(1, 1, 1.2);
+        let b = DMatrix::from_element(1, 1, 1.0);
+        let q = DMatrix::from_element(1, 1, 1.0);
+        let r = DMatrix::from_element(1, 1, 1.0);
+        let s = dare(&a, &b, &q, &r).unwrap();
+        // x = a²x/(1+x) + 1  ⇒  x² − a²x − 1 = 0 (with r = 1): x = (a² + √(a⁴ + 4))/2.
+        let exact = (1.44 + (1.44f64 * 1.44 + 4.0).sqrt()) / 2.0;
+        assert!(
+            (s.x[(0, 0)] - exact).abs() < 1e-13,
+            "{} vs {exact}",
+            s.x[(0, 0)]
+        );
+        assert!(s.closed_loop_radius < 1.0);
+    }
+
+    #[test]
+    fn oscillator_dare_matches_the_riccati_iteration_with_small_residual() {
+        // Two lightly damped modes sampled at 1 kHz.
+        let mut ac = DMatrix::zeros(4, 4);
+        for (i, (w, z)) in [(30.0, 0.02), (420.0, 0.01)].iter().enumerate() {
+            ac[(i, i + 2)] = 1.0;
+            ac[(i + 2, i)] = -w * w;
+            ac[(i + 2, i + 2)] = -2.0 * z * w;
+        }
+        let bc = DMatrix::from_column_slice(4, 1, &[0.0, 0.0, 900.0, 4e4]);
+        let (a, b) = crate::linalg::zoh(&ac, &bc, 1e-3);
+        let q = DMatrix::identity(4, 4);
+        let r = DMatrix::from_element(1, 1, 0.1);
+        let s = dare(&a, &b, &q, &r).unwrap();
+        assert!(s.residual < 1e-10, "{}", s.residual);
+        let reference = riccati_iteration(&a, &b, &q, &r);
+        assert!((&s.x - &reference).norm() < 1e-9 * reference.norm());
+        assert!(s.closed_loop_radius < 1.0);
+        assert!(s.iterations < 40, "{}", s.iterations);
+    }
+
+    #[test]
+    fn unstabilisable_and_undetectable_pairs_are_named() {
+        // An unstable mode (|λ| = 1.1) that B cannot reach.
+        let a = DMatrix::from_row_slice(2, 2, &[1.1, 0.0, 0.0, 0.5]);
+        let b = DMatrix::from_column_slice(2, 1, &[0.0, 1.0]);
+        let e = dare(&a, &b, &DMatrix::identity(2, 2), &DMatrix::identity(1, 1)).unwrap_err();
+        assert!(matches!(e, RiccatiError::NotStabilisable { .. }), "{e}");
+        // The same mode reachable but not penalised: undetectable.
+        let b = DMatrix::from_column_slice(2, 1, &[1.0, 1.0]);
+        let q = DMatrix::from_row_slice(2, 2, &[0.0, 0.0, 0.0, 1.0]);
+        let e = dare(&a, &b, &q, &DMatrix::identity(1, 1)).unwrap_err();
+        assert!(matches!(e, RiccatiError::NotDetectable { .. }), "{e}");
+        assert!(e.to_string().contains("1.100000"), "{e}");
+    }
+
+    #[test]
+    fn invalid_weights_are_refused() {
+        let a = DMatrix::from_element(1, 1, 0.5);
+        let b = DMatrix::from_element(1, 1, 1.0);
+        let q = DMatrix::from_element(1, 1, 1.0);
+        assert!(matches!(
+            dare(&a, &b, &q, &DMatrix::from_element(1, 1, 0.0)),
+            Err(RiccatiError::Invalid(_))
+        ));
+        assert!(matches!(
+            dare(&a, &b, &DMatrix::from_element(1, 1, -1.0), &q),
+            Err(RiccatiError::Invalid(_))
+        ));
+        assert!(matches!(
+            dare(&a, &b, &q, &DMatrix::from_element(2, 2, 1.0)),
+            Err(RiccatiError::Invalid(_))
+        ));
+    }
+}
