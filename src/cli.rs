@@ -49,6 +49,51 @@ pub enum Command {
     /// Place sensors from observability-gramian quality (genetic search, refined and checked
     /// against a dense sweep), and report per-state optima, nodes and the ellipsoid.
     Placement(PlacementArgs),
+    /// Design an observer and an LQR on the discrete model and print what is needed to check
+    /// them (gains, eigenvalues, Riccati residuals), optionally a payload stability map.
+    Design {
+        /// Robot description (its sensors are the observer's outputs).
+        robot: PathBuf,
+        /// Sample rate, Hz.
+        #[arg(long, default_value_t = 1000.0)]
+        sample_rate_hz: f64,
+        /// kalman | poles | sliding-mode.
+        #[arg(long, default_value = "kalman")]
+        observer: String,
+        /// Discrete observer poles for --observer poles, comma separated (one sensor only).
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        poles: Option<Vec<f64>>,
+        /// Kalman: input disturbance per sample (input unit).
+        #[arg(long, default_value_t = 1e-4)]
+        input_std: f64,
+        /// Kalman: extra white state noise variance per sample.
+        #[arg(long, default_value_t = 1e-12)]
+        state_variance: f64,
+        /// Sliding mode: ρ of K_s = ρ·P⁻¹·Cᵀ.
+        #[arg(long, default_value_t = 1e-3)]
+        rho: f64,
+        /// LQR weights TIP_ACCEL,DRIVE_POSITION,INPUT (output-weighted, §5.6).
+        #[arg(long, value_delimiter = ',', default_value = "1,1e4,1e2")]
+        lqr: Vec<f64>,
+        /// Payload grid LO..HI:COUNT (kg) for a stability map of static designs.
+        #[arg(long)]
+        stability_map: Option<String>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Simulate a scenario: a truth plant through a move cycle, estimators side by side, open
+    /// loop or LQR/PID control; prints estimation errors, settle and cycle times.
+    Simulate {
+        /// Scenario file, TOML or JSON.
+        scenario: PathBuf,
+        /// Print the JSON report.
+        #[arg(long)]
+        json: bool,
+        /// Write the time series here as CSV.
+        #[arg(long, value_name = "FILE")]
+        csv: Option<PathBuf>,
+    },
 }
 
 /// Flags of `flexstate placement` (each maps onto a `PlacementRequest` field).
@@ -206,7 +251,253 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
             }
         }
         Command::Placement(args) => run_placement(args),
+        Command::Simulate {
+            scenario,
+            json,
+            csv,
+        } => run_simulate(&scenario, json, csv.as_deref()),
+        Command::Design {
+            robot,
+            sample_rate_hz,
+            observer,
+            poles,
+            input_std,
+            state_variance,
+            rho,
+            lqr,
+            stability_map,
+            json,
+        } => {
+            let r = load_robot(&robot)?;
+            let config = |cause| CliError::Config {
+                path: robot.clone(),
+                cause,
+            };
+            if lqr.len() != 3 {
+                return Err(config(ConfigError::Invalid {
+                    field: "lqr".into(),
+                    reason: "expected three weights TIP_ACCEL,DRIVE_POSITION,INPUT".into(),
+                }));
+            }
+            let stability_payloads_kg = match stability_map {
+                Some(text) => match api::placement::parse_payloads(&text, 0).map_err(config)? {
+                    flexstate_core::analysis::placement::PayloadSet::Range {
+                        lo_kg,
+                        hi_kg,
+                        count,
+                    } if (2..=41).contains(&count) => Some(
+                        (0..count)
+                            .map(|k| lo_kg + (hi_kg - lo_kg) * k as f64 / (count - 1) as f64)
+                            .collect(),
+                    ),
+                    _ => {
+                        return Err(config(ConfigError::Invalid {
+                            field: "stability_map".into(),
+                            reason: "expected LO..HI:COUNT with 2 to 41 payloads".into(),
+                        }));
+                    }
+                },
+                None => None,
+            };
+            let req = api::design::DesignRequest {
+                sample_rate_hz,
+                observer,
+                poles,
+                input_std,
+                state_variance,
+                rho,
+                lqr: (lqr[0], lqr[1], lqr[2]),
+                stability_payloads_kg,
+            };
+            let report = api::design::DesignReport::build(&r, &req).map_err(config)?;
+            if json {
+                Ok(serde_json::to_string_pretty(&report)? + "\n")
+            } else {
+                Ok(design_text(&report))
+            }
+        }
     }
+}
+
+fn design_text(d: &api::design::DesignReport) -> String {
+    let mut s = String::new();
+    let eig = |v: &[[f64; 2]]| {
+        v.iter()
+            .map(|[re, im]| format!("{re:.6}{im:+.6}i"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let _ = writeln!(
+        s,
+        "{} at {} Hz: {} states, sensors {}",
+        d.robot,
+        d.sample_rate_hz,
+        d.ad.len(),
+        d.outputs
+            .iter()
+            .map(|o| o.sensor.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let _ = writeln!(
+        s,
+        "observer ({}, current form): |λ| ≤ {:.6}",
+        d.observer.kind,
+        d.observer
+            .eigenvalues
+            .last()
+            .map_or(0.0, |[a, b]| (a * a + b * b).sqrt())
+    );
+    let _ = writeln!(
+        s,
+        "  eigenvalues of Ad − Ad·L·C: {}",
+        eig(&d.observer.eigenvalues)
+    );
+    if let Some(r) = d.observer.riccati_residual {
+        let _ = writeln!(s, "  Kalman Riccati residual {r:.3e}");
+    }
+    let _ = writeln!(s, "LQR (weights {:?}): K = {:?}", d.lqr.weights, d.lqr.k);
+    let _ = writeln!(
+        s,
+        "  eigenvalues of Ad − Bd·K: {}",
+        eig(&d.lqr.closed_loop_eigenvalues)
+    );
+    let _ = writeln!(s, "  Riccati residual {:.3e}", d.lqr.riccati_residual);
+    if let Some(m) = &d.stability_map {
+        let _ = writeln!(
+            s,
+            "\nstability map: spectral radius of the coupled loop (rows: designed payload, columns: true payload, kg)"
+        );
+        let _ = write!(s, "{:>9}", "");
+        for t in &m.true_payloads_kg {
+            let _ = write!(s, "{t:>9.3}");
+        }
+        let _ = writeln!(s);
+        for (dp, row) in m.designed_payloads_kg.iter().zip(&m.spectral_radius) {
+            let _ = write!(s, "{dp:>9.3}");
+            for v in row {
+                let cell = v.map_or_else(
+                    || "—".to_string(),
+                    |x| {
+                        if x >= 1.0 {
+                            format!("{x:.4}!")
+                        } else {
+                            format!("{x:.4}")
+                        }
+                    },
+                );
+                let _ = write!(s, "{cell:>9}");
+            }
+            let _ = writeln!(s);
+        }
+        let _ = writeln!(s, "(! = unstable)");
+    }
+    let _ = writeln!(
+        s,
+        "(--json prints ad, bd, each sensor's c and d, l, k and all eigenvalues)"
+    );
+    s
+}
+
+fn run_simulate(
+    path: &std::path::Path,
+    json: bool,
+    csv: Option<&std::path::Path>,
+) -> Result<String, CliError> {
+    let p = path.to_path_buf();
+    let text = std::fs::read_to_string(path).map_err(|cause| CliError::Read {
+        path: p.clone(),
+        cause,
+    })?;
+    let base = path.parent().unwrap_or_else(|| std::path::Path::new("."));
+    let (config, spec) = api::scenario::parse_scenario(&text, Format::from_path(path), base)
+        .map_err(|cause| CliError::Config {
+            path: p.clone(),
+            cause,
+        })?;
+    let result = flexstate_core::sim::scenario::run(&spec).map_err(|e| CliError::Config {
+        path: p.clone(),
+        cause: ConfigError::Invalid {
+            field: "scenario".into(),
+            reason: e.to_string(),
+        },
+    })?;
+    if let Some(csv_path) = csv {
+        std::fs::write(csv_path, api::scenario::trace_csv(&spec, &result)).map_err(|e| {
+            CliError::Plot {
+                path: csv_path.to_path_buf(),
+                cause: e.to_string(),
+            }
+        })?;
+    }
+    let report = api::scenario::SimulationReport::new(&config, &spec, &result);
+    if json {
+        return Ok(serde_json::to_string_pretty(&report)? + "\n");
+    }
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{} — truth payload {:.3} kg, controller {}, {} samples at {} Hz{}",
+        report.scenario,
+        report.truth_payload_kg,
+        report.controller,
+        report.samples,
+        spec.sample_rate_hz,
+        if report.stable { "" } else { " — UNSTABLE" }
+    );
+    let _ = writeln!(
+        s,
+        "{:<24} {:>12} {:>14} {:>16} {:>16}",
+        "estimator", "model kg", "observer", "tip RMS err mm", "tip peak err mm"
+    );
+    for e in &report.estimators {
+        let _ = writeln!(
+            s,
+            "{:<24} {:>12.3} {:>14} {:>16.3} {:>16.3}",
+            e.name,
+            e.model_payload_kg,
+            e.observer,
+            e.tip_rms_error_m * 1e3,
+            e.tip_peak_error_m * 1e3
+        );
+    }
+    let opt = |v: Option<f64>, digits: usize| {
+        v.map_or_else(|| "—".to_string(), |x| format!("{x:.digits$}"))
+    };
+    let _ = writeln!(
+        s,
+        "\n{:<6} {:>9} {:>9} {:>10} {:>12} {:>12} {:>10}",
+        "move", "start s", "target", "settle s", "5% settle s", "resid m/s²", "ζ (logdec)"
+    );
+    for (i, m) in report.moves.iter().enumerate() {
+        let _ = writeln!(
+            s,
+            "{:<6} {:>9.3} {:>9.4} {:>10} {:>12} {:>12.4} {:>10}",
+            i + 1,
+            m.start_s,
+            m.target,
+            opt(m.settle_time_s, 3),
+            opt(m.settle_5pct_s, 3),
+            m.residual_vibration_rms_m_s2,
+            opt(m.damping_ratio, 4)
+        );
+    }
+    let _ = writeln!(
+        s,
+        "cycle time (motion + settling): {} s; longest settle: {} s",
+        opt(report.cycle_time_s, 3),
+        opt(report.settle_time_s, 3)
+    );
+    if let Some(r) = report.design_closed_loop_radius {
+        let _ = writeln!(
+            s,
+            "LQR design closed-loop spectral radius on its own model: {r:.6}"
+        );
+    }
+    if let Some(c) = csv {
+        let _ = writeln!(s, "time series written to {}", c.display());
+    }
+    Ok(s)
 }
 
 fn run_placement(args: PlacementArgs) -> Result<String, CliError> {

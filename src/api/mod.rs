@@ -3,9 +3,11 @@
 //! Nothing here computes; it parses, converts and reports. Core types are never
 //! deserialized directly (nalgebra's serde trusts client-given dimensions).
 
+pub mod design;
 pub mod model;
 pub mod placement;
 pub mod robot;
+pub mod scenario;
 
 use std::path::Path;
 

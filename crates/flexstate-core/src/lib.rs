@@ -32,5 +32,6 @@ pub mod control;
 pub mod estimate;
 pub mod linalg;
 pub mod model;
+pub mod sim;
 
 pub use nalgebra;

@@ -1,6 +1,6 @@
 //! Discrete linear-quadratic regulators.
 //!
-//! State-weighted: minimise Σ zᵀQz + uᵀRu for z[k+1] = Ad·z[k] + Bd·u[k]; K from the DARE,
+//! State-weighted: minimise Σ zᵀQz + uᵀRu for z(k+1) = Ad·z(k) + Bd·u(k); K from the DARE,
 //! u = −K·z.
 //!
 //! Output-weighted (§5.6, §6.8): penalise measured or computed outputs y = C·z + D·u (tip

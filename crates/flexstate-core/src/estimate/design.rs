@@ -11,11 +11,15 @@
 //!   small state noise so every mode is "excited"). The a-priori covariance P solves the
 //!   dual DARE (Adᵀ, Cᵀ, Q, R); the current-form gain is L = P·Cᵀ(C·P·Cᵀ + R)⁻¹ and the
 //!   prediction-form gain Ad·L.
+//! - `sliding_mode_gain`: Walcott–Zak K_s = ρ·P⁻¹·Cᵀ (eq. 268) with P from the Lyapunov
+//!   equation of the linear error dynamics. Math note: the thesis states it in continuous
+//!   time (A₀ᵀP + PA₀ = −Q with A₀ = A − LC); on the sampled model we use the Stein equation
+//!   of A₀ = Ad − L·C·(Ad for the current form), the discrete counterpart.
 
 use nalgebra::{Complex, DMatrix};
 
 use crate::analysis::{AnalysisError, ackermann_observer_gain};
-use crate::linalg::{DareSolution, RiccatiError, dare};
+use crate::linalg::{DareSolution, LinalgError, RiccatiError, dare, stein};
 use crate::model::DiscreteModel;
 
 /// Ackermann gain for a single-output discrete pair (Ad, C) and `poles` inside the unit disc
@@ -101,4 +105,36 @@ impl KalmanDesign {
             q,
         })
     }
+}
+
+/// Walcott–Zak switching gain K_s = ρ·P⁻¹·Cᵀ (eq. 268), P solving A₀ᵀPA₀ − P = −q·I for the
+/// observer's linear error dynamics A₀ (prediction form: Ad − L·C; current form: Ad − L·C·Ad).
+pub fn sliding_mode_gain(
+    model: &DiscreteModel,
+    l: &DMatrix<f64>,
+    current_form: bool,
+    rho: f64,
+    q_weight: f64,
+) -> Result<DMatrix<f64>, LinalgError> {
+    if !(rho.is_finite() && rho >= 0.0 && q_weight.is_finite() && q_weight > 0.0) {
+        return Err(LinalgError::Dimension(
+            "sliding mode needs ρ ≥ 0 and q > 0".into(),
+        ));
+    }
+    let n = model.ad.nrows();
+    let c = &model.outputs.c;
+    let a0 = if current_form {
+        &model.ad - l * c * &model.ad
+    } else {
+        &model.ad - l * c
+    };
+    let p = stein(&a0, &(DMatrix::identity(n, n) * q_weight))?.x;
+    let pinv_ct = p
+        .cholesky()
+        .ok_or_else(|| LinalgError::Singular {
+            equation: "sliding-mode Lyapunov",
+            reason: "P is not positive definite (the linear observer is not stable)".into(),
+        })?
+        .solve(&c.transpose());
+    Ok(pinv_ct * rho)
 }

@@ -1,8 +1,12 @@
 //! The linear observer in its two discrete forms (thesis Figure 45, eq. 166, 194–196):
 //!
-//! - prediction: ẑ[k+1] = Ad·ẑ[k] + Bd·u[k] + L·(y[k] − C·ẑ[k] − D·u[k]);
-//! - current: z̄[k] = Ad·ẑ[k−1] + Bd·u[k−1], then ẑ[k] = z̄[k] + L·(y[k] − C·z̄[k] − D·u[k]),
+//! - prediction: ẑ(k+1) = Ad·ẑ(k) + Bd·u(k) + L·(y(k) − C·ẑ(k) − D·u(k));
+//! - current: z̄(k) = Ad·ẑ(k−1) + Bd·u(k−1), then ẑ(k) = z̄(k) + L·(y(k) − C·z̄(k) − D·u(k)),
 //!   which uses the newest measurement in the estimate it returns.
+//!
+//! A sliding-mode observer (Walcott & Zak, eq. 267–268) is the same observer with a switching
+//! term K_s·sgn(y − ŷ) added to the correction (or K_s·sat((y − ŷ)/φ) with a boundary layer
+//! φ); see [`Switching`] and `estimate::design::sliding_mode_gain`.
 //!
 //! `LinearObserver::new` checks every dimension and allocates every buffer; `step` then works
 //! in place without allocating (a test counts allocations) and refuses a sample with
@@ -16,9 +20,9 @@ use crate::model::DiscreteModel;
 /// Which discrete form.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ObserverForm {
-    /// Estimate of z[k+1] from data up to k.
+    /// Estimate of z(k+1) from data up to k.
     Prediction,
-    /// Estimate of z[k] from data up to k.
+    /// Estimate of z(k) from data up to k.
     Current,
 }
 
@@ -48,6 +52,16 @@ pub enum ObserverError {
     },
 }
 
+/// The switching term of a sliding-mode observer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Switching {
+    /// K_s (states × outputs), applied per sample.
+    pub gain: DMatrix<f64>,
+    /// Boundary-layer width per output (same unit as the output): inside it sgn is replaced
+    /// by the linear ramp r/φ; `None` for the pure discontinuous observer.
+    pub boundary_layer: Option<Vec<f64>>,
+}
+
 /// A linear observer with preallocated buffers.
 #[derive(Debug, Clone)]
 pub struct LinearObserver {
@@ -62,6 +76,8 @@ pub struct LinearObserver {
     residual: DVector<f64>,
     scratch: DVector<f64>,
     last_u: f64,
+    switching: Option<Switching>,
+    switch_buf: DVector<f64>,
 }
 
 impl LinearObserver {
@@ -102,7 +118,30 @@ impl LinearObserver {
             residual: DVector::zeros(p),
             scratch: DVector::zeros(n),
             last_u: 0.0,
+            switching: None,
+            switch_buf: DVector::zeros(p),
         })
+    }
+
+    /// Adds the sliding-mode switching term (gain states × outputs).
+    pub fn with_switching(mut self, switching: Switching) -> Result<Self, ObserverError> {
+        let (n, p) = (self.z.len(), self.y_hat.len());
+        if switching.gain.shape() != (n, p) || switching.gain.iter().any(|x| !x.is_finite()) {
+            return Err(ObserverError::Dimension(format!(
+                "K_s is {}×{}, expected a finite {n}×{p}",
+                switching.gain.nrows(),
+                switching.gain.ncols()
+            )));
+        }
+        if let Some(b) = &switching.boundary_layer
+            && (b.len() != p || b.iter().any(|w| !(w.is_finite() && *w > 0.0)))
+        {
+            return Err(ObserverError::Dimension(format!(
+                "boundary layer needs {p} positive widths"
+            )));
+        }
+        self.switching = Some(switching);
+        Ok(self)
     }
 
     /// The form.
@@ -130,6 +169,19 @@ impl LinearObserver {
         &self.residual
     }
 
+    /// The estimate of the next sample's state before its measurement, ẑ(k+1|k), into `out`
+    /// (allocation-free): Ad·ẑ + Bd·u for the current form, the state itself for the
+    /// prediction form.
+    pub fn predict(&self, out: &mut DVector<f64>) {
+        match self.form {
+            ObserverForm::Current => {
+                out.gemv(1.0, &self.ad, &self.z, 0.0);
+                out.axpy(self.last_u, &self.bd, 1.0);
+            }
+            ObserverForm::Prediction => out.copy_from(&self.z),
+        }
+    }
+
     /// Sets the estimate (and the input held before the next sample).
     pub fn reset(&mut self, z0: &DVector<f64>, u_prev: f64) -> Result<(), ObserverError> {
         if z0.len() != self.z.len() {
@@ -144,7 +196,7 @@ impl LinearObserver {
         Ok(())
     }
 
-    /// Processes input u[k] and measurement y[k] in place; allocation-free.
+    /// Processes input u(k) and measurement y(k) in place; allocation-free.
     pub fn step(&mut self, u: f64, y: &[f64]) -> Result<(), ObserverError> {
         if y.len() != self.y_hat.len() {
             return Err(ObserverError::OutputCount {
@@ -192,6 +244,21 @@ impl LinearObserver {
                 self.scratch.gemv(1.0, &self.l, &self.residual, 1.0);
                 self.z.copy_from(&self.scratch);
             }
+        }
+        if let Some(sw) = &self.switching {
+            // + K_s·sgn(r), or K_s·sat(r/φ) inside the boundary layer (eq. 267).
+            for (i, (s, r)) in self
+                .switch_buf
+                .iter_mut()
+                .zip(self.residual.iter())
+                .enumerate()
+            {
+                *s = match &sw.boundary_layer {
+                    Some(phi) => (r / phi[i]).clamp(-1.0, 1.0),
+                    None => r.signum() * f64::from(u8::from(*r != 0.0)),
+                };
+            }
+            self.z.gemv(1.0, &sw.gain, &self.switch_buf, 1.0);
         }
         self.last_u = u;
         Ok(())

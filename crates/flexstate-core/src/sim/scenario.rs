@@ -1,0 +1,725 @@
+//! A simulated run (thesis §5.5.2, §5.6, §6.6): a truth plant follows a reference cycle
+//! under open-loop, LQR or PID control while several estimators, each built on its own
+//! (possibly wrong) model, estimate it from the same noisy measurements.
+//!
+//! Per sample k, in the order a real-time loop runs: the controller computes u(k) from the
+//! reference r(t_k) and the control estimator's prediction ẑ(k|k−1) (the only estimate
+//! available before y(k), since an accelerometer's feedthrough D ties y(k) to u(k)); the
+//! sensors are read at t_k with u(k) applied; every estimator steps with the encoder's
+//! reading of u(k) and the measurements; then the plant advances with u(k) held. The LQR law is the state feedback around the displacement input of
+//! Figures 43/64: u = r − K(ẑ − z_ref), z_ref the modal equilibrium of r. The PID baseline
+//! closes a loop on the cart (drive) position only.
+//!
+//! Metrics: tip-position estimation error (RMS, peak) per estimator; per move the §6.6.1
+//! settle time (windowed RMS of the true tip acceleration below a tolerance), the residual
+//! vibration (RMS tip acceleration over the dwell), the 5 % settle time of the tip position
+//! and the log-decrement damping ratio of §5.6; the cycle time (motion plus settling of every
+//! move); and whether the run stayed stable.
+
+use nalgebra::DVector;
+
+use super::plant::{Plant, SensorNoise};
+use crate::control::{ControlError, Cycle, InputShaper, Lqr, OutputPenalty, settle_time};
+use crate::estimate::{
+    KalmanDesign, LinearObserver, NoiseModel, ObserverForm, Switching, ackermann_discrete,
+    sliding_mode_gain,
+};
+use crate::model::{DiscreteModel, Measurement, ModalModel, ModelError, Robot};
+
+/// How an estimator's gain is designed.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ObserverDesign {
+    /// Steady-state Kalman gain from the sensors' noise and an input disturbance.
+    Kalman {
+        /// Input disturbance per sample (m of belt, rad, or N·m).
+        input_std: f64,
+        /// Extra white state noise variance per sample.
+        state_variance: f64,
+    },
+    /// Discrete poles placed by Ackermann's formula (single sensor only).
+    Poles {
+        /// Real discrete poles inside the unit circle, one per state.
+        poles: Vec<f64>,
+    },
+    /// The Kalman gain plus a Walcott–Zak switching term (eq. 267–268).
+    SlidingMode {
+        /// Input disturbance of the underlying Kalman design.
+        input_std: f64,
+        /// Extra state noise of the underlying Kalman design.
+        state_variance: f64,
+        /// ρ_s; `None` scales K_s so that a residual of one noise standard deviation moves
+        /// the estimate as much through K_s as through L (the switching term is then visible
+        /// but not dominant).
+        rho: Option<f64>,
+        /// Weight q of Q = q·I in the Lyapunov equation for P.
+        q_weight: f64,
+        /// Boundary-layer width as a multiple of each sensor's noise standard deviation
+        /// (`None`: discontinuous sgn).
+        boundary_layer_sigmas: Option<f64>,
+    },
+}
+
+/// One estimator of a run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EstimatorSpec {
+    /// Name in reports.
+    pub name: String,
+    /// The model it believes (e.g. the truth robot with another payload); its sensors must be
+    /// the run's sensors.
+    pub model: Robot,
+    /// Gain design.
+    pub design: ObserverDesign,
+    /// Observer form.
+    pub form: ObserverForm,
+}
+
+/// Feedback around the displacement input.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Controller {
+    /// u = r.
+    OpenLoop,
+    /// Output-weighted LQR on the `estimator`-th estimator's state (§5.6, §6.8).
+    Lqr {
+        /// Weight on the tip acceleration², (m/s²)⁻².
+        tip_acceleration_weight: f64,
+        /// Weight on the cart (drive) position², m⁻².
+        drive_position_weight: f64,
+        /// Weight on u².
+        input_weight: f64,
+        /// Which estimator feeds the controller (index into the run's estimators).
+        estimator: usize,
+    },
+    /// PID on the drive position: u = r + kp·e + ki·∫e + kd·ė, e = r − x_drive.
+    Pid {
+        /// Proportional gain.
+        kp: f64,
+        /// Integral gain, 1/s.
+        ki: f64,
+        /// Derivative gain, s.
+        kd: f64,
+    },
+}
+
+/// A payload change of the truth plant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PayloadEvent {
+    /// When, s.
+    pub t_s: f64,
+    /// New tip mass, kg.
+    pub tip_mass_kg: f64,
+}
+
+/// Everything a run needs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunSpec {
+    /// The truth plant (its sensors are what is measured).
+    pub truth: Robot,
+    /// Sample rate, Hz.
+    pub sample_rate_hz: f64,
+    /// Internal plant sub-steps per sample.
+    pub substeps: usize,
+    /// Sensor noise and quantisation.
+    pub noise: SensorNoise,
+    /// Reference motion of the drive input.
+    pub motion: Cycle,
+    /// Optional input shaper applied to the reference.
+    pub shaper: Option<InputShaper>,
+    /// Feedback.
+    pub controller: Controller,
+    /// Estimators, compared side by side.
+    pub estimators: Vec<EstimatorSpec>,
+    /// Payload changes of the plant.
+    pub events: Vec<PayloadEvent>,
+    /// Settle rule: window, s.
+    pub settle_window_s: f64,
+    /// Settle rule: RMS tip-acceleration tolerance, m/s².
+    pub settle_tolerance_m_s2: f64,
+}
+
+/// Why a run could not be set up.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RunError {
+    /// A model could not be built.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// A controller could not be designed.
+    #[error(transparent)]
+    Control(#[from] ControlError),
+    /// A setting is out of range or inconsistent.
+    #[error("{field}: {reason}")]
+    Invalid {
+        /// Setting.
+        field: String,
+        /// Why.
+        reason: String,
+    },
+}
+
+fn invalid(field: impl Into<String>, reason: impl Into<String>) -> RunError {
+    RunError::Invalid {
+        field: field.into(),
+        reason: reason.into(),
+    }
+}
+
+/// Tip estimation quality of one estimator.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EstimatorMetrics {
+    /// Name.
+    pub name: String,
+    /// RMS of (estimated − true) tip position, m.
+    pub tip_rms_error_m: f64,
+    /// Largest |estimated − true| tip position, m.
+    pub tip_peak_error_m: f64,
+    /// Samples the estimator refused.
+    pub rejected_samples: usize,
+}
+
+/// What happened in one move.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MoveMetrics {
+    /// Start of the commanded motion, s.
+    pub start_s: f64,
+    /// End of the commanded motion, s.
+    pub end_s: f64,
+    /// Target of the move.
+    pub target: f64,
+    /// §6.6.1 settle time after the end of motion, s (`None`: not settled before the next move).
+    pub settle_time_s: Option<f64>,
+    /// RMS of the true tip acceleration over the dwell, m/s².
+    pub residual_vibration_rms_m_s2: f64,
+    /// Time after the end of motion until the tip stays within 5 % of the move distance, s.
+    pub settle_5pct_s: Option<f64>,
+    /// Log-decrement damping ratio of the tip oscillation (§5.6), if there are peaks.
+    pub damping_ratio: Option<f64>,
+}
+
+/// The recorded signals.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Trace {
+    /// Time, s.
+    pub t_s: Vec<f64>,
+    /// Reference.
+    pub reference: Vec<f64>,
+    /// Command u.
+    pub command: Vec<f64>,
+    /// True tip position, m.
+    pub tip_true_m: Vec<f64>,
+    /// True tip acceleration, m/s².
+    pub tip_acceleration_m_s2: Vec<f64>,
+    /// `[estimator][sample]` estimated tip position, m.
+    pub tip_estimate_m: Vec<Vec<f64>>,
+    /// Truth payload, kg.
+    pub payload_kg: Vec<f64>,
+}
+
+/// Outcome of a run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunResult {
+    /// Per estimator.
+    pub estimators: Vec<EstimatorMetrics>,
+    /// Per move.
+    pub moves: Vec<MoveMetrics>,
+    /// Longest settle time over the moves, s (`None` if a move never settled).
+    pub settle_time_s: Option<f64>,
+    /// Σ (motion + settle time) over the moves, s (`None` if a move never settled).
+    pub cycle_time_s: Option<f64>,
+    /// True when every signal stayed finite and bounded.
+    pub stable: bool,
+    /// Eigenvalues' largest modulus of Ad − Bd·K on the controller's own model (LQR only).
+    pub design_closed_loop_radius: Option<f64>,
+    /// The signals.
+    pub trace: Trace,
+}
+
+struct Estimator {
+    observer: LinearObserver,
+    tip_row: DVector<f64>,
+    rejected: usize,
+    sum2: f64,
+    peak: f64,
+}
+
+/// Largest run length, samples.
+pub const MAX_SAMPLES: usize = 50_000_000;
+
+fn build_estimator(
+    spec: &EstimatorSpec,
+    run: &RunSpec,
+    index: usize,
+) -> Result<(Estimator, ModalModel, DiscreteModel), RunError> {
+    let field = |f: &str| format!("estimators[{index}].{f}");
+    let truth_ids: Vec<&str> = run.truth.sensors().iter().map(|s| s.id.as_str()).collect();
+    let ids: Vec<&str> = spec.model.sensors().iter().map(|s| s.id.as_str()).collect();
+    if ids != truth_ids {
+        return Err(invalid(
+            field("model"),
+            "the estimator's sensors must be the run's sensors, in order",
+        ));
+    }
+    if ids.is_empty() {
+        return Err(invalid("sensors", "a run needs at least one sensor"));
+    }
+    let modal = ModalModel::new(&spec.model)?;
+    let dm = DiscreteModel::new(
+        &modal,
+        run.sample_rate_hz,
+        modal.outputs(spec.model.sensors()),
+    )?;
+    let riccati = |e: crate::linalg::RiccatiError| invalid(field("design"), e.to_string());
+    let current = spec.form == ObserverForm::Current;
+    let kalman = |input_std: f64, state_variance: f64| {
+        KalmanDesign {
+            noise: NoiseModel {
+                input_std,
+                state_variance,
+            },
+        }
+        .gains(&dm)
+        .map(|g| if current { g.current } else { g.prediction })
+        .map_err(riccati)
+    };
+    let mut observer = match &spec.design {
+        ObserverDesign::Kalman {
+            input_std,
+            state_variance,
+        } => LinearObserver::new(&dm, kalman(*input_std, *state_variance)?, spec.form),
+        ObserverDesign::Poles { poles } => {
+            if dm.outputs.c.nrows() != 1 {
+                return Err(invalid(
+                    field("design"),
+                    "pole placement needs exactly one sensor; use kalman for several",
+                ));
+            }
+            let c = if current {
+                &dm.outputs.c * &dm.ad
+            } else {
+                dm.outputs.c.clone()
+            };
+            let p: Vec<_> = poles
+                .iter()
+                .map(|&x| nalgebra::Complex::new(x, 0.0))
+                .collect();
+            let l = ackermann_discrete(&dm.ad, &c, &p)
+                .map_err(|e| invalid(field("design.poles"), e.to_string()))?;
+            LinearObserver::new(&dm, l, spec.form)
+        }
+        ObserverDesign::SlidingMode {
+            input_std,
+            state_variance,
+            rho,
+            q_weight,
+            boundary_layer_sigmas,
+        } => {
+            let l = kalman(*input_std, *state_variance)?;
+            let sigmas: Vec<f64> = dm
+                .outputs
+                .noise_density
+                .iter()
+                .map(|d| d * (run.sample_rate_hz / 2.0).sqrt())
+                .collect();
+            let unit = sliding_mode_gain(&dm, &l, current, 1.0, *q_weight)
+                .map_err(|e| invalid(field("design"), e.to_string()))?;
+            let rho = match rho {
+                Some(r) => *r,
+                None => {
+                    let sigma = DVector::from_column_slice(&sigmas);
+                    (&l * &sigma).norm() / unit.column_sum().norm().max(f64::MIN_POSITIVE)
+                }
+            };
+            if !(rho.is_finite() && rho >= 0.0) {
+                return Err(invalid(field("design.rho"), "must be ≥ 0"));
+            }
+            let ks = unit * rho;
+            let boundary_layer = boundary_layer_sigmas.map(|k| {
+                sigmas
+                    .iter()
+                    .map(|s| (k * s).max(f64::MIN_POSITIVE))
+                    .collect()
+            });
+            LinearObserver::new(&dm, l, spec.form).and_then(|o| {
+                o.with_switching(Switching {
+                    gain: ks,
+                    boundary_layer,
+                })
+            })
+        }
+    }
+    .map_err(|e| invalid(field("design"), e.to_string()))?;
+    // Start from the static equilibrium of the start position.
+    let z0 = modal_equilibrium(&modal, run.motion.at(0.0).0);
+    observer
+        .reset(&z0, run.motion.at(0.0).0)
+        .map_err(|e| invalid(field("model"), e.to_string()))?;
+    let tip = modal.tip_position();
+    Ok((
+        Estimator {
+            observer,
+            tip_row: tip.c.transpose(),
+            rejected: 0,
+            sum2: 0.0,
+            peak: 0.0,
+        },
+        modal,
+        dm,
+    ))
+}
+
+/// Modal equilibrium for a constant input u: η = Ω⁻²ΦᵀQ·u, η̇ = 0 (zero for a rigid mode).
+pub fn modal_equilibrium(model: &ModalModel, u: f64) -> DVector<f64> {
+    let n = model.modes();
+    let mut z = DVector::zeros(2 * n);
+    for i in 0..n {
+        let w2 = model.omega_sq()[i];
+        if w2 > 0.0 {
+            z[i] = model.modal_input()[i] * u / w2;
+        }
+    }
+    z
+}
+
+/// Runs the scenario.
+pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
+    let fs = spec.sample_rate_hz;
+    if !(spec.settle_window_s.is_finite() && spec.settle_window_s > 0.0) {
+        return Err(invalid("settle.window_s", "must be positive"));
+    }
+    if !(spec.settle_tolerance_m_s2.is_finite() && spec.settle_tolerance_m_s2 > 0.0) {
+        return Err(invalid("settle.tolerance_m_s2", "must be positive"));
+    }
+    if spec.estimators.is_empty() {
+        return Err(invalid("estimators", "at least one estimator is needed"));
+    }
+    for (i, e) in spec.events.iter().enumerate() {
+        if !(e.t_s.is_finite() && e.t_s >= 0.0) {
+            return Err(invalid(format!("events[{i}].t_s"), "must be ≥ 0"));
+        }
+    }
+    let mut plant = Plant::new(&spec.truth, fs, spec.substeps, spec.noise)?;
+    let start = spec.motion.at(0.0).0;
+    plant.settle_at(start)?;
+    let shaper_time = spec.shaper.as_ref().map_or(0.0, InputShaper::duration_s);
+    let duration = spec.motion.duration_s() + shaper_time;
+    let samples = (duration * fs).ceil() as usize + 1;
+    if samples > MAX_SAMPLES {
+        return Err(invalid(
+            "motion",
+            format!("{samples} samples: at most {MAX_SAMPLES}"),
+        ));
+    }
+    let mut estimators = Vec::with_capacity(spec.estimators.len());
+    let mut models = Vec::with_capacity(spec.estimators.len());
+    for (i, e) in spec.estimators.iter().enumerate() {
+        let (est, modal, dm) = build_estimator(e, spec, i)?;
+        estimators.push(est);
+        models.push((modal, dm));
+    }
+    // Controller design on the control estimator's own model.
+    let (lqr_gain, ctrl_index, design_radius) = match &spec.controller {
+        Controller::Lqr {
+            tip_acceleration_weight,
+            drive_position_weight,
+            input_weight,
+            estimator,
+        } => {
+            let (modal, dm) = models.get(*estimator).ok_or_else(|| {
+                invalid("controller.estimator", format!("no estimator {estimator}"))
+            })?;
+            let l = modal.link_length_m();
+            let penalties = [
+                OutputPenalty {
+                    row: modal.output_row(Measurement::Acceleration, l),
+                    weight: *tip_acceleration_weight,
+                },
+                OutputPenalty {
+                    row: modal.output_row(Measurement::Position, 0.0),
+                    weight: *drive_position_weight,
+                },
+            ];
+            let lqr = Lqr::output_weighted(dm, &penalties, *input_weight)?;
+            let radius = lqr.closed_loop_radius();
+            (Some(lqr.gain.row(0).transpose()), *estimator, Some(radius))
+        }
+        _ => (None, 0, None),
+    };
+    let reference = |t: f64| match &spec.shaper {
+        Some(s) => s.apply(|tt| spec.motion.at(tt).0, t),
+        None => spec.motion.at(t).0,
+    };
+    let sensors = spec.truth.sensors().to_vec();
+    let mut y = Vec::with_capacity(sensors.len());
+    let mut trace = Trace {
+        tip_estimate_m: vec![Vec::with_capacity(samples); estimators.len()],
+        ..Trace::default()
+    };
+    let mut events = spec.events.clone();
+    events.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+    let mut next_event = 0;
+    let (mut integral, mut prev_err) = (0.0, 0.0);
+    let mut stable = true;
+    let mut z_pred = DVector::zeros(models[ctrl_index].0.state_dim());
+    let span = (0..samples)
+        .step_by(10)
+        .map(|k| (reference(k as f64 / fs) - start).abs())
+        .fold(0.0, f64::max);
+    let bound = 10.0 * span + 1.0;
+    for k in 0..samples {
+        let t = k as f64 / fs;
+        while next_event < events.len() && events[next_event].t_s <= t {
+            plant.set_tip_mass(events[next_event].tip_mass_kg)?;
+            next_event += 1;
+        }
+        let r = reference(t);
+        let u = match (&spec.controller, &lqr_gain) {
+            (Controller::Lqr { .. }, Some(kvec)) => {
+                let z_ref = modal_equilibrium(&models[ctrl_index].0, r);
+                estimators[ctrl_index].observer.predict(&mut z_pred);
+                r - kvec.dot(&(&z_pred - z_ref))
+            }
+            (Controller::Pid { kp, ki, kd }, _) => {
+                let e = r - plant.measured_input(plant.drive_position());
+                integral += e / fs;
+                let de = if k == 0 { 0.0 } else { (e - prev_err) * fs };
+                prev_err = e;
+                r + kp * e + ki * integral + kd * de
+            }
+            _ => r,
+        };
+        let u = if u.is_finite() { u } else { 0.0 };
+        plant.measure(&sensors, u, &mut y);
+        let u_meas = plant.measured_input(u);
+        let tip_true = plant.tip_position();
+        for (i, est) in estimators.iter_mut().enumerate() {
+            let before = est.tip_row.dot(est.observer.state());
+            let ok = est.observer.step(u_meas, &y).is_ok();
+            if !ok {
+                est.rejected += 1;
+            }
+            let tip_est = match est.observer.form() {
+                ObserverForm::Current => est.tip_row.dot(est.observer.state()),
+                ObserverForm::Prediction => before,
+            };
+            let err = tip_est - tip_true;
+            est.sum2 += err * err;
+            est.peak = est.peak.max(err.abs());
+            trace.tip_estimate_m[i].push(tip_est);
+        }
+        let acc = plant.tip_acceleration(u);
+        if !(tip_true.is_finite() && acc.is_finite() && u.is_finite())
+            || (tip_true - r).abs() > bound
+        {
+            stable = false;
+        }
+        trace.t_s.push(t);
+        trace.reference.push(r);
+        trace.command.push(u);
+        trace.tip_true_m.push(tip_true);
+        trace.tip_acceleration_m_s2.push(acc);
+        trace.payload_kg.push(plant.robot().tip().mass_kg);
+        if !stable {
+            break;
+        }
+        plant.step(u);
+    }
+    let n = trace.t_s.len().max(1) as f64;
+    let estimator_metrics = spec
+        .estimators
+        .iter()
+        .zip(&estimators)
+        .map(|(s, e)| EstimatorMetrics {
+            name: s.name.clone(),
+            tip_rms_error_m: (e.sum2 / n).sqrt(),
+            tip_peak_error_m: e.peak,
+            rejected_samples: e.rejected,
+        })
+        .collect();
+    let moves = move_metrics(spec, &trace, shaper_time);
+    let settled: Option<Vec<f64>> = moves.iter().map(|m| m.settle_time_s).collect();
+    let settle_time_s = settled
+        .as_ref()
+        .map(|v| v.iter().copied().fold(0.0, f64::max));
+    let cycle_time_s = settled.map(|v| {
+        moves
+            .iter()
+            .zip(v)
+            .map(|(m, s)| m.end_s - m.start_s + s)
+            .sum()
+    });
+    Ok(RunResult {
+        estimators: estimator_metrics,
+        moves,
+        settle_time_s,
+        cycle_time_s,
+        stable,
+        design_closed_loop_radius: design_radius,
+        trace,
+    })
+}
+
+fn move_metrics(spec: &RunSpec, trace: &Trace, shaper_time: f64) -> Vec<MoveMetrics> {
+    let fs = spec.sample_rate_hz;
+    let windows = spec.motion.move_windows();
+    let total = trace.t_s.len();
+    windows
+        .iter()
+        .enumerate()
+        .map(|(i, &(start_s, end_motion))| {
+            let end_s = end_motion + shaper_time;
+            let next = windows.get(i + 1).map_or(total as f64 / fs, |w| w.0);
+            let target = spec.motion.at(end_motion).0;
+            let from = spec.motion.at(start_s).0;
+            let (a, b) = ((end_s * fs) as usize, ((next * fs) as usize).min(total));
+            let acc = if a < b {
+                &trace.tip_acceleration_m_s2[a..b]
+            } else {
+                &[][..]
+            };
+            let residual = if acc.is_empty() {
+                0.0
+            } else {
+                (acc.iter().map(|x| x * x).sum::<f64>() / acc.len() as f64).sqrt()
+            };
+            let settle = settle_time(
+                acc,
+                fs,
+                0.0,
+                spec.settle_window_s,
+                spec.settle_tolerance_m_s2,
+            );
+            let tip = if a < b {
+                &trace.tip_true_m[a..b]
+            } else {
+                &[][..]
+            };
+            let band = 0.05 * (target - from).abs();
+            let settle_5pct =
+                tip.iter()
+                    .rposition(|x| (x - target).abs() > band)
+                    .map_or(Some(0.0), |last| {
+                        if last + 1 < tip.len() {
+                            Some((last + 1) as f64 / fs)
+                        } else {
+                            None
+                        }
+                    });
+            MoveMetrics {
+                start_s,
+                end_s,
+                target,
+                settle_time_s: settle,
+                residual_vibration_rms_m_s2: residual,
+                settle_5pct_s: settle_5pct,
+                damping_ratio: log_decrement(tip, target, band),
+            }
+        })
+        .collect()
+}
+
+/// §5.6: equivalent damping ratio from the half-period peaks of |x − target| between the
+/// largest peak and the first peak within `band` of the target.
+fn log_decrement(x: &[f64], target: f64, band: f64) -> Option<f64> {
+    let d: Vec<f64> = x.iter().map(|v| (v - target).abs()).collect();
+    let peaks: Vec<f64> = (1..d.len().saturating_sub(1))
+        .filter(|&i| d[i] > d[i - 1] && d[i] >= d[i + 1] && d[i] > 0.0)
+        .map(|i| d[i])
+        .collect();
+    let first = peaks
+        .iter()
+        .enumerate()
+        .fold((0, 0.0), |a, (i, &p)| if p > a.1 { (i, p) } else { a })
+        .0;
+    let last = peaks
+        .iter()
+        .enumerate()
+        .skip(first + 1)
+        .find(|(_, p)| **p <= band)
+        .map(|(i, _)| i)?;
+    let n = (last - first) as f64;
+    let delta = (peaks[first] / peaks[last]).ln() / n;
+    Some(delta / (std::f64::consts::PI.powi(2) + delta * delta).sqrt())
+}
+
+/// The FLASHMan tip-acceleration RMS tolerance of §6.6.1, m/s².
+pub const THESIS_SETTLE_TOLERANCE_M_S2: f64 = 0.5;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::Leg;
+    use crate::model::presets::flashman_table10;
+
+    fn robot(payload: f64) -> Robot {
+        let mut s = flashman_table10();
+        s.tip.mass_kg = payload;
+        Robot::new(s).unwrap()
+    }
+
+    fn kalman() -> ObserverDesign {
+        ObserverDesign::Kalman {
+            input_std: 1e-4,
+            state_variance: 1e-12,
+        }
+    }
+
+    pub(crate) fn table8_run(
+        truth: f64,
+        models: &[(String, f64, ObserverDesign)],
+        noise: bool,
+        controller: Controller,
+    ) -> RunSpec {
+        let legs = [
+            Leg {
+                target: 0.2,
+                dwell_s: 4.0,
+            },
+            Leg {
+                target: 0.0,
+                dwell_s: 4.0,
+            },
+        ];
+        RunSpec {
+            truth: robot(truth),
+            sample_rate_hz: 1000.0,
+            substeps: 2,
+            noise: SensorNoise {
+                enabled: noise,
+                encoder_resolution: None,
+                seed: 3,
+            },
+            motion: Cycle::new(0.0, &legs, 2.0, 30.0).unwrap(),
+            shaper: None,
+            controller,
+            estimators: models
+                .iter()
+                .map(|(name, m, d)| EstimatorSpec {
+                    name: name.clone(),
+                    model: robot(*m),
+                    design: d.clone(),
+                    form: ObserverForm::Current,
+                })
+                .collect(),
+            events: vec![],
+            settle_window_s: 0.1,
+            settle_tolerance_m_s2: THESIS_SETTLE_TOLERANCE_M_S2,
+        }
+    }
+
+    #[test]
+    fn wrong_payload_models_track_the_tip_worse() {
+        let spec = table8_run(
+            0.281,
+            &[
+                ("exact".into(), 0.281, kalman()),
+                ("heavy".into(), 0.45, kalman()),
+                ("light".into(), 0.1, kalman()),
+            ],
+            false,
+            Controller::OpenLoop,
+        );
+        let r = run(&spec).unwrap();
+        assert!(r.stable);
+        let e: Vec<f64> = r.estimators.iter().map(|m| m.tip_rms_error_m).collect();
+        assert!(e[0] < 0.2 * e[1] && e[0] < 0.2 * e[2], "{e:?}");
+        assert_eq!(r.moves.len(), 2);
+    }
+}

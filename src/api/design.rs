@@ -1,0 +1,311 @@
+//! `flexstate design`: the discrete model, an observer gain and an LQR gain with everything
+//! needed to check them independently (eigenvalues, Riccati residuals), and optionally a
+//! stability map of the static design under payload error (§6.8.1). Field names are a
+//! contract (README, "Design JSON").
+
+use serde::Serialize;
+
+use flexstate_core::control::{Design, Lqr, OutputPenalty, coupled_loop, stability_map};
+use flexstate_core::estimate::{KalmanDesign, NoiseModel, ackermann_discrete, sliding_mode_gain};
+use flexstate_core::model::{DiscreteModel, Measurement, ModalModel, Robot};
+use flexstate_core::nalgebra::{Complex, DMatrix};
+
+use super::ConfigError;
+
+/// What to design.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DesignRequest {
+    /// Sample rate, Hz.
+    pub sample_rate_hz: f64,
+    /// `kalman`, `poles` or `sliding-mode`.
+    pub observer: String,
+    /// Discrete observer poles (for `poles`).
+    pub poles: Option<Vec<f64>>,
+    /// Kalman input disturbance per sample.
+    pub input_std: f64,
+    /// Kalman extra state variance.
+    pub state_variance: f64,
+    /// Sliding-mode ρ.
+    pub rho: f64,
+    /// LQR weights: tip acceleration², drive position², input².
+    pub lqr: (f64, f64, f64),
+    /// Payload grid for a stability map (designed = true grid).
+    pub stability_payloads_kg: Option<Vec<f64>>,
+}
+
+/// The JSON report.
+#[derive(Debug, Clone, Serialize)]
+pub struct DesignReport {
+    /// Robot name.
+    pub robot: String,
+    /// Sample rate, Hz.
+    pub sample_rate_hz: f64,
+    /// Ad (rows).
+    pub ad: Vec<Vec<f64>>,
+    /// Bd (rows).
+    pub bd: Vec<Vec<f64>>,
+    /// Per sensor: id, C row, D.
+    pub outputs: Vec<DesignOutput>,
+    /// The observer.
+    pub observer: ObserverReport,
+    /// The LQR.
+    pub lqr: LqrReport,
+    /// Eigenvalues of the coupled loop on the design model itself (controller ∪ observer).
+    pub closed_loop_eigenvalues: Vec<[f64; 2]>,
+    /// Stability map, if asked for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stability_map: Option<StabilityMapReport>,
+}
+
+/// One sensor row.
+#[derive(Debug, Clone, Serialize)]
+pub struct DesignOutput {
+    /// Sensor id.
+    pub sensor: String,
+    /// C row.
+    pub c: Vec<f64>,
+    /// D.
+    pub d: f64,
+}
+
+/// Observer design.
+#[derive(Debug, Clone, Serialize)]
+pub struct ObserverReport {
+    /// `kalman`, `poles` or `sliding-mode`.
+    pub kind: String,
+    /// Always `current`: ẑ(k|k) = z̄ + L(y − C z̄ − D u).
+    pub form: &'static str,
+    /// L (states × sensors), rows.
+    pub l: Vec<Vec<f64>>,
+    /// Eigenvalues of the error dynamics Ad − Ad·L·C, as [re, im].
+    pub eigenvalues: Vec<[f64; 2]>,
+    /// Kalman: relative residual of the dual DARE.
+    pub riccati_residual: Option<f64>,
+    /// Sliding mode: K_s (states × sensors), rows.
+    pub ks: Option<Vec<Vec<f64>>>,
+}
+
+/// LQR design.
+#[derive(Debug, Clone, Serialize)]
+pub struct LqrReport {
+    /// Weights: tip acceleration², drive position², input².
+    pub weights: [f64; 3],
+    /// K (1 × states).
+    pub k: Vec<f64>,
+    /// Eigenvalues of Ad − Bd·K, as [re, im].
+    pub closed_loop_eigenvalues: Vec<[f64; 2]>,
+    /// Relative residual of the DARE.
+    pub riccati_residual: f64,
+}
+
+/// Spectral radius of the coupled loop for designed × true payloads.
+#[derive(Debug, Clone, Serialize)]
+pub struct StabilityMapReport {
+    /// Payloads the static design assumes (rows), kg.
+    pub designed_payloads_kg: Vec<f64>,
+    /// True payloads (columns), kg.
+    pub true_payloads_kg: Vec<f64>,
+    /// `[designed][true]` spectral radius (≥ 1: unstable; null: design failed).
+    pub spectral_radius: Vec<Vec<Option<f64>>>,
+}
+
+fn rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
+    m.row_iter().map(|r| r.iter().copied().collect()).collect()
+}
+
+fn pairs(v: &[Complex<f64>]) -> Vec<[f64; 2]> {
+    let mut out: Vec<[f64; 2]> = v.iter().map(|z| [z.re, z.im]).collect();
+    out.sort_by(|a, b| (a[0] * a[0] + a[1] * a[1]).total_cmp(&(b[0] * b[0] + b[1] * b[1])));
+    out
+}
+
+fn invalid(field: &str, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field: field.to_owned(),
+        reason: reason.into(),
+    }
+}
+
+/// The gains designed on one robot.
+struct Designed {
+    dm: DiscreteModel,
+    lqr: Lqr,
+    l: DMatrix<f64>,
+    residual: Option<f64>,
+    ks: Option<DMatrix<f64>>,
+}
+
+/// Designs observer and LQR on `robot` (all its sensors).
+fn design_on(robot: &Robot, req: &DesignRequest) -> Result<Designed, ConfigError> {
+    let modal = ModalModel::new(robot)?;
+    if robot.sensors().is_empty() {
+        return Err(invalid(
+            "sensors",
+            "the robot has no sensors to design an observer for",
+        ));
+    }
+    let dm = DiscreteModel::new(&modal, req.sample_rate_hz, modal.outputs(robot.sensors()))?;
+    let kalman = || {
+        KalmanDesign {
+            noise: NoiseModel {
+                input_std: req.input_std,
+                state_variance: req.state_variance,
+            },
+        }
+        .gains(&dm)
+        .map_err(|e| invalid("observer", e.to_string()))
+    };
+    let (l, residual, ks) = match req.observer.as_str() {
+        "kalman" => {
+            let g = kalman()?;
+            (g.current, Some(g.riccati.residual), None)
+        }
+        "sliding-mode" => {
+            let g = kalman()?;
+            let ks = sliding_mode_gain(&dm, &g.current, true, req.rho, 1.0)
+                .map_err(|e| invalid("rho", e.to_string()))?;
+            (g.current, Some(g.riccati.residual), Some(ks))
+        }
+        "poles" => {
+            let poles = req
+                .poles
+                .as_ref()
+                .ok_or_else(|| invalid("poles", "required with --observer poles"))?;
+            if dm.outputs.c.nrows() != 1 {
+                return Err(invalid(
+                    "observer",
+                    "pole placement needs a robot with exactly one sensor",
+                ));
+            }
+            let c_ad = &dm.outputs.c * &dm.ad;
+            let p: Vec<Complex<f64>> = poles.iter().map(|&x| Complex::new(x, 0.0)).collect();
+            (
+                ackermann_discrete(&dm.ad, &c_ad, &p)
+                    .map_err(|e| invalid("poles", e.to_string()))?,
+                None,
+                None,
+            )
+        }
+        other => {
+            return Err(invalid(
+                "observer",
+                format!("'{other}': expected kalman, poles or sliding-mode"),
+            ));
+        }
+    };
+    let l_len = modal.link_length_m();
+    let (wa, wp, wu) = req.lqr;
+    let lqr = Lqr::output_weighted(
+        &dm,
+        &[
+            OutputPenalty {
+                row: modal.output_row(Measurement::Acceleration, l_len),
+                weight: wa,
+            },
+            OutputPenalty {
+                row: modal.output_row(Measurement::Position, 0.0),
+                weight: wp,
+            },
+        ],
+        wu,
+    )
+    .map_err(|e| invalid("lqr", e.to_string()))?;
+    Ok(Designed {
+        dm,
+        lqr,
+        l,
+        residual,
+        ks,
+    })
+}
+
+impl DesignReport {
+    /// Designs and reports.
+    pub fn build(robot: &Robot, req: &DesignRequest) -> Result<Self, ConfigError> {
+        let Designed {
+            dm,
+            lqr,
+            l,
+            residual,
+            ks,
+        } = design_on(robot, req)?;
+        let observer_eig: Vec<Complex<f64>> = (&dm.ad - &dm.ad * &l * &dm.outputs.c)
+            .complex_eigenvalues()
+            .iter()
+            .copied()
+            .collect();
+        let coupled = coupled_loop(&dm, &dm, &lqr.gain, &l);
+        let stability_map = match &req.stability_payloads_kg {
+            Some(payloads) => {
+                let map = stability_map(
+                    payloads,
+                    payloads,
+                    |p| -> Result<Design, ConfigError> {
+                        let r = robot.with_tip_mass(p)?;
+                        let d = design_on(&r, req)?;
+                        Ok(Design {
+                            model: d.dm,
+                            k: d.lqr.gain,
+                            l: d.l,
+                        })
+                    },
+                    |p| -> Result<DiscreteModel, ConfigError> {
+                        let r = robot.with_tip_mass(p)?;
+                        let m = ModalModel::new(&r)?;
+                        Ok(DiscreteModel::new(
+                            &m,
+                            req.sample_rate_hz,
+                            m.outputs(r.sensors()),
+                        )?)
+                    },
+                );
+                Some(StabilityMapReport {
+                    designed_payloads_kg: payloads.clone(),
+                    true_payloads_kg: payloads.clone(),
+                    spectral_radius: map
+                        .into_iter()
+                        .map(|row| {
+                            row.into_iter()
+                                .map(|x| x.is_finite().then_some(x))
+                                .collect()
+                        })
+                        .collect(),
+                })
+            }
+            None => None,
+        };
+        Ok(Self {
+            robot: robot.spec().name.clone(),
+            sample_rate_hz: req.sample_rate_hz,
+            ad: rows(&dm.ad),
+            bd: rows(&dm.bd),
+            outputs: dm
+                .outputs
+                .ids
+                .iter()
+                .enumerate()
+                .map(|(i, id)| DesignOutput {
+                    sensor: id.clone(),
+                    c: dm.outputs.c.row(i).iter().copied().collect(),
+                    d: dm.outputs.d[(i, 0)],
+                })
+                .collect(),
+            observer: ObserverReport {
+                kind: req.observer.clone(),
+                form: "current",
+                l: rows(&l),
+                eigenvalues: pairs(&observer_eig),
+                riccati_residual: residual,
+                ks: ks.as_ref().map(rows),
+            },
+            lqr: LqrReport {
+                weights: [req.lqr.0, req.lqr.1, req.lqr.2],
+                k: lqr.gain.iter().copied().collect(),
+                closed_loop_eigenvalues: pairs(&lqr.closed_loop_eigenvalues),
+                riccati_residual: lqr.riccati.residual,
+            },
+            closed_loop_eigenvalues: pairs(&coupled.eigenvalues),
+            stability_map,
+        })
+    }
+}

@@ -1,0 +1,633 @@
+//! The scenario file of `flexstate simulate` (TOML or JSON) and the run report.
+//!
+//! A scenario names a robot file (the truth plant, path relative to the scenario), the truth
+//! payload, the sensors used, the motion cycle, the controller, the estimators (each with its
+//! own modelled payload and observer design), payload events and the settle rule. It is
+//! parsed into the core's `RunSpec`; the report's field names are a contract (README,
+//! "Simulation JSON").
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use flexstate_core::control::{Cycle, InputShaper, Leg, ShaperKind};
+use flexstate_core::estimate::ObserverForm;
+use flexstate_core::model::{ModalModel, ModeLabel, Robot};
+use flexstate_core::sim::SensorNoise;
+use flexstate_core::sim::scenario::{
+    Controller, EstimatorSpec, ObserverDesign, PayloadEvent, RunResult, RunSpec,
+    THESIS_SETTLE_TOLERANCE_M_S2,
+};
+
+use super::{ConfigError, Format, parse_robot};
+
+/// A scenario file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioConfig {
+    /// Name in reports.
+    pub name: String,
+    /// Robot file of the truth plant, relative to the scenario file.
+    pub robot: String,
+    /// Sample rate, Hz (default 1000).
+    #[serde(default = "default_rate")]
+    pub sample_rate_hz: f64,
+    /// Plant sub-steps per sample (default 2).
+    #[serde(default = "default_substeps")]
+    pub substeps: usize,
+    /// Ids of the robot's sensors to use, in order (default: all).
+    pub sensors: Option<Vec<String>>,
+    /// Truth overrides.
+    #[serde(default)]
+    pub truth: TruthConfig,
+    /// Noise.
+    #[serde(default)]
+    pub noise: NoiseConfig,
+    /// Motion.
+    pub motion: MotionConfig,
+    /// Controller (default open loop).
+    #[serde(default)]
+    pub controller: ControllerConfig,
+    /// Estimators.
+    pub estimators: Vec<EstimatorConfig>,
+    /// Payload events of the truth plant.
+    #[serde(default)]
+    pub events: Vec<EventConfig>,
+    /// Settle rule.
+    #[serde(default)]
+    pub settle: SettleConfig,
+}
+
+fn default_rate() -> f64 {
+    1000.0
+}
+fn default_substeps() -> usize {
+    2
+}
+
+/// `[truth]`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TruthConfig {
+    /// True payload, kg (default: the robot file's).
+    pub tip_mass_kg: Option<f64>,
+}
+
+/// `[noise]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NoiseConfig {
+    /// Add sensor noise (default true).
+    #[serde(default = "yes")]
+    pub enabled: bool,
+    /// Seed (default 1).
+    #[serde(default = "one")]
+    pub seed: u64,
+    /// Encoder resolution for the measured input and position sensors.
+    pub encoder_resolution: Option<f64>,
+}
+
+fn yes() -> bool {
+    true
+}
+fn one() -> u64 {
+    1
+}
+
+impl Default for NoiseConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            seed: 1,
+            encoder_resolution: None,
+        }
+    }
+}
+
+/// `[motion]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotionConfig {
+    /// Start position (default 0).
+    #[serde(default)]
+    pub start: f64,
+    /// Velocity limit.
+    pub max_velocity: f64,
+    /// Acceleration limit.
+    pub acceleration: f64,
+    /// Legs.
+    pub waypoints: Vec<WaypointConfig>,
+    /// Repeat the legs this many times (default 1).
+    #[serde(default = "one_usize")]
+    pub repeat: usize,
+    /// Optional input shaper.
+    pub shaper: Option<ShaperConfig>,
+}
+
+fn one_usize() -> usize {
+    1
+}
+
+/// One leg.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WaypointConfig {
+    /// Target.
+    pub target: f64,
+    /// Dwell after arriving, s.
+    #[serde(default)]
+    pub dwell_s: f64,
+}
+
+/// An input shaper designed for a mode of the first estimator's model.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShaperConfig {
+    /// `zv`, `zvd` or `ei`.
+    pub kind: String,
+    /// Mode label, e.g. `beam_1` (default).
+    #[serde(default = "beam_1")]
+    pub mode: String,
+}
+
+fn beam_1() -> String {
+    "beam_1".into()
+}
+
+/// `[controller]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerConfig {
+    /// `open_loop` (default), `lqr` or `pid`.
+    #[serde(default = "open_loop")]
+    pub kind: String,
+    /// LQR: weight on tip acceleration² (default 1).
+    pub tip_acceleration_weight: Option<f64>,
+    /// LQR: weight on cart position² (default 1e4).
+    pub drive_position_weight: Option<f64>,
+    /// LQR: weight on u² (default 1e2).
+    pub input_weight: Option<f64>,
+    /// LQR: name of the estimator feeding it (default the first).
+    pub estimator: Option<String>,
+    /// PID gains.
+    pub kp: Option<f64>,
+    /// PID integral gain.
+    pub ki: Option<f64>,
+    /// PID derivative gain.
+    pub kd: Option<f64>,
+}
+
+fn open_loop() -> String {
+    "open_loop".into()
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        Self {
+            kind: open_loop(),
+            tip_acceleration_weight: None,
+            drive_position_weight: None,
+            input_weight: None,
+            estimator: None,
+            kp: None,
+            ki: None,
+            kd: None,
+        }
+    }
+}
+
+/// `[[estimators]]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorConfig {
+    /// Name.
+    pub name: String,
+    /// Modelled payload, kg (default: the truth payload).
+    pub model_tip_mass_kg: Option<f64>,
+    /// `kalman` (default), `poles`, `sliding_mode` or `boundary_layer_sliding_mode`.
+    #[serde(default = "kalman")]
+    pub observer: String,
+    /// `current` (default) or `prediction`.
+    #[serde(default = "current")]
+    pub form: String,
+    /// Kalman: input disturbance per sample (default 1e-4).
+    pub input_std: Option<f64>,
+    /// Kalman: extra state noise variance (default 1e-12).
+    pub state_variance: Option<f64>,
+    /// Poles: discrete poles, one per state.
+    pub poles: Option<Vec<f64>>,
+    /// Sliding mode: ρ (default: scaled so one noise σ of residual acts like the linear gain).
+    pub rho: Option<f64>,
+    /// Sliding mode: Lyapunov weight q (default 1).
+    pub q_weight: Option<f64>,
+    /// Boundary layer width in noise standard deviations (default 3).
+    pub boundary_layer_sigmas: Option<f64>,
+}
+
+fn kalman() -> String {
+    "kalman".into()
+}
+fn current() -> String {
+    "current".into()
+}
+
+/// `[[events]]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EventConfig {
+    /// When, s.
+    pub t_s: f64,
+    /// New truth payload, kg.
+    pub tip_mass_kg: f64,
+}
+
+/// `[settle]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SettleConfig {
+    /// Window, s (default 0.1).
+    #[serde(default = "window")]
+    pub window_s: f64,
+    /// RMS tip-acceleration tolerance, m/s² (default 0.5, §6.6.1).
+    #[serde(default = "tolerance")]
+    pub tolerance_m_s2: f64,
+}
+
+fn window() -> f64 {
+    0.1
+}
+fn tolerance() -> f64 {
+    THESIS_SETTLE_TOLERANCE_M_S2
+}
+
+impl Default for SettleConfig {
+    fn default() -> Self {
+        Self {
+            window_s: window(),
+            tolerance_m_s2: tolerance(),
+        }
+    }
+}
+
+fn invalid(field: &str, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field: field.to_owned(),
+        reason: reason.into(),
+    }
+}
+
+fn robot_with(
+    base: &Robot,
+    tip_mass_kg: Option<f64>,
+    sensors: &[String],
+) -> Result<Robot, ConfigError> {
+    let mut spec = base.spec().clone();
+    if let Some(m) = tip_mass_kg {
+        spec.tip.mass_kg = m;
+    }
+    if !sensors.is_empty() {
+        let mut chosen = Vec::with_capacity(sensors.len());
+        for id in sensors {
+            let s = base.sensors().iter().find(|s| &s.id == id).ok_or_else(|| {
+                let known: Vec<&str> = base.sensors().iter().map(|s| s.id.as_str()).collect();
+                invalid(
+                    "sensors",
+                    format!(
+                        "no sensor '{id}' on the robot (known: {})",
+                        known.join(", ")
+                    ),
+                )
+            })?;
+            chosen.push(s.clone());
+        }
+        spec.sensors = chosen;
+    }
+    Ok(Robot::new(spec)?)
+}
+
+/// Parses a scenario document; robot paths resolve against `base_dir`.
+pub fn parse_scenario(
+    text: &str,
+    format: Format,
+    base_dir: &Path,
+) -> Result<(ScenarioConfig, RunSpec), ConfigError> {
+    let c: ScenarioConfig = match format {
+        Format::Toml => toml::from_str(text).map_err(|e| ConfigError::Parse {
+            format: "TOML",
+            message: e.to_string(),
+        })?,
+        Format::Json => serde_json::from_str(text).map_err(|e| ConfigError::Parse {
+            format: "JSON",
+            message: e.to_string(),
+        })?,
+    };
+    let path = base_dir.join(&c.robot);
+    let robot_text = std::fs::read_to_string(&path)
+        .map_err(|e| invalid("robot", format!("cannot read {}: {e}", path.display())))?;
+    let base = parse_robot(&robot_text, Format::from_path(&path))?;
+    let sensor_ids = c.sensors.clone().unwrap_or_default();
+    let truth = robot_with(&base, c.truth.tip_mass_kg, &sensor_ids)?;
+    if truth.sensors().is_empty() {
+        return Err(invalid("sensors", "the run needs at least one sensor"));
+    }
+    if !(1..=100).contains(&c.motion.repeat) {
+        return Err(invalid("motion.repeat", "allowed 1..=100"));
+    }
+    let legs: Vec<Leg> = (0..c.motion.repeat)
+        .flat_map(|_| {
+            c.motion.waypoints.iter().map(|w| Leg {
+                target: w.target,
+                dwell_s: w.dwell_s,
+            })
+        })
+        .collect();
+    let motion = Cycle::new(
+        c.motion.start,
+        &legs,
+        c.motion.max_velocity,
+        c.motion.acceleration,
+    )
+    .map_err(|e| invalid("motion", e.to_string()))?;
+    let mut estimators = Vec::with_capacity(c.estimators.len());
+    for (i, e) in c.estimators.iter().enumerate() {
+        let field = |f: &str| format!("estimators[{i}].{f}");
+        let model = robot_with(
+            &truth,
+            e.model_tip_mass_kg.or(Some(truth.tip().mass_kg)),
+            &[],
+        )?;
+        let input_std = e.input_std.unwrap_or(1e-4);
+        let state_variance = e.state_variance.unwrap_or(1e-12);
+        let design = match e.observer.as_str() {
+            "kalman" => ObserverDesign::Kalman {
+                input_std,
+                state_variance,
+            },
+            "poles" => ObserverDesign::Poles {
+                poles: e
+                    .poles
+                    .clone()
+                    .ok_or_else(|| invalid(&field("poles"), "required for observer = \"poles\""))?,
+            },
+            "sliding_mode" | "boundary_layer_sliding_mode" => ObserverDesign::SlidingMode {
+                input_std,
+                state_variance,
+                rho: e.rho,
+                q_weight: e.q_weight.unwrap_or(1.0),
+                boundary_layer_sigmas: (e.observer == "boundary_layer_sliding_mode")
+                    .then(|| e.boundary_layer_sigmas.unwrap_or(3.0)),
+            },
+            other => {
+                return Err(invalid(
+                    &field("observer"),
+                    format!(
+                        "'{other}': expected kalman, poles, sliding_mode or boundary_layer_sliding_mode"
+                    ),
+                ));
+            }
+        };
+        let form = match e.form.as_str() {
+            "current" => ObserverForm::Current,
+            "prediction" => ObserverForm::Prediction,
+            other => {
+                return Err(invalid(
+                    &field("form"),
+                    format!("'{other}': expected current or prediction"),
+                ));
+            }
+        };
+        estimators.push(EstimatorSpec {
+            name: e.name.clone(),
+            model,
+            design,
+            form,
+        });
+    }
+    let controller = match c.controller.kind.as_str() {
+        "open_loop" => Controller::OpenLoop,
+        "lqr" => {
+            let estimator = match &c.controller.estimator {
+                Some(name) => c
+                    .estimators
+                    .iter()
+                    .position(|e| &e.name == name)
+                    .ok_or_else(|| {
+                        invalid(
+                            "controller.estimator",
+                            format!("no estimator named '{name}'"),
+                        )
+                    })?,
+                None => 0,
+            };
+            Controller::Lqr {
+                tip_acceleration_weight: c.controller.tip_acceleration_weight.unwrap_or(1.0),
+                drive_position_weight: c.controller.drive_position_weight.unwrap_or(1e4),
+                input_weight: c.controller.input_weight.unwrap_or(1e2),
+                estimator,
+            }
+        }
+        "pid" => Controller::Pid {
+            kp: c.controller.kp.unwrap_or(0.0),
+            ki: c.controller.ki.unwrap_or(0.0),
+            kd: c.controller.kd.unwrap_or(0.0),
+        },
+        other => {
+            return Err(invalid(
+                "controller.kind",
+                format!("'{other}': expected open_loop, lqr or pid"),
+            ));
+        }
+    };
+    let shaper = match &c.motion.shaper {
+        Some(s) => {
+            let kind = match s.kind.as_str() {
+                "zv" => ShaperKind::Zv,
+                "zvd" => ShaperKind::Zvd,
+                "ei" => ShaperKind::Ei,
+                other => {
+                    return Err(invalid(
+                        "motion.shaper.kind",
+                        format!("'{other}': expected zv, zvd or ei"),
+                    ));
+                }
+            };
+            let model_robot = estimators.first().map_or(&truth, |e| &e.model);
+            let modal = ModalModel::new(model_robot)?;
+            let mode = modal
+                .frequencies()
+                .iter()
+                .find(|f| f.label.key() == s.mode)
+                .copied()
+                .ok_or_else(|| {
+                    let known: Vec<String> = modal.labels().iter().map(ModeLabel::key).collect();
+                    invalid(
+                        "motion.shaper.mode",
+                        format!("no mode '{}' (known: {})", s.mode, known.join(", ")),
+                    )
+                })?;
+            let zeta = mode.damping_ratio.unwrap_or(0.0).clamp(0.0, 0.99);
+            Some(
+                InputShaper::new(kind, std::f64::consts::TAU * mode.undamped_hz, zeta)
+                    .map_err(|e| invalid("motion.shaper", e.to_string()))?,
+            )
+        }
+        None => None,
+    };
+    let spec = RunSpec {
+        truth,
+        sample_rate_hz: c.sample_rate_hz,
+        substeps: c.substeps,
+        noise: SensorNoise {
+            enabled: c.noise.enabled,
+            encoder_resolution: c.noise.encoder_resolution,
+            seed: c.noise.seed,
+        },
+        motion,
+        shaper,
+        controller,
+        estimators,
+        events: c
+            .events
+            .iter()
+            .map(|e| PayloadEvent {
+                t_s: e.t_s,
+                tip_mass_kg: e.tip_mass_kg,
+            })
+            .collect(),
+        settle_window_s: c.settle.window_s,
+        settle_tolerance_m_s2: c.settle.tolerance_m_s2,
+    };
+    Ok((c, spec))
+}
+
+/// The JSON report of a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct SimulationReport {
+    /// Scenario name.
+    pub scenario: String,
+    /// Truth payload at the start, kg.
+    pub truth_payload_kg: f64,
+    /// Controller kind.
+    pub controller: String,
+    /// Per estimator: name, modelled payload, observer, tip errors.
+    pub estimators: Vec<EstimatorReport>,
+    /// Longest §6.6.1 settle time over the moves, s (`null` if a move never settled).
+    pub settle_time_s: Option<f64>,
+    /// Σ (motion + settle time) over the moves, s (`null` if a move never settled).
+    pub cycle_time_s: Option<f64>,
+    /// Whether every signal stayed finite and bounded.
+    pub stable: bool,
+    /// LQR only: spectral radius of Ad − Bd·K on the controller's model.
+    pub design_closed_loop_radius: Option<f64>,
+    /// Per move.
+    pub moves: Vec<MoveReport>,
+    /// Samples simulated.
+    pub samples: usize,
+}
+
+/// One estimator's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct EstimatorReport {
+    /// Name.
+    pub name: String,
+    /// Modelled payload, kg.
+    pub model_payload_kg: f64,
+    /// Observer kind.
+    pub observer: String,
+    /// RMS tip-position error, m.
+    pub tip_rms_error_m: f64,
+    /// Peak tip-position error, m.
+    pub tip_peak_error_m: f64,
+    /// Samples refused.
+    pub rejected_samples: usize,
+}
+
+/// One move's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct MoveReport {
+    /// Start of motion, s.
+    pub start_s: f64,
+    /// End of motion (and shaping), s.
+    pub end_s: f64,
+    /// Target.
+    pub target: f64,
+    /// §6.6.1 settle time after the motion, s.
+    pub settle_time_s: Option<f64>,
+    /// RMS tip acceleration over the dwell, m/s².
+    pub residual_vibration_rms_m_s2: f64,
+    /// 5 % settle time of the tip position, s.
+    pub settle_5pct_s: Option<f64>,
+    /// Log-decrement damping ratio (§5.6).
+    pub damping_ratio: Option<f64>,
+}
+
+impl SimulationReport {
+    /// Builds the report of `result` for scenario `c` run as `spec`.
+    pub fn new(c: &ScenarioConfig, spec: &RunSpec, result: &RunResult) -> Self {
+        Self {
+            scenario: c.name.clone(),
+            truth_payload_kg: spec.truth.tip().mass_kg,
+            controller: c.controller.kind.clone(),
+            estimators: result
+                .estimators
+                .iter()
+                .zip(&c.estimators)
+                .zip(&spec.estimators)
+                .map(|((m, ec), es)| EstimatorReport {
+                    name: m.name.clone(),
+                    model_payload_kg: es.model.tip().mass_kg,
+                    observer: ec.observer.clone(),
+                    tip_rms_error_m: m.tip_rms_error_m,
+                    tip_peak_error_m: m.tip_peak_error_m,
+                    rejected_samples: m.rejected_samples,
+                })
+                .collect(),
+            settle_time_s: result.settle_time_s,
+            cycle_time_s: result.cycle_time_s,
+            stable: result.stable,
+            design_closed_loop_radius: result.design_closed_loop_radius,
+            moves: result
+                .moves
+                .iter()
+                .map(|m| MoveReport {
+                    start_s: m.start_s,
+                    end_s: m.end_s,
+                    target: m.target,
+                    settle_time_s: m.settle_time_s,
+                    residual_vibration_rms_m_s2: m.residual_vibration_rms_m_s2,
+                    settle_5pct_s: m.settle_5pct_s,
+                    damping_ratio: m.damping_ratio,
+                })
+                .collect(),
+            samples: result.trace.t_s.len(),
+        }
+    }
+}
+
+/// The trace as CSV: t_s, reference, command, tip_true_m, tip_acceleration_m_s2, payload_kg,
+/// then `tip_est_NAME` per estimator.
+pub fn trace_csv(spec: &RunSpec, result: &RunResult) -> String {
+    let t = &result.trace;
+    let mut s = String::from("t_s,reference,command,tip_true_m,tip_acceleration_m_s2,payload_kg");
+    for e in &spec.estimators {
+        s.push_str(",tip_est_");
+        s.push_str(&e.name.replace([',', '\n', '"'], "_"));
+    }
+    s.push('\n');
+    for k in 0..t.t_s.len() {
+        s.push_str(&format!(
+            "{:.6},{:.9},{:.9},{:.9},{:.6},{:.6}",
+            t.t_s[k],
+            t.reference[k],
+            t.command[k],
+            t.tip_true_m[k],
+            t.tip_acceleration_m_s2[k],
+            t.payload_kg[k]
+        ));
+        for est in &t.tip_estimate_m {
+            s.push_str(&format!(",{:.9}", est[k]));
+        }
+        s.push('\n');
+    }
+    s
+}
