@@ -4,7 +4,9 @@
 //! - `model`: `flexstate model` on the shipped examples (table and JSON), JSON input, and
 //!   bad input that must fail with a message naming the field;
 //! - `placement`: `flexstate placement` reproducing Table 5 and §4.6 from the command line,
-//!   the plot, and bad requests.
+//!   the plot, and bad requests;
+//! - `simulate`: the shipped §5.5.2 and closed-loop scenarios, JSON, CSV and bad scenarios;
+//! - `design`: gains, eigenvalues and residuals a script can check, and the stability map.
 
 use std::path::PathBuf;
 use std::process::{Command, Output};
@@ -377,5 +379,218 @@ mod placement {
         let best = f(&v["best_position_m"]);
         assert!((0.0..=0.8).contains(&best));
         assert!(v["gramian"].as_str().unwrap().contains("finite-horizon"));
+    }
+}
+
+mod simulate {
+    use super::*;
+    use serde_json::Value;
+
+    fn run(file: &str) -> Value {
+        let o = flexstate(&["simulate", file, "--json"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        serde_json::from_str(&stdout(&o)).expect("valid JSON")
+    }
+
+    fn rms_errors(v: &Value) -> Vec<f64> {
+        v["estimators"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["tip_rms_error_m"].as_f64().unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn wrong_payload_models_track_the_tip_far_worse_and_sliding_mode_does_not_help() {
+        // §5.5.2 / Figure 63: every single-model observer degrades with payload error.
+        let good = rms_errors(&run("examples/scenarios/observers-correct-model.toml"));
+        let heavy = rms_errors(&run("examples/scenarios/observers-heavy-model.toml"));
+        let light = rms_errors(&run("examples/scenarios/observers-light-model.toml"));
+        for (i, g) in good.iter().enumerate() {
+            assert!(
+                heavy[i] > 10.0 * g && light[i] > 10.0 * g,
+                "estimator {i}: {g} vs {} / {}",
+                heavy[i],
+                light[i]
+            );
+        }
+        // The sliding-mode observers are no better than the Kalman filter under model error.
+        for errors in [&heavy, &light] {
+            assert!(
+                errors[1] > 0.95 * errors[0] && errors[2] > 0.95 * errors[0],
+                "{errors:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn lqr_settles_much_faster_than_the_pid_baseline() {
+        let lqr = run("examples/scenarios/closed-loop-lqr.toml");
+        let pid = run("examples/scenarios/closed-loop-pid.toml");
+        assert_eq!(lqr["stable"], Value::Bool(true));
+        assert_eq!(pid["stable"], Value::Bool(true));
+        let (tl, tp) = (
+            lqr["cycle_time_s"].as_f64().unwrap(),
+            pid["cycle_time_s"].as_f64().unwrap(),
+        );
+        assert!(tl < 0.2 * tp, "cycle {tl} s vs {tp} s");
+        let resid = |v: &Value| {
+            v["moves"][0]["residual_vibration_rms_m_s2"]
+                .as_f64()
+                .unwrap()
+        };
+        assert!(resid(&lqr) < 0.4 * resid(&pid));
+        assert!(lqr["settle_time_s"].as_f64().unwrap() < 1.0);
+        assert!(lqr["design_closed_loop_radius"].as_f64().unwrap() < 1.0);
+    }
+
+    #[test]
+    fn csv_has_a_row_per_sample_and_a_column_per_estimator() {
+        let csv = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+            .join(format!("{}-run.csv", std::process::id()));
+        let o = flexstate(&[
+            "simulate",
+            "examples/scenarios/observers-correct-model.toml",
+            "--csv",
+            csv.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let text = std::fs::read_to_string(&csv).unwrap();
+        let _ = std::fs::remove_file(&csv);
+        let mut lines = text.lines();
+        let header = lines.next().unwrap();
+        assert!(
+            header.starts_with(
+                "t_s,reference,command,tip_true_m,tip_acceleration_m_s2,payload_kg,tip_est_kalman"
+            ),
+            "{header}"
+        );
+        assert_eq!(header.split(',').count(), 9);
+        assert_eq!(lines.count(), 8335);
+    }
+
+    #[test]
+    fn bad_scenarios_name_the_field() {
+        let base = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/examples/scenarios/observers-correct-model.toml"
+        ))
+        .unwrap();
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios");
+        for (from, to, expect) in [
+            (
+                "sensors = [\"tip\"]",
+                "sensors = [\"nose\"]",
+                "no sensor 'nose'",
+            ),
+            ("max_velocity = 2.0", "max_velocity = -2.0", "motion"),
+            (
+                "observer = \"kalman\"",
+                "observer = \"magic\"",
+                "estimators[0].observer",
+            ),
+            ("tip_mass_kg = 0.281", "tip_mass_kg = -1.0", "tip.mass_kg"),
+            (
+                "robot = \"../flashman-table3.toml\"",
+                "robot = \"missing.toml\"",
+                "cannot read",
+            ),
+        ] {
+            assert!(base.contains(from), "{from}");
+            let path = dir.join(format!(".bad-{}-{}.toml", std::process::id(), expect.len()));
+            std::fs::write(&path, base.replace(from, to)).unwrap();
+            let o = flexstate(&["simulate", path.to_str().unwrap()]);
+            let _ = std::fs::remove_file(&path);
+            assert!(!o.status.success(), "{to} accepted");
+            assert!(stderr(&o).contains(expect), "{to}: {}", stderr(&o));
+            assert!(!stderr(&o).contains("panicked"));
+        }
+    }
+}
+
+mod design {
+    use super::*;
+    use serde_json::Value;
+
+    fn matrix(v: &Value) -> Vec<Vec<f64>> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|r| {
+                r.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn design_json_lets_a_script_check_the_gains() {
+        let o = flexstate(&["design", "examples/flashman-table3.toml", "--json"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+        let ad = matrix(&v["ad"]);
+        assert_eq!(ad.len(), 6);
+        assert_eq!(v["outputs"].as_array().unwrap().len(), 2);
+        let l = matrix(&v["observer"]["l"]);
+        assert_eq!((l.len(), l[0].len()), (6, 2));
+        assert!(v["observer"]["riccati_residual"].as_f64().unwrap() < 1e-9);
+        assert!(v["lqr"]["riccati_residual"].as_f64().unwrap() < 1e-9);
+        assert_eq!(v["lqr"]["k"].as_array().unwrap().len(), 6);
+        // Separation on the design model: 12 loop eigenvalues, all inside the unit circle.
+        let eig = v["closed_loop_eigenvalues"].as_array().unwrap();
+        assert_eq!(eig.len(), 12);
+        for e in eig {
+            let (re, im) = (e[0].as_f64().unwrap(), e[1].as_f64().unwrap());
+            assert!(re * re + im * im < 1.0);
+        }
+    }
+
+    #[test]
+    fn stability_map_shows_heavy_static_designs_failing_on_light_plants() {
+        // §6.8.1: a static LQR designed for a heavy payload goes unstable on a light one.
+        let o = flexstate(&[
+            "design",
+            "examples/flashman-table3.toml",
+            "--json",
+            "--stability-map",
+            "0.1..0.6:6",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+        let m = matrix(&v["stability_map"]["spectral_radius"]);
+        for (i, row) in m.iter().enumerate() {
+            assert!(row[i] < 1.0, "design {i} on its own payload");
+        }
+        assert!(
+            m[5][0] > 1.0,
+            "0.6 kg design on a 0.1 kg plant: {}",
+            m[5][0]
+        );
+        assert!(
+            m[0][5] < 1.0,
+            "0.1 kg design on a 0.6 kg plant: {}",
+            m[0][5]
+        );
+    }
+
+    #[test]
+    fn pole_placement_needs_one_sensor_and_poles_inside_the_unit_circle() {
+        let o = flexstate(&[
+            "design",
+            "examples/flashman-table3.toml",
+            "--observer",
+            "poles",
+            "--poles",
+            "0.9,0.9,0.9,0.9,0.9,0.9",
+        ]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("exactly one sensor"), "{}", stderr(&o));
+        let o = flexstate(&["design", "examples/flashman.toml", "--lqr", "1,2"]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("three weights"), "{}", stderr(&o));
     }
 }
