@@ -1045,6 +1045,50 @@ mod observers {
     }
 
     #[test]
+    fn time_varying_kalman_filter_converges_to_the_steady_state_gain() {
+        let (_, d) = plant();
+        let design = KalmanDesign {
+            noise: NoiseModel {
+                input_std: 1e-4,
+                state_variance: 1e-12,
+            },
+        };
+        let gains = design.gains(&d).unwrap();
+        let n = d.ad.nrows();
+        let mut kf = KalmanFilter::new(
+            &d,
+            gains.q.clone(),
+            gains.r.clone(),
+            DVector::zeros(n),
+            DMatrix::identity(n, n) * 1e-6,
+        )
+        .unwrap();
+        let y = vec![0.0; d.outputs.c.nrows()];
+        for _ in 0..20_000 {
+            kf.step(0.0, &y).unwrap();
+        }
+        let rel = (kf.gain() - &gains.current).norm() / gains.current.norm();
+        assert!(rel < 1e-6, "gain differs by {rel}");
+        // P stays symmetric positive semidefinite.
+        assert!(
+            kf.covariance()
+                .symmetric_eigenvalues()
+                .iter()
+                .all(|&l| l > -1e-18)
+        );
+        // A rejected sample keeps state and covariance; steps allocate nothing.
+        let (z, p) = (kf.state().clone(), kf.covariance().clone());
+        assert!(kf.step(0.0, &[f64::NAN, 0.0]).is_err());
+        assert_eq!((kf.state(), kf.covariance()), (&z, &p));
+        let info = allocation_counter::measure(|| {
+            for _ in 0..100 {
+                kf.step(1e-3, &y).unwrap();
+            }
+        });
+        assert_eq!(info.count_total, 0);
+    }
+
+    #[test]
     fn observer_step_allocates_nothing() {
         let (_, d) = plant();
         let mut obs = LinearObserver::new(

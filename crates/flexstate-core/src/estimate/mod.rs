@@ -7,14 +7,17 @@
 //!   discrete time) and the steady-state Kalman filter from the DARE, with Q and R from
 //!   physical noise (accelerometer noise density × √bandwidth, process noise on the input).
 //!
+//! - [`kalman`]: the time-varying Kalman filter (covariance recursion, eq. 236–249);
 //! - sliding mode: the linear observer with a Walcott–Zak switching term (and its boundary
 //!   layer variant), gain from `design::sliding_mode_gain`.
 //!
-//! Later work adds MIMO pole placement, the time-varying Kalman filter, the EKF and the
-//! multiple-model bank.
+//! All observers implement [`StateObserver`]. Later work adds MIMO pole placement, the EKF
+//! and the multiple-model bank.
 
 pub mod design;
+pub mod kalman;
 pub mod observer;
 
 pub use design::{KalmanDesign, KalmanGains, NoiseModel, ackermann_discrete, sliding_mode_gain};
-pub use observer::{LinearObserver, ObserverError, ObserverForm, Switching};
+pub use kalman::KalmanFilter;
+pub use observer::{LinearObserver, ObserverError, ObserverForm, StateObserver, Switching};

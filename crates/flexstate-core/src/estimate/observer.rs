@@ -52,6 +52,44 @@ pub enum ObserverError {
     },
 }
 
+/// What every observer offers: construct once, then `step` in place per sample.
+pub trait StateObserver {
+    /// Processes input u(k) and measurement y(k) in place; refuses bad samples and keeps the
+    /// estimate.
+    fn step(&mut self, u: f64, y: &[f64]) -> Result<(), ObserverError>;
+    /// The current estimate.
+    fn state(&self) -> &DVector<f64>;
+    /// The output predicted for the last sample.
+    fn predicted_output(&self) -> &DVector<f64>;
+    /// y − ŷ of the last sample.
+    fn residual(&self) -> &DVector<f64>;
+    /// The estimate of the next sample's state before its measurement, into `out`.
+    fn predict(&self, out: &mut DVector<f64>);
+}
+
+/// Checks a sample's shape and values (shared by every observer).
+pub(crate) fn check_sample(u: f64, y: &[f64], outputs: usize) -> Result<(), ObserverError> {
+    if y.len() != outputs {
+        return Err(ObserverError::OutputCount {
+            expected: outputs,
+            got: y.len(),
+        });
+    }
+    if !u.is_finite() {
+        return Err(ObserverError::NotFinite {
+            what: "input",
+            index: 0,
+        });
+    }
+    if let Some(index) = y.iter().position(|v| !v.is_finite()) {
+        return Err(ObserverError::NotFinite {
+            what: "output",
+            index,
+        });
+    }
+    Ok(())
+}
+
 /// The switching term of a sliding-mode observer.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Switching {
@@ -198,24 +236,7 @@ impl LinearObserver {
 
     /// Processes input u(k) and measurement y(k) in place; allocation-free.
     pub fn step(&mut self, u: f64, y: &[f64]) -> Result<(), ObserverError> {
-        if y.len() != self.y_hat.len() {
-            return Err(ObserverError::OutputCount {
-                expected: self.y_hat.len(),
-                got: y.len(),
-            });
-        }
-        if !u.is_finite() {
-            return Err(ObserverError::NotFinite {
-                what: "input",
-                index: 0,
-            });
-        }
-        if let Some(index) = y.iter().position(|v| !v.is_finite()) {
-            return Err(ObserverError::NotFinite {
-                what: "output",
-                index,
-            });
-        }
+        check_sample(u, y, self.y_hat.len())?;
         if self.form == ObserverForm::Current {
             // z̄[k] = Ad·ẑ[k−1] + Bd·u[k−1]
             self.scratch.gemv(1.0, &self.ad, &self.z, 0.0);
@@ -262,5 +283,27 @@ impl LinearObserver {
         }
         self.last_u = u;
         Ok(())
+    }
+}
+
+impl StateObserver for LinearObserver {
+    fn step(&mut self, u: f64, y: &[f64]) -> Result<(), ObserverError> {
+        LinearObserver::step(self, u, y)
+    }
+
+    fn state(&self) -> &DVector<f64> {
+        &self.z
+    }
+
+    fn predicted_output(&self) -> &DVector<f64> {
+        &self.y_hat
+    }
+
+    fn residual(&self) -> &DVector<f64> {
+        &self.residual
+    }
+
+    fn predict(&self, out: &mut DVector<f64>) {
+        LinearObserver::predict(self, out)
     }
 }
