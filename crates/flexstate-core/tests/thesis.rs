@@ -902,6 +902,24 @@ mod riccati_golden {
     }
 
     #[test]
+    fn continuous_riccati_solution_matches_scipy() {
+        let s = flexstate_core::linalg::care(
+            &m(golden::A),
+            &m(golden::B),
+            &DMatrix::identity(6, 6),
+            &DMatrix::from_element(1, 1, 1e-4),
+        )
+        .unwrap();
+        assert!(s.residual < 1e-9, "residual {}", s.residual);
+        assert!(
+            rel(&s.x, &m(golden::X_CARE)) < 1e-6,
+            "X off by {}",
+            rel(&s.x, &m(golden::X_CARE))
+        );
+        assert!(s.closed_loop_abscissa < 0.0);
+    }
+
+    #[test]
     fn kalman_covariance_and_gain_match_scipy() {
         let c = m(golden::C);
         let s = dare(

@@ -1,7 +1,7 @@
 //! Numerical building blocks the crates lack or that we want under our own tests:
 //! quadrature, scalar root finding and minimisation, zero-order-hold discretization,
-//! Lyapunov/Stein equations and the discrete algebraic Riccati equation. Nothing in this
-//! module knows about robots.
+//! Lyapunov/Stein equations and the discrete and continuous algebraic Riccati equations.
+//! Nothing in this module knows about robots.
 
 pub mod lyapunov;
 pub mod optimize;
@@ -15,6 +15,6 @@ pub use lyapunov::{
 };
 pub use optimize::brent_minimize;
 pub use quadrature::GaussLegendre;
-pub use riccati::{DareSolution, RiccatiError, dare};
+pub use riccati::{CareSolution, DareSolution, RiccatiError, care, dare};
 pub use roots::{RootError, brent, sign_change_brackets};
 pub use zoh::zoh;

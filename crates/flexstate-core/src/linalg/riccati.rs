@@ -12,8 +12,12 @@
 //! spectral radius of A − BK. Used for discrete LQR (`control`) and, through duality, the
 //! steady-state Kalman filter (`estimate`).
 //!
-//! Deliberately not here: the continuous ARE (every flexstate design runs at a sample
-//! rate) and time-varying Riccati recursions (the Kalman filter steps its own covariance).
+//! The continuous ARE AᵀX + XA − XBR⁻¹BᵀX + Q = 0 is solved by Newton–Kleinman iteration
+//! (each step a continuous Lyapunov solve), started from the gain of the DARE of a finely
+//! sampled equivalent (which stabilises the continuous pair for a short enough sample).
+//!
+//! Deliberately not here: time-varying Riccati recursions (the Kalman filter steps its own
+//! covariance).
 
 use nalgebra::{Complex, DMatrix};
 
@@ -245,6 +249,152 @@ pub fn dare(
     })
 }
 
+/// A stabilising CARE solution.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CareSolution {
+    /// X (symmetric positive semidefinite).
+    pub x: DMatrix<f64>,
+    /// K = R⁻¹BᵀX.
+    pub gain: DMatrix<f64>,
+    /// ‖residual‖_F / (2‖A‖‖X‖ + ‖XBR⁻¹BᵀX‖ + ‖Q‖) (Frobenius norms).
+    pub residual: f64,
+    /// Largest real part of the eigenvalues of A − BK (< 0).
+    pub closed_loop_abscissa: f64,
+    /// Newton steps taken.
+    pub iterations: usize,
+}
+
+/// PBH test for the continuous case: eigenvalues with Re λ ≥ 0.
+fn pbh_fails_continuous(
+    a: &DMatrix<f64>,
+    m: &DMatrix<f64>,
+    transpose: bool,
+) -> Option<Complex<f64>> {
+    // Map to the discrete test through λ ↦ e^{λ}: |e^{λ}| ≥ 1 ⇔ Re λ ≥ 0, and the rank of
+    // [A − λI, B] is what matters, so test at the continuous eigenvalues directly.
+    let n = a.nrows();
+    let scale = a.norm().max(m.norm()).max(1.0);
+    for l in a.complex_eigenvalues().iter() {
+        if l.re < -1e-10 * scale {
+            continue;
+        }
+        let ac: DMatrix<Complex<f64>> =
+            a.map(|x| Complex::new(x, 0.0)) - DMatrix::identity(n, n) * *l;
+        let mc = m.map(|x| Complex::new(x, 0.0));
+        let stacked = if transpose {
+            let mut s = DMatrix::zeros(n + mc.nrows(), n);
+            s.view_mut((0, 0), (n, n)).copy_from(&ac);
+            s.view_mut((n, 0), (mc.nrows(), n)).copy_from(&mc);
+            s
+        } else {
+            let mut s = DMatrix::zeros(n, n + mc.ncols());
+            s.view_mut((0, 0), (n, n)).copy_from(&ac);
+            s.view_mut((0, n), (n, mc.ncols())).copy_from(&mc);
+            s
+        };
+        if stacked
+            .singular_values()
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min)
+            <= 1e-10 * scale
+        {
+            return Some(*l);
+        }
+    }
+    None
+}
+
+/// Solves the CARE for (A, B, Q, R); see the module docs.
+pub fn care(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    r: &DMatrix<f64>,
+) -> Result<CareSolution, RiccatiError> {
+    let n = a.nrows();
+    let m = b.ncols();
+    if !a.is_square() || b.nrows() != n || q.shape() != (n, n) || r.shape() != (m, m) {
+        return Err(RiccatiError::Invalid(
+            "shapes of A, B, Q, R do not fit".into(),
+        ));
+    }
+    for (name, mat) in [("A", a), ("B", b), ("Q", q), ("R", r)] {
+        if mat.iter().any(|x| !x.is_finite()) {
+            return Err(RiccatiError::Invalid(format!(
+                "{name} has non-finite entries"
+            )));
+        }
+    }
+    let r_chol = r
+        .clone()
+        .cholesky()
+        .ok_or_else(|| RiccatiError::Invalid("R must be symmetric positive definite".into()))?;
+    if let Some(l) = pbh_fails_continuous(a, b, false) {
+        let (re, sign, im, abs) = signed(l);
+        return Err(RiccatiError::NotStabilisable { re, sign, im, abs });
+    }
+    if let Some(l) = pbh_fails_continuous(a, q, true) {
+        let (re, sign, im, abs) = signed(l);
+        return Err(RiccatiError::NotDetectable { re, sign, im, abs });
+    }
+    // Initial stabilising gain from a finely sampled DARE (Q·h, R·h): K_d → K_c as h → 0.
+    let abscissa = |k: &DMatrix<f64>| {
+        (a - b * k)
+            .complex_eigenvalues()
+            .iter()
+            .map(|l| l.re)
+            .fold(f64::NEG_INFINITY, f64::max)
+    };
+    let mut k = DMatrix::zeros(m, n);
+    if abscissa(&k) >= 0.0 {
+        let mut h = 0.1 / a.norm().max(1.0);
+        let mut found = false;
+        for _ in 0..8 {
+            let (ad, bd) = super::zoh(a, b, h);
+            if let Ok(d) = dare(&ad, &bd, &(q * h), &(r * h))
+                && abscissa(&d.gain) < 0.0
+            {
+                k = d.gain;
+                found = true;
+                break;
+            }
+            h *= 0.1;
+        }
+        if !found {
+            return Err(RiccatiError::NoConvergence(0));
+        }
+    }
+    let mut x = DMatrix::zeros(n, n);
+    let mut iterations = 0;
+    for _ in 0..60 {
+        iterations += 1;
+        let acl = a - b * &k;
+        let rhs = q + k.transpose() * r * &k;
+        let next = super::lyapunov::lyapunov_continuous(&acl, &((&rhs + rhs.transpose()) * 0.5))?.x;
+        let k_next = r_chol.solve(&(b.transpose() * &next));
+        let change = (&next - &x).norm();
+        x = next;
+        k = k_next;
+        if change <= 1e-13 * x.norm() {
+            break;
+        }
+    }
+    let quad = &x * b * r_chol.solve(&(b.transpose() * &x));
+    let residual_m = a.transpose() * &x + &x * a - &quad + q;
+    // Relative to the size of the equation's terms, as for the Lyapunov solver.
+    let scale = 2.0 * a.norm() * x.norm() + quad.norm() + q.norm();
+    let residual = residual_m.norm() / scale.max(f64::MIN_POSITIVE);
+    let closed_loop_abscissa = abscissa(&k);
+    Ok(CareSolution {
+        x,
+        gain: k,
+        residual,
+        closed_loop_abscissa,
+        iterations,
+    })
+}
+
 /// (X, K, relative residual) for a candidate X.
 fn evaluate(
     a: &DMatrix<f64>,
@@ -342,6 +492,50 @@ mod tests {
         let e = dare(&a, &b, &q, &DMatrix::identity(1, 1)).unwrap_err();
         assert!(matches!(e, RiccatiError::NotDetectable { .. }), "{e}");
         assert!(e.to_string().contains("1.100000"), "{e}");
+    }
+
+    #[test]
+    fn scalar_care_has_the_closed_form_solution() {
+        // a = 1 (unstable), b = 1, q = 1, r = 1: 2x − x² + 1 = 0 ⇒ x = 1 + √2.
+        let one = DMatrix::from_element(1, 1, 1.0);
+        let s = care(&one, &one, &one, &one).unwrap();
+        assert!(
+            (s.x[(0, 0)] - (1.0 + 2f64.sqrt())).abs() < 1e-12,
+            "{}",
+            s.x[(0, 0)]
+        );
+        assert!(s.closed_loop_abscissa < 0.0);
+    }
+
+    #[test]
+    fn care_on_a_lightly_damped_oscillator_has_a_small_residual() {
+        let a = DMatrix::from_row_slice(
+            4,
+            4,
+            &[
+                0.0, 0.0, 1.0, 0.0, //
+                0.0, 0.0, 0.0, 1.0, //
+                -900.0, 0.0, -0.6, 0.0, //
+                0.0, -1.7e5, 0.0, -8.0,
+            ],
+        );
+        let b = DMatrix::from_column_slice(4, 1, &[0.0, 0.0, 560.0, 4500.0]);
+        let s = care(
+            &a,
+            &b,
+            &DMatrix::identity(4, 4),
+            &DMatrix::from_element(1, 1, 1e-4),
+        )
+        .unwrap();
+        assert!(s.residual < 1e-9, "{}", s.residual);
+        assert!(s.closed_loop_abscissa < 0.0);
+        // An unstable, uncontrollable mode is named.
+        let a2 = DMatrix::from_row_slice(2, 2, &[0.5, 0.0, 0.0, -1.0]);
+        let b2 = DMatrix::from_column_slice(2, 1, &[0.0, 1.0]);
+        assert!(matches!(
+            care(&a2, &b2, &DMatrix::identity(2, 2), &DMatrix::identity(1, 1)),
+            Err(RiccatiError::NotStabilisable { .. })
+        ));
     }
 
     #[test]
