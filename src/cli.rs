@@ -460,6 +460,9 @@ fn run_simulate(
             e.tip_rms_error_m * 1e3,
             e.tip_peak_error_m * 1e3
         );
+        if let Some(m) = e.final_payload_kg {
+            let _ = writeln!(s, "{:<24} payload estimate at the end: {m:.4} kg", "");
+        }
     }
     let opt = |v: Option<f64>, digits: usize| {
         v.map_or_else(|| "—".to_string(), |x| format!("{x:.digits$}"))

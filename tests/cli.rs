@@ -446,6 +446,19 @@ mod simulate {
     }
 
     #[test]
+    fn payload_ekf_finds_the_payload_and_follows_a_pick() {
+        // Starts at 0.2 kg, true 0.281 kg, 0.424 kg after the pick at 6 s.
+        let v = run("examples/scenarios/payload-ekf.toml");
+        let ekf = &v["estimators"][0];
+        let m = ekf["final_payload_kg"].as_f64().unwrap();
+        assert!((m - 0.424).abs() < 0.01, "{m}");
+        // The fixed nominal Kalman filter loses the tip after the pick; the EKF does not.
+        let fixed = v["estimators"][1]["tip_rms_error_m"].as_f64().unwrap();
+        assert!(ekf["tip_rms_error_m"].as_f64().unwrap() < 0.1 * fixed);
+        assert!(v["estimators"][1]["final_payload_kg"].is_null());
+    }
+
+    #[test]
     fn csv_has_a_row_per_sample_and_a_column_per_estimator() {
         let csv = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
             .join(format!("{}-run.csv", std::process::id()));

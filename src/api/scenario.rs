@@ -204,7 +204,8 @@ pub struct EstimatorConfig {
     pub name: String,
     /// Modelled payload, kg (default: the truth payload).
     pub model_tip_mass_kg: Option<f64>,
-    /// `kalman` (default), `poles`, `sliding_mode` or `boundary_layer_sliding_mode`.
+    /// `kalman` (default), `poles`, `sliding_mode`, `boundary_layer_sliding_mode` or
+    /// `payload_ekf`.
     #[serde(default = "kalman")]
     pub observer: String,
     /// `current` (default) or `prediction`.
@@ -222,6 +223,10 @@ pub struct EstimatorConfig {
     pub q_weight: Option<f64>,
     /// Boundary layer width in noise standard deviations (default 3).
     pub boundary_layer_sigmas: Option<f64>,
+    /// Payload EKF: payload random walk, kg/√s (default 1e-3).
+    pub mass_std_per_sqrt_s: Option<f64>,
+    /// Payload EKF: initial payload standard deviation, kg (default 0.1).
+    pub initial_mass_std_kg: Option<f64>,
 }
 
 fn kalman() -> String {
@@ -377,11 +382,16 @@ pub fn parse_scenario(
                 boundary_layer_sigmas: (e.observer == "boundary_layer_sliding_mode")
                     .then(|| e.boundary_layer_sigmas.unwrap_or(3.0)),
             },
+            "payload_ekf" => ObserverDesign::PayloadEkf {
+                input_std: e.input_std.unwrap_or(1e-5),
+                mass_std_per_sqrt_s: e.mass_std_per_sqrt_s.unwrap_or(1e-3),
+                initial_mass_std_kg: e.initial_mass_std_kg.unwrap_or(0.1),
+            },
             other => {
                 return Err(invalid(
                     &field("observer"),
                     format!(
-                        "'{other}': expected kalman, poles, sliding_mode or boundary_layer_sliding_mode"
+                        "'{other}': expected kalman, poles, sliding_mode, boundary_layer_sliding_mode or payload_ekf"
                     ),
                 ));
             }
@@ -540,6 +550,8 @@ pub struct EstimatorReport {
     pub tip_peak_error_m: f64,
     /// Samples refused.
     pub rejected_samples: usize,
+    /// Final payload estimate, kg (payload-estimating observers only).
+    pub final_payload_kg: Option<f64>,
 }
 
 /// One move's result.
@@ -580,6 +592,7 @@ impl SimulationReport {
                     tip_rms_error_m: m.tip_rms_error_m,
                     tip_peak_error_m: m.tip_peak_error_m,
                     rejected_samples: m.rejected_samples,
+                    final_payload_kg: m.final_payload_kg,
                 })
                 .collect(),
             settle_time_s: result.settle_time_s,
@@ -605,13 +618,20 @@ impl SimulationReport {
 }
 
 /// The trace as CSV: t_s, reference, command, tip_true_m, tip_acceleration_m_s2, payload_kg,
-/// then `tip_est_NAME` per estimator.
+/// then `tip_est_NAME` per estimator and `payload_est_NAME` per payload-estimating one.
 pub fn trace_csv(spec: &RunSpec, result: &RunResult) -> String {
     let t = &result.trace;
     let mut s = String::from("t_s,reference,command,tip_true_m,tip_acceleration_m_s2,payload_kg");
+    let clean = |n: &str| n.replace([',', '\n', '"'], "_");
     for e in &spec.estimators {
         s.push_str(",tip_est_");
-        s.push_str(&e.name.replace([',', '\n', '"'], "_"));
+        s.push_str(&clean(&e.name));
+    }
+    for (e, p) in spec.estimators.iter().zip(&t.payload_estimate_kg) {
+        if !p.is_empty() {
+            s.push_str(",payload_est_");
+            s.push_str(&clean(&e.name));
+        }
     }
     s.push('\n');
     for k in 0..t.t_s.len() {
@@ -626,6 +646,9 @@ pub fn trace_csv(spec: &RunSpec, result: &RunResult) -> String {
         ));
         for est in &t.tip_estimate_m {
             s.push_str(&format!(",{:.9}", est[k]));
+        }
+        for p in t.payload_estimate_kg.iter().filter(|p| !p.is_empty()) {
+            s.push_str(&format!(",{:.6}", p[k]));
         }
         s.push('\n');
     }

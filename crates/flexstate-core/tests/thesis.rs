@@ -1106,6 +1106,110 @@ mod observers {
         assert_eq!(info.count_total, 0);
     }
 
+    /// Runs the truth plant (payload `truth_kg`) through one Table 8 move and back, feeding a
+    /// payload EKF that starts from `guess_kg`; returns (final estimate, its std).
+    fn ekf_run(truth_kg: f64, guess_kg: f64, noise: bool) -> (f64, f64, usize) {
+        use flexstate_core::control::{Cycle, Leg};
+        use flexstate_core::sim::{Plant, SensorNoise};
+        let mut truth_spec = presets::flashman_table10();
+        truth_spec.tip.mass_kg = truth_kg;
+        let truth = Robot::new(truth_spec.clone()).unwrap();
+        let mut plant = Plant::new(
+            &truth,
+            1000.0,
+            1,
+            SensorNoise {
+                enabled: noise,
+                encoder_resolution: None,
+                seed: 5,
+            },
+        )
+        .unwrap();
+        plant.settle_at(0.0).unwrap();
+        let mut guess_spec = truth_spec;
+        guess_spec.tip.mass_kg = guess_kg;
+        let guess = Robot::new(guess_spec).unwrap();
+        let mut ekf = PayloadEkf::new(
+            &guess,
+            1000.0,
+            EkfNoise {
+                input_std: 1e-5,
+                mass_std_per_sqrt_s: 1e-4,
+                initial_mass_std_kg: 0.1,
+            },
+            0.0,
+        )
+        .unwrap();
+        let cycle = Cycle::new(
+            0.0,
+            &[
+                Leg {
+                    target: 0.2,
+                    dwell_s: 1.5,
+                },
+                Leg {
+                    target: 0.0,
+                    dwell_s: 1.5,
+                },
+            ],
+            2.0,
+            30.0,
+        )
+        .unwrap();
+        let sensors = guess.sensors().to_vec();
+        let mut y = Vec::new();
+        let mut rejected = 0;
+        for k in 0..(cycle.duration_s() * 1000.0) as usize {
+            let u = cycle.at(k as f64 / 1000.0).0;
+            plant.measure(&sensors, u, &mut y);
+            if ekf.step(u, &y).is_err() {
+                rejected += 1;
+            }
+            plant.step(u);
+        }
+        (ekf.payload_kg(), ekf.payload_std_kg(), rejected)
+    }
+
+    #[test]
+    fn payload_ekf_identifies_the_true_payload_from_a_wrong_start() {
+        // Noise-free: within 5 g of the truth from 0.2 kg and from 0.4 kg.
+        for guess in [0.2, 0.4] {
+            let (m, std, rejected) = ekf_run(0.281, guess, false);
+            assert_eq!(rejected, 0);
+            assert!((m - 0.281).abs() < 5e-3, "from {guess} kg: {m} kg (±{std})");
+        }
+        // With ADXL325 noise: within 20 g, and the filter knows it is uncertain.
+        let (m, std, _) = ekf_run(0.281, 0.2, true);
+        assert!((m - 0.281).abs() < 0.02, "noisy: {m} kg (±{std})");
+        assert!(std < 0.05 && std > 0.0);
+    }
+
+    #[test]
+    fn payload_ekf_steps_allocate_nothing_and_refuse_nan() {
+        let robot = Robot::new(presets::flashman_table10()).unwrap();
+        let mut ekf = PayloadEkf::new(
+            &robot,
+            1000.0,
+            EkfNoise {
+                input_std: 1e-5,
+                mass_std_per_sqrt_s: 1e-4,
+                initial_mass_std_kg: 0.1,
+            },
+            0.0,
+        )
+        .unwrap();
+        ekf.step(0.0, &[0.0]).unwrap();
+        let info = allocation_counter::measure(|| {
+            for k in 0..200 {
+                ekf.step(1e-4 * k as f64, &[0.01]).unwrap();
+            }
+        });
+        assert_eq!(info.count_total, 0);
+        let before = ekf.state().clone();
+        assert!(ekf.step(0.0, &[f64::NAN]).is_err());
+        assert_eq!(ekf.state(), &before);
+    }
+
     #[test]
     fn observer_step_allocates_nothing() {
         let (_, d) = plant();

@@ -11,13 +11,17 @@
 //! - sliding mode: the linear observer with a Walcott–Zak switching term (and its boundary
 //!   layer variant), gain from `design::sliding_mode_gain`.
 //!
-//! All observers implement [`StateObserver`]. Later work adds MIMO pole placement, the EKF
-//! and the multiple-model bank.
+//! - [`ekf`]: the extended Kalman filter estimating the payload jointly with the state.
+//!
+//! All observers implement [`StateObserver`]. Later work adds MIMO pole placement and the
+//! multiple-model bank.
 
 pub mod design;
+pub mod ekf;
 pub mod kalman;
 pub mod observer;
 
 pub use design::{KalmanDesign, KalmanGains, NoiseModel, ackermann_discrete, sliding_mode_gain};
+pub use ekf::{EkfNoise, PayloadEkf};
 pub use kalman::KalmanFilter;
 pub use observer::{LinearObserver, ObserverError, ObserverForm, StateObserver, Switching};

@@ -21,8 +21,8 @@ use nalgebra::DVector;
 use super::plant::{Plant, SensorNoise};
 use crate::control::{ControlError, Cycle, InputShaper, Lqr, OutputPenalty, settle_time};
 use crate::estimate::{
-    KalmanDesign, LinearObserver, NoiseModel, ObserverForm, Switching, ackermann_discrete,
-    sliding_mode_gain,
+    EkfNoise, KalmanDesign, LinearObserver, NoiseModel, ObserverForm, PayloadEkf, StateObserver,
+    Switching, ackermann_discrete, sliding_mode_gain,
 };
 use crate::model::{DiscreteModel, Measurement, ModalModel, ModelError, Robot};
 
@@ -40,6 +40,16 @@ pub enum ObserverDesign {
     Poles {
         /// Real discrete poles inside the unit circle, one per state.
         poles: Vec<f64>,
+    },
+    /// Extended Kalman filter estimating the payload with the state (§5.3.2); the
+    /// estimator's modelled payload is its starting guess.
+    PayloadEkf {
+        /// Input disturbance per sample.
+        input_std: f64,
+        /// Payload random walk, kg/√s.
+        mass_std_per_sqrt_s: f64,
+        /// Initial payload standard deviation, kg.
+        initial_mass_std_kg: f64,
     },
     /// The Kalman gain plus a Walcott–Zak switching term (eq. 267–268).
     SlidingMode {
@@ -173,6 +183,8 @@ pub struct EstimatorMetrics {
     pub tip_peak_error_m: f64,
     /// Samples the estimator refused.
     pub rejected_samples: usize,
+    /// Final payload estimate, kg (payload-estimating filters only).
+    pub final_payload_kg: Option<f64>,
 }
 
 /// What happened in one move.
@@ -209,6 +221,8 @@ pub struct Trace {
     pub tip_acceleration_m_s2: Vec<f64>,
     /// `[estimator][sample]` estimated tip position, m.
     pub tip_estimate_m: Vec<Vec<f64>>,
+    /// `[estimator][sample]` payload estimate, kg (empty for estimators without one).
+    pub payload_estimate_kg: Vec<Vec<f64>>,
     /// Truth payload, kg.
     pub payload_kg: Vec<f64>,
 }
@@ -232,12 +246,49 @@ pub struct RunResult {
     pub trace: Trace,
 }
 
+/// The observer of one estimator.
+enum Filter {
+    /// A linear (Luenberger, Kalman or sliding-mode) observer on the modal model, with the
+    /// model's tip-position row.
+    Linear(Box<LinearObserver>, DVector<f64>),
+    /// The payload EKF.
+    Ekf(Box<PayloadEkf>),
+}
+
 struct Estimator {
-    observer: LinearObserver,
-    tip_row: DVector<f64>,
+    filter: Filter,
     rejected: usize,
     sum2: f64,
     peak: f64,
+}
+
+impl Estimator {
+    fn observer(&mut self) -> &mut dyn StateObserver {
+        match &mut self.filter {
+            Filter::Linear(o, _) => o.as_mut(),
+            Filter::Ekf(e) => e.as_mut(),
+        }
+    }
+
+    /// Tip position of the estimate of the current sample (for a prediction-form observer
+    /// that is the estimate held before the step: pass it as `before`).
+    fn tip(&self) -> f64 {
+        match &self.filter {
+            Filter::Linear(o, row) => row.dot(o.state()),
+            Filter::Ekf(e) => e.tip_position_m(),
+        }
+    }
+
+    fn is_prediction_form(&self) -> bool {
+        matches!(&self.filter, Filter::Linear(o, _) if o.form() == ObserverForm::Prediction)
+    }
+
+    fn payload_kg(&self) -> Option<f64> {
+        match &self.filter {
+            Filter::Ekf(e) => Some(e.payload_kg()),
+            Filter::Linear(..) => None,
+        }
+    }
 }
 
 /// Largest run length, samples.
@@ -279,7 +330,33 @@ fn build_estimator(
         .map(|g| if current { g.current } else { g.prediction })
         .map_err(riccati)
     };
+    let start = run.motion.at(0.0).0;
+    if let ObserverDesign::PayloadEkf {
+        input_std,
+        mass_std_per_sqrt_s,
+        initial_mass_std_kg,
+    } = &spec.design
+    {
+        let noise = EkfNoise {
+            input_std: *input_std,
+            mass_std_per_sqrt_s: *mass_std_per_sqrt_s,
+            initial_mass_std_kg: *initial_mass_std_kg,
+        };
+        let ekf = PayloadEkf::new(&spec.model, run.sample_rate_hz, noise, start)
+            .map_err(|e| invalid(field("design"), e.to_string()))?;
+        return Ok((
+            Estimator {
+                filter: Filter::Ekf(Box::new(ekf)),
+                rejected: 0,
+                sum2: 0.0,
+                peak: 0.0,
+            },
+            modal,
+            dm,
+        ));
+    }
     let mut observer = match &spec.design {
+        ObserverDesign::PayloadEkf { .. } => unreachable_design(),
         ObserverDesign::Kalman {
             input_std,
             state_variance,
@@ -347,15 +424,14 @@ fn build_estimator(
     }
     .map_err(|e| invalid(field("design"), e.to_string()))?;
     // Start from the static equilibrium of the start position.
-    let z0 = modal_equilibrium(&modal, run.motion.at(0.0).0);
+    let z0 = modal_equilibrium(&modal, start);
     observer
-        .reset(&z0, run.motion.at(0.0).0)
+        .reset(&z0, start)
         .map_err(|e| invalid(field("model"), e.to_string()))?;
     let tip = modal.tip_position();
     Ok((
         Estimator {
-            observer,
-            tip_row: tip.c.transpose(),
+            filter: Filter::Linear(Box::new(observer), tip.c.transpose()),
             rejected: 0,
             sum2: 0.0,
             peak: 0.0,
@@ -363,6 +439,18 @@ fn build_estimator(
         modal,
         dm,
     ))
+}
+
+/// The EKF arm returns early above; this keeps the match exhaustive without a panic.
+fn unreachable_design() -> Result<LinearObserver, crate::estimate::ObserverError> {
+    Err(crate::estimate::ObserverError::Dimension(
+        "internal: EKF handled separately".into(),
+    ))
+}
+
+/// Never reached: `run` refuses an EKF as the LQR's estimator before the loop.
+fn unreachable_ekf_control(z: &mut DVector<f64>) {
+    z.fill(0.0);
 }
 
 /// Modal equilibrium for a constant input u: η = Ω⁻²ΦᵀQ·u, η̇ = 0 (zero for a rigid mode).
@@ -414,6 +502,17 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
         estimators.push(est);
         models.push((modal, dm));
     }
+    if let Controller::Lqr { estimator, .. } = &spec.controller
+        && matches!(
+            estimators.get(*estimator).map(|e| &e.filter),
+            Some(Filter::Ekf(_))
+        )
+    {
+        return Err(invalid(
+            "controller.estimator",
+            "the LQR needs a linear (modal) estimator, not the payload EKF",
+        ));
+    }
     // Controller design on the control estimator's own model.
     let (lqr_gain, ctrl_index, design_radius) = match &spec.controller {
         Controller::Lqr {
@@ -450,6 +549,7 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
     let mut y = Vec::with_capacity(sensors.len());
     let mut trace = Trace {
         tip_estimate_m: vec![Vec::with_capacity(samples); estimators.len()],
+        payload_estimate_kg: vec![Vec::new(); estimators.len()],
         ..Trace::default()
     };
     let mut events = spec.events.clone();
@@ -473,7 +573,10 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
         let u = match (&spec.controller, &lqr_gain) {
             (Controller::Lqr { .. }, Some(kvec)) => {
                 let z_ref = modal_equilibrium(&models[ctrl_index].0, r);
-                estimators[ctrl_index].observer.predict(&mut z_pred);
+                match &estimators[ctrl_index].filter {
+                    Filter::Linear(o, _) => o.predict(&mut z_pred),
+                    Filter::Ekf(_) => unreachable_ekf_control(&mut z_pred),
+                }
                 r - kvec.dot(&(&z_pred - z_ref))
             }
             (Controller::Pid { kp, ki, kd }, _) => {
@@ -490,19 +593,23 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
         let u_meas = plant.measured_input(u);
         let tip_true = plant.tip_position();
         for (i, est) in estimators.iter_mut().enumerate() {
-            let before = est.tip_row.dot(est.observer.state());
-            let ok = est.observer.step(u_meas, &y).is_ok();
+            let before = est.tip();
+            let ok = est.observer().step(u_meas, &y).is_ok();
             if !ok {
                 est.rejected += 1;
             }
-            let tip_est = match est.observer.form() {
-                ObserverForm::Current => est.tip_row.dot(est.observer.state()),
-                ObserverForm::Prediction => before,
+            let tip_est = if est.is_prediction_form() {
+                before
+            } else {
+                est.tip()
             };
             let err = tip_est - tip_true;
             est.sum2 += err * err;
             est.peak = est.peak.max(err.abs());
             trace.tip_estimate_m[i].push(tip_est);
+            if let Some(m) = est.payload_kg() {
+                trace.payload_estimate_kg[i].push(m);
+            }
         }
         let acc = plant.tip_acceleration(u);
         if !(tip_true.is_finite() && acc.is_finite() && u.is_finite())
@@ -531,6 +638,7 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
             tip_rms_error_m: (e.sum2 / n).sqrt(),
             tip_peak_error_m: e.peak,
             rejected_samples: e.rejected,
+            final_payload_kg: e.payload_kg(),
         })
         .collect();
     let moves = move_metrics(spec, &trace, shaper_time);
