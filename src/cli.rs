@@ -60,7 +60,8 @@ pub enum Command {
         /// kalman | poles | sliding-mode.
         #[arg(long, default_value = "kalman")]
         observer: String,
-        /// Discrete observer poles for --observer poles, comma separated (one sensor only).
+        /// Discrete observer poles for --observer poles, comma separated (Ackermann for one
+        /// sensor, robust KNV placement for several).
         #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
         poles: Option<Vec<f64>>,
         /// Kalman: input disturbance per sample (input unit).

@@ -591,17 +591,49 @@ mod design {
     }
 
     #[test]
-    fn pole_placement_needs_one_sensor_and_poles_inside_the_unit_circle() {
+    fn pole_placement_hits_the_poles_with_two_sensors_and_refuses_impossible_ones() {
+        let o = flexstate(&[
+            "design",
+            "examples/flashman-table3.toml",
+            "--json",
+            "--observer",
+            "poles",
+            "--poles",
+            "0.8,0.82,0.84,0.86,0.88,0.9",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+        let mut got: Vec<f64> = v["observer"]["eigenvalues"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e[0].as_f64().unwrap())
+            .collect();
+        got.sort_by(f64::total_cmp);
+        for (g, w) in got.iter().zip([0.8, 0.82, 0.84, 0.86, 0.88, 0.9]) {
+            assert!((g - w).abs() < 1e-8, "{got:?}");
+        }
+        // Two sensors allow a pole at most twice; outside the unit circle is refused.
         let o = flexstate(&[
             "design",
             "examples/flashman-table3.toml",
             "--observer",
             "poles",
             "--poles",
-            "0.9,0.9,0.9,0.9,0.9,0.9",
+            "0.9,0.9,0.9,0.8,0.8,0.8",
         ]);
         assert!(!o.status.success());
-        assert!(stderr(&o).contains("exactly one sensor"), "{}", stderr(&o));
+        assert!(stderr(&o).contains("at most 2"), "{}", stderr(&o));
+        let o = flexstate(&[
+            "design",
+            "examples/flashman-table3.toml",
+            "--observer",
+            "poles",
+            "--poles",
+            "1.1,0.9,0.9,0.8,0.8,0.7",
+        ]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("unit circle"), "{}", stderr(&o));
         let o = flexstate(&["design", "examples/flashman.toml", "--lqr", "1,2"]);
         assert!(!o.status.success());
         assert!(stderr(&o).contains("three weights"), "{}", stderr(&o));

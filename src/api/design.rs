@@ -6,7 +6,7 @@
 use serde::Serialize;
 
 use flexstate_core::control::{Design, Lqr, OutputPenalty, coupled_loop, stability_map};
-use flexstate_core::estimate::{KalmanDesign, NoiseModel, ackermann_discrete, sliding_mode_gain};
+use flexstate_core::estimate::{KalmanDesign, NoiseModel, pole_placement_gain, sliding_mode_gain};
 use flexstate_core::model::{DiscreteModel, Measurement, ModalModel, Robot};
 use flexstate_core::nalgebra::{Complex, DMatrix};
 
@@ -171,17 +171,11 @@ fn design_on(robot: &Robot, req: &DesignRequest) -> Result<Designed, ConfigError
                 .poles
                 .as_ref()
                 .ok_or_else(|| invalid("poles", "required with --observer poles"))?;
-            if dm.outputs.c.nrows() != 1 {
-                return Err(invalid(
-                    "observer",
-                    "pole placement needs a robot with exactly one sensor",
-                ));
-            }
-            let c_ad = &dm.outputs.c * &dm.ad;
             let p: Vec<Complex<f64>> = poles.iter().map(|&x| Complex::new(x, 0.0)).collect();
             (
-                ackermann_discrete(&dm.ad, &c_ad, &p)
-                    .map_err(|e| invalid("poles", e.to_string()))?,
+                pole_placement_gain(&dm, &p, true)
+                    .map_err(|e| invalid("poles", e.to_string()))?
+                    .0,
                 None,
                 None,
             )

@@ -1,5 +1,6 @@
 //! Observer gains.
 //!
+//! - `pole_placement_gain`: Ackermann for one output, Kautsky–Nichols–Van Dooren for several;
 //! - `ackermann_discrete`: L for one output so that Ad − L·C has the requested eigenvalues
 //!   (eq. 165 with the discrete pair; the prediction form's error dynamics). For the current
 //!   form use L_c = Ad⁻¹·L_p only when Ad is invertible — or design the current gain directly
@@ -137,4 +138,42 @@ pub fn sliding_mode_gain(
         })?
         .solve(&c.transpose());
     Ok(pinv_ct * rho)
+}
+
+/// Observer gain placing the error-dynamics eigenvalues at `poles` (inside the unit circle):
+/// Ackermann for one output, robust Kautsky–Nichols–Van Dooren placement for several.
+/// For the current form the error dynamics are Ad − L·C·Ad, so the placement runs on the
+/// pair (Ad, C·Ad). Returns the gain and the achieved eigenvalues.
+pub fn pole_placement_gain(
+    model: &DiscreteModel,
+    poles: &[Complex<f64>],
+    current_form: bool,
+) -> Result<(DMatrix<f64>, Vec<Complex<f64>>), AnalysisError> {
+    if let Some(p) = poles.iter().find(|p| p.norm() >= 1.0 || !p.norm().is_finite()) {
+        return Err(AnalysisError::Invalid {
+            field: "observer_poles".into(),
+            reason: format!("{p} is not inside the unit circle"),
+        });
+    }
+    let c = if current_form {
+        &model.outputs.c * &model.ad
+    } else {
+        model.outputs.c.clone()
+    };
+    let l = if c.nrows() == 1 {
+        ackermann_discrete(&model.ad, &c, poles)?
+    } else {
+        crate::control::place_observer(&model.ad, &c, poles)
+            .map_err(|e| AnalysisError::Invalid {
+                field: "observer_poles".into(),
+                reason: e.to_string(),
+            })?
+            .gain
+    };
+    let achieved = (&model.ad - &l * &c)
+        .complex_eigenvalues()
+        .iter()
+        .copied()
+        .collect();
+    Ok((l, achieved))
 }

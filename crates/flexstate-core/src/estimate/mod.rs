@@ -13,15 +13,17 @@
 //!
 //! - [`ekf`]: the extended Kalman filter estimating the payload jointly with the state.
 //!
-//! All observers implement [`StateObserver`]. Later work adds MIMO pole placement and the
-//! multiple-model bank.
+//! All observers implement [`StateObserver`]. Later work adds the multiple-model bank.
 
 pub mod design;
 pub mod ekf;
 pub mod kalman;
 pub mod observer;
 
-pub use design::{KalmanDesign, KalmanGains, NoiseModel, ackermann_discrete, sliding_mode_gain};
+pub use design::{
+    KalmanDesign, KalmanGains, NoiseModel, ackermann_discrete, pole_placement_gain,
+    sliding_mode_gain,
+};
 pub use ekf::{EkfNoise, PayloadEkf};
 pub use kalman::KalmanFilter;
 pub use observer::{LinearObserver, ObserverError, ObserverForm, StateObserver, Switching};

@@ -22,7 +22,7 @@ use super::plant::{Plant, SensorNoise};
 use crate::control::{ControlError, Cycle, InputShaper, Lqr, OutputPenalty, settle_time};
 use crate::estimate::{
     EkfNoise, KalmanDesign, LinearObserver, NoiseModel, ObserverForm, PayloadEkf, StateObserver,
-    Switching, ackermann_discrete, sliding_mode_gain,
+    Switching, pole_placement_gain, sliding_mode_gain,
 };
 use crate::model::{DiscreteModel, Measurement, ModalModel, ModelError, Robot};
 
@@ -36,7 +36,7 @@ pub enum ObserverDesign {
         /// Extra white state noise variance per sample.
         state_variance: f64,
     },
-    /// Discrete poles placed by Ackermann's formula (single sensor only).
+    /// Discrete poles: Ackermann's formula for one sensor, robust (KNV) placement for several.
     Poles {
         /// Real discrete poles inside the unit circle, one per state.
         poles: Vec<f64>,
@@ -362,22 +362,11 @@ fn build_estimator(
             state_variance,
         } => LinearObserver::new(&dm, kalman(*input_std, *state_variance)?, spec.form),
         ObserverDesign::Poles { poles } => {
-            if dm.outputs.c.nrows() != 1 {
-                return Err(invalid(
-                    field("design"),
-                    "pole placement needs exactly one sensor; use kalman for several",
-                ));
-            }
-            let c = if current {
-                &dm.outputs.c * &dm.ad
-            } else {
-                dm.outputs.c.clone()
-            };
             let p: Vec<_> = poles
                 .iter()
                 .map(|&x| nalgebra::Complex::new(x, 0.0))
                 .collect();
-            let l = ackermann_discrete(&dm.ad, &c, &p)
+            let (l, _) = pole_placement_gain(&dm, &p, current)
                 .map_err(|e| invalid(field("design.poles"), e.to_string()))?;
             LinearObserver::new(&dm, l, spec.form)
         }
