@@ -608,6 +608,36 @@ mod properties {
         #![proptest_config(ProptestConfig::with_cases(64))]
 
         #[test]
+        fn dare_and_stein_residuals_are_tiny_on_random_systems(
+            entries in proptest::collection::vec(-1.0f64..1.0, 36),
+            b_entries in proptest::collection::vec(-1.0f64..1.0, 12),
+            n in 2usize..=6,
+            m in 1usize..=2,
+        ) {
+            // Random A (possibly unstable), B with m columns: generically controllable, so
+            // (A, B) stabilisable and (A, I) detectable. Relative residual < 1e-9.
+            let a = nalgebra::DMatrix::from_fn(n, n, |i, j| entries[i * 6 + j] * 1.2);
+            let b = nalgebra::DMatrix::from_fn(n, m, |i, j| b_entries[i * 2 + j]);
+            let q = nalgebra::DMatrix::identity(n, n);
+            let r = nalgebra::DMatrix::identity(m, m);
+            match flexstate_core::linalg::dare(&a, &b, &q, &r) {
+                Ok(s) => {
+                    prop_assert!(s.residual < 1e-9, "DARE residual {}", s.residual);
+                    prop_assert!(s.closed_loop_radius < 1.0);
+                }
+                Err(flexstate_core::linalg::RiccatiError::NotStabilisable { .. }) => {}
+                Err(e) => prop_assert!(false, "unexpected {e}"),
+            }
+            // Stein equation for a stable scaling of A.
+            let rho = a.complex_eigenvalues().iter().map(|l| l.norm()).fold(0.0, f64::max);
+            if rho > 0.0 {
+                let stable = &a / (1.05 * rho);
+                let sol = flexstate_core::linalg::stein(&stable, &q).unwrap();
+                prop_assert!(sol.residual < 1e-9, "Stein residual {}", sol.residual);
+            }
+        }
+
+        #[test]
         fn any_valid_robot_builds_a_consistent_model_or_says_why(spec in robot_strategy()) {
             let robot = Robot::new(spec).expect("strategy stays inside the allowed ranges");
             match ModalModel::new(&robot) {

@@ -149,7 +149,10 @@ pub fn pole_placement_gain(
     poles: &[Complex<f64>],
     current_form: bool,
 ) -> Result<(DMatrix<f64>, Vec<Complex<f64>>), AnalysisError> {
-    if let Some(p) = poles.iter().find(|p| p.norm() >= 1.0 || !p.norm().is_finite()) {
+    if let Some(p) = poles
+        .iter()
+        .find(|p| p.norm() >= 1.0 || !p.norm().is_finite())
+    {
         return Err(AnalysisError::Invalid {
             field: "observer_poles".into(),
             reason: format!("{p} is not inside the unit circle"),

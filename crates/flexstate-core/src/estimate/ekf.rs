@@ -18,11 +18,14 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::kalman::{cholesky_in_place, cholesky_solve_in_place, mul_into};
+use super::kalman::{
+    cholesky_in_place, cholesky_solve_in_place, covariance_update_in_place, gain_from_factor,
+    mul_into,
+};
 use super::observer::{ObserverError, StateObserver, check_sample};
 use crate::model::amm::{MechanicalModel, influence};
-use crate::model::basis::{ShapeFunctions, clamped_link_chain};
-use crate::model::{BasisSpec, Measurement, ModelError, Robot};
+use crate::model::basis::ShapeFunctions;
+use crate::model::{Measurement, ModelError, Robot};
 
 /// Noise assumptions of the payload EKF.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -181,19 +184,7 @@ impl PayloadEkf {
                 reason: "the EKF needs at least one sensor".into(),
             });
         }
-        let spec = robot.spec();
-        let basis = match spec.basis {
-            BasisSpec::Tmm { sweep_limit_hz } => {
-                let chain = clamped_link_chain(robot.link(), robot.tip())?;
-                let w = chain
-                    .natural_frequencies(spec.beam_modes, std::f64::consts::TAU * sweep_limit_hz)?;
-                ShapeFunctions::tmm(&chain, &w)?
-            }
-            BasisSpec::Polynomial { series_length, .. } => ShapeFunctions::Polynomial {
-                length_m: robot.link().length_m,
-                count: series_length,
-            },
-        };
+        let (basis, _) = ShapeFunctions::for_robot(robot)?;
         let mech = MechanicalModel::assemble(robot, &basis);
         let dof = mech.dof();
         let (b_tip, _, _) = influence(mech.rigid, &basis, robot.link().length_m);
@@ -445,32 +436,11 @@ impl StateObserver for PayloadEkf {
                 "innovation covariance lost definiteness".into(),
             ));
         }
-        for i in 0..nx {
-            for j in 0..self.pcol.len() {
-                self.pcol[j] = self.pht[(i, j)];
-            }
-            cholesky_solve_in_place(&self.s, &mut self.pcol);
-            for j in 0..self.pcol.len() {
-                self.gain[(i, j)] = self.pcol[j];
-            }
-        }
+        gain_from_factor(&self.pht, &self.s, &mut self.gain, &mut self.pcol);
         self.xi.gemv(1.0, &self.gain, &self.residual, 1.0);
         self.xi[2 * d] = self.xi[2 * d].clamp(0.0, self.model.mass_max);
         // P = P⁻ − L·(P⁻Hᵀ)ᵀ, symmetrised.
-        let p_out = self.gain.ncols();
-        for i in 0..nx {
-            for j in i..nx {
-                let mut a = self.p[(i, j)];
-                let mut b = self.p[(j, i)];
-                for k in 0..p_out {
-                    a -= self.gain[(i, k)] * self.pht[(j, k)];
-                    b -= self.gain[(j, k)] * self.pht[(i, k)];
-                }
-                let v = 0.5 * (a + b);
-                self.p[(i, j)] = v;
-                self.p[(j, i)] = v;
-            }
-        }
+        covariance_update_in_place(&mut self.p, &self.gain, &self.pht);
         self.last_u = u;
         Ok(())
     }

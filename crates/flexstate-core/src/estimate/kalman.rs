@@ -126,6 +126,47 @@ pub(crate) fn mul_into(out: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f64
     }
 }
 
+/// Kalman gain L = PHᵀ·S⁻¹, row by row, from the Cholesky factor of S (`cholesky_in_place`);
+/// `col` is scratch of the output count.
+pub(crate) fn gain_from_factor(
+    pht: &DMatrix<f64>,
+    s_factor: &DMatrix<f64>,
+    gain: &mut DMatrix<f64>,
+    col: &mut DVector<f64>,
+) {
+    for i in 0..gain.nrows() {
+        for j in 0..col.len() {
+            col[j] = pht[(i, j)];
+        }
+        cholesky_solve_in_place(s_factor, col);
+        for j in 0..col.len() {
+            gain[(i, j)] = col[j];
+        }
+    }
+}
+
+/// P ← P − L·(PHᵀ)ᵀ (the a-priori P in `p` on entry), kept exactly symmetric.
+pub(crate) fn covariance_update_in_place(
+    p: &mut DMatrix<f64>,
+    gain: &DMatrix<f64>,
+    pht: &DMatrix<f64>,
+) {
+    let (n, m) = (p.nrows(), gain.ncols());
+    for i in 0..n {
+        for j in i..n {
+            let mut a = p[(i, j)];
+            let mut b = p[(j, i)];
+            for k in 0..m {
+                a -= gain[(i, k)] * pht[(j, k)];
+                b -= gain[(j, k)] * pht[(i, k)];
+            }
+            let v = 0.5 * (a + b);
+            p[(i, j)] = v;
+            p[(j, i)] = v;
+        }
+    }
+}
+
 /// In-place Cholesky S = L·Lᵀ (lower triangle of `s` overwritten); false if not PD.
 pub(crate) fn cholesky_in_place(s: &mut DMatrix<f64>) -> bool {
     let n = s.nrows();
@@ -187,15 +228,7 @@ impl StateObserver for KalmanFilter {
                 "innovation covariance lost definiteness".into(),
             ));
         }
-        for i in 0..self.gain.nrows() {
-            for j in 0..self.col.len() {
-                self.col[j] = self.mct[(i, j)];
-            }
-            cholesky_solve_in_place(&self.s, &mut self.col);
-            for j in 0..self.col.len() {
-                self.gain[(i, j)] = self.col[j];
-            }
-        }
+        gain_from_factor(&self.mct, &self.s, &mut self.gain, &mut self.col);
         // Update.
         self.y_hat.gemv(1.0, &self.c, &self.zbar, 0.0);
         self.y_hat.axpy(u, &self.d, 1.0);
@@ -209,22 +242,8 @@ impl StateObserver for KalmanFilter {
         self.z.copy_from(&self.zbar);
         self.z.gemv(1.0, &self.gain, &self.residual, 1.0);
         // P = M − L·(M·Cᵀ)ᵀ = M − L·S·Lᵀ, kept symmetric.
-        let (n, p) = (self.p.nrows(), self.gain.ncols());
-        for i in 0..n {
-            for j in i..n {
-                let mut v = self.m[(i, j)];
-                for k in 0..p {
-                    v -= self.gain[(i, k)] * self.mct[(j, k)];
-                }
-                let w = self.m[(j, i)]
-                    - (0..p)
-                        .map(|k| self.gain[(j, k)] * self.mct[(i, k)])
-                        .sum::<f64>();
-                let sym = 0.5 * (v + w);
-                self.p[(i, j)] = sym;
-                self.p[(j, i)] = sym;
-            }
-        }
+        self.p.copy_from(&self.m);
+        covariance_update_in_place(&mut self.p, &self.gain, &self.mct);
         self.last_u = u;
         Ok(())
     }

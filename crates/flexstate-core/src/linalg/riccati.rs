@@ -91,14 +91,19 @@ fn signed(l: Complex<f64>) -> (f64, char, f64, f64) {
     )
 }
 
-/// PBH test: rank [A − λI, B] = n for every eigenvalue with |λ| ≥ 1 − margin (controllable
-/// side), or rank [A − λI; Q] = n (observable side, `transpose`).
-fn pbh_fails(a: &DMatrix<f64>, m: &DMatrix<f64>, transpose: bool) -> Option<Complex<f64>> {
+/// PBH test: the first eigenvalue λ of A that `critical` selects (on or outside the
+/// stability boundary) with rank [A − λI, M] < n (controllability side) or, with `transpose`,
+/// rank [A − λI; M] < n (observability side).
+fn pbh_fails(
+    a: &DMatrix<f64>,
+    m: &DMatrix<f64>,
+    transpose: bool,
+    critical: impl Fn(Complex<f64>) -> bool,
+) -> Option<Complex<f64>> {
     let n = a.nrows();
-    let eig = a.complex_eigenvalues();
     let scale = a.norm().max(m.norm()).max(1.0);
-    for l in eig.iter() {
-        if l.norm() < 1.0 - 1e-10 {
+    for l in a.complex_eigenvalues().iter() {
+        if !critical(*l) {
             continue;
         }
         let ac: DMatrix<Complex<f64>> =
@@ -115,13 +120,21 @@ fn pbh_fails(a: &DMatrix<f64>, m: &DMatrix<f64>, transpose: bool) -> Option<Comp
             s.view_mut((0, n), (n, mc.ncols())).copy_from(&mc);
             s
         };
-        let sv = stacked.singular_values();
-        let smallest = sv.iter().copied().fold(f64::INFINITY, f64::min);
+        let smallest = stacked
+            .singular_values()
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min);
         if smallest <= 1e-10 * scale {
             return Some(*l);
         }
     }
     None
+}
+
+/// Discrete critical eigenvalues: |λ| ≥ 1.
+fn outside_unit_disc(l: Complex<f64>) -> bool {
+    l.norm() >= 1.0 - 1e-10
 }
 
 /// Solves the DARE for (A, B, Q, R); see the module docs.
@@ -166,11 +179,11 @@ pub fn dare(
         .clone()
         .cholesky()
         .ok_or_else(|| RiccatiError::Invalid("R must be symmetric positive definite".into()))?;
-    if let Some(l) = pbh_fails(a, b, false) {
+    if let Some(l) = pbh_fails(a, b, false, outside_unit_disc) {
         let (re, sign, im, abs) = signed(l);
         return Err(RiccatiError::NotStabilisable { re, sign, im, abs });
     }
-    if let Some(l) = pbh_fails(a, q, true) {
+    if let Some(l) = pbh_fails(a, q, true, outside_unit_disc) {
         let (re, sign, im, abs) = signed(l);
         return Err(RiccatiError::NotDetectable { re, sign, im, abs });
     }
@@ -264,47 +277,6 @@ pub struct CareSolution {
     pub iterations: usize,
 }
 
-/// PBH test for the continuous case: eigenvalues with Re λ ≥ 0.
-fn pbh_fails_continuous(
-    a: &DMatrix<f64>,
-    m: &DMatrix<f64>,
-    transpose: bool,
-) -> Option<Complex<f64>> {
-    // Map to the discrete test through λ ↦ e^{λ}: |e^{λ}| ≥ 1 ⇔ Re λ ≥ 0, and the rank of
-    // [A − λI, B] is what matters, so test at the continuous eigenvalues directly.
-    let n = a.nrows();
-    let scale = a.norm().max(m.norm()).max(1.0);
-    for l in a.complex_eigenvalues().iter() {
-        if l.re < -1e-10 * scale {
-            continue;
-        }
-        let ac: DMatrix<Complex<f64>> =
-            a.map(|x| Complex::new(x, 0.0)) - DMatrix::identity(n, n) * *l;
-        let mc = m.map(|x| Complex::new(x, 0.0));
-        let stacked = if transpose {
-            let mut s = DMatrix::zeros(n + mc.nrows(), n);
-            s.view_mut((0, 0), (n, n)).copy_from(&ac);
-            s.view_mut((n, 0), (mc.nrows(), n)).copy_from(&mc);
-            s
-        } else {
-            let mut s = DMatrix::zeros(n, n + mc.ncols());
-            s.view_mut((0, 0), (n, n)).copy_from(&ac);
-            s.view_mut((0, n), (n, mc.ncols())).copy_from(&mc);
-            s
-        };
-        if stacked
-            .singular_values()
-            .iter()
-            .copied()
-            .fold(f64::INFINITY, f64::min)
-            <= 1e-10 * scale
-        {
-            return Some(*l);
-        }
-    }
-    None
-}
-
 /// Solves the CARE for (A, B, Q, R); see the module docs.
 pub fn care(
     a: &DMatrix<f64>,
@@ -330,11 +302,13 @@ pub fn care(
         .clone()
         .cholesky()
         .ok_or_else(|| RiccatiError::Invalid("R must be symmetric positive definite".into()))?;
-    if let Some(l) = pbh_fails_continuous(a, b, false) {
+    let scale = a.norm().max(1.0);
+    let right_half_plane = |l: Complex<f64>| l.re >= -1e-10 * scale;
+    if let Some(l) = pbh_fails(a, b, false, right_half_plane) {
         let (re, sign, im, abs) = signed(l);
         return Err(RiccatiError::NotStabilisable { re, sign, im, abs });
     }
-    if let Some(l) = pbh_fails_continuous(a, q, true) {
+    if let Some(l) = pbh_fails(a, q, true, right_half_plane) {
         let (re, sign, im, abs) = signed(l);
         return Err(RiccatiError::NotDetectable { re, sign, im, abs });
     }

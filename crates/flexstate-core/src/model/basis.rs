@@ -12,7 +12,7 @@
 //! quantities do not depend on it.
 
 use super::error::{ModelError, Result};
-use super::robot::{LinkSpec, TipSpec};
+use super::robot::{BasisSpec, LinkSpec, Robot, TipSpec};
 use super::tmm::{BeamSegment, Boundary, Chain, Element, ModeShape};
 use crate::linalg::GaussLegendre;
 
@@ -73,6 +73,23 @@ pub fn clamped_link_chain(link: &LinkSpec, tip: &TipSpec) -> Result<Chain> {
 }
 
 impl ShapeFunctions {
+    /// The shape functions a robot's description asks for, with the TMM frequencies of its
+    /// clamped link (rad/s; computed for both bases, since reports show them).
+    pub fn for_robot(robot: &Robot) -> Result<(Self, Vec<f64>)> {
+        let spec = robot.spec();
+        let chain = clamped_link_chain(robot.link(), robot.tip())?;
+        let limit = std::f64::consts::TAU * spec.basis.sweep_limit_hz();
+        let clamped = chain.natural_frequencies(spec.beam_modes, limit)?;
+        let basis = match spec.basis {
+            BasisSpec::Tmm { .. } => Self::tmm(&chain, &clamped)?,
+            BasisSpec::Polynomial { series_length, .. } => ShapeFunctions::Polynomial {
+                length_m: robot.link().length_m,
+                count: series_length,
+            },
+        };
+        Ok((basis, clamped))
+    }
+
     /// TMM shapes at the given clamped-link natural frequencies (rad/s).
     pub fn tmm(chain: &Chain, frequencies_rad_s: &[f64]) -> Result<Self> {
         let length_m = chain.length_m();

@@ -19,9 +19,9 @@ use std::f64::consts::TAU;
 use nalgebra::{Complex, DMatrix, DVector, Schur, SymmetricEigen};
 
 use super::amm::{MechanicalModel, RigidCoordinate};
-use super::basis::{ShapeFunctions, clamped_link_chain};
+use super::basis::ShapeFunctions;
 use super::error::{ModelError, Result};
-use super::robot::{BasisSpec, Robot};
+use super::robot::Robot;
 
 /// What dominates a mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -192,16 +192,7 @@ impl ModalModel {
     /// modal transformation, state space and labels.
     pub fn new(robot: &Robot) -> Result<Self> {
         let spec = robot.spec();
-        let chain = clamped_link_chain(robot.link(), robot.tip())?;
-        let limit = TAU * spec.basis.sweep_limit_hz();
-        let clamped_rad_s = chain.natural_frequencies(spec.beam_modes, limit)?;
-        let basis = match spec.basis {
-            BasisSpec::Tmm { .. } => ShapeFunctions::tmm(&chain, &clamped_rad_s)?,
-            BasisSpec::Polynomial { series_length, .. } => ShapeFunctions::Polynomial {
-                length_m: robot.link().length_m,
-                count: series_length,
-            },
-        };
+        let (basis, clamped_rad_s) = ShapeFunctions::for_robot(robot)?;
         let mechanical = MechanicalModel::assemble(robot, &basis);
         let finite = |m: &DMatrix<f64>| m.iter().all(|x| x.is_finite());
         if !(finite(&mechanical.mass)

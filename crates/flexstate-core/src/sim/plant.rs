@@ -15,8 +15,8 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::linalg::zoh;
 use crate::model::amm::{MechanicalModel, influence};
-use crate::model::basis::{ShapeFunctions, clamped_link_chain};
-use crate::model::{BasisSpec, Measurement, ModelError, Robot, SensorKind, SensorSpec};
+use crate::model::basis::ShapeFunctions;
+use crate::model::{Measurement, ModelError, Robot, SensorKind, SensorSpec};
 
 /// How measurements are corrupted.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -80,19 +80,7 @@ impl Plant {
                 allowed: "a positive number".into(),
             });
         }
-        let spec = robot.spec();
-        let basis = match spec.basis {
-            BasisSpec::Tmm { sweep_limit_hz } => {
-                let chain = clamped_link_chain(robot.link(), robot.tip())?;
-                let w = chain
-                    .natural_frequencies(spec.beam_modes, std::f64::consts::TAU * sweep_limit_hz)?;
-                ShapeFunctions::tmm(&chain, &w)?
-            }
-            BasisSpec::Polynomial { series_length, .. } => ShapeFunctions::Polynomial {
-                length_m: robot.link().length_m,
-                count: series_length,
-            },
-        };
+        let (basis, _) = ShapeFunctions::for_robot(robot)?;
         let mech = MechanicalModel::assemble(robot, &basis);
         let n = 2 * mech.dof();
         let mut plant = Self {
