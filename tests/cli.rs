@@ -392,35 +392,42 @@ mod simulate {
         serde_json::from_str(&stdout(&o)).expect("valid JSON")
     }
 
-    fn rms_errors(v: &Value) -> Vec<f64> {
+    fn rms_error(v: &Value, name: &str) -> f64 {
         v["estimators"]
             .as_array()
             .unwrap()
             .iter()
-            .map(|e| e["tip_rms_error_m"].as_f64().unwrap())
-            .collect()
+            .find(|e| e["name"] == name)
+            .unwrap_or_else(|| panic!("no estimator {name}"))["tip_rms_error_m"]
+            .as_f64()
+            .unwrap()
     }
 
     #[test]
     fn wrong_payload_models_track_the_tip_far_worse_and_sliding_mode_does_not_help() {
-        // §5.5.2 / Figure 63: every single-model observer degrades with payload error.
-        let good = rms_errors(&run("examples/scenarios/observers-correct-model.toml"));
-        let heavy = rms_errors(&run("examples/scenarios/observers-heavy-model.toml"));
-        let light = rms_errors(&run("examples/scenarios/observers-light-model.toml"));
-        for (i, g) in good.iter().enumerate() {
-            assert!(
-                heavy[i] > 10.0 * g && light[i] > 10.0 * g,
-                "estimator {i}: {g} vs {} / {}",
-                heavy[i],
-                light[i]
-            );
+        // §5.5.2 / Figure 63: every single-model observer degrades with payload error, and the
+        // sliding-mode observers are no better than the Kalman filter.
+        let good = run("examples/scenarios/observers-correct-model.toml");
+        let heavy = run("examples/scenarios/observers-heavy-model.toml");
+        let light = run("examples/scenarios/observers-light-model.toml");
+        let names = [
+            "luenberger",
+            "kalman",
+            "sliding-mode",
+            "sliding-mode (boundary)",
+        ];
+        for name in names {
+            let g = rms_error(&good, name);
+            assert!(g < 1e-4, "{name}: correct model error {g} m");
+            for wrong in [&heavy, &light] {
+                assert!(rms_error(wrong, name) > 100.0 * g, "{name}");
+            }
         }
-        // The sliding-mode observers are no better than the Kalman filter under model error.
-        for errors in [&heavy, &light] {
-            assert!(
-                errors[1] > 0.95 * errors[0] && errors[2] > 0.95 * errors[0],
-                "{errors:?}"
-            );
+        for wrong in [&heavy, &light] {
+            let kalman = rms_error(wrong, "kalman");
+            for name in ["sliding-mode", "sliding-mode (boundary)"] {
+                assert!(rms_error(wrong, name) > 0.99 * kalman, "{name} vs kalman");
+            }
         }
     }
 
@@ -475,11 +482,11 @@ mod simulate {
         let header = lines.next().unwrap();
         assert!(
             header.starts_with(
-                "t_s,reference,command,tip_true_m,tip_acceleration_m_s2,payload_kg,tip_est_kalman"
+                "t_s,reference,command,tip_true_m,tip_acceleration_m_s2,payload_kg,tip_est_luenberger,tip_est_kalman"
             ),
             "{header}"
         );
-        assert_eq!(header.split(',').count(), 9);
+        assert_eq!(header.split(',').count(), 10);
         assert_eq!(lines.count(), 8335);
     }
 
@@ -501,7 +508,7 @@ mod simulate {
             (
                 "observer = \"kalman\"",
                 "observer = \"magic\"",
-                "estimators[0].observer",
+                "estimators[1].observer",
             ),
             ("tip_mass_kg = 0.281", "tip_mass_kg = -1.0", "tip.mass_kg"),
             (

@@ -802,6 +802,37 @@ mod tests {
     }
 
     #[test]
+    fn a_zvd_shaper_on_the_first_beam_mode_cuts_residual_vibration() {
+        use crate::control::ShaperKind;
+        let plain = table8_run(
+            0.281,
+            &[("k".into(), 0.281, kalman())],
+            false,
+            Controller::OpenLoop,
+        );
+        let m = ModalModel::new(&plain.truth).unwrap();
+        let beam1 = m.frequencies()[0];
+        let mut shaped = plain.clone();
+        shaped.shaper = Some(
+            InputShaper::new(
+                ShaperKind::Zvd,
+                std::f64::consts::TAU * beam1.undamped_hz,
+                beam1.damping_ratio.unwrap(),
+            )
+            .unwrap(),
+        );
+        let a = run(&plain).unwrap();
+        let b = run(&shaped).unwrap();
+        let resid = |r: &RunResult| r.moves[0].residual_vibration_rms_m_s2;
+        assert!(
+            resid(&b) < 0.2 * resid(&a),
+            "{} vs {}",
+            resid(&b),
+            resid(&a)
+        );
+    }
+
+    #[test]
     fn wrong_payload_models_track_the_tip_worse() {
         let spec = table8_run(
             0.281,
