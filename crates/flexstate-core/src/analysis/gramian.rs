@@ -70,7 +70,19 @@ pub struct Gramian {
 pub struct GramianSolver {
     kind: GramianKind,
     a: DMatrix<f64>,
-    lyapunov: Option<LyapunovSolver>,
+    method: Method,
+}
+
+/// How the gramian is computed.
+#[derive(Debug, Clone)]
+enum Method {
+    /// Solve the Lyapunov or Stein equation (infinite horizon).
+    Equation(LyapunovSolver),
+    /// Sum `samples` terms by doubling (finite horizon).
+    FiniteSum {
+        /// Number of terms.
+        samples: usize,
+    },
 }
 
 /// Largest finite horizon, samples.
@@ -110,7 +122,7 @@ impl GramianSolver {
                 Ok(Self {
                     kind,
                     a: a_c.clone(),
-                    lyapunov: Some(LyapunovSolver::new(LyapunovKind::Continuous, a_c)?),
+                    method: Method::Equation(LyapunovSolver::new(LyapunovKind::Continuous, a_c)?),
                 })
             }
             GramianKind::Discrete { sample_rate_hz } => {
@@ -132,7 +144,7 @@ impl GramianSolver {
                 let ad = zoh(a_c, &DMatrix::zeros(a_c.nrows(), 1), dt).0;
                 Ok(Self {
                     kind,
-                    lyapunov: Some(LyapunovSolver::new(LyapunovKind::Discrete, &ad)?),
+                    method: Method::Equation(LyapunovSolver::new(LyapunovKind::Discrete, &ad)?),
                     a: ad,
                 })
             }
@@ -151,7 +163,7 @@ impl GramianSolver {
                 Ok(Self {
                     kind,
                     a: ad,
-                    lyapunov: None,
+                    method: Method::FiniteSum { samples },
                 })
             }
         }
@@ -187,29 +199,20 @@ impl GramianSolver {
             }
             None => c.transpose() * c,
         };
-        match (&self.lyapunov, self.kind) {
-            (Some(solver), _) => {
+        match &self.method {
+            Method::Equation(solver) => {
                 let s = solver.solve(&q)?;
                 Ok(Gramian {
                     w: s.x,
                     residual: s.residual,
                 })
             }
-            (None, GramianKind::FiniteHorizon { samples, .. }) => Ok(Gramian {
-                w: finite_sum(&self.a, &q, samples),
+            Method::FiniteSum { samples } => Ok(Gramian {
+                w: finite_sum(&self.a, &q, *samples),
                 residual: 0.0,
             }),
-            (None, _) => unreachable_kind(),
         }
     }
-}
-
-#[cold]
-fn unreachable_kind() -> Result<Gramian> {
-    Err(AnalysisError::invalid(
-        "gramian",
-        "internal: no solver for this kind",
-    ))
 }
 
 /// Σ_{i=0}^{count−1} (A^i)ᵀ Q A^i by binary doubling: O(log count) products.

@@ -331,32 +331,30 @@ fn build_estimator(
         .map_err(riccati)
     };
     let start = run.motion.at(0.0).0;
-    if let ObserverDesign::PayloadEkf {
-        input_std,
-        mass_std_per_sqrt_s,
-        initial_mass_std_kg,
-    } = &spec.design
-    {
-        let noise = EkfNoise {
-            input_std: *input_std,
-            mass_std_per_sqrt_s: *mass_std_per_sqrt_s,
-            initial_mass_std_kg: *initial_mass_std_kg,
-        };
-        let ekf = PayloadEkf::new(&spec.model, run.sample_rate_hz, noise, start)
-            .map_err(|e| invalid(field("design"), e.to_string()))?;
-        return Ok((
-            Estimator {
-                filter: Filter::Ekf(Box::new(ekf)),
-                rejected: 0,
-                sum2: 0.0,
-                peak: 0.0,
-            },
-            modal,
-            dm,
-        ));
-    }
     let mut observer = match &spec.design {
-        ObserverDesign::PayloadEkf { .. } => unreachable_design(),
+        ObserverDesign::PayloadEkf {
+            input_std,
+            mass_std_per_sqrt_s,
+            initial_mass_std_kg,
+        } => {
+            let noise = EkfNoise {
+                input_std: *input_std,
+                mass_std_per_sqrt_s: *mass_std_per_sqrt_s,
+                initial_mass_std_kg: *initial_mass_std_kg,
+            };
+            let ekf = PayloadEkf::new(&spec.model, run.sample_rate_hz, noise, start)
+                .map_err(|e| invalid(field("design"), e.to_string()))?;
+            return Ok((
+                Estimator {
+                    filter: Filter::Ekf(Box::new(ekf)),
+                    rejected: 0,
+                    sum2: 0.0,
+                    peak: 0.0,
+                },
+                modal,
+                dm,
+            ));
+        }
         ObserverDesign::Kalman {
             input_std,
             state_variance,
@@ -428,18 +426,6 @@ fn build_estimator(
         modal,
         dm,
     ))
-}
-
-/// The EKF arm returns early above; this keeps the match exhaustive without a panic.
-fn unreachable_design() -> Result<LinearObserver, crate::estimate::ObserverError> {
-    Err(crate::estimate::ObserverError::Dimension(
-        "internal: EKF handled separately".into(),
-    ))
-}
-
-/// Never reached: `run` refuses an EKF as the LQR's estimator before the loop.
-fn unreachable_ekf_control(z: &mut DVector<f64>) {
-    z.fill(0.0);
 }
 
 /// Modal equilibrium for a constant input u: η = Ω⁻²ΦᵀQ·u, η̇ = 0 (zero for a rigid mode).
@@ -562,9 +548,9 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
         let u = match (&spec.controller, &lqr_gain) {
             (Controller::Lqr { .. }, Some(kvec)) => {
                 let z_ref = modal_equilibrium(&models[ctrl_index].0, r);
-                match &estimators[ctrl_index].filter {
-                    Filter::Linear(o, _) => o.predict(&mut z_pred),
-                    Filter::Ekf(_) => unreachable_ekf_control(&mut z_pred),
+                // `run` refused an EKF as the LQR's estimator before the loop.
+                if let Filter::Linear(o, _) = &estimators[ctrl_index].filter {
+                    o.predict(&mut z_pred);
                 }
                 r - kvec.dot(&(&z_pred - z_ref))
             }
