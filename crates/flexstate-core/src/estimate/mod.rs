@@ -13,8 +13,12 @@
 //!
 //! - [`ekf`]: the extended Kalman filter estimating the payload jointly with the state.
 //!
-//! All observers implement [`StateObserver`]. Later work adds the multiple-model bank.
+//! - [`bank`]: a first multiple-model adaptive estimator (output-residual sub-estimators,
+//!   switching and weighted averaging) — the start of issue 5.
+//!
+//! All observers implement [`StateObserver`].
 
+pub mod bank;
 pub mod design;
 pub mod ekf;
 pub mod kalman;

@@ -391,6 +391,20 @@ impl ModalModel {
         c.transpose() * &self.phi
     }
 
+    /// Modal equilibrium for a constant input u: η = Ω⁻²ΦᵀQ·u, η̇ = 0 (η = 0 for a
+    /// rigid-body mode, which has no equilibrium).
+    pub fn equilibrium(&self, u: f64) -> DVector<f64> {
+        let n = self.modes();
+        let mut z = DVector::zeros(2 * n);
+        for i in 0..n {
+            let w2 = self.omega_sq[i];
+            if w2 > 0.0 {
+                z[i] = self.modal_input[i] * u / w2;
+            }
+        }
+        z
+    }
+
     /// Length of the link, m.
     pub fn link_length_m(&self) -> f64 {
         self.basis.length_m()

@@ -411,7 +411,7 @@ fn build_estimator(
     }
     .map_err(|e| invalid(field("design"), e.to_string()))?;
     // Start from the static equilibrium of the start position.
-    let z0 = modal_equilibrium(&modal, start);
+    let z0 = modal.equilibrium(start);
     observer
         .reset(&z0, start)
         .map_err(|e| invalid(field("model"), e.to_string()))?;
@@ -426,19 +426,6 @@ fn build_estimator(
         modal,
         dm,
     ))
-}
-
-/// Modal equilibrium for a constant input u: η = Ω⁻²ΦᵀQ·u, η̇ = 0 (zero for a rigid mode).
-pub fn modal_equilibrium(model: &ModalModel, u: f64) -> DVector<f64> {
-    let n = model.modes();
-    let mut z = DVector::zeros(2 * n);
-    for i in 0..n {
-        let w2 = model.omega_sq()[i];
-        if w2 > 0.0 {
-            z[i] = model.modal_input()[i] * u / w2;
-        }
-    }
-    z
 }
 
 /// Runs the scenario.
@@ -547,7 +534,7 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
         let r = reference(t);
         let u = match (&spec.controller, &lqr_gain) {
             (Controller::Lqr { .. }, Some(kvec)) => {
-                let z_ref = modal_equilibrium(&models[ctrl_index].0, r);
+                let z_ref = models[ctrl_index].0.equilibrium(r);
                 // `run` refused an EKF as the LQR's estimator before the loop.
                 if let Filter::Linear(o, _) = &estimators[ctrl_index].filter {
                     o.predict(&mut z_pred);

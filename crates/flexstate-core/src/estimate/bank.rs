@@ -1,0 +1,545 @@
+//! A first multiple-model adaptive estimator (thesis Chapter VI, §6.4–6.6): a bank of
+//! output-residual sub-estimators over a grid of parameter candidates, switching (MMSAE) or
+//! weighted averaging (MMWAAE) of states and parameters.
+//!
+//! Each candidate model has a high/low-gain sub-estimator (§6.5.2.1, §6.6.1): a high-gain
+//! Kalman filter supplies the state, a low-gain one (the same design with the measurement
+//! noise inflated, so it follows the measurements only loosely and its residual reflects
+//! the model) scores the model by the low-passed, noise-normalised residual energy
+//! J_i = LPF_τ(Σ_s r_s²/σ_s²). The selected model is argmin J (switching, with hysteresis so
+//! near-equal models do not chatter); the weights are w_i ∝ exp(−ρ·(J_i/J_min − 1))
+//! (weighted averaging). The parameter estimate comes with its weighted spread, a coverage
+//! flag when the best candidate sits on the edge of the grid, and an excitation flag when
+//! the residuals are at the noise floor (J_max/J_min close to 1: nothing distinguishes the
+//! models, so the parameter estimate is held — the persistence-of-excitation problem of
+//! §6.8.1 reported, not hidden).
+//!
+//! `Bank::new` builds every model and gain and allocates every buffer; `step` allocates
+//! nothing. This is the plain scalar reference path; the state-estimate-difference and
+//! Bayesian sub-estimators, sensor-subset fault detection, gain scheduling, the moving bank
+//! and the vectorised hot path are later work.
+
+use nalgebra::DVector;
+
+use super::design::{KalmanDesign, NoiseModel};
+use super::observer::{LinearObserver, ObserverError, ObserverForm};
+use crate::model::{BeltSpec, DiscreteModel, DriveSpec, ModalModel, ModelError, Robot};
+
+/// Largest number of candidate models.
+pub const MAX_MODELS: usize = 100_000;
+
+/// A parameter the bank is uncertain about.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Parameter {
+    /// Tip payload, kg.
+    TipMassKg,
+    /// Cart damping, N·s/m (gantry).
+    CartDampingNsM,
+    /// Belt stiffness, N/m (gantry).
+    BeltStiffnessNM,
+    /// Structural damping γ, s.
+    StructuralDampingS,
+}
+
+impl Parameter {
+    /// Applies the value to a copy of the robot's description.
+    fn apply(self, robot: &Robot, value: f64) -> Result<Robot, ModelError> {
+        let mut s = robot.spec().clone();
+        match self {
+            Parameter::TipMassKg => s.tip.mass_kg = value,
+            Parameter::StructuralDampingS => s.link.structural_damping_s = value,
+            Parameter::CartDampingNsM | Parameter::BeltStiffnessNM => match &mut s.drive {
+                DriveSpec::Gantry {
+                    cart_damping_n_s_m,
+                    belt,
+                    ..
+                } => {
+                    if self == Parameter::CartDampingNsM {
+                        *cart_damping_n_s_m = value;
+                    } else {
+                        *belt = BeltSpec::Stiffness {
+                            stiffness_n_m: value,
+                        };
+                    }
+                }
+                DriveSpec::Rotary { .. } => {
+                    return Err(ModelError::Inconsistent {
+                        field: "bank.axes".into(),
+                        reason: "cart damping and belt stiffness exist only on a gantry".into(),
+                    });
+                }
+            },
+        }
+        Robot::new(s)
+    }
+}
+
+/// One uncertain parameter and its candidate values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Axis {
+    /// Which parameter.
+    pub parameter: Parameter,
+    /// Candidate values (ascending).
+    pub values: Vec<f64>,
+}
+
+/// How states and parameters are combined.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Selection {
+    /// The best model's state and parameters (MMSAE); switch only when another model's score
+    /// is below `(1 − hysteresis)` of the current one.
+    Switching {
+        /// Relative hysteresis, 0 ≤ h < 1.
+        hysteresis: f64,
+    },
+    /// Weighted averages (MMWAAE).
+    WeightedAverage,
+}
+
+/// Everything that defines a bank.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BankSpec {
+    /// 1 to 3 axes; the candidates are their grid.
+    pub axes: Vec<Axis>,
+    /// High-gain (state) Kalman design.
+    pub high_gain: NoiseModel,
+    /// Measurement-noise inflation of the low-gain (scoring) filter (≥ 1).
+    pub low_gain_noise_factor: f64,
+    /// Low-pass time constant of the scores, s (thesis: 1 s).
+    pub weight_time_constant_s: f64,
+    /// ρ of the weights w ∝ exp(−ρ(J/J_min − 1)).
+    pub weight_sharpness: f64,
+    /// Selection rule.
+    pub selection: Selection,
+    /// Below this J_max/J_min − 1 the residuals are noise: parameters are held.
+    pub excitation_threshold: f64,
+}
+
+/// What the bank reports per sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BankEstimate {
+    /// State estimate (of the selected model, or weighted).
+    pub state: DVector<f64>,
+    /// Parameter estimate per axis.
+    pub parameters: Vec<f64>,
+    /// Weighted standard deviation of each parameter over the candidates.
+    pub spread: Vec<f64>,
+    /// Normalised weights per candidate.
+    pub weights: DVector<f64>,
+    /// Index of the selected (best) candidate.
+    pub selected: usize,
+    /// The best candidate is on the edge of the grid along some axis.
+    pub at_grid_edge: bool,
+    /// Residuals are at the noise floor: the parameter estimate is held.
+    pub low_excitation: bool,
+}
+
+struct Candidate {
+    high: LinearObserver,
+    low: LinearObserver,
+    score: f64,
+}
+
+/// The estimator bank.
+pub struct Bank {
+    candidates: Vec<Candidate>,
+    /// `[candidate][axis]` parameter values.
+    grid: Vec<Vec<f64>>,
+    /// `[candidate][axis]` index along each axis.
+    grid_index: Vec<Vec<usize>>,
+    axis_len: Vec<usize>,
+    inv_noise_var: Vec<f64>,
+    alpha: f64,
+    spec: BankSpec,
+    selected: usize,
+    held_parameters: Vec<f64>,
+    samples: u64,
+}
+
+impl std::fmt::Debug for Bank {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Bank")
+            .field("models", &self.candidates.len())
+            .field("selected", &self.selected)
+            .finish_non_exhaustive()
+    }
+}
+
+fn invalid(field: &str, reason: impl Into<String>) -> ModelError {
+    ModelError::Inconsistent {
+        field: field.into(),
+        reason: reason.into(),
+    }
+}
+
+impl Bank {
+    /// Builds every candidate model and its two filters for `robot` (its sensors are the
+    /// bank's outputs) at `sample_rate_hz`, starting at rest at input `u0`.
+    pub fn new(
+        robot: &Robot,
+        spec: BankSpec,
+        sample_rate_hz: f64,
+        u0: f64,
+    ) -> Result<Self, ModelError> {
+        if spec.axes.is_empty() || spec.axes.len() > 3 {
+            return Err(invalid(
+                "bank.axes",
+                format!("{} axes given: allowed 1..=3", spec.axes.len()),
+            ));
+        }
+        let mut total: usize = 1;
+        for (i, a) in spec.axes.iter().enumerate() {
+            if a.values.is_empty() || a.values.iter().any(|v| !v.is_finite()) {
+                return Err(invalid(
+                    &format!("bank.axes[{i}].values"),
+                    "needs finite candidate values",
+                ));
+            }
+            total = total
+                .checked_mul(a.values.len())
+                .filter(|t| *t <= MAX_MODELS)
+                .ok_or_else(|| {
+                    invalid("bank.axes", format!("the grid exceeds {MAX_MODELS} models"))
+                })?;
+        }
+        if !(spec.low_gain_noise_factor.is_finite() && spec.low_gain_noise_factor >= 1.0) {
+            return Err(invalid("bank.low_gain_noise_factor", "must be ≥ 1"));
+        }
+        if !(spec.weight_time_constant_s.is_finite() && spec.weight_time_constant_s > 0.0) {
+            return Err(invalid("bank.weight_time_constant_s", "must be positive"));
+        }
+        if !(spec.weight_sharpness.is_finite() && spec.weight_sharpness > 0.0) {
+            return Err(invalid("bank.weight_sharpness", "must be positive"));
+        }
+        if let Selection::Switching { hysteresis } = spec.selection
+            && !(0.0..1.0).contains(&hysteresis)
+        {
+            return Err(invalid("bank.hysteresis", "allowed [0, 1)"));
+        }
+        if robot.sensors().is_empty() {
+            return Err(invalid("sensors", "a bank needs at least one sensor"));
+        }
+        let axis_len: Vec<usize> = spec.axes.iter().map(|a| a.values.len()).collect();
+        let mut candidates = Vec::with_capacity(total);
+        let mut grid = Vec::with_capacity(total);
+        let mut grid_index = Vec::with_capacity(total);
+        for flat in 0..total {
+            let mut rem = flat;
+            let mut values = Vec::with_capacity(spec.axes.len());
+            let mut index = Vec::with_capacity(spec.axes.len());
+            let mut model_robot = robot.clone();
+            for a in &spec.axes {
+                let k = rem % a.values.len();
+                rem /= a.values.len();
+                model_robot = a.parameter.apply(&model_robot, a.values[k])?;
+                values.push(a.values[k]);
+                index.push(k);
+            }
+            let modal = ModalModel::new(&model_robot)?;
+            let dm =
+                DiscreteModel::new(&modal, sample_rate_hz, modal.outputs(model_robot.sensors()))?;
+            let riccati = |e: crate::linalg::RiccatiError| invalid("bank.high_gain", e.to_string());
+            let high_gains = KalmanDesign {
+                noise: spec.high_gain.clone(),
+            }
+            .gains(&dm)
+            .map_err(riccati)?;
+            let mut inflated = dm.clone();
+            for d in inflated.outputs.noise_density.iter_mut() {
+                *d *= spec.low_gain_noise_factor.sqrt();
+            }
+            let low_gains = KalmanDesign {
+                noise: spec.high_gain.clone(),
+            }
+            .gains(&inflated)
+            .map_err(riccati)?;
+            let z0 = modal.equilibrium(u0);
+            let observer = |l| -> Result<LinearObserver, ModelError> {
+                let mut o = LinearObserver::new(&dm, l, ObserverForm::Current)
+                    .map_err(|e: ObserverError| invalid("bank", e.to_string()))?;
+                o.reset(&z0, u0)
+                    .map_err(|e| invalid("bank", e.to_string()))?;
+                Ok(o)
+            };
+            candidates.push(Candidate {
+                high: observer(high_gains.current)?,
+                low: observer(low_gains.current)?,
+                score: 0.0,
+            });
+            grid.push(values);
+            grid_index.push(index);
+        }
+        let inv_noise_var = robot
+            .sensors()
+            .iter()
+            .map(|s| 2.0 / (s.noise_density * s.noise_density * sample_rate_hz))
+            .collect();
+        let alpha = 1.0 - (-1.0 / (spec.weight_time_constant_s * sample_rate_hz)).exp();
+        let held_parameters = (0..spec.axes.len()).map(|a| grid[0][a]).collect();
+        Ok(Self {
+            candidates,
+            grid,
+            grid_index,
+            axis_len,
+            inv_noise_var,
+            alpha,
+            spec,
+            selected: 0,
+            held_parameters,
+            samples: 0,
+        })
+    }
+
+    /// Number of candidate models.
+    pub fn len(&self) -> usize {
+        self.candidates.len()
+    }
+
+    /// True if the bank has no models (never after `new`).
+    pub fn is_empty(&self) -> bool {
+        self.candidates.is_empty()
+    }
+
+    /// Parameter values of candidate `i`.
+    pub fn candidate(&self, i: usize) -> &[f64] {
+        &self.grid[i]
+    }
+
+    /// An estimate with buffers sized for this bank (allocate once, reuse every step).
+    pub fn new_estimate(&self) -> BankEstimate {
+        let n = self.candidates[0].high.state().len();
+        let axes = self.spec.axes.len();
+        BankEstimate {
+            state: DVector::zeros(n),
+            parameters: vec![0.0; axes],
+            spread: vec![0.0; axes],
+            weights: DVector::zeros(self.len()),
+            selected: 0,
+            at_grid_edge: false,
+            low_excitation: true,
+        }
+    }
+
+    /// Processes one sample; writes the result into `out` without allocating.
+    pub fn step(&mut self, u: f64, y: &[f64], out: &mut BankEstimate) -> Result<(), ObserverError> {
+        super::observer::check_sample(u, y, self.inv_noise_var.len())?;
+        for c in &mut self.candidates {
+            c.high.step(u, y)?;
+            c.low.step(u, y)?;
+            let e: f64 = c
+                .low
+                .residual()
+                .iter()
+                .zip(&self.inv_noise_var)
+                .map(|(r, w)| r * r * w)
+                .sum();
+            c.score += self.alpha * (e - c.score);
+        }
+        self.samples += 1;
+        let (mut best, mut j_min, mut j_max) = (0, f64::INFINITY, 0.0f64);
+        for (i, c) in self.candidates.iter().enumerate() {
+            if c.score < j_min {
+                j_min = c.score;
+                best = i;
+            }
+            j_max = j_max.max(c.score);
+        }
+        let j_min = j_min.max(f64::MIN_POSITIVE);
+        // Switching with hysteresis.
+        if let Selection::Switching { hysteresis } = self.spec.selection {
+            if self.candidates[best].score
+                < (1.0 - hysteresis) * self.candidates[self.selected].score
+                || self.samples == 1
+            {
+                self.selected = best;
+            }
+        } else {
+            self.selected = best;
+        }
+        // Weights.
+        let mut total = 0.0;
+        for (w, c) in out.weights.iter_mut().zip(&self.candidates) {
+            *w = (-self.spec.weight_sharpness * (c.score / j_min - 1.0)).exp();
+            total += *w;
+        }
+        out.weights /= total;
+        out.selected = self.selected;
+        match self.spec.selection {
+            Selection::Switching { .. } => out
+                .state
+                .copy_from(self.candidates[self.selected].high.state()),
+            Selection::WeightedAverage => {
+                out.state.fill(0.0);
+                for (w, c) in out.weights.iter().zip(&self.candidates) {
+                    out.state.axpy(*w, c.high.state(), 1.0);
+                }
+            }
+        }
+        out.low_excitation = j_max / j_min - 1.0 < self.spec.excitation_threshold;
+        for a in 0..self.spec.axes.len() {
+            let (mean, var) = match self.spec.selection {
+                Selection::Switching { .. } => (self.grid[self.selected][a], 0.0),
+                Selection::WeightedAverage => {
+                    let mean: f64 = out
+                        .weights
+                        .iter()
+                        .zip(&self.grid)
+                        .map(|(w, g)| w * g[a])
+                        .sum();
+                    let var: f64 = out
+                        .weights
+                        .iter()
+                        .zip(&self.grid)
+                        .map(|(w, g)| w * (g[a] - mean).powi(2))
+                        .sum();
+                    (mean, var)
+                }
+            };
+            if !out.low_excitation {
+                self.held_parameters[a] = mean;
+            }
+            out.parameters[a] = self.held_parameters[a];
+            out.spread[a] = var.sqrt();
+        }
+        out.at_grid_edge = self.grid_index[best]
+            .iter()
+            .zip(&self.axis_len)
+            .any(|(&k, &n)| n > 1 && (k == 0 || k == n - 1));
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::{Cycle, Leg};
+    use crate::model::{ADXL325_NOISE_DENSITY, SensorKind, SensorSpec, presets::flashman_table10};
+    use crate::sim::{Plant, SensorNoise};
+
+    fn robot_with_three_accelerometers(payload: f64) -> Robot {
+        let mut s = flashman_table10();
+        s.tip.mass_kg = payload;
+        s.sensors = [("cart", 0.0), ("mid", 0.239), ("tip", 0.42)]
+            .iter()
+            .map(|(id, y)| SensorSpec {
+                id: (*id).into(),
+                kind: SensorKind::Accelerometer,
+                location_m: *y,
+                noise_density: ADXL325_NOISE_DENSITY,
+            })
+            .collect();
+        Robot::new(s).unwrap()
+    }
+
+    fn table11_bank(selection: Selection) -> BankSpec {
+        BankSpec {
+            axes: vec![Axis {
+                parameter: Parameter::TipMassKg,
+                values: vec![0.200, 0.225, 0.250, 0.275, 0.300],
+            }],
+            high_gain: NoiseModel {
+                input_std: 1e-4,
+                state_variance: 1e-12,
+            },
+            low_gain_noise_factor: 1e4,
+            weight_time_constant_s: 1.0,
+            weight_sharpness: 10.0,
+            selection,
+            excitation_threshold: 0.05,
+        }
+    }
+
+    /// §6.4.1: true 0.281 kg, candidates of Table 11, accelerometers at the cart, 0.239 m and
+    /// the tip, open-loop trapezoidal moves. Returns the last estimate.
+    fn run_641(selection: Selection, noise: bool) -> BankEstimate {
+        let truth = robot_with_three_accelerometers(0.281);
+        let model = robot_with_three_accelerometers(0.25);
+        let mut plant = Plant::new(
+            &truth,
+            1000.0,
+            1,
+            SensorNoise {
+                enabled: noise,
+                encoder_resolution: None,
+                seed: 2,
+            },
+        )
+        .unwrap();
+        plant.settle_at(0.0).unwrap();
+        let mut bank = Bank::new(&model, table11_bank(selection), 1000.0, 0.0).unwrap();
+        let mut est = bank.new_estimate();
+        let cycle = Cycle::new(
+            0.0,
+            &[
+                Leg {
+                    target: 0.2,
+                    dwell_s: 2.0,
+                },
+                Leg {
+                    target: 0.0,
+                    dwell_s: 2.0,
+                },
+            ],
+            2.0,
+            30.0,
+        )
+        .unwrap();
+        let sensors = truth.sensors().to_vec();
+        let mut y = Vec::new();
+        for k in 0..(cycle.duration_s() * 1000.0) as usize {
+            let u = cycle.at(k as f64 / 1000.0).0;
+            plant.measure(&sensors, u, &mut y);
+            bank.step(u, &y, &mut est).unwrap();
+            plant.step(u);
+        }
+        est
+    }
+
+    #[test]
+    fn switching_bank_selects_0_275_kg_for_a_true_0_281_kg() {
+        for noise in [false, true] {
+            let est = run_641(Selection::Switching { hysteresis: 0.05 }, noise);
+            assert!(
+                (est.parameters[0] - 0.275).abs() < 1e-12,
+                "noise {noise}: {:?}",
+                est.parameters
+            );
+        }
+    }
+
+    #[test]
+    fn weighted_averaging_lands_between_the_two_best_candidates() {
+        let est = run_641(Selection::WeightedAverage, false);
+        let m = est.parameters[0];
+        assert!(m > 0.25 && m < 0.30, "{m}");
+        assert!((m - 0.281).abs() < (0.25f64 - 0.281).abs(), "{m}");
+        assert!((est.weights.sum() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bank_steps_allocate_nothing_and_refuse_bad_samples() {
+        let model = robot_with_three_accelerometers(0.25);
+        let mut bank = Bank::new(
+            &model,
+            table11_bank(Selection::WeightedAverage),
+            1000.0,
+            0.0,
+        )
+        .unwrap();
+        let mut est = bank.new_estimate();
+        assert!(bank.step(0.0, &[0.0, 0.0], &mut est).is_err());
+        assert!(bank.step(0.0, &[0.0, f64::NAN, 0.0], &mut est).is_err());
+        assert_eq!(bank.len(), 5);
+        bank.step(0.0, &[0.0, 0.0, 0.0], &mut est).unwrap();
+        let info = allocation_counter::measure(|| {
+            for k in 0..100 {
+                bank.step(1e-4 * k as f64, &[0.01, 0.02, 0.03], &mut est)
+                    .unwrap();
+            }
+        });
+        assert_eq!(info.count_total, 0, "allocations in 100 bank steps");
+        let mut spec = table11_bank(Selection::WeightedAverage);
+        spec.axes[0].values = vec![];
+        assert!(Bank::new(&model, spec, 1000.0, 0.0).is_err());
+    }
+}
