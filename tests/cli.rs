@@ -466,6 +466,65 @@ mod simulate {
     }
 
     #[test]
+    fn payload_bank_selects_0_275_kg_for_0_281_kg_and_follows_the_pick_and_place() {
+        // §6.4.1 (Table 11 candidates) and §6.6 (Table 13 with the 0.143 kg payload).
+        let v = run("examples/scenarios/bank-payload.toml");
+        assert_eq!(v["estimators"][0]["final_payload_kg"].as_f64(), Some(0.275));
+        let m = v["estimators"][1]["final_payload_kg"].as_f64().unwrap();
+        assert!(
+            (m - 0.281).abs() < (0.25f64 - 0.281).abs(),
+            "weighted average {m}"
+        );
+        assert!(!v["payload_estimate_kg"].as_array().unwrap().is_empty());
+        let pp = run("examples/scenarios/pick-and-place-bank.toml");
+        let at_end: Vec<f64> = pp["selected_at_end_of_moves_kg"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert_eq!(at_end.len(), 9);
+        for (i, m) in at_end.iter().enumerate().take(6).skip(1) {
+            assert!(
+                (m - 0.5).abs() < 1e-9,
+                "move {}: {m} kg with the payload",
+                i + 1
+            );
+        }
+        assert!(
+            (at_end[0] - 0.35).abs() < 1e-9 && (at_end[6] - 0.35).abs() < 1e-9,
+            "{at_end:?}"
+        );
+    }
+
+    #[test]
+    fn gain_scheduled_lqr_closes_the_pick_and_place_cycle_far_faster_than_pid() {
+        let lqr = run("examples/scenarios/pick-and-place-scheduled-lqr.toml");
+        let pid = run("examples/scenarios/pick-and-place-bank.toml");
+        assert_eq!(lqr["stable"], Value::Bool(true));
+        assert!(lqr["design_closed_loop_radius"].as_f64().unwrap() < 1.0);
+        assert!(lqr["scheduling_variation"].as_f64().unwrap() > 0.0);
+        assert!(
+            lqr["cycle_time_s"].as_f64().is_some(),
+            "every move settles under the scheduled LQR"
+        );
+        let worst = |v: &Value| {
+            v["residual_vibration_rms_m_s2"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .fold(0.0, f64::max)
+        };
+        assert!(
+            worst(&lqr) < 0.1 * worst(&pid),
+            "{} vs {}",
+            worst(&lqr),
+            worst(&pid)
+        );
+    }
+
+    #[test]
     fn csv_has_a_row_per_sample_and_a_column_per_estimator() {
         let csv = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
             .join(format!("{}-run.csv", std::process::id()));

@@ -11,7 +11,8 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use flexstate_core::control::{Cycle, InputShaper, Leg, ShaperKind};
-use flexstate_core::estimate::ObserverForm;
+use flexstate_core::estimate::bank::{Axis, BankSpec, Parameter, Scheduling, Selection};
+use flexstate_core::estimate::{NoiseModel, ObserverForm};
 use flexstate_core::model::{ModalModel, ModeLabel, Robot};
 use flexstate_core::sim::SensorNoise;
 use flexstate_core::sim::scenario::{
@@ -223,6 +224,23 @@ pub struct EstimatorConfig {
     pub q_weight: Option<f64>,
     /// Boundary layer width in noise standard deviations (default 3).
     pub boundary_layer_sigmas: Option<f64>,
+    /// Bank: the parameter (`tip_mass_kg` default, `cart_damping_n_s_m`, `belt_stiffness_n_m`,
+    /// `structural_damping_s`).
+    pub bank_parameter: Option<String>,
+    /// Bank: candidates `LO..HI:COUNT` or `A,B,C`.
+    pub bank_candidates: Option<String>,
+    /// Bank: `switching` (default) or `weighted_average`.
+    pub selection: Option<String>,
+    /// Bank: switching hysteresis (default 0.05).
+    pub hysteresis: Option<f64>,
+    /// Bank: score low-pass time constant, s (default 1).
+    pub weight_time_constant_s: Option<f64>,
+    /// Bank: low-gain filter's noise inflation (default 1e4).
+    pub low_gain_noise_factor: Option<f64>,
+    /// Bank: ρ of the weights (default 10).
+    pub weight_sharpness: Option<f64>,
+    /// Bank: excitation threshold on J_max/J_min − 1 (default 0.05).
+    pub excitation_threshold: Option<f64>,
     /// Payload EKF: payload random walk, kg/√s (default 1e-3).
     pub mass_std_per_sqrt_s: Option<f64>,
     /// Payload EKF: initial payload standard deviation, kg (default 0.1).
@@ -382,6 +400,82 @@ pub fn parse_scenario(
                 boundary_layer_sigmas: (e.observer == "boundary_layer_sliding_mode")
                     .then(|| e.boundary_layer_sigmas.unwrap_or(3.0)),
             },
+            "bank" => {
+                let parameter = match e.bank_parameter.as_deref().unwrap_or("tip_mass_kg") {
+                    "tip_mass_kg" => Parameter::TipMassKg,
+                    "cart_damping_n_s_m" => Parameter::CartDampingNsM,
+                    "belt_stiffness_n_m" => Parameter::BeltStiffnessNM,
+                    "structural_damping_s" => Parameter::StructuralDampingS,
+                    other => {
+                        return Err(invalid(
+                            &field("bank_parameter"),
+                            format!("'{other}' is not a bank parameter"),
+                        ));
+                    }
+                };
+                let text = e.bank_candidates.as_deref().ok_or_else(|| {
+                    invalid(
+                        &field("bank_candidates"),
+                        "required for a bank, e.g. 0.2..0.3:5",
+                    )
+                })?;
+                let values = match super::placement::parse_payloads(text, 0).map_err(|_| {
+                    invalid(&field("bank_candidates"), "expected LO..HI:COUNT or A,B,C")
+                })? {
+                    flexstate_core::analysis::placement::PayloadSet::List(v) => v,
+                    flexstate_core::analysis::placement::PayloadSet::Range {
+                        lo_kg,
+                        hi_kg,
+                        count,
+                    } if count >= 2 => (0..count)
+                        .map(|k| lo_kg + (hi_kg - lo_kg) * k as f64 / (count - 1) as f64)
+                        .collect(),
+                    _ => {
+                        return Err(invalid(
+                            &field("bank_candidates"),
+                            "expected LO..HI:COUNT (COUNT ≥ 2) or A,B,C",
+                        ));
+                    }
+                };
+                let selection = match e.selection.as_deref().unwrap_or("switching") {
+                    "switching" => Selection::Switching {
+                        hysteresis: e.hysteresis.unwrap_or(0.05),
+                    },
+                    "weighted_average" => Selection::WeightedAverage,
+                    other => {
+                        return Err(invalid(
+                            &field("selection"),
+                            format!("'{other}': expected switching or weighted_average"),
+                        ));
+                    }
+                };
+                let scheduled = c.controller.kind == "scheduled_lqr"
+                    && c.controller
+                        .estimator
+                        .as_deref()
+                        .is_none_or(|name| name == e.name);
+                ObserverDesign::Bank(Box::new(BankSpec {
+                    axes: vec![Axis { parameter, values }],
+                    high_gain: NoiseModel {
+                        input_std,
+                        state_variance,
+                    },
+                    low_gain_noise_factor: e.low_gain_noise_factor.unwrap_or(1e4),
+                    weight_time_constant_s: e.weight_time_constant_s.unwrap_or(1.0),
+                    weight_sharpness: e.weight_sharpness.unwrap_or(10.0),
+                    selection,
+                    excitation_threshold: e.excitation_threshold.unwrap_or(0.05),
+                    scheduling: scheduled.then(|| Scheduling {
+                        tip_acceleration_weight: c
+                            .controller
+                            .tip_acceleration_weight
+                            .unwrap_or(1.0),
+                        drive_position_weight: c.controller.drive_position_weight.unwrap_or(1e4),
+                        input_weight: c.controller.input_weight.unwrap_or(1e2),
+                        margin: 0.0005,
+                    }),
+                }))
+            }
             "payload_ekf" => ObserverDesign::PayloadEkf {
                 input_std: e.input_std.unwrap_or(1e-5),
                 mass_std_per_sqrt_s: e.mass_std_per_sqrt_s.unwrap_or(1e-3),
@@ -391,7 +485,7 @@ pub fn parse_scenario(
                 return Err(invalid(
                     &field("observer"),
                     format!(
-                        "'{other}': expected kalman, poles, sliding_mode, boundary_layer_sliding_mode or payload_ekf"
+                        "'{other}': expected kalman, poles, sliding_mode, boundary_layer_sliding_mode, payload_ekf or bank"
                     ),
                 ));
             }
@@ -435,6 +529,22 @@ pub fn parse_scenario(
                 input_weight: c.controller.input_weight.unwrap_or(1e2),
                 estimator,
             }
+        }
+        "scheduled_lqr" => {
+            let estimator = match &c.controller.estimator {
+                Some(name) => c
+                    .estimators
+                    .iter()
+                    .position(|e| &e.name == name)
+                    .ok_or_else(|| {
+                        invalid(
+                            "controller.estimator",
+                            format!("no estimator named '{name}'"),
+                        )
+                    })?,
+                None => 0,
+            };
+            Controller::ScheduledLqr { estimator }
         }
         "pid" => Controller::Pid {
             kp: c.controller.kp.unwrap_or(0.0),
@@ -529,8 +639,16 @@ pub struct SimulationReport {
     pub stable: bool,
     /// LQR only: spectral radius of Ad − Bd·K on the controller's model.
     pub design_closed_loop_radius: Option<f64>,
+    /// Scheduled LQR: Appendix A's slow-variation bound between neighbouring candidates.
+    pub scheduling_variation: Option<f64>,
     /// Per move.
     pub moves: Vec<MoveReport>,
+    /// Residual vibration (RMS tip acceleration over each dwell), m/s², per move.
+    pub residual_vibration_rms_m_s2: Vec<f64>,
+    /// Payload estimate of the first payload-estimating estimator, [t_s, kg] every 10 ms.
+    pub payload_estimate_kg: Vec<[f64; 2]>,
+    /// That estimator's payload at the end of each move's dwell, kg.
+    pub selected_at_end_of_moves_kg: Vec<Option<f64>>,
     /// Samples simulated.
     pub samples: usize,
 }
@@ -576,6 +694,11 @@ pub struct MoveReport {
 impl SimulationReport {
     /// Builds the report of `result` for scenario `c` run as `spec`.
     pub fn new(c: &ScenarioConfig, spec: &RunSpec, result: &RunResult) -> Self {
+        let first_payload = result
+            .trace
+            .payload_estimate_kg
+            .iter()
+            .position(|p| !p.is_empty());
         Self {
             scenario: c.name.clone(),
             truth_payload_kg: spec.truth.tip().mass_kg,
@@ -599,6 +722,31 @@ impl SimulationReport {
             cycle_time_s: result.cycle_time_s,
             stable: result.stable,
             design_closed_loop_radius: result.design_closed_loop_radius,
+            scheduling_variation: result.scheduling_variation,
+            residual_vibration_rms_m_s2: result
+                .moves
+                .iter()
+                .map(|m| m.residual_vibration_rms_m_s2)
+                .collect(),
+            payload_estimate_kg: first_payload
+                .map(|i| {
+                    let p = &result.trace.payload_estimate_kg[i];
+                    let step = ((spec.sample_rate_hz / 100.0).round() as usize).max(1);
+                    (0..p.len())
+                        .step_by(step)
+                        .map(|k| [result.trace.t_s[k], p[k]])
+                        .collect()
+                })
+                .unwrap_or_default(),
+            selected_at_end_of_moves_kg: first_payload
+                .map(|i| {
+                    result
+                        .moves
+                        .iter()
+                        .map(|m| m.payload_at_end_kg[i])
+                        .collect()
+                })
+                .unwrap_or_default(),
             moves: result
                 .moves
                 .iter()

@@ -14,16 +14,24 @@
 //! models, so the parameter estimate is held — the persistence-of-excitation problem of
 //! §6.8.1 reported, not hidden).
 //!
-//! `Bank::new` builds every model and gain and allocates every buffer; `step` allocates
-//! nothing. This is the plain scalar reference path; the state-estimate-difference and
-//! Bayesian sub-estimators, sensor-subset fault detection, gain scheduling, the moving bank
-//! and the vectorised hot path are later work.
+//! With [`Scheduling`], each candidate also carries an output-weighted LQR gain designed on
+//! its own model, every local closed loop checked at build time against |λ| ≤ 1 − 2ε
+//! (Appendix A, eq. 306), and [`Bank::command`] applies the selected (or blended) gain; the
+//! bank reports the slow-variation bound δ (eq. 307) between neighbouring candidates.
+//!
+//! `Bank::new` builds every model and gain and allocates every buffer; `step` and `command`
+//! allocate nothing. This is the plain scalar reference path; the state-estimate-difference
+//! and Bayesian sub-estimators, sensor-subset fault detection, the moving bank and the
+//! vectorised multi-core hot path are later work.
 
 use nalgebra::DVector;
 
 use super::design::{KalmanDesign, NoiseModel};
 use super::observer::{LinearObserver, ObserverError, ObserverForm};
-use crate::model::{BeltSpec, DiscreteModel, DriveSpec, ModalModel, ModelError, Robot};
+use crate::control::{Lqr, OutputPenalty};
+use crate::model::{
+    BeltSpec, DiscreteModel, DriveSpec, Measurement, ModalModel, ModelError, Robot,
+};
 
 /// Largest number of candidate models.
 pub const MAX_MODELS: usize = 100_000;
@@ -113,6 +121,8 @@ pub struct BankSpec {
     pub selection: Selection,
     /// Below this J_max/J_min − 1 the residuals are noise: parameters are held.
     pub excitation_threshold: f64,
+    /// Gain-scheduled LQR, if the bank also computes the command.
+    pub scheduling: Option<Scheduling>,
 }
 
 /// What the bank reports per sample.
@@ -132,12 +142,30 @@ pub struct BankEstimate {
     pub at_grid_edge: bool,
     /// Residuals are at the noise floor: the parameter estimate is held.
     pub low_excitation: bool,
+    /// Tip position of the estimate, m.
+    pub tip_position_m: f64,
 }
 
 struct Candidate {
     high: LinearObserver,
     low: LinearObserver,
     score: f64,
+    tip_row: DVector<f64>,
+    /// Scheduled LQR gain (1 × n) and the model's equilibrium per unit input.
+    lqr: Option<(DVector<f64>, DVector<f64>)>,
+}
+
+/// Output-weighted LQR weights for gain scheduling (§6.7–6.8): one design per candidate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scheduling {
+    /// Weight on tip acceleration².
+    pub tip_acceleration_weight: f64,
+    /// Weight on drive (cart) position².
+    pub drive_position_weight: f64,
+    /// Weight on u².
+    pub input_weight: f64,
+    /// Required stability margin ε: every local closed loop has |λ| ≤ 1 − 2ε (eq. 306).
+    pub margin: f64,
 }
 
 /// The estimator bank.
@@ -154,6 +182,11 @@ pub struct Bank {
     selected: usize,
     held_parameters: Vec<f64>,
     samples: u64,
+    /// Largest ‖Ã_i − Ã_j‖ between neighbouring candidates' closed loops (Appendix A's δ).
+    closed_loop_variation: Option<f64>,
+    /// Largest closed-loop |λ| over the candidates.
+    closed_loop_radius: Option<f64>,
+    pred: DVector<f64>,
 }
 
 impl std::fmt::Debug for Bank {
@@ -220,6 +253,13 @@ impl Bank {
             return Err(invalid("sensors", "a bank needs at least one sensor"));
         }
         let axis_len: Vec<usize> = spec.axes.iter().map(|a| a.values.len()).collect();
+        if let Some(sch) = spec.scheduling
+            && !(sch.margin.is_finite() && (0.0..0.5).contains(&sch.margin))
+        {
+            return Err(invalid("bank.scheduling.margin", "allowed [0, 0.5)"));
+        }
+        let mut closed_loops = Vec::new();
+        let mut worst_radius: f64 = 0.0;
         let mut candidates = Vec::with_capacity(total);
         let mut grid = Vec::with_capacity(total);
         let mut grid_index = Vec::with_capacity(total);
@@ -261,10 +301,47 @@ impl Bank {
                     .map_err(|e| invalid("bank", e.to_string()))?;
                 Ok(o)
             };
+            let lqr = match spec.scheduling {
+                Some(sch) => {
+                    let l = modal.link_length_m();
+                    let design = Lqr::output_weighted(
+                        &dm,
+                        &[
+                            OutputPenalty {
+                                row: modal.output_row(Measurement::Acceleration, l),
+                                weight: sch.tip_acceleration_weight,
+                            },
+                            OutputPenalty {
+                                row: modal.output_row(Measurement::Position, 0.0),
+                                weight: sch.drive_position_weight,
+                            },
+                        ],
+                        sch.input_weight,
+                    )
+                    .map_err(|e| invalid("bank.scheduling", e.to_string()))?;
+                    let radius = design.closed_loop_radius();
+                    if radius > 1.0 - 2.0 * sch.margin {
+                        return Err(invalid(
+                            "bank.scheduling",
+                            format!(
+                                "the local closed loop of candidate {:?} has |λ| = {radius:.6} > 1 − 2ε = {:.6}",
+                                values,
+                                1.0 - 2.0 * sch.margin
+                            ),
+                        ));
+                    }
+                    closed_loops.push(&dm.ad - &dm.bd * &design.gain);
+                    worst_radius = worst_radius.max(radius);
+                    Some((design.gain.row(0).transpose(), modal.equilibrium(1.0)))
+                }
+                None => None,
+            };
             candidates.push(Candidate {
                 high: observer(high_gains.current)?,
                 low: observer(low_gains.current)?,
                 score: 0.0,
+                tip_row: modal.tip_position().c.transpose(),
+                lqr,
             });
             grid.push(values);
             grid_index.push(index);
@@ -276,6 +353,24 @@ impl Bank {
             .collect();
         let alpha = 1.0 - (-1.0 / (spec.weight_time_constant_s * sample_rate_hz)).exp();
         let held_parameters = (0..spec.axes.len()).map(|a| grid[0][a]).collect();
+        // Appendix A: the scheduled loop is exponentially stable if the closed-loop matrices
+        // vary slowly; report the largest jump between neighbouring candidates (flat index
+        // neighbours along the first axis, and across axes).
+        let closed_loop_variation = (!closed_loops.is_empty()).then(|| {
+            let mut worst: f64 = 0.0;
+            for i in 0..closed_loops.len() {
+                let mut stride = 1;
+                for &len in &axis_len {
+                    let k = (i / stride) % len;
+                    if k + 1 < len {
+                        worst = worst.max((&closed_loops[i] - &closed_loops[i + stride]).norm());
+                    }
+                    stride *= len;
+                }
+            }
+            worst
+        });
+        let n_states = candidates[0].high.state().len();
         Ok(Self {
             candidates,
             grid,
@@ -287,7 +382,18 @@ impl Bank {
             selected: 0,
             held_parameters,
             samples: 0,
+            closed_loop_radius: closed_loop_variation.map(|_| worst_radius),
+            closed_loop_variation,
+            pred: DVector::zeros(n_states),
         })
+    }
+
+    /// Index of the tip-mass axis, if the bank has one.
+    pub fn payload_axis(&self) -> Option<usize> {
+        self.spec
+            .axes
+            .iter()
+            .position(|a| a.parameter == Parameter::TipMassKg)
     }
 
     /// Number of candidate models.
@@ -305,6 +411,43 @@ impl Bank {
         &self.grid[i]
     }
 
+    /// Largest closed-loop spectral radius over the candidates (scheduling only).
+    pub fn closed_loop_radius(&self) -> Option<f64> {
+        self.closed_loop_radius
+    }
+
+    /// Largest ‖(A − BK)_i − (A − BK)_j‖ between neighbouring candidates: the slow-variation
+    /// bound δ of Appendix A (eq. 307) the scheduled loop relies on (scheduling only).
+    pub fn closed_loop_variation(&self) -> Option<f64> {
+        self.closed_loop_variation
+    }
+
+    /// Scheduled command for reference r (Figures 43/64): u = r − K_sel·(ẑ_sel − z_ref,sel)
+    /// when switching, or the weight-blended sum over candidates when averaging, from each
+    /// candidate's prediction ẑ(k|k−1). `None` without scheduling. Allocation-free.
+    pub fn command(&mut self, r: f64, weights: &DVector<f64>) -> Option<f64> {
+        let mut u = r;
+        let blend = matches!(self.spec.selection, Selection::WeightedAverage);
+        for (i, c) in self.candidates.iter().enumerate() {
+            let w = if blend {
+                weights[i]
+            } else {
+                f64::from(u8::from(i == self.selected))
+            };
+            if w == 0.0 {
+                continue;
+            }
+            let (k, z_unit) = c.lqr.as_ref()?;
+            c.high.predict(&mut self.pred);
+            let mut kdz = 0.0;
+            for j in 0..k.len() {
+                kdz += k[j] * (self.pred[j] - z_unit[j] * r);
+            }
+            u -= w * kdz;
+        }
+        Some(u)
+    }
+
     /// An estimate with buffers sized for this bank (allocate once, reuse every step).
     pub fn new_estimate(&self) -> BankEstimate {
         let n = self.candidates[0].high.state().len();
@@ -317,6 +460,7 @@ impl Bank {
             selected: 0,
             at_grid_edge: false,
             low_excitation: true,
+            tip_position_m: 0.0,
         }
     }
 
@@ -375,6 +519,18 @@ impl Bank {
                 }
             }
         }
+        out.tip_position_m = match self.spec.selection {
+            Selection::Switching { .. } => {
+                let c = &self.candidates[self.selected];
+                c.tip_row.dot(c.high.state())
+            }
+            Selection::WeightedAverage => out
+                .weights
+                .iter()
+                .zip(&self.candidates)
+                .map(|(w, c)| w * c.tip_row.dot(c.high.state()))
+                .sum(),
+        };
         out.low_excitation = j_max / j_min - 1.0 < self.spec.excitation_threshold;
         for a in 0..self.spec.axes.len() {
             let (mean, var) = match self.spec.selection {
@@ -446,6 +602,7 @@ mod tests {
             weight_sharpness: 10.0,
             selection,
             excitation_threshold: 0.05,
+            scheduling: None,
         }
     }
 

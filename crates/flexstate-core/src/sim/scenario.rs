@@ -20,9 +20,10 @@ use nalgebra::DVector;
 
 use super::plant::{Plant, SensorNoise};
 use crate::control::{ControlError, Cycle, InputShaper, Lqr, OutputPenalty, settle_time};
+use crate::estimate::bank::{Bank, BankEstimate, BankSpec};
 use crate::estimate::{
-    EkfNoise, KalmanDesign, LinearObserver, NoiseModel, ObserverForm, PayloadEkf, StateObserver,
-    Switching, pole_placement_gain, sliding_mode_gain,
+    EkfNoise, KalmanDesign, LinearObserver, NoiseModel, ObserverError, ObserverForm, PayloadEkf,
+    StateObserver, Switching, pole_placement_gain, sliding_mode_gain,
 };
 use crate::model::{DiscreteModel, Measurement, ModalModel, ModelError, Robot};
 
@@ -51,6 +52,8 @@ pub enum ObserverDesign {
         /// Initial payload standard deviation, kg.
         initial_mass_std_kg: f64,
     },
+    /// A multiple-model bank (`estimate::bank`) around the estimator's model.
+    Bank(Box<BankSpec>),
     /// The Kalman gain plus a Walcott–Zak switching term (eq. 267–268).
     SlidingMode {
         /// Input disturbance of the underlying Kalman design.
@@ -97,6 +100,12 @@ pub enum Controller {
         /// Weight on u².
         input_weight: f64,
         /// Which estimator feeds the controller (index into the run's estimators).
+        estimator: usize,
+    },
+    /// The `estimator`-th estimator's bank computes a gain-scheduled command (its
+    /// `BankSpec::scheduling` must be set).
+    ScheduledLqr {
+        /// Index of a bank estimator.
         estimator: usize,
     },
     /// PID on the drive position: u = r + kp·e + ki·∫e + kd·ė, e = r − x_drive.
@@ -204,6 +213,8 @@ pub struct MoveMetrics {
     pub settle_5pct_s: Option<f64>,
     /// Log-decrement damping ratio of the tip oscillation (§5.6), if there are peaks.
     pub damping_ratio: Option<f64>,
+    /// Per estimator: its payload estimate at the end of the dwell (`None` if it has none).
+    pub payload_at_end_kg: Vec<Option<f64>>,
 }
 
 /// The recorded signals.
@@ -240,8 +251,10 @@ pub struct RunResult {
     pub cycle_time_s: Option<f64>,
     /// True when every signal stayed finite and bounded.
     pub stable: bool,
-    /// Eigenvalues' largest modulus of Ad − Bd·K on the controller's own model (LQR only).
+    /// Largest |λ| of Ad − Bd·K on the controller's own model(s) (LQR and scheduled LQR).
     pub design_closed_loop_radius: Option<f64>,
+    /// Scheduled LQR: Appendix A's slow-variation bound between neighbouring candidates.
+    pub scheduling_variation: Option<f64>,
     /// The signals.
     pub trace: Trace,
 }
@@ -253,6 +266,8 @@ enum Filter {
     Linear(Box<LinearObserver>, DVector<f64>),
     /// The payload EKF.
     Ekf(Box<PayloadEkf>),
+    /// A multiple-model bank and its latest estimate.
+    Bank(Box<Bank>, Box<BankEstimate>),
 }
 
 struct Estimator {
@@ -263,10 +278,12 @@ struct Estimator {
 }
 
 impl Estimator {
-    fn observer(&mut self) -> &mut dyn StateObserver {
+    /// Steps the estimator with one sample.
+    fn step(&mut self, u: f64, y: &[f64]) -> Result<(), ObserverError> {
         match &mut self.filter {
-            Filter::Linear(o, _) => o.as_mut(),
-            Filter::Ekf(e) => e.as_mut(),
+            Filter::Linear(o, _) => StateObserver::step(o.as_mut(), u, y),
+            Filter::Ekf(e) => e.step(u, y),
+            Filter::Bank(b, est) => b.step(u, y, est),
         }
     }
 
@@ -276,6 +293,7 @@ impl Estimator {
         match &self.filter {
             Filter::Linear(o, row) => row.dot(o.state()),
             Filter::Ekf(e) => e.tip_position_m(),
+            Filter::Bank(_, est) => est.tip_position_m,
         }
     }
 
@@ -286,6 +304,7 @@ impl Estimator {
     fn payload_kg(&self) -> Option<f64> {
         match &self.filter {
             Filter::Ekf(e) => Some(e.payload_kg()),
+            Filter::Bank(b, est) => b.payload_axis().map(|a| est.parameters[a]),
             Filter::Linear(..) => None,
         }
     }
@@ -347,6 +366,26 @@ fn build_estimator(
             return Ok((
                 Estimator {
                     filter: Filter::Ekf(Box::new(ekf)),
+                    rejected: 0,
+                    sum2: 0.0,
+                    peak: 0.0,
+                },
+                modal,
+                dm,
+            ));
+        }
+        ObserverDesign::Bank(bank_spec) => {
+            let bank = Bank::new(
+                &spec.model,
+                (**bank_spec).clone(),
+                run.sample_rate_hz,
+                start,
+            )
+            .map_err(|e| invalid(field("design"), e.to_string()))?;
+            let est = bank.new_estimate();
+            return Ok((
+                Estimator {
+                    filter: Filter::Bank(Box::new(bank), Box::new(est)),
                     rejected: 0,
                     sum2: 0.0,
                     peak: 0.0,
@@ -475,6 +514,15 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
             "the LQR needs a linear (modal) estimator, not the payload EKF",
         ));
     }
+    if let Controller::ScheduledLqr { estimator } = &spec.controller {
+        let ok = matches!(estimators.get(*estimator).map(|e| &e.filter), Some(Filter::Bank(b, _)) if b.closed_loop_radius().is_some());
+        if !ok {
+            return Err(invalid(
+                "controller.estimator",
+                "the scheduled LQR needs a bank estimator with scheduling",
+            ));
+        }
+    }
     // Controller design on the control estimator's own model.
     let (lqr_gain, ctrl_index, design_radius) = match &spec.controller {
         Controller::Lqr {
@@ -518,6 +566,13 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
     events.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
     let mut next_event = 0;
     let (mut integral, mut prev_err) = (0.0, 0.0);
+    let scheduled = match &spec.controller {
+        Controller::ScheduledLqr { estimator } => match &estimators[*estimator].filter {
+            Filter::Bank(b, _) => b.closed_loop_radius().zip(b.closed_loop_variation()),
+            _ => None,
+        },
+        _ => None,
+    };
     let mut stable = true;
     let mut z_pred = DVector::zeros(models[ctrl_index].0.state_dim());
     let span = (0..samples)
@@ -541,6 +596,11 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
                 }
                 r - kvec.dot(&(&z_pred - z_ref))
             }
+            (Controller::ScheduledLqr { estimator }, _) => match &mut estimators[*estimator].filter
+            {
+                Filter::Bank(b, est) => b.command(r, &est.weights).unwrap_or(r),
+                _ => r,
+            },
             (Controller::Pid { kp, ki, kd }, _) => {
                 let e = r - plant.measured_input(plant.drive_position());
                 integral += e / fs;
@@ -556,7 +616,7 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
         let tip_true = plant.tip_position();
         for (i, est) in estimators.iter_mut().enumerate() {
             let before = est.tip();
-            let ok = est.observer().step(u_meas, &y).is_ok();
+            let ok = est.step(u_meas, &y).is_ok();
             if !ok {
                 est.rejected += 1;
             }
@@ -621,7 +681,8 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
         settle_time_s,
         cycle_time_s,
         stable,
-        design_closed_loop_radius: design_radius,
+        design_closed_loop_radius: design_radius.or(scheduled.map(|s| s.0)),
+        scheduling_variation: scheduled.map(|s| s.1),
         trace,
     })
 }
@@ -680,6 +741,17 @@ fn move_metrics(spec: &RunSpec, trace: &Trace, shaper_time: f64) -> Vec<MoveMetr
                 residual_vibration_rms_m_s2: residual,
                 settle_5pct_s: settle_5pct,
                 damping_ratio: log_decrement(tip, target, band),
+                payload_at_end_kg: trace
+                    .payload_estimate_kg
+                    .iter()
+                    .map(|p| {
+                        if b > 0 && p.len() >= b {
+                            Some(p[b - 1])
+                        } else {
+                            None
+                        }
+                    })
+                    .collect(),
             }
         })
         .collect()

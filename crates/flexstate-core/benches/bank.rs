@@ -1,0 +1,76 @@
+//! Bank step cost (the plain scalar reference path of `estimate::bank`) for N = 5, 100, 1000
+//! and 10 000 payload candidates on FLASHMan (6 states, 3 accelerometers); each candidate runs
+//! a high- and a low-gain observer, so a step is 2N observer-steps. Also the build time.
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use std::hint::black_box;
+
+use flexstate_core::estimate::NoiseModel;
+use flexstate_core::estimate::bank::{Axis, Bank, BankSpec, Parameter, Selection};
+use flexstate_core::model::*;
+
+fn robot() -> Robot {
+    let mut s = presets::flashman_table10();
+    s.sensors = [("cart", 0.0), ("mid", 0.239), ("tip", 0.42)]
+        .iter()
+        .map(|(id, y)| SensorSpec {
+            id: (*id).into(),
+            kind: SensorKind::Accelerometer,
+            location_m: *y,
+            noise_density: ADXL325_NOISE_DENSITY,
+        })
+        .collect();
+    Robot::new(s).expect("robot")
+}
+
+fn spec(n: usize) -> BankSpec {
+    BankSpec {
+        axes: vec![Axis {
+            parameter: Parameter::TipMassKg,
+            values: (0..n)
+                .map(|k| 0.1 + 0.5 * k as f64 / (n.max(2) - 1) as f64)
+                .collect(),
+        }],
+        high_gain: NoiseModel {
+            input_std: 1e-4,
+            state_variance: 1e-12,
+        },
+        low_gain_noise_factor: 1e4,
+        weight_time_constant_s: 1.0,
+        weight_sharpness: 10.0,
+        selection: Selection::Switching { hysteresis: 0.05 },
+        excitation_threshold: 0.05,
+        scheduling: None,
+    }
+}
+
+fn benches(c: &mut Criterion) {
+    let r = robot();
+    for n in [5usize, 100, 1000, 10_000] {
+        let mut bank = Bank::new(&r, spec(n), 1000.0, 0.0).expect("bank");
+        let mut est = bank.new_estimate();
+        let y = [0.1, -0.2, 0.3];
+        let mut k = 0u64;
+        let mut group = c.benchmark_group("bank step");
+        if n >= 1000 {
+            group.sample_size(20);
+        }
+        group.bench_function(format!("N = {n}"), |b| {
+            b.iter(|| {
+                k += 1;
+                bank.step(black_box(1e-7 * k as f64), black_box(&y), &mut est)
+                    .expect("step");
+            })
+        });
+        group.finish();
+    }
+    let mut group = c.benchmark_group("bank build");
+    group.sample_size(10);
+    group.bench_function("N = 100 (models, two Kalman gains each)", |b| {
+        b.iter(|| Bank::new(&r, spec(100), 1000.0, 0.0).expect("bank"))
+    });
+    group.finish();
+}
+
+criterion_group!(bank, benches);
+criterion_main!(bank);
