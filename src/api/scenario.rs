@@ -11,7 +11,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use flexstate_core::control::{Cycle, InputShaper, Leg, ShaperKind};
-use flexstate_core::estimate::bank::{Axis, BankSpec, Parameter, Scheduling, Selection};
+use flexstate_core::estimate::bank::{Axis, BankSpec, Parameter, Scheduling, Scoring, Selection};
 use flexstate_core::estimate::{NoiseModel, ObserverForm};
 use flexstate_core::model::{ModalModel, ModeLabel, Robot};
 use flexstate_core::sim::SensorNoise;
@@ -239,6 +239,8 @@ pub struct EstimatorConfig {
     pub low_gain_noise_factor: Option<f64>,
     /// Bank: ρ of the weights (default 10).
     pub weight_sharpness: Option<f64>,
+    /// Bank: `output_residual` (default, high/low-gain) or `bayesian` (classic MMAE).
+    pub scoring: Option<String>,
     /// Bank: excitation threshold on J_max/J_min − 1 (default 0.05).
     pub excitation_threshold: Option<f64>,
     /// Payload EKF: payload random walk, kg/√s (default 1e-3).
@@ -465,6 +467,18 @@ pub fn parse_scenario(
                     weight_sharpness: e.weight_sharpness.unwrap_or(10.0),
                     selection,
                     excitation_threshold: e.excitation_threshold.unwrap_or(0.05),
+                    scoring: match e.scoring.as_deref().unwrap_or("output_residual") {
+                        "output_residual" => Scoring::OutputResidual,
+                        "bayesian" => Scoring::Bayesian {
+                            log_floor: (1e-6f64).ln(),
+                        },
+                        other => {
+                            return Err(invalid(
+                                &field("scoring"),
+                                format!("'{other}': expected output_residual or bayesian"),
+                            ));
+                        }
+                    },
                     scheduling: scheduled.then(|| Scheduling {
                         tip_acceleration_weight: c
                             .controller

@@ -6,7 +6,7 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use std::hint::black_box;
 
 use flexstate_core::estimate::NoiseModel;
-use flexstate_core::estimate::bank::{Axis, Bank, BankSpec, Parameter, Selection};
+use flexstate_core::estimate::bank::{Axis, Bank, BankSpec, Parameter, Scoring, Selection};
 use flexstate_core::model::*;
 
 fn robot() -> Robot {
@@ -41,6 +41,7 @@ fn spec(n: usize) -> BankSpec {
         selection: Selection::Switching { hysteresis: 0.05 },
         excitation_threshold: 0.05,
         scheduling: None,
+        scoring: Scoring::OutputResidual,
     }
 }
 

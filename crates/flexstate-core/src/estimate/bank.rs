@@ -24,7 +24,7 @@
 //! and Bayesian sub-estimators, sensor-subset fault detection, the moving bank and the
 //! vectorised multi-core hot path are later work.
 
-use nalgebra::DVector;
+use nalgebra::{DMatrix, DVector};
 
 use super::design::{KalmanDesign, NoiseModel};
 use super::observer::{LinearObserver, ObserverError, ObserverForm};
@@ -104,6 +104,21 @@ pub enum Selection {
     WeightedAverage,
 }
 
+/// How each candidate is scored.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Scoring {
+    /// High/low-gain output residual energy, low-passed (§6.5.2.1, §6.6.1).
+    OutputResidual,
+    /// Bayesian residual likelihood of the classic MMAE (Magill 1965; Athans & Chang): the
+    /// log-probability of each model accumulates −½(rᵀS⁻¹r + ln det S) from its high-gain
+    /// Kalman residual r with innovation covariance S, renormalised every sample and floored
+    /// at `log_floor` below the best so a model can recover after the plant changes.
+    Bayesian {
+        /// ln of the smallest probability ratio kept (e.g. ln 1e-6 = −13.8).
+        log_floor: f64,
+    },
+}
+
 /// Everything that defines a bank.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BankSpec {
@@ -123,6 +138,8 @@ pub struct BankSpec {
     pub excitation_threshold: f64,
     /// Gain-scheduled LQR, if the bank also computes the command.
     pub scheduling: Option<Scheduling>,
+    /// How candidates are scored.
+    pub scoring: Scoring,
 }
 
 /// What the bank reports per sample.
@@ -151,6 +168,9 @@ struct Candidate {
     low: LinearObserver,
     score: f64,
     tip_row: DVector<f64>,
+    /// S⁻¹ and ln det S of the high-gain filter's innovations (Bayesian scoring).
+    s_inv: DMatrix<f64>,
+    log_det_s: f64,
     /// Scheduled LQR gain (1 × n) and the model's equilibrium per unit input.
     lqr: Option<(DVector<f64>, DVector<f64>)>,
 }
@@ -336,7 +356,16 @@ impl Bank {
                 }
                 None => None,
             };
+            let c = &dm.outputs.c;
+            let s_mat = c * &high_gains.riccati.x * c.transpose() + &high_gains.r;
+            let chol = s_mat
+                .cholesky()
+                .ok_or_else(|| invalid("bank", "innovation covariance is not positive definite"))?;
+            let log_det_s = 2.0 * chol.l().diagonal().iter().map(|d| d.ln()).sum::<f64>();
+            let s_inv = chol.inverse();
             candidates.push(Candidate {
+                s_inv,
+                log_det_s,
                 high: observer(high_gains.current)?,
                 low: observer(low_gains.current)?,
                 score: 0.0,
@@ -469,15 +498,41 @@ impl Bank {
         super::observer::check_sample(u, y, self.inv_noise_var.len())?;
         for c in &mut self.candidates {
             c.high.step(u, y)?;
-            c.low.step(u, y)?;
-            let e: f64 = c
-                .low
-                .residual()
+            match self.spec.scoring {
+                Scoring::OutputResidual => {
+                    c.low.step(u, y)?;
+                    let e: f64 = c
+                        .low
+                        .residual()
+                        .iter()
+                        .zip(&self.inv_noise_var)
+                        .map(|(r, w)| r * r * w)
+                        .sum();
+                    c.score += self.alpha * (e - c.score);
+                }
+                Scoring::Bayesian { .. } => {
+                    // score = −ln p (up to a constant): += ½(rᵀS⁻¹r + ln det S).
+                    let r = c.high.residual();
+                    let mut q = 0.0;
+                    for i in 0..r.len() {
+                        for j in 0..r.len() {
+                            q += r[i] * c.s_inv[(i, j)] * r[j];
+                        }
+                    }
+                    c.score += 0.5 * (q + c.log_det_s);
+                }
+            }
+        }
+        if let Scoring::Bayesian { log_floor } = self.spec.scoring {
+            // Renormalise (best model at 0) and floor so no model is ever ruled out for good.
+            let best = self
+                .candidates
                 .iter()
-                .zip(&self.inv_noise_var)
-                .map(|(r, w)| r * r * w)
-                .sum();
-            c.score += self.alpha * (e - c.score);
+                .map(|c| c.score)
+                .fold(f64::INFINITY, f64::min);
+            for c in &mut self.candidates {
+                c.score = (c.score - best).min(-log_floor);
+            }
         }
         self.samples += 1;
         let (mut best, mut j_min, mut j_max) = (0, f64::INFINITY, 0.0f64);
@@ -491,10 +546,17 @@ impl Bank {
         let j_min = j_min.max(f64::MIN_POSITIVE);
         // Switching with hysteresis.
         if let Selection::Switching { hysteresis } = self.spec.selection {
-            if self.candidates[best].score
-                < (1.0 - hysteresis) * self.candidates[self.selected].score
-                || self.samples == 1
-            {
+            let better = match self.spec.scoring {
+                Scoring::OutputResidual => {
+                    self.candidates[best].score
+                        < (1.0 - hysteresis) * self.candidates[self.selected].score
+                }
+                // Log-probabilities: switch when the best is ahead by more than −ln(1 − h).
+                Scoring::Bayesian { .. } => {
+                    self.candidates[self.selected].score > -(1.0 - hysteresis).ln()
+                }
+            };
+            if better || self.samples == 1 {
                 self.selected = best;
             }
         } else {
@@ -503,7 +565,12 @@ impl Bank {
         // Weights.
         let mut total = 0.0;
         for (w, c) in out.weights.iter_mut().zip(&self.candidates) {
-            *w = (-self.spec.weight_sharpness * (c.score / j_min - 1.0)).exp();
+            *w = match self.spec.scoring {
+                Scoring::OutputResidual => {
+                    (-self.spec.weight_sharpness * (c.score / j_min - 1.0)).exp()
+                }
+                Scoring::Bayesian { .. } => (-c.score).exp(),
+            };
             total += *w;
         }
         out.weights /= total;
@@ -531,7 +598,11 @@ impl Bank {
                 .map(|(w, c)| w * c.tip_row.dot(c.high.state()))
                 .sum(),
         };
-        out.low_excitation = j_max / j_min - 1.0 < self.spec.excitation_threshold;
+        out.low_excitation = match self.spec.scoring {
+            Scoring::OutputResidual => j_max / j_min - 1.0 < self.spec.excitation_threshold,
+            // Every log-probability within the threshold of the best: nothing identified yet.
+            Scoring::Bayesian { .. } => j_max < self.spec.excitation_threshold,
+        };
         for a in 0..self.spec.axes.len() {
             let (mean, var) = match self.spec.selection {
                 Selection::Switching { .. } => (self.grid[self.selected][a], 0.0),
@@ -603,6 +674,7 @@ mod tests {
             selection,
             excitation_threshold: 0.05,
             scheduling: None,
+            scoring: Scoring::OutputResidual,
         }
     }
 
@@ -662,6 +734,73 @@ mod tests {
                 est.parameters
             );
         }
+    }
+
+    #[test]
+    fn bayesian_bank_identifies_the_payload_and_recovers_after_a_change() {
+        // The classic MMAE on the §6.4.1 setup selects 0.275 kg; after the plant's payload
+        // changes the floored log-probabilities let another model take over.
+        let truth = robot_with_three_accelerometers(0.281);
+        let model = robot_with_three_accelerometers(0.25);
+        let mut spec = table11_bank(Selection::Switching { hysteresis: 0.05 });
+        spec.scoring = Scoring::Bayesian {
+            log_floor: (1e-6f64).ln(),
+        };
+        let mut plant = Plant::new(
+            &truth,
+            1000.0,
+            1,
+            SensorNoise {
+                enabled: true,
+                encoder_resolution: None,
+                seed: 4,
+            },
+        )
+        .unwrap();
+        plant.settle_at(0.0).unwrap();
+        let mut bank = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
+        let mut est = bank.new_estimate();
+        let legs = [
+            Leg {
+                target: 0.2,
+                dwell_s: 1.5,
+            },
+            Leg {
+                target: 0.0,
+                dwell_s: 1.5,
+            },
+            Leg {
+                target: 0.2,
+                dwell_s: 1.5,
+            },
+            Leg {
+                target: 0.0,
+                dwell_s: 1.5,
+            },
+        ];
+        let cycle = Cycle::new(0.0, &legs, 2.0, 30.0).unwrap();
+        let sensors = truth.sensors().to_vec();
+        let mut y = Vec::new();
+        let mut before_change = 0.0;
+        for k in 0..(cycle.duration_s() * 1000.0) as usize {
+            if k == 3300 {
+                before_change = est.parameters[0];
+                plant.set_tip_mass(0.205).unwrap();
+            }
+            let u = cycle.at(k as f64 / 1000.0).0;
+            plant.measure(&sensors, u, &mut y);
+            bank.step(u, &y, &mut est).unwrap();
+            plant.step(u);
+        }
+        assert!(
+            (before_change - 0.275).abs() < 1e-12,
+            "before the change: {before_change}"
+        );
+        assert!(
+            (est.parameters[0] - 0.2).abs() < 1e-12,
+            "after the change: {:?}",
+            est.parameters
+        );
     }
 
     #[test]
