@@ -461,8 +461,8 @@ fn run_simulate(
             e.tip_rms_error_m * 1e3,
             e.tip_peak_error_m * 1e3
         );
-        if let Some(m) = e.final_payload_kg {
-            let _ = writeln!(s, "{:<24} payload estimate at the end: {m:.4} kg", "");
+        for (k, v) in &e.final_parameters {
+            let _ = writeln!(s, "{:<24} {k} estimate at the end: {v:.4}", "");
         }
     }
     let opt = |v: Option<f64>, digits: usize| {

@@ -498,6 +498,16 @@ mod simulate {
     }
 
     #[test]
+    fn cart_damping_bank_finds_the_true_2000_n_s_per_m() {
+        let v = run("examples/scenarios/bank-cart-damping.toml");
+        assert_eq!(
+            v["estimators"][0]["final_parameters"]["cart_damping_n_s_m"].as_f64(),
+            Some(2000.0)
+        );
+        assert!(v["estimators"][0]["final_payload_kg"].is_null());
+    }
+
+    #[test]
     fn gain_scheduled_lqr_closes_the_pick_and_place_cycle_far_faster_than_pid() {
         let lqr = run("examples/scenarios/pick-and-place-scheduled-lqr.toml");
         let pid = run("examples/scenarios/pick-and-place-bank.toml");

@@ -72,6 +72,8 @@ fn default_substeps() -> usize {
 pub struct TruthConfig {
     /// True payload, kg (default: the robot file's).
     pub tip_mass_kg: Option<f64>,
+    /// True cart damping, N·s/m (gantry; default: the robot file's).
+    pub cart_damping_n_s_m: Option<f64>,
 }
 
 /// `[noise]`.
@@ -351,7 +353,22 @@ pub fn parse_scenario(
         .map_err(|e| invalid("robot", format!("cannot read {}: {e}", path.display())))?;
     let base = parse_robot(&robot_text, Format::from_path(&path))?;
     let sensor_ids = c.sensors.clone().unwrap_or_default();
-    let truth = robot_with(&base, c.truth.tip_mass_kg, &sensor_ids)?;
+    let mut truth = robot_with(&base, c.truth.tip_mass_kg, &sensor_ids)?;
+    if let Some(d) = c.truth.cart_damping_n_s_m {
+        let mut s = truth.spec().clone();
+        match &mut s.drive {
+            flexstate_core::model::DriveSpec::Gantry {
+                cart_damping_n_s_m, ..
+            } => *cart_damping_n_s_m = d,
+            flexstate_core::model::DriveSpec::Rotary { .. } => {
+                return Err(invalid(
+                    "truth.cart_damping_n_s_m",
+                    "only a gantry has a cart",
+                ));
+            }
+        }
+        truth = Robot::new(s)?;
+    }
     if truth.sensors().is_empty() {
         return Err(invalid("sensors", "the run needs at least one sensor"));
     }
@@ -684,6 +701,8 @@ pub struct EstimatorReport {
     pub rejected_samples: usize,
     /// Final payload estimate, kg (payload-estimating observers only).
     pub final_payload_kg: Option<f64>,
+    /// Final estimate of every identified parameter, by key (e.g. `cart_damping_n_s_m`).
+    pub final_parameters: std::collections::BTreeMap<String, f64>,
 }
 
 /// One move's result.
@@ -730,6 +749,11 @@ impl SimulationReport {
                     tip_peak_error_m: m.tip_peak_error_m,
                     rejected_samples: m.rejected_samples,
                     final_payload_kg: m.final_payload_kg,
+                    final_parameters: m
+                        .final_parameters
+                        .iter()
+                        .map(|(k, v)| ((*k).to_string(), *v))
+                        .collect(),
                 })
                 .collect(),
             settle_time_s: result.settle_time_s,

@@ -50,6 +50,16 @@ pub enum Parameter {
 }
 
 impl Parameter {
+    /// Stable machine name, as in scenario files.
+    pub fn key(self) -> &'static str {
+        match self {
+            Parameter::TipMassKg => "tip_mass_kg",
+            Parameter::CartDampingNsM => "cart_damping_n_s_m",
+            Parameter::BeltStiffnessNM => "belt_stiffness_n_m",
+            Parameter::StructuralDampingS => "structural_damping_s",
+        }
+    }
+
     /// Applies the value to a copy of the robot's description.
     fn apply(self, robot: &Robot, value: f64) -> Result<Robot, ModelError> {
         let mut s = robot.spec().clone();
@@ -415,6 +425,11 @@ impl Bank {
             closed_loop_variation,
             pred: DVector::zeros(n_states),
         })
+    }
+
+    /// The bank's axes.
+    pub fn axes(&self) -> &[Axis] {
+        &self.spec.axes
     }
 
     /// Index of the tip-mass axis, if the bank has one.

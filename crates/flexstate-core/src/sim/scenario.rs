@@ -194,6 +194,8 @@ pub struct EstimatorMetrics {
     pub rejected_samples: usize,
     /// Final payload estimate, kg (payload-estimating filters only).
     pub final_payload_kg: Option<f64>,
+    /// Final estimate of every identified parameter (banks: one per axis), by key.
+    pub final_parameters: Vec<(&'static str, f64)>,
 }
 
 /// What happened in one move.
@@ -299,6 +301,19 @@ impl Estimator {
 
     fn is_prediction_form(&self) -> bool {
         matches!(&self.filter, Filter::Linear(o, _) if o.form() == ObserverForm::Prediction)
+    }
+
+    fn parameters(&self) -> Vec<(&'static str, f64)> {
+        match &self.filter {
+            Filter::Ekf(e) => vec![("tip_mass_kg", e.payload_kg())],
+            Filter::Bank(b, est) => b
+                .axes()
+                .iter()
+                .zip(&est.parameters)
+                .map(|(a, v)| (a.parameter.key(), *v))
+                .collect(),
+            Filter::Linear(..) => Vec::new(),
+        }
     }
 
     fn payload_kg(&self) -> Option<f64> {
@@ -661,6 +676,7 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
             tip_peak_error_m: e.peak,
             rejected_samples: e.rejected,
             final_payload_kg: e.payload_kg(),
+            final_parameters: e.parameters(),
         })
         .collect();
     let moves = move_metrics(spec, &trace, shaper_time);
