@@ -10,17 +10,11 @@ use flexstate_core::estimate::bank::{Axis, Bank, BankSpec, Parameter, Scoring, S
 use flexstate_core::model::*;
 
 fn robot() -> Robot {
-    let mut s = presets::flashman_table10();
-    s.sensors = [("cart", 0.0), ("mid", 0.239), ("tip", 0.42)]
-        .iter()
-        .map(|(id, y)| SensorSpec {
-            id: (*id).into(),
-            kind: SensorKind::Accelerometer,
-            location_m: *y,
-            noise_density: ADXL325_NOISE_DENSITY,
-        })
-        .collect();
-    Robot::new(s).expect("robot")
+    Robot::new(presets::with_accelerometers(
+        presets::flashman_table10(),
+        &presets::TABLE12_ACCELEROMETERS,
+    ))
+    .expect("robot")
 }
 
 fn spec(n: usize) -> BankSpec {

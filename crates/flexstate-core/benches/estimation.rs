@@ -9,17 +9,11 @@ use flexstate_core::estimate::{KalmanDesign, LinearObserver, NoiseModel, Observe
 use flexstate_core::model::*;
 
 fn model(sensors: &[(&str, f64)]) -> DiscreteModel {
-    let mut spec = presets::flashman_table10();
-    spec.sensors = sensors
-        .iter()
-        .map(|(id, y)| SensorSpec {
-            id: (*id).into(),
-            kind: SensorKind::Accelerometer,
-            location_m: *y,
-            noise_density: ADXL325_NOISE_DENSITY,
-        })
-        .collect();
-    let robot = Robot::new(spec).expect("robot");
+    let robot = Robot::new(presets::with_accelerometers(
+        presets::flashman_table10(),
+        sensors,
+    ))
+    .expect("robot");
     let m = ModalModel::new(&robot).expect("model");
     DiscreteModel::new(&m, 1000.0, m.outputs(robot.sensors())).expect("discrete")
 }

@@ -266,7 +266,7 @@ pub fn place_observer(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::{DiscreteModel, ModalModel, Robot, SensorKind, SensorSpec};
+    use crate::model::{DiscreteModel, ModalModel, Robot};
 
     fn sorted(v: &[Complex<f64>]) -> Vec<Complex<f64>> {
         let mut v = v.to_vec();
@@ -282,16 +282,10 @@ mod tests {
 
     #[test]
     fn three_accelerometer_observer_poles_are_placed_exactly() {
-        let mut spec = crate::model::presets::flashman_table10();
-        spec.sensors = [("cart", 0.0), ("mid", 0.239), ("tip", 0.42)]
-            .iter()
-            .map(|(id, y)| SensorSpec {
-                id: (*id).into(),
-                kind: SensorKind::Accelerometer,
-                location_m: *y,
-                noise_density: crate::model::ADXL325_NOISE_DENSITY,
-            })
-            .collect();
+        let spec = crate::model::presets::with_accelerometers(
+            crate::model::presets::flashman_table10(),
+            &crate::model::presets::TABLE12_ACCELEROMETERS,
+        );
         let r = Robot::new(spec).unwrap();
         let m = ModalModel::new(&r).unwrap();
         let d = DiscreteModel::new(&m, 1000.0, m.outputs(r.sensors())).unwrap();

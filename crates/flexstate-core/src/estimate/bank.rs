@@ -655,21 +655,13 @@ impl Bank {
 mod tests {
     use super::*;
     use crate::control::{Cycle, Leg};
-    use crate::model::{ADXL325_NOISE_DENSITY, SensorKind, SensorSpec, presets::flashman_table10};
+    use crate::model::presets::{self, flashman_table10};
     use crate::sim::{Plant, SensorNoise};
 
     fn robot_with_three_accelerometers(payload: f64) -> Robot {
-        let mut s = flashman_table10();
+        let mut s =
+            presets::with_accelerometers(flashman_table10(), &presets::TABLE12_ACCELEROMETERS);
         s.tip.mass_kg = payload;
-        s.sensors = [("cart", 0.0), ("mid", 0.239), ("tip", 0.42)]
-            .iter()
-            .map(|(id, y)| SensorSpec {
-                id: (*id).into(),
-                kind: SensorKind::Accelerometer,
-                location_m: *y,
-                noise_density: ADXL325_NOISE_DENSITY,
-            })
-            .collect();
         Robot::new(s).unwrap()
     }
 

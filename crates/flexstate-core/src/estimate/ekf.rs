@@ -158,13 +158,7 @@ impl PayloadEkf {
         noise: EkfNoise,
         u0: f64,
     ) -> Result<Self, ModelError> {
-        if !(sample_rate_hz.is_finite() && (1.0..=1e6).contains(&sample_rate_hz)) {
-            return Err(ModelError::OutOfRange {
-                field: "sample_rate_hz".into(),
-                value: sample_rate_hz,
-                allowed: "[1, 1e6] Hz".into(),
-            });
-        }
+        crate::model::discrete::check_sample_rate(sample_rate_hz)?;
         for (name, v) in [
             ("ekf.input_std", noise.input_std),
             ("ekf.mass_std_per_sqrt_s", noise.mass_std_per_sqrt_s),

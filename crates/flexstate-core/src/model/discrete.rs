@@ -11,6 +11,17 @@ use super::modal::ModalModel;
 use super::output::OutputModel;
 use crate::linalg::zoh;
 
+/// The one check of a sample rate (1 Hz … 1 MHz), shared by every sampled object.
+pub fn check_sample_rate(sample_rate_hz: f64) -> Result<()> {
+    check_range(
+        "sample_rate_hz",
+        sample_rate_hz,
+        Bound::Closed(1.0),
+        Bound::Closed(1e6),
+        "Hz",
+    )
+}
+
 /// `x[k+1] = Ad·x[k] + Bd·u[k]`, `y[k] = C·x[k] + D·u[k]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DiscreteModel {
@@ -27,13 +38,7 @@ pub struct DiscreteModel {
 impl DiscreteModel {
     /// Discretises `model` at `sample_rate_hz` (1 Hz … 1 MHz) with output group `outputs`.
     pub fn new(model: &ModalModel, sample_rate_hz: f64, outputs: OutputModel) -> Result<Self> {
-        check_range(
-            "sample_rate_hz",
-            sample_rate_hz,
-            Bound::Closed(1.0),
-            Bound::Closed(1e6),
-            "Hz",
-        )?;
+        check_sample_rate(sample_rate_hz)?;
         let (ad, bd) = zoh(model.a(), model.b(), 1.0 / sample_rate_hz);
         Ok(Self {
             sample_rate_hz,

@@ -6,7 +6,8 @@
 //! - [`flashman_table3`]: Table 3, the sensor-placement study (payload 0.291 kg, γ = 0.0005);
 //! - [`flashman_table10`]: Table 10, the Chapter VI bank plant (payload 0.281 kg, γ = 0.0005).
 //!
-//! Each has one tip accelerometer (ADXL325 noise) and two TMM beam modes.
+//! Each has one tip accelerometer (ADXL325 noise) and two TMM beam modes;
+//! [`with_accelerometers`] swaps in another set (e.g. Table 12's cart, 0.239 m and tip).
 
 use super::robot::{
     ADXL325_NOISE_DENSITY, BasisSpec, BeltSpec, DriveSpec, LinkSpec, RobotSpec, Section,
@@ -70,4 +71,21 @@ pub fn flashman_table10() -> RobotSpec {
     s.name = "FLASHMan (Table 10)".into();
     s.link.structural_damping_s = 0.0005;
     s
+}
+
+/// Table 12's sensor set: accelerometers at the cart, 0.239 m and the tip (§6.4.1).
+pub const TABLE12_ACCELEROMETERS: [(&str, f64); 3] = [("cart", 0.0), ("mid", 0.239), ("tip", 0.42)];
+
+/// `spec` with ADXL325 accelerometers at the given (id, location) pairs instead of its sensors.
+pub fn with_accelerometers(mut spec: RobotSpec, sensors: &[(&str, f64)]) -> RobotSpec {
+    spec.sensors = sensors
+        .iter()
+        .map(|(id, y)| SensorSpec {
+            id: (*id).into(),
+            kind: SensorKind::Accelerometer,
+            location_m: *y,
+            noise_density: ADXL325_NOISE_DENSITY,
+        })
+        .collect();
+    spec
 }

@@ -56,13 +56,7 @@ impl Plant {
         substeps: usize,
         noise: SensorNoise,
     ) -> Result<Self, ModelError> {
-        if !(sample_rate_hz.is_finite() && (1.0..=1e6).contains(&sample_rate_hz)) {
-            return Err(ModelError::OutOfRange {
-                field: "sample_rate_hz".into(),
-                value: sample_rate_hz,
-                allowed: "[1, 1e6] Hz".into(),
-            });
-        }
+        crate::model::discrete::check_sample_rate(sample_rate_hz)?;
         if !(1..=MAX_SUBSTEPS).contains(&substeps) {
             return Err(ModelError::CountOutOfRange {
                 field: "substeps".into(),
