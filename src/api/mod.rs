@@ -81,17 +81,25 @@ pub fn parse_robot(text: &str, format: Format) -> Result<Robot, ConfigError> {
             max: MAX_CONFIG_BYTES,
         });
     }
-    let config: RobotConfig = match format {
+    let config: RobotConfig = parse_document(text, format)?;
+    Robot::try_from(config)
+}
+
+/// Deserialises a TOML or JSON document, naming the format in the error.
+pub(crate) fn parse_document<T: serde::de::DeserializeOwned>(
+    text: &str,
+    format: Format,
+) -> Result<T, ConfigError> {
+    match format {
         Format::Toml => toml::from_str(text).map_err(|e| ConfigError::Parse {
             format: "TOML",
             message: e.to_string(),
-        })?,
+        }),
         Format::Json => serde_json::from_str(text).map_err(|e| ConfigError::Parse {
             format: "JSON",
             message: e.to_string(),
-        })?,
-    };
-    Robot::try_from(config)
+        }),
+    }
 }
 
 #[cfg(test)]

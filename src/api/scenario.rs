@@ -20,7 +20,7 @@ use flexstate_core::sim::scenario::{
     THESIS_SETTLE_TOLERANCE_M_S2,
 };
 
-use super::{ConfigError, Format, parse_robot};
+use super::{ConfigError, Format, parse_document, parse_robot};
 
 /// A scenario file.
 #[derive(Debug, Clone, Deserialize)]
@@ -338,16 +338,7 @@ pub fn parse_scenario(
     format: Format,
     base_dir: &Path,
 ) -> Result<(ScenarioConfig, RunSpec), ConfigError> {
-    let c: ScenarioConfig = match format {
-        Format::Toml => toml::from_str(text).map_err(|e| ConfigError::Parse {
-            format: "TOML",
-            message: e.to_string(),
-        })?,
-        Format::Json => serde_json::from_str(text).map_err(|e| ConfigError::Parse {
-            format: "JSON",
-            message: e.to_string(),
-        })?,
-    };
+    let c: ScenarioConfig = parse_document(text, format)?;
     let path = base_dir.join(&c.robot);
     let robot_text = std::fs::read_to_string(&path)
         .map_err(|e| invalid("robot", format!("cannot read {}: {e}", path.display())))?;
