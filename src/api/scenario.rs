@@ -11,7 +11,9 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use flexstate_core::control::{Cycle, InputShaper, Leg, ShaperKind};
-use flexstate_core::estimate::bank::{Axis, BankSpec, Parameter, Scheduling, Scoring, Selection};
+use flexstate_core::estimate::bank::{
+    Axis, BankSpec, Engine, Parameter, Scheduling, Scoring, Selection,
+};
 use flexstate_core::estimate::{NoiseModel, ObserverForm};
 use flexstate_core::model::{ModalModel, ModeLabel, Robot};
 use flexstate_core::sim::SensorNoise;
@@ -496,6 +498,7 @@ pub fn parse_scenario(
                         input_weight: c.controller.input_weight.unwrap_or(1e2),
                         margin: 0.0005,
                     }),
+                    engine: Engine::Vectorised,
                 }))
             }
             "payload_ekf" => ObserverDesign::PayloadEkf {

@@ -1,12 +1,15 @@
-//! Bank step cost (the plain scalar reference path of `estimate::bank`) for N = 5, 100, 1000
-//! and 10 000 payload candidates on FLASHMan (6 states, 3 accelerometers); each candidate runs
-//! a high- and a low-gain observer, so a step is 2N observer-steps. Also the build time.
+//! Bank step cost for N = 5 … 20 000 payload candidates on FLASHMan (6 states,
+//! 3 accelerometers); each candidate runs a high- and a low-gain observer, so a step is 2N
+//! observer-steps. The vectorised engine on one thread and on a two-thread pool, and the
+//! scalar reference engine; then the time to build a bank.
 
-use criterion::{Criterion, criterion_group, criterion_main};
+use std::sync::Arc;
+
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use std::hint::black_box;
 
 use flexstate_core::estimate::NoiseModel;
-use flexstate_core::estimate::bank::{Axis, Bank, BankSpec, Parameter, Scoring, Selection};
+use flexstate_core::estimate::bank::{Axis, Bank, BankSpec, Engine, Parameter, Scoring, Selection};
 use flexstate_core::model::*;
 
 fn robot() -> Robot {
@@ -17,7 +20,7 @@ fn robot() -> Robot {
     .expect("robot")
 }
 
-fn spec(n: usize) -> BankSpec {
+fn spec(n: usize, engine: Engine) -> BankSpec {
     BankSpec {
         axes: vec![Axis {
             parameter: Parameter::TipMassKg,
@@ -36,33 +39,56 @@ fn spec(n: usize) -> BankSpec {
         excitation_threshold: 0.05,
         scheduling: None,
         scoring: Scoring::OutputResidual,
+        engine,
     }
 }
 
 fn benches(c: &mut Criterion) {
     let r = robot();
-    for n in [5usize, 100, 1000, 10_000] {
-        let mut bank = Bank::new(&r, spec(n), 1000.0, 0.0).expect("bank");
-        let mut est = bank.new_estimate();
-        let y = [0.1, -0.2, 0.3];
-        let mut k = 0u64;
-        let mut group = c.benchmark_group("bank step");
+    let pool = Arc::new(
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .expect("pool"),
+    );
+    for n in [5usize, 100, 1000, 10_000, 20_000] {
+        // One template bank per size; the variants are clones of its data.
+        let template = Bank::new(&r, spec(n, Engine::Vectorised), 1000.0, 0.0).expect("bank");
+        let mut group = c.benchmark_group(format!("bank step N = {n}"));
+        // Throughput in observer-steps (two per model).
+        group.throughput(Throughput::Elements(2 * n as u64));
         if n >= 1000 {
             group.sample_size(20);
         }
-        group.bench_function(format!("N = {n}"), |b| {
-            b.iter(|| {
-                k += 1;
-                bank.step(black_box(1e-7 * k as f64), black_box(&y), &mut est)
-                    .expect("step");
-            })
-        });
+        let mut variants: Vec<(&str, Bank)> = vec![("vectorised, 1 thread", template.clone())];
+        if n >= 1000 {
+            let mut threaded = template.clone();
+            threaded.set_thread_pool(Some(pool.clone()));
+            variants.push(("vectorised, 2 threads", threaded));
+        }
+        if n <= 1000 {
+            let reference =
+                Bank::new(&r, spec(n, Engine::ScalarReference), 1000.0, 0.0).expect("bank");
+            variants.push(("scalar reference", reference));
+        }
+        for (name, mut bank) in variants {
+            let mut est = bank.new_estimate();
+            let y = [0.1, -0.2, 0.3];
+            let mut k = 0u64;
+            group.bench_function(name, |b| {
+                b.iter(|| {
+                    k += 1;
+                    bank.step(black_box(1e-7 * k as f64), black_box(&y), &mut est)
+                        .expect("step");
+                })
+            });
+        }
         group.finish();
     }
     let mut group = c.benchmark_group("bank build");
     group.sample_size(10);
     group.bench_function("N = 100 (models, two Kalman gains each)", |b| {
-        b.iter(|| Bank::new(&r, spec(100), 1000.0, 0.0).expect("bank"))
+        b.iter(|| Bank::new(&r, spec(100, Engine::Vectorised), 1000.0, 0.0).expect("bank"))
     });
     group.finish();
 }

@@ -20,14 +20,19 @@
 //! bank reports the slow-variation bound δ (eq. 307) between neighbouring candidates.
 //!
 //! `Bank::new` builds every model and gain and allocates every buffer; `step` and `command`
-//! allocate nothing. This is the plain scalar reference path; the state-estimate-difference
-//! and Bayesian sub-estimators, sensor-subset fault detection, the moving bank and the
-//! vectorised multi-core hot path are later work.
+//! allocate nothing. The observers run on the vectorised kernel of [`super::packed`] (eight
+//! models per instruction, optionally over a caller's rayon pool) or, with
+//! [`Engine::ScalarReference`], one [`LinearObserver`] pair per model — the plain reference
+//! the kernel is tested against. Not here yet: the state-estimate-difference sub-estimator,
+//! sensor-subset fault detection and the moving bank.
+
+use std::sync::Arc;
 
 use nalgebra::{DMatrix, DVector};
 
 use super::design::{KalmanDesign, NoiseModel};
 use super::observer::{LinearObserver, ObserverError, ObserverForm};
+use super::packed::{self, PackedBank, PackedModel, PackedScoring};
 use crate::control::{Lqr, OutputPenalty};
 use crate::model::{
     BeltSpec, DiscreteModel, DriveSpec, Measurement, ModalModel, ModelError, Robot,
@@ -35,6 +40,19 @@ use crate::model::{
 
 /// Largest number of candidate models.
 pub const MAX_MODELS: usize = 100_000;
+/// Largest memory the bank's observers may take, bytes.
+pub const MAX_BANK_BYTES: usize = 1 << 30;
+
+/// Which implementation steps the observers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Engine {
+    /// Structure-of-arrays kernel, eight models per SIMD instruction (AVX-512, AVX2 or SSE2
+    /// chosen at run time); several threads when a pool is attached.
+    #[default]
+    Vectorised,
+    /// One [`LinearObserver`] pair per model: the plain reference, slower.
+    ScalarReference,
+}
 
 /// A parameter the bank is uncertain about.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -150,6 +168,8 @@ pub struct BankSpec {
     pub scheduling: Option<Scheduling>,
     /// How candidates are scored.
     pub scoring: Scoring,
+    /// Which implementation steps the observers.
+    pub engine: Engine,
 }
 
 /// What the bank reports per sample.
@@ -173,16 +193,60 @@ pub struct BankEstimate {
     pub tip_position_m: f64,
 }
 
+#[derive(Clone)]
 struct Candidate {
+    tip_row: DVector<f64>,
+    /// Scheduled LQR gain (1 × n) and the model's equilibrium per unit input.
+    lqr: Option<(DVector<f64>, DVector<f64>)>,
+}
+
+/// One model's observers on the reference engine.
+#[derive(Clone)]
+struct ReferencePair {
     high: LinearObserver,
     low: LinearObserver,
-    score: f64,
-    tip_row: DVector<f64>,
     /// S⁻¹ and ln det S of the high-gain filter's innovations (Bayesian scoring).
     s_inv: DMatrix<f64>,
     log_det_s: f64,
-    /// Scheduled LQR gain (1 × n) and the model's equilibrium per unit input.
-    lqr: Option<(DVector<f64>, DVector<f64>)>,
+    score: f64,
+}
+
+/// The observers of every candidate, on one engine.
+#[derive(Clone)]
+enum Observers {
+    Packed(PackedBank),
+    Reference(Vec<ReferencePair>),
+}
+
+impl Observers {
+    fn scores_into(&self, out: &mut [f64]) {
+        match self {
+            Observers::Packed(p) => p.scores_into(out),
+            Observers::Reference(r) => {
+                for (o, c) in out.iter_mut().zip(r) {
+                    *o = c.score;
+                }
+            }
+        }
+    }
+
+    fn set_scores(&mut self, scores: &[f64]) {
+        match self {
+            Observers::Packed(p) => p.set_scores(scores),
+            Observers::Reference(r) => {
+                for (c, s) in r.iter_mut().zip(scores) {
+                    c.score = *s;
+                }
+            }
+        }
+    }
+
+    fn high_state_into(&self, i: usize, out: &mut [f64]) {
+        match self {
+            Observers::Packed(p) => p.high_state_into(i, out),
+            Observers::Reference(r) => out.copy_from_slice(r[i].high.state().as_slice()),
+        }
+    }
 }
 
 /// Output-weighted LQR weights for gain scheduling (§6.7–6.8): one design per candidate.
@@ -198,10 +262,20 @@ pub struct Scheduling {
     pub margin: f64,
 }
 
-/// The estimator bank.
+/// The estimator bank. A clone is an independent bank in the same state (sharing the
+/// thread pool, if any).
+#[derive(Clone)]
 pub struct Bank {
     candidates: Vec<Candidate>,
-    /// `[candidate][axis]` parameter values.
+    observers: Observers,
+    /// Every model's score, refreshed each step.
+    scores: Vec<f64>,
+    n_states: usize,
+    /// The input of the previous sample (the observers' z̄ uses it).
+    last_u: f64,
+    pool: Option<Arc<rayon::ThreadPool>>,
+    arch: pulp::Arch,
+    zbuf: DVector<f64>,
     grid: Vec<Vec<f64>>,
     /// `[candidate][axis]` index along each axis.
     grid_index: Vec<Vec<usize>>,
@@ -293,6 +367,7 @@ impl Bank {
         let mut candidates = Vec::with_capacity(total);
         let mut grid = Vec::with_capacity(total);
         let mut grid_index = Vec::with_capacity(total);
+        let mut observers: Option<Observers> = None;
         for flat in 0..total {
             let mut rem = flat;
             let mut values = Vec::with_capacity(spec.axes.len());
@@ -308,6 +383,9 @@ impl Bank {
             let modal = ModalModel::new(&model_robot)?;
             let dm =
                 DiscreteModel::new(&modal, sample_rate_hz, modal.outputs(model_robot.sensors()))?;
+            if observers.is_none() {
+                observers = Some(Self::allocate(&spec, total, &dm)?);
+            }
             let riccati = |e: crate::linalg::RiccatiError| invalid("bank.high_gain", e.to_string());
             let high_gains = KalmanDesign {
                 noise: spec.high_gain.clone(),
@@ -324,13 +402,6 @@ impl Bank {
             .gains(&inflated)
             .map_err(riccati)?;
             let z0 = modal.equilibrium(u0);
-            let observer = |l| -> Result<LinearObserver, ModelError> {
-                let mut o = LinearObserver::new(&dm, l, ObserverForm::Current)
-                    .map_err(|e: ObserverError| invalid("bank", e.to_string()))?;
-                o.reset(&z0, u0)
-                    .map_err(|e| invalid("bank", e.to_string()))?;
-                Ok(o)
-            };
             let lqr = match spec.scheduling {
                 Some(sch) => {
                     let l = modal.link_length_m();
@@ -373,12 +444,56 @@ impl Bank {
                 .ok_or_else(|| invalid("bank", "innovation covariance is not positive definite"))?;
             let log_det_s = 2.0 * chol.l().diagonal().iter().map(|d| d.ln()).sum::<f64>();
             let s_inv = chol.inverse();
+            if ![&high_gains.current, &low_gains.current, &s_inv]
+                .iter()
+                .all(|m| m.iter().all(|x| x.is_finite()))
+            {
+                return Err(invalid(
+                    "bank",
+                    format!("candidate {values:?}: non-finite observer gains"),
+                ));
+            }
+            match observers
+                .as_mut()
+                .expect("allocated at the first candidate")
+            {
+                Observers::Packed(p) => {
+                    let second = match spec.scoring {
+                        Scoring::OutputResidual => &low_gains.current,
+                        Scoring::Bayesian { .. } => &s_inv,
+                    };
+                    p.set_model(
+                        flat,
+                        &PackedModel {
+                            ad: &dm.ad,
+                            bd: &dm.bd.column(0).into_owned(),
+                            c: &dm.outputs.c,
+                            d: &dm.outputs.d.column(0).into_owned(),
+                            l_high: &high_gains.current,
+                            second,
+                            log_det_s,
+                        },
+                    );
+                    p.reset_model(flat, &z0);
+                }
+                Observers::Reference(r) => {
+                    let observer = |l| -> Result<LinearObserver, ModelError> {
+                        let mut o = LinearObserver::new(&dm, l, ObserverForm::Current)
+                            .map_err(|e: ObserverError| invalid("bank", e.to_string()))?;
+                        o.reset(&z0, u0)
+                            .map_err(|e| invalid("bank", e.to_string()))?;
+                        Ok(o)
+                    };
+                    r.push(ReferencePair {
+                        high: observer(high_gains.current)?,
+                        low: observer(low_gains.current)?,
+                        s_inv,
+                        log_det_s,
+                        score: 0.0,
+                    });
+                }
+            }
             candidates.push(Candidate {
-                s_inv,
-                log_det_s,
-                high: observer(high_gains.current)?,
-                low: observer(low_gains.current)?,
-                score: 0.0,
                 tip_row: modal.tip_position().c.transpose(),
                 lqr,
             });
@@ -409,9 +524,16 @@ impl Bank {
             }
             worst
         });
-        let n_states = candidates[0].high.state().len();
+        let n_states = candidates[0].tip_row.len();
         Ok(Self {
             candidates,
+            observers: observers.expect("at least one candidate"),
+            scores: vec![0.0; total],
+            n_states,
+            last_u: u0,
+            pool: None,
+            arch: pulp::Arch::new(),
+            zbuf: DVector::zeros(n_states),
             grid,
             grid_index,
             axis_len,
@@ -425,6 +547,68 @@ impl Bank {
             closed_loop_variation,
             pred: DVector::zeros(n_states),
         })
+    }
+
+    /// Checks the model's size against the kernel's caps and the memory cap, then allocates
+    /// the observers' storage for `total` models.
+    fn allocate(
+        spec: &BankSpec,
+        total: usize,
+        dm: &DiscreteModel,
+    ) -> Result<Observers, ModelError> {
+        let (n, p) = (dm.ad.nrows(), dm.outputs.c.nrows());
+        if n > packed::MAX_STATES {
+            return Err(invalid(
+                "bank",
+                format!(
+                    "the model has {n} states: a bank takes at most {}",
+                    packed::MAX_STATES
+                ),
+            ));
+        }
+        if p > packed::MAX_OUTPUTS {
+            return Err(invalid(
+                "sensors",
+                format!("{p} outputs: a bank takes at most {}", packed::MAX_OUTPUTS),
+            ));
+        }
+        let scoring = match spec.scoring {
+            Scoring::OutputResidual => PackedScoring::LowGainResidual,
+            Scoring::Bayesian { .. } => PackedScoring::Likelihood,
+        };
+        // Both engines hold about the same: matrices, gains and states per model.
+        let per_model = PackedBank::bytes_per_model_for(n, p, scoring);
+        if total
+            .checked_mul(per_model)
+            .is_none_or(|b| b > MAX_BANK_BYTES)
+        {
+            return Err(invalid(
+                "bank.axes",
+                format!(
+                    "{total} models of {per_model} bytes exceed the bank memory cap of {} MiB",
+                    MAX_BANK_BYTES >> 20
+                ),
+            ));
+        }
+        Ok(match spec.engine {
+            Engine::Vectorised => Observers::Packed(PackedBank::new(total, n, p, scoring)),
+            Engine::ScalarReference => Observers::Reference(Vec::with_capacity(total)),
+        })
+    }
+
+    /// Spreads large banks' steps over `pool`'s threads (the core starts none of its own).
+    /// Results do not depend on the pool or its size; banks under a few hundred models
+    /// step on the calling thread regardless.
+    pub fn set_thread_pool(&mut self, pool: Option<Arc<rayon::ThreadPool>>) {
+        self.pool = pool;
+    }
+
+    /// The engine stepping the observers.
+    pub fn engine(&self) -> Engine {
+        match self.observers {
+            Observers::Packed(_) => Engine::Vectorised,
+            Observers::Reference(_) => Engine::ScalarReference,
+        }
     }
 
     /// The bank's axes.
@@ -482,10 +666,17 @@ impl Bank {
                 continue;
             }
             let (k, z_unit) = c.lqr.as_ref()?;
-            c.high.predict(&mut self.pred);
             let mut kdz = 0.0;
-            for j in 0..k.len() {
-                kdz += k[j] * (self.pred[j] - z_unit[j] * r);
+            match &self.observers {
+                Observers::Packed(p) => p.predict_high(i, self.last_u, |j, z| {
+                    kdz += k[j] * (z - z_unit[j] * r);
+                }),
+                Observers::Reference(pairs) => {
+                    pairs[i].high.predict(&mut self.pred);
+                    for j in 0..k.len() {
+                        kdz += k[j] * (self.pred[j] - z_unit[j] * r);
+                    }
+                }
             }
             u -= w * kdz;
         }
@@ -494,7 +685,7 @@ impl Bank {
 
     /// An estimate with buffers sized for this bank (allocate once, reuse every step).
     pub fn new_estimate(&self) -> BankEstimate {
-        let n = self.candidates[0].high.state().len();
+        let n = self.n_states;
         let axes = self.spec.axes.len();
         BankEstimate {
             state: DVector::zeros(n),
@@ -511,65 +702,68 @@ impl Bank {
     /// Processes one sample; writes the result into `out` without allocating.
     pub fn step(&mut self, u: f64, y: &[f64], out: &mut BankEstimate) -> Result<(), ObserverError> {
         super::observer::check_sample(u, y, self.inv_noise_var.len())?;
-        for c in &mut self.candidates {
-            c.high.step(u, y)?;
-            match self.spec.scoring {
-                Scoring::OutputResidual => {
-                    c.low.step(u, y)?;
-                    let e: f64 = c
-                        .low
-                        .residual()
-                        .iter()
-                        .zip(&self.inv_noise_var)
-                        .map(|(r, w)| r * r * w)
-                        .sum();
-                    c.score += self.alpha * (e - c.score);
-                }
-                Scoring::Bayesian { .. } => {
-                    // score = −ln p (up to a constant): += ½(rᵀS⁻¹r + ln det S).
-                    let r = c.high.residual();
-                    let mut q = 0.0;
-                    for i in 0..r.len() {
-                        for j in 0..r.len() {
-                            q += r[i] * c.s_inv[(i, j)] * r[j];
+        let scoring = self.spec.scoring;
+        match &mut self.observers {
+            Observers::Packed(p) => p.step(
+                self.last_u,
+                u,
+                y,
+                &self.inv_noise_var,
+                self.alpha,
+                self.pool.as_deref(),
+            ),
+            Observers::Reference(pairs) => {
+                for c in pairs.iter_mut() {
+                    c.high.step(u, y)?;
+                    match scoring {
+                        Scoring::OutputResidual => {
+                            c.low.step(u, y)?;
+                            let e: f64 = c
+                                .low
+                                .residual()
+                                .iter()
+                                .zip(&self.inv_noise_var)
+                                .map(|(r, w)| r * r * w)
+                                .sum();
+                            c.score += self.alpha * (e - c.score);
+                        }
+                        Scoring::Bayesian { .. } => {
+                            // score = −ln p (up to a constant): += ½(rᵀS⁻¹r + ln det S).
+                            let r = c.high.residual();
+                            let mut q = 0.0;
+                            for i in 0..r.len() {
+                                for j in 0..r.len() {
+                                    q += r[i] * c.s_inv[(i, j)] * r[j];
+                                }
+                            }
+                            c.score += 0.5 * (q + c.log_det_s);
                         }
                     }
-                    c.score += 0.5 * (q + c.log_det_s);
                 }
             }
         }
-        if let Scoring::Bayesian { log_floor } = self.spec.scoring {
+        self.last_u = u;
+        let mut scores = std::mem::take(&mut self.scores);
+        self.observers.scores_into(&mut scores);
+        if let Scoring::Bayesian { log_floor } = scoring {
             // Renormalise (best model at 0) and floor so no model is ever ruled out for good.
-            let best = self
-                .candidates
-                .iter()
-                .map(|c| c.score)
-                .fold(f64::INFINITY, f64::min);
-            for c in &mut self.candidates {
-                c.score = (c.score - best).min(-log_floor);
+            let best = scores.iter().copied().fold(f64::INFINITY, f64::min);
+            for s in scores.iter_mut() {
+                *s = (*s - best).min(-log_floor);
             }
+            self.observers.set_scores(&scores);
         }
         self.samples += 1;
-        let (mut best, mut j_min, mut j_max) = (0, f64::INFINITY, 0.0f64);
-        for (i, c) in self.candidates.iter().enumerate() {
-            if c.score < j_min {
-                j_min = c.score;
-                best = i;
-            }
-            j_max = j_max.max(c.score);
-        }
+        let (best, j_min, j_max) = packed::min_max(&scores);
         let j_min = j_min.max(f64::MIN_POSITIVE);
         // Switching with hysteresis.
         if let Selection::Switching { hysteresis } = self.spec.selection {
-            let better = match self.spec.scoring {
+            let better = match scoring {
                 Scoring::OutputResidual => {
-                    self.candidates[best].score
-                        < (1.0 - hysteresis) * self.candidates[self.selected].score
+                    scores[best] < (1.0 - hysteresis) * scores[self.selected]
                 }
                 // Log-probabilities: switch when the best is ahead by more than −ln(1 − h).
-                Scoring::Bayesian { .. } => {
-                    self.candidates[self.selected].score > -(1.0 - hysteresis).ln()
-                }
+                Scoring::Bayesian { .. } => scores[self.selected] > -(1.0 - hysteresis).ln(),
             };
             if better || self.samples == 1 {
                 self.selected = best;
@@ -577,43 +771,37 @@ impl Bank {
         } else {
             self.selected = best;
         }
-        // Weights.
-        let mut total = 0.0;
-        for (w, c) in out.weights.iter_mut().zip(&self.candidates) {
-            *w = match self.spec.scoring {
-                Scoring::OutputResidual => {
-                    (-self.spec.weight_sharpness * (c.score / j_min - 1.0)).exp()
-                }
-                Scoring::Bayesian { .. } => (-c.score).exp(),
-            };
-            total += *w;
-        }
-        out.weights /= total;
-        out.selected = self.selected;
-        match self.spec.selection {
-            Selection::Switching { .. } => out
-                .state
-                .copy_from(self.candidates[self.selected].high.state()),
-            Selection::WeightedAverage => {
-                out.state.fill(0.0);
-                for (w, c) in out.weights.iter().zip(&self.candidates) {
-                    out.state.axpy(*w, c.high.state(), 1.0);
-                }
-            }
-        }
-        out.tip_position_m = match self.spec.selection {
-            Selection::Switching { .. } => {
-                let c = &self.candidates[self.selected];
-                c.tip_row.dot(c.high.state())
-            }
-            Selection::WeightedAverage => out
-                .weights
-                .iter()
-                .zip(&self.candidates)
-                .map(|(w, c)| w * c.tip_row.dot(c.high.state()))
-                .sum(),
+        // Weights: w ∝ exp(−ρ(J/J_min − 1)), or the probabilities exp(−score).
+        let (a, b) = match scoring {
+            Scoring::OutputResidual => (
+                -self.spec.weight_sharpness / j_min,
+                self.spec.weight_sharpness,
+            ),
+            Scoring::Bayesian { .. } => (-1.0, 0.0),
         };
-        out.low_excitation = match self.spec.scoring {
+        packed::normalised_weights(self.arch, &scores, a, b, out.weights.as_mut_slice());
+        self.scores = scores;
+        out.selected = self.selected;
+        out.state.fill(0.0);
+        out.tip_position_m = 0.0;
+        let blend = matches!(self.spec.selection, Selection::WeightedAverage);
+        let mut add = |i: usize, w: f64| {
+            self.observers.high_state_into(i, self.zbuf.as_mut_slice());
+            let tip = self.candidates[i].tip_row.dot(&self.zbuf);
+            out.state.axpy(w, &self.zbuf, 1.0);
+            out.tip_position_m += w * tip;
+        };
+        if blend {
+            for (i, &w) in out.weights.iter().enumerate() {
+                // Terms this small are below f64 resolution of the blend (Σ w = 1).
+                if w >= 1e-18 {
+                    add(i, w);
+                }
+            }
+        } else {
+            add(self.selected, 1.0);
+        }
+        out.low_excitation = match scoring {
             Scoring::OutputResidual => j_max / j_min - 1.0 < self.spec.excitation_threshold,
             // Every log-probability within the threshold of the best: nothing identified yet.
             Scoring::Bayesian { .. } => j_max < self.spec.excitation_threshold,
@@ -682,6 +870,7 @@ mod tests {
             excitation_threshold: 0.05,
             scheduling: None,
             scoring: Scoring::OutputResidual,
+            engine: Engine::Vectorised,
         }
     }
 
@@ -817,6 +1006,139 @@ mod tests {
         assert!(m > 0.25 && m < 0.30, "{m}");
         assert!((m - 0.281).abs() < (0.25f64 - 0.281).abs(), "{m}");
         assert!((est.weights.sum() - 1.0).abs() < 1e-12);
+    }
+
+    /// Drives a bank with a seeded excitation through a plant with another payload and
+    /// returns every estimate.
+    fn drive(bank: &mut Bank, truth: &Robot, steps: usize) -> Vec<BankEstimate> {
+        let mut plant = Plant::new(
+            truth,
+            1000.0,
+            1,
+            SensorNoise {
+                enabled: true,
+                encoder_resolution: None,
+                seed: 9,
+            },
+        )
+        .unwrap();
+        plant.settle_at(0.0).unwrap();
+        let sensors = truth.sensors().to_vec();
+        let (mut y, mut est, mut all) = (Vec::new(), bank.new_estimate(), Vec::new());
+        for k in 0..steps {
+            let t = k as f64 / 1000.0;
+            let u = 0.05 * (1.0 - (-3.0 * t).exp()) * (7.0 * t).sin();
+            plant.measure(&sensors, u, &mut y);
+            bank.step(u, &y, &mut est).unwrap();
+            plant.step(u);
+            all.push(est.clone());
+        }
+        all
+    }
+
+    fn relative_gap(a: &[f64], b: &[f64]) -> f64 {
+        let scale = a.iter().chain(b).fold(0.0f64, |m, x| m.max(x.abs()));
+        let gap = a
+            .iter()
+            .zip(b)
+            .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+        if scale == 0.0 { gap } else { gap / scale }
+    }
+
+    #[test]
+    fn vectorised_engine_agrees_with_the_scalar_reference() {
+        // 13 candidates over two axes (a partial last block of eight), both scorings, both
+        // selections: states, weights and tip agree to 1e-12 relative over 1500 samples.
+        let truth = robot_with_three_accelerometers(0.262);
+        let model = robot_with_three_accelerometers(0.25);
+        let scorings = [
+            Scoring::OutputResidual,
+            Scoring::Bayesian {
+                log_floor: (1e-6f64).ln(),
+            },
+        ];
+        for scoring in scorings {
+            for selection in [
+                Selection::Switching { hysteresis: 0.05 },
+                Selection::WeightedAverage,
+            ] {
+                let mut spec = table11_bank(selection);
+                spec.scoring = scoring;
+                spec.axes = vec![Axis {
+                    parameter: Parameter::TipMassKg,
+                    values: vec![
+                        0.2, 0.23, 0.26, 0.29, 0.32, 0.35, 0.38, 0.41, 0.44, 0.47, 0.5, 0.53, 0.56,
+                    ],
+                }];
+                let mut runs = Vec::new();
+                for engine in [Engine::ScalarReference, Engine::Vectorised] {
+                    spec.engine = engine;
+                    let mut bank = Bank::new(&model, spec.clone(), 1000.0, 0.01).unwrap();
+                    assert_eq!(bank.engine(), engine);
+                    runs.push(drive(&mut bank, &truth, 1500));
+                }
+                let mut worst = [0.0f64; 3];
+                for (a, b) in runs[0].iter().zip(&runs[1]) {
+                    assert_eq!(a.selected, b.selected, "{scoring:?} {selection:?}");
+                    worst[0] = worst[0].max(relative_gap(a.state.as_slice(), b.state.as_slice()));
+                    worst[1] =
+                        worst[1].max(relative_gap(a.weights.as_slice(), b.weights.as_slice()));
+                    worst[2] = worst[2].max(relative_gap(&[a.tip_position_m], &[b.tip_position_m]));
+                }
+                assert!(
+                    worst.iter().all(|g| *g < 1e-12),
+                    "{scoring:?} {selection:?}: state/weights/tip gaps {worst:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn general_size_kernel_agrees_with_the_scalar_reference() {
+        // Four accelerometers: not one of the kernel's fixed sizes, so the general copy runs.
+        let four = |payload: f64| {
+            let mut s = presets::with_accelerometers(
+                flashman_table10(),
+                &[("cart", 0.0), ("a1", 0.15), ("a2", 0.3), ("tip", 0.42)],
+            );
+            s.tip.mass_kg = payload;
+            Robot::new(s).unwrap()
+        };
+        let mut spec = table11_bank(Selection::WeightedAverage);
+        spec.axes[0].values = (0..11).map(|k| 0.2 + 0.03 * k as f64).collect();
+        let mut runs = Vec::new();
+        for engine in [Engine::ScalarReference, Engine::Vectorised] {
+            spec.engine = engine;
+            let mut bank = Bank::new(&four(0.25), spec.clone(), 1000.0, 0.0).unwrap();
+            runs.push(drive(&mut bank, &four(0.31), 1000));
+        }
+        for (a, b) in runs[0].iter().zip(&runs[1]) {
+            assert!(relative_gap(a.state.as_slice(), b.state.as_slice()) < 1e-12);
+            assert!(relative_gap(a.weights.as_slice(), b.weights.as_slice()) < 1e-12);
+        }
+        assert_eq!(runs[1].last().unwrap().weights.len(), 11);
+    }
+
+    #[test]
+    fn results_do_not_depend_on_the_thread_pool() {
+        let truth = robot_with_three_accelerometers(0.3);
+        let model = robot_with_three_accelerometers(0.25);
+        let mut spec = table11_bank(Selection::WeightedAverage);
+        // Enough models for the pool to take over (4096 and up).
+        spec.axes[0].values = (0..4200).map(|k| 0.1 + 0.4 * k as f64 / 4199.0).collect();
+        let mut single = Bank::new(&model, spec.clone(), 1000.0, 0.0).unwrap();
+        let mut threaded = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        threaded.set_thread_pool(Some(Arc::new(pool)));
+        let a = drive(&mut single, &truth, 100);
+        let b = drive(&mut threaded, &truth, 100);
+        assert!(
+            a == b,
+            "estimates differ between one thread and a pool of three"
+        );
     }
 
     #[test]

@@ -23,6 +23,7 @@ pub mod design;
 pub mod ekf;
 pub mod kalman;
 pub mod observer;
+pub mod packed;
 
 pub use design::{
     KalmanDesign, KalmanGains, NoiseModel, ackermann_discrete, pole_placement_gain,
