@@ -9,7 +9,9 @@ use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use std::hint::black_box;
 
 use flexstate_core::estimate::NoiseModel;
-use flexstate_core::estimate::bank::{Axis, Bank, BankSpec, Engine, Parameter, Scoring, Selection};
+use flexstate_core::estimate::bank::{
+    Axis, Bank, BankSpec, Engine, Parameter, Scheduling, Scoring, Selection,
+};
 use flexstate_core::model::*;
 
 fn robot() -> Robot {
@@ -85,10 +87,28 @@ fn benches(c: &mut Criterion) {
         }
         group.finish();
     }
-    let mut group = c.benchmark_group("bank build");
+    // Build: per model a modal model, ZOH, two Kalman gains (two DAREs) and, scheduled,
+    // an output-weighted LQR (a third DARE) with its closed-loop check.
+    let mut group = c.benchmark_group("bank build N = 1000");
     group.sample_size(10);
-    group.bench_function("N = 100 (models, two Kalman gains each)", |b| {
-        b.iter(|| Bank::new(&r, spec(100, Engine::Vectorised), 1000.0, 0.0).expect("bank"))
+    let scheduled = |n| {
+        let mut s = spec(n, Engine::Vectorised);
+        s.scheduling = Some(Scheduling {
+            tip_acceleration_weight: 1.0,
+            drive_position_weight: 1e4,
+            input_weight: 1e2,
+            margin: 0.0005,
+        });
+        s
+    };
+    group.bench_function("observers, 1 thread", |b| {
+        b.iter(|| Bank::new(&r, spec(1000, Engine::Vectorised), 1000.0, 0.0).expect("bank"))
+    });
+    group.bench_function("observers + scheduled LQR, 1 thread", |b| {
+        b.iter(|| Bank::new(&r, scheduled(1000), 1000.0, 0.0).expect("bank"))
+    });
+    group.bench_function("observers + scheduled LQR, 2 threads", |b| {
+        b.iter(|| Bank::with_pool(&r, scheduled(1000), 1000.0, 0.0, pool.clone()).expect("bank"))
     });
     group.finish();
 }

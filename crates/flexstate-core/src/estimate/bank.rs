@@ -29,6 +29,7 @@
 use std::sync::Arc;
 
 use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
 
 use super::design::{KalmanDesign, NoiseModel};
 use super::observer::{LinearObserver, ObserverError, ObserverForm};
@@ -200,6 +201,30 @@ struct Candidate {
     lqr: Option<(DVector<f64>, DVector<f64>)>,
 }
 
+/// Candidates built per chunk (bounds the memory held between building and packing).
+const BUILD_CHUNK: usize = 1024;
+
+/// One candidate as built, before it is packed.
+struct Built {
+    values: Vec<f64>,
+    index: Vec<usize>,
+    z0: DVector<f64>,
+    tip_row: DVector<f64>,
+    dm: DiscreteModel,
+    l_high: DMatrix<f64>,
+    l_low: DMatrix<f64>,
+    s_inv: DMatrix<f64>,
+    log_det_s: f64,
+    lqr: Option<BuiltLqr>,
+}
+
+struct BuiltLqr {
+    closed: DMatrix<f64>,
+    radius: f64,
+    gain: DVector<f64>,
+    z_unit: DVector<f64>,
+}
+
 /// One model's observers on the reference engine.
 #[derive(Clone)]
 struct ReferencePair {
@@ -318,6 +343,29 @@ impl Bank {
         sample_rate_hz: f64,
         u0: f64,
     ) -> Result<Self, ModelError> {
+        Self::build(robot, spec, sample_rate_hz, u0, None)
+    }
+
+    /// As [`Bank::new`], building the candidates on `pool`'s threads and attaching the pool
+    /// for the steps ([`Bank::set_thread_pool`]). The bank is the same as one built by
+    /// `new`, bit for bit.
+    pub fn with_pool(
+        robot: &Robot,
+        spec: BankSpec,
+        sample_rate_hz: f64,
+        u0: f64,
+        pool: Arc<rayon::ThreadPool>,
+    ) -> Result<Self, ModelError> {
+        Self::build(robot, spec, sample_rate_hz, u0, Some(pool))
+    }
+
+    fn build(
+        robot: &Robot,
+        spec: BankSpec,
+        sample_rate_hz: f64,
+        u0: f64,
+        pool: Option<Arc<rayon::ThreadPool>>,
+    ) -> Result<Self, ModelError> {
         if spec.axes.is_empty() || spec.axes.len() > 3 {
             return Err(invalid(
                 "bank.axes",
@@ -362,13 +410,8 @@ impl Bank {
         {
             return Err(invalid("bank.scheduling.margin", "allowed [0, 0.5)"));
         }
-        let mut closed_loops = Vec::new();
-        let mut worst_radius: f64 = 0.0;
-        let mut candidates = Vec::with_capacity(total);
-        let mut grid = Vec::with_capacity(total);
-        let mut grid_index = Vec::with_capacity(total);
-        let mut observers: Option<Observers> = None;
-        for flat in 0..total {
+        // Everything one candidate needs, built independently of the others.
+        let build = |flat: usize| -> Result<Built, ModelError> {
             let mut rem = flat;
             let mut values = Vec::with_capacity(spec.axes.len());
             let mut index = Vec::with_capacity(spec.axes.len());
@@ -383,9 +426,6 @@ impl Bank {
             let modal = ModalModel::new(&model_robot)?;
             let dm =
                 DiscreteModel::new(&modal, sample_rate_hz, modal.outputs(model_robot.sensors()))?;
-            if observers.is_none() {
-                observers = Some(Self::allocate(&spec, total, &dm)?);
-            }
             let riccati = |e: crate::linalg::RiccatiError| invalid("bank.high_gain", e.to_string());
             let high_gains = KalmanDesign {
                 noise: spec.high_gain.clone(),
@@ -401,7 +441,6 @@ impl Bank {
             }
             .gains(&inflated)
             .map_err(riccati)?;
-            let z0 = modal.equilibrium(u0);
             let lqr = match spec.scheduling {
                 Some(sch) => {
                     let l = modal.link_length_m();
@@ -431,9 +470,12 @@ impl Bank {
                             ),
                         ));
                     }
-                    closed_loops.push(&dm.ad - &dm.bd * &design.gain);
-                    worst_radius = worst_radius.max(radius);
-                    Some((design.gain.row(0).transpose(), modal.equilibrium(1.0)))
+                    Some(BuiltLqr {
+                        closed: &dm.ad - &dm.bd * &design.gain,
+                        radius,
+                        gain: design.gain.row(0).transpose(),
+                        z_unit: modal.equilibrium(1.0),
+                    })
                 }
                 None => None,
             };
@@ -453,52 +495,93 @@ impl Bank {
                     format!("candidate {values:?}: non-finite observer gains"),
                 ));
             }
-            match observers
-                .as_mut()
-                .expect("allocated at the first candidate")
-            {
-                Observers::Packed(p) => {
-                    let second = match spec.scoring {
-                        Scoring::OutputResidual => &low_gains.current,
-                        Scoring::Bayesian { .. } => &s_inv,
-                    };
-                    p.set_model(
-                        flat,
-                        &PackedModel {
-                            ad: &dm.ad,
-                            bd: &dm.bd.column(0).into_owned(),
-                            c: &dm.outputs.c,
-                            d: &dm.outputs.d.column(0).into_owned(),
-                            l_high: &high_gains.current,
-                            second,
-                            log_det_s,
-                        },
-                    );
-                    p.reset_model(flat, &z0);
-                }
-                Observers::Reference(r) => {
-                    let observer = |l| -> Result<LinearObserver, ModelError> {
-                        let mut o = LinearObserver::new(&dm, l, ObserverForm::Current)
-                            .map_err(|e: ObserverError| invalid("bank", e.to_string()))?;
-                        o.reset(&z0, u0)
-                            .map_err(|e| invalid("bank", e.to_string()))?;
-                        Ok(o)
-                    };
-                    r.push(ReferencePair {
-                        high: observer(high_gains.current)?,
-                        low: observer(low_gains.current)?,
-                        s_inv,
-                        log_det_s,
-                        score: 0.0,
-                    });
-                }
-            }
-            candidates.push(Candidate {
+            Ok(Built {
+                values,
+                index,
+                z0: modal.equilibrium(u0),
                 tip_row: modal.tip_position().c.transpose(),
+                dm,
+                l_high: high_gains.current,
+                l_low: low_gains.current,
+                s_inv,
+                log_det_s,
                 lqr,
-            });
-            grid.push(values);
-            grid_index.push(index);
+            })
+        };
+        let mut closed_loops = Vec::new();
+        let mut worst_radius: f64 = 0.0;
+        let mut candidates = Vec::with_capacity(total);
+        let mut grid = Vec::with_capacity(total);
+        let mut grid_index = Vec::with_capacity(total);
+        // The first candidate fixes the dimensions, checked against the caps before the
+        // rest is built; the rest is built in chunks (in parallel on a pool) and stored in
+        // candidate order.
+        let first = build(0)?;
+        let mut observers = Self::allocate(&spec, total, &first.dm)?;
+        let mut pending = vec![Ok(first)];
+        let mut next = 1;
+        loop {
+            for built in pending.drain(..) {
+                let b = built?;
+                match &mut observers {
+                    Observers::Packed(p) => {
+                        let second = match spec.scoring {
+                            Scoring::OutputResidual => &b.l_low,
+                            Scoring::Bayesian { .. } => &b.s_inv,
+                        };
+                        let flat = candidates.len();
+                        p.set_model(
+                            flat,
+                            &PackedModel {
+                                ad: &b.dm.ad,
+                                bd: &b.dm.bd.column(0).into_owned(),
+                                c: &b.dm.outputs.c,
+                                d: &b.dm.outputs.d.column(0).into_owned(),
+                                l_high: &b.l_high,
+                                second,
+                                log_det_s: b.log_det_s,
+                            },
+                        );
+                        p.reset_model(flat, &b.z0);
+                    }
+                    Observers::Reference(r) => {
+                        let observer = |l| -> Result<LinearObserver, ModelError> {
+                            let mut o = LinearObserver::new(&b.dm, l, ObserverForm::Current)
+                                .map_err(|e: ObserverError| invalid("bank", e.to_string()))?;
+                            o.reset(&b.z0, u0)
+                                .map_err(|e| invalid("bank", e.to_string()))?;
+                            Ok(o)
+                        };
+                        r.push(ReferencePair {
+                            high: observer(b.l_high.clone())?,
+                            low: observer(b.l_low.clone())?,
+                            s_inv: b.s_inv.clone(),
+                            log_det_s: b.log_det_s,
+                            score: 0.0,
+                        });
+                    }
+                }
+                let lqr = b.lqr.map(|l| {
+                    closed_loops.push(l.closed);
+                    worst_radius = worst_radius.max(l.radius);
+                    (l.gain, l.z_unit)
+                });
+                candidates.push(Candidate {
+                    tip_row: b.tip_row,
+                    lqr,
+                });
+                grid.push(b.values);
+                grid_index.push(b.index);
+            }
+            if next == total {
+                break;
+            }
+            let range = next..(next + BUILD_CHUNK).min(total);
+            next = range.end;
+            pending = match pool.as_deref() {
+                Some(p) => p.install(|| range.into_par_iter().map(&build).collect()),
+                None => range.map(&build).collect(),
+            };
         }
         let inv_noise_var = robot
             .sensors()
@@ -527,11 +610,11 @@ impl Bank {
         let n_states = candidates[0].tip_row.len();
         Ok(Self {
             candidates,
-            observers: observers.expect("at least one candidate"),
+            observers,
             scores: vec![0.0; total],
             n_states,
             last_u: u0,
-            pool: None,
+            pool,
             arch: pulp::Arch::new(),
             zbuf: DVector::zeros(n_states),
             grid,
@@ -1127,12 +1210,12 @@ mod tests {
         // Enough models for the pool to take over (4096 and up).
         spec.axes[0].values = (0..4200).map(|k| 0.1 + 0.4 * k as f64 / 4199.0).collect();
         let mut single = Bank::new(&model, spec.clone(), 1000.0, 0.0).unwrap();
-        let mut threaded = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
+        // Built on the pool too (chunks of candidates in parallel, stored in order).
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(3)
             .build()
             .unwrap();
-        threaded.set_thread_pool(Some(Arc::new(pool)));
+        let mut threaded = Bank::with_pool(&model, spec, 1000.0, 0.0, Arc::new(pool)).unwrap();
         let a = drive(&mut single, &truth, 100);
         let b = drive(&mut threaded, &truth, 100);
         assert!(

@@ -6,7 +6,9 @@
 //!
 //! solved by the structured doubling algorithm (SDA; Chu, Fan, Lin & Wang 2004), which
 //! converges quadratically to the stabilising solution when (A, B) is stabilisable, (A, Q) is
-//! detectable and R > 0, then polished by Newton (Hewer 1971) steps through the Stein solver. Those conditions are checked first with PBH rank tests on the
+//! detectable and R > 0, then polished by Newton (Hewer 1971) steps through the Stein solver
+//! when its residual is above 1e-14. When the iteration does not deliver a stabilising
+//! solution, those conditions are checked with PBH rank tests on the
 //! eigenvalues of A outside the open unit disc, and the failing one is named. The solution
 //! comes with its relative residual, the gain K = (R + BᵀXB)⁻¹BᵀXA and the closed-loop
 //! spectral radius of A − BK. Used for discrete LQR (`control`) and, through duality, the
@@ -179,14 +181,33 @@ pub fn dare(
         .clone()
         .cholesky()
         .ok_or_else(|| RiccatiError::Invalid("R must be symmetric positive definite".into()))?;
-    if let Some(l) = pbh_fails(a, b, false, outside_unit_disc) {
-        let (re, sign, im, abs) = signed(l);
-        return Err(RiccatiError::NotStabilisable { re, sign, im, abs });
+    // A stabilising solution proves the PBH conditions; they are tested (and the failing
+    // mode named) only when the iteration does not deliver one.
+    match solve_stabilising(a, b, q, r, &r_chol) {
+        Ok(s) if s.closed_loop_radius < 1.0 => Ok(s),
+        other => {
+            if let Some(l) = pbh_fails(a, b, false, outside_unit_disc) {
+                let (re, sign, im, abs) = signed(l);
+                return Err(RiccatiError::NotStabilisable { re, sign, im, abs });
+            }
+            if let Some(l) = pbh_fails(a, q, true, outside_unit_disc) {
+                let (re, sign, im, abs) = signed(l);
+                return Err(RiccatiError::NotDetectable { re, sign, im, abs });
+            }
+            other
+        }
     }
-    if let Some(l) = pbh_fails(a, q, true, outside_unit_disc) {
-        let (re, sign, im, abs) = signed(l);
-        return Err(RiccatiError::NotDetectable { re, sign, im, abs });
-    }
+}
+
+/// SDA followed by the Newton polish (data already validated).
+fn solve_stabilising(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    r: &DMatrix<f64>,
+    r_chol: &nalgebra::Cholesky<f64, nalgebra::Dyn>,
+) -> Result<DareSolution, RiccatiError> {
+    let n = a.nrows();
     // SDA: A₀ = A, G₀ = B R⁻¹ Bᵀ, H₀ = Q.
     let mut ak = a.clone();
     let mut gk = b * r_chol.solve(&b.transpose());
