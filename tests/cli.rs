@@ -475,6 +475,11 @@ mod simulate {
             (m - 0.281).abs() < (0.25f64 - 0.281).abs(),
             "weighted average {m}"
         );
+        // The state-difference sub-estimator: switching selects 0.275 kg, weighted averaging
+        // lands between the two best candidates (0.275, 0.300), nearer the truth.
+        assert_eq!(v["estimators"][2]["final_payload_kg"].as_f64(), Some(0.275));
+        let m = v["estimators"][3]["final_payload_kg"].as_f64().unwrap();
+        assert!(m > 0.275 && m < 0.3 && (m - 0.281).abs() < 0.006, "{m}");
         assert!(!v["payload_estimate_kg"].as_array().unwrap().is_empty());
         let pp = run("examples/scenarios/pick-and-place-bank.toml");
         let at_end: Vec<f64> = pp["selected_at_end_of_moves_kg"]

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use flexstate_core::control::{Cycle, InputShaper, Leg, ShaperKind};
 use flexstate_core::estimate::bank::{
-    Axis, BankSpec, Engine, Parameter, Scheduling, Scoring, Selection,
+    Axis, BankSpec, Engine, Parameter, Scheduling, Scoring, Selection, StateDifference,
 };
 use flexstate_core::estimate::{NoiseModel, ObserverForm};
 use flexstate_core::model::{ModalModel, ModeLabel, Robot};
@@ -241,10 +241,19 @@ pub struct EstimatorConfig {
     pub weight_time_constant_s: Option<f64>,
     /// Bank: low-gain filter's noise inflation (default 1e4).
     pub low_gain_noise_factor: Option<f64>,
-    /// Bank: ρ of the weights (default 10).
+    /// Bank: ρ of the weights (default 10; with `state_difference` it multiplies γᵀWγ in
+    /// (m/s²)², eq. 292, and a value near 1e-4 suits FLASHMan).
     pub weight_sharpness: Option<f64>,
-    /// Bank: `output_residual` (default, high/low-gain) or `bayesian` (classic MMAE).
+    /// Bank: `output_residual` (default, high/low-gain), `bayesian` (classic MMAE) or
+    /// `state_difference` (two single-sensor observers, eq. 286–292).
     pub scoring: Option<String>,
+    /// Bank, `state_difference`: the two sensors' indices in the robot's sensor list
+    /// (default: first and last).
+    pub difference_sensors: Option<[usize; 2]>,
+    /// Bank, `state_difference`: W's diagonal, one weight per mode (default all 1).
+    pub mode_weights: Option<Vec<f64>>,
+    /// Bank, `state_difference`: p of eq. 292 (default 1).
+    pub weight_exponent: Option<f64>,
     /// Bank: excitation threshold on J_max/J_min − 1 (default 0.05).
     pub excitation_threshold: Option<f64>,
     /// Payload EKF: payload random walk, kg/√s (default 1e-3).
@@ -482,10 +491,19 @@ pub fn parse_scenario(
                         "bayesian" => Scoring::Bayesian {
                             log_floor: (1e-6f64).ln(),
                         },
+                        "state_difference" => Scoring::StateDifference(StateDifference {
+                            sensors: e
+                                .difference_sensors
+                                .unwrap_or([0, truth.sensors().len().saturating_sub(1)]),
+                            mode_weights: e.mode_weights.clone().unwrap_or_default(),
+                            exponent: e.weight_exponent.unwrap_or(1.0),
+                        }),
                         other => {
                             return Err(invalid(
                                 &field("scoring"),
-                                format!("'{other}': expected output_residual or bayesian"),
+                                format!(
+                                    "'{other}': expected output_residual, bayesian or state_difference"
+                                ),
                             ));
                         }
                     },

@@ -134,7 +134,7 @@ pub enum Selection {
 }
 
 /// How each candidate is scored.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum Scoring {
     /// High/low-gain output residual energy, low-passed (§6.5.2.1, §6.6.1).
     OutputResidual,
@@ -146,6 +146,23 @@ pub enum Scoring {
         /// ln of the smallest probability ratio kept (e.g. ln 1e-6 = −13.8).
         log_floor: f64,
     },
+    /// State-estimate difference (§6.2, eq. 286–292): two single-sensor observers per model;
+    /// their estimate difference δ_z = Λγ maps to the effective modal error γ by the least
+    /// squares of eq. 291, precomputed; the score is γᵀWγ low-passed and the weight
+    /// w = exp(−ρ·γᵀWγ)^p (eq. 292, ρ = `weight_sharpness`). The state comes from the
+    /// all-sensor high-gain observer. Runs on the scalar engine.
+    StateDifference(StateDifference),
+}
+
+/// Settings of the state-estimate-difference sub-estimator.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StateDifference {
+    /// The two sensors (indices into the robot's sensors) of the single-sensor observers.
+    pub sensors: [usize; 2],
+    /// Diagonal of W, one weight per mode (empty: all 1).
+    pub mode_weights: Vec<f64>,
+    /// p of eq. 292 (> 0).
+    pub exponent: f64,
 }
 
 /// Everything that defines a bank.
@@ -216,6 +233,14 @@ struct Built {
     s_inv: DMatrix<f64>,
     log_det_s: f64,
     lqr: Option<BuiltLqr>,
+    /// Single-sensor models and gains, and (ΛᵀΛ)⁻¹Λᵀ (state-difference scoring).
+    diff: Option<BuiltDiff>,
+}
+
+struct BuiltDiff {
+    models: [DiscreteModel; 2],
+    gains: [DMatrix<f64>; 2],
+    lambda_pinv: DMatrix<f64>,
 }
 
 struct BuiltLqr {
@@ -225,11 +250,20 @@ struct BuiltLqr {
     z_unit: DVector<f64>,
 }
 
+/// The two single-sensor observers of the state-difference sub-estimator and (ΛᵀΛ)⁻¹Λᵀ.
+#[derive(Clone)]
+struct DiffObservers {
+    a: LinearObserver,
+    b: LinearObserver,
+    lambda_pinv: DMatrix<f64>,
+}
+
 /// One model's observers on the reference engine.
 #[derive(Clone)]
 struct ReferencePair {
     high: LinearObserver,
     low: LinearObserver,
+    diff: Option<DiffObservers>,
     /// S⁻¹ and ln det S of the high-gain filter's innovations (Bayesian scoring).
     s_inv: DMatrix<f64>,
     log_det_s: f64,
@@ -301,6 +335,10 @@ pub struct Bank {
     pool: Option<Arc<rayon::ThreadPool>>,
     arch: pulp::Arch,
     zbuf: DVector<f64>,
+    /// State-difference scratch: δ_z, γ, and W's diagonal.
+    delta: DVector<f64>,
+    gamma: DVector<f64>,
+    mode_weights: Vec<f64>,
     grid: Vec<Vec<f64>>,
     /// `[candidate][axis]` index along each axis.
     grid_index: Vec<Vec<usize>>,
@@ -325,6 +363,85 @@ impl std::fmt::Debug for Bank {
             .field("selected", &self.selected)
             .finish_non_exhaustive()
     }
+}
+
+/// The single-sensor observers of the state-difference sub-estimator and Λ's least-squares
+/// inverse (eq. 286–291), for one candidate model.
+///
+/// Math note: the thesis derives Λ in continuous time from the observers' quasi-static
+/// errors (eq. 277–286). Redone for an observer of this model's accelerometers: with model
+/// error the plant's modal acceleration is off by g = [−Δω², −ΔĈ]z + ΔQ̂u (eq. 284) and
+/// an accelerometer at x sees Δy = βΦ(x)·g (eq. 285). The error e = [Ω⁻²g; 0] then gives
+/// the residual C·e + Δy = −βΦΩ²Ω⁻²g + βΦg = 0, so it is the equilibrium of every such
+/// observer, whatever its sensor or gain: e* = Λg with Λ = [Ω⁻²; 0], in discrete time as
+/// well. The two single-sensor estimates therefore differ only in transients, and the
+/// least squares of eq. 291 with this common Λ is γ = (ΛᵀΛ)⁻¹Λᵀδ_z = Ω²·δ_η: the modal
+/// acceleration by which the estimates disagree. (The difference M_b − M_a of the two
+/// observers' maps, eq. 280, vanishes identically here, so it cannot be inverted.)
+fn state_difference_design(
+    modal: &ModalModel,
+    dm: &DiscreteModel,
+    sensors: &[crate::model::SensorSpec],
+    sd: &StateDifference,
+    noise: &NoiseModel,
+) -> Result<BuiltDiff, ModelError> {
+    let modes = modal.modes();
+    let [a, b] = sd.sensors;
+    if a >= sensors.len() || b >= sensors.len() || a == b {
+        return Err(invalid(
+            "bank.state_difference.sensors",
+            format!(
+                "[{a}, {b}]: two different sensor indices below {} are needed",
+                sensors.len()
+            ),
+        ));
+    }
+    if !(sd.exponent.is_finite() && sd.exponent > 0.0) {
+        return Err(invalid(
+            "bank.state_difference.exponent",
+            "must be positive",
+        ));
+    }
+    if !(sd.mode_weights.is_empty() || sd.mode_weights.len() == modes)
+        || sd
+            .mode_weights
+            .iter()
+            .any(|w| !(w.is_finite() && *w >= 0.0))
+    {
+        return Err(invalid(
+            "bank.state_difference.mode_weights",
+            format!("expected {modes} finite weights ≥ 0 (one per mode), or none"),
+        ));
+    }
+    if modal.omega_sq().iter().any(|w2| *w2 <= 0.0) {
+        return Err(invalid(
+            "bank.scoring",
+            "the state-difference sub-estimator needs a model without rigid-body modes (Ω² > 0)",
+        ));
+    }
+    let single = |k: usize| -> Result<(DiscreteModel, DMatrix<f64>), ModelError> {
+        let mut model = dm.clone();
+        model.outputs = modal.outputs(std::slice::from_ref(&sensors[k]));
+        let gain = KalmanDesign {
+            noise: noise.clone(),
+        }
+        .gains(&model)
+        .map_err(|e| invalid("bank.high_gain", e.to_string()))?
+        .current;
+        Ok((model, gain))
+    };
+    let (model_a, gain_a) = single(a)?;
+    let (model_b, gain_b) = single(b)?;
+    // Λ = [Ω⁻²; 0] (2n × n); (ΛᵀΛ)⁻¹Λᵀ = [Ω², 0] (eq. 291).
+    let mut lambda_pinv = DMatrix::zeros(modes, 2 * modes);
+    for (i, w2) in modal.omega_sq().iter().enumerate() {
+        lambda_pinv[(i, i)] = *w2;
+    }
+    Ok(BuiltDiff {
+        models: [model_a, model_b],
+        gains: [gain_a, gain_b],
+        lambda_pinv,
+    })
 }
 
 fn invalid(field: &str, reason: impl Into<String>) -> ModelError {
@@ -495,7 +612,18 @@ impl Bank {
                     format!("candidate {values:?}: non-finite observer gains"),
                 ));
             }
+            let diff = match &spec.scoring {
+                Scoring::StateDifference(sd) => Some(state_difference_design(
+                    &modal,
+                    &dm,
+                    model_robot.sensors(),
+                    sd,
+                    &spec.high_gain,
+                )?),
+                _ => None,
+            };
             Ok(Built {
+                diff,
                 values,
                 index,
                 z0: modal.equilibrium(u0),
@@ -526,8 +654,8 @@ impl Bank {
                 match &mut observers {
                     Observers::Packed(p) => {
                         let second = match spec.scoring {
-                            Scoring::OutputResidual => &b.l_low,
                             Scoring::Bayesian { .. } => &b.s_inv,
+                            _ => &b.l_low,
                         };
                         let flat = candidates.len();
                         p.set_model(
@@ -552,7 +680,29 @@ impl Bank {
                                 .map_err(|e| invalid("bank", e.to_string()))?;
                             Ok(o)
                         };
+                        let diff = match &b.diff {
+                            Some(d) => {
+                                let single = |k: usize| -> Result<LinearObserver, ModelError> {
+                                    let mut o = LinearObserver::new(
+                                        &d.models[k],
+                                        d.gains[k].clone(),
+                                        ObserverForm::Current,
+                                    )
+                                    .map_err(|e| invalid("bank", e.to_string()))?;
+                                    o.reset(&b.z0, u0)
+                                        .map_err(|e| invalid("bank", e.to_string()))?;
+                                    Ok(o)
+                                };
+                                Some(DiffObservers {
+                                    a: single(0)?,
+                                    b: single(1)?,
+                                    lambda_pinv: d.lambda_pinv.clone(),
+                                })
+                            }
+                            None => None,
+                        };
                         r.push(ReferencePair {
+                            diff,
                             high: observer(b.l_high.clone())?,
                             low: observer(b.l_low.clone())?,
                             s_inv: b.s_inv.clone(),
@@ -617,6 +767,14 @@ impl Bank {
             pool,
             arch: pulp::Arch::new(),
             zbuf: DVector::zeros(n_states),
+            delta: DVector::zeros(n_states),
+            gamma: DVector::zeros(n_states / 2),
+            mode_weights: match &spec.scoring {
+                Scoring::StateDifference(sd) if !sd.mode_weights.is_empty() => {
+                    sd.mode_weights.clone()
+                }
+                _ => vec![1.0; n_states / 2],
+            },
             grid,
             grid_index,
             axis_len,
@@ -656,8 +814,8 @@ impl Bank {
             ));
         }
         let scoring = match spec.scoring {
-            Scoring::OutputResidual => PackedScoring::LowGainResidual,
             Scoring::Bayesian { .. } => PackedScoring::Likelihood,
+            _ => PackedScoring::LowGainResidual,
         };
         // Both engines hold about the same: matrices, gains and states per model.
         let per_model = PackedBank::bytes_per_model_for(n, p, scoring);
@@ -673,9 +831,14 @@ impl Bank {
                 ),
             ));
         }
+        // The state-difference sub-estimator (three observers per model) has no packed
+        // kernel: it always runs on the scalar engine.
+        let scalar = matches!(spec.scoring, Scoring::StateDifference(_));
         Ok(match spec.engine {
-            Engine::Vectorised => Observers::Packed(PackedBank::new(total, n, p, scoring)),
-            Engine::ScalarReference => Observers::Reference(Vec::with_capacity(total)),
+            Engine::Vectorised if !scalar => {
+                Observers::Packed(PackedBank::new(total, n, p, scoring))
+            }
+            _ => Observers::Reference(Vec::with_capacity(total)),
         })
     }
 
@@ -785,7 +948,7 @@ impl Bank {
     /// Processes one sample; writes the result into `out` without allocating.
     pub fn step(&mut self, u: f64, y: &[f64], out: &mut BankEstimate) -> Result<(), ObserverError> {
         super::observer::check_sample(u, y, self.inv_noise_var.len())?;
-        let scoring = self.spec.scoring;
+        let scoring = &self.spec.scoring;
         match &mut self.observers {
             Observers::Packed(p) => p.step(
                 self.last_u,
@@ -809,6 +972,23 @@ impl Bank {
                                 .map(|(r, w)| r * r * w)
                                 .sum();
                             c.score += self.alpha * (e - c.score);
+                        }
+                        Scoring::StateDifference(sd) => {
+                            let d = c.diff.as_mut().expect("built with the scoring");
+                            let [a, b] = sd.sensors;
+                            d.a.step(u, &y[a..=a])?;
+                            d.b.step(u, &y[b..=b])?;
+                            // δ_z = ẑ_a − ẑ_b; γ = (ΛᵀΛ)⁻¹Λᵀδ_z (eq. 291); q = γᵀWγ.
+                            self.delta.copy_from(d.a.state());
+                            self.delta -= d.b.state();
+                            self.gamma.gemv(1.0, &d.lambda_pinv, &self.delta, 0.0);
+                            let q: f64 = self
+                                .gamma
+                                .iter()
+                                .zip(&self.mode_weights)
+                                .map(|(g, w)| w * g * g)
+                                .sum();
+                            c.score += self.alpha * (q - c.score);
                         }
                         Scoring::Bayesian { .. } => {
                             // score = −ln p (up to a constant): += ½(rᵀS⁻¹r + ln det S).
@@ -842,7 +1022,7 @@ impl Bank {
         // Switching with hysteresis.
         if let Selection::Switching { hysteresis } = self.spec.selection {
             let better = match scoring {
-                Scoring::OutputResidual => {
+                Scoring::OutputResidual | Scoring::StateDifference(_) => {
                     scores[best] < (1.0 - hysteresis) * scores[self.selected]
                 }
                 // Log-probabilities: switch when the best is ahead by more than −ln(1 − h).
@@ -855,14 +1035,13 @@ impl Bank {
             self.selected = best;
         }
         // Weights: w ∝ exp(−ρ(J/J_min − 1)), or the probabilities exp(−score).
-        let (a, b) = match scoring {
-            Scoring::OutputResidual => (
-                -self.spec.weight_sharpness / j_min,
-                self.spec.weight_sharpness,
-            ),
-            Scoring::Bayesian { .. } => (-1.0, 0.0),
+        let (rho, s, c) = match scoring {
+            Scoring::OutputResidual => (self.spec.weight_sharpness, 1.0 / j_min, 1.0),
+            Scoring::Bayesian { .. } => (1.0, 1.0, 0.0),
+            // exp(−ρ·J)^p, relative to the best: exp(−ρp(J − J_min)) (eq. 292).
+            Scoring::StateDifference(sd) => (self.spec.weight_sharpness * sd.exponent, 1.0, j_min),
         };
-        packed::normalised_weights(self.arch, &scores, a, b, out.weights.as_mut_slice());
+        packed::normalised_weights(self.arch, &scores, rho, s, c, out.weights.as_mut_slice());
         self.scores = scores;
         out.selected = self.selected;
         out.state.fill(0.0);
@@ -885,7 +1064,9 @@ impl Bank {
             add(self.selected, 1.0);
         }
         out.low_excitation = match scoring {
-            Scoring::OutputResidual => j_max / j_min - 1.0 < self.spec.excitation_threshold,
+            Scoring::OutputResidual | Scoring::StateDifference(_) => {
+                j_max / j_min - 1.0 < self.spec.excitation_threshold
+            }
             // Every log-probability within the threshold of the best: nothing identified yet.
             Scoring::Bayesian { .. } => j_max < self.spec.excitation_threshold,
         };
@@ -960,6 +1141,10 @@ mod tests {
     /// §6.4.1: true 0.281 kg, candidates of Table 11, accelerometers at the cart, 0.239 m and
     /// the tip, open-loop trapezoidal moves. Returns the last estimate.
     fn run_641(selection: Selection, noise: bool) -> BankEstimate {
+        run_641_with(table11_bank(selection), noise)
+    }
+
+    fn run_641_with(spec: BankSpec, noise: bool) -> BankEstimate {
         let truth = robot_with_three_accelerometers(0.281);
         let model = robot_with_three_accelerometers(0.25);
         let mut plant = Plant::new(
@@ -974,7 +1159,7 @@ mod tests {
         )
         .unwrap();
         plant.settle_at(0.0).unwrap();
-        let mut bank = Bank::new(&model, table11_bank(selection), 1000.0, 0.0).unwrap();
+        let mut bank = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
         let mut est = bank.new_estimate();
         let cycle = Cycle::new(
             0.0,
@@ -1011,6 +1196,114 @@ mod tests {
                 (est.parameters[0] - 0.275).abs() < 1e-12,
                 "noise {noise}: {:?}",
                 est.parameters
+            );
+        }
+    }
+
+    fn state_difference(selection: Selection, sharpness: f64) -> BankSpec {
+        let mut spec = table11_bank(selection);
+        spec.scoring = Scoring::StateDifference(StateDifference {
+            sensors: [0, 2],
+            mode_weights: vec![],
+            exponent: 1.0,
+        });
+        spec.weight_sharpness = sharpness;
+        spec
+    }
+
+    #[test]
+    fn state_difference_bank_selects_0_275_kg_for_a_true_0_281_kg() {
+        // Single-sensor observers on the cart and tip accelerometers (§6.2–6.4).
+        for noise in [false, true] {
+            let est = run_641_with(
+                state_difference(Selection::Switching { hysteresis: 0.05 }, 1e-4),
+                noise,
+            );
+            assert!(
+                (est.parameters[0] - 0.275).abs() < 1e-12,
+                "noise {noise}: {:?}",
+                est.parameters
+            );
+        }
+    }
+
+    #[test]
+    fn state_difference_weighted_average_lands_between_the_two_best_candidates() {
+        // MMWAAE (§6.5) on eq. 292's weights, ρ = 1e-4 (m/s²)⁻² so the runner-up keeps a
+        // weight of order 0.1–0.5 while the plant moves: the estimate lies between 0.275 and
+        // 0.300 kg and nearer the true 0.281 kg than either.
+        for noise in [false, true] {
+            let est = run_641_with(state_difference(Selection::WeightedAverage, 1e-4), noise);
+            let m = est.parameters[0];
+            assert!(m > 0.275 && m < 0.300, "noise {noise}: {m}");
+            assert!((m - 0.281).abs() < 0.006, "noise {noise}: {m}");
+            assert!(
+                est.spread[0] > 0.0 && est.spread[0] < 0.025,
+                "{:?}",
+                est.spread
+            );
+        }
+    }
+
+    #[test]
+    fn accelerometer_observers_share_the_quasi_static_error_of_the_math_note() {
+        // The claim behind Λ = [Ω⁻²; 0]: for a constant modal acceleration error g, the
+        // equilibrium error of a current-form observer on any accelerometer is [Ω⁻²g; 0]:
+        // e* = (I − (I − LC)A_d)⁻¹[(I − LC)Γ − L·βΦ]g with Γ the hold of [0; I].
+        let robot = robot_with_three_accelerometers(0.25);
+        let modal = ModalModel::new(&robot).unwrap();
+        let dm = DiscreteModel::new(&modal, 1000.0, modal.outputs(robot.sensors())).unwrap();
+        let (n, m) = (modal.state_dim(), modal.modes());
+        let mut lift = DMatrix::zeros(n, m);
+        lift.view_mut((m, 0), (m, m)).fill_with_identity();
+        let (_, hold) = crate::linalg::zoh(modal.a(), &lift, 1e-3);
+        let mut expected = DMatrix::zeros(n, m);
+        for i in 0..m {
+            expected[(i, i)] = 1.0 / modal.omega_sq()[i];
+        }
+        let id = DMatrix::<f64>::identity(n, n);
+        for sensor in robot.sensors() {
+            let mut single = dm.clone();
+            single.outputs = modal.outputs(std::slice::from_ref(sensor));
+            let l = KalmanDesign {
+                noise: NoiseModel {
+                    input_std: 1e-4,
+                    state_variance: 1e-12,
+                },
+            }
+            .gains(&single)
+            .unwrap()
+            .current;
+            let i_lc = &id - &l * &single.outputs.c;
+            let rhs = &i_lc * &hold - &l * modal.displacement_row(sensor.location_m);
+            let e = (&id - &i_lc * &dm.ad).lu().solve(&rhs).unwrap();
+            let gap = (&e - &expected).norm() / expected.norm();
+            assert!(gap < 1e-8, "sensor {}: relative gap {gap:e}", sensor.id);
+        }
+    }
+
+    #[test]
+    fn state_difference_settings_are_validated() {
+        let model = robot_with_three_accelerometers(0.25);
+        for (sensors, weights, exponent) in [
+            ([0, 0], vec![], 1.0),
+            ([0, 3], vec![], 1.0),
+            ([0, 2], vec![1.0, 1.0], 1.0),
+            ([0, 2], vec![1.0, f64::NAN, 1.0], 1.0),
+            ([0, 2], vec![], 0.0),
+        ] {
+            let mut spec = table11_bank(Selection::WeightedAverage);
+            spec.scoring = Scoring::StateDifference(StateDifference {
+                sensors,
+                mode_weights: weights.clone(),
+                exponent,
+            });
+            let err = Bank::new(&model, spec, 1000.0, 0.0)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains("state_difference"),
+                "{sensors:?} {weights:?}: {err}"
             );
         }
     }
@@ -1146,7 +1439,7 @@ mod tests {
                 Selection::WeightedAverage,
             ] {
                 let mut spec = table11_bank(selection);
-                spec.scoring = scoring;
+                spec.scoring = scoring.clone();
                 spec.axes = vec![Axis {
                     parameter: Parameter::TipMassKg,
                     values: vec![
@@ -1163,6 +1456,13 @@ mod tests {
                 let mut worst = [0.0f64; 3];
                 for (a, b) in runs[0].iter().zip(&runs[1]) {
                     assert_eq!(a.selected, b.selected, "{scoring:?} {selection:?}");
+                    assert!(
+                        b.weights
+                            .iter()
+                            .chain(b.state.iter())
+                            .all(|x| x.is_finite()),
+                        "{scoring:?} {selection:?}: non-finite weights or state"
+                    );
                     worst[0] = worst[0].max(relative_gap(a.state.as_slice(), b.state.as_slice()));
                     worst[1] =
                         worst[1].max(relative_gap(a.weights.as_slice(), b.weights.as_slice()));
@@ -1246,6 +1546,25 @@ mod tests {
             }
         });
         assert_eq!(info.count_total, 0, "allocations in 100 bank steps");
+        let mut sd = Bank::new(
+            &model,
+            state_difference(Selection::WeightedAverage, 1e-4),
+            1000.0,
+            0.0,
+        )
+        .unwrap();
+        assert_eq!(sd.engine(), Engine::ScalarReference);
+        let mut est = sd.new_estimate();
+        let info = allocation_counter::measure(|| {
+            for k in 0..100 {
+                sd.step(1e-4 * k as f64, &[0.01, 0.02, 0.03], &mut est)
+                    .unwrap();
+            }
+        });
+        assert_eq!(
+            info.count_total, 0,
+            "allocations in 100 state-difference steps"
+        );
         let mut spec = table11_bank(Selection::WeightedAverage);
         spec.axes[0].values = vec![];
         assert!(Bank::new(&model, spec, 1000.0, 0.0).is_err());

@@ -357,24 +357,32 @@ struct Scratch {
     res_l: [Lanes; MAX_OUTPUTS],
 }
 
-/// Normalised weights w_i = exp(a·J_i + b) / Σ exp(a·J_j + b) into `out`, vectorised on the
-/// best ISA; returns the unnormalised sum. The sum is taken in eight fixed partial sums, so
-/// the result does not depend on the machine. `a·J + b` below −708 counts as −708
-/// (a weight of 3e-308 rather than less).
+/// Normalised weights w_i = exp(−ρ(s·J_i − c)) / Σ_j exp(−ρ(s·J_j − c)) into `out`,
+/// vectorised on the best ISA; returns the unnormalised sum. The sum is taken in eight fixed
+/// partial sums, so the result does not depend on the machine. Exponents below −708 count
+/// as −708 (a weight of 3e-308 rather than less).
 pub(crate) fn normalised_weights(
     arch: pulp::Arch,
     scores: &[f64],
-    a: f64,
-    b: f64,
+    rho: f64,
+    s: f64,
+    c: f64,
     out: &mut [f64],
 ) -> f64 {
-    arch.dispatch(WeightTask { scores, a, b, out })
+    arch.dispatch(WeightTask {
+        scores,
+        rho,
+        s,
+        c,
+        out,
+    })
 }
 
 struct WeightTask<'a> {
     scores: &'a [f64],
-    a: f64,
-    b: f64,
+    rho: f64,
+    s: f64,
+    c: f64,
     out: &'a mut [f64],
 }
 
@@ -384,7 +392,7 @@ impl pulp::WithSimd for WeightTask<'_> {
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) -> f64 {
         for (w, j) in self.out.iter_mut().zip(self.scores) {
-            *w = exp_fast(self.a.mul_add(*j, self.b));
+            *w = exp_fast(-self.rho * self.s.mul_add(*j, -self.c));
         }
         let mut partial = [0.0; LANES];
         let mut chunks = self.out.chunks_exact(LANES);
@@ -663,8 +671,11 @@ mod tests {
     fn weights_are_normalised_and_match_the_scalar_formula() {
         let scores: Vec<f64> = (0..37).map(|k| 1.0 + 0.1 * k as f64).collect();
         let mut w = vec![0.0; scores.len()];
-        let total = normalised_weights(pulp::Arch::new(), &scores, -3.0, 3.0, &mut w);
-        let want: Vec<f64> = scores.iter().map(|j| (-3.0 * j + 3.0).exp()).collect();
+        let total = normalised_weights(pulp::Arch::new(), &scores, 3.0, 0.5, 1.0, &mut w);
+        let want: Vec<f64> = scores
+            .iter()
+            .map(|j| (-3.0 * (j / 2.0 - 1.0)).exp())
+            .collect();
         let want_total: f64 = want.iter().sum();
         assert!((total - want_total).abs() < 1e-14 * want_total);
         for (a, b) in w.iter().zip(&want) {
@@ -675,5 +686,15 @@ mod tests {
             );
         }
         assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-14);
+        // All scores zero and the smallest score clamped to the smallest positive number
+        // (the bank's first sample): equal weights, not NaN.
+        let zeros = [0.0; 5];
+        let tiny = 1.0 / f64::MIN_POSITIVE;
+        normalised_weights(pulp::Arch::new(), &zeros, 10.0, tiny, 1.0, &mut w[..5]);
+        assert!(
+            w[..5].iter().all(|x| (x - 0.2).abs() < 1e-15),
+            "{:?}",
+            &w[..5]
+        );
     }
 }
