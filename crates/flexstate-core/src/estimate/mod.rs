@@ -21,6 +21,7 @@
 pub mod bank;
 pub mod design;
 pub mod ekf;
+pub mod fault;
 pub mod kalman;
 pub mod observer;
 pub mod packed;
