@@ -517,6 +517,7 @@ pub fn parse_scenario(
                         margin: 0.0005,
                     }),
                     engine: Engine::Vectorised,
+                    fault_detection: None,
                 }))
             }
             "payload_ekf" => ObserverDesign::PayloadEkf {

@@ -42,6 +42,7 @@ fn spec(n: usize, engine: Engine) -> BankSpec {
         scheduling: None,
         scoring: Scoring::OutputResidual,
         engine,
+        fault_detection: None,
     }
 }
 

@@ -32,6 +32,7 @@ use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 
 use super::design::{KalmanDesign, NoiseModel};
+use super::fault::{FaultDetection, FaultMonitor, SubsetObservers, widen_gain};
 use super::observer::{LinearObserver, ObserverError, ObserverForm};
 use super::packed::{self, PackedBank, PackedModel, PackedScoring};
 use crate::control::{Lqr, OutputPenalty};
@@ -188,6 +189,10 @@ pub struct BankSpec {
     pub scoring: Scoring,
     /// Which implementation steps the observers.
     pub engine: Engine,
+    /// Sensor-fault detection over leave-one-out sensor subsets (§6.9), if wanted: a
+    /// sensor found faulty is excluded and every candidate's observers switch to gains
+    /// designed without it (output-residual scoring only).
+    pub fault_detection: Option<FaultDetection>,
 }
 
 /// What the bank reports per sample.
@@ -209,13 +214,21 @@ pub struct BankEstimate {
     pub low_excitation: bool,
     /// Tip position of the estimate, m.
     pub tip_position_m: f64,
+    /// The sensor excluded as faulty, if any (fault detection only).
+    pub excluded_sensor: Option<usize>,
 }
+
+/// A high- and a low-gain observer gain.
+type GainPair = (DMatrix<f64>, DMatrix<f64>);
 
 #[derive(Clone)]
 struct Candidate {
     tip_row: DVector<f64>,
     /// Scheduled LQR gain (1 × n) and the model's equilibrium per unit input.
     lqr: Option<(DVector<f64>, DVector<f64>)>,
+    /// Per excluded sensor k: the high- and low-gain L designed without it, widened with a
+    /// zero column k (fault detection only).
+    without_sensor: Vec<GainPair>,
 }
 
 /// Candidates built per chunk (bounds the memory held between building and packing).
@@ -235,6 +248,8 @@ struct Built {
     lqr: Option<BuiltLqr>,
     /// Single-sensor models and gains, and (ΛᵀΛ)⁻¹Λᵀ (state-difference scoring).
     diff: Option<BuiltDiff>,
+    /// Fault detection: the monitor's subset observers and the gains without each sensor.
+    fault: Option<(SubsetObservers, Vec<GainPair>)>,
 }
 
 struct BuiltDiff {
@@ -333,6 +348,8 @@ pub struct Bank {
     /// The input of the previous sample (the observers' z̄ uses it).
     last_u: f64,
     pool: Option<Arc<rayon::ThreadPool>>,
+    /// Sensor-fault monitor (fault detection only).
+    monitor: Option<FaultMonitor>,
     arch: pulp::Arch,
     zbuf: DVector<f64>,
     /// State-difference scratch: δ_z, γ, and W's diagonal.
@@ -622,7 +639,42 @@ impl Bank {
                 )?),
                 _ => None,
             };
+            let fault = match spec.fault_detection {
+                Some(fd) => {
+                    let sensors = model_robot.sensors();
+                    let monitor_noise = NoiseModel {
+                        input_std: spec.high_gain.input_std,
+                        state_variance: fd.state_variance,
+                    };
+                    let subsets =
+                        SubsetObservers::new(&modal, sensors, &monitor_noise, sample_rate_hz, u0)?;
+                    let p = sensors.len();
+                    let mut without = Vec::with_capacity(p);
+                    for k in 0..p {
+                        let used: Vec<usize> = (0..p).filter(|s| *s != k).collect();
+                        let specs: Vec<_> = used.iter().map(|&s| sensors[s].clone()).collect();
+                        let mut reduced = dm.clone();
+                        reduced.outputs = modal.outputs(&specs);
+                        let mut inflated = reduced.clone();
+                        for d in inflated.outputs.noise_density.iter_mut() {
+                            *d *= spec.low_gain_noise_factor.sqrt();
+                        }
+                        let design = |m: &DiscreteModel| {
+                            KalmanDesign {
+                                noise: spec.high_gain.clone(),
+                            }
+                            .gains(m)
+                            .map(|g| widen_gain(&g.current, &used, p))
+                            .map_err(riccati)
+                        };
+                        without.push((design(&reduced)?, design(&inflated)?));
+                    }
+                    Some((subsets, without))
+                }
+                None => None,
+            };
             Ok(Built {
+                fault,
                 diff,
                 values,
                 index,
@@ -644,6 +696,16 @@ impl Bank {
         // The first candidate fixes the dimensions, checked against the caps before the
         // rest is built; the rest is built in chunks (in parallel on a pool) and stored in
         // candidate order.
+        if let Some(fd) = spec.fault_detection {
+            fd.check(robot.sensors().len())?;
+            if spec.scoring != Scoring::OutputResidual {
+                return Err(invalid(
+                    "bank.fault_detection",
+                    "fault detection works with output_residual scoring only",
+                ));
+            }
+        }
+        let mut monitor_candidates = Vec::new();
         let first = build(0)?;
         let mut observers = Self::allocate(&spec, total, &first.dm)?;
         let mut pending = vec![Ok(first)];
@@ -716,9 +778,17 @@ impl Bank {
                     worst_radius = worst_radius.max(l.radius);
                     (l.gain, l.z_unit)
                 });
+                let without_sensor = match b.fault {
+                    Some((subsets, without)) => {
+                        monitor_candidates.push(subsets);
+                        without
+                    }
+                    None => Vec::new(),
+                };
                 candidates.push(Candidate {
                     tip_row: b.tip_row,
                     lqr,
+                    without_sensor,
                 });
                 grid.push(b.values);
                 grid_index.push(b.index);
@@ -758,7 +828,17 @@ impl Bank {
             worst
         });
         let n_states = candidates[0].tip_row.len();
+        let monitor = match spec.fault_detection {
+            Some(fd) => Some(FaultMonitor::new(
+                monitor_candidates,
+                robot.sensors(),
+                fd,
+                sample_rate_hz,
+            )?),
+            None => None,
+        };
         Ok(Self {
+            monitor,
             candidates,
             observers,
             scores: vec![0.0; total],
@@ -929,6 +1009,38 @@ impl Bank {
         Some(u)
     }
 
+    /// Excludes sensor `k`: every candidate's observers switch to the gains designed without
+    /// it and restart from the estimate of the candidate's monitor observer that never read
+    /// it (the bank's own were fed the fault until it was confirmed); the sensor no longer
+    /// counts in the scores, and the scores restart; the parameter estimate is held until
+    /// the residuals separate the models again. Allocation-free.
+    fn exclude_sensor(&mut self, k: usize) {
+        let Some(monitor) = self.monitor.as_ref() else {
+            return;
+        };
+        for (i, c) in self.candidates.iter().enumerate() {
+            let (high, low) = &c.without_sensor[k];
+            let z = monitor.candidate(i).state_without(k);
+            match &mut self.observers {
+                Observers::Packed(p) => {
+                    p.set_gains(i, high, low);
+                    p.reset_model(i, z);
+                }
+                Observers::Reference(pairs) => {
+                    // Shapes match by construction.
+                    let _ = pairs[i].high.set_gain(high);
+                    let _ = pairs[i].low.set_gain(low);
+                    let _ = pairs[i].high.reset(z, self.last_u);
+                    let _ = pairs[i].low.reset(z, self.last_u);
+                }
+            }
+        }
+        self.inv_noise_var[k] = 0.0;
+        self.scores.fill(0.0);
+        self.observers.set_scores(&self.scores);
+        self.samples = 0;
+    }
+
     /// An estimate with buffers sized for this bank (allocate once, reuse every step).
     pub fn new_estimate(&self) -> BankEstimate {
         let n = self.n_states;
@@ -942,12 +1054,20 @@ impl Bank {
             at_grid_edge: false,
             low_excitation: true,
             tip_position_m: 0.0,
+            excluded_sensor: None,
         }
     }
 
     /// Processes one sample; writes the result into `out` without allocating.
     pub fn step(&mut self, u: f64, y: &[f64], out: &mut BankEstimate) -> Result<(), ObserverError> {
         super::observer::check_sample(u, y, self.inv_noise_var.len())?;
+        if let Some(k) = match self.monitor.as_mut() {
+            Some(m) => m.step(u, y)?,
+            None => None,
+        } {
+            self.exclude_sensor(k);
+        }
+        out.excluded_sensor = self.monitor.as_ref().and_then(|m| m.excluded());
         let scoring = &self.spec.scoring;
         match &mut self.observers {
             Observers::Packed(p) => p.step(
@@ -1135,6 +1255,7 @@ mod tests {
             scheduling: None,
             scoring: Scoring::OutputResidual,
             engine: Engine::Vectorised,
+            fault_detection: None,
         }
     }
 
@@ -1306,6 +1427,101 @@ mod tests {
                 "{sensors:?} {weights:?}: {err}"
             );
         }
+    }
+
+    /// §6.4.1 setup, truth `truth_kg`, candidates 0.200–0.300; the tip accelerometer goes
+    /// dead at 2.5 s (during the return move). Returns the last estimate and the tip RMS
+    /// estimation error after the fault, m.
+    fn run_dead_tip(truth_kg: f64, detect: bool, engine: Engine) -> (BankEstimate, f64) {
+        let truth = robot_with_three_accelerometers(truth_kg);
+        let model = robot_with_three_accelerometers(0.25);
+        let mut plant = Plant::new(
+            &truth,
+            1000.0,
+            1,
+            SensorNoise {
+                enabled: true,
+                encoder_resolution: None,
+                seed: 3,
+            },
+        )
+        .unwrap();
+        plant.settle_at(0.0).unwrap();
+        let mut spec = table11_bank(Selection::Switching { hysteresis: 0.05 });
+        spec.engine = engine;
+        spec.fault_detection = detect.then_some(FaultDetection {
+            ratio: 10.0,
+            time_constant_s: 0.2,
+            state_variance: 1e-8,
+        });
+        let mut bank = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
+        let mut est = bank.new_estimate();
+        let legs = [
+            Leg {
+                target: 0.2,
+                dwell_s: 2.0,
+            },
+            Leg {
+                target: 0.0,
+                dwell_s: 2.0,
+            },
+            Leg {
+                target: 0.2,
+                dwell_s: 2.0,
+            },
+        ];
+        let cycle = Cycle::new(0.0, &legs, 2.0, 30.0).unwrap();
+        let sensors = truth.sensors().to_vec();
+        let (mut y, mut sq, mut count) = (Vec::new(), 0.0, 0);
+        for k in 0..(cycle.duration_s() * 1000.0) as usize {
+            let u = cycle.at(k as f64 / 1000.0).0;
+            plant.measure(&sensors, u, &mut y);
+            if k >= 2500 {
+                y[2] = 0.0;
+            }
+            bank.step(u, &y, &mut est).unwrap();
+            if k >= 3000 {
+                sq += (est.tip_position_m - plant.tip_position()).powi(2);
+                count += 1;
+            }
+            plant.step(u);
+        }
+        (est, (sq / count as f64).sqrt())
+    }
+
+    #[test]
+    fn a_dead_accelerometer_is_excluded_and_the_estimate_continues() {
+        for engine in [Engine::Vectorised, Engine::ScalarReference] {
+            let (est, rms) = run_dead_tip(0.275, true, engine);
+            assert_eq!(est.excluded_sensor, Some(2), "{engine:?}");
+            assert!(
+                (est.parameters[0] - 0.275).abs() < 1e-12,
+                "{:?}",
+                est.parameters
+            );
+            let (blind, blind_rms) = run_dead_tip(0.275, false, engine);
+            assert_eq!(blind.excluded_sensor, None);
+            // Measured: 1.2 mm with exclusion, 115 mm without (the blind bank also drifts
+            // to the 0.25 kg candidate).
+            assert!(
+                rms < 5e-3 && rms < 0.05 * blind_rms,
+                "{engine:?}: tip RMS error {rms:e} m with exclusion, {blind_rms:e} m without"
+            );
+        }
+        // No fault, fault detection on: nothing excluded, same answer as §6.4.1.
+        let est = run_641_with(
+            BankSpec {
+                fault_detection: Some(FaultDetection {
+                    ratio: 10.0,
+                    time_constant_s: 0.2,
+                    state_variance: 1e-8,
+                }),
+                ..table11_bank(Selection::Switching { hysteresis: 0.05 })
+            },
+            true,
+        );
+        assert_eq!(est.excluded_sensor, None);
+        assert!((est.parameters[0] - 0.275).abs() < 1e-12);
     }
 
     #[test]
@@ -1564,6 +1780,24 @@ mod tests {
         assert_eq!(
             info.count_total, 0,
             "allocations in 100 state-difference steps"
+        );
+        let mut spec = table11_bank(Selection::WeightedAverage);
+        spec.fault_detection = Some(FaultDetection {
+            ratio: 10.0,
+            time_constant_s: 0.2,
+            state_variance: 1e-8,
+        });
+        let mut fd = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
+        let mut est = fd.new_estimate();
+        let info = allocation_counter::measure(|| {
+            for k in 0..100 {
+                fd.step(1e-4 * k as f64, &[0.01, 0.02, 0.03], &mut est)
+                    .unwrap();
+            }
+        });
+        assert_eq!(
+            info.count_total, 0,
+            "allocations in 100 fault-monitored steps"
         );
         let mut spec = table11_bank(Selection::WeightedAverage);
         spec.axes[0].values = vec![];

@@ -20,7 +20,7 @@
 //! Not here: faults in the input channel, two simultaneous sensor faults, or recovery of a
 //! sensor once it is excluded (a caller clears the latch when the sensor is repaired).
 
-use nalgebra::DMatrix;
+use nalgebra::{DMatrix, DVector};
 
 use super::design::{KalmanDesign, NoiseModel};
 use super::observer::{LinearObserver, ObserverError, ObserverForm, check_sample};
@@ -119,18 +119,27 @@ impl SubsetObservers {
         Ok(Self { subsets })
     }
 
+    /// The estimate of the observer that leaves `sensor` out (it never read that sensor).
+    pub fn state_without(&self, sensor: usize) -> &DVector<f64> {
+        self.subsets[sensor + 1].observer.state()
+    }
+
     /// The gain of the observer that leaves `sensor` out, widened to all p sensors with a
     /// zero column for `sensor` (what a bank observer switches to when it is excluded).
     pub fn gain_without(&self, sensor: usize) -> DMatrix<f64> {
         let s = &self.subsets[sensor + 1];
-        let l = s.observer.gain();
-        let p = self.subsets[0].sensors.len();
-        let mut wide = DMatrix::zeros(l.nrows(), p);
-        for (c, &k) in s.sensors.iter().enumerate() {
-            wide.set_column(k, &l.column(c));
-        }
-        wide
+        widen_gain(s.observer.gain(), &s.sensors, self.subsets[0].sensors.len())
     }
+}
+
+/// Widens a gain designed on the sensors `used` (columns in that order) to all `p` sensors,
+/// with zero columns for the others: the observer then ignores them.
+pub fn widen_gain(l: &DMatrix<f64>, used: &[usize], p: usize) -> DMatrix<f64> {
+    let mut wide = DMatrix::zeros(l.nrows(), p);
+    for (c, &k) in used.iter().enumerate() {
+        wide.set_column(k, &l.column(c));
+    }
+    wide
 }
 
 /// The monitor over every candidate's subset observers.

@@ -192,6 +192,22 @@ impl LinearObserver {
         &self.l
     }
 
+    /// Replaces the gain L in place (same shape, finite), keeping the estimate; e.g. a gain
+    /// with a zero column when a sensor is excluded. Allocation-free.
+    pub fn set_gain(&mut self, l: &DMatrix<f64>) -> Result<(), ObserverError> {
+        if l.shape() != self.l.shape() || l.iter().any(|x| !x.is_finite()) {
+            return Err(ObserverError::Dimension(format!(
+                "L is {}×{}, expected a finite {}×{}",
+                l.nrows(),
+                l.ncols(),
+                self.l.nrows(),
+                self.l.ncols()
+            )));
+        }
+        self.l.copy_from(l);
+        Ok(())
+    }
+
     /// Current state estimate.
     pub fn state(&self) -> &DVector<f64> {
         &self.z

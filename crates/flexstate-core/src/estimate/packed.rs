@@ -218,6 +218,23 @@ impl PackedBank {
         }
     }
 
+    /// Replaces model `i`'s high-gain L and its low-gain L (residual scoring) in place,
+    /// padding lanes included; allocation-free.
+    pub fn set_gains(&mut self, i: usize, l_high: &DMatrix<f64>, l_low: &DMatrix<f64>) {
+        let o = self.layout;
+        let end = if i + 1 == self.len {
+            self.len.div_ceil(LANES) * LANES
+        } else {
+            i + 1
+        };
+        for k in i..end {
+            self.put_matrix(k, o.lh, l_high);
+            if self.scoring == PackedScoring::LowGainResidual {
+                self.put_matrix(k, o.second, l_low);
+            }
+        }
+    }
+
     /// Sets both observers of model `i` (and its padding lanes if it is the last) to `z0`
     /// and its score to zero.
     pub fn reset_model(&mut self, i: usize, z0: &DVector<f64>) {
