@@ -464,6 +464,9 @@ fn run_simulate(
         for (k, v) in &e.final_parameters {
             let _ = writeln!(s, "{:<24} {k} estimate at the end: {v:.4}", "");
         }
+        if let Some(id) = &e.excluded_sensor {
+            let _ = writeln!(s, "{:<24} excluded faulty sensor: {id}", "");
+        }
     }
     let opt = |v: Option<f64>, digits: usize| {
         v.map_or_else(|| "—".to_string(), |x| format!("{x:.digits$}"))

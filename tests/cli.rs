@@ -466,6 +466,54 @@ mod simulate {
     }
 
     #[test]
+    fn a_bank_with_fault_detection_excludes_a_dead_accelerometer() {
+        let v = run("examples/scenarios/bank-sensor-fault.toml");
+        let (with, without) = (&v["estimators"][0], &v["estimators"][1]);
+        assert_eq!(with["excluded_sensor"], "tip");
+        assert_eq!(with["final_payload_kg"].as_f64(), Some(0.275));
+        assert!(without["excluded_sensor"].is_null());
+        assert!(
+            with["tip_rms_error_m"].as_f64().unwrap()
+                < 0.3 * without["tip_rms_error_m"].as_f64().unwrap()
+        );
+        // A fault on a sensor the run does not have, or without a value, is refused.
+        let base = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/examples/scenarios/bank-sensor-fault.toml"
+        ))
+        .unwrap();
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios");
+        for (from, to, expect) in [
+            (
+                "sensor = \"tip\"",
+                "sensor = \"nose\"",
+                "sensor_faults[0].sensor",
+            ),
+            (
+                "kind = \"dead\"",
+                "kind = \"stuck\"",
+                "sensor_faults[0].value",
+            ),
+            (
+                "kind = \"dead\"",
+                "kind = \"melted\"",
+                "sensor_faults[0].kind",
+            ),
+        ] {
+            let path = dir.join(format!(
+                ".bad-fault-{}-{}.toml",
+                std::process::id(),
+                to.len()
+            ));
+            std::fs::write(&path, base.replace(from, to)).unwrap();
+            let o = flexstate(&["simulate", path.to_str().unwrap()]);
+            let _ = std::fs::remove_file(&path);
+            assert!(!o.status.success(), "{to} accepted");
+            assert!(stderr(&o).contains(expect), "{to}: {}", stderr(&o));
+        }
+    }
+
+    #[test]
     fn payload_bank_selects_0_275_kg_for_0_281_kg_and_follows_the_pick_and_place() {
         // §6.4.1 (Table 11 candidates) and §6.6 (Table 13 with the 0.143 kg payload).
         let v = run("examples/scenarios/bank-payload.toml");

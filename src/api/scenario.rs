@@ -14,12 +14,13 @@ use flexstate_core::control::{Cycle, InputShaper, Leg, ShaperKind};
 use flexstate_core::estimate::bank::{
     Axis, BankSpec, Engine, Parameter, Scheduling, Scoring, Selection, StateDifference,
 };
+use flexstate_core::estimate::fault::FaultDetection;
 use flexstate_core::estimate::{NoiseModel, ObserverForm};
 use flexstate_core::model::{ModalModel, ModeLabel, Robot};
 use flexstate_core::sim::SensorNoise;
 use flexstate_core::sim::scenario::{
-    Controller, EstimatorSpec, ObserverDesign, PayloadEvent, RunResult, RunSpec,
-    THESIS_SETTLE_TOLERANCE_M_S2,
+    Controller, EstimatorSpec, ObserverDesign, PayloadEvent, RunResult, RunSpec, SensorFault,
+    SensorFaultKind, THESIS_SETTLE_TOLERANCE_M_S2,
 };
 
 use super::{ConfigError, Format, parse_document, parse_robot};
@@ -56,6 +57,9 @@ pub struct ScenarioConfig {
     /// Payload events of the truth plant.
     #[serde(default)]
     pub events: Vec<EventConfig>,
+    /// Sensor faults of the measurements.
+    #[serde(default)]
+    pub sensor_faults: Vec<SensorFaultConfig>,
     /// Settle rule.
     #[serde(default)]
     pub settle: SettleConfig,
@@ -254,6 +258,12 @@ pub struct EstimatorConfig {
     pub mode_weights: Option<Vec<f64>>,
     /// Bank, `state_difference`: p of eq. 292 (default 1).
     pub weight_exponent: Option<f64>,
+    /// Bank: sensor-fault detection over leave-one-out sensor subsets (§6.9; needs three
+    /// or more sensors and output_residual scoring).
+    #[serde(default)]
+    pub fault_detection: bool,
+    /// Bank, fault detection: the inconsistency ratio (default 10).
+    pub fault_ratio: Option<f64>,
     /// Bank: excitation threshold on J_max/J_min − 1 (default 0.05).
     pub excitation_threshold: Option<f64>,
     /// Payload EKF: payload random walk, kg/√s (default 1e-3).
@@ -277,6 +287,20 @@ pub struct EventConfig {
     pub t_s: f64,
     /// New truth payload, kg.
     pub tip_mass_kg: f64,
+}
+
+/// `[[sensor_faults]]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorFaultConfig {
+    /// Sensor id (one of the run's sensors).
+    pub sensor: String,
+    /// From when, s.
+    pub from_s: f64,
+    /// `dead`, `stuck` or `bias`.
+    pub kind: String,
+    /// `stuck`: the value read; `bias`: the offset added (sensor units).
+    pub value: Option<f64>,
 }
 
 /// `[settle]`.
@@ -517,7 +541,11 @@ pub fn parse_scenario(
                         margin: 0.0005,
                     }),
                     engine: Engine::Vectorised,
-                    fault_detection: None,
+                    fault_detection: e.fault_detection.then(|| FaultDetection {
+                        ratio: e.fault_ratio.unwrap_or(10.0),
+                        time_constant_s: 0.2,
+                        state_variance: 1e-8,
+                    }),
                 }))
             }
             "payload_ekf" => ObserverDesign::PayloadEkf {
@@ -637,6 +665,44 @@ pub fn parse_scenario(
         }
         None => None,
     };
+    let mut sensor_faults = Vec::with_capacity(c.sensor_faults.len());
+    for (i, f) in c.sensor_faults.iter().enumerate() {
+        let field = |name: &str| format!("sensor_faults[{i}].{name}");
+        let sensor = truth
+            .sensors()
+            .iter()
+            .position(|s| s.id == f.sensor)
+            .ok_or_else(|| {
+                invalid(
+                    &field("sensor"),
+                    format!("'{}' is not one of the run's sensors", f.sensor),
+                )
+            })?;
+        let value = || {
+            f.value.ok_or_else(|| {
+                invalid(
+                    &field("value"),
+                    format!("required for kind = \"{}\"", f.kind),
+                )
+            })
+        };
+        let kind = match f.kind.as_str() {
+            "dead" => SensorFaultKind::Dead,
+            "stuck" => SensorFaultKind::Stuck(value()?),
+            "bias" => SensorFaultKind::Bias(value()?),
+            other => {
+                return Err(invalid(
+                    &field("kind"),
+                    format!("'{other}': expected dead, stuck or bias"),
+                ));
+            }
+        };
+        sensor_faults.push(SensorFault {
+            sensor,
+            from_s: f.from_s,
+            kind,
+        });
+    }
     let spec = RunSpec {
         truth,
         sample_rate_hz: c.sample_rate_hz,
@@ -658,6 +724,7 @@ pub fn parse_scenario(
                 tip_mass_kg: e.tip_mass_kg,
             })
             .collect(),
+        sensor_faults,
         settle_window_s: c.settle.window_s,
         settle_tolerance_m_s2: c.settle.tolerance_m_s2,
     };
@@ -716,6 +783,8 @@ pub struct EstimatorReport {
     pub final_payload_kg: Option<f64>,
     /// Final estimate of every identified parameter, by key (e.g. `cart_damping_n_s_m`).
     pub final_parameters: std::collections::BTreeMap<String, f64>,
+    /// Id of the sensor a bank excluded as faulty, if any.
+    pub excluded_sensor: Option<String>,
 }
 
 /// One move's result.
@@ -767,6 +836,9 @@ impl SimulationReport {
                         .iter()
                         .map(|(k, v)| ((*k).to_string(), *v))
                         .collect(),
+                    excluded_sensor: m
+                        .excluded_sensor
+                        .map(|k| spec.truth.sensors()[k].id.clone()),
                 })
                 .collect(),
             settle_time_s: result.settle_time_s,

@@ -128,6 +128,42 @@ pub struct PayloadEvent {
     pub tip_mass_kg: f64,
 }
 
+/// A sensor fault of the truth plant's measurements.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SensorFault {
+    /// Index of the sensor (in the run's sensor order).
+    pub sensor: usize,
+    /// From when, s.
+    pub from_s: f64,
+    /// What goes wrong.
+    pub kind: SensorFaultKind,
+}
+
+/// How a sensor fails.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SensorFaultKind {
+    /// Reads zero.
+    Dead,
+    /// Reads a constant.
+    Stuck(f64),
+    /// Reads the truth plus a constant offset.
+    Bias(f64),
+}
+
+impl SensorFault {
+    fn apply(&self, t_s: f64, y: &mut [f64]) {
+        if t_s < self.from_s {
+            return;
+        }
+        let v = &mut y[self.sensor];
+        *v = match self.kind {
+            SensorFaultKind::Dead => 0.0,
+            SensorFaultKind::Stuck(c) => c,
+            SensorFaultKind::Bias(b) => *v + b,
+        };
+    }
+}
+
 /// Everything a run needs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunSpec {
@@ -149,6 +185,8 @@ pub struct RunSpec {
     pub estimators: Vec<EstimatorSpec>,
     /// Payload changes of the plant.
     pub events: Vec<PayloadEvent>,
+    /// Sensor faults of the measurements.
+    pub sensor_faults: Vec<SensorFault>,
     /// Settle rule: window, s.
     pub settle_window_s: f64,
     /// Settle rule: RMS tip-acceleration tolerance, m/s².
@@ -196,6 +234,8 @@ pub struct EstimatorMetrics {
     pub final_payload_kg: Option<f64>,
     /// Final estimate of every identified parameter (banks: one per axis), by key.
     pub final_parameters: Vec<(&'static str, f64)>,
+    /// The sensor a bank excluded as faulty, if any.
+    pub excluded_sensor: Option<usize>,
 }
 
 /// What happened in one move.
@@ -499,6 +539,28 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
             return Err(invalid(format!("events[{i}].t_s"), "must be ≥ 0"));
         }
     }
+    for (i, f) in spec.sensor_faults.iter().enumerate() {
+        if f.sensor >= spec.truth.sensors().len() {
+            return Err(invalid(
+                format!("sensor_faults[{i}].sensor"),
+                format!(
+                    "{} is not a sensor index (the run has {})",
+                    f.sensor,
+                    spec.truth.sensors().len()
+                ),
+            ));
+        }
+        let value = match f.kind {
+            SensorFaultKind::Dead => 0.0,
+            SensorFaultKind::Stuck(v) | SensorFaultKind::Bias(v) => v,
+        };
+        if !(f.from_s.is_finite() && f.from_s >= 0.0 && value.is_finite()) {
+            return Err(invalid(
+                format!("sensor_faults[{i}]"),
+                "needs from_s ≥ 0 and a finite value",
+            ));
+        }
+    }
     let mut plant = Plant::new(&spec.truth, fs, spec.substeps, spec.noise)?;
     let start = spec.motion.at(0.0).0;
     plant.settle_at(start)?;
@@ -627,6 +689,9 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
         };
         let u = if u.is_finite() { u } else { 0.0 };
         plant.measure(&sensors, u, &mut y);
+        for f in &spec.sensor_faults {
+            f.apply(t, &mut y);
+        }
         let u_meas = plant.measured_input(u);
         let tip_true = plant.tip_position();
         for (i, est) in estimators.iter_mut().enumerate() {
@@ -677,6 +742,10 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
             rejected_samples: e.rejected,
             final_payload_kg: e.payload_kg(),
             final_parameters: e.parameters(),
+            excluded_sensor: match &e.filter {
+                Filter::Bank(_, est) => est.excluded_sensor,
+                _ => None,
+            },
         })
         .collect();
     let moves = move_metrics(spec, &trace, shaper_time);
@@ -857,6 +926,7 @@ mod tests {
                 })
                 .collect(),
             events: vec![],
+            sensor_faults: vec![],
             settle_window_s: 0.1,
             settle_tolerance_m_s2: THESIS_SETTLE_TOLERANCE_M_S2,
         }
