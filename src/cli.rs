@@ -479,13 +479,13 @@ fn run_simulate(
     for (i, m) in report.moves.iter().enumerate() {
         let _ = writeln!(
             s,
-            "{:<6} {:>9.3} {:>9.4} {:>10} {:>12} {:>12.4} {:>10}",
+            "{:<6} {:>9.3} {:>9.4} {:>10} {:>12} {:>12} {:>10}",
             i + 1,
             m.start_s,
             m.target,
             opt(m.settle_time_s, 3),
             opt(m.settle_5pct_s, 3),
-            m.residual_vibration_rms_m_s2,
+            opt(m.residual_vibration_rms_m_s2, 4),
             opt(m.damping_ratio, 4)
         );
     }

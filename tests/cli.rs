@@ -466,6 +466,38 @@ mod simulate {
     }
 
     #[test]
+    fn scheduled_lqr_stays_stable_where_a_heavy_static_design_does_not() {
+        // §6.8.1 on the light-gripper cycle (0.2 kg + a 0.3 kg part, tip accelerometer only).
+        let heavy = run("examples/scenarios/light-gripper-static-lqr-heavy.toml");
+        assert_eq!(heavy["stable"], false);
+        assert!(heavy["residual_vibration_rms_m_s2"][8].is_null());
+        let nominal = run("examples/scenarios/light-gripper-static-lqr.toml");
+        let scheduled = run("examples/scenarios/light-gripper-scheduled-lqr.toml");
+        assert_eq!(nominal["stable"], true);
+        assert_eq!(scheduled["stable"], true);
+        // The bank follows the pick and the drop; with the part on (moves 4–6) the scheduled
+        // loop leaves less residual vibration than the design for the bare gripper.
+        let sel: Vec<f64> = scheduled["selected_at_end_of_moves_kg"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert_eq!(sel, [0.2, 0.2, 0.2, 0.5, 0.5, 0.5, 0.2, 0.2, 0.2]);
+        let loaded = |v: &Value| -> f64 {
+            (3..6)
+                .map(|m| v["residual_vibration_rms_m_s2"][m].as_f64().unwrap())
+                .sum()
+        };
+        assert!(
+            loaded(&scheduled) < 0.5 * loaded(&nominal),
+            "{} vs {}",
+            loaded(&scheduled),
+            loaded(&nominal)
+        );
+    }
+
+    #[test]
     fn a_bank_with_fault_detection_excludes_a_dead_accelerometer() {
         let v = run("examples/scenarios/bank-sensor-fault.toml");
         let (with, without) = (&v["estimators"][0], &v["estimators"][1]);

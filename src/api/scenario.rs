@@ -754,8 +754,9 @@ pub struct SimulationReport {
     pub scheduling_variation: Option<f64>,
     /// Per move.
     pub moves: Vec<MoveReport>,
-    /// Residual vibration (RMS tip acceleration over each dwell), m/s², per move.
-    pub residual_vibration_rms_m_s2: Vec<f64>,
+    /// Residual vibration (RMS tip acceleration over each dwell), m/s², per move; null for a
+    /// dwell the run did not complete (it went unstable).
+    pub residual_vibration_rms_m_s2: Vec<Option<f64>>,
     /// Payload estimate of the first payload-estimating estimator, [t_s, kg] every 10 ms.
     pub payload_estimate_kg: Vec<[f64; 2]>,
     /// That estimator's payload at the end of each move's dwell, kg.
@@ -798,8 +799,8 @@ pub struct MoveReport {
     pub target: f64,
     /// §6.6.1 settle time after the motion, s.
     pub settle_time_s: Option<f64>,
-    /// RMS tip acceleration over the dwell, m/s².
-    pub residual_vibration_rms_m_s2: f64,
+    /// RMS tip acceleration over the dwell, m/s² (null if the run stopped before its end).
+    pub residual_vibration_rms_m_s2: Option<f64>,
     /// 5 % settle time of the tip position, s.
     pub settle_5pct_s: Option<f64>,
     /// Log-decrement damping ratio (§5.6).
@@ -849,7 +850,7 @@ impl SimulationReport {
             residual_vibration_rms_m_s2: result
                 .moves
                 .iter()
-                .map(|m| m.residual_vibration_rms_m_s2)
+                .map(|m| Some(m.residual_vibration_rms_m_s2).filter(|v| v.is_finite()))
                 .collect(),
             payload_estimate_kg: first_payload
                 .map(|i| {
@@ -878,7 +879,8 @@ impl SimulationReport {
                     end_s: m.end_s,
                     target: m.target,
                     settle_time_s: m.settle_time_s,
-                    residual_vibration_rms_m_s2: m.residual_vibration_rms_m_s2,
+                    residual_vibration_rms_m_s2: Some(m.residual_vibration_rms_m_s2)
+                        .filter(|v| v.is_finite()),
                     settle_5pct_s: m.settle_5pct_s,
                     damping_ratio: m.damping_ratio,
                 })

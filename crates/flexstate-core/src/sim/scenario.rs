@@ -249,7 +249,8 @@ pub struct MoveMetrics {
     pub target: f64,
     /// §6.6.1 settle time after the end of motion, s (`None`: not settled before the next move).
     pub settle_time_s: Option<f64>,
-    /// RMS of the true tip acceleration over the dwell, m/s².
+    /// RMS tip acceleration over the dwell after the move, m/s²; NaN for a dwell the run did
+    /// not complete (it stopped unstable).
     pub residual_vibration_rms_m_s2: f64,
     /// Time after the end of motion until the tip stays within 5 % of the move distance, s.
     pub settle_5pct_s: Option<f64>,
@@ -790,8 +791,9 @@ fn move_metrics(spec: &RunSpec, trace: &Trace, shaper_time: f64) -> Vec<MoveMetr
             } else {
                 &[][..]
             };
-            let residual = if acc.is_empty() {
-                0.0
+            // A dwell the run did not reach the end of (it stopped unstable) has no residual.
+            let residual = if acc.is_empty() || ((next * fs) as usize) > total {
+                f64::NAN
             } else {
                 (acc.iter().map(|x| x * x).sum::<f64>() / acc.len() as f64).sqrt()
             };
