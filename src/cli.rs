@@ -467,6 +467,13 @@ fn run_simulate(
         if let Some(id) = &e.excluded_sensor {
             let _ = writeln!(s, "{:<24} excluded faulty sensor: {id}", "");
         }
+        if e.regrids > 0 {
+            let _ = writeln!(
+                s,
+                "{:<24} moving bank: grid re-centred {} times",
+                "", e.regrids
+            );
+        }
     }
     let opt = |v: Option<f64>, digits: usize| {
         v.map_or_else(|| "—".to_string(), |x| format!("{x:.digits$}"))

@@ -498,6 +498,23 @@ mod simulate {
     }
 
     #[test]
+    fn a_moving_bank_walks_out_to_a_payload_outside_its_grid() {
+        // Truth 0.381 kg, grid 0.200–0.300 kg: the moving bank re-centres twice and ends on
+        // 0.375 kg (the nearest value of its final grid 0.300–0.400 kg).
+        let v = run("examples/scenarios/bank-moving.toml");
+        let (fixed, moving) = (&v["estimators"][0], &v["estimators"][1]);
+        assert_eq!(fixed["regrids"], 0);
+        assert!(moving["regrids"].as_u64().unwrap() >= 1);
+        let m = moving["final_payload_kg"].as_f64().unwrap();
+        assert!((m - 0.375).abs() < 1e-9, "{m}");
+        assert!(fixed["final_payload_kg"].as_f64().unwrap() <= 0.3 + 1e-12);
+        assert!(
+            moving["tip_rms_error_m"].as_f64().unwrap()
+                < 0.5 * fixed["tip_rms_error_m"].as_f64().unwrap()
+        );
+    }
+
+    #[test]
     fn a_bank_with_fault_detection_excludes_a_dead_accelerometer() {
         let v = run("examples/scenarios/bank-sensor-fault.toml");
         let (with, without) = (&v["estimators"][0], &v["estimators"][1]);

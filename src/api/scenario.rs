@@ -264,6 +264,9 @@ pub struct EstimatorConfig {
     pub fault_detection: bool,
     /// Bank, fault detection: the inconsistency ratio (default 10).
     pub fault_ratio: Option<f64>,
+    /// Bank: moving bank — re-centre the grid when the best candidate has sat on its edge
+    /// for this long with the plant excited, s.
+    pub moving_dwell_s: Option<f64>,
     /// Bank: excitation threshold on J_max/J_min − 1 (default 0.05).
     pub excitation_threshold: Option<f64>,
     /// Payload EKF: payload random walk, kg/√s (default 1e-3).
@@ -546,6 +549,7 @@ pub fn parse_scenario(
                         time_constant_s: 0.2,
                         state_variance: 1e-8,
                     }),
+                    moving_dwell_s: e.moving_dwell_s,
                 }))
             }
             "payload_ekf" => ObserverDesign::PayloadEkf {
@@ -786,6 +790,8 @@ pub struct EstimatorReport {
     pub final_parameters: std::collections::BTreeMap<String, f64>,
     /// Id of the sensor a bank excluded as faulty, if any.
     pub excluded_sensor: Option<String>,
+    /// Times a moving bank re-centred its grid.
+    pub regrids: usize,
 }
 
 /// One move's result.
@@ -840,6 +846,7 @@ impl SimulationReport {
                     excluded_sensor: m
                         .excluded_sensor
                         .map(|k| spec.truth.sensors()[k].id.clone()),
+                    regrids: m.regrids,
                 })
                 .collect(),
             settle_time_s: result.settle_time_s,

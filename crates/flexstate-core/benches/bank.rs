@@ -43,6 +43,7 @@ fn spec(n: usize, engine: Engine) -> BankSpec {
         scoring: Scoring::OutputResidual,
         engine,
         fault_detection: None,
+        moving_dwell_s: None,
     }
 }
 

@@ -1,30 +1,39 @@
-//! A first multiple-model adaptive estimator (thesis Chapter VI, §6.4–6.6): a bank of
-//! output-residual sub-estimators over a grid of parameter candidates, switching (MMSAE) or
+//! The multiple-model adaptive estimator (thesis Chapter VI, §6.2–6.9): a bank of
+//! sub-estimators over a grid of parameter candidates (1 to 3 axes), switching (MMSAE) or
 //! weighted averaging (MMWAAE) of states and parameters.
 //!
-//! Each candidate model has a high/low-gain sub-estimator (§6.5.2.1, §6.6.1): a high-gain
-//! Kalman filter supplies the state, a low-gain one (the same design with the measurement
-//! noise inflated, so it follows the measurements only loosely and its residual reflects
-//! the model) scores the model by the low-passed, noise-normalised residual energy
-//! J_i = LPF_τ(Σ_s r_s²/σ_s²). The selected model is argmin J (switching, with hysteresis so
-//! near-equal models do not chatter); the weights are w_i ∝ exp(−ρ·(J_i/J_min − 1))
-//! (weighted averaging). The parameter estimate comes with its weighted spread, a coverage
-//! flag when the best candidate sits on the edge of the grid, and an excitation flag when
-//! the residuals are at the noise floor (J_max/J_min close to 1: nothing distinguishes the
-//! models, so the parameter estimate is held — the persistence-of-excitation problem of
-//! §6.8.1 reported, not hidden).
+//! Sub-estimators ([`Scoring`]):
+//! - high/low-gain output residual (§6.5.2.1, §6.6.1): a high-gain Kalman filter supplies
+//!   the state, a low-gain one (the same design with the measurement noise inflated, so it
+//!   follows the measurements only loosely and its residual reflects the model) scores the
+//!   model by the low-passed, noise-normalised residual energy J_i = LPF_τ(Σ_s r_s²/σ_s²);
+//!   weights w_i ∝ exp(−ρ·(J_i/J_min − 1));
+//! - Bayesian residual likelihood (the classic MMAE), floored so a model can recover;
+//! - state-estimate difference (§6.2, eq. 286–292): two single-sensor observers per model,
+//!   γ = (ΛᵀΛ)⁻¹Λᵀδ_z, w = exp(−ρ·γᵀWγ)^p (see `state_difference_design` for Λ).
+//!
+//! The selected model is argmin J (switching, with hysteresis so near-equal models do not
+//! chatter). The parameter estimate comes with its weighted spread, a coverage flag when the
+//! best candidate sits on the edge of the grid, and an excitation flag when the residuals
+//! are at the noise floor (J_max/J_min close to 1: nothing distinguishes the models, so the
+//! parameter estimate is held — the persistence-of-excitation problem of §6.8.1 reported,
+//! not hidden). A moving bank (`moving_dwell_s`) asks to be re-centred when the best
+//! candidate stays on the edge ([`Bank::recentred`] builds the shifted bank).
 //!
 //! With [`Scheduling`], each candidate also carries an output-weighted LQR gain designed on
 //! its own model, every local closed loop checked at build time against |λ| ≤ 1 − 2ε
 //! (Appendix A, eq. 306), and [`Bank::command`] applies the selected (or blended) gain; the
-//! bank reports the slow-variation bound δ (eq. 307) between neighbouring candidates.
+//! bank reports the slow-variation bound δ (eq. 307) between neighbouring candidates. With
+//! [`FaultDetection`] (§6.9), a sensor found faulty by [`super::fault`] is excluded and every
+//! candidate continues on gains designed without it.
 //!
 //! `Bank::new` builds every model and gain and allocates every buffer; `step` and `command`
 //! allocate nothing. The observers run on the vectorised kernel of [`super::packed`] (eight
 //! models per instruction, optionally over a caller's rayon pool) or, with
 //! [`Engine::ScalarReference`], one [`LinearObserver`] pair per model — the plain reference
-//! the kernel is tested against. Not here yet: the state-estimate-difference sub-estimator,
-//! sensor-subset fault detection and the moving bank.
+//! the kernel is tested against (the state-difference sub-estimator always runs there).
+//! Not here: refining (rather than shifting) a moving grid, and fault detection together
+//! with Bayesian or state-difference scoring.
 
 use std::sync::Arc;
 
@@ -193,6 +202,11 @@ pub struct BankSpec {
     /// sensor found faulty is excluded and every candidate's observers switch to gains
     /// designed without it (output-residual scoring only).
     pub fault_detection: Option<FaultDetection>,
+    /// Moving bank (Lashlee & Maybeck; §2.4.3), if wanted: when the best candidate has sat
+    /// on the edge of the grid for this long with the plant excited, the estimate says so
+    /// (`BankEstimate::regrid_suggested`) and [`Bank::recentred`] builds the bank again
+    /// with that axis's grid centred on it, same spacing.
+    pub moving_dwell_s: Option<f64>,
 }
 
 /// What the bank reports per sample.
@@ -216,6 +230,8 @@ pub struct BankEstimate {
     pub tip_position_m: f64,
     /// The sensor excluded as faulty, if any (fault detection only).
     pub excluded_sensor: Option<usize>,
+    /// Moving bank: the truth looks outside the grid; call [`Bank::recentred`].
+    pub regrid_suggested: bool,
 }
 
 /// A high- and a low-gain observer gain.
@@ -371,6 +387,11 @@ pub struct Bank {
     /// Largest closed-loop |λ| over the candidates.
     closed_loop_radius: Option<f64>,
     pred: DVector<f64>,
+    /// What the bank was built from (the moving bank rebuilds from it).
+    robot: Robot,
+    sample_rate_hz: f64,
+    /// Consecutive excited samples with the best candidate on the grid's edge.
+    edge_samples: usize,
 }
 
 impl std::fmt::Debug for Bank {
@@ -696,6 +717,11 @@ impl Bank {
         // The first candidate fixes the dimensions, checked against the caps before the
         // rest is built; the rest is built in chunks (in parallel on a pool) and stored in
         // candidate order.
+        if let Some(d) = spec.moving_dwell_s
+            && !(d.is_finite() && d > 0.0)
+        {
+            return Err(invalid("bank.moving_dwell_s", "must be positive"));
+        }
         if let Some(fd) = spec.fault_detection {
             fd.check(robot.sensors().len())?;
             if spec.scoring != Scoring::OutputResidual {
@@ -867,6 +893,9 @@ impl Bank {
             closed_loop_radius: closed_loop_variation.map(|_| worst_radius),
             closed_loop_variation,
             pred: DVector::zeros(n_states),
+            robot: robot.clone(),
+            sample_rate_hz,
+            edge_samples: 0,
         })
     }
 
@@ -1055,6 +1084,7 @@ impl Bank {
             low_excitation: true,
             tip_position_m: 0.0,
             excluded_sensor: None,
+            regrid_suggested: false,
         }
     }
 
@@ -1219,7 +1249,76 @@ impl Bank {
             .iter()
             .zip(&self.axis_len)
             .any(|(&k, &n)| n > 1 && (k == 0 || k == n - 1));
+        if let Some(dwell) = self.spec.moving_dwell_s {
+            self.edge_samples = if out.at_grid_edge && !out.low_excitation {
+                self.edge_samples + 1
+            } else {
+                0
+            };
+            out.regrid_suggested = self.edge_samples as f64 >= dwell * self.sample_rate_hz;
+        }
         Ok(())
+    }
+
+    /// The moving bank's step (Lashlee & Maybeck, §2.4.3): a new bank whose grid is centred
+    /// on the selected candidate along every axis where it sits on the edge, same count and
+    /// spacing (shifted up if a value would not be positive: every bank parameter is a
+    /// positive quantity). Every new candidate starts from the current estimate, the
+    /// selection from the candidate nearest the old one, the parameters held until the
+    /// residuals separate the models again. Builds every model (allocates; call it off the
+    /// sample path, e.g. between moves or on another thread, and swap the result in).
+    pub fn recentred(&self, estimate: &BankEstimate) -> Result<Bank, ModelError> {
+        let mut spec = self.spec.clone();
+        let index = &self.grid_index[self.selected];
+        for (a, axis) in spec.axes.iter_mut().enumerate() {
+            let n = axis.values.len();
+            if n < 2 || (index[a] != 0 && index[a] != n - 1) {
+                continue;
+            }
+            let step = (axis.values[n - 1] - axis.values[0]) / (n - 1) as f64;
+            let centre = self.grid[self.selected][a];
+            let mut lo = centre - step * ((n - 1) / 2) as f64;
+            if lo <= 0.0 {
+                lo = step.min(centre);
+            }
+            axis.values = (0..n).map(|k| lo + step * k as f64).collect();
+        }
+        let mut next = Self::build(
+            &self.robot,
+            spec,
+            self.sample_rate_hz,
+            self.last_u,
+            self.pool.clone(),
+        )?;
+        let z = &estimate.state;
+        for i in 0..next.candidates.len() {
+            match &mut next.observers {
+                Observers::Packed(p) => p.reset_model(i, z),
+                Observers::Reference(pairs) => {
+                    let _ = pairs[i].high.reset(z, self.last_u);
+                    let _ = pairs[i].low.reset(z, self.last_u);
+                    if let Some(d) = pairs[i].diff.as_mut() {
+                        let _ = d.a.reset(z, self.last_u);
+                        let _ = d.b.reset(z, self.last_u);
+                    }
+                }
+            }
+        }
+        let old = &self.grid[self.selected];
+        next.selected = (0..next.grid.len())
+            .min_by(|&i, &j| {
+                let d = |k: usize| -> f64 {
+                    next.grid[k]
+                        .iter()
+                        .zip(old)
+                        .map(|(a, b)| (a - b).powi(2))
+                        .sum()
+                };
+                d(i).total_cmp(&d(j))
+            })
+            .unwrap_or(0);
+        next.held_parameters.clone_from(&self.held_parameters);
+        Ok(next)
     }
 }
 
@@ -1256,6 +1355,7 @@ mod tests {
             scoring: Scoring::OutputResidual,
             engine: Engine::Vectorised,
             fault_detection: None,
+            moving_dwell_s: None,
         }
     }
 
@@ -1522,6 +1622,43 @@ mod tests {
         );
         assert_eq!(est.excluded_sensor, None);
         assert!((est.parameters[0] - 0.275).abs() < 1e-12);
+    }
+
+    #[test]
+    fn recentring_shifts_an_edge_axis_and_keeps_values_positive() {
+        let model = robot_with_three_accelerometers(0.25);
+        let mut spec = table11_bank(Selection::Switching { hysteresis: 0.05 });
+        spec.moving_dwell_s = Some(0.3);
+        let mut bank = Bank::new(&model, spec.clone(), 1000.0, 0.0).unwrap();
+        let est = bank.new_estimate();
+        // Selected: the last candidate (0.300 kg) → grid 0.250–0.350 kg, same spacing.
+        bank.selected = 4;
+        let next = bank.recentred(&est).unwrap();
+        let values = &next.axes()[0].values;
+        let want = [0.25, 0.275, 0.3, 0.325, 0.35];
+        assert!(
+            values.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12),
+            "{values:?}"
+        );
+        assert_eq!(next.candidate(next.selected), &[0.3]);
+        // Selected the first (0.200 kg) on a grid that would cross zero: starts at one step.
+        spec.axes[0].values = vec![0.02, 0.04, 0.06, 0.08, 0.1];
+        let mut bank = Bank::new(&model, spec.clone(), 1000.0, 0.0).unwrap();
+        bank.selected = 0;
+        let next = bank.recentred(&est).unwrap();
+        assert!(
+            next.axes()[0].values.iter().all(|v| *v > 0.0),
+            "{:?}",
+            next.axes()[0].values
+        );
+        // An interior selection leaves the grid alone.
+        bank.selected = 2;
+        assert_eq!(
+            bank.recentred(&est).unwrap().axes()[0].values,
+            spec.axes[0].values
+        );
+        spec.moving_dwell_s = Some(0.0);
+        assert!(Bank::new(&model, spec, 1000.0, 0.0).is_err());
     }
 
     #[test]

@@ -13,8 +13,9 @@
 //!
 //! - [`ekf`]: the extended Kalman filter estimating the payload jointly with the state.
 //!
-//! - [`bank`]: a first multiple-model adaptive estimator (output-residual sub-estimators,
-//!   switching and weighted averaging) — the start of issue 5.
+//! - [`bank`]: the multiple-model adaptive estimator (output-residual, Bayesian and
+//!   state-difference sub-estimators, switching and weighted averaging, gain scheduling,
+//!   moving grid), on [`packed`], the vectorised kernel, with [`fault`] for sensor faults.
 //!
 //! All observers implement [`StateObserver`].
 

@@ -236,6 +236,8 @@ pub struct EstimatorMetrics {
     pub final_parameters: Vec<(&'static str, f64)>,
     /// The sensor a bank excluded as faulty, if any.
     pub excluded_sensor: Option<usize>,
+    /// Times a moving bank re-centred its grid.
+    pub regrids: usize,
 }
 
 /// What happened in one move.
@@ -315,6 +317,8 @@ enum Filter {
 
 struct Estimator {
     filter: Filter,
+    /// Times a moving bank re-centred its grid.
+    regrids: usize,
     rejected: usize,
     sum2: f64,
     peak: f64,
@@ -326,7 +330,18 @@ impl Estimator {
         match &mut self.filter {
             Filter::Linear(o, _) => StateObserver::step(o.as_mut(), u, y),
             Filter::Ekf(e) => e.step(u, y),
-            Filter::Bank(b, est) => b.step(u, y, est),
+            Filter::Bank(b, est) => {
+                b.step(u, y, est)?;
+                // The moving bank, inline here (a service would rebuild off the sample
+                // path); a grid whose models cannot be built is not taken.
+                if est.regrid_suggested
+                    && let Ok(next) = b.recentred(est)
+                {
+                    **b = next;
+                    self.regrids += 1;
+                }
+                Ok(())
+            }
         }
     }
 
@@ -422,6 +437,7 @@ fn build_estimator(
             return Ok((
                 Estimator {
                     filter: Filter::Ekf(Box::new(ekf)),
+                    regrids: 0,
                     rejected: 0,
                     sum2: 0.0,
                     peak: 0.0,
@@ -442,6 +458,7 @@ fn build_estimator(
             return Ok((
                 Estimator {
                     filter: Filter::Bank(Box::new(bank), Box::new(est)),
+                    regrids: 0,
                     rejected: 0,
                     sum2: 0.0,
                     peak: 0.0,
@@ -514,6 +531,7 @@ fn build_estimator(
     Ok((
         Estimator {
             filter: Filter::Linear(Box::new(observer), tip.c.transpose()),
+            regrids: 0,
             rejected: 0,
             sum2: 0.0,
             peak: 0.0,
@@ -747,6 +765,7 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
                 Filter::Bank(_, est) => est.excluded_sensor,
                 _ => None,
             },
+            regrids: e.regrids,
         })
         .collect();
     let moves = move_metrics(spec, &trace, shaper_time);
