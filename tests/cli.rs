@@ -585,18 +585,11 @@ mod simulate {
             .iter()
             .map(|x| x.as_f64().unwrap())
             .collect();
-        assert_eq!(at_end.len(), 9);
-        for (i, m) in at_end.iter().enumerate().take(6).skip(1) {
-            assert!(
-                (m - 0.5).abs() < 1e-9,
-                "move {}: {m} kg with the payload",
-                i + 1
-            );
-        }
-        assert!(
-            (at_end[0] - 0.35).abs() < 1e-9 && (at_end[6] - 0.35).abs() < 1e-9,
-            "{at_end:?}"
-        );
+        // The state-difference bank (first, so in the timeline): the gripper mass, 0.50 kg
+        // from the pick at station 2 to the drop at station 6, the gripper mass again.
+        assert_eq!(at_end, [0.35, 0.5, 0.5, 0.5, 0.5, 0.5, 0.35, 0.35, 0.35]);
+        // The output-residual bank reads 0.40 kg at the end of the last move.
+        assert_eq!(pp["estimators"][1]["final_payload_kg"].as_f64(), Some(0.4));
     }
 
     #[test]
