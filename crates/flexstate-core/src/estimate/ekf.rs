@@ -20,9 +20,9 @@ use nalgebra::{DMatrix, DVector};
 
 use super::kalman::{
     cholesky_in_place, cholesky_solve_in_place, covariance_update_in_place, gain_from_factor,
-    mul_into,
 };
 use super::observer::{ObserverError, StateObserver, check_sample};
+use crate::linalg::dense::mul_into;
 use crate::model::amm::{MechanicalModel, influence};
 use crate::model::basis::ShapeFunctions;
 use crate::model::{Measurement, ModelError, Robot};

@@ -14,6 +14,7 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::observer::{ObserverError, StateObserver};
+use crate::linalg::dense::mul_into;
 use crate::model::DiscreteModel;
 
 /// A time-varying Kalman filter (current form).
@@ -108,21 +109,6 @@ impl KalmanFilter {
     /// The gain used at the last step.
     pub fn gain(&self) -> &DMatrix<f64> {
         &self.gain
-    }
-}
-
-/// out = a·b + beta·out by plain loops: nalgebra's `gemm` packs through matrixmultiply,
-/// which allocates, and these matrices are small.
-pub(crate) fn mul_into(out: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f64>, beta: f64) {
-    let (n, m, k) = (a.nrows(), b.ncols(), a.ncols());
-    for i in 0..n {
-        for j in 0..m {
-            let mut v = 0.0;
-            for l in 0..k {
-                v += a[(i, l)] * b[(l, j)];
-            }
-            out[(i, j)] = beta * out[(i, j)] + v;
-        }
     }
 }
 

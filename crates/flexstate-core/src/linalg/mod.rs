@@ -3,6 +3,7 @@
 //! Lyapunov/Stein equations and the discrete and continuous algebraic Riccati equations.
 //! Nothing in this module knows about robots.
 
+pub(crate) mod dense;
 pub mod lyapunov;
 pub mod optimize;
 pub mod quadrature;

@@ -23,6 +23,7 @@
 
 use nalgebra::{Complex, DMatrix};
 
+use super::dense::{lu_in_place, lu_solve_in_place, mul_into, mul_rt_into, mul_tr_into};
 use super::lyapunov::LinalgError;
 
 /// Why a DARE has no stabilising solution (or could not be solved).
@@ -209,40 +210,66 @@ fn solve_stabilising(
 ) -> Result<DareSolution, RiccatiError> {
     let n = a.nrows();
     // SDA: A₀ = A, G₀ = B R⁻¹ Bᵀ, H₀ = Q.
+    // Every buffer is allocated once; the iteration works in place (small dense kernels:
+    // nalgebra's products and LU allocate per call, which dominated the solve).
     let mut ak = a.clone();
     let mut gk = b * r_chol.solve(&b.transpose());
     let mut hk = q.clone();
-    let id = DMatrix::<f64>::identity(n, n);
+    let zeros = || DMatrix::<f64>::zeros(n, n);
+    let (mut w, mut w_a, mut w_g, mut t) = (zeros(), zeros(), zeros(), zeros());
+    let (mut a_next, mut g_next, mut h_next) = (zeros(), zeros(), zeros());
+    let mut perm = vec![0usize; n];
+    let singular = || LinalgError::Singular {
+        equation: "doubling step",
+        reason: "I + G·H is singular".into(),
+    };
     let mut iterations = 0;
     loop {
         iterations += 1;
         if iterations > MAX_DOUBLING_STEPS {
             return Err(RiccatiError::NoConvergence(MAX_DOUBLING_STEPS));
         }
-        let w = &id + &gk * &hk;
-        let lu = w.lu();
-        // W⁻¹A_k and W⁻¹G_k
-        let w_a = lu.solve(&ak).ok_or(LinalgError::Singular {
-            equation: "doubling step",
-            reason: "I + G·H is singular".into(),
-        })?;
-        let w_g = lu.solve(&gk).ok_or(LinalgError::Singular {
-            equation: "doubling step",
-            reason: "I + G·H is singular".into(),
-        })?;
-        let a_next = &ak * &w_a;
-        let mut g_next = &gk + &ak * &w_g * ak.transpose();
-        let mut h_next = &hk + ak.transpose() * &hk * &w_a;
-        g_next = (&g_next + g_next.transpose()) * 0.5;
-        h_next = (&h_next + h_next.transpose()) * 0.5;
+        // W = I + G_k·H_k; W⁻¹A_k and W⁻¹G_k from one factorisation.
+        mul_into(&mut w, &gk, &hk, 0.0);
+        for d in 0..n {
+            w[(d, d)] += 1.0;
+        }
+        if !lu_in_place(&mut w, &mut perm) {
+            return Err(singular().into());
+        }
+        w_a.copy_from(&ak);
+        lu_solve_in_place(&w, &perm, &mut w_a);
+        w_g.copy_from(&gk);
+        lu_solve_in_place(&w, &perm, &mut w_g);
+        // A_{k+1} = A_k·W⁻¹A_k; G_{k+1} = G_k + A_k·W⁻¹G_k·A_kᵀ; H_{k+1} = H_k + A_kᵀ·H_k·W⁻¹A_k.
+        mul_into(&mut a_next, &ak, &w_a, 0.0);
+        mul_into(&mut t, &ak, &w_g, 0.0);
+        g_next.copy_from(&gk);
+        mul_rt_into(&mut g_next, &t, &ak, 1.0);
+        mul_into(&mut t, &hk, &w_a, 0.0);
+        h_next.copy_from(&hk);
+        mul_tr_into(&mut h_next, &ak, &t, 1.0);
+        let mut change: f64 = 0.0;
+        for i in 0..n {
+            for j in 0..i {
+                let g = 0.5 * (g_next[(i, j)] + g_next[(j, i)]);
+                g_next[(i, j)] = g;
+                g_next[(j, i)] = g;
+                let h = 0.5 * (h_next[(i, j)] + h_next[(j, i)]);
+                h_next[(i, j)] = h;
+                h_next[(j, i)] = h;
+            }
+        }
+        for (x, y) in h_next.iter().zip(hk.iter()) {
+            change += (x - y) * (x - y);
+        }
         if h_next.iter().any(|x| !x.is_finite()) {
             return Err(RiccatiError::NoConvergence(iterations));
         }
-        let change = (&h_next - &hk).norm();
-        let done = change <= 1e-14 * h_next.norm() || a_next.norm() <= f64::EPSILON;
-        ak = a_next;
-        gk = g_next;
-        hk = h_next;
+        let done = change.sqrt() <= 1e-14 * h_next.norm() || a_next.norm() <= f64::EPSILON;
+        std::mem::swap(&mut ak, &mut a_next);
+        std::mem::swap(&mut gk, &mut g_next);
+        std::mem::swap(&mut hk, &mut h_next);
         if done {
             break;
         }
