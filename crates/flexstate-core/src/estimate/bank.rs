@@ -1366,7 +1366,11 @@ mod tests {
     }
 
     fn run_641_with(spec: BankSpec, noise: bool) -> BankEstimate {
-        let truth = robot_with_three_accelerometers(0.281);
+        run_641_truth(spec, 0.281, noise)
+    }
+
+    fn run_641_truth(spec: BankSpec, truth_kg: f64, noise: bool) -> BankEstimate {
+        let truth = robot_with_three_accelerometers(truth_kg);
         let model = robot_with_three_accelerometers(0.25);
         let mut plant = Plant::new(
             &truth,
@@ -1659,6 +1663,26 @@ mod tests {
         );
         spec.moving_dwell_s = Some(0.0);
         assert!(Bank::new(&model, spec, 1000.0, 0.0).is_err());
+    }
+
+    #[test]
+    fn true_payloads_on_a_candidate_are_recovered_exactly() {
+        // §6.4.1 setup with the truth on each Table 11 candidate in turn, with noise, for
+        // the output-residual and the state-difference sub-estimators.
+        for truth_kg in [0.2, 0.225, 0.25, 0.275, 0.3] {
+            for spec in [
+                table11_bank(Selection::Switching { hysteresis: 0.05 }),
+                state_difference(Selection::Switching { hysteresis: 0.05 }, 1e-4),
+            ] {
+                let scoring = spec.scoring.clone();
+                let est = run_641_truth(spec, truth_kg, true);
+                assert!(
+                    (est.parameters[0] - truth_kg).abs() < 1e-12,
+                    "truth {truth_kg} kg, {scoring:?}: {:?}",
+                    est.parameters
+                );
+            }
+        }
     }
 
     #[test]
