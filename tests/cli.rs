@@ -341,6 +341,24 @@ mod placement {
             (vec!["--gramian", "discrete:0"], "sample_rate_hz"),
             (vec!["--sensors", "0"], "sensors"),
             (vec!["--population", "1"], "ga.population"),
+            (
+                vec![
+                    "--fitness",
+                    "robust-quality",
+                    "--payloads",
+                    "0.1..0.4:99999999999",
+                ],
+                "allowed 1..=64",
+            ),
+            (
+                vec![
+                    "--fitness",
+                    "robust-quality",
+                    "--payloads",
+                    "gauss:0.1:99999999999",
+                ],
+                "allowed 1..=64",
+            ),
         ] {
             let mut all = vec!["placement", TABLE3];
             all.extend(&args);
@@ -525,6 +543,25 @@ mod simulate {
             with["tip_rms_error_m"].as_f64().unwrap()
                 < 0.3 * without["tip_rms_error_m"].as_f64().unwrap()
         );
+        // An absurd candidate count is refused before anything is allocated.
+        let huge = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/examples/scenarios/bank-payload.toml"
+        ))
+        .unwrap()
+        .replace("\"0.2..0.3:5\"", "\"0.2..0.3:99999999999\"");
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios");
+        let path = dir.join(format!(".huge-{}.toml", std::process::id()));
+        std::fs::write(&path, huge).unwrap();
+        let o = flexstate(&["simulate", path.to_str().unwrap()]);
+        let _ = std::fs::remove_file(&path);
+        assert!(!o.status.success());
+        assert!(
+            stderr(&o).contains("a bank takes at most"),
+            "{}",
+            stderr(&o)
+        );
+        assert!(!stderr(&o).contains("panicked") && !stderr(&o).contains("memory allocation"));
         // A fault on a sensor the run does not have, or without a value, is refused.
         let base = std::fs::read_to_string(concat!(
             env!("CARGO_MANIFEST_DIR"),

@@ -471,6 +471,17 @@ pub fn parse_scenario(
                     invalid(&field("bank_candidates"), "expected LO..HI:COUNT or A,B,C")
                 })? {
                     flexstate_core::analysis::placement::PayloadSet::List(v) => v,
+                    flexstate_core::analysis::placement::PayloadSet::Range { count, .. }
+                        if count > flexstate_core::estimate::bank::MAX_MODELS =>
+                    {
+                        return Err(invalid(
+                            &field("bank_candidates"),
+                            format!(
+                                "{count} candidates: a bank takes at most {}",
+                                flexstate_core::estimate::bank::MAX_MODELS
+                            ),
+                        ));
+                    }
                     flexstate_core::analysis::placement::PayloadSet::Range {
                         lo_kg,
                         hi_kg,

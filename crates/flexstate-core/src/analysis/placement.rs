@@ -63,6 +63,15 @@ pub const MAX_PERTURBED_MODELS: usize = 64;
 impl PayloadSet {
     /// The masses, kg, for a robot whose nominal payload is `nominal_kg`.
     pub fn masses(&self, nominal_kg: f64) -> Result<Vec<f64>> {
+        // Refuse an absurd count before generating anything.
+        if let PayloadSet::Range { count, .. } | PayloadSet::Gaussian { count, .. } = self
+            && *count > MAX_PERTURBED_MODELS
+        {
+            return Err(AnalysisError::invalid(
+                "payloads",
+                format!("{count} masses asked for: allowed 1..={MAX_PERTURBED_MODELS}"),
+            ));
+        }
         let v = match self {
             PayloadSet::List(v) => v.clone(),
             PayloadSet::Range {
