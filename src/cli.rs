@@ -287,9 +287,7 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
                         hi_kg,
                         count,
                     } if (2..=41).contains(&count) => Some(
-                        (0..count)
-                            .map(|k| lo_kg + (hi_kg - lo_kg) * k as f64 / (count - 1) as f64)
-                            .collect(),
+                        flexstate_core::analysis::placement::evenly_spaced(lo_kg, hi_kg, count),
                     ),
                     _ => {
                         return Err(config(ConfigError::Invalid {

@@ -486,9 +486,9 @@ pub fn parse_scenario(
                         lo_kg,
                         hi_kg,
                         count,
-                    } if count >= 2 => (0..count)
-                        .map(|k| lo_kg + (hi_kg - lo_kg) * k as f64 / (count - 1) as f64)
-                        .collect(),
+                    } if count >= 2 => {
+                        flexstate_core::analysis::placement::evenly_spaced(lo_kg, hi_kg, count)
+                    }
                     _ => {
                         return Err(invalid(
                             &field("bank_candidates"),

@@ -57,6 +57,13 @@ pub enum PayloadSet {
     },
 }
 
+/// `count` (≥ 2) evenly spaced values from `lo` to `hi`, both included.
+pub fn evenly_spaced(lo: f64, hi: f64, count: usize) -> Vec<f64> {
+    (0..count)
+        .map(|k| lo + (hi - lo) * k as f64 / (count - 1) as f64)
+        .collect()
+}
+
 /// Largest number of perturbed models.
 pub const MAX_PERTURBED_MODELS: usize = 64;
 
@@ -85,9 +92,7 @@ impl PayloadSet {
                         "a range needs at least 2 masses",
                     ));
                 }
-                (0..*count)
-                    .map(|k| lo_kg + (hi_kg - lo_kg) * k as f64 / (*count - 1) as f64)
-                    .collect()
+                evenly_spaced(*lo_kg, *hi_kg, *count)
             }
             PayloadSet::Gaussian {
                 std_kg,

@@ -331,6 +331,36 @@ impl Observers {
         }
     }
 
+    /// Restarts every observer of model `i` from `z` (input `u_prev` held) with score 0.
+    fn reset_model(&mut self, i: usize, z: &DVector<f64>, u_prev: f64) {
+        match self {
+            Observers::Packed(p) => p.reset_model(i, z),
+            Observers::Reference(pairs) => {
+                // Shapes match by construction, so these cannot fail.
+                let c = &mut pairs[i];
+                let _ = c.high.reset(z, u_prev);
+                let _ = c.low.reset(z, u_prev);
+                if let Some(d) = c.diff.as_mut() {
+                    let _ = d.a.reset(z, u_prev);
+                    let _ = d.b.reset(z, u_prev);
+                }
+                c.score = 0.0;
+            }
+        }
+    }
+
+    /// Replaces model `i`'s high- and low-gain observer gains in place.
+    fn set_gains(&mut self, i: usize, high: &DMatrix<f64>, low: &DMatrix<f64>) {
+        match self {
+            Observers::Packed(p) => p.set_gains(i, high, low),
+            Observers::Reference(pairs) => {
+                // Shapes match by construction.
+                let _ = pairs[i].high.set_gain(high);
+                let _ = pairs[i].low.set_gain(low);
+            }
+        }
+    }
+
     fn high_state_into(&self, i: usize, out: &mut [f64]) {
         match self {
             Observers::Packed(p) => p.high_state_into(i, out),
@@ -426,7 +456,7 @@ fn state_difference_design(
     let modes = modal.modes();
     let [a, b] = sd.sensors;
     if a >= sensors.len() || b >= sensors.len() || a == b {
-        return Err(invalid(
+        return Err(ModelError::inconsistent(
             "bank.state_difference.sensors",
             format!(
                 "[{a}, {b}]: two different sensor indices below {} are needed",
@@ -435,7 +465,7 @@ fn state_difference_design(
         ));
     }
     if !(sd.exponent.is_finite() && sd.exponent > 0.0) {
-        return Err(invalid(
+        return Err(ModelError::inconsistent(
             "bank.state_difference.exponent",
             "must be positive",
         ));
@@ -446,25 +476,24 @@ fn state_difference_design(
             .iter()
             .any(|w| !(w.is_finite() && *w >= 0.0))
     {
-        return Err(invalid(
+        return Err(ModelError::inconsistent(
             "bank.state_difference.mode_weights",
             format!("expected {modes} finite weights ≥ 0 (one per mode), or none"),
         ));
     }
     if modal.omega_sq().iter().any(|w2| *w2 <= 0.0) {
-        return Err(invalid(
+        return Err(ModelError::inconsistent(
             "bank.scoring",
             "the state-difference sub-estimator needs a model without rigid-body modes (Ω² > 0)",
         ));
     }
     let single = |k: usize| -> Result<(DiscreteModel, DMatrix<f64>), ModelError> {
-        let mut model = dm.clone();
-        model.outputs = modal.outputs(std::slice::from_ref(&sensors[k]));
+        let model = dm.with_outputs(modal.outputs(std::slice::from_ref(&sensors[k])));
         let gain = KalmanDesign {
             noise: noise.clone(),
         }
         .gains(&model)
-        .map_err(|e| invalid("bank.high_gain", e.to_string()))?
+        .map_err(|e| ModelError::inconsistent("bank.high_gain", e.to_string()))?
         .current;
         Ok((model, gain))
     };
@@ -480,13 +509,6 @@ fn state_difference_design(
         gains: [gain_a, gain_b],
         lambda_pinv,
     })
-}
-
-fn invalid(field: &str, reason: impl Into<String>) -> ModelError {
-    ModelError::Inconsistent {
-        field: field.into(),
-        reason: reason.into(),
-    }
 }
 
 impl Bank {
@@ -522,7 +544,7 @@ impl Bank {
         pool: Option<Arc<rayon::ThreadPool>>,
     ) -> Result<Self, ModelError> {
         if spec.axes.is_empty() || spec.axes.len() > 3 {
-            return Err(invalid(
+            return Err(ModelError::inconsistent(
                 "bank.axes",
                 format!("{} axes given: allowed 1..=3", spec.axes.len()),
             ));
@@ -530,7 +552,7 @@ impl Bank {
         let mut total: usize = 1;
         for (i, a) in spec.axes.iter().enumerate() {
             if a.values.is_empty() || a.values.iter().any(|v| !v.is_finite()) {
-                return Err(invalid(
+                return Err(ModelError::inconsistent(
                     &format!("bank.axes[{i}].values"),
                     "needs finite candidate values",
                 ));
@@ -539,31 +561,52 @@ impl Bank {
                 .checked_mul(a.values.len())
                 .filter(|t| *t <= MAX_MODELS)
                 .ok_or_else(|| {
-                    invalid("bank.axes", format!("the grid exceeds {MAX_MODELS} models"))
+                    ModelError::inconsistent(
+                        "bank.axes",
+                        format!("the grid exceeds {MAX_MODELS} models"),
+                    )
                 })?;
         }
         if !(spec.low_gain_noise_factor.is_finite() && spec.low_gain_noise_factor >= 1.0) {
-            return Err(invalid("bank.low_gain_noise_factor", "must be ≥ 1"));
+            return Err(ModelError::inconsistent(
+                "bank.low_gain_noise_factor",
+                "must be ≥ 1",
+            ));
         }
         if !(spec.weight_time_constant_s.is_finite() && spec.weight_time_constant_s > 0.0) {
-            return Err(invalid("bank.weight_time_constant_s", "must be positive"));
+            return Err(ModelError::inconsistent(
+                "bank.weight_time_constant_s",
+                "must be positive",
+            ));
         }
         if !(spec.weight_sharpness.is_finite() && spec.weight_sharpness > 0.0) {
-            return Err(invalid("bank.weight_sharpness", "must be positive"));
+            return Err(ModelError::inconsistent(
+                "bank.weight_sharpness",
+                "must be positive",
+            ));
         }
         if let Selection::Switching { hysteresis } = spec.selection
             && !(0.0..1.0).contains(&hysteresis)
         {
-            return Err(invalid("bank.hysteresis", "allowed [0, 1)"));
+            return Err(ModelError::inconsistent(
+                "bank.hysteresis",
+                "allowed [0, 1)",
+            ));
         }
         if robot.sensors().is_empty() {
-            return Err(invalid("sensors", "a bank needs at least one sensor"));
+            return Err(ModelError::inconsistent(
+                "sensors",
+                "a bank needs at least one sensor",
+            ));
         }
         let axis_len: Vec<usize> = spec.axes.iter().map(|a| a.values.len()).collect();
         if let Some(sch) = spec.scheduling
             && !(sch.margin.is_finite() && (0.0..0.5).contains(&sch.margin))
         {
-            return Err(invalid("bank.scheduling.margin", "allowed [0, 0.5)"));
+            return Err(ModelError::inconsistent(
+                "bank.scheduling.margin",
+                "allowed [0, 0.5)",
+            ));
         }
         // Everything one candidate needs, built independently of the others.
         let build = |flat: usize| -> Result<Built, ModelError> {
@@ -581,20 +624,18 @@ impl Bank {
             let modal = ModalModel::new(&model_robot)?;
             let dm =
                 DiscreteModel::new(&modal, sample_rate_hz, modal.outputs(model_robot.sensors()))?;
-            let riccati = |e: crate::linalg::RiccatiError| invalid("bank.high_gain", e.to_string());
+            let riccati = |e: crate::linalg::RiccatiError| {
+                ModelError::inconsistent("bank.high_gain", e.to_string())
+            };
             let high_gains = KalmanDesign {
                 noise: spec.high_gain.clone(),
             }
             .gains(&dm)
             .map_err(riccati)?;
-            let mut inflated = dm.clone();
-            for d in inflated.outputs.noise_density.iter_mut() {
-                *d *= spec.low_gain_noise_factor.sqrt();
-            }
             let low_gains = KalmanDesign {
                 noise: spec.high_gain.clone(),
             }
-            .gains(&inflated)
+            .gains(&dm.with_noise_scaled(spec.low_gain_noise_factor.sqrt()))
             .map_err(riccati)?;
             let lqr = match spec.scheduling {
                 Some(sch) => {
@@ -613,10 +654,10 @@ impl Bank {
                         ],
                         sch.input_weight,
                     )
-                    .map_err(|e| invalid("bank.scheduling", e.to_string()))?;
+                    .map_err(|e| ModelError::inconsistent("bank.scheduling", e.to_string()))?;
                     let radius = design.closed_loop_radius();
                     if radius > 1.0 - 2.0 * sch.margin {
-                        return Err(invalid(
+                        return Err(ModelError::inconsistent(
                             "bank.scheduling",
                             format!(
                                 "the local closed loop of candidate {:?} has |λ| = {radius:.6} > 1 − 2ε = {:.6}",
@@ -636,16 +677,16 @@ impl Bank {
             };
             let c = &dm.outputs.c;
             let s_mat = c * &high_gains.riccati.x * c.transpose() + &high_gains.r;
-            let chol = s_mat
-                .cholesky()
-                .ok_or_else(|| invalid("bank", "innovation covariance is not positive definite"))?;
+            let chol = s_mat.cholesky().ok_or_else(|| {
+                ModelError::inconsistent("bank", "innovation covariance is not positive definite")
+            })?;
             let log_det_s = 2.0 * chol.l().diagonal().iter().map(|d| d.ln()).sum::<f64>();
             let s_inv = chol.inverse();
             if ![&high_gains.current, &low_gains.current, &s_inv]
                 .iter()
                 .all(|m| m.iter().all(|x| x.is_finite()))
             {
-                return Err(invalid(
+                return Err(ModelError::inconsistent(
                     "bank",
                     format!("candidate {values:?}: non-finite observer gains"),
                 ));
@@ -667,19 +708,14 @@ impl Bank {
                         input_std: spec.high_gain.input_std,
                         state_variance: fd.state_variance,
                     };
-                    let subsets =
-                        SubsetObservers::new(&modal, sensors, &monitor_noise, sample_rate_hz, u0)?;
+                    let subsets = SubsetObservers::new(&modal, &dm, sensors, &monitor_noise, u0)?;
                     let p = sensors.len();
                     let mut without = Vec::with_capacity(p);
                     for k in 0..p {
                         let used: Vec<usize> = (0..p).filter(|s| *s != k).collect();
                         let specs: Vec<_> = used.iter().map(|&s| sensors[s].clone()).collect();
-                        let mut reduced = dm.clone();
-                        reduced.outputs = modal.outputs(&specs);
-                        let mut inflated = reduced.clone();
-                        for d in inflated.outputs.noise_density.iter_mut() {
-                            *d *= spec.low_gain_noise_factor.sqrt();
-                        }
+                        let reduced = dm.with_outputs(modal.outputs(&specs));
+                        let inflated = reduced.with_noise_scaled(spec.low_gain_noise_factor.sqrt());
                         let design = |m: &DiscreteModel| {
                             KalmanDesign {
                                 noise: spec.high_gain.clone(),
@@ -720,12 +756,15 @@ impl Bank {
         if let Some(d) = spec.moving_dwell_s
             && !(d.is_finite() && d > 0.0)
         {
-            return Err(invalid("bank.moving_dwell_s", "must be positive"));
+            return Err(ModelError::inconsistent(
+                "bank.moving_dwell_s",
+                "must be positive",
+            ));
         }
         if let Some(fd) = spec.fault_detection {
             fd.check(robot.sensors().len())?;
             if spec.scoring != Scoring::OutputResidual {
-                return Err(invalid(
+                return Err(ModelError::inconsistent(
                     "bank.fault_detection",
                     "fault detection works with output_residual scoring only",
                 ));
@@ -763,9 +802,11 @@ impl Bank {
                     Observers::Reference(r) => {
                         let observer = |l| -> Result<LinearObserver, ModelError> {
                             let mut o = LinearObserver::new(&b.dm, l, ObserverForm::Current)
-                                .map_err(|e: ObserverError| invalid("bank", e.to_string()))?;
+                                .map_err(|e: ObserverError| {
+                                    ModelError::inconsistent("bank", e.to_string())
+                                })?;
                             o.reset(&b.z0, u0)
-                                .map_err(|e| invalid("bank", e.to_string()))?;
+                                .map_err(|e| ModelError::inconsistent("bank", e.to_string()))?;
                             Ok(o)
                         };
                         let diff = match &b.diff {
@@ -776,9 +817,10 @@ impl Bank {
                                         d.gains[k].clone(),
                                         ObserverForm::Current,
                                     )
-                                    .map_err(|e| invalid("bank", e.to_string()))?;
-                                    o.reset(&b.z0, u0)
-                                        .map_err(|e| invalid("bank", e.to_string()))?;
+                                    .map_err(|e| ModelError::inconsistent("bank", e.to_string()))?;
+                                    o.reset(&b.z0, u0).map_err(|e| {
+                                        ModelError::inconsistent("bank", e.to_string())
+                                    })?;
                                     Ok(o)
                                 };
                                 Some(DiffObservers {
@@ -908,7 +950,7 @@ impl Bank {
     ) -> Result<Observers, ModelError> {
         let (n, p) = (dm.ad.nrows(), dm.outputs.c.nrows());
         if n > packed::MAX_STATES {
-            return Err(invalid(
+            return Err(ModelError::inconsistent(
                 "bank",
                 format!(
                     "the model has {n} states: a bank takes at most {}",
@@ -917,7 +959,7 @@ impl Bank {
             ));
         }
         if p > packed::MAX_OUTPUTS {
-            return Err(invalid(
+            return Err(ModelError::inconsistent(
                 "sensors",
                 format!("{p} outputs: a bank takes at most {}", packed::MAX_OUTPUTS),
             ));
@@ -932,7 +974,7 @@ impl Bank {
             .checked_mul(per_model)
             .is_none_or(|b| b > MAX_BANK_BYTES)
         {
-            return Err(invalid(
+            return Err(ModelError::inconsistent(
                 "bank.axes",
                 format!(
                     "{total} models of {per_model} bytes exceed the bank memory cap of {} MiB",
@@ -1049,24 +1091,12 @@ impl Bank {
         };
         for (i, c) in self.candidates.iter().enumerate() {
             let (high, low) = &c.without_sensor[k];
-            let z = monitor.candidate(i).state_without(k);
-            match &mut self.observers {
-                Observers::Packed(p) => {
-                    p.set_gains(i, high, low);
-                    p.reset_model(i, z);
-                }
-                Observers::Reference(pairs) => {
-                    // Shapes match by construction.
-                    let _ = pairs[i].high.set_gain(high);
-                    let _ = pairs[i].low.set_gain(low);
-                    let _ = pairs[i].high.reset(z, self.last_u);
-                    let _ = pairs[i].low.reset(z, self.last_u);
-                }
-            }
+            self.observers.set_gains(i, high, low);
+            // Also restarts the score.
+            self.observers
+                .reset_model(i, monitor.candidate(i).state_without(k), self.last_u);
         }
         self.inv_noise_var[k] = 0.0;
-        self.scores.fill(0.0);
-        self.observers.set_scores(&self.scores);
         self.samples = 0;
     }
 
@@ -1290,19 +1320,8 @@ impl Bank {
             self.last_u,
             self.pool.clone(),
         )?;
-        let z = &estimate.state;
         for i in 0..next.candidates.len() {
-            match &mut next.observers {
-                Observers::Packed(p) => p.reset_model(i, z),
-                Observers::Reference(pairs) => {
-                    let _ = pairs[i].high.reset(z, self.last_u);
-                    let _ = pairs[i].low.reset(z, self.last_u);
-                    if let Some(d) = pairs[i].diff.as_mut() {
-                        let _ = d.a.reset(z, self.last_u);
-                        let _ = d.b.reset(z, self.last_u);
-                    }
-                }
-            }
+            next.observers.reset_model(i, &estimate.state, self.last_u);
         }
         let old = &self.grid[self.selected];
         next.selected = (0..next.grid.len())
@@ -1488,8 +1507,7 @@ mod tests {
         }
         let id = DMatrix::<f64>::identity(n, n);
         for sensor in robot.sensors() {
-            let mut single = dm.clone();
-            single.outputs = modal.outputs(std::slice::from_ref(sensor));
+            let single = dm.with_outputs(modal.outputs(std::slice::from_ref(sensor)));
             let l = KalmanDesign {
                 noise: NoiseModel {
                     input_std: 1e-4,

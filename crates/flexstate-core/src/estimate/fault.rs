@@ -44,7 +44,7 @@ impl FaultDetection {
     /// Checks the settings for `sensors` sensors.
     pub fn check(&self, sensors: usize) -> Result<(), ModelError> {
         if sensors < 3 {
-            return Err(invalid(
+            return Err(ModelError::inconsistent(
                 "fault_detection",
                 format!(
                     "{sensors} sensors: telling a faulty sensor from the rest needs at least 3"
@@ -52,13 +52,19 @@ impl FaultDetection {
             ));
         }
         if !(self.ratio.is_finite() && self.ratio > 1.0) {
-            return Err(invalid("fault_detection.ratio", "must be > 1"));
+            return Err(ModelError::inconsistent(
+                "fault_detection.ratio",
+                "must be > 1",
+            ));
         }
         if !(self.state_variance.is_finite() && self.state_variance >= 0.0) {
-            return Err(invalid("fault_detection.state_variance", "must be ≥ 0"));
+            return Err(ModelError::inconsistent(
+                "fault_detection.state_variance",
+                "must be ≥ 0",
+            ));
         }
         if !(self.time_constant_s.is_finite() && self.time_constant_s > 0.0) {
-            return Err(invalid(
+            return Err(ModelError::inconsistent(
                 "fault_detection.time_constant_s",
                 "must be positive",
             ));
@@ -83,13 +89,13 @@ pub struct SubsetObservers {
 }
 
 impl SubsetObservers {
-    /// Designs the p + 1 Kalman observers of one model (`noise` as the bank's high-gain
-    /// design), starting at rest at input `u0`.
+    /// Designs the p + 1 Kalman observers of one model (`modal`, sampled as `dm`; `noise`
+    /// as the bank's high-gain design), starting at rest at input `u0`.
     pub fn new(
         modal: &ModalModel,
+        dm: &DiscreteModel,
         sensors: &[SensorSpec],
         noise: &NoiseModel,
-        sample_rate_hz: f64,
         u0: f64,
     ) -> Result<Self, ModelError> {
         let p = sensors.len();
@@ -98,18 +104,18 @@ impl SubsetObservers {
         for left_out in std::iter::once(None).chain((0..p).map(Some)) {
             let used: Vec<usize> = (0..p).filter(|s| Some(*s) != left_out).collect();
             let specs: Vec<SensorSpec> = used.iter().map(|&s| sensors[s].clone()).collect();
-            let dm = DiscreteModel::new(modal, sample_rate_hz, modal.outputs(&specs))?;
+            let dm = dm.with_outputs(modal.outputs(&specs));
             let gain = KalmanDesign {
                 noise: noise.clone(),
             }
             .gains(&dm)
-            .map_err(|e| invalid("fault_detection", e.to_string()))?
+            .map_err(|e| ModelError::inconsistent("fault_detection", e.to_string()))?
             .current;
             let mut observer = LinearObserver::new(&dm, gain, ObserverForm::Current)
-                .map_err(|e| invalid("fault_detection", e.to_string()))?;
+                .map_err(|e| ModelError::inconsistent("fault_detection", e.to_string()))?;
             observer
                 .reset(&z0, u0)
-                .map_err(|e| invalid("fault_detection", e.to_string()))?;
+                .map_err(|e| ModelError::inconsistent("fault_detection", e.to_string()))?;
             subsets.push(SubsetObserver {
                 observer,
                 sensors: used,
@@ -158,13 +164,6 @@ pub struct FaultMonitor {
     confirm_samples: usize,
 }
 
-fn invalid(field: &str, reason: impl Into<String>) -> ModelError {
-    ModelError::Inconsistent {
-        field: field.into(),
-        reason: reason.into(),
-    }
-}
-
 impl FaultMonitor {
     /// The monitor over `candidates` (built by [`SubsetObservers::new`] on the same
     /// `sensors`, at least three).
@@ -177,7 +176,7 @@ impl FaultMonitor {
         let p = sensors.len();
         settings.check(p)?;
         if candidates.is_empty() || candidates.iter().any(|c| c.subsets.len() != p + 1) {
-            return Err(invalid(
+            return Err(ModelError::inconsistent(
                 "fault_detection",
                 "every candidate needs its p + 1 subset observers",
             ));
@@ -330,7 +329,8 @@ mod tests {
             .map(|&m| {
                 let r = robot(m);
                 let modal = ModalModel::new(&r).unwrap();
-                SubsetObservers::new(&modal, r.sensors(), &noise, 1000.0, 0.0).unwrap()
+                let dm = DiscreteModel::new(&modal, 1000.0, modal.outputs(r.sensors())).unwrap();
+                SubsetObservers::new(&modal, &dm, r.sensors(), &noise, 0.0).unwrap()
             })
             .collect();
         let mut monitor = FaultMonitor::new(candidates, truth.sensors(), settings, 1000.0).unwrap();
@@ -423,7 +423,8 @@ mod tests {
         };
         let r = robot(0.25);
         let modal = ModalModel::new(&r).unwrap();
-        let subsets = SubsetObservers::new(&modal, r.sensors(), &noise, 1000.0, 0.0).unwrap();
+        let dm = DiscreteModel::new(&modal, 1000.0, modal.outputs(r.sensors())).unwrap();
+        let subsets = SubsetObservers::new(&modal, &dm, r.sensors(), &noise, 0.0).unwrap();
         assert!(FaultMonitor::new(vec![subsets.clone()], &r.sensors()[..2], ok, 1000.0).is_err());
         assert!(FaultMonitor::new(vec![], r.sensors(), ok, 1000.0).is_err());
         for bad in [

@@ -177,6 +177,16 @@ impl PackedBank {
         (i / LANES * self.layout.stride, i % LANES)
     }
 
+    /// Model `i`'s lane, and for the last model also the padding lanes after it (which
+    /// repeat it, so they compute finite numbers that are never read).
+    fn with_padding(&self, i: usize) -> std::ops::Range<usize> {
+        if i + 1 == self.len {
+            i..self.len.div_ceil(LANES) * LANES
+        } else {
+            i..i + 1
+        }
+    }
+
     fn put_matrix(&mut self, i: usize, at: usize, m: &DMatrix<f64>) {
         let (base, lane) = self.slot(i);
         let cols = m.ncols();
@@ -198,13 +208,7 @@ impl PackedBank {
     /// so padding lanes compute finite numbers that are never read.
     pub fn set_model(&mut self, i: usize, m: &PackedModel<'_>) {
         let o = self.layout;
-        let last = i + 1 == self.len;
-        let end = if last {
-            self.len.div_ceil(LANES) * LANES
-        } else {
-            i + 1
-        };
-        for k in i..end {
+        for k in self.with_padding(i) {
             self.put_matrix(k, o.ad, m.ad);
             self.put_vector(k, o.bd, m.bd);
             self.put_matrix(k, o.c, m.c);
@@ -222,12 +226,7 @@ impl PackedBank {
     /// padding lanes included; allocation-free.
     pub fn set_gains(&mut self, i: usize, l_high: &DMatrix<f64>, l_low: &DMatrix<f64>) {
         let o = self.layout;
-        let end = if i + 1 == self.len {
-            self.len.div_ceil(LANES) * LANES
-        } else {
-            i + 1
-        };
-        for k in i..end {
+        for k in self.with_padding(i) {
             self.put_matrix(k, o.lh, l_high);
             if self.scoring == PackedScoring::LowGainResidual {
                 self.put_matrix(k, o.second, l_low);
@@ -239,12 +238,7 @@ impl PackedBank {
     /// and its score to zero.
     pub fn reset_model(&mut self, i: usize, z0: &DVector<f64>) {
         let o = self.layout;
-        let end = if i + 1 == self.len {
-            self.len.div_ceil(LANES) * LANES
-        } else {
-            i + 1
-        };
-        for k in i..end {
+        for k in self.with_padding(i) {
             self.put_vector(k, o.zh, z0);
             if self.scoring == PackedScoring::LowGainResidual {
                 self.put_vector(k, o.zl, z0);

@@ -47,4 +47,26 @@ impl DiscreteModel {
             outputs,
         })
     }
+
+    /// The same sampled dynamics observed through `outputs` (a sensor subset, say): Ad and
+    /// Bd do not depend on the outputs, so the hold is not computed again.
+    pub fn with_outputs(&self, outputs: OutputModel) -> Self {
+        Self {
+            sample_rate_hz: self.sample_rate_hz,
+            ad: self.ad.clone(),
+            bd: self.bd.clone(),
+            outputs,
+        }
+    }
+
+    /// The same model with every output's noise density multiplied by `factor` (a low-gain
+    /// filter's design model).
+    pub fn with_noise_scaled(&self, factor: f64) -> Self {
+        let mut m = self.clone();
+        m.outputs
+            .noise_density
+            .iter_mut()
+            .for_each(|d| *d *= factor);
+        m
+    }
 }

@@ -96,6 +96,16 @@ pub enum ModelError {
     Numerical(String),
 }
 
+impl ModelError {
+    /// `Inconsistent` for configuration path `field`.
+    pub fn inconsistent(field: &str, reason: impl Into<String>) -> Self {
+        ModelError::Inconsistent {
+            field: field.into(),
+            reason: reason.into(),
+        }
+    }
+}
+
 /// Shorthand for results of the modeling core.
 pub type Result<T, E = ModelError> = std::result::Result<T, E>;
 
