@@ -1933,6 +1933,17 @@ mod tests {
         );
     }
 
+    /// Allocations in 100 steps of `bank` with `est` (must be 0).
+    fn allocations_in_100_steps(bank: &mut Bank, est: &mut BankEstimate) -> u64 {
+        allocation_counter::measure(|| {
+            for k in 0..100 {
+                bank.step(1e-4 * k as f64, &[0.01, 0.02, 0.03], est)
+                    .unwrap();
+            }
+        })
+        .count_total
+    }
+
     #[test]
     fn bank_steps_allocate_nothing_and_refuse_bad_samples() {
         let model = robot_with_three_accelerometers(0.25);
@@ -1948,13 +1959,11 @@ mod tests {
         assert!(bank.step(0.0, &[0.0, f64::NAN, 0.0], &mut est).is_err());
         assert_eq!(bank.len(), 5);
         bank.step(0.0, &[0.0, 0.0, 0.0], &mut est).unwrap();
-        let info = allocation_counter::measure(|| {
-            for k in 0..100 {
-                bank.step(1e-4 * k as f64, &[0.01, 0.02, 0.03], &mut est)
-                    .unwrap();
-            }
-        });
-        assert_eq!(info.count_total, 0, "allocations in 100 bank steps");
+        assert_eq!(
+            allocations_in_100_steps(&mut bank, &mut est),
+            0,
+            "allocations in 100 bank steps"
+        );
         let mut sd = Bank::new(
             &model,
             state_difference(Selection::WeightedAverage, 1e-4),
@@ -1964,14 +1973,9 @@ mod tests {
         .unwrap();
         assert_eq!(sd.engine(), Engine::ScalarReference);
         let mut est = sd.new_estimate();
-        let info = allocation_counter::measure(|| {
-            for k in 0..100 {
-                sd.step(1e-4 * k as f64, &[0.01, 0.02, 0.03], &mut est)
-                    .unwrap();
-            }
-        });
         assert_eq!(
-            info.count_total, 0,
+            allocations_in_100_steps(&mut sd, &mut est),
+            0,
             "allocations in 100 state-difference steps"
         );
         let mut spec = table11_bank(Selection::WeightedAverage);
@@ -1982,14 +1986,9 @@ mod tests {
         });
         let mut fd = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
         let mut est = fd.new_estimate();
-        let info = allocation_counter::measure(|| {
-            for k in 0..100 {
-                fd.step(1e-4 * k as f64, &[0.01, 0.02, 0.03], &mut est)
-                    .unwrap();
-            }
-        });
         assert_eq!(
-            info.count_total, 0,
+            allocations_in_100_steps(&mut fd, &mut est),
+            0,
             "allocations in 100 fault-monitored steps"
         );
         let mut spec = table11_bank(Selection::WeightedAverage);
