@@ -3,8 +3,11 @@
 //! - `flexstate placement <robot> --fitness quality|state:<i>|robust-quality|residual-node
 //!   [--payloads …] [--sensors k] [--seed n] [--json] [--svg FILE] …`.
 //!
+//! - `flexstate serve` and `flexstate demo [--fast] [--exit]` (run in `main` on a tokio
+//!   runtime; see `app` and `demo`).
+//!
 //! Parses arguments (clap), reads the file, calls the core and prints either readable text
-//! or the JSON reports of `api`. Later issues add `serve`, `demo`, `simulate` and `design`.
+//! or the JSON reports of `api`.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -18,6 +21,99 @@ use flexstate_core::model::{ModalModel, Robot};
 
 use crate::api::{self, ConfigError, Format, ModelReport, PlacementOutput, PlacementRequest};
 use crate::report::plot::{PlotError, placement_svg};
+
+/// `serve` settings: flags, then `FLEXSTATE_*` environment variables, then the TOML file,
+/// then the defaults.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServeArgs {
+    /// TOML file with any of: database, grpc_addr, http_addr, max_runs, max_models,
+    /// idle_timeout_s, max_run_duration_s, shutdown_deadline_s.
+    #[arg(long, env = "FLEXSTATE_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// SQLite database file (default data/flexstate.db).
+    #[arg(long, env = "FLEXSTATE_DATABASE")]
+    pub database: Option<PathBuf>,
+    /// gRPC listen address (default 127.0.0.1:50051).
+    #[arg(long, env = "FLEXSTATE_GRPC_ADDR")]
+    pub grpc_addr: Option<std::net::SocketAddr>,
+    /// HTTP listen address (default 127.0.0.1:8080).
+    #[arg(long, env = "FLEXSTATE_HTTP_ADDR")]
+    pub http_addr: Option<std::net::SocketAddr>,
+    /// What an Ack survives: full (crash and power loss) or normal (process crash).
+    #[arg(long, env = "FLEXSTATE_DURABILITY", value_enum, default_value = "full")]
+    pub durability: crate::store::Durability,
+    /// Open runs at once (default 256).
+    #[arg(long, env = "FLEXSTATE_MAX_RUNS")]
+    pub max_runs: Option<usize>,
+    /// Candidate models per bank (default 20000).
+    #[arg(long, env = "FLEXSTATE_MAX_MODELS")]
+    pub max_models: Option<usize>,
+    /// Idle timeout of a run stream, s (default 30).
+    #[arg(long, env = "FLEXSTATE_IDLE_TIMEOUT_S")]
+    pub idle_timeout_s: Option<f64>,
+    /// Log format: text or json.
+    #[arg(long, env = "FLEXSTATE_LOG_FORMAT", default_value = "text")]
+    pub log_format: String,
+}
+
+impl ServeArgs {
+    /// The settings these arguments give.
+    pub fn settings(&self) -> Result<crate::app::ServeSettings, CliError> {
+        let mut s = match &self.config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).map_err(|cause| CliError::Read {
+                    path: p.clone(),
+                    cause,
+                })?;
+                toml::from_str(&text).map_err(|e| CliError::Config {
+                    path: p.clone(),
+                    cause: ConfigError::Parse {
+                        format: "TOML",
+                        message: e.to_string(),
+                    },
+                })?
+            }
+            None => crate::app::ServeSettings::default(),
+        };
+        if let Some(v) = &self.database {
+            s.database = v.clone();
+        }
+        if let Some(v) = self.grpc_addr {
+            s.grpc_addr = v;
+        }
+        if let Some(v) = self.http_addr {
+            s.http_addr = v;
+        }
+        if let Some(v) = self.max_runs {
+            s.max_runs = v;
+        }
+        if let Some(v) = self.max_models {
+            s.max_models = v;
+        }
+        if let Some(v) = self.idle_timeout_s {
+            s.idle_timeout_s = v;
+        }
+        s.durability = self.durability;
+        Ok(s)
+    }
+}
+
+/// `demo` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DemoArgs {
+    /// Stream unthrottled instead of in real time at 1 kHz.
+    #[arg(long)]
+    pub fast: bool,
+    /// Stop after the summary instead of serving until Ctrl-C.
+    #[arg(long)]
+    pub exit: bool,
+    /// Samples per frame (default 10).
+    #[arg(long, default_value_t = 10)]
+    pub batch: usize,
+    /// The server's settings.
+    #[command(flatten)]
+    pub serve: ServeArgs,
+}
 
 /// flexstate: flexible-state estimation, payload identification and vibration-damping
 /// control for lightweight flexible robots.
@@ -46,6 +142,11 @@ pub enum Command {
         #[arg(long, value_name = "HZ")]
         sample_rate_hz: Option<f64>,
     },
+    /// Run the estimation service: gRPC run streams and the REST API on one SQLite store.
+    Serve(ServeArgs),
+    /// Start the service and drive it with a simulated FLASHMan cell through the Table 13
+    /// pick-and-place cycle, as a real gRPC client; then keep serving until Ctrl-C.
+    Demo(DemoArgs),
     /// Place sensors from observability-gramian quality (genetic search, refined and checked
     /// against a dense sweep), and report per-state optima, nodes and the ellipsoid.
     Placement(PlacementArgs),
@@ -252,6 +353,9 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
             }
         }
         Command::Placement(args) => run_placement(args),
+        Command::Serve(_) | Command::Demo(_) => Ok(String::from(
+            "serve and demo run on the service runtime (flexstate::main)\n",
+        )),
         Command::Simulate {
             scenario,
             json,

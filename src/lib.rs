@@ -1,10 +1,19 @@
 //! flexstate: the service and command-line shell around `flexstate-core`.
 //!
 //! This crate owns I/O and wire formats: configuration parsing (`api`), the command line
-//! (`cli`) and reports for people (`report`: SVG plots). The numerics live in
-//! `flexstate-core` and never see a file, a socket or a clock.
+//! (`cli`), reports for people (`report`: SVG plots), and the service: `app` (both
+//! listeners, one shutdown), `grpc` (the run stream), `rest` (configuration and history),
+//! `service` (a run's bank thread), `store` (SQLite), `error` and `metrics`. The numerics
+//! live in `flexstate-core` and never see a file, a socket or a clock.
 
 pub mod api;
+pub mod app;
 pub mod cli;
+pub mod demo;
+pub mod error;
 pub mod grpc;
+pub mod metrics;
 pub mod report;
+pub mod rest;
+pub mod service;
+pub mod store;

@@ -1,11 +1,64 @@
 //! `flexstate` binary: parse the command line, run it, print the result or the error.
+//! `serve` and `demo` run on a tokio runtime with tracing; the rest is synchronous.
 
 use std::process::ExitCode;
 
 use clap::Parser;
+use flexstate::cli::{Cli, Command};
+
+fn init_tracing(format: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    if format == "json" {
+        builder.json().init();
+    } else {
+        builder.init();
+    }
+}
+
+fn service(command: Command) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(async move {
+        match command {
+            Command::Serve(args) => {
+                init_tracing(&args.log_format);
+                let settings = args.settings()?;
+                let app = flexstate::app::App::start(&settings).await?;
+                // One line on stdout that scripts (and the tests) read for the ports.
+                println!(
+                    "flexstate listening grpc={} http={} database={} recovered_runs={}",
+                    app.grpc_addr,
+                    app.http_addr,
+                    settings.database.display(),
+                    app.recovered_runs
+                );
+                app.run_until_signal().await
+            }
+            Command::Demo(args) => {
+                init_tracing(&args.serve.log_format);
+                let mut settings = args.serve.settings()?;
+                if args.serve.database.is_none() && args.serve.config.is_none() {
+                    settings.database = "data/demo.db".into();
+                }
+                flexstate::demo::run(&args, &settings).await
+            }
+            _ => Ok(()),
+        }
+    })
+}
 
 fn main() -> ExitCode {
-    let cli = flexstate::cli::Cli::parse();
+    let cli = Cli::parse();
+    if matches!(cli.command, Command::Serve(_) | Command::Demo(_)) {
+        return match service(cli.command) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                ExitCode::FAILURE
+            }
+        };
+    }
     match flexstate::cli::run(cli) {
         Ok(out) => {
             print!("{out}");

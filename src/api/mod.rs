@@ -3,6 +3,7 @@
 //! Nothing here computes; it parses, converts and reports. Core types are never
 //! deserialized directly (nalgebra's serde trusts client-given dimensions).
 
+pub mod bank;
 pub mod design;
 pub mod model;
 pub mod placement;

@@ -11,11 +11,8 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use flexstate_core::control::{Cycle, InputShaper, Leg, ShaperKind};
-use flexstate_core::estimate::bank::{
-    Axis, BankSpec, Engine, Parameter, Scheduling, Scoring, Selection, StateDifference,
-};
-use flexstate_core::estimate::fault::FaultDetection;
-use flexstate_core::estimate::{NoiseModel, ObserverForm};
+use flexstate_core::estimate::bank::MAX_MODELS;
+use flexstate_core::estimate::ObserverForm;
 use flexstate_core::model::{ModalModel, ModeLabel, Robot};
 use flexstate_core::sim::SensorNoise;
 use flexstate_core::sim::scenario::{
@@ -23,6 +20,7 @@ use flexstate_core::sim::scenario::{
     SensorFaultKind, THESIS_SETTLE_TOLERANCE_M_S2,
 };
 
+use super::bank::{BankConfig, SchedulingConfig};
 use super::{ConfigError, Format, parse_document, parse_robot};
 
 /// A scenario file.
@@ -449,119 +447,46 @@ pub fn parse_scenario(
                     .then(|| e.boundary_layer_sigmas.unwrap_or(3.0)),
             },
             "bank" => {
-                let parameter = match e.bank_parameter.as_deref().unwrap_or("tip_mass_kg") {
-                    "tip_mass_kg" => Parameter::TipMassKg,
-                    "cart_damping_n_s_m" => Parameter::CartDampingNsM,
-                    "belt_stiffness_n_m" => Parameter::BeltStiffnessNM,
-                    "structural_damping_s" => Parameter::StructuralDampingS,
-                    other => {
-                        return Err(invalid(
-                            &field("bank_parameter"),
-                            format!("'{other}' is not a bank parameter"),
-                        ));
-                    }
-                };
-                let text = e.bank_candidates.as_deref().ok_or_else(|| {
-                    invalid(
-                        &field("bank_candidates"),
-                        "required for a bank, e.g. 0.2..0.3:5",
-                    )
-                })?;
-                let values = match super::placement::parse_payloads(text, 0).map_err(|_| {
-                    invalid(&field("bank_candidates"), "expected LO..HI:COUNT or A,B,C")
-                })? {
-                    flexstate_core::analysis::placement::PayloadSet::List(v) => v,
-                    flexstate_core::analysis::placement::PayloadSet::Range { count, .. }
-                        if count > flexstate_core::estimate::bank::MAX_MODELS =>
-                    {
-                        return Err(invalid(
+                let bank = BankConfig {
+                    parameter: e.bank_parameter.clone(),
+                    candidates: e.bank_candidates.clone().ok_or_else(|| {
+                        invalid(
                             &field("bank_candidates"),
-                            format!(
-                                "{count} candidates: a bank takes at most {}",
-                                flexstate_core::estimate::bank::MAX_MODELS
-                            ),
-                        ));
-                    }
-                    flexstate_core::analysis::placement::PayloadSet::Range {
-                        lo_kg,
-                        hi_kg,
-                        count,
-                    } if count >= 2 => {
-                        flexstate_core::analysis::placement::evenly_spaced(lo_kg, hi_kg, count)
-                    }
-                    _ => {
-                        return Err(invalid(
-                            &field("bank_candidates"),
-                            "expected LO..HI:COUNT (COUNT ≥ 2) or A,B,C",
-                        ));
-                    }
-                };
-                let selection = match e.selection.as_deref().unwrap_or("switching") {
-                    "switching" => Selection::Switching {
-                        hysteresis: e.hysteresis.unwrap_or(0.05),
-                    },
-                    "weighted_average" => Selection::WeightedAverage,
-                    other => {
-                        return Err(invalid(
-                            &field("selection"),
-                            format!("'{other}': expected switching or weighted_average"),
-                        ));
-                    }
-                };
-                let scheduled = c.controller.kind == "scheduled_lqr"
-                    && c.controller
-                        .estimator
-                        .as_deref()
-                        .is_none_or(|name| name == e.name);
-                ObserverDesign::Bank(Box::new(BankSpec {
-                    axes: vec![Axis { parameter, values }],
-                    high_gain: NoiseModel {
-                        input_std,
-                        state_variance,
-                    },
-                    low_gain_noise_factor: e.low_gain_noise_factor.unwrap_or(1e4),
-                    weight_time_constant_s: e.weight_time_constant_s.unwrap_or(1.0),
-                    weight_sharpness: e.weight_sharpness.unwrap_or(10.0),
-                    selection,
-                    excitation_threshold: e.excitation_threshold.unwrap_or(0.05),
-                    scoring: match e.scoring.as_deref().unwrap_or("output_residual") {
-                        "output_residual" => Scoring::OutputResidual,
-                        "bayesian" => Scoring::Bayesian {
-                            log_floor: (1e-6f64).ln(),
-                        },
-                        "state_difference" => Scoring::StateDifference(StateDifference {
-                            sensors: e
-                                .difference_sensors
-                                .unwrap_or([0, truth.sensors().len().saturating_sub(1)]),
-                            mode_weights: e.mode_weights.clone().unwrap_or_default(),
-                            exponent: e.weight_exponent.unwrap_or(1.0),
-                        }),
-                        other => {
-                            return Err(invalid(
-                                &field("scoring"),
-                                format!(
-                                    "'{other}': expected output_residual, bayesian or state_difference"
-                                ),
-                            ));
-                        }
-                    },
-                    scheduling: scheduled.then(|| Scheduling {
-                        tip_acceleration_weight: c
-                            .controller
-                            .tip_acceleration_weight
-                            .unwrap_or(1.0),
-                        drive_position_weight: c.controller.drive_position_weight.unwrap_or(1e4),
-                        input_weight: c.controller.input_weight.unwrap_or(1e2),
-                        margin: 0.0005,
-                    }),
-                    engine: Engine::Vectorised,
-                    fault_detection: e.fault_detection.then(|| FaultDetection {
-                        ratio: e.fault_ratio.unwrap_or(10.0),
-                        time_constant_s: 0.2,
-                        state_variance: 1e-8,
-                    }),
+                            "required for a bank, e.g. 0.2..0.3:5",
+                        )
+                    })?,
+                    selection: e.selection.clone(),
+                    hysteresis: e.hysteresis,
+                    scoring: e.scoring.clone(),
+                    weight_time_constant_s: e.weight_time_constant_s,
+                    weight_sharpness: e.weight_sharpness,
+                    low_gain_noise_factor: e.low_gain_noise_factor,
+                    excitation_threshold: e.excitation_threshold,
+                    input_std: Some(input_std),
+                    state_variance: Some(state_variance),
+                    difference_sensors: e.difference_sensors,
+                    mode_weights: e.mode_weights.clone(),
+                    weight_exponent: e.weight_exponent,
+                    fault_detection: e.fault_detection,
+                    fault_ratio: e.fault_ratio,
                     moving_dwell_s: e.moving_dwell_s,
-                }))
+                    scheduling: (c.controller.kind == "scheduled_lqr"
+                        && c.controller
+                            .estimator
+                            .as_deref()
+                            .is_none_or(|name| name == e.name))
+                    .then_some(SchedulingConfig {
+                        tip_acceleration_weight: c.controller.tip_acceleration_weight,
+                        drive_position_weight: c.controller.drive_position_weight,
+                        input_weight: c.controller.input_weight,
+                    }),
+                    report_weights: false,
+                };
+                let spec = bank.to_spec(truth.sensors().len(), MAX_MODELS, &|f| match f {
+                    "parameter" | "candidates" => field(&format!("bank_{f}")),
+                    other => field(other),
+                })?;
+                ObserverDesign::Bank(Box::new(spec))
             }
             "payload_ekf" => ObserverDesign::PayloadEkf {
                 input_std: e.input_std.unwrap_or(1e-5),

@@ -1,7 +1,8 @@
 //! The gRPC side of the service: the `flexstate.v1` contract (proto/flexstate/v1), compiled
-//! by build.rs. The run-stream server comes with the service issue; for now this module holds
-//! the generated messages, client and server traits, and the descriptor set that server
-//! reflection will serve.
+//! by build.rs (generated messages, client and server traits, and the descriptor set that
+//! server reflection serves), and [`run`], the `EstimationService.Run` stream.
+
+pub mod run;
 
 /// Generated from proto/flexstate/v1/estimation.proto (prost + tonic).
 #[allow(missing_docs, clippy::all, clippy::pedantic)]

@@ -9,10 +9,12 @@
 //!   sensors (eq. 162–164), and the nodal points where a sensor goes blind to a mode;
 //! - [`placement`]: fitness functions (Q, a state's σ, robust Q over perturbed payloads,
 //!   residual-mode nodes), a seeded genetic search with the settings of Table 4, bounded
-//!   Brent refinement and the dense-sweep comparison.
+//!   Brent refinement and the dense-sweep comparison;
+//! - [`cycle`]: moves, settle times and residual vibration of a recorded run (§6.6.1).
 //!
 //! Nothing here reads files or prints; plots are drawn by the service from these numbers.
 
+pub mod cycle;
 pub mod error;
 pub mod gramian;
 pub mod observability;

@@ -228,6 +228,8 @@ pub struct BankEstimate {
     pub low_excitation: bool,
     /// Tip position of the estimate, m.
     pub tip_position_m: f64,
+    /// Tip velocity of the estimate, m/s.
+    pub tip_velocity_m_s: f64,
     /// The sensor excluded as faulty, if any (fault detection only).
     pub excluded_sensor: Option<usize>,
     /// Moving bank: the truth looks outside the grid; call [`Bank::recentred`].
@@ -240,6 +242,7 @@ type GainPair = (DMatrix<f64>, DMatrix<f64>);
 #[derive(Clone)]
 struct Candidate {
     tip_row: DVector<f64>,
+    tip_velocity_row: DVector<f64>,
     /// Scheduled LQR gain (1 × n) and the model's equilibrium per unit input.
     lqr: Option<(DVector<f64>, DVector<f64>)>,
     /// Per excluded sensor k: the high- and low-gain L designed without it, widened with a
@@ -256,6 +259,7 @@ struct Built {
     index: Vec<usize>,
     z0: DVector<f64>,
     tip_row: DVector<f64>,
+    tip_velocity_row: DVector<f64>,
     dm: DiscreteModel,
     l_high: DMatrix<f64>,
     l_low: DMatrix<f64>,
@@ -737,6 +741,7 @@ impl Bank {
                 index,
                 z0: modal.equilibrium(u0),
                 tip_row: modal.tip_position().c.transpose(),
+                tip_velocity_row: modal.tip_velocity().c.transpose(),
                 dm,
                 l_high: high_gains.current,
                 l_low: low_gains.current,
@@ -855,6 +860,7 @@ impl Bank {
                 };
                 candidates.push(Candidate {
                     tip_row: b.tip_row,
+                    tip_velocity_row: b.tip_velocity_row,
                     lqr,
                     without_sensor,
                 });
@@ -1113,6 +1119,7 @@ impl Bank {
             at_grid_edge: false,
             low_excitation: true,
             tip_position_m: 0.0,
+            tip_velocity_m_s: 0.0,
             excluded_sensor: None,
             regrid_suggested: false,
         }
@@ -1226,12 +1233,14 @@ impl Bank {
         out.selected = self.selected;
         out.state.fill(0.0);
         out.tip_position_m = 0.0;
+        out.tip_velocity_m_s = 0.0;
         let blend = matches!(self.spec.selection, Selection::WeightedAverage);
         let mut add = |i: usize, w: f64| {
             self.observers.high_state_into(i, self.zbuf.as_mut_slice());
-            let tip = self.candidates[i].tip_row.dot(&self.zbuf);
+            let c = &self.candidates[i];
             out.state.axpy(w, &self.zbuf, 1.0);
-            out.tip_position_m += w * tip;
+            out.tip_position_m += w * c.tip_row.dot(&self.zbuf);
+            out.tip_velocity_m_s += w * c.tip_velocity_row.dot(&self.zbuf);
         };
         if blend {
             for (i, &w) in out.weights.iter().enumerate() {

@@ -1,0 +1,316 @@
+//! The estimator-bank configuration (REST `/api/v1/banks`, and the bank keys of a scenario's
+//! `[[estimators]]`): the parameter grid, the observer design, scoring, weighting,
+//! selection and the optional gain-scheduled LQR. Converted into the core's `BankSpec`,
+//! with every error naming its key.
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use flexstate_core::analysis::placement::{PayloadSet, evenly_spaced};
+use flexstate_core::estimate::NoiseModel;
+use flexstate_core::estimate::bank::{
+    Axis, BankSpec, Engine, MAX_MODELS, Parameter, Scheduling, Scoring, Selection,
+    StateDifference,
+};
+use flexstate_core::estimate::fault::FaultDetection;
+
+use super::ConfigError;
+
+/// A bank configuration. Every key but `candidates` has a default.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BankConfig {
+    /// Identified parameter: `tip_mass_kg` (default), `cart_damping_n_s_m`,
+    /// `belt_stiffness_n_m` or `structural_damping_s`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parameter: Option<String>,
+    /// Candidate values: `LO..HI:COUNT` (COUNT ≥ 2) or `A,B,C`.
+    pub candidates: String,
+    /// `switching` (default) or `weighted_average`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection: Option<String>,
+    /// Switching hysteresis (default 0.05).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hysteresis: Option<f64>,
+    /// `output_residual` (default), `bayesian` or `state_difference`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scoring: Option<String>,
+    /// Score low-pass time constant, s (default 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weight_time_constant_s: Option<f64>,
+    /// ρ of the weights (default 10; with `state_difference` near 1e-4 suits FLASHMan).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weight_sharpness: Option<f64>,
+    /// Low-gain filter's noise inflation (default 1e4).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub low_gain_noise_factor: Option<f64>,
+    /// Excitation threshold on J_max/J_min − 1 (default 0.05).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub excitation_threshold: Option<f64>,
+    /// Kalman design: input disturbance per sample (default 1e-4).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub input_std: Option<f64>,
+    /// Kalman design: extra state noise variance (default 1e-12).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_variance: Option<f64>,
+    /// `state_difference`: the two sensors' indices (default first and last).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub difference_sensors: Option<[usize; 2]>,
+    /// `state_difference`: W's diagonal, one weight per mode (default all 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mode_weights: Option<Vec<f64>>,
+    /// `state_difference`: p of eq. 292 (default 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weight_exponent: Option<f64>,
+    /// Sensor-fault detection over leave-one-out subsets (§6.9; three or more sensors,
+    /// `output_residual` scoring).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub fault_detection: bool,
+    /// Fault detection: the inconsistency ratio (default 10).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fault_ratio: Option<f64>,
+    /// Moving bank: re-centre the grid when the best candidate has sat on its edge this
+    /// long with the plant excited, s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub moving_dwell_s: Option<f64>,
+    /// Gain-scheduled LQR (§6.7–6.8): the bank also computes the drive command.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scheduling: Option<SchedulingConfig>,
+    /// Send the candidate weights with every estimate (default false: they are N numbers).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub report_weights: bool,
+}
+
+/// Output-weighted LQR weights of the scheduled controller.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SchedulingConfig {
+    /// Weight on tip acceleration² (default 1).
+    pub tip_acceleration_weight: Option<f64>,
+    /// Weight on drive position² (default 1e4).
+    pub drive_position_weight: Option<f64>,
+    /// Weight on u² (default 1e2).
+    pub input_weight: Option<f64>,
+}
+
+impl SchedulingConfig {
+    /// The core's scheduling with the defaults filled in.
+    pub fn to_scheduling(self) -> Scheduling {
+        Scheduling {
+            tip_acceleration_weight: self.tip_acceleration_weight.unwrap_or(1.0),
+            drive_position_weight: self.drive_position_weight.unwrap_or(1e4),
+            input_weight: self.input_weight.unwrap_or(1e2),
+            margin: 0.0005,
+        }
+    }
+}
+
+fn invalid(field: String, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field,
+        reason: reason.into(),
+    }
+}
+
+/// Expands `LO..HI:COUNT` or `A,B,C` into candidate values, refusing more than `max`.
+pub fn parse_candidates(text: &str, field: &str, max: usize) -> Result<Vec<f64>, ConfigError> {
+    let parsed = super::placement::parse_payloads(text, 0)
+        .map_err(|_| invalid(field.to_owned(), "expected LO..HI:COUNT or A,B,C"))?;
+    let values = match parsed {
+        PayloadSet::List(v) => v,
+        PayloadSet::Range { count, .. } if count > max => {
+            return Err(invalid(
+                field.to_owned(),
+                format!("{count} candidates: a bank takes at most {max}"),
+            ));
+        }
+        PayloadSet::Range {
+            lo_kg,
+            hi_kg,
+            count,
+        } if count >= 2 => evenly_spaced(lo_kg, hi_kg, count),
+        _ => {
+            return Err(invalid(
+                field.to_owned(),
+                "expected LO..HI:COUNT (COUNT ≥ 2) or A,B,C",
+            ));
+        }
+    };
+    if values.len() > max {
+        return Err(invalid(
+            field.to_owned(),
+            format!("{} candidates: a bank takes at most {max}", values.len()),
+        ));
+    }
+    Ok(values)
+}
+
+impl BankConfig {
+    /// The core's bank specification for a robot with `sensors` sensors. `field` turns a
+    /// key into the name errors report (e.g. `estimators[1].bank_candidates` in a
+    /// scenario). `max_models` caps the grid.
+    pub fn to_spec(
+        &self,
+        sensors: usize,
+        max_models: usize,
+        field: &dyn Fn(&str) -> String,
+    ) -> Result<BankSpec, ConfigError> {
+        let parameter = match self.parameter.as_deref().unwrap_or("tip_mass_kg") {
+            "tip_mass_kg" => Parameter::TipMassKg,
+            "cart_damping_n_s_m" => Parameter::CartDampingNsM,
+            "belt_stiffness_n_m" => Parameter::BeltStiffnessNM,
+            "structural_damping_s" => Parameter::StructuralDampingS,
+            other => {
+                return Err(invalid(
+                    field("parameter"),
+                    format!(
+                        "'{other}' is not a bank parameter (tip_mass_kg, cart_damping_n_s_m, belt_stiffness_n_m, structural_damping_s)"
+                    ),
+                ));
+            }
+        };
+        let values = parse_candidates(
+            &self.candidates,
+            &field("candidates"),
+            max_models.min(MAX_MODELS),
+        )?;
+        let positive = |name: &str, v: Option<f64>, default: f64| -> Result<f64, ConfigError> {
+            let v = v.unwrap_or(default);
+            if v.is_finite() && v > 0.0 {
+                Ok(v)
+            } else {
+                Err(invalid(field(name), "must be positive and finite"))
+            }
+        };
+        let selection = match self.selection.as_deref().unwrap_or("switching") {
+            "switching" => Selection::Switching {
+                hysteresis: {
+                    let h = self.hysteresis.unwrap_or(0.05);
+                    if !(h.is_finite() && h >= 0.0) {
+                        return Err(invalid(field("hysteresis"), "must be ≥ 0 and finite"));
+                    }
+                    h
+                },
+            },
+            "weighted_average" => Selection::WeightedAverage,
+            other => {
+                return Err(invalid(
+                    field("selection"),
+                    format!("'{other}': expected switching or weighted_average"),
+                ));
+            }
+        };
+        let scoring = match self.scoring.as_deref().unwrap_or("output_residual") {
+            "output_residual" => Scoring::OutputResidual,
+            "bayesian" => Scoring::Bayesian {
+                log_floor: (1e-6f64).ln(),
+            },
+            "state_difference" => {
+                let pair = self
+                    .difference_sensors
+                    .unwrap_or([0, sensors.saturating_sub(1)]);
+                if pair.iter().any(|&s| s >= sensors) || pair[0] == pair[1] {
+                    return Err(invalid(
+                        field("difference_sensors"),
+                        format!("needs two different sensor indices below {sensors}"),
+                    ));
+                }
+                Scoring::StateDifference(StateDifference {
+                    sensors: pair,
+                    mode_weights: self.mode_weights.clone().unwrap_or_default(),
+                    exponent: positive("weight_exponent", self.weight_exponent, 1.0)?,
+                })
+            }
+            other => {
+                return Err(invalid(
+                    field("scoring"),
+                    format!("'{other}': expected output_residual, bayesian or state_difference"),
+                ));
+            }
+        };
+        if let Some(d) = self.moving_dwell_s {
+            positive("moving_dwell_s", Some(d), 1.0)?;
+        }
+        Ok(BankSpec {
+            axes: vec![Axis { parameter, values }],
+            high_gain: NoiseModel {
+                input_std: positive("input_std", self.input_std, 1e-4)?,
+                state_variance: match self.state_variance.unwrap_or(1e-12) {
+                    v if v.is_finite() && v >= 0.0 => v,
+                    _ => return Err(invalid(field("state_variance"), "must be ≥ 0 and finite")),
+                },
+            },
+            low_gain_noise_factor: positive(
+                "low_gain_noise_factor",
+                self.low_gain_noise_factor,
+                1e4,
+            )?,
+            weight_time_constant_s: positive(
+                "weight_time_constant_s",
+                self.weight_time_constant_s,
+                1.0,
+            )?,
+            weight_sharpness: positive("weight_sharpness", self.weight_sharpness, 10.0)?,
+            selection,
+            excitation_threshold: positive(
+                "excitation_threshold",
+                self.excitation_threshold,
+                0.05,
+            )?,
+            scheduling: self.scheduling.map(SchedulingConfig::to_scheduling),
+            scoring,
+            engine: Engine::Vectorised,
+            fault_detection: if self.fault_detection {
+                Some(FaultDetection {
+                    ratio: positive("fault_ratio", self.fault_ratio, 10.0)?,
+                    time_constant_s: 0.2,
+                    state_variance: 1e-8,
+                })
+            } else {
+                None
+            },
+            moving_dwell_s: self.moving_dwell_s,
+        })
+    }
+
+    /// Number of candidates the configuration asks for (after the caps of `to_spec`).
+    pub fn candidate_count(&self, max_models: usize) -> Result<usize, ConfigError> {
+        Ok(parse_candidates(&self.candidates, "candidates", max_models.min(MAX_MODELS))?.len())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plain(f: &str) -> String {
+        f.to_owned()
+    }
+
+    #[test]
+    fn defaults_and_errors_name_the_key() {
+        let c: BankConfig = serde_json::from_str(r#"{"candidates": "0.2..0.3:5"}"#).unwrap();
+        let spec = c.to_spec(3, 1000, &plain).unwrap();
+        assert_eq!(spec.axes[0].values.len(), 5);
+        assert!(matches!(spec.selection, Selection::Switching { .. }));
+        let huge = BankConfig {
+            candidates: "0.1..0.5:99999999999".into(),
+            ..BankConfig::default()
+        };
+        let e = huge.to_spec(3, 1000, &plain).unwrap_err().to_string();
+        assert!(e.starts_with("candidates:") && e.contains("at most 1000"), "{e}");
+        let bad = BankConfig {
+            candidates: "0.2,0.3".into(),
+            scoring: Some("state_difference".into()),
+            difference_sensors: Some([0, 7]),
+            ..BankConfig::default()
+        };
+        let e = bad
+            .to_spec(3, 1000, &|f| format!("bank.{f}"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("bank.difference_sensors:"), "{e}");
+        let unknown = serde_json::from_str::<BankConfig>(r#"{"candidates":"1,2","rho":1}"#);
+        assert!(unknown.is_err());
+    }
+}

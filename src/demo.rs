@@ -1,0 +1,362 @@
+//! `flexstate demo`: starts the server and drives it with a simulated FLASHMan cell acting
+//! as a real gRPC client, through the Table 13 pick-and-place cycle (thesis §6.6): nine
+//! moves, a 0.143 kg part picked at station 2 and dropped at station 6, a PID loop on the
+//! cart, three accelerometers, 1 kHz. It prints progress, then the summary (payload
+//! identified per station, cycle time, residual vibration) and where to look over REST.
+//!
+//! [`SimulatedCell`] is also the sample source of `flexstate loadgen`.
+
+use std::time::{Duration, Instant};
+
+use flexstate_core::control::{Cycle, Leg};
+use flexstate_core::model::Robot;
+use flexstate_core::sim::SensorNoise;
+use flexstate_core::sim::plant::Plant;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+use crate::api::{Format, parse_robot};
+use crate::grpc::proto;
+use crate::grpc::proto::estimation_service_client::EstimationServiceClient;
+
+/// The demo robot: FLASHMan with the Table 10 parameters.
+pub const DEMO_ROBOT_TOML: &str = include_str!("../examples/flashman-table10.toml");
+/// Robot id the demo stores.
+pub const DEMO_ROBOT_ID: &str = "flashman-table10";
+/// Bank id the demo stores.
+pub const DEMO_BANK_ID: &str = "table13-payload";
+/// The demo bank: the §6.2–6.4 state-difference bank over 0.35–0.55 kg (Table 13).
+pub const DEMO_BANK_JSON: &str = r#"{"candidates": "0.35..0.55:5", "selection": "switching", "scoring": "state_difference", "weight_sharpness": 1e-4}"#;
+/// Gripper mass, kg, and the part it picks (Table 13).
+const GRIPPER_KG: f64 = 0.36;
+const PART_KG: f64 = 0.143;
+/// Sample seq of the pick (just after arriving at station 2) and of the drop (station 6).
+const PICK_T_S: f64 = 3.4;
+const DROP_T_S: f64 = 19.4;
+
+/// A simulated robot cell: the truth plant under a cart PID loop following the Table 13
+/// cycle, with sensor noise.
+pub struct SimulatedCell {
+    plant: Plant,
+    robot: Robot,
+    cycle: Cycle,
+    fs: f64,
+    k: u64,
+    integral: f64,
+    y: Vec<f64>,
+    picked: bool,
+    dropped: bool,
+}
+
+/// One sample the cell produced, with an event if one happened at it.
+pub struct CellSample {
+    /// The sample.
+    pub sample: proto::Sample,
+    /// A pick or drop at this sample.
+    pub event: Option<proto::Event>,
+}
+
+impl SimulatedCell {
+    /// The FLASHMan cell at `sample_rate_hz`, noise from `seed`.
+    pub fn new(sample_rate_hz: f64, seed: u64) -> anyhow::Result<Self> {
+        let base = parse_robot(DEMO_ROBOT_TOML, Format::Toml)?;
+        let robot = base.with_tip_mass(GRIPPER_KG)?;
+        let legs: Vec<Leg> = [0.2, 0.4, 0.2, -0.15, 0.15, -0.2, -0.4, -0.2, 0.0]
+            .iter()
+            .map(|&target| Leg {
+                target,
+                dwell_s: 3.0,
+            })
+            .collect();
+        let cycle = Cycle::new(0.0, &legs, 3.0, 30.0)?;
+        let mut plant = Plant::new(
+            &robot,
+            sample_rate_hz,
+            2,
+            SensorNoise {
+                enabled: true,
+                encoder_resolution: None,
+                seed,
+            },
+        )?;
+        plant.settle_at(0.0)?;
+        Ok(Self {
+            y: Vec::with_capacity(robot.sensors().len()),
+            plant,
+            robot,
+            cycle,
+            fs: sample_rate_hz,
+            k: 0,
+            integral: 0.0,
+            picked: false,
+            dropped: false,
+        })
+    }
+
+    /// Sensor ids in sample order.
+    pub fn sensor_layout(&self) -> Vec<String> {
+        self.robot.sensors().iter().map(|s| s.id.clone()).collect()
+    }
+
+    /// Samples in one cycle.
+    pub fn cycle_samples(&self) -> u64 {
+        (self.cycle.duration_s() * self.fs).ceil() as u64 + 1
+    }
+
+    /// The next sample.
+    pub fn next_sample(&mut self) -> anyhow::Result<CellSample> {
+        let t = self.k as f64 / self.fs;
+        let mut event = None;
+        if !self.picked && t >= PICK_T_S {
+            self.picked = true;
+            self.plant.set_tip_mass(GRIPPER_KG + PART_KG)?;
+            event = Some(proto::Event {
+                seq: self.k,
+                kind: Some(proto::event::Kind::Pick(proto::Pick {
+                    mass_kg: Some(PART_KG),
+                })),
+            });
+        }
+        if !self.dropped && t >= DROP_T_S {
+            self.dropped = true;
+            self.plant.set_tip_mass(GRIPPER_KG)?;
+            event = Some(proto::Event {
+                seq: self.k,
+                kind: Some(proto::event::Kind::Drop(proto::Drop {})),
+            });
+        }
+        let r = self.cycle.at(t).0;
+        // The thesis's identification loop: PI on the cart position (kp 0.2, ki 1).
+        let e = r - self.plant.measured_input(self.plant.drive_position());
+        self.integral += e / self.fs;
+        let u = r + 0.2 * e + self.integral;
+        let sensors = self.robot.sensors().to_vec();
+        self.plant.measure(&sensors, u, &mut self.y);
+        let sample = proto::Sample {
+            seq: self.k,
+            t_ns: (t * 1e9) as i64,
+            drive_position_m: self.plant.measured_input(u),
+            accelerations_m_s2: self.y.clone(),
+            setpoint_m: Some(r),
+        };
+        self.plant.step(u);
+        self.k += 1;
+        Ok(CellSample { sample, event })
+    }
+}
+
+/// Stores the demo robot and bank over REST unless they exist. Returns nothing on success.
+pub async fn provision(http: &str) -> anyhow::Result<()> {
+    let robot: toml::Value = toml::from_str(DEMO_ROBOT_TOML)?;
+    let robot_json = serde_json::to_string(&robot)?;
+    for (path, id, body) in [
+        ("robots", DEMO_ROBOT_ID, robot_json.as_str()),
+        ("banks", DEMO_BANK_ID, DEMO_BANK_JSON),
+    ] {
+        let url = format!("{http}/api/v1/{path}?id={id}");
+        let resp = reqwest::Client::new()
+            .post(&url)
+            .header("content-type", "application/json")
+            .body(body.to_owned())
+            .send()
+            .await?;
+        let status = resp.status().as_u16();
+        if status != 201 && status != 409 {
+            anyhow::bail!("POST {url}: {status} {}", resp.text().await.unwrap_or_default());
+        }
+    }
+    Ok(())
+}
+
+/// What a streamed run gave.
+#[derive(Debug, Default)]
+pub struct StreamOutcome {
+    /// Run id.
+    pub run_id: String,
+    /// Estimates received.
+    pub estimates: u64,
+    /// Highest Ack.
+    pub acked: Option<u64>,
+    /// Finished summary.
+    pub summary: Option<proto::RunSummary>,
+}
+
+/// Streams the whole cycle to `grpc` (unthrottled with `fast`), printing progress when
+/// `progress`.
+pub async fn stream_cycle(
+    grpc: &str,
+    fast: bool,
+    batch: usize,
+    progress: bool,
+) -> anyhow::Result<StreamOutcome> {
+    let fs = 1000.0;
+    let mut cell = SimulatedCell::new(fs, 1)?;
+    let mut client = EstimationServiceClient::connect(grpc.to_owned()).await?;
+    let (tx, rx) = mpsc::channel::<proto::ClientFrame>(64);
+    let start = proto::ClientFrame {
+        frame: Some(proto::client_frame::Frame::Start(proto::Start {
+            robot_id: DEMO_ROBOT_ID.into(),
+            robot_revision: 0,
+            bank_id: DEMO_BANK_ID.into(),
+            bank_revision: 0,
+            sample_rate_hz: fs,
+            sensor_layout: cell.sensor_layout(),
+            label: "demo: Table 13 pick and place".into(),
+            reply_every: 10,
+        })),
+    };
+    tx.send(start).await?;
+    let mut responses = client.run(ReceiverStream::new(rx)).await?.into_inner();
+    let total = cell.cycle_samples();
+    let batch = batch.max(1);
+    let producer = tokio::spawn(async move {
+        let t0 = Instant::now();
+        let mut k = 0;
+        while k < total {
+            let mut samples = Vec::with_capacity(batch);
+            let first = k;
+            let mut events = Vec::new();
+            while samples.len() < batch && k < total {
+                let s = cell.next_sample()?;
+                if let Some(e) = s.event {
+                    events.push(e);
+                }
+                samples.push(s.sample);
+                k += 1;
+            }
+            if !fast {
+                let due = t0 + Duration::from_secs_f64(k as f64 / fs);
+                tokio::time::sleep_until(due.into()).await;
+            }
+            let frame = proto::ClientFrame {
+                frame: Some(proto::client_frame::Frame::Samples(proto::Samples {
+                    first_seq: first,
+                    samples,
+                })),
+            };
+            if tx.send(frame).await.is_err() {
+                return Ok(());
+            }
+            for e in events {
+                let f = proto::ClientFrame {
+                    frame: Some(proto::client_frame::Frame::Event(e)),
+                };
+                if tx.send(f).await.is_err() {
+                    return Ok(());
+                }
+            }
+        }
+        let finish = proto::ClientFrame {
+            frame: Some(proto::client_frame::Frame::Finish(proto::Finish {})),
+        };
+        let _ = tx.send(finish).await;
+        anyhow::Ok(())
+    });
+    let mut out = StreamOutcome::default();
+    let mut last_print = 0u64;
+    while let Some(frame) = responses.message().await? {
+        match frame.frame {
+            Some(proto::server_frame::Frame::Started(s)) => {
+                out.run_id = s.run_id;
+                if progress {
+                    println!(
+                        "run {} started: {} candidate models, robot revision {}, bank revision {}",
+                        out.run_id, s.models, s.robot_revision, s.bank_revision
+                    );
+                }
+            }
+            Some(proto::server_frame::Frame::Estimates(e)) => {
+                out.estimates += e.estimates.len() as u64;
+                if let Some(last) = e.estimates.last()
+                    && progress
+                    && last.seq >= last_print + 1000
+                {
+                    last_print = last.seq;
+                    println!(
+                        "  t = {:5.1} s  tip {:+.4} m  payload {:.3} kg  command {:+.4} m{}",
+                        last.seq as f64 / fs,
+                        last.tip_position_m,
+                        last.payload_kg,
+                        last.command_m,
+                        if last.flags.as_ref().is_some_and(|f| f.low_excitation) {
+                            "  (holding: low excitation)"
+                        } else {
+                            ""
+                        }
+                    );
+                }
+            }
+            Some(proto::server_frame::Frame::Ack(a)) => out.acked = Some(a.durable_up_to_seq),
+            Some(proto::server_frame::Frame::Finished(f)) => out.summary = f.summary,
+            None => {}
+        }
+    }
+    producer.await??;
+    Ok(out)
+}
+
+/// `flexstate demo`: serve, provision, stream the cycle, print the summary.
+pub async fn run(args: &crate::cli::DemoArgs, settings: &crate::app::ServeSettings) -> anyhow::Result<()> {
+    let app = crate::app::App::start(settings).await?;
+    let http = format!("http://{}", app.http_addr);
+    let grpc = format!("http://{}", app.grpc_addr);
+    println!("flexstate serving gRPC on {} and HTTP on {}", app.grpc_addr, app.http_addr);
+    provision(&http).await?;
+    println!(
+        "Table 13 pick-and-place cycle: FLASHMan, 0.36 kg gripper, 0.143 kg part picked at station 2 and dropped at station 6; {} bank over 0.35–0.55 kg; 1 kHz{}",
+        DEMO_BANK_ID,
+        if args.fast { ", unthrottled (--fast)" } else { " in real time" }
+    );
+    let started = Instant::now();
+    let out = stream_cycle(&grpc, args.fast, args.batch, true).await?;
+    let wall = started.elapsed().as_secs_f64();
+    let summary = out
+        .summary
+        .ok_or_else(|| anyhow::anyhow!("the server sent no summary for run {}", out.run_id))?;
+    let cycles: serde_json::Value = reqwest::get(format!("{http}/api/v1/runs/{}/cycles", out.run_id))
+        .await?
+        .error_for_status()?
+        .json()
+        .await?;
+    println!(
+        "\nrun {}: {} samples ({:.1} s of robot time in {:.1} s), every sample acknowledged up to seq {}",
+        out.run_id,
+        summary.samples,
+        summary.duration_s,
+        wall,
+        out.acked.map_or_else(|| "-".into(), |a| a.to_string())
+    );
+    println!("{:<6} {:>8} {:>8} {:>10} {:>10} {:>14} {:>12}", "move", "from m", "to m", "motion s", "settle s", "resid RMS m/s²", "payload kg");
+    if let Some(moves) = cycles["moves"].as_array() {
+        for m in moves {
+            let f = |k: &str| m[k].as_f64();
+            println!(
+                "{:<6} {:>8.3} {:>8.3} {:>10.3} {:>10} {:>14.3} {:>12.3}",
+                m["index"].as_u64().unwrap_or(0) + 1,
+                f("from_m").unwrap_or(f64::NAN),
+                f("to_m").unwrap_or(f64::NAN),
+                f("motion_time_s").unwrap_or(f64::NAN),
+                f("settle_time_s").map_or_else(|| "—".into(), |v| format!("{v:.3}")),
+                f("residual_rms_m_s2").unwrap_or(f64::NAN),
+                f("payload_at_end_kg").unwrap_or(f64::NAN),
+            );
+        }
+    }
+    println!(
+        "mean cycle time (motion + settle) {} s; residual vibration {:.3} m/s² RMS; final payload {:.3} kg (truth {GRIPPER_KG} kg; {:.3} kg with the part)",
+        summary.cycle_time_s.map_or_else(|| "—".into(), |v| format!("{v:.3}")),
+        summary.residual_vibration_rms_m_s2,
+        summary.final_payload_kg,
+        GRIPPER_KG + PART_KG
+    );
+    println!("\nThe stored run over REST:");
+    for p in ["", "/cycles", "/estimates?every=100", "/events", "/export.csv"] {
+        println!("  {http}/api/v1/runs/{}{p}", out.run_id);
+    }
+    println!("  {http}/openapi.json   {http}/metrics");
+    if args.exit {
+        return app.shutdown().await;
+    }
+    println!("\nServing until Ctrl-C.");
+    app.run_until_signal().await
+}

@@ -1,0 +1,259 @@
+//! The service's one error type, mapped once to a gRPC status with google.rpc error details
+//! (tonic-types) and once to an RFC 9457 problem+json response. The README's error table
+//! lists every variant with both codes.
+
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use thiserror::Error;
+use tonic::Code;
+use tonic_types::{ErrorDetails, StatusExt};
+
+use crate::api::ConfigError;
+use crate::store::StoreError;
+
+/// Why a request or a stream failed.
+#[derive(Debug, Error)]
+pub enum ServiceError {
+    /// A field of the request is wrong (NaN, wrong count, bad seq, malformed config, …).
+    #[error("{field}: {reason}")]
+    InvalidArgument {
+        /// The field, as a path into the request (`samples.samples[3].seq`).
+        field: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A robot, bank, revision or run does not exist.
+    #[error("{what} '{id}' not found")]
+    NotFound {
+        /// Its kind.
+        what: &'static str,
+        /// Its id.
+        id: String,
+    },
+    /// The id is taken.
+    #[error("{what} '{id}' already exists")]
+    AlreadyExists {
+        /// Its kind.
+        what: &'static str,
+        /// Its id.
+        id: String,
+    },
+    /// The request does not fit the current state (samples before Start, resuming a
+    /// finished run, a bank that does not fit the robot, …).
+    #[error("{subject}: {reason}")]
+    FailedPrecondition {
+        /// What it is about.
+        subject: String,
+        /// What does not hold.
+        reason: String,
+    },
+    /// An If-Match precondition failed (REST only; gRPC: ABORTED).
+    #[error("{subject} is at revision {current}; the request expected {expected}")]
+    RevisionMismatch {
+        /// What it is about.
+        subject: String,
+        /// Expected revision.
+        expected: u64,
+        /// Latest revision.
+        current: u64,
+    },
+    /// An update without If-Match (REST 428).
+    #[error("{0}: send If-Match with the ETag of the revision you edited")]
+    PreconditionRequired(String),
+    /// A limit was reached (bank size, runs, unread estimates, run duration, body size).
+    #[error("{subject}: {reason}")]
+    ResourceExhausted {
+        /// Which limit.
+        subject: String,
+        /// What was asked for and what is allowed.
+        reason: String,
+    },
+    /// The stream was idle for longer than the idle timeout.
+    #[error("no frame for {0} s: the run is interrupted; resume it with Resume")]
+    IdleTimeout(f64),
+    /// The service is shutting down or its store is not available; retry (or resume).
+    #[error("{0}")]
+    Unavailable(String),
+    /// A bug or a corrupt store.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl ServiceError {
+    /// An INVALID_ARGUMENT for `field`.
+    pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self::InvalidArgument {
+            field: field.into(),
+            reason: reason.into(),
+        }
+    }
+
+    /// A FAILED_PRECONDITION about `subject`.
+    pub fn precondition(subject: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self::FailedPrecondition {
+            subject: subject.into(),
+            reason: reason.into(),
+        }
+    }
+
+    /// A RESOURCE_EXHAUSTED for `subject`.
+    pub fn exhausted(subject: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self::ResourceExhausted {
+            subject: subject.into(),
+            reason: reason.into(),
+        }
+    }
+
+    /// A configuration error inside the request body, its keys prefixed by `prefix`.
+    pub fn config(prefix: &str, e: ConfigError) -> Self {
+        match e {
+            ConfigError::Invalid { field, reason } => Self::invalid(format!("{prefix}{field}"), reason),
+            ConfigError::TooLarge { size, max } => {
+                Self::exhausted(prefix.trim_end_matches('.'), format!("{size} bytes; at most {max}"))
+            }
+            other => Self::invalid(prefix.trim_end_matches('.'), other.to_string()),
+        }
+    }
+
+    /// The gRPC code.
+    pub fn code(&self) -> Code {
+        match self {
+            Self::InvalidArgument { .. } => Code::InvalidArgument,
+            Self::NotFound { .. } => Code::NotFound,
+            Self::AlreadyExists { .. } => Code::AlreadyExists,
+            Self::FailedPrecondition { .. } | Self::PreconditionRequired(_) => {
+                Code::FailedPrecondition
+            }
+            Self::RevisionMismatch { .. } => Code::Aborted,
+            Self::ResourceExhausted { .. } => Code::ResourceExhausted,
+            Self::IdleTimeout(_) => Code::DeadlineExceeded,
+            Self::Unavailable(_) => Code::Unavailable,
+            Self::Internal(_) => Code::Internal,
+        }
+    }
+
+    /// The HTTP status.
+    pub fn http_status(&self) -> StatusCode {
+        match self {
+            Self::InvalidArgument { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            Self::NotFound { .. } => StatusCode::NOT_FOUND,
+            Self::AlreadyExists { .. } => StatusCode::CONFLICT,
+            Self::FailedPrecondition { .. } => StatusCode::CONFLICT,
+            Self::RevisionMismatch { .. } => StatusCode::PRECONDITION_FAILED,
+            Self::PreconditionRequired(_) => StatusCode::PRECONDITION_REQUIRED,
+            Self::ResourceExhausted { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            Self::IdleTimeout(_) => StatusCode::REQUEST_TIMEOUT,
+            Self::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            Self::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    /// The gRPC status, with google.rpc details naming the field, precondition or quota.
+    pub fn to_status(&self) -> tonic::Status {
+        let msg = self.to_string();
+        let details = match self {
+            Self::InvalidArgument { field, reason } => {
+                ErrorDetails::with_bad_request_violation(field, reason)
+            }
+            Self::NotFound { what, id } | Self::AlreadyExists { what, id } => {
+                ErrorDetails::with_resource_info(*what, id, "", msg.clone())
+            }
+            Self::FailedPrecondition { subject, reason } => {
+                ErrorDetails::with_precondition_failure_violation("STATE", subject, reason)
+            }
+            Self::ResourceExhausted { subject, reason } => {
+                ErrorDetails::with_quota_failure_violation(subject, reason)
+            }
+            Self::Unavailable(_) => {
+                ErrorDetails::with_retry_info(Some(std::time::Duration::from_secs(1)))
+            }
+            _ => ErrorDetails::new(),
+        };
+        tonic::Status::with_error_details(self.code(), msg, details)
+    }
+}
+
+impl From<StoreError> for ServiceError {
+    fn from(e: StoreError) -> Self {
+        match e {
+            StoreError::NotFound { what, id } => Self::NotFound { what, id },
+            StoreError::Exists { what, id } => Self::AlreadyExists { what, id },
+            StoreError::RevisionMismatch {
+                what,
+                id,
+                expected,
+                current,
+            } => Self::RevisionMismatch {
+                subject: format!("{what} '{id}'"),
+                expected,
+                current,
+            },
+            StoreError::WriterGone => Self::Unavailable("the store is shutting down".into()),
+            StoreError::Database(sqlx::Error::PoolTimedOut) => {
+                Self::Unavailable("the database is busy; retry".into())
+            }
+            other => Self::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<ServiceError> for tonic::Status {
+    fn from(e: ServiceError) -> Self {
+        e.to_status()
+    }
+}
+
+/// An RFC 9457 problem document.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct Problem {
+    /// A URI naming the problem type (`about:blank` plus `title` for the generic ones).
+    #[serde(rename = "type")]
+    pub kind: String,
+    /// Short summary of the problem type.
+    pub title: String,
+    /// The HTTP status.
+    pub status: u16,
+    /// What went wrong this time.
+    pub detail: String,
+    /// The request field at fault, when one is.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
+    /// The gRPC code of the same error (the README's table).
+    pub grpc_code: String,
+}
+
+impl ServiceError {
+    /// The problem+json document.
+    pub fn problem(&self) -> Problem {
+        let status = self.http_status();
+        let slug = format!("{:?}", self.code());
+        Problem {
+            kind: format!("https://flexstate.dev/problems/{}", slug.to_lowercase()),
+            title: status.canonical_reason().unwrap_or("Error").to_owned(),
+            status: status.as_u16(),
+            detail: self.to_string(),
+            field: match self {
+                Self::InvalidArgument { field, .. } => Some(field.clone()),
+                _ => None,
+            },
+            grpc_code: slug,
+        }
+    }
+}
+
+impl IntoResponse for ServiceError {
+    fn into_response(self) -> Response {
+        if matches!(self, Self::Internal(_)) {
+            tracing::error!(error = %self, "internal error");
+        }
+        let status = self.http_status();
+        let body = serde_json::to_string(&self.problem()).unwrap_or_default();
+        (
+            status,
+            [(axum::http::header::CONTENT_TYPE, "application/problem+json")],
+            body,
+        )
+            .into_response()
+    }
+}

@@ -1,0 +1,497 @@
+//! `EstimationService.Run`: one task per stream reads the client's frames, opens (or
+//! resumes) the run, feeds its bank thread (`service::session`) through a bounded channel
+//! and, when the run ends, waits for the store, sends the final `Ack` and `Finished` (or
+//! the error). A second small task forwards the store's durable seq as `Ack`s.
+//!
+//! tonic's timeouts do not bound a stream, so the idle timeout and the maximum run
+//! duration are enforced here; on shutdown every stream commits, acknowledges and ends
+//! with UNAVAILABLE naming the run to resume.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+use super::proto;
+use super::proto::client_frame::Frame as In;
+use super::proto::server_frame::Frame as Out;
+use crate::error::ServiceError;
+use crate::service::finalize::{analyse_stored, tip_sensor};
+use crate::service::session::{Inbound, Session, SessionEnd, SessionSettings};
+use crate::service::{ActiveRun, AppState};
+use crate::store::writer::Durable;
+use crate::store::{NewRun, RunRow};
+
+/// Outbound frames buffered per stream.
+const OUTBOUND: usize = 64;
+/// Inbound frames buffered per stream before the client is slowed by flow control.
+const INBOUND: usize = 32;
+/// Longest wait for the store when a run ends.
+const COMMIT_WAIT: Duration = Duration::from_secs(10);
+
+type Tx = mpsc::Sender<Result<proto::ServerFrame, Status>>;
+
+/// The tonic service.
+#[derive(Debug, Clone)]
+pub struct EstimationService {
+    state: AppState,
+}
+
+impl EstimationService {
+    /// A service over the shared state.
+    pub fn new(state: AppState) -> Self {
+        Self { state }
+    }
+}
+
+fn frame(f: Out) -> proto::ServerFrame {
+    proto::ServerFrame { frame: Some(f) }
+}
+
+#[tonic::async_trait]
+impl proto::estimation_service_server::EstimationService for EstimationService {
+    type RunStream = ReceiverStream<Result<proto::ServerFrame, Status>>;
+
+    async fn run(
+        &self,
+        request: Request<Streaming<proto::ClientFrame>>,
+    ) -> Result<Response<Self::RunStream>, Status> {
+        let (tx, rx) = mpsc::channel(OUTBOUND);
+        let state = self.state.clone();
+        let inbound = request.into_inner();
+        tokio::spawn(async move {
+            if let Err(e) = drive(state, inbound, tx.clone()).await {
+                let _ = tx.send(Err(e.to_status())).await;
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+}
+
+/// A run opened by Start or Resume, ready to take samples.
+struct Opened {
+    run: RunRow,
+    robot: flexstate_core::model::Robot,
+    session: Session,
+    _claim: ActiveRun,
+    durable: Arc<watch::Sender<Durable>>,
+}
+
+async fn next_frame(
+    state: &AppState,
+    inbound: &mut Streaming<proto::ClientFrame>,
+) -> Result<Option<In>, ServiceError> {
+    match tokio::time::timeout(state.limits.idle_timeout, inbound.message()).await {
+        Err(_) => Err(ServiceError::IdleTimeout(
+            state.limits.idle_timeout.as_secs_f64(),
+        )),
+        Ok(Err(status)) => {
+            tracing::debug!(%status, "client stream failed");
+            Ok(None)
+        }
+        Ok(Ok(None)) => Ok(None),
+        Ok(Ok(Some(f))) => match f.frame {
+            Some(f) => Ok(Some(f)),
+            None => Err(ServiceError::invalid("frame", "an empty ClientFrame")),
+        },
+    }
+}
+
+async fn drive(
+    state: AppState,
+    mut inbound: Streaming<proto::ClientFrame>,
+    tx: Tx,
+) -> Result<(), ServiceError> {
+    let Some(first) = next_frame(&state, &mut inbound).await? else {
+        return Ok(());
+    };
+    if *state.shutdown.borrow() {
+        return Err(ServiceError::Unavailable(
+            "the server is shutting down".into(),
+        ));
+    }
+    let opened = match first {
+        In::Start(s) => start(&state, s, &tx).await?,
+        In::Resume(r) => resume(&state, r, &tx).await?,
+        In::Samples(_) | In::Event(_) | In::Finish(_) => {
+            state.metrics.reject("before_start");
+            return Err(ServiceError::precondition(
+                "stream",
+                "the first frame must be start or resume",
+            ));
+        }
+    };
+    let Opened {
+        run,
+        robot,
+        session,
+        _claim,
+        durable,
+    } = opened;
+    // Acks: forward every durable seq the writer publishes.
+    let mut durable_rx = durable.subscribe();
+    let ack_tx = tx.clone();
+    let acks = tokio::spawn(async move {
+        let mut sent = None;
+        while durable_rx.changed().await.is_ok() {
+            let seq = durable_rx.borrow_and_update().seq;
+            if let Some(s) = seq
+                && sent.is_none_or(|p| s > p)
+            {
+                sent = Some(s);
+                let ack = frame(Out::Ack(proto::Ack {
+                    durable_up_to_seq: s,
+                }));
+                if ack_tx.send(Ok(ack)).await.is_err() {
+                    break;
+                }
+            }
+        }
+    });
+    let (work_tx, work_rx) = mpsc::channel(INBOUND);
+    let (end_tx, end_rx) = tokio::sync::oneshot::channel::<SessionEnd>();
+    std::thread::Builder::new()
+        .name(format!("run-{}", &run.id[..8.min(run.id.len())]))
+        .spawn(move || {
+            let _ = end_tx.send(session.run(work_rx));
+        })
+        .map_err(|e| ServiceError::Unavailable(format!("cannot start the run thread: {e}")))?;
+
+    // Read frames until Finish, a disconnect, a timeout, shutdown or an error.
+    let mut shutdown = state.shutdown.clone();
+    let deadline = tokio::time::Instant::now() + state.limits.max_run_duration;
+    let mut idle = Duration::ZERO;
+    let mut flushed = true;
+    let mut finished = false;
+    let outcome: Result<(), ServiceError> = loop {
+        tokio::select! {
+            biased;
+            _ = async { shutdown.wait_for(|s| *s).await.map(|_| ()) } => {
+                break Err(ServiceError::Unavailable(format!(
+                    "the server is shutting down; everything acknowledged is stored: resume run {} on another server or after restart",
+                    run.id
+                )));
+            }
+            _ = tokio::time::sleep_until(deadline) => {
+                break Err(ServiceError::exhausted(
+                    "run duration",
+                    format!("a run may last at most {} s; finish it and start a new one", state.limits.max_run_duration.as_secs()),
+                ));
+            }
+            r = tokio::time::timeout(state.limits.flush_after, inbound.message()) => match r {
+                Err(_) => {
+                    idle += state.limits.flush_after;
+                    if !flushed {
+                        flushed = true;
+                        if work_tx.send(Inbound::Flush).await.is_err() {
+                            break Ok(());
+                        }
+                    }
+                    if idle >= state.limits.idle_timeout {
+                        break Err(ServiceError::IdleTimeout(state.limits.idle_timeout.as_secs_f64()));
+                    }
+                }
+                Ok(Err(status)) => {
+                    tracing::info!(run = %run.id, %status, "client stream ended without finish");
+                    break Ok(());
+                }
+                Ok(Ok(None)) => break Ok(()),
+                Ok(Ok(Some(f))) => {
+                    idle = Duration::ZERO;
+                    flushed = false;
+                    let msg = match f.frame {
+                        Some(In::Samples(s)) => Inbound::Samples(s),
+                        Some(In::Event(e)) => Inbound::Event(e),
+                        Some(In::Finish(_)) => {
+                            finished = true;
+                            break Ok(());
+                        }
+                        Some(In::Start(_) | In::Resume(_)) => {
+                            state.metrics.reject("second_start");
+                            break Err(ServiceError::precondition("stream", "the run is already open; send samples, events or finish"));
+                        }
+                        None => break Err(ServiceError::invalid("frame", "an empty ClientFrame")),
+                    };
+                    // A closed channel means the run thread refused a frame: its error
+                    // comes with its end below.
+                    if work_tx.send(msg).await.is_err() {
+                        break Ok(());
+                    }
+                }
+            }
+        }
+    };
+    drop(work_tx);
+    let end = end_rx
+        .await
+        .map_err(|_| ServiceError::Internal("the run thread panicked".into()))?;
+    let error = outcome.err().or(end.error);
+    // Wait until the store has everything the run thread accepted.
+    let mut drx = durable.subscribe();
+    let target = end.last_seq;
+    let committed = tokio::time::timeout(COMMIT_WAIT, async {
+        drx.wait_for(|d| d.failed.is_some() || target.is_none_or(|t| d.seq >= Some(t)))
+            .await
+            .map(|_| ())
+    })
+    .await;
+    acks.abort();
+    let d = durable.borrow().clone();
+    if let Some(msg) = &d.failed {
+        let _ = state.store.set_run_status(&run.id, "interrupted").await;
+        return Err(ServiceError::Unavailable(format!(
+            "the store failed ({msg}); samples after seq {:?} are not stored",
+            d.seq
+        )));
+    }
+    if committed.is_err() {
+        let _ = state.store.set_run_status(&run.id, "interrupted").await;
+        return Err(ServiceError::Unavailable(
+            "the store did not commit in time; resume the run".into(),
+        ));
+    }
+    if let Some(seq) = d.seq {
+        let _ = tx
+            .send(Ok(frame(Out::Ack(proto::Ack {
+                durable_up_to_seq: seq,
+            }))))
+            .await;
+    }
+    if let Some(e) = error {
+        state.store.set_run_status(&run.id, "interrupted").await?;
+        return Err(e);
+    }
+    if !finished {
+        state.store.set_run_status(&run.id, "interrupted").await?;
+        return Ok(());
+    }
+    let run = state.store.get_run(&run.id).await?;
+    let (summary, moves) = analyse_stored(&state.store, &run, tip_sensor(&run, &robot)).await?;
+    let json = serde_json::to_value(&summary).map_err(|e| ServiceError::Internal(e.to_string()))?;
+    state
+        .store
+        .finalize_run(&run.id, "finished", &json, &moves)
+        .await?;
+    let _ = tx
+        .send(Ok(frame(Out::Finished(proto::Finished {
+            summary: Some(summary.to_proto(&run.id)),
+        }))))
+        .await;
+    Ok(())
+}
+
+fn settings(state: &AppState, run: &RunRow, reply_every: u64, report_weights: bool, tau_s: f64) -> SessionSettings {
+    let fs = run.sample_rate_hz;
+    SessionSettings {
+        run_id: Arc::from(run.id.as_str()),
+        sample_rate_hz: fs,
+        sensor_ids: run.sensor_layout.clone(),
+        reply_every: reply_every.max(1),
+        report_weights,
+        // At most 100 ms of samples per chunk.
+        chunk_samples: state.limits.chunk_samples.min(((fs * 0.1) as usize).max(1)),
+        coalesce_limit: state.limits.coalesce_limit,
+        drop_limit: state.limits.drop_limit,
+        warmup_samples: (tau_s * fs) as u64,
+        resend_window: ((fs * 10.0) as u64).max(1000),
+    }
+}
+
+async fn build_bank(
+    state: &AppState,
+    robot: &flexstate_core::model::Robot,
+    bank: &crate::api::bank::BankConfig,
+    fs: f64,
+) -> Result<flexstate_core::estimate::bank::Bank, ServiceError> {
+    let count = bank
+        .candidate_count(usize::MAX)
+        .map_err(|e| ServiceError::config("bank.", e))?;
+    if count > state.limits.max_models {
+        return Err(ServiceError::exhausted(
+            "bank.candidates",
+            format!("{count} candidates; this server runs banks of at most {}", state.limits.max_models),
+        ));
+    }
+    let spec = bank
+        .to_spec(robot.sensors().len(), state.limits.max_models, &|f| format!("bank.{f}"))
+        .map_err(|e| match e {
+            crate::api::ConfigError::Invalid { field, reason } => {
+                ServiceError::precondition(field, reason)
+            }
+            other => ServiceError::precondition("bank", other.to_string()),
+        })?;
+    let robot = robot.clone();
+    tokio::task::spawn_blocking(move || {
+        flexstate_core::estimate::bank::Bank::new(&robot, spec, fs, 0.0)
+    })
+    .await
+    .map_err(|e| ServiceError::Internal(e.to_string()))?
+    .map_err(|e| ServiceError::precondition("bank", format!("does not fit the robot: {e}")))
+}
+
+fn state_names(n: usize) -> Vec<String> {
+    let modes = n / 2;
+    (0..n)
+        .map(|i| {
+            if i < modes {
+                format!("eta_{}", i + 1)
+            } else {
+                format!("eta_dot_{}", i - modes + 1)
+            }
+        })
+        .collect()
+}
+
+async fn start(state: &AppState, s: proto::Start, tx: &Tx) -> Result<Opened, ServiceError> {
+    if s.robot_id.is_empty() {
+        return Err(ServiceError::invalid("start.robot_id", "is required"));
+    }
+    if s.bank_id.is_empty() {
+        return Err(ServiceError::invalid("start.bank_id", "is required"));
+    }
+    if !(s.sample_rate_hz.is_finite() && s.sample_rate_hz > 0.0 && s.sample_rate_hz <= 100_000.0) {
+        return Err(ServiceError::invalid(
+            "start.sample_rate_hz",
+            format!("{} Hz: allowed (0, 100000]", s.sample_rate_hz),
+        ));
+    }
+    if s.label.len() > 256 {
+        return Err(ServiceError::invalid("start.label", "at most 256 bytes"));
+    }
+    let rev = |r: u64| (r != 0).then_some(r);
+    let (robot_rev, robot) = state.robot(&s.robot_id, rev(s.robot_revision)).await?;
+    let (bank_rev, bank) = state.bank(&s.bank_id, rev(s.bank_revision)).await?;
+    let configured: Vec<&str> = robot.sensors().iter().map(|x| x.id.as_str()).collect();
+    if s.sensor_layout.iter().map(String::as_str).ne(configured.iter().copied()) {
+        state.metrics.reject("sensor_layout");
+        return Err(ServiceError::invalid(
+            "start.sensor_layout",
+            format!(
+                "[{}] does not match robot '{}' revision {}: its sensors are [{}], in that order",
+                s.sensor_layout.join(", "),
+                s.robot_id,
+                robot_rev.revision,
+                configured.join(", ")
+            ),
+        ));
+    }
+    let run_id = uuid::Uuid::new_v4().simple().to_string();
+    let claim = state.claim(&run_id)?;
+    let built = build_bank(state, &robot, &bank, s.sample_rate_hz).await?;
+    let n = built.new_estimate().state.len();
+    let new = NewRun {
+        id: run_id.clone(),
+        robot_id: s.robot_id.clone(),
+        robot_revision: robot_rev.revision,
+        bank_id: s.bank_id.clone(),
+        bank_revision: bank_rev.revision,
+        label: s.label.clone(),
+        sample_rate_hz: s.sample_rate_hz,
+        sensor_layout: s.sensor_layout.clone(),
+        state_dim: n,
+    };
+    state.store.create_run(&new).await?;
+    let run = state.store.get_run(&run_id).await?;
+    let durable = Arc::new(watch::channel(Durable::default()).0);
+    let models = built.len() as u32;
+    let settings = settings(
+        state,
+        &run,
+        u64::from(s.reply_every),
+        bank.report_weights,
+        bank.weight_time_constant_s.unwrap_or(1.0),
+    );
+    let session = Session::new(
+        settings,
+        built,
+        tx.clone(),
+        state.writer.clone(),
+        durable.clone(),
+        state.metrics.clone(),
+    );
+    tracing::info!(run = %run_id, robot = %s.robot_id, bank = %s.bank_id, models, "run started");
+    tx.send(Ok(frame(Out::Started(proto::Started {
+        run_id,
+        robot_revision: robot_rev.revision,
+        bank_revision: bank_rev.revision,
+        models,
+        state_names: state_names(n),
+    }))))
+    .await
+    .map_err(|_| ServiceError::Unavailable("client gone".into()))?;
+    Ok(Opened {
+        run,
+        robot,
+        session,
+        _claim: claim,
+        durable,
+    })
+}
+
+async fn resume(state: &AppState, r: proto::Resume, tx: &Tx) -> Result<Opened, ServiceError> {
+    let run = state.store.get_run(&r.run_id).await?;
+    if run.status == "finished" {
+        return Err(ServiceError::precondition(
+            format!("run {}", run.id),
+            "is finished; start a new run",
+        ));
+    }
+    let claim = state.claim(&run.id)?;
+    let (_, robot) = state.robot(&run.robot_id, Some(run.robot_revision)).await?;
+    let (_, bank) = state.bank(&run.bank_id, Some(run.bank_revision)).await?;
+    let built = build_bank(state, &robot, &bank, run.sample_rate_hz).await?;
+    let models = built.len() as u32;
+    let durable = Arc::new(watch::channel(Durable {
+        seq: run.durable_seq,
+        failed: None,
+    })
+    .0);
+    // The bank's state is rebuilt by replaying the stored samples: deterministic, so the
+    // resumed run continues exactly where the acknowledged part ended.
+    let stored = state.store.samples(&run, 0, u64::MAX).await?;
+    let mut session = Session::new(
+        settings(
+            state,
+            &run,
+            1,
+            bank.report_weights,
+            bank.weight_time_constant_s.unwrap_or(1.0),
+        ),
+        built,
+        tx.clone(),
+        state.writer.clone(),
+        durable.clone(),
+        state.metrics.clone(),
+    );
+    let session = tokio::task::spawn_blocking(move || session.replay(&stored).map(|()| session))
+        .await
+        .map_err(|e| ServiceError::Internal(e.to_string()))??;
+    state.store.set_run_status(&run.id, "open").await?;
+    let n = run.state_dim;
+    tracing::info!(run = %run.id, durable = ?run.durable_seq, client_acked = r.last_acked_seq, "run resumed");
+    tx.send(Ok(frame(Out::Started(proto::Started {
+        run_id: run.id.clone(),
+        robot_revision: run.robot_revision,
+        bank_revision: run.bank_revision,
+        models,
+        state_names: state_names(n),
+    }))))
+    .await
+    .map_err(|_| ServiceError::Unavailable("client gone".into()))?;
+    if let Some(seq) = run.durable_seq {
+        let _ = tx
+            .send(Ok(frame(Out::Ack(proto::Ack {
+                durable_up_to_seq: seq,
+            }))))
+            .await;
+    }
+    Ok(Opened {
+        run,
+        robot,
+        session,
+        _claim: claim,
+        durable,
+    })
+}

@@ -1,0 +1,389 @@
+//! `/api/v1/robots` and `/api/v1/banks`: create, list, get, update, delete, as immutable
+//! revisions. `ETag: "r<revision>"`; PUT and DELETE need `If-Match` with the latest ETag
+//! (428 without it, 412 if someone changed it first). Plus the robot's derived model and
+//! placement analysis, computed exactly as the CLI computes them.
+
+use axum::Json;
+use axum::body::Bytes;
+use axum::extract::rejection::{BytesRejection, QueryRejection};
+use axum::extract::{Path, Query, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+
+use flexstate_core::analysis::placement::place;
+
+use super::{body, query};
+use crate::api::bank::BankConfig;
+use crate::api::{Format, ModelReport, PlacementOutput, PlacementRequest, parse_robot};
+use crate::error::{Problem, ServiceError};
+use crate::service::AppState;
+use crate::store::{ConfigKind, ConfigRevision};
+
+/// A stored configuration revision.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ConfigDocument {
+    /// Id.
+    pub id: String,
+    /// This revision.
+    pub revision: u64,
+    /// The latest revision.
+    pub latest_revision: u64,
+    /// When this revision was made, ms since the Unix epoch.
+    pub created_at_ms: i64,
+    /// The configuration (a robot description as `flexstate model` reads it, or a bank).
+    #[schema(value_type = Object)]
+    pub config: serde_json::Value,
+}
+
+/// A page of configurations.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ConfigPage {
+    /// Latest revisions, by id.
+    pub items: Vec<ConfigDocument>,
+    /// Pass as `after` for the next page (absent on the last).
+    pub next_after: Option<String>,
+}
+
+/// Query of a create.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct CreateQuery {
+    /// Id to create (letters, digits, `-`, `_`; 1–64); default a random one.
+    pub id: Option<String>,
+}
+
+/// Query of a list.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct ListQuery {
+    /// Page size, 1–500 (default 50).
+    pub limit: Option<u32>,
+    /// Ids after this one.
+    pub after: Option<String>,
+}
+
+/// Query of a get.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct RevisionQuery {
+    /// A revision number (default the latest).
+    pub revision: Option<u64>,
+}
+
+/// Query of the model view.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct ModelQuery {
+    /// Also discretise with a zero-order hold at this rate, Hz.
+    pub sample_rate_hz: Option<f64>,
+    /// A revision number (default the latest).
+    pub revision: Option<u64>,
+}
+
+fn document(r: &ConfigRevision) -> Result<ConfigDocument, ServiceError> {
+    Ok(ConfigDocument {
+        id: r.id.clone(),
+        revision: r.revision,
+        latest_revision: r.latest_revision,
+        created_at_ms: r.created_at_ms,
+        config: serde_json::from_str(&r.body)
+            .map_err(|e| ServiceError::Internal(format!("stored config {}: {e}", r.id)))?,
+    })
+}
+
+fn etag(revision: u64) -> HeaderValue {
+    HeaderValue::from_str(&format!("\"r{revision}\"")).unwrap_or(HeaderValue::from_static("\"\""))
+}
+
+fn with_etag(status: StatusCode, r: &ConfigRevision, location: Option<String>) -> Result<Response, ServiceError> {
+    let mut resp = (status, Json(document(r)?)).into_response();
+    resp.headers_mut().insert(header::ETAG, etag(r.revision));
+    if let Some(l) = location
+        && let Ok(v) = HeaderValue::from_str(&l)
+    {
+        resp.headers_mut().insert(header::LOCATION, v);
+    }
+    Ok(resp)
+}
+
+fn if_match(headers: &HeaderMap, subject: &str) -> Result<u64, ServiceError> {
+    let v = headers
+        .get(header::IF_MATCH)
+        .ok_or_else(|| ServiceError::PreconditionRequired(subject.to_owned()))?;
+    let text = v.to_str().unwrap_or("");
+    text.trim()
+        .trim_start_matches("W/")
+        .trim_matches('"')
+        .strip_prefix('r')
+        .and_then(|n| n.parse().ok())
+        .ok_or_else(|| {
+            ServiceError::invalid("If-Match", format!("'{text}' is not an ETag of this API (\"r<revision>\")"))
+        })
+}
+
+fn check_id(id: &str) -> Result<(), ServiceError> {
+    if id.is_empty()
+        || id.len() > 64
+        || !id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    {
+        return Err(ServiceError::invalid(
+            "id",
+            format!("'{id}': 1–64 letters, digits, '-' or '_'"),
+        ));
+    }
+    Ok(())
+}
+
+/// Validates a body for `kind` and returns its canonical JSON text.
+fn validate(kind: ConfigKind, bytes: &[u8], state: &AppState) -> Result<String, ServiceError> {
+    let text = std::str::from_utf8(bytes).map_err(|_| ServiceError::invalid("body", "is not UTF-8"))?;
+    match kind {
+        ConfigKind::Robot => {
+            parse_robot(text, Format::Json).map_err(|e| ServiceError::config("", e))?;
+            let v: serde_json::Value = serde_json::from_str(text)
+                .map_err(|e| ServiceError::invalid("body", e.to_string()))?;
+            Ok(v.to_string())
+        }
+        ConfigKind::Bank => {
+            let b: BankConfig = crate::api::parse_document(text, Format::Json)
+                .map_err(|e| ServiceError::config("", e))?;
+            // Everything that can be checked without a robot (sizes, names, ranges); the
+            // sensor-dependent keys are checked when a run opens.
+            b.to_spec(usize::MAX, state.limits.max_models, &|f| f.to_owned())
+                .map_err(|e| ServiceError::config("", e))?;
+            serde_json::to_string(&b).map_err(|e| ServiceError::Internal(e.to_string()))
+        }
+    }
+}
+
+async fn create(
+    state: AppState,
+    kind: ConfigKind,
+    q: Result<Query<CreateQuery>, QueryRejection>,
+    b: Result<Bytes, BytesRejection>,
+) -> Result<Response, ServiceError> {
+    let q = query(q)?;
+    let b = body(b)?;
+    let id = q
+        .id
+        .unwrap_or_else(|| uuid::Uuid::new_v4().simple().to_string()[..12].to_owned());
+    check_id(&id)?;
+    let text = validate(kind, &b, &state)?;
+    let r = state.store.create_config(kind, &id, &text).await?;
+    with_etag(
+        StatusCode::CREATED,
+        &r,
+        Some(format!("/api/v1/{}s/{id}", kind.as_str())),
+    )
+}
+
+async fn list(
+    state: AppState,
+    kind: ConfigKind,
+    q: Result<Query<ListQuery>, QueryRejection>,
+) -> Result<Json<ConfigPage>, ServiceError> {
+    let q = query(q)?;
+    let limit = q.limit.unwrap_or(50);
+    if !(1..=500).contains(&limit) {
+        return Err(ServiceError::invalid("limit", format!("{limit}: allowed 1–500")));
+    }
+    let rows = state.store.list_configs(kind, q.after.as_deref(), limit).await?;
+    let items = rows.iter().map(document).collect::<Result<Vec<_>, _>>()?;
+    let next_after = (items.len() == limit as usize).then(|| items[items.len() - 1].id.clone());
+    Ok(Json(ConfigPage { items, next_after }))
+}
+
+async fn get(
+    state: AppState,
+    kind: ConfigKind,
+    id: String,
+    q: Result<Query<RevisionQuery>, QueryRejection>,
+) -> Result<Response, ServiceError> {
+    let q = query(q)?;
+    let r = state.store.get_config(kind, &id, q.revision).await?;
+    with_etag(StatusCode::OK, &r, None)
+}
+
+async fn update(
+    state: AppState,
+    kind: ConfigKind,
+    id: String,
+    headers: HeaderMap,
+    b: Result<Bytes, BytesRejection>,
+) -> Result<Response, ServiceError> {
+    let b = body(b)?;
+    let expected = if_match(&headers, &format!("{} '{id}'", kind.as_str()))?;
+    let text = validate(kind, &b, &state)?;
+    let r = state.store.update_config(kind, &id, expected, &text).await?;
+    with_etag(StatusCode::OK, &r, None)
+}
+
+async fn delete(
+    state: AppState,
+    kind: ConfigKind,
+    id: String,
+    headers: HeaderMap,
+) -> Result<StatusCode, ServiceError> {
+    let expected = if_match(&headers, &format!("{} '{id}'", kind.as_str()))?;
+    state.store.delete_config(kind, &id, expected).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// Creates a robot (body: a robot description in JSON, as `flexstate model` reads it).
+#[utoipa::path(post, path = "/api/v1/robots", params(CreateQuery), request_body(content = Object, description = "robot description"),
+    responses((status = 201, body = ConfigDocument), (status = 409, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
+pub async fn create_robot(
+    State(s): State<AppState>,
+    q: Result<Query<CreateQuery>, QueryRejection>,
+    b: Result<Bytes, BytesRejection>,
+) -> Result<Response, ServiceError> {
+    create(s, ConfigKind::Robot, q, b).await
+}
+
+/// Lists robots (latest revisions), by id.
+#[utoipa::path(get, path = "/api/v1/robots", params(ListQuery), responses((status = 200, body = ConfigPage)))]
+pub async fn list_robots(
+    State(s): State<AppState>,
+    q: Result<Query<ListQuery>, QueryRejection>,
+) -> Result<Json<ConfigPage>, ServiceError> {
+    list(s, ConfigKind::Robot, q).await
+}
+
+/// One robot revision.
+#[utoipa::path(get, path = "/api/v1/robots/{id}", params(("id" = String, Path), RevisionQuery),
+    responses((status = 200, body = ConfigDocument), (status = 404, body = Problem)))]
+pub async fn get_robot(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    q: Result<Query<RevisionQuery>, QueryRejection>,
+) -> Result<Response, ServiceError> {
+    get(s, ConfigKind::Robot, id, q).await
+}
+
+/// Adds a revision (If-Match: the ETag of the latest).
+#[utoipa::path(put, path = "/api/v1/robots/{id}", params(("id" = String, Path)), request_body(content = Object),
+    responses((status = 200, body = ConfigDocument), (status = 412, body = Problem), (status = 428, body = Problem)))]
+pub async fn update_robot(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    b: Result<Bytes, BytesRejection>,
+) -> Result<Response, ServiceError> {
+    update(s, ConfigKind::Robot, id, headers, b).await
+}
+
+/// Deletes a robot (its revisions stay for the runs that used them).
+#[utoipa::path(delete, path = "/api/v1/robots/{id}", params(("id" = String, Path)),
+    responses((status = 204), (status = 412, body = Problem), (status = 428, body = Problem)))]
+pub async fn delete_robot(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Result<StatusCode, ServiceError> {
+    delete(s, ConfigKind::Robot, id, headers).await
+}
+
+/// The robot's low-order model: the same JSON as `flexstate model --json`.
+#[utoipa::path(get, path = "/api/v1/robots/{id}/model", params(("id" = String, Path), ModelQuery),
+    responses((status = 200, description = "model report", body = Object), (status = 404, body = Problem)))]
+pub async fn robot_model(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    q: Result<Query<ModelQuery>, QueryRejection>,
+) -> Result<Json<serde_json::Value>, ServiceError> {
+    let q = query(q)?;
+    if let Some(r) = q.sample_rate_hz
+        && !(r.is_finite() && r > 0.0 && r <= 1e6)
+    {
+        return Err(ServiceError::invalid("sample_rate_hz", "allowed (0, 1e6]"));
+    }
+    let (_, robot) = s.robot(&id, q.revision).await?;
+    let report = tokio::task::spawn_blocking(move || {
+        ModelReport::build(&robot, q.sample_rate_hz).map(|(r, _)| r)
+    })
+    .await
+    .map_err(|e| ServiceError::Internal(e.to_string()))?
+    .map_err(|e| ServiceError::precondition(format!("robot '{id}'"), e.to_string()))?;
+    Ok(Json(serde_json::to_value(report).map_err(|e| ServiceError::Internal(e.to_string()))?))
+}
+
+/// Sensor placement for the robot: the same request keys and JSON as `flexstate placement
+/// --json`.
+#[utoipa::path(post, path = "/api/v1/robots/{id}/placement", params(("id" = String, Path)), request_body(content = Object, description = "placement request"),
+    responses((status = 200, description = "placement report", body = Object), (status = 422, body = Problem)))]
+pub async fn robot_placement(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    b: Result<Bytes, BytesRejection>,
+) -> Result<Json<serde_json::Value>, ServiceError> {
+    let b = body(b)?;
+    let text = std::str::from_utf8(&b).map_err(|_| ServiceError::invalid("body", "is not UTF-8"))?;
+    let request: PlacementRequest =
+        crate::api::parse_document(text, Format::Json).map_err(|e| ServiceError::config("", e))?;
+    let (_, robot) = s.robot(&id, None).await?;
+    let spec = request.to_spec(&robot).map_err(|e| ServiceError::config("", e))?;
+    let out = tokio::task::spawn_blocking(move || {
+        let (problem, report) = place(&robot, &spec)?;
+        PlacementOutput::build(&robot, &request, &spec, &problem, &report, request.sweep_points)
+    })
+    .await
+    .map_err(|e| ServiceError::Internal(e.to_string()))?
+    .map_err(|e| ServiceError::invalid("placement", e.to_string()))?;
+    Ok(Json(serde_json::to_value(out).map_err(|e| ServiceError::Internal(e.to_string()))?))
+}
+
+/// Creates a bank configuration.
+#[utoipa::path(post, path = "/api/v1/banks", params(CreateQuery), request_body = BankConfig,
+    responses((status = 201, body = ConfigDocument), (status = 409, body = Problem), (status = 422, body = Problem)))]
+pub async fn create_bank(
+    State(s): State<AppState>,
+    q: Result<Query<CreateQuery>, QueryRejection>,
+    b: Result<Bytes, BytesRejection>,
+) -> Result<Response, ServiceError> {
+    create(s, ConfigKind::Bank, q, b).await
+}
+
+/// Lists banks.
+#[utoipa::path(get, path = "/api/v1/banks", params(ListQuery), responses((status = 200, body = ConfigPage)))]
+pub async fn list_banks(
+    State(s): State<AppState>,
+    q: Result<Query<ListQuery>, QueryRejection>,
+) -> Result<Json<ConfigPage>, ServiceError> {
+    list(s, ConfigKind::Bank, q).await
+}
+
+/// One bank revision.
+#[utoipa::path(get, path = "/api/v1/banks/{id}", params(("id" = String, Path), RevisionQuery),
+    responses((status = 200, body = ConfigDocument), (status = 404, body = Problem)))]
+pub async fn get_bank(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    q: Result<Query<RevisionQuery>, QueryRejection>,
+) -> Result<Response, ServiceError> {
+    get(s, ConfigKind::Bank, id, q).await
+}
+
+/// Adds a bank revision (If-Match required).
+#[utoipa::path(put, path = "/api/v1/banks/{id}", params(("id" = String, Path)), request_body = BankConfig,
+    responses((status = 200, body = ConfigDocument), (status = 412, body = Problem), (status = 428, body = Problem)))]
+pub async fn update_bank(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    b: Result<Bytes, BytesRejection>,
+) -> Result<Response, ServiceError> {
+    update(s, ConfigKind::Bank, id, headers, b).await
+}
+
+/// Deletes a bank (If-Match required).
+#[utoipa::path(delete, path = "/api/v1/banks/{id}", params(("id" = String, Path)),
+    responses((status = 204), (status = 412, body = Problem), (status = 428, body = Problem)))]
+pub async fn delete_bank(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Result<StatusCode, ServiceError> {
+    delete(s, ConfigKind::Bank, id, headers).await
+}

@@ -1,0 +1,145 @@
+//! The REST interface (axum, under `/api/v1`; OpenAPI 3.1 at `/openapi.json`, generated
+//! from the handlers by utoipa): robots and banks as immutable revisions guarded by
+//! ETag/If-Match, the derived model and placement of a robot, runs with their samples,
+//! estimates, events, cycle analysis, CSV export and comparison; `/healthz`, `/readyz`
+//! and `/metrics`. Every error, extractor rejections included, is problem+json.
+
+mod configs;
+mod runs;
+
+use axum::Json;
+use axum::extract::{DefaultBodyLimit, State};
+use axum::http::{StatusCode, header};
+use axum::response::IntoResponse;
+use utoipa::OpenApi;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use crate::error::ServiceError;
+use crate::service::AppState;
+
+#[derive(OpenApi)]
+#[openapi(info(
+    title = "flexstate",
+    description = "Flexible-state estimation, payload identification and vibration-damping control for flexible robots. Live runs stream over gRPC (flexstate.v1.EstimationService); this API configures robots and banks and reads run history."
+))]
+struct ApiDoc;
+
+/// The router with its OpenAPI document.
+pub fn router(state: AppState) -> axum::Router {
+    let limit = state.limits.max_body_bytes;
+    let (router, api) = OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(healthz))
+        .routes(routes!(readyz))
+        .routes(routes!(metrics))
+        .routes(routes!(configs::create_robot, configs::list_robots))
+        .routes(routes!(
+            configs::get_robot,
+            configs::update_robot,
+            configs::delete_robot
+        ))
+        .routes(routes!(configs::robot_model))
+        .routes(routes!(configs::robot_placement))
+        .routes(routes!(configs::create_bank, configs::list_banks))
+        .routes(routes!(
+            configs::get_bank,
+            configs::update_bank,
+            configs::delete_bank
+        ))
+        .routes(routes!(runs::list_runs))
+        .routes(routes!(runs::compare_runs))
+        .routes(routes!(runs::get_run))
+        .routes(routes!(runs::run_samples))
+        .routes(routes!(runs::run_estimates))
+        .routes(routes!(runs::run_events))
+        .routes(routes!(runs::run_cycles))
+        .routes(routes!(runs::run_csv))
+        .with_state(state)
+        .split_for_parts();
+    let doc = api.to_pretty_json().unwrap_or_default();
+    router
+        .route(
+            "/openapi.json",
+            axum::routing::get(move || async move {
+                ([(header::CONTENT_TYPE, "application/json")], doc.clone())
+            }),
+        )
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(DefaultBodyLimit::max(limit))
+        .layer(tower_http::trace::TraceLayer::new_for_http())
+}
+
+async fn not_found(uri: axum::http::Uri) -> ServiceError {
+    ServiceError::NotFound {
+        what: "path",
+        id: uri.path().to_owned(),
+    }
+}
+
+async fn method_not_allowed(method: axum::http::Method, uri: axum::http::Uri) -> impl IntoResponse {
+    let p = crate::error::Problem {
+        kind: "about:blank".into(),
+        title: "Method Not Allowed".into(),
+        status: 405,
+        detail: format!("{method} is not allowed on {}", uri.path()),
+        field: None,
+        grpc_code: "Unimplemented".into(),
+    };
+    (
+        StatusCode::METHOD_NOT_ALLOWED,
+        [(header::CONTENT_TYPE, "application/problem+json")],
+        serde_json::to_string(&p).unwrap_or_default(),
+    )
+}
+
+/// Liveness: the process answers.
+#[utoipa::path(get, path = "/healthz", responses((status = 200, description = "alive")))]
+async fn healthz() -> Json<serde_json::Value> {
+    Json(serde_json::json!({"status": "ok"}))
+}
+
+/// Readiness: the database answers and the server is not shutting down.
+#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "ready"), (status = 503, body = crate::error::Problem)))]
+async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ServiceError> {
+    if *s.shutdown.borrow() {
+        return Err(ServiceError::Unavailable("shutting down".into()));
+    }
+    if !s.store.ping().await {
+        return Err(ServiceError::Unavailable("the database does not answer".into()));
+    }
+    Ok(Json(serde_json::json!({"status": "ready"})))
+}
+
+/// Prometheus metrics.
+#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text exposition", content_type = "text/plain")))]
+async fn metrics(State(s): State<AppState>) -> impl IntoResponse {
+    (
+        [(
+            header::CONTENT_TYPE,
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+        )],
+        s.metrics.render(),
+    )
+}
+
+/// The body as bytes, with the size limit as problem+json.
+pub(crate) fn body(
+    b: Result<axum::body::Bytes, axum::extract::rejection::BytesRejection>,
+) -> Result<axum::body::Bytes, ServiceError> {
+    b.map_err(|e| {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            ServiceError::exhausted("body", "the request body is larger than the server accepts")
+        } else {
+            ServiceError::invalid("body", e.body_text())
+        }
+    })
+}
+
+/// A query string, its errors as problem+json.
+pub(crate) fn query<T>(
+    q: Result<axum::extract::Query<T>, axum::extract::rejection::QueryRejection>,
+) -> Result<T, ServiceError> {
+    q.map(|q| q.0)
+        .map_err(|e| ServiceError::invalid("query", e.body_text()))
+}

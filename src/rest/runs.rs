@@ -1,0 +1,403 @@
+//! `/api/v1/runs`: the run history. List and filter, one run, its samples and estimates
+//! over a seq range with decimation, its events, its cycle analysis (moves with motion
+//! time, settle time, residual vibration and payload), CSV export, and two runs compared.
+
+use std::fmt::Write as _;
+
+use axum::Json;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Path, Query, State};
+use axum::http::header;
+use axum::response::IntoResponse;
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+
+use super::query;
+use crate::error::{Problem, ServiceError};
+use crate::service::AppState;
+use crate::service::finalize::{Summary, analyse_stored, tip_sensor};
+use crate::store::codec::{EstimateRecord, FLAG_DEGRADED, FLAG_TIME_GAP, SampleRecord};
+use crate::store::{EventRow, MoveRow, RunFilter, RunRow};
+
+/// Most rows one samples/estimates request returns.
+const MAX_ROWS: usize = 200_000;
+
+/// Filters of the run list.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct RunsQuery {
+    /// Only this robot.
+    pub robot_id: Option<String>,
+    /// `open`, `finished` or `interrupted`.
+    pub status: Option<String>,
+    /// Label contains this text.
+    pub label: Option<String>,
+    /// Started at or after (ms since the Unix epoch).
+    pub from_ms: Option<i64>,
+    /// Started before (ms).
+    pub to_ms: Option<i64>,
+    /// Page size 1–500 (default 50).
+    pub limit: Option<u32>,
+    /// Runs to skip.
+    pub offset: Option<u64>,
+}
+
+/// A page of runs.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct RunPage {
+    /// Newest first.
+    pub items: Vec<RunRow>,
+}
+
+/// A seq range with decimation.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct RangeQuery {
+    /// First seq (default 0).
+    pub from_seq: Option<u64>,
+    /// Last seq, inclusive (default the end).
+    pub to_seq: Option<u64>,
+    /// Keep every k-th row (default 1).
+    pub every: Option<u64>,
+}
+
+/// Samples of a run.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SamplesPage {
+    /// Sensor ids, the order of `accelerations_m_s2`.
+    pub sensor_layout: Vec<String>,
+    /// The samples.
+    pub samples: Vec<SampleJson>,
+}
+
+/// One sample.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SampleJson {
+    /// seq.
+    pub seq: u64,
+    /// Client time, ns.
+    pub t_ns: i64,
+    /// Drive displacement, m.
+    pub drive_position_m: f64,
+    /// Setpoint, m, if sent.
+    pub setpoint_m: Option<f64>,
+    /// Sensor readings.
+    pub accelerations_m_s2: Vec<f64>,
+}
+
+/// Estimates of a run.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct EstimatesPage {
+    /// The estimates.
+    pub estimates: Vec<EstimateJson>,
+}
+
+/// One estimate.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct EstimateJson {
+    /// seq.
+    pub seq: u64,
+    /// Modal state.
+    pub state: Vec<f64>,
+    /// Tip position, m.
+    pub tip_position_m: f64,
+    /// Tip velocity, m/s.
+    pub tip_velocity_m_s: f64,
+    /// Payload, kg (null for a bank over another parameter).
+    pub payload_kg: Option<f64>,
+    /// Payload spread, kg.
+    pub payload_spread_kg: Option<f64>,
+    /// Selected candidate.
+    pub selected: u32,
+    /// Drive command, m.
+    pub command_m: f64,
+    /// Flag names (`warming_up`, `low_excitation`, `at_grid_edge`, `degraded`, `time_gap`).
+    pub flags: Vec<&'static str>,
+}
+
+/// The cycle analysis of a run.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct CyclesReport {
+    /// Summary.
+    pub summary: Summary,
+    /// Moves.
+    pub moves: Vec<MoveRow>,
+}
+
+/// Two runs side by side.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Comparison {
+    /// Run a.
+    pub a: CompareSide,
+    /// Run b.
+    pub b: CompareSide,
+    /// b − a of the mean cycle time, s.
+    pub cycle_time_delta_s: Option<f64>,
+    /// b − a of the residual vibration RMS, m/s².
+    pub residual_vibration_delta_m_s2: f64,
+}
+
+/// One side of a comparison.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct CompareSide {
+    /// The run.
+    pub run: RunRow,
+    /// Its summary.
+    pub summary: Summary,
+    /// Its moves.
+    pub moves: Vec<MoveRow>,
+}
+
+/// Query of a comparison.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct CompareQuery {
+    /// First run id.
+    pub a: String,
+    /// Second run id.
+    pub b: String,
+}
+
+fn range(q: &RangeQuery) -> Result<(u64, u64, usize), ServiceError> {
+    let from = q.from_seq.unwrap_or(0);
+    let to = q.to_seq.unwrap_or(u64::MAX);
+    if to < from {
+        return Err(ServiceError::invalid("to_seq", "must be ≥ from_seq"));
+    }
+    let every = q.every.unwrap_or(1);
+    if every == 0 {
+        return Err(ServiceError::invalid("every", "must be ≥ 1"));
+    }
+    Ok((from, to, usize::try_from(every).unwrap_or(usize::MAX)))
+}
+
+fn too_many(n: usize) -> ServiceError {
+    ServiceError::exhausted(
+        "range",
+        format!("{n} rows; at most {MAX_ROWS} per request: narrow from_seq/to_seq or raise every"),
+    )
+}
+
+/// Runs, newest first.
+#[utoipa::path(get, path = "/api/v1/runs", params(RunsQuery), responses((status = 200, body = RunPage), (status = 422, body = Problem)))]
+pub async fn list_runs(
+    State(s): State<AppState>,
+    q: Result<Query<RunsQuery>, QueryRejection>,
+) -> Result<Json<RunPage>, ServiceError> {
+    let q = query(q)?;
+    let limit = q.limit.unwrap_or(50);
+    if !(1..=500).contains(&limit) {
+        return Err(ServiceError::invalid("limit", format!("{limit}: allowed 1–500")));
+    }
+    if let Some(st) = &q.status
+        && !["open", "finished", "interrupted"].contains(&st.as_str())
+    {
+        return Err(ServiceError::invalid("status", "open, finished or interrupted"));
+    }
+    let items = s
+        .store
+        .list_runs(&RunFilter {
+            robot_id: q.robot_id,
+            status: q.status,
+            label: q.label,
+            from_ms: q.from_ms,
+            to_ms: q.to_ms,
+            limit,
+            offset: q.offset.unwrap_or(0),
+        })
+        .await?;
+    Ok(Json(RunPage { items }))
+}
+
+/// One run.
+#[utoipa::path(get, path = "/api/v1/runs/{id}", params(("id" = String, Path)), responses((status = 200, body = RunRow), (status = 404, body = Problem)))]
+pub async fn get_run(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<RunRow>, ServiceError> {
+    Ok(Json(s.store.get_run(&id).await?))
+}
+
+fn sample_json(r: SampleRecord) -> SampleJson {
+    SampleJson {
+        seq: r.seq,
+        t_ns: r.t_ns,
+        drive_position_m: r.drive_position_m,
+        setpoint_m: r.setpoint_m,
+        accelerations_m_s2: r.accelerations_m_s2,
+    }
+}
+
+fn flag_names(f: u32) -> Vec<&'static str> {
+    use crate::store::codec::{FLAG_AT_GRID_EDGE, FLAG_LOW_EXCITATION, FLAG_WARMING_UP};
+    [
+        (FLAG_WARMING_UP, "warming_up"),
+        (FLAG_LOW_EXCITATION, "low_excitation"),
+        (FLAG_AT_GRID_EDGE, "at_grid_edge"),
+        (FLAG_DEGRADED, "degraded"),
+        (FLAG_TIME_GAP, "time_gap"),
+    ]
+    .iter()
+    .filter(|(b, _)| f & b != 0)
+    .map(|(_, n)| *n)
+    .collect()
+}
+
+fn estimate_json(e: EstimateRecord) -> EstimateJson {
+    EstimateJson {
+        seq: e.seq,
+        flags: flag_names(e.flags),
+        state: e.state,
+        tip_position_m: e.tip_position_m,
+        tip_velocity_m_s: e.tip_velocity_m_s,
+        payload_kg: Some(e.payload_kg).filter(|v| v.is_finite()),
+        payload_spread_kg: Some(e.payload_spread_kg).filter(|v| v.is_finite()),
+        selected: e.selected,
+        command_m: e.command_m,
+    }
+}
+
+/// Stored samples over a seq range, every k-th.
+#[utoipa::path(get, path = "/api/v1/runs/{id}/samples", params(("id" = String, Path), RangeQuery),
+    responses((status = 200, body = SamplesPage), (status = 404, body = Problem), (status = 413, body = Problem)))]
+pub async fn run_samples(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    q: Result<Query<RangeQuery>, QueryRejection>,
+) -> Result<Json<SamplesPage>, ServiceError> {
+    let (from, to, every) = range(&query(q)?)?;
+    let run = s.store.get_run(&id).await?;
+    let rows = s.store.samples(&run, from, to).await?;
+    let n = rows.len().div_ceil(every);
+    if n > MAX_ROWS {
+        return Err(too_many(n));
+    }
+    Ok(Json(SamplesPage {
+        sensor_layout: run.sensor_layout.clone(),
+        samples: rows.into_iter().step_by(every).map(sample_json).collect(),
+    }))
+}
+
+/// Stored estimates over a seq range, every k-th.
+#[utoipa::path(get, path = "/api/v1/runs/{id}/estimates", params(("id" = String, Path), RangeQuery),
+    responses((status = 200, body = EstimatesPage), (status = 404, body = Problem)))]
+pub async fn run_estimates(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    q: Result<Query<RangeQuery>, QueryRejection>,
+) -> Result<Json<EstimatesPage>, ServiceError> {
+    let (from, to, every) = range(&query(q)?)?;
+    let run = s.store.get_run(&id).await?;
+    let rows = s.store.estimates(&run, from, to).await?;
+    let n = rows.len().div_ceil(every);
+    if n > MAX_ROWS {
+        return Err(too_many(n));
+    }
+    Ok(Json(EstimatesPage {
+        estimates: rows.into_iter().step_by(every).map(estimate_json).collect(),
+    }))
+}
+
+/// Events of a run.
+#[utoipa::path(get, path = "/api/v1/runs/{id}/events", params(("id" = String, Path)), responses((status = 200, body = [EventRow]), (status = 404, body = Problem)))]
+pub async fn run_events(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Vec<EventRow>>, ServiceError> {
+    s.store.get_run(&id).await?;
+    Ok(Json(s.store.events(&id).await?))
+}
+
+async fn cycles_of(s: &AppState, run: &RunRow) -> Result<(Summary, Vec<MoveRow>), ServiceError> {
+    let (_, robot) = s.robot(&run.robot_id, Some(run.robot_revision)).await?;
+    analyse_stored(&s.store, run, tip_sensor(run, &robot)).await
+}
+
+/// Cycle analysis: moves segmented from the setpoint (or the drive position when the cell
+/// sent no setpoint), each with motion time, §6.6.1 settle time, peak and RMS residual
+/// vibration and the payload at its end.
+#[utoipa::path(get, path = "/api/v1/runs/{id}/cycles", params(("id" = String, Path)), responses((status = 200, body = CyclesReport), (status = 404, body = Problem)))]
+pub async fn run_cycles(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<CyclesReport>, ServiceError> {
+    let run = s.store.get_run(&id).await?;
+    let (summary, moves) = cycles_of(&s, &run).await?;
+    Ok(Json(CyclesReport { summary, moves }))
+}
+
+/// Samples and estimates as CSV, one row per sample.
+#[utoipa::path(get, path = "/api/v1/runs/{id}/export.csv", params(("id" = String, Path), RangeQuery),
+    responses((status = 200, description = "CSV", content_type = "text/csv"), (status = 404, body = Problem)))]
+pub async fn run_csv(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    q: Result<Query<RangeQuery>, QueryRejection>,
+) -> Result<impl IntoResponse, ServiceError> {
+    let (from, to, every) = range(&query(q)?)?;
+    let run = s.store.get_run(&id).await?;
+    let samples = s.store.samples(&run, from, to).await?;
+    let estimates = s.store.estimates(&run, from, to).await?;
+    let mut out = String::from("seq,t_ns,drive_position_m,setpoint_m");
+    for id in &run.sensor_layout {
+        let _ = write!(out, ",acc_{}_m_s2", id.replace([',', '"', '\n'], "_"));
+    }
+    out.push_str(",tip_position_m,tip_velocity_m_s,payload_kg,selected,command_m,flags\n");
+    for (smp, est) in samples.iter().zip(&estimates).step_by(every) {
+        let _ = write!(
+            out,
+            "{},{},{},{}",
+            smp.seq,
+            smp.t_ns,
+            smp.drive_position_m,
+            smp.setpoint_m.map(|v| v.to_string()).unwrap_or_default()
+        );
+        for a in &smp.accelerations_m_s2 {
+            let _ = write!(out, ",{a}");
+        }
+        let _ = writeln!(
+            out,
+            ",{},{},{},{},{},{}",
+            est.tip_position_m,
+            est.tip_velocity_m_s,
+            if est.payload_kg.is_finite() { est.payload_kg.to_string() } else { String::new() },
+            est.selected,
+            est.command_m,
+            flag_names(est.flags).join("|")
+        );
+    }
+    Ok((
+        [
+            (header::CONTENT_TYPE, "text/csv; charset=utf-8".to_owned()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"run-{}.csv\"", run.id),
+            ),
+        ],
+        out,
+    ))
+}
+
+/// Two runs side by side: summaries, moves and the differences.
+#[utoipa::path(get, path = "/api/v1/runs/compare", params(CompareQuery), responses((status = 200, body = Comparison), (status = 404, body = Problem)))]
+pub async fn compare_runs(
+    State(s): State<AppState>,
+    q: Result<Query<CompareQuery>, QueryRejection>,
+) -> Result<Json<Comparison>, ServiceError> {
+    let q = query(q)?;
+    let mut sides = Vec::with_capacity(2);
+    for id in [&q.a, &q.b] {
+        let run = s.store.get_run(id).await?;
+        let (summary, moves) = cycles_of(&s, &run).await?;
+        sides.push(CompareSide { run, summary, moves });
+    }
+    let b = sides.pop().ok_or_else(|| ServiceError::Internal("compare".into()))?;
+    let a = sides.pop().ok_or_else(|| ServiceError::Internal("compare".into()))?;
+    Ok(Json(Comparison {
+        cycle_time_delta_s: a.summary.cycle_time_s.zip(b.summary.cycle_time_s).map(|(x, y)| y - x),
+        residual_vibration_delta_m_s2: b.summary.residual_vibration_rms_m_s2
+            - a.summary.residual_vibration_rms_m_s2,
+        a,
+        b,
+    }))
+}

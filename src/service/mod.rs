@@ -1,0 +1,147 @@
+//! The running service's shared state and the pieces of a run: [`session`] (one run's
+//! bank thread) and [`finalize`] (cycle analysis and summary when a run ends). The stream
+//! itself is `crate::grpc::run`; REST lives in `crate::rest`.
+
+pub mod finalize;
+pub mod session;
+
+use std::collections::HashSet;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use flexstate_core::model::Robot;
+use tokio::sync::watch;
+
+use crate::api::bank::BankConfig;
+use crate::api::{Format, parse_robot};
+use crate::error::ServiceError;
+use crate::metrics::Metrics;
+use crate::store::writer::WriterHandle;
+use crate::store::{ConfigKind, ConfigRevision, Store};
+
+/// Limits of one server.
+#[derive(Debug, Clone)]
+pub struct Limits {
+    /// Open runs at once.
+    pub max_runs: usize,
+    /// Candidates in one bank.
+    pub max_models: usize,
+    /// A stream with no frame for this long is ended (and the run interrupted).
+    pub idle_timeout: Duration,
+    /// Longest run.
+    pub max_run_duration: Duration,
+    /// Commit what a paused client sent after this long.
+    pub flush_after: Duration,
+    /// Samples per stored chunk (at most).
+    pub chunk_samples: usize,
+    /// Unsent estimates kept for a slow client before the oldest are dropped.
+    pub coalesce_limit: usize,
+    /// Estimates dropped in a row before the stream ends with RESOURCE_EXHAUSTED.
+    pub drop_limit: u64,
+    /// Largest REST body, bytes.
+    pub max_body_bytes: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_runs: 256,
+            max_models: 20_000,
+            idle_timeout: Duration::from_secs(30),
+            max_run_duration: Duration::from_secs(24 * 3600),
+            flush_after: Duration::from_millis(50),
+            chunk_samples: 100,
+            coalesce_limit: 2_000,
+            drop_limit: 30_000,
+            max_body_bytes: 1 << 20,
+        }
+    }
+}
+
+/// What every request handler shares.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    /// The store.
+    pub store: Store,
+    /// The store writer.
+    pub writer: WriterHandle,
+    /// Metrics.
+    pub metrics: Arc<Metrics>,
+    /// Limits.
+    pub limits: Arc<Limits>,
+    /// Runs with a stream attached.
+    pub active: Arc<Mutex<HashSet<String>>>,
+    /// Becomes true when the server starts shutting down.
+    pub shutdown: watch::Receiver<bool>,
+}
+
+/// A run's claim on its id; released on drop.
+#[derive(Debug)]
+pub struct ActiveRun {
+    id: String,
+    set: Arc<Mutex<HashSet<String>>>,
+    metrics: Arc<Metrics>,
+}
+
+impl Drop for ActiveRun {
+    fn drop(&mut self) {
+        if let Ok(mut s) = self.set.lock() {
+            s.remove(&self.id);
+        }
+        self.metrics.active_runs.dec();
+    }
+}
+
+impl AppState {
+    /// Claims run `id` for a stream: RESOURCE_EXHAUSTED at the run limit,
+    /// FAILED_PRECONDITION if another stream has it.
+    pub fn claim(&self, id: &str) -> Result<ActiveRun, ServiceError> {
+        let mut s = self
+            .active
+            .lock()
+            .map_err(|_| ServiceError::Internal("run registry poisoned".into()))?;
+        if s.contains(id) {
+            return Err(ServiceError::precondition(
+                format!("run {id}"),
+                "another stream is attached to it; resume after that stream ends (its idle timeout)",
+            ));
+        }
+        if s.len() >= self.limits.max_runs {
+            return Err(ServiceError::exhausted(
+                "runs",
+                format!("{} runs are open; this server takes at most {}", s.len(), self.limits.max_runs),
+            ));
+        }
+        s.insert(id.to_owned());
+        self.metrics.active_runs.inc();
+        Ok(ActiveRun {
+            id: id.to_owned(),
+            set: self.active.clone(),
+            metrics: self.metrics.clone(),
+        })
+    }
+
+    /// Loads and validates a stored robot revision.
+    pub async fn robot(
+        &self,
+        id: &str,
+        revision: Option<u64>,
+    ) -> Result<(ConfigRevision, Robot), ServiceError> {
+        let rev = self.store.get_config(ConfigKind::Robot, id, revision).await?;
+        let robot = parse_robot(&rev.body, Format::Json)
+            .map_err(|e| ServiceError::Internal(format!("stored robot {id}: {e}")))?;
+        Ok((rev, robot))
+    }
+
+    /// Loads a stored bank revision.
+    pub async fn bank(
+        &self,
+        id: &str,
+        revision: Option<u64>,
+    ) -> Result<(ConfigRevision, BankConfig), ServiceError> {
+        let rev = self.store.get_config(ConfigKind::Bank, id, revision).await?;
+        let bank: BankConfig = serde_json::from_str(&rev.body)
+            .map_err(|e| ServiceError::Internal(format!("stored bank {id}: {e}")))?;
+        Ok((rev, bank))
+    }
+}

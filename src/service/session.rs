@@ -1,0 +1,524 @@
+//! One run on its own thread: validates every frame against the run's layout and sequence,
+//! steps the bank per sample, computes the drive command, answers with estimates (every
+//! k-th sample) and hands the samples and estimates to the store writer in chunks.
+//!
+//! The thread is plain synchronous code between two bounded channels: the stream's reader
+//! task feeds it, and it pushes estimates into the stream's outbound channel with
+//! `try_send`. A slow reader never makes it wait or buffer without limit: unsent estimates
+//! coalesce (the oldest go first) up to a bound, past which the run ends with
+//! RESOURCE_EXHAUSTED. The bank step allocates nothing; building the reply does (prost).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use flexstate_core::estimate::bank::{Bank, BankEstimate};
+use tokio::sync::{mpsc, watch};
+
+use crate::error::ServiceError;
+use crate::grpc::proto;
+use crate::metrics::Metrics;
+use crate::store::EventRow;
+use crate::store::codec::{self, EstimateHead, SampleRecord};
+use crate::store::writer::{ChunkWrite, Durable, WriterHandle};
+
+/// Most samples in one `Samples` frame.
+pub const MAX_BATCH_SAMPLES: usize = 10_000;
+
+/// What the reader task hands the run thread.
+#[derive(Debug)]
+pub enum Inbound {
+    /// A batch of samples.
+    Samples(proto::Samples),
+    /// An event.
+    Event(proto::Event),
+    /// The client paused: commit what is pending.
+    Flush,
+}
+
+/// The fixed settings of a run.
+#[derive(Debug, Clone)]
+pub struct SessionSettings {
+    /// Run id.
+    pub run_id: Arc<str>,
+    /// Hz.
+    pub sample_rate_hz: f64,
+    /// Sensor ids, in sample order.
+    pub sensor_ids: Vec<String>,
+    /// Send every k-th estimate (≥ 1).
+    pub reply_every: u64,
+    /// Include the candidate weights.
+    pub report_weights: bool,
+    /// Samples per stored chunk.
+    pub chunk_samples: usize,
+    /// Unsent estimates kept before the oldest are dropped.
+    pub coalesce_limit: usize,
+    /// Estimates dropped in a row before the run ends with RESOURCE_EXHAUSTED.
+    pub drop_limit: u64,
+    /// Samples before the weights mean anything (one score time constant).
+    pub warmup_samples: u64,
+    /// A sample at most this many seqs behind the last accepted one is a resent
+    /// duplicate; farther back the frame is refused (seq going backwards).
+    pub resend_window: u64,
+}
+
+/// Where a run stands when its thread ends.
+#[derive(Debug, Default)]
+pub struct SessionEnd {
+    /// Highest seq accepted (and handed to the writer).
+    pub last_seq: Option<u64>,
+    /// The error that ended it, if any.
+    pub error: Option<ServiceError>,
+}
+
+/// One run's state.
+pub struct Session {
+    s: SessionSettings,
+    bank: Bank,
+    est: BankEstimate,
+    scheduled: bool,
+    payload_axis: Option<usize>,
+    last_seq: Option<u64>,
+    last_t_ns: Option<i64>,
+    stepped: u64,
+    gap_pending: bool,
+    // Chunk being filled.
+    chunk_first: u64,
+    chunk_count: u32,
+    chunk_samples: Vec<u8>,
+    chunk_estimates: Vec<u8>,
+    chunk_events: Vec<EventRow>,
+    duplicates: u64,
+    time_gaps: u64,
+    // Estimates not sent yet.
+    pending: Vec<proto::Estimate>,
+    dropped_in_a_row: u64,
+    outbound: mpsc::Sender<Result<proto::ServerFrame, tonic::Status>>,
+    writer: WriterHandle,
+    durable: Arc<watch::Sender<Durable>>,
+    metrics: Arc<Metrics>,
+}
+
+impl Session {
+    /// A session over a built bank.
+    pub fn new(
+        s: SessionSettings,
+        bank: Bank,
+        outbound: mpsc::Sender<Result<proto::ServerFrame, tonic::Status>>,
+        writer: WriterHandle,
+        durable: Arc<watch::Sender<Durable>>,
+        metrics: Arc<Metrics>,
+    ) -> Self {
+        let est = bank.new_estimate();
+        let p = s.sensor_ids.len();
+        let n = est.state.len();
+        let cap = s.chunk_samples;
+        Self {
+            scheduled: bank.closed_loop_radius().is_some(),
+            payload_axis: bank.payload_axis(),
+            bank,
+            est,
+            last_seq: None,
+            last_t_ns: None,
+            stepped: 0,
+            gap_pending: false,
+            chunk_first: 0,
+            chunk_count: 0,
+            chunk_samples: Vec::with_capacity(cap * codec::sample_stride(p)),
+            chunk_estimates: Vec::with_capacity(cap * codec::estimate_stride(n)),
+            chunk_events: Vec::new(),
+            duplicates: 0,
+            time_gaps: 0,
+            pending: Vec::new(),
+            dropped_in_a_row: 0,
+            outbound,
+            writer,
+            durable,
+            metrics,
+            s,
+        }
+    }
+
+    /// Steps the bank through stored samples (a resumed run) without answering or storing.
+    pub fn replay(&mut self, samples: &[SampleRecord]) -> Result<(), ServiceError> {
+        for r in samples {
+            self.step(r.drive_position_m, &r.accelerations_m_s2)?;
+            self.last_seq = Some(r.seq);
+            self.last_t_ns = Some(r.t_ns);
+        }
+        Ok(())
+    }
+
+    /// Runs the session until the reader closes the channel or a frame is refused, then
+    /// commits what was accepted.
+    pub fn run(mut self, mut rx: mpsc::Receiver<Inbound>) -> SessionEnd {
+        let mut error = None;
+        while let Some(msg) = rx.blocking_recv() {
+            let r = match msg {
+                Inbound::Samples(b) => self.samples(b),
+                Inbound::Event(e) => self.event(e),
+                Inbound::Flush => self.flush(),
+            };
+            if let Err(e) = r {
+                error = Some(e);
+                break;
+            }
+        }
+        if let Err(e) = self.flush() {
+            error.get_or_insert(e);
+        }
+        // Whatever could not be sent is superseded by the final frames.
+        SessionEnd {
+            last_seq: self.last_seq,
+            error,
+        }
+    }
+
+    fn step(&mut self, u: f64, y: &[f64]) -> Result<(), ServiceError> {
+        self.bank
+            .step(u, y, &mut self.est)
+            .map_err(|e| ServiceError::invalid("samples", e.to_string()))?;
+        self.stepped += 1;
+        if self.est.regrid_suggested {
+            // A moving bank: rebuild the grid around the estimate (blocks this run's
+            // thread only, for the time of one bank build).
+            self.bank = self
+                .bank
+                .recentred(&self.est)
+                .map_err(|e| ServiceError::Internal(format!("re-centring the bank: {e}")))?;
+        }
+        Ok(())
+    }
+
+    fn validate(&self, b: &proto::Samples) -> Result<(), ServiceError> {
+        let p = self.s.sensor_ids.len();
+        if b.samples.len() > MAX_BATCH_SAMPLES {
+            self.metrics.reject("batch_too_large");
+            return Err(ServiceError::exhausted(
+                "samples.samples",
+                format!(
+                    "{} samples in one frame; at most {MAX_BATCH_SAMPLES}",
+                    b.samples.len()
+                ),
+            ));
+        }
+        if let Some(l) = self.last_seq
+            && !b.samples.is_empty()
+            && b.first_seq <= l
+            && l - b.first_seq >= self.s.resend_window
+        {
+            self.metrics.reject("seq_backwards");
+            return Err(ServiceError::invalid(
+                "samples.first_seq",
+                format!(
+                    "{} is {} behind the last accepted seq {l}; a resend covers at most the last {} samples",
+                    b.first_seq,
+                    l - b.first_seq,
+                    self.s.resend_window
+                ),
+            ));
+        }
+        for (i, s) in b.samples.iter().enumerate() {
+            let f = |name: &str| format!("samples.samples[{i}].{name}");
+            if s.seq != b.first_seq.wrapping_add(i as u64) {
+                self.metrics.reject("seq_not_consecutive");
+                return Err(ServiceError::invalid(
+                    f("seq"),
+                    format!(
+                        "is {}; the batch starts at first_seq {} so this sample must be {}",
+                        s.seq,
+                        b.first_seq,
+                        b.first_seq.wrapping_add(i as u64)
+                    ),
+                ));
+            }
+            if s.accelerations_m_s2.len() != p {
+                self.metrics.reject("sensor_count");
+                return Err(ServiceError::invalid(
+                    f("accelerations_m_s2"),
+                    format!(
+                        "{} values; the run's layout has {p} sensors ({})",
+                        s.accelerations_m_s2.len(),
+                        self.s.sensor_ids.join(", ")
+                    ),
+                ));
+            }
+            if !s.drive_position_m.is_finite() {
+                self.metrics.reject("not_finite");
+                return Err(ServiceError::invalid(
+                    f("drive_position_m"),
+                    "must be finite",
+                ));
+            }
+            if let Some(k) = s.accelerations_m_s2.iter().position(|a| !a.is_finite()) {
+                self.metrics.reject("not_finite");
+                return Err(ServiceError::invalid(
+                    format!("samples.samples[{i}].accelerations_m_s2[{k}]"),
+                    format!("sensor '{}' must be finite", self.s.sensor_ids[k]),
+                ));
+            }
+            if s.setpoint_m.is_some_and(|v| !v.is_finite()) {
+                self.metrics.reject("not_finite");
+                return Err(ServiceError::invalid(f("setpoint_m"), "must be finite"));
+            }
+        }
+        Ok(())
+    }
+
+    fn samples(&mut self, b: proto::Samples) -> Result<(), ServiceError> {
+        // The whole frame is checked before any of it is used: a refused frame changes
+        // nothing.
+        self.validate(&b)?;
+        let period_ns = 1e9 / self.s.sample_rate_hz;
+        for smp in &b.samples {
+            if let Some(l) = self.last_seq
+                && smp.seq <= l
+            {
+                // A resent sample (after a reconnect): already have it.
+                self.duplicates += 1;
+                self.metrics.duplicates.inc();
+                continue;
+            }
+            let mut flags = 0;
+            if let (Some(l), Some(t)) = (self.last_seq, self.last_t_ns) {
+                let steps = (smp.seq - l) as f64;
+                let dt = smp.t_ns.saturating_sub(t) as f64;
+                if smp.seq > l + 1 {
+                    // Missing samples: the bank steps once, it never integrates the gap.
+                    self.gap_pending = true;
+                }
+                if dt <= 0.0 || (dt - steps * period_ns).abs() > 0.5 * period_ns {
+                    flags |= codec::FLAG_TIME_GAP;
+                    self.time_gaps += 1;
+                    self.metrics.reject("time_gap_flagged");
+                }
+            }
+            let started = Instant::now();
+            self.step(smp.drive_position_m, &smp.accelerations_m_s2)?;
+            let r = smp.setpoint_m.unwrap_or(smp.drive_position_m);
+            let command = if self.scheduled {
+                self.bank.command(r, &self.est.weights).unwrap_or(r)
+            } else {
+                r
+            };
+            self.metrics
+                .step_seconds
+                .observe(started.elapsed().as_secs_f64());
+            self.metrics.samples.inc();
+            if self.stepped <= self.s.warmup_samples {
+                flags |= codec::FLAG_WARMING_UP;
+            }
+            if self.est.low_excitation {
+                flags |= codec::FLAG_LOW_EXCITATION;
+            }
+            if self.est.at_grid_edge {
+                flags |= codec::FLAG_AT_GRID_EDGE;
+            }
+            if self.est.excluded_sensor.is_some() || self.gap_pending {
+                flags |= codec::FLAG_DEGRADED;
+            }
+            self.gap_pending = false;
+            if let Some(k) = self.est.excluded_sensor {
+                flags |= ((k as u32) + 1) << 16;
+            }
+            let (payload, spread) = match self.payload_axis {
+                Some(a) => (self.est.parameters[a], self.est.spread[a]),
+                None => (f64::NAN, f64::NAN),
+            };
+            let head = EstimateHead {
+                seq: smp.seq,
+                tip_position_m: self.est.tip_position_m,
+                tip_velocity_m_s: self.est.tip_velocity_m_s,
+                payload_kg: payload,
+                payload_spread_kg: spread,
+                command_m: command,
+                selected: self.est.selected as u32,
+                flags,
+            };
+            if self.chunk_count == 0 {
+                self.chunk_first = smp.seq;
+            }
+            codec::put_sample(
+                &mut self.chunk_samples,
+                smp.seq,
+                smp.t_ns,
+                smp.drive_position_m,
+                smp.setpoint_m,
+                &smp.accelerations_m_s2,
+            );
+            codec::put_estimate(&mut self.chunk_estimates, &head, self.est.state.as_slice());
+            self.chunk_count += 1;
+            self.last_seq = Some(smp.seq);
+            self.last_t_ns = Some(smp.t_ns);
+            if smp.seq % self.s.reply_every == 0 {
+                self.pending.push(self.reply(&head));
+            }
+            if self.chunk_count as usize >= self.s.chunk_samples {
+                self.flush()?;
+            }
+        }
+        self.send_pending()
+    }
+
+    fn reply(&self, h: &EstimateHead) -> proto::Estimate {
+        let f = h.flags;
+        proto::Estimate {
+            seq: h.seq,
+            state: self.est.state.as_slice().to_vec(),
+            tip_position_m: h.tip_position_m,
+            tip_velocity_m_s: h.tip_velocity_m_s,
+            payload_kg: h.payload_kg,
+            payload_spread_kg: h.payload_spread_kg,
+            weights: if self.s.report_weights {
+                self.est.weights.as_slice().to_vec()
+            } else {
+                Vec::new()
+            },
+            selected: h.selected,
+            command_m: h.command_m,
+            flags: Some(proto::EstimateFlags {
+                warming_up: f & codec::FLAG_WARMING_UP != 0,
+                low_excitation: f & codec::FLAG_LOW_EXCITATION != 0,
+                at_grid_edge: f & codec::FLAG_AT_GRID_EDGE != 0,
+                excluded_sensor: self
+                    .est
+                    .excluded_sensor
+                    .map(|k| self.s.sensor_ids[k].clone())
+                    .unwrap_or_default(),
+                degraded: f & codec::FLAG_DEGRADED != 0,
+                time_gap: f & codec::FLAG_TIME_GAP != 0,
+            }),
+        }
+    }
+
+    fn send_pending(&mut self) -> Result<(), ServiceError> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let frame = proto::ServerFrame {
+            frame: Some(proto::server_frame::Frame::Estimates(proto::Estimates {
+                estimates: std::mem::take(&mut self.pending),
+            })),
+        };
+        match self.outbound.try_send(Ok(frame)) {
+            Ok(()) => {
+                self.dropped_in_a_row = 0;
+                Ok(())
+            }
+            Err(mpsc::error::TrySendError::Full(Ok(proto::ServerFrame {
+                frame: Some(proto::server_frame::Frame::Estimates(e)),
+            }))) => {
+                self.pending = e.estimates;
+                if self.pending.len() > self.s.coalesce_limit {
+                    let drop = self.pending.len() - self.s.coalesce_limit;
+                    self.pending.drain(..drop);
+                    self.dropped_in_a_row += drop as u64;
+                    self.metrics.estimates_coalesced.inc_by(drop as u64);
+                }
+                if self.dropped_in_a_row > self.s.drop_limit {
+                    self.metrics.reject("slow_client");
+                    return Err(ServiceError::exhausted(
+                        "estimates",
+                        format!(
+                            "the client read no estimate while {} were produced; it must read its stream",
+                            self.dropped_in_a_row
+                        ),
+                    ));
+                }
+                Ok(())
+            }
+            // The client is gone; the reader task ends the run.
+            Err(_) => {
+                self.pending.clear();
+                Ok(())
+            }
+        }
+    }
+
+    fn event(&mut self, e: proto::Event) -> Result<(), ServiceError> {
+        use proto::event::Kind;
+        let row = match e.kind {
+            Some(Kind::Pick(p)) => {
+                if p.mass_kg.is_some_and(|m| !(m.is_finite() && m >= 0.0)) {
+                    self.metrics.reject("bad_event");
+                    return Err(ServiceError::invalid(
+                        "event.pick.mass_kg",
+                        "must be finite and ≥ 0",
+                    ));
+                }
+                EventRow {
+                    seq: e.seq,
+                    kind: "pick".into(),
+                    mass_kg: p.mass_kg,
+                    text: None,
+                }
+            }
+            Some(Kind::Drop(_)) => EventRow {
+                seq: e.seq,
+                kind: "drop".into(),
+                mass_kg: None,
+                text: None,
+            },
+            Some(Kind::Marker(m)) => {
+                if m.text.len() > 1024 {
+                    self.metrics.reject("bad_event");
+                    return Err(ServiceError::invalid(
+                        "event.marker.text",
+                        format!("{} bytes; at most 1024", m.text.len()),
+                    ));
+                }
+                EventRow {
+                    seq: e.seq,
+                    kind: "marker".into(),
+                    mass_kg: None,
+                    text: Some(m.text),
+                }
+            }
+            None => {
+                self.metrics.reject("bad_event");
+                return Err(ServiceError::invalid(
+                    "event.kind",
+                    "one of pick, drop or marker is required",
+                ));
+            }
+        };
+        self.chunk_events.push(row);
+        Ok(())
+    }
+
+    /// Hands the pending chunk (samples, estimates, events, counters) to the writer.
+    fn flush(&mut self) -> Result<(), ServiceError> {
+        let _ = self.send_pending();
+        if self.chunk_count == 0
+            && self.chunk_events.is_empty()
+            && self.duplicates == 0
+            && self.time_gaps == 0
+        {
+            return Ok(());
+        }
+        let p = self.s.sensor_ids.len();
+        let n = self.est.state.len();
+        let cap = self.s.chunk_samples;
+        let chunk = ChunkWrite {
+            run_id: self.s.run_id.clone(),
+            first_seq: self.chunk_first,
+            count: self.chunk_count,
+            last_seq: self.last_seq,
+            samples: std::mem::replace(
+                &mut self.chunk_samples,
+                Vec::with_capacity(cap * codec::sample_stride(p)),
+            ),
+            estimates: std::mem::replace(
+                &mut self.chunk_estimates,
+                Vec::with_capacity(cap * codec::estimate_stride(n)),
+            ),
+            events: std::mem::take(&mut self.chunk_events),
+            duplicates: std::mem::take(&mut self.duplicates),
+            time_gaps: std::mem::take(&mut self.time_gaps),
+            durable: self.durable.clone(),
+        };
+        self.chunk_count = 0;
+        self.writer
+            .blocking_write(chunk)
+            .map_err(|e| ServiceError::Unavailable(e.to_string()))
+    }
+}

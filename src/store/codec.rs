@@ -1,0 +1,227 @@
+//! The chunk layouts of `sample_chunks.data` and `estimate_chunks.data`: fixed-stride
+//! little-endian records, so a chunk of 50 samples of a 3-accelerometer robot is 2.8 kB.
+//!
+//! - sample: seq u64, t_ns i64, drive_position_m f64, setpoint_m f64 (NaN: none), then one
+//!   f64 per sensor (32 + 8p bytes);
+//! - estimate: seq u64, tip_position_m, tip_velocity_m_s, payload_kg, payload_spread_kg,
+//!   command_m (f64 each), selected u32, flags u32 (`FLAG_*`, excluded sensor index + 1 in
+//!   bits 16–31), then the n state entries (56 + 8n bytes).
+
+/// One stored sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleRecord {
+    /// Sequence number.
+    pub seq: u64,
+    /// Client timestamp, ns.
+    pub t_ns: i64,
+    /// Drive displacement, m.
+    pub drive_position_m: f64,
+    /// Commanded drive position, m, if sent.
+    pub setpoint_m: Option<f64>,
+    /// Sensor readings in the run's layout order.
+    pub accelerations_m_s2: Vec<f64>,
+}
+
+/// One stored estimate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EstimateRecord {
+    /// Sequence number of the sample it follows.
+    pub seq: u64,
+    /// Tip position, m.
+    pub tip_position_m: f64,
+    /// Tip velocity, m/s.
+    pub tip_velocity_m_s: f64,
+    /// Payload estimate, kg.
+    pub payload_kg: f64,
+    /// Payload spread over the candidates, kg.
+    pub payload_spread_kg: f64,
+    /// Drive command, m.
+    pub command_m: f64,
+    /// Selected candidate.
+    pub selected: u32,
+    /// `FLAG_*` bits and the excluded sensor.
+    pub flags: u32,
+    /// Modal state.
+    pub state: Vec<f64>,
+}
+
+/// The bank was still warming up.
+pub const FLAG_WARMING_UP: u32 = 1;
+/// Residuals at the noise floor.
+pub const FLAG_LOW_EXCITATION: u32 = 2;
+/// Best candidate on the grid edge.
+pub const FLAG_AT_GRID_EDGE: u32 = 4;
+/// Degraded estimate.
+pub const FLAG_DEGRADED: u32 = 8;
+/// A time gap or clock jump before the sample.
+pub const FLAG_TIME_GAP: u32 = 16;
+
+/// Bytes per sample record for `p` sensors.
+pub fn sample_stride(p: usize) -> usize {
+    32 + 8 * p
+}
+
+/// Bytes per estimate record for `n` states.
+pub fn estimate_stride(n: usize) -> usize {
+    56 + 8 * n
+}
+
+/// Appends one sample record.
+pub fn put_sample(
+    buf: &mut Vec<u8>,
+    seq: u64,
+    t_ns: i64,
+    drive_m: f64,
+    setpoint_m: Option<f64>,
+    acc: &[f64],
+) {
+    buf.extend_from_slice(&seq.to_le_bytes());
+    buf.extend_from_slice(&t_ns.to_le_bytes());
+    buf.extend_from_slice(&drive_m.to_le_bytes());
+    buf.extend_from_slice(&setpoint_m.unwrap_or(f64::NAN).to_le_bytes());
+    for a in acc {
+        buf.extend_from_slice(&a.to_le_bytes());
+    }
+}
+
+/// The fixed part of an estimate record.
+#[derive(Debug, Clone, Copy)]
+pub struct EstimateHead {
+    /// Sequence number.
+    pub seq: u64,
+    /// Tip position, m.
+    pub tip_position_m: f64,
+    /// Tip velocity, m/s.
+    pub tip_velocity_m_s: f64,
+    /// Payload, kg.
+    pub payload_kg: f64,
+    /// Spread, kg.
+    pub payload_spread_kg: f64,
+    /// Command, m.
+    pub command_m: f64,
+    /// Selected candidate.
+    pub selected: u32,
+    /// Flags.
+    pub flags: u32,
+}
+
+/// Appends one estimate record.
+pub fn put_estimate(buf: &mut Vec<u8>, h: &EstimateHead, state: &[f64]) {
+    buf.extend_from_slice(&h.seq.to_le_bytes());
+    for v in [
+        h.tip_position_m,
+        h.tip_velocity_m_s,
+        h.payload_kg,
+        h.payload_spread_kg,
+        h.command_m,
+    ] {
+        buf.extend_from_slice(&v.to_le_bytes());
+    }
+    buf.extend_from_slice(&h.selected.to_le_bytes());
+    buf.extend_from_slice(&h.flags.to_le_bytes());
+    for v in state {
+        buf.extend_from_slice(&v.to_le_bytes());
+    }
+}
+
+fn f64_at(b: &[u8], at: usize) -> f64 {
+    let mut a = [0u8; 8];
+    a.copy_from_slice(&b[at..at + 8]);
+    f64::from_le_bytes(a)
+}
+
+fn u64_at(b: &[u8], at: usize) -> u64 {
+    let mut a = [0u8; 8];
+    a.copy_from_slice(&b[at..at + 8]);
+    u64::from_le_bytes(a)
+}
+
+fn u32_at(b: &[u8], at: usize) -> u32 {
+    let mut a = [0u8; 4];
+    a.copy_from_slice(&b[at..at + 4]);
+    u32::from_le_bytes(a)
+}
+
+/// Decodes a sample chunk of `p` sensors; `None` if its length is not a whole number of
+/// records (a corrupt row).
+pub fn decode_samples(data: &[u8], p: usize) -> Option<Vec<SampleRecord>> {
+    let stride = sample_stride(p);
+    if data.len() % stride != 0 {
+        return None;
+    }
+    Some(
+        data.chunks_exact(stride)
+            .map(|r| {
+                let sp = f64_at(r, 24);
+                SampleRecord {
+                    seq: u64_at(r, 0),
+                    t_ns: u64_at(r, 8) as i64,
+                    drive_position_m: f64_at(r, 16),
+                    setpoint_m: (!sp.is_nan()).then_some(sp),
+                    accelerations_m_s2: (0..p).map(|i| f64_at(r, 32 + 8 * i)).collect(),
+                }
+            })
+            .collect(),
+    )
+}
+
+/// Decodes an estimate chunk of `n` states; `None` if corrupt.
+pub fn decode_estimates(data: &[u8], n: usize) -> Option<Vec<EstimateRecord>> {
+    let stride = estimate_stride(n);
+    if data.len() % stride != 0 {
+        return None;
+    }
+    Some(
+        data.chunks_exact(stride)
+            .map(|r| EstimateRecord {
+                seq: u64_at(r, 0),
+                tip_position_m: f64_at(r, 8),
+                tip_velocity_m_s: f64_at(r, 16),
+                payload_kg: f64_at(r, 24),
+                payload_spread_kg: f64_at(r, 32),
+                command_m: f64_at(r, 40),
+                selected: u32_at(r, 48),
+                flags: u32_at(r, 52),
+                state: (0..n).map(|i| f64_at(r, 56 + 8 * i)).collect(),
+            })
+            .collect(),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_round_trip() {
+        let mut b = Vec::new();
+        put_sample(&mut b, 7, -3, 0.25, None, &[1.0, -2.0, 3.5]);
+        put_sample(&mut b, 8, 1_000_000, 0.26, Some(0.3), &[0.0, 0.0, f64::MIN_POSITIVE]);
+        assert_eq!(b.len(), 2 * sample_stride(3));
+        let s = decode_samples(&b, 3).unwrap();
+        assert_eq!(s[0].seq, 7);
+        assert_eq!(s[0].t_ns, -3);
+        assert_eq!(s[0].setpoint_m, None);
+        assert_eq!(s[1].setpoint_m, Some(0.3));
+        assert_eq!(s[1].accelerations_m_s2[2], f64::MIN_POSITIVE);
+        assert!(decode_samples(&b[1..], 3).is_none());
+        let mut e = Vec::new();
+        let h = EstimateHead {
+            seq: 9,
+            tip_position_m: 0.1,
+            tip_velocity_m_s: -0.2,
+            payload_kg: 0.36,
+            payload_spread_kg: 0.01,
+            command_m: 0.11,
+            selected: 3,
+            flags: FLAG_TIME_GAP | (2 << 16),
+        };
+        put_estimate(&mut e, &h, &[1.0, 2.0]);
+        let d = decode_estimates(&e, 2).unwrap();
+        assert_eq!(d[0].seq, 9);
+        assert_eq!(d[0].selected, 3);
+        assert_eq!(d[0].flags >> 16, 2);
+        assert_eq!(d[0].state, vec![1.0, 2.0]);
+        assert_eq!(d[0].command_m, 0.11);
+    }
+}

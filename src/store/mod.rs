@@ -1,0 +1,778 @@
+//! The store: SQLite through sqlx, and all the SQL there is.
+//!
+//! - Configurations (robots and banks) are immutable revisions; an update adds one.
+//! - Runs, their sample and estimate chunks (layout in [`codec`]), events and moves.
+//! - One [`writer`] task commits every stream's chunks in group transactions; an Ack is
+//!   sent only for what it committed.
+//!
+//! Durability: WAL journal, `synchronous = FULL` by default, so a committed (acknowledged)
+//! chunk survives a process crash and a power loss; `Durability::Normal` keeps it across a
+//! crash of the process but may lose the last commits on power loss. The database file
+//! lives under the data directory; migrations in `migrations/` run at open. At open, runs a
+//! crash left `open` are marked `interrupted` with their last durable seq.
+
+pub mod codec;
+pub mod writer;
+
+use std::path::Path;
+use std::str::FromStr;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use serde::Serialize;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
+use sqlx::{QueryBuilder, Row};
+use thiserror::Error;
+
+use codec::{EstimateRecord, SampleRecord};
+
+/// What the store can fail with.
+#[derive(Debug, Error)]
+pub enum StoreError {
+    /// No such robot, bank, revision or run.
+    #[error("{what} '{id}' not found")]
+    NotFound {
+        /// `robot`, `bank`, `revision`, `run`.
+        what: &'static str,
+        /// Its id.
+        id: String,
+    },
+    /// The id is taken.
+    #[error("{what} '{id}' already exists")]
+    Exists {
+        /// `robot` or `bank`.
+        what: &'static str,
+        /// Its id.
+        id: String,
+    },
+    /// An If-Match precondition did not hold: someone else changed it first.
+    #[error("{what} '{id}' is at revision {current}, not {expected}")]
+    RevisionMismatch {
+        /// `robot` or `bank`.
+        what: &'static str,
+        /// Its id.
+        id: String,
+        /// Revision the client expected.
+        expected: u64,
+        /// Latest revision.
+        current: u64,
+    },
+    /// A stored row does not decode (corruption or a foreign writer).
+    #[error("corrupt store row: {0}")]
+    Corrupt(String),
+    /// The writer task has stopped (shutdown or a failed disk).
+    #[error("the store writer is not running")]
+    WriterGone,
+    /// The database failed.
+    #[error("database: {0}")]
+    Database(#[from] sqlx::Error),
+    /// A migration failed.
+    #[error("migration: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+}
+
+/// What an acknowledged commit survives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Durability {
+    /// `synchronous = FULL`: a process crash and a power loss.
+    #[default]
+    Full,
+    /// `synchronous = NORMAL`: a process crash; the last commits may go on power loss.
+    Normal,
+}
+
+/// `robot` or `bank`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConfigKind {
+    /// Robot configurations.
+    Robot,
+    /// Bank configurations.
+    Bank,
+}
+
+impl ConfigKind {
+    /// The `kind` column and the word in messages.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ConfigKind::Robot => "robot",
+            ConfigKind::Bank => "bank",
+        }
+    }
+}
+
+/// One revision of a configuration.
+#[derive(Debug, Clone)]
+pub struct ConfigRevision {
+    /// Id.
+    pub id: String,
+    /// This revision (1, 2, …).
+    pub revision: u64,
+    /// Latest revision of the configuration.
+    pub latest_revision: u64,
+    /// The JSON document.
+    pub body: String,
+    /// When this revision was created, ms since the Unix epoch.
+    pub created_at_ms: i64,
+}
+
+/// A run as listed.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct RunRow {
+    /// Run id.
+    pub id: String,
+    /// Robot configuration and the revision used.
+    pub robot_id: String,
+    /// See `robot_id`.
+    pub robot_revision: u64,
+    /// Bank configuration and the revision used.
+    pub bank_id: String,
+    /// See `bank_id`.
+    pub bank_revision: u64,
+    /// Free text.
+    pub label: String,
+    /// Hz.
+    pub sample_rate_hz: f64,
+    /// Sensor ids in sample order.
+    pub sensor_layout: Vec<String>,
+    /// State entries per estimate.
+    pub state_dim: usize,
+    /// `open`, `finished` or `interrupted`.
+    pub status: String,
+    /// ms since the Unix epoch.
+    pub started_at_ms: i64,
+    /// ms since the Unix epoch, once ended.
+    pub ended_at_ms: Option<i64>,
+    /// Highest seq committed.
+    pub durable_seq: Option<u64>,
+    /// Samples stored.
+    pub samples: u64,
+    /// Resent samples ignored as duplicates.
+    pub duplicates: u64,
+    /// Samples after a timestamp gap or clock jump.
+    pub time_gaps: u64,
+    /// The summary once finalized (JSON).
+    #[schema(value_type = Option<Object>)]
+    pub summary: Option<serde_json::Value>,
+}
+
+/// A new run.
+#[derive(Debug, Clone)]
+pub struct NewRun {
+    /// Run id.
+    pub id: String,
+    /// Robot id and revision.
+    pub robot_id: String,
+    /// See `robot_id`.
+    pub robot_revision: u64,
+    /// Bank id and revision.
+    pub bank_id: String,
+    /// See `bank_id`.
+    pub bank_revision: u64,
+    /// Label.
+    pub label: String,
+    /// Hz.
+    pub sample_rate_hz: f64,
+    /// Sensor ids.
+    pub sensor_layout: Vec<String>,
+    /// State entries per estimate.
+    pub state_dim: usize,
+}
+
+/// A stored event.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct EventRow {
+    /// Sample it applies from.
+    pub seq: u64,
+    /// `pick`, `drop` or `marker`.
+    pub kind: String,
+    /// Pick: the payload mass if known, kg.
+    pub mass_kg: Option<f64>,
+    /// Marker text.
+    pub text: Option<String>,
+}
+
+/// A stored move of the cycle analysis.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct MoveRow {
+    /// 0-based index in the run.
+    pub index: usize,
+    /// seq of the first sample of the motion and of the first sample of the dwell.
+    pub start_seq: u64,
+    /// See `start_seq`.
+    pub end_seq: u64,
+    /// Motion signal at start and end, m.
+    pub from_m: f64,
+    /// See `from_m`.
+    pub to_m: f64,
+    /// Motion time, s.
+    pub motion_time_s: f64,
+    /// Settle time after the motion (§6.6.1 RMS tip-acceleration rule), s; null if it did
+    /// not settle before the next move.
+    pub settle_time_s: Option<f64>,
+    /// Peak |tip acceleration| over the dwell, m/s².
+    pub residual_peak_m_s2: f64,
+    /// RMS tip acceleration over the dwell, m/s².
+    pub residual_rms_m_s2: f64,
+    /// Payload estimate at the end of the dwell, kg.
+    pub payload_at_end_kg: f64,
+}
+
+/// Filters of the run list.
+#[derive(Debug, Clone, Default)]
+pub struct RunFilter {
+    /// Only this robot.
+    pub robot_id: Option<String>,
+    /// Only this status.
+    pub status: Option<String>,
+    /// Label contains this text.
+    pub label: Option<String>,
+    /// Started at or after, ms.
+    pub from_ms: Option<i64>,
+    /// Started before, ms.
+    pub to_ms: Option<i64>,
+    /// Page size.
+    pub limit: u32,
+    /// Page start.
+    pub offset: u64,
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn now_ms() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+fn to_u64(v: i64) -> u64 {
+    u64::try_from(v).unwrap_or(0)
+}
+
+fn seq_i64(v: u64) -> i64 {
+    i64::try_from(v).unwrap_or(i64::MAX)
+}
+
+/// The store.
+#[derive(Debug, Clone)]
+pub struct Store {
+    pool: SqlitePool,
+}
+
+impl Store {
+    /// Opens (creating if needed) the database file, applies the migrations and marks runs
+    /// a crash left open as interrupted. Returns the store and how many runs it marked.
+    pub async fn open(path: &Path, durability: Durability) -> Result<(Self, u64), StoreError> {
+        if let Some(dir) = path.parent()
+            && !dir.as_os_str().is_empty()
+        {
+            std::fs::create_dir_all(dir).map_err(|e| StoreError::Database(sqlx::Error::Io(e)))?;
+        }
+        let options = SqliteConnectOptions::from_str("sqlite:")?
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(match durability {
+                Durability::Full => SqliteSynchronous::Full,
+                Durability::Normal => SqliteSynchronous::Normal,
+            })
+            .busy_timeout(Duration::from_secs(5))
+            .foreign_keys(true);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(options)
+            .await?;
+        sqlx::migrate!("./migrations").run(&pool).await?;
+        let marked = sqlx::query(
+            "UPDATE runs SET status = 'interrupted', ended_at_ms = ? WHERE status = 'open'",
+        )
+        .bind(now_ms())
+        .execute(&pool)
+        .await?
+        .rows_affected();
+        Ok((Self { pool }, marked))
+    }
+
+    /// The pool (the writer shares it).
+    pub(crate) fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
+    /// Whether the database answers.
+    pub async fn ping(&self) -> bool {
+        sqlx::query("SELECT 1").execute(&self.pool).await.is_ok()
+    }
+
+    /// Creates configuration `id` at revision 1.
+    pub async fn create_config(
+        &self,
+        kind: ConfigKind,
+        id: &str,
+        body: &str,
+    ) -> Result<ConfigRevision, StoreError> {
+        let now = now_ms();
+        let mut tx = self.pool.begin().await?;
+        let exists: Option<i64> =
+            sqlx::query_scalar("SELECT deleted FROM configs WHERE kind = ? AND id = ?")
+                .bind(kind.as_str())
+                .bind(id)
+                .fetch_optional(&mut *tx)
+                .await?;
+        if exists.is_some() {
+            // A deleted id stays reserved: runs refer to its revisions.
+            return Err(StoreError::Exists {
+                what: kind.as_str(),
+                id: id.to_owned(),
+            });
+        }
+        sqlx::query(
+            "INSERT INTO configs (kind, id, latest_revision, created_at_ms, updated_at_ms) VALUES (?, ?, 1, ?, ?)",
+        )
+        .bind(kind.as_str())
+        .bind(id)
+        .bind(now)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query(
+            "INSERT INTO config_revisions (kind, id, revision, body, created_at_ms) VALUES (?, ?, 1, ?, ?)",
+        )
+        .bind(kind.as_str())
+        .bind(id)
+        .bind(body)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(ConfigRevision {
+            id: id.to_owned(),
+            revision: 1,
+            latest_revision: 1,
+            body: body.to_owned(),
+            created_at_ms: now,
+        })
+    }
+
+    /// Adds a revision to `id`, if its latest revision is `expected`.
+    pub async fn update_config(
+        &self,
+        kind: ConfigKind,
+        id: &str,
+        expected: u64,
+        body: &str,
+    ) -> Result<ConfigRevision, StoreError> {
+        let now = now_ms();
+        let mut tx = self.pool.begin().await?;
+        let current = self.latest(&mut tx, kind, id).await?;
+        if current != expected {
+            return Err(StoreError::RevisionMismatch {
+                what: kind.as_str(),
+                id: id.to_owned(),
+                expected,
+                current,
+            });
+        }
+        let next = current + 1;
+        sqlx::query(
+            "INSERT INTO config_revisions (kind, id, revision, body, created_at_ms) VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(kind.as_str())
+        .bind(id)
+        .bind(seq_i64(next))
+        .bind(body)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query(
+            "UPDATE configs SET latest_revision = ?, updated_at_ms = ? WHERE kind = ? AND id = ?",
+        )
+        .bind(seq_i64(next))
+        .bind(now)
+        .bind(kind.as_str())
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(ConfigRevision {
+            id: id.to_owned(),
+            revision: next,
+            latest_revision: next,
+            body: body.to_owned(),
+            created_at_ms: now,
+        })
+    }
+
+    async fn latest(
+        &self,
+        tx: &mut sqlx::SqliteConnection,
+        kind: ConfigKind,
+        id: &str,
+    ) -> Result<u64, StoreError> {
+        let row: Option<(i64, i64)> = sqlx::query_as(
+            "SELECT latest_revision, deleted FROM configs WHERE kind = ? AND id = ?",
+        )
+        .bind(kind.as_str())
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        match row {
+            Some((rev, 0)) => Ok(to_u64(rev)),
+            _ => Err(StoreError::NotFound {
+                what: kind.as_str(),
+                id: id.to_owned(),
+            }),
+        }
+    }
+
+    /// Marks `id` deleted, if its latest revision is `expected`. Its revisions stay, for the
+    /// runs that used them.
+    pub async fn delete_config(
+        &self,
+        kind: ConfigKind,
+        id: &str,
+        expected: u64,
+    ) -> Result<(), StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let current = self.latest(&mut tx, kind, id).await?;
+        if current != expected {
+            return Err(StoreError::RevisionMismatch {
+                what: kind.as_str(),
+                id: id.to_owned(),
+                expected,
+                current,
+            });
+        }
+        sqlx::query("UPDATE configs SET deleted = 1, updated_at_ms = ? WHERE kind = ? AND id = ?")
+            .bind(now_ms())
+            .bind(kind.as_str())
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Revision `revision` of `id` (`None`: the latest). A deleted configuration's
+    /// revisions are found only by number (runs refer to them).
+    pub async fn get_config(
+        &self,
+        kind: ConfigKind,
+        id: &str,
+        revision: Option<u64>,
+    ) -> Result<ConfigRevision, StoreError> {
+        let head: Option<(i64, i64)> = sqlx::query_as(
+            "SELECT latest_revision, deleted FROM configs WHERE kind = ? AND id = ?",
+        )
+        .bind(kind.as_str())
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?;
+        let not_found = || StoreError::NotFound {
+            what: kind.as_str(),
+            id: id.to_owned(),
+        };
+        let (latest, deleted) = head.ok_or_else(not_found)?;
+        if deleted != 0 && revision.is_none() {
+            return Err(not_found());
+        }
+        let rev = revision.map_or(latest, seq_i64);
+        let row: Option<(String, i64)> = sqlx::query_as(
+            "SELECT body, created_at_ms FROM config_revisions WHERE kind = ? AND id = ? AND revision = ?",
+        )
+        .bind(kind.as_str())
+        .bind(id)
+        .bind(rev)
+        .fetch_optional(&self.pool)
+        .await?;
+        let (body, created_at_ms) = row.ok_or_else(|| StoreError::NotFound {
+            what: "revision",
+            id: format!("{id}@{rev}"),
+        })?;
+        Ok(ConfigRevision {
+            id: id.to_owned(),
+            revision: to_u64(rev),
+            latest_revision: to_u64(latest),
+            body,
+            created_at_ms,
+        })
+    }
+
+    /// A page of configurations (latest revisions) ordered by id, after `after`.
+    pub async fn list_configs(
+        &self,
+        kind: ConfigKind,
+        after: Option<&str>,
+        limit: u32,
+    ) -> Result<Vec<ConfigRevision>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT c.id, c.latest_revision, r.body, r.created_at_ms FROM configs c \
+             JOIN config_revisions r ON r.kind = c.kind AND r.id = c.id AND r.revision = c.latest_revision \
+             WHERE c.kind = ? AND c.deleted = 0 AND c.id > ? ORDER BY c.id LIMIT ?",
+        )
+        .bind(kind.as_str())
+        .bind(after.unwrap_or(""))
+        .bind(i64::from(limit))
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows
+            .iter()
+            .map(|r| {
+                let rev = to_u64(r.get::<i64, _>(1));
+                ConfigRevision {
+                    id: r.get(0),
+                    revision: rev,
+                    latest_revision: rev,
+                    body: r.get(2),
+                    created_at_ms: r.get(3),
+                }
+            })
+            .collect())
+    }
+
+    /// Records a new open run.
+    pub async fn create_run(&self, run: &NewRun) -> Result<(), StoreError> {
+        sqlx::query(
+            "INSERT INTO runs (id, robot_id, robot_revision, bank_id, bank_revision, label, sample_rate_hz, sensor_layout, state_dim, status, started_at_ms) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'open', ?)",
+        )
+        .bind(&run.id)
+        .bind(&run.robot_id)
+        .bind(seq_i64(run.robot_revision))
+        .bind(&run.bank_id)
+        .bind(seq_i64(run.bank_revision))
+        .bind(&run.label)
+        .bind(run.sample_rate_hz)
+        .bind(serde_json::to_string(&run.sensor_layout).unwrap_or_else(|_| "[]".into()))
+        .bind(run.state_dim as i64)
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// Sets a run's status (`open` when a stream resumes it, `interrupted` when one drops).
+    pub async fn set_run_status(&self, id: &str, status: &str) -> Result<(), StoreError> {
+        let ended = (status != "open").then(now_ms);
+        sqlx::query("UPDATE runs SET status = ?, ended_at_ms = ? WHERE id = ?")
+            .bind(status)
+            .bind(ended)
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// Closes a run as finished with its summary and moves.
+    pub async fn finalize_run(
+        &self,
+        id: &str,
+        status: &str,
+        summary: &serde_json::Value,
+        moves: &[MoveRow],
+    ) -> Result<(), StoreError> {
+        let mut tx = self.pool.begin().await?;
+        sqlx::query("DELETE FROM moves WHERE run_id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        for m in moves {
+            sqlx::query(
+                "INSERT INTO moves (run_id, idx, start_seq, end_seq, from_m, to_m, motion_time_s, settle_time_s, residual_peak_m_s2, residual_rms_m_s2, payload_at_end_kg) \
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            )
+            .bind(id)
+            .bind(m.index as i64)
+            .bind(seq_i64(m.start_seq))
+            .bind(seq_i64(m.end_seq))
+            .bind(m.from_m)
+            .bind(m.to_m)
+            .bind(m.motion_time_s)
+            .bind(m.settle_time_s)
+            .bind(m.residual_peak_m_s2)
+            .bind(m.residual_rms_m_s2)
+            .bind(m.payload_at_end_kg)
+            .execute(&mut *tx)
+            .await?;
+        }
+        sqlx::query("UPDATE runs SET status = ?, ended_at_ms = ?, summary = ? WHERE id = ?")
+            .bind(status)
+            .bind(now_ms())
+            .bind(summary.to_string())
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    fn run_from(r: &sqlx::sqlite::SqliteRow) -> Result<RunRow, StoreError> {
+        let layout: String = r.get("sensor_layout");
+        let summary: Option<String> = r.get("summary");
+        Ok(RunRow {
+            id: r.get("id"),
+            robot_id: r.get("robot_id"),
+            robot_revision: to_u64(r.get("robot_revision")),
+            bank_id: r.get("bank_id"),
+            bank_revision: to_u64(r.get("bank_revision")),
+            label: r.get("label"),
+            sample_rate_hz: r.get("sample_rate_hz"),
+            sensor_layout: serde_json::from_str(&layout)
+                .map_err(|e| StoreError::Corrupt(format!("runs.sensor_layout: {e}")))?,
+            state_dim: usize::try_from(r.get::<i64, _>("state_dim")).unwrap_or(0),
+            status: r.get("status"),
+            started_at_ms: r.get("started_at_ms"),
+            ended_at_ms: r.get("ended_at_ms"),
+            durable_seq: r.get::<Option<i64>, _>("durable_seq").map(to_u64),
+            samples: to_u64(r.get("samples")),
+            duplicates: to_u64(r.get("duplicates")),
+            time_gaps: to_u64(r.get("time_gaps")),
+            summary: summary
+                .map(|s| serde_json::from_str(&s))
+                .transpose()
+                .map_err(|e| StoreError::Corrupt(format!("runs.summary: {e}")))?,
+        })
+    }
+
+    /// One run.
+    pub async fn get_run(&self, id: &str) -> Result<RunRow, StoreError> {
+        let row = sqlx::query("SELECT * FROM runs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound {
+                what: "run",
+                id: id.to_owned(),
+            })?;
+        Self::run_from(&row)
+    }
+
+    /// Runs matching `f`, newest first.
+    pub async fn list_runs(&self, f: &RunFilter) -> Result<Vec<RunRow>, StoreError> {
+        let mut q = QueryBuilder::new("SELECT * FROM runs WHERE 1 = 1");
+        if let Some(r) = &f.robot_id {
+            q.push(" AND robot_id = ").push_bind(r.clone());
+        }
+        if let Some(s) = &f.status {
+            q.push(" AND status = ").push_bind(s.clone());
+        }
+        if let Some(l) = &f.label {
+            q.push(" AND instr(label, ").push_bind(l.clone()).push(") > 0");
+        }
+        if let Some(t) = f.from_ms {
+            q.push(" AND started_at_ms >= ").push_bind(t);
+        }
+        if let Some(t) = f.to_ms {
+            q.push(" AND started_at_ms < ").push_bind(t);
+        }
+        q.push(" ORDER BY started_at_ms DESC, id LIMIT ")
+            .push_bind(i64::from(f.limit))
+            .push(" OFFSET ")
+            .push_bind(seq_i64(f.offset));
+        let rows = q.build().fetch_all(&self.pool).await?;
+        rows.iter().map(Self::run_from).collect()
+    }
+
+    /// Samples of `run` with seq in `from..=to`, in order.
+    pub async fn samples(
+        &self,
+        run: &RunRow,
+        from: u64,
+        to: u64,
+    ) -> Result<Vec<SampleRecord>, StoreError> {
+        let p = run.sensor_layout.len();
+        let chunks = self.chunks("sample_chunks", &run.id, from, to).await?;
+        let mut out = Vec::new();
+        for data in chunks {
+            let recs = codec::decode_samples(&data, p)
+                .ok_or_else(|| StoreError::Corrupt(format!("sample chunk of run {}", run.id)))?;
+            out.extend(recs.into_iter().filter(|s| s.seq >= from && s.seq <= to));
+        }
+        Ok(out)
+    }
+
+    /// Estimates of `run` with seq in `from..=to`, in order.
+    pub async fn estimates(
+        &self,
+        run: &RunRow,
+        from: u64,
+        to: u64,
+    ) -> Result<Vec<EstimateRecord>, StoreError> {
+        let chunks = self.chunks("estimate_chunks", &run.id, from, to).await?;
+        let mut out = Vec::new();
+        for data in chunks {
+            let recs = codec::decode_estimates(&data, run.state_dim)
+                .ok_or_else(|| StoreError::Corrupt(format!("estimate chunk of run {}", run.id)))?;
+            out.extend(recs.into_iter().filter(|s| s.seq >= from && s.seq <= to));
+        }
+        Ok(out)
+    }
+
+    async fn chunks(
+        &self,
+        table: &'static str,
+        run_id: &str,
+        from: u64,
+        to: u64,
+    ) -> Result<Vec<Vec<u8>>, StoreError> {
+        // A chunk overlaps [from, to] when first_seq ≤ to and first_seq + count > from.
+        let sql: &'static str = match table {
+            "sample_chunks" => {
+                "SELECT data FROM sample_chunks WHERE run_id = ? AND first_seq <= ? AND first_seq + count > ? ORDER BY first_seq"
+            }
+            _ => {
+                "SELECT data FROM estimate_chunks WHERE run_id = ? AND first_seq <= ? AND first_seq + count > ? ORDER BY first_seq"
+            }
+        };
+        Ok(sqlx::query_scalar(sql)
+            .bind(run_id)
+            .bind(seq_i64(to))
+            .bind(seq_i64(from))
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
+    /// Events of a run, in seq order.
+    pub async fn events(&self, run_id: &str) -> Result<Vec<EventRow>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT seq, kind, mass_kg, text FROM events WHERE run_id = ? ORDER BY seq, kind",
+        )
+        .bind(run_id)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows
+            .iter()
+            .map(|r| EventRow {
+                seq: to_u64(r.get(0)),
+                kind: r.get(1),
+                mass_kg: r.get(2),
+                text: r.get(3),
+            })
+            .collect())
+    }
+
+    /// Moves of a finalized run.
+    pub async fn moves(&self, run_id: &str) -> Result<Vec<MoveRow>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT idx, start_seq, end_seq, from_m, to_m, motion_time_s, settle_time_s, residual_peak_m_s2, residual_rms_m_s2, payload_at_end_kg \
+             FROM moves WHERE run_id = ? ORDER BY idx",
+        )
+        .bind(run_id)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows
+            .iter()
+            .map(|r| MoveRow {
+                index: usize::try_from(r.get::<i64, _>(0)).unwrap_or(0),
+                start_seq: to_u64(r.get(1)),
+                end_seq: to_u64(r.get(2)),
+                from_m: r.get(3),
+                to_m: r.get(4),
+                motion_time_s: r.get(5),
+                settle_time_s: r.get(6),
+                residual_peak_m_s2: r.get(7),
+                residual_rms_m_s2: r.get(8),
+                payload_at_end_kg: r.get(9),
+            })
+            .collect())
+    }
+}
