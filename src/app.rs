@@ -129,9 +129,11 @@ impl App {
             .add_service(health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
-            .add_service(proto::estimation_service_server::EstimationServiceServer::new(
-                EstimationService::new(state.clone()),
-            ));
+            .add_service(
+                proto::estimation_service_server::EstimationServiceServer::new(
+                    EstimationService::new(state.clone()),
+                ),
+            );
         let mut stop_grpc = shutdown_rx.clone();
         let mut stop_http = shutdown_rx.clone();
         let http = axum::serve(http_listener, crate::rest::router(state)).with_graceful_shutdown(
@@ -199,13 +201,14 @@ impl App {
 pub async fn wait_for_signal() {
     #[cfg(unix)]
     {
-        let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(t) => t,
-            Err(_) => {
-                let _ = tokio::signal::ctrl_c().await;
-                return;
-            }
-        };
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(t) => t,
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                    return;
+                }
+            };
         tokio::select! {
             _ = tokio::signal::ctrl_c() => {}
             _ = term.recv() => {}

@@ -162,7 +162,10 @@ pub async fn provision(http: &str) -> anyhow::Result<()> {
             .await?;
         let status = resp.status().as_u16();
         if status != 201 && status != 409 {
-            anyhow::bail!("POST {url}: {status} {}", resp.text().await.unwrap_or_default());
+            anyhow::bail!(
+                "POST {url}: {status} {}",
+                resp.text().await.unwrap_or_default()
+            );
         }
     }
     Ok(())
@@ -296,16 +299,26 @@ pub async fn stream_cycle(
 }
 
 /// `flexstate demo`: serve, provision, stream the cycle, print the summary.
-pub async fn run(args: &crate::cli::DemoArgs, settings: &crate::app::ServeSettings) -> anyhow::Result<()> {
+pub async fn run(
+    args: &crate::cli::DemoArgs,
+    settings: &crate::app::ServeSettings,
+) -> anyhow::Result<()> {
     let app = crate::app::App::start(settings).await?;
     let http = format!("http://{}", app.http_addr);
     let grpc = format!("http://{}", app.grpc_addr);
-    println!("flexstate serving gRPC on {} and HTTP on {}", app.grpc_addr, app.http_addr);
+    println!(
+        "flexstate serving gRPC on {} and HTTP on {}",
+        app.grpc_addr, app.http_addr
+    );
     provision(&http).await?;
     println!(
         "Table 13 pick-and-place cycle: FLASHMan, 0.36 kg gripper, 0.143 kg part picked at station 2 and dropped at station 6; {} bank over 0.35–0.55 kg; 1 kHz{}",
         DEMO_BANK_ID,
-        if args.fast { ", unthrottled (--fast)" } else { " in real time" }
+        if args.fast {
+            ", unthrottled (--fast)"
+        } else {
+            " in real time"
+        }
     );
     let started = Instant::now();
     let out = stream_cycle(&grpc, args.fast, args.batch, true).await?;
@@ -313,11 +326,12 @@ pub async fn run(args: &crate::cli::DemoArgs, settings: &crate::app::ServeSettin
     let summary = out
         .summary
         .ok_or_else(|| anyhow::anyhow!("the server sent no summary for run {}", out.run_id))?;
-    let cycles: serde_json::Value = reqwest::get(format!("{http}/api/v1/runs/{}/cycles", out.run_id))
-        .await?
-        .error_for_status()?
-        .json()
-        .await?;
+    let cycles: serde_json::Value =
+        reqwest::get(format!("{http}/api/v1/runs/{}/cycles", out.run_id))
+            .await?
+            .error_for_status()?
+            .json()
+            .await?;
     println!(
         "\nrun {}: {} samples ({:.1} s of robot time in {:.1} s), every sample acknowledged up to seq {}",
         out.run_id,
@@ -326,7 +340,10 @@ pub async fn run(args: &crate::cli::DemoArgs, settings: &crate::app::ServeSettin
         wall,
         out.acked.map_or_else(|| "-".into(), |a| a.to_string())
     );
-    println!("{:<6} {:>8} {:>8} {:>10} {:>10} {:>14} {:>12}", "move", "from m", "to m", "motion s", "settle s", "resid RMS m/s²", "payload kg");
+    println!(
+        "{:<6} {:>8} {:>8} {:>10} {:>10} {:>14} {:>12}",
+        "move", "from m", "to m", "motion s", "settle s", "resid RMS m/s²", "payload kg"
+    );
     if let Some(moves) = cycles["moves"].as_array() {
         for m in moves {
             let f = |k: &str| m[k].as_f64();
@@ -344,13 +361,21 @@ pub async fn run(args: &crate::cli::DemoArgs, settings: &crate::app::ServeSettin
     }
     println!(
         "mean cycle time (motion + settle) {} s; residual vibration {:.3} m/s² RMS; final payload {:.3} kg (truth {GRIPPER_KG} kg; {:.3} kg with the part)",
-        summary.cycle_time_s.map_or_else(|| "—".into(), |v| format!("{v:.3}")),
+        summary
+            .cycle_time_s
+            .map_or_else(|| "—".into(), |v| format!("{v:.3}")),
         summary.residual_vibration_rms_m_s2,
         summary.final_payload_kg,
         GRIPPER_KG + PART_KG
     );
     println!("\nThe stored run over REST:");
-    for p in ["", "/cycles", "/estimates?every=100", "/events", "/export.csv"] {
+    for p in [
+        "",
+        "/cycles",
+        "/estimates?every=100",
+        "/events",
+        "/export.csv",
+    ] {
         println!("  {http}/api/v1/runs/{}{p}", out.run_id);
     }
     println!("  {http}/openapi.json   {http}/metrics");

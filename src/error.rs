@@ -108,10 +108,13 @@ impl ServiceError {
     /// A configuration error inside the request body, its keys prefixed by `prefix`.
     pub fn config(prefix: &str, e: ConfigError) -> Self {
         match e {
-            ConfigError::Invalid { field, reason } => Self::invalid(format!("{prefix}{field}"), reason),
-            ConfigError::TooLarge { size, max } => {
-                Self::exhausted(prefix.trim_end_matches('.'), format!("{size} bytes; at most {max}"))
+            ConfigError::Invalid { field, reason } => {
+                Self::invalid(format!("{prefix}{field}"), reason)
             }
+            ConfigError::TooLarge { size, max } => Self::exhausted(
+                prefix.trim_end_matches('.'),
+                format!("{size} bytes; at most {max}"),
+            ),
             other => Self::invalid(prefix.trim_end_matches('.'), other.to_string()),
         }
     }

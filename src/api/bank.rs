@@ -9,8 +9,7 @@ use utoipa::ToSchema;
 use flexstate_core::analysis::placement::{PayloadSet, evenly_spaced};
 use flexstate_core::estimate::NoiseModel;
 use flexstate_core::estimate::bank::{
-    Axis, BankSpec, Engine, MAX_MODELS, Parameter, Scheduling, Scoring, Selection,
-    StateDifference,
+    Axis, BankSpec, Engine, MAX_MODELS, Parameter, Scheduling, Scoring, Selection, StateDifference,
 };
 use flexstate_core::estimate::fault::FaultDetection;
 
@@ -298,7 +297,10 @@ mod tests {
             ..BankConfig::default()
         };
         let e = huge.to_spec(3, 1000, &plain).unwrap_err().to_string();
-        assert!(e.starts_with("candidates:") && e.contains("at most 1000"), "{e}");
+        assert!(
+            e.starts_with("candidates:") && e.contains("at most 1000"),
+            "{e}"
+        );
         let bad = BankConfig {
             candidates: "0.2,0.3".into(),
             scoring: Some("state_difference".into()),

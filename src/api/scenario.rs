@@ -11,8 +11,8 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use flexstate_core::control::{Cycle, InputShaper, Leg, ShaperKind};
-use flexstate_core::estimate::bank::MAX_MODELS;
 use flexstate_core::estimate::ObserverForm;
+use flexstate_core::estimate::bank::MAX_MODELS;
 use flexstate_core::model::{ModalModel, ModeLabel, Robot};
 use flexstate_core::sim::SensorNoise;
 use flexstate_core::sim::scenario::{

@@ -282,7 +282,13 @@ async fn drive(
     Ok(())
 }
 
-fn settings(state: &AppState, run: &RunRow, reply_every: u64, report_weights: bool, tau_s: f64) -> SessionSettings {
+fn settings(
+    state: &AppState,
+    run: &RunRow,
+    reply_every: u64,
+    report_weights: bool,
+    tau_s: f64,
+) -> SessionSettings {
     let fs = run.sample_rate_hz;
     SessionSettings {
         run_id: Arc::from(run.id.as_str()),
@@ -311,11 +317,16 @@ async fn build_bank(
     if count > state.limits.max_models {
         return Err(ServiceError::exhausted(
             "bank.candidates",
-            format!("{count} candidates; this server runs banks of at most {}", state.limits.max_models),
+            format!(
+                "{count} candidates; this server runs banks of at most {}",
+                state.limits.max_models
+            ),
         ));
     }
     let spec = bank
-        .to_spec(robot.sensors().len(), state.limits.max_models, &|f| format!("bank.{f}"))
+        .to_spec(robot.sensors().len(), state.limits.max_models, &|f| {
+            format!("bank.{f}")
+        })
         .map_err(|e| match e {
             crate::api::ConfigError::Invalid { field, reason } => {
                 ServiceError::precondition(field, reason)
@@ -364,7 +375,11 @@ async fn start(state: &AppState, s: proto::Start, tx: &Tx) -> Result<Opened, Ser
     let (robot_rev, robot) = state.robot(&s.robot_id, rev(s.robot_revision)).await?;
     let (bank_rev, bank) = state.bank(&s.bank_id, rev(s.bank_revision)).await?;
     let configured: Vec<&str> = robot.sensors().iter().map(|x| x.id.as_str()).collect();
-    if s.sensor_layout.iter().map(String::as_str).ne(configured.iter().copied()) {
+    if s.sensor_layout
+        .iter()
+        .map(String::as_str)
+        .ne(configured.iter().copied())
+    {
         state.metrics.reject("sensor_layout");
         return Err(ServiceError::invalid(
             "start.sensor_layout",
@@ -443,11 +458,13 @@ async fn resume(state: &AppState, r: proto::Resume, tx: &Tx) -> Result<Opened, S
     let (_, bank) = state.bank(&run.bank_id, Some(run.bank_revision)).await?;
     let built = build_bank(state, &robot, &bank, run.sample_rate_hz).await?;
     let models = built.len() as u32;
-    let durable = Arc::new(watch::channel(Durable {
-        seq: run.durable_seq,
-        failed: None,
-    })
-    .0);
+    let durable = Arc::new(
+        watch::channel(Durable {
+            seq: run.durable_seq,
+            failed: None,
+        })
+        .0,
+    );
     // The bank's state is rebuilt by replaying the stored samples: deterministic, so the
     // resumed run continues exactly where the acknowledged part ended.
     let stored = state.store.samples(&run, 0, u64::MAX).await?;

@@ -97,7 +97,11 @@ fn etag(revision: u64) -> HeaderValue {
     HeaderValue::from_str(&format!("\"r{revision}\"")).unwrap_or(HeaderValue::from_static("\"\""))
 }
 
-fn with_etag(status: StatusCode, r: &ConfigRevision, location: Option<String>) -> Result<Response, ServiceError> {
+fn with_etag(
+    status: StatusCode,
+    r: &ConfigRevision,
+    location: Option<String>,
+) -> Result<Response, ServiceError> {
     let mut resp = (status, Json(document(r)?)).into_response();
     resp.headers_mut().insert(header::ETAG, etag(r.revision));
     if let Some(l) = location
@@ -119,14 +123,19 @@ fn if_match(headers: &HeaderMap, subject: &str) -> Result<u64, ServiceError> {
         .strip_prefix('r')
         .and_then(|n| n.parse().ok())
         .ok_or_else(|| {
-            ServiceError::invalid("If-Match", format!("'{text}' is not an ETag of this API (\"r<revision>\")"))
+            ServiceError::invalid(
+                "If-Match",
+                format!("'{text}' is not an ETag of this API (\"r<revision>\")"),
+            )
         })
 }
 
 fn check_id(id: &str) -> Result<(), ServiceError> {
     if id.is_empty()
         || id.len() > 64
-        || !id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        || !id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
     {
         return Err(ServiceError::invalid(
             "id",
@@ -138,7 +147,8 @@ fn check_id(id: &str) -> Result<(), ServiceError> {
 
 /// Validates a body for `kind` and returns its canonical JSON text.
 fn validate(kind: ConfigKind, bytes: &[u8], state: &AppState) -> Result<String, ServiceError> {
-    let text = std::str::from_utf8(bytes).map_err(|_| ServiceError::invalid("body", "is not UTF-8"))?;
+    let text =
+        std::str::from_utf8(bytes).map_err(|_| ServiceError::invalid("body", "is not UTF-8"))?;
     match kind {
         ConfigKind::Robot => {
             parse_robot(text, Format::Json).map_err(|e| ServiceError::config("", e))?;
@@ -166,9 +176,8 @@ async fn create(
 ) -> Result<Response, ServiceError> {
     let q = query(q)?;
     let b = body(b)?;
-    let id = q
-        .id
-        .unwrap_or_else(|| uuid::Uuid::new_v4().simple().to_string()[..12].to_owned());
+    let id =
+        q.id.unwrap_or_else(|| uuid::Uuid::new_v4().simple().to_string()[..12].to_owned());
     check_id(&id)?;
     let text = validate(kind, &b, &state)?;
     let r = state.store.create_config(kind, &id, &text).await?;
@@ -187,9 +196,15 @@ async fn list(
     let q = query(q)?;
     let limit = q.limit.unwrap_or(50);
     if !(1..=500).contains(&limit) {
-        return Err(ServiceError::invalid("limit", format!("{limit}: allowed 1–500")));
+        return Err(ServiceError::invalid(
+            "limit",
+            format!("{limit}: allowed 1–500"),
+        ));
     }
-    let rows = state.store.list_configs(kind, q.after.as_deref(), limit).await?;
+    let rows = state
+        .store
+        .list_configs(kind, q.after.as_deref(), limit)
+        .await?;
     let items = rows.iter().map(document).collect::<Result<Vec<_>, _>>()?;
     let next_after = (items.len() == limit as usize).then(|| items[items.len() - 1].id.clone());
     Ok(Json(ConfigPage { items, next_after }))
@@ -216,7 +231,10 @@ async fn update(
     let b = body(b)?;
     let expected = if_match(&headers, &format!("{} '{id}'", kind.as_str()))?;
     let text = validate(kind, &b, &state)?;
-    let r = state.store.update_config(kind, &id, expected, &text).await?;
+    let r = state
+        .store
+        .update_config(kind, &id, expected, &text)
+        .await?;
     with_etag(StatusCode::OK, &r, None)
 }
 
@@ -306,7 +324,9 @@ pub async fn robot_model(
     .await
     .map_err(|e| ServiceError::Internal(e.to_string()))?
     .map_err(|e| ServiceError::precondition(format!("robot '{id}'"), e.to_string()))?;
-    Ok(Json(serde_json::to_value(report).map_err(|e| ServiceError::Internal(e.to_string()))?))
+    Ok(Json(
+        serde_json::to_value(report).map_err(|e| ServiceError::Internal(e.to_string()))?,
+    ))
 }
 
 /// Sensor placement for the robot: the same request keys and JSON as `flexstate placement
@@ -319,19 +339,31 @@ pub async fn robot_placement(
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Json<serde_json::Value>, ServiceError> {
     let b = body(b)?;
-    let text = std::str::from_utf8(&b).map_err(|_| ServiceError::invalid("body", "is not UTF-8"))?;
+    let text =
+        std::str::from_utf8(&b).map_err(|_| ServiceError::invalid("body", "is not UTF-8"))?;
     let request: PlacementRequest =
         crate::api::parse_document(text, Format::Json).map_err(|e| ServiceError::config("", e))?;
     let (_, robot) = s.robot(&id, None).await?;
-    let spec = request.to_spec(&robot).map_err(|e| ServiceError::config("", e))?;
+    let spec = request
+        .to_spec(&robot)
+        .map_err(|e| ServiceError::config("", e))?;
     let out = tokio::task::spawn_blocking(move || {
         let (problem, report) = place(&robot, &spec)?;
-        PlacementOutput::build(&robot, &request, &spec, &problem, &report, request.sweep_points)
+        PlacementOutput::build(
+            &robot,
+            &request,
+            &spec,
+            &problem,
+            &report,
+            request.sweep_points,
+        )
     })
     .await
     .map_err(|e| ServiceError::Internal(e.to_string()))?
     .map_err(|e| ServiceError::invalid("placement", e.to_string()))?;
-    Ok(Json(serde_json::to_value(out).map_err(|e| ServiceError::Internal(e.to_string()))?))
+    Ok(Json(
+        serde_json::to_value(out).map_err(|e| ServiceError::Internal(e.to_string()))?,
+    ))
 }
 
 /// Creates a bank configuration.

@@ -106,7 +106,9 @@ async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, Se
         return Err(ServiceError::Unavailable("shutting down".into()));
     }
     if !s.store.ping().await {
-        return Err(ServiceError::Unavailable("the database does not answer".into()));
+        return Err(ServiceError::Unavailable(
+            "the database does not answer".into(),
+        ));
     }
     Ok(Json(serde_json::json!({"status": "ready"})))
 }

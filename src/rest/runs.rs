@@ -187,12 +187,18 @@ pub async fn list_runs(
     let q = query(q)?;
     let limit = q.limit.unwrap_or(50);
     if !(1..=500).contains(&limit) {
-        return Err(ServiceError::invalid("limit", format!("{limit}: allowed 1–500")));
+        return Err(ServiceError::invalid(
+            "limit",
+            format!("{limit}: allowed 1–500"),
+        ));
     }
     if let Some(st) = &q.status
         && !["open", "finished", "interrupted"].contains(&st.as_str())
     {
-        return Err(ServiceError::invalid("status", "open, finished or interrupted"));
+        return Err(ServiceError::invalid(
+            "status",
+            "open, finished or interrupted",
+        ));
     }
     let items = s
         .store
@@ -360,7 +366,11 @@ pub async fn run_csv(
             ",{},{},{},{},{},{}",
             est.tip_position_m,
             est.tip_velocity_m_s,
-            if est.payload_kg.is_finite() { est.payload_kg.to_string() } else { String::new() },
+            if est.payload_kg.is_finite() {
+                est.payload_kg.to_string()
+            } else {
+                String::new()
+            },
             est.selected,
             est.command_m,
             flag_names(est.flags).join("|")
@@ -389,12 +399,24 @@ pub async fn compare_runs(
     for id in [&q.a, &q.b] {
         let run = s.store.get_run(id).await?;
         let (summary, moves) = cycles_of(&s, &run).await?;
-        sides.push(CompareSide { run, summary, moves });
+        sides.push(CompareSide {
+            run,
+            summary,
+            moves,
+        });
     }
-    let b = sides.pop().ok_or_else(|| ServiceError::Internal("compare".into()))?;
-    let a = sides.pop().ok_or_else(|| ServiceError::Internal("compare".into()))?;
+    let b = sides
+        .pop()
+        .ok_or_else(|| ServiceError::Internal("compare".into()))?;
+    let a = sides
+        .pop()
+        .ok_or_else(|| ServiceError::Internal("compare".into()))?;
     Ok(Json(Comparison {
-        cycle_time_delta_s: a.summary.cycle_time_s.zip(b.summary.cycle_time_s).map(|(x, y)| y - x),
+        cycle_time_delta_s: a
+            .summary
+            .cycle_time_s
+            .zip(b.summary.cycle_time_s)
+            .map(|(x, y)| y - x),
         residual_vibration_delta_m_s2: b.summary.residual_vibration_rms_m_s2
             - a.summary.residual_vibration_rms_m_s2,
         a,

@@ -109,7 +109,11 @@ impl AppState {
         if s.len() >= self.limits.max_runs {
             return Err(ServiceError::exhausted(
                 "runs",
-                format!("{} runs are open; this server takes at most {}", s.len(), self.limits.max_runs),
+                format!(
+                    "{} runs are open; this server takes at most {}",
+                    s.len(),
+                    self.limits.max_runs
+                ),
             ));
         }
         s.insert(id.to_owned());
@@ -127,7 +131,10 @@ impl AppState {
         id: &str,
         revision: Option<u64>,
     ) -> Result<(ConfigRevision, Robot), ServiceError> {
-        let rev = self.store.get_config(ConfigKind::Robot, id, revision).await?;
+        let rev = self
+            .store
+            .get_config(ConfigKind::Robot, id, revision)
+            .await?;
         let robot = parse_robot(&rev.body, Format::Json)
             .map_err(|e| ServiceError::Internal(format!("stored robot {id}: {e}")))?;
         Ok((rev, robot))
@@ -139,7 +146,10 @@ impl AppState {
         id: &str,
         revision: Option<u64>,
     ) -> Result<(ConfigRevision, BankConfig), ServiceError> {
-        let rev = self.store.get_config(ConfigKind::Bank, id, revision).await?;
+        let rev = self
+            .store
+            .get_config(ConfigKind::Bank, id, revision)
+            .await?;
         let bank: BankConfig = serde_json::from_str(&rev.body)
             .map_err(|e| ServiceError::Internal(format!("stored bank {id}: {e}")))?;
         Ok((rev, bank))

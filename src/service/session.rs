@@ -349,7 +349,7 @@ impl Session {
             self.chunk_count += 1;
             self.last_seq = Some(smp.seq);
             self.last_t_ns = Some(smp.t_ns);
-            if smp.seq % self.s.reply_every == 0 {
+            if smp.seq.is_multiple_of(self.s.reply_every) {
                 self.pending.push(self.reply(&head));
             }
             if self.chunk_count as usize >= self.s.chunk_samples {

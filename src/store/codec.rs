@@ -146,7 +146,7 @@ fn u32_at(b: &[u8], at: usize) -> u32 {
 /// records (a corrupt row).
 pub fn decode_samples(data: &[u8], p: usize) -> Option<Vec<SampleRecord>> {
     let stride = sample_stride(p);
-    if data.len() % stride != 0 {
+    if !data.len().is_multiple_of(stride) {
         return None;
     }
     Some(
@@ -168,7 +168,7 @@ pub fn decode_samples(data: &[u8], p: usize) -> Option<Vec<SampleRecord>> {
 /// Decodes an estimate chunk of `n` states; `None` if corrupt.
 pub fn decode_estimates(data: &[u8], n: usize) -> Option<Vec<EstimateRecord>> {
     let stride = estimate_stride(n);
-    if data.len() % stride != 0 {
+    if !data.len().is_multiple_of(stride) {
         return None;
     }
     Some(
@@ -196,7 +196,14 @@ mod tests {
     fn records_round_trip() {
         let mut b = Vec::new();
         put_sample(&mut b, 7, -3, 0.25, None, &[1.0, -2.0, 3.5]);
-        put_sample(&mut b, 8, 1_000_000, 0.26, Some(0.3), &[0.0, 0.0, f64::MIN_POSITIVE]);
+        put_sample(
+            &mut b,
+            8,
+            1_000_000,
+            0.26,
+            Some(0.3),
+            &[0.0, 0.0, f64::MIN_POSITIVE],
+        );
         assert_eq!(b.len(), 2 * sample_stride(3));
         let s = decode_samples(&b, 3).unwrap();
         assert_eq!(s[0].seq, 7);

@@ -656,7 +656,9 @@ impl Store {
             q.push(" AND status = ").push_bind(s.clone());
         }
         if let Some(l) = &f.label {
-            q.push(" AND instr(label, ").push_bind(l.clone()).push(") > 0");
+            q.push(" AND instr(label, ")
+                .push_bind(l.clone())
+                .push(") > 0");
         }
         if let Some(t) = f.from_ms {
             q.push(" AND started_at_ms >= ").push_bind(t);

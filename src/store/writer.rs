@@ -58,7 +58,10 @@ pub struct WriterHandle {
 impl WriterHandle {
     /// Queues a chunk, waiting while the writer is `capacity` chunks behind.
     pub async fn write(&self, chunk: ChunkWrite) -> Result<(), StoreError> {
-        self.tx.send(chunk).await.map_err(|_| StoreError::WriterGone)
+        self.tx
+            .send(chunk)
+            .await
+            .map_err(|_| StoreError::WriterGone)
     }
 
     /// As `write`, from a thread outside the runtime (the bank threads).

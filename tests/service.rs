@@ -1,0 +1,735 @@
+//! Black-box tests of the service: the real `flexstate serve` binary on random ports with a
+//! temporary database, driven by a real tonic client (gRPC) and reqwest (REST), as a cell
+//! and an engineer would.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use flexstate::demo::{DEMO_BANK_JSON, DEMO_ROBOT_TOML, SimulatedCell};
+use flexstate::grpc::proto;
+use flexstate::grpc::proto::client_frame::Frame as In;
+use flexstate::grpc::proto::estimation_service_client::EstimationServiceClient;
+use flexstate::grpc::proto::server_frame::Frame as Out;
+use serde_json::{Value, json};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::Code;
+use tonic_types::StatusExt;
+
+struct Server {
+    child: Child,
+    grpc: String,
+    http: String,
+}
+
+impl Server {
+    fn start(db: &Path, extra: &[&str]) -> Self {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_flexstate"))
+            .args([
+                "serve",
+                "--grpc-addr",
+                "127.0.0.1:0",
+                "--http-addr",
+                "127.0.0.1:0",
+            ])
+            .arg("--database")
+            .arg(db)
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("start flexstate serve");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        let field = |k: &str| {
+            line.split_whitespace()
+                .find_map(|w| w.strip_prefix(k))
+                .unwrap_or_else(|| panic!("no {k} in {line:?}"))
+                .to_owned()
+        };
+        Server {
+            grpc: format!("http://{}", field("grpc=")),
+            http: format!("http://{}", field("http=")),
+            child,
+        }
+    }
+
+    /// SIGTERM and wait for a clean exit.
+    fn stop(mut self) {
+        let pid = self.child.id().to_string();
+        Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+        let status = self.child.wait().unwrap();
+        assert!(status.success(), "serve exited with {status}");
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.http)
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn temp_db(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("flexstate-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join("db.sqlite")
+}
+
+fn robot_json() -> String {
+    let v: toml::Value = toml::from_str(DEMO_ROBOT_TOML).unwrap();
+    serde_json::to_string(&v).unwrap()
+}
+
+async fn post(s: &Server, path: &str, body: &str) -> (u16, Value) {
+    let r = reqwest::Client::new()
+        .post(s.url(path))
+        .header("content-type", "application/json")
+        .body(body.to_owned())
+        .send()
+        .await
+        .unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+async fn get(s: &Server, path: &str) -> (u16, Value) {
+    let r = reqwest::get(s.url(path)).await.unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+async fn provision(s: &Server) {
+    let (st, _) = post(s, "/api/v1/robots?id=flashman", &robot_json()).await;
+    assert_eq!(st, 201);
+    let (st, _) = post(s, "/api/v1/banks?id=payload", DEMO_BANK_JSON).await;
+    assert_eq!(st, 201);
+}
+
+fn start_frame(layout: Vec<String>) -> proto::ClientFrame {
+    proto::ClientFrame {
+        frame: Some(In::Start(proto::Start {
+            robot_id: "flashman".into(),
+            robot_revision: 0,
+            bank_id: "payload".into(),
+            bank_revision: 0,
+            sample_rate_hz: 1000.0,
+            sensor_layout: layout,
+            label: "test run".into(),
+            reply_every: 1,
+        })),
+    }
+}
+
+fn samples_frame(first: u64, samples: Vec<proto::Sample>) -> proto::ClientFrame {
+    proto::ClientFrame {
+        frame: Some(In::Samples(proto::Samples {
+            first_seq: first,
+            samples,
+        })),
+    }
+}
+
+fn finish_frame() -> proto::ClientFrame {
+    proto::ClientFrame {
+        frame: Some(In::Finish(proto::Finish {})),
+    }
+}
+
+/// Everything the server sent on one stream, and how it ended.
+#[derive(Default, Debug)]
+struct Received {
+    run_id: String,
+    estimates: Vec<proto::Estimate>,
+    acks: Vec<u64>,
+    summary: Option<proto::RunSummary>,
+    error: Option<tonic::Status>,
+}
+
+/// Sends `frames` in order on one stream and collects the answers until it ends.
+async fn exchange(s: &Server, frames: Vec<proto::ClientFrame>) -> Received {
+    let mut client = EstimationServiceClient::connect(s.grpc.clone())
+        .await
+        .unwrap();
+    let (tx, rx) = mpsc::channel(16);
+    let sender = tokio::spawn(async move {
+        for f in frames {
+            if tx.send(f).await.is_err() {
+                break;
+            }
+        }
+        // Keep the stream open until the server ends it.
+        tx.closed().await;
+    });
+    let mut out = Received::default();
+    match client.run(ReceiverStream::new(rx)).await {
+        Err(e) => out.error = Some(e),
+        Ok(resp) => {
+            let mut stream = resp.into_inner();
+            loop {
+                match stream.message().await {
+                    Ok(Some(f)) => match f.frame {
+                        Some(Out::Started(st)) => out.run_id = st.run_id,
+                        Some(Out::Estimates(e)) => out.estimates.extend(e.estimates),
+                        Some(Out::Ack(a)) => out.acks.push(a.durable_up_to_seq),
+                        Some(Out::Finished(f)) => out.summary = f.summary,
+                        None => {}
+                    },
+                    Ok(None) => break,
+                    Err(e) => {
+                        out.error = Some(e);
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    sender.abort();
+    out
+}
+
+/// `n` samples of the simulated Table 13 cell in batches of `batch`, with its events.
+fn cell_frames(n: u64, batch: usize) -> (Vec<proto::ClientFrame>, Vec<String>) {
+    let mut cell = SimulatedCell::new(1000.0, 7).unwrap();
+    let layout = cell.sensor_layout();
+    let mut frames = Vec::new();
+    let mut k = 0;
+    while k < n {
+        let first = k;
+        let mut samples = Vec::new();
+        let mut events = Vec::new();
+        while samples.len() < batch && k < n {
+            let s = cell.next_sample().unwrap();
+            if let Some(e) = s.event {
+                events.push(proto::ClientFrame {
+                    frame: Some(In::Event(e)),
+                });
+            }
+            samples.push(s.sample);
+            k += 1;
+        }
+        frames.push(samples_frame(first, samples));
+        frames.extend(events);
+    }
+    (frames, layout)
+}
+
+fn field_of(status: &tonic::Status) -> String {
+    status
+        .get_details_bad_request()
+        .and_then(|b| b.field_violations.first().map(|v| v.field.clone()))
+        .unwrap_or_default()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_streamed_run_is_stored_analysed_and_survives_a_restart() {
+    let db = temp_db("roundtrip");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    // 10 s of the Table 13 cycle: three moves, the pick at 3.4 s.
+    let (mut frames, layout) = cell_frames(10_000, 25);
+    let mut all = vec![start_frame(layout.clone())];
+    all.append(&mut frames);
+    all.push(proto::ClientFrame {
+        frame: Some(In::Event(proto::Event {
+            seq: 9_999,
+            kind: Some(proto::event::Kind::Marker(proto::Marker {
+                text: "end of test".into(),
+            })),
+        })),
+    });
+    all.push(finish_frame());
+    let got = exchange(&s, all).await;
+    assert!(got.error.is_none(), "{:?}", got.error);
+    assert_eq!(got.estimates.len(), 10_000);
+    assert!(got.estimates.windows(2).all(|w| w[1].seq == w[0].seq + 1));
+    assert_eq!(
+        got.acks.last(),
+        Some(&9_999),
+        "final ack covers every sample"
+    );
+    assert!(got.acks.windows(2).all(|w| w[1] >= w[0]));
+    let summary = got.summary.expect("Finished");
+    assert_eq!(summary.samples, 10_000);
+    // Moves start at 0, 3.16, 6.33 and 9.49 s; the fourth is cut off by the end.
+    assert_eq!(summary.moves, 4);
+    // The bank identifies the gripper (0.35 kg candidate) before the pick and the
+    // gripper + part (0.50 kg) after it (thesis Table 13 sequence).
+    let at = |seq: usize| got.estimates[seq].payload_kg;
+    assert!((at(3_000) - 0.35).abs() < 1e-9, "{}", at(3_000));
+    assert!((at(9_999) - 0.50).abs() < 1e-9, "{}", at(9_999));
+    for e in &got.estimates {
+        assert!(e.state.iter().all(|v| v.is_finite()) && e.command_m.is_finite());
+        assert_eq!(e.state.len(), 6);
+    }
+
+    // Read it back over REST.
+    let run = format!("/api/v1/runs/{}", got.run_id);
+    let (st, r) = get(&s, &run).await;
+    assert_eq!(st, 200);
+    assert_eq!(r["status"], "finished");
+    assert_eq!(r["samples"], 10_000);
+    assert_eq!(r["durable_seq"], 9_999);
+    assert_eq!(r["robot_revision"], 1);
+    let (_, smp) = get(&s, &format!("{run}/samples?from_seq=100&to_seq=199")).await;
+    let smp = smp["samples"].as_array().unwrap();
+    assert_eq!(smp.len(), 100);
+    assert_eq!(smp[0]["seq"], 100);
+    assert_eq!(smp[0]["accelerations_m_s2"].as_array().unwrap().len(), 3);
+    let (_, est) = get(&s, &format!("{run}/estimates?every=1000")).await;
+    let est = est["estimates"].as_array().unwrap();
+    assert_eq!(est.len(), 10);
+    assert_eq!(est[3]["seq"], 3_000);
+    assert_eq!(
+        est[3]["payload_kg"].as_f64(),
+        Some(got.estimates[3_000].payload_kg)
+    );
+    let (_, ev) = get(&s, &format!("{run}/events")).await;
+    let kinds: Vec<&str> = ev
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["kind"].as_str().unwrap())
+        .collect();
+    assert_eq!(kinds, ["pick", "marker"]);
+    let (_, cy) = get(&s, &format!("{run}/cycles")).await;
+    let moves = cy["moves"].as_array().unwrap();
+    assert_eq!(moves.len(), 4);
+    assert!((moves[0]["to_m"].as_f64().unwrap() - 0.2).abs() < 1e-9);
+    assert!((moves[1]["to_m"].as_f64().unwrap() - 0.4).abs() < 1e-9);
+    // 0.2 m at 3 m/s and 30 m/s²: 2·√(0.2/30) = 0.163 s of motion (to a sample).
+    assert!((moves[0]["motion_time_s"].as_f64().unwrap() - 0.163).abs() < 0.003);
+    assert!((moves[1]["payload_at_end_kg"].as_f64().unwrap() - 0.50).abs() < 1e-9);
+    let csv = reqwest::get(s.url(&format!("{run}/export.csv")))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(csv.lines().count(), 10_001);
+    assert!(csv.starts_with("seq,t_ns,drive_position_m,setpoint_m,acc_cart_m_s2"));
+    let (st, list) = get(&s, "/api/v1/runs?robot_id=flashman&status=finished").await;
+    assert_eq!(st, 200);
+    assert_eq!(list["items"].as_array().unwrap().len(), 1);
+
+    // Restart on the same database: everything acknowledged is still there.
+    s.stop();
+    let s = Server::start(&db, &[]);
+    let (_, r2) = get(&s, &run).await;
+    assert_eq!(r2["samples"], 10_000);
+    assert_eq!(r2["status"], "finished");
+    let (_, smp2) = get(&s, &format!("{run}/samples?from_seq=9990")).await;
+    assert_eq!(smp2["samples"].as_array().unwrap().len(), 10);
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_frames_get_the_documented_status_and_keep_earlier_data() {
+    let db = temp_db("bad-frames");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    let (frames, layout) = cell_frames(300, 100);
+    let good = |i: usize| frames[i].clone();
+    let sample_at = |seq: u64, acc: Vec<f64>| proto::Sample {
+        seq,
+        t_ns: seq as i64 * 1_000_000,
+        drive_position_m: 0.0,
+        accelerations_m_s2: acc,
+        setpoint_m: None,
+    };
+
+    // Samples before Start.
+    let r = exchange(&s, vec![good(0)]).await;
+    assert_eq!(r.error.as_ref().unwrap().code(), Code::FailedPrecondition);
+
+    // Unknown robot.
+    let mut st = start_frame(layout.clone());
+    if let Some(In::Start(x)) = &mut st.frame {
+        x.robot_id = "nope".into();
+    }
+    let r = exchange(&s, vec![st]).await;
+    assert_eq!(r.error.as_ref().unwrap().code(), Code::NotFound);
+
+    // Wrong sensor layout.
+    let r = exchange(&s, vec![start_frame(vec!["tip".into(), "cart".into()])]).await;
+    let e = r.error.unwrap();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert_eq!(field_of(&e), "start.sensor_layout");
+
+    // NaN after 200 good samples: the error names the field, and the 200 are stored.
+    let mut nan = vec![start_frame(layout.clone()), good(0), good(1)];
+    nan.push(samples_frame(
+        200,
+        vec![sample_at(200, vec![0.0, f64::NAN, 0.0])],
+    ));
+    let r = exchange(&s, nan).await;
+    let e = r.error.expect("an error");
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert_eq!(field_of(&e), "samples.samples[0].accelerations_m_s2[1]");
+    assert_eq!(
+        r.acks.last(),
+        Some(&199),
+        "the good samples are acknowledged"
+    );
+    let (_, run) = get(&s, &format!("/api/v1/runs/{}", r.run_id)).await;
+    assert_eq!(run["samples"], 200);
+    assert_eq!(run["status"], "interrupted");
+
+    // Wrong sensor count.
+    let r = exchange(
+        &s,
+        vec![
+            start_frame(layout.clone()),
+            samples_frame(0, vec![sample_at(0, vec![0.0, 0.0])]),
+        ],
+    )
+    .await;
+    let e = r.error.unwrap();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert_eq!(field_of(&e), "samples.samples[0].accelerations_m_s2");
+
+    // Non-consecutive seq inside a batch.
+    let r = exchange(
+        &s,
+        vec![
+            start_frame(layout.clone()),
+            samples_frame(
+                0,
+                vec![sample_at(0, vec![0.0; 3]), sample_at(5, vec![0.0; 3])],
+            ),
+        ],
+    )
+    .await;
+    assert_eq!(field_of(&r.error.unwrap()), "samples.samples[1].seq");
+
+    // A resent batch is an idempotent duplicate; far backwards is an error.
+    let r = exchange(
+        &s,
+        vec![
+            start_frame(layout.clone()),
+            good(0),
+            good(1),
+            good(1),
+            finish_frame(),
+        ],
+    )
+    .await;
+    assert!(r.error.is_none(), "{:?}", r.error);
+    assert_eq!(r.summary.unwrap().samples, 200);
+    let (_, run) = get(&s, &format!("/api/v1/runs/{}", r.run_id)).await;
+    assert_eq!(run["duplicates"], 100);
+    let mut far = vec![start_frame(layout.clone())];
+    far.push(samples_frame(50_000, vec![sample_at(50_000, vec![0.0; 3])]));
+    far.push(samples_frame(0, vec![sample_at(0, vec![0.0; 3])]));
+    let r = exchange(&s, far).await;
+    assert_eq!(field_of(&r.error.unwrap()), "samples.first_seq");
+
+    // A second Start on an open run.
+    let r = exchange(
+        &s,
+        vec![start_frame(layout.clone()), start_frame(layout.clone())],
+    )
+    .await;
+    assert_eq!(r.error.unwrap().code(), Code::FailedPrecondition);
+
+    // The server is still fine.
+    let (st, _) = get(&s, "/readyz").await;
+    assert_eq!(st, 200);
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_interrupted_run_resumes_gap_free() {
+    let db = temp_db("resume");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    let (frames, layout) = cell_frames(2_000, 100);
+    // First connection: 1000 samples, then the client vanishes (no Finish).
+    let mut first = vec![start_frame(layout.clone())];
+    first.extend(frames[..10].iter().cloned());
+    let mut client = EstimationServiceClient::connect(s.grpc.clone())
+        .await
+        .unwrap();
+    let (tx, rx) = mpsc::channel(32);
+    for f in first {
+        tx.send(f).await.unwrap();
+    }
+    let mut stream = client
+        .run(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut run_id = String::new();
+    let mut acked = 0;
+    while acked < 999 {
+        match stream.message().await.unwrap().unwrap().frame {
+            Some(Out::Started(st)) => run_id = st.run_id,
+            Some(Out::Ack(a)) => acked = a.durable_up_to_seq,
+            _ => {}
+        }
+    }
+    drop(tx);
+    drop(stream);
+    drop(client);
+    // Wait for the server to notice and mark it interrupted.
+    let mut status = String::new();
+    for _ in 0..100 {
+        let (_, r) = get(&s, &format!("/api/v1/runs/{run_id}")).await;
+        status = r["status"].as_str().unwrap_or("").to_owned();
+        if status == "interrupted" {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(status, "interrupted");
+    // Resume: resend from 900 (overlap: duplicates) to the end.
+    let mut second = vec![proto::ClientFrame {
+        frame: Some(In::Resume(proto::Resume {
+            run_id: run_id.clone(),
+            last_acked_seq: 899,
+        })),
+    }];
+    second.extend(frames[9..].iter().cloned());
+    second.push(finish_frame());
+    let r = exchange(&s, second).await;
+    assert!(r.error.is_none(), "{:?}", r.error);
+    assert_eq!(r.run_id, run_id);
+    assert_eq!(r.summary.unwrap().samples, 2_000);
+    let (_, smp) = get(&s, &format!("/api/v1/runs/{run_id}/samples")).await;
+    let seqs: Vec<u64> = smp["samples"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x["seq"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seqs, (0..2_000).collect::<Vec<_>>(), "gap-free");
+    // The resumed bank continues from the replayed state: the estimate after the resume
+    // equals the one an uninterrupted run gives.
+    let (frames_b, _) = cell_frames(2_000, 100);
+    let mut whole = vec![start_frame(layout)];
+    whole.extend(frames_b);
+    whole.push(finish_frame());
+    let w = exchange(&s, whole).await;
+    let (_, est) = get(&s, &format!("/api/v1/runs/{run_id}/estimates")).await;
+    let est = est["estimates"].as_array().unwrap();
+    // Every estimate of the resumed run equals the uninterrupted run's to 1e-12 relative
+    // (the state propagates bit for bit; the output dot product may round differently by
+    // an ulp between two bank instances, as nalgebra picks its kernel by alignment).
+    assert_eq!(est.len(), 2_000);
+    for (k, e) in est.iter().enumerate() {
+        let (a, b) = (
+            e["tip_position_m"].as_f64().unwrap(),
+            w.estimates[k].tip_position_m,
+        );
+        assert!(
+            (a - b).abs() <= 1e-12 * b.abs().max(1e-3),
+            "seq {k}: {a} vs {b}"
+        );
+        assert_eq!(
+            e["payload_kg"].as_f64(),
+            Some(w.estimates[k].payload_kg),
+            "seq {k}"
+        );
+    }
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rest_configs_are_revisions_guarded_by_etags() {
+    let db = temp_db("rest");
+    let s = Server::start(&db, &[]);
+    let c = reqwest::Client::new();
+    let (st, r) = post(&s, "/api/v1/robots?id=arm", &robot_json()).await;
+    assert_eq!(st, 201);
+    assert_eq!(r["revision"], 1);
+    let (st, _) = post(&s, "/api/v1/robots?id=arm", &robot_json()).await;
+    assert_eq!(st, 409);
+    // Update without If-Match: 428; with a stale one: 412; with the right one: revision 2.
+    let put = |etag: Option<&str>| {
+        let mut b = c
+            .put(s.url("/api/v1/robots/arm"))
+            .header("content-type", "application/json")
+            .body(robot_json());
+        if let Some(e) = etag {
+            b = b.header("if-match", e);
+        }
+        b.send()
+    };
+    assert_eq!(put(None).await.unwrap().status().as_u16(), 428);
+    let ok = put(Some("\"r1\"")).await.unwrap();
+    assert_eq!(ok.status().as_u16(), 200);
+    assert_eq!(ok.headers()["etag"], "\"r2\"");
+    let stale = put(Some("\"r1\"")).await.unwrap();
+    assert_eq!(stale.status().as_u16(), 412);
+    assert_eq!(stale.headers()["content-type"], "application/problem+json");
+    let (_, r1) = get(&s, "/api/v1/robots/arm?revision=1").await;
+    assert_eq!(r1["revision"], 1);
+    assert_eq!(r1["latest_revision"], 2);
+    // The derived model equals `flexstate model --json`.
+    let (st, model) = get(&s, "/api/v1/robots/arm/model").await;
+    assert_eq!(st, 200);
+    let dir = std::env::temp_dir().join(format!("flexstate-model-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("robot.toml");
+    std::fs::write(&file, DEMO_ROBOT_TOML).unwrap();
+    let cli = Command::new(env!("CARGO_BIN_EXE_flexstate"))
+        .args(["model", "--json"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    let cli: Value = serde_json::from_slice(&cli.stdout).unwrap();
+    assert_eq!(model, cli);
+    // Malformed and absurd configurations.
+    let (st, p) = post(&s, "/api/v1/robots", "{\"name\": 1").await;
+    assert_eq!(st, 422);
+    assert_eq!(p["status"], 422);
+    let mut bad: Value = serde_json::from_str(&robot_json()).unwrap();
+    bad["link"]["length_m"] = json!(-1.0);
+    let (st, p) = post(&s, "/api/v1/robots", &bad.to_string()).await;
+    assert_eq!(st, 422, "{p}");
+    let (st, p) = post(
+        &s,
+        "/api/v1/banks",
+        r#"{"candidates": "0.1..0.5:99999999999"}"#,
+    )
+    .await;
+    assert_eq!(st, 422);
+    assert_eq!(p["field"], "candidates", "{p}");
+    let (st, _) = post(
+        &s,
+        "/api/v1/banks",
+        r#"{"candidates": "0.1,0.2", "rho": 3}"#,
+    )
+    .await;
+    assert_eq!(st, 422);
+    let huge = "x".repeat(3 << 20);
+    let (st, p) = post(&s, "/api/v1/robots", &huge).await;
+    assert_eq!(st, 413, "{p}");
+    assert_eq!(p["status"], 413);
+    let (st, p) = get(&s, "/api/v1/nothing").await;
+    assert_eq!(st, 404);
+    assert_eq!(p["status"], 404);
+    let (st, _) = get(&s, "/api/v1/runs?limit=0").await;
+    assert_eq!(st, 422);
+    // OpenAPI and metrics.
+    let (st, api) = get(&s, "/openapi.json").await;
+    assert_eq!(st, 200);
+    assert!(api["openapi"].as_str().unwrap().starts_with("3.1"));
+    assert!(api["paths"]["/api/v1/runs/{id}/cycles"].is_object());
+    let m = reqwest::get(s.url("/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(m.contains("flexstate_active_runs"), "{m}");
+    // Delete needs If-Match too; a deleted robot is gone but its revisions stay for runs.
+    let del = c
+        .delete(s.url("/api/v1/robots/arm"))
+        .header("if-match", "\"r2\"")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(del.status().as_u16(), 204);
+    let (st, _) = get(&s, "/api/v1/robots/arm").await;
+    assert_eq!(st, 404);
+    let (st, _) = get(&s, "/api/v1/robots/arm?revision=2").await;
+    assert_eq!(st, 200);
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bank_too_large_for_the_server_is_refused_at_start() {
+    let db = temp_db("huge-bank");
+    let s = Server::start(&db, &["--max-models", "50"]);
+    let (st, _) = post(&s, "/api/v1/robots?id=flashman", &robot_json()).await;
+    assert_eq!(st, 201);
+    let (st, p) = post(
+        &s,
+        "/api/v1/banks?id=payload",
+        r#"{"candidates": "0.2..0.5:51"}"#,
+    )
+    .await;
+    assert_eq!(st, 422, "{p}");
+    let (st, _) = post(
+        &s,
+        "/api/v1/banks?id=payload",
+        r#"{"candidates": "0.2..0.5:5", "scoring": "state_difference", "difference_sensors": [0, 9]}"#,
+    )
+    .await;
+    assert_eq!(st, 201);
+    let layout = vec!["cart".into(), "mid".into(), "tip".into()];
+    let r = exchange(&s, vec![start_frame(layout)]).await;
+    let e = r.error.unwrap();
+    assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+    assert!(
+        e.message().contains("difference_sensors"),
+        "{}",
+        e.message()
+    );
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_acknowledges_and_ends_streams_with_unavailable() {
+    let db = temp_db("shutdown");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    let (frames, layout) = cell_frames(500, 100);
+    let mut client = EstimationServiceClient::connect(s.grpc.clone())
+        .await
+        .unwrap();
+    let (tx, rx) = mpsc::channel(32);
+    tx.send(start_frame(layout)).await.unwrap();
+    for f in frames {
+        tx.send(f).await.unwrap();
+    }
+    let mut stream = client
+        .run(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut estimates = 0;
+    while estimates < 500 {
+        if let Some(Out::Estimates(e)) = stream.message().await.unwrap().unwrap().frame {
+            estimates += e.estimates.len();
+        }
+    }
+    let pid = s.child.id().to_string();
+    Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+    let mut last_ack = None;
+    let end = loop {
+        match stream.message().await {
+            Ok(Some(f)) => {
+                if let Some(Out::Ack(a)) = f.frame {
+                    last_ack = Some(a.durable_up_to_seq);
+                }
+            }
+            Ok(None) => break None,
+            Err(e) => break Some(e),
+        }
+    };
+    let e = end.expect("the stream ends with an error");
+    assert_eq!(e.code(), Code::Unavailable, "{e:?}");
+    assert_eq!(last_ack, Some(499));
+    drop(tx);
+    let mut s = s;
+    assert!(s.child.wait().unwrap().success());
+    // After a restart the run is there, interrupted, with all 500 samples.
+    let s2 = Server::start(&db, &[]);
+    let (_, list) = get(&s2, "/api/v1/runs").await;
+    let run = &list["items"][0];
+    assert_eq!(run["samples"], 500);
+    assert_eq!(run["status"], "interrupted");
+    s2.stop();
+}
