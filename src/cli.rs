@@ -115,6 +115,33 @@ pub struct DemoArgs {
     pub serve: ServeArgs,
 }
 
+/// `loadgen` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct LoadgenArgs {
+    /// gRPC endpoint.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    pub grpc: String,
+    /// REST endpoint used to store the demo robot and bank first (omit against the echo
+    /// server).
+    #[arg(long)]
+    pub http: Option<String>,
+    /// Robots (streams, one connection each).
+    #[arg(long, default_value_t = 10)]
+    pub robots: usize,
+    /// Samples per frame.
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
+    /// Samples per second per robot.
+    #[arg(long, default_value_t = 1000.0)]
+    pub rate_hz: f64,
+    /// Duration, s.
+    #[arg(long, default_value_t = 10.0)]
+    pub seconds: f64,
+    /// Server process id, for its CPU time from /proc.
+    #[arg(long)]
+    pub server_pid: Option<u32>,
+}
+
 /// flexstate: flexible-state estimation, payload identification and vibration-damping
 /// control for lightweight flexible robots.
 #[derive(Debug, Parser)]
@@ -147,6 +174,16 @@ pub enum Command {
     /// Start the service and drive it with a simulated FLASHMan cell through the Table 13
     /// pick-and-place cycle, as a real gRPC client; then keep serving until Ctrl-C.
     Demo(DemoArgs),
+    /// Load generator: N simulated robots, each its own connection and stream, at a fixed
+    /// rate; prints latency percentiles and the server's CPU per sample as JSON.
+    Loadgen(LoadgenArgs),
+    /// The naive baseline for `loadgen`: a tonic stream answering every sample with an
+    /// estimate of the same shape, no bank and no store.
+    EchoServer {
+        /// Listen address.
+        #[arg(long, default_value = "127.0.0.1:50052")]
+        addr: std::net::SocketAddr,
+    },
     /// Place sensors from observability-gramian quality (genetic search, refined and checked
     /// against a dense sweep), and report per-state optima, nodes and the ellipsoid.
     Placement(PlacementArgs),
@@ -353,9 +390,11 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
             }
         }
         Command::Placement(args) => run_placement(args),
-        Command::Serve(_) | Command::Demo(_) => Ok(String::from(
-            "serve and demo run on the service runtime (flexstate::main)\n",
-        )),
+        Command::Serve(_) | Command::Demo(_) | Command::Loadgen(_) | Command::EchoServer { .. } => {
+            Ok(String::from(
+                "serve and demo run on the service runtime (flexstate::main)\n",
+            ))
+        }
         Command::Simulate {
             scenario,
             json,

@@ -47,6 +47,29 @@ fn service(command: Command) -> anyhow::Result<()> {
                 }
                 flexstate::demo::run(&args, &settings).await
             }
+            Command::Loadgen(a) => {
+                init_tracing("text");
+                if !(a.rate_hz.is_finite()
+                    && a.rate_hz > 0.0
+                    && a.seconds.is_finite()
+                    && a.seconds > 0.0)
+                {
+                    anyhow::bail!("--rate-hz and --seconds must be positive");
+                }
+                let report = flexstate::loadgen::run(&flexstate::loadgen::LoadOptions {
+                    grpc: a.grpc,
+                    http: a.http,
+                    robots: a.robots.max(1),
+                    batch: a.batch.max(1),
+                    rate_hz: a.rate_hz,
+                    seconds: a.seconds,
+                    server_pid: a.server_pid,
+                })
+                .await?;
+                println!("{}", serde_json::to_string_pretty(&report)?);
+                Ok(())
+            }
+            Command::EchoServer { addr } => flexstate::loadgen::echo_server(addr).await,
             _ => Ok(()),
         }
     })
@@ -54,7 +77,10 @@ fn service(command: Command) -> anyhow::Result<()> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    if matches!(cli.command, Command::Serve(_) | Command::Demo(_)) {
+    if matches!(
+        cli.command,
+        Command::Serve(_) | Command::Demo(_) | Command::Loadgen(_) | Command::EchoServer { .. }
+    ) {
         return match service(cli.command) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {

@@ -733,3 +733,79 @@ async fn shutdown_acknowledges_and_ends_streams_with_unavailable() {
     assert_eq!(run["status"], "interrupted");
     s2.stop();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn five_minutes_at_1_khz_persist_every_sample() {
+    let db = temp_db("five-minutes");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    const N: u64 = 300_000;
+    let (frames, layout) = cell_frames(N, 100);
+    let mut all = vec![start_frame(layout)];
+    all.extend(frames);
+    all.push(finish_frame());
+    let got = exchange(&s, all).await;
+    assert!(got.error.is_none(), "{:?}", got.error);
+    assert_eq!(got.acks.last(), Some(&(N - 1)));
+    assert_eq!(got.summary.unwrap().samples, N);
+    let (_, run) = get(&s, &format!("/api/v1/runs/{}", got.run_id)).await;
+    assert_eq!(run["samples"], N);
+    assert_eq!(run["duplicates"], 0);
+    // Every seq is stored once, in order (read back in pages of 100 000).
+    let mut next = 0u64;
+    for page in 0..3 {
+        let (from, to) = (page * 100_000, page * 100_000 + 99_999);
+        let (_, smp) = get(
+            &s,
+            &format!(
+                "/api/v1/runs/{}/samples?from_seq={from}&to_seq={to}",
+                got.run_id
+            ),
+        )
+        .await;
+        for x in smp["samples"].as_array().unwrap() {
+            assert_eq!(x["seq"].as_u64(), Some(next));
+            next += 1;
+        }
+    }
+    assert_eq!(next, N);
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_idle_stream_times_out_and_health_is_served() {
+    let db = temp_db("idle");
+    let s = Server::start(&db, &["--idle-timeout-s", "0.5"]);
+    provision(&s).await;
+    let channel = tonic::transport::Channel::from_shared(s.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let h = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "flexstate.v1.EstimationService".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        h.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    let (frames, layout) = cell_frames(100, 100);
+    // Start and one batch, then silence: the stream ends with DEADLINE_EXCEEDED after the
+    // idle timeout, the batch acknowledged and the run interrupted.
+    let r = exchange(&s, vec![start_frame(layout), frames[0].clone()]).await;
+    assert_eq!(
+        r.error.as_ref().unwrap().code(),
+        Code::DeadlineExceeded,
+        "{:?}",
+        r.error
+    );
+    assert_eq!(r.acks.last(), Some(&99));
+    let (_, run) = get(&s, &format!("/api/v1/runs/{}", r.run_id)).await;
+    assert_eq!(run["status"], "interrupted");
+    s.stop();
+}

@@ -1,0 +1,152 @@
+#!/usr/bin/env python3
+"""Stream a recorded run (CSV) to flexstate over gRPC and print the estimates.
+
+A cell controller in a dozen lines of grpcio: the stubs are generated from
+proto/flexstate/v1/estimation.proto at start-up (grpcio-tools bundles protoc), the robot
+and bank are stored over REST if they are not there yet, and the samples go out in
+batches; the script prints every 250th estimate, the acknowledgements and the summary.
+
+    pip install grpcio grpcio-tools
+    flexstate serve &
+    python3 examples/python/stream_csv.py examples/python/recorded-run.csv
+
+CSV columns: seq, t_ns, drive_position_m, setpoint_m (may be empty), then one
+acc_<sensor>_m_s2 column per accelerometer in the robot's sensor order (the layout of
+GET /api/v1/runs/{id}/export.csv).
+"""
+
+import argparse
+import csv
+import json
+import pathlib
+import sys
+import tempfile
+import tomllib
+import urllib.error
+import urllib.request
+
+import grpc
+from grpc_tools import protoc
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+
+def load_stubs():
+    out = tempfile.mkdtemp(prefix="flexstate-stubs-")
+    proto_dir = ROOT / "proto"
+    rc = protoc.main(
+        [
+            "protoc",
+            f"-I{proto_dir}",
+            f"--python_out={out}",
+            f"--grpc_python_out={out}",
+            str(proto_dir / "flexstate/v1/estimation.proto"),
+        ]
+    )
+    if rc != 0:
+        sys.exit(f"protoc failed ({rc})")
+    sys.path.insert(0, out)
+    from flexstate.v1 import estimation_pb2, estimation_pb2_grpc  # noqa: E402
+
+    return estimation_pb2, estimation_pb2_grpc
+
+
+def ensure(http, kind, ident, body):
+    req = urllib.request.Request(
+        f"{http}/api/v1/{kind}?id={ident}",
+        data=json.dumps(body).encode(),
+        headers={"content-type": "application/json"},
+        method="POST",
+    )
+    try:
+        urllib.request.urlopen(req)
+    except urllib.error.HTTPError as e:
+        if e.code != 409:  # 409: it exists already
+            sys.exit(f"POST {kind}: {e.code} {e.read().decode()}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("csv")
+    ap.add_argument("--grpc", default="127.0.0.1:50051")
+    ap.add_argument("--http", default="http://127.0.0.1:8080")
+    ap.add_argument("--batch", type=int, default=20)
+    args = ap.parse_args()
+
+    pb, rpc = load_stubs()
+    robot = tomllib.loads((ROOT / "examples/flashman-table10.toml").read_text())
+    ensure(args.http, "robots", "flashman-table10", robot)
+    ensure(
+        args.http,
+        "banks",
+        "table13-payload",
+        {
+            "candidates": "0.35..0.55:5",
+            "scoring": "state_difference",
+            "weight_sharpness": 1e-4,
+        },
+    )
+
+    with open(args.csv, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        sensors = [h[len("acc_") : -len("_m_s2")] for h in header[4:]]
+        rows = list(reader)
+
+    def frames():
+        yield pb.ClientFrame(
+            start=pb.Start(
+                robot_id="flashman-table10",
+                bank_id="table13-payload",
+                sample_rate_hz=1000.0,
+                sensor_layout=sensors,
+                label="python example",
+                reply_every=1,
+            )
+        )
+        for i in range(0, len(rows), args.batch):
+            batch = []
+            for r in rows[i : i + args.batch]:
+                s = pb.Sample(
+                    seq=int(r[0]),
+                    t_ns=int(r[1]),
+                    drive_position_m=float(r[2]),
+                    accelerations_m_s2=[float(x) for x in r[4:]],
+                )
+                if r[3] != "":
+                    s.setpoint_m = float(r[3])
+                batch.append(s)
+            yield pb.ClientFrame(samples=pb.Samples(first_seq=batch[0].seq, samples=batch))
+        yield pb.ClientFrame(finish=pb.Finish())
+
+    stub = rpc.EstimationServiceStub(grpc.insecure_channel(args.grpc))
+    estimates, last_ack, summary = 0, None, None
+    try:
+        for frame in stub.Run(frames()):
+            kind = frame.WhichOneof("frame")
+            if kind == "started":
+                print(f"run {frame.started.run_id}: {frame.started.models} models, "
+                      f"state {list(frame.started.state_names)}")
+            elif kind == "estimates":
+                for e in frame.estimates.estimates:
+                    estimates += 1
+                    if e.seq % 250 == 0:
+                        print(f"seq {e.seq:5d}  tip {e.tip_position_m:+.5f} m  "
+                              f"payload {e.payload_kg:.3f} kg  command {e.command_m:+.5f} m")
+            elif kind == "ack":
+                last_ack = frame.ack.durable_up_to_seq
+            elif kind == "finished":
+                summary = frame.finished.summary
+    except grpc.RpcError as e:
+        sys.exit(f"stream failed: {e.code().name}: {e.details()}")
+    if summary is None:
+        sys.exit("no summary")
+    print(f"{estimates} estimates; durable up to seq {last_ack}; "
+          f"summary: {summary.samples} samples, {summary.moves} moves, "
+          f"final payload {summary.final_payload_kg:.3f} kg")
+    if estimates != len(rows) or last_ack != int(rows[-1][0]) or summary.samples != len(rows):
+        sys.exit("the server did not answer and acknowledge every sample")
+
+
+if __name__ == "__main__":
+    main()
