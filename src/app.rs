@@ -42,6 +42,8 @@ pub struct ServeSettings {
     pub max_run_duration_s: f64,
     /// Hard deadline of a graceful shutdown, s.
     pub shutdown_deadline_s: f64,
+    /// Bank worker threads (default: one per core).
+    pub bank_workers: Option<usize>,
 }
 
 impl Default for ServeSettings {
@@ -57,6 +59,7 @@ impl Default for ServeSettings {
             idle_timeout_s: l.idle_timeout.as_secs_f64(),
             max_run_duration_s: l.max_run_duration.as_secs_f64(),
             shutdown_deadline_s: 10.0,
+            bank_workers: None,
         }
     }
 }
@@ -104,6 +107,11 @@ impl App {
             limits: Arc::new(limits),
             active: Arc::new(Mutex::new(Default::default())),
             shutdown: shutdown_rx.clone(),
+            workers: Arc::new(crate::service::workers::BankWorkers::start(
+                settings.bank_workers.unwrap_or_else(|| {
+                    std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
+                }),
+            )?),
         };
         let grpc_listener = TcpListener::bind(settings.grpc_addr).await?;
         let http_listener = TcpListener::bind(settings.http_addr).await?;

@@ -140,6 +140,10 @@ pub struct LoadgenArgs {
     /// Server process id, for its CPU time from /proc.
     #[arg(long)]
     pub server_pid: Option<u32>,
+    /// Bank configuration (JSON) every robot runs: by default the §6.6.1 high/low-gain
+    /// output-residual bank over Table 13's five payloads.
+    #[arg(long, default_value = r#"{"candidates": "0.35..0.55:5"}"#)]
+    pub bank: String,
 }
 
 /// flexstate: flexible-state estimation, payload identification and vibration-damping

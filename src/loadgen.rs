@@ -14,7 +14,7 @@ use tokio::sync::{Mutex, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::demo::{DEMO_BANK_ID, DEMO_ROBOT_ID, SimulatedCell, provision};
+use crate::demo::{DEMO_ROBOT_ID, SimulatedCell, provision};
 use crate::grpc::proto;
 use crate::grpc::proto::client_frame::Frame as In;
 use crate::grpc::proto::estimation_service_client::EstimationServiceClient;
@@ -116,12 +116,38 @@ pub struct LoadOptions {
     pub seconds: f64,
     /// Server process for CPU accounting.
     pub server_pid: Option<u32>,
+    /// The bank configuration every robot runs (JSON, as `POST /api/v1/banks`).
+    pub bank_json: String,
+}
+
+/// The id under which `loadgen` stores `bank_json` (a hash of it, so a changed
+/// configuration gets its own id).
+fn bank_id(bank_json: &str) -> String {
+    // FNV-1a, 64 bit.
+    let h = bank_json.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    });
+    format!("loadgen-{h:016x}")
 }
 
 /// Runs the load and reports.
 pub async fn run(o: &LoadOptions) -> anyhow::Result<LoadReport> {
     if let Some(http) = &o.http {
         provision(http).await?;
+        let url = format!("{http}/api/v1/banks?id={}", bank_id(&o.bank_json));
+        let resp = reqwest::Client::new()
+            .post(&url)
+            .header("content-type", "application/json")
+            .body(o.bank_json.clone())
+            .send()
+            .await?;
+        if !matches!(resp.status().as_u16(), 201 | 409) {
+            anyhow::bail!(
+                "POST {url}: {} {}",
+                resp.status(),
+                resp.text().await.unwrap_or_default()
+            );
+        }
     }
     // 10 s of the simulated cell, looped.
     let mut cell = SimulatedCell::new(o.rate_hz, 3)?;
@@ -187,7 +213,7 @@ async fn robot(
         frame: Some(In::Start(proto::Start {
             robot_id: DEMO_ROBOT_ID.into(),
             robot_revision: 0,
-            bank_id: DEMO_BANK_ID.into(),
+            bank_id: bank_id(&o.bank_json),
             bank_revision: 0,
             sample_rate_hz: o.rate_hz,
             sensor_layout: layout,

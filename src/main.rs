@@ -64,6 +64,7 @@ fn service(command: Command) -> anyhow::Result<()> {
                     rate_hz: a.rate_hz,
                     seconds: a.seconds,
                     server_pid: a.server_pid,
+                    bank_json: a.bank,
                 })
                 .await?;
                 println!("{}", serde_json::to_string_pretty(&report)?);

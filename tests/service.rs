@@ -809,3 +809,98 @@ async fn an_idle_stream_times_out_and_health_is_served() {
     assert_eq!(run["status"], "interrupted");
     s.stop();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reflection_v1_and_v1alpha_list_the_service() {
+    let db = temp_db("reflection");
+    let s = Server::start(&db, &[]);
+    let channel = tonic::transport::Channel::from_shared(s.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    use tonic_reflection::pb::{v1, v1alpha};
+    let mut c1 = v1::server_reflection_client::ServerReflectionClient::new(channel.clone());
+    let req = v1::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(v1::server_reflection_request::MessageRequest::ListServices(
+            String::new(),
+        )),
+    };
+    let mut r = c1
+        .server_reflection_info(tokio_stream::iter([req]))
+        .await
+        .unwrap()
+        .into_inner();
+    let msg = r.message().await.unwrap().unwrap();
+    let Some(v1::server_reflection_response::MessageResponse::ListServicesResponse(list)) =
+        msg.message_response
+    else {
+        panic!("{msg:?}")
+    };
+    let names: Vec<String> = list.service.into_iter().map(|x| x.name).collect();
+    assert!(
+        names.contains(&"flexstate.v1.EstimationService".to_string()),
+        "{names:?}"
+    );
+    assert!(
+        names.contains(&"grpc.health.v1.Health".to_string()),
+        "{names:?}"
+    );
+    let mut c0 = v1alpha::server_reflection_client::ServerReflectionClient::new(channel);
+    let req = v1alpha::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(
+            v1alpha::server_reflection_request::MessageRequest::FileContainingSymbol(
+                "flexstate.v1.EstimationService".into(),
+            ),
+        ),
+    };
+    let mut r = c0
+        .server_reflection_info(tokio_stream::iter([req]))
+        .await
+        .unwrap()
+        .into_inner();
+    let msg = r.message().await.unwrap().unwrap();
+    assert!(matches!(
+        msg.message_response,
+        Some(v1alpha::server_reflection_response::MessageResponse::FileDescriptorResponse(_))
+    ));
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scenario_runs_server_side_like_the_cli() {
+    let db = temp_db("simulations");
+    let s = Server::start(&db, &[]);
+    let (st, _) = post(&s, "/api/v1/robots?id=flashman-table10", &robot_json()).await;
+    assert_eq!(st, 201);
+    let scenario = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios/bank-payload.toml"),
+    )
+    .unwrap();
+    let mut v: Value = toml::from_str::<toml::Value>(&scenario)
+        .map(|t| serde_json::to_value(t).unwrap())
+        .unwrap();
+    v["robot"] = json!("flashman-table10");
+    let (st, report) = post(&s, "/api/v1/simulations", &v.to_string()).await;
+    assert_eq!(st, 200, "{}", report["detail"]);
+    let cli = Command::new(env!("CARGO_BIN_EXE_flexstate"))
+        .args(["simulate", "--json"])
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios/bank-payload.toml"))
+        .output()
+        .unwrap();
+    let cli: Value = serde_json::from_slice(&cli.stdout).unwrap();
+    assert_eq!(report["estimators"], cli["estimators"]);
+    assert_eq!(report["samples"], cli["samples"]);
+    // Unknown robot and too long a run.
+    v["robot"] = json!("nope");
+    let (st, _) = post(&s, "/api/v1/simulations", &v.to_string()).await;
+    assert_eq!(st, 404);
+    v["robot"] = json!("flashman-table10");
+    v["motion"]["repeat"] = json!(100);
+    v["sample_rate_hz"] = json!(5000.0);
+    let (st, p) = post(&s, "/api/v1/simulations", &v.to_string()).await;
+    assert_eq!(st, 413, "{}", p["detail"]);
+    s.stop();
+}

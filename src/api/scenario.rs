@@ -379,8 +379,15 @@ pub fn parse_scenario(
     let robot_text = std::fs::read_to_string(&path)
         .map_err(|e| invalid("robot", format!("cannot read {}: {e}", path.display())))?;
     let base = parse_robot(&robot_text, Format::from_path(&path))?;
+    let spec = scenario_spec(&c, &base)?;
+    Ok((c, spec))
+}
+
+/// The run of scenario `c` on robot `base` (the scenario's `robot` already resolved: a file
+/// for the CLI, a stored robot for `POST /api/v1/simulations`).
+pub fn scenario_spec(c: &ScenarioConfig, base: &Robot) -> Result<RunSpec, ConfigError> {
     let sensor_ids = c.sensors.clone().unwrap_or_default();
-    let mut truth = robot_with(&base, c.truth.tip_mass_kg, &sensor_ids)?;
+    let mut truth = robot_with(base, c.truth.tip_mass_kg, &sensor_ids)?;
     if let Some(d) = c.truth.cart_damping_n_s_m {
         let mut s = truth.spec().clone();
         match &mut s.drive {
@@ -668,7 +675,7 @@ pub fn parse_scenario(
         settle_window_s: c.settle.window_s,
         settle_tolerance_m_s2: c.settle.tolerance_m_s2,
     };
-    Ok((c, spec))
+    Ok(spec)
 }
 
 /// The JSON report of a run.

@@ -1,5 +1,6 @@
 //! `EstimationService.Run`: one task per stream reads the client's frames, opens (or
-//! resumes) the run, feeds its bank thread (`service::session`) through a bounded channel
+//! resumes) the run, feeds its session (`service::session`, on a bank worker) through a
+//! bounded channel
 //! and, when the run ends, waits for the store, sends the final `Ack` and `Finished` (or
 //! the error). A second small task forwards the store's durable seq as `Ack`s.
 //!
@@ -19,7 +20,7 @@ use super::proto::client_frame::Frame as In;
 use super::proto::server_frame::Frame as Out;
 use crate::error::ServiceError;
 use crate::service::finalize::{analyse_stored, tip_sensor};
-use crate::service::session::{Inbound, Session, SessionEnd, SessionSettings};
+use crate::service::session::{Inbound, Session, SessionSettings};
 use crate::service::{ActiveRun, AppState};
 use crate::store::writer::Durable;
 use crate::store::{NewRun, RunRow};
@@ -151,55 +152,63 @@ async fn drive(
         }
     });
     let (work_tx, work_rx) = mpsc::channel(INBOUND);
-    let (end_tx, end_rx) = tokio::sync::oneshot::channel::<SessionEnd>();
-    std::thread::Builder::new()
-        .name(format!("run-{}", &run.id[..8.min(run.id.len())]))
-        .spawn(move || {
-            let _ = end_tx.send(session.run(work_rx));
-        })
-        .map_err(|e| ServiceError::Unavailable(format!("cannot start the run thread: {e}")))?;
+    let end_rx = state.workers.spawn(session, work_rx);
 
-    // Read frames until Finish, a disconnect, a timeout, shutdown or an error.
+    // Read frames until Finish, a disconnect, a timeout, shutdown or an error. One timer
+    // per stream: it fires every `flush_after` of silence (commit what is pending) and
+    // counts the idle time; a frame only notes the time it came.
     let mut shutdown = state.shutdown.clone();
-    let deadline = tokio::time::Instant::now() + state.limits.max_run_duration;
-    let mut idle = Duration::ZERO;
+    let stop = async move { shutdown.wait_for(|s| *s).await.map(|_| ()) };
+    tokio::pin!(stop);
+    let deadline = tokio::time::sleep(state.limits.max_run_duration);
+    tokio::pin!(deadline);
+    let flush_after = state.limits.flush_after;
+    let timer = tokio::time::sleep(flush_after);
+    tokio::pin!(timer);
+    let mut last_frame = tokio::time::Instant::now();
     let mut flushed = true;
     let mut finished = false;
     let outcome: Result<(), ServiceError> = loop {
         tokio::select! {
             biased;
-            _ = async { shutdown.wait_for(|s| *s).await.map(|_| ()) } => {
+            _ = &mut stop => {
                 break Err(ServiceError::Unavailable(format!(
                     "the server is shutting down; everything acknowledged is stored: resume run {} on another server or after restart",
                     run.id
                 )));
             }
-            _ = tokio::time::sleep_until(deadline) => {
+            _ = &mut deadline => {
                 break Err(ServiceError::exhausted(
                     "run duration",
                     format!("a run may last at most {} s; finish it and start a new one", state.limits.max_run_duration.as_secs()),
                 ));
             }
-            r = tokio::time::timeout(state.limits.flush_after, inbound.message()) => match r {
-                Err(_) => {
-                    idle += state.limits.flush_after;
-                    if !flushed {
-                        flushed = true;
-                        if work_tx.send(Inbound::Flush).await.is_err() {
-                            break Ok(());
-                        }
-                    }
-                    if idle >= state.limits.idle_timeout {
-                        break Err(ServiceError::IdleTimeout(state.limits.idle_timeout.as_secs_f64()));
+            _ = &mut timer => {
+                let now = tokio::time::Instant::now();
+                let quiet = now - last_frame;
+                if quiet < flush_after {
+                    timer.as_mut().reset(last_frame + flush_after);
+                    continue;
+                }
+                if !flushed {
+                    flushed = true;
+                    if work_tx.send(Inbound::Flush).await.is_err() {
+                        break Ok(());
                     }
                 }
-                Ok(Err(status)) => {
+                if quiet >= state.limits.idle_timeout {
+                    break Err(ServiceError::IdleTimeout(state.limits.idle_timeout.as_secs_f64()));
+                }
+                timer.as_mut().reset(now + flush_after);
+            }
+            r = inbound.message() => match r {
+                Err(status) => {
                     tracing::info!(run = %run.id, %status, "client stream ended without finish");
                     break Ok(());
                 }
-                Ok(Ok(None)) => break Ok(()),
-                Ok(Ok(Some(f))) => {
-                    idle = Duration::ZERO;
+                Ok(None) => break Ok(()),
+                Ok(Some(f)) => {
+                    last_frame = tokio::time::Instant::now();
                     flushed = false;
                     let msg = match f.frame {
                         Some(In::Samples(s)) => Inbound::Samples(s),
@@ -214,8 +223,8 @@ async fn drive(
                         }
                         None => break Err(ServiceError::invalid("frame", "an empty ClientFrame")),
                     };
-                    // A closed channel means the run thread refused a frame: its error
-                    // comes with its end below.
+                    // A closed channel means the session refused a frame: its error comes
+                    // with its end below.
                     if work_tx.send(msg).await.is_err() {
                         break Ok(());
                     }
@@ -226,7 +235,7 @@ async fn drive(
     drop(work_tx);
     let end = end_rx
         .await
-        .map_err(|_| ServiceError::Internal("the run thread panicked".into()))?;
+        .map_err(|_| ServiceError::Internal("the run's session ended without a result".into()))?;
     let error = outcome.err().or(end.error);
     // Wait until the store has everything the run thread accepted.
     let mut drx = durable.subscribe();

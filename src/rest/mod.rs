@@ -1,11 +1,13 @@
 //! The REST interface (axum, under `/api/v1`; OpenAPI 3.1 at `/openapi.json`, generated
 //! from the handlers by utoipa): robots and banks as immutable revisions guarded by
-//! ETag/If-Match, the derived model and placement of a robot, runs with their samples,
+//! ETag/If-Match, the derived model and placement of a robot, server-side simulations,
+//! runs with their samples,
 //! estimates, events, cycle analysis, CSV export and comparison; `/healthz`, `/readyz`
 //! and `/metrics`. Every error, extractor rejections included, is problem+json.
 
 mod configs;
 mod runs;
+mod simulations;
 
 use axum::Json;
 use axum::extract::{DefaultBodyLimit, State};
@@ -46,6 +48,7 @@ pub fn router(state: AppState) -> axum::Router {
             configs::update_bank,
             configs::delete_bank
         ))
+        .routes(routes!(simulations::simulate))
         .routes(routes!(runs::list_runs))
         .routes(routes!(runs::compare_runs))
         .routes(routes!(runs::get_run))

@@ -1,9 +1,11 @@
 //! The running service's shared state and the pieces of a run: [`session`] (one run's
-//! bank thread) and [`finalize`] (cycle analysis and summary when a run ends). The stream
+//! bank and chunks), [`workers`] (the threads sessions run on) and [`finalize`] (cycle
+//! analysis and summary when a run ends). The stream
 //! itself is `crate::grpc::run`; REST lives in `crate::rest`.
 
 pub mod finalize;
 pub mod session;
+pub mod workers;
 
 use std::collections::HashSet;
 use std::sync::{Arc, Mutex};
@@ -73,6 +75,8 @@ pub struct AppState {
     pub active: Arc<Mutex<HashSet<String>>>,
     /// Becomes true when the server starts shutting down.
     pub shutdown: watch::Receiver<bool>,
+    /// Where the sessions run.
+    pub workers: Arc<workers::BankWorkers>,
 }
 
 /// A run's claim on its id; released on drop.

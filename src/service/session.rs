@@ -1,12 +1,13 @@
-//! One run on its own thread: validates every frame against the run's layout and sequence,
+//! One run: validates every frame against the run's layout and sequence,
 //! steps the bank per sample, computes the drive command, answers with estimates (every
 //! k-th sample) and hands the samples and estimates to the store writer in chunks.
 //!
-//! The thread is plain synchronous code between two bounded channels: the stream's reader
-//! task feeds it, and it pushes estimates into the stream's outbound channel with
-//! `try_send`. A slow reader never makes it wait or buffer without limit: unsent estimates
-//! coalesce (the oldest go first) up to a bound, past which the run ends with
-//! RESOURCE_EXHAUSTED. The bank step allocates nothing; building the reply does (prost).
+//! A session is a task on one of the bank workers (`service::workers`: threads of their
+//! own, each a single-threaded runtime without I/O, never the network runtime) between two
+//! bounded channels: the stream's reader task feeds it, and it pushes estimates into the
+//! stream's outbound channel with `try_send`. A slow reader never makes it wait or buffer
+//! without limit: unsent estimates coalesce (the oldest go first) up to a bound, past which
+//! the run ends with RESOURCE_EXHAUSTED. The bank step allocates nothing; building the reply does (prost).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -150,20 +151,20 @@ impl Session {
 
     /// Runs the session until the reader closes the channel or a frame is refused, then
     /// commits what was accepted.
-    pub fn run(mut self, mut rx: mpsc::Receiver<Inbound>) -> SessionEnd {
+    pub async fn run(mut self, mut rx: mpsc::Receiver<Inbound>) -> SessionEnd {
         let mut error = None;
-        while let Some(msg) = rx.blocking_recv() {
+        while let Some(msg) = rx.recv().await {
             let r = match msg {
-                Inbound::Samples(b) => self.samples(b),
+                Inbound::Samples(b) => self.samples(b).await,
                 Inbound::Event(e) => self.event(e),
-                Inbound::Flush => self.flush(),
+                Inbound::Flush => self.flush().await,
             };
             if let Err(e) = r {
                 error = Some(e);
                 break;
             }
         }
-        if let Err(e) = self.flush() {
+        if let Err(e) = self.flush().await {
             error.get_or_insert(e);
         }
         // Whatever could not be sent is superseded by the final frames.
@@ -264,7 +265,7 @@ impl Session {
         Ok(())
     }
 
-    fn samples(&mut self, b: proto::Samples) -> Result<(), ServiceError> {
+    async fn samples(&mut self, b: proto::Samples) -> Result<(), ServiceError> {
         // The whole frame is checked before any of it is used: a refused frame changes
         // nothing.
         self.validate(&b)?;
@@ -353,7 +354,7 @@ impl Session {
                 self.pending.push(self.reply(&head));
             }
             if self.chunk_count as usize >= self.s.chunk_samples {
-                self.flush()?;
+                self.flush().await?;
             }
         }
         self.send_pending()
@@ -486,7 +487,7 @@ impl Session {
     }
 
     /// Hands the pending chunk (samples, estimates, events, counters) to the writer.
-    fn flush(&mut self) -> Result<(), ServiceError> {
+    async fn flush(&mut self) -> Result<(), ServiceError> {
         let _ = self.send_pending();
         if self.chunk_count == 0
             && self.chunk_events.is_empty()
@@ -518,7 +519,8 @@ impl Session {
         };
         self.chunk_count = 0;
         self.writer
-            .blocking_write(chunk)
+            .write(chunk)
+            .await
             .map_err(|e| ServiceError::Unavailable(e.to_string()))
     }
 }

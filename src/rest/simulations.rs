@@ -1,0 +1,64 @@
+//! `POST /api/v1/simulations`: a scenario run server-side, the same as `flexstate simulate
+//! --json`, with the scenario's `robot` naming a stored robot (`robot_revision` in the query
+//! picks a revision; default the latest).
+
+use axum::Json;
+use axum::body::Bytes;
+use axum::extract::rejection::{BytesRejection, QueryRejection};
+use axum::extract::{Query, State};
+use serde::Deserialize;
+use utoipa::IntoParams;
+
+use super::{body, query};
+use crate::api::Format;
+use crate::api::scenario::{ScenarioConfig, SimulationReport, scenario_spec};
+use crate::error::{Problem, ServiceError};
+use crate::service::AppState;
+
+/// Longest simulation a request may ask for, samples (10 minutes at 1 kHz).
+pub const MAX_SIMULATION_SAMPLES: f64 = 600_000.0;
+
+/// Query of a simulation.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct SimulationQuery {
+    /// Revision of the scenario's robot (default the latest).
+    pub robot_revision: Option<u64>,
+}
+
+/// Runs a scenario (the JSON form of a scenario file; `robot` is a stored robot id) and
+/// returns the report of `flexstate simulate --json`.
+#[utoipa::path(post, path = "/api/v1/simulations", params(SimulationQuery), request_body(content = Object, description = "scenario"),
+    responses((status = 200, description = "simulation report", body = Object), (status = 404, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
+pub async fn simulate(
+    State(s): State<AppState>,
+    q: Result<Query<SimulationQuery>, QueryRejection>,
+    b: Result<Bytes, BytesRejection>,
+) -> Result<Json<serde_json::Value>, ServiceError> {
+    let q = query(q)?;
+    let b = body(b)?;
+    let text =
+        std::str::from_utf8(&b).map_err(|_| ServiceError::invalid("body", "is not UTF-8"))?;
+    let c: ScenarioConfig =
+        crate::api::parse_document(text, Format::Json).map_err(|e| ServiceError::config("", e))?;
+    let (_, robot) = s.robot(&c.robot, q.robot_revision).await?;
+    let spec = scenario_spec(&c, &robot).map_err(|e| ServiceError::config("", e))?;
+    let samples = spec.motion.duration_s() * spec.sample_rate_hz;
+    if !(samples.is_finite() && samples <= MAX_SIMULATION_SAMPLES) {
+        return Err(ServiceError::exhausted(
+            "motion",
+            format!(
+                "{samples:.0} samples; a request simulates at most {MAX_SIMULATION_SAMPLES:.0} (use the CLI for longer runs)"
+            ),
+        ));
+    }
+    let report = tokio::task::spawn_blocking(move || {
+        flexstate_core::sim::scenario::run(&spec).map(|r| SimulationReport::new(&c, &spec, &r))
+    })
+    .await
+    .map_err(|e| ServiceError::Internal(e.to_string()))?
+    .map_err(|e| ServiceError::invalid("scenario", e.to_string()))?;
+    Ok(Json(
+        serde_json::to_value(report).map_err(|e| ServiceError::Internal(e.to_string()))?,
+    ))
+}
