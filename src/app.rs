@@ -11,7 +11,6 @@ use std::time::Duration;
 use serde::Deserialize;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
-use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::grpc::proto;
 use crate::grpc::run::EstimationService;
@@ -131,7 +130,6 @@ impl App {
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
             .build_v1alpha()?;
         let grpc = tonic::transport::Server::builder()
-            .tcp_nodelay(true)
             .http2_keepalive_interval(Some(Duration::from_secs(10)))
             .http2_keepalive_timeout(Some(Duration::from_secs(20)))
             .add_service(health_service)
@@ -150,8 +148,13 @@ impl App {
             },
         );
         let servers = tokio::spawn(async move {
+            // Our own listener (bound before, to learn the port), so tonic's tcp_nodelay does
+            // not reach the accepted sockets: set it here. Without it Nagle holds each small
+            // response until the client's next frame acknowledges the previous one.
+            let incoming =
+                tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true));
             let grpc = grpc.serve_with_incoming_shutdown(
-                TcpListenerStream::new(grpc_listener),
+                incoming,
                 async move {
                     let _ = stop_grpc.wait_for(|s| *s).await;
                     health
@@ -197,33 +200,36 @@ impl App {
             .map_err(|_| anyhow::anyhow!("shutdown took longer than {:?}", self.deadline))
     }
 
-    /// Waits for Ctrl-C or SIGTERM, then shuts down.
-    pub async fn run_until_signal(self) -> anyhow::Result<()> {
-        wait_for_signal().await;
+    /// Waits for `signal` (see [`shutdown_signal`]), then shuts down.
+    pub async fn run_until(
+        self,
+        signal: impl std::future::Future<Output = ()>,
+    ) -> anyhow::Result<()> {
+        signal.await;
         tracing::info!("shutting down");
         self.shutdown().await
     }
 }
 
-/// Ctrl-C, or SIGTERM on Unix.
-pub async fn wait_for_signal() {
+/// Registers for Ctrl-C and (on Unix) SIGTERM now, so a signal that comes before the
+/// returned future is awaited is not lost, and returns the future that waits for either.
+pub fn shutdown_signal() -> anyhow::Result<impl std::future::Future<Output = ()>> {
     #[cfg(unix)]
     {
-        let mut term =
-            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                Ok(t) => t,
-                Err(_) => {
-                    let _ = tokio::signal::ctrl_c().await;
-                    return;
-                }
-            };
-        tokio::select! {
-            _ = tokio::signal::ctrl_c() => {}
-            _ = term.recv() => {}
-        }
+        use tokio::signal::unix::{SignalKind, signal};
+        let mut term = signal(SignalKind::terminate())?;
+        let mut int = signal(SignalKind::interrupt())?;
+        Ok(async move {
+            tokio::select! {
+                _ = term.recv() => {}
+                _ = int.recv() => {}
+            }
+        })
     }
     #[cfg(not(unix))]
     {
-        let _ = tokio::signal::ctrl_c().await;
+        Ok(async {
+            let _ = tokio::signal::ctrl_c().await;
+        })
     }
 }

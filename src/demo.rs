@@ -303,6 +303,7 @@ pub async fn run(
     args: &crate::cli::DemoArgs,
     settings: &crate::app::ServeSettings,
 ) -> anyhow::Result<()> {
+    let signal = crate::app::shutdown_signal()?;
     let app = crate::app::App::start(settings).await?;
     let http = format!("http://{}", app.http_addr);
     let grpc = format!("http://{}", app.grpc_addr);
@@ -383,5 +384,5 @@ pub async fn run(
         return app.shutdown().await;
     }
     println!("\nServing until Ctrl-C.");
-    app.run_until_signal().await
+    app.run_until(signal).await
 }

@@ -371,11 +371,10 @@ pub async fn echo_server(addr: std::net::SocketAddr) -> anyhow::Result<()> {
         listener.local_addr()?
     );
     tonic::transport::Server::builder()
-        .tcp_nodelay(true)
         .add_service(proto::estimation_service_server::EstimationServiceServer::new(EchoService))
         .serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(listener),
-            crate::app::wait_for_signal(),
+            tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
+            crate::app::shutdown_signal()?,
         )
         .await?;
     Ok(())

@@ -28,6 +28,7 @@ fn service(command: Command) -> anyhow::Result<()> {
             Command::Serve(args) => {
                 init_tracing(&args.log_format);
                 let settings = args.settings()?;
+                let signal = flexstate::app::shutdown_signal()?;
                 let app = flexstate::app::App::start(&settings).await?;
                 // One line on stdout that scripts (and the tests) read for the ports.
                 println!(
@@ -37,7 +38,7 @@ fn service(command: Command) -> anyhow::Result<()> {
                     settings.database.display(),
                     app.recovered_runs
                 );
-                app.run_until_signal().await
+                app.run_until(signal).await
             }
             Command::Demo(args) => {
                 init_tracing(&args.serve.log_format);

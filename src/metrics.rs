@@ -22,6 +22,8 @@ pub struct Metrics {
     pub duplicates: Counter,
     /// One bank step (sample in, estimate out), s.
     pub step_seconds: Histogram,
+    /// From the stream receiving a frame to its session taking it, s.
+    pub handoff_seconds: Histogram,
     /// One group commit of the store writer, s.
     pub commit_seconds: Histogram,
     /// Chunks per group commit.
@@ -53,6 +55,7 @@ impl Metrics {
             duplicates: Counter::default(),
             // 1 µs … 0.5 s.
             step_seconds: Histogram::new(exponential_buckets(1e-6, 2.0, 20)),
+            handoff_seconds: Histogram::new(exponential_buckets(1e-6, 2.0, 20)),
             // 100 µs … 3 s.
             commit_seconds: Histogram::new(exponential_buckets(1e-4, 2.0, 15)),
             commit_chunks: Histogram::new(exponential_buckets(1.0, 2.0, 12)),
@@ -75,6 +78,11 @@ impl Metrics {
             "step_seconds",
             "Bank step latency per sample",
             m.step_seconds.clone(),
+        );
+        registry.register(
+            "handoff_seconds",
+            "From the stream receiving a frame to its session taking it",
+            m.handoff_seconds.clone(),
         );
         registry.register(
             "commit_seconds",

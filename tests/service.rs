@@ -251,8 +251,11 @@ async fn a_streamed_run_is_stored_analysed_and_survives_a_restart() {
     all.push(finish_frame());
     let got = exchange(&s, all).await;
     assert!(got.error.is_none(), "{:?}", got.error);
-    assert_eq!(got.estimates.len(), 10_000);
-    assert!(got.estimates.windows(2).all(|w| w[1].seq == w[0].seq + 1));
+    // A client that reads more slowly than it sends gets the latest estimates (the oldest
+    // unsent ones coalesce away); the store has them all (checked below).
+    assert!(got.estimates.len() <= 10_000 && got.estimates.len() >= 2_000);
+    assert!(got.estimates.windows(2).all(|w| w[1].seq > w[0].seq));
+    assert_eq!(got.estimates.last().map(|e| e.seq), Some(9_999));
     assert_eq!(
         got.acks.last(),
         Some(&9_999),
@@ -265,9 +268,18 @@ async fn a_streamed_run_is_stored_analysed_and_survives_a_restart() {
     assert_eq!(summary.moves, 4);
     // The bank identifies the gripper (0.35 kg candidate) before the pick and the
     // gripper + part (0.50 kg) after it (thesis Table 13 sequence).
-    let at = |seq: usize| got.estimates[seq].payload_kg;
+    let (_, stored) = get(&s, &format!("/api/v1/runs/{}/estimates", got.run_id)).await;
+    let stored = stored["estimates"].as_array().unwrap().clone();
+    assert_eq!(stored.len(), 10_000);
+    let at = |seq: usize| stored[seq]["payload_kg"].as_f64().unwrap();
     assert!((at(3_000) - 0.35).abs() < 1e-9, "{}", at(3_000));
     assert!((at(9_999) - 0.50).abs() < 1e-9, "{}", at(9_999));
+    for e in &got.estimates {
+        assert_eq!(
+            Some(e.payload_kg),
+            stored[e.seq as usize]["payload_kg"].as_f64()
+        );
+    }
     for e in &got.estimates {
         assert!(e.state.iter().all(|v| v.is_finite()) && e.command_m.is_finite());
         assert_eq!(e.state.len(), 6);
@@ -290,10 +302,7 @@ async fn a_streamed_run_is_stored_analysed_and_survives_a_restart() {
     let est = est["estimates"].as_array().unwrap();
     assert_eq!(est.len(), 10);
     assert_eq!(est[3]["seq"], 3_000);
-    assert_eq!(
-        est[3]["payload_kg"].as_f64(),
-        Some(got.estimates[3_000].payload_kg)
-    );
+    assert_eq!(est[3]["payload_kg"].as_f64(), Some(at(3_000)));
     let (_, ev) = get(&s, &format!("{run}/events")).await;
     let kinds: Vec<&str> = ev
         .as_array()
@@ -520,8 +529,12 @@ async fn an_interrupted_run_resumes_gap_free() {
     whole.extend(frames_b);
     whole.push(finish_frame());
     let w = exchange(&s, whole).await;
+    assert!(w.error.is_none(), "{:?}", w.error);
     let (_, est) = get(&s, &format!("/api/v1/runs/{run_id}/estimates")).await;
     let est = est["estimates"].as_array().unwrap();
+    let (_, whole) = get(&s, &format!("/api/v1/runs/{}/estimates", w.run_id)).await;
+    let whole = whole["estimates"].as_array().unwrap();
+    assert_eq!(whole.len(), 2_000);
     // Every estimate of the resumed run equals the uninterrupted run's to 1e-12 relative
     // (the state propagates bit for bit; the output dot product may round differently by
     // an ulp between two bank instances, as nalgebra picks its kernel by alignment).
@@ -529,17 +542,13 @@ async fn an_interrupted_run_resumes_gap_free() {
     for (k, e) in est.iter().enumerate() {
         let (a, b) = (
             e["tip_position_m"].as_f64().unwrap(),
-            w.estimates[k].tip_position_m,
+            whole[k]["tip_position_m"].as_f64().unwrap(),
         );
         assert!(
             (a - b).abs() <= 1e-12 * b.abs().max(1e-3),
             "seq {k}: {a} vs {b}"
         );
-        assert_eq!(
-            e["payload_kg"].as_f64(),
-            Some(w.estimates[k].payload_kg),
-            "seq {k}"
-        );
+        assert_eq!(e["payload_kg"], whole[k]["payload_kg"], "seq {k}");
     }
     s.stop();
 }

@@ -211,7 +211,7 @@ async fn drive(
                     last_frame = tokio::time::Instant::now();
                     flushed = false;
                     let msg = match f.frame {
-                        Some(In::Samples(s)) => Inbound::Samples(s),
+                        Some(In::Samples(s)) => Inbound::Samples(s, std::time::Instant::now()),
                         Some(In::Event(e)) => Inbound::Event(e),
                         Some(In::Finish(_)) => {
                             finished = true;

@@ -22,14 +22,17 @@ use crate::store::EventRow;
 use crate::store::codec::{self, EstimateHead, SampleRecord};
 use crate::store::writer::{ChunkWrite, Durable, WriterHandle};
 
+/// Longest wait for a slow reader to take the last estimates when a run ends.
+const FINAL_SEND: std::time::Duration = std::time::Duration::from_secs(2);
+
 /// Most samples in one `Samples` frame.
 pub const MAX_BATCH_SAMPLES: usize = 10_000;
 
 /// What the reader task hands the run thread.
 #[derive(Debug)]
 pub enum Inbound {
-    /// A batch of samples.
-    Samples(proto::Samples),
+    /// A batch of samples, and when the stream received it.
+    Samples(proto::Samples, Instant),
     /// An event.
     Event(proto::Event),
     /// The client paused: commit what is pending.
@@ -155,7 +158,12 @@ impl Session {
         let mut error = None;
         while let Some(msg) = rx.recv().await {
             let r = match msg {
-                Inbound::Samples(b) => self.samples(b).await,
+                Inbound::Samples(b, received) => {
+                    self.metrics
+                        .handoff_seconds
+                        .observe(received.elapsed().as_secs_f64());
+                    self.samples(b).await
+                }
                 Inbound::Event(e) => self.event(e),
                 Inbound::Flush => self.flush().await,
             };
@@ -167,7 +175,15 @@ impl Session {
         if let Err(e) = self.flush().await {
             error.get_or_insert(e);
         }
-        // Whatever could not be sent is superseded by the final frames.
+        // The latest estimates matter most: wait (a bounded time) for room to send them.
+        if !self.pending.is_empty() {
+            let frame = proto::ServerFrame {
+                frame: Some(proto::server_frame::Frame::Estimates(proto::Estimates {
+                    estimates: std::mem::take(&mut self.pending),
+                })),
+            };
+            let _ = tokio::time::timeout(FINAL_SEND, self.outbound.send(Ok(frame))).await;
+        }
         SessionEnd {
             last_seq: self.last_seq,
             error,
