@@ -36,6 +36,8 @@ CREATE TABLE runs (
     -- JSON array of sensor ids, the order of every sample's accelerations.
     sensor_layout     TEXT    NOT NULL,
     state_dim         INTEGER NOT NULL,
+    -- Estimates are sent for every k-th sample (kept for a resumed stream).
+    reply_every       INTEGER NOT NULL DEFAULT 1,
     -- open | finished | interrupted
     status            TEXT    NOT NULL,
     started_at_ms     INTEGER NOT NULL,

@@ -326,6 +326,23 @@ async fn a_streamed_run_is_stored_analysed_and_survives_a_restart() {
         .await
         .unwrap();
     assert_eq!(csv.lines().count(), 10_001);
+    let every = reqwest::get(s.url(&format!("{run}/export.csv?every=1000&from_seq=5")))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let seqs: Vec<&str> = every
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap())
+        .collect();
+    assert_eq!(
+        seqs,
+        [
+            "5", "1005", "2005", "3005", "4005", "5005", "6005", "7005", "8005", "9005"
+        ]
+    );
     assert!(csv.starts_with("seq,t_ns,drive_position_m,setpoint_m,acc_cart_m_s2"));
     let (st, list) = get(&s, "/api/v1/runs?robot_id=flashman&status=finished").await;
     assert_eq!(st, 200);
@@ -778,6 +795,9 @@ async fn five_minutes_at_1_khz_persist_every_sample() {
         }
     }
     assert_eq!(next, N);
+    // The whole run in one JSON response is too much: refused before anything is read.
+    let (st, p) = get(&s, &format!("/api/v1/runs/{}/samples", got.run_id)).await;
+    assert_eq!(st, 413, "{}", p["detail"]);
     s.stop();
 }
 

@@ -306,7 +306,11 @@ fn settings(
         reply_every: reply_every.max(1),
         report_weights,
         // At most 100 ms of samples per chunk.
-        chunk_samples: state.limits.chunk_samples.min(((fs * 0.1) as usize).max(1)),
+        chunk_samples: state
+            .limits
+            .chunk_samples
+            .min(((fs * 0.1) as usize).max(1))
+            .min(crate::store::MAX_CHUNK_SAMPLES),
         coalesce_limit: state.limits.coalesce_limit,
         drop_limit: state.limits.drop_limit,
         warmup_samples: (tau_s * fs) as u64,
@@ -415,6 +419,7 @@ async fn start(state: &AppState, s: proto::Start, tx: &Tx) -> Result<Opened, Ser
         sample_rate_hz: s.sample_rate_hz,
         sensor_layout: s.sensor_layout.clone(),
         state_dim: n,
+        reply_every: u64::from(s.reply_every).max(1),
     };
     state.store.create_run(&new).await?;
     let run = state.store.get_run(&run_id).await?;
@@ -481,7 +486,7 @@ async fn resume(state: &AppState, r: proto::Resume, tx: &Tx) -> Result<Opened, S
         settings(
             state,
             &run,
-            1,
+            run.reply_every,
             bank.report_weights,
             bank.weight_time_constant_s.unwrap_or(1.0),
         ),

@@ -171,6 +171,22 @@ fn range(q: &RangeQuery) -> Result<(u64, u64, usize), ServiceError> {
     Ok((from, to, usize::try_from(every).unwrap_or(usize::MAX)))
 }
 
+/// Refuses a range whose stored rows (after decimation) exceed `MAX_ROWS`, before any is read.
+fn check_rows(run: &RunRow, from: u64, to: u64, every: usize) -> Result<(), ServiceError> {
+    let Some(last) = run.durable_seq else {
+        return Ok(());
+    };
+    let hi = to.min(last);
+    if hi < from {
+        return Ok(());
+    }
+    let rows = (hi - from + 1).div_ceil(every as u64);
+    if rows > MAX_ROWS as u64 {
+        return Err(too_many(usize::try_from(rows).unwrap_or(usize::MAX)));
+    }
+    Ok(())
+}
+
 fn too_many(n: usize) -> ServiceError {
     ServiceError::exhausted(
         "range",
@@ -273,11 +289,8 @@ pub async fn run_samples(
 ) -> Result<Json<SamplesPage>, ServiceError> {
     let (from, to, every) = range(&query(q)?)?;
     let run = s.store.get_run(&id).await?;
+    check_rows(&run, from, to, every)?;
     let rows = s.store.samples(&run, from, to).await?;
-    let n = rows.len().div_ceil(every);
-    if n > MAX_ROWS {
-        return Err(too_many(n));
-    }
     Ok(Json(SamplesPage {
         sensor_layout: run.sensor_layout.clone(),
         samples: rows.into_iter().step_by(every).map(sample_json).collect(),
@@ -294,11 +307,8 @@ pub async fn run_estimates(
 ) -> Result<Json<EstimatesPage>, ServiceError> {
     let (from, to, every) = range(&query(q)?)?;
     let run = s.store.get_run(&id).await?;
+    check_rows(&run, from, to, every)?;
     let rows = s.store.estimates(&run, from, to).await?;
-    let n = rows.len().div_ceil(every);
-    if n > MAX_ROWS {
-        return Err(too_many(n));
-    }
     Ok(Json(EstimatesPage {
         estimates: rows.into_iter().step_by(every).map(estimate_json).collect(),
     }))
@@ -332,7 +342,10 @@ pub async fn run_cycles(
     Ok(Json(CyclesReport { summary, moves }))
 }
 
-/// Samples and estimates as CSV, one row per sample.
+/// Samples per page of the streamed CSV.
+const CSV_PAGE: u64 = 5_000;
+
+/// Samples and estimates as CSV, one row per sample, streamed page by page (any length).
 #[utoipa::path(get, path = "/api/v1/runs/{id}/export.csv", params(("id" = String, Path), RangeQuery),
     responses((status = 200, description = "CSV", content_type = "text/csv"), (status = 404, body = Problem)))]
 pub async fn run_csv(
@@ -342,50 +355,85 @@ pub async fn run_csv(
 ) -> Result<impl IntoResponse, ServiceError> {
     let (from, to, every) = range(&query(q)?)?;
     let run = s.store.get_run(&id).await?;
-    let samples = s.store.samples(&run, from, to).await?;
-    let estimates = s.store.estimates(&run, from, to).await?;
-    let mut out = String::from("seq,t_ns,drive_position_m,setpoint_m");
+    let mut head = String::from("seq,t_ns,drive_position_m,setpoint_m");
     for id in &run.sensor_layout {
-        let _ = write!(out, ",acc_{}_m_s2", id.replace([',', '"', '\n'], "_"));
+        let _ = write!(head, ",acc_{}_m_s2", id.replace([',', '"', '\n'], "_"));
     }
-    out.push_str(",tip_position_m,tip_velocity_m_s,payload_kg,selected,command_m,flags\n");
-    for (smp, est) in samples.iter().zip(&estimates).step_by(every) {
-        let _ = write!(
-            out,
-            "{},{},{},{}",
-            smp.seq,
-            smp.t_ns,
-            smp.drive_position_m,
-            smp.setpoint_m.map(|v| v.to_string()).unwrap_or_default()
-        );
-        for a in &smp.accelerations_m_s2 {
-            let _ = write!(out, ",{a}");
+    head.push_str(",tip_position_m,tip_velocity_m_s,payload_kg,selected,command_m,flags\n");
+    let end = to.min(run.durable_seq.unwrap_or(0));
+    let empty = run.durable_seq.is_none() || end < from;
+    let filename = format!("attachment; filename=\"run-{}.csv\"", run.id);
+    // (next seq to read, rows seen so far for the decimation); None when done.
+    let start = (!empty).then_some((from, 0usize));
+    let store = s.store.clone();
+    let pages = futures_util::stream::unfold(start, move |cursor| {
+        let store = store.clone();
+        let run = run.clone();
+        async move {
+            let (next, mut seen) = cursor?;
+            let hi = next.saturating_add(CSV_PAGE - 1).min(end);
+            let page = async {
+                let samples = store.samples(&run, next, hi).await?;
+                let estimates = store.estimates(&run, next, hi).await?;
+                Ok::<_, crate::store::StoreError>((samples, estimates))
+            }
+            .await;
+            let (samples, estimates) = match page {
+                Ok(p) => p,
+                Err(e) => return Some((Err(std::io::Error::other(e.to_string())), None)),
+            };
+            let mut out = String::with_capacity(samples.len() * 160);
+            for (smp, est) in samples.iter().zip(&estimates) {
+                seen += 1;
+                if (seen - 1) % every == 0 {
+                    csv_row(&mut out, smp, est);
+                }
+            }
+            let cursor = (hi < end).then_some((hi + 1, seen));
+            Some((Ok(axum::body::Bytes::from(out)), cursor))
         }
-        let _ = writeln!(
-            out,
-            ",{},{},{},{},{},{}",
-            est.tip_position_m,
-            est.tip_velocity_m_s,
-            if est.payload_kg.is_finite() {
-                est.payload_kg.to_string()
-            } else {
-                String::new()
-            },
-            est.selected,
-            est.command_m,
-            flag_names(est.flags).join("|")
-        );
-    }
+    });
+    let body = futures_util::StreamExt::chain(
+        futures_util::stream::once(async move {
+            Ok::<_, std::io::Error>(axum::body::Bytes::from(head))
+        }),
+        pages,
+    );
     Ok((
         [
             (header::CONTENT_TYPE, "text/csv; charset=utf-8".to_owned()),
-            (
-                header::CONTENT_DISPOSITION,
-                format!("attachment; filename=\"run-{}.csv\"", run.id),
-            ),
+            (header::CONTENT_DISPOSITION, filename),
         ],
-        out,
+        axum::body::Body::from_stream(body),
     ))
+}
+
+fn csv_row(out: &mut String, smp: &SampleRecord, est: &EstimateRecord) {
+    let _ = write!(
+        out,
+        "{},{},{},{}",
+        smp.seq,
+        smp.t_ns,
+        smp.drive_position_m,
+        smp.setpoint_m.map(|v| v.to_string()).unwrap_or_default()
+    );
+    for a in &smp.accelerations_m_s2 {
+        let _ = write!(out, ",{a}");
+    }
+    let _ = writeln!(
+        out,
+        ",{},{},{},{},{},{}",
+        est.tip_position_m,
+        est.tip_velocity_m_s,
+        if est.payload_kg.is_finite() {
+            est.payload_kg.to_string()
+        } else {
+            String::new()
+        },
+        est.selected,
+        est.command_m,
+        flag_names(est.flags).join("|")
+    );
 }
 
 /// Two runs side by side: summaries, moves and the differences.

@@ -8,7 +8,7 @@ use serde::Serialize;
 
 use crate::error::ServiceError;
 use crate::grpc::proto;
-use crate::store::codec::{EstimateRecord, SampleRecord};
+use crate::store::codec::CycleColumns;
 use crate::store::{MoveRow, RunRow, Store};
 
 /// A run's summary as stored and sent in `Finished`.
@@ -61,37 +61,26 @@ pub fn tip_sensor(run: &RunRow, robot: &flexstate_core::model::Robot) -> Option<
         .map(|(i, _)| i)
 }
 
-/// Moves and summary of the stored part of `run`.
+/// Moves and summary of the stored part of `run`, from its cycle columns.
 pub fn analyse(
     run: &RunRow,
     tip: Option<usize>,
-    samples: &[SampleRecord],
-    estimates: &[EstimateRecord],
+    c: &CycleColumns,
     rule: &CycleRule,
 ) -> Result<(Summary, Vec<MoveRow>), ServiceError> {
-    let n = samples.len().min(estimates.len());
-    let use_setpoint = n > 0 && samples.iter().all(|s| s.setpoint_m.is_some());
-    let motion: Vec<f64> = samples[..n]
-        .iter()
-        .map(|s| {
-            if use_setpoint {
-                s.setpoint_m.unwrap_or(s.drive_position_m)
-            } else {
-                s.drive_position_m
-            }
-        })
-        .collect();
-    let acc: Vec<f64> = samples[..n]
-        .iter()
-        .map(|s| tip.map_or(0.0, |k| s.accelerations_m_s2[k]))
-        .collect();
-    let payload: Vec<f64> = estimates[..n].iter().map(|e| e.payload_kg).collect();
+    let n = c.seq.len().min(c.payload_kg.len());
+    // Segment on the setpoint when the cell sent one with every sample.
+    let motion: &[f64] = if n > 0 && c.setpoint_m[..n].iter().all(|v| !v.is_nan()) {
+        &c.setpoint_m[..n]
+    } else {
+        &c.drive_position_m[..n]
+    };
     let moves = analyse_cycle(
         &CycleSignals {
             sample_rate_hz: run.sample_rate_hz,
-            motion_m: &motion,
-            tip_acceleration_m_s2: &acc,
-            payload_kg: &payload,
+            motion_m: motion,
+            tip_acceleration_m_s2: &c.tip_acceleration_m_s2[..n],
+            payload_kg: &c.payload_kg[..n],
         },
         rule,
     )
@@ -101,8 +90,8 @@ pub fn analyse(
         .enumerate()
         .map(|(i, m)| MoveRow {
             index: i,
-            start_seq: samples[m.start_index].seq,
-            end_seq: samples[m.end_index.min(n - 1)].seq,
+            start_seq: c.seq[m.start_index],
+            end_seq: c.seq[m.end_index.min(n - 1)],
             from_m: m.from_m,
             to_m: m.to_m,
             motion_time_s: m.motion_time_s,
@@ -113,18 +102,15 @@ pub fn analyse(
         })
         .collect();
     let settled: Vec<f64> = moves.iter().filter_map(|m| m.cycle_time_s()).collect();
-    let (sum2, count) = moves.iter().fold((0.0, 0usize), |(s, c), m| {
+    let (sum2, count) = moves.iter().fold((0.0, 0usize), |(s, k), m| {
         let len = m.next_index - m.end_index;
-        (s + m.residual_rms_m_s2.powi(2) * len as f64, c + len)
+        (s + m.residual_rms_m_s2.powi(2) * len as f64, k + len)
     });
     let summary = Summary {
         samples: n as u64,
         duration_s: n as f64 / run.sample_rate_hz,
         moves: moves.len() as u32,
-        final_payload_kg: estimates[..n]
-            .last()
-            .map(|e| e.payload_kg)
-            .filter(|p| p.is_finite()),
+        final_payload_kg: c.payload_kg[..n].last().copied().filter(|p| p.is_finite()),
         cycle_time_s: (!settled.is_empty())
             .then(|| settled.iter().sum::<f64>() / settled.len() as f64),
         residual_vibration_rms_m_s2: if count > 0 {
@@ -139,18 +125,15 @@ pub fn analyse(
     Ok((summary, rows))
 }
 
-/// Loads the whole stored run and analyses it (on a blocking thread).
+/// Reads the stored run's cycle columns and analyses them (on a blocking thread).
 pub async fn analyse_stored(
     store: &Store,
     run: &RunRow,
     tip: Option<usize>,
 ) -> Result<(Summary, Vec<MoveRow>), ServiceError> {
-    let samples = store.samples(run, 0, u64::MAX).await?;
-    let estimates = store.estimates(run, 0, u64::MAX).await?;
+    let columns = store.cycle_columns(run, tip).await?;
     let run = run.clone();
-    tokio::task::spawn_blocking(move || {
-        analyse(&run, tip, &samples, &estimates, &CycleRule::default())
-    })
-    .await
-    .map_err(|e| ServiceError::Internal(e.to_string()))?
+    tokio::task::spawn_blocking(move || analyse(&run, tip, &columns, &CycleRule::default()))
+        .await
+        .map_err(|e| ServiceError::Internal(e.to_string()))?
 }

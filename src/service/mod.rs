@@ -50,7 +50,9 @@ impl Default for Limits {
             max_runs: 256,
             max_models: 20_000,
             idle_timeout: Duration::from_secs(30),
-            max_run_duration: Duration::from_secs(24 * 3600),
+            // The cycle analysis of a finished run reads 32 bytes per sample: 4 h at 1 kHz is
+            // about 460 MB.
+            max_run_duration: Duration::from_secs(4 * 3600),
             flush_after: Duration::from_millis(50),
             chunk_samples: 100,
             coalesce_limit: 2_000,

@@ -232,3 +232,48 @@ mod tests {
         assert_eq!(d[0].command_m, 0.11);
     }
 }
+
+/// The columns the cycle analysis reads, decoded without a record per sample (32 bytes per
+/// sample, so a 4-hour run at 1 kHz needs about 460 MB at most).
+#[derive(Debug, Clone, Default)]
+pub struct CycleColumns {
+    /// seq per sample.
+    pub seq: Vec<u64>,
+    /// Setpoint (NaN where the cell sent none).
+    pub setpoint_m: Vec<f64>,
+    /// Drive position.
+    pub drive_position_m: Vec<f64>,
+    /// The tip accelerometer's reading (0 without one).
+    pub tip_acceleration_m_s2: Vec<f64>,
+    /// Payload estimate (from the estimate chunks).
+    pub payload_kg: Vec<f64>,
+}
+
+impl CycleColumns {
+    /// Appends the samples of a chunk of `p` sensors, taking sensor `tip`; `None` if corrupt.
+    pub fn push_samples(&mut self, data: &[u8], p: usize, tip: Option<usize>) -> Option<()> {
+        let stride = sample_stride(p);
+        if !data.len().is_multiple_of(stride) {
+            return None;
+        }
+        for r in data.chunks_exact(stride) {
+            self.seq.push(u64_at(r, 0));
+            self.drive_position_m.push(f64_at(r, 16));
+            self.setpoint_m.push(f64_at(r, 24));
+            self.tip_acceleration_m_s2
+                .push(tip.map_or(0.0, |k| f64_at(r, 32 + 8 * k)));
+        }
+        Some(())
+    }
+
+    /// Appends the payloads of an estimate chunk of `n` states; `None` if corrupt.
+    pub fn push_estimates(&mut self, data: &[u8], n: usize) -> Option<()> {
+        let stride = estimate_stride(n);
+        if !data.len().is_multiple_of(stride) {
+            return None;
+        }
+        self.payload_kg
+            .extend(data.chunks_exact(stride).map(|r| f64_at(r, 24)));
+        Some(())
+    }
+}

@@ -138,6 +138,8 @@ pub struct RunRow {
     pub sensor_layout: Vec<String>,
     /// State entries per estimate.
     pub state_dim: usize,
+    /// Estimates go out for every k-th sample.
+    pub reply_every: u64,
     /// `open`, `finished` or `interrupted`.
     pub status: String,
     /// ms since the Unix epoch.
@@ -178,6 +180,8 @@ pub struct NewRun {
     pub sensor_layout: Vec<String>,
     /// State entries per estimate.
     pub state_dim: usize,
+    /// Estimates go out for every k-th sample (≥ 1).
+    pub reply_every: u64,
 }
 
 /// A stored event.
@@ -237,6 +241,9 @@ pub struct RunFilter {
     /// Page start.
     pub offset: u64,
 }
+
+/// Most samples one stored chunk holds (the sessions flush before).
+pub const MAX_CHUNK_SAMPLES: usize = 1_000;
 
 /// Milliseconds since the Unix epoch.
 pub fn now_ms() -> i64 {
@@ -532,8 +539,8 @@ impl Store {
     /// Records a new open run.
     pub async fn create_run(&self, run: &NewRun) -> Result<(), StoreError> {
         sqlx::query(
-            "INSERT INTO runs (id, robot_id, robot_revision, bank_id, bank_revision, label, sample_rate_hz, sensor_layout, state_dim, status, started_at_ms) \
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'open', ?)",
+            "INSERT INTO runs (id, robot_id, robot_revision, bank_id, bank_revision, label, sample_rate_hz, sensor_layout, state_dim, reply_every, status, started_at_ms) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'open', ?)",
         )
         .bind(&run.id)
         .bind(&run.robot_id)
@@ -544,6 +551,7 @@ impl Store {
         .bind(run.sample_rate_hz)
         .bind(serde_json::to_string(&run.sensor_layout).unwrap_or_else(|_| "[]".into()))
         .bind(run.state_dim as i64)
+        .bind(seq_i64(run.reply_every))
         .bind(now_ms())
         .execute(&self.pool)
         .await?;
@@ -619,6 +627,7 @@ impl Store {
             sensor_layout: serde_json::from_str(&layout)
                 .map_err(|e| StoreError::Corrupt(format!("runs.sensor_layout: {e}")))?,
             state_dim: usize::try_from(r.get::<i64, _>("state_dim")).unwrap_or(0),
+            reply_every: to_u64(r.get("reply_every")).max(1),
             status: r.get("status"),
             started_at_ms: r.get("started_at_ms"),
             ended_at_ms: r.get("ended_at_ms"),
@@ -716,21 +725,53 @@ impl Store {
         from: u64,
         to: u64,
     ) -> Result<Vec<Vec<u8>>, StoreError> {
-        // A chunk overlaps [from, to] when first_seq ≤ to and first_seq + count > from.
+        // A chunk overlaps [from, to] when first_seq ≤ to and first_seq + count > from; no
+        // chunk holds more than MAX_CHUNK_SAMPLES, which bounds the index range scanned.
         let sql: &'static str = match table {
             "sample_chunks" => {
-                "SELECT data FROM sample_chunks WHERE run_id = ? AND first_seq <= ? AND first_seq + count > ? ORDER BY first_seq"
+                "SELECT data FROM sample_chunks WHERE run_id = ? AND first_seq BETWEEN ? AND ? AND first_seq + count > ? ORDER BY first_seq"
             }
             _ => {
-                "SELECT data FROM estimate_chunks WHERE run_id = ? AND first_seq <= ? AND first_seq + count > ? ORDER BY first_seq"
+                "SELECT data FROM estimate_chunks WHERE run_id = ? AND first_seq BETWEEN ? AND ? AND first_seq + count > ? ORDER BY first_seq"
             }
         };
         Ok(sqlx::query_scalar(sql)
             .bind(run_id)
+            .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
             .bind(seq_i64(to))
             .bind(seq_i64(from))
             .fetch_all(&self.pool)
             .await?)
+    }
+
+    /// The columns of the cycle analysis over the whole run, read chunk by chunk.
+    pub async fn cycle_columns(
+        &self,
+        run: &RunRow,
+        tip: Option<usize>,
+    ) -> Result<codec::CycleColumns, StoreError> {
+        let p = run.sensor_layout.len();
+        let mut out = codec::CycleColumns::default();
+        let mut rows = sqlx::query_scalar::<_, Vec<u8>>(
+            "SELECT data FROM sample_chunks WHERE run_id = ? ORDER BY first_seq",
+        )
+        .bind(&run.id)
+        .fetch(&self.pool);
+        while let Some(data) = futures_util::TryStreamExt::try_next(&mut rows).await? {
+            out.push_samples(&data, p, tip)
+                .ok_or_else(|| StoreError::Corrupt(format!("sample chunk of run {}", run.id)))?;
+        }
+        drop(rows);
+        let mut rows = sqlx::query_scalar::<_, Vec<u8>>(
+            "SELECT data FROM estimate_chunks WHERE run_id = ? ORDER BY first_seq",
+        )
+        .bind(&run.id)
+        .fetch(&self.pool);
+        while let Some(data) = futures_util::TryStreamExt::try_next(&mut rows).await? {
+            out.push_estimates(&data, run.state_dim)
+                .ok_or_else(|| StoreError::Corrupt(format!("estimate chunk of run {}", run.id)))?;
+        }
+        Ok(out)
     }
 
     /// Events of a run, in seq order.
