@@ -933,3 +933,63 @@ async fn a_scenario_runs_server_side_like_the_cli() {
     assert_eq!(st, 413, "{}", p["detail"]);
     s.stop();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scheduled_bank_commands_the_drive_and_reports_weights() {
+    let db = temp_db("scheduled");
+    let s = Server::start(&db, &[]);
+    let (st, _) = post(&s, "/api/v1/robots?id=flashman", &robot_json()).await;
+    assert_eq!(st, 201);
+    let bank = r#"{"candidates": "0.35..0.55:5", "scheduling": {}, "report_weights": true}"#;
+    let (st, p) = post(&s, "/api/v1/banks?id=payload", bank).await;
+    assert_eq!(st, 201, "{}", p["detail"]);
+    let (frames, layout) = cell_frames(2_000, 50);
+    let mut all = vec![start_frame(layout)];
+    all.extend(frames);
+    all.push(finish_frame());
+    let got = exchange(&s, all).await;
+    assert!(got.error.is_none(), "{:?}", got.error);
+    let moving: Vec<&proto::Estimate> = got.estimates.iter().filter(|e| e.seq > 200).collect();
+    assert!(!moving.is_empty());
+    for e in &moving {
+        assert_eq!(e.weights.len(), 5);
+        let sum: f64 = e.weights.iter().sum();
+        assert!((sum - 1.0).abs() < 1e-9, "weights sum to {sum}");
+        assert!(e.command_m.is_finite());
+    }
+    // The scheduled LQR moves the command off the setpoint (it damps the vibration).
+    let (_, smp) = get(
+        &s,
+        &format!(
+            "/api/v1/runs/{}/samples?from_seq=200&to_seq=1999",
+            got.run_id
+        ),
+    )
+    .await;
+    let setpoints: Vec<f64> = smp["samples"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x["setpoint_m"].as_f64().unwrap())
+        .collect();
+    let (_, est) = get(
+        &s,
+        &format!(
+            "/api/v1/runs/{}/estimates?from_seq=200&to_seq=1999",
+            got.run_id
+        ),
+    )
+    .await;
+    let differ = est["estimates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(&setpoints)
+        .filter(|(e, r)| (e["command_m"].as_f64().unwrap() - **r).abs() > 1e-6)
+        .count();
+    assert!(
+        differ > 1_000,
+        "{differ} of 1800 commands differ from the setpoint"
+    );
+    s.stop();
+}
