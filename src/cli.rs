@@ -107,7 +107,11 @@ pub struct DemoArgs {
     /// Stop after the summary instead of serving until Ctrl-C.
     #[arg(long)]
     pub exit: bool,
-    /// Samples per frame (default 10).
+    /// The thesis's identification experiment instead: the cell runs its own PI loop on
+    /// the cart and streams in batches; the service only estimates (no vibration control).
+    #[arg(long)]
+    pub open_loop: bool,
+    /// Samples per frame with --open-loop (default 10; the closed loop sends one per frame).
     #[arg(long, default_value_t = 10)]
     pub batch: usize,
     /// The server's settings.

@@ -1,7 +1,10 @@
 //! `flexstate demo`: starts the server and drives it with a simulated FLASHMan cell acting
 //! as a real gRPC client, through the Table 13 pick-and-place cycle (thesis §6.6): nine
-//! moves, a 0.143 kg part picked at station 2 and dropped at station 6, a PID loop on the
-//! cart, three accelerometers, 1 kHz. It prints progress, then the summary (payload
+//! moves, a 0.143 kg part picked at station 2 and dropped at station 6, three
+//! accelerometers, 1 kHz. By default in closed loop: the service's bank identifies the
+//! payload and its gain-scheduled LQR (§6.7–6.8) commands the drive, which the cell
+//! applies to the next sample; `--open-loop` runs the thesis's identification experiment
+//! (a PI loop on the cart in the cell). It prints progress, then the summary (payload
 //! identified per station, cycle time, residual vibration) and where to look over REST.
 //!
 //! [`SimulatedCell`] is also the sample source of `flexstate loadgen`.
@@ -25,8 +28,15 @@ pub const DEMO_ROBOT_TOML: &str = include_str!("../examples/flashman-table10.tom
 pub const DEMO_ROBOT_ID: &str = "flashman-table10";
 /// Bank id the demo stores.
 pub const DEMO_BANK_ID: &str = "table13-payload";
-/// The demo bank: the §6.2–6.4 state-difference bank over 0.35–0.55 kg (Table 13).
+/// The identification bank: the §6.2–6.4 state-difference bank over 0.35–0.55 kg (Table 13),
+/// for a cell that runs its own PI loop (`demo --open-loop`, the Python example, tests).
 pub const DEMO_BANK_JSON: &str = r#"{"candidates": "0.35..0.55:5", "selection": "switching", "scoring": "state_difference", "weight_sharpness": 1e-4}"#;
+/// Bank id of the demo's closed loop.
+pub const DEMO_SCHEDULED_BANK_ID: &str = "table13-scheduled";
+/// The closed-loop bank (§6.7–6.8): the output-residual bank over the same payloads with a
+/// gain-scheduled LQR per candidate; the cell applies the service's command.
+pub const DEMO_SCHEDULED_BANK_JSON: &str =
+    r#"{"candidates": "0.35..0.55:5", "selection": "switching", "scheduling": {}}"#;
 /// Gripper mass, kg, and the part it picks (Table 13).
 const GRIPPER_KG: f64 = 0.36;
 const PART_KG: f64 = 0.143;
@@ -105,6 +115,12 @@ impl SimulatedCell {
 
     /// The next sample.
     pub fn next_sample(&mut self) -> anyhow::Result<CellSample> {
+        self.next_sample_with(None)
+    }
+
+    /// The next sample, the drive commanded to `command_m` (the service's command for this
+    /// sample) instead of by the cell's own PI loop when it is given.
+    pub fn next_sample_with(&mut self, command_m: Option<f64>) -> anyhow::Result<CellSample> {
         let t = self.k as f64 / self.fs;
         let mut event = None;
         if !self.picked && t >= PICK_T_S {
@@ -126,10 +142,15 @@ impl SimulatedCell {
             });
         }
         let r = self.cycle.at(t).0;
-        // The thesis's identification loop: PI on the cart position (kp 0.2, ki 1).
-        let e = r - self.plant.measured_input(self.plant.drive_position());
-        self.integral += e / self.fs;
-        let u = r + 0.2 * e + self.integral;
+        let u = match command_m {
+            Some(u) if u.is_finite() => u,
+            _ => {
+                // The thesis's identification loop: PI on the cart position (kp 0.2, ki 1).
+                let e = r - self.plant.measured_input(self.plant.drive_position());
+                self.integral += e / self.fs;
+                r + 0.2 * e + self.integral
+            }
+        };
         let sensors = self.robot.sensors().to_vec();
         self.plant.measure(&sensors, u, &mut self.y);
         let sample = proto::Sample {
@@ -152,6 +173,7 @@ pub async fn provision(http: &str) -> anyhow::Result<()> {
     for (path, id, body) in [
         ("robots", DEMO_ROBOT_ID, robot_json.as_str()),
         ("banks", DEMO_BANK_ID, DEMO_BANK_JSON),
+        ("banks", DEMO_SCHEDULED_BANK_ID, DEMO_SCHEDULED_BANK_JSON),
     ] {
         let url = format!("{http}/api/v1/{path}?id={id}");
         let resp = reqwest::Client::new()
@@ -192,6 +214,27 @@ pub async fn stream_cycle(
     batch: usize,
     progress: bool,
 ) -> anyhow::Result<StreamOutcome> {
+    stream(grpc, fast, batch, progress, false).await
+}
+
+/// Streams the cycle in closed loop: one sample per frame, and the cell applies the
+/// service's command (the gain-scheduled LQR of `DEMO_SCHEDULED_BANK_JSON`) to the next
+/// sample, as a real cell's inner position loop would.
+pub async fn stream_closed_loop(
+    grpc: &str,
+    fast: bool,
+    progress: bool,
+) -> anyhow::Result<StreamOutcome> {
+    stream(grpc, fast, 1, progress, true).await
+}
+
+async fn stream(
+    grpc: &str,
+    fast: bool,
+    batch: usize,
+    progress: bool,
+    closed_loop: bool,
+) -> anyhow::Result<StreamOutcome> {
     let fs = 1000.0;
     let mut cell = SimulatedCell::new(fs, 1)?;
     let mut client = EstimationServiceClient::connect(grpc.to_owned()).await?;
@@ -200,18 +243,30 @@ pub async fn stream_cycle(
         frame: Some(proto::client_frame::Frame::Start(proto::Start {
             robot_id: DEMO_ROBOT_ID.into(),
             robot_revision: 0,
-            bank_id: DEMO_BANK_ID.into(),
+            bank_id: if closed_loop {
+                DEMO_SCHEDULED_BANK_ID
+            } else {
+                DEMO_BANK_ID
+            }
+            .into(),
             bank_revision: 0,
             sample_rate_hz: fs,
             sensor_layout: cell.sensor_layout(),
-            label: "demo: Table 13 pick and place".into(),
-            reply_every: 10,
+            label: if closed_loop {
+                "demo: Table 13 pick and place, scheduled LQR through the service"
+            } else {
+                "demo: Table 13 pick and place, identification (PI loop in the cell)"
+            }
+            .into(),
+            reply_every: if closed_loop { 1 } else { 10 },
         })),
     };
     tx.send(start).await?;
     let mut responses = client.run(ReceiverStream::new(rx)).await?.into_inner();
     let total = cell.cycle_samples();
     let batch = batch.max(1);
+    // Closed loop: the producer waits for each sample's command before the next.
+    let (cmd_tx, mut cmd_rx) = mpsc::channel::<f64>(4);
     let producer = tokio::spawn(async move {
         let t0 = Instant::now();
         let mut k = 0;
@@ -220,7 +275,15 @@ pub async fn stream_cycle(
             let first = k;
             let mut events = Vec::new();
             while samples.len() < batch && k < total {
-                let s = cell.next_sample()?;
+                let command = if closed_loop && k > 0 {
+                    match cmd_rx.recv().await {
+                        Some(u) => Some(u),
+                        None => return Ok(()),
+                    }
+                } else {
+                    None
+                };
+                let s = cell.next_sample_with(command)?;
                 if let Some(e) = s.event {
                     events.push(e);
                 }
@@ -270,6 +333,9 @@ pub async fn stream_cycle(
             }
             Some(proto::server_frame::Frame::Estimates(e)) => {
                 out.estimates += e.estimates.len() as u64;
+                if closed_loop && let Some(last) = e.estimates.last() {
+                    let _ = cmd_tx.send(last.command_m).await;
+                }
                 if let Some(last) = e.estimates.last()
                     && progress
                     && last.seq >= last_print + 1000
@@ -313,16 +379,28 @@ pub async fn run(
     );
     provision(&http).await?;
     println!(
-        "Table 13 pick-and-place cycle: FLASHMan, 0.36 kg gripper, 0.143 kg part picked at station 2 and dropped at station 6; {} bank over 0.35–0.55 kg; 1 kHz{}",
-        DEMO_BANK_ID,
+        "Table 13 pick-and-place cycle: FLASHMan, 0.36 kg gripper, 0.143 kg part picked at station 2 and dropped at station 6; 1 kHz{}",
         if args.fast {
             ", unthrottled (--fast)"
         } else {
             " in real time"
         }
     );
+    if args.open_loop {
+        println!(
+            "identification: the cell runs a PI loop on the cart; bank {DEMO_BANK_ID} (state-difference scoring) estimates"
+        );
+    } else {
+        println!(
+            "closed loop: bank {DEMO_SCHEDULED_BANK_ID} identifies the payload and its gain-scheduled LQR commands the drive; the cell applies each command to the next sample"
+        );
+    }
     let started = Instant::now();
-    let out = stream_cycle(&grpc, args.fast, args.batch, true).await?;
+    let out = if args.open_loop {
+        stream_cycle(&grpc, args.fast, args.batch, true).await?
+    } else {
+        stream_closed_loop(&grpc, args.fast, true).await?
+    };
     let wall = started.elapsed().as_secs_f64();
     let summary = out
         .summary

@@ -993,3 +993,55 @@ async fn a_scheduled_bank_commands_the_drive_and_reports_weights() {
     );
     s.stop();
 }
+
+#[test]
+fn the_demo_runs_its_closed_loop_and_exits() {
+    let dir = std::env::temp_dir().join(format!("flexstate-demo-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_flexstate"))
+        .args([
+            "demo",
+            "--fast",
+            "--exit",
+            "--grpc-addr",
+            "127.0.0.1:0",
+            "--http-addr",
+            "127.0.0.1:0",
+        ])
+        .current_dir(&dir)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        text.contains("every sample acknowledged up to seq 28614"),
+        "{text}"
+    );
+    // Nine moves, each settled (the scheduled LQR damps the link: the thesis's open-loop
+    // identification cycle never settles), and the database where the README says.
+    let moves: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            l.split_whitespace()
+                .next()
+                .is_some_and(|w| w.parse::<u32>().is_ok())
+        })
+        .collect();
+    assert_eq!(moves.len(), 9, "{text}");
+    for m in &moves {
+        let settle: f64 = m
+            .split_whitespace()
+            .nth(4)
+            .unwrap()
+            .parse()
+            .unwrap_or(f64::NAN);
+        assert!(settle > 0.0 && settle < 1.0, "{m}");
+    }
+    assert!(dir.join("data/demo.db").exists());
+}

@@ -67,22 +67,7 @@ pub struct SamplesPage {
     /// Sensor ids, the order of `accelerations_m_s2`.
     pub sensor_layout: Vec<String>,
     /// The samples.
-    pub samples: Vec<SampleJson>,
-}
-
-/// One sample.
-#[derive(Debug, Serialize, ToSchema)]
-pub struct SampleJson {
-    /// seq.
-    pub seq: u64,
-    /// Client time, ns.
-    pub t_ns: i64,
-    /// Drive displacement, m.
-    pub drive_position_m: f64,
-    /// Setpoint, m, if sent.
-    pub setpoint_m: Option<f64>,
-    /// Sensor readings.
-    pub accelerations_m_s2: Vec<f64>,
+    pub samples: Vec<SampleRecord>,
 }
 
 /// Estimates of a run.
@@ -240,16 +225,6 @@ pub async fn get_run(
     Ok(Json(s.store.get_run(&id).await?))
 }
 
-fn sample_json(r: SampleRecord) -> SampleJson {
-    SampleJson {
-        seq: r.seq,
-        t_ns: r.t_ns,
-        drive_position_m: r.drive_position_m,
-        setpoint_m: r.setpoint_m,
-        accelerations_m_s2: r.accelerations_m_s2,
-    }
-}
-
 fn flag_names(f: u32) -> Vec<&'static str> {
     use crate::store::codec::{FLAG_AT_GRID_EDGE, FLAG_LOW_EXCITATION, FLAG_WARMING_UP};
     [
@@ -266,16 +241,17 @@ fn flag_names(f: u32) -> Vec<&'static str> {
 }
 
 fn estimate_json(e: EstimateRecord) -> EstimateJson {
+    let h = e.head;
     EstimateJson {
-        seq: e.seq,
-        flags: flag_names(e.flags),
+        seq: h.seq,
+        flags: flag_names(h.flags),
         state: e.state,
-        tip_position_m: e.tip_position_m,
-        tip_velocity_m_s: e.tip_velocity_m_s,
-        payload_kg: Some(e.payload_kg).filter(|v| v.is_finite()),
-        payload_spread_kg: Some(e.payload_spread_kg).filter(|v| v.is_finite()),
-        selected: e.selected,
-        command_m: e.command_m,
+        tip_position_m: h.tip_position_m,
+        tip_velocity_m_s: h.tip_velocity_m_s,
+        payload_kg: Some(h.payload_kg).filter(|v| v.is_finite()),
+        payload_spread_kg: Some(h.payload_spread_kg).filter(|v| v.is_finite()),
+        selected: h.selected,
+        command_m: h.command_m,
     }
 }
 
@@ -293,7 +269,7 @@ pub async fn run_samples(
     let rows = s.store.samples(&run, from, to).await?;
     Ok(Json(SamplesPage {
         sensor_layout: run.sensor_layout.clone(),
-        samples: rows.into_iter().step_by(every).map(sample_json).collect(),
+        samples: rows.into_iter().step_by(every).collect(),
     }))
 }
 
@@ -409,6 +385,7 @@ pub async fn run_csv(
 }
 
 fn csv_row(out: &mut String, smp: &SampleRecord, est: &EstimateRecord) {
+    let est = &est.head;
     let _ = write!(
         out,
         "{},{},{},{}",

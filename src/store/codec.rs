@@ -7,8 +7,8 @@
 //!   command_m (f64 each), selected u32, flags u32 (`FLAG_*`, excluded sensor index + 1 in
 //!   bits 16–31), then the n state entries (56 + 8n bytes).
 
-/// One stored sample.
-#[derive(Debug, Clone, PartialEq)]
+/// One stored sample (also its JSON in `GET /api/v1/runs/{id}/samples`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct SampleRecord {
     /// Sequence number.
     pub seq: u64,
@@ -22,25 +22,11 @@ pub struct SampleRecord {
     pub accelerations_m_s2: Vec<f64>,
 }
 
-/// One stored estimate.
+/// One stored estimate: the fixed part and the modal state.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EstimateRecord {
-    /// Sequence number of the sample it follows.
-    pub seq: u64,
-    /// Tip position, m.
-    pub tip_position_m: f64,
-    /// Tip velocity, m/s.
-    pub tip_velocity_m_s: f64,
-    /// Payload estimate, kg.
-    pub payload_kg: f64,
-    /// Payload spread over the candidates, kg.
-    pub payload_spread_kg: f64,
-    /// Drive command, m.
-    pub command_m: f64,
-    /// Selected candidate.
-    pub selected: u32,
-    /// `FLAG_*` bits and the excluded sensor.
-    pub flags: u32,
+    /// seq, tip, payload, command, selected candidate, flags.
+    pub head: EstimateHead,
     /// Modal state.
     pub state: Vec<f64>,
 }
@@ -85,7 +71,7 @@ pub fn put_sample(
 }
 
 /// The fixed part of an estimate record.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EstimateHead {
     /// Sequence number.
     pub seq: u64,
@@ -174,14 +160,16 @@ pub fn decode_estimates(data: &[u8], n: usize) -> Option<Vec<EstimateRecord>> {
     Some(
         data.chunks_exact(stride)
             .map(|r| EstimateRecord {
-                seq: u64_at(r, 0),
-                tip_position_m: f64_at(r, 8),
-                tip_velocity_m_s: f64_at(r, 16),
-                payload_kg: f64_at(r, 24),
-                payload_spread_kg: f64_at(r, 32),
-                command_m: f64_at(r, 40),
-                selected: u32_at(r, 48),
-                flags: u32_at(r, 52),
+                head: EstimateHead {
+                    seq: u64_at(r, 0),
+                    tip_position_m: f64_at(r, 8),
+                    tip_velocity_m_s: f64_at(r, 16),
+                    payload_kg: f64_at(r, 24),
+                    payload_spread_kg: f64_at(r, 32),
+                    command_m: f64_at(r, 40),
+                    selected: u32_at(r, 48),
+                    flags: u32_at(r, 52),
+                },
                 state: (0..n).map(|i| f64_at(r, 56 + 8 * i)).collect(),
             })
             .collect(),
@@ -225,11 +213,9 @@ mod tests {
         };
         put_estimate(&mut e, &h, &[1.0, 2.0]);
         let d = decode_estimates(&e, 2).unwrap();
-        assert_eq!(d[0].seq, 9);
-        assert_eq!(d[0].selected, 3);
-        assert_eq!(d[0].flags >> 16, 2);
+        assert_eq!(d[0].head, h);
+        assert_eq!(d[0].head.flags >> 16, 2);
         assert_eq!(d[0].state, vec![1.0, 2.0]);
-        assert_eq!(d[0].command_m, 0.11);
     }
 }
 

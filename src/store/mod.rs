@@ -713,7 +713,10 @@ impl Store {
         for data in chunks {
             let recs = codec::decode_estimates(&data, run.state_dim)
                 .ok_or_else(|| StoreError::Corrupt(format!("estimate chunk of run {}", run.id)))?;
-            out.extend(recs.into_iter().filter(|s| s.seq >= from && s.seq <= to));
+            out.extend(
+                recs.into_iter()
+                    .filter(|s| s.head.seq >= from && s.head.seq <= to),
+            );
         }
         Ok(out)
     }
