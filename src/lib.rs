@@ -3,7 +3,7 @@
 //! This crate owns I/O and wire formats: configuration parsing (`api`), the command line
 //! (`cli`), reports for people (`report`: SVG plots), and the service: `app` (both
 //! listeners, one shutdown), `grpc` (the run stream), `rest` (configuration and history),
-//! `service` (a run's bank thread), `store` (SQLite), `error` and `metrics`. The numerics
+//! `service` (a run's session on the bank workers), `store` (SQLite), `error` and `metrics`. The numerics
 //! live in `flexstate-core` and never see a file, a socket or a clock.
 
 pub mod api;

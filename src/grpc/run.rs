@@ -105,14 +105,19 @@ async fn drive(
     mut inbound: Streaming<proto::ClientFrame>,
     tx: Tx,
 ) -> Result<(), ServiceError> {
-    let Some(first) = next_frame(&state, &mut inbound).await? else {
-        return Ok(());
+    let mut shutdown = state.shutdown.clone();
+    let first = tokio::select! {
+        f = next_frame(&state, &mut inbound) => f?,
+        _ = async { shutdown.wait_for(|s| *s).await.map(|_| ()) } => None,
     };
     if *state.shutdown.borrow() {
         return Err(ServiceError::Unavailable(
             "the server is shutting down".into(),
         ));
     }
+    let Some(first) = first else {
+        return Ok(());
+    };
     let opened = match first {
         In::Start(s) => start(&state, s, &tx).await?,
         In::Resume(r) => resume(&state, r, &tx).await?,

@@ -63,13 +63,6 @@ impl WriterHandle {
             .await
             .map_err(|_| StoreError::WriterGone)
     }
-
-    /// As `write`, from a thread outside the runtime (the bank threads).
-    pub fn blocking_write(&self, chunk: ChunkWrite) -> Result<(), StoreError> {
-        self.tx
-            .blocking_send(chunk)
-            .map_err(|_| StoreError::WriterGone)
-    }
 }
 
 /// Starts the writer on the current runtime. It stops when every handle is dropped, after
