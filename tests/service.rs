@@ -1045,3 +1045,49 @@ fn the_demo_runs_its_closed_loop_and_exits() {
     }
     assert!(dir.join("data/demo.db").exists());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn time_gaps_and_missing_seqs_are_flagged_not_integrated() {
+    let db = temp_db("gaps");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    let (frames, layout) = cell_frames(300, 100);
+    let mut samples: Vec<proto::Sample> = frames
+        .iter()
+        .filter_map(|f| match &f.frame {
+            Some(In::Samples(b)) => Some(b.samples.clone()),
+            _ => None,
+        })
+        .flatten()
+        .collect();
+    // A clock jump of 50 ms before seq 150, and seqs 200..=209 never sent.
+    for smp in samples.iter_mut().skip(150) {
+        smp.t_ns += 50_000_000;
+    }
+    let first: Vec<proto::Sample> = samples[..200].to_vec();
+    let rest: Vec<proto::Sample> = samples[210..].to_vec();
+    let got = exchange(
+        &s,
+        vec![
+            start_frame(layout),
+            samples_frame(0, first),
+            samples_frame(210, rest),
+            finish_frame(),
+        ],
+    )
+    .await;
+    assert!(got.error.is_none(), "{:?}", got.error);
+    let by_seq = |seq: u64| got.estimates.iter().find(|e| e.seq == seq).unwrap();
+    let flags = |seq: u64| by_seq(seq).flags.clone().unwrap();
+    assert!(flags(150).time_gap && !flags(151).time_gap && !flags(149).time_gap);
+    assert!(flags(210).degraded && !flags(211).degraded);
+    // The 10 missing samples' timestamps agree with the seq jump: not a clock fault, but
+    // the estimate after them is degraded (the bank steps once, it does not integrate
+    // 11 periods).
+    assert!(!flags(210).time_gap);
+    assert!(by_seq(210).tip_position_m.is_finite());
+    let (_, run) = get(&s, &format!("/api/v1/runs/{}", got.run_id)).await;
+    assert_eq!(run["samples"], 290);
+    assert_eq!(run["time_gaps"], 1);
+    s.stop();
+}
