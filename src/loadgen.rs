@@ -247,9 +247,9 @@ async fn robot(
                                 break;
                             }
                             q.pop_front();
-                            if seq == last.seq {
-                                est_us.push((now - t).as_secs_f64() * 1e6);
-                            }
+                            // Every frame up to this estimate is answered now (several
+                            // frames' estimates may share one reply).
+                            est_us.push((now - t).as_secs_f64() * 1e6);
                             ack_queue.push_back((seq, t));
                         }
                     }

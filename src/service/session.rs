@@ -95,6 +95,11 @@ pub struct Session {
     time_gaps: u64,
     // Estimates not sent yet.
     pending: Vec<proto::Estimate>,
+    /// Most estimates in one outbound frame (about 1 MiB: a client's default decode limit
+    /// is 4 MiB).
+    frame_limit: usize,
+    /// Most unsent estimates kept for a slow reader (at most about 8 MiB).
+    keep_limit: usize,
     dropped_in_a_row: u64,
     outbound: mpsc::Sender<Result<proto::ServerFrame, tonic::Status>>,
     writer: WriterHandle,
@@ -116,7 +121,13 @@ impl Session {
         let p = s.sensor_ids.len();
         let n = est.state.len();
         let cap = s.chunk_samples;
+        // Wire size of one estimate: state, weights if sent, and ~80 bytes of the rest.
+        let bytes = 8 * (n + if s.report_weights { bank.len() } else { 0 }) + 80;
+        let frame_limit = ((1 << 20) / bytes).max(1);
+        let keep_limit = s.coalesce_limit.min(((8 << 20) / bytes).max(1));
         Self {
+            frame_limit,
+            keep_limit,
             scheduled: bank.closed_loop_radius().is_some(),
             payload_axis: bank.payload_axis(),
             bank,
@@ -156,18 +167,18 @@ impl Session {
     /// commits what was accepted.
     pub async fn run(mut self, mut rx: mpsc::Receiver<Inbound>) -> SessionEnd {
         let mut error = None;
-        while let Some(msg) = rx.recv().await {
-            let r = match msg {
-                Inbound::Samples(b, received) => {
-                    self.metrics
-                        .handoff_seconds
-                        .observe(received.elapsed().as_secs_f64());
-                    self.samples(b).await
+        'frames: while let Some(first) = rx.recv().await {
+            // Take every frame already queued before replying, so that under load their
+            // estimates share one outbound frame.
+            let mut next = Some(first);
+            while let Some(msg) = next {
+                if let Err(e) = self.handle(msg).await {
+                    error = Some(e);
+                    break 'frames;
                 }
-                Inbound::Event(e) => self.event(e),
-                Inbound::Flush => self.flush().await,
-            };
-            if let Err(e) = r {
+                next = rx.try_recv().ok();
+            }
+            if let Err(e) = self.send_pending() {
                 error = Some(e);
                 break;
             }
@@ -187,6 +198,19 @@ impl Session {
         SessionEnd {
             last_seq: self.last_seq,
             error,
+        }
+    }
+
+    async fn handle(&mut self, msg: Inbound) -> Result<(), ServiceError> {
+        match msg {
+            Inbound::Samples(b, received) => {
+                self.metrics
+                    .handoff_seconds
+                    .observe(received.elapsed().as_secs_f64());
+                self.samples(b).await
+            }
+            Inbound::Event(e) => self.event(e),
+            Inbound::Flush => self.flush().await,
         }
     }
 
@@ -368,12 +392,15 @@ impl Session {
             self.last_t_ns = Some(smp.t_ns);
             if smp.seq.is_multiple_of(self.s.reply_every) {
                 self.pending.push(self.reply(&head));
+                if self.pending.len() >= self.frame_limit {
+                    self.send_pending()?;
+                }
             }
             if self.chunk_count as usize >= self.s.chunk_samples {
                 self.flush().await?;
             }
         }
-        self.send_pending()
+        Ok(())
     }
 
     fn reply(&self, h: &EstimateHead) -> proto::Estimate {
@@ -425,8 +452,8 @@ impl Session {
                 frame: Some(proto::server_frame::Frame::Estimates(e)),
             }))) => {
                 self.pending = e.estimates;
-                if self.pending.len() > self.s.coalesce_limit {
-                    let drop = self.pending.len() - self.s.coalesce_limit;
+                if self.pending.len() > self.keep_limit {
+                    let drop = self.pending.len() - self.keep_limit;
                     self.pending.drain(..drop);
                     self.dropped_in_a_row += drop as u64;
                     self.metrics.estimates_coalesced.inc_by(drop as u64);
