@@ -207,28 +207,11 @@ pub struct StreamOutcome {
 }
 
 /// Streams the whole cycle to `grpc` (unthrottled with `fast`), printing progress when
-/// `progress`.
-pub async fn stream_cycle(
-    grpc: &str,
-    fast: bool,
-    batch: usize,
-    progress: bool,
-) -> anyhow::Result<StreamOutcome> {
-    stream(grpc, fast, batch, progress, false).await
-}
-
-/// Streams the cycle in closed loop: one sample per frame, and the cell applies the
+/// `progress`. With `closed_loop` one sample goes per frame and the cell applies the
 /// service's command (the gain-scheduled LQR of `DEMO_SCHEDULED_BANK_JSON`) to the next
-/// sample, as a real cell's inner position loop would.
-pub async fn stream_closed_loop(
-    grpc: &str,
-    fast: bool,
-    progress: bool,
-) -> anyhow::Result<StreamOutcome> {
-    stream(grpc, fast, 1, progress, true).await
-}
-
-async fn stream(
+/// sample, as a real cell's inner position loop would; otherwise the cell runs its own PI
+/// loop and sends `batch` samples per frame.
+pub async fn stream(
     grpc: &str,
     fast: bool,
     batch: usize,
@@ -397,9 +380,9 @@ pub async fn run(
     }
     let started = Instant::now();
     let out = if args.open_loop {
-        stream_cycle(&grpc, args.fast, args.batch, true).await?
+        stream(&grpc, args.fast, args.batch, true, false).await?
     } else {
-        stream_closed_loop(&grpc, args.fast, true).await?
+        stream(&grpc, args.fast, 1, true, true).await?
     };
     let wall = started.elapsed().as_secs_f64();
     let summary = out

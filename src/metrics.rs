@@ -47,8 +47,7 @@ impl Default for Metrics {
 impl Metrics {
     /// A fresh registry with every metric registered.
     pub fn new() -> Self {
-        let mut registry = Registry::with_prefix("flexstate");
-        let m = Self {
+        let mut m = Self {
             active_runs: Gauge::default(),
             samples: Counter::default(),
             rejected: Family::default(),
@@ -60,8 +59,9 @@ impl Metrics {
             commit_seconds: Histogram::new(exponential_buckets(1e-4, 2.0, 15)),
             commit_chunks: Histogram::new(exponential_buckets(1.0, 2.0, 12)),
             estimates_coalesced: Counter::default(),
-            registry: Registry::default(),
+            registry: Registry::with_prefix("flexstate"),
         };
+        let registry = &mut m.registry;
         registry.register("active_runs", "Open run streams", m.active_runs.clone());
         registry.register("samples", "Samples accepted and stepped", m.samples.clone());
         registry.register(
@@ -99,7 +99,7 @@ impl Metrics {
             "Estimates dropped because the client read too slowly",
             m.estimates_coalesced.clone(),
         );
-        Self { registry, ..m }
+        m
     }
 
     /// Counts a refusal.

@@ -271,11 +271,6 @@ impl BankConfig {
             moving_dwell_s: self.moving_dwell_s,
         })
     }
-
-    /// Number of candidates the configuration asks for (after the caps of `to_spec`).
-    pub fn candidate_count(&self, max_models: usize) -> Result<usize, ConfigError> {
-        Ok(parse_candidates(&self.candidates, "candidates", max_models.min(MAX_MODELS))?.len())
-    }
 }
 
 #[cfg(test)]

@@ -296,20 +296,23 @@ async fn drive(
     Ok(())
 }
 
-fn settings(
+/// The session of `run`: its settings from the run row, the bank configuration and the
+/// server's limits, over the built bank.
+fn new_session(
     state: &AppState,
     run: &RunRow,
-    reply_every: u64,
-    report_weights: bool,
-    tau_s: f64,
-) -> SessionSettings {
+    bank: &crate::api::bank::BankConfig,
+    built: flexstate_core::estimate::bank::Bank,
+    tx: &Tx,
+    durable: &Arc<watch::Sender<Durable>>,
+) -> Session {
     let fs = run.sample_rate_hz;
-    SessionSettings {
+    let settings = SessionSettings {
         run_id: Arc::from(run.id.as_str()),
         sample_rate_hz: fs,
         sensor_ids: run.sensor_layout.clone(),
-        reply_every: reply_every.max(1),
-        report_weights,
+        reply_every: run.reply_every.max(1),
+        report_weights: bank.report_weights,
         // At most 100 ms of samples per chunk.
         chunk_samples: state
             .limits
@@ -318,9 +321,17 @@ fn settings(
             .min(crate::store::MAX_CHUNK_SAMPLES),
         coalesce_limit: state.limits.coalesce_limit,
         drop_limit: state.limits.drop_limit,
-        warmup_samples: (tau_s * fs) as u64,
+        warmup_samples: (bank.weight_time_constant_s.unwrap_or(1.0) * fs) as u64,
         resend_window: ((fs * 10.0) as u64).max(1000),
-    }
+    };
+    Session::new(
+        settings,
+        built,
+        tx.clone(),
+        state.writer.clone(),
+        durable.clone(),
+        state.metrics.clone(),
+    )
 }
 
 async fn build_bank(
@@ -329,9 +340,19 @@ async fn build_bank(
     bank: &crate::api::bank::BankConfig,
     fs: f64,
 ) -> Result<flexstate_core::estimate::bank::Bank, ServiceError> {
-    let count = bank
-        .candidate_count(usize::MAX)
-        .map_err(|e| ServiceError::config("bank.", e))?;
+    let spec = bank
+        .to_spec(
+            robot.sensors().len(),
+            flexstate_core::estimate::bank::MAX_MODELS,
+            &|f| format!("bank.{f}"),
+        )
+        .map_err(|e| match e {
+            crate::api::ConfigError::Invalid { field, reason } => {
+                ServiceError::precondition(field, reason)
+            }
+            other => ServiceError::precondition("bank", other.to_string()),
+        })?;
+    let count: usize = spec.axes.iter().map(|a| a.values.len()).product();
     if count > state.limits.max_models {
         return Err(ServiceError::exhausted(
             "bank.candidates",
@@ -341,16 +362,6 @@ async fn build_bank(
             ),
         ));
     }
-    let spec = bank
-        .to_spec(robot.sensors().len(), state.limits.max_models, &|f| {
-            format!("bank.{f}")
-        })
-        .map_err(|e| match e {
-            crate::api::ConfigError::Invalid { field, reason } => {
-                ServiceError::precondition(field, reason)
-            }
-            other => ServiceError::precondition("bank", other.to_string()),
-        })?;
     let robot = robot.clone();
     tokio::task::spawn_blocking(move || {
         flexstate_core::estimate::bank::Bank::new(&robot, spec, fs, 0.0)
@@ -430,21 +441,7 @@ async fn start(state: &AppState, s: proto::Start, tx: &Tx) -> Result<Opened, Ser
     let run = state.store.get_run(&run_id).await?;
     let durable = Arc::new(watch::channel(Durable::default()).0);
     let models = built.len() as u32;
-    let settings = settings(
-        state,
-        &run,
-        u64::from(s.reply_every),
-        bank.report_weights,
-        bank.weight_time_constant_s.unwrap_or(1.0),
-    );
-    let session = Session::new(
-        settings,
-        built,
-        tx.clone(),
-        state.writer.clone(),
-        durable.clone(),
-        state.metrics.clone(),
-    );
+    let session = new_session(state, &run, &bank, built, tx, &durable);
     tracing::info!(run = %run_id, robot = %s.robot_id, bank = %s.bank_id, models, "run started");
     tx.send(Ok(frame(Out::Started(proto::Started {
         run_id,
@@ -487,20 +484,7 @@ async fn resume(state: &AppState, r: proto::Resume, tx: &Tx) -> Result<Opened, S
     // The bank's state is rebuilt by replaying the stored samples: deterministic, so the
     // resumed run continues exactly where the acknowledged part ended.
     let stored = state.store.samples(&run, 0, u64::MAX).await?;
-    let mut session = Session::new(
-        settings(
-            state,
-            &run,
-            run.reply_every,
-            bank.report_weights,
-            bank.weight_time_constant_s.unwrap_or(1.0),
-        ),
-        built,
-        tx.clone(),
-        state.writer.clone(),
-        durable.clone(),
-        state.metrics.clone(),
-    );
+    let mut session = new_session(state, &run, &bank, built, tx, &durable);
     let session = tokio::task::spawn_blocking(move || session.replay(&stored).map(|()| session))
         .await
         .map_err(|e| ServiceError::Internal(e.to_string()))??;

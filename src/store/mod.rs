@@ -260,6 +260,28 @@ fn seq_i64(v: u64) -> i64 {
     i64::try_from(v).unwrap_or(i64::MAX)
 }
 
+/// Adds revision `revision` of `id` (inside the caller's transaction).
+async fn insert_revision(
+    tx: &mut sqlx::SqliteConnection,
+    kind: ConfigKind,
+    id: &str,
+    revision: u64,
+    body: &str,
+    now: i64,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "INSERT INTO config_revisions (kind, id, revision, body, created_at_ms) VALUES (?, ?, ?, ?, ?)",
+    )
+    .bind(kind.as_str())
+    .bind(id)
+    .bind(seq_i64(revision))
+    .bind(body)
+    .bind(now)
+    .execute(&mut *tx)
+    .await?;
+    Ok(())
+}
+
 /// The store.
 #[derive(Debug, Clone)]
 pub struct Store {
@@ -341,15 +363,7 @@ impl Store {
         .bind(now)
         .execute(&mut *tx)
         .await?;
-        sqlx::query(
-            "INSERT INTO config_revisions (kind, id, revision, body, created_at_ms) VALUES (?, ?, 1, ?, ?)",
-        )
-        .bind(kind.as_str())
-        .bind(id)
-        .bind(body)
-        .bind(now)
-        .execute(&mut *tx)
-        .await?;
+        insert_revision(&mut tx, kind, id, 1, body, now).await?;
         tx.commit().await?;
         Ok(ConfigRevision {
             id: id.to_owned(),
@@ -380,16 +394,7 @@ impl Store {
             });
         }
         let next = current + 1;
-        sqlx::query(
-            "INSERT INTO config_revisions (kind, id, revision, body, created_at_ms) VALUES (?, ?, ?, ?, ?)",
-        )
-        .bind(kind.as_str())
-        .bind(id)
-        .bind(seq_i64(next))
-        .bind(body)
-        .bind(now)
-        .execute(&mut *tx)
-        .await?;
+        insert_revision(&mut tx, kind, id, next, body, now).await?;
         sqlx::query(
             "UPDATE configs SET latest_revision = ?, updated_at_ms = ? WHERE kind = ? AND id = ?",
         )
