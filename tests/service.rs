@@ -344,6 +344,46 @@ async fn a_streamed_run_is_stored_analysed_and_survives_a_restart() {
         ]
     );
     assert!(csv.starts_with("seq,t_ns,drive_position_m,setpoint_m,acc_cart_m_s2"));
+    // By time on the client's clock (t_ns = seq ms here): bounds are inclusive, a bound
+    // between samples rounds inwards, and a range past the end is empty, not an error.
+    let (st, smp) = get(
+        &s,
+        &format!("{run}/samples?from_t_ns=2500000000&to_t_ns=2600000000"),
+    )
+    .await;
+    assert_eq!(st, 200);
+    let smp = smp["samples"].as_array().unwrap();
+    assert_eq!(smp.len(), 101);
+    assert_eq!(
+        (smp[0]["seq"].as_u64(), smp[100]["seq"].as_u64()),
+        (Some(2500), Some(2600))
+    );
+    let (_, est) = get(
+        &s,
+        &format!("{run}/estimates?from_t_ns=2500500000&to_t_ns=2600999999&every=50"),
+    )
+    .await;
+    let seqs: Vec<u64> = est["estimates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["seq"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seqs, [2501, 2551]);
+    let (_, est) = get(&s, &format!("{run}/estimates?from_t_ns=20000000000")).await;
+    assert_eq!(est["estimates"].as_array().unwrap().len(), 0);
+    let tail = reqwest::get(s.url(&format!("{run}/export.csv?from_t_ns=9998000000")))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(tail.lines().count(), 3);
+    let (st, p) = get(&s, &format!("{run}/samples?from_seq=3&to_t_ns=9")).await;
+    assert_eq!(st, 422);
+    assert!(p["detail"].as_str().unwrap().contains("not both"), "{p}");
+    let (st, _) = get(&s, &format!("{run}/samples?from_t_ns=9&to_t_ns=8")).await;
+    assert_eq!(st, 422);
     let (st, list) = get(&s, "/api/v1/runs?robot_id=flashman&status=finished").await;
     assert_eq!(st, 200);
     assert_eq!(list["items"].as_array().unwrap().len(), 1);

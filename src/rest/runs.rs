@@ -1,5 +1,5 @@
 //! `/api/v1/runs`: the run history. List and filter, one run, its samples and estimates
-//! over a seq range with decimation, its events, its cycle analysis (moves with motion
+//! over a seq or sample-time range with decimation, its events, its cycle analysis (moves with motion
 //! time, settle time, residual vibration and payload), CSV export, and two runs compared.
 
 use std::fmt::Write as _;
@@ -49,7 +49,7 @@ pub struct RunPage {
     pub items: Vec<RunRow>,
 }
 
-/// A seq range with decimation.
+/// A range of a run, by seq or by sample time (not both), with decimation.
 #[derive(Debug, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
 pub struct RangeQuery {
@@ -57,6 +57,10 @@ pub struct RangeQuery {
     pub from_seq: Option<u64>,
     /// Last seq, inclusive (default the end).
     pub to_seq: Option<u64>,
+    /// From the first sample with `t_ns` at or after this (the client's clock, ns).
+    pub from_t_ns: Option<i64>,
+    /// To the last sample with `t_ns` at or before this, inclusive.
+    pub to_t_ns: Option<i64>,
     /// Keep every k-th row (default 1).
     pub every: Option<u64>,
 }
@@ -143,17 +147,44 @@ pub struct CompareQuery {
     pub b: String,
 }
 
-fn range(q: &RangeQuery) -> Result<(u64, u64, usize), ServiceError> {
+/// The seqs `from..=to` a range query selects (`from > to`: none) and its decimation.
+async fn range(
+    s: &AppState,
+    run: &RunRow,
+    q: &RangeQuery,
+) -> Result<(u64, u64, usize), ServiceError> {
+    let every = q.every.unwrap_or(1);
+    if every == 0 {
+        return Err(ServiceError::invalid("every", "must be ≥ 1"));
+    }
+    let every = usize::try_from(every).unwrap_or(usize::MAX);
+    let by_time = q.from_t_ns.is_some() || q.to_t_ns.is_some();
+    if by_time && (q.from_seq.is_some() || q.to_seq.is_some()) {
+        let field = if q.from_t_ns.is_some() {
+            "from_t_ns"
+        } else {
+            "to_t_ns"
+        };
+        return Err(ServiceError::invalid(
+            field,
+            "a range is by seq or by time, not both",
+        ));
+    }
+    if by_time {
+        if let (Some(a), Some(b)) = (q.from_t_ns, q.to_t_ns)
+            && b < a
+        {
+            return Err(ServiceError::invalid("to_t_ns", "must be ≥ from_t_ns"));
+        }
+        let seqs = s.store.seq_bounds_at(run, q.from_t_ns, q.to_t_ns).await?;
+        return Ok(seqs.map_or((1, 0, every), |(a, b)| (a, b, every)));
+    }
     let from = q.from_seq.unwrap_or(0);
     let to = q.to_seq.unwrap_or(u64::MAX);
     if to < from {
         return Err(ServiceError::invalid("to_seq", "must be ≥ from_seq"));
     }
-    let every = q.every.unwrap_or(1);
-    if every == 0 {
-        return Err(ServiceError::invalid("every", "must be ≥ 1"));
-    }
-    Ok((from, to, usize::try_from(every).unwrap_or(usize::MAX)))
+    Ok((from, to, every))
 }
 
 /// Refuses a range whose stored rows (after decimation) exceed `MAX_ROWS`, before any is read.
@@ -175,7 +206,7 @@ fn check_rows(run: &RunRow, from: u64, to: u64, every: usize) -> Result<(), Serv
 fn too_many(n: usize) -> ServiceError {
     ServiceError::exhausted(
         "range",
-        format!("{n} rows; at most {MAX_ROWS} per request: narrow from_seq/to_seq or raise every"),
+        format!("{n} rows; at most {MAX_ROWS} per request: narrow the range or raise every"),
     )
 }
 
@@ -255,7 +286,7 @@ fn estimate_json(e: EstimateRecord) -> EstimateJson {
     }
 }
 
-/// Stored samples over a seq range, every k-th.
+/// Stored samples over a seq or time range, every k-th.
 #[utoipa::path(get, path = "/api/v1/runs/{id}/samples", params(("id" = String, Path), RangeQuery),
     responses((status = 200, body = SamplesPage), (status = 404, body = Problem), (status = 413, body = Problem)))]
 pub async fn run_samples(
@@ -263,8 +294,9 @@ pub async fn run_samples(
     Path(id): Path<String>,
     q: Result<Query<RangeQuery>, QueryRejection>,
 ) -> Result<Json<SamplesPage>, ServiceError> {
-    let (from, to, every) = range(&query(q)?)?;
+    let q = query(q)?;
     let run = s.store.get_run(&id).await?;
+    let (from, to, every) = range(&s, &run, &q).await?;
     check_rows(&run, from, to, every)?;
     let rows = s.store.samples(&run, from, to).await?;
     Ok(Json(SamplesPage {
@@ -273,7 +305,7 @@ pub async fn run_samples(
     }))
 }
 
-/// Stored estimates over a seq range, every k-th.
+/// Stored estimates over a seq or time range, every k-th.
 #[utoipa::path(get, path = "/api/v1/runs/{id}/estimates", params(("id" = String, Path), RangeQuery),
     responses((status = 200, body = EstimatesPage), (status = 404, body = Problem)))]
 pub async fn run_estimates(
@@ -281,8 +313,9 @@ pub async fn run_estimates(
     Path(id): Path<String>,
     q: Result<Query<RangeQuery>, QueryRejection>,
 ) -> Result<Json<EstimatesPage>, ServiceError> {
-    let (from, to, every) = range(&query(q)?)?;
+    let q = query(q)?;
     let run = s.store.get_run(&id).await?;
+    let (from, to, every) = range(&s, &run, &q).await?;
     check_rows(&run, from, to, every)?;
     let rows = s.store.estimates(&run, from, to).await?;
     Ok(Json(EstimatesPage {
@@ -329,8 +362,9 @@ pub async fn run_csv(
     Path(id): Path<String>,
     q: Result<Query<RangeQuery>, QueryRejection>,
 ) -> Result<impl IntoResponse, ServiceError> {
-    let (from, to, every) = range(&query(q)?)?;
+    let q = query(q)?;
     let run = s.store.get_run(&id).await?;
+    let (from, to, every) = range(&s, &run, &q).await?;
     let mut head = String::from("seq,t_ns,drive_position_m,setpoint_m");
     for id in &run.sensor_layout {
         let _ = write!(head, ",acc_{}_m_s2", id.replace([',', '"', '\n'], "_"));

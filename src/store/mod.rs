@@ -282,6 +282,49 @@ async fn insert_revision(
     Ok(())
 }
 
+/// Fills `t_min_ns`/`t_max_ns` of sample chunks stored before migration 2, a page at a time.
+/// A chunk that does not decode gets the widest range, so every time query reads it and
+/// reports it corrupt.
+async fn fill_chunk_times(pool: &SqlitePool) -> Result<(), StoreError> {
+    loop {
+        let rows = sqlx::query(
+            "SELECT c.run_id, c.first_seq, c.data, json_array_length(r.sensor_layout) AS p \
+             FROM sample_chunks c JOIN runs r ON r.id = c.run_id WHERE c.t_min_ns IS NULL LIMIT 1000",
+        )
+        .fetch_all(pool)
+        .await?;
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let mut tx = pool.begin().await?;
+        for r in &rows {
+            let data: Vec<u8> = r.get("data");
+            let p: i64 = r.get("p");
+            let times = usize::try_from(p)
+                .ok()
+                .and_then(|p| codec::decode_samples(&data, p))
+                .and_then(|recs| {
+                    let lo = recs.iter().map(|s| s.t_ns).min()?;
+                    Some((lo, recs.iter().map(|s| s.t_ns).max()?))
+                });
+            let (lo, hi) = times.unwrap_or_else(|| {
+                tracing::warn!(run = %r.get::<String, _>("run_id"), "sample chunk does not decode");
+                (i64::MIN, i64::MAX)
+            });
+            sqlx::query(
+                "UPDATE sample_chunks SET t_min_ns = ?, t_max_ns = ? WHERE run_id = ? AND first_seq = ?",
+            )
+            .bind(lo)
+            .bind(hi)
+            .bind(r.get::<String, _>("run_id"))
+            .bind(r.get::<i64, _>("first_seq"))
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+    }
+}
+
 /// The store.
 #[derive(Debug, Clone)]
 pub struct Store {
@@ -312,6 +355,7 @@ impl Store {
             .connect_with(options)
             .await?;
         sqlx::migrate!("./migrations").run(&pool).await?;
+        fill_chunk_times(&pool).await?;
         let marked = sqlx::query(
             "UPDATE runs SET status = 'interrupted', ended_at_ms = ? WHERE status = 'open'",
         )
@@ -726,6 +770,64 @@ impl Store {
         Ok(out)
     }
 
+    /// The seqs of `run` whose samples lie in a time range on the client's clock (t_ns):
+    /// from the first sample at or after `from_t_ns` to the last at or before `to_t_ns`
+    /// (an open end is the run's end). `None` when no sample lies in the range. Where the
+    /// clock stepped back (flagged `time_gap`), the span can hold samples outside the range.
+    pub async fn seq_bounds_at(
+        &self,
+        run: &RunRow,
+        from_t_ns: Option<i64>,
+        to_t_ns: Option<i64>,
+    ) -> Result<Option<(u64, u64)>, StoreError> {
+        let p = run.sensor_layout.len();
+        let decode = |data: Vec<u8>| {
+            codec::decode_samples(&data, p)
+                .ok_or_else(|| StoreError::Corrupt(format!("sample chunk of run {}", run.id)))
+        };
+        let from = match from_t_ns {
+            None => 0,
+            Some(t) => {
+                let data: Option<Vec<u8>> = sqlx::query_scalar(
+                    "SELECT data FROM sample_chunks WHERE run_id = ? AND t_max_ns >= ? ORDER BY first_seq LIMIT 1",
+                )
+                .bind(&run.id)
+                .bind(t)
+                .fetch_optional(&self.pool)
+                .await?;
+                let Some(s) = data
+                    .map(decode)
+                    .transpose()?
+                    .and_then(|recs| recs.into_iter().find(|s| s.t_ns >= t).map(|s| s.seq))
+                else {
+                    return Ok(None);
+                };
+                s
+            }
+        };
+        let to = match to_t_ns {
+            None => u64::MAX,
+            Some(t) => {
+                let data: Option<Vec<u8>> = sqlx::query_scalar(
+                    "SELECT data FROM sample_chunks WHERE run_id = ? AND t_min_ns <= ? ORDER BY first_seq DESC LIMIT 1",
+                )
+                .bind(&run.id)
+                .bind(t)
+                .fetch_optional(&self.pool)
+                .await?;
+                let Some(s) = data
+                    .map(decode)
+                    .transpose()?
+                    .and_then(|recs| recs.into_iter().rev().find(|s| s.t_ns <= t).map(|s| s.seq))
+                else {
+                    return Ok(None);
+                };
+                s
+            }
+        };
+        Ok((from <= to).then_some((from, to)))
+    }
+
     async fn chunks(
         &self,
         table: &'static str,
@@ -825,5 +927,83 @@ impl Store {
                 payload_at_end_kg: r.get(9),
             })
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run() -> NewRun {
+        NewRun {
+            id: "r1".into(),
+            robot_id: "robot".into(),
+            robot_revision: 1,
+            bank_id: "bank".into(),
+            bank_revision: 1,
+            label: String::new(),
+            sample_rate_hz: 1000.0,
+            sensor_layout: vec!["tip".into()],
+            state_dim: 2,
+            reply_every: 1,
+        }
+    }
+
+    /// Chunks from before migration 2 get their times at open; a time range then resolves
+    /// to the seqs inside it, also when the clock steps back inside a chunk.
+    #[tokio::test]
+    async fn time_ranges_resolve_to_seqs_and_old_chunks_are_filled_in() {
+        let dir = std::env::temp_dir().join(format!("flexstate-store-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let path = dir.join("t.db");
+        let (store, _) = Store::open(&path, Durability::Normal).await.unwrap();
+        store.create_run(&run()).await.unwrap();
+        // seq 0..10 at 1 ms, except seq 5 whose clock jumps back to 0.5 ms.
+        for first in [0u64, 10] {
+            let mut data = Vec::new();
+            for seq in first..first + 10 {
+                let t = if seq == 5 {
+                    500_000
+                } else {
+                    seq as i64 * 1_000_000
+                };
+                codec::put_sample(&mut data, seq, t, 0.0, None, &[0.0]);
+            }
+            sqlx::query(
+                "INSERT INTO sample_chunks (run_id, first_seq, count, data) VALUES ('r1', ?, 10, ?)",
+            )
+            .bind(first as i64)
+            .bind(data)
+            .execute(store.pool())
+            .await
+            .unwrap();
+        }
+        store.pool().close().await;
+        let (store, _) = Store::open(&path, Durability::Normal).await.unwrap();
+        let times: Vec<(i64, i64)> =
+            sqlx::query_as("SELECT t_min_ns, t_max_ns FROM sample_chunks ORDER BY first_seq")
+                .fetch_all(store.pool())
+                .await
+                .unwrap();
+        assert_eq!(times, [(0, 9_000_000), (10_000_000, 19_000_000)]);
+        let r = store.get_run("r1").await.unwrap();
+        let at = |a, b| store.seq_bounds_at(&r, a, b);
+        assert_eq!(
+            at(Some(3_000_000), Some(12_500_000)).await.unwrap(),
+            Some((3, 12))
+        );
+        assert_eq!(at(None, Some(700_000)).await.unwrap(), Some((0, 5)));
+        assert_eq!(
+            at(Some(18_500_000), None).await.unwrap(),
+            Some((19, u64::MAX))
+        );
+        assert_eq!(at(Some(20_000_000), None).await.unwrap(), None);
+        assert_eq!(at(Some(13_200_000), Some(13_900_000)).await.unwrap(), None);
+        // Where the clock stepped back, the span runs to the stepped-back sample.
+        assert_eq!(
+            at(Some(3_200_000), Some(3_900_000)).await.unwrap(),
+            Some((4, 5))
+        );
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

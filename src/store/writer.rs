@@ -33,6 +33,8 @@ pub struct ChunkWrite {
     pub first_seq: u64,
     /// See `first_seq`.
     pub count: u32,
+    /// Earliest and latest sample time in the chunk (t_ns; 0 when `count` is 0).
+    pub t_range_ns: (i64, i64),
     /// Highest seq the run has received once this chunk is stored.
     pub last_seq: Option<u64>,
     /// Encoded samples (`codec`).
@@ -109,12 +111,15 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
         if c.count > 0 {
             // OR IGNORE: a chunk replayed after a resume is the same data.
             sqlx::query(
-                "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data) VALUES (?, ?, ?, ?)",
+                "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) \
+                 VALUES (?, ?, ?, ?, ?, ?)",
             )
             .bind(&*c.run_id)
             .bind(seq_i64(c.first_seq))
             .bind(i64::from(c.count))
             .bind(&c.samples)
+            .bind(c.t_range_ns.0)
+            .bind(c.t_range_ns.1)
             .execute(&mut *tx)
             .await?;
             sqlx::query(
