@@ -7,6 +7,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
+use sqlx::QueryBuilder;
 use tokio::sync::{mpsc, watch};
 
 use super::{EventRow, Store, StoreError, seq_i64};
@@ -105,58 +106,199 @@ pub fn spawn(
     (WriterHandle { tx }, task)
 }
 
+/// One transaction for the whole batch, in a fixed number of statements whatever its size
+/// (each statement is a round trip to sqlx's SQLite thread): the sample chunks, the estimate
+/// chunks, the events, and one update of the runs' counters.
 async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
     let mut tx = store.pool().begin().await?;
-    for c in batch {
-        if c.count > 0 {
-            // OR IGNORE: a chunk replayed after a resume is the same data.
-            sqlx::query(
-                "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) \
-                 VALUES (?, ?, ?, ?, ?, ?)",
-            )
-            .bind(&*c.run_id)
-            .bind(seq_i64(c.first_seq))
-            .bind(i64::from(c.count))
-            .bind(&c.samples)
-            .bind(c.t_range_ns.0)
-            .bind(c.t_range_ns.1)
-            .execute(&mut *tx)
-            .await?;
-            sqlx::query(
-                "INSERT OR IGNORE INTO estimate_chunks (run_id, first_seq, count, data) VALUES (?, ?, ?, ?)",
-            )
-            .bind(&*c.run_id)
-            .bind(seq_i64(c.first_seq))
-            .bind(i64::from(c.count))
-            .bind(&c.estimates)
-            .execute(&mut *tx)
-            .await?;
-        }
-        for e in &c.events {
-            sqlx::query(
-                "INSERT OR IGNORE INTO events (run_id, seq, kind, mass_kg, text) VALUES (?, ?, ?, ?, ?)",
-            )
-            .bind(&*c.run_id)
-            .bind(seq_i64(e.seq))
-            .bind(&e.kind)
-            .bind(e.mass_kg)
-            .bind(&e.text)
-            .execute(&mut *tx)
-            .await?;
-        }
-        sqlx::query(
-            "UPDATE runs SET samples = samples + ?, duplicates = duplicates + ?, time_gaps = time_gaps + ?, \
-             durable_seq = CASE WHEN ? IS NULL THEN durable_seq ELSE max(coalesce(durable_seq, 0), ?) END WHERE id = ?",
-        )
-        .bind(i64::from(c.count))
-        .bind(seq_i64(c.duplicates))
-        .bind(seq_i64(c.time_gaps))
-        .bind(c.last_seq.map(seq_i64))
-        .bind(c.last_seq.map(seq_i64))
-        .bind(&*c.run_id)
-        .execute(&mut *tx)
-        .await?;
+    // At most MAX_BATCH rows × 6 binds per statement, well under SQLite's 32 766.
+    let stored: Vec<&ChunkWrite> = batch.iter().filter(|c| c.count > 0).collect();
+    if !stored.is_empty() {
+        // OR IGNORE: a chunk replayed after a resume is the same data.
+        let mut q = QueryBuilder::new(
+            "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) ",
+        );
+        q.push_values(&stored, |mut b, c| {
+            b.push_bind(c.run_id.to_string())
+                .push_bind(seq_i64(c.first_seq))
+                .push_bind(i64::from(c.count))
+                .push_bind(c.samples.clone())
+                .push_bind(c.t_range_ns.0)
+                .push_bind(c.t_range_ns.1);
+        });
+        q.build().execute(&mut *tx).await?;
+        let mut q = QueryBuilder::new(
+            "INSERT OR IGNORE INTO estimate_chunks (run_id, first_seq, count, data) ",
+        );
+        q.push_values(&stored, |mut b, c| {
+            b.push_bind(c.run_id.to_string())
+                .push_bind(seq_i64(c.first_seq))
+                .push_bind(i64::from(c.count))
+                .push_bind(c.estimates.clone());
+        });
+        q.build().execute(&mut *tx).await?;
     }
+    let events: Vec<(&str, &EventRow)> = batch
+        .iter()
+        .flat_map(|c| c.events.iter().map(|e| (&*c.run_id, e)))
+        .collect();
+    for part in events.chunks(MAX_BATCH) {
+        let mut q =
+            QueryBuilder::new("INSERT OR IGNORE INTO events (run_id, seq, kind, mass_kg, text) ");
+        q.push_values(part, |mut b, (run, e)| {
+            b.push_bind(run.to_string())
+                .push_bind(seq_i64(e.seq))
+                .push_bind(e.kind.clone())
+                .push_bind(e.mass_kg)
+                .push_bind(e.text.clone());
+        });
+        q.build().execute(&mut *tx).await?;
+    }
+    // The counters, summed per run over the batch.
+    let mut runs: Vec<(&str, Counters)> = Vec::new();
+    for c in batch {
+        let at = match runs.iter().position(|(id, _)| *id == &*c.run_id) {
+            Some(i) => i,
+            None => {
+                runs.push((&c.run_id, Counters::default()));
+                runs.len() - 1
+            }
+        };
+        let k = &mut runs[at].1;
+        k.samples += u64::from(c.count);
+        k.duplicates += c.duplicates;
+        k.time_gaps += c.time_gaps;
+        k.last_seq = k.last_seq.max(c.last_seq);
+    }
+    let mut q = QueryBuilder::new(
+        "UPDATE runs SET samples = samples + v.column2, duplicates = duplicates + v.column3, \
+         time_gaps = time_gaps + v.column4, durable_seq = CASE WHEN v.column5 IS NULL THEN durable_seq \
+         ELSE max(coalesce(durable_seq, 0), v.column5) END FROM (",
+    );
+    q.push_values(&runs, |mut b, (id, k)| {
+        b.push_bind(id.to_string())
+            .push_bind(seq_i64(k.samples))
+            .push_bind(seq_i64(k.duplicates))
+            .push_bind(seq_i64(k.time_gaps))
+            .push_bind(k.last_seq.map(seq_i64));
+    });
+    q.push(") AS v WHERE runs.id = v.column1");
+    q.build().execute(&mut *tx).await?;
     tx.commit().await?;
     Ok(())
+}
+
+/// One run's counters in a batch.
+#[derive(Debug, Default)]
+struct Counters {
+    samples: u64,
+    duplicates: u64,
+    time_gaps: u64,
+    last_seq: Option<u64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::{Durability, NewRun, codec};
+
+    fn chunk(
+        run: &str,
+        first: u64,
+        count: u32,
+        durable: &Arc<watch::Sender<Durable>>,
+    ) -> ChunkWrite {
+        let mut samples = Vec::new();
+        let mut estimates = Vec::new();
+        for seq in first..first + u64::from(count) {
+            codec::put_sample(&mut samples, seq, seq as i64, 0.0, None, &[0.0]);
+            let head = codec::EstimateHead {
+                seq,
+                tip_position_m: 0.0,
+                tip_velocity_m_s: 0.0,
+                payload_kg: 0.5,
+                payload_spread_kg: 0.0,
+                command_m: 0.0,
+                selected: 0,
+                flags: 0,
+            };
+            codec::put_estimate(&mut estimates, &head, &[0.0, 0.0]);
+        }
+        ChunkWrite {
+            run_id: run.into(),
+            first_seq: first,
+            count,
+            t_range_ns: (first as i64, (first + u64::from(count)) as i64 - 1),
+            last_seq: Some(first + u64::from(count) - 1),
+            samples,
+            estimates,
+            events: vec![EventRow {
+                seq: first,
+                kind: "marker".into(),
+                mass_kg: None,
+                text: Some(format!("{run}@{first}")),
+            }],
+            duplicates: 1,
+            time_gaps: 2,
+            durable: durable.clone(),
+        }
+    }
+
+    /// One transaction of interleaved chunks from two runs: every chunk and event stored,
+    /// the counters summed per run, the durable seq the highest of each run's chunks.
+    #[tokio::test]
+    async fn a_batch_of_several_runs_commits_in_one_go() {
+        let dir = std::env::temp_dir().join(format!("flexstate-writer-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (store, _) = Store::open(&dir.join("w.db"), Durability::Normal)
+            .await
+            .unwrap();
+        for id in ["a", "b"] {
+            store
+                .create_run(&NewRun {
+                    id: id.into(),
+                    robot_id: "robot".into(),
+                    robot_revision: 1,
+                    bank_id: "bank".into(),
+                    bank_revision: 1,
+                    label: String::new(),
+                    sample_rate_hz: 1000.0,
+                    sensor_layout: vec!["tip".into()],
+                    state_dim: 2,
+                    reply_every: 1,
+                })
+                .await
+                .unwrap();
+        }
+        let d = Arc::new(watch::Sender::new(Durable::default()));
+        let batch = [
+            chunk("a", 0, 10, &d),
+            chunk("b", 0, 5, &d),
+            chunk("a", 10, 10, &d),
+            chunk("b", 5, 5, &d),
+            chunk("a", 20, 3, &d),
+        ];
+        commit(&store, &batch).await.unwrap();
+        let a = store.get_run("a").await.unwrap();
+        let b = store.get_run("b").await.unwrap();
+        assert_eq!(
+            (a.samples, a.durable_seq, a.duplicates, a.time_gaps),
+            (23, Some(22), 3, 6)
+        );
+        assert_eq!(
+            (b.samples, b.durable_seq, b.duplicates, b.time_gaps),
+            (10, Some(9), 2, 4)
+        );
+        let seqs: Vec<u64> = store
+            .samples(&a, 0, 100)
+            .await
+            .unwrap()
+            .iter()
+            .map(|s| s.seq)
+            .collect();
+        assert_eq!(seqs, (0..23).collect::<Vec<_>>());
+        assert_eq!(store.estimates(&b, 0, 100).await.unwrap().len(), 10);
+        assert_eq!(store.events("a").await.unwrap().len(), 3);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
