@@ -399,6 +399,61 @@ async fn a_streamed_run_is_stored_analysed_and_survives_a_restart() {
     s.stop();
 }
 
+fn marker(seq: u64, text: &str) -> proto::ClientFrame {
+    proto::ClientFrame {
+        frame: Some(In::Event(proto::Event {
+            seq,
+            kind: Some(proto::event::Kind::Marker(proto::Marker {
+                text: text.into(),
+            })),
+        })),
+    }
+}
+
+/// The same cycle streamed twice: on the motion alone it has four moves; with `move` marks
+/// at the first and third, two moves of two motions each, and other markers change nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn move_marks_segment_the_cycle_analysis() {
+    let db = temp_db("marks");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    let stream = |events: Vec<proto::ClientFrame>| {
+        let (mut frames, layout) = cell_frames(10_000, 25);
+        let mut all = vec![start_frame(layout)];
+        all.extend(events);
+        all.append(&mut frames);
+        all.push(finish_frame());
+        all
+    };
+    let plain = exchange(&s, stream(vec![marker(0, "moved the fixture")])).await;
+    assert!(plain.error.is_none(), "{:?}", plain.error);
+    let (_, a) = get(&s, &format!("/api/v1/runs/{}/cycles", plain.run_id)).await;
+    assert_eq!(a["summary"]["segmented_by"], "motion");
+    let a = a["moves"].as_array().unwrap().clone();
+    assert_eq!(a.len(), 4);
+    let seq = |m: &Value, k: &str| m[k].as_u64().unwrap();
+    let marks = vec![
+        marker(seq(&a[0], "start_seq"), "move"),
+        marker(seq(&a[2], "start_seq"), "move:station-2"),
+        marker(seq(&a[1], "start_seq"), "movement"),
+    ];
+    let marked = exchange(&s, stream(marks)).await;
+    assert!(marked.error.is_none(), "{:?}", marked.error);
+    let (_, b) = get(&s, &format!("/api/v1/runs/{}/cycles", marked.run_id)).await;
+    assert_eq!(b["summary"]["segmented_by"], "marks");
+    assert_eq!(b["summary"]["moves"], 2);
+    let b = b["moves"].as_array().unwrap();
+    assert_eq!(b.len(), 2);
+    for (mv, (first, last)) in b.iter().zip([(&a[0], &a[1]), (&a[2], &a[3])]) {
+        assert_eq!(seq(mv, "start_seq"), seq(first, "start_seq"));
+        assert_eq!(seq(mv, "end_seq"), seq(last, "end_seq"));
+        assert_eq!(mv["to_m"], last["to_m"]);
+        assert_eq!(mv["settle_time_s"], last["settle_time_s"]);
+        assert_eq!(mv["payload_at_end_kg"], last["payload_at_end_kg"]);
+    }
+    s.stop();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_frames_get_the_documented_status_and_keep_earlier_data() {
     let db = temp_db("bad-frames");

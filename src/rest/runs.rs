@@ -338,9 +338,9 @@ async fn cycles_of(s: &AppState, run: &RunRow) -> Result<(Summary, Vec<MoveRow>)
     analyse_stored(&s.store, run, tip_sensor(run, &robot)).await
 }
 
-/// Cycle analysis: moves segmented from the setpoint (or the drive position when the cell
-/// sent no setpoint), each with motion time, §6.6.1 settle time, peak and RMS residual
-/// vibration and the payload at its end.
+/// Cycle analysis: moves segmented at the cell's `move` marker events, or else from the
+/// setpoint (or the drive position when the cell sent no setpoint), each with motion time,
+/// §6.6.1 settle time, peak and RMS residual vibration and the payload at its end.
 #[utoipa::path(get, path = "/api/v1/runs/{id}/cycles", params(("id" = String, Path)), responses((status = 200, body = CyclesReport), (status = 404, body = Problem)))]
 pub async fn run_cycles(
     State(s): State<AppState>,

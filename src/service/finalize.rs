@@ -1,6 +1,10 @@
 //! Closing a run: the cycle analysis of its stored samples and estimates
 //! (`flexstate_core::analysis::cycle`) and its summary. The same code answers
 //! `GET /runs/{id}/cycles` for runs that are still open or were interrupted.
+//!
+//! A cell that knows where its moves start says so with a `marker` event whose text is
+//! `move` or begins with `move:` (`move:station-2`); when a run has any, its moves are
+//! segmented at those marks, otherwise from the setpoint or drive position.
 
 use flexstate_core::analysis::cycle::{CycleRule, CycleSignals, analyse_cycle};
 use flexstate_core::model::SensorKind;
@@ -9,7 +13,7 @@ use serde::Serialize;
 use crate::error::ServiceError;
 use crate::grpc::proto;
 use crate::store::codec::CycleColumns;
-use crate::store::{MoveRow, RunRow, Store};
+use crate::store::{EventRow, MoveRow, RunRow, Store};
 
 /// A run's summary as stored and sent in `Finished`.
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
@@ -20,6 +24,9 @@ pub struct Summary {
     pub duration_s: f64,
     /// Moves found.
     pub moves: u32,
+    /// `marks` when the moves start at the cell's move marks, `motion` when they were
+    /// found from the setpoint or drive position.
+    pub segmented_by: String,
     /// Payload estimate at the end, kg (null for a bank over another parameter).
     pub final_payload_kg: Option<f64>,
     /// Mean motion + settle time over the moves that settled, s.
@@ -61,14 +68,32 @@ pub fn tip_sensor(run: &RunRow, robot: &flexstate_core::model::Robot) -> Option<
         .map(|(i, _)| i)
 }
 
-/// Moves and summary of the stored part of `run`, from its cycle columns.
+/// Whether `e` marks the start of a move (see the module doc).
+fn is_move_mark(e: &EventRow) -> bool {
+    e.kind == "marker"
+        && e.text
+            .as_deref()
+            .is_some_and(|t| t == "move" || t.starts_with("move:"))
+}
+
+/// Moves and summary of the stored part of `run`, from its cycle columns and events.
 pub fn analyse(
     run: &RunRow,
     tip: Option<usize>,
     c: &CycleColumns,
+    events: &[EventRow],
     rule: &CycleRule,
 ) -> Result<(Summary, Vec<MoveRow>), ServiceError> {
     let n = c.seq.len().min(c.payload_kg.len());
+    // Each move mark at the first stored sample at or after its seq.
+    let mut move_starts: Vec<usize> = events
+        .iter()
+        .filter(|e| is_move_mark(e))
+        .map(|e| c.seq[..n].partition_point(|&s| s < e.seq))
+        .filter(|&k| k < n)
+        .collect();
+    move_starts.sort_unstable();
+    move_starts.dedup();
     // Segment on the setpoint when the cell sent one with every sample.
     let motion: &[f64] = if n > 0 && c.setpoint_m[..n].iter().all(|v| !v.is_nan()) {
         &c.setpoint_m[..n]
@@ -81,6 +106,7 @@ pub fn analyse(
             motion_m: motion,
             tip_acceleration_m_s2: &c.tip_acceleration_m_s2[..n],
             payload_kg: &c.payload_kg[..n],
+            move_starts: &move_starts,
         },
         rule,
     )
@@ -110,6 +136,12 @@ pub fn analyse(
         samples: n as u64,
         duration_s: n as f64 / run.sample_rate_hz,
         moves: moves.len() as u32,
+        segmented_by: if move_starts.is_empty() {
+            "motion"
+        } else {
+            "marks"
+        }
+        .into(),
         final_payload_kg: c.payload_kg[..n].last().copied().filter(|p| p.is_finite()),
         cycle_time_s: (!settled.is_empty())
             .then(|| settled.iter().sum::<f64>() / settled.len() as f64),
@@ -132,8 +164,11 @@ pub async fn analyse_stored(
     tip: Option<usize>,
 ) -> Result<(Summary, Vec<MoveRow>), ServiceError> {
     let columns = store.cycle_columns(run, tip).await?;
+    let events = store.events(&run.id).await?;
     let run = run.clone();
-    tokio::task::spawn_blocking(move || analyse(&run, tip, &columns, &CycleRule::default()))
-        .await
-        .map_err(|e| ServiceError::Internal(e.to_string()))?
+    tokio::task::spawn_blocking(move || {
+        analyse(&run, tip, &columns, &events, &CycleRule::default())
+    })
+    .await
+    .map_err(|e| ServiceError::Internal(e.to_string()))?
 }

@@ -1,6 +1,7 @@
 //! Cycle-time analysis of a recorded run (thesis §6.6.1): moves segmented from the motion
-//! signal, and per move its motion time, settle time by the RMS tip-acceleration rule, the
-//! peak and RMS residual vibration over the dwell, and the payload estimate at its end.
+//! signal, or from the cell's own move marks when it sent them, and per move its motion
+//! time, settle time by the RMS tip-acceleration rule, the peak and RMS residual vibration
+//! over the dwell, and the payload estimate at its end.
 //!
 //! The signals are what a robot cell measured, not a simulator's truth: the settle rule runs
 //! on the measured tip acceleration, sensor noise included (at FLASHMan's 250 µg/√Hz and
@@ -23,6 +24,12 @@ pub struct CycleSignals<'a> {
     pub tip_acceleration_m_s2: &'a [f64],
     /// Payload estimate after each sample, kg.
     pub payload_kg: &'a [f64],
+    /// Samples at which the cell marked the start of a move, ascending. Empty: moves are
+    /// found from the motion signal alone. Otherwise each mark starts a move that lasts
+    /// to the next mark (samples before the first belong to none), and its motion ends
+    /// where the motion signal last stops moving before the next mark, so a move with
+    /// pauses inside it (lift, traverse, lower) stays one move.
+    pub move_starts: &'a [usize],
 }
 
 /// How moves are found and when a move counts as settled.
@@ -100,6 +107,14 @@ pub fn analyse_cycle(
             "motion, tip acceleration and payload must have one entry per sample",
         ));
     }
+    if signals.move_starts.windows(2).any(|w| w[1] <= w[0])
+        || signals.move_starts.last().is_some_and(|&k| k >= n)
+    {
+        return Err(AnalysisError::invalid(
+            "move_starts",
+            "must be strictly ascending sample indices within the run",
+        ));
+    }
     for (name, v) in [
         ("moving_speed_m_s", rule.moving_speed_m_s),
         ("min_dwell_s", rule.min_dwell_s),
@@ -124,20 +139,37 @@ pub fn analyse_cycle(
         }
         k += 1;
     }
-    // Merge pauses shorter than the minimum dwell into the move.
-    let min_gap = (rule.min_dwell_s * fs).ceil() as usize;
-    let mut merged: Vec<(usize, usize)> = Vec::with_capacity(runs.len());
-    for r in runs {
-        match merged.last_mut() {
-            Some(last) if r.0 < last.1 + min_gap => last.1 = r.1,
-            _ => merged.push(r),
+    // (start, end of motion, next move's start) per move.
+    let mut segments: Vec<(usize, usize, usize)> = Vec::new();
+    if signals.move_starts.is_empty() {
+        // Merge pauses shorter than the minimum dwell into the move.
+        let min_gap = (rule.min_dwell_s * fs).ceil() as usize;
+        let mut merged: Vec<(usize, usize)> = Vec::with_capacity(runs.len());
+        for r in runs {
+            match merged.last_mut() {
+                Some(last) if r.0 < last.1 + min_gap => last.1 = r.1,
+                _ => merged.push(r),
+            }
+        }
+        for (i, &(start, end)) in merged.iter().enumerate() {
+            segments.push((start, end, merged.get(i + 1).map_or(n, |m| m.0)));
+        }
+    } else {
+        for (i, &start) in signals.move_starts.iter().enumerate() {
+            let next = signals.move_starts.get(i + 1).copied().unwrap_or(n);
+            // The last motion that begins inside this move (runs are in order), cut at
+            // the next mark.
+            let end = match runs.partition_point(|r| r.0 < next) {
+                0 => start,
+                k if runs[k - 1].0 >= start => runs[k - 1].1.min(next),
+                _ => start,
+            };
+            segments.push((start, end, next));
         }
     }
-    let moves = merged
+    let moves = segments
         .iter()
-        .enumerate()
-        .map(|(i, &(start, end))| {
-            let next = merged.get(i + 1).map_or(n, |m| m.0);
+        .map(|&(start, end, next)| {
             let dwell = &signals.tip_acceleration_m_s2[end.min(next)..next];
             let (peak, rms) = if dwell.is_empty() {
                 (0.0, 0.0)
@@ -216,6 +248,7 @@ mod tests {
             motion_m: &x,
             tip_acceleration_m_s2: &a,
             payload_kg: &m,
+            move_starts: &[],
         };
         let moves = analyse_cycle(&s, &CycleRule::default()).unwrap();
         assert_eq!(moves.len(), 2);
@@ -242,6 +275,7 @@ mod tests {
             motion_m: &[0.0; 10],
             tip_acceleration_m_s2: &[0.0; 9],
             payload_kg: &[0.0; 10],
+            move_starts: &[],
         };
         assert!(analyse_cycle(&s, &CycleRule::default()).is_err());
     }
@@ -254,7 +288,42 @@ mod tests {
             motion_m: &z,
             tip_acceleration_m_s2: &z,
             payload_kg: &z,
+            move_starts: &[],
         };
         assert!(analyse_cycle(&s, &CycleRule::default()).unwrap().is_empty());
+    }
+
+    /// Marked moves: the two trapezoids marked as one move (its pause of 2 s would split
+    /// it on the motion signal alone), then marks that are out of order are refused.
+    #[test]
+    fn marked_moves_follow_the_marks() {
+        let fs = 1000.0;
+        let (x, a, m) = signals(fs);
+        let marks = [400, 5000];
+        let s = CycleSignals {
+            sample_rate_hz: fs,
+            motion_m: &x,
+            tip_acceleration_m_s2: &a,
+            payload_kg: &m,
+            move_starts: &marks,
+        };
+        let moves = analyse_cycle(&s, &CycleRule::default()).unwrap();
+        assert_eq!(moves.len(), 2);
+        // Mark at 0.4 s to the end of the second motion at 3.4 s (to one sample).
+        assert!((moves[0].motion_time_s - 3.0).abs() <= 1.5e-3, "{moves:?}");
+        assert_eq!((moves[0].from_m, moves[0].next_index), (0.0, 5000));
+        assert!((moves[0].to_m - 0.1).abs() < 1e-9);
+        let settle = moves[0].settle_time_s.unwrap();
+        assert!((0.3..0.6).contains(&settle), "settle {settle}");
+        // The second mark has no motion after it: no motion time, settled at once.
+        assert_eq!(moves[1].motion_time_s, 0.0);
+        assert_eq!(moves[1].settle_time_s, Some(0.0));
+        for bad in [&[5000, 400][..], &[400, 400], &[6000]] {
+            let s = CycleSignals {
+                move_starts: bad,
+                ..s
+            };
+            assert!(analyse_cycle(&s, &CycleRule::default()).is_err(), "{bad:?}");
+        }
     }
 }
