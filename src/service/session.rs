@@ -15,6 +15,7 @@ use std::time::Instant;
 use flexstate_core::estimate::bank::{Bank, BankEstimate};
 use tokio::sync::{mpsc, watch};
 
+use super::workers::{Load, SESSION_OVERHEAD_NS};
 use crate::error::ServiceError;
 use crate::grpc::proto;
 use crate::metrics::Metrics;
@@ -102,6 +103,10 @@ pub struct Session {
     /// Most unsent estimates kept for a slow reader (at most about 8 MiB).
     keep_limit: usize,
     dropped_in_a_row: u64,
+    // Bank step time since the last chunk, for the worker's load.
+    step_ns: u64,
+    step_count: u64,
+    load: Option<Load>,
     outbound: mpsc::Sender<Result<proto::ServerFrame, tonic::Status>>,
     writer: WriterHandle,
     durable: Arc<watch::Sender<Durable>>,
@@ -147,12 +152,30 @@ impl Session {
             time_gaps: 0,
             pending: Vec::new(),
             dropped_in_a_row: 0,
+            step_ns: 0,
+            step_count: 0,
+            load: None,
             outbound,
             writer,
             durable,
             metrics,
             s,
         }
+    }
+
+    /// Samples per second the run streams.
+    pub fn sample_rate_hz(&self) -> f64 {
+        self.s.sample_rate_hz
+    }
+
+    /// Models in the bank.
+    pub fn models(&self) -> usize {
+        self.bank.len()
+    }
+
+    /// The share of its worker's load this session reports to (see `service::workers`).
+    pub fn set_load(&mut self, load: Load) {
+        self.load = Some(load);
     }
 
     /// Steps the bank through stored samples (a resumed run) without answering or storing.
@@ -343,9 +366,10 @@ impl Session {
             } else {
                 r
             };
-            self.metrics
-                .step_seconds
-                .observe(started.elapsed().as_secs_f64());
+            let took = started.elapsed();
+            self.metrics.step_seconds.observe(took.as_secs_f64());
+            self.step_ns += u64::try_from(took.as_nanos()).unwrap_or(u64::MAX);
+            self.step_count += 1;
             self.metrics.samples.inc();
             if self.stepped <= self.s.warmup_samples {
                 flags |= codec::FLAG_WARMING_UP;
@@ -545,6 +569,13 @@ impl Session {
             && self.time_gaps == 0
         {
             return Ok(());
+        }
+        if let Some(load) = &mut self.load
+            && self.step_count > 0
+        {
+            let per_sample = SESSION_OVERHEAD_NS + self.step_ns as f64 / self.step_count as f64;
+            load.set((per_sample * self.s.sample_rate_hz) as u64);
+            (self.step_ns, self.step_count) = (0, 0);
         }
         let p = self.s.sensor_ids.len();
         let n = self.est.state.len();

@@ -1,20 +1,62 @@
 //! The bank workers: a fixed set of threads, one per core by default, each running a
 //! single-threaded tokio runtime with timers but no I/O. Every run's session is a task on
-//! the least-loaded worker, so bank steps never run on the network runtime, and under load
-//! a worker goes from one session's frame to the next without parking (a thread per run
-//! would park and wake once per frame).
+//! one worker, so bank steps never run on the network runtime.
+//!
+//! Sessions are packed, not spread: a new one goes to the first worker with room for its
+//! expected load (`FILL` of a core), and only to the least-loaded one when none has room.
+//! One worker serving many light sessions goes from one frame to the next without parking
+//! and leaves the other cores to the network threads; on two cores with 50 robots that
+//! took about a fifth less CPU per sample than spreading them over both workers. A session
+//! starts with a prior from its bank's size and then reports its measured step cost, so
+//! heavy banks get a worker each.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use tokio::sync::{mpsc, oneshot};
 
 use super::session::{Inbound, Session, SessionEnd};
 
+/// Load a worker takes before the next one gets sessions, ns of work per s.
+const FILL_NS_PER_S: u64 = 500_000_000;
+/// A session's cost per sample besides its bank step (validation, stored records, reply),
+/// ns: about 2 µs measured on a 2-core VM.
+pub const SESSION_OVERHEAD_NS: f64 = 2_000.0;
+/// Prior bank step cost per model until the session has measured its own, ns (the packed
+/// kernel at 10 000 models, `benches/bank.rs`).
+const PRIOR_NS_PER_MODEL: f64 = 35.0;
+
 struct Worker {
     handle: tokio::runtime::Handle,
-    sessions: Arc<AtomicUsize>,
+    load_ns_per_s: Arc<AtomicU64>,
     _stop: oneshot::Sender<()>,
+}
+
+/// A session's share of its worker's load; given back when dropped.
+#[derive(Debug)]
+pub struct Load {
+    worker: Arc<AtomicU64>,
+    mine: u64,
+}
+
+impl Load {
+    /// Replaces this session's share with `ns_per_s`.
+    pub fn set(&mut self, ns_per_s: u64) {
+        if ns_per_s >= self.mine {
+            self.worker
+                .fetch_add(ns_per_s - self.mine, Ordering::Relaxed);
+        } else {
+            self.worker
+                .fetch_sub(self.mine - ns_per_s, Ordering::Relaxed);
+        }
+        self.mine = ns_per_s;
+    }
+}
+
+impl Drop for Load {
+    fn drop(&mut self) {
+        self.worker.fetch_sub(self.mine, Ordering::Relaxed);
+    }
 }
 
 /// The workers. Dropping this stops them once their sessions have ended.
@@ -46,32 +88,92 @@ impl BankWorkers {
                 })?;
             workers.push(Worker {
                 handle,
-                sessions: Arc::new(AtomicUsize::new(0)),
+                load_ns_per_s: Arc::new(AtomicU64::new(0)),
                 _stop: stop,
             });
         }
         Ok(Self { workers })
     }
 
-    /// Runs `session` on the least-loaded worker until `rx` closes or a frame is refused.
+    /// Runs `session` on the first worker with room for it (or else the least-loaded one)
+    /// until `rx` closes or a frame is refused.
     pub fn spawn(
         &self,
-        session: Session,
+        mut session: Session,
         rx: mpsc::Receiver<Inbound>,
     ) -> oneshot::Receiver<SessionEnd> {
         let (tx, end) = oneshot::channel();
-        let w = self
+        let prior = (session.sample_rate_hz()
+            * (SESSION_OVERHEAD_NS + PRIOR_NS_PER_MODEL * session.models() as f64))
+            as u64;
+        let loads: Vec<u64> = self
             .workers
             .iter()
-            .min_by_key(|w| w.sessions.load(Ordering::Relaxed))
-            .unwrap_or(&self.workers[0]);
-        let count = w.sessions.clone();
-        count.fetch_add(1, Ordering::Relaxed);
+            .map(|w| w.load_ns_per_s.load(Ordering::Relaxed))
+            .collect();
+        let w = &self.workers[choose(&loads, prior)];
+        w.load_ns_per_s.fetch_add(prior, Ordering::Relaxed);
+        session.set_load(Load {
+            worker: w.load_ns_per_s.clone(),
+            mine: prior,
+        });
         w.handle.spawn(async move {
             let result = session.run(rx).await;
-            count.fetch_sub(1, Ordering::Relaxed);
             let _ = tx.send(result);
         });
         end
+    }
+}
+
+/// The first worker with room for `prior` more load, or else the least loaded.
+fn choose(loads: &[u64], prior: u64) -> usize {
+    loads
+        .iter()
+        .position(|l| l.saturating_add(prior) <= FILL_NS_PER_S)
+        .or_else(|| (0..loads.len()).min_by_key(|&i| loads[i]))
+        .unwrap_or(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn light_sessions_pack_and_heavy_ones_spread() {
+        // 1 kHz sessions of 5 models: ~2.2 µs per sample, 2.2 ms of work per s.
+        let light = (1000.0 * (SESSION_OVERHEAD_NS + 5.0 * PRIOR_NS_PER_MODEL)) as u64;
+        let mut loads = [0u64; 2];
+        for _ in 0..200 {
+            let i = choose(&loads, light);
+            loads[i] += light;
+        }
+        assert_eq!(loads, [200 * light, 0]);
+        // 20 000 models: 0.7 ms per step, 0.7 s of work per s: one per worker, then the
+        // least loaded.
+        let heavy = (1000.0 * (SESSION_OVERHEAD_NS + 20_000.0 * PRIOR_NS_PER_MODEL)) as u64;
+        let mut loads = [0u64; 2];
+        let picks: Vec<usize> = (0..4)
+            .map(|_| {
+                let i = choose(&loads, heavy);
+                loads[i] += heavy;
+                i
+            })
+            .collect();
+        assert_eq!(picks, [0, 1, 0, 1]);
+    }
+
+    #[test]
+    fn a_load_share_is_given_back() {
+        let worker = Arc::new(AtomicU64::new(10));
+        let mut share = Load {
+            worker: worker.clone(),
+            mine: 0,
+        };
+        share.set(500);
+        assert_eq!(worker.load(Ordering::Relaxed), 510);
+        share.set(200);
+        assert_eq!(worker.load(Ordering::Relaxed), 210);
+        drop(share);
+        assert_eq!(worker.load(Ordering::Relaxed), 10);
     }
 }
