@@ -223,6 +223,12 @@ async fn robot(
     })
     .await?;
     let mut inbound = client.run(ReceiverStream::new(rx)).await?.into_inner();
+    // Stream once the run is open, as a cell does: latency is measured in steady state,
+    // not behind a hundred Starts that arrive at once.
+    match inbound.message().await?.and_then(|f| f.frame) {
+        Some(Out::Started(_)) => {}
+        other => anyhow::bail!("expected Started, got {other:?}"),
+    }
     let total = (o.seconds * o.rate_hz).round() as u64;
     let batch = o.batch.max(1) as u64;
     let period = Duration::from_secs_f64(batch as f64 / o.rate_hz);
