@@ -780,52 +780,50 @@ impl Store {
         from_t_ns: Option<i64>,
         to_t_ns: Option<i64>,
     ) -> Result<Option<(u64, u64)>, StoreError> {
-        let p = run.sensor_layout.len();
-        let decode = |data: Vec<u8>| {
-            codec::decode_samples(&data, p)
-                .ok_or_else(|| StoreError::Corrupt(format!("sample chunk of run {}", run.id)))
-        };
+        const FIRST: &str = "SELECT data FROM sample_chunks WHERE run_id = ? AND t_max_ns >= ? ORDER BY first_seq LIMIT 1";
+        const LAST: &str = "SELECT data FROM sample_chunks WHERE run_id = ? AND t_min_ns <= ? ORDER BY first_seq DESC LIMIT 1";
         let from = match from_t_ns {
             None => 0,
-            Some(t) => {
-                let data: Option<Vec<u8>> = sqlx::query_scalar(
-                    "SELECT data FROM sample_chunks WHERE run_id = ? AND t_max_ns >= ? ORDER BY first_seq LIMIT 1",
-                )
-                .bind(&run.id)
-                .bind(t)
-                .fetch_optional(&self.pool)
-                .await?;
-                let Some(s) = data
-                    .map(decode)
-                    .transpose()?
-                    .and_then(|recs| recs.into_iter().find(|s| s.t_ns >= t).map(|s| s.seq))
-                else {
-                    return Ok(None);
-                };
-                s
-            }
+            Some(t) => match self
+                .chunk_at(run, FIRST, t)
+                .await?
+                .and_then(|recs| recs.into_iter().find(|s| s.t_ns >= t).map(|s| s.seq))
+            {
+                Some(s) => s,
+                None => return Ok(None),
+            },
         };
         let to = match to_t_ns {
             None => u64::MAX,
-            Some(t) => {
-                let data: Option<Vec<u8>> = sqlx::query_scalar(
-                    "SELECT data FROM sample_chunks WHERE run_id = ? AND t_min_ns <= ? ORDER BY first_seq DESC LIMIT 1",
-                )
-                .bind(&run.id)
-                .bind(t)
-                .fetch_optional(&self.pool)
-                .await?;
-                let Some(s) = data
-                    .map(decode)
-                    .transpose()?
-                    .and_then(|recs| recs.into_iter().rev().find(|s| s.t_ns <= t).map(|s| s.seq))
-                else {
-                    return Ok(None);
-                };
-                s
-            }
+            Some(t) => match self
+                .chunk_at(run, LAST, t)
+                .await?
+                .and_then(|recs| recs.into_iter().rev().find(|s| s.t_ns <= t).map(|s| s.seq))
+            {
+                Some(s) => s,
+                None => return Ok(None),
+            },
         };
         Ok((from <= to).then_some((from, to)))
+    }
+
+    /// The samples of the one chunk of `run` that `sql` selects for time `t`, if any.
+    async fn chunk_at(
+        &self,
+        run: &RunRow,
+        sql: &'static str,
+        t: i64,
+    ) -> Result<Option<Vec<SampleRecord>>, StoreError> {
+        let data: Option<Vec<u8>> = sqlx::query_scalar(sql)
+            .bind(&run.id)
+            .bind(t)
+            .fetch_optional(&self.pool)
+            .await?;
+        data.map(|d| {
+            codec::decode_samples(&d, run.sensor_layout.len())
+                .ok_or_else(|| StoreError::Corrupt(format!("sample chunk of run {}", run.id)))
+        })
+        .transpose()
     }
 
     async fn chunks(
@@ -934,9 +932,10 @@ impl Store {
 mod tests {
     use super::*;
 
-    fn run() -> NewRun {
+    /// A run of one accelerometer and two states (the writer's tests use it too).
+    pub(super) fn new_run(id: &str) -> NewRun {
         NewRun {
-            id: "r1".into(),
+            id: id.into(),
             robot_id: "robot".into(),
             robot_revision: 1,
             bank_id: "bank".into(),
@@ -957,7 +956,7 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         let path = dir.join("t.db");
         let (store, _) = Store::open(&path, Durability::Normal).await.unwrap();
-        store.create_run(&run()).await.unwrap();
+        store.create_run(&new_run("r1")).await.unwrap();
         // seq 0..10 at 1 ms, except seq 5 whose clock jumps back to 0.5 ms.
         for first in [0u64, 10] {
             let mut data = Vec::new();

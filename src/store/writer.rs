@@ -200,7 +200,7 @@ struct Counters {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::store::{Durability, NewRun, codec};
+    use crate::store::{Durability, codec};
 
     fn chunk(
         run: &str,
@@ -255,18 +255,7 @@ mod tests {
             .unwrap();
         for id in ["a", "b"] {
             store
-                .create_run(&NewRun {
-                    id: id.into(),
-                    robot_id: "robot".into(),
-                    robot_revision: 1,
-                    bank_id: "bank".into(),
-                    bank_revision: 1,
-                    label: String::new(),
-                    sample_rate_hz: 1000.0,
-                    sensor_layout: vec!["tip".into()],
-                    state_dim: 2,
-                    reply_every: 1,
-                })
+                .create_run(&crate::store::tests::new_run(id))
                 .await
                 .unwrap();
         }
