@@ -85,14 +85,14 @@ pub fn analyse(
     rule: &CycleRule,
 ) -> Result<(Summary, Vec<MoveRow>), ServiceError> {
     let n = c.seq.len().min(c.payload_kg.len());
-    // Each move mark at the first stored sample at or after its seq.
+    // Each move mark at the first stored sample at or after its seq (events come in seq
+    // order, so these ascend; two marks on one sample are one).
     let mut move_starts: Vec<usize> = events
         .iter()
         .filter(|e| is_move_mark(e))
         .map(|e| c.seq[..n].partition_point(|&s| s < e.seq))
         .filter(|&k| k < n)
         .collect();
-    move_starts.sort_unstable();
     move_starts.dedup();
     // Segment on the setpoint when the cell sent one with every sample.
     let motion: &[f64] = if n > 0 && c.setpoint_m[..n].iter().all(|v| !v.is_nan()) {

@@ -7,7 +7,8 @@
 //! bounded channels: the stream's reader task feeds it, and it pushes estimates into the
 //! stream's outbound channel with `try_send`. A slow reader never makes it wait or buffer
 //! without limit: unsent estimates coalesce (the oldest go first) up to a bound, past which
-//! the run ends with RESOURCE_EXHAUSTED. The bank step allocates nothing; building the reply does (prost).
+//! the run ends with RESOURCE_EXHAUSTED. The bank step allocates nothing; building the
+//! reply does (prost).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -89,7 +90,6 @@ pub struct Session {
     // Chunk being filled.
     chunk_first: u64,
     chunk_count: u32,
-    chunk_t_range_ns: (i64, i64),
     chunk_samples: Vec<u8>,
     chunk_estimates: Vec<u8>,
     chunk_events: Vec<EventRow>,
@@ -144,7 +144,6 @@ impl Session {
             gap_pending: false,
             chunk_first: 0,
             chunk_count: 0,
-            chunk_t_range_ns: (0, 0),
             chunk_samples: Vec::with_capacity(cap * codec::sample_stride(p)),
             chunk_estimates: Vec::with_capacity(cap * codec::estimate_stride(n)),
             chunk_events: Vec::new(),
@@ -403,11 +402,6 @@ impl Session {
             };
             if self.chunk_count == 0 {
                 self.chunk_first = smp.seq;
-                self.chunk_t_range_ns = (smp.t_ns, smp.t_ns);
-            } else {
-                let (lo, hi) = &mut self.chunk_t_range_ns;
-                *lo = (*lo).min(smp.t_ns);
-                *hi = (*hi).max(smp.t_ns);
             }
             codec::put_sample(
                 &mut self.chunk_samples,
@@ -584,7 +578,7 @@ impl Session {
             run_id: self.s.run_id.clone(),
             first_seq: self.chunk_first,
             count: self.chunk_count,
-            t_range_ns: self.chunk_t_range_ns,
+            t_range_ns: codec::t_range_ns(&self.chunk_samples, p).unwrap_or((0, 0)),
             last_seq: self.last_seq,
             samples: std::mem::replace(
                 &mut self.chunk_samples,

@@ -3,7 +3,7 @@
 //! one worker, so bank steps never run on the network runtime.
 //!
 //! Sessions are packed, not spread: a new one goes to the first worker with room for its
-//! expected load (`FILL` of a core), and only to the least-loaded one when none has room.
+//! expected load (`FILL_NS_PER_S`: half a core), and only to the least-loaded one when none has room.
 //! One worker serving many light sessions goes from one frame to the next without parking
 //! and leaves the other cores to the network threads; on two cores with 50 robots that
 //! took about a fifth less CPU per sample than spreading them over both workers. A session
@@ -40,6 +40,15 @@ pub struct Load {
 }
 
 impl Load {
+    /// Adds a share of `ns_per_s` to `worker`.
+    fn claim(worker: &Arc<AtomicU64>, ns_per_s: u64) -> Self {
+        worker.fetch_add(ns_per_s, Ordering::Relaxed);
+        Self {
+            worker: worker.clone(),
+            mine: ns_per_s,
+        }
+    }
+
     /// Replaces this session's share with `ns_per_s`.
     pub fn set(&mut self, ns_per_s: u64) {
         if ns_per_s >= self.mine {
@@ -112,11 +121,7 @@ impl BankWorkers {
             .map(|w| w.load_ns_per_s.load(Ordering::Relaxed))
             .collect();
         let w = &self.workers[choose(&loads, prior)];
-        w.load_ns_per_s.fetch_add(prior, Ordering::Relaxed);
-        session.set_load(Load {
-            worker: w.load_ns_per_s.clone(),
-            mine: prior,
-        });
+        session.set_load(Load::claim(&w.load_ns_per_s, prior));
         w.handle.spawn(async move {
             let result = session.run(rx).await;
             let _ = tx.send(result);
@@ -165,11 +170,7 @@ mod tests {
     #[test]
     fn a_load_share_is_given_back() {
         let worker = Arc::new(AtomicU64::new(10));
-        let mut share = Load {
-            worker: worker.clone(),
-            mine: 0,
-        };
-        share.set(500);
+        let mut share = Load::claim(&worker, 500);
         assert_eq!(worker.load(Ordering::Relaxed), 510);
         share.set(200);
         assert_eq!(worker.load(Ordering::Relaxed), 210);

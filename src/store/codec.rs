@@ -70,6 +70,16 @@ pub fn put_sample(
     }
 }
 
+/// Earliest and latest `t_ns` of a chunk of `p`-sensor samples; `None` if empty or corrupt.
+pub fn t_range_ns(data: &[u8], p: usize) -> Option<(i64, i64)> {
+    let stride = sample_stride(p);
+    if data.is_empty() || !data.len().is_multiple_of(stride) {
+        return None;
+    }
+    let times = data.chunks_exact(stride).map(|r| u64_at(r, 8) as i64);
+    Some(times.fold((i64::MAX, i64::MIN), |(lo, hi), t| (lo.min(t), hi.max(t))))
+}
+
 /// The fixed part of an estimate record.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EstimateHead {
@@ -179,6 +189,17 @@ pub fn decode_estimates(data: &[u8], n: usize) -> Option<Vec<EstimateRecord>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_chunks_time_range_is_its_min_and_max() {
+        let mut b = Vec::new();
+        for t in [5, -2, 9, 7] {
+            put_sample(&mut b, 0, t, 0.0, None, &[0.0]);
+        }
+        assert_eq!(t_range_ns(&b, 1), Some((-2, 9)));
+        assert_eq!(t_range_ns(&b[..10], 1), None);
+        assert_eq!(t_range_ns(&[], 1), None);
+    }
 
     #[test]
     fn records_round_trip() {

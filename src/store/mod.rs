@@ -302,11 +302,7 @@ async fn fill_chunk_times(pool: &SqlitePool) -> Result<(), StoreError> {
             let p: i64 = r.get("p");
             let times = usize::try_from(p)
                 .ok()
-                .and_then(|p| codec::decode_samples(&data, p))
-                .and_then(|recs| {
-                    let lo = recs.iter().map(|s| s.t_ns).min()?;
-                    Some((lo, recs.iter().map(|s| s.t_ns).max()?))
-                });
+                .and_then(|p| codec::t_range_ns(&data, p));
             let (lo, hi) = times.unwrap_or_else(|| {
                 tracing::warn!(run = %r.get::<String, _>("run_id"), "sample chunk does not decode");
                 (i64::MIN, i64::MAX)

@@ -4,6 +4,7 @@
 //! watch channel. A stream sends `Ack` only for a published seq. While a commit runs, the
 //! next chunks queue, so the batch grows with the load and latency stays one commit.
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -80,7 +81,7 @@ pub fn spawn(
         let mut batch = Vec::with_capacity(MAX_BATCH);
         while rx.recv_many(&mut batch, MAX_BATCH).await > 0 {
             let start = Instant::now();
-            let result = commit(&store, &batch).await;
+            let result = commit(&store, &mut batch).await;
             metrics
                 .commit_seconds
                 .observe(start.elapsed().as_secs_f64());
@@ -108,21 +109,31 @@ pub fn spawn(
 
 /// One transaction for the whole batch, in a fixed number of statements whatever its size
 /// (each statement is a round trip to sqlx's SQLite thread): the sample chunks, the estimate
-/// chunks, the events, and one update of the runs' counters.
-async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
+/// chunks, the events, and one update of the runs' counters. The chunks' data and events
+/// move into the statements (no copy); the rest of each `ChunkWrite` stays for publishing.
+async fn commit(store: &Store, batch: &mut [ChunkWrite]) -> Result<(), StoreError> {
+    // The counters, summed per run over the batch.
+    let mut runs: BTreeMap<Arc<str>, Counters> = BTreeMap::new();
+    for c in batch.iter() {
+        let k = runs.entry(c.run_id.clone()).or_default();
+        k.samples += u64::from(c.count);
+        k.duplicates += c.duplicates;
+        k.time_gaps += c.time_gaps;
+        k.last_seq = k.last_seq.max(c.last_seq);
+    }
     let mut tx = store.pool().begin().await?;
     // At most MAX_BATCH rows × 6 binds per statement, well under SQLite's 32 766.
-    let stored: Vec<&ChunkWrite> = batch.iter().filter(|c| c.count > 0).collect();
+    let mut stored: Vec<&mut ChunkWrite> = batch.iter_mut().filter(|c| c.count > 0).collect();
     if !stored.is_empty() {
         // OR IGNORE: a chunk replayed after a resume is the same data.
         let mut q = QueryBuilder::new(
             "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) ",
         );
-        q.push_values(&stored, |mut b, c| {
-            b.push_bind(c.run_id.to_string())
+        q.push_values(stored.iter_mut(), |mut b, c| {
+            b.push_bind(c.run_id.clone())
                 .push_bind(seq_i64(c.first_seq))
                 .push_bind(i64::from(c.count))
-                .push_bind(c.samples.clone())
+                .push_bind(std::mem::take(&mut c.samples))
                 .push_bind(c.t_range_ns.0)
                 .push_bind(c.t_range_ns.1);
         });
@@ -130,53 +141,44 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
         let mut q = QueryBuilder::new(
             "INSERT OR IGNORE INTO estimate_chunks (run_id, first_seq, count, data) ",
         );
-        q.push_values(&stored, |mut b, c| {
-            b.push_bind(c.run_id.to_string())
+        q.push_values(stored.iter_mut(), |mut b, c| {
+            b.push_bind(c.run_id.clone())
                 .push_bind(seq_i64(c.first_seq))
                 .push_bind(i64::from(c.count))
-                .push_bind(c.estimates.clone());
+                .push_bind(std::mem::take(&mut c.estimates));
         });
         q.build().execute(&mut *tx).await?;
     }
-    let events: Vec<(&str, &EventRow)> = batch
-        .iter()
-        .flat_map(|c| c.events.iter().map(|e| (&*c.run_id, e)))
-        .collect();
-    for part in events.chunks(MAX_BATCH) {
+    // Collected first: an iterator with closures held across the awaits below would make
+    // the writer's future not Send.
+    let mut events: Vec<(Arc<str>, EventRow)> = Vec::new();
+    for c in batch.iter_mut() {
+        events.extend(
+            std::mem::take(&mut c.events)
+                .into_iter()
+                .map(|e| (c.run_id.clone(), e)),
+        );
+    }
+    let mut events = events.into_iter().peekable();
+    while events.peek().is_some() {
         let mut q =
             QueryBuilder::new("INSERT OR IGNORE INTO events (run_id, seq, kind, mass_kg, text) ");
-        q.push_values(part, |mut b, (run, e)| {
-            b.push_bind(run.to_string())
+        q.push_values(events.by_ref().take(MAX_BATCH), |mut b, (run, e)| {
+            b.push_bind(run)
                 .push_bind(seq_i64(e.seq))
-                .push_bind(e.kind.clone())
+                .push_bind(e.kind)
                 .push_bind(e.mass_kg)
-                .push_bind(e.text.clone());
+                .push_bind(e.text);
         });
         q.build().execute(&mut *tx).await?;
-    }
-    // The counters, summed per run over the batch.
-    let mut runs: Vec<(&str, Counters)> = Vec::new();
-    for c in batch {
-        let at = match runs.iter().position(|(id, _)| *id == &*c.run_id) {
-            Some(i) => i,
-            None => {
-                runs.push((&c.run_id, Counters::default()));
-                runs.len() - 1
-            }
-        };
-        let k = &mut runs[at].1;
-        k.samples += u64::from(c.count);
-        k.duplicates += c.duplicates;
-        k.time_gaps += c.time_gaps;
-        k.last_seq = k.last_seq.max(c.last_seq);
     }
     let mut q = QueryBuilder::new(
         "UPDATE runs SET samples = samples + v.column2, duplicates = duplicates + v.column3, \
          time_gaps = time_gaps + v.column4, durable_seq = CASE WHEN v.column5 IS NULL THEN durable_seq \
          ELSE max(coalesce(durable_seq, 0), v.column5) END FROM (",
     );
-    q.push_values(&runs, |mut b, (id, k)| {
-        b.push_bind(id.to_string())
+    q.push_values(runs, |mut b, (id, k)| {
+        b.push_bind(id)
             .push_bind(seq_i64(k.samples))
             .push_bind(seq_i64(k.duplicates))
             .push_bind(seq_i64(k.time_gaps))
@@ -260,14 +262,14 @@ mod tests {
                 .unwrap();
         }
         let d = Arc::new(watch::Sender::new(Durable::default()));
-        let batch = [
+        let mut batch = [
             chunk("a", 0, 10, &d),
             chunk("b", 0, 5, &d),
             chunk("a", 10, 10, &d),
             chunk("b", 5, 5, &d),
             chunk("a", 20, 3, &d),
         ];
-        commit(&store, &batch).await.unwrap();
+        commit(&store, &mut batch).await.unwrap();
         let a = store.get_run("a").await.unwrap();
         let b = store.get_run("b").await.unwrap();
         assert_eq!(

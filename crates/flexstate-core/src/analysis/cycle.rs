@@ -159,9 +159,9 @@ pub fn analyse_cycle(
             let next = signals.move_starts.get(i + 1).copied().unwrap_or(n);
             // The last motion that begins inside this move (runs are in order), cut at
             // the next mark.
-            let end = match runs.partition_point(|r| r.0 < next) {
-                0 => start,
-                k if runs[k - 1].0 >= start => runs[k - 1].1.min(next),
+            let last = runs.partition_point(|r| r.0 < next).checked_sub(1);
+            let end = match last.map(|k| runs[k]) {
+                Some((from, to)) if from >= start => to.min(next),
                 _ => start,
             };
             segments.push((start, end, next));
