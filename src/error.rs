@@ -53,8 +53,8 @@ pub enum ServiceError {
     RevisionMismatch {
         /// What it is about.
         subject: String,
-        /// Expected revision.
-        expected: u64,
+        /// What the request expected (`revision 3`, or the If-Match that names none).
+        expected: String,
         /// Latest revision.
         current: u64,
     },
@@ -189,7 +189,7 @@ impl From<StoreError> for ServiceError {
                 current,
             } => Self::RevisionMismatch {
                 subject: format!("{what} '{id}'"),
-                expected,
+                expected: format!("revision {expected}"),
                 current,
             },
             StoreError::WriterGone => Self::Unavailable("the store is shutting down".into()),

@@ -384,6 +384,9 @@ async fn a_streamed_run_is_stored_analysed_and_survives_a_restart() {
     assert!(p["detail"].as_str().unwrap().contains("not both"), "{p}");
     let (st, _) = get(&s, &format!("{run}/samples?from_t_ns=9&to_t_ns=8")).await;
     assert_eq!(st, 422);
+    // Seqs past i64::MAX (what the store holds, and what /openapi.json documents) are refused.
+    let (st, p) = get(&s, &format!("{run}/samples?to_seq=9223372036854775808")).await;
+    assert_eq!((st, p["field"].as_str()), (422, Some("to_seq")), "{p}");
     let (st, list) = get(&s, "/api/v1/runs?robot_id=flashman&status=finished").await;
     assert_eq!(st, 200);
     assert_eq!(list["items"].as_array().unwrap().len(), 1);
@@ -693,9 +696,36 @@ async fn rest_configs_are_revisions_guarded_by_etags() {
     let stale = put(Some("\"r1\"")).await.unwrap();
     assert_eq!(stale.status().as_u16(), 412);
     assert_eq!(stale.headers()["content-type"], "application/problem+json");
+    // A list naming the latest, and `*`, match; a weak tag never does (strong comparison,
+    // RFC 9110 §13.1.1); a header that is no entity tag is a 422 naming it.
+    let listed = put(Some("\"r1\", \"r2\"")).await.unwrap();
+    assert_eq!(listed.headers()["etag"], "\"r3\"");
+    let any = put(Some("*")).await.unwrap();
+    assert_eq!(any.headers()["etag"], "\"r4\"");
+    assert_eq!(put(Some("W/\"r4\"")).await.unwrap().status().as_u16(), 412);
+    // A malformed body is a 422 even under a stale If-Match.
+    let malformed = c
+        .put(s.url("/api/v1/robots/arm"))
+        .header("if-match", "\"r1\"")
+        .body("{\"name\":")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(malformed.status().as_u16(), 422);
+    let garbage = put(Some("r4")).await.unwrap();
+    assert_eq!(garbage.status().as_u16(), 422);
+    let p: Value = garbage.json().await.unwrap();
+    assert_eq!(p["field"], "If-Match", "{p}");
     let (_, r1) = get(&s, "/api/v1/robots/arm?revision=1").await;
     assert_eq!(r1["revision"], 1);
-    assert_eq!(r1["latest_revision"], 2);
+    assert_eq!(r1["latest_revision"], 4);
+    // The model view takes the core's sample rates, [1, 1e6] Hz, and names the field.
+    let (st, p) = get(&s, "/api/v1/robots/arm/model?sample_rate_hz=0.5").await;
+    assert_eq!(
+        (st, p["field"].as_str()),
+        (422, Some("sample_rate_hz")),
+        "{p}"
+    );
     // The derived model equals `flexstate model --json`.
     let (st, model) = get(&s, "/api/v1/robots/arm/model").await;
     assert_eq!(st, 200);
@@ -747,6 +777,37 @@ async fn rest_configs_are_revisions_guarded_by_etags() {
     assert_eq!(st, 200);
     assert!(api["openapi"].as_str().unwrap().starts_with("3.1"));
     assert!(api["paths"]["/api/v1/runs/{id}/cycles"].is_object());
+    // Query parameters are documented in the query, optional, with their bounds; request
+    // bodies with their schemas; every error as problem+json.
+    let runs = &api["paths"]["/api/v1/runs"]["get"];
+    let limit = runs["parameters"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["name"] == "limit")
+        .unwrap();
+    assert_eq!(limit["in"], "query", "{limit}");
+    assert_eq!(limit["required"], false, "{limit}");
+    assert_eq!(limit["schema"]["maximum"], 500, "{limit}");
+    let create = &api["paths"]["/api/v1/robots"]["post"];
+    assert_eq!(
+        create["requestBody"]["content"]["application/json"]["schema"]["$ref"],
+        "#/components/schemas/RobotConfig"
+    );
+    for status in ["404", "412", "413", "422", "428"] {
+        let put = &api["paths"]["/api/v1/robots/{id}"]["put"]["responses"][status];
+        assert!(
+            put["content"]["application/problem+json"].is_object(),
+            "PUT /robots/{{id}} {status}: {put}"
+        );
+    }
+    assert!(
+        api["paths"]["/api/v1/robots/{id}"]["put"]["parameters"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|p| p["name"] == "If-Match" && p["in"] == "header" && p["required"] == true)
+    );
     let m = reqwest::get(s.url("/metrics"))
         .await
         .unwrap()
@@ -757,14 +818,14 @@ async fn rest_configs_are_revisions_guarded_by_etags() {
     // Delete needs If-Match too; a deleted robot is gone but its revisions stay for runs.
     let del = c
         .delete(s.url("/api/v1/robots/arm"))
-        .header("if-match", "\"r2\"")
+        .header("if-match", "\"r4\"")
         .send()
         .await
         .unwrap();
     assert_eq!(del.status().as_u16(), 204);
     let (st, _) = get(&s, "/api/v1/robots/arm").await;
     assert_eq!(st, 404);
-    let (st, _) = get(&s, "/api/v1/robots/arm?revision=2").await;
+    let (st, _) = get(&s, "/api/v1/robots/arm?revision=4").await;
     assert_eq!(st, 200);
     s.stop();
 }

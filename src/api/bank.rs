@@ -54,6 +54,7 @@ pub struct BankConfig {
     pub state_variance: Option<f64>,
     /// `state_difference`: the two sensors' indices (default first and last).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(min_items = 2, max_items = 2)]
     pub difference_sensors: Option<[usize; 2]>,
     /// `state_difference`: W's diagonal, one weight per mode (default all 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]

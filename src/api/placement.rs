@@ -6,6 +6,7 @@
 //! `PlacementSpec`. The report's field names are a contract (README, "Placement JSON").
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use flexstate_core::analysis::placement::{
     Fitness, GaSettings, PayloadSet, PerStateOptima, PlacementProblem, PlacementReport,
@@ -25,7 +26,7 @@ pub const DEFAULT_DENSE_POINTS: usize = 2101;
 pub const MAX_SWEEP_POINTS: usize = 20_001;
 
 /// A placement request; every field has the CLI flag's meaning and default.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlacementRequest {
     /// `quality` (default), `state:<i>` (1-based), `robust-quality` or `residual-node`.

@@ -8,6 +8,7 @@
 //! back to a default.
 
 use serde::Deserialize;
+use utoipa::ToSchema;
 
 use flexstate_core::model::{
     ADXL325_NOISE_DENSITY, BasisSpec, BeltSpec, DriveSpec, LinkSpec, Robot, RobotSpec, RotaryInput,
@@ -26,7 +27,7 @@ pub const DEFAULT_BEAM_MODES: usize = 2;
 pub const DEFAULT_SWEEP_LIMIT_HZ: f64 = 1000.0;
 
 /// Which kind of robot the file describes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum RobotKind {
     /// Cart on a belt carrying a flexible link (needs `[cart]` and `[belt]`).
@@ -36,7 +37,7 @@ pub enum RobotKind {
 }
 
 /// A whole robot file.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RobotConfig {
     /// Human-readable name.
@@ -62,7 +63,7 @@ pub struct RobotConfig {
 }
 
 /// `[link]`: give `width_m` + `thickness_m`, or `area_m2` + `area_moment_m4`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LinkConfig {
     /// Length, m.
@@ -84,7 +85,7 @@ pub struct LinkConfig {
 }
 
 /// `[tip]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TipConfig {
     /// Payload mass, kg.
@@ -95,7 +96,7 @@ pub struct TipConfig {
 }
 
 /// `[cart]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CartConfig {
     /// Cart mass, kg.
@@ -105,7 +106,7 @@ pub struct CartConfig {
 }
 
 /// `[belt]`: `stiffness_n_m`, or the four cable keys (eq. 105–106).
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct BeltConfig {
     /// K_belt, N/m.
@@ -121,7 +122,7 @@ pub struct BeltConfig {
 }
 
 /// What drives the hub.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum HubInput {
     /// A hub torque, N·m.
@@ -131,7 +132,7 @@ pub enum HubInput {
 }
 
 /// `[hub]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct HubConfig {
     /// Hub inertia, kg·m².
@@ -145,7 +146,7 @@ pub struct HubConfig {
 }
 
 /// Basis family.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum BasisKind {
     /// TMM mode shapes of the clamped link (default).
@@ -156,7 +157,7 @@ pub enum BasisKind {
 }
 
 /// `[basis]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct BasisConfig {
     /// `tmm` (default) or `polynomial`.
@@ -192,7 +193,7 @@ impl Default for BasisConfig {
 }
 
 /// Sensor kind names.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SensorKindConfig {
     /// Accelerometer, m/s².
@@ -204,7 +205,7 @@ pub enum SensorKindConfig {
 }
 
 /// `[[sensors]]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SensorConfig {
     /// Unique id.

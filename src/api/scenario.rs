@@ -9,6 +9,7 @@
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use flexstate_core::control::{Cycle, InputShaper, Leg, ShaperKind};
 use flexstate_core::estimate::ObserverForm;
@@ -24,12 +25,13 @@ use super::bank::{BankConfig, SchedulingConfig};
 use super::{ConfigError, Format, parse_document, parse_robot};
 
 /// A scenario file.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ScenarioConfig {
     /// Name in reports.
     pub name: String,
-    /// Robot file of the truth plant, relative to the scenario file.
+    /// Robot of the truth plant: a robot file relative to the scenario file, or over REST the
+    /// id of a stored robot.
     pub robot: String,
     /// Sample rate, Hz (default 1000).
     #[serde(default = "default_rate")]
@@ -71,7 +73,7 @@ fn default_substeps() -> usize {
 }
 
 /// `[truth]`.
-#[derive(Debug, Clone, Default, Deserialize)]
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TruthConfig {
     /// True payload, kg (default: the robot file's).
@@ -81,7 +83,7 @@ pub struct TruthConfig {
 }
 
 /// `[noise]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NoiseConfig {
     /// Add sensor noise (default true).
@@ -112,7 +114,7 @@ impl Default for NoiseConfig {
 }
 
 /// `[motion]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct MotionConfig {
     /// Start position (default 0).
@@ -136,7 +138,7 @@ fn one_usize() -> usize {
 }
 
 /// One leg.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct WaypointConfig {
     /// Target.
@@ -147,7 +149,7 @@ pub struct WaypointConfig {
 }
 
 /// An input shaper designed for a mode of the first estimator's model.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ShaperConfig {
     /// `zv`, `zvd` or `ei`.
@@ -162,7 +164,7 @@ fn beam_1() -> String {
 }
 
 /// `[controller]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ControllerConfig {
     /// `open_loop` (default), `lqr` or `pid`.
@@ -204,7 +206,7 @@ impl Default for ControllerConfig {
 }
 
 /// `[[estimators]]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EstimatorConfig {
     /// Name.
@@ -251,6 +253,7 @@ pub struct EstimatorConfig {
     pub scoring: Option<String>,
     /// Bank, `state_difference`: the two sensors' indices in the robot's sensor list
     /// (default: first and last).
+    #[schema(min_items = 2, max_items = 2)]
     pub difference_sensors: Option<[usize; 2]>,
     /// Bank, `state_difference`: W's diagonal, one weight per mode (default all 1).
     pub mode_weights: Option<Vec<f64>>,
@@ -281,7 +284,7 @@ fn current() -> String {
 }
 
 /// `[[events]]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EventConfig {
     /// When, s.
@@ -291,7 +294,7 @@ pub struct EventConfig {
 }
 
 /// `[[sensor_faults]]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SensorFaultConfig {
     /// Sensor id (one of the run's sensors).
@@ -305,7 +308,7 @@ pub struct SensorFaultConfig {
 }
 
 /// `[settle]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SettleConfig {
     /// Window, s (default 0.1).

@@ -48,17 +48,21 @@ pub struct ConfigPage {
 
 /// Query of a create.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct CreateQuery {
     /// Id to create (letters, digits, `-`, `_`; 1–64); default a random one.
+    #[param(pattern = "^[A-Za-z0-9_-]{1,64}$")]
     pub id: Option<String>,
 }
 
 /// Query of a list.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct ListQuery {
     /// Page size, 1–500 (default 50).
+    #[param(minimum = 1, maximum = 500)]
     pub limit: Option<u32>,
     /// Ids after this one.
     pub after: Option<String>,
@@ -66,6 +70,7 @@ pub struct ListQuery {
 
 /// Query of a get.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct RevisionQuery {
     /// A revision number (default the latest).
@@ -74,9 +79,11 @@ pub struct RevisionQuery {
 
 /// Query of the model view.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct ModelQuery {
-    /// Also discretise with a zero-order hold at this rate, Hz.
+    /// Also discretise with a zero-order hold at this rate, Hz: [1, 1e6].
+    #[param(minimum = 1.0, maximum = 1e6)]
     pub sample_rate_hz: Option<f64>,
     /// A revision number (default the latest).
     pub revision: Option<u64>,
@@ -112,22 +119,74 @@ fn with_etag(
     Ok(resp)
 }
 
-fn if_match(headers: &HeaderMap, subject: &str) -> Result<u64, ServiceError> {
+/// The revision an update or delete may replace: the latest, if the `If-Match` list names
+/// it or is `*` (RFC 9110 §13.1.1). If-Match compares strongly, so a weak tag never matches;
+/// a list that does not name the latest is a 412, one that does not parse a 422.
+async fn if_match(
+    state: &AppState,
+    kind: ConfigKind,
+    id: &str,
+    headers: &HeaderMap,
+) -> Result<u64, ServiceError> {
+    let subject = format!("{} '{id}'", kind.as_str());
     let v = headers
         .get(header::IF_MATCH)
-        .ok_or_else(|| ServiceError::PreconditionRequired(subject.to_owned()))?;
-    let text = v.to_str().unwrap_or("");
-    text.trim()
-        .trim_start_matches("W/")
-        .trim_matches('"')
-        .strip_prefix('r')
-        .and_then(|n| n.parse().ok())
-        .ok_or_else(|| {
+        .ok_or_else(|| ServiceError::PreconditionRequired(subject.clone()))?;
+    let text = v.to_str().unwrap_or("").trim();
+    let any = text == "*";
+    let tags = if any {
+        Vec::new()
+    } else {
+        entity_tags(text).ok_or_else(|| {
             ServiceError::invalid(
                 "If-Match",
-                format!("'{text}' is not an ETag of this API (\"r<revision>\")"),
+                format!("'{text}' is not a list of entity tags (\"r<revision>\") or *"),
             )
+        })?
+    };
+    let current = state
+        .store
+        .get_config(kind, id, None)
+        .await?
+        .latest_revision;
+    let named = tags
+        .iter()
+        .any(|&(weak, opaque)| !weak && revision_of(opaque) == Some(current));
+    if any || named {
+        Ok(current)
+    } else {
+        Err(ServiceError::RevisionMismatch {
+            subject,
+            expected: format!("If-Match: {text}"),
+            current,
         })
+    }
+}
+
+/// The revision of an ETag's opaque part (`r3`).
+fn revision_of(opaque: &str) -> Option<u64> {
+    opaque.strip_prefix('r')?.parse().ok()
+}
+
+/// The `(weak, opaque)` entity tags of a comma-separated `If-Match` list, or `None` if one
+/// is not `[W/]"…"`.
+fn entity_tags(text: &str) -> Option<Vec<(bool, &str)>> {
+    let mut tags = Vec::new();
+    let mut rest = text;
+    loop {
+        rest = rest.trim_start_matches([' ', '\t', ',']);
+        if rest.is_empty() {
+            return (!tags.is_empty()).then_some(tags);
+        }
+        let weak = rest.starts_with("W/");
+        let quoted = rest.strip_prefix("W/").unwrap_or(rest).strip_prefix('"')?;
+        let end = quoted.find('"')?;
+        tags.push((weak, &quoted[..end]));
+        rest = &quoted[end + 1..];
+        if !(rest.is_empty() || rest.starts_with([' ', '\t', ','])) {
+            return None;
+        }
+    }
 }
 
 fn check_id(id: &str) -> Result<(), ServiceError> {
@@ -229,8 +288,9 @@ async fn update(
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ServiceError> {
     let b = body(b)?;
-    let expected = if_match(&headers, &format!("{} '{id}'", kind.as_str()))?;
+    // A malformed body is a 422 whatever the precondition says.
     let text = validate(kind, &b, &state)?;
+    let expected = if_match(&state, kind, &id, &headers).await?;
     let r = state
         .store
         .update_config(kind, &id, expected, &text)
@@ -244,13 +304,13 @@ async fn delete(
     id: String,
     headers: HeaderMap,
 ) -> Result<StatusCode, ServiceError> {
-    let expected = if_match(&headers, &format!("{} '{id}'", kind.as_str()))?;
+    let expected = if_match(&state, kind, &id, &headers).await?;
     state.store.delete_config(kind, &id, expected).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
 /// Creates a robot (body: a robot description in JSON, as `flexstate model` reads it).
-#[utoipa::path(post, path = "/api/v1/robots", params(CreateQuery), request_body(content = Object, description = "robot description"),
+#[utoipa::path(post, path = "/api/v1/robots", params(CreateQuery), request_body = crate::api::robot::RobotConfig,
     responses((status = 201, body = ConfigDocument), (status = 409, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
 pub async fn create_robot(
     State(s): State<AppState>,
@@ -281,7 +341,7 @@ pub async fn get_robot(
 }
 
 /// Adds a revision (If-Match: the ETag of the latest).
-#[utoipa::path(put, path = "/api/v1/robots/{id}", params(("id" = String, Path)), request_body(content = Object),
+#[utoipa::path(put, path = "/api/v1/robots/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")), request_body = crate::api::robot::RobotConfig,
     responses((status = 200, body = ConfigDocument), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn update_robot(
     State(s): State<AppState>,
@@ -293,7 +353,7 @@ pub async fn update_robot(
 }
 
 /// Deletes a robot (its revisions stay for the runs that used them).
-#[utoipa::path(delete, path = "/api/v1/robots/{id}", params(("id" = String, Path)),
+#[utoipa::path(delete, path = "/api/v1/robots/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")),
     responses((status = 204), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn delete_robot(
     State(s): State<AppState>,
@@ -312,10 +372,9 @@ pub async fn robot_model(
     q: Result<Query<ModelQuery>, QueryRejection>,
 ) -> Result<Json<serde_json::Value>, ServiceError> {
     let q = query(q)?;
-    if let Some(r) = q.sample_rate_hz
-        && !(r.is_finite() && r > 0.0 && r <= 1e6)
-    {
-        return Err(ServiceError::invalid("sample_rate_hz", "allowed (0, 1e6]"));
+    if let Some(r) = q.sample_rate_hz {
+        flexstate_core::model::discrete::check_sample_rate(r)
+            .map_err(|e| ServiceError::invalid("sample_rate_hz", e.to_string()))?;
     }
     let (_, robot) = s.robot(&id, q.revision).await?;
     let report = tokio::task::spawn_blocking(move || {
@@ -331,7 +390,7 @@ pub async fn robot_model(
 
 /// Sensor placement for the robot: the same request keys and JSON as `flexstate placement
 /// --json`.
-#[utoipa::path(post, path = "/api/v1/robots/{id}/placement", params(("id" = String, Path)), request_body(content = Object, description = "placement request"),
+#[utoipa::path(post, path = "/api/v1/robots/{id}/placement", params(("id" = String, Path)), request_body = crate::api::placement::PlacementRequest,
     responses((status = 200, description = "placement report", body = Object), (status = 422, body = Problem)))]
 pub async fn robot_placement(
     State(s): State<AppState>,
@@ -398,7 +457,7 @@ pub async fn get_bank(
 }
 
 /// Adds a bank revision (If-Match required).
-#[utoipa::path(put, path = "/api/v1/banks/{id}", params(("id" = String, Path)), request_body = BankConfig,
+#[utoipa::path(put, path = "/api/v1/banks/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")), request_body = BankConfig,
     responses((status = 200, body = ConfigDocument), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn update_bank(
     State(s): State<AppState>,
@@ -410,7 +469,7 @@ pub async fn update_bank(
 }
 
 /// Deletes a bank (If-Match required).
-#[utoipa::path(delete, path = "/api/v1/banks/{id}", params(("id" = String, Path)),
+#[utoipa::path(delete, path = "/api/v1/banks/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")),
     responses((status = 204), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn delete_bank(
     State(s): State<AppState>,
@@ -418,4 +477,25 @@ pub async fn delete_bank(
     headers: HeaderMap,
 ) -> Result<StatusCode, ServiceError> {
     delete(s, ConfigKind::Bank, id, headers).await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn if_match_lists_parse_as_entity_tags() {
+        assert_eq!(entity_tags("\"r3\""), Some(vec![(false, "r3")]));
+        assert_eq!(
+            entity_tags(" W/\"r1\" ,\"a,b\",\t\"r2\""),
+            Some(vec![(true, "r1"), (false, "a,b"), (false, "r2")])
+        );
+        // Not entity tags: unquoted, unterminated, junk after a tag, empty.
+        for bad in ["r3", "\"r3", "\"r3\"x", "", " , ", "W/r3"] {
+            assert_eq!(entity_tags(bad), None, "{bad:?}");
+        }
+        assert_eq!(revision_of("r12"), Some(12));
+        assert_eq!(revision_of("12"), None);
+        assert_eq!(revision_of("r-1"), None);
+    }
 }

@@ -59,7 +59,7 @@ pub fn router(state: AppState) -> axum::Router {
         .routes(routes!(runs::run_csv))
         .with_state(state)
         .split_for_parts();
-    let doc = api.to_pretty_json().unwrap_or_default();
+    let doc = document_errors(api).to_pretty_json().unwrap_or_default();
     router
         .route(
             "/openapi.json",
@@ -71,6 +71,70 @@ pub fn router(state: AppState) -> axum::Router {
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(limit))
         .layer(tower_http::trace::TraceLayer::new_for_http())
+}
+
+/// The error responses of every operation, written once instead of on every handler: each
+/// is `application/problem+json` with the `Problem` schema (axum's `Json` would otherwise
+/// document them as `application/json`), and each operation lists the ones the shared
+/// extractors give: 404 for an unknown `{id}`, 422 for a bad query, header or body, and 413
+/// for a body over the limit.
+fn document_errors(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenApi {
+    use utoipa::openapi::path::ParameterIn;
+    use utoipa::openapi::{Content, Ref, RefOr, ResponseBuilder};
+    for (path, item) in api.paths.paths.iter_mut() {
+        let ops = [
+            &mut item.get,
+            &mut item.put,
+            &mut item.post,
+            &mut item.delete,
+        ];
+        for op in ops.into_iter().flatten() {
+            let mut implied: Vec<(&str, &str)> = Vec::new();
+            if path.contains('{') {
+                implied.push(("404", "No such resource"));
+            }
+            let checked = op
+                .parameters
+                .iter()
+                .flatten()
+                .any(|p| !matches!(p, RefOr::T(p) if p.parameter_in == ParameterIn::Path));
+            if checked || op.request_body.is_some() {
+                implied.push((
+                    "422",
+                    "A parameter or the body is invalid (the field is named)",
+                ));
+            }
+            if op.request_body.is_some() {
+                implied.push(("413", "The body is larger than the server accepts"));
+            }
+            for (status, description) in implied {
+                op.responses
+                    .responses
+                    .entry(status.to_owned())
+                    .or_insert_with(|| {
+                        RefOr::T(ResponseBuilder::new().description(description).build())
+                    });
+            }
+            for (status, response) in op.responses.responses.iter_mut() {
+                let RefOr::T(r) = response else { continue };
+                if r.description.is_empty() {
+                    r.description = StatusCode::from_bytes(status.as_bytes())
+                        .ok()
+                        .and_then(|c| c.canonical_reason())
+                        .unwrap_or_default()
+                        .to_owned();
+                }
+                if status.starts_with(['4', '5']) {
+                    r.content.clear();
+                    r.content.insert(
+                        "application/problem+json".to_owned(),
+                        RefOr::T(Content::new(Some(Ref::from_schema_name("Problem")))),
+                    );
+                }
+            }
+        }
+    }
+    api
 }
 
 async fn not_found(uri: axum::http::Uri) -> ServiceError {
@@ -117,7 +181,7 @@ async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, Se
 }
 
 /// Prometheus metrics.
-#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text exposition", content_type = "text/plain")))]
+#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "OpenMetrics text exposition", content_type = "application/openmetrics-text; version=1.0.0; charset=utf-8")))]
 async fn metrics(State(s): State<AppState>) -> impl IntoResponse {
     (
         [(

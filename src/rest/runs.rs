@@ -24,11 +24,13 @@ const MAX_ROWS: usize = 200_000;
 
 /// Filters of the run list.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct RunsQuery {
     /// Only this robot.
     pub robot_id: Option<String>,
     /// `open`, `finished` or `interrupted`.
+    #[param(pattern = "^(open|finished|interrupted)$")]
     pub status: Option<String>,
     /// Label contains this text.
     pub label: Option<String>,
@@ -37,9 +39,11 @@ pub struct RunsQuery {
     /// Started before (ms).
     pub to_ms: Option<i64>,
     /// Page size 1–500 (default 50).
+    #[param(minimum = 1, maximum = 500)]
     pub limit: Option<u32>,
     /// Runs to skip.
-    pub offset: Option<u64>,
+    #[param(maximum = 2147483647)]
+    pub offset: Option<u32>,
 }
 
 /// A page of runs.
@@ -51,17 +55,21 @@ pub struct RunPage {
 
 /// A range of a run, by seq or by sample time (not both), with decimation.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct RangeQuery {
     /// First seq (default 0).
+    #[param(maximum = 9223372036854775807_u64)]
     pub from_seq: Option<u64>,
     /// Last seq, inclusive (default the end).
+    #[param(maximum = 9223372036854775807_u64)]
     pub to_seq: Option<u64>,
     /// From the first sample with `t_ns` at or after this (the client's clock, ns).
     pub from_t_ns: Option<i64>,
     /// To the last sample with `t_ns` at or before this, inclusive.
     pub to_t_ns: Option<i64>,
     /// Keep every k-th row (default 1).
+    #[param(minimum = 1, maximum = 9223372036854775807_u64)]
     pub every: Option<u64>,
 }
 
@@ -139,6 +147,7 @@ pub struct CompareSide {
 
 /// Query of a comparison.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct CompareQuery {
     /// First run id.
@@ -153,6 +162,18 @@ async fn range(
     run: &RunRow,
     q: &RangeQuery,
 ) -> Result<(u64, u64, usize), ServiceError> {
+    for (field, v) in [
+        ("from_seq", q.from_seq),
+        ("to_seq", q.to_seq),
+        ("every", q.every),
+    ] {
+        if v.is_some_and(|v| v > i64::MAX as u64) {
+            return Err(ServiceError::invalid(
+                field,
+                format!("at most {} (seqs are stored as signed 64-bit)", i64::MAX),
+            ));
+        }
+    }
     let every = q.every.unwrap_or(1);
     if every == 0 {
         return Err(ServiceError::invalid("every", "must be ≥ 1"));
@@ -224,6 +245,13 @@ pub async fn list_runs(
             format!("{limit}: allowed 1–500"),
         ));
     }
+    let offset = q.offset.unwrap_or(0);
+    if offset > i32::MAX as u32 {
+        return Err(ServiceError::invalid(
+            "offset",
+            format!("{offset}: at most {}", i32::MAX),
+        ));
+    }
     if let Some(st) = &q.status
         && !["open", "finished", "interrupted"].contains(&st.as_str())
     {
@@ -241,7 +269,7 @@ pub async fn list_runs(
             from_ms: q.from_ms,
             to_ms: q.to_ms,
             limit,
-            offset: q.offset.unwrap_or(0),
+            offset: u64::from(offset),
         })
         .await?;
     Ok(Json(RunPage { items }))

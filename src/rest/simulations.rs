@@ -20,6 +20,7 @@ pub const MAX_SIMULATION_SAMPLES: f64 = 600_000.0;
 
 /// Query of a simulation.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct SimulationQuery {
     /// Revision of the scenario's robot (default the latest).
@@ -28,7 +29,7 @@ pub struct SimulationQuery {
 
 /// Runs a scenario (the JSON form of a scenario file; `robot` is a stored robot id) and
 /// returns the report of `flexstate simulate --json`.
-#[utoipa::path(post, path = "/api/v1/simulations", params(SimulationQuery), request_body(content = Object, description = "scenario"),
+#[utoipa::path(post, path = "/api/v1/simulations", params(SimulationQuery), request_body = crate::api::scenario::ScenarioConfig,
     responses((status = 200, description = "simulation report", body = Object), (status = 404, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
 pub async fn simulate(
     State(s): State<AppState>,
