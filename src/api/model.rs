@@ -6,6 +6,7 @@
 //! `state_space` {`a`, `b`, `outputs`: [{`sensor`, `c`, `d`}]}. Matrices are lists of rows.
 
 use serde::Serialize;
+use utoipa::ToSchema;
 
 use flexstate_core::model::{
     DiscreteModel, DriveSpec, ModalModel, ModelError, Robot, RotaryInput, SensorSpec,
@@ -13,7 +14,7 @@ use flexstate_core::model::{
 use flexstate_core::nalgebra::DMatrix;
 
 /// Everything the modeling core derives from a robot description.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct ModelReport {
     /// Robot name.
     pub robot: String,
@@ -50,7 +51,7 @@ pub struct ModelReport {
 }
 
 /// ż = A z + B u and one output row per sensor.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct StateSpaceReport {
     /// A (2n × 2n), rows.
     pub a: Vec<Vec<f64>>,
@@ -61,7 +62,7 @@ pub struct StateSpaceReport {
 }
 
 /// y = c·z + d·u for one sensor.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct OutputReport {
     /// Sensor id.
     pub sensor: String,
@@ -78,7 +79,7 @@ pub struct OutputReport {
 }
 
 /// `x[k+1] = Ad·x[k] + Bd·u[k]`.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct DiscreteReport {
     /// Sample rate, Hz.
     pub sample_rate_hz: f64,

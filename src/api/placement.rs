@@ -335,7 +335,7 @@ impl PlacementRequest {
 }
 
 /// The JSON report of a placement.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct PlacementOutput {
     /// Robot name.
     pub robot: String,
@@ -376,7 +376,7 @@ pub struct PlacementOutput {
 }
 
 /// GA summary.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct GaOutput {
     /// Seed.
     pub seed: u64,
@@ -395,7 +395,7 @@ pub struct GaOutput {
 }
 
 /// Dense-sweep optimum.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct DenseOutput {
     /// Grid points.
     pub points: usize,
@@ -406,7 +406,7 @@ pub struct DenseOutput {
 }
 
 /// Per-state optima.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct PerStateOutput {
     /// Gramian diagonal in modal coordinates (eq. 159).
     pub physical: Vec<f64>,
@@ -415,7 +415,7 @@ pub struct PerStateOutput {
 }
 
 /// Nodes of one mode.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct NodeOutput {
     /// Mode label.
     pub mode: String,
@@ -424,7 +424,7 @@ pub struct NodeOutput {
 }
 
 /// Ellipsoid of detectability.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct EllipsoidOutput {
     /// Singular values, descending.
     pub singular_values: Vec<f64>,
@@ -433,7 +433,7 @@ pub struct EllipsoidOutput {
 }
 
 /// Robust-fitness detail.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct RobustOutput {
     /// Perturbed payloads, kg.
     pub payloads_kg: Vec<f64>,
@@ -446,7 +446,7 @@ pub struct RobustOutput {
 }
 
 /// A sweep of one sensor along the link (fixed sensors included).
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct SweepOutput {
     /// Positions, m.
     pub positions_m: Vec<f64>,

@@ -682,7 +682,7 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &Robot) -> Result<RunSpec, Config
 }
 
 /// The JSON report of a run.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct SimulationReport {
     /// Scenario name.
     pub scenario: String,
@@ -716,7 +716,7 @@ pub struct SimulationReport {
 }
 
 /// One estimator's result.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct EstimatorReport {
     /// Name.
     pub name: String,
@@ -741,7 +741,7 @@ pub struct EstimatorReport {
 }
 
 /// One move's result.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct MoveReport {
     /// Start of motion, s.
     pub start_s: f64,

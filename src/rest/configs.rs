@@ -365,7 +365,7 @@ pub async fn delete_robot(
 
 /// The robot's low-order model: the same JSON as `flexstate model --json`.
 #[utoipa::path(get, path = "/api/v1/robots/{id}/model", params(("id" = String, Path), ModelQuery),
-    responses((status = 200, description = "model report", body = Object), (status = 404, body = Problem)))]
+    responses((status = 200, description = "The model report (`flexstate model --json`)", body = crate::api::model::ModelReport), (status = 404, body = Problem)))]
 pub async fn robot_model(
     State(s): State<AppState>,
     Path(id): Path<String>,
@@ -391,7 +391,7 @@ pub async fn robot_model(
 /// Sensor placement for the robot: the same request keys and JSON as `flexstate placement
 /// --json`.
 #[utoipa::path(post, path = "/api/v1/robots/{id}/placement", params(("id" = String, Path)), request_body = crate::api::placement::PlacementRequest,
-    responses((status = 200, description = "placement report", body = Object), (status = 422, body = Problem)))]
+    responses((status = 200, description = "The placement report (`flexstate placement --json`)", body = crate::api::placement::PlacementOutput), (status = 422, body = Problem)))]
 pub async fn robot_placement(
     State(s): State<AppState>,
     Path(id): Path<String>,

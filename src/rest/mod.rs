@@ -161,13 +161,13 @@ async fn method_not_allowed(method: axum::http::Method, uri: axum::http::Uri) ->
 }
 
 /// Liveness: the process answers.
-#[utoipa::path(get, path = "/healthz", responses((status = 200, description = "alive")))]
+#[utoipa::path(get, path = "/healthz", responses((status = 200, description = "alive: `{\"status\": \"ok\"}`", body = Object)))]
 async fn healthz() -> Json<serde_json::Value> {
     Json(serde_json::json!({"status": "ok"}))
 }
 
 /// Readiness: the database answers and the server is not shutting down.
-#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "ready"), (status = 503, body = crate::error::Problem)))]
+#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "ready: `{\"status\": \"ready\"}`", body = Object), (status = 503, body = crate::error::Problem)))]
 async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ServiceError> {
     if *s.shutdown.borrow() {
         return Err(ServiceError::Unavailable("shutting down".into()));

@@ -30,7 +30,7 @@ pub struct SimulationQuery {
 /// Runs a scenario (the JSON form of a scenario file; `robot` is a stored robot id) and
 /// returns the report of `flexstate simulate --json`.
 #[utoipa::path(post, path = "/api/v1/simulations", params(SimulationQuery), request_body = crate::api::scenario::ScenarioConfig,
-    responses((status = 200, description = "simulation report", body = Object), (status = 404, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
+    responses((status = 200, description = "The simulation report (`flexstate simulate --json`)", body = crate::api::scenario::SimulationReport), (status = 404, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
 pub async fn simulate(
     State(s): State<AppState>,
     q: Result<Query<SimulationQuery>, QueryRejection>,
