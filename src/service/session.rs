@@ -600,3 +600,241 @@ impl Session {
             .map_err(|e| ServiceError::Unavailable(e.to_string()))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::api::bank::BankConfig;
+    use crate::api::{Format, parse_robot};
+    use crate::store::{Durability, NewRun, Store};
+    use proptest::prelude::*;
+
+    /// A resend covers this many seqs in these tests, so that far-backwards frames occur.
+    const WINDOW: u64 = 6;
+
+    /// One generated frame: where it starts relative to the end of the previous one, its
+    /// length, and what is wrong with it (`fault` ≥ 4: nothing).
+    #[derive(Debug, Clone)]
+    struct Frame {
+        start_step: i64,
+        len: usize,
+        fault: u8,
+        clock_jump: bool,
+    }
+
+    fn frame() -> impl Strategy<Value = Frame> {
+        (
+            -9i64..=3,
+            1usize..=4,
+            0u8..48,
+            proptest::bool::weighted(0.1),
+        )
+            .prop_map(|(start_step, len, fault, clock_jump)| Frame {
+                start_step,
+                len,
+                fault,
+                clock_jump,
+            })
+    }
+
+    fn acceleration(seq: u64, k: usize, frame: usize) -> f64 {
+        (seq as f64 * 0.37 + k as f64).sin() * 0.1 + frame as f64 * 1e-3
+    }
+
+    /// The frames as the client sends them: consecutive seqs from `first_seq`, values that
+    /// differ between frames (so a resend that replaced stored data would show), and the
+    /// fault injected into the last sample.
+    fn build(frames: &[Frame], sensors: usize) -> Vec<proto::Samples> {
+        let mut next = 0i64;
+        let mut t_ns = 0i64;
+        frames
+            .iter()
+            .enumerate()
+            .map(|(fi, f)| {
+                let first = (next + f.start_step).max(0) as u64;
+                next = first as i64 + f.len as i64;
+                let mut samples: Vec<proto::Sample> = (0..f.len as u64)
+                    .map(|i| {
+                        let seq = first + i;
+                        t_ns += if f.clock_jump && i == 0 {
+                            -5_000_000
+                        } else {
+                            1_000_000
+                        };
+                        proto::Sample {
+                            seq,
+                            t_ns,
+                            drive_position_m: seq as f64 * 1e-4,
+                            accelerations_m_s2: (0..sensors)
+                                .map(|k| acceleration(seq, k, fi))
+                                .collect(),
+                            setpoint_m: seq.is_multiple_of(2).then_some(seq as f64 * 1e-4),
+                        }
+                    })
+                    .collect();
+                let last = samples.last_mut().expect("len ≥ 1");
+                match f.fault {
+                    0 => last.accelerations_m_s2[sensors - 1] = f64::NAN,
+                    1 => last.accelerations_m_s2.push(0.0),
+                    2 => last.drive_position_m = f64::INFINITY,
+                    3 => last.seq += 1,
+                    _ => {}
+                }
+                proto::Samples {
+                    first_seq: first,
+                    samples,
+                }
+            })
+            .collect()
+    }
+
+    /// The contract: a frame is refused whole when a value is not finite, the sensor count
+    /// or the seq run is wrong, or it starts `WINDOW` or more behind the last accepted seq;
+    /// the refusal ends the run. Otherwise its new seqs are accepted and its resent ones
+    /// ignored. Returns the accepted (seq, frame index) and whether a frame was refused.
+    fn expected(frames: &[proto::Samples], sensors: usize) -> (Vec<(u64, usize)>, bool) {
+        let mut accepted: Vec<(u64, usize)> = Vec::new();
+        for (fi, b) in frames.iter().enumerate() {
+            let last = accepted.last().map(|a| a.0);
+            let far_back = last.is_some_and(|l| b.first_seq <= l && l - b.first_seq >= WINDOW);
+            let bad = b.samples.iter().enumerate().any(|(i, s)| {
+                s.seq != b.first_seq + i as u64
+                    || s.accelerations_m_s2.len() != sensors
+                    || !s.drive_position_m.is_finite()
+                    || s.accelerations_m_s2.iter().any(|a| !a.is_finite())
+            });
+            if far_back || bad {
+                return (accepted, true);
+            }
+            for s in &b.samples {
+                if last.is_none_or(|l| s.seq > l) && accepted.last().is_none_or(|a| s.seq > a.0) {
+                    accepted.push((s.seq, fi));
+                }
+            }
+        }
+        (accepted, false)
+    }
+
+    fn bank() -> (Bank, Vec<String>) {
+        let robot = parse_robot(crate::demo::DEMO_ROBOT_TOML, Format::Toml).unwrap();
+        let ids: Vec<String> = robot.sensors().iter().map(|s| s.id.clone()).collect();
+        let spec = BankConfig {
+            candidates: "0.1,0.3".into(),
+            ..Default::default()
+        }
+        .to_spec(ids.len(), 100, &|f| f.to_owned())
+        .unwrap();
+        (Bank::new(&robot, spec, 1000.0, 0.0).unwrap(), ids)
+    }
+
+    /// Streams `frames` through a session onto a real store and reads the run back.
+    async fn stream(
+        bank: Bank,
+        ids: Vec<String>,
+        frames: Vec<proto::Samples>,
+        case: u64,
+    ) -> (SessionEnd, Vec<SampleRecord>, Vec<codec::EstimateRecord>) {
+        let dir =
+            std::env::temp_dir().join(format!("flexstate-session-{}-{case}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (store, _) = Store::open(&dir.join("s.db"), Durability::Normal)
+            .await
+            .unwrap();
+        let run_id = "prop";
+        let n = bank.new_estimate().state.len();
+        store
+            .create_run(&NewRun {
+                id: run_id.into(),
+                robot_id: "robot".into(),
+                robot_revision: 1,
+                bank_id: "bank".into(),
+                bank_revision: 1,
+                label: String::new(),
+                sample_rate_hz: 1000.0,
+                sensor_layout: ids.clone(),
+                state_dim: n,
+                reply_every: 1,
+            })
+            .await
+            .unwrap();
+        let metrics = Arc::new(Metrics::new());
+        let (writer, writer_task) = crate::store::writer::spawn(store.clone(), 16, metrics.clone());
+        let (out_tx, mut out_rx) = mpsc::channel(8);
+        let reader = tokio::spawn(async move { while out_rx.recv().await.is_some() {} });
+        let durable = Arc::new(watch::channel(Durable::default()).0);
+        let settings = SessionSettings {
+            run_id: Arc::from(run_id),
+            sample_rate_hz: 1000.0,
+            sensor_ids: ids,
+            reply_every: 1,
+            report_weights: true,
+            chunk_samples: 5,
+            coalesce_limit: 100,
+            drop_limit: 1000,
+            warmup_samples: 3,
+            resend_window: WINDOW,
+        };
+        let session = Session::new(settings, bank, out_tx, writer, durable.clone(), metrics);
+        let (tx, rx) = mpsc::channel(2);
+        let run = tokio::spawn(session.run(rx));
+        for f in frames {
+            if tx.send(Inbound::Samples(f, Instant::now())).await.is_err() {
+                break;
+            }
+        }
+        drop(tx);
+        let end = run.await.unwrap();
+        writer_task.await.unwrap();
+        reader.await.unwrap();
+        assert_eq!(
+            durable.borrow().seq,
+            end.last_seq,
+            "everything accepted is durable"
+        );
+        let row = store.get_run(run_id).await.unwrap();
+        let samples = store.samples(&row, 0, u64::MAX).await.unwrap();
+        let estimates = store.estimates(&row, 0, u64::MAX).await.unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+        (end, samples, estimates)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        /// Any stream of frames (resends, gaps, far-backwards starts, clock jumps, NaN and
+        /// infinite values, wrong sensor counts, broken seq runs): the session never panics,
+        /// stores exactly the samples the contract accepts (the first copy of each seq, in
+        /// order, each with its estimate), and ends a refused stream with INVALID_ARGUMENT
+        /// naming a sample field, keeping everything before it.
+        #[test]
+        fn a_session_stores_exactly_what_it_accepts(frames in proptest::collection::vec(frame(), 1..24)) {
+            static CASE: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+            let case = CASE.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let (bank, ids) = bank();
+            let sent = build(&frames, ids.len());
+            let (accepted, refused) = expected(&sent, ids.len());
+            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+            let (end, samples, estimates) = rt.block_on(stream(bank, ids, sent, case));
+
+            prop_assert_eq!(end.last_seq, accepted.last().map(|a| a.0));
+            match (&end.error, refused) {
+                (None, false) => {}
+                (Some(ServiceError::InvalidArgument { field, .. }), true) => {
+                    prop_assert!(field.starts_with("samples."), "{}", field);
+                }
+                (e, r) => prop_assert!(false, "error {:?}, refusal expected: {}", e, r),
+            }
+            let seqs: Vec<u64> = samples.iter().map(|s| s.seq).collect();
+            let want: Vec<u64> = accepted.iter().map(|a| a.0).collect();
+            prop_assert_eq!(&seqs, &want);
+            for (s, &(seq, fi)) in samples.iter().zip(&accepted) {
+                for (k, a) in s.accelerations_m_s2.iter().enumerate() {
+                    prop_assert_eq!(*a, acceleration(seq, k, fi), "seq {} sensor {}", seq, k);
+                }
+            }
+            let est_seqs: Vec<u64> = estimates.iter().map(|e| e.head.seq).collect();
+            prop_assert_eq!(est_seqs, want);
+            prop_assert!(estimates.iter().all(|e| e.state.iter().all(|x| x.is_finite())));
+        }
+    }
+}
