@@ -881,7 +881,7 @@ impl Store {
     /// Events of a run, in seq order.
     pub async fn events(&self, run_id: &str) -> Result<Vec<EventRow>, StoreError> {
         let rows = sqlx::query(
-            "SELECT seq, kind, mass_kg, text FROM events WHERE run_id = ? ORDER BY seq, kind",
+            "SELECT seq, kind, mass_kg, text FROM events WHERE run_id = ? ORDER BY seq, rowid",
         )
         .bind(run_id)
         .fetch_all(&self.pool)

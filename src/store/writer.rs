@@ -292,4 +292,52 @@ mod tests {
         assert_eq!(store.events("a").await.unwrap().len(), 3);
         let _ = std::fs::remove_dir_all(&dir);
     }
+
+    /// A resent event is stored once; a different marker at the same seq is kept too, in
+    /// the order it came.
+    #[tokio::test]
+    async fn events_are_kept_once_each() {
+        let dir = std::env::temp_dir().join(format!("flexstate-events-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (store, _) = Store::open(&dir.join("e.db"), Durability::Normal)
+            .await
+            .unwrap();
+        store
+            .create_run(&crate::store::tests::new_run("a"))
+            .await
+            .unwrap();
+        let d = Arc::new(watch::Sender::new(Durable::default()));
+        let event = |kind: &str, text: Option<&str>| EventRow {
+            seq: 7,
+            kind: kind.into(),
+            mass_kg: (kind == "pick").then_some(0.25),
+            text: text.map(str::to_owned),
+        };
+        let mut first = chunk("a", 0, 10, &d);
+        first.events = vec![
+            event("marker", Some("move:A")),
+            event("marker", Some("station 3")),
+            event("pick", None),
+        ];
+        let mut resent = chunk("a", 0, 10, &d);
+        resent.events = vec![event("pick", None), event("marker", Some("station 3"))];
+        commit(&store, &mut [first]).await.unwrap();
+        commit(&store, &mut [resent]).await.unwrap();
+        let texts: Vec<(String, Option<String>)> = store
+            .events("a")
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|e| (e.kind, e.text))
+            .collect();
+        assert_eq!(
+            texts,
+            [
+                ("marker".to_owned(), Some("move:A".to_owned())),
+                ("marker".to_owned(), Some("station 3".to_owned())),
+                ("pick".to_owned(), None),
+            ]
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
