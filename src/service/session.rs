@@ -606,7 +606,7 @@ mod tests {
     use super::*;
     use crate::api::bank::BankConfig;
     use crate::api::{Format, parse_robot};
-    use crate::store::{Durability, NewRun, Store};
+    use crate::store::NewRun;
     use proptest::prelude::*;
 
     /// A resend covers this many seqs in these tests, so that far-backwards frames occur.
@@ -734,26 +734,13 @@ mod tests {
         frames: Vec<proto::Samples>,
         case: u64,
     ) -> (SessionEnd, Vec<SampleRecord>, Vec<codec::EstimateRecord>) {
-        let dir =
-            std::env::temp_dir().join(format!("flexstate-session-{}-{case}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let (store, _) = Store::open(&dir.join("s.db"), Durability::Normal)
-            .await
-            .unwrap();
+        let (store, dir) = crate::store::tests::temp_store(&format!("session-{case}")).await;
         let run_id = "prop";
-        let n = bank.new_estimate().state.len();
         store
             .create_run(&NewRun {
-                id: run_id.into(),
-                robot_id: "robot".into(),
-                robot_revision: 1,
-                bank_id: "bank".into(),
-                bank_revision: 1,
-                label: String::new(),
-                sample_rate_hz: 1000.0,
                 sensor_layout: ids.clone(),
-                state_dim: n,
-                reply_every: 1,
+                state_dim: bank.new_estimate().state.len(),
+                ..crate::store::tests::new_run(run_id)
             })
             .await
             .unwrap();

@@ -925,11 +925,23 @@ impl Store {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    /// A run of one accelerometer and two states (the writer's tests use it too).
-    pub(super) fn new_run(id: &str) -> NewRun {
+    /// A fresh store in a temporary directory named for the test, and that directory
+    /// (`t.db` in it), for the crate's unit tests.
+    pub(crate) async fn temp_store(name: &str) -> (Store, std::path::PathBuf) {
+        let dir = std::env::temp_dir().join(format!("flexstate-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (store, _) = Store::open(&dir.join("t.db"), Durability::Normal)
+            .await
+            .unwrap();
+        (store, dir)
+    }
+
+    /// A run of one accelerometer and two states (the writer's and session's tests use it
+    /// too).
+    pub(crate) fn new_run(id: &str) -> NewRun {
         NewRun {
             id: id.into(),
             robot_id: "robot".into(),
@@ -948,10 +960,8 @@ mod tests {
     /// to the seqs inside it, also when the clock steps back inside a chunk.
     #[tokio::test]
     async fn time_ranges_resolve_to_seqs_and_old_chunks_are_filled_in() {
-        let dir = std::env::temp_dir().join(format!("flexstate-store-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let (store, dir) = temp_store("store").await;
         let path = dir.join("t.db");
-        let (store, _) = Store::open(&path, Durability::Normal).await.unwrap();
         store.create_run(&new_run("r1")).await.unwrap();
         // seq 0..10 at 1 ms, except seq 5 whose clock jumps back to 0.5 ms.
         for first in [0u64, 10] {

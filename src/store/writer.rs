@@ -202,7 +202,7 @@ struct Counters {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::store::{Durability, codec};
+    use crate::store::codec;
 
     fn chunk(
         run: &str,
@@ -250,11 +250,7 @@ mod tests {
     /// the counters summed per run, the durable seq the highest of each run's chunks.
     #[tokio::test]
     async fn a_batch_of_several_runs_commits_in_one_go() {
-        let dir = std::env::temp_dir().join(format!("flexstate-writer-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let (store, _) = Store::open(&dir.join("w.db"), Durability::Normal)
-            .await
-            .unwrap();
+        let (store, dir) = crate::store::tests::temp_store("writer").await;
         for id in ["a", "b"] {
             store
                 .create_run(&crate::store::tests::new_run(id))
@@ -297,11 +293,7 @@ mod tests {
     /// the order it came.
     #[tokio::test]
     async fn events_are_kept_once_each() {
-        let dir = std::env::temp_dir().join(format!("flexstate-events-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let (store, _) = Store::open(&dir.join("e.db"), Durability::Normal)
-            .await
-            .unwrap();
+        let (store, dir) = crate::store::tests::temp_store("events").await;
         store
             .create_run(&crate::store::tests::new_run("a"))
             .await
