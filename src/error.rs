@@ -61,6 +61,9 @@ pub enum ServiceError {
     /// An update without If-Match (REST 428).
     #[error("{0}: send If-Match with the ETag of the revision you edited")]
     PreconditionRequired(String),
+    /// A body in a format the endpoint does not read (REST 415; gRPC: INVALID_ARGUMENT).
+    #[error("Content-Type {0} is not accepted: send application/json or application/toml")]
+    UnsupportedMediaType(String),
     /// A limit was reached (bank size, runs, unread estimates, run duration, body size).
     #[error("{subject}: {reason}")]
     ResourceExhausted {
@@ -122,7 +125,7 @@ impl ServiceError {
     /// The gRPC code.
     pub fn code(&self) -> Code {
         match self {
-            Self::InvalidArgument { .. } => Code::InvalidArgument,
+            Self::InvalidArgument { .. } | Self::UnsupportedMediaType(_) => Code::InvalidArgument,
             Self::NotFound { .. } => Code::NotFound,
             Self::AlreadyExists { .. } => Code::AlreadyExists,
             Self::FailedPrecondition { .. } | Self::PreconditionRequired(_) => {
@@ -145,6 +148,7 @@ impl ServiceError {
             Self::FailedPrecondition { .. } => StatusCode::CONFLICT,
             Self::RevisionMismatch { .. } => StatusCode::PRECONDITION_FAILED,
             Self::PreconditionRequired(_) => StatusCode::PRECONDITION_REQUIRED,
+            Self::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             Self::ResourceExhausted { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             Self::IdleTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             Self::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,

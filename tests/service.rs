@@ -719,6 +719,27 @@ async fn rest_configs_are_revisions_guarded_by_etags() {
     let (_, r1) = get(&s, "/api/v1/robots/arm?revision=1").await;
     assert_eq!(r1["revision"], 1);
     assert_eq!(r1["latest_revision"], 4);
+    // The robot's TOML file, as the CLI reads it, is the same robot; other formats are a
+    // 415.
+    let as_toml = c
+        .post(s.url("/api/v1/robots?id=arm-toml"))
+        .header("content-type", "application/toml; charset=utf-8")
+        .body(DEMO_ROBOT_TOML)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(as_toml.status().as_u16(), 201);
+    let from_toml: Value = as_toml.json().await.unwrap();
+    assert_eq!(from_toml["config"], r1["config"]);
+    let xml = c
+        .post(s.url("/api/v1/robots?id=arm-xml"))
+        .header("content-type", "application/xml")
+        .body("<robot/>")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(xml.status().as_u16(), 415);
+    assert_eq!(xml.headers()["content-type"], "application/problem+json");
     // The model view takes the core's sample rates, [1, 1e6] Hz, and names the field.
     let (st, p) = get(&s, "/api/v1/robots/arm/model?sample_rate_hz=0.5").await;
     assert_eq!(

@@ -14,9 +14,9 @@ use utoipa::{IntoParams, ToSchema};
 
 use flexstate_core::analysis::placement::place;
 
-use super::{body, query};
+use super::{Document, body, query};
 use crate::api::bank::BankConfig;
-use crate::api::{Format, ModelReport, PlacementOutput, PlacementRequest, parse_robot};
+use crate::api::{ModelReport, PlacementOutput, PlacementRequest, parse_robot};
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
 use crate::store::{ConfigKind, ConfigRevision};
@@ -205,19 +205,14 @@ fn check_id(id: &str) -> Result<(), ServiceError> {
 }
 
 /// Validates a body for `kind` and returns its canonical JSON text.
-fn validate(kind: ConfigKind, bytes: &[u8], state: &AppState) -> Result<String, ServiceError> {
-    let text =
-        std::str::from_utf8(bytes).map_err(|_| ServiceError::invalid("body", "is not UTF-8"))?;
+fn validate(kind: ConfigKind, doc: &Document, state: &AppState) -> Result<String, ServiceError> {
     match kind {
         ConfigKind::Robot => {
-            parse_robot(text, Format::Json).map_err(|e| ServiceError::config("", e))?;
-            let v: serde_json::Value = serde_json::from_str(text)
-                .map_err(|e| ServiceError::invalid("body", e.to_string()))?;
-            Ok(v.to_string())
+            parse_robot(&doc.text, doc.format).map_err(|e| ServiceError::config("", e))?;
+            Ok(doc.parse::<serde_json::Value>()?.to_string())
         }
         ConfigKind::Bank => {
-            let b: BankConfig = crate::api::parse_document(text, Format::Json)
-                .map_err(|e| ServiceError::config("", e))?;
+            let b: BankConfig = doc.parse()?;
             // Everything that can be checked without a robot (sizes, names, ranges); the
             // sensor-dependent keys are checked when a run opens.
             b.to_spec(usize::MAX, state.limits.max_models, &|f| f.to_owned())
@@ -231,10 +226,11 @@ async fn create(
     state: AppState,
     kind: ConfigKind,
     q: Result<Query<CreateQuery>, QueryRejection>,
+    headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ServiceError> {
     let q = query(q)?;
-    let b = body(b)?;
+    let b = body(&headers, b)?;
     let id =
         q.id.unwrap_or_else(|| uuid::Uuid::new_v4().simple().to_string()[..12].to_owned());
     check_id(&id)?;
@@ -287,7 +283,7 @@ async fn update(
     headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ServiceError> {
-    let b = body(b)?;
+    let b = body(&headers, b)?;
     // A malformed body is a 422 whatever the precondition says.
     let text = validate(kind, &b, &state)?;
     let expected = if_match(&state, kind, &id, &headers).await?;
@@ -310,14 +306,15 @@ async fn delete(
 }
 
 /// Creates a robot (body: a robot description in JSON, as `flexstate model` reads it).
-#[utoipa::path(post, path = "/api/v1/robots", params(CreateQuery), request_body = crate::api::robot::RobotConfig,
+#[utoipa::path(post, path = "/api/v1/robots", params(CreateQuery), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads", content((crate::api::robot::RobotConfig = "application/json"), (crate::api::robot::RobotConfig = "application/toml"))),
     responses((status = 201, body = ConfigDocument), (status = 409, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
 pub async fn create_robot(
     State(s): State<AppState>,
     q: Result<Query<CreateQuery>, QueryRejection>,
+    headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ServiceError> {
-    create(s, ConfigKind::Robot, q, b).await
+    create(s, ConfigKind::Robot, q, headers, b).await
 }
 
 /// Lists robots (latest revisions), by id.
@@ -341,7 +338,7 @@ pub async fn get_robot(
 }
 
 /// Adds a revision (If-Match: the ETag of the latest).
-#[utoipa::path(put, path = "/api/v1/robots/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")), request_body = crate::api::robot::RobotConfig,
+#[utoipa::path(put, path = "/api/v1/robots/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads", content((crate::api::robot::RobotConfig = "application/json"), (crate::api::robot::RobotConfig = "application/toml"))),
     responses((status = 200, body = ConfigDocument), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn update_robot(
     State(s): State<AppState>,
@@ -390,18 +387,15 @@ pub async fn robot_model(
 
 /// Sensor placement for the robot: the same request keys and JSON as `flexstate placement
 /// --json`.
-#[utoipa::path(post, path = "/api/v1/robots/{id}/placement", params(("id" = String, Path)), request_body = crate::api::placement::PlacementRequest,
+#[utoipa::path(post, path = "/api/v1/robots/{id}/placement", params(("id" = String, Path)), request_body(description = "The placement request, as JSON or TOML", content((crate::api::placement::PlacementRequest = "application/json"), (crate::api::placement::PlacementRequest = "application/toml"))),
     responses((status = 200, description = "The placement report (`flexstate placement --json`)", body = crate::api::placement::PlacementOutput), (status = 422, body = Problem)))]
 pub async fn robot_placement(
     State(s): State<AppState>,
     Path(id): Path<String>,
+    headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Json<serde_json::Value>, ServiceError> {
-    let b = body(b)?;
-    let text =
-        std::str::from_utf8(&b).map_err(|_| ServiceError::invalid("body", "is not UTF-8"))?;
-    let request: PlacementRequest =
-        crate::api::parse_document(text, Format::Json).map_err(|e| ServiceError::config("", e))?;
+    let request: PlacementRequest = body(&headers, b)?.parse()?;
     let (_, robot) = s.robot(&id, None).await?;
     let spec = request
         .to_spec(&robot)
@@ -426,14 +420,15 @@ pub async fn robot_placement(
 }
 
 /// Creates a bank configuration.
-#[utoipa::path(post, path = "/api/v1/banks", params(CreateQuery), request_body = BankConfig,
+#[utoipa::path(post, path = "/api/v1/banks", params(CreateQuery), request_body(description = "A bank configuration, as JSON or TOML", content((BankConfig = "application/json"), (BankConfig = "application/toml"))),
     responses((status = 201, body = ConfigDocument), (status = 409, body = Problem), (status = 422, body = Problem)))]
 pub async fn create_bank(
     State(s): State<AppState>,
     q: Result<Query<CreateQuery>, QueryRejection>,
+    headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ServiceError> {
-    create(s, ConfigKind::Bank, q, b).await
+    create(s, ConfigKind::Bank, q, headers, b).await
 }
 
 /// Lists banks.
@@ -457,7 +452,7 @@ pub async fn get_bank(
 }
 
 /// Adds a bank revision (If-Match required).
-#[utoipa::path(put, path = "/api/v1/banks/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")), request_body = BankConfig,
+#[utoipa::path(put, path = "/api/v1/banks/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")), request_body(description = "A bank configuration, as JSON or TOML", content((BankConfig = "application/json"), (BankConfig = "application/toml"))),
     responses((status = 200, body = ConfigDocument), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn update_bank(
     State(s): State<AppState>,

@@ -106,6 +106,10 @@ fn document_errors(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenAp
             }
             if op.request_body.is_some() {
                 implied.push(("413", "The body is larger than the server accepts"));
+                implied.push((
+                    "415",
+                    "The body is neither application/json nor application/toml",
+                ));
             }
             for (status, description) in implied {
                 op.responses
@@ -192,17 +196,57 @@ async fn metrics(State(s): State<AppState>) -> impl IntoResponse {
     )
 }
 
-/// The body as bytes, with the size limit as problem+json.
+/// A request body: its text and the format its `Content-Type` names.
+pub(crate) struct Document {
+    /// The body, UTF-8.
+    pub text: String,
+    /// JSON (`application/json`, or no Content-Type) or TOML (`application/toml`: the
+    /// files the CLI reads).
+    pub format: crate::api::Format,
+}
+
+impl Document {
+    /// Parses the body as a `T` in its format, errors naming the field.
+    pub(crate) fn parse<T: serde::de::DeserializeOwned>(&self) -> Result<T, ServiceError> {
+        crate::api::parse_document(&self.text, self.format).map_err(|e| ServiceError::config("", e))
+    }
+}
+
+/// The body in its declared format, with the size limit as problem+json (413), a format
+/// other than JSON or TOML as 415 and a body that is not UTF-8 as 422.
 pub(crate) fn body(
+    headers: &axum::http::HeaderMap,
     b: Result<axum::body::Bytes, axum::extract::rejection::BytesRejection>,
-) -> Result<axum::body::Bytes, ServiceError> {
-    b.map_err(|e| {
+) -> Result<Document, ServiceError> {
+    let bytes = b.map_err(|e| {
         if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
             ServiceError::exhausted("body", "the request body is larger than the server accepts")
         } else {
             ServiceError::invalid("body", e.body_text())
         }
-    })
+    })?;
+    let declared = headers
+        .get(header::CONTENT_TYPE)
+        .map(|v| String::from_utf8_lossy(v.as_bytes()).into_owned());
+    let essence = declared.as_deref().map(|t| {
+        t.split(';')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .to_ascii_lowercase()
+    });
+    let format = match essence.as_deref() {
+        None | Some("application/json") => crate::api::Format::Json,
+        Some("application/toml") => crate::api::Format::Toml,
+        Some(_) => {
+            return Err(ServiceError::UnsupportedMediaType(
+                declared.unwrap_or_default(),
+            ));
+        }
+    };
+    let text = String::from_utf8(bytes.to_vec())
+        .map_err(|_| ServiceError::invalid("body", "is not UTF-8"))?;
+    Ok(Document { text, format })
 }
 
 /// A query string, its errors as problem+json.

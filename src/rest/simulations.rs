@@ -10,7 +10,6 @@ use serde::Deserialize;
 use utoipa::IntoParams;
 
 use super::{body, query};
-use crate::api::Format;
 use crate::api::scenario::{ScenarioConfig, SimulationReport, scenario_spec};
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
@@ -29,19 +28,16 @@ pub struct SimulationQuery {
 
 /// Runs a scenario (the JSON form of a scenario file; `robot` is a stored robot id) and
 /// returns the report of `flexstate simulate --json`.
-#[utoipa::path(post, path = "/api/v1/simulations", params(SimulationQuery), request_body = crate::api::scenario::ScenarioConfig,
+#[utoipa::path(post, path = "/api/v1/simulations", params(SimulationQuery), request_body(description = "A scenario, as JSON or as the TOML files the CLI reads (`robot`: a stored robot id)", content((crate::api::scenario::ScenarioConfig = "application/json"), (crate::api::scenario::ScenarioConfig = "application/toml"))),
     responses((status = 200, description = "The simulation report (`flexstate simulate --json`)", body = crate::api::scenario::SimulationReport), (status = 404, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
 pub async fn simulate(
     State(s): State<AppState>,
     q: Result<Query<SimulationQuery>, QueryRejection>,
+    headers: axum::http::HeaderMap,
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Json<serde_json::Value>, ServiceError> {
     let q = query(q)?;
-    let b = body(b)?;
-    let text =
-        std::str::from_utf8(&b).map_err(|_| ServiceError::invalid("body", "is not UTF-8"))?;
-    let c: ScenarioConfig =
-        crate::api::parse_document(text, Format::Json).map_err(|e| ServiceError::config("", e))?;
+    let c: ScenarioConfig = body(&headers, b)?.parse()?;
     let (_, robot) = s.robot(&c.robot, q.robot_revision).await?;
     let spec = scenario_spec(&c, &robot).map_err(|e| ServiceError::config("", e))?;
     let samples = spec.motion.duration_s() * spec.sample_rate_hz;
