@@ -91,14 +91,18 @@ fn robot_json() -> String {
     serde_json::to_string(&v).unwrap()
 }
 
-async fn post(s: &Server, path: &str, body: &str) -> (u16, Value) {
-    let r = reqwest::Client::new()
+async fn post_as(s: &Server, path: &str, content_type: &str, body: &str) -> reqwest::Response {
+    reqwest::Client::new()
         .post(s.url(path))
-        .header("content-type", "application/json")
+        .header("content-type", content_type)
         .body(body.to_owned())
         .send()
         .await
-        .unwrap();
+        .unwrap()
+}
+
+async fn post(s: &Server, path: &str, body: &str) -> (u16, Value) {
+    let r = post_as(s, path, "application/json", body).await;
     let status = r.status().as_u16();
     (status, r.json().await.unwrap_or(Value::Null))
 }
@@ -721,23 +725,23 @@ async fn rest_configs_are_revisions_guarded_by_etags() {
     assert_eq!(r1["latest_revision"], 4);
     // The robot's TOML file, as the CLI reads it, is the same robot; other formats are a
     // 415.
-    let as_toml = c
-        .post(s.url("/api/v1/robots?id=arm-toml"))
-        .header("content-type", "application/toml; charset=utf-8")
-        .body(DEMO_ROBOT_TOML)
-        .send()
-        .await
-        .unwrap();
+    let as_toml = post_as(
+        &s,
+        "/api/v1/robots?id=arm-toml",
+        "application/toml; charset=utf-8",
+        DEMO_ROBOT_TOML,
+    )
+    .await;
     assert_eq!(as_toml.status().as_u16(), 201);
     let from_toml: Value = as_toml.json().await.unwrap();
     assert_eq!(from_toml["config"], r1["config"]);
-    let xml = c
-        .post(s.url("/api/v1/robots?id=arm-xml"))
-        .header("content-type", "application/xml")
-        .body("<robot/>")
-        .send()
-        .await
-        .unwrap();
+    let xml = post_as(
+        &s,
+        "/api/v1/robots?id=arm-xml",
+        "application/xml",
+        "<robot/>",
+    )
+    .await;
     assert_eq!(xml.status().as_u16(), 415);
     assert_eq!(xml.headers()["content-type"], "application/problem+json");
     // The model view takes the core's sample rates, [1, 1e6] Hz, and names the field.

@@ -244,7 +244,7 @@ pub(crate) fn body(
             ));
         }
     };
-    let text = String::from_utf8(bytes.to_vec())
+    let text = String::from_utf8(Vec::from(bytes))
         .map_err(|_| ServiceError::invalid("body", "is not UTF-8"))?;
     Ok(Document { text, format })
 }

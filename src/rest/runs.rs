@@ -42,8 +42,8 @@ pub struct RunsQuery {
     #[param(minimum = 1, maximum = 500)]
     pub limit: Option<u32>,
     /// Runs to skip.
-    #[param(maximum = 2147483647)]
-    pub offset: Option<u32>,
+    #[param(maximum = 9223372036854775807_u64)]
+    pub offset: Option<u64>,
 }
 
 /// A page of runs.
@@ -156,6 +156,18 @@ pub struct CompareQuery {
     pub b: String,
 }
 
+/// Refuses a count or seq the store cannot hold: it binds them as signed 64-bit (what
+/// `/openapi.json` documents as their maximum).
+fn storable(field: &str, v: Option<u64>) -> Result<(), ServiceError> {
+    match v {
+        Some(v) if v > i64::MAX as u64 => Err(ServiceError::invalid(
+            field,
+            format!("{v}: at most {} (stored as signed 64-bit)", i64::MAX),
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// The seqs `from..=to` a range query selects (`from > to`: none) and its decimation.
 async fn range(
     s: &AppState,
@@ -167,12 +179,7 @@ async fn range(
         ("to_seq", q.to_seq),
         ("every", q.every),
     ] {
-        if v.is_some_and(|v| v > i64::MAX as u64) {
-            return Err(ServiceError::invalid(
-                field,
-                format!("at most {} (seqs are stored as signed 64-bit)", i64::MAX),
-            ));
-        }
+        storable(field, v)?;
     }
     let every = q.every.unwrap_or(1);
     if every == 0 {
@@ -245,13 +252,7 @@ pub async fn list_runs(
             format!("{limit}: allowed 1–500"),
         ));
     }
-    let offset = q.offset.unwrap_or(0);
-    if offset > i32::MAX as u32 {
-        return Err(ServiceError::invalid(
-            "offset",
-            format!("{offset}: at most {}", i32::MAX),
-        ));
-    }
+    storable("offset", q.offset)?;
     if let Some(st) = &q.status
         && !["open", "finished", "interrupted"].contains(&st.as_str())
     {
@@ -269,7 +270,7 @@ pub async fn list_runs(
             from_ms: q.from_ms,
             to_ms: q.to_ms,
             limit,
-            offset: u64::from(offset),
+            offset: q.offset.unwrap_or(0),
         })
         .await?;
     Ok(Json(RunPage { items }))

@@ -707,7 +707,7 @@ mod tests {
                 return (accepted, true);
             }
             for s in &b.samples {
-                if last.is_none_or(|l| s.seq > l) && accepted.last().is_none_or(|a| s.seq > a.0) {
+                if accepted.last().is_none_or(|a| s.seq > a.0) {
                     accepted.push((s.seq, fi));
                 }
             }
