@@ -562,6 +562,49 @@ async fn bad_frames_get_the_documented_status_and_keep_earlier_data() {
     let r = exchange(&s, far).await;
     assert_eq!(field_of(&r.error.unwrap()), "samples.first_seq");
 
+    // A resend with other values is refused, naming the sample; the first copy stays.
+    let mut altered = good(1);
+    if let Some(In::Samples(b)) = &mut altered.frame {
+        b.samples[7].accelerations_m_s2[2] += 0.5;
+    }
+    let r = exchange(
+        &s,
+        vec![start_frame(layout.clone()), good(0), good(1), altered],
+    )
+    .await;
+    let e = r.error.expect("an error");
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert_eq!(field_of(&e), "samples.samples[7]");
+    assert_eq!(
+        r.acks.last(),
+        Some(&199),
+        "the first copies are acknowledged"
+    );
+    let (_, stored) = get(
+        &s,
+        &format!("/api/v1/runs/{}/samples?from_seq=107&to_seq=107", r.run_id),
+    )
+    .await;
+    let Some(In::Samples(b)) = &good(1).frame else {
+        unreachable!()
+    };
+    assert_eq!(
+        stored["samples"][0]["accelerations_m_s2"][2], b.samples[7].accelerations_m_s2[2],
+        "{stored}"
+    );
+    // A skipped seq arriving late is refused too: a gap is flagged, never filled in.
+    let r = exchange(
+        &s,
+        vec![
+            start_frame(layout.clone()),
+            samples_frame(0, vec![sample_at(0, vec![0.0; 3])]),
+            samples_frame(2, vec![sample_at(2, vec![0.0; 3])]),
+            samples_frame(1, vec![sample_at(1, vec![0.0; 3])]),
+        ],
+    )
+    .await;
+    assert_eq!(field_of(&r.error.unwrap()), "samples.samples[0].seq");
+
     // A second Start on an open run.
     let r = exchange(
         &s,

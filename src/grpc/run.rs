@@ -20,7 +20,7 @@ use super::proto::client_frame::Frame as In;
 use super::proto::server_frame::Frame as Out;
 use crate::error::ServiceError;
 use crate::service::finalize::{analyse_stored, tip_sensor};
-use crate::service::session::{Inbound, Session, SessionSettings};
+use crate::service::session::{self, Inbound, Session, SessionSettings};
 use crate::service::{ActiveRun, AppState};
 use crate::store::writer::Durable;
 use crate::store::{NewRun, RunRow};
@@ -322,7 +322,8 @@ fn new_session(
         coalesce_limit: state.limits.coalesce_limit,
         drop_limit: state.limits.drop_limit,
         warmup_samples: (bank.weight_time_constant_s.unwrap_or(1.0) * fs) as u64,
-        resend_window: ((fs * 10.0) as u64).max(1000),
+        // 10 s of samples.
+        resend_window: ((fs * 10.0) as u64).clamp(1000, session::MAX_RESEND_WINDOW),
     };
     Session::new(
         settings,

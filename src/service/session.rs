@@ -30,6 +30,9 @@ const FINAL_SEND: std::time::Duration = std::time::Duration::from_secs(2);
 /// Most samples in one `Samples` frame.
 pub const MAX_BATCH_SAMPLES: usize = 10_000;
 
+/// Most samples a resend may reach back (1 MiB of resend log per run).
+pub const MAX_RESEND_WINDOW: u64 = 65_536;
+
 /// What the reader task hands the run thread.
 #[derive(Debug)]
 pub enum Inbound {
@@ -62,8 +65,9 @@ pub struct SessionSettings {
     pub drop_limit: u64,
     /// Samples before the weights mean anything (one score time constant).
     pub warmup_samples: u64,
-    /// A sample at most this many seqs behind the last accepted one is a resent
-    /// duplicate; farther back the frame is refused (seq going backwards).
+    /// A sample at most this many seqs behind the last accepted one is a resend, checked
+    /// against the copy accepted first; farther back the frame is refused (seq going
+    /// backwards). The session keeps 16 bytes per seq of it.
     pub resend_window: u64,
 }
 
@@ -95,6 +99,7 @@ pub struct Session {
     chunk_events: Vec<EventRow>,
     duplicates: u64,
     time_gaps: u64,
+    resent: ResendLog,
     // Estimates not sent yet.
     pending: Vec<proto::Estimate>,
     /// Most estimates in one outbound frame (about 1 MiB: a client's default decode limit
@@ -149,6 +154,7 @@ impl Session {
             chunk_events: Vec::new(),
             duplicates: 0,
             time_gaps: 0,
+            resent: ResendLog::new(s.resend_window),
             pending: Vec::new(),
             dropped_in_a_row: 0,
             step_ns: 0,
@@ -181,6 +187,15 @@ impl Session {
     pub fn replay(&mut self, samples: &[SampleRecord]) -> Result<(), ServiceError> {
         for r in samples {
             self.step(r.drive_position_m, &r.accelerations_m_s2)?;
+            self.resent.record(
+                r.seq,
+                sample_digest(
+                    r.t_ns,
+                    r.drive_position_m,
+                    r.setpoint_m,
+                    &r.accelerations_m_s2,
+                ),
+            );
             self.last_seq = Some(r.seq);
             self.last_t_ns = Some(r.t_ns);
         }
@@ -325,6 +340,41 @@ impl Session {
                 self.metrics.reject("not_finite");
                 return Err(ServiceError::invalid(f("setpoint_m"), "must be finite"));
             }
+            // A resend must repeat what was accepted (the window check above keeps it in
+            // the log's reach).
+            if let Some(l) = self.last_seq
+                && s.seq <= l
+            {
+                let digest = sample_digest(
+                    s.t_ns,
+                    s.drive_position_m,
+                    s.setpoint_m,
+                    &s.accelerations_m_s2,
+                );
+                match self.resent.get(s.seq) {
+                    Some(d) if d == digest => {}
+                    Some(_) => {
+                        self.metrics.reject("resend_differs");
+                        return Err(ServiceError::invalid(
+                            format!("samples.samples[{i}]"),
+                            format!(
+                                "seq {} was accepted before with other values; a resend must repeat the sample exactly (t_ns, drive_position_m, setpoint_m, accelerations_m_s2)",
+                                s.seq
+                            ),
+                        ));
+                    }
+                    None => {
+                        self.metrics.reject("seq_out_of_order");
+                        return Err(ServiceError::invalid(
+                            f("seq"),
+                            format!(
+                                "{} is behind the last accepted seq {l} but was never received: samples must arrive in seq order (missing seqs are flagged, not filled in later)",
+                                s.seq
+                            ),
+                        ));
+                    }
+                }
+            }
         }
         Ok(())
     }
@@ -338,7 +388,8 @@ impl Session {
             if let Some(l) = self.last_seq
                 && smp.seq <= l
             {
-                // A resent sample (after a reconnect): already have it.
+                // A resent sample (after a reconnect), the same as the copy stored
+                // (`validate`).
                 self.duplicates += 1;
                 self.metrics.duplicates.inc();
                 continue;
@@ -413,6 +464,15 @@ impl Session {
             );
             codec::put_estimate(&mut self.chunk_estimates, &head, self.est.state.as_slice());
             self.chunk_count += 1;
+            self.resent.record(
+                smp.seq,
+                sample_digest(
+                    smp.t_ns,
+                    smp.drive_position_m,
+                    smp.setpoint_m,
+                    &smp.accelerations_m_s2,
+                ),
+            );
             self.last_seq = Some(smp.seq);
             self.last_t_ns = Some(smp.t_ns);
             if smp.seq.is_multiple_of(self.s.reply_every) {
@@ -601,6 +661,49 @@ impl Session {
     }
 }
 
+/// The samples accepted within the resend window, by seq, so that a resent sample is
+/// recognised as the one stored (an idempotent duplicate) or refused: changed values, or a
+/// seq that was skipped and arrives late. A ring of (seq, digest) slots, allocated once.
+struct ResendLog {
+    slots: Vec<(u64, u64)>,
+}
+
+impl ResendLog {
+    fn new(window: u64) -> Self {
+        Self {
+            slots: vec![(u64::MAX, 0); usize::try_from(window.max(1)).unwrap_or(usize::MAX)],
+        }
+    }
+
+    fn slot(&self, seq: u64) -> usize {
+        (seq % self.slots.len() as u64) as usize
+    }
+
+    fn record(&mut self, seq: u64, digest: u64) {
+        let i = self.slot(seq);
+        self.slots[i] = (seq, digest);
+    }
+
+    /// The digest of the accepted sample `seq`, if it is still in the window.
+    fn get(&self, seq: u64) -> Option<u64> {
+        let (s, d) = self.slots[self.slot(seq)];
+        (s == seq).then_some(d)
+    }
+}
+
+/// A digest of a sample's values, bit for bit (a stored sample decodes to the same bits).
+fn sample_digest(t_ns: i64, drive_m: f64, setpoint_m: Option<f64>, acc: &[f64]) -> u64 {
+    use std::hash::Hasher;
+    let mut h = std::hash::DefaultHasher::new();
+    h.write_i64(t_ns);
+    h.write_u64(drive_m.to_bits());
+    h.write_u64(setpoint_m.map_or(u64::MAX, f64::to_bits));
+    for a in acc {
+        h.write_u64(a.to_bits());
+    }
+    h.finish()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -613,7 +716,8 @@ mod tests {
     const WINDOW: u64 = 6;
 
     /// One generated frame: where it starts relative to the end of the previous one, its
-    /// length, and what is wrong with it (`fault` ≥ 4: nothing).
+    /// length, what is wrong with it (`fault` ≥ 5: nothing), and whether the client's clock
+    /// jumped back before it (so resent samples carry new times).
     #[derive(Debug, Clone)]
     struct Frame {
         start_step: i64,
@@ -637,39 +741,32 @@ mod tests {
             })
     }
 
-    fn acceleration(seq: u64, k: usize, frame: usize) -> f64 {
-        (seq as f64 * 0.37 + k as f64).sin() * 0.1 + frame as f64 * 1e-3
+    fn acceleration(seq: u64, k: usize) -> f64 {
+        (seq as f64 * 0.37 + k as f64).sin() * 0.1
     }
 
     /// The frames as the client sends them: consecutive seqs from `first_seq`, values that
-    /// differ between frames (so a resend that replaced stored data would show), and the
-    /// fault injected into the last sample.
+    /// are the same whenever a seq is sent again (a faithful resend) unless the clock jumped
+    /// in between or the frame's fault changes them, and the fault injected into the last
+    /// sample.
     fn build(frames: &[Frame], sensors: usize) -> Vec<proto::Samples> {
         let mut next = 0i64;
-        let mut t_ns = 0i64;
+        let mut clock_ns = 0i64;
         frames
             .iter()
-            .enumerate()
-            .map(|(fi, f)| {
+            .map(|f| {
                 let first = (next + f.start_step).max(0) as u64;
                 next = first as i64 + f.len as i64;
-                let mut samples: Vec<proto::Sample> = (0..f.len as u64)
-                    .map(|i| {
-                        let seq = first + i;
-                        t_ns += if f.clock_jump && i == 0 {
-                            -5_000_000
-                        } else {
-                            1_000_000
-                        };
-                        proto::Sample {
-                            seq,
-                            t_ns,
-                            drive_position_m: seq as f64 * 1e-4,
-                            accelerations_m_s2: (0..sensors)
-                                .map(|k| acceleration(seq, k, fi))
-                                .collect(),
-                            setpoint_m: seq.is_multiple_of(2).then_some(seq as f64 * 1e-4),
-                        }
+                if f.clock_jump {
+                    clock_ns -= 5_000_000;
+                }
+                let mut samples: Vec<proto::Sample> = (first..first + f.len as u64)
+                    .map(|seq| proto::Sample {
+                        seq,
+                        t_ns: clock_ns + seq as i64 * 1_000_000,
+                        drive_position_m: seq as f64 * 1e-4,
+                        accelerations_m_s2: (0..sensors).map(|k| acceleration(seq, k)).collect(),
+                        setpoint_m: seq.is_multiple_of(2).then_some(seq as f64 * 1e-4),
                     })
                     .collect();
                 let last = samples.last_mut().expect("len ≥ 1");
@@ -678,6 +775,8 @@ mod tests {
                     1 => last.accelerations_m_s2.push(0.0),
                     2 => last.drive_position_m = f64::INFINITY,
                     3 => last.seq += 1,
+                    // Refused only where it changes a resent sample.
+                    4 => last.accelerations_m_s2[0] += 1e-3,
                     _ => {}
                 }
                 proto::Samples {
@@ -689,26 +788,28 @@ mod tests {
     }
 
     /// The contract: a frame is refused whole when a value is not finite, the sensor count
-    /// or the seq run is wrong, or it starts `WINDOW` or more behind the last accepted seq;
-    /// the refusal ends the run. Otherwise its new seqs are accepted and its resent ones
-    /// ignored. Returns the accepted (seq, frame index) and whether a frame was refused.
-    fn expected(frames: &[proto::Samples], sensors: usize) -> (Vec<(u64, usize)>, bool) {
-        let mut accepted: Vec<(u64, usize)> = Vec::new();
-        for (fi, b) in frames.iter().enumerate() {
-            let last = accepted.last().map(|a| a.0);
+    /// or the seq run is wrong, it starts `WINDOW` or more behind the last accepted seq, or
+    /// it resends a seq that was never accepted (skipped) or with other values; the refusal
+    /// ends the run. Otherwise its new seqs are accepted and its resent ones ignored.
+    /// Returns the accepted samples and whether a frame was refused.
+    fn expected(frames: &[proto::Samples], sensors: usize) -> (Vec<proto::Sample>, bool) {
+        let mut accepted: Vec<proto::Sample> = Vec::new();
+        for b in frames {
+            let last = accepted.last().map(|a| a.seq);
             let far_back = last.is_some_and(|l| b.first_seq <= l && l - b.first_seq >= WINDOW);
             let bad = b.samples.iter().enumerate().any(|(i, s)| {
                 s.seq != b.first_seq + i as u64
                     || s.accelerations_m_s2.len() != sensors
                     || !s.drive_position_m.is_finite()
                     || s.accelerations_m_s2.iter().any(|a| !a.is_finite())
+                    || last.is_some_and(|l| s.seq <= l && !accepted.iter().any(|a| a == s))
             });
             if far_back || bad {
                 return (accepted, true);
             }
             for s in &b.samples {
-                if accepted.last().is_none_or(|a| s.seq > a.0) {
-                    accepted.push((s.seq, fi));
+                if accepted.last().is_none_or(|a| s.seq > a.seq) {
+                    accepted.push(s.clone());
                 }
             }
         }
@@ -788,11 +889,11 @@ mod tests {
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(64))]
 
-        /// Any stream of frames (resends, gaps, far-backwards starts, clock jumps, NaN and
-        /// infinite values, wrong sensor counts, broken seq runs): the session never panics,
-        /// stores exactly the samples the contract accepts (the first copy of each seq, in
-        /// order, each with its estimate), and ends a refused stream with INVALID_ARGUMENT
-        /// naming a sample field, keeping everything before it.
+        /// Any stream of frames (faithful and altered resends, gaps and late samples,
+        /// far-backwards starts, clock jumps, NaN and infinite values, wrong sensor counts,
+        /// broken seq runs): the session never panics, stores exactly the samples the
+        /// contract accepts (in order, each with its estimate), and ends a refused stream
+        /// with INVALID_ARGUMENT naming a sample field, keeping everything before it.
         #[test]
         fn a_session_stores_exactly_what_it_accepts(frames in proptest::collection::vec(frame(), 1..24)) {
             static CASE: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
@@ -803,7 +904,7 @@ mod tests {
             let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
             let (end, samples, estimates) = rt.block_on(stream(bank, ids, sent, case));
 
-            prop_assert_eq!(end.last_seq, accepted.last().map(|a| a.0));
+            prop_assert_eq!(end.last_seq, accepted.last().map(|a| a.seq));
             match (&end.error, refused) {
                 (None, false) => {}
                 (Some(ServiceError::InvalidArgument { field, .. }), true) => {
@@ -812,12 +913,14 @@ mod tests {
                 (e, r) => prop_assert!(false, "error {:?}, refusal expected: {}", e, r),
             }
             let seqs: Vec<u64> = samples.iter().map(|s| s.seq).collect();
-            let want: Vec<u64> = accepted.iter().map(|a| a.0).collect();
+            let want: Vec<u64> = accepted.iter().map(|a| a.seq).collect();
             prop_assert_eq!(&seqs, &want);
-            for (s, &(seq, fi)) in samples.iter().zip(&accepted) {
-                for (k, a) in s.accelerations_m_s2.iter().enumerate() {
-                    prop_assert_eq!(*a, acceleration(seq, k, fi), "seq {} sensor {}", seq, k);
-                }
+            for (s, a) in samples.iter().zip(&accepted) {
+                prop_assert_eq!(
+                    (s.t_ns, s.drive_position_m, s.setpoint_m, &s.accelerations_m_s2),
+                    (a.t_ns, a.drive_position_m, a.setpoint_m, &a.accelerations_m_s2),
+                    "seq {}", a.seq
+                );
             }
             let est_seqs: Vec<u64> = estimates.iter().map(|e| e.head.seq).collect();
             prop_assert_eq!(est_seqs, want);
