@@ -663,6 +663,26 @@ async fn an_interrupted_run_resumes_gap_free() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     assert_eq!(status, "interrupted");
+    // A client claiming an Ack past the stored seqs is refused, and the run stays resumable.
+    let r = exchange(
+        &s,
+        vec![proto::ClientFrame {
+            frame: Some(In::Resume(proto::Resume {
+                run_id: run_id.clone(),
+                last_acked_seq: 1_500,
+            })),
+        }],
+    )
+    .await;
+    let e = r.error.expect("an error");
+    assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+    let subject = e
+        .get_details_precondition_failure()
+        .and_then(|p| p.violations.first().map(|v| v.subject.clone()));
+    assert_eq!(subject.as_deref(), Some("resume.last_acked_seq"), "{e:?}");
+    let (_, durable) = get(&s, &format!("/api/v1/runs/{run_id}")).await;
+    let durable = durable["durable_seq"].as_u64().unwrap();
+    assert!(durable >= 999, "{durable}");
     // Resume: resend from 900 (overlap: duplicates) to the end.
     let mut second = vec![proto::ClientFrame {
         frame: Some(In::Resume(proto::Resume {
@@ -676,6 +696,23 @@ async fn an_interrupted_run_resumes_gap_free() {
     assert!(r.error.is_none(), "{:?}", r.error);
     assert_eq!(r.run_id, run_id);
     assert_eq!(r.summary.unwrap().samples, 2_000);
+    // The client gets an estimate for every seq after its last Ack: from the store for
+    // the samples it resent as duplicates (900 up to the durable seq), then new ones.
+    let got: Vec<u64> = r.estimates.iter().map(|e| e.seq).collect();
+    assert_eq!(got, (900..2_000).collect::<Vec<_>>());
+    let (_, stored) = get(
+        &s,
+        &format!("/api/v1/runs/{run_id}/estimates?from_seq=900&to_seq=900"),
+    )
+    .await;
+    assert_eq!(
+        r.estimates[0].payload_kg,
+        stored["estimates"][0]["payload_kg"].as_f64().unwrap()
+    );
+    assert_eq!(
+        r.estimates[0].state,
+        serde_json::from_value::<Vec<f64>>(stored["estimates"][0]["state"].clone()).unwrap()
+    );
     let (_, smp) = get(&s, &format!("/api/v1/runs/{run_id}/samples")).await;
     let seqs: Vec<u64> = smp["samples"]
         .as_array()

@@ -470,6 +470,20 @@ async fn resume(state: &AppState, r: proto::Resume, tx: &Tx) -> Result<Opened, S
             "is finished; start a new run",
         ));
     }
+    // An Ack never went past the durable seq: a client that says otherwise would resend
+    // from past a gap.
+    if r.last_acked_seq > run.durable_seq.unwrap_or(0) {
+        return Err(ServiceError::precondition(
+            "resume.last_acked_seq",
+            format!(
+                "is {}, but run {} is stored only up to {}; resend from the last Ack this run sent",
+                r.last_acked_seq,
+                run.id,
+                run.durable_seq
+                    .map_or_else(|| "no sample".to_owned(), |d| format!("seq {d}"))
+            ),
+        ));
+    }
     let claim = state.claim(&run.id)?;
     let (_, robot) = state.robot(&run.robot_id, Some(run.robot_revision)).await?;
     let (_, bank) = state.bank(&run.bank_id, Some(run.bank_revision)).await?;
@@ -486,6 +500,20 @@ async fn resume(state: &AppState, r: proto::Resume, tx: &Tx) -> Result<Opened, S
     // resumed run continues exactly where the acknowledged part ended.
     let stored = state.store.samples(&run, 0, u64::MAX).await?;
     let mut session = new_session(state, &run, &bank, built, tx, &durable);
+    // The estimates of what the client resends as duplicates (after its last Ack, within
+    // the resend window) come from the store.
+    if let Some(d) = run.durable_seq {
+        let from = if r.last_acked_seq == 0 {
+            0
+        } else {
+            r.last_acked_seq + 1
+        };
+        let missed = state
+            .store
+            .estimates(&run, from.max(session.resend_floor(d)), d)
+            .await?;
+        session.resend_estimates(&missed);
+    }
     let session = tokio::task::spawn_blocking(move || session.replay(&stored).map(|()| session))
         .await
         .map_err(|e| ServiceError::Internal(e.to_string()))??;

@@ -205,8 +205,11 @@ impl Session {
     /// Runs the session until the reader closes the channel or a frame is refused, then
     /// commits what was accepted.
     pub async fn run(mut self, mut rx: mpsc::Receiver<Inbound>) -> SessionEnd {
-        let mut error = None;
-        'frames: while let Some(first) = rx.recv().await {
+        // Estimates queued by `resend_estimates` go out first.
+        let mut error = self.send_pending().err();
+        'frames: while error.is_none()
+            && let Some(first) = rx.recv().await
+        {
             // Take every frame already queued before replying, so that under load their
             // estimates share one outbound frame.
             let mut next = Some(first);
@@ -435,7 +438,7 @@ impl Session {
             }
             self.gap_pending = false;
             if let Some(k) = self.est.excluded_sensor {
-                flags |= ((k as u32) + 1) << 16;
+                flags |= codec::excluded_sensor_flag(k);
             }
             let (payload, spread) = match self.payload_axis {
                 Some(a) => (self.est.parameters[a], self.est.spread[a]),
@@ -476,7 +479,17 @@ impl Session {
             self.last_seq = Some(smp.seq);
             self.last_t_ns = Some(smp.t_ns);
             if smp.seq.is_multiple_of(self.s.reply_every) {
-                self.pending.push(self.reply(&head));
+                let weights = if self.s.report_weights {
+                    self.est.weights.as_slice()
+                } else {
+                    &[]
+                };
+                self.pending.push(estimate_message(
+                    &head,
+                    self.est.state.as_slice(),
+                    weights,
+                    &self.s.sensor_ids,
+                ));
                 if self.pending.len() >= self.frame_limit {
                     self.send_pending()?;
                 }
@@ -488,35 +501,27 @@ impl Session {
         Ok(())
     }
 
-    fn reply(&self, h: &EstimateHead) -> proto::Estimate {
-        let f = h.flags;
-        proto::Estimate {
-            seq: h.seq,
-            state: self.est.state.as_slice().to_vec(),
-            tip_position_m: h.tip_position_m,
-            tip_velocity_m_s: h.tip_velocity_m_s,
-            payload_kg: h.payload_kg,
-            payload_spread_kg: h.payload_spread_kg,
-            weights: if self.s.report_weights {
-                self.est.weights.as_slice().to_vec()
-            } else {
-                Vec::new()
-            },
-            selected: h.selected,
-            command_m: h.command_m,
-            flags: Some(proto::EstimateFlags {
-                warming_up: f & codec::FLAG_WARMING_UP != 0,
-                low_excitation: f & codec::FLAG_LOW_EXCITATION != 0,
-                at_grid_edge: f & codec::FLAG_AT_GRID_EDGE != 0,
-                excluded_sensor: self
-                    .est
-                    .excluded_sensor
-                    .map(|k| self.s.sensor_ids[k].clone())
-                    .unwrap_or_default(),
-                degraded: f & codec::FLAG_DEGRADED != 0,
-                time_gap: f & codec::FLAG_TIME_GAP != 0,
-            }),
-        }
+    /// The lowest seq a resumed client can resend as a duplicate, the durable seq being
+    /// `durable` (the resend window back from it).
+    pub fn resend_floor(&self, durable: u64) -> u64 {
+        (durable + 1).saturating_sub(self.s.resend_window)
+    }
+
+    /// Queues the stored estimates a resumed client may have missed (those after its last
+    /// Ack up to the durable seq; it resends those samples as duplicates, which get no new
+    /// estimate) to go out first: every `reply_every`-th, at most as many as are kept for
+    /// a slow reader. The store keeps no candidate weights, so these carry none.
+    pub fn resend_estimates(&mut self, stored: &[codec::EstimateRecord]) {
+        let replies: Vec<&codec::EstimateRecord> = stored
+            .iter()
+            .filter(|e| e.head.seq.is_multiple_of(self.s.reply_every))
+            .collect();
+        let skip = replies.len().saturating_sub(self.keep_limit);
+        self.pending.extend(
+            replies[skip..]
+                .iter()
+                .map(|e| estimate_message(&e.head, &e.state, &[], &self.s.sensor_ids)),
+        );
     }
 
     fn send_pending(&mut self) -> Result<(), ServiceError> {
@@ -688,6 +693,37 @@ impl ResendLog {
     fn get(&self, seq: u64) -> Option<u64> {
         let (s, d) = self.slots[self.slot(seq)];
         (s == seq).then_some(d)
+    }
+}
+
+/// The wire form of an estimate: `weights` empty when not reported.
+fn estimate_message(
+    h: &EstimateHead,
+    state: &[f64],
+    weights: &[f64],
+    sensor_ids: &[String],
+) -> proto::Estimate {
+    let f = h.flags;
+    proto::Estimate {
+        seq: h.seq,
+        state: state.to_vec(),
+        tip_position_m: h.tip_position_m,
+        tip_velocity_m_s: h.tip_velocity_m_s,
+        payload_kg: h.payload_kg,
+        payload_spread_kg: h.payload_spread_kg,
+        weights: weights.to_vec(),
+        selected: h.selected,
+        command_m: h.command_m,
+        flags: Some(proto::EstimateFlags {
+            warming_up: f & codec::FLAG_WARMING_UP != 0,
+            low_excitation: f & codec::FLAG_LOW_EXCITATION != 0,
+            at_grid_edge: f & codec::FLAG_AT_GRID_EDGE != 0,
+            excluded_sensor: codec::excluded_sensor(f)
+                .and_then(|k| sensor_ids.get(k).cloned())
+                .unwrap_or_default(),
+            degraded: f & codec::FLAG_DEGRADED != 0,
+            time_gap: f & codec::FLAG_TIME_GAP != 0,
+        }),
     }
 }
 

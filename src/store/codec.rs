@@ -42,6 +42,17 @@ pub const FLAG_DEGRADED: u32 = 8;
 /// A time gap or clock jump before the sample.
 pub const FLAG_TIME_GAP: u32 = 16;
 
+/// The flag bits that name sensor `k` (index in the run's layout, far below 2¹⁶) as
+/// excluded.
+pub fn excluded_sensor_flag(k: usize) -> u32 {
+    ((k as u32) + 1) << 16
+}
+
+/// The excluded sensor's index that `flags` names, if any.
+pub fn excluded_sensor(flags: u32) -> Option<usize> {
+    ((flags >> 16) as usize).checked_sub(1)
+}
+
 /// Bytes per sample record for `p` sensors.
 pub fn sample_stride(p: usize) -> usize {
     32 + 8 * p
@@ -230,12 +241,13 @@ mod tests {
             payload_spread_kg: 0.01,
             command_m: 0.11,
             selected: 3,
-            flags: FLAG_TIME_GAP | (2 << 16),
+            flags: FLAG_TIME_GAP | excluded_sensor_flag(1),
         };
         put_estimate(&mut e, &h, &[1.0, 2.0]);
         let d = decode_estimates(&e, 2).unwrap();
         assert_eq!(d[0].head, h);
-        assert_eq!(d[0].head.flags >> 16, 2);
+        assert_eq!(excluded_sensor(d[0].head.flags), Some(1));
+        assert_eq!(excluded_sensor(FLAG_DEGRADED), None);
         assert_eq!(d[0].state, vec![1.0, 2.0]);
     }
 }
