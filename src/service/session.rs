@@ -14,6 +14,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use flexstate_core::estimate::bank::{Bank, BankEstimate};
+use flexstate_core::estimate::moving::Recentring;
 use tokio::sync::{mpsc, watch};
 
 use super::workers::{Load, SESSION_OVERHEAD_NS};
@@ -90,6 +91,7 @@ pub struct Session {
     last_seq: Option<u64>,
     last_t_ns: Option<i64>,
     stepped: u64,
+    recentring: Recentring,
     gap_pending: bool,
     // Chunk being filled.
     chunk_first: u64,
@@ -146,6 +148,7 @@ impl Session {
             last_seq: None,
             last_t_ns: None,
             stepped: 0,
+            recentring: Recentring::new(s.sample_rate_hz),
             gap_pending: false,
             chunk_first: 0,
             chunk_count: 0,
@@ -261,14 +264,12 @@ impl Session {
             .step(u, y, &mut self.est)
             .map_err(|e| ServiceError::invalid("samples", e.to_string()))?;
         self.stepped += 1;
-        if self.est.regrid_suggested {
-            // A moving bank: rebuild the grid around the estimate (blocks this run's
-            // thread only, for the time of one bank build).
-            self.bank = self
-                .bank
-                .recentred(&self.est)
-                .map_err(|e| ServiceError::Internal(format!("re-centring the bank: {e}")))?;
-        }
+        // A moving bank: the re-centred grid is built on a thread of its own and takes over
+        // a fixed number of samples later, so the worker's other runs never wait for the
+        // build and a replay (resume) re-centres at the same samples.
+        self.recentring
+            .after_step(&mut self.bank, &self.est)
+            .map_err(|e| ServiceError::Internal(format!("re-centring the bank: {e}")))?;
         Ok(())
     }
 

@@ -18,7 +18,8 @@
 //! are at the noise floor (J_max/J_min close to 1: nothing distinguishes the models, so the
 //! parameter estimate is held — the persistence-of-excitation problem of §6.8.1 reported,
 //! not hidden). A moving bank (`moving_dwell_s`) asks to be re-centred when the best
-//! candidate stays on the edge ([`Bank::recentred`] builds the shifted bank).
+//! candidate stays on the edge ([`Bank::recentred`] builds the shifted bank inline,
+//! [`super::moving::Recentring`] off the sample path).
 //!
 //! With [`Scheduling`], each candidate also carries an output-weighted LQR gain designed on
 //! its own model, every local closed loop checked at build time against |λ| ≤ 1 − 2ε
@@ -1302,11 +1303,17 @@ impl Bank {
     /// The moving bank's step (Lashlee & Maybeck, §2.4.3): a new bank whose grid is centred
     /// on the selected candidate along every axis where it sits on the edge, same count and
     /// spacing (shifted up if a value would not be positive: every bank parameter is a
-    /// positive quantity). Every new candidate starts from the current estimate, the
-    /// selection from the candidate nearest the old one, the parameters held until the
-    /// residuals separate the models again. Builds every model (allocates; call it off the
-    /// sample path, e.g. between moves or on another thread, and swap the result in).
+    /// positive quantity), handed the running estimate ([`Bank::hand_over`]). Builds every
+    /// model inline; [`super::moving::Recentring`] builds it off the sample path instead.
     pub fn recentred(&self, estimate: &BankEstimate) -> Result<Bank, ModelError> {
+        let mut next = self.recentre_plan().build()?;
+        self.hand_over(&mut next, estimate);
+        Ok(next)
+    }
+
+    /// What the re-centred bank is built from (cheap: the shifted grid and what this bank
+    /// was built from); [`RecentrePlan::build`] is the heavy part.
+    pub fn recentre_plan(&self) -> RecentrePlan {
         let mut spec = self.spec.clone();
         let index = &self.grid_index[self.selected];
         for (a, axis) in spec.axes.iter_mut().enumerate() {
@@ -1322,13 +1329,21 @@ impl Bank {
             }
             axis.values = (0..n).map(|k| lo + step * k as f64).collect();
         }
-        let mut next = Self::build(
-            &self.robot,
+        RecentrePlan {
+            robot: self.robot.clone(),
             spec,
-            self.sample_rate_hz,
-            self.last_u,
-            self.pool.clone(),
-        )?;
+            sample_rate_hz: self.sample_rate_hz,
+            u0: self.last_u,
+            pool: self.pool.clone(),
+        }
+    }
+
+    /// Hands this bank's running estimate to `next`, a bank built from its
+    /// [`Bank::recentre_plan`] (same robot, so same state size): every candidate starts
+    /// from `estimate` and the last input, the selection from the candidate nearest this
+    /// bank's, the parameters held until the residuals separate the models again.
+    pub fn hand_over(&self, next: &mut Bank, estimate: &BankEstimate) {
+        next.last_u = self.last_u;
         for i in 0..next.candidates.len() {
             next.observers.reset_model(i, &estimate.state, self.last_u);
         }
@@ -1346,7 +1361,43 @@ impl Bank {
             })
             .unwrap_or(0);
         next.held_parameters.clone_from(&self.held_parameters);
-        Ok(next)
+    }
+}
+
+/// A moving bank's next grid ([`Bank::recentre_plan`]), to be built anywhere (it owns what
+/// it needs) and then handed the running estimate ([`Bank::hand_over`]).
+#[derive(Clone)]
+pub struct RecentrePlan {
+    robot: Robot,
+    spec: BankSpec,
+    sample_rate_hz: f64,
+    u0: f64,
+    pool: Option<Arc<rayon::ThreadPool>>,
+}
+
+impl std::fmt::Debug for RecentrePlan {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RecentrePlan")
+            .field("axes", &self.spec.axes)
+            .finish_non_exhaustive()
+    }
+}
+
+impl RecentrePlan {
+    /// Models the bank will have.
+    pub fn models(&self) -> usize {
+        self.spec.axes.iter().map(|a| a.values.len()).product()
+    }
+
+    /// Builds every model of the re-centred bank (allocates: off the sample path).
+    pub fn build(self) -> Result<Bank, ModelError> {
+        Bank::build(
+            &self.robot,
+            self.spec,
+            self.sample_rate_hz,
+            self.u0,
+            self.pool,
+        )
     }
 }
 

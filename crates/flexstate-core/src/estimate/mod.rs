@@ -15,7 +15,8 @@
 //!
 //! - [`bank`]: the multiple-model adaptive estimator (output-residual, Bayesian and
 //!   state-difference sub-estimators, switching and weighted averaging, gain scheduling,
-//!   moving grid), on [`packed`], the vectorised kernel, with [`fault`] for sensor faults.
+//!   moving grid), on [`packed`], the vectorised kernel, with [`fault`] for sensor faults and
+//!   [`moving`] to re-centre a moving grid off the sample path.
 //!
 //! All observers implement [`StateObserver`].
 
@@ -24,6 +25,7 @@ pub mod design;
 pub mod ekf;
 pub mod fault;
 pub mod kalman;
+pub mod moving;
 pub mod observer;
 pub mod packed;
 

@@ -21,6 +21,7 @@ use nalgebra::DVector;
 use super::plant::{Plant, SensorNoise};
 use crate::control::{ControlError, Cycle, InputShaper, Lqr, OutputPenalty, settle_time};
 use crate::estimate::bank::{Bank, BankEstimate, BankSpec};
+use crate::estimate::moving::Recentring;
 use crate::estimate::{
     EkfNoise, KalmanDesign, LinearObserver, NoiseModel, ObserverError, ObserverForm, PayloadEkf,
     StateObserver, Switching, pole_placement_gain, sliding_mode_gain,
@@ -311,8 +312,8 @@ enum Filter {
     Linear(Box<LinearObserver>, DVector<f64>),
     /// The payload EKF.
     Ekf(Box<PayloadEkf>),
-    /// A multiple-model bank and its latest estimate.
-    Bank(Box<Bank>, Box<BankEstimate>),
+    /// A multiple-model bank, its latest estimate, and its re-centring (a moving bank).
+    Bank(Box<Bank>, Box<BankEstimate>, Recentring),
 }
 
 struct Estimator {
@@ -330,14 +331,11 @@ impl Estimator {
         match &mut self.filter {
             Filter::Linear(o, _) => StateObserver::step(o.as_mut(), u, y),
             Filter::Ekf(e) => e.step(u, y),
-            Filter::Bank(b, est) => {
+            Filter::Bank(b, est, recentring) => {
                 b.step(u, y, est)?;
-                // The moving bank, inline here (a service would rebuild off the sample
-                // path); a grid whose models cannot be built is not taken.
-                if est.regrid_suggested
-                    && let Ok(next) = b.recentred(est)
-                {
-                    **b = next;
+                // The moving bank, built off the sample path as the service does; a grid
+                // whose models cannot be built is not taken.
+                if let Ok(true) = recentring.after_step(b, est) {
                     self.regrids += 1;
                 }
                 Ok(())
@@ -351,7 +349,7 @@ impl Estimator {
         match &self.filter {
             Filter::Linear(o, row) => row.dot(o.state()),
             Filter::Ekf(e) => e.tip_position_m(),
-            Filter::Bank(_, est) => est.tip_position_m,
+            Filter::Bank(_, est, _) => est.tip_position_m,
         }
     }
 
@@ -362,7 +360,7 @@ impl Estimator {
     fn parameters(&self) -> Vec<(&'static str, f64)> {
         match &self.filter {
             Filter::Ekf(e) => vec![("tip_mass_kg", e.payload_kg())],
-            Filter::Bank(b, est) => b
+            Filter::Bank(b, est, _) => b
                 .axes()
                 .iter()
                 .zip(&est.parameters)
@@ -375,7 +373,7 @@ impl Estimator {
     fn payload_kg(&self) -> Option<f64> {
         match &self.filter {
             Filter::Ekf(e) => Some(e.payload_kg()),
-            Filter::Bank(b, est) => b.payload_axis().map(|a| est.parameters[a]),
+            Filter::Bank(b, est, _) => b.payload_axis().map(|a| est.parameters[a]),
             Filter::Linear(..) => None,
         }
     }
@@ -457,7 +455,11 @@ fn build_estimator(
             let est = bank.new_estimate();
             return Ok((
                 Estimator {
-                    filter: Filter::Bank(Box::new(bank), Box::new(est)),
+                    filter: Filter::Bank(
+                        Box::new(bank),
+                        Box::new(est),
+                        Recentring::new(run.sample_rate_hz),
+                    ),
                     regrids: 0,
                     rejected: 0,
                     sum2: 0.0,
@@ -611,7 +613,7 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
         ));
     }
     if let Controller::ScheduledLqr { estimator } = &spec.controller {
-        let ok = matches!(estimators.get(*estimator).map(|e| &e.filter), Some(Filter::Bank(b, _)) if b.closed_loop_radius().is_some());
+        let ok = matches!(estimators.get(*estimator).map(|e| &e.filter), Some(Filter::Bank(b, _, _)) if b.closed_loop_radius().is_some());
         if !ok {
             return Err(invalid(
                 "controller.estimator",
@@ -664,7 +666,7 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
     let (mut integral, mut prev_err) = (0.0, 0.0);
     let scheduled = match &spec.controller {
         Controller::ScheduledLqr { estimator } => match &estimators[*estimator].filter {
-            Filter::Bank(b, _) => b.closed_loop_radius().zip(b.closed_loop_variation()),
+            Filter::Bank(b, _, _) => b.closed_loop_radius().zip(b.closed_loop_variation()),
             _ => None,
         },
         _ => None,
@@ -694,7 +696,7 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
             }
             (Controller::ScheduledLqr { estimator }, _) => match &mut estimators[*estimator].filter
             {
-                Filter::Bank(b, est) => b.command(r, &est.weights).unwrap_or(r),
+                Filter::Bank(b, est, _) => b.command(r, &est.weights).unwrap_or(r),
                 _ => r,
             },
             (Controller::Pid { kp, ki, kd }, _) => {
@@ -762,7 +764,7 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
             final_payload_kg: e.payload_kg(),
             final_parameters: e.parameters(),
             excluded_sensor: match &e.filter {
-                Filter::Bank(_, est) => est.excluded_sensor,
+                Filter::Bank(_, est, _) => est.excluded_sensor,
                 _ => None,
             },
             regrids: e.regrids,

@@ -1,0 +1,257 @@
+//! Re-centring a moving bank off the sample path (Lashlee & Maybeck; thesis §2.4.3, §7.2.3).
+//!
+//! A moving bank asks to be re-centred (`BankEstimate::regrid_suggested`) when its best
+//! candidate has sat on the edge of the grid; building the shifted bank builds every model
+//! again (about 0.2 ms per model on a 2-core VM, `benches/bank.rs`), far more than one
+//! sample. [`Recentring`] takes the plan ([`Bank::recentre_plan`]) when the bank asks,
+//! builds it on a thread of its own while the old bank keeps estimating, and swaps it in
+//! (handing it the running estimate, [`Bank::hand_over`]) a fixed number of samples later,
+//! waiting for the build only if it is late. The swap sample depends on the samples alone,
+//! never on how fast the build ran, so a run replayed through a fresh bank (a resumed
+//! stream) re-centres at the same samples and gives the same estimates.
+//!
+//! Not here: choosing the new grid (the bank's `recentre_plan`), or refining it.
+
+use super::bank::{Bank, BankEstimate, RecentrePlan};
+use crate::model::ModelError;
+
+/// Samples a swap waits at least, s: a build of a small bank is about a millisecond.
+const MIN_DELAY_S: f64 = 0.01;
+/// Budgeted build time per model, s: about twice the measured cost, so a build on a
+/// loaded machine is still done when the swap is due.
+const BUILD_S_PER_MODEL: f64 = 5e-4;
+
+/// A re-centred bank being built.
+#[derive(Debug)]
+struct InFlight {
+    /// Samples still to step on the old bank.
+    due_in: u64,
+    build: Build,
+}
+
+#[derive(Debug)]
+enum Build {
+    Thread(std::thread::JoinHandle<Result<Bank, ModelError>>),
+    /// No thread could be started: built when due.
+    Inline(Box<RecentrePlan>),
+}
+
+/// Drives the re-centring of one moving bank; call [`Recentring::after_step`] after every
+/// step.
+#[derive(Debug)]
+pub struct Recentring {
+    sample_rate_hz: f64,
+    in_flight: Option<InFlight>,
+}
+
+impl Recentring {
+    /// For a bank stepped at `sample_rate_hz`.
+    pub fn new(sample_rate_hz: f64) -> Self {
+        Self {
+            sample_rate_hz,
+            in_flight: None,
+        }
+    }
+
+    /// Samples between the bank asking and the re-centred bank of `models` models taking
+    /// over: the budgeted build time (0.5 ms per model, at least 10 ms), at least one.
+    pub fn delay_samples(&self, models: usize) -> u64 {
+        let s = (BUILD_S_PER_MODEL * models as f64).max(MIN_DELAY_S);
+        ((s * self.sample_rate_hz).ceil() as u64).max(1)
+    }
+
+    /// Whether a re-centred bank is being built.
+    pub fn in_flight(&self) -> bool {
+        self.in_flight.is_some()
+    }
+
+    /// After `bank` stepped to `estimate`: starts building the re-centred bank when the
+    /// estimate asks for one and none is being built, and swaps it in when it is due.
+    /// `Ok(true)` when a re-centred bank took over. A build that failed (`Err`) leaves the
+    /// old bank in place; the next request builds again.
+    pub fn after_step(
+        &mut self,
+        bank: &mut Bank,
+        estimate: &BankEstimate,
+    ) -> Result<bool, ModelError> {
+        match &mut self.in_flight {
+            Some(f) if f.due_in > 1 => {
+                f.due_in -= 1;
+                Ok(false)
+            }
+            Some(_) => {
+                let Some(InFlight { build, .. }) = self.in_flight.take() else {
+                    unreachable!("matched Some above")
+                };
+                let mut next = match build {
+                    Build::Thread(handle) => handle.join().map_err(|_| {
+                        ModelError::inconsistent("bank", "the re-centred bank's build panicked")
+                    })??,
+                    Build::Inline(plan) => plan.build()?,
+                };
+                bank.hand_over(&mut next, estimate);
+                *bank = next;
+                Ok(true)
+            }
+            None if estimate.regrid_suggested => {
+                let plan = bank.recentre_plan();
+                let due_in = self.delay_samples(plan.models());
+                let spare = plan.clone();
+                let build = match std::thread::Builder::new()
+                    .name("bank-recentre".into())
+                    .spawn(move || plan.build())
+                {
+                    Ok(handle) => Build::Thread(handle),
+                    Err(_) => Build::Inline(Box::new(spare)),
+                };
+                self.in_flight = Some(InFlight { due_in, build });
+                Ok(false)
+            }
+            None => Ok(false),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::{Cycle, Leg};
+    use crate::estimate::NoiseModel;
+    use crate::estimate::bank::{Axis, BankSpec, Engine, Parameter, Scoring, Selection};
+    use crate::model::{Robot, presets};
+    use crate::sim::{Plant, SensorNoise};
+
+    fn robot(payload_kg: f64) -> Robot {
+        let mut s = presets::with_accelerometers(
+            presets::flashman_table10(),
+            &presets::TABLE12_ACCELEROMETERS,
+        );
+        s.tip.mass_kg = payload_kg;
+        Robot::new(s).unwrap()
+    }
+
+    /// The Table 11 grid (0.200–0.300 kg), moving after 0.3 s on the edge.
+    fn moving_bank() -> Bank {
+        let spec = BankSpec {
+            axes: vec![Axis {
+                parameter: Parameter::TipMassKg,
+                values: vec![0.2, 0.225, 0.25, 0.275, 0.3],
+            }],
+            high_gain: NoiseModel {
+                input_std: 1e-4,
+                state_variance: 1e-12,
+            },
+            low_gain_noise_factor: 1e4,
+            weight_time_constant_s: 1.0,
+            weight_sharpness: 10.0,
+            selection: Selection::Switching { hysteresis: 0.05 },
+            excitation_threshold: 0.05,
+            scheduling: None,
+            scoring: Scoring::OutputResidual,
+            engine: Engine::Vectorised,
+            fault_detection: None,
+            moving_dwell_s: Some(0.3),
+        };
+        Bank::new(&robot(0.25), spec, 1000.0, 0.0).unwrap()
+    }
+
+    /// The drive and accelerations of a plant carrying 0.381 kg (outside the grid) through
+    /// open-loop moves, with sensor noise.
+    fn samples() -> Vec<(f64, Vec<f64>)> {
+        let truth = robot(0.381);
+        let mut plant = Plant::new(
+            &truth,
+            1000.0,
+            1,
+            SensorNoise {
+                enabled: true,
+                encoder_resolution: None,
+                seed: 3,
+            },
+        )
+        .unwrap();
+        plant.settle_at(0.0).unwrap();
+        let legs = [
+            Leg {
+                target: 0.2,
+                dwell_s: 1.5,
+            },
+            Leg {
+                target: 0.0,
+                dwell_s: 1.5,
+            },
+        ];
+        let cycle = Cycle::new(0.0, &[legs[0], legs[1], legs[0], legs[1]], 2.0, 30.0).unwrap();
+        let sensors = truth.sensors().to_vec();
+        let mut y = Vec::new();
+        (0..(cycle.duration_s() * 1000.0) as usize)
+            .map(|k| {
+                let u = cycle.at(k as f64 / 1000.0).0;
+                plant.measure(&sensors, u, &mut y);
+                plant.step(u);
+                (u, y.clone())
+            })
+            .collect()
+    }
+
+    /// Steps a bank through `data` with re-centring: the samples at which a new bank took
+    /// over, and every estimate.
+    fn run(mut bank: Bank, data: &[(f64, Vec<f64>)]) -> (Vec<usize>, Vec<BankEstimate>) {
+        let mut est = bank.new_estimate();
+        let mut r = Recentring::new(1000.0);
+        let mut swaps = Vec::new();
+        let mut all = Vec::new();
+        for (k, (u, y)) in data.iter().enumerate() {
+            bank.step(*u, y, &mut est).unwrap();
+            if r.after_step(&mut bank, &est).unwrap() {
+                swaps.push(k);
+            }
+            all.push(est.clone());
+        }
+        (swaps, all)
+    }
+
+    #[test]
+    fn a_recentred_bank_takes_over_a_fixed_delay_after_the_request_and_replays_exactly() {
+        let bank = moving_bank();
+        let data = samples();
+        // The first request, found by stepping without re-centring.
+        let mut plain = bank.clone();
+        let mut est = plain.new_estimate();
+        let asked = data
+            .iter()
+            .position(|(u, y)| {
+                plain.step(*u, y, &mut est).unwrap();
+                est.regrid_suggested
+            })
+            .expect("the bank asks to re-centre");
+        let delay = Recentring::new(1000.0).delay_samples(bank.len());
+        assert_eq!(delay, 10, "5 models: the 10 ms floor at 1 kHz");
+        let (swaps, first) = run(bank.clone(), &data);
+        assert_eq!(swaps.first(), Some(&(asked + delay as usize)), "{swaps:?}");
+        assert!(swaps.len() >= 2, "walks out of the grid: {swaps:?}");
+        // Up to the swap the old bank estimates alone, exactly as without re-centring.
+        let mut plain = bank.clone();
+        let mut est = plain.new_estimate();
+        for (k, (u, y)) in data.iter().enumerate().take(asked + delay as usize) {
+            plain.step(*u, y, &mut est).unwrap();
+            assert_eq!(est, first[k], "sample {k}");
+        }
+        // The swap points and estimates depend on the samples only: a second pass (a
+        // resumed run's replay) is identical, bit for bit.
+        let (swaps2, second) = run(bank, &data);
+        assert_eq!(swaps, swaps2);
+        assert_eq!(first, second);
+        // It ends above the original grid, towards the truth.
+        let last = first.last().unwrap().parameters[0];
+        assert!(last > 0.3, "{last}");
+    }
+
+    #[test]
+    fn the_delay_budgets_the_build_by_model_count() {
+        let r = Recentring::new(1000.0);
+        assert_eq!(r.delay_samples(1), 10);
+        assert_eq!(r.delay_samples(1000), 500);
+        assert_eq!(Recentring::new(1.0).delay_samples(5), 1);
+    }
+}
