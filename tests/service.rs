@@ -619,21 +619,21 @@ async fn bad_frames_get_the_documented_status_and_keep_earlier_data() {
     s.stop();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn an_interrupted_run_resumes_gap_free() {
-    let db = temp_db("resume");
-    let s = Server::start(&db, &[]);
-    provision(&s).await;
-    let (frames, layout) = cell_frames(2_000, 100);
-    // First connection: 1000 samples, then the client vanishes (no Finish).
-    let mut first = vec![start_frame(layout.clone())];
-    first.extend(frames[..10].iter().cloned());
+/// Streams `frames` after `start` until seq `until` is acknowledged, then vanishes (no
+/// Finish) and waits for the server to mark the run interrupted; returns the run id.
+async fn stream_then_vanish(
+    s: &Server,
+    start: proto::ClientFrame,
+    frames: &[proto::ClientFrame],
+    until: u64,
+) -> String {
     let mut client = EstimationServiceClient::connect(s.grpc.clone())
         .await
         .unwrap();
-    let (tx, rx) = mpsc::channel(32);
-    for f in first {
-        tx.send(f).await.unwrap();
+    let (tx, rx) = mpsc::channel(frames.len() + 1);
+    tx.send(start).await.unwrap();
+    for f in frames {
+        tx.send(f.clone()).await.unwrap();
     }
     let mut stream = client
         .run(ReceiverStream::new(rx))
@@ -642,7 +642,7 @@ async fn an_interrupted_run_resumes_gap_free() {
         .into_inner();
     let mut run_id = String::new();
     let mut acked = 0;
-    while acked < 999 {
+    while acked < until {
         match stream.message().await.unwrap().unwrap().frame {
             Some(Out::Started(st)) => run_id = st.run_id,
             Some(Out::Ack(a)) => acked = a.durable_up_to_seq,
@@ -652,10 +652,9 @@ async fn an_interrupted_run_resumes_gap_free() {
     drop(tx);
     drop(stream);
     drop(client);
-    // Wait for the server to notice and mark it interrupted.
     let mut status = String::new();
     for _ in 0..100 {
-        let (_, r) = get(&s, &format!("/api/v1/runs/{run_id}")).await;
+        let (_, r) = get(s, &format!("/api/v1/runs/{run_id}")).await;
         status = r["status"].as_str().unwrap_or("").to_owned();
         if status == "interrupted" {
             break;
@@ -663,6 +662,17 @@ async fn an_interrupted_run_resumes_gap_free() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     assert_eq!(status, "interrupted");
+    run_id
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_interrupted_run_resumes_gap_free() {
+    let db = temp_db("resume");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    let (frames, layout) = cell_frames(2_000, 100);
+    // First connection: 1000 samples, then the client vanishes (no Finish).
+    let run_id = stream_then_vanish(&s, start_frame(layout.clone()), &frames[..10], 999).await;
     // A client claiming an Ack past the stored seqs is refused, and the run stays resumable.
     let r = exchange(
         &s,
@@ -748,6 +758,69 @@ async fn an_interrupted_run_resumes_gap_free() {
             "seq {k}: {a} vs {b}"
         );
         assert_eq!(e["payload_kg"], whole[k]["payload_kg"], "seq {k}");
+    }
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_moving_bank_resumes_exactly() {
+    let db = temp_db("resume-moving");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    // A grid below the gripper's 0.36 kg: the bank re-centres while the cell moves.
+    let (st, _) = post(
+        &s,
+        "/api/v1/banks?id=moving",
+        r#"{"candidates": "0.15..0.25:5", "moving_dwell_s": 0.2}"#,
+    )
+    .await;
+    assert_eq!(st, 201);
+    let (frames, layout) = cell_frames(3_000, 100);
+    let start = || {
+        let mut f = start_frame(layout.clone());
+        if let Some(In::Start(x)) = &mut f.frame {
+            x.bank_id = "moving".into();
+        }
+        f
+    };
+    let run_id = stream_then_vanish(&s, start(), &frames[..15], 1_499).await;
+    let mut second = vec![proto::ClientFrame {
+        frame: Some(In::Resume(proto::Resume {
+            run_id: run_id.clone(),
+            last_acked_seq: 1_499,
+        })),
+    }];
+    second.extend(frames[15..].iter().cloned());
+    second.push(finish_frame());
+    let r = exchange(&s, second).await;
+    assert!(r.error.is_none(), "{:?}", r.error);
+    let mut whole = vec![start()];
+    whole.extend(frames);
+    whole.push(finish_frame());
+    let w = exchange(&s, whole).await;
+    assert!(w.error.is_none(), "{:?}", w.error);
+    let (_, est) = get(&s, &format!("/api/v1/runs/{run_id}/estimates")).await;
+    let (_, whole) = get(&s, &format!("/api/v1/runs/{}/estimates", w.run_id)).await;
+    let payload = |v: &Value| -> Vec<f64> {
+        v["estimates"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["payload_kg"].as_f64().unwrap())
+            .collect()
+    };
+    let (resumed, uninterrupted) = (payload(&est), payload(&whole));
+    assert_eq!(resumed.len(), 3_000);
+    // The grid moved before the interruption (a value off the first grid), so the replay
+    // re-centred too, at the same samples: the payloads agree to 1e-12 kg (an output dot
+    // product may round differently by an ulp between two bank instances).
+    assert!(
+        resumed[..1_500].iter().any(|p| *p > 0.25 + 1e-9),
+        "no re-centring before seq 1500: {:?}",
+        &resumed[1_400..1_500]
+    );
+    for (k, (a, b)) in resumed.iter().zip(&uninterrupted).enumerate() {
+        assert!((a - b).abs() <= 1e-12, "seq {k}: {a} vs {b}");
     }
     s.stop();
 }
