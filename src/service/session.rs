@@ -349,14 +349,8 @@ impl Session {
             if let Some(l) = self.last_seq
                 && s.seq <= l
             {
-                let digest = sample_digest(
-                    s.t_ns,
-                    s.drive_position_m,
-                    s.setpoint_m,
-                    &s.accelerations_m_s2,
-                );
                 match self.resent.get(s.seq) {
-                    Some(d) if d == digest => {}
+                    Some(d) if d == wire_digest(s) => {}
                     Some(_) => {
                         self.metrics.reject("resend_differs");
                         return Err(ServiceError::invalid(
@@ -468,15 +462,7 @@ impl Session {
             );
             codec::put_estimate(&mut self.chunk_estimates, &head, self.est.state.as_slice());
             self.chunk_count += 1;
-            self.resent.record(
-                smp.seq,
-                sample_digest(
-                    smp.t_ns,
-                    smp.drive_position_m,
-                    smp.setpoint_m,
-                    &smp.accelerations_m_s2,
-                ),
-            );
+            self.resent.record(smp.seq, wire_digest(smp));
             self.last_seq = Some(smp.seq);
             self.last_t_ns = Some(smp.t_ns);
             if smp.seq.is_multiple_of(self.s.reply_every) {
@@ -505,7 +491,9 @@ impl Session {
     /// The lowest seq a resumed client can resend as a duplicate, the durable seq being
     /// `durable` (the resend window back from it).
     pub fn resend_floor(&self, durable: u64) -> u64 {
-        (durable + 1).saturating_sub(self.s.resend_window)
+        durable
+            .saturating_add(1)
+            .saturating_sub(self.s.resend_window)
     }
 
     /// Queues the stored estimates a resumed client may have missed (those after its last
@@ -726,6 +714,16 @@ fn estimate_message(
             time_gap: f & codec::FLAG_TIME_GAP != 0,
         }),
     }
+}
+
+/// [`sample_digest`] of a sample as received.
+fn wire_digest(s: &proto::Sample) -> u64 {
+    sample_digest(
+        s.t_ns,
+        s.drive_position_m,
+        s.setpoint_m,
+        &s.accelerations_m_s2,
+    )
 }
 
 /// A digest of a sample's values, bit for bit (a stored sample decodes to the same bits).
