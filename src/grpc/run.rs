@@ -20,7 +20,7 @@ use super::proto::client_frame::Frame as In;
 use super::proto::server_frame::Frame as Out;
 use crate::error::ServiceError;
 use crate::service::finalize::{analyse_stored, tip_sensor};
-use crate::service::session::{self, Inbound, Session, SessionSettings};
+use crate::service::session::{self, Inbound, Session, SessionEnd, SessionSettings};
 use crate::service::{ActiveRun, AppState};
 use crate::store::writer::Durable;
 use crate::store::{NewRun, RunRow};
@@ -238,9 +238,14 @@ async fn drive(
         }
     };
     drop(work_tx);
-    let end = end_rx
-        .await
-        .map_err(|_| ServiceError::Internal("the run's session ended without a result".into()))?;
+    // A session that panicked (a bug) ends the run as an error: what it committed stays
+    // acknowledged and the run is marked interrupted, resumable like any other.
+    let end = end_rx.await.unwrap_or_else(|_| SessionEnd {
+        last_seq: None,
+        error: Some(ServiceError::Internal(
+            "the run's session ended without a result".into(),
+        )),
+    });
     let error = outcome.err().or(end.error);
     // Wait until the store has everything the run thread accepted.
     let mut drx = durable.subscribe();
