@@ -144,6 +144,15 @@ fn samples_frame(first: u64, samples: Vec<proto::Sample>) -> proto::ClientFrame 
     }
 }
 
+fn resume_frame(run_id: &str, last_acked_seq: u64) -> proto::ClientFrame {
+    proto::ClientFrame {
+        frame: Some(In::Resume(proto::Resume {
+            run_id: run_id.into(),
+            last_acked_seq,
+        })),
+    }
+}
+
 fn finish_frame() -> proto::ClientFrame {
     proto::ClientFrame {
         frame: Some(In::Finish(proto::Finish {})),
@@ -674,16 +683,7 @@ async fn an_interrupted_run_resumes_gap_free() {
     // First connection: 1000 samples, then the client vanishes (no Finish).
     let run_id = stream_then_vanish(&s, start_frame(layout.clone()), &frames[..10], 999).await;
     // A client claiming an Ack past the stored seqs is refused, and the run stays resumable.
-    let r = exchange(
-        &s,
-        vec![proto::ClientFrame {
-            frame: Some(In::Resume(proto::Resume {
-                run_id: run_id.clone(),
-                last_acked_seq: 1_500,
-            })),
-        }],
-    )
-    .await;
+    let r = exchange(&s, vec![resume_frame(&run_id, 1_500)]).await;
     let e = r.error.expect("an error");
     assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
     let subject = e
@@ -694,12 +694,7 @@ async fn an_interrupted_run_resumes_gap_free() {
     let durable = durable["durable_seq"].as_u64().unwrap();
     assert!(durable >= 999, "{durable}");
     // Resume: resend from 900 (overlap: duplicates) to the end.
-    let mut second = vec![proto::ClientFrame {
-        frame: Some(In::Resume(proto::Resume {
-            run_id: run_id.clone(),
-            last_acked_seq: 899,
-        })),
-    }];
+    let mut second = vec![resume_frame(&run_id, 899)];
     second.extend(frames[9..].iter().cloned());
     second.push(finish_frame());
     let r = exchange(&s, second).await;
@@ -784,12 +779,7 @@ async fn a_moving_bank_resumes_exactly() {
         f
     };
     let run_id = stream_then_vanish(&s, start(), &frames[..15], 1_499).await;
-    let mut second = vec![proto::ClientFrame {
-        frame: Some(In::Resume(proto::Resume {
-            run_id: run_id.clone(),
-            last_acked_seq: 1_499,
-        })),
-    }];
+    let mut second = vec![resume_frame(&run_id, 1_499)];
     second.extend(frames[15..].iter().cloned());
     second.push(finish_frame());
     let r = exchange(&s, second).await;

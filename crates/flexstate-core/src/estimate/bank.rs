@@ -1402,20 +1402,38 @@ impl RecentrePlan {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::control::{Cycle, Leg};
     use crate::model::presets::{self, flashman_table10};
     use crate::sim::{Plant, SensorNoise};
 
-    fn robot_with_three_accelerometers(payload: f64) -> Robot {
+    pub(crate) fn robot_with_three_accelerometers(payload: f64) -> Robot {
         let mut s =
             presets::with_accelerometers(flashman_table10(), &presets::TABLE12_ACCELEROMETERS);
         s.tip.mass_kg = payload;
         Robot::new(s).unwrap()
     }
 
-    fn table11_bank(selection: Selection) -> BankSpec {
+    /// `truth` sampled at 1 kHz, at rest at 0 m, with sensor noise (seeded) if `noise`.
+    pub(crate) fn plant_at_rest(truth: &Robot, noise: bool, seed: u64) -> Plant {
+        let mut plant = Plant::new(
+            truth,
+            1000.0,
+            1,
+            SensorNoise {
+                enabled: noise,
+                encoder_resolution: None,
+                seed,
+            },
+        )
+        .unwrap();
+        plant.settle_at(0.0).unwrap();
+        plant
+    }
+
+    /// The Table 11 bank: 0.200–0.300 kg in five candidates, output-residual scoring.
+    pub(crate) fn table11_bank(selection: Selection) -> BankSpec {
         BankSpec {
             axes: vec![Axis {
                 parameter: Parameter::TipMassKg,
@@ -1451,18 +1469,7 @@ mod tests {
     fn run_641_truth(spec: BankSpec, truth_kg: f64, noise: bool) -> BankEstimate {
         let truth = robot_with_three_accelerometers(truth_kg);
         let model = robot_with_three_accelerometers(0.25);
-        let mut plant = Plant::new(
-            &truth,
-            1000.0,
-            1,
-            SensorNoise {
-                enabled: noise,
-                encoder_resolution: None,
-                seed: 2,
-            },
-        )
-        .unwrap();
-        plant.settle_at(0.0).unwrap();
+        let mut plant = plant_at_rest(&truth, noise, 2);
         let mut bank = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
         let mut est = bank.new_estimate();
         let cycle = Cycle::new(
@@ -1617,18 +1624,7 @@ mod tests {
     fn run_dead_tip(truth_kg: f64, detect: bool, engine: Engine) -> (BankEstimate, f64) {
         let truth = robot_with_three_accelerometers(truth_kg);
         let model = robot_with_three_accelerometers(0.25);
-        let mut plant = Plant::new(
-            &truth,
-            1000.0,
-            1,
-            SensorNoise {
-                enabled: true,
-                encoder_resolution: None,
-                seed: 3,
-            },
-        )
-        .unwrap();
-        plant.settle_at(0.0).unwrap();
+        let mut plant = plant_at_rest(&truth, true, 3);
         let mut spec = table11_bank(Selection::Switching { hysteresis: 0.05 });
         spec.engine = engine;
         spec.fault_detection = detect.then_some(FaultDetection {
@@ -1773,18 +1769,7 @@ mod tests {
         spec.scoring = Scoring::Bayesian {
             log_floor: (1e-6f64).ln(),
         };
-        let mut plant = Plant::new(
-            &truth,
-            1000.0,
-            1,
-            SensorNoise {
-                enabled: true,
-                encoder_resolution: None,
-                seed: 4,
-            },
-        )
-        .unwrap();
-        plant.settle_at(0.0).unwrap();
+        let mut plant = plant_at_rest(&truth, true, 4);
         let mut bank = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
         let mut est = bank.new_estimate();
         let legs = [
@@ -1842,18 +1827,7 @@ mod tests {
     /// Drives a bank with a seeded excitation through a plant with another payload and
     /// returns every estimate.
     fn drive(bank: &mut Bank, truth: &Robot, steps: usize) -> Vec<BankEstimate> {
-        let mut plant = Plant::new(
-            truth,
-            1000.0,
-            1,
-            SensorNoise {
-                enabled: true,
-                encoder_resolution: None,
-                seed: 9,
-            },
-        )
-        .unwrap();
-        plant.settle_at(0.0).unwrap();
+        let mut plant = plant_at_rest(truth, true, 9);
         let sensors = truth.sensors().to_vec();
         let (mut y, mut est, mut all) = (Vec::new(), bank.new_estimate(), Vec::new());
         for k in 0..steps {

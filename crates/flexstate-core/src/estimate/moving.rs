@@ -116,61 +116,23 @@ impl Recentring {
 mod tests {
     use super::*;
     use crate::control::{Cycle, Leg};
-    use crate::estimate::NoiseModel;
-    use crate::estimate::bank::{Axis, BankSpec, Engine, Parameter, Scoring, Selection};
-    use crate::model::{Robot, presets};
-    use crate::sim::{Plant, SensorNoise};
-
-    fn robot(payload_kg: f64) -> Robot {
-        let mut s = presets::with_accelerometers(
-            presets::flashman_table10(),
-            &presets::TABLE12_ACCELEROMETERS,
-        );
-        s.tip.mass_kg = payload_kg;
-        Robot::new(s).unwrap()
-    }
+    use crate::estimate::bank::Selection;
+    use crate::estimate::bank::tests::{
+        plant_at_rest, robot_with_three_accelerometers, table11_bank,
+    };
 
     /// The Table 11 grid (0.200–0.300 kg), moving after 0.3 s on the edge.
     fn moving_bank() -> Bank {
-        let spec = BankSpec {
-            axes: vec![Axis {
-                parameter: Parameter::TipMassKg,
-                values: vec![0.2, 0.225, 0.25, 0.275, 0.3],
-            }],
-            high_gain: NoiseModel {
-                input_std: 1e-4,
-                state_variance: 1e-12,
-            },
-            low_gain_noise_factor: 1e4,
-            weight_time_constant_s: 1.0,
-            weight_sharpness: 10.0,
-            selection: Selection::Switching { hysteresis: 0.05 },
-            excitation_threshold: 0.05,
-            scheduling: None,
-            scoring: Scoring::OutputResidual,
-            engine: Engine::Vectorised,
-            fault_detection: None,
-            moving_dwell_s: Some(0.3),
-        };
-        Bank::new(&robot(0.25), spec, 1000.0, 0.0).unwrap()
+        let mut spec = table11_bank(Selection::Switching { hysteresis: 0.05 });
+        spec.moving_dwell_s = Some(0.3);
+        Bank::new(&robot_with_three_accelerometers(0.25), spec, 1000.0, 0.0).unwrap()
     }
 
     /// The drive and accelerations of a plant carrying 0.381 kg (outside the grid) through
     /// open-loop moves, with sensor noise.
     fn samples() -> Vec<(f64, Vec<f64>)> {
-        let truth = robot(0.381);
-        let mut plant = Plant::new(
-            &truth,
-            1000.0,
-            1,
-            SensorNoise {
-                enabled: true,
-                encoder_resolution: None,
-                seed: 3,
-            },
-        )
-        .unwrap();
-        plant.settle_at(0.0).unwrap();
+        let truth = robot_with_three_accelerometers(0.381);
+        let mut plant = plant_at_rest(&truth, true, 3);
         let legs = [
             Leg {
                 target: 0.2,
