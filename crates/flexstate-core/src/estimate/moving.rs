@@ -15,7 +15,7 @@
 use super::bank::{Bank, BankEstimate, RecentrePlan};
 use crate::model::ModelError;
 
-/// Samples a swap waits at least, s: a build of a small bank is about a millisecond.
+/// Shortest delay before a swap, s: a small bank builds in about a millisecond.
 const MIN_DELAY_S: f64 = 0.01;
 /// Budgeted build time per model, s: about twice the measured cost, so a build on a
 /// loaded machine is still done when the swap is due.
@@ -60,11 +60,6 @@ impl Recentring {
         ((s * self.sample_rate_hz).ceil() as u64).max(1)
     }
 
-    /// Whether a re-centred bank is being built.
-    pub fn in_flight(&self) -> bool {
-        self.in_flight.is_some()
-    }
-
     /// After `bank` stepped to `estimate`: starts building the re-centred bank when the
     /// estimate asks for one and none is being built, and swaps it in when it is due.
     /// `Ok(true)` when a re-centred bank took over. A build that failed (`Err`) leaves the
@@ -74,15 +69,15 @@ impl Recentring {
         bank: &mut Bank,
         estimate: &BankEstimate,
     ) -> Result<bool, ModelError> {
-        match &mut self.in_flight {
-            Some(f) if f.due_in > 1 => {
-                f.due_in -= 1;
+        match self.in_flight.take() {
+            Some(InFlight { due_in, build }) if due_in > 1 => {
+                self.in_flight = Some(InFlight {
+                    due_in: due_in - 1,
+                    build,
+                });
                 Ok(false)
             }
-            Some(_) => {
-                let Some(InFlight { build, .. }) = self.in_flight.take() else {
-                    unreachable!("matched Some above")
-                };
+            Some(InFlight { build, .. }) => {
                 let mut next = match build {
                     Build::Thread(handle) => handle.join().map_err(|_| {
                         ModelError::inconsistent("bank", "the re-centred bank's build panicked")
@@ -96,6 +91,7 @@ impl Recentring {
             None if estimate.regrid_suggested => {
                 let plan = bank.recentre_plan();
                 let due_in = self.delay_samples(plan.models());
+                // Kept in case no thread can be started (then it is built when due).
                 let spare = plan.clone();
                 let build = match std::thread::Builder::new()
                     .name("bank-recentre".into())
