@@ -508,15 +508,8 @@ async fn resume(state: &AppState, r: proto::Resume, tx: &Tx) -> Result<Opened, S
     // The estimates of what the client resends as duplicates (after its last Ack, within
     // the resend window) come from the store.
     if let Some(d) = run.durable_seq {
-        let from = if r.last_acked_seq == 0 {
-            0
-        } else {
-            r.last_acked_seq + 1
-        };
-        let missed = state
-            .store
-            .estimates(&run, from.max(session.resend_floor(d)), d)
-            .await?;
+        let (from, to) = session.missed_seqs(r.last_acked_seq, d);
+        let missed = state.store.estimates(&run, from, to).await?;
         session.resend_estimates(&missed);
     }
     let session = tokio::task::spawn_blocking(move || session.replay(&stored).map(|()| session))

@@ -488,12 +488,19 @@ impl Session {
         Ok(())
     }
 
-    /// The lowest seq a resumed client can resend as a duplicate, the durable seq being
-    /// `durable` (the resend window back from it).
-    pub fn resend_floor(&self, durable: u64) -> u64 {
-        durable
+    /// The seqs `from..=to` whose estimates a resumed client missed: after its last Ack
+    /// (`last_acked_seq` 0: from the start) up to the durable seq `durable`, at most the
+    /// resend window back (older resends are refused anyway).
+    pub fn missed_seqs(&self, last_acked_seq: u64, durable: u64) -> (u64, u64) {
+        let after_ack = if last_acked_seq == 0 {
+            0
+        } else {
+            last_acked_seq.saturating_add(1)
+        };
+        let floor = durable
             .saturating_add(1)
-            .saturating_sub(self.s.resend_window)
+            .saturating_sub(self.s.resend_window);
+        (after_ack.max(floor), durable)
     }
 
     /// Queues the stored estimates a resumed client may have missed (those after its last
@@ -501,14 +508,13 @@ impl Session {
     /// estimate) to go out first: every `reply_every`-th, at most as many as are kept for
     /// a slow reader. The store keeps no candidate weights, so these carry none.
     pub fn resend_estimates(&mut self, stored: &[codec::EstimateRecord]) {
-        let replies: Vec<&codec::EstimateRecord> = stored
+        let replies = stored
             .iter()
-            .filter(|e| e.head.seq.is_multiple_of(self.s.reply_every))
-            .collect();
-        let skip = replies.len().saturating_sub(self.keep_limit);
+            .filter(|e| e.head.seq.is_multiple_of(self.s.reply_every));
+        let skip = replies.clone().count().saturating_sub(self.keep_limit);
         self.pending.extend(
-            replies[skip..]
-                .iter()
+            replies
+                .skip(skip)
                 .map(|e| estimate_message(&e.head, &e.state, &[], &self.s.sensor_ids)),
         );
     }

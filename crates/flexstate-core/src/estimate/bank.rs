@@ -1366,7 +1366,6 @@ impl Bank {
 
 /// A moving bank's next grid ([`Bank::recentre_plan`]), to be built anywhere (it owns what
 /// it needs) and then handed the running estimate ([`Bank::hand_over`]).
-#[derive(Clone)]
 pub struct RecentrePlan {
     robot: Robot,
     spec: BankSpec,
@@ -1430,6 +1429,19 @@ pub(crate) mod tests {
         .unwrap();
         plant.settle_at(0.0).unwrap();
         plant
+    }
+
+    /// Two open-loop round trips 0 → 0.2 → 0 m (2 m/s, 30 m/s²), 1.5 s dwells: 6.7 s.
+    pub(crate) fn round_trips() -> Cycle {
+        let there = Leg {
+            target: 0.2,
+            dwell_s: 1.5,
+        };
+        let back = Leg {
+            target: 0.0,
+            dwell_s: 1.5,
+        };
+        Cycle::new(0.0, &[there, back, there, back], 2.0, 30.0).unwrap()
     }
 
     /// The Table 11 bank: 0.200–0.300 kg in five candidates, output-residual scoring.
@@ -1772,25 +1784,7 @@ pub(crate) mod tests {
         let mut plant = plant_at_rest(&truth, true, 4);
         let mut bank = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
         let mut est = bank.new_estimate();
-        let legs = [
-            Leg {
-                target: 0.2,
-                dwell_s: 1.5,
-            },
-            Leg {
-                target: 0.0,
-                dwell_s: 1.5,
-            },
-            Leg {
-                target: 0.2,
-                dwell_s: 1.5,
-            },
-            Leg {
-                target: 0.0,
-                dwell_s: 1.5,
-            },
-        ];
-        let cycle = Cycle::new(0.0, &legs, 2.0, 30.0).unwrap();
+        let cycle = round_trips();
         let sensors = truth.sensors().to_vec();
         let mut y = Vec::new();
         let mut before_change = 0.0;

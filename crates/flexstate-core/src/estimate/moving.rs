@@ -12,7 +12,7 @@
 //!
 //! Not here: choosing the new grid (the bank's `recentre_plan`), or refining it.
 
-use super::bank::{Bank, BankEstimate, RecentrePlan};
+use super::bank::{Bank, BankEstimate};
 use crate::model::ModelError;
 
 /// Shortest delay before a swap, s: a small bank builds in about a millisecond.
@@ -32,8 +32,8 @@ struct InFlight {
 #[derive(Debug)]
 enum Build {
     Thread(std::thread::JoinHandle<Result<Bank, ModelError>>),
-    /// No thread could be started: built when due.
-    Inline(Box<RecentrePlan>),
+    /// No thread could be started: built at once, taken over when due all the same.
+    Done(Result<Box<Bank>, ModelError>),
 }
 
 /// Drives the re-centring of one moving bank; call [`Recentring::after_step`] after every
@@ -82,7 +82,7 @@ impl Recentring {
                     Build::Thread(handle) => handle.join().map_err(|_| {
                         ModelError::inconsistent("bank", "the re-centred bank's build panicked")
                     })??,
-                    Build::Inline(plan) => plan.build()?,
+                    Build::Done(built) => *built?,
                 };
                 bank.hand_over(&mut next, estimate);
                 *bank = next;
@@ -91,14 +91,13 @@ impl Recentring {
             None if estimate.regrid_suggested => {
                 let plan = bank.recentre_plan();
                 let due_in = self.delay_samples(plan.models());
-                // Kept in case no thread can be started (then it is built when due).
-                let spare = plan.clone();
                 let build = match std::thread::Builder::new()
                     .name("bank-recentre".into())
                     .spawn(move || plan.build())
                 {
                     Ok(handle) => Build::Thread(handle),
-                    Err(_) => Build::Inline(Box::new(spare)),
+                    // The plan went with the failed spawn; making it again is cheap.
+                    Err(_) => Build::Done(bank.recentre_plan().build().map(Box::new)),
                 };
                 self.in_flight = Some(InFlight { due_in, build });
                 Ok(false)
@@ -111,10 +110,9 @@ impl Recentring {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control::{Cycle, Leg};
     use crate::estimate::bank::Selection;
     use crate::estimate::bank::tests::{
-        plant_at_rest, robot_with_three_accelerometers, table11_bank,
+        plant_at_rest, robot_with_three_accelerometers, round_trips, table11_bank,
     };
 
     /// The Table 11 grid (0.200–0.300 kg), moving after 0.3 s on the edge.
@@ -129,17 +127,7 @@ mod tests {
     fn samples() -> Vec<(f64, Vec<f64>)> {
         let truth = robot_with_three_accelerometers(0.381);
         let mut plant = plant_at_rest(&truth, true, 3);
-        let legs = [
-            Leg {
-                target: 0.2,
-                dwell_s: 1.5,
-            },
-            Leg {
-                target: 0.0,
-                dwell_s: 1.5,
-            },
-        ];
-        let cycle = Cycle::new(0.0, &[legs[0], legs[1], legs[0], legs[1]], 2.0, 30.0).unwrap();
+        let cycle = round_trips();
         let sensors = truth.sensors().to_vec();
         let mut y = Vec::new();
         (0..(cycle.duration_s() * 1000.0) as usize)
