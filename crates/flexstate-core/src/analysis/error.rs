@@ -39,6 +39,9 @@ pub enum AnalysisError {
     /// A matrix equation failed.
     #[error(transparent)]
     Linalg(#[from] LinalgError),
+    /// The caller's cancellation flag was set; no result.
+    #[error("cancelled")]
+    Cancelled,
 }
 
 impl AnalysisError {

@@ -22,6 +22,8 @@
 //! compares it with a dense sweep (single sensor), and reports the per-state optima
 //! (Table 5) and the one-sensor-per-mode placement of §4.4.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -66,6 +68,23 @@ pub fn evenly_spaced(lo: f64, hi: f64, count: usize) -> Vec<f64> {
 
 /// Largest number of perturbed models.
 pub const MAX_PERTURBED_MODELS: usize = 64;
+
+impl PlacementSpec {
+    /// An upper bound on the gramians [`place`] solves: each fitness evaluation of the
+    /// genetic search and the dense sweep, and the per-state grid, on the nominal model and
+    /// every perturbed one. A server bounds a request's work by it before starting.
+    pub fn gramian_evaluations(&self) -> f64 {
+        let perturbed = match &self.payloads {
+            Some(PayloadSet::List(v)) => v.len(),
+            Some(PayloadSet::Range { count, .. } | PayloadSet::Gaussian { count, .. }) => *count,
+            None => 0,
+        };
+        let models = (1 + perturbed.min(MAX_PERTURBED_MODELS)) as f64;
+        let ga = self.ga.population as f64 * self.ga.generations as f64;
+        let grids = (self.dense_points + self.dense_points.max(PER_STATE_POINTS)) as f64;
+        (ga + grids) * models
+    }
+}
 
 impl PayloadSet {
     /// The masses, kg, for a robot whose nominal payload is `nominal_kg`.
@@ -431,6 +450,15 @@ pub struct GaResult {
 
 /// The genetic algorithm of §4.5 (see the module docs).
 pub fn genetic_search(problem: &PlacementProblem, settings: &GaSettings) -> Result<GaResult> {
+    genetic_search_cancellable(problem, settings, &AtomicBool::new(false))
+}
+
+/// [`genetic_search`], looking at `cancel` before every generation.
+pub fn genetic_search_cancellable(
+    problem: &PlacementProblem,
+    settings: &GaSettings,
+    cancel: &AtomicBool,
+) -> Result<GaResult> {
     settings.validate()?;
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let l = problem.length_m();
@@ -461,6 +489,9 @@ pub fn genetic_search(problem: &PlacementProblem, settings: &GaSettings) -> Resu
     let mut stall = 0;
     let mut stopped_by_stall = false;
     for _ in 0..settings.generations {
+        if cancel.load(Ordering::Relaxed) {
+            return Err(AnalysisError::Cancelled);
+        }
         let mut scored: Vec<(f64, Vec<f64>)> = pop
             .drain(..)
             .map(|ind| (problem.fitness(&ind), ind))
@@ -676,17 +707,38 @@ const REFINE_RADIUS: f64 = 0.01;
 
 /// Runs the whole placement: GA, refinement, dense comparison and per-state optima.
 pub fn place(robot: &Robot, spec: &PlacementSpec) -> Result<(PlacementProblem, PlacementReport)> {
+    place_cancellable(robot, spec, &AtomicBool::new(false))
+}
+
+/// [`place`], stopping with [`AnalysisError::Cancelled`] soon after `cancel` is set (it is
+/// looked at every generation of the genetic search and before each later stage), for a
+/// caller on another thread whose client went away.
+pub fn place_cancellable(
+    robot: &Robot,
+    spec: &PlacementSpec,
+    cancel: &AtomicBool,
+) -> Result<(PlacementProblem, PlacementReport)> {
     if !(3..=200_001).contains(&spec.dense_points) {
         return Err(AnalysisError::invalid("dense_points", "allowed 3..=200001"));
     }
+    let check = || {
+        if cancel.load(Ordering::Relaxed) {
+            Err(AnalysisError::Cancelled)
+        } else {
+            Ok(())
+        }
+    };
     let problem = PlacementProblem::new(robot, spec)?;
-    let ga = genetic_search(&problem, &spec.ga)?;
+    let ga = genetic_search_cancellable(&problem, &spec.ga, cancel)?;
+    check()?;
     let (refined_positions_m, refined_fitness) = refine(
         &problem,
         &ga.best_positions_m,
         REFINE_RADIUS * problem.length_m(),
     );
+    check()?;
     let dense = dense_search(&problem, spec.dense_points);
+    check()?;
     // The thesis rule jumps where singular values cross, and its σ5 artefact is narrower
     // than 0.1 mm on FLASHMan: search per-state optima on a fine grid regardless.
     let per_state = per_state_optima(problem.nominal(), spec.dense_points.max(PER_STATE_POINTS))?;

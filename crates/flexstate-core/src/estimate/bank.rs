@@ -90,6 +90,22 @@ impl Parameter {
         }
     }
 
+    /// Checks a candidate value against the range the robot's own value must lie in
+    /// (`Robot::new` checks the same ranges), so that a bank no robot could take is
+    /// refused before a robot is known.
+    pub fn check_value(self, value: f64) -> Result<(), ModelError> {
+        use crate::model::robot::{
+            BELT_STIFFNESS_N_M, CART_DAMPING_N_S_M, STRUCTURAL_DAMPING_S, TIP_MASS_KG,
+        };
+        let (lo, hi, unit) = match self {
+            Parameter::TipMassKg => TIP_MASS_KG,
+            Parameter::CartDampingNsM => CART_DAMPING_N_S_M,
+            Parameter::BeltStiffnessNM => BELT_STIFFNESS_N_M,
+            Parameter::StructuralDampingS => STRUCTURAL_DAMPING_S,
+        };
+        crate::model::error::check_range("bank.candidates", value, lo, hi, unit)
+    }
+
     /// Applies the value to a copy of the robot's description.
     fn apply(self, robot: &Robot, value: f64) -> Result<Robot, ModelError> {
         let mut s = robot.spec().clone();
@@ -208,6 +224,133 @@ pub struct BankSpec {
     /// (`BankEstimate::regrid_suggested`) and [`Bank::recentred`] builds the bank again
     /// with that axis's grid centred on it, same spacing.
     pub moving_dwell_s: Option<f64>,
+}
+
+impl BankSpec {
+    /// Everything about the spec that holds whatever the robot: the grid (1 to 3 axes of
+    /// finite candidates, each within its parameter's range, at most `MAX_MODELS` in all),
+    /// the filter, score and selection settings, scheduling weights, moving and fault
+    /// settings, for a robot with `sensors` sensors (`usize::MAX` before one is known).
+    /// `Bank::new` runs it first; the service runs it when a bank is configured, so a stored
+    /// bank fails a run only on what depends on the robot.
+    pub fn check(&self, sensors: usize) -> Result<(), ModelError> {
+        if self.axes.is_empty() || self.axes.len() > 3 {
+            return Err(ModelError::inconsistent(
+                "bank.axes",
+                format!("{} axes given: allowed 1..=3", self.axes.len()),
+            ));
+        }
+        let mut total: usize = 1;
+        for (i, a) in self.axes.iter().enumerate() {
+            if a.values.is_empty() || a.values.iter().any(|v| !v.is_finite()) {
+                return Err(ModelError::inconsistent(
+                    &format!("bank.axes[{i}].values"),
+                    "needs finite candidate values",
+                ));
+            }
+            for v in &a.values {
+                a.parameter.check_value(*v)?;
+            }
+            total = total
+                .checked_mul(a.values.len())
+                .filter(|t| *t <= MAX_MODELS)
+                .ok_or_else(|| {
+                    ModelError::inconsistent(
+                        "bank.axes",
+                        format!("the grid exceeds {MAX_MODELS} models"),
+                    )
+                })?;
+        }
+        let positive = |field: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(ModelError::inconsistent(
+                    field,
+                    format!("{v}: must be positive and finite"),
+                ))
+            }
+        };
+        let non_negative = |field: &str, v: f64| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(ModelError::inconsistent(
+                    field,
+                    format!("{v}: must be ≥ 0 and finite"),
+                ))
+            }
+        };
+        non_negative("bank.input_std", self.high_gain.input_std)?;
+        non_negative("bank.state_variance", self.high_gain.state_variance)?;
+        if !(self.low_gain_noise_factor.is_finite() && self.low_gain_noise_factor >= 1.0) {
+            return Err(ModelError::inconsistent(
+                "bank.low_gain_noise_factor",
+                format!("{}: allowed [1, ∞)", self.low_gain_noise_factor),
+            ));
+        }
+        positive("bank.weight_time_constant_s", self.weight_time_constant_s)?;
+        positive("bank.weight_sharpness", self.weight_sharpness)?;
+        non_negative("bank.excitation_threshold", self.excitation_threshold)?;
+        if let Selection::Switching { hysteresis } = self.selection
+            && !(0.0..1.0).contains(&hysteresis)
+        {
+            return Err(ModelError::inconsistent(
+                "bank.hysteresis",
+                format!("{hysteresis}: allowed [0, 1)"),
+            ));
+        }
+        if let Some(sch) = self.scheduling {
+            if !(sch.margin.is_finite() && (0.0..0.5).contains(&sch.margin)) {
+                return Err(ModelError::inconsistent(
+                    "bank.scheduling.margin",
+                    format!("{}: allowed [0, 0.5)", sch.margin),
+                ));
+            }
+            non_negative(
+                "bank.scheduling.tip_acceleration_weight",
+                sch.tip_acceleration_weight,
+            )?;
+            non_negative(
+                "bank.scheduling.drive_position_weight",
+                sch.drive_position_weight,
+            )?;
+            positive("bank.scheduling.input_weight", sch.input_weight)?;
+        }
+        if let Scoring::StateDifference(sd) = &self.scoring {
+            let [a, b] = sd.sensors;
+            if a >= sensors || b >= sensors || a == b {
+                return Err(ModelError::inconsistent(
+                    "bank.state_difference.sensors",
+                    format!("[{a}, {b}]: two different sensor indices below {sensors} are needed"),
+                ));
+            }
+            positive("bank.state_difference.exponent", sd.exponent)?;
+            if let Some(w) = sd
+                .mode_weights
+                .iter()
+                .find(|w| !(w.is_finite() && **w >= 0.0))
+            {
+                return Err(ModelError::inconsistent(
+                    "bank.state_difference.mode_weights",
+                    format!("{w}: every weight must be finite and ≥ 0"),
+                ));
+            }
+        }
+        if let Some(d) = self.moving_dwell_s {
+            positive("bank.moving_dwell_s", d)?;
+        }
+        if let Some(fd) = self.fault_detection {
+            fd.check(sensors)?;
+            if self.scoring != Scoring::OutputResidual {
+                return Err(ModelError::inconsistent(
+                    "bank.fault_detection",
+                    "fault detection works with output_residual scoring only",
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// What the bank reports per sample.
@@ -548,56 +691,7 @@ impl Bank {
         u0: f64,
         pool: Option<Arc<rayon::ThreadPool>>,
     ) -> Result<Self, ModelError> {
-        if spec.axes.is_empty() || spec.axes.len() > 3 {
-            return Err(ModelError::inconsistent(
-                "bank.axes",
-                format!("{} axes given: allowed 1..=3", spec.axes.len()),
-            ));
-        }
-        let mut total: usize = 1;
-        for (i, a) in spec.axes.iter().enumerate() {
-            if a.values.is_empty() || a.values.iter().any(|v| !v.is_finite()) {
-                return Err(ModelError::inconsistent(
-                    &format!("bank.axes[{i}].values"),
-                    "needs finite candidate values",
-                ));
-            }
-            total = total
-                .checked_mul(a.values.len())
-                .filter(|t| *t <= MAX_MODELS)
-                .ok_or_else(|| {
-                    ModelError::inconsistent(
-                        "bank.axes",
-                        format!("the grid exceeds {MAX_MODELS} models"),
-                    )
-                })?;
-        }
-        if !(spec.low_gain_noise_factor.is_finite() && spec.low_gain_noise_factor >= 1.0) {
-            return Err(ModelError::inconsistent(
-                "bank.low_gain_noise_factor",
-                "must be ≥ 1",
-            ));
-        }
-        if !(spec.weight_time_constant_s.is_finite() && spec.weight_time_constant_s > 0.0) {
-            return Err(ModelError::inconsistent(
-                "bank.weight_time_constant_s",
-                "must be positive",
-            ));
-        }
-        if !(spec.weight_sharpness.is_finite() && spec.weight_sharpness > 0.0) {
-            return Err(ModelError::inconsistent(
-                "bank.weight_sharpness",
-                "must be positive",
-            ));
-        }
-        if let Selection::Switching { hysteresis } = spec.selection
-            && !(0.0..1.0).contains(&hysteresis)
-        {
-            return Err(ModelError::inconsistent(
-                "bank.hysteresis",
-                "allowed [0, 1)",
-            ));
-        }
+        spec.check(robot.sensors().len())?;
         if robot.sensors().is_empty() {
             return Err(ModelError::inconsistent(
                 "sensors",
@@ -605,14 +699,7 @@ impl Bank {
             ));
         }
         let axis_len: Vec<usize> = spec.axes.iter().map(|a| a.values.len()).collect();
-        if let Some(sch) = spec.scheduling
-            && !(sch.margin.is_finite() && (0.0..0.5).contains(&sch.margin))
-        {
-            return Err(ModelError::inconsistent(
-                "bank.scheduling.margin",
-                "allowed [0, 0.5)",
-            ));
-        }
+        let total: usize = axis_len.iter().product();
         // Everything one candidate needs, built independently of the others.
         let build = |flat: usize| -> Result<Built, ModelError> {
             let mut rem = flat;
@@ -759,23 +846,6 @@ impl Bank {
         // The first candidate fixes the dimensions, checked against the caps before the
         // rest is built; the rest is built in chunks (in parallel on a pool) and stored in
         // candidate order.
-        if let Some(d) = spec.moving_dwell_s
-            && !(d.is_finite() && d > 0.0)
-        {
-            return Err(ModelError::inconsistent(
-                "bank.moving_dwell_s",
-                "must be positive",
-            ));
-        }
-        if let Some(fd) = spec.fault_detection {
-            fd.check(robot.sensors().len())?;
-            if spec.scoring != Scoring::OutputResidual {
-                return Err(ModelError::inconsistent(
-                    "bank.fault_detection",
-                    "fault detection works with output_residual scoring only",
-                ));
-            }
-        }
         let mut monitor_candidates = Vec::new();
         let first = build(0)?;
         let mut observers = Self::allocate(&spec, total, &first.dm)?;

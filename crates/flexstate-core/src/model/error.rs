@@ -97,6 +97,19 @@ pub enum ModelError {
 }
 
 impl ModelError {
+    /// The configuration path the error is about, when it names one.
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            ModelError::NotFinite { field, .. }
+            | ModelError::OutOfRange { field, .. }
+            | ModelError::CountOutOfRange { field, .. }
+            | ModelError::SensorOffLink { field, .. }
+            | ModelError::InvalidSensorId { field, .. }
+            | ModelError::Inconsistent { field, .. } => Some(field),
+            _ => None,
+        }
+    }
+
     /// `Inconsistent` for configuration path `field`.
     pub fn inconsistent(field: &str, reason: impl Into<String>) -> Self {
         ModelError::Inconsistent {

@@ -322,6 +322,22 @@ pub struct RobotSpec {
     pub sensors: Vec<SensorSpec>,
 }
 
+/// Allowed range of a value a bank may vary (`estimate::bank::Parameter`): `Robot::new`
+/// checks the robot's own value against it, and a bank its candidates, before any robot
+/// is known, so that a bank that no robot could take is refused where it is configured.
+pub(crate) type ValueRange = (Bound, Bound, &'static str);
+/// `tip.mass_kg`.
+pub(crate) const TIP_MASS_KG: ValueRange = (Bound::Closed(0.0), Bound::Closed(1e4), "kg");
+/// `link.structural_damping_s`.
+pub(crate) const STRUCTURAL_DAMPING_S: ValueRange = (Bound::Closed(0.0), Bound::Closed(1.0), "s");
+/// `cart.damping_n_s_m`.
+pub(crate) const CART_DAMPING_N_S_M: ValueRange = (Bound::Closed(0.0), Bound::Closed(1e7), "N·s/m");
+/// `belt.stiffness_n_m`.
+pub(crate) const BELT_STIFFNESS_N_M: ValueRange = (Bound::Open(0.0), Bound::Closed(1e10), "N/m");
+/// Smallest section dimension, m: a thinner beam's stiffness underflows the modal
+/// computation (its area moment goes as the fourth power).
+const MIN_SECTION_M: f64 = 1e-5;
+
 /// A validated robot description. Only `Robot::new` makes one.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Robot {
@@ -339,18 +355,20 @@ impl Robot {
                 width_m,
                 thickness_m,
             } => {
-                check_range("link.width_m", width_m, Open(0.0), Closed(2.0), "m")?;
-                check_range("link.thickness_m", thickness_m, Open(0.0), Closed(2.0), "m")?;
+                let lo = Closed(MIN_SECTION_M);
+                check_range("link.width_m", width_m, lo, Closed(2.0), "m")?;
+                check_range("link.thickness_m", thickness_m, lo, Closed(2.0), "m")?;
             }
             Section::General {
                 area_m2,
                 area_moment_m4,
             } => {
-                check_range("link.area_m2", area_m2, Open(0.0), Closed(1.0), "m²")?;
+                let lo = MIN_SECTION_M * MIN_SECTION_M;
+                check_range("link.area_m2", area_m2, Closed(lo), Closed(1.0), "m²")?;
                 check_range(
                     "link.area_moment_m4",
                     area_moment_m4,
-                    Open(0.0),
+                    Closed(lo * lo / 12.0),
                     Closed(1.0),
                     "m⁴",
                 )?;
@@ -370,20 +388,16 @@ impl Robot {
             Closed(3e4),
             "kg/m³",
         )?;
+        let (lo, hi, unit) = STRUCTURAL_DAMPING_S;
         check_range(
             "link.structural_damping_s",
             l.structural_damping_s,
-            Closed(0.0),
-            Closed(1.0),
-            "s",
+            lo,
+            hi,
+            unit,
         )?;
-        check_range(
-            "tip.mass_kg",
-            spec.tip.mass_kg,
-            Closed(0.0),
-            Closed(1e4),
-            "kg",
-        )?;
+        let (lo, hi, unit) = TIP_MASS_KG;
+        check_range("tip.mass_kg", spec.tip.mass_kg, lo, hi, unit)?;
         check_range(
             "tip.rotary_inertia_kg_m2",
             spec.tip.rotary_inertia_kg_m2,
@@ -398,22 +412,12 @@ impl Robot {
                 belt,
             } => {
                 check_range("cart.mass_kg", cart_mass_kg, Open(0.0), Closed(1e5), "kg")?;
-                check_range(
-                    "cart.damping_n_s_m",
-                    cart_damping_n_s_m,
-                    Closed(0.0),
-                    Closed(1e7),
-                    "N·s/m",
-                )?;
+                let (lo, hi, unit) = CART_DAMPING_N_S_M;
+                check_range("cart.damping_n_s_m", cart_damping_n_s_m, lo, hi, unit)?;
                 match belt {
                     BeltSpec::Stiffness { stiffness_n_m } => {
-                        check_range(
-                            "belt.stiffness_n_m",
-                            stiffness_n_m,
-                            Open(0.0),
-                            Closed(1e10),
-                            "N/m",
-                        )?;
+                        let (lo, hi, unit) = BELT_STIFFNESS_N_M;
+                        check_range("belt.stiffness_n_m", stiffness_n_m, lo, hi, unit)?;
                     }
                     BeltSpec::Cables {
                         count,

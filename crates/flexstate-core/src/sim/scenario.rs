@@ -16,6 +16,8 @@
 //! and the log-decrement damping ratio of §5.6; the cycle time (motion plus settling of every
 //! move); and whether the run stayed stable.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use nalgebra::DVector;
 
 use super::plant::{Plant, SensorNoise};
@@ -211,7 +213,26 @@ pub enum RunError {
         /// Why.
         reason: String,
     },
+    /// The caller's cancellation flag was set (its client went away); no result.
+    #[error("cancelled after {samples} samples")]
+    Cancelled {
+        /// Samples simulated before the flag was seen.
+        samples: usize,
+    },
 }
+
+impl EstimatorSpec {
+    /// Observer models it steps per sample: a bank's candidates, or one.
+    pub fn models(&self) -> usize {
+        match &self.design {
+            ObserverDesign::Bank(b) => b.axes.iter().map(|a| a.values.len()).product(),
+            _ => 1,
+        }
+    }
+}
+
+/// How often (in samples) [`run_cancellable`] looks at its flag.
+const CANCEL_EVERY: usize = 100;
 
 fn invalid(field: impl Into<String>, reason: impl Into<String>) -> RunError {
     RunError::Invalid {
@@ -545,6 +566,21 @@ fn build_estimator(
 
 /// Runs the scenario.
 pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
+    run_cancellable(spec, &AtomicBool::new(false))
+}
+
+/// Runs the scenario, stopping with [`RunError::Cancelled`] soon after `cancel` is set
+/// (between two estimators' builds, and every [`CANCEL_EVERY`] samples): a caller on
+/// another thread (a server whose client left) stops the work without a clock or a thread
+/// here. The result, when there is one, is that of [`run`].
+pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult, RunError> {
+    let cancelled = |samples| {
+        if cancel.load(Ordering::Relaxed) {
+            Err(RunError::Cancelled { samples })
+        } else {
+            Ok(())
+        }
+    };
     let fs = spec.sample_rate_hz;
     if !(spec.settle_window_s.is_finite() && spec.settle_window_s > 0.0) {
         return Err(invalid("settle.window_s", "must be positive"));
@@ -597,6 +633,7 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
     let mut estimators = Vec::with_capacity(spec.estimators.len());
     let mut models = Vec::with_capacity(spec.estimators.len());
     for (i, e) in spec.estimators.iter().enumerate() {
+        cancelled(0)?;
         let (est, modal, dm) = build_estimator(e, spec, i)?;
         estimators.push(est);
         models.push((modal, dm));
@@ -679,6 +716,9 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
         .fold(0.0, f64::max);
     let bound = 10.0 * span + 1.0;
     for k in 0..samples {
+        if k % CANCEL_EVERY == 0 {
+            cancelled(k)?;
+        }
         let t = k as f64 / fs;
         while next_event < events.len() && events[next_event].t_s <= t {
             plant.set_tip_mass(events[next_event].tip_mass_kg)?;
