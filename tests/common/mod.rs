@@ -1,0 +1,303 @@
+//! The black-box tests' harness: the real `flexstate serve` binary on random ports with a
+//! temporary database, and the frames and requests a cell and an engineer send it.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use flexstate::demo::{DEMO_BANK_JSON, DEMO_ROBOT_TOML, SimulatedCell};
+use flexstate::grpc::proto;
+use flexstate::grpc::proto::client_frame::Frame as In;
+use flexstate::grpc::proto::estimation_service_client::EstimationServiceClient;
+use flexstate::grpc::proto::server_frame::Frame as Out;
+use serde_json::Value;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic_types::StatusExt;
+
+pub struct Server {
+    pub child: Child,
+    pub grpc: String,
+    pub http: String,
+    /// The line `serve` printed on start.
+    pub line: String,
+}
+
+impl Server {
+    pub fn start(db: &Path, extra: &[&str]) -> Self {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_flexstate"))
+            .args([
+                "serve",
+                "--grpc-addr",
+                "127.0.0.1:0",
+                "--http-addr",
+                "127.0.0.1:0",
+            ])
+            .arg("--database")
+            .arg(db)
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("start flexstate serve");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        let field = |k: &str| {
+            line.split_whitespace()
+                .find_map(|w| w.strip_prefix(k))
+                .unwrap_or_else(|| panic!("no {k} in {line:?}"))
+                .to_owned()
+        };
+        Server {
+            grpc: format!("http://{}", field("grpc=")),
+            http: format!("http://{}", field("http=")),
+            child,
+            line,
+        }
+    }
+
+    /// SIGTERM and wait for a clean exit.
+    pub fn stop(mut self) {
+        let pid = self.child.id().to_string();
+        Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+        let status = self.child.wait().unwrap();
+        assert!(status.success(), "serve exited with {status}");
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.http)
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+pub fn temp_db(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("flexstate-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join("db.sqlite")
+}
+
+pub fn robot_json() -> String {
+    let v: toml::Value = toml::from_str(DEMO_ROBOT_TOML).unwrap();
+    serde_json::to_string(&v).unwrap()
+}
+
+pub async fn post_as(s: &Server, path: &str, content_type: &str, body: &str) -> reqwest::Response {
+    reqwest::Client::new()
+        .post(s.url(path))
+        .header("content-type", content_type)
+        .body(body.to_owned())
+        .send()
+        .await
+        .unwrap()
+}
+
+pub async fn post(s: &Server, path: &str, body: &str) -> (u16, Value) {
+    let r = post_as(s, path, "application/json", body).await;
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+pub async fn get(s: &Server, path: &str) -> (u16, Value) {
+    let r = reqwest::get(s.url(path)).await.unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+pub async fn provision(s: &Server) {
+    let (st, _) = post(s, "/api/v1/robots?id=flashman", &robot_json()).await;
+    assert_eq!(st, 201);
+    let (st, _) = post(s, "/api/v1/banks?id=payload", DEMO_BANK_JSON).await;
+    assert_eq!(st, 201);
+}
+
+pub fn start_frame(layout: Vec<String>) -> proto::ClientFrame {
+    proto::ClientFrame {
+        frame: Some(In::Start(proto::Start {
+            robot_id: "flashman".into(),
+            robot_revision: 0,
+            bank_id: "payload".into(),
+            bank_revision: 0,
+            sample_rate_hz: 1000.0,
+            sensor_layout: layout,
+            label: "test run".into(),
+            reply_every: 1,
+        })),
+    }
+}
+
+pub fn samples_frame(first: u64, samples: Vec<proto::Sample>) -> proto::ClientFrame {
+    proto::ClientFrame {
+        frame: Some(In::Samples(proto::Samples {
+            first_seq: first,
+            samples,
+        })),
+    }
+}
+
+pub fn resume_frame(run_id: &str, last_acked_seq: u64) -> proto::ClientFrame {
+    proto::ClientFrame {
+        frame: Some(In::Resume(proto::Resume {
+            run_id: run_id.into(),
+            last_acked_seq,
+        })),
+    }
+}
+
+pub fn finish_frame() -> proto::ClientFrame {
+    proto::ClientFrame {
+        frame: Some(In::Finish(proto::Finish {})),
+    }
+}
+
+/// Everything the server sent on one stream, and how it ended.
+#[derive(Default, Debug)]
+pub struct Received {
+    pub run_id: String,
+    pub estimates: Vec<proto::Estimate>,
+    pub acks: Vec<u64>,
+    pub summary: Option<proto::RunSummary>,
+    pub error: Option<tonic::Status>,
+}
+
+/// Sends `frames` in order on one stream and collects the answers until it ends.
+pub async fn exchange(s: &Server, frames: Vec<proto::ClientFrame>) -> Received {
+    let mut client = EstimationServiceClient::connect(s.grpc.clone())
+        .await
+        .unwrap();
+    let (tx, rx) = mpsc::channel(16);
+    let sender = tokio::spawn(async move {
+        for f in frames {
+            if tx.send(f).await.is_err() {
+                break;
+            }
+        }
+        // Keep the stream open until the server ends it.
+        tx.closed().await;
+    });
+    let mut out = Received::default();
+    match client.run(ReceiverStream::new(rx)).await {
+        Err(e) => out.error = Some(e),
+        Ok(resp) => {
+            let mut stream = resp.into_inner();
+            loop {
+                match stream.message().await {
+                    Ok(Some(f)) => match f.frame {
+                        Some(Out::Started(st)) => out.run_id = st.run_id,
+                        Some(Out::Estimates(e)) => out.estimates.extend(e.estimates),
+                        Some(Out::Ack(a)) => out.acks.push(a.durable_up_to_seq),
+                        Some(Out::Finished(f)) => out.summary = f.summary,
+                        None => {}
+                    },
+                    Ok(None) => break,
+                    Err(e) => {
+                        out.error = Some(e);
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    sender.abort();
+    out
+}
+
+/// `n` samples of the simulated Table 13 cell in batches of `batch`, with its events.
+pub fn cell_frames(n: u64, batch: usize) -> (Vec<proto::ClientFrame>, Vec<String>) {
+    let mut cell = SimulatedCell::new(1000.0, 7).unwrap();
+    let layout = cell.sensor_layout();
+    let mut frames = Vec::new();
+    let mut k = 0;
+    while k < n {
+        let first = k;
+        let mut samples = Vec::new();
+        let mut events = Vec::new();
+        while samples.len() < batch && k < n {
+            let s = cell.next_sample().unwrap();
+            if let Some(e) = s.event {
+                events.push(proto::ClientFrame {
+                    frame: Some(In::Event(e)),
+                });
+            }
+            samples.push(s.sample);
+            k += 1;
+        }
+        frames.push(samples_frame(first, samples));
+        frames.extend(events);
+    }
+    (frames, layout)
+}
+
+pub fn field_of(status: &tonic::Status) -> String {
+    status
+        .get_details_bad_request()
+        .and_then(|b| b.field_violations.first().map(|v| v.field.clone()))
+        .unwrap_or_default()
+}
+
+/// A stream the test feeds frame by frame: send on `tx`; `done` gives everything the
+/// server sent, once it ended the stream (or the test dropped `tx` and the server ended).
+pub struct OpenStream {
+    pub tx: mpsc::Sender<proto::ClientFrame>,
+    pub received: std::sync::Arc<std::sync::Mutex<Received>>,
+    pub done: tokio::task::JoinHandle<()>,
+}
+
+/// Opens a Run stream fed through a channel; the answers collect in `received`.
+pub async fn open_stream(s: &Server) -> OpenStream {
+    let mut client = EstimationServiceClient::connect(s.grpc.clone())
+        .await
+        .unwrap();
+    let (tx, rx) = mpsc::channel(64);
+    let received = std::sync::Arc::new(std::sync::Mutex::new(Received::default()));
+    let out = received.clone();
+    let done = tokio::spawn(async move {
+        match client.run(ReceiverStream::new(rx)).await {
+            Err(e) => out.lock().unwrap().error = Some(e),
+            Ok(resp) => {
+                let mut stream = resp.into_inner();
+                loop {
+                    let m = stream.message().await;
+                    let mut out = out.lock().unwrap();
+                    match m {
+                        Ok(Some(f)) => match f.frame {
+                            Some(Out::Started(st)) => out.run_id = st.run_id,
+                            Some(Out::Estimates(e)) => out.estimates.extend(e.estimates),
+                            Some(Out::Ack(a)) => out.acks.push(a.durable_up_to_seq),
+                            Some(Out::Finished(f)) => out.summary = f.summary,
+                            None => {}
+                        },
+                        Ok(None) => break,
+                        Err(e) => {
+                            out.error = Some(e);
+                            break;
+                        }
+                    }
+                }
+            }
+        }
+    });
+    OpenStream { tx, received, done }
+}
+
+impl OpenStream {
+    /// The highest seq acknowledged so far.
+    pub fn last_ack(&self) -> Option<u64> {
+        self.received.lock().unwrap().acks.iter().copied().max()
+    }
+
+    /// Whether the server ended the stream.
+    pub fn ended(&self) -> bool {
+        self.done.is_finished()
+    }
+}
