@@ -1,7 +1,10 @@
-//! `App`: opens the store, starts the writer, binds both listeners (gRPC and HTTP) and
-//! owns the one shutdown. Shutdown: health goes NOT_SERVING, every run stream commits,
-//! sends its final Ack and ends with UNAVAILABLE, then both listeners stop; a hard deadline
-//! bounds it.
+//! `App`: opens the store, starts the writer, binds both listeners (gRPC and HTTP, each
+//! with its connection limit, `listen`) and owns the one shutdown. Shutdown: health goes
+//! NOT_SERVING and `/readyz` 503, every run stream commits, sends its final Ack and ends
+//! with UNAVAILABLE; the HTTP listener keeps answering until the gRPC streams are closed,
+//! then both stop. Past the deadline, the connections still open (a client that stopped
+//! reading) are dropped and every run still attached is marked interrupted: what was
+//! acknowledged is stored, and the process exits cleanly.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -14,6 +17,7 @@ use tokio::sync::watch;
 
 use crate::grpc::proto;
 use crate::grpc::run::EstimationService;
+use crate::listen;
 use crate::metrics::Metrics;
 use crate::service::{AppState, Limits};
 use crate::store::{Durability, Store, writer};
@@ -43,6 +47,22 @@ pub struct ServeSettings {
     pub shutdown_deadline_s: f64,
     /// Bank worker threads (default: one per core).
     pub bank_workers: Option<usize>,
+    /// Commits may fail this long, s, before the runs waiting on them end UNAVAILABLE and
+    /// new runs and writes are refused.
+    pub store_failure_timeout_s: f64,
+    /// Open HTTP connections at most (default 1024, or what the open-file limit allows).
+    pub max_http_connections: Option<usize>,
+    /// Open gRPC connections at most (default 1024, or what the open-file limit allows).
+    pub max_grpc_connections: Option<usize>,
+    /// An HTTP request's head must arrive within this, s; an idle keep-alive connection
+    /// is closed after it.
+    pub header_read_timeout_s: f64,
+    /// Simulations and placements computed at once.
+    pub max_expensive_requests: usize,
+    /// Most model-steps one simulation may cost (samples × observer models).
+    pub max_simulation_work: f64,
+    /// Most gramian evaluations one placement may cost.
+    pub max_placement_work: f64,
 }
 
 impl Default for ServeSettings {
@@ -59,6 +79,13 @@ impl Default for ServeSettings {
             max_run_duration_s: l.max_run_duration.as_secs_f64(),
             shutdown_deadline_s: 10.0,
             bank_workers: None,
+            store_failure_timeout_s: l.store_failure_timeout.as_secs_f64(),
+            max_http_connections: None,
+            max_grpc_connections: None,
+            header_read_timeout_s: 10.0,
+            max_expensive_requests: l.max_expensive_requests,
+            max_simulation_work: l.max_simulation_work,
+            max_placement_work: l.max_placement_work,
         }
     }
 }
@@ -68,6 +95,13 @@ fn seconds(name: &str, v: f64) -> anyhow::Result<Duration> {
         anyhow::bail!("{name}: {v} s is not a positive duration");
     }
     Ok(Duration::from_secs_f64(v))
+}
+
+fn work(name: &str, v: f64) -> anyhow::Result<f64> {
+    if !(v.is_finite() && v >= 1.0) {
+        anyhow::bail!("{name}: {v} is not an amount of work ≥ 1");
+    }
+    Ok(v)
 }
 
 /// A running server.
@@ -82,6 +116,34 @@ pub struct App {
     servers: tokio::task::JoinHandle<()>,
     writer: tokio::task::JoinHandle<()>,
     deadline: Duration,
+    state: AppState,
+}
+
+/// The connection limit of a listener: as configured, or 1024, within the share of the
+/// open-file limit each listener gets.
+fn connection_limit(
+    name: &'static str,
+    configured: Option<usize>,
+    fd_limit: u64,
+    metrics: &Metrics,
+) -> anyhow::Result<listen::ConnectionLimit> {
+    let share = usize::try_from(fd_limit.saturating_sub(listen::RESERVED_FDS) / 2)
+        .unwrap_or(usize::MAX)
+        .max(1);
+    let max = match configured {
+        None => share.min(1024),
+        Some(0) => anyhow::bail!("max_{name}_connections: must be at least 1"),
+        Some(n) if n > share => anyhow::bail!(
+            "max_{name}_connections: {n} is more than the open-file limit ({fd_limit}) leaves each listener ({share}, with {} kept for the database); raise `ulimit -n` or lower it",
+            listen::RESERVED_FDS
+        ),
+        Some(n) => n,
+    };
+    Ok(listen::ConnectionLimit::new(
+        name,
+        max,
+        metrics.connections_refused.clone(),
+    ))
 }
 
 impl App {
@@ -92,13 +154,35 @@ impl App {
             max_models: settings.max_models.max(1),
             idle_timeout: seconds("idle_timeout_s", settings.idle_timeout_s)?,
             max_run_duration: seconds("max_run_duration_s", settings.max_run_duration_s)?,
+            store_failure_timeout: seconds(
+                "store_failure_timeout_s",
+                settings.store_failure_timeout_s,
+            )?,
+            max_expensive_requests: settings.max_expensive_requests.max(1),
+            max_simulation_work: work("max_simulation_work", settings.max_simulation_work)?,
+            max_placement_work: work("max_placement_work", settings.max_placement_work)?,
             ..Limits::default()
         };
         let deadline = seconds("shutdown_deadline_s", settings.shutdown_deadline_s)?;
-        let (store, recovered_runs) = Store::open(&settings.database, settings.durability).await?;
+        let header_read_timeout = seconds("header_read_timeout_s", settings.header_read_timeout_s)?;
         let metrics = Arc::new(Metrics::new());
-        let (writer_handle, writer) = writer::spawn(store.clone(), 4096, metrics.clone());
+        let fd_limit = listen::raise_fd_limit();
+        let grpc_limit =
+            connection_limit("grpc", settings.max_grpc_connections, fd_limit, &metrics)?;
+        let http_limit =
+            connection_limit("http", settings.max_http_connections, fd_limit, &metrics)?;
+        let (store, recovered_runs) = Store::open(&settings.database, settings.durability)
+            .await
+            .map_err(|e| anyhow::anyhow!("database {}: {e}", settings.database.display()))?;
+        let metrics = Arc::new(Metrics::new());
+        let (writer_handle, health, writer) = writer::spawn(
+            store.clone(),
+            4096,
+            limits.store_failure_timeout,
+            metrics.clone(),
+        );
         let (shutdown_tx, shutdown_rx) = watch::channel(false);
+        let expensive = Arc::new(tokio::sync::Semaphore::new(limits.max_expensive_requests));
         let state = AppState {
             store,
             writer: writer_handle,
@@ -111,6 +195,8 @@ impl App {
                     std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
                 }),
             )?),
+            health,
+            expensive,
         };
         let grpc_listener = TcpListener::bind(settings.grpc_addr).await?;
         let http_listener = TcpListener::bind(settings.http_addr).await?;
@@ -138,37 +224,45 @@ impl App {
             .add_service(
                 proto::estimation_service_server::EstimationServiceServer::new(
                     EstimationService::new(state.clone()),
-                ),
+                )
+                .max_decoding_message_size(crate::grpc::run::MAX_FRAME_BYTES),
             );
         let mut stop_grpc = shutdown_rx.clone();
         let mut stop_http = shutdown_rx.clone();
-        let http = axum::serve(http_listener, crate::rest::router(state)).with_graceful_shutdown(
-            async move {
-                let _ = stop_http.wait_for(|s| *s).await;
-            },
-        );
+        let http_settings = listen::HttpSettings {
+            limit: http_limit,
+            header_read_timeout,
+        };
+        let router = crate::rest::router(state.clone());
         let servers = tokio::spawn(async move {
-            // Our own listener (bound before, to learn the port), so tonic's tcp_nodelay does
-            // not reach the accepted sockets: set it here. Without it Nagle holds each small
-            // response until the client's next frame acknowledges the previous one.
-            let incoming =
-                tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true));
-            let grpc = grpc.serve_with_incoming_shutdown(
-                incoming,
-                async move {
-                    let _ = stop_grpc.wait_for(|s| *s).await;
-                    health
-                        .set_not_serving::<proto::estimation_service_server::EstimationServiceServer<EstimationService>>()
-                        .await;
-                    health.set_service_status("", tonic_health::ServingStatus::NotServing).await;
-                },
-            );
-            let (g, h) = tokio::join!(grpc, http);
+            // Our own listener (bound before, to learn the port) with its connection limit;
+            // `listen::accept` sets TCP_NODELAY on each connection (without it Nagle holds
+            // each small response until the client's next frame acknowledges the previous).
+            let incoming = listen::incoming(grpc_listener, grpc_limit);
+            let (grpc_done_tx, mut grpc_done) = watch::channel(false);
+            let grpc = async move {
+                let r = grpc
+                    .serve_with_incoming_shutdown(incoming, async move {
+                        let _ = stop_grpc.wait_for(|s| *s).await;
+                        health
+                            .set_not_serving::<proto::estimation_service_server::EstimationServiceServer<EstimationService>>()
+                            .await;
+                        health
+                            .set_service_status("", tonic_health::ServingStatus::NotServing)
+                            .await;
+                    })
+                    .await;
+                let _ = grpc_done_tx.send(true);
+                r
+            };
+            // HTTP answers (`/readyz` 503) until the gRPC streams are closed.
+            let http = listen::serve_http(http_listener, router, http_settings, async move {
+                let _ = stop_http.wait_for(|s| *s).await;
+                let _ = grpc_done.wait_for(|d| *d).await;
+            });
+            let (g, ()) = tokio::join!(grpc, http);
             if let Err(e) = g {
                 tracing::error!(error = %e, "gRPC server");
-            }
-            if let Err(e) = h {
-                tracing::error!(error = %e, "HTTP server");
             }
         });
         Ok(Self {
@@ -179,6 +273,7 @@ impl App {
             servers,
             writer,
             deadline,
+            state,
         })
     }
 
@@ -188,16 +283,39 @@ impl App {
     }
 
     /// Shuts down (if not already triggered) and waits, at most the deadline, for the
-    /// streams to end, both servers to stop and the writer to commit what was queued.
+    /// streams to end and both servers to stop. Past it, the connections still open are
+    /// dropped and every run still attached is marked interrupted (resumable); what was
+    /// acknowledged is stored either way.
     pub async fn shutdown(self) -> anyhow::Result<()> {
         let _ = self.shutdown_tx.send(true);
-        let all = async {
-            let _ = self.servers.await;
-            let _ = self.writer.await;
-        };
-        tokio::time::timeout(self.deadline, all)
+        let mut servers = self.servers;
+        if tokio::time::timeout(self.deadline, &mut servers)
             .await
-            .map_err(|_| anyhow::anyhow!("shutdown took longer than {:?}", self.deadline))
+            .is_err()
+        {
+            servers.abort();
+            let open: Vec<String> = self
+                .state
+                .active
+                .lock()
+                .map(|a| a.iter().cloned().collect())
+                .unwrap_or_default();
+            for id in &open {
+                if let Err(e) = self.state.store.interrupt_if_open(id).await {
+                    tracing::error!(run = %id, error = %e, "cannot mark the run interrupted");
+                }
+            }
+            tracing::warn!(
+                deadline_s = self.deadline.as_secs_f64(),
+                runs = open.len(),
+                "shutdown deadline passed: connections dropped, runs still attached marked interrupted"
+            );
+        }
+        // The writer ends once the last stream let go of it; everything acknowledged is
+        // committed already, so this only tidies up.
+        drop(self.state);
+        let _ = tokio::time::timeout(Duration::from_secs(1), self.writer).await;
+        Ok(())
     }
 
     /// Waits for `signal` (see [`shutdown_signal`]), then shuts down.

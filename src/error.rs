@@ -118,6 +118,14 @@ impl ServiceError {
                 prefix.trim_end_matches('.'),
                 format!("{size} bytes; at most {max}"),
             ),
+            // A bank's keys are named `bank.…` in the core; in a body they stand alone.
+            ConfigError::Model(m) => {
+                let field = m.field().map(|f| f.strip_prefix("bank.").unwrap_or(f));
+                match field {
+                    Some(f) => Self::invalid(format!("{prefix}{f}"), m.to_string()),
+                    None => Self::invalid(prefix.trim_end_matches('.'), m.to_string()),
+                }
+            }
             other => Self::invalid(prefix.trim_end_matches('.'), other.to_string()),
         }
     }
@@ -157,20 +165,24 @@ impl ServiceError {
     }
 
     /// The gRPC status, with google.rpc details naming the field, precondition or quota.
+    /// Whatever it echoes of the request is cut to [`MAX_ECHO_BYTES`] (message and each
+    /// detail), so an absurd identifier never makes the status larger than a client's
+    /// metadata limit (16 KiB by default).
     pub fn to_status(&self) -> tonic::Status {
-        let msg = self.to_string();
+        let msg = truncated(&self.to_string(), 4 * MAX_ECHO_BYTES);
+        let t = |s: &str| truncated(s, MAX_ECHO_BYTES);
         let details = match self {
             Self::InvalidArgument { field, reason } => {
-                ErrorDetails::with_bad_request_violation(field, reason)
+                ErrorDetails::with_bad_request_violation(t(field), t(reason))
             }
             Self::NotFound { what, id } | Self::AlreadyExists { what, id } => {
-                ErrorDetails::with_resource_info(*what, id, "", msg.clone())
+                ErrorDetails::with_resource_info(*what, t(id), "", msg.clone())
             }
             Self::FailedPrecondition { subject, reason } => {
-                ErrorDetails::with_precondition_failure_violation("STATE", subject, reason)
+                ErrorDetails::with_precondition_failure_violation("STATE", t(subject), t(reason))
             }
             Self::ResourceExhausted { subject, reason } => {
-                ErrorDetails::with_quota_failure_violation(subject, reason)
+                ErrorDetails::with_quota_failure_violation(t(subject), t(reason))
             }
             Self::Unavailable(_) => {
                 ErrorDetails::with_retry_info(Some(std::time::Duration::from_secs(1)))
@@ -179,6 +191,21 @@ impl ServiceError {
         };
         tonic::Status::with_error_details(self.code(), msg, details)
     }
+}
+
+/// Most bytes of one echoed value (a field path, an id, a reason) in an error.
+pub const MAX_ECHO_BYTES: usize = 512;
+
+/// `s` cut to at most `max` bytes on a character boundary, saying how long it was.
+pub fn truncated(s: &str, max: usize) -> String {
+    if s.len() <= max {
+        return s.to_owned();
+    }
+    let mut end = max.saturating_sub(32);
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}… ({} bytes)", &s[..end], s.len())
 }
 
 impl From<StoreError> for ServiceError {
@@ -200,8 +227,31 @@ impl From<StoreError> for ServiceError {
             StoreError::Database(sqlx::Error::PoolTimedOut) => {
                 Self::Unavailable("the database is busy; retry".into())
             }
+            StoreError::Database(e) if store_unavailable(&e) => {
+                // The database's words (with paths) go to the log, not to the client.
+                let id = uuid::Uuid::new_v4().simple().to_string();
+                tracing::error!(error_id = %id, error = %e, "the store cannot take the request");
+                Self::Unavailable(format!(
+                    "the store cannot take writes right now (error id {id}); retry later"
+                ))
+            }
             other => Self::Internal(other.to_string()),
         }
+    }
+}
+
+/// Whether a database error is the store being unable to work for now (a full, read-only
+/// or failing disk, a lock), not a bad request or a bug: SQLite's primary result codes
+/// SQLITE_BUSY (5), LOCKED (6), NOMEM (7), READONLY (8), IOERR (10), FULL (13) and
+/// CANTOPEN (14), and I/O errors.
+fn store_unavailable(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Io(_) => true,
+        sqlx::Error::Database(db) => db
+            .code()
+            .and_then(|c| c.parse::<i64>().ok())
+            .is_some_and(|code| matches!(code & 0xff, 5 | 6 | 7 | 8 | 10 | 13 | 14)),
+        _ => false,
     }
 }
 
@@ -239,9 +289,9 @@ impl ServiceError {
             kind: format!("https://flexstate.dev/problems/{}", slug.to_lowercase()),
             title: status.canonical_reason().unwrap_or("Error").to_owned(),
             status: status.as_u16(),
-            detail: self.to_string(),
+            detail: truncated(&self.to_string(), 4 * MAX_ECHO_BYTES),
             field: match self {
-                Self::InvalidArgument { field, .. } => Some(field.clone()),
+                Self::InvalidArgument { field, .. } => Some(truncated(field, MAX_ECHO_BYTES)),
                 _ => None,
             },
             grpc_code: slug,
@@ -256,11 +306,19 @@ impl IntoResponse for ServiceError {
         }
         let status = self.http_status();
         let body = serde_json::to_string(&self.problem()).unwrap_or_default();
-        (
+        let mut r = (
             status,
             [(axum::http::header::CONTENT_TYPE, "application/problem+json")],
             body,
         )
-            .into_response()
+            .into_response();
+        // The same delay the gRPC status's RetryInfo gives.
+        if matches!(self, Self::Unavailable(_)) {
+            r.headers_mut().insert(
+                axum::http::header::RETRY_AFTER,
+                axum::http::HeaderValue::from_static("1"),
+            );
+        }
+        r
     }
 }

@@ -12,6 +12,7 @@ pub mod cli;
 pub mod demo;
 pub mod error;
 pub mod grpc;
+pub mod listen;
 pub mod loadgen;
 pub mod metrics;
 pub mod report;

@@ -6,6 +6,14 @@ use std::process::ExitCode;
 use clap::Parser;
 use flexstate::cli::{Cli, Command};
 
+/// jemalloc, with a background thread that gives freed pages back to the system about a
+/// second after they are freed (`.cargo/config.toml` sets its options at build time), so
+/// the memory a burst of connections took does not stay with the process. Measured with
+/// 1 000 half-open HTTP connections: 26 → 43 → 27 MB resident; glibc's allocator kept it
+/// (24 → 41 → 41 MB), mimalloc returned half (42 → 64 → 54 MB).
+#[global_allocator]
+static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 fn init_tracing(format: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));

@@ -30,6 +30,10 @@ pub struct Metrics {
     pub commit_chunks: Histogram,
     /// Estimates not sent because the client read too slowly (coalesced away).
     pub estimates_coalesced: Counter,
+    /// Store commits that failed (each retry counts).
+    pub commit_failures: Counter,
+    /// Connections closed at once because their listener was at its limit.
+    pub connections_refused: Counter,
 }
 
 impl std::fmt::Debug for Metrics {
@@ -59,6 +63,8 @@ impl Metrics {
             commit_seconds: Histogram::new(exponential_buckets(1e-4, 2.0, 15)),
             commit_chunks: Histogram::new(exponential_buckets(1.0, 2.0, 12)),
             estimates_coalesced: Counter::default(),
+            commit_failures: Counter::default(),
+            connections_refused: Counter::default(),
             registry: Registry::with_prefix("flexstate"),
         };
         let registry = &mut m.registry;
@@ -98,6 +104,16 @@ impl Metrics {
             "estimates_coalesced",
             "Estimates dropped because the client read too slowly",
             m.estimates_coalesced.clone(),
+        );
+        registry.register(
+            "commit_failures",
+            "Store commits that failed (each retry counts)",
+            m.commit_failures.clone(),
+        );
+        registry.register(
+            "connections_refused",
+            "Connections closed at once because their listener was at its limit",
+            m.connections_refused.clone(),
         );
         m
     }

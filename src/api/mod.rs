@@ -92,15 +92,55 @@ pub(crate) fn parse_document<T: serde::de::DeserializeOwned>(
     format: Format,
 ) -> Result<T, ConfigError> {
     match format {
-        Format::Toml => toml::from_str(text).map_err(|e| ConfigError::Parse {
-            format: "TOML",
-            message: e.to_string(),
-        }),
+        Format::Toml => {
+            // TOML has nan and ±inf, JSON does not: a stored configuration is JSON, where
+            // a non-finite number would become null and fail (or quietly default) only when
+            // a run opens. Refused here, naming the key, wherever it stands.
+            if let Ok(table) = text.parse::<toml::Table>() {
+                check_finite(&toml::Value::Table(table), &mut String::new())?;
+            }
+            toml::from_str(text).map_err(|e| ConfigError::Parse {
+                format: "TOML",
+                message: e.to_string(),
+            })
+        }
         Format::Json => serde_json::from_str(text).map_err(|e| ConfigError::Parse {
             format: "JSON",
             message: e.to_string(),
         }),
     }
+}
+
+/// The first non-finite float in `v`, as an error naming its key path (`a.b[2]`).
+fn check_finite(v: &toml::Value, path: &mut String) -> Result<(), ConfigError> {
+    let len = path.len();
+    match v {
+        toml::Value::Float(x) if !x.is_finite() => {
+            return Err(ConfigError::Invalid {
+                field: path.clone(),
+                reason: format!("{x} is not a finite number"),
+            });
+        }
+        toml::Value::Table(t) => {
+            for (k, item) in t {
+                if !path.is_empty() {
+                    path.push('.');
+                }
+                path.push_str(k);
+                check_finite(item, path)?;
+                path.truncate(len);
+            }
+        }
+        toml::Value::Array(a) => {
+            for (i, item) in a.iter().enumerate() {
+                path.push_str(&format!("[{i}]"));
+                check_finite(item, path)?;
+                path.truncate(len);
+            }
+        }
+        _ => {}
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -143,6 +183,22 @@ mod tests {
         let text = FLASHMAN.replace("mass_kg = 10.0", "mass_kg = -10.0");
         let e = parse_robot(&text, Format::Toml).unwrap_err().to_string();
         assert!(e.contains("cart.mass_kg") && e.contains("allowed"), "{e}");
+    }
+
+    #[test]
+    fn non_finite_numbers_anywhere_name_their_key() {
+        let bank = "candidates = \"0.1..0.5:5\"\nmode_weights = [1.0, nan, 1.0]\n[scheduling]\ninput_weight = inf\n";
+        let e = parse_document::<toml::Table>(bank, Format::Toml).unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Invalid { field, .. } if field == "mode_weights[1]"),
+            "{e}"
+        );
+        let e =
+            parse_document::<toml::Table>(&bank.replace("nan", "2.0"), Format::Toml).unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Invalid { field, .. } if field == "scheduling.input_weight"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -20,7 +20,7 @@ use super::proto::client_frame::Frame as In;
 use super::proto::server_frame::Frame as Out;
 use crate::error::ServiceError;
 use crate::service::finalize::{analyse_stored, tip_sensor};
-use crate::service::session::{self, Inbound, Session, SessionEnd, SessionSettings};
+use crate::service::session::{self, FINAL_SEND, Inbound, Session, SessionEnd, SessionSettings};
 use crate::service::{ActiveRun, AppState};
 use crate::store::writer::Durable;
 use crate::store::{NewRun, RunRow};
@@ -29,8 +29,8 @@ use crate::store::{NewRun, RunRow};
 const OUTBOUND: usize = 64;
 /// Inbound frames buffered per stream before the client is slowed by flow control.
 const INBOUND: usize = 32;
-/// Longest wait for the store when a run ends.
-const COMMIT_WAIT: Duration = Duration::from_secs(10);
+/// Longest wait for the store when a run ends, beyond its failure timeout.
+const COMMIT_WAIT: Duration = Duration::from_secs(5);
 
 type Tx = mpsc::Sender<Result<proto::ServerFrame, Status>>;
 
@@ -64,7 +64,7 @@ impl proto::estimation_service_server::EstimationService for EstimationService {
         let inbound = request.into_inner();
         tokio::spawn(async move {
             if let Err(e) = drive(state, inbound, tx.clone()).await {
-                let _ = tx.send(Err(e.to_status())).await;
+                let _ = tokio::time::timeout(FINAL_SEND, tx.send(Err(e.to_status()))).await;
             }
         });
         Ok(Response::new(ReceiverStream::new(rx)))
@@ -88,15 +88,44 @@ async fn next_frame(
         Err(_) => Err(ServiceError::IdleTimeout(
             state.limits.idle_timeout.as_secs_f64(),
         )),
-        Ok(Err(status)) => {
-            tracing::debug!(%status, "client stream failed");
-            Ok(None)
-        }
+        Ok(Err(status)) => match undecodable(&status) {
+            Some(e) => Err(e),
+            None => {
+                tracing::debug!(%status, "client stream failed");
+                Ok(None)
+            }
+        },
         Ok(Ok(None)) => Ok(None),
         Ok(Ok(Some(f))) => match f.frame {
             Some(f) => Ok(Some(f)),
             None => Err(ServiceError::invalid("frame", "an empty ClientFrame")),
         },
+    }
+}
+
+/// Largest client frame, bytes (tonic's default decoding limit).
+pub const MAX_FRAME_BYTES: usize = 4 << 20;
+
+/// The error to end the stream with when the client's frame could not be read: one over
+/// the size limit (RESOURCE_EXHAUSTED) or not a `ClientFrame` (INVALID_ARGUMENT). `None`
+/// for a broken transport (the client reset the stream or the connection is gone), where
+/// nobody is left to tell. tonic reports the first as OUT_OF_RANGE and the second as
+/// INTERNAL without an HTTP/2 cause; a transport failure carries "h2 protocol error".
+fn undecodable(status: &Status) -> Option<ServiceError> {
+    let msg = status.message();
+    match status.code() {
+        tonic::Code::OutOfRange if msg.contains("message length too large") => {
+            Some(ServiceError::exhausted(
+                "frame",
+                format!(
+                    "{msg}: a client frame is at most {MAX_FRAME_BYTES} bytes (4 MiB); send samples in smaller batches"
+                ),
+            ))
+        }
+        tonic::Code::Internal if !msg.starts_with("h2 protocol error") => Some(
+            ServiceError::invalid("frame", format!("cannot be read as a ClientFrame: {msg}")),
+        ),
+        _ => None,
     }
 }
 
@@ -118,6 +147,11 @@ async fn drive(
     let Some(first) = first else {
         return Ok(());
     };
+    if state.health.borrow().is_failed() {
+        return Err(ServiceError::Unavailable(
+            "the store cannot commit (see /readyz); retry when the server is ready".into(),
+        ));
+    }
     let opened = match first {
         In::Start(s) => start(&state, s, &tx).await?,
         In::Resume(r) => resume(&state, r, &tx).await?,
@@ -170,6 +204,7 @@ async fn drive(
     let flush_after = state.limits.flush_after;
     let timer = tokio::time::sleep(flush_after);
     tokio::pin!(timer);
+    let mut gave_up = durable.subscribe();
     let mut last_frame = tokio::time::Instant::now();
     let mut flushed = true;
     let mut finished = false;
@@ -181,6 +216,9 @@ async fn drive(
                     "the server is shutting down; everything acknowledged is stored: resume run {} on another server or after restart",
                     run.id
                 )));
+            }
+            _ = async { gave_up.wait_for(|d| d.failed.is_some()).await.map(|_| ()) } => {
+                break Err(store_gave_up(&run.id, durable.borrow().seq));
             }
             _ = &mut deadline => {
                 break Err(ServiceError::exhausted(
@@ -208,6 +246,9 @@ async fn drive(
             }
             r = inbound.message() => match r {
                 Err(status) => {
+                    if let Some(e) = undecodable(&status) {
+                        break Err(e);
+                    }
                     tracing::info!(run = %run.id, %status, "client stream ended without finish");
                     break Ok(());
                 }
@@ -247,10 +288,10 @@ async fn drive(
         )),
     });
     let error = outcome.err().or(end.error);
-    // Wait until the store has everything the run thread accepted.
+    // Wait until the store has everything the run thread accepted (or gave it up).
     let mut drx = durable.subscribe();
     let target = end.last_seq;
-    let committed = tokio::time::timeout(COMMIT_WAIT, async {
+    let committed = tokio::time::timeout(state.limits.store_failure_timeout + COMMIT_WAIT, async {
         drx.wait_for(|d| d.failed.is_some() || target.is_none_or(|t| d.seq >= Some(t)))
             .await
             .map(|_| ())
@@ -258,32 +299,34 @@ async fn drive(
     .await;
     acks.abort();
     let d = durable.borrow().clone();
-    if let Some(msg) = &d.failed {
-        let _ = state.store.set_run_status(&run.id, "interrupted").await;
-        return Err(ServiceError::Unavailable(format!(
-            "the store failed ({msg}); samples after seq {:?} are not stored",
-            d.seq
-        )));
+    // The run's status is settled before anything more is sent: a client that stopped
+    // reading can hold the final frames back, never the store.
+    let error = if d.failed.is_some() {
+        Some(store_gave_up(&run.id, d.seq))
+    } else if committed.is_err() {
+        Some(ServiceError::Unavailable(format!(
+            "the store did not commit in time; everything up to the last Ack is stored: resume run {}",
+            run.id
+        )))
+    } else {
+        error
+    };
+    if error.is_some() || !finished {
+        state.mark_interrupted(&run.id).await;
     }
-    if committed.is_err() {
-        let _ = state.store.set_run_status(&run.id, "interrupted").await;
-        return Err(ServiceError::Unavailable(
-            "the store did not commit in time; resume the run".into(),
-        ));
-    }
-    if let Some(seq) = d.seq {
-        let _ = tx
-            .send(Ok(frame(Out::Ack(proto::Ack {
+    if let Some(seq) = d.seq.filter(|_| d.failed.is_none() && committed.is_ok()) {
+        send_final(
+            &tx,
+            Out::Ack(proto::Ack {
                 durable_up_to_seq: seq,
-            }))))
-            .await;
+            }),
+        )
+        .await;
     }
     if let Some(e) = error {
-        state.store.set_run_status(&run.id, "interrupted").await?;
         return Err(e);
     }
     if !finished {
-        state.store.set_run_status(&run.id, "interrupted").await?;
         return Ok(());
     }
     let run = state.store.get_run(&run.id).await?;
@@ -293,12 +336,29 @@ async fn drive(
         .store
         .finalize_run(&run.id, "finished", &json, &moves)
         .await?;
-    let _ = tx
-        .send(Ok(frame(Out::Finished(proto::Finished {
+    send_final(
+        &tx,
+        Out::Finished(proto::Finished {
             summary: Some(summary.to_proto(&run.id)),
-        }))))
-        .await;
+        }),
+    )
+    .await;
     Ok(())
+}
+
+/// Sends one of a stream's last frames (final Ack, Finished), waiting at most
+/// [`FINAL_SEND`] for room: a client that does not read gets them only if it starts again.
+async fn send_final(tx: &Tx, f: Out) {
+    let _ = tokio::time::timeout(FINAL_SEND, tx.send(Ok(frame(f)))).await;
+}
+
+/// The error of a run whose chunks the store gave up (it failed past its timeout). The
+/// database's own words are in the server's log, not here.
+fn store_gave_up(run_id: &str, durable: Option<u64>) -> ServiceError {
+    ServiceError::Unavailable(format!(
+        "the store cannot commit (see /readyz): run {run_id} is stored up to {}; resume it once the server is ready",
+        durable.map_or_else(|| "no sample".to_owned(), |d| format!("seq {d}"))
+    ))
 }
 
 /// The session of `run`: its settings from the run row, the bank configuration and the
@@ -391,12 +451,8 @@ fn state_names(n: usize) -> Vec<String> {
 }
 
 async fn start(state: &AppState, s: proto::Start, tx: &Tx) -> Result<Opened, ServiceError> {
-    if s.robot_id.is_empty() {
-        return Err(ServiceError::invalid("start.robot_id", "is required"));
-    }
-    if s.bank_id.is_empty() {
-        return Err(ServiceError::invalid("start.bank_id", "is required"));
-    }
+    check_id("start.robot_id", &s.robot_id)?;
+    check_id("start.bank_id", &s.bank_id)?;
     if !(s.sample_rate_hz.is_finite() && s.sample_rate_hz > 0.0 && s.sample_rate_hz <= 100_000.0) {
         return Err(ServiceError::invalid(
             "start.sample_rate_hz",
@@ -416,11 +472,17 @@ async fn start(state: &AppState, s: proto::Start, tx: &Tx) -> Result<Opened, Ser
         .ne(configured.iter().copied())
     {
         state.metrics.reject("sensor_layout");
+        // The client's layout is echoed only when it is no longer than the robot's.
+        let given = if s.sensor_layout.len() <= configured.len() {
+            format!("[{}]", s.sensor_layout.join(", "))
+        } else {
+            format!("{} sensors", s.sensor_layout.len())
+        };
         return Err(ServiceError::invalid(
             "start.sensor_layout",
             format!(
-                "[{}] does not match robot '{}' revision {}: its sensors are [{}], in that order",
-                s.sensor_layout.join(", "),
+                "{} does not match robot '{}' revision {}: its sensors are [{}], in that order",
+                crate::error::truncated(&given, crate::error::MAX_ECHO_BYTES),
                 s.robot_id,
                 robot_rev.revision,
                 configured.join(", ")
@@ -467,7 +529,25 @@ async fn start(state: &AppState, s: proto::Start, tx: &Tx) -> Result<Opened, Ser
     })
 }
 
+/// Longest robot, bank or run id a frame may name, bytes (REST ids are at most 64, run ids
+/// 32): a longer one is refused before it is looked up or echoed.
+const MAX_ID_BYTES: usize = 128;
+
+fn check_id(field: &str, id: &str) -> Result<(), ServiceError> {
+    if id.is_empty() {
+        return Err(ServiceError::invalid(field, "is required"));
+    }
+    if id.len() > MAX_ID_BYTES {
+        return Err(ServiceError::invalid(
+            field,
+            format!("{} bytes; an id has at most {MAX_ID_BYTES}", id.len()),
+        ));
+    }
+    Ok(())
+}
+
 async fn resume(state: &AppState, r: proto::Resume, tx: &Tx) -> Result<Opened, ServiceError> {
+    check_id("resume.run_id", &r.run_id)?;
     let run = state.store.get_run(&r.run_id).await?;
     if run.status == "finished" {
         return Err(ServiceError::precondition(

@@ -12,7 +12,7 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
-use flexstate_core::analysis::placement::place;
+use flexstate_core::analysis::placement::place_cancellable;
 
 use super::{Document, body, query};
 use crate::api::bank::BankConfig;
@@ -204,19 +204,31 @@ fn check_id(id: &str) -> Result<(), ServiceError> {
     Ok(())
 }
 
-/// Validates a body for `kind` and returns its canonical JSON text.
-fn validate(kind: ConfigKind, doc: &Document, state: &AppState) -> Result<String, ServiceError> {
+/// Validates a body for `kind` with the code a run's `Start` uses, and returns its
+/// canonical JSON text: a robot is parsed and its model built (modes, outputs and the
+/// zero-order hold at 1 kHz), a bank's spec is checked in everything that does not depend
+/// on the robot. What remains for `Start` is whether the two fit each other.
+async fn validate(
+    kind: ConfigKind,
+    doc: &Document,
+    state: &AppState,
+) -> Result<String, ServiceError> {
     match kind {
         ConfigKind::Robot => {
-            parse_robot(&doc.text, doc.format).map_err(|e| ServiceError::config("", e))?;
+            let robot =
+                parse_robot(&doc.text, doc.format).map_err(|e| ServiceError::config("", e))?;
+            tokio::task::spawn_blocking(move || ModelReport::build(&robot, Some(1000.0)))
+                .await
+                .map_err(|e| ServiceError::Internal(e.to_string()))?
+                .map_err(|e| ServiceError::config("", e.into()))?;
             Ok(doc.parse::<serde_json::Value>()?.to_string())
         }
         ConfigKind::Bank => {
             let b: BankConfig = doc.parse()?;
-            // Everything that can be checked without a robot (sizes, names, ranges); the
-            // sensor-dependent keys are checked when a run opens.
             b.to_spec(usize::MAX, state.limits.max_models, &|f| f.to_owned())
-                .map_err(|e| ServiceError::config("", e))?;
+                .map_err(|e| ServiceError::config("", e))?
+                .check(usize::MAX)
+                .map_err(|e| ServiceError::config("", e.into()))?;
             serde_json::to_string(&b).map_err(|e| ServiceError::Internal(e.to_string()))
         }
     }
@@ -230,11 +242,12 @@ async fn create(
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ServiceError> {
     let q = query(q)?;
+    state.check_writable()?;
     let b = body(&headers, b)?;
     let id =
         q.id.unwrap_or_else(|| uuid::Uuid::new_v4().simple().to_string()[..12].to_owned());
     check_id(&id)?;
-    let text = validate(kind, &b, &state)?;
+    let text = validate(kind, &b, &state).await?;
     let r = state.store.create_config(kind, &id, &text).await?;
     with_etag(
         StatusCode::CREATED,
@@ -283,9 +296,10 @@ async fn update(
     headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ServiceError> {
+    state.check_writable()?;
     let b = body(&headers, b)?;
     // A malformed body is a 422 whatever the precondition says.
-    let text = validate(kind, &b, &state)?;
+    let text = validate(kind, &b, &state).await?;
     let expected = if_match(&state, kind, &id, &headers).await?;
     let r = state
         .store
@@ -300,6 +314,7 @@ async fn delete(
     id: String,
     headers: HeaderMap,
 ) -> Result<StatusCode, ServiceError> {
+    state.check_writable()?;
     let expected = if_match(&state, kind, &id, &headers).await?;
     state.store.delete_config(kind, &id, expected).await?;
     Ok(StatusCode::NO_CONTENT)
@@ -400,20 +415,30 @@ pub async fn robot_placement(
     let spec = request
         .to_spec(&robot)
         .map_err(|e| ServiceError::config("", e))?;
-    let out = tokio::task::spawn_blocking(move || {
-        let (problem, report) = place(&robot, &spec)?;
-        PlacementOutput::build(
-            &robot,
-            &request,
-            &spec,
-            &problem,
-            &report,
-            request.sweep_points,
-        )
-    })
-    .await
-    .map_err(|e| ServiceError::Internal(e.to_string()))?
-    .map_err(|e| ServiceError::invalid("placement", e.to_string()))?;
+    let work = spec.gramian_evaluations();
+    if work > s.limits.max_placement_work {
+        return Err(ServiceError::exhausted(
+            "placement",
+            format!(
+                "about {work:.3e} gramian evaluations (population × generations and the dense grids, for each payload); a request may cost at most {:.3e}: lower them (or use the CLI)",
+                s.limits.max_placement_work
+            ),
+        ));
+    }
+    let out = s
+        .expensive(move |cancel| {
+            let (problem, report) = place_cancellable(&robot, &spec, cancel)?;
+            PlacementOutput::build(
+                &robot,
+                &request,
+                &spec,
+                &problem,
+                &report,
+                request.sweep_points,
+            )
+        })
+        .await?
+        .map_err(|e| ServiceError::invalid("placement", e.to_string()))?;
     Ok(Json(
         serde_json::to_value(out).map_err(|e| ServiceError::Internal(e.to_string()))?,
     ))

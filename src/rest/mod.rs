@@ -176,6 +176,12 @@ async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, Se
     if *s.shutdown.borrow() {
         return Err(ServiceError::Unavailable("shutting down".into()));
     }
+    if let crate::store::writer::StoreHealth::Failed { since, .. } = &*s.health.borrow() {
+        return Err(ServiceError::Unavailable(format!(
+            "the store has not committed for {:.1} s (a full or read-only disk?); runs are ended and writes refused until it does (the cause is in the server log)",
+            since.elapsed().as_secs_f64()
+        )));
+    }
     if !s.store.ping().await {
         return Err(ServiceError::Unavailable(
             "the database does not answer".into(),

@@ -215,16 +215,24 @@ async fn range(
     Ok((from, to, every))
 }
 
-/// Refuses a range whose stored rows (after decimation) exceed `MAX_ROWS`, before any is read.
-fn check_rows(run: &RunRow, from: u64, to: u64, every: usize) -> Result<(), ServiceError> {
-    let Some(last) = run.durable_seq else {
-        return Ok(());
-    };
-    let hi = to.min(last);
-    if hi < from {
+/// Refuses a range whose stored rows (after decimation) exceed `MAX_ROWS`, before any is
+/// read: the rows the store holds in the range, not the width of the range (a run's seqs
+/// may jump).
+async fn check_rows(
+    s: &AppState,
+    run: &RunRow,
+    from: u64,
+    to: u64,
+    every: usize,
+) -> Result<(), ServiceError> {
+    if run.durable_seq.is_none() || to < from {
         return Ok(());
     }
-    let rows = (hi - from + 1).div_ceil(every as u64);
+    let rows = s
+        .store
+        .count_samples(&run.id, from, to)
+        .await?
+        .div_ceil(every as u64);
     if rows > MAX_ROWS as u64 {
         return Err(too_many(usize::try_from(rows).unwrap_or(usize::MAX)));
     }
@@ -326,7 +334,7 @@ pub async fn run_samples(
     let q = query(q)?;
     let run = s.store.get_run(&id).await?;
     let (from, to, every) = range(&s, &run, &q).await?;
-    check_rows(&run, from, to, every)?;
+    check_rows(&s, &run, from, to, every).await?;
     let rows = s.store.samples(&run, from, to).await?;
     Ok(Json(SamplesPage {
         sensor_layout: run.sensor_layout.clone(),
@@ -345,7 +353,7 @@ pub async fn run_estimates(
     let q = query(q)?;
     let run = s.store.get_run(&id).await?;
     let (from, to, every) = range(&s, &run, &q).await?;
-    check_rows(&run, from, to, every)?;
+    check_rows(&s, &run, from, to, every).await?;
     let rows = s.store.estimates(&run, from, to).await?;
     Ok(Json(EstimatesPage {
         estimates: rows.into_iter().step_by(every).map(estimate_json).collect(),
@@ -428,7 +436,16 @@ pub async fn run_csv(
                     csv_row(&mut out, smp, est);
                 }
             }
-            let cursor = (hi < end).then_some((hi + 1, seen));
+            // Past a seq jump, the next page starts at the next stored seq.
+            let next = match hi < end {
+                false => None,
+                true if samples.len() as u64 == hi - next + 1 => Some(hi + 1),
+                true => match store.first_stored_seq_from(&run.id, hi + 1).await {
+                    Ok(n) => n.filter(|n| *n <= end),
+                    Err(e) => return Some((Err(std::io::Error::other(e.to_string())), None)),
+                },
+            };
+            let cursor = next.map(|n| (n, seen));
             Some((Ok(axum::body::Bytes::from(out)), cursor))
         }
     });

@@ -8,6 +8,7 @@ pub mod session;
 pub mod workers;
 
 use std::collections::HashSet;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -18,7 +19,7 @@ use crate::api::bank::BankConfig;
 use crate::api::{Format, parse_robot};
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
-use crate::store::writer::WriterHandle;
+use crate::store::writer::{StoreHealth, WriterHandle};
 use crate::store::{ConfigKind, ConfigRevision, Store};
 
 /// Limits of one server.
@@ -42,6 +43,15 @@ pub struct Limits {
     pub drop_limit: u64,
     /// Largest REST body, bytes.
     pub max_body_bytes: usize,
+    /// Commits may fail (and are retried) for this long before the runs waiting on them
+    /// end UNAVAILABLE and new runs and writes are refused.
+    pub store_failure_timeout: Duration,
+    /// Simulations and placements computed at once; one more is refused with 503.
+    pub max_expensive_requests: usize,
+    /// Most model-steps (simulated samples × observer models) one simulation may cost.
+    pub max_simulation_work: f64,
+    /// Most gramian evaluations one placement may cost.
+    pub max_placement_work: f64,
 }
 
 impl Default for Limits {
@@ -58,6 +68,13 @@ impl Default for Limits {
             coalesce_limit: 2_000,
             drop_limit: 30_000,
             max_body_bytes: 1 << 20,
+            store_failure_timeout: Duration::from_secs(5),
+            max_expensive_requests: 2,
+            // About half a minute of one core (the packed kernel steps a model's two
+            // observers in ~40 ns): 10 min at 1 kHz with 1 000 models.
+            max_simulation_work: 6e8,
+            // The Table 4 robust search over 31 payloads is 4e5; a gramian costs 10–50 µs.
+            max_placement_work: 2e6,
         }
     }
 }
@@ -79,6 +96,10 @@ pub struct AppState {
     pub shutdown: watch::Receiver<bool>,
     /// Where the sessions run.
     pub workers: Arc<workers::BankWorkers>,
+    /// Whether the store takes commits (the writer's).
+    pub health: watch::Receiver<StoreHealth>,
+    /// Permits for simulations and placements (`Limits::max_expensive_requests`).
+    pub expensive: Arc<tokio::sync::Semaphore>,
 }
 
 /// A run's claim on its id; released on drop.
@@ -129,6 +150,81 @@ impl AppState {
             set: self.active.clone(),
             metrics: self.metrics.clone(),
         })
+    }
+
+    /// Refuses a write while the store cannot commit (503 / UNAVAILABLE).
+    pub fn check_writable(&self) -> Result<(), ServiceError> {
+        if self.health.borrow().is_failed() {
+            return Err(ServiceError::Unavailable(
+                "the store cannot commit (see /readyz); retry when the server is ready".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Marks run `id` interrupted (resumable). If the store cannot take that now (it is
+    /// failing), a task does it once the store commits again, unless a stream has claimed
+    /// the run by then.
+    pub async fn mark_interrupted(&self, id: &str) {
+        if self.store.set_run_status(id, "interrupted").await.is_ok() {
+            return;
+        }
+        let state = self.clone();
+        let id = id.to_owned();
+        tokio::spawn(async move {
+            let mut health = state.health.clone();
+            loop {
+                if health.wait_for(|h| *h == StoreHealth::Ok).await.is_err() {
+                    return;
+                }
+                // A stream that resumed the run since sets its status itself when it ends.
+                match state.store.get_run(&id).await {
+                    Ok(r) if r.status == "open" => {}
+                    Ok(_) => return,
+                    Err(_) => {}
+                }
+                // Claimed: no stream has the run, and none can take it meanwhile.
+                if let Ok(_claim) = state.claim(&id) {
+                    match state.store.set_run_status(&id, "interrupted").await {
+                        Ok(()) => return,
+                        Err(e) => {
+                            tracing::warn!(run = %id, error = %e, "cannot mark the run interrupted yet");
+                        }
+                    }
+                }
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+        });
+    }
+
+    /// Runs `work` on the blocking pool under one of the `max_expensive_requests` permits
+    /// (503 when none is free), with a flag that is set when the returned future is
+    /// dropped — axum drops a handler whose client went away — for the core to stop at its
+    /// next check. The permit is held until the work itself has ended.
+    pub async fn expensive<T: Send + 'static>(
+        &self,
+        work: impl FnOnce(&AtomicBool) -> T + Send + 'static,
+    ) -> Result<T, ServiceError> {
+        let permit = self.expensive.clone().try_acquire_owned().map_err(|_| {
+            ServiceError::Unavailable(format!(
+                "{} simulations or placements are running, the most this server computes at once; retry later",
+                self.limits.max_expensive_requests
+            ))
+        })?;
+        struct CancelOnDrop(Arc<AtomicBool>);
+        impl Drop for CancelOnDrop {
+            fn drop(&mut self) {
+                self.0.store(true, Ordering::Relaxed);
+            }
+        }
+        let cancel = Arc::new(AtomicBool::new(false));
+        let _guard = CancelOnDrop(cancel.clone());
+        tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            work(&cancel)
+        })
+        .await
+        .map_err(|e| ServiceError::Internal(e.to_string()))
     }
 
     /// Loads and validates a stored robot revision.

@@ -25,14 +25,22 @@ use crate::store::EventRow;
 use crate::store::codec::{self, EstimateHead, SampleRecord};
 use crate::store::writer::{ChunkWrite, Durable, WriterHandle};
 
-/// Longest wait for a slow reader to take the last estimates when a run ends.
-const FINAL_SEND: std::time::Duration = std::time::Duration::from_secs(2);
+/// Longest wait for a slow reader to take a stream's last frames (estimates, final Ack,
+/// Finished, the error) when a run ends.
+pub const FINAL_SEND: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// Most samples in one `Samples` frame.
 pub const MAX_BATCH_SAMPLES: usize = 10_000;
 
 /// Most samples a resend may reach back (1 MiB of resend log per run).
 pub const MAX_RESEND_WINDOW: u64 = 65_536;
+
+/// Highest seq a sample or event may carry: 2⁶². The store keys chunks and events by
+/// signed 64-bit seqs and adds chunk lengths to them in its queries, so a seq must stay
+/// well inside `i64`; 2⁶² samples at 1 MHz last 146 000 years. A seq past it is refused,
+/// never clamped (a clamped key would collide with the previous chunk's and the store
+/// would drop acknowledged samples).
+pub const MAX_SEQ: u64 = 1 << 62;
 
 /// What the reader task hands the run thread.
 #[derive(Debug)]
@@ -285,6 +293,17 @@ impl Session {
                 ),
             ));
         }
+        if !b.samples.is_empty() && b.first_seq > MAX_SEQ - b.samples.len() as u64 + 1 {
+            self.metrics.reject("seq_too_large");
+            return Err(ServiceError::invalid(
+                "samples.first_seq",
+                format!(
+                    "{}: with {} samples the batch would pass the highest seq the store keys, {MAX_SEQ} (2^62); allowed seqs [0, {MAX_SEQ}]",
+                    b.first_seq,
+                    b.samples.len()
+                ),
+            ));
+        }
         if let Some(l) = self.last_seq
             && !b.samples.is_empty()
             && b.first_seq <= l
@@ -391,6 +410,11 @@ impl Session {
                 self.duplicates += 1;
                 self.metrics.duplicates.inc();
                 continue;
+            }
+            // A chunk holds consecutive seqs only (the store finds samples by a chunk's first
+            // seq and count): a jump starts a new one.
+            if self.chunk_count > 0 && smp.seq != self.chunk_first + u64::from(self.chunk_count) {
+                self.flush().await?;
             }
             let mut flags = 0;
             if let (Some(l), Some(t)) = (self.last_seq, self.last_t_ns) {
@@ -565,6 +589,13 @@ impl Session {
 
     fn event(&mut self, e: proto::Event) -> Result<(), ServiceError> {
         use proto::event::Kind;
+        if e.seq > MAX_SEQ {
+            self.metrics.reject("bad_event");
+            return Err(ServiceError::invalid(
+                "event.seq",
+                format!("{}: allowed [0, {MAX_SEQ}] (2^62)", e.seq),
+            ));
+        }
         let row = match e.kind {
             Some(Kind::Pick(p)) => {
                 if p.mass_kg.is_some_and(|m| !(m.is_finite() && m >= 0.0)) {
@@ -887,7 +918,12 @@ mod tests {
             .await
             .unwrap();
         let metrics = Arc::new(Metrics::new());
-        let (writer, writer_task) = crate::store::writer::spawn(store.clone(), 16, metrics.clone());
+        let (writer, _health, writer_task) = crate::store::writer::spawn(
+            store.clone(),
+            16,
+            std::time::Duration::from_secs(5),
+            metrics.clone(),
+        );
         let (out_tx, mut out_rx) = mpsc::channel(8);
         let reader = tokio::spawn(async move { while out_rx.recv().await.is_some() {} });
         let durable = Arc::new(watch::channel(Durable::default()).0);

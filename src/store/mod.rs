@@ -615,6 +615,19 @@ impl Store {
         Ok(())
     }
 
+    /// Marks a run interrupted if it is still open (a shutdown past its deadline: a run
+    /// that finished meanwhile stays finished).
+    pub async fn interrupt_if_open(&self, id: &str) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE runs SET status = 'interrupted', ended_at_ms = ? WHERE id = ? AND status = 'open'",
+        )
+        .bind(now_ms())
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
     /// Closes a run as finished with its summary and moves.
     pub async fn finalize_run(
         &self,
@@ -846,6 +859,42 @@ impl Store {
             .bind(seq_i64(from))
             .fetch_all(&self.pool)
             .await?)
+    }
+
+    /// How many samples of `run` are stored with seq in `from..=to`: the overlap of each
+    /// chunk's seqs with the range, summed (a chunk holds consecutive seqs), so a range
+    /// across a seq jump counts only what is there.
+    pub async fn count_samples(&self, run_id: &str, from: u64, to: u64) -> Result<u64, StoreError> {
+        let n: Option<i64> = sqlx::query_scalar(
+            "SELECT sum(min(first_seq + count - 1, ?2) - max(first_seq, ?3) + 1) FROM sample_chunks \
+             WHERE run_id = ?1 AND first_seq BETWEEN ?4 AND ?2 AND first_seq + count > ?3",
+        )
+        .bind(run_id)
+        .bind(seq_i64(to))
+        .bind(seq_i64(from))
+        .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(n.map_or(0, to_u64))
+    }
+
+    /// The first seq of `run` stored at or after `from`, if any (a reader paging through a
+    /// run steps over a seq jump with it instead of through the missing seqs).
+    pub async fn first_stored_seq_from(
+        &self,
+        run_id: &str,
+        from: u64,
+    ) -> Result<Option<u64>, StoreError> {
+        let seq: Option<i64> = sqlx::query_scalar(
+            "SELECT max(first_seq, ?2) FROM sample_chunks WHERE run_id = ?1 AND first_seq >= ?3 \
+             AND first_seq + count > ?2 ORDER BY first_seq LIMIT 1",
+        )
+        .bind(run_id)
+        .bind(seq_i64(from))
+        .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
+        .fetch_optional(&self.pool)
+        .await?;
+        Ok(seq.map(to_u64))
     }
 
     /// The columns of the cycle analysis over the whole run, read chunk by chunk.

@@ -3,10 +3,18 @@
 //! transaction (group commit), then publishes each run's new durable seq on that run's
 //! watch channel. A stream sends `Ack` only for a published seq. While a commit runs, the
 //! next chunks queue, so the batch grows with the load and latency stays one commit.
+//!
+//! A failing commit (a full or read-only disk) is retried with the same chunks, so a short
+//! failure loses nothing. Once the store has failed for longer than the failure timeout, the
+//! writer gives the batch up: the runs in it are told (`Durable::failed`; their streams end
+//! UNAVAILABLE and may resume), their later chunks are dropped unwritten (a run's stored
+//! samples never have a hole below its durable seq), and [`StoreHealth`] says so, for
+//! `/readyz` and for refusing new runs and writes. It probes the database every second
+//! until a commit succeeds again, and then reports healthy by itself.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use sqlx::QueryBuilder;
 use tokio::sync::{mpsc, watch};
@@ -16,14 +24,50 @@ use crate::metrics::Metrics;
 
 /// Most chunks in one transaction.
 const MAX_BATCH: usize = 1024;
+/// Wait before committing a failed batch again.
+const RETRY_AFTER: Duration = Duration::from_millis(200);
+/// How often a failed store is probed when nothing else is written.
+const PROBE_EVERY: Duration = Duration::from_secs(1);
 
 /// How far a run is durable.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct Durable {
     /// Highest committed seq.
     pub seq: Option<u64>,
-    /// A commit of this run failed (the message); nothing after `seq` is stored.
+    /// The store failed for longer than its timeout while this run's chunks waited; nothing
+    /// after `seq` is stored, and nothing more will be (the run must be resumed). The text
+    /// is for the server's log, not for clients.
     pub failed: Option<String>,
+}
+
+/// Whether the store takes commits.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum StoreHealth {
+    /// The last commit succeeded.
+    #[default]
+    Ok,
+    /// Commits fail, since `since`, and are retried; nothing is lost yet.
+    Failing {
+        /// First failed commit.
+        since: Instant,
+        /// The database's error, for the log.
+        error: String,
+    },
+    /// Commits have failed for longer than the failure timeout: runs are ended, new runs
+    /// and writes are refused until a probe commits.
+    Failed {
+        /// First failed commit.
+        since: Instant,
+        /// The database's error, for the log.
+        error: String,
+    },
+}
+
+impl StoreHealth {
+    /// Whether new runs and writes are refused.
+    pub fn is_failed(&self) -> bool {
+        matches!(self, StoreHealth::Failed { .. })
+    }
 }
 
 /// One run's chunk.
@@ -70,52 +114,169 @@ impl WriterHandle {
 }
 
 /// Starts the writer on the current runtime. It stops when every handle is dropped, after
-/// committing what was queued.
+/// committing what was queued. `failure_timeout` bounds how long commits may fail before
+/// the runs waiting on them are ended.
 pub fn spawn(
     store: Store,
     capacity: usize,
+    failure_timeout: Duration,
     metrics: Arc<Metrics>,
-) -> (WriterHandle, tokio::task::JoinHandle<()>) {
-    let (tx, mut rx) = mpsc::channel::<ChunkWrite>(capacity);
-    let task = tokio::spawn(async move {
+) -> (
+    WriterHandle,
+    watch::Receiver<StoreHealth>,
+    tokio::task::JoinHandle<()>,
+) {
+    let (tx, rx) = mpsc::channel::<ChunkWrite>(capacity);
+    let (health_tx, health_rx) = watch::channel(StoreHealth::Ok);
+    let writer = Writer {
+        store,
+        metrics,
+        health: health_tx,
+        failure_timeout,
+    };
+    let task = tokio::spawn(writer.run(rx));
+    (WriterHandle { tx }, health_rx, task)
+}
+
+struct Writer {
+    store: Store,
+    metrics: Arc<Metrics>,
+    health: watch::Sender<StoreHealth>,
+    failure_timeout: Duration,
+}
+
+impl Writer {
+    async fn run(self, mut rx: mpsc::Receiver<ChunkWrite>) {
         let mut batch = Vec::with_capacity(MAX_BATCH);
-        while rx.recv_many(&mut batch, MAX_BATCH).await > 0 {
+        loop {
+            if self.health.borrow().is_failed() {
+                // Probe while nothing comes in; a chunk that comes in is a probe too.
+                match tokio::time::timeout(PROBE_EVERY, rx.recv_many(&mut batch, MAX_BATCH)).await {
+                    Ok(0) => return,
+                    Ok(_) => {}
+                    Err(_) => {
+                        if probe(&self.store).await.is_ok() {
+                            self.healthy();
+                        }
+                        continue;
+                    }
+                }
+            } else if rx.recv_many(&mut batch, MAX_BATCH).await == 0 {
+                return;
+            }
+            // A run whose chunks were given up writes nothing more: its stored samples end
+            // at its durable seq.
+            batch.retain(|c| c.durable.borrow().failed.is_none());
+            if !batch.is_empty() {
+                self.commit_or_give_up(&mut batch).await;
+            }
+            batch.clear();
+        }
+    }
+
+    /// Commits the batch, retrying while the store has failed for less than the timeout;
+    /// past it, tells the batch's runs that their chunks are given up.
+    async fn commit_or_give_up(&self, batch: &mut [ChunkWrite]) {
+        loop {
             let start = Instant::now();
-            let result = commit(&store, &mut batch).await;
-            metrics
+            let result = commit(&self.store, batch).await;
+            self.metrics
                 .commit_seconds
                 .observe(start.elapsed().as_secs_f64());
-            metrics.commit_chunks.observe(batch.len() as f64);
-            for c in batch.drain(..) {
-                match &result {
-                    Ok(()) => {
-                        if let Some(seq) = c.last_seq {
-                            c.durable.send_modify(|d| {
-                                d.seq = Some(d.seq.map_or(seq, |s| s.max(seq)));
-                            });
-                        }
-                    }
-                    Err(e) => {
-                        tracing::error!(run = %c.run_id, error = %e, "commit failed");
+            match result {
+                Ok(()) => {
+                    self.metrics.commit_chunks.observe(batch.len() as f64);
+                    publish(batch);
+                    self.healthy();
+                    return;
+                }
+                Err(e) => {
+                    if self.failing(&e) {
                         let msg = e.to_string();
-                        c.durable.send_modify(|d| d.failed = Some(msg));
+                        for c in batch.iter() {
+                            c.durable.send_modify(|d| d.failed = Some(msg.clone()));
+                        }
+                        return;
                     }
+                    tokio::time::sleep(RETRY_AFTER).await;
                 }
             }
         }
-    });
-    (WriterHandle { tx }, task)
+    }
+
+    /// Notes a failed commit; true once the store has failed for longer than the timeout.
+    fn failing(&self, e: &StoreError) -> bool {
+        let error = e.to_string();
+        let now = Instant::now();
+        let mut past = false;
+        self.health.send_if_modified(|h| {
+            let (since, was_failed) = match h {
+                StoreHealth::Ok => {
+                    tracing::error!(%error, "store commit failed; retrying");
+                    (now, false)
+                }
+                StoreHealth::Failing { since, .. } => (*since, false),
+                StoreHealth::Failed { since, .. } => (*since, true),
+            };
+            past = now.duration_since(since) >= self.failure_timeout;
+            if past && !was_failed {
+                tracing::error!(%error, after_s = now.duration_since(since).as_secs_f64(),
+                    "store has not committed within its failure timeout: ending the runs waiting on it, refusing new runs and writes");
+            }
+            let next = if past {
+                StoreHealth::Failed { since, error: error.clone() }
+            } else {
+                StoreHealth::Failing { since, error: error.clone() }
+            };
+            let changed = std::mem::discriminant(&next) != std::mem::discriminant(h);
+            *h = next;
+            changed
+        });
+        self.metrics.commit_failures.inc();
+        past
+    }
+
+    fn healthy(&self) {
+        self.health.send_if_modified(|h| {
+            if *h == StoreHealth::Ok {
+                return false;
+            }
+            tracing::info!("store commits again");
+            *h = StoreHealth::Ok;
+            true
+        });
+    }
+}
+
+/// Publishes each committed chunk's seq on its run's watch.
+fn publish(batch: &[ChunkWrite]) {
+    for c in batch {
+        if let Some(seq) = c.last_seq {
+            c.durable.send_modify(|d| {
+                d.seq = Some(d.seq.map_or(seq, |s| s.max(seq)));
+            });
+        }
+    }
+}
+
+/// One small write, to learn whether the database commits again.
+async fn probe(store: &Store) -> Result<(), StoreError> {
+    sqlx::query("INSERT OR REPLACE INTO store_probe (id, at_ms) VALUES (1, ?)")
+        .bind(super::now_ms())
+        .execute(store.pool())
+        .await?;
+    Ok(())
 }
 
 /// One transaction for the whole batch, in a fixed number of statements whatever its size
 /// (each statement is a round trip to sqlx's SQLite thread): the sample chunks, the estimate
-/// chunks, the events, and one update of the runs' counters. The chunks' data and events
-/// move into the statements (no copy); the rest of each `ChunkWrite` stays for publishing.
-async fn commit(store: &Store, batch: &mut [ChunkWrite]) -> Result<(), StoreError> {
+/// chunks, the events, and one update of the runs' counters. The statements borrow the
+/// chunks' data (no copy), which stays for a retry if the commit fails.
+async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
     // The counters, summed per run over the batch.
-    let mut runs: BTreeMap<Arc<str>, Counters> = BTreeMap::new();
-    for c in batch.iter() {
-        let k = runs.entry(c.run_id.clone()).or_default();
+    let mut runs: BTreeMap<&str, Counters> = BTreeMap::new();
+    for c in batch {
+        let k = runs.entry(c.run_id.as_ref()).or_default();
         k.samples += u64::from(c.count);
         k.duplicates += c.duplicates;
         k.time_gaps += c.time_gaps;
@@ -123,17 +284,17 @@ async fn commit(store: &Store, batch: &mut [ChunkWrite]) -> Result<(), StoreErro
     }
     let mut tx = store.pool().begin().await?;
     // At most MAX_BATCH rows × 6 binds per statement, well under SQLite's 32 766.
-    let mut stored: Vec<&mut ChunkWrite> = batch.iter_mut().filter(|c| c.count > 0).collect();
+    let stored: Vec<&ChunkWrite> = batch.iter().filter(|c| c.count > 0).collect();
     if !stored.is_empty() {
         // OR IGNORE: a chunk replayed after a resume is the same data.
         let mut q = QueryBuilder::new(
             "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) ",
         );
-        q.push_values(stored.iter_mut(), |mut b, c| {
-            b.push_bind(c.run_id.clone())
+        q.push_values(stored.iter(), |mut b, c| {
+            b.push_bind(c.run_id.as_ref())
                 .push_bind(seq_i64(c.first_seq))
                 .push_bind(i64::from(c.count))
-                .push_bind(std::mem::take(&mut c.samples))
+                .push_bind(c.samples.as_slice())
                 .push_bind(c.t_range_ns.0)
                 .push_bind(c.t_range_ns.1);
         });
@@ -141,34 +302,29 @@ async fn commit(store: &Store, batch: &mut [ChunkWrite]) -> Result<(), StoreErro
         let mut q = QueryBuilder::new(
             "INSERT OR IGNORE INTO estimate_chunks (run_id, first_seq, count, data) ",
         );
-        q.push_values(stored.iter_mut(), |mut b, c| {
-            b.push_bind(c.run_id.clone())
+        q.push_values(stored.iter(), |mut b, c| {
+            b.push_bind(c.run_id.as_ref())
                 .push_bind(seq_i64(c.first_seq))
                 .push_bind(i64::from(c.count))
-                .push_bind(std::mem::take(&mut c.estimates));
+                .push_bind(c.estimates.as_slice());
         });
         q.build().execute(&mut *tx).await?;
     }
     // Collected first: an iterator with closures held across the awaits below would make
     // the writer's future not Send.
-    let mut events: Vec<(Arc<str>, EventRow)> = Vec::new();
-    for c in batch.iter_mut() {
-        events.extend(
-            std::mem::take(&mut c.events)
-                .into_iter()
-                .map(|e| (c.run_id.clone(), e)),
-        );
-    }
-    let mut events = events.into_iter().peekable();
-    while events.peek().is_some() {
+    let events: Vec<(&str, &EventRow)> = batch
+        .iter()
+        .flat_map(|c| c.events.iter().map(|e| (c.run_id.as_ref(), e)))
+        .collect();
+    for page in events.chunks(MAX_BATCH) {
         let mut q =
             QueryBuilder::new("INSERT OR IGNORE INTO events (run_id, seq, kind, mass_kg, text) ");
-        q.push_values(events.by_ref().take(MAX_BATCH), |mut b, (run, e)| {
-            b.push_bind(run)
+        q.push_values(page, |mut b, (run, e)| {
+            b.push_bind(*run)
                 .push_bind(seq_i64(e.seq))
-                .push_bind(e.kind)
+                .push_bind(e.kind.as_str())
                 .push_bind(e.mass_kg)
-                .push_bind(e.text);
+                .push_bind(e.text.as_deref());
         });
         q.build().execute(&mut *tx).await?;
     }
@@ -258,14 +414,14 @@ mod tests {
                 .unwrap();
         }
         let d = Arc::new(watch::Sender::new(Durable::default()));
-        let mut batch = [
+        let batch = [
             chunk("a", 0, 10, &d),
             chunk("b", 0, 5, &d),
             chunk("a", 10, 10, &d),
             chunk("b", 5, 5, &d),
             chunk("a", 20, 3, &d),
         ];
-        commit(&store, &mut batch).await.unwrap();
+        commit(&store, &batch).await.unwrap();
         let a = store.get_run("a").await.unwrap();
         let b = store.get_run("b").await.unwrap();
         assert_eq!(
@@ -313,8 +469,8 @@ mod tests {
         ];
         let mut resent = chunk("a", 0, 10, &d);
         resent.events = vec![event("pick", None), event("marker", Some("station 3"))];
-        commit(&store, &mut [first]).await.unwrap();
-        commit(&store, &mut [resent]).await.unwrap();
+        commit(&store, &[first]).await.unwrap();
+        commit(&store, &[resent]).await.unwrap();
         let texts: Vec<(String, Option<String>)> = store
             .events("a")
             .await

@@ -1,0 +1,229 @@
+//! The two listeners' connections: each listener holds at most a set number of
+//! connections (a connection past it is closed as soon as it is accepted, so a flood of
+//! idle or half-open sockets can never take the process's file descriptors from the other
+//! listener or the database), and the HTTP connections are served by hyper with a
+//! header-read timeout that also closes an idle keep-alive connection.
+//!
+//! What it does not do: rate limiting per client (the security issue's work) or TLS.
+
+use std::io;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::task::{Context, Poll};
+use std::time::Duration;
+
+use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
+use prometheus_client::metrics::counter::Counter;
+use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+
+/// File descriptors kept free of both listeners' connections: the database and its WAL
+/// files, the log, the bank workers, the runtime's own.
+pub const RESERVED_FDS: u64 = 256;
+
+/// The connection budget of one listener.
+#[derive(Debug, Clone)]
+pub struct ConnectionLimit {
+    permits: Arc<Semaphore>,
+    max: usize,
+    name: &'static str,
+    refused: Arc<AtomicU64>,
+    refused_metric: Counter,
+}
+
+impl ConnectionLimit {
+    /// At most `max` open connections on the `name` listener; refusals are also counted in
+    /// `refused_metric`.
+    pub fn new(name: &'static str, max: usize, refused_metric: Counter) -> Self {
+        Self {
+            permits: Arc::new(Semaphore::new(max)),
+            max,
+            name,
+            refused: Arc::new(AtomicU64::new(0)),
+            refused_metric,
+        }
+    }
+
+    /// The most connections this listener holds.
+    pub fn max(&self) -> usize {
+        self.max
+    }
+
+    /// Connections open now.
+    pub fn open(&self) -> usize {
+        self.max - self.permits.available_permits()
+    }
+}
+
+/// Raises the soft limit on open files to the hard limit, and returns it: the budget the
+/// two listeners' limits must fit in, with [`RESERVED_FDS`] to spare.
+pub fn raise_fd_limit() -> u64 {
+    match rlimit::increase_nofile_limit(u64::MAX) {
+        Ok(n) => n,
+        Err(e) => {
+            tracing::warn!(error = %e, "cannot read the open-file limit; assuming 1024");
+            1024
+        }
+    }
+}
+
+/// A connection holding its listener's permit until it is dropped.
+#[derive(Debug)]
+pub struct Limited {
+    inner: TcpStream,
+    _permit: OwnedSemaphorePermit,
+}
+
+impl AsyncRead for Limited {
+    fn poll_read(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &mut ReadBuf<'_>,
+    ) -> Poll<io::Result<()>> {
+        Pin::new(&mut self.inner).poll_read(cx, buf)
+    }
+}
+
+impl AsyncWrite for Limited {
+    fn poll_write(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &[u8],
+    ) -> Poll<io::Result<usize>> {
+        Pin::new(&mut self.inner).poll_write(cx, buf)
+    }
+
+    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        Pin::new(&mut self.inner).poll_flush(cx)
+    }
+
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        Pin::new(&mut self.inner).poll_shutdown(cx)
+    }
+
+    fn poll_write_vectored(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[io::IoSlice<'_>],
+    ) -> Poll<io::Result<usize>> {
+        Pin::new(&mut self.inner).poll_write_vectored(cx, bufs)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.inner.is_write_vectored()
+    }
+}
+
+impl tonic::transport::server::Connected for Limited {
+    type ConnectInfo = tonic::transport::server::TcpConnectInfo;
+
+    fn connect_info(&self) -> Self::ConnectInfo {
+        self.inner.connect_info()
+    }
+}
+
+/// The next connection within the limit. One past it is closed at once (the client sees
+/// the connection reset and may retry) and counted; accept errors such as running out of
+/// descriptors are waited out, never returned, so the listener keeps running.
+pub async fn accept(listener: &TcpListener, limit: &ConnectionLimit) -> Limited {
+    loop {
+        let stream = match listener.accept().await {
+            Ok((stream, _)) => stream,
+            Err(e) => {
+                tracing::warn!(listener = limit.name, error = %e, "accept failed; retrying");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+                continue;
+            }
+        };
+        match limit.permits.clone().try_acquire_owned() {
+            Ok(permit) => {
+                // Small replies go out at once (Nagle would hold each one for the client's
+                // next frame to acknowledge the previous).
+                let _ = stream.set_nodelay(true);
+                return Limited {
+                    inner: stream,
+                    _permit: permit,
+                };
+            }
+            Err(_) => {
+                drop(stream);
+                limit.refused_metric.inc();
+                let n = limit.refused.fetch_add(1, Ordering::Relaxed) + 1;
+                if n.is_power_of_two() {
+                    tracing::warn!(
+                        listener = limit.name,
+                        max = limit.max,
+                        refused = n,
+                        "connection limit reached; closing new connections"
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// The accepted connections of `listener` within `limit`, as a stream for tonic.
+pub fn incoming(
+    listener: TcpListener,
+    limit: ConnectionLimit,
+) -> impl futures_util::Stream<Item = io::Result<Limited>> {
+    futures_util::stream::unfold((listener, limit), |(listener, limit)| async move {
+        let conn = accept(&listener, &limit).await;
+        Some((Ok(conn), (listener, limit)))
+    })
+}
+
+/// How the HTTP listener serves its connections.
+#[derive(Debug, Clone)]
+pub struct HttpSettings {
+    /// Connection budget.
+    pub limit: ConnectionLimit,
+    /// A request's head must arrive within this; an idle keep-alive connection is closed
+    /// after it too.
+    pub header_read_timeout: Duration,
+}
+
+/// Serves `router` on `listener` until `stop` resolves, then lets the open connections
+/// finish their requests (the caller bounds that with its shutdown deadline).
+pub async fn serve_http(
+    listener: TcpListener,
+    router: axum::Router,
+    settings: HttpSettings,
+    stop: impl std::future::Future<Output = ()>,
+) {
+    let graceful = hyper_util::server::graceful::GracefulShutdown::new();
+    let mut builder = hyper_util::server::conn::auto::Builder::new(TokioExecutor::new());
+    builder
+        .http1()
+        .timer(TokioTimer::new())
+        .header_read_timeout(settings.header_read_timeout)
+        // A request head (line and headers) beyond this is refused before it is buffered.
+        .max_buf_size(64 << 10);
+    builder
+        .http2()
+        .timer(TokioTimer::new())
+        .keep_alive_interval(Some(Duration::from_secs(10)))
+        .keep_alive_timeout(Duration::from_secs(20))
+        .max_concurrent_streams(100);
+    tokio::pin!(stop);
+    loop {
+        let conn = tokio::select! {
+            c = accept(&listener, &settings.limit) => c,
+            () = &mut stop => break,
+        };
+        let service = hyper_util::service::TowerToHyperService::new(router.clone());
+        let conn = builder
+            .serve_connection_with_upgrades(TokioIo::new(conn), service)
+            .into_owned();
+        let watched = graceful.watch(conn);
+        tokio::spawn(async move {
+            if let Err(e) = watched.await {
+                tracing::debug!(error = %e, "HTTP connection ended");
+            }
+        });
+    }
+    drop(listener);
+    graceful.shutdown().await;
+}
