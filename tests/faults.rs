@@ -187,7 +187,6 @@ where
     false
 }
 
-#[allow(dead_code)]
 fn start_with(f: impl FnOnce(&mut proto::Start)) -> proto::ClientFrame {
     let mut st = start_frame(layout());
     if let Some(In::Start(x)) = &mut st.frame {
@@ -658,15 +657,24 @@ async fn shutdown_does_not_wait_forever_on_a_client_that_stopped_reading() {
         .args(["-TERM", &pid])
         .status()
         .unwrap();
+    // Until the streams are closed, HTTP still answers: not ready.
+    let mut saw_not_ready = false;
     let status = loop {
         if let Some(st) = s.child.try_wait().unwrap() {
             break st;
+        }
+        if !saw_not_ready && let Ok(r) = reqwest::get(s.url("/readyz")).await {
+            saw_not_ready = r.status().as_u16() == 503;
         }
         assert!(t.elapsed() < Duration::from_secs(12), "serve did not exit");
         tokio::time::sleep(Duration::from_millis(50)).await;
     };
     assert!(status.success(), "serve exited with {status}");
     assert!(t.elapsed() < Duration::from_secs(7), "{:?}", t.elapsed());
+    assert!(
+        saw_not_ready,
+        "/readyz was never seen answering 503 during the shutdown"
+    );
     feeder.abort();
     drop(reading);
     let s = Server::start(&db, &[]);
@@ -928,4 +936,90 @@ async fn a_connection_flood_is_bounded_timed_out_and_forgotten() {
         "RSS {rss0:.1} → {rss1:.1} → {rss2:.1} MB: the flood's memory was not returned"
     );
     s.stop();
+}
+
+/// Item 10: identifiers and layouts are bounded where they come in, and an error never
+/// echoes more than a bounded part of what the client sent, so it always reaches the
+/// client as the precise status.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn oversized_identifiers_get_precise_bounded_errors() {
+    let db = temp_db("faults-echo");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    let huge = "r".repeat(100_000);
+    for (frame, field) in [
+        (
+            start_with(|st| st.robot_id = huge.clone()),
+            "start.robot_id",
+        ),
+        (start_with(|st| st.bank_id = huge.clone()), "start.bank_id"),
+        (resume_frame(&"x".repeat(1 << 20), 0), "resume.run_id"),
+        (
+            start_with(|st| st.sensor_layout = vec!["tip".into(); 100_000]),
+            "start.sensor_layout",
+        ),
+        (
+            start_with(|st| st.sensor_layout = vec![huge.clone(), "mid".into(), "tip".into()]),
+            "start.sensor_layout",
+        ),
+    ] {
+        let r = exchange(&s, vec![frame]).await;
+        let e = r.error.expect("refused");
+        assert_eq!(e.code(), Code::InvalidArgument, "{field}: {e:?}");
+        assert_eq!(field_of(&e), field);
+        assert!(
+            e.message().len() < 4096,
+            "{field}: {} bytes echoed",
+            e.message().len()
+        );
+    }
+    // Within the bound but unknown: NOT_FOUND.
+    let r = exchange(&s, vec![start_with(|st| st.robot_id = "q".repeat(128))]).await;
+    assert_eq!(r.error.map(|e| e.code()), Some(Code::NotFound));
+    // REST: a long path is a bounded 404, a URI past 8 KiB a 414, both problem+json.
+    let r = reqwest::get(s.url(&format!("/api/v1/robots/{}", "r".repeat(4000))))
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 404);
+    let p: Value = r.json().await.unwrap();
+    assert!(p["detail"].as_str().unwrap().len() < 2100, "{p}");
+    let r = reqwest::get(s.url(&format!("/api/v1/robots/{}", "r".repeat(20_000))))
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 414);
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
+    let p: Value = r.json().await.unwrap();
+    assert_eq!(p["status"], 414, "{p}");
+    s.stop();
+}
+
+/// The small ones: a database that cannot be opened stops `serve` with an error that
+/// names its path.
+#[test]
+fn start_up_errors_name_the_database() {
+    let dir = std::env::temp_dir().join(format!("flexstate-startup-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let not_a_db = dir.join("notes.txt");
+    std::fs::write(&not_a_db, "not the pages you are looking for\n".repeat(200)).unwrap();
+    let blocked = dir.join("a-file").join("db.sqlite");
+    std::fs::write(dir.join("a-file"), "").unwrap();
+    for db in [not_a_db, blocked] {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_flexstate"))
+            .args([
+                "serve",
+                "--grpc-addr",
+                "127.0.0.1:0",
+                "--http-addr",
+                "127.0.0.1:0",
+            ])
+            .arg("--database")
+            .arg(&db)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(1));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(&db.display().to_string()), "{err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }

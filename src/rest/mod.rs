@@ -70,14 +70,16 @@ pub fn router(state: AppState) -> axum::Router {
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(limit))
+        .layer(axum::middleware::from_fn(uri_limit))
         .layer(tower_http::trace::TraceLayer::new_for_http())
 }
 
 /// The error responses of every operation, written once instead of on every handler: each
 /// is `application/problem+json` with the `Problem` schema (axum's `Json` would otherwise
 /// document them as `application/json`), and each operation lists the ones the shared
-/// extractors give: 404 for an unknown `{id}`, 422 for a bad query, header or body, and 413
-/// for a body over the limit.
+/// extractors and layers give: 404 for an unknown `{id}`, 422 for a bad query, header or
+/// body, 413 for a body over the limit, 414 for a URI over [`MAX_URI_BYTES`] and 503 when
+/// the store cannot commit or the server is shutting down or busy.
 fn document_errors(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenApi {
     use utoipa::openapi::path::ParameterIn;
     use utoipa::openapi::{Content, Ref, RefOr, ResponseBuilder};
@@ -89,7 +91,13 @@ fn document_errors(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenAp
             &mut item.delete,
         ];
         for op in ops.into_iter().flatten() {
-            let mut implied: Vec<(&str, &str)> = Vec::new();
+            let mut implied: Vec<(&str, &str)> = vec![
+                ("414", "The request URI is longer than the server accepts"),
+                (
+                    "503",
+                    "Not now: the store cannot commit, the server is shutting down, or every slot for expensive requests is busy (see Retry-After)",
+                ),
+            ];
             if path.contains('{') {
                 implied.push(("404", "No such resource"));
             }
@@ -139,6 +147,34 @@ fn document_errors(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenAp
         }
     }
     api
+}
+
+/// Longest request URI, bytes. Longer is a 414 problem document; a request head longer
+/// than the HTTP listener's buffer (64 KiB) is refused by hyper itself (431, no body).
+pub const MAX_URI_BYTES: usize = 8 << 10;
+
+async fn uri_limit(
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    let len = req.uri().path_and_query().map_or(0, |p| p.as_str().len());
+    if len <= MAX_URI_BYTES {
+        return next.run(req).await;
+    }
+    let p = crate::error::Problem {
+        kind: "about:blank".into(),
+        title: "URI Too Long".into(),
+        status: 414,
+        detail: format!("the request URI is {len} bytes; at most {MAX_URI_BYTES}"),
+        field: None,
+        grpc_code: "InvalidArgument".into(),
+    };
+    (
+        StatusCode::URI_TOO_LONG,
+        [(header::CONTENT_TYPE, "application/problem+json")],
+        serde_json::to_string(&p).unwrap_or_default(),
+    )
+        .into_response()
 }
 
 async fn not_found(uri: axum::http::Uri) -> ServiceError {
