@@ -118,14 +118,10 @@ impl ServiceError {
                 prefix.trim_end_matches('.'),
                 format!("{size} bytes; at most {max}"),
             ),
-            // A bank's keys are named `bank.…` in the core; in a body they stand alone.
-            ConfigError::Model(m) => {
-                let field = m.field().map(|f| f.strip_prefix("bank.").unwrap_or(f));
-                match field {
-                    Some(f) => Self::invalid(format!("{prefix}{f}"), m.to_string()),
-                    None => Self::invalid(prefix.trim_end_matches('.'), m.to_string()),
-                }
-            }
+            ConfigError::Model(m) => match m.field() {
+                Some(f) => Self::invalid(format!("{prefix}{f}"), m.to_string()),
+                None => Self::invalid(prefix.trim_end_matches('.'), m.to_string()),
+            },
             other => Self::invalid(prefix.trim_end_matches('.'), other.to_string()),
         }
     }

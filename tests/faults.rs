@@ -244,6 +244,27 @@ async fn configs_a_run_would_refuse_are_refused_when_posted() {
             "scheduling.input_weight",
         ),
         (format!("{bank}moving_dwell_s = -1.0\n"), "moving_dwell_s"),
+        (format!("{bank}input_std = 1e308\n"), "input_std"),
+        (
+            format!("{bank}low_gain_noise_factor = 1e300\n"),
+            "low_gain_noise_factor",
+        ),
+        (
+            format!("{bank}weight_sharpness = 1e300\n"),
+            "weight_sharpness",
+        ),
+        (
+            format!("{bank}[scheduling]\ndrive_position_weight = 1e300\n"),
+            "scheduling.drive_position_weight",
+        ),
+        (
+            format!("{bank}scoring = \"state_difference\"\nweight_exponent = 1e300\n"),
+            "weight_exponent",
+        ),
+        (
+            format!("{bank}scoring = \"bayesian\"\nfault_detection = true\n"),
+            "fault_detection",
+        ),
     ] {
         let (st, p) = post_toml(&s, "/api/v1/banks", &body).await;
         assert_eq!(st, 422, "{body}: {p}");

@@ -146,6 +146,28 @@ pub fn parse_candidates(text: &str, field: &str, max: usize) -> Result<Vec<f64>,
 }
 
 impl BankConfig {
+    /// Builds the spec ([`BankConfig::to_spec`]) and checks it the way `Bank::new` does in
+    /// everything that does not depend on the robot (`BankSpec::check` for `sensors`
+    /// sensors, `usize::MAX` before a robot is known), errors naming this file's keys.
+    pub fn checked_spec(&self, sensors: usize, max_models: usize) -> Result<BankSpec, ConfigError> {
+        let spec = self.to_spec(sensors, max_models, &|f| f.to_owned())?;
+        spec.check(sensors).map_err(|e| {
+            let core = e.field().unwrap_or("bank");
+            let core = core.strip_prefix("bank.").unwrap_or(core);
+            // The core names a few settings by what they are; the file by its keys.
+            let key = match core {
+                "state_difference.sensors" => "difference_sensors",
+                "state_difference.exponent" => "weight_exponent",
+                "state_difference.mode_weights" => "mode_weights",
+                "fault_detection.ratio" => "fault_ratio",
+                k if k.starts_with("axes") => "candidates",
+                k => k,
+            };
+            invalid(key.to_owned(), e.to_string())
+        })?;
+        Ok(spec)
+    }
+
     /// The core's bank specification for a robot with `sensors` sensors. `field` turns a
     /// key into the name errors report (e.g. `estimators[1].bank_candidates` in a
     /// scenario). `max_models` caps the grid.

@@ -225,10 +225,8 @@ async fn validate(
         }
         ConfigKind::Bank => {
             let b: BankConfig = doc.parse()?;
-            b.to_spec(usize::MAX, state.limits.max_models, &|f| f.to_owned())
-                .map_err(|e| ServiceError::config("", e))?
-                .check(usize::MAX)
-                .map_err(|e| ServiceError::config("", e.into()))?;
+            b.checked_spec(usize::MAX, state.limits.max_models)
+                .map_err(|e| ServiceError::config("", e))?;
             serde_json::to_string(&b).map_err(|e| ServiceError::Internal(e.to_string()))
         }
     }

@@ -261,61 +261,79 @@ impl BankSpec {
                     )
                 })?;
         }
-        let positive = |field: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(ModelError::inconsistent(
-                    field,
-                    format!("{v}: must be positive and finite"),
-                ))
-            }
-        };
-        let non_negative = |field: &str, v: f64| {
-            if v.is_finite() && v >= 0.0 {
-                Ok(())
-            } else {
-                Err(ModelError::inconsistent(
-                    field,
-                    format!("{v}: must be ≥ 0 and finite"),
-                ))
-            }
-        };
-        non_negative("bank.input_std", self.high_gain.input_std)?;
-        non_negative("bank.state_variance", self.high_gain.state_variance)?;
-        if !(self.low_gain_noise_factor.is_finite() && self.low_gain_noise_factor >= 1.0) {
-            return Err(ModelError::inconsistent(
-                "bank.low_gain_noise_factor",
-                format!("{}: allowed [1, ∞)", self.low_gain_noise_factor),
-            ));
-        }
-        positive("bank.weight_time_constant_s", self.weight_time_constant_s)?;
-        positive("bank.weight_sharpness", self.weight_sharpness)?;
-        non_negative("bank.excitation_threshold", self.excitation_threshold)?;
-        if let Selection::Switching { hysteresis } = self.selection
-            && !(0.0..1.0).contains(&hysteresis)
-        {
-            return Err(ModelError::inconsistent(
-                "bank.hysteresis",
-                format!("{hysteresis}: allowed [0, 1)"),
-            ));
+        // Magnitudes far past any real setting would overflow the Riccati and LQR designs
+        // of every candidate (a noise of 1e308): the ranges keep them well inside f64.
+        use crate::model::error::{Bound::Closed, Bound::Open, check_range};
+        let hg = &self.high_gain;
+        check_range(
+            "bank.input_std",
+            hg.input_std,
+            Closed(0.0),
+            Closed(1.0),
+            "m",
+        )?;
+        check_range(
+            "bank.state_variance",
+            hg.state_variance,
+            Closed(0.0),
+            Closed(1.0),
+            "",
+        )?;
+        let f = self.low_gain_noise_factor;
+        check_range(
+            "bank.low_gain_noise_factor",
+            f,
+            Closed(1.0),
+            Closed(1e6),
+            "",
+        )?;
+        let tc = self.weight_time_constant_s;
+        check_range(
+            "bank.weight_time_constant_s",
+            tc,
+            Open(0.0),
+            Closed(3600.0),
+            "s",
+        )?;
+        let rho = self.weight_sharpness;
+        check_range("bank.weight_sharpness", rho, Open(0.0), Closed(1e9), "")?;
+        let e = self.excitation_threshold;
+        check_range("bank.excitation_threshold", e, Closed(0.0), Closed(1e9), "")?;
+        if let Selection::Switching { hysteresis } = self.selection {
+            check_range("bank.hysteresis", hysteresis, Closed(0.0), Open(1.0), "")?;
         }
         if let Some(sch) = self.scheduling {
-            if !(sch.margin.is_finite() && (0.0..0.5).contains(&sch.margin)) {
-                return Err(ModelError::inconsistent(
-                    "bank.scheduling.margin",
-                    format!("{}: allowed [0, 0.5)", sch.margin),
-                ));
-            }
-            non_negative(
+            check_range(
+                "bank.scheduling.margin",
+                sch.margin,
+                Closed(0.0),
+                Open(0.5),
+                "",
+            )?;
+            let w = sch.tip_acceleration_weight;
+            check_range(
                 "bank.scheduling.tip_acceleration_weight",
-                sch.tip_acceleration_weight,
+                w,
+                Closed(0.0),
+                Closed(1e9),
+                "(m/s²)⁻²",
             )?;
-            non_negative(
+            let w = sch.drive_position_weight;
+            check_range(
                 "bank.scheduling.drive_position_weight",
-                sch.drive_position_weight,
+                w,
+                Closed(0.0),
+                Closed(1e12),
+                "m⁻²",
             )?;
-            positive("bank.scheduling.input_weight", sch.input_weight)?;
+            let w = sch.input_weight;
+            check_range(
+                "bank.scheduling.input_weight",
+                w,
+                Closed(1e-9),
+                Closed(1e12),
+                "m⁻²",
+            )?;
         }
         if let Scoring::StateDifference(sd) = &self.scoring {
             let [a, b] = sd.sensors;
@@ -325,20 +343,26 @@ impl BankSpec {
                     format!("[{a}, {b}]: two different sensor indices below {sensors} are needed"),
                 ));
             }
-            positive("bank.state_difference.exponent", sd.exponent)?;
-            if let Some(w) = sd
-                .mode_weights
-                .iter()
-                .find(|w| !(w.is_finite() && **w >= 0.0))
-            {
-                return Err(ModelError::inconsistent(
+            let p = sd.exponent;
+            check_range(
+                "bank.state_difference.exponent",
+                p,
+                Open(0.0),
+                Closed(10.0),
+                "",
+            )?;
+            for w in &sd.mode_weights {
+                check_range(
                     "bank.state_difference.mode_weights",
-                    format!("{w}: every weight must be finite and ≥ 0"),
-                ));
+                    *w,
+                    Closed(0.0),
+                    Closed(1e9),
+                    "",
+                )?;
             }
         }
         if let Some(d) = self.moving_dwell_s {
-            positive("bank.moving_dwell_s", d)?;
+            check_range("bank.moving_dwell_s", d, Open(0.0), Closed(3600.0), "s")?;
         }
         if let Some(fd) = self.fault_detection {
             fd.check(sensors)?;

@@ -570,7 +570,7 @@ pub fn run(spec: &RunSpec) -> Result<RunResult, RunError> {
 }
 
 /// Runs the scenario, stopping with [`RunError::Cancelled`] soon after `cancel` is set
-/// (between two estimators' builds, and every [`CANCEL_EVERY`] samples): a caller on
+/// (between two estimators' builds, and every 100 samples): a caller on
 /// another thread (a server whose client left) stops the work without a clock or a thread
 /// here. The result, when there is one, is that of [`run`].
 pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult, RunError> {
