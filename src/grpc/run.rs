@@ -419,15 +419,7 @@ async fn build_bank(
             other => ServiceError::precondition("bank", other.to_string()),
         })?;
     let count: usize = spec.axes.iter().map(|a| a.values.len()).product();
-    if count > state.limits.max_models {
-        return Err(ServiceError::exhausted(
-            "bank.candidates",
-            format!(
-                "{count} candidates; this server runs banks of at most {}",
-                state.limits.max_models
-            ),
-        ));
-    }
+    state.check_models("bank.candidates", count)?;
     let robot = robot.clone();
     tokio::task::spawn_blocking(move || {
         flexstate_core::estimate::bank::Bank::new(&robot, spec, fs, 0.0)

@@ -413,16 +413,13 @@ pub async fn robot_placement(
     let spec = request
         .to_spec(&robot)
         .map_err(|e| ServiceError::config("", e))?;
-    let work = spec.gramian_evaluations();
-    if work > s.limits.max_placement_work {
-        return Err(ServiceError::exhausted(
-            "placement",
-            format!(
-                "about {work:.3e} gramian evaluations (population × generations and the dense grids, for each payload); a request may cost at most {:.3e}: lower them (or use the CLI)",
-                s.limits.max_placement_work
-            ),
-        ));
-    }
+    AppState::check_budget(
+        "placement",
+        spec.gramian_evaluations(),
+        s.limits.max_placement_work,
+        "gramian evaluations (population × generations and the dense grids, for each payload)",
+        "lower them (or use the CLI)",
+    )?;
     let out = s
         .expensive(move |cancel| {
             let (problem, report) = place_cancellable(&robot, &spec, cancel)?;

@@ -51,29 +51,17 @@ pub async fn simulate(
     }
     // The server's model cap holds here as at a run's Start, and the work (samples ×
     // models) is bounded before anything is built.
-    let max_models = s.limits.max_models;
     for (i, e) in spec.estimators.iter().enumerate() {
-        if e.models() > max_models {
-            return Err(ServiceError::exhausted(
-                format!("estimators[{i}].bank_candidates"),
-                format!(
-                    "{} candidates; this server runs banks of at most {max_models}",
-                    e.models()
-                ),
-            ));
-        }
+        s.check_models(&format!("estimators[{i}].bank_candidates"), e.models())?;
     }
     let models: usize = spec.estimators.iter().map(|e| e.models()).sum();
-    let work = samples * models as f64;
-    if work > s.limits.max_simulation_work {
-        return Err(ServiceError::exhausted(
-            "scenario",
-            format!(
-                "{samples:.0} samples × {models} models = {work:.3e} model-steps; a request may cost at most {:.3e}: shorten the motion or use fewer candidates (or the CLI)",
-                s.limits.max_simulation_work
-            ),
-        ));
-    }
+    AppState::check_budget(
+        "scenario",
+        samples * models as f64,
+        s.limits.max_simulation_work,
+        &format!("model-steps ({samples:.0} samples × {models} models)"),
+        "shorten the motion or use fewer candidates (or the CLI)",
+    )?;
     let report = s
         .expensive(move |cancel| {
             flexstate_core::sim::scenario::run_cancellable(&spec, cancel)

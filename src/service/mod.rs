@@ -227,6 +227,39 @@ impl AppState {
         .map_err(|e| ServiceError::Internal(e.to_string()))
     }
 
+    /// Refuses a bank of `count` candidates over the server's model cap (`field` names
+    /// where the bank was given): the same for a run's Start and a simulation.
+    pub fn check_models(&self, field: &str, count: usize) -> Result<(), ServiceError> {
+        if count > self.limits.max_models {
+            return Err(ServiceError::exhausted(
+                field,
+                format!(
+                    "{count} candidates; this server runs banks of at most {}",
+                    self.limits.max_models
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Refuses a request whose estimated `cost` (in `unit`) is over `budget`, with `hint`
+    /// on how to make it smaller.
+    pub fn check_budget(
+        subject: &str,
+        cost: f64,
+        budget: f64,
+        unit: &str,
+        hint: &str,
+    ) -> Result<(), ServiceError> {
+        if cost > budget {
+            return Err(ServiceError::exhausted(
+                subject,
+                format!("{cost:.3e} {unit}; a request may cost at most {budget:.3e}: {hint}"),
+            ));
+        }
+        Ok(())
+    }
+
     /// Loads and validates a stored robot revision.
     pub async fn robot(
         &self,

@@ -172,10 +172,7 @@ pub struct Received {
 
 /// Sends `frames` in order on one stream and collects the answers until it ends.
 pub async fn exchange(s: &Server, frames: Vec<proto::ClientFrame>) -> Received {
-    let mut client = EstimationServiceClient::connect(s.grpc.clone())
-        .await
-        .unwrap();
-    let (tx, rx) = mpsc::channel(16);
+    let OpenStream { tx, received, done } = open_stream(s).await;
     let sender = tokio::spawn(async move {
         for f in frames {
             if tx.send(f).await.is_err() {
@@ -185,31 +182,9 @@ pub async fn exchange(s: &Server, frames: Vec<proto::ClientFrame>) -> Received {
         // Keep the stream open until the server ends it.
         tx.closed().await;
     });
-    let mut out = Received::default();
-    match client.run(ReceiverStream::new(rx)).await {
-        Err(e) => out.error = Some(e),
-        Ok(resp) => {
-            let mut stream = resp.into_inner();
-            loop {
-                match stream.message().await {
-                    Ok(Some(f)) => match f.frame {
-                        Some(Out::Started(st)) => out.run_id = st.run_id,
-                        Some(Out::Estimates(e)) => out.estimates.extend(e.estimates),
-                        Some(Out::Ack(a)) => out.acks.push(a.durable_up_to_seq),
-                        Some(Out::Finished(f)) => out.summary = f.summary,
-                        None => {}
-                    },
-                    Ok(None) => break,
-                    Err(e) => {
-                        out.error = Some(e);
-                        break;
-                    }
-                }
-            }
-        }
-    }
+    let _ = done.await;
     sender.abort();
-    out
+    std::mem::take(&mut *received.lock().unwrap())
 }
 
 /// `n` samples of the simulated Table 13 cell in batches of `batch`, with its events.
