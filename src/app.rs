@@ -168,7 +168,8 @@ impl App {
         let metrics = Arc::new(Metrics::new());
         let fd_limit = listen::raise_fd_limit();
         let grpc_limit =
-            connection_limit("grpc", settings.max_grpc_connections, fd_limit, &metrics)?;
+            connection_limit("grpc", settings.max_grpc_connections, fd_limit, &metrics)?
+                .with_first_byte_timeout(header_read_timeout);
         let http_limit =
             connection_limit("http", settings.max_http_connections, fd_limit, &metrics)?;
         let (store, recovered_runs) = Store::open(&settings.database, settings.durability)

@@ -1,11 +1,13 @@
 //! The two listeners' connections: each listener holds at most a set number of
 //! connections (a connection past it is closed as soon as it is accepted, so a flood of
 //! idle or half-open sockets can never take the process's file descriptors from the other
-//! listener or the database), and the HTTP connections are served by hyper with a
-//! header-read timeout that also closes an idle keep-alive connection.
+//! listener or the database), the HTTP connections are served by hyper with a header-read
+//! timeout that also closes an idle keep-alive connection, and a gRPC connection that sends
+//! nothing at all is closed after the same time.
 //!
 //! What it does not do: rate limiting per client (the security issue's work) or TLS.
 
+use std::future::Future;
 use std::io;
 use std::pin::Pin;
 use std::sync::Arc;
@@ -31,6 +33,7 @@ pub struct ConnectionLimit {
     name: &'static str,
     refused: Arc<AtomicU64>,
     refused_metric: Counter,
+    first_byte_timeout: Option<Duration>,
 }
 
 impl ConnectionLimit {
@@ -43,7 +46,16 @@ impl ConnectionLimit {
             name,
             refused: Arc::new(AtomicU64::new(0)),
             refused_metric,
+            first_byte_timeout: None,
         }
+    }
+
+    /// Closes a connection that sends nothing for `timeout` after it is accepted (the gRPC
+    /// listener: hyper's HTTP/2 server waits for a client's preface without a limit, so a
+    /// socket that never speaks would hold its permit for ever).
+    pub fn with_first_byte_timeout(mut self, timeout: Duration) -> Self {
+        self.first_byte_timeout = Some(timeout);
+        self
     }
 
     /// The most connections this listener holds.
@@ -74,6 +86,8 @@ pub fn raise_fd_limit() -> u64 {
 pub struct Limited {
     inner: TcpStream,
     _permit: OwnedSemaphorePermit,
+    /// Until the first byte arrives: a read fails once it has passed.
+    first_byte: Option<Pin<Box<tokio::time::Sleep>>>,
 }
 
 impl AsyncRead for Limited {
@@ -82,7 +96,29 @@ impl AsyncRead for Limited {
         cx: &mut Context<'_>,
         buf: &mut ReadBuf<'_>,
     ) -> Poll<io::Result<()>> {
-        Pin::new(&mut self.inner).poll_read(cx, buf)
+        let before = buf.filled().len();
+        match Pin::new(&mut self.inner).poll_read(cx, buf) {
+            Poll::Ready(Ok(())) => {
+                if buf.filled().len() > before {
+                    self.first_byte = None;
+                }
+                Poll::Ready(Ok(()))
+            }
+            Poll::Pending => {
+                let overdue = self
+                    .first_byte
+                    .as_mut()
+                    .is_some_and(|d| d.as_mut().poll(cx).is_ready());
+                if overdue {
+                    return Poll::Ready(Err(io::Error::new(
+                        io::ErrorKind::TimedOut,
+                        "the client sent nothing within the first-byte timeout",
+                    )));
+                }
+                Poll::Pending
+            }
+            other => other,
+        }
     }
 }
 
@@ -145,6 +181,9 @@ pub async fn accept(listener: &TcpListener, limit: &ConnectionLimit) -> Limited 
                 return Limited {
                     inner: stream,
                     _permit: permit,
+                    first_byte: limit
+                        .first_byte_timeout
+                        .map(|t| Box::pin(tokio::time::sleep(t))),
                 };
             }
             Err(_) => {

@@ -903,6 +903,11 @@ async fn a_connection_flood_is_bounded_timed_out_and_forgotten() {
     let (rss1, fds1) = (rss_mb(pid), open_fds(pid));
     assert!(fds1 <= fds0 + 1000 + 20, "{fds0} → {fds1} descriptors");
     assert!(grpc_serving(&s).await, "gRPC refused during an HTTP flood");
+    // Sockets on the gRPC port that never send their preface.
+    let grpc_addr = s.grpc.trim_start_matches("http://").to_owned();
+    let mute: Vec<std::net::TcpStream> = (0..50)
+        .map(|_| std::net::TcpStream::connect(&grpc_addr).unwrap())
+        .collect();
     // The server closes them once their head is overdue.
     tokio::time::sleep(Duration::from_millis(2500)).await;
     let closed = flood
@@ -914,6 +919,9 @@ async fn a_connection_flood_is_bounded_timed_out_and_forgotten() {
         closed, 50,
         "connections left open past the header-read timeout"
     );
+    let closed = mute.iter().filter(|c| closed_by_server(c)).count();
+    assert_eq!(closed, 50, "silent gRPC connections left open");
+    drop(mute);
     drop(flood);
     assert!(
         eventually(Duration::from_secs(5), || async {

@@ -12,6 +12,7 @@
 //! crash left `open` are marked `interrupted` with their last durable seq.
 
 pub mod codec;
+mod fixups;
 pub mod writer;
 
 use std::path::Path;
@@ -352,6 +353,7 @@ impl Store {
             .await?;
         sqlx::migrate!("./migrations").run(&pool).await?;
         fill_chunk_times(&pool).await?;
+        fixups::run(&pool).await?;
         let marked = sqlx::query(
             "UPDATE runs SET status = 'interrupted', ended_at_ms = ? WHERE status = 'open'",
         )
@@ -1003,6 +1005,91 @@ pub(crate) mod tests {
             state_dim: 2,
             reply_every: 1,
         }
+    }
+
+    /// A chunk an older version stored across a seq jump is split at open, so every sample
+    /// and estimate in it is found by seq; chunks without a jump are left as they are.
+    #[tokio::test]
+    async fn chunks_across_a_seq_jump_are_split_at_open() {
+        let (store, dir) = temp_store("fixup").await;
+        let path = dir.join("t.db");
+        store.create_run(&new_run("r1")).await.unwrap();
+        let seqs: Vec<u64> = (1..=50).chain(1_000_000..1_000_050).collect();
+        let (mut samples, mut estimates) = (Vec::new(), Vec::new());
+        for (k, seq) in seqs.iter().enumerate() {
+            codec::put_sample(&mut samples, *seq, k as i64, 0.0, None, &[k as f64]);
+            let head = codec::EstimateHead {
+                seq: *seq,
+                tip_position_m: 0.0,
+                tip_velocity_m_s: 0.0,
+                payload_kg: 0.5,
+                payload_spread_kg: 0.0,
+                command_m: 0.0,
+                selected: 0,
+                flags: 0,
+            };
+            codec::put_estimate(&mut estimates, &head, &[0.0, 0.0]);
+        }
+        let mut next = Vec::new();
+        codec::put_sample(&mut next, 2_000_000, 200, 0.0, None, &[0.0]);
+        for (first, data, count) in [(1i64, &samples, 100i64), (2_000_000, &next, 1)] {
+            sqlx::query(
+                "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES ('r1', ?, ?, ?, 0, 200)",
+            )
+            .bind(first)
+            .bind(count)
+            .bind(data)
+            .execute(store.pool())
+            .await
+            .unwrap();
+        }
+        sqlx::query(
+            "INSERT INTO estimate_chunks (run_id, first_seq, count, data) VALUES ('r1', 1, 100, ?)",
+        )
+        .bind(&estimates)
+        .execute(store.pool())
+        .await
+        .unwrap();
+        sqlx::query("UPDATE runs SET durable_seq = 2000000 WHERE id = 'r1'")
+            .execute(store.pool())
+            .await
+            .unwrap();
+        // As an older version left it: the repair not yet done.
+        sqlx::query("DELETE FROM store_fixups")
+            .execute(store.pool())
+            .await
+            .unwrap();
+        store.pool().close().await;
+        let (store, _) = Store::open(&path, Durability::Normal).await.unwrap();
+        let r = store.get_run("r1").await.unwrap();
+        let got: Vec<u64> = store
+            .samples(&r, 0, u64::MAX)
+            .await
+            .unwrap()
+            .iter()
+            .map(|s| s.seq)
+            .collect();
+        assert_eq!(got.len(), 101);
+        assert_eq!(
+            store.samples(&r, 999_990, 1_000_100).await.unwrap().len(),
+            50
+        );
+        assert_eq!(
+            store
+                .estimates(&r, 1_000_040, 1_000_060)
+                .await
+                .unwrap()
+                .len(),
+            10
+        );
+        assert_eq!(store.count_samples("r1", 0, u64::MAX).await.unwrap(), 101);
+        let chunks: Vec<(i64, i64)> =
+            sqlx::query_as("SELECT first_seq, count FROM sample_chunks ORDER BY first_seq")
+                .fetch_all(store.pool())
+                .await
+                .unwrap();
+        assert_eq!(chunks, [(1, 50), (1_000_000, 50), (2_000_000, 1)]);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     /// Chunks from before migration 2 get their times at open; a time range then resolves
