@@ -253,6 +253,17 @@ pub fn now_ms() -> i64 {
         .map_or(0, |d| d.as_millis() as i64)
 }
 
+/// Column `c` of a row; a value that does not decode as `T` (a corrupt row, or one a
+/// foreign writer left) is `StoreError::Corrupt` naming the column, never a panic.
+fn col<'r, T, I>(r: &'r sqlx::sqlite::SqliteRow, c: I) -> Result<T, StoreError>
+where
+    T: sqlx::Decode<'r, sqlx::Sqlite> + sqlx::Type<sqlx::Sqlite>,
+    I: sqlx::ColumnIndex<sqlx::sqlite::SqliteRow> + std::fmt::Display + Copy,
+{
+    r.try_get(c)
+        .map_err(|e| StoreError::Corrupt(format!("column {c}: {e}")))
+}
+
 fn to_u64(v: i64) -> u64 {
     u64::try_from(v).unwrap_or(0)
 }
@@ -299,13 +310,14 @@ async fn fill_chunk_times(pool: &SqlitePool) -> Result<(), StoreError> {
         }
         let mut tx = pool.begin().await?;
         for r in &rows {
-            let data: Vec<u8> = r.get("data");
-            let p: i64 = r.get("p");
+            let data: Vec<u8> = col(r, "data")?;
+            let p: i64 = col(r, "p")?;
+            let run_id: String = col(r, "run_id")?;
             let times = usize::try_from(p)
                 .ok()
                 .and_then(|p| codec::t_range_ns(&data, p));
             let (lo, hi) = times.unwrap_or_else(|| {
-                tracing::warn!(run = %r.get::<String, _>("run_id"), "sample chunk does not decode");
+                tracing::warn!(run = %run_id, "sample chunk does not decode");
                 (i64::MIN, i64::MAX)
             });
             sqlx::query(
@@ -313,8 +325,8 @@ async fn fill_chunk_times(pool: &SqlitePool) -> Result<(), StoreError> {
             )
             .bind(lo)
             .bind(hi)
-            .bind(r.get::<String, _>("run_id"))
-            .bind(r.get::<i64, _>("first_seq"))
+            .bind(run_id)
+            .bind(col::<i64, _>(r, "first_seq")?)
             .execute(&mut *tx)
             .await?;
         }
@@ -568,19 +580,18 @@ impl Store {
         .bind(i64::from(limit))
         .fetch_all(&self.pool)
         .await?;
-        Ok(rows
-            .iter()
+        rows.iter()
             .map(|r| {
-                let rev = to_u64(r.get::<i64, _>(1));
-                ConfigRevision {
-                    id: r.get(0),
+                let rev = to_u64(col::<i64, _>(r, 1)?);
+                Ok(ConfigRevision {
+                    id: col(r, 0)?,
                     revision: rev,
                     latest_revision: rev,
-                    body: r.get(2),
-                    created_at_ms: r.get(3),
-                }
+                    body: col(r, 2)?,
+                    created_at_ms: col(r, 3)?,
+                })
             })
-            .collect())
+            .collect()
     }
 
     /// Records a new open run.
@@ -674,27 +685,27 @@ impl Store {
     }
 
     fn run_from(r: &sqlx::sqlite::SqliteRow) -> Result<RunRow, StoreError> {
-        let layout: String = r.get("sensor_layout");
-        let summary: Option<String> = r.get("summary");
+        let layout: String = col(r, "sensor_layout")?;
+        let summary: Option<String> = col(r, "summary")?;
         Ok(RunRow {
-            id: r.get("id"),
-            robot_id: r.get("robot_id"),
-            robot_revision: to_u64(r.get("robot_revision")),
-            bank_id: r.get("bank_id"),
-            bank_revision: to_u64(r.get("bank_revision")),
-            label: r.get("label"),
-            sample_rate_hz: r.get("sample_rate_hz"),
+            id: col(r, "id")?,
+            robot_id: col(r, "robot_id")?,
+            robot_revision: to_u64(col(r, "robot_revision")?),
+            bank_id: col(r, "bank_id")?,
+            bank_revision: to_u64(col(r, "bank_revision")?),
+            label: col(r, "label")?,
+            sample_rate_hz: col(r, "sample_rate_hz")?,
             sensor_layout: serde_json::from_str(&layout)
                 .map_err(|e| StoreError::Corrupt(format!("runs.sensor_layout: {e}")))?,
-            state_dim: usize::try_from(r.get::<i64, _>("state_dim")).unwrap_or(0),
-            reply_every: to_u64(r.get("reply_every")).max(1),
-            status: r.get("status"),
-            started_at_ms: r.get("started_at_ms"),
-            ended_at_ms: r.get("ended_at_ms"),
+            state_dim: usize::try_from(col::<i64, _>(r, "state_dim")?).unwrap_or(0),
+            reply_every: to_u64(col(r, "reply_every")?).max(1),
+            status: col(r, "status")?,
+            started_at_ms: col(r, "started_at_ms")?,
+            ended_at_ms: col(r, "ended_at_ms")?,
             durable_seq: r.get::<Option<i64>, _>("durable_seq").map(to_u64),
-            samples: to_u64(r.get("samples")),
-            duplicates: to_u64(r.get("duplicates")),
-            time_gaps: to_u64(r.get("time_gaps")),
+            samples: to_u64(col(r, "samples")?),
+            duplicates: to_u64(col(r, "duplicates")?),
+            time_gaps: to_u64(col(r, "time_gaps")?),
             summary: summary
                 .map(|s| serde_json::from_str(&s))
                 .transpose()
@@ -937,15 +948,16 @@ impl Store {
         .bind(run_id)
         .fetch_all(&self.pool)
         .await?;
-        Ok(rows
-            .iter()
-            .map(|r| EventRow {
-                seq: to_u64(r.get(0)),
-                kind: r.get(1),
-                mass_kg: r.get(2),
-                text: r.get(3),
+        rows.iter()
+            .map(|r| {
+                Ok(EventRow {
+                    seq: to_u64(col(r, 0)?),
+                    kind: col(r, 1)?,
+                    mass_kg: col(r, 2)?,
+                    text: col(r, 3)?,
+                })
             })
-            .collect())
+            .collect()
     }
 
     /// Moves of a finalized run.
@@ -957,21 +969,22 @@ impl Store {
         .bind(run_id)
         .fetch_all(&self.pool)
         .await?;
-        Ok(rows
-            .iter()
-            .map(|r| MoveRow {
-                index: usize::try_from(r.get::<i64, _>(0)).unwrap_or(0),
-                start_seq: to_u64(r.get(1)),
-                end_seq: to_u64(r.get(2)),
-                from_m: r.get(3),
-                to_m: r.get(4),
-                motion_time_s: r.get(5),
-                settle_time_s: r.get(6),
-                residual_peak_m_s2: r.get(7),
-                residual_rms_m_s2: r.get(8),
-                payload_at_end_kg: r.get(9),
+        rows.iter()
+            .map(|r| {
+                Ok(MoveRow {
+                    index: usize::try_from(col::<i64, _>(r, 0)?).unwrap_or(0),
+                    start_seq: to_u64(col(r, 1)?),
+                    end_seq: to_u64(col(r, 2)?),
+                    from_m: col(r, 3)?,
+                    to_m: col(r, 4)?,
+                    motion_time_s: col(r, 5)?,
+                    settle_time_s: col(r, 6)?,
+                    residual_peak_m_s2: col(r, 7)?,
+                    residual_rms_m_s2: col(r, 8)?,
+                    payload_at_end_kg: col(r, 9)?,
+                })
             })
-            .collect())
+            .collect()
     }
 }
 
@@ -1005,6 +1018,32 @@ pub(crate) mod tests {
             state_dim: 2,
             reply_every: 1,
         }
+    }
+
+    /// A row whose column does not decode (SQLite keeps whatever a foreign writer put
+    /// there) is `StoreError::Corrupt` naming the column, not a panic.
+    #[tokio::test]
+    async fn a_corrupt_row_is_an_error_not_a_panic() {
+        let (store, dir) = temp_store("corrupt").await;
+        store.create_run(&new_run("r1")).await.unwrap();
+        sqlx::query("UPDATE runs SET samples = 'many' WHERE id = 'r1'")
+            .execute(store.pool())
+            .await
+            .unwrap();
+        match store.get_run("r1").await {
+            Err(StoreError::Corrupt(m)) => assert!(m.contains("samples"), "{m}"),
+            other => panic!("{other:?}"),
+        }
+        assert!(matches!(
+            store
+                .list_runs(&RunFilter {
+                    limit: 10,
+                    ..RunFilter::default()
+                })
+                .await,
+            Err(StoreError::Corrupt(_))
+        ));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     /// A chunk an older version stored across a seq jump is split at open, so every sample
