@@ -2,6 +2,11 @@
 # commands are the README's. Build from the repository root:
 #   docker build -f docker/Dockerfile -t flexstate .
 FROM rust:1.95-slim-bookworm AS build
+# jemalloc (the binary's allocator) is built from its C sources: the slim image has gcc,
+# not make. Its options come from .cargo/config.toml, which the COPY brings along.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends make \
+ && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY . .
 RUN cargo build --release --bin flexstate
