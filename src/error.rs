@@ -75,6 +75,9 @@ pub enum ServiceError {
     /// The stream was idle for longer than the idle timeout.
     #[error("no frame for {0} s: the run is interrupted; resume it with Resume")]
     IdleTimeout(f64),
+    /// The client closed its side of a run stream without `Finish` (gRPC only).
+    #[error("{0}")]
+    Cancelled(String),
     /// The service is shutting down or its store is not available; retry (or resume).
     #[error("{0}")]
     Unavailable(String),
@@ -138,6 +141,7 @@ impl ServiceError {
             Self::RevisionMismatch { .. } => Code::Aborted,
             Self::ResourceExhausted { .. } => Code::ResourceExhausted,
             Self::IdleTimeout(_) => Code::DeadlineExceeded,
+            Self::Cancelled(_) => Code::Cancelled,
             Self::Unavailable(_) => Code::Unavailable,
             Self::Internal(_) => Code::Internal,
         }
@@ -155,6 +159,8 @@ impl ServiceError {
             Self::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             Self::ResourceExhausted { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             Self::IdleTimeout(_) => StatusCode::REQUEST_TIMEOUT,
+            // Never answered over REST; the conventional "client closed" would be 499.
+            Self::Cancelled(_) => StatusCode::CONFLICT,
             Self::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             Self::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }

@@ -442,6 +442,27 @@ async fn undecodable_and_oversized_frames_end_the_stream_with_an_error() {
         assert_eq!(run["samples"], 100, "{name}: {run}");
         assert_eq!(run["status"], "interrupted", "{name}: {run}");
     }
+    // A stream the client closes without Finish is not OK either.
+    let mut client =
+        flexstate::grpc::proto::estimation_service_client::EstimationServiceClient::connect(
+            s.grpc.clone(),
+        )
+        .await
+        .unwrap();
+    let frames = vec![start_frame(layout()), rest_frame(0, 0, 100)];
+    let mut stream = client
+        .run(tokio_stream::iter(frames))
+        .await
+        .unwrap()
+        .into_inner();
+    let end = loop {
+        match stream.message().await {
+            Ok(Some(_)) => {}
+            Ok(None) => break None,
+            Err(e) => break Some(e),
+        }
+    };
+    assert_eq!(end.map(|e| e.code()), Some(Code::Cancelled));
     // Garbage as the very first frame, too.
     let (_, status) = raw_exchange(&s, vec![vec![0xff; 16]]).await;
     assert_eq!(status.map(|e| e.code()), Some(Code::InvalidArgument));

@@ -252,7 +252,12 @@ async fn drive(
                     tracing::info!(run = %run.id, %status, "client stream ended without finish");
                     break Ok(());
                 }
-                Ok(None) => break Ok(()),
+                // Closed without Finish: said so, for a client still reading, so that it can
+                // tell the run was not finished (a stream ends OK only after Finished).
+                Ok(None) => break Err(ServiceError::Cancelled(format!(
+                    "the client closed its stream without finish: run {} is interrupted; resume it, or resume and finish it",
+                    run.id
+                ))),
                 Ok(Some(f)) => {
                     last_frame = tokio::time::Instant::now();
                     flushed = false;
