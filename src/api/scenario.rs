@@ -11,6 +11,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use flexstate_core::analysis::cycle::THESIS_SETTLE_TOLERANCE_M_S2;
 use flexstate_core::control::{Cycle, InputShaper, Leg, ShaperKind};
 use flexstate_core::estimate::ObserverForm;
 use flexstate_core::estimate::bank::MAX_MODELS;
@@ -18,7 +19,7 @@ use flexstate_core::model::{ModalModel, ModeLabel, Robot};
 use flexstate_core::sim::SensorNoise;
 use flexstate_core::sim::scenario::{
     Controller, EstimatorSpec, ObserverDesign, PayloadEvent, RunResult, RunSpec, SensorFault,
-    SensorFaultKind, THESIS_SETTLE_TOLERANCE_M_S2,
+    SensorFaultKind,
 };
 
 use super::bank::{BankConfig, SchedulingConfig};

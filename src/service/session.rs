@@ -13,8 +13,10 @@
 use std::sync::Arc;
 use std::time::Instant;
 
+use flexstate_core::estimate::bank::RecentrePlan;
 use flexstate_core::estimate::bank::{Bank, BankEstimate};
-use flexstate_core::estimate::moving::Recentring;
+use flexstate_core::estimate::moving::{BankBuilder, PendingBank, Recentring};
+use flexstate_core::model::ModelError;
 use tokio::sync::{mpsc, watch};
 
 use super::workers::{Load, SESSION_OVERHEAD_NS};
@@ -156,7 +158,7 @@ impl Session {
             last_seq: None,
             last_t_ns: None,
             stepped: 0,
-            recentring: Recentring::new(s.sample_rate_hz),
+            recentring: Recentring::new(s.sample_rate_hz, Box::new(OnBlockingPool)),
             gap_pending: false,
             chunk_first: 0,
             chunk_count: 0,
@@ -689,6 +691,28 @@ impl Session {
             .write(chunk)
             .await
             .map_err(|e| ServiceError::Unavailable(e.to_string()))
+    }
+}
+
+/// Builds a moving bank's re-centred grid on tokio's blocking pool, so neither the bank
+/// worker (and the other runs on it) nor a resumed run's replay waits for it unless it is
+/// late; outside a runtime it builds when due.
+struct OnBlockingPool;
+
+impl BankBuilder for OnBlockingPool {
+    fn start(&mut self, plan: RecentrePlan) -> PendingBank {
+        let Ok(runtime) = tokio::runtime::Handle::try_current() else {
+            return PendingBank::new(move || plan.build());
+        };
+        let (tx, rx) = std::sync::mpsc::sync_channel(1);
+        runtime.spawn_blocking(move || {
+            let _ = tx.send(plan.build());
+        });
+        PendingBank::new(move || {
+            rx.recv().map_err(|_| {
+                ModelError::inconsistent("bank", "the re-centred bank's build was lost")
+            })?
+        })
     }
 }
 

@@ -45,13 +45,17 @@ pub struct CycleRule {
     pub settle_tolerance_m_s2: f64,
 }
 
+/// The FLASHMan tip-acceleration RMS tolerance of §6.6.1, m/s²: a move has settled once
+/// the windowed RMS of the tip acceleration stays below it (the simulator's default too).
+pub const THESIS_SETTLE_TOLERANCE_M_S2: f64 = 0.5;
+
 impl Default for CycleRule {
     fn default() -> Self {
         Self {
             moving_speed_m_s: 1e-3,
             min_dwell_s: 0.05,
             settle_window_s: 0.1,
-            settle_tolerance_m_s2: crate::sim::scenario::THESIS_SETTLE_TOLERANCE_M_S2,
+            settle_tolerance_m_s2: THESIS_SETTLE_TOLERANCE_M_S2,
         }
     }
 }

@@ -3,16 +3,19 @@
 //! A moving bank asks to be re-centred (`BankEstimate::regrid_suggested`) when its best
 //! candidate has sat on the edge of the grid; building the shifted bank builds every model
 //! again (about 0.2 ms per model on a 2-core VM, `benches/bank.rs`), far more than one
-//! sample. [`Recentring`] takes the plan ([`Bank::recentre_plan`]) when the bank asks,
-//! builds it on a thread of its own while the old bank keeps estimating, and swaps it in
-//! (handing it the running estimate, [`Bank::hand_over`]) a fixed number of samples later,
-//! waiting for the build only if it is late. The swap sample depends on the samples alone,
-//! never on how fast the build ran, so a run replayed through a fresh bank (a resumed
-//! stream) re-centres at the same samples and gives the same estimates.
+//! sample. [`Recentring`] takes the plan ([`Bank::recentre_plan`]) when the bank asks, hands
+//! it to the caller's [`BankBuilder`] while the old bank keeps estimating, and swaps the
+//! built bank in (handing it the running estimate, [`Bank::hand_over`]) a fixed number of
+//! samples later, waiting for the build only if it is late. The swap sample depends on the
+//! samples alone, never on where or how fast the build ran, so a run replayed through a
+//! fresh bank (a resumed stream) re-centres at the same samples and gives the same
+//! estimates.
 //!
-//! Not here: choosing the new grid (the bank's `recentre_plan`), or refining it.
+//! The core starts no thread: where the build runs is the caller's choice (the service on
+//! its blocking pool; [`BuildWhenDue`], for the simulator, builds on the sample the swap is
+//! due). Not here: choosing the new grid (the bank's `recentre_plan`), or refining it.
 
-use super::bank::{Bank, BankEstimate};
+use super::bank::{Bank, BankEstimate, RecentrePlan};
 use crate::model::ModelError;
 
 /// Shortest delay before a swap, s: a small bank builds in about a millisecond.
@@ -21,34 +24,76 @@ const MIN_DELAY_S: f64 = 0.01;
 /// loaded machine is still done when the swap is due.
 const BUILD_S_PER_MODEL: f64 = 5e-4;
 
+/// Where a re-centred bank is built.
+pub trait BankBuilder: Send {
+    /// Starts building `plan`; the returned [`PendingBank`] gives the bank when it is due.
+    fn start(&mut self, plan: RecentrePlan) -> PendingBank;
+}
+
+/// A re-centred bank being built: [`PendingBank::wait`] gives it, waiting for the build if
+/// it is still running.
+pub struct PendingBank(Box<dyn FnOnce() -> Result<Bank, ModelError> + Send>);
+
+impl PendingBank {
+    /// A bank that `wait` gives (for a builder: join its work there).
+    pub fn new(wait: impl FnOnce() -> Result<Bank, ModelError> + Send + 'static) -> Self {
+        Self(Box::new(wait))
+    }
+
+    /// The built bank, or why it could not be built.
+    pub fn wait(self) -> Result<Bank, ModelError> {
+        (self.0)()
+    }
+}
+
+impl std::fmt::Debug for PendingBank {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("PendingBank")
+    }
+}
+
+/// Builds the plan on the sample the swap is due, on the caller's thread: the simulator's
+/// choice (its run is one thread; the result is the same as a build anywhere else).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct BuildWhenDue;
+
+impl BankBuilder for BuildWhenDue {
+    fn start(&mut self, plan: RecentrePlan) -> PendingBank {
+        PendingBank::new(move || plan.build())
+    }
+}
+
 /// A re-centred bank being built.
 #[derive(Debug)]
 struct InFlight {
     /// Samples still to step on the old bank.
     due_in: u64,
-    build: Build,
-}
-
-#[derive(Debug)]
-enum Build {
-    Thread(std::thread::JoinHandle<Result<Bank, ModelError>>),
-    /// No thread could be started: built at once, taken over when due all the same.
-    Done(Result<Box<Bank>, ModelError>),
+    build: PendingBank,
 }
 
 /// Drives the re-centring of one moving bank; call [`Recentring::after_step`] after every
 /// step.
-#[derive(Debug)]
 pub struct Recentring {
     sample_rate_hz: f64,
+    builder: Box<dyn BankBuilder>,
     in_flight: Option<InFlight>,
 }
 
+impl std::fmt::Debug for Recentring {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Recentring")
+            .field("sample_rate_hz", &self.sample_rate_hz)
+            .field("in_flight", &self.in_flight)
+            .finish_non_exhaustive()
+    }
+}
+
 impl Recentring {
-    /// For a bank stepped at `sample_rate_hz`.
-    pub fn new(sample_rate_hz: f64) -> Self {
+    /// For a bank stepped at `sample_rate_hz`, its re-centred banks built by `builder`.
+    pub fn new(sample_rate_hz: f64, builder: Box<dyn BankBuilder>) -> Self {
         Self {
             sample_rate_hz,
+            builder,
             in_flight: None,
         }
     }
@@ -78,12 +123,7 @@ impl Recentring {
                 Ok(false)
             }
             Some(InFlight { build, .. }) => {
-                let mut next = match build {
-                    Build::Thread(handle) => handle.join().map_err(|_| {
-                        ModelError::inconsistent("bank", "the re-centred bank's build panicked")
-                    })??,
-                    Build::Done(built) => *built?,
-                };
+                let mut next = build.wait()?;
                 bank.hand_over(&mut next, estimate);
                 *bank = next;
                 Ok(true)
@@ -91,14 +131,7 @@ impl Recentring {
             None if estimate.regrid_suggested => {
                 let plan = bank.recentre_plan();
                 let due_in = self.delay_samples(plan.models());
-                let build = match std::thread::Builder::new()
-                    .name("bank-recentre".into())
-                    .spawn(move || plan.build())
-                {
-                    Ok(handle) => Build::Thread(handle),
-                    // The plan went with the failed spawn; making it again is cheap.
-                    Err(_) => Build::Done(bank.recentre_plan().build().map(Box::new)),
-                };
+                let build = self.builder.start(plan);
                 self.in_flight = Some(InFlight { due_in, build });
                 Ok(false)
             }
@@ -142,9 +175,18 @@ mod tests {
 
     /// Steps a bank through `data` with re-centring: the samples at which a new bank took
     /// over, and every estimate.
-    fn run(mut bank: Bank, data: &[(f64, Vec<f64>)]) -> (Vec<usize>, Vec<BankEstimate>) {
+    fn run(bank: Bank, data: &[(f64, Vec<f64>)]) -> (Vec<usize>, Vec<BankEstimate>) {
+        run_with(bank, data, Box::new(BuildWhenDue))
+    }
+
+    /// As [`run`], the re-centred banks built by `builder`.
+    fn run_with(
+        mut bank: Bank,
+        data: &[(f64, Vec<f64>)],
+        builder: Box<dyn BankBuilder>,
+    ) -> (Vec<usize>, Vec<BankEstimate>) {
         let mut est = bank.new_estimate();
-        let mut r = Recentring::new(1000.0);
+        let mut r = Recentring::new(1000.0, builder);
         let mut swaps = Vec::new();
         let mut all = Vec::new();
         for (k, (u, y)) in data.iter().enumerate() {
@@ -171,7 +213,7 @@ mod tests {
                 est.regrid_suggested
             })
             .expect("the bank asks to re-centre");
-        let delay = Recentring::new(1000.0).delay_samples(bank.len());
+        let delay = Recentring::new(1000.0, Box::new(BuildWhenDue)).delay_samples(bank.len());
         assert_eq!(delay, 10, "5 models: the 10 ms floor at 1 kHz");
         let (swaps, first) = run(bank.clone(), &data);
         assert_eq!(swaps.first(), Some(&(asked + delay as usize)), "{swaps:?}");
@@ -185,19 +227,43 @@ mod tests {
         }
         // The swap points and estimates depend on the samples only: a second pass (a
         // resumed run's replay) is identical, bit for bit.
-        let (swaps2, second) = run(bank, &data);
+        let (swaps2, second) = run(bank.clone(), &data);
         assert_eq!(swaps, swaps2);
         assert_eq!(first, second);
+        // Built on a thread of its own (as a service builds it off the sample path): the
+        // same swaps and estimates.
+        let (swaps3, third) = run_with(bank, &data, Box::new(OnAThread));
+        assert_eq!(swaps, swaps3);
+        assert_eq!(first, third);
         // It ends above the original grid, towards the truth.
         let last = first.last().unwrap().parameters[0];
         assert!(last > 0.3, "{last}");
     }
 
+    /// A builder that runs the build on a thread of its own (test code: the core itself
+    /// starts none).
+    struct OnAThread;
+
+    impl BankBuilder for OnAThread {
+        #[allow(clippy::disallowed_methods)]
+        fn start(&mut self, plan: RecentrePlan) -> PendingBank {
+            let handle = std::thread::spawn(move || plan.build());
+            PendingBank::new(move || {
+                handle
+                    .join()
+                    .map_err(|_| ModelError::inconsistent("bank", "the build panicked"))?
+            })
+        }
+    }
+
     #[test]
     fn the_delay_budgets_the_build_by_model_count() {
-        let r = Recentring::new(1000.0);
+        let r = Recentring::new(1000.0, Box::new(BuildWhenDue));
         assert_eq!(r.delay_samples(1), 10);
         assert_eq!(r.delay_samples(1000), 500);
-        assert_eq!(Recentring::new(1.0).delay_samples(5), 1);
+        assert_eq!(
+            Recentring::new(1.0, Box::new(BuildWhenDue)).delay_samples(5),
+            1
+        );
     }
 }

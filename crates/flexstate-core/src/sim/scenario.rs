@@ -23,7 +23,7 @@ use nalgebra::DVector;
 use super::plant::{Plant, SensorNoise};
 use crate::control::{ControlError, Cycle, InputShaper, Lqr, OutputPenalty, settle_time};
 use crate::estimate::bank::{Bank, BankEstimate, BankSpec};
-use crate::estimate::moving::Recentring;
+use crate::estimate::moving::{BuildWhenDue, Recentring};
 use crate::estimate::{
     EkfNoise, KalmanDesign, LinearObserver, NoiseModel, ObserverError, ObserverForm, PayloadEkf,
     StateObserver, Switching, pole_placement_gain, sliding_mode_gain,
@@ -354,8 +354,9 @@ impl Estimator {
             Filter::Ekf(e) => e.step(u, y),
             Filter::Bank(b, est, recentring) => {
                 b.step(u, y, est)?;
-                // The moving bank, built off the sample path as the service does; a grid
-                // whose models cannot be built is not taken.
+                // The moving bank, re-centred at the same samples as the service's (built
+                // here when the swap is due); a grid whose models cannot be built is not
+                // taken.
                 if let Ok(true) = recentring.after_step(b, est) {
                     self.regrids += 1;
                 }
@@ -479,7 +480,7 @@ fn build_estimator(
                     filter: Filter::Bank(
                         Box::new(bank),
                         Box::new(est),
-                        Recentring::new(run.sample_rate_hz),
+                        Recentring::new(run.sample_rate_hz, Box::new(BuildWhenDue)),
                     ),
                     regrids: 0,
                     rejected: 0,
@@ -929,12 +930,10 @@ fn log_decrement(x: &[f64], target: f64, band: f64) -> Option<f64> {
     Some(delta / (std::f64::consts::PI.powi(2) + delta * delta).sqrt())
 }
 
-/// The FLASHMan tip-acceleration RMS tolerance of §6.6.1, m/s².
-pub const THESIS_SETTLE_TOLERANCE_M_S2: f64 = 0.5;
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::analysis::cycle::THESIS_SETTLE_TOLERANCE_M_S2;
     use crate::control::Leg;
     use crate::model::presets::flashman_table10;
 
