@@ -852,22 +852,32 @@ fn model_table(robot: &Robot, report: &ModelReport, model: &ModalModel) -> Strin
     let _ = writeln!(s, "basis: {basis}, {} functions\n", report.basis_functions);
     let _ = writeln!(
         s,
-        "{:<5} {:<28} {:>13} {:>13} {:>14}",
-        "mode", "label", "undamped Hz", "damped Hz", "damping ratio"
+        "{:<5} {:<28} {:>13} {:>13} {:>14} {:>12}",
+        "mode", "label", "undamped Hz", "damped Hz", "damping ratio", "Δ vs n−1"
     );
-    for (i, f) in model.frequencies().iter().enumerate() {
+    for (i, (f, change)) in model
+        .frequencies()
+        .iter()
+        .zip(&report.frequency_changes)
+        .enumerate()
+    {
         let ratio = f
             .damping_ratio
             .map_or_else(|| "—".to_string(), |z| format!("{z:.4}"));
+        let change = change.map_or_else(|| "—".to_string(), |c| format!("{:.3} %", 100.0 * c));
         let _ = writeln!(
             s,
-            "{:<5} {:<28} {:>13.4} {:>13.4} {:>14}",
+            "{:<5} {:<28} {:>13.4} {:>13.4} {:>14} {:>12}",
             i + 1,
             f.label.describe(model.rigid()),
             f.undamped_hz,
             f.damped_hz,
-            ratio
+            ratio,
+            change
         );
+    }
+    if let Some(w) = &report.truncation_warning {
+        let _ = writeln!(s, "warning: {w}");
     }
     let list = |v: &[f64]| {
         v.iter()

@@ -185,6 +185,63 @@ mod tests {
         assert!(e.contains("cart.mass_kg") && e.contains("allowed"), "{e}");
     }
 
+    /// The rotary example with two beam modes: its drive mode moved 24 % when the second
+    /// was added, which the report says; asking for 0.1 % instead keeps four, where no
+    /// mode moved more than that (the drive mode 0.035 % from three to four).
+    #[test]
+    fn truncation_is_reported_and_an_accuracy_picks_the_mode_count() {
+        const ROTARY: &str = include_str!("../../examples/rotary.toml");
+        let two = parse_robot(ROTARY, Format::Toml).unwrap();
+        let (report, _) = ModelReport::build(&two, None).unwrap();
+        let drive = report
+            .mode_labels
+            .iter()
+            .position(|l| l == "drive")
+            .unwrap();
+        let change = report.frequency_changes[drive].unwrap();
+        assert!((0.2..0.3).contains(&change), "{change}");
+        assert!(
+            report
+                .truncation_warning
+                .as_deref()
+                .unwrap()
+                .contains("drive mode")
+        );
+        let text = ROTARY.replace("modes = 2", "accuracy = 1e-3");
+        let fine = parse_robot(&text, Format::Toml).unwrap();
+        assert_eq!(fine.spec().beam_modes, 4);
+        let (report, _) = ModelReport::build(&fine, None).unwrap();
+        assert!(
+            report.truncation_warning.is_none(),
+            "{:?}",
+            report.truncation_warning
+        );
+        assert!(
+            report
+                .frequency_changes
+                .iter()
+                .flatten()
+                .all(|c| *c <= 1e-3)
+        );
+        for (bad, key) in [
+            (
+                ROTARY.replace("modes = 2", "modes = 2\naccuracy = 1e-3"),
+                "basis.accuracy",
+            ),
+            (
+                ROTARY.replace("modes = 2", "accuracy = 1e-9"),
+                "basis.accuracy",
+            ),
+            (
+                ROTARY.replace("modes = 2", "accuracy = 2.0"),
+                "basis.accuracy",
+            ),
+        ] {
+            let e = parse_robot(&bad, Format::Toml).unwrap_err().to_string();
+            assert!(e.contains(key), "{e}");
+        }
+    }
+
     #[test]
     fn non_finite_numbers_anywhere_name_their_key() {
         let bank = "candidates = \"0.1..0.5:5\"\nmode_weights = [1.0, nan, 1.0]\n[scheduling]\ninput_weight = inf\n";

@@ -8,6 +8,7 @@
 use serde::Serialize;
 use utoipa::ToSchema;
 
+use flexstate_core::model::convergence::{TRUNCATION_WARNING, frequency_changes};
 use flexstate_core::model::{
     DiscreteModel, DriveSpec, ModalModel, ModelError, Robot, RotaryInput, SensorSpec,
 };
@@ -38,6 +39,12 @@ pub struct ModelReport {
     pub damping_ratios: Vec<Option<f64>>,
     /// `rigid_body`, `drive`, `beam_1`, `beam_2`, …
     pub mode_labels: Vec<String>,
+    /// Truncation: the relative change of each mode's undamped frequency from the model
+    /// with one beam mode fewer (`null` for the newest mode, and with one beam mode).
+    pub frequency_changes: Vec<Option<f64>>,
+    /// Set when a mode moved by more than 0.1 % as the last beam mode was added: more
+    /// modes (`basis.modes`, or `basis.accuracy`) would still change it.
+    pub truncation_warning: Option<String>,
     /// TMM frequencies of the link clamped at its base with its payload, Hz.
     pub clamped_frequencies_hz: Vec<f64>,
     /// The same clamped link through the assumed-modes model with this basis, Hz (how good
@@ -140,6 +147,20 @@ impl ModelReport {
             flexstate_core::model::BasisSpec::Tmm { .. } => "tmm",
             flexstate_core::model::BasisSpec::Polynomial { .. } => "polynomial",
         };
+        let changes = frequency_changes(robot)?;
+        let worst = freqs
+            .iter()
+            .zip(&changes)
+            .filter_map(|(f, c)| c.map(|c| (f, c)))
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        let truncation_warning = worst.filter(|(_, c)| *c > TRUNCATION_WARNING).map(|(f, c)| {
+            format!(
+                "the {} moved {:.2} % when beam mode {} was added: the model is not converged there; keep more modes (basis.modes) or set basis.accuracy",
+                f.label.describe(m.rigid()),
+                100.0 * c,
+                robot.spec().beam_modes
+            )
+        });
         let report = ModelReport {
             robot: robot.spec().name.clone(),
             kind,
@@ -155,6 +176,8 @@ impl ModelReport {
             damped_frequencies_hz: freqs.iter().map(|f| f.damped_hz).collect(),
             damping_ratios: freqs.iter().map(|f| f.damping_ratio).collect(),
             mode_labels: freqs.iter().map(|f| f.label.key()).collect(),
+            frequency_changes: changes,
+            truncation_warning,
             clamped_frequencies_hz: m.clamped_frequencies_hz(),
             clamped_amm_frequencies_hz: ModalModel::clamped_amm_frequencies_hz(robot, m.basis())?,
             state_space: StateSpaceReport {

@@ -163,18 +163,16 @@ pub struct BasisConfig {
     /// `tmm` (default) or `polynomial`.
     #[serde(default)]
     pub kind: BasisKind,
-    /// Beam modes kept, 1–4 (default 2).
-    #[serde(default = "default_modes")]
-    pub modes: usize,
+    /// Beam modes kept, 1–4 (default 2; not with `accuracy`).
+    pub modes: Option<usize>,
+    /// Instead of `modes`: the fewest beam modes (2–4) for which no mode's frequency moved
+    /// by more than this (relative, e.g. 1e-3) when the last was added.
+    pub accuracy: Option<f64>,
     /// Polynomial series length (polynomial only).
     pub series_length: Option<usize>,
     /// TMM frequency sweep limit, Hz (default 1000).
     #[serde(default = "default_sweep_limit")]
     pub sweep_limit_hz: f64,
-}
-
-fn default_modes() -> usize {
-    DEFAULT_BEAM_MODES
 }
 
 fn default_sweep_limit() -> f64 {
@@ -185,7 +183,8 @@ impl Default for BasisConfig {
     fn default() -> Self {
         Self {
             kind: BasisKind::Tmm,
-            modes: DEFAULT_BEAM_MODES,
+            modes: None,
+            accuracy: None,
             series_length: None,
             sweep_limit_hz: DEFAULT_SWEEP_LIMIT_HZ,
         }
@@ -415,9 +414,22 @@ impl TryFrom<RobotConfig> for Robot {
                 rotary_inertia_kg_m2: c.tip.rotary_inertia_kg_m2,
             },
             drive,
-            beam_modes: b.modes,
+            beam_modes: b.modes.unwrap_or(DEFAULT_BEAM_MODES),
             basis,
             sensors,
+        };
+        let spec = match (b.modes, b.accuracy) {
+            (Some(_), Some(_)) => {
+                return Err(invalid(
+                    "basis.accuracy",
+                    "give basis.modes or basis.accuracy, not both",
+                ));
+            }
+            (None, Some(accuracy)) => RobotSpec {
+                beam_modes: flexstate_core::model::convergence::fewest_beam_modes(&spec, accuracy)?,
+                ..spec
+            },
+            _ => spec,
         };
         Ok(Robot::new(spec)?)
     }

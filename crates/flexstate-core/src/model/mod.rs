@@ -8,6 +8,7 @@
 
 pub mod amm;
 pub mod basis;
+pub mod convergence;
 pub mod discrete;
 pub mod error;
 pub mod modal;
