@@ -23,7 +23,7 @@ use crate::service::{AppState, Limits};
 use crate::store::{Durability, Store, writer};
 
 /// Everything `serve` can be told (flags, `FLEXSTATE_*` variables or a TOML file).
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ServeSettings {
     /// SQLite database file.
@@ -32,8 +32,7 @@ pub struct ServeSettings {
     pub grpc_addr: SocketAddr,
     /// HTTP listen address.
     pub http_addr: SocketAddr,
-    /// What an Ack survives.
-    #[serde(skip)]
+    /// What an Ack survives: `full` or `normal`.
     pub durability: Durability,
     /// Open runs at once.
     pub max_runs: usize,

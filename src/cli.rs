@@ -26,8 +26,8 @@ use crate::report::plot::{PlotError, placement_svg};
 /// then the defaults.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServeArgs {
-    /// TOML file with any of: database, grpc_addr, http_addr, max_runs, max_models,
-    /// idle_timeout_s, max_run_duration_s, shutdown_deadline_s.
+    /// TOML file with any of the settings the README's two settings tables list (flags and
+    /// environment variables override it).
     #[arg(long, env = "FLEXSTATE_CONFIG")]
     pub config: Option<PathBuf>,
     /// SQLite database file (default data/flexstate.db).
@@ -39,9 +39,10 @@ pub struct ServeArgs {
     /// HTTP listen address (default 127.0.0.1:8080).
     #[arg(long, env = "FLEXSTATE_HTTP_ADDR")]
     pub http_addr: Option<std::net::SocketAddr>,
-    /// What an Ack survives: full (crash and power loss) or normal (process crash).
-    #[arg(long, env = "FLEXSTATE_DURABILITY", value_enum, default_value = "full")]
-    pub durability: crate::store::Durability,
+    /// What an Ack survives: full (crash and power loss; the default) or normal (process
+    /// crash).
+    #[arg(long, env = "FLEXSTATE_DURABILITY", value_enum)]
+    pub durability: Option<crate::store::Durability>,
     /// Open runs at once (default 256).
     #[arg(long, env = "FLEXSTATE_MAX_RUNS")]
     pub max_runs: Option<usize>,
@@ -93,7 +94,9 @@ impl ServeArgs {
         if let Some(v) = self.idle_timeout_s {
             s.idle_timeout_s = v;
         }
-        s.durability = self.durability;
+        if let Some(v) = self.durability {
+            s.durability = v;
+        }
         Ok(s)
     }
 }
@@ -912,4 +915,54 @@ fn model_table(robot: &Robot, report: &ModelReport, model: &ModalModel) -> Strin
     }
     let _ = writeln!(s, "(--json prints A, B and each sensor's C, D)");
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    fn serve_settings(args: &[&str]) -> crate::app::ServeSettings {
+        let argv = ["flexstate", "serve"].iter().chain(args).copied();
+        match Cli::try_parse_from(argv).unwrap().command {
+            Command::Serve(a) => a.settings().unwrap(),
+            _ => unreachable!("parsed a serve command"),
+        }
+    }
+
+    /// The TOML file's durability holds unless a flag says otherwise (clap's default used
+    /// to overwrite it).
+    #[test]
+    fn durability_comes_from_the_file_unless_a_flag_overrides_it() {
+        let path = std::env::temp_dir().join(format!("flexstate-cli-{}.toml", std::process::id()));
+        std::fs::write(&path, "durability = \"normal\"\nmax_runs = 7\n").unwrap();
+        let file = path.to_str().unwrap();
+        let s = serve_settings(&["--config", file]);
+        assert_eq!(s.durability, crate::store::Durability::Normal);
+        assert_eq!(s.max_runs, 7);
+        let s = serve_settings(&["--config", file, "--durability", "full"]);
+        assert_eq!(s.durability, crate::store::Durability::Full);
+        assert_eq!(
+            serve_settings(&[]).durability,
+            crate::store::Durability::Full
+        );
+        let _ = std::fs::remove_file(&path);
+    }
+
+    /// Every setting `serve` takes is in the README's settings tables, by its key.
+    #[test]
+    fn every_serve_setting_is_documented() {
+        let readme = include_str!("../README.md");
+        let settings = serde_json::to_value(crate::app::ServeSettings::default()).unwrap();
+        let keys: Vec<&String> = settings.as_object().unwrap().keys().collect();
+        assert!(keys.len() > 15, "{keys:?}");
+        let missing: Vec<&&String> = keys
+            .iter()
+            .filter(|k| {
+                !readme.contains(&format!("`{k}`"))
+                    && !readme.contains(&format!("`--{}`", k.replace('_', "-")))
+            })
+            .collect();
+        assert!(missing.is_empty(), "not in the README: {missing:?}");
+    }
 }
