@@ -198,8 +198,22 @@ pub fn decode_estimates(data: &[u8], n: usize) -> Option<Vec<EstimateRecord>> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+
+    /// The estimate head of a bank at rest on 0.5 kg, for the store's tests.
+    pub(crate) fn head_at_rest(seq: u64) -> EstimateHead {
+        EstimateHead {
+            seq,
+            tip_position_m: 0.0,
+            tip_velocity_m_s: 0.0,
+            payload_kg: 0.5,
+            payload_spread_kg: 0.0,
+            command_m: 0.0,
+            selected: 0,
+            flags: 0,
+        }
+    }
 
     #[test]
     fn a_chunks_time_range_is_its_min_and_max() {

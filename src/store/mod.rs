@@ -1059,17 +1059,11 @@ pub(crate) mod tests {
         let (mut samples, mut estimates) = (Vec::new(), Vec::new());
         for (k, seq) in seqs.iter().enumerate() {
             codec::put_sample(&mut samples, *seq, k as i64, 0.0, None, &[k as f64]);
-            let head = codec::EstimateHead {
-                seq: *seq,
-                tip_position_m: 0.0,
-                tip_velocity_m_s: 0.0,
-                payload_kg: 0.5,
-                payload_spread_kg: 0.0,
-                command_m: 0.0,
-                selected: 0,
-                flags: 0,
-            };
-            codec::put_estimate(&mut estimates, &head, &[0.0, 0.0]);
+            codec::put_estimate(
+                &mut estimates,
+                &codec::tests::head_at_rest(*seq),
+                &[0.0, 0.0],
+            );
         }
         let mut next = Vec::new();
         codec::put_sample(&mut next, 2_000_000, 200, 0.0, None, &[0.0]);

@@ -370,17 +370,11 @@ mod tests {
         let mut estimates = Vec::new();
         for seq in first..first + u64::from(count) {
             codec::put_sample(&mut samples, seq, seq as i64, 0.0, None, &[0.0]);
-            let head = codec::EstimateHead {
-                seq,
-                tip_position_m: 0.0,
-                tip_velocity_m_s: 0.0,
-                payload_kg: 0.5,
-                payload_spread_kg: 0.0,
-                command_m: 0.0,
-                selected: 0,
-                flags: 0,
-            };
-            codec::put_estimate(&mut estimates, &head, &[0.0, 0.0]);
+            codec::put_estimate(
+                &mut estimates,
+                &codec::tests::head_at_rest(seq),
+                &[0.0, 0.0],
+            );
         }
         ChunkWrite {
             run_id: run.into(),
