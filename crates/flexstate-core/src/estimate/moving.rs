@@ -11,8 +11,8 @@
 //! fresh bank (a resumed stream) re-centres at the same samples and gives the same
 //! estimates.
 //!
-//! The core starts no thread: where the build runs is the caller's choice (the service on
-//! its blocking pool; [`BuildWhenDue`], for the simulator, builds on the sample the swap is
+//! Where the build runs is the caller's choice, never the core's (the service on its
+//! blocking pool; [`BuildWhenDue`], for the simulator, builds on the sample the swap is
 //! due). Not here: choosing the new grid (the bank's `recentre_plan`), or refining it.
 
 use super::bank::{Bank, BankEstimate, RecentrePlan};
@@ -52,8 +52,8 @@ impl std::fmt::Debug for PendingBank {
     }
 }
 
-/// Builds the plan on the sample the swap is due, on the caller's thread: the simulator's
-/// choice (its run is one thread; the result is the same as a build anywhere else).
+/// Builds the plan on the sample the swap is due, in the caller's own step: the
+/// simulator's choice (the result is the same as a build anywhere else).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct BuildWhenDue;
 
@@ -230,9 +230,9 @@ mod tests {
         let (swaps2, second) = run(bank.clone(), &data);
         assert_eq!(swaps, swaps2);
         assert_eq!(first, second);
-        // Built on a thread of its own (as a service builds it off the sample path): the
-        // same swaps and estimates.
-        let (swaps3, third) = run_with(bank, &data, Box::new(OnAThread));
+        // Built as soon as it is asked for (as a builder off the sample path has it ready
+        // early) instead of when due: the same swaps and estimates.
+        let (swaps3, third) = run_with(bank, &data, Box::new(BuildAtOnce));
         assert_eq!(swaps, swaps3);
         assert_eq!(first, third);
         // It ends above the original grid, towards the truth.
@@ -240,19 +240,13 @@ mod tests {
         assert!(last > 0.3, "{last}");
     }
 
-    /// A builder that runs the build on a thread of its own (test code: the core itself
-    /// starts none).
-    struct OnAThread;
+    /// A builder that builds on the sample the bank asks, and keeps the result until due.
+    struct BuildAtOnce;
 
-    impl BankBuilder for OnAThread {
-        #[allow(clippy::disallowed_methods)]
+    impl BankBuilder for BuildAtOnce {
         fn start(&mut self, plan: RecentrePlan) -> PendingBank {
-            let handle = std::thread::spawn(move || plan.build());
-            PendingBank::new(move || {
-                handle
-                    .join()
-                    .map_err(|_| ModelError::inconsistent("bank", "the build panicked"))?
-            })
+            let built = plan.build();
+            PendingBank::new(move || built)
         }
     }
 
