@@ -301,19 +301,25 @@ impl ServiceError {
     }
 }
 
+impl IntoResponse for Problem {
+    fn into_response(self) -> Response {
+        let status = StatusCode::from_u16(self.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
+        let body = serde_json::to_string(&self).unwrap_or_default();
+        (
+            status,
+            [(axum::http::header::CONTENT_TYPE, "application/problem+json")],
+            body,
+        )
+            .into_response()
+    }
+}
+
 impl IntoResponse for ServiceError {
     fn into_response(self) -> Response {
         if matches!(self, Self::Internal(_)) {
             tracing::error!(error = %self, "internal error");
         }
-        let status = self.http_status();
-        let body = serde_json::to_string(&self.problem()).unwrap_or_default();
-        let mut r = (
-            status,
-            [(axum::http::header::CONTENT_TYPE, "application/problem+json")],
-            body,
-        )
-            .into_response();
+        let mut r = self.problem().into_response();
         // The same delay the gRPC status's RetryInfo gives.
         if matches!(self, Self::Unavailable(_)) {
             r.headers_mut().insert(

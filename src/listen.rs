@@ -11,7 +11,6 @@ use std::future::Future;
 use std::io;
 use std::pin::Pin;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::task::{Context, Poll};
 use std::time::Duration;
 
@@ -31,21 +30,19 @@ pub struct ConnectionLimit {
     permits: Arc<Semaphore>,
     max: usize,
     name: &'static str,
-    refused: Arc<AtomicU64>,
-    refused_metric: Counter,
+    refused: Counter,
     first_byte_timeout: Option<Duration>,
 }
 
 impl ConnectionLimit {
-    /// At most `max` open connections on the `name` listener; refusals are also counted in
-    /// `refused_metric`.
-    pub fn new(name: &'static str, max: usize, refused_metric: Counter) -> Self {
+    /// At most `max` open connections on the `name` listener; refusals are counted in
+    /// `refused` (the `/metrics` counter).
+    pub fn new(name: &'static str, max: usize, refused: Counter) -> Self {
         Self {
             permits: Arc::new(Semaphore::new(max)),
             max,
             name,
-            refused: Arc::new(AtomicU64::new(0)),
-            refused_metric,
+            refused,
             first_byte_timeout: None,
         }
     }
@@ -188,8 +185,7 @@ pub async fn accept(listener: &TcpListener, limit: &ConnectionLimit) -> Limited 
             }
             Err(_) => {
                 drop(stream);
-                limit.refused_metric.inc();
-                let n = limit.refused.fetch_add(1, Ordering::Relaxed) + 1;
+                let n = limit.refused.inc() + 1;
                 if n.is_power_of_two() {
                     tracing::warn!(
                         listener = limit.name,

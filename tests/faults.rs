@@ -1061,18 +1061,7 @@ fn start_up_errors_name_the_database() {
     let blocked = dir.join("a-file").join("db.sqlite");
     std::fs::write(dir.join("a-file"), "").unwrap();
     for db in [not_a_db, blocked] {
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_flexstate"))
-            .args([
-                "serve",
-                "--grpc-addr",
-                "127.0.0.1:0",
-                "--http-addr",
-                "127.0.0.1:0",
-            ])
-            .arg("--database")
-            .arg(&db)
-            .output()
-            .unwrap();
+        let out = serve_command(&db).output().unwrap();
         assert_eq!(out.status.code(), Some(1));
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(&db.display().to_string()), "{err}");

@@ -147,11 +147,7 @@ async fn drive(
     let Some(first) = first else {
         return Ok(());
     };
-    if state.health.borrow().is_failed() {
-        return Err(ServiceError::Unavailable(
-            "the store cannot commit (see /readyz); retry when the server is ready".into(),
-        ));
-    }
+    state.check_writable()?;
     let opened = match first {
         In::Start(s) => start(&state, s, &tx).await?,
         In::Resume(r) => resume(&state, r, &tx).await?,
@@ -204,7 +200,10 @@ async fn drive(
     let flush_after = state.limits.flush_after;
     let timer = tokio::time::sleep(flush_after);
     tokio::pin!(timer);
-    let mut gave_up = durable.subscribe();
+    // Resolves once the writer gave this run's chunks up (the store failed for too long).
+    let mut gave_up_rx = durable.subscribe();
+    let gave_up = async move { gave_up_rx.wait_for(|d| d.failed).await.map(|_| ()) };
+    tokio::pin!(gave_up);
     let mut last_frame = tokio::time::Instant::now();
     let mut flushed = true;
     let mut finished = false;
@@ -217,7 +216,7 @@ async fn drive(
                     run.id
                 )));
             }
-            _ = async { gave_up.wait_for(|d| d.failed.is_some()).await.map(|_| ()) } => {
+            _ = &mut gave_up => {
                 break Err(store_gave_up(&run.id, durable.borrow().seq));
             }
             _ = &mut deadline => {
@@ -297,7 +296,7 @@ async fn drive(
     let mut drx = durable.subscribe();
     let target = end.last_seq;
     let committed = tokio::time::timeout(state.limits.store_failure_timeout + COMMIT_WAIT, async {
-        drx.wait_for(|d| d.failed.is_some() || target.is_none_or(|t| d.seq >= Some(t)))
+        drx.wait_for(|d| d.failed || target.is_none_or(|t| d.seq >= Some(t)))
             .await
             .map(|_| ())
     })
@@ -306,7 +305,7 @@ async fn drive(
     let d = durable.borrow().clone();
     // The run's status is settled before anything more is sent: a client that stopped
     // reading can hold the final frames back, never the store.
-    let error = if d.failed.is_some() {
+    let error = if d.failed {
         Some(store_gave_up(&run.id, d.seq))
     } else if committed.is_err() {
         Some(ServiceError::Unavailable(format!(
@@ -319,7 +318,7 @@ async fn drive(
     if error.is_some() || !finished {
         state.mark_interrupted(&run.id).await;
     }
-    if let Some(seq) = d.seq.filter(|_| d.failed.is_none() && committed.is_ok()) {
+    if let Some(seq) = d.seq.filter(|_| !d.failed && committed.is_ok()) {
         send_final(
             &tx,
             Out::Ack(proto::Ack {
@@ -574,7 +573,7 @@ async fn resume(state: &AppState, r: proto::Resume, tx: &Tx) -> Result<Opened, S
     let durable = Arc::new(
         watch::channel(Durable {
             seq: run.durable_seq,
-            failed: None,
+            failed: false,
         })
         .0,
     );

@@ -161,20 +161,15 @@ async fn uri_limit(
     if len <= MAX_URI_BYTES {
         return next.run(req).await;
     }
-    let p = crate::error::Problem {
+    crate::error::Problem {
         kind: "about:blank".into(),
         title: "URI Too Long".into(),
         status: 414,
         detail: format!("the request URI is {len} bytes; at most {MAX_URI_BYTES}"),
         field: None,
         grpc_code: "InvalidArgument".into(),
-    };
-    (
-        StatusCode::URI_TOO_LONG,
-        [(header::CONTENT_TYPE, "application/problem+json")],
-        serde_json::to_string(&p).unwrap_or_default(),
-    )
-        .into_response()
+    }
+    .into_response()
 }
 
 async fn not_found(uri: axum::http::Uri) -> ServiceError {
@@ -185,19 +180,14 @@ async fn not_found(uri: axum::http::Uri) -> ServiceError {
 }
 
 async fn method_not_allowed(method: axum::http::Method, uri: axum::http::Uri) -> impl IntoResponse {
-    let p = crate::error::Problem {
+    crate::error::Problem {
         kind: "about:blank".into(),
         title: "Method Not Allowed".into(),
         status: 405,
         detail: format!("{method} is not allowed on {}", uri.path()),
         field: None,
         grpc_code: "Unimplemented".into(),
-    };
-    (
-        StatusCode::METHOD_NOT_ALLOWED,
-        [(header::CONTENT_TYPE, "application/problem+json")],
-        serde_json::to_string(&p).unwrap_or_default(),
-    )
+    }
 }
 
 /// Liveness: the process answers.
@@ -212,7 +202,7 @@ async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, Se
     if *s.shutdown.borrow() {
         return Err(ServiceError::Unavailable("shutting down".into()));
     }
-    if let crate::store::writer::StoreHealth::Failed { since, .. } = &*s.health.borrow() {
+    if let crate::store::writer::StoreHealth::Failed { since } = *s.health.borrow() {
         return Err(ServiceError::Unavailable(format!(
             "the store has not committed for {:.1} s (a full or read-only disk?); runs are ended and writes refused until it does (the cause is in the server log)",
             since.elapsed().as_secs_f64()

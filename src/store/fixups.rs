@@ -100,12 +100,10 @@ async fn split_seq_jumps(pool: &SqlitePool) -> Result<u64, StoreError> {
         .bind(first)
         .fetch_optional(&mut *tx)
         .await?;
-        for table in ["sample_chunks", "estimate_chunks"] {
-            let sql = if table == "sample_chunks" {
-                "DELETE FROM sample_chunks WHERE run_id = ? AND first_seq = ?"
-            } else {
-                "DELETE FROM estimate_chunks WHERE run_id = ? AND first_seq = ?"
-            };
+        for sql in [
+            "DELETE FROM sample_chunks WHERE run_id = ? AND first_seq = ?",
+            "DELETE FROM estimate_chunks WHERE run_id = ? AND first_seq = ?",
+        ] {
             sqlx::query(sql)
                 .bind(&run_id)
                 .bind(first)

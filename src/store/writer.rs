@@ -35,31 +35,27 @@ pub struct Durable {
     /// Highest committed seq.
     pub seq: Option<u64>,
     /// The store failed for longer than its timeout while this run's chunks waited; nothing
-    /// after `seq` is stored, and nothing more will be (the run must be resumed). The text
-    /// is for the server's log, not for clients.
-    pub failed: Option<String>,
+    /// after `seq` is stored, and nothing more will be (the run must be resumed). The cause
+    /// is in the server's log.
+    pub failed: bool,
 }
 
-/// Whether the store takes commits.
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+/// Whether the store takes commits (the database's error is logged when it starts failing).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum StoreHealth {
     /// The last commit succeeded.
     #[default]
     Ok,
-    /// Commits fail, since `since`, and are retried; nothing is lost yet.
+    /// Commits fail, since the first failed one, and are retried; nothing is lost yet.
     Failing {
         /// First failed commit.
         since: Instant,
-        /// The database's error, for the log.
-        error: String,
     },
     /// Commits have failed for longer than the failure timeout: runs are ended, new runs
     /// and writes are refused until a probe commits.
     Failed {
         /// First failed commit.
         since: Instant,
-        /// The database's error, for the log.
-        error: String,
     },
 }
 
@@ -166,7 +162,7 @@ impl Writer {
             }
             // A run whose chunks were given up writes nothing more: its stored samples end
             // at its durable seq.
-            batch.retain(|c| c.durable.borrow().failed.is_none());
+            batch.retain(|c| !c.durable.borrow().failed);
             if !batch.is_empty() {
                 self.commit_or_give_up(&mut batch).await;
             }
@@ -192,9 +188,8 @@ impl Writer {
                 }
                 Err(e) => {
                     if self.failing(&e) {
-                        let msg = e.to_string();
                         for c in batch.iter() {
-                            c.durable.send_modify(|d| d.failed = Some(msg.clone()));
+                            c.durable.send_modify(|d| d.failed = true);
                         }
                         return;
                     }
@@ -206,34 +201,23 @@ impl Writer {
 
     /// Notes a failed commit; true once the store has failed for longer than the timeout.
     fn failing(&self, e: &StoreError) -> bool {
-        let error = e.to_string();
-        let now = Instant::now();
-        let mut past = false;
-        self.health.send_if_modified(|h| {
-            let (since, was_failed) = match h {
-                StoreHealth::Ok => {
-                    tracing::error!(%error, "store commit failed; retrying");
-                    (now, false)
-                }
-                StoreHealth::Failing { since, .. } => (*since, false),
-                StoreHealth::Failed { since, .. } => (*since, true),
-            };
-            past = now.duration_since(since) >= self.failure_timeout;
-            if past && !was_failed {
-                tracing::error!(%error, after_s = now.duration_since(since).as_secs_f64(),
-                    "store has not committed within its failure timeout: ending the runs waiting on it, refusing new runs and writes");
-            }
-            let next = if past {
-                StoreHealth::Failed { since, error: error.clone() }
-            } else {
-                StoreHealth::Failing { since, error: error.clone() }
-            };
-            let changed = std::mem::discriminant(&next) != std::mem::discriminant(h);
-            *h = next;
-            changed
-        });
         self.metrics.commit_failures.inc();
-        past
+        let now = Instant::now();
+        let next = match *self.health.borrow() {
+            StoreHealth::Ok => {
+                tracing::error!(error = %e, "store commit failed; retrying");
+                StoreHealth::Failing { since: now }
+            }
+            StoreHealth::Failing { since } if now.duration_since(since) >= self.failure_timeout => {
+                tracing::error!(error = %e, after_s = now.duration_since(since).as_secs_f64(),
+                    "store has not committed within its failure timeout: ending the runs waiting on it, refusing new runs and writes");
+                StoreHealth::Failed { since }
+            }
+            h => h,
+        };
+        self.health
+            .send_if_modified(|h| std::mem::replace(h, next) != next);
+        next.is_failed()
     }
 
     fn healthy(&self) {

@@ -26,16 +26,7 @@ pub struct Server {
 
 impl Server {
     pub fn start(db: &Path, extra: &[&str]) -> Self {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_flexstate"))
-            .args([
-                "serve",
-                "--grpc-addr",
-                "127.0.0.1:0",
-                "--http-addr",
-                "127.0.0.1:0",
-            ])
-            .arg("--database")
-            .arg(db)
+        let mut child = serve_command(db)
             .args(extra)
             .env("RUST_LOG", "warn")
             .stdout(Stdio::piped())
@@ -78,6 +69,21 @@ impl Drop for Server {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
+}
+
+/// `flexstate serve` on free ports with database `db`.
+pub fn serve_command(db: &Path) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_flexstate"));
+    c.args([
+        "serve",
+        "--grpc-addr",
+        "127.0.0.1:0",
+        "--http-addr",
+        "127.0.0.1:0",
+    ])
+    .arg("--database")
+    .arg(db);
+    c
 }
 
 pub fn temp_db(name: &str) -> PathBuf {
