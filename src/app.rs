@@ -46,6 +46,9 @@ pub struct ServeSettings {
     pub shutdown_deadline_s: f64,
     /// Bank worker threads (default: one per core).
     pub bank_workers: Option<usize>,
+    /// Threads serving gRPC connections, each owning its connections and their light runs
+    /// (default: one per core).
+    pub grpc_shards: Option<usize>,
     /// Commits may fail this long, s, before the runs waiting on them end UNAVAILABLE and
     /// new runs and writes are refused.
     pub store_failure_timeout_s: f64,
@@ -78,6 +81,7 @@ impl Default for ServeSettings {
             max_run_duration_s: l.max_run_duration.as_secs_f64(),
             shutdown_deadline_s: 10.0,
             bank_workers: None,
+            grpc_shards: None,
             store_failure_timeout_s: l.store_failure_timeout.as_secs_f64(),
             max_http_connections: None,
             max_grpc_connections: None,
@@ -87,6 +91,11 @@ impl Default for ServeSettings {
             max_placement_work: l.max_placement_work,
         }
     }
+}
+
+/// One per core this process may run on.
+fn default_parallelism() -> usize {
+    std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
 }
 
 fn seconds(name: &str, v: f64) -> anyhow::Result<Duration> {
@@ -191,9 +200,7 @@ impl App {
             active: Arc::new(Mutex::new(Default::default())),
             shutdown: shutdown_rx.clone(),
             workers: Arc::new(crate::service::workers::BankWorkers::start(
-                settings.bank_workers.unwrap_or_else(|| {
-                    std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
-                }),
+                settings.bank_workers.unwrap_or_else(default_parallelism),
             )?),
             health,
             expensive,
@@ -215,18 +222,26 @@ impl App {
             .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
             .build_v1alpha()?;
-        let grpc = tonic::transport::Server::builder()
-            .http2_keepalive_interval(Some(Duration::from_secs(10)))
-            .http2_keepalive_timeout(Some(Duration::from_secs(20)))
-            .add_service(health_service)
-            .add_service(reflection_v1)
-            .add_service(reflection_v1alpha)
-            .add_service(
-                proto::estimation_service_server::EstimationServiceServer::new(
-                    EstimationService::new(state.clone()),
-                )
-                .max_decoding_message_size(crate::grpc::run::MAX_FRAME_BYTES),
-            );
+        let estimation = proto::estimation_service_server::EstimationServiceServer::new(
+            EstimationService::new(state.clone()),
+        )
+        .max_decoding_message_size(crate::grpc::stream::MAX_FRAME_BYTES);
+        let health_server = health_service.clone();
+        // Each shard builds its own server over clones of the same services.
+        let make: Arc<crate::shards::MakeServer> = Arc::new(move || {
+            tonic::transport::Server::builder()
+                .http2_keepalive_interval(Some(Duration::from_secs(10)))
+                .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+                .add_service(health_server.clone())
+                .add_service(reflection_v1.clone())
+                .add_service(reflection_v1alpha.clone())
+                .add_service(estimation.clone())
+        });
+        let shard_count = settings.grpc_shards.unwrap_or_else(default_parallelism);
+        if shard_count == 0 {
+            anyhow::bail!("grpc_shards: must be at least 1");
+        }
+        let shards = crate::shards::Shards::start(shard_count, make, shutdown_rx.clone())?;
         let mut stop_grpc = shutdown_rx.clone();
         let mut stop_http = shutdown_rx.clone();
         let http_settings = listen::HttpSettings {
@@ -235,14 +250,10 @@ impl App {
         };
         let router = crate::rest::router(state.clone());
         let servers = tokio::spawn(async move {
-            // Our own listener (bound before, to learn the port) with its connection limit;
-            // `listen::accept` sets TCP_NODELAY on each connection (without it Nagle holds
-            // each small response until the client's next frame acknowledges the previous).
-            let incoming = listen::incoming(grpc_listener, grpc_limit);
             let (grpc_done_tx, mut grpc_done) = watch::channel(false);
             let grpc = async move {
-                let r = grpc
-                    .serve_with_incoming_shutdown(incoming, async move {
+                shards
+                    .serve(grpc_listener, grpc_limit, async move {
                         let _ = stop_grpc.wait_for(|s| *s).await;
                         health
                             .set_not_serving::<proto::estimation_service_server::EstimationServiceServer<EstimationService>>()
@@ -253,17 +264,13 @@ impl App {
                     })
                     .await;
                 let _ = grpc_done_tx.send(true);
-                r
             };
             // HTTP answers (`/readyz` 503) until the gRPC streams are closed.
             let http = listen::serve_http(http_listener, router, http_settings, async move {
                 let _ = stop_http.wait_for(|s| *s).await;
                 let _ = grpc_done.wait_for(|d| *d).await;
             });
-            let (g, ()) = tokio::join!(grpc, http);
-            if let Err(e) = g {
-                tracing::error!(error = %e, "gRPC server");
-            }
+            tokio::join!(grpc, http);
         });
         Ok(Self {
             grpc_addr,

@@ -151,6 +151,11 @@ pub struct LoadgenArgs {
     /// output-residual bank over Table 13's five payloads.
     #[arg(long, default_value = r#"{"candidates": "0.35..0.55:5"}"#)]
     pub bank: String,
+    /// One more robot on this bank (JSON), measured apart from the others, such as
+    /// `{"candidates": "0.05..1.0:10000"}`: do light runs keep their latency beside a heavy
+    /// one?
+    #[arg(long)]
+    pub heavy_bank: Option<String>,
 }
 
 /// flexstate: flexible-state estimation, payload identification and vibration-damping

@@ -18,4 +18,5 @@ pub mod metrics;
 pub mod report;
 pub mod rest;
 pub mod service;
+pub mod shards;
 pub mod store;

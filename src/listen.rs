@@ -157,10 +157,14 @@ impl tonic::transport::server::Connected for Limited {
     }
 }
 
-/// The next connection within the limit. One past it is closed at once (the client sees
-/// the connection reset and may retry) and counted; accept errors such as running out of
-/// descriptors are waited out, never returned, so the listener keeps running.
-pub async fn accept(listener: &TcpListener, limit: &ConnectionLimit) -> Limited {
+/// The next connection within the limit, with its permit. One past it is closed at once
+/// (the client sees the connection reset and may retry) and counted; accept errors such as
+/// running out of descriptors are waited out, never returned, so the listener keeps
+/// running.
+async fn accept_permitted(
+    listener: &TcpListener,
+    limit: &ConnectionLimit,
+) -> (TcpStream, OwnedSemaphorePermit) {
     loop {
         let stream = match listener.accept().await {
             Ok((stream, _)) => stream,
@@ -175,13 +179,7 @@ pub async fn accept(listener: &TcpListener, limit: &ConnectionLimit) -> Limited 
                 // Small replies go out at once (Nagle would hold each one for the client's
                 // next frame to acknowledge the previous).
                 let _ = stream.set_nodelay(true);
-                return Limited {
-                    inner: stream,
-                    _permit: permit,
-                    first_byte: limit
-                        .first_byte_timeout
-                        .map(|t| Box::pin(tokio::time::sleep(t))),
-                };
+                return (stream, permit);
             }
             Err(_) => {
                 drop(stream);
@@ -199,15 +197,56 @@ pub async fn accept(listener: &TcpListener, limit: &ConnectionLimit) -> Limited 
     }
 }
 
-/// The accepted connections of `listener` within `limit`, as a stream for tonic.
-pub fn incoming(
-    listener: TcpListener,
-    limit: ConnectionLimit,
-) -> impl futures_util::Stream<Item = io::Result<Limited>> {
-    futures_util::stream::unfold((listener, limit), |(listener, limit)| async move {
-        let conn = accept(&listener, &limit).await;
-        Some((Ok(conn), (listener, limit)))
-    })
+/// The next connection within the limit (see [`accept_permitted`]).
+pub async fn accept(listener: &TcpListener, limit: &ConnectionLimit) -> Limited {
+    let (inner, permit) = accept_permitted(listener, limit).await;
+    Limited {
+        inner,
+        _permit: permit,
+        first_byte: limit
+            .first_byte_timeout
+            .map(|t| Box::pin(tokio::time::sleep(t))),
+    }
+}
+
+/// An accepted connection on its way to the runtime that will serve it: taken off the
+/// accepting runtime's reactor, so that its readiness wakes the thread that owns it.
+#[derive(Debug)]
+pub struct Handoff {
+    stream: std::net::TcpStream,
+    permit: OwnedSemaphorePermit,
+    first_byte_timeout: Option<Duration>,
+}
+
+impl Handoff {
+    /// Registers the connection with the current runtime's reactor (and its first-byte
+    /// timer with the current runtime's clock).
+    pub fn adopt(self) -> io::Result<Limited> {
+        Ok(Limited {
+            inner: TcpStream::from_std(self.stream)?,
+            _permit: self.permit,
+            first_byte: self
+                .first_byte_timeout
+                .map(|t| Box::pin(tokio::time::sleep(t))),
+        })
+    }
+}
+
+/// The next connection within the limit, ready to hand to another runtime.
+pub async fn accept_for_handoff(listener: &TcpListener, limit: &ConnectionLimit) -> Handoff {
+    loop {
+        let (stream, permit) = accept_permitted(listener, limit).await;
+        match stream.into_std() {
+            Ok(stream) => {
+                return Handoff {
+                    stream,
+                    permit,
+                    first_byte_timeout: limit.first_byte_timeout,
+                };
+            }
+            Err(e) => tracing::warn!(error = %e, "cannot hand an accepted connection over"),
+        }
+    }
 }
 
 /// How the HTTP listener serves its connections.

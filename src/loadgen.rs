@@ -47,6 +47,23 @@ pub struct LoadReport {
     pub server_cpu_us_per_sample: Option<f64>,
     /// Server CPU as a share of one core.
     pub server_cores_busy: Option<f64>,
+    /// The one robot on `--heavy-bank`, measured apart (the fields above cover the
+    /// others only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heavy: Option<HeavyReport>,
+}
+
+/// What the robot on the heavy bank saw.
+#[derive(Debug, Serialize)]
+pub struct HeavyReport {
+    /// Samples it sent.
+    pub samples: u64,
+    /// Whether its stream ended with an error.
+    pub failed: bool,
+    /// Its sample → estimate latency, µs.
+    pub estimate_latency_us: Percentiles,
+    /// Its sample → ack latency, ms.
+    pub ack_latency_ms: Percentiles,
 }
 
 /// p50 / p90 / p99 / max.
@@ -118,6 +135,28 @@ pub struct LoadOptions {
     pub server_pid: Option<u32>,
     /// The bank configuration every robot runs (JSON, as `POST /api/v1/banks`).
     pub bank_json: String,
+    /// One more robot on this bank (JSON), started with the others and measured apart: the
+    /// mixed heavy/light case.
+    pub heavy_bank_json: Option<String>,
+}
+
+/// Stores the bank `json` under its [`bank_id`] (already there: fine).
+async fn ensure_bank(http: &str, json: &str) -> anyhow::Result<()> {
+    let url = format!("{http}/api/v1/banks?id={}", bank_id(json));
+    let resp = reqwest::Client::new()
+        .post(&url)
+        .header("content-type", "application/json")
+        .body(json.to_owned())
+        .send()
+        .await?;
+    if !matches!(resp.status().as_u16(), 201 | 409) {
+        anyhow::bail!(
+            "POST {url}: {} {}",
+            resp.status(),
+            resp.text().await.unwrap_or_default()
+        );
+    }
+    Ok(())
 }
 
 /// The id under which `loadgen` stores `bank_json` (a hash of it, so a changed
@@ -134,20 +173,12 @@ fn bank_id(bank_json: &str) -> String {
 pub async fn run(o: &LoadOptions) -> anyhow::Result<LoadReport> {
     if let Some(http) = &o.http {
         provision(http).await?;
-        let url = format!("{http}/api/v1/banks?id={}", bank_id(&o.bank_json));
-        let resp = reqwest::Client::new()
-            .post(&url)
-            .header("content-type", "application/json")
-            .body(o.bank_json.clone())
-            .send()
-            .await?;
-        if !matches!(resp.status().as_u16(), 201 | 409) {
-            anyhow::bail!(
-                "POST {url}: {} {}",
-                resp.status(),
-                resp.text().await.unwrap_or_default()
-            );
+        ensure_bank(http, &o.bank_json).await?;
+        if let Some(heavy) = &o.heavy_bank_json {
+            ensure_bank(http, heavy).await?;
         }
+    } else if o.heavy_bank_json.is_some() {
+        anyhow::bail!("--heavy-bank needs --http (the echo server runs no bank)");
     }
     // 10 s of the simulated cell, looped.
     let mut cell = SimulatedCell::new(o.rate_hz, 3)?;
@@ -158,19 +189,23 @@ pub async fn run(o: &LoadOptions) -> anyhow::Result<LoadReport> {
             .collect::<anyhow::Result<_>>()?,
     );
     let stats = Arc::new(Mutex::new(Stats::default()));
+    let heavy_stats = Arc::new(Mutex::new(Stats::default()));
     let cpu0 = o.server_pid.and_then(cpu_seconds);
     let t0 = Instant::now();
     let mut tasks = Vec::new();
-    for r in 0..o.robots {
+    let heavy = o.heavy_bank_json.as_ref().map(|b| (o.robots, b.clone()));
+    let robots = (0..o.robots)
+        .map(|r| (r, o.bank_json.clone(), stats.clone()))
+        .chain(heavy.map(|(r, b)| (r, b, heavy_stats.clone())));
+    for (r, bank, stats) in robots {
         let o = o.clone();
         let layout = layout.clone();
         let pattern = pattern.clone();
-        let stats = stats.clone();
         tasks.push(tokio::spawn(async move {
             // Spread the robots' ticks over one frame period.
             let period = Duration::from_secs_f64(o.batch as f64 / o.rate_hz);
             tokio::time::sleep(period.mul_f64(r as f64 / o.robots as f64)).await;
-            let ok = robot(&o, layout, pattern, &stats).await;
+            let ok = robot(&o, &bank, layout, pattern, &stats).await;
             if let Err(e) = ok {
                 eprintln!("robot {r}: {e:#}");
                 stats.lock().await.failed += 1;
@@ -185,6 +220,14 @@ pub async fn run(o: &LoadOptions) -> anyhow::Result<LoadReport> {
         .zip(o.server_pid.and_then(cpu_seconds))
         .map(|(a, b)| b - a);
     let s = std::mem::take(&mut *stats.lock().await);
+    let h = std::mem::take(&mut *heavy_stats.lock().await);
+    let heavy = o.heavy_bank_json.as_ref().map(|_| HeavyReport {
+        samples: h.samples,
+        failed: h.failed > 0,
+        estimate_latency_us: percentiles(h.est_us),
+        ack_latency_ms: percentiles(h.ack_ms),
+    });
+    let all_samples = s.samples + h.samples;
     Ok(LoadReport {
         robots: o.robots,
         batch: o.batch,
@@ -196,13 +239,15 @@ pub async fn run(o: &LoadOptions) -> anyhow::Result<LoadReport> {
         estimate_latency_us: percentiles(s.est_us),
         ack_latency_ms: percentiles(s.ack_ms),
         server_cpu_s: cpu,
-        server_cpu_us_per_sample: cpu.map(|c| c * 1e6 / s.samples.max(1) as f64),
+        server_cpu_us_per_sample: cpu.map(|c| c * 1e6 / all_samples.max(1) as f64),
         server_cores_busy: cpu.map(|c| c / wall),
+        heavy,
     })
 }
 
 async fn robot(
     o: &LoadOptions,
+    bank_json: &str,
     layout: Vec<String>,
     pattern: Arc<Vec<proto::Sample>>,
     stats: &Mutex<Stats>,
@@ -213,7 +258,7 @@ async fn robot(
         frame: Some(In::Start(proto::Start {
             robot_id: DEMO_ROBOT_ID.into(),
             robot_revision: 0,
-            bank_id: bank_id(&o.bank_json),
+            bank_id: bank_id(bank_json),
             bank_revision: 0,
             sample_rate_hz: o.rate_hz,
             sensor_layout: layout,

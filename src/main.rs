@@ -74,6 +74,7 @@ fn service(command: Command) -> anyhow::Result<()> {
                     seconds: a.seconds,
                     server_pid: a.server_pid,
                     bank_json: a.bank,
+                    heavy_bank_json: a.heavy_bank,
                 })
                 .await?;
                 println!("{}", serde_json::to_string_pretty(&report)?);

@@ -2,7 +2,9 @@
 //! by build.rs (generated messages, client and server traits, and the descriptor set that
 //! server reflection serves), and [`run`], the `EstimationService.Run` stream.
 
+pub mod convert;
 pub mod run;
+pub mod stream;
 
 /// Generated from proto/flexstate/v1/estimation.proto (prost + tonic).
 #[allow(missing_docs, clippy::all, clippy::pedantic)]

@@ -15,24 +15,26 @@ use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
+use super::convert;
 use super::proto;
 use super::proto::client_frame::Frame as In;
 use super::proto::server_frame::Frame as Out;
+use super::stream::{
+    Driver, DriverParts, FINAL_SEND, ReplyLimits, Tx, forward_acks, next_frame, read_frames,
+    store_gave_up,
+};
 use crate::error::ServiceError;
 use crate::service::finalize::{analyse_stored, tip_sensor};
-use crate::service::session::{self, FINAL_SEND, Inbound, Session, SessionEnd, SessionSettings};
+use crate::service::machine::{MAX_RESEND_WINDOW, MachineSettings, RunMachine};
+use crate::service::workers::OnBlockingPool;
 use crate::service::{ActiveRun, AppState};
 use crate::store::writer::Durable;
 use crate::store::{NewRun, RunRow};
 
 /// Outbound frames buffered per stream.
 const OUTBOUND: usize = 64;
-/// Inbound frames buffered per stream before the client is slowed by flow control.
-const INBOUND: usize = 32;
 /// Longest wait for the store when a run ends, beyond its failure timeout.
 const COMMIT_WAIT: Duration = Duration::from_secs(5);
-
-type Tx = mpsc::Sender<Result<proto::ServerFrame, Status>>;
 
 /// The tonic service.
 #[derive(Debug, Clone)]
@@ -47,9 +49,7 @@ impl EstimationService {
     }
 }
 
-fn frame(f: Out) -> proto::ServerFrame {
-    proto::ServerFrame { frame: Some(f) }
-}
+use convert::frame;
 
 #[tonic::async_trait]
 impl proto::estimation_service_server::EstimationService for EstimationService {
@@ -75,58 +75,9 @@ impl proto::estimation_service_server::EstimationService for EstimationService {
 struct Opened {
     run: RunRow,
     robot: flexstate_core::model::Robot,
-    session: Session,
+    driver: Driver,
     _claim: ActiveRun,
     durable: Arc<watch::Sender<Durable>>,
-}
-
-async fn next_frame(
-    state: &AppState,
-    inbound: &mut Streaming<proto::ClientFrame>,
-) -> Result<Option<In>, ServiceError> {
-    match tokio::time::timeout(state.limits.idle_timeout, inbound.message()).await {
-        Err(_) => Err(ServiceError::IdleTimeout(
-            state.limits.idle_timeout.as_secs_f64(),
-        )),
-        Ok(Err(status)) => match undecodable(&status) {
-            Some(e) => Err(e),
-            None => {
-                tracing::debug!(%status, "client stream failed");
-                Ok(None)
-            }
-        },
-        Ok(Ok(None)) => Ok(None),
-        Ok(Ok(Some(f))) => match f.frame {
-            Some(f) => Ok(Some(f)),
-            None => Err(ServiceError::invalid("frame", "an empty ClientFrame")),
-        },
-    }
-}
-
-/// Largest client frame, bytes (tonic's default decoding limit).
-pub const MAX_FRAME_BYTES: usize = 4 << 20;
-
-/// The error to end the stream with when the client's frame could not be read: one over
-/// the size limit (RESOURCE_EXHAUSTED) or not a `ClientFrame` (INVALID_ARGUMENT). `None`
-/// for a broken transport (the client reset the stream or the connection is gone), where
-/// nobody is left to tell. tonic reports the first as OUT_OF_RANGE and the second as
-/// INTERNAL without an HTTP/2 cause; a transport failure carries "h2 protocol error".
-fn undecodable(status: &Status) -> Option<ServiceError> {
-    let msg = status.message();
-    match status.code() {
-        tonic::Code::OutOfRange if msg.contains("message length too large") => {
-            Some(ServiceError::exhausted(
-                "frame",
-                format!(
-                    "{msg}: a client frame is at most {MAX_FRAME_BYTES} bytes (4 MiB); send samples in smaller batches"
-                ),
-            ))
-        }
-        tonic::Code::Internal if !msg.starts_with("h2 protocol error") => Some(
-            ServiceError::invalid("frame", format!("cannot be read as a ClientFrame: {msg}")),
-        ),
-        _ => None,
-    }
 }
 
 async fn drive(
@@ -162,136 +113,19 @@ async fn drive(
     let Opened {
         run,
         robot,
-        session,
+        mut driver,
         _claim,
         durable,
     } = opened;
     // Acks: forward every durable seq the writer publishes.
-    let mut durable_rx = durable.subscribe();
-    let ack_tx = tx.clone();
-    let acks = tokio::spawn(async move {
-        let mut sent = None;
-        while durable_rx.changed().await.is_ok() {
-            let seq = durable_rx.borrow_and_update().seq;
-            if let Some(s) = seq
-                && sent.is_none_or(|p| s > p)
-            {
-                sent = Some(s);
-                let ack = frame(Out::Ack(proto::Ack {
-                    durable_up_to_seq: s,
-                }));
-                if ack_tx.send(Ok(ack)).await.is_err() {
-                    break;
-                }
-            }
-        }
-    });
-    let (work_tx, work_rx) = mpsc::channel(INBOUND);
-    let end_rx = state.workers.spawn(session, work_rx);
-
-    // Read frames until Finish, a disconnect, a timeout, shutdown or an error. One timer
-    // per stream: it fires every `flush_after` of silence (commit what is pending) and
-    // counts the idle time; a frame only notes the time it came.
-    let mut shutdown = state.shutdown.clone();
-    let stop = async move { shutdown.wait_for(|s| *s).await.map(|_| ()) };
-    tokio::pin!(stop);
-    let deadline = tokio::time::sleep(state.limits.max_run_duration);
-    tokio::pin!(deadline);
-    let flush_after = state.limits.flush_after;
-    let timer = tokio::time::sleep(flush_after);
-    tokio::pin!(timer);
-    // Resolves once the writer gave this run's chunks up (the store failed for too long).
-    let mut gave_up_rx = durable.subscribe();
-    let gave_up = async move { gave_up_rx.wait_for(|d| d.failed).await.map(|_| ()) };
-    tokio::pin!(gave_up);
-    let mut last_frame = tokio::time::Instant::now();
-    let mut flushed = true;
-    let mut finished = false;
-    let outcome: Result<(), ServiceError> = loop {
-        tokio::select! {
-            biased;
-            _ = &mut stop => {
-                break Err(ServiceError::Unavailable(format!(
-                    "the server is shutting down; everything acknowledged is stored: resume run {} on another server or after restart",
-                    run.id
-                )));
-            }
-            _ = &mut gave_up => {
-                break Err(store_gave_up(&run.id, durable.borrow().seq));
-            }
-            _ = &mut deadline => {
-                break Err(ServiceError::exhausted(
-                    "run duration",
-                    format!("a run may last at most {} s; finish it and start a new one", state.limits.max_run_duration.as_secs()),
-                ));
-            }
-            _ = &mut timer => {
-                let now = tokio::time::Instant::now();
-                let quiet = now - last_frame;
-                if quiet < flush_after {
-                    timer.as_mut().reset(last_frame + flush_after);
-                    continue;
-                }
-                if !flushed {
-                    flushed = true;
-                    if work_tx.send(Inbound::Flush).await.is_err() {
-                        break Ok(());
-                    }
-                }
-                if quiet >= state.limits.idle_timeout {
-                    break Err(ServiceError::IdleTimeout(state.limits.idle_timeout.as_secs_f64()));
-                }
-                timer.as_mut().reset(now + flush_after);
-            }
-            r = inbound.message() => match r {
-                Err(status) => {
-                    if let Some(e) = undecodable(&status) {
-                        break Err(e);
-                    }
-                    tracing::info!(run = %run.id, %status, "client stream ended without finish");
-                    break Ok(());
-                }
-                // Closed without Finish: said so, for a client still reading, so that it can
-                // tell the run was not finished (a stream ends OK only after Finished).
-                Ok(None) => break Err(ServiceError::Cancelled(format!(
-                    "the client closed its stream without finish: run {} is interrupted; resume it, or resume and finish it",
-                    run.id
-                ))),
-                Ok(Some(f)) => {
-                    last_frame = tokio::time::Instant::now();
-                    flushed = false;
-                    let msg = match f.frame {
-                        Some(In::Samples(s)) => Inbound::Samples(s, std::time::Instant::now()),
-                        Some(In::Event(e)) => Inbound::Event(e),
-                        Some(In::Finish(_)) => {
-                            finished = true;
-                            break Ok(());
-                        }
-                        Some(In::Start(_) | In::Resume(_)) => {
-                            state.metrics.reject("second_start");
-                            break Err(ServiceError::precondition("stream", "the run is already open; send samples, events or finish"));
-                        }
-                        None => break Err(ServiceError::invalid("frame", "an empty ClientFrame")),
-                    };
-                    // A closed channel means the session refused a frame: its error comes
-                    // with its end below.
-                    if work_tx.send(msg).await.is_err() {
-                        break Ok(());
-                    }
-                }
-            }
-        }
+    let acks = tokio::spawn(forward_acks(durable.subscribe(), tx.clone()));
+    let outcome = read_frames(&state, &mut inbound, &mut driver, &run.id, &durable).await;
+    let (finished, outcome) = match outcome {
+        Ok(finished) => (finished, None),
+        Err(e) => (false, Some(e)),
     };
-    drop(work_tx);
-    // A session that panicked (a bug) ends the run as an error: what it committed stays
-    // acknowledged and the run is marked interrupted, resumable like any other.
-    let end = end_rx.await.unwrap_or_else(|_| SessionEnd {
-        last_seq: None,
-        error: Some(ServiceError::Internal(
-            "the run's session ended without a result".into(),
-        )),
-    });
-    let error = outcome.err().or(end.error);
+    let end = driver.finish(outcome).await;
+    let error = end.error;
     // Wait until the store has everything the run thread accepted (or gave it up).
     let mut drx = durable.subscribe();
     let target = end.last_seq;
@@ -356,28 +190,16 @@ async fn send_final(tx: &Tx, f: Out) {
     let _ = tokio::time::timeout(FINAL_SEND, tx.send(Ok(frame(f)))).await;
 }
 
-/// The error of a run whose chunks the store gave up (it failed past its timeout). The
-/// database's own words are in the server's log, not here.
-fn store_gave_up(run_id: &str, durable: Option<u64>) -> ServiceError {
-    ServiceError::Unavailable(format!(
-        "the store cannot commit (see /readyz): run {run_id} is stored up to {}; resume it once the server is ready",
-        durable.map_or_else(|| "no sample".to_owned(), |d| format!("seq {d}"))
-    ))
-}
-
-/// The session of `run`: its settings from the run row, the bank configuration and the
+/// The machine of `run`: its settings from the run row, the bank configuration and the
 /// server's limits, over the built bank.
-fn new_session(
+fn new_machine(
     state: &AppState,
     run: &RunRow,
     bank: &crate::api::bank::BankConfig,
     built: flexstate_core::estimate::bank::Bank,
-    tx: &Tx,
-    durable: &Arc<watch::Sender<Durable>>,
-) -> Session {
+) -> RunMachine {
     let fs = run.sample_rate_hz;
-    let settings = SessionSettings {
-        run_id: Arc::from(run.id.as_str()),
+    let settings = MachineSettings {
         sample_rate_hz: fs,
         sensor_ids: run.sensor_layout.clone(),
         reply_every: run.reply_every.max(1),
@@ -388,20 +210,37 @@ fn new_session(
             .chunk_samples
             .min(((fs * 0.1) as usize).max(1))
             .min(crate::store::MAX_CHUNK_SAMPLES),
-        coalesce_limit: state.limits.coalesce_limit,
-        drop_limit: state.limits.drop_limit,
         warmup_samples: (bank.weight_time_constant_s.unwrap_or(1.0) * fs) as u64,
         // 10 s of samples.
-        resend_window: ((fs * 10.0) as u64).clamp(1000, session::MAX_RESEND_WINDOW),
+        resend_window: ((fs * 10.0) as u64).clamp(1000, MAX_RESEND_WINDOW),
     };
-    Session::new(
+    RunMachine::new(
         settings,
         built,
-        tx.clone(),
-        state.writer.clone(),
-        durable.clone(),
+        Box::new(OnBlockingPool),
         state.metrics.clone(),
     )
+}
+
+/// What a driver over a machine of `run` needs.
+fn driver_parts(
+    state: &AppState,
+    run: &RunRow,
+    tx: &Tx,
+    durable: &Arc<watch::Sender<Durable>>,
+) -> DriverParts {
+    DriverParts {
+        run_id: Arc::from(run.id.as_str()),
+        tx: tx.clone(),
+        writer: state.writer.clone(),
+        durable: durable.clone(),
+        metrics: state.metrics.clone(),
+        workers: state.workers.clone(),
+        limits: ReplyLimits {
+            coalesce_limit: state.limits.coalesce_limit,
+            drop_limit: state.limits.drop_limit,
+        },
+    }
 }
 
 async fn build_bank(
@@ -505,7 +344,8 @@ async fn start(state: &AppState, s: proto::Start, tx: &Tx) -> Result<Opened, Ser
     let run = state.store.get_run(&run_id).await?;
     let durable = Arc::new(watch::channel(Durable::default()).0);
     let models = built.len() as u32;
-    let session = new_session(state, &run, &bank, built, tx, &durable);
+    let machine = new_machine(state, &run, &bank, built);
+    let driver = Driver::new(machine, driver_parts(state, &run, tx, &durable));
     tracing::info!(run = %run_id, robot = %s.robot_id, bank = %s.bank_id, models, "run started");
     tx.send(Ok(frame(Out::Started(proto::Started {
         run_id,
@@ -519,7 +359,7 @@ async fn start(state: &AppState, s: proto::Start, tx: &Tx) -> Result<Opened, Ser
     Ok(Opened {
         run,
         robot,
-        session,
+        driver,
         _claim: claim,
         durable,
     })
@@ -580,17 +420,27 @@ async fn resume(state: &AppState, r: proto::Resume, tx: &Tx) -> Result<Opened, S
     // The bank's state is rebuilt by replaying the stored samples: deterministic, so the
     // resumed run continues exactly where the acknowledged part ended.
     let stored = state.store.samples(&run, 0, u64::MAX).await?;
-    let mut session = new_session(state, &run, &bank, built, tx, &durable);
+    let mut machine = new_machine(state, &run, &bank, built);
     // The estimates of what the client resends as duplicates (after its last Ack, within
     // the resend window) come from the store.
+    let mut missed = Vec::new();
     if let Some(d) = run.durable_seq {
-        let (from, to) = session.missed_seqs(r.last_acked_seq, d);
-        let missed = state.store.estimates(&run, from, to).await?;
-        session.resend_estimates(&missed);
+        let (from, to) = machine.missed_seqs(r.last_acked_seq, d);
+        let every = machine.settings().reply_every;
+        missed = state
+            .store
+            .estimates(&run, from, to)
+            .await?
+            .iter()
+            .filter(|e| e.head.seq.is_multiple_of(every))
+            .map(|e| convert::estimate(&e.head, &e.state, &[], &run.sensor_layout))
+            .collect();
     }
-    let session = tokio::task::spawn_blocking(move || session.replay(&stored).map(|()| session))
+    let machine = tokio::task::spawn_blocking(move || machine.replay(&stored).map(|()| machine))
         .await
         .map_err(|e| ServiceError::Internal(e.to_string()))??;
+    let mut driver = Driver::new(machine, driver_parts(state, &run, tx, &durable));
+    driver.resend(missed);
     state.store.set_run_status(&run.id, "open").await?;
     let n = run.state_dim;
     tracing::info!(run = %run.id, durable = ?run.durable_seq, client_acked = r.last_acked_seq, "run resumed");
@@ -613,7 +463,7 @@ async fn resume(state: &AppState, r: proto::Resume, tx: &Tx) -> Result<Opened, S
     Ok(Opened {
         run,
         robot,
-        session,
+        driver,
         _claim: claim,
         durable,
     })

@@ -4,7 +4,7 @@
 //! itself is `crate::grpc::run`; REST lives in `crate::rest`.
 
 pub mod finalize;
-pub mod session;
+pub mod machine;
 pub mod workers;
 
 use std::collections::HashSet;

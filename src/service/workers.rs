@@ -13,9 +13,10 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use tokio::sync::{mpsc, oneshot};
-
-use super::session::{Inbound, Session, SessionEnd};
+use flexstate_core::estimate::bank::RecentrePlan;
+use flexstate_core::estimate::moving::{BankBuilder, PendingBank};
+use flexstate_core::model::ModelError;
+use tokio::sync::oneshot;
 
 /// Load a worker takes before the next one gets sessions, ns of work per s.
 const FILL_NS_PER_S: u64 = 500_000_000;
@@ -24,7 +25,7 @@ const FILL_NS_PER_S: u64 = 500_000_000;
 pub const SESSION_OVERHEAD_NS: f64 = 2_000.0;
 /// Prior bank step cost per model until the session has measured its own, ns (the packed
 /// kernel at 10 000 models, `benches/bank.rs`).
-const PRIOR_NS_PER_MODEL: f64 = 35.0;
+pub const PRIOR_NS_PER_MODEL: f64 = 35.0;
 
 struct Worker {
     handle: tokio::runtime::Handle,
@@ -104,29 +105,43 @@ impl BankWorkers {
         Ok(Self { workers })
     }
 
-    /// Runs `session` on the first worker with room for it (or else the least-loaded one)
-    /// until `rx` closes or a frame is refused.
-    pub fn spawn(
-        &self,
-        mut session: Session,
-        rx: mpsc::Receiver<Inbound>,
-    ) -> oneshot::Receiver<SessionEnd> {
-        let (tx, end) = oneshot::channel();
-        let prior = (session.sample_rate_hz()
-            * (SESSION_OVERHEAD_NS + PRIOR_NS_PER_MODEL * session.models() as f64))
-            as u64;
+    /// Runs the future `run` makes on the first worker with room for `prior_ns_per_s` of
+    /// load (or else the least-loaded one); `run` gets the share it should keep up to date.
+    pub fn spawn<F, Fut>(&self, prior_ns_per_s: u64, run: F)
+    where
+        F: FnOnce(Load) -> Fut,
+        Fut: std::future::Future<Output = ()> + Send + 'static,
+    {
         let loads: Vec<u64> = self
             .workers
             .iter()
             .map(|w| w.load_ns_per_s.load(Ordering::Relaxed))
             .collect();
-        let w = &self.workers[choose(&loads, prior)];
-        session.set_load(Load::claim(&w.load_ns_per_s, prior));
-        w.handle.spawn(async move {
-            let result = session.run(rx).await;
-            let _ = tx.send(result);
+        let w = &self.workers[choose(&loads, prior_ns_per_s)];
+        w.handle
+            .spawn(run(Load::claim(&w.load_ns_per_s, prior_ns_per_s)));
+    }
+}
+
+/// Builds a moving bank's re-centred grid on tokio's blocking pool, so neither the shard
+/// or bank worker stepping the run (and the other runs there) nor a resumed run's replay
+/// waits for it unless it is late; outside a runtime it builds when due.
+pub struct OnBlockingPool;
+
+impl BankBuilder for OnBlockingPool {
+    fn start(&mut self, plan: RecentrePlan) -> PendingBank {
+        let Ok(runtime) = tokio::runtime::Handle::try_current() else {
+            return PendingBank::new(move || plan.build());
+        };
+        let (tx, rx) = std::sync::mpsc::sync_channel(1);
+        runtime.spawn_blocking(move || {
+            let _ = tx.send(plan.build());
         });
-        end
+        PendingBank::new(move || {
+            rx.recv().map_err(|_| {
+                ModelError::inconsistent("bank", "the re-centred bank's build was lost")
+            })?
+        })
     }
 }
 

@@ -66,11 +66,10 @@ impl StoreHealth {
     }
 }
 
-/// One run's chunk.
-#[derive(Debug)]
-pub struct ChunkWrite {
-    /// Run id.
-    pub run_id: Arc<str>,
+/// One run's chunk as its run produced it: consecutive samples with their estimates, the
+/// events received with them and the counters since the previous chunk.
+#[derive(Debug, Default)]
+pub struct Chunk {
     /// seq of the first sample and number of samples (0: events or counters only).
     pub first_seq: u64,
     /// See `first_seq`.
@@ -89,6 +88,15 @@ pub struct ChunkWrite {
     pub duplicates: u64,
     /// See `duplicates`.
     pub time_gaps: u64,
+}
+
+/// A chunk on its way to the store: which run, and where its durable seq is published.
+#[derive(Debug)]
+pub struct ChunkWrite {
+    /// Run id.
+    pub run_id: Arc<str>,
+    /// The chunk.
+    pub chunk: Chunk,
     /// Where the run's durable seq is published.
     pub durable: Arc<watch::Sender<Durable>>,
 }
@@ -235,7 +243,7 @@ impl Writer {
 /// Publishes each committed chunk's seq on its run's watch.
 fn publish(batch: &[ChunkWrite]) {
     for c in batch {
-        if let Some(seq) = c.last_seq {
+        if let Some(seq) = c.chunk.last_seq {
             c.durable.send_modify(|d| {
                 d.seq = Some(d.seq.map_or(seq, |s| s.max(seq)));
             });
@@ -261,14 +269,14 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
     let mut runs: BTreeMap<&str, Counters> = BTreeMap::new();
     for c in batch {
         let k = runs.entry(c.run_id.as_ref()).or_default();
-        k.samples += u64::from(c.count);
-        k.duplicates += c.duplicates;
-        k.time_gaps += c.time_gaps;
-        k.last_seq = k.last_seq.max(c.last_seq);
+        k.samples += u64::from(c.chunk.count);
+        k.duplicates += c.chunk.duplicates;
+        k.time_gaps += c.chunk.time_gaps;
+        k.last_seq = k.last_seq.max(c.chunk.last_seq);
     }
     let mut tx = store.pool().begin().await?;
     // At most MAX_BATCH rows × 6 binds per statement, well under SQLite's 32 766.
-    let stored: Vec<&ChunkWrite> = batch.iter().filter(|c| c.count > 0).collect();
+    let stored: Vec<&ChunkWrite> = batch.iter().filter(|c| c.chunk.count > 0).collect();
     if !stored.is_empty() {
         // OR IGNORE: a chunk replayed after a resume is the same data.
         let mut q = QueryBuilder::new(
@@ -276,11 +284,11 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
         );
         q.push_values(stored.iter(), |mut b, c| {
             b.push_bind(c.run_id.as_ref())
-                .push_bind(seq_i64(c.first_seq))
-                .push_bind(i64::from(c.count))
-                .push_bind(c.samples.as_slice())
-                .push_bind(c.t_range_ns.0)
-                .push_bind(c.t_range_ns.1);
+                .push_bind(seq_i64(c.chunk.first_seq))
+                .push_bind(i64::from(c.chunk.count))
+                .push_bind(c.chunk.samples.as_slice())
+                .push_bind(c.chunk.t_range_ns.0)
+                .push_bind(c.chunk.t_range_ns.1);
         });
         q.build().execute(&mut *tx).await?;
         let mut q = QueryBuilder::new(
@@ -288,9 +296,9 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
         );
         q.push_values(stored.iter(), |mut b, c| {
             b.push_bind(c.run_id.as_ref())
-                .push_bind(seq_i64(c.first_seq))
-                .push_bind(i64::from(c.count))
-                .push_bind(c.estimates.as_slice());
+                .push_bind(seq_i64(c.chunk.first_seq))
+                .push_bind(i64::from(c.chunk.count))
+                .push_bind(c.chunk.estimates.as_slice());
         });
         q.build().execute(&mut *tx).await?;
     }
@@ -298,7 +306,7 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
     // the writer's future not Send.
     let events: Vec<(&str, &EventRow)> = batch
         .iter()
-        .flat_map(|c| c.events.iter().map(|e| (c.run_id.as_ref(), e)))
+        .flat_map(|c| c.chunk.events.iter().map(|e| (c.run_id.as_ref(), e)))
         .collect();
     for page in events.chunks(MAX_BATCH) {
         let mut q =
@@ -362,20 +370,22 @@ mod tests {
         }
         ChunkWrite {
             run_id: run.into(),
-            first_seq: first,
-            count,
-            t_range_ns: (first as i64, (first + u64::from(count)) as i64 - 1),
-            last_seq: Some(first + u64::from(count) - 1),
-            samples,
-            estimates,
-            events: vec![EventRow {
-                seq: first,
-                kind: "marker".into(),
-                mass_kg: None,
-                text: Some(format!("{run}@{first}")),
-            }],
-            duplicates: 1,
-            time_gaps: 2,
+            chunk: Chunk {
+                first_seq: first,
+                count,
+                t_range_ns: (first as i64, (first + u64::from(count)) as i64 - 1),
+                last_seq: Some(first + u64::from(count) - 1),
+                samples,
+                estimates,
+                events: vec![EventRow {
+                    seq: first,
+                    kind: "marker".into(),
+                    mass_kg: None,
+                    text: Some(format!("{run}@{first}")),
+                }],
+                duplicates: 1,
+                time_gaps: 2,
+            },
             durable: durable.clone(),
         }
     }
@@ -440,13 +450,13 @@ mod tests {
             text: text.map(str::to_owned),
         };
         let mut first = chunk("a", 0, 10, &d);
-        first.events = vec![
+        first.chunk.events = vec![
             event("marker", Some("move:A")),
             event("marker", Some("station 3")),
             event("pick", None),
         ];
         let mut resent = chunk("a", 0, 10, &d);
-        resent.events = vec![event("pick", None), event("marker", Some("station 3"))];
+        resent.chunk.events = vec![event("pick", None), event("marker", Some("station 3"))];
         commit(&store, &[first]).await.unwrap();
         commit(&store, &[resent]).await.unwrap();
         let texts: Vec<(String, Option<String>)> = store

@@ -1,0 +1,91 @@
+//! The one place proto messages meet the service's types: a `Sample` is a
+//! [`WireSample`](crate::service::machine::WireSample) where it was decoded, an `Event`
+//! becomes a machine [`Event`], and estimates (the machine's [`Replies`], or stored
+//! records after a Resume) become `Estimate` messages.
+
+use super::proto;
+use crate::error::ServiceError;
+use crate::metrics::Metrics;
+use crate::service::machine::{Event, EventKind, Replies, WireSample};
+use crate::store::codec::{self, EstimateHead};
+
+impl WireSample for proto::Sample {
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn t_ns(&self) -> i64 {
+        self.t_ns
+    }
+    fn drive_position_m(&self) -> f64 {
+        self.drive_position_m
+    }
+    fn setpoint_m(&self) -> Option<f64> {
+        self.setpoint_m
+    }
+    fn accelerations_m_s2(&self) -> &[f64] {
+        &self.accelerations_m_s2
+    }
+}
+
+/// A client's event, or INVALID_ARGUMENT when it names no kind.
+pub fn event(e: proto::Event, metrics: &Metrics) -> Result<Event, ServiceError> {
+    use proto::event::Kind;
+    let kind = match e.kind {
+        Some(Kind::Pick(p)) => EventKind::Pick { mass_kg: p.mass_kg },
+        Some(Kind::Drop(_)) => EventKind::Drop,
+        Some(Kind::Marker(m)) => EventKind::Marker { text: m.text },
+        None => {
+            metrics.reject("bad_event");
+            return Err(ServiceError::invalid(
+                "event.kind",
+                "one of pick, drop or marker is required",
+            ));
+        }
+    };
+    Ok(Event { seq: e.seq, kind })
+}
+
+/// Appends the machine's estimates to `to` as messages.
+pub fn push_replies(replies: &Replies, sensor_ids: &[String], to: &mut Vec<proto::Estimate>) {
+    to.extend(
+        replies
+            .iter()
+            .map(|(head, state, weights)| estimate(head, state, weights, sensor_ids)),
+    );
+}
+
+/// The wire form of an estimate: `weights` empty when not reported.
+pub fn estimate(
+    h: &EstimateHead,
+    state: &[f64],
+    weights: &[f64],
+    sensor_ids: &[String],
+) -> proto::Estimate {
+    let f = h.flags;
+    proto::Estimate {
+        seq: h.seq,
+        state: state.to_vec(),
+        tip_position_m: h.tip_position_m,
+        tip_velocity_m_s: h.tip_velocity_m_s,
+        payload_kg: h.payload_kg,
+        payload_spread_kg: h.payload_spread_kg,
+        weights: weights.to_vec(),
+        selected: h.selected,
+        command_m: h.command_m,
+        flags: Some(proto::EstimateFlags {
+            warming_up: f & codec::FLAG_WARMING_UP != 0,
+            low_excitation: f & codec::FLAG_LOW_EXCITATION != 0,
+            at_grid_edge: f & codec::FLAG_AT_GRID_EDGE != 0,
+            excluded_sensor: codec::excluded_sensor(f)
+                .and_then(|k| sensor_ids.get(k).cloned())
+                .unwrap_or_default(),
+            degraded: f & codec::FLAG_DEGRADED != 0,
+            time_gap: f & codec::FLAG_TIME_GAP != 0,
+        }),
+    }
+}
+
+/// A server frame.
+pub fn frame(f: proto::server_frame::Frame) -> proto::ServerFrame {
+    proto::ServerFrame { frame: Some(f) }
+}

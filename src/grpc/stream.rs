@@ -1,0 +1,708 @@
+//! The async driver of one run stream: it hands each client frame to the run's
+//! [`RunMachine`], sends the estimates that follow (coalescing them for a slow reader),
+//! queues the chunks for the store writer and commits what is pending when the client
+//! pauses. It owns the channels and the flushing; every rule about samples is the
+//! machine's.
+//!
+//! Where the bank steps: a light bank steps inline, in the stream's own task on the shard
+//! that owns the connection (no thread hop between the frame and its estimate). A bank
+//! whose step costs more than [`HEAVY_STEP_NS`] (from its size before the first sample,
+//! then as measured) steps on the bank workers (`service::workers`), so it never stalls the
+//! light runs on its shard; the driver then trades frames and outputs with it over two
+//! channels that are bounded by construction (at most [`INBOUND`] frames in flight).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use futures_util::FutureExt;
+use tokio::sync::{mpsc, watch};
+use tonic::{Status, Streaming};
+
+use super::convert;
+use super::proto;
+use super::proto::client_frame::Frame as In;
+use super::proto::server_frame::Frame as Out;
+use crate::error::ServiceError;
+use crate::metrics::Metrics;
+use crate::service::AppState;
+use crate::service::machine::{Event, Output, RunMachine, StepCost};
+use crate::service::workers::{BankWorkers, Load, PRIOR_NS_PER_MODEL, SESSION_OVERHEAD_NS};
+use crate::store::writer::{ChunkWrite, Durable, WriterHandle};
+
+/// Longest wait for a slow reader to take a stream's last frames (estimates, final Ack,
+/// Finished, the error) when a run ends.
+pub const FINAL_SEND: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Frames in flight to a bank on the workers; past it the stream stops reading, and
+/// HTTP/2 flow control slows the client.
+pub const INBOUND: usize = 32;
+
+/// A bank step that costs more than this, ns, moves to the bank workers. A light run's
+/// whole turn (decode, machine, reply) is about 10 µs on a 2-core VM; a step of 50 µs
+/// would hold every other run on its shard for five of those.
+pub const HEAVY_STEP_NS: f64 = 50_000.0;
+
+/// Steps measured inline before the driver decides whether the bank is heavy.
+const MEASURE_STEPS: u64 = 256;
+
+/// The stream's outbound half.
+pub type Tx = mpsc::Sender<Result<proto::ServerFrame, Status>>;
+
+/// A frame for a bank on the workers.
+enum Work {
+    Samples(proto::Samples, Instant),
+    Event(Event),
+    Flush,
+}
+
+/// What a bank on the workers produced from `frames` frames.
+struct Stepped {
+    out: Output,
+    frames: usize,
+    error: Option<ServiceError>,
+    last_seq: Option<u64>,
+}
+
+enum Stepper {
+    Inline(Box<RunMachine>),
+    Pooled {
+        work: mpsc::Sender<Work>,
+        done: mpsc::Receiver<Stepped>,
+        in_flight: usize,
+    },
+    /// While the machine moves to the workers.
+    Moving,
+}
+
+/// The fixed limits of a stream's replies.
+#[derive(Debug, Clone, Copy)]
+pub struct ReplyLimits {
+    /// Unsent estimates kept before the oldest are dropped.
+    pub coalesce_limit: usize,
+    /// Estimates dropped in a row before the run ends with RESOURCE_EXHAUSTED.
+    pub drop_limit: u64,
+}
+
+/// Where a run stands when its stream ends.
+#[derive(Debug, Default)]
+pub struct StreamEnd {
+    /// Highest seq accepted (and handed to the writer).
+    pub last_seq: Option<u64>,
+    /// The error that ended it, if any.
+    pub error: Option<ServiceError>,
+}
+
+/// One run's driver.
+pub struct Driver {
+    run_id: Arc<str>,
+    stepper: Stepper,
+    /// The inline machine's output, reused.
+    out: Output,
+    sensor_ids: Vec<String>,
+    sample_rate_hz: f64,
+    /// Estimates not sent yet.
+    pending: Vec<proto::Estimate>,
+    /// Most estimates in one outbound frame (about 1 MiB: a client's default decode limit
+    /// is 4 MiB).
+    frame_limit: usize,
+    /// Most unsent estimates kept for a slow reader (at most about 8 MiB).
+    keep_limit: usize,
+    drop_limit: u64,
+    dropped_in_a_row: u64,
+    last_seq: Option<u64>,
+    /// Inline step cost since the last decision.
+    measured: StepCost,
+    tx: Tx,
+    writer: WriterHandle,
+    durable: Arc<watch::Sender<Durable>>,
+    metrics: Arc<Metrics>,
+    workers: Arc<BankWorkers>,
+}
+
+/// What the driver needs besides the machine.
+pub struct DriverParts {
+    /// Run id.
+    pub run_id: Arc<str>,
+    /// The stream's outbound half.
+    pub tx: Tx,
+    /// The store writer.
+    pub writer: WriterHandle,
+    /// The run's durable seq.
+    pub durable: Arc<watch::Sender<Durable>>,
+    /// Metrics.
+    pub metrics: Arc<Metrics>,
+    /// Where heavy banks step.
+    pub workers: Arc<BankWorkers>,
+    /// Reply limits.
+    pub limits: ReplyLimits,
+}
+
+impl Driver {
+    /// A driver over `machine`: inline unless its bank's size says it is heavy.
+    pub fn new(machine: RunMachine, p: DriverParts) -> Self {
+        let s = machine.settings();
+        // Wire size of one estimate: state, weights if sent, and ~80 bytes of the rest.
+        let weights = if s.report_weights {
+            machine.models()
+        } else {
+            0
+        };
+        let bytes = 8 * (machine.state_len() + weights) + 80;
+        let mut d = Self {
+            run_id: p.run_id,
+            out: machine.new_output(),
+            sensor_ids: s.sensor_ids.clone(),
+            sample_rate_hz: s.sample_rate_hz,
+            pending: Vec::new(),
+            frame_limit: ((1 << 20) / bytes).max(1),
+            keep_limit: p.limits.coalesce_limit.min(((8 << 20) / bytes).max(1)),
+            drop_limit: p.limits.drop_limit,
+            dropped_in_a_row: 0,
+            last_seq: machine.last_seq(),
+            measured: StepCost::default(),
+            tx: p.tx,
+            writer: p.writer,
+            durable: p.durable,
+            metrics: p.metrics,
+            workers: p.workers,
+            stepper: Stepper::Moving,
+        };
+        let prior_ns = PRIOR_NS_PER_MODEL * machine.models() as f64;
+        d.stepper = Stepper::Inline(Box::new(machine));
+        if prior_ns > HEAVY_STEP_NS {
+            d.move_to_workers(prior_ns);
+        }
+        d
+    }
+
+    /// Whether the bank steps on the workers.
+    pub fn is_pooled(&self) -> bool {
+        matches!(self.stepper, Stepper::Pooled { .. })
+    }
+
+    /// Whether the driver may take another frame now (a bank on the workers has room).
+    pub fn ready(&self) -> bool {
+        match &self.stepper {
+            Stepper::Pooled { in_flight, .. } => *in_flight < INBOUND,
+            _ => true,
+        }
+    }
+
+    /// The next output of a bank on the workers (never resolves for an inline bank).
+    pub async fn stepped(&mut self) -> Result<(), ServiceError> {
+        let next = match &mut self.stepper {
+            Stepper::Pooled { done, .. } => done.recv().await,
+            _ => std::future::pending().await,
+        };
+        match next {
+            Some(st) => self.take_stepped(st).await,
+            None => Err(ServiceError::Internal(
+                "the run's bank worker ended without a result".into(),
+            )),
+        }
+    }
+
+    async fn take_stepped(&mut self, st: Stepped) -> Result<(), ServiceError> {
+        if let Stepper::Pooled { in_flight, .. } = &mut self.stepper {
+            *in_flight = in_flight.saturating_sub(st.frames);
+        }
+        self.last_seq = st.last_seq;
+        let mut out = st.out;
+        self.deliver(&mut out).await?;
+        self.send_pending()?;
+        st.error.map_or(Ok(()), Err)
+    }
+
+    /// Takes a `Samples` frame the stream received at `received`. Inline, its estimates
+    /// wait in `pending` for [`Driver::send_pending`], so that the frames already queued
+    /// share one reply.
+    pub async fn samples(
+        &mut self,
+        s: proto::Samples,
+        received: Instant,
+    ) -> Result<(), ServiceError> {
+        let Stepper::Inline(m) = &mut self.stepper else {
+            return self.send_to_worker(Work::Samples(s, received));
+        };
+        let r = m.samples(s.first_seq, &s.samples, &mut self.out);
+        self.last_seq = m.last_seq();
+        let cost = m.take_step_cost();
+        self.measured.total_ns += cost.total_ns;
+        self.measured.steps += cost.steps;
+        let mut out = std::mem::take(&mut self.out);
+        let delivered = self.deliver(&mut out).await;
+        self.out = out;
+        r?;
+        delivered?;
+        self.maybe_move();
+        Ok(())
+    }
+
+    /// Takes an event.
+    pub fn event(&mut self, e: Event) -> Result<(), ServiceError> {
+        if let Stepper::Inline(m) = &mut self.stepper {
+            return m.event(e);
+        }
+        self.send_to_worker(Work::Event(e))
+    }
+
+    /// Commits what is pending (the client paused) and sends the estimates held.
+    pub async fn flush(&mut self) -> Result<(), ServiceError> {
+        let Stepper::Inline(m) = &mut self.stepper else {
+            return self.send_to_worker(Work::Flush);
+        };
+        m.flush(&mut self.out);
+        let mut out = std::mem::take(&mut self.out);
+        let r = self.deliver(&mut out).await;
+        self.out = out;
+        r?;
+        self.send_pending()
+    }
+
+    fn send_to_worker(&mut self, w: Work) -> Result<(), ServiceError> {
+        let Stepper::Pooled {
+            work, in_flight, ..
+        } = &mut self.stepper
+        else {
+            return Err(ServiceError::Internal(
+                "the run's bank is not on a worker".into(),
+            ));
+        };
+        match work.try_send(w) {
+            Ok(()) => {
+                *in_flight += 1;
+                Ok(())
+            }
+            // The worker refused an earlier frame and ended: its error is on its way
+            // (`stepped`), and this later frame is not accepted.
+            Err(mpsc::error::TrySendError::Closed(_)) => Ok(()),
+            // Room by construction: the stream reads a frame only when `ready`.
+            Err(mpsc::error::TrySendError::Full(_)) => Err(ServiceError::Internal(
+                "the run's bank worker has no room for a frame".into(),
+            )),
+        }
+    }
+
+    /// Moves the bank to the workers once its measured step passes [`HEAVY_STEP_NS`].
+    fn maybe_move(&mut self) {
+        if self.measured.steps < MEASURE_STEPS {
+            return;
+        }
+        let mean = self.measured.mean_ns().unwrap_or(0.0);
+        self.measured = StepCost::default();
+        if mean > HEAVY_STEP_NS {
+            tracing::info!(run = %self.run_id, step_us = mean / 1e3, "bank moves to the workers");
+            self.move_to_workers(mean);
+        }
+    }
+
+    fn move_to_workers(&mut self, step_ns: f64) {
+        let Stepper::Inline(m) = std::mem::replace(&mut self.stepper, Stepper::Moving) else {
+            return;
+        };
+        let (work_tx, work_rx) = mpsc::channel(INBOUND);
+        // One output per frame at most, plus the last.
+        let (done_tx, done_rx) = mpsc::channel(INBOUND + 1);
+        let metrics = self.metrics.clone();
+        let fs = self.sample_rate_hz;
+        let prior = ((SESSION_OVERHEAD_NS + step_ns) * fs) as u64;
+        self.workers.spawn(prior, move |load| {
+            step_on_worker(m, work_rx, done_tx, load, metrics, fs)
+        });
+        self.stepper = Stepper::Pooled {
+            work: work_tx,
+            done: done_rx,
+            in_flight: 0,
+        };
+    }
+
+    /// Hands `out`'s chunks to the writer and its estimates to `pending`.
+    async fn deliver(&mut self, out: &mut Output) -> Result<(), ServiceError> {
+        if !out.replies.is_empty() {
+            convert::push_replies(&out.replies, &self.sensor_ids, &mut self.pending);
+            out.replies.clear();
+            if self.pending.len() >= self.frame_limit {
+                self.send_pending()?;
+            }
+        }
+        for chunk in out.chunks.drain(..) {
+            self.writer
+                .write(ChunkWrite {
+                    run_id: self.run_id.clone(),
+                    chunk,
+                    durable: self.durable.clone(),
+                })
+                .await
+                .map_err(|e| ServiceError::Unavailable(e.to_string()))?;
+        }
+        Ok(())
+    }
+
+    /// Queues stored estimates (a resumed client's missed ones) to go out first, at most
+    /// as many as are kept for a slow reader.
+    pub fn resend(&mut self, stored: Vec<proto::Estimate>) {
+        let skip = stored.len().saturating_sub(self.keep_limit);
+        self.pending.extend(stored.into_iter().skip(skip));
+    }
+
+    /// Sends the estimates held, without waiting: if the client is not reading, they stay
+    /// (the oldest dropped past the keep limit), and too many dropped in a row end the run.
+    pub fn send_pending(&mut self) -> Result<(), ServiceError> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let frame = convert::frame(Out::Estimates(proto::Estimates {
+            estimates: std::mem::take(&mut self.pending),
+        }));
+        match self.tx.try_send(Ok(frame)) {
+            Ok(()) => {
+                self.dropped_in_a_row = 0;
+                Ok(())
+            }
+            Err(mpsc::error::TrySendError::Full(Ok(proto::ServerFrame {
+                frame: Some(Out::Estimates(e)),
+            }))) => {
+                self.pending = e.estimates;
+                if self.pending.len() > self.keep_limit {
+                    let drop = self.pending.len() - self.keep_limit;
+                    self.pending.drain(..drop);
+                    self.dropped_in_a_row += drop as u64;
+                    self.metrics.estimates_coalesced.inc_by(drop as u64);
+                }
+                if self.dropped_in_a_row > self.drop_limit {
+                    self.metrics.reject("slow_client");
+                    return Err(ServiceError::exhausted(
+                        "estimates",
+                        format!(
+                            "the client read no estimate while {} were produced; it must read its stream",
+                            self.dropped_in_a_row
+                        ),
+                    ));
+                }
+                Ok(())
+            }
+            // The client is gone; the stream's reader ends the run.
+            Err(_) => {
+                self.pending.clear();
+                Ok(())
+            }
+        }
+    }
+
+    /// Ends the run: commits what was accepted and sends the last estimates (waiting a
+    /// bounded time for a slow reader).
+    pub async fn finish(mut self, mut error: Option<ServiceError>) -> StreamEnd {
+        let flushed = match std::mem::replace(&mut self.stepper, Stepper::Moving) {
+            Stepper::Inline(mut m) => {
+                m.flush(&mut self.out);
+                let mut out = std::mem::take(&mut self.out);
+                self.deliver(&mut out).await
+            }
+            Stepper::Pooled { work, mut done, .. } => {
+                // The worker flushes once its inbox closes, then ends.
+                drop(work);
+                let mut r = Ok(());
+                while let Some(st) = done.recv().await {
+                    if let Err(e) = self.take_stepped(st).await {
+                        r = r.and(Err(e));
+                    }
+                }
+                r
+            }
+            Stepper::Moving => Ok(()),
+        };
+        if let Err(e) = flushed {
+            error.get_or_insert(e);
+        }
+        // The latest estimates matter most: wait (a bounded time) for room to send them.
+        if !self.pending.is_empty() {
+            let frame = convert::frame(Out::Estimates(proto::Estimates {
+                estimates: std::mem::take(&mut self.pending),
+            }));
+            let _ = tokio::time::timeout(FINAL_SEND, self.tx.send(Ok(frame))).await;
+        }
+        StreamEnd {
+            last_seq: self.last_seq,
+            error,
+        }
+    }
+}
+
+/// A heavy bank's loop on a bank worker: takes every frame already queued, steps them,
+/// and sends what followed back to the driver; flushes and ends when the driver lets go.
+async fn step_on_worker(
+    mut m: Box<RunMachine>,
+    mut work: mpsc::Receiver<Work>,
+    done: mpsc::Sender<Stepped>,
+    mut load: Load,
+    metrics: Arc<Metrics>,
+    sample_rate_hz: f64,
+) {
+    while let Some(first) = work.recv().await {
+        let mut out = m.new_output();
+        let mut frames = 0;
+        let mut error = None;
+        let mut next = Some(first);
+        while let Some(w) = next {
+            frames += 1;
+            let r = match w {
+                Work::Samples(s, received) => {
+                    metrics
+                        .handoff_seconds
+                        .observe(received.elapsed().as_secs_f64());
+                    m.samples(s.first_seq, &s.samples, &mut out)
+                }
+                Work::Event(e) => m.event(e),
+                Work::Flush => {
+                    m.flush(&mut out);
+                    Ok(())
+                }
+            };
+            if let Err(e) = r {
+                error = Some(e);
+                break;
+            }
+            next = work.try_recv().ok();
+        }
+        if let Some(mean) = m.take_step_cost().mean_ns() {
+            load.set(((SESSION_OVERHEAD_NS + mean) * sample_rate_hz) as u64);
+        }
+        let refused = error.is_some();
+        if refused {
+            m.flush(&mut out);
+        }
+        let st = Stepped {
+            out,
+            frames,
+            error,
+            last_seq: m.last_seq(),
+        };
+        if done.send(st).await.is_err() || refused {
+            return;
+        }
+    }
+    let mut out = m.new_output();
+    m.flush(&mut out);
+    let _ = done
+        .send(Stepped {
+            out,
+            frames: 0,
+            error: None,
+            last_seq: m.last_seq(),
+        })
+        .await;
+}
+
+/// The first frame of a stream (or `None` when the client went away), within the idle
+/// timeout.
+pub async fn next_frame(
+    state: &AppState,
+    inbound: &mut Streaming<proto::ClientFrame>,
+) -> Result<Option<In>, ServiceError> {
+    match tokio::time::timeout(state.limits.idle_timeout, inbound.message()).await {
+        Err(_) => Err(ServiceError::IdleTimeout(
+            state.limits.idle_timeout.as_secs_f64(),
+        )),
+        Ok(Err(status)) => match undecodable(&status) {
+            Some(e) => Err(e),
+            None => {
+                tracing::debug!(%status, "client stream failed");
+                Ok(None)
+            }
+        },
+        Ok(Ok(None)) => Ok(None),
+        Ok(Ok(Some(f))) => match f.frame {
+            Some(f) => Ok(Some(f)),
+            None => Err(ServiceError::invalid("frame", "an empty ClientFrame")),
+        },
+    }
+}
+
+/// Largest client frame, bytes (tonic's default decoding limit).
+pub const MAX_FRAME_BYTES: usize = 4 << 20;
+
+/// The error to end the stream with when the client's frame could not be read: one over
+/// the size limit (RESOURCE_EXHAUSTED) or not a `ClientFrame` (INVALID_ARGUMENT). `None`
+/// for a broken transport (the client reset the stream or the connection is gone), where
+/// nobody is left to tell. tonic reports the first as OUT_OF_RANGE and the second as
+/// INTERNAL without an HTTP/2 cause; a transport failure carries "h2 protocol error".
+pub fn undecodable(status: &Status) -> Option<ServiceError> {
+    let msg = status.message();
+    match status.code() {
+        tonic::Code::OutOfRange if msg.contains("message length too large") => {
+            Some(ServiceError::exhausted(
+                "frame",
+                format!(
+                    "{msg}: a client frame is at most {MAX_FRAME_BYTES} bytes (4 MiB); send samples in smaller batches"
+                ),
+            ))
+        }
+        tonic::Code::Internal if !msg.starts_with("h2 protocol error") => Some(
+            ServiceError::invalid("frame", format!("cannot be read as a ClientFrame: {msg}")),
+        ),
+        _ => None,
+    }
+}
+
+/// The error of a run whose chunks the store gave up (it failed past its timeout). The
+/// database's own words are in the server's log, not here.
+pub fn store_gave_up(run_id: &str, durable: Option<u64>) -> ServiceError {
+    ServiceError::Unavailable(format!(
+        "the store cannot commit (see /readyz): run {run_id} is stored up to {}; resume it once the server is ready",
+        durable.map_or_else(|| "no sample".to_owned(), |d| format!("seq {d}"))
+    ))
+}
+
+/// Forwards every durable seq the writer publishes for the run as an `Ack`.
+pub async fn forward_acks(mut durable: watch::Receiver<Durable>, tx: Tx) {
+    let mut sent = None;
+    while durable.changed().await.is_ok() {
+        let seq = durable.borrow_and_update().seq;
+        if let Some(s) = seq
+            && sent.is_none_or(|p| s > p)
+        {
+            sent = Some(s);
+            let ack = convert::frame(Out::Ack(proto::Ack {
+                durable_up_to_seq: s,
+            }));
+            if tx.send(Ok(ack)).await.is_err() {
+                break;
+            }
+        }
+    }
+}
+
+/// Reads an open run's frames until Finish (`Ok(true)`), a disconnect (`Ok(false)`), a
+/// timeout, shutdown or an error, feeding them to `driver`. One timer per stream: it fires
+/// every `flush_after` of silence (commit what is pending) and counts the idle time; a
+/// frame only notes the time it came.
+pub async fn read_frames(
+    state: &AppState,
+    inbound: &mut Streaming<proto::ClientFrame>,
+    driver: &mut Driver,
+    run_id: &str,
+    durable: &watch::Sender<Durable>,
+) -> Result<bool, ServiceError> {
+    let mut shutdown = state.shutdown.clone();
+    let stop = async move { shutdown.wait_for(|s| *s).await.map(|_| ()) };
+    tokio::pin!(stop);
+    let deadline = tokio::time::sleep(state.limits.max_run_duration);
+    tokio::pin!(deadline);
+    let flush_after = state.limits.flush_after;
+    let timer = tokio::time::sleep(flush_after);
+    tokio::pin!(timer);
+    // Resolves once the writer gave this run's chunks up (the store failed for too long).
+    let mut gave_up_rx = durable.subscribe();
+    let gave_up = async move { gave_up_rx.wait_for(|d| d.failed).await.map(|_| ()) };
+    tokio::pin!(gave_up);
+    let mut last_frame = tokio::time::Instant::now();
+    let mut flushed = true;
+    loop {
+        let ready = driver.ready();
+        let frame = tokio::select! {
+            biased;
+            _ = &mut stop => {
+                return Err(ServiceError::Unavailable(format!(
+                    "the server is shutting down; everything acknowledged is stored: resume run {run_id} on another server or after restart"
+                )));
+            }
+            _ = &mut gave_up => return Err(store_gave_up(run_id, durable.borrow().seq)),
+            _ = &mut deadline => {
+                return Err(ServiceError::exhausted(
+                    "run duration",
+                    format!("a run may last at most {} s; finish it and start a new one", state.limits.max_run_duration.as_secs()),
+                ));
+            }
+            r = driver.stepped() => {
+                r?;
+                continue;
+            }
+            _ = &mut timer => {
+                let now = tokio::time::Instant::now();
+                let quiet = now - last_frame;
+                if quiet < flush_after {
+                    timer.as_mut().reset(last_frame + flush_after);
+                    continue;
+                }
+                if !flushed {
+                    flushed = true;
+                    driver.flush().await?;
+                }
+                if quiet >= state.limits.idle_timeout {
+                    return Err(ServiceError::IdleTimeout(state.limits.idle_timeout.as_secs_f64()));
+                }
+                timer.as_mut().reset(now + flush_after);
+                continue;
+            }
+            r = inbound.message(), if ready => r,
+        };
+        last_frame = tokio::time::Instant::now();
+        flushed = false;
+        // Take every frame already received before replying, so that under load their
+        // estimates share one outbound frame.
+        let mut next = Some(frame);
+        while let Some(r) = next {
+            match take_frame(state, driver, run_id, r).await? {
+                Taken::More => {}
+                Taken::Finish => return Ok(true),
+                Taken::Gone => return Ok(false),
+            }
+            next = if driver.ready() {
+                inbound.message().now_or_never()
+            } else {
+                None
+            };
+        }
+        driver.send_pending()?;
+    }
+}
+
+/// What follows from one received frame.
+enum Taken {
+    /// Read the next.
+    More,
+    /// The client finished the run.
+    Finish,
+    /// The transport broke: nobody is left to tell.
+    Gone,
+}
+
+/// Hands one received frame to the driver.
+async fn take_frame(
+    state: &AppState,
+    driver: &mut Driver,
+    run_id: &str,
+    r: Result<Option<proto::ClientFrame>, Status>,
+) -> Result<Taken, ServiceError> {
+    let f = match r {
+        Err(status) => {
+            if let Some(e) = undecodable(&status) {
+                return Err(e);
+            }
+            tracing::info!(run = %run_id, %status, "client stream ended without finish");
+            return Ok(Taken::Gone);
+        }
+        // Closed without Finish: said so, for a client still reading, so that it can tell
+        // the run was not finished (a stream ends OK only after Finished).
+        Ok(None) => {
+            return Err(ServiceError::Cancelled(format!(
+                "the client closed its stream without finish: run {run_id} is interrupted; resume it, or resume and finish it"
+            )));
+        }
+        Ok(Some(f)) => f,
+    };
+    match f.frame {
+        Some(In::Samples(s)) => driver.samples(s, Instant::now()).await?,
+        Some(In::Event(e)) => driver.event(convert::event(e, &state.metrics)?)?,
+        Some(In::Finish(_)) => return Ok(Taken::Finish),
+        Some(In::Start(_) | In::Resume(_)) => {
+            state.metrics.reject("second_start");
+            return Err(ServiceError::precondition(
+                "stream",
+                "the run is already open; send samples, events or finish",
+            ));
+        }
+        None => return Err(ServiceError::invalid("frame", "an empty ClientFrame")),
+    }
+    Ok(Taken::More)
+}

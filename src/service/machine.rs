@@ -1,0 +1,740 @@
+//! `RunMachine`: one run as a synchronous state machine. It takes one client frame at a
+//! time and says what follows from it: the estimates to send, the chunks to store, or the
+//! precise error. Validation, the resend and duplicate rules, time gaps, the bank step, the
+//! command, the flags and the record encoding all live here; the async driver
+//! (`crate::grpc::stream`) owns the channels, the timers, flushing and coalescing, and
+//! nothing else.
+//!
+//! What it does not do: it knows no transport (frames come in through [`WireSample`] and
+//! [`Event`], estimates go out as [`Replies`]), starts no task and waits for nothing, so a
+//! test drives it directly, without a runtime or a store. It reads the clock only to time
+//! the bank step for the metrics and for the driver's choice of where a bank steps.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use flexstate_core::estimate::bank::{Bank, BankEstimate};
+use flexstate_core::estimate::moving::{BankBuilder, Recentring};
+use prometheus_client::metrics::counter::Counter;
+
+use crate::error::ServiceError;
+use crate::metrics::Metrics;
+use crate::store::EventRow;
+use crate::store::codec::{self, EstimateHead, SampleRecord};
+use crate::store::writer::Chunk;
+
+/// Most samples in one `Samples` frame.
+pub const MAX_BATCH_SAMPLES: usize = 10_000;
+
+/// Most samples a resend may reach back (1 MiB of resend log per run).
+pub const MAX_RESEND_WINDOW: u64 = 65_536;
+
+/// Highest seq a sample or event may carry: 2⁶². The store keys chunks and events by
+/// signed 64-bit seqs and adds chunk lengths to them in its queries, so a seq must stay
+/// well inside `i64`; 2⁶² samples at 1 MHz last 146 000 years. A seq past it is refused,
+/// never clamped (a clamped key would collide with the previous chunk's and the store
+/// would drop acknowledged samples).
+pub const MAX_SEQ: u64 = 1 << 62;
+
+/// Longest marker text, bytes.
+pub const MAX_MARKER_BYTES: usize = 1024;
+
+/// One sample as the client sent it (the gRPC message implements this, so a frame is
+/// validated and stepped where it was decoded, without a copy).
+pub trait WireSample {
+    /// The sample's seq.
+    fn seq(&self) -> u64;
+    /// The client's clock, ns.
+    fn t_ns(&self) -> i64;
+    /// Drive (encoder) position, m.
+    fn drive_position_m(&self) -> f64;
+    /// The drive's set point, m, if the client sends one.
+    fn setpoint_m(&self) -> Option<f64>;
+    /// One acceleration per sensor of the run's layout, m/s².
+    fn accelerations_m_s2(&self) -> &[f64];
+}
+
+/// What an event says.
+#[derive(Debug, Clone, PartialEq)]
+pub enum EventKind {
+    /// The gripper took a payload (its mass if the cell knows it).
+    Pick {
+        /// kg.
+        mass_kg: Option<f64>,
+    },
+    /// The gripper let the payload go.
+    Drop,
+    /// Free text, such as `move:A` (the cycle analysis segments at `move` markers).
+    Marker {
+        /// At most [`MAX_MARKER_BYTES`].
+        text: String,
+    },
+}
+
+/// An event at a seq.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Event {
+    /// The sample it belongs to.
+    pub seq: u64,
+    /// What happened.
+    pub kind: EventKind,
+}
+
+/// The fixed settings of a run.
+#[derive(Debug, Clone)]
+pub struct MachineSettings {
+    /// Hz.
+    pub sample_rate_hz: f64,
+    /// Sensor ids, in sample order.
+    pub sensor_ids: Vec<String>,
+    /// Answer every k-th seq (≥ 1).
+    pub reply_every: u64,
+    /// Include the candidate weights in the answers.
+    pub report_weights: bool,
+    /// Samples per stored chunk.
+    pub chunk_samples: usize,
+    /// Samples before the weights mean anything (one score time constant).
+    pub warmup_samples: u64,
+    /// A sample at most this many seqs behind the last accepted one is a resend, checked
+    /// against the copy accepted first; farther back the frame is refused (seq going
+    /// backwards). The machine keeps 16 bytes per seq of it.
+    pub resend_window: u64,
+}
+
+/// The estimates a frame produced, in seq order, kept flat (one buffer of heads, one of
+/// values) so that producing them allocates nothing once the buffers have grown.
+#[derive(Debug, Default)]
+pub struct Replies {
+    heads: Vec<EstimateHead>,
+    values: Vec<f64>,
+    state_len: usize,
+    weights_len: usize,
+}
+
+impl Replies {
+    /// Estimates held.
+    pub fn len(&self) -> usize {
+        self.heads.len()
+    }
+
+    /// Whether none is held.
+    pub fn is_empty(&self) -> bool {
+        self.heads.is_empty()
+    }
+
+    /// Each estimate: its head, its state and its weights (empty when not reported).
+    pub fn iter(&self) -> impl Iterator<Item = (&EstimateHead, &[f64], &[f64])> {
+        let stride = self.state_len + self.weights_len;
+        self.heads
+            .iter()
+            .zip(self.values.chunks_exact(stride.max(1)))
+            .map(|(h, v)| (h, &v[..self.state_len], &v[self.state_len..]))
+    }
+
+    /// Forgets them (keeping the buffers).
+    pub fn clear(&mut self) {
+        self.heads.clear();
+        self.values.clear();
+    }
+
+    fn push(&mut self, head: EstimateHead, state: &[f64], weights: &[f64]) {
+        debug_assert_eq!(
+            (state.len(), weights.len()),
+            (self.state_len, self.weights_len)
+        );
+        self.heads.push(head);
+        self.values.extend_from_slice(state);
+        self.values.extend_from_slice(weights);
+    }
+}
+
+/// What frames produced since the driver last took it.
+#[derive(Debug, Default)]
+pub struct Output {
+    /// Estimates to send.
+    pub replies: Replies,
+    /// Chunks to store, in order.
+    pub chunks: Vec<Chunk>,
+}
+
+impl Output {
+    /// Whether there is nothing to send or store.
+    pub fn is_empty(&self) -> bool {
+        self.replies.is_empty() && self.chunks.is_empty()
+    }
+}
+
+/// The bank step's cost since it was last taken.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StepCost {
+    /// Summed over the steps, ns.
+    pub total_ns: u64,
+    /// Steps.
+    pub steps: u64,
+}
+
+impl StepCost {
+    /// Mean per step, ns (`None` before the first step).
+    pub fn mean_ns(&self) -> Option<f64> {
+        (self.steps > 0).then(|| self.total_ns as f64 / self.steps as f64)
+    }
+}
+
+/// One run's state.
+pub struct RunMachine {
+    s: MachineSettings,
+    bank: Bank,
+    est: BankEstimate,
+    scheduled: bool,
+    payload_axis: Option<usize>,
+    last_seq: Option<u64>,
+    last_t_ns: Option<i64>,
+    stepped: u64,
+    recentring: Recentring,
+    gap_pending: bool,
+    /// The chunk being filled.
+    chunk: Chunk,
+    resent: ResendLog,
+    cost: StepCost,
+    metrics: Arc<Metrics>,
+    /// `metrics.rejected` for a flagged time gap, resolved once (it is counted per sample).
+    time_gap_counter: Counter,
+}
+
+impl std::fmt::Debug for RunMachine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunMachine")
+            .field("models", &self.bank.len())
+            .field("last_seq", &self.last_seq)
+            .finish_non_exhaustive()
+    }
+}
+
+impl RunMachine {
+    /// A run over a built bank; a moving bank's re-centred grids are built by `builder`.
+    pub fn new(
+        s: MachineSettings,
+        bank: Bank,
+        builder: Box<dyn BankBuilder>,
+        metrics: Arc<Metrics>,
+    ) -> Self {
+        let est = bank.new_estimate();
+        let time_gap_counter = metrics
+            .rejected
+            .get_or_create(&[("reason", "time_gap_flagged")])
+            .clone();
+        let mut m = Self {
+            scheduled: bank.closed_loop_radius().is_some(),
+            payload_axis: bank.payload_axis(),
+            est,
+            bank,
+            last_seq: None,
+            last_t_ns: None,
+            stepped: 0,
+            recentring: Recentring::new(s.sample_rate_hz, builder),
+            gap_pending: false,
+            chunk: Chunk::default(),
+            resent: ResendLog::new(s.resend_window),
+            cost: StepCost::default(),
+            metrics,
+            time_gap_counter,
+            s,
+        };
+        m.chunk = m.empty_chunk();
+        m
+    }
+
+    /// A fresh chunk with room for a full one.
+    fn empty_chunk(&self) -> Chunk {
+        let cap = self.s.chunk_samples;
+        Chunk {
+            samples: Vec::with_capacity(cap * codec::sample_stride(self.s.sensor_ids.len())),
+            estimates: Vec::with_capacity(cap * codec::estimate_stride(self.state_len())),
+            ..Chunk::default()
+        }
+    }
+
+    /// An empty output sized for this run's estimates.
+    pub fn new_output(&self) -> Output {
+        Output {
+            replies: Replies {
+                state_len: self.state_len(),
+                weights_len: self.weights_len(),
+                ..Replies::default()
+            },
+            chunks: Vec::new(),
+        }
+    }
+
+    /// The run's settings.
+    pub fn settings(&self) -> &MachineSettings {
+        &self.s
+    }
+
+    /// Models in the bank.
+    pub fn models(&self) -> usize {
+        self.bank.len()
+    }
+
+    /// Length of the estimated state.
+    pub fn state_len(&self) -> usize {
+        self.est.state.len()
+    }
+
+    fn weights_len(&self) -> usize {
+        if self.s.report_weights {
+            self.bank.len()
+        } else {
+            0
+        }
+    }
+
+    /// Highest seq accepted.
+    pub fn last_seq(&self) -> Option<u64> {
+        self.last_seq
+    }
+
+    /// The bank step's cost since the last call.
+    pub fn take_step_cost(&mut self) -> StepCost {
+        std::mem::take(&mut self.cost)
+    }
+
+    /// Steps the bank through stored samples (a resumed run) without answering or storing.
+    pub fn replay(&mut self, samples: &[SampleRecord]) -> Result<(), ServiceError> {
+        for r in samples {
+            self.step(r.drive_position_m, &r.accelerations_m_s2)?;
+            self.resent.record(
+                r.seq,
+                sample_digest(
+                    r.t_ns,
+                    r.drive_position_m,
+                    r.setpoint_m,
+                    &r.accelerations_m_s2,
+                ),
+            );
+            self.last_seq = Some(r.seq);
+            self.last_t_ns = Some(r.t_ns);
+        }
+        Ok(())
+    }
+
+    /// The seqs `from..=to` whose estimates a resumed client missed: after its last Ack
+    /// (`last_acked_seq` 0: from the start) up to the durable seq `durable`, at most the
+    /// resend window back (older resends are refused anyway).
+    pub fn missed_seqs(&self, last_acked_seq: u64, durable: u64) -> (u64, u64) {
+        let after_ack = if last_acked_seq == 0 {
+            0
+        } else {
+            last_acked_seq.saturating_add(1)
+        };
+        let floor = durable
+            .saturating_add(1)
+            .saturating_sub(self.s.resend_window);
+        (after_ack.max(floor), durable)
+    }
+
+    fn step(&mut self, u: f64, y: &[f64]) -> Result<(), ServiceError> {
+        self.bank
+            .step(u, y, &mut self.est)
+            .map_err(|e| ServiceError::invalid("samples", e.to_string()))?;
+        self.stepped += 1;
+        // A moving bank: the re-centred grid is built elsewhere (the builder's choice) and
+        // takes over a fixed number of samples later, so a replay (resume) re-centres at
+        // the same samples wherever the build ran.
+        self.recentring
+            .after_step(&mut self.bank, &self.est)
+            .map_err(|e| ServiceError::Internal(format!("re-centring the bank: {e}")))?;
+        Ok(())
+    }
+
+    /// Takes one `Samples` frame (`first_seq` and its samples). The whole frame is checked
+    /// before any of it is used, so a refused frame changes nothing; a bank that fails
+    /// mid-frame keeps the samples before the failing one. Estimates and full chunks go
+    /// into `out`.
+    pub fn samples<S: WireSample>(
+        &mut self,
+        first_seq: u64,
+        samples: &[S],
+        out: &mut Output,
+    ) -> Result<(), ServiceError> {
+        self.validate(first_seq, samples)?;
+        for smp in samples {
+            self.sample(smp, out)?;
+        }
+        Ok(())
+    }
+
+    fn sample<S: WireSample>(&mut self, smp: &S, out: &mut Output) -> Result<(), ServiceError> {
+        let seq = smp.seq();
+        if let Some(l) = self.last_seq
+            && seq <= l
+        {
+            // A resent sample (after a reconnect), the same as the copy stored
+            // (`validate`).
+            self.chunk.duplicates += 1;
+            self.metrics.duplicates.inc();
+            return Ok(());
+        }
+        // A chunk holds consecutive seqs only (the store finds samples by a chunk's first
+        // seq and count): a jump starts a new one.
+        if self.chunk.count > 0 && seq != self.chunk.first_seq + u64::from(self.chunk.count) {
+            self.flush(out);
+        }
+        let t_ns = smp.t_ns();
+        let drive_m = smp.drive_position_m();
+        let setpoint_m = smp.setpoint_m();
+        let acc = smp.accelerations_m_s2();
+        let mut flags = self.gap_flags(seq, t_ns);
+        let started = Instant::now();
+        self.step(drive_m, acc)?;
+        let r = setpoint_m.unwrap_or(drive_m);
+        let command = if self.scheduled {
+            self.bank.command(r, &self.est.weights).unwrap_or(r)
+        } else {
+            r
+        };
+        let took = started.elapsed();
+        self.metrics.step_seconds.observe(took.as_secs_f64());
+        self.cost.total_ns += u64::try_from(took.as_nanos()).unwrap_or(u64::MAX);
+        self.cost.steps += 1;
+        self.metrics.samples.inc();
+        flags |= self.estimate_flags();
+        let (payload, spread) = match self.payload_axis {
+            Some(a) => (self.est.parameters[a], self.est.spread[a]),
+            None => (f64::NAN, f64::NAN),
+        };
+        let head = EstimateHead {
+            seq,
+            tip_position_m: self.est.tip_position_m,
+            tip_velocity_m_s: self.est.tip_velocity_m_s,
+            payload_kg: payload,
+            payload_spread_kg: spread,
+            command_m: command,
+            selected: self.est.selected as u32,
+            flags,
+        };
+        if self.chunk.count == 0 {
+            self.chunk.first_seq = seq;
+        }
+        codec::put_sample(&mut self.chunk.samples, seq, t_ns, drive_m, setpoint_m, acc);
+        codec::put_estimate(&mut self.chunk.estimates, &head, self.est.state.as_slice());
+        self.chunk.count += 1;
+        self.resent
+            .record(seq, sample_digest(t_ns, drive_m, setpoint_m, acc));
+        self.last_seq = Some(seq);
+        self.last_t_ns = Some(t_ns);
+        if seq.is_multiple_of(self.s.reply_every) {
+            let weights = if self.s.report_weights {
+                self.est.weights.as_slice()
+            } else {
+                &[]
+            };
+            out.replies.push(head, self.est.state.as_slice(), weights);
+        }
+        if self.chunk.count as usize >= self.s.chunk_samples {
+            self.flush(out);
+        }
+        Ok(())
+    }
+
+    /// The time-gap flag of a new sample, and a pending degraded flag when seqs are missing
+    /// (the bank steps once; it never integrates the gap).
+    fn gap_flags(&mut self, seq: u64, t_ns: i64) -> u32 {
+        let (Some(l), Some(t)) = (self.last_seq, self.last_t_ns) else {
+            return 0;
+        };
+        let period_ns = 1e9 / self.s.sample_rate_hz;
+        let steps = (seq - l) as f64;
+        let dt = t_ns.saturating_sub(t) as f64;
+        if seq > l + 1 {
+            self.gap_pending = true;
+        }
+        if dt <= 0.0 || (dt - steps * period_ns).abs() > 0.5 * period_ns {
+            self.chunk.time_gaps += 1;
+            self.time_gap_counter.inc();
+            return codec::FLAG_TIME_GAP;
+        }
+        0
+    }
+
+    /// The flags of the estimate just stepped.
+    fn estimate_flags(&mut self) -> u32 {
+        let mut flags = 0;
+        if self.stepped <= self.s.warmup_samples {
+            flags |= codec::FLAG_WARMING_UP;
+        }
+        if self.est.low_excitation {
+            flags |= codec::FLAG_LOW_EXCITATION;
+        }
+        if self.est.at_grid_edge {
+            flags |= codec::FLAG_AT_GRID_EDGE;
+        }
+        if self.est.excluded_sensor.is_some() || self.gap_pending {
+            flags |= codec::FLAG_DEGRADED;
+        }
+        self.gap_pending = false;
+        if let Some(k) = self.est.excluded_sensor {
+            flags |= codec::excluded_sensor_flag(k);
+        }
+        flags
+    }
+
+    fn reject(&self, reason: &'static str, e: ServiceError) -> ServiceError {
+        self.metrics.reject(reason);
+        e
+    }
+
+    fn validate<S: WireSample>(&self, first_seq: u64, samples: &[S]) -> Result<(), ServiceError> {
+        let n = samples.len();
+        if n > MAX_BATCH_SAMPLES {
+            return Err(self.reject(
+                "batch_too_large",
+                ServiceError::exhausted(
+                    "samples.samples",
+                    format!("{n} samples in one frame; at most {MAX_BATCH_SAMPLES}"),
+                ),
+            ));
+        }
+        if n > 0 && first_seq > MAX_SEQ - n as u64 + 1 {
+            return Err(self.reject(
+                "seq_too_large",
+                ServiceError::invalid(
+                    "samples.first_seq",
+                    format!(
+                        "{first_seq}: with {n} samples the batch would pass the highest seq the store keys, {MAX_SEQ} (2^62); allowed seqs [0, {MAX_SEQ}]"
+                    ),
+                ),
+            ));
+        }
+        if let Some(l) = self.last_seq
+            && n > 0
+            && first_seq <= l
+            && l - first_seq >= self.s.resend_window
+        {
+            return Err(self.reject(
+                "seq_backwards",
+                ServiceError::invalid(
+                    "samples.first_seq",
+                    format!(
+                        "{first_seq} is {} behind the last accepted seq {l}; a resend covers at most the last {} samples",
+                        l - first_seq,
+                        self.s.resend_window
+                    ),
+                ),
+            ));
+        }
+        for (i, s) in samples.iter().enumerate() {
+            self.validate_sample(first_seq, i, s)?;
+        }
+        Ok(())
+    }
+
+    fn validate_sample<S: WireSample>(
+        &self,
+        first_seq: u64,
+        i: usize,
+        s: &S,
+    ) -> Result<(), ServiceError> {
+        let p = self.s.sensor_ids.len();
+        let f = |name: &str| format!("samples.samples[{i}].{name}");
+        let seq = s.seq();
+        let want = first_seq.wrapping_add(i as u64);
+        if seq != want {
+            return Err(self.reject(
+                "seq_not_consecutive",
+                ServiceError::invalid(
+                    f("seq"),
+                    format!(
+                        "is {seq}; the batch starts at first_seq {first_seq} so this sample must be {want}"
+                    ),
+                ),
+            ));
+        }
+        let acc = s.accelerations_m_s2();
+        if acc.len() != p {
+            return Err(self.reject(
+                "sensor_count",
+                ServiceError::invalid(
+                    f("accelerations_m_s2"),
+                    format!(
+                        "{} values; the run's layout has {p} sensors ({})",
+                        acc.len(),
+                        self.s.sensor_ids.join(", ")
+                    ),
+                ),
+            ));
+        }
+        if !s.drive_position_m().is_finite() {
+            return Err(self.reject(
+                "not_finite",
+                ServiceError::invalid(f("drive_position_m"), "must be finite"),
+            ));
+        }
+        if let Some(k) = acc.iter().position(|a| !a.is_finite()) {
+            return Err(self.reject(
+                "not_finite",
+                ServiceError::invalid(
+                    format!("samples.samples[{i}].accelerations_m_s2[{k}]"),
+                    format!("sensor '{}' must be finite", self.s.sensor_ids[k]),
+                ),
+            ));
+        }
+        if s.setpoint_m().is_some_and(|v| !v.is_finite()) {
+            return Err(self.reject(
+                "not_finite",
+                ServiceError::invalid(f("setpoint_m"), "must be finite"),
+            ));
+        }
+        // A resend must repeat what was accepted (the window check keeps it in the log's
+        // reach).
+        let Some(l) = self.last_seq.filter(|&l| seq <= l) else {
+            return Ok(());
+        };
+        match self.resent.get(seq) {
+            Some(d) if d == wire_digest(s) => Ok(()),
+            Some(_) => Err(self.reject(
+                "resend_differs",
+                ServiceError::invalid(
+                    format!("samples.samples[{i}]"),
+                    format!(
+                        "seq {seq} was accepted before with other values; a resend must repeat the sample exactly (t_ns, drive_position_m, setpoint_m, accelerations_m_s2)"
+                    ),
+                ),
+            )),
+            None => Err(self.reject(
+                "seq_out_of_order",
+                ServiceError::invalid(
+                    f("seq"),
+                    format!(
+                        "{seq} is behind the last accepted seq {l} but was never received: samples must arrive in seq order (missing seqs are flagged, not filled in later)"
+                    ),
+                ),
+            )),
+        }
+    }
+
+    /// Takes an event; it is stored with the next chunk.
+    pub fn event(&mut self, e: Event) -> Result<(), ServiceError> {
+        if e.seq > MAX_SEQ {
+            return Err(self.reject(
+                "bad_event",
+                ServiceError::invalid(
+                    "event.seq",
+                    format!("{}: allowed [0, {MAX_SEQ}] (2^62)", e.seq),
+                ),
+            ));
+        }
+        let row = match e.kind {
+            EventKind::Pick { mass_kg } => {
+                if mass_kg.is_some_and(|m| !(m.is_finite() && m >= 0.0)) {
+                    return Err(self.reject(
+                        "bad_event",
+                        ServiceError::invalid("event.pick.mass_kg", "must be finite and ≥ 0"),
+                    ));
+                }
+                EventRow {
+                    seq: e.seq,
+                    kind: "pick".into(),
+                    mass_kg,
+                    text: None,
+                }
+            }
+            EventKind::Drop => EventRow {
+                seq: e.seq,
+                kind: "drop".into(),
+                mass_kg: None,
+                text: None,
+            },
+            EventKind::Marker { text } => {
+                if text.len() > MAX_MARKER_BYTES {
+                    return Err(self.reject(
+                        "bad_event",
+                        ServiceError::invalid(
+                            "event.marker.text",
+                            format!("{} bytes; at most {MAX_MARKER_BYTES}", text.len()),
+                        ),
+                    ));
+                }
+                EventRow {
+                    seq: e.seq,
+                    kind: "marker".into(),
+                    mass_kg: None,
+                    text: Some(text),
+                }
+            }
+        };
+        self.chunk.events.push(row);
+        Ok(())
+    }
+
+    /// Seals the chunk being filled (samples, estimates, events, counters) into `out`, if
+    /// it holds anything.
+    pub fn flush(&mut self, out: &mut Output) {
+        let c = &self.chunk;
+        if c.count == 0 && c.events.is_empty() && c.duplicates == 0 && c.time_gaps == 0 {
+            return;
+        }
+        let fresh = self.empty_chunk();
+        let mut chunk = std::mem::replace(&mut self.chunk, fresh);
+        chunk.last_seq = self.last_seq;
+        chunk.t_range_ns =
+            codec::t_range_ns(&chunk.samples, self.s.sensor_ids.len()).unwrap_or((0, 0));
+        out.chunks.push(chunk);
+    }
+}
+
+/// The samples accepted within the resend window, by seq, so that a resent sample is
+/// recognised as the one stored (an idempotent duplicate) or refused: changed values, or a
+/// seq that was skipped and arrives late. A ring of (seq, digest) slots, allocated once.
+struct ResendLog {
+    slots: Vec<(u64, u64)>,
+}
+
+impl ResendLog {
+    fn new(window: u64) -> Self {
+        Self {
+            slots: vec![(u64::MAX, 0); usize::try_from(window.max(1)).unwrap_or(usize::MAX)],
+        }
+    }
+
+    fn slot(&self, seq: u64) -> usize {
+        (seq % self.slots.len() as u64) as usize
+    }
+
+    fn record(&mut self, seq: u64, digest: u64) {
+        let i = self.slot(seq);
+        self.slots[i] = (seq, digest);
+    }
+
+    /// The digest of the accepted sample `seq`, if it is still in the window.
+    fn get(&self, seq: u64) -> Option<u64> {
+        let (s, d) = self.slots[self.slot(seq)];
+        (s == seq).then_some(d)
+    }
+}
+
+/// [`sample_digest`] of a sample as received.
+fn wire_digest<S: WireSample>(s: &S) -> u64 {
+    sample_digest(
+        s.t_ns(),
+        s.drive_position_m(),
+        s.setpoint_m(),
+        s.accelerations_m_s2(),
+    )
+}
+
+/// A digest of a sample's values, bit for bit (a stored sample decodes to the same bits).
+fn sample_digest(t_ns: i64, drive_m: f64, setpoint_m: Option<f64>, acc: &[f64]) -> u64 {
+    use std::hash::Hasher;
+    let mut h = std::hash::DefaultHasher::new();
+    h.write_i64(t_ns);
+    h.write_u64(drive_m.to_bits());
+    h.write_u64(setpoint_m.map_or(u64::MAX, f64::to_bits));
+    for a in acc {
+        h.write_u64(a.to_bits());
+    }
+    h.finish()
+}
+
+#[cfg(test)]
+mod tests;

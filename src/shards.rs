@@ -1,0 +1,150 @@
+//! The gRPC shards: N threads (one per core by default), each running a single-threaded
+//! tokio runtime that owns its connections end to end: the socket's readiness, the HTTP/2
+//! connection, every stream's driver and, for a light bank, its step (`grpc::stream`) all
+//! run on that thread, so a sample crosses no thread between its frame and its estimate.
+//!
+//! One accept loop (on the main runtime, with the listener's connection limit) hands each
+//! accepted socket to the next shard in turn, taken off the main runtime's reactor and
+//! registered with the shard's (`listen::Handoff`). Chosen over one `SO_REUSEPORT`
+//! listener per shard: the kernel spreads connections by a hash of their addresses, which
+//! for a few dozen robots leaves shards uneven, and one loop keeps one connection limit and
+//! one place that stops accepting at shutdown.
+//!
+//! What it does not do: move a connection between shards once it is served (a heavy bank
+//! moves its steps to the bank workers instead), or serve HTTP (the main runtime does).
+
+use std::future::Future;
+use std::io;
+
+use tokio::net::TcpListener;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio_stream::StreamExt;
+use tokio_stream::wrappers::ReceiverStream;
+
+use crate::listen::{self, ConnectionLimit, Handoff};
+
+/// Accepted connections queued for one shard.
+const HANDOFF_QUEUE: usize = 64;
+
+/// How a shard serves its connections: it builds its own server on its thread.
+pub type MakeServer = dyn Fn() -> tonic::transport::server::Router + Send + Sync;
+
+struct Shard {
+    conns: mpsc::Sender<Handoff>,
+    /// Resolves once the shard's server has returned (its connections closed).
+    done: oneshot::Receiver<()>,
+    /// Dropped to make the shard drop its connections at once.
+    _abort: oneshot::Sender<()>,
+}
+
+/// The running shards. Dropping this drops every connection they serve.
+pub struct Shards {
+    shards: Vec<Shard>,
+}
+
+impl std::fmt::Debug for Shards {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Shards({})", self.shards.len())
+    }
+}
+
+impl Shards {
+    /// Starts `count` shards (at least one), each serving what `make` builds; `stop` makes
+    /// each one stop taking streams and end gracefully.
+    pub fn start(
+        count: usize,
+        make: std::sync::Arc<MakeServer>,
+        stop: watch::Receiver<bool>,
+    ) -> io::Result<Self> {
+        let mut shards = Vec::with_capacity(count.max(1));
+        for i in 0..count.max(1) {
+            let runtime = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()?;
+            let (conns, rx) = mpsc::channel::<Handoff>(HANDOFF_QUEUE);
+            let (done_tx, done) = oneshot::channel();
+            let (abort, aborted) = oneshot::channel::<()>();
+            let make = make.clone();
+            let mut stop = stop.clone();
+            std::thread::Builder::new()
+                .name(format!("grpc-shard-{i}"))
+                .spawn(move || {
+                    runtime.block_on(async move {
+                        let incoming = ReceiverStream::new(rx).map(Handoff::adopt);
+                        let stopped = async move {
+                            let _ = stop.wait_for(|s| *s).await;
+                        };
+                        let serve = make().serve_with_incoming_shutdown(incoming, stopped);
+                        tokio::select! {
+                            r = serve => {
+                                if let Err(e) = r {
+                                    tracing::error!(shard = i, error = %e, "gRPC shard");
+                                }
+                            }
+                            _ = aborted => {}
+                        }
+                    });
+                    // Dropping the runtime drops the connections' tasks still running.
+                    drop(runtime);
+                    let _ = done_tx.send(());
+                })?;
+            shards.push(Shard {
+                conns,
+                done,
+                _abort: abort,
+            });
+        }
+        Ok(Self { shards })
+    }
+
+    /// How many shards serve.
+    pub fn len(&self) -> usize {
+        self.shards.len()
+    }
+
+    /// Whether there is none (never, once started).
+    pub fn is_empty(&self) -> bool {
+        self.shards.is_empty()
+    }
+
+    /// Accepts connections on `listener` within `limit` and hands them to the shards in
+    /// turn until `stop` resolves; then waits until every shard has finished.
+    pub async fn serve(
+        mut self,
+        listener: TcpListener,
+        limit: ConnectionLimit,
+        stop: impl Future<Output = ()>,
+    ) {
+        tokio::pin!(stop);
+        let mut next = 0;
+        loop {
+            let conn = tokio::select! {
+                c = listen::accept_for_handoff(&listener, &limit) => c,
+                () = &mut stop => break,
+            };
+            let n = self.shards.len();
+            // A shard whose queue is full (it is busy) passes its turn to the next.
+            let mut conn = Some(conn);
+            for k in 0..n {
+                let shard = &self.shards[(next + k) % n];
+                match shard.conns.try_send(conn.take().expect("not sent yet")) {
+                    Ok(()) => break,
+                    Err(
+                        mpsc::error::TrySendError::Full(c) | mpsc::error::TrySendError::Closed(c),
+                    ) => {
+                        conn = Some(c);
+                    }
+                }
+            }
+            if let Some(c) = conn {
+                // Every shard is full: wait for this one.
+                let _ = self.shards[next % n].conns.send(c).await;
+            }
+            next = (next + 1) % n;
+        }
+        drop(listener);
+        for shard in &mut self.shards {
+            let _ = (&mut shard.done).await;
+        }
+    }
+}
