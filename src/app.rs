@@ -65,6 +65,8 @@ pub struct ServeSettings {
     pub max_simulation_work: f64,
     /// Most gramian evaluations one placement may cost.
     pub max_placement_work: f64,
+    /// A bank step above this, µs, moves the bank to the bank workers.
+    pub heavy_step_us: f64,
 }
 
 impl Default for ServeSettings {
@@ -89,6 +91,7 @@ impl Default for ServeSettings {
             max_expensive_requests: l.max_expensive_requests,
             max_simulation_work: l.max_simulation_work,
             max_placement_work: l.max_placement_work,
+            heavy_step_us: l.heavy_step_ns / 1e3,
         }
     }
 }
@@ -96,6 +99,13 @@ impl Default for ServeSettings {
 /// One per core this process may run on.
 fn default_parallelism() -> usize {
     std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
+}
+
+fn micros(name: &str, v: f64) -> anyhow::Result<f64> {
+    if !(v.is_finite() && v > 0.0 && v < 1e12) {
+        anyhow::bail!("{name}: {v} µs is not a positive duration");
+    }
+    Ok(v)
 }
 
 fn seconds(name: &str, v: f64) -> anyhow::Result<Duration> {
@@ -169,6 +179,7 @@ impl App {
             max_expensive_requests: settings.max_expensive_requests.max(1),
             max_simulation_work: work("max_simulation_work", settings.max_simulation_work)?,
             max_placement_work: work("max_placement_work", settings.max_placement_work)?,
+            heavy_step_ns: micros("heavy_step_us", settings.heavy_step_us)? * 1e3,
             ..Limits::default()
         };
         let deadline = seconds("shutdown_deadline_s", settings.shutdown_deadline_s)?;

@@ -527,13 +527,6 @@ fn is_root() -> bool {
         .unwrap_or(false)
 }
 
-/// A TOML settings file for `serve --config`.
-fn config_file(name: &str, text: &str) -> String {
-    let p = std::env::temp_dir().join(format!("flexstate-{name}-{}.toml", std::process::id()));
-    std::fs::write(&p, text).unwrap();
-    p.display().to_string()
-}
-
 /// Item 6: with the disk full, the streaming run ends UNAVAILABLE within the failure
 /// timeout (acknowledged samples stored, nothing acknowledged that is not), `/readyz` is
 /// 503 with the reason, new runs and writes are refused with UNAVAILABLE / 503 and

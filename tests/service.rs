@@ -533,6 +533,71 @@ async fn an_interrupted_run_resumes_gap_free() {
     s.stop();
 }
 
+/// Where a bank steps changes nothing a client can see: the same frames through a bank
+/// that steps inline (in its stream's task), one on the bank workers from the first sample,
+/// and one that moves there mid-run once its measured step passes the threshold, give the
+/// same estimates bit for bit, and the same stored run.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bank_steps_the_same_inline_on_the_workers_and_moving_between() {
+    let (frames, layout) = cell_frames(2_000, 10);
+    // The bank's prior (35 ns per model, 5 models: 0.175 µs) against the threshold: far
+    // above it (inline throughout), far below (the workers from the start), and just above
+    // it, so that it starts inline and moves once 256 measured steps (well over 0.19 µs,
+    // in a debug build) say it is heavy.
+    let mut runs = Vec::new();
+    for (name, heavy_step_us) in [("inline", 1e9), ("workers", 1e-3), ("moving", 0.19)] {
+        let config = config_file(
+            &format!("heavy-{name}"),
+            &format!("heavy_step_us = {heavy_step_us}\n"),
+        );
+        let db = temp_db(&format!("heavy-{name}"));
+        let s = Server::start(&db, &["--config", &config]);
+        provision(&s).await;
+        let mut all = vec![start_frame(layout.clone())];
+        all.extend(frames.iter().cloned());
+        all.push(finish_frame());
+        let r = exchange(&s, all).await;
+        assert!(r.error.is_none(), "{name}: {:?}", r.error);
+        assert!(r.summary.is_some(), "{name}: not finished");
+        let (_, est) = get(&s, &format!("/api/v1/runs/{}/estimates", r.run_id)).await;
+        let metrics = reqwest::get(s.url("/metrics"))
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        // The workers observe each frame's hand-off; inline there is none.
+        let handoffs: f64 = metrics
+            .lines()
+            .find_map(|l| l.strip_prefix("flexstate_handoff_seconds_count "))
+            .and_then(|v| v.trim().parse().ok())
+            .unwrap_or(0.0);
+        s.stop();
+        runs.push((name, r.estimates, est["estimates"].clone(), handoffs));
+    }
+    let (_, inline, inline_stored, inline_handoffs) = &runs[0];
+    assert_eq!(inline.len(), 2_000);
+    assert_eq!(*inline_handoffs, 0.0, "the inline bank went to the workers");
+    for (name, estimates, stored, handoffs) in &runs[1..] {
+        assert_eq!(
+            estimates, inline,
+            "{name}: estimates differ from the inline bank's"
+        );
+        assert_eq!(stored, inline_stored, "{name}: stored estimates differ");
+        assert!(
+            *handoffs > 0.0,
+            "{name}: the bank never stepped on the workers"
+        );
+    }
+    // The moving bank started inline: fewer hand-offs than frames.
+    assert!(
+        runs[2].3 < runs[1].3,
+        "moving {} vs workers {}",
+        runs[2].3,
+        runs[1].3
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_moving_bank_resumes_exactly() {
     let db = temp_db("resume-moving");

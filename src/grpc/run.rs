@@ -240,6 +240,7 @@ fn driver_parts(
             coalesce_limit: state.limits.coalesce_limit,
             drop_limit: state.limits.drop_limit,
         },
+        heavy_step_ns: state.limits.heavy_step_ns,
     }
 }
 

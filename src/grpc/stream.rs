@@ -37,7 +37,8 @@ pub const FINAL_SEND: std::time::Duration = std::time::Duration::from_secs(2);
 /// HTTP/2 flow control slows the client.
 pub const INBOUND: usize = 32;
 
-/// A bank step that costs more than this, ns, moves to the bank workers. A light run's
+/// A bank step that costs more than this, ns, moves to the bank workers by default
+/// (`heavy_step_us`). A light run's
 /// whole turn (decode, machine, reply) is about 10 µs on a 2-core VM; a step of 50 µs
 /// would hold every other run on its shard for five of those.
 pub const HEAVY_STEP_NS: f64 = 50_000.0;
@@ -112,6 +113,7 @@ pub struct Driver {
     last_seq: Option<u64>,
     /// Inline step cost since the last decision.
     measured: StepCost,
+    heavy_step_ns: f64,
     tx: Tx,
     writer: WriterHandle,
     durable: Arc<watch::Sender<Durable>>,
@@ -135,6 +137,8 @@ pub struct DriverParts {
     pub workers: Arc<BankWorkers>,
     /// Reply limits.
     pub limits: ReplyLimits,
+    /// A step above this, ns, moves the bank to the workers.
+    pub heavy_step_ns: f64,
 }
 
 impl Driver {
@@ -160,6 +164,7 @@ impl Driver {
             dropped_in_a_row: 0,
             last_seq: machine.last_seq(),
             measured: StepCost::default(),
+            heavy_step_ns: p.heavy_step_ns,
             tx: p.tx,
             writer: p.writer,
             durable: p.durable,
@@ -169,7 +174,7 @@ impl Driver {
         };
         let prior_ns = PRIOR_NS_PER_MODEL * machine.models() as f64;
         d.stepper = Stepper::Inline(Box::new(machine));
-        if prior_ns > HEAVY_STEP_NS {
+        if prior_ns > d.heavy_step_ns {
             d.move_to_workers(prior_ns);
         }
         d
@@ -283,14 +288,14 @@ impl Driver {
         }
     }
 
-    /// Moves the bank to the workers once its measured step passes [`HEAVY_STEP_NS`].
+    /// Moves the bank to the workers once its measured step passes the threshold.
     fn maybe_move(&mut self) {
         if self.measured.steps < MEASURE_STEPS {
             return;
         }
         let mean = self.measured.mean_ns().unwrap_or(0.0);
         self.measured = StepCost::default();
-        if mean > HEAVY_STEP_NS {
+        if mean > self.heavy_step_ns {
             tracing::info!(run = %self.run_id, step_us = mean / 1e3, "bank moves to the workers");
             self.move_to_workers(mean);
         }

@@ -52,6 +52,9 @@ pub struct Limits {
     pub max_simulation_work: f64,
     /// Most gramian evaluations one placement may cost.
     pub max_placement_work: f64,
+    /// A bank whose step costs more than this, ns, steps on the bank workers instead of
+    /// in its stream's task (`grpc::stream`).
+    pub heavy_step_ns: f64,
 }
 
 impl Default for Limits {
@@ -75,6 +78,7 @@ impl Default for Limits {
             max_simulation_work: 6e8,
             // The Table 4 robust search over 31 payloads is 4e5; a gramian costs 10–50 µs.
             max_placement_work: 2e6,
+            heavy_step_ns: crate::grpc::stream::HEAVY_STEP_NS,
         }
     }
 }

@@ -86,6 +86,13 @@ pub fn serve_command(db: &Path) -> Command {
     c
 }
 
+/// A TOML settings file for `serve --config`.
+pub fn config_file(name: &str, text: &str) -> String {
+    let p = std::env::temp_dir().join(format!("flexstate-{name}-{}.toml", std::process::id()));
+    std::fs::write(&p, text).unwrap();
+    p.display().to_string()
+}
+
 pub fn temp_db(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("flexstate-test-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);

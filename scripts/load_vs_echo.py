@@ -1,0 +1,150 @@
+#!/usr/bin/env python3
+"""Measures `flexstate serve` against `flexstate echo-server` with `flexstate loadgen`, as
+the README's load table does: each case back to back, the two servers alternating, the
+server pinned to one core and loadgen to another (taskset), persistence on (durability
+full), several rounds; prints each run and then each case's ranges and ratios.
+
+    scripts/load_vs_echo.py [--bin target/release/flexstate] [--rounds 2] [--seconds 10]
+                            [--cases 50x1,100x10,1x1,heavy]
+
+The `heavy` case is 24 light robots plus one on a 10 000-model bank, against the same 24
+light robots without it (the echo plays no part there). Nothing here is a test: the
+numbers depend on the machine and its neighbours.
+"""
+
+import argparse
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+HEAVY_BANK = '{"candidates": "0.05..1.0:10000"}'
+
+
+def start(cmd):
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    line = p.stdout.readline()
+    m = re.search(r"grpc=([0-9.:]+)", line)
+    if not m:
+        p.kill()
+        raise SystemExit(f"no address in {line!r} from {cmd}")
+    http = re.search(r"http=([0-9.:]+)", line)
+    return p, m.group(1), (http.group(1) if http else None)
+
+
+def stop(p):
+    p.send_signal(signal.SIGTERM)
+    try:
+        p.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        p.kill()
+
+
+def loadgen(args, grpc, http, pid, robots, batch, heavy=False):
+    cmd = ["taskset", "-c", args.client_core, args.bin, "loadgen", "--grpc", f"http://{grpc}",
+           "--robots", str(robots), "--batch", str(batch), "--seconds", str(args.seconds),
+           "--server-pid", str(pid)]
+    if http:
+        cmd += ["--http", f"http://{http}"]
+    if heavy:
+        cmd += ["--heavy-bank", HEAVY_BANK]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    return json.loads(out)
+
+
+def serve(args, db_dir):
+    db = os.path.join(db_dir, f"load-{time.monotonic_ns()}.db")
+    return start(["taskset", "-c", args.server_core, args.bin, "serve", "--database", db,
+                  "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0",
+                  "--durability", "full"])
+
+
+def echo(args):
+    return start(["taskset", "-c", args.server_core, args.bin, "echo-server",
+                  "--addr", "127.0.0.1:0"])
+
+
+def summary(r):
+    e = r["estimate_latency_us"]
+    return {
+        "cpu_us": r["server_cpu_us_per_sample"],
+        "p50_ms": e["p50"] / 1e3,
+        "p99_ms": e["p99"] / 1e3,
+        "ack_p99_ms": r["ack_latency_ms"]["p99"],
+        "failed": r["failed_streams"] + (1 if r.get("heavy", {}).get("failed") else 0),
+        "heavy_p99_ms": r["heavy"]["estimate_latency_us"]["p99"] / 1e3 if r.get("heavy") else None,
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--bin", default="target/release/flexstate")
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--cases", default="50x1,100x10,1x1,heavy")
+    ap.add_argument("--server-core", default="0")
+    ap.add_argument("--client-core", default="1")
+    args = ap.parse_args()
+    if not shutil.which("taskset"):
+        raise SystemExit("taskset (util-linux) is needed")
+    db_dir = tempfile.mkdtemp(prefix="flexstate-load-")
+    results = {}
+    try:
+        for rnd in range(args.rounds):
+            for case in args.cases.split(","):
+                runs = []
+                if case == "heavy":
+                    runs = [("flexstate 24x1 + heavy", 24, 1, True, "serve"),
+                            ("flexstate 24x1", 24, 1, False, "serve")]
+                else:
+                    robots, batch = (int(x) for x in case.split("x"))
+                    runs = [(f"flexstate {case}", robots, batch, False, "serve"),
+                            (f"echo {case}", robots, batch, False, "echo")]
+                if rnd % 2 == 1:
+                    runs.reverse()
+                for name, robots, batch, heavy, kind in runs:
+                    p, grpc, http = serve(args, db_dir) if kind == "serve" else echo(args)
+                    try:
+                        r = summary(loadgen(args, grpc, http, p.pid, robots, batch, heavy))
+                    finally:
+                        stop(p)
+                    results.setdefault(name, []).append(r)
+                    print(f"round {rnd + 1} {name}: {json.dumps(r)}", flush=True)
+    finally:
+        shutil.rmtree(db_dir, ignore_errors=True)
+
+    def span(name, key):
+        v = [r[key] for r in results.get(name, []) if r[key] is not None]
+        return (min(v), max(v)) if v else None
+
+    print("\ncase | cpu µs/sample | p99 ms | ack p99 ms | failed")
+    for name in results:
+        c, p, a = span(name, "cpu_us"), span(name, "p99_ms"), span(name, "ack_p99_ms")
+        f = sum(r["failed"] for r in results[name])
+        print(f"{name} | {c[0]:.2f}–{c[1]:.2f} | {p[0]:.3f}–{p[1]:.3f} | {a[0]:.0f}–{a[1]:.0f} | {f}")
+        if results[name][0]["heavy_p99_ms"] is not None:
+            h = span(name, "heavy_p99_ms")
+            print(f"  (the heavy robot's own p99: {h[0]:.2f}–{h[1]:.2f} ms)")
+    print("\nratios, each round's pair of runs (min–max over rounds)")
+    for case in args.cases.split(","):
+        if case == "heavy":
+            a, b = "flexstate 24x1 + heavy", "flexstate 24x1"
+            label = "light p99 with / without heavy"
+        else:
+            a, b = f"flexstate {case}", f"echo {case}"
+            label = f"{case} flexstate / echo"
+        for key in ("cpu_us", "p99_ms"):
+            pairs = [(x[key], y[key]) for x, y in zip(results.get(a, []), results.get(b, []))
+                     if x[key] is not None and y[key]]
+            if pairs:
+                q = [x / y for x, y in pairs]
+                print(f"{label} {key}: {min(q):.2f}–{max(q):.2f}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
