@@ -6,7 +6,9 @@
 use super::proto;
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
+use crate::service::finalize::Summary;
 use crate::service::machine::{Event, EventKind, Replies, WireSample};
+use crate::service::runs::{ResumeRun, StartRun};
 use crate::store::codec::{self, EstimateHead};
 
 impl WireSample for proto::Sample {
@@ -88,4 +90,40 @@ pub fn estimate(
 /// A server frame.
 pub fn frame(f: proto::server_frame::Frame) -> proto::ServerFrame {
     proto::ServerFrame { frame: Some(f) }
+}
+
+/// A Start frame as the lifecycle's request (revision 0: the latest).
+pub fn start(s: proto::Start) -> StartRun {
+    let rev = |r: u64| (r != 0).then_some(r);
+    StartRun {
+        robot_id: s.robot_id,
+        robot_revision: rev(s.robot_revision),
+        bank_id: s.bank_id,
+        bank_revision: rev(s.bank_revision),
+        sample_rate_hz: s.sample_rate_hz,
+        sensor_layout: s.sensor_layout,
+        label: s.label,
+        reply_every: u64::from(s.reply_every),
+    }
+}
+
+/// A Resume frame as the lifecycle's request.
+pub fn resume(r: proto::Resume) -> ResumeRun {
+    ResumeRun {
+        run_id: r.run_id,
+        last_acked_seq: r.last_acked_seq,
+    }
+}
+
+/// A finished run's summary on the wire.
+pub fn summary(s: &Summary, run_id: &str) -> proto::RunSummary {
+    proto::RunSummary {
+        run_id: run_id.to_owned(),
+        samples: s.samples,
+        duration_s: s.duration_s,
+        moves: s.moves,
+        final_payload_kg: s.final_payload_kg.unwrap_or(f64::NAN),
+        cycle_time_s: s.cycle_time_s,
+        residual_vibration_rms_m_s2: s.residual_vibration_rms_m_s2,
+    }
 }

@@ -6,7 +6,8 @@
 //!
 //! Where the bank steps: a light bank steps inline, in the stream's own task on the shard
 //! that owns the connection (no thread hop between the frame and its estimate). A bank
-//! whose step costs more than [`HEAVY_STEP_NS`] (from its size before the first sample,
+//! whose step costs more than `heavy_step_us` (default
+//! [`HEAVY_STEP_NS`](crate::service::workers::HEAVY_STEP_NS), from its size before the first sample,
 //! then as measured) steps on the bank workers (`service::workers`), so it never stalls the
 //! light runs on its shard; the driver then trades frames and outputs with it over two
 //! channels that are bounded by construction (at most [`INBOUND`] frames in flight).
@@ -26,6 +27,7 @@ use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::service::AppState;
 use crate::service::machine::{Event, Output, RunMachine, StepCost};
+use crate::service::runs::store_gave_up;
 use crate::service::workers::{BankWorkers, Load, PRIOR_NS_PER_MODEL, SESSION_OVERHEAD_NS};
 use crate::store::writer::{ChunkWrite, Durable, WriterHandle};
 
@@ -36,12 +38,6 @@ pub const FINAL_SEND: std::time::Duration = std::time::Duration::from_secs(2);
 /// Frames in flight to a bank on the workers; past it the stream stops reading, and
 /// HTTP/2 flow control slows the client.
 pub const INBOUND: usize = 32;
-
-/// A bank step that costs more than this, ns, moves to the bank workers by default
-/// (`heavy_step_us`). A light run's
-/// whole turn (decode, machine, reply) is about 10 µs on a 2-core VM; a step of 50 µs
-/// would hold every other run on its shard for five of those.
-pub const HEAVY_STEP_NS: f64 = 50_000.0;
 
 /// Steps measured inline before the driver decides whether the bank is heavy.
 const MEASURE_STEPS: u64 = 256;
@@ -547,15 +543,6 @@ pub fn undecodable(status: &Status) -> Option<ServiceError> {
         ),
         _ => None,
     }
-}
-
-/// The error of a run whose chunks the store gave up (it failed past its timeout). The
-/// database's own words are in the server's log, not here.
-pub fn store_gave_up(run_id: &str, durable: Option<u64>) -> ServiceError {
-    ServiceError::Unavailable(format!(
-        "the store cannot commit (see /readyz): run {run_id} is stored up to {}; resume it once the server is ready",
-        durable.map_or_else(|| "no sample".to_owned(), |d| format!("seq {d}"))
-    ))
 }
 
 /// Forwards every durable seq the writer publishes for the run as an `Ack`.

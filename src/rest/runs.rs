@@ -261,19 +261,18 @@ pub async fn list_runs(
         ));
     }
     storable("offset", q.offset)?;
-    if let Some(st) = &q.status
-        && !["open", "finished", "interrupted"].contains(&st.as_str())
-    {
-        return Err(ServiceError::invalid(
-            "status",
-            "open, finished or interrupted",
-        ));
-    }
+    let status = match &q.status {
+        None => None,
+        Some(st) => Some(
+            crate::service::runs::RunStatus::parse(st)
+                .ok_or_else(|| ServiceError::invalid("status", "open, finished or interrupted"))?,
+        ),
+    };
     let items = s
         .store
         .list_runs(&RunFilter {
             robot_id: q.robot_id,
-            status: q.status,
+            status,
             label: q.label,
             from_ms: q.from_ms,
             to_ms: q.to_ms,

@@ -11,7 +11,6 @@ use flexstate_core::model::SensorKind;
 use serde::Serialize;
 
 use crate::error::ServiceError;
-use crate::grpc::proto;
 use crate::store::codec::CycleColumns;
 use crate::store::{EventRow, MoveRow, RunRow, Store};
 
@@ -35,21 +34,6 @@ pub struct Summary {
     pub residual_vibration_rms_m_s2: f64,
     /// Sensor used as the tip accelerometer.
     pub tip_sensor: String,
-}
-
-impl Summary {
-    /// The wire form.
-    pub fn to_proto(&self, run_id: &str) -> proto::RunSummary {
-        proto::RunSummary {
-            run_id: run_id.to_owned(),
-            samples: self.samples,
-            duration_s: self.duration_s,
-            moves: self.moves,
-            final_payload_kg: self.final_payload_kg.unwrap_or(f64::NAN),
-            cycle_time_s: self.cycle_time_s,
-            residual_vibration_rms_m_s2: self.residual_vibration_rms_m_s2,
-        }
-    }
 }
 
 /// Index of the accelerometer farthest along the link in the run's layout (the tip one).

@@ -5,6 +5,7 @@
 
 pub mod finalize;
 pub mod machine;
+pub mod runs;
 pub mod workers;
 
 use std::collections::HashSet;
@@ -20,7 +21,7 @@ use crate::api::{Format, parse_robot};
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::store::writer::{StoreHealth, WriterHandle};
-use crate::store::{ConfigKind, ConfigRevision, Store};
+use crate::store::{ConfigKind, ConfigRevision, RunStatus, Store};
 
 /// Limits of one server.
 #[derive(Debug, Clone)]
@@ -78,7 +79,7 @@ impl Default for Limits {
             max_simulation_work: 6e8,
             // The Table 4 robust search over 31 payloads is 4e5; a gramian costs 10–50 µs.
             max_placement_work: 2e6,
-            heavy_step_ns: crate::grpc::stream::HEAVY_STEP_NS,
+            heavy_step_ns: workers::HEAVY_STEP_NS,
         }
     }
 }
@@ -170,7 +171,12 @@ impl AppState {
     /// failing), a task does it once the store commits again, unless a stream has claimed
     /// the run by then.
     pub async fn mark_interrupted(&self, id: &str) {
-        if self.store.set_run_status(id, "interrupted").await.is_ok() {
+        if self
+            .store
+            .set_run_status(id, RunStatus::Interrupted)
+            .await
+            .is_ok()
+        {
             return;
         }
         let state = self.clone();
@@ -183,13 +189,17 @@ impl AppState {
                 }
                 // A stream that resumed the run since sets its status itself when it ends.
                 match state.store.get_run(&id).await {
-                    Ok(r) if r.status == "open" => {}
+                    Ok(r) if r.status == RunStatus::Open => {}
                     Ok(_) => return,
                     Err(_) => {}
                 }
                 // Claimed: no stream has the run, and none can take it meanwhile.
                 if let Ok(_claim) = state.claim(&id) {
-                    match state.store.set_run_status(&id, "interrupted").await {
+                    match state
+                        .store
+                        .set_run_status(&id, RunStatus::Interrupted)
+                        .await
+                    {
                         Ok(()) => return,
                         Err(e) => {
                             tracing::warn!(run = %id, error = %e, "cannot mark the run interrupted yet");

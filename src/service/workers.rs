@@ -1,14 +1,13 @@
 //! The bank workers: a fixed set of threads, one per core by default, each running a
-//! single-threaded tokio runtime with timers but no I/O. Every run's session is a task on
-//! one worker, so bank steps never run on the network runtime.
+//! single-threaded tokio runtime with timers but no I/O, for the banks too heavy to step on
+//! the gRPC shard that owns their stream (a step above `heavy_step_us`; `grpc::stream`
+//! decides). The workers run whatever future they are given and know nothing of runs.
 //!
-//! Sessions are packed, not spread: a new one goes to the first worker with room for its
-//! expected load (`FILL_NS_PER_S`: half a core), and only to the least-loaded one when none has room.
-//! One worker serving many light sessions goes from one frame to the next without parking
-//! and leaves the other cores to the network threads; on two cores with 50 robots that
-//! took about a fifth less CPU per sample than spreading them over both workers. A session
-//! starts with a prior from its bank's size and then reports its measured step cost, so
-//! heavy banks get a worker each.
+//! Work is packed, not spread: a new task goes to the first worker with room for its
+//! expected load (`FILL_NS_PER_S`: half a core), and only to the least-loaded one when none
+//! has room. A task starts with a prior from its bank's size and then reports its measured
+//! step cost through its [`Load`], so heavy banks get a worker each. Also here: the
+//! [`BankBuilder`] that builds a moving bank's re-centred grid on tokio's blocking pool.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -18,12 +17,17 @@ use flexstate_core::estimate::moving::{BankBuilder, PendingBank};
 use flexstate_core::model::ModelError;
 use tokio::sync::oneshot;
 
-/// Load a worker takes before the next one gets sessions, ns of work per s.
+/// A bank step that costs more than this, ns, moves to the bank workers by default
+/// (`heavy_step_us`). A light run's whole turn (decode, machine, reply) is about 10 µs on a
+/// 2-core VM; a step of 50 µs would hold every other run on its shard for five of those.
+pub const HEAVY_STEP_NS: f64 = 50_000.0;
+
+/// Load a worker takes before the next one gets work, ns of work per s.
 const FILL_NS_PER_S: u64 = 500_000_000;
-/// A session's cost per sample besides its bank step (validation, stored records, reply),
+/// A run's cost per sample besides its bank step (validation, stored records, reply),
 /// ns: about 2 µs measured on a 2-core VM.
 pub const SESSION_OVERHEAD_NS: f64 = 2_000.0;
-/// Prior bank step cost per model until the session has measured its own, ns (the packed
+/// Prior bank step cost per model until the run has measured its own, ns (the packed
 /// kernel at 10 000 models, `benches/bank.rs`).
 pub const PRIOR_NS_PER_MODEL: f64 = 35.0;
 
@@ -33,7 +37,7 @@ struct Worker {
     _stop: oneshot::Sender<()>,
 }
 
-/// A session's share of its worker's load; given back when dropped.
+/// A task's share of its worker's load; given back when dropped.
 #[derive(Debug)]
 pub struct Load {
     worker: Arc<AtomicU64>,
@@ -50,7 +54,7 @@ impl Load {
         }
     }
 
-    /// Replaces this session's share with `ns_per_s`.
+    /// Replaces this task's share with `ns_per_s`.
     pub fn set(&mut self, ns_per_s: u64) {
         if ns_per_s >= self.mine {
             self.worker
@@ -69,7 +73,7 @@ impl Drop for Load {
     }
 }
 
-/// The workers. Dropping this stops them once their sessions have ended.
+/// The workers. Dropping this stops them once their tasks have ended.
 pub struct BankWorkers {
     workers: Vec<Worker>,
 }
@@ -93,7 +97,7 @@ impl BankWorkers {
             std::thread::Builder::new()
                 .name(format!("bank-worker-{i}"))
                 .spawn(move || {
-                    // Runs the sessions until the pool is dropped.
+                    // Runs the tasks until the pool is dropped.
                     let _ = runtime.block_on(stopped);
                 })?;
             workers.push(Worker {

@@ -120,6 +120,37 @@ pub struct ConfigRevision {
     pub created_at_ms: i64,
 }
 
+/// Where a run stands (the `runs.status` column).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum RunStatus {
+    /// A stream is attached (or was, until a crash: `Store::open` marks those interrupted).
+    Open,
+    /// Ended without Finish, or by an error: resumable.
+    Interrupted,
+    /// Finished and analysed; final.
+    Finished,
+}
+
+impl RunStatus {
+    /// Every status, in the column's spelling.
+    pub const ALL: [RunStatus; 3] = [RunStatus::Open, RunStatus::Interrupted, RunStatus::Finished];
+
+    /// The column's spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunStatus::Open => "open",
+            RunStatus::Interrupted => "interrupted",
+            RunStatus::Finished => "finished",
+        }
+    }
+
+    /// The status spelled `s`, if any.
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|st| st.as_str() == s)
+    }
+}
+
 /// A run as listed.
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct RunRow {
@@ -143,8 +174,8 @@ pub struct RunRow {
     pub state_dim: usize,
     /// Estimates go out for every k-th sample.
     pub reply_every: u64,
-    /// `open`, `finished` or `interrupted`.
-    pub status: String,
+    /// Where the run stands.
+    pub status: RunStatus,
     /// ms since the Unix epoch.
     pub started_at_ms: i64,
     /// ms since the Unix epoch, once ended.
@@ -232,7 +263,7 @@ pub struct RunFilter {
     /// Only this robot.
     pub robot_id: Option<String>,
     /// Only this status.
-    pub status: Option<String>,
+    pub status: Option<RunStatus>,
     /// Label contains this text.
     pub label: Option<String>,
     /// Started at or after, ms.
@@ -619,10 +650,10 @@ impl Store {
     }
 
     /// Sets a run's status (`open` when a stream resumes it, `interrupted` when one drops).
-    pub async fn set_run_status(&self, id: &str, status: &str) -> Result<(), StoreError> {
-        let ended = (status != "open").then(now_ms);
+    pub async fn set_run_status(&self, id: &str, status: RunStatus) -> Result<(), StoreError> {
+        let ended = (status != RunStatus::Open).then(now_ms);
         sqlx::query("UPDATE runs SET status = ?, ended_at_ms = ? WHERE id = ?")
-            .bind(status)
+            .bind(status.as_str())
             .bind(ended)
             .bind(id)
             .execute(&self.pool)
@@ -647,7 +678,6 @@ impl Store {
     pub async fn finalize_run(
         &self,
         id: &str,
-        status: &str,
         summary: &serde_json::Value,
         moves: &[MoveRow],
     ) -> Result<(), StoreError> {
@@ -676,7 +706,7 @@ impl Store {
             .await?;
         }
         sqlx::query("UPDATE runs SET status = ?, ended_at_ms = ?, summary = ? WHERE id = ?")
-            .bind(status)
+            .bind(RunStatus::Finished.as_str())
             .bind(now_ms())
             .bind(summary.to_string())
             .bind(id)
@@ -701,7 +731,11 @@ impl Store {
                 .map_err(|e| StoreError::Corrupt(format!("runs.sensor_layout: {e}")))?,
             state_dim: usize::try_from(col::<i64, _>(r, "state_dim")?).unwrap_or(0),
             reply_every: to_u64(col(r, "reply_every")?).max(1),
-            status: col(r, "status")?,
+            status: {
+                let s: String = col(r, "status")?;
+                RunStatus::parse(&s)
+                    .ok_or_else(|| StoreError::Corrupt(format!("runs.status: '{s}'")))?
+            },
             started_at_ms: col(r, "started_at_ms")?,
             ended_at_ms: col(r, "ended_at_ms")?,
             durable_seq: r.get::<Option<i64>, _>("durable_seq").map(to_u64),
@@ -734,8 +768,8 @@ impl Store {
         if let Some(r) = &f.robot_id {
             q.push(" AND robot_id = ").push_bind(r.clone());
         }
-        if let Some(s) = &f.status {
-            q.push(" AND status = ").push_bind(s.clone());
+        if let Some(s) = f.status {
+            q.push(" AND status = ").push_bind(s.as_str());
         }
         if let Some(l) = &f.label {
             q.push(" AND instr(label, ")

@@ -1,0 +1,401 @@
+//! The run lifecycle, whatever the transport: open a run (Start: load the revisions, check
+//! the layout, build the bank off the runtime, claim and create the run), resume one
+//! (replay its stored samples into a new machine, find the estimates the client missed),
+//! settle it when its stream ends (wait for the store, decide how it ended, mark it
+//! interrupted when it did not finish) and finish it (cycle analysis, summary, moves).
+//! Each run's durable seq is a watch channel made here and fed by the store writer.
+//!
+//! What it does not do: read or send frames (`crate::grpc`), or touch a sample (the
+//! [`RunMachine`]).
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use flexstate_core::estimate::bank::{Bank, MAX_MODELS};
+use flexstate_core::model::Robot;
+use tokio::sync::watch;
+
+use super::finalize::{Summary, analyse_stored, tip_sensor};
+use super::machine::{MAX_RESEND_WINDOW, MachineSettings, RunMachine};
+use super::workers::OnBlockingPool;
+use super::{ActiveRun, AppState};
+use crate::api::bank::BankConfig;
+use crate::error::ServiceError;
+use crate::store::codec::EstimateRecord;
+use crate::store::writer::Durable;
+use crate::store::{NewRun, RunRow};
+
+pub use crate::store::RunStatus;
+
+/// Longest wait for the store when a run ends, beyond its failure timeout.
+const COMMIT_WAIT: Duration = Duration::from_secs(5);
+
+/// Longest robot, bank or run id a client may name, bytes (REST ids are at most 64, run
+/// ids 32): a longer one is refused before it is looked up or echoed.
+const MAX_ID_BYTES: usize = 128;
+
+/// Highest sample rate a run may declare, Hz.
+pub const MAX_SAMPLE_RATE_HZ: f64 = 100_000.0;
+
+/// Longest run label, bytes.
+pub const MAX_LABEL_BYTES: usize = 256;
+
+/// A client's request to open a run (the `start.*` fields).
+#[derive(Debug, Clone)]
+pub struct StartRun {
+    /// Robot configuration id.
+    pub robot_id: String,
+    /// Its revision (`None`: the latest).
+    pub robot_revision: Option<u64>,
+    /// Bank configuration id.
+    pub bank_id: String,
+    /// Its revision (`None`: the latest).
+    pub bank_revision: Option<u64>,
+    /// Hz.
+    pub sample_rate_hz: f64,
+    /// Sensor ids in sample order: must be the robot's.
+    pub sensor_layout: Vec<String>,
+    /// Free text.
+    pub label: String,
+    /// Answer every k-th seq (0 counts as 1).
+    pub reply_every: u64,
+}
+
+/// A client's request to continue a run (the `resume.*` fields).
+#[derive(Debug, Clone)]
+pub struct ResumeRun {
+    /// The run.
+    pub run_id: String,
+    /// The last seq an Ack told the client (0: none).
+    pub last_acked_seq: u64,
+}
+
+/// A run open for samples.
+pub struct OpenRun {
+    /// Its row as stored when it opened.
+    pub run: RunRow,
+    /// Its robot revision.
+    pub robot: Robot,
+    /// Its machine, ready for the next sample (a resumed one has replayed the stored ones).
+    pub machine: RunMachine,
+    /// No other stream can attach while this is held.
+    pub claim: ActiveRun,
+    /// The run's durable seq, as the writer publishes it.
+    pub durable: Arc<watch::Sender<Durable>>,
+    /// Models in the bank.
+    pub models: u32,
+    /// The names of the state entries, in estimate order.
+    pub state_names: Vec<String>,
+    /// The stored estimates a resumed client may have missed (after its last Ack, up to the
+    /// durable seq, every `reply_every`-th): they go out first.
+    pub missed: Vec<EstimateRecord>,
+}
+
+fn check_id(field: &str, id: &str) -> Result<(), ServiceError> {
+    if id.is_empty() {
+        return Err(ServiceError::invalid(field, "is required"));
+    }
+    if id.len() > MAX_ID_BYTES {
+        return Err(ServiceError::invalid(
+            field,
+            format!("{} bytes; an id has at most {MAX_ID_BYTES}", id.len()),
+        ));
+    }
+    Ok(())
+}
+
+fn state_names(n: usize) -> Vec<String> {
+    let modes = n / 2;
+    (0..n)
+        .map(|i| {
+            if i < modes {
+                format!("eta_{}", i + 1)
+            } else {
+                format!("eta_dot_{}", i - modes + 1)
+            }
+        })
+        .collect()
+}
+
+/// The machine of `run`: its settings from the run row, the bank configuration and the
+/// server's limits, over the built bank.
+fn new_machine(state: &AppState, run: &RunRow, bank: &BankConfig, built: Bank) -> RunMachine {
+    let fs = run.sample_rate_hz;
+    let settings = MachineSettings {
+        sample_rate_hz: fs,
+        sensor_ids: run.sensor_layout.clone(),
+        reply_every: run.reply_every.max(1),
+        report_weights: bank.report_weights,
+        // At most 100 ms of samples per chunk.
+        chunk_samples: state
+            .limits
+            .chunk_samples
+            .min(((fs * 0.1) as usize).max(1))
+            .min(crate::store::MAX_CHUNK_SAMPLES),
+        warmup_samples: (bank.weight_time_constant_s.unwrap_or(1.0) * fs) as u64,
+        // 10 s of samples.
+        resend_window: ((fs * 10.0) as u64).clamp(1000, MAX_RESEND_WINDOW),
+    };
+    RunMachine::new(
+        settings,
+        built,
+        Box::new(OnBlockingPool),
+        state.metrics.clone(),
+    )
+}
+
+/// Builds the bank of a run on the blocking pool, within the server's model cap.
+async fn build_bank(
+    state: &AppState,
+    robot: &Robot,
+    bank: &BankConfig,
+    fs: f64,
+) -> Result<Bank, ServiceError> {
+    let spec = bank
+        .to_spec(robot.sensors().len(), MAX_MODELS, &|f| format!("bank.{f}"))
+        .map_err(|e| match e {
+            crate::api::ConfigError::Invalid { field, reason } => {
+                ServiceError::precondition(field, reason)
+            }
+            other => ServiceError::precondition("bank", other.to_string()),
+        })?;
+    let count: usize = spec.axes.iter().map(|a| a.values.len()).product();
+    state.check_models("bank.candidates", count)?;
+    let robot = robot.clone();
+    tokio::task::spawn_blocking(move || Bank::new(&robot, spec, fs, 0.0))
+        .await
+        .map_err(|e| ServiceError::Internal(e.to_string()))?
+        .map_err(|e| ServiceError::precondition("bank", format!("does not fit the robot: {e}")))
+}
+
+fn check_start(s: &StartRun) -> Result<(), ServiceError> {
+    check_id("start.robot_id", &s.robot_id)?;
+    check_id("start.bank_id", &s.bank_id)?;
+    if !(s.sample_rate_hz.is_finite()
+        && s.sample_rate_hz > 0.0
+        && s.sample_rate_hz <= MAX_SAMPLE_RATE_HZ)
+    {
+        return Err(ServiceError::invalid(
+            "start.sample_rate_hz",
+            format!("{} Hz: allowed (0, {MAX_SAMPLE_RATE_HZ}]", s.sample_rate_hz),
+        ));
+    }
+    if s.label.len() > MAX_LABEL_BYTES {
+        return Err(ServiceError::invalid(
+            "start.label",
+            format!("at most {MAX_LABEL_BYTES} bytes"),
+        ));
+    }
+    Ok(())
+}
+
+/// Refuses a layout that is not the robot's sensors in order.
+fn check_layout(
+    state: &AppState,
+    s: &StartRun,
+    robot: &Robot,
+    revision: u64,
+) -> Result<(), ServiceError> {
+    let configured: Vec<&str> = robot.sensors().iter().map(|x| x.id.as_str()).collect();
+    if s.sensor_layout
+        .iter()
+        .map(String::as_str)
+        .eq(configured.iter().copied())
+    {
+        return Ok(());
+    }
+    state.metrics.reject("sensor_layout");
+    // The client's layout is echoed only when it is no longer than the robot's.
+    let given = if s.sensor_layout.len() <= configured.len() {
+        format!("[{}]", s.sensor_layout.join(", "))
+    } else {
+        format!("{} sensors", s.sensor_layout.len())
+    };
+    Err(ServiceError::invalid(
+        "start.sensor_layout",
+        format!(
+            "{} does not match robot '{}' revision {revision}: its sensors are [{}], in that order",
+            crate::error::truncated(&given, crate::error::MAX_ECHO_BYTES),
+            s.robot_id,
+            configured.join(", ")
+        ),
+    ))
+}
+
+/// Opens a new run.
+pub async fn start(state: &AppState, s: StartRun) -> Result<OpenRun, ServiceError> {
+    check_start(&s)?;
+    let (robot_rev, robot) = state.robot(&s.robot_id, s.robot_revision).await?;
+    let (bank_rev, bank) = state.bank(&s.bank_id, s.bank_revision).await?;
+    check_layout(state, &s, &robot, robot_rev.revision)?;
+    let run_id = uuid::Uuid::new_v4().simple().to_string();
+    let claim = state.claim(&run_id)?;
+    let built = build_bank(state, &robot, &bank, s.sample_rate_hz).await?;
+    let n = built.new_estimate().state.len();
+    let models = built.len() as u32;
+    state
+        .store
+        .create_run(&NewRun {
+            id: run_id.clone(),
+            robot_id: s.robot_id.clone(),
+            robot_revision: robot_rev.revision,
+            bank_id: s.bank_id.clone(),
+            bank_revision: bank_rev.revision,
+            label: s.label,
+            sample_rate_hz: s.sample_rate_hz,
+            sensor_layout: s.sensor_layout,
+            state_dim: n,
+            reply_every: s.reply_every.max(1),
+        })
+        .await?;
+    let run = state.store.get_run(&run_id).await?;
+    let machine = new_machine(state, &run, &bank, built);
+    tracing::info!(run = %run_id, robot = %s.robot_id, bank = %s.bank_id, models, "run started");
+    Ok(OpenRun {
+        run,
+        robot,
+        machine,
+        claim,
+        durable: Arc::new(watch::channel(Durable::default()).0),
+        models,
+        state_names: state_names(n),
+        missed: Vec::new(),
+    })
+}
+
+/// Reopens an unfinished run where its acknowledged part ended.
+pub async fn resume(state: &AppState, r: ResumeRun) -> Result<OpenRun, ServiceError> {
+    check_id("resume.run_id", &r.run_id)?;
+    let run = state.store.get_run(&r.run_id).await?;
+    if run.status == RunStatus::Finished {
+        return Err(ServiceError::precondition(
+            format!("run {}", run.id),
+            "is finished; start a new run",
+        ));
+    }
+    // An Ack never went past the durable seq: a client that says otherwise would resend
+    // from past a gap.
+    if r.last_acked_seq > run.durable_seq.unwrap_or(0) {
+        return Err(ServiceError::precondition(
+            "resume.last_acked_seq",
+            format!(
+                "is {}, but run {} is stored only up to {}; resend from the last Ack this run sent",
+                r.last_acked_seq,
+                run.id,
+                run.durable_seq
+                    .map_or_else(|| "no sample".to_owned(), |d| format!("seq {d}"))
+            ),
+        ));
+    }
+    let claim = state.claim(&run.id)?;
+    let (_, robot) = state.robot(&run.robot_id, Some(run.robot_revision)).await?;
+    let (_, bank) = state.bank(&run.bank_id, Some(run.bank_revision)).await?;
+    let built = build_bank(state, &robot, &bank, run.sample_rate_hz).await?;
+    let models = built.len() as u32;
+    // The bank's state is rebuilt by replaying the stored samples: deterministic, so the
+    // resumed run continues exactly where the acknowledged part ended.
+    let stored = state.store.samples(&run, 0, u64::MAX).await?;
+    let machine = new_machine(state, &run, &bank, built);
+    // The estimates of what the client resends as duplicates (after its last Ack, within
+    // the resend window) come from the store.
+    let mut missed = Vec::new();
+    if let Some(d) = run.durable_seq {
+        let (from, to) = machine.missed_seqs(r.last_acked_seq, d);
+        let every = machine.settings().reply_every;
+        missed = state.store.estimates(&run, from, to).await?;
+        missed.retain(|e| e.head.seq.is_multiple_of(every));
+    }
+    let mut machine = machine;
+    let machine = tokio::task::spawn_blocking(move || machine.replay(&stored).map(|()| machine))
+        .await
+        .map_err(|e| ServiceError::Internal(e.to_string()))??;
+    state.store.set_run_status(&run.id, RunStatus::Open).await?;
+    tracing::info!(run = %run.id, durable = ?run.durable_seq, client_acked = r.last_acked_seq, "run resumed");
+    Ok(OpenRun {
+        state_names: state_names(run.state_dim),
+        durable: Arc::new(
+            watch::channel(Durable {
+                seq: run.durable_seq,
+                failed: false,
+            })
+            .0,
+        ),
+        run,
+        robot,
+        machine,
+        claim,
+        models,
+        missed,
+    })
+}
+
+/// The error of a run whose chunks the store gave up (it failed past its timeout). The
+/// database's own words are in the server's log, not here.
+pub fn store_gave_up(run_id: &str, durable: Option<u64>) -> ServiceError {
+    ServiceError::Unavailable(format!(
+        "the store cannot commit (see /readyz): run {run_id} is stored up to {}; resume it once the server is ready",
+        durable.map_or_else(|| "no sample".to_owned(), |d| format!("seq {d}"))
+    ))
+}
+
+/// How a run's stream ended, once the store has what it accepted.
+#[derive(Debug)]
+pub struct Settled {
+    /// The final Ack to send (everything up to it is stored), if any.
+    pub ack: Option<u64>,
+    /// The error to end the stream with; `None` and `finished`: finish the run.
+    pub error: Option<ServiceError>,
+}
+
+/// Waits (a bounded time) until the store has everything up to `last_seq`, then settles how
+/// the run ended: the store's failure or delay outranks the stream's `error`; a run that
+/// did not finish cleanly is marked interrupted. The status is settled before anything
+/// more is sent, so a client that stopped reading holds back its last frames, never the
+/// store.
+pub async fn settle(
+    state: &AppState,
+    run_id: &str,
+    durable: &watch::Sender<Durable>,
+    last_seq: Option<u64>,
+    error: Option<ServiceError>,
+    finished: bool,
+) -> Settled {
+    let mut drx = durable.subscribe();
+    let committed = tokio::time::timeout(state.limits.store_failure_timeout + COMMIT_WAIT, async {
+        drx.wait_for(|d| d.failed || last_seq.is_none_or(|t| d.seq >= Some(t)))
+            .await
+            .map(|_| ())
+    })
+    .await;
+    let d = durable.borrow().clone();
+    let error = if d.failed {
+        Some(store_gave_up(run_id, d.seq))
+    } else if committed.is_err() {
+        Some(ServiceError::Unavailable(format!(
+            "the store did not commit in time; everything up to the last Ack is stored: resume run {run_id}"
+        )))
+    } else {
+        error
+    };
+    if error.is_some() || !finished {
+        state.mark_interrupted(run_id).await;
+    }
+    Settled {
+        ack: d.seq.filter(|_| !d.failed && committed.is_ok()),
+        error,
+    }
+}
+
+/// Finishes a settled run: the cycle analysis of its stored samples, then its summary and
+/// moves stored and the status `finished`.
+pub async fn finish(
+    state: &AppState,
+    run_id: &str,
+    robot: &Robot,
+) -> Result<(RunRow, Summary), ServiceError> {
+    let run = state.store.get_run(run_id).await?;
+    let (summary, moves) = analyse_stored(&state.store, &run, tip_sensor(&run, robot)).await?;
+    let json = serde_json::to_value(&summary).map_err(|e| ServiceError::Internal(e.to_string()))?;
+    state.store.finalize_run(&run.id, &json, &moves).await?;
+    Ok((run, summary))
+}
