@@ -1,7 +1,13 @@
-//! The gRPC shards: N threads (one per core by default), each running a single-threaded
-//! tokio runtime that owns its connections end to end: the socket's readiness, the HTTP/2
+//! The gRPC shards: N threads (one per core by default), each the one worker of its own
+//! tokio runtime, owning its connections end to end: the socket's readiness, the HTTP/2
 //! connection, every stream's driver and, for a light bank, its step (`grpc::stream`) all
 //! run on that thread, so a sample crosses no thread between its frame and its estimate.
+//!
+//! A one-worker multi-thread runtime rather than a current-thread one: its LIFO slot runs
+//! the task a task just woke next, so a frame's hops (connection task → stream's driver →
+//! connection task) do not each wait behind every other stream's ready tasks. Measured
+//! with 50 robots × 1 sample per frame on one core: p50 1.3–1.6 → 0.87–0.92 ms, p99
+//! 12.7–15.8 → 6.5–6.8 ms, the CPU per sample the same.
 //!
 //! One accept loop (on the main runtime, with the listener's connection limit) hands each
 //! accepted socket to the next shard in turn, taken off the main runtime's reactor and
@@ -58,7 +64,9 @@ impl Shards {
     ) -> io::Result<Self> {
         let mut shards = Vec::with_capacity(count.max(1));
         for i in 0..count.max(1) {
-            let runtime = tokio::runtime::Builder::new_current_thread()
+            let runtime = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(1)
+                .thread_name(format!("grpc-shard-{i}"))
                 .enable_all()
                 .build()?;
             let (conns, rx) = mpsc::channel::<Handoff>(HANDOFF_QUEUE);
@@ -66,25 +74,27 @@ impl Shards {
             let (abort, aborted) = oneshot::channel::<()>();
             let make = make.clone();
             let mut stop = stop.clone();
+            // The server runs on the shard's one worker thread; this thread only owns the
+            // runtime, to drop it (and every connection's task) when the shard ends.
             std::thread::Builder::new()
-                .name(format!("grpc-shard-{i}"))
+                .name(format!("grpc-owner-{i}"))
                 .spawn(move || {
-                    runtime.block_on(async move {
+                    let serve = runtime.spawn(async move {
                         let incoming = ReceiverStream::new(rx).map(Handoff::adopt);
                         let stopped = async move {
                             let _ = stop.wait_for(|s| *s).await;
                         };
-                        let serve = make().serve_with_incoming_shutdown(incoming, stopped);
+                        if let Err(e) = make().serve_with_incoming_shutdown(incoming, stopped).await
+                        {
+                            tracing::error!(shard = i, error = %e, "gRPC shard");
+                        }
+                    });
+                    runtime.block_on(async move {
                         tokio::select! {
-                            r = serve => {
-                                if let Err(e) = r {
-                                    tracing::error!(shard = i, error = %e, "gRPC shard");
-                                }
-                            }
+                            _ = serve => {}
                             _ = aborted => {}
                         }
                     });
-                    // Dropping the runtime drops the connections' tasks still running.
                     drop(runtime);
                     let _ = done_tx.send(());
                 })?;
