@@ -197,7 +197,7 @@ async fn accept_permitted(
     }
 }
 
-/// The next connection within the limit (see [`accept_permitted`]).
+/// The next connection within the limit (one past it is closed at once and counted).
 pub async fn accept(listener: &TcpListener, limit: &ConnectionLimit) -> Limited {
     let (inner, permit) = accept_permitted(listener, limit).await;
     Limited {

@@ -107,16 +107,6 @@ impl Shards {
         Ok(Self { shards })
     }
 
-    /// How many shards serve.
-    pub fn len(&self) -> usize {
-        self.shards.len()
-    }
-
-    /// Whether there is none (never, once started).
-    pub fn is_empty(&self) -> bool {
-        self.shards.is_empty()
-    }
-
     /// Accepts connections on `listener` within `limit` and hands them to the shards in
     /// turn until `stop` resolves; then waits until every shard has finished.
     pub async fn serve(
@@ -134,19 +124,20 @@ impl Shards {
             };
             let n = self.shards.len();
             // A shard whose queue is full (it is busy) passes its turn to the next.
-            let mut conn = Some(conn);
-            for k in 0..n {
-                let shard = &self.shards[(next + k) % n];
-                match shard.conns.try_send(conn.take().expect("not sent yet")) {
-                    Ok(()) => break,
-                    Err(
-                        mpsc::error::TrySendError::Full(c) | mpsc::error::TrySendError::Closed(c),
-                    ) => {
-                        conn = Some(c);
+            let unsent = 'send: {
+                let mut conn = conn;
+                for k in 0..n {
+                    match self.shards[(next + k) % n].conns.try_send(conn) {
+                        Ok(()) => break 'send None,
+                        Err(
+                            mpsc::error::TrySendError::Full(c)
+                            | mpsc::error::TrySendError::Closed(c),
+                        ) => conn = c,
                     }
                 }
-            }
-            if let Some(c) = conn {
+                Some(conn)
+            };
+            if let Some(c) = unsent {
                 // Every shard is full: wait for this one.
                 let _ = self.shards[next % n].conns.send(c).await;
             }

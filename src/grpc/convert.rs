@@ -1,5 +1,5 @@
 //! The one place proto messages meet the service's types: a `Sample` is a
-//! [`WireSample`](crate::service::machine::WireSample) where it was decoded, an `Event`
+//! [`WireSample`] where it was decoded, an `Event`
 //! becomes a machine [`Event`], and estimates (the machine's [`Replies`], or stored
 //! records after a Resume) become `Estimate` messages.
 

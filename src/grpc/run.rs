@@ -10,11 +10,13 @@
 
 use std::sync::Arc;
 
+use futures_util::FutureExt;
+
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use super::convert;
+use super::convert::{self, frame};
 use super::proto;
 use super::proto::client_frame::Frame as In;
 use super::proto::server_frame::Frame as Out;
@@ -43,8 +45,6 @@ impl EstimationService {
     }
 }
 
-use convert::frame;
-
 #[tonic::async_trait]
 impl proto::estimation_service_server::EstimationService for EstimationService {
     type RunStream = ReceiverStream<Result<proto::ServerFrame, Status>>;
@@ -57,7 +57,17 @@ impl proto::estimation_service_server::EstimationService for EstimationService {
         let state = self.state.clone();
         let inbound = request.into_inner();
         tokio::spawn(async move {
-            if let Err(e) = drive(state, inbound, tx.clone()).await {
+            // A panic (a bug) in the run's machine or driver ends the stream INTERNAL, not
+            // silently: what was acknowledged is stored and the run stays resumable.
+            let driven = std::panic::AssertUnwindSafe(drive(state, inbound, tx.clone()))
+                .catch_unwind()
+                .await
+                .unwrap_or_else(|_| {
+                    Err(ServiceError::Internal(
+                        "the run's stream ended in a panic".into(),
+                    ))
+                });
+            if let Err(e) = driven {
                 let _ = tokio::time::timeout(FINAL_SEND, tx.send(Err(e.to_status()))).await;
             }
         });

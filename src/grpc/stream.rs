@@ -176,11 +176,6 @@ impl Driver {
         d
     }
 
-    /// Whether the bank steps on the workers.
-    pub fn is_pooled(&self) -> bool {
-        matches!(self.stepper, Stepper::Pooled { .. })
-    }
-
     /// Whether the driver may take another frame now (a bank on the workers has room).
     pub fn ready(&self) -> bool {
         match &self.stepper {

@@ -1,7 +1,8 @@
-//! The running service's shared state and the pieces of a run: [`session`] (one run's
-//! bank and chunks), [`workers`] (the threads sessions run on) and [`finalize`] (cycle
-//! analysis and summary when a run ends). The stream
-//! itself is `crate::grpc::run`; REST lives in `crate::rest`.
+//! The running service's shared state and the pieces of a run: [`machine`] (one run's
+//! samples, bank and records, synchronous), [`runs`] (its lifecycle), [`workers`] (the
+//! threads heavy banks step on) and [`finalize`] (cycle analysis and summary when a run
+//! ends). Nothing here knows the transport: the stream is `crate::grpc`, REST
+//! `crate::rest`.
 
 pub mod finalize;
 pub mod machine;
