@@ -175,20 +175,27 @@ pub async fn provision(http: &str) -> anyhow::Result<()> {
         ("banks", DEMO_BANK_ID, DEMO_BANK_JSON),
         ("banks", DEMO_SCHEDULED_BANK_ID, DEMO_SCHEDULED_BANK_JSON),
     ] {
-        let url = format!("{http}/api/v1/{path}?id={id}");
-        let resp = reqwest::Client::new()
-            .post(&url)
-            .header("content-type", "application/json")
-            .body(body.to_owned())
-            .send()
-            .await?;
-        let status = resp.status().as_u16();
-        if status != 201 && status != 409 {
-            anyhow::bail!(
-                "POST {url}: {status} {}",
-                resp.text().await.unwrap_or_default()
-            );
-        }
+        ensure_config(http, path, id, body).await?;
+    }
+    Ok(())
+}
+
+/// Stores one configuration (`path`: `robots` or `banks`) as `id` over REST, unless that id
+/// exists already.
+pub async fn ensure_config(http: &str, path: &str, id: &str, body: &str) -> anyhow::Result<()> {
+    let url = format!("{http}/api/v1/{path}?id={id}");
+    let resp = reqwest::Client::new()
+        .post(&url)
+        .header("content-type", "application/json")
+        .body(body.to_owned())
+        .send()
+        .await?;
+    let status = resp.status().as_u16();
+    if status != 201 && status != 409 {
+        anyhow::bail!(
+            "POST {url}: {status} {}",
+            resp.text().await.unwrap_or_default()
+        );
     }
     Ok(())
 }

@@ -14,7 +14,7 @@ use tokio::sync::{Mutex, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::demo::{DEMO_ROBOT_ID, SimulatedCell, provision};
+use crate::demo::{DEMO_ROBOT_ID, SimulatedCell, ensure_config, provision};
 use crate::grpc::proto;
 use crate::grpc::proto::client_frame::Frame as In;
 use crate::grpc::proto::estimation_service_client::EstimationServiceClient;
@@ -140,25 +140,6 @@ pub struct LoadOptions {
     pub heavy_bank_json: Option<String>,
 }
 
-/// Stores the bank `json` under its [`bank_id`] (already there: fine).
-async fn ensure_bank(http: &str, json: &str) -> anyhow::Result<()> {
-    let url = format!("{http}/api/v1/banks?id={}", bank_id(json));
-    let resp = reqwest::Client::new()
-        .post(&url)
-        .header("content-type", "application/json")
-        .body(json.to_owned())
-        .send()
-        .await?;
-    if !matches!(resp.status().as_u16(), 201 | 409) {
-        anyhow::bail!(
-            "POST {url}: {} {}",
-            resp.status(),
-            resp.text().await.unwrap_or_default()
-        );
-    }
-    Ok(())
-}
-
 /// The id under which `loadgen` stores `bank_json` (a hash of it, so a changed
 /// configuration gets its own id).
 fn bank_id(bank_json: &str) -> String {
@@ -173,9 +154,8 @@ fn bank_id(bank_json: &str) -> String {
 pub async fn run(o: &LoadOptions) -> anyhow::Result<LoadReport> {
     if let Some(http) = &o.http {
         provision(http).await?;
-        ensure_bank(http, &o.bank_json).await?;
-        if let Some(heavy) = &o.heavy_bank_json {
-            ensure_bank(http, heavy).await?;
+        for json in std::iter::once(&o.bank_json).chain(&o.heavy_bank_json) {
+            ensure_config(http, "banks", &bank_id(json), json).await?;
         }
     } else if o.heavy_bank_json.is_some() {
         anyhow::bail!("--heavy-bank needs --http (the echo server runs no bank)");
