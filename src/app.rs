@@ -183,6 +183,10 @@ impl App {
             ..Limits::default()
         };
         let deadline = seconds("shutdown_deadline_s", settings.shutdown_deadline_s)?;
+        let shard_count = settings.grpc_shards.unwrap_or_else(default_parallelism);
+        if shard_count == 0 {
+            anyhow::bail!("grpc_shards: must be at least 1");
+        }
         let header_read_timeout = seconds("header_read_timeout_s", settings.header_read_timeout_s)?;
         let metrics = Arc::new(Metrics::new());
         let fd_limit = listen::raise_fd_limit();
@@ -248,10 +252,6 @@ impl App {
                 .add_service(reflection_v1alpha.clone())
                 .add_service(estimation.clone())
         });
-        let shard_count = settings.grpc_shards.unwrap_or_else(default_parallelism);
-        if shard_count == 0 {
-            anyhow::bail!("grpc_shards: must be at least 1");
-        }
         let shards = crate::shards::Shards::start(shard_count, make, shutdown_rx.clone())?;
         let mut stop_grpc = shutdown_rx.clone();
         let mut stop_http = shutdown_rx.clone();

@@ -1061,3 +1061,31 @@ fn start_up_errors_name_the_database() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Absurd settings stop `serve` at start with exit code 1 and a message naming the key,
+/// before anything listens.
+#[test]
+fn absurd_settings_are_refused_at_start_naming_the_key() {
+    let db = temp_db("absurd-settings");
+    for (key, text) in [
+        ("grpc_shards", "grpc_shards = 0\n"),
+        ("heavy_step_us", "heavy_step_us = -1.0\n"),
+        ("heavy_step_us", "heavy_step_us = nan\n"),
+        ("idle_timeout_s", "idle_timeout_s = 0.0\n"),
+        ("max_simulation_work", "max_simulation_work = 0.5\n"),
+        ("max_grpc_connections", "max_grpc_connections = 0\n"),
+    ] {
+        let config = config_file(&format!("absurd-{key}"), text);
+        let out = serve_command(&db)
+            .args(["--config", &config])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{text}: {err}");
+        assert!(err.contains(key), "{text}: {err}");
+        assert!(
+            !String::from_utf8_lossy(&out.stdout).contains("listening"),
+            "{text}: serve started"
+        );
+    }
+}
