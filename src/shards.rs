@@ -13,7 +13,8 @@
 //! accepted socket to the next shard in turn, taken off the main runtime's reactor and
 //! registered with the shard's (`listen::Handoff`). Chosen over one `SO_REUSEPORT`
 //! listener per shard: the kernel spreads connections by a hash of their addresses, which
-//! for a few dozen robots leaves shards uneven, and one loop keeps one connection limit and
+//! for a few dozen robots leaves shards uneven (50 loopback connections over two such
+//! listeners split as unevenly as 30/20), and one loop keeps one connection limit and
 //! one place that stops accepting at shutdown.
 //!
 //! What it does not do: move a connection between shards once it is served (a heavy bank
