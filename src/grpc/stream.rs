@@ -36,7 +36,7 @@ use crate::store::writer::{ChunkWrite, Durable, WriterHandle};
 pub const FINAL_SEND: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// Frames in flight to a bank on the workers; past it the stream stops reading, and
-/// HTTP/2 flow control slows the client.
+/// HTTP/2 flow control slows the client (a pause's Flush may still be queued).
 pub const INBOUND: usize = 32;
 
 /// Steps measured inline before the driver decides whether the bank is heavy.
@@ -272,7 +272,8 @@ impl Driver {
             // The worker refused an earlier frame and ended: its error is on its way
             // (`stepped`), and this later frame is not accepted.
             Err(mpsc::error::TrySendError::Closed(_)) => Ok(()),
-            // Room by construction: the stream reads a frame only when `ready`.
+            // Room by construction: the stream reads a frame only when `ready`, and flushes
+            // once per pause.
             Err(mpsc::error::TrySendError::Full(_)) => Err(ServiceError::Internal(
                 "the run's bank worker has no room for a frame".into(),
             )),
@@ -296,9 +297,11 @@ impl Driver {
         let Stepper::Inline(m) = std::mem::replace(&mut self.stepper, Stepper::Moving) else {
             return;
         };
-        let (work_tx, work_rx) = mpsc::channel(INBOUND);
-        // One output per frame at most, plus the last.
-        let (done_tx, done_rx) = mpsc::channel(INBOUND + 1);
+        // Frames stop at INBOUND in flight (`ready`); the one more slot is for the Flush a
+        // pause sends (once per pause: the stream reads a frame before the next one).
+        let (work_tx, work_rx) = mpsc::channel(INBOUND + 1);
+        // One output per queued item at most (frames and a Flush), plus the last.
+        let (done_tx, done_rx) = mpsc::channel(INBOUND + 2);
         let metrics = self.metrics.clone();
         let fs = self.sample_rate_hz;
         let prior = ((SESSION_OVERHEAD_NS + step_ns) * fs) as u64;
