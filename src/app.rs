@@ -240,7 +240,7 @@ impl App {
         let estimation = proto::estimation_service_server::EstimationServiceServer::new(
             EstimationService::new(state.clone()),
         )
-        .max_decoding_message_size(crate::grpc::stream::MAX_FRAME_BYTES);
+        .max_decoding_message_size(crate::grpc::frames::MAX_FRAME_BYTES);
         let health_server = health_service.clone();
         // Each shard builds its own server over clones of the same services.
         let make: Arc<crate::shards::MakeServer> = Arc::new(move || {

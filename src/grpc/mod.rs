@@ -1,8 +1,11 @@
 //! The gRPC side of the service: the `flexstate.v1` contract (proto/flexstate/v1), compiled
 //! by build.rs (generated messages, client and server traits, and the descriptor set that
-//! server reflection serves), and [`run`], the `EstimationService.Run` stream.
+//! server reflection serves), and the `EstimationService.Run` stream: [`run`] (one stream's
+//! life), [`frames`] (reading its frames), [`stream`] (the driver of its run's machine),
+//! [`convert`] (proto messages to and from the service's types).
 
 pub mod convert;
+pub mod frames;
 pub mod run;
 pub mod stream;
 

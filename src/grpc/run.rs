@@ -17,12 +17,11 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::{self, frame};
+use super::frames::{forward_acks, next_frame, read_frames};
 use super::proto;
 use super::proto::client_frame::Frame as In;
 use super::proto::server_frame::Frame as Out;
-use super::stream::{
-    Driver, DriverParts, FINAL_SEND, ReplyLimits, Tx, forward_acks, next_frame, read_frames,
-};
+use super::stream::{Driver, DriverParts, FINAL_SEND, ReplyLimits, Tx};
 use crate::error::ServiceError;
 use crate::service::AppState;
 use crate::service::runs::{self, OpenRun};

@@ -22,6 +22,7 @@ use crate::metrics::Metrics;
 use crate::store::EventRow;
 use crate::store::codec::{self, EstimateHead, SampleRecord};
 use crate::store::writer::Chunk;
+use validate::{ResendLog, sample_digest};
 
 /// Most samples in one `Samples` frame.
 pub const MAX_BATCH_SAMPLES: usize = 10_000;
@@ -484,135 +485,6 @@ impl RunMachine {
         e
     }
 
-    fn validate<S: WireSample>(&self, first_seq: u64, samples: &[S]) -> Result<(), ServiceError> {
-        let n = samples.len();
-        if n > MAX_BATCH_SAMPLES {
-            return Err(self.reject(
-                "batch_too_large",
-                ServiceError::exhausted(
-                    "samples.samples",
-                    format!("{n} samples in one frame; at most {MAX_BATCH_SAMPLES}"),
-                ),
-            ));
-        }
-        if n > 0 && first_seq > MAX_SEQ - n as u64 + 1 {
-            return Err(self.reject(
-                "seq_too_large",
-                ServiceError::invalid(
-                    "samples.first_seq",
-                    format!(
-                        "{first_seq}: with {n} samples the batch would pass the highest seq the store keys, {MAX_SEQ} (2^62); allowed seqs [0, {MAX_SEQ}]"
-                    ),
-                ),
-            ));
-        }
-        if let Some(l) = self.last_seq
-            && n > 0
-            && first_seq <= l
-            && l - first_seq >= self.s.resend_window
-        {
-            return Err(self.reject(
-                "seq_backwards",
-                ServiceError::invalid(
-                    "samples.first_seq",
-                    format!(
-                        "{first_seq} is {} behind the last accepted seq {l}; a resend covers at most the last {} samples",
-                        l - first_seq,
-                        self.s.resend_window
-                    ),
-                ),
-            ));
-        }
-        for (i, s) in samples.iter().enumerate() {
-            self.validate_sample(first_seq, i, s)?;
-        }
-        Ok(())
-    }
-
-    fn validate_sample<S: WireSample>(
-        &self,
-        first_seq: u64,
-        i: usize,
-        s: &S,
-    ) -> Result<(), ServiceError> {
-        let p = self.s.sensor_ids.len();
-        let f = |name: &str| format!("samples.samples[{i}].{name}");
-        let seq = s.seq();
-        let want = first_seq.wrapping_add(i as u64);
-        if seq != want {
-            return Err(self.reject(
-                "seq_not_consecutive",
-                ServiceError::invalid(
-                    f("seq"),
-                    format!(
-                        "is {seq}; the batch starts at first_seq {first_seq} so this sample must be {want}"
-                    ),
-                ),
-            ));
-        }
-        let acc = s.accelerations_m_s2();
-        if acc.len() != p {
-            return Err(self.reject(
-                "sensor_count",
-                ServiceError::invalid(
-                    f("accelerations_m_s2"),
-                    format!(
-                        "{} values; the run's layout has {p} sensors ({})",
-                        acc.len(),
-                        self.s.sensor_ids.join(", ")
-                    ),
-                ),
-            ));
-        }
-        if !s.drive_position_m().is_finite() {
-            return Err(self.reject(
-                "not_finite",
-                ServiceError::invalid(f("drive_position_m"), "must be finite"),
-            ));
-        }
-        if let Some(k) = acc.iter().position(|a| !a.is_finite()) {
-            return Err(self.reject(
-                "not_finite",
-                ServiceError::invalid(
-                    format!("samples.samples[{i}].accelerations_m_s2[{k}]"),
-                    format!("sensor '{}' must be finite", self.s.sensor_ids[k]),
-                ),
-            ));
-        }
-        if s.setpoint_m().is_some_and(|v| !v.is_finite()) {
-            return Err(self.reject(
-                "not_finite",
-                ServiceError::invalid(f("setpoint_m"), "must be finite"),
-            ));
-        }
-        // A resend must repeat what was accepted (the window check keeps it in the log's
-        // reach).
-        let Some(l) = self.last_seq.filter(|&l| seq <= l) else {
-            return Ok(());
-        };
-        match self.resent.get(seq) {
-            Some(d) if d == wire_digest(s) => Ok(()),
-            Some(_) => Err(self.reject(
-                "resend_differs",
-                ServiceError::invalid(
-                    format!("samples.samples[{i}]"),
-                    format!(
-                        "seq {seq} was accepted before with other values; a resend must repeat the sample exactly (t_ns, drive_position_m, setpoint_m, accelerations_m_s2)"
-                    ),
-                ),
-            )),
-            None => Err(self.reject(
-                "seq_out_of_order",
-                ServiceError::invalid(
-                    f("seq"),
-                    format!(
-                        "{seq} is behind the last accepted seq {l} but was never received: samples must arrive in seq order (missing seqs are flagged, not filled in later)"
-                    ),
-                ),
-            )),
-        }
-    }
-
     /// Takes an event; it is stored with the next chunk.
     pub fn event(&mut self, e: Event) -> Result<(), ServiceError> {
         if e.seq > MAX_SEQ {
@@ -683,58 +555,7 @@ impl RunMachine {
     }
 }
 
-/// The samples accepted within the resend window, by seq, so that a resent sample is
-/// recognised as the one stored (an idempotent duplicate) or refused: changed values, or a
-/// seq that was skipped and arrives late. A ring of (seq, digest) slots, allocated once.
-struct ResendLog {
-    slots: Vec<(u64, u64)>,
-}
-
-impl ResendLog {
-    fn new(window: u64) -> Self {
-        Self {
-            slots: vec![(u64::MAX, 0); usize::try_from(window.max(1)).unwrap_or(usize::MAX)],
-        }
-    }
-
-    fn slot(&self, seq: u64) -> usize {
-        (seq % self.slots.len() as u64) as usize
-    }
-
-    fn record(&mut self, seq: u64, digest: u64) {
-        let i = self.slot(seq);
-        self.slots[i] = (seq, digest);
-    }
-
-    /// The digest of the accepted sample `seq`, if it is still in the window.
-    fn get(&self, seq: u64) -> Option<u64> {
-        let (s, d) = self.slots[self.slot(seq)];
-        (s == seq).then_some(d)
-    }
-}
-
-/// [`sample_digest`] of a sample as received.
-fn wire_digest<S: WireSample>(s: &S) -> u64 {
-    sample_digest(
-        s.t_ns(),
-        s.drive_position_m(),
-        s.setpoint_m(),
-        s.accelerations_m_s2(),
-    )
-}
-
-/// A digest of a sample's values, bit for bit (a stored sample decodes to the same bits).
-fn sample_digest(t_ns: i64, drive_m: f64, setpoint_m: Option<f64>, acc: &[f64]) -> u64 {
-    use std::hash::Hasher;
-    let mut h = std::hash::DefaultHasher::new();
-    h.write_i64(t_ns);
-    h.write_u64(drive_m.to_bits());
-    h.write_u64(setpoint_m.map_or(u64::MAX, f64::to_bits));
-    for a in acc {
-        h.write_u64(a.to_bits());
-    }
-    h.finish()
-}
+mod validate;
 
 #[cfg(test)]
 mod tests;

@@ -1,0 +1,229 @@
+//! Reading one run stream's frames: the first frame within the idle timeout, then every
+//! frame until Finish, a disconnect, a timeout, shutdown or an error, each handed to the
+//! run's [`Driver`]; the flush timer (commit what a paused client sent); frames that cannot
+//! be read (oversized, not a `ClientFrame`) told apart from a broken transport; and the
+//! task that forwards the store's durable seq as `Ack`s.
+//!
+//! What it does not do: look inside a frame's samples (the machine does, through the
+//! driver).
+
+use std::time::Instant;
+
+use futures_util::FutureExt;
+use tokio::sync::watch;
+use tonic::{Status, Streaming};
+
+use super::convert;
+use super::proto;
+use super::proto::client_frame::Frame as In;
+use super::proto::server_frame::Frame as Out;
+use super::stream::{Driver, Tx};
+use crate::error::ServiceError;
+use crate::service::AppState;
+use crate::service::runs::store_gave_up;
+use crate::store::writer::Durable;
+
+/// The first frame of a stream (or `None` when the client went away), within the idle
+/// timeout.
+pub async fn next_frame(
+    state: &AppState,
+    inbound: &mut Streaming<proto::ClientFrame>,
+) -> Result<Option<In>, ServiceError> {
+    match tokio::time::timeout(state.limits.idle_timeout, inbound.message()).await {
+        Err(_) => Err(ServiceError::IdleTimeout(
+            state.limits.idle_timeout.as_secs_f64(),
+        )),
+        Ok(Err(status)) => match undecodable(&status) {
+            Some(e) => Err(e),
+            None => {
+                tracing::debug!(%status, "client stream failed");
+                Ok(None)
+            }
+        },
+        Ok(Ok(None)) => Ok(None),
+        Ok(Ok(Some(f))) => match f.frame {
+            Some(f) => Ok(Some(f)),
+            None => Err(ServiceError::invalid("frame", "an empty ClientFrame")),
+        },
+    }
+}
+
+/// Largest client frame, bytes (tonic's default decoding limit).
+pub const MAX_FRAME_BYTES: usize = 4 << 20;
+
+/// The error to end the stream with when the client's frame could not be read: one over
+/// the size limit (RESOURCE_EXHAUSTED) or not a `ClientFrame` (INVALID_ARGUMENT). `None`
+/// for a broken transport (the client reset the stream or the connection is gone), where
+/// nobody is left to tell. tonic reports the first as OUT_OF_RANGE and the second as
+/// INTERNAL without an HTTP/2 cause; a transport failure carries "h2 protocol error".
+pub fn undecodable(status: &Status) -> Option<ServiceError> {
+    let msg = status.message();
+    match status.code() {
+        tonic::Code::OutOfRange if msg.contains("message length too large") => {
+            Some(ServiceError::exhausted(
+                "frame",
+                format!(
+                    "{msg}: a client frame is at most {MAX_FRAME_BYTES} bytes (4 MiB); send samples in smaller batches"
+                ),
+            ))
+        }
+        tonic::Code::Internal if !msg.starts_with("h2 protocol error") => Some(
+            ServiceError::invalid("frame", format!("cannot be read as a ClientFrame: {msg}")),
+        ),
+        _ => None,
+    }
+}
+
+/// Forwards every durable seq the writer publishes for the run as an `Ack`.
+pub async fn forward_acks(mut durable: watch::Receiver<Durable>, tx: Tx) {
+    let mut sent = None;
+    while durable.changed().await.is_ok() {
+        let seq = durable.borrow_and_update().seq;
+        if let Some(s) = seq
+            && sent.is_none_or(|p| s > p)
+        {
+            sent = Some(s);
+            let ack = convert::frame(Out::Ack(proto::Ack {
+                durable_up_to_seq: s,
+            }));
+            if tx.send(Ok(ack)).await.is_err() {
+                break;
+            }
+        }
+    }
+}
+
+/// Reads an open run's frames until Finish (`Ok(true)`), a disconnect (`Ok(false)`), a
+/// timeout, shutdown or an error, feeding them to `driver`. One timer per stream: it fires
+/// every `flush_after` of silence (commit what is pending) and counts the idle time; a
+/// frame only notes the time it came.
+pub async fn read_frames(
+    state: &AppState,
+    inbound: &mut Streaming<proto::ClientFrame>,
+    driver: &mut Driver,
+    run_id: &str,
+    durable: &watch::Sender<Durable>,
+) -> Result<bool, ServiceError> {
+    let mut shutdown = state.shutdown.clone();
+    let stop = async move { shutdown.wait_for(|s| *s).await.map(|_| ()) };
+    tokio::pin!(stop);
+    let deadline = tokio::time::sleep(state.limits.max_run_duration);
+    tokio::pin!(deadline);
+    let flush_after = state.limits.flush_after;
+    let timer = tokio::time::sleep(flush_after);
+    tokio::pin!(timer);
+    // Resolves once the writer gave this run's chunks up (the store failed for too long).
+    let mut gave_up_rx = durable.subscribe();
+    let gave_up = async move { gave_up_rx.wait_for(|d| d.failed).await.map(|_| ()) };
+    tokio::pin!(gave_up);
+    let mut last_frame = tokio::time::Instant::now();
+    let mut flushed = true;
+    loop {
+        let ready = driver.ready();
+        let frame = tokio::select! {
+            biased;
+            _ = &mut stop => {
+                return Err(ServiceError::Unavailable(format!(
+                    "the server is shutting down; everything acknowledged is stored: resume run {run_id} on another server or after restart"
+                )));
+            }
+            _ = &mut gave_up => return Err(store_gave_up(run_id, durable.borrow().seq)),
+            _ = &mut deadline => {
+                return Err(ServiceError::exhausted(
+                    "run duration",
+                    format!("a run may last at most {} s; finish it and start a new one", state.limits.max_run_duration.as_secs()),
+                ));
+            }
+            r = driver.stepped() => {
+                r?;
+                continue;
+            }
+            _ = &mut timer => {
+                let now = tokio::time::Instant::now();
+                let quiet = now - last_frame;
+                if quiet < flush_after {
+                    timer.as_mut().reset(last_frame + flush_after);
+                    continue;
+                }
+                if !flushed {
+                    flushed = true;
+                    driver.flush().await?;
+                }
+                if quiet >= state.limits.idle_timeout {
+                    return Err(ServiceError::IdleTimeout(state.limits.idle_timeout.as_secs_f64()));
+                }
+                timer.as_mut().reset(now + flush_after);
+                continue;
+            }
+            r = inbound.message(), if ready => r,
+        };
+        last_frame = tokio::time::Instant::now();
+        flushed = false;
+        // Take every frame already received before replying, so that under load their
+        // estimates share one outbound frame.
+        let mut next = Some(frame);
+        while let Some(r) = next {
+            match take_frame(state, driver, run_id, r).await? {
+                Taken::More => {}
+                Taken::Finish => return Ok(true),
+                Taken::Gone => return Ok(false),
+            }
+            next = if driver.ready() {
+                inbound.message().now_or_never()
+            } else {
+                None
+            };
+        }
+        driver.send_pending()?;
+    }
+}
+
+/// What follows from one received frame.
+enum Taken {
+    /// Read the next.
+    More,
+    /// The client finished the run.
+    Finish,
+    /// The transport broke: nobody is left to tell.
+    Gone,
+}
+
+/// Hands one received frame to the driver.
+async fn take_frame(
+    state: &AppState,
+    driver: &mut Driver,
+    run_id: &str,
+    r: Result<Option<proto::ClientFrame>, Status>,
+) -> Result<Taken, ServiceError> {
+    let f = match r {
+        Err(status) => {
+            if let Some(e) = undecodable(&status) {
+                return Err(e);
+            }
+            tracing::info!(run = %run_id, %status, "client stream ended without finish");
+            return Ok(Taken::Gone);
+        }
+        // Closed without Finish: said so, for a client still reading, so that it can tell
+        // the run was not finished (a stream ends OK only after Finished).
+        Ok(None) => {
+            return Err(ServiceError::Cancelled(format!(
+                "the client closed its stream without finish: run {run_id} is interrupted; resume it, or resume and finish it"
+            )));
+        }
+        Ok(Some(f)) => f,
+    };
+    match f.frame {
+        Some(In::Samples(s)) => driver.samples(s, Instant::now()).await?,
+        Some(In::Event(e)) => driver.event(convert::event(e, &state.metrics)?)?,
+        Some(In::Finish(_)) => return Ok(Taken::Finish),
+        Some(In::Start(_) | In::Resume(_)) => {
+            state.metrics.reject("second_start");
+            return Err(ServiceError::precondition(
+                "stream",
+                "the run is already open; send samples, events or finish",
+            ));
+        }
+        None => return Err(ServiceError::invalid("frame", "an empty ClientFrame")),
+    }
+    Ok(Taken::More)
+}
