@@ -101,18 +101,16 @@ fn default_parallelism() -> usize {
     std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
 }
 
-fn micros(name: &str, v: f64) -> anyhow::Result<f64> {
-    if !(v.is_finite() && v > 0.0 && v < 1e12) {
-        anyhow::bail!("{name}: {v} µs is not a positive duration");
+/// A setting `v` in `unit`s (`per_s` of them in a second) as a positive duration.
+fn duration(name: &str, v: f64, unit: &str, per_s: f64) -> anyhow::Result<Duration> {
+    if !(v.is_finite() && v > 0.0 && v / per_s < 1e9) {
+        anyhow::bail!("{name}: {v} {unit} is not a positive duration");
     }
-    Ok(v)
+    Ok(Duration::from_secs_f64(v / per_s))
 }
 
 fn seconds(name: &str, v: f64) -> anyhow::Result<Duration> {
-    if !(v.is_finite() && v > 0.0 && v < 1e9) {
-        anyhow::bail!("{name}: {v} s is not a positive duration");
-    }
-    Ok(Duration::from_secs_f64(v))
+    duration(name, v, "s", 1.0)
 }
 
 fn work(name: &str, v: f64) -> anyhow::Result<f64> {
@@ -179,7 +177,9 @@ impl App {
             max_expensive_requests: settings.max_expensive_requests.max(1),
             max_simulation_work: work("max_simulation_work", settings.max_simulation_work)?,
             max_placement_work: work("max_placement_work", settings.max_placement_work)?,
-            heavy_step_ns: micros("heavy_step_us", settings.heavy_step_us)? * 1e3,
+            heavy_step_ns: duration("heavy_step_us", settings.heavy_step_us, "µs", 1e6)?
+                .as_secs_f64()
+                * 1e9,
             ..Limits::default()
         };
         let deadline = seconds("shutdown_deadline_s", settings.shutdown_deadline_s)?;

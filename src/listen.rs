@@ -87,6 +87,22 @@ pub struct Limited {
     first_byte: Option<Pin<Box<tokio::time::Sleep>>>,
 }
 
+impl Limited {
+    /// `inner` holding `permit`, closed if nothing arrives within `first_byte_timeout`
+    /// (timed on the current runtime's clock).
+    fn new(
+        inner: TcpStream,
+        permit: OwnedSemaphorePermit,
+        first_byte_timeout: Option<Duration>,
+    ) -> Self {
+        Self {
+            inner,
+            _permit: permit,
+            first_byte: first_byte_timeout.map(|t| Box::pin(tokio::time::sleep(t))),
+        }
+    }
+}
+
 impl AsyncRead for Limited {
     fn poll_read(
         mut self: Pin<&mut Self>,
@@ -200,13 +216,7 @@ async fn accept_permitted(
 /// The next connection within the limit (one past it is closed at once and counted).
 pub async fn accept(listener: &TcpListener, limit: &ConnectionLimit) -> Limited {
     let (inner, permit) = accept_permitted(listener, limit).await;
-    Limited {
-        inner,
-        _permit: permit,
-        first_byte: limit
-            .first_byte_timeout
-            .map(|t| Box::pin(tokio::time::sleep(t))),
-    }
+    Limited::new(inner, permit, limit.first_byte_timeout)
 }
 
 /// An accepted connection on its way to the runtime that will serve it: taken off the
@@ -222,13 +232,11 @@ impl Handoff {
     /// Registers the connection with the current runtime's reactor (and its first-byte
     /// timer with the current runtime's clock).
     pub fn adopt(self) -> io::Result<Limited> {
-        Ok(Limited {
-            inner: TcpStream::from_std(self.stream)?,
-            _permit: self.permit,
-            first_byte: self
-                .first_byte_timeout
-                .map(|t| Box::pin(tokio::time::sleep(t))),
-        })
+        Ok(Limited::new(
+            TcpStream::from_std(self.stream)?,
+            self.permit,
+            self.first_byte_timeout,
+        ))
     }
 }
 

@@ -33,18 +33,40 @@ pub async fn next_frame(
         Err(_) => Err(ServiceError::IdleTimeout(
             state.limits.idle_timeout.as_secs_f64(),
         )),
-        Ok(Err(status)) => match undecodable(&status) {
-            Some(e) => Err(e),
-            None => {
+        Ok(r) => match received(r)? {
+            Received::Frame(f) => Ok(Some(f)),
+            Received::Closed => Ok(None),
+            Received::Broken(status) => {
                 tracing::debug!(%status, "client stream failed");
                 Ok(None)
             }
         },
-        Ok(Ok(None)) => Ok(None),
-        Ok(Ok(Some(f))) => match f.frame {
-            Some(f) => Ok(Some(f)),
-            None => Err(ServiceError::invalid("frame", "an empty ClientFrame")),
+    }
+}
+
+/// What one read of the client's stream gave.
+enum Received {
+    /// A frame.
+    Frame(In),
+    /// The client closed its half of the stream.
+    Closed,
+    /// The transport broke: nobody is left to tell.
+    Broken(Status),
+}
+
+/// One read of the client's stream, with the frames that cannot be read (oversized, not a
+/// `ClientFrame`, empty) as the error to end the stream with.
+fn received(r: Result<Option<proto::ClientFrame>, Status>) -> Result<Received, ServiceError> {
+    match r {
+        Err(status) => match undecodable(&status) {
+            Some(e) => Err(e),
+            None => Ok(Received::Broken(status)),
         },
+        Ok(None) => Ok(Received::Closed),
+        Ok(Some(proto::ClientFrame { frame: Some(f) })) => Ok(Received::Frame(f)),
+        Ok(Some(proto::ClientFrame { frame: None })) => {
+            Err(ServiceError::invalid("frame", "an empty ClientFrame"))
+        }
     }
 }
 
@@ -195,35 +217,31 @@ async fn take_frame(
     run_id: &str,
     r: Result<Option<proto::ClientFrame>, Status>,
 ) -> Result<Taken, ServiceError> {
-    let f = match r {
-        Err(status) => {
-            if let Some(e) = undecodable(&status) {
-                return Err(e);
-            }
+    let f = match received(r)? {
+        Received::Frame(f) => f,
+        Received::Broken(status) => {
             tracing::info!(run = %run_id, %status, "client stream ended without finish");
             return Ok(Taken::Gone);
         }
         // Closed without Finish: said so, for a client still reading, so that it can tell
         // the run was not finished (a stream ends OK only after Finished).
-        Ok(None) => {
+        Received::Closed => {
             return Err(ServiceError::Cancelled(format!(
                 "the client closed its stream without finish: run {run_id} is interrupted; resume it, or resume and finish it"
             )));
         }
-        Ok(Some(f)) => f,
     };
-    match f.frame {
-        Some(In::Samples(s)) => driver.samples(s, Instant::now()).await?,
-        Some(In::Event(e)) => driver.event(convert::event(e, &state.metrics)?)?,
-        Some(In::Finish(_)) => return Ok(Taken::Finish),
-        Some(In::Start(_) | In::Resume(_)) => {
+    match f {
+        In::Samples(s) => driver.samples(s, Instant::now()).await?,
+        In::Event(e) => driver.event(convert::event(e, &state.metrics)?)?,
+        In::Finish(_) => return Ok(Taken::Finish),
+        In::Start(_) | In::Resume(_) => {
             state.metrics.reject("second_start");
             return Err(ServiceError::precondition(
                 "stream",
                 "the run is already open; send samples, events or finish",
             ));
         }
-        None => return Err(ServiceError::invalid("frame", "an empty ClientFrame")),
     }
     Ok(Taken::More)
 }

@@ -23,7 +23,7 @@ use super::proto;
 use super::proto::server_frame::Frame as Out;
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
-use crate::service::machine::{Event, Output, RunMachine, StepCost};
+use crate::service::machine::{Event, Output, RunMachine};
 use crate::service::workers::{BankWorkers, Load, PRIOR_NS_PER_MODEL, SESSION_OVERHEAD_NS};
 use crate::store::writer::{ChunkWrite, Durable, WriterHandle};
 
@@ -103,8 +103,6 @@ pub struct Driver {
     drop_limit: u64,
     dropped_in_a_row: u64,
     last_seq: Option<u64>,
-    /// Inline step cost since the last decision.
-    measured: StepCost,
     heavy_step_ns: f64,
     tx: Tx,
     writer: WriterHandle,
@@ -155,7 +153,6 @@ impl Driver {
             drop_limit: p.limits.drop_limit,
             dropped_in_a_row: 0,
             last_seq: machine.last_seq(),
-            measured: StepCost::default(),
             heavy_step_ns: p.heavy_step_ns,
             tx: p.tx,
             writer: p.writer,
@@ -218,12 +215,7 @@ impl Driver {
         };
         let r = m.samples(s.first_seq, &s.samples, &mut self.out);
         self.last_seq = m.last_seq();
-        let cost = m.take_step_cost();
-        self.measured.total_ns += cost.total_ns;
-        self.measured.steps += cost.steps;
-        let mut out = std::mem::take(&mut self.out);
-        let delivered = self.deliver(&mut out).await;
-        self.out = out;
+        let delivered = self.deliver_inline().await;
         r?;
         delivered?;
         self.maybe_move();
@@ -244,10 +236,7 @@ impl Driver {
             return self.send_to_worker(Work::Flush);
         };
         m.flush(&mut self.out);
-        let mut out = std::mem::take(&mut self.out);
-        let r = self.deliver(&mut out).await;
-        self.out = out;
-        r?;
+        self.deliver_inline().await?;
         self.send_pending()
     }
 
@@ -276,13 +265,16 @@ impl Driver {
         }
     }
 
-    /// Moves the bank to the workers once its measured step passes the threshold.
+    /// Moves the bank to the workers once its step, measured over [`MEASURE_STEPS`], passes
+    /// the threshold.
     fn maybe_move(&mut self) {
-        if self.measured.steps < MEASURE_STEPS {
+        let Stepper::Inline(m) = &mut self.stepper else {
+            return;
+        };
+        if m.step_cost().steps < MEASURE_STEPS {
             return;
         }
-        let mean = self.measured.mean_ns().unwrap_or(0.0);
-        self.measured = StepCost::default();
+        let mean = m.take_step_cost().mean_ns().unwrap_or(0.0);
         if mean > self.heavy_step_ns {
             tracing::info!(run = %self.run_id, step_us = mean / 1e3, "bank moves to the workers");
             self.move_to_workers(mean);
@@ -309,6 +301,14 @@ impl Driver {
             done: done_rx,
             in_flight: 0,
         };
+    }
+
+    /// [`Driver::deliver`] of the inline machine's output buffer (kept for the next frame).
+    async fn deliver_inline(&mut self) -> Result<(), ServiceError> {
+        let mut out = std::mem::take(&mut self.out);
+        let r = self.deliver(&mut out).await;
+        self.out = out;
+        r
     }
 
     /// Hands `out`'s chunks to the writer and its estimates to `pending`.
@@ -390,8 +390,7 @@ impl Driver {
         let flushed = match std::mem::replace(&mut self.stepper, Stepper::Moving) {
             Stepper::Inline(mut m) => {
                 m.flush(&mut self.out);
-                let mut out = std::mem::take(&mut self.out);
-                self.deliver(&mut out).await
+                self.deliver_inline().await
             }
             Stepper::Pooled { work, mut done, .. } => {
                 // The worker flushes once its inbox closes, then ends.

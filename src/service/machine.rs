@@ -295,7 +295,12 @@ impl RunMachine {
         self.last_seq
     }
 
-    /// The bank step's cost since the last call.
+    /// The bank step's cost since it was last taken.
+    pub fn step_cost(&self) -> StepCost {
+        self.cost
+    }
+
+    /// The bank step's cost since the last call, and a fresh count.
     pub fn take_step_cost(&mut self) -> StepCost {
         std::mem::take(&mut self.cost)
     }

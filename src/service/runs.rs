@@ -295,7 +295,7 @@ pub async fn resume(state: &AppState, r: ResumeRun) -> Result<OpenRun, ServiceEr
     // The bank's state is rebuilt by replaying the stored samples: deterministic, so the
     // resumed run continues exactly where the acknowledged part ended.
     let stored = state.store.samples(&run, 0, u64::MAX).await?;
-    let machine = new_machine(state, &run, &bank, built);
+    let mut machine = new_machine(state, &run, &bank, built);
     // The estimates of what the client resends as duplicates (after its last Ack, within
     // the resend window) come from the store.
     let mut missed = Vec::new();
@@ -305,7 +305,6 @@ pub async fn resume(state: &AppState, r: ResumeRun) -> Result<OpenRun, ServiceEr
         missed = state.store.estimates(&run, from, to).await?;
         missed.retain(|e| e.head.seq.is_multiple_of(every));
     }
-    let mut machine = machine;
     let machine = tokio::task::spawn_blocking(move || machine.replay(&stored).map(|()| machine))
         .await
         .map_err(|e| ServiceError::Internal(e.to_string()))??;
