@@ -152,7 +152,7 @@ impl BankConfig {
     pub fn checked_spec(&self, sensors: usize, max_models: usize) -> Result<BankSpec, ConfigError> {
         let spec = self.to_spec(sensors, max_models, &|f| f.to_owned())?;
         spec.check(sensors).map_err(|e| {
-            let core = e.field().unwrap_or("bank");
+            let core = e.key().unwrap_or("bank");
             let core = core.strip_prefix("bank.").unwrap_or(core);
             // The core names a few settings by what they are; the file by its keys.
             let key = match core {

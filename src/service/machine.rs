@@ -13,8 +13,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use flexstate_core::estimate::bank::{Bank, BankEstimate};
-use flexstate_core::estimate::moving::{BankBuilder, Recentring};
+use flexstate_core::estimate::bank::{Bank, BankBuilder, BankEstimate, Recentring};
 use prometheus_client::metrics::counter::Counter;
 
 use crate::error::ServiceError;

@@ -12,9 +12,7 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use flexstate_core::estimate::bank::RecentrePlan;
-use flexstate_core::estimate::moving::{BankBuilder, PendingBank};
-use flexstate_core::model::ModelError;
+use flexstate_core::estimate::bank::{BankBuilder, BankError, PendingBank, RecentrePlan};
 use tokio::sync::oneshot;
 
 /// A bank step that costs more than this, ns, moves to the bank workers by default
@@ -141,11 +139,7 @@ impl BankBuilder for OnBlockingPool {
         runtime.spawn_blocking(move || {
             let _ = tx.send(plan.build());
         });
-        PendingBank::new(move || {
-            rx.recv().map_err(|_| {
-                ModelError::inconsistent("bank", "the re-centred bank's build was lost")
-            })?
-        })
+        PendingBank::new(move || rx.recv().map_err(|_| BankError::BuildLost)?)
     }
 }
 

@@ -2,7 +2,8 @@
 //! source file opens with a `//!` header saying what it is, and no module imports from a
 //! layer above its own. The layers, bottom up: `linalg` (numerics that know no robot),
 //! `model`, `control`, `analysis`, `estimate`, `sim` (which may use everything).
-//! Test modules (`#[cfg(test)]` onwards) may use any layer, for fixtures.
+//! Test code (`#[cfg(test)]` onwards, or a whole file under `#![cfg(test)]`) may use any
+//! layer, for fixtures.
 
 // Reading the sources is what this test is for; the core itself never touches files.
 #![allow(clippy::disallowed_methods)]
@@ -70,7 +71,8 @@ fn every_core_file_has_a_header_and_imports_only_from_its_layer_or_below() {
             continue; // lib.rs
         };
         for (n, line) in text.lines().enumerate() {
-            if line.trim_start().starts_with("#[cfg(test)]") {
+            let l = line.trim_start();
+            if l.starts_with("#[cfg(test)]") || l.starts_with("#![cfg(test)]") {
                 break;
             }
             for l in named_layers(line) {

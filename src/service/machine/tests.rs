@@ -161,7 +161,7 @@ fn machine(chunk_samples: usize) -> RunMachine {
     RunMachine::new(
         settings,
         bank,
-        Box::new(flexstate_core::estimate::moving::BuildWhenDue),
+        Box::new(flexstate_core::estimate::bank::BuildWhenDue),
         Arc::new(Metrics::new()),
     )
 }

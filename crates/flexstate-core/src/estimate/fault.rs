@@ -285,16 +285,7 @@ impl FaultMonitor {
 mod tests {
     use super::*;
     use crate::control::{Cycle, Leg};
-    use crate::model::Robot;
-    use crate::model::presets::{self, flashman_table10};
-    use crate::sim::{Plant, SensorNoise};
-
-    fn robot(payload: f64) -> Robot {
-        let mut s =
-            presets::with_accelerometers(flashman_table10(), &presets::TABLE12_ACCELEROMETERS);
-        s.tip.mass_kg = payload;
-        Robot::new(s).unwrap()
-    }
+    use crate::estimate::fixtures::{plant_at_rest, robot_with_three_accelerometers as robot};
 
     /// Runs two moves; `fault(k, y)` corrupts the measurements from sample 1500 on.
     fn run(
@@ -303,18 +294,7 @@ mod tests {
         fault: impl Fn(usize, &mut [f64]),
     ) -> (Option<usize>, Option<usize>) {
         let truth = robot(truth_payload);
-        let mut plant = Plant::new(
-            &truth,
-            1000.0,
-            1,
-            SensorNoise {
-                enabled: true,
-                encoder_resolution: None,
-                seed: 5,
-            },
-        )
-        .unwrap();
-        plant.settle_at(0.0).unwrap();
+        let mut plant = plant_at_rest(&truth, true, 5);
         let settings = FaultDetection {
             ratio: 10.0,
             time_constant_s: 0.2,

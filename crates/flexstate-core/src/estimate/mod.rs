@@ -15,8 +15,8 @@
 //!
 //! - [`bank`]: the multiple-model adaptive estimator (output-residual, Bayesian and
 //!   state-difference sub-estimators, switching and weighted averaging, gain scheduling,
-//!   moving grid), on [`packed`], the vectorised kernel, with [`fault`] for sensor faults and
-//!   [`moving`] to re-centre a moving grid off the sample path.
+//!   moving grid re-centred off the sample path), on [`packed`], the vectorised kernel, with
+//!   [`fault`] for sensor faults.
 //!
 //! All observers implement [`StateObserver`].
 
@@ -25,9 +25,10 @@ pub mod design;
 pub mod ekf;
 pub mod fault;
 pub mod kalman;
-pub mod moving;
 pub mod observer;
 pub mod packed;
+
+mod fixtures;
 
 pub use design::{
     KalmanDesign, KalmanGains, NoiseModel, ackermann_discrete, pole_placement_gain,

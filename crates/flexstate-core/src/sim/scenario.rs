@@ -22,8 +22,7 @@ use nalgebra::DVector;
 
 use super::plant::{Plant, SensorNoise};
 use crate::control::{ControlError, Cycle, InputShaper, Lqr, OutputPenalty, settle_time};
-use crate::estimate::bank::{Bank, BankEstimate, BankSpec};
-use crate::estimate::moving::{BuildWhenDue, Recentring};
+use crate::estimate::bank::{Bank, BankEstimate, BankSpec, BuildWhenDue, Recentring};
 use crate::estimate::{
     EkfNoise, KalmanDesign, LinearObserver, NoiseModel, ObserverError, ObserverForm, PayloadEkf,
     StateObserver, Switching, pole_placement_gain, sliding_mode_gain,

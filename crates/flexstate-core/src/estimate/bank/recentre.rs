@@ -1,22 +1,127 @@
-//! Re-centring a moving bank off the sample path (Lashlee & Maybeck; thesis §2.4.3, §7.2.3).
+//! The moving bank (Lashlee & Maybeck; thesis §2.4.3, §7.2.3): when its best candidate
+//! has sat on the edge of the grid, the bank asks to be re-centred
+//! (`BankEstimate::regrid_suggested`); [`Bank::recentre_plan`] gives the shifted grid (same
+//! count and spacing, centred on the selected candidate), [`RecentrePlan::build`] builds
+//! it, and [`Bank::hand_over`] gives it the running estimate.
 //!
-//! A moving bank asks to be re-centred (`BankEstimate::regrid_suggested`) when its best
-//! candidate has sat on the edge of the grid; building the shifted bank builds every model
-//! again (about 0.2 ms per model on a 2-core VM, `benches/bank.rs`), far more than one
-//! sample. [`Recentring`] takes the plan ([`Bank::recentre_plan`]) when the bank asks, hands
-//! it to the caller's [`BankBuilder`] while the old bank keeps estimating, and swaps the
-//! built bank in (handing it the running estimate, [`Bank::hand_over`]) a fixed number of
-//! samples later, waiting for the build only if it is late. The swap sample depends on the
-//! samples alone, never on where or how fast the build ran, so a run replayed through a
-//! fresh bank (a resumed stream) re-centres at the same samples and gives the same
-//! estimates.
+//! Building the shifted bank builds every model again (about 0.2 ms per model on a 2-core
+//! VM, `benches/bank.rs`), far more than one sample. [`Recentring`] takes the plan when the
+//! bank asks, hands it to the caller's [`BankBuilder`] while the old bank keeps estimating,
+//! and swaps the built bank in a fixed number of samples later, waiting for the build only
+//! if it is late. The swap sample depends on the samples alone, never on where or how fast
+//! the build ran, so a run replayed through a fresh bank (a resumed stream) re-centres at
+//! the same samples and gives the same estimates.
 //!
 //! Where the build runs is the caller's choice, never the core's (the service on its
 //! blocking pool; [`BuildWhenDue`], for the simulator, builds on the sample the swap is
-//! due). Not here: choosing the new grid (the bank's `recentre_plan`), or refining it.
+//! due). Not here: refining (rather than shifting) the grid.
 
-use super::bank::{Bank, BankEstimate, RecentrePlan};
-use crate::model::ModelError;
+use std::sync::Arc;
+
+use super::spec::BankSpec;
+use super::{Bank, BankError, BankEstimate};
+use crate::model::Robot;
+
+impl Bank {
+    /// The moving bank's step (Lashlee & Maybeck, §2.4.3): a new bank whose grid is centred
+    /// on the selected candidate along every axis where it sits on the edge, same count and
+    /// spacing (shifted up if a value would not be positive: every bank parameter is a
+    /// positive quantity), handed the running estimate ([`Bank::hand_over`]). Builds every
+    /// model inline; [`Recentring`] builds it off the sample path instead.
+    pub fn recentred(&self, estimate: &BankEstimate) -> Result<Bank, BankError> {
+        let mut next = self.recentre_plan().build()?;
+        self.hand_over(&mut next, estimate);
+        Ok(next)
+    }
+
+    /// What the re-centred bank is built from (cheap: the shifted grid and what this bank
+    /// was built from); [`RecentrePlan::build`] is the heavy part.
+    pub fn recentre_plan(&self) -> RecentrePlan {
+        let mut spec = self.spec.clone();
+        let index = &self.grid_index[self.selected];
+        for (a, axis) in spec.axes.iter_mut().enumerate() {
+            let n = axis.values.len();
+            if n < 2 || (index[a] != 0 && index[a] != n - 1) {
+                continue;
+            }
+            let step = (axis.values[n - 1] - axis.values[0]) / (n - 1) as f64;
+            let centre = self.grid[self.selected][a];
+            let mut lo = centre - step * ((n - 1) / 2) as f64;
+            if lo <= 0.0 {
+                lo = step.min(centre);
+            }
+            axis.values = (0..n).map(|k| lo + step * k as f64).collect();
+        }
+        RecentrePlan {
+            robot: self.robot.clone(),
+            spec,
+            sample_rate_hz: self.sample_rate_hz,
+            u0: self.last_u,
+            pool: self.pool.clone(),
+        }
+    }
+
+    /// Hands this bank's running estimate to `next`, a bank built from its
+    /// [`Bank::recentre_plan`] (same robot, so same state size): every candidate starts
+    /// from `estimate` and the last input, the selection from the candidate nearest this
+    /// bank's, the parameters held until the residuals separate the models again.
+    pub fn hand_over(&self, next: &mut Bank, estimate: &BankEstimate) {
+        next.last_u = self.last_u;
+        for i in 0..next.candidates.len() {
+            next.observers.reset_model(i, &estimate.state, self.last_u);
+        }
+        let old = &self.grid[self.selected];
+        next.selected = (0..next.grid.len())
+            .min_by(|&i, &j| {
+                let d = |k: usize| -> f64 {
+                    next.grid[k]
+                        .iter()
+                        .zip(old)
+                        .map(|(a, b)| (a - b).powi(2))
+                        .sum()
+                };
+                d(i).total_cmp(&d(j))
+            })
+            .unwrap_or(0);
+        next.held_parameters.clone_from(&self.held_parameters);
+    }
+}
+
+/// A moving bank's next grid ([`Bank::recentre_plan`]), to be built anywhere (it owns what
+/// it needs) and then handed the running estimate ([`Bank::hand_over`]).
+pub struct RecentrePlan {
+    robot: Robot,
+    spec: BankSpec,
+    sample_rate_hz: f64,
+    u0: f64,
+    pool: Option<Arc<rayon::ThreadPool>>,
+}
+
+impl std::fmt::Debug for RecentrePlan {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RecentrePlan")
+            .field("axes", &self.spec.axes)
+            .finish_non_exhaustive()
+    }
+}
+
+impl RecentrePlan {
+    /// Models the bank will have.
+    pub fn models(&self) -> usize {
+        self.spec.axes.iter().map(|a| a.values.len()).product()
+    }
+
+    /// Builds every model of the re-centred bank (allocates: off the sample path).
+    pub fn build(self) -> Result<Bank, BankError> {
+        Bank::build(
+            &self.robot,
+            self.spec,
+            self.sample_rate_hz,
+            self.u0,
+            self.pool,
+        )
+    }
+}
 
 /// Shortest delay before a swap, s: a small bank builds in about a millisecond.
 const MIN_DELAY_S: f64 = 0.01;
@@ -32,16 +137,16 @@ pub trait BankBuilder: Send {
 
 /// A re-centred bank being built: [`PendingBank::wait`] gives it, waiting for the build if
 /// it is still running.
-pub struct PendingBank(Box<dyn FnOnce() -> Result<Bank, ModelError> + Send>);
+pub struct PendingBank(Box<dyn FnOnce() -> Result<Bank, BankError> + Send>);
 
 impl PendingBank {
     /// A bank that `wait` gives (for a builder: join its work there).
-    pub fn new(wait: impl FnOnce() -> Result<Bank, ModelError> + Send + 'static) -> Self {
+    pub fn new(wait: impl FnOnce() -> Result<Bank, BankError> + Send + 'static) -> Self {
         Self(Box::new(wait))
     }
 
     /// The built bank, or why it could not be built.
-    pub fn wait(self) -> Result<Bank, ModelError> {
+    pub fn wait(self) -> Result<Bank, BankError> {
         (self.0)()
     }
 }
@@ -113,7 +218,7 @@ impl Recentring {
         &mut self,
         bank: &mut Bank,
         estimate: &BankEstimate,
-    ) -> Result<bool, ModelError> {
+    ) -> Result<bool, BankError> {
         match self.in_flight.take() {
             Some(InFlight { due_in, build }) if due_in > 1 => {
                 self.in_flight = Some(InFlight {
@@ -144,7 +249,7 @@ impl Recentring {
 mod tests {
     use super::*;
     use crate::estimate::bank::Selection;
-    use crate::estimate::bank::tests::{
+    use crate::estimate::fixtures::{
         plant_at_rest, robot_with_three_accelerometers, round_trips, table11_bank,
     };
 
@@ -259,5 +364,42 @@ mod tests {
             Recentring::new(1.0, Box::new(BuildWhenDue)).delay_samples(5),
             1
         );
+    }
+
+    #[test]
+    fn recentring_shifts_an_edge_axis_and_keeps_values_positive() {
+        let model = robot_with_three_accelerometers(0.25);
+        let mut spec = table11_bank(Selection::Switching { hysteresis: 0.05 });
+        spec.moving_dwell_s = Some(0.3);
+        let mut bank = Bank::new(&model, spec.clone(), 1000.0, 0.0).unwrap();
+        let est = bank.new_estimate();
+        // Selected: the last candidate (0.300 kg) → grid 0.250–0.350 kg, same spacing.
+        bank.selected = 4;
+        let next = bank.recentred(&est).unwrap();
+        let values = &next.axes()[0].values;
+        let want = [0.25, 0.275, 0.3, 0.325, 0.35];
+        assert!(
+            values.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12),
+            "{values:?}"
+        );
+        assert_eq!(next.candidate(next.selected), &[0.3]);
+        // Selected the first (0.200 kg) on a grid that would cross zero: starts at one step.
+        spec.axes[0].values = vec![0.02, 0.04, 0.06, 0.08, 0.1];
+        let mut bank = Bank::new(&model, spec.clone(), 1000.0, 0.0).unwrap();
+        bank.selected = 0;
+        let next = bank.recentred(&est).unwrap();
+        assert!(
+            next.axes()[0].values.iter().all(|v| *v > 0.0),
+            "{:?}",
+            next.axes()[0].values
+        );
+        // An interior selection leaves the grid alone.
+        bank.selected = 2;
+        assert_eq!(
+            bank.recentred(&est).unwrap().axes()[0].values,
+            spec.axes[0].values
+        );
+        spec.moving_dwell_s = Some(0.0);
+        assert!(Bank::new(&model, spec, 1000.0, 0.0).is_err());
     }
 }

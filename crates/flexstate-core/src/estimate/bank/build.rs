@@ -1,0 +1,177 @@
+//! Building a bank: every candidate of the grid ([`super::candidate`]), in chunks (in
+//! parallel on a caller's pool, stored in candidate order so the bank is the same bit for
+//! bit), packed into one engine, with the fault monitor over the candidates and the
+//! scheduled loop's slow-variation bound δ between neighbouring candidates (Appendix A,
+//! eq. 307).
+//!
+//! Not here: any design of one candidate, or stepping.
+
+use std::sync::Arc;
+
+use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
+
+use super::candidate::{Built, Recipe};
+use super::engines::Observers;
+use super::spec::BankSpec;
+use super::{Bank, BankError, Candidate};
+use crate::estimate::fault::FaultMonitor;
+use crate::model::Robot;
+
+/// Candidates built per chunk (bounds the memory held between building and packing).
+const BUILD_CHUNK: usize = 1024;
+
+/// The candidates as packed, with what the bank keeps beside the observers.
+struct Packed {
+    observers: Observers,
+    candidates: Vec<Candidate>,
+    grid: Vec<Vec<f64>>,
+    grid_index: Vec<Vec<usize>>,
+    /// Each candidate's closed loop A − BK (scheduling only).
+    closed_loops: Vec<DMatrix<f64>>,
+    worst_radius: f64,
+    monitor_candidates: Vec<crate::estimate::fault::SubsetObservers>,
+}
+
+impl Packed {
+    /// Adds the next candidate in order.
+    fn push(&mut self, b: Built, spec: &BankSpec, u0: f64) -> Result<(), BankError> {
+        let flat = self.candidates.len();
+        self.observers.push(flat, &b, &spec.scoring, u0)?;
+        let lqr = b.lqr.map(|l| {
+            self.closed_loops.push(l.closed);
+            self.worst_radius = self.worst_radius.max(l.radius);
+            (l.gain, l.z_unit)
+        });
+        let without_sensor = match b.fault {
+            Some((subsets, without)) => {
+                self.monitor_candidates.push(subsets);
+                without
+            }
+            None => Vec::new(),
+        };
+        self.candidates.push(Candidate {
+            tip_row: b.tip_row,
+            tip_velocity_row: b.tip_velocity_row,
+            lqr,
+            without_sensor,
+        });
+        self.grid.push(b.values);
+        self.grid_index.push(b.index);
+        Ok(())
+    }
+}
+
+impl Bank {
+    pub(super) fn build(
+        robot: &Robot,
+        spec: BankSpec,
+        sample_rate_hz: f64,
+        u0: f64,
+        pool: Option<Arc<rayon::ThreadPool>>,
+    ) -> Result<Self, BankError> {
+        spec.check(robot.sensors().len())?;
+        if robot.sensors().is_empty() {
+            return Err(BankError::Unsupported {
+                key: "sensors",
+                reason: "a bank needs at least one sensor",
+            });
+        }
+        let axis_len: Vec<usize> = spec.axes.iter().map(|a| a.values.len()).collect();
+        let total: usize = axis_len.iter().product();
+        let recipe = Recipe {
+            robot,
+            spec: &spec,
+            sample_rate_hz,
+            u0,
+        };
+        // The first candidate fixes the dimensions, checked against the caps before the
+        // rest is built.
+        let first = recipe.build(0)?;
+        let mut packed = Packed {
+            observers: Observers::allocate(spec.engine, &spec.scoring, total, &first.dm)?,
+            candidates: Vec::with_capacity(total),
+            grid: Vec::with_capacity(total),
+            grid_index: Vec::with_capacity(total),
+            closed_loops: Vec::new(),
+            worst_radius: 0.0,
+            monitor_candidates: Vec::new(),
+        };
+        packed.push(first, &spec, u0)?;
+        let mut next = 1;
+        while next < total {
+            let range = next..(next + BUILD_CHUNK).min(total);
+            next = range.end;
+            let chunk: Vec<Result<Built, BankError>> = match pool.as_deref() {
+                Some(p) => p.install(|| range.into_par_iter().map(|i| recipe.build(i)).collect()),
+                None => range.map(|i| recipe.build(i)).collect(),
+            };
+            for built in chunk {
+                packed.push(built?, &spec, u0)?;
+            }
+        }
+        let inv_noise_var = robot
+            .sensors()
+            .iter()
+            .map(|s| 2.0 / (s.noise_density * s.noise_density * sample_rate_hz))
+            .collect();
+        let alpha = 1.0 - (-1.0 / (spec.weight_time_constant_s * sample_rate_hz)).exp();
+        let held_parameters = (0..spec.axes.len()).map(|a| packed.grid[0][a]).collect();
+        let closed_loop_variation = (!packed.closed_loops.is_empty())
+            .then(|| neighbour_variation(&packed.closed_loops, &axis_len));
+        let n_states = packed.candidates[0].tip_row.len();
+        let monitor = match spec.fault_detection {
+            Some(fd) => Some(FaultMonitor::new(
+                packed.monitor_candidates,
+                robot.sensors(),
+                fd,
+                sample_rate_hz,
+            )?),
+            None => None,
+        };
+        Ok(Self {
+            monitor,
+            candidates: packed.candidates,
+            observers: packed.observers,
+            scores: vec![0.0; total],
+            n_states,
+            last_u: u0,
+            pool,
+            arch: pulp::Arch::new(),
+            zbuf: DVector::zeros(n_states),
+            grid: packed.grid,
+            grid_index: packed.grid_index,
+            axis_len,
+            inv_noise_var,
+            alpha,
+            spec,
+            selected: 0,
+            held_parameters,
+            samples: 0,
+            closed_loop_radius: closed_loop_variation.map(|_| packed.worst_radius),
+            closed_loop_variation,
+            pred: DVector::zeros(n_states),
+            robot: robot.clone(),
+            sample_rate_hz,
+            edge_samples: 0,
+        })
+    }
+}
+
+/// Appendix A: the scheduled loop is exponentially stable if the closed-loop matrices vary
+/// slowly; the largest ‖Ã_i − Ã_j‖ between neighbouring candidates (flat index neighbours
+/// along the first axis, and across axes).
+fn neighbour_variation(closed_loops: &[DMatrix<f64>], axis_len: &[usize]) -> f64 {
+    let mut worst: f64 = 0.0;
+    for i in 0..closed_loops.len() {
+        let mut stride = 1;
+        for &len in axis_len {
+            let k = (i / stride) % len;
+            if k + 1 < len {
+                worst = worst.max((&closed_loops[i] - &closed_loops[i + stride]).norm());
+            }
+            stride *= len;
+        }
+    }
+    worst
+}

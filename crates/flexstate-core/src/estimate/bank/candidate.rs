@@ -1,0 +1,437 @@
+//! Building one candidate of the bank, independently of the others (so a pool can build
+//! them in parallel): its robot and modal model at a grid point, the high/low-gain Kalman
+//! pair (§6.5.2.1), the innovation statistics of the Bayesian score, the scheduled LQR with
+//! its stability check (§6.7–6.8, eq. 306), the gains without each sensor (§6.9) and the
+//! state-difference design (§6.2, eq. 286–291).
+//!
+//! Not here: packing the built candidate into an engine ([`super::engines`]) or anything
+//! that compares candidates.
+
+use nalgebra::{DMatrix, DVector};
+
+use super::BankError;
+use super::spec::{BankSpec, Scheduling, Scoring, StateDifference};
+use crate::control::{Lqr, OutputPenalty};
+use crate::estimate::design::{KalmanDesign, KalmanGains, NoiseModel};
+use crate::estimate::fault::{FaultDetection, SubsetObservers, widen_gain};
+use crate::model::{DiscreteModel, Measurement, ModalModel, Robot, SensorSpec};
+
+/// A high- and a low-gain observer gain.
+pub(super) type GainPair = (DMatrix<f64>, DMatrix<f64>);
+
+/// What every candidate is built from.
+pub(super) struct Recipe<'a> {
+    pub robot: &'a Robot,
+    pub spec: &'a BankSpec,
+    pub sample_rate_hz: f64,
+    /// The input the observers start at rest at.
+    pub u0: f64,
+}
+
+/// One candidate as built, before it is packed.
+pub(super) struct Built {
+    pub values: Vec<f64>,
+    pub index: Vec<usize>,
+    pub z0: DVector<f64>,
+    pub tip_row: DVector<f64>,
+    pub tip_velocity_row: DVector<f64>,
+    pub dm: DiscreteModel,
+    pub l_high: DMatrix<f64>,
+    pub l_low: DMatrix<f64>,
+    pub s_inv: DMatrix<f64>,
+    pub log_det_s: f64,
+    pub lqr: Option<BuiltLqr>,
+    /// Single-sensor models and gains, and (ΛᵀΛ)⁻¹Λᵀ (state-difference scoring).
+    pub diff: Option<BuiltDiff>,
+    /// Fault detection: the monitor's subset observers and the gains without each sensor.
+    pub fault: Option<(SubsetObservers, Vec<GainPair>)>,
+}
+
+pub(super) struct BuiltDiff {
+    pub models: [DiscreteModel; 2],
+    pub gains: [DMatrix<f64>; 2],
+    pub lambda_pinv: DMatrix<f64>,
+}
+
+pub(super) struct BuiltLqr {
+    pub closed: DMatrix<f64>,
+    pub radius: f64,
+    pub gain: DVector<f64>,
+    pub z_unit: DVector<f64>,
+}
+
+impl Recipe<'_> {
+    /// Builds candidate `flat` (the flat grid index, first axis fastest).
+    pub fn build(&self, flat: usize) -> Result<Built, BankError> {
+        let spec = self.spec;
+        let (values, index, robot) = self.grid_point(flat)?;
+        let model = |source| BankError::Candidate {
+            values: values.clone(),
+            source,
+        };
+        let modal = ModalModel::new(&robot).map_err(model)?;
+        let dm = DiscreteModel::new(&modal, self.sample_rate_hz, modal.outputs(robot.sensors()))
+            .map_err(model)?;
+        let (high, low) = kalman_pair(spec, &dm, &values)?;
+        let (s_inv, log_det_s) = innovation_statistics(&high, &dm, &values)?;
+        if ![&high.current, &low.current, &s_inv]
+            .iter()
+            .all(|m| m.iter().all(|x| x.is_finite()))
+        {
+            return Err(BankError::Degenerate {
+                values,
+                what: "non-finite observer gains",
+            });
+        }
+        let lqr = match spec.scheduling {
+            Some(sch) => Some(scheduled_lqr(&sch, &modal, &dm, &values)?),
+            None => None,
+        };
+        let diff = match &spec.scoring {
+            Scoring::StateDifference(sd) => Some(state_difference_design(
+                &modal,
+                &dm,
+                robot.sensors(),
+                sd,
+                &spec.high_gain,
+                &values,
+            )?),
+            _ => None,
+        };
+        let fault = match spec.fault_detection {
+            Some(fd) => {
+                Some(self.fault_subset_gains(&fd, &modal, &dm, robot.sensors(), &values)?)
+            }
+            None => None,
+        };
+        Ok(Built {
+            fault,
+            diff,
+            z0: modal.equilibrium(self.u0),
+            tip_row: modal.tip_position().c.transpose(),
+            tip_velocity_row: modal.tip_velocity().c.transpose(),
+            dm,
+            l_high: high.current,
+            l_low: low.current,
+            s_inv,
+            log_det_s,
+            lqr,
+            values,
+            index,
+        })
+    }
+
+    /// Candidate `flat`'s parameter values, its index along each axis, and the robot
+    /// carrying those values.
+    fn grid_point(&self, flat: usize) -> Result<(Vec<f64>, Vec<usize>, Robot), BankError> {
+        let axes = &self.spec.axes;
+        let mut rem = flat;
+        let mut values = Vec::with_capacity(axes.len());
+        let mut index = Vec::with_capacity(axes.len());
+        let mut robot = self.robot.clone();
+        for a in axes {
+            let k = rem % a.values.len();
+            rem /= a.values.len();
+            robot = a.parameter.apply(&robot, a.values[k])?;
+            values.push(a.values[k]);
+            index.push(k);
+        }
+        Ok((values, index, robot))
+    }
+
+    /// The fault monitor's subset observers for this candidate and, per sensor k, the high-
+    /// and low-gain L designed without it, widened with a zero column k (§6.9).
+    fn fault_subset_gains(
+        &self,
+        fd: &FaultDetection,
+        modal: &ModalModel,
+        dm: &DiscreteModel,
+        sensors: &[SensorSpec],
+        values: &[f64],
+    ) -> Result<(SubsetObservers, Vec<GainPair>), BankError> {
+        let spec = self.spec;
+        let monitor_noise = NoiseModel {
+            input_std: spec.high_gain.input_std,
+            state_variance: fd.state_variance,
+        };
+        let subsets = SubsetObservers::new(modal, dm, sensors, &monitor_noise, self.u0).map_err(
+            |source| BankError::Candidate {
+                values: values.to_vec(),
+                source,
+            },
+        )?;
+        let p = sensors.len();
+        let mut without = Vec::with_capacity(p);
+        for k in 0..p {
+            let used: Vec<usize> = (0..p).filter(|s| *s != k).collect();
+            let specs: Vec<_> = used.iter().map(|&s| sensors[s].clone()).collect();
+            let reduced = dm.with_outputs(modal.outputs(&specs));
+            let inflated = reduced.with_noise_scaled(spec.low_gain_noise_factor.sqrt());
+            let design = |m: &DiscreteModel| {
+                KalmanDesign {
+                    noise: spec.high_gain.clone(),
+                }
+                .gains(m)
+                .map(|g| widen_gain(&g.current, &used, p))
+                .map_err(|source| BankError::Riccati {
+                    key: "bank.fault_detection",
+                    values: values.to_vec(),
+                    source,
+                })
+            };
+            without.push((design(&reduced)?, design(&inflated)?));
+        }
+        Ok((subsets, without))
+    }
+}
+
+/// The high-gain (state) Kalman design and the low-gain (scoring) one: the same design
+/// with the measurement noise inflated by `low_gain_noise_factor` (§6.5.2.1).
+fn kalman_pair(
+    spec: &BankSpec,
+    dm: &DiscreteModel,
+    values: &[f64],
+) -> Result<(KalmanGains, KalmanGains), BankError> {
+    let design = KalmanDesign {
+        noise: spec.high_gain.clone(),
+    };
+    let riccati = |source| BankError::Riccati {
+        key: "bank.high_gain",
+        values: values.to_vec(),
+        source,
+    };
+    let high = design.gains(dm).map_err(riccati)?;
+    let low = design
+        .gains(&dm.with_noise_scaled(spec.low_gain_noise_factor.sqrt()))
+        .map_err(riccati)?;
+    Ok((high, low))
+}
+
+/// S⁻¹ and ln det S of the high-gain filter's innovations, S = C·P·Cᵀ + R (the Bayesian
+/// likelihood's covariance).
+fn innovation_statistics(
+    high: &KalmanGains,
+    dm: &DiscreteModel,
+    values: &[f64],
+) -> Result<(DMatrix<f64>, f64), BankError> {
+    let c = &dm.outputs.c;
+    let s = c * &high.riccati.x * c.transpose() + &high.r;
+    let chol = s.cholesky().ok_or_else(|| BankError::Degenerate {
+        values: values.to_vec(),
+        what: "the innovation covariance is not positive definite",
+    })?;
+    let log_det_s = 2.0 * chol.l().diagonal().iter().map(|d| d.ln()).sum::<f64>();
+    Ok((chol.inverse(), log_det_s))
+}
+
+/// The candidate's output-weighted LQR (tip acceleration and drive position penalised,
+/// §6.7) and its closed loop A − BK, refused unless |λ| ≤ 1 − 2ε (eq. 306).
+fn scheduled_lqr(
+    sch: &Scheduling,
+    modal: &ModalModel,
+    dm: &DiscreteModel,
+    values: &[f64],
+) -> Result<BuiltLqr, BankError> {
+    let l = modal.link_length_m();
+    let design = Lqr::output_weighted(
+        dm,
+        &[
+            OutputPenalty {
+                row: modal.output_row(Measurement::Acceleration, l),
+                weight: sch.tip_acceleration_weight,
+            },
+            OutputPenalty {
+                row: modal.output_row(Measurement::Position, 0.0),
+                weight: sch.drive_position_weight,
+            },
+        ],
+        sch.input_weight,
+    )
+    .map_err(|source| BankError::Lqr {
+        values: values.to_vec(),
+        source,
+    })?;
+    let radius = design.closed_loop_radius();
+    let bound = 1.0 - 2.0 * sch.margin;
+    if radius > bound {
+        return Err(BankError::Unstable {
+            values: values.to_vec(),
+            radius,
+            bound,
+        });
+    }
+    Ok(BuiltLqr {
+        closed: &dm.ad - &dm.bd * &design.gain,
+        radius,
+        gain: design.gain.row(0).transpose(),
+        z_unit: modal.equilibrium(1.0),
+    })
+}
+
+/// The single-sensor observers of the state-difference sub-estimator and Λ's least-squares
+/// inverse (eq. 286–291), for one candidate model.
+///
+/// Math note: the thesis derives Λ in continuous time from the observers' quasi-static
+/// errors (eq. 277–286). Redone for an observer of this model's accelerometers: with model
+/// error the plant's modal acceleration is off by g = [−Δω², −ΔĈ]z + ΔQ̂u (eq. 284) and
+/// an accelerometer at x sees Δy = βΦ(x)·g (eq. 285). The error e = [Ω⁻²g; 0] then gives
+/// the residual C·e + Δy = −βΦΩ²Ω⁻²g + βΦg = 0, so it is the equilibrium of every such
+/// observer, whatever its sensor or gain: e* = Λg with Λ = [Ω⁻²; 0], in discrete time as
+/// well. The two single-sensor estimates therefore differ only in transients, and the
+/// least squares of eq. 291 with this common Λ is γ = (ΛᵀΛ)⁻¹Λᵀδ_z = Ω²·δ_η: the modal
+/// acceleration by which the estimates disagree. (The difference M_b − M_a of the two
+/// observers' maps, eq. 280, vanishes identically here, so it cannot be inverted.)
+fn state_difference_design(
+    modal: &ModalModel,
+    dm: &DiscreteModel,
+    sensors: &[SensorSpec],
+    sd: &StateDifference,
+    noise: &NoiseModel,
+    values: &[f64],
+) -> Result<BuiltDiff, BankError> {
+    let modes = modal.modes();
+    if !(sd.mode_weights.is_empty() || sd.mode_weights.len() == modes) {
+        return Err(BankError::ModeWeights {
+            given: sd.mode_weights.len(),
+            modes,
+        });
+    }
+    if modal.omega_sq().iter().any(|w2| *w2 <= 0.0) {
+        return Err(BankError::Unsupported {
+            key: "bank.scoring",
+            reason: "the state-difference sub-estimator needs a model without rigid-body modes (Ω² > 0)",
+        });
+    }
+    let single = |k: usize| -> Result<(DiscreteModel, DMatrix<f64>), BankError> {
+        let model = dm.with_outputs(modal.outputs(std::slice::from_ref(&sensors[k])));
+        let gain = KalmanDesign {
+            noise: noise.clone(),
+        }
+        .gains(&model)
+        .map_err(|source| BankError::Riccati {
+            key: "bank.high_gain",
+            values: values.to_vec(),
+            source,
+        })?
+        .current;
+        Ok((model, gain))
+    };
+    let [a, b] = sd.sensors;
+    let (model_a, gain_a) = single(a)?;
+    let (model_b, gain_b) = single(b)?;
+    // Λ = [Ω⁻²; 0] (2n × n); (ΛᵀΛ)⁻¹Λᵀ = [Ω², 0] (eq. 291).
+    let mut lambda_pinv = DMatrix::zeros(modes, 2 * modes);
+    for (i, w2) in modal.omega_sq().iter().enumerate() {
+        lambda_pinv[(i, i)] = *w2;
+    }
+    Ok(BuiltDiff {
+        models: [model_a, model_b],
+        gains: [gain_a, gain_b],
+        lambda_pinv,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::estimate::bank::{Bank, Selection};
+    use crate::estimate::fixtures::{
+        robot_with_three_accelerometers, run_641_with, state_difference, table11_bank,
+    };
+
+    #[test]
+    fn accelerometer_observers_share_the_quasi_static_error_of_the_math_note() {
+        // The claim behind Λ = [Ω⁻²; 0]: for a constant modal acceleration error g, the
+        // equilibrium error of a current-form observer on any accelerometer is [Ω⁻²g; 0]:
+        // e* = (I − (I − LC)A_d)⁻¹[(I − LC)Γ − L·βΦ]g with Γ the hold of [0; I].
+        let robot = robot_with_three_accelerometers(0.25);
+        let modal = ModalModel::new(&robot).unwrap();
+        let dm = DiscreteModel::new(&modal, 1000.0, modal.outputs(robot.sensors())).unwrap();
+        let (n, m) = (modal.state_dim(), modal.modes());
+        let mut lift = DMatrix::zeros(n, m);
+        lift.view_mut((m, 0), (m, m)).fill_with_identity();
+        let (_, hold) = crate::linalg::zoh(modal.a(), &lift, 1e-3);
+        let mut expected = DMatrix::zeros(n, m);
+        for i in 0..m {
+            expected[(i, i)] = 1.0 / modal.omega_sq()[i];
+        }
+        let id = DMatrix::<f64>::identity(n, n);
+        for sensor in robot.sensors() {
+            let single = dm.with_outputs(modal.outputs(std::slice::from_ref(sensor)));
+            let l = KalmanDesign {
+                noise: NoiseModel {
+                    input_std: 1e-4,
+                    state_variance: 1e-12,
+                },
+            }
+            .gains(&single)
+            .unwrap()
+            .current;
+            let i_lc = &id - &l * &single.outputs.c;
+            let rhs = &i_lc * &hold - &l * modal.displacement_row(sensor.location_m);
+            let e = (&id - &i_lc * &dm.ad).lu().solve(&rhs).unwrap();
+            let gap = (&e - &expected).norm() / expected.norm();
+            assert!(gap < 1e-8, "sensor {}: relative gap {gap:e}", sensor.id);
+        }
+    }
+
+    #[test]
+    fn state_difference_bank_selects_0_275_kg_for_a_true_0_281_kg() {
+        // Single-sensor observers on the cart and tip accelerometers (§6.2–6.4).
+        for noise in [false, true] {
+            let est = run_641_with(
+                state_difference(Selection::Switching { hysteresis: 0.05 }, 1e-4),
+                noise,
+            );
+            assert!(
+                (est.parameters[0] - 0.275).abs() < 1e-12,
+                "noise {noise}: {:?}",
+                est.parameters
+            );
+        }
+    }
+
+    #[test]
+    fn state_difference_weighted_average_lands_between_the_two_best_candidates() {
+        // MMWAAE (§6.5) on eq. 292's weights, ρ = 1e-4 (m/s²)⁻² so the runner-up keeps a
+        // weight of order 0.1–0.5 while the plant moves: the estimate lies between 0.275 and
+        // 0.300 kg and nearer the true 0.281 kg than either.
+        for noise in [false, true] {
+            let est = run_641_with(state_difference(Selection::WeightedAverage, 1e-4), noise);
+            let m = est.parameters[0];
+            assert!(m > 0.275 && m < 0.300, "noise {noise}: {m}");
+            assert!((m - 0.281).abs() < 0.006, "noise {noise}: {m}");
+            assert!(
+                est.spread[0] > 0.0 && est.spread[0] < 0.025,
+                "{:?}",
+                est.spread
+            );
+        }
+    }
+
+    #[test]
+    fn state_difference_settings_are_validated() {
+        let model = robot_with_three_accelerometers(0.25);
+        for (sensors, weights, exponent) in [
+            ([0, 0], vec![], 1.0),
+            ([0, 3], vec![], 1.0),
+            ([0, 2], vec![1.0, 1.0], 1.0),
+            ([0, 2], vec![1.0, f64::NAN, 1.0], 1.0),
+            ([0, 2], vec![], 0.0),
+        ] {
+            let mut spec = table11_bank(Selection::WeightedAverage);
+            spec.scoring = Scoring::StateDifference(StateDifference {
+                sensors,
+                mode_weights: weights.clone(),
+                exponent,
+            });
+            let err = Bank::new(&model, spec, 1000.0, 0.0)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains("state_difference"),
+                "{sensors:?} {weights:?}: {err}"
+            );
+        }
+    }
+}
