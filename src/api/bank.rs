@@ -9,7 +9,8 @@ use utoipa::ToSchema;
 use flexstate_core::analysis::placement::{PayloadSet, evenly_spaced};
 use flexstate_core::estimate::NoiseModel;
 use flexstate_core::estimate::bank::{
-    Axis, BankSpec, Engine, MAX_MODELS, Parameter, Scheduling, Scoring, Selection, StateDifference,
+    Axis, BankSpec, Engine, INTERPOLATING_SHARPNESS, MAX_MODELS, Parameter, Scheduling, Scoring,
+    Selection, StateDifference,
 };
 use flexstate_core::estimate::fault::FaultDetection;
 
@@ -37,7 +38,10 @@ pub struct BankConfig {
     /// Score low-pass time constant, s (default 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub weight_time_constant_s: Option<f64>,
-    /// ρ of the weights (default 10; with `state_difference` near 1e-4 suits FLASHMan).
+    /// ρ of the weights: with `output_residual` the posterior's standard deviation is 1/√ρ
+    /// grid steps (default 2.78: 0.6 steps, which interpolates between candidates; larger
+    /// tends to switching); with `state_difference` eq. 292's (default 10; near 1e-4 suits
+    /// FLASHMan).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub weight_sharpness: Option<f64>,
     /// Low-gain filter's noise inflation (default 1e4).
@@ -272,7 +276,14 @@ impl BankConfig {
                 self.weight_time_constant_s,
                 1.0,
             )?,
-            weight_sharpness: positive("weight_sharpness", self.weight_sharpness, 10.0)?,
+            weight_sharpness: positive(
+                "weight_sharpness",
+                self.weight_sharpness,
+                match scoring {
+                    Scoring::OutputResidual => INTERPOLATING_SHARPNESS,
+                    _ => 10.0,
+                },
+            )?,
             selection,
             excitation_threshold: positive(
                 "excitation_threshold",

@@ -7,7 +7,8 @@
 //!   the state, a low-gain one (the same design with the measurement noise inflated, so it
 //!   follows the measurements only loosely and its residual reflects the model) scores the
 //!   model by the low-passed, noise-normalised residual energy J_i = LPF_τ(Σ_s r_s²/σ_s²);
-//!   weights w_i ∝ exp(−ρ·(J_i/J_min − 1));
+//!   weights: a local posterior over the best candidate and its grid neighbours, its
+//!   temperature from the scores' curvature (`select::output_residual_posterior`);
 //! - Bayesian residual likelihood (the classic MMAE), floored so a model can recover;
 //! - state-estimate difference (§6.2, eq. 286–292): two single-sensor observers per model,
 //!   γ = (ΛᵀΛ)⁻¹Λᵀδ_z, w = exp(−ρ·γᵀWγ)^p (see `state_difference_design` for Λ).
@@ -61,6 +62,7 @@ use candidate::GainPair;
 use engines::Observers;
 pub use error::BankError;
 pub use recentre::{BankBuilder, BuildWhenDue, PendingBank, RecentrePlan, Recentring};
+pub use select::INTERPOLATING_SHARPNESS;
 pub use spec::{
     Axis, BankSpec, Engine, MAX_BANK_BYTES, MAX_MODELS, Parameter, Scheduling, Scoring, Selection,
     StateDifference,

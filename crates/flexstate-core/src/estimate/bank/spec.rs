@@ -166,7 +166,9 @@ pub struct BankSpec {
     pub low_gain_noise_factor: f64,
     /// Low-pass time constant of the scores, s (thesis: 1 s).
     pub weight_time_constant_s: f64,
-    /// ρ of the weights w ∝ exp(−ρ(J/J_min − 1)).
+    /// ρ of the weights: for output residuals the local posterior's (its standard deviation
+    /// is 1/√ρ grid steps; [`INTERPOLATING_SHARPNESS`](super::INTERPOLATING_SHARPNESS)
+    /// interpolates between candidates), for state differences eq. 292's.
     pub weight_sharpness: f64,
     /// Selection rule.
     pub selection: Selection,

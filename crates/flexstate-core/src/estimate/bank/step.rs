@@ -57,10 +57,13 @@ impl Bank {
         );
         select::weights(
             self.arch,
-            scoring,
-            self.spec.weight_sharpness,
+            &self.spec,
             &scores,
-            extremes.j_min,
+            extremes,
+            &select::Grid {
+                index: &self.grid_index,
+                axis_len: &self.axis_len,
+            },
             out.weights.as_mut_slice(),
         );
         out.low_excitation =
