@@ -501,7 +501,10 @@ mod simulate {
             .iter()
             .map(|x| x.as_f64().unwrap())
             .collect();
-        assert_eq!(sel, [0.2, 0.2, 0.2, 0.5, 0.5, 0.5, 0.2, 0.2, 0.2]);
+        // The part is on from the dwell of move 2 (truth 0.5 kg): the bank reads 0.25 kg at
+        // its end and 0.5 from move 3 on (with the low-gain inflation of 1e4 it read 0.2 kg
+        // until move 4).
+        assert_eq!(sel, [0.2, 0.25, 0.5, 0.5, 0.5, 0.5, 0.2, 0.2, 0.2]);
         let loaded = |v: &Value| -> f64 {
             (3..6)
                 .map(|m| v["residual_vibration_rms_m_s2"][m].as_f64().unwrap())
@@ -625,8 +628,20 @@ mod simulate {
         // The state-difference bank (first, so in the timeline): the gripper mass, 0.50 kg
         // from the pick at station 2 to the drop at station 6, the gripper mass again.
         assert_eq!(at_end, [0.35, 0.5, 0.5, 0.5, 0.5, 0.5, 0.35, 0.35, 0.35]);
-        // The output-residual bank reads 0.40 kg at the end of the last move.
-        assert_eq!(pp["estimators"][1]["final_payload_kg"].as_f64(), Some(0.4));
+        // The output-residual bank agrees at the end (it read 0.40 kg with the low-gain
+        // filter's old noise inflation of 1e4).
+        assert_eq!(pp["estimators"][1]["final_payload_kg"].as_f64(), Some(0.35));
+        // With the 0.059 kg part (truth 0.419 kg) the output-residual bank (first there)
+        // reads the nearest candidate, 0.40 kg, at the end of every move with the part
+        // held (it read 0.45 at moves 2 and 4 with the old inflation).
+        let light = run("examples/scenarios/pick-and-place-light-part.toml");
+        let at_end: Vec<f64> = light["selected_at_end_of_moves_kg"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert_eq!(at_end, [0.35, 0.4, 0.4, 0.4, 0.4, 0.4, 0.35, 0.35, 0.35]);
     }
 
     #[test]

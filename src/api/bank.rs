@@ -44,7 +44,9 @@ pub struct BankConfig {
     /// FLASHMan).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub weight_sharpness: Option<f64>,
-    /// Low-gain filter's noise inflation (default 1e4).
+    /// Low-gain filter's noise inflation (default 100: its slowest pole then converges in
+    /// about 0.8 s on FLASHMan; at 1e4 it takes 3.5 s, longer than a dwell, and the scores
+    /// follow each filter's unsynchronised first mode instead of the model error, §6.5.2.1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub low_gain_noise_factor: Option<f64>,
     /// Excitation threshold on J_max/J_min − 1 (default 0.05).
@@ -148,6 +150,15 @@ pub fn parse_candidates(text: &str, field: &str, max: usize) -> Result<Vec<f64>,
     }
     Ok(values)
 }
+
+/// The default measurement-noise inflation of the low-gain (scoring) filter. Thesis
+/// §6.5.2.1: a gain too low "prevents phase synchronization of the oscillatory estimates
+/// and true system", so the weights follow the estimator's state and not the parametric
+/// error. On the Table 10 gantry with 0.36 kg the low-gain observer's slowest pole (the
+/// 4.3 Hz mode) decays at 0.29 s⁻¹ with 1e4, 1.24 s⁻¹ with 100 (the plant's own: 0.18 s⁻¹);
+/// with 1e4 the Table 13 cycle under PID read 0.40 kg for 0.36 and 0.45 for 0.419, with
+/// 100 the nearest candidate at the end of every move.
+pub const LOW_GAIN_NOISE_FACTOR: f64 = 100.0;
 
 impl BankConfig {
     /// Builds the spec ([`BankConfig::to_spec`]) and checks it the way `Bank::new` does in
@@ -269,7 +280,7 @@ impl BankConfig {
             low_gain_noise_factor: positive(
                 "low_gain_noise_factor",
                 self.low_gain_noise_factor,
-                1e4,
+                LOW_GAIN_NOISE_FACTOR,
             )?,
             weight_time_constant_s: positive(
                 "weight_time_constant_s",

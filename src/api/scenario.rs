@@ -244,7 +244,7 @@ pub struct EstimatorConfig {
     pub hysteresis: Option<f64>,
     /// Bank: score low-pass time constant, s (default 1).
     pub weight_time_constant_s: Option<f64>,
-    /// Bank: low-gain filter's noise inflation (default 1e4).
+    /// Bank: low-gain filter's noise inflation (default 100, `bank::LOW_GAIN_NOISE_FACTOR`).
     pub low_gain_noise_factor: Option<f64>,
     /// Bank: ρ of the weights (default 10; with `state_difference` it multiplies γᵀWγ in
     /// (m/s²)², eq. 292, and a value near 1e-4 suits FLASHMan).
