@@ -7,7 +7,7 @@
 //!   runtime; see `app` and `demo`).
 //!
 //! Parses arguments (clap), reads the file, calls the core and prints either readable text
-//! or the JSON reports of `api`.
+//! or the JSON reports of `config`.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -19,7 +19,9 @@ use flexstate_core::analysis::AnalysisError;
 use flexstate_core::analysis::placement::place;
 use flexstate_core::model::{ModalModel, Robot};
 
-use crate::api::{self, ConfigError, Format, ModelReport, PlacementOutput, PlacementRequest};
+use crate::config::{
+    self as files, ConfigError, Format, ModelReport, PlacementOutput, PlacementRequest,
+};
 use crate::report::plot::{PlotError, placement_svg};
 
 /// `serve` settings: flags, then `FLEXSTATE_*` environment variables, then the TOML file,
@@ -41,7 +43,7 @@ pub struct ServeArgs {
     pub http_addr: Option<std::net::SocketAddr>,
     /// What an Ack survives: full (crash and power loss; the default) or normal (process
     /// crash).
-    #[arg(long, env = "FLEXSTATE_DURABILITY", value_enum)]
+    #[arg(long, env = "FLEXSTATE_DURABILITY")]
     pub durability: Option<crate::store::Durability>,
     /// Open runs at once (default 256).
     #[arg(long, env = "FLEXSTATE_MAX_RUNS")]
@@ -366,12 +368,12 @@ pub fn load_robot(path: &PathBuf) -> Result<Robot, CliError> {
         path: path.clone(),
         cause,
     })?;
-    if meta.len() > api::MAX_CONFIG_BYTES as u64 {
+    if meta.len() > files::MAX_CONFIG_BYTES as u64 {
         return Err(CliError::Config {
             path: path.clone(),
             cause: ConfigError::TooLarge {
                 size: usize::try_from(meta.len()).unwrap_or(usize::MAX),
-                max: api::MAX_CONFIG_BYTES,
+                max: files::MAX_CONFIG_BYTES,
             },
         });
     }
@@ -379,7 +381,7 @@ pub fn load_robot(path: &PathBuf) -> Result<Robot, CliError> {
         path: path.clone(),
         cause,
     })?;
-    api::parse_robot(&text, Format::from_path(path)).map_err(|cause| CliError::Config {
+    files::parse_robot(&text, Format::from_path(path)).map_err(|cause| CliError::Config {
         path: path.clone(),
         cause,
     })
@@ -440,7 +442,7 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
                 }));
             }
             let stability_payloads_kg = match stability_map {
-                Some(text) => match api::placement::parse_payloads(&text, 0).map_err(config)? {
+                Some(text) => match files::placement::parse_payloads(&text, 0).map_err(config)? {
                     flexstate_core::analysis::placement::PayloadSet::Range {
                         lo_kg,
                         hi_kg,
@@ -457,7 +459,7 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
                 },
                 None => None,
             };
-            let req = api::design::DesignRequest {
+            let req = files::design::DesignRequest {
                 sample_rate_hz,
                 observer,
                 poles,
@@ -467,7 +469,7 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
                 lqr: (lqr[0], lqr[1], lqr[2]),
                 stability_payloads_kg,
             };
-            let report = api::design::DesignReport::build(&r, &req).map_err(config)?;
+            let report = files::design::DesignReport::build(&r, &req).map_err(config)?;
             if json {
                 Ok(serde_json::to_string_pretty(&report)? + "\n")
             } else {
@@ -477,7 +479,7 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
     }
 }
 
-fn design_text(d: &api::design::DesignReport) -> String {
+fn design_text(d: &files::design::DesignReport) -> String {
     let mut s = String::new();
     let eig = |v: &[[f64; 2]]| {
         v.iter()
@@ -568,7 +570,7 @@ fn run_simulate(
         cause,
     })?;
     let base = path.parent().unwrap_or_else(|| std::path::Path::new("."));
-    let (config, spec) = api::scenario::parse_scenario(&text, Format::from_path(path), base)
+    let (config, spec) = files::scenario::parse_scenario(&text, Format::from_path(path), base)
         .map_err(|cause| CliError::Config {
             path: p.clone(),
             cause,
@@ -581,14 +583,14 @@ fn run_simulate(
         },
     })?;
     if let Some(csv_path) = csv {
-        std::fs::write(csv_path, api::scenario::trace_csv(&spec, &result)).map_err(|e| {
+        std::fs::write(csv_path, files::scenario::trace_csv(&spec, &result)).map_err(|e| {
             CliError::Plot {
                 path: csv_path.to_path_buf(),
                 cause: e.to_string(),
             }
         })?;
     }
-    let report = api::scenario::SimulationReport::new(&config, &spec, &result);
+    let report = files::scenario::SimulationReport::new(&config, &spec, &result);
     if json {
         return Ok(serde_json::to_string_pretty(&report)? + "\n");
     }

@@ -18,7 +18,7 @@ use flexstate_core::sim::plant::Plant;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
-use crate::api::{Format, parse_robot};
+use crate::config::{Format, parse_robot};
 use crate::grpc::proto;
 use crate::grpc::proto::estimation_service_client::EstimationServiceClient;
 

@@ -9,7 +9,7 @@ use thiserror::Error;
 use tonic::Code;
 use tonic_types::{ErrorDetails, StatusExt};
 
-use crate::api::ConfigError;
+use crate::config::ConfigError;
 use crate::store::StoreError;
 
 /// Why a request or a stream failed.

@@ -1,14 +1,15 @@
 //! flexstate: the service and command-line shell around `flexstate-core`.
 //!
-//! This crate owns I/O and wire formats: configuration parsing (`api`), the command line
-//! (`cli`), reports for people (`report`: SVG plots), and the service: `app` (both
-//! listeners, one shutdown), `grpc` (the run stream), `rest` (configuration and history),
-//! `service` (a run's session on the bank workers), `store` (SQLite), `error` and `metrics`. The numerics
-//! live in `flexstate-core` and never see a file, a socket or a clock.
+//! This crate owns I/O and wire formats: `config` (the robot, bank, scenario and placement
+//! file formats, and the reports built from them), the command line (`cli`), reports for
+//! people (`report`: SVG plots), and the service: `app` (both listeners, one shutdown),
+//! `grpc` (the run stream), `rest` (configuration and history), `service` (the run machine
+//! and lifecycle), `store` (SQLite), `error` and `metrics`. The numerics live in
+//! `flexstate-core` and never see a file, a socket or a clock.
 
-pub mod api;
 pub mod app;
 pub mod cli;
+pub mod config;
 pub mod demo;
 pub mod error;
 pub mod grpc;

@@ -4,7 +4,7 @@
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
-use crate::api::placement::{PlacementOutput, SweepOutput};
+use crate::config::placement::{PlacementOutput, SweepOutput};
 
 /// Why a plot could not be drawn.
 #[derive(Debug, thiserror::Error)]

@@ -15,8 +15,8 @@ use utoipa::{IntoParams, ToSchema};
 use flexstate_core::analysis::placement::place_cancellable;
 
 use super::{Document, body, query};
-use crate::api::bank::BankConfig;
-use crate::api::{ModelReport, PlacementOutput, PlacementRequest, parse_robot};
+use crate::config::bank::BankConfig;
+use crate::config::{ModelReport, PlacementOutput, PlacementRequest, parse_robot};
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
 use crate::store::{ConfigKind, ConfigRevision};
@@ -319,7 +319,7 @@ async fn delete(
 }
 
 /// Creates a robot (body: a robot description in JSON, as `flexstate model` reads it).
-#[utoipa::path(post, path = "/api/v1/robots", params(CreateQuery), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads", content((crate::api::robot::RobotConfig = "application/json"), (crate::api::robot::RobotConfig = "application/toml"))),
+#[utoipa::path(post, path = "/api/v1/robots", params(CreateQuery), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads", content((crate::config::robot::RobotConfig = "application/json"), (crate::config::robot::RobotConfig = "application/toml"))),
     responses((status = 201, body = ConfigDocument), (status = 409, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
 pub async fn create_robot(
     State(s): State<AppState>,
@@ -351,7 +351,7 @@ pub async fn get_robot(
 }
 
 /// Adds a revision (If-Match: the ETag of the latest).
-#[utoipa::path(put, path = "/api/v1/robots/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads", content((crate::api::robot::RobotConfig = "application/json"), (crate::api::robot::RobotConfig = "application/toml"))),
+#[utoipa::path(put, path = "/api/v1/robots/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads", content((crate::config::robot::RobotConfig = "application/json"), (crate::config::robot::RobotConfig = "application/toml"))),
     responses((status = 200, body = ConfigDocument), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn update_robot(
     State(s): State<AppState>,
@@ -375,7 +375,7 @@ pub async fn delete_robot(
 
 /// The robot's low-order model: the same JSON as `flexstate model --json`.
 #[utoipa::path(get, path = "/api/v1/robots/{id}/model", params(("id" = String, Path), ModelQuery),
-    responses((status = 200, description = "The model report (`flexstate model --json`)", body = crate::api::model::ModelReport), (status = 404, body = Problem)))]
+    responses((status = 200, description = "The model report (`flexstate model --json`)", body = crate::config::model::ModelReport), (status = 404, body = Problem)))]
 pub async fn robot_model(
     State(s): State<AppState>,
     Path(id): Path<String>,
@@ -400,8 +400,8 @@ pub async fn robot_model(
 
 /// Sensor placement for the robot: the same request keys and JSON as `flexstate placement
 /// --json`.
-#[utoipa::path(post, path = "/api/v1/robots/{id}/placement", params(("id" = String, Path)), request_body(description = "The placement request, as JSON or TOML", content((crate::api::placement::PlacementRequest = "application/json"), (crate::api::placement::PlacementRequest = "application/toml"))),
-    responses((status = 200, description = "The placement report (`flexstate placement --json`)", body = crate::api::placement::PlacementOutput), (status = 422, body = Problem)))]
+#[utoipa::path(post, path = "/api/v1/robots/{id}/placement", params(("id" = String, Path)), request_body(description = "The placement request, as JSON or TOML", content((crate::config::placement::PlacementRequest = "application/json"), (crate::config::placement::PlacementRequest = "application/toml"))),
+    responses((status = 200, description = "The placement report (`flexstate placement --json`)", body = crate::config::placement::PlacementOutput), (status = 422, body = Problem)))]
 pub async fn robot_placement(
     State(s): State<AppState>,
     Path(id): Path<String>,

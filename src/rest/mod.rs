@@ -8,6 +8,7 @@
 mod configs;
 mod runs;
 mod simulations;
+pub mod views;
 
 use axum::Json;
 use axum::extract::{DefaultBodyLimit, State};
@@ -234,13 +235,14 @@ pub(crate) struct Document {
     pub text: String,
     /// JSON (`application/json`, or no Content-Type) or TOML (`application/toml`: the
     /// files the CLI reads).
-    pub format: crate::api::Format,
+    pub format: crate::config::Format,
 }
 
 impl Document {
     /// Parses the body as a `T` in its format, errors naming the field.
     pub(crate) fn parse<T: serde::de::DeserializeOwned>(&self) -> Result<T, ServiceError> {
-        crate::api::parse_document(&self.text, self.format).map_err(|e| ServiceError::config("", e))
+        crate::config::parse_document(&self.text, self.format)
+            .map_err(|e| ServiceError::config("", e))
     }
 }
 
@@ -268,8 +270,8 @@ pub(crate) fn body(
             .to_ascii_lowercase()
     });
     let format = match essence.as_deref() {
-        None | Some("application/json") => crate::api::Format::Json,
-        Some("application/toml") => crate::api::Format::Toml,
+        None | Some("application/json") => crate::config::Format::Json,
+        Some("application/toml") => crate::config::Format::Toml,
         Some(_) => {
             return Err(ServiceError::UnsupportedMediaType(
                 declared.unwrap_or_default(),

@@ -13,11 +13,12 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::query;
+use super::views::{self, EventJson, MoveJson, RunJson, SampleJson};
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
 use crate::service::finalize::{Summary, analyse_stored, tip_sensor};
 use crate::store::codec::{EstimateRecord, FLAG_DEGRADED, FLAG_TIME_GAP, SampleRecord};
-use crate::store::{EventRow, MoveRow, RunFilter, RunRow};
+use crate::store::{MoveRow, RunFilter, RunRow};
 
 /// Most rows one samples/estimates request returns.
 const MAX_ROWS: usize = 200_000;
@@ -50,7 +51,7 @@ pub struct RunsQuery {
 #[derive(Debug, Serialize, ToSchema)]
 pub struct RunPage {
     /// Newest first.
-    pub items: Vec<RunRow>,
+    pub items: Vec<RunJson>,
 }
 
 /// A range of a run, by seq or by sample time (not both), with decimation.
@@ -79,7 +80,7 @@ pub struct SamplesPage {
     /// Sensor ids, the order of `accelerations_m_s2`.
     pub sensor_layout: Vec<String>,
     /// The samples.
-    pub samples: Vec<SampleRecord>,
+    pub samples: Vec<SampleJson>,
 }
 
 /// Estimates of a run.
@@ -118,7 +119,7 @@ pub struct CyclesReport {
     /// Summary.
     pub summary: Summary,
     /// Moves.
-    pub moves: Vec<MoveRow>,
+    pub moves: Vec<MoveJson>,
 }
 
 /// Two runs side by side.
@@ -138,11 +139,11 @@ pub struct Comparison {
 #[derive(Debug, Serialize, ToSchema)]
 pub struct CompareSide {
     /// The run.
-    pub run: RunRow,
+    pub run: RunJson,
     /// Its summary.
     pub summary: Summary,
     /// Its moves.
-    pub moves: Vec<MoveRow>,
+    pub moves: Vec<MoveJson>,
 }
 
 /// Query of a comparison.
@@ -280,16 +281,18 @@ pub async fn list_runs(
             offset: q.offset.unwrap_or(0),
         })
         .await?;
-    Ok(Json(RunPage { items }))
+    Ok(Json(RunPage {
+        items: views::all(items),
+    }))
 }
 
 /// One run.
-#[utoipa::path(get, path = "/api/v1/runs/{id}", params(("id" = String, Path)), responses((status = 200, body = RunRow), (status = 404, body = Problem)))]
+#[utoipa::path(get, path = "/api/v1/runs/{id}", params(("id" = String, Path)), responses((status = 200, body = RunJson), (status = 404, body = Problem)))]
 pub async fn get_run(
     State(s): State<AppState>,
     Path(id): Path<String>,
-) -> Result<Json<RunRow>, ServiceError> {
-    Ok(Json(s.store.get_run(&id).await?))
+) -> Result<Json<RunJson>, ServiceError> {
+    Ok(Json(s.store.get_run(&id).await?.into()))
 }
 
 fn flag_names(f: u32) -> Vec<&'static str> {
@@ -337,7 +340,11 @@ pub async fn run_samples(
     let rows = s.store.samples(&run, from, to).await?;
     Ok(Json(SamplesPage {
         sensor_layout: run.sensor_layout.clone(),
-        samples: rows.into_iter().step_by(every).collect(),
+        samples: rows
+            .into_iter()
+            .step_by(every)
+            .map(SampleJson::from)
+            .collect(),
     }))
 }
 
@@ -360,13 +367,13 @@ pub async fn run_estimates(
 }
 
 /// Events of a run.
-#[utoipa::path(get, path = "/api/v1/runs/{id}/events", params(("id" = String, Path)), responses((status = 200, body = [EventRow]), (status = 404, body = Problem)))]
+#[utoipa::path(get, path = "/api/v1/runs/{id}/events", params(("id" = String, Path)), responses((status = 200, body = [EventJson]), (status = 404, body = Problem)))]
 pub async fn run_events(
     State(s): State<AppState>,
     Path(id): Path<String>,
-) -> Result<Json<Vec<EventRow>>, ServiceError> {
+) -> Result<Json<Vec<EventJson>>, ServiceError> {
     s.store.get_run(&id).await?;
-    Ok(Json(s.store.events(&id).await?))
+    Ok(Json(views::all(s.store.events(&id).await?)))
 }
 
 async fn cycles_of(s: &AppState, run: &RunRow) -> Result<(Summary, Vec<MoveRow>), ServiceError> {
@@ -384,7 +391,10 @@ pub async fn run_cycles(
 ) -> Result<Json<CyclesReport>, ServiceError> {
     let run = s.store.get_run(&id).await?;
     let (summary, moves) = cycles_of(&s, &run).await?;
-    Ok(Json(CyclesReport { summary, moves }))
+    Ok(Json(CyclesReport {
+        summary,
+        moves: views::all(moves),
+    }))
 }
 
 /// Samples per page of the streamed CSV.
@@ -504,9 +514,9 @@ pub async fn compare_runs(
         let run = s.store.get_run(id).await?;
         let (summary, moves) = cycles_of(&s, &run).await?;
         sides.push(CompareSide {
-            run,
+            run: run.into(),
             summary,
-            moves,
+            moves: views::all(moves),
         });
     }
     let b = sides

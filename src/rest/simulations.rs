@@ -10,7 +10,7 @@ use serde::Deserialize;
 use utoipa::IntoParams;
 
 use super::{body, query};
-use crate::api::scenario::{ScenarioConfig, SimulationReport, scenario_spec};
+use crate::config::scenario::{ScenarioConfig, SimulationReport, scenario_spec};
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
 
@@ -28,8 +28,8 @@ pub struct SimulationQuery {
 
 /// Runs a scenario (the JSON form of a scenario file; `robot` is a stored robot id) and
 /// returns the report of `flexstate simulate --json`.
-#[utoipa::path(post, path = "/api/v1/simulations", params(SimulationQuery), request_body(description = "A scenario, as JSON or as the TOML files the CLI reads (`robot`: a stored robot id)", content((crate::api::scenario::ScenarioConfig = "application/json"), (crate::api::scenario::ScenarioConfig = "application/toml"))),
-    responses((status = 200, description = "The simulation report (`flexstate simulate --json`)", body = crate::api::scenario::SimulationReport), (status = 404, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
+#[utoipa::path(post, path = "/api/v1/simulations", params(SimulationQuery), request_body(description = "A scenario, as JSON or as the TOML files the CLI reads (`robot`: a stored robot id)", content((crate::config::scenario::ScenarioConfig = "application/json"), (crate::config::scenario::ScenarioConfig = "application/toml"))),
+    responses((status = 200, description = "The simulation report (`flexstate simulate --json`)", body = crate::config::scenario::SimulationReport), (status = 404, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
 pub async fn simulate(
     State(s): State<AppState>,
     q: Result<Query<SimulationQuery>, QueryRejection>,

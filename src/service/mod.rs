@@ -17,8 +17,8 @@ use std::time::Duration;
 use flexstate_core::model::Robot;
 use tokio::sync::watch;
 
-use crate::api::bank::BankConfig;
-use crate::api::{Format, parse_robot};
+use crate::config::bank::BankConfig;
+use crate::config::{Format, parse_robot};
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::store::writer::{StoreHealth, WriterHandle};

@@ -19,7 +19,7 @@ use super::finalize::{Summary, analyse_stored, tip_sensor};
 use super::machine::{MAX_RESEND_WINDOW, MachineSettings, RunMachine};
 use super::workers::OnBlockingPool;
 use super::{ActiveRun, AppState};
-use crate::api::bank::BankConfig;
+use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
 use crate::store::codec::EstimateRecord;
 use crate::store::writer::Durable;
@@ -154,7 +154,7 @@ async fn build_bank(
     let spec = bank
         .to_spec(robot.sensors().len(), MAX_MODELS, &|f| format!("bank.{f}"))
         .map_err(|e| match e {
-            crate::api::ConfigError::Invalid { field, reason } => {
+            crate::config::ConfigError::Invalid { field, reason } => {
                 ServiceError::precondition(field, reason)
             }
             other => ServiceError::precondition("bank", other.to_string()),

@@ -7,8 +7,8 @@
 //!   command_m (f64 each), selected u32, flags u32 (`FLAG_*`, excluded sensor index + 1 in
 //!   bits 16–31), then the n state entries (56 + 8n bytes).
 
-/// One stored sample (also its JSON in `GET /api/v1/runs/{id}/samples`).
-#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+/// One stored sample (its JSON is `rest::views::SampleJson`).
+#[derive(Debug, Clone, PartialEq)]
 pub struct SampleRecord {
     /// Sequence number.
     pub seq: u64,

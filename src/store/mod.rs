@@ -74,9 +74,7 @@ pub enum StoreError {
 }
 
 /// What an acknowledged commit survives.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize, clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Durability {
     /// `synchronous = FULL`: a process crash and a power loss.
@@ -84,6 +82,19 @@ pub enum Durability {
     Full,
     /// `synchronous = NORMAL`: a process crash; the last commits may go on power loss.
     Normal,
+}
+
+impl std::str::FromStr for Durability {
+    type Err = String;
+
+    /// `full` or `normal`.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "full" => Ok(Durability::Full),
+            "normal" => Ok(Durability::Normal),
+            other => Err(format!("'{other}': expected full or normal")),
+        }
+    }
 }
 
 /// `robot` or `bank`.
@@ -121,8 +132,7 @@ pub struct ConfigRevision {
 }
 
 /// Where a run stands (the `runs.status` column).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RunStatus {
     /// A stream is attached (or was, until a crash: `Store::open` marks those interrupted).
     Open,
@@ -151,8 +161,8 @@ impl RunStatus {
     }
 }
 
-/// A run as listed.
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+/// A run as stored (its JSON is `rest::views::RunJson`).
+#[derive(Debug, Clone)]
 pub struct RunRow {
     /// Run id.
     pub id: String,
@@ -189,7 +199,6 @@ pub struct RunRow {
     /// Samples after a timestamp gap or clock jump.
     pub time_gaps: u64,
     /// The summary once finalized (JSON).
-    #[schema(value_type = Option<Object>)]
     pub summary: Option<serde_json::Value>,
 }
 
@@ -219,7 +228,7 @@ pub struct NewRun {
 }
 
 /// A stored event.
-#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct EventRow {
     /// Sample it applies from.
     pub seq: u64,
@@ -232,7 +241,7 @@ pub struct EventRow {
 }
 
 /// A stored move of the cycle analysis.
-#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct MoveRow {
     /// 0-based index in the run.
     pub index: usize,

@@ -3,8 +3,8 @@
 //! with its oracle `expected`.
 
 use super::*;
-use crate::api::bank::BankConfig;
-use crate::api::{Format, parse_robot};
+use crate::config::bank::BankConfig;
+use crate::config::{Format, parse_robot};
 use proptest::prelude::*;
 
 /// A resend covers this many seqs in these tests, so that far-backwards frames occur.

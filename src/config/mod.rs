@@ -1,4 +1,5 @@
-//! Wire and file formats: serde DTOs and their checked conversions into core types.
+//! The file formats (robot, bank, scenario, placement and design requests): serde DTOs,
+//! their checked conversions into core types, and the reports built from them.
 //!
 //! Nothing here computes; it parses, converts and reports. Core types are never
 //! deserialized directly (nalgebra's serde trusts client-given dimensions).

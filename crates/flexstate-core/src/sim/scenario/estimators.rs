@@ -1,0 +1,251 @@
+//! The estimators of a simulated run: each scenario estimator's design built on its own
+//! model (Kalman, pole placement, sliding mode, the payload EKF or a bank) and stepped on
+//! the shared measurements.
+//!
+//! Not here: the run loop or its metrics.
+
+use nalgebra::DVector;
+
+use super::{EstimatorSpec, ObserverDesign, RunError, RunSpec, invalid};
+use crate::estimate::bank::{Bank, BankEstimate, BuildWhenDue, Recentring};
+use crate::estimate::{
+    EkfNoise, KalmanDesign, LinearObserver, NoiseModel, ObserverError, ObserverForm, PayloadEkf,
+    StateObserver, Switching, pole_placement_gain, sliding_mode_gain,
+};
+use crate::model::{DiscreteModel, ModalModel};
+
+/// The observer of one estimator.
+pub(super) enum Filter {
+    /// A linear (Luenberger, Kalman or sliding-mode) observer on the modal model, with the
+    /// model's tip-position row.
+    Linear(Box<LinearObserver>, DVector<f64>),
+    /// The payload EKF.
+    Ekf(Box<PayloadEkf>),
+    /// A multiple-model bank, its latest estimate, and its re-centring (a moving bank).
+    Bank(Box<Bank>, Box<BankEstimate>, Recentring),
+}
+
+pub(super) struct Estimator {
+    pub(super) filter: Filter,
+    /// Times a moving bank re-centred its grid.
+    pub(super) regrids: usize,
+    pub(super) rejected: usize,
+    pub(super) sum2: f64,
+    pub(super) peak: f64,
+}
+
+impl Estimator {
+    /// Steps the estimator with one sample.
+    pub(super) fn step(&mut self, u: f64, y: &[f64]) -> Result<(), ObserverError> {
+        match &mut self.filter {
+            Filter::Linear(o, _) => StateObserver::step(o.as_mut(), u, y),
+            Filter::Ekf(e) => e.step(u, y),
+            Filter::Bank(b, est, recentring) => {
+                b.step(u, y, est)?;
+                // The moving bank, re-centred at the same samples as the service's (built
+                // here when the swap is due); a grid whose models cannot be built is not
+                // taken.
+                if let Ok(true) = recentring.after_step(b, est) {
+                    self.regrids += 1;
+                }
+                Ok(())
+            }
+        }
+    }
+
+    /// Tip position of the estimate of the current sample (for a prediction-form observer
+    /// that is the estimate held before the step: pass it as `before`).
+    pub(super) fn tip(&self) -> f64 {
+        match &self.filter {
+            Filter::Linear(o, row) => row.dot(o.state()),
+            Filter::Ekf(e) => e.tip_position_m(),
+            Filter::Bank(_, est, _) => est.tip_position_m,
+        }
+    }
+
+    pub(super) fn is_prediction_form(&self) -> bool {
+        matches!(&self.filter, Filter::Linear(o, _) if o.form() == ObserverForm::Prediction)
+    }
+
+    pub(super) fn parameters(&self) -> Vec<(&'static str, f64)> {
+        match &self.filter {
+            Filter::Ekf(e) => vec![("tip_mass_kg", e.payload_kg())],
+            Filter::Bank(b, est, _) => b
+                .axes()
+                .iter()
+                .zip(&est.parameters)
+                .map(|(a, v)| (a.parameter.key(), *v))
+                .collect(),
+            Filter::Linear(..) => Vec::new(),
+        }
+    }
+
+    pub(super) fn payload_kg(&self) -> Option<f64> {
+        match &self.filter {
+            Filter::Ekf(e) => Some(e.payload_kg()),
+            Filter::Bank(b, est, _) => b.payload_axis().map(|a| est.parameters[a]),
+            Filter::Linear(..) => None,
+        }
+    }
+}
+
+pub(super) fn build_estimator(
+    spec: &EstimatorSpec,
+    run: &RunSpec,
+    index: usize,
+) -> Result<(Estimator, ModalModel, DiscreteModel), RunError> {
+    let field = |f: &str| format!("estimators[{index}].{f}");
+    let truth_ids: Vec<&str> = run.truth.sensors().iter().map(|s| s.id.as_str()).collect();
+    let ids: Vec<&str> = spec.model.sensors().iter().map(|s| s.id.as_str()).collect();
+    if ids != truth_ids {
+        return Err(invalid(
+            field("model"),
+            "the estimator's sensors must be the run's sensors, in order",
+        ));
+    }
+    if ids.is_empty() {
+        return Err(invalid("sensors", "a run needs at least one sensor"));
+    }
+    let modal = ModalModel::new(&spec.model)?;
+    let dm = DiscreteModel::new(
+        &modal,
+        run.sample_rate_hz,
+        modal.outputs(spec.model.sensors()),
+    )?;
+    let riccati = |e: crate::linalg::RiccatiError| invalid(field("design"), e.to_string());
+    let current = spec.form == ObserverForm::Current;
+    let kalman = |input_std: f64, state_variance: f64| {
+        KalmanDesign {
+            noise: NoiseModel {
+                input_std,
+                state_variance,
+            },
+        }
+        .gains(&dm)
+        .map(|g| if current { g.current } else { g.prediction })
+        .map_err(riccati)
+    };
+    let start = run.motion.at(0.0).0;
+    let mut observer = match &spec.design {
+        ObserverDesign::PayloadEkf {
+            input_std,
+            mass_std_per_sqrt_s,
+            initial_mass_std_kg,
+        } => {
+            let noise = EkfNoise {
+                input_std: *input_std,
+                mass_std_per_sqrt_s: *mass_std_per_sqrt_s,
+                initial_mass_std_kg: *initial_mass_std_kg,
+            };
+            let ekf = PayloadEkf::new(&spec.model, run.sample_rate_hz, noise, start)
+                .map_err(|e| invalid(field("design"), e.to_string()))?;
+            return Ok((
+                Estimator {
+                    filter: Filter::Ekf(Box::new(ekf)),
+                    regrids: 0,
+                    rejected: 0,
+                    sum2: 0.0,
+                    peak: 0.0,
+                },
+                modal,
+                dm,
+            ));
+        }
+        ObserverDesign::Bank(bank_spec) => {
+            let bank = Bank::new(
+                &spec.model,
+                (**bank_spec).clone(),
+                run.sample_rate_hz,
+                start,
+            )
+            .map_err(|e| invalid(field("design"), e.to_string()))?;
+            let est = bank.new_estimate();
+            return Ok((
+                Estimator {
+                    filter: Filter::Bank(
+                        Box::new(bank),
+                        Box::new(est),
+                        Recentring::new(run.sample_rate_hz, Box::new(BuildWhenDue)),
+                    ),
+                    regrids: 0,
+                    rejected: 0,
+                    sum2: 0.0,
+                    peak: 0.0,
+                },
+                modal,
+                dm,
+            ));
+        }
+        ObserverDesign::Kalman {
+            input_std,
+            state_variance,
+        } => LinearObserver::new(&dm, kalman(*input_std, *state_variance)?, spec.form),
+        ObserverDesign::Poles { poles } => {
+            let p: Vec<_> = poles
+                .iter()
+                .map(|&x| nalgebra::Complex::new(x, 0.0))
+                .collect();
+            let (l, _) = pole_placement_gain(&dm, &p, current)
+                .map_err(|e| invalid(field("design.poles"), e.to_string()))?;
+            LinearObserver::new(&dm, l, spec.form)
+        }
+        ObserverDesign::SlidingMode {
+            input_std,
+            state_variance,
+            rho,
+            q_weight,
+            boundary_layer_sigmas,
+        } => {
+            let l = kalman(*input_std, *state_variance)?;
+            let sigmas: Vec<f64> = dm
+                .outputs
+                .noise_density
+                .iter()
+                .map(|d| d * (run.sample_rate_hz / 2.0).sqrt())
+                .collect();
+            let unit = sliding_mode_gain(&dm, &l, current, 1.0, *q_weight)
+                .map_err(|e| invalid(field("design"), e.to_string()))?;
+            let rho = match rho {
+                Some(r) => *r,
+                None => {
+                    let sigma = DVector::from_column_slice(&sigmas);
+                    (&l * &sigma).norm() / unit.column_sum().norm().max(f64::MIN_POSITIVE)
+                }
+            };
+            if !(rho.is_finite() && rho >= 0.0) {
+                return Err(invalid(field("design.rho"), "must be ≥ 0"));
+            }
+            let ks = unit * rho;
+            let boundary_layer = boundary_layer_sigmas.map(|k| {
+                sigmas
+                    .iter()
+                    .map(|s| (k * s).max(f64::MIN_POSITIVE))
+                    .collect()
+            });
+            LinearObserver::new(&dm, l, spec.form).and_then(|o| {
+                o.with_switching(Switching {
+                    gain: ks,
+                    boundary_layer,
+                })
+            })
+        }
+    }
+    .map_err(|e| invalid(field("design"), e.to_string()))?;
+    // Start from the static equilibrium of the start position.
+    let z0 = modal.equilibrium(start);
+    observer
+        .reset(&z0, start)
+        .map_err(|e| invalid(field("model"), e.to_string()))?;
+    let tip = modal.tip_position();
+    Ok((
+        Estimator {
+            filter: Filter::Linear(Box::new(observer), tip.c.transpose()),
+            regrids: 0,
+            rejected: 0,
+            sum2: 0.0,
+            peak: 0.0,
+        },
+        modal,
+        dm,
+    ))
+}
