@@ -7,11 +7,9 @@
 //! acknowledged is stored, and the process exits cleanly.
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use serde::Deserialize;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 
@@ -19,105 +17,13 @@ use crate::grpc::proto;
 use crate::grpc::run::EstimationService;
 use crate::listen;
 use crate::metrics::Metrics;
-use crate::service::{AppState, Limits};
-use crate::store::{Durability, Store, writer};
-
-/// Everything `serve` can be told (flags, `FLEXSTATE_*` variables or a TOML file).
-#[derive(Debug, Clone, Deserialize, serde::Serialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ServeSettings {
-    /// SQLite database file.
-    pub database: PathBuf,
-    /// gRPC listen address.
-    pub grpc_addr: SocketAddr,
-    /// HTTP listen address.
-    pub http_addr: SocketAddr,
-    /// What an Ack survives: `full` or `normal`.
-    pub durability: Durability,
-    /// Open runs at once.
-    pub max_runs: usize,
-    /// Candidates per bank.
-    pub max_models: usize,
-    /// Idle timeout of a run stream, s.
-    pub idle_timeout_s: f64,
-    /// Longest run, s.
-    pub max_run_duration_s: f64,
-    /// Hard deadline of a graceful shutdown, s.
-    pub shutdown_deadline_s: f64,
-    /// Bank worker threads (default: one per core).
-    pub bank_workers: Option<usize>,
-    /// Threads serving gRPC connections, each owning its connections and their light runs
-    /// (default: one per core).
-    pub grpc_shards: Option<usize>,
-    /// Commits may fail this long, s, before the runs waiting on them end UNAVAILABLE and
-    /// new runs and writes are refused.
-    pub store_failure_timeout_s: f64,
-    /// Open HTTP connections at most (default 1024, or what the open-file limit allows).
-    pub max_http_connections: Option<usize>,
-    /// Open gRPC connections at most (default 1024, or what the open-file limit allows).
-    pub max_grpc_connections: Option<usize>,
-    /// An HTTP request's head must arrive within this, s; an idle keep-alive connection
-    /// is closed after it.
-    pub header_read_timeout_s: f64,
-    /// Simulations and placements computed at once.
-    pub max_expensive_requests: usize,
-    /// Most model-steps one simulation may cost (samples × observer models).
-    pub max_simulation_work: f64,
-    /// Most gramian evaluations one placement may cost.
-    pub max_placement_work: f64,
-    /// A bank step above this, µs, moves the bank to the bank workers.
-    pub heavy_step_us: f64,
-}
-
-impl Default for ServeSettings {
-    fn default() -> Self {
-        let l = Limits::default();
-        Self {
-            database: PathBuf::from("data/flexstate.db"),
-            grpc_addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
-            http_addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
-            durability: Durability::Full,
-            max_runs: l.max_runs,
-            max_models: l.max_models,
-            idle_timeout_s: l.idle_timeout.as_secs_f64(),
-            max_run_duration_s: l.max_run_duration.as_secs_f64(),
-            shutdown_deadline_s: 10.0,
-            bank_workers: None,
-            grpc_shards: None,
-            store_failure_timeout_s: l.store_failure_timeout.as_secs_f64(),
-            max_http_connections: None,
-            max_grpc_connections: None,
-            header_read_timeout_s: 10.0,
-            max_expensive_requests: l.max_expensive_requests,
-            max_simulation_work: l.max_simulation_work,
-            max_placement_work: l.max_placement_work,
-            heavy_step_us: l.heavy_step_ns / 1e3,
-        }
-    }
-}
+use crate::service::AppState;
+use crate::settings::ServeSettings;
+use crate::store::{Store, writer};
 
 /// One per core this process may run on.
 fn default_parallelism() -> usize {
     std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
-}
-
-/// A setting `v` in `unit`s (`per_s` of them in a second) as a positive duration.
-fn duration(name: &str, v: f64, unit: &str, per_s: f64) -> anyhow::Result<Duration> {
-    if !(v.is_finite() && v > 0.0 && v / per_s < 1e9) {
-        anyhow::bail!("{name}: {v} {unit} is not a positive duration");
-    }
-    Ok(Duration::from_secs_f64(v / per_s))
-}
-
-fn seconds(name: &str, v: f64) -> anyhow::Result<Duration> {
-    duration(name, v, "s", 1.0)
-}
-
-fn work(name: &str, v: f64) -> anyhow::Result<f64> {
-    if !(v.is_finite() && v >= 1.0) {
-        anyhow::bail!("{name}: {v} is not an amount of work ≥ 1");
-    }
-    Ok(v)
 }
 
 /// A running server.
@@ -165,29 +71,12 @@ fn connection_limit(
 impl App {
     /// Opens the store and starts both servers.
     pub async fn start(settings: &ServeSettings) -> anyhow::Result<Self> {
-        let limits = Limits {
-            max_runs: settings.max_runs.max(1),
-            max_models: settings.max_models.max(1),
-            idle_timeout: seconds("idle_timeout_s", settings.idle_timeout_s)?,
-            max_run_duration: seconds("max_run_duration_s", settings.max_run_duration_s)?,
-            store_failure_timeout: seconds(
-                "store_failure_timeout_s",
-                settings.store_failure_timeout_s,
-            )?,
-            max_expensive_requests: settings.max_expensive_requests.max(1),
-            max_simulation_work: work("max_simulation_work", settings.max_simulation_work)?,
-            max_placement_work: work("max_placement_work", settings.max_placement_work)?,
-            heavy_step_ns: duration("heavy_step_us", settings.heavy_step_us, "µs", 1e6)?
-                .as_secs_f64()
-                * 1e9,
-            ..Limits::default()
-        };
-        let deadline = seconds("shutdown_deadline_s", settings.shutdown_deadline_s)?;
+        let limits = settings.limits()?;
+        let (deadline, header_read_timeout) = settings.timeouts()?;
         let shard_count = settings.grpc_shards.unwrap_or_else(default_parallelism);
         if shard_count == 0 {
             anyhow::bail!("grpc_shards: must be at least 1");
         }
-        let header_read_timeout = seconds("header_read_timeout_s", settings.header_read_timeout_s)?;
         let metrics = Arc::new(Metrics::new());
         let fd_limit = listen::raise_fd_limit();
         let grpc_limit =

@@ -25,35 +25,16 @@ use crate::config::{
 use crate::report::plot::{PlotError, placement_svg};
 
 /// `serve` settings: flags, then `FLEXSTATE_*` environment variables, then the TOML file,
-/// then the defaults.
+/// then the defaults (`settings`).
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServeArgs {
-    /// TOML file with any of the settings the README's two settings tables list (flags and
-    /// environment variables override it).
+    /// TOML file with any of the settings the README's settings table lists (environment
+    /// variables and flags override it).
     #[arg(long, env = "FLEXSTATE_CONFIG")]
     pub config: Option<PathBuf>,
-    /// SQLite database file (default data/flexstate.db).
-    #[arg(long, env = "FLEXSTATE_DATABASE")]
-    pub database: Option<PathBuf>,
-    /// gRPC listen address (default 127.0.0.1:50051).
-    #[arg(long, env = "FLEXSTATE_GRPC_ADDR")]
-    pub grpc_addr: Option<std::net::SocketAddr>,
-    /// HTTP listen address (default 127.0.0.1:8080).
-    #[arg(long, env = "FLEXSTATE_HTTP_ADDR")]
-    pub http_addr: Option<std::net::SocketAddr>,
-    /// What an Ack survives: full (crash and power loss; the default) or normal (process
-    /// crash).
-    #[arg(long, env = "FLEXSTATE_DURABILITY")]
-    pub durability: Option<crate::store::Durability>,
-    /// Open runs at once (default 256).
-    #[arg(long, env = "FLEXSTATE_MAX_RUNS")]
-    pub max_runs: Option<usize>,
-    /// Candidate models per bank (default 20000).
-    #[arg(long, env = "FLEXSTATE_MAX_MODELS")]
-    pub max_models: Option<usize>,
-    /// Idle timeout of a run stream, s (default 30).
-    #[arg(long, env = "FLEXSTATE_IDLE_TIMEOUT_S")]
-    pub idle_timeout_s: Option<f64>,
+    /// The settings given as flags or environment variables.
+    #[command(flatten)]
+    pub layer: crate::settings::SettingsLayer,
     /// Log format: text or json.
     #[arg(long, env = "FLEXSTATE_LOG_FORMAT", default_value = "text")]
     pub log_format: String,
@@ -61,44 +42,24 @@ pub struct ServeArgs {
 
 impl ServeArgs {
     /// The settings these arguments give.
-    pub fn settings(&self) -> Result<crate::app::ServeSettings, CliError> {
-        let mut s = match &self.config {
-            Some(p) => {
-                let text = std::fs::read_to_string(p).map_err(|cause| CliError::Read {
-                    path: p.clone(),
-                    cause,
-                })?;
-                toml::from_str(&text).map_err(|e| CliError::Config {
+    pub fn settings(&self) -> Result<crate::settings::ServeSettings, CliError> {
+        let mut s = crate::settings::ServeSettings::default();
+        if let Some(p) = &self.config {
+            let text = std::fs::read_to_string(p).map_err(|cause| CliError::Read {
+                path: p.clone(),
+                cause,
+            })?;
+            let file =
+                crate::settings::ServeSettings::from_toml(&text).map_err(|e| CliError::Config {
                     path: p.clone(),
                     cause: ConfigError::Parse {
                         format: "TOML",
                         message: e.to_string(),
                     },
-                })?
-            }
-            None => crate::app::ServeSettings::default(),
-        };
-        if let Some(v) = &self.database {
-            s.database = v.clone();
+                })?;
+            s.apply(file);
         }
-        if let Some(v) = self.grpc_addr {
-            s.grpc_addr = v;
-        }
-        if let Some(v) = self.http_addr {
-            s.http_addr = v;
-        }
-        if let Some(v) = self.max_runs {
-            s.max_runs = v;
-        }
-        if let Some(v) = self.max_models {
-            s.max_models = v;
-        }
-        if let Some(v) = self.idle_timeout_s {
-            s.idle_timeout_s = v;
-        }
-        if let Some(v) = self.durability {
-            s.durability = v;
-        }
+        s.apply(self.layer.clone());
         Ok(s)
     }
 }
@@ -929,7 +890,7 @@ mod tests {
     use super::*;
     use clap::Parser;
 
-    fn serve_settings(args: &[&str]) -> crate::app::ServeSettings {
+    fn serve_settings(args: &[&str]) -> crate::settings::ServeSettings {
         let argv = ["flexstate", "serve"].iter().chain(args).copied();
         match Cli::try_parse_from(argv).unwrap().command {
             Command::Serve(a) => a.settings().unwrap(),
@@ -954,22 +915,5 @@ mod tests {
             crate::store::Durability::Full
         );
         let _ = std::fs::remove_file(&path);
-    }
-
-    /// Every setting `serve` takes is in the README's settings tables, by its key.
-    #[test]
-    fn every_serve_setting_is_documented() {
-        let readme = include_str!("../README.md");
-        let settings = serde_json::to_value(crate::app::ServeSettings::default()).unwrap();
-        let keys: Vec<&String> = settings.as_object().unwrap().keys().collect();
-        assert!(keys.len() > 15, "{keys:?}");
-        let missing: Vec<&&String> = keys
-            .iter()
-            .filter(|k| {
-                !readme.contains(&format!("`{k}`"))
-                    && !readme.contains(&format!("`--{}`", k.replace('_', "-")))
-            })
-            .collect();
-        assert!(missing.is_empty(), "not in the README: {missing:?}");
     }
 }

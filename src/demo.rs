@@ -357,7 +357,7 @@ pub async fn stream(
 /// `flexstate demo`: serve, provision, stream the cycle, print the summary.
 pub async fn run(
     args: &crate::cli::DemoArgs,
-    settings: &crate::app::ServeSettings,
+    settings: &crate::settings::ServeSettings,
 ) -> anyhow::Result<()> {
     let signal = crate::app::shutdown_signal()?;
     let app = crate::app::App::start(settings).await?;

@@ -19,5 +19,6 @@ pub mod metrics;
 pub mod report;
 pub mod rest;
 pub mod service;
+pub mod settings;
 pub mod shards;
 pub mod store;

@@ -51,7 +51,7 @@ fn service(command: Command) -> anyhow::Result<()> {
             Command::Demo(args) => {
                 init_tracing(&args.serve.log_format);
                 let mut settings = args.serve.settings()?;
-                if args.serve.database.is_none() && args.serve.config.is_none() {
+                if args.serve.layer.database.is_none() && args.serve.config.is_none() {
                     settings.database = "data/demo.db".into();
                 }
                 flexstate::demo::run(&args, &settings).await

@@ -59,32 +59,6 @@ pub struct Limits {
     pub heavy_step_ns: f64,
 }
 
-impl Default for Limits {
-    fn default() -> Self {
-        Self {
-            max_runs: 256,
-            max_models: 20_000,
-            idle_timeout: Duration::from_secs(30),
-            // The cycle analysis of a finished run reads 32 bytes per sample: 4 h at 1 kHz is
-            // about 460 MB.
-            max_run_duration: Duration::from_secs(4 * 3600),
-            flush_after: Duration::from_millis(50),
-            chunk_samples: 100,
-            coalesce_limit: 2_000,
-            drop_limit: 30_000,
-            max_body_bytes: 1 << 20,
-            store_failure_timeout: Duration::from_secs(5),
-            max_expensive_requests: 2,
-            // About half a minute of one core (the packed kernel steps a model's two
-            // observers in ~40 ns): 10 min at 1 kHz with 1 000 models.
-            max_simulation_work: 6e8,
-            // The Table 4 robust search over 31 payloads is 4e5; a gramian costs 10–50 µs.
-            max_placement_work: 2e6,
-            heavy_step_ns: workers::HEAVY_STEP_NS,
-        }
-    }
-}
-
 /// What every request handler shares.
 #[derive(Debug, Clone)]
 pub struct AppState {

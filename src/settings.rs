@@ -1,0 +1,371 @@
+//! The server's settings: one field per knob, layered defaults → TOML file (`--config`) →
+//! `FLEXSTATE_*` environment variables → flags. The `settings!` list below is the only
+//! place a knob is declared: it gives the resolved [`ServeSettings`], the partial
+//! [`SettingsLayer`] that the file and the command line each fill (clap reads a flag and
+//! its variable, a flag winning), the merge, and the README's settings table
+//! ([`ServeSettings::table`], tested against the README). [`ServeSettings::limits`] checks
+//! every value once, naming its key and the allowed range.
+//!
+//! Not here: protocol limits that are part of the wire contract (frame and batch sizes,
+//! seq range), which stay constants beside the code they bound.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use crate::service::Limits;
+use crate::store::Durability;
+
+/// A field's resolved type: `val T` is a `T` with a default, `opt T` an `Option<T>` whose
+/// default (None) the code decides at start-up.
+macro_rules! resolved_type {
+    (val $ty:ty) => { $ty };
+    (opt $ty:ty) => { Option<$ty> };
+}
+
+/// How a layer's value lands in the resolved field.
+macro_rules! resolved_value {
+    (val $v:expr) => {
+        $v
+    };
+    (opt $v:expr) => {
+        Some($v)
+    };
+}
+
+macro_rules! settings {
+    ($(
+        $(#[doc = $doc:literal])*
+        $name:ident: $kind:ident $ty:ty = $default:expr, env $env:literal, default $shown:literal;
+    )*) => {
+        /// Everything `serve` can be told, resolved.
+        #[derive(Debug, Clone, PartialEq, Serialize)]
+        pub struct ServeSettings {
+            $( $(#[doc = $doc])* pub $name: resolved_type!($kind $ty), )*
+        }
+
+        impl Default for ServeSettings {
+            fn default() -> Self {
+                Self { $( $name: $default, )* }
+            }
+        }
+
+        /// One layer of settings (the TOML file, or the flags with their environment
+        /// variables): what it sets, the rest `None`.
+        #[derive(Debug, Clone, Default, Deserialize, clap::Args)]
+        #[serde(deny_unknown_fields)]
+        pub struct SettingsLayer {
+            $(
+                $(#[doc = $doc])*
+                #[arg(long, env = $env, help = help_text(&[$($doc),*], $shown))]
+                pub $name: Option<$ty>,
+            )*
+        }
+
+        impl ServeSettings {
+            /// Applies what `layer` sets on top of these settings.
+            pub fn apply(&mut self, layer: SettingsLayer) {
+                $( if let Some(v) = layer.$name { self.$name = resolved_value!($kind v); } )*
+            }
+
+            /// The README's settings table: key (also the file's key), flag, variable,
+            /// default, and what it is.
+            pub fn table() -> String {
+                let mut t = String::from(
+                    "| key | flag | env | default | what it is |\n|---|---|---|---|---|\n",
+                );
+                $(
+                    t.push_str(&format!(
+                        "| `{}` | `--{}` | `{}` | {} | {} |\n",
+                        stringify!($name),
+                        stringify!($name).replace('_', "-"),
+                        $env,
+                        $shown,
+                        one_line(&[$($doc),*]),
+                    ));
+                )*
+                t
+            }
+        }
+    };
+}
+
+settings! {
+    /// The SQLite database file.
+    database: val PathBuf = PathBuf::from("data/flexstate.db"),
+        env "FLEXSTATE_DATABASE", default "`data/flexstate.db`";
+    /// The gRPC listen address (port 0: a free one).
+    grpc_addr: val SocketAddr = SocketAddr::from(([127, 0, 0, 1], 50051)),
+        env "FLEXSTATE_GRPC_ADDR", default "`127.0.0.1:50051`";
+    /// The HTTP listen address (port 0: a free one).
+    http_addr: val SocketAddr = SocketAddr::from(([127, 0, 0, 1], 8080)),
+        env "FLEXSTATE_HTTP_ADDR", default "`127.0.0.1:8080`";
+    /// What an Ack survives: `full` (a process crash and a power loss) or `normal` (a
+    /// process crash; the last commits may go on power loss).
+    durability: val Durability = Durability::Full,
+        env "FLEXSTATE_DURABILITY", default "`full`";
+    /// Open runs at once.
+    max_runs: val usize = 256,
+        env "FLEXSTATE_MAX_RUNS", default "256";
+    /// Candidate models per bank.
+    max_models: val usize = 20_000,
+        env "FLEXSTATE_MAX_MODELS", default "20 000";
+    /// A run stream with no frame for this long, s, is ended and its run interrupted.
+    idle_timeout_s: val f64 = 30.0,
+        env "FLEXSTATE_IDLE_TIMEOUT_S", default "30";
+    /// The longest run, s (finalizing reads 32 bytes per sample for the cycle analysis,
+    /// about 460 MB for 4 h at 1 kHz).
+    max_run_duration_s: val f64 = 4.0 * 3600.0,
+        env "FLEXSTATE_MAX_RUN_DURATION_S", default "14 400 (4 h)";
+    /// A graceful shutdown's deadline, s; past it open connections are dropped and
+    /// attached runs marked interrupted.
+    shutdown_deadline_s: val f64 = 10.0,
+        env "FLEXSTATE_SHUTDOWN_DEADLINE_S", default "10";
+    /// Threads serving gRPC: each owns its connections, their streams and the steps of
+    /// their light banks.
+    grpc_shards: opt usize = None,
+        env "FLEXSTATE_GRPC_SHARDS", default "one per core";
+    /// Threads the heavy banks step on.
+    bank_workers: opt usize = None,
+        env "FLEXSTATE_BANK_WORKERS", default "one per core";
+    /// A bank whose step costs more than this, µs (judged from its size, 35 ns per model,
+    /// before the first sample, then as measured over 256 samples), steps on the bank
+    /// workers, not on its connection's shard.
+    heavy_step_us: val f64 = crate::service::workers::HEAVY_STEP_NS / 1e3,
+        env "FLEXSTATE_HEAVY_STEP_US", default "50";
+    /// How long commits may fail (and are retried), s, before the runs waiting on them end
+    /// UNAVAILABLE and new runs and writes are refused.
+    store_failure_timeout_s: val f64 = 5.0,
+        env "FLEXSTATE_STORE_FAILURE_TIMEOUT_S", default "5";
+    /// Samples per stored chunk at most (a chunk is also cut after `flush_after_ms` of
+    /// silence, so acks follow a paused client).
+    chunk_samples: val usize = 100,
+        env "FLEXSTATE_CHUNK_SAMPLES", default "100";
+    /// What a paused client sent is committed after this much silence, ms.
+    flush_after_ms: val f64 = 50.0,
+        env "FLEXSTATE_FLUSH_AFTER_MS", default "50";
+    /// Unsent estimates kept for a client that does not read before the oldest are
+    /// dropped.
+    coalesce_limit: val usize = 2_000,
+        env "FLEXSTATE_COALESCE_LIMIT", default "2 000";
+    /// Estimates dropped in a row (the client not reading) before its stream ends with
+    /// RESOURCE_EXHAUSTED.
+    drop_limit: val u64 = 30_000,
+        env "FLEXSTATE_DROP_LIMIT", default "30 000";
+    /// Open HTTP connections at most (at most half of what the open-file limit leaves
+    /// after 256 kept for the database; `serve` raises its soft limit to the hard one).
+    max_http_connections: opt usize = None,
+        env "FLEXSTATE_MAX_HTTP_CONNECTIONS", default "1024";
+    /// Open gRPC connections at most (the same share of the open-file limit).
+    max_grpc_connections: opt usize = None,
+        env "FLEXSTATE_MAX_GRPC_CONNECTIONS", default "1024";
+    /// An HTTP request head must arrive within this, s; an idle keep-alive connection, or
+    /// a gRPC connection that sends nothing, is closed after it.
+    header_read_timeout_s: val f64 = 10.0,
+        env "FLEXSTATE_HEADER_READ_TIMEOUT_S", default "10";
+    /// The largest REST request body, bytes.
+    max_body_bytes: val usize = 1 << 20,
+        env "FLEXSTATE_MAX_BODY_BYTES", default "1 MiB";
+    /// Simulations and placements computed at once (one more is a 503).
+    max_expensive_requests: val usize = 2,
+        env "FLEXSTATE_MAX_EXPENSIVE_REQUESTS", default "2";
+    /// Model-steps (samples × candidate models) one simulation may cost, about half a
+    /// minute of a core at the default.
+    max_simulation_work: val f64 = 6e8,
+        env "FLEXSTATE_MAX_SIMULATION_WORK", default "6e8";
+    /// Gramian evaluations one placement may cost (population × generations and the dense
+    /// grids, per payload).
+    max_placement_work: val f64 = 2e6,
+        env "FLEXSTATE_MAX_PLACEMENT_WORK", default "2e6";
+}
+
+/// A doc comment's lines as one line.
+fn one_line(doc: &[&str]) -> String {
+    doc.iter().map(|l| l.trim()).collect::<Vec<_>>().join(" ")
+}
+
+/// A setting's `--help`: its doc (without the closing full stop) and its default.
+fn help_text(doc: &[&str], default: &str) -> String {
+    let text = one_line(doc);
+    format!("{} (default {default})", text.trim_end_matches('.'))
+}
+
+/// Why a setting cannot be used.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{key} = {value} is out of range: allowed {allowed}")]
+pub struct SettingError {
+    /// The setting's key.
+    pub key: &'static str,
+    /// The value given.
+    pub value: String,
+    /// The allowed range, with its unit.
+    pub allowed: &'static str,
+}
+
+fn check<T: PartialOrd + std::fmt::Display>(
+    key: &'static str,
+    v: T,
+    ok: impl Fn(&T) -> bool,
+    allowed: &'static str,
+) -> Result<T, SettingError> {
+    if ok(&v) {
+        Ok(v)
+    } else {
+        Err(SettingError {
+            key,
+            value: v.to_string(),
+            allowed,
+        })
+    }
+}
+
+/// `v` (in a unit `per_s` of which make a second) as a duration in (0, 1e9 s).
+fn duration(
+    key: &'static str,
+    v: f64,
+    per_s: f64,
+    allowed: &'static str,
+) -> Result<Duration, SettingError> {
+    let v = check(
+        key,
+        v,
+        |v| v.is_finite() && *v > 0.0 && *v / per_s < 1e9,
+        allowed,
+    )?;
+    Ok(Duration::from_secs_f64(v / per_s))
+}
+
+fn count(
+    key: &'static str,
+    v: usize,
+    max: usize,
+    allowed: &'static str,
+) -> Result<usize, SettingError> {
+    check(key, v, |v| (1..=max).contains(v), allowed)
+}
+
+fn work(key: &'static str, v: f64) -> Result<f64, SettingError> {
+    check(
+        key,
+        v,
+        |v| v.is_finite() && *v >= 1.0 && *v <= 1e15,
+        "[1, 1e15]",
+    )
+}
+
+impl ServeSettings {
+    /// The settings read from the TOML file `text`, on top of the defaults.
+    pub fn from_toml(text: &str) -> Result<SettingsLayer, toml::de::Error> {
+        toml::from_str(text)
+    }
+
+    /// The service's limits, every value checked (the key and the allowed range named).
+    pub fn limits(&self) -> Result<Limits, SettingError> {
+        const N: usize = 1 << 40;
+        Ok(Limits {
+            max_runs: count("max_runs", self.max_runs, 1 << 20, "1..=1048576")?,
+            max_models: count(
+                "max_models",
+                self.max_models,
+                flexstate_core::estimate::bank::MAX_MODELS,
+                "1..=100000",
+            )?,
+            idle_timeout: duration("idle_timeout_s", self.idle_timeout_s, 1.0, "(0, 1e9) s")?,
+            max_run_duration: duration(
+                "max_run_duration_s",
+                self.max_run_duration_s,
+                1.0,
+                "(0, 1e9) s",
+            )?,
+            flush_after: duration("flush_after_ms", self.flush_after_ms, 1e3, "(0, 1e12) ms")?,
+            chunk_samples: count("chunk_samples", self.chunk_samples, 100_000, "1..=100000")?,
+            coalesce_limit: count("coalesce_limit", self.coalesce_limit, N, "1..=2^40")?,
+            drop_limit: check("drop_limit", self.drop_limit, |v| *v >= 1, "≥ 1")?,
+            max_body_bytes: count(
+                "max_body_bytes",
+                self.max_body_bytes,
+                1 << 30,
+                "1..=1073741824",
+            )?,
+            store_failure_timeout: duration(
+                "store_failure_timeout_s",
+                self.store_failure_timeout_s,
+                1.0,
+                "(0, 1e9) s",
+            )?,
+            max_expensive_requests: count(
+                "max_expensive_requests",
+                self.max_expensive_requests,
+                1 << 16,
+                "1..=65536",
+            )?,
+            max_simulation_work: work("max_simulation_work", self.max_simulation_work)?,
+            max_placement_work: work("max_placement_work", self.max_placement_work)?,
+            heavy_step_ns: duration("heavy_step_us", self.heavy_step_us, 1e6, "(0, 1e15) µs")?
+                .as_secs_f64()
+                * 1e9,
+        })
+    }
+
+    /// The shutdown deadline and the header-read timeout, checked.
+    pub fn timeouts(&self) -> Result<(Duration, Duration), SettingError> {
+        Ok((
+            duration(
+                "shutdown_deadline_s",
+                self.shutdown_deadline_s,
+                1.0,
+                "(0, 1e9) s",
+            )?,
+            duration(
+                "header_read_timeout_s",
+                self.header_read_timeout_s,
+                1.0,
+                "(0, 1e9) s",
+            )?,
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_readme_has_the_settings_table() {
+        let readme = include_str!("../README.md");
+        let table = ServeSettings::table();
+        assert!(
+            readme.contains(&table),
+            "the README's settings table is not the settings' own; paste this:\n{table}"
+        );
+    }
+
+    #[test]
+    fn the_defaults_make_valid_limits_and_a_bad_value_names_its_key() {
+        assert!(ServeSettings::default().limits().is_ok());
+        assert!(ServeSettings::default().timeouts().is_ok());
+        for (layer, key) in [
+            ("max_runs = 0", "max_runs"),
+            ("chunk_samples = 0", "chunk_samples"),
+            ("flush_after_ms = -1.0", "flush_after_ms"),
+            ("heavy_step_us = 1e300", "heavy_step_us"),
+            ("max_placement_work = 0.5", "max_placement_work"),
+            ("max_body_bytes = 0", "max_body_bytes"),
+            ("drop_limit = 0", "drop_limit"),
+        ] {
+            let mut s = ServeSettings::default();
+            s.apply(ServeSettings::from_toml(layer).unwrap());
+            let e = s.limits().unwrap_err();
+            assert_eq!(e.key, key, "{layer}: {e}");
+        }
+        let mut s = ServeSettings::default();
+        s.apply(ServeSettings::from_toml("shutdown_deadline_s = 0.0").unwrap());
+        assert_eq!(s.timeouts().unwrap_err().key, "shutdown_deadline_s");
+        assert!(
+            ServeSettings::from_toml("max_run = 3").is_err(),
+            "unknown keys are refused"
+        );
+    }
+}
