@@ -742,7 +742,7 @@ fn long_scenario(candidates: usize, repeat: u32) -> String {
     v["estimators"] = serde_json::json!([{
         "name": "bank",
         "observer": "bank",
-        "bank_candidates": format!("0.2..0.3:{candidates}"),
+        "bank": {"candidates": format!("0.2..0.3:{candidates}")},
     }]);
     v.to_string()
 }
@@ -778,7 +778,7 @@ async fn expensive_requests_are_bounded_and_cancelled_with_their_client() {
     assert_eq!(st, 413, "{p}");
     assert_eq!(
         p["detail"].as_str().unwrap().split(':').next(),
-        Some("estimators[0].bank_candidates"),
+        Some("estimators[0].bank.candidates"),
         "{p}"
     );
     let (st, p) = post(&s, "/api/v1/simulations", &long_scenario(2500, 30)).await;

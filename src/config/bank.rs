@@ -1,5 +1,5 @@
-//! The estimator-bank configuration (REST `/api/v1/banks`, and the bank keys of a scenario's
-//! `[[estimators]]`): the parameter grid, the observer design, scoring, weighting,
+//! The estimator-bank configuration (REST `/api/v1/banks`, and a scenario's bank estimator's
+//! `bank` table): the parameter grid, the observer design, scoring, weighting,
 //! selection and the optional gain-scheduled LQR. Converted into the core's `BankSpec`,
 //! with every error naming its key.
 
@@ -20,21 +20,20 @@ use super::ConfigError;
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct BankConfig {
-    /// Identified parameter: `tip_mass_kg` (default), `cart_damping_n_s_m`,
-    /// `belt_stiffness_n_m` or `structural_damping_s`.
+    /// The identified parameter (default `tip_mass_kg`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub parameter: Option<String>,
+    pub parameter: Option<ParameterKey>,
     /// Candidate values: `LO..HI:COUNT` (COUNT ≥ 2) or `A,B,C`.
     pub candidates: String,
-    /// `switching` (default) or `weighted_average`.
+    /// How candidates combine (default `switching`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub selection: Option<String>,
+    pub selection: Option<SelectionKind>,
     /// Switching hysteresis (default 0.05).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hysteresis: Option<f64>,
-    /// `output_residual` (default), `bayesian` or `state_difference`.
+    /// How candidates are scored (default `output_residual`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub scoring: Option<String>,
+    pub scoring: Option<ScoringKind>,
     /// Score low-pass time constant, s (default 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub weight_time_constant_s: Option<f64>,
@@ -85,6 +84,55 @@ pub struct BankConfig {
     /// Send the candidate weights with every estimate (default false: they are N numbers).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub report_weights: bool,
+}
+
+/// A parameter a bank can identify.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ParameterKey {
+    /// Tip payload, kg.
+    TipMassKg,
+    /// Cart damping, N·s/m (gantry).
+    #[serde(rename = "cart_damping_n_s_m")]
+    CartDampingNsM,
+    /// Belt stiffness, N/m (gantry).
+    #[serde(rename = "belt_stiffness_n_m")]
+    BeltStiffnessNM,
+    /// Structural damping γ, s.
+    StructuralDampingS,
+}
+
+impl From<ParameterKey> for Parameter {
+    fn from(p: ParameterKey) -> Self {
+        match p {
+            ParameterKey::TipMassKg => Parameter::TipMassKg,
+            ParameterKey::CartDampingNsM => Parameter::CartDampingNsM,
+            ParameterKey::BeltStiffnessNM => Parameter::BeltStiffnessNM,
+            ParameterKey::StructuralDampingS => Parameter::StructuralDampingS,
+        }
+    }
+}
+
+/// How a bank combines its candidates (thesis §6.5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SelectionKind {
+    /// The best candidate, with hysteresis (MMSAE).
+    Switching,
+    /// Weighted averages (MMWAAE).
+    WeightedAverage,
+}
+
+/// How a bank scores its candidates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ScoringKind {
+    /// High/low-gain output residuals (§6.5.2.1, §6.6.1).
+    OutputResidual,
+    /// The classic MMAE's residual likelihood.
+    Bayesian,
+    /// Two single-sensor observers per candidate (§6.2, eq. 286–292).
+    StateDifference,
 }
 
 /// Output-weighted LQR weights of the scheduled controller.
@@ -184,7 +232,7 @@ impl BankConfig {
     }
 
     /// The core's bank specification for a robot with `sensors` sensors. `field` turns a
-    /// key into the name errors report (e.g. `estimators[1].bank_candidates` in a
+    /// key into the name errors report (e.g. `estimators[1].bank.candidates` in a
     /// scenario). `max_models` caps the grid.
     pub fn to_spec(
         &self,
@@ -192,20 +240,7 @@ impl BankConfig {
         max_models: usize,
         field: &dyn Fn(&str) -> String,
     ) -> Result<BankSpec, ConfigError> {
-        let parameter = match self.parameter.as_deref().unwrap_or("tip_mass_kg") {
-            "tip_mass_kg" => Parameter::TipMassKg,
-            "cart_damping_n_s_m" => Parameter::CartDampingNsM,
-            "belt_stiffness_n_m" => Parameter::BeltStiffnessNM,
-            "structural_damping_s" => Parameter::StructuralDampingS,
-            other => {
-                return Err(invalid(
-                    field("parameter"),
-                    format!(
-                        "'{other}' is not a bank parameter (tip_mass_kg, cart_damping_n_s_m, belt_stiffness_n_m, structural_damping_s)"
-                    ),
-                ));
-            }
-        };
+        let parameter = Parameter::from(self.parameter.unwrap_or(ParameterKey::TipMassKg));
         let values = parse_candidates(
             &self.candidates,
             &field("candidates"),
@@ -219,8 +254,8 @@ impl BankConfig {
                 Err(invalid(field(name), "must be positive and finite"))
             }
         };
-        let selection = match self.selection.as_deref().unwrap_or("switching") {
-            "switching" => Selection::Switching {
+        let selection = match self.selection.unwrap_or(SelectionKind::Switching) {
+            SelectionKind::Switching => Selection::Switching {
                 hysteresis: {
                     let h = self.hysteresis.unwrap_or(0.05);
                     if !(h.is_finite() && h >= 0.0) {
@@ -229,20 +264,14 @@ impl BankConfig {
                     h
                 },
             },
-            "weighted_average" => Selection::WeightedAverage,
-            other => {
-                return Err(invalid(
-                    field("selection"),
-                    format!("'{other}': expected switching or weighted_average"),
-                ));
-            }
+            SelectionKind::WeightedAverage => Selection::WeightedAverage,
         };
-        let scoring = match self.scoring.as_deref().unwrap_or("output_residual") {
-            "output_residual" => Scoring::OutputResidual,
-            "bayesian" => Scoring::Bayesian {
+        let scoring = match self.scoring.unwrap_or(ScoringKind::OutputResidual) {
+            ScoringKind::OutputResidual => Scoring::OutputResidual,
+            ScoringKind::Bayesian => Scoring::Bayesian {
                 log_floor: (1e-6f64).ln(),
             },
-            "state_difference" => {
+            ScoringKind::StateDifference => {
                 let pair = self
                     .difference_sensors
                     .unwrap_or([0, sensors.saturating_sub(1)]);
@@ -257,12 +286,6 @@ impl BankConfig {
                     mode_weights: self.mode_weights.clone().unwrap_or_default(),
                     exponent: positive("weight_exponent", self.weight_exponent, 1.0)?,
                 })
-            }
-            other => {
-                return Err(invalid(
-                    field("scoring"),
-                    format!("'{other}': expected output_residual, bayesian or state_difference"),
-                ));
             }
         };
         if let Some(d) = self.moving_dwell_s {
@@ -343,7 +366,7 @@ mod tests {
         );
         let bad = BankConfig {
             candidates: "0.2,0.3".into(),
-            scoring: Some("state_difference".into()),
+            scoring: Some(ScoringKind::StateDifference),
             difference_sensors: Some([0, 7]),
             ..BankConfig::default()
         };

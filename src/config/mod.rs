@@ -87,11 +87,33 @@ pub fn parse_robot(text: &str, format: Format) -> Result<Robot, ConfigError> {
     Robot::try_from(config)
 }
 
-/// Deserialises a TOML or JSON document, naming the format in the error.
+/// Deserialises a TOML or JSON document. A value of the wrong kind (an unknown variant, a
+/// missing or unknown key, a string for a number) is `Invalid` naming its key path
+/// (`estimators[1].observer`); text that is not TOML or JSON at all is `Parse`, naming the
+/// format and the location.
 pub(crate) fn parse_document<T: serde::de::DeserializeOwned>(
     text: &str,
     format: Format,
 ) -> Result<T, ConfigError> {
+    /// `Invalid` at the error's path, or `Parse` when it has none (the document's root).
+    fn located<E: std::fmt::Display>(
+        e: serde_path_to_error::Error<E>,
+        format: &'static str,
+        message: impl Fn(&E) -> String,
+    ) -> ConfigError {
+        let field = e.path().to_string();
+        if field.is_empty() || field == "." {
+            ConfigError::Parse {
+                format,
+                message: e.inner().to_string(),
+            }
+        } else {
+            ConfigError::Invalid {
+                field,
+                reason: message(e.inner()),
+            }
+        }
+    }
     match format {
         Format::Toml => {
             // TOML has nan and ±inf, JSON does not: a stored configuration is JSON, where
@@ -100,15 +122,31 @@ pub(crate) fn parse_document<T: serde::de::DeserializeOwned>(
             if let Ok(table) = text.parse::<toml::Table>() {
                 check_finite(&toml::Value::Table(table), &mut String::new())?;
             }
-            toml::from_str(text).map_err(|e| ConfigError::Parse {
+            let de = toml::Deserializer::parse(text).map_err(|e| ConfigError::Parse {
                 format: "TOML",
                 message: e.to_string(),
-            })
+            })?;
+            serde_path_to_error::deserialize(de)
+                .map_err(|e| located(e, "TOML", |e: &toml::de::Error| e.message().to_owned()))
         }
-        Format::Json => serde_json::from_str(text).map_err(|e| ConfigError::Parse {
-            format: "JSON",
-            message: e.to_string(),
-        }),
+        Format::Json => {
+            let mut de = serde_json::Deserializer::from_str(text);
+            let v = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+                if e.inner().is_data() {
+                    located(e, "JSON", serde_json::Error::to_string)
+                } else {
+                    ConfigError::Parse {
+                        format: "JSON",
+                        message: e.inner().to_string(),
+                    }
+                }
+            })?;
+            de.end().map_err(|e| ConfigError::Parse {
+                format: "JSON",
+                message: e.to_string(),
+            })?;
+            Ok(v)
+        }
     }
 }
 

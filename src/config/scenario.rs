@@ -153,8 +153,8 @@ pub struct WaypointConfig {
 #[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ShaperConfig {
-    /// `zv`, `zvd` or `ei`.
-    pub kind: String,
+    /// The shaper.
+    pub kind: ShaperName,
     /// Mode label, e.g. `beam_1` (default).
     #[serde(default = "beam_1")]
     pub mode: String,
@@ -164,13 +164,52 @@ fn beam_1() -> String {
     "beam_1".into()
 }
 
+/// An input shaper (§5.6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ShaperName {
+    /// Zero vibration.
+    Zv,
+    /// Zero vibration and derivative.
+    Zvd,
+    /// Extra insensitive.
+    Ei,
+}
+
+/// A scenario's controller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerKind {
+    /// The reference drives the plant directly.
+    #[default]
+    OpenLoop,
+    /// One output-weighted LQR on an estimator's model (§5.5).
+    Lqr,
+    /// The LQR scheduled on a bank's candidates (§6.7–6.8).
+    ScheduledLqr,
+    /// A PID loop on the cart position only (the thesis's identification experiment).
+    Pid,
+}
+
+impl std::fmt::Display for ControllerKind {
+    /// The file's spelling.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(match self {
+            ControllerKind::OpenLoop => "open_loop",
+            ControllerKind::Lqr => "lqr",
+            ControllerKind::ScheduledLqr => "scheduled_lqr",
+            ControllerKind::Pid => "pid",
+        })
+    }
+}
+
 /// `[controller]`.
 #[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ControllerConfig {
-    /// `open_loop` (default), `lqr` or `pid`.
-    #[serde(default = "open_loop")]
-    pub kind: String,
+    /// The controller (default `open_loop`).
+    #[serde(default)]
+    pub kind: ControllerKind,
     /// LQR: weight on tip acceleration² (default 1).
     pub tip_acceleration_weight: Option<f64>,
     /// LQR: weight on cart position² (default 1e4).
@@ -187,14 +226,10 @@ pub struct ControllerConfig {
     pub kd: Option<f64>,
 }
 
-fn open_loop() -> String {
-    "open_loop".into()
-}
-
 impl Default for ControllerConfig {
     fn default() -> Self {
         Self {
-            kind: open_loop(),
+            kind: ControllerKind::OpenLoop,
             tip_acceleration_weight: None,
             drive_position_weight: None,
             input_weight: None,
@@ -214,13 +249,12 @@ pub struct EstimatorConfig {
     pub name: String,
     /// Modelled payload, kg (default: the truth payload).
     pub model_tip_mass_kg: Option<f64>,
-    /// `kalman` (default), `poles`, `sliding_mode`, `boundary_layer_sliding_mode` or
-    /// `payload_ekf`.
-    #[serde(default = "kalman")]
-    pub observer: String,
-    /// `current` (default) or `prediction`.
-    #[serde(default = "current")]
-    pub form: String,
+    /// The observer (default `kalman`).
+    #[serde(default)]
+    pub observer: ObserverKind,
+    /// The observer's form (default `current`).
+    #[serde(default)]
+    pub form: FormKind,
     /// Kalman: input disturbance per sample (default 1e-4).
     pub input_std: Option<f64>,
     /// Kalman: extra state noise variance (default 1e-12).
@@ -233,55 +267,58 @@ pub struct EstimatorConfig {
     pub q_weight: Option<f64>,
     /// Boundary layer width in noise standard deviations (default 3).
     pub boundary_layer_sigmas: Option<f64>,
-    /// Bank: the parameter (`tip_mass_kg` default, `cart_damping_n_s_m`, `belt_stiffness_n_m`,
-    /// `structural_damping_s`).
-    pub bank_parameter: Option<String>,
-    /// Bank: candidates `LO..HI:COUNT` or `A,B,C`.
-    pub bank_candidates: Option<String>,
-    /// Bank: `switching` (default) or `weighted_average`.
-    pub selection: Option<String>,
-    /// Bank: switching hysteresis (default 0.05).
-    pub hysteresis: Option<f64>,
-    /// Bank: score low-pass time constant, s (default 1).
-    pub weight_time_constant_s: Option<f64>,
-    /// Bank: low-gain filter's noise inflation (default 100, `bank::LOW_GAIN_NOISE_FACTOR`).
-    pub low_gain_noise_factor: Option<f64>,
-    /// Bank: ρ of the weights (default 10; with `state_difference` it multiplies γᵀWγ in
-    /// (m/s²)², eq. 292, and a value near 1e-4 suits FLASHMan).
-    pub weight_sharpness: Option<f64>,
-    /// Bank: `output_residual` (default, high/low-gain), `bayesian` (classic MMAE) or
-    /// `state_difference` (two single-sensor observers, eq. 286–292).
-    pub scoring: Option<String>,
-    /// Bank, `state_difference`: the two sensors' indices in the robot's sensor list
-    /// (default: first and last).
-    #[schema(min_items = 2, max_items = 2)]
-    pub difference_sensors: Option<[usize; 2]>,
-    /// Bank, `state_difference`: W's diagonal, one weight per mode (default all 1).
-    pub mode_weights: Option<Vec<f64>>,
-    /// Bank, `state_difference`: p of eq. 292 (default 1).
-    pub weight_exponent: Option<f64>,
-    /// Bank: sensor-fault detection over leave-one-out sensor subsets (§6.9; needs three
-    /// or more sensors and output_residual scoring).
-    #[serde(default)]
-    pub fault_detection: bool,
-    /// Bank, fault detection: the inconsistency ratio (default 10).
-    pub fault_ratio: Option<f64>,
-    /// Bank: moving bank — re-centre the grid when the best candidate has sat on its edge
-    /// for this long with the plant excited, s.
-    pub moving_dwell_s: Option<f64>,
-    /// Bank: excitation threshold on J_max/J_min − 1 (default 0.05).
-    pub excitation_threshold: Option<f64>,
+    /// Bank (`observer = "bank"`): the bank, with the keys of a REST bank
+    /// (`POST /api/v1/banks`). Its `input_std` and `state_variance` are the bank's own; its
+    /// scheduling comes from `[controller] kind = "scheduled_lqr"`.
+    pub bank: Option<BankConfig>,
     /// Payload EKF: payload random walk, kg/√s (default 1e-3).
     pub mass_std_per_sqrt_s: Option<f64>,
     /// Payload EKF: initial payload standard deviation, kg (default 0.1).
     pub initial_mass_std_kg: Option<f64>,
 }
 
-fn kalman() -> String {
-    "kalman".into()
+/// An estimator's observer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ObserverKind {
+    /// The steady-state Kalman filter (§5.3).
+    #[default]
+    Kalman,
+    /// Pole placement (`poles`, one per state).
+    Poles,
+    /// The Walcott–Zak sliding-mode observer (§5.4).
+    SlidingMode,
+    /// Sliding mode with a boundary layer.
+    BoundaryLayerSlidingMode,
+    /// The extended Kalman filter estimating the payload with the state (§5.3.2).
+    PayloadEkf,
+    /// A multiple-model bank (Chapter VI, the `bank` table).
+    Bank,
 }
-fn current() -> String {
-    "current".into()
+
+impl std::fmt::Display for ObserverKind {
+    /// The file's spelling.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(match self {
+            ObserverKind::Kalman => "kalman",
+            ObserverKind::Poles => "poles",
+            ObserverKind::SlidingMode => "sliding_mode",
+            ObserverKind::BoundaryLayerSlidingMode => "boundary_layer_sliding_mode",
+            ObserverKind::PayloadEkf => "payload_ekf",
+            ObserverKind::Bank => "bank",
+        })
+    }
+}
+
+/// A linear observer's form (Figure 45).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum FormKind {
+    /// The estimate of sample k uses y(k).
+    #[default]
+    Current,
+    /// The estimate of sample k is predicted from y(k − 1).
+    Prediction,
 }
 
 /// `[[events]]`.
@@ -302,10 +339,22 @@ pub struct SensorFaultConfig {
     pub sensor: String,
     /// From when, s.
     pub from_s: f64,
-    /// `dead`, `stuck` or `bias`.
-    pub kind: String,
+    /// What the sensor does from then on.
+    pub kind: FaultName,
     /// `stuck`: the value read; `bias`: the offset added (sensor units).
     pub value: Option<f64>,
+}
+
+/// A simulated sensor fault (§6.9).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum FaultName {
+    /// Reads 0.
+    Dead,
+    /// Reads `value`.
+    Stuck,
+    /// Reads the truth plus `value`.
+    Bias,
 }
 
 /// `[settle]`.
@@ -438,90 +487,72 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &Robot) -> Result<RunSpec, Config
         )?;
         let input_std = e.input_std.unwrap_or(1e-4);
         let state_variance = e.state_variance.unwrap_or(1e-12);
-        let design = match e.observer.as_str() {
-            "kalman" => ObserverDesign::Kalman {
+        if e.bank.is_some() != (e.observer == ObserverKind::Bank) {
+            return Err(invalid(
+                &field("bank"),
+                "a bank table is required with observer = \"bank\" and taken by no other",
+            ));
+        }
+        let design = match e.observer {
+            ObserverKind::Kalman => ObserverDesign::Kalman {
                 input_std,
                 state_variance,
             },
-            "poles" => ObserverDesign::Poles {
+            ObserverKind::Poles => ObserverDesign::Poles {
                 poles: e
                     .poles
                     .clone()
                     .ok_or_else(|| invalid(&field("poles"), "required for observer = \"poles\""))?,
             },
-            "sliding_mode" | "boundary_layer_sliding_mode" => ObserverDesign::SlidingMode {
-                input_std,
-                state_variance,
-                rho: e.rho,
-                q_weight: e.q_weight.unwrap_or(1.0),
-                boundary_layer_sigmas: (e.observer == "boundary_layer_sliding_mode")
-                    .then(|| e.boundary_layer_sigmas.unwrap_or(3.0)),
-            },
-            "bank" => {
-                let bank = BankConfig {
-                    parameter: e.bank_parameter.clone(),
-                    candidates: e.bank_candidates.clone().ok_or_else(|| {
-                        invalid(
-                            &field("bank_candidates"),
-                            "required for a bank, e.g. 0.2..0.3:5",
-                        )
-                    })?,
-                    selection: e.selection.clone(),
-                    hysteresis: e.hysteresis,
-                    scoring: e.scoring.clone(),
-                    weight_time_constant_s: e.weight_time_constant_s,
-                    weight_sharpness: e.weight_sharpness,
-                    low_gain_noise_factor: e.low_gain_noise_factor,
-                    excitation_threshold: e.excitation_threshold,
-                    input_std: Some(input_std),
-                    state_variance: Some(state_variance),
-                    difference_sensors: e.difference_sensors,
-                    mode_weights: e.mode_weights.clone(),
-                    weight_exponent: e.weight_exponent,
-                    fault_detection: e.fault_detection,
-                    fault_ratio: e.fault_ratio,
-                    moving_dwell_s: e.moving_dwell_s,
-                    scheduling: (c.controller.kind == "scheduled_lqr"
-                        && c.controller
-                            .estimator
-                            .as_deref()
-                            .is_none_or(|name| name == e.name))
-                    .then_some(SchedulingConfig {
-                        tip_acceleration_weight: c.controller.tip_acceleration_weight,
-                        drive_position_weight: c.controller.drive_position_weight,
-                        input_weight: c.controller.input_weight,
-                    }),
-                    report_weights: false,
-                };
-                let spec = bank.to_spec(truth.sensors().len(), MAX_MODELS, &|f| match f {
-                    "parameter" | "candidates" => field(&format!("bank_{f}")),
-                    other => field(other),
+            ObserverKind::SlidingMode | ObserverKind::BoundaryLayerSlidingMode => {
+                ObserverDesign::SlidingMode {
+                    input_std,
+                    state_variance,
+                    rho: e.rho,
+                    q_weight: e.q_weight.unwrap_or(1.0),
+                    boundary_layer_sigmas: (e.observer == ObserverKind::BoundaryLayerSlidingMode)
+                        .then(|| e.boundary_layer_sigmas.unwrap_or(3.0)),
+                }
+            }
+            ObserverKind::Bank => {
+                let mut bank = e.bank.clone().unwrap_or_default();
+                for (given, key) in [
+                    (e.input_std.is_some(), "input_std"),
+                    (e.state_variance.is_some(), "state_variance"),
+                    (bank.scheduling.is_some(), "bank.scheduling"),
+                    (bank.report_weights, "bank.report_weights"),
+                ] {
+                    if given {
+                        return Err(invalid(
+                            &field(key),
+                            "not for a scenario's bank: its noise is bank.input_std and bank.state_variance, its scheduling the [controller]'s, and weights are not reported",
+                        ));
+                    }
+                }
+                bank.scheduling = (c.controller.kind == ControllerKind::ScheduledLqr
+                    && c.controller
+                        .estimator
+                        .as_deref()
+                        .is_none_or(|name| name == e.name))
+                .then_some(SchedulingConfig {
+                    tip_acceleration_weight: c.controller.tip_acceleration_weight,
+                    drive_position_weight: c.controller.drive_position_weight,
+                    input_weight: c.controller.input_weight,
+                });
+                let spec = bank.to_spec(truth.sensors().len(), MAX_MODELS, &|f| {
+                    field(&format!("bank.{f}"))
                 })?;
                 ObserverDesign::Bank(Box::new(spec))
             }
-            "payload_ekf" => ObserverDesign::PayloadEkf {
+            ObserverKind::PayloadEkf => ObserverDesign::PayloadEkf {
                 input_std: e.input_std.unwrap_or(1e-5),
                 mass_std_per_sqrt_s: e.mass_std_per_sqrt_s.unwrap_or(1e-3),
                 initial_mass_std_kg: e.initial_mass_std_kg.unwrap_or(0.1),
             },
-            other => {
-                return Err(invalid(
-                    &field("observer"),
-                    format!(
-                        "'{other}': expected kalman, poles, sliding_mode, boundary_layer_sliding_mode, payload_ekf or bank"
-                    ),
-                ));
-            }
         };
-        let form = match e.form.as_str() {
-            "current" => ObserverForm::Current,
-            "prediction" => ObserverForm::Prediction,
-            other => {
-                return Err(invalid(
-                    &field("form"),
-                    format!("'{other}': expected current or prediction"),
-                ));
-            }
+        let form = match e.form {
+            FormKind::Current => ObserverForm::Current,
+            FormKind::Prediction => ObserverForm::Prediction,
         };
         estimators.push(EstimatorSpec {
             name: e.name.clone(),
@@ -530,69 +561,43 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &Robot) -> Result<RunSpec, Config
             form,
         });
     }
-    let controller = match c.controller.kind.as_str() {
-        "open_loop" => Controller::OpenLoop,
-        "lqr" => {
-            let estimator = match &c.controller.estimator {
-                Some(name) => c
-                    .estimators
-                    .iter()
-                    .position(|e| &e.name == name)
-                    .ok_or_else(|| {
-                        invalid(
-                            "controller.estimator",
-                            format!("no estimator named '{name}'"),
-                        )
-                    })?,
-                None => 0,
-            };
-            Controller::Lqr {
-                tip_acceleration_weight: c.controller.tip_acceleration_weight.unwrap_or(1.0),
-                drive_position_weight: c.controller.drive_position_weight.unwrap_or(1e4),
-                input_weight: c.controller.input_weight.unwrap_or(1e2),
-                estimator,
-            }
-        }
-        "scheduled_lqr" => {
-            let estimator = match &c.controller.estimator {
-                Some(name) => c
-                    .estimators
-                    .iter()
-                    .position(|e| &e.name == name)
-                    .ok_or_else(|| {
-                        invalid(
-                            "controller.estimator",
-                            format!("no estimator named '{name}'"),
-                        )
-                    })?,
-                None => 0,
-            };
-            Controller::ScheduledLqr { estimator }
-        }
-        "pid" => Controller::Pid {
+    // The estimator an LQR reads: the one named, or the first.
+    let control_estimator = || match &c.controller.estimator {
+        Some(name) => c
+            .estimators
+            .iter()
+            .position(|e| &e.name == name)
+            .ok_or_else(|| {
+                invalid(
+                    "controller.estimator",
+                    format!("no estimator named '{name}'"),
+                )
+            }),
+        None => Ok(0),
+    };
+    let controller = match c.controller.kind {
+        ControllerKind::OpenLoop => Controller::OpenLoop,
+        ControllerKind::Lqr => Controller::Lqr {
+            tip_acceleration_weight: c.controller.tip_acceleration_weight.unwrap_or(1.0),
+            drive_position_weight: c.controller.drive_position_weight.unwrap_or(1e4),
+            input_weight: c.controller.input_weight.unwrap_or(1e2),
+            estimator: control_estimator()?,
+        },
+        ControllerKind::ScheduledLqr => Controller::ScheduledLqr {
+            estimator: control_estimator()?,
+        },
+        ControllerKind::Pid => Controller::Pid {
             kp: c.controller.kp.unwrap_or(0.0),
             ki: c.controller.ki.unwrap_or(0.0),
             kd: c.controller.kd.unwrap_or(0.0),
         },
-        other => {
-            return Err(invalid(
-                "controller.kind",
-                format!("'{other}': expected open_loop, lqr or pid"),
-            ));
-        }
     };
     let shaper = match &c.motion.shaper {
         Some(s) => {
-            let kind = match s.kind.as_str() {
-                "zv" => ShaperKind::Zv,
-                "zvd" => ShaperKind::Zvd,
-                "ei" => ShaperKind::Ei,
-                other => {
-                    return Err(invalid(
-                        "motion.shaper.kind",
-                        format!("'{other}': expected zv, zvd or ei"),
-                    ));
-                }
+            let kind = match s.kind {
+                ShaperName::Zv => ShaperKind::Zv,
+                ShaperName::Zvd => ShaperKind::Zvd,
+                ShaperName::Ei => ShaperKind::Ei,
             };
             let model_robot = estimators.first().map_or(&truth, |e| &e.model);
             let modal = ModalModel::new(model_robot)?;
@@ -633,20 +638,14 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &Robot) -> Result<RunSpec, Config
             f.value.ok_or_else(|| {
                 invalid(
                     &field("value"),
-                    format!("required for kind = \"{}\"", f.kind),
+                    "required for kind = \"stuck\" and \"bias\"",
                 )
             })
         };
-        let kind = match f.kind.as_str() {
-            "dead" => SensorFaultKind::Dead,
-            "stuck" => SensorFaultKind::Stuck(value()?),
-            "bias" => SensorFaultKind::Bias(value()?),
-            other => {
-                return Err(invalid(
-                    &field("kind"),
-                    format!("'{other}': expected dead, stuck or bias"),
-                ));
-            }
+        let kind = match f.kind {
+            FaultName::Dead => SensorFaultKind::Dead,
+            FaultName::Stuck => SensorFaultKind::Stuck(value()?),
+            FaultName::Bias => SensorFaultKind::Bias(value()?),
         };
         sensor_faults.push(SensorFault {
             sensor,
@@ -690,7 +689,7 @@ pub struct SimulationReport {
     /// Truth payload at the start, kg.
     pub truth_payload_kg: f64,
     /// Controller kind.
-    pub controller: String,
+    pub controller: ControllerKind,
     /// Per estimator: name, modelled payload, observer, tip errors.
     pub estimators: Vec<EstimatorReport>,
     /// Longest §6.6.1 settle time over the moves, s (`null` if a move never settled).
@@ -724,7 +723,7 @@ pub struct EstimatorReport {
     /// Modelled payload, kg.
     pub model_payload_kg: f64,
     /// Observer kind.
-    pub observer: String,
+    pub observer: ObserverKind,
     /// RMS tip-position error, m.
     pub tip_rms_error_m: f64,
     /// Peak tip-position error, m.
@@ -771,7 +770,7 @@ impl SimulationReport {
         Self {
             scenario: c.name.clone(),
             truth_payload_kg: spec.truth.tip().mass_kg,
-            controller: c.controller.kind.clone(),
+            controller: c.controller.kind,
             estimators: result
                 .estimators
                 .iter()
@@ -780,7 +779,7 @@ impl SimulationReport {
                 .map(|((m, ec), es)| EstimatorReport {
                     name: m.name.clone(),
                     model_payload_kg: es.model.tip().mass_kg,
-                    observer: ec.observer.clone(),
+                    observer: ec.observer,
                     tip_rms_error_m: m.tip_rms_error_m,
                     tip_peak_error_m: m.tip_peak_error_m,
                     rejected_samples: m.rejected_samples,
