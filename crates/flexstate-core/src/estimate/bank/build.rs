@@ -13,6 +13,7 @@ use rayon::prelude::*;
 
 use super::candidate::{Built, Recipe};
 use super::engines::Observers;
+use super::scheduling;
 use super::spec::BankSpec;
 use super::{Bank, BankError, Candidate};
 use crate::estimate::fault::FaultMonitor;
@@ -118,7 +119,7 @@ impl Bank {
         let alpha = 1.0 - (-1.0 / (spec.weight_time_constant_s * sample_rate_hz)).exp();
         let held_parameters = (0..spec.axes.len()).map(|a| packed.grid[0][a]).collect();
         let closed_loop_variation = (!packed.closed_loops.is_empty())
-            .then(|| neighbour_variation(&packed.closed_loops, &axis_len));
+            .then(|| scheduling::neighbour_variation(&packed.closed_loops, &axis_len));
         let n_states = packed.candidates[0].tip_row.len();
         let monitor = match spec.fault_detection {
             Some(fd) => Some(FaultMonitor::new(
@@ -156,22 +157,4 @@ impl Bank {
             edge_samples: 0,
         })
     }
-}
-
-/// Appendix A: the scheduled loop is exponentially stable if the closed-loop matrices vary
-/// slowly; the largest ‖Ã_i − Ã_j‖ between neighbouring candidates (flat index neighbours
-/// along the first axis, and across axes).
-fn neighbour_variation(closed_loops: &[DMatrix<f64>], axis_len: &[usize]) -> f64 {
-    let mut worst: f64 = 0.0;
-    for i in 0..closed_loops.len() {
-        let mut stride = 1;
-        for &len in axis_len {
-            let k = (i / stride) % len;
-            if k + 1 < len {
-                worst = worst.max((&closed_loops[i] - &closed_loops[i + stride]).norm());
-            }
-            stride *= len;
-        }
-    }
-    worst
 }

@@ -1,8 +1,8 @@
 //! Building one candidate of the bank, independently of the others (so a pool can build
 //! them in parallel): its robot and modal model at a grid point, the high/low-gain Kalman
-//! pair (§6.5.2.1), the innovation statistics of the Bayesian score, the scheduled LQR with
-//! its stability check (§6.7–6.8, eq. 306), the gains without each sensor (§6.9) and the
-//! state-difference design (§6.2, eq. 286–291).
+//! pair (§6.5.2.1), the innovation statistics of the Bayesian score, the scheduled LQR
+//! (`scheduling`), the gains without each sensor (§6.9) and the state-difference design
+//! (§6.2, eq. 286–291).
 //!
 //! Not here: packing the built candidate into an engine ([`super::engines`]) or anything
 //! that compares candidates.
@@ -10,11 +10,10 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::BankError;
-use super::spec::{BankSpec, Scheduling, Scoring, StateDifference};
-use crate::control::{Lqr, OutputPenalty};
+use super::spec::{BankSpec, Scoring, StateDifference};
 use crate::estimate::design::{KalmanDesign, KalmanGains, NoiseModel};
 use crate::estimate::fault::{FaultDetection, SubsetObservers, widen_gain};
-use crate::model::{DiscreteModel, Measurement, ModalModel, Robot, SensorSpec};
+use crate::model::{DiscreteModel, ModalModel, Robot, SensorSpec};
 
 /// A high- and a low-gain observer gain.
 pub(super) type GainPair = (DMatrix<f64>, DMatrix<f64>);
@@ -40,7 +39,7 @@ pub(super) struct Built {
     pub l_low: DMatrix<f64>,
     pub s_inv: DMatrix<f64>,
     pub log_det_s: f64,
-    pub lqr: Option<BuiltLqr>,
+    pub lqr: Option<super::scheduling::BuiltLqr>,
     /// Single-sensor models and gains, and (ΛᵀΛ)⁻¹Λᵀ (state-difference scoring).
     pub diff: Option<BuiltDiff>,
     /// Fault detection: the monitor's subset observers and the gains without each sensor.
@@ -51,13 +50,6 @@ pub(super) struct BuiltDiff {
     pub models: [DiscreteModel; 2],
     pub gains: [DMatrix<f64>; 2],
     pub lambda_pinv: DMatrix<f64>,
-}
-
-pub(super) struct BuiltLqr {
-    pub closed: DMatrix<f64>,
-    pub radius: f64,
-    pub gain: DVector<f64>,
-    pub z_unit: DVector<f64>,
 }
 
 impl Recipe<'_> {
@@ -84,7 +76,9 @@ impl Recipe<'_> {
             });
         }
         let lqr = match spec.scheduling {
-            Some(sch) => Some(scheduled_lqr(&sch, &modal, &dm, &values)?),
+            Some(sch) => Some(super::scheduling::scheduled_lqr(
+                &sch, &modal, &dm, &values,
+            )?),
             None => None,
         };
         let diff = match &spec.scoring {
@@ -222,50 +216,6 @@ fn innovation_statistics(
     })?;
     let log_det_s = 2.0 * chol.l().diagonal().iter().map(|d| d.ln()).sum::<f64>();
     Ok((chol.inverse(), log_det_s))
-}
-
-/// The candidate's output-weighted LQR (tip acceleration and drive position penalised,
-/// §6.7) and its closed loop A − BK, refused unless |λ| ≤ 1 − 2ε (eq. 306).
-fn scheduled_lqr(
-    sch: &Scheduling,
-    modal: &ModalModel,
-    dm: &DiscreteModel,
-    values: &[f64],
-) -> Result<BuiltLqr, BankError> {
-    let l = modal.link_length_m();
-    let design = Lqr::output_weighted(
-        dm,
-        &[
-            OutputPenalty {
-                row: modal.output_row(Measurement::Acceleration, l),
-                weight: sch.tip_acceleration_weight,
-            },
-            OutputPenalty {
-                row: modal.output_row(Measurement::Position, 0.0),
-                weight: sch.drive_position_weight,
-            },
-        ],
-        sch.input_weight,
-    )
-    .map_err(|source| BankError::Lqr {
-        values: values.to_vec(),
-        source,
-    })?;
-    let radius = design.closed_loop_radius();
-    let bound = 1.0 - 2.0 * sch.margin;
-    if radius > bound {
-        return Err(BankError::Unstable {
-            values: values.to_vec(),
-            radius,
-            bound,
-        });
-    }
-    Ok(BuiltLqr {
-        closed: &dm.ad - &dm.bd * &design.gain,
-        radius,
-        gain: design.gain.row(0).transpose(),
-        z_unit: modal.equilibrium(1.0),
-    })
 }
 
 /// The single-sensor observers of the state-difference sub-estimator and Λ's least-squares

@@ -40,7 +40,8 @@
 //! Layout: [`spec`] (the settings and their one check), [`BankError`], `candidate` (one
 //! candidate's designs), `build` (the grid into an engine), `engines` (the packed kernel
 //! and the scalar reference), `select` (selection and weights over the scores), `step`
-//! (one sample and the command), [`recentre`] (the moving grid).
+//! (one sample), `scheduling` (the per-candidate LQR and the command), [`recentre`] (the
+//! moving grid).
 
 use std::sync::Arc;
 
@@ -51,6 +52,7 @@ mod candidate;
 mod engines;
 mod error;
 pub mod recentre;
+mod scheduling;
 mod select;
 pub mod spec;
 mod step;

@@ -1,12 +1,10 @@
 //! One sample through the bank (thesis §6.5–6.9): the fault monitor, every candidate's
 //! observers and scores, selection and weights, the blended or selected state and
-//! parameters, the excitation and grid-edge flags, and the scheduled command
-//! (Figures 43/64). Allocation-free: every buffer was sized by the build.
+//! parameters, the excitation and grid-edge flags. Allocation-free: every buffer was
+//! sized by the build.
 //!
 //! Not here: what the scores mean ([`super::select`]) or how the engines step
 //! ([`super::engines`]).
-
-use nalgebra::DVector;
 
 use super::engines::StepInputs;
 use super::select::{self, Extremes};
@@ -121,32 +119,6 @@ impl Bank {
             }
             Selection::Switching { .. } => add(self.selected, 1.0),
         }
-    }
-
-    /// Scheduled command for reference r (Figures 43/64): u = r − K_sel·(ẑ_sel − z_ref,sel)
-    /// when switching, or the weight-blended sum over candidates when averaging, from each
-    /// candidate's prediction ẑ(k|k−1). `None` without scheduling. Allocation-free.
-    pub fn command(&mut self, r: f64, weights: &DVector<f64>) -> Option<f64> {
-        let mut u = r;
-        let blend = matches!(self.spec.selection, Selection::WeightedAverage);
-        for (i, c) in self.candidates.iter().enumerate() {
-            let w = if blend {
-                weights[i]
-            } else {
-                f64::from(u8::from(i == self.selected))
-            };
-            if w == 0.0 {
-                continue;
-            }
-            let (k, z_unit) = c.lqr.as_ref()?;
-            let mut kdz = 0.0;
-            self.observers
-                .predict_high(i, self.last_u, &mut self.pred, |j, z| {
-                    kdz += k[j] * (z - z_unit[j] * r);
-                });
-            u -= w * kdz;
-        }
-        Some(u)
     }
 
     /// Excludes sensor `k`: every candidate's observers switch to the gains designed without
