@@ -174,9 +174,9 @@ pub enum Command {
         /// Sample rate, Hz.
         #[arg(long, default_value_t = 1000.0)]
         sample_rate_hz: f64,
-        /// kalman | poles | sliding-mode.
-        #[arg(long, default_value = "kalman")]
-        observer: String,
+        /// The observer.
+        #[arg(long, value_enum, default_value = "kalman")]
+        observer: crate::config::design::DesignObserver,
         /// Discrete observer poles for --observer poles, comma separated (Ackermann for one
         /// sensor, robust KNV placement for several).
         #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]

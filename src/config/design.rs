@@ -12,13 +12,35 @@ use flexstate_core::nalgebra::{Complex, DMatrix};
 
 use super::ConfigError;
 
+/// The observer `design` builds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DesignObserver {
+    /// The steady-state Kalman filter.
+    Kalman,
+    /// Pole placement (`--poles`).
+    Poles,
+    /// The Kalman gain with the Walcott–Zak switching term.
+    SlidingMode,
+}
+
+impl DesignObserver {
+    /// The flag's spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            DesignObserver::Kalman => "kalman",
+            DesignObserver::Poles => "poles",
+            DesignObserver::SlidingMode => "sliding-mode",
+        }
+    }
+}
+
 /// What to design.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DesignRequest {
     /// Sample rate, Hz.
     pub sample_rate_hz: f64,
-    /// `kalman`, `poles` or `sliding-mode`.
-    pub observer: String,
+    /// The observer to design.
+    pub observer: DesignObserver,
     /// Discrete observer poles (for `poles`).
     pub poles: Option<Vec<f64>>,
     /// Kalman input disturbance per sample.
@@ -72,7 +94,7 @@ pub struct DesignOutput {
 #[derive(Debug, Clone, Serialize)]
 pub struct ObserverReport {
     /// `kalman`, `poles` or `sliding-mode`.
-    pub kind: String,
+    pub kind: &'static str,
     /// Always `current`: ẑ(k|k) = z̄ + L(y − C z̄ − D u).
     pub form: &'static str,
     /// L (states × sensors), rows.
@@ -155,18 +177,18 @@ fn design_on(robot: &Robot, req: &DesignRequest) -> Result<Designed, ConfigError
         .gains(&dm)
         .map_err(|e| invalid("observer", e.to_string()))
     };
-    let (l, residual, ks) = match req.observer.as_str() {
-        "kalman" => {
+    let (l, residual, ks) = match req.observer {
+        DesignObserver::Kalman => {
             let g = kalman()?;
             (g.current, Some(g.riccati.residual), None)
         }
-        "sliding-mode" => {
+        DesignObserver::SlidingMode => {
             let g = kalman()?;
             let ks = sliding_mode_gain(&dm, &g.current, true, req.rho, 1.0)
                 .map_err(|e| invalid("rho", e.to_string()))?;
             (g.current, Some(g.riccati.residual), Some(ks))
         }
-        "poles" => {
+        DesignObserver::Poles => {
             let poles = req
                 .poles
                 .as_ref()
@@ -179,12 +201,6 @@ fn design_on(robot: &Robot, req: &DesignRequest) -> Result<Designed, ConfigError
                 None,
                 None,
             )
-        }
-        other => {
-            return Err(invalid(
-                "observer",
-                format!("'{other}': expected kalman, poles or sliding-mode"),
-            ));
         }
     };
     let l_len = modal.link_length_m();
@@ -285,7 +301,7 @@ impl DesignReport {
                 })
                 .collect(),
             observer: ObserverReport {
-                kind: req.observer.clone(),
+                kind: req.observer.name(),
                 form: "current",
                 l: rows(&l),
                 eigenvalues: pairs(&observer_eig),
