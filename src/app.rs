@@ -18,12 +18,53 @@ use crate::grpc::run::EstimationService;
 use crate::listen;
 use crate::metrics::Metrics;
 use crate::service::AppState;
+use crate::service::auth::Auth;
 use crate::settings::ServeSettings;
 use crate::store::{Store, writer};
 
 /// One per core this process may run on.
 fn default_parallelism() -> usize {
     std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
+}
+
+/// The bind rule: a listener another machine can reach needs authentication (a token in
+/// the store), unless the settings say `insecure_no_auth`.
+fn check_bind(settings: &ServeSettings, authenticated: bool) -> anyhow::Result<()> {
+    if authenticated || settings.insecure_no_auth {
+        return Ok(());
+    }
+    for (what, addr) in [("grpc", settings.grpc_addr), ("http", settings.http_addr)] {
+        if !addr.ip().is_loopback() {
+            anyhow::bail!(
+                "refusing to listen on {addr} ({what}) without authentication: anyone who reaches it could configure robots and banks, stream into runs and read every run. Create a token first (flexstate token create --database {} --name NAME --role admin), or pass --insecure-no-auth to serve open",
+                settings.database.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Re-reads every second whether the store holds a token (`flexstate token` beside the
+/// running server), until shutdown.
+fn spawn_auth_refresh(state: &AppState) {
+    let (auth, store, mut shutdown) = (
+        state.auth.clone(),
+        state.store.clone(),
+        state.shutdown.clone(),
+    );
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_secs(1));
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {
+                    if let Err(e) = auth.refresh(&store).await {
+                        tracing::warn!(error = %e, "could not re-read the tokens");
+                    }
+                }
+                _ = shutdown.changed() => break,
+            }
+        }
+    });
 }
 
 /// A running server.
@@ -87,6 +128,9 @@ impl App {
         let (store, recovered_runs) = Store::open(&settings.database, settings.durability)
             .await
             .map_err(|e| anyhow::anyhow!("database {}: {e}", settings.database.display()))?;
+        let auth = Auth::default();
+        auth.refresh(&store).await?;
+        check_bind(settings, auth.enforced())?;
         let metrics = Arc::new(Metrics::new());
         let (writer_handle, health, writer) = writer::spawn(
             store.clone(),
@@ -108,7 +152,9 @@ impl App {
             )?),
             health,
             expensive,
+            auth,
         };
+        spawn_auth_refresh(&state);
         let grpc_listener = TcpListener::bind(settings.grpc_addr).await?;
         let http_listener = TcpListener::bind(settings.http_addr).await?;
         let grpc_addr = grpc_listener.local_addr()?;

@@ -64,6 +64,29 @@ impl ServeArgs {
     }
 }
 
+/// What `flexstate token` does.
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum TokenAction {
+    /// Makes a token and prints its secret, once (it is stored only as a hash).
+    Create {
+        /// The name it is known by (1–64 letters, digits, '-' or '_').
+        #[arg(long)]
+        name: String,
+        /// reader (every GET), operator (also Run streams and simulations) or admin (also
+        /// robots, banks and tokens).
+        #[arg(long)]
+        role: crate::store::tokens::Role,
+    },
+    /// Lists the tokens (never a secret).
+    List,
+    /// Revokes a token: the next request with it is refused.
+    Revoke {
+        /// Its name.
+        #[arg(long)]
+        name: String,
+    },
+}
+
 /// `demo` options.
 #[derive(Debug, Clone, clap::Args)]
 pub struct DemoArgs {
@@ -153,6 +176,21 @@ pub enum Command {
     /// Start the service and drive it with a simulated FLASHMan cell through the Table 13
     /// pick-and-place cycle, as a real gRPC client; then keep serving until Ctrl-C.
     Demo(DemoArgs),
+    /// API tokens in a database, beside a running server or before its first start (the
+    /// first admin token): once one exists, every request but the health checks needs one.
+    Token {
+        /// What to do.
+        #[command(subcommand)]
+        action: TokenAction,
+        /// The SQLite database file.
+        #[arg(
+            long,
+            global = true,
+            env = "FLEXSTATE_DATABASE",
+            default_value = "data/flexstate.db"
+        )]
+        database: PathBuf,
+    },
     /// Load generator: N simulated robots, each its own connection and stream, at a fixed
     /// rate; prints latency percentiles and the server's CPU per sample as JSON.
     Loadgen(LoadgenArgs),
@@ -369,11 +407,13 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
             }
         }
         Command::Placement(args) => run_placement(args),
-        Command::Serve(_) | Command::Demo(_) | Command::Loadgen(_) | Command::EchoServer { .. } => {
-            Ok(String::from(
-                "serve and demo run on the service runtime (flexstate::main)\n",
-            ))
-        }
+        Command::Serve(_)
+        | Command::Demo(_)
+        | Command::Token { .. }
+        | Command::Loadgen(_)
+        | Command::EchoServer { .. } => Ok(String::from(
+            "serve and demo run on the service runtime (flexstate::main)\n",
+        )),
         Command::Simulate {
             scenario,
             json,

@@ -78,6 +78,12 @@ pub enum ServiceError {
     /// The client closed its side of a run stream without `Finish` (gRPC only).
     #[error("{0}")]
     Cancelled(String),
+    /// No token, or one the store does not know (REST 401 with `WWW-Authenticate`).
+    #[error("{0}")]
+    Unauthenticated(String),
+    /// The token's role does not cover the request (REST 403).
+    #[error("{0}")]
+    PermissionDenied(String),
     /// The service is shutting down or its store is not available; retry (or resume).
     #[error("{0}")]
     Unavailable(String),
@@ -142,6 +148,8 @@ impl ServiceError {
             Self::ResourceExhausted { .. } => Code::ResourceExhausted,
             Self::IdleTimeout(_) => Code::DeadlineExceeded,
             Self::Cancelled(_) => Code::Cancelled,
+            Self::Unauthenticated(_) => Code::Unauthenticated,
+            Self::PermissionDenied(_) => Code::PermissionDenied,
             Self::Unavailable(_) => Code::Unavailable,
             Self::Internal(_) => Code::Internal,
         }
@@ -161,6 +169,8 @@ impl ServiceError {
             Self::IdleTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             // Never answered over REST; the conventional "client closed" would be 499.
             Self::Cancelled(_) => StatusCode::CONFLICT,
+            Self::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
+            Self::PermissionDenied(_) => StatusCode::FORBIDDEN,
             Self::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             Self::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
@@ -320,6 +330,12 @@ impl IntoResponse for ServiceError {
             tracing::error!(error = %self, "internal error");
         }
         let mut r = self.problem().into_response();
+        if matches!(self, Self::Unauthenticated(_)) {
+            r.headers_mut().insert(
+                axum::http::header::WWW_AUTHENTICATE,
+                axum::http::HeaderValue::from_static("Bearer realm=\"flexstate\""),
+            );
+        }
         // The same delay the gRPC status's RetryInfo gives.
         if matches!(self, Self::Unavailable(_)) {
             r.headers_mut().insert(

@@ -27,6 +27,51 @@ fn init_tracing(format: &str) {
     }
 }
 
+/// `flexstate token`: against the database directly (no run is touched).
+async fn token(
+    action: flexstate::cli::TokenAction,
+    database: &std::path::Path,
+) -> anyhow::Result<()> {
+    use flexstate::cli::TokenAction;
+    let store = flexstate::store::Store::connect(database, flexstate::store::Durability::Full)
+        .await
+        .map_err(|e| anyhow::anyhow!("database {}: {e}", database.display()))?;
+    match action {
+        TokenAction::Create { name, role } => {
+            if name.is_empty()
+                || name.len() > 64
+                || !name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+            {
+                anyhow::bail!("--name '{name}': 1–64 letters, digits, '-' or '_'");
+            }
+            let secret = store.create_token(&name, role).await?;
+            println!("{secret}");
+            eprintln!(
+                "token '{name}' ({}) created; its secret above is shown this once",
+                role.as_str()
+            );
+        }
+        TokenAction::List => {
+            for t in store.tokens().await? {
+                println!(
+                    "{}\t{}\tcreated {}\tlast used {}",
+                    t.name,
+                    t.role.as_str(),
+                    t.created_at_ms,
+                    t.last_used_ms.map_or("never".to_owned(), |t| t.to_string())
+                );
+            }
+        }
+        TokenAction::Revoke { name } => {
+            store.revoke_token(&name).await?;
+            eprintln!("token '{name}' revoked");
+        }
+    }
+    Ok(())
+}
+
 fn service(command: Command) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -56,6 +101,7 @@ fn service(command: Command) -> anyhow::Result<()> {
                 }
                 flexstate::demo::run(&args, &settings).await
             }
+            Command::Token { action, database } => token(action, &database).await,
             Command::Loadgen(a) => {
                 init_tracing("text");
                 if !(a.rate_hz.is_finite()
@@ -90,7 +136,11 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     if matches!(
         cli.command,
-        Command::Serve(_) | Command::Demo(_) | Command::Loadgen(_) | Command::EchoServer { .. }
+        Command::Serve(_)
+            | Command::Demo(_)
+            | Command::Token { .. }
+            | Command::Loadgen(_)
+            | Command::EchoServer { .. }
     ) {
         return match service(cli.command) {
             Ok(()) => ExitCode::SUCCESS,

@@ -38,7 +38,8 @@ macro_rules! resolved_value {
 macro_rules! settings {
     ($(
         $(#[doc = $doc:literal])*
-        $name:ident: $kind:ident $ty:ty = $default:expr, env $env:literal, default $shown:literal;
+        $name:ident: $kind:ident $ty:ty = $default:expr, env $env:literal, default $shown:literal
+            $(, clap($($extra:tt)*))?;
     )*) => {
         /// Everything `serve` can be told, resolved.
         #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -59,7 +60,7 @@ macro_rules! settings {
         pub struct SettingsLayer {
             $(
                 $(#[doc = $doc])*
-                #[arg(long, env = $env, help = help_text(&[$($doc),*], $shown))]
+                #[arg(long, env = $env, help = help_text(&[$($doc),*], $shown) $(, $($extra)*)?)]
                 pub $name: Option<$ty>,
             )*
         }
@@ -179,6 +180,13 @@ settings! {
     /// grids, per payload).
     max_placement_work: val f64 = 2e6,
         env "FLEXSTATE_MAX_PLACEMENT_WORK", default "2e6";
+    /// Serve on a non-loopback address although the store holds no token: anyone who
+    /// reaches the port may then configure robots and banks, stream into runs and read every
+    /// run. Without it such a listener refuses to start (create a token first:
+    /// `flexstate token create`).
+    insecure_no_auth: val bool = false,
+        env "FLEXSTATE_INSECURE_NO_AUTH", default "off",
+        clap(num_args = 0..=1, default_missing_value = "true");
 }
 
 /// A doc comment's lines as one line.

@@ -115,6 +115,33 @@ pub async fn forward_acks(mut durable: watch::Receiver<Durable>, tx: Tx) {
     }
 }
 
+/// Which run a stream feeds, and the token it runs under.
+pub struct StreamOf<'a> {
+    /// The run.
+    pub run_id: &'a str,
+    /// Its durable-seq watch (the writer marks it failed when it gives the run up).
+    pub durable: &'a watch::Sender<Durable>,
+    /// The stream's token, when authentication is on.
+    pub token: Option<&'a str>,
+}
+
+/// Resolves once `token` is no longer known to the store (revoked), checked every
+/// second; never without a token.
+async fn revoked(state: &AppState, token: Option<&str>) {
+    let Some(token) = token else {
+        return std::future::pending().await;
+    };
+    let mut tick = tokio::time::interval(std::time::Duration::from_secs(1));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        // A store that cannot answer is not a revocation: the stream goes on.
+        if let Ok(None) = state.store.authenticate(token).await {
+            return;
+        }
+    }
+}
+
 /// Reads an open run's frames until Finish (`Ok(true)`), a disconnect (`Ok(false)`), a
 /// timeout, shutdown or an error, feeding them to `driver`. One timer per stream: it fires
 /// every `flush_after` of silence (commit what is pending) and counts the idle time; a
@@ -123,9 +150,13 @@ pub async fn read_frames(
     state: &AppState,
     inbound: &mut Streaming<proto::ClientFrame>,
     driver: &mut Driver,
-    run_id: &str,
-    durable: &watch::Sender<Durable>,
+    stream: StreamOf<'_>,
 ) -> Result<bool, ServiceError> {
+    let StreamOf {
+        run_id,
+        durable,
+        token,
+    } = stream;
     let mut shutdown = state.shutdown.clone();
     let stop = async move { shutdown.wait_for(|s| *s).await.map(|_| ()) };
     tokio::pin!(stop);
@@ -138,12 +169,19 @@ pub async fn read_frames(
     let mut gave_up_rx = durable.subscribe();
     let gave_up = async move { gave_up_rx.wait_for(|d| d.failed).await.map(|_| ()) };
     tokio::pin!(gave_up);
+    let revoked = revoked(state, token);
+    tokio::pin!(revoked);
     let mut last_frame = tokio::time::Instant::now();
     let mut flushed = true;
     loop {
         let ready = driver.ready();
         let frame = tokio::select! {
             biased;
+            _ = &mut revoked => {
+                return Err(ServiceError::Unauthenticated(format!(
+                    "the stream's token was revoked; everything acknowledged is stored: resume run {run_id} with a valid token"
+                )));
+            }
             _ = &mut stop => {
                 return Err(ServiceError::Unavailable(format!(
                     "the server is shutting down; everything acknowledged is stored: resume run {run_id} on another server or after restart"

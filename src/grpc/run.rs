@@ -24,6 +24,7 @@ use super::proto::server_frame::Frame as Out;
 use super::stream::{Driver, DriverParts, FINAL_SEND, ReplyLimits, Tx};
 use crate::error::ServiceError;
 use crate::service::AppState;
+use crate::service::auth::{Role, bearer};
 use crate::service::runs::{self, OpenRun};
 use crate::store::RunRow;
 use crate::store::writer::Durable;
@@ -52,13 +53,28 @@ impl proto::estimation_service_server::EstimationService for EstimationService {
         &self,
         request: Request<Streaming<proto::ClientFrame>>,
     ) -> Result<Response<Self::RunStream>, Status> {
+        // A run stream needs an operator's token once the store holds one.
+        let secret = request
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .and_then(bearer)
+            .map(str::to_owned);
+        let identity = self
+            .state
+            .auth
+            .check(&self.state.store, secret.as_deref(), Role::Operator)
+            .await
+            .map_err(|e| e.to_status())?;
+        // The token the stream runs under, re-checked every second while it is open.
+        let token = identity.and(secret);
         let (tx, rx) = mpsc::channel(OUTBOUND);
         let state = self.state.clone();
         let inbound = request.into_inner();
         tokio::spawn(async move {
             // A panic (a bug) in the run's machine or driver ends the stream INTERNAL, not
             // silently: what was acknowledged is stored and the run stays resumable.
-            let driven = std::panic::AssertUnwindSafe(drive(state, inbound, tx.clone()))
+            let driven = std::panic::AssertUnwindSafe(drive(state, inbound, tx.clone(), token))
                 .catch_unwind()
                 .await
                 .unwrap_or_else(|_| {
@@ -78,6 +94,7 @@ async fn drive(
     state: AppState,
     mut inbound: Streaming<proto::ClientFrame>,
     tx: Tx,
+    token: Option<String>,
 ) -> Result<(), ServiceError> {
     let mut shutdown = state.shutdown.clone();
     let first = tokio::select! {
@@ -142,7 +159,14 @@ async fn drive(
     // Acks: forward every durable seq the writer publishes.
     let acks = tokio::spawn(forward_acks(durable.subscribe(), tx.clone()));
     let outcome = match driver.send_pending() {
-        Ok(()) => read_frames(&state, &mut inbound, &mut driver, &run.id, &durable).await,
+        Ok(()) => {
+            let stream = super::frames::StreamOf {
+                run_id: &run.id,
+                durable: &durable,
+                token: token.as_deref(),
+            };
+            read_frames(&state, &mut inbound, &mut driver, stream).await
+        }
         Err(e) => Err(e),
     };
     let (finished, outcome) = match outcome {

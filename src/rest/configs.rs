@@ -189,7 +189,7 @@ fn entity_tags(text: &str) -> Option<Vec<(bool, &str)>> {
     }
 }
 
-fn check_id(id: &str) -> Result<(), ServiceError> {
+pub(crate) fn check_id(field: &str, id: &str) -> Result<(), ServiceError> {
     if id.is_empty()
         || id.len() > 64
         || !id
@@ -197,7 +197,7 @@ fn check_id(id: &str) -> Result<(), ServiceError> {
             .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
     {
         return Err(ServiceError::invalid(
-            "id",
+            field,
             format!("'{id}': 1–64 letters, digits, '-' or '_'"),
         ));
     }
@@ -244,7 +244,7 @@ async fn create(
     let b = body(&headers, b)?;
     let id =
         q.id.unwrap_or_else(|| uuid::Uuid::new_v4().simple().to_string()[..12].to_owned());
-    check_id(&id)?;
+    check_id("id", &id)?;
     let text = validate(kind, &b, &state).await?;
     let r = state.store.create_config(kind, &id, &text).await?;
     with_etag(

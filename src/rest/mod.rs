@@ -5,9 +5,11 @@
 //! estimates, events, cycle analysis, CSV export and comparison; `/healthz`, `/readyz`
 //! and `/metrics`. Every error, extractor rejections included, is problem+json.
 
+pub mod auth;
 mod configs;
 mod runs;
 mod simulations;
+mod tokens;
 pub mod views;
 
 use axum::Json;
@@ -58,7 +60,9 @@ pub fn router(state: AppState) -> axum::Router {
         .routes(routes!(runs::run_events))
         .routes(routes!(runs::run_cycles))
         .routes(routes!(runs::run_csv))
-        .with_state(state)
+        .routes(routes!(tokens::create_token, tokens::list_tokens))
+        .routes(routes!(tokens::revoke_token))
+        .with_state(state.clone())
         .split_for_parts();
     let doc = document_errors(api).to_pretty_json().unwrap_or_default();
     router
@@ -71,6 +75,10 @@ pub fn router(state: AppState) -> axum::Router {
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(limit))
+        .layer(axum::middleware::from_fn_with_state(
+            state,
+            auth::require_token,
+        ))
         .layer(axum::middleware::from_fn(uri_limit))
         .layer(tower_http::trace::TraceLayer::new_for_http())
 }
@@ -78,9 +86,10 @@ pub fn router(state: AppState) -> axum::Router {
 /// The error responses of every operation, written once instead of on every handler: each
 /// is `application/problem+json` with the `Problem` schema (axum's `Json` would otherwise
 /// document them as `application/json`), and each operation lists the ones the shared
-/// extractors and layers give: 404 for an unknown `{id}`, 422 for a bad query, header or
-/// body, 413 for a body over the limit, 414 for a URI over [`MAX_URI_BYTES`] and 503 when
-/// the store cannot commit or the server is shutting down or busy.
+/// extractors and layers give: 401 and 403 from the token check (all but the health
+/// checks), 404 for an unknown `{id}`, 422 for a bad query, header or body, 413 for a body
+/// over the limit, 414 for a URI over [`MAX_URI_BYTES`] and 503 when the store cannot
+/// commit or the server is shutting down or busy.
 fn document_errors(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenApi {
     use utoipa::openapi::path::ParameterIn;
     use utoipa::openapi::{Content, Ref, RefOr, ResponseBuilder};
@@ -99,6 +108,13 @@ fn document_errors(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenAp
                     "Not now: the store cannot commit, the server is shutting down, or every slot for expensive requests is busy (see Retry-After)",
                 ),
             ];
+            if !matches!(path.as_str(), "/healthz" | "/readyz") {
+                implied.push((
+                    "401",
+                    "Authentication is on and the request has no token, an unknown or a revoked one (see WWW-Authenticate)",
+                ));
+                implied.push(("403", "The token's role does not cover the request"));
+            }
             if path.contains('{') {
                 implied.push(("404", "No such resource"));
             }

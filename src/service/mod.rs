@@ -4,6 +4,7 @@
 //! ends). Nothing here knows the transport: the stream is `crate::grpc`, REST
 //! `crate::rest`.
 
+pub mod auth;
 pub mod finalize;
 pub mod machine;
 pub mod runs;
@@ -80,6 +81,8 @@ pub struct AppState {
     pub health: watch::Receiver<StoreHealth>,
     /// Permits for simulations and placements (`Limits::max_expensive_requests`).
     pub expensive: Arc<tokio::sync::Semaphore>,
+    /// Whether requests must carry a token.
+    pub auth: auth::Auth,
 }
 
 /// A run's claim on its id; released on drop.

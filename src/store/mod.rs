@@ -13,6 +13,7 @@
 
 pub mod codec;
 mod fixups;
+pub mod tokens;
 pub mod writer;
 
 use std::path::Path;
@@ -383,9 +384,9 @@ pub struct Store {
 }
 
 impl Store {
-    /// Opens (creating if needed) the database file, applies the migrations and marks runs
-    /// a crash left open as interrupted. Returns the store and how many runs it marked.
-    pub async fn open(path: &Path, durability: Durability) -> Result<(Self, u64), StoreError> {
+    /// Opens (creating if needed) the database file and applies the migrations, touching
+    /// no run: what `flexstate token` uses beside a running server.
+    pub async fn connect(path: &Path, durability: Durability) -> Result<Self, StoreError> {
         if let Some(dir) = path.parent()
             && !dir.as_os_str().is_empty()
         {
@@ -408,6 +409,14 @@ impl Store {
         sqlx::migrate!("./migrations").run(&pool).await?;
         fill_chunk_times(&pool).await?;
         fixups::run(&pool).await?;
+        Ok(Self { pool })
+    }
+
+    /// Opens the database for a serving process: as [`Store::connect`], then marks the runs
+    /// a previous process left open as interrupted; returns how many.
+    pub async fn open(path: &Path, durability: Durability) -> Result<(Self, u64), StoreError> {
+        let store = Self::connect(path, durability).await?;
+        let pool = store.pool;
         let marked = sqlx::query(
             "UPDATE runs SET status = 'interrupted', ended_at_ms = ? WHERE status = 'open'",
         )
