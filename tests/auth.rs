@@ -164,33 +164,22 @@ async fn tokens_gate_rest_and_grpc_by_role_and_revoking_takes_effect_at_once() {
     assert!(text.contains("cell-3") && !text.contains("fst_"), "{text}");
     assert_eq!(p["items"].as_array().unwrap().len(), 3);
 
-    // A reader reads; it may not write, list tokens or stream.
-    let (st, _, _) = send(&s, Method::GET, "/api/v1/robots", Some(reader), None).await;
-    assert_eq!(st, 200);
-    let (st, _, _) = send(&s, Method::GET, "/metrics", Some(reader), None).await;
-    assert_eq!(st, 200);
-    let (st, _, p) = send(
-        &s,
-        Method::POST,
-        "/api/v1/banks?id=other",
-        Some(reader),
-        Some(flexstate::demo::DEMO_BANK_JSON),
-    )
-    .await;
-    assert_eq!(st, 403, "{p}");
-    assert_eq!(p["grpc_code"], "PermissionDenied", "{p}");
-    let (st, _, _) = send(&s, Method::GET, "/api/v1/tokens", Some(reader), None).await;
-    assert_eq!(st, 403);
-    // An operator may not change robots or banks.
-    let (st, _, _) = send(
-        &s,
-        Method::DELETE,
-        "/api/v1/banks/payload",
-        Some(operator),
-        None,
-    )
-    .await;
-    assert_eq!(st, 403);
+    // A reader reads; it may not write or list tokens; an operator may not change robots
+    // or banks.
+    let bank = Some(flexstate::demo::DEMO_BANK_JSON);
+    for (method, path, token, body, want) in [
+        (Method::GET, "/api/v1/robots", reader, None, 200),
+        (Method::GET, "/metrics", reader, None, 200),
+        (Method::POST, "/api/v1/banks?id=other", reader, bank, 403),
+        (Method::GET, "/api/v1/tokens", reader, None, 403),
+        (Method::DELETE, "/api/v1/banks/payload", operator, None, 403),
+    ] {
+        let (st, _, p) = send(&s, method.clone(), path, Some(token), body).await;
+        assert_eq!(st, want, "{method} {path}: {p}");
+        if want == 403 {
+            assert_eq!(p["grpc_code"], "PermissionDenied", "{p}");
+        }
+    }
 
     // gRPC: a Run needs an operator.
     assert_eq!(run_status(&s, None).await, tonic::Code::Unauthenticated);
@@ -242,27 +231,16 @@ async fn tokens_gate_rest_and_grpc_by_role_and_revoking_takes_effect_at_once() {
     assert!(revoked_at.elapsed() < std::time::Duration::from_secs(3));
     drop(tx);
 
-    // Revoking takes effect on the next request.
-    let (st, _, _) = send(
-        &s,
-        Method::DELETE,
-        "/api/v1/tokens/viewer",
-        Some(&admin),
-        None,
-    )
-    .await;
-    assert_eq!(st, 204);
-    let (st, _, _) = send(&s, Method::GET, "/api/v1/robots", Some(reader), None).await;
-    assert_eq!(st, 401);
-    let (st, _, _) = send(
-        &s,
-        Method::DELETE,
-        "/api/v1/tokens/viewer",
-        Some(&admin),
-        None,
-    )
-    .await;
-    assert_eq!(st, 404);
+    // Revoking takes effect on the next request; a token revoked twice is not found.
+    let viewer = "/api/v1/tokens/viewer";
+    for (method, path, token, want) in [
+        (Method::DELETE, viewer, admin.as_str(), 204),
+        (Method::GET, "/api/v1/robots", reader.as_str(), 401),
+        (Method::DELETE, viewer, admin.as_str(), 404),
+    ] {
+        let (st, _, p) = send(&s, method.clone(), path, Some(token), None).await;
+        assert_eq!(st, want, "{method} {path}: {p}");
+    }
     // A token made by the CLI beside the running server works at once.
     let late = create_token(&db, "late", "reader");
     let (st, _, _) = send(&s, Method::GET, "/api/v1/runs", Some(&late), None).await;
@@ -274,7 +252,7 @@ async fn tokens_gate_rest_and_grpc_by_role_and_revoking_takes_effect_at_once() {
 fn a_reachable_listener_without_tokens_refuses_to_start_unless_told() {
     let db = temp_db("auth-bind");
     let db_s = db.to_str().unwrap();
-    let o = flexstate(&[
+    let args = [
         "serve",
         "--database",
         db_s,
@@ -282,7 +260,8 @@ fn a_reachable_listener_without_tokens_refuses_to_start_unless_told() {
         "0.0.0.0:0",
         "--grpc-addr",
         "127.0.0.1:0",
-    ]);
+    ];
+    let o = flexstate(&args);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
@@ -293,18 +272,9 @@ fn a_reachable_listener_without_tokens_refuses_to_start_unless_told() {
     );
     // Told so, it serves open; with a token it needs no flag.
     let reachable = |extra: &[&str]| {
-        let mut args = vec![
-            "serve",
-            "--database",
-            db_s,
-            "--http-addr",
-            "0.0.0.0:0",
-            "--grpc-addr",
-            "127.0.0.1:0",
-        ];
-        args.extend_from_slice(extra);
         let mut child = Command::new(env!("CARGO_BIN_EXE_flexstate"))
-            .args(&args)
+            .args(args)
+            .args(extra)
             .env("RUST_LOG", "warn")
             .stdout(std::process::Stdio::piped())
             .spawn()
