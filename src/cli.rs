@@ -50,7 +50,7 @@ impl ServeArgs {
                 cause,
             })?;
             let file =
-                crate::settings::ServeSettings::from_toml(&text).map_err(|e| CliError::Config {
+                crate::settings::SettingsLayer::from_toml(&text).map_err(|e| CliError::Config {
                     path: p.clone(),
                     cause: ConfigError::Parse {
                         format: "TOML",

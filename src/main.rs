@@ -38,12 +38,7 @@ async fn token(
         .map_err(|e| anyhow::anyhow!("database {}: {e}", database.display()))?;
     match action {
         TokenAction::Create { name, role } => {
-            if name.is_empty()
-                || name.len() > 64
-                || !name
-                    .chars()
-                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-            {
+            if !flexstate::config::is_valid_id(&name) {
                 anyhow::bail!("--name '{name}': 1–64 letters, digits, '-' or '_'");
             }
             let secret = store.create_token(&name, role).await?;

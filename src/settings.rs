@@ -263,12 +263,14 @@ fn work(key: &'static str, v: f64) -> Result<f64, SettingError> {
     )
 }
 
-impl ServeSettings {
-    /// The settings read from the TOML file `text`, on top of the defaults.
+impl SettingsLayer {
+    /// The settings the TOML file `text` sets (unknown keys refused).
     pub fn from_toml(text: &str) -> Result<SettingsLayer, toml::de::Error> {
         toml::from_str(text)
     }
+}
 
+impl ServeSettings {
     /// The service's limits, every value checked (the key and the allowed range named).
     pub fn limits(&self) -> Result<Limits, SettingError> {
         const N: usize = 1 << 40;
@@ -364,15 +366,15 @@ mod tests {
             ("drop_limit = 0", "drop_limit"),
         ] {
             let mut s = ServeSettings::default();
-            s.apply(ServeSettings::from_toml(layer).unwrap());
+            s.apply(SettingsLayer::from_toml(layer).unwrap());
             let e = s.limits().unwrap_err();
             assert_eq!(e.key, key, "{layer}: {e}");
         }
         let mut s = ServeSettings::default();
-        s.apply(ServeSettings::from_toml("shutdown_deadline_s = 0.0").unwrap());
+        s.apply(SettingsLayer::from_toml("shutdown_deadline_s = 0.0").unwrap());
         assert_eq!(s.timeouts().unwrap_err().key, "shutdown_deadline_s");
         assert!(
-            ServeSettings::from_toml("max_run = 3").is_err(),
+            SettingsLayer::from_toml("max_run = 3").is_err(),
             "unknown keys are refused"
         );
     }

@@ -13,14 +13,6 @@ use flexstate::grpc::proto;
 use flexstate::grpc::proto::estimation_service_client::EstimationServiceClient;
 use serde_json::Value;
 
-fn flexstate(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_flexstate"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .unwrap()
-}
-
 /// `flexstate token create` against `db`: the secret it prints.
 fn create_token(db: &std::path::Path, name: &str, role: &str) -> String {
     let o = flexstate(&[

@@ -8,16 +8,12 @@
 //! - `simulate`: the shipped §5.5.2 and closed-loop scenarios, JSON, CSV and bad scenarios;
 //! - `design`: gains, eigenvalues and residuals a script can check, and the stability map.
 
-use std::path::PathBuf;
-use std::process::{Command, Output};
+mod common;
 
-fn flexstate(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_flexstate"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("the flexstate binary runs")
-}
+use std::path::PathBuf;
+use std::process::Output;
+
+use common::flexstate;
 
 fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()

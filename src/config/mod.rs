@@ -21,6 +21,14 @@ pub use model::ModelReport;
 pub use placement::{PlacementOutput, PlacementRequest};
 pub use robot::RobotConfig;
 
+/// Whether `id` is a valid id for a robot, bank or token: 1–64 letters, digits, '-' or '_'.
+pub fn is_valid_id(id: &str) -> bool {
+    (1..=64).contains(&id.len())
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+}
+
 /// Largest robot file accepted, bytes.
 pub const MAX_CONFIG_BYTES: usize = 1 << 20;
 

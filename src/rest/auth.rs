@@ -32,8 +32,8 @@ pub fn needed_role(method: &Method, path: &str) -> Option<Role> {
 }
 
 /// Refuses a request whose token does not cover its route (401 with `WWW-Authenticate`,
-/// or 403); passes the identity on to the handler.
-pub async fn require_token(State(s): State<AppState>, mut req: Request, next: Next) -> Response {
+/// or 403).
+pub async fn require_token(State(s): State<AppState>, req: Request, next: Next) -> Response {
     let Some(need) = needed_role(req.method(), req.uri().path()) else {
         return next.run(req).await;
     };
@@ -44,12 +44,7 @@ pub async fn require_token(State(s): State<AppState>, mut req: Request, next: Ne
         .and_then(bearer)
         .map(str::to_owned);
     match s.auth.check(&s.store, secret.as_deref(), need).await {
-        Ok(identity) => {
-            if let Some(id) = identity {
-                req.extensions_mut().insert(id);
-            }
-            next.run(req).await
-        }
+        Ok(_) => next.run(req).await,
         Err(e) => e.into_response(),
     }
 }

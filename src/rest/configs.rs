@@ -190,12 +190,7 @@ fn entity_tags(text: &str) -> Option<Vec<(bool, &str)>> {
 }
 
 pub(crate) fn check_id(field: &str, id: &str) -> Result<(), ServiceError> {
-    if id.is_empty()
-        || id.len() > 64
-        || !id
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-    {
+    if !crate::config::is_valid_id(id) {
         return Err(ServiceError::invalid(
             field,
             format!("'{id}': 1–64 letters, digits, '-' or '_'"),

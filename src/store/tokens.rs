@@ -9,10 +9,7 @@ use sha2::{Digest, Sha256};
 use super::{Store, StoreError, col, now_ms};
 
 /// What a token may do; each role may do everything the ones below it may.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
-)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Role {
     /// Every GET (runs, robots, banks, the dashboard) and `/metrics`.
     Reader,

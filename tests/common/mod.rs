@@ -86,6 +86,17 @@ pub fn serve_command(db: &Path) -> Command {
     c
 }
 
+/// Runs the `flexstate` binary with `args` from the crate's directory (so example paths
+/// resolve), logging warnings only, and waits for it.
+pub fn flexstate(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_flexstate"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("the flexstate binary runs")
+}
+
 /// A TOML settings file for `serve --config`.
 pub fn config_file(name: &str, text: &str) -> String {
     let p = std::env::temp_dir().join(format!("flexstate-{name}-{}.toml", std::process::id()));
