@@ -209,14 +209,14 @@ pub struct SettingError {
     /// The value given.
     pub value: String,
     /// The allowed range, with its unit.
-    pub allowed: &'static str,
+    pub allowed: String,
 }
 
 fn check<T: PartialOrd + std::fmt::Display>(
     key: &'static str,
     v: T,
     ok: impl Fn(&T) -> bool,
-    allowed: &'static str,
+    allowed: impl FnOnce() -> String,
 ) -> Result<T, SettingError> {
     if ok(&v) {
         Ok(v)
@@ -224,34 +224,30 @@ fn check<T: PartialOrd + std::fmt::Display>(
         Err(SettingError {
             key,
             value: v.to_string(),
-            allowed,
+            allowed: allowed(),
         })
     }
 }
 
-/// `v` (in a unit `per_s` of which make a second) as a duration in (0, 1e9 s).
-fn duration(
-    key: &'static str,
-    v: f64,
-    per_s: f64,
-    allowed: &'static str,
-) -> Result<Duration, SettingError> {
+/// `v` in `unit` (`s`, `ms` or `µs`) as a duration in (0, 1e9 s).
+fn duration(key: &'static str, v: f64, unit: &'static str) -> Result<Duration, SettingError> {
+    let per_s = match unit {
+        "ms" => 1e3,
+        "µs" => 1e6,
+        _ => 1.0,
+    };
     let v = check(
         key,
         v,
         |v| v.is_finite() && *v > 0.0 && *v / per_s < 1e9,
-        allowed,
+        || format!("(0, {:e}) {unit}", 1e9 * per_s),
     )?;
     Ok(Duration::from_secs_f64(v / per_s))
 }
 
-fn count(
-    key: &'static str,
-    v: usize,
-    max: usize,
-    allowed: &'static str,
-) -> Result<usize, SettingError> {
-    check(key, v, |v| (1..=max).contains(v), allowed)
+/// A count in 1..=`max`.
+fn count(key: &'static str, v: usize, max: usize) -> Result<usize, SettingError> {
+    check(key, v, |v| (1..=max).contains(v), || format!("1..={max}"))
 }
 
 fn work(key: &'static str, v: f64) -> Result<f64, SettingError> {
@@ -259,7 +255,7 @@ fn work(key: &'static str, v: f64) -> Result<f64, SettingError> {
         key,
         v,
         |v| v.is_finite() && *v >= 1.0 && *v <= 1e15,
-        "[1, 1e15]",
+        || "[1, 1e15]".into(),
     )
 }
 
@@ -273,67 +269,41 @@ impl SettingsLayer {
 impl ServeSettings {
     /// The service's limits, every value checked (the key and the allowed range named).
     pub fn limits(&self) -> Result<Limits, SettingError> {
-        const N: usize = 1 << 40;
         Ok(Limits {
-            max_runs: count("max_runs", self.max_runs, 1 << 20, "1..=1048576")?,
+            max_runs: count("max_runs", self.max_runs, 1 << 20)?,
             max_models: count(
                 "max_models",
                 self.max_models,
                 flexstate_core::estimate::bank::MAX_MODELS,
-                "1..=100000",
             )?,
-            idle_timeout: duration("idle_timeout_s", self.idle_timeout_s, 1.0, "(0, 1e9) s")?,
-            max_run_duration: duration(
-                "max_run_duration_s",
-                self.max_run_duration_s,
-                1.0,
-                "(0, 1e9) s",
-            )?,
-            flush_after: duration("flush_after_ms", self.flush_after_ms, 1e3, "(0, 1e12) ms")?,
-            chunk_samples: count("chunk_samples", self.chunk_samples, 100_000, "1..=100000")?,
-            coalesce_limit: count("coalesce_limit", self.coalesce_limit, N, "1..=2^40")?,
-            drop_limit: check("drop_limit", self.drop_limit, |v| *v >= 1, "≥ 1")?,
-            max_body_bytes: count(
-                "max_body_bytes",
-                self.max_body_bytes,
-                1 << 30,
-                "1..=1073741824",
-            )?,
+            idle_timeout: duration("idle_timeout_s", self.idle_timeout_s, "s")?,
+            max_run_duration: duration("max_run_duration_s", self.max_run_duration_s, "s")?,
+            flush_after: duration("flush_after_ms", self.flush_after_ms, "ms")?,
+            chunk_samples: count("chunk_samples", self.chunk_samples, 100_000)?,
+            coalesce_limit: count("coalesce_limit", self.coalesce_limit, 1 << 40)?,
+            drop_limit: check("drop_limit", self.drop_limit, |v| *v >= 1, || "≥ 1".into())?,
+            max_body_bytes: count("max_body_bytes", self.max_body_bytes, 1 << 30)?,
             store_failure_timeout: duration(
                 "store_failure_timeout_s",
                 self.store_failure_timeout_s,
-                1.0,
-                "(0, 1e9) s",
+                "s",
             )?,
             max_expensive_requests: count(
                 "max_expensive_requests",
                 self.max_expensive_requests,
                 1 << 16,
-                "1..=65536",
             )?,
             max_simulation_work: work("max_simulation_work", self.max_simulation_work)?,
             max_placement_work: work("max_placement_work", self.max_placement_work)?,
-            heavy_step_ns: duration("heavy_step_us", self.heavy_step_us, 1e6, "(0, 1e15) µs")?
-                .as_secs_f64()
-                * 1e9,
+            heavy_step_ns: duration("heavy_step_us", self.heavy_step_us, "µs")?.as_secs_f64() * 1e9,
         })
     }
 
     /// The shutdown deadline and the header-read timeout, checked.
     pub fn timeouts(&self) -> Result<(Duration, Duration), SettingError> {
         Ok((
-            duration(
-                "shutdown_deadline_s",
-                self.shutdown_deadline_s,
-                1.0,
-                "(0, 1e9) s",
-            )?,
-            duration(
-                "header_read_timeout_s",
-                self.header_read_timeout_s,
-                1.0,
-                "(0, 1e9) s",
-            )?,
+            duration("shutdown_deadline_s", self.shutdown_deadline_s, "s")?,
+            duration("header_read_timeout_s", self.header_read_timeout_s, "s")?,
         ))
     }
 }
