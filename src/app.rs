@@ -45,11 +45,12 @@ fn check_bind(settings: &ServeSettings, authenticated: bool) -> anyhow::Result<(
 }
 
 /// Re-reads every second whether the store holds a token (`flexstate token` beside the
-/// running server), until shutdown.
+/// running server), and forgets the rate buckets that are full again, until shutdown.
 fn spawn_auth_refresh(state: &AppState) {
-    let (auth, store, mut shutdown) = (
+    let (auth, store, rate, mut shutdown) = (
         state.auth.clone(),
         state.store.clone(),
+        state.rate.clone(),
         state.shutdown.clone(),
     );
     tokio::spawn(async move {
@@ -60,6 +61,7 @@ fn spawn_auth_refresh(state: &AppState) {
                     if let Err(e) = auth.refresh(&store).await {
                         tracing::warn!(error = %e, "could not re-read the tokens");
                     }
+                    rate.forget_idle();
                 }
                 _ = shutdown.changed() => break,
             }
@@ -118,6 +120,7 @@ impl App {
         if shard_count == 0 {
             anyhow::bail!("grpc_shards: must be at least 1");
         }
+        let tls = settings.tls()?;
         let metrics = Arc::new(Metrics::new());
         let fd_limit = listen::raise_fd_limit();
         let grpc_limit =
@@ -128,10 +131,9 @@ impl App {
         let (store, recovered_runs) = Store::open(&settings.database, settings.durability)
             .await
             .map_err(|e| anyhow::anyhow!("database {}: {e}", settings.database.display()))?;
-        let auth = Auth::default();
+        let auth = Auth::new(settings.tls_clients.clone());
         auth.refresh(&store).await?;
         check_bind(settings, auth.enforced())?;
-        let metrics = Arc::new(Metrics::new());
         let (writer_handle, health, writer) = writer::spawn(
             store.clone(),
             4096,
@@ -144,7 +146,7 @@ impl App {
             store,
             writer: writer_handle,
             metrics,
-            limits: Arc::new(limits),
+            limits: Arc::new(limits.clone()),
             active: Arc::new(Mutex::new(Default::default())),
             shutdown: shutdown_rx.clone(),
             workers: Arc::new(crate::service::workers::BankWorkers::start(
@@ -153,7 +155,12 @@ impl App {
             health,
             expensive,
             auth,
+            rate: Arc::new(crate::rest::limits::RateLimits::new(&limits)),
+            open_metrics: settings.open_metrics,
         };
+        if let Some(tls) = &tls {
+            tls.spawn_reload(shutdown_rx.clone());
+        }
         spawn_auth_refresh(&state);
         let grpc_listener = TcpListener::bind(settings.grpc_addr).await?;
         let http_listener = TcpListener::bind(settings.http_addr).await?;
@@ -177,9 +184,11 @@ impl App {
         )
         .max_decoding_message_size(crate::grpc::frames::MAX_FRAME_BYTES);
         let health_server = health_service.clone();
+        let max_streams = u32::try_from(limits.max_streams_per_connection).unwrap_or(u32::MAX);
         // Each shard builds its own server over clones of the same services.
         let make: Arc<crate::shards::MakeServer> = Arc::new(move || {
             tonic::transport::Server::builder()
+                .max_concurrent_streams(Some(max_streams))
                 .http2_keepalive_interval(Some(Duration::from_secs(10)))
                 .http2_keepalive_timeout(Some(Duration::from_secs(20)))
                 .add_service(health_server.clone())
@@ -187,12 +196,20 @@ impl App {
                 .add_service(reflection_v1alpha.clone())
                 .add_service(estimation.clone())
         });
-        let shards = crate::shards::Shards::start(shard_count, make, shutdown_rx.clone())?;
+        let shards = crate::shards::Shards::start(
+            shard_count,
+            make,
+            tls.as_ref().map(|t| t.grpc.clone()),
+            header_read_timeout,
+            shutdown_rx.clone(),
+        )?;
         let mut stop_grpc = shutdown_rx.clone();
         let mut stop_http = shutdown_rx.clone();
         let http_settings = listen::HttpSettings {
             limit: http_limit,
             header_read_timeout,
+            max_streams_per_connection: max_streams,
+            tls: tls.as_ref().map(|t| t.http.clone()),
         };
         let router = crate::rest::router(state.clone());
         let servers = tokio::spawn(async move {
@@ -251,7 +268,7 @@ impl App {
                 .state
                 .active
                 .lock()
-                .map(|a| a.iter().cloned().collect())
+                .map(|a| a.keys().cloned().collect())
                 .unwrap_or_default();
             for id in &open {
                 if let Err(e) = self.state.store.interrupt_if_open(id).await {

@@ -142,6 +142,9 @@ pub struct LoadgenArgs {
     /// one?
     #[arg(long)]
     pub heavy_bank: Option<String>,
+    /// TLS CA and token.
+    #[command(flatten)]
+    pub access: crate::client::Access,
 }
 
 /// flexstate: flexible-state estimation, payload identification and vibration-damping

@@ -18,9 +18,9 @@ use flexstate_core::sim::plant::Plant;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
+use crate::client::Access;
 use crate::config::{Format, parse_robot};
 use crate::grpc::proto;
-use crate::grpc::proto::estimation_service_client::EstimationServiceClient;
 
 /// The demo robot: FLASHMan with the Table 10 parameters.
 pub const DEMO_ROBOT_TOML: &str = include_str!("../examples/flashman-table10.toml");
@@ -167,7 +167,7 @@ impl SimulatedCell {
 }
 
 /// Stores the demo robot and bank over REST unless they exist. Returns nothing on success.
-pub async fn provision(http: &str) -> anyhow::Result<()> {
+pub async fn provision(client: &reqwest::Client, http: &str) -> anyhow::Result<()> {
     let robot: toml::Value = toml::from_str(DEMO_ROBOT_TOML)?;
     let robot_json = serde_json::to_string(&robot)?;
     for (path, id, body) in [
@@ -175,16 +175,22 @@ pub async fn provision(http: &str) -> anyhow::Result<()> {
         ("banks", DEMO_BANK_ID, DEMO_BANK_JSON),
         ("banks", DEMO_SCHEDULED_BANK_ID, DEMO_SCHEDULED_BANK_JSON),
     ] {
-        ensure_config(http, path, id, body).await?;
+        ensure_config(client, http, path, id, body).await?;
     }
     Ok(())
 }
 
 /// Stores one configuration (`path`: `robots` or `banks`) as `id` over REST, unless that id
 /// exists already.
-pub async fn ensure_config(http: &str, path: &str, id: &str, body: &str) -> anyhow::Result<()> {
+pub async fn ensure_config(
+    client: &reqwest::Client,
+    http: &str,
+    path: &str,
+    id: &str,
+    body: &str,
+) -> anyhow::Result<()> {
     let url = format!("{http}/api/v1/{path}?id={id}");
-    let resp = reqwest::Client::new()
+    let resp = client
         .post(&url)
         .header("content-type", "application/json")
         .body(body.to_owned())
@@ -219,6 +225,7 @@ pub struct StreamOutcome {
 /// sample, as a real cell's inner position loop would; otherwise the cell runs its own PI
 /// loop and sends `batch` samples per frame.
 pub async fn stream(
+    access: &Access,
     grpc: &str,
     fast: bool,
     batch: usize,
@@ -227,7 +234,7 @@ pub async fn stream(
 ) -> anyhow::Result<StreamOutcome> {
     let fs = 1000.0;
     let mut cell = SimulatedCell::new(fs, 1)?;
-    let mut client = EstimationServiceClient::connect(grpc.to_owned()).await?;
+    let mut client = access.grpc(grpc).await?;
     let (tx, rx) = mpsc::channel::<proto::ClientFrame>(64);
     let start = proto::ClientFrame {
         frame: Some(proto::client_frame::Frame::Start(proto::Start {
@@ -252,7 +259,10 @@ pub async fn stream(
         })),
     };
     tx.send(start).await?;
-    let mut responses = client.run(ReceiverStream::new(rx)).await?.into_inner();
+    let mut responses = client
+        .run(access.request(ReceiverStream::new(rx))?)
+        .await?
+        .into_inner();
     let total = cell.cycle_samples();
     let batch = batch.max(1);
     // Closed loop: the producer waits for each sample's command before the next.
@@ -361,13 +371,21 @@ pub async fn run(
 ) -> anyhow::Result<()> {
     let signal = crate::app::shutdown_signal()?;
     let app = crate::app::App::start(settings).await?;
-    let http = format!("http://{}", app.http_addr);
-    let grpc = format!("http://{}", app.grpc_addr);
+    // The demo's clients trust the server's own certificate (a self-signed one, or a chain
+    // that holds its CA); a store with tokens needs `FLEXSTATE_TOKEN`.
+    let access = Access {
+        ca: settings.tls_cert.clone(),
+        token: std::env::var("FLEXSTATE_TOKEN").ok(),
+    };
+    let scheme = if access.ca.is_some() { "https" } else { "http" };
+    let http = format!("{scheme}://{}", app.http_addr);
+    let grpc = format!("{scheme}://{}", app.grpc_addr);
+    let client = access.http()?;
     println!(
         "flexstate serving gRPC on {} and HTTP on {}",
         app.grpc_addr, app.http_addr
     );
-    provision(&http).await?;
+    provision(&client, &http).await?;
     println!(
         "Table 13 pick-and-place cycle: FLASHMan, 0.36 kg gripper, 0.143 kg part picked at station 2 and dropped at station 6; 1 kHz{}",
         if args.fast {
@@ -387,20 +405,21 @@ pub async fn run(
     }
     let started = Instant::now();
     let out = if args.open_loop {
-        stream(&grpc, args.fast, args.batch, true, false).await?
+        stream(&access, &grpc, args.fast, args.batch, true, false).await?
     } else {
-        stream(&grpc, args.fast, 1, true, true).await?
+        stream(&access, &grpc, args.fast, 1, true, true).await?
     };
     let wall = started.elapsed().as_secs_f64();
     let summary = out
         .summary
         .ok_or_else(|| anyhow::anyhow!("the server sent no summary for run {}", out.run_id))?;
-    let cycles: serde_json::Value =
-        reqwest::get(format!("{http}/api/v1/runs/{}/cycles", out.run_id))
-            .await?
-            .error_for_status()?
-            .json()
-            .await?;
+    let cycles: serde_json::Value = client
+        .get(format!("{http}/api/v1/runs/{}/cycles", out.run_id))
+        .send()
+        .await?
+        .error_for_status()?
+        .json()
+        .await?;
     println!(
         "\nrun {}: {} samples ({:.1} s of robot time in {:.1} s), every sample acknowledged up to seq {}",
         out.run_id,

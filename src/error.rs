@@ -72,6 +72,14 @@ pub enum ServiceError {
         /// What was asked for and what is allowed.
         reason: String,
     },
+    /// A request-rate limit was reached (REST 429 with `Retry-After`).
+    #[error("{subject}: over its request rate; retry in {retry_after_s} s")]
+    RateLimited {
+        /// Whose rate (a token, a client address).
+        subject: String,
+        /// When a request would be let through again, s (at least 1).
+        retry_after_s: u64,
+    },
     /// The stream was idle for longer than the idle timeout.
     #[error("no frame for {0} s: the run is interrupted; resume it with Resume")]
     IdleTimeout(f64),
@@ -145,7 +153,7 @@ impl ServiceError {
                 Code::FailedPrecondition
             }
             Self::RevisionMismatch { .. } => Code::Aborted,
-            Self::ResourceExhausted { .. } => Code::ResourceExhausted,
+            Self::ResourceExhausted { .. } | Self::RateLimited { .. } => Code::ResourceExhausted,
             Self::IdleTimeout(_) => Code::DeadlineExceeded,
             Self::Cancelled(_) => Code::Cancelled,
             Self::Unauthenticated(_) => Code::Unauthenticated,
@@ -166,6 +174,7 @@ impl ServiceError {
             Self::PreconditionRequired(_) => StatusCode::PRECONDITION_REQUIRED,
             Self::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             Self::ResourceExhausted { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            Self::RateLimited { .. } => StatusCode::TOO_MANY_REQUESTS,
             Self::IdleTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             // Never answered over REST; the conventional "client closed" would be 499.
             Self::Cancelled(_) => StatusCode::CONFLICT,
@@ -181,7 +190,7 @@ impl ServiceError {
     /// detail), so an absurd identifier never makes the status larger than a client's
     /// metadata limit (16 KiB by default).
     pub fn to_status(&self) -> tonic::Status {
-        let msg = truncated(&self.to_string(), 4 * MAX_ECHO_BYTES);
+        let msg = truncated(&self.client_message(), 4 * MAX_ECHO_BYTES);
         let t = |s: &str| truncated(s, MAX_ECHO_BYTES);
         let details = match self {
             Self::InvalidArgument { field, reason } => {
@@ -199,9 +208,28 @@ impl ServiceError {
             Self::Unavailable(_) => {
                 ErrorDetails::with_retry_info(Some(std::time::Duration::from_secs(1)))
             }
+            Self::RateLimited { retry_after_s, .. } => {
+                ErrorDetails::with_retry_info(Some(std::time::Duration::from_secs(*retry_after_s)))
+            }
             _ => ErrorDetails::new(),
         };
         tonic::Status::with_error_details(self.code(), msg, details)
+    }
+}
+
+impl ServiceError {
+    /// What the client is told. An internal error's cause (a database's text, a path, a
+    /// panic) is logged here with a fresh correlation id, and the client gets only the id:
+    /// the one place both edges (gRPC status, problem+json) take their message from.
+    pub fn client_message(&self) -> String {
+        match self {
+            Self::Internal(cause) => {
+                let id = uuid::Uuid::new_v4().simple().to_string();
+                tracing::error!(error_id = %id, cause = %cause, "internal error");
+                format!("internal error (error id {id}); the cause is in the server's log")
+            }
+            other => other.to_string(),
+        }
     }
 }
 
@@ -301,7 +329,7 @@ impl ServiceError {
             kind: format!("https://flexstate.dev/problems/{}", slug.to_lowercase()),
             title: status.canonical_reason().unwrap_or("Error").to_owned(),
             status: status.as_u16(),
-            detail: truncated(&self.to_string(), 4 * MAX_ECHO_BYTES),
+            detail: truncated(&self.client_message(), 4 * MAX_ECHO_BYTES),
             field: match self {
                 Self::InvalidArgument { field, .. } => Some(truncated(field, MAX_ECHO_BYTES)),
                 _ => None,
@@ -326,9 +354,6 @@ impl IntoResponse for Problem {
 
 impl IntoResponse for ServiceError {
     fn into_response(self) -> Response {
-        if matches!(self, Self::Internal(_)) {
-            tracing::error!(error = %self, "internal error");
-        }
         let mut r = self.problem().into_response();
         if matches!(self, Self::Unauthenticated(_)) {
             r.headers_mut().insert(
@@ -337,10 +362,15 @@ impl IntoResponse for ServiceError {
             );
         }
         // The same delay the gRPC status's RetryInfo gives.
-        if matches!(self, Self::Unavailable(_)) {
+        let retry_after_s = match self {
+            Self::Unavailable(_) => Some(1),
+            Self::RateLimited { retry_after_s, .. } => Some(retry_after_s),
+            _ => None,
+        };
+        if let Some(s) = retry_after_s {
             r.headers_mut().insert(
                 axum::http::header::RETRY_AFTER,
-                axum::http::HeaderValue::from_static("1"),
+                axum::http::HeaderValue::from(s),
             );
         }
         r

@@ -9,6 +9,7 @@
 
 pub mod app;
 pub mod cli;
+pub mod client;
 pub mod config;
 pub mod demo;
 pub mod error;
@@ -22,3 +23,4 @@ pub mod service;
 pub mod settings;
 pub mod shards;
 pub mod store;
+pub mod tls;

@@ -5,7 +5,12 @@
 //! timeout that also closes an idle keep-alive connection, and a gRPC connection that sends
 //! nothing at all is closed after the same time.
 //!
-//! What it does not do: rate limiting per client (the security issue's work) or TLS.
+//! With TLS configured (`tls`), each accepted connection does its handshake on the task
+//! that will serve it, bounded by the same timeout, so a slow handshake holds up no other
+//! connection. Either way a served connection is a [`Conn`], and its [`Peer`] (address,
+//! verified client-certificate subject) is in every request's extensions.
+//!
+//! What it does not do: rate limiting per client (`rest::limits`, `service::runs`).
 
 use std::future::Future;
 use std::io;
@@ -165,11 +170,130 @@ impl AsyncWrite for Limited {
     }
 }
 
-impl tonic::transport::server::Connected for Limited {
-    type ConnectInfo = tonic::transport::server::TcpConnectInfo;
+/// Who is at the other end of a connection: in the extensions of every request it
+/// carries (gRPC and HTTP).
+#[derive(Debug, Clone, Default)]
+pub struct Peer {
+    /// The client's address.
+    pub addr: Option<std::net::SocketAddr>,
+    /// The subject of the client certificate the TLS handshake verified (`tls::subject_of`).
+    pub subject: Option<String>,
+}
+
+/// A served connection: plain, or TLS over it.
+#[derive(Debug)]
+pub enum Conn {
+    /// Plain TCP.
+    Plain(Limited),
+    /// TLS, handshake done.
+    Tls(Box<tokio_rustls::server::TlsStream<Limited>>),
+}
+
+impl Conn {
+    /// The client at the other end.
+    pub fn peer(&self) -> Peer {
+        match self {
+            Conn::Plain(c) => Peer {
+                addr: c.inner.peer_addr().ok(),
+                subject: None,
+            },
+            Conn::Tls(t) => {
+                let (c, session) = t.get_ref();
+                Peer {
+                    addr: c.inner.peer_addr().ok(),
+                    subject: session
+                        .peer_certificates()
+                        .and_then(|certs| certs.first())
+                        .and_then(|leaf| crate::tls::subject_of(leaf)),
+                }
+            }
+        }
+    }
+}
+
+/// Makes `conn` a served connection: with `tls`, its handshake done within `timeout`.
+pub async fn establish(
+    conn: Limited,
+    tls: Option<&tokio_rustls::TlsAcceptor>,
+    timeout: Duration,
+) -> io::Result<Conn> {
+    let Some(tls) = tls else {
+        return Ok(Conn::Plain(conn));
+    };
+    match tokio::time::timeout(timeout, tls.accept(conn)).await {
+        Ok(Ok(t)) => Ok(Conn::Tls(Box::new(t))),
+        Ok(Err(e)) => Err(e),
+        Err(_) => Err(io::Error::new(
+            io::ErrorKind::TimedOut,
+            "the TLS handshake did not finish within the header-read timeout",
+        )),
+    }
+}
+
+/// Forwards an I/O call to whichever stream a [`Conn`] holds.
+macro_rules! conn_io {
+    ($self:ident, $s:ident => $call:expr) => {
+        match $self.get_mut() {
+            Conn::Plain($s) => {
+                let $s = Pin::new($s);
+                $call
+            }
+            Conn::Tls(t) => {
+                let $s = Pin::new(t.as_mut());
+                $call
+            }
+        }
+    };
+}
+
+impl AsyncRead for Conn {
+    fn poll_read(
+        self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &mut ReadBuf<'_>,
+    ) -> Poll<io::Result<()>> {
+        conn_io!(self, s => s.poll_read(cx, buf))
+    }
+}
+
+impl AsyncWrite for Conn {
+    fn poll_write(
+        self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &[u8],
+    ) -> Poll<io::Result<usize>> {
+        conn_io!(self, s => s.poll_write(cx, buf))
+    }
+
+    fn poll_flush(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        conn_io!(self, s => s.poll_flush(cx))
+    }
+
+    fn poll_shutdown(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        conn_io!(self, s => s.poll_shutdown(cx))
+    }
+
+    fn poll_write_vectored(
+        self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[io::IoSlice<'_>],
+    ) -> Poll<io::Result<usize>> {
+        conn_io!(self, s => s.poll_write_vectored(cx, bufs))
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        match self {
+            Conn::Plain(c) => c.is_write_vectored(),
+            Conn::Tls(t) => t.is_write_vectored(),
+        }
+    }
+}
+
+impl tonic::transport::server::Connected for Conn {
+    type ConnectInfo = Peer;
 
     fn connect_info(&self) -> Self::ConnectInfo {
-        self.inner.connect_info()
+        self.peer()
     }
 }
 
@@ -258,13 +382,31 @@ pub async fn accept_for_handoff(listener: &TcpListener, limit: &ConnectionLimit)
 }
 
 /// How the HTTP listener serves its connections.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct HttpSettings {
     /// Connection budget.
     pub limit: ConnectionLimit,
     /// A request's head must arrive within this; an idle keep-alive connection is closed
-    /// after it too.
+    /// after it too; and a TLS handshake must finish within it.
     pub header_read_timeout: Duration,
+    /// Concurrent requests on one HTTP/2 connection.
+    pub max_streams_per_connection: u32,
+    /// TLS, if configured.
+    pub tls: Option<tokio_rustls::TlsAcceptor>,
+}
+
+impl std::fmt::Debug for HttpSettings {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HttpSettings")
+            .field("limit", &self.limit)
+            .field("header_read_timeout", &self.header_read_timeout)
+            .field(
+                "max_streams_per_connection",
+                &self.max_streams_per_connection,
+            )
+            .field("tls", &self.tls.is_some())
+            .finish()
+    }
 }
 
 /// Serves `router` on `listener` until `stop` resolves, then lets the open connections
@@ -288,24 +430,62 @@ pub async fn serve_http(
         .timer(TokioTimer::new())
         .keep_alive_interval(Some(Duration::from_secs(10)))
         .keep_alive_timeout(Duration::from_secs(20))
-        .max_concurrent_streams(100);
+        .max_concurrent_streams(settings.max_streams_per_connection);
     tokio::pin!(stop);
+    let (opened_tx, mut opened) = tokio::sync::mpsc::channel::<Conn>(64);
     loop {
         let conn = tokio::select! {
             c = accept(&listener, &settings.limit) => c,
+            Some(c) = opened.recv() => {
+                serve_http_connection(&builder, &graceful, &router, c);
+                continue;
+            }
             () = &mut stop => break,
         };
-        let service = hyper_util::service::TowerToHyperService::new(router.clone());
-        let conn = builder
-            .serve_connection_with_upgrades(TokioIo::new(conn), service)
-            .into_owned();
-        let watched = graceful.watch(conn);
+        // The handshake on a task of its own; the connection comes back here to be served
+        // (and watched by the graceful shutdown).
+        let (tls, timeout, opened_tx) = (
+            settings.tls.clone(),
+            settings.header_read_timeout,
+            opened_tx.clone(),
+        );
         tokio::spawn(async move {
-            if let Err(e) = watched.await {
-                tracing::debug!(error = %e, "HTTP connection ended");
+            match establish(conn, tls.as_ref(), timeout).await {
+                Ok(c) => {
+                    let _ = opened_tx.send(c).await;
+                }
+                Err(e) => tracing::debug!(error = %e, "HTTP connection failed its TLS handshake"),
             }
         });
     }
     drop(listener);
     graceful.shutdown().await;
+}
+
+/// Serves one established HTTP connection, its [`Peer`] in every request's extensions.
+fn serve_http_connection(
+    builder: &hyper_util::server::conn::auto::Builder<TokioExecutor>,
+    graceful: &hyper_util::server::graceful::GracefulShutdown,
+    router: &axum::Router,
+    conn: Conn,
+) {
+    use tower::ServiceExt;
+    let peer = conn.peer();
+    let service =
+        router
+            .clone()
+            .map_request(move |mut req: axum::http::Request<hyper::body::Incoming>| {
+                req.extensions_mut().insert(peer.clone());
+                req
+            });
+    let service = hyper_util::service::TowerToHyperService::new(service);
+    let conn = builder
+        .serve_connection_with_upgrades(TokioIo::new(conn), service)
+        .into_owned();
+    let watched = graceful.watch(conn);
+    tokio::spawn(async move {
+        if let Err(e) = watched.await {
+            tracing::debug!(error = %e, "HTTP connection ended");
+        }
+    });
 }

@@ -17,7 +17,6 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::demo::{DEMO_ROBOT_ID, SimulatedCell, ensure_config, provision};
 use crate::grpc::proto;
 use crate::grpc::proto::client_frame::Frame as In;
-use crate::grpc::proto::estimation_service_client::EstimationServiceClient;
 use crate::grpc::proto::server_frame::Frame as Out;
 
 /// What the load generator measured.
@@ -138,6 +137,8 @@ pub struct LoadOptions {
     /// One more robot on this bank (JSON), started with the others and measured apart: the
     /// mixed heavy/light case.
     pub heavy_bank_json: Option<String>,
+    /// CA and token.
+    pub access: crate::client::Access,
 }
 
 /// The id under which `loadgen` stores `bank_json` (a hash of it, so a changed
@@ -153,9 +154,10 @@ fn bank_id(bank_json: &str) -> String {
 /// Runs the load and reports.
 pub async fn run(o: &LoadOptions) -> anyhow::Result<LoadReport> {
     if let Some(http) = &o.http {
-        provision(http).await?;
+        let client = o.access.http()?;
+        provision(&client, http).await?;
         for json in std::iter::once(&o.bank_json).chain(&o.heavy_bank_json) {
-            ensure_config(http, "banks", &bank_id(json), json).await?;
+            ensure_config(&client, http, "banks", &bank_id(json), json).await?;
         }
     } else if o.heavy_bank_json.is_some() {
         anyhow::bail!("--heavy-bank needs --http (the echo server runs no bank)");
@@ -232,7 +234,7 @@ async fn robot(
     pattern: Arc<Vec<proto::Sample>>,
     stats: &Mutex<Stats>,
 ) -> anyhow::Result<()> {
-    let mut client = EstimationServiceClient::connect(o.grpc.clone()).await?;
+    let mut client = o.access.grpc(&o.grpc).await?;
     let (tx, rx) = mpsc::channel::<proto::ClientFrame>(64);
     tx.send(proto::ClientFrame {
         frame: Some(In::Start(proto::Start {
@@ -247,7 +249,10 @@ async fn robot(
         })),
     })
     .await?;
-    let mut inbound = client.run(ReceiverStream::new(rx)).await?.into_inner();
+    let mut inbound = client
+        .run(o.access.request(ReceiverStream::new(rx))?)
+        .await?
+        .into_inner();
     // Stream once the run is open, as a cell does: latency is measured in steady state,
     // not behind a hundred Starts that arrive at once.
     match inbound.message().await?.and_then(|f| f.frame) {

@@ -41,7 +41,9 @@ async fn token(
             if !flexstate::config::is_valid_id(&name) {
                 anyhow::bail!("--name '{name}': 1–64 letters, digits, '-' or '_'");
             }
-            let secret = store.create_token(&name, role).await?;
+            let secret = store
+                .create_token(&name, role, &flexstate::store::audit::Actor::cli())
+                .await?;
             println!("{secret}");
             eprintln!(
                 "token '{name}' ({}) created; its secret above is shown this once",
@@ -60,7 +62,9 @@ async fn token(
             }
         }
         TokenAction::Revoke { name } => {
-            store.revoke_token(&name).await?;
+            store
+                .revoke_token(&name, &flexstate::store::audit::Actor::cli())
+                .await?;
             eprintln!("token '{name}' revoked");
         }
     }
@@ -116,6 +120,7 @@ fn service(command: Command) -> anyhow::Result<()> {
                     server_pid: a.server_pid,
                     bank_json: a.bank,
                     heavy_bank_json: a.heavy_bank,
+                    access: a.access,
                 })
                 .await?;
                 println!("{}", serde_json::to_string_pretty(&report)?);

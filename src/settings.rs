@@ -16,6 +16,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use crate::service::Limits;
+use crate::service::auth::ClientIdentity;
 use crate::store::Durability;
 
 /// A field's resolved type: `val T` is a `T` with a default, `opt T` an `Option<T>` whose
@@ -187,6 +188,41 @@ settings! {
     insecure_no_auth: val bool = false,
         env "FLEXSTATE_INSECURE_NO_AUTH", default "off",
         clap(num_args = 0..=1, default_missing_value = "true");
+    /// Serve `/metrics` without a token (for a scraper on the cell network) while
+    /// authentication is on.
+    open_metrics: val bool = false,
+        env "FLEXSTATE_OPEN_METRICS", default "off",
+        clap(num_args = 0..=1, default_missing_value = "true");
+    /// The server's certificate chain (PEM); with `tls_key`, both listeners speak TLS only.
+    /// Re-read when the file changes, open streams keeping their session.
+    tls_cert: opt PathBuf = None,
+        env "FLEXSTATE_TLS_CERT", default "none (plain TCP)";
+    /// The private key of `tls_cert` (PEM: PKCS#8, PKCS#1 or SEC1).
+    tls_key: opt PathBuf = None,
+        env "FLEXSTATE_TLS_KEY", default "none";
+    /// CA certificates (PEM) whose client certificates are asked for and verified (mutual
+    /// TLS); a client without one may still send a token.
+    tls_client_ca: opt PathBuf = None,
+        env "FLEXSTATE_TLS_CLIENT_CA", default "none";
+    /// Client-certificate identities, `NAME:ROLE:SUBJECT` (`cell-3:operator:CN=cell-3,O=Plant`):
+    /// a verified certificate with that subject acts as a token named NAME with ROLE.
+    /// Repeat the flag; `;` separates them in the variable; a list in the file.
+    tls_clients: val Vec<ClientIdentity> = Vec::new(),
+        env "FLEXSTATE_TLS_CLIENTS", default "none",
+        clap(value_delimiter = ';');
+    /// Open runs one token (or client certificate) may hold at once.
+    max_runs_per_token: opt usize = None,
+        env "FLEXSTATE_MAX_RUNS_PER_TOKEN", default "a quarter of `max_runs`";
+    /// REST requests per second one token, and one client address, may make on average
+    /// (past it: 429 with `Retry-After`).
+    rate_limit_per_s: val f64 = 200.0,
+        env "FLEXSTATE_RATE_LIMIT_PER_S", default "200";
+    /// REST requests one token or address may make in a burst above the average rate.
+    rate_limit_burst: val usize = 400,
+        env "FLEXSTATE_RATE_LIMIT_BURST", default "400";
+    /// Concurrent streams on one HTTP/2 connection (gRPC runs and REST requests).
+    max_streams_per_connection: val usize = 100,
+        env "FLEXSTATE_MAX_STREAMS_PER_CONNECTION", default "100";
 }
 
 /// A doc comment's lines as one line.
@@ -296,7 +332,53 @@ impl ServeSettings {
             max_simulation_work: work("max_simulation_work", self.max_simulation_work)?,
             max_placement_work: work("max_placement_work", self.max_placement_work)?,
             heavy_step_ns: duration("heavy_step_us", self.heavy_step_us, "µs")?.as_secs_f64() * 1e9,
+            max_runs_per_token: count(
+                "max_runs_per_token",
+                self.max_runs_per_token
+                    .unwrap_or((self.max_runs / 4).max(1)),
+                self.max_runs,
+            )?,
+            rate_limit_per_s: check(
+                "rate_limit_per_s",
+                self.rate_limit_per_s,
+                |v| v.is_finite() && *v >= 0.01 && *v <= 1e6,
+                || "[0.01, 1e6] per s".into(),
+            )?,
+            rate_limit_burst: count("rate_limit_burst", self.rate_limit_burst, 1 << 20)?,
+            max_streams_per_connection: count(
+                "max_streams_per_connection",
+                self.max_streams_per_connection,
+                1 << 16,
+            )?,
         })
+    }
+
+    /// TLS for both listeners, if `tls_cert` and `tls_key` are set (both or neither); the
+    /// files are read now, so a bad one stops the start-up naming it.
+    pub fn tls(&self) -> Result<Option<crate::tls::Tls>, crate::tls::TlsError> {
+        match (&self.tls_cert, &self.tls_key) {
+            (None, None) => {
+                if self.tls_client_ca.is_some() {
+                    return Err(crate::tls::TlsError::ClientsWithoutTls("tls_client_ca"));
+                }
+                if !self.tls_clients.is_empty() {
+                    return Err(crate::tls::TlsError::ClientsWithoutTls("tls_clients"));
+                }
+                Ok(None)
+            }
+            (Some(_), Some(_)) if !self.tls_clients.is_empty() && self.tls_client_ca.is_none() => {
+                Err(crate::tls::TlsError::ClientsWithoutTls(
+                    "tls_clients (without tls_client_ca)",
+                ))
+            }
+            (Some(cert), Some(key)) => Ok(Some(crate::tls::Tls::new(
+                cert,
+                key,
+                self.tls_client_ca.as_deref(),
+            )?)),
+            (Some(_), None) => Err(crate::tls::TlsError::Unpaired("tls_cert")),
+            (None, Some(_)) => Err(crate::tls::TlsError::Unpaired("tls_key")),
+        }
     }
 
     /// The shutdown deadline and the header-read timeout, checked.

@@ -22,13 +22,16 @@
 
 use std::future::Future;
 use std::io;
+use std::time::Duration;
+
+use tokio_rustls::TlsAcceptor;
 
 use tokio::net::TcpListener;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_stream::StreamExt;
 use tokio_stream::wrappers::ReceiverStream;
 
-use crate::listen::{self, ConnectionLimit, Handoff};
+use crate::listen::{self, Conn, ConnectionLimit, Handoff};
 
 /// Accepted connections queued for one shard.
 const HANDOFF_QUEUE: usize = 64;
@@ -42,6 +45,34 @@ struct Shard {
     done: oneshot::Receiver<()>,
     /// Dropped to make the shard drop its connections at once.
     _abort: oneshot::Sender<()>,
+}
+
+/// The shard's handed-off connections, adopted by its reactor and established (a TLS
+/// handshake each on a task of its own, so a slow one holds up no other connection).
+fn established(
+    mut handoffs: mpsc::Receiver<Handoff>,
+    tls: Option<TlsAcceptor>,
+    timeout: Duration,
+) -> mpsc::Receiver<Conn> {
+    let (tx, rx) = mpsc::channel(HANDOFF_QUEUE);
+    tokio::spawn(async move {
+        while let Some(h) = handoffs.recv().await {
+            let (tx, tls) = (tx.clone(), tls.clone());
+            tokio::spawn(async move {
+                let conn = match h.adopt() {
+                    Ok(c) => listen::establish(c, tls.as_ref(), timeout).await,
+                    Err(e) => Err(e),
+                };
+                match conn {
+                    Ok(c) => {
+                        let _ = tx.send(c).await;
+                    }
+                    Err(e) => tracing::debug!(error = %e, "gRPC connection not established"),
+                }
+            });
+        }
+    });
+    rx
 }
 
 /// The running shards. Dropping this drops every connection they serve.
@@ -61,6 +92,8 @@ impl Shards {
     pub fn start(
         count: usize,
         make: std::sync::Arc<MakeServer>,
+        tls: Option<TlsAcceptor>,
+        handshake_timeout: Duration,
         stop: watch::Receiver<bool>,
     ) -> io::Result<Self> {
         let mut shards = Vec::with_capacity(count.max(1));
@@ -74,6 +107,7 @@ impl Shards {
             let (done_tx, done) = oneshot::channel();
             let (abort, aborted) = oneshot::channel::<()>();
             let make = make.clone();
+            let tls = tls.clone();
             let mut stop = stop.clone();
             // The server runs on the shard's one worker thread; this thread only owns the
             // runtime, to drop it (and every connection's task) when the shard ends.
@@ -81,7 +115,8 @@ impl Shards {
                 .name(format!("grpc-owner-{i}"))
                 .spawn(move || {
                     let serve = runtime.spawn(async move {
-                        let incoming = ReceiverStream::new(rx).map(Handoff::adopt);
+                        let incoming = ReceiverStream::new(established(rx, tls, handshake_timeout))
+                            .map(Ok::<_, io::Error>);
                         let stopped = async move {
                             let _ = stop.wait_for(|s| *s).await;
                         };

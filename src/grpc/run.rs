@@ -23,8 +23,9 @@ use super::proto::client_frame::Frame as In;
 use super::proto::server_frame::Frame as Out;
 use super::stream::{Driver, DriverParts, FINAL_SEND, ReplyLimits, Tx};
 use crate::error::ServiceError;
+use crate::listen::Peer;
 use crate::service::AppState;
-use crate::service::auth::{Role, bearer};
+use crate::service::auth::{Credentials, Role, bearer};
 use crate::service::runs::{self, OpenRun};
 use crate::store::RunRow;
 use crate::store::writer::Durable;
@@ -53,28 +54,42 @@ impl proto::estimation_service_server::EstimationService for EstimationService {
         &self,
         request: Request<Streaming<proto::ClientFrame>>,
     ) -> Result<Response<Self::RunStream>, Status> {
-        // A run stream needs an operator's token once the store holds one.
+        // A run stream needs an operator's token (or client certificate) once
+        // authentication is on.
         let secret = request
             .metadata()
             .get("authorization")
             .and_then(|v| v.to_str().ok())
             .and_then(bearer)
             .map(str::to_owned);
+        let peer = request
+            .extensions()
+            .get::<Peer>()
+            .cloned()
+            .unwrap_or_default();
+        let creds = Credentials {
+            secret: secret.as_deref(),
+            subject: peer.subject.as_deref(),
+        };
         let identity = self
             .state
             .auth
-            .check(&self.state.store, secret.as_deref(), Role::Operator)
+            .check(&self.state.store, creds, Role::Operator)
             .await
             .map_err(|e| e.to_status())?;
-        // The token the stream runs under, re-checked every second while it is open.
-        let token = identity.and(secret);
+        // The token the stream runs under is re-checked every second while it is open; a
+        // certificate identity lasts as long as the server's settings.
+        let caller = Caller {
+            token: identity.as_ref().and(secret),
+            owner: identity.map(|i| i.name),
+        };
         let (tx, rx) = mpsc::channel(OUTBOUND);
         let state = self.state.clone();
         let inbound = request.into_inner();
         tokio::spawn(async move {
             // A panic (a bug) in the run's machine or driver ends the stream INTERNAL, not
             // silently: what was acknowledged is stored and the run stays resumable.
-            let driven = std::panic::AssertUnwindSafe(drive(state, inbound, tx.clone(), token))
+            let driven = std::panic::AssertUnwindSafe(drive(state, inbound, tx.clone(), caller))
                 .catch_unwind()
                 .await
                 .unwrap_or_else(|_| {
@@ -90,11 +105,20 @@ impl proto::estimation_service_server::EstimationService for EstimationService {
     }
 }
 
+/// Who a stream runs for.
+struct Caller {
+    /// The bearer secret, re-checked while the stream is open (`None`: no token, or a
+    /// certificate identity).
+    token: Option<String>,
+    /// The identity's name, for the per-token run limit.
+    owner: Option<String>,
+}
+
 async fn drive(
     state: AppState,
     mut inbound: Streaming<proto::ClientFrame>,
     tx: Tx,
-    token: Option<String>,
+    caller: Caller,
 ) -> Result<(), ServiceError> {
     let mut shutdown = state.shutdown.clone();
     let first = tokio::select! {
@@ -112,8 +136,8 @@ async fn drive(
     state.check_writable()?;
     let resumed = matches!(first, In::Resume(_));
     let open = match first {
-        In::Start(s) => runs::start(&state, convert::start(s)).await?,
-        In::Resume(r) => runs::resume(&state, convert::resume(r)).await?,
+        In::Start(s) => runs::start(&state, convert::start(s), caller.owner.as_deref()).await?,
+        In::Resume(r) => runs::resume(&state, convert::resume(r), caller.owner.as_deref()).await?,
         In::Samples(_) | In::Event(_) | In::Finish(_) => {
             state.metrics.reject("before_start");
             return Err(ServiceError::precondition(
@@ -163,7 +187,7 @@ async fn drive(
             let stream = super::frames::StreamOf {
                 run_id: &run.id,
                 durable: &durable,
-                token: token.as_deref(),
+                token: caller.token.as_deref(),
             };
             read_frames(&state, &mut inbound, &mut driver, stream).await
         }

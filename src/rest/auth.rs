@@ -1,23 +1,57 @@
 //! The token check of every HTTP request (issue 17): which role a route needs, and the
 //! middleware that asks `service::auth` before the handler runs. `/healthz`, `/readyz` and
 //! `/openapi.json` stay open; every GET (and `/metrics`) needs a reader; simulations,
-//! placements and other computations an operator; writes to robots and banks, and
-//! everything about tokens, an admin.
+//! placements and other computations an operator; writes to robots and banks, everything
+//! about tokens and the audit trail, an admin. `/metrics` is open with `open_metrics`.
+//! A request past the check carries its [`Caller`] and has passed the rate limits.
 
 use axum::extract::{Request, State};
 use axum::http::{Method, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 
+use crate::error::ServiceError;
+use crate::listen::Peer;
 use crate::service::AppState;
-use crate::service::auth::{Role, bearer};
+use crate::service::auth::{Credentials, Identity, Role, bearer};
+use crate::store::audit::Actor;
+
+/// Who made a request: in the extensions of every request past the token check (the
+/// audit trail's who and from where).
+#[derive(Debug, Clone)]
+pub struct Caller {
+    /// The authenticated identity (`None` while authentication is off).
+    pub identity: Option<Identity>,
+    /// The connection it came on.
+    pub peer: Peer,
+}
+
+impl Caller {
+    /// Who, for the audit trail: the token name or certificate subject, else `anonymous`.
+    pub fn actor(&self) -> &str {
+        self.identity.as_ref().map_or("anonymous", Identity::actor)
+    }
+
+    /// Who and from where, for the audit trail.
+    pub fn audit_actor(&self) -> Actor {
+        Actor {
+            who: self.actor().to_owned(),
+            address: self
+                .peer
+                .addr
+                .map_or_else(|| "unknown".to_owned(), |a| a.ip().to_string()),
+        }
+    }
+}
 
 /// The role a request needs, `None` for the open routes.
-pub fn needed_role(method: &Method, path: &str) -> Option<Role> {
-    if matches!(path, "/healthz" | "/readyz" | "/openapi.json") {
+pub fn needed_role(method: &Method, path: &str, open_metrics: bool) -> Option<Role> {
+    if matches!(path, "/healthz" | "/readyz" | "/openapi.json")
+        || (open_metrics && path == "/metrics")
+    {
         return None;
     }
-    if path == "/api/v1/tokens" || path.starts_with("/api/v1/tokens/") {
+    if path == "/api/v1/tokens" || path.starts_with("/api/v1/tokens/") || path == "/api/v1/audit" {
         return Some(Role::Admin);
     }
     if method == Method::GET || method == Method::HEAD {
@@ -33,8 +67,8 @@ pub fn needed_role(method: &Method, path: &str) -> Option<Role> {
 
 /// Refuses a request whose token does not cover its route (401 with `WWW-Authenticate`,
 /// or 403).
-pub async fn require_token(State(s): State<AppState>, req: Request, next: Next) -> Response {
-    let Some(need) = needed_role(req.method(), req.uri().path()) else {
+pub async fn require_token(State(s): State<AppState>, mut req: Request, next: Next) -> Response {
+    let Some(need) = needed_role(req.method(), req.uri().path(), s.open_metrics) else {
         return next.run(req).await;
     };
     let secret = req
@@ -43,8 +77,28 @@ pub async fn require_token(State(s): State<AppState>, req: Request, next: Next) 
         .and_then(|v| v.to_str().ok())
         .and_then(bearer)
         .map(str::to_owned);
-    match s.auth.check(&s.store, secret.as_deref(), need).await {
-        Ok(_) => next.run(req).await,
+    let peer = req.extensions().get::<Peer>().cloned().unwrap_or_default();
+    let creds = Credentials {
+        secret: secret.as_deref(),
+        subject: peer.subject.as_deref(),
+    };
+    match s.auth.check(&s.store, creds, need).await {
+        Ok(identity) => {
+            let caller = Caller { identity, peer };
+            if let Err(e) = s.rate.check(&caller) {
+                return e.into_response();
+            }
+            req.extensions_mut().insert(caller);
+            next.run(req).await
+        }
+        // Guessing tokens costs the address's bucket.
+        Err(e @ ServiceError::Unauthenticated(_)) => {
+            let anonymous = Caller {
+                identity: None,
+                peer,
+            };
+            s.rate.check(&anonymous).err().unwrap_or(e).into_response()
+        }
         Err(e) => e.into_response(),
     }
 }

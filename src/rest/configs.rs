@@ -6,7 +6,7 @@
 use axum::Json;
 use axum::body::Bytes;
 use axum::extract::rejection::{BytesRejection, QueryRejection};
-use axum::extract::{Path, Query, State};
+use axum::extract::{Extension, Path, Query, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
@@ -14,11 +14,13 @@ use utoipa::{IntoParams, ToSchema};
 
 use flexstate_core::analysis::placement::place_cancellable;
 
+use super::auth::Caller;
 use super::{Document, body, query};
 use crate::config::bank::BankConfig;
 use crate::config::{ModelReport, PlacementOutput, PlacementRequest, parse_robot};
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
+use crate::store::audit::Actor;
 use crate::store::{ConfigKind, ConfigRevision};
 
 /// A stored configuration revision.
@@ -233,6 +235,7 @@ async fn create(
     q: Result<Query<CreateQuery>, QueryRejection>,
     headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
+    actor: Actor,
 ) -> Result<Response, ServiceError> {
     let q = query(q)?;
     state.check_writable()?;
@@ -241,7 +244,7 @@ async fn create(
         q.id.unwrap_or_else(|| uuid::Uuid::new_v4().simple().to_string()[..12].to_owned());
     check_id("id", &id)?;
     let text = validate(kind, &b, &state).await?;
-    let r = state.store.create_config(kind, &id, &text).await?;
+    let r = state.store.create_config(kind, &id, &text, &actor).await?;
     with_etag(
         StatusCode::CREATED,
         &r,
@@ -288,6 +291,7 @@ async fn update(
     id: String,
     headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
+    actor: Actor,
 ) -> Result<Response, ServiceError> {
     state.check_writable()?;
     let b = body(&headers, b)?;
@@ -296,7 +300,7 @@ async fn update(
     let expected = if_match(&state, kind, &id, &headers).await?;
     let r = state
         .store
-        .update_config(kind, &id, expected, &text)
+        .update_config(kind, &id, expected, &text, &actor)
         .await?;
     with_etag(StatusCode::OK, &r, None)
 }
@@ -306,10 +310,14 @@ async fn delete(
     kind: ConfigKind,
     id: String,
     headers: HeaderMap,
+    actor: Actor,
 ) -> Result<StatusCode, ServiceError> {
     state.check_writable()?;
     let expected = if_match(&state, kind, &id, &headers).await?;
-    state.store.delete_config(kind, &id, expected).await?;
+    state
+        .store
+        .delete_config(kind, &id, expected, &actor)
+        .await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -318,11 +326,12 @@ async fn delete(
     responses((status = 201, body = ConfigDocument), (status = 409, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
 pub async fn create_robot(
     State(s): State<AppState>,
+    Extension(caller): Extension<Caller>,
     q: Result<Query<CreateQuery>, QueryRejection>,
     headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ServiceError> {
-    create(s, ConfigKind::Robot, q, headers, b).await
+    create(s, ConfigKind::Robot, q, headers, b, caller.audit_actor()).await
 }
 
 /// Lists robots (latest revisions), by id.
@@ -350,11 +359,12 @@ pub async fn get_robot(
     responses((status = 200, body = ConfigDocument), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn update_robot(
     State(s): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
     headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ServiceError> {
-    update(s, ConfigKind::Robot, id, headers, b).await
+    update(s, ConfigKind::Robot, id, headers, b, caller.audit_actor()).await
 }
 
 /// Deletes a robot (its revisions stay for the runs that used them).
@@ -362,10 +372,11 @@ pub async fn update_robot(
     responses((status = 204), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn delete_robot(
     State(s): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> Result<StatusCode, ServiceError> {
-    delete(s, ConfigKind::Robot, id, headers).await
+    delete(s, ConfigKind::Robot, id, headers, caller.audit_actor()).await
 }
 
 /// The robot's low-order model: the same JSON as `flexstate model --json`.
@@ -439,11 +450,12 @@ pub async fn robot_placement(
     responses((status = 201, body = ConfigDocument), (status = 409, body = Problem), (status = 422, body = Problem)))]
 pub async fn create_bank(
     State(s): State<AppState>,
+    Extension(caller): Extension<Caller>,
     q: Result<Query<CreateQuery>, QueryRejection>,
     headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ServiceError> {
-    create(s, ConfigKind::Bank, q, headers, b).await
+    create(s, ConfigKind::Bank, q, headers, b, caller.audit_actor()).await
 }
 
 /// Lists banks.
@@ -471,11 +483,12 @@ pub async fn get_bank(
     responses((status = 200, body = ConfigDocument), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn update_bank(
     State(s): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
     headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ServiceError> {
-    update(s, ConfigKind::Bank, id, headers, b).await
+    update(s, ConfigKind::Bank, id, headers, b, caller.audit_actor()).await
 }
 
 /// Deletes a bank (If-Match required).
@@ -483,10 +496,11 @@ pub async fn update_bank(
     responses((status = 204), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn delete_bank(
     State(s): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> Result<StatusCode, ServiceError> {
-    delete(s, ConfigKind::Bank, id, headers).await
+    delete(s, ConfigKind::Bank, id, headers, caller.audit_actor()).await
 }
 
 #[cfg(test)]

@@ -5,8 +5,10 @@
 //! estimates, events, cycle analysis, CSV export and comparison; `/healthz`, `/readyz`
 //! and `/metrics`. Every error, extractor rejections included, is problem+json.
 
+mod audit;
 pub mod auth;
 mod configs;
+pub mod limits;
 mod runs;
 mod simulations;
 mod tokens;
@@ -62,6 +64,7 @@ pub fn router(state: AppState) -> axum::Router {
         .routes(routes!(runs::run_csv))
         .routes(routes!(tokens::create_token, tokens::list_tokens))
         .routes(routes!(tokens::revoke_token))
+        .routes(routes!(audit::audit))
         .with_state(state.clone())
         .split_for_parts();
     let doc = document_errors(api).to_pretty_json().unwrap_or_default();
@@ -80,6 +83,7 @@ pub fn router(state: AppState) -> axum::Router {
             auth::require_token,
         ))
         .layer(axum::middleware::from_fn(uri_limit))
+        .layer(tower_http::catch_panic::CatchPanicLayer::custom(panicked))
         .layer(tower_http::trace::TraceLayer::new_for_http())
 }
 
@@ -87,7 +91,7 @@ pub fn router(state: AppState) -> axum::Router {
 /// is `application/problem+json` with the `Problem` schema (axum's `Json` would otherwise
 /// document them as `application/json`), and each operation lists the ones the shared
 /// extractors and layers give: 401 and 403 from the token check (all but the health
-/// checks), 404 for an unknown `{id}`, 422 for a bad query, header or body, 413 for a body
+/// checks), 429 from the rate limits, 404 for an unknown `{id}`, 422 for a bad query, header or body, 413 for a body
 /// over the limit, 414 for a URI over [`MAX_URI_BYTES`] and 503 when the store cannot
 /// commit or the server is shutting down or busy.
 fn document_errors(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenApi {
@@ -114,6 +118,10 @@ fn document_errors(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenAp
                     "Authentication is on and the request has no token, an unknown or a revoked one (see WWW-Authenticate)",
                 ));
                 implied.push(("403", "The token's role does not cover the request"));
+                implied.push((
+                    "429",
+                    "Over the request rate of the token or the client address (see Retry-After)",
+                ));
             }
             if path.contains('{') {
                 implied.push(("404", "No such resource"));
@@ -187,6 +195,17 @@ async fn uri_limit(
         grpc_code: "InvalidArgument".into(),
     }
     .into_response()
+}
+
+/// A handler's panic (a bug) as a 500 with a correlation id; the panic's message goes to
+/// the log only.
+fn panicked(panic: Box<dyn std::any::Any + Send + 'static>) -> axum::response::Response {
+    let what = panic
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| panic.downcast_ref::<&str>().copied())
+        .unwrap_or("a panic without a message");
+    ServiceError::Internal(format!("a request handler panicked: {what}")).into_response()
 }
 
 async fn not_found(uri: axum::http::Uri) -> ServiceError {

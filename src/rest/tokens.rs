@@ -5,11 +5,12 @@
 use axum::Json;
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
-use axum::extract::{Path, State};
+use axum::extract::{Extension, Path, State};
 use axum::http::{HeaderMap, StatusCode};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::auth::Caller;
 use super::body;
 use super::configs::check_id;
 use crate::error::{Problem, ServiceError};
@@ -107,13 +108,17 @@ pub struct TokenPage {
     responses((status = 201, body = CreatedToken), (status = 409, body = Problem), (status = 422, body = Problem)))]
 pub async fn create_token(
     State(s): State<AppState>,
+    Extension(caller): Extension<Caller>,
     headers: HeaderMap,
     b: Result<Bytes, BytesRejection>,
 ) -> Result<(StatusCode, Json<CreatedToken>), ServiceError> {
     s.check_writable()?;
     let t: NewToken = body(&headers, b)?.parse()?;
     check_id("name", &t.name)?;
-    let secret = s.store.create_token(&t.name, t.role.into()).await?;
+    let secret = s
+        .store
+        .create_token(&t.name, t.role.into(), &caller.audit_actor())
+        .await?;
     s.auth.refresh(&s.store).await?;
     Ok((
         StatusCode::CREATED,
@@ -139,10 +144,11 @@ pub async fn list_tokens(State(s): State<AppState>) -> Result<Json<TokenPage>, S
     responses((status = 204), (status = 404, body = Problem)))]
 pub async fn revoke_token(
     State(s): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path(name): Path<String>,
 ) -> Result<StatusCode, ServiceError> {
     s.check_writable()?;
-    s.store.revoke_token(&name).await?;
+    s.store.revoke_token(&name, &caller.audit_actor()).await?;
     s.auth.refresh(&s.store).await?;
     Ok(StatusCode::NO_CONTENT)
 }

@@ -5,7 +5,12 @@
 //! `App::start` refuses a non-loopback listener without tokens unless told
 //! `insecure_no_auth`.
 //!
-//! Not here: which role an HTTP route needs (`rest::auth`), TLS, or per-identity limits.
+//! A client certificate the TLS handshake verified stands in for a token when its subject
+//! is one of the settings' `tls_clients` (`NAME:ROLE:SUBJECT`); those identities turn
+//! authentication on by themselves, and cannot be revoked without a restart.
+//!
+//! Not here: which role an HTTP route needs (`rest::auth`), the TLS handshake (`tls`), or
+//! per-identity limits (`service::claim`, `rest::limits`).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -14,23 +19,111 @@ use crate::error::ServiceError;
 use crate::store::Store;
 pub use crate::store::tokens::Role;
 
-/// The token a request came with.
+/// Who a request comes from, once authenticated.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Identity {
-    /// The token's name.
+    /// The token's name (or the certificate identity's).
     pub name: String,
     /// What it may do.
     pub role: Role,
+    /// The client certificate's subject, when that is how it authenticated.
+    pub subject: Option<String>,
 }
 
-/// Whether authentication is on (the store holds a token), refreshed when tokens change
-/// over REST and every second (`flexstate token` beside a running server).
+impl Identity {
+    /// Who it is in the audit trail: the token's name, or the certificate's subject.
+    pub fn actor(&self) -> &str {
+        self.subject.as_deref().unwrap_or(&self.name)
+    }
+}
+
+/// What a request presents: a bearer secret, a verified client-certificate subject.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Credentials<'a> {
+    /// The `Bearer` secret.
+    pub secret: Option<&'a str>,
+    /// The verified client certificate's subject.
+    pub subject: Option<&'a str>,
+}
+
+/// A client certificate's identity from the settings: `NAME:ROLE:SUBJECT`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ClientIdentity {
+    /// The name it acts under (as a token's).
+    pub name: String,
+    /// What it may do.
+    pub role: Role,
+    /// The certificate subject, as `tls::normalise_subject` writes it.
+    pub subject: String,
+}
+
+impl std::str::FromStr for ClientIdentity {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let mut parts = s.splitn(3, ':');
+        let (Some(name), Some(role), Some(subject)) = (parts.next(), parts.next(), parts.next())
+        else {
+            return Err(format!(
+                "'{s}': a client identity is NAME:ROLE:SUBJECT, e.g. cell-3:operator:CN=cell-3"
+            ));
+        };
+        if !crate::config::is_valid_id(name) {
+            return Err(format!(
+                "'{name}': a name is 1–128 letters, digits, '-', '_' or '.'"
+            ));
+        }
+        let subject = crate::tls::normalise_subject(subject);
+        if !subject.contains('=') {
+            return Err(format!(
+                "'{subject}': a subject is attributes like CN=cell-3,O=Plant"
+            ));
+        }
+        Ok(Self {
+            name: name.to_owned(),
+            role: role.parse()?,
+            subject,
+        })
+    }
+}
+
+impl std::fmt::Display for ClientIdentity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}:{}:{}", self.name, self.role.as_str(), self.subject)
+    }
+}
+
+impl serde::Serialize for ClientIdentity {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for ClientIdentity {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// Whether authentication is on (the store holds a token, or client identities are
+/// configured), refreshed when tokens change over REST and every second (`flexstate token`
+/// beside a running server).
 #[derive(Debug, Clone, Default)]
 pub struct Auth {
     enforced: Arc<AtomicBool>,
+    clients: Arc<Vec<ClientIdentity>>,
 }
 
 impl Auth {
+    /// Authentication with these client-certificate identities (which turn it on).
+    pub fn new(clients: Vec<ClientIdentity>) -> Self {
+        Self {
+            enforced: Arc::new(AtomicBool::new(!clients.is_empty())),
+            clients: Arc::new(clients),
+        }
+    }
+
     /// Whether requests must carry a token.
     pub fn enforced(&self) -> bool {
         self.enforced.load(Ordering::Relaxed)
@@ -39,31 +132,46 @@ impl Auth {
     /// Re-reads whether the store holds a token.
     pub async fn refresh(&self, store: &Store) -> Result<(), ServiceError> {
         let n = store.token_count().await?;
-        self.enforced.store(n > 0, Ordering::Relaxed);
+        self.enforced
+            .store(n > 0 || !self.clients.is_empty(), Ordering::Relaxed);
         Ok(())
     }
 
-    /// The identity of a request carrying `secret` (the bearer token, if any) that needs
-    /// `need`: `None` while authentication is off; UNAUTHENTICATED without a token or with
-    /// one the store does not know (revoked), PERMISSION_DENIED with a role below `need`.
+    /// The identity of a request presenting `creds` that needs `need`: `None` while
+    /// authentication is off. A bearer token wins over a certificate. UNAUTHENTICATED
+    /// without either, with a token the store does not know (revoked) or a certificate
+    /// whose subject is no client identity; PERMISSION_DENIED with a role below `need`.
     pub async fn check(
         &self,
         store: &Store,
-        secret: Option<&str>,
+        creds: Credentials<'_>,
         need: Role,
     ) -> Result<Option<Identity>, ServiceError> {
         if !self.enforced() {
             return Ok(None);
         }
-        let Some(secret) = secret else {
-            return Err(ServiceError::Unauthenticated(
-                "this server requires a token: send Authorization: Bearer <token>".into(),
-            ));
-        };
-        let Some((name, role)) = store.authenticate(secret).await? else {
-            return Err(ServiceError::Unauthenticated(
-                "the token is not known (revoked, or mistyped)".into(),
-            ));
+        let (name, role, subject) = match (creds.secret, creds.subject) {
+            (Some(secret), _) => {
+                let Some((name, role)) = store.authenticate(secret).await? else {
+                    return Err(ServiceError::Unauthenticated(
+                        "the token is not known (revoked, or mistyped)".into(),
+                    ));
+                };
+                (name, role, None)
+            }
+            (None, Some(subject)) => {
+                let Some(c) = self.clients.iter().find(|c| c.subject == subject) else {
+                    return Err(ServiceError::Unauthenticated(format!(
+                        "client certificate '{subject}' is not one of this server's tls_clients; add it, or send a token"
+                    )));
+                };
+                (c.name.clone(), c.role, Some(subject.to_owned()))
+            }
+            (None, None) => {
+                return Err(ServiceError::Unauthenticated(
+                    "this server requires a token: send Authorization: Bearer <token> (or a client certificate it knows)".into(),
+                ));
+            }
         };
         if role < need {
             return Err(ServiceError::PermissionDenied(format!(
@@ -72,7 +180,11 @@ impl Auth {
                 need.as_str()
             )));
         }
-        Ok(Some(Identity { name, role }))
+        Ok(Some(Identity {
+            name,
+            role,
+            subject,
+        }))
     }
 }
 

@@ -10,7 +10,7 @@ pub mod machine;
 pub mod runs;
 pub mod workers;
 
-use std::collections::HashSet;
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -58,6 +58,14 @@ pub struct Limits {
     /// A bank whose step costs more than this, ns, steps on the bank workers instead of
     /// in its stream's task (`grpc::stream`).
     pub heavy_step_ns: f64,
+    /// Open runs one identity (token or client certificate) may hold.
+    pub max_runs_per_token: usize,
+    /// REST requests per second one token, and one client address, may make on average.
+    pub rate_limit_per_s: f64,
+    /// REST requests above the average rate one token or address may make in a burst.
+    pub rate_limit_burst: usize,
+    /// Concurrent streams on one HTTP/2 connection.
+    pub max_streams_per_connection: usize,
 }
 
 /// What every request handler shares.
@@ -71,8 +79,8 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     /// Limits.
     pub limits: Arc<Limits>,
-    /// Runs with a stream attached.
-    pub active: Arc<Mutex<HashSet<String>>>,
+    /// Runs with a stream attached, and the identity each runs under (`None`: no token).
+    pub active: Arc<Mutex<ActiveRuns>>,
     /// Becomes true when the server starts shutting down.
     pub shutdown: watch::Receiver<bool>,
     /// Where the sessions run.
@@ -81,15 +89,22 @@ pub struct AppState {
     pub health: watch::Receiver<StoreHealth>,
     /// Permits for simulations and placements (`Limits::max_expensive_requests`).
     pub expensive: Arc<tokio::sync::Semaphore>,
-    /// Whether requests must carry a token.
+    /// Whether requests must carry a token, and the client-certificate identities.
     pub auth: auth::Auth,
+    /// REST request-rate buckets per token and per client address.
+    pub rate: Arc<crate::rest::limits::RateLimits>,
+    /// `/metrics` without a token.
+    pub open_metrics: bool,
 }
+
+/// The runs with a stream attached: run id → the identity it runs under.
+pub type ActiveRuns = HashMap<String, Option<String>>;
 
 /// A run's claim on its id; released on drop.
 #[derive(Debug)]
 pub struct ActiveRun {
     id: String,
-    set: Arc<Mutex<HashSet<String>>>,
+    set: Arc<Mutex<ActiveRuns>>,
     metrics: Arc<Metrics>,
 }
 
@@ -103,14 +118,15 @@ impl Drop for ActiveRun {
 }
 
 impl AppState {
-    /// Claims run `id` for a stream: RESOURCE_EXHAUSTED at the run limit,
+    /// Claims run `id` for a stream running under `owner` (a token or certificate
+    /// identity's name): RESOURCE_EXHAUSTED at the server's run limit or the owner's,
     /// FAILED_PRECONDITION if another stream has it.
-    pub fn claim(&self, id: &str) -> Result<ActiveRun, ServiceError> {
+    pub fn claim(&self, id: &str, owner: Option<&str>) -> Result<ActiveRun, ServiceError> {
         let mut s = self
             .active
             .lock()
             .map_err(|_| ServiceError::Internal("run registry poisoned".into()))?;
-        if s.contains(id) {
+        if s.contains_key(id) {
             return Err(ServiceError::precondition(
                 format!("run {id}"),
                 "another stream is attached to it; resume after that stream ends (its idle timeout)",
@@ -126,7 +142,19 @@ impl AppState {
                 ),
             ));
         }
-        s.insert(id.to_owned());
+        if let Some(owner) = owner {
+            let held = s.values().filter(|o| o.as_deref() == Some(owner)).count();
+            if held >= self.limits.max_runs_per_token {
+                self.metrics.reject("runs_per_token");
+                return Err(ServiceError::exhausted(
+                    "runs_per_token",
+                    format!(
+                        "'{owner}' holds {held} open runs, the most one token may (max_runs_per_token); finish one first"
+                    ),
+                ));
+            }
+        }
+        s.insert(id.to_owned(), owner.map(str::to_owned));
         self.metrics.active_runs.inc();
         Ok(ActiveRun {
             id: id.to_owned(),
@@ -172,7 +200,7 @@ impl AppState {
                     Err(_) => {}
                 }
                 // Claimed: no stream has the run, and none can take it meanwhile.
-                if let Ok(_claim) = state.claim(&id) {
+                if let Ok(_claim) = state.claim(&id, None) {
                     match state
                         .store
                         .set_run_status(&id, RunStatus::Interrupted)

@@ -222,14 +222,18 @@ fn check_layout(
     ))
 }
 
-/// Opens a new run.
-pub async fn start(state: &AppState, s: StartRun) -> Result<OpenRun, ServiceError> {
+/// Opens a new run, held by `owner` (the stream's identity) for its per-token limit.
+pub async fn start(
+    state: &AppState,
+    s: StartRun,
+    owner: Option<&str>,
+) -> Result<OpenRun, ServiceError> {
     check_start(&s)?;
     let (robot_rev, robot) = state.robot(&s.robot_id, s.robot_revision).await?;
     let (bank_rev, bank) = state.bank(&s.bank_id, s.bank_revision).await?;
     check_layout(state, &s, &robot, robot_rev.revision)?;
     let run_id = uuid::Uuid::new_v4().simple().to_string();
-    let claim = state.claim(&run_id)?;
+    let claim = state.claim(&run_id, owner)?;
     let built = build_bank(state, &robot, &bank, s.sample_rate_hz).await?;
     let n = built.new_estimate().state.len();
     let models = built.len() as u32;
@@ -264,7 +268,11 @@ pub async fn start(state: &AppState, s: StartRun) -> Result<OpenRun, ServiceErro
 }
 
 /// Reopens an unfinished run where its acknowledged part ended.
-pub async fn resume(state: &AppState, r: ResumeRun) -> Result<OpenRun, ServiceError> {
+pub async fn resume(
+    state: &AppState,
+    r: ResumeRun,
+    owner: Option<&str>,
+) -> Result<OpenRun, ServiceError> {
     check_id("resume.run_id", &r.run_id)?;
     let run = state.store.get_run(&r.run_id).await?;
     if run.status == RunStatus::Finished {
@@ -287,7 +295,7 @@ pub async fn resume(state: &AppState, r: ResumeRun) -> Result<OpenRun, ServiceEr
             ),
         ));
     }
-    let claim = state.claim(&run.id)?;
+    let claim = state.claim(&run.id, owner)?;
     let (_, robot) = state.robot(&run.robot_id, Some(run.robot_revision)).await?;
     let (_, bank) = state.bank(&run.bank_id, Some(run.bank_revision)).await?;
     let built = build_bank(state, &robot, &bank, run.sample_rate_hz).await?;

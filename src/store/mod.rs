@@ -11,6 +11,7 @@
 //! lives under the data directory; migrations in `migrations/` run at open. At open, runs a
 //! crash left `open` are marked `interrupted` with their last durable seq.
 
+pub mod audit;
 pub mod codec;
 mod fixups;
 pub mod tokens;
@@ -27,6 +28,7 @@ use sqlx::sqlite::{
 use sqlx::{QueryBuilder, Row};
 use thiserror::Error;
 
+use audit::{Actor, AuditAction, AuditKind};
 use codec::{EstimateRecord, SampleRecord};
 
 /// What the store can fail with.
@@ -443,6 +445,7 @@ impl Store {
         kind: ConfigKind,
         id: &str,
         body: &str,
+        actor: &Actor,
     ) -> Result<ConfigRevision, StoreError> {
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
@@ -469,6 +472,8 @@ impl Store {
         .execute(&mut *tx)
         .await?;
         insert_revision(&mut tx, kind, id, 1, body, now).await?;
+        let what = AuditKind::Config(kind);
+        audit::record(&mut tx, actor, AuditAction::Create, what, id, Some(1)).await?;
         tx.commit().await?;
         Ok(ConfigRevision {
             id: id.to_owned(),
@@ -486,6 +491,7 @@ impl Store {
         id: &str,
         expected: u64,
         body: &str,
+        actor: &Actor,
     ) -> Result<ConfigRevision, StoreError> {
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
@@ -509,6 +515,8 @@ impl Store {
         .bind(id)
         .execute(&mut *tx)
         .await?;
+        let what = AuditKind::Config(kind);
+        audit::record(&mut tx, actor, AuditAction::Update, what, id, Some(next)).await?;
         tx.commit().await?;
         Ok(ConfigRevision {
             id: id.to_owned(),
@@ -548,6 +556,7 @@ impl Store {
         kind: ConfigKind,
         id: &str,
         expected: u64,
+        actor: &Actor,
     ) -> Result<(), StoreError> {
         let mut tx = self.pool.begin().await?;
         let current = self.latest(&mut tx, kind, id).await?;
@@ -565,6 +574,8 @@ impl Store {
             .bind(id)
             .execute(&mut *tx)
             .await?;
+        let what = AuditKind::Config(kind);
+        audit::record(&mut tx, actor, AuditAction::Delete, what, id, Some(current)).await?;
         tx.commit().await?;
         Ok(())
     }

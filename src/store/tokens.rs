@@ -6,6 +6,7 @@
 
 use sha2::{Digest, Sha256};
 
+use super::audit::{self, Actor, AuditAction, AuditKind};
 use super::{Store, StoreError, col, now_ms};
 
 /// What a token may do; each role may do everything the ones below it may.
@@ -74,11 +75,17 @@ fn role_of(s: &str) -> Result<Role, StoreError> {
 
 impl Store {
     /// Makes token `name` with `role`; returns its secret, which is stored nowhere.
-    pub async fn create_token(&self, name: &str, role: Role) -> Result<String, StoreError> {
+    pub async fn create_token(
+        &self,
+        name: &str,
+        role: Role,
+        actor: &Actor,
+    ) -> Result<String, StoreError> {
         let mut bytes = [0u8; 32];
         getrandom::fill(&mut bytes)
             .map_err(|e| StoreError::Corrupt(format!("no random source: {e}")))?;
         let secret = format!("{SECRET_PREFIX}{}", hex::encode(bytes));
+        let mut tx = self.pool().begin().await?;
         let inserted = sqlx::query(
             "INSERT INTO tokens (name, role, secret_sha256, created_at_ms) VALUES (?, ?, ?, ?) ON CONFLICT (name) DO NOTHING",
         )
@@ -86,7 +93,7 @@ impl Store {
         .bind(role.as_str())
         .bind(digest(&secret))
         .bind(now_ms())
-        .execute(self.pool())
+        .execute(&mut *tx)
         .await?
         .rows_affected();
         if inserted == 0 {
@@ -95,6 +102,16 @@ impl Store {
                 id: name.to_owned(),
             });
         }
+        audit::record(
+            &mut tx,
+            actor,
+            AuditAction::Create,
+            AuditKind::Token,
+            name,
+            None,
+        )
+        .await?;
+        tx.commit().await?;
         Ok(secret)
     }
 
@@ -125,10 +142,11 @@ impl Store {
     }
 
     /// Revokes token `name`: the next request with it is refused.
-    pub async fn revoke_token(&self, name: &str) -> Result<(), StoreError> {
+    pub async fn revoke_token(&self, name: &str, actor: &Actor) -> Result<(), StoreError> {
+        let mut tx = self.pool().begin().await?;
         let gone = sqlx::query("DELETE FROM tokens WHERE name = ?")
             .bind(name)
-            .execute(self.pool())
+            .execute(&mut *tx)
             .await?
             .rows_affected();
         if gone == 0 {
@@ -137,6 +155,16 @@ impl Store {
                 id: name.to_owned(),
             });
         }
+        audit::record(
+            &mut tx,
+            actor,
+            AuditAction::Revoke,
+            AuditKind::Token,
+            name,
+            None,
+        )
+        .await?;
+        tx.commit().await?;
         Ok(())
     }
 

@@ -26,6 +26,13 @@ pub struct Server {
 
 impl Server {
     pub fn start(db: &Path, extra: &[&str]) -> Self {
+        // The HTTP client (reqwest on rustls without a built-in provider) needs one.
+        flexstate::tls::install_default_provider();
+        let scheme = if extra.contains(&"--tls-cert") {
+            "https"
+        } else {
+            "http"
+        };
         let mut child = serve_command(db)
             .args(extra)
             .env("RUST_LOG", "warn")
@@ -44,8 +51,8 @@ impl Server {
                 .to_owned()
         };
         Server {
-            grpc: format!("http://{}", field("grpc=")),
-            http: format!("http://{}", field("http=")),
+            grpc: format!("{scheme}://{}", field("grpc=")),
+            http: format!("{scheme}://{}", field("http=")),
             child,
             line,
         }
