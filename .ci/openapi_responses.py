@@ -6,11 +6,14 @@ answers about a real run, a real robot's model, placement and simulation are rar
 the robot and bank it stored) and validates every body against the response schema the
 document gives for that status, with JSON Schema 2020-12 as OpenAPI 3.1 says.
 
-usage: openapi_responses.py http://HOST:PORT
+usage: openapi_responses.py http(s)://HOST:PORT
+(over TLS, FLEXSTATE_CA names the CA to trust; FLEXSTATE_TOKEN is sent as the bearer token)
 """
 
 import json
+import os
 import pathlib
+import ssl
 import sys
 import tomllib
 import urllib.error
@@ -22,7 +25,17 @@ import referencing.jsonschema
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 BASE = sys.argv[1].rstrip("/")
-SPEC = json.load(urllib.request.urlopen(BASE + "/openapi.json"))
+CONTEXT = (
+    ssl.create_default_context(cafile=os.environ["FLEXSTATE_CA"])
+    if os.environ.get("FLEXSTATE_CA")
+    else None
+)
+AUTH = (
+    {"authorization": f"Bearer {os.environ['FLEXSTATE_TOKEN']}"}
+    if os.environ.get("FLEXSTATE_TOKEN")
+    else {}
+)
+SPEC = json.load(urllib.request.urlopen(BASE + "/openapi.json", context=CONTEXT))
 REGISTRY = referencing.Registry().with_resource(
     "urn:openapi",
     referencing.Resource.from_contents(SPEC, referencing.jsonschema.DRAFT202012),
@@ -32,10 +45,10 @@ REGISTRY = referencing.Registry().with_resource(
 def call(method, path, body=None):
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(
-        BASE + path, method=method, data=data, headers={"content-type": "application/json"}
+        BASE + path, method=method, data=data, headers={"content-type": "application/json", **AUTH}
     )
     try:
-        with urllib.request.urlopen(req, timeout=120) as r:
+        with urllib.request.urlopen(req, timeout=120, context=CONTEXT) as r:
             return r.status, r.headers.get("content-type", ""), r.read()
     except urllib.error.HTTPError as e:
         return e.code, e.headers.get("content-type", ""), e.read()

@@ -13,24 +13,6 @@ use flexstate::grpc::proto;
 use flexstate::grpc::proto::estimation_service_client::EstimationServiceClient;
 use serde_json::Value;
 
-/// `flexstate token create` against `db`: the secret it prints.
-fn create_token(db: &std::path::Path, name: &str, role: &str) -> String {
-    let o = flexstate(&[
-        "token",
-        "create",
-        "--database",
-        db.to_str().unwrap(),
-        "--name",
-        name,
-        "--role",
-        role,
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let secret = String::from_utf8(o.stdout).unwrap().trim().to_owned();
-    assert!(secret.starts_with("fst_") && secret.len() == 68, "{secret}");
-    secret
-}
-
 async fn send(
     s: &Server,
     method: reqwest::Method,

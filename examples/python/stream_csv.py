@@ -10,6 +10,17 @@ batches; the script prints every 250th estimate, the acknowledgements and the su
     flexstate serve &
     python3 examples/python/stream_csv.py examples/python/recorded-run.csv
 
+On a cell network (README, "Deploying on a cell network") the server speaks TLS and wants a
+token or a client certificate it knows:
+
+    python3 examples/python/stream_csv.py run.csv --grpc plant-host:50051 \
+        --http https://plant-host:8080 --ca ca.pem --token "$FLEXSTATE_TOKEN"
+    python3 examples/python/stream_csv.py run.csv --grpc plant-host:50051 \
+        --http https://plant-host:8080 --ca ca.pem --cert cell-3.pem --key cell-3.key
+
+(storing the robot and bank needs an admin; with an operator's token or certificate they
+must exist already).
+
 CSV columns: seq, t_ns, drive_position_m, setpoint_m (may be empty), then one
 acc_<sensor>_m_s2 column per accelerometer in the robot's sensor order (the layout of
 GET /api/v1/runs/{id}/export.csv).
@@ -18,7 +29,9 @@ GET /api/v1/runs/{id}/export.csv).
 import argparse
 import csv
 import json
+import os
 import pathlib
+import ssl
 import sys
 import tempfile
 import tomllib
@@ -51,17 +64,62 @@ def load_stubs():
     return estimation_pb2, estimation_pb2_grpc
 
 
-def ensure(http, kind, ident, body):
+class Access:
+    """How this client reaches the server: TLS (a CA to trust, a client certificate) and a
+    token, for both REST and gRPC."""
+
+    def __init__(self, args):
+        self.token = args.token
+        self.tls = args.ca is not None
+        self.context = None
+        if self.tls:
+            self.context = ssl.create_default_context(cafile=args.ca)
+            if args.cert:
+                self.context.load_cert_chain(args.cert, args.key)
+        self.args = args
+
+    def headers(self, extra=None):
+        h = dict(extra or {})
+        if self.token:
+            h["authorization"] = f"Bearer {self.token}"
+        return h
+
+    def open(self, req):
+        return urllib.request.urlopen(req, context=self.context)
+
+    def channel(self, target):
+        if not self.tls:
+            return grpc.insecure_channel(target)
+        read = lambda p: pathlib.Path(p).read_bytes() if p else None  # noqa: E731
+        creds = grpc.ssl_channel_credentials(
+            root_certificates=read(self.args.ca),
+            private_key=read(self.args.key),
+            certificate_chain=read(self.args.cert),
+        )
+        return grpc.secure_channel(target, creds)
+
+    def metadata(self):
+        return [("authorization", f"Bearer {self.token}")] if self.token else []
+
+
+def ensure(access, http, kind, ident, body):
+    """Stores a configuration unless it is there (a reader may check; storing needs an admin)."""
+    try:
+        access.open(urllib.request.Request(f"{http}/api/v1/{kind}/{ident}", headers=access.headers()))
+        return
+    except urllib.error.HTTPError as e:
+        if e.code != 404:
+            sys.exit(f"GET {kind}/{ident}: {e.code} {e.read().decode()}")
     req = urllib.request.Request(
         f"{http}/api/v1/{kind}?id={ident}",
         data=json.dumps(body).encode(),
-        headers={"content-type": "application/json"},
+        headers=access.headers({"content-type": "application/json"}),
         method="POST",
     )
     try:
-        urllib.request.urlopen(req)
+        access.open(req)
     except urllib.error.HTTPError as e:
-        if e.code != 409:  # 409: it exists already
+        if e.code != 409:  # 409: made meanwhile
             sys.exit(f"POST {kind}: {e.code} {e.read().decode()}")
 
 
@@ -71,12 +129,23 @@ def main():
     ap.add_argument("--grpc", default="127.0.0.1:50051")
     ap.add_argument("--http", default="http://127.0.0.1:8080")
     ap.add_argument("--batch", type=int, default=20)
+    ap.add_argument("--ca", help="CA certificate (PEM) to trust: the server speaks TLS")
+    ap.add_argument("--cert", help="client certificate (PEM) for mutual TLS")
+    ap.add_argument("--key", help="the client certificate's key (PEM)")
+    ap.add_argument("--token", default=os.environ.get("FLEXSTATE_TOKEN"),
+                    help="API token (default: $FLEXSTATE_TOKEN)")
     args = ap.parse_args()
+    if (args.cert is None) != (args.key is None):
+        sys.exit("--cert and --key go together")
+    if args.cert and not args.ca:
+        sys.exit("--cert needs --ca (client certificates are sent over TLS)")
+    access = Access(args)
 
     pb, rpc = load_stubs()
     robot = tomllib.loads((ROOT / "examples/flashman-table10.toml").read_text())
-    ensure(args.http, "robots", "flashman-table10", robot)
+    ensure(access, args.http, "robots", "flashman-table10", robot)
     ensure(
+        access,
         args.http,
         "banks",
         "table13-payload",
@@ -119,10 +188,10 @@ def main():
             yield pb.ClientFrame(samples=pb.Samples(first_seq=batch[0].seq, samples=batch))
         yield pb.ClientFrame(finish=pb.Finish())
 
-    stub = rpc.EstimationServiceStub(grpc.insecure_channel(args.grpc))
+    stub = rpc.EstimationServiceStub(access.channel(args.grpc))
     estimates, last_ack, summary = 0, None, None
     try:
-        for frame in stub.Run(frames()):
+        for frame in stub.Run(frames(), metadata=access.metadata()):
             kind = frame.WhichOneof("frame")
             if kind == "started":
                 print(f"run {frame.started.run_id}: {frame.started.models} models, "

@@ -78,6 +78,24 @@ impl Drop for Server {
     }
 }
 
+/// `flexstate token create` against `db`: the secret it prints.
+pub fn create_token(db: &Path, name: &str, role: &str) -> String {
+    let o = flexstate(&[
+        "token",
+        "create",
+        "--database",
+        db.to_str().unwrap(),
+        "--name",
+        name,
+        "--role",
+        role,
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let secret = String::from_utf8(o.stdout).unwrap().trim().to_owned();
+    assert!(secret.starts_with("fst_") && secret.len() == 68, "{secret}");
+    secret
+}
+
 /// `flexstate serve` on free ports with database `db`.
 pub fn serve_command(db: &Path) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_flexstate"));
@@ -261,14 +279,28 @@ pub struct OpenStream {
 
 /// Opens a Run stream fed through a channel; the answers collect in `received`.
 pub async fn open_stream(s: &Server) -> OpenStream {
-    let mut client = EstimationServiceClient::connect(s.grpc.clone())
+    let client = EstimationServiceClient::connect(s.grpc.clone())
         .await
         .unwrap();
+    open_stream_with(client, None)
+}
+
+/// [`open_stream`] on a given client (a TLS channel, a shared connection), with `token`.
+pub fn open_stream_with(
+    mut client: EstimationServiceClient<tonic::transport::Channel>,
+    token: Option<&str>,
+) -> OpenStream {
     let (tx, rx) = mpsc::channel(64);
+    let mut request = tonic::Request::new(ReceiverStream::new(rx));
+    if let Some(t) = token {
+        request
+            .metadata_mut()
+            .insert("authorization", format!("Bearer {t}").parse().unwrap());
+    }
     let received = std::sync::Arc::new(std::sync::Mutex::new(Received::default()));
     let out = received.clone();
     let done = tokio::spawn(async move {
-        match client.run(ReceiverStream::new(rx)).await {
+        match client.run(request).await {
             Err(e) => out.lock().unwrap().error = Some(e),
             Ok(resp) => {
                 let mut stream = resp.into_inner();
