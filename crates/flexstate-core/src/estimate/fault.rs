@@ -224,6 +224,33 @@ impl FaultMonitor {
         &self.best
     }
 
+    /// A sample whose readings flagged in `unusable` cannot be used (non-finite, saturated):
+    /// every subset observer that reads none of them steps on the others, the rest advance
+    /// without a measurement ([`LinearObserver::coast`]); energies of coasted subsets are
+    /// held, and no fault is judged on this sample. Allocation-free.
+    pub fn step_without(&mut self, u: f64, y: &[f64], unusable: &[bool]) -> Result<(), ObserverError> {
+        for c in &mut self.candidates {
+            for s in c.subsets.iter_mut() {
+                if s.sensors.iter().any(|&k| unusable[k]) {
+                    s.observer.coast(u);
+                    continue;
+                }
+                self.ybuf.clear();
+                self.ybuf.extend(s.sensors.iter().map(|&k| y[k]));
+                s.observer.step(u, &self.ybuf)?;
+                let e: f64 = s
+                    .observer
+                    .residual()
+                    .iter()
+                    .zip(&s.sensors)
+                    .map(|(r, &k)| r * r * self.inv_var[k])
+                    .sum();
+                s.energy += self.alpha * (e - s.energy);
+            }
+        }
+        Ok(())
+    }
+
     /// Steps every observer on u(k), y(k) (all sensors, in order); returns the sensor found
     /// faulty at this sample, if any (once; then it stays in [`FaultMonitor::excluded`]).
     /// Allocation-free.

@@ -115,8 +115,9 @@ pub(crate) fn moves_641(targets: &[f64]) -> Cycle {
 
 /// Steps `bank` through `cycle` open loop on `plant` (of `truth`, whose sensors it reads)
 /// at 1 kHz: `corrupt(k, y)` may change
-/// sample k's measurements before the bank reads them, `observe(k, estimate, plant)` sees
-/// each estimate. Returns the last estimate.
+/// sample k's measurements before the bank reads them (a non-finite reading is stepped
+/// without, [`Bank::step_without`]), `observe(k, estimate, plant)` sees each estimate.
+/// Returns the last estimate.
 pub(crate) fn step_through(
     bank: &mut Bank,
     plant: &mut Plant,
@@ -127,11 +128,15 @@ pub(crate) fn step_through(
 ) -> BankEstimate {
     let sensors = truth.sensors();
     let (mut y, mut est) = (Vec::new(), bank.new_estimate());
+    let mut unusable = vec![false; sensors.len()];
     for k in 0..(cycle.duration_s() * 1000.0) as usize {
         let u = cycle.at(k as f64 / 1000.0).0;
         plant.measure(sensors, u, &mut y);
         corrupt(k, &mut y);
-        bank.step(u, &y, &mut est).unwrap();
+        for (b, v) in unusable.iter_mut().zip(&y) {
+            *b = !v.is_finite();
+        }
+        bank.step_without(u, &y, &unusable, &mut est).unwrap();
         observe(k, &est, plant);
         plant.step(u);
     }

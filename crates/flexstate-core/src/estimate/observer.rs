@@ -250,6 +250,23 @@ impl LinearObserver {
         Ok(())
     }
 
+    /// Advances one sample on input u(k) without a measurement (a reading that could not be
+    /// used): ẑ[k] = z̄[k], the open-loop prediction; the residual is zero (nothing was
+    /// compared) and the switching term off. Allocation-free.
+    pub fn coast(&mut self, u: f64) {
+        let held = match self.form {
+            ObserverForm::Current => self.last_u,
+            ObserverForm::Prediction => u,
+        };
+        self.scratch.gemv(1.0, &self.ad, &self.z, 0.0);
+        self.scratch.axpy(held, &self.bd, 1.0);
+        self.z.copy_from(&self.scratch);
+        self.y_hat.gemv(1.0, &self.c, &self.z, 0.0);
+        self.y_hat.axpy(u, &self.d, 1.0);
+        self.residual.fill(0.0);
+        self.last_u = u;
+    }
+
     /// Processes input u(k) and measurement y(k) in place; allocation-free.
     pub fn step(&mut self, u: f64, y: &[f64]) -> Result<(), ObserverError> {
         check_sample(u, y, self.y_hat.len())?;

@@ -294,6 +294,34 @@ impl PackedBank {
         }
     }
 
+    /// Advances every model one sample without a measurement: both observers take their
+    /// open-loop prediction z̄ = Ad·ẑ + Bd·u(k−1) (`u_prev`), scores unchanged. Scalar
+    /// code (it runs only for a sample whose reading could not be used), allocation-free.
+    pub fn coast(&mut self, u_prev: f64) {
+        let (n, o) = (self.n, self.layout);
+        let mut bar = [0.0; MAX_STATES];
+        let states: &[usize] = match self.scoring {
+            PackedScoring::LowGainResidual => &[o.zh, o.zl],
+            PackedScoring::Likelihood => &[o.zh],
+        };
+        for block in self.data.chunks_exact_mut(o.stride) {
+            for lane in 0..LANES {
+                for &z in states {
+                    for (r, b) in bar.iter_mut().enumerate().take(n) {
+                        let mut acc = block[o.bd + r].0[lane] * u_prev;
+                        for c in 0..n {
+                            acc += block[o.ad + r * n + c].0[lane] * block[z + c].0[lane];
+                        }
+                        *b = acc;
+                    }
+                    for (r, b) in bar.iter().enumerate().take(n) {
+                        block[z + r].0[lane] = *b;
+                    }
+                }
+            }
+        }
+    }
+
     /// Steps every model for input u(k) (u(k−1) = `u_prev`) and measurement y(k); the
     /// sample has been checked. `pool` spreads blocks over its threads for large banks;
     /// the result is the same with or without it.

@@ -198,6 +198,24 @@ impl Observers {
         }
     }
 
+    /// Advances every model's observers one sample on input u(k) (u(k−1) = `u_prev`)
+    /// without a measurement; scores unchanged.
+    pub fn coast(&mut self, u: f64, u_prev: f64) {
+        match self {
+            Observers::Packed(p) => p.coast(u_prev),
+            Observers::Reference(r) => {
+                for c in r.pairs.iter_mut() {
+                    c.high.coast(u);
+                    c.low.coast(u);
+                    if let Some(d) = c.diff.as_mut() {
+                        d.a.coast(u);
+                        d.b.coast(u);
+                    }
+                }
+            }
+        }
+    }
+
     pub fn scores_into(&self, out: &mut [f64]) {
         match self {
             Observers::Packed(p) => p.scores_into(out),

@@ -95,6 +95,22 @@ pub struct BankEstimate {
     pub excluded_sensor: Option<usize>,
     /// Moving bank: the truth looks outside the grid; call [`Bank::recentred`].
     pub regrid_suggested: bool,
+    /// How the sample's readings were used.
+    pub measurement: MeasurementUse,
+}
+
+/// How a step used the sample's readings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum MeasurementUse {
+    /// Every reading ([`Bank::step`]).
+    #[default]
+    AllSensors,
+    /// All but this one: the state is the candidates' leave-one-out observers' (fault
+    /// detection configured, one unusable reading).
+    WithoutSensor(usize),
+    /// None: the observers' open-loop prediction (no fault detection, or more than one
+    /// unusable reading).
+    PredictOnly,
 }
 
 #[derive(Clone)]
@@ -247,6 +263,7 @@ impl Bank {
             tip_velocity_m_s: 0.0,
             excluded_sensor: None,
             regrid_suggested: false,
+            measurement: MeasurementUse::AllSensors,
         }
     }
 }

@@ -3,13 +3,19 @@
 //! parameters, the excitation and grid-edge flags. Allocation-free: every buffer was
 //! sized by the build.
 //!
+//! A sample with readings that cannot be used (non-finite, saturated: the caller says
+//! which) goes through [`Bank::step_without`]: every candidate's observers advance on
+//! their open-loop prediction, scores and weights held; with fault detection and one
+//! unusable reading, the estimate is the blend of each candidate's leave-one-out observer
+//! that never reads it (stepped on the other readings).
+//!
 //! Not here: what the scores mean ([`super::select`]) or how the engines step
 //! ([`super::engines`]).
 
 use super::engines::StepInputs;
 use super::select::{self, Extremes};
 use super::spec::{Scoring, Selection};
-use super::{Bank, BankEstimate};
+use super::{Bank, BankEstimate, MeasurementUse};
 use crate::estimate::observer::{ObserverError, check_sample};
 
 impl Bank {
@@ -36,6 +42,66 @@ impl Bank {
             },
         )?;
         self.last_u = u;
+        out.measurement = MeasurementUse::AllSensors;
+        self.estimate_from_scores(out);
+        Ok(())
+    }
+
+    /// Processes a sample whose readings flagged in `unusable` cannot be used (their values
+    /// are never read): the observers advance without a measurement, the scores, weights and
+    /// parameters are held; with fault detection and exactly one unusable reading, the state
+    /// is the blend of the candidates' observers that leave it out. Allocation-free.
+    pub fn step_without(
+        &mut self,
+        u: f64,
+        y: &[f64],
+        unusable: &[bool],
+        out: &mut BankEstimate,
+    ) -> Result<(), ObserverError> {
+        let p = self.inv_noise_var.len();
+        if y.len() != p || unusable.len() != p {
+            return Err(ObserverError::OutputCount {
+                expected: p,
+                got: y.len().min(unusable.len()),
+            });
+        }
+        if !unusable.iter().any(|&b| b) {
+            return self.step(u, y, out);
+        }
+        if !u.is_finite() {
+            return Err(ObserverError::NotFinite {
+                what: "input",
+                index: 0,
+            });
+        }
+        if let Some(index) = (0..p).find(|&k| !unusable[k] && !y[k].is_finite()) {
+            return Err(ObserverError::NotFinite {
+                what: "output",
+                index,
+            });
+        }
+        let mut one = unusable.iter().enumerate().filter(|(_, b)| **b).map(|(k, _)| k);
+        let single = match (one.next(), one.next()) {
+            (Some(k), None) => Some(k),
+            _ => None,
+        };
+        if let Some(m) = self.monitor.as_mut() {
+            m.step_without(u, y, unusable)?;
+        }
+        self.observers.coast(u, self.last_u);
+        self.last_u = u;
+        out.excluded_sensor = self.monitor.as_ref().and_then(|m| m.excluded());
+        out.measurement = match (single, &self.monitor) {
+            (Some(k), Some(_)) if p > 1 => MeasurementUse::WithoutSensor(k),
+            _ => MeasurementUse::PredictOnly,
+        };
+        self.estimate_from_scores(out);
+        Ok(())
+    }
+
+    /// Selection, weights, state and parameters from the observers' current scores.
+    fn estimate_from_scores(&mut self, out: &mut BankEstimate) {
+        let scoring = &self.spec.scoring;
         let mut scores = std::mem::take(&mut self.scores);
         self.observers.scores_into(&mut scores);
         if let Scoring::Bayesian { log_floor } = scoring {
@@ -92,7 +158,6 @@ impl Bank {
             };
             out.regrid_suggested = self.edge_samples as f64 >= dwell * self.sample_rate_hz;
         }
-        Ok(())
     }
 
     /// The estimate's state and tip motion: the selected candidate's when switching, the
@@ -102,8 +167,15 @@ impl Bank {
         out.state.fill(0.0);
         out.tip_position_m = 0.0;
         out.tip_velocity_m_s = 0.0;
+        let without = match out.measurement {
+            MeasurementUse::WithoutSensor(k) => self.monitor.as_ref().map(|m| (m, k)),
+            _ => None,
+        };
         let mut add = |i: usize, w: f64| {
-            self.observers.high_state_into(i, self.zbuf.as_mut_slice());
+            match without {
+                Some((m, k)) => self.zbuf.copy_from(m.candidate(i).state_without(k)),
+                None => self.observers.high_state_into(i, self.zbuf.as_mut_slice()),
+            }
             let c = &self.candidates[i];
             out.state.axpy(w, &self.zbuf, 1.0);
             out.tip_position_m += w * c.tip_row.dot(&self.zbuf);
@@ -283,5 +355,125 @@ mod tests {
         let mut spec = table11_bank(Selection::WeightedAverage);
         spec.axes[0].values = vec![];
         assert!(Bank::new(&model, spec, 1000.0, 0.0).is_err());
+    }
+
+    /// §6.4.1 with the tip accelerometer's reading lost (NaN) at every 97th sample, and
+    /// every 389th both the tip's and the middle one's: the tip RMS estimation error over
+    /// the run and the measurement uses seen.
+    fn run_glitching(
+        detect: bool,
+        engine: Engine,
+        glitch: bool,
+    ) -> (BankEstimate, f64, [usize; 3]) {
+        let truth = robot_with_three_accelerometers(0.275);
+        let model = robot_with_three_accelerometers(0.25);
+        let mut plant = plant_at_rest(&truth, true, 3);
+        let mut spec = table11_bank(Selection::Switching { hysteresis: 0.05 });
+        spec.engine = engine;
+        spec.fault_detection = detect.then_some(FaultDetection {
+            ratio: 10.0,
+            time_constant_s: 0.2,
+            state_variance: 1e-8,
+        });
+        let mut bank = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
+        let (mut sq, mut count, mut uses) = (0.0, 0, [0; 3]);
+        let est = step_through(
+            &mut bank,
+            &mut plant,
+            &truth,
+            &moves_641(&[0.2, 0.0, 0.2]),
+            |k, y| {
+                if glitch && k % 97 == 50 {
+                    y[2] = f64::NAN;
+                }
+                if glitch && k % 389 == 70 {
+                    y[1] = f64::INFINITY;
+                    y[2] = f64::NAN;
+                }
+            },
+            |_, est, plant| {
+                assert!(est.state.iter().all(|x| x.is_finite()));
+                sq += (est.tip_position_m - plant.tip_position()).powi(2);
+                count += 1;
+                uses[match est.measurement {
+                    MeasurementUse::AllSensors => 0,
+                    MeasurementUse::WithoutSensor(2) => 1,
+                    MeasurementUse::WithoutSensor(_) => panic!("wrong sensor left out"),
+                    MeasurementUse::PredictOnly => 2,
+                }] += 1;
+            },
+        );
+        (est, (sq / count as f64).sqrt(), uses)
+    }
+
+    #[test]
+    fn unusable_readings_are_stepped_without_and_the_estimate_barely_notices() {
+        for engine in [Engine::Vectorised, Engine::ScalarReference] {
+            let (_, clean_rms, clean_uses) = run_glitching(false, engine, false);
+            assert_eq!(clean_uses[1] + clean_uses[2], 0);
+            for detect in [false, true] {
+                let (est, rms, uses) = run_glitching(detect, engine, true);
+                let samples = uses.iter().sum::<usize>();
+                let singles = (0..samples)
+                    .filter(|k| k % 97 == 50 && k % 389 != 70)
+                    .count();
+                let doubles = (0..samples).filter(|k| k % 389 == 70).count();
+                if detect {
+                    assert_eq!(uses[1..], [singles, doubles], "{engine:?}");
+                } else {
+                    assert_eq!(uses[1..], [0, singles + doubles], "{engine:?}");
+                }
+                assert_eq!(est.excluded_sensor, None, "a glitch is not a fault");
+                assert!(
+                    (est.parameters[0] - 0.275).abs() < 1e-12,
+                    "{engine:?} detect={detect}: {:?}",
+                    est.parameters
+                );
+                // Measured over 6 500 samples: tip RMS 7.21 µm clean, 7.25 µm predicting
+                // through the 84 glitches (+0.6 %), 7.23 µm with the leave-one-out
+                // observers for the 67 single ones (+0.3 %).
+                assert!(
+                    rms < 1.05 * clean_rms,
+                    "{engine:?} detect={detect}: tip RMS {rms:e} m against {clean_rms:e} m clean"
+                );
+            }
+        }
+        // Both engines coast the same way.
+        let (a, _, _) = run_glitching(false, Engine::Vectorised, true);
+        let (b, _, _) = run_glitching(false, Engine::ScalarReference, true);
+        let gap = (&a.state - &b.state).norm() / b.state.norm();
+        assert!(gap < 1e-9, "engines differ by {gap:e}");
+    }
+
+    #[test]
+    fn stepping_without_readings_allocates_nothing_and_checks_the_rest() {
+        let model = robot_with_three_accelerometers(0.25);
+        let mut spec = table11_bank(Selection::WeightedAverage);
+        spec.fault_detection = Some(FaultDetection {
+            ratio: 10.0,
+            time_constant_s: 0.2,
+            state_variance: 1e-8,
+        });
+        let mut bank = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
+        let mut est = bank.new_estimate();
+        let unusable = [false, true, false];
+        // An unusable reading's value is never read; a usable one must be finite.
+        bank.step_without(0.0, &[0.0, f64::NAN, 0.0], &unusable, &mut est)
+            .unwrap();
+        assert_eq!(est.measurement, MeasurementUse::WithoutSensor(1));
+        assert!(
+            bank.step_without(0.0, &[f64::NAN, 0.0, 0.0], &unusable, &mut est)
+                .is_err()
+        );
+        assert!(bank.step_without(0.0, &[0.0, 0.0], &unusable, &mut est).is_err());
+        let n = allocation_counter::measure(|| {
+            for k in 0..100 {
+                let y = [0.01, 1e300 * k as f64, 0.03];
+                bank.step_without(1e-4 * k as f64, &y, &unusable, &mut est)
+                    .unwrap();
+            }
+        })
+        .count_total;
+        assert_eq!(n, 0, "allocations in 100 steps without a reading");
     }
 }
