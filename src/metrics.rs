@@ -20,6 +20,8 @@ pub struct Metrics {
     pub rejected: Family<[(&'static str, &'static str); 1], Counter>,
     /// Resent samples ignored as duplicates.
     pub duplicates: Counter,
+    /// Readings the banks could not use (non-finite or saturated), one per sensor and sample.
+    pub unusable_readings: Counter,
     /// One bank step (sample in, estimate out), s.
     pub step_seconds: Histogram,
     /// From the stream receiving a frame to its session taking it, s.
@@ -56,6 +58,7 @@ impl Metrics {
             samples: Counter::default(),
             rejected: Family::default(),
             duplicates: Counter::default(),
+            unusable_readings: Counter::default(),
             // 1 µs … 0.5 s.
             step_seconds: Histogram::new(exponential_buckets(1e-6, 2.0, 20)),
             handoff_seconds: Histogram::new(exponential_buckets(1e-6, 2.0, 20)),
@@ -79,6 +82,11 @@ impl Metrics {
             "duplicate_samples",
             "Resent samples ignored as duplicates",
             m.duplicates.clone(),
+        );
+        registry.register(
+            "unusable_readings",
+            "Readings stepped without: not finite, or at or past the sensor's range",
+            m.unusable_readings.clone(),
         );
         registry.register(
             "step_seconds",

@@ -1256,3 +1256,152 @@ async fn time_gaps_and_missing_seqs_are_flagged_not_integrated() {
     assert_eq!(run["time_gaps"], 1);
     s.stop();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_glitching_accelerometer_is_stepped_without_and_the_run_goes_on() {
+    let db = temp_db("glitch");
+    let s = Server::start(&db, &[]);
+    // The tip accelerometer saturates at 60 m/s² (the simulated cell's tip peaks near 100).
+    let mut robot: Value = serde_json::from_str(&robot_json()).unwrap();
+    robot["sensors"][2]["range_m_s2"] = 60.0.into();
+    let (st, p) = post(&s, "/api/v1/robots?id=flashman", &robot.to_string()).await;
+    assert_eq!(st, 201, "{p}");
+    let (st, _) = post(
+        &s,
+        "/api/v1/banks?id=payload",
+        flexstate::demo::DEMO_BANK_JSON,
+    )
+    .await;
+    assert_eq!(st, 201);
+    let mut wrong = robot.clone();
+    wrong["sensors"][2]["range_m_s2"] = (-1.0).into();
+    let (st, p) = post(&s, "/api/v1/robots?id=bad", &wrong.to_string()).await;
+    assert_eq!(
+        (st, p["field"].as_str()),
+        (422, Some("sensors[2].range_m_s2")),
+        "{p}"
+    );
+
+    let (frames, layout) = cell_frames(3000, 50);
+    let mut samples: Vec<proto::Sample> = frames
+        .iter()
+        .filter_map(|f| match &f.frame {
+            Some(In::Samples(b)) => Some(b.samples.clone()),
+            _ => None,
+        })
+        .flatten()
+        .collect();
+    // The middle accelerometer glitches: NaN, +inf, and both at once with the tip's NaN.
+    for (seq, mid, tip) in [
+        (500, f64::NAN, None),
+        (1200, f64::INFINITY, None),
+        (2000, f64::NAN, Some(f64::NAN)),
+    ] {
+        samples[seq].accelerations_m_s2[1] = mid;
+        if let Some(t) = tip {
+            samples[seq].accelerations_m_s2[2] = t;
+        }
+    }
+    let unusable = |a: &[f64]| -> Vec<usize> {
+        (0..3)
+            .filter(|&k| !a[k].is_finite() || (k == 2 && a[k].abs() >= 60.0))
+            .collect()
+    };
+    let expected: Vec<Vec<usize>> = samples
+        .iter()
+        .map(|s| unusable(&s.accelerations_m_s2))
+        .collect();
+    let glitched = expected.iter().filter(|u| !u.is_empty()).count() as u64;
+    let saturated = samples
+        .iter()
+        .filter(|s| s.accelerations_m_s2[2].abs() >= 60.0)
+        .count();
+
+    assert!(saturated > 0, "the cell never passed 60 m/s² at the tip");
+
+    let mut all = vec![start_frame(layout.clone())];
+    all.extend(
+        samples
+            .chunks(50)
+            .enumerate()
+            .map(|(i, c)| samples_frame(50 * i as u64, c.to_vec())),
+    );
+    all.push(finish_frame());
+    let got = exchange(&s, all).await;
+    assert!(got.error.is_none(), "{:?}", got.error);
+    assert_eq!(got.estimates.len(), 3000);
+    for e in &got.estimates {
+        let f = e.flags.clone().unwrap();
+        let want: Vec<String> = expected[e.seq as usize]
+            .iter()
+            .map(|&k| layout[k].clone())
+            .collect();
+        assert_eq!(
+            (f.sensor_invalid, &f.invalid_sensors),
+            (!want.is_empty(), &want),
+            "seq {}",
+            e.seq
+        );
+        assert!(
+            e.state.iter().all(|x| x.is_finite()) && e.tip_position_m.is_finite(),
+            "seq {}",
+            e.seq
+        );
+    }
+    let summary = got.summary.unwrap();
+    assert_eq!(
+        (summary.samples, summary.unusable_samples),
+        (3000, glitched)
+    );
+
+    // Stored as they came, with the status; counted on the run and in /metrics.
+    let run = format!("/api/v1/runs/{}", got.run_id);
+    let (_, r) = get(&s, &run).await;
+    assert_eq!(r["unusable_samples"], glitched);
+    assert_eq!(r["summary"]["unusable_samples"], glitched);
+    let (_, page) = get(&s, &format!("{run}/samples?from_seq=2000&to_seq=2001")).await;
+    assert_eq!(
+        page["samples"][0]["accelerations_m_s2"][1],
+        Value::Null,
+        "{page}"
+    );
+    assert_eq!(
+        page["samples"][0]["unusable"],
+        serde_json::json!([1, 2]),
+        "{page}"
+    );
+    assert_eq!(
+        page["samples"][1]["unusable"],
+        serde_json::json!(unusable(&samples[2001].accelerations_m_s2))
+    );
+    let metrics = reqwest::get(s.url("/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let readings: usize = expected.iter().map(Vec::len).sum();
+    assert!(
+        metrics.contains(&format!("unusable_readings_total {readings}")),
+        "{}",
+        metrics
+            .lines()
+            .filter(|l| l.contains("unusable"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    );
+
+    // A broken contract still ends the run: a non-finite drive position.
+    let (frames, layout) = cell_frames(10, 10);
+    let mut bad = match &frames[0].frame {
+        Some(In::Samples(b)) => b.samples.clone(),
+        _ => unreachable!(),
+    };
+    bad[3].drive_position_m = f64::NAN;
+    let _ = frames;
+    let got = exchange(&s, vec![start_frame(layout), samples_frame(0, bad)]).await;
+    let e = got.error.expect("a NaN drive position was accepted");
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert_eq!(field_of(&e), "samples.samples[3].drive_position_m");
+    s.stop();
+}

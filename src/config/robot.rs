@@ -218,6 +218,10 @@ pub struct SensorConfig {
     pub noise_density: Option<f64>,
     /// Strain only: distance from the neutral axis, m (default: half the thickness).
     pub distance_from_neutral_axis_m: Option<f64>,
+    /// Accelerometer only: its full scale, m/s² (the ADXL325 is ±5 g, 49 m/s²): a reading
+    /// at or past ±range is saturated, stored as it came and not used by the bank.
+    /// Default: unbounded (only non-finite readings are unusable).
+    pub range_m_s2: Option<f64>,
 }
 
 fn invalid(field: &str, reason: impl Into<String>) -> ConfigError {
@@ -394,6 +398,15 @@ impl TryFrom<RobotConfig> for Robot {
                     },
                 },
             };
+            if let Some(r) = s.range_m_s2 {
+                let key = format!("sensors[{i}].range_m_s2");
+                if s.kind != SensorKindConfig::Accelerometer {
+                    return Err(invalid(&key, "only for accelerometers"));
+                }
+                if !(r.is_finite() && r > 0.0 && r <= 1e6) {
+                    return Err(invalid(&key, format!("{r}: allowed (0, 1e6] m/s²")));
+                }
+            }
             let default_noise = match s.kind {
                 SensorKindConfig::Accelerometer => ADXL325_NOISE_DENSITY,
                 SensorKindConfig::Strain => DEFAULT_STRAIN_NOISE_DENSITY,
@@ -404,6 +417,7 @@ impl TryFrom<RobotConfig> for Robot {
                 kind,
                 location_m: s.location_m,
                 noise_density: s.noise_density.unwrap_or(default_noise),
+                range: s.range_m_s2,
             });
         }
         let spec = RobotSpec {

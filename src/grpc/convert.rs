@@ -52,15 +52,20 @@ pub fn push_replies(replies: &Replies, sensor_ids: &[String], to: &mut Vec<proto
     to.extend(
         replies
             .iter()
-            .map(|(head, state, weights)| estimate(head, state, weights, sensor_ids)),
+            .zip(replies.unusable())
+            .map(|((head, state, weights), unusable)| {
+                estimate(head, state, weights, *unusable, sensor_ids)
+            }),
     );
 }
 
-/// The wire form of an estimate: `weights` empty when not reported.
+/// The wire form of an estimate: `weights` empty when not reported, `unusable` the
+/// sensors whose readings the bank could not use (bit k: sensor k of `sensor_ids`).
 pub fn estimate(
     h: &EstimateHead,
     state: &[f64],
     weights: &[f64],
+    unusable: u64,
     sensor_ids: &[String],
 ) -> proto::Estimate {
     let f = h.flags;
@@ -83,8 +88,24 @@ pub fn estimate(
                 .unwrap_or_default(),
             degraded: f & codec::FLAG_DEGRADED != 0,
             time_gap: f & codec::FLAG_TIME_GAP != 0,
+            sensor_invalid: f & codec::FLAG_SENSOR_INVALID != 0,
+            invalid_sensors: sensors_in(unusable, sensor_ids),
         }),
     }
+}
+
+/// The ids of the sensors in `mask` (bit k: `sensor_ids[k]`); allocates only when a bit
+/// is set.
+pub fn sensors_in(mask: u64, sensor_ids: &[String]) -> Vec<String> {
+    if mask == 0 {
+        return Vec::new();
+    }
+    sensor_ids
+        .iter()
+        .enumerate()
+        .filter(|(k, _)| *k < 64 && mask & (1 << k) != 0)
+        .map(|(_, id)| id.clone())
+        .collect()
 }
 
 /// A server frame.
@@ -125,5 +146,6 @@ pub fn summary(s: &Summary, run_id: &str) -> proto::RunSummary {
         final_payload_kg: s.final_payload_kg.unwrap_or(f64::NAN),
         cycle_time_s: s.cycle_time_s,
         residual_vibration_rms_m_s2: s.residual_vibration_rms_m_s2,
+        unusable_samples: s.unusable_samples,
     }
 }

@@ -177,7 +177,7 @@ async fn drive(
     driver.resend(
         missed
             .iter()
-            .map(|e| convert::estimate(&e.head, &e.state, &[], &run.sensor_layout))
+            .map(|e| convert::estimate(&e.head, &e.state, &[], 0, &run.sensor_layout))
             .collect(),
     );
     // Acks: forward every durable seq the writer publishes.

@@ -68,6 +68,8 @@ pub struct RunJson {
     pub duplicates: u64,
     /// Samples after a timestamp gap or clock jump.
     pub time_gaps: u64,
+    /// Samples with a reading the bank could not use (not finite, or saturated).
+    pub unusable_samples: u64,
     /// The summary once finalized (JSON).
     #[schema(value_type = Option<Object>)]
     pub summary: Option<serde_json::Value>,
@@ -93,6 +95,7 @@ impl From<RunRow> for RunJson {
             samples: r.samples,
             duplicates: r.duplicates,
             time_gaps: r.time_gaps,
+            unusable_samples: r.unusable_samples,
             summary: r.summary,
         }
     }
@@ -176,8 +179,13 @@ pub struct SampleJson {
     pub drive_position_m: f64,
     /// Commanded drive position, m, if sent.
     pub setpoint_m: Option<f64>,
-    /// Sensor readings in the run's layout order.
-    pub accelerations_m_s2: Vec<f64>,
+    /// Sensor readings in the run's layout order, as they came; null for a reading that
+    /// was not a finite number (JSON has no NaN; the CSV export writes it as it came).
+    pub accelerations_m_s2: Vec<Option<f64>>,
+    /// The readings the bank could not use (not finite, or at or past the sensor's
+    /// `range_m_s2`), as indices into the run's `sensor_layout`; empty for almost every
+    /// sample.
+    pub unusable: Vec<usize>,
 }
 
 impl From<SampleRecord> for SampleJson {
@@ -187,7 +195,14 @@ impl From<SampleRecord> for SampleJson {
             t_ns: s.t_ns,
             drive_position_m: s.drive_position_m,
             setpoint_m: s.setpoint_m,
-            accelerations_m_s2: s.accelerations_m_s2,
+            unusable: (0..s.accelerations_m_s2.len().min(64))
+                .filter(|k| s.unusable & (1 << k) != 0)
+                .collect(),
+            accelerations_m_s2: s
+                .accelerations_m_s2
+                .into_iter()
+                .map(|a| a.is_finite().then_some(a))
+                .collect(),
         }
     }
 }

@@ -34,6 +34,10 @@ pub struct Summary {
     pub residual_vibration_rms_m_s2: f64,
     /// Sensor used as the tip accelerometer.
     pub tip_sensor: String,
+    /// Samples with a reading the bank could not use (non-finite, or at or past the
+    /// sensor's `range_m_s2`), stepped without it.
+    #[serde(default)]
+    pub unusable_samples: u64,
 }
 
 /// Index of the accelerometer farthest along the link in the run's layout (the tip one).
@@ -117,6 +121,7 @@ pub fn analyse(
         (s + m.residual_rms_m_s2.powi(2) * len as f64, k + len)
     });
     let summary = Summary {
+        unusable_samples: run.unusable_samples,
         samples: n as u64,
         duration_s: n as f64 / run.sample_rate_hz,
         moves: moves.len() as u32,

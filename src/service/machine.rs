@@ -99,6 +99,9 @@ pub struct MachineSettings {
     /// against the copy accepted first; farther back the frame is refused (seq going
     /// backwards). The machine keeps 16 bytes per seq of it.
     pub resend_window: u64,
+    /// Per sensor, in sample order: its full scale (a reading at or past ± it is
+    /// saturated, unusable); `f64::INFINITY` when the robot gives none.
+    pub ranges: Vec<f64>,
 }
 
 /// The estimates a frame produced, in seq order, kept flat (one buffer of heads, one of
@@ -106,6 +109,8 @@ pub struct MachineSettings {
 #[derive(Debug, Default)]
 pub struct Replies {
     heads: Vec<EstimateHead>,
+    /// Per estimate, the sensors whose reading was unusable (bit k: sensor k).
+    unusable: Vec<u64>,
     values: Vec<f64>,
     state_len: usize,
     weights_len: usize,
@@ -131,18 +136,26 @@ impl Replies {
             .map(|(h, v)| (h, &v[..self.state_len], &v[self.state_len..]))
     }
 
+    /// Each estimate's unusable sensors (bit k: sensor k of the layout), in the order of
+    /// [`Replies::iter`].
+    pub fn unusable(&self) -> &[u64] {
+        &self.unusable
+    }
+
     /// Forgets them (keeping the buffers).
     pub fn clear(&mut self) {
         self.heads.clear();
+        self.unusable.clear();
         self.values.clear();
     }
 
-    fn push(&mut self, head: EstimateHead, state: &[f64], weights: &[f64]) {
+    fn push(&mut self, head: EstimateHead, unusable: u64, state: &[f64], weights: &[f64]) {
         debug_assert_eq!(
             (state.len(), weights.len()),
             (self.state_len, self.weights_len)
         );
         self.heads.push(head);
+        self.unusable.push(unusable);
         self.values.extend_from_slice(state);
         self.values.extend_from_slice(weights);
     }
@@ -192,6 +205,8 @@ pub struct RunMachine {
     stepped: u64,
     recentring: Recentring,
     gap_pending: bool,
+    /// Per sensor: whether the sample being stepped has an unusable reading.
+    unusable: Vec<bool>,
     /// The chunk being filled.
     chunk: Chunk,
     resent: ResendLog,
@@ -233,6 +248,7 @@ impl RunMachine {
             stepped: 0,
             recentring: Recentring::new(s.sample_rate_hz, builder),
             gap_pending: false,
+            unusable: vec![false; s.sensor_ids.len()],
             chunk: Chunk::default(),
             resent: ResendLog::new(s.resend_window),
             cost: StepCost::default(),
@@ -338,10 +354,28 @@ impl RunMachine {
         (after_ack.max(floor), durable)
     }
 
-    fn step(&mut self, u: f64, y: &[f64]) -> Result<(), ServiceError> {
-        self.bank
-            .step(u, y, &mut self.est)
-            .map_err(|e| ServiceError::invalid("samples", e.to_string()))?;
+    /// Steps the bank on one sample; returns the sensors whose readings it could not use
+    /// (non-finite, or at or past the sensor's range), bit k for sensor k.
+    fn step(&mut self, u: f64, y: &[f64]) -> Result<u64, ServiceError> {
+        let mut mask = 0u64;
+        for (k, ((bad, v), range)) in self
+            .unusable
+            .iter_mut()
+            .zip(y)
+            .zip(&self.s.ranges)
+            .enumerate()
+        {
+            *bad = !v.is_finite() || v.abs() >= *range;
+            if *bad {
+                mask |= 1u64.checked_shl(k as u32).unwrap_or(0);
+            }
+        }
+        let stepped = if !self.unusable.contains(&true) {
+            self.bank.step(u, y, &mut self.est)
+        } else {
+            self.bank.step_without(u, y, &self.unusable, &mut self.est)
+        };
+        stepped.map_err(|e| ServiceError::invalid("samples", e.to_string()))?;
         self.stepped += 1;
         // A moving bank: the re-centred grid is built elsewhere (the builder's choice) and
         // takes over a fixed number of samples later, so a replay (resume) re-centres at
@@ -349,7 +383,7 @@ impl RunMachine {
         self.recentring
             .after_step(&mut self.bank, &self.est)
             .map_err(|e| ServiceError::Internal(format!("re-centring the bank: {e}")))?;
-        Ok(())
+        Ok(mask)
     }
 
     /// Takes one `Samples` frame (`first_seq` and its samples). The whole frame is checked
@@ -391,7 +425,7 @@ impl RunMachine {
         let acc = smp.accelerations_m_s2();
         let mut flags = self.gap_flags(seq, t_ns);
         let started = Instant::now();
-        self.step(drive_m, acc)?;
+        let unusable = self.step(drive_m, acc)?;
         let r = setpoint_m.unwrap_or(drive_m);
         let command = if self.scheduled {
             self.bank.command(r, &self.est.weights).unwrap_or(r)
@@ -404,6 +438,14 @@ impl RunMachine {
         self.cost.steps += 1;
         self.metrics.samples.inc();
         flags |= self.estimate_flags();
+        if unusable != 0 {
+            flags |= codec::FLAG_SENSOR_INVALID;
+            codec::put_unusable(&mut self.chunk.unusable, self.chunk.count, unusable);
+            self.chunk.unusable_samples += 1;
+            self.metrics
+                .unusable_readings
+                .inc_by(u64::from(unusable.count_ones()));
+        }
         let (payload, spread) = match self.payload_axis {
             Some(a) => (self.est.parameters[a], self.est.spread[a]),
             None => (f64::NAN, f64::NAN),
@@ -434,7 +476,8 @@ impl RunMachine {
             } else {
                 &[]
             };
-            out.replies.push(head, self.est.state.as_slice(), weights);
+            out.replies
+                .push(head, unusable, self.est.state.as_slice(), weights);
         }
         if self.chunk.count as usize >= self.s.chunk_samples {
             self.flush(out);

@@ -119,8 +119,27 @@ fn state_names(n: usize) -> Vec<String> {
 
 /// The machine of `run`: its settings from the run row, the bank configuration and the
 /// server's limits, over the built bank.
-fn new_machine(state: &AppState, run: &RunRow, bank: &BankConfig, built: Bank) -> RunMachine {
+fn new_machine(
+    state: &AppState,
+    run: &RunRow,
+    robot: &Robot,
+    bank: &BankConfig,
+    built: Bank,
+) -> RunMachine {
     let fs = run.sample_rate_hz;
+    // Each layout sensor's range (`check_layout` found every id on the robot).
+    let ranges = run
+        .sensor_layout
+        .iter()
+        .map(|id| {
+            robot
+                .sensors()
+                .iter()
+                .find(|s| &s.id == id)
+                .and_then(|s| s.range)
+                .unwrap_or(f64::INFINITY)
+        })
+        .collect();
     let settings = MachineSettings {
         sample_rate_hz: fs,
         sensor_ids: run.sensor_layout.clone(),
@@ -135,6 +154,7 @@ fn new_machine(state: &AppState, run: &RunRow, bank: &BankConfig, built: Bank) -
         warmup_samples: (bank.weight_time_constant_s.unwrap_or(1.0) * fs) as u64,
         // 10 s of samples.
         resend_window: ((fs * 10.0) as u64).clamp(1000, MAX_RESEND_WINDOW),
+        ranges,
     };
     RunMachine::new(
         settings,
@@ -253,7 +273,7 @@ pub async fn start(
         })
         .await?;
     let run = state.store.get_run(&run_id).await?;
-    let machine = new_machine(state, &run, &bank, built);
+    let machine = new_machine(state, &run, &robot, &bank, built);
     tracing::info!(run = %run_id, robot = %s.robot_id, bank = %s.bank_id, models, "run started");
     Ok(OpenRun {
         run,
@@ -303,7 +323,7 @@ pub async fn resume(
     // The bank's state is rebuilt by replaying the stored samples: deterministic, so the
     // resumed run continues exactly where the acknowledged part ended.
     let stored = state.store.samples(&run, 0, u64::MAX).await?;
-    let mut machine = new_machine(state, &run, &bank, built);
+    let mut machine = new_machine(state, &run, &robot, &bank, built);
     // The estimates of what the client resends as duplicates (after its last Ack, within
     // the resend window) come from the store.
     let mut missed = Vec::new();

@@ -2,7 +2,8 @@
 //! little-endian records, so a chunk of 50 samples of a 3-accelerometer robot is 2.8 kB.
 //!
 //! - sample: seq u64, t_ns i64, drive_position_m f64, setpoint_m f64 (NaN: none), then one
-//!   f64 per sensor (32 + 8p bytes);
+//!   f64 per sensor (32 + 8p bytes); which readings were unusable is a separate list per
+//!   chunk (`put_unusable`), empty for almost every chunk;
 //! - estimate: seq u64, tip_position_m, tip_velocity_m_s, payload_kg, payload_spread_kg,
 //!   command_m (f64 each), selected u32, flags u32 (`FLAG_*`, excluded sensor index + 1 in
 //!   bits 16–31), then the n state entries (56 + 8n bytes).
@@ -18,8 +19,10 @@ pub struct SampleRecord {
     pub drive_position_m: f64,
     /// Commanded drive position, m, if sent.
     pub setpoint_m: Option<f64>,
-    /// Sensor readings in the run's layout order.
+    /// Sensor readings in the run's layout order, as they came (a glitch stays NaN).
     pub accelerations_m_s2: Vec<f64>,
+    /// The readings the bank could not use (bit k: sensor k; non-finite or saturated).
+    pub unusable: u64,
 }
 
 /// One stored estimate: the fixed part and the modal state.
@@ -41,6 +44,32 @@ pub const FLAG_AT_GRID_EDGE: u32 = 4;
 pub const FLAG_DEGRADED: u32 = 8;
 /// A time gap or clock jump before the sample.
 pub const FLAG_TIME_GAP: u32 = 16;
+/// A reading of the sample was unusable (non-finite or saturated); which ones is in the
+/// sample chunk's `unusable` list.
+pub const FLAG_SENSOR_INVALID: u32 = 32;
+
+/// Bytes per entry of a sample chunk's `unusable` list: the sample's index in the chunk
+/// (u32) and its unusable sensors (u64, bit k: sensor k), little-endian.
+const UNUSABLE_ENTRY: usize = 12;
+
+/// Appends an entry to a chunk's `unusable` list.
+pub fn put_unusable(buf: &mut Vec<u8>, index: u32, sensors: u64) {
+    buf.extend_from_slice(&index.to_le_bytes());
+    buf.extend_from_slice(&sensors.to_le_bytes());
+}
+
+/// Marks `records` (one chunk's, in order) with the chunk's `unusable` list; `None` if the
+/// list is corrupt (not whole entries, or an index past the chunk).
+pub fn apply_unusable(records: &mut [SampleRecord], list: &[u8]) -> Option<()> {
+    if !list.len().is_multiple_of(UNUSABLE_ENTRY) {
+        return None;
+    }
+    for e in list.chunks_exact(UNUSABLE_ENTRY) {
+        let index = u32::from_le_bytes(e[..4].try_into().ok()?) as usize;
+        records.get_mut(index)?.unusable = u64_at(e, 4);
+    }
+    Some(())
+}
 
 /// The flag bits that name sensor `k` (index in the run's layout, far below 2¹⁶) as
 /// excluded.
@@ -166,6 +195,7 @@ pub fn decode_samples(data: &[u8], p: usize) -> Option<Vec<SampleRecord>> {
                     drive_position_m: f64_at(r, 16),
                     setpoint_m: (!sp.is_nan()).then_some(sp),
                     accelerations_m_s2: (0..p).map(|i| f64_at(r, 32 + 8 * i)).collect(),
+                    unusable: 0,
                 }
             })
             .collect(),
@@ -293,8 +323,12 @@ impl CycleColumns {
             self.seq.push(u64_at(r, 0));
             self.drive_position_m.push(f64_at(r, 16));
             self.setpoint_m.push(f64_at(r, 24));
+            // A glitch (a non-finite reading) holds the previous one: the analysis's RMS
+            // windows stay finite.
+            let a = tip.map_or(0.0, |k| f64_at(r, 32 + 8 * k));
+            let held = self.tip_acceleration_m_s2.last().copied().unwrap_or(0.0);
             self.tip_acceleration_m_s2
-                .push(tip.map_or(0.0, |k| f64_at(r, 32 + 8 * k)));
+                .push(if a.is_finite() { a } else { held });
         }
         Some(())
     }

@@ -201,6 +201,8 @@ pub struct RunRow {
     pub duplicates: u64,
     /// Samples after a timestamp gap or clock jump.
     pub time_gaps: u64,
+    /// Samples with a reading the bank could not use (non-finite or saturated).
+    pub unusable_samples: u64,
     /// The summary once finalized (JSON).
     pub summary: Option<serde_json::Value>,
 }
@@ -771,6 +773,7 @@ impl Store {
             samples: to_u64(col(r, "samples")?),
             duplicates: to_u64(col(r, "duplicates")?),
             time_gaps: to_u64(col(r, "time_gaps")?),
+            unusable_samples: to_u64(col(r, "unusable_samples")?),
             summary: summary
                 .map(|s| serde_json::from_str(&s))
                 .transpose()
@@ -827,11 +830,22 @@ impl Store {
         to: u64,
     ) -> Result<Vec<SampleRecord>, StoreError> {
         let p = run.sensor_layout.len();
-        let chunks = self.chunks("sample_chunks", &run.id, from, to).await?;
+        let rows: Vec<(Vec<u8>, Option<Vec<u8>>)> = sqlx::query_as(
+            "SELECT data, unusable FROM sample_chunks WHERE run_id = ? AND first_seq BETWEEN ? AND ? AND first_seq + count > ? ORDER BY first_seq",
+        )
+        .bind(&run.id)
+        .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
+        .bind(seq_i64(to))
+        .bind(seq_i64(from))
+        .fetch_all(&self.pool)
+        .await?;
+        let corrupt = || StoreError::Corrupt(format!("sample chunk of run {}", run.id));
         let mut out = Vec::new();
-        for data in chunks {
-            let recs = codec::decode_samples(&data, p)
-                .ok_or_else(|| StoreError::Corrupt(format!("sample chunk of run {}", run.id)))?;
+        for (data, unusable) in rows {
+            let mut recs = codec::decode_samples(&data, p).ok_or_else(corrupt)?;
+            if let Some(list) = unusable {
+                codec::apply_unusable(&mut recs, &list).ok_or_else(corrupt)?;
+            }
             out.extend(recs.into_iter().filter(|s| s.seq >= from && s.seq <= to));
         }
         Ok(out)
@@ -844,7 +858,7 @@ impl Store {
         from: u64,
         to: u64,
     ) -> Result<Vec<EstimateRecord>, StoreError> {
-        let chunks = self.chunks("estimate_chunks", &run.id, from, to).await?;
+        let chunks = self.estimate_chunks(&run.id, from, to).await?;
         let mut out = Vec::new();
         for data in chunks {
             let recs = codec::decode_estimates(&data, run.state_dim)
@@ -913,30 +927,24 @@ impl Store {
         .transpose()
     }
 
-    async fn chunks(
+    /// The estimate chunks of `run_id` that overlap seqs `from..=to`, in order. A chunk
+    /// overlaps when first_seq ≤ to and first_seq + count > from; no chunk holds more than
+    /// MAX_CHUNK_SAMPLES, which bounds the index range scanned.
+    async fn estimate_chunks(
         &self,
-        table: &'static str,
         run_id: &str,
         from: u64,
         to: u64,
     ) -> Result<Vec<Vec<u8>>, StoreError> {
-        // A chunk overlaps [from, to] when first_seq ≤ to and first_seq + count > from; no
-        // chunk holds more than MAX_CHUNK_SAMPLES, which bounds the index range scanned.
-        let sql: &'static str = match table {
-            "sample_chunks" => {
-                "SELECT data FROM sample_chunks WHERE run_id = ? AND first_seq BETWEEN ? AND ? AND first_seq + count > ? ORDER BY first_seq"
-            }
-            _ => {
-                "SELECT data FROM estimate_chunks WHERE run_id = ? AND first_seq BETWEEN ? AND ? AND first_seq + count > ? ORDER BY first_seq"
-            }
-        };
-        Ok(sqlx::query_scalar(sql)
-            .bind(run_id)
-            .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
-            .bind(seq_i64(to))
-            .bind(seq_i64(from))
-            .fetch_all(&self.pool)
-            .await?)
+        Ok(sqlx::query_scalar(
+            "SELECT data FROM estimate_chunks WHERE run_id = ? AND first_seq BETWEEN ? AND ? AND first_seq + count > ? ORDER BY first_seq",
+        )
+        .bind(run_id)
+        .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
+        .bind(seq_i64(to))
+        .bind(seq_i64(from))
+        .fetch_all(&self.pool)
+        .await?)
     }
 
     /// How many samples of `run` are stored with seq in `from..=to`: the overlap of each

@@ -88,6 +88,10 @@ pub struct Chunk {
     pub duplicates: u64,
     /// See `duplicates`.
     pub time_gaps: u64,
+    /// The chunk's samples with unusable readings (`codec::put_unusable`).
+    pub unusable: Vec<u8>,
+    /// How many samples that is.
+    pub unusable_samples: u64,
 }
 
 /// A chunk on its way to the store: which run, and where its durable seq is published.
@@ -272,15 +276,16 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
         k.samples += u64::from(c.chunk.count);
         k.duplicates += c.chunk.duplicates;
         k.time_gaps += c.chunk.time_gaps;
+        k.unusable_samples += c.chunk.unusable_samples;
         k.last_seq = k.last_seq.max(c.chunk.last_seq);
     }
     let mut tx = store.pool().begin().await?;
-    // At most MAX_BATCH rows × 6 binds per statement, well under SQLite's 32 766.
+    // At most MAX_BATCH rows × 7 binds per statement, well under SQLite's 32 766.
     let stored: Vec<&ChunkWrite> = batch.iter().filter(|c| c.chunk.count > 0).collect();
     if !stored.is_empty() {
         // OR IGNORE: a chunk replayed after a resume is the same data.
         let mut q = QueryBuilder::new(
-            "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) ",
+            "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns, unusable) ",
         );
         q.push_values(stored.iter(), |mut b, c| {
             b.push_bind(c.run_id.as_ref())
@@ -288,7 +293,8 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
                 .push_bind(i64::from(c.chunk.count))
                 .push_bind(c.chunk.samples.as_slice())
                 .push_bind(c.chunk.t_range_ns.0)
-                .push_bind(c.chunk.t_range_ns.1);
+                .push_bind(c.chunk.t_range_ns.1)
+                .push_bind((!c.chunk.unusable.is_empty()).then_some(c.chunk.unusable.as_slice()));
         });
         q.build().execute(&mut *tx).await?;
         let mut q = QueryBuilder::new(
@@ -323,14 +329,16 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
     let mut q = QueryBuilder::new(
         "UPDATE runs SET samples = samples + v.column2, duplicates = duplicates + v.column3, \
          time_gaps = time_gaps + v.column4, durable_seq = CASE WHEN v.column5 IS NULL THEN durable_seq \
-         ELSE max(coalesce(durable_seq, 0), v.column5) END FROM (",
+         ELSE max(coalesce(durable_seq, 0), v.column5) END, \
+         unusable_samples = unusable_samples + v.column6 FROM (",
     );
     q.push_values(runs, |mut b, (id, k)| {
         b.push_bind(id)
             .push_bind(seq_i64(k.samples))
             .push_bind(seq_i64(k.duplicates))
             .push_bind(seq_i64(k.time_gaps))
-            .push_bind(k.last_seq.map(seq_i64));
+            .push_bind(k.last_seq.map(seq_i64))
+            .push_bind(seq_i64(k.unusable_samples));
     });
     q.push(") AS v WHERE runs.id = v.column1");
     q.build().execute(&mut *tx).await?;
@@ -343,6 +351,7 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
 struct Counters {
     samples: u64,
     duplicates: u64,
+    unusable_samples: u64,
     time_gaps: u64,
     last_seq: Option<u64>,
 }
@@ -385,6 +394,7 @@ mod tests {
                 }],
                 duplicates: 1,
                 time_gaps: 2,
+                ..Chunk::default()
             },
             durable: durable.clone(),
         }

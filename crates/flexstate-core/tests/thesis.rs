@@ -988,6 +988,7 @@ mod observers {
             kind: SensorKind::Accelerometer,
             location_m: 0.239,
             noise_density: ADXL325_NOISE_DENSITY,
+            range: None,
         });
         let robot = Robot::new(spec).unwrap();
         let m = ModalModel::new(&robot).unwrap();

@@ -11,13 +11,25 @@ use proptest::prelude::*;
 const WINDOW: u64 = 6;
 
 /// A sample as a client sends it.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 struct Sent {
     seq: u64,
     t_ns: i64,
     drive_position_m: f64,
     accelerations_m_s2: Vec<f64>,
     setpoint_m: Option<f64>,
+}
+
+/// The same sample, bit for bit (a resent NaN reading is the same NaN), as the machine's
+/// resend check compares.
+impl PartialEq for Sent {
+    fn eq(&self, o: &Self) -> bool {
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        (self.seq, self.t_ns, self.drive_position_m.to_bits())
+            == (o.seq, o.t_ns, o.drive_position_m.to_bits())
+            && self.setpoint_m.map(f64::to_bits) == o.setpoint_m.map(f64::to_bits)
+            && bits(&self.accelerations_m_s2) == bits(&o.accelerations_m_s2)
+    }
 }
 
 impl WireSample for Sent {
@@ -110,11 +122,12 @@ fn build(frames: &[Frame], sensors: usize) -> Vec<SentFrame> {
         .collect()
 }
 
-/// The contract: a frame is refused whole when a value is not finite, the sensor count
-/// or the seq run is wrong, it starts `WINDOW` or more behind the last accepted seq, or
+/// The contract: a frame is refused whole when its drive position is not finite, the
+/// sensor count or the seq run is wrong, it starts `WINDOW` or more behind the last accepted seq, or
 /// it resends a seq that was never accepted (skipped) or with other values; the refusal
 /// ends the run. Otherwise its new seqs are accepted and its resent ones ignored.
-/// Returns the accepted samples and whether a frame was refused.
+/// A reading that is not finite or saturated is no refusal: it is stored as it came
+/// and stepped without. Returns the accepted samples and whether a frame was refused.
 fn expected(frames: &[SentFrame], sensors: usize) -> (Vec<Sent>, bool) {
     let mut accepted: Vec<Sent> = Vec::new();
     for (first_seq, samples) in frames {
@@ -124,7 +137,6 @@ fn expected(frames: &[SentFrame], sensors: usize) -> (Vec<Sent>, bool) {
             s.seq != first_seq + i as u64
                 || s.accelerations_m_s2.len() != sensors
                 || !s.drive_position_m.is_finite()
-                || s.accelerations_m_s2.iter().any(|a| !a.is_finite())
                 || last.is_some_and(|l| s.seq <= l && !accepted.iter().any(|a| a == s))
         });
         if far_back || bad {
@@ -137,6 +149,21 @@ fn expected(frames: &[SentFrame], sensors: usize) -> (Vec<Sent>, bool) {
         }
     }
     (accepted, false)
+}
+
+/// The sensors' ranges: the middle one's is inside the readings' ±0.1 (`acceleration`),
+/// so about a quarter of its readings are saturated.
+const RANGES: [f64; 3] = [f64::INFINITY, 0.09, f64::INFINITY];
+
+/// The readings of `s` the bank cannot use: bit k when sensor k's is not finite or at or
+/// past its range.
+fn unusable_of(s: &Sent) -> u64 {
+    s.accelerations_m_s2
+        .iter()
+        .zip(RANGES)
+        .enumerate()
+        .filter(|(_, (a, r))| !a.is_finite() || a.abs() >= *r)
+        .fold(0, |m, (k, _)| m | 1 << k)
 }
 
 fn machine(chunk_samples: usize) -> RunMachine {
@@ -157,6 +184,7 @@ fn machine(chunk_samples: usize) -> RunMachine {
         chunk_samples,
         warmup_samples: 3,
         resend_window: WINDOW,
+        ranges: RANGES.to_vec(),
     };
     RunMachine::new(
         settings,
@@ -209,7 +237,9 @@ proptest! {
         let mut samples = Vec::new();
         let mut estimates = Vec::new();
         for c in &out.chunks {
-            let s = codec::decode_samples(&c.samples, p).unwrap();
+            let mut s = codec::decode_samples(&c.samples, p).unwrap();
+            codec::apply_unusable(&mut s, &c.unusable).unwrap();
+            prop_assert_eq!(c.unusable_samples as usize, s.iter().filter(|r| r.unusable != 0).count());
             let e = codec::decode_estimates(&c.estimates, n).unwrap();
             prop_assert_eq!(s.len(), c.count as usize);
             prop_assert_eq!(e.len(), c.count as usize);
@@ -221,13 +251,22 @@ proptest! {
         }
         let want: Vec<u64> = accepted.iter().map(|a| a.seq).collect();
         prop_assert_eq!(samples.iter().map(|s| s.seq).collect::<Vec<_>>(), want.clone());
+        // Stored as it came (bit for bit: a NaN stays that NaN), with its unusable readings.
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         for (s, a) in samples.iter().zip(&accepted) {
             prop_assert_eq!(
-                (s.t_ns, s.drive_position_m, s.setpoint_m, &s.accelerations_m_s2),
-                (a.t_ns, a.drive_position_m, a.setpoint_m, &a.accelerations_m_s2),
+                (s.t_ns, s.drive_position_m, s.setpoint_m, bits(&s.accelerations_m_s2), s.unusable),
+                (a.t_ns, a.drive_position_m, a.setpoint_m, bits(&a.accelerations_m_s2), unusable_of(a)),
                 "seq {}", a.seq
             );
         }
+        for (e, a) in estimates.iter().zip(&accepted) {
+            prop_assert_eq!(e.head.flags & codec::FLAG_SENSOR_INVALID != 0, unusable_of(a) != 0);
+        }
+        prop_assert_eq!(
+            out.replies.unusable().to_vec(),
+            accepted.iter().map(unusable_of).collect::<Vec<_>>()
+        );
         prop_assert_eq!(estimates.iter().map(|e| e.head.seq).collect::<Vec<_>>(), want.clone());
         prop_assert!(estimates.iter().all(|e| e.state.iter().all(|x| x.is_finite())));
         // Every accepted seq answered once, with the stored estimate.

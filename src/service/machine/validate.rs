@@ -98,15 +98,8 @@ impl RunMachine {
                 ServiceError::invalid(f("drive_position_m"), "must be finite"),
             ));
         }
-        if let Some(k) = acc.iter().position(|a| !a.is_finite()) {
-            return Err(self.reject(
-                "not_finite",
-                ServiceError::invalid(
-                    format!("samples.samples[{i}].accelerations_m_s2[{k}]"),
-                    format!("sensor '{}' must be finite", self.s.sensor_ids[k]),
-                ),
-            ));
-        }
+        // A non-finite reading is a glitch of that sensor, not a broken contract: it is
+        // stored as it came and stepped without (`RunMachine::step`).
         if s.setpoint_m().is_some_and(|v| !v.is_finite()) {
             return Err(self.reject(
                 "not_finite",

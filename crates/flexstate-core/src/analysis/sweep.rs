@@ -267,6 +267,7 @@ mod tests {
             kind: SensorKind::Position,
             location_m: 0.0,
             noise_density: 1e-6,
+            range: None,
         };
         let with_cart =
             ObservationSetup::new(m, GramianKind::Continuous, &[cart], strain, false).unwrap();

@@ -228,7 +228,12 @@ impl FaultMonitor {
     /// every subset observer that reads none of them steps on the others, the rest advance
     /// without a measurement ([`LinearObserver::coast`]); energies of coasted subsets are
     /// held, and no fault is judged on this sample. Allocation-free.
-    pub fn step_without(&mut self, u: f64, y: &[f64], unusable: &[bool]) -> Result<(), ObserverError> {
+    pub fn step_without(
+        &mut self,
+        u: f64,
+        y: &[f64],
+        unusable: &[bool],
+    ) -> Result<(), ObserverError> {
         for c in &mut self.candidates {
             for s in c.subsets.iter_mut() {
                 if s.sensors.iter().any(|&k| unusable[k]) {

@@ -177,6 +177,7 @@ mod tests {
             kind: SensorKind::Position,
             location_m: 0.0,
             noise_density: 1e-6,
+            range: None,
         });
         let robot = Robot::new(spec).unwrap();
         let m = ModalModel::new(&robot).unwrap();

@@ -52,6 +52,7 @@ pub fn flashman_table1() -> RobotSpec {
             kind: SensorKind::Accelerometer,
             location_m: 0.42,
             noise_density: ADXL325_NOISE_DENSITY,
+            range: None,
         }],
     }
 }
@@ -85,6 +86,7 @@ pub fn with_accelerometers(mut spec: RobotSpec, sensors: &[(&str, f64)]) -> Robo
             kind: SensorKind::Accelerometer,
             location_m: *y,
             noise_density: ADXL325_NOISE_DENSITY,
+            range: None,
         })
         .collect();
     spec

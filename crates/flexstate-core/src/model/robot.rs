@@ -301,6 +301,9 @@ pub struct SensorSpec {
     pub location_m: f64,
     /// White-noise density in the measurement's unit per √Hz.
     pub noise_density: f64,
+    /// Full scale in the measurement's unit: a reading at or past ±range is saturated and
+    /// not used (`None`: unbounded).
+    pub range: Option<f64>,
 }
 
 /// A whole robot as the user describes it.
@@ -545,6 +548,9 @@ impl Robot {
                 Closed(1e3),
                 "unit/√Hz",
             )?;
+            if let Some(range) = s.range {
+                check_range(&field("range"), range, Open(0.0), Closed(1e9), "unit")?;
+            }
             if let SensorKind::Strain {
                 distance_from_neutral_axis_m,
             } = s.kind

@@ -80,7 +80,11 @@ impl Bank {
                 index,
             });
         }
-        let mut one = unusable.iter().enumerate().filter(|(_, b)| **b).map(|(k, _)| k);
+        let mut one = unusable
+            .iter()
+            .enumerate()
+            .filter(|(_, b)| **b)
+            .map(|(k, _)| k);
         let single = match (one.next(), one.next()) {
             (Some(k), None) => Some(k),
             _ => None,
@@ -465,7 +469,10 @@ mod tests {
             bank.step_without(0.0, &[f64::NAN, 0.0, 0.0], &unusable, &mut est)
                 .is_err()
         );
-        assert!(bank.step_without(0.0, &[0.0, 0.0], &unusable, &mut est).is_err());
+        assert!(
+            bank.step_without(0.0, &[0.0, 0.0], &unusable, &mut est)
+                .is_err()
+        );
         let n = allocation_counter::measure(|| {
             for k in 0..100 {
                 let y = [0.01, 1e300 * k as f64, 0.03];
