@@ -13,6 +13,7 @@ pub mod client;
 pub mod config;
 pub mod demo;
 pub mod error;
+mod fuzz;
 pub mod grpc;
 pub mod listen;
 pub mod loadgen;

@@ -269,3 +269,41 @@ fn a_reachable_listener_without_tokens_refuses_to_start_unless_told() {
     let line = reachable(&[]);
     assert!(line.starts_with("flexstate listening"), "{line}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_opened_without_a_token_ends_once_authentication_is_turned_on() {
+    let db = temp_db("auth-turned-on");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    let (frames, layout) = cell_frames(200, 10);
+    let stream = open_stream(&s).await;
+    stream.tx.send(start_frame(layout)).await.unwrap();
+    for f in frames {
+        stream.tx.send(f).await.unwrap();
+    }
+    while stream.last_ack() != Some(199) {
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    // The first token, made beside the running server, turns authentication on.
+    let made_at = std::time::Instant::now();
+    create_token(&db, "first", "admin");
+    let _ = stream.done.await;
+    let r = stream.received.lock().unwrap();
+    let e = r
+        .error
+        .as_ref()
+        .expect("the open stream went on without a token");
+    assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e:?}");
+    assert!(
+        e.message().contains("authentication was turned on"),
+        "{e:?}"
+    );
+    assert!(made_at.elapsed() < std::time::Duration::from_secs(4));
+    assert_eq!(
+        r.acks.iter().max(),
+        Some(&199),
+        "what it sent is acknowledged"
+    );
+    drop(r);
+    s.stop();
+}

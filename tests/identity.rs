@@ -287,7 +287,9 @@ async fn every_configuration_and_token_change_is_in_the_audit_trail() {
             )
         })
         .collect();
-    let user = std::env::var("USER").unwrap_or_else(|_| "unknown".into());
+    let user = std::env::var("USER")
+        .or_else(|_| std::env::var("LOGNAME"))
+        .unwrap_or_else(|_| "unknown".into());
     let who = |a: &str, addr: &str, act: &str, kind: &str, t: &str, rev: Value| {
         (
             a.to_owned(),

@@ -279,16 +279,16 @@ async fn bad_frames_get_the_documented_status_and_keep_earlier_data() {
     assert_eq!(e.code(), Code::InvalidArgument);
     assert_eq!(field_of(&e), "start.sensor_layout");
 
-    // NaN after 200 good samples: the error names the field, and the 200 are stored.
+    // A NaN drive position after 200 good samples (a NaN reading is a sensor glitch,
+    // stepped without, not a refusal): the error names the field, and the 200 are stored.
     let mut nan = vec![start_frame(layout.clone()), good(0), good(1)];
-    nan.push(samples_frame(
-        200,
-        vec![sample_at(200, vec![0.0, f64::NAN, 0.0])],
-    ));
+    let mut bad = sample_at(200, vec![0.0; 3]);
+    bad.drive_position_m = f64::NAN;
+    nan.push(samples_frame(200, vec![bad]));
     let r = exchange(&s, nan).await;
     let e = r.error.expect("an error");
     assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
-    assert_eq!(field_of(&e), "samples.samples[0].accelerations_m_s2[1]");
+    assert_eq!(field_of(&e), "samples.samples[0].drive_position_m");
     assert_eq!(
         r.acks.last(),
         Some(&199),

@@ -99,7 +99,7 @@ pub fn parse_robot(text: &str, format: Format) -> Result<Robot, ConfigError> {
 /// missing or unknown key, a string for a number) is `Invalid` naming its key path
 /// (`estimators[1].observer`); text that is not TOML or JSON at all is `Parse`, naming the
 /// format and the location.
-pub(crate) fn parse_document<T: serde::de::DeserializeOwned>(
+pub fn parse_document<T: serde::de::DeserializeOwned>(
     text: &str,
     format: Format,
 ) -> Result<T, ConfigError> {

@@ -115,29 +115,52 @@ pub async fn forward_acks(mut durable: watch::Receiver<Durable>, tx: Tx) {
     }
 }
 
-/// Which run a stream feeds, and the token it runs under.
+/// What a stream was let in with.
+#[derive(Debug, Clone, Copy)]
+pub enum Credential<'a> {
+    /// Authentication was off: nothing.
+    Anonymous,
+    /// A token (re-checked while the stream is open).
+    Token(&'a str),
+    /// A client certificate of the settings' `tls_clients` (good until a restart).
+    Certificate,
+}
+
+/// Which run a stream feeds, and what it was let in with.
 pub struct StreamOf<'a> {
     /// The run.
     pub run_id: &'a str,
     /// Its durable-seq watch (the writer marks it failed when it gives the run up).
     pub durable: &'a watch::Sender<Durable>,
-    /// The stream's token, when authentication is on.
-    pub token: Option<&'a str>,
+    /// The stream's credential.
+    pub credential: Credential<'a>,
 }
 
-/// Resolves once `token` is no longer known to the store (revoked), checked every
-/// second; never without a token.
-async fn revoked(state: &AppState, token: Option<&str>) {
-    let Some(token) = token else {
+/// Resolves, with why, once the stream's credential no longer lets it in, checked every
+/// second: its token is no longer known to the store (revoked), or it had none and
+/// authentication has been turned on since (the first token made); never for a
+/// certificate.
+async fn lost_authorisation(state: &AppState, credential: Credential<'_>) -> &'static str {
+    if let Credential::Certificate = credential {
         return std::future::pending().await;
-    };
+    }
     let mut tick = tokio::time::interval(std::time::Duration::from_secs(1));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         tick.tick().await;
-        // A store that cannot answer is not a revocation: the stream goes on.
-        if let Ok(None) = state.store.authenticate(token).await {
-            return;
+        match credential {
+            // A store that cannot answer is not a revocation: the stream goes on.
+            Credential::Token(token) => {
+                if let Ok(None) = state.store.authenticate(token).await {
+                    return "the stream's token was revoked";
+                }
+            }
+            Credential::Anonymous => {
+                if state.auth.enforced() {
+                    return "authentication was turned on since the stream opened without a token";
+                }
+            }
+            Credential::Certificate => {}
         }
     }
 }
@@ -155,7 +178,7 @@ pub async fn read_frames(
     let StreamOf {
         run_id,
         durable,
-        token,
+        credential,
     } = stream;
     let mut shutdown = state.shutdown.clone();
     let stop = async move { shutdown.wait_for(|s| *s).await.map(|_| ()) };
@@ -169,7 +192,7 @@ pub async fn read_frames(
     let mut gave_up_rx = durable.subscribe();
     let gave_up = async move { gave_up_rx.wait_for(|d| d.failed).await.map(|_| ()) };
     tokio::pin!(gave_up);
-    let revoked = revoked(state, token);
+    let revoked = lost_authorisation(state, credential);
     tokio::pin!(revoked);
     let mut last_frame = tokio::time::Instant::now();
     let mut flushed = true;
@@ -177,9 +200,9 @@ pub async fn read_frames(
         let ready = driver.ready();
         let frame = tokio::select! {
             biased;
-            _ = &mut revoked => {
+            why = &mut revoked => {
                 return Err(ServiceError::Unauthenticated(format!(
-                    "the stream's token was revoked; everything acknowledged is stored: resume run {run_id} with a valid token"
+                    "{why}; everything acknowledged is stored: resume run {run_id} with a valid token"
                 )));
             }
             _ = &mut stop => {

@@ -17,6 +17,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::{self, frame};
+use super::frames::Credential;
 use super::frames::{forward_acks, next_frame, read_frames};
 use super::proto;
 use super::proto::client_frame::Frame as In;
@@ -80,7 +81,11 @@ impl proto::estimation_service_server::EstimationService for EstimationService {
         // The token the stream runs under is re-checked every second while it is open; a
         // certificate identity lasts as long as the server's settings.
         let caller = Caller {
-            token: identity.as_ref().and(secret),
+            token: identity
+                .as_ref()
+                .filter(|i| i.subject.is_none())
+                .and(secret),
+            certificate: identity.as_ref().is_some_and(|i| i.subject.is_some()),
             owner: identity.map(|i| i.name),
         };
         let (tx, rx) = mpsc::channel(OUTBOUND);
@@ -110,6 +115,8 @@ struct Caller {
     /// The bearer secret, re-checked while the stream is open (`None`: no token, or a
     /// certificate identity).
     token: Option<String>,
+    /// Let in by a client certificate.
+    certificate: bool,
     /// The identity's name, for the per-token run limit.
     owner: Option<String>,
 }
@@ -187,7 +194,11 @@ async fn drive(
             let stream = super::frames::StreamOf {
                 run_id: &run.id,
                 durable: &durable,
-                token: caller.token.as_deref(),
+                credential: match (&caller.token, caller.certificate) {
+                    (Some(t), _) => Credential::Token(t),
+                    (None, true) => Credential::Certificate,
+                    (None, false) => Credential::Anonymous,
+                },
             };
             read_frames(&state, &mut inbound, &mut driver, stream).await
         }

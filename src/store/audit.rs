@@ -21,9 +21,11 @@ pub struct Actor {
 }
 
 impl Actor {
-    /// The command line, run by the OS user in `$USER`.
+    /// The command line, run by the OS user in `$USER` (or `$LOGNAME`).
     pub fn cli() -> Self {
-        let user = std::env::var("USER").unwrap_or_else(|_| "unknown".into());
+        let user = std::env::var("USER")
+            .or_else(|_| std::env::var("LOGNAME"))
+            .unwrap_or_else(|_| "unknown".into());
         Self {
             who: format!("cli:{user}"),
             address: "local".into(),
