@@ -20,16 +20,7 @@ async fn send(
     token: Option<&str>,
     body: Option<&str>,
 ) -> (u16, reqwest::header::HeaderMap, Value) {
-    let mut r = reqwest::Client::new().request(method, s.url(path));
-    if let Some(t) = token {
-        r = r.bearer_auth(t);
-    }
-    if let Some(b) = body {
-        r = r
-            .header("content-type", "application/json")
-            .body(b.to_owned());
-    }
-    let r = r.send().await.unwrap();
+    let r = request(&reqwest::Client::new(), s, method, path, token, body).await;
     let status = r.status().as_u16();
     let headers = r.headers().clone();
     let v = r.json().await.unwrap_or(Value::Null);

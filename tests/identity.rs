@@ -15,26 +15,6 @@ use flexstate::grpc::proto::estimation_service_client::EstimationServiceClient;
 use reqwest::Method;
 use serde_json::Value;
 
-async fn send(
-    client: &reqwest::Client,
-    s: &Server,
-    method: Method,
-    path: &str,
-    token: Option<&str>,
-    body: Option<&str>,
-) -> reqwest::Response {
-    let mut r = client.request(method, s.url(path));
-    if let Some(t) = token {
-        r = r.bearer_auth(t);
-    }
-    if let Some(b) = body {
-        r = r
-            .header("content-type", "application/json")
-            .body(b.to_owned());
-    }
-    r.send().await.unwrap()
-}
-
 async fn provision_as(s: &Server, admin: &str) {
     let c = reqwest::Client::new();
     for (path, body) in [
@@ -44,7 +24,7 @@ async fn provision_as(s: &Server, admin: &str) {
             flexstate::demo::DEMO_BANK_JSON.to_owned(),
         ),
     ] {
-        let r = send(&c, s, Method::POST, path, Some(admin), Some(&body)).await;
+        let r = request(&c, s, Method::POST, path, Some(admin), Some(&body)).await;
         assert_eq!(r.status(), 201);
     }
 }
@@ -116,9 +96,7 @@ async fn one_token_opening_300_streams_leaves_room_for_another_tokens_run() {
     for f in frames {
         mine.tx.send(f).await.unwrap();
     }
-    mine.tx.send(finish_frame()).await.unwrap();
-    let _ = mine.done.await;
-    let got = std::mem::take(&mut *mine.received.lock().unwrap());
+    let got = mine.finish().await;
     assert!(got.error.is_none(), "{:?}", got.error);
     assert_eq!(got.summary.map(|s| s.samples), Some(200));
     drop(streams);
@@ -139,7 +117,7 @@ async fn rest_rate_limits_slow_the_client_over_them_and_no_one_else() {
     let (noisy, quiet) = (from([127, 0, 0, 1]), from([127, 0, 0, 2]));
     let mut limited = None;
     for _ in 0..20 {
-        let r = send(&noisy, &s, Method::GET, "/api/v1/runs", None, None).await;
+        let r = request(&noisy, &s, Method::GET, "/api/v1/runs", None, None).await;
         if r.status() == 429 {
             limited = Some(r);
             break;
@@ -156,10 +134,10 @@ async fn rest_rate_limits_slow_the_client_over_them_and_no_one_else() {
     let p: Value = r.json().await.unwrap();
     assert!(p["detail"].as_str().unwrap().contains("127.0.0.1"), "{p}");
     assert_eq!(p["grpc_code"], "ResourceExhausted");
-    let r = send(&quiet, &s, Method::GET, "/api/v1/runs", None, None).await;
+    let r = request(&quiet, &s, Method::GET, "/api/v1/runs", None, None).await;
     assert_eq!(r.status(), 200, "another address was limited too");
     // Health checks are never limited.
-    let r = send(&noisy, &s, Method::GET, "/healthz", None, None).await;
+    let r = request(&noisy, &s, Method::GET, "/healthz", None, None).await;
     assert_eq!(r.status(), 200);
     s.stop();
 
@@ -172,21 +150,21 @@ async fn rest_rate_limits_slow_the_client_over_them_and_no_one_else() {
     let mut codes = Vec::new();
     for _ in 0..20 {
         codes.push(
-            send(&c, &s, Method::GET, "/api/v1/runs", Some(&a), None)
+            request(&c, &s, Method::GET, "/api/v1/runs", Some(&a), None)
                 .await
                 .status()
                 .as_u16(),
         );
     }
     assert!(codes.contains(&429), "{codes:?}");
-    let r = send(&c, &s, Method::GET, "/api/v1/runs", Some(&b), None).await;
+    let r = request(&c, &s, Method::GET, "/api/v1/runs", Some(&b), None).await;
     assert_eq!(r.status(), 200, "the other token was limited too");
     // Guessing tokens takes from the address's bucket.
     let mut guesses = Vec::new();
     for i in 0..20 {
         let t = format!("fst_{i:064}");
         guesses.push(
-            send(&c, &s, Method::GET, "/api/v1/runs", Some(&t), None)
+            request(&c, &s, Method::GET, "/api/v1/runs", Some(&t), None)
                 .await
                 .status()
                 .as_u16(),
@@ -206,7 +184,7 @@ async fn every_configuration_and_token_change_is_in_the_audit_trail() {
     let s = Server::start(&db, &[]);
     let c = reqwest::Client::new();
     let robot = robot_json();
-    let r = send(
+    let r = request(
         &c,
         &s,
         Method::POST,
@@ -234,7 +212,7 @@ async fn every_configuration_and_token_change_is_in_the_audit_trail() {
         .await
         .unwrap();
     assert_eq!(r.status(), 204);
-    let r = send(
+    let r = request(
         &c,
         &s,
         Method::POST,
@@ -246,7 +224,7 @@ async fn every_configuration_and_token_change_is_in_the_audit_trail() {
     assert_eq!(r.status(), 201);
     let viewer: Value = r.json().await.unwrap();
     let viewer = viewer["secret"].as_str().unwrap().to_owned();
-    let r = send(
+    let r = request(
         &c,
         &s,
         Method::DELETE,
@@ -257,7 +235,7 @@ async fn every_configuration_and_token_change_is_in_the_audit_trail() {
     .await;
     assert_eq!(r.status(), 204);
     // A refused change is not recorded.
-    let r = send(
+    let r = request(
         &c,
         &s,
         Method::POST,
@@ -268,7 +246,7 @@ async fn every_configuration_and_token_change_is_in_the_audit_trail() {
     .await;
     assert_eq!(r.status(), 401);
 
-    let r = send(&c, &s, Method::GET, "/api/v1/audit", Some(&admin), None).await;
+    let r = request(&c, &s, Method::GET, "/api/v1/audit", Some(&admin), None).await;
     assert_eq!(r.status(), 200);
     let page: Value = r.json().await.unwrap();
     let rows: Vec<(String, String, String, String, String, Value)> = page["items"]
@@ -334,7 +312,7 @@ async fn every_configuration_and_token_change_is_in_the_audit_trail() {
         ]
     );
     // Pages continue from `next_before`; readers may not see the trail.
-    let r = send(
+    let r = request(
         &c,
         &s,
         Method::GET,
@@ -345,7 +323,7 @@ async fn every_configuration_and_token_change_is_in_the_audit_trail() {
     .await;
     let first: Value = r.json().await.unwrap();
     let before = first["next_before"].as_i64().unwrap();
-    let r = send(
+    let r = request(
         &c,
         &s,
         Method::GET,
@@ -359,7 +337,7 @@ async fn every_configuration_and_token_change_is_in_the_audit_trail() {
     assert!(second["next_before"].is_null());
     let reader = create_token(&db, "reader", "reader");
     tokio::time::sleep(Duration::from_millis(100)).await;
-    let r = send(&c, &s, Method::GET, "/api/v1/audit", Some(&reader), None).await;
+    let r = request(&c, &s, Method::GET, "/api/v1/audit", Some(&reader), None).await;
     assert_eq!(r.status(), 403);
     s.stop();
 }

@@ -1216,15 +1216,7 @@ async fn time_gaps_and_missing_seqs_are_flagged_not_integrated() {
     let db = temp_db("gaps");
     let s = Server::start(&db, &[]);
     provision(&s).await;
-    let (frames, layout) = cell_frames(300, 100);
-    let mut samples: Vec<proto::Sample> = frames
-        .iter()
-        .filter_map(|f| match &f.frame {
-            Some(In::Samples(b)) => Some(b.samples.clone()),
-            _ => None,
-        })
-        .flatten()
-        .collect();
+    let (mut samples, layout) = cell_samples(300);
     // A clock jump of 50 ms before seq 150, and seqs 200..=209 never sent.
     for smp in samples.iter_mut().skip(150) {
         smp.t_ns += 50_000_000;
@@ -1282,15 +1274,7 @@ async fn a_glitching_accelerometer_is_stepped_without_and_the_run_goes_on() {
         "{p}"
     );
 
-    let (frames, layout) = cell_frames(3000, 50);
-    let mut samples: Vec<proto::Sample> = frames
-        .iter()
-        .filter_map(|f| match &f.frame {
-            Some(In::Samples(b)) => Some(b.samples.clone()),
-            _ => None,
-        })
-        .flatten()
-        .collect();
+    let (mut samples, layout) = cell_samples(3000);
     // The middle accelerometer glitches: NaN, +inf, and both at once with the tip's NaN.
     for (seq, mid, tip) in [
         (500, f64::NAN, None),
@@ -1392,13 +1376,8 @@ async fn a_glitching_accelerometer_is_stepped_without_and_the_run_goes_on() {
     );
 
     // A broken contract still ends the run: a non-finite drive position.
-    let (frames, layout) = cell_frames(10, 10);
-    let mut bad = match &frames[0].frame {
-        Some(In::Samples(b)) => b.samples.clone(),
-        _ => unreachable!(),
-    };
+    let (mut bad, layout) = cell_samples(10);
     bad[3].drive_position_m = f64::NAN;
-    let _ = frames;
     let got = exchange(&s, vec![start_frame(layout), samples_frame(0, bad)]).await;
     let e = got.error.expect("a NaN drive position was accepted");
     assert_eq!(e.code(), tonic::Code::InvalidArgument);

@@ -228,9 +228,7 @@ async fn both_listeners_speak_tls_and_client_certificates_authenticate_by_subjec
     for f in frames {
         stream.tx.send(f).await.unwrap();
     }
-    stream.tx.send(finish_frame()).await.unwrap();
-    let _ = stream.done.await;
-    let got = std::mem::take(&mut *stream.received.lock().unwrap());
+    let got = stream.finish().await;
     assert!(got.error.is_none(), "{:?}", got.error);
     assert_eq!(got.summary.map(|s| s.samples), Some(300));
 
@@ -313,9 +311,7 @@ async fn a_replaced_certificate_is_served_to_new_handshakes_while_an_open_stream
     for f in frames {
         stream.tx.send(f).await.unwrap();
     }
-    stream.tx.send(finish_frame()).await.unwrap();
-    let _ = stream.done.await;
-    let got = std::mem::take(&mut *stream.received.lock().unwrap());
+    let got = stream.finish().await;
     assert!(got.error.is_none(), "{:?}", got.error);
     assert_eq!(got.summary.map(|s| s.samples), Some(2_000));
     assert_eq!(got.acks.iter().max(), Some(&1_999));

@@ -78,6 +78,27 @@ impl Drop for Server {
     }
 }
 
+/// `method path` on `client` with `token` as the bearer and `body` as JSON, if given.
+pub async fn request(
+    client: &reqwest::Client,
+    s: &Server,
+    method: reqwest::Method,
+    path: &str,
+    token: Option<&str>,
+    body: Option<&str>,
+) -> reqwest::Response {
+    let mut r = client.request(method, s.url(path));
+    if let Some(t) = token {
+        r = r.bearer_auth(t);
+    }
+    if let Some(b) = body {
+        r = r
+            .header("content-type", "application/json")
+            .body(b.to_owned());
+    }
+    r.send().await.unwrap()
+}
+
 /// `flexstate token create` against `db`: the secret it prints.
 pub fn create_token(db: &Path, name: &str, role: &str) -> String {
     let o = flexstate(&[
@@ -262,6 +283,20 @@ pub fn cell_frames(n: u64, batch: usize) -> (Vec<proto::ClientFrame>, Vec<String
     (frames, layout)
 }
 
+/// The samples of [`cell_frames`] alone, in seq order from 0, with the layout.
+pub fn cell_samples(n: u64) -> (Vec<proto::Sample>, Vec<String>) {
+    let (frames, layout) = cell_frames(n, 100);
+    let samples = frames
+        .into_iter()
+        .filter_map(|f| match f.frame {
+            Some(In::Samples(b)) => Some(b.samples),
+            _ => None,
+        })
+        .flatten()
+        .collect();
+    (samples, layout)
+}
+
 pub fn field_of(status: &tonic::Status) -> String {
     status
         .get_details_bad_request()
@@ -337,5 +372,12 @@ impl OpenStream {
     /// Whether the server ended the stream.
     pub fn ended(&self) -> bool {
         self.done.is_finished()
+    }
+
+    /// Sends Finish, waits for the server to end the stream, and returns all it sent.
+    pub async fn finish(self) -> Received {
+        let _ = self.tx.send(finish_frame()).await;
+        let _ = self.done.await;
+        std::mem::take(&mut *self.received.lock().unwrap())
     }
 }

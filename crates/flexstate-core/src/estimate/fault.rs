@@ -81,6 +81,32 @@ struct SubsetObserver {
     energy: f64,
 }
 
+impl SubsetObserver {
+    /// Steps on u(k) and the readings of this subset's sensors (gathered into `ybuf`),
+    /// and low-passes its noise-normalised residual energy (rate `alpha`).
+    fn measure(
+        &mut self,
+        u: f64,
+        y: &[f64],
+        ybuf: &mut Vec<f64>,
+        inv_var: &[f64],
+        alpha: f64,
+    ) -> Result<(), ObserverError> {
+        ybuf.clear();
+        ybuf.extend(self.sensors.iter().map(|&k| y[k]));
+        self.observer.step(u, ybuf)?;
+        let e: f64 = self
+            .observer
+            .residual()
+            .iter()
+            .zip(&self.sensors)
+            .map(|(r, &k)| r * r * inv_var[k])
+            .sum();
+        self.energy += alpha * (e - self.energy);
+        Ok(())
+    }
+}
+
 /// One candidate's all-sensor and leave-one-out observers.
 #[derive(Debug, Clone)]
 pub struct SubsetObservers {
@@ -240,17 +266,7 @@ impl FaultMonitor {
                     s.observer.coast(u);
                     continue;
                 }
-                self.ybuf.clear();
-                self.ybuf.extend(s.sensors.iter().map(|&k| y[k]));
-                s.observer.step(u, &self.ybuf)?;
-                let e: f64 = s
-                    .observer
-                    .residual()
-                    .iter()
-                    .zip(&s.sensors)
-                    .map(|(r, &k)| r * r * self.inv_var[k])
-                    .sum();
-                s.energy += self.alpha * (e - s.energy);
+                s.measure(u, y, &mut self.ybuf, &self.inv_var, self.alpha)?;
             }
         }
         Ok(())
@@ -264,17 +280,7 @@ impl FaultMonitor {
         self.best.fill(f64::INFINITY);
         for c in &mut self.candidates {
             for (j, s) in c.subsets.iter_mut().enumerate() {
-                self.ybuf.clear();
-                self.ybuf.extend(s.sensors.iter().map(|&k| y[k]));
-                s.observer.step(u, &self.ybuf)?;
-                let e: f64 = s
-                    .observer
-                    .residual()
-                    .iter()
-                    .zip(&s.sensors)
-                    .map(|(r, &k)| r * r * self.inv_var[k])
-                    .sum();
-                s.energy += self.alpha * (e - s.energy);
+                s.measure(u, y, &mut self.ybuf, &self.inv_var, self.alpha)?;
                 self.best[j] = self.best[j].min(s.energy / s.sensors.len() as f64);
             }
         }

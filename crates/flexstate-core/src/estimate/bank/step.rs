@@ -226,14 +226,15 @@ mod tests {
         moves_641, plant_at_rest, robot_with_three_accelerometers, run_641_with, state_difference,
         step_through, table11_bank,
     };
+    use crate::model::Robot;
+    use crate::sim::Plant;
 
-    /// §6.4.1 setup, truth `truth_kg`, candidates 0.200–0.300; the tip accelerometer goes
-    /// dead at 2.5 s (during the return move). Returns the last estimate and the tip RMS
-    /// estimation error after the fault, m.
-    fn run_dead_tip(truth_kg: f64, detect: bool, engine: Engine) -> (BankEstimate, f64) {
+    /// The §6.4.1 truth (`truth_kg`), its plant at rest, and the Table 11 switching bank
+    /// (candidates 0.200–0.300) on `engine`, with fault detection if `detect`.
+    fn switching_641(truth_kg: f64, detect: bool, engine: Engine) -> (Robot, Plant, Bank) {
         let truth = robot_with_three_accelerometers(truth_kg);
         let model = robot_with_three_accelerometers(0.25);
-        let mut plant = plant_at_rest(&truth, true, 3);
+        let plant = plant_at_rest(&truth, true, 3);
         let mut spec = table11_bank(Selection::Switching { hysteresis: 0.05 });
         spec.engine = engine;
         spec.fault_detection = detect.then_some(FaultDetection {
@@ -241,7 +242,15 @@ mod tests {
             time_constant_s: 0.2,
             state_variance: 1e-8,
         });
-        let mut bank = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
+        let bank = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
+        (truth, plant, bank)
+    }
+
+    /// §6.4.1 setup, truth `truth_kg`, candidates 0.200–0.300; the tip accelerometer goes
+    /// dead at 2.5 s (during the return move). Returns the last estimate and the tip RMS
+    /// estimation error after the fault, m.
+    fn run_dead_tip(truth_kg: f64, detect: bool, engine: Engine) -> (BankEstimate, f64) {
+        let (truth, mut plant, mut bank) = switching_641(truth_kg, detect, engine);
         let (mut sq, mut count) = (0.0, 0);
         let est = step_through(
             &mut bank,
@@ -369,17 +378,7 @@ mod tests {
         engine: Engine,
         glitch: bool,
     ) -> (BankEstimate, f64, [usize; 3]) {
-        let truth = robot_with_three_accelerometers(0.275);
-        let model = robot_with_three_accelerometers(0.25);
-        let mut plant = plant_at_rest(&truth, true, 3);
-        let mut spec = table11_bank(Selection::Switching { hysteresis: 0.05 });
-        spec.engine = engine;
-        spec.fault_detection = detect.then_some(FaultDetection {
-            ratio: 10.0,
-            time_constant_s: 0.2,
-            state_variance: 1e-8,
-        });
-        let mut bank = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
+        let (truth, mut plant, mut bank) = switching_641(0.275, detect, engine);
         let (mut sq, mut count, mut uses) = (0.0, 0, [0; 3]);
         let est = step_through(
             &mut bank,
