@@ -80,13 +80,7 @@ pub async fn audit(
     q: Result<Query<AuditQuery>, QueryRejection>,
 ) -> Result<Json<AuditPage>, ServiceError> {
     let q = query(q)?;
-    let limit = q.limit.unwrap_or(100);
-    if !(1..=500).contains(&limit) {
-        return Err(ServiceError::invalid(
-            "limit",
-            format!("{limit}: allowed 1–500"),
-        ));
-    }
+    let limit = super::page_limit(q.limit, 100)?;
     if let Some(b) = q.before
         && b < 1
     {

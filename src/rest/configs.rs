@@ -258,13 +258,7 @@ async fn list(
     q: Result<Query<ListQuery>, QueryRejection>,
 ) -> Result<Json<ConfigPage>, ServiceError> {
     let q = query(q)?;
-    let limit = q.limit.unwrap_or(50);
-    if !(1..=500).contains(&limit) {
-        return Err(ServiceError::invalid(
-            "limit",
-            format!("{limit}: allowed 1–500"),
-        ));
-    }
+    let limit = super::page_limit(q.limit, 50)?;
     let rows = state
         .store
         .list_configs(kind, q.after.as_deref(), limit)

@@ -174,6 +174,22 @@ fn document_errors(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenAp
     api
 }
 
+/// Largest page a list returns.
+pub const MAX_PAGE: u32 = 500;
+
+/// A list's `limit` query value: `default` when absent, 1–[`MAX_PAGE`] when given.
+pub(crate) fn page_limit(limit: Option<u32>, default: u32) -> Result<u32, ServiceError> {
+    let limit = limit.unwrap_or(default);
+    if (1..=MAX_PAGE).contains(&limit) {
+        Ok(limit)
+    } else {
+        Err(ServiceError::invalid(
+            "limit",
+            format!("{limit}: allowed 1–{MAX_PAGE}"),
+        ))
+    }
+}
+
 /// Longest request URI, bytes. Longer is a 414 problem document; a request head longer
 /// than the HTTP listener's buffer (64 KiB) is refused by hyper itself (431, no body).
 pub const MAX_URI_BYTES: usize = 8 << 10;

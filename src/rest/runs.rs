@@ -254,13 +254,7 @@ pub async fn list_runs(
     q: Result<Query<RunsQuery>, QueryRejection>,
 ) -> Result<Json<RunPage>, ServiceError> {
     let q = query(q)?;
-    let limit = q.limit.unwrap_or(50);
-    if !(1..=500).contains(&limit) {
-        return Err(ServiceError::invalid(
-            "limit",
-            format!("{limit}: allowed 1–500"),
-        ));
-    }
+    let limit = super::page_limit(q.limit, 50)?;
     storable("offset", q.offset)?;
     let status = match &q.status {
         None => None,
