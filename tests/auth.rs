@@ -298,3 +298,15 @@ async fn a_stream_opened_without_a_token_ends_once_authentication_is_turned_on()
     drop(r);
     s.stop();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn open_metrics_serves_metrics_without_a_token_and_nothing_else() {
+    let db = temp_db("auth-open-metrics");
+    create_token(&db, "admin", "admin");
+    let s = Server::start(&db, &["--open-metrics"]);
+    let (st, _, _) = send(&s, reqwest::Method::GET, "/metrics", None, None).await;
+    assert_eq!(st, 200);
+    let (st, _, _) = send(&s, reqwest::Method::GET, "/api/v1/runs", None, None).await;
+    assert_eq!(st, 401);
+    s.stop();
+}

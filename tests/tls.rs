@@ -232,6 +232,27 @@ async fn both_listeners_speak_tls_and_client_certificates_authenticate_by_subjec
     assert!(got.error.is_none(), "{:?}", got.error);
     assert_eq!(got.summary.map(|s| s.samples), Some(300));
 
+    // loadgen over TLS with a token (it stores its robot and bank as the admin).
+    let ca_file = write(&dir, "server-ca.pem", &server_ca.pem);
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_flexstate"))
+        .args([
+            "loadgen", "--grpc", &s.grpc, "--http", &s.http, "--robots", "2",
+        ])
+        .args([
+            "--seconds",
+            "1",
+            "--ca",
+            ca_file.to_str().unwrap(),
+            "--token",
+            &admin,
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["failed_streams"], 0, "{report}");
+    assert!(report["estimates"].as_u64().unwrap() > 1000, "{report}");
+
     let bare = open_stream_with(channel(&s, &server_ca, None).await.unwrap(), None);
     bare.tx.send(start_frame(layout)).await.unwrap();
     let _ = bare.done.await;

@@ -251,7 +251,7 @@ impl LinearObserver {
     }
 
     /// Advances one sample on input u(k) without a measurement (a reading that could not be
-    /// used): ẑ[k] = z̄[k], the open-loop prediction; the residual is zero (nothing was
+    /// used): ẑ(k) = z̄(k), the open-loop prediction; the residual is zero (nothing was
     /// compared) and the switching term off. Allocation-free.
     pub fn coast(&mut self, u: f64) {
         let held = match self.form {
