@@ -5,7 +5,10 @@ server pinned to one core and loadgen to another (taskset), persistence on (dura
 full), several rounds; prints each run and then each case's ranges and ratios.
 
     scripts/load_vs_echo.py [--bin target/release/flexstate] [--rounds 2] [--seconds 10]
-                            [--cases 50x1,100x10,1x1,heavy]
+                            [--cases 50x1,100x10,1x1,heavy] [--tls]
+
+With `--tls`, each case also runs flexstate over TLS (a self-signed certificate made with
+openssl, loadgen trusting it with `--ca`), to show what TLS costs against the same echo.
 
 The `heavy` case is 24 light robots plus one on a 10 000-model bank, against the same 24
 light robots without it (the echo plays no part there). Nothing here is a test: the
@@ -45,23 +48,37 @@ def stop(p):
         p.kill()
 
 
-def loadgen(args, grpc, http, pid, robots, batch, heavy=False):
-    cmd = ["taskset", "-c", args.client_core, args.bin, "loadgen", "--grpc", f"http://{grpc}",
+def loadgen(args, grpc, http, pid, robots, batch, heavy=False, tls=None):
+    scheme = "https" if tls else "http"
+    cmd = ["taskset", "-c", args.client_core, args.bin, "loadgen", "--grpc", f"{scheme}://{grpc}",
            "--robots", str(robots), "--batch", str(batch), "--seconds", str(args.seconds),
            "--server-pid", str(pid)]
     if http:
-        cmd += ["--http", f"http://{http}"]
+        cmd += ["--http", f"{scheme}://{http}"]
+    if tls:
+        cmd += ["--ca", tls[0]]
     if heavy:
         cmd += ["--heavy-bank", HEAVY_BANK]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
     return json.loads(out)
 
 
-def serve(args, db_dir):
+def serve(args, db_dir, tls=None):
     db = os.path.join(db_dir, f"load-{time.monotonic_ns()}.db")
+    extra = ["--tls-cert", tls[0], "--tls-key", tls[1]] if tls else []
     return start(["taskset", "-c", args.server_core, args.bin, "serve", "--database", db,
                   "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0",
-                  "--durability", "full"])
+                  "--durability", "full"] + extra)
+
+
+def self_signed(dir):
+    """A certificate for 127.0.0.1 that is its own CA: (cert, key)."""
+    cert, key = os.path.join(dir, "cert.pem"), os.path.join(dir, "key.pem")
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt",
+                    "ec_paramgen_curve:P-256", "-nodes", "-days", "1", "-subj", "/CN=loadtest",
+                    "-addext", "subjectAltName=IP:127.0.0.1", "-keyout", key, "-out", cert],
+                   check=True, capture_output=True)
+    return cert, key
 
 
 def echo(args):
@@ -89,10 +106,12 @@ def main():
     ap.add_argument("--cases", default="50x1,100x10,1x1,heavy")
     ap.add_argument("--server-core", default="0")
     ap.add_argument("--client-core", default="1")
+    ap.add_argument("--tls", action="store_true")
     args = ap.parse_args()
     if not shutil.which("taskset"):
         raise SystemExit("taskset (util-linux) is needed")
     db_dir = tempfile.mkdtemp(prefix="flexstate-load-")
+    tls = self_signed(db_dir) if args.tls else None
     results = {}
     try:
         for rnd in range(args.rounds):
@@ -105,12 +124,15 @@ def main():
                     robots, batch = (int(x) for x in case.split("x"))
                     runs = [(f"flexstate {case}", robots, batch, False, "serve"),
                             (f"echo {case}", robots, batch, False, "echo")]
+                    if tls:
+                        runs.insert(1, (f"flexstate+tls {case}", robots, batch, False, "tls"))
                 if rnd % 2 == 1:
                     runs.reverse()
                 for name, robots, batch, heavy, kind in runs:
-                    p, grpc, http = serve(args, db_dir) if kind == "serve" else echo(args)
+                    with_tls = tls if kind == "tls" else None
+                    p, grpc, http = echo(args) if kind == "echo" else serve(args, db_dir, with_tls)
                     try:
-                        r = summary(loadgen(args, grpc, http, p.pid, robots, batch, heavy))
+                        r = summary(loadgen(args, grpc, http, p.pid, robots, batch, heavy, with_tls))
                     finally:
                         stop(p)
                     results.setdefault(name, []).append(r)
@@ -133,17 +155,16 @@ def main():
     print("\nratios, each round's pair of runs (min–max over rounds)")
     for case in args.cases.split(","):
         if case == "heavy":
-            a, b = "flexstate 24x1 + heavy", "flexstate 24x1"
-            label = "light p99 with / without heavy"
+            pairs = [("flexstate 24x1 + heavy", "flexstate 24x1", "light p99 with / without heavy")]
         else:
-            a, b = f"flexstate {case}", f"echo {case}"
-            label = f"{case} flexstate / echo"
-        for key in ("cpu_us", "p99_ms"):
-            pairs = [(x[key], y[key]) for x, y in zip(results.get(a, []), results.get(b, []))
+            pairs = [(f"flexstate {case}", f"echo {case}", f"{case} flexstate / echo"),
+                     (f"flexstate+tls {case}", f"echo {case}", f"{case} flexstate over TLS / echo")]
+        for a, b, label in pairs:
+            for key in ("cpu_us", "p99_ms"):
+                q = [x[key] / y[key] for x, y in zip(results.get(a, []), results.get(b, []))
                      if x[key] is not None and y[key]]
-            if pairs:
-                q = [x / y for x, y in pairs]
-                print(f"{label} {key}: {min(q):.2f}–{max(q):.2f}")
+                if q:
+                    print(f"{label} {key}: {min(q):.2f}–{max(q):.2f}")
 
 
 if __name__ == "__main__":

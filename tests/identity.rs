@@ -234,6 +234,17 @@ async fn every_configuration_and_token_change_is_in_the_audit_trail() {
     )
     .await;
     assert_eq!(r.status(), 204);
+    // The token a request carries cannot revoke itself (it would lock its holder out).
+    let r = request(
+        &c,
+        &s,
+        Method::DELETE,
+        "/api/v1/tokens/root-admin",
+        Some(&admin),
+        None,
+    )
+    .await;
+    assert_eq!(r.status(), 409);
     // A refused change is not recorded.
     let r = request(
         &c,

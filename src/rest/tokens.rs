@@ -139,15 +139,27 @@ pub async fn list_tokens(State(s): State<AppState>) -> Result<Json<TokenPage>, S
     }))
 }
 
-/// Revokes a token: the next request with it is refused.
+/// Revokes a token: the next request with it is refused. Not the token the request
+/// carries (409): that would lock its holder out mid-task; another admin token or
+/// `flexstate token revoke` does it.
 #[utoipa::path(delete, path = "/api/v1/tokens/{name}", params(("name" = String, Path)),
-    responses((status = 204), (status = 404, body = Problem)))]
+    responses((status = 204), (status = 404, body = Problem), (status = 409, body = Problem)))]
 pub async fn revoke_token(
     State(s): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path(name): Path<String>,
 ) -> Result<StatusCode, ServiceError> {
     s.check_writable()?;
+    if caller
+        .identity
+        .as_ref()
+        .is_some_and(|i| i.subject.is_none() && i.name == name)
+    {
+        return Err(ServiceError::precondition(
+            format!("token '{name}'"),
+            "is the token this request carries; revoke it with another admin token or `flexstate token revoke`",
+        ));
+    }
     s.store.revoke_token(&name, &caller.audit_actor()).await?;
     s.auth.refresh(&s.store).await?;
     Ok(StatusCode::NO_CONTENT)
