@@ -7,8 +7,8 @@ full), several rounds; prints each run and then each case's ranges and ratios.
     scripts/load_vs_echo.py [--bin target/release/flexstate] [--rounds 2] [--seconds 10]
                             [--cases 50x1,100x10,1x1,heavy] [--tls]
 
-With `--tls`, each case also runs flexstate over TLS (a self-signed certificate made with
-openssl, loadgen trusting it with `--ca`), to show what TLS costs against the same echo.
+With `--tls`, each case also runs flexstate over TLS (a CA and a server certificate made
+with openssl, loadgen trusting the CA with `--ca`), to show what TLS costs against the same echo.
 
 The `heavy` case is 24 light robots plus one on a 10 000-model bank, against the same 24
 light robots without it (the echo plays no part there). Nothing here is a test: the
@@ -56,7 +56,7 @@ def loadgen(args, grpc, http, pid, robots, batch, heavy=False, tls=None):
     if http:
         cmd += ["--http", f"{scheme}://{http}"]
     if tls:
-        cmd += ["--ca", tls[0]]
+        cmd += ["--ca", tls[2]]
     if heavy:
         cmd += ["--heavy-bank", HEAVY_BANK]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
@@ -71,14 +71,22 @@ def serve(args, db_dir, tls=None):
                   "--durability", "full"] + extra)
 
 
-def self_signed(dir):
-    """A certificate for 127.0.0.1 that is its own CA: (cert, key)."""
-    cert, key = os.path.join(dir, "cert.pem"), os.path.join(dir, "key.pem")
-    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt",
-                    "ec_paramgen_curve:P-256", "-nodes", "-days", "1", "-subj", "/CN=loadtest",
-                    "-addext", "subjectAltName=IP:127.0.0.1", "-keyout", key, "-out", cert],
-                   check=True, capture_output=True)
-    return cert, key
+def certificates(dir):
+    """A CA and a server certificate for 127.0.0.1 signed by it, made with openssl:
+    (server cert, server key, CA cert). (rustls, like any WebPKI client, refuses a CA
+    certificate as the server's own, so a single self-signed certificate will not do.)"""
+    p = lambda name: os.path.join(dir, name)  # noqa: E731
+    run = lambda *cmd: subprocess.run(cmd, check=True, capture_output=True)  # noqa: E731
+    curve = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"]
+    run("openssl", "req", "-x509", *curve, "-days", "1", "-subj", "/CN=load CA",
+        "-keyout", p("ca.key"), "-out", p("ca.pem"))
+    run("openssl", "req", *curve, "-subj", "/CN=loadtest", "-keyout", p("key.pem"),
+        "-out", p("server.csr"))
+    with open(p("ext"), "w") as f:
+        f.write("subjectAltName=IP:127.0.0.1\n")
+    run("openssl", "x509", "-req", "-in", p("server.csr"), "-CA", p("ca.pem"), "-CAkey",
+        p("ca.key"), "-CAcreateserial", "-days", "1", "-extfile", p("ext"), "-out", p("cert.pem"))
+    return p("cert.pem"), p("key.pem"), p("ca.pem")
 
 
 def echo(args):
@@ -111,7 +119,7 @@ def main():
     if not shutil.which("taskset"):
         raise SystemExit("taskset (util-linux) is needed")
     db_dir = tempfile.mkdtemp(prefix="flexstate-load-")
-    tls = self_signed(db_dir) if args.tls else None
+    tls = certificates(db_dir) if args.tls else None
     results = {}
     try:
         for rnd in range(args.rounds):

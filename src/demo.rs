@@ -371,8 +371,9 @@ pub async fn run(
 ) -> anyhow::Result<()> {
     let signal = crate::app::shutdown_signal()?;
     let app = crate::app::App::start(settings).await?;
-    // The demo's clients trust the server's own certificate (a self-signed one, or a chain
-    // that holds its CA); a store with tokens needs `FLEXSTATE_TOKEN`.
+    // The demo's clients trust the certificates in the server's own chain file (so it must
+    // hold the CA: WebPKI refuses a CA certificate as the server's own); a store with
+    // tokens needs `FLEXSTATE_TOKEN`.
     let access = Access {
         ca: settings.tls_cert.clone(),
         token: std::env::var("FLEXSTATE_TOKEN").ok(),

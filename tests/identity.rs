@@ -396,3 +396,38 @@ async fn an_internal_error_gives_the_client_a_correlation_id_and_not_its_cause()
     assert!(!e.message().contains("secret"), "{e:?}");
     s.stop();
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn one_connection_carries_at_most_max_streams_per_connection_streams_at_once() {
+    let db = temp_db("streams-per-connection");
+    let s = Server::start(&db, &["--max-streams-per-connection", "2"]);
+    provision(&s).await;
+    let layout = vec!["cart".to_owned(), "mid".to_owned(), "tip".to_owned()];
+    let conn = EstimationServiceClient::connect(s.grpc.clone())
+        .await
+        .unwrap();
+    let streams: Vec<OpenStream> = (0..3)
+        .map(|_| open_stream_with(conn.clone(), None))
+        .collect();
+    for st in &streams {
+        st.tx.send(start_frame(layout.clone())).await.unwrap();
+    }
+    let (first, rest) = streams.split_first().unwrap();
+    started(first).await.unwrap();
+    started(&rest[0]).await.unwrap();
+    // The third waits for a stream of its connection to end (HTTP/2 flow, not an error).
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    assert!(
+        rest[1].received.lock().unwrap().run_id.is_empty(),
+        "a third stream ran on a connection that allows two"
+    );
+    let mut streams = streams.into_iter();
+    let got = streams.next().unwrap().finish().await;
+    assert!(got.error.is_none(), "{:?}", got.error);
+    let third = streams.nth(1).unwrap();
+    tokio::time::timeout(Duration::from_secs(5), started(&third))
+        .await
+        .expect("the third stream never started")
+        .unwrap();
+    s.stop();
+}
