@@ -406,15 +406,18 @@ async fn one_connection_carries_at_most_max_streams_per_connection_streams_at_on
     let conn = EstimationServiceClient::connect(s.grpc.clone())
         .await
         .unwrap();
-    let streams: Vec<OpenStream> = (0..3)
-        .map(|_| open_stream_with(conn.clone(), None))
-        .collect();
-    for st in &streams {
+    // One at a time: the first stream's round trip also settles the connection's HTTP/2
+    // settings (a limit applies once the client has acknowledged it).
+    let mut streams = Vec::new();
+    for _ in 0..3 {
+        let st = open_stream_with(conn.clone(), None);
         st.tx.send(start_frame(layout.clone())).await.unwrap();
+        if streams.len() < 2 {
+            started(&st).await.unwrap();
+        }
+        streams.push(st);
     }
-    let (first, rest) = streams.split_first().unwrap();
-    started(first).await.unwrap();
-    started(&rest[0]).await.unwrap();
+    let rest = &streams[1..];
     // The third waits for a stream of its connection to end (HTTP/2 flow, not an error).
     tokio::time::sleep(Duration::from_millis(800)).await;
     assert!(
