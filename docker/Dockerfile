@@ -1,9 +1,12 @@
 # flexstate: multi-stage build. Untested here (no Docker engine on the build machines); the
 # commands are the README's. Build from the repository root:
 #   docker build -f docker/Dockerfile -t flexstate .
+# The server listens on 0.0.0.0 here, so it needs a token in its database first (serve
+# refuses an open non-loopback listener):
+#   docker run --rm -v flexstate-data:/var/lib/flexstate flexstate token create --name ops --role admin
+# ring (TLS) and jemalloc build from C sources: gcc is in the slim image, make is added.
 FROM rust:1.95-slim-bookworm AS build
-# jemalloc (the binary's allocator) is built from its C sources: the slim image has gcc,
-# not make. Its options come from .cargo/config.toml, which the COPY brings along.
+# jemalloc's options come from .cargo/config.toml, which the COPY brings along.
 RUN apt-get update \
  && apt-get install -y --no-install-recommends make \
  && rm -rf /var/lib/apt/lists/*

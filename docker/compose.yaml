@@ -1,5 +1,11 @@
 # Untested here (no Docker engine on the build machines). From the repository root:
-#   docker compose -f docker/compose.yaml up --build
+#   docker compose -f docker/compose.yaml build
+#   # the first admin token (a container listens on 0.0.0.0, which serve refuses to do
+#   # without one; the secret is printed once):
+#   docker compose -f docker/compose.yaml run --rm flexstate token create --name ops --role admin
+#   docker compose -f docker/compose.yaml up
+# For TLS, mount the certificate and key and set FLEXSTATE_TLS_CERT / FLEXSTATE_TLS_KEY
+# (README, "Deploying on a cell network").
 services:
   flexstate:
     build:
