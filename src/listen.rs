@@ -211,15 +211,12 @@ impl Conn {
     }
 }
 
-/// Makes `conn` a served connection: with `tls`, its handshake done within `timeout`.
+/// Makes `conn` a TLS connection, its handshake done within `timeout`.
 pub async fn establish(
     conn: Limited,
-    tls: Option<&tokio_rustls::TlsAcceptor>,
+    tls: &tokio_rustls::TlsAcceptor,
     timeout: Duration,
 ) -> io::Result<Conn> {
-    let Some(tls) = tls else {
-        return Ok(Conn::Plain(conn));
-    };
     match tokio::time::timeout(timeout, tls.accept(conn)).await {
         Ok(Ok(t)) => Ok(Conn::Tls(Box::new(t))),
         Ok(Err(e)) => Err(e),
@@ -442,15 +439,15 @@ pub async fn serve_http(
             }
             () = &mut stop => break,
         };
+        let Some(tls) = settings.tls.clone() else {
+            serve_http_connection(&builder, &graceful, &router, Conn::Plain(conn));
+            continue;
+        };
         // The handshake on a task of its own; the connection comes back here to be served
         // (and watched by the graceful shutdown).
-        let (tls, timeout, opened_tx) = (
-            settings.tls.clone(),
-            settings.header_read_timeout,
-            opened_tx.clone(),
-        );
+        let (timeout, opened_tx) = (settings.header_read_timeout, opened_tx.clone());
         tokio::spawn(async move {
-            match establish(conn, tls.as_ref(), timeout).await {
+            match establish(conn, &tls, timeout).await {
                 Ok(c) => {
                     let _ = opened_tx.send(c).await;
                 }

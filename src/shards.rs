@@ -47,8 +47,9 @@ struct Shard {
     _abort: oneshot::Sender<()>,
 }
 
-/// The shard's handed-off connections, adopted by its reactor and established (a TLS
-/// handshake each on a task of its own, so a slow one holds up no other connection).
+/// The shard's handed-off connections, adopted by its reactor and established: a plain
+/// one at once, a TLS one after its handshake on a task of its own (so a slow handshake
+/// holds up no other connection).
 fn established(
     mut handoffs: mpsc::Receiver<Handoff>,
     tls: Option<TlsAcceptor>,
@@ -57,13 +58,20 @@ fn established(
     let (tx, rx) = mpsc::channel(HANDOFF_QUEUE);
     tokio::spawn(async move {
         while let Some(h) = handoffs.recv().await {
-            let (tx, tls) = (tx.clone(), tls.clone());
+            let conn = match h.adopt() {
+                Ok(c) => c,
+                Err(e) => {
+                    tracing::debug!(error = %e, "gRPC connection not adopted");
+                    continue;
+                }
+            };
+            let Some(tls) = tls.clone() else {
+                let _ = tx.send(Conn::Plain(conn)).await;
+                continue;
+            };
+            let tx = tx.clone();
             tokio::spawn(async move {
-                let conn = match h.adopt() {
-                    Ok(c) => listen::establish(c, tls.as_ref(), timeout).await,
-                    Err(e) => Err(e),
-                };
-                match conn {
+                match listen::establish(conn, &tls, timeout).await {
                     Ok(c) => {
                         let _ = tx.send(c).await;
                     }

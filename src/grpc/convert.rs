@@ -100,11 +100,8 @@ pub fn sensors_in(mask: u64, sensor_ids: &[String]) -> Vec<String> {
     if mask == 0 {
         return Vec::new();
     }
-    sensor_ids
-        .iter()
-        .enumerate()
-        .filter(|(k, _)| *k < 64 && mask & (1 << k) != 0)
-        .map(|(_, id)| id.clone())
+    codec::sensors_of(mask, sensor_ids.len())
+        .map(|k| sensor_ids[k].clone())
         .collect()
 }
 

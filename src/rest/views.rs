@@ -6,7 +6,7 @@
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use crate::store::codec::SampleRecord;
+use crate::store::codec::{self, SampleRecord};
 use crate::store::{EventRow, MoveRow, RunRow, RunStatus};
 
 /// Where a run stands.
@@ -195,9 +195,7 @@ impl From<SampleRecord> for SampleJson {
             t_ns: s.t_ns,
             drive_position_m: s.drive_position_m,
             setpoint_m: s.setpoint_m,
-            unusable: (0..s.accelerations_m_s2.len().min(64))
-                .filter(|k| s.unusable & (1 << k) != 0)
-                .collect(),
+            unusable: codec::sensors_of(s.unusable, s.accelerations_m_s2.len()).collect(),
             accelerations_m_s2: s
                 .accelerations_m_s2
                 .into_iter()

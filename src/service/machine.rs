@@ -357,7 +357,7 @@ impl RunMachine {
     /// Steps the bank on one sample; returns the sensors whose readings it could not use
     /// (non-finite, or at or past the sensor's range), bit k for sensor k.
     fn step(&mut self, u: f64, y: &[f64]) -> Result<u64, ServiceError> {
-        let mut mask = 0u64;
+        let (mut mask, mut any) = (0u64, false);
         for (k, ((bad, v), range)) in self
             .unusable
             .iter_mut()
@@ -366,11 +366,12 @@ impl RunMachine {
             .enumerate()
         {
             *bad = !v.is_finite() || v.abs() >= *range;
+            any |= *bad;
             if *bad {
                 mask |= 1u64.checked_shl(k as u32).unwrap_or(0);
             }
         }
-        let stepped = if !self.unusable.contains(&true) {
+        let stepped = if !any {
             self.bank.step(u, y, &mut self.est)
         } else {
             self.bank.step_without(u, y, &self.unusable, &mut self.est)
@@ -441,7 +442,6 @@ impl RunMachine {
         if unusable != 0 {
             flags |= codec::FLAG_SENSOR_INVALID;
             codec::put_unusable(&mut self.chunk.unusable, self.chunk.count, unusable);
-            self.chunk.unusable_samples += 1;
             self.metrics
                 .unusable_readings
                 .inc_by(u64::from(unusable.count_ones()));

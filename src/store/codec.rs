@@ -58,6 +58,16 @@ pub fn put_unusable(buf: &mut Vec<u8>, index: u32, sensors: u64) {
     buf.extend_from_slice(&sensors.to_le_bytes());
 }
 
+/// Samples in a chunk's `unusable` list (one entry each).
+pub fn unusable_entries(list: &[u8]) -> usize {
+    list.len() / UNUSABLE_ENTRY
+}
+
+/// The sensors (layout indices below `p`) whose bits `mask` sets.
+pub fn sensors_of(mask: u64, p: usize) -> impl Iterator<Item = usize> {
+    (0..p.min(64)).filter(move |k| mask & (1 << k) != 0)
+}
+
 /// Marks `records` (one chunk's, in order) with the chunk's `unusable` list; `None` if the
 /// list is corrupt (not whole entries, or an index past the chunk).
 pub fn apply_unusable(records: &mut [SampleRecord], list: &[u8]) -> Option<()> {

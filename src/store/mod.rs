@@ -28,6 +28,17 @@ use sqlx::sqlite::{
 use sqlx::{QueryBuilder, Row};
 use thiserror::Error;
 
+/// `select` (a chunk table's columns) restricted to one run's chunks overlapping a seq
+/// range, for [`Store::overlapping`].
+macro_rules! overlapping {
+    ($select:literal) => {
+        concat!(
+            $select,
+            " WHERE run_id = ? AND first_seq BETWEEN ? AND ? AND first_seq + count > ? ORDER BY first_seq"
+        )
+    };
+}
+
 use audit::{Actor, AuditAction, AuditKind};
 use codec::{EstimateRecord, SampleRecord};
 
@@ -830,15 +841,14 @@ impl Store {
         to: u64,
     ) -> Result<Vec<SampleRecord>, StoreError> {
         let p = run.sensor_layout.len();
-        let rows: Vec<(Vec<u8>, Option<Vec<u8>>)> = sqlx::query_as(
-            "SELECT data, unusable FROM sample_chunks WHERE run_id = ? AND first_seq BETWEEN ? AND ? AND first_seq + count > ? ORDER BY first_seq",
-        )
-        .bind(&run.id)
-        .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
-        .bind(seq_i64(to))
-        .bind(seq_i64(from))
-        .fetch_all(&self.pool)
-        .await?;
+        let rows: Vec<(Vec<u8>, Option<Vec<u8>>)> = self
+            .overlapping(
+                overlapping!("SELECT data, unusable FROM sample_chunks"),
+                &run.id,
+                from,
+                to,
+            )
+            .await?;
         let corrupt = || StoreError::Corrupt(format!("sample chunk of run {}", run.id));
         let mut out = Vec::new();
         for (data, unusable) in rows {
@@ -858,9 +868,16 @@ impl Store {
         from: u64,
         to: u64,
     ) -> Result<Vec<EstimateRecord>, StoreError> {
-        let chunks = self.estimate_chunks(&run.id, from, to).await?;
+        let chunks: Vec<(Vec<u8>,)> = self
+            .overlapping(
+                overlapping!("SELECT data FROM estimate_chunks"),
+                &run.id,
+                from,
+                to,
+            )
+            .await?;
         let mut out = Vec::new();
-        for data in chunks {
+        for (data,) in chunks {
             let recs = codec::decode_estimates(&data, run.state_dim)
                 .ok_or_else(|| StoreError::Corrupt(format!("estimate chunk of run {}", run.id)))?;
             out.extend(
@@ -927,24 +944,27 @@ impl Store {
         .transpose()
     }
 
-    /// The estimate chunks of `run_id` that overlap seqs `from..=to`, in order. A chunk
-    /// overlaps when first_seq ≤ to and first_seq + count > from; no chunk holds more than
-    /// MAX_CHUNK_SAMPLES, which bounds the index range scanned.
-    async fn estimate_chunks(
+    /// The rows `sql` (a [`overlapping!`] query) selects of `run_id`'s chunks that overlap
+    /// seqs `from..=to`, in order. A chunk overlaps when first_seq ≤ to and first_seq +
+    /// count > from; no chunk holds more than MAX_CHUNK_SAMPLES, which bounds the index
+    /// range scanned.
+    async fn overlapping<T>(
         &self,
+        sql: &'static str,
         run_id: &str,
         from: u64,
         to: u64,
-    ) -> Result<Vec<Vec<u8>>, StoreError> {
-        Ok(sqlx::query_scalar(
-            "SELECT data FROM estimate_chunks WHERE run_id = ? AND first_seq BETWEEN ? AND ? AND first_seq + count > ? ORDER BY first_seq",
-        )
-        .bind(run_id)
-        .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
-        .bind(seq_i64(to))
-        .bind(seq_i64(from))
-        .fetch_all(&self.pool)
-        .await?)
+    ) -> Result<Vec<T>, StoreError>
+    where
+        T: for<'r> sqlx::FromRow<'r, sqlx::sqlite::SqliteRow> + Send + Unpin,
+    {
+        Ok(sqlx::query_as(sql)
+            .bind(run_id)
+            .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
+            .bind(seq_i64(to))
+            .bind(seq_i64(from))
+            .fetch_all(&self.pool)
+            .await?)
     }
 
     /// How many samples of `run` are stored with seq in `from..=to`: the overlap of each

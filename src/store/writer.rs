@@ -90,8 +90,6 @@ pub struct Chunk {
     pub time_gaps: u64,
     /// The chunk's samples with unusable readings (`codec::put_unusable`).
     pub unusable: Vec<u8>,
-    /// How many samples that is.
-    pub unusable_samples: u64,
 }
 
 /// A chunk on its way to the store: which run, and where its durable seq is published.
@@ -276,7 +274,7 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
         k.samples += u64::from(c.chunk.count);
         k.duplicates += c.chunk.duplicates;
         k.time_gaps += c.chunk.time_gaps;
-        k.unusable_samples += c.chunk.unusable_samples;
+        k.unusable_samples += super::codec::unusable_entries(&c.chunk.unusable) as u64;
         k.last_seq = k.last_seq.max(c.chunk.last_seq);
     }
     let mut tx = store.pool().begin().await?;

@@ -239,7 +239,7 @@ proptest! {
         for c in &out.chunks {
             let mut s = codec::decode_samples(&c.samples, p).unwrap();
             codec::apply_unusable(&mut s, &c.unusable).unwrap();
-            prop_assert_eq!(c.unusable_samples as usize, s.iter().filter(|r| r.unusable != 0).count());
+            prop_assert_eq!(codec::unusable_entries(&c.unusable), s.iter().filter(|r| r.unusable != 0).count());
             let e = codec::decode_estimates(&c.estimates, n).unwrap();
             prop_assert_eq!(s.len(), c.count as usize);
             prop_assert_eq!(e.len(), c.count as usize);
