@@ -30,7 +30,8 @@ struct Packed {
     grid_index: Vec<Vec<usize>>,
     /// Each candidate's closed loop A − BK (scheduling only).
     closed_loops: Vec<DMatrix<f64>>,
-    worst_radius: f64,
+    /// Each candidate's closed-loop spectral radius (scheduling only).
+    radii: Vec<f64>,
     monitor_candidates: Vec<crate::estimate::fault::SubsetObservers>,
 }
 
@@ -41,7 +42,7 @@ impl Packed {
         self.observers.push(flat, &b, &spec.scoring, u0)?;
         let lqr = b.lqr.map(|l| {
             self.closed_loops.push(l.closed);
-            self.worst_radius = self.worst_radius.max(l.radius);
+            self.radii.push(l.radius);
             (l.gain, l.z_unit)
         });
         let without_sensor = match b.fault {
@@ -95,7 +96,7 @@ impl Bank {
             grid: Vec::with_capacity(total),
             grid_index: Vec::with_capacity(total),
             closed_loops: Vec::new(),
-            worst_radius: 0.0,
+            radii: Vec::new(),
             monitor_candidates: Vec::new(),
         };
         packed.push(first, &spec, u0)?;
@@ -149,7 +150,7 @@ impl Bank {
             selected: 0,
             held_parameters,
             samples: 0,
-            closed_loop_radius: closed_loop_variation.map(|_| packed.worst_radius),
+            closed_loop_radii: packed.radii,
             closed_loop_variation,
             pred: DVector::zeros(n_states),
             robot: robot.clone(),

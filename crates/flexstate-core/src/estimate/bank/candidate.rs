@@ -115,22 +115,8 @@ impl Recipe<'_> {
         })
     }
 
-    /// Candidate `flat`'s parameter values, its index along each axis, and the robot
-    /// carrying those values.
     fn grid_point(&self, flat: usize) -> Result<(Vec<f64>, Vec<usize>, Robot), BankError> {
-        let axes = &self.spec.axes;
-        let mut rem = flat;
-        let mut values = Vec::with_capacity(axes.len());
-        let mut index = Vec::with_capacity(axes.len());
-        let mut robot = self.robot.clone();
-        for a in axes {
-            let k = rem % a.values.len();
-            rem /= a.values.len();
-            robot = a.parameter.apply(&robot, a.values[k])?;
-            values.push(a.values[k]);
-            index.push(k);
-        }
-        Ok((values, index, robot))
+        self.spec.grid_point(self.robot, flat)
     }
 
     /// The fault monitor's subset observers for this candidate and, per sensor k, the high-

@@ -152,8 +152,8 @@ pub struct Bank {
     samples: u64,
     /// Largest ‖Ã_i − Ã_j‖ between neighbouring candidates' closed loops (Appendix A's δ).
     closed_loop_variation: Option<f64>,
-    /// Largest closed-loop |λ| over the candidates.
-    closed_loop_radius: Option<f64>,
+    /// Each candidate's closed-loop |λ|max, in candidate order (empty without scheduling).
+    closed_loop_radii: Vec<f64>,
     pred: DVector<f64>,
     /// What the bank was built from (the moving bank rebuilds from it).
     robot: Robot,
@@ -238,7 +238,13 @@ impl Bank {
 
     /// Largest closed-loop spectral radius over the candidates (scheduling only).
     pub fn closed_loop_radius(&self) -> Option<f64> {
-        self.closed_loop_radius
+        self.closed_loop_radii.iter().copied().reduce(f64::max)
+    }
+
+    /// Each candidate's closed-loop spectral radius |λ(A − BK)|max, in candidate order
+    /// (each checked against 1 − 2ε, eq. 306; empty without scheduling).
+    pub fn closed_loop_radii(&self) -> &[f64] {
+        &self.closed_loop_radii
     }
 
     /// Largest ‖(A − BK)_i − (A − BK)_j‖ between neighbouring candidates: the slow-variation

@@ -192,6 +192,27 @@ pub struct BankSpec {
 }
 
 impl BankSpec {
+    /// Candidate `flat`'s parameter values (the flat grid index, first axis fastest), its
+    /// index along each axis, and the robot carrying those values.
+    pub fn grid_point(
+        &self,
+        robot: &Robot,
+        flat: usize,
+    ) -> Result<(Vec<f64>, Vec<usize>, Robot), BankError> {
+        let mut rem = flat;
+        let mut values = Vec::with_capacity(self.axes.len());
+        let mut index = Vec::with_capacity(self.axes.len());
+        let mut robot = robot.clone();
+        for a in &self.axes {
+            let k = rem % a.values.len();
+            rem /= a.values.len();
+            robot = a.parameter.apply(&robot, a.values[k])?;
+            values.push(a.values[k]);
+            index.push(k);
+        }
+        Ok((values, index, robot))
+    }
+
     /// Everything about the spec that holds whatever the robot: the grid (1 to 3 axes of
     /// finite candidates, each within its parameter's range, at most `MAX_MODELS` in all),
     /// the filter, score and selection settings, scheduling weights, moving and fault
