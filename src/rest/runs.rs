@@ -170,7 +170,7 @@ fn storable(field: &str, v: Option<u64>) -> Result<(), ServiceError> {
 }
 
 /// The seqs `from..=to` a range query selects (`from > to`: none) and its decimation.
-async fn range(
+pub(super) async fn range(
     s: &AppState,
     run: &RunRow,
     q: &RangeQuery,
@@ -421,33 +421,18 @@ pub async fn run_csv(
         let run = run.clone();
         async move {
             let (next, mut seen) = cursor?;
-            let hi = next.saturating_add(CSV_PAGE - 1).min(end);
-            let page = async {
-                let samples = store.samples(&run, next, hi).await?;
-                let estimates = store.estimates(&run, next, hi).await?;
-                Ok::<_, crate::store::StoreError>((samples, estimates))
-            }
-            .await;
-            let (samples, estimates) = match page {
+            let page = match store.page(&run, next, end, CSV_PAGE).await {
                 Ok(p) => p,
                 Err(e) => return Some((Err(std::io::Error::other(e.to_string())), None)),
             };
-            let mut out = String::with_capacity(samples.len() * 160);
-            for (smp, est) in samples.iter().zip(&estimates) {
+            let mut out = String::with_capacity(page.samples.len() * 160);
+            for (smp, est) in page.samples.iter().zip(&page.estimates) {
                 seen += 1;
                 if (seen - 1) % every == 0 {
                     csv_row(&mut out, smp, est);
                 }
             }
-            // Past a seq jump, the next page starts at the next stored seq.
-            let next = match hi < end {
-                false => None,
-                true if samples.len() as u64 == hi - next + 1 => Some(hi + 1),
-                true => match store.first_stored_seq_from(&run.id, hi + 1).await {
-                    Ok(n) => n.filter(|n| *n <= end),
-                    Err(e) => return Some((Err(std::io::Error::other(e.to_string())), None)),
-                },
-            };
+            let next = page.next;
             let cursor = next.map(|n| (n, seen));
             Some((Ok(axum::body::Bytes::from(out)), cursor))
         }

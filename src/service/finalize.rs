@@ -30,6 +30,12 @@ pub struct Summary {
     pub final_payload_kg: Option<f64>,
     /// Mean motion + settle time over the moves that settled, s.
     pub cycle_time_s: Option<f64>,
+    /// Longest settle time of a move that settled, s.
+    #[serde(default)]
+    pub worst_settle_time_s: Option<f64>,
+    /// Moves that had not settled when the next began (or the run ended).
+    #[serde(default)]
+    pub unsettled_moves: u32,
     /// RMS tip acceleration over all dwells, m/s².
     pub residual_vibration_rms_m_s2: f64,
     /// Sensor used as the tip accelerometer.
@@ -132,6 +138,11 @@ pub fn analyse(
         }
         .into(),
         final_payload_kg: c.payload_kg[..n].last().copied().filter(|p| p.is_finite()),
+        worst_settle_time_s: moves
+            .iter()
+            .filter_map(|m| m.settle_time_s)
+            .reduce(f64::max),
+        unsettled_moves: moves.iter().filter(|m| m.settle_time_s.is_none()).count() as u32,
         cycle_time_s: (!settled.is_empty())
             .then(|| settled.iter().sum::<f64>() / settled.len() as f64),
         residual_vibration_rms_m_s2: if count > 0 {

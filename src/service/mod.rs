@@ -8,6 +8,7 @@ pub mod auth;
 pub mod finalize;
 pub mod machine;
 pub mod runs;
+pub mod series;
 pub mod workers;
 
 use std::collections::HashMap;

@@ -175,6 +175,17 @@ impl RunStatus {
     }
 }
 
+/// A page of a run (`Store::page`): samples and their estimates, in seq order.
+#[derive(Debug)]
+pub struct Page {
+    /// The samples.
+    pub samples: Vec<SampleRecord>,
+    /// Their estimates, one per sample.
+    pub estimates: Vec<EstimateRecord>,
+    /// Where the next page starts, if any.
+    pub next: Option<u64>,
+}
+
 /// A run as stored (its JSON is `rest::views::RunJson`).
 #[derive(Debug, Clone)]
 pub struct RunRow {
@@ -1001,6 +1012,36 @@ impl Store {
         .fetch_optional(&self.pool)
         .await?;
         Ok(seq.map(to_u64))
+    }
+
+    /// One page of `run`'s samples and their estimates: the seqs from `next` to
+    /// `next + len − 1` (at most `end`), and where the next page starts (past a seq jump,
+    /// the next stored seq; `None` after `end`). Readers that walk a whole run take it page
+    /// by page, so none holds the run in memory.
+    pub async fn page(
+        &self,
+        run: &RunRow,
+        next: u64,
+        end: u64,
+        len: u64,
+    ) -> Result<Page, StoreError> {
+        let hi = next.saturating_add(len.max(1) - 1).min(end);
+        let samples = self.samples(run, next, hi).await?;
+        let estimates = self.estimates(run, next, hi).await?;
+        let next = if hi >= end {
+            None
+        } else if samples.len() as u64 == hi - next + 1 {
+            Some(hi + 1)
+        } else {
+            self.first_stored_seq_from(&run.id, hi + 1)
+                .await?
+                .filter(|n| *n <= end)
+        };
+        Ok(Page {
+            samples,
+            estimates,
+            next,
+        })
     }
 
     /// The columns of the cycle analysis over the whole run, read chunk by chunk.
