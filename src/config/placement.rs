@@ -558,7 +558,8 @@ impl PlacementOutput {
     }
 }
 
-fn sweep_output(
+/// One sensor swept along the link on the nominal model (the `sweep` of a placement report).
+pub fn sweep_output(
     problem: &PlacementProblem,
     request: &PlacementRequest,
     points: usize,
