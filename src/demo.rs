@@ -219,8 +219,8 @@ pub struct StreamOutcome {
     pub summary: Option<proto::RunSummary>,
 }
 
-/// Streams the whole cycle to `grpc` (unthrottled with `fast`), printing progress when
-/// `progress`. With `closed_loop` one sample goes per frame and the cell applies the
+/// Streams the whole cycle to `grpc` (unthrottled with `fast`), printing progress and the
+/// run's live page when `progress` names the dashboard's address. With `closed_loop` one sample goes per frame and the cell applies the
 /// service's command (the gain-scheduled LQR of `DEMO_SCHEDULED_BANK_JSON`) to the next
 /// sample, as a real cell's inner position loop would; otherwise the cell runs its own PI
 /// loop and sends `batch` samples per frame.
@@ -229,7 +229,7 @@ pub async fn stream(
     grpc: &str,
     fast: bool,
     batch: usize,
-    progress: bool,
+    progress: Option<&str>,
     closed_loop: bool,
 ) -> anyhow::Result<StreamOutcome> {
     let fs = 1000.0;
@@ -324,10 +324,10 @@ pub async fn stream(
         match frame.frame {
             Some(proto::server_frame::Frame::Started(s)) => {
                 out.run_id = s.run_id;
-                if progress {
+                if let Some(http) = progress {
                     println!(
-                        "run {} started: {} candidate models, robot revision {}, bank revision {}",
-                        out.run_id, s.models, s.robot_revision, s.bank_revision
+                        "run {} started: {} candidate models, robot revision {}, bank revision {}\nWatch it live: {http}/runs/{}/live",
+                        out.run_id, s.models, s.robot_revision, s.bank_revision, out.run_id
                     );
                 }
             }
@@ -337,7 +337,7 @@ pub async fn stream(
                     let _ = cmd_tx.send(last.command_m).await;
                 }
                 if let Some(last) = e.estimates.last()
-                    && progress
+                    && progress.is_some()
                     && last.seq >= last_print + 1000
                 {
                     last_print = last.seq;
@@ -406,9 +406,9 @@ pub async fn run(
     }
     let started = Instant::now();
     let out = if args.open_loop {
-        stream(&access, &grpc, args.fast, args.batch, true, false).await?
+        stream(&access, &grpc, args.fast, args.batch, Some(&http), false).await?
     } else {
-        stream(&access, &grpc, args.fast, 1, true, true).await?
+        stream(&access, &grpc, args.fast, 1, Some(&http), true).await?
     };
     let wall = started.elapsed().as_secs_f64();
     let summary = out
@@ -457,7 +457,11 @@ pub async fn run(
         summary.final_payload_kg,
         GRIPPER_KG + PART_KG
     );
-    println!("\nThe stored run over REST:");
+    println!(
+        "\nThe run's plots and cycle table: {http}/runs/{}   all runs: {http}/",
+        out.run_id
+    );
+    println!("The stored run over REST:");
     for p in [
         "",
         "/cycles",

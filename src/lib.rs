@@ -25,3 +25,4 @@ pub mod settings;
 pub mod shards;
 pub mod store;
 pub mod tls;
+pub mod web;

@@ -178,6 +178,8 @@ pub struct Peer {
     pub addr: Option<std::net::SocketAddr>,
     /// The subject of the client certificate the TLS handshake verified (`tls::subject_of`).
     pub subject: Option<String>,
+    /// Whether the connection is TLS (the dashboard's cookie is then `Secure`).
+    pub tls: bool,
 }
 
 /// A served connection: plain, or TLS over it.
@@ -196,6 +198,7 @@ impl Conn {
             Conn::Plain(c) => Peer {
                 addr: c.inner.peer_addr().ok(),
                 subject: None,
+                tls: false,
             },
             Conn::Tls(t) => {
                 let (c, session) = t.get_ref();
@@ -205,6 +208,7 @@ impl Conn {
                         .peer_certificates()
                         .and_then(|certs| certs.first())
                         .and_then(|leaf| crate::tls::subject_of(leaf)),
+                    tls: true,
                 }
             }
         }

@@ -1,6 +1,7 @@
 //! The token check of every HTTP request (issue 17): which role a route needs, and the
 //! middleware that asks `service::auth` before the handler runs. `/healthz`, `/readyz` and
-//! `/openapi.json` stay open; every GET (and `/metrics`) needs a reader; simulations,
+//! `/openapi.json` stay open, and so do the dashboard's login and its static assets (a page
+//! asked for without a token redirects to the login form); every GET (and `/metrics`) needs a reader; simulations,
 //! placements and other computations an operator; writes to robots and banks, everything
 //! about tokens and the audit trail, an admin. `/metrics` is open with `open_metrics`.
 //! A request past the check carries its [`Caller`] and has passed the rate limits.
@@ -46,7 +47,10 @@ impl Caller {
 
 /// The role a request needs, `None` for the open routes.
 pub fn needed_role(method: &Method, path: &str, open_metrics: bool) -> Option<Role> {
-    if matches!(path, "/healthz" | "/readyz" | "/openapi.json")
+    if matches!(
+        path,
+        "/healthz" | "/readyz" | "/openapi.json" | "/login" | "/logout"
+    ) || path.starts_with("/assets/")
         || (open_metrics && path == "/metrics")
     {
         return None;
@@ -71,11 +75,13 @@ pub async fn require_token(State(s): State<AppState>, mut req: Request, next: Ne
     let Some(need) = needed_role(req.method(), req.uri().path(), s.open_metrics) else {
         return next.run(req).await;
     };
+    // The header wins; the dashboard's cookie stands in for it.
     let secret = req
         .headers()
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
         .and_then(bearer)
+        .or_else(|| crate::web::session_secret(req.headers()))
         .map(str::to_owned);
     let peer = req.extensions().get::<Peer>().cloned().unwrap_or_default();
     let creds = Credentials {
@@ -90,6 +96,10 @@ pub async fn require_token(State(s): State<AppState>, mut req: Request, next: Ne
             }
             req.extensions_mut().insert(caller);
             next.run(req).await
+        }
+        // A page asked for without a token: the login form.
+        Err(ServiceError::Unauthenticated(_)) if crate::web::is_page(req.uri().path()) => {
+            axum::response::Redirect::to("/login").into_response()
         }
         // Guessing tokens costs the address's bucket.
         Err(e @ ServiceError::Unauthenticated(_)) => {

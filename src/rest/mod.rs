@@ -8,8 +8,10 @@
 mod audit;
 pub mod auth;
 mod configs;
+mod derived;
 pub mod limits;
 mod runs;
+mod series;
 mod simulations;
 mod tokens;
 pub mod views;
@@ -62,6 +64,10 @@ pub fn router(state: AppState) -> axum::Router {
         .routes(routes!(runs::run_events))
         .routes(routes!(runs::run_cycles))
         .routes(routes!(runs::run_csv))
+        .routes(routes!(series::run_series))
+        .routes(routes!(series::run_live))
+        .routes(routes!(derived::robot_along_link))
+        .routes(routes!(derived::bank_design))
         .routes(routes!(tokens::create_token, tokens::list_tokens))
         .routes(routes!(tokens::revoke_token))
         .routes(routes!(audit::audit))
@@ -75,6 +81,7 @@ pub fn router(state: AppState) -> axum::Router {
                 ([(header::CONTENT_TYPE, "application/json")], doc.clone())
             }),
         )
+        .merge(crate::web::router().with_state(state.clone()))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(limit))
