@@ -89,6 +89,9 @@ check("GET", r + "/estimates?from_seq=10&to_seq=20", "/api/v1/runs/{id}/estimate
 check("GET", r + "/events", "/api/v1/runs/{id}/events", 200)
 check("GET", r + "/cycles", "/api/v1/runs/{id}/cycles", 200)
 check("GET", f"/api/v1/runs/compare?a={run}&b={run}", "/api/v1/runs/compare", 200)
+check("GET", r + "/series?width=300", "/api/v1/runs/{id}/series", 200)
+check("GET", r + "/series?from_seq=10&to_seq=20", "/api/v1/runs/{id}/series", 200)
+check("GET", r + "/series?width=0", "/api/v1/runs/{id}/series", 422)
 check("GET", "/api/v1/robots", "/api/v1/robots", 200)
 check("GET", "/api/v1/banks", "/api/v1/banks", 200)
 check("GET", "/api/v1/robots/flashman-table10", "/api/v1/robots/{id}", 200)
@@ -103,6 +106,8 @@ check(
     200,
     {"fitness": "robust-quality", "payloads": "0.1..0.5:3", "generations": 5, "sweep_points": 11},
 )
+check("GET", "/api/v1/robots/conformance/along-link?points=11", "/api/v1/robots/{id}/along-link", 200)
+check("GET", "/api/v1/banks/table13-payload/design?robot=conformance", "/api/v1/banks/{id}/design", 200)
 scenario = tomllib.loads((ROOT / "examples/scenarios/bank-payload.toml").read_text())
 scenario["robot"] = "conformance"
 check("POST", "/api/v1/simulations", "/api/v1/simulations", 200, scenario)

@@ -254,7 +254,9 @@ async fn both_listeners_speak_tls_and_client_certificates_authenticate_by_subjec
     assert!(report["estimates"].as_u64().unwrap() > 1000, "{report}");
 
     let bare = open_stream_with(channel(&s, &server_ca, None).await.unwrap(), None);
-    bare.tx.send(start_frame(layout)).await.unwrap();
+    // The server may refuse the stream before this frame is sent (the request stream is
+    // then dropped): what counts is how the stream ended.
+    let _ = bare.tx.send(start_frame(layout)).await;
     let _ = bare.done.await;
     let code = bare
         .received
