@@ -2,8 +2,9 @@
 """The dashboard in a real browser: Debian's chromium, headless, driven by selenium through
 Debian's chromedriver (its path given, so selenium's driver manager downloads nothing).
 
-Against a running server (usage: browser.py HTTP_BASE READER_TOKEN SCREENSHOT_DIR) that
-holds one finished demo run and one demo run still streaming:
+Against a running server (usage: browser.py HTTP_BASE READER_TOKEN SCREENSHOT_DIR, with
+FLEXSTATE_GRPC and FLEXSTATE_ADMIN_TOKEN for `flexstate loadgen`) that holds a finished demo
+run, and a run `flexstate loadgen` streams in real time while the live page is checked:
 - the login form takes the reader token and sets an HttpOnly, SameSite=Strict cookie, and
   the token is in no URL the browser visits;
 - every page (runs, run, live, compare, robots, robot, banks, bank) loads with no console
@@ -18,6 +19,7 @@ holds one finished demo run and one demo run still streaming:
 
 import json
 import os
+import subprocess
 import sys
 import time
 import urllib.request
@@ -98,18 +100,16 @@ def plots_drawn(d, name):
     assert not blank, f"{name}: blank plots or plots without points: {blank}"
 
 
-def interleaved(sig, decimated, how="envelope"):
-    out = []
-    for lo, hi in zip(sig["min"], sig["max"]):
-        if not decimated:
-            out.append(lo if how == "lower" else hi)
-        elif how == "upper":
-            out += [hi, hi]
-        elif how == "lower":
-            out += [lo, lo]
-        else:
-            out += [lo, hi]
-    return out
+def NULLS_LAST(v):
+    return (v is None, 0.0 if v is None else v)
+
+
+def buckets_of(points, decimated):
+    """The page's points per bucket: two (its minimum and maximum, drawn in either order)
+    when decimated, else one."""
+    if not decimated:
+        return [(v,) for v in points]
+    return [tuple(sorted(points[i:i + 2], key=NULLS_LAST)) for i in range(0, len(points), 2)]
 
 
 def points_match_api(d, run_id, name):
@@ -120,16 +120,39 @@ def points_match_api(d, run_id, name):
     api_json = api(got["url"][len(BASE):] if got["url"].startswith(BASE) else got["url"])
     sig = {s["key"]: s for s in api_json["signals"]}
     for k, key in enumerate(["drive_position_m", "setpoint_m", "command_m"]):
-        want = interleaved(sig[key], api_json["decimated"])
-        assert got["data"][k] == want, f"{name}: {key} differs from the API's series ({len(got['data'][k])} vs {len(want)} points)"
+        want = [tuple(sorted((lo, hi), key=NULLS_LAST)) if api_json["decimated"] else (hi,)
+                for lo, hi in zip(sig[key]["min"], sig[key]["max"])]
+        have = buckets_of(got["data"][k], api_json["decimated"])
+        assert have == want, f"{name}: {key} differs from the API's series ({len(have)} vs {len(want)} buckets)"
     assert api_json["samples"] > 0 and got["x"] > 0
     return api_json
 
 
 def main():
-    runs = api("/api/v1/runs?limit=50")["items"]
-    stored = next(r for r in runs if r["status"] == "finished")
-    live = next(r for r in runs if r["status"] == "open")
+    before = {r["id"] for r in api("/api/v1/runs?limit=500")["items"]}
+    stored = next(r for r in api("/api/v1/runs?limit=50")["items"] if r["status"] == "finished")
+    streamer = subprocess.Popen(
+        ["target/debug/flexstate", "loadgen", "--grpc", os.environ["FLEXSTATE_GRPC"], "--http", BASE,
+         "--robots", "1", "--seconds", "600", "--token", os.environ["FLEXSTATE_ADMIN_TOKEN"]],
+        stdout=subprocess.DEVNULL)
+    try:
+        run_pages(stored, before)
+    finally:
+        streamer.kill()
+        streamer.wait()
+    leaked = [u for u in visited if TOKEN in u]
+    assert not leaked, f"the token was in a URL: {leaked[:3]}"
+    print(f"browser: every page passed; {len(visited)} requests, screenshots in {SHOTS}")
+
+
+def run_pages(stored, before):
+    deadline = time.time() + 60
+    live = None
+    while live is None and time.time() < deadline:
+        live = next((r for r in api("/api/v1/runs?status=open&limit=50")["items"]
+                     if r["id"] not in before and r["durable_seq"] is not None), None)
+        time.sleep(0.2)
+    assert live, "the streamed run did not start"
     print(f"stored run {stored['id']}, live run {live['id']}")
 
     d = browser(1280)
@@ -214,10 +237,6 @@ def main():
         assert over <= 1, f"run at 800 px scrolls sideways by {over} px"
     finally:
         d.quit()
-
-    leaked = [u for u in visited if TOKEN in u]
-    assert not leaked, f"the token was in a URL: {leaked[:3]}"
-    print(f"browser: every page passed; {len(visited)} requests, screenshots in {SHOTS}")
 
 
 if __name__ == "__main__":

@@ -117,11 +117,14 @@ function columns(json, keys) {
   const ys = keys.map(([key, how = "envelope"]) => {
     const s = bySig[key];
     const out = [];
+    const mid = (i) => (s.min[i] === null || s.max[i] === null ? null : (s.min[i] + s.max[i]) / 2);
     for (let i = 0; i < n; i++) {
       const lo = s ? s.min[i] : null, hi = s ? s.max[i] : null;
       if (!json.decimated) out.push(how === "lower" ? lo : hi);
       else if (how === "upper") out.push(hi, hi);
       else if (how === "lower") out.push(lo, lo);
+      // Falling into the next bucket: its maximum came first (a ramp stays a ramp).
+      else if (s && i + 1 < n && mid(i) !== null && mid(i + 1) !== null && mid(i + 1) < mid(i)) out.push(hi, lo);
       else out.push(lo, hi);
     }
     return out;
