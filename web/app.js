@@ -237,20 +237,8 @@ class PlotGroup {
         }
       }
     }
-    ctx.strokeStyle = "rgba(0,0,0,0.45)";
-    ctx.fillStyle = "#333";
-    ctx.font = `${11 * devicePixelRatio}px sans-serif`;
-    ctx.setLineDash([4, 3]);
-    for (const e of this.events) {
-      const x = u.valToPos(e.t, "x", true);
-      if (x < left || x > left + width) continue;
-      ctx.beginPath();
-      ctx.moveTo(x, top);
-      ctx.lineTo(x, top + height);
-      ctx.stroke();
-      ctx.fillText(e.label, x + 3, top + 12 * devicePixelRatio);
-    }
     ctx.restore();
+    verticalMarks(u, this.events.map((e) => [e.t, e.label]), "rgba(0,0,0,0.45)", [4, 3]);
   }
 
   zoom(min, max) {
@@ -270,6 +258,27 @@ class PlotGroup {
       u.setData([cols.x, ...cols.ys], !keepScale);
     }
   }
+}
+
+// Labelled vertical lines across plot `u` at x values `marks` ([x, label] each).
+function verticalMarks(u, marks, color, dash) {
+  const { ctx } = u;
+  const { left, top, width, height } = u.bbox;
+  ctx.save();
+  ctx.strokeStyle = color;
+  ctx.fillStyle = color;
+  ctx.font = `${11 * devicePixelRatio}px sans-serif`;
+  ctx.setLineDash(dash);
+  for (const [t, label] of marks) {
+    const x = u.valToPos(t, "x", true);
+    if (x < left - 1 || x > left + width + 1) continue;
+    ctx.beginPath();
+    ctx.moveTo(x, top);
+    ctx.lineTo(x, top + height);
+    ctx.stroke();
+    ctx.fillText(label, x + 3, top + 12 * devicePixelRatio);
+  }
+  ctx.restore();
 }
 
 function legendOfFlags() {
@@ -595,23 +604,7 @@ async function robotPage() {
         ? `${(model.frequency_changes[i] * 100).toFixed(3)} %` : "—"]));
   });
   const along = await api(`/api/v1/robots/${id}/along-link?points=81`);
-  const sensorMarks = (u) => {
-    const { ctx } = u;
-    const { top, height } = u.bbox;
-    ctx.save();
-    ctx.strokeStyle = "#d62728";
-    ctx.fillStyle = "#d62728";
-    ctx.font = `${11 * devicePixelRatio}px sans-serif`;
-    for (const s of along.sensors) {
-      const x = u.valToPos(s.location_m, "x", true);
-      ctx.beginPath();
-      ctx.moveTo(x, top);
-      ctx.lineTo(x, top + height);
-      ctx.stroke();
-      ctx.fillText(s.id, x + 3, top + 12 * devicePixelRatio);
-    }
-    ctx.restore();
-  };
+  const sensorMarks = (u) => verticalMarks(u, along.sensors.map((s) => [s.location_m, s.id]), "#d62728", []);
   const figure = (box, title, yLabel, names, values) => {
     const fig = el("figure", { class: "plot" }, el("figcaption", { text: title }));
     $(box).append(fig);
