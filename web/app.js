@@ -315,11 +315,11 @@ async function runsPage() {
     if (f.from.value) q.set("from_ms", String(Date.parse(f.from.value)));
     if (f.to.value) q.set("to_ms", String(Date.parse(f.to.value) + 86400000));
     q.set("limit", "200");
-    const page = await api(`/api/v1/runs?${q}`);
+    const list = await api(`/api/v1/runs?${q}`);
     const body = $("#runs tbody");
     body.replaceChildren();
     let open = false;
-    for (const r of page.items) {
+    for (const r of list.items) {
       const s = r.summary || {};
       open = open || r.status === "open";
       const box = el("input", { type: "checkbox", value: r.id, "aria-label": `compare ${r.id}` });
@@ -336,7 +336,7 @@ async function runsPage() {
         num(s.cycle_time_s), num(s.worst_settle_time_s), num(s.residual_vibration_rms_m_s2), num(s.final_payload_kg),
       ]));
     }
-    setStatus(`${page.items.length} runs${open ? "; open runs refresh every 2 s" : ""}`);
+    setStatus(`${list.items.length} runs${open ? "; open runs refresh every 2 s" : ""}`);
     clearTimeout(timer);
     if (open) timer = setTimeout(() => load().catch((e) => setStatus(e.message)), 2000);
   }
