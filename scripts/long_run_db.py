@@ -9,7 +9,9 @@ copies its robot and bank revisions, sensor layout and state size). Samples and 
 written in the store's chunk layout (src/store/codec.rs) with the chunk's time bounds, in
 chunks of `--chunk` samples as the writer stores them (its default, 100): a 0.5 Hz square
 move of the drive, a decaying 20 Hz ring on each accelerometer after every move, an estimate
-that follows them, and one 60 m/s² spike per minute. It prints the new run's id.
+that follows them, and one 60 m/s² spike per minute; on a store at migration 10 or later,
+each chunk's overview too (codec::overview), as the run machine writes it. It prints the new
+run's id.
 """
 
 import argparse
@@ -47,11 +49,21 @@ db.execute(
 sample = struct.Struct("<Qqdd" + "d" * p_sensors)
 estimate = struct.Struct("<QdddddII" + "d" * n)
 t0 = 1_700_000_000_000_000_000
+has_overview = any(c[1] == "overview" for c in db.execute("PRAGMA table_info(sample_chunks)"))
+INSERT_SAMPLES = (
+    "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns, overview) VALUES (?, ?, ?, ?, ?, ?, ?)"
+    if has_overview else
+    "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES (?, ?, ?, ?, ?, ?)"
+)
+overview_head = struct.Struct("<I")
+pair = struct.Struct("<dd")
 rows_s, rows_e = [], []
 started = time.time()
 for first in range(0, total, a.chunk):
     s_buf, e_buf = bytearray(), bytearray()
     count = min(a.chunk, total - first)
+    lo = [math.inf] * (9 + p_sensors)
+    hi = [-math.inf] * (9 + p_sensors)
     for k in range(first, first + count):
         t = k / fs
         phase = t % 2.0
@@ -62,14 +74,23 @@ for first in range(0, total, a.chunk):
             acc[-1] += 60.0
         s_buf += sample.pack(k, t0 + k * 1_000_000, target, target, *acc)
         e_buf += estimate.pack(k, target, 0.0, 0.5, 0.01, target, 3, 0, *([ring * 1e-3] * n))
-    rows_s.append((run_id, first, count, bytes(s_buf), t0 + first * 1_000_000, t0 + (first + count - 1) * 1_000_000))
+        # The order of codec::signal_values: drive, setpoint, command, tip, tip velocity,
+        # payload, payload ∓ spread, selected, the readings.
+        for i, v in enumerate([target, target, target, target, 0.0, 0.5, 0.49, 0.51, 3.0, *acc]):
+            if v < lo[i]:
+                lo[i] = v
+            if v > hi[i]:
+                hi[i] = v
+    ov = overview_head.pack(0) + b"".join(pair.pack(l, h) for l, h in zip(lo, hi)) if has_overview else None
+    row = (run_id, first, count, bytes(s_buf), t0 + first * 1_000_000, t0 + (first + count - 1) * 1_000_000)
+    rows_s.append(row + (ov,) if has_overview else row)
     rows_e.append((run_id, first, count, bytes(e_buf)))
     if len(rows_s) >= 2_000:
-        db.executemany("INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES (?, ?, ?, ?, ?, ?)", rows_s)
+        db.executemany(INSERT_SAMPLES, rows_s)
         db.executemany("INSERT INTO estimate_chunks (run_id, first_seq, count, data) VALUES (?, ?, ?, ?)", rows_e)
         rows_s, rows_e = [], []
 if rows_s:
-    db.executemany("INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES (?, ?, ?, ?, ?, ?)", rows_s)
+    db.executemany(INSERT_SAMPLES, rows_s)
     db.executemany("INSERT INTO estimate_chunks (run_id, first_seq, count, data) VALUES (?, ?, ?, ?)", rows_e)
 db.commit()
 print(run_id)

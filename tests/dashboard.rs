@@ -77,6 +77,43 @@ async fn series_are_decimated_by_min_and_max_and_exact_when_narrow() {
     assert_eq!(t[0], 0.0);
     assert!(t.windows(2).all(|w| w[1] > w[0]));
 
+    // Buckets wider than two chunks come from the chunks' stored overviews: the same
+    // extremes (the spike), every chunk counted once, no predicted outputs.
+    let (st, o) = get(&s, &format!("/api/v1/runs/{id}/series?width=2")).await;
+    assert_eq!(st, 200, "{o}");
+    assert_eq!(o["overview"], true);
+    assert_eq!(j["overview"], false);
+    let counts: u64 = o["count"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_u64().unwrap())
+        .sum();
+    assert_eq!(counts, 6_000);
+    let o_max = f64s(&signal(&o, "acc:tip")["max"])
+        .into_iter()
+        .flatten()
+        .fold(f64::MIN, f64::max);
+    assert_eq!(o_max, peak, "the overview keeps the spike");
+    let drive = |v: &Value, k: &str| -> f64 {
+        f64s(&signal(v, "drive_position_m")[k])
+            .into_iter()
+            .flatten()
+            .fold(
+                if k == "max" { f64::MIN } else { f64::MAX },
+                if k == "max" { f64::max } else { f64::min },
+            )
+    };
+    assert_eq!(
+        (drive(&o, "min"), drive(&o, "max")),
+        (drive(&j, "min"), drive(&j, "max"))
+    );
+    assert!(
+        f64s(&signal(&o, "acc_est:tip")["max"])
+            .iter()
+            .all(Option::is_none)
+    );
+
     // A 200-sample window at 1000 px: every sample as it was stored.
     let (st, z) = get(
         &s,

@@ -293,6 +293,12 @@ function legendOfFlags() {
   return p;
 }
 
+function describe(json) {
+  if (!json.decimated) return `${json.samples} samples in view, every sample`;
+  return `${json.samples} samples in view, ${json.t_s.length} buckets (min/max each)` +
+    (json.overview ? " from the chunks' overviews; zoom in for the estimated outputs" : "");
+}
+
 function plotWidth() {
   const main = $("main");
   return Math.max(200, Math.min(4000, Math.round((main ? main.clientWidth : 1000) * devicePixelRatio)));
@@ -378,11 +384,11 @@ async function runPage() {
     const json = await series(`/api/v1/runs/${id}/series?from_seq=${from}&to_seq=${to}&width=${plotWidth()}`);
     if (ticket !== pending) return;
     group.setData(json, true);
-    setStatus(`${json.samples} samples in view, ${json.decimated ? `${json.t_s.length} buckets (min/max each)` : "every sample"}`);
+    setStatus(describe(json));
   });
   const events = await api(`/api/v1/runs/${id}/events`);
   group.setEvents(events, first.origin_seq ?? 0, run.sample_rate_hz);
-  setStatus(`${first.samples} samples, ${first.decimated ? `${first.t_s.length} buckets (min/max each)` : "every sample"}`);
+  setStatus(describe(first));
   await movesSection(id);
 }
 

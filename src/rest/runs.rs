@@ -159,7 +159,7 @@ pub struct CompareQuery {
 
 /// Refuses a count or seq the store cannot hold: it binds them as signed 64-bit (what
 /// `/openapi.json` documents as their maximum).
-fn storable(field: &str, v: Option<u64>) -> Result<(), ServiceError> {
+pub(super) fn storable(field: &str, v: Option<u64>) -> Result<(), ServiceError> {
     match v {
         Some(v) if v > i64::MAX as u64 => Err(ServiceError::invalid(
             field,

@@ -1,6 +1,7 @@
 //! `/api/v1/runs/{id}/series` and `/api/v1/runs/{id}/live`: a run's signals decimated for
 //! a plot (min and max per bucket, `service::series`), read page by page from the stored
-//! chunks, and the same for an open run as server-sent events while it streams.
+//! chunks (or, for buckets wider than two chunks, from the chunks' stored overviews), and the
+//! same for an open run as server-sent events while it streams.
 //!
 //! Time on these plots is run time, `(seq − origin_seq) / sample_rate_hz`, monotonic by
 //! construction (the client's `t_ns` may jump); `from_t_ns`/`to_t_ns` still select a range
@@ -17,15 +18,21 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::query;
-use super::runs::{RangeQuery, range};
+use super::runs::{RangeQuery, range, storable};
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
 use crate::service::runs::RunStatus;
 use crate::service::series::{Decimator, OutputPredictor, signals};
 use crate::store::RunRow;
+use crate::store::codec;
 
 /// Seqs read per store page.
 const PAGE_SEQS: u64 = 20_000;
+/// Chunk overviews read per store page.
+const PAGE_CHUNKS: u32 = 2_000;
+/// Buckets at least this many seqs wide are built from the chunks' overviews (each then
+/// spans two chunks or more).
+const OVERVIEW_SPAN: u64 = 2 * crate::store::MAX_CHUNK_SAMPLES as u64;
 /// Most buckets one request asks for.
 const MAX_WIDTH: u32 = 4_000;
 /// Updates per second of the live feed, at most.
@@ -92,6 +99,10 @@ pub struct SeriesJson {
     pub samples: u64,
     /// Whether buckets hold more than one sample (else one point per sample).
     pub decimated: bool,
+    /// Whether the buckets were built from the stored chunk overviews (buckets over 2000
+    /// seqs wide): each chunk counts whole in the bucket of its first seq, and the predicted
+    /// outputs (`acc_est:*`) are left out (null); zoom in for them.
+    pub overview: bool,
     /// First seq of each bucket.
     pub seq: Vec<u64>,
     /// Run time of each bucket's first sample, s.
@@ -164,7 +175,7 @@ async fn series(
     from: u64,
     to: u64,
     width: usize,
-    mut predictor: Option<&mut OutputPredictor>,
+    predictor: Option<&mut OutputPredictor>,
 ) -> Result<SeriesJson, ServiceError> {
     let origin = s.store.first_stored_seq_from(&run.id, 0).await?;
     let latest = run.durable_seq;
@@ -190,18 +201,11 @@ async fn series(
         to,
         if decimated { width } else { usize::MAX },
     );
-    let nan = vec![f64::NAN; run.sensor_layout.len()];
-    let mut next = (samples > 0).then_some(from);
-    while let Some(at) = next {
-        let page = s.store.page(run, at, to, PAGE_SEQS).await?;
-        for (smp, est) in page.samples.iter().zip(&page.estimates) {
-            let y = match predictor.as_deref_mut() {
-                Some(p) => p.predict(est, smp.drive_position_m),
-                None => &nan,
-            };
-            d.push(smp, est, y);
-        }
-        next = page.next;
+    let overview = decimated && (to - from + 1) / width as u64 >= OVERVIEW_SPAN;
+    if overview {
+        fold_overviews(s, run, from, to, &mut d).await?;
+    } else if samples > 0 {
+        fold_samples(s, run, from, to, &mut d, predictor).await?;
     }
     let b = d.finish();
     let o = origin.unwrap_or(0);
@@ -221,6 +225,7 @@ async fn series(
         to_seq: to,
         samples,
         decimated,
+        overview,
         t_s: b
             .seq
             .iter()
@@ -241,6 +246,64 @@ async fn series(
             })
             .collect(),
     })
+}
+
+/// Every stored sample of seqs `from..=to` into `d`, a page at a time, with the
+/// predicted outputs when there is a predictor.
+async fn fold_samples(
+    s: &AppState,
+    run: &RunRow,
+    from: u64,
+    to: u64,
+    d: &mut Decimator,
+    mut predictor: Option<&mut OutputPredictor>,
+) -> Result<(), ServiceError> {
+    let nan = vec![f64::NAN; run.sensor_layout.len()];
+    let mut next = Some(from);
+    while let Some(at) = next {
+        let page = s.store.page(run, at, to, PAGE_SEQS).await?;
+        for (smp, est) in page.samples.iter().zip(&page.estimates) {
+            let y = match predictor.as_deref_mut() {
+                Some(p) => p.predict(est, smp.drive_position_m),
+                None => &nan,
+            };
+            d.push(smp, est, y);
+        }
+        next = page.next;
+    }
+    Ok(())
+}
+
+/// The overviews of the chunks overlapping seqs `from..=to` into `d`; a chunk stored
+/// without one (before migration 10, or split by a fixup) is read sample by sample.
+async fn fold_overviews(
+    s: &AppState,
+    run: &RunRow,
+    from: u64,
+    to: u64,
+    d: &mut Decimator,
+) -> Result<(), ServiceError> {
+    let mut after = None;
+    loop {
+        let rows = s
+            .store
+            .overviews(&run.id, from, to, after, PAGE_CHUNKS)
+            .await?;
+        let Some(last) = rows.last() else {
+            return Ok(());
+        };
+        after = Some(last.0);
+        for (first, count, ov) in rows {
+            match ov.as_deref().and_then(codec::decode_overview) {
+                Some((flags, pairs)) => d.push_overview(first, count, flags, &pairs),
+                None => {
+                    let lo = first.max(from);
+                    let hi = (first + u64::from(count) - 1).min(to);
+                    fold_samples(s, run, lo, hi, d, None).await?;
+                }
+            }
+        }
+    }
 }
 
 /// What the live feed sends at most per update.
@@ -271,6 +334,7 @@ pub async fn run_live(
 > {
     let q = query(q)?;
     let width = width(q.width, 200)?;
+    storable("after_seq", q.after_seq)?;
     let run = s.store.get_run(&id).await?;
     let after = match q.after_seq {
         Some(a) => Some(a),

@@ -598,6 +598,8 @@ impl RunMachine {
         chunk.last_seq = self.last_seq;
         chunk.t_range_ns =
             codec::t_range_ns(&chunk.samples, self.s.sensor_ids.len()).unwrap_or((0, 0));
+        chunk.overview =
+            codec::overview(&chunk.samples, &chunk.estimates, chunk.count).unwrap_or_default();
         out.chunks.push(chunk);
     }
 }

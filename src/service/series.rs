@@ -13,7 +13,7 @@ use std::collections::HashMap;
 use flexstate_core::estimate::bank::BankSpec;
 use flexstate_core::model::{ModalModel, OutputModel, Robot};
 
-use crate::store::codec::{EstimateRecord, SampleRecord};
+use crate::store::codec::{self, EstimateRecord, SampleRecord};
 
 /// What a plotted signal is.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -26,8 +26,8 @@ pub struct Signal {
     pub unit: &'static str,
 }
 
-/// Fixed signals before the per-sensor ones, in column order.
-const FIXED: [(&str, &str, &str); 9] = [
+/// Fixed signals before the per-sensor ones, in column order (`codec::signal_values`'s).
+const FIXED: [(&str, &str, &str); codec::FIXED_SIGNALS] = [
     ("drive_position_m", "drive position", "m"),
     ("setpoint_m", "setpoint", "m"),
     ("command_m", "command", "m"),
@@ -113,38 +113,20 @@ impl Decimator {
     /// Adds one sample and its estimate; `predicted` holds the estimated accelerometer
     /// outputs in layout order (NaN where there is none). Samples come in seq order.
     pub fn push(&mut self, s: &SampleRecord, e: &EstimateRecord, predicted: &[f64]) {
-        let bucket =
-            (u128::from(s.seq.saturating_sub(self.from)) * self.buckets / self.span) as u64;
-        if self.current != Some(bucket) {
-            self.close();
-            self.current = Some(bucket);
-            self.out.seq.push(s.seq);
-            self.out.count.push(0);
-            self.out.flags.push(0);
-        }
-        let h = &e.head;
+        self.enter(s.seq, 1, e.head.flags);
+        let p = s.accelerations_m_s2.len();
         let v = &mut self.values;
         v.fill(f64::NAN);
-        let spread = h.payload_spread_kg;
-        let fixed = [
-            s.drive_position_m,
-            s.setpoint_m.unwrap_or(f64::NAN),
-            h.command_m,
-            h.tip_position_m,
-            h.tip_velocity_m_s,
-            h.payload_kg,
-            h.payload_kg - spread,
-            h.payload_kg + spread,
-            f64::from(h.selected),
-        ];
-        v[..FIXED.len()].copy_from_slice(&fixed);
-        let p = s.accelerations_m_s2.len();
-        let measured = FIXED.len()..FIXED.len() + p;
-        let end = v.len();
-        if measured.end + p == end {
-            v[measured.clone()].copy_from_slice(&s.accelerations_m_s2);
+        if codec::FIXED_SIGNALS + 2 * p == v.len() {
+            codec::signal_values(
+                s.drive_position_m,
+                s.setpoint_m.unwrap_or(f64::NAN),
+                &e.head,
+                &s.accelerations_m_s2,
+                v,
+            );
             for (k, y) in predicted.iter().take(p).enumerate() {
-                v[measured.end + k] = *y;
+                v[codec::FIXED_SIGNALS + p + k] = *y;
             }
         }
         // f64::min and max ignore a NaN operand: a missing value leaves the bucket as is.
@@ -152,9 +134,34 @@ impl Decimator {
             *lo = lo.min(*x);
             *hi = hi.max(*x);
         }
+    }
+
+    /// Adds a stored chunk's overview (`codec::overview`: `flags` and each measured signal's
+    /// extremes) as a whole, to the bucket of its first seq in the range: for buckets many
+    /// chunks wide, where a chunk's samples may spill into the next bucket by less than a
+    /// chunk. Its predicted outputs are not in it.
+    pub fn push_overview(&mut self, first_seq: u64, count: u32, flags: u32, pairs: &[(f64, f64)]) {
+        self.enter(first_seq.max(self.from), count, flags);
+        for ((lo, hi), (l, h)) in self.lo.iter_mut().zip(&mut self.hi).zip(pairs) {
+            *lo = lo.min(*l);
+            *hi = hi.max(*h);
+        }
+    }
+
+    /// Opens the bucket of `seq` if it is not the current one, and counts `count` samples
+    /// with `flags` into it.
+    fn enter(&mut self, seq: u64, count: u32, flags: u32) {
+        let bucket = (u128::from(seq.saturating_sub(self.from)) * self.buckets / self.span) as u64;
+        if self.current != Some(bucket) {
+            self.close();
+            self.current = Some(bucket);
+            self.out.seq.push(seq);
+            self.out.count.push(0);
+            self.out.flags.push(0);
+        }
         if let (Some(c), Some(f)) = (self.out.count.last_mut(), self.out.flags.last_mut()) {
-            *c += 1;
-            *f |= h.flags & 0xffff;
+            *c += count;
+            *f |= flags & 0xffff;
         }
     }
 
@@ -354,5 +361,54 @@ mod tests {
     fn an_empty_range_has_no_buckets() {
         let d = Decimator::new(3, 5, 4, 10);
         assert!(d.finish().seq.is_empty());
+    }
+
+    #[test]
+    fn overviews_fold_into_their_buckets_like_the_samples_they_sum_up() {
+        let layout = vec!["tip".to_owned()];
+        let n = signals(&layout).len();
+        let (mut raw, mut ov) = (
+            Decimator::new(n, 0, 9_999, 5),
+            Decimator::new(n, 0, 9_999, 5),
+        );
+        for first in (0..10_000).step_by(100) {
+            let (mut sb, mut eb) = (Vec::new(), Vec::new());
+            for seq in first..first + 100 {
+                let acc = if seq == 7_321 {
+                    50.0
+                } else {
+                    (seq % 13) as f64
+                };
+                let s = sample(seq, acc);
+                let e = estimate(seq, u32::from(seq == 4_000) * 4);
+                codec::put_sample(
+                    &mut sb,
+                    seq,
+                    s.t_ns,
+                    s.drive_position_m,
+                    None,
+                    &s.accelerations_m_s2,
+                );
+                codec::put_estimate(&mut eb, &e.head, &e.state);
+                raw.push(&s, &e, &[f64::NAN]);
+            }
+            let (flags, pairs) =
+                codec::decode_overview(&codec::overview(&sb, &eb, 100).unwrap()).unwrap();
+            ov.push_overview(first, 100, flags, &pairs);
+        }
+        // Chunks align with the buckets here, so the two agree exactly (NaN, the missing
+        // setpoint and predictions, compared as None).
+        let opt = |b: &Buckets| -> Vec<Vec<Option<f64>>> {
+            b.min
+                .iter()
+                .chain(&b.max)
+                .map(|c| c.iter().map(|v| Some(*v).filter(|v| !v.is_nan())).collect())
+                .collect()
+        };
+        let (r, o) = (raw.finish(), ov.finish());
+        assert_eq!((&r.seq, &r.count, &r.flags), (&o.seq, &o.count, &o.flags));
+        assert_eq!(opt(&r), opt(&o));
+        assert_eq!(o.flags, vec![0, 0, 4, 0, 0]);
+        assert_eq!(o.max[col("acc:tip", &layout)][3], 50.0);
     }
 }

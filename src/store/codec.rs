@@ -7,6 +7,8 @@
 //! - estimate: seq u64, tip_position_m, tip_velocity_m_s, payload_kg, payload_spread_kg,
 //!   command_m (f64 each), selected u32, flags u32 (`FLAG_*`, excluded sensor index + 1 in
 //!   bits 16–31), then the n state entries (56 + 8n bytes).
+//! - overview (`sample_chunks.overview`): the union of the chunk's flags (u32), then the
+//!   minimum and maximum of each plotted signal over the chunk (`signal_values`' order).
 
 /// One stored sample (its JSON is `rest::views::SampleJson`).
 #[derive(Debug, Clone, PartialEq)]
@@ -237,6 +239,103 @@ pub fn decode_estimates(data: &[u8], n: usize) -> Option<Vec<EstimateRecord>> {
     )
 }
 
+/// The signals a run's plots draw, per sample, before the per-sensor readings: drive
+/// position, setpoint (NaN: none), command, tip position, tip velocity, payload, payload −
+/// spread, payload + spread, selected candidate. `signal_values` fills them in this order,
+/// then the readings; an overview holds their minima and maxima in the same order.
+pub const FIXED_SIGNALS: usize = 9;
+
+/// One sample's plotted values into `out` (`FIXED_SIGNALS` + p entries).
+pub fn signal_values(
+    drive_m: f64,
+    setpoint_m: f64,
+    head: &EstimateHead,
+    acc: &[f64],
+    out: &mut [f64],
+) {
+    let spread = head.payload_spread_kg;
+    let fixed = [
+        drive_m,
+        setpoint_m,
+        head.command_m,
+        head.tip_position_m,
+        head.tip_velocity_m_s,
+        head.payload_kg,
+        head.payload_kg - spread,
+        head.payload_kg + spread,
+        f64::from(head.selected),
+    ];
+    out[..FIXED_SIGNALS].copy_from_slice(&fixed);
+    out[FIXED_SIGNALS..FIXED_SIGNALS + acc.len()].copy_from_slice(acc);
+}
+
+/// A chunk's overview (`sample_chunks.overview`): the union of its estimates' flags (u32),
+/// then for each signal of [`signal_values`] its minimum and maximum over the chunk (f64
+/// each; NaN where no sample had a finite value), little-endian. Built from the chunk's
+/// encoded samples and estimates; `None` if they do not decode as `count` records each.
+pub fn overview(samples: &[u8], estimates: &[u8], count: u32) -> Option<Vec<u8>> {
+    let count = count as usize;
+    if count == 0 || !samples.len().is_multiple_of(count) || !estimates.len().is_multiple_of(count)
+    {
+        return None;
+    }
+    let p = (samples.len() / count).checked_sub(32)? / 8;
+    let n = (estimates.len() / count).checked_sub(56)? / 8;
+    if sample_stride(p) * count != samples.len() || estimate_stride(n) * count != estimates.len() {
+        return None;
+    }
+    let k = FIXED_SIGNALS + p;
+    let (mut lo, mut hi) = (vec![f64::INFINITY; k], vec![f64::NEG_INFINITY; k]);
+    let mut values = vec![0.0; k];
+    let mut acc = vec![0.0; p];
+    let mut flags = 0u32;
+    for (s, e) in samples
+        .chunks_exact(sample_stride(p))
+        .zip(estimates.chunks_exact(estimate_stride(n)))
+    {
+        let head = EstimateHead {
+            seq: u64_at(e, 0),
+            tip_position_m: f64_at(e, 8),
+            tip_velocity_m_s: f64_at(e, 16),
+            payload_kg: f64_at(e, 24),
+            payload_spread_kg: f64_at(e, 32),
+            command_m: f64_at(e, 40),
+            selected: u32_at(e, 48),
+            flags: u32_at(e, 52),
+        };
+        flags |= head.flags & 0xffff;
+        for (i, a) in acc.iter_mut().enumerate() {
+            *a = f64_at(s, 32 + 8 * i);
+        }
+        signal_values(f64_at(s, 16), f64_at(s, 24), &head, &acc, &mut values);
+        // f64::min and max ignore a NaN operand.
+        for ((l, h), v) in lo.iter_mut().zip(&mut hi).zip(&values) {
+            *l = l.min(*v);
+            *h = h.max(*v);
+        }
+    }
+    let mut out = Vec::with_capacity(4 + 16 * k);
+    out.extend_from_slice(&flags.to_le_bytes());
+    for (l, h) in lo.iter().zip(&hi) {
+        let finite = l.is_finite();
+        out.extend_from_slice(&(if finite { *l } else { f64::NAN }).to_le_bytes());
+        out.extend_from_slice(&(if finite { *h } else { f64::NAN }).to_le_bytes());
+    }
+    Some(out)
+}
+
+/// A chunk overview decoded: the flags, and each signal's (min, max).
+pub fn decode_overview(data: &[u8]) -> Option<(u32, Vec<(f64, f64)>)> {
+    if data.len() < 4 || !(data.len() - 4).is_multiple_of(16) {
+        return None;
+    }
+    let pairs = data[4..]
+        .chunks_exact(16)
+        .map(|r| (f64_at(r, 0), f64_at(r, 8)))
+        .collect();
+    Some((u32_at(data, 0), pairs))
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -303,6 +402,40 @@ pub(crate) mod tests {
         assert_eq!(excluded_sensor(d[0].head.flags), Some(1));
         assert_eq!(excluded_sensor(FLAG_DEGRADED), None);
         assert_eq!(d[0].state, vec![1.0, 2.0]);
+    }
+
+    #[test]
+    fn an_overview_holds_each_signals_extremes_and_the_flags() {
+        let (mut samples, mut estimates) = (Vec::new(), Vec::new());
+        for seq in 0..50u64 {
+            let acc = [seq as f64, if seq == 17 { f64::NAN } else { -(seq as f64) }];
+            let setpoint = (seq > 10).then_some(0.25);
+            put_sample(&mut samples, seq, 0, seq as f64 * 0.01, setpoint, &acc);
+            let mut h = head_at_rest(seq);
+            h.flags = if seq == 30 { FLAG_LOW_EXCITATION } else { 0 };
+            h.selected = (seq % 4) as u32;
+            put_estimate(&mut estimates, &h, &[0.0, 0.0]);
+        }
+        let ov = overview(&samples, &estimates, 50).unwrap();
+        let (flags, pairs) = decode_overview(&ov).unwrap();
+        assert_eq!(flags, FLAG_LOW_EXCITATION);
+        assert_eq!(pairs.len(), FIXED_SIGNALS + 2);
+        assert_eq!(pairs[0], (0.0, 49.0 * 0.01));
+        assert_eq!(
+            pairs[1],
+            (0.25, 0.25),
+            "samples without a setpoint are left out"
+        );
+        assert_eq!(pairs[8], (0.0, 3.0));
+        assert_eq!(pairs[FIXED_SIGNALS], (0.0, 49.0));
+        assert_eq!(
+            pairs[FIXED_SIGNALS + 1],
+            (-49.0, 0.0),
+            "a NaN reading is left out"
+        );
+        assert!(overview(&samples, &estimates, 49).is_none());
+        assert!(overview(&samples[..10], &estimates, 50).is_none());
+        assert!(decode_overview(&ov[..ov.len() - 1]).is_none());
     }
 }
 

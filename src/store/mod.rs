@@ -1044,6 +1044,36 @@ impl Store {
         })
     }
 
+    /// Up to `limit` of `run_id`'s chunks that overlap seqs `from..=to` and start at or
+    /// after `after` (None: any), in order: first seq, count and overview (`None` for a
+    /// chunk stored without one).
+    pub async fn overviews(
+        &self,
+        run_id: &str,
+        from: u64,
+        to: u64,
+        after: Option<u64>,
+        limit: u32,
+    ) -> Result<Vec<(u64, u32, Option<Vec<u8>>)>, StoreError> {
+        let rows: Vec<(i64, i64, Option<Vec<u8>>)> = sqlx::query_as(
+            "SELECT first_seq, count, overview FROM sample_chunks WHERE run_id = ? \
+             AND first_seq BETWEEN ? AND ? AND first_seq + count > ? AND first_seq > ? \
+             ORDER BY first_seq LIMIT ?",
+        )
+        .bind(run_id)
+        .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
+        .bind(seq_i64(to))
+        .bind(seq_i64(from))
+        .bind(after.map_or(-1, seq_i64))
+        .bind(i64::from(limit))
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(f, c, o)| (to_u64(f), u32::try_from(c).unwrap_or(0), o))
+            .collect())
+    }
+
     /// The columns of the cycle analysis over the whole run, read chunk by chunk.
     pub async fn cycle_columns(
         &self,

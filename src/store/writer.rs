@@ -90,6 +90,8 @@ pub struct Chunk {
     pub time_gaps: u64,
     /// The chunk's samples with unusable readings (`codec::put_unusable`).
     pub unusable: Vec<u8>,
+    /// Each plotted signal's extremes over the chunk (`codec::overview`; empty: none).
+    pub overview: Vec<u8>,
 }
 
 /// A chunk on its way to the store: which run, and where its durable seq is published.
@@ -278,12 +280,12 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
         k.last_seq = k.last_seq.max(c.chunk.last_seq);
     }
     let mut tx = store.pool().begin().await?;
-    // At most MAX_BATCH rows × 7 binds per statement, well under SQLite's 32 766.
+    // At most MAX_BATCH rows × 8 binds per statement, well under SQLite's 32 766.
     let stored: Vec<&ChunkWrite> = batch.iter().filter(|c| c.chunk.count > 0).collect();
     if !stored.is_empty() {
         // OR IGNORE: a chunk replayed after a resume is the same data.
         let mut q = QueryBuilder::new(
-            "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns, unusable) ",
+            "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns, unusable, overview) ",
         );
         q.push_values(stored.iter(), |mut b, c| {
             b.push_bind(c.run_id.as_ref())
@@ -292,7 +294,8 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
                 .push_bind(c.chunk.samples.as_slice())
                 .push_bind(c.chunk.t_range_ns.0)
                 .push_bind(c.chunk.t_range_ns.1)
-                .push_bind((!c.chunk.unusable.is_empty()).then_some(c.chunk.unusable.as_slice()));
+                .push_bind((!c.chunk.unusable.is_empty()).then_some(c.chunk.unusable.as_slice()))
+                .push_bind((!c.chunk.overview.is_empty()).then_some(c.chunk.overview.as_slice()));
         });
         q.build().execute(&mut *tx).await?;
         let mut q = QueryBuilder::new(
