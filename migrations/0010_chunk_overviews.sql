@@ -1,5 +1,13 @@
 -- Each sample chunk's overview (src/store/codec.rs, `overview`): the extremes of every
 -- signal the dashboard plots over the chunk and the union of its flags, so a view of a long
--- run reads one small row per chunk instead of every sample. NULL for chunks stored before
--- this migration (and chunks split by a fixup): readers fall back to the chunk's samples.
-ALTER TABLE sample_chunks ADD COLUMN overview BLOB;
+-- run reads one small row per chunk instead of every sample. A table of its own, not a column
+-- of sample_chunks: a column after the chunk's data would be read through the data's
+-- overflow pages. Chunks stored before this migration have none, and a chunk split by a
+-- fixup no longer matches its row's count: readers then use the chunk's samples.
+CREATE TABLE chunk_overviews (
+    run_id    TEXT    NOT NULL REFERENCES runs (id),
+    first_seq INTEGER NOT NULL,
+    count     INTEGER NOT NULL,
+    overview  BLOB    NOT NULL,
+    PRIMARY KEY (run_id, first_seq)
+);

@@ -49,15 +49,22 @@ db.execute(
 sample = struct.Struct("<Qqdd" + "d" * p_sensors)
 estimate = struct.Struct("<QdddddII" + "d" * n)
 t0 = 1_700_000_000_000_000_000
-has_overview = any(c[1] == "overview" for c in db.execute("PRAGMA table_info(sample_chunks)"))
-INSERT_SAMPLES = (
-    "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns, overview) VALUES (?, ?, ?, ?, ?, ?, ?)"
-    if has_overview else
-    "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES (?, ?, ?, ?, ?, ?)"
-)
+has_overview = db.execute("SELECT 1 FROM sqlite_master WHERE name = 'chunk_overviews'").fetchone() is not None
+rows_o = []
 overview_head = struct.Struct("<I")
 pair = struct.Struct("<dd")
 rows_s, rows_e = [], []
+
+
+def flush():
+    db.executemany("INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES (?, ?, ?, ?, ?, ?)", rows_s)
+    db.executemany("INSERT INTO estimate_chunks (run_id, first_seq, count, data) VALUES (?, ?, ?, ?)", rows_e)
+    db.executemany("INSERT INTO chunk_overviews (run_id, first_seq, count, overview) VALUES (?, ?, ?, ?)", rows_o)
+    rows_s.clear()
+    rows_e.clear()
+    rows_o.clear()
+
+
 started = time.time()
 for first in range(0, total, a.chunk):
     s_buf, e_buf = bytearray(), bytearray()
@@ -81,17 +88,13 @@ for first in range(0, total, a.chunk):
                 lo[i] = v
             if v > hi[i]:
                 hi[i] = v
-    ov = overview_head.pack(0) + b"".join(pair.pack(l, h) for l, h in zip(lo, hi)) if has_overview else None
-    row = (run_id, first, count, bytes(s_buf), t0 + first * 1_000_000, t0 + (first + count - 1) * 1_000_000)
-    rows_s.append(row + (ov,) if has_overview else row)
+    if has_overview:
+        rows_o.append((run_id, first, count, overview_head.pack(0) + b"".join(pair.pack(l, h) for l, h in zip(lo, hi))))
+    rows_s.append((run_id, first, count, bytes(s_buf), t0 + first * 1_000_000, t0 + (first + count - 1) * 1_000_000))
     rows_e.append((run_id, first, count, bytes(e_buf)))
     if len(rows_s) >= 2_000:
-        db.executemany(INSERT_SAMPLES, rows_s)
-        db.executemany("INSERT INTO estimate_chunks (run_id, first_seq, count, data) VALUES (?, ?, ?, ?)", rows_e)
-        rows_s, rows_e = [], []
-if rows_s:
-    db.executemany(INSERT_SAMPLES, rows_s)
-    db.executemany("INSERT INTO estimate_chunks (run_id, first_seq, count, data) VALUES (?, ?, ?, ?)", rows_e)
+        flush()
+flush()
 db.commit()
 print(run_id)
 print(f"{total} samples in {time.time() - started:.0f} s", file=__import__("sys").stderr)

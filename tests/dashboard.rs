@@ -113,6 +113,22 @@ async fn series_are_decimated_by_min_and_max_and_exact_when_narrow() {
             .iter()
             .all(Option::is_none)
     );
+    // Chunks without an overview (stored before migration 10) are read sample by sample,
+    // with the same answer.
+    {
+        let url = format!("sqlite://{}", db.display());
+        let pool = sqlx::SqlitePool::connect(&url).await.unwrap();
+        let gone = sqlx::query("DELETE FROM chunk_overviews WHERE first_seq % 200 = 0")
+            .execute(&pool)
+            .await
+            .unwrap()
+            .rows_affected();
+        assert_eq!(gone, 30);
+        pool.close().await;
+    }
+    let (_, o2) = get(&s, &format!("/api/v1/runs/{id}/series?width=2")).await;
+    assert_eq!(o2["overview"], true);
+    assert_eq!((&o2["count"], &o2["signals"]), (&o["count"], &o["signals"]));
 
     // A 200-sample window at 1000 px: every sample as it was stored.
     let (st, z) = get(

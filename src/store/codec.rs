@@ -7,7 +7,7 @@
 //! - estimate: seq u64, tip_position_m, tip_velocity_m_s, payload_kg, payload_spread_kg,
 //!   command_m (f64 each), selected u32, flags u32 (`FLAG_*`, excluded sensor index + 1 in
 //!   bits 16–31), then the n state entries (56 + 8n bytes).
-//! - overview (`sample_chunks.overview`): the union of the chunk's flags (u32), then the
+//! - overview (`chunk_overviews.overview`): the union of the chunk's flags (u32), then the
 //!   minimum and maximum of each plotted signal over the chunk (`signal_values`' order).
 
 /// One stored sample (its JSON is `rest::views::SampleJson`).
@@ -269,7 +269,7 @@ pub fn signal_values(
     out[FIXED_SIGNALS..FIXED_SIGNALS + acc.len()].copy_from_slice(acc);
 }
 
-/// A chunk's overview (`sample_chunks.overview`): the union of its estimates' flags (u32),
+/// A chunk's overview (`chunk_overviews.overview`): the union of its estimates' flags (u32),
 /// then for each signal of [`signal_values`] its minimum and maximum over the chunk (f64
 /// each; NaN where no sample had a finite value), little-endian. Built from the chunk's
 /// encoded samples and estimates; `None` if they do not decode as `count` records each.

@@ -1055,10 +1055,14 @@ impl Store {
         after: Option<u64>,
         limit: u32,
     ) -> Result<Vec<(u64, u32, Option<Vec<u8>>)>, StoreError> {
+        // An overview whose count is not the chunk's (the chunk was split by a fixup) is
+        // not the chunk's.
         let rows: Vec<(i64, i64, Option<Vec<u8>>)> = sqlx::query_as(
-            "SELECT first_seq, count, overview FROM sample_chunks WHERE run_id = ? \
-             AND first_seq BETWEEN ? AND ? AND first_seq + count > ? AND first_seq > ? \
-             ORDER BY first_seq LIMIT ?",
+            "SELECT c.first_seq, c.count, o.overview FROM sample_chunks c \
+             LEFT JOIN chunk_overviews o ON o.run_id = c.run_id AND o.first_seq = c.first_seq \
+             AND o.count = c.count \
+             WHERE c.run_id = ? AND c.first_seq BETWEEN ? AND ? AND c.first_seq + c.count > ? \
+             AND c.first_seq > ? ORDER BY c.first_seq LIMIT ?",
         )
         .bind(run_id)
         .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))

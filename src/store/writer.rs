@@ -280,12 +280,12 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
         k.last_seq = k.last_seq.max(c.chunk.last_seq);
     }
     let mut tx = store.pool().begin().await?;
-    // At most MAX_BATCH rows × 8 binds per statement, well under SQLite's 32 766.
+    // At most MAX_BATCH rows × 7 binds per statement, well under SQLite's 32 766.
     let stored: Vec<&ChunkWrite> = batch.iter().filter(|c| c.chunk.count > 0).collect();
     if !stored.is_empty() {
         // OR IGNORE: a chunk replayed after a resume is the same data.
         let mut q = QueryBuilder::new(
-            "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns, unusable, overview) ",
+            "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns, unusable) ",
         );
         q.push_values(stored.iter(), |mut b, c| {
             b.push_bind(c.run_id.as_ref())
@@ -294,10 +294,25 @@ async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
                 .push_bind(c.chunk.samples.as_slice())
                 .push_bind(c.chunk.t_range_ns.0)
                 .push_bind(c.chunk.t_range_ns.1)
-                .push_bind((!c.chunk.unusable.is_empty()).then_some(c.chunk.unusable.as_slice()))
-                .push_bind((!c.chunk.overview.is_empty()).then_some(c.chunk.overview.as_slice()));
+                .push_bind((!c.chunk.unusable.is_empty()).then_some(c.chunk.unusable.as_slice()));
         });
         q.build().execute(&mut *tx).await?;
+        let summed: Vec<&&ChunkWrite> = stored
+            .iter()
+            .filter(|c| !c.chunk.overview.is_empty())
+            .collect();
+        if !summed.is_empty() {
+            let mut q = QueryBuilder::new(
+                "INSERT OR IGNORE INTO chunk_overviews (run_id, first_seq, count, overview) ",
+            );
+            q.push_values(summed.iter(), |mut b, c| {
+                b.push_bind(c.run_id.as_ref())
+                    .push_bind(seq_i64(c.chunk.first_seq))
+                    .push_bind(i64::from(c.chunk.count))
+                    .push_bind(c.chunk.overview.as_slice());
+            });
+            q.build().execute(&mut *tx).await?;
+        }
         let mut q = QueryBuilder::new(
             "INSERT OR IGNORE INTO estimate_chunks (run_id, first_seq, count, data) ",
         );
