@@ -95,7 +95,7 @@ pub struct SeriesJson {
     pub from_seq: u64,
     /// See `from_seq`.
     pub to_seq: u64,
-    /// Stored samples in the range.
+    /// Stored samples in the range (with `overview`, in the chunks overlapping it).
     pub samples: u64,
     /// Whether buckets hold more than one sample (else one point per sample).
     pub decimated: bool,
@@ -189,11 +189,16 @@ async fn series(
         None
     };
     let from = first.unwrap_or(from);
-    let samples = match first {
-        Some(f) if f <= to => s.store.count_samples(&run.id, f, to).await?,
-        _ => 0,
+    let stored = first.is_some_and(|f| f <= to);
+    // A range this wide is read from the chunks' overviews, and its samples are counted
+    // from them (counting the chunks themselves would read a page per chunk).
+    let overview = stored && (to - from + 1) / width as u64 >= OVERVIEW_SPAN;
+    let counted = if stored && !overview {
+        s.store.count_samples(&run.id, from, to).await?
+    } else {
+        0
     };
-    let decimated = samples > width as u64;
+    let decimated = overview || counted > width as u64;
     let sigs = signals(&run.sensor_layout);
     let mut d = Decimator::new(
         sigs.len(),
@@ -201,13 +206,17 @@ async fn series(
         to,
         if decimated { width } else { usize::MAX },
     );
-    let overview = decimated && (to - from + 1) / width as u64 >= OVERVIEW_SPAN;
     if overview {
         fold_overviews(s, run, from, to, &mut d).await?;
-    } else if samples > 0 {
+    } else if counted > 0 {
         fold_samples(s, run, from, to, &mut d, predictor).await?;
     }
     let b = d.finish();
+    let samples = if overview {
+        b.count.iter().map(|c| u64::from(*c)).sum()
+    } else {
+        counted
+    };
     let o = origin.unwrap_or(0);
     let fs = run.sample_rate_hz;
     let opt = |v: Vec<f64>| {
@@ -274,8 +283,9 @@ async fn fold_samples(
     Ok(())
 }
 
-/// The overviews of the chunks overlapping seqs `from..=to` into `d`; a chunk stored
-/// without one (before migration 10, or split by a fixup) is read sample by sample.
+/// The overviews of the chunks overlapping seqs `from..=to` into `d`; the seqs between
+/// them (chunks stored before migration 10, or an overview that does not decode) are read
+/// sample by sample, a stretch at a time.
 async fn fold_overviews(
     s: &AppState,
     run: &RunRow,
@@ -284,26 +294,32 @@ async fn fold_overviews(
     d: &mut Decimator,
 ) -> Result<(), ServiceError> {
     let mut after = None;
+    // The first seq no overview or sample read so far covers.
+    let mut next = from;
     loop {
         let rows = s
             .store
             .overviews(&run.id, from, to, after, PAGE_CHUNKS)
             .await?;
         let Some(last) = rows.last() else {
-            return Ok(());
+            break;
         };
         after = Some(last.0);
         for (first, count, ov) in rows {
-            match ov.as_deref().and_then(codec::decode_overview) {
-                Some((flags, pairs)) => d.push_overview(first, count, flags, &pairs),
-                None => {
-                    let lo = first.max(from);
-                    let hi = (first + u64::from(count) - 1).min(to);
-                    fold_samples(s, run, lo, hi, d, None).await?;
-                }
+            let Some((flags, pairs)) = codec::decode_overview(&ov) else {
+                continue;
+            };
+            if first > next {
+                fold_samples(s, run, next, (first - 1).min(to), d, None).await?;
             }
+            d.push_overview(first, count, flags, &pairs);
+            next = next.max(first + u64::from(count));
         }
     }
+    if next <= to {
+        fold_samples(s, run, next, to, d, None).await?;
+    }
+    Ok(())
 }
 
 /// What the live feed sends at most per update.

@@ -1044,9 +1044,10 @@ impl Store {
         })
     }
 
-    /// Up to `limit` of `run_id`'s chunks that overlap seqs `from..=to` and start at or
-    /// after `after` (None: any), in order: first seq, count and overview (`None` for a
-    /// chunk stored without one).
+    /// Up to `limit` of the overviews of `run_id`'s chunks that overlap seqs `from..=to`
+    /// and start after `after` (None: any), in order: first seq, count and overview. Read
+    /// from `chunk_overviews` alone (a chunk's own row would cost a page read each); chunks
+    /// without one are the seqs between them.
     pub async fn overviews(
         &self,
         run_id: &str,
@@ -1054,15 +1055,11 @@ impl Store {
         to: u64,
         after: Option<u64>,
         limit: u32,
-    ) -> Result<Vec<(u64, u32, Option<Vec<u8>>)>, StoreError> {
-        // An overview whose count is not the chunk's (the chunk was split by a fixup) is
-        // not the chunk's.
-        let rows: Vec<(i64, i64, Option<Vec<u8>>)> = sqlx::query_as(
-            "SELECT c.first_seq, c.count, o.overview FROM sample_chunks c \
-             LEFT JOIN chunk_overviews o ON o.run_id = c.run_id AND o.first_seq = c.first_seq \
-             AND o.count = c.count \
-             WHERE c.run_id = ? AND c.first_seq BETWEEN ? AND ? AND c.first_seq + c.count > ? \
-             AND c.first_seq > ? ORDER BY c.first_seq LIMIT ?",
+    ) -> Result<Vec<(u64, u32, Vec<u8>)>, StoreError> {
+        let rows: Vec<(i64, i64, Vec<u8>)> = sqlx::query_as(
+            "SELECT first_seq, count, overview FROM chunk_overviews WHERE run_id = ? \
+             AND first_seq BETWEEN ? AND ? AND first_seq + count > ? AND first_seq > ? \
+             ORDER BY first_seq LIMIT ?",
         )
         .bind(run_id)
         .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
