@@ -1056,16 +1056,21 @@ impl Store {
         after: Option<u64>,
         limit: u32,
     ) -> Result<Vec<(u64, u32, Vec<u8>)>, StoreError> {
+        // The index range starts past `after` (a filter alone would scan every earlier row
+        // again for each page).
+        let lo = match after {
+            Some(a) => a.saturating_add(1),
+            None => from.saturating_sub(MAX_CHUNK_SAMPLES as u64),
+        };
         let rows: Vec<(i64, i64, Vec<u8>)> = sqlx::query_as(
             "SELECT first_seq, count, overview FROM chunk_overviews WHERE run_id = ? \
-             AND first_seq BETWEEN ? AND ? AND first_seq + count > ? AND first_seq > ? \
+             AND first_seq BETWEEN ? AND ? AND first_seq + count > ? \
              ORDER BY first_seq LIMIT ?",
         )
         .bind(run_id)
-        .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
+        .bind(seq_i64(lo))
         .bind(seq_i64(to))
         .bind(seq_i64(from))
-        .bind(after.map_or(-1, seq_i64))
         .bind(i64::from(limit))
         .fetch_all(&self.pool)
         .await?;
