@@ -214,6 +214,20 @@ pub fn decode_samples(data: &[u8], p: usize) -> Option<Vec<SampleRecord>> {
     )
 }
 
+/// The fixed part of the estimate record `r`.
+fn head_at(r: &[u8]) -> EstimateHead {
+    EstimateHead {
+        seq: u64_at(r, 0),
+        tip_position_m: f64_at(r, 8),
+        tip_velocity_m_s: f64_at(r, 16),
+        payload_kg: f64_at(r, 24),
+        payload_spread_kg: f64_at(r, 32),
+        command_m: f64_at(r, 40),
+        selected: u32_at(r, 48),
+        flags: u32_at(r, 52),
+    }
+}
+
 /// Decodes an estimate chunk of `n` states; `None` if corrupt.
 pub fn decode_estimates(data: &[u8], n: usize) -> Option<Vec<EstimateRecord>> {
     let stride = estimate_stride(n);
@@ -223,16 +237,7 @@ pub fn decode_estimates(data: &[u8], n: usize) -> Option<Vec<EstimateRecord>> {
     Some(
         data.chunks_exact(stride)
             .map(|r| EstimateRecord {
-                head: EstimateHead {
-                    seq: u64_at(r, 0),
-                    tip_position_m: f64_at(r, 8),
-                    tip_velocity_m_s: f64_at(r, 16),
-                    payload_kg: f64_at(r, 24),
-                    payload_spread_kg: f64_at(r, 32),
-                    command_m: f64_at(r, 40),
-                    selected: u32_at(r, 48),
-                    flags: u32_at(r, 52),
-                },
+                head: head_at(r),
                 state: (0..n).map(|i| f64_at(r, 56 + 8 * i)).collect(),
             })
             .collect(),
@@ -293,16 +298,7 @@ pub fn overview(samples: &[u8], estimates: &[u8], count: u32) -> Option<Vec<u8>>
         .chunks_exact(sample_stride(p))
         .zip(estimates.chunks_exact(estimate_stride(n)))
     {
-        let head = EstimateHead {
-            seq: u64_at(e, 0),
-            tip_position_m: f64_at(e, 8),
-            tip_velocity_m_s: f64_at(e, 16),
-            payload_kg: f64_at(e, 24),
-            payload_spread_kg: f64_at(e, 32),
-            command_m: f64_at(e, 40),
-            selected: u32_at(e, 48),
-            flags: u32_at(e, 52),
-        };
+        let head = head_at(e);
         flags |= head.flags & 0xffff;
         for (i, a) in acc.iter_mut().enumerate() {
             *a = f64_at(s, 32 + 8 * i);
