@@ -37,7 +37,7 @@ fn check_bind(settings: &ServeSettings, authenticated: bool) -> anyhow::Result<(
         if !addr.ip().is_loopback() {
             anyhow::bail!(
                 "refusing to listen on {addr} ({what}) without authentication: anyone who reaches it could configure robots and banks, stream into runs and read every run. Create a token first (flexstate token create --database {} --name NAME --role admin), or pass --insecure-no-auth to serve open",
-                settings.database.display()
+                settings.database
             );
         }
     }
@@ -62,6 +62,28 @@ fn spawn_auth_refresh(state: &AppState) {
                         tracing::warn!(error = %e, "could not re-read the tokens");
                     }
                     rate.forget_idle();
+                }
+                _ = shutdown.changed() => break,
+            }
+        }
+    });
+}
+
+/// Renews this node's leases of its open runs every third of the lease period, so a stream
+/// that sends nothing for a while keeps its run (a commit renews the runs it writes). It
+/// stops with the process: a node that is paused or cut off stops renewing, and its runs
+/// may be taken over once their leases expire.
+fn spawn_lease_heartbeat(state: &AppState) {
+    let (store, mut shutdown) = (state.store.clone(), state.shutdown.clone());
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(store.node().period / 3);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {
+                    if let Err(e) = store.renew_leases().await {
+                        tracing::warn!(error = %e, "could not renew the leases of this node's runs");
+                    }
                 }
                 _ = shutdown.changed() => break,
             }
@@ -128,9 +150,10 @@ impl App {
                 .with_first_byte_timeout(header_read_timeout);
         let http_limit =
             connection_limit("http", settings.max_http_connections, fd_limit, &metrics)?;
-        let (store, recovered_runs) = Store::open(&settings.database, settings.durability)
+        let node = settings.node_lease()?;
+        let (store, recovered_runs) = Store::open(&settings.database, settings.durability, node)
             .await
-            .map_err(|e| anyhow::anyhow!("database {}: {e}", settings.database.display()))?;
+            .map_err(|e| anyhow::anyhow!("database {}: {e}", settings.database))?;
         let auth = Auth::new(settings.tls_clients.clone());
         auth.refresh(&store).await?;
         check_bind(settings, auth.enforced())?;
@@ -162,6 +185,7 @@ impl App {
             tls.spawn_reload(shutdown_rx.clone());
         }
         spawn_auth_refresh(&state);
+        spawn_lease_heartbeat(&state);
         let grpc_listener = TcpListener::bind(settings.grpc_addr).await?;
         let http_listener = TcpListener::bind(settings.http_addr).await?;
         let grpc_addr = grpc_listener.local_addr()?;
@@ -271,7 +295,7 @@ impl App {
                 .map(|a| a.keys().cloned().collect())
                 .unwrap_or_default();
             for id in &open {
-                if let Err(e) = self.state.store.interrupt_if_open(id).await {
+                if let Err(e) = self.state.store.interrupt_if_mine(id).await {
                     tracing::error!(run = %id, error = %e, "cannot mark the run interrupted");
                 }
             }

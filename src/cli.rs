@@ -174,7 +174,8 @@ pub enum Command {
         #[arg(long, value_name = "HZ")]
         sample_rate_hz: Option<f64>,
     },
-    /// Run the estimation service: gRPC run streams and the REST API on one SQLite store.
+    /// Run the estimation service: gRPC run streams and the REST API on one store (a SQLite
+    /// file, or a PostgreSQL database several nodes share).
     Serve(ServeArgs),
     /// Start the service and drive it with a simulated FLASHMan cell through the Table 13
     /// pick-and-place cycle, as a real gRPC client; then keep serving until Ctrl-C.
@@ -185,14 +186,21 @@ pub enum Command {
         /// What to do.
         #[command(subcommand)]
         action: TokenAction,
-        /// The SQLite database file.
+        /// The store: a SQLite file or a PostgreSQL URL.
         #[arg(
             long,
             global = true,
             env = "FLEXSTATE_DATABASE",
             default_value = "data/flexstate.db"
         )]
-        database: PathBuf,
+        database: crate::store::DatabaseUrl,
+    },
+    /// Apply the store's migrations and exit (before a rolling upgrade starts the new
+    /// nodes: the old ones keep serving on the newer schema). Prints the schema version.
+    Migrate {
+        /// The store: a SQLite file or a PostgreSQL URL.
+        #[arg(long, env = "FLEXSTATE_DATABASE", default_value = "data/flexstate.db")]
+        database: crate::store::DatabaseUrl,
     },
     /// Load generator: N simulated robots, each its own connection and stream, at a fixed
     /// rate; prints latency percentiles and the server's CPU per sample as JSON.
@@ -413,6 +421,7 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
         Command::Serve(_)
         | Command::Demo(_)
         | Command::Token { .. }
+        | Command::Migrate { .. }
         | Command::Loadgen(_)
         | Command::EchoServer { .. } => Ok(String::from(
             "serve and demo run on the service runtime (flexstate::main)\n",

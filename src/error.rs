@@ -95,6 +95,14 @@ pub enum ServiceError {
     /// The service is shutting down or its store is not available; retry (or resume).
     #[error("{0}")]
     Unavailable(String),
+    /// Another node streams the run and its lease has not expired: retry after the delay.
+    #[error("{message}; retry in {:.1} s", retry_after.as_secs_f64())]
+    Leased {
+        /// Whose lease it is.
+        message: String,
+        /// Until the lease expires.
+        retry_after: std::time::Duration,
+    },
     /// A bug or a corrupt store.
     #[error("internal error: {0}")]
     Internal(String),
@@ -158,7 +166,7 @@ impl ServiceError {
             Self::Cancelled(_) => Code::Cancelled,
             Self::Unauthenticated(_) => Code::Unauthenticated,
             Self::PermissionDenied(_) => Code::PermissionDenied,
-            Self::Unavailable(_) => Code::Unavailable,
+            Self::Unavailable(_) | Self::Leased { .. } => Code::Unavailable,
             Self::Internal(_) => Code::Internal,
         }
     }
@@ -180,7 +188,7 @@ impl ServiceError {
             Self::Cancelled(_) => StatusCode::CONFLICT,
             Self::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
             Self::PermissionDenied(_) => StatusCode::FORBIDDEN,
-            Self::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            Self::Unavailable(_) | Self::Leased { .. } => StatusCode::SERVICE_UNAVAILABLE,
             Self::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -211,6 +219,7 @@ impl ServiceError {
             Self::RateLimited { retry_after_s, .. } => {
                 ErrorDetails::with_retry_info(Some(std::time::Duration::from_secs(*retry_after_s)))
             }
+            Self::Leased { retry_after, .. } => ErrorDetails::with_retry_info(Some(*retry_after)),
             _ => ErrorDetails::new(),
         };
         tonic::Status::with_error_details(self.code(), msg, details)
@@ -264,6 +273,7 @@ impl From<StoreError> for ServiceError {
                 current,
             },
             StoreError::WriterGone => Self::Unavailable("the store is shutting down".into()),
+            StoreError::Lease(e) => e.into(),
             StoreError::Database(sqlx::Error::PoolTimedOut) => {
                 Self::Unavailable("the database is busy; retry".into())
             }
@@ -280,17 +290,46 @@ impl From<StoreError> for ServiceError {
     }
 }
 
+impl From<crate::store::LeaseError> for ServiceError {
+    fn from(e: crate::store::LeaseError) -> Self {
+        use crate::store::LeaseError;
+        match e {
+            LeaseError::Held { retry_after, .. } => Self::Leased {
+                message: e.to_string(),
+                retry_after,
+            },
+            LeaseError::Lost { ref run_id, .. } => {
+                Self::precondition(format!("run {run_id}"), e.to_string())
+            }
+        }
+    }
+}
+
 /// Whether a database error is the store being unable to work for now (a full, read-only
-/// or failing disk, a lock), not a bad request or a bug: SQLite's primary result codes
-/// SQLITE_BUSY (5), LOCKED (6), NOMEM (7), READONLY (8), IOERR (10), FULL (13) and
-/// CANTOPEN (14), and I/O errors.
+/// or failing disk, a lock, a lost connection), not a bad request or a bug. SQLite: the
+/// primary result codes SQLITE_BUSY (5), LOCKED (6), NOMEM (7), READONLY (8), IOERR (10),
+/// FULL (13) and CANTOPEN (14). PostgreSQL (a five-character SQLSTATE): classes 08
+/// (connection), 53 (insufficient resources), 57 (operator intervention: a shutdown) and
+/// 58 (system error), serialization failures and deadlocks (40001, 40P01). And I/O errors.
 fn store_unavailable(e: &sqlx::Error) -> bool {
     match e {
         sqlx::Error::Io(_) => true,
-        sqlx::Error::Database(db) => db
-            .code()
-            .and_then(|c| c.parse::<i64>().ok())
-            .is_some_and(|code| matches!(code & 0xff, 5 | 6 | 7 | 8 | 10 | 13 | 14)),
+        sqlx::Error::Database(db) => {
+            let Some(code) = db.code() else {
+                return false;
+            };
+            if db
+                .try_downcast_ref::<sqlx::postgres::PgDatabaseError>()
+                .is_some()
+            {
+                matches!(code.get(..2), Some("08" | "53" | "57" | "58"))
+                    || code == "40001"
+                    || code == "40P01"
+            } else {
+                code.parse::<i64>()
+                    .is_ok_and(|c| matches!(c & 0xff, 5 | 6 | 7 | 8 | 10 | 13 | 14))
+            }
+        }
         _ => false,
     }
 }
@@ -364,6 +403,7 @@ impl IntoResponse for ServiceError {
         // The same delay the gRPC status's RetryInfo gives.
         let retry_after_s = match self {
             Self::Unavailable(_) => Some(1),
+            Self::Leased { retry_after, .. } => Some(retry_after.as_secs().max(1)),
             Self::RateLimited { retry_after_s, .. } => Some(retry_after_s),
             _ => None,
         };

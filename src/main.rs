@@ -30,12 +30,12 @@ fn init_tracing(format: &str) {
 /// `flexstate token`: against the database directly (no run is touched).
 async fn token(
     action: flexstate::cli::TokenAction,
-    database: &std::path::Path,
+    database: &flexstate::store::DatabaseUrl,
 ) -> anyhow::Result<()> {
     use flexstate::cli::TokenAction;
     let store = flexstate::store::Store::connect(database, flexstate::store::Durability::Full)
         .await
-        .map_err(|e| anyhow::anyhow!("database {}: {e}", database.display()))?;
+        .map_err(|e| anyhow::anyhow!("database {database}: {e}"))?;
     match action {
         TokenAction::Create { name, role } => {
             if !flexstate::config::is_valid_id(&name) {
@@ -85,10 +85,7 @@ fn service(command: Command) -> anyhow::Result<()> {
                 // One line on stdout that scripts (and the tests) read for the ports.
                 println!(
                     "flexstate listening grpc={} http={} database={} recovered_runs={}",
-                    app.grpc_addr,
-                    app.http_addr,
-                    settings.database.display(),
-                    app.recovered_runs
+                    app.grpc_addr, app.http_addr, settings.database, app.recovered_runs
                 );
                 app.run_until(signal).await
             }
@@ -96,11 +93,20 @@ fn service(command: Command) -> anyhow::Result<()> {
                 init_tracing(&args.serve.log_format);
                 let mut settings = args.serve.settings()?;
                 if args.serve.layer.database.is_none() && args.serve.config.is_none() {
-                    settings.database = "data/demo.db".into();
+                    settings.database = std::path::PathBuf::from("data/demo.db").into();
                 }
                 flexstate::demo::run(&args, &settings).await
             }
             Command::Token { action, database } => token(action, &database).await,
+            Command::Migrate { database } => {
+                let store =
+                    flexstate::store::Store::connect(&database, flexstate::store::Durability::Full)
+                        .await
+                        .map_err(|e| anyhow::anyhow!("database {database}: {e}"))?;
+                let (applied, _) = store.schema_versions().await?;
+                println!("database {database} is at schema {applied}");
+                Ok(())
+            }
             Command::Loadgen(a) => {
                 init_tracing("text");
                 if !(a.rate_hz.is_finite()

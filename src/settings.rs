@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::service::Limits;
 use crate::service::auth::ClientIdentity;
-use crate::store::Durability;
+use crate::store::{DatabaseUrl, Durability, NodeLease};
 
 /// A field's resolved type: `val T` is a `T` with a default, `opt T` an `Option<T>` whose
 /// default (None) the code decides at start-up.
@@ -95,9 +95,17 @@ macro_rules! settings {
 }
 
 settings! {
-    /// The SQLite database file.
-    database: val PathBuf = PathBuf::from("data/flexstate.db"),
+    /// The store: a SQLite file (`PATH` or `sqlite://PATH`) or a PostgreSQL URL
+    /// (`postgres://USER:PASSWORD@HOST:PORT/DB`) that several nodes share.
+    database: val DatabaseUrl = DatabaseUrl::Sqlite(PathBuf::from("data/flexstate.db")),
         env "FLEXSTATE_DATABASE", default "`data/flexstate.db`";
+    /// This node's id among the nodes sharing a store (the holder of its runs' leases).
+    node_id: opt String = None,
+        env "FLEXSTATE_NODE_ID", default "host name and gRPC port";
+    /// How long a node's lease on a run it streams lasts without a commit, s: another node
+    /// takes the run over (a client's Resume through it) only once the lease expired.
+    lease_s: val f64 = 3.0,
+        env "FLEXSTATE_LEASE_S", default "3";
     /// The gRPC listen address (port 0: a free one).
     grpc_addr: val SocketAddr = SocketAddr::from(([127, 0, 0, 1], 50051)),
         env "FLEXSTATE_GRPC_ADDR", default "`127.0.0.1:50051`";
@@ -381,6 +389,37 @@ impl ServeSettings {
         }
     }
 
+    /// This node's id and lease period, checked. Without `node_id`, the host name and the
+    /// gRPC port (`cell-host:50051`), so two nodes on one host differ.
+    pub fn node_lease(&self) -> Result<NodeLease, SettingError> {
+        let node_id = match &self.node_id {
+            Some(id) => check(
+                "node_id",
+                id.clone(),
+                |v| !v.is_empty() && v.len() <= 128 && v.chars().all(|c| c.is_ascii_graphic()),
+                || "1 to 128 printable ASCII characters, no spaces".into(),
+            )?,
+            None => {
+                let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+                    .or_else(|_| std::env::var("HOSTNAME"))
+                    .unwrap_or_default();
+                let host = host.trim();
+                let host = if host.is_empty() { "localhost" } else { host };
+                format!("{host}:{}", self.grpc_addr.port())
+            }
+        };
+        let period = check(
+            "lease_s",
+            self.lease_s,
+            |v| (0.2..=600.0).contains(v),
+            || "[0.2, 600] s".into(),
+        )?;
+        Ok(NodeLease {
+            node_id: node_id.into(),
+            period: Duration::from_secs_f64(period),
+        })
+    }
+
     /// The shutdown deadline and the header-read timeout, checked.
     pub fn timeouts(&self) -> Result<(Duration, Duration), SettingError> {
         Ok((
@@ -422,6 +461,24 @@ mod tests {
             let e = s.limits().unwrap_err();
             assert_eq!(e.key, key, "{layer}: {e}");
         }
+        for (layer, key) in [
+            ("lease_s = 0.01", "lease_s"),
+            ("node_id = 'a b'", "node_id"),
+        ] {
+            let mut s = ServeSettings::default();
+            s.apply(SettingsLayer::from_toml(layer).unwrap());
+            assert_eq!(s.node_lease().unwrap_err().key, key, "{layer}");
+        }
+        let mut s = ServeSettings::default();
+        s.apply(SettingsLayer::from_toml("database = 'postgres://fs:pw@db/plant'").unwrap());
+        assert!(matches!(s.database, DatabaseUrl::Postgres(_)));
+        assert!(
+            ServeSettings::default()
+                .node_lease()
+                .unwrap()
+                .node_id
+                .ends_with(":50051")
+        );
         let mut s = ServeSettings::default();
         s.apply(SettingsLayer::from_toml("shutdown_deadline_s = 0.0").unwrap());
         assert_eq!(s.timeouts().unwrap_err().key, "shutdown_deadline_s");

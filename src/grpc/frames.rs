@@ -130,6 +130,8 @@ pub enum Credential<'a> {
 pub struct StreamOf<'a> {
     /// The run.
     pub run_id: &'a str,
+    /// The lease epoch the stream holds it at.
+    pub epoch: u64,
     /// Its durable-seq watch (the writer marks it failed when it gives the run up).
     pub durable: &'a watch::Sender<Durable>,
     /// The stream's credential.
@@ -177,6 +179,7 @@ pub async fn read_frames(
 ) -> Result<bool, ServiceError> {
     let StreamOf {
         run_id,
+        epoch,
         durable,
         credential,
     } = stream;
@@ -188,9 +191,10 @@ pub async fn read_frames(
     let flush_after = state.limits.flush_after;
     let timer = tokio::time::sleep(flush_after);
     tokio::pin!(timer);
-    // Resolves once the writer gave this run's chunks up (the store failed for too long).
+    // Resolves once the writer stores nothing more of this stream: the store failed for
+    // too long, or another node took the run over.
     let mut gave_up_rx = durable.subscribe();
-    let gave_up = async move { gave_up_rx.wait_for(|d| d.failed).await.map(|_| ()) };
+    let gave_up = async move { gave_up_rx.wait_for(|d| d.ended()).await.map(|_| ()) };
     tokio::pin!(gave_up);
     let revoked = lost_authorisation(state, credential);
     tokio::pin!(revoked);
@@ -210,7 +214,14 @@ pub async fn read_frames(
                     "the server is shutting down; everything acknowledged is stored: resume run {run_id} on another server or after restart"
                 )));
             }
-            _ = &mut gave_up => return Err(store_gave_up(run_id, durable.borrow().seq)),
+            _ = &mut gave_up => {
+                let d = durable.borrow().clone();
+                return Err(if d.lease_lost {
+                    crate::service::runs::lease_lost(run_id, epoch)
+                } else {
+                    store_gave_up(run_id, d.seq)
+                });
+            }
             _ = &mut deadline => {
                 return Err(ServiceError::exhausted(
                     "run duration",

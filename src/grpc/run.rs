@@ -193,6 +193,7 @@ async fn drive(
         Ok(()) => {
             let stream = super::frames::StreamOf {
                 run_id: &run.id,
+                epoch: run.lease_epoch,
                 durable: &durable,
                 credential: match (&caller.token, caller.certificate) {
                     (Some(t), _) => Credential::Token(t),
@@ -209,7 +210,7 @@ async fn drive(
         Err(e) => (false, Some(e)),
     };
     let end = driver.finish(outcome).await;
-    let settled = runs::settle(&state, &run.id, &durable, end.last_seq, end.error, finished).await;
+    let settled = runs::settle(&state, &run, &durable, end.last_seq, end.error, finished).await;
     acks.abort();
     if let Some(seq) = settled.ack {
         send_final(
@@ -226,7 +227,7 @@ async fn drive(
     if !finished {
         return Ok(());
     }
-    let (run, summary) = runs::finish(&state, &run.id, &robot).await?;
+    let (run, summary) = runs::finish(&state, &run, &robot).await?;
     send_final(
         &tx,
         Out::Finished(proto::Finished {
@@ -252,6 +253,7 @@ fn driver_parts(
 ) -> DriverParts {
     DriverParts {
         run_id: Arc::from(run.id.as_str()),
+        epoch: run.lease_epoch,
         tx: tx.clone(),
         writer: state.writer.clone(),
         durable: durable.clone(),

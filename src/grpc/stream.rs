@@ -88,6 +88,7 @@ pub struct StreamEnd {
 /// One run's driver.
 pub struct Driver {
     run_id: Arc<str>,
+    epoch: u64,
     stepper: Stepper,
     /// The inline machine's output, reused.
     out: Output,
@@ -115,6 +116,8 @@ pub struct Driver {
 pub struct DriverParts {
     /// Run id.
     pub run_id: Arc<str>,
+    /// The lease epoch the stream holds the run at.
+    pub epoch: u64,
     /// The stream's outbound half.
     pub tx: Tx,
     /// The store writer.
@@ -144,6 +147,7 @@ impl Driver {
         let bytes = 8 * (machine.state_len() + weights) + 80;
         let mut d = Self {
             run_id: p.run_id,
+            epoch: p.epoch,
             out: machine.new_output(),
             sensor_ids: s.sensor_ids.clone(),
             sample_rate_hz: s.sample_rate_hz,
@@ -324,6 +328,7 @@ impl Driver {
             self.writer
                 .write(ChunkWrite {
                     run_id: self.run_id.clone(),
+                    epoch: self.epoch,
                     chunk,
                     durable: self.durable.clone(),
                 })

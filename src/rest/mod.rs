@@ -255,8 +255,9 @@ async fn healthz() -> Json<serde_json::Value> {
     Json(serde_json::json!({"status": "ok"}))
 }
 
-/// Readiness: the database answers and the server is not shutting down.
-#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "ready: `{\"status\": \"ready\"}`", body = Object), (status = 503, body = crate::error::Problem)))]
+/// Readiness: the server is not shutting down, the database answers and has every
+/// migration this node knows applied (a newer schema, during a rolling upgrade, is ready).
+#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "ready: `{\"status\": \"ready\", \"node\": …, \"database\": …, \"schema\": applied, \"schema_known\": newest this node knows}`", body = Object), (status = 503, body = crate::error::Problem)))]
 async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ServiceError> {
     if *s.shutdown.borrow() {
         return Err(ServiceError::Unavailable("shutting down".into()));
@@ -267,12 +268,27 @@ async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, Se
             since.elapsed().as_secs_f64()
         )));
     }
-    if !s.store.ping().await {
+    let Ok((applied, known)) = s.store.schema_versions().await else {
         return Err(ServiceError::Unavailable(
             "the database does not answer".into(),
         ));
+    };
+    if applied < known {
+        return Err(ServiceError::Unavailable(format!(
+            "the database is at schema {applied}, older than this node's {known}: run `flexstate migrate`"
+        )));
     }
-    Ok(Json(serde_json::json!({"status": "ready"})))
+    let database = match s.store.backend() {
+        crate::store::Backend::Sqlite => "sqlite",
+        crate::store::Backend::Postgres => "postgres",
+    };
+    Ok(Json(serde_json::json!({
+        "status": "ready",
+        "node": s.store.node().node_id.as_ref(),
+        "database": database,
+        "schema": applied,
+        "schema_known": known,
+    })))
 }
 
 /// Prometheus metrics.

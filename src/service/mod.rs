@@ -177,13 +177,8 @@ impl AppState {
     /// Marks run `id` interrupted (resumable). If the store cannot take that now (it is
     /// failing), a task does it once the store commits again, unless a stream has claimed
     /// the run by then.
-    pub async fn mark_interrupted(&self, id: &str) {
-        if self
-            .store
-            .set_run_status(id, RunStatus::Interrupted)
-            .await
-            .is_ok()
-        {
+    pub async fn mark_interrupted(&self, id: &str, epoch: u64) {
+        if self.store.interrupt_run(id, epoch).await.is_ok() {
             return;
         }
         let state = self.clone();
@@ -202,12 +197,9 @@ impl AppState {
                 }
                 // Claimed: no stream has the run, and none can take it meanwhile.
                 if let Ok(_claim) = state.claim(&id, None) {
-                    match state
-                        .store
-                        .set_run_status(&id, RunStatus::Interrupted)
-                        .await
-                    {
-                        Ok(()) => return,
+                    match state.store.interrupt_run(&id, epoch).await {
+                        // Done, or not this stream's to do any more (taken over, finished).
+                        Ok(_) => return,
                         Err(e) => {
                             tracing::warn!(run = %id, error = %e, "cannot mark the run interrupted yet");
                         }

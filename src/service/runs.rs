@@ -316,6 +316,10 @@ pub async fn resume(
         ));
     }
     let claim = state.claim(&run.id, owner)?;
+    // The lease first: once this node holds the run at a new epoch, no other node can
+    // store anything more into it, so what is read below is all there is.
+    state.store.acquire_run(&run.id).await?;
+    let run = state.store.get_run(&run.id).await?;
     let (_, robot) = state.robot(&run.robot_id, Some(run.robot_revision)).await?;
     let (_, bank) = state.bank(&run.bank_id, Some(run.bank_revision)).await?;
     let built = build_bank(state, &robot, &bank, run.sample_rate_hz).await?;
@@ -336,14 +340,13 @@ pub async fn resume(
     let machine = tokio::task::spawn_blocking(move || machine.replay(&stored).map(|()| machine))
         .await
         .map_err(|e| ServiceError::Internal(e.to_string()))??;
-    state.store.set_run_status(&run.id, RunStatus::Open).await?;
-    tracing::info!(run = %run.id, durable = ?run.durable_seq, client_acked = r.last_acked_seq, "run resumed");
+    tracing::info!(run = %run.id, durable = ?run.durable_seq, client_acked = r.last_acked_seq, epoch = run.lease_epoch, "run resumed");
     Ok(OpenRun {
         state_names: state_names(run.state_dim),
         durable: Arc::new(
             watch::channel(Durable {
                 seq: run.durable_seq,
-                failed: false,
+                ..Durable::default()
             })
             .0,
         ),
@@ -365,6 +368,15 @@ pub fn store_gave_up(run_id: &str, durable: Option<u64>) -> ServiceError {
     ))
 }
 
+/// The error of a stream whose run another node took over (the client resumed it there).
+pub fn lease_lost(run_id: &str, epoch: u64) -> ServiceError {
+    crate::store::LeaseError::Lost {
+        run_id: run_id.to_owned(),
+        epoch,
+    }
+    .into()
+}
+
 /// How a run's stream ended, once the store has what it accepted.
 #[derive(Debug)]
 pub struct Settled {
@@ -381,7 +393,7 @@ pub struct Settled {
 /// store.
 pub async fn settle(
     state: &AppState,
-    run_id: &str,
+    run: &RunRow,
     durable: &watch::Sender<Durable>,
     last_seq: Option<u64>,
     error: Option<ServiceError>,
@@ -389,13 +401,16 @@ pub async fn settle(
 ) -> Settled {
     let mut drx = durable.subscribe();
     let committed = tokio::time::timeout(state.limits.store_failure_timeout + COMMIT_WAIT, async {
-        drx.wait_for(|d| d.failed || last_seq.is_none_or(|t| d.seq >= Some(t)))
+        drx.wait_for(|d| d.ended() || last_seq.is_none_or(|t| d.seq >= Some(t)))
             .await
             .map(|_| ())
     })
     .await;
+    let run_id = run.id.as_str();
     let d = durable.borrow().clone();
-    let error = if d.failed {
+    let error = if d.lease_lost {
+        Some(lease_lost(run_id, run.lease_epoch))
+    } else if d.failed {
         Some(store_gave_up(run_id, d.seq))
     } else if committed.is_err() {
         Some(ServiceError::Unavailable(format!(
@@ -404,11 +419,11 @@ pub async fn settle(
     } else {
         error
     };
-    if error.is_some() || !finished {
-        state.mark_interrupted(run_id).await;
+    if (error.is_some() || !finished) && !d.lease_lost {
+        state.mark_interrupted(run_id, run.lease_epoch).await;
     }
     Settled {
-        ack: d.seq.filter(|_| !d.failed && committed.is_ok()),
+        ack: d.seq.filter(|_| !d.ended() && committed.is_ok()),
         error,
     }
 }
@@ -417,12 +432,15 @@ pub async fn settle(
 /// moves stored and the status `finished`.
 pub async fn finish(
     state: &AppState,
-    run_id: &str,
+    open: &RunRow,
     robot: &Robot,
 ) -> Result<(RunRow, Summary), ServiceError> {
-    let run = state.store.get_run(run_id).await?;
+    let run = state.store.get_run(&open.id).await?;
     let (summary, moves) = analyse_stored(&state.store, &run, tip_sensor(&run, robot)).await?;
     let json = serde_json::to_value(&summary).map_err(|e| ServiceError::Internal(e.to_string()))?;
-    state.store.finalize_run(&run.id, &json, &moves).await?;
+    state
+        .store
+        .finalize_run(&run.id, open.lease_epoch, &json, &moves)
+        .await?;
     Ok((run, summary))
 }

@@ -110,7 +110,7 @@ pub struct AuditRow {
 
 /// Records a change in the transaction `tx` that makes it.
 pub(super) async fn record(
-    tx: &mut sqlx::SqliteConnection,
+    tx: &mut sqlx::AnyConnection,
     actor: &Actor,
     action: AuditAction,
     kind: AuditKind,
@@ -118,7 +118,7 @@ pub(super) async fn record(
     revision: Option<u64>,
 ) -> Result<(), StoreError> {
     sqlx::query(
-        "INSERT INTO audit (at_ms, actor, address, action, kind, target, revision) VALUES (?, ?, ?, ?, ?, ?, ?)",
+        "INSERT INTO audit (at_ms, actor, address, action, kind, target, revision) VALUES ($1, $2, $3, $4, $5, $6, $7)",
     )
     .bind(now_ms())
     .bind(&actor.who)
@@ -140,7 +140,7 @@ impl Store {
         limit: u32,
     ) -> Result<Vec<AuditRow>, StoreError> {
         let rows = sqlx::query(
-            "SELECT id, at_ms, actor, address, action, kind, target, revision FROM audit WHERE id < ? ORDER BY id DESC LIMIT ?",
+            "SELECT id, at_ms, actor, address, action, kind, target, revision FROM audit WHERE id < $1 ORDER BY id DESC LIMIT $2",
         )
         .bind(before.unwrap_or(i64::MAX))
         .bind(i64::from(limit))

@@ -7,20 +7,20 @@
 //!   read by seq or time. Such chunks are split at their jumps. Only a chunk followed by a
 //!   gap (or the last of a run that ends past it) can hold one, so only those are decoded.
 
-use sqlx::{Row, SqlitePool};
+use sqlx::{AnyPool, Row};
 
 use super::codec;
 use super::{StoreError, now_ms};
 
 /// Runs every repair not yet recorded as done.
-pub(super) async fn run(pool: &SqlitePool) -> Result<(), StoreError> {
+pub(super) async fn run(pool: &AnyPool) -> Result<(), StoreError> {
     const SPLIT: &str = "split_seq_jumps";
     if !done(pool, SPLIT).await? {
         let split = split_seq_jumps(pool).await?;
         if split > 0 {
             tracing::info!(chunks = split, "split stored chunks at their seq jumps");
         }
-        sqlx::query("INSERT INTO store_fixups (name, done_at_ms) VALUES (?, ?)")
+        sqlx::query("INSERT INTO store_fixups (name, done_at_ms) VALUES ($1, $2)")
             .bind(SPLIT)
             .bind(now_ms())
             .execute(pool)
@@ -29,8 +29,8 @@ pub(super) async fn run(pool: &SqlitePool) -> Result<(), StoreError> {
     Ok(())
 }
 
-async fn done(pool: &SqlitePool, name: &str) -> Result<bool, StoreError> {
-    let n: Option<i64> = sqlx::query_scalar("SELECT 1 FROM store_fixups WHERE name = ?")
+async fn done(pool: &AnyPool, name: &str) -> Result<bool, StoreError> {
+    let n: Option<i64> = sqlx::query_scalar("SELECT 1 FROM store_fixups WHERE name = $1")
         .bind(name)
         .fetch_optional(pool)
         .await?;
@@ -59,7 +59,7 @@ fn consecutive_runs(data: &[u8], stride: usize) -> Vec<(u64, std::ops::Range<usi
 
 /// Splits every sample chunk (and its estimate chunk) that spans a seq jump; returns how
 /// many were split.
-async fn split_seq_jumps(pool: &SqlitePool) -> Result<u64, StoreError> {
+async fn split_seq_jumps(pool: &AnyPool) -> Result<u64, StoreError> {
     let candidates = sqlx::query(
         "SELECT c.run_id, c.first_seq, json_array_length(r.sensor_layout) AS p, r.state_dim \
          FROM (SELECT run_id, first_seq, count, \
@@ -77,12 +77,13 @@ async fn split_seq_jumps(pool: &SqlitePool) -> Result<u64, StoreError> {
         let p = usize::try_from(c.try_get::<i64, _>("p")?).unwrap_or(0);
         let n = usize::try_from(c.try_get::<i64, _>("state_dim")?).unwrap_or(0);
         let mut tx = pool.begin().await?;
-        let samples: Option<Vec<u8>> =
-            sqlx::query_scalar("SELECT data FROM sample_chunks WHERE run_id = ? AND first_seq = ?")
-                .bind(&run_id)
-                .bind(first)
-                .fetch_optional(&mut *tx)
-                .await?;
+        let samples: Option<Vec<u8>> = sqlx::query_scalar(
+            "SELECT data FROM sample_chunks WHERE run_id = $1 AND first_seq = $2",
+        )
+        .bind(&run_id)
+        .bind(first)
+        .fetch_optional(&mut *tx)
+        .await?;
         let Some(samples) = samples else { continue };
         let stride = codec::sample_stride(p);
         if samples.is_empty() || !samples.len().is_multiple_of(stride) {
@@ -94,15 +95,15 @@ async fn split_seq_jumps(pool: &SqlitePool) -> Result<u64, StoreError> {
             continue;
         }
         let estimates: Option<Vec<u8>> = sqlx::query_scalar(
-            "SELECT data FROM estimate_chunks WHERE run_id = ? AND first_seq = ?",
+            "SELECT data FROM estimate_chunks WHERE run_id = $1 AND first_seq = $2",
         )
         .bind(&run_id)
         .bind(first)
         .fetch_optional(&mut *tx)
         .await?;
         for sql in [
-            "DELETE FROM sample_chunks WHERE run_id = ? AND first_seq = ?",
-            "DELETE FROM estimate_chunks WHERE run_id = ? AND first_seq = ?",
+            "DELETE FROM sample_chunks WHERE run_id = $1 AND first_seq = $2",
+            "DELETE FROM estimate_chunks WHERE run_id = $1 AND first_seq = $2",
         ] {
             sqlx::query(sql)
                 .bind(&run_id)
@@ -114,7 +115,7 @@ async fn split_seq_jumps(pool: &SqlitePool) -> Result<u64, StoreError> {
             let data = &samples[range];
             let (lo, hi) = codec::t_range_ns(data, p).unwrap_or((i64::MIN, i64::MAX));
             sqlx::query(
-                "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES (?, ?, ?, ?, ?, ?)",
+                "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES ($1, $2, $3, $4, $5, $6)",
             )
             .bind(&run_id)
             .bind(super::seq_i64(seq))
@@ -130,7 +131,7 @@ async fn split_seq_jumps(pool: &SqlitePool) -> Result<u64, StoreError> {
             for (seq, range) in consecutive_runs(&est, e_stride) {
                 let data = &est[range];
                 sqlx::query(
-                    "INSERT INTO estimate_chunks (run_id, first_seq, count, data) VALUES (?, ?, ?, ?)",
+                    "INSERT INTO estimate_chunks (run_id, first_seq, count, data) VALUES ($1, $2, $3, $4)",
                 )
                 .bind(&run_id)
                 .bind(super::seq_i64(seq))

@@ -1,31 +1,35 @@
-//! The store: SQLite through sqlx, and all the SQL there is.
+//! The store: SQLite or PostgreSQL through sqlx ([`backend`]), and all the SQL there is.
 //!
 //! - Configurations (robots and banks) are immutable revisions; an update adds one.
 //! - Runs, their sample and estimate chunks (layout in [`codec`]), events and moves.
 //! - One [`writer`] task commits every stream's chunks in group transactions; an Ack is
 //!   sent only for what it committed.
 //!
-//! Durability: WAL journal, `synchronous = FULL` by default, so a committed (acknowledged)
-//! chunk survives a process crash and a power loss; `Durability::Normal` keeps it across a
-//! crash of the process but may lose the last commits on power loss. The database file
-//! lives under the data directory; migrations in `migrations/` run at open. At open, runs a
-//! crash left `open` are marked `interrupted` with their last durable seq.
+//! - A run is leased by the node that streams it ([`lease`]): every write into it checks
+//!   the lease's epoch in its own transaction.
+//!
+//! Durability on SQLite: WAL journal, `synchronous = FULL` by default, so a committed
+//! (acknowledged) chunk survives a process crash and a power loss; `Durability::Normal`
+//! keeps it across a crash of the process but may lose the last commits on power loss. On
+//! PostgreSQL a commit is as durable as the server's `synchronous_commit` makes it.
+//! Migrations (`migrations/sqlite`, `migrations/postgres`) run at open. At open, the runs
+//! this node left `open` are marked `interrupted` with their last durable seq.
 
 pub mod audit;
+pub mod backend;
 pub mod codec;
 mod fixups;
+pub mod lease;
+pub mod pg_cluster;
+#[cfg(test)]
+mod shared_tests;
 pub mod tokens;
 pub mod writer;
 
-use std::path::Path;
-use std::str::FromStr;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::{SystemTime, UNIX_EPOCH};
 
 use serde::Serialize;
-use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
-};
-use sqlx::{QueryBuilder, Row};
+use sqlx::{AnyPool, Row};
 use thiserror::Error;
 
 /// `select` (a chunk table's columns) restricted to one run's chunks overlapping a seq
@@ -34,13 +38,15 @@ macro_rules! overlapping {
     ($select:literal) => {
         concat!(
             $select,
-            " WHERE run_id = ? AND first_seq BETWEEN ? AND ? AND first_seq + count > ? ORDER BY first_seq"
+            " WHERE run_id = $1 AND first_seq BETWEEN $2 AND $3 AND first_seq + count > $4 ORDER BY first_seq"
         )
     };
 }
 
 use audit::{Actor, AuditAction, AuditKind};
+pub use backend::{Backend, DatabaseUrl};
 use codec::{EstimateRecord, SampleRecord};
+pub use lease::{LeaseError, NodeLease};
 
 /// What the store can fail with.
 #[derive(Debug, Error)]
@@ -85,6 +91,19 @@ pub enum StoreError {
     /// A migration failed.
     #[error("migration: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
+    /// The database's schema is newer than this build knows.
+    #[error(
+        "the database is at schema {applied}, newer than this flexstate knows ({known}): run a flexstate at least as new as the one that migrated it"
+    )]
+    SchemaTooNew {
+        /// The newest migration applied.
+        applied: i64,
+        /// The newest this build has.
+        known: i64,
+    },
+    /// A run's lease is not this node's.
+    #[error(transparent)]
+    Lease(#[from] LeaseError),
 }
 
 /// What an acknowledged commit survives.
@@ -227,6 +246,10 @@ pub struct RunRow {
     pub unusable_samples: u64,
     /// The summary once finalized (JSON).
     pub summary: Option<serde_json::Value>,
+    /// The node whose lease the run is under, if any yet ([`lease`]).
+    pub lease_node: Option<String>,
+    /// The lease's epoch (raised by every takeover).
+    pub lease_epoch: u64,
 }
 
 /// A new run.
@@ -324,10 +347,10 @@ pub fn now_ms() -> i64 {
 
 /// Column `c` of a row; a value that does not decode as `T` (a corrupt row, or one a
 /// foreign writer left) is `StoreError::Corrupt` naming the column, never a panic.
-fn col<'r, T, I>(r: &'r sqlx::sqlite::SqliteRow, c: I) -> Result<T, StoreError>
+fn col<'r, T, I>(r: &'r sqlx::any::AnyRow, c: I) -> Result<T, StoreError>
 where
-    T: sqlx::Decode<'r, sqlx::Sqlite> + sqlx::Type<sqlx::Sqlite>,
-    I: sqlx::ColumnIndex<sqlx::sqlite::SqliteRow> + std::fmt::Display + Copy,
+    T: sqlx::Decode<'r, sqlx::Any> + sqlx::Type<sqlx::Any>,
+    I: sqlx::ColumnIndex<sqlx::any::AnyRow> + std::fmt::Display + Copy,
 {
     r.try_get(c)
         .map_err(|e| StoreError::Corrupt(format!("column {c}: {e}")))
@@ -343,7 +366,7 @@ fn seq_i64(v: u64) -> i64 {
 
 /// Adds revision `revision` of `id` (inside the caller's transaction).
 async fn insert_revision(
-    tx: &mut sqlx::SqliteConnection,
+    tx: &mut sqlx::AnyConnection,
     kind: ConfigKind,
     id: &str,
     revision: u64,
@@ -351,7 +374,7 @@ async fn insert_revision(
     now: i64,
 ) -> Result<(), StoreError> {
     sqlx::query(
-        "INSERT INTO config_revisions (kind, id, revision, body, created_at_ms) VALUES (?, ?, ?, ?, ?)",
+        "INSERT INTO config_revisions (kind, id, revision, body, created_at_ms) VALUES ($1, $2, $3, $4, $5)",
     )
     .bind(kind.as_str())
     .bind(id)
@@ -366,7 +389,7 @@ async fn insert_revision(
 /// Fills `t_min_ns`/`t_max_ns` of sample chunks stored before migration 2, a page at a time.
 /// A chunk that does not decode gets the widest range, so every time query reads it and
 /// reports it corrupt.
-async fn fill_chunk_times(pool: &SqlitePool) -> Result<(), StoreError> {
+async fn fill_chunk_times(pool: &AnyPool) -> Result<(), StoreError> {
     loop {
         let rows = sqlx::query(
             "SELECT c.run_id, c.first_seq, c.data, json_array_length(r.sensor_layout) AS p \
@@ -390,7 +413,7 @@ async fn fill_chunk_times(pool: &SqlitePool) -> Result<(), StoreError> {
                 (i64::MIN, i64::MAX)
             });
             sqlx::query(
-                "UPDATE sample_chunks SET t_min_ns = ?, t_max_ns = ? WHERE run_id = ? AND first_seq = ?",
+                "UPDATE sample_chunks SET t_min_ns = $1, t_max_ns = $2 WHERE run_id = $3 AND first_seq = $4",
             )
             .bind(lo)
             .bind(hi)
@@ -406,61 +429,64 @@ async fn fill_chunk_times(pool: &SqlitePool) -> Result<(), StoreError> {
 /// The store.
 #[derive(Debug, Clone)]
 pub struct Store {
-    pool: SqlitePool,
+    pool: AnyPool,
+    backend: Backend,
+    node: NodeLease,
 }
 
 impl Store {
-    /// Opens (creating if needed) the database file and applies the migrations, touching
-    /// no run: what `flexstate token` uses beside a running server.
-    pub async fn connect(path: &Path, durability: Durability) -> Result<Self, StoreError> {
-        if let Some(dir) = path.parent()
-            && !dir.as_os_str().is_empty()
-        {
-            std::fs::create_dir_all(dir).map_err(|e| StoreError::Database(sqlx::Error::Io(e)))?;
+    /// Opens (creating a SQLite file if needed) the database and applies the migrations,
+    /// touching no run: what `flexstate token` and `flexstate migrate` use beside running
+    /// servers. Refuses a schema newer than this build knows.
+    pub async fn connect(url: &DatabaseUrl, durability: Durability) -> Result<Self, StoreError> {
+        let (pool, backend) = backend::connect(url, durability).await?;
+        backend::migrate(&pool, backend).await?;
+        if backend == Backend::Sqlite {
+            // Repairs of what older versions stored; PostgreSQL stores started past them.
+            fill_chunk_times(&pool).await?;
+            fixups::run(&pool).await?;
         }
-        let options = SqliteConnectOptions::from_str("sqlite:")?
-            .filename(path)
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(match durability {
-                Durability::Full => SqliteSynchronous::Full,
-                Durability::Normal => SqliteSynchronous::Normal,
-            })
-            .busy_timeout(Duration::from_secs(5))
-            .foreign_keys(true);
-        let pool = SqlitePoolOptions::new()
-            .max_connections(4)
-            .connect_with(options)
-            .await?;
-        sqlx::migrate!("./migrations").run(&pool).await?;
-        fill_chunk_times(&pool).await?;
-        fixups::run(&pool).await?;
-        Ok(Self { pool })
+        Ok(Self {
+            pool,
+            backend,
+            node: NodeLease::default(),
+        })
     }
 
-    /// Opens the database for a serving process: as [`Store::connect`], then marks the runs
-    /// a previous process left open as interrupted; returns how many.
-    pub async fn open(path: &Path, durability: Durability) -> Result<(Self, u64), StoreError> {
-        let store = Self::connect(path, durability).await?;
-        let pool = store.pool;
-        let marked = sqlx::query(
-            "UPDATE runs SET status = 'interrupted', ended_at_ms = ? WHERE status = 'open'",
-        )
-        .bind(now_ms())
-        .execute(&pool)
-        .await?
-        .rows_affected();
-        Ok((Self { pool }, marked))
+    /// Opens the database for a serving process that is node `node`: as
+    /// [`Store::connect`], then marks the runs this node left open (its previous process
+    /// crashed) as interrupted; returns how many. Other nodes' runs are theirs until their
+    /// leases expire.
+    pub async fn open(
+        url: &DatabaseUrl,
+        durability: Durability,
+        node: NodeLease,
+    ) -> Result<(Self, u64), StoreError> {
+        let mut store = Self::connect(url, durability).await?;
+        store.node = node;
+        let marked = store.interrupt_mine().await?;
+        Ok((store, marked))
     }
 
     /// The pool (the writer shares it).
-    pub(crate) fn pool(&self) -> &SqlitePool {
+    pub(crate) fn pool(&self) -> &AnyPool {
         &self.pool
+    }
+
+    /// The dialect.
+    pub fn backend(&self) -> Backend {
+        self.backend
     }
 
     /// Whether the database answers.
     pub async fn ping(&self) -> bool {
         sqlx::query("SELECT 1").execute(&self.pool).await.is_ok()
+    }
+
+    /// The newest schema version applied to the database, and the newest this build knows.
+    pub async fn schema_versions(&self) -> Result<(i64, i64), StoreError> {
+        let applied = backend::applied_version(&self.pool, self.backend).await?;
+        Ok((applied, self.backend.known_version()))
     }
 
     /// Creates configuration `id` at revision 1.
@@ -473,28 +499,25 @@ impl Store {
     ) -> Result<ConfigRevision, StoreError> {
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
-        let exists: Option<i64> =
-            sqlx::query_scalar("SELECT deleted FROM configs WHERE kind = ? AND id = ?")
-                .bind(kind.as_str())
-                .bind(id)
-                .fetch_optional(&mut *tx)
-                .await?;
-        if exists.is_some() {
-            // A deleted id stays reserved: runs refer to its revisions.
-            return Err(StoreError::Exists {
-                what: kind.as_str(),
-                id: id.to_owned(),
-            });
-        }
-        sqlx::query(
-            "INSERT INTO configs (kind, id, latest_revision, created_at_ms, updated_at_ms) VALUES (?, ?, 1, ?, ?)",
+        // One statement decides, so two nodes creating the same id cannot both win. A
+        // deleted id stays reserved: runs refer to its revisions.
+        let created = sqlx::query(
+            "INSERT INTO configs (kind, id, latest_revision, created_at_ms, updated_at_ms) VALUES ($1, $2, 1, $3, $4) \
+             ON CONFLICT (kind, id) DO NOTHING",
         )
         .bind(kind.as_str())
         .bind(id)
         .bind(now)
         .bind(now)
         .execute(&mut *tx)
-        .await?;
+        .await?
+        .rows_affected();
+        if created == 0 {
+            return Err(StoreError::Exists {
+                what: kind.as_str(),
+                id: id.to_owned(),
+            });
+        }
         insert_revision(&mut tx, kind, id, 1, body, now).await?;
         let what = AuditKind::Config(kind);
         audit::record(&mut tx, actor, AuditAction::Create, what, id, Some(1)).await?;
@@ -519,26 +542,26 @@ impl Store {
     ) -> Result<ConfigRevision, StoreError> {
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
-        let current = self.latest(&mut tx, kind, id).await?;
-        if current != expected {
-            return Err(StoreError::RevisionMismatch {
-                what: kind.as_str(),
-                id: id.to_owned(),
-                expected,
-                current,
-            });
-        }
-        let next = current + 1;
-        insert_revision(&mut tx, kind, id, next, body, now).await?;
-        sqlx::query(
-            "UPDATE configs SET latest_revision = ?, updated_at_ms = ? WHERE kind = ? AND id = ?",
+        // The precondition and the new revision number in one conditional update: of two
+        // nodes updating from the same revision, the second finds it changed (PostgreSQL
+        // re-checks the row once the first commits), so revisions have no gaps.
+        let next = expected + 1;
+        let moved = sqlx::query(
+            "UPDATE configs SET latest_revision = $1, updated_at_ms = $2 \
+             WHERE kind = $3 AND id = $4 AND deleted = 0 AND latest_revision = $5",
         )
         .bind(seq_i64(next))
         .bind(now)
         .bind(kind.as_str())
         .bind(id)
+        .bind(seq_i64(expected))
         .execute(&mut *tx)
-        .await?;
+        .await?
+        .rows_affected();
+        if moved == 0 {
+            return Err(self.not_at(&mut tx, kind, id, expected).await);
+        }
+        insert_revision(&mut tx, kind, id, next, body, now).await?;
         let what = AuditKind::Config(kind);
         audit::record(&mut tx, actor, AuditAction::Update, what, id, Some(next)).await?;
         tx.commit().await?;
@@ -551,25 +574,33 @@ impl Store {
         })
     }
 
-    async fn latest(
+    /// Why `id` is not at revision `expected`: gone, or at another revision.
+    async fn not_at(
         &self,
-        tx: &mut sqlx::SqliteConnection,
+        tx: &mut sqlx::AnyConnection,
         kind: ConfigKind,
         id: &str,
-    ) -> Result<u64, StoreError> {
-        let row: Option<(i64, i64)> = sqlx::query_as(
-            "SELECT latest_revision, deleted FROM configs WHERE kind = ? AND id = ?",
+        expected: u64,
+    ) -> StoreError {
+        let row: Result<Option<(i64, i64)>, _> = sqlx::query_as(
+            "SELECT latest_revision, deleted FROM configs WHERE kind = $1 AND id = $2",
         )
         .bind(kind.as_str())
         .bind(id)
         .fetch_optional(&mut *tx)
-        .await?;
+        .await;
         match row {
-            Some((rev, 0)) => Ok(to_u64(rev)),
-            _ => Err(StoreError::NotFound {
+            Err(e) => e.into(),
+            Ok(Some((rev, 0))) => StoreError::RevisionMismatch {
                 what: kind.as_str(),
                 id: id.to_owned(),
-            }),
+                expected,
+                current: to_u64(rev),
+            },
+            Ok(_) => StoreError::NotFound {
+                what: kind.as_str(),
+                id: id.to_owned(),
+            },
         }
     }
 
@@ -583,23 +614,30 @@ impl Store {
         actor: &Actor,
     ) -> Result<(), StoreError> {
         let mut tx = self.pool.begin().await?;
-        let current = self.latest(&mut tx, kind, id).await?;
-        if current != expected {
-            return Err(StoreError::RevisionMismatch {
-                what: kind.as_str(),
-                id: id.to_owned(),
-                expected,
-                current,
-            });
+        let gone = sqlx::query(
+            "UPDATE configs SET deleted = 1, updated_at_ms = $1 \
+             WHERE kind = $2 AND id = $3 AND deleted = 0 AND latest_revision = $4",
+        )
+        .bind(now_ms())
+        .bind(kind.as_str())
+        .bind(id)
+        .bind(seq_i64(expected))
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if gone == 0 {
+            return Err(self.not_at(&mut tx, kind, id, expected).await);
         }
-        sqlx::query("UPDATE configs SET deleted = 1, updated_at_ms = ? WHERE kind = ? AND id = ?")
-            .bind(now_ms())
-            .bind(kind.as_str())
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
         let what = AuditKind::Config(kind);
-        audit::record(&mut tx, actor, AuditAction::Delete, what, id, Some(current)).await?;
+        audit::record(
+            &mut tx,
+            actor,
+            AuditAction::Delete,
+            what,
+            id,
+            Some(expected),
+        )
+        .await?;
         tx.commit().await?;
         Ok(())
     }
@@ -613,7 +651,7 @@ impl Store {
         revision: Option<u64>,
     ) -> Result<ConfigRevision, StoreError> {
         let head: Option<(i64, i64)> = sqlx::query_as(
-            "SELECT latest_revision, deleted FROM configs WHERE kind = ? AND id = ?",
+            "SELECT latest_revision, deleted FROM configs WHERE kind = $1 AND id = $2",
         )
         .bind(kind.as_str())
         .bind(id)
@@ -629,7 +667,7 @@ impl Store {
         }
         let rev = revision.map_or(latest, seq_i64);
         let row: Option<(String, i64)> = sqlx::query_as(
-            "SELECT body, created_at_ms FROM config_revisions WHERE kind = ? AND id = ? AND revision = ?",
+            "SELECT body, created_at_ms FROM config_revisions WHERE kind = $1 AND id = $2 AND revision = $3",
         )
         .bind(kind.as_str())
         .bind(id)
@@ -659,7 +697,7 @@ impl Store {
         let rows = sqlx::query(
             "SELECT c.id, c.latest_revision, r.body, r.created_at_ms FROM configs c \
              JOIN config_revisions r ON r.kind = c.kind AND r.id = c.id AND r.revision = c.latest_revision \
-             WHERE c.kind = ? AND c.deleted = 0 AND c.id > ? ORDER BY c.id LIMIT ?",
+             WHERE c.kind = $1 AND c.deleted = 0 AND c.id > $2 ORDER BY c.id LIMIT $3",
         )
         .bind(kind.as_str())
         .bind(after.unwrap_or(""))
@@ -680,69 +718,72 @@ impl Store {
             .collect()
     }
 
-    /// Records a new open run.
+    /// Records a new open run, leased by this node at epoch 1.
     pub async fn create_run(&self, run: &NewRun) -> Result<(), StoreError> {
-        sqlx::query(
-            "INSERT INTO runs (id, robot_id, robot_revision, bank_id, bank_revision, label, sample_rate_hz, sensor_layout, state_dim, reply_every, status, started_at_ms) \
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'open', ?)",
-        )
-        .bind(&run.id)
-        .bind(&run.robot_id)
-        .bind(seq_i64(run.robot_revision))
-        .bind(&run.bank_id)
-        .bind(seq_i64(run.bank_revision))
-        .bind(&run.label)
-        .bind(run.sample_rate_hz)
-        .bind(serde_json::to_string(&run.sensor_layout).unwrap_or_else(|_| "[]".into()))
-        .bind(run.state_dim as i64)
-        .bind(seq_i64(run.reply_every))
-        .bind(now_ms())
-        .execute(&self.pool)
-        .await?;
-        Ok(())
-    }
-
-    /// Sets a run's status (`open` when a stream resumes it, `interrupted` when one drops).
-    pub async fn set_run_status(&self, id: &str, status: RunStatus) -> Result<(), StoreError> {
-        let ended = (status != RunStatus::Open).then(now_ms);
-        sqlx::query("UPDATE runs SET status = ?, ended_at_ms = ? WHERE id = ?")
-            .bind(status.as_str())
-            .bind(ended)
-            .bind(id)
+        let sql = format!(
+            "INSERT INTO runs (id, robot_id, robot_revision, bank_id, bank_revision, label, sample_rate_hz, sensor_layout, state_dim, reply_every, status, started_at_ms, \
+             lease_node, lease_epoch, lease_expires_ms) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'open', $11, $12, 1, {} + $13)",
+            self.backend.now_ms()
+        );
+        sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(&run.id)
+            .bind(&run.robot_id)
+            .bind(seq_i64(run.robot_revision))
+            .bind(&run.bank_id)
+            .bind(seq_i64(run.bank_revision))
+            .bind(&run.label)
+            .bind(run.sample_rate_hz)
+            .bind(serde_json::to_string(&run.sensor_layout).unwrap_or_else(|_| "[]".into()))
+            .bind(run.state_dim as i64)
+            .bind(seq_i64(run.reply_every))
+            .bind(now_ms())
+            .bind(self.node.node_id.as_ref())
+            .bind(i64::try_from(self.node.period.as_millis()).unwrap_or(i64::MAX))
             .execute(&self.pool)
             .await?;
         Ok(())
     }
 
-    /// Marks a run interrupted if it is still open (a shutdown past its deadline: a run
-    /// that finished meanwhile stays finished).
-    pub async fn interrupt_if_open(&self, id: &str) -> Result<(), StoreError> {
-        sqlx::query(
-            "UPDATE runs SET status = 'interrupted', ended_at_ms = ? WHERE id = ? AND status = 'open'",
-        )
-        .bind(now_ms())
-        .bind(id)
-        .execute(&self.pool)
-        .await?;
-        Ok(())
-    }
-
-    /// Closes a run as finished with its summary and moves.
+    /// Closes a run as finished with its summary and moves, if this node still holds it at
+    /// `epoch` (`LeaseError::Lost` if not: nothing is changed).
     pub async fn finalize_run(
         &self,
         id: &str,
+        epoch: u64,
         summary: &serde_json::Value,
         moves: &[MoveRow],
     ) -> Result<(), StoreError> {
         let mut tx = self.pool.begin().await?;
-        sqlx::query("DELETE FROM moves WHERE run_id = ?")
+        let sql = format!(
+            "UPDATE runs SET status = $1, ended_at_ms = $2, summary = $3 WHERE {}",
+            Self::held_by_me("$4", "$5", "$6")
+        );
+        let held = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(RunStatus::Finished.as_str())
+            .bind(now_ms())
+            .bind(summary.to_string())
+            .bind(id)
+            .bind(self.node.node_id.as_ref())
+            .bind(seq_i64(epoch))
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        if held == 0 {
+            return Err(LeaseError::Lost {
+                run_id: id.to_owned(),
+                epoch,
+            }
+            .into());
+        }
+        sqlx::query("DELETE FROM moves WHERE run_id = $1")
             .bind(id)
             .execute(&mut *tx)
             .await?;
         for m in moves {
             sqlx::query(
                 "INSERT INTO moves (run_id, idx, start_seq, end_seq, from_m, to_m, motion_time_s, settle_time_s, residual_peak_m_s2, residual_rms_m_s2, payload_at_end_kg) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)",
             )
             .bind(id)
             .bind(m.index as i64)
@@ -758,18 +799,11 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         }
-        sqlx::query("UPDATE runs SET status = ?, ended_at_ms = ?, summary = ? WHERE id = ?")
-            .bind(RunStatus::Finished.as_str())
-            .bind(now_ms())
-            .bind(summary.to_string())
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
         tx.commit().await?;
         Ok(())
     }
 
-    fn run_from(r: &sqlx::sqlite::SqliteRow) -> Result<RunRow, StoreError> {
+    fn run_from(r: &sqlx::any::AnyRow) -> Result<RunRow, StoreError> {
         let layout: String = col(r, "sensor_layout")?;
         let summary: Option<String> = col(r, "summary")?;
         Ok(RunRow {
@@ -800,12 +834,14 @@ impl Store {
                 .map(|s| serde_json::from_str(&s))
                 .transpose()
                 .map_err(|e| StoreError::Corrupt(format!("runs.summary: {e}")))?,
+            lease_node: col(r, "lease_node")?,
+            lease_epoch: to_u64(col(r, "lease_epoch")?),
         })
     }
 
     /// One run.
     pub async fn get_run(&self, id: &str) -> Result<RunRow, StoreError> {
-        let row = sqlx::query("SELECT * FROM runs WHERE id = ?")
+        let row = sqlx::query("SELECT * FROM runs WHERE id = $1")
             .bind(id)
             .fetch_optional(&self.pool)
             .await?
@@ -818,29 +854,54 @@ impl Store {
 
     /// Runs matching `f`, newest first.
     pub async fn list_runs(&self, f: &RunFilter) -> Result<Vec<RunRow>, StoreError> {
-        let mut q = QueryBuilder::new("SELECT * FROM runs WHERE 1 = 1");
-        if let Some(r) = &f.robot_id {
-            q.push(" AND robot_id = ").push_bind(r.clone());
+        // Each filter adds its condition with the next parameter number, in bind order.
+        let mut sql = String::from("SELECT * FROM runs WHERE 1 = 1");
+        let mut n = 0;
+        let mut param = || {
+            n += 1;
+            format!("${n}")
+        };
+        if f.robot_id.is_some() {
+            sql += &format!(" AND robot_id = {}", param());
         }
-        if let Some(s) = f.status {
-            q.push(" AND status = ").push_bind(s.as_str());
+        if f.status.is_some() {
+            sql += &format!(" AND status = {}", param());
+        }
+        if f.label.is_some() {
+            sql += &format!(" AND {}", self.backend.contains("label", &param()));
+        }
+        if f.from_ms.is_some() {
+            sql += &format!(" AND started_at_ms >= {}", param());
+        }
+        if f.to_ms.is_some() {
+            sql += &format!(" AND started_at_ms < {}", param());
+        }
+        sql += &format!(
+            " ORDER BY started_at_ms DESC, id LIMIT {} OFFSET {}",
+            param(),
+            param()
+        );
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        if let Some(r) = &f.robot_id {
+            q = q.bind(r.clone());
+        }
+        if let Some(st) = f.status {
+            q = q.bind(st.as_str());
         }
         if let Some(l) = &f.label {
-            q.push(" AND instr(label, ")
-                .push_bind(l.clone())
-                .push(") > 0");
+            q = q.bind(l.clone());
         }
         if let Some(t) = f.from_ms {
-            q.push(" AND started_at_ms >= ").push_bind(t);
+            q = q.bind(t);
         }
         if let Some(t) = f.to_ms {
-            q.push(" AND started_at_ms < ").push_bind(t);
+            q = q.bind(t);
         }
-        q.push(" ORDER BY started_at_ms DESC, id LIMIT ")
-            .push_bind(i64::from(f.limit))
-            .push(" OFFSET ")
-            .push_bind(seq_i64(f.offset));
-        let rows = q.build().fetch_all(&self.pool).await?;
+        let rows = q
+            .bind(i64::from(f.limit))
+            .bind(seq_i64(f.offset))
+            .fetch_all(&self.pool)
+            .await?;
         rows.iter().map(Self::run_from).collect()
     }
 
@@ -909,8 +970,8 @@ impl Store {
         from_t_ns: Option<i64>,
         to_t_ns: Option<i64>,
     ) -> Result<Option<(u64, u64)>, StoreError> {
-        const FIRST: &str = "SELECT data FROM sample_chunks WHERE run_id = ? AND t_max_ns >= ? ORDER BY first_seq LIMIT 1";
-        const LAST: &str = "SELECT data FROM sample_chunks WHERE run_id = ? AND t_min_ns <= ? ORDER BY first_seq DESC LIMIT 1";
+        const FIRST: &str = "SELECT data FROM sample_chunks WHERE run_id = $1 AND t_max_ns >= $2 ORDER BY first_seq LIMIT 1";
+        const LAST: &str = "SELECT data FROM sample_chunks WHERE run_id = $1 AND t_min_ns <= $2 ORDER BY first_seq DESC LIMIT 1";
         let from = match from_t_ns {
             None => 0,
             Some(t) => match self
@@ -967,7 +1028,7 @@ impl Store {
         to: u64,
     ) -> Result<Vec<T>, StoreError>
     where
-        T: for<'r> sqlx::FromRow<'r, sqlx::sqlite::SqliteRow> + Send + Unpin,
+        T: for<'r> sqlx::FromRow<'r, sqlx::any::AnyRow> + Send + Unpin,
     {
         Ok(sqlx::query_as(sql)
             .bind(run_id)
@@ -982,16 +1043,20 @@ impl Store {
     /// chunk's seqs with the range, summed (a chunk holds consecutive seqs), so a range
     /// across a seq jump counts only what is there.
     pub async fn count_samples(&self, run_id: &str, from: u64, to: u64) -> Result<u64, StoreError> {
-        let n: Option<i64> = sqlx::query_scalar(
-            "SELECT sum(min(first_seq + count - 1, ?2) - max(first_seq, ?3) + 1) FROM sample_chunks \
-             WHERE run_id = ?1 AND first_seq BETWEEN ?4 AND ?2 AND first_seq + count > ?3",
-        )
-        .bind(run_id)
-        .bind(seq_i64(to))
-        .bind(seq_i64(from))
-        .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
-        .fetch_one(&self.pool)
-        .await?;
+        let b = self.backend;
+        let sql = format!(
+            "SELECT CAST(sum({} - {} + 1) AS BIGINT) FROM sample_chunks \
+             WHERE run_id = $1 AND first_seq BETWEEN $4 AND $2 AND first_seq + count > $3",
+            b.least("first_seq + count - 1", "$2"),
+            b.greatest("first_seq", "$3")
+        );
+        let n: Option<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
+            .bind(run_id)
+            .bind(seq_i64(to))
+            .bind(seq_i64(from))
+            .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
+            .fetch_one(&self.pool)
+            .await?;
         Ok(n.map_or(0, to_u64))
     }
 
@@ -1002,15 +1067,17 @@ impl Store {
         run_id: &str,
         from: u64,
     ) -> Result<Option<u64>, StoreError> {
-        let seq: Option<i64> = sqlx::query_scalar(
-            "SELECT max(first_seq, ?2) FROM sample_chunks WHERE run_id = ?1 AND first_seq >= ?3 \
-             AND first_seq + count > ?2 ORDER BY first_seq LIMIT 1",
-        )
-        .bind(run_id)
-        .bind(seq_i64(from))
-        .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
-        .fetch_optional(&self.pool)
-        .await?;
+        let sql = format!(
+            "SELECT {} FROM sample_chunks WHERE run_id = $1 AND first_seq >= $3 \
+             AND first_seq + count > $2 ORDER BY first_seq LIMIT 1",
+            self.backend.greatest("first_seq", "$2")
+        );
+        let seq: Option<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
+            .bind(run_id)
+            .bind(seq_i64(from))
+            .bind(seq_i64(from.saturating_sub(MAX_CHUNK_SAMPLES as u64)))
+            .fetch_optional(&self.pool)
+            .await?;
         Ok(seq.map(to_u64))
     }
 
@@ -1063,9 +1130,9 @@ impl Store {
             None => from.saturating_sub(MAX_CHUNK_SAMPLES as u64),
         };
         let rows: Vec<(i64, i64, Vec<u8>)> = sqlx::query_as(
-            "SELECT first_seq, count, overview FROM chunk_overviews WHERE run_id = ? \
-             AND first_seq BETWEEN ? AND ? AND first_seq + count > ? \
-             ORDER BY first_seq LIMIT ?",
+            "SELECT first_seq, count, overview FROM chunk_overviews WHERE run_id = $1 \
+             AND first_seq BETWEEN $2 AND $3 AND first_seq + count > $4 \
+             ORDER BY first_seq LIMIT $5",
         )
         .bind(run_id)
         .bind(seq_i64(lo))
@@ -1089,7 +1156,7 @@ impl Store {
         let p = run.sensor_layout.len();
         let mut out = codec::CycleColumns::default();
         let mut rows = sqlx::query_scalar::<_, Vec<u8>>(
-            "SELECT data FROM sample_chunks WHERE run_id = ? ORDER BY first_seq",
+            "SELECT data FROM sample_chunks WHERE run_id = $1 ORDER BY first_seq",
         )
         .bind(&run.id)
         .fetch(&self.pool);
@@ -1099,7 +1166,7 @@ impl Store {
         }
         drop(rows);
         let mut rows = sqlx::query_scalar::<_, Vec<u8>>(
-            "SELECT data FROM estimate_chunks WHERE run_id = ? ORDER BY first_seq",
+            "SELECT data FROM estimate_chunks WHERE run_id = $1 ORDER BY first_seq",
         )
         .bind(&run.id)
         .fetch(&self.pool);
@@ -1112,12 +1179,14 @@ impl Store {
 
     /// Events of a run, in seq order.
     pub async fn events(&self, run_id: &str) -> Result<Vec<EventRow>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT seq, kind, mass_kg, text FROM events WHERE run_id = ? ORDER BY seq, rowid",
-        )
-        .bind(run_id)
-        .fetch_all(&self.pool)
-        .await?;
+        let sql = format!(
+            "SELECT seq, kind, mass_kg, text FROM events WHERE run_id = $1 ORDER BY seq, {}",
+            self.backend.event_order()
+        );
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(run_id)
+            .fetch_all(&self.pool)
+            .await?;
         rows.iter()
             .map(|r| {
                 Ok(EventRow {
@@ -1134,7 +1203,7 @@ impl Store {
     pub async fn moves(&self, run_id: &str) -> Result<Vec<MoveRow>, StoreError> {
         let rows = sqlx::query(
             "SELECT idx, start_seq, end_seq, from_m, to_m, motion_time_s, settle_time_s, residual_peak_m_s2, residual_rms_m_s2, payload_at_end_kg \
-             FROM moves WHERE run_id = ? ORDER BY idx",
+             FROM moves WHERE run_id = $1 ORDER BY idx",
         )
         .bind(run_id)
         .fetch_all(&self.pool)
@@ -1167,11 +1236,85 @@ pub(crate) mod tests {
     pub(crate) async fn temp_store(name: &str) -> (Store, std::path::PathBuf) {
         let dir = std::env::temp_dir().join(format!("flexstate-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let (store, _) = Store::open(&dir.join("t.db"), Durability::Normal)
-            .await
-            .unwrap();
+        let (store, _) = Store::open(
+            &dir.join("t.db").into(),
+            Durability::Normal,
+            NodeLease::default(),
+        )
+        .await
+        .unwrap();
         (store, dir)
     }
+
+    /// What keeps a test's store: its SQLite directory (removed on drop) or its share of
+    /// the throwaway PostgreSQL cluster.
+    pub(crate) enum Keep {
+        Dir(std::path::PathBuf),
+        Cluster(#[allow(dead_code)] std::sync::Arc<pg_cluster::PgCluster>),
+    }
+
+    impl Drop for Keep {
+        fn drop(&mut self) {
+            if let Keep::Dir(d) = self {
+                let _ = std::fs::remove_dir_all(d);
+            }
+        }
+    }
+
+    /// The URL of a fresh, empty database on `backend` for test `name`, and what keeps it.
+    pub(crate) async fn test_database(backend: Backend, name: &str) -> (DatabaseUrl, Keep) {
+        match backend {
+            Backend::Sqlite => {
+                let dir =
+                    std::env::temp_dir().join(format!("flexstate-{name}-{}", std::process::id()));
+                let _ = std::fs::remove_dir_all(&dir);
+                (dir.join("t.db").into(), Keep::Dir(dir))
+            }
+            Backend::Postgres => {
+                let cluster = pg_cluster::PgCluster::shared().unwrap_or_else(|e| panic!("{e}"));
+                let url = cluster.database().await.unwrap_or_else(|e| panic!("{e}"));
+                (url, Keep::Cluster(cluster))
+            }
+        }
+    }
+
+    /// The store at `url` as node `node`, with leases of 300 ms.
+    pub(crate) async fn node(url: &DatabaseUrl, node: &str) -> Store {
+        let lease = NodeLease {
+            node_id: node.into(),
+            period: std::time::Duration::from_millis(300),
+        };
+        Store::open(url, Durability::Normal, lease).await.unwrap().0
+    }
+
+    /// Runs `$body` (an async fn of a fresh [`Store`] of node `node-a` and its database's
+    /// URL, for opening more nodes on it) as two tests in a module `$name`, `sqlite` and
+    /// `postgres`: one test body for both stores.
+    macro_rules! on_both_backends {
+        ($name:ident, $body:ident) => {
+            mod $name {
+                use crate::store::Backend;
+
+                async fn on(backend: Backend) {
+                    let name = concat!(module_path!(), "-", stringify!($name)).replace("::", "-");
+                    let (url, _keep) = crate::store::tests::test_database(backend, &name).await;
+                    let store = crate::store::tests::node(&url, "node-a").await;
+                    super::$body(store, url).await;
+                }
+
+                #[tokio::test]
+                async fn sqlite() {
+                    on(Backend::Sqlite).await;
+                }
+
+                #[tokio::test]
+                async fn postgres() {
+                    on(Backend::Postgres).await;
+                }
+            }
+        };
+    }
+    pub(crate) use on_both_backends;
 
     /// A run of one accelerometer and two states (the writer's and session's tests use it
     /// too).
@@ -1237,7 +1380,7 @@ pub(crate) mod tests {
         codec::put_sample(&mut next, 2_000_000, 200, 0.0, None, &[0.0]);
         for (first, data, count) in [(1i64, &samples, 100i64), (2_000_000, &next, 1)] {
             sqlx::query(
-                "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES ('r1', ?, ?, ?, 0, 200)",
+                "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES ('r1', $1, $2, $3, 0, 200)",
             )
             .bind(first)
             .bind(count)
@@ -1247,7 +1390,7 @@ pub(crate) mod tests {
             .unwrap();
         }
         sqlx::query(
-            "INSERT INTO estimate_chunks (run_id, first_seq, count, data) VALUES ('r1', 1, 100, ?)",
+            "INSERT INTO estimate_chunks (run_id, first_seq, count, data) VALUES ('r1', 1, 100, $1)",
         )
         .bind(&estimates)
         .execute(store.pool())
@@ -1263,7 +1406,13 @@ pub(crate) mod tests {
             .await
             .unwrap();
         store.pool().close().await;
-        let (store, _) = Store::open(&path, Durability::Normal).await.unwrap();
+        let (store, _) = Store::open(
+            &path.clone().into(),
+            Durability::Normal,
+            NodeLease::default(),
+        )
+        .await
+        .unwrap();
         let r = store.get_run("r1").await.unwrap();
         let got: Vec<u64> = store
             .samples(&r, 0, u64::MAX)
@@ -1314,7 +1463,7 @@ pub(crate) mod tests {
                 codec::put_sample(&mut data, seq, t, 0.0, None, &[0.0]);
             }
             sqlx::query(
-                "INSERT INTO sample_chunks (run_id, first_seq, count, data) VALUES ('r1', ?, 10, ?)",
+                "INSERT INTO sample_chunks (run_id, first_seq, count, data) VALUES ('r1', $1, 10, $2)",
             )
             .bind(first as i64)
             .bind(data)
@@ -1323,7 +1472,13 @@ pub(crate) mod tests {
             .unwrap();
         }
         store.pool().close().await;
-        let (store, _) = Store::open(&path, Durability::Normal).await.unwrap();
+        let (store, _) = Store::open(
+            &path.clone().into(),
+            Durability::Normal,
+            NodeLease::default(),
+        )
+        .await
+        .unwrap();
         let times: Vec<(i64, i64)> =
             sqlx::query_as("SELECT t_min_ns, t_max_ns FROM sample_chunks ORDER BY first_seq")
                 .fetch_all(store.pool())

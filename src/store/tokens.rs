@@ -87,7 +87,7 @@ impl Store {
         let secret = format!("{SECRET_PREFIX}{}", hex::encode(bytes));
         let mut tx = self.pool().begin().await?;
         let inserted = sqlx::query(
-            "INSERT INTO tokens (name, role, secret_sha256, created_at_ms) VALUES (?, ?, ?, ?) ON CONFLICT (name) DO NOTHING",
+            "INSERT INTO tokens (name, role, secret_sha256, created_at_ms) VALUES ($1, $2, $3, $4) ON CONFLICT (name) DO NOTHING",
         )
         .bind(name)
         .bind(role.as_str())
@@ -144,7 +144,7 @@ impl Store {
     /// Revokes token `name`: the next request with it is refused.
     pub async fn revoke_token(&self, name: &str, actor: &Actor) -> Result<(), StoreError> {
         let mut tx = self.pool().begin().await?;
-        let gone = sqlx::query("DELETE FROM tokens WHERE name = ?")
+        let gone = sqlx::query("DELETE FROM tokens WHERE name = $1")
             .bind(name)
             .execute(&mut *tx)
             .await?
@@ -175,7 +175,7 @@ impl Store {
         }
         let hash = digest(secret);
         let row =
-            sqlx::query("SELECT name, role, last_used_ms FROM tokens WHERE secret_sha256 = ?")
+            sqlx::query("SELECT name, role, last_used_ms FROM tokens WHERE secret_sha256 = $1")
                 .bind(&hash)
                 .fetch_optional(self.pool())
                 .await?;
@@ -187,7 +187,7 @@ impl Store {
         let last: Option<i64> = col(&r, "last_used_ms")?;
         let now = now_ms();
         if last.is_none_or(|t| now - t >= LAST_USE_RESOLUTION_MS) {
-            sqlx::query("UPDATE tokens SET last_used_ms = ? WHERE secret_sha256 = ?")
+            sqlx::query("UPDATE tokens SET last_used_ms = $1 WHERE secret_sha256 = $2")
                 .bind(now)
                 .bind(&hash)
                 .execute(self.pool())

@@ -12,14 +12,14 @@
 //! `/readyz` and for refusing new runs and writes. It probes the database every second
 //! until a commit succeeds again, and then reports healthy by itself.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use sqlx::QueryBuilder;
+use sqlx::AssertSqlSafe;
 use tokio::sync::{mpsc, watch};
 
-use super::{EventRow, Store, StoreError, seq_i64};
+use super::{EventRow, Store, StoreError, seq_i64, to_u64};
 use crate::metrics::Metrics;
 
 /// Most chunks in one transaction.
@@ -38,6 +38,16 @@ pub struct Durable {
     /// after `seq` is stored, and nothing more will be (the run must be resumed). The cause
     /// is in the server's log.
     pub failed: bool,
+    /// Another node took the run over (its lease epoch is past this stream's): nothing after
+    /// `seq` was stored from this stream, and nothing more will be.
+    pub lease_lost: bool,
+}
+
+impl Durable {
+    /// Whether nothing more of this stream is stored (the store gave up, or the lease went).
+    pub fn ended(&self) -> bool {
+        self.failed || self.lease_lost
+    }
 }
 
 /// Whether the store takes commits (the database's error is logged when it starts failing).
@@ -99,6 +109,9 @@ pub struct Chunk {
 pub struct ChunkWrite {
     /// Run id.
     pub run_id: Arc<str>,
+    /// The lease epoch the stream holds the run at: the chunk is stored only while it is
+    /// still the run's ([`super::lease`]).
+    pub epoch: u64,
     /// The chunk.
     pub chunk: Chunk,
     /// Where the run's durable seq is published.
@@ -174,7 +187,7 @@ impl Writer {
             }
             // A run whose chunks were given up writes nothing more: its stored samples end
             // at its durable seq.
-            batch.retain(|c| !c.durable.borrow().failed);
+            batch.retain(|c| !c.durable.borrow().ended());
             if !batch.is_empty() {
                 self.commit_or_give_up(&mut batch).await;
             }
@@ -192,9 +205,9 @@ impl Writer {
                 .commit_seconds
                 .observe(start.elapsed().as_secs_f64());
             match result {
-                Ok(()) => {
+                Ok(lost) => {
                     self.metrics.commit_chunks.observe(batch.len() as f64);
-                    publish(batch);
+                    publish(batch, &lost);
                     self.healthy();
                     return;
                 }
@@ -244,9 +257,15 @@ impl Writer {
     }
 }
 
-/// Publishes each committed chunk's seq on its run's watch.
-fn publish(batch: &[ChunkWrite]) {
+/// Publishes each committed chunk's seq on its run's watch; tells the streams whose lease
+/// was `lost` that nothing of theirs was stored.
+fn publish(batch: &[ChunkWrite], lost: &BTreeSet<(&str, u64)>) {
     for c in batch {
+        if lost.contains(&(c.run_id.as_ref(), c.epoch)) {
+            c.durable
+                .send_if_modified(|d| !std::mem::replace(&mut d.lease_lost, true));
+            continue;
+        }
         if let Some(seq) = c.chunk.last_seq {
             c.durable.send_modify(|d| {
                 d.seq = Some(d.seq.map_or(seq, |s| s.max(seq)));
@@ -257,109 +276,180 @@ fn publish(batch: &[ChunkWrite]) {
 
 /// One small write, to learn whether the database commits again.
 async fn probe(store: &Store) -> Result<(), StoreError> {
-    sqlx::query("INSERT OR REPLACE INTO store_probe (id, at_ms) VALUES (1, ?)")
-        .bind(super::now_ms())
-        .execute(store.pool())
-        .await?;
+    sqlx::query(
+        "INSERT INTO store_probe (id, at_ms) VALUES (1, $1) \
+         ON CONFLICT (id) DO UPDATE SET at_ms = excluded.at_ms",
+    )
+    .bind(super::now_ms())
+    .execute(store.pool())
+    .await?;
     Ok(())
 }
 
+/// `($k, $k+1, …), (…)`: `rows` tuples of `cols` parameters numbered from `first`, for a
+/// multi-row `VALUES` (sqlx's query builder numbers for one dialect only).
+fn tuples(rows: usize, cols: usize, first: usize) -> String {
+    let mut s = String::with_capacity(rows * cols * 6);
+    for r in 0..rows {
+        s.push_str(if r == 0 { "(" } else { ", (" });
+        for c in 0..cols {
+            if c > 0 {
+                s.push_str(", ");
+            }
+            s.push_str(&format!("${}", first + r * cols + c));
+        }
+        s.push(')');
+    }
+    s
+}
+
 /// One transaction for the whole batch, in a fixed number of statements whatever its size
-/// (each statement is a round trip to sqlx's SQLite thread): the sample chunks, the estimate
-/// chunks, the events, and one update of the runs' counters. The statements borrow the
-/// chunks' data (no copy), which stays for a retry if the commit fails.
-async fn commit(store: &Store, batch: &[ChunkWrite]) -> Result<(), StoreError> {
-    // The counters, summed per run over the batch.
-    let mut runs: BTreeMap<&str, Counters> = BTreeMap::new();
+/// (each statement is a round trip): first one update of the runs' counters and leases,
+/// which also says which runs this node still holds at the chunks' epochs (and locks
+/// their rows until the commit, so no takeover can come between), then the sample chunks,
+/// their overviews, the estimate chunks and the events of those runs only. The statements
+/// borrow the chunks' data, which stays for a retry if the commit fails. Returns the
+/// (run, epoch) pairs whose lease was lost: none of their chunks was stored.
+async fn commit<'b>(
+    store: &Store,
+    batch: &'b [ChunkWrite],
+) -> Result<BTreeSet<(&'b str, u64)>, StoreError> {
+    // The counters, summed per run and epoch over the batch.
+    let mut runs: BTreeMap<(&str, u64), Counters> = BTreeMap::new();
     for c in batch {
-        let k = runs.entry(c.run_id.as_ref()).or_default();
+        let k = runs.entry((c.run_id.as_ref(), c.epoch)).or_default();
         k.samples += u64::from(c.chunk.count);
         k.duplicates += c.chunk.duplicates;
         k.time_gaps += c.chunk.time_gaps;
         k.unusable_samples += super::codec::unusable_entries(&c.chunk.unusable) as u64;
         k.last_seq = k.last_seq.max(c.chunk.last_seq);
     }
+    let b = store.backend();
+    let node = store.node();
     let mut tx = store.pool().begin().await?;
+    let sql = format!(
+        "UPDATE runs SET samples = samples + v.column2, duplicates = duplicates + v.column3, \
+         time_gaps = time_gaps + v.column4, durable_seq = CASE WHEN v.column5 IS NULL THEN durable_seq \
+         ELSE {} END, unusable_samples = unusable_samples + v.column6, lease_expires_ms = {} + $2 \
+         FROM (VALUES {}) AS v WHERE runs.id = v.column1 AND runs.lease_node = $1 \
+         AND runs.lease_epoch = v.column7 RETURNING runs.id, runs.lease_epoch",
+        b.greatest("coalesce(durable_seq, 0)", "v.column5"),
+        b.now_ms(),
+        tuples(runs.len(), 7, 3)
+    );
+    let mut q = sqlx::query_as::<_, (String, i64)>(AssertSqlSafe(sql))
+        .bind(node.node_id.as_ref())
+        .bind(i64::try_from(node.period.as_millis()).unwrap_or(i64::MAX));
+    for ((id, epoch), k) in &runs {
+        q = q
+            .bind(*id)
+            .bind(seq_i64(k.samples))
+            .bind(seq_i64(k.duplicates))
+            .bind(seq_i64(k.time_gaps))
+            .bind(k.last_seq.map(seq_i64))
+            .bind(seq_i64(k.unusable_samples))
+            .bind(seq_i64(*epoch));
+    }
+    let held: BTreeSet<(String, u64)> = q
+        .fetch_all(&mut *tx)
+        .await?
+        .into_iter()
+        .map(|(id, e)| (id, to_u64(e)))
+        .collect();
+    let lost: BTreeSet<(&str, u64)> = runs
+        .keys()
+        .filter(|(id, e)| !held.contains(&((*id).to_owned(), *e)))
+        .copied()
+        .collect();
+    let kept = |c: &&ChunkWrite| !lost.contains(&(c.run_id.as_ref(), c.epoch));
     // At most MAX_BATCH rows × 7 binds per statement, well under SQLite's 32 766.
-    let stored: Vec<&ChunkWrite> = batch.iter().filter(|c| c.chunk.count > 0).collect();
+    let stored: Vec<&ChunkWrite> = batch
+        .iter()
+        .filter(|c| c.chunk.count > 0)
+        .filter(kept)
+        .collect();
     if !stored.is_empty() {
-        // OR IGNORE: a chunk replayed after a resume is the same data.
-        let mut q = QueryBuilder::new(
-            "INSERT OR IGNORE INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns, unusable) ",
+        // ON CONFLICT DO NOTHING: a chunk replayed after a resume is the same data.
+        let sql = format!(
+            "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns, unusable) \
+             VALUES {} ON CONFLICT DO NOTHING",
+            tuples(stored.len(), 7, 1)
         );
-        q.push_values(stored.iter(), |mut b, c| {
-            b.push_bind(c.run_id.as_ref())
-                .push_bind(seq_i64(c.chunk.first_seq))
-                .push_bind(i64::from(c.chunk.count))
-                .push_bind(c.chunk.samples.as_slice())
-                .push_bind(c.chunk.t_range_ns.0)
-                .push_bind(c.chunk.t_range_ns.1)
-                .push_bind((!c.chunk.unusable.is_empty()).then_some(c.chunk.unusable.as_slice()));
-        });
-        q.build().execute(&mut *tx).await?;
+        let mut q = sqlx::query(AssertSqlSafe(sql));
+        for c in &stored {
+            q = q
+                .bind(c.run_id.as_ref())
+                .bind(seq_i64(c.chunk.first_seq))
+                .bind(i64::from(c.chunk.count))
+                .bind(c.chunk.samples.as_slice())
+                .bind(c.chunk.t_range_ns.0)
+                .bind(c.chunk.t_range_ns.1)
+                .bind((!c.chunk.unusable.is_empty()).then_some(c.chunk.unusable.as_slice()));
+        }
+        q.execute(&mut *tx).await?;
         let summed: Vec<&&ChunkWrite> = stored
             .iter()
             .filter(|c| !c.chunk.overview.is_empty())
             .collect();
         if !summed.is_empty() {
-            let mut q = QueryBuilder::new(
-                "INSERT OR IGNORE INTO chunk_overviews (run_id, first_seq, count, overview) ",
+            let sql = format!(
+                "INSERT INTO chunk_overviews (run_id, first_seq, count, overview) VALUES {} \
+                 ON CONFLICT DO NOTHING",
+                tuples(summed.len(), 4, 1)
             );
-            q.push_values(summed.iter(), |mut b, c| {
-                b.push_bind(c.run_id.as_ref())
-                    .push_bind(seq_i64(c.chunk.first_seq))
-                    .push_bind(i64::from(c.chunk.count))
-                    .push_bind(c.chunk.overview.as_slice());
-            });
-            q.build().execute(&mut *tx).await?;
+            let mut q = sqlx::query(AssertSqlSafe(sql));
+            for c in &summed {
+                q = q
+                    .bind(c.run_id.as_ref())
+                    .bind(seq_i64(c.chunk.first_seq))
+                    .bind(i64::from(c.chunk.count))
+                    .bind(c.chunk.overview.as_slice());
+            }
+            q.execute(&mut *tx).await?;
         }
-        let mut q = QueryBuilder::new(
-            "INSERT OR IGNORE INTO estimate_chunks (run_id, first_seq, count, data) ",
+        let sql = format!(
+            "INSERT INTO estimate_chunks (run_id, first_seq, count, data) VALUES {} \
+             ON CONFLICT DO NOTHING",
+            tuples(stored.len(), 4, 1)
         );
-        q.push_values(stored.iter(), |mut b, c| {
-            b.push_bind(c.run_id.as_ref())
-                .push_bind(seq_i64(c.chunk.first_seq))
-                .push_bind(i64::from(c.chunk.count))
-                .push_bind(c.chunk.estimates.as_slice());
-        });
-        q.build().execute(&mut *tx).await?;
+        let mut q = sqlx::query(AssertSqlSafe(sql));
+        for c in &stored {
+            q = q
+                .bind(c.run_id.as_ref())
+                .bind(seq_i64(c.chunk.first_seq))
+                .bind(i64::from(c.chunk.count))
+                .bind(c.chunk.estimates.as_slice());
+        }
+        q.execute(&mut *tx).await?;
     }
     // Collected first: an iterator with closures held across the awaits below would make
     // the writer's future not Send.
     let events: Vec<(&str, &EventRow)> = batch
         .iter()
+        .filter(kept)
         .flat_map(|c| c.chunk.events.iter().map(|e| (c.run_id.as_ref(), e)))
         .collect();
     for page in events.chunks(MAX_BATCH) {
-        let mut q =
-            QueryBuilder::new("INSERT OR IGNORE INTO events (run_id, seq, kind, mass_kg, text) ");
-        q.push_values(page, |mut b, (run, e)| {
-            b.push_bind(*run)
-                .push_bind(seq_i64(e.seq))
-                .push_bind(e.kind.as_str())
-                .push_bind(e.mass_kg)
-                .push_bind(e.text.as_deref());
-        });
-        q.build().execute(&mut *tx).await?;
+        let sql = format!(
+            "INSERT INTO events (run_id, seq, kind, mass_kg, text) VALUES {} ON CONFLICT DO NOTHING",
+            tuples(page.len(), 5, 1)
+        );
+        let mut q = sqlx::query(AssertSqlSafe(sql));
+        for (run, e) in page {
+            q = q
+                .bind(*run)
+                .bind(seq_i64(e.seq))
+                .bind(e.kind.as_str())
+                .bind(e.mass_kg)
+                .bind(e.text.as_deref());
+        }
+        q.execute(&mut *tx).await?;
     }
-    let mut q = QueryBuilder::new(
-        "UPDATE runs SET samples = samples + v.column2, duplicates = duplicates + v.column3, \
-         time_gaps = time_gaps + v.column4, durable_seq = CASE WHEN v.column5 IS NULL THEN durable_seq \
-         ELSE max(coalesce(durable_seq, 0), v.column5) END, \
-         unusable_samples = unusable_samples + v.column6 FROM (",
-    );
-    q.push_values(runs, |mut b, (id, k)| {
-        b.push_bind(id)
-            .push_bind(seq_i64(k.samples))
-            .push_bind(seq_i64(k.duplicates))
-            .push_bind(seq_i64(k.time_gaps))
-            .push_bind(k.last_seq.map(seq_i64))
-            .push_bind(seq_i64(k.unusable_samples));
-    });
-    q.push(") AS v WHERE runs.id = v.column1");
-    q.build().execute(&mut *tx).await?;
     tx.commit().await?;
-    Ok(())
+    if !lost.is_empty() {
+        tracing::warn!(runs = ?lost, node = %node.node_id, "lease lost: another node took these runs over; their chunks were not stored");
+    }
+    Ok(lost)
 }
 
 /// One run's counters in a batch.
@@ -395,6 +485,7 @@ mod tests {
         }
         ChunkWrite {
             run_id: run.into(),
+            epoch: 1,
             chunk: Chunk {
                 first_seq: first,
                 count,
@@ -418,9 +509,7 @@ mod tests {
 
     /// One transaction of interleaved chunks from two runs: every chunk and event stored,
     /// the counters summed per run, the durable seq the highest of each run's chunks.
-    #[tokio::test]
-    async fn a_batch_of_several_runs_commits_in_one_go() {
-        let (store, dir) = crate::store::tests::temp_store("writer").await;
+    async fn batch(store: Store, _url: crate::store::DatabaseUrl) {
         for id in ["a", "b"] {
             store
                 .create_run(&crate::store::tests::new_run(id))
@@ -456,14 +545,43 @@ mod tests {
         assert_eq!(seqs, (0..23).collect::<Vec<_>>());
         assert_eq!(store.estimates(&b, 0, 100).await.unwrap().len(), 10);
         assert_eq!(store.events("a").await.unwrap().len(), 3);
-        let _ = std::fs::remove_dir_all(&dir);
     }
+    crate::store::tests::on_both_backends!(a_batch_of_several_runs_commits_in_one_go, batch);
+
+    /// A node whose lease was taken over stores nothing more of that run (no chunk, no
+    /// event, no counter) while the rest of its batch commits; the new holder's chunks are
+    /// stored.
+    async fn fenced(a: Store, url: crate::store::DatabaseUrl) {
+        let b = crate::store::tests::node(&url, "node-b").await;
+        for id in ["x", "y"] {
+            a.create_run(&crate::store::tests::new_run(id))
+                .await
+                .unwrap();
+        }
+        let d = Arc::new(watch::Sender::new(Durable::default()));
+        commit(&a, &[chunk("x", 0, 10, &d)]).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(350)).await;
+        assert_eq!(b.acquire_run("x").await.unwrap(), 2);
+        // y's lease expired too, but nobody took it: a's commit renews it.
+        let late = [chunk("x", 10, 10, &d), chunk("y", 0, 5, &d)];
+        let lost = commit(&a, &late).await.unwrap();
+        assert_eq!(lost.into_iter().collect::<Vec<_>>(), [("x", 1)]);
+        let x = b.get_run("x").await.unwrap();
+        assert_eq!((x.samples, x.durable_seq), (10, Some(9)));
+        assert_eq!(b.events("x").await.unwrap().len(), 1);
+        assert_eq!(b.get_run("y").await.unwrap().samples, 5);
+        let mut from_b = chunk("x", 10, 10, &d);
+        from_b.epoch = 2;
+        assert!(commit(&b, &[from_b]).await.unwrap().is_empty());
+        let x = b.get_run("x").await.unwrap();
+        assert_eq!((x.samples, x.durable_seq), (20, Some(19)));
+        assert_eq!(b.samples(&x, 0, 100).await.unwrap().len(), 20);
+    }
+    crate::store::tests::on_both_backends!(a_lost_lease_stores_nothing_more, fenced);
 
     /// A resent event is stored once; a different marker at the same seq is kept too, in
     /// the order it came.
-    #[tokio::test]
-    async fn events_are_kept_once_each() {
-        let (store, dir) = crate::store::tests::temp_store("events").await;
+    async fn events_once(store: Store, _url: crate::store::DatabaseUrl) {
         store
             .create_run(&crate::store::tests::new_run("a"))
             .await
@@ -500,6 +618,6 @@ mod tests {
                 ("pick".to_owned(), None),
             ]
         );
-        let _ = std::fs::remove_dir_all(&dir);
     }
+    crate::store::tests::on_both_backends!(events_are_kept_once_each, events_once);
 }
