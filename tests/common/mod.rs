@@ -25,7 +25,8 @@ pub struct Server {
 }
 
 impl Server {
-    pub fn start(db: &Path, extra: &[&str]) -> Self {
+    /// `serve` on `db` (a SQLite path or a PostgreSQL URL) with `extra` flags.
+    pub fn start(db: impl AsRef<std::ffi::OsStr>, extra: &[&str]) -> Self {
         // The HTTP client (reqwest on rustls without a built-in provider) needs one.
         flexstate::tls::install_default_provider();
         let scheme = if extra.contains(&"--tls-cert") {
@@ -56,6 +57,17 @@ impl Server {
             child,
             line,
         }
+    }
+
+    /// Sends `signal` (`KILL`, `STOP`, `CONT`, …) to the server process.
+    pub fn signal(&self, signal: &str) {
+        let pid = self.child.id().to_string();
+        let ok = Command::new("kill")
+            .args([format!("-{signal}"), pid])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "kill -{signal}");
     }
 
     /// SIGTERM and wait for a clean exit.
@@ -118,7 +130,7 @@ pub fn create_token(db: &Path, name: &str, role: &str) -> String {
 }
 
 /// `flexstate serve` on free ports with database `db`.
-pub fn serve_command(db: &Path) -> Command {
+pub fn serve_command(db: impl AsRef<std::ffi::OsStr>) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_flexstate"));
     c.args([
         "serve",
