@@ -70,9 +70,11 @@ fn spawn_auth_refresh(state: &AppState) {
 }
 
 /// Renews this node's leases of its open runs every third of the lease period, so a stream
-/// that sends nothing for a while keeps its run (a commit renews the runs it writes). It
-/// stops with the process: a node that is paused or cut off stops renewing, and its runs
-/// may be taken over once their leases expire.
+/// that sends nothing for a while keeps its run (a commit renews the runs it writes), and
+/// ends the runs whose lease expired more than a period ago (`Store::reap_expired`: any
+/// node's, so a dead node's runs do not stay `open`). It stops with the process: a node
+/// that is paused or cut off stops renewing, and its runs may be taken over once their
+/// leases expire.
 fn spawn_lease_heartbeat(state: &AppState) {
     let (store, mut shutdown) = (state.store.clone(), state.shutdown.clone());
     tokio::spawn(async move {
@@ -83,6 +85,11 @@ fn spawn_lease_heartbeat(state: &AppState) {
                 _ = tick.tick() => {
                     if let Err(e) = store.renew_leases().await {
                         tracing::warn!(error = %e, "could not renew the leases of this node's runs");
+                    }
+                    match store.reap_expired().await {
+                        Ok(0) => {}
+                        Ok(n) => tracing::warn!(runs = n, "runs whose node stopped renewing their lease marked interrupted"),
+                        Err(e) => tracing::warn!(error = %e, "could not end the runs of expired leases"),
                     }
                 }
                 _ = shutdown.changed() => break,

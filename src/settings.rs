@@ -101,7 +101,7 @@ settings! {
         env "FLEXSTATE_DATABASE", default "`data/flexstate.db`";
     /// This node's id among the nodes sharing a store (the holder of its runs' leases).
     node_id: opt String = None,
-        env "FLEXSTATE_NODE_ID", default "host name and gRPC port";
+        env "FLEXSTATE_NODE_ID", default "the host name (on PostgreSQL, with the gRPC port)";
     /// How long a node's lease on a run it streams lasts without a commit, s: another node
     /// takes the run over (a client's Resume through it) only once the lease expired.
     lease_s: val f64 = 3.0,
@@ -389,8 +389,8 @@ impl ServeSettings {
         }
     }
 
-    /// This node's id and lease period, checked. Without `node_id`, the host name and the
-    /// gRPC port (`cell-host:50051`), so two nodes on one host differ.
+    /// This node's id and lease period, checked. Without `node_id`, the host name; on
+    /// PostgreSQL with the gRPC port (`cell-host:50051`), so two nodes on one host differ.
     pub fn node_lease(&self) -> Result<NodeLease, SettingError> {
         let node_id = match &self.node_id {
             Some(id) => check(
@@ -405,7 +405,14 @@ impl ServeSettings {
                     .unwrap_or_default();
                 let host = host.trim();
                 let host = if host.is_empty() { "localhost" } else { host };
-                format!("{host}:{}", self.grpc_addr.port())
+                match self.database {
+                    DatabaseUrl::Sqlite(_) => host.to_owned(),
+                    // A free port (0) is not known yet: the process id tells nodes apart.
+                    DatabaseUrl::Postgres(_) => match self.grpc_addr.port() {
+                        0 => format!("{host}:pid{}", std::process::id()),
+                        port => format!("{host}:{port}"),
+                    },
+                }
             }
         };
         let period = check(
@@ -472,13 +479,8 @@ mod tests {
         let mut s = ServeSettings::default();
         s.apply(SettingsLayer::from_toml("database = 'postgres://fs:pw@db/plant'").unwrap());
         assert!(matches!(s.database, DatabaseUrl::Postgres(_)));
-        assert!(
-            ServeSettings::default()
-                .node_lease()
-                .unwrap()
-                .node_id
-                .ends_with(":50051")
-        );
+        assert!(s.node_lease().unwrap().node_id.ends_with(":50051"));
+        assert!(!ServeSettings::default().node_lease().unwrap().node_id.contains(':'));
         let mut s = ServeSettings::default();
         s.apply(SettingsLayer::from_toml("shutdown_deadline_s = 0.0").unwrap());
         assert_eq!(s.timeouts().unwrap_err().key, "shutdown_deadline_s");

@@ -149,6 +149,24 @@ impl Store {
             .rows_affected())
     }
 
+    /// Marks the open runs whose lease expired more than one lease period ago as
+    /// interrupted, at a new epoch: their node died or lost the database, and nobody has
+    /// resumed them. The run list then says so, live views end, and the node, should it
+    /// come back, can write nothing more into them; a Resume through any node continues
+    /// them. Returns how many.
+    pub async fn reap_expired(&self) -> Result<u64, StoreError> {
+        let now = self.backend.now_ms();
+        let sql = format!(
+            "UPDATE runs SET status = 'interrupted', ended_at_ms = lease_expires_ms, \
+             lease_epoch = lease_epoch + 1 WHERE status = 'open' AND lease_expires_ms < {now} - $1"
+        );
+        Ok(sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(self.node.period_ms())
+            .execute(&self.pool)
+            .await?
+            .rows_affected())
+    }
+
     /// The SQL condition that run `id` (parameter `$id`) is still this node's at epoch
     /// `$epoch`, for the statements that end or finish a run.
     pub(super) fn held_by_me(id: &str, node: &str, epoch: &str) -> String {

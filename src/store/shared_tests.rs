@@ -280,6 +280,13 @@ async fn leases(a: Store, url: DatabaseUrl) {
     assert_eq!(a.get_run("r2").await.unwrap().status, RunStatus::Open);
     let r3 = a.get_run("r3").await.unwrap();
     assert_eq!((r3.status, r3.lease_epoch), (RunStatus::Interrupted, 2));
+    // A run whose node stopped renewing is ended once its lease is a period past expiry.
+    assert_eq!(b.reap_expired().await.unwrap(), 0);
+    tokio::time::sleep(std::time::Duration::from_millis(650)).await;
+    assert_eq!(b.reap_expired().await.unwrap(), 1);
+    let r2 = b.get_run("r2").await.unwrap();
+    assert_eq!((r2.status, r2.lease_epoch), (RunStatus::Interrupted, 2));
+    assert_eq!(b.acquire_run("r2").await.unwrap(), 3);
 }
 on_both_backends!(a_run_lease_fences_the_node_that_lost_it, leases);
 
