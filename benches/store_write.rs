@@ -61,7 +61,10 @@ fn chunk(first: u64) -> Chunk {
     Chunk {
         first_seq: first,
         count: CHUNK as u32,
-        t_range_ns: (first as i64 * 1_000_000, (first + CHUNK - 1) as i64 * 1_000_000),
+        t_range_ns: (
+            first as i64 * 1_000_000,
+            (first + CHUNK - 1) as i64 * 1_000_000,
+        ),
         last_seq: Some(first + CHUNK - 1),
         samples,
         estimates,
@@ -94,8 +97,12 @@ async fn measure(url: &DatabaseUrl, runs: usize, seconds: f64) -> (f64, f64) {
         durables.push(Arc::new(watch::Sender::new(Durable::default())));
     }
     let metrics = Arc::new(Metrics::new());
-    let (handle, _health, task) =
-        writer::spawn(store.clone(), 4096, Duration::from_secs(30), metrics.clone());
+    let (handle, _health, task) = writer::spawn(
+        store.clone(),
+        4096,
+        Duration::from_secs(30),
+        metrics.clone(),
+    );
     let stop = Arc::new(AtomicBool::new(false));
     let start = Instant::now();
     let mut producers = Vec::new();

@@ -480,7 +480,13 @@ mod tests {
         s.apply(SettingsLayer::from_toml("database = 'postgres://fs:pw@db/plant'").unwrap());
         assert!(matches!(s.database, DatabaseUrl::Postgres(_)));
         assert!(s.node_lease().unwrap().node_id.ends_with(":50051"));
-        assert!(!ServeSettings::default().node_lease().unwrap().node_id.contains(':'));
+        assert!(
+            !ServeSettings::default()
+                .node_lease()
+                .unwrap()
+                .node_id
+                .contains(':')
+        );
         let mut s = ServeSettings::default();
         s.apply(SettingsLayer::from_toml("shutdown_deadline_s = 0.0").unwrap());
         assert_eq!(s.timeouts().unwrap_err().key, "shutdown_deadline_s");

@@ -538,7 +538,7 @@ async fn a_full_disk_ends_runs_unavailable_and_the_server_recovers() {
         return;
     };
     let config = config_file("full-disk", "store_failure_timeout_s = 1.5\n");
-    let s = Server::start(&disk.dir.join("db.sqlite"), &["--config", &config]);
+    let s = Server::start(disk.dir.join("db.sqlite"), &["--config", &config]);
     provision(&s).await;
     let stream = open_stream(&s).await;
     stream.tx.send(start_frame(layout())).await.unwrap();

@@ -1,8 +1,8 @@
 //! Run leases: several nodes share one store, and a run is written by one of them at a time.
 //!
 //! A run's row holds its lease: the node's id, an epoch, and an expiry on the database's
-//! clock ([`Backend::now_ms`](super::Backend)). The node that starts a run holds it at epoch
-//! 1. The writer's commits renew the lease of every run they write, and a heartbeat
+//! clock ([`Backend::now_ms`](super::Backend)). The node that starts a run holds it at the
+//! first epoch. The writer's commits renew the lease of every run they write, and a heartbeat
 //! ([`Store::renew_leases`]) renews the leases of streams that are idle. Another node takes
 //! a run over ([`Store::acquire_run`]) only once its lease has expired or its stream ended
 //! (`interrupted`), by raising the epoch; every write into a run names the epoch it holds
