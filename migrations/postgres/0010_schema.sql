@@ -131,3 +131,11 @@ CREATE TABLE chunk_overviews (
     overview  BYTEA   NOT NULL,
     PRIMARY KEY (run_id, first_seq)
 );
+
+-- The chunks are little-endian floats, which PostgreSQL's pglz barely compresses: trying
+-- cost three quarters of the server's CPU on a write benchmark (perf: pglz_compress). They
+-- are stored out of line uncompressed instead (SQLite never compresses).
+ALTER TABLE sample_chunks ALTER COLUMN data SET STORAGE EXTERNAL;
+ALTER TABLE sample_chunks ALTER COLUMN unusable SET STORAGE EXTERNAL;
+ALTER TABLE estimate_chunks ALTER COLUMN data SET STORAGE EXTERNAL;
+ALTER TABLE chunk_overviews ALTER COLUMN overview SET STORAGE EXTERNAL;
