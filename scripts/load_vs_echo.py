@@ -10,6 +10,12 @@ full), several rounds; prints each run and then each case's ranges and ratios.
 With `--tls`, each case also runs flexstate over TLS (a CA and a server certificate made
 with openssl, loadgen trusting the CA with `--ca`), to show what TLS costs against the same echo.
 
+With `--postgres URL` (an empty database on a PostgreSQL server the caller started, pinned to
+the server core as well, e.g. `taskset -c 0 pg_ctl start`), each case also runs on two
+flexstate nodes sharing that database, both pinned to the server core, half the robots
+streaming through each (two loadgens at once on the client core): CPU per sample is the mean
+of the two nodes' (the database's own CPU is not in it), p99 the larger.
+
 The `heavy` case is 24 light robots plus one on a 10 000-model bank, against the same 24
 light robots without it (the echo plays no part there). Nothing here is a test: the
 numbers depend on the machine and its neighbours.
@@ -49,6 +55,35 @@ def stop(p):
 
 
 def loadgen(args, grpc, http, pid, robots, batch, heavy=False, tls=None):
+    p = subprocess.Popen(loadgen_cmd(args, grpc, http, pid, robots, batch, heavy, tls),
+                         stdout=subprocess.PIPE, text=True)
+    out, _ = p.communicate()
+    if p.returncode != 0:
+        raise SystemExit(f"loadgen failed ({p.returncode})")
+    return json.loads(out)
+
+
+def two_nodes(args, robots, batch):
+    """Two nodes on args.postgres, half the robots through each, at once."""
+    nodes = []
+    try:
+        for k in range(2):
+            nodes.append(start(["taskset", "-c", args.server_core, args.bin, "serve",
+                                "--database", args.postgres, "--node-id", f"load-{k}",
+                                "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"]))
+        gens = [subprocess.Popen(loadgen_cmd(args, g, h, p.pid, robots // 2, batch),
+                                 stdout=subprocess.PIPE, text=True) for p, g, h in nodes]
+        outs = [json.loads(g.communicate()[0]) for g in gens]
+    finally:
+        for p, _, _ in nodes:
+            stop(p)
+    a, b = (summary(o) for o in outs)
+    return {"cpu_us": (a["cpu_us"] + b["cpu_us"]) / 2, "p50_ms": max(a["p50_ms"], b["p50_ms"]),
+            "p99_ms": max(a["p99_ms"], b["p99_ms"]), "ack_p99_ms": max(a["ack_p99_ms"], b["ack_p99_ms"]),
+            "failed": a["failed"] + b["failed"], "heavy_p99_ms": None}
+
+
+def loadgen_cmd(args, grpc, http, pid, robots, batch, heavy=False, tls=None):
     scheme = "https" if tls else "http"
     cmd = ["taskset", "-c", args.client_core, args.bin, "loadgen", "--grpc", f"{scheme}://{grpc}",
            "--robots", str(robots), "--batch", str(batch), "--seconds", str(args.seconds),
@@ -59,8 +94,7 @@ def loadgen(args, grpc, http, pid, robots, batch, heavy=False, tls=None):
         cmd += ["--ca", tls[2]]
     if heavy:
         cmd += ["--heavy-bank", HEAVY_BANK]
-    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
-    return json.loads(out)
+    return cmd
 
 
 def serve(args, db_dir, tls=None):
@@ -115,6 +149,7 @@ def main():
     ap.add_argument("--server-core", default="0")
     ap.add_argument("--client-core", default="1")
     ap.add_argument("--tls", action="store_true")
+    ap.add_argument("--postgres", help="also two nodes on this PostgreSQL database URL")
     args = ap.parse_args()
     if not shutil.which("taskset"):
         raise SystemExit("taskset (util-linux) is needed")
@@ -134,15 +169,20 @@ def main():
                             (f"echo {case}", robots, batch, False, "echo")]
                     if tls:
                         runs.insert(1, (f"flexstate+tls {case}", robots, batch, False, "tls"))
+                    if args.postgres:
+                        runs.insert(1, (f"2 nodes on postgres {case}", robots, batch, False, "pg2"))
                 if rnd % 2 == 1:
                     runs.reverse()
                 for name, robots, batch, heavy, kind in runs:
                     with_tls = tls if kind == "tls" else None
-                    p, grpc, http = echo(args) if kind == "echo" else serve(args, db_dir, with_tls)
-                    try:
-                        r = summary(loadgen(args, grpc, http, p.pid, robots, batch, heavy, with_tls))
-                    finally:
-                        stop(p)
+                    if kind == "pg2":
+                        r = two_nodes(args, robots, batch)
+                    else:
+                        p, grpc, http = echo(args) if kind == "echo" else serve(args, db_dir, with_tls)
+                        try:
+                            r = summary(loadgen(args, grpc, http, p.pid, robots, batch, heavy, with_tls))
+                        finally:
+                            stop(p)
                     results.setdefault(name, []).append(r)
                     print(f"round {rnd + 1} {name}: {json.dumps(r)}", flush=True)
     finally:
@@ -166,6 +206,7 @@ def main():
             pairs = [("flexstate 24x1 + heavy", "flexstate 24x1", "light p99 with / without heavy")]
         else:
             pairs = [(f"flexstate {case}", f"echo {case}", f"{case} flexstate / echo"),
+                     (f"2 nodes on postgres {case}", f"echo {case}", f"{case} two nodes on PostgreSQL / echo"),
                      (f"flexstate+tls {case}", f"echo {case}", f"{case} flexstate over TLS / echo")]
         for a, b, label in pairs:
             for key in ("cpu_us", "p99_ms"):

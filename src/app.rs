@@ -88,7 +88,7 @@ fn spawn_lease_heartbeat(state: &AppState) {
                     }
                     match store.reap_expired().await {
                         Ok(0) => {}
-                        Ok(n) => tracing::warn!(runs = n, "runs whose node stopped renewing their lease marked interrupted"),
+                        Ok(n) => tracing::warn!(runs = n, "runs whose node stopped renewing their lease for a lease period marked interrupted"),
                         Err(e) => tracing::warn!(error = %e, "could not end the runs of expired leases"),
                     }
                 }

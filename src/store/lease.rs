@@ -150,15 +150,16 @@ impl Store {
     }
 
     /// Marks the open runs whose lease expired more than one lease period ago as
-    /// interrupted, at a new epoch: their node died or lost the database, and nobody has
-    /// resumed them. The run list then says so, live views end, and the node, should it
-    /// come back, can write nothing more into them; a Resume through any node continues
-    /// them. Returns how many.
+    /// interrupted: their node died or lost the database, and nobody has resumed them. The
+    /// run list then says so, live views end, and a Resume through any node takes the run
+    /// at once. The epoch stays: this is not a takeover, so a node that was only slow (an
+    /// overloaded database can hold its commits past the lease) keeps writing under its
+    /// lease until a Resume elsewhere takes the run. Returns how many.
     pub async fn reap_expired(&self) -> Result<u64, StoreError> {
         let now = self.backend.now_ms();
         let sql = format!(
-            "UPDATE runs SET status = 'interrupted', ended_at_ms = lease_expires_ms, \
-             lease_epoch = lease_epoch + 1 WHERE status = 'open' AND lease_expires_ms < {now} - $1"
+            "UPDATE runs SET status = 'interrupted', ended_at_ms = lease_expires_ms \
+             WHERE status = 'open' AND lease_expires_ms < {now} - $1"
         );
         Ok(sqlx::query(sqlx::AssertSqlSafe(sql))
             .bind(self.node.period_ms())

@@ -285,8 +285,10 @@ async fn leases(a: Store, url: DatabaseUrl) {
     tokio::time::sleep(std::time::Duration::from_millis(650)).await;
     assert_eq!(b.reap_expired().await.unwrap(), 1);
     let r2 = b.get_run("r2").await.unwrap();
-    assert_eq!((r2.status, r2.lease_epoch), (RunStatus::Interrupted, 2));
-    assert_eq!(b.acquire_run("r2").await.unwrap(), 3);
+    assert_eq!((r2.status, r2.lease_epoch), (RunStatus::Interrupted, 1));
+    // Not a takeover: its holder still ends it under its lease; then anyone takes it.
+    assert!(!a.interrupt_run("r2", 1).await.unwrap(), "no longer open");
+    assert_eq!(b.acquire_run("r2").await.unwrap(), 2);
 }
 on_both_backends!(a_run_lease_fences_the_node_that_lost_it, leases);
 
