@@ -158,25 +158,31 @@ async fn a_killed_nodes_runs_resume_on_another() {
         acked.push((r.run_id, r.acks.iter().copied().max().unwrap()));
     }
 
-    // Each through B from its last Ack.
-    let mut takeovers = Vec::new();
-    for (run_id, last_ack) in &acked {
-        let (st, refusals) = resume_when_free(&b, run_id, *last_ack).await;
-        for f in frames_from(&frames, last_ack + 1) {
-            st.tx.send(f).await.unwrap();
+    // All eight through B at once (the cells reconnect together), each from its last Ack.
+    let resume = |run_id: String, last_ack: u64| {
+        let (b, frames) = (&b, &frames);
+        async move {
+            let (st, refusals) = resume_when_free(b, &run_id, last_ack).await;
+            for f in frames_from(frames, last_ack + 1) {
+                st.tx.send(f).await.unwrap();
+            }
+            wait_for(
+                || !st.received.lock().unwrap().estimates.is_empty(),
+                Duration::from_secs(30),
+                "the first estimate from B",
+            )
+            .await;
+            let took = killed.elapsed();
+            let r = st.finish().await;
+            assert!(r.error.is_none(), "{run_id}: {:?}", r.error);
+            assert!(r.summary.is_some());
+            assert!(r.acks.iter().all(|s| *s >= last_ack));
+            (took, refusals)
         }
-        wait_for(
-            || !st.received.lock().unwrap().estimates.is_empty(),
-            Duration::from_secs(30),
-            "the first estimate from B",
-        )
-        .await;
-        takeovers.push((killed.elapsed(), refusals));
-        let r = st.finish().await;
-        assert!(r.error.is_none(), "{run_id}: {:?}", r.error);
-        assert!(r.summary.is_some());
-        assert!(r.acks.iter().all(|s| *s >= *last_ack));
-    }
+    };
+    let takeovers =
+        futures_util::future::join_all(acked.iter().map(|(id, last)| resume(id.clone(), *last)))
+            .await;
     eprintln!("takeover (kill → first estimate on B, refusals): {takeovers:?}");
     for (run_id, last_ack) in &acked {
         let (_, run) = get(&b, &format!("/api/v1/runs/{run_id}")).await;
