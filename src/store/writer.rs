@@ -387,40 +387,19 @@ async fn commit<'b>(
                 .bind((!c.chunk.unusable.is_empty()).then_some(c.chunk.unusable.as_slice()));
         }
         q.execute(&mut *tx).await?;
-        let summed: Vec<&&ChunkWrite> = stored
+        let summed: Vec<&ChunkWrite> = stored
             .iter()
+            .copied()
             .filter(|c| !c.chunk.overview.is_empty())
             .collect();
-        if !summed.is_empty() {
-            let sql = format!(
-                "INSERT INTO chunk_overviews (run_id, first_seq, count, overview) VALUES {} \
-                 ON CONFLICT DO NOTHING",
-                tuples(summed.len(), 4, 1)
-            );
-            let mut q = sqlx::query(AssertSqlSafe(sql));
-            for c in &summed {
-                q = q
-                    .bind(c.run_id.as_ref())
-                    .bind(seq_i64(c.chunk.first_seq))
-                    .bind(i64::from(c.chunk.count))
-                    .bind(c.chunk.overview.as_slice());
-            }
-            q.execute(&mut *tx).await?;
-        }
-        let sql = format!(
-            "INSERT INTO estimate_chunks (run_id, first_seq, count, data) VALUES {} \
-             ON CONFLICT DO NOTHING",
-            tuples(stored.len(), 4, 1)
-        );
-        let mut q = sqlx::query(AssertSqlSafe(sql));
-        for c in &stored {
-            q = q
-                .bind(c.run_id.as_ref())
-                .bind(seq_i64(c.chunk.first_seq))
-                .bind(i64::from(c.chunk.count))
-                .bind(c.chunk.estimates.as_slice());
-        }
-        q.execute(&mut *tx).await?;
+        insert_keyed_blobs(&mut tx, "chunk_overviews", "overview", &summed, |c| {
+            c.overview.as_slice()
+        })
+        .await?;
+        insert_keyed_blobs(&mut tx, "estimate_chunks", "data", &stored, |c| {
+            c.estimates.as_slice()
+        })
+        .await?;
     }
     // Collected first: an iterator with closures held across the awaits below would make
     // the writer's future not Send.
@@ -450,6 +429,34 @@ async fn commit<'b>(
         tracing::warn!(runs = ?lost, node = %node.node_id, "lease lost: another node took these runs over; their chunks were not stored");
     }
     Ok(lost)
+}
+
+/// One multi-row insert into `table` of each chunk's key (run, first seq, count) and the
+/// bytes `blob` picks from it into `column`; a row already there (a resend) is kept.
+async fn insert_keyed_blobs(
+    tx: &mut sqlx::AnyConnection,
+    table: &str,
+    column: &str,
+    chunks: &[&ChunkWrite],
+    blob: fn(&Chunk) -> &[u8],
+) -> Result<(), StoreError> {
+    if chunks.is_empty() {
+        return Ok(());
+    }
+    let sql = format!(
+        "INSERT INTO {table} (run_id, first_seq, count, {column}) VALUES {} ON CONFLICT DO NOTHING",
+        tuples(chunks.len(), 4, 1)
+    );
+    let mut q = sqlx::query(AssertSqlSafe(sql));
+    for c in chunks {
+        q = q
+            .bind(c.run_id.as_ref())
+            .bind(seq_i64(c.chunk.first_seq))
+            .bind(i64::from(c.chunk.count))
+            .bind(blob(&c.chunk));
+    }
+    q.execute(&mut *tx).await?;
+    Ok(())
 }
 
 /// One run's counters in a batch.
