@@ -171,22 +171,6 @@ async fn every_sample_across_a_seq_jump_is_reachable() {
     s.stop();
 }
 
-/// Waits for `f` to hold, polling every 50 ms, at most `limit`.
-async fn eventually<F, Fut>(limit: Duration, mut f: F) -> bool
-where
-    F: FnMut() -> Fut,
-    Fut: std::future::Future<Output = bool>,
-{
-    let until = tokio::time::Instant::now() + limit;
-    while tokio::time::Instant::now() < until {
-        if f().await {
-            return true;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    false
-}
-
 fn start_with(f: impl FnOnce(&mut proto::Start)) -> proto::ClientFrame {
     let mut st = start_frame(layout());
     if let Some(In::Start(x)) = &mut st.frame {

@@ -76,14 +76,6 @@ async fn resume_when_free(s: &Server, run_id: &str, acked: u64) -> (OpenStream, 
     }
 }
 
-async fn wait_for(mut f: impl FnMut() -> bool, limit: Duration, what: &str) {
-    let start = Instant::now();
-    while !f() {
-        assert!(start.elapsed() < limit, "{what}: not within {limit:?}");
-        tokio::time::sleep(Duration::from_millis(5)).await;
-    }
-}
-
 /// The run's stored samples: every seq of 0..N exactly once, in order.
 async fn assert_stored_once(s: &Server, run_id: &str) {
     let (st, page) = get(s, &format!("/api/v1/runs/{run_id}/samples")).await;
@@ -142,12 +134,13 @@ async fn a_killed_nodes_runs_resume_on_another() {
         streams.push(st);
     }
     for st in &streams {
-        wait_for(
-            || st.last_ack().is_some_and(|s| s >= N / 4),
-            Duration::from_secs(60),
-            "acks from A",
-        )
-        .await;
+        assert!(
+            eventually(Duration::from_secs(60), || async {
+                st.last_ack().is_some_and(|s| s >= N / 4)
+            })
+            .await,
+            "acks from A"
+        );
     }
     a.signal("KILL");
     let killed = Instant::now();
@@ -166,12 +159,13 @@ async fn a_killed_nodes_runs_resume_on_another() {
             for f in frames_from(frames, last_ack + 1) {
                 st.tx.send(f).await.unwrap();
             }
-            wait_for(
-                || !st.received.lock().unwrap().estimates.is_empty(),
-                Duration::from_secs(30),
-                "the first estimate from B",
-            )
-            .await;
+            assert!(
+                eventually(Duration::from_secs(30), || async {
+                    !st.received.lock().unwrap().estimates.is_empty()
+                })
+                .await,
+                "the first estimate from B"
+            );
             let took = killed.elapsed();
             let r = st.finish().await;
             assert!(r.error.is_none(), "{run_id}: {:?}", r.error);
@@ -217,12 +211,13 @@ async fn a_paused_node_cannot_write_after_losing_its_lease() {
     for f in head {
         st.tx.send(f.clone()).await.unwrap();
     }
-    wait_for(
-        || st.last_ack() == Some(cut - 1),
-        Duration::from_secs(60),
-        "A acknowledges the first half",
-    )
-    .await;
+    assert!(
+        eventually(Duration::from_secs(60), || async {
+            st.last_ack() == Some(cut - 1)
+        })
+        .await,
+        "A acknowledges the first half"
+    );
     let run_id = st.received.lock().unwrap().run_id.clone();
     a.signal("STOP");
     // What A gets while paused: samples unlike the cell's, and a marker.
@@ -267,12 +262,13 @@ async fn a_paused_node_cannot_write_after_losing_its_lease() {
             })
             .unwrap(),
     };
-    wait_for(
-        || resumed.last_ack() >= Some(mid),
-        Duration::from_secs(60),
-        "B acknowledges",
-    )
-    .await;
+    assert!(
+        eventually(Duration::from_secs(60), || async {
+            resumed.last_ack() >= Some(mid)
+        })
+        .await,
+        "B acknowledges"
+    );
 
     // A wakes up, reads what it was sent, and tries to store it.
     a.signal("CONT");

@@ -20,7 +20,7 @@ use super::proto::server_frame::Frame as Out;
 use super::stream::{Driver, Tx};
 use crate::error::ServiceError;
 use crate::service::AppState;
-use crate::service::runs::store_gave_up;
+use crate::service::runs::stream_ended;
 use crate::store::writer::Durable;
 
 /// The first frame of a stream (or `None` when the client went away), within the idle
@@ -214,14 +214,7 @@ pub async fn read_frames(
                     "the server is shutting down; everything acknowledged is stored: resume run {run_id} on another server or after restart"
                 )));
             }
-            _ = &mut gave_up => {
-                let d = durable.borrow().clone();
-                return Err(if d.lease_lost {
-                    crate::service::runs::lease_lost(run_id, epoch)
-                } else {
-                    store_gave_up(run_id, d.seq)
-                });
-            }
+            _ = &mut gave_up => return Err(stream_ended(run_id, epoch, &durable.borrow())),
             _ = &mut deadline => {
                 return Err(ServiceError::exhausted(
                     "run duration",

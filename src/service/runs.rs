@@ -318,8 +318,7 @@ pub async fn resume(
     let claim = state.claim(&run.id, owner)?;
     // The lease first: once this node holds the run at a new epoch, no other node can
     // store anything more into it, so what is read below is all there is.
-    state.store.acquire_run(&run.id).await?;
-    let run = state.store.get_run(&run.id).await?;
+    let run = state.store.acquire_run(&run.id).await?;
     let (_, robot) = state.robot(&run.robot_id, Some(run.robot_revision)).await?;
     let (_, bank) = state.bank(&run.bank_id, Some(run.bank_revision)).await?;
     let built = build_bank(state, &robot, &bank, run.sample_rate_hz).await?;
@@ -359,22 +358,23 @@ pub async fn resume(
     })
 }
 
-/// The error of a run whose chunks the store gave up (it failed past its timeout). The
-/// database's own words are in the server's log, not here.
-pub fn store_gave_up(run_id: &str, durable: Option<u64>) -> ServiceError {
+/// The error of a stream the store takes nothing more of (`d.ended()`): another node took
+/// its run (at lease `epoch`) over, the client having resumed it there; or the store gave
+/// its chunks up (it failed past its timeout), the database's own words being in the
+/// server's log, not here.
+pub fn stream_ended(run_id: &str, epoch: u64, d: &Durable) -> ServiceError {
+    if d.lease_lost {
+        return crate::store::LeaseError::Lost {
+            run_id: run_id.to_owned(),
+            epoch,
+        }
+        .into();
+    }
     ServiceError::Unavailable(format!(
         "the store cannot commit (see /readyz): run {run_id} is stored up to {}; resume it once the server is ready",
-        durable.map_or_else(|| "no sample".to_owned(), |d| format!("seq {d}"))
+        d.seq
+            .map_or_else(|| "no sample".to_owned(), |s| format!("seq {s}"))
     ))
-}
-
-/// The error of a stream whose run another node took over (the client resumed it there).
-pub fn lease_lost(run_id: &str, epoch: u64) -> ServiceError {
-    crate::store::LeaseError::Lost {
-        run_id: run_id.to_owned(),
-        epoch,
-    }
-    .into()
 }
 
 /// How a run's stream ended, once the store has what it accepted.
@@ -408,10 +408,8 @@ pub async fn settle(
     .await;
     let run_id = run.id.as_str();
     let d = durable.borrow().clone();
-    let error = if d.lease_lost {
-        Some(lease_lost(run_id, run.lease_epoch))
-    } else if d.failed {
-        Some(store_gave_up(run_id, d.seq))
+    let error = if d.ended() {
+        Some(stream_ended(run_id, run.lease_epoch, &d))
     } else if committed.is_err() {
         Some(ServiceError::Unavailable(format!(
             "the store did not commit in time; everything up to the last Ack is stored: resume run {run_id}"

@@ -20,7 +20,7 @@ use std::time::Duration;
 
 use thiserror::Error;
 
-use super::{Store, StoreError, seq_i64, to_u64};
+use super::{RunRow, Store, StoreError, seq_i64, to_u64};
 
 /// This node and how long its leases last.
 #[derive(Debug, Clone)]
@@ -42,7 +42,8 @@ impl Default for NodeLease {
 }
 
 impl NodeLease {
-    fn period_ms(&self) -> i64 {
+    /// The period in ms, as the SQL that computes expiries binds it.
+    pub(super) fn period_ms(&self) -> i64 {
         i64::try_from(self.period.as_millis()).unwrap_or(i64::MAX)
     }
 }
@@ -85,25 +86,25 @@ impl Store {
     /// Takes run `id` (not finished) for this node at a new epoch, if its lease is free:
     /// never held, expired, ended (`interrupted`), or this node's own (a stream this
     /// process no longer has: the service's claim keeps two local streams apart). The run
-    /// is `open` afterwards. Returns the new epoch; `LeaseError::Held` with the time left
-    /// while another node's lease runs.
-    pub async fn acquire_run(&self, id: &str) -> Result<u64, StoreError> {
+    /// is `open` afterwards. Returns its row as taken (at the new epoch); `LeaseError::Held`
+    /// with the time left while another node's lease runs.
+    pub async fn acquire_run(&self, id: &str) -> Result<RunRow, StoreError> {
         let now = self.backend.now_ms();
         let sql = format!(
             "UPDATE runs SET lease_node = $1, lease_epoch = lease_epoch + 1, \
              lease_expires_ms = {now} + $2, status = 'open', ended_at_ms = NULL \
              WHERE id = $3 AND status <> 'finished' AND (lease_node IS NULL OR lease_node = $1 \
              OR status = 'interrupted' OR lease_expires_ms IS NULL OR lease_expires_ms < {now}) \
-             RETURNING lease_epoch"
+             RETURNING *"
         );
-        let epoch: Option<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
+        let taken = sqlx::query(sqlx::AssertSqlSafe(sql))
             .bind(self.node.node_id.as_ref())
             .bind(self.node.period_ms())
             .bind(id)
             .fetch_optional(&self.pool)
             .await?;
-        if let Some(e) = epoch {
-            return Ok(to_u64(e));
+        if let Some(row) = taken {
+            return Self::run_from(&row);
         }
         let sql = format!(
             "SELECT status, lease_node, lease_epoch, lease_expires_ms - {now} FROM runs WHERE id = $1"

@@ -478,11 +478,6 @@ impl Store {
         self.backend
     }
 
-    /// Whether the database answers.
-    pub async fn ping(&self) -> bool {
-        sqlx::query("SELECT 1").execute(&self.pool).await.is_ok()
-    }
-
     /// The newest schema version applied to the database, and the newest this build knows.
     pub async fn schema_versions(&self) -> Result<(i64, i64), StoreError> {
         let applied = backend::applied_version(&self.pool, self.backend).await?;
@@ -546,21 +541,9 @@ impl Store {
         // nodes updating from the same revision, the second finds it changed (PostgreSQL
         // re-checks the row once the first commits), so revisions have no gaps.
         let next = expected + 1;
-        let moved = sqlx::query(
-            "UPDATE configs SET latest_revision = $1, updated_at_ms = $2 \
-             WHERE kind = $3 AND id = $4 AND deleted = 0 AND latest_revision = $5",
-        )
-        .bind(seq_i64(next))
-        .bind(now)
-        .bind(kind.as_str())
-        .bind(id)
-        .bind(seq_i64(expected))
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        if moved == 0 {
-            return Err(self.not_at(&mut tx, kind, id, expected).await);
-        }
+        let change = "latest_revision = latest_revision + 1";
+        self.change_at(&mut tx, kind, id, expected, change, now)
+            .await?;
         insert_revision(&mut tx, kind, id, next, body, now).await?;
         let what = AuditKind::Config(kind);
         audit::record(&mut tx, actor, AuditAction::Update, what, id, Some(next)).await?;
@@ -572,6 +555,36 @@ impl Store {
             body: body.to_owned(),
             created_at_ms: now,
         })
+    }
+
+    /// Applies `change` (a SET clause) to configuration `id`, if it exists and its latest
+    /// revision is `expected` (an If-Match): one conditional statement, so of two nodes
+    /// changing it from the same revision the second finds it changed; otherwise why not.
+    async fn change_at(
+        &self,
+        tx: &mut sqlx::AnyConnection,
+        kind: ConfigKind,
+        id: &str,
+        expected: u64,
+        change: &'static str,
+        now: i64,
+    ) -> Result<(), StoreError> {
+        let sql = format!(
+            "UPDATE configs SET {change}, updated_at_ms = $1 \
+             WHERE kind = $2 AND id = $3 AND deleted = 0 AND latest_revision = $4"
+        );
+        let changed = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(now)
+            .bind(kind.as_str())
+            .bind(id)
+            .bind(seq_i64(expected))
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        if changed == 0 {
+            return Err(self.not_at(tx, kind, id, expected).await);
+        }
+        Ok(())
     }
 
     /// Why `id` is not at revision `expected`: gone, or at another revision.
@@ -614,20 +627,8 @@ impl Store {
         actor: &Actor,
     ) -> Result<(), StoreError> {
         let mut tx = self.pool.begin().await?;
-        let gone = sqlx::query(
-            "UPDATE configs SET deleted = 1, updated_at_ms = $1 \
-             WHERE kind = $2 AND id = $3 AND deleted = 0 AND latest_revision = $4",
-        )
-        .bind(now_ms())
-        .bind(kind.as_str())
-        .bind(id)
-        .bind(seq_i64(expected))
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        if gone == 0 {
-            return Err(self.not_at(&mut tx, kind, id, expected).await);
-        }
+        self.change_at(&mut tx, kind, id, expected, "deleted = 1", now_ms())
+            .await?;
         let what = AuditKind::Config(kind);
         audit::record(
             &mut tx,
@@ -739,7 +740,7 @@ impl Store {
             .bind(seq_i64(run.reply_every))
             .bind(now_ms())
             .bind(self.node.node_id.as_ref())
-            .bind(i64::try_from(self.node.period.as_millis()).unwrap_or(i64::MAX))
+            .bind(self.node.period_ms())
             .execute(&self.pool)
             .await?;
         Ok(())

@@ -247,7 +247,7 @@ async fn leases(a: Store, url: DatabaseUrl) {
     tokio::time::sleep(std::time::Duration::from_millis(200)).await;
     assert!(b.acquire_run("r1").await.is_err(), "renewed 200 ms ago");
     tokio::time::sleep(std::time::Duration::from_millis(250)).await;
-    assert_eq!(b.acquire_run("r1").await.unwrap(), 2);
+    assert_eq!(b.acquire_run("r1").await.unwrap().lease_epoch, 2);
     // An expired lease is not revived by the old holder's heartbeat.
     assert_eq!(a.renew_leases().await.unwrap(), 0);
     assert!(!a.interrupt_run("r1", 1).await.unwrap());
@@ -262,7 +262,7 @@ async fn leases(a: Store, url: DatabaseUrl) {
     );
     // Its holder ends it; then anyone may take it at once.
     assert!(b.interrupt_run("r1", 2).await.unwrap());
-    assert_eq!(a.acquire_run("r1").await.unwrap(), 3);
+    assert_eq!(a.acquire_run("r1").await.unwrap().lease_epoch, 3);
     a.finalize_run("r1", 3, &serde_json::json!({}), &[])
         .await
         .unwrap();
@@ -288,7 +288,7 @@ async fn leases(a: Store, url: DatabaseUrl) {
     assert_eq!((r2.status, r2.lease_epoch), (RunStatus::Interrupted, 1));
     // Not a takeover: its holder still ends it under its lease; then anyone takes it.
     assert!(!a.interrupt_run("r2", 1).await.unwrap(), "no longer open");
-    assert_eq!(b.acquire_run("r2").await.unwrap(), 2);
+    assert_eq!(b.acquire_run("r2").await.unwrap().lease_epoch, 2);
 }
 on_both_backends!(a_run_lease_fences_the_node_that_lost_it, leases);
 

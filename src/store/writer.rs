@@ -289,14 +289,13 @@ async fn probe(store: &Store) -> Result<(), StoreError> {
 /// `($k, $k+1, …), (…)`: `rows` tuples of `cols` parameters numbered from `first`, for a
 /// multi-row `VALUES` (sqlx's query builder numbers for one dialect only).
 fn tuples(rows: usize, cols: usize, first: usize) -> String {
-    let mut s = String::with_capacity(rows * cols * 6);
+    use std::fmt::Write;
+    let mut s = String::with_capacity(rows * cols * 7);
     for r in 0..rows {
         s.push_str(if r == 0 { "(" } else { ", (" });
         for c in 0..cols {
-            if c > 0 {
-                s.push_str(", ");
-            }
-            s.push_str(&format!("${}", first + r * cols + c));
+            let sep = if c > 0 { ", " } else { "" };
+            let _ = write!(s, "{sep}${}", first + r * cols + c);
         }
         s.push(')');
     }
@@ -307,8 +306,9 @@ fn tuples(rows: usize, cols: usize, first: usize) -> String {
 /// (each statement is a round trip): first one update of the runs' counters and leases,
 /// which also says which runs this node still holds at the chunks' epochs (and locks
 /// their rows until the commit, so no takeover can come between), then the sample chunks,
-/// their overviews, the estimate chunks and the events of those runs only. The statements
-/// borrow the chunks' data, which stays for a retry if the commit fails. Returns the
+/// their overviews, the estimate chunks and the events of those runs only. The chunks stay
+/// in the batch for a retry if the commit fails (the `Any` driver copies what it binds).
+/// Returns the
 /// (run, epoch) pairs whose lease was lost: none of their chunks was stored.
 async fn commit<'b>(
     store: &Store,
@@ -339,7 +339,7 @@ async fn commit<'b>(
     );
     let mut q = sqlx::query_as::<_, (String, i64)>(AssertSqlSafe(sql))
         .bind(node.node_id.as_ref())
-        .bind(i64::try_from(node.period.as_millis()).unwrap_or(i64::MAX));
+        .bind(node.period_ms());
     for ((id, epoch), k) in &runs {
         q = q
             .bind(*id)
@@ -350,17 +350,13 @@ async fn commit<'b>(
             .bind(seq_i64(k.unusable_samples))
             .bind(seq_i64(*epoch));
     }
-    let held: BTreeSet<(String, u64)> = q
-        .fetch_all(&mut *tx)
-        .await?
-        .into_iter()
-        .map(|(id, e)| (id, to_u64(e)))
+    let returned = q.fetch_all(&mut *tx).await?;
+    let held: BTreeSet<(&str, u64)> = returned
+        .iter()
+        .filter_map(|(id, e)| runs.get_key_value(&(id.as_str(), to_u64(*e))))
+        .map(|(key, _)| *key)
         .collect();
-    let lost: BTreeSet<(&str, u64)> = runs
-        .keys()
-        .filter(|(id, e)| !held.contains(&((*id).to_owned(), *e)))
-        .copied()
-        .collect();
+    let lost: BTreeSet<(&str, u64)> = runs.keys().filter(|k| !held.contains(k)).copied().collect();
     let kept = |c: &&ChunkWrite| !lost.contains(&(c.run_id.as_ref(), c.epoch));
     // At most MAX_BATCH rows × 7 binds per statement, well under SQLite's 32 766.
     let stored: Vec<&ChunkWrite> = batch
@@ -568,7 +564,7 @@ mod tests {
         let d = Arc::new(watch::Sender::new(Durable::default()));
         commit(&a, &[chunk("x", 0, 10, &d)]).await.unwrap();
         tokio::time::sleep(Duration::from_millis(350)).await;
-        assert_eq!(b.acquire_run("x").await.unwrap(), 2);
+        assert_eq!(b.acquire_run("x").await.unwrap().lease_epoch, 2);
         // y's lease expired too, but nobody took it: a's commit renews it.
         let late = [chunk("x", 10, 10, &d), chunk("y", 0, 5, &d)];
         let lost = commit(&a, &late).await.unwrap();

@@ -393,3 +393,20 @@ impl OpenStream {
         std::mem::take(&mut *self.received.lock().unwrap())
     }
 }
+
+/// Waits for `f` to hold, polling every 5 ms (a takeover is timed with it), at most
+/// `limit`; whether it held.
+pub async fn eventually<F, Fut>(limit: std::time::Duration, mut f: F) -> bool
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = bool>,
+{
+    let until = tokio::time::Instant::now() + limit;
+    while tokio::time::Instant::now() < until {
+        if f().await {
+            return true;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+    }
+    false
+}
