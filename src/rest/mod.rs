@@ -278,14 +278,10 @@ async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, Se
             "the database is at schema {applied}, older than this node's {known}: run `flexstate migrate`"
         )));
     }
-    let database = match s.store.backend() {
-        crate::store::Backend::Sqlite => "sqlite",
-        crate::store::Backend::Postgres => "postgres",
-    };
     Ok(Json(serde_json::json!({
         "status": "ready",
         "node": s.store.node().node_id.as_ref(),
-        "database": database,
+        "database": s.store.backend().as_str(),
         "schema": applied,
         "schema_known": known,
     })))

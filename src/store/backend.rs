@@ -117,12 +117,6 @@ impl From<PathBuf> for DatabaseUrl {
     }
 }
 
-impl From<&std::path::Path> for DatabaseUrl {
-    fn from(p: &std::path::Path) -> Self {
-        Self::Sqlite(p.to_owned())
-    }
-}
-
 /// The dialect a store speaks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Backend {
@@ -133,6 +127,14 @@ pub enum Backend {
 }
 
 impl Backend {
+    /// `sqlite` or `postgres` (as `/readyz` reports it).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Sqlite => "sqlite",
+            Self::Postgres => "postgres",
+        }
+    }
+
     /// The smaller of two integer expressions.
     pub(super) fn least(self, a: &str, b: &str) -> String {
         match self {
