@@ -91,6 +91,8 @@ async fn measure(url: &DatabaseUrl, runs: usize, seconds: f64) -> (f64, f64) {
                 sensor_layout: (0..SENSORS).map(|k| format!("s{k}")).collect(),
                 state_dim: STATES,
                 reply_every: 1,
+                source_run_id: None,
+                bank_body: None,
             })
             .await
             .expect("create a run");

@@ -8,7 +8,7 @@
 
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use tokio::net::TcpListener;
 use tokio::sync::watch;
@@ -172,7 +172,15 @@ impl App {
         );
         let (shutdown_tx, shutdown_rx) = watch::channel(false);
         let expensive = Arc::new(tokio::sync::Semaphore::new(limits.max_expensive_requests));
+        let replays = Arc::new(crate::service::replay_jobs::ReplayJobs::new(
+            crate::service::replay::ReplayContext {
+                store: store.clone(),
+                limits: Arc::new(limits.clone()),
+                metrics: Arc::new(Metrics::new()),
+            },
+        ));
         let state = AppState {
+            replays,
             store,
             writer: writer_handle,
             metrics,
@@ -289,6 +297,9 @@ impl App {
     /// acknowledged is stored either way.
     pub async fn shutdown(self) -> anyhow::Result<()> {
         let _ = self.shutdown_tx.send(true);
+        // A replay is derived data: it is cancelled (its derived run removed at its next
+        // page), not waited for.
+        self.state.replays.cancel_all();
         let mut servers = self.servers;
         if tokio::time::timeout(self.deadline, &mut servers)
             .await
@@ -311,6 +322,10 @@ impl App {
                 runs = open.len(),
                 "shutdown deadline passed: connections dropped, runs still attached marked interrupted"
             );
+        }
+        let replays_end = Instant::now() + Duration::from_secs(5);
+        while self.state.replays.busy() && Instant::now() < replays_end {
+            tokio::time::sleep(Duration::from_millis(20)).await;
         }
         // The writer ends once the last stream let go of it; everything acknowledged is
         // committed already, so this only tidies up.

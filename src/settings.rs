@@ -181,6 +181,10 @@ settings! {
     /// Simulations and placements computed at once (one more is a 503).
     max_expensive_requests: val usize = 2,
         env "FLEXSTATE_MAX_EXPENSIVE_REQUESTS", default "2";
+    /// Replays of stored runs computed at once, each on one core (more wait their turn,
+    /// up to 32 queued).
+    max_replays: val usize = 1,
+        env "FLEXSTATE_MAX_REPLAYS", default "1";
     /// Model-steps (samples × candidate models) one simulation may cost, about half a
     /// minute of a core at the default.
     max_simulation_work: val f64 = 6e8,
@@ -337,6 +341,7 @@ impl ServeSettings {
                 self.max_expensive_requests,
                 1 << 16,
             )?,
+            max_replays: count("max_replays", self.max_replays, 1 << 10)?,
             max_simulation_work: work("max_simulation_work", self.max_simulation_work)?,
             max_placement_work: work("max_placement_work", self.max_placement_work)?,
             heavy_step_ns: duration("heavy_step_us", self.heavy_step_us, "µs")?.as_secs_f64() * 1e9,

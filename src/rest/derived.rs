@@ -209,7 +209,7 @@ pub async fn bank_design(
         })
         .map_err(|e| ServiceError::config("", e))?;
     let count: usize = spec.axes.iter().map(|a| a.values.len()).product();
-    s.check_models("candidates", count)?;
+    s.limits.check_models("candidates", count)?;
     let axes = spec
         .axes
         .iter()

@@ -10,6 +10,7 @@ pub mod auth;
 mod configs;
 mod derived;
 pub mod limits;
+mod replays;
 mod runs;
 mod series;
 mod simulations;
@@ -59,6 +60,8 @@ pub fn router(state: AppState) -> axum::Router {
         .routes(routes!(runs::list_runs))
         .routes(routes!(runs::compare_runs))
         .routes(routes!(runs::get_run))
+        .routes(routes!(replays::create_replay, replays::list_replays))
+        .routes(routes!(replays::get_replay, replays::cancel_replay))
         .routes(routes!(runs::run_samples))
         .routes(routes!(runs::run_estimates))
         .routes(routes!(runs::run_events))

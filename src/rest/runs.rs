@@ -39,6 +39,8 @@ pub struct RunsQuery {
     pub from_ms: Option<i64>,
     /// Started before (ms).
     pub to_ms: Option<i64>,
+    /// Only the replays of this run.
+    pub source_run_id: Option<String>,
     /// Page size 1–500 (default 50).
     #[param(minimum = 1, maximum = 500)]
     pub limit: Option<u32>,
@@ -271,6 +273,7 @@ pub async fn list_runs(
             label: q.label,
             from_ms: q.from_ms,
             to_ms: q.to_ms,
+            source_run_id: q.source_run_id,
             limit,
             offset: q.offset.unwrap_or(0),
         })

@@ -158,7 +158,7 @@ async fn predictor(s: &AppState, run: &RunRow) -> Option<OutputPredictor> {
         .robot(&run.robot_id, Some(run.robot_revision))
         .await
         .ok()?;
-    let (_, bank) = s.bank(&run.bank_id, Some(run.bank_revision)).await.ok()?;
+    let bank = crate::service::run_bank(&s.store, run).await.ok()?;
     let spec = bank
         .to_spec(robot.sensors().len(), s.limits.max_models, &|f| {
             f.to_owned()

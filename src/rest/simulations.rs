@@ -52,7 +52,8 @@ pub async fn simulate(
     // The server's model cap holds here as at a run's Start, and the work (samples ×
     // models) is bounded before anything is built.
     for (i, e) in spec.estimators.iter().enumerate() {
-        s.check_models(&format!("estimators[{i}].bank.candidates"), e.models())?;
+        s.limits
+            .check_models(&format!("estimators[{i}].bank.candidates"), e.models())?;
     }
     let models: usize = spec.estimators.iter().map(|e| e.models()).sum();
     AppState::check_budget(

@@ -73,6 +73,10 @@ pub struct RunJson {
     /// The summary once finalized (JSON).
     #[schema(value_type = Option<Object>)]
     pub summary: Option<serde_json::Value>,
+    /// For a replay: the run it replays (`POST /api/v1/runs/{id}/replays`); absent for a
+    /// streamed run.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub source_run_id: Option<String>,
 }
 
 impl From<RunRow> for RunJson {
@@ -97,6 +101,7 @@ impl From<RunRow> for RunJson {
             time_gaps: r.time_gaps,
             unusable_samples: r.unusable_samples,
             summary: r.summary,
+            source_run_id: r.source_run_id,
         }
     }
 }

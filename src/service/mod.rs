@@ -7,6 +7,8 @@
 pub mod auth;
 pub mod finalize;
 pub mod machine;
+pub mod replay;
+pub mod replay_jobs;
 pub mod runs;
 pub mod series;
 pub mod workers;
@@ -24,7 +26,7 @@ use crate::config::{Format, parse_robot};
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::store::writer::{StoreHealth, WriterHandle};
-use crate::store::{ConfigKind, ConfigRevision, RunStatus, Store};
+use crate::store::{ConfigKind, ConfigRevision, RunRow, RunStatus, Store};
 
 /// Limits of one server.
 #[derive(Debug, Clone)]
@@ -52,6 +54,8 @@ pub struct Limits {
     pub store_failure_timeout: Duration,
     /// Simulations and placements computed at once; one more is refused with 503.
     pub max_expensive_requests: usize,
+    /// Replays computed at once (`replay_jobs`).
+    pub max_replays: usize,
     /// Most model-steps (simulated samples × observer models) one simulation may cost.
     pub max_simulation_work: f64,
     /// Most gramian evaluations one placement may cost.
@@ -67,6 +71,23 @@ pub struct Limits {
     pub rate_limit_burst: usize,
     /// Concurrent streams on one HTTP/2 connection.
     pub max_streams_per_connection: usize,
+}
+
+impl Limits {
+    /// Refuses a bank of `count` candidates over the server's model cap (`field` names
+    /// where the bank was given): the same for a run's Start and a simulation.
+    pub fn check_models(&self, field: &str, count: usize) -> Result<(), ServiceError> {
+        if count > self.max_models {
+            return Err(ServiceError::exhausted(
+                field,
+                format!(
+                    "{count} candidates; this server runs banks of at most {}",
+                    self.max_models
+                ),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// What every request handler shares.
@@ -90,6 +111,8 @@ pub struct AppState {
     pub health: watch::Receiver<StoreHealth>,
     /// Permits for simulations and placements (`Limits::max_expensive_requests`).
     pub expensive: Arc<tokio::sync::Semaphore>,
+    /// The replays of stored runs (`Limits::max_replays` at once).
+    pub replays: Arc<replay_jobs::ReplayJobs>,
     /// Whether requests must carry a token, and the client-certificate identities.
     pub auth: auth::Auth,
     /// REST request-rate buckets per token and per client address.
@@ -240,21 +263,6 @@ impl AppState {
         .map_err(|e| ServiceError::Internal(e.to_string()))
     }
 
-    /// Refuses a bank of `count` candidates over the server's model cap (`field` names
-    /// where the bank was given): the same for a run's Start and a simulation.
-    pub fn check_models(&self, field: &str, count: usize) -> Result<(), ServiceError> {
-        if count > self.limits.max_models {
-            return Err(ServiceError::exhausted(
-                field,
-                format!(
-                    "{count} candidates; this server runs banks of at most {}",
-                    self.limits.max_models
-                ),
-            ));
-        }
-        Ok(())
-    }
-
     /// Refuses a request whose estimated `cost` (in `unit`) is over `budget`, with `hint`
     /// on how to make it smaller.
     pub fn check_budget(
@@ -273,33 +281,57 @@ impl AppState {
         Ok(())
     }
 
-    /// Loads and validates a stored robot revision.
+    /// Loads and validates a stored robot revision ([`load_robot`]).
     pub async fn robot(
         &self,
         id: &str,
         revision: Option<u64>,
     ) -> Result<(ConfigRevision, Robot), ServiceError> {
-        let rev = self
-            .store
-            .get_config(ConfigKind::Robot, id, revision)
-            .await?;
-        let robot = parse_robot(&rev.body, Format::Json)
-            .map_err(|e| ServiceError::Internal(format!("stored robot {id}: {e}")))?;
-        Ok((rev, robot))
+        load_robot(&self.store, id, revision).await
     }
 
-    /// Loads a stored bank revision.
+    /// Loads a stored bank revision ([`load_bank`]).
     pub async fn bank(
         &self,
         id: &str,
         revision: Option<u64>,
     ) -> Result<(ConfigRevision, BankConfig), ServiceError> {
-        let rev = self
-            .store
-            .get_config(ConfigKind::Bank, id, revision)
-            .await?;
-        let bank: BankConfig = serde_json::from_str(&rev.body)
-            .map_err(|e| ServiceError::Internal(format!("stored bank {id}: {e}")))?;
-        Ok((rev, bank))
+        load_bank(&self.store, id, revision).await
+    }
+}
+
+/// Loads and validates a stored robot revision (`None`: the latest).
+pub async fn load_robot(
+    store: &Store,
+    id: &str,
+    revision: Option<u64>,
+) -> Result<(ConfigRevision, Robot), ServiceError> {
+    let rev = store.get_config(ConfigKind::Robot, id, revision).await?;
+    let robot = parse_robot(&rev.body, Format::Json)
+        .map_err(|e| ServiceError::Internal(format!("stored robot {id}: {e}")))?;
+    Ok((rev, robot))
+}
+
+/// Loads a stored bank revision (`None`: the latest).
+pub async fn load_bank(
+    store: &Store,
+    id: &str,
+    revision: Option<u64>,
+) -> Result<(ConfigRevision, BankConfig), ServiceError> {
+    let rev = store.get_config(ConfigKind::Bank, id, revision).await?;
+    let bank: BankConfig = serde_json::from_str(&rev.body)
+        .map_err(|e| ServiceError::Internal(format!("stored bank {id}: {e}")))?;
+    Ok((rev, bank))
+}
+
+/// The bank a stored run ran with: the replay's inline bank kept with it, or the stored
+/// revision it names.
+pub async fn run_bank(store: &Store, run: &RunRow) -> Result<BankConfig, ServiceError> {
+    match &run.bank_body {
+        Some(body) => serde_json::from_str(body)
+            .map_err(|e| ServiceError::Internal(format!("run {}'s inline bank: {e}", run.id))),
+        None => Ok(load_bank(store, &run.bank_id, Some(run.bank_revision))
+            .await?
+            .1),
     }
 }

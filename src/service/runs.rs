@@ -18,7 +18,7 @@ use tokio::sync::watch;
 use super::finalize::{Summary, analyse_stored, tip_sensor};
 use super::machine::{MAX_RESEND_WINDOW, MachineSettings, RunMachine};
 use super::workers::OnBlockingPool;
-use super::{ActiveRun, AppState};
+use super::{ActiveRun, AppState, Limits};
 use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
 use crate::store::codec::EstimateRecord;
@@ -117,15 +117,15 @@ fn state_names(n: usize) -> Vec<String> {
         .collect()
 }
 
-/// The machine of `run`: its settings from the run row, the bank configuration and the
-/// server's limits, over the built bank.
-fn new_machine(
-    state: &AppState,
+/// The settings of `run`'s machine: from the run row, the bank configuration and the
+/// server's chunk size (`limits.chunk_samples`). A replay uses the same, so its chunks and
+/// estimates are those of the run it replays.
+pub fn machine_settings(
     run: &RunRow,
     robot: &Robot,
     bank: &BankConfig,
-    built: Bank,
-) -> RunMachine {
+    chunk_samples: usize,
+) -> MachineSettings {
     let fs = run.sample_rate_hz;
     // Each layout sensor's range (`check_layout` found every id on the robot).
     let ranges = run
@@ -140,33 +140,44 @@ fn new_machine(
                 .unwrap_or(f64::INFINITY)
         })
         .collect();
-    let settings = MachineSettings {
+    MachineSettings {
         sample_rate_hz: fs,
         sensor_ids: run.sensor_layout.clone(),
         reply_every: run.reply_every.max(1),
         report_weights: bank.report_weights,
         // At most 100 ms of samples per chunk.
-        chunk_samples: state
-            .limits
-            .chunk_samples
+        chunk_samples: chunk_samples
             .min(((fs * 0.1) as usize).max(1))
             .min(crate::store::MAX_CHUNK_SAMPLES),
         warmup_samples: (bank.weight_time_constant_s.unwrap_or(1.0) * fs) as u64,
         // 10 s of samples.
         resend_window: ((fs * 10.0) as u64).clamp(1000, MAX_RESEND_WINDOW),
         ranges,
-    };
+    }
+}
+
+/// The machine of a streamed run over its built bank (a moving bank re-centres on the
+/// blocking pool).
+fn new_machine(
+    state: &AppState,
+    run: &RunRow,
+    robot: &Robot,
+    bank: &BankConfig,
+    built: Bank,
+) -> RunMachine {
     RunMachine::new(
-        settings,
+        machine_settings(run, robot, bank, state.limits.chunk_samples),
         built,
         Box::new(OnBlockingPool),
         state.metrics.clone(),
     )
 }
 
-/// Builds the bank of a run on the blocking pool, within the server's model cap.
-async fn build_bank(
-    state: &AppState,
+/// Builds the bank of a run on the blocking pool, within the server's model cap. A bank
+/// that does not fit the robot (another sensor count, a parameter it lacks) is
+/// FAILED_PRECONDITION naming the key.
+pub async fn build_bank(
+    limits: &Limits,
     robot: &Robot,
     bank: &BankConfig,
     fs: f64,
@@ -180,7 +191,7 @@ async fn build_bank(
             other => ServiceError::precondition("bank", other.to_string()),
         })?;
     let count: usize = spec.axes.iter().map(|a| a.values.len()).product();
-    state.check_models("bank.candidates", count)?;
+    limits.check_models("bank.candidates", count)?;
     let robot = robot.clone();
     tokio::task::spawn_blocking(move || Bank::new(&robot, spec, fs, 0.0))
         .await
@@ -254,7 +265,7 @@ pub async fn start(
     check_layout(state, &s, &robot, robot_rev.revision)?;
     let run_id = uuid::Uuid::new_v4().simple().to_string();
     let claim = state.claim(&run_id, owner)?;
-    let built = build_bank(state, &robot, &bank, s.sample_rate_hz).await?;
+    let built = build_bank(&state.limits, &robot, &bank, s.sample_rate_hz).await?;
     let n = built.new_estimate().state.len();
     let models = built.len() as u32;
     state
@@ -270,6 +281,8 @@ pub async fn start(
             sensor_layout: s.sensor_layout,
             state_dim: n,
             reply_every: s.reply_every.max(1),
+            source_run_id: None,
+            bank_body: None,
         })
         .await?;
     let run = state.store.get_run(&run_id).await?;
@@ -295,6 +308,14 @@ pub async fn resume(
 ) -> Result<OpenRun, ServiceError> {
     check_id("resume.run_id", &r.run_id)?;
     let run = state.store.get_run(&r.run_id).await?;
+    if let Some(source) = &run.source_run_id {
+        return Err(ServiceError::precondition(
+            format!("run {}", run.id),
+            format!(
+                "is a replay of run {source}: a replay is computed by the server, not streamed"
+            ),
+        ));
+    }
     if run.status == RunStatus::Finished {
         return Err(ServiceError::precondition(
             format!("run {}", run.id),
@@ -321,7 +342,7 @@ pub async fn resume(
     let run = state.store.acquire_run(&run.id).await?;
     let (_, robot) = state.robot(&run.robot_id, Some(run.robot_revision)).await?;
     let (_, bank) = state.bank(&run.bank_id, Some(run.bank_revision)).await?;
-    let built = build_bank(state, &robot, &bank, run.sample_rate_hz).await?;
+    let built = build_bank(&state.limits, &robot, &bank, run.sample_rate_hz).await?;
     let models = built.len() as u32;
     // The bank's state is rebuilt by replaying the stored samples: deterministic, so the
     // resumed run continues exactly where the acknowledged part ended.

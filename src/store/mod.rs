@@ -21,6 +21,7 @@ pub mod codec;
 mod fixups;
 pub mod lease;
 pub mod pg_cluster;
+mod replays;
 #[cfg(test)]
 mod shared_tests;
 pub mod tokens;
@@ -250,6 +251,11 @@ pub struct RunRow {
     pub lease_node: Option<String>,
     /// The lease's epoch (raised by every takeover).
     pub lease_epoch: u64,
+    /// The run this one replays (`service::replay`), if it is a replay.
+    pub source_run_id: Option<String>,
+    /// The bank configuration (JSON) of a replay under a bank given inline rather than
+    /// stored (`bank_id` then names it, revision 0).
+    pub bank_body: Option<String>,
 }
 
 /// A new run.
@@ -275,6 +281,10 @@ pub struct NewRun {
     pub state_dim: usize,
     /// Estimates go out for every k-th sample (≥ 1).
     pub reply_every: u64,
+    /// The run it replays, for a replay.
+    pub source_run_id: Option<String>,
+    /// An inline bank's JSON, for a replay under one.
+    pub bank_body: Option<String>,
 }
 
 /// A stored event.
@@ -329,6 +339,8 @@ pub struct RunFilter {
     pub from_ms: Option<i64>,
     /// Started before, ms.
     pub to_ms: Option<i64>,
+    /// Only the replays of this run.
+    pub source_run_id: Option<String>,
     /// Page size.
     pub limit: u32,
     /// Page start.
@@ -464,6 +476,7 @@ impl Store {
     ) -> Result<(Self, u64), StoreError> {
         let mut store = Self::connect(url, durability).await?;
         store.node = node;
+        store.discard_my_open_replays().await?;
         let marked = store.interrupt_mine().await?;
         Ok((store, marked))
     }
@@ -723,8 +736,8 @@ impl Store {
     pub async fn create_run(&self, run: &NewRun) -> Result<(), StoreError> {
         let sql = format!(
             "INSERT INTO runs (id, robot_id, robot_revision, bank_id, bank_revision, label, sample_rate_hz, sensor_layout, state_dim, reply_every, status, started_at_ms, \
-             lease_node, lease_epoch, lease_expires_ms) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'open', $11, $12, 1, {} + $13)",
+             lease_node, lease_epoch, lease_expires_ms, source_run_id, bank_body) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'open', $11, $12, 1, {} + $13, $14, $15)",
             self.backend.now_ms()
         );
         sqlx::query(sqlx::AssertSqlSafe(sql))
@@ -741,6 +754,8 @@ impl Store {
             .bind(now_ms())
             .bind(self.node.node_id.as_ref())
             .bind(self.node.period_ms())
+            .bind(run.source_run_id.as_deref())
+            .bind(run.bank_body.as_deref())
             .execute(&self.pool)
             .await?;
         Ok(())
@@ -837,6 +852,8 @@ impl Store {
                 .map_err(|e| StoreError::Corrupt(format!("runs.summary: {e}")))?,
             lease_node: col(r, "lease_node")?,
             lease_epoch: to_u64(col(r, "lease_epoch")?),
+            source_run_id: col(r, "source_run_id")?,
+            bank_body: col(r, "bank_body")?,
         })
     }
 
@@ -877,6 +894,9 @@ impl Store {
         if f.to_ms.is_some() {
             sql += &format!(" AND started_at_ms < {}", param());
         }
+        if f.source_run_id.is_some() {
+            sql += &format!(" AND source_run_id = {}", param());
+        }
         sql += &format!(
             " ORDER BY started_at_ms DESC, id LIMIT {} OFFSET {}",
             param(),
@@ -897,6 +917,9 @@ impl Store {
         }
         if let Some(t) = f.to_ms {
             q = q.bind(t);
+        }
+        if let Some(r) = &f.source_run_id {
+            q = q.bind(r.clone());
         }
         let rows = q
             .bind(i64::from(f.limit))
@@ -1094,9 +1117,27 @@ impl Store {
         len: u64,
     ) -> Result<Page, StoreError> {
         let hi = next.saturating_add(len.max(1) - 1).min(end);
-        let samples = self.samples(run, next, hi).await?;
+        let (samples, following) = self.sample_page(run, next, end, len).await?;
         let estimates = self.estimates(run, next, hi).await?;
-        let next = if hi >= end {
+        Ok(Page {
+            samples,
+            estimates,
+            next: following,
+        })
+    }
+
+    /// The samples of [`Store::page`] alone, and where the next page starts (what a replay
+    /// reads: it makes the estimates itself).
+    pub async fn sample_page(
+        &self,
+        run: &RunRow,
+        next: u64,
+        end: u64,
+        len: u64,
+    ) -> Result<(Vec<SampleRecord>, Option<u64>), StoreError> {
+        let hi = next.saturating_add(len.max(1) - 1).min(end);
+        let samples = self.samples(run, next, hi).await?;
+        let following = if hi >= end {
             None
         } else if samples.len() as u64 == hi - next + 1 {
             Some(hi + 1)
@@ -1105,11 +1146,7 @@ impl Store {
                 .await?
                 .filter(|n| *n <= end)
         };
-        Ok(Page {
-            samples,
-            estimates,
-            next,
-        })
+        Ok((samples, following))
     }
 
     /// Up to `limit` of the overviews of `run_id`'s chunks that overlap seqs `from..=to`
@@ -1331,6 +1368,8 @@ pub(crate) mod tests {
             sensor_layout: vec!["tip".into()],
             state_dim: 2,
             reply_every: 1,
+            source_run_id: None,
+            bank_body: None,
         }
     }
 

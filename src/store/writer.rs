@@ -310,7 +310,7 @@ fn tuples(rows: usize, cols: usize, first: usize) -> String {
 /// in the batch for a retry if the commit fails (the `Any` driver copies what it binds).
 /// Returns the
 /// (run, epoch) pairs whose lease was lost: none of their chunks was stored.
-async fn commit<'b>(
+pub(crate) async fn commit<'b>(
     store: &Store,
     batch: &'b [ChunkWrite],
 ) -> Result<BTreeSet<(&'b str, u64)>, StoreError> {

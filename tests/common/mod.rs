@@ -410,3 +410,49 @@ where
     }
     false
 }
+
+/// Streams `frames` after `start` until seq `until` is acknowledged, then vanishes (no
+/// Finish) and waits for the server to mark the run interrupted; returns the run id.
+pub async fn stream_then_vanish(
+    s: &Server,
+    start: proto::ClientFrame,
+    frames: &[proto::ClientFrame],
+    until: u64,
+) -> String {
+    let mut client = EstimationServiceClient::connect(s.grpc.clone())
+        .await
+        .unwrap();
+    let (tx, rx) = mpsc::channel(frames.len() + 1);
+    tx.send(start).await.unwrap();
+    for f in frames {
+        tx.send(f.clone()).await.unwrap();
+    }
+    let mut stream = client
+        .run(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut run_id = String::new();
+    let mut acked = 0;
+    while acked < until {
+        match stream.message().await.unwrap().unwrap().frame {
+            Some(Out::Started(st)) => run_id = st.run_id,
+            Some(Out::Ack(a)) => acked = a.durable_up_to_seq,
+            _ => {}
+        }
+    }
+    drop(tx);
+    drop(stream);
+    drop(client);
+    let mut status = String::new();
+    for _ in 0..100 {
+        let (_, r) = get(s, &format!("/api/v1/runs/{run_id}")).await;
+        status = r["status"].as_str().unwrap_or("").to_owned();
+        if status == "interrupted" {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    assert_eq!(status, "interrupted");
+    run_id
+}

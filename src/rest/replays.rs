@@ -1,0 +1,273 @@
+//! `/api/v1/runs/{id}/replays`: replay a stored run under another bank (stored or inline)
+//! and robot revision, follow its progress, cancel it (`service::replay_jobs`). A replay's
+//! id is its derived run's id: the finished replay is an ordinary run under
+//! `/api/v1/runs/{replay_id}`, with `source_run_id` naming its source.
+
+use axum::Json;
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{Path, State};
+use axum::http::{StatusCode, header};
+use axum::response::IntoResponse;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::body;
+use crate::config::bank::BankConfig;
+use crate::error::{Problem, ServiceError};
+use crate::service::AppState;
+use crate::service::replay::{BankChoice, ReplayRequest};
+use crate::service::replay_jobs::{JobView, ReplayStatus};
+use crate::service::runs::{MAX_LABEL_BYTES, RunStatus};
+use crate::store::{RunFilter, RunRow};
+
+/// What to replay a run under: a stored bank (`bank_id`, optionally `bank_revision`) or an
+/// inline one (`bank`), not both.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayBody {
+    /// A stored bank configuration.
+    pub bank_id: Option<String>,
+    /// Its revision (default: the latest).
+    pub bank_revision: Option<u64>,
+    /// A bank given here instead (kept with the derived run).
+    pub bank: Option<BankConfig>,
+    /// The robot revision (default: the one the run ran with); its sensors must be the
+    /// run's layout.
+    pub robot_revision: Option<u64>,
+    /// The derived run's label (default "replay of RUN").
+    pub label: Option<String>,
+}
+
+/// A replay and how far it is.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ReplayJson {
+    /// The replay's id, which is also its derived run's (`/api/v1/runs/{id}`).
+    pub id: String,
+    /// The run replayed.
+    pub source_run_id: String,
+    /// `queued`, `running`, `finished`, `failed` or `cancelled`.
+    pub status: ReplayStatus,
+    /// Samples stepped.
+    pub samples_done: u64,
+    /// Samples the source has.
+    pub samples_total: u64,
+    /// Since it started stepping, s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub elapsed_s: Option<f64>,
+    /// Time left at the rate so far, s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub eta_s: Option<f64>,
+    /// Why it failed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+impl From<JobView> for ReplayJson {
+    fn from(v: JobView) -> Self {
+        Self {
+            id: v.id,
+            source_run_id: v.source_run_id,
+            status: v.status,
+            samples_done: v.samples_done,
+            samples_total: v.samples_total,
+            elapsed_s: v.elapsed_s,
+            eta_s: v.eta_s,
+            error: v.error,
+        }
+    }
+}
+
+impl ReplayJson {
+    /// A replay this server does not run (another node's, or one from before a restart),
+    /// from its derived run: finished, or still open on the node that runs it, or
+    /// interrupted there (its node stopped mid-replay; the node removes it when it starts
+    /// again).
+    fn from_run(r: &RunRow, source: &str) -> Self {
+        let (status, error) = match r.status {
+            RunStatus::Finished => (ReplayStatus::Finished, None),
+            RunStatus::Open => (ReplayStatus::Running, None),
+            RunStatus::Interrupted => (
+                ReplayStatus::Failed,
+                Some("its node stopped before it finished".to_owned()),
+            ),
+        };
+        Self {
+            id: r.id.clone(),
+            source_run_id: source.to_owned(),
+            status,
+            samples_done: r.samples,
+            samples_total: r.samples,
+            elapsed_s: r
+                .ended_at_ms
+                .map(|e| (e - r.started_at_ms).max(0) as f64 / 1000.0),
+            eta_s: None,
+            error,
+        }
+    }
+}
+
+/// The replays of a run.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ReplayPage {
+    /// Oldest first.
+    pub items: Vec<ReplayJson>,
+}
+
+impl ReplayBody {
+    fn request(self) -> Result<ReplayRequest, ServiceError> {
+        let bank = match (self.bank_id, self.bank) {
+            (Some(id), None) => {
+                if !crate::config::is_valid_id(&id) {
+                    return Err(ServiceError::invalid(
+                        "bank_id",
+                        "1–64 letters, digits, '-' or '_'",
+                    ));
+                }
+                BankChoice::Stored {
+                    id,
+                    revision: self.bank_revision,
+                }
+            }
+            (None, Some(bank)) => {
+                if self.bank_revision.is_some() {
+                    return Err(ServiceError::invalid(
+                        "bank_revision",
+                        "names a revision of a stored bank; an inline bank has none",
+                    ));
+                }
+                BankChoice::Inline(Box::new(bank))
+            }
+            (Some(_), Some(_)) => {
+                return Err(ServiceError::invalid(
+                    "bank",
+                    "give either bank_id (a stored bank) or bank (inline), not both",
+                ));
+            }
+            (None, None) => {
+                return Err(ServiceError::invalid(
+                    "bank_id",
+                    "is required (or an inline bank in `bank`)",
+                ));
+            }
+        };
+        if let Some(l) = &self.label
+            && l.len() > MAX_LABEL_BYTES
+        {
+            return Err(ServiceError::invalid(
+                "label",
+                format!("{} bytes; at most {MAX_LABEL_BYTES}", l.len()),
+            ));
+        }
+        Ok(ReplayRequest {
+            bank,
+            robot_revision: self.robot_revision,
+            label: self.label,
+        })
+    }
+}
+
+/// Replays a stored run (finished or interrupted) under another bank, off the live path:
+/// 202 with the replay to follow (`Location`). Refused: a run that does not exist (404),
+/// one still open or itself a replay, a robot revision with other sensors, a bank that
+/// does not fit the robot (409), a bank over the model cap or a full queue (413).
+#[utoipa::path(post, path = "/api/v1/runs/{id}/replays", params(("id" = String, Path)), request_body = ReplayBody,
+    responses((status = 202, body = ReplayJson), (status = 404, body = Problem), (status = 409, body = Problem), (status = 413, body = Problem), (status = 422, body = Problem)))]
+pub async fn create_replay(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    headers: axum::http::HeaderMap,
+    b: Result<Bytes, BytesRejection>,
+) -> Result<impl IntoResponse, ServiceError> {
+    s.check_writable()?;
+    let req: ReplayBody = body(&headers, b)?.parse()?;
+    let job = s.replays.submit(&id, req.request()?).await?;
+    let location = format!("/api/v1/runs/{id}/replays/{}", job.id);
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, location)],
+        Json(ReplayJson::from(job.view())),
+    ))
+}
+
+/// The replays of a run: those this server runs or remembers, and the finished ones in
+/// the store.
+#[utoipa::path(get, path = "/api/v1/runs/{id}/replays", params(("id" = String, Path)), responses((status = 200, body = ReplayPage), (status = 404, body = Problem)))]
+pub async fn list_replays(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<ReplayPage>, ServiceError> {
+    s.store.get_run(&id).await?;
+    let mut items: Vec<ReplayJson> = s
+        .replays
+        .of_source(&id)
+        .iter()
+        .map(|j| j.view().into())
+        .collect();
+    let stored = s
+        .store
+        .list_runs(&RunFilter {
+            source_run_id: Some(id.clone()),
+            limit: 500,
+            ..RunFilter::default()
+        })
+        .await?;
+    for r in stored.iter().rev() {
+        if !items.iter().any(|j| j.id == r.id) {
+            items.push(ReplayJson::from_run(r, &id));
+        }
+    }
+    Ok(Json(ReplayPage { items }))
+}
+
+async fn find(s: &AppState, id: &str, replay_id: &str) -> Result<ReplayJson, ServiceError> {
+    if let Some(j) = s.replays.get(id, replay_id) {
+        return Ok(j.view().into());
+    }
+    let not_found = || ServiceError::NotFound {
+        what: "replay",
+        id: replay_id.to_owned(),
+    };
+    match s.store.get_run(replay_id).await {
+        Ok(r) if r.source_run_id.as_deref() == Some(id) => Ok(ReplayJson::from_run(&r, id)),
+        Ok(_) | Err(crate::store::StoreError::NotFound { .. }) => Err(not_found()),
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// One replay: its status, samples done of the total and the time left.
+#[utoipa::path(get, path = "/api/v1/runs/{id}/replays/{replay_id}", params(("id" = String, Path), ("replay_id" = String, Path)), responses((status = 200, body = ReplayJson), (status = 404, body = Problem)))]
+pub async fn get_replay(
+    State(s): State<AppState>,
+    Path((id, replay_id)): Path<(String, String)>,
+) -> Result<Json<ReplayJson>, ServiceError> {
+    Ok(Json(find(&s, &id, &replay_id).await?))
+}
+
+/// Cancels a queued or running replay: it stops at its next page (10 000 samples) and its
+/// derived run is removed. 202 with its state; 409 for one that has ended.
+#[utoipa::path(delete, path = "/api/v1/runs/{id}/replays/{replay_id}", params(("id" = String, Path), ("replay_id" = String, Path)), responses((status = 202, body = ReplayJson), (status = 404, body = Problem), (status = 409, body = Problem)))]
+pub async fn cancel_replay(
+    State(s): State<AppState>,
+    Path((id, replay_id)): Path<(String, String)>,
+) -> Result<impl IntoResponse, ServiceError> {
+    let Some(job) = s.replays.get(&id, &replay_id) else {
+        let found = find(&s, &id, &replay_id).await?;
+        return Err(ServiceError::precondition(
+            format!("replay {replay_id}"),
+            format!(
+                "is {}; only a replay this server is running can be cancelled",
+                found.status.as_str()
+            ),
+        ));
+    };
+    let v = job.view();
+    if v.status.ended() {
+        return Err(ServiceError::precondition(
+            format!("replay {replay_id}"),
+            "has ended; there is nothing to cancel",
+        ));
+    }
+    job.progress.cancel();
+    Ok((StatusCode::ACCEPTED, Json(ReplayJson::from(job.view()))))
+}

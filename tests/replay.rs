@@ -1,0 +1,313 @@
+//! Black-box tests of replays (`POST /api/v1/runs/{id}/replays`): the real server replays a
+//! stored run under its own configuration bit for bit (a moving bank and a resumed run
+//! included), under another bank as a derived run, and refuses what it cannot replay with
+//! a precise problem+json, leaving nothing half stored.
+
+use std::time::Duration;
+
+use flexstate::grpc::proto::client_frame::Frame as In;
+use serde_json::{Value, json};
+use tonic::Code;
+
+mod common;
+use common::*;
+
+/// Waits for replay `id` of `run` to end; its last state.
+async fn await_replay(s: &Server, run: &str, id: &str) -> Value {
+    let url = format!("/api/v1/runs/{run}/replays/{id}");
+    for _ in 0..2_400 {
+        let (st, v) = get(s, &url).await;
+        assert_eq!(st, 200, "{v}");
+        if !matches!(v["status"].as_str(), Some("queued" | "running")) {
+            return v;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("replay {id} did not end within 120 s");
+}
+
+/// Replays `run` under `body`; the replay's id once it finished.
+async fn replay(s: &Server, run: &str, body: Value) -> String {
+    let (st, v) = post(s, &format!("/api/v1/runs/{run}/replays"), &body.to_string()).await;
+    assert_eq!(st, 202, "{v}");
+    let id = v["id"].as_str().unwrap().to_owned();
+    let end = await_replay(s, run, &id).await;
+    assert_eq!(end["status"], "finished", "{end}");
+    id
+}
+
+fn with_bank(
+    mut f: flexstate::grpc::proto::ClientFrame,
+    bank: &str,
+) -> flexstate::grpc::proto::ClientFrame {
+    if let Some(In::Start(x)) = &mut f.frame {
+        x.bank_id = bank.into();
+    }
+    f
+}
+
+/// Every stored estimate of both runs, as the REST API gives them.
+async fn estimates(s: &Server, run: &str) -> Vec<Value> {
+    let (st, v) = get(s, &format!("/api/v1/runs/{run}/estimates")).await;
+    assert_eq!(st, 200, "{v}");
+    v["estimates"].as_array().unwrap().clone()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replay_under_the_runs_own_configuration_is_bit_exact() {
+    let db = temp_db("replay-exact");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    for (id, body) in [
+        // A grid below the gripper's 0.36 kg: the bank re-centres while the cell moves.
+        (
+            "moving",
+            r#"{"candidates": "0.15..0.25:5", "moving_dwell_s": 0.2}"#,
+        ),
+        ("scheduled", flexstate::demo::DEMO_SCHEDULED_BANK_JSON),
+    ] {
+        let (st, v) = post(&s, &format!("/api/v1/banks?id={id}"), body).await;
+        assert_eq!(st, 201, "{v}");
+    }
+    let (frames, layout) = cell_frames(4_000, 100);
+    // A moving bank's run, interrupted after 1 500 samples and resumed.
+    let start = with_bank(start_frame(layout.clone()), "moving");
+    let resumed = stream_then_vanish(&s, start, &frames[..15], 1_499).await;
+    let mut second = vec![resume_frame(&resumed, 1_499)];
+    second.extend(frames[15..].iter().cloned());
+    second.push(finish_frame());
+    let r = exchange(&s, second).await;
+    assert!(r.error.is_none(), "{:?}", r.error);
+    // The scheduled bank's run in one go: its commands are estimates too.
+    let mut whole = vec![with_bank(start_frame(layout.clone()), "scheduled")];
+    whole.extend(frames.iter().cloned());
+    whole.push(finish_frame());
+    let w = exchange(&s, whole).await;
+    assert!(w.error.is_none(), "{:?}", w.error);
+
+    for (run, bank) in [
+        (resumed.as_str(), "moving"),
+        (w.run_id.as_str(), "scheduled"),
+    ] {
+        let id = replay(&s, run, json!({"bank_id": bank, "bank_revision": 1})).await;
+        let (source, derived) = (estimates(&s, run).await, estimates(&s, &id).await);
+        assert_eq!(source.len(), 4_000);
+        // serde_json writes the shortest text that reads back as the same f64, so equal
+        // JSON values are equal bits: every field, the state vector included.
+        for (k, (a, b)) in source.iter().zip(&derived).enumerate() {
+            assert_eq!(a, b, "run {run} seq {k}");
+        }
+        assert_eq!(source.len(), derived.len());
+        let (_, d) = get(&s, &format!("/api/v1/runs/{id}")).await;
+        assert_eq!(d["source_run_id"], run);
+        assert_eq!(d["status"], "finished");
+        let (_, src) = get(&s, &format!("/api/v1/runs/{run}")).await;
+        assert_eq!(
+            d["summary"], src["summary"],
+            "the cycle analysis of the same estimates"
+        );
+        let (_, ev_a) = get(&s, &format!("/api/v1/runs/{run}/events")).await;
+        let (_, ev_b) = get(&s, &format!("/api/v1/runs/{id}/events")).await;
+        assert_eq!(ev_a, ev_b);
+    }
+    // The moving bank did move before the interruption (a payload off its first grid), so
+    // the replay re-centred at the same samples as the resumed run did.
+    let moved = estimates(&s, &resumed).await[..1_500]
+        .iter()
+        .any(|e| e["payload_kg"].as_f64().unwrap() > 0.25 + 1e-9);
+    assert!(moved, "no re-centring before the interruption");
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replay_under_another_bank_is_a_derived_run() {
+    let db = temp_db("replay-other");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    let (frames, layout) = cell_frames(3_000, 100);
+    let mut all = vec![start_frame(layout)];
+    all.extend(frames);
+    all.push(finish_frame());
+    let r = exchange(&s, all).await;
+    assert!(r.error.is_none(), "{:?}", r.error);
+    let run = r.run_id;
+    // An inline bank: a coarser grid over a wider range.
+    let id = replay(
+        &s,
+        &run,
+        json!({"bank": {"candidates": "0.2..0.8:4"}, "label": "coarse"}),
+    )
+    .await;
+    let (_, d) = get(&s, &format!("/api/v1/runs/{id}")).await;
+    assert_eq!(d["bank_id"], "inline");
+    assert_eq!(d["bank_revision"], 0);
+    assert_eq!(d["label"], "coarse");
+    assert_eq!(d["samples"], 3_000);
+    let (a, b) = (estimates(&s, &run).await, estimates(&s, &id).await);
+    assert_eq!(a.len(), b.len());
+    assert_ne!(a, b, "another bank gives other estimates");
+    // Its samples are the source's.
+    let (_, sa) = get(&s, &format!("/api/v1/runs/{run}/samples?to_seq=99")).await;
+    let (_, sb) = get(&s, &format!("/api/v1/runs/{id}/samples?to_seq=99")).await;
+    assert_eq!(sa["samples"], sb["samples"]);
+    let (st, list) = get(&s, &format!("/api/v1/runs/{run}/replays")).await;
+    assert_eq!(st, 200);
+    let items = list["items"].as_array().unwrap();
+    assert_eq!(items.len(), 1, "{list}");
+    assert_eq!(items[0]["samples_done"], 3_000);
+    let (_, only) = get(&s, &format!("/api/v1/runs?source_run_id={run}")).await;
+    assert_eq!(only["items"].as_array().unwrap().len(), 1);
+    // A replay is not streamed: Resume refuses it, and it is not replayed itself.
+    let r = exchange(&s, vec![resume_frame(&id, 0)]).await;
+    let e = r.error.expect("resume of a replay");
+    assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("is a replay of run"), "{e:?}");
+    let (st, v) = post(
+        &s,
+        &format!("/api/v1/runs/{id}/replays"),
+        r#"{"bank_id": "payload"}"#,
+    )
+    .await;
+    assert_eq!(st, 409, "{v}");
+
+    // Restarted, the server still knows the finished replay from the store.
+    s.stop();
+    let s = Server::start(&db, &[]);
+    let (st, v) = get(&s, &format!("/api/v1/runs/{run}/replays/{id}")).await;
+    assert_eq!((st, v["status"].as_str()), (200, Some("finished")), "{v}");
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_replays_are_refused_and_a_cancelled_one_leaves_nothing() {
+    let db = temp_db("replay-bad");
+    let s = Server::start(&db, &["--max-models", "50"]);
+    provision(&s).await;
+    let (frames, layout) = cell_frames(20_000, 500);
+    let mut all = vec![start_frame(layout.clone())];
+    all.extend(frames);
+    all.push(finish_frame());
+    let r = exchange(&s, all).await;
+    assert!(r.error.is_none(), "{:?}", r.error);
+    let run = r.run_id;
+    let post_replay = |run: String, body: &'static str| {
+        let s = &s;
+        async move { post(s, &format!("/api/v1/runs/{run}/replays"), body).await }
+    };
+    let cases: [(&str, &str, u16, &str); 7] = [
+        ("nosuchrun", r#"{"bank_id": "payload"}"#, 404, "not found"),
+        (&run, r#"{"bank_id": "nosuchbank"}"#, 404, "nosuchbank"),
+        (&run, r#"{}"#, 422, "bank_id"),
+        (
+            &run,
+            r#"{"bank_id": "payload", "bank": {"candidates": "0.3,0.4"}}"#,
+            422,
+            "not both",
+        ),
+        (
+            &run,
+            r#"{"bank": {"candidates": "0.3,0.4", "scoring": "state_difference", "difference_sensors": [0, 7]}}"#,
+            409,
+            "difference_sensors",
+        ),
+        (
+            &run,
+            r#"{"bank": {"candidates": "0.1..0.9:60"}}"#,
+            413,
+            "at most 50",
+        ),
+        (
+            &run,
+            r#"{"bank_id": "payload", "robot_revision": 9}"#,
+            404,
+            "revision",
+        ),
+    ];
+    for (id, body, status, says) in cases {
+        let (st, v) = post_replay(id.to_owned(), body).await;
+        assert_eq!(st, status, "{body}: {v}");
+        assert!(
+            v["detail"].as_str().unwrap_or("").contains(says),
+            "{body}: {v}"
+        );
+    }
+    // An open run is refused.
+    let open = open_stream(&s).await;
+    open.tx.send(start_frame(layout.clone())).await.unwrap();
+    let started = eventually(Duration::from_secs(10), || {
+        let r = open.received.clone();
+        async move { !r.lock().unwrap().run_id.is_empty() }
+    })
+    .await;
+    assert!(started);
+    let open_id = open.received.lock().unwrap().run_id.clone();
+    let (st, v) = post_replay(open_id, r#"{"bank_id": "payload"}"#).await;
+    assert_eq!(st, 409, "{v}");
+    assert!(v["detail"].as_str().unwrap().contains("is open"), "{v}");
+    open.finish().await;
+
+    // A robot revision whose sensors are not the run's layout.
+    let mut robot: Value = serde_json::from_str(&robot_json()).unwrap();
+    robot["sensors"].as_array_mut().unwrap().pop();
+    let c = reqwest::Client::new();
+    let put = c
+        .put(s.url("/api/v1/robots/flashman"))
+        .header("content-type", "application/json")
+        .header("if-match", "\"r1\"")
+        .body(robot.to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(put.status().as_u16(), 200);
+    let (st, v) = post_replay(
+        run.clone(),
+        r#"{"bank_id": "payload", "robot_revision": 2}"#,
+    )
+    .await;
+    assert_eq!(st, 409, "{v}");
+    assert!(
+        v["detail"].as_str().unwrap().contains("was recorded with"),
+        "{v}"
+    );
+    // Cancelled mid-way (a bank of 50 models over 20 000 samples takes a while in a debug
+    // build): no derived run is left, finished or not.
+    let (st, v) = post_replay(run.clone(), r#"{"bank": {"candidates": "0.1..0.9:50"}}"#).await;
+    assert_eq!(st, 202, "{v}");
+    let id = v["id"].as_str().unwrap().to_owned();
+    let del = c
+        .delete(s.url(&format!("/api/v1/runs/{run}/replays/{id}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(del.status().as_u16(), 202);
+    let end = await_replay(&s, &run, &id).await;
+    assert_eq!(end["status"], "cancelled", "{end}");
+    let (st, _) = get(&s, &format!("/api/v1/runs/{id}")).await;
+    assert_eq!(st, 404, "the cancelled replay's run is removed");
+    let del = c
+        .delete(s.url(&format!("/api/v1/runs/{run}/replays/{id}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        del.status().as_u16(),
+        409,
+        "an ended replay cannot be cancelled"
+    );
+
+    // Killed mid-replay: the restarted server removes the replay its previous process left.
+    let (st, v) = post_replay(run.clone(), r#"{"bank": {"candidates": "0.1..0.9:50"}}"#).await;
+    assert_eq!(st, 202, "{v}");
+    let id = v["id"].as_str().unwrap().to_owned();
+    let (_, d) = get(&s, &format!("/api/v1/runs/{id}")).await;
+    assert_eq!(d["status"], "open", "{d}");
+    s.signal("KILL");
+    let mut s = s;
+    let _ = s.child.wait();
+    let s = Server::start(&db, &["--max-models", "50"]);
+    let (st, v) = get(&s, &format!("/api/v1/runs/{id}")).await;
+    assert_eq!(st, 404, "a half-done replay is gone after a crash: {v}");
+    let (st, _) = get(&s, &format!("/api/v1/runs/{run}/replays/{id}")).await;
+    assert_eq!(st, 404);
+    s.stop();
+}
