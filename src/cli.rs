@@ -202,6 +202,10 @@ pub enum Command {
         #[arg(long, env = "FLEXSTATE_DATABASE", default_value = "data/flexstate.db")]
         database: crate::store::DatabaseUrl,
     },
+    /// Replay a stored run under another bank (and robot revision) against the database
+    /// directly, beside a running server or without one: the derived run is stored with
+    /// `source_run_id` naming its source. Shows a progress bar; prints the derived run's id.
+    Replay(ReplayArgs),
     /// Load generator: N simulated robots, each its own connection and stream, at a fixed
     /// rate; prints latency percentiles and the server's CPU per sample as JSON.
     Loadgen(LoadgenArgs),
@@ -261,6 +265,38 @@ pub enum Command {
         #[arg(long, value_name = "FILE")]
         csv: Option<PathBuf>,
     },
+}
+
+/// Flags of `flexstate replay`.
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    /// The run to replay (finished or interrupted).
+    pub run_id: String,
+    /// A stored bank: `ID` (its latest revision) or `ID@REVISION`.
+    #[arg(
+        long,
+        required_unless_present = "bank_file",
+        conflicts_with = "bank_file"
+    )]
+    pub bank: Option<String>,
+    /// A bank from a TOML or JSON file instead (kept with the derived run).
+    #[arg(long, value_name = "FILE")]
+    pub bank_file: Option<PathBuf>,
+    /// The robot revision (default: the one the run ran with).
+    #[arg(long)]
+    pub robot_revision: Option<u64>,
+    /// The derived run's label (default "replay of RUN").
+    #[arg(long)]
+    pub label: Option<String>,
+    /// The store: a SQLite file or a PostgreSQL URL.
+    #[arg(long, env = "FLEXSTATE_DATABASE", default_value = "data/flexstate.db")]
+    pub database: crate::store::DatabaseUrl,
+    /// Candidate models a bank may have.
+    #[arg(long, default_value_t = 20_000)]
+    pub max_models: usize,
+    /// No progress bar (for scripts).
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 /// Flags of `flexstate placement` (each maps onto a `PlacementRequest` field).
@@ -423,7 +459,8 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
         | Command::Token { .. }
         | Command::Migrate { .. }
         | Command::Loadgen(_)
-        | Command::EchoServer { .. } => Ok(String::from(
+        | Command::EchoServer { .. }
+        | Command::Replay(_) => Ok(String::from(
             "serve and demo run on the service runtime (flexstate::main)\n",
         )),
         Command::Simulate {

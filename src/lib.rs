@@ -18,6 +18,7 @@ pub mod grpc;
 pub mod listen;
 pub mod loadgen;
 pub mod metrics;
+pub mod replay_cli;
 pub mod report;
 pub mod rest;
 pub mod service;

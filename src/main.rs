@@ -133,6 +133,10 @@ fn service(command: Command) -> anyhow::Result<()> {
                 Ok(())
             }
             Command::EchoServer { addr } => flexstate::loadgen::echo_server(addr).await,
+            Command::Replay(args) => {
+                init_tracing("text");
+                flexstate::replay_cli::main(args).await
+            }
             _ => Ok(()),
         }
     })
@@ -145,8 +149,10 @@ fn main() -> ExitCode {
         Command::Serve(_)
             | Command::Demo(_)
             | Command::Token { .. }
+            | Command::Migrate { .. }
             | Command::Loadgen(_)
             | Command::EchoServer { .. }
+            | Command::Replay(_)
     ) {
         return match service(cli.command) {
             Ok(()) => ExitCode::SUCCESS,

@@ -405,11 +405,7 @@ impl ServeSettings {
                 || "1 to 128 printable ASCII characters, no spaces".into(),
             )?,
             None => {
-                let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
-                    .or_else(|_| std::env::var("HOSTNAME"))
-                    .unwrap_or_default();
-                let host = host.trim();
-                let host = if host.is_empty() { "localhost" } else { host };
+                let host = host_name();
                 match self.database {
                     DatabaseUrl::Sqlite(_) => host.to_owned(),
                     // A free port (0) is not known yet: the process id tells nodes apart.
@@ -499,5 +495,16 @@ mod tests {
             SettingsLayer::from_toml("max_run = 3").is_err(),
             "unknown keys are refused"
         );
+    }
+}
+
+/// This host's name (`localhost` when it has none): the default node id.
+pub fn host_name() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .or_else(|_| std::env::var("HOSTNAME"))
+        .unwrap_or_default();
+    match host.trim() {
+        "" => "localhost".to_owned(),
+        h => h.to_owned(),
     }
 }

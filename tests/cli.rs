@@ -858,3 +858,17 @@ mod design {
         assert!(stderr(&o).contains("three weights"), "{}", stderr(&o));
     }
 }
+
+mod migrate {
+    use super::*;
+
+    #[test]
+    fn migrate_applies_the_schema_and_says_its_version() {
+        let db = common::temp_db("cli-migrate");
+        let db = db.display().to_string();
+        let o = flexstate(&["migrate", "--database", &db]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(stdout(&o).contains("is at schema 12"), "{}", stdout(&o));
+        assert!(std::path::Path::new(&db).exists());
+    }
+}

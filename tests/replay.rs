@@ -311,3 +311,59 @@ async fn bad_replays_are_refused_and_a_cancelled_one_leaves_nothing() {
     assert_eq!(st, 404);
     s.stop();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_cli_replays_beside_a_running_server() {
+    let db = temp_db("replay-cli");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    let (frames, layout) = cell_frames(2_000, 100);
+    let mut all = vec![start_frame(layout)];
+    all.extend(frames);
+    all.push(finish_frame());
+    let r = exchange(&s, all).await;
+    assert!(r.error.is_none(), "{:?}", r.error);
+    let db_arg = db.display().to_string();
+    let out = flexstate(&[
+        "replay",
+        &r.run_id,
+        "--bank",
+        "payload@1",
+        "--database",
+        &db_arg,
+        "--quiet",
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("× real time"), "{stderr}");
+    let id = String::from_utf8(out.stdout).unwrap().trim().to_owned();
+    let (_, d) = get(&s, &format!("/api/v1/runs/{id}")).await;
+    assert_eq!(
+        (d["status"].as_str(), d["source_run_id"].as_str()),
+        (Some("finished"), Some(r.run_id.as_str())),
+        "{d}"
+    );
+    assert_eq!(estimates(&s, &id).await, estimates(&s, &r.run_id).await);
+    // Bad input is a clear error and stores nothing.
+    for (args, says) in [
+        (
+            vec!["replay", "nosuchrun", "--bank", "payload"],
+            "not found",
+        ),
+        (
+            vec!["replay", &r.run_id, "--bank", "payload@x"],
+            "revision after @",
+        ),
+        (vec!["replay", &r.run_id], "--bank"),
+    ] {
+        let mut args = args.clone();
+        args.extend(["--database", &db_arg]);
+        let out = flexstate(&args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?}");
+        assert!(stderr.contains(says), "{args:?}: {stderr}");
+    }
+    let (_, only) = get(&s, &format!("/api/v1/runs?source_run_id={}", r.run_id)).await;
+    assert_eq!(only["items"].as_array().unwrap().len(), 1);
+    s.stop();
+}
