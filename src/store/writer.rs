@@ -309,8 +309,9 @@ fn tuples(rows: usize, cols: usize, first: usize) -> String {
 /// their overviews, the estimate chunks and the events of those runs only. The chunks stay
 /// in the batch for a retry if the commit fails (the `Any` driver copies what it binds).
 /// Returns the
-/// (run, epoch) pairs whose lease was lost: none of their chunks was stored.
-pub(crate) async fn commit<'b>(
+/// (run, epoch) pairs whose lease was lost: none of their chunks was stored. A replay
+/// (`service::replay`) commits its pages through this directly, not the writer's queue.
+pub async fn commit<'b>(
     store: &Store,
     batch: &'b [ChunkWrite],
 ) -> Result<BTreeSet<(&'b str, u64)>, StoreError> {
