@@ -367,3 +367,145 @@ async fn the_cli_replays_beside_a_running_server() {
     assert_eq!(only["items"].as_array().unwrap().len(), 1);
     s.stop();
 }
+
+/// Streams `n` samples of the simulated cell in closed loop on bank `bank`: each sample
+/// the cell makes is driven by the command the service answered for the one before, as
+/// `demo` does. The run id.
+async fn closed_loop_run(s: &Server, bank: &str, n: u64) -> String {
+    use flexstate::demo::SimulatedCell;
+    use flexstate::grpc::proto::estimation_service_client::EstimationServiceClient;
+    use flexstate::grpc::proto::server_frame::Frame as Out;
+    let mut cell = SimulatedCell::new(1000.0, 11).unwrap();
+    let mut client = EstimationServiceClient::connect(s.grpc.clone())
+        .await
+        .unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    tx.send(with_bank(start_frame(cell.sensor_layout()), bank))
+        .await
+        .unwrap();
+    let mut stream = client
+        .run(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let (mut run_id, mut command) = (String::new(), None);
+    for k in 0..n {
+        let smp = cell.next_sample_with(command).unwrap();
+        tx.send(samples_frame(k, vec![smp.sample])).await.unwrap();
+        if let Some(e) = smp.event {
+            let frame = flexstate::grpc::proto::ClientFrame {
+                frame: Some(In::Event(e)),
+            };
+            tx.send(frame).await.unwrap();
+        }
+        // Read until this sample's estimate: its command drives the next sample.
+        command = loop {
+            match stream
+                .message()
+                .await
+                .unwrap()
+                .expect("the stream goes on")
+                .frame
+            {
+                Some(Out::Started(st)) => run_id = st.run_id,
+                Some(Out::Estimates(e)) => {
+                    if let Some(last) = e.estimates.iter().find(|x| x.seq == k) {
+                        break Some(last.command_m);
+                    }
+                }
+                _ => {}
+            }
+        };
+    }
+    tx.send(finish_frame()).await.unwrap();
+    while let Some(m) = stream.message().await.unwrap() {
+        if let Some(Out::Finished(_)) = m.frame {
+            break;
+        }
+    }
+    run_id
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn compare_predicts_the_residual_vibration_under_each_replays_command() {
+    let db = temp_db("replay-compare");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    let (st, _) = post(
+        &s,
+        "/api/v1/banks?id=scheduled",
+        flexstate::demo::DEMO_SCHEDULED_BANK_JSON,
+    )
+    .await;
+    assert_eq!(st, 201);
+    // 6 s of the Table 13 cycle with the pick, the scheduled LQR driving the cell.
+    let run = closed_loop_run(&s, "scheduled", 6_000).await;
+    let same = replay(&s, &run, json!({"bank_id": "scheduled"})).await;
+    // Another bank: a payload grid that misses the truth, and its own gains.
+    let other = replay(
+        &s,
+        &run,
+        json!({"bank": {"candidates": "0.15..0.3:4", "selection": "switching", "scheduling": {}}}),
+    )
+    .await;
+    let (st, c) = get(&s, &format!("/api/v1/runs/{run}/compare")).await;
+    assert_eq!(st, 200, "{c}");
+    let (_, moves) = get(&s, &format!("/api/v1/runs/{run}/cycles")).await;
+    let stored = moves["moves"].as_array().unwrap();
+    let rows = c["moves"].as_array().unwrap();
+    assert!(rows.len() >= 2, "{c}");
+    assert_eq!(rows.len(), stored.len());
+    let replays = c["replays"].as_array().unwrap();
+    assert_eq!(replays.len(), 2);
+    let at = |id: &str| replays.iter().position(|r| r["run_id"] == id).unwrap() + 1;
+    let (i_same, i_other) = (at(&same), at(&other));
+    assert_eq!(replays[i_same - 1]["diverged_samples"], 0, "{c}");
+    assert!(
+        replays[i_other - 1]["diverged_samples"].as_u64().unwrap() > 0,
+        "{c}"
+    );
+    for (row, m) in rows.iter().zip(stored) {
+        let sides = row["sides"].as_array().unwrap();
+        let f = |k: usize, key: &str| sides[k][key].as_f64().unwrap();
+        // The source's figures are the measured ones of its cycle analysis.
+        assert_eq!(sides[0]["predicted"], false);
+        assert!(
+            (f(0, "residual_rms_m_s2") - m["residual_rms_m_s2"].as_f64().unwrap()).abs()
+                <= 1e-9 * (1.0 + f(0, "residual_rms_m_s2")),
+            "{row} vs {m}"
+        );
+        // Under the same configuration the replayed command is the one the cell applied,
+        // so the prediction is the measurement (the encoder is exact in the simulated
+        // cell): to 1e-9 relative.
+        assert_eq!(sides[i_same]["predicted"], true);
+        let (meas, pred) = (f(0, "residual_rms_m_s2"), f(i_same, "residual_rms_m_s2"));
+        assert!(
+            (meas - pred).abs() <= 1e-9 * (1.0 + meas),
+            "move {}: {meas} vs {pred}",
+            row["index"]
+        );
+        assert_eq!(
+            sides[i_same]["payload_at_end_kg"],
+            sides[0]["payload_at_end_kg"]
+        );
+    }
+    // The other bank's command is a different command: a different prediction.
+    let overall = |i: usize| {
+        replays[i - 1]["residual_vibration_rms_predicted_m_s2"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!((overall(i_other) - overall(i_same)).abs() > 1e-6, "{c}");
+    // Bad input names its parameter.
+    let (st, v) = get(&s, &format!("/api/v1/runs/{run}/compare?replays=nosuch")).await;
+    assert_eq!(st, 422, "{v}");
+    let (st, v) = get(
+        &s,
+        &format!("/api/v1/runs/{run}/compare?payload_tolerance_kg=-1"),
+    )
+    .await;
+    assert_eq!(st, 422, "{v}");
+    let (st, _) = get(&s, "/api/v1/runs/nosuchrun/compare").await;
+    assert_eq!(st, 404);
+    s.stop();
+}

@@ -62,6 +62,7 @@ pub fn router(state: AppState) -> axum::Router {
         .routes(routes!(runs::get_run))
         .routes(routes!(replays::create_replay, replays::list_replays))
         .routes(routes!(replays::get_replay, replays::cancel_replay))
+        .routes(routes!(replays::compare_replays))
         .routes(routes!(runs::run_samples))
         .routes(routes!(runs::run_estimates))
         .routes(routes!(runs::run_events))

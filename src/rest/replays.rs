@@ -5,17 +5,18 @@
 
 use axum::Json;
 use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
-use axum::extract::{Path, State};
+use axum::extract::rejection::{BytesRejection, QueryRejection};
+use axum::extract::{Path, Query, State};
 use axum::http::{StatusCode, header};
 use axum::response::IntoResponse;
 use serde::{Deserialize, Serialize};
-use utoipa::ToSchema;
+use utoipa::{IntoParams, ToSchema};
 
-use super::body;
+use super::{body, query};
 use crate::config::bank::BankConfig;
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
+use crate::service::compare::{ReplayComparison, compare};
 use crate::service::replay::{BankChoice, ReplayRequest};
 use crate::service::replay_jobs::{JobView, ReplayStatus};
 use crate::service::runs::{MAX_LABEL_BYTES, RunStatus};
@@ -270,4 +271,46 @@ pub async fn cancel_replay(
     }
     job.progress.cancel();
     Ok((StatusCode::ACCEPTED, Json(ReplayJson::from(job.view()))))
+}
+
+/// Which replays to compare, and when payloads count as diverged.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct CompareReplaysQuery {
+    /// Comma-separated replay ids (default: every finished replay of the run).
+    pub replays: Option<String>,
+    /// Payload estimates this far apart count as diverged, kg (default 0.01).
+    #[param(minimum = 0.0)]
+    pub payload_tolerance_kg: Option<f64>,
+}
+
+/// A run and its finished replays side by side: per move the payload each bank had
+/// identified and the residual vibration under each bank's command (measured for the run,
+/// predicted through the model for a replay, whose command never drove the plant), and
+/// where each replay's payload estimate diverged from the run's.
+#[utoipa::path(get, path = "/api/v1/runs/{id}/compare", params(("id" = String, Path), CompareReplaysQuery),
+    responses((status = 200, body = ReplayComparison), (status = 404, body = Problem), (status = 409, body = Problem), (status = 422, body = Problem)))]
+pub async fn compare_replays(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    q: Result<Query<CompareReplaysQuery>, QueryRejection>,
+) -> Result<Json<ReplayComparison>, ServiceError> {
+    let q = query(q)?;
+    let tol = q.payload_tolerance_kg.unwrap_or(0.01);
+    if !(tol.is_finite() && tol >= 0.0) {
+        return Err(ServiceError::invalid(
+            "payload_tolerance_kg",
+            "must be finite and ≥ 0",
+        ));
+    }
+    let only: Option<Vec<String>> = q.replays.map(|r| {
+        r.split(',')
+            .map(|x| x.trim().to_owned())
+            .filter(|x| !x.is_empty())
+            .collect()
+    });
+    Ok(Json(
+        compare(&s.store, &s.limits, &id, only.as_deref(), tol).await?,
+    ))
 }

@@ -5,6 +5,7 @@
 //! `crate::rest`.
 
 pub mod auth;
+pub mod compare;
 pub mod finalize;
 pub mod machine;
 pub mod replay;
