@@ -206,6 +206,10 @@ pub enum Command {
     /// directly, beside a running server or without one: the derived run is stored with
     /// `source_run_id` naming its source. Shows a progress bar; prints the derived run's id.
     Replay(ReplayArgs),
+    /// The tuning report of a stored run: per sensor the normalised innovation squared
+    /// against its χ² bounds, whiteness and the noise measured where the robot is still,
+    /// per move whether the bank was excited enough, and what to change.
+    Tune(TuneArgs),
     /// Load generator: N simulated robots, each its own connection and stream, at a fixed
     /// rate; prints latency percentiles and the server's CPU per sample as JSON.
     Loadgen(LoadgenArgs),
@@ -297,6 +301,25 @@ pub struct ReplayArgs {
     /// No progress bar (for scripts).
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// Flags of `flexstate tune`.
+#[derive(Debug, clap::Args)]
+pub struct TuneArgs {
+    /// The run.
+    pub run_id: String,
+    /// Confidence of the χ² bounds and the whiteness band, in (0.5, 1).
+    #[arg(long, default_value_t = 0.95)]
+    pub confidence: f64,
+    /// The store: a SQLite file or a PostgreSQL URL.
+    #[arg(long, env = "FLEXSTATE_DATABASE", default_value = "data/flexstate.db")]
+    pub database: crate::store::DatabaseUrl,
+    /// Candidate models a bank may have.
+    #[arg(long, default_value_t = 20_000)]
+    pub max_models: usize,
+    /// The report as JSON (the REST endpoint's).
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Flags of `flexstate placement` (each maps onto a `PlacementRequest` field).
@@ -460,7 +483,8 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
         | Command::Migrate { .. }
         | Command::Loadgen(_)
         | Command::EchoServer { .. }
-        | Command::Replay(_) => Ok(String::from(
+        | Command::Replay(_)
+        | Command::Tune(_) => Ok(String::from(
             "serve and demo run on the service runtime (flexstate::main)\n",
         )),
         Command::Simulate {

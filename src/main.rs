@@ -15,8 +15,13 @@ use flexstate::cli::{Cli, Command};
 static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
 fn init_tracing(format: &str) {
+    init_tracing_at(format, "info");
+}
+
+/// Tracing to stderr at `level` unless `RUST_LOG` says otherwise.
+fn init_tracing_at(format: &str, level: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr);
@@ -134,8 +139,13 @@ fn service(command: Command) -> anyhow::Result<()> {
             }
             Command::EchoServer { addr } => flexstate::loadgen::echo_server(addr).await,
             Command::Replay(args) => {
-                init_tracing("text");
-                flexstate::replay_cli::main(args).await
+                // Its own line says what it did; the log only what went wrong.
+                init_tracing_at("text", "warn");
+                flexstate::runs_cli::replay(args).await
+            }
+            Command::Tune(args) => {
+                init_tracing_at("text", "warn");
+                flexstate::runs_cli::tune(args).await
             }
             _ => Ok(()),
         }
@@ -153,6 +163,7 @@ fn main() -> ExitCode {
             | Command::Loadgen(_)
             | Command::EchoServer { .. }
             | Command::Replay(_)
+            | Command::Tune(_)
     ) {
         return match service(cli.command) {
             Ok(()) => ExitCode::SUCCESS,

@@ -371,7 +371,7 @@ async fn the_cli_replays_beside_a_running_server() {
 /// Streams `n` samples of the simulated cell in closed loop on bank `bank`: each sample
 /// the cell makes is driven by the command the service answered for the one before, as
 /// `demo` does. The run id.
-async fn closed_loop_run(s: &Server, bank: &str, n: u64) -> String {
+async fn closed_loop_run(s: &Server, robot: &str, bank: &str, n: u64) -> String {
     use flexstate::demo::SimulatedCell;
     use flexstate::grpc::proto::estimation_service_client::EstimationServiceClient;
     use flexstate::grpc::proto::server_frame::Frame as Out;
@@ -380,9 +380,11 @@ async fn closed_loop_run(s: &Server, bank: &str, n: u64) -> String {
         .await
         .unwrap();
     let (tx, rx) = tokio::sync::mpsc::channel(8);
-    tx.send(with_bank(start_frame(cell.sensor_layout()), bank))
-        .await
-        .unwrap();
+    let mut start = with_bank(start_frame(cell.sensor_layout()), bank);
+    if let Some(In::Start(x)) = &mut start.frame {
+        x.robot_id = robot.into();
+    }
+    tx.send(start).await.unwrap();
     let mut stream = client
         .run(tokio_stream::wrappers::ReceiverStream::new(rx))
         .await
@@ -439,7 +441,7 @@ async fn compare_predicts_the_residual_vibration_under_each_replays_command() {
     .await;
     assert_eq!(st, 201);
     // 6 s of the Table 13 cycle with the pick, the scheduled LQR driving the cell.
-    let run = closed_loop_run(&s, "scheduled", 6_000).await;
+    let run = closed_loop_run(&s, "flashman", "scheduled", 6_000).await;
     let same = replay(&s, &run, json!({"bank_id": "scheduled"})).await;
     // Another bank: a payload grid that misses the truth, and its own gains.
     let other = replay(
@@ -507,5 +509,81 @@ async fn compare_predicts_the_residual_vibration_under_each_replays_command() {
     assert_eq!(st, 422, "{v}");
     let (st, _) = get(&s, "/api/v1/runs/nosuchrun/compare").await;
     assert_eq!(st, 404);
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_tuning_report_measures_the_noise_and_judges_the_innovations() {
+    let db = temp_db("tuning");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    // The cell's truth: 250 µg/√Hz (ADXL325) on every accelerometer and the gripper's
+    // 0.36 kg until the pick at 3.4 s. A robot that says the tip's noise is 180 µg/√Hz.
+    let g = 9.80665;
+    let mut robot: Value = serde_json::from_str(&robot_json()).unwrap();
+    robot["sensors"][2]["noise_density"] = json!(180e-6 * g);
+    let (st, v) = post(&s, "/api/v1/robots?id=quiet-tip", &robot.to_string()).await;
+    assert_eq!(st, 201, "{v}");
+    let (st, v) = post(
+        &s,
+        "/api/v1/banks?id=on-grid",
+        r#"{"candidates": "0.36,0.503", "selection": "switching", "scheduling": {}}"#,
+    )
+    .await;
+    assert_eq!(st, 201, "{v}");
+    // 3.3 s of the closed loop before the pick: the candidate is the truth, the first
+    // move settles and the dwell after it is still.
+    let honest = closed_loop_run(&s, "flashman", "on-grid", 3_300).await;
+    let quiet = closed_loop_run(&s, "quiet-tip", "on-grid", 3_300).await;
+    let report = |run: String| {
+        let s = &s;
+        async move {
+            let (st, t) = get(s, &format!("/api/v1/runs/{run}/tuning")).await;
+            assert_eq!(st, 200, "{t}");
+            t
+        }
+    };
+    let ratio = |t: &Value, k: usize| t["sensors"][k]["noise"]["ratio"].as_f64().unwrap();
+    let t = report(honest).await;
+    assert_eq!(t["candidate"]["values"], json!([0.36]), "{t}");
+    assert!(
+        t["sensors"][0]["noise"]["still_samples"].as_u64().unwrap() >= 1_000,
+        "{t}"
+    );
+    // Measured where the model is the truth: every accelerometer's noise within 5 % of
+    // the 250 µg/√Hz the cell adds, and no noise suggestion.
+    for k in 0..3 {
+        assert!((ratio(&t, k) - 1.0).abs() < 0.05, "sensor {k}: {t}");
+    }
+    let says = |t: &Value, what: &str| {
+        t["suggestions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|x| x["text"].as_str().unwrap().contains(what))
+    };
+    assert!(!says(&t, "noise density"), "{t}");
+    // The quiet-tip robot: the tip's noise is 250/180 = 1.39 times what it says, named
+    // with both figures; the other two sensors stay quiet.
+    let t = report(quiet).await;
+    assert!((ratio(&t, 2) - 250.0 / 180.0).abs() < 0.07, "{t}");
+    assert!(says(&t, "tip accelerometer noise density"), "{t}");
+    assert!(says(&t, "against 180 µg/√Hz configured"), "{t}");
+    assert!(
+        !says(&t, "cart accelerometer noise") && !says(&t, "mid accelerometer noise"),
+        "{t}"
+    );
+    // Bad parameters name themselves; a moving grid is refused with the way out.
+    let (st, v) = get(&s, "/api/v1/runs/nosuchrun/tuning").await;
+    assert_eq!(st, 404, "{v}");
+    let (st, v) = get(
+        &s,
+        &format!(
+            "/api/v1/runs/{}/tuning?confidence=2",
+            t["run_id"].as_str().unwrap()
+        ),
+    )
+    .await;
+    assert_eq!((st, v["field"].as_str()), (422, Some("confidence")), "{v}");
     s.stop();
 }

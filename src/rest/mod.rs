@@ -63,6 +63,7 @@ pub fn router(state: AppState) -> axum::Router {
         .routes(routes!(replays::create_replay, replays::list_replays))
         .routes(routes!(replays::get_replay, replays::cancel_replay))
         .routes(routes!(replays::compare_replays))
+        .routes(routes!(replays::run_tuning))
         .routes(routes!(runs::run_samples))
         .routes(routes!(runs::run_estimates))
         .routes(routes!(runs::run_events))

@@ -20,6 +20,7 @@ use crate::service::compare::{ReplayComparison, compare};
 use crate::service::replay::{BankChoice, ReplayRequest};
 use crate::service::replay_jobs::{JobView, ReplayStatus};
 use crate::service::runs::{MAX_LABEL_BYTES, RunStatus};
+use crate::service::tuning::{TuningReport, TuningRequest, tuning};
 use crate::store::{RunFilter, RunRow};
 
 /// What to replay a run under: a stored bank (`bank_id`, optionally `bank_revision`) or an
@@ -313,4 +314,41 @@ pub async fn compare_replays(
     Ok(Json(
         compare(&s.store, &s.limits, &id, only.as_deref(), tol).await?,
     ))
+}
+
+/// The tuning report's parameters.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct TuningQuery {
+    /// Confidence of the χ² bounds and the whiteness band (default 0.95).
+    #[param(exclusive_minimum = 0.5, exclusive_maximum = 1.0)]
+    pub confidence: Option<f64>,
+    /// NIS window, s (default 1).
+    #[param(minimum = 0.01, maximum = 3600.0)]
+    pub window_s: Option<f64>,
+    /// Autocorrelation lags tested (default 20).
+    #[param(minimum = 1, maximum = 1000)]
+    pub lags: Option<usize>,
+}
+
+/// Are the run's noise settings honest? Its most selected candidate's Kalman filter over
+/// the stored samples: per sensor the normalised innovation squared against its χ² bounds,
+/// the innovation's whiteness and the noise measured where the robot is still against the
+/// configured; per move whether the bank was excited enough; what to change.
+#[utoipa::path(get, path = "/api/v1/runs/{id}/tuning", params(("id" = String, Path), TuningQuery),
+    responses((status = 200, body = TuningReport), (status = 404, body = Problem), (status = 409, body = Problem), (status = 422, body = Problem)))]
+pub async fn run_tuning(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    q: Result<Query<TuningQuery>, QueryRejection>,
+) -> Result<Json<TuningReport>, ServiceError> {
+    let q = query(q)?;
+    let d = TuningRequest::default();
+    let req = TuningRequest {
+        confidence: q.confidence.unwrap_or(d.confidence),
+        window_s: q.window_s.unwrap_or(d.window_s),
+        lags: q.lags.unwrap_or(d.lags),
+    };
+    Ok(Json(tuning(&s.store, &s.limits, &id, req).await?))
 }

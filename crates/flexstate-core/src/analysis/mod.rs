@@ -14,6 +14,7 @@
 //!
 //! Nothing here reads files or prints; plots are drawn by the service from these numbers.
 
+pub mod consistency;
 pub mod cycle;
 pub mod error;
 pub mod gramian;

@@ -205,9 +205,7 @@ impl Plant {
     }
 
     fn gaussian(&mut self) -> f64 {
-        let u1: f64 = 1.0 - self.rng.random::<f64>();
-        let u2: f64 = self.rng.random::<f64>();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        standard_normal(&mut self.rng)
     }
 
     fn quantise(&self, v: f64) -> f64 {
@@ -239,6 +237,13 @@ impl Plant {
     pub fn measured_input(&self, u: f64) -> f64 {
         self.quantise(u)
     }
+}
+
+/// One standard normal draw (Box–Muller, one of the pair).
+pub(crate) fn standard_normal(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = 1.0 - rng.random::<f64>();
+    let u2: f64 = rng.random::<f64>();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
 #[cfg(test)]

@@ -1,21 +1,23 @@
-//! `flexstate replay`: a stored run replayed under another bank straight against the
-//! database (`service::replay`, the code the server's replays run), with a progress bar on
-//! a terminal. Ctrl-C cancels it, and the derived run is removed.
-//!
-//! It holds the derived run under a node id of its own (`replay-HOST-PID`) with a long
-//! lease, renewed by every page's commit, so a server on the same store neither takes
-//! the run for its own at start-up nor reaps it while a large bank steps a page.
+//! The commands on stored runs, straight against the database (beside a running server or
+//! without one), through the code the server's endpoints run:
+//! - `flexstate replay` (`service::replay`), with a progress bar on a terminal; Ctrl-C
+//!   cancels it, and the derived run is removed. It holds the derived run under a node id
+//!   of its own (`replay-HOST-PID`) with a long lease, renewed by every page's commit, so a
+//!   server on the same store neither takes the run for its own at start-up nor reaps it
+//!   while a large bank steps a page;
+//! - `flexstate tune` (`service::tuning`): the tuning report, as text or JSON.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 
-use crate::cli::ReplayArgs;
+use crate::cli::{ReplayArgs, TuneArgs};
 use crate::config::bank::BankConfig;
 use crate::config::{Format, parse_document};
 use crate::metrics::Metrics;
 use crate::service::replay::{BankChoice, Progress, ReplayContext, ReplayRequest, prepare, run};
+use crate::service::tuning::{TuningRequest, tuning};
 use crate::settings::{ServeSettings, host_name};
 use crate::store::lease::NodeLease;
 use crate::store::{Durability, Store};
@@ -45,7 +47,7 @@ fn stored_bank(s: &str) -> anyhow::Result<BankChoice> {
 }
 
 /// Runs `flexstate replay`; prints the derived run's id on stdout.
-pub async fn main(args: ReplayArgs) -> anyhow::Result<()> {
+pub async fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     let bank = match (&args.bank, &args.bank_file) {
         (Some(b), _) => stored_bank(b)?,
         (None, Some(path)) => {
@@ -120,5 +122,75 @@ pub async fn main(args: ReplayArgs) -> anyhow::Result<()> {
         run_s / took.max(1e-9)
     );
     println!("{derived_id}");
+    Ok(())
+}
+
+/// Runs `flexstate tune`: the report on stdout, its suggestions first.
+pub async fn tune(args: TuneArgs) -> anyhow::Result<()> {
+    let store = Store::connect(&args.database, Durability::Full)
+        .await
+        .map_err(|e| anyhow::anyhow!("database {}: {e}", args.database))?;
+    let settings = ServeSettings {
+        max_models: args.max_models,
+        ..ServeSettings::default()
+    };
+    let req = TuningRequest {
+        confidence: args.confidence,
+        ..TuningRequest::default()
+    };
+    let report = tuning(&store, &settings.limits()?, &args.run_id, req).await?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    let c = &report.candidate;
+    println!(
+        "run {}: {} samples judged; most selected candidate {} ({}) for {:.0} % of the run, {} candidates in all",
+        report.run_id,
+        report.samples,
+        c.index,
+        c.parameters
+            .iter()
+            .zip(&c.values)
+            .map(|(p, v)| format!("{p} = {v}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+        c.selected_share * 100.0,
+        c.candidates_used
+    );
+    for s in &report.suggestions {
+        println!("- {}", s.text);
+    }
+    println!(
+        "\nsensor   NIS (bounds at {:.0} %)        white lags out  noise measured/configured",
+        report.confidence * 100.0
+    );
+    for s in &report.sensors {
+        println!(
+            "{:<8} {:>7.3} [{:.3}, {:.3}] {:>4}  {:>3}/{:<3}      {}",
+            s.id,
+            s.nis.mean,
+            s.nis.lo,
+            s.nis.hi,
+            if s.nis.consistent { "ok" } else { "off" },
+            s.whiteness.lags_outside,
+            s.whiteness.lags,
+            s.noise
+                .ratio
+                .map_or("too few still samples".to_owned(), |r| format!("{r:.2}×"))
+        );
+    }
+    for m in &report.moves {
+        println!(
+            "move {:>3}: low excitation {:>3.0} % of it, {}",
+            m.index + 1,
+            m.low_excitation_share * 100.0,
+            if m.identified {
+                "identified"
+            } else {
+                "not identified"
+            }
+        );
+    }
     Ok(())
 }
