@@ -573,6 +573,25 @@ async fn the_tuning_report_measures_the_noise_and_judges_the_innovations() {
         !says(&t, "cart accelerometer noise") && !says(&t, "mid accelerometer noise"),
         "{t}"
     );
+    // A filter whose process noise is the truth's (none to speak of: the cell's drive is
+    // exact) on the true model: its innovations are consistent, and the report says so.
+    let (st, v) = post(
+        &s,
+        "/api/v1/banks?id=exact",
+        r#"{"candidates": "0.36,0.503", "selection": "switching", "scheduling": {}, "input_std": 1e-7, "state_variance": 1e-16}"#,
+    )
+    .await;
+    assert_eq!(st, 201, "{v}");
+    let exact = closed_loop_run(&s, "flashman", "exact", 3_300).await;
+    let t2 = report(exact).await;
+    assert_eq!(t2["consistent"], true, "{t2}");
+    assert!(says(&t2, "nothing to change"), "{t2}");
+    for x in t2["sensors"].as_array().unwrap() {
+        assert_eq!(x["nis"]["consistent"], true, "{x}");
+    }
+    // The default high-gain design on the same run: innovations smaller than it expects
+    // (its process noise is deliberately large), said so per sensor.
+    assert!(says(&t, "smaller than the filter expects"), "{t}");
     // Bad parameters name themselves; a moving grid is refused with the way out.
     let (st, v) = get(&s, "/api/v1/runs/nosuchrun/tuning").await;
     assert_eq!(st, 404, "{v}");

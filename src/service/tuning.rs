@@ -16,7 +16,7 @@
 //! grid first).
 
 use flexstate_core::analysis::consistency::{
-    InnovationStats, NisBounds, StillNoise, normal_quantile,
+    InnovationStats, NisBounds, StillNoise, binomial_allowance, normal_quantile,
 };
 use flexstate_core::estimate::bank::BankSpec;
 use flexstate_core::estimate::design::KalmanDesign;
@@ -130,8 +130,8 @@ pub struct Whiteness {
     pub largest_lag: usize,
     /// See `largest_lag`.
     pub largest_rho: f64,
-    /// Whether at most the share a white sequence would give (1 − confidence, and at least
-    /// one lag) lies outside.
+    /// Whether no more lags lie outside than a white sequence's would at the report's
+    /// confidence (the binomial quantile: 3 of 20 at 95 %).
     pub white: bool,
 }
 
@@ -585,7 +585,7 @@ fn report(
                 .enumerate()
                 .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
                 .map_or((0, 0.0), |(l, r)| (l + 1, *r));
-            let allowed = (((1.0 - req.confidence) * rho.len() as f64).ceil() as usize).max(1);
+            let allowed = binomial_allowance(rho.len(), 1.0 - req.confidence, req.confidence);
             let whiteness = Whiteness {
                 band,
                 lags: rho.len(),

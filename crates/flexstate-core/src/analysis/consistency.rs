@@ -85,6 +85,24 @@ pub fn chi2_quantile(p: f64, dof: f64) -> f64 {
     dof * (1.0 - h + z * h.sqrt()).powi(3)
 }
 
+/// The most of `n` independent tests at level `p` (each failing with probability p) a
+/// sound sequence fails at `confidence`: the smallest k with P(X ≤ k) ≥ confidence for X
+/// binomial(n, p). Twenty autocorrelation lags at a 95 % band: 3 (P(X ≤ 3) = 0.984).
+pub fn binomial_allowance(n: usize, p: f64, confidence: f64) -> usize {
+    let q = 1.0 - p;
+    // pmf(0) = qⁿ, pmf(k+1) = pmf(k)·(n−k)/(k+1)·p/q.
+    let mut pmf = q.powi(n as i32);
+    let mut cdf = pmf;
+    for k in 0..n {
+        if cdf >= confidence {
+            return k;
+        }
+        pmf *= (n - k) as f64 / (k + 1) as f64 * p / q;
+        cdf += pmf;
+    }
+    n
+}
+
 /// Where the mean of N normalised innovations squared lies for a consistent filter.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NisBounds {
@@ -295,6 +313,16 @@ mod tests {
             let got = chi2_quantile(p, k);
             assert!((got - q).abs() <= 1e-3 * q, "χ²({p}, {k}) = {got}, not {q}");
         }
+    }
+
+    #[test]
+    fn the_binomial_allowance_is_the_tabulated_quantile() {
+        // P(X ≤ k) for binomial(20, 0.05): 0.358, 0.736, 0.925, 0.984.
+        assert_eq!(binomial_allowance(20, 0.05, 0.95), 3);
+        assert_eq!(binomial_allowance(20, 0.05, 0.90), 2);
+        assert_eq!(binomial_allowance(20, 0.05, 0.30), 0);
+        // binomial(100, 0.05) at 0.95: P(X ≤ 8) = 0.937, P(X ≤ 9) = 0.972.
+        assert_eq!(binomial_allowance(100, 0.05, 0.95), 9);
     }
 
     #[test]
