@@ -437,6 +437,17 @@ impl ServeSettings {
     }
 }
 
+/// This host's name (`localhost` when it has none): the default node id.
+pub fn host_name() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .or_else(|_| std::env::var("HOSTNAME"))
+        .unwrap_or_default();
+    match host.trim() {
+        "" => "localhost".to_owned(),
+        h => h.to_owned(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -495,16 +506,5 @@ mod tests {
             SettingsLayer::from_toml("max_run = 3").is_err(),
             "unknown keys are refused"
         );
-    }
-}
-
-/// This host's name (`localhost` when it has none): the default node id.
-pub fn host_name() -> String {
-    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .or_else(|_| std::env::var("HOSTNAME"))
-        .unwrap_or_default();
-    match host.trim() {
-        "" => "localhost".to_owned(),
-        h => h.to_owned(),
     }
 }

@@ -24,6 +24,7 @@
 //! samples (`GET /api/v1/runs/compare` compares two runs' summaries).
 
 use std::collections::HashMap;
+use std::collections::hash_map::Entry;
 
 use flexstate_core::model::{DiscreteModel, ModalModel, OutputRow, Robot, SensorSpec};
 use flexstate_core::nalgebra::{DMatrix, DVector};
@@ -346,7 +347,7 @@ pub async fn compare(
             }
         }
     }
-    Ok(report(&source, &moves, &measured, walks, tol_kg, store).await?)
+    report(&source, &moves, &measured, walks, tol_kg, store).await
 }
 
 /// The effect model of each move (the source bank's candidate at the move's end), and one
@@ -388,14 +389,16 @@ async fn effect_models(
         let model = match (&spec, at_end.first()) {
             (Some(spec), Some(e)) => {
                 let i = e.head.selected;
-                if !built.contains_key(&i) {
-                    let r = spec
-                        .grid_point(robot, i as usize)
-                        .map_err(|e| ServiceError::Internal(format!("candidate {i}: {e}")))?
-                        .2;
-                    built.insert(i, EffectModel::new(&r, &tip, fs)?);
+                match built.entry(i) {
+                    Entry::Occupied(o) => o.get().clone(),
+                    Entry::Vacant(v) => {
+                        let r = spec
+                            .grid_point(robot, i as usize)
+                            .map_err(|e| ServiceError::Internal(format!("candidate {i}: {e}")))?
+                            .2;
+                        v.insert(EffectModel::new(&r, &tip, fs)?).clone()
+                    }
                 }
-                built[&i].clone()
             }
             _ => nominal.clone(),
         };
