@@ -10,7 +10,7 @@
 //! - whiteness: the normalised innovation's sample autocorrelation ρ(ℓ) for lags ℓ ≥ 1
 //!   lies within ±z_{1−α/2}/√N for a white sequence; the share of lags outside is reported;
 //! - the measurement noise seen where the plant is still, from fourth differences: for
-//!   white noise of variance σ², Δ⁴y = y[k] − 4y[k−1] + 6y[k−2] − 4y[k−3] + y[k−4] has
+//!   white noise of variance σ², `Δ⁴y = y[k] − 4y[k−1] + 6y[k−2] − 4y[k−3] + y[k−4]` has
 //!   variance 70σ², while a vibration of frequency f has its power scaled by
 //!   (2 sin(πf/fs))⁸: 2e-5 at fs/50, 0.02 at fs/10 (second differences leave 0.15 of a
 //!   beam mode at fs/10 against 6σ², which doubled the noise measured on FLASHMan's mid
