@@ -1,5 +1,5 @@
 //! The one place proto messages meet the service's types: a `Sample` is a
-//! [`WireSample`] where it was decoded, an `Event`
+//! [`WireSample`](crate::service::machine::WireSample) where it was decoded, an `Event`
 //! becomes a machine [`Event`], and estimates (the machine's [`Replies`], or stored
 //! records after a Resume) become `Estimate` messages.
 
@@ -7,27 +7,11 @@ use super::proto;
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::service::finalize::Summary;
-use crate::service::machine::{Event, EventKind, Replies, WireSample};
+use crate::service::machine::{Event, EventKind, Replies};
 use crate::service::runs::{ResumeRun, StartRun};
 use crate::store::codec::{self, EstimateHead};
 
-impl WireSample for proto::Sample {
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn t_ns(&self) -> i64 {
-        self.t_ns
-    }
-    fn drive_position_m(&self) -> f64 {
-        self.drive_position_m
-    }
-    fn setpoint_m(&self) -> Option<f64> {
-        self.setpoint_m
-    }
-    fn accelerations_m_s2(&self) -> &[f64] {
-        &self.accelerations_m_s2
-    }
-}
+crate::wire_sample_by_fields!(proto::Sample);
 
 /// A client's event, or INVALID_ARGUMENT when it names no kind.
 pub fn event(e: proto::Event, metrics: &Metrics) -> Result<Event, ServiceError> {

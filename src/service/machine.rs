@@ -54,6 +54,32 @@ pub trait WireSample {
     fn accelerations_m_s2(&self) -> &[f64];
 }
 
+/// Implements [`WireSample`] for a struct whose fields are named as its methods
+/// (`seq`, `t_ns`, `drive_position_m`, `setpoint_m`, `accelerations_m_s2`): the proto
+/// message, a stored sample a replay sends through again, a test's sample.
+#[macro_export]
+macro_rules! wire_sample_by_fields {
+    ($t:ty) => {
+        impl $crate::service::machine::WireSample for $t {
+            fn seq(&self) -> u64 {
+                self.seq
+            }
+            fn t_ns(&self) -> i64 {
+                self.t_ns
+            }
+            fn drive_position_m(&self) -> f64 {
+                self.drive_position_m
+            }
+            fn setpoint_m(&self) -> Option<f64> {
+                self.setpoint_m
+            }
+            fn accelerations_m_s2(&self) -> &[f64] {
+                &self.accelerations_m_s2
+            }
+        }
+    };
+}
+
 /// What an event says.
 #[derive(Debug, Clone, PartialEq)]
 pub enum EventKind {

@@ -27,7 +27,7 @@ use flexstate_core::model::Robot;
 use tokio::sync::watch;
 
 use super::finalize::{analyse_stored, tip_sensor};
-use super::machine::{Event, EventKind, MAX_BATCH_SAMPLES, Output, RunMachine, WireSample};
+use super::machine::{Event, EventKind, MAX_BATCH_SAMPLES, Output, RunMachine};
 use super::runs::{RunStatus, build_bank, machine_settings};
 use super::{Limits, load_bank, load_robot};
 use crate::config::bank::BankConfig;
@@ -339,24 +339,8 @@ fn machine_event(e: &EventRow) -> Option<Event> {
     Some(Event { seq: e.seq, kind })
 }
 
-/// A stored sample offered to the machine as the client sent it.
-impl WireSample for SampleRecord {
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn t_ns(&self) -> i64 {
-        self.t_ns
-    }
-    fn drive_position_m(&self) -> f64 {
-        self.drive_position_m
-    }
-    fn setpoint_m(&self) -> Option<f64> {
-        self.setpoint_m
-    }
-    fn accelerations_m_s2(&self) -> &[f64] {
-        &self.accelerations_m_s2
-    }
-}
+// A stored sample offered to the machine as the client sent it.
+crate::wire_sample_by_fields!(SampleRecord);
 
 /// Where a replay's chunks go: straight into one commit per page, under the derived run's
 /// lease.

@@ -32,23 +32,7 @@ impl PartialEq for Sent {
     }
 }
 
-impl WireSample for Sent {
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn t_ns(&self) -> i64 {
-        self.t_ns
-    }
-    fn drive_position_m(&self) -> f64 {
-        self.drive_position_m
-    }
-    fn setpoint_m(&self) -> Option<f64> {
-        self.setpoint_m
-    }
-    fn accelerations_m_s2(&self) -> &[f64] {
-        &self.accelerations_m_s2
-    }
-}
+crate::wire_sample_by_fields!(Sent);
 
 /// One frame: its first seq and samples.
 type SentFrame = (u64, Vec<Sent>);
