@@ -308,7 +308,7 @@ pub struct ReplayArgs {
 pub struct TuneArgs {
     /// The run.
     pub run_id: String,
-    /// Confidence of the χ² bounds and the whiteness band, in (0.5, 1).
+    /// Confidence of the χ² bounds and the whiteness band, in (0.5, 0.9999].
     #[arg(long, default_value_t = 0.95)]
     pub confidence: f64,
     /// The store: a SQLite file or a PostgreSQL URL.

@@ -604,5 +604,28 @@ async fn the_tuning_report_measures_the_noise_and_judges_the_innovations() {
     )
     .await;
     assert_eq!((st, v["field"].as_str()), (422, Some("confidence")), "{v}");
+    // Past what the quantiles hold to (schemathesis found 0.9999999999999999 gave nulls).
+    let (st, v) = get(
+        &s,
+        &format!(
+            "/api/v1/runs/{}/tuning?confidence=0.9999999999999999",
+            t["run_id"].as_str().unwrap()
+        ),
+    )
+    .await;
+    assert_eq!((st, v["field"].as_str()), (422, Some("confidence")), "{v}");
+    let (st, v) = get(
+        &s,
+        &format!(
+            "/api/v1/runs/{}/tuning?confidence=0.9999&window_s=0.01&lags=1",
+            t["run_id"].as_str().unwrap()
+        ),
+    )
+    .await;
+    assert_eq!(st, 200, "{v}");
+    assert!(
+        v["sensors"][0]["nis"]["hi"].is_f64() && v["sensors"][0]["whiteness"]["band"].is_f64(),
+        "{v}"
+    );
     s.stop();
 }

@@ -322,7 +322,7 @@ pub async fn compare_replays(
 #[serde(deny_unknown_fields)]
 pub struct TuningQuery {
     /// Confidence of the χ² bounds and the whiteness band (default 0.95).
-    #[param(exclusive_minimum = 0.5, exclusive_maximum = 1.0)]
+    #[param(exclusive_minimum = 0.5, maximum = 0.9999)]
     pub confidence: Option<f64>,
     /// NIS window, s (default 1).
     #[param(minimum = 0.01, maximum = 3600.0)]

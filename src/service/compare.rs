@@ -188,7 +188,12 @@ struct Dwell {
 }
 
 impl Dwell {
+    /// Adds a tip acceleration (an unusable, non-finite reading is left out, as the bank
+    /// left it out).
     fn add(&mut self, y: f64) {
+        if !y.is_finite() {
+            return;
+        }
         self.n += 1;
         self.sq += y * y;
         self.peak = self.peak.max(y.abs());

@@ -40,6 +40,9 @@ const G_M_S2: f64 = 9.806_65;
 /// A measured noise density this far from the configured one (either way) is reported.
 const NOISE_RATIO_LIMIT: f64 = 1.25;
 
+/// Samples judged (after the warm-up) a report needs.
+const MIN_JUDGED_SAMPLES: u64 = 100;
+
 /// Still samples a noise figure needs before it is judged.
 const MIN_STILL_SAMPLES: u64 = 1_000;
 
@@ -47,10 +50,13 @@ const MIN_STILL_SAMPLES: u64 = 1_000;
 /// not identify the payload.
 const MAX_LOW_EXCITATION_SHARE: f64 = 0.5;
 
+/// The highest confidence asked for (the quantiles' approximations hold to it).
+pub const MAX_CONFIDENCE: f64 = 0.9999;
+
 /// What the report is computed with.
 #[derive(Debug, Clone, Copy)]
 pub struct TuningRequest {
-    /// Confidence of the χ² bounds and the whiteness band, in (0.5, 1).
+    /// Confidence of the χ² bounds and the whiteness band, in (0.5, 0.9999].
     pub confidence: f64,
     /// NIS window, s.
     pub window_s: f64,
@@ -71,8 +77,11 @@ impl Default for TuningRequest {
 impl TuningRequest {
     /// Refuses values out of range, naming the parameter.
     pub fn check(&self) -> Result<(), ServiceError> {
-        if !(self.confidence > 0.5 && self.confidence < 1.0) {
-            return Err(ServiceError::invalid("confidence", "allowed (0.5, 1)"));
+        if !(self.confidence > 0.5 && self.confidence <= MAX_CONFIDENCE) {
+            return Err(ServiceError::invalid(
+                "confidence",
+                format!("allowed (0.5, {MAX_CONFIDENCE}]"),
+            ));
         }
         if !(self.window_s.is_finite() && (0.01..=3600.0).contains(&self.window_s)) {
             return Err(ServiceError::invalid("window_s", "allowed [0.01, 3600] s"));
@@ -479,6 +488,15 @@ pub async fn tuning(
         candidates_used: tuner.filters.len(),
     };
     let tips = tip_payloads(store, &run, &moves).await?;
+    if tuner.judged < MIN_JUDGED_SAMPLES {
+        return Err(ServiceError::precondition(
+            subject(),
+            format!(
+                "has {} samples with every reading usable after the filter's warm-up of {}; a report needs at least {MIN_JUDGED_SAMPLES}",
+                tuner.judged, tuner.warmup
+            ),
+        ));
+    }
     Ok(report(&run, &robot, candidate, tuner, &moves, &tips, &req))
 }
 

@@ -117,8 +117,10 @@ impl NisBounds {
     pub fn new(n: u64, confidence: f64) -> Self {
         let a = (1.0 - confidence) / 2.0;
         let n = n.max(1) as f64;
+        // Wilson–Hilferty's cube goes below zero for a few degrees of freedom at high
+        // confidence; a mean of squares cannot.
         Self {
-            lo: chi2_quantile(a, n) / n,
+            lo: (chi2_quantile(a, n) / n).max(0.0),
             hi: chi2_quantile(1.0 - a, n) / n,
         }
     }
@@ -213,12 +215,16 @@ impl InnovationStats {
         self.window
     }
 
-    /// ρ(ℓ) for ℓ = 1..=lags (each lag sum over the variance, both per sample).
+    /// ρ(ℓ) for ℓ = 1..=lags (each lag sum over the variance, both per sample; 0 for a
+    /// sequence without variance).
     pub fn autocorrelation(&self) -> Vec<f64> {
         let var = self.sum_sq / self.n as f64;
         self.lag_sums
             .iter()
-            .map(|s| s / self.n as f64 / var)
+            .map(|s| {
+                let r = s / self.n as f64 / var;
+                if r.is_finite() { r } else { 0.0 }
+            })
             .collect()
     }
 }
