@@ -26,9 +26,8 @@ use flexstate_core::estimate::bank::{Bank, BuildWhenDue};
 use flexstate_core::model::Robot;
 use tokio::sync::watch;
 
-use super::finalize::{analyse_stored, tip_sensor};
 use super::machine::{Event, EventKind, MAX_BATCH_SAMPLES, Output, RunMachine};
-use super::runs::{RunStatus, build_bank, machine_settings};
+use super::runs::{RunStatus, build_bank, finish, machine_settings};
 use super::{Limits, load_bank, load_robot};
 use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
@@ -222,17 +221,13 @@ pub async fn run(
 ) -> Result<RunRow, ServiceError> {
     let derived = prepared.derived.clone();
     let result = drive(ctx, prepared, progress).await;
-    if result.is_err() {
-        match ctx
+    if result.is_err()
+        && let Err(e) = ctx
             .store
             .discard_replay(&derived.id, derived.lease_epoch)
             .await
-        {
-            Ok(_) => {}
-            Err(e) => {
-                tracing::warn!(run = %derived.id, error = %e, "could not remove a failed replay")
-            }
-        }
+    {
+        tracing::warn!(run = %derived.id, error = %e, "could not remove a failed replay");
     }
     result
 }
@@ -289,12 +284,7 @@ async fn drive(
     }
     machine.flush(&mut out);
     sink.commit(&ctx.store, out).await?;
-    let run = ctx.store.get_run(&derived.id).await?;
-    let (summary, moves) = analyse_stored(&ctx.store, &run, tip_sensor(&run, &robot)).await?;
-    let json = serde_json::to_value(&summary).map_err(|e| ServiceError::Internal(e.to_string()))?;
-    ctx.store
-        .finalize_run(&run.id, run.lease_epoch, &json, &moves)
-        .await?;
+    let (run, _) = finish(&ctx.store, &derived, &robot).await?;
     tracing::info!(run = %run.id, source = %source.id, samples = run.samples, "replay finished");
     Ok(ctx.store.get_run(&run.id).await?)
 }

@@ -23,7 +23,7 @@ use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
 use crate::store::codec::EstimateRecord;
 use crate::store::writer::Durable;
-use crate::store::{NewRun, RunRow};
+use crate::store::{NewRun, RunRow, Store};
 
 pub use crate::store::RunStatus;
 
@@ -447,18 +447,18 @@ pub async fn settle(
     }
 }
 
-/// Finishes a settled run: the cycle analysis of its stored samples, then its summary and
-/// moves stored and the status `finished`.
+/// Finishes a settled run (a streamed one, or a replay's derived run): the cycle analysis
+/// of its stored samples, then its summary and moves stored and the status `finished`,
+/// under the lease `open` holds.
 pub async fn finish(
-    state: &AppState,
+    store: &Store,
     open: &RunRow,
     robot: &Robot,
 ) -> Result<(RunRow, Summary), ServiceError> {
-    let run = state.store.get_run(&open.id).await?;
-    let (summary, moves) = analyse_stored(&state.store, &run, tip_sensor(&run, robot)).await?;
+    let run = store.get_run(&open.id).await?;
+    let (summary, moves) = analyse_stored(store, &run, tip_sensor(&run, robot)).await?;
     let json = serde_json::to_value(&summary).map_err(|e| ServiceError::Internal(e.to_string()))?;
-    state
-        .store
+    store
         .finalize_run(&run.id, open.lease_epoch, &json, &moves)
         .await?;
     Ok((run, summary))
