@@ -593,38 +593,50 @@ async fn the_tuning_report_measures_the_noise_and_judges_the_innovations() {
     // (its process noise is deliberately large), said so per sensor.
     assert!(says(&t, "smaller than the filter expects"), "{t}");
     // Bad parameters name themselves; a moving grid is refused with the way out.
+    let run = t["run_id"].as_str().unwrap().to_owned();
+    let tune = |query: &str| {
+        let (s, url) = (&s, format!("/api/v1/runs/{run}/tuning{query}"));
+        async move { get(s, &url).await }
+    };
     let (st, v) = get(&s, "/api/v1/runs/nosuchrun/tuning").await;
     assert_eq!(st, 404, "{v}");
-    let (st, v) = get(
-        &s,
-        &format!(
-            "/api/v1/runs/{}/tuning?confidence=2",
-            t["run_id"].as_str().unwrap()
-        ),
-    )
-    .await;
-    assert_eq!((st, v["field"].as_str()), (422, Some("confidence")), "{v}");
-    // Past what the quantiles hold to (schemathesis found 0.9999999999999999 gave nulls).
-    let (st, v) = get(
-        &s,
-        &format!(
-            "/api/v1/runs/{}/tuning?confidence=0.9999999999999999",
-            t["run_id"].as_str().unwrap()
-        ),
-    )
-    .await;
-    assert_eq!((st, v["field"].as_str()), (422, Some("confidence")), "{v}");
-    let (st, v) = get(
-        &s,
-        &format!(
-            "/api/v1/runs/{}/tuning?confidence=0.9999&window_s=0.01&lags=1",
-            t["run_id"].as_str().unwrap()
-        ),
-    )
-    .await;
+    // 2, and past what the quantiles hold to (schemathesis found that 0.9999999999999999
+    // put nulls in the report).
+    for q in ["?confidence=2", "?confidence=0.9999999999999999"] {
+        let (st, v) = tune(q).await;
+        assert_eq!(
+            (st, v["field"].as_str()),
+            (422, Some("confidence")),
+            "{q}: {v}"
+        );
+    }
+    let (st, v) = tune("?confidence=0.9999&window_s=0.01&lags=1").await;
     assert_eq!(st, 200, "{v}");
+    let nis = &v["sensors"][0]["nis"];
     assert!(
-        v["sensors"][0]["nis"]["hi"].is_f64() && v["sensors"][0]["whiteness"]["band"].is_f64(),
+        nis["hi"].is_f64() && v["sensors"][0]["whiteness"]["band"].is_f64(),
+        "{v}"
+    );
+    let (st, v) = post(
+        &s,
+        "/api/v1/banks?id=moving",
+        r#"{"candidates": "0.15..0.25:5", "moving_dwell_s": 0.2}"#,
+    )
+    .await;
+    assert_eq!(st, 201, "{v}");
+    let (frames, layout) = cell_frames(2_000, 100);
+    let mut all = vec![with_bank(start_frame(layout), "moving")];
+    all.extend(frames);
+    all.push(finish_frame());
+    let r = exchange(&s, all).await;
+    assert!(r.error.is_none(), "{:?}", r.error);
+    let (st, v) = get(&s, &format!("/api/v1/runs/{}/tuning", r.run_id)).await;
+    assert_eq!(st, 409, "{v}");
+    assert!(
+        v["detail"]
+            .as_str()
+            .unwrap()
+            .contains("replay it under a fixed grid"),
         "{v}"
     );
     s.stop();
