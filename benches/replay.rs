@@ -25,15 +25,9 @@ use flexstate::store::writer::{self, Chunk, ChunkWrite, Durable};
 use flexstate::store::{ConfigKind, DatabaseUrl, Durability, EventRow, NewRun, NodeLease, Store};
 use tokio::sync::watch;
 
+mod common;
+use common::arg;
 const CHUNK: usize = 100;
-
-fn arg(name: &str, default: &str) -> String {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1).cloned())
-        .unwrap_or_else(|| default.to_owned())
-}
 
 /// Stores `samples` samples of the simulated cell as run `id` (samples only, as a
 /// replay reads them), then marks it finished.

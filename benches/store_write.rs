@@ -20,17 +20,11 @@ use flexstate::store::writer::{self, Chunk, ChunkWrite, Durable};
 use flexstate::store::{DatabaseUrl, Durability, NewRun, NodeLease, Store};
 use tokio::sync::watch;
 
+mod common;
+use common::arg;
 const CHUNK: u64 = 100;
 const SENSORS: usize = 3;
 const STATES: usize = 6;
-
-fn arg(name: &str, default: &str) -> String {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1).cloned())
-        .unwrap_or_else(|| default.to_owned())
-}
 
 /// One chunk of run `run` from `first`.
 fn chunk(first: u64) -> Chunk {

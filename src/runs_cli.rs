@@ -66,11 +66,10 @@ pub async fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     let (store, _) = Store::open(&args.database, Durability::Full, node)
         .await
         .map_err(|e| anyhow::anyhow!("database {}: {e}", args.database))?;
-    let mut settings = ServeSettings {
+    let settings = ServeSettings {
         max_models: args.max_models,
         ..ServeSettings::default()
     };
-    settings.database = args.database.clone();
     let ctx = ReplayContext {
         store,
         limits: Arc::new(settings.limits()?),

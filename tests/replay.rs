@@ -46,6 +46,23 @@ fn with_bank(
     f
 }
 
+/// Streams `n` samples of the simulated cell (open loop, the cell's own PI drive) after
+/// `start` (the layout's start frame, changed by the caller) and finishes; the run id.
+async fn stream_cell(
+    s: &Server,
+    n: u64,
+    batch: usize,
+    start: impl FnOnce(Vec<String>) -> flexstate::grpc::proto::ClientFrame,
+) -> String {
+    let (frames, layout) = cell_frames(n, batch);
+    let mut all = vec![start(layout)];
+    all.extend(frames);
+    all.push(finish_frame());
+    let r = exchange(s, all).await;
+    assert!(r.error.is_none(), "{:?}", r.error);
+    r.run_id
+}
+
 /// Every stored estimate of both runs, as the REST API gives them.
 async fn estimates(s: &Server, run: &str) -> Vec<Value> {
     let (st, v) = get(s, &format!("/api/v1/runs/{run}/estimates")).await;
@@ -124,13 +141,7 @@ async fn a_replay_under_another_bank_is_a_derived_run() {
     let db = temp_db("replay-other");
     let s = Server::start(&db, &[]);
     provision(&s).await;
-    let (frames, layout) = cell_frames(3_000, 100);
-    let mut all = vec![start_frame(layout)];
-    all.extend(frames);
-    all.push(finish_frame());
-    let r = exchange(&s, all).await;
-    assert!(r.error.is_none(), "{:?}", r.error);
-    let run = r.run_id;
+    let run = stream_cell(&s, 3_000, 100, start_frame).await;
     // An inline bank: a coarser grid over a wider range.
     let id = replay(
         &s,
@@ -183,13 +194,8 @@ async fn bad_replays_are_refused_and_a_cancelled_one_leaves_nothing() {
     let db = temp_db("replay-bad");
     let s = Server::start(&db, &["--max-models", "50"]);
     provision(&s).await;
-    let (frames, layout) = cell_frames(20_000, 500);
-    let mut all = vec![start_frame(layout.clone())];
-    all.extend(frames);
-    all.push(finish_frame());
-    let r = exchange(&s, all).await;
-    assert!(r.error.is_none(), "{:?}", r.error);
-    let run = r.run_id;
+    let run = stream_cell(&s, 20_000, 500, start_frame).await;
+    let layout = cell_frames(1, 1).1;
     let post_replay = |run: String, body: &'static str| {
         let s = &s;
         async move { post(s, &format!("/api/v1/runs/{run}/replays"), body).await }
@@ -317,16 +323,11 @@ async fn the_cli_replays_beside_a_running_server() {
     let db = temp_db("replay-cli");
     let s = Server::start(&db, &[]);
     provision(&s).await;
-    let (frames, layout) = cell_frames(2_000, 100);
-    let mut all = vec![start_frame(layout)];
-    all.extend(frames);
-    all.push(finish_frame());
-    let r = exchange(&s, all).await;
-    assert!(r.error.is_none(), "{:?}", r.error);
+    let run = stream_cell(&s, 2_000, 100, start_frame).await;
     let db_arg = db.display().to_string();
     let out = flexstate(&[
         "replay",
-        &r.run_id,
+        &run,
         "--bank",
         "payload@1",
         "--database",
@@ -340,10 +341,10 @@ async fn the_cli_replays_beside_a_running_server() {
     let (_, d) = get(&s, &format!("/api/v1/runs/{id}")).await;
     assert_eq!(
         (d["status"].as_str(), d["source_run_id"].as_str()),
-        (Some("finished"), Some(r.run_id.as_str())),
+        (Some("finished"), Some(run.as_str())),
         "{d}"
     );
-    assert_eq!(estimates(&s, &id).await, estimates(&s, &r.run_id).await);
+    assert_eq!(estimates(&s, &id).await, estimates(&s, &run).await);
     // Bad input is a clear error and stores nothing.
     for (args, says) in [
         (
@@ -351,10 +352,10 @@ async fn the_cli_replays_beside_a_running_server() {
             "not found",
         ),
         (
-            vec!["replay", &r.run_id, "--bank", "payload@x"],
+            vec!["replay", &run, "--bank", "payload@x"],
             "revision after @",
         ),
-        (vec!["replay", &r.run_id], "--bank"),
+        (vec!["replay", &run], "--bank"),
     ] {
         let mut args = args.clone();
         args.extend(["--database", &db_arg]);
@@ -363,7 +364,7 @@ async fn the_cli_replays_beside_a_running_server() {
         assert!(!out.status.success(), "{args:?}");
         assert!(stderr.contains(says), "{args:?}: {stderr}");
     }
-    let (_, only) = get(&s, &format!("/api/v1/runs?source_run_id={}", r.run_id)).await;
+    let (_, only) = get(&s, &format!("/api/v1/runs?source_run_id={}", run)).await;
     assert_eq!(only["items"].as_array().unwrap().len(), 1);
     s.stop();
 }
@@ -624,13 +625,11 @@ async fn the_tuning_report_measures_the_noise_and_judges_the_innovations() {
     )
     .await;
     assert_eq!(st, 201, "{v}");
-    let (frames, layout) = cell_frames(2_000, 100);
-    let mut all = vec![with_bank(start_frame(layout), "moving")];
-    all.extend(frames);
-    all.push(finish_frame());
-    let r = exchange(&s, all).await;
-    assert!(r.error.is_none(), "{:?}", r.error);
-    let (st, v) = get(&s, &format!("/api/v1/runs/{}/tuning", r.run_id)).await;
+    let moving = stream_cell(&s, 2_000, 100, |layout| {
+        with_bank(start_frame(layout), "moving")
+    })
+    .await;
+    let (st, v) = get(&s, &format!("/api/v1/runs/{moving}/tuning")).await;
     assert_eq!(st, 409, "{v}");
     assert!(
         v["detail"]

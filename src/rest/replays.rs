@@ -18,10 +18,10 @@ use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
 use crate::service::compare::{ReplayComparison, compare};
 use crate::service::replay::{BankChoice, ReplayRequest};
-use crate::service::replay_jobs::{JobView, ReplayStatus};
-use crate::service::runs::{MAX_LABEL_BYTES, RunStatus};
+use crate::service::replay_jobs::ReplayView;
+use crate::service::runs::MAX_LABEL_BYTES;
 use crate::service::tuning::{TuningReport, TuningRequest, tuning};
-use crate::store::{RunFilter, RunRow};
+use crate::store::RunFilter;
 
 /// What to replay a run under: a stored bank (`bank_id`, optionally `bank_revision`) or an
 /// inline one (`bank`), not both.
@@ -41,79 +41,11 @@ pub struct ReplayBody {
     pub label: Option<String>,
 }
 
-/// A replay and how far it is.
-#[derive(Debug, Serialize, ToSchema)]
-pub struct ReplayJson {
-    /// The replay's id, which is also its derived run's (`/api/v1/runs/{id}`).
-    pub id: String,
-    /// The run replayed.
-    pub source_run_id: String,
-    /// `queued`, `running`, `finished`, `failed` or `cancelled`.
-    pub status: ReplayStatus,
-    /// Samples stepped.
-    pub samples_done: u64,
-    /// Samples the source has.
-    pub samples_total: u64,
-    /// Since it started stepping, s.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub elapsed_s: Option<f64>,
-    /// Time left at the rate so far, s.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub eta_s: Option<f64>,
-    /// Why it failed.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub error: Option<String>,
-}
-
-impl From<JobView> for ReplayJson {
-    fn from(v: JobView) -> Self {
-        Self {
-            id: v.id,
-            source_run_id: v.source_run_id,
-            status: v.status,
-            samples_done: v.samples_done,
-            samples_total: v.samples_total,
-            elapsed_s: v.elapsed_s,
-            eta_s: v.eta_s,
-            error: v.error,
-        }
-    }
-}
-
-impl ReplayJson {
-    /// A replay this server does not run (another node's, or one from before a restart),
-    /// from its derived run: finished, or still open on the node that runs it, or
-    /// interrupted there (its node stopped mid-replay; the node removes it when it starts
-    /// again).
-    fn from_run(r: &RunRow, source: &str) -> Self {
-        let (status, error) = match r.status {
-            RunStatus::Finished => (ReplayStatus::Finished, None),
-            RunStatus::Open => (ReplayStatus::Running, None),
-            RunStatus::Interrupted => (
-                ReplayStatus::Failed,
-                Some("its node stopped before it finished".to_owned()),
-            ),
-        };
-        Self {
-            id: r.id.clone(),
-            source_run_id: source.to_owned(),
-            status,
-            samples_done: r.samples,
-            samples_total: r.samples,
-            elapsed_s: r
-                .ended_at_ms
-                .map(|e| (e - r.started_at_ms).max(0) as f64 / 1000.0),
-            eta_s: None,
-            error,
-        }
-    }
-}
-
 /// The replays of a run.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ReplayPage {
     /// Oldest first.
-    pub items: Vec<ReplayJson>,
+    pub items: Vec<ReplayView>,
 }
 
 impl ReplayBody {
@@ -174,7 +106,7 @@ impl ReplayBody {
 /// one still open or itself a replay, a robot revision with other sensors, a bank that
 /// does not fit the robot (409), a bank over the model cap or a full queue (413).
 #[utoipa::path(post, path = "/api/v1/runs/{id}/replays", params(("id" = String, Path)), request_body = ReplayBody,
-    responses((status = 202, body = ReplayJson), (status = 404, body = Problem), (status = 409, body = Problem), (status = 413, body = Problem), (status = 422, body = Problem)))]
+    responses((status = 202, body = ReplayView), (status = 404, body = Problem), (status = 409, body = Problem), (status = 413, body = Problem), (status = 422, body = Problem)))]
 pub async fn create_replay(
     State(s): State<AppState>,
     Path(id): Path<String>,
@@ -188,7 +120,7 @@ pub async fn create_replay(
     Ok((
         StatusCode::ACCEPTED,
         [(header::LOCATION, location)],
-        Json(ReplayJson::from(job.view())),
+        Json(job.view()),
     ))
 }
 
@@ -200,12 +132,7 @@ pub async fn list_replays(
     Path(id): Path<String>,
 ) -> Result<Json<ReplayPage>, ServiceError> {
     s.store.get_run(&id).await?;
-    let mut items: Vec<ReplayJson> = s
-        .replays
-        .of_source(&id)
-        .iter()
-        .map(|j| j.view().into())
-        .collect();
+    let mut items: Vec<ReplayView> = s.replays.of_source(&id).iter().map(|j| j.view()).collect();
     let stored = s
         .store
         .list_runs(&RunFilter {
@@ -216,39 +143,39 @@ pub async fn list_replays(
         .await?;
     for r in stored.iter().rev() {
         if !items.iter().any(|j| j.id == r.id) {
-            items.push(ReplayJson::from_run(r, &id));
+            items.push(ReplayView::of_stored(r));
         }
     }
     Ok(Json(ReplayPage { items }))
 }
 
-async fn find(s: &AppState, id: &str, replay_id: &str) -> Result<ReplayJson, ServiceError> {
+async fn find(s: &AppState, id: &str, replay_id: &str) -> Result<ReplayView, ServiceError> {
     if let Some(j) = s.replays.get(id, replay_id) {
-        return Ok(j.view().into());
+        return Ok(j.view());
     }
     let not_found = || ServiceError::NotFound {
         what: "replay",
         id: replay_id.to_owned(),
     };
     match s.store.get_run(replay_id).await {
-        Ok(r) if r.source_run_id.as_deref() == Some(id) => Ok(ReplayJson::from_run(&r, id)),
+        Ok(r) if r.source_run_id.as_deref() == Some(id) => Ok(ReplayView::of_stored(&r)),
         Ok(_) | Err(crate::store::StoreError::NotFound { .. }) => Err(not_found()),
         Err(e) => Err(e.into()),
     }
 }
 
 /// One replay: its status, samples done of the total and the time left.
-#[utoipa::path(get, path = "/api/v1/runs/{id}/replays/{replay_id}", params(("id" = String, Path), ("replay_id" = String, Path)), responses((status = 200, body = ReplayJson), (status = 404, body = Problem)))]
+#[utoipa::path(get, path = "/api/v1/runs/{id}/replays/{replay_id}", params(("id" = String, Path), ("replay_id" = String, Path)), responses((status = 200, body = ReplayView), (status = 404, body = Problem)))]
 pub async fn get_replay(
     State(s): State<AppState>,
     Path((id, replay_id)): Path<(String, String)>,
-) -> Result<Json<ReplayJson>, ServiceError> {
+) -> Result<Json<ReplayView>, ServiceError> {
     Ok(Json(find(&s, &id, &replay_id).await?))
 }
 
 /// Cancels a queued or running replay: it stops at its next page (10 000 samples) and its
 /// derived run is removed. 202 with its state; 409 for one that has ended.
-#[utoipa::path(delete, path = "/api/v1/runs/{id}/replays/{replay_id}", params(("id" = String, Path), ("replay_id" = String, Path)), responses((status = 202, body = ReplayJson), (status = 404, body = Problem), (status = 409, body = Problem)))]
+#[utoipa::path(delete, path = "/api/v1/runs/{id}/replays/{replay_id}", params(("id" = String, Path), ("replay_id" = String, Path)), responses((status = 202, body = ReplayView), (status = 404, body = Problem), (status = 409, body = Problem)))]
 pub async fn cancel_replay(
     State(s): State<AppState>,
     Path((id, replay_id)): Path<(String, String)>,
@@ -271,7 +198,7 @@ pub async fn cancel_replay(
         ));
     }
     job.progress.cancel();
-    Ok((StatusCode::ACCEPTED, Json(ReplayJson::from(job.view()))))
+    Ok((StatusCode::ACCEPTED, Json(job.view())))
 }
 
 /// Which replays to compare, and when payloads count as diverged.

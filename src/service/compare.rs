@@ -24,13 +24,12 @@
 //! samples (`GET /api/v1/runs/compare` compares two runs' summaries).
 
 use std::collections::HashMap;
-use std::collections::hash_map::Entry;
 
 use flexstate_core::model::{DiscreteModel, ModalModel, OutputRow, Robot, SensorSpec};
 use flexstate_core::nalgebra::{DMatrix, DVector};
 use serde::Serialize;
 
-use super::finalize::tip_sensor;
+use super::finalize::{move_at, tip_sensor};
 use super::{Limits, load_robot, run_bank};
 use crate::error::ServiceError;
 use crate::store::codec::EstimateRecord;
@@ -252,11 +251,6 @@ fn diverged(a: &EstimateRecord, b: &EstimateRecord, tol_kg: f64) -> bool {
     }
 }
 
-/// The move whose motion or dwell holds `seq` (the last move starting at or before it).
-fn move_of(moves: &[MoveRow], seq: u64) -> Option<usize> {
-    moves.partition_point(|m| m.start_seq <= seq).checked_sub(1)
-}
-
 /// Compares run `source_id` with its finished replays (`only`: just these), payloads
 /// `tol_kg` apart counting as diverged.
 pub async fn compare(
@@ -290,7 +284,7 @@ pub async fn compare(
     let (_, robot) = load_robot(store, &source.robot_id, Some(source.robot_revision)).await?;
     let moves = store.moves(&source.id).await?;
     let models = effect_models(store, limits, &source, &robot, &moves).await?;
-    let states = models.first().map_or(0, |m| m.ad.nrows());
+    let states = models.models[0].ad.nrows();
     let mut walks: Vec<Walk> = replays
         .into_iter()
         .map(|run| Walk {
@@ -324,12 +318,10 @@ pub async fn compare(
                 let Some(e) = theirs.get(j).filter(|e| e.head.seq == smp.seq) else {
                     continue;
                 };
-                let m = move_of(&moves, smp.seq);
+                let m = move_at(&moves, smp.seq);
                 let du = w.command_m.map_or(0.0, |c| c - smp.drive_position_m);
                 w.command_m = Some(e.head.command_m);
-                let dy = w
-                    .effect
-                    .step(&models[m.unwrap_or(0).min(models.len() - 1)], du);
+                let dy = w.effect.step(models.at(m), du);
                 w.compared += 1;
                 let split = diverged(est, e, tol_kg);
                 if split {
@@ -345,7 +337,7 @@ pub async fn compare(
             }
         }
         for smp in &page.samples {
-            if let (Some(k), Some(t)) = (move_of(&moves, smp.seq), tip)
+            if let (Some(k), Some(t)) = (move_at(&moves, smp.seq), tip)
                 && smp.seq >= moves[k].end_seq
             {
                 measured[k].add(smp.accelerations_m_s2[t]);
@@ -355,15 +347,31 @@ pub async fn compare(
     report(&source, &moves, &measured, walks, tol_kg, store).await
 }
 
-/// The effect model of each move (the source bank's candidate at the move's end), and one
-/// for a run without moves; built once per candidate.
+/// The models a run's moves see: the source bank's candidate at each move's end (the
+/// nominal robot for a moving grid, a run without moves, and where no estimate is), each
+/// built once.
+struct EffectModels {
+    /// The nominal robot's first.
+    models: Vec<EffectModel>,
+    /// Per move, its model's index in `models`.
+    per_move: Vec<usize>,
+}
+
+impl EffectModels {
+    /// The model of move `m` (`None`, before the first move: the first move's).
+    fn at(&self, m: Option<usize>) -> &EffectModel {
+        let k = m.or((!self.per_move.is_empty()).then_some(0));
+        &self.models[k.map_or(0, |k| self.per_move[k])]
+    }
+}
+
 async fn effect_models(
     store: &Store,
     limits: &Limits,
     source: &RunRow,
     robot: &Robot,
     moves: &[MoveRow],
-) -> Result<Vec<EffectModel>, ServiceError> {
+) -> Result<EffectModels, ServiceError> {
     let fs = source.sample_rate_hz;
     let tip = tip_sensor(source, robot)
         .and_then(|i| {
@@ -386,33 +394,33 @@ async fn effect_models(
         })
         .ok()
         .filter(|s| s.moving_dwell_s.is_none());
-    let nominal = EffectModel::new(robot, &tip, fs)?;
-    let mut built: HashMap<u32, EffectModel> = HashMap::new();
-    let mut out = Vec::with_capacity(moves.len().max(1));
+    // Each model once (the nominal robot first), and per move the index of its model.
+    let mut models = vec![EffectModel::new(robot, &tip, fs)?];
+    let mut index_of: HashMap<u32, usize> = HashMap::new();
+    let mut per_move = Vec::with_capacity(moves.len());
     for m in moves {
         let at_end = store.estimates(source, m.end_seq, m.end_seq).await?;
-        let model = match (&spec, at_end.first()) {
+        let k = match (&spec, at_end.first()) {
             (Some(spec), Some(e)) => {
                 let i = e.head.selected;
-                match built.entry(i) {
-                    Entry::Occupied(o) => o.get().clone(),
-                    Entry::Vacant(v) => {
+                match index_of.get(&i) {
+                    Some(&k) => k,
+                    None => {
                         let r = spec
                             .grid_point(robot, i as usize)
                             .map_err(|e| ServiceError::Internal(format!("candidate {i}: {e}")))?
                             .2;
-                        v.insert(EffectModel::new(&r, &tip, fs)?).clone()
+                        models.push(EffectModel::new(&r, &tip, fs)?);
+                        index_of.insert(i, models.len() - 1);
+                        models.len() - 1
                     }
                 }
             }
-            _ => nominal.clone(),
+            _ => 0,
         };
-        out.push(model);
+        per_move.push(k);
     }
-    if out.is_empty() {
-        out.push(nominal);
-    }
-    Ok(out)
+    Ok(EffectModels { models, per_move })
 }
 
 async fn report(

@@ -62,6 +62,12 @@ pub fn tip_sensor(run: &RunRow, robot: &flexstate_core::model::Robot) -> Option<
         .map(|(i, _)| i)
 }
 
+/// The stored move whose motion or dwell holds `seq`: the last one starting at or before
+/// it (`moves` in order, as `Store::moves` gives them).
+pub fn move_at(moves: &[MoveRow], seq: u64) -> Option<usize> {
+    moves.partition_point(|m| m.start_seq <= seq).checked_sub(1)
+}
+
 /// Whether `e` marks the start of a move (see the module doc).
 fn is_move_mark(e: &EventRow) -> bool {
     e.kind == "marker"

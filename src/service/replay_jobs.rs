@@ -15,6 +15,7 @@ use tokio::sync::Semaphore;
 
 use super::replay::{Prepared, Progress, ReplayContext, ReplayRequest, prepare, run};
 use crate::error::ServiceError;
+use crate::store::{RunRow, RunStatus};
 
 /// Replays waiting for the pool at most; one more is refused (RESOURCE_EXHAUSTED).
 pub const MAX_QUEUED: usize = 32;
@@ -76,25 +77,57 @@ struct JobState {
     error: Option<String>,
 }
 
-/// What is reported of a replay.
-#[derive(Debug, Clone)]
-pub struct JobView {
-    /// See [`Job`].
+/// A replay and how far it is (the JSON of `/api/v1/runs/{id}/replays/{replay_id}`).
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct ReplayView {
+    /// The replay's id, which is also its derived run's (`/api/v1/runs/{id}`).
     pub id: String,
-    /// See [`Job`].
+    /// The run replayed.
     pub source_run_id: String,
-    /// Where it stands.
+    /// `queued`, `running`, `finished`, `failed` or `cancelled`.
     pub status: ReplayStatus,
     /// Samples stepped.
     pub samples_done: u64,
     /// Samples the source has.
     pub samples_total: u64,
     /// Since it started stepping, s.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub elapsed_s: Option<f64>,
     /// The time left at the rate so far, s (running, once a page is done).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub eta_s: Option<f64>,
     /// Why it failed.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
+}
+
+impl ReplayView {
+    /// A replay this server does not run (another node's, or one from before a restart),
+    /// from its derived run: finished, or still open on the node that runs it, or
+    /// interrupted there (its node stopped mid-replay; the node removes it when it starts
+    /// again).
+    pub fn of_stored(r: &RunRow) -> Self {
+        let (status, error) = match r.status {
+            RunStatus::Finished => (ReplayStatus::Finished, None),
+            RunStatus::Open => (ReplayStatus::Running, None),
+            RunStatus::Interrupted => (
+                ReplayStatus::Failed,
+                Some("its node stopped before it finished".to_owned()),
+            ),
+        };
+        Self {
+            id: r.id.clone(),
+            source_run_id: r.source_run_id.clone().unwrap_or_default(),
+            status,
+            samples_done: r.samples,
+            samples_total: r.samples,
+            elapsed_s: r
+                .ended_at_ms
+                .map(|e| (e - r.started_at_ms).max(0) as f64 / 1000.0),
+            eta_s: None,
+            error,
+        }
+    }
 }
 
 impl Job {
@@ -105,7 +138,7 @@ impl Job {
     }
 
     /// Its status and progress now.
-    pub fn view(&self) -> JobView {
+    pub fn view(&self) -> ReplayView {
         let s = self
             .state
             .lock()
@@ -121,7 +154,7 @@ impl Job {
             }
             _ => None,
         };
-        JobView {
+        ReplayView {
             id: self.id.clone(),
             source_run_id: self.source_run_id.clone(),
             status: s.status,

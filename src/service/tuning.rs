@@ -26,6 +26,7 @@ use flexstate_core::model::{DiscreteModel, ModalModel, Robot, SensorKind};
 use flexstate_core::nalgebra::{DMatrix, DVector};
 use serde::Serialize;
 
+use super::finalize::move_at;
 use super::{Limits, load_robot, run_bank};
 use crate::error::ServiceError;
 use crate::store::codec::{EstimateRecord, FLAG_LOW_EXCITATION, SampleRecord};
@@ -280,10 +281,23 @@ struct Tuner {
     last_seq: Option<u64>,
     stats: Vec<InnovationStats>,
     still: Vec<StillNoise>,
-    /// Per move: samples and those flagged low-excitation.
-    flagged: Vec<(u64, u64)>,
+    /// Samples each candidate was selected for.
+    selections: HashMap<u32, u64>,
+    /// Per move, tallied from its estimates.
+    per_move: Vec<MoveTally>,
     moves: Vec<MoveRow>,
+    /// The still stretches, in seq order (`still_stretches`).
     still_from: Vec<(u64, u64)>,
+}
+
+/// One move's estimates: how many, how many flagged low-excitation, and the payload and
+/// its spread at the last one (the move's end: the sample before the next move starts).
+#[derive(Debug, Clone, Copy, Default)]
+struct MoveTally {
+    samples: u64,
+    low_excitation: u64,
+    payload_kg: f64,
+    spread_kg: f64,
 }
 
 impl Tuner {
@@ -300,9 +314,12 @@ impl Tuner {
                 self.filters.insert(i, f);
             }
             self.sample(smp, i);
-            if let Some(k) = move_of(&self.moves, smp.seq) {
-                self.flagged[k].0 += 1;
-                self.flagged[k].1 += u64::from(est.head.flags & FLAG_LOW_EXCITATION != 0);
+            *self.selections.entry(i).or_default() += 1;
+            if let Some(k) = move_at(&self.moves, smp.seq) {
+                let t = &mut self.per_move[k];
+                t.samples += 1;
+                t.low_excitation += u64::from(est.head.flags & FLAG_LOW_EXCITATION != 0);
+                (t.payload_kg, t.spread_kg) = (est.head.payload_kg, est.head.payload_spread_kg);
             }
         }
         Ok(())
@@ -323,12 +340,14 @@ impl Tuner {
         self.seen += 1;
         let stretch = self
             .still_from
-            .iter()
-            .find(|&&(a, b)| smp.seq >= a && smp.seq < b);
+            .partition_point(|&(a, _)| a <= smp.seq)
+            .checked_sub(1)
+            .map(|k| self.still_from[k])
+            .filter(|&(_, b)| smp.seq < b);
         let still = stretch.is_some();
         // Each still stretch starts the open-loop model from the filter's estimate, so a
         // payload the candidate only approximates does not carry the moves before into it.
-        if stretch.is_some_and(|&(a, _)| a == smp.seq) {
+        if stretch.is_some_and(|(a, _)| a == smp.seq) {
             z.copy_from(x);
         }
         // The open-loop model's residual r = y − (C z + D u): what the model, driven by the
@@ -375,11 +394,6 @@ impl Tuner {
     }
 }
 
-/// The move whose motion or dwell holds `seq`.
-fn move_of(moves: &[MoveRow], seq: u64) -> Option<usize> {
-    moves.partition_point(|m| m.start_seq <= seq).checked_sub(1)
-}
-
 /// The still stretches: before the first move, and each dwell once settled (seqs, end
 /// exclusive).
 fn still_stretches(run: &RunRow, moves: &[MoveRow]) -> Vec<(u64, u64)> {
@@ -397,35 +411,6 @@ fn still_stretches(run: &RunRow, moves: &[MoveRow]) -> Vec<(u64, u64)> {
         }
     }
     out
-}
-
-/// The most selected candidate of `run` and the share of samples it was selected for.
-async fn most_selected(store: &Store, run: &RunRow) -> Result<(u32, f64), ServiceError> {
-    let mut counts: std::collections::HashMap<u32, u64> = std::collections::HashMap::new();
-    let end = run.durable_seq.unwrap_or(0);
-    let mut from = 0u64;
-    let mut total = 0u64;
-    while from <= end {
-        let hi = from.saturating_add(PAGE_SEQS - 1).min(end);
-        for e in store.estimates(run, from, hi).await? {
-            *counts.entry(e.head.selected).or_default() += 1;
-            total += 1;
-        }
-        if hi == end {
-            break;
-        }
-        from = hi + 1;
-    }
-    counts
-        .into_iter()
-        .max_by_key(|&(i, n)| (n, std::cmp::Reverse(i)))
-        .map(|(i, n)| (i, n as f64 / total.max(1) as f64))
-        .ok_or_else(|| {
-            ServiceError::precondition(
-                format!("run {}", run.id),
-                "has no stored estimates to judge",
-            )
-        })
 }
 
 /// The tuning report of run `run_id`.
@@ -459,7 +444,6 @@ pub async fn tuning(
             "ran a moving grid, whose candidates change as it moves: replay it under a fixed grid around the payload it found, then ask for that replay's report",
         ));
     }
-    let (index, share) = most_selected(store, &run).await?;
     let moves = store.moves(&run.id).await?;
     let mut tuner = build_tuner(&run, &robot, &spec, &moves, &req)?;
     let end = run.durable_seq.unwrap_or(0);
@@ -473,6 +457,13 @@ pub async fn tuning(
         .await
         .map_err(|e| ServiceError::Internal(e.to_string()))??;
     }
+    let total: u64 = tuner.selections.values().sum();
+    let (index, share) = tuner
+        .selections
+        .iter()
+        .max_by_key(|&(i, n)| (*n, std::cmp::Reverse(*i)))
+        .map(|(i, n)| (*i, *n as f64 / total.max(1) as f64))
+        .ok_or_else(|| ServiceError::precondition(subject(), "has no stored estimates to judge"))?;
     let (values, _, _) = spec
         .grid_point(&robot, index as usize)
         .map_err(|e| ServiceError::Internal(format!("candidate {index}: {e}")))?;
@@ -487,7 +478,6 @@ pub async fn tuning(
         selected_share: share,
         candidates_used: tuner.filters.len(),
     };
-    let tips = tip_payloads(store, &run, &moves).await?;
     if tuner.judged < MIN_JUDGED_SAMPLES {
         return Err(ServiceError::precondition(
             subject(),
@@ -497,7 +487,7 @@ pub async fn tuning(
             ),
         ));
     }
-    Ok(report(&run, &robot, candidate, tuner, &moves, &tips, &req))
+    Ok(report(&run, &robot, candidate, tuner, &moves, &req))
 }
 
 fn build_tuner(
@@ -530,32 +520,11 @@ fn build_tuner(
             .map(|_| InnovationStats::new(window, req.lags))
             .collect(),
         still: (0..p).map(|_| StillNoise::default()).collect(),
-        flagged: vec![(0, 0); moves.len()],
+        selections: HashMap::new(),
+        per_move: vec![MoveTally::default(); moves.len()],
         still_from: still_stretches(run, moves),
         moves: moves.to_vec(),
     })
-}
-
-/// The payload estimate and its spread at each move's end (the last sample before the
-/// next move, or the run's last).
-async fn tip_payloads(
-    store: &Store,
-    run: &RunRow,
-    moves: &[MoveRow],
-) -> Result<Vec<(Option<f64>, Option<f64>)>, ServiceError> {
-    let mut out = Vec::with_capacity(moves.len());
-    let last = run.durable_seq.unwrap_or(0);
-    for (k, _) in moves.iter().enumerate() {
-        let at = moves
-            .get(k + 1)
-            .map_or(last, |n| n.start_seq.saturating_sub(1));
-        let e = store.estimates(run, at, at).await?;
-        let finite = |v: f64| v.is_finite().then_some(v);
-        out.push(e.first().map_or((None, None), |e| {
-            (finite(e.head.payload_kg), finite(e.head.payload_spread_kg))
-        }));
-    }
-    Ok(out)
 }
 
 /// A density in words: µg/√Hz for an accelerometer, the unit's own otherwise.
@@ -572,7 +541,6 @@ fn report(
     candidate: TunedCandidate,
     tuner: Tuner,
     moves: &[MoveRow],
-    tips: &[(Option<f64>, Option<f64>)],
     req: &TuningRequest,
 ) -> TuningReport {
     let fs = run.sample_rate_hz;
@@ -675,15 +643,20 @@ fn report(
         .iter()
         .enumerate()
         .map(|(k, m)| {
-            let (n, low) = tuner.flagged[k];
-            let share = if n == 0 { 1.0 } else { low as f64 / n as f64 };
+            let t = tuner.per_move[k];
+            let share = if t.samples == 0 {
+                1.0
+            } else {
+                t.low_excitation as f64 / t.samples as f64
+            };
+            let finite = |v: f64| (t.samples > 0 && v.is_finite()).then_some(v);
             MoveExcitation {
                 index: k,
                 start_seq: m.start_seq,
                 low_excitation_share: share,
                 identified: share <= MAX_LOW_EXCITATION_SHARE,
-                payload_at_end_kg: tips[k].0,
-                payload_spread_kg: tips[k].1,
+                payload_at_end_kg: finite(t.payload_kg),
+                payload_spread_kg: finite(t.spread_kg),
             }
         })
         .collect();
