@@ -16,8 +16,10 @@
 
 pub mod consistency;
 pub mod cycle;
+pub mod drive_health;
 pub mod error;
 pub mod gramian;
+pub mod modal_fit;
 pub mod observability;
 pub mod placement;
 pub mod quality;

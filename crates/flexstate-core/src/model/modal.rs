@@ -191,8 +191,20 @@ impl ModalModel {
     /// Builds the model of a validated robot: basis (TMM or polynomial), AMM assembly,
     /// modal transformation, state space and labels.
     pub fn new(robot: &Robot) -> Result<Self> {
-        let spec = robot.spec();
         let (basis, clamped_rad_s) = ShapeFunctions::for_robot(robot)?;
+        Self::with_basis(robot, basis, clamped_rad_s)
+    }
+
+    /// The model of `robot` on a basis already built for it (`ShapeFunctions::for_robot`,
+    /// with the clamped link's frequencies, rad/s): the shapes depend on the link and its
+    /// payload only, so a robot that differs in its drive (belt stiffness, cart damping)
+    /// reuses them and skips the TMM root search.
+    pub fn with_basis(
+        robot: &Robot,
+        basis: ShapeFunctions,
+        clamped_rad_s: Vec<f64>,
+    ) -> Result<Self> {
+        let spec = robot.spec();
         let mechanical = MechanicalModel::assemble(robot, &basis);
         let finite = |m: &DMatrix<f64>| m.iter().all(|x| x.is_finite());
         if !(finite(&mechanical.mass)

@@ -70,7 +70,7 @@ impl Parameter {
     }
 
     /// Applies the value to a copy of the robot's description.
-    pub(super) fn apply(self, robot: &Robot, value: f64) -> Result<Robot, BankError> {
+    pub(crate) fn apply(self, robot: &Robot, value: f64) -> Result<Robot, BankError> {
         let mut s = robot.spec().clone();
         match self {
             Parameter::TipMassKg => s.tip.mass_kg = value,
