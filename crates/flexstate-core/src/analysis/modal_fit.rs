@@ -99,9 +99,9 @@ pub fn fit_modes(
 ) -> Result<WindowFit, AnalysisError> {
     let problem = Problem::new(window, guess.len())?;
     for g in guess {
-        if !(g.natural_hz > 0.0 && g.natural_hz < window.sample_rate_hz / 2.0)
-            || !(g.damping_ratio > 0.0 && g.damping_ratio < 1.0)
-        {
+        let frequency_ok = g.natural_hz > 0.0 && g.natural_hz < window.sample_rate_hz / 2.0;
+        let damping_ok = g.damping_ratio > 0.0 && g.damping_ratio < 1.0;
+        if !(frequency_ok && damping_ok) {
             return Err(AnalysisError::invalid(
                 "guess",
                 format!(
