@@ -12,7 +12,7 @@
 use std::time::{Duration, Instant};
 
 use flexstate_core::control::{Cycle, Leg};
-use flexstate_core::model::Robot;
+use flexstate_core::model::{Robot, RobotSpec};
 use flexstate_core::sim::SensorNoise;
 use flexstate_core::sim::plant::Plant;
 use tokio::sync::mpsc;
@@ -69,8 +69,21 @@ pub struct CellSample {
 impl SimulatedCell {
     /// The FLASHMan cell at `sample_rate_hz`, noise from `seed`.
     pub fn new(sample_rate_hz: f64, seed: u64) -> anyhow::Result<Self> {
+        Self::with_truth(sample_rate_hz, seed, |_| {})
+    }
+
+    /// The cell whose truth plant differs from the configured FLASHMan by `edit` (a worn
+    /// belt, a heavier cart); the sensors stay the configured ones.
+    pub fn with_truth(
+        sample_rate_hz: f64,
+        seed: u64,
+        edit: impl FnOnce(&mut RobotSpec),
+    ) -> anyhow::Result<Self> {
         let base = parse_robot(DEMO_ROBOT_TOML, Format::Toml)?;
         let robot = base.with_tip_mass(GRIPPER_KG)?;
+        let mut truth = robot.spec().clone();
+        edit(&mut truth);
+        let truth = Robot::new(truth)?;
         let legs: Vec<Leg> = [0.2, 0.4, 0.2, -0.15, 0.15, -0.2, -0.4, -0.2, 0.0]
             .iter()
             .map(|&target| Leg {
@@ -80,7 +93,7 @@ impl SimulatedCell {
             .collect();
         let cycle = Cycle::new(0.0, &legs, 3.0, 30.0)?;
         let mut plant = Plant::new(
-            &robot,
+            &truth,
             sample_rate_hz,
             2,
             SensorNoise {

@@ -185,6 +185,10 @@ settings! {
     /// up to 32 queued).
     max_replays: val usize = 1,
         env "FLEXSTATE_MAX_REPLAYS", default "1";
+    /// Drive health warns once a run's belt stiffness is more than this share below the
+    /// robot's configured value (`GET /api/v1/robots/{id}/health`).
+    health_warning_share: val f64 = 0.1,
+        env "FLEXSTATE_HEALTH_WARNING_SHARE", default "0.1";
     /// Model-steps (samples × candidate models) one simulation may cost, about half a
     /// minute of a core at the default.
     max_simulation_work: val f64 = 6e8,
@@ -342,6 +346,12 @@ impl ServeSettings {
                 1 << 16,
             )?,
             max_replays: count("max_replays", self.max_replays, 1 << 10)?,
+            health_warning_share: check(
+                "health_warning_share",
+                self.health_warning_share,
+                |v| *v > 0.0 && *v < 1.0,
+                || "(0, 1)".into(),
+            )?,
             max_simulation_work: work("max_simulation_work", self.max_simulation_work)?,
             max_placement_work: work("max_placement_work", self.max_placement_work)?,
             heavy_step_ns: duration("heavy_step_us", self.heavy_step_us, "µs")?.as_secs_f64() * 1e9,

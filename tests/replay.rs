@@ -1,7 +1,8 @@
-//! Black-box tests of replays (`POST /api/v1/runs/{id}/replays`): the real server replays a
-//! stored run under its own configuration bit for bit (a moving bank and a resumed run
-//! included), under another bank as a derived run, and refuses what it cannot replay with
-//! a precise problem+json, leaving nothing half stored.
+//! Black-box tests of learning from stored runs. Replays (`POST /api/v1/runs/{id}/replays`):
+//! the real server replays a stored run under its own configuration bit for bit (a moving
+//! bank and a resumed run included), under another bank as a derived run, and refuses what
+//! it cannot replay with a precise problem+json, leaving nothing half stored. Then compare,
+//! the tuning report and drive health (`GET /api/v1/robots/{id}/health`).
 
 use std::time::Duration;
 
@@ -54,7 +55,19 @@ async fn stream_cell(
     batch: usize,
     start: impl FnOnce(Vec<String>) -> flexstate::grpc::proto::ClientFrame,
 ) -> String {
-    let (frames, layout) = cell_frames(n, batch);
+    let cell = flexstate::demo::SimulatedCell::new(1000.0, 7).unwrap();
+    stream_cell_of(s, cell, n, batch, start).await
+}
+
+/// [`stream_cell`] of a given cell.
+async fn stream_cell_of(
+    s: &Server,
+    cell: flexstate::demo::SimulatedCell,
+    n: u64,
+    batch: usize,
+    start: impl FnOnce(Vec<String>) -> flexstate::grpc::proto::ClientFrame,
+) -> String {
+    let (frames, layout) = cell_frames_of(cell, n, batch);
     let mut all = vec![start(layout)];
     all.extend(frames);
     all.push(finish_frame());
@@ -492,6 +505,20 @@ async fn compare_predicts_the_residual_vibration_under_each_replays_command() {
             sides[0]["payload_at_end_kg"]
         );
     }
+    // Drive health of the closed-loop run (the LQR damping the dwell): the truth's belt
+    // is the configured one, within 2 %.
+    let (st, h) = get(&s, "/api/v1/robots/flashman/health").await;
+    assert_eq!(st, 200, "{h}");
+    let mine = &h["runs"].as_array().unwrap()[0];
+    assert_eq!(
+        mine["run_id"],
+        *run.as_str(),
+        "replays have no health row: {h}"
+    );
+    assert!(
+        (mine["stiffness_share"].as_f64().unwrap() - 1.0).abs() < 0.02,
+        "{mine}"
+    );
     // The other bank's command is a different command: a different prediction.
     let overall = |i: usize| {
         replays[i - 1]["residual_vibration_rms_predicted_m_s2"]
@@ -638,5 +665,84 @@ async fn the_tuning_report_measures_the_noise_and_judges_the_innovations() {
             .contains("replay it under a fixed grid"),
         "{v}"
     );
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn drive_health_follows_a_wearing_belt_and_warns_past_the_share() {
+    use flexstate_core::model::{BeltSpec, DriveSpec};
+    let db = temp_db("health");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    // Six runs of 7 s (three moves, the pick inside the first dwell), open loop, the truth
+    // plant's belt 3 % softer each run; the model keeps the configured belt.
+    let shares = [1.0, 0.97, 0.94, 0.91, 0.88, 0.85];
+    let mut runs = Vec::new();
+    for (i, share) in shares.iter().enumerate() {
+        let cell = flexstate::demo::SimulatedCell::with_truth(1000.0, 20 + i as u64, |spec| {
+            if let DriveSpec::Gantry { belt, .. } = &mut spec.drive {
+                *belt = BeltSpec::Stiffness {
+                    stiffness_n_m: share * belt.stiffness_n_m(),
+                };
+            }
+        })
+        .unwrap();
+        runs.push(stream_cell_of(&s, cell, 7_000, 100, start_frame).await);
+    }
+    let (st, h) = get(&s, "/api/v1/robots/flashman/health").await;
+    assert_eq!(st, 200, "{h}");
+    let configured = h["configured_belt_stiffness_n_m"].as_f64().unwrap();
+    assert!((configured - 2.1814e5).abs() < 1e2, "{h}");
+    assert_eq!(h["warning_share"], 0.1);
+    let listed = h["runs"].as_array().unwrap();
+    assert_eq!(listed.len(), shares.len(), "{h}");
+    for ((r, id), share) in listed.iter().zip(&runs).zip(shares) {
+        assert_eq!(r["run_id"], *id.as_str(), "oldest first");
+        assert!(r["windows"].as_u64().unwrap() >= 2, "{r}");
+        // The identified stiffness follows the truth within 2 % (it does within 0.5 %).
+        let got = r["stiffness_share"].as_f64().unwrap();
+        assert!((got / share - 1.0).abs() < 0.02, "truth {share}: {r}");
+        let k = &r["belt_stiffness_n_m"];
+        assert!(
+            k["ci95"].as_f64().unwrap() < 0.01 * k["value"].as_f64().unwrap(),
+            "{r}"
+        );
+        // The beam modes are the model's: the belt does not move them (within 2 %).
+        let beam1 = &r["beam_modes"][0];
+        assert_eq!(beam1["mode"], "beam_1");
+        assert!(
+            (beam1["ratio_to_model"]["value"].as_f64().unwrap() - 1.0).abs() < 0.02,
+            "{r}"
+        );
+        // The fit's residual is the sensors' noise: the plant is the model.
+        assert!(
+            (r["fit_residual_scale"].as_f64().unwrap() - 1.0).abs() < 0.1,
+            "{r}"
+        );
+        // The warning fires on the run where the drop first passes 10 %: 0.88.
+        assert_eq!(r["warning"], share < 0.9, "{r}");
+    }
+    let w = &h["warning"];
+    assert_eq!(w["since_run_id"], *runs[4].as_str(), "{h}");
+    assert!(
+        w["message"]
+            .as_str()
+            .unwrap()
+            .contains("below the configured"),
+        "{w}"
+    );
+    // −3 % per run is −3000 % per 1 000 runs (within 5 %).
+    let t = &h["trend"];
+    assert_eq!(t["runs"], 6);
+    let per_1000 = t["share_change_per_1000_runs"]["value"].as_f64().unwrap();
+    assert!((per_1000 / -30.0 - 1.0).abs() < 0.05, "{t}");
+    // Only the last run: no trend and the warning since it. A bad limit names itself.
+    let (_, one) = get(&s, "/api/v1/robots/flashman/health?limit=1").await;
+    assert_eq!(one["runs"].as_array().unwrap().len(), 1, "{one}");
+    assert!(one["trend"].is_null() && one["warning"]["since_run_id"] == *runs[5].as_str());
+    let (st, v) = get(&s, "/api/v1/robots/flashman/health?limit=0").await;
+    assert_eq!((st, v["field"].as_str()), (422, Some("limit")), "{v}");
+    let (st, _) = get(&s, "/api/v1/robots/nosuch/health").await;
+    assert_eq!(st, 404);
     s.stop();
 }

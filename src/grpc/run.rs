@@ -228,6 +228,7 @@ async fn drive(
         return Ok(());
     }
     let (run, summary) = runs::finish(&state.store, &run, &robot).await?;
+    crate::service::health::record(&state.store, &run, &robot).await;
     send_final(
         &tx,
         Out::Finished(proto::Finished {

@@ -9,6 +9,7 @@ mod audit;
 pub mod auth;
 mod configs;
 mod derived;
+mod health;
 pub mod limits;
 mod replays;
 mod runs;
@@ -50,6 +51,7 @@ pub fn router(state: AppState) -> axum::Router {
         ))
         .routes(routes!(configs::robot_model))
         .routes(routes!(configs::robot_placement))
+        .routes(routes!(health::robot_health_report))
         .routes(routes!(configs::create_bank, configs::list_banks))
         .routes(routes!(
             configs::get_bank,

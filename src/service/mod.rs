@@ -7,6 +7,7 @@
 pub mod auth;
 pub mod compare;
 pub mod finalize;
+pub mod health;
 pub mod machine;
 pub mod replay;
 pub mod replay_jobs;
@@ -58,6 +59,9 @@ pub struct Limits {
     pub max_expensive_requests: usize,
     /// Replays computed at once (`replay_jobs`).
     pub max_replays: usize,
+    /// A run's drive health warns when its belt stiffness is more than this share below
+    /// the configured value (`health`).
+    pub health_warning_share: f64,
     /// Most model-steps (simulated samples × observer models) one simulation may cost.
     pub max_simulation_work: f64,
     /// Most gramian evaluations one placement may cost.

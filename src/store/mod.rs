@@ -19,6 +19,7 @@ pub mod audit;
 pub mod backend;
 pub mod codec;
 mod fixups;
+mod health;
 pub mod lease;
 pub mod pg_cluster;
 mod replays;

@@ -271,7 +271,15 @@ pub async fn exchange(s: &Server, frames: Vec<proto::ClientFrame>) -> Received {
 
 /// `n` samples of the simulated Table 13 cell in batches of `batch`, with its events.
 pub fn cell_frames(n: u64, batch: usize) -> (Vec<proto::ClientFrame>, Vec<String>) {
-    let mut cell = SimulatedCell::new(1000.0, 7).unwrap();
+    cell_frames_of(SimulatedCell::new(1000.0, 7).unwrap(), n, batch)
+}
+
+/// `n` samples of `cell` in batches of `batch`, with its events.
+pub fn cell_frames_of(
+    mut cell: SimulatedCell,
+    n: u64,
+    batch: usize,
+) -> (Vec<proto::ClientFrame>, Vec<String>) {
     let layout = cell.sensor_layout();
     let mut frames = Vec::new();
     let mut k = 0;

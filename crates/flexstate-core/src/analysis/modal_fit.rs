@@ -1,9 +1,15 @@
 //! Input–output identification of a plant's vibration modes from one recorded window: the
-//! drive-health figures (issue 20 §4) of a settle window.
+//! drive-health figures (issue 20 §4) of a move and its settle window.
 //!
-//! In a closed-loop dwell the damping command keeps moving the drive, so a settle window is
-//! not a free decay, and an output-only method (ERA, ESPRIT) would read the controller's
-//! work as the plant's. This fit uses the drive position as the input. A sampled linear
+//! Under feedback (the damping command, or a cell's own PI loop on the cart) the drive keeps
+//! moving in a dwell, so a settle window is not a free decay, and an output-only method
+//! (ERA, ESPRIT) would read the controller's work as the plant's. This fit uses the drive
+//! position as the input. The window must also hold an excitation the loop did not make
+//! from the output, the move's setpoint: in a dwell alone the drive's motion is the
+//! controller's answer to the vibration, nearly one sinusoid per mode, and any poles near
+//! the true ones fit it to the noise (measured: a FLASHMan dwell under the cell's PI loop
+//! put the drive mode anywhere in 17–39 Hz; the move and its dwell, within 0.003 %, Hz
+//! per Hz). A sampled linear
 //! plant with n underdamped mode pairs and the input held between samples (the model of
 //! eq. 120 through `model::discrete`) answers, on a window starting at k = 0,
 //!
@@ -330,23 +336,16 @@ impl<'a> Problem<'a> {
         let linear = (2 + 4 * self.modes) * self.window.outputs.len();
         let dof = m.saturating_sub(linear + theta.len()).max(1);
         let s2 = r.norm_squared() / dof as f64;
-        let cov = (jac.transpose() * &jac).try_inverse().ok_or_else(|| {
-            AnalysisError::invalid(
-                "window",
-                "the modes are not identifiable from this window (singular information matrix)",
-            )
-        })? * s2;
+        let var = parameter_variances(&jac, s2);
         let modes = (0..self.modes)
             .map(|i| {
                 let omega = theta[2 * i].exp();
                 let zeta = logistic(theta[2 * i + 1]);
                 ModeFit {
                     natural_hz: omega / TAU,
-                    natural_hz_se: omega / TAU * cov[(2 * i, 2 * i)].max(0.0).sqrt(),
+                    natural_hz_se: omega / TAU * var[2 * i].sqrt(),
                     damping_ratio: zeta,
-                    damping_ratio_se: zeta
-                        * (1.0 - zeta)
-                        * cov[(2 * i + 1, 2 * i + 1)].max(0.0).sqrt(),
+                    damping_ratio_se: zeta * (1.0 - zeta) * var[2 * i + 1].sqrt(),
                 }
             })
             .collect();
@@ -356,6 +355,33 @@ impl<'a> Problem<'a> {
             iterations,
         })
     }
+}
+
+/// The diagonal of s²(JᵀJ)⁻¹ through the SVD of J: a parameter the window does not
+/// determine (a mode the window never excited, so J has no direction along it) gets an
+/// infinite variance rather than making the whole fit fail.
+fn parameter_variances(jac: &DMatrix<f64>, s2: f64) -> Vec<f64> {
+    let p = jac.ncols();
+    let svd = jac.clone().svd(false, true);
+    let Some(vt) = svd.v_t else {
+        return vec![f64::INFINITY; p];
+    };
+    let sv = svd.singular_values;
+    let floor = 1e-9 * sv.max();
+    (0..p)
+        .map(|d| {
+            let mut v = 0.0;
+            for (i, &sigma) in sv.iter().enumerate() {
+                let weight = vt[(i, d)] * vt[(i, d)];
+                if sigma > floor {
+                    v += weight / (sigma * sigma);
+                } else if weight > 1e-12 {
+                    return f64::INFINITY;
+                }
+            }
+            s2 * v
+        })
+        .collect()
 }
 
 fn logistic(x: f64) -> f64 {
