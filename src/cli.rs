@@ -103,6 +103,10 @@ pub struct DemoArgs {
     /// Samples per frame with --open-loop (default 10; the closed loop sends one per frame).
     #[arg(long, default_value_t = 10)]
     pub batch: usize,
+    /// The simulated cell's belt at this share of the configured stiffness (a worn belt:
+    /// drive health then reads it; the model and bank keep the configured belt).
+    #[arg(long, default_value_t = 1.0)]
+    pub truth_belt_share: f64,
     /// The server's settings.
     #[command(flatten)]
     pub serve: ServeArgs,
@@ -210,6 +214,10 @@ pub enum Command {
     /// against its χ² bounds, whiteness and the noise measured where the robot is still,
     /// per move whether the bank was excited enough, and what to change.
     Tune(TuneArgs),
+    /// Drive health of a robot's runs: per finished run the drive mode's frequency and
+    /// damping, the beam modes and the belt stiffness they imply, the trend and the
+    /// warning (`GET /api/v1/robots/{id}/health`).
+    Health(HealthArgs),
     /// Load generator: N simulated robots, each its own connection and stream, at a fixed
     /// rate; prints latency percentiles and the server's CPU per sample as JSON.
     Loadgen(LoadgenArgs),
@@ -317,6 +325,29 @@ pub struct TuneArgs {
     /// Candidate models a bank may have.
     #[arg(long, default_value_t = 20_000)]
     pub max_models: usize,
+    /// The report as JSON (the REST endpoint's).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Flags of `flexstate health`.
+#[derive(Debug, clap::Args)]
+pub struct HealthArgs {
+    /// The robot.
+    pub robot_id: String,
+    /// The robot's last runs listed.
+    #[arg(long, default_value_t = 1000)]
+    pub limit: u64,
+    /// Warn when a run's belt stiffness is more than this share below the configured.
+    #[arg(long, default_value_t = 0.1)]
+    pub warning_share: f64,
+    /// First identify the finished runs that have no figures yet (runs stored before drive
+    /// health existed), and store theirs.
+    #[arg(long)]
+    pub identify_missing: bool,
+    /// The store: a SQLite file or a PostgreSQL URL.
+    #[arg(long, env = "FLEXSTATE_DATABASE", default_value = "data/flexstate.db")]
+    pub database: crate::store::DatabaseUrl,
     /// The report as JSON (the REST endpoint's).
     #[arg(long)]
     pub json: bool,
@@ -484,7 +515,8 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
         | Command::Loadgen(_)
         | Command::EchoServer { .. }
         | Command::Replay(_)
-        | Command::Tune(_) => Ok(String::from(
+        | Command::Tune(_)
+        | Command::Health(_) => Ok(String::from(
             "serve and demo run on the service runtime (flexstate::main)\n",
         )),
         Command::Simulate {

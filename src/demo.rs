@@ -12,7 +12,7 @@
 use std::time::{Duration, Instant};
 
 use flexstate_core::control::{Cycle, Leg};
-use flexstate_core::model::{Robot, RobotSpec};
+use flexstate_core::model::{BeltSpec, DriveSpec, Robot, RobotSpec};
 use flexstate_core::sim::SensorNoise;
 use flexstate_core::sim::plant::Plant;
 use tokio::sync::mpsc;
@@ -179,6 +179,53 @@ impl SimulatedCell {
     }
 }
 
+/// Prints the run's drive-health line (`GET /api/v1/robots/{id}/health`).
+async fn print_health(client: &reqwest::Client, http: &str, run_id: &str) -> anyhow::Result<()> {
+    let h: serde_json::Value = client
+        .get(format!("{http}/api/v1/robots/{DEMO_ROBOT_ID}/health"))
+        .send()
+        .await?
+        .error_for_status()?
+        .json()
+        .await?;
+    let Some(r) = h["runs"]
+        .as_array()
+        .and_then(|runs| runs.iter().find(|r| r["run_id"] == run_id))
+    else {
+        println!("drive health: not identified (see the server's log)");
+        return Ok(());
+    };
+    if r["belt_stiffness_n_m"].is_null() {
+        println!(
+            "drive health: not identified: {}",
+            r["note"]
+                .as_str()
+                .unwrap_or("no window identified the drive mode")
+        );
+        return Ok(());
+    }
+    let fig = |k: &str, digits: usize| {
+        let (v, ci) = (r[k]["value"].as_f64(), r[k]["ci95"].as_f64());
+        v.zip(ci).map_or("—".to_owned(), |(v, ci)| {
+            format!("{v:.digits$} ± {ci:.digits$}")
+        })
+    };
+    println!(
+        "drive health ({} windows): drive mode {} Hz, ζ {}; belt stiffness {} N/m, {} of the configured{}",
+        r["windows"],
+        fig("drive_natural_hz", 3),
+        fig("drive_damping_ratio", 4),
+        fig("belt_stiffness_n_m", 0),
+        r["stiffness_share"]
+            .as_f64()
+            .map_or("—".to_owned(), |s| format!("{s:.3}")),
+        h["warning"]["message"]
+            .as_str()
+            .map_or(String::new(), |m| format!("\n  WARNING: {m}"))
+    );
+    Ok(())
+}
+
 /// Stores the demo robot and bank over REST unless they exist. Returns nothing on success.
 pub async fn provision(client: &reqwest::Client, http: &str) -> anyhow::Result<()> {
     let robot: toml::Value = toml::from_str(DEMO_ROBOT_TOML)?;
@@ -240,13 +287,13 @@ pub struct StreamOutcome {
 pub async fn stream(
     access: &Access,
     grpc: &str,
+    mut cell: SimulatedCell,
     fast: bool,
     batch: usize,
     progress: Option<&str>,
     closed_loop: bool,
 ) -> anyhow::Result<StreamOutcome> {
-    let fs = 1000.0;
-    let mut cell = SimulatedCell::new(fs, 1)?;
+    let fs = cell.fs;
     let mut client = access.grpc(grpc).await?;
     let (tx, rx) = mpsc::channel::<proto::ClientFrame>(64);
     let start = proto::ClientFrame {
@@ -417,11 +464,34 @@ pub async fn run(
             "closed loop: bank {DEMO_SCHEDULED_BANK_ID} identifies the payload and its gain-scheduled LQR commands the drive; the cell applies each command to the next sample"
         );
     }
+    let share = args.truth_belt_share;
+    if !(share > 0.0 && share <= 4.0) {
+        anyhow::bail!("--truth-belt-share: {share} is outside (0, 4]");
+    }
+    let cell = SimulatedCell::with_truth(1000.0, 1, |spec| {
+        if let DriveSpec::Gantry { belt, .. } = &mut spec.drive {
+            *belt = BeltSpec::Stiffness {
+                stiffness_n_m: share * belt.stiffness_n_m(),
+            };
+        }
+    })?;
+    if share != 1.0 {
+        println!("the cell's belt is at {share} of the configured stiffness (--truth-belt-share)");
+    }
     let started = Instant::now();
     let out = if args.open_loop {
-        stream(&access, &grpc, args.fast, args.batch, Some(&http), false).await?
+        stream(
+            &access,
+            &grpc,
+            cell,
+            args.fast,
+            args.batch,
+            Some(&http),
+            false,
+        )
+        .await?
     } else {
-        stream(&access, &grpc, args.fast, 1, Some(&http), true).await?
+        stream(&access, &grpc, cell, args.fast, 1, Some(&http), true).await?
     };
     let wall = started.elapsed().as_secs_f64();
     let summary = out
@@ -470,6 +540,7 @@ pub async fn run(
         summary.final_payload_kg,
         GRIPPER_KG + PART_KG
     );
+    print_health(&client, &http, &out.run_id).await?;
     println!(
         "\nThe run's plots and cycle table: {http}/runs/{}   all runs: {http}/",
         out.run_id

@@ -147,6 +147,10 @@ fn service(command: Command) -> anyhow::Result<()> {
                 init_tracing_at("text", "warn");
                 flexstate::runs_cli::tune(args).await
             }
+            Command::Health(args) => {
+                init_tracing_at("text", "warn");
+                flexstate::runs_cli::health(args).await
+            }
             _ => Ok(()),
         }
     })
@@ -164,6 +168,7 @@ fn main() -> ExitCode {
             | Command::EchoServer { .. }
             | Command::Replay(_)
             | Command::Tune(_)
+            | Command::Health(_)
     ) {
         return match service(cli.command) {
             Ok(()) => ExitCode::SUCCESS,

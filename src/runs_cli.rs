@@ -6,13 +6,14 @@
 //!   server on the same store neither takes the run for its own at start-up nor reaps it
 //!   while a large bank steps a page;
 //! - `flexstate tune` (`service::tuning`): the tuning report, as text or JSON.
+//! - `flexstate health` (`service::health`): a robot's drive health, as text or JSON.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 
-use crate::cli::{ReplayArgs, TuneArgs};
+use crate::cli::{HealthArgs, ReplayArgs, TuneArgs};
 use crate::config::bank::BankConfig;
 use crate::config::{Format, parse_document};
 use crate::metrics::Metrics;
@@ -190,6 +191,76 @@ pub async fn tune(args: TuneArgs) -> anyhow::Result<()> {
                 "not identified"
             }
         );
+    }
+    Ok(())
+}
+
+/// Runs `flexstate health`: one line per run, then the trend and the warning.
+pub async fn health(args: HealthArgs) -> anyhow::Result<()> {
+    use crate::service::health::{Figure, identify_missing, robot_health};
+    let store = Store::connect(&args.database, Durability::Full)
+        .await
+        .map_err(|e| anyhow::anyhow!("database {}: {e}", args.database))?;
+    if !(args.warning_share > 0.0 && args.warning_share < 1.0) {
+        anyhow::bail!("--warning-share: {} is outside (0, 1)", args.warning_share);
+    }
+    if args.identify_missing {
+        let n = identify_missing(&store, &args.robot_id).await?;
+        eprintln!("identified {n} run(s) that had no drive-health figures");
+    }
+    let h = robot_health(&store, &args.robot_id, args.limit, args.warning_share).await?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&h)?);
+        return Ok(());
+    }
+    let fig = |f: Option<Figure>, digits: usize| {
+        f.map_or("—".to_owned(), |f| {
+            format!("{:.*} ± {:.*}", digits, f.value, digits, f.ci95)
+        })
+    };
+    println!(
+        "robot {}: configured belt stiffness {}; warning below {:.0} %",
+        h.robot_id,
+        h.configured_belt_stiffness_n_m
+            .map_or("— (no belt)".to_owned(), |k| format!("{k:.4e} N/m")),
+        100.0 * (1.0 - h.warning_share)
+    );
+    println!(
+        "run                               windows  drive Hz          drive ζ             belt stiffness N/m      share"
+    );
+    for r in &h.runs {
+        println!(
+            "{:<33} {:>7}  {:<17} {:<19} {:<23} {}{}",
+            r.run_id,
+            r.windows,
+            fig(r.drive_natural_hz, 3),
+            fig(r.drive_damping_ratio, 4),
+            fig(r.belt_stiffness_n_m, 0),
+            r.stiffness_share
+                .map_or("—".to_owned(), |s| format!("{:.3}", s)),
+            if r.warning { "  WARNING" } else { "" }
+        );
+        if let Some(note) = &r.note {
+            println!("    {note}");
+        }
+    }
+    if let Some(t) = &h.trend {
+        println!(
+            "trend over {} runs: {:+.4e} ± {:.1e} N/m per 1 000 runs{}",
+            t.runs,
+            t.belt_stiffness_change_per_1000_runs_n_m.value,
+            t.belt_stiffness_change_per_1000_runs_n_m.ci95,
+            t.share_change_per_1000_runs
+                .map_or(String::new(), |s| format!(
+                    " ({:+.2} % ± {:.2} %)",
+                    100.0 * s.value,
+                    100.0 * s.ci95
+                ))
+        );
+    }
+    match &h.warning {
+        Some(w) => println!("WARNING: {}", w.message),
+        None => println!("no warning"),
     }
     Ok(())
 }

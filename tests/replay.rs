@@ -744,5 +744,30 @@ async fn drive_health_follows_a_wearing_belt_and_warns_past_the_share() {
     assert_eq!((st, v["field"].as_str()), (422, Some("limit")), "{v}");
     let (st, _) = get(&s, "/api/v1/robots/nosuch/health").await;
     assert_eq!(st, 404);
+    // The CLI against the same database: the same runs; bad input refused.
+    let db_arg = db.display().to_string();
+    let out = flexstate(&["health", "flashman", "--json", "--database", &db_arg]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let cli: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(cli["runs"], h["runs"]);
+    let out = flexstate(&[
+        "health",
+        "flashman",
+        "--warning-share",
+        "1.5",
+        "--database",
+        &db_arg,
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--warning-share"));
+    let out = flexstate(&["health", "nosuch", "--database", &db_arg]);
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("not found"),
+        "{out:?}"
+    );
     s.stop();
 }

@@ -14,8 +14,10 @@
 //! [`MAX_WINDOWS`] windows spread over the run are fitted; each at the payload the bank had
 //! identified at its last sample.
 //!
-//! What it does not do: identify replays (their samples are their source's), or runs that
-//! finished before this version (they have no row; the endpoint lists what is stored).
+//! What it does not do: identify replays (their samples are their source's). Runs that
+//! finished before this version have no row until `flexstate health ROBOT
+//! --identify-missing` (`identify_missing`) identifies them; the endpoint lists what is
+//! stored.
 
 use flexstate_core::analysis::drive_health::{
     Estimate, WindowHealth, combine, identify_window, trend,
@@ -34,6 +36,9 @@ pub const WINDOW_S: f64 = 1.5;
 pub const MIN_WINDOW_S: f64 = 0.3;
 /// Most windows fitted per run, spread evenly over its moves.
 pub const MAX_WINDOWS: usize = 16;
+/// A window whose fit leaves more than this many times the configured noise is left out:
+/// the model does not describe it (FLASHMan's fits leave 0.99–1.01).
+pub const MAX_RESIDUAL_SCALE: f64 = 10.0;
 /// Most runs one health request lists.
 pub const MAX_RUNS: u64 = 100_000;
 
@@ -128,6 +133,18 @@ pub async fn record(store: &Store, run: &RunRow, robot: &Robot) {
     if let Err(e) = stored {
         tracing::warn!(run_id = %run.id, error = %e, "drive health not stored");
     }
+}
+
+/// Identifies and stores the drive health of every finished run of `robot_id` that has
+/// none yet (`Store::runs_without_health`), each with its own robot revision; how many.
+pub async fn identify_missing(store: &Store, robot_id: &str) -> Result<usize, ServiceError> {
+    let missing = store.runs_without_health(robot_id).await?;
+    for id in &missing {
+        let run = store.get_run(id).await?;
+        let (_, robot) = super::load_robot(store, &run.robot_id, Some(run.robot_revision)).await?;
+        record(store, &run, &robot).await;
+    }
+    Ok(missing.len())
 }
 
 /// One window to fit: its seqs (inclusive) and the payload at its end.
@@ -301,7 +318,17 @@ fn summarise(
     let windows: Vec<WindowHealth> = fits
         .into_iter()
         .filter_map(|f| {
-            f.map_err(|e| {
+            let fit = f.and_then(|w| {
+                if w.residual_scale <= MAX_RESIDUAL_SCALE {
+                    Ok(w)
+                } else {
+                    Err(format!(
+                        "the fit leaves {:.3e} times the configured noise (a loop that diverged, or sensors far noisier than configured)",
+                        w.residual_scale
+                    ))
+                }
+            });
+            fit.map_err(|e| {
                 skipped += 1;
                 first_error.get_or_insert(e);
             })

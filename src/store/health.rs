@@ -50,4 +50,20 @@ impl Store {
             })
             .collect()
     }
+
+    /// The finished runs of robot `robot_id` (not replays) with no drive-health row yet,
+    /// oldest first: runs that finished before drive health existed, or whose node stopped
+    /// between finishing a run and storing its figures.
+    pub async fn runs_without_health(&self, robot_id: &str) -> Result<Vec<String>, StoreError> {
+        let rows: Vec<(String,)> = sqlx::query_as(
+            "SELECT id FROM runs WHERE robot_id = $1 AND status = 'finished' \
+             AND source_run_id IS NULL \
+             AND NOT EXISTS (SELECT 1 FROM run_health h WHERE h.run_id = runs.id) \
+             ORDER BY ended_at_ms, id",
+        )
+        .bind(robot_id)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows.into_iter().map(|(id,)| id).collect())
+    }
 }
