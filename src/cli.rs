@@ -107,6 +107,10 @@ pub struct DemoArgs {
     /// drive health then reads it; the model and bank keep the configured belt).
     #[arg(long, default_value_t = 1.0)]
     pub truth_belt_share: f64,
+    /// A stored bank to step beside the run's own as a shadow (up to four; the demo
+    /// stores `table13-payload` and `table13-scheduled`).
+    #[arg(long)]
+    pub shadow_bank: Vec<String>,
     /// The server's settings.
     #[command(flatten)]
     pub serve: ServeArgs,

@@ -277,22 +277,41 @@ pub struct StreamOutcome {
     pub acked: Option<u64>,
     /// Finished summary.
     pub summary: Option<proto::RunSummary>,
+    /// The runs of the shadow banks, in the order named.
+    pub shadow_run_ids: Vec<String>,
 }
 
-/// Streams the whole cycle to `grpc` (unthrottled with `fast`), printing progress and the
-/// run's live page when `progress` names the dashboard's address. With `closed_loop` one sample goes per frame and the cell applies the
-/// service's command (the gain-scheduled LQR of `DEMO_SCHEDULED_BANK_JSON`) to the next
-/// sample, as a real cell's inner position loop would; otherwise the cell runs its own PI
-/// loop and sends `batch` samples per frame.
+/// How [`stream`] runs the cycle.
+#[derive(Debug, Clone, Copy)]
+pub struct StreamSetup<'a> {
+    /// Unthrottled instead of in real time.
+    pub fast: bool,
+    /// Samples per frame in open loop.
+    pub batch: usize,
+    /// The dashboard's address: print progress and the run's live page.
+    pub progress: Option<&'a str>,
+    /// One sample per frame, the cell applying the service's command (the gain-scheduled
+    /// LQR of `DEMO_SCHEDULED_BANK_JSON`) to the next sample, as a real cell's inner
+    /// position loop would; otherwise the cell runs its own PI loop.
+    pub closed_loop: bool,
+    /// Shadow banks the Start names (stored bank ids).
+    pub shadow_banks: &'a [String],
+}
+
+/// Streams the whole cycle to `grpc` as `how` says.
 pub async fn stream(
     access: &Access,
     grpc: &str,
     mut cell: SimulatedCell,
-    fast: bool,
-    batch: usize,
-    progress: Option<&str>,
-    closed_loop: bool,
+    how: StreamSetup<'_>,
 ) -> anyhow::Result<StreamOutcome> {
+    let StreamSetup {
+        fast,
+        batch,
+        progress,
+        closed_loop,
+        shadow_banks,
+    } = how;
     let fs = cell.fs;
     let mut client = access.grpc(grpc).await?;
     let (tx, rx) = mpsc::channel::<proto::ClientFrame>(64);
@@ -316,6 +335,13 @@ pub async fn stream(
             }
             .into(),
             reply_every: if closed_loop { 1 } else { 10 },
+            shadow_banks: shadow_banks
+                .iter()
+                .map(|b| proto::ShadowBank {
+                    bank_id: b.clone(),
+                    bank_revision: 0,
+                })
+                .collect(),
         })),
     };
     tx.send(start).await?;
@@ -384,6 +410,7 @@ pub async fn stream(
         match frame.frame {
             Some(proto::server_frame::Frame::Started(s)) => {
                 out.run_id = s.run_id;
+                out.shadow_run_ids = s.shadow_run_ids;
                 if let Some(http) = progress {
                     println!(
                         "run {} started: {} candidate models, robot revision {}, bank revision {}\nWatch it live: {http}/runs/{}/live",
@@ -479,20 +506,14 @@ pub async fn run(
         println!("the cell's belt is at {share} of the configured stiffness (--truth-belt-share)");
     }
     let started = Instant::now();
-    let out = if args.open_loop {
-        stream(
-            &access,
-            &grpc,
-            cell,
-            args.fast,
-            args.batch,
-            Some(&http),
-            false,
-        )
-        .await?
-    } else {
-        stream(&access, &grpc, cell, args.fast, 1, Some(&http), true).await?
+    let how = StreamSetup {
+        fast: args.fast,
+        batch: if args.open_loop { args.batch } else { 1 },
+        progress: Some(&http),
+        closed_loop: !args.open_loop,
+        shadow_banks: &args.shadow_bank,
     };
+    let out = stream(&access, &grpc, cell, how).await?;
     let wall = started.elapsed().as_secs_f64();
     let summary = out
         .summary
@@ -541,6 +562,15 @@ pub async fn run(
         GRIPPER_KG + PART_KG
     );
     print_health(&client, &http, &out.run_id).await?;
+    for (bank, id) in args.shadow_bank.iter().zip(&out.shadow_run_ids) {
+        println!("shadow bank {bank}: run {id}");
+    }
+    if !out.shadow_run_ids.is_empty() {
+        println!(
+            "Per move, each bank's payload and residual vibration: {http}/api/v1/runs/{}/compare",
+            out.run_id
+        );
+    }
     println!(
         "\nThe run's plots and cycle table: {http}/runs/{}   all runs: {http}/",
         out.run_id

@@ -418,6 +418,7 @@ fn frame_decoder_and_run_machine_never_panic() {
             sensor_layout: layout,
             label: "fuzz".into(),
             reply_every: 1,
+            shadow_banks: Vec::new(),
         })),
     };
     let corpus: Vec<Vec<u8>> = frames

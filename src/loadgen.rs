@@ -246,6 +246,7 @@ async fn robot(
             sensor_layout: layout,
             label: "loadgen".into(),
             reply_every: 1,
+            shadow_banks: Vec::new(),
         })),
     })
     .await?;

@@ -771,3 +771,150 @@ async fn drive_health_follows_a_wearing_belt_and_warns_past_the_share() {
     );
     s.stop();
 }
+
+/// `start` naming `banks` (id, revision 0: the latest) as its shadow banks.
+fn with_shadows(
+    mut f: flexstate::grpc::proto::ClientFrame,
+    banks: &[&str],
+) -> flexstate::grpc::proto::ClientFrame {
+    if let Some(In::Start(x)) = &mut f.frame {
+        x.shadow_banks = banks
+            .iter()
+            .map(|b| flexstate::grpc::proto::ShadowBank {
+                bank_id: (*b).into(),
+                bank_revision: 0,
+            })
+            .collect();
+    }
+    f
+}
+
+/// The shadow runs of `run`, by bank id.
+async fn shadows_of(s: &Server, run: &str) -> Vec<(String, String, String)> {
+    let (st, v) = get(s, &format!("/api/v1/runs?source_run_id={run}")).await;
+    assert_eq!(st, 200, "{v}");
+    let mut out: Vec<(String, String, String)> = v["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            let f = |k: &str| r[k].as_str().unwrap_or_default().to_owned();
+            (f("bank_id"), f("id"), f("status"))
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shadow_banks_step_beside_the_run_and_equal_a_replay_under_their_bank() {
+    let db = temp_db("shadows");
+    let s = Server::start(&db, &[]);
+    provision(&s).await;
+    for (id, body) in [
+        ("scheduled", flexstate::demo::DEMO_SCHEDULED_BANK_JSON),
+        (
+            "coarse",
+            r#"{"candidates": "0.15..0.3:4", "selection": "switching", "scheduling": {}}"#,
+        ),
+        ("huge", r#"{"candidates": "0.05..1.0:3000"}"#),
+    ] {
+        let (st, v) = post(&s, &format!("/api/v1/banks?id={id}"), body).await;
+        assert_eq!(st, 201, "{v}");
+    }
+    let (frames, layout) = cell_frames(3_000, 100);
+    let mut all = vec![with_shadows(
+        with_bank(start_frame(layout.clone()), "scheduled"),
+        &["coarse", "payload"],
+    )];
+    all.extend(frames.iter().cloned());
+    all.push(finish_frame());
+    let r = exchange(&s, all).await;
+    assert!(r.error.is_none(), "{:?}", r.error);
+    let shadows = shadows_of(&s, &r.run_id).await;
+    assert_eq!(shadows.len(), 2, "{shadows:?}");
+    let own = estimates(&s, &r.run_id).await;
+    // Only the run's own bank commands the drive: what the client got is the run's (to
+    // the last bit but the one serde_json's default float parsing may lose).
+    assert_eq!(r.estimates.len(), 3_000);
+    for (sent, stored) in r.estimates.iter().zip(&own) {
+        let stored = stored["command_m"].as_f64().unwrap();
+        assert!(
+            (sent.command_m - stored).abs() <= 1e-15 * stored.abs(),
+            "{sent:?}"
+        );
+    }
+    for (bank, id, status) in &shadows {
+        assert_eq!(status, "finished", "{bank}");
+        // A shadow's estimates are a replay's under its bank, bit for bit (equal JSON).
+        let replayed = replay(&s, &r.run_id, json!({"bank_id": bank})).await;
+        let (shadow, again) = (estimates(&s, id).await, estimates(&s, &replayed).await);
+        assert_eq!(shadow.len(), 3_000, "{bank}");
+        assert_eq!(shadow, again, "shadow {bank}");
+        let (_, a) = get(&s, &format!("/api/v1/runs/{id}")).await;
+        let (_, b) = get(&s, &format!("/api/v1/runs/{replayed}")).await;
+        assert_eq!(a["summary"], b["summary"], "{bank}");
+    }
+    // Compare lists them beside the replays; the coarse grid's commands are its own.
+    let (st, c) = get(&s, &format!("/api/v1/runs/{}/compare", r.run_id)).await;
+    assert_eq!(st, 200, "{c}");
+    let listed: Vec<&str> = c["replays"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|x| x["run_id"].as_str())
+        .collect();
+    for (_, id, _) in &shadows {
+        assert!(listed.contains(&id.as_str()), "{c}");
+    }
+    let coarse = estimates(&s, &shadows.iter().find(|x| x.0 == "coarse").unwrap().1).await;
+    assert!(
+        coarse
+            .iter()
+            .zip(&own)
+            .any(|(a, b)| a["command_m"] != b["command_m"])
+    );
+
+    // Refused at Start, leaving no run: five shadows, a missing bank, and one that would
+    // make a 10 kHz run late (its measured cost named).
+    let (_, before) = get(&s, "/api/v1/runs?limit=1000").await;
+    let refused = |start: flexstate::grpc::proto::ClientFrame| {
+        let s = &s;
+        async move { exchange(s, vec![start]).await.error.expect("refused") }
+    };
+    let e = refused(with_shadows(start_frame(layout.clone()), &["payload"; 5])).await;
+    assert_eq!(e.code(), Code::InvalidArgument, "{e}");
+    assert_eq!(field_of(&e), "start.shadow_banks");
+    let e = refused(with_shadows(start_frame(layout.clone()), &["nosuch"])).await;
+    assert_eq!(e.code(), Code::NotFound, "{e}");
+    let mut fast = with_shadows(start_frame(layout.clone()), &["payload", "huge"]);
+    if let Some(In::Start(x)) = &mut fast.frame {
+        x.sample_rate_hz = 10_000.0;
+    }
+    let e = refused(fast).await;
+    assert_eq!(e.code(), Code::FailedPrecondition, "{e}");
+    assert!(
+        e.message().contains("start.shadow_banks[1]")
+            && e.message().contains("'huge' steps in")
+            && e.message().contains("make the run late"),
+        "{e}"
+    );
+    let (_, after) = get(&s, "/api/v1/runs?limit=1000").await;
+    assert_eq!(
+        before["runs"], after["runs"],
+        "a refused Start stores nothing"
+    );
+
+    // An interrupted run's shadows are removed; it resumes without them.
+    let start = with_shadows(start_frame(layout.clone()), &["coarse"]);
+    let cut = stream_then_vanish(&s, start, &frames[..10], 999).await;
+    assert!(
+        eventually(Duration::from_secs(10), || async {
+            shadows_of(&s, &cut).await.is_empty()
+        })
+        .await,
+        "{:?}",
+        shadows_of(&s, &cut).await
+    );
+    s.stop();
+}

@@ -390,6 +390,22 @@ async function runPage() {
   group.setEvents(events, first.origin_seq ?? 0, run.sample_rate_hz);
   setStatus(describe(first));
   await movesSection(id);
+  await derivedSection(id);
+}
+
+// The runs derived from this one (its shadow banks and replays), with the compare page's
+// overlay of them all.
+async function derivedSection(id) {
+  const page = await api(`/api/v1/runs?source_run_id=${id}&limit=100`);
+  const items = page.items || [];
+  if (!items.length) return;
+  const list = $("#derived-list");
+  for (const r of items) {
+    list.append(el("li", {}, link(`/runs/${encodeURIComponent(r.id)}`, r.id),
+      ` · bank ${r.bank_id} r${r.bank_revision} · ${r.status} · ${r.label}`));
+  }
+  $("#derived-compare").href = `/compare?runs=${[pageId, ...items.map((r) => r.id)].map(encodeURIComponent).join(",")}`;
+  $("#derived").hidden = false;
 }
 
 async function movesSection(id) {

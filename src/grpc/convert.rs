@@ -106,6 +106,11 @@ pub fn start(s: proto::Start) -> StartRun {
         sensor_layout: s.sensor_layout,
         label: s.label,
         reply_every: u64::from(s.reply_every),
+        shadow_banks: s
+            .shadow_banks
+            .into_iter()
+            .map(|b| (b.bank_id, rev(b.bank_revision)))
+            .collect(),
     }
 }
 

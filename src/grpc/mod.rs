@@ -36,6 +36,7 @@ mod tests {
                 sensor_layout: vec!["cart".into(), "mid".into(), "tip".into()],
                 label: "cell 3".into(),
                 reply_every: 1,
+                shadow_banks: Vec::new(),
             })),
         };
         let bytes = start.encode_to_vec();

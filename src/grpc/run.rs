@@ -22,12 +22,13 @@ use super::frames::{forward_acks, next_frame, read_frames};
 use super::proto;
 use super::proto::client_frame::Frame as In;
 use super::proto::server_frame::Frame as Out;
-use super::stream::{Driver, DriverParts, FINAL_SEND, ReplyLimits, Tx};
+use super::stream::{Driver, DriverParts, FINAL_SEND, ReplyLimits, ShadowTarget, Tx};
 use crate::error::ServiceError;
 use crate::listen::Peer;
 use crate::service::AppState;
 use crate::service::auth::{Credentials, Role, bearer};
 use crate::service::runs::{self, OpenRun};
+use crate::service::shadows::{self, ShadowRun};
 use crate::store::RunRow;
 use crate::store::writer::Durable;
 
@@ -162,6 +163,7 @@ async fn drive(
         models,
         state_names,
         missed,
+        shadows,
     } = open;
     tx.send(Ok(frame(Out::Started(proto::Started {
         run_id: run.id.clone(),
@@ -169,6 +171,7 @@ async fn drive(
         bank_revision: run.bank_revision,
         models,
         state_names,
+        shadow_run_ids: shadows.iter().map(|sh| sh.row.id.clone()).collect(),
     }))))
     .await
     .map_err(|_| ServiceError::Unavailable("client gone".into()))?;
@@ -179,7 +182,7 @@ async fn drive(
             }))))
             .await;
     }
-    let mut driver = Driver::new(machine, driver_parts(&state, &run, &tx, &durable));
+    let mut driver = Driver::new(machine, driver_parts(&state, &run, &tx, &durable, &shadows));
     // The estimates a resumed client missed go out first.
     driver.resend(
         missed
@@ -212,6 +215,8 @@ async fn drive(
     let end = driver.finish(outcome).await;
     let settled = runs::settle(&state, &run, &durable, end.last_seq, end.error, finished).await;
     acks.abort();
+    let finished = finished && settled.error.is_none();
+    shadows::end(&state.store, &shadows, &robot, finished, end.last_seq).await;
     if let Some(seq) = settled.ack {
         send_final(
             &tx,
@@ -251,6 +256,7 @@ fn driver_parts(
     run: &RunRow,
     tx: &Tx,
     durable: &Arc<watch::Sender<Durable>>,
+    shadows: &[ShadowRun],
 ) -> DriverParts {
     DriverParts {
         run_id: Arc::from(run.id.as_str()),
@@ -265,5 +271,13 @@ fn driver_parts(
             drop_limit: state.limits.drop_limit,
         },
         heavy_step_ns: state.limits.heavy_step_ns,
+        shadows: shadows
+            .iter()
+            .map(|sh| ShadowTarget {
+                run_id: Arc::from(sh.row.id.as_str()),
+                epoch: sh.row.lease_epoch,
+                durable: sh.durable.clone(),
+            })
+            .collect(),
     }
 }

@@ -110,6 +110,18 @@ pub struct Driver {
     durable: Arc<watch::Sender<Durable>>,
     metrics: Arc<Metrics>,
     workers: Arc<BankWorkers>,
+    shadows: Vec<ShadowTarget>,
+}
+
+/// Where a shadow bank's chunks go (`service::shadows`): its own run, held at `epoch`.
+#[derive(Debug, Clone)]
+pub struct ShadowTarget {
+    /// The shadow's run id.
+    pub run_id: Arc<str>,
+    /// The lease epoch its run is held at.
+    pub epoch: u64,
+    /// Its durable seq.
+    pub durable: Arc<watch::Sender<Durable>>,
 }
 
 /// What the driver needs besides the machine.
@@ -132,6 +144,8 @@ pub struct DriverParts {
     pub limits: ReplyLimits,
     /// A step above this, ns, moves the bank to the workers.
     pub heavy_step_ns: f64,
+    /// The machine's shadow banks' runs, in its order.
+    pub shadows: Vec<ShadowTarget>,
 }
 
 impl Driver {
@@ -163,9 +177,10 @@ impl Driver {
             durable: p.durable,
             metrics: p.metrics,
             workers: p.workers,
+            shadows: p.shadows,
             stepper: Stepper::Moving,
         };
-        let prior_ns = PRIOR_NS_PER_MODEL * machine.models() as f64;
+        let prior_ns = PRIOR_NS_PER_MODEL * (machine.models() + machine.shadow_models()) as f64;
         d.stepper = Stepper::Inline(Box::new(machine));
         if prior_ns > d.heavy_step_ns {
             d.move_to_workers(prior_ns);
@@ -324,7 +339,19 @@ impl Driver {
                 self.send_pending()?;
             }
         }
-        for chunk in out.chunks.drain(..) {
+        for mut chunk in out.chunks.drain(..) {
+            // A shadow's chunk follows the run's own into the writer (the same batch, as a
+            // rule); the run's Ack never waits on it.
+            let shadows: Vec<ChunkWrite> = std::mem::take(&mut chunk.shadows)
+                .into_iter()
+                .zip(&self.shadows)
+                .map(|(estimates, to)| ChunkWrite {
+                    run_id: to.run_id.clone(),
+                    epoch: to.epoch,
+                    chunk: chunk.for_shadow(estimates),
+                    durable: to.durable.clone(),
+                })
+                .collect();
             self.writer
                 .write(ChunkWrite {
                     run_id: self.run_id.clone(),
@@ -334,6 +361,12 @@ impl Driver {
                 })
                 .await
                 .map_err(|e| ServiceError::Unavailable(e.to_string()))?;
+            for w in shadows {
+                self.writer
+                    .write(w)
+                    .await
+                    .map_err(|e| ServiceError::Unavailable(e.to_string()))?;
+            }
         }
         Ok(())
     }

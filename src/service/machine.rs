@@ -20,7 +20,8 @@ use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::store::EventRow;
 use crate::store::codec::{self, EstimateHead, SampleRecord};
-use crate::store::writer::Chunk;
+use crate::store::writer::{Chunk, ShadowEstimates};
+use shadow::{SampleContext, ShadowLane, step_bank};
 use validate::{ResendLog, sample_digest};
 
 /// Most samples in one `Samples` frame.
@@ -240,6 +241,8 @@ pub struct RunMachine {
     metrics: Arc<Metrics>,
     /// `metrics.rejected` for a flagged time gap, resolved once (it is counted per sample).
     time_gap_counter: Counter,
+    /// The run's shadow banks, stepped after its own on every sample.
+    shadows: Vec<ShadowLane>,
 }
 
 impl std::fmt::Debug for RunMachine {
@@ -280,10 +283,23 @@ impl RunMachine {
             cost: StepCost::default(),
             metrics,
             time_gap_counter,
+            shadows: Vec::new(),
             s,
         };
         m.chunk = m.empty_chunk();
         m
+    }
+
+    /// The machine with `shadows` stepping beside its bank (`Start.shadow_banks`), in
+    /// order; their estimates go with each chunk (`Chunk::shadows`).
+    pub fn with_shadows(mut self, shadows: Vec<ShadowLane>) -> Self {
+        self.shadows = shadows;
+        self
+    }
+
+    /// Models in the shadow banks.
+    pub fn shadow_models(&self) -> usize {
+        self.shadows.iter().map(ShadowLane::models).sum()
     }
 
     /// A fresh chunk with room for a full one.
@@ -397,19 +413,16 @@ impl RunMachine {
                 mask |= 1u64.checked_shl(k as u32).unwrap_or(0);
             }
         }
-        let stepped = if !any {
-            self.bank.step(u, y, &mut self.est)
-        } else {
-            self.bank.step_without(u, y, &self.unusable, &mut self.est)
-        };
-        stepped.map_err(|e| ServiceError::invalid("samples", e.to_string()))?;
+        step_bank(
+            &mut self.bank,
+            &mut self.est,
+            &mut self.recentring,
+            u,
+            y,
+            &self.unusable,
+            any,
+        )?;
         self.stepped += 1;
-        // A moving bank: the re-centred grid is built elsewhere (the builder's choice) and
-        // takes over a fixed number of samples later, so a replay (resume) re-centres at
-        // the same samples wherever the build ran.
-        self.recentring
-            .after_step(&mut self.bank, &self.est)
-            .map_err(|e| ServiceError::Internal(format!("re-centring the bank: {e}")))?;
         Ok(mask)
     }
 
@@ -459,6 +472,28 @@ impl RunMachine {
         } else {
             r
         };
+        if !self.shadows.is_empty() {
+            let sample_flags = flags
+                | if unusable != 0 {
+                    codec::FLAG_SENSOR_INVALID
+                } else {
+                    0
+                };
+            let ctx = SampleContext {
+                seq,
+                u: drive_m,
+                y: acc,
+                r,
+                unusable: &self.unusable,
+                any: unusable != 0,
+                sample_flags,
+                stepped: self.stepped,
+                gap_pending: self.gap_pending,
+            };
+            for lane in &mut self.shadows {
+                lane.step(&ctx)?;
+            }
+        }
         let took = started.elapsed();
         self.metrics.step_seconds.observe(took.as_secs_f64());
         self.cost.total_ns += u64::try_from(took.as_nanos()).unwrap_or(u64::MAX);
@@ -531,25 +566,15 @@ impl RunMachine {
         0
     }
 
-    /// The flags of the estimate just stepped.
+    /// The flags of the estimate just stepped; a pending gap is flagged once.
     fn estimate_flags(&mut self) -> u32 {
-        let mut flags = 0;
-        if self.stepped <= self.s.warmup_samples {
-            flags |= codec::FLAG_WARMING_UP;
-        }
-        if self.est.low_excitation {
-            flags |= codec::FLAG_LOW_EXCITATION;
-        }
-        if self.est.at_grid_edge {
-            flags |= codec::FLAG_AT_GRID_EDGE;
-        }
-        if self.est.excluded_sensor.is_some() || self.gap_pending {
-            flags |= codec::FLAG_DEGRADED;
-        }
+        let flags = estimate_flags(
+            &self.est,
+            self.stepped,
+            self.s.warmup_samples,
+            self.gap_pending,
+        );
         self.gap_pending = false;
-        if let Some(k) = self.est.excluded_sensor {
-            flags |= codec::excluded_sensor_flag(k);
-        }
         flags
     }
 
@@ -626,10 +651,43 @@ impl RunMachine {
             codec::t_range_ns(&chunk.samples, self.s.sensor_ids.len()).unwrap_or((0, 0));
         chunk.overview =
             codec::overview(&chunk.samples, &chunk.estimates, chunk.count).unwrap_or_default();
+        for lane in &mut self.shadows {
+            let estimates = lane.take();
+            let overview =
+                codec::overview(&chunk.samples, &estimates, chunk.count).unwrap_or_default();
+            chunk.shadows.push(ShadowEstimates {
+                estimates,
+                overview,
+            });
+        }
         out.chunks.push(chunk);
     }
 }
 
+/// The flags of an estimate a bank just stepped (`stepped` samples so far): warming up,
+/// low excitation, at the grid's edge, degraded (a sensor left out, or seqs missing just
+/// before: `gap_pending`), and which sensor was left out.
+fn estimate_flags(est: &BankEstimate, stepped: u64, warmup_samples: u64, gap_pending: bool) -> u32 {
+    let mut flags = 0;
+    if stepped <= warmup_samples {
+        flags |= codec::FLAG_WARMING_UP;
+    }
+    if est.low_excitation {
+        flags |= codec::FLAG_LOW_EXCITATION;
+    }
+    if est.at_grid_edge {
+        flags |= codec::FLAG_AT_GRID_EDGE;
+    }
+    if est.excluded_sensor.is_some() || gap_pending {
+        flags |= codec::FLAG_DEGRADED;
+    }
+    if let Some(k) = est.excluded_sensor {
+        flags |= codec::excluded_sensor_flag(k);
+    }
+    flags
+}
+
+pub mod shadow;
 mod validate;
 
 #[cfg(test)]

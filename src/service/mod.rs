@@ -13,6 +13,7 @@ pub mod replay;
 pub mod replay_jobs;
 pub mod runs;
 pub mod series;
+pub mod shadows;
 pub mod tuning;
 pub mod workers;
 

@@ -1,5 +1,6 @@
 //! The run lifecycle, whatever the transport: open a run (Start: load the revisions, check
-//! the layout, build the bank off the runtime, claim and create the run), resume one
+//! the layout, build the bank off the runtime, its shadow banks with it (`shadows`), claim
+//! and create the run), resume one
 //! (replay its stored samples into a new machine, find the estimates the client missed),
 //! settle it when its stream ends (wait for the store, decide how it ended, mark it
 //! interrupted when it did not finish) and finish it (cycle analysis, summary, moves).
@@ -17,6 +18,7 @@ use tokio::sync::watch;
 
 use super::finalize::{Summary, analyse_stored, tip_sensor};
 use super::machine::{MAX_RESEND_WINDOW, MachineSettings, RunMachine};
+use super::shadows::{self, ShadowRun};
 use super::workers::OnBlockingPool;
 use super::{ActiveRun, AppState, Limits};
 use crate::config::bank::BankConfig;
@@ -59,6 +61,8 @@ pub struct StartRun {
     pub label: String,
     /// Answer every k-th seq (0 counts as 1).
     pub reply_every: u64,
+    /// Shadow banks (`service::shadows`): id and revision (`None`: the latest).
+    pub shadow_banks: Vec<(String, Option<u64>)>,
 }
 
 /// A client's request to continue a run (the `resume.*` fields).
@@ -89,9 +93,11 @@ pub struct OpenRun {
     /// The stored estimates a resumed client may have missed (after its last Ack, up to the
     /// durable seq, every `reply_every`-th): they go out first.
     pub missed: Vec<EstimateRecord>,
+    /// The runs of its shadow banks, in `Start.shadow_banks` order (none on a resume).
+    pub shadows: Vec<ShadowRun>,
 }
 
-fn check_id(field: &str, id: &str) -> Result<(), ServiceError> {
+pub(super) fn check_id(field: &str, id: &str) -> Result<(), ServiceError> {
     if id.is_empty() {
         return Err(ServiceError::invalid(field, "is required"));
     }
@@ -266,6 +272,7 @@ pub async fn start(
     let run_id = uuid::Uuid::new_v4().simple().to_string();
     let claim = state.claim(&run_id, owner)?;
     let built = build_bank(&state.limits, &robot, &bank, s.sample_rate_hz).await?;
+    let prepared = shadows::prepare(state, &s, &robot, &built).await?;
     let n = built.new_estimate().state.len();
     let models = built.len() as u32;
     state
@@ -286,8 +293,9 @@ pub async fn start(
         })
         .await?;
     let run = state.store.get_run(&run_id).await?;
-    let machine = new_machine(state, &run, &robot, &bank, built);
-    tracing::info!(run = %run_id, robot = %s.robot_id, bank = %s.bank_id, models, "run started");
+    let (lanes, shadow_runs) = shadows::create(state, &run, &robot, prepared).await?;
+    let machine = new_machine(state, &run, &robot, &bank, built).with_shadows(lanes);
+    tracing::info!(run = %run_id, robot = %s.robot_id, bank = %s.bank_id, models, shadows = shadow_runs.len(), "run started");
     Ok(OpenRun {
         run,
         robot,
@@ -297,6 +305,7 @@ pub async fn start(
         models,
         state_names: state_names(n),
         missed: Vec::new(),
+        shadows: shadow_runs,
     })
 }
 
@@ -376,6 +385,7 @@ pub async fn resume(
         claim,
         models,
         missed,
+        shadows: Vec::new(),
     })
 }
 

@@ -296,7 +296,7 @@ on_both_backends!(a_run_lease_fences_the_node_that_lost_it, leases);
 async fn schema(store: Store, url: DatabaseUrl) {
     let (applied, known) = store.schema_versions().await.unwrap();
     assert_eq!(applied, known);
-    assert_eq!(known, 12);
+    assert_eq!(known, 13);
     sqlx::query(
         "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time) \
          VALUES (99, 'from the future', TRUE, $1, 0)",

@@ -102,6 +102,40 @@ pub struct Chunk {
     pub unusable: Vec<u8>,
     /// Each plotted signal's extremes over the chunk (`codec::overview`; empty: none).
     pub overview: Vec<u8>,
+    /// Each shadow bank's estimates of these samples (`service::machine::shadow`), in the
+    /// run's order; the stream's driver writes them as chunks of the shadows' own runs
+    /// ([`Chunk::for_shadow`]), never through this one.
+    pub shadows: Vec<ShadowEstimates>,
+}
+
+/// A shadow bank's estimates of one chunk's samples.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ShadowEstimates {
+    /// Encoded estimates (`codec`).
+    pub estimates: Vec<u8>,
+    /// Their overview with the chunk's samples (`codec::overview`).
+    pub overview: Vec<u8>,
+}
+
+impl Chunk {
+    /// The chunk of a shadow's own run: these samples, events and counters with the
+    /// shadow's estimates, so that the shadow's run reads as a replay's derived run would.
+    pub fn for_shadow(&self, s: ShadowEstimates) -> Chunk {
+        Chunk {
+            first_seq: self.first_seq,
+            count: self.count,
+            t_range_ns: self.t_range_ns,
+            last_seq: self.last_seq,
+            samples: self.samples.clone(),
+            estimates: s.estimates,
+            events: self.events.clone(),
+            duplicates: self.duplicates,
+            time_gaps: self.time_gaps,
+            unusable: self.unusable.clone(),
+            overview: s.overview,
+            shadows: Vec::new(),
+        }
+    }
 }
 
 /// A chunk on its way to the store: which run, and where its durable seq is published.

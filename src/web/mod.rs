@@ -173,7 +173,10 @@ const RUN_BODY: &str = r#"<section id="summary" aria-label="summary"></section>
 <div id="moves-bars"></div>
 <div class="table"><table id="moves"><caption>Per move: motion, settle time (tip RMS below 0.5 m/s², §6.6.1), residual vibration, payload</caption>
 <thead><tr><th scope="col">Move</th><th scope="col">From, m</th><th scope="col">To, m</th><th scope="col">Motion, s</th><th scope="col">Settle, s</th><th scope="col">Residual RMS, m/s²</th><th scope="col">Residual peak, m/s²</th><th scope="col">Payload, kg</th></tr></thead>
-<tbody></tbody></table></div></section>"#;
+<tbody></tbody></table></div></section>
+<section id="derived" aria-labelledby="derived-title" hidden><h2 id="derived-title">Shadow banks and replays</h2>
+<p class="hint">Other banks' estimates of this run's samples; only the run's own bank commanded the drive. <a id="derived-compare" href="">Overlay them on this run</a></p>
+<ul id="derived-list"></ul></section>"#;
 
 async fn run_page(State(s): State<AppState>, Path(id): Path<String>) -> Response {
     page(&s, "run", &id, &format!("Run {id}"), RUN_BODY)

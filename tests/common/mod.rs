@@ -214,6 +214,7 @@ pub fn start_frame(layout: Vec<String>) -> proto::ClientFrame {
             sensor_layout: layout,
             label: "test run".into(),
             reply_every: 1,
+            shadow_banks: Vec::new(),
         })),
     }
 }
