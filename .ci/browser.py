@@ -130,7 +130,8 @@ def points_match_api(d, run_id, name):
 
 def main():
     before = {r["id"] for r in api("/api/v1/runs?limit=500")["items"]}
-    stored = next(r for r in api("/api/v1/runs?limit=50")["items"] if r["status"] == "finished")
+    stored = next(r for r in api("/api/v1/runs?limit=50")["items"]
+                  if r["status"] == "finished" and not r.get("source_run_id"))
     streamer = subprocess.Popen(
         ["target/debug/flexstate", "loadgen", "--grpc", os.environ["FLEXSTATE_GRPC"], "--http", BASE,
          "--robots", "1", "--seconds", "600", "--token", os.environ["FLEXSTATE_ADMIN_TOKEN"]],
@@ -190,6 +191,12 @@ def run_pages(stored, before):
         moves = d.execute_script("return document.querySelectorAll('#moves tbody tr').length")
         assert moves >= 1, "run: no moves in the cycle table"
         assert d.find_element(By.ID, "csv").get_attribute("href").endswith(f"/runs/{stored['id']}/export.csv")
+        # Its shadow bank (the first demo names one): listed, with the overlay link.
+        shadows = api(f"/api/v1/runs?source_run_id={stored['id']}")["items"]
+        assert len(shadows) == 1, shadows
+        assert d.find_element(By.ID, "derived").is_displayed(), "run: the shadow bank is not listed"
+        overlay = d.find_element(By.ID, "derived-compare").get_attribute("href")
+        assert overlay.endswith(f"/compare?runs={stored['id']},{shadows[0]['id']}"), overlay
 
         # Zoom: drag across the middle of the first plot; every plot follows and the page asks
         # for the narrower range.

@@ -868,7 +868,14 @@ mod migrate {
         let db = db.display().to_string();
         let o = flexstate(&["migrate", "--database", &db]);
         assert!(o.status.success(), "{}", stderr(&o));
-        assert!(stdout(&o).contains("is at schema 12"), "{}", stdout(&o));
+        // The latest migration's number (the schema this build knows).
+        let latest = std::fs::read_dir("migrations/sqlite")
+            .unwrap()
+            .filter_map(|e| e.ok()?.file_name().to_str()?.get(..4)?.parse::<u32>().ok())
+            .max()
+            .unwrap();
+        let said = format!("is at schema {latest}");
+        assert!(stdout(&o).contains(&said), "{}", stdout(&o));
         assert!(std::path::Path::new(&db).exists());
     }
 }

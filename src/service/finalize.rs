@@ -46,18 +46,23 @@ pub struct Summary {
     pub unusable_samples: u64,
 }
 
-/// Index of the accelerometer farthest along the link in the run's layout (the tip one).
-pub fn tip_sensor(run: &RunRow, robot: &flexstate_core::model::Robot) -> Option<usize> {
+/// Each sensor of the run's layout that the robot configures: its index in the samples and
+/// its configuration.
+pub fn layout_sensors<'a>(
+    run: &'a RunRow,
+    robot: &'a flexstate_core::model::Robot,
+) -> impl Iterator<Item = (usize, &'a flexstate_core::model::SensorSpec)> {
     run.sensor_layout
         .iter()
         .enumerate()
-        .filter_map(|(i, id)| {
-            robot
-                .sensors()
-                .iter()
-                .find(|s| &s.id == id && matches!(s.kind, SensorKind::Accelerometer))
-                .map(|s| (i, s.location_m))
-        })
+        .filter_map(|(i, id)| robot.sensors().iter().find(|s| &s.id == id).map(|s| (i, s)))
+}
+
+/// Index of the accelerometer farthest along the link in the run's layout (the tip one).
+pub fn tip_sensor(run: &RunRow, robot: &flexstate_core::model::Robot) -> Option<usize> {
+    layout_sensors(run, robot)
+        .filter(|(_, s)| matches!(s.kind, SensorKind::Accelerometer))
+        .map(|(i, s)| (i, s.location_m))
         .max_by(|a, b| a.1.total_cmp(&b.1))
         .map(|(i, _)| i)
 }

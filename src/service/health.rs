@@ -199,16 +199,8 @@ struct WindowData {
 /// The run's sensors the robot knows, as (layout index, noise standard deviation).
 fn channels(run: &RunRow, robot: &Robot) -> Vec<(usize, f64)> {
     let band = run.sample_rate_hz / 2.0;
-    run.sensor_layout
-        .iter()
-        .enumerate()
-        .filter_map(|(i, id)| {
-            robot
-                .sensors()
-                .iter()
-                .find(|s| &s.id == id)
-                .map(|s| (i, s.noise_density * band.sqrt()))
-        })
+    super::finalize::layout_sensors(run, robot)
+        .map(|(i, s)| (i, s.noise_density * band.sqrt()))
         .collect()
 }
 

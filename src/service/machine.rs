@@ -21,7 +21,7 @@ use crate::metrics::Metrics;
 use crate::store::EventRow;
 use crate::store::codec::{self, EstimateHead, SampleRecord};
 use crate::store::writer::{Chunk, ShadowEstimates};
-use shadow::{SampleContext, ShadowLane, step_bank};
+use shadow::{SampleContext, ShadowLane, estimate_head, step_bank};
 use validate::{ResendLog, sample_digest};
 
 /// Most samples in one `Samples` frame.
@@ -507,20 +507,7 @@ impl RunMachine {
                 .unusable_readings
                 .inc_by(u64::from(unusable.count_ones()));
         }
-        let (payload, spread) = match self.payload_axis {
-            Some(a) => (self.est.parameters[a], self.est.spread[a]),
-            None => (f64::NAN, f64::NAN),
-        };
-        let head = EstimateHead {
-            seq,
-            tip_position_m: self.est.tip_position_m,
-            tip_velocity_m_s: self.est.tip_velocity_m_s,
-            payload_kg: payload,
-            payload_spread_kg: spread,
-            command_m: command,
-            selected: self.est.selected as u32,
-            flags,
-        };
+        let head = estimate_head(seq, &self.est, self.payload_axis, command, flags);
         if self.chunk.count == 0 {
             self.chunk.first_seq = seq;
         }

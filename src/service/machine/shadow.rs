@@ -90,20 +90,7 @@ impl ShadowLane {
         };
         let flags = s.sample_flags
             | super::estimate_flags(&self.est, s.stepped, self.warmup_samples, s.gap_pending);
-        let (payload, spread) = match self.payload_axis {
-            Some(a) => (self.est.parameters[a], self.est.spread[a]),
-            None => (f64::NAN, f64::NAN),
-        };
-        let head = EstimateHead {
-            seq: s.seq,
-            tip_position_m: self.est.tip_position_m,
-            tip_velocity_m_s: self.est.tip_velocity_m_s,
-            payload_kg: payload,
-            payload_spread_kg: spread,
-            command_m: command,
-            selected: self.est.selected as u32,
-            flags,
-        };
+        let head = estimate_head(s.seq, &self.est, self.payload_axis, command, flags);
         codec::put_estimate(&mut self.estimates, &head, self.est.state.as_slice());
         Ok(())
     }
@@ -111,6 +98,31 @@ impl ShadowLane {
     /// The estimates of the chunk just sealed; the lane starts a fresh buffer.
     pub(super) fn take(&mut self) -> Vec<u8> {
         std::mem::replace(&mut self.estimates, Vec::with_capacity(self.capacity))
+    }
+}
+
+/// The stored head of a bank's estimate `est` of sample `seq` (payload and spread from its
+/// payload axis, NaN for a bank over another parameter).
+pub(super) fn estimate_head(
+    seq: u64,
+    est: &BankEstimate,
+    payload_axis: Option<usize>,
+    command_m: f64,
+    flags: u32,
+) -> EstimateHead {
+    let (payload, spread) = match payload_axis {
+        Some(a) => (est.parameters[a], est.spread[a]),
+        None => (f64::NAN, f64::NAN),
+    };
+    EstimateHead {
+        seq,
+        tip_position_m: est.tip_position_m,
+        tip_velocity_m_s: est.tip_velocity_m_s,
+        payload_kg: payload,
+        payload_spread_kg: spread,
+        command_m,
+        selected: est.selected as u32,
+        flags,
     }
 }
 

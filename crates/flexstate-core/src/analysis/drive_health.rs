@@ -21,7 +21,6 @@ use nalgebra::DVector;
 
 use super::AnalysisError;
 use super::modal_fit::{FitWindow, ModeFit, ModeGuess, fit_modes};
-use crate::estimate::bank::Parameter;
 use crate::linalg::roots::brent;
 use crate::model::basis::ShapeFunctions;
 use crate::model::{DriveSpec, ModalModel, ModeLabel, Robot};
@@ -141,9 +140,7 @@ fn drive_hz_at(
     clamped: &[f64],
     k_n_m: f64,
 ) -> Result<f64, AnalysisError> {
-    let with_k = Parameter::BeltStiffnessNM
-        .apply(robot, k_n_m)
-        .map_err(|e| AnalysisError::invalid("belt_stiffness_n_m", e.to_string()))?;
+    let with_k = robot.with_belt_stiffness(k_n_m)?;
     let model = ModalModel::with_basis(&with_k, basis.clone(), clamped.to_vec())?;
     let i = model
         .labels()

@@ -393,8 +393,6 @@ pub(crate) mod tests {
     use super::*;
     use crate::model::robot::tests::flashman_spec;
     use crate::model::{ModalModel, ModeLabel, Robot};
-    use crate::sim::SensorNoise;
-    use crate::sim::plant::Plant;
 
     /// Index of the drive mode.
     fn drive(robot: &Robot) -> usize {
@@ -429,18 +427,7 @@ pub(crate) mod tests {
         seed: u64,
     ) -> (Vec<f64>, Vec<Vec<f64>>, Vec<f64>) {
         let fs = 1000.0;
-        let mut plant = Plant::new(
-            robot,
-            fs,
-            2,
-            SensorNoise {
-                enabled: noise,
-                encoder_resolution: None,
-                seed,
-            },
-        )
-        .unwrap();
-        plant.settle_at(0.0).unwrap();
+        let mut plant = crate::estimate::fixtures::plant_at_rest(robot, noise, seed);
         // A 40 ms ramp to 5 mm (excites every mode), then the window.
         for k in 0..40 {
             plant.step(5e-3 * k as f64 / 40.0);

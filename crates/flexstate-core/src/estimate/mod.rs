@@ -28,7 +28,7 @@ pub mod kalman;
 pub mod observer;
 pub mod packed;
 
-mod fixtures;
+pub(crate) mod fixtures;
 
 pub use design::{
     KalmanDesign, KalmanGains, NoiseModel, ackermann_discrete, pole_placement_gain,

@@ -598,6 +598,22 @@ impl Robot {
         spec.tip.mass_kg = mass_kg;
         Self::new(spec)
     }
+
+    /// A copy of a gantry with its belt given as this stiffness (eq. 106's K_belt),
+    /// re-validated; a rotary robot has no belt.
+    pub fn with_belt_stiffness(&self, stiffness_n_m: f64) -> Result<Self> {
+        let mut spec = self.spec.clone();
+        match &mut spec.drive {
+            DriveSpec::Gantry { belt, .. } => *belt = BeltSpec::Stiffness { stiffness_n_m },
+            DriveSpec::Rotary { .. } => {
+                return Err(ModelError::Inconsistent {
+                    field: "belt.stiffness_n_m".into(),
+                    reason: "a rotary robot has no belt".into(),
+                });
+            }
+        }
+        Self::new(spec)
+    }
 }
 
 #[cfg(test)]

@@ -10,7 +10,7 @@ use super::BankError;
 use crate::estimate::design::NoiseModel;
 use crate::estimate::fault::FaultDetection;
 use crate::model::error::{Bound::Closed, Bound::Open, check_range};
-use crate::model::{BeltSpec, DriveSpec, ModelError, Robot};
+use crate::model::{DriveSpec, ModelError, Robot};
 
 /// Largest number of candidate models.
 pub const MAX_MODELS: usize = 100_000;
@@ -70,24 +70,19 @@ impl Parameter {
     }
 
     /// Applies the value to a copy of the robot's description.
-    pub(crate) fn apply(self, robot: &Robot, value: f64) -> Result<Robot, BankError> {
+    pub(super) fn apply(self, robot: &Robot, value: f64) -> Result<Robot, BankError> {
         let mut s = robot.spec().clone();
         match self {
             Parameter::TipMassKg => s.tip.mass_kg = value,
             Parameter::StructuralDampingS => s.link.structural_damping_s = value,
+            Parameter::BeltStiffnessNM if matches!(s.drive, DriveSpec::Gantry { .. }) => {
+                return Ok(robot.with_belt_stiffness(value)?);
+            }
             Parameter::CartDampingNsM | Parameter::BeltStiffnessNM => match &mut s.drive {
                 DriveSpec::Gantry {
-                    cart_damping_n_s_m,
-                    belt,
-                    ..
+                    cart_damping_n_s_m, ..
                 } => {
-                    if self == Parameter::CartDampingNsM {
-                        *cart_damping_n_s_m = value;
-                    } else {
-                        *belt = BeltSpec::Stiffness {
-                            stiffness_n_m: value,
-                        };
-                    }
+                    *cart_damping_n_s_m = value;
                 }
                 DriveSpec::Rotary { .. } => {
                     return Err(BankError::Unsupported {
