@@ -192,6 +192,7 @@ impl App {
             )?),
             health,
             expensive,
+            health_identifier: Arc::new(tokio::sync::Semaphore::new(1)),
             auth,
             rate: Arc::new(crate::rest::limits::RateLimits::new(&limits)),
             open_metrics: settings.open_metrics,

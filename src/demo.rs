@@ -179,20 +179,31 @@ impl SimulatedCell {
     }
 }
 
-/// Prints the run's drive-health line (`GET /api/v1/robots/{id}/health`).
+/// Prints the run's drive-health line (`GET /api/v1/robots/{id}/health`), once the server
+/// has identified it (in the background after `Finished`; at most 30 s).
 async fn print_health(client: &reqwest::Client, http: &str, run_id: &str) -> anyhow::Result<()> {
-    let h: serde_json::Value = client
-        .get(format!("{http}/api/v1/robots/{DEMO_ROBOT_ID}/health"))
-        .send()
-        .await?
-        .error_for_status()?
-        .json()
-        .await?;
-    let Some(r) = h["runs"]
-        .as_array()
-        .and_then(|runs| runs.iter().find(|r| r["run_id"] == run_id))
-    else {
-        println!("drive health: not identified (see the server's log)");
+    let mut found = None;
+    for _ in 0..300 {
+        let h: serde_json::Value = client
+            .get(format!(
+                "{http}/api/v1/robots/{DEMO_ROBOT_ID}/health?limit=10"
+            ))
+            .send()
+            .await?
+            .error_for_status()?
+            .json()
+            .await?;
+        if let Some(r) = h["runs"]
+            .as_array()
+            .and_then(|runs| runs.iter().find(|r| r["run_id"] == run_id))
+        {
+            found = Some((r.clone(), h["warning"]["message"].clone()));
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let Some((r, warning)) = found else {
+        println!("drive health: not identified within 30 s (see the server's log)");
         return Ok(());
     };
     if r["belt_stiffness_n_m"].is_null() {
@@ -219,7 +230,7 @@ async fn print_health(client: &reqwest::Client, http: &str, run_id: &str) -> any
         r["stiffness_share"]
             .as_f64()
             .map_or("—".to_owned(), |s| format!("{s:.3}")),
-        h["warning"]["message"]
+        warning
             .as_str()
             .map_or(String::new(), |m| format!("\n  WARNING: {m}"))
     );

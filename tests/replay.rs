@@ -507,8 +507,7 @@ async fn compare_predicts_the_residual_vibration_under_each_replays_command() {
     }
     // Drive health of the closed-loop run (the LQR damping the dwell): the truth's belt
     // is the configured one, within 2 %.
-    let (st, h) = get(&s, "/api/v1/robots/flashman/health").await;
-    assert_eq!(st, 200, "{h}");
+    let h = health_once_listed(&s, std::slice::from_ref(&run)).await;
     let mine = &h["runs"].as_array().unwrap()[0];
     assert_eq!(
         mine["run_id"],
@@ -668,6 +667,24 @@ async fn the_tuning_report_measures_the_noise_and_judges_the_innovations() {
     s.stop();
 }
 
+/// Robot `flashman`'s health once every run of `runs` is listed (each is identified in the
+/// background after its `Finished`).
+async fn health_once_listed(s: &Server, runs: &[String]) -> Value {
+    for _ in 0..600 {
+        let (st, h) = get(s, "/api/v1/robots/flashman/health").await;
+        assert_eq!(st, 200, "{h}");
+        let listed = h["runs"].as_array().unwrap();
+        if runs
+            .iter()
+            .all(|r| listed.iter().any(|x| x["run_id"] == *r.as_str()))
+        {
+            return h;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("the runs' drive health was not stored within 30 s");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn drive_health_follows_a_wearing_belt_and_warns_past_the_share() {
     use flexstate_core::model::{BeltSpec, DriveSpec};
@@ -689,8 +706,7 @@ async fn drive_health_follows_a_wearing_belt_and_warns_past_the_share() {
         .unwrap();
         runs.push(stream_cell_of(&s, cell, 7_000, 100, start_frame).await);
     }
-    let (st, h) = get(&s, "/api/v1/robots/flashman/health").await;
-    assert_eq!(st, 200, "{h}");
+    let h = health_once_listed(&s, &runs).await;
     let configured = h["configured_belt_stiffness_n_m"].as_f64().unwrap();
     assert!((configured - 2.1814e5).abs() < 1e2, "{h}");
     assert_eq!(h["warning_share"], 0.1);

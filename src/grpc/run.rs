@@ -233,7 +233,6 @@ async fn drive(
         return Ok(());
     }
     let (run, summary) = runs::finish(&state.store, &run, &robot).await?;
-    crate::service::health::record(&state.store, &run, &robot).await;
     send_final(
         &tx,
         Out::Finished(proto::Finished {
@@ -241,6 +240,7 @@ async fn drive(
         }),
     )
     .await;
+    crate::service::health::record_later(&state, run, robot);
     Ok(())
 }
 

@@ -1,5 +1,5 @@
-//! Drive health (issue 20 §4): when a streamed run finishes, its settle windows are read
-//! back and identified (`flexstate_core::analysis::drive_health`: the drive mode's
+//! Drive health (issue 20 §4): once a streamed run has finished, in the background, its
+//! settle windows are read back and identified (`flexstate_core::analysis::drive_health`: the drive mode's
 //! frequency and damping, each beam mode's frequency, and the belt stiffness the drive mode
 //! implies), and the figures are stored beside the run (`run_health`).
 //! `GET /api/v1/robots/{id}/health` lists them per run, with the trend over the runs and a
@@ -26,16 +26,17 @@ use flexstate_core::analysis::modal_fit::FitWindow;
 use flexstate_core::model::{ModeLabel, Robot};
 use serde::{Deserialize, Serialize};
 
+use super::AppState;
 use crate::error::ServiceError;
 use crate::store::{EventRow, MoveRow, RunRow, Store};
 
 /// Longest part of a dwell fitted, s: FLASHMan's drive mode (23 Hz, ζ 0.03) has decayed
-/// below the noise well within it.
-pub const WINDOW_S: f64 = 1.5;
+/// by e⁻⁵ within it.
+pub const WINDOW_S: f64 = 1.0;
 /// Shortest window fitted, s.
 pub const MIN_WINDOW_S: f64 = 0.3;
 /// Most windows fitted per run, spread evenly over its moves.
-pub const MAX_WINDOWS: usize = 16;
+pub const MAX_WINDOWS: usize = 8;
 /// A window whose fit leaves more than this many times the configured noise is left out:
 /// the model does not describe it (FLASHMan's fits leave 0.99–1.01).
 pub const MAX_RESIDUAL_SCALE: f64 = 10.0;
@@ -109,6 +110,20 @@ pub struct RunHealth {
     /// value (set when listed, with the server's share).
     #[serde(default)]
     pub warning: bool,
+}
+
+/// Identifies and stores the drive health of `run` (just finished, not a replay) in the
+/// background, one run at a time (`AppState::health_identifier`): the client's `Finished`
+/// does not wait for it, and runs that finish together do not take every core at once.
+pub fn record_later(state: &AppState, run: RunRow, robot: Robot) {
+    let store = state.store.clone();
+    let permits = state.health_identifier.clone();
+    tokio::spawn(async move {
+        let Ok(_permit) = permits.acquire_owned().await else {
+            return;
+        };
+        record(&store, &run, &robot).await;
+    });
 }
 
 /// Identifies and stores the drive health of `run` (just finished, not a replay). A run
@@ -556,7 +571,7 @@ mod tests {
     fn windows_are_moves_and_dwells_cut_at_the_plants_changes() {
         let moves = [mv(0, 1000), mv(4000, 5000), mv(8000, 9000)];
         // A pick 400 samples into the first dwell ends its window; a marker changes
-        // nothing; the second window is the move and 1.5 s of its dwell. The third move's
+        // nothing; the second window is the move and 1 s of its dwell. The third move's
         // dwell ends with the run, 0.2 s in: its window is the move and those 0.2 s. A
         // drop 0.1 s into the fourth move leaves too short a window.
         let moves = [
@@ -573,7 +588,7 @@ mod tests {
                 Window { from: 0, to: 1399 },
                 Window {
                     from: 4000,
-                    to: 6499
+                    to: 5999
                 },
                 Window {
                     from: 8000,
@@ -586,6 +601,6 @@ mod tests {
         let w = settle_windows(&many, &[], 400_000, 1000.0);
         assert_eq!(w.len(), MAX_WINDOWS);
         assert_eq!(w[0].from, 0);
-        assert!(w[MAX_WINDOWS - 1].from > 90 * 4000);
+        assert!(w[MAX_WINDOWS - 1].from > 80 * 4000);
     }
 }

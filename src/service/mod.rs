@@ -118,6 +118,9 @@ pub struct AppState {
     pub health: watch::Receiver<StoreHealth>,
     /// Permits for simulations and placements (`Limits::max_expensive_requests`).
     pub expensive: Arc<tokio::sync::Semaphore>,
+    /// The one permit of the drive-health identification of finished runs (`health`): one
+    /// run at a time, after its `Finished` went out.
+    pub health_identifier: Arc<tokio::sync::Semaphore>,
     /// The replays of stored runs (`Limits::max_replays` at once).
     pub replays: Arc<replay_jobs::ReplayJobs>,
     /// Whether requests must carry a token, and the client-certificate identities.

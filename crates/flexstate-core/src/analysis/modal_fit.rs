@@ -205,42 +205,72 @@ impl<'a> Problem<'a> {
     fn columns(&self, theta: &DVector<f64>) -> DMatrix<f64> {
         let n = self.input.len();
         let mut b = DMatrix::zeros(n, 2 + 4 * self.modes);
-        b.column_mut(0).fill(1.0);
-        b.column_mut(1).copy_from_slice(&self.input);
-        for i in 0..self.modes {
+        let cols = b.as_mut_slice();
+        cols[..n].fill(1.0);
+        cols[n..2 * n].copy_from_slice(&self.input);
+        for (i, block) in cols[2 * n..].chunks_exact_mut(4 * n).enumerate() {
             let omega = theta[2 * i].exp();
             let zeta = logistic(theta[2 * i + 1]);
             let r = (-zeta * omega * self.dt_s).exp();
             let phi = omega * (1.0 - zeta * zeta).sqrt() * self.dt_s;
             let (a1, a2) = (2.0 * r * phi.cos(), r * r);
-            let c = 2 + 4 * i;
+            let (pr, pi) = (r * phi.cos(), r * phi.sin());
+            let (lagged_1, rest) = block.split_at_mut(n);
+            let (lagged_2, rest) = rest.split_at_mut(n);
+            let (free_re, free_im) = rest.split_at_mut(n);
             let (mut v1, mut v2) = (0.0, 0.0); // v(k−1), v(k−2)
-            let mut rk = 1.0;
+            let (mut re, mut im) = (1.0, 0.0); // pᵏ by repeated multiplication
             for k in 0..n {
-                b[(k, c)] = v1;
-                b[(k, c + 1)] = v2;
-                b[(k, c + 2)] = rk * (k as f64 * phi).cos();
-                b[(k, c + 3)] = rk * (k as f64 * phi).sin();
+                lagged_1[k] = v1;
+                lagged_2[k] = v2;
+                free_re[k] = re;
+                free_im[k] = im;
                 let v = self.input[k] + a1 * v1 - a2 * v2;
                 v2 = v1;
                 v1 = v;
-                rk *= r;
+                (re, im) = (re * pr - im * pi, re * pi + im * pr);
             }
         }
-        for mut col in b.column_iter_mut() {
-            let norm = col.norm();
+        for col in cols.chunks_exact_mut(n) {
+            let norm = dot(col, col).sqrt();
             if norm > 0.0 {
-                col /= norm;
+                col.iter_mut().for_each(|c| *c /= norm);
             }
         }
         b
     }
 
-    /// The weighted residual of every channel after projection, stacked.
+    /// The weighted residual of every channel after projection, stacked: the columns
+    /// orthonormalised by modified Gram–Schmidt, twice (so they are orthogonal to working
+    /// precision, Giraud et al. 2005; a column that depends on the others is dropped), then
+    /// each channel stripped of its component along each. A quarter of the work of a
+    /// Householder QR with Q formed, for the same projection.
     fn residual(&self, theta: &DVector<f64>) -> DVector<f64> {
-        let q = self.columns(theta).qr().q();
-        let fitted = &q * (q.transpose() * &self.y);
-        let r = &self.y - fitted;
+        let mut q = self.columns(theta);
+        let n = q.nrows();
+        let p = q.ncols();
+        let cols = q.as_mut_slice();
+        for k in 0..p {
+            let (done, rest) = cols.split_at_mut(k * n);
+            let ck = &mut rest[..n];
+            for _ in 0..2 {
+                for qj in done.chunks_exact(n) {
+                    let d = dot(qj, ck);
+                    ck.iter_mut().zip(qj).for_each(|(c, q)| *c -= d * q);
+                }
+            }
+            // The column had unit norm: what is left is its independent part.
+            let norm = dot(ck, ck).sqrt();
+            let scale = if norm > 1e-10 { 1.0 / norm } else { 0.0 };
+            ck.iter_mut().for_each(|c| *c *= scale);
+        }
+        let mut r = self.y.clone();
+        for rj in r.as_mut_slice().chunks_exact_mut(n) {
+            for qk in cols.chunks_exact(n) {
+                let d = dot(qk, rj);
+                rj.iter_mut().zip(qk).for_each(|(c, q)| *c -= d * q);
+            }
+        }
         DVector::from_column_slice(r.as_slice())
     }
 
@@ -382,6 +412,25 @@ fn parameter_variances(jac: &DMatrix<f64>, s2: f64) -> Vec<f64> {
             s2 * v
         })
         .collect()
+}
+
+/// Σ aᵢbᵢ in four interleaved partial sums (so the compiler may keep them in one vector
+/// register; the order is fixed, so the result is the same on every run).
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0; 4];
+    let (a4, b4) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = a4
+        .remainder()
+        .iter()
+        .zip(b4.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in a4.zip(b4) {
+        for l in 0..4 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
 fn logistic(x: f64) -> f64 {
