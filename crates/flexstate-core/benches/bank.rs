@@ -55,7 +55,7 @@ fn benches(c: &mut Criterion) {
             .build()
             .expect("pool"),
     );
-    for n in [5usize, 100, 1000, 10_000, 20_000] {
+    for n in [5usize, 100, 1000, 10_000, 20_000, 50_000] {
         // One template bank per size; the variants are clones of its data.
         let template = Bank::new(&r, spec(n, Engine::Vectorised), 1000.0, 0.0).expect("bank");
         let mut group = c.benchmark_group(format!("bank step N = {n}"));
