@@ -178,7 +178,7 @@ settings! {
     /// The largest REST request body, bytes.
     max_body_bytes: val usize = 1 << 20,
         env "FLEXSTATE_MAX_BODY_BYTES", default "1 MiB";
-    /// Simulations and placements computed at once (one more is a 503).
+    /// Simulations, placements, replay comparisons and tuning reports computed at once (one more is a 503).
     max_expensive_requests: val usize = 2,
         env "FLEXSTATE_MAX_EXPENSIVE_REQUESTS", default "2";
     /// Replays of stored runs computed at once, each on one core (more wait their turn,

@@ -218,7 +218,7 @@ pub struct CompareReplaysQuery {
 /// predicted through the model for a replay, whose command never drove the plant), and
 /// where each replay's payload estimate diverged from the run's.
 #[utoipa::path(get, path = "/api/v1/runs/{id}/compare", params(("id" = String, Path), CompareReplaysQuery),
-    responses((status = 200, body = ReplayComparison), (status = 404, body = Problem), (status = 409, body = Problem), (status = 422, body = Problem)))]
+    responses((status = 200, body = ReplayComparison), (status = 404, body = Problem), (status = 409, body = Problem), (status = 422, body = Problem), (status = 503, body = Problem)))]
 pub async fn compare_replays(
     State(s): State<AppState>,
     Path(id): Path<String>,
@@ -238,6 +238,7 @@ pub async fn compare_replays(
             .filter(|x| !x.is_empty())
             .collect()
     });
+    let _permit = s.expensive_permit()?;
     Ok(Json(
         compare(&s.store, &s.limits, &id, only.as_deref(), tol).await?,
     ))
@@ -264,7 +265,7 @@ pub struct TuningQuery {
 /// the innovation's whiteness and the noise measured where the robot is still against the
 /// configured; per move whether the bank was excited enough; what to change.
 #[utoipa::path(get, path = "/api/v1/runs/{id}/tuning", params(("id" = String, Path), TuningQuery),
-    responses((status = 200, body = TuningReport), (status = 404, body = Problem), (status = 409, body = Problem), (status = 422, body = Problem)))]
+    responses((status = 200, body = TuningReport), (status = 404, body = Problem), (status = 409, body = Problem), (status = 422, body = Problem), (status = 503, body = Problem)))]
 pub async fn run_tuning(
     State(s): State<AppState>,
     Path(id): Path<String>,
@@ -277,5 +278,6 @@ pub async fn run_tuning(
         window_s: q.window_s.unwrap_or(d.window_s),
         lags: q.lags.unwrap_or(d.lags),
     };
+    let _permit = s.expensive_permit()?;
     Ok(Json(tuning(&s.store, &s.limits, &id, req).await?))
 }

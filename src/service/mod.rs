@@ -56,7 +56,7 @@ pub struct Limits {
     /// Commits may fail (and are retried) for this long before the runs waiting on them
     /// end UNAVAILABLE and new runs and writes are refused.
     pub store_failure_timeout: Duration,
-    /// Simulations and placements computed at once; one more is refused with 503.
+    /// Simulations, placements, replay comparisons and tuning reports computed at once; one more is refused with 503.
     pub max_expensive_requests: usize,
     /// Replays computed at once (`replay_jobs`).
     pub max_replays: usize,
@@ -243,6 +243,18 @@ impl AppState {
         });
     }
 
+    /// One of the `max_expensive_requests` permits, for a request that computes a lot from
+    /// the store (a comparison, a tuning report) and holds it while it does; 503 when none
+    /// is free.
+    pub fn expensive_permit(&self) -> Result<tokio::sync::OwnedSemaphorePermit, ServiceError> {
+        self.expensive.clone().try_acquire_owned().map_err(|_| {
+            ServiceError::Unavailable(format!(
+                "{} simulations, placements, comparisons or tuning reports are running, the most this server computes at once; retry later",
+                self.limits.max_expensive_requests
+            ))
+        })
+    }
+
     /// Runs `work` on the blocking pool under one of the `max_expensive_requests` permits
     /// (503 when none is free), with a flag that is set when the returned future is
     /// dropped — axum drops a handler whose client went away — for the core to stop at its
@@ -251,12 +263,7 @@ impl AppState {
         &self,
         work: impl FnOnce(&AtomicBool) -> T + Send + 'static,
     ) -> Result<T, ServiceError> {
-        let permit = self.expensive.clone().try_acquire_owned().map_err(|_| {
-            ServiceError::Unavailable(format!(
-                "{} simulations or placements are running, the most this server computes at once; retry later",
-                self.limits.max_expensive_requests
-            ))
-        })?;
+        let permit = self.expensive_permit()?;
         struct CancelOnDrop(Arc<AtomicBool>);
         impl Drop for CancelOnDrop {
             fn drop(&mut self) {
