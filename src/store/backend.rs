@@ -196,6 +196,15 @@ pub(super) fn install_drivers() {
     DRIVERS.call_once(sqlx::any::install_default_drivers);
 }
 
+/// PostgreSQL ends a session whose transaction has been idle this long, s: a node paused or
+/// hung in the middle of a commit (a frozen VM, a SIGSTOP) would otherwise hold its row
+/// locks on `runs` and stall every other node's commits and takeovers for as long as it is
+/// stopped (the multi-node test that pauses a node hung once on exactly that). Our
+/// transactions send their statements back to back, so 10 s is far beyond a live one's
+/// gaps; the paused node finds its connection gone when it wakes, and its retried commit
+/// learns it lost the lease.
+const IDLE_IN_TRANSACTION_S: u64 = 10;
+
 /// A connected pool and its dialect.
 pub(super) async fn connect(
     url: &DatabaseUrl,
@@ -243,6 +252,15 @@ pub(super) async fn connect(
             let pool = AnyPoolOptions::new()
                 .max_connections(16)
                 .acquire_timeout(Duration::from_secs(10))
+                .after_connect(|conn, _| {
+                    Box::pin(async move {
+                        conn.execute(sqlx::AssertSqlSafe(format!(
+                            "SET idle_in_transaction_session_timeout = '{IDLE_IN_TRANSACTION_S}s'"
+                        )))
+                        .await?;
+                        Ok(())
+                    })
+                })
                 .connect_with(options)
                 .await?;
             Ok((pool, Backend::Postgres))

@@ -319,6 +319,20 @@ async fn schema(store: Store, url: DatabaseUrl) {
 }
 on_both_backends!(a_newer_schema_is_refused, schema);
 
+/// On PostgreSQL every pooled connection ends a transaction left idle (a paused node's), so
+/// its row locks cannot stall the other nodes (`backend::IDLE_IN_TRANSACTION_S`).
+async fn idle_transactions(store: Store, _url: DatabaseUrl) {
+    if store.backend() != super::backend::Backend::Postgres {
+        return;
+    }
+    let (timeout,): (String,) = sqlx::query_as("SHOW idle_in_transaction_session_timeout")
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
+    assert_eq!(timeout, "10s");
+}
+on_both_backends!(an_idle_transaction_is_ended_on_postgres, idle_transactions);
+
 /// Tokens: made, found by their secret, revoked.
 async fn tokens(store: Store, _url: DatabaseUrl) {
     let secret = store
