@@ -13,7 +13,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use flexstate_core::estimate::bank::{Bank, BankBuilder, BankEstimate, Recentring};
+use flexstate_core::estimate::bank::{Bank, BankBuilder};
 use prometheus_client::metrics::counter::Counter;
 
 use crate::error::ServiceError;
@@ -21,7 +21,7 @@ use crate::metrics::Metrics;
 use crate::store::EventRow;
 use crate::store::codec::{self, EstimateHead, SampleRecord};
 use crate::store::writer::{Chunk, ShadowEstimates};
-use shadow::{SampleContext, ShadowLane, estimate_head, step_bank};
+use lane::{BankLane, SampleContext, ShadowLane};
 use validate::{ResendLog, sample_digest};
 
 /// Most samples in one `Samples` frame.
@@ -223,14 +223,11 @@ impl StepCost {
 /// One run's state.
 pub struct RunMachine {
     s: MachineSettings,
-    bank: Bank,
-    est: BankEstimate,
-    scheduled: bool,
-    payload_axis: Option<usize>,
+    /// The run's own bank: its estimates are answered and its command drives the robot.
+    own: BankLane,
     last_seq: Option<u64>,
     last_t_ns: Option<i64>,
     stepped: u64,
-    recentring: Recentring,
     gap_pending: bool,
     /// Per sensor: whether the sample being stepped has an unusable reading.
     unusable: Vec<bool>,
@@ -248,7 +245,7 @@ pub struct RunMachine {
 impl std::fmt::Debug for RunMachine {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("RunMachine")
-            .field("models", &self.bank.len())
+            .field("models", &self.own.models())
             .field("last_seq", &self.last_seq)
             .finish_non_exhaustive()
     }
@@ -262,20 +259,15 @@ impl RunMachine {
         builder: Box<dyn BankBuilder>,
         metrics: Arc<Metrics>,
     ) -> Self {
-        let est = bank.new_estimate();
         let time_gap_counter = metrics
             .rejected
             .get_or_create(&[("reason", "time_gap_flagged")])
             .clone();
         let mut m = Self {
-            scheduled: bank.closed_loop_radius().is_some(),
-            payload_axis: bank.payload_axis(),
-            est,
-            bank,
+            own: BankLane::new(bank, s.warmup_samples, s.sample_rate_hz, builder),
             last_seq: None,
             last_t_ns: None,
             stepped: 0,
-            recentring: Recentring::new(s.sample_rate_hz, builder),
             gap_pending: false,
             unusable: vec![false; s.sensor_ids.len()],
             chunk: Chunk::default(),
@@ -331,17 +323,17 @@ impl RunMachine {
 
     /// Models in the bank.
     pub fn models(&self) -> usize {
-        self.bank.len()
+        self.own.models()
     }
 
     /// Length of the estimated state.
     pub fn state_len(&self) -> usize {
-        self.est.state.len()
+        self.own.est().state.len()
     }
 
     fn weights_len(&self) -> usize {
         if self.s.report_weights {
-            self.bank.len()
+            self.own.models()
         } else {
             0
         }
@@ -413,15 +405,7 @@ impl RunMachine {
                 mask |= 1u64.checked_shl(k as u32).unwrap_or(0);
             }
         }
-        step_bank(
-            &mut self.bank,
-            &mut self.est,
-            &mut self.recentring,
-            u,
-            y,
-            &self.unusable,
-            any,
-        )?;
+        self.own.advance(u, y, &self.unusable, any)?;
         self.stepped += 1;
         Ok(mask)
     }
@@ -467,11 +451,7 @@ impl RunMachine {
         let started = Instant::now();
         let unusable = self.step(drive_m, acc)?;
         let r = setpoint_m.unwrap_or(drive_m);
-        let command = if self.scheduled {
-            self.bank.command(r, &self.est.weights).unwrap_or(r)
-        } else {
-            r
-        };
+        let command = self.own.command(r);
         if !self.shadows.is_empty() {
             let sample_flags = flags
                 | if unusable != 0 {
@@ -507,12 +487,13 @@ impl RunMachine {
                 .unusable_readings
                 .inc_by(u64::from(unusable.count_ones()));
         }
-        let head = estimate_head(seq, &self.est, self.payload_axis, command, flags);
+        let head = self.own.head(seq, command, flags);
         if self.chunk.count == 0 {
             self.chunk.first_seq = seq;
         }
         codec::put_sample(&mut self.chunk.samples, seq, t_ns, drive_m, setpoint_m, acc);
-        codec::put_estimate(&mut self.chunk.estimates, &head, self.est.state.as_slice());
+        let est = self.own.est();
+        codec::put_estimate(&mut self.chunk.estimates, &head, est.state.as_slice());
         self.chunk.count += 1;
         self.resent
             .record(seq, sample_digest(t_ns, drive_m, setpoint_m, acc));
@@ -520,12 +501,12 @@ impl RunMachine {
         self.last_t_ns = Some(t_ns);
         if seq.is_multiple_of(self.s.reply_every) {
             let weights = if self.s.report_weights {
-                self.est.weights.as_slice()
+                est.weights.as_slice()
             } else {
                 &[]
             };
             out.replies
-                .push(head, unusable, self.est.state.as_slice(), weights);
+                .push(head, unusable, est.state.as_slice(), weights);
         }
         if self.chunk.count as usize >= self.s.chunk_samples {
             self.flush(out);
@@ -555,12 +536,7 @@ impl RunMachine {
 
     /// The flags of the estimate just stepped; a pending gap is flagged once.
     fn estimate_flags(&mut self) -> u32 {
-        let flags = estimate_flags(
-            &self.est,
-            self.stepped,
-            self.s.warmup_samples,
-            self.gap_pending,
-        );
+        let flags = self.own.flags(self.stepped, self.gap_pending);
         self.gap_pending = false;
         flags
     }
@@ -651,30 +627,7 @@ impl RunMachine {
     }
 }
 
-/// The flags of an estimate a bank just stepped (`stepped` samples so far): warming up,
-/// low excitation, at the grid's edge, degraded (a sensor left out, or seqs missing just
-/// before: `gap_pending`), and which sensor was left out.
-fn estimate_flags(est: &BankEstimate, stepped: u64, warmup_samples: u64, gap_pending: bool) -> u32 {
-    let mut flags = 0;
-    if stepped <= warmup_samples {
-        flags |= codec::FLAG_WARMING_UP;
-    }
-    if est.low_excitation {
-        flags |= codec::FLAG_LOW_EXCITATION;
-    }
-    if est.at_grid_edge {
-        flags |= codec::FLAG_AT_GRID_EDGE;
-    }
-    if est.excluded_sensor.is_some() || gap_pending {
-        flags |= codec::FLAG_DEGRADED;
-    }
-    if let Some(k) = est.excluded_sensor {
-        flags |= codec::excluded_sensor_flag(k);
-    }
-    flags
-}
-
-pub mod shadow;
+pub mod lane;
 mod validate;
 
 #[cfg(test)]

@@ -1,5 +1,5 @@
 //! Shadow banks (issue 20 §2): up to [`MAX_SHADOWS`] more banks a `Start` names, stepping
-//! on the run's samples beside its own bank (`machine::shadow`). At Start each is loaded
+//! on the run's samples beside its own bank (`machine::lane`). At Start each is loaded
 //! and built on the run's robot, and every bank's step is measured on a copy; the Start is
 //! refused, with the measured costs, when together they would take more than
 //! [`BUDGET_SHARE`] of the sample period (the run steps on one thread: inline on its shard
@@ -19,7 +19,7 @@ use flexstate_core::model::Robot;
 use tokio::sync::watch;
 
 use super::AppState;
-use super::machine::shadow::ShadowLane;
+use super::machine::lane::{BankLane, ShadowLane};
 use super::runs::{StartRun, build_bank, machine_settings};
 use super::workers::{OnBlockingPool, SESSION_OVERHEAD_NS};
 use crate::config::bank::BankConfig;
@@ -198,13 +198,13 @@ pub async fn create(
             .await?;
         let row = state.store.get_run(&id).await?;
         let settings = machine_settings(&row, robot, &p.config, state.limits.chunk_samples);
-        lanes.push(ShadowLane::new(
+        let lane = BankLane::new(
             p.bank,
             settings.warmup_samples,
             run.sample_rate_hz,
             Box::new(OnBlockingPool),
-            settings.chunk_samples,
-        ));
+        );
+        lanes.push(ShadowLane::new(lane, settings.chunk_samples));
         runs.push(ShadowRun {
             row,
             durable: Arc::new(watch::channel(Durable::default()).0),

@@ -102,7 +102,7 @@ pub struct Chunk {
     pub unusable: Vec<u8>,
     /// Each plotted signal's extremes over the chunk (`codec::overview`; empty: none).
     pub overview: Vec<u8>,
-    /// Each shadow bank's estimates of these samples (`service::machine::shadow`), in the
+    /// Each shadow bank's estimates of these samples (`service::machine::lane`), in the
     /// run's order; the stream's driver writes them as chunks of the shadows' own runs
     /// ([`Chunk::for_shadow`]), never through this one.
     pub shadows: Vec<ShadowEstimates>,
