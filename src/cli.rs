@@ -340,7 +340,7 @@ pub struct HealthArgs {
     /// The robot.
     pub robot_id: String,
     /// The robot's last runs listed.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = crate::service::health::DEFAULT_RUNS)]
     pub limit: u64,
     /// Warn when a run's belt stiffness is more than this share below the configured.
     #[arg(long, default_value_t = 0.1)]

@@ -12,7 +12,7 @@
 use std::time::{Duration, Instant};
 
 use flexstate_core::control::{Cycle, Leg};
-use flexstate_core::model::{BeltSpec, DriveSpec, Robot, RobotSpec};
+use flexstate_core::model::Robot;
 use flexstate_core::sim::SensorNoise;
 use flexstate_core::sim::plant::Plant;
 use tokio::sync::mpsc;
@@ -69,21 +69,35 @@ pub struct CellSample {
 impl SimulatedCell {
     /// The FLASHMan cell at `sample_rate_hz`, noise from `seed`.
     pub fn new(sample_rate_hz: f64, seed: u64) -> anyhow::Result<Self> {
-        Self::with_truth(sample_rate_hz, seed, |_| {})
+        let robot = Self::configured()?;
+        Self::with_truth(sample_rate_hz, seed, robot.clone(), robot)
     }
 
-    /// The cell whose truth plant differs from the configured FLASHMan by `edit` (a worn
-    /// belt, a heavier cart); the sensors stay the configured ones.
-    pub fn with_truth(
+    /// The cell whose truth plant's belt is `share` of the configured FLASHMan's stiffness
+    /// (a worn belt); the model the service is configured with, and the sensors, stay.
+    pub fn with_belt_share(sample_rate_hz: f64, seed: u64, share: f64) -> anyhow::Result<Self> {
+        let robot = Self::configured()?;
+        let k = robot
+            .drive()
+            .drive_stiffness()
+            .ok_or_else(|| anyhow::anyhow!("the demo robot has no belt"))?;
+        let truth = robot.with_belt_stiffness(share * k)?;
+        Self::with_truth(sample_rate_hz, seed, robot, truth)
+    }
+
+    /// FLASHMan with the gripper, as configured.
+    fn configured() -> anyhow::Result<Robot> {
+        let base = parse_robot(DEMO_ROBOT_TOML, Format::Toml)?;
+        Ok(base.with_tip_mass(GRIPPER_KG)?)
+    }
+
+    /// The cell of configured `robot` (its sensors) whose plant is `truth`.
+    fn with_truth(
         sample_rate_hz: f64,
         seed: u64,
-        edit: impl FnOnce(&mut RobotSpec),
+        robot: Robot,
+        truth: Robot,
     ) -> anyhow::Result<Self> {
-        let base = parse_robot(DEMO_ROBOT_TOML, Format::Toml)?;
-        let robot = base.with_tip_mass(GRIPPER_KG)?;
-        let mut truth = robot.spec().clone();
-        edit(&mut truth);
-        let truth = Robot::new(truth)?;
         let legs: Vec<Leg> = [0.2, 0.4, 0.2, -0.15, 0.15, -0.2, -0.4, -0.2, 0.0]
             .iter()
             .map(|&target| Leg {
@@ -506,13 +520,7 @@ pub async fn run(
     if !(share > 0.0 && share <= 4.0) {
         anyhow::bail!("--truth-belt-share: {share} is outside (0, 4]");
     }
-    let cell = SimulatedCell::with_truth(1000.0, 1, |spec| {
-        if let DriveSpec::Gantry { belt, .. } = &mut spec.drive {
-            *belt = BeltSpec::Stiffness {
-                stiffness_n_m: share * belt.stiffness_n_m(),
-            };
-        }
-    })?;
+    let cell = SimulatedCell::with_belt_share(1000.0, 1, share)?;
     if share != 1.0 {
         println!("the cell's belt is at {share} of the configured stiffness (--truth-belt-share)");
     }

@@ -687,7 +687,6 @@ async fn health_once_listed(s: &Server, runs: &[String]) -> Value {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn drive_health_follows_a_wearing_belt_and_warns_past_the_share() {
-    use flexstate_core::model::{BeltSpec, DriveSpec};
     let db = temp_db("health");
     let s = Server::start(&db, &[]);
     provision(&s).await;
@@ -696,14 +695,8 @@ async fn drive_health_follows_a_wearing_belt_and_warns_past_the_share() {
     let shares = [1.0, 0.97, 0.94, 0.91, 0.88, 0.85];
     let mut runs = Vec::new();
     for (i, share) in shares.iter().enumerate() {
-        let cell = flexstate::demo::SimulatedCell::with_truth(1000.0, 20 + i as u64, |spec| {
-            if let DriveSpec::Gantry { belt, .. } = &mut spec.drive {
-                *belt = BeltSpec::Stiffness {
-                    stiffness_n_m: share * belt.stiffness_n_m(),
-                };
-            }
-        })
-        .unwrap();
+        let cell =
+            flexstate::demo::SimulatedCell::with_belt_share(1000.0, 20 + i as u64, *share).unwrap();
         runs.push(stream_cell_of(&s, cell, 7_000, 100, start_frame).await);
     }
     let h = health_once_listed(&s, &runs).await;

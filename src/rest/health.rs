@@ -10,7 +10,7 @@ use utoipa::IntoParams;
 use super::query;
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
-use crate::service::health::{MAX_RUNS, RobotHealth, robot_health};
+use crate::service::health::{DEFAULT_RUNS, RobotHealth, robot_health};
 
 /// How many runs.
 #[derive(Debug, Deserialize, IntoParams)]
@@ -35,7 +35,7 @@ pub async fn robot_health_report(
     q: Result<Query<HealthQuery>, QueryRejection>,
 ) -> Result<Json<RobotHealth>, ServiceError> {
     let q = query(q)?;
-    let limit = q.limit.unwrap_or(1000).min(MAX_RUNS.saturating_add(1));
+    let limit = q.limit.unwrap_or(DEFAULT_RUNS);
     Ok(Json(
         robot_health(&s.store, &id, limit, s.limits.health_warning_share).await?,
     ))

@@ -40,6 +40,8 @@ pub const MAX_WINDOWS: usize = 8;
 /// A window whose fit leaves more than this many times the configured noise is left out:
 /// the model does not describe it (FLASHMan's fits leave 0.99–1.01).
 pub const MAX_RESIDUAL_SCALE: f64 = 10.0;
+/// Runs a health request lists when it does not say.
+pub const DEFAULT_RUNS: u64 = 1000;
 /// Most runs one health request lists.
 pub const MAX_RUNS: u64 = 100_000;
 
@@ -257,7 +259,8 @@ async fn read_window(
     })
 }
 
-/// Reads `run`'s settle windows and identifies them.
+/// Reads `run`'s settle windows and identifies them with `robot`, the revision it ran with
+/// (whose belt is the configured stiffness the run is judged against).
 pub async fn identify_run(
     store: &Store,
     run: &RunRow,
@@ -279,6 +282,7 @@ pub async fn identify_run(
             skipped += 1;
         }
     }
+    let configured = belt_stiffness(robot);
     let robot = robot.clone();
     let noise: Vec<f64> = chans.iter().map(|c| c.1).collect();
     let fits = tokio::task::spawn_blocking(move || {
@@ -296,14 +300,7 @@ pub async fn identify_run(
     })
     .await
     .map_err(|e| ServiceError::Internal(format!("drive health task: {e}")))?;
-    let configured = run_robot_stiffness(store, run).await?;
     Ok(summarise(run, configured, skipped, fits))
-}
-
-/// The configured belt stiffness of the robot revision `run` ran with (None: no belt).
-async fn run_robot_stiffness(store: &Store, run: &RunRow) -> Result<Option<f64>, ServiceError> {
-    let (_, robot) = super::load_robot(store, &run.robot_id, Some(run.robot_revision)).await?;
-    Ok(belt_stiffness(&robot))
 }
 
 /// A gantry's configured belt stiffness, N/m.
