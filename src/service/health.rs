@@ -487,45 +487,8 @@ pub async fn robot_health(
         .iter()
         .filter(|r| r.stiffness_share.is_some())
         .collect();
-    let stiffness: Vec<f64> = judged
-        .iter()
-        .filter_map(|r| r.belt_stiffness_n_m.map(|f| f.value))
-        .collect();
-    let trend = trend(&stiffness).map(|slope| {
-        let per_1000 = Estimate {
-            value: 1000.0 * slope.value,
-            se: 1000.0 * slope.se,
-        };
-        HealthTrend {
-            runs: stiffness.len() as u32,
-            belt_stiffness_change_per_1000_runs_n_m: per_1000.into(),
-            share_change_per_1000_runs: configured.map(|c| {
-                Figure::from(Estimate {
-                    value: per_1000.value / c,
-                    se: per_1000.se / c,
-                })
-            }),
-        }
-    });
-    let warning = judged.last().filter(|r| r.warning).map(|last| {
-        let since = judged
-            .iter()
-            .rposition(|r| !r.warning)
-            .map_or(0, |i| i + 1);
-        let share = last.stiffness_share.unwrap_or(f64::NAN);
-        HealthWarning {
-            since_run_id: judged[since].run_id.clone(),
-            stiffness_share: share,
-            message: format!(
-                "belt stiffness {:.4e} N/m is {:.1} % below the configured {:.4e} N/m (warning at {:.1} %), since run {}",
-                last.belt_stiffness_n_m.map_or(f64::NAN, |f| f.value),
-                100.0 * (1.0 - share),
-                last.configured_belt_stiffness_n_m.unwrap_or(f64::NAN),
-                100.0 * warning_share,
-                judged[since].run_id
-            ),
-        }
-    });
+    let trend = stiffness_trend(&judged, configured);
+    let warning = warning_of(&judged, warning_share);
     Ok(RobotHealth {
         robot_id: robot_id.to_owned(),
         configured_belt_stiffness_n_m: configured,
@@ -533,6 +496,50 @@ pub async fn robot_health(
         runs,
         trend,
         warning,
+    })
+}
+
+/// The least-squares line of the runs' stiffness in order, per 1 000 runs (three runs with
+/// a figure at least), and as a share of `configured`.
+fn stiffness_trend(judged: &[&RunHealth], configured: Option<f64>) -> Option<HealthTrend> {
+    let stiffness: Vec<f64> = judged
+        .iter()
+        .filter_map(|r| r.belt_stiffness_n_m.map(|f| f.value))
+        .collect();
+    let slope = trend(&stiffness)?;
+    let per_1000 = Estimate {
+        value: 1000.0 * slope.value,
+        se: 1000.0 * slope.se,
+    };
+    Some(HealthTrend {
+        runs: stiffness.len() as u32,
+        belt_stiffness_change_per_1000_runs_n_m: per_1000.into(),
+        share_change_per_1000_runs: configured.map(|c| {
+            Figure::from(Estimate {
+                value: per_1000.value / c,
+                se: per_1000.se / c,
+            })
+        }),
+    })
+}
+
+/// The warning when the last judged run warns, naming the first of the unbroken stretch of
+/// warning runs it ends.
+fn warning_of(judged: &[&RunHealth], warning_share: f64) -> Option<HealthWarning> {
+    let last = judged.last().filter(|r| r.warning)?;
+    let since = judged.iter().rposition(|r| !r.warning).map_or(0, |i| i + 1);
+    let share = last.stiffness_share.unwrap_or(f64::NAN);
+    let since_run_id = judged[since].run_id.clone();
+    Some(HealthWarning {
+        message: format!(
+            "belt stiffness {:.4e} N/m is {:.1} % below the configured {:.4e} N/m (warning at {:.1} %), since run {since_run_id}",
+            last.belt_stiffness_n_m.map_or(f64::NAN, |f| f.value),
+            100.0 * (1.0 - share),
+            last.configured_belt_stiffness_n_m.unwrap_or(f64::NAN),
+            100.0 * warning_share,
+        ),
+        since_run_id,
+        stiffness_share: share,
     })
 }
 
