@@ -37,9 +37,6 @@ pub const WINDOW_S: f64 = 1.0;
 pub const MIN_WINDOW_S: f64 = 0.3;
 /// Most windows fitted per run, spread evenly over its moves.
 pub const MAX_WINDOWS: usize = 8;
-/// A window whose fit leaves more than this many times the configured noise is left out:
-/// the model does not describe it (FLASHMan's fits leave 0.99–1.01).
-pub const MAX_RESIDUAL_SCALE: f64 = 10.0;
 /// Runs a health request lists when it does not say.
 pub const DEFAULT_RUNS: u64 = 1000;
 /// Most runs one health request lists.
@@ -322,17 +319,7 @@ fn summarise(
     let windows: Vec<WindowHealth> = fits
         .into_iter()
         .filter_map(|f| {
-            let fit = f.and_then(|w| {
-                if w.residual_scale <= MAX_RESIDUAL_SCALE {
-                    Ok(w)
-                } else {
-                    Err(format!(
-                        "the fit leaves {:.3e} times the configured noise (a loop that diverged, or sensors far noisier than configured)",
-                        w.residual_scale
-                    ))
-                }
-            });
-            fit.map_err(|e| {
+            f.map_err(|e| {
                 skipped += 1;
                 first_error.get_or_insert(e);
             })
@@ -352,35 +339,7 @@ fn summarise(
         value: m.fit.damping_ratio,
         se: m.fit.damping_ratio_se,
     }));
-    let beams = windows
-        .iter()
-        .flat_map(|w| w.modes.iter())
-        .filter_map(|m| match m.label {
-            ModeLabel::Beam(k) => Some(k),
-            _ => None,
-        })
-        .max()
-        .unwrap_or(0);
-    let beam_modes = (1..=beams)
-        .filter_map(|k| {
-            let ms: Vec<_> = mode(ModeLabel::Beam(k)).collect();
-            let hz = combine(ms.iter().map(|m| Estimate {
-                value: m.fit.natural_hz,
-                se: m.fit.natural_hz_se,
-            }))?;
-            let ratio = combine(ms.iter().map(|m| Estimate {
-                value: m.fit.natural_hz / m.model.natural_hz,
-                se: m.fit.natural_hz_se / m.model.natural_hz,
-            }))?;
-            Some(BeamHealth {
-                mode: ModeLabel::Beam(k).key(),
-                natural_hz: hz.into(),
-                model_hz: ms.iter().map(|m| m.model.natural_hz).sum::<f64>() / ms.len() as f64,
-                ratio_to_model: ratio.into(),
-                windows: ms.len() as u32,
-            })
-        })
-        .collect();
+    let beam_modes = beam_health(&windows);
     let stiffness = combine(windows.iter().filter_map(|w| w.belt_stiffness_n_m));
     let note = match (&stiffness, first_error) {
         (_, Some(e)) => Some(format!(
@@ -415,6 +374,43 @@ fn summarise(
         note,
         warning: false,
     }
+}
+
+/// Each beam mode over the windows that identified it: the frequency, and its ratio to the
+/// model's at each window's payload.
+fn beam_health(windows: &[WindowHealth]) -> Vec<BeamHealth> {
+    let beams = windows
+        .iter()
+        .flat_map(|w| w.modes.iter())
+        .filter_map(|m| match m.label {
+            ModeLabel::Beam(k) => Some(k),
+            _ => None,
+        })
+        .max()
+        .unwrap_or(0);
+    (1..=beams)
+        .filter_map(|k| {
+            let ms: Vec<_> = windows
+                .iter()
+                .filter_map(|w| w.modes.iter().find(|m| m.label == ModeLabel::Beam(k)))
+                .collect();
+            let hz = combine(ms.iter().map(|m| Estimate {
+                value: m.fit.natural_hz,
+                se: m.fit.natural_hz_se,
+            }))?;
+            let ratio = combine(ms.iter().map(|m| Estimate {
+                value: m.fit.natural_hz / m.model.natural_hz,
+                se: m.fit.natural_hz_se / m.model.natural_hz,
+            }))?;
+            Some(BeamHealth {
+                mode: ModeLabel::Beam(k).key(),
+                natural_hz: hz.into(),
+                model_hz: ms.iter().map(|m| m.model.natural_hz).sum::<f64>() / ms.len() as f64,
+                ratio_to_model: ratio.into(),
+                windows: ms.len() as u32,
+            })
+        })
+        .collect()
 }
 
 /// The change of the belt stiffness over the listed runs, per 1 000 runs.

@@ -10,6 +10,10 @@
 //! frequency rises with K). The model keeps everything else as configured, so a drift in
 //! the cart mass or the link would read as a drift in the belt.
 //!
+//! A window whose fit leaves more than [`MAX_RESIDUAL_SCALE`] times the configured noise is
+//! refused: the model does not describe it (a loop that diverged, a sensor far noisier than
+//! configured).
+//!
 //! A run's figure is the inverse-variance mean of its windows, its standard error scaled by
 //! the Birge ratio when the windows disagree more than their own errors say; a trend is an
 //! ordinary least-squares line over the runs in order.
@@ -29,6 +33,9 @@ use crate::model::{DriveSpec, ModalModel, ModeLabel, Robot};
 pub const Z95: f64 = 1.959_963_984_540_054;
 /// An identified mode is kept only within this factor of the model's frequency, either way.
 const PLAUSIBLE_FACTOR: f64 = 2.0;
+/// A window whose fit leaves more than this many times the configured noise is refused:
+/// the model does not describe it (FLASHMan's fits leave 0.99–1.01).
+pub const MAX_RESIDUAL_SCALE: f64 = 10.0;
 /// Bracket of the stiffness inversion, as factors of the configured stiffness.
 const STIFFNESS_BRACKET: (f64, f64) = (0.1, 4.0);
 
@@ -103,6 +110,15 @@ pub fn identify_window(
     let poles = model_poles(&model)?;
     let drive = model.labels().iter().position(|l| *l == ModeLabel::Drive);
     let fit = fit_modes(window, &poles, drive)?;
+    if fit.residual_scale > MAX_RESIDUAL_SCALE {
+        return Err(AnalysisError::invalid(
+            "window",
+            format!(
+                "the fit leaves {:.3e} times the configured noise (a loop that diverged, or sensors far noisier than configured)",
+                fit.residual_scale
+            ),
+        ));
+    }
     let plausible = |f: &ModeFit, m: &ModeGuess| {
         let ratio = f.natural_hz / m.natural_hz;
         (1.0 / PLAUSIBLE_FACTOR..PLAUSIBLE_FACTOR).contains(&ratio)
