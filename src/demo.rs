@@ -196,9 +196,10 @@ impl SimulatedCell {
 /// Prints the run's drive-health line (`GET /api/v1/robots/{id}/health`), once the server
 /// has identified it (in the background after `Finished`; at most 30 s).
 async fn print_health(client: &reqwest::Client, http: &str, run_id: &str) -> anyhow::Result<()> {
+    use crate::service::health::{Figure, RunHealth};
     let mut found = None;
     for _ in 0..300 {
-        let h: serde_json::Value = client
+        let mut h: serde_json::Value = client
             .get(format!(
                 "{http}/api/v1/robots/{DEMO_ROBOT_ID}/health?limit=10"
             ))
@@ -207,11 +208,9 @@ async fn print_health(client: &reqwest::Client, http: &str, run_id: &str) -> any
             .error_for_status()?
             .json()
             .await?;
-        if let Some(r) = h["runs"]
-            .as_array()
-            .and_then(|runs| runs.iter().find(|r| r["run_id"] == run_id))
-        {
-            found = Some((r.clone(), h["warning"]["message"].clone()));
+        let runs: Vec<RunHealth> = serde_json::from_value(h["runs"].take())?;
+        if let Some(r) = runs.into_iter().find(|r| r.run_id == run_id) {
+            found = Some((r, h["warning"]["message"].take()));
             break;
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
@@ -220,29 +219,22 @@ async fn print_health(client: &reqwest::Client, http: &str, run_id: &str) -> any
         println!("drive health: not identified within 30 s (see the server's log)");
         return Ok(());
     };
-    if r["belt_stiffness_n_m"].is_null() {
+    if r.belt_stiffness_n_m.is_none() {
         println!(
             "drive health: not identified: {}",
-            r["note"]
-                .as_str()
+            r.note
+                .as_deref()
                 .unwrap_or("no window identified the drive mode")
         );
         return Ok(());
     }
-    let fig = |k: &str, digits: usize| {
-        let (v, ci) = (r[k]["value"].as_f64(), r[k]["ci95"].as_f64());
-        v.zip(ci).map_or("—".to_owned(), |(v, ci)| {
-            format!("{v:.digits$} ± {ci:.digits$}")
-        })
-    };
     println!(
         "drive health ({} windows): drive mode {} Hz, ζ {}; belt stiffness {} N/m, {} of the configured{}",
-        r["windows"],
-        fig("drive_natural_hz", 3),
-        fig("drive_damping_ratio", 4),
-        fig("belt_stiffness_n_m", 0),
-        r["stiffness_share"]
-            .as_f64()
+        r.windows,
+        Figure::show(r.drive_natural_hz, 3),
+        Figure::show(r.drive_damping_ratio, 4),
+        Figure::show(r.belt_stiffness_n_m, 0),
+        r.stiffness_share
             .map_or("—".to_owned(), |s| format!("{s:.3}")),
         warning
             .as_str()

@@ -213,11 +213,7 @@ pub async fn health(args: HealthArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&h)?);
         return Ok(());
     }
-    let fig = |f: Option<Figure>, digits: usize| {
-        f.map_or("—".to_owned(), |f| {
-            format!("{:.*} ± {:.*}", digits, f.value, digits, f.ci95)
-        })
-    };
+    let fig = Figure::show;
     println!(
         "robot {}: configured belt stiffness {}; warning below {:.0} %",
         h.robot_id,

@@ -51,6 +51,15 @@ pub struct Figure {
     pub ci95: f64,
 }
 
+impl Figure {
+    /// `value ± ci95` with `digits` decimals, or a dash for none.
+    pub fn show(f: Option<Figure>, digits: usize) -> String {
+        f.map_or("—".to_owned(), |f| {
+            format!("{:.digits$} ± {:.digits$}", f.value, f.ci95)
+        })
+    }
+}
+
 impl From<Estimate> for Figure {
     fn from(e: Estimate) -> Self {
         Self {
