@@ -330,7 +330,8 @@ impl<'a> Problem<'a> {
                     lambda = (lambda / 3.0).max(1e-12);
                     accepted = true;
                     if gain < 1e-12 || step.amax() < 1e-10 {
-                        return self.finish(theta, &r, iterations);
+                        let jac = self.jacobian(&theta, &r);
+                        return self.finish(theta, &r, &jac, iterations);
                     }
                     break;
                 }
@@ -341,7 +342,8 @@ impl<'a> Problem<'a> {
             }
             jac = self.jacobian(&theta, &r);
         }
-        self.finish(theta, &r, iterations)
+        // `jac` is the Jacobian at `theta` here, whichever way the loop ended.
+        self.finish(theta, &r, &jac, iterations)
     }
 
     fn jacobian(&self, theta: &DVector<f64>, r: &DVector<f64>) -> DMatrix<f64> {
@@ -359,14 +361,14 @@ impl<'a> Problem<'a> {
         &self,
         theta: DVector<f64>,
         r: &DVector<f64>,
+        jac: &DMatrix<f64>,
         iterations: usize,
     ) -> Result<WindowFit, AnalysisError> {
-        let jac = self.jacobian(&theta, r);
         let m = r.len();
         let linear = (2 + 4 * self.modes) * self.window.outputs.len();
         let dof = m.saturating_sub(linear + theta.len()).max(1);
         let s2 = r.norm_squared() / dof as f64;
-        let var = parameter_variances(&jac, s2);
+        let var = parameter_variances(jac, s2);
         let modes = (0..self.modes)
             .map(|i| {
                 let omega = theta[2 * i].exp();
