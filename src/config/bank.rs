@@ -81,6 +81,11 @@ pub struct BankConfig {
     /// Gain-scheduled LQR (§6.7–6.8): the bank also computes the drive command.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scheduling: Option<SchedulingConfig>,
+    /// The observer kernel (default `vectorised`, double precision); `compact` keeps every
+    /// candidate in its modal coordinates in single precision, a third of the bytes, for
+    /// banks of tens of thousands of candidates (`output_residual` scoring only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub engine: Option<EngineKind>,
     /// Send the candidate weights with every estimate (default false: they are N numbers).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub report_weights: bool,
@@ -133,6 +138,17 @@ pub enum ScoringKind {
     Bayesian,
     /// Two single-sensor observers per candidate (§6.2, eq. 286–292).
     StateDifference,
+}
+
+/// The kernel that steps a bank's observers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum EngineKind {
+    /// Eight models per SIMD instruction, double precision.
+    Vectorised,
+    /// The same observers in modal coordinates and single precision (about 3× fewer bytes
+    /// per model).
+    Compact,
 }
 
 /// Output-weighted LQR weights of the scheduled controller.
@@ -326,7 +342,10 @@ impl BankConfig {
             )?,
             scheduling: self.scheduling.map(SchedulingConfig::to_scheduling),
             scoring,
-            engine: Engine::Vectorised,
+            engine: match self.engine.unwrap_or(EngineKind::Vectorised) {
+                EngineKind::Vectorised => Engine::Vectorised,
+                EngineKind::Compact => Engine::Compact,
+            },
             fault_detection: if self.fault_detection {
                 Some(FaultDetection {
                     ratio: positive("fault_ratio", self.fault_ratio, 10.0)?,
@@ -376,6 +395,32 @@ mod tests {
             .to_string();
         assert!(e.starts_with("bank.difference_sensors:"), "{e}");
         let unknown = serde_json::from_str::<BankConfig>(r#"{"candidates":"1,2","rho":1}"#);
+        assert!(unknown.is_err());
+    }
+
+    #[test]
+    fn the_engine_key_chooses_the_kernel_and_the_compact_one_refuses_other_scorings() {
+        let compact: BankConfig =
+            serde_json::from_str(r#"{"candidates": "0.2..0.3:5", "engine": "compact"}"#).unwrap();
+        assert_eq!(
+            compact.checked_spec(3, 1000).unwrap().engine,
+            Engine::Compact
+        );
+        let plain_spec: BankConfig = serde_json::from_str(r#"{"candidates": "0.2,0.3"}"#).unwrap();
+        assert_eq!(
+            plain_spec.checked_spec(3, 1000).unwrap().engine,
+            Engine::Vectorised
+        );
+        let bayesian = BankConfig {
+            scoring: Some(ScoringKind::Bayesian),
+            ..compact
+        };
+        let e = bayesian.checked_spec(3, 1000).unwrap_err().to_string();
+        assert!(
+            e.starts_with("engine:") && e.contains("output residual"),
+            "{e}"
+        );
+        let unknown = serde_json::from_str::<BankConfig>(r#"{"candidates":"1,2","engine":"gpu"}"#);
         assert!(unknown.is_err());
     }
 }

@@ -1,7 +1,8 @@
 //! Bank step cost for N = 5 … 20 000 payload candidates on FLASHMan (6 states,
 //! 3 accelerometers); each candidate runs a high- and a low-gain observer, so a step is 2N
-//! observer-steps. The vectorised engine on one thread and on a two-thread pool, and the
-//! scalar reference engine; then the time to build a bank.
+//! observer-steps. The vectorised engine on one thread and on a two-thread pool, the
+//! compact engine (modal coordinates, f32) on one and two threads, and the scalar reference engine;
+//! then the time to build a bank.
 
 use std::sync::Arc;
 
@@ -69,6 +70,13 @@ fn benches(c: &mut Criterion) {
             let mut threaded = template.clone();
             threaded.set_thread_pool(Some(pool.clone()));
             variants.push(("vectorised, 2 threads", threaded));
+        }
+        if n >= 1000 {
+            let compact = Bank::new(&r, spec(n, Engine::Compact), 1000.0, 0.0).expect("bank");
+            let mut threaded = compact.clone();
+            threaded.set_thread_pool(Some(pool.clone()));
+            variants.push(("compact, 1 thread", compact));
+            variants.push(("compact, 2 threads", threaded));
         }
         if n <= 1000 {
             let reference =

@@ -15,12 +15,14 @@
 //!
 //! - [`bank`]: the multiple-model adaptive estimator (output-residual, Bayesian and
 //!   state-difference sub-estimators, switching and weighted averaging, gain scheduling,
-//!   moving grid re-centred off the sample path), on [`packed`], the vectorised kernel, with
-//!   [`fault`] for sensor faults.
+//!   moving grid re-centred off the sample path), on [`packed`], the vectorised kernel, or
+//!   [`compact`], the same observers in modal coordinates and single precision for large
+//!   banks, with [`fault`] for sensor faults.
 //!
 //! All observers implement [`StateObserver`].
 
 pub mod bank;
+pub mod compact;
 pub mod design;
 pub mod ekf;
 pub mod fault;

@@ -347,28 +347,33 @@ impl PackedBank {
             alpha,
         };
         let arch = self.arch;
-        let stride = self.layout.stride;
-        let blocks = self.data.len() / stride;
-        match pool {
-            Some(pool) if blocks >= 2 * MIN_BLOCKS_PER_TASK && pool.current_num_threads() > 1 => {
-                let per_task = blocks
-                    .div_ceil(pool.current_num_threads())
-                    .max(MIN_BLOCKS_PER_TASK);
-                let data = &mut self.data;
-                pool.install(|| {
-                    data.par_chunks_mut(per_task * stride).for_each(|chunk| {
-                        arch.dispatch(Kernel {
-                            data: chunk,
-                            shared: &shared,
-                        });
-                    });
-                });
-            }
-            _ => arch.dispatch(Kernel {
-                data: &mut self.data,
+        for_blocks(&mut self.data, self.layout.stride, pool, |chunk| {
+            arch.dispatch(Kernel {
+                data: chunk,
                 shared: &shared,
-            }),
+            })
+        });
+    }
+}
+
+/// Runs `step` over `data` (blocks of `stride` entries): in one call, or for banks of at
+/// least two tasks' worth of blocks in chunks of whole blocks on `pool`'s threads. The
+/// packed and compact kernels share it.
+pub(crate) fn for_blocks<L: Send>(
+    data: &mut [L],
+    stride: usize,
+    pool: Option<&rayon::ThreadPool>,
+    step: impl Fn(&mut [L]) + Sync,
+) {
+    let blocks = data.len() / stride;
+    match pool {
+        Some(pool) if blocks >= 2 * MIN_BLOCKS_PER_TASK && pool.current_num_threads() > 1 => {
+            let per_task = blocks
+                .div_ceil(pool.current_num_threads())
+                .max(MIN_BLOCKS_PER_TASK);
+            pool.install(|| data.par_chunks_mut(per_task * stride).for_each(&step));
         }
+        _ => step(data),
     }
 }
 

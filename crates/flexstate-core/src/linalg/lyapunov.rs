@@ -57,22 +57,18 @@ pub struct LyapunovSolution {
     pub residual: f64,
 }
 
-/// A Lyapunov/Stein solver for a fixed A (Schur form computed once).
-#[derive(Debug, Clone)]
-pub struct LyapunovSolver {
-    kind: LyapunovKind,
-    a: DMatrix<f64>,
-    u: DMatrix<f64>,
-    t: DMatrix<f64>,
-    /// (start, size) of each diagonal block of T.
-    blocks: Vec<(usize, usize)>,
+/// A = U·T·Uᵀ with T quasi-upper-triangular, and T's diagonal blocks.
+pub(crate) struct RealSchur {
+    pub u: DMatrix<f64>,
+    pub t: DMatrix<f64>,
+    /// (start, size) of each diagonal block of T: 1 for a real eigenvalue, 2 for a complex
+    /// pair.
+    pub blocks: Vec<(usize, usize)>,
 }
 
-const MAX_SCHUR_ITERATIONS: usize = 10_000;
-
-impl LyapunovSolver {
-    /// Prepares to solve equations of `kind` for the square matrix `a`.
-    pub fn new(kind: LyapunovKind, a: &DMatrix<f64>) -> Result<Self, LinalgError> {
+impl RealSchur {
+    /// The real Schur form of the square, finite `a`.
+    pub fn new(a: &DMatrix<f64>) -> Result<Self, LinalgError> {
         if !a.is_square() {
             return Err(LinalgError::Dimension(format!(
                 "A is {}×{}, not square",
@@ -99,6 +95,27 @@ impl LyapunovSolver {
             blocks.push((i, size));
             i += size;
         }
+        Ok(Self { u, t, blocks })
+    }
+}
+
+/// A Lyapunov/Stein solver for a fixed A (Schur form computed once).
+#[derive(Debug, Clone)]
+pub struct LyapunovSolver {
+    kind: LyapunovKind,
+    a: DMatrix<f64>,
+    u: DMatrix<f64>,
+    t: DMatrix<f64>,
+    /// (start, size) of each diagonal block of T.
+    blocks: Vec<(usize, usize)>,
+}
+
+const MAX_SCHUR_ITERATIONS: usize = 10_000;
+
+impl LyapunovSolver {
+    /// Prepares to solve equations of `kind` for the square matrix `a`.
+    pub fn new(kind: LyapunovKind, a: &DMatrix<f64>) -> Result<Self, LinalgError> {
+        let RealSchur { u, t, blocks } = RealSchur::new(a)?;
         Ok(Self {
             kind,
             a: a.clone(),

@@ -1,8 +1,9 @@
 //! Numerical building blocks the crates lack or that we want under our own tests:
 //! quadrature, scalar root finding and minimisation, zero-order-hold discretization,
-//! Lyapunov/Stein equations and the discrete and continuous algebraic Riccati equations.
+//! Lyapunov/Stein equations, the real block-diagonal (modal) form and the discrete and continuous algebraic Riccati equations.
 //! Nothing in this module knows about robots.
 
+pub mod block_diagonal;
 pub(crate) mod dense;
 pub mod lyapunov;
 pub mod optimize;
@@ -11,6 +12,7 @@ pub mod riccati;
 pub mod roots;
 pub mod zoh;
 
+pub use block_diagonal::{BlockDiagonal, block_diagonalize};
 pub use lyapunov::{
     LinalgError, LyapunovKind, LyapunovSolution, LyapunovSolver, lyapunov_continuous, stein,
 };

@@ -91,7 +91,7 @@ impl Bank {
         // rest is built.
         let first = recipe.build(0)?;
         let mut packed = Packed {
-            observers: Observers::allocate(spec.engine, &spec.scoring, total, &first.dm)?,
+            observers: Observers::allocate(spec.engine, &spec.scoring, total, &first.dm, u0)?,
             candidates: Vec::with_capacity(total),
             grid: Vec::with_capacity(total),
             grid_index: Vec::with_capacity(total),

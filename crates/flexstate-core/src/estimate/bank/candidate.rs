@@ -10,9 +10,10 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::BankError;
-use super::spec::{BankSpec, Scoring, StateDifference};
+use super::spec::{BankSpec, Engine, Scoring, StateDifference};
 use crate::estimate::design::{KalmanDesign, KalmanGains, NoiseModel};
 use crate::estimate::fault::{FaultDetection, SubsetObservers, widen_gain};
+use crate::linalg::{BlockDiagonal, block_diagonalize};
 use crate::model::{DiscreteModel, ModalModel, Robot, SensorSpec};
 
 /// A high- and a low-gain observer gain.
@@ -44,6 +45,43 @@ pub(super) struct Built {
     pub diff: Option<BuiltDiff>,
     /// Fault detection: the monitor's subset observers and the gains without each sensor.
     pub fault: Option<(SubsetObservers, Vec<GainPair>)>,
+    /// The compact engine's modal form of Ad and the state at rest under a unit input.
+    pub compact: Option<CompactForm>,
+}
+
+/// What the compact engine needs of a model besides its matrices.
+pub(super) struct CompactForm {
+    pub form: BlockDiagonal,
+    /// e = (I − Ad)⁻¹Bd.
+    pub equilibrium: DVector<f64>,
+}
+
+/// |det(I − B_k)| = |1 − λ|² of a 2×2 block below this is a pole at 1 (a rigid-body mode).
+const RIGID_POLE: f64 = 1e-12;
+
+/// Ad's block-diagonal form and e (the compact engine's), or why the model has none.
+pub(super) fn compact_form(dm: &DiscreteModel, values: &[f64]) -> Result<CompactForm, BankError> {
+    let refuse = |reason: String| BankError::Compact {
+        values: values.to_vec(),
+        reason,
+    };
+    let form = block_diagonalize(&dm.ad).map_err(|e| refuse(e.to_string()))?;
+    if let Some(b) = form
+        .blocks
+        .iter()
+        .find(|b| ((1.0 - b[0]) * (1.0 - b[3]) - b[1] * b[2]).abs() < RIGID_POLE)
+    {
+        return Err(refuse(format!(
+            "Ad has a pole at 1 (block {b:?}): a rigid-body mode has no static equilibrium"
+        )));
+    }
+    let n = dm.ad.nrows();
+    let equilibrium = (DMatrix::identity(n, n) - &dm.ad)
+        .lu()
+        .solve(&dm.bd.column(0).into_owned())
+        .filter(|e| e.iter().all(|v| v.is_finite()))
+        .ok_or_else(|| refuse("I − Ad is singular".into()))?;
+    Ok(CompactForm { form, equilibrium })
 }
 
 pub(super) struct BuiltDiff {
@@ -98,7 +136,12 @@ impl Recipe<'_> {
             }
             None => None,
         };
+        let compact = match spec.engine {
+            Engine::Compact => Some(compact_form(&dm, &values)?),
+            _ => None,
+        };
         Ok(Built {
+            compact,
             fault,
             diff,
             z0: modal.equilibrium(self.u0),

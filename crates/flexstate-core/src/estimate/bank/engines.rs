@@ -1,5 +1,6 @@
-//! The two engines that step every candidate's observers and keep their scores: the
-//! vectorised kernel of [`crate::estimate::packed`] (eight models per instruction), and the
+//! The three engines that step every candidate's observers and keep their scores: the
+//! vectorised kernel of [`crate::estimate::packed`] (eight models per instruction), its
+//! compact form [`crate::estimate::compact`] (modal coordinates, single precision), and the
 //! scalar reference, one [`LinearObserver`] pair per model (plus the two single-sensor
 //! observers of the state-difference sub-estimator, which has no packed kernel). Scores:
 //! the low-passed low-gain residual energy J_i = LPF_τ(Σ_s r_s²/σ_s²) (§6.6.1), the
@@ -12,6 +13,7 @@ use nalgebra::{DMatrix, DVector};
 use super::candidate::Built;
 use super::spec::{Engine, Scoring};
 use super::{BankError, MAX_BANK_BYTES};
+use crate::estimate::compact::{CompactBank, CompactModel};
 use crate::estimate::observer::{LinearObserver, ObserverError, ObserverForm};
 use crate::estimate::packed::{self, PackedBank, PackedModel, PackedScoring};
 
@@ -49,6 +51,7 @@ pub(super) struct Reference {
 #[derive(Clone)]
 pub(super) enum Observers {
     Packed(PackedBank),
+    Compact(CompactBank),
     Reference(Reference),
 }
 
@@ -66,12 +69,13 @@ pub(super) struct StepInputs<'a> {
 
 impl Observers {
     /// Checks the model's size against the kernel's caps and the memory cap, then allocates
-    /// the observers' storage for `total` models of `dm`'s shape.
+    /// the observers' storage for `total` models of `dm`'s shape, at rest at input `u0`.
     pub fn allocate(
         engine: Engine,
         scoring: &Scoring,
         total: usize,
         dm: &crate::model::DiscreteModel,
+        u0: f64,
     ) -> Result<Self, BankError> {
         let (n, p) = (dm.ad.nrows(), dm.outputs.c.nrows());
         for (key, what, value, max) in [
@@ -91,8 +95,12 @@ impl Observers {
             Scoring::Bayesian { .. } => PackedScoring::Likelihood,
             _ => PackedScoring::LowGainResidual,
         };
-        // Both engines hold about the same: matrices, gains and states per model.
-        let per_model = PackedBank::bytes_per_model_for(n, p, packed_scoring);
+        // The packed and reference engines hold about the same: matrices, gains and states
+        // per model.
+        let per_model = match engine {
+            Engine::Compact => CompactBank::bytes_per_model_for(n, p),
+            _ => PackedBank::bytes_per_model_for(n, p, packed_scoring),
+        };
         if total
             .checked_mul(per_model)
             .is_none_or(|b| b > MAX_BANK_BYTES)
@@ -110,6 +118,8 @@ impl Observers {
             (Engine::Vectorised, Scoring::OutputResidual | Scoring::Bayesian { .. }) => {
                 Observers::Packed(PackedBank::new(total, n, p, packed_scoring))
             }
+            // The spec's check refused the other scorings; block_diagonalize odd sizes.
+            (Engine::Compact, _) => Observers::Compact(CompactBank::new(total, n, p, u0)),
             _ => Observers::Reference(Reference {
                 pairs: Vec::with_capacity(total),
                 delta: DVector::zeros(n),
@@ -152,6 +162,22 @@ impl Observers {
                 );
                 p.reset_model(flat, &b.z0);
             }
+            Observers::Compact(c) => {
+                let form = b.compact.as_ref().expect("built for the compact engine");
+                c.set_model(
+                    flat,
+                    &CompactModel {
+                        form: &form.form,
+                        equilibrium: &form.equilibrium,
+                        bd: &b.dm.bd.column(0).into_owned(),
+                        c: &b.dm.outputs.c,
+                        d: &b.dm.outputs.d.column(0).into_owned(),
+                        l_high: &b.l_high,
+                        l_low: &b.l_low,
+                    },
+                );
+                c.reset_model(flat, &b.z0);
+            }
             Observers::Reference(r) => {
                 let observer = |dm, l| -> Result<LinearObserver, ObserverError> {
                     let mut o = LinearObserver::new(dm, l, ObserverForm::Current)?;
@@ -183,6 +209,7 @@ impl Observers {
     pub fn engine(&self) -> Engine {
         match self {
             Observers::Packed(_) => Engine::Vectorised,
+            Observers::Compact(_) => Engine::Compact,
             Observers::Reference(_) => Engine::ScalarReference,
         }
     }
@@ -194,6 +221,10 @@ impl Observers {
                 p.step(s.u_prev, u, y, s.inv_noise_var, s.alpha, s.pool);
                 Ok(())
             }
+            Observers::Compact(c) => {
+                c.step(s.u_prev, u, y, s.inv_noise_var, s.alpha, s.pool);
+                Ok(())
+            }
             Observers::Reference(r) => r.step(u, y, s),
         }
     }
@@ -203,6 +234,7 @@ impl Observers {
     pub fn coast(&mut self, u: f64, u_prev: f64) {
         match self {
             Observers::Packed(p) => p.coast(u_prev),
+            Observers::Compact(c) => c.coast(u_prev),
             Observers::Reference(r) => {
                 for c in r.pairs.iter_mut() {
                     c.high.coast(u);
@@ -219,6 +251,7 @@ impl Observers {
     pub fn scores_into(&self, out: &mut [f64]) {
         match self {
             Observers::Packed(p) => p.scores_into(out),
+            Observers::Compact(c) => c.scores_into(out),
             Observers::Reference(r) => {
                 for (o, c) in out.iter_mut().zip(&r.pairs) {
                     *o = c.score;
@@ -230,6 +263,7 @@ impl Observers {
     pub fn set_scores(&mut self, scores: &[f64]) {
         match self {
             Observers::Packed(p) => p.set_scores(scores),
+            Observers::Compact(c) => c.set_scores(scores),
             Observers::Reference(r) => {
                 for (c, s) in r.pairs.iter_mut().zip(scores) {
                     c.score = *s;
@@ -242,6 +276,7 @@ impl Observers {
     pub fn reset_model(&mut self, i: usize, z: &DVector<f64>, u_prev: f64) {
         match self {
             Observers::Packed(p) => p.reset_model(i, z),
+            Observers::Compact(c) => c.reset_model(i, z),
             Observers::Reference(r) => {
                 // Shapes match by construction, so these cannot fail.
                 let c = &mut r.pairs[i];
@@ -260,6 +295,7 @@ impl Observers {
     pub fn set_gains(&mut self, i: usize, high: &DMatrix<f64>, low: &DMatrix<f64>) {
         match self {
             Observers::Packed(p) => p.set_gains(i, high, low),
+            Observers::Compact(c) => c.set_gains(i, high, low),
             Observers::Reference(r) => {
                 // Shapes match by construction.
                 let _ = r.pairs[i].high.set_gain(high);
@@ -271,6 +307,7 @@ impl Observers {
     pub fn high_state_into(&self, i: usize, out: &mut [f64]) {
         match self {
             Observers::Packed(p) => p.high_state_into(i, out),
+            Observers::Compact(c) => c.high_state_into(i, out),
             Observers::Reference(r) => out.copy_from_slice(r.pairs[i].high.state().as_slice()),
         }
     }
@@ -286,6 +323,7 @@ impl Observers {
     ) {
         match self {
             Observers::Packed(p) => p.predict_high(i, u_last, f),
+            Observers::Compact(c) => c.predict_high(i, u_last, f),
             Observers::Reference(r) => {
                 r.pairs[i].high.predict(pred);
                 for (j, z) in pred.iter().enumerate() {
@@ -351,9 +389,10 @@ mod tests {
     use std::sync::Arc;
 
     use super::*;
-    use crate::estimate::bank::{Axis, Bank, Parameter, Selection};
+    use crate::estimate::bank::{Axis, Bank, BankSpec, Parameter, Selection};
     use crate::estimate::fixtures::{
-        drive, relative_gap, robot_with_three_accelerometers, table11_bank,
+        drive, moves_641, plant_at_rest, relative_gap, robot_with_three_accelerometers,
+        step_through, table11_bank,
     };
     use crate::model::Robot;
     use crate::model::presets::{self, flashman_table10};
@@ -425,6 +464,155 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Every sample's (selected candidate, payload estimate, state) of the §6.4.1 moves
+    /// with truth `truth_kg` on a bank of `spec` on `engine`.
+    fn trace_641(
+        mut spec: BankSpec,
+        engine: Engine,
+        truth_kg: f64,
+        noise: bool,
+    ) -> Vec<(usize, f64, DVector<f64>)> {
+        spec.engine = engine;
+        let truth = robot_with_three_accelerometers(truth_kg);
+        let mut plant = plant_at_rest(&truth, noise, 2);
+        let model = robot_with_three_accelerometers(0.25);
+        let mut bank = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
+        assert_eq!(bank.engine(), engine);
+        let mut out = Vec::new();
+        step_through(
+            &mut bank,
+            &mut plant,
+            &truth,
+            &moves_641(&[0.2, 0.0, 0.2]),
+            |_, _| {},
+            |_, est, _| out.push((est.selected, est.parameters[0], est.state.clone())),
+        );
+        out
+    }
+
+    #[test]
+    fn compact_engine_gives_the_f64_kernels_selections_and_payloads_on_the_chapter_vi_runs() {
+        // §6.4.1 (Table 11 candidates, truth 0.281 kg, switching, and weighted at the
+        // interpolating sharpness, with and without noise), the truth on a candidate, and a
+        // 41-candidate grid over 0.1–0.5 kg: at every sample the same selection, the
+        // payload estimate within 1e-5 kg (4e-4 of the Table 11 step) and the state within
+        // 1e-5 of the largest state entry over the run (it passes through 0 at rest).
+        // Measured: switching payloads equal to the last bit, weighted ones within 2e-6 kg
+        // (the single-precision scores move the weights), state gaps below 1e-6.
+        let fine = {
+            let mut s = table11_bank(Selection::Switching { hysteresis: 0.05 });
+            s.axes[0].values = (0..41).map(|k| 0.1 + 0.01 * k as f64).collect();
+            s
+        };
+        let weighted = {
+            let mut s = table11_bank(Selection::WeightedAverage);
+            s.weight_sharpness = crate::estimate::bank::INTERPOLATING_SHARPNESS;
+            s
+        };
+        let switching = table11_bank(Selection::Switching { hysteresis: 0.05 });
+        let cases = [
+            ("switching", switching.clone(), 0.281, true),
+            ("switching, no noise", switching.clone(), 0.281, false),
+            ("switching, truth on 0.225", switching, 0.225, true),
+            ("weighted", weighted.clone(), 0.281, true),
+            ("weighted, no noise", weighted, 0.281, false),
+            ("41 candidates", fine, 0.337, true),
+        ];
+        for (name, spec, truth_kg, noise) in cases {
+            let f64_run = trace_641(spec.clone(), Engine::Vectorised, truth_kg, noise);
+            let compact = trace_641(spec, Engine::Compact, truth_kg, noise);
+            let (mut payload_gap, mut state_gap) = (0.0f64, 0.0f64);
+            for (k, (a, b)) in f64_run.iter().zip(&compact).enumerate() {
+                assert_eq!(a.0, b.0, "{name}: selection differs at sample {k}");
+                payload_gap = payload_gap.max((a.1 - b.1).abs());
+                state_gap = state_gap.max((&a.2 - &b.2).amax());
+            }
+            state_gap /= f64_run.iter().fold(0.0f64, |m, a| m.max(a.2.amax()));
+            assert!(
+                payload_gap < 1e-5 && state_gap < 1e-5,
+                "{name}: payload gap {payload_gap:e} kg, state gap {state_gap:e}"
+            );
+        }
+    }
+
+    #[test]
+    fn compact_engine_schedules_the_same_lqr_commands_in_closed_loop() {
+        // §6.8 in short: the Table 13 switching bank (0.35–0.55 kg) scheduling the
+        // output-weighted LQR, closed loop on a plant whose payload steps from 0.36 to
+        // 0.503 kg at 1.5 s. Both engines select the same candidate at every sample and
+        // command the same drive to 1e-5 of the largest command (measured: 6e-7).
+        let truth = |kg| robot_with_three_accelerometers(kg);
+        let mut spec = table11_bank(Selection::Switching { hysteresis: 0.05 });
+        spec.axes[0].values = vec![0.35, 0.4, 0.45, 0.5, 0.55];
+        spec.scheduling = Some(crate::estimate::bank::Scheduling {
+            tip_acceleration_weight: 1.0,
+            drive_position_weight: 1e4,
+            input_weight: 1e2,
+            margin: 0.0005,
+        });
+        let cycle = moves_641(&[0.2, 0.0]);
+        let mut runs = Vec::new();
+        for engine in [Engine::Vectorised, Engine::Compact] {
+            spec.engine = engine;
+            let model = truth(0.36);
+            let mut bank = Bank::new(&model, spec.clone(), 1000.0, 0.0).unwrap();
+            let mut plant = plant_at_rest(&model, true, 5);
+            let (mut y, mut est, mut u) = (Vec::new(), bank.new_estimate(), 0.0);
+            let mut trace = Vec::new();
+            for k in 0..(cycle.duration_s() * 1000.0) as usize {
+                if k == 1500 {
+                    plant.set_tip_mass(0.503).unwrap();
+                }
+                plant.measure(model.sensors(), u, &mut y);
+                bank.step(u, &y, &mut est).unwrap();
+                u = bank
+                    .command(cycle.at(k as f64 / 1000.0).0, &est.weights)
+                    .unwrap();
+                plant.step(u);
+                trace.push((est.selected, u));
+            }
+            runs.push(trace);
+        }
+        let scale = runs[0].iter().fold(0.0f64, |m, t| m.max(t.1.abs()));
+        let mut gap = 0.0f64;
+        for (k, (a, b)) in runs[0].iter().zip(&runs[1]).enumerate() {
+            assert_eq!(a.0, b.0, "selection differs at sample {k}");
+            gap = gap.max((a.1 - b.1).abs() / scale);
+        }
+        // The bank followed the pick (it ends on 0.45 kg after one 2 s dwell).
+        assert!(runs[0].last().unwrap().0 >= 2, "{:?}", runs[0].last());
+        assert!(gap < 1e-5, "commands differ by {gap:e} of the largest");
+    }
+
+    #[test]
+    fn compact_engine_refuses_what_it_cannot_take() {
+        let model = robot_with_three_accelerometers(0.25);
+        let mut spec = table11_bank(Selection::WeightedAverage);
+        spec.engine = Engine::Compact;
+        spec.scoring = Scoring::Bayesian {
+            log_floor: (1e-6f64).ln(),
+        };
+        let err = Bank::new(&model, spec, 1000.0, 0.0).unwrap_err();
+        assert_eq!(err.key(), Some("bank.engine"), "{err}");
+        // A hub driven by torque has a rigid-body mode: no static equilibrium. (Its bank
+        // fails earlier, at the Kalman design; the compact form refuses it on its own.)
+        let mut s = presets::with_accelerometers(flashman_table10(), &[("tip", 0.42)]);
+        s.drive = crate::model::DriveSpec::Rotary {
+            hub_inertia_kg_m2: 0.05,
+            joint_damping_n_m_s_rad: 0.1,
+            input: crate::model::RotaryInput::Torque,
+        };
+        let robot = Robot::new(s).unwrap();
+        let modal = crate::model::ModalModel::new(&robot).unwrap();
+        let dm = crate::model::DiscreteModel::new(&modal, 1000.0, modal.outputs(robot.sensors()))
+            .unwrap();
+        let err = super::super::candidate::compact_form(&dm, &[0.25])
+            .err()
+            .unwrap();
+        assert_eq!(err.key(), Some("bank.engine"), "{err}");
+        assert!(err.to_string().contains("rigid-body"), "{err}");
     }
 
     #[test]

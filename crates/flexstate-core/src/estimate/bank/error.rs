@@ -133,6 +133,17 @@ pub enum BankError {
         /// 1 − 2ε.
         bound: f64,
     },
+    /// The compact engine cannot take a candidate's model: its Ad has no well-conditioned
+    /// 2×2 block-diagonal form, or it has no static equilibrium (a rigid-body mode).
+    #[error(
+        "bank.engine = compact: candidate {values:?}: {reason}; the vectorised engine takes any model"
+    )]
+    Compact {
+        /// The candidate's parameter values.
+        values: Vec<f64>,
+        /// Why.
+        reason: String,
+    },
     /// A reference observer could not be built (shapes that cannot disagree by
     /// construction).
     #[error("bank: {0}")]
@@ -152,6 +163,7 @@ impl BankError {
             | BankError::Unsupported { key, .. }
             | BankError::TooLarge { key, .. }
             | BankError::Riccati { key, .. } => Some(key),
+            BankError::Compact { .. } => Some("bank.engine"),
             BankError::DifferenceSensors { .. } => Some("bank.state_difference.sensors"),
             BankError::ModeWeights { .. } => Some("bank.state_difference.mode_weights"),
             BankError::Memory { .. } | BankError::Candidate { .. } => Some("bank.axes"),

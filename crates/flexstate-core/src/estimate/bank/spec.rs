@@ -27,6 +27,11 @@ pub enum Engine {
     /// One [`LinearObserver`](crate::estimate::LinearObserver) pair per model: the plain
     /// reference, slower.
     ScalarReference,
+    /// The vectorised kernel's observers in each model's modal coordinates and single
+    /// precision ([`crate::estimate::compact`]): about a third of the bytes per model, for
+    /// banks too large for the cache. Output-residual scoring, models with a static
+    /// equilibrium.
+    Compact,
 }
 
 /// A parameter the bank is uncertain about.
@@ -287,6 +292,13 @@ impl BankSpec {
         }
         if let Scoring::StateDifference(sd) = &self.scoring {
             sd.check(sensors)?;
+        }
+        if self.engine == Engine::Compact && !matches!(self.scoring, Scoring::OutputResidual) {
+            return Err(BankError::Unsupported {
+                key: "bank.engine",
+                reason: "the compact engine scores by output residual only: use the \
+                         vectorised engine for bayesian or state_difference scoring",
+            });
         }
         if let Some(d) = self.moving_dwell_s {
             check_range("bank.moving_dwell_s", d, Open(0.0), Closed(3600.0), "s")?;

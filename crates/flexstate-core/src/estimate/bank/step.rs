@@ -274,7 +274,7 @@ mod tests {
 
     #[test]
     fn a_dead_accelerometer_is_excluded_and_the_estimate_continues() {
-        for engine in [Engine::Vectorised, Engine::ScalarReference] {
+        for engine in [Engine::Vectorised, Engine::Compact, Engine::ScalarReference] {
             let (est, rms) = run_dead_tip(0.275, true, engine);
             assert_eq!(est.excluded_sensor, Some(2), "{engine:?}");
             assert!(
@@ -337,6 +337,15 @@ mod tests {
             allocations_in_100_steps(&mut bank, &mut est),
             0,
             "allocations in 100 bank steps"
+        );
+        let mut spec = table11_bank(Selection::WeightedAverage);
+        spec.engine = Engine::Compact;
+        let mut compact = Bank::new(&model, spec, 1000.0, 0.0).unwrap();
+        let mut est = compact.new_estimate();
+        assert_eq!(
+            allocations_in_100_steps(&mut compact, &mut est),
+            0,
+            "allocations in 100 compact steps"
         );
         let mut sd = Bank::new(
             &model,
@@ -411,7 +420,7 @@ mod tests {
 
     #[test]
     fn unusable_readings_are_stepped_without_and_the_estimate_barely_notices() {
-        for engine in [Engine::Vectorised, Engine::ScalarReference] {
+        for engine in [Engine::Vectorised, Engine::Compact, Engine::ScalarReference] {
             let (_, clean_rms, clean_uses) = run_glitching(false, engine, false);
             assert_eq!(clean_uses[1] + clean_uses[2], 0);
             for detect in [false, true] {
@@ -441,11 +450,13 @@ mod tests {
                 );
             }
         }
-        // Both engines coast the same way.
-        let (a, _, _) = run_glitching(false, Engine::Vectorised, true);
+        // The engines coast the same way (the compact one to single precision).
         let (b, _, _) = run_glitching(false, Engine::ScalarReference, true);
-        let gap = (&a.state - &b.state).norm() / b.state.norm();
-        assert!(gap < 1e-9, "engines differ by {gap:e}");
+        for (engine, tol) in [(Engine::Vectorised, 1e-9), (Engine::Compact, 1e-4)] {
+            let (a, _, _) = run_glitching(false, engine, true);
+            let gap = (&a.state - &b.state).norm() / b.state.norm();
+            assert!(gap < tol, "{engine:?} differs by {gap:e}");
+        }
     }
 
     #[test]

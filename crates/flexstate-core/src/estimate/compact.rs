@@ -1,0 +1,512 @@
+//! The compact bank kernel: the same current-form observer pair per candidate as
+//! [`super::packed`] (thesis eq. 194–196, the same scores), stored in about a third of the
+//! bytes so that large banks stay in cache. Three changes of representation, none of which
+//! changes the observers in exact arithmetic:
+//!
+//! 1. **Modal coordinates** ξ = T⁻¹z, with T from [`crate::linalg::block_diagonal`]: Ad is
+//!    block-diagonal with 2×2 blocks, 2n numbers instead of n². The cart damper couples
+//!    the undamped modes, but not the eigenvectors of Ad. Bd, C and the gains become
+//!    T⁻¹Bd, C·T and T⁻¹L; residuals and scores are the same quantities as in z.
+//! 2. **Deviation from rest**: the stored state is δz = z − e·u_h, where e = (I − Ad)⁻¹Bd
+//!    is the state at rest under a unit input and u_h the input held over the last
+//!    interval. Then δz̄(k) = Ad·δẑ(k−1) + (Bd − e)·(u(k−1) − u_h) and
+//!    ŷ(k) = C·δz̄ + (C·e + D)·u(k−1) + D·(u(k) − u(k−1)). An accelerometer's static gain
+//!    C·e + D is zero, so the large, cancelling C·z and D·u of a belt drive (≈ 4·10⁴ · the
+//!    cart's position on FLASHMan) never meet in single precision: only input increments
+//!    and deviations do.
+//! 3. **f32** storage and arithmetic, eight models per 256-bit register. The matrices'
+//!    rounding (6·10⁻⁸ relative) is a model perturbation far below a grid step; the states'
+//!    rounding is bounded by the observers' contraction.
+//!
+//! T, T⁻¹ and e (f64) stay outside the streamed slab: they are read only where the bank
+//! reads or sets a model's state (the selected or weighted candidates, the scheduled
+//! command, a reset). Operation order is fixed and the same on every ISA, as in the f64
+//! kernel, so results do not depend on the machine or the thread count; they differ from
+//! the f64 kernel's in the last digits of single precision (the bank tests hold the
+//! selections and payload estimates equal on the Chapter VI scenarios).
+//!
+//! What it does not do: the Bayesian likelihood score (its running sum outgrows single
+//! precision; the f64 kernel does it), models without a static equilibrium (a rigid-body
+//! mode: I − Ad is singular) or without a well-conditioned modal form, odd state counts.
+
+use nalgebra::{DMatrix, DVector};
+
+use super::packed::{LANES, MAX_OUTPUTS, MAX_STATES, for_blocks};
+use crate::linalg::BlockDiagonal;
+
+/// Eight models' values of one entry, single precision.
+#[repr(C, align(32))]
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Lanes([f32; LANES]);
+
+const ZERO: Lanes = Lanes([0.0; LANES]);
+
+/// Offsets (in `Lanes`) of each item inside a block.
+#[derive(Debug, Clone, Copy)]
+struct Layout {
+    /// 2×2 blocks of Ad in ξ, four entries per block.
+    ad: usize,
+    /// T⁻¹(Bd − e).
+    g: usize,
+    /// C·T.
+    c: usize,
+    /// Static gain C·e + D.
+    ds: usize,
+    d: usize,
+    lh: usize,
+    ll: usize,
+    zh: usize,
+    zl: usize,
+    score: usize,
+    stride: usize,
+}
+
+impl Layout {
+    fn new(n: usize, p: usize) -> Self {
+        let ad = 0;
+        let g = ad + 2 * n;
+        let c = g + n;
+        let ds = c + p * n;
+        let d = ds + p;
+        let lh = d + p;
+        let ll = lh + n * p;
+        let zh = ll + n * p;
+        let zl = zh + n;
+        let score = zl + n;
+        Self {
+            ad,
+            g,
+            c,
+            ds,
+            d,
+            lh,
+            ll,
+            zh,
+            zl,
+            score,
+            stride: score + 1,
+        }
+    }
+}
+
+/// One model as the compact kernel takes it.
+pub(crate) struct CompactModel<'a> {
+    /// Ad's block-diagonal form.
+    pub form: &'a BlockDiagonal,
+    /// e = (I − Ad)⁻¹Bd.
+    pub equilibrium: &'a DVector<f64>,
+    pub bd: &'a DVector<f64>,
+    pub c: &'a DMatrix<f64>,
+    pub d: &'a DVector<f64>,
+    /// High-gain (state) observer gain, n × p.
+    pub l_high: &'a DMatrix<f64>,
+    /// Low-gain (scoring) observer gain, n × p.
+    pub l_low: &'a DMatrix<f64>,
+}
+
+/// The per-sample inputs every model shares, in single precision.
+struct Shared {
+    n: usize,
+    p: usize,
+    layout: Layout,
+    /// u(k−1) − u_h.
+    du_prev: f32,
+    /// u(k−1).
+    u_prev: f32,
+    /// u(k) − u(k−1).
+    du: f32,
+    y: [f32; MAX_OUTPUTS],
+    inv_var: [f32; MAX_OUTPUTS],
+    alpha: f32,
+}
+
+/// The bank's observers, compact.
+#[derive(Clone)]
+pub(crate) struct CompactBank {
+    n: usize,
+    p: usize,
+    len: usize,
+    layout: Layout,
+    data: Vec<Lanes>,
+    /// Per model, row-major: T (n²), T⁻¹ (n²), e (n).
+    cold: Vec<f64>,
+    /// The input the stored states deviate about (u_h).
+    u_held: f64,
+    arch: pulp::Arch,
+}
+
+impl std::fmt::Debug for CompactBank {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CompactBank")
+            .field("models", &self.len)
+            .field("states", &self.n)
+            .field("outputs", &self.p)
+            .finish_non_exhaustive()
+    }
+}
+
+impl CompactBank {
+    /// Zeroed storage for `len` models of `n` (even) states and `p` outputs, at rest at
+    /// input `u0` (the caller has checked the caps and the total size).
+    pub fn new(len: usize, n: usize, p: usize, u0: f64) -> Self {
+        debug_assert!(n <= MAX_STATES && p <= MAX_OUTPUTS && n.is_multiple_of(2) && len > 0);
+        let layout = Layout::new(n, p);
+        Self {
+            n,
+            p,
+            len,
+            layout,
+            data: vec![ZERO; len.div_ceil(LANES) * layout.stride],
+            cold: vec![0.0; len * Self::cold_stride(n)],
+            u_held: u0,
+            arch: pulp::Arch::new(),
+        }
+    }
+
+    fn cold_stride(n: usize) -> usize {
+        2 * n * n + n
+    }
+
+    /// Bytes per model: what a step streams through (single precision) and the f64
+    /// transform kept beside it.
+    pub fn bytes_per_model_for(n: usize, p: usize) -> usize {
+        Layout::new(n, p).stride * std::mem::size_of::<f32>()
+            + Self::cold_stride(n) * std::mem::size_of::<f64>()
+    }
+
+    /// Model `i`'s lane range: the last model also fills the padding lanes after it.
+    fn with_padding(&self, i: usize) -> std::ops::Range<usize> {
+        if i + 1 == self.len {
+            i..self.len.div_ceil(LANES) * LANES
+        } else {
+            i..i + 1
+        }
+    }
+
+    fn put(&mut self, i: usize, at: usize, v: f64) {
+        let (base, lane) = (i / LANES * self.layout.stride, i % LANES);
+        self.data[base + at].0[lane] = v as f32;
+    }
+
+    fn get(&self, i: usize, at: usize) -> f64 {
+        f64::from(self.data[i / LANES * self.layout.stride + at].0[i % LANES])
+    }
+
+    /// Model `i`'s T, T⁻¹ and e.
+    fn cold(&self, i: usize) -> (&[f64], &[f64], &[f64]) {
+        let n = self.n;
+        let c = &self.cold[i * Self::cold_stride(n)..(i + 1) * Self::cold_stride(n)];
+        let (t, rest) = c.split_at(n * n);
+        let (t_inv, e) = rest.split_at(n * n);
+        (t, t_inv, e)
+    }
+
+    /// Stores model `i` (shapes checked by the caller) in its modal coordinates.
+    pub fn set_model(&mut self, i: usize, m: &CompactModel<'_>) {
+        let (n, p, o) = (self.n, self.p, self.layout);
+        let t = &m.form.t;
+        let g = &m.form.t_inv * (m.bd - m.equilibrium);
+        let c = m.c * t;
+        let ds = m.c * m.equilibrium + m.d;
+        let cold = Self::cold_stride(n);
+        let slot = &mut self.cold[i * cold..(i + 1) * cold];
+        for r in 0..n {
+            for j in 0..n {
+                slot[r * n + j] = t[(r, j)];
+                slot[n * n + r * n + j] = m.form.t_inv[(r, j)];
+            }
+            slot[2 * n * n + r] = m.equilibrium[r];
+        }
+        for k in self.with_padding(i) {
+            for (b, blk) in m.form.blocks.iter().enumerate() {
+                for (j, v) in blk.iter().enumerate() {
+                    self.put(k, o.ad + 4 * b + j, *v);
+                }
+            }
+            for r in 0..n {
+                self.put(k, o.g + r, g[r]);
+            }
+            for s in 0..p {
+                for j in 0..n {
+                    self.put(k, o.c + s * n + j, c[(s, j)]);
+                }
+                self.put(k, o.ds + s, ds[s]);
+                self.put(k, o.d + s, m.d[s]);
+            }
+        }
+        self.set_gains(i, m.l_high, m.l_low);
+    }
+
+    /// Replaces model `i`'s gains (given in z) by T⁻¹L, padding lanes included;
+    /// allocation-free.
+    pub fn set_gains(&mut self, i: usize, l_high: &DMatrix<f64>, l_low: &DMatrix<f64>) {
+        let (n, p, o) = (self.n, self.p, self.layout);
+        for (at, l) in [(o.lh, l_high), (o.ll, l_low)] {
+            for r in 0..n {
+                for s in 0..p {
+                    let (_, t_inv, _) = self.cold(i);
+                    let v: f64 = (0..n).map(|j| t_inv[r * n + j] * l[(j, s)]).sum();
+                    for k in self.with_padding(i) {
+                        self.put(k, at + r * p + s, v);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Sets both observers of model `i` to the state `z` (at the current time, in z) and
+    /// its score to zero; allocation-free.
+    pub fn reset_model(&mut self, i: usize, z: &DVector<f64>) {
+        let (n, o, u_h) = (self.n, self.layout, self.u_held);
+        for r in 0..n {
+            let (_, t_inv, e) = self.cold(i);
+            let v: f64 = (0..n).map(|j| t_inv[r * n + j] * (z[j] - e[j] * u_h)).sum();
+            for k in self.with_padding(i) {
+                self.put(k, o.zh + r, v);
+                self.put(k, o.zl + r, v);
+            }
+        }
+        for k in self.with_padding(i) {
+            self.put(k, o.score, 0.0);
+        }
+    }
+
+    /// Copies every model's score into `out` (length = models).
+    pub fn scores_into(&self, out: &mut [f64]) {
+        let (stride, at) = (self.layout.stride, self.layout.score);
+        for (chunk, block) in out.chunks_mut(LANES).zip(self.data.chunks_exact(stride)) {
+            for (o, v) in chunk.iter_mut().zip(&block[at].0) {
+                *o = f64::from(*v);
+            }
+        }
+    }
+
+    /// Overwrites every model's score; padding lanes copy the last model.
+    pub fn set_scores(&mut self, scores: &[f64]) {
+        let at = self.layout.score;
+        for (i, score) in scores.iter().enumerate().take(self.len) {
+            for k in self.with_padding(i) {
+                self.put(k, at, *score);
+            }
+        }
+    }
+
+    /// Model `i`'s high-gain state estimate (in z) into `out`: T·δξ + e·u_h.
+    pub fn high_state_into(&self, i: usize, out: &mut [f64]) {
+        let (n, o) = (self.n, self.layout);
+        let (t, _, e) = self.cold(i);
+        for (r, z) in out.iter_mut().enumerate().take(n) {
+            let mut acc = e[r] * self.u_held;
+            for j in 0..n {
+                acc += t[r * n + j] * self.get(i, o.zh + j);
+            }
+            *z = acc;
+        }
+    }
+
+    /// Model `i`'s prediction ẑ(k+1|k) = Ad·ẑ + Bd·u of its high-gain observer, in z,
+    /// entry by entry through `f(row, value)` (allocation-free).
+    pub fn predict_high(&self, i: usize, u: f64, mut f: impl FnMut(usize, f64)) {
+        let (n, o) = (self.n, self.layout);
+        let mut bar = [0.0; MAX_STATES];
+        for b in 0..n / 2 {
+            let (x0, x1) = (self.get(i, o.zh + 2 * b), self.get(i, o.zh + 2 * b + 1));
+            let blk: [f64; 4] = std::array::from_fn(|j| self.get(i, o.ad + 4 * b + j));
+            let du = u - self.u_held;
+            bar[2 * b] = blk[0] * x0 + blk[1] * x1 + self.get(i, o.g + 2 * b) * du;
+            bar[2 * b + 1] = blk[2] * x0 + blk[3] * x1 + self.get(i, o.g + 2 * b + 1) * du;
+        }
+        let (t, _, e) = self.cold(i);
+        for r in 0..n {
+            let mut acc = e[r] * u;
+            for (j, b) in bar.iter().enumerate().take(n) {
+                acc += t[r * n + j] * b;
+            }
+            f(r, acc);
+        }
+    }
+
+    /// Advances every model one sample without a measurement (u(k−1) = `u_prev`): both
+    /// observers take their open-loop prediction, scores unchanged. Scalar code (it runs
+    /// only for a sample whose reading could not be used), allocation-free.
+    pub fn coast(&mut self, u_prev: f64) {
+        let (n, o) = (self.n, self.layout);
+        let du = (u_prev - self.u_held) as f32;
+        for block in self.data.chunks_exact_mut(o.stride) {
+            for lane in 0..LANES {
+                for z in [o.zh, o.zl] {
+                    for b in 0..n / 2 {
+                        let a = |j: usize| block[o.ad + 4 * b + j].0[lane];
+                        let (x0, x1) = (block[z + 2 * b].0[lane], block[z + 2 * b + 1].0[lane]);
+                        let y0 =
+                            a(0).mul_add(x0, a(1).mul_add(x1, block[o.g + 2 * b].0[lane] * du));
+                        let y1 =
+                            a(2).mul_add(x0, a(3).mul_add(x1, block[o.g + 2 * b + 1].0[lane] * du));
+                        block[z + 2 * b].0[lane] = y0;
+                        block[z + 2 * b + 1].0[lane] = y1;
+                    }
+                }
+            }
+        }
+        self.u_held = u_prev;
+    }
+
+    /// Steps every model for input u(k) (u(k−1) = `u_prev`) and measurement y(k); the
+    /// sample has been checked. `pool` spreads blocks over its threads for large banks;
+    /// the result is the same with or without it.
+    pub fn step(
+        &mut self,
+        u_prev: f64,
+        u: f64,
+        y: &[f64],
+        inv_var: &[f64],
+        alpha: f64,
+        pool: Option<&rayon::ThreadPool>,
+    ) {
+        let mut shared = Shared {
+            n: self.n,
+            p: self.p,
+            layout: self.layout,
+            du_prev: (u_prev - self.u_held) as f32,
+            u_prev: u_prev as f32,
+            du: (u - u_prev) as f32,
+            y: [0.0; MAX_OUTPUTS],
+            inv_var: [0.0; MAX_OUTPUTS],
+            alpha: alpha as f32,
+        };
+        for (k, (y, w)) in y.iter().zip(inv_var).enumerate() {
+            shared.y[k] = *y as f32;
+            shared.inv_var[k] = *w as f32;
+        }
+        let arch = self.arch;
+        for_blocks(&mut self.data, self.layout.stride, pool, |chunk| {
+            arch.dispatch(Kernel {
+                data: chunk,
+                shared: &shared,
+            })
+        });
+        self.u_held = u_prev;
+    }
+}
+
+/// The kernel as a `pulp` SIMD task (compiled once per ISA with its target features).
+struct Kernel<'a> {
+    data: &'a mut [Lanes],
+    shared: &'a Shared,
+}
+
+impl pulp::WithSimd for Kernel<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let s = self.shared;
+        // Common sizes get their own copy with constant dimensions (the loops unroll);
+        // same operations in the same order as the general copy.
+        macro_rules! sizes {
+            ($(($n:literal, $p:literal)),*) => {
+                match (s.n, s.p) {
+                    $(($n, $p) => for block in self.data.chunks_exact_mut(s.layout.stride) {
+                        step_block(block, s, $n, $p);
+                    },)*
+                    (n, p) => for block in self.data.chunks_exact_mut(s.layout.stride) {
+                        step_block(block, s, n, p);
+                    },
+                }
+            };
+        }
+        sizes!(
+            (4, 1),
+            (4, 2),
+            (4, 3),
+            (6, 1),
+            (6, 2),
+            (6, 3),
+            (8, 1),
+            (8, 2),
+            (8, 3)
+        );
+    }
+}
+
+/// a·b + c per lane, fused (the same bits on every ISA).
+#[inline(always)]
+fn fma(a: &Lanes, b: &Lanes, c: &Lanes) -> Lanes {
+    let mut out = ZERO;
+    for l in 0..LANES {
+        out.0[l] = a.0[l].mul_add(b.0[l], c.0[l]);
+    }
+    out
+}
+
+/// a·x per lane.
+#[inline(always)]
+fn scale(a: &Lanes, x: f32) -> Lanes {
+    let mut out = ZERO;
+    for l in 0..LANES {
+        out.0[l] = a.0[l] * x;
+    }
+    out
+}
+
+/// One block's step: δz̄ = Ad·δẑ + g·Δu(k−1) per 2×2 block, r = y − ds·u(k−1) − D·Δu(k)
+/// − C·δz̄, δẑ = δz̄ + L·r for both observers, J ← J + α(Σ r_low²/σ² − J).
+#[inline(always)]
+fn step_block(b: &mut [Lanes], s: &Shared, n: usize, p: usize) {
+    let o = s.layout;
+    let (params, state) = b.split_at_mut(o.zh);
+    let (zh, rest) = state.split_at_mut(n);
+    let (zl, score) = rest.split_at_mut(n);
+    let (ad, g) = (&params[o.ad..o.ad + 2 * n], &params[o.g..o.g + n]);
+    let mut bar_h = [ZERO; MAX_STATES];
+    let mut bar_l = [ZERO; MAX_STATES];
+    for k in 0..n / 2 {
+        let (i, j) = (2 * k, 2 * k + 1);
+        let blk = &ad[4 * k..4 * k + 4];
+        let (g0, g1) = (scale(&g[i], s.du_prev), scale(&g[j], s.du_prev));
+        bar_h[i] = fma(&blk[0], &zh[i], &fma(&blk[1], &zh[j], &g0));
+        bar_h[j] = fma(&blk[2], &zh[i], &fma(&blk[3], &zh[j], &g1));
+        bar_l[i] = fma(&blk[0], &zl[i], &fma(&blk[1], &zl[j], &g0));
+        bar_l[j] = fma(&blk[2], &zl[i], &fma(&blk[3], &zl[j], &g1));
+    }
+    let c = &params[o.c..o.c + p * n];
+    let (ds, d) = (&params[o.ds..o.ds + p], &params[o.d..o.d + p]);
+    let mut res_h = [ZERO; MAX_OUTPUTS];
+    let mut res_l = [ZERO; MAX_OUTPUTS];
+    for k in 0..p {
+        let row = &c[k * n..(k + 1) * n];
+        // y − ds·u(k−1) − D·Δu(k), then − C·δz̄.
+        let y = Lanes([s.y[k]; LANES]);
+        let base = fma(
+            &ds[k],
+            &Lanes([-s.u_prev; LANES]),
+            &fma(&d[k], &Lanes([-s.du; LANES]), &y),
+        );
+        let (mut rh, mut rl) = (base, base);
+        for (cv, (bh, bl)) in row.iter().zip(bar_h.iter().zip(&bar_l)) {
+            let neg = scale(cv, -1.0);
+            rh = fma(&neg, bh, &rh);
+            rl = fma(&neg, bl, &rl);
+        }
+        res_h[k] = rh;
+        res_l[k] = rl;
+    }
+    let (lh, ll) = (&params[o.lh..o.lh + n * p], &params[o.ll..o.ll + n * p]);
+    for r in 0..n {
+        let (mut ah, mut al) = (bar_h[r], bar_l[r]);
+        for k in 0..p {
+            ah = fma(&lh[r * p + k], &res_h[k], &ah);
+            al = fma(&ll[r * p + k], &res_l[k], &al);
+        }
+        zh[r] = ah;
+        zl[r] = al;
+    }
+    let mut e = ZERO;
+    for (r, w) in res_l[..p].iter().zip(&s.inv_var) {
+        e = fma(&scale(r, *w), r, &e);
+    }
+    let sc = &mut score[0];
+    for l in 0..LANES {
+        sc.0[l] = s.alpha.mul_add(e.0[l] - sc.0[l], sc.0[l]);
+    }
+}
