@@ -31,7 +31,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::packed::{LANES, MAX_OUTPUTS, MAX_STATES, for_blocks};
+use super::packed::{LANES, MAX_OUTPUTS, MAX_STATES, for_blocks, padded_lanes};
 use crate::linalg::BlockDiagonal;
 
 /// Eight models' values of one entry, single precision.
@@ -174,13 +174,8 @@ impl CompactBank {
             + Self::cold_stride(n) * std::mem::size_of::<f64>()
     }
 
-    /// Model `i`'s lane range: the last model also fills the padding lanes after it.
     fn with_padding(&self, i: usize) -> std::ops::Range<usize> {
-        if i + 1 == self.len {
-            i..self.len.div_ceil(LANES) * LANES
-        } else {
-            i..i + 1
-        }
+        padded_lanes(i, self.len)
     }
 
     fn put(&mut self, i: usize, at: usize, v: f64) {

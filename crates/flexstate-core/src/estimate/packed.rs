@@ -177,14 +177,8 @@ impl PackedBank {
         (i / LANES * self.layout.stride, i % LANES)
     }
 
-    /// Model `i`'s lane, and for the last model also the padding lanes after it (which
-    /// repeat it, so they compute finite numbers that are never read).
     fn with_padding(&self, i: usize) -> std::ops::Range<usize> {
-        if i + 1 == self.len {
-            i..self.len.div_ceil(LANES) * LANES
-        } else {
-            i..i + 1
-        }
+        padded_lanes(i, self.len)
     }
 
     fn put_matrix(&mut self, i: usize, at: usize, m: &DMatrix<f64>) {
@@ -353,6 +347,17 @@ impl PackedBank {
                 shared: &shared,
             })
         });
+    }
+}
+
+/// Model `i`'s lane of `len` models, and for the last model also the padding lanes after it
+/// (which repeat it, so they compute finite numbers that are never read). The packed and
+/// compact kernels share it.
+pub(crate) fn padded_lanes(i: usize, len: usize) -> std::ops::Range<usize> {
+    if i + 1 == len {
+        i..len.div_ceil(LANES) * LANES
+    } else {
+        i..i + 1
     }
 }
 

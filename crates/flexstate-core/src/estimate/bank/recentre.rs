@@ -248,15 +248,20 @@ impl Recentring {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::estimate::bank::Selection;
+    use crate::estimate::bank::{Engine, Selection};
     use crate::estimate::fixtures::{
         plant_at_rest, robot_with_three_accelerometers, round_trips, table11_bank,
     };
 
     /// The Table 11 grid (0.200–0.300 kg), moving after 0.3 s on the edge.
     fn moving_bank() -> Bank {
+        moving_bank_on(Engine::Vectorised)
+    }
+
+    fn moving_bank_on(engine: Engine) -> Bank {
         let mut spec = table11_bank(Selection::Switching { hysteresis: 0.05 });
         spec.moving_dwell_s = Some(0.3);
+        spec.engine = engine;
         Bank::new(&robot_with_three_accelerometers(0.25), spec, 1000.0, 0.0).unwrap()
     }
 
@@ -343,6 +348,20 @@ mod tests {
         // It ends above the original grid, towards the truth.
         let last = first.last().unwrap().parameters[0];
         assert!(last > 0.3, "{last}");
+    }
+
+    #[test]
+    fn a_compact_moving_bank_recentres_where_the_vectorised_one_does() {
+        // The hand-over restarts every new candidate from the old bank's state (in z, so
+        // through each new model's T⁻¹ and e): same swaps, selections and payloads.
+        let data = samples();
+        let (swaps, exact) = run(moving_bank(), &data);
+        let (swaps_compact, compact) = run(moving_bank_on(Engine::Compact), &data);
+        assert_eq!(swaps, swaps_compact);
+        for (k, (a, b)) in exact.iter().zip(&compact).enumerate() {
+            assert_eq!(a.selected, b.selected, "sample {k}");
+            assert_eq!(a.parameters, b.parameters, "sample {k}");
+        }
     }
 
     /// A builder that builds on the sample the bank asks, and keeps the result until due.
