@@ -155,11 +155,11 @@ async fn a_replay_under_another_bank_is_a_derived_run() {
     let s = Server::start(&db, &[]);
     provision(&s).await;
     let run = stream_cell(&s, 3_000, 100, start_frame).await;
-    // An inline bank: a coarser grid over a wider range.
+    // An inline bank: a coarser grid over a wider range, on the compact engine.
     let id = replay(
         &s,
         &run,
-        json!({"bank": {"candidates": "0.2..0.8:4"}, "label": "coarse"}),
+        json!({"bank": {"candidates": "0.2..0.8:4", "engine": "compact"}, "label": "coarse"}),
     )
     .await;
     let (_, d) = get(&s, &format!("/api/v1/runs/{id}")).await;
@@ -213,7 +213,7 @@ async fn bad_replays_are_refused_and_a_cancelled_one_leaves_nothing() {
         let s = &s;
         async move { post(s, &format!("/api/v1/runs/{run}/replays"), body).await }
     };
-    let cases: [(&str, &str, u16, &str); 7] = [
+    let cases: [(&str, &str, u16, &str); 8] = [
         ("nosuchrun", r#"{"bank_id": "payload"}"#, 404, "not found"),
         (&run, r#"{"bank_id": "nosuchbank"}"#, 404, "nosuchbank"),
         (&run, r#"{}"#, 422, "bank_id"),
@@ -228,6 +228,12 @@ async fn bad_replays_are_refused_and_a_cancelled_one_leaves_nothing() {
             r#"{"bank": {"candidates": "0.3,0.4", "scoring": "state_difference", "difference_sensors": [0, 7]}}"#,
             409,
             "difference_sensors",
+        ),
+        (
+            &run,
+            r#"{"bank": {"candidates": "0.3,0.4", "scoring": "bayesian", "engine": "compact"}}"#,
+            409,
+            "compact engine scores by output residual only",
         ),
         (
             &run,
