@@ -31,7 +31,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::packed::{LANES, MAX_OUTPUTS, MAX_STATES, for_blocks, padded_lanes};
+use super::packed::{LANES, MAX_OUTPUTS, MAX_STATES, for_blocks, padded_lanes, with_kernel_sizes};
 use crate::linalg::BlockDiagonal;
 
 /// Eight models' values of one entry, single precision.
@@ -196,6 +196,21 @@ impl CompactBank {
         (t, t_inv, e)
     }
 
+    /// Row `r` of T⁻¹·x for model `i`, x given entry by entry: into modal coordinates.
+    fn to_modal(&self, i: usize, r: usize, x: impl Fn(usize) -> f64) -> f64 {
+        let (_, t_inv, _) = self.cold(i);
+        let n = self.n;
+        (0..n).map(|j| t_inv[r * n + j] * x(j)).sum()
+    }
+
+    /// Row `r` of T·ξ + e·u for model `i`: a deviation about input `u` back in z.
+    fn to_physical(&self, i: usize, r: usize, xi: &[f64], u: f64) -> f64 {
+        let (t, _, e) = self.cold(i);
+        let n = self.n;
+        let row = &t[r * n..(r + 1) * n];
+        row.iter().zip(xi).fold(e[r] * u, |acc, (t, x)| acc + t * x)
+    }
+
     /// Stores model `i` (shapes checked by the caller) in its modal coordinates.
     pub fn set_model(&mut self, i: usize, m: &CompactModel<'_>) {
         let (n, p, o) = (self.n, self.p, self.layout);
@@ -239,8 +254,7 @@ impl CompactBank {
         for (at, l) in [(o.lh, l_high), (o.ll, l_low)] {
             for r in 0..n {
                 for s in 0..p {
-                    let (_, t_inv, _) = self.cold(i);
-                    let v: f64 = (0..n).map(|j| t_inv[r * n + j] * l[(j, s)]).sum();
+                    let v = self.to_modal(i, r, |j| l[(j, s)]);
                     for k in self.with_padding(i) {
                         self.put(k, at + r * p + s, v);
                     }
@@ -252,10 +266,10 @@ impl CompactBank {
     /// Sets both observers of model `i` to the state `z` (at the current time, in z) and
     /// its score to zero; allocation-free.
     pub fn reset_model(&mut self, i: usize, z: &DVector<f64>) {
-        let (n, o, u_h) = (self.n, self.layout, self.u_held);
-        for r in 0..n {
-            let (_, t_inv, e) = self.cold(i);
-            let v: f64 = (0..n).map(|j| t_inv[r * n + j] * (z[j] - e[j] * u_h)).sum();
+        let (o, u_h) = (self.layout, self.u_held);
+        for r in 0..self.n {
+            let (_, _, e) = self.cold(i);
+            let v = self.to_modal(i, r, |j| z[j] - e[j] * u_h);
             for k in self.with_padding(i) {
                 self.put(k, o.zh + r, v);
                 self.put(k, o.zl + r, v);
@@ -288,14 +302,12 @@ impl CompactBank {
 
     /// Model `i`'s high-gain state estimate (in z) into `out`: T·δξ + e·u_h.
     pub fn high_state_into(&self, i: usize, out: &mut [f64]) {
-        let (n, o) = (self.n, self.layout);
-        let (t, _, e) = self.cold(i);
-        for (r, z) in out.iter_mut().enumerate().take(n) {
-            let mut acc = e[r] * self.u_held;
-            for j in 0..n {
-                acc += t[r * n + j] * self.get(i, o.zh + j);
-            }
-            *z = acc;
+        let mut xi = [0.0; MAX_STATES];
+        for (j, x) in xi.iter_mut().enumerate().take(self.n) {
+            *x = self.get(i, self.layout.zh + j);
+        }
+        for (r, z) in out.iter_mut().enumerate().take(self.n) {
+            *z = self.to_physical(i, r, &xi, self.u_held);
         }
     }
 
@@ -303,21 +315,16 @@ impl CompactBank {
     /// entry by entry through `f(row, value)` (allocation-free).
     pub fn predict_high(&self, i: usize, u: f64, mut f: impl FnMut(usize, f64)) {
         let (n, o) = (self.n, self.layout);
+        let du = u - self.u_held;
         let mut bar = [0.0; MAX_STATES];
         for b in 0..n / 2 {
             let (x0, x1) = (self.get(i, o.zh + 2 * b), self.get(i, o.zh + 2 * b + 1));
             let blk: [f64; 4] = std::array::from_fn(|j| self.get(i, o.ad + 4 * b + j));
-            let du = u - self.u_held;
             bar[2 * b] = blk[0] * x0 + blk[1] * x1 + self.get(i, o.g + 2 * b) * du;
             bar[2 * b + 1] = blk[2] * x0 + blk[3] * x1 + self.get(i, o.g + 2 * b + 1) * du;
         }
-        let (t, _, e) = self.cold(i);
         for r in 0..n {
-            let mut acc = e[r] * u;
-            for (j, b) in bar.iter().enumerate().take(n) {
-                acc += t[r * n + j] * b;
-            }
-            f(r, acc);
+            f(r, self.to_physical(i, r, &bar, u));
         }
     }
 
@@ -410,17 +417,7 @@ impl pulp::WithSimd for Kernel<'_> {
                 }
             };
         }
-        sizes!(
-            (4, 1),
-            (4, 2),
-            (4, 3),
-            (6, 1),
-            (6, 2),
-            (6, 3),
-            (8, 1),
-            (8, 2),
-            (8, 3)
-        );
+        with_kernel_sizes!(sizes);
     }
 }
 
@@ -470,21 +467,18 @@ fn step_block(b: &mut [Lanes], s: &Shared, n: usize, p: usize) {
     let mut res_l = [ZERO; MAX_OUTPUTS];
     for k in 0..p {
         let row = &c[k * n..(k + 1) * n];
-        // y − ds·u(k−1) − D·Δu(k), then − C·δz̄.
-        let y = Lanes([s.y[k]; LANES]);
-        let base = fma(
-            &ds[k],
-            &Lanes([-s.u_prev; LANES]),
-            &fma(&d[k], &Lanes([-s.du; LANES]), &y),
-        );
-        let (mut rh, mut rl) = (base, base);
+        // ŷ = ds·u(k−1) + D·Δu(k) + C·δz̄ (the first two shared by both observers),
+        // r = y − ŷ.
+        let base = fma(&ds[k], &Lanes([s.u_prev; LANES]), &scale(&d[k], s.du));
+        let (mut yh, mut yl) = (base, base);
         for (cv, (bh, bl)) in row.iter().zip(bar_h.iter().zip(&bar_l)) {
-            let neg = scale(cv, -1.0);
-            rh = fma(&neg, bh, &rh);
-            rl = fma(&neg, bl, &rl);
+            yh = fma(cv, bh, &yh);
+            yl = fma(cv, bl, &yl);
         }
-        res_h[k] = rh;
-        res_l[k] = rl;
+        for l in 0..LANES {
+            res_h[k].0[l] = s.y[k] - yh.0[l];
+            res_l[k].0[l] = s.y[k] - yl.0[l];
+        }
     }
     let (lh, ll) = (&params[o.lh..o.lh + n * p], &params[o.ll..o.ll + n * p]);
     for r in 0..n {

@@ -530,6 +530,26 @@ pub(crate) fn exp_fast(x: f64) -> f64 {
     p * f64::from_bits(biased.to_bits() << 52)
 }
 
+/// Calls the macro `$m` with the (states, outputs) sizes the kernels compile a fixed-size
+/// copy for: FLASHMan's three modes and one fewer or more, with one to three sensors. The
+/// packed and compact kernels share the list.
+macro_rules! with_kernel_sizes {
+    ($m:ident) => {
+        $m!(
+            (4, 1),
+            (4, 2),
+            (4, 3),
+            (6, 1),
+            (6, 2),
+            (6, 3),
+            (8, 1),
+            (8, 2),
+            (8, 3)
+        )
+    };
+}
+pub(crate) use with_kernel_sizes;
+
 /// Steps consecutive blocks (inlined into each ISA's dispatch target).
 #[inline(always)]
 fn step_blocks(data: &mut [Lanes], s: &Shared<'_>) {
@@ -556,17 +576,7 @@ fn step_blocks(data: &mut [Lanes], s: &Shared<'_>) {
             }
         };
     }
-    sizes!(
-        (4, 1),
-        (4, 2),
-        (4, 3),
-        (6, 1),
-        (6, 2),
-        (6, 3),
-        (8, 1),
-        (8, 2),
-        (8, 3)
-    );
+    with_kernel_sizes!(sizes);
 }
 
 /// acc ← a·b + acc, fused (one rounding; a hardware FMA on AVX2/AVX-512, the exact libm

@@ -142,6 +142,8 @@ impl Observers {
         scoring: &Scoring,
         u0: f64,
     ) -> Result<(), BankError> {
+        let bd = &b.dm.bd.column(0).into_owned();
+        let d = &b.dm.outputs.d.column(0).into_owned();
         match self {
             Observers::Packed(p) => {
                 let second = match scoring {
@@ -152,9 +154,9 @@ impl Observers {
                     flat,
                     &PackedModel {
                         ad: &b.dm.ad,
-                        bd: &b.dm.bd.column(0).into_owned(),
+                        bd,
                         c: &b.dm.outputs.c,
-                        d: &b.dm.outputs.d.column(0).into_owned(),
+                        d,
                         l_high: &b.l_high,
                         second,
                         log_det_s: b.log_det_s,
@@ -169,9 +171,9 @@ impl Observers {
                     &CompactModel {
                         form: &form.form,
                         equilibrium: &form.equilibrium,
-                        bd: &b.dm.bd.column(0).into_owned(),
+                        bd,
                         c: &b.dm.outputs.c,
-                        d: &b.dm.outputs.d.column(0).into_owned(),
+                        d,
                         l_high: &b.l_high,
                         l_low: &b.l_low,
                     },
