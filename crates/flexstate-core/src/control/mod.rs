@@ -19,6 +19,8 @@ pub mod trajectory;
 
 pub use lqr::{ControlError, Lqr, OutputPenalty};
 pub use placement::{PolePlacement, place_observer, place_state_feedback};
-pub use robustness::{CoupledLoop, Design, coupled_loop, stability_map};
+pub use robustness::{
+    ContinuousLoop, CoupledLoop, Design, continuous_loop, coupled_loop, stability_map,
+};
 pub use shaper::{InputShaper, ShaperKind};
 pub use trajectory::{Cycle, Leg, Trapezoid, settle_time};

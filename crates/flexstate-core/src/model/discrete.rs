@@ -38,8 +38,19 @@ pub struct DiscreteModel {
 impl DiscreteModel {
     /// Discretises `model` at `sample_rate_hz` (1 Hz … 1 MHz) with output group `outputs`.
     pub fn new(model: &ModalModel, sample_rate_hz: f64, outputs: OutputModel) -> Result<Self> {
+        Self::from_continuous(model.a(), model.b(), sample_rate_hz, outputs)
+    }
+
+    /// Discretises ż = A·z + B·u (any continuous model: a modal one, an imported one) at
+    /// `sample_rate_hz` (1 Hz … 1 MHz) with output group `outputs`.
+    pub fn from_continuous(
+        a: &DMatrix<f64>,
+        b: &DMatrix<f64>,
+        sample_rate_hz: f64,
+        outputs: OutputModel,
+    ) -> Result<Self> {
         check_sample_rate(sample_rate_hz)?;
-        let (ad, bd) = zoh(model.a(), model.b(), 1.0 / sample_rate_hz);
+        let (ad, bd) = zoh(a, b, 1.0 / sample_rate_hz);
         Ok(Self {
             sample_rate_hz,
             ad,

@@ -4,7 +4,8 @@
 //! Pipeline: [`Robot`] (validated description) → [`tmm`] mode shapes of the clamped link →
 //! [`basis::ShapeFunctions`] → [`amm::MechanicalModel`] (M, C, K, Q) → [`ModalModel`]
 //! (Φ, ω², Ĉ, A, B, labels) → [`output`] rows (C, D) → [`DiscreteModel`] (ZOH).
-//! Nothing here does I/O or parsing.
+//! A user's own linear model skips the pipeline: [`StateSpaceRobot`] → [`LinearModel`] →
+//! [`DiscreteModel`]. Nothing here does I/O or parsing.
 
 pub mod amm;
 pub mod basis;
@@ -15,6 +16,7 @@ pub mod modal;
 pub mod output;
 pub mod presets;
 pub mod robot;
+pub mod state_space;
 pub mod tmm;
 
 pub use amm::{MechanicalModel, RigidCoordinate};
@@ -26,4 +28,7 @@ pub use output::{Measurement, OutputModel, OutputRow};
 pub use robot::{
     ADXL325_NOISE_DENSITY, BasisSpec, BeltSpec, DriveSpec, LinkSpec, Robot, RobotSpec, RotaryInput,
     Section, SensorKind, SensorSpec, TipSpec,
+};
+pub use state_space::{
+    LinearModel, StateSpaceRobot, StateSpaceSensor, StateSpaceSet, StateSpaceSpec,
 };

@@ -516,18 +516,7 @@ impl Robot {
         check_count("sensors (count)", spec.sensors.len(), 0, MAX_SENSORS)?;
         for (i, s) in spec.sensors.iter().enumerate() {
             let field = |f: &str| format!("sensors[{i}].{f}");
-            if s.id.is_empty() || s.id.chars().count() > 64 {
-                return Err(ModelError::InvalidSensorId {
-                    field: field("id"),
-                    reason: "must be 1 to 64 characters".into(),
-                });
-            }
-            if let Some(j) = spec.sensors[..i].iter().position(|o| o.id == s.id) {
-                return Err(ModelError::InvalidSensorId {
-                    field: field("id"),
-                    reason: format!("'{}' is already used by sensors[{j}]", s.id),
-                });
-            }
+            check_sensor_id(&field("id"), &s.id, spec.sensors[..i].iter().map(|o| &o.id))?;
             if !s.location_m.is_finite() {
                 return Err(ModelError::NotFinite {
                     field: field("location_m"),
@@ -614,6 +603,28 @@ impl Robot {
         }
         Self::new(spec)
     }
+}
+
+/// A sensor id is 1 to 64 characters and not one of the `earlier` ids (which are the
+/// `sensors[j]` before it); `field` is the id's configuration path.
+pub(crate) fn check_sensor_id<'a>(
+    field: &str,
+    id: &str,
+    earlier: impl Iterator<Item = &'a String>,
+) -> Result<()> {
+    if id.is_empty() || id.chars().count() > 64 {
+        return Err(ModelError::InvalidSensorId {
+            field: field.into(),
+            reason: "must be 1 to 64 characters".into(),
+        });
+    }
+    if let Some(j) = earlier.into_iter().position(|o| o == id) {
+        return Err(ModelError::InvalidSensorId {
+            field: field.into(),
+            reason: format!("'{id}' is already used by sensors[{j}]"),
+        });
+    }
+    Ok(())
 }
 
 #[cfg(test)]
