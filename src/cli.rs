@@ -237,38 +237,7 @@ pub enum Command {
     Placement(PlacementArgs),
     /// Design an observer and an LQR on the discrete model and print what is needed to check
     /// them (gains, eigenvalues, Riccati residuals), optionally a payload stability map.
-    Design {
-        /// Robot description (its sensors are the observer's outputs).
-        robot: PathBuf,
-        /// Sample rate, Hz.
-        #[arg(long, default_value_t = 1000.0)]
-        sample_rate_hz: f64,
-        /// The observer.
-        #[arg(long, value_enum, default_value = "kalman")]
-        observer: crate::config::design::DesignObserver,
-        /// Discrete observer poles for --observer poles, comma separated (Ackermann for one
-        /// sensor, robust KNV placement for several).
-        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
-        poles: Option<Vec<f64>>,
-        /// Kalman: input disturbance per sample (input unit).
-        #[arg(long, default_value_t = 1e-4)]
-        input_std: f64,
-        /// Kalman: extra white state noise variance per sample.
-        #[arg(long, default_value_t = 1e-12)]
-        state_variance: f64,
-        /// Sliding mode: ρ of K_s = ρ·P⁻¹·Cᵀ.
-        #[arg(long, default_value_t = 1e-3)]
-        rho: f64,
-        /// LQR weights TIP_ACCEL,DRIVE_POSITION,INPUT (output-weighted, §5.6).
-        #[arg(long, value_delimiter = ',', default_value = "1,1e4,1e2")]
-        lqr: Vec<f64>,
-        /// Payload grid LO..HI:COUNT (kg) for a stability map of static designs.
-        #[arg(long)]
-        stability_map: Option<String>,
-        /// Print JSON.
-        #[arg(long)]
-        json: bool,
-    },
+    Design(crate::design_cli::DesignArgs),
     /// Simulate a scenario: a truth plant through a move cycle, estimators side by side, open
     /// loop or LQR/PID control; prints estimation errors, settle and cycle times.
     Simulate {
@@ -466,8 +435,22 @@ pub enum CliError {
     Json(#[from] serde_json::Error),
 }
 
-/// Reads and validates a robot file.
+/// Reads and validates a link robot file (`gantry` or `rotary`).
 pub fn load_robot(path: &PathBuf) -> Result<Robot, CliError> {
+    match load_any_robot(path)? {
+        files::AnyRobot::Link(r) => Ok(r),
+        files::AnyRobot::StateSpace(_) => Err(CliError::Config {
+            path: path.clone(),
+            cause: ConfigError::Invalid {
+                field: "kind".into(),
+                reason: "a state_space robot has no link to place sensors on or simulate: this command needs a gantry or rotary robot (`model` and `design` take any kind)".into(),
+            },
+        }),
+    }
+}
+
+/// Reads and validates a robot file of any kind.
+pub fn load_any_robot(path: &PathBuf) -> Result<files::AnyRobot, CliError> {
     let meta = std::fs::metadata(path).map_err(|cause| CliError::Read {
         path: path.clone(),
         cause,
@@ -485,7 +468,7 @@ pub fn load_robot(path: &PathBuf) -> Result<Robot, CliError> {
         path: path.clone(),
         cause,
     })?;
-    files::parse_robot(&text, Format::from_path(path)).map_err(|cause| CliError::Config {
+    files::parse_any_robot(&text, Format::from_path(path)).map_err(|cause| CliError::Config {
         path: path.clone(),
         cause,
     })
@@ -499,7 +482,22 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
             json,
             sample_rate_hz,
         } => {
-            let r = load_robot(&robot)?;
+            let r = match load_any_robot(&robot)? {
+                files::AnyRobot::Link(r) => r,
+                files::AnyRobot::StateSpace(r) => {
+                    let report =
+                        files::state_space::StateSpaceModelReport::build(&r, sample_rate_hz)
+                            .map_err(|cause| CliError::Config {
+                                path: robot.clone(),
+                                cause,
+                            })?;
+                    return Ok(if json {
+                        serde_json::to_string_pretty(&report)? + "\n"
+                    } else {
+                        report.table()
+                    });
+                }
+            };
             let (report, model) =
                 ModelReport::build(&r, sample_rate_hz).map_err(|cause| CliError::Model {
                     path: robot.clone(),
@@ -528,145 +526,8 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
             json,
             csv,
         } => run_simulate(&scenario, json, csv.as_deref()),
-        Command::Design {
-            robot,
-            sample_rate_hz,
-            observer,
-            poles,
-            input_std,
-            state_variance,
-            rho,
-            lqr,
-            stability_map,
-            json,
-        } => {
-            let r = load_robot(&robot)?;
-            let config = |cause| CliError::Config {
-                path: robot.clone(),
-                cause,
-            };
-            if lqr.len() != 3 {
-                return Err(config(ConfigError::Invalid {
-                    field: "lqr".into(),
-                    reason: "expected three weights TIP_ACCEL,DRIVE_POSITION,INPUT".into(),
-                }));
-            }
-            let stability_payloads_kg = match stability_map {
-                Some(text) => match files::placement::parse_payloads(&text, 0).map_err(config)? {
-                    flexstate_core::analysis::placement::PayloadSet::Range {
-                        lo_kg,
-                        hi_kg,
-                        count,
-                    } if (2..=41).contains(&count) => Some(
-                        flexstate_core::analysis::placement::evenly_spaced(lo_kg, hi_kg, count),
-                    ),
-                    _ => {
-                        return Err(config(ConfigError::Invalid {
-                            field: "stability_map".into(),
-                            reason: "expected LO..HI:COUNT with 2 to 41 payloads".into(),
-                        }));
-                    }
-                },
-                None => None,
-            };
-            let req = files::design::DesignRequest {
-                sample_rate_hz,
-                observer,
-                poles,
-                input_std,
-                state_variance,
-                rho,
-                lqr: (lqr[0], lqr[1], lqr[2]),
-                stability_payloads_kg,
-            };
-            let report = files::design::DesignReport::build(&r, &req).map_err(config)?;
-            if json {
-                Ok(serde_json::to_string_pretty(&report)? + "\n")
-            } else {
-                Ok(design_text(&report))
-            }
-        }
+        Command::Design(args) => crate::design_cli::run_design(args),
     }
-}
-
-fn design_text(d: &files::design::DesignReport) -> String {
-    let mut s = String::new();
-    let eig = |v: &[[f64; 2]]| {
-        v.iter()
-            .map(|[re, im]| format!("{re:.6}{im:+.6}i"))
-            .collect::<Vec<_>>()
-            .join(", ")
-    };
-    let _ = writeln!(
-        s,
-        "{} at {} Hz: {} states, sensors {}",
-        d.robot,
-        d.sample_rate_hz,
-        d.ad.len(),
-        d.outputs
-            .iter()
-            .map(|o| o.sensor.as_str())
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
-    let _ = writeln!(
-        s,
-        "observer ({}, current form): |λ| ≤ {:.6}",
-        d.observer.kind,
-        d.observer
-            .eigenvalues
-            .last()
-            .map_or(0.0, |[a, b]| (a * a + b * b).sqrt())
-    );
-    let _ = writeln!(
-        s,
-        "  eigenvalues of Ad − Ad·L·C: {}",
-        eig(&d.observer.eigenvalues)
-    );
-    if let Some(r) = d.observer.riccati_residual {
-        let _ = writeln!(s, "  Kalman Riccati residual {r:.3e}");
-    }
-    let _ = writeln!(s, "LQR (weights {:?}): K = {:?}", d.lqr.weights, d.lqr.k);
-    let _ = writeln!(
-        s,
-        "  eigenvalues of Ad − Bd·K: {}",
-        eig(&d.lqr.closed_loop_eigenvalues)
-    );
-    let _ = writeln!(s, "  Riccati residual {:.3e}", d.lqr.riccati_residual);
-    if let Some(m) = &d.stability_map {
-        let _ = writeln!(
-            s,
-            "\nstability map: spectral radius of the coupled loop (rows: designed payload, columns: true payload, kg)"
-        );
-        let _ = write!(s, "{:>9}", "");
-        for t in &m.true_payloads_kg {
-            let _ = write!(s, "{t:>9.3}");
-        }
-        let _ = writeln!(s);
-        for (dp, row) in m.designed_payloads_kg.iter().zip(&m.spectral_radius) {
-            let _ = write!(s, "{dp:>9.3}");
-            for v in row {
-                let cell = v.map_or_else(
-                    || "—".to_string(),
-                    |x| {
-                        if x >= 1.0 {
-                            format!("{x:.4}!")
-                        } else {
-                            format!("{x:.4}")
-                        }
-                    },
-                );
-                let _ = write!(s, "{cell:>9}");
-            }
-            let _ = writeln!(s);
-        }
-        let _ = writeln!(s, "(! = unstable)");
-    }
-    let _ = writeln!(
-        s,
-        "(--json prints ad, bd, each sensor's c and d, l, k and all eigenvalues)"
-    );
-    s
 }
 
 fn run_simulate(

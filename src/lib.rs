@@ -12,6 +12,7 @@ pub mod cli;
 pub mod client;
 pub mod config;
 pub mod demo;
+pub mod design_cli;
 pub mod error;
 mod fuzz;
 pub mod grpc;

@@ -6,7 +6,9 @@
 //! - `placement`: `flexstate placement` reproducing Table 5 and §4.6 from the command line,
 //!   the plot, and bad requests;
 //! - `simulate`: the shipped §5.5.2 and closed-loop scenarios, JSON, CSV and bad scenarios;
-//! - `design`: gains, eigenvalues and residuals a script can check, and the stability map.
+//! - `design`: gains, eigenvalues and residuals a script can check, and the stability map;
+//! - `state_space`: a user's own linear model through `model` and `design`, reproducing
+//!   thesis eq. 225–229, and the commands that refuse it.
 
 mod common;
 
@@ -877,5 +879,188 @@ mod migrate {
         let said = format!("is at schema {latest}");
         assert!(stdout(&o).contains(&said), "{}", stdout(&o));
         assert!(std::path::Path::new(&db).exists());
+    }
+}
+
+mod state_space {
+    use super::*;
+    use serde_json::Value;
+
+    const THESIS: &str = "examples/state-space/thesis-mass-spring.toml";
+
+    fn json(args: &[&str]) -> Value {
+        let o = flexstate(args);
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        serde_json::from_str(&stdout(&o)).expect("JSON report")
+    }
+
+    fn complex(v: &Value) -> Vec<(f64, f64)> {
+        v.as_array()
+            .expect("eigenvalue list")
+            .iter()
+            .map(|e| (e[0].as_f64().unwrap(), e[1].as_f64().unwrap()))
+            .collect()
+    }
+
+    fn assert_poles(got: &[(f64, f64)], printed: &[(f64, f64)], tol: f64) {
+        assert_eq!(got.len(), printed.len(), "{got:?}");
+        for p in printed {
+            let near = got
+                .iter()
+                .map(|g| (g.0 - p.0).hypot(g.1 - p.1))
+                .fold(f64::INFINITY, f64::min);
+            assert!(near < tol, "{p:?} is {near} from {got:?}");
+        }
+    }
+
+    #[test]
+    fn the_thesis_example_gives_eq_225_and_the_poles_of_eq_229() {
+        let v = json(&[
+            "design",
+            THESIS,
+            "--json",
+            "--time",
+            "continuous",
+            "--at",
+            "1",
+            "--observer",
+            "poles",
+            "--poles=-5±1i",
+            "--controller-poles=-1+1i,-1-1i",
+            "--stability-map",
+            "sets",
+            "--stability-controller",
+            "true",
+        ]);
+        // Eq. 225, entry by entry (printed to two decimals, exact here).
+        let want = [
+            [0.0, 1.0, 0.0, 0.0],
+            [-2.0, -2.0, 1.0, 2.0],
+            [0.0, 0.0, 7.5, 8.5],
+            [0.0, 0.0, -18.5, -17.5],
+        ];
+        for (i, row) in want.iter().enumerate() {
+            for (j, w) in row.iter().enumerate() {
+                let g = v["closed_loop"]["matrix"][i][j].as_f64().unwrap();
+                assert!(
+                    (g - w).abs() < 1e-9,
+                    "A_full[{i}][{j}] = {g}, eq. 225 prints {w}"
+                );
+            }
+        }
+        // Eq. 226 on the model; eq. 229 for the design at m = 1 on the m = 0.8 plant,
+        // printed to four decimals.
+        assert_poles(
+            &complex(&v["closed_loop"]["eigenvalues"]),
+            &[(-1.0, 1.0), (-1.0, -1.0), (-5.0, 1.0), (-5.0, -1.0)],
+            1e-7,
+        );
+        let map = &v["stability_map"];
+        assert_eq!(map["designed_values"], serde_json::json!([0.8, 1.0]));
+        assert_eq!(map["measure"], "spectral_abscissa");
+        assert_poles(
+            &complex(&map["eigenvalues"][1][0]),
+            &[
+                (-1.9259, 5.6309),
+                (-1.9259, -5.6309),
+                (-0.9366, 0.7687),
+                (-0.9366, -0.7687),
+            ],
+            1e-4,
+        );
+        let abscissa = map["value"][1][0].as_f64().unwrap();
+        assert!((abscissa + 0.9366).abs() < 1e-4, "{abscissa}");
+    }
+
+    #[test]
+    fn model_and_a_sampled_design_report_every_set() {
+        let v = json(&["model", THESIS, "--json", "--sample-rate-hz", "100"]);
+        assert_eq!(v["kind"], "state_space");
+        let sets = v["sets"].as_array().unwrap();
+        assert_eq!(sets.len(), 2);
+        // m = 0.8: ω = √(k/m) = √1.25 rad/s.
+        let f = sets[0]["natural_frequencies_hz"][0].as_f64().unwrap();
+        assert!(
+            (f - 1.25f64.sqrt() / std::f64::consts::TAU).abs() < 1e-12,
+            "{f}"
+        );
+        assert!(sets[0]["discrete"]["ad"].is_array());
+        // Sampled: Kalman observer, discrete controller poles, map over an interpolated grid.
+        let v = json(&[
+            "design",
+            THESIS,
+            "--json",
+            "--at",
+            "0.9",
+            "--sample-rate-hz",
+            "100",
+            "--controller-poles=0.99±0.01i",
+            "--stability-map",
+            "0.8..1:5",
+        ]);
+        assert_eq!(v["time"], "discrete");
+        assert_eq!(v["observer"]["kind"], "kalman");
+        assert!(v["observer"]["riccati_residual"].as_f64().unwrap() < 1e-9);
+        assert_poles(
+            &complex(&v["controller"]["eigenvalues"]),
+            &[(0.99, 0.01), (0.99, -0.01)],
+            1e-9,
+        );
+        let map = &v["stability_map"];
+        assert_eq!(map["measure"], "spectral_radius");
+        for i in 0..5 {
+            let r = map["value"][i][i].as_f64().unwrap();
+            assert!(r < 1.0, "design on its own plant: {r}");
+        }
+    }
+
+    #[test]
+    fn bad_files_and_flags_are_refused_naming_the_key() {
+        let text = std::fs::read_to_string(THESIS).unwrap();
+        let ragged = Scratch::new(
+            "ragged.toml",
+            &text.replace("a = [[0.0, 1.0], [-1.0, 0.0]]", "a = [[0.0, 1.0], [-1.0]]"),
+        );
+        let o = flexstate(&["model", ragged.path()]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("sets[0].a[1]"), "{}", stderr(&o));
+        let o = flexstate(&["placement", THESIS, "--fitness", "quality"]);
+        assert!(!o.status.success());
+        assert!(
+            stderr(&o).contains("kind") && stderr(&o).contains("state_space"),
+            "{}",
+            stderr(&o)
+        );
+        // Several sets need --at; a continuous design needs placed observer poles.
+        let o = flexstate(&["design", THESIS, "--controller-poles=-1±1i"]);
+        assert!(stderr(&o).contains("--at"), "{}", stderr(&o));
+        let o = flexstate(&[
+            "design",
+            THESIS,
+            "--at",
+            "1",
+            "--time",
+            "continuous",
+            "--controller-poles=-1±1i",
+        ]);
+        assert!(stderr(&o).contains("--observer poles"), "{}", stderr(&o));
+        let o = flexstate(&["design", THESIS, "--at", "1", "--controller-poles=-1±1"]);
+        assert!(stderr(&o).contains("not a pole"), "{}", stderr(&o));
+        let o = flexstate(&[
+            "design",
+            THESIS,
+            "--at",
+            "2",
+            "--controller-poles=0.9±0.01i",
+        ]);
+        assert!(
+            stderr(&o).contains("mass_kg") && stderr(&o).contains("[0.8, 1]"),
+            "{}",
+            stderr(&o)
+        );
+        // A link robot's design has no --time.
+        let o = flexstate(&["design", "examples/flashman.toml", "--time", "continuous"]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("state_space robots"), "{}", stderr(&o));
     }
 }

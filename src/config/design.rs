@@ -10,7 +10,7 @@ use flexstate_core::estimate::{KalmanDesign, NoiseModel, pole_placement_gain, sl
 use flexstate_core::model::{DiscreteModel, Measurement, ModalModel, Robot};
 use flexstate_core::nalgebra::{Complex, DMatrix};
 
-use super::ConfigError;
+use super::{ConfigError, rows};
 
 /// The observer `design` builds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -42,7 +42,7 @@ pub struct DesignRequest {
     /// The observer to design.
     pub observer: DesignObserver,
     /// Discrete observer poles (for `poles`).
-    pub poles: Option<Vec<f64>>,
+    pub poles: Option<Vec<Complex<f64>>>,
     /// Kalman input disturbance per sample.
     pub input_std: f64,
     /// Kalman extra state variance.
@@ -131,11 +131,8 @@ pub struct StabilityMapReport {
     pub spectral_radius: Vec<Vec<Option<f64>>>,
 }
 
-fn rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
-    m.row_iter().map(|r| r.iter().copied().collect()).collect()
-}
-
-fn pairs(v: &[Complex<f64>]) -> Vec<[f64; 2]> {
+/// Eigenvalues as [re, im], ascending by magnitude.
+pub(crate) fn pairs(v: &[Complex<f64>]) -> Vec<[f64; 2]> {
     let mut out: Vec<[f64; 2]> = v.iter().map(|z| [z.re, z.im]).collect();
     out.sort_by(|a, b| (a[0] * a[0] + a[1] * a[1]).total_cmp(&(b[0] * b[0] + b[1] * b[1])));
     out
@@ -193,9 +190,8 @@ fn design_on(robot: &Robot, req: &DesignRequest) -> Result<Designed, ConfigError
                 .poles
                 .as_ref()
                 .ok_or_else(|| invalid("poles", "required with --observer poles"))?;
-            let p: Vec<Complex<f64>> = poles.iter().map(|&x| Complex::new(x, 0.0)).collect();
             (
-                pole_placement_gain(&dm, &p, true)
+                pole_placement_gain(&dm, poles, true)
                     .map_err(|e| invalid("poles", e.to_string()))?
                     .0,
                 None,

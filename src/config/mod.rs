@@ -6,20 +6,27 @@
 
 pub mod bank;
 pub mod design;
+pub mod linear_design;
 pub mod model;
 pub mod placement;
 pub mod robot;
 pub mod scenario;
+pub mod state_space;
 
 use std::path::Path;
 
 use thiserror::Error;
 
-use flexstate_core::model::{ModelError, Robot};
+use flexstate_core::model::{ModelError, Robot, StateSpaceRobot};
 
 pub use model::ModelReport;
 pub use placement::{PlacementOutput, PlacementRequest};
 pub use robot::RobotConfig;
+
+/// A matrix as a list of rows (the JSON reports' convention).
+pub(crate) fn rows(m: &flexstate_core::nalgebra::DMatrix<f64>) -> Vec<Vec<f64>> {
+    m.row_iter().map(|r| r.iter().copied().collect()).collect()
+}
 
 /// Whether `id` is a valid id for a robot, bank or token: 1–64 letters, digits, '-' or '_'.
 pub fn is_valid_id(id: &str) -> bool {
@@ -83,16 +90,48 @@ impl Format {
     }
 }
 
-/// Parses and validates a robot description.
-pub fn parse_robot(text: &str, format: Format) -> Result<Robot, ConfigError> {
+/// A robot file of any kind.
+#[derive(Debug, Clone)]
+pub enum AnyRobot {
+    /// `gantry` or `rotary`: a flexible link modelled by TMM and AMM.
+    Link(Robot),
+    /// `state_space`: the user's own linear model.
+    StateSpace(StateSpaceRobot),
+}
+
+/// Just the `kind` key of a robot file.
+#[derive(serde::Deserialize)]
+struct KindOnly {
+    kind: Option<String>,
+}
+
+/// Parses and validates a robot description of any kind.
+pub fn parse_any_robot(text: &str, format: Format) -> Result<AnyRobot, ConfigError> {
     if text.len() > MAX_CONFIG_BYTES {
         return Err(ConfigError::TooLarge {
             size: text.len(),
             max: MAX_CONFIG_BYTES,
         });
     }
+    let kind: KindOnly = parse_document(text, format)?;
+    if kind.kind.as_deref() == Some("state_space") {
+        let config: state_space::StateSpaceConfig = parse_document(text, format)?;
+        return Ok(AnyRobot::StateSpace(StateSpaceRobot::try_from(config)?));
+    }
     let config: RobotConfig = parse_document(text, format)?;
-    Robot::try_from(config)
+    Ok(AnyRobot::Link(Robot::try_from(config)?))
+}
+
+/// Parses and validates the description of a link robot (`gantry` or `rotary`), the kinds
+/// the service, placement and the simulator model; another kind is refused, naming `kind`.
+pub fn parse_robot(text: &str, format: Format) -> Result<Robot, ConfigError> {
+    match parse_any_robot(text, format)? {
+        AnyRobot::Link(r) => Ok(r),
+        AnyRobot::StateSpace(_) => Err(ConfigError::Invalid {
+            field: "kind".into(),
+            reason: "a state_space robot has no link: `flexstate model` and `flexstate design` take it; the service, placement and simulate need a gantry or rotary robot".into(),
+        }),
+    }
 }
 
 /// Deserialises a TOML or JSON document. A value of the wrong kind (an unknown variant, a

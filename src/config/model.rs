@@ -8,11 +8,11 @@
 use serde::Serialize;
 use utoipa::ToSchema;
 
+use super::rows;
 use flexstate_core::model::convergence::{TRUNCATION_WARNING, frequency_changes};
 use flexstate_core::model::{
     DiscreteModel, DriveSpec, ModalModel, ModelError, Robot, RotaryInput, SensorSpec,
 };
-use flexstate_core::nalgebra::DMatrix;
 
 /// Everything the modeling core derives from a robot description.
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -94,10 +94,6 @@ pub struct DiscreteReport {
     pub ad: Vec<Vec<f64>>,
     /// Bd, rows.
     pub bd: Vec<Vec<f64>>,
-}
-
-fn rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
-    m.row_iter().map(|r| r.iter().copied().collect()).collect()
 }
 
 impl ModelReport {
