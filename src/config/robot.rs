@@ -370,56 +370,7 @@ impl TryFrom<RobotConfig> for Robot {
                 ));
             }
         };
-        let mut sensors = Vec::with_capacity(c.sensors.len());
-        for (i, s) in c.sensors.iter().enumerate() {
-            let kind = match s.kind {
-                SensorKindConfig::Accelerometer | SensorKindConfig::Position
-                    if s.distance_from_neutral_axis_m.is_some() =>
-                {
-                    return Err(invalid(
-                        &format!("sensors[{i}].distance_from_neutral_axis_m"),
-                        "only used by strain sensors",
-                    ));
-                }
-                SensorKindConfig::Accelerometer => SensorKind::Accelerometer,
-                SensorKindConfig::Position => SensorKind::Position,
-                SensorKindConfig::Strain => SensorKind::Strain {
-                    distance_from_neutral_axis_m: match s
-                        .distance_from_neutral_axis_m
-                        .or(section.half_thickness_m())
-                    {
-                        Some(v) => v,
-                        None => {
-                            return Err(invalid(
-                                &format!("sensors[{i}].distance_from_neutral_axis_m"),
-                                "required for a strain sensor on a link given by area and area moment",
-                            ));
-                        }
-                    },
-                },
-            };
-            if let Some(r) = s.range_m_s2 {
-                let key = format!("sensors[{i}].range_m_s2");
-                if s.kind != SensorKindConfig::Accelerometer {
-                    return Err(invalid(&key, "only for accelerometers"));
-                }
-                if !(r.is_finite() && r > 0.0 && r <= 1e6) {
-                    return Err(invalid(&key, format!("{r}: allowed (0, 1e6] m/s²")));
-                }
-            }
-            let default_noise = match s.kind {
-                SensorKindConfig::Accelerometer => ADXL325_NOISE_DENSITY,
-                SensorKindConfig::Strain => DEFAULT_STRAIN_NOISE_DENSITY,
-                SensorKindConfig::Position => DEFAULT_POSITION_NOISE_DENSITY,
-            };
-            sensors.push(SensorSpec {
-                id: s.id.clone(),
-                kind,
-                location_m: s.location_m,
-                noise_density: s.noise_density.unwrap_or(default_noise),
-                range: s.range_m_s2,
-            });
-        }
+        let sensors = sensor_specs(&c.sensors, section.half_thickness_m())?;
         let spec = RobotSpec {
             name: c.name,
             link,
@@ -447,4 +398,64 @@ impl TryFrom<RobotConfig> for Robot {
         };
         Ok(Robot::new(spec)?)
     }
+}
+
+/// The sensors of a robot file: kinds, the keys that apply to each, default noise. A strain
+/// gauge's distance from the neutral axis defaults to `half_thickness_m` when the link's
+/// section gives one.
+pub(crate) fn sensor_specs(
+    configs: &[SensorConfig],
+    half_thickness_m: Option<f64>,
+) -> Result<Vec<SensorSpec>, ConfigError> {
+    let mut sensors = Vec::with_capacity(configs.len());
+    for (i, s) in configs.iter().enumerate() {
+        let kind = match s.kind {
+            SensorKindConfig::Accelerometer | SensorKindConfig::Position
+                if s.distance_from_neutral_axis_m.is_some() =>
+            {
+                return Err(invalid(
+                    &format!("sensors[{i}].distance_from_neutral_axis_m"),
+                    "only used by strain sensors",
+                ));
+            }
+            SensorKindConfig::Accelerometer => SensorKind::Accelerometer,
+            SensorKindConfig::Position => SensorKind::Position,
+            SensorKindConfig::Strain => SensorKind::Strain {
+                distance_from_neutral_axis_m: match s
+                    .distance_from_neutral_axis_m
+                    .or(half_thickness_m)
+                {
+                    Some(v) => v,
+                    None => {
+                        return Err(invalid(
+                            &format!("sensors[{i}].distance_from_neutral_axis_m"),
+                            "required for a strain sensor unless the link is a rectangle (half its thickness is the default)",
+                        ));
+                    }
+                },
+            },
+        };
+        if let Some(r) = s.range_m_s2 {
+            let key = format!("sensors[{i}].range_m_s2");
+            if s.kind != SensorKindConfig::Accelerometer {
+                return Err(invalid(&key, "only for accelerometers"));
+            }
+            if !(r.is_finite() && r > 0.0 && r <= 1e6) {
+                return Err(invalid(&key, format!("{r}: allowed (0, 1e6] m/s²")));
+            }
+        }
+        let default_noise = match s.kind {
+            SensorKindConfig::Accelerometer => ADXL325_NOISE_DENSITY,
+            SensorKindConfig::Strain => DEFAULT_STRAIN_NOISE_DENSITY,
+            SensorKindConfig::Position => DEFAULT_POSITION_NOISE_DENSITY,
+        };
+        sensors.push(SensorSpec {
+            id: s.id.clone(),
+            kind,
+            location_m: s.location_m,
+            noise_density: s.noise_density.unwrap_or(default_noise),
+            range: s.range_m_s2,
+        });
+    }
+    Ok(sensors)
 }

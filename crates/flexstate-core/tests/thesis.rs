@@ -101,7 +101,7 @@ mod table2 {
         // Exact eigenfunctions as basis: Rayleigh–Ritz returns the TMM frequencies (1e-9).
         let robot = Robot::new(flashman(TMM, 3, 0.0025)).unwrap();
         let m = ModalModel::new(&robot).unwrap();
-        let amm = ModalModel::clamped_amm_frequencies_hz(&robot, m.basis()).unwrap();
+        let amm = ModalModel::clamped_amm_frequencies_hz(&robot, m.basis().unwrap()).unwrap();
         for (a, t) in amm.iter().zip(m.clamped_frequencies_hz()) {
             assert!(rel(*a, t) < 1e-9, "{a} vs {t}");
         }
@@ -643,8 +643,8 @@ mod properties {
             match ModalModel::new(&robot) {
                 Ok(m) => {
                     // ΦᵀMΦ = I (1e-9), frequencies ascending, accelerometer identity (1e-9).
-                    let mm = m.mechanical();
-                    let id = m.phi().transpose() * &mm.mass * m.phi();
+                    let (mm, phi) = (m.mechanical().unwrap(), m.phi().unwrap());
+                    let id = phi.transpose() * &mm.mass * phi;
                     let n = m.modes();
                     prop_assert!((id - nalgebra::DMatrix::identity(n, n)).norm() < 1e-9);
                     let hz = m.natural_frequencies_hz();

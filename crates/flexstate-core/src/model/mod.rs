@@ -12,10 +12,12 @@ pub mod basis;
 pub mod convergence;
 pub mod discrete;
 pub mod error;
+pub mod imported;
 pub mod modal;
 pub mod output;
 pub mod presets;
 pub mod robot;
+pub mod source;
 pub mod state_space;
 pub mod tmm;
 
@@ -23,12 +25,14 @@ pub use amm::{MechanicalModel, RigidCoordinate};
 pub use basis::ShapeFunctions;
 pub use discrete::DiscreteModel;
 pub use error::{ModelError, Result};
+pub use imported::{ImportedInput, ModalDamping, ModalRobot, ModalRobotSpec, ModalSet, Station};
 pub use modal::{ModalModel, ModeFrequency, ModeLabel};
 pub use output::{Measurement, OutputModel, OutputRow};
 pub use robot::{
     ADXL325_NOISE_DENSITY, BasisSpec, BeltSpec, DriveSpec, LinkSpec, Robot, RobotSpec, RotaryInput,
     Section, SensorKind, SensorSpec, TipSpec,
 };
+pub use source::ModelSource;
 pub use state_space::{
     LinearModel, StateSpaceRobot, StateSpaceSensor, StateSpaceSet, StateSpaceSpec,
 };

@@ -13,6 +13,11 @@
 //! mode is labelled by what dominates it. A polynomial basis longer than the mode count is
 //! truncated to the lowest `beam_modes + 1` modes. Output rows (sensors) live in
 //! `model::output`; discretisation in `model::discrete`.
+//!
+//! The same model can come from imported modal data (`model::imported`): frequencies,
+//! modal damping and input gains as given, and the mode shapes tabulated at stations along
+//! the link instead of β(y)·Φ on a basis. Everything downstream reads the shapes only
+//! through [`ModalModel::displacement_row`] and [`ModalModel::curvature_row`].
 
 use std::f64::consts::TAU;
 
@@ -21,6 +26,7 @@ use nalgebra::{Complex, DMatrix, DVector, Schur, SymmetricEigen};
 use super::amm::{MechanicalModel, RigidCoordinate};
 use super::basis::ShapeFunctions;
 use super::error::{ModelError, Result};
+use super::imported::StationShapes;
 use super::robot::Robot;
 
 /// What dominates a mode.
@@ -41,6 +47,19 @@ impl ModeLabel {
             ModeLabel::RigidBody => "rigid_body".into(),
             ModeLabel::Drive => "drive".into(),
             ModeLabel::Beam(k) => format!("beam_{k}"),
+        }
+    }
+
+    /// The label a [`ModeLabel::key`] names.
+    pub fn from_key(key: &str) -> Option<Self> {
+        match key {
+            "rigid_body" => Some(ModeLabel::RigidBody),
+            "drive" => Some(ModeLabel::Drive),
+            _ => key
+                .strip_prefix("beam_")
+                .and_then(|k| k.parse().ok())
+                .filter(|&k| k >= 1)
+                .map(ModeLabel::Beam),
         }
     }
 
@@ -82,14 +101,37 @@ pub struct ModeFrequency {
     pub damping_ratio: Option<f64>,
 }
 
+/// Where a model's mode shapes come from.
+#[derive(Debug, Clone, PartialEq)]
+enum Shapes {
+    /// The assumed-modes model of a link: β(y)·Φ anywhere on it.
+    Link {
+        basis: ShapeFunctions,
+        mechanical: MechanicalModel,
+        phi: DMatrix<f64>,
+    },
+    /// Imported shapes tabulated at stations.
+    Stations(StationShapes),
+}
+
+/// A modal model's coefficients, whatever their source (eq. 118–120).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct ModalParts {
+    pub rigid: RigidCoordinate,
+    pub omega_sq: DVector<f64>,
+    pub modal_damping: DMatrix<f64>,
+    pub modal_input: DVector<f64>,
+    pub labels: Vec<ModeLabel>,
+    pub clamped_rad_s: Vec<f64>,
+    pub input_unit: &'static str,
+}
+
 /// The modal model of a robot.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModalModel {
     rigid: RigidCoordinate,
-    basis: ShapeFunctions,
-    mechanical: MechanicalModel,
+    shapes: Shapes,
     omega_sq: DVector<f64>,
-    phi: DMatrix<f64>,
     modal_damping: DMatrix<f64>,
     modal_input: DVector<f64>,
     labels: Vec<ModeLabel>,
@@ -269,7 +311,42 @@ impl ModalModel {
         }
         let modal_damping = phi.transpose() * &mechanical.damping * &phi;
         let modal_input = phi.transpose() * &mechanical.input;
-        let n = keep;
+        Self::assemble(
+            ModalParts {
+                rigid,
+                omega_sq,
+                modal_damping,
+                modal_input,
+                labels,
+                clamped_rad_s,
+                input_unit: robot.drive().input_unit(),
+            },
+            Shapes::Link {
+                basis,
+                mechanical,
+                phi,
+            },
+        )
+    }
+
+    /// The model of imported modal coefficients with shapes tabulated at stations
+    /// (`model::imported` checks both).
+    pub(crate) fn from_stations(parts: ModalParts, shapes: StationShapes) -> Result<Self> {
+        Self::assemble(parts, Shapes::Stations(shapes))
+    }
+
+    /// A and B of eq. 120, the eigenvalues of A and the per-mode frequencies.
+    fn assemble(parts: ModalParts, shapes: Shapes) -> Result<Self> {
+        let ModalParts {
+            rigid,
+            omega_sq,
+            modal_damping,
+            modal_input,
+            labels,
+            clamped_rad_s,
+            input_unit,
+        } = parts;
+        let n = omega_sq.len();
         let mut a = DMatrix::zeros(2 * n, 2 * n);
         a.view_mut((0, n), (n, n)).fill_with_identity();
         a.view_mut((n, 0), (n, n))
@@ -289,17 +366,15 @@ impl ModalModel {
         let frequencies = match_mode_frequencies(&omega_sq, &modal_damping, &labels, &eigenvalues);
         Ok(Self {
             rigid,
-            basis,
-            mechanical,
+            shapes,
             omega_sq,
-            phi,
             modal_damping,
             modal_input,
             labels,
             a,
             b,
             clamped_rad_s,
-            input_unit: robot.drive().input_unit(),
+            input_unit,
             eigenvalues,
             frequencies,
         })
@@ -320,9 +395,13 @@ impl ModalModel {
         &self.omega_sq
     }
 
-    /// Mass-normalised mode matrix Φ (dof × modes), eq. (116)–(117).
-    pub fn phi(&self) -> &DMatrix<f64> {
-        &self.phi
+    /// Mass-normalised mode matrix Φ (dof × modes), eq. (116)–(117); `None` for imported
+    /// shapes.
+    pub fn phi(&self) -> Option<&DMatrix<f64>> {
+        match &self.shapes {
+            Shapes::Link { phi, .. } => Some(phi),
+            Shapes::Stations(_) => None,
+        }
     }
 
     /// Full modal damping Ĉ = ΦᵀCΦ (eq. 118).
@@ -356,13 +435,27 @@ impl ModalModel {
     }
 
     /// The shape functions used.
-    pub fn basis(&self) -> &ShapeFunctions {
-        &self.basis
+    pub fn basis(&self) -> Option<&ShapeFunctions> {
+        match &self.shapes {
+            Shapes::Link { basis, .. } => Some(basis),
+            Shapes::Stations(_) => None,
+        }
     }
 
-    /// The second-order model before the modal transformation.
-    pub fn mechanical(&self) -> &MechanicalModel {
-        &self.mechanical
+    /// The second-order model before the modal transformation (`None` for imported shapes).
+    pub fn mechanical(&self) -> Option<&MechanicalModel> {
+        match &self.shapes {
+            Shapes::Link { mechanical, .. } => Some(mechanical),
+            Shapes::Stations(_) => None,
+        }
+    }
+
+    /// The imported shapes' stations (`None` for a link model).
+    pub fn stations(&self) -> Option<&StationShapes> {
+        match &self.shapes {
+            Shapes::Link { .. } => None,
+            Shapes::Stations(s) => Some(s),
+        }
     }
 
     /// Unit of the input u (m, rad or N·m).
@@ -392,15 +485,37 @@ impl ModalModel {
 
     /// β(y)·Φ: physical displacement of link point y per unit modal coordinate (eq. 121,
     /// 141), for the rigid coordinate's meaning of displacement (m, or arc m for a hub).
+    /// Imported shapes: exact at a station, interpolated between (`StationShapes`).
     pub fn displacement_row(&self, y_m: f64) -> nalgebra::RowDVector<f64> {
-        let (v, _, _) = super::amm::influence(Some(self.rigid), &self.basis, y_m);
-        v.transpose() * &self.phi
+        match &self.shapes {
+            Shapes::Link { basis, phi, .. } => {
+                let (v, _, _) = super::amm::influence(Some(self.rigid), basis, y_m);
+                v.transpose() * phi
+            }
+            Shapes::Stations(s) => s.value_row(y_m),
+        }
+    }
+
+    /// β′(y)·Φ: slope of the link at y per unit modal coordinate.
+    pub fn slope_row(&self, y_m: f64) -> nalgebra::RowDVector<f64> {
+        match &self.shapes {
+            Shapes::Link { basis, phi, .. } => {
+                let (_, s, _) = super::amm::influence(Some(self.rigid), basis, y_m);
+                s.transpose() * phi
+            }
+            Shapes::Stations(s) => s.slope_row(y_m),
+        }
     }
 
     /// β″(y)·Φ: curvature of the link at y per unit modal coordinate (eq. 133).
     pub fn curvature_row(&self, y_m: f64) -> nalgebra::RowDVector<f64> {
-        let (_, _, c) = super::amm::influence(Some(self.rigid), &self.basis, y_m);
-        c.transpose() * &self.phi
+        match &self.shapes {
+            Shapes::Link { basis, phi, .. } => {
+                let (_, _, c) = super::amm::influence(Some(self.rigid), basis, y_m);
+                c.transpose() * phi
+            }
+            Shapes::Stations(s) => s.curvature_row(y_m),
+        }
     }
 
     /// Modal equilibrium for a constant input u: η = Ω⁻²ΦᵀQ·u, η̇ = 0 (η = 0 for a
@@ -419,7 +534,10 @@ impl ModalModel {
 
     /// Length of the link, m.
     pub fn link_length_m(&self) -> f64 {
-        self.basis.length_m()
+        match &self.shapes {
+            Shapes::Link { basis, .. } => basis.length_m(),
+            Shapes::Stations(s) => s.tip_m(),
+        }
     }
 
     /// Undamped frequencies (Hz) of the AMM model of the link clamped at its base, with the
@@ -439,10 +557,10 @@ mod tests {
     #[test]
     fn modes_are_mass_normalised_and_diagonalise_stiffness() {
         let m = ModalModel::new(&Robot::new(flashman_spec()).unwrap()).unwrap();
-        let mm = m.mechanical();
-        let id = m.phi().transpose() * &mm.mass * m.phi();
+        let (mm, phi) = (m.mechanical().unwrap(), m.phi().unwrap());
+        let id = phi.transpose() * &mm.mass * phi;
         assert!((id - DMatrix::identity(3, 3)).norm() < 1e-12);
-        let k = m.phi().transpose() * &mm.stiffness * m.phi();
+        let k = phi.transpose() * &mm.stiffness * phi;
         assert!((k - DMatrix::from_diagonal(m.omega_sq())).norm() < 1e-9 * m.omega_sq().max());
         assert_eq!(
             m.labels(),

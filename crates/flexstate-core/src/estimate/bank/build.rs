@@ -17,7 +17,7 @@ use super::scheduling;
 use super::spec::BankSpec;
 use super::{Bank, BankError, Candidate};
 use crate::estimate::fault::FaultMonitor;
-use crate::model::Robot;
+use crate::model::ModelSource;
 
 /// Candidates built per chunk (bounds the memory held between building and packing).
 const BUILD_CHUNK: usize = 1024;
@@ -66,14 +66,20 @@ impl Packed {
 
 impl Bank {
     pub(super) fn build(
-        robot: &Robot,
+        source: &ModelSource,
         spec: BankSpec,
         sample_rate_hz: f64,
         u0: f64,
         pool: Option<Arc<rayon::ThreadPool>>,
     ) -> Result<Self, BankError> {
-        spec.check(robot.sensors().len())?;
-        if robot.sensors().is_empty() {
+        spec.check(source.sensors().len())?;
+        if matches!(source, ModelSource::Imported(_)) && spec.moving_dwell_s.is_some() {
+            return Err(BankError::Unsupported {
+                key: "bank.moving",
+                reason: "an imported robot has models only between its listed sets, so its bank cannot move",
+            });
+        }
+        if source.sensors().is_empty() {
             return Err(BankError::Unsupported {
                 key: "sensors",
                 reason: "a bank needs at least one sensor",
@@ -82,7 +88,7 @@ impl Bank {
         let axis_len: Vec<usize> = spec.axes.iter().map(|a| a.values.len()).collect();
         let total: usize = axis_len.iter().product();
         let recipe = Recipe {
-            robot,
+            source,
             spec: &spec,
             sample_rate_hz,
             u0,
@@ -112,7 +118,7 @@ impl Bank {
                 packed.push(built?, &spec, u0)?;
             }
         }
-        let inv_noise_var = robot
+        let inv_noise_var = source
             .sensors()
             .iter()
             .map(|s| 2.0 / (s.noise_density * s.noise_density * sample_rate_hz))
@@ -125,7 +131,7 @@ impl Bank {
         let monitor = match spec.fault_detection {
             Some(fd) => Some(FaultMonitor::new(
                 packed.monitor_candidates,
-                robot.sensors(),
+                source.sensors(),
                 fd,
                 sample_rate_hz,
             )?),
@@ -153,7 +159,7 @@ impl Bank {
             closed_loop_radii: packed.radii,
             closed_loop_variation,
             pred: DVector::zeros(n_states),
-            robot: robot.clone(),
+            source: source.clone(),
             sample_rate_hz,
             edge_samples: 0,
         })

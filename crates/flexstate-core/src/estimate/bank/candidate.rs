@@ -14,14 +14,14 @@ use super::spec::{BankSpec, Engine, Scoring, StateDifference};
 use crate::estimate::design::{KalmanDesign, KalmanGains, NoiseModel};
 use crate::estimate::fault::{FaultDetection, SubsetObservers, widen_gain};
 use crate::linalg::{BlockDiagonal, block_diagonalize};
-use crate::model::{DiscreteModel, ModalModel, Robot, SensorSpec};
+use crate::model::{DiscreteModel, ModalModel, ModelSource, SensorSpec};
 
 /// A high- and a low-gain observer gain.
 pub(super) type GainPair = (DMatrix<f64>, DMatrix<f64>);
 
 /// What every candidate is built from.
 pub(super) struct Recipe<'a> {
-    pub robot: &'a Robot,
+    pub source: &'a ModelSource,
     pub spec: &'a BankSpec,
     pub sample_rate_hz: f64,
     /// The input the observers start at rest at.
@@ -94,14 +94,14 @@ impl Recipe<'_> {
     /// Builds candidate `flat` (the flat grid index, first axis fastest).
     pub fn build(&self, flat: usize) -> Result<Built, BankError> {
         let spec = self.spec;
-        let (values, index, robot) = self.grid_point(flat)?;
-        let model = |source| BankError::Candidate {
-            values: values.clone(),
-            source,
-        };
-        let modal = ModalModel::new(&robot).map_err(model)?;
-        let dm = DiscreteModel::new(&modal, self.sample_rate_hz, modal.outputs(robot.sensors()))
-            .map_err(model)?;
+        let (values, index, modal) = spec.candidate_model(self.source, flat)?;
+        let sensors = self.source.sensors();
+        let dm = DiscreteModel::new(&modal, self.sample_rate_hz, modal.outputs(sensors)).map_err(
+            |source| BankError::Candidate {
+                values: values.clone(),
+                source,
+            },
+        )?;
         let (high, low) = kalman_pair(spec, &dm, &values)?;
         let (s_inv, log_det_s) = innovation_statistics(&high, &dm, &values)?;
         if ![&high.current, &low.current, &s_inv]
@@ -123,7 +123,7 @@ impl Recipe<'_> {
             Scoring::StateDifference(sd) => Some(state_difference_design(
                 &modal,
                 &dm,
-                robot.sensors(),
+                sensors,
                 sd,
                 &spec.high_gain,
                 &values,
@@ -131,9 +131,7 @@ impl Recipe<'_> {
             _ => None,
         };
         let fault = match spec.fault_detection {
-            Some(fd) => {
-                Some(self.fault_subset_gains(&fd, &modal, &dm, robot.sensors(), &values)?)
-            }
+            Some(fd) => Some(self.fault_subset_gains(&fd, &modal, &dm, sensors, &values)?),
             None => None,
         };
         let compact = match spec.engine {
@@ -156,10 +154,6 @@ impl Recipe<'_> {
             values,
             index,
         })
-    }
-
-    fn grid_point(&self, flat: usize) -> Result<(Vec<f64>, Vec<usize>, Robot), BankError> {
-        self.spec.grid_point(self.robot, flat)
     }
 
     /// The fault monitor's subset observers for this candidate and, per sensor k, the high-
@@ -412,5 +406,89 @@ mod tests {
                 "{sensors:?} {weights:?}: {err}"
             );
         }
+    }
+
+    #[test]
+    fn an_exported_and_imported_flashman_bank_selects_and_estimates_the_same() {
+        // §6.4.1 (true 0.281 kg, Table 11 candidates, three accelerometers) on the link's
+        // own bank and on a bank over the same robot exported at the candidates and read
+        // back: the same selection at every sample, payloads and states within 1e-9.
+        use crate::estimate::fixtures::{moves_641, plant_at_rest, step_through};
+        use crate::model::ModelSource;
+        use crate::model::imported::{ModalRobot, export_link, link_stations};
+        let truth = robot_with_three_accelerometers(0.281);
+        let model = robot_with_three_accelerometers(0.25);
+        for selection in [
+            Selection::Switching { hysteresis: 0.05 },
+            Selection::WeightedAverage,
+        ] {
+            let spec = table11_bank(selection);
+            let payloads = spec.axes[0].values.clone();
+            let imported =
+                ModalRobot::new(export_link(&model, &payloads, &link_stations(&model, 4)).unwrap())
+                    .unwrap();
+            let sources = [
+                ModelSource::Link(model.clone()),
+                ModelSource::Imported(imported),
+            ];
+            let mut runs: Vec<Vec<(usize, f64, Vec<f64>)>> = Vec::new();
+            for source in &sources {
+                let mut bank = Bank::from_source(source, spec.clone(), 1000.0, 0.0).unwrap();
+                let mut plant = plant_at_rest(&truth, true, 2);
+                let mut run = Vec::new();
+                step_through(
+                    &mut bank,
+                    &mut plant,
+                    &truth,
+                    &moves_641(&[0.2, 0.0]),
+                    |_, _| {},
+                    |_, e, _| {
+                        run.push((
+                            e.selected,
+                            e.parameters[0],
+                            e.state.iter().copied().collect(),
+                        ))
+                    },
+                );
+                runs.push(run);
+            }
+            assert!(runs[0].len() > 4000 && runs[0].len() == runs[1].len());
+            let mut worst = (0.0f64, 0.0f64);
+            for (a, b) in runs[0].iter().zip(&runs[1]) {
+                assert_eq!(a.0, b.0, "{selection:?}");
+                worst.0 = worst.0.max((a.1 - b.1).abs());
+                worst.1 = worst
+                    .1
+                    .max(crate::estimate::fixtures::relative_gap(&a.2, &b.2));
+            }
+            assert!(worst.0 < 1e-9 && worst.1 < 1e-9, "{selection:?}: {worst:?}");
+        }
+    }
+
+    #[test]
+    fn an_imported_bank_names_its_one_axis_and_does_not_move() {
+        use crate::estimate::bank::{Axis, Parameter};
+        use crate::model::ModelSource;
+        use crate::model::imported::{ModalRobot, export_link, link_stations};
+        let model = robot_with_three_accelerometers(0.25);
+        let source = ModelSource::Imported(
+            ModalRobot::new(export_link(&model, &[0.2, 0.3], &link_stations(&model, 2)).unwrap())
+                .unwrap(),
+        );
+        let mut spec = table11_bank(Selection::WeightedAverage);
+        spec.axes = vec![Axis {
+            parameter: Parameter::BeltStiffnessNM,
+            values: vec![2e5],
+        }];
+        let e = Bank::from_source(&source, spec.clone(), 1000.0, 0.0).unwrap_err();
+        assert!(e.to_string().contains("bank.axes.parameter"), "{e}");
+        spec = table11_bank(Selection::WeightedAverage);
+        spec.axes[0].values.push(0.35);
+        let e = Bank::from_source(&source, spec.clone(), 1000.0, 0.0).unwrap_err();
+        assert!(e.to_string().contains("tip_mass_kg"), "{e}");
+        spec = table11_bank(Selection::WeightedAverage);
+        spec.moving_dwell_s = Some(1.0);
+        let e = Bank::from_source(&source, spec, 1000.0, 0.0).unwrap_err();
+        assert!(e.to_string().contains("bank.moving"), "{e}");
     }
 }

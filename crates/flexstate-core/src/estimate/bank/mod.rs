@@ -59,7 +59,7 @@ mod step;
 
 pub use crate::estimate::fault::FaultDetection;
 use crate::estimate::fault::FaultMonitor;
-use crate::model::Robot;
+use crate::model::{ModelSource, Robot};
 use candidate::GainPair;
 use engines::Observers;
 pub use error::BankError;
@@ -156,7 +156,8 @@ pub struct Bank {
     closed_loop_radii: Vec<f64>,
     pred: DVector<f64>,
     /// What the bank was built from (the moving bank rebuilds from it).
-    robot: Robot,
+    /// Where the candidates' models come from (a moving bank rebuilds from it).
+    source: ModelSource,
     sample_rate_hz: f64,
     /// Consecutive excited samples with the best candidate on the grid's edge.
     edge_samples: usize,
@@ -180,7 +181,25 @@ impl Bank {
         sample_rate_hz: f64,
         u0: f64,
     ) -> Result<Self, BankError> {
-        Self::build(robot, spec, sample_rate_hz, u0, None)
+        Self::build(
+            &ModelSource::Link(robot.clone()),
+            spec,
+            sample_rate_hz,
+            u0,
+            None,
+        )
+    }
+
+    /// As [`Bank::new`] for any model source: an imported modal robot's candidates are
+    /// its models at the axis values (`ModalRobot::model_at`: listed sets exactly,
+    /// interpolated between them).
+    pub fn from_source(
+        source: &ModelSource,
+        spec: BankSpec,
+        sample_rate_hz: f64,
+        u0: f64,
+    ) -> Result<Self, BankError> {
+        Self::build(source, spec, sample_rate_hz, u0, None)
     }
 
     /// As [`Bank::new`], building the candidates on `pool`'s threads and attaching the pool
@@ -193,7 +212,13 @@ impl Bank {
         u0: f64,
         pool: Arc<rayon::ThreadPool>,
     ) -> Result<Self, BankError> {
-        Self::build(robot, spec, sample_rate_hz, u0, Some(pool))
+        Self::build(
+            &ModelSource::Link(robot.clone()),
+            spec,
+            sample_rate_hz,
+            u0,
+            Some(pool),
+        )
     }
 
     /// Spreads large banks' steps over `pool`'s threads (the core starts none of its own).

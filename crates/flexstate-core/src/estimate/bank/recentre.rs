@@ -20,7 +20,7 @@ use std::sync::Arc;
 
 use super::spec::BankSpec;
 use super::{Bank, BankError, BankEstimate};
-use crate::model::Robot;
+use crate::model::ModelSource;
 
 impl Bank {
     /// The moving bank's step (Lashlee & Maybeck, §2.4.3): a new bank whose grid is centred
@@ -53,7 +53,7 @@ impl Bank {
             axis.values = (0..n).map(|k| lo + step * k as f64).collect();
         }
         RecentrePlan {
-            robot: self.robot.clone(),
+            source: self.source.clone(),
             spec,
             sample_rate_hz: self.sample_rate_hz,
             u0: self.last_u,
@@ -90,7 +90,7 @@ impl Bank {
 /// A moving bank's next grid ([`Bank::recentre_plan`]), to be built anywhere (it owns what
 /// it needs) and then handed the running estimate ([`Bank::hand_over`]).
 pub struct RecentrePlan {
-    robot: Robot,
+    source: ModelSource,
     spec: BankSpec,
     sample_rate_hz: f64,
     u0: f64,
@@ -114,7 +114,7 @@ impl RecentrePlan {
     /// Builds every model of the re-centred bank (allocates: off the sample path).
     pub fn build(self) -> Result<Bank, BankError> {
         Bank::build(
-            &self.robot,
+            &self.source,
             self.spec,
             self.sample_rate_hz,
             self.u0,

@@ -10,7 +10,7 @@ use super::BankError;
 use crate::estimate::design::NoiseModel;
 use crate::estimate::fault::FaultDetection;
 use crate::model::error::{Bound::Closed, Bound::Open, check_range};
-use crate::model::{DriveSpec, ModelError, Robot};
+use crate::model::{DriveSpec, ModalModel, ModelError, ModelSource, Robot};
 
 /// Largest number of candidate models.
 pub const MAX_MODELS: usize = 100_000;
@@ -211,6 +211,43 @@ impl BankSpec {
             index.push(k);
         }
         Ok((values, index, robot))
+    }
+
+    /// Candidate `flat`'s parameter values, its index along each axis and its modal model.
+    /// An imported robot's bank has one axis, named as the robot's parameter, whose values
+    /// lie within its listed sets.
+    pub fn candidate_model(
+        &self,
+        source: &ModelSource,
+        flat: usize,
+    ) -> Result<(Vec<f64>, Vec<usize>, ModalModel), BankError> {
+        match source {
+            ModelSource::Link(robot) => {
+                let (values, index, robot) = self.grid_point(robot, flat)?;
+                let modal = ModalModel::new(&robot).map_err(|source| BankError::Candidate {
+                    values: values.clone(),
+                    source,
+                })?;
+                Ok((values, index, modal))
+            }
+            ModelSource::Imported(robot) => {
+                let [axis] = self.axes.as_slice() else {
+                    return Err(BankError::Unsupported {
+                        key: "bank.axes",
+                        reason: "an imported robot's bank has one axis, its parameter",
+                    });
+                };
+                if axis.parameter.key() != robot.spec().parameter {
+                    return Err(BankError::Unsupported {
+                        key: "bank.axes.parameter",
+                        reason: "an imported robot's bank axis is the parameter its sets are listed by",
+                    });
+                }
+                let value = axis.values[flat % axis.values.len()];
+                let modal = robot.model_at(value)?;
+                Ok((vec![value], vec![flat % axis.values.len()], modal))
+            }
+        }
     }
 
     /// Everything about the spec that holds whatever the robot: the grid (1 to 3 axes of

@@ -1,0 +1,48 @@
+//! Where a robot's models come from: a link built here (TMM mode shapes, assumed modes,
+//! eq. 7–121) or an imported modal robot (`model::imported`). Both give a [`ModalModel`]
+//! and sensors, which is all a bank, a design or a simulator reads.
+//!
+//! A state-space robot (`model::state_space`) is not a source: it has no modal structure
+//! or shapes, so it serves `model` and `design` only.
+
+use super::imported::ModalRobot;
+use super::robot::{Robot, SensorSpec};
+
+/// A robot whose models are modal.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ModelSource {
+    /// A gantry or rotary link.
+    Link(Robot),
+    /// Imported modes at listed parameter values.
+    Imported(ModalRobot),
+}
+
+impl ModelSource {
+    /// The sensors, in output order.
+    pub fn sensors(&self) -> &[SensorSpec] {
+        match self {
+            ModelSource::Link(r) => r.sensors(),
+            ModelSource::Imported(r) => r.sensors(),
+        }
+    }
+
+    /// The robot's name.
+    pub fn name(&self) -> &str {
+        match self {
+            ModelSource::Link(r) => &r.spec().name,
+            ModelSource::Imported(r) => &r.spec().name,
+        }
+    }
+}
+
+impl From<Robot> for ModelSource {
+    fn from(r: Robot) -> Self {
+        ModelSource::Link(r)
+    }
+}
+
+impl From<ModalRobot> for ModelSource {
+    fn from(r: ModalRobot) -> Self {
+        ModelSource::Imported(r)
+    }
+}
