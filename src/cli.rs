@@ -181,6 +181,17 @@ pub enum Command {
         /// Also discretise with a zero-order hold at this rate (Hz).
         #[arg(long, value_name = "HZ")]
         sample_rate_hz: Option<f64>,
+        /// Modal robots: the parameter value to report (required when several sets are
+        /// listed; between two sets the model is interpolated).
+        #[arg(long)]
+        at: Option<f64>,
+        /// Link robots: print the robot as a `kind = "modal"` file instead, with one set per
+        /// payload (`V1,V2,…` or LO..HI:COUNT, kg); it reads back as the same models.
+        #[arg(long, value_name = "PAYLOADS")]
+        export_modal: Option<String>,
+        /// With --export-modal: stations between base and tip besides the sensors'.
+        #[arg(long, default_value_t = 8)]
+        stations: usize,
     },
     /// Run the estimation service: gRPC run streams and the REST API on one store (a SQLite
     /// file, or a PostgreSQL database several nodes share).
@@ -439,11 +450,11 @@ pub enum CliError {
 pub fn load_robot(path: &PathBuf) -> Result<Robot, CliError> {
     match load_any_robot(path)? {
         files::AnyRobot::Link(r) => Ok(r),
-        files::AnyRobot::StateSpace(_) => Err(CliError::Config {
+        files::AnyRobot::StateSpace(_) | files::AnyRobot::Modal(_) => Err(CliError::Config {
             path: path.clone(),
             cause: ConfigError::Invalid {
                 field: "kind".into(),
-                reason: "a state_space robot has no link to place sensors on or simulate: this command needs a gantry or rotary robot (`model` and `design` take any kind)".into(),
+                reason: "this command builds its robot from a link: give a gantry or rotary robot (`model` and `design` take modal and state_space robots too)".into(),
             },
         }),
     }
@@ -474,6 +485,130 @@ pub fn load_any_robot(path: &PathBuf) -> Result<files::AnyRobot, CliError> {
     })
 }
 
+/// `flexstate model`: the report of any robot kind, or a link robot's modal export.
+fn run_model(
+    path: &PathBuf,
+    json: bool,
+    sample_rate_hz: Option<f64>,
+    at: Option<f64>,
+    export_modal: Option<&str>,
+    stations: usize,
+) -> Result<String, CliError> {
+    let config = |cause| CliError::Config {
+        path: path.clone(),
+        cause,
+    };
+    let model_error = |cause| CliError::Model {
+        path: path.clone(),
+        cause,
+    };
+    let robot = load_any_robot(path)?;
+    if export_modal.is_some() && !matches!(robot, files::AnyRobot::Link(_)) {
+        return Err(config(ConfigError::Invalid {
+            field: "export_modal".into(),
+            reason: "exports a gantry or rotary robot (this one is imported already)".into(),
+        }));
+    }
+    if at.is_some() && !matches!(robot, files::AnyRobot::Modal(_)) {
+        return Err(config(ConfigError::Invalid {
+            field: "at".into(),
+            reason: "picks a set of a modal robot (a link robot's payload is its [tip] mass)"
+                .into(),
+        }));
+    }
+    let (report, model) = match robot {
+        files::AnyRobot::StateSpace(r) => {
+            let report = files::state_space::StateSpaceModelReport::build(&r, sample_rate_hz)
+                .map_err(config)?;
+            return Ok(if json {
+                serde_json::to_string_pretty(&report)? + "\n"
+            } else {
+                report.table()
+            });
+        }
+        files::AnyRobot::Link(r) => {
+            if let Some(payloads) = export_modal {
+                return export_modal_robot(&r, payloads, stations).map_err(config);
+            }
+            ModelReport::build(&r, sample_rate_hz).map_err(model_error)?
+        }
+        files::AnyRobot::Modal(r) => {
+            let value = match (at, r.values().as_slice()) {
+                (Some(v), _) => v,
+                (None, [only]) => *only,
+                (None, values) => {
+                    return Err(config(ConfigError::Invalid {
+                        field: "at".into(),
+                        reason: format!(
+                            "the robot lists {} = {values:?}: say which to report (--at)",
+                            r.spec().parameter
+                        ),
+                    }));
+                }
+            };
+            ModelReport::build_imported(&r, value, sample_rate_hz).map_err(model_error)?
+        }
+    };
+    Ok(if json {
+        serde_json::to_string_pretty(&report)? + "\n"
+    } else {
+        model_table(&report, &model)
+    })
+}
+
+/// A link robot as a `kind = "modal"` TOML file with one set per payload.
+fn export_modal_robot(
+    robot: &Robot,
+    payloads: &str,
+    stations: usize,
+) -> Result<String, ConfigError> {
+    use flexstate_core::analysis::placement::{PayloadSet, evenly_spaced};
+    use flexstate_core::model::imported::{export_link, link_stations};
+    const F: &str = "export_modal";
+    let values = match files::placement::parse_payloads(payloads, 0)? {
+        PayloadSet::List(v) => v,
+        PayloadSet::Range {
+            lo_kg,
+            hi_kg,
+            count,
+        } => evenly_spaced(lo_kg, hi_kg, count),
+        PayloadSet::Gaussian { .. } => {
+            return Err(ConfigError::Invalid {
+                field: F.into(),
+                reason: "expected V1,V2,… or LO..HI:COUNT payloads (kg)".into(),
+            });
+        }
+    };
+    if !(1..=flexstate_core::model::imported::MAX_MODAL_SETS).contains(&values.len()) {
+        return Err(ConfigError::Invalid {
+            field: F.into(),
+            reason: format!(
+                "{} payloads; 1 to {} sets are exported",
+                values.len(),
+                flexstate_core::model::imported::MAX_MODAL_SETS
+            ),
+        });
+    }
+    if stations > 200 {
+        return Err(ConfigError::Invalid {
+            field: "stations".into(),
+            reason: format!("{stations}: at most 200 between base and tip"),
+        });
+    }
+    let spec = export_link(robot, &values, &link_stations(robot, stations))?;
+    let file = files::modal::ModalConfig::from(&spec);
+    let text = toml::to_string(&file).map_err(|e| ConfigError::Invalid {
+        field: F.into(),
+        reason: format!("cannot write TOML: {e}"),
+    })?;
+    Ok(format!(
+        "# {} exported by flexstate model --export-modal: {} set(s) of its modes, shapes at {} stations.\n{text}",
+        robot.spec().name,
+        values.len(),
+        spec.sets[0].stations.len()
+    ))
+}
+
 /// Runs a parsed command and returns what it prints on standard output.
 pub fn run(cli: Cli) -> Result<String, CliError> {
     match cli.command {
@@ -481,34 +616,17 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
             robot,
             json,
             sample_rate_hz,
-        } => {
-            let r = match load_any_robot(&robot)? {
-                files::AnyRobot::Link(r) => r,
-                files::AnyRobot::StateSpace(r) => {
-                    let report =
-                        files::state_space::StateSpaceModelReport::build(&r, sample_rate_hz)
-                            .map_err(|cause| CliError::Config {
-                                path: robot.clone(),
-                                cause,
-                            })?;
-                    return Ok(if json {
-                        serde_json::to_string_pretty(&report)? + "\n"
-                    } else {
-                        report.table()
-                    });
-                }
-            };
-            let (report, model) =
-                ModelReport::build(&r, sample_rate_hz).map_err(|cause| CliError::Model {
-                    path: robot.clone(),
-                    cause,
-                })?;
-            if json {
-                Ok(serde_json::to_string_pretty(&report)? + "\n")
-            } else {
-                Ok(model_table(&r, &report, &model))
-            }
-        }
+            at,
+            export_modal,
+            stations,
+        } => run_model(
+            &robot,
+            json,
+            sample_rate_hz,
+            at,
+            export_modal.as_deref(),
+            stations,
+        ),
         Command::Placement(args) => run_placement(args),
         Command::Serve(_)
         | Command::Demo(_)
@@ -813,7 +931,7 @@ fn placement_text(o: &PlacementOutput) -> String {
 }
 
 /// The readable form of a model report.
-fn model_table(robot: &Robot, report: &ModelReport, model: &ModalModel) -> String {
+fn model_table(report: &ModelReport, model: &ModalModel) -> String {
     let mut s = String::new();
     let n = model.modes();
     let _ = writeln!(
@@ -826,11 +944,23 @@ fn model_table(robot: &Robot, report: &ModelReport, model: &ModalModel) -> Strin
         report.input,
         report.input_unit
     );
-    let basis = match report.basis {
-        "tmm" => "TMM mode shapes of the clamped link",
-        _ => "polynomials (y/L)^(j+1)",
-    };
-    let _ = writeln!(s, "basis: {basis}, {} functions\n", report.basis_functions);
+    match report.basis {
+        "imported" => {
+            let _ = writeln!(
+                s,
+                "shapes: imported at {} stations\n",
+                report.basis_functions
+            );
+        }
+        b => {
+            let basis = if b == "tmm" {
+                "TMM mode shapes of the clamped link"
+            } else {
+                "polynomials (y/L)^(j+1)"
+            };
+            let _ = writeln!(s, "basis: {basis}, {} functions\n", report.basis_functions);
+        }
+    }
     let _ = writeln!(
         s,
         "{:<5} {:<28} {:>13} {:>13} {:>14} {:>12}",
@@ -866,13 +996,15 @@ fn model_table(robot: &Robot, report: &ModelReport, model: &ModalModel) -> Strin
             .collect::<Vec<_>>()
             .join(", ")
     };
-    let _ = writeln!(
-        s,
-        "\nclamped link (base held, payload on): TMM {} Hz; AMM with this basis {} Hz",
-        list(&report.clamped_frequencies_hz),
-        list(&report.clamped_amm_frequencies_hz)
-    );
-    if robot.sensors().is_empty() {
+    if !report.clamped_frequencies_hz.is_empty() {
+        let _ = writeln!(
+            s,
+            "\nclamped link (base held, payload on): TMM {} Hz; AMM with this basis {} Hz",
+            list(&report.clamped_frequencies_hz),
+            list(&report.clamped_amm_frequencies_hz)
+        );
+    }
+    if report.state_space.outputs.is_empty() {
         let _ = writeln!(s, "sensors: none");
     } else {
         let _ = writeln!(s, "sensors:");

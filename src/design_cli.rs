@@ -6,6 +6,7 @@ use std::fmt::Write as _;
 use std::path::PathBuf;
 
 use flexstate_core::analysis::placement::{PayloadSet, evenly_spaced};
+use flexstate_core::model::{ModelSource, StateSpaceRobot};
 use flexstate_core::nalgebra::Complex;
 
 use crate::cli::{CliError, load_any_robot};
@@ -43,16 +44,16 @@ pub struct DesignArgs {
     /// Link robots: LQR weights TIP_ACCEL,DRIVE_POSITION,INPUT (output-weighted, §5.6).
     #[arg(long, value_delimiter = ',', default_value = "1,1e4,1e2")]
     pub lqr: Vec<f64>,
-    /// Link robots: payload grid LO..HI:COUNT (kg). State-space robots: `sets` (the listed
-    /// values), a list `V1,V2,…` or LO..HI:COUNT of the parameter. A stability map of the
-    /// static designs.
+    /// Link robots: payload grid LO..HI:COUNT (kg). Modal and state-space robots: `sets`
+    /// (the listed values), a list `V1,V2,…` or LO..HI:COUNT of the parameter. A stability
+    /// map of the static designs.
     #[arg(long)]
     pub stability_map: Option<String>,
     /// State-space robots: design on the continuous model (eq. 221) or the sampled one.
     #[arg(long, value_enum, default_value = "discrete")]
     pub time: DesignTime,
-    /// State-space robots: the parameter value to design at (required when several are
-    /// listed).
+    /// Modal and state-space robots: the parameter value to design at (required when
+    /// several are listed; between two, the model is interpolated).
     #[arg(long)]
     pub at: Option<f64>,
     /// State-space robots: the controller's poles (A − B·K), as --poles.
@@ -131,70 +132,103 @@ pub fn run_design(args: DesignArgs) -> Result<String, CliError> {
         .map(|p| parse_poles("poles", p))
         .transpose()
         .map_err(config)?;
-    match robot {
-        AnyRobot::Link(r) => {
-            if args.controller_poles.is_some()
-                || args.at.is_some()
-                || args.time != DesignTime::Discrete
-            {
-                return Err(config(invalid(
-                    "time",
-                    "--time, --at and --controller-poles apply to state_space robots; a link robot's controller is the output-weighted LQR (--lqr)",
-                )));
-            }
-            let req = link_request(&args, poles).map_err(config)?;
-            let report = DesignReport::build(&r, &req).map_err(config)?;
-            Ok(if args.json {
-                serde_json::to_string_pretty(&report)? + "\n"
-            } else {
-                design_text(&report)
-            })
-        }
-        AnyRobot::StateSpace(r) => {
-            let controller_poles = args
-                .controller_poles
-                .as_deref()
-                .ok_or_else(|| {
-                    invalid(
-                        "controller_poles",
-                        "a state_space robot's controller places poles: give --controller-poles",
-                    )
-                })
-                .and_then(|p| parse_poles("controller_poles", p))
-                .map_err(config)?;
-            let stability_values = args
-                .stability_map
-                .as_deref()
-                .map(|t| stability_values(t, &r.values()))
-                .transpose()
-                .map_err(config)?;
-            let req = LinearDesignRequest {
-                time: args.time,
-                sample_rate_hz: args.sample_rate_hz,
-                at: args.at,
-                observer: args.observer,
-                observer_poles: poles,
-                controller_poles,
-                input_std: args.input_std,
-                state_variance: args.state_variance,
-                rho: args.rho,
-                stability_values,
-                controller_on: args.stability_controller,
-            };
-            let report = LinearDesignReport::build(&r, &req).map_err(config)?;
-            Ok(if args.json {
-                serde_json::to_string_pretty(&report)? + "\n"
-            } else {
-                linear_design_text(&report)
-            })
-        }
+    let source = match robot {
+        AnyRobot::Link(r) => ModelSource::Link(r),
+        AnyRobot::Modal(r) => ModelSource::Imported(r),
+        AnyRobot::StateSpace(r) => return design_state_space(&args, &r, poles),
+    };
+    if args.controller_poles.is_some() || args.time != DesignTime::Discrete {
+        return Err(config(invalid(
+            "time",
+            "--time and --controller-poles apply to state_space robots; a link or modal robot's controller is the output-weighted LQR (--lqr)",
+        )));
     }
+    let value = match (args.at, &source) {
+        (Some(_), ModelSource::Link(_)) => {
+            return Err(config(invalid(
+                "at",
+                "picks a set of a modal or state_space robot (a link robot's payload is its [tip] mass)",
+            )));
+        }
+        (Some(v), _) => v,
+        (None, s) => s.nominal().ok_or_else(|| {
+            config(invalid(
+                "at",
+                format!(
+                    "the robot lists several values of {}: say which to design at (--at)",
+                    s.parameter()
+                ),
+            ))
+        })?,
+    };
+    let mut req = link_request(&args, poles, &source).map_err(config)?;
+    req.stability_payloads_kg = match (&args.stability_map, &source) {
+        (Some(t), ModelSource::Imported(r)) => {
+            Some(stability_values(t, &r.values()).map_err(config)?)
+        }
+        _ => req.stability_payloads_kg,
+    };
+    let report = DesignReport::build(&source, value, &req).map_err(config)?;
+    Ok(if args.json {
+        serde_json::to_string_pretty(&report)? + "\n"
+    } else {
+        design_text(&report)
+    })
+}
+
+/// `design` on a state-space robot.
+fn design_state_space(
+    args: &DesignArgs,
+    r: &StateSpaceRobot,
+    poles: Option<Vec<Complex<f64>>>,
+) -> Result<String, CliError> {
+    let config = |cause| CliError::Config {
+        path: args.robot.clone(),
+        cause,
+    };
+    let controller_poles = args
+        .controller_poles
+        .as_deref()
+        .ok_or_else(|| {
+            invalid(
+                "controller_poles",
+                "a state_space robot's controller places poles: give --controller-poles",
+            )
+        })
+        .and_then(|p| parse_poles("controller_poles", p))
+        .map_err(config)?;
+    let stability_values = args
+        .stability_map
+        .as_deref()
+        .map(|t| stability_values(t, &r.values()))
+        .transpose()
+        .map_err(config)?;
+    let req = LinearDesignRequest {
+        time: args.time,
+        sample_rate_hz: args.sample_rate_hz,
+        at: args.at,
+        observer: args.observer,
+        observer_poles: poles,
+        controller_poles,
+        input_std: args.input_std,
+        state_variance: args.state_variance,
+        rho: args.rho,
+        stability_values,
+        controller_on: args.stability_controller,
+    };
+    let report = LinearDesignReport::build(r, &req).map_err(config)?;
+    Ok(if args.json {
+        serde_json::to_string_pretty(&report)? + "\n"
+    } else {
+        linear_design_text(&report)
+    })
 }
 
 /// The link design's request from the flags.
 fn link_request(
     args: &DesignArgs,
     poles: Option<Vec<Complex<f64>>>,
+    source: &ModelSource,
 ) -> Result<DesignRequest, ConfigError> {
     let lqr = &args.lqr;
     if lqr.len() != 3 {
@@ -203,8 +237,10 @@ fn link_request(
             "expected three weights TIP_ACCEL,DRIVE_POSITION,INPUT",
         ));
     }
-    let stability_payloads_kg = match &args.stability_map {
-        Some(text) => match files::placement::parse_payloads(text, 0)? {
+    let stability_payloads_kg = match (&args.stability_map, source) {
+        // An imported robot's map takes its listed values too (`run_design`).
+        (_, ModelSource::Imported(_)) | (None, _) => None,
+        (Some(text), ModelSource::Link(_)) => match files::placement::parse_payloads(text, 0)? {
             PayloadSet::Range {
                 lo_kg,
                 hi_kg,
@@ -217,7 +253,6 @@ fn link_request(
                 ));
             }
         },
-        None => None,
     };
     Ok(DesignRequest {
         sample_rate_hz: args.sample_rate_hz,

@@ -8,7 +8,9 @@
 //! - `simulate`: the shipped §5.5.2 and closed-loop scenarios, JSON, CSV and bad scenarios;
 //! - `design`: gains, eigenvalues and residuals a script can check, and the stability map;
 //! - `state_space`: a user's own linear model through `model` and `design`, reproducing
-//!   thesis eq. 225–229, and the commands that refuse it.
+//!   thesis eq. 225–229, and the commands that refuse it;
+//! - `modal`: FLASHMan exported with `model --export-modal` and read back: the same model
+//!   and design to 1e-9.
 
 mod common;
 
@@ -1062,5 +1064,178 @@ mod state_space {
         let o = flexstate(&["design", "examples/flashman.toml", "--time", "continuous"]);
         assert!(!o.status.success());
         assert!(stderr(&o).contains("state_space robots"), "{}", stderr(&o));
+    }
+}
+
+mod modal {
+    use super::*;
+    use serde_json::Value;
+
+    fn json(args: &[&str]) -> Value {
+        let o = flexstate(args);
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        serde_json::from_str(&stdout(&o)).expect("JSON report")
+    }
+
+    /// Every number in `a` against the same place in `b`, relative to the largest |b| of
+    /// the array it sits in (recursing through objects and arrays).
+    fn assert_close(a: &Value, b: &Value, tol: f64, path: &str) {
+        match (a, b) {
+            (Value::Array(x), Value::Array(y)) => {
+                assert_eq!(x.len(), y.len(), "{path}");
+                let scale = y
+                    .iter()
+                    .filter_map(Value::as_f64)
+                    .fold(0.0f64, |m, v| m.max(v.abs()));
+                for (i, (p, q)) in x.iter().zip(y).enumerate() {
+                    match (p.as_f64(), q.as_f64()) {
+                        (Some(p), Some(q)) => assert!(
+                            (p - q).abs() <= tol * scale.max(q.abs()).max(1e-300),
+                            "{path}[{i}]: {p} vs {q}"
+                        ),
+                        _ => assert_close(p, q, tol, &format!("{path}[{i}]")),
+                    }
+                }
+            }
+            (Value::Object(x), Value::Object(_)) => {
+                for (k, v) in x {
+                    assert_close(v, &b[k], tol, &format!("{path}.{k}"));
+                }
+            }
+            (Value::Number(p), Value::Number(q)) => {
+                let (p, q) = (p.as_f64().unwrap(), q.as_f64().unwrap());
+                assert!(
+                    (p - q).abs() <= tol * q.abs().max(1e-300),
+                    "{path}: {p} vs {q}"
+                );
+            }
+            _ => {}
+        }
+    }
+
+    #[test]
+    fn flashman_exported_and_read_back_gives_the_same_model_and_design() {
+        let link = "examples/flashman-table10.toml";
+        let o = flexstate(&["model", link, "--export-modal", "0.2,0.281,0.4"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let export = Scratch::new("flashman-modal.toml", &stdout(&o));
+        let (a, b) = (
+            json(&[
+                "model",
+                export.path(),
+                "--json",
+                "--at",
+                "0.281",
+                "--sample-rate-hz",
+                "1000",
+            ]),
+            json(&["model", link, "--json", "--sample-rate-hz", "1000"]),
+        );
+        assert_eq!(a["kind"], "modal");
+        assert_eq!(a["mode_labels"], b["mode_labels"]);
+        for key in [
+            "natural_frequencies_hz",
+            "damped_frequencies_hz",
+            "damping_ratios",
+            "state_space",
+            "discrete",
+        ] {
+            assert_close(&a[key], &b[key], 1e-9, key);
+        }
+        // The design (Kalman observer, LQR) and its payload stability map over the sets.
+        let (a, b) = (
+            json(&[
+                "design",
+                export.path(),
+                "--json",
+                "--at",
+                "0.281",
+                "--stability-map",
+                "sets",
+            ]),
+            json(&["design", link, "--json", "--stability-map", "0.2..0.4:2"]),
+        );
+        for key in ["ad", "bd", "outputs"] {
+            assert_close(&a[key], &b[key], 1e-9, key);
+        }
+        assert_close(&a["observer"]["l"], &b["observer"]["l"], 1e-9, "l");
+        assert_close(&a["lqr"]["k"], &b["lqr"]["k"], 1e-9, "k");
+        // Discrete eigenvalues (|λ| < 1): within 1e-9 of each other, [re, im] in order.
+        for (x, y) in [
+            (&a["closed_loop_eigenvalues"], &b["closed_loop_eigenvalues"]),
+            (&a["observer"]["eigenvalues"], &b["observer"]["eigenvalues"]),
+            (
+                &a["lqr"]["closed_loop_eigenvalues"],
+                &b["lqr"]["closed_loop_eigenvalues"],
+            ),
+        ] {
+            let flat = |v: &Value| -> Vec<f64> {
+                v.as_array()
+                    .unwrap()
+                    .iter()
+                    .flat_map(|e| [e[0].as_f64().unwrap(), e[1].as_f64().unwrap()])
+                    .collect()
+            };
+            let (x, y) = (flat(x), flat(y));
+            assert_eq!(x.len(), y.len());
+            let gap = x
+                .iter()
+                .zip(&y)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0.0, f64::max);
+            assert!(gap < 1e-9, "eigenvalues differ by {gap}");
+        }
+        // Residuals are rounding (1e-16): both small, not equal.
+        for d in [&a, &b] {
+            assert!(d["observer"]["riccati_residual"].as_f64().unwrap() < 1e-12);
+            assert!(d["lqr"]["riccati_residual"].as_f64().unwrap() < 1e-9);
+        }
+        let map = &a["stability_map"];
+        assert_eq!(map["parameter"], "tip_mass_kg");
+        assert_eq!(
+            map["designed_payloads_kg"],
+            serde_json::json!([0.2, 0.281, 0.4])
+        );
+        // The corners are the link's 0.2 and 0.4 kg designs on each other's plants.
+        let (ma, mb) = (
+            &map["spectral_radius"],
+            &b["stability_map"]["spectral_radius"],
+        );
+        for (i, j) in [(0, 0), (0, 2), (2, 0), (2, 2)] {
+            let (x, y) = (
+                ma[i][j].as_f64().unwrap(),
+                mb[i / 2][j / 2].as_f64().unwrap(),
+            );
+            assert!((x - y).abs() < 1e-9, "[{i}][{j}] {x} vs {y}");
+        }
+    }
+
+    #[test]
+    fn a_modal_file_needs_its_set_and_stations_and_the_service_kinds_refuse_it() {
+        let link = "examples/flashman-table10.toml";
+        let o = flexstate(&["model", link, "--export-modal", "0.2,0.3"]);
+        let text = stdout(&o);
+        let export = Scratch::new("two-sets.toml", &text);
+        let o = flexstate(&["model", export.path()]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("--at"), "{}", stderr(&o));
+        let o = flexstate(&["model", export.path(), "--at", "0.5"]);
+        assert!(
+            stderr(&o).contains("tip_mass_kg") && stderr(&o).contains("[0.2, 0.3]"),
+            "{}",
+            stderr(&o)
+        );
+        // A sensor off the stations.
+        let off = Scratch::new(
+            "off.toml",
+            &text.replacen("location_m = 0.239", "location_m = 0.25", 1),
+        );
+        let o = flexstate(&["model", off.path(), "--at", "0.2"]);
+        assert!(stderr(&o).contains("not a station"), "{}", stderr(&o));
+        let o = flexstate(&["placement", export.path(), "--fitness", "quality"]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("gantry or rotary"), "{}", stderr(&o));
+        let o = flexstate(&["model", export.path(), "--export-modal", "0.2"]);
+        assert!(stderr(&o).contains("export_modal"), "{}", stderr(&o));
     }
 }

@@ -7,7 +7,7 @@ use serde::Serialize;
 
 use flexstate_core::control::{Design, Lqr, OutputPenalty, coupled_loop, stability_map};
 use flexstate_core::estimate::{KalmanDesign, NoiseModel, pole_placement_gain, sliding_mode_gain};
-use flexstate_core::model::{DiscreteModel, Measurement, ModalModel, Robot};
+use flexstate_core::model::{DiscreteModel, Measurement, ModalModel, ModelSource, SensorSpec};
 use flexstate_core::nalgebra::{Complex, DMatrix};
 
 use super::{ConfigError, rows};
@@ -51,7 +51,8 @@ pub struct DesignRequest {
     pub rho: f64,
     /// LQR weights: tip acceleration², drive position², input².
     pub lqr: (f64, f64, f64),
-    /// Payload grid for a stability map (designed = true grid).
+    /// Grid of the robot's parameter (a link's payload, kg) for a stability map (designed
+    /// = true grid).
     pub stability_payloads_kg: Option<Vec<f64>>,
 }
 
@@ -123,6 +124,9 @@ pub struct LqrReport {
 /// Spectral radius of the coupled loop for designed × true payloads.
 #[derive(Debug, Clone, Serialize)]
 pub struct StabilityMapReport {
+    /// The parameter mapped: `tip_mass_kg` for a link; an imported robot's own (its values
+    /// are then in the `*_payloads_kg` lists, whatever their unit).
+    pub parameter: String,
     /// Payloads the static design assumes (rows), kg.
     pub designed_payloads_kg: Vec<f64>,
     /// True payloads (columns), kg.
@@ -154,16 +158,19 @@ struct Designed {
     ks: Option<DMatrix<f64>>,
 }
 
-/// Designs observer and LQR on `robot` (all its sensors).
-fn design_on(robot: &Robot, req: &DesignRequest) -> Result<Designed, ConfigError> {
-    let modal = ModalModel::new(robot)?;
-    if robot.sensors().is_empty() {
+/// Designs observer and LQR on `modal` observed by `sensors` (all of them).
+fn design_on(
+    modal: &ModalModel,
+    sensors: &[SensorSpec],
+    req: &DesignRequest,
+) -> Result<Designed, ConfigError> {
+    if sensors.is_empty() {
         return Err(invalid(
             "sensors",
             "the robot has no sensors to design an observer for",
         ));
     }
-    let dm = DiscreteModel::new(&modal, req.sample_rate_hz, modal.outputs(robot.sensors()))?;
+    let dm = DiscreteModel::new(modal, req.sample_rate_hz, modal.outputs(sensors))?;
     let kalman = || {
         KalmanDesign {
             noise: NoiseModel {
@@ -226,15 +233,20 @@ fn design_on(robot: &Robot, req: &DesignRequest) -> Result<Designed, ConfigError
 }
 
 impl DesignReport {
-    /// Designs and reports.
-    pub fn build(robot: &Robot, req: &DesignRequest) -> Result<Self, ConfigError> {
+    /// Designs on `source` at `value` of its parameter (a link's payload) and reports.
+    pub fn build(
+        source: &ModelSource,
+        value: f64,
+        req: &DesignRequest,
+    ) -> Result<Self, ConfigError> {
+        let sensors = source.sensors();
         let Designed {
             dm,
             lqr,
             l,
             residual,
             ks,
-        } = design_on(robot, req)?;
+        } = design_on(&source.model_at(value)?, sensors, req)?;
         let observer_eig: Vec<Complex<f64>> = (&dm.ad - &dm.ad * &l * &dm.outputs.c)
             .complex_eigenvalues()
             .iter()
@@ -247,8 +259,7 @@ impl DesignReport {
                     payloads,
                     payloads,
                     |p| -> Result<Design, ConfigError> {
-                        let r = robot.with_tip_mass(p)?;
-                        let d = design_on(&r, req)?;
+                        let d = design_on(&source.model_at(p)?, sensors, req)?;
                         Ok(Design {
                             model: d.dm,
                             k: d.lqr.gain,
@@ -256,16 +267,16 @@ impl DesignReport {
                         })
                     },
                     |p| -> Result<DiscreteModel, ConfigError> {
-                        let r = robot.with_tip_mass(p)?;
-                        let m = ModalModel::new(&r)?;
+                        let m = source.model_at(p)?;
                         Ok(DiscreteModel::new(
                             &m,
                             req.sample_rate_hz,
-                            m.outputs(r.sensors()),
+                            m.outputs(sensors),
                         )?)
                     },
                 );
                 Some(StabilityMapReport {
+                    parameter: source.parameter().to_owned(),
                     designed_payloads_kg: payloads.clone(),
                     true_payloads_kg: payloads.clone(),
                     spectral_radius: map
@@ -281,7 +292,7 @@ impl DesignReport {
             None => None,
         };
         Ok(Self {
-            robot: robot.spec().name.clone(),
+            robot: source.name().to_owned(),
             sample_rate_hz: req.sample_rate_hz,
             ad: rows(&dm.ad),
             bd: rows(&dm.bd),

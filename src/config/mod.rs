@@ -7,6 +7,7 @@
 pub mod bank;
 pub mod design;
 pub mod linear_design;
+pub mod modal;
 pub mod model;
 pub mod placement;
 pub mod robot;
@@ -17,7 +18,7 @@ use std::path::Path;
 
 use thiserror::Error;
 
-use flexstate_core::model::{ModelError, Robot, StateSpaceRobot};
+use flexstate_core::model::{ModalRobot, ModelError, Robot, StateSpaceRobot};
 
 pub use model::ModelReport;
 pub use placement::{PlacementOutput, PlacementRequest};
@@ -95,6 +96,8 @@ impl Format {
 pub enum AnyRobot {
     /// `gantry` or `rotary`: a flexible link modelled by TMM and AMM.
     Link(Robot),
+    /// `modal`: modes imported from a finite-element model.
+    Modal(ModalRobot),
     /// `state_space`: the user's own linear model.
     StateSpace(StateSpaceRobot),
 }
@@ -114,9 +117,16 @@ pub fn parse_any_robot(text: &str, format: Format) -> Result<AnyRobot, ConfigErr
         });
     }
     let kind: KindOnly = parse_document(text, format)?;
-    if kind.kind.as_deref() == Some("state_space") {
-        let config: state_space::StateSpaceConfig = parse_document(text, format)?;
-        return Ok(AnyRobot::StateSpace(StateSpaceRobot::try_from(config)?));
+    match kind.kind.as_deref() {
+        Some("state_space") => {
+            let config: state_space::StateSpaceConfig = parse_document(text, format)?;
+            return Ok(AnyRobot::StateSpace(StateSpaceRobot::try_from(config)?));
+        }
+        Some("modal") => {
+            let config: modal::ModalConfig = parse_document(text, format)?;
+            return Ok(AnyRobot::Modal(ModalRobot::try_from(config)?));
+        }
+        _ => {}
     }
     let config: RobotConfig = parse_document(text, format)?;
     Ok(AnyRobot::Link(Robot::try_from(config)?))
@@ -127,9 +137,9 @@ pub fn parse_any_robot(text: &str, format: Format) -> Result<AnyRobot, ConfigErr
 pub fn parse_robot(text: &str, format: Format) -> Result<Robot, ConfigError> {
     match parse_any_robot(text, format)? {
         AnyRobot::Link(r) => Ok(r),
-        AnyRobot::StateSpace(_) => Err(ConfigError::Invalid {
+        AnyRobot::StateSpace(_) | AnyRobot::Modal(_) => Err(ConfigError::Invalid {
             field: "kind".into(),
-            reason: "a state_space robot has no link: `flexstate model` and `flexstate design` take it; the service, placement and simulate need a gantry or rotary robot".into(),
+            reason: "the service and the simulator build their robots from a link: give a gantry or rotary robot (`flexstate model` and `flexstate design` take modal and state_space robots too)".into(),
         }),
     }
 }

@@ -11,7 +11,8 @@ use utoipa::ToSchema;
 use super::rows;
 use flexstate_core::model::convergence::{TRUNCATION_WARNING, frequency_changes};
 use flexstate_core::model::{
-    DiscreteModel, DriveSpec, ModalModel, ModelError, Robot, RotaryInput, SensorSpec,
+    DiscreteModel, DriveSpec, ImportedInput, ModalModel, ModalRobot, ModelError, Robot,
+    RotaryInput, SensorSpec,
 };
 
 /// Everything the modeling core derives from a robot description.
@@ -19,15 +20,15 @@ use flexstate_core::model::{
 pub struct ModelReport {
     /// Robot name.
     pub robot: String,
-    /// `gantry` or `rotary`.
+    /// `gantry`, `rotary` or `modal`.
     pub kind: &'static str,
     /// What the input u is, in words.
     pub input: &'static str,
     /// Unit of u.
     pub input_unit: &'static str,
-    /// `tmm` or `polynomial`.
+    /// `tmm`, `polynomial` or `imported`.
     pub basis: &'static str,
-    /// Number of shape functions.
+    /// Number of shape functions (imported: of stations).
     pub basis_functions: usize,
     /// State names in order: η₁…η_n then their rates.
     pub state: Vec<String>,
@@ -97,16 +98,17 @@ pub struct DiscreteReport {
 }
 
 impl ModelReport {
-    /// Builds the model of `robot` and reports it; `sample_rate_hz` adds the ZOH model.
-    pub fn build(
-        robot: &Robot,
+    /// Reports `m` with `sensors`; the fields that only a link has (truncation, clamped
+    /// frequencies) are left empty and `kind`, `input` and `basis` unset.
+    fn of_model(
+        name: &str,
+        m: &ModalModel,
+        sensors: &[SensorSpec],
         sample_rate_hz: Option<f64>,
-    ) -> Result<(Self, ModalModel), ModelError> {
-        let m = ModalModel::new(robot)?;
+    ) -> Result<Self, ModelError> {
         let freqs = m.frequencies();
         let n = m.modes();
-        let outputs = robot
-            .sensors()
+        let outputs = sensors
             .iter()
             .map(|s: &SensorSpec| {
                 let row = m.sensor_row(s);
@@ -122,7 +124,7 @@ impl ModelReport {
             .collect();
         let discrete = match sample_rate_hz {
             Some(rate) => {
-                let d = DiscreteModel::new(&m, rate, m.outputs(robot.sensors()))?;
+                let d = DiscreteModel::new(m, rate, m.outputs(sensors))?;
                 Some(DiscreteReport {
                     sample_rate_hz: rate,
                     ad: rows(&d.ad),
@@ -131,39 +133,13 @@ impl ModelReport {
             }
             None => None,
         };
-        let (kind, input) = match robot.drive() {
-            DriveSpec::Gantry { .. } => ("gantry", "belt displacement"),
-            DriveSpec::Rotary {
-                input: RotaryInput::Torque,
-                ..
-            } => ("rotary", "hub torque"),
-            DriveSpec::Rotary { .. } => ("rotary", "motor angle"),
-        };
-        let basis = match robot.spec().basis {
-            flexstate_core::model::BasisSpec::Tmm { .. } => "tmm",
-            flexstate_core::model::BasisSpec::Polynomial { .. } => "polynomial",
-        };
-        let changes = frequency_changes(robot)?;
-        let worst = freqs
-            .iter()
-            .zip(&changes)
-            .filter_map(|(f, c)| c.map(|c| (f, c)))
-            .max_by(|a, b| a.1.total_cmp(&b.1));
-        let truncation_warning = worst.filter(|(_, c)| *c > TRUNCATION_WARNING).map(|(f, c)| {
-            format!(
-                "the {} moved {:.2} % when beam mode {} was added: the model is not converged there; keep more modes (basis.modes) or set basis.accuracy",
-                f.label.describe(m.rigid()),
-                100.0 * c,
-                robot.spec().beam_modes
-            )
-        });
-        let report = ModelReport {
-            robot: robot.spec().name.clone(),
-            kind,
-            input,
+        Ok(ModelReport {
+            robot: name.to_owned(),
+            kind: "",
+            input: "",
             input_unit: m.input_unit(),
-            basis,
-            basis_functions: m.basis().len(),
+            basis: "",
+            basis_functions: 0,
             state: (1..=n)
                 .map(|i| format!("eta_{i}"))
                 .chain((1..=n).map(|i| format!("eta_dot_{i}")))
@@ -172,17 +148,81 @@ impl ModelReport {
             damped_frequencies_hz: freqs.iter().map(|f| f.damped_hz).collect(),
             damping_ratios: freqs.iter().map(|f| f.damping_ratio).collect(),
             mode_labels: freqs.iter().map(|f| f.label.key()).collect(),
-            frequency_changes: changes,
-            truncation_warning,
-            clamped_frequencies_hz: m.clamped_frequencies_hz(),
-            clamped_amm_frequencies_hz: ModalModel::clamped_amm_frequencies_hz(robot, m.basis())?,
+            frequency_changes: vec![None; n],
+            truncation_warning: None,
+            clamped_frequencies_hz: Vec::new(),
+            clamped_amm_frequencies_hz: Vec::new(),
             state_space: StateSpaceReport {
                 a: rows(m.a()),
                 b: rows(m.b()),
                 outputs,
             },
             discrete,
+        })
+    }
+
+    /// Builds the model of `robot` and reports it; `sample_rate_hz` adds the ZOH model.
+    pub fn build(
+        robot: &Robot,
+        sample_rate_hz: Option<f64>,
+    ) -> Result<(Self, ModalModel), ModelError> {
+        let m = ModalModel::new(robot)?;
+        let mut report = Self::of_model(&robot.spec().name, &m, robot.sensors(), sample_rate_hz)?;
+        let basis_functions = m
+            .basis()
+            .ok_or_else(|| ModelError::Numerical("a link model without its basis".into()))?;
+        (report.kind, report.input) = match robot.drive() {
+            DriveSpec::Gantry { .. } => ("gantry", "belt displacement"),
+            DriveSpec::Rotary {
+                input: RotaryInput::Torque,
+                ..
+            } => ("rotary", "hub torque"),
+            DriveSpec::Rotary { .. } => ("rotary", "motor angle"),
         };
+        report.basis = match robot.spec().basis {
+            flexstate_core::model::BasisSpec::Tmm { .. } => "tmm",
+            flexstate_core::model::BasisSpec::Polynomial { .. } => "polynomial",
+        };
+        report.basis_functions = basis_functions.len();
+        let changes = frequency_changes(robot)?;
+        let worst = m
+            .frequencies()
+            .iter()
+            .zip(&changes)
+            .filter_map(|(f, c)| c.map(|c| (f, c)))
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        report.truncation_warning = worst.filter(|(_, c)| *c > TRUNCATION_WARNING).map(|(f, c)| {
+            format!(
+                "the {} moved {:.2} % when beam mode {} was added: the model is not converged there; keep more modes (basis.modes) or set basis.accuracy",
+                f.label.describe(m.rigid()),
+                100.0 * c,
+                robot.spec().beam_modes
+            )
+        });
+        report.frequency_changes = changes;
+        report.clamped_frequencies_hz = m.clamped_frequencies_hz();
+        report.clamped_amm_frequencies_hz =
+            ModalModel::clamped_amm_frequencies_hz(robot, basis_functions)?;
+        Ok((report, m))
+    }
+
+    /// The model of an imported robot at `value` of its parameter (`kind` `modal`,
+    /// `basis` `imported`, `basis_functions` its station count).
+    pub fn build_imported(
+        robot: &ModalRobot,
+        value: f64,
+        sample_rate_hz: Option<f64>,
+    ) -> Result<(Self, ModalModel), ModelError> {
+        let m = robot.model_at(value)?;
+        let mut report = Self::of_model(&robot.spec().name, &m, robot.sensors(), sample_rate_hz)?;
+        report.kind = "modal";
+        report.input = match robot.spec().input {
+            ImportedInput::BeltDisplacement => "belt displacement",
+            ImportedInput::MotorAngle => "motor angle",
+            ImportedInput::HubTorque => "hub torque",
+        };
+        report.basis = "imported";
+        report.basis_functions = m.stations().map_or(0, |s| s.locations_m().len());
         Ok((report, m))
     }
 }

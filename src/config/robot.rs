@@ -7,7 +7,7 @@
 //! name the same keys used here. Unknown keys are rejected so a typo never silently falls
 //! back to a default.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use flexstate_core::model::{
@@ -192,7 +192,7 @@ impl Default for BasisConfig {
 }
 
 /// Sensor kind names.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SensorKindConfig {
     /// Accelerometer, m/s².
@@ -204,7 +204,7 @@ pub enum SensorKindConfig {
 }
 
 /// `[[sensors]]`.
-#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SensorConfig {
     /// Unique id.
@@ -215,13 +215,37 @@ pub struct SensorConfig {
     pub location_m: f64,
     /// Noise density in the measurement unit per √Hz (defaults: accelerometer 250 µg/√Hz
     /// (ADXL325), strain 1e-7, position 1e-6 m).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub noise_density: Option<f64>,
     /// Strain only: distance from the neutral axis, m (default: half the thickness).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub distance_from_neutral_axis_m: Option<f64>,
     /// Accelerometer only: its full scale, m/s² (the ADXL325 is ±5 g, 49 m/s²): a reading
     /// at or past ±range is saturated, stored as it came and not used by the bank.
     /// Default: unbounded (only non-finite readings are unusable).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub range_m_s2: Option<f64>,
+}
+
+impl From<&SensorSpec> for SensorConfig {
+    /// The file entry that gives `s` back (every value explicit).
+    fn from(s: &SensorSpec) -> Self {
+        let (kind, distance) = match s.kind {
+            SensorKind::Accelerometer => (SensorKindConfig::Accelerometer, None),
+            SensorKind::Position => (SensorKindConfig::Position, None),
+            SensorKind::Strain {
+                distance_from_neutral_axis_m,
+            } => (SensorKindConfig::Strain, Some(distance_from_neutral_axis_m)),
+        };
+        Self {
+            id: s.id.clone(),
+            kind,
+            location_m: s.location_m,
+            noise_density: Some(s.noise_density),
+            distance_from_neutral_axis_m: distance,
+            range_m_s2: s.range,
+        }
+    }
 }
 
 fn invalid(field: &str, reason: impl Into<String>) -> ConfigError {

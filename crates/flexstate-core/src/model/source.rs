@@ -5,7 +5,9 @@
 //! A state-space robot (`model::state_space`) is not a source: it has no modal structure
 //! or shapes, so it serves `model` and `design` only.
 
+use super::error::Result;
 use super::imported::ModalRobot;
+use super::modal::ModalModel;
 use super::robot::{Robot, SensorSpec};
 
 /// A robot whose models are modal.
@@ -31,6 +33,37 @@ impl ModelSource {
         match self {
             ModelSource::Link(r) => &r.spec().name,
             ModelSource::Imported(r) => &r.spec().name,
+        }
+    }
+}
+
+impl ModelSource {
+    /// The model at `value` of the source's parameter: a link's tip mass (kg), an
+    /// imported robot's listed parameter.
+    pub fn model_at(&self, value: f64) -> Result<ModalModel> {
+        match self {
+            ModelSource::Link(r) => ModalModel::new(&r.with_tip_mass(value)?),
+            ModelSource::Imported(r) => r.model_at(value),
+        }
+    }
+
+    /// The parameter `model_at` takes: `tip_mass_kg` for a link.
+    pub fn parameter(&self) -> &str {
+        match self {
+            ModelSource::Link(_) => "tip_mass_kg",
+            ModelSource::Imported(r) => &r.spec().parameter,
+        }
+    }
+
+    /// The value the robot is described at: a link's tip mass, an imported robot's only
+    /// set (`None` when it lists several).
+    pub fn nominal(&self) -> Option<f64> {
+        match self {
+            ModelSource::Link(r) => Some(r.tip().mass_kg),
+            ModelSource::Imported(r) => match r.values().as_slice() {
+                [only] => Some(*only),
+                _ => None,
+            },
         }
     }
 }
