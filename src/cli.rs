@@ -16,8 +16,8 @@ use clap::{Parser, Subcommand};
 use thiserror::Error;
 
 use flexstate_core::analysis::AnalysisError;
-use flexstate_core::analysis::placement::place;
-use flexstate_core::model::{ModalModel, Robot};
+use flexstate_core::analysis::placement::place_source;
+use flexstate_core::model::{ModalModel, ModelSource, Robot};
 
 use crate::config::{
     self as files, ConfigError, Format, ModelReport, PlacementOutput, PlacementRequest,
@@ -345,9 +345,14 @@ pub struct PlacementArgs {
     /// quality | state:I (1-based state index) | robust-quality | residual-node.
     #[arg(long, default_value = "quality")]
     pub fitness: String,
-    /// Payloads for robust-quality: LO..HI:COUNT, A,B,… (kg) or gauss:STD:COUNT.
+    /// Payloads for robust-quality: LO..HI:COUNT, A,B,… (kg) or gauss:STD:COUNT (a modal
+    /// robot: values of its parameter, within its sets).
     #[arg(long)]
     pub payloads: Option<String>,
+    /// Modal robots: the parameter value of the nominal model (required when several sets
+    /// are listed). Sensors are placed at the robot's stations.
+    #[arg(long)]
+    pub at: Option<f64>,
     /// Number of sensors to place.
     #[arg(long, default_value_t = 1)]
     pub sensors: usize,
@@ -764,7 +769,29 @@ fn run_simulate(
 
 fn run_placement(args: PlacementArgs) -> Result<String, CliError> {
     let path = args.robot.clone();
-    let robot = load_robot(&path)?;
+    let robot = match load_any_robot(&path)? {
+        files::AnyRobot::Link(r) => ModelSource::Link(r),
+        files::AnyRobot::Modal(r) => ModelSource::Imported(r),
+        files::AnyRobot::StateSpace(_) => {
+            return Err(CliError::Config {
+                path,
+                cause: ConfigError::Invalid {
+                    field: "kind".into(),
+                    reason: "placement chooses positions along a link: a state_space robot has none (a modal robot with shapes at stations can be placed)".into(),
+                },
+            });
+        }
+    };
+    if args.at.is_some() && matches!(robot, ModelSource::Link(_)) {
+        return Err(CliError::Config {
+            path,
+            cause: ConfigError::Invalid {
+                field: "at".into(),
+                reason: "picks a set of a modal robot (a link robot's payload is its [tip] mass)"
+                    .into(),
+            },
+        });
+    }
     let request = PlacementRequest {
         fitness: args.fitness,
         payloads: args.payloads,
@@ -792,12 +819,26 @@ fn run_placement(args: PlacementArgs) -> Result<String, CliError> {
         path: path.clone(),
         cause,
     })?;
-    let (problem, report) = place(&robot, &spec).map_err(analysis)?;
+    let (problem, report) = place_source(
+        &robot,
+        args.at,
+        &spec,
+        &std::sync::atomic::AtomicBool::new(false),
+    )
+    .map_err(analysis)?;
     let sweep_points = args
         .sweep_points
         .or(args.svg.as_ref().map(|_| DEFAULT_PLOT_POINTS));
-    let out = PlacementOutput::build(&robot, &request, &spec, &problem, &report, sweep_points)
-        .map_err(analysis)?;
+    let out = PlacementOutput::build(
+        &robot,
+        args.at,
+        &request,
+        &spec,
+        &problem,
+        &report,
+        sweep_points,
+    )
+    .map_err(analysis)?;
     if let Some(svg_path) = &args.svg {
         let model = problem.nominal().model();
         let n = model.modes();

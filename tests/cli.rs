@@ -10,7 +10,7 @@
 //! - `state_space`: a user's own linear model through `model` and `design`, reproducing
 //!   thesis eq. 225–229, and the commands that refuse it;
 //! - `modal`: FLASHMan exported with `model --export-modal` and read back: the same model
-//!   and design to 1e-9.
+//!   and design to 1e-9; placement at its stations.
 
 mod common;
 
@@ -1211,7 +1211,7 @@ mod modal {
     }
 
     #[test]
-    fn a_modal_file_needs_its_set_and_stations_and_the_service_kinds_refuse_it() {
+    fn a_modal_file_needs_its_set_and_its_sensors_on_stations() {
         let link = "examples/flashman-table10.toml";
         let o = flexstate(&["model", link, "--export-modal", "0.2,0.3"]);
         let text = stdout(&o);
@@ -1232,9 +1232,17 @@ mod modal {
         );
         let o = flexstate(&["model", off.path(), "--at", "0.2"]);
         assert!(stderr(&o).contains("not a station"), "{}", stderr(&o));
+        // Placement needs the nominal set and places at stations (0.42/9 m apart here).
         let o = flexstate(&["placement", export.path(), "--fitness", "quality"]);
         assert!(!o.status.success());
-        assert!(stderr(&o).contains("gantry or rotary"), "{}", stderr(&o));
+        assert!(stderr(&o).contains("--at"), "{}", stderr(&o));
+        let v = json(&["placement", export.path(), "--at", "0.3", "--json"]);
+        let y = v["best_position_m"].as_f64().unwrap();
+        let k = (y / (0.42 / 9.0)).round();
+        assert!(
+            (y - k * 0.42 / 9.0).abs() < 1e-12 || [0.0, 0.239, 0.42].contains(&y),
+            "{y}"
+        );
         let o = flexstate(&["model", export.path(), "--export-modal", "0.2"]);
         assert!(stderr(&o).contains("export_modal"), "{}", stderr(&o));
     }

@@ -14,7 +14,7 @@ use flexstate_core::analysis::placement::{
 };
 use flexstate_core::analysis::sweep::{Probe, Sweep, grid, nodal_points, sweep};
 use flexstate_core::analysis::{AnalysisError, GramianKind, StateRule, ellipsoid};
-use flexstate_core::model::{ADXL325_NOISE_DENSITY, Measurement, Robot};
+use flexstate_core::model::{ADXL325_NOISE_DENSITY, Measurement, ModelSource};
 use flexstate_core::nalgebra::Complex;
 
 use super::ConfigError;
@@ -208,8 +208,13 @@ fn parse_gramian(s: &str) -> Result<GramianKind, ConfigError> {
 }
 
 impl PlacementRequest {
-    /// The core specification for `robot`.
-    pub fn to_spec(&self, robot: &Robot) -> Result<PlacementSpec, ConfigError> {
+    /// The core specification for `robot` (a link, or an imported robot whose strain
+    /// probes need `distance_from_neutral_axis_m`).
+    pub fn to_spec(&self, robot: &ModelSource) -> Result<PlacementSpec, ConfigError> {
+        let half_thickness_m = match robot {
+            ModelSource::Link(r) => r.link().section.half_thickness_m(),
+            ModelSource::Imported(_) => None,
+        };
         let rule = match self.rule.as_str() {
             "physical" => StateRule::Physical,
             "thesis" => StateRule::Thesis,
@@ -227,11 +232,11 @@ impl PlacementRequest {
             "strain" => {
                 let v = self
                     .distance_from_neutral_axis_m
-                    .or(robot.link().section.half_thickness_m())
+                    .or(half_thickness_m)
                     .ok_or_else(|| {
                         invalid(
                             "distance_from_neutral_axis_m",
-                            "required for strain on a link given by area and area moment",
+                            "required for strain unless the link is a rectangle (half its thickness is the default)",
                         )
                     })?;
                 if !(v.is_finite() && v > 0.0 && v <= 1.0) {
@@ -468,7 +473,8 @@ pub struct SweepOutput {
 impl PlacementOutput {
     /// Assembles the report; computes the sweep if `sweep_points` is given.
     pub fn build(
-        robot: &Robot,
+        robot: &ModelSource,
+        at: Option<f64>,
         request: &PlacementRequest,
         spec: &PlacementSpec,
         problem: &PlacementProblem,
@@ -489,7 +495,7 @@ impl PlacementOutput {
                 payloads: None,
                 ..spec.clone()
             };
-            let nominal_problem = PlacementProblem::new(robot, &nominal_spec)?;
+            let nominal_problem = PlacementProblem::for_source(robot, at, &nominal_spec)?;
             let nominal_opt = flexstate_core::analysis::placement::dense_search(
                 &nominal_problem,
                 spec.dense_points,
@@ -509,7 +515,7 @@ impl PlacementOutput {
             None => None,
         };
         Ok(Self {
-            robot: robot.spec().name.clone(),
+            robot: robot.name().to_owned(),
             fitness: request.fitness.clone(),
             gramian: spec.gramian.describe(),
             kind: request.kind.clone(),

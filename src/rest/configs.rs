@@ -12,7 +12,8 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
-use flexstate_core::analysis::placement::place_cancellable;
+use flexstate_core::analysis::placement::place_source;
+use flexstate_core::model::ModelSource;
 
 use super::auth::Caller;
 use super::{Document, body, query};
@@ -410,6 +411,7 @@ pub async fn robot_placement(
 ) -> Result<Json<serde_json::Value>, ServiceError> {
     let request: PlacementRequest = body(&headers, b)?.parse()?;
     let (_, robot) = s.robot(&id, None).await?;
+    let robot = ModelSource::Link(robot);
     let spec = request
         .to_spec(&robot)
         .map_err(|e| ServiceError::config("", e))?;
@@ -422,9 +424,10 @@ pub async fn robot_placement(
     )?;
     let out = s
         .expensive(move |cancel| {
-            let (problem, report) = place_cancellable(&robot, &spec, cancel)?;
+            let (problem, report) = place_source(&robot, None, &spec, cancel)?;
             PlacementOutput::build(
                 &robot,
+                None,
                 &request,
                 &spec,
                 &problem,

@@ -15,7 +15,7 @@ use utoipa::{IntoParams, ToSchema};
 
 use flexstate_core::analysis::placement::PlacementProblem;
 use flexstate_core::estimate::bank::Bank;
-use flexstate_core::model::ModalModel;
+use flexstate_core::model::{ModalModel, ModelSource};
 
 use super::query;
 use crate::config::PlacementRequest;
@@ -92,7 +92,9 @@ pub async fn robot_along_link(
     let out = s
         .expensive(move |_| {
             let request = PlacementRequest::default();
-            let spec = request.to_spec(&robot).map_err(|e| e.to_string())?;
+            let spec = request
+                .to_spec(&ModelSource::Link(robot.clone()))
+                .map_err(|e| e.to_string())?;
             let problem = PlacementProblem::new(&robot, &spec).map_err(|e| e.to_string())?;
             let sweep = sweep_output(&problem, &request, points).map_err(|e| e.to_string())?;
             let modal = ModalModel::new(&robot).map_err(|e| e.to_string())?;

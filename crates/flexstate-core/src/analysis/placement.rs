@@ -21,6 +21,12 @@
 //! reproducible. [`place`] then refines the best individual with bounded Brent searches and
 //! compares it with a dense sweep (single sensor), and reports the per-state optima
 //! (Table 5) and the one-sensor-per-mode placement of §4.4.
+//!
+//! An imported modal robot has shapes only at its stations, and its sensors must sit on
+//! one: the genetic search runs on the shapes interpolated between stations, then the
+//! refinement is a coordinate search over the stations, and the single-probe sweeps (dense,
+//! per-state) visit the stations. Its robust fitness takes payloads within its listed sets;
+//! residual-node needs a model with one more beam mode, which an import does not give.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -32,7 +38,7 @@ use super::gramian::GramianKind;
 use super::quality::{StateRule, observation_quality, state_singular_values};
 use super::sweep::{ObservationSetup, Probe, grid};
 use crate::linalg::brent_minimize;
-use crate::model::{Measurement, ModalModel, ModeLabel, Robot, SensorSpec};
+use crate::model::{Measurement, ModalModel, ModeLabel, ModelSource, Robot, SensorSpec};
 
 /// Payload masses of the perturbed models of a robust fitness.
 #[derive(Debug, Clone, PartialEq)]
@@ -280,18 +286,36 @@ pub struct PlacementProblem {
     payloads_kg: Vec<f64>,
     /// Residual-mode shape and its largest magnitude (ResidualNode).
     residual: Option<(ModalModel, usize, f64)>,
+    /// An imported robot's stations, m: the only places a sensor can go.
+    stations: Option<Vec<f64>>,
 }
 
 impl PlacementProblem {
-    /// Builds all models and solvers; every fallible step happens here.
+    /// Builds all models and solvers for a link robot; every fallible step happens here.
     pub fn new(robot: &Robot, spec: &PlacementSpec) -> Result<Self> {
+        Self::for_source(&ModelSource::Link(robot.clone()), None, spec)
+    }
+
+    /// As [`PlacementProblem::new`] for any source, its nominal model at `at` of its
+    /// parameter (default: a link's payload, an imported robot's only set; one with several
+    /// sets needs `at`, the error names it).
+    pub fn for_source(source: &ModelSource, at: Option<f64>, spec: &PlacementSpec) -> Result<Self> {
         if !(1..=MAX_PROBES).contains(&spec.sensors) {
             return Err(AnalysisError::invalid(
                 "sensors",
                 format!("{} is out of range: allowed 1..={MAX_PROBES}", spec.sensors),
             ));
         }
-        let nominal = ModalModel::new(robot)?;
+        let nominal_value = at.or(source.nominal()).ok_or_else(|| {
+            AnalysisError::invalid(
+                "at",
+                format!(
+                    "the robot lists several values of {}: say which to place on (--at)",
+                    source.parameter()
+                ),
+            )
+        })?;
+        let nominal = source.model_at(nominal_value)?;
         let n = nominal.state_dim();
         if let Fitness::State { index, .. } = spec.fitness
             && index >= n
@@ -313,54 +337,71 @@ impl PlacementProblem {
                 spec.noise_weighted,
             )
         };
-        let mut payloads_kg = vec![robot.tip().mass_kg];
+        let mut payloads_kg = vec![nominal_value];
         let mut setups = vec![setup(nominal.clone())?];
         if spec.fitness == Fitness::RobustQuality {
             let set = spec.payloads.as_ref().ok_or_else(|| {
                 AnalysisError::invalid("payloads", "robust-quality needs a set of payloads")
             })?;
-            for m in set.masses(robot.tip().mass_kg)? {
-                setups.push(setup(ModalModel::new(&robot.with_tip_mass(m)?)?)?);
+            for m in set.masses(nominal_value)? {
+                setups.push(setup(source.model_at(m)?)?);
                 payloads_kg.push(m);
             }
         }
-        let residual = if spec.fitness == Fitness::ResidualNode {
-            let modes = robot.spec().beam_modes;
-            if modes >= crate::model::robot::MAX_BEAM_MODES {
+        let residual = match (spec.fitness, source) {
+            (Fitness::ResidualNode, ModelSource::Imported(_)) => {
                 return Err(AnalysisError::invalid(
                     "fitness",
-                    "residual-node needs a model with at most 3 beam modes (the 4th is the residual)",
+                    "residual-node needs the model with one more beam mode, which an imported robot does not give",
                 ));
             }
-            let mut s = robot.spec().clone();
-            s.beam_modes = modes + 1;
-            let augmented = ModalModel::new(&Robot::new(s)?)?;
-            let index = augmented
-                .labels()
-                .iter()
-                .position(|l| *l == ModeLabel::Beam(modes + 1))
-                .ok_or_else(|| {
-                    AnalysisError::invalid("fitness", "the residual beam mode was not found")
-                })?;
-            let probe = spec.probe.measurement;
-            let max = grid(nominal.link_length_m(), 2001)
-                .into_iter()
-                .map(|y| residual_shape(&augmented, index, probe, y).abs())
-                .fold(0.0, f64::max);
-            Some((augmented, index, max.max(f64::MIN_POSITIVE)))
-        } else {
-            None
+            (Fitness::ResidualNode, ModelSource::Link(robot)) => {
+                Some(residual_mode(robot, &nominal, spec.probe.measurement)?)
+            }
+            _ => None,
         };
         Ok(Self {
             fitness: spec.fitness,
             sensors: spec.sensors,
             length_m: nominal.link_length_m(),
+            stations: nominal.stations().map(|s| s.locations_m().to_vec()),
             setups,
             payloads_kg,
             residual,
         })
     }
+}
 
+/// The first unmodelled beam mode of `robot` (residual-node): the model with one more beam
+/// mode, the mode's index and its largest |shape| along the link.
+fn residual_mode(
+    robot: &Robot,
+    nominal: &ModalModel,
+    probe: Measurement,
+) -> Result<(ModalModel, usize, f64)> {
+    let modes = robot.spec().beam_modes;
+    if modes >= crate::model::robot::MAX_BEAM_MODES {
+        return Err(AnalysisError::invalid(
+            "fitness",
+            "residual-node needs a model with at most 3 beam modes (the 4th is the residual)",
+        ));
+    }
+    let mut s = robot.spec().clone();
+    s.beam_modes = modes + 1;
+    let augmented = ModalModel::new(&Robot::new(s)?)?;
+    let index = augmented
+        .labels()
+        .iter()
+        .position(|l| *l == ModeLabel::Beam(modes + 1))
+        .ok_or_else(|| AnalysisError::invalid("fitness", "the residual beam mode was not found"))?;
+    let max = grid(nominal.link_length_m(), 2001)
+        .into_iter()
+        .map(|y| residual_shape(&augmented, index, probe, y).abs())
+        .fold(0.0, f64::max);
+    Ok((augmented, index, max.max(f64::MIN_POSITIVE)))
+}
+
+impl PlacementProblem {
     /// Number of probes.
     pub fn sensors(&self) -> usize {
         self.sensors
@@ -369,6 +410,11 @@ impl PlacementProblem {
     /// Link length, m (positions lie in [0, L]).
     pub fn length_m(&self) -> f64 {
         self.length_m
+    }
+
+    /// An imported robot's stations (the positions its placement chooses from), m.
+    pub fn stations(&self) -> Option<&[f64]> {
+        self.stations.as_deref()
     }
 
     /// The nominal setup.
@@ -605,11 +651,60 @@ pub fn refine(problem: &PlacementProblem, positions_m: &[f64], radius_m: f64) ->
     (x, fx)
 }
 
+/// Coordinate search over `stations`: each probe in turn moves to the station that
+/// improves the fitness most, from `positions_m` snapped to the nearest stations, until no
+/// move improves it (at most 20 passes).
+pub fn refine_on_stations(
+    problem: &PlacementProblem,
+    positions_m: &[f64],
+    stations: &[f64],
+) -> (Vec<f64>, f64) {
+    let nearest = |y: f64| {
+        stations
+            .iter()
+            .copied()
+            .min_by(|a, b| (a - y).abs().total_cmp(&(b - y).abs()))
+            .unwrap_or(y)
+    };
+    let mut x: Vec<f64> = positions_m.iter().map(|&y| nearest(y)).collect();
+    let mut fx = problem.fitness(&x);
+    for _ in 0..20 {
+        let mut moved = false;
+        for g in 0..x.len() {
+            let mut trial = x.clone();
+            for &st in stations {
+                trial[g] = st;
+                let f = problem.fitness(&trial);
+                if f > fx {
+                    fx = f;
+                    x[g] = st;
+                    moved = true;
+                }
+            }
+        }
+        if !moved {
+            break;
+        }
+    }
+    x.sort_by(f64::total_cmp);
+    (x, fx)
+}
+
 /// The best of `points` evenly spaced single-probe positions, refined by Brent between its
-/// grid neighbours. `None` for more than one probe (a dense grid is combinatorial there).
+/// grid neighbours (an imported robot: the best station). `None` for more than one probe
+/// (a dense grid is combinatorial there).
 pub fn dense_search(problem: &PlacementProblem, points: usize) -> Option<(f64, f64)> {
     if problem.sensors() != 1 {
         return None;
+    }
+    if let Some(stations) = problem.stations() {
+        return stations.iter().map(|&y| (y, problem.fitness(&[y]))).fold(
+            None,
+            |best: Option<(f64, f64)>, c| match best {
+                Some(b) if b.1 >= c.1 => Some(b),
+                _ => Some(c),
+            },
+        );
     }
     let ys = grid(problem.length_m(), points.max(3));
     let (ibest, _) = ys
@@ -641,7 +736,9 @@ pub struct PerStateOptima {
 /// discontinuous and reported at grid resolution).
 pub fn per_state_optima(setup: &ObservationSetup, points: usize) -> Result<PerStateOptima> {
     let l = setup.model().link_length_m();
-    let ys = grid(l, points.max(3));
+    let stations = setup.model().stations().map(|s| s.locations_m().to_vec());
+    let on_stations = stations.is_some();
+    let ys = stations.unwrap_or_else(|| grid(l, points.max(3)));
     let s = super::sweep::sweep(setup, &ys, None)?;
     let argmax = |v: &[f64]| {
         v.iter()
@@ -658,6 +755,9 @@ pub fn per_state_optima(setup: &ObservationSetup, points: usize) -> Result<PerSt
         .enumerate()
         .map(|(state, v)| {
             let i = argmax(v);
+            if on_stations {
+                return ys[i];
+            }
             let (lo, hi) = (ys[i.saturating_sub(1)], ys[(i + 1).min(ys.len() - 1)]);
             let f = |y: f64| {
                 setup
@@ -707,7 +807,12 @@ const REFINE_RADIUS: f64 = 0.01;
 
 /// Runs the whole placement: GA, refinement, dense comparison and per-state optima.
 pub fn place(robot: &Robot, spec: &PlacementSpec) -> Result<(PlacementProblem, PlacementReport)> {
-    place_cancellable(robot, spec, &AtomicBool::new(false))
+    place_source(
+        &ModelSource::Link(robot.clone()),
+        None,
+        spec,
+        &AtomicBool::new(false),
+    )
 }
 
 /// [`place`], stopping with [`AnalysisError::Cancelled`] soon after `cancel` is set (it is
@@ -715,6 +820,17 @@ pub fn place(robot: &Robot, spec: &PlacementSpec) -> Result<(PlacementProblem, P
 /// caller on another thread whose client went away.
 pub fn place_cancellable(
     robot: &Robot,
+    spec: &PlacementSpec,
+    cancel: &AtomicBool,
+) -> Result<(PlacementProblem, PlacementReport)> {
+    place_source(&ModelSource::Link(robot.clone()), None, spec, cancel)
+}
+
+/// [`place_cancellable`] for any model source, nominal at `at` of its parameter
+/// ([`PlacementProblem::for_source`]); an imported robot places at its stations.
+pub fn place_source(
+    source: &ModelSource,
+    at: Option<f64>,
     spec: &PlacementSpec,
     cancel: &AtomicBool,
 ) -> Result<(PlacementProblem, PlacementReport)> {
@@ -728,14 +844,17 @@ pub fn place_cancellable(
             Ok(())
         }
     };
-    let problem = PlacementProblem::new(robot, spec)?;
+    let problem = PlacementProblem::for_source(source, at, spec)?;
     let ga = genetic_search_cancellable(&problem, &spec.ga, cancel)?;
     check()?;
-    let (refined_positions_m, refined_fitness) = refine(
-        &problem,
-        &ga.best_positions_m,
-        REFINE_RADIUS * problem.length_m(),
-    );
+    let (refined_positions_m, refined_fitness) = match problem.stations() {
+        Some(stations) => refine_on_stations(&problem, &ga.best_positions_m, stations),
+        None => refine(
+            &problem,
+            &ga.best_positions_m,
+            REFINE_RADIUS * problem.length_m(),
+        ),
+    };
     check()?;
     let dense = dense_search(&problem, spec.dense_points);
     check()?;

@@ -113,3 +113,64 @@ fn bad_settings_are_named() {
             .contains("state 7")
     );
 }
+
+#[test]
+fn an_imported_robot_places_at_its_stations_near_the_links_optimum() {
+    // FLASHMan exported with stations every 1 cm (41 between base and tip): the single
+    // accelerometer's best station is within a station spacing of the link's dense optimum;
+    // every position reported is a station.
+    use crate::model::imported::{ModalRobot, export_link, link_stations};
+    let robot = Robot::new(flashman_spec()).unwrap();
+    let spec = accel_spec(Fitness::Quality, 3, 2001);
+    let (_, link) = place(&robot, &spec).unwrap();
+    let stations = link_stations(&robot, 41);
+    let source = ModelSource::Imported(
+        ModalRobot::new(export_link(&robot, &[robot.tip().mass_kg], &stations).unwrap()).unwrap(),
+    );
+    let (problem, imported) = place_source(&source, None, &spec, &AtomicBool::new(false)).unwrap();
+    let (y_link, q_link) = link.dense.unwrap();
+    let (y_imp, q_imp) = imported.dense.unwrap();
+    assert!((y_imp - y_link).abs() <= 0.0101, "{y_imp} vs {y_link}");
+    // At the stations the imported fitness is the link's (1e-9), so the best station is
+    // the link's best station. Q is sharply peaked (1.2e-6 at the link's 0.4123 m against
+    // 4.3e-7 at the 0.41 m station): 1 cm stations are coarse for it, by design of this test.
+    let link_problem = PlacementProblem::new(&robot, &spec).unwrap();
+    let link_best = stations
+        .iter()
+        .map(|&y| (y, link_problem.fitness(&[y])))
+        .fold(
+            (0.0, f64::NEG_INFINITY),
+            |a, b| if b.1 > a.1 { b } else { a },
+        );
+    assert_eq!(y_imp, link_best.0);
+    assert!(
+        (q_imp / link_best.1 - 1.0).abs() < 1e-9,
+        "{q_imp} vs {link_best:?}"
+    );
+    assert!(q_imp <= q_link);
+    let on_station = |y: &f64| stations.iter().any(|s| (s - y).abs() < 1e-12);
+    assert!(imported.refined_positions_m.iter().all(on_station));
+    assert!(imported.per_state.physical_m.iter().all(on_station));
+    assert_eq!(problem.stations().unwrap().len(), stations.len());
+    // Two probes: the coordinate search ends on stations, no worse than the GA snapped.
+    let mut two = spec.clone();
+    two.sensors = 2;
+    let (p2, r2) = place_source(&source, None, &two, &AtomicBool::new(false)).unwrap();
+    assert!(r2.refined_positions_m.iter().all(on_station));
+    let snapped: Vec<f64> = r2
+        .ga
+        .best_positions_m
+        .iter()
+        .map(|&y| {
+            *stations
+                .iter()
+                .min_by(|a, b| (*a - y).abs().total_cmp(&(*b - y).abs()))
+                .unwrap()
+        })
+        .collect();
+    assert!(r2.refined_fitness >= p2.fitness(&snapped));
+    // Residual-node needs the link.
+    let residual = accel_spec(Fitness::ResidualNode, 3, 201);
+    let e = PlacementProblem::for_source(&source, None, &residual).unwrap_err();
+    assert!(e.to_string().contains("residual-node"), "{e}");
+}
