@@ -420,7 +420,8 @@ fn design_text(d: &DesignReport) -> String {
     if let Some(m) = &d.stability_map {
         let _ = writeln!(
             s,
-            "\nstability map: spectral radius of the coupled loop (rows: designed payload, columns: true payload, kg)"
+            "\nstability map: spectral radius of the coupled loop (rows: designed {p}, columns: true {p})",
+            p = m.parameter
         );
         let _ = write!(s, "{:>9}", "");
         for t in &m.true_payloads_kg {

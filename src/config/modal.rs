@@ -8,7 +8,8 @@
 //! are for a base excitation along the model's global axes, not the gain of a belt or hub
 //! input, and its mode shapes come from separate node tables keyed by node numbers, with a
 //! normalisation the user chooses. Converting needs the user's mapping of nodes to stations
-//! and of the drive to a load vector (ΦᵀQ), so it is left to a script (the README shows one).
+//! and of the drive to a load vector (ΦᵀQ), so it is left to the user (the README lists
+//! the steps).
 //! Validation happens once, in `flexstate_core::model::ModalRobot::new`.
 
 use serde::{Deserialize, Serialize};
