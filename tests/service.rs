@@ -1337,3 +1337,78 @@ async fn a_glitching_accelerometer_is_stepped_without_and_the_run_goes_on() {
     assert_eq!(field_of(&e), "samples.samples[3].drive_position_m");
     s.stop();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_imported_modal_robot_runs_like_the_link_it_was_exported_from() {
+    // The demo robot exported at the scheduled bank's payloads (`model --export-modal`),
+    // stored as a `kind = "modal"` robot over REST (TOML), and the same cell stream run under
+    // each: the same selections at every sample, payloads, tips and commands within 1e-9.
+    let export = flexstate(&[
+        "model",
+        "examples/flashman-table10.toml",
+        "--export-modal",
+        "0.35..0.55:5",
+    ]);
+    assert!(
+        export.status.success(),
+        "{}",
+        String::from_utf8_lossy(&export.stderr)
+    );
+    let modal_toml = String::from_utf8(export.stdout).unwrap();
+    let db = temp_db("imported-modal");
+    let s = Server::start(&db, &[]);
+    let (st, _) = post(&s, "/api/v1/robots?id=link", &robot_json()).await;
+    assert_eq!(st, 201);
+    let r = post_as(
+        &s,
+        "/api/v1/robots?id=imported",
+        "application/toml",
+        &modal_toml,
+    )
+    .await;
+    assert_eq!(r.status().as_u16(), 201, "{}", r.text().await.unwrap());
+    let (st, _) = post(
+        &s,
+        "/api/v1/banks?id=scheduled",
+        flexstate::demo::DEMO_SCHEDULED_BANK_JSON,
+    )
+    .await;
+    assert_eq!(st, 201);
+    // Its model over REST: modal, at a listed payload.
+    let (st, m) = get(&s, "/api/v1/robots/imported/model?at=0.45").await;
+    assert_eq!(st, 200, "{m}");
+    assert_eq!(m["kind"], "modal");
+    let (frames, layout) = cell_frames(3_000, 10);
+    let mut runs = Vec::new();
+    for robot in ["link", "imported"] {
+        let mut start = start_frame(layout.clone());
+        if let Some(In::Start(st)) = &mut start.frame {
+            st.robot_id = robot.into();
+            st.bank_id = "scheduled".into();
+        }
+        let mut all = vec![start];
+        all.extend(frames.iter().cloned());
+        all.push(finish_frame());
+        let r = exchange(&s, all).await;
+        assert!(r.error.is_none(), "{robot}: {:?}", r.error);
+        assert_eq!(r.estimates.len(), 3_000, "{robot}");
+        runs.push(r.estimates);
+    }
+    let mut worst = [0.0f64; 3];
+    for (a, b) in runs[0].iter().zip(&runs[1]) {
+        assert_eq!(a.selected, b.selected, "seq {}", a.seq);
+        worst[0] = worst[0].max((a.payload_kg - b.payload_kg).abs());
+        worst[1] = worst[1].max((a.tip_position_m - b.tip_position_m).abs());
+        worst[2] = worst[2].max((a.command_m - b.command_m).abs());
+    }
+    assert!(
+        worst.iter().all(|w| *w < 1e-9),
+        "payload, tip, command gaps {worst:?}"
+    );
+    // A state-space robot is refused, naming kind.
+    let ss = std::fs::read_to_string("examples/state-space/thesis-mass-spring.toml").unwrap();
+    let r = post_as(&s, "/api/v1/robots?id=ss", "application/toml", &ss).await;
+    assert_eq!(r.status().as_u16(), 422);
+    assert!(r.text().await.unwrap().contains("kind"));
+    s.stop();
+}

@@ -18,7 +18,7 @@ use std::path::Path;
 
 use thiserror::Error;
 
-use flexstate_core::model::{ModalRobot, ModelError, Robot, StateSpaceRobot};
+use flexstate_core::model::{ModalRobot, ModelError, ModelSource, Robot, StateSpaceRobot};
 
 pub use model::ModelReport;
 pub use placement::{PlacementOutput, PlacementRequest};
@@ -132,14 +132,27 @@ pub fn parse_any_robot(text: &str, format: Format) -> Result<AnyRobot, ConfigErr
     Ok(AnyRobot::Link(Robot::try_from(config)?))
 }
 
-/// Parses and validates the description of a link robot (`gantry` or `rotary`), the kinds
-/// the service, placement and the simulator model; another kind is refused, naming `kind`.
+/// Parses and validates a robot the service runs: a link (`gantry`, `rotary`) or an
+/// imported modal robot; a state-space robot is refused, naming `kind`.
+pub fn parse_model_source(text: &str, format: Format) -> Result<ModelSource, ConfigError> {
+    match parse_any_robot(text, format)? {
+        AnyRobot::Link(r) => Ok(ModelSource::Link(r)),
+        AnyRobot::Modal(r) => Ok(ModelSource::Imported(r)),
+        AnyRobot::StateSpace(_) => Err(ConfigError::Invalid {
+            field: "kind".into(),
+            reason: "the service runs banks of modal models: give a gantry, rotary or modal robot (`flexstate model` and `flexstate design` take a state_space robot)".into(),
+        }),
+    }
+}
+
+/// Parses and validates the description of a link robot (`gantry` or `rotary`), the kind
+/// the simulator and the demo model; another kind is refused, naming `kind`.
 pub fn parse_robot(text: &str, format: Format) -> Result<Robot, ConfigError> {
     match parse_any_robot(text, format)? {
         AnyRobot::Link(r) => Ok(r),
         AnyRobot::StateSpace(_) | AnyRobot::Modal(_) => Err(ConfigError::Invalid {
             field: "kind".into(),
-            reason: "the service and the simulator build their robots from a link: give a gantry or rotary robot (`flexstate model` and `flexstate design` take modal and state_space robots too)".into(),
+            reason: "the simulator builds its robots from a link: give a gantry or rotary robot (`flexstate model`, `placement` and `design` take modal robots too, and the service runs them)".into(),
         }),
     }
 }

@@ -11,8 +11,8 @@ use utoipa::ToSchema;
 use super::rows;
 use flexstate_core::model::convergence::{TRUNCATION_WARNING, frequency_changes};
 use flexstate_core::model::{
-    DiscreteModel, DriveSpec, ImportedInput, ModalModel, ModalRobot, ModelError, Robot,
-    RotaryInput, SensorSpec,
+    DiscreteModel, DriveSpec, ImportedInput, ModalModel, ModalRobot, ModelError, ModelSource,
+    Robot, RotaryInput, SensorSpec,
 };
 
 /// Everything the modeling core derives from a robot description.
@@ -204,6 +204,21 @@ impl ModelReport {
         report.clamped_amm_frequencies_hz =
             ModalModel::clamped_amm_frequencies_hz(robot, basis_functions)?;
         Ok((report, m))
+    }
+
+    /// The report of any model source: a link's own model, or an imported robot's at
+    /// `value` (default its lowest listed value, `ModelSource::reference_value`).
+    pub fn of_source(
+        source: &ModelSource,
+        value: Option<f64>,
+        sample_rate_hz: Option<f64>,
+    ) -> Result<(Self, ModalModel), ModelError> {
+        match source {
+            ModelSource::Link(r) => Self::build(r, sample_rate_hz),
+            ModelSource::Imported(r) => {
+                Self::build_imported(r, value.unwrap_or(source.reference_value()), sample_rate_hz)
+            }
+        }
     }
 
     /// The model of an imported robot at `value` of its parameter (`kind` `modal`,

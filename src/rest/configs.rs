@@ -18,7 +18,7 @@ use flexstate_core::model::ModelSource;
 use super::auth::Caller;
 use super::{Document, body, query};
 use crate::config::bank::BankConfig;
-use crate::config::{ModelReport, PlacementOutput, PlacementRequest, parse_robot};
+use crate::config::{ModelReport, PlacementOutput, PlacementRequest, parse_model_source};
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
 use crate::store::audit::Actor;
@@ -90,6 +90,9 @@ pub struct ModelQuery {
     pub sample_rate_hz: Option<f64>,
     /// A revision number (default the latest).
     pub revision: Option<u64>,
+    /// A modal robot: the parameter value (default its lowest listed value; between two
+    /// sets the model is interpolated).
+    pub at: Option<f64>,
 }
 
 fn document(r: &ConfigRevision) -> Result<ConfigDocument, ServiceError> {
@@ -213,12 +216,21 @@ async fn validate(
 ) -> Result<String, ServiceError> {
     match kind {
         ConfigKind::Robot => {
-            let robot =
-                parse_robot(&doc.text, doc.format).map_err(|e| ServiceError::config("", e))?;
-            tokio::task::spawn_blocking(move || ModelReport::build(&robot, Some(1000.0)))
-                .await
-                .map_err(|e| ServiceError::Internal(e.to_string()))?
-                .map_err(|e| ServiceError::config("", e.into()))?;
+            let robot = parse_model_source(&doc.text, doc.format)
+                .map_err(|e| ServiceError::config("", e))?;
+            tokio::task::spawn_blocking(move || {
+                // Every listed set of an imported robot builds (a link has one model).
+                let values = match &robot {
+                    ModelSource::Link(_) => vec![None],
+                    ModelSource::Imported(r) => r.values().into_iter().map(Some).collect(),
+                };
+                values
+                    .into_iter()
+                    .try_for_each(|v| ModelReport::of_source(&robot, v, Some(1000.0)).map(|_| ()))
+            })
+            .await
+            .map_err(|e| ServiceError::Internal(e.to_string()))?
+            .map_err(|e| ServiceError::config("", e.into()))?;
             Ok(doc.parse::<serde_json::Value>()?.to_string())
         }
         ConfigKind::Bank => {
@@ -389,7 +401,7 @@ pub async fn robot_model(
     }
     let (_, robot) = s.robot(&id, q.revision).await?;
     let report = tokio::task::spawn_blocking(move || {
-        ModelReport::build(&robot, q.sample_rate_hz).map(|(r, _)| r)
+        ModelReport::of_source(&robot, q.at, q.sample_rate_hz).map(|(r, _)| r)
     })
     .await
     .map_err(|e| ServiceError::Internal(e.to_string()))?
@@ -411,7 +423,6 @@ pub async fn robot_placement(
 ) -> Result<Json<serde_json::Value>, ServiceError> {
     let request: PlacementRequest = body(&headers, b)?.parse()?;
     let (_, robot) = s.robot(&id, None).await?;
-    let robot = ModelSource::Link(robot);
     let spec = request
         .to_spec(&robot)
         .map_err(|e| ServiceError::config("", e))?;

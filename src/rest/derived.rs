@@ -15,7 +15,6 @@ use utoipa::{IntoParams, ToSchema};
 
 use flexstate_core::analysis::placement::PlacementProblem;
 use flexstate_core::estimate::bank::Bank;
-use flexstate_core::model::{ModalModel, ModelSource};
 
 use super::query;
 use crate::config::PlacementRequest;
@@ -92,12 +91,12 @@ pub async fn robot_along_link(
     let out = s
         .expensive(move |_| {
             let request = PlacementRequest::default();
-            let spec = request
-                .to_spec(&ModelSource::Link(robot.clone()))
-                .map_err(|e| e.to_string())?;
-            let problem = PlacementProblem::new(&robot, &spec).map_err(|e| e.to_string())?;
+            let spec = request.to_spec(&robot).map_err(|e| e.to_string())?;
+            let problem =
+                PlacementProblem::for_source(&robot, Some(robot.reference_value()), &spec)
+                    .map_err(|e| e.to_string())?;
             let sweep = sweep_output(&problem, &request, points).map_err(|e| e.to_string())?;
-            let modal = ModalModel::new(&robot).map_err(|e| e.to_string())?;
+            let modal = problem.nominal().model().clone();
             let rows: Vec<_> = sweep
                 .positions_m
                 .iter()
@@ -223,7 +222,7 @@ pub async fn bank_design(
     let bound = spec.scheduling.map(|sch| 1.0 - 2.0 * sch.margin);
     let subject = format!("bank '{id}' on robot '{}'", q.robot);
     let built = s
-        .expensive(move |_| Bank::new(&robot, spec, fs, 0.0).map_err(|e| e.to_string()))
+        .expensive(move |_| Bank::from_source(&robot, spec, fs, 0.0).map_err(|e| e.to_string()))
         .await?
         .map_err(|e| ServiceError::precondition(subject, e))?;
     let radii = built.closed_loop_radii();

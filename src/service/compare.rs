@@ -25,7 +25,7 @@
 
 use std::collections::HashMap;
 
-use flexstate_core::model::{DiscreteModel, ModalModel, OutputRow, Robot, SensorSpec};
+use flexstate_core::model::{DiscreteModel, ModalModel, ModelSource, OutputRow, SensorSpec};
 use flexstate_core::nalgebra::{DMatrix, DVector};
 use serde::Serialize;
 
@@ -50,13 +50,15 @@ pub struct EffectModel {
 }
 
 impl EffectModel {
-    /// `robot`'s model at `sample_rate_hz`, seen through `tip`.
-    pub fn new(robot: &Robot, tip: &SensorSpec, sample_rate_hz: f64) -> Result<Self, ServiceError> {
-        let modal =
-            ModalModel::new(robot).map_err(|e| ServiceError::invalid("robot", e.to_string()))?;
+    /// `modal` at `sample_rate_hz`, seen through `tip`.
+    pub fn new(
+        modal: &ModalModel,
+        tip: &SensorSpec,
+        sample_rate_hz: f64,
+    ) -> Result<Self, ServiceError> {
         let row = modal.sensor_row(tip);
         let d = DiscreteModel::new(
-            &modal,
+            modal,
             sample_rate_hz,
             modal.outputs(std::slice::from_ref(tip)),
         )
@@ -369,7 +371,7 @@ async fn effect_models(
     store: &Store,
     limits: &Limits,
     source: &RunRow,
-    robot: &Robot,
+    robot: &ModelSource,
     moves: &[MoveRow],
 ) -> Result<EffectModels, ServiceError> {
     let fs = source.sample_rate_hz;
@@ -395,7 +397,10 @@ async fn effect_models(
         .ok()
         .filter(|s| s.moving_dwell_s.is_none());
     // Each model once (the nominal robot first), and per move the index of its model.
-    let mut models = vec![EffectModel::new(robot, &tip, fs)?];
+    let reference = robot
+        .reference_model()
+        .map_err(|e| ServiceError::invalid("robot", e.to_string()))?;
+    let mut models = vec![EffectModel::new(&reference, &tip, fs)?];
     let mut index_of: HashMap<u32, usize> = HashMap::new();
     let mut per_move = Vec::with_capacity(moves.len());
     for m in moves {
@@ -406,11 +411,11 @@ async fn effect_models(
                 match index_of.get(&i) {
                     Some(&k) => k,
                     None => {
-                        let r = spec
-                            .grid_point(robot, i as usize)
+                        let m = spec
+                            .candidate_model(robot, i as usize)
                             .map_err(|e| ServiceError::Internal(format!("candidate {i}: {e}")))?
                             .2;
-                        models.push(EffectModel::new(&r, &tip, fs)?);
+                        models.push(EffectModel::new(&m, &tip, fs)?);
                         index_of.insert(i, models.len() - 1);
                         models.len() - 1
                     }
@@ -535,7 +540,7 @@ mod tests {
             .max_by(|a, b| a.location_m.total_cmp(&b.location_m))
             .unwrap()
             .clone();
-        let model = EffectModel::new(&robot, &tip, fs).unwrap();
+        let model = EffectModel::new(&ModalModel::new(&robot).unwrap(), &tip, fs).unwrap();
         let quiet = SensorNoise {
             enabled: false,
             encoder_resolution: None,

@@ -50,7 +50,7 @@ pub struct Summary {
 /// its configuration.
 pub fn layout_sensors<'a>(
     run: &'a RunRow,
-    robot: &'a flexstate_core::model::Robot,
+    robot: &'a flexstate_core::model::ModelSource,
 ) -> impl Iterator<Item = (usize, &'a flexstate_core::model::SensorSpec)> {
     run.sensor_layout
         .iter()
@@ -59,7 +59,7 @@ pub fn layout_sensors<'a>(
 }
 
 /// Index of the accelerometer farthest along the link in the run's layout (the tip one).
-pub fn tip_sensor(run: &RunRow, robot: &flexstate_core::model::Robot) -> Option<usize> {
+pub fn tip_sensor(run: &RunRow, robot: &flexstate_core::model::ModelSource) -> Option<usize> {
     layout_sensors(run, robot)
         .filter(|(_, s)| matches!(s.kind, SensorKind::Accelerometer))
         .map(|(i, s)| (i, s.location_m))

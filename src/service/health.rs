@@ -23,7 +23,7 @@ use flexstate_core::analysis::drive_health::{
     Estimate, WindowHealth, combine, identify_window, trend,
 };
 use flexstate_core::analysis::modal_fit::FitWindow;
-use flexstate_core::model::{ModeLabel, Robot};
+use flexstate_core::model::{ModeLabel, ModelSource, Robot};
 use serde::{Deserialize, Serialize};
 
 use super::AppState;
@@ -123,7 +123,7 @@ pub struct RunHealth {
 /// Identifies and stores the drive health of `run` (just finished, not a replay) in the
 /// background, one run at a time (`AppState::health_identifier`): the client's `Finished`
 /// does not wait for it, and runs that finish together do not take every core at once.
-pub fn record_later(state: &AppState, run: RunRow, robot: Robot) {
+pub fn record_later(state: &AppState, run: RunRow, robot: ModelSource) {
     let store = state.store.clone();
     let permits = state.health_identifier.clone();
     tokio::spawn(async move {
@@ -137,7 +137,11 @@ pub fn record_later(state: &AppState, run: RunRow, robot: Robot) {
 /// Identifies and stores the drive health of `run` (just finished, not a replay). A run
 /// it cannot judge gets a row saying why; a failure to read or store is logged and the run
 /// stays finished without one.
-pub async fn record(store: &Store, run: &RunRow, robot: &Robot) {
+pub async fn record(store: &Store, run: &RunRow, robot: &ModelSource) {
+    // An imported robot has no drive parameters to identify: no row, nothing to log.
+    let ModelSource::Link(robot) = robot else {
+        return;
+    };
     let health = match identify_run(store, run, robot).await {
         Ok(h) => h,
         Err(e) => {
@@ -220,7 +224,7 @@ struct WindowData {
 }
 
 /// The run's sensors the robot knows, as (layout index, noise standard deviation).
-fn channels(run: &RunRow, robot: &Robot) -> Vec<(usize, f64)> {
+fn channels(run: &RunRow, robot: &ModelSource) -> Vec<(usize, f64)> {
     let band = run.sample_rate_hz / 2.0;
     super::finalize::layout_sensors(run, robot)
         .map(|(i, s)| (i, s.noise_density * band.sqrt()))
@@ -276,7 +280,7 @@ pub async fn identify_run(
     let events = store.events(&run.id).await?;
     let last_seq = run.durable_seq.unwrap_or(0);
     let fs = run.sample_rate_hz;
-    let chans = channels(run, robot);
+    let chans = channels(run, &ModelSource::Link(robot.clone()));
     let shortest = (MIN_WINDOW_S * fs).round() as usize;
     let mut data = Vec::new();
     let mut skipped = 0u32;
@@ -288,7 +292,7 @@ pub async fn identify_run(
             skipped += 1;
         }
     }
-    let configured = belt_stiffness(robot);
+    let configured = belt_stiffness(&ModelSource::Link(robot.clone()));
     let robot = robot.clone();
     let noise: Vec<f64> = chans.iter().map(|c| c.1).collect();
     let fits = tokio::task::spawn_blocking(move || {
@@ -310,10 +314,13 @@ pub async fn identify_run(
 }
 
 /// A gantry's configured belt stiffness, N/m.
-pub fn belt_stiffness(robot: &Robot) -> Option<f64> {
-    match robot.drive() {
-        flexstate_core::model::DriveSpec::Gantry { belt, .. } => Some(belt.stiffness_n_m()),
-        flexstate_core::model::DriveSpec::Rotary { .. } => None,
+pub fn belt_stiffness(robot: &ModelSource) -> Option<f64> {
+    match robot {
+        ModelSource::Link(r) => match r.drive() {
+            flexstate_core::model::DriveSpec::Gantry { belt, .. } => Some(belt.stiffness_n_m()),
+            flexstate_core::model::DriveSpec::Rotary { .. } => None,
+        },
+        ModelSource::Imported(_) => None,
     }
 }
 

@@ -22,11 +22,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use flexstate_core::model::Robot;
+use flexstate_core::model::ModelSource;
 use tokio::sync::watch;
 
 use crate::config::bank::BankConfig;
-use crate::config::{Format, parse_robot};
+use crate::config::{Format, parse_model_source};
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::store::writer::{StoreHealth, WriterHandle};
@@ -303,7 +303,7 @@ impl AppState {
         &self,
         id: &str,
         revision: Option<u64>,
-    ) -> Result<(ConfigRevision, Robot), ServiceError> {
+    ) -> Result<(ConfigRevision, ModelSource), ServiceError> {
         load_robot(&self.store, id, revision).await
     }
 
@@ -317,14 +317,15 @@ impl AppState {
     }
 }
 
-/// Loads and validates a stored robot revision (`None`: the latest).
+/// Loads and validates a stored robot revision (`None`: the latest): a link or an imported
+/// modal robot.
 pub async fn load_robot(
     store: &Store,
     id: &str,
     revision: Option<u64>,
-) -> Result<(ConfigRevision, Robot), ServiceError> {
+) -> Result<(ConfigRevision, ModelSource), ServiceError> {
     let rev = store.get_config(ConfigKind::Robot, id, revision).await?;
-    let robot = parse_robot(&rev.body, Format::Json)
+    let robot = parse_model_source(&rev.body, Format::Json)
         .map_err(|e| ServiceError::Internal(format!("stored robot {id}: {e}")))?;
     Ok((rev, robot))
 }

@@ -23,7 +23,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use flexstate_core::estimate::bank::{Bank, BuildWhenDue};
-use flexstate_core::model::Robot;
+use flexstate_core::model::ModelSource;
 use tokio::sync::watch;
 
 use super::machine::{Event, EventKind, MAX_BATCH_SAMPLES, Output, RunMachine};
@@ -119,7 +119,7 @@ pub struct Prepared {
     pub source: RunRow,
     /// The derived run as created.
     pub derived: RunRow,
-    robot: Robot,
+    robot: ModelSource,
     bank: BankConfig,
     built: Bank,
 }
@@ -190,7 +190,7 @@ pub async fn prepare(
 }
 
 /// Refuses a robot revision whose sensors are not the run's layout, in order.
-fn check_layout(source: &RunRow, robot: &Robot, revision: u64) -> Result<(), ServiceError> {
+fn check_layout(source: &RunRow, robot: &ModelSource, revision: u64) -> Result<(), ServiceError> {
     let ids: Vec<&str> = robot.sensors().iter().map(|s| s.id.as_str()).collect();
     if ids
         .iter()

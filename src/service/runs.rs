@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use flexstate_core::estimate::bank::{Bank, MAX_MODELS};
-use flexstate_core::model::Robot;
+use flexstate_core::model::ModelSource;
 use tokio::sync::watch;
 
 use super::finalize::{Summary, analyse_stored, tip_sensor};
@@ -79,7 +79,7 @@ pub struct OpenRun {
     /// Its row as stored when it opened.
     pub run: RunRow,
     /// Its robot revision.
-    pub robot: Robot,
+    pub robot: ModelSource,
     /// Its machine, ready for the next sample (a resumed one has replayed the stored ones).
     pub machine: RunMachine,
     /// No other stream can attach while this is held.
@@ -128,7 +128,7 @@ fn state_names(n: usize) -> Vec<String> {
 /// estimates are those of the run it replays.
 pub fn machine_settings(
     run: &RunRow,
-    robot: &Robot,
+    robot: &ModelSource,
     bank: &BankConfig,
     chunk_samples: usize,
 ) -> MachineSettings {
@@ -167,7 +167,7 @@ pub fn machine_settings(
 fn new_machine(
     state: &AppState,
     run: &RunRow,
-    robot: &Robot,
+    robot: &ModelSource,
     bank: &BankConfig,
     built: Bank,
 ) -> RunMachine {
@@ -184,7 +184,7 @@ fn new_machine(
 /// FAILED_PRECONDITION naming the key.
 pub async fn build_bank(
     limits: &Limits,
-    robot: &Robot,
+    robot: &ModelSource,
     bank: &BankConfig,
     fs: f64,
 ) -> Result<Bank, ServiceError> {
@@ -199,7 +199,7 @@ pub async fn build_bank(
     let count: usize = spec.axes.iter().map(|a| a.values.len()).product();
     limits.check_models("bank.candidates", count)?;
     let robot = robot.clone();
-    tokio::task::spawn_blocking(move || Bank::new(&robot, spec, fs, 0.0))
+    tokio::task::spawn_blocking(move || Bank::from_source(&robot, spec, fs, 0.0))
         .await
         .map_err(|e| ServiceError::Internal(e.to_string()))?
         .map_err(|e| ServiceError::precondition("bank", format!("does not fit the robot: {e}")))
@@ -230,7 +230,7 @@ fn check_start(s: &StartRun) -> Result<(), ServiceError> {
 fn check_layout(
     state: &AppState,
     s: &StartRun,
-    robot: &Robot,
+    robot: &ModelSource,
     revision: u64,
 ) -> Result<(), ServiceError> {
     let configured: Vec<&str> = robot.sensors().iter().map(|x| x.id.as_str()).collect();
@@ -463,7 +463,7 @@ pub async fn settle(
 pub async fn finish(
     store: &Store,
     open: &RunRow,
-    robot: &Robot,
+    robot: &ModelSource,
 ) -> Result<(RunRow, Summary), ServiceError> {
     let run = store.get_run(&open.id).await?;
     let (summary, moves) = analyse_stored(store, &run, tip_sensor(&run, robot)).await?;

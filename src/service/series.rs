@@ -11,7 +11,7 @@
 use std::collections::HashMap;
 
 use flexstate_core::estimate::bank::BankSpec;
-use flexstate_core::model::{ModalModel, OutputModel, Robot};
+use flexstate_core::model::{ModelSource, OutputModel};
 
 use crate::store::codec::{self, EstimateRecord, SampleRecord};
 
@@ -191,7 +191,7 @@ const MAX_MODELS: usize = 64;
 /// ŷ = C z + D u of the selected candidate, its rows in the run's sensor layout: the rows
 /// of each candidate built once (its modal model at its grid point) and kept.
 pub struct OutputPredictor {
-    robot: Robot,
+    robot: ModelSource,
     spec: BankSpec,
     /// For each layout position, the row of the robot's output model.
     rows: Vec<Option<usize>>,
@@ -202,7 +202,7 @@ pub struct OutputPredictor {
 impl OutputPredictor {
     /// A predictor for a run of `robot` under `spec` with sensors `layout`; `None` for a
     /// moving grid, whose candidate indices name different grid points as it moves.
-    pub fn new(robot: Robot, spec: BankSpec, layout: &[String]) -> Option<Self> {
+    pub fn new(robot: ModelSource, spec: BankSpec, layout: &[String]) -> Option<Self> {
         if spec.moving_dwell_s.is_some() {
             return None;
         }
@@ -230,9 +230,9 @@ impl OutputPredictor {
             }
             let built = self
                 .spec
-                .grid_point(&self.robot, i as usize)
+                .candidate_model(&self.robot, i as usize)
                 .ok()
-                .and_then(|(_, _, r)| ModalModel::new(&r).ok().map(|m| m.outputs(r.sensors())));
+                .map(|(_, _, m)| m.outputs(self.robot.sensors()));
             self.models.insert(i, built);
         }
         let Some(Some(out)) = self.models.get(&i) else {

@@ -15,7 +15,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use flexstate_core::estimate::bank::Bank;
-use flexstate_core::model::Robot;
+use flexstate_core::model::ModelSource;
 use tokio::sync::watch;
 
 use super::AppState;
@@ -83,7 +83,7 @@ fn measure_step_ns(bank: &Bank, sensors: usize) -> f64 {
 pub async fn prepare(
     state: &AppState,
     s: &StartRun,
-    robot: &Robot,
+    robot: &ModelSource,
     main: &Bank,
 ) -> Result<Vec<PreparedShadow>, ServiceError> {
     if s.shadow_banks.is_empty() {
@@ -172,7 +172,7 @@ fn check_budget(
 pub async fn create(
     state: &AppState,
     run: &RunRow,
-    robot: &Robot,
+    robot: &ModelSource,
     prepared: Vec<PreparedShadow>,
 ) -> Result<(Vec<ShadowLane>, Vec<ShadowRun>), ServiceError> {
     let mut lanes = Vec::with_capacity(prepared.len());
@@ -220,7 +220,7 @@ pub async fn create(
 pub async fn end(
     store: &Store,
     shadows: &[ShadowRun],
-    robot: &Robot,
+    robot: &ModelSource,
     finished: bool,
     last_seq: Option<u64>,
 ) {

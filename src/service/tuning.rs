@@ -22,7 +22,7 @@ use flexstate_core::estimate::bank::BankSpec;
 use flexstate_core::estimate::design::KalmanDesign;
 use std::collections::HashMap;
 
-use flexstate_core::model::{DiscreteModel, ModalModel, Robot, SensorKind};
+use flexstate_core::model::{DiscreteModel, ModelSource, SensorKind};
 use flexstate_core::nalgebra::{DMatrix, DVector};
 use serde::Serialize;
 
@@ -233,13 +233,17 @@ struct CandidateFilter {
 }
 
 impl CandidateFilter {
-    fn build(robot: &Robot, spec: &BankSpec, index: u32, fs: f64) -> Result<Self, ServiceError> {
+    fn build(
+        robot: &ModelSource,
+        spec: &BankSpec,
+        index: u32,
+        fs: f64,
+    ) -> Result<Self, ServiceError> {
         let fail = |e: String| ServiceError::Internal(format!("candidate {index}: {e}"));
-        let (_, _, r) = spec
-            .grid_point(robot, index as usize)
+        let (_, _, modal) = spec
+            .candidate_model(robot, index as usize)
             .map_err(|e| fail(e.to_string()))?;
-        let modal = ModalModel::new(&r).map_err(|e| fail(e.to_string()))?;
-        let dm = DiscreteModel::new(&modal, fs, modal.outputs(r.sensors()))
+        let dm = DiscreteModel::new(&modal, fs, modal.outputs(robot.sensors()))
             .map_err(|e| fail(e.to_string()))?;
         let gains = KalmanDesign {
             noise: spec.high_gain.clone(),
@@ -265,7 +269,7 @@ impl CandidateFilter {
 /// with the candidate the bank selected for it (built once, the first time), the state
 /// carried over when the selection switches, as the bank's own switching does.
 struct Tuner {
-    robot: Robot,
+    robot: ModelSource,
     spec: BankSpec,
     fs: f64,
     filters: HashMap<u32, CandidateFilter>,
@@ -465,7 +469,7 @@ pub async fn tuning(
         .map(|(i, n)| (*i, *n as f64 / total.max(1) as f64))
         .ok_or_else(|| ServiceError::precondition(subject(), "has no stored estimates to judge"))?;
     let (values, _, _) = spec
-        .grid_point(&robot, index as usize)
+        .candidate_model(&robot, index as usize)
         .map_err(|e| ServiceError::Internal(format!("candidate {index}: {e}")))?;
     let candidate = TunedCandidate {
         index,
@@ -492,13 +496,15 @@ pub async fn tuning(
 
 fn build_tuner(
     run: &RunRow,
-    robot: &Robot,
+    robot: &ModelSource,
     spec: &BankSpec,
     moves: &[MoveRow],
     req: &TuningRequest,
 ) -> Result<Tuner, ServiceError> {
     let fs = run.sample_rate_hz;
-    let modal = ModalModel::new(robot).map_err(|e| ServiceError::Internal(e.to_string()))?;
+    let modal = robot
+        .reference_model()
+        .map_err(|e| ServiceError::Internal(e.to_string()))?;
     let (n, p) = (2 * modal.modes(), robot.sensors().len());
     let window = ((req.window_s * fs).round() as usize).max(1);
     Ok(Tuner {
@@ -537,7 +543,7 @@ fn density_text(kind: SensorKind, v: f64) -> String {
 
 fn report(
     run: &RunRow,
-    robot: &Robot,
+    robot: &ModelSource,
     candidate: TunedCandidate,
     tuner: Tuner,
     moves: &[MoveRow],

@@ -55,6 +55,23 @@ impl ModelSource {
         }
     }
 
+    /// The model the robot is described at when no value is named: a link's own, an
+    /// imported robot's only set or, when it lists several, its lowest-valued one.
+    pub fn reference_model(&self) -> Result<ModalModel> {
+        match self {
+            ModelSource::Link(r) => ModalModel::new(r),
+            ModelSource::Imported(r) => r.model_at(self.reference_value()),
+        }
+    }
+
+    /// The parameter value of [`ModelSource::reference_model`].
+    pub fn reference_value(&self) -> f64 {
+        match self {
+            ModelSource::Link(r) => r.tip().mass_kg,
+            ModelSource::Imported(r) => r.values()[0],
+        }
+    }
+
     /// The value the robot is described at: a link's tip mass, an imported robot's only
     /// set (`None` when it lists several).
     pub fn nominal(&self) -> Option<f64> {
