@@ -9,6 +9,8 @@
 
 pub mod amm;
 pub mod basis;
+pub mod chain;
+mod chain_fe;
 pub mod convergence;
 pub mod discrete;
 pub mod error;

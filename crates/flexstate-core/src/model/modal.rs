@@ -147,7 +147,10 @@ pub struct ModalModel {
 const MAX_EIGEN_ITERATIONS: usize = 10_000;
 
 /// Mass-normalised solution of (K − ω²M)v = 0, ascending (eq. 116–117).
-fn generalized_eigen(m: &DMatrix<f64>, k: &DMatrix<f64>) -> Result<(DVector<f64>, DMatrix<f64>)> {
+pub(crate) fn generalized_eigen(
+    m: &DMatrix<f64>,
+    k: &DMatrix<f64>,
+) -> Result<(DVector<f64>, DMatrix<f64>)> {
     let chol = m
         .clone()
         .cholesky()

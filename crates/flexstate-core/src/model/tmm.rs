@@ -52,12 +52,12 @@ pub struct BeamSegment {
 
 impl BeamSegment {
     /// (l⁴μ/EI)^{1/4}: β = √ω · this.
-    fn beta_per_sqrt_omega(&self) -> f64 {
+    pub(crate) fn beta_per_sqrt_omega(&self) -> f64 {
         (self.length_m.powi(4) * self.mass_per_length_kg_m / self.flexural_rigidity_n_m2).powf(0.25)
     }
 
     /// Field transfer matrix over the first `x` metres (eq. 31–33 with l = x).
-    fn transfer_over(&self, x: f64, omega: f64) -> Matrix4<f64> {
+    pub(crate) fn transfer_over(&self, x: f64, omega: f64) -> Matrix4<f64> {
         let ei = self.flexural_rigidity_n_m2;
         let mw2 = self.mass_per_length_kg_m * omega * omega; // μω²
         let beta4 = mw2 * x.powi(4) / ei;
