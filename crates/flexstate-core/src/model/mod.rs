@@ -10,6 +10,7 @@
 pub mod amm;
 pub mod basis;
 pub mod chain;
+pub mod chain_amm;
 mod chain_fe;
 pub mod convergence;
 pub mod discrete;

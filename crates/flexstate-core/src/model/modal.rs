@@ -112,6 +112,11 @@ enum Shapes {
     },
     /// Imported shapes tabulated at stations.
     Stations(StationShapes),
+    /// A chain's clamped modes in assumed coordinates [drive, η₁…], times Φ.
+    Chain {
+        shapes: super::chain_amm::ChainShapes,
+        phi: DMatrix<f64>,
+    },
 }
 
 /// A modal model's coefficients, whatever their source (eq. 118–120).
@@ -232,6 +237,94 @@ fn match_mode_frequencies(
         .collect()
 }
 
+/// Eq. 114–119 on an assembled second-order model: the lowest `keep` mass-normalised modes,
+/// signed with the rigid (drive) component positive and labelled, and the modal damping and
+/// input. `drive_stiffness` is the spring between the drive and its input (`None`: a free
+/// rigid-body mode).
+fn modalize(
+    mechanical: &MechanicalModel,
+    keep: usize,
+    drive_stiffness: Option<f64>,
+    clamped_rad_s: Vec<f64>,
+    input_unit: &'static str,
+) -> Result<(ModalParts, DMatrix<f64>)> {
+    let finite = |m: &DMatrix<f64>| m.iter().all(|x| x.is_finite());
+    if !(finite(&mechanical.mass)
+        && finite(&mechanical.stiffness)
+        && finite(&mechanical.damping)
+        && mechanical.input.iter().all(|x| x.is_finite()))
+    {
+        return Err(ModelError::Numerical(
+            "the assumed-modes matrices are not finite (parameters out of double-precision range)"
+                .into(),
+        ));
+    }
+    let rigid = mechanical.rigid.unwrap_or(RigidCoordinate::CartTranslation);
+    let (w2_all, phi_all) = generalized_eigen(&mechanical.mass, &mechanical.stiffness)?;
+    let mut omega_sq = w2_all.rows(0, keep).into_owned();
+    let mut phi = phi_all.columns(0, keep).into_owned();
+    let has_rigid_body_mode = drive_stiffness.is_none();
+    if has_rigid_body_mode {
+        omega_sq[0] = 0.0; // exact: K has a null vector (eq. 50 note)
+    }
+    for w2 in omega_sq.iter_mut() {
+        if *w2 < 0.0 {
+            // round-off of a PSD problem
+            *w2 = 0.0;
+        }
+    }
+    // Sign: rigid component positive (largest component if the rigid one vanishes).
+    for mut col in phi.column_iter_mut() {
+        let max = col.amax();
+        let pivot = if col[0].abs() > 1e-9 * max {
+            col[0]
+        } else {
+            col.iter()
+                .copied()
+                .fold(0.0, |a: f64, x| if x.abs() > a.abs() { x } else { a })
+        };
+        if pivot < 0.0 {
+            col.neg_mut();
+        }
+    }
+    // Labels: the rigid-body mode (torque-driven hub); otherwise the mode whose strain
+    // energy sits most in the drive spring (k₀φ₀²/ω², a fraction since φᵀKφ = ω²) is the
+    // drive mode; the rest are beam modes in order.
+    let mut labels = vec![ModeLabel::Beam(0); keep];
+    let first_free = usize::from(has_rigid_body_mode);
+    if has_rigid_body_mode {
+        labels[0] = ModeLabel::RigidBody;
+    } else {
+        let k0 = drive_stiffness.unwrap_or(0.0);
+        let share = |i: usize| k0 * phi[(0, i)].powi(2) / omega_sq[i].max(f64::MIN_POSITIVE);
+        let drive = (0..keep)
+            .max_by(|&i, &j| share(i).total_cmp(&share(j)))
+            .unwrap_or(0);
+        labels[drive] = ModeLabel::Drive;
+    }
+    let mut k = 0;
+    for label in labels.iter_mut().skip(first_free) {
+        if let ModeLabel::Beam(_) = label {
+            k += 1;
+            *label = ModeLabel::Beam(k);
+        }
+    }
+    let modal_damping = phi.transpose() * &mechanical.damping * &phi;
+    let modal_input = phi.transpose() * &mechanical.input;
+    Ok((
+        ModalParts {
+            rigid,
+            omega_sq,
+            modal_damping,
+            modal_input,
+            labels,
+            clamped_rad_s,
+            input_unit,
+        },
+        phi,
+    ))
+}
+
 impl ModalModel {
     /// Builds the model of a validated robot: basis (TMM or polynomial), AMM assembly,
     /// modal transformation, state space and labels.
@@ -251,85 +344,34 @@ impl ModalModel {
     ) -> Result<Self> {
         let spec = robot.spec();
         let mechanical = MechanicalModel::assemble(robot, &basis);
-        let finite = |m: &DMatrix<f64>| m.iter().all(|x| x.is_finite());
-        if !(finite(&mechanical.mass)
-            && finite(&mechanical.stiffness)
-            && finite(&mechanical.damping)
-            && mechanical.input.iter().all(|x| x.is_finite()))
-        {
-            return Err(ModelError::Numerical(
-                "the assumed-modes matrices are not finite (parameters out of double-precision range)".into(),
-            ));
-        }
-        let rigid = mechanical.rigid.unwrap_or(RigidCoordinate::CartTranslation);
-        let (w2_all, phi_all) = generalized_eigen(&mechanical.mass, &mechanical.stiffness)?;
-        let keep = spec.beam_modes + 1;
-        let mut omega_sq = w2_all.rows(0, keep).into_owned();
-        let mut phi = phi_all.columns(0, keep).into_owned();
-        let has_rigid_body_mode = robot.drive().drive_stiffness().is_none();
-        if has_rigid_body_mode {
-            omega_sq[0] = 0.0; // exact: K has a null vector (eq. 50 note)
-        }
-        for w2 in omega_sq.iter_mut() {
-            if *w2 < 0.0 {
-                // round-off of a PSD problem
-                *w2 = 0.0;
-            }
-        }
-        // Sign: rigid component positive (largest component if the rigid one vanishes).
-        for mut col in phi.column_iter_mut() {
-            let max = col.amax();
-            let pivot = if col[0].abs() > 1e-9 * max {
-                col[0]
-            } else {
-                col.iter()
-                    .copied()
-                    .fold(0.0, |a: f64, x| if x.abs() > a.abs() { x } else { a })
-            };
-            if pivot < 0.0 {
-                col.neg_mut();
-            }
-        }
-        // Labels: the rigid-body mode (torque-driven hub); otherwise the mode whose strain
-        // energy sits most in the drive spring (k₀φ₀²/ω², a fraction since φᵀKφ = ω²) is the
-        // drive mode; the rest are beam modes in order.
-        let mut labels = vec![ModeLabel::Beam(0); keep];
-        let first_free = usize::from(has_rigid_body_mode);
-        if has_rigid_body_mode {
-            labels[0] = ModeLabel::RigidBody;
-        } else {
-            let k0 = robot.drive().drive_stiffness().unwrap_or(0.0);
-            let share = |i: usize| k0 * phi[(0, i)].powi(2) / omega_sq[i].max(f64::MIN_POSITIVE);
-            let drive = (0..keep)
-                .max_by(|&i, &j| share(i).total_cmp(&share(j)))
-                .unwrap_or(0);
-            labels[drive] = ModeLabel::Drive;
-        }
-        let mut k = 0;
-        for label in labels.iter_mut().skip(first_free) {
-            if let ModeLabel::Beam(_) = label {
-                k += 1;
-                *label = ModeLabel::Beam(k);
-            }
-        }
-        let modal_damping = phi.transpose() * &mechanical.damping * &phi;
-        let modal_input = phi.transpose() * &mechanical.input;
+        let (parts, phi) = modalize(
+            &mechanical,
+            spec.beam_modes + 1,
+            robot.drive().drive_stiffness(),
+            clamped_rad_s,
+            robot.drive().input_unit(),
+        )?;
         Self::assemble(
-            ModalParts {
-                rigid,
-                omega_sq,
-                modal_damping,
-                modal_input,
-                labels,
-                clamped_rad_s,
-                input_unit: robot.drive().input_unit(),
-            },
+            parts,
             Shapes::Link {
                 basis,
                 mechanical,
                 phi,
             },
         )
+    }
+
+    /// The model of a second-order system in assumed coordinates whose shapes another
+    /// module evaluates (a chain at a pose: `model::chain_amm`), the lowest `keep` modes.
+    pub(crate) fn from_chain(
+        mechanical: &MechanicalModel,
+        keep: usize,
+        drive_stiffness: Option<f64>,
+        input_unit: &'static str,
+        shapes: super::chain_amm::ChainShapes,
+    ) -> Result<Self> {
+        let (parts, phi) = modalize(mechanical, keep, drive_stiffness, Vec::new(), input_unit)?;
+        Self::assemble(parts, Shapes::Chain { shapes, phi })
     }
 
     /// The model of imported modal coefficients with shapes tabulated at stations
@@ -402,7 +444,7 @@ impl ModalModel {
     /// shapes.
     pub fn phi(&self) -> Option<&DMatrix<f64>> {
         match &self.shapes {
-            Shapes::Link { phi, .. } => Some(phi),
+            Shapes::Link { phi, .. } | Shapes::Chain { phi, .. } => Some(phi),
             Shapes::Stations(_) => None,
         }
     }
@@ -441,7 +483,7 @@ impl ModalModel {
     pub fn basis(&self) -> Option<&ShapeFunctions> {
         match &self.shapes {
             Shapes::Link { basis, .. } => Some(basis),
-            Shapes::Stations(_) => None,
+            Shapes::Stations(_) | Shapes::Chain { .. } => None,
         }
     }
 
@@ -449,15 +491,15 @@ impl ModalModel {
     pub fn mechanical(&self) -> Option<&MechanicalModel> {
         match &self.shapes {
             Shapes::Link { mechanical, .. } => Some(mechanical),
-            Shapes::Stations(_) => None,
+            Shapes::Stations(_) | Shapes::Chain { .. } => None,
         }
     }
 
     /// The imported shapes' stations (`None` for a link model).
     pub fn stations(&self) -> Option<&StationShapes> {
         match &self.shapes {
-            Shapes::Link { .. } => None,
             Shapes::Stations(s) => Some(s),
+            Shapes::Link { .. } | Shapes::Chain { .. } => None,
         }
     }
 
@@ -496,6 +538,7 @@ impl ModalModel {
                 v.transpose() * phi
             }
             Shapes::Stations(s) => s.value_row(y_m),
+            Shapes::Chain { shapes, phi } => shapes.rows(y_m).0.transpose() * phi,
         }
     }
 
@@ -507,6 +550,7 @@ impl ModalModel {
                 s.transpose() * phi
             }
             Shapes::Stations(s) => s.slope_row(y_m),
+            Shapes::Chain { shapes, phi } => shapes.rows(y_m).1.transpose() * phi,
         }
     }
 
@@ -518,6 +562,7 @@ impl ModalModel {
                 c.transpose() * phi
             }
             Shapes::Stations(s) => s.curvature_row(y_m),
+            Shapes::Chain { shapes, phi } => shapes.rows(y_m).2.transpose() * phi,
         }
     }
 
@@ -540,6 +585,7 @@ impl ModalModel {
         match &self.shapes {
             Shapes::Link { basis, .. } => basis.length_m(),
             Shapes::Stations(s) => s.tip_m(),
+            Shapes::Chain { shapes, .. } => shapes.length_m(),
         }
     }
 

@@ -1,0 +1,173 @@
+//! Tests of the chain on a cart: against the single-link gantry, the clamped modes'
+//! orthogonality, and an independent frame FE model of the whole system.
+
+use super::*;
+use crate::model::chain_fe::{FeBase, FeLink, frequencies};
+use crate::model::presets::flashman_table10;
+use crate::model::{BasisSpec, Robot, Section};
+
+/// FLASHMan's link section and material (Table 1, γ of Table 10) at `length_m`.
+fn link(length_m: f64) -> LinkSpec {
+    LinkSpec {
+        length_m,
+        section: Section::Rectangular {
+            width_m: 0.0381,
+            thickness_m: 0.00317,
+        },
+        youngs_modulus_pa: 7e10,
+        density_kg_m3: 2700.0,
+        structural_damping_s: 0.0005,
+    }
+}
+
+/// Table 10's cart and belt with two links (0.25 m and 0.2 m) joined at `elbow_rad` by a
+/// 40 N·m/rad joint with a 0.1 kg motor, a 0.2 kg payload, `modes` chain modes.
+fn two_link(elbow_rad: f64, modes: usize) -> ChainRobot {
+    let joint = |angle: f64, k: f64, m: f64, l: LinkSpec| ChainLink {
+        link: l,
+        rigid: false,
+        joint_angle_rad: angle,
+        joint_stiffness_n_m_rad: k,
+        joint_mass_kg: m,
+    };
+    ChainRobot::new(ChainSpec {
+        name: "two-link".into(),
+        cart_mass_kg: 10.0,
+        cart_damping_n_s_m: 100.0,
+        belt_stiffness_n_m: 2.1814e5,
+        links: vec![
+            joint(0.0, 1.0, 0.0, link(0.25)),
+            joint(elbow_rad, 40.0, 0.1, link(0.2)),
+        ],
+        tip: TipSpec {
+            mass_kg: 0.2,
+            rotary_inertia_kg_m2: 0.0,
+        },
+        modes,
+        sweep_limit_hz: 2000.0,
+        sensors: vec![],
+    })
+    .unwrap()
+}
+
+#[test]
+fn a_straight_locked_chain_on_the_cart_is_flashman() {
+    // Two 0.21 m links, a locked straight elbow and no motor: Table 10's gantry with its
+    // 0.42 m link and two TMM beam modes, to 1e-8 (the same assumed modes; only the
+    // quadratures differ).
+    let straight = |angle: f64, l: f64| ChainLink {
+        link: link(l),
+        rigid: false,
+        joint_angle_rad: angle,
+        joint_stiffness_n_m_rad: f64::INFINITY,
+        joint_mass_kg: 0.0,
+    };
+    let spec = flashman_table10();
+    let chain = ChainRobot::new(ChainSpec {
+        name: "straight".into(),
+        cart_mass_kg: 10.0,
+        cart_damping_n_s_m: 100.0,
+        belt_stiffness_n_m: Robot::new(spec.clone())
+            .unwrap()
+            .drive()
+            .drive_stiffness()
+            .unwrap(),
+        links: vec![straight(0.0, 0.21), straight(0.0, 0.21)],
+        tip: spec.tip,
+        modes: 2,
+        sweep_limit_hz: 1000.0,
+        sensors: vec![],
+    })
+    .unwrap();
+    assert!(matches!(spec.basis, BasisSpec::Tmm { .. }));
+    let gantry = ModalModel::new(&Robot::new(spec).unwrap()).unwrap();
+    let m = chain.model_at(0.281).unwrap();
+    for (a, b) in m.frequencies().iter().zip(gantry.frequencies()) {
+        assert_eq!(a.label, b.label);
+        assert!(
+            (a.undamped_hz / b.undamped_hz - 1.0).abs() < 1e-8,
+            "{a:?} {b:?}"
+        );
+        assert!(
+            (a.damped_hz / b.damped_hz - 1.0).abs() < 1e-8,
+            "{a:?} {b:?}"
+        );
+    }
+    // The tip and middle rows: the same up to the modes' signs (both signed by the cart).
+    for y in [0.0, 0.2, 0.42] {
+        let (p, q) = (m.displacement_row(y), gantry.displacement_row(y));
+        assert!((&p - &q).amax() < 1e-8 * q.amax(), "{y}: {p} vs {q}");
+    }
+}
+
+#[test]
+fn clamped_modes_are_orthogonal_in_the_chains_mass_and_stiffness() {
+    // K_ij = ω_i²·M_ij on the chain alone: the quadrature's accuracy. Measured: M_ii = 1 to
+    // 1e-12, K within 6e-9 of the largest ω² of the pair; tolerance 1e-7.
+    for elbow in [0.0, 0.8, 1.6, 2.6] {
+        let robot = two_link(elbow, 4);
+        let (_, gammas) = robot.clamped_chain().unwrap();
+        let (_, shapes) = robot.assumed_modes().unwrap();
+        let (mass, stiff, _, w2) = integrals(&shapes, &gammas);
+        for i in 0..4 {
+            assert!((mass[(i + 1, i + 1)] - 1.0).abs() < 1e-9, "unit modal mass");
+            for k in 0..4 {
+                let want = if i == k { w2[i] } else { 0.0 };
+                assert!(
+                    (stiff[(i + 1, k + 1)] - want).abs() < 1e-7 * w2[i.max(k)],
+                    "{elbow}: K[{i}][{k}] = {} vs {want}",
+                    stiff[(i + 1, k + 1)]
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn the_two_link_arm_on_its_cart_matches_an_independent_fe_model_within_one_percent() {
+    // The assumed-modes model with four clamped chain modes against the frame FE model of
+    // cart, belt, links, elbow spring and masses (40 elements per link, real EA), elbow
+    // from −90° to 150°: the lowest four system frequencies within 1 %. Measured: the first
+    // three within 4e-5 and the fourth (≈ 190 Hz) within 4e-4 (the FE's finite EA); the
+    // first runs from 4.45 Hz straight to 7.92 Hz folded at 150°, the drive mode stays near
+    // 23.6 Hz, and ±90° agree.
+    let section_ea = 7e10 * 0.0381 * 0.00317;
+    for deg in [-90.0f64, 0.0, 45.0, 90.0, 135.0, 150.0] {
+        let elbow = deg.to_radians();
+        let robot = two_link(elbow, 4);
+        let model = robot.model_at(0.2).unwrap();
+        let fe_link = |l: LinkSpec, angle: f64, mass: f64| FeLink {
+            length_m: l.length_m,
+            mass_per_length_kg_m: l.mass_per_length_kg_m(),
+            flexural_rigidity_n_m2: l.flexural_rigidity_n_m2(),
+            axial_rigidity_n: section_ea,
+            joint_angle_rad: angle,
+            joint_stiffness_n_m_rad: 40.0,
+            joint_mass_kg: mass,
+        };
+        let fe = frequencies(
+            &[
+                fe_link(link(0.25), 0.0, 0.0),
+                fe_link(link(0.2), elbow, 0.1),
+            ],
+            FeBase::Cart {
+                mass_kg: 10.0,
+                belt_n_m: 2.1814e5,
+            },
+            BASE_ANGLE_RAD,
+            0.2,
+            0.0,
+            40,
+            4,
+        );
+        let mut amm: Vec<f64> = model
+            .frequencies()
+            .iter()
+            .map(|f| f.undamped_hz * std::f64::consts::TAU)
+            .collect();
+        amm.sort_by(f64::total_cmp);
+        for (a, f) in amm.iter().zip(&fe) {
+            assert!((a / f - 1.0).abs() < 1e-2, "{deg}°: AMM {amm:?} FE {fe:?}");
+        }
+    }
+}
