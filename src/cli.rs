@@ -455,13 +455,15 @@ pub enum CliError {
 pub fn load_robot(path: &PathBuf) -> Result<Robot, CliError> {
     match load_any_robot(path)? {
         files::AnyRobot::Link(r) => Ok(r),
-        files::AnyRobot::StateSpace(_) | files::AnyRobot::Modal(_) => Err(CliError::Config {
-            path: path.clone(),
-            cause: ConfigError::Invalid {
-                field: "kind".into(),
-                reason: "this command builds its robot from a link: give a gantry or rotary robot (`model` and `design` take modal and state_space robots too)".into(),
-            },
-        }),
+        files::AnyRobot::StateSpace(_) | files::AnyRobot::Modal(_) | files::AnyRobot::Chain(_) => {
+            Err(CliError::Config {
+                path: path.clone(),
+                cause: ConfigError::Invalid {
+                    field: "kind".into(),
+                    reason: "this command builds its robot from a link: give a gantry or rotary robot (`model`, `placement` and `design` take the other kinds too)".into(),
+                },
+            })
+        }
     }
 }
 
@@ -522,6 +524,9 @@ fn run_model(
         }));
     }
     let (report, model) = match robot {
+        files::AnyRobot::Chain(r) => {
+            ModelReport::build_chain(&r, sample_rate_hz).map_err(model_error)?
+        }
         files::AnyRobot::StateSpace(r) => {
             let report = files::state_space::StateSpaceModelReport::build(&r, sample_rate_hz)
                 .map_err(config)?;
@@ -772,6 +777,7 @@ fn run_placement(args: PlacementArgs) -> Result<String, CliError> {
     let robot = match load_any_robot(&path)? {
         files::AnyRobot::Link(r) => ModelSource::Link(r),
         files::AnyRobot::Modal(r) => ModelSource::Imported(r),
+        files::AnyRobot::Chain(r) => ModelSource::Chain(r),
         files::AnyRobot::StateSpace(_) => {
             return Err(CliError::Config {
                 path,
@@ -993,6 +999,13 @@ fn model_table(report: &ModelReport, model: &ModalModel) -> String {
                 report.basis_functions
             );
         }
+        "tmm" if report.kind == "chain" => {
+            let _ = writeln!(
+                s,
+                "basis: TMM modes of the chain clamped at the cart, {} functions\n",
+                report.basis_functions
+            );
+        }
         b => {
             let basis = if b == "tmm" {
                 "TMM mode shapes of the clamped link"
@@ -1037,7 +1050,13 @@ fn model_table(report: &ModelReport, model: &ModalModel) -> String {
             .collect::<Vec<_>>()
             .join(", ")
     };
-    if !report.clamped_frequencies_hz.is_empty() {
+    if report.kind == "chain" {
+        let _ = writeln!(
+            s,
+            "\nclamped chain (cart held, payload on), its assumed modes: TMM {} Hz",
+            list(&report.clamped_frequencies_hz)
+        );
+    } else if !report.clamped_frequencies_hz.is_empty() {
         let _ = writeln!(
             s,
             "\nclamped link (base held, payload on): TMM {} Hz; AMM with this basis {} Hz",

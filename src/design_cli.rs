@@ -135,6 +135,7 @@ pub fn run_design(args: DesignArgs) -> Result<String, CliError> {
     let source = match robot {
         AnyRobot::Link(r) => ModelSource::Link(r),
         AnyRobot::Modal(r) => ModelSource::Imported(r),
+        AnyRobot::Chain(r) => ModelSource::Chain(r),
         AnyRobot::StateSpace(r) => return design_state_space(&args, &r, poles),
     };
     if args.controller_poles.is_some() || args.time != DesignTime::Discrete {
@@ -144,7 +145,7 @@ pub fn run_design(args: DesignArgs) -> Result<String, CliError> {
         )));
     }
     let value = match (args.at, &source) {
-        (Some(_), ModelSource::Link(_)) => {
+        (Some(_), ModelSource::Link(_) | ModelSource::Chain(_)) => {
             return Err(config(invalid(
                 "at",
                 "picks a set of a modal or state_space robot (a link robot's payload is its [tip] mass)",
@@ -240,19 +241,21 @@ fn link_request(
     let stability_payloads_kg = match (&args.stability_map, source) {
         // An imported robot's map takes its listed values too (`run_design`).
         (_, ModelSource::Imported(_)) | (None, _) => None,
-        (Some(text), ModelSource::Link(_)) => match files::placement::parse_payloads(text, 0)? {
-            PayloadSet::Range {
-                lo_kg,
-                hi_kg,
-                count,
-            } if (2..=41).contains(&count) => Some(evenly_spaced(lo_kg, hi_kg, count)),
-            _ => {
-                return Err(invalid(
-                    "stability_map",
-                    "expected LO..HI:COUNT with 2 to 41 payloads",
-                ));
+        (Some(text), ModelSource::Link(_) | ModelSource::Chain(_)) => {
+            match files::placement::parse_payloads(text, 0)? {
+                PayloadSet::Range {
+                    lo_kg,
+                    hi_kg,
+                    count,
+                } if (2..=41).contains(&count) => Some(evenly_spaced(lo_kg, hi_kg, count)),
+                _ => {
+                    return Err(invalid(
+                        "stability_map",
+                        "expected LO..HI:COUNT with 2 to 41 payloads",
+                    ));
+                }
             }
-        },
+        }
     };
     Ok(DesignRequest {
         sample_rate_hz: args.sample_rate_hz,

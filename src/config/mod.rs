@@ -5,6 +5,7 @@
 //! deserialized directly (nalgebra's serde trusts client-given dimensions).
 
 pub mod bank;
+pub mod chain;
 pub mod design;
 pub mod linear_design;
 pub mod modal;
@@ -18,7 +19,9 @@ use std::path::Path;
 
 use thiserror::Error;
 
-use flexstate_core::model::{ModalRobot, ModelError, ModelSource, Robot, StateSpaceRobot};
+use flexstate_core::model::{
+    ChainRobot, ModalRobot, ModelError, ModelSource, Robot, StateSpaceRobot,
+};
 
 pub use model::ModelReport;
 pub use placement::{PlacementOutput, PlacementRequest};
@@ -98,6 +101,8 @@ pub enum AnyRobot {
     Link(Robot),
     /// `modal`: modes imported from a finite-element model.
     Modal(ModalRobot),
+    /// `chain`: links in series on a belt-driven cart, at a pose.
+    Chain(ChainRobot),
     /// `state_space`: the user's own linear model.
     StateSpace(StateSpaceRobot),
 }
@@ -126,21 +131,26 @@ pub fn parse_any_robot(text: &str, format: Format) -> Result<AnyRobot, ConfigErr
             let config: modal::ModalConfig = parse_document(text, format)?;
             return Ok(AnyRobot::Modal(ModalRobot::try_from(config)?));
         }
+        Some("chain") => {
+            let config: chain::ChainConfig = parse_document(text, format)?;
+            return Ok(AnyRobot::Chain(ChainRobot::try_from(config)?));
+        }
         _ => {}
     }
     let config: RobotConfig = parse_document(text, format)?;
     Ok(AnyRobot::Link(Robot::try_from(config)?))
 }
 
-/// Parses and validates a robot the service runs: a link (`gantry`, `rotary`) or an
-/// imported modal robot; a state-space robot is refused, naming `kind`.
+/// Parses and validates a robot the service runs: a link (`gantry`, `rotary`), an imported
+/// modal robot or a chain; a state-space robot is refused, naming `kind`.
 pub fn parse_model_source(text: &str, format: Format) -> Result<ModelSource, ConfigError> {
     match parse_any_robot(text, format)? {
         AnyRobot::Link(r) => Ok(ModelSource::Link(r)),
         AnyRobot::Modal(r) => Ok(ModelSource::Imported(r)),
+        AnyRobot::Chain(r) => Ok(ModelSource::Chain(r)),
         AnyRobot::StateSpace(_) => Err(ConfigError::Invalid {
             field: "kind".into(),
-            reason: "the service runs banks of modal models: give a gantry, rotary or modal robot (`flexstate model` and `flexstate design` take a state_space robot)".into(),
+            reason: "the service runs banks of modal models: give a gantry, rotary, modal or chain robot (`flexstate model` and `flexstate design` take a state_space robot)".into(),
         }),
     }
 }
@@ -150,9 +160,9 @@ pub fn parse_model_source(text: &str, format: Format) -> Result<ModelSource, Con
 pub fn parse_robot(text: &str, format: Format) -> Result<Robot, ConfigError> {
     match parse_any_robot(text, format)? {
         AnyRobot::Link(r) => Ok(r),
-        AnyRobot::StateSpace(_) | AnyRobot::Modal(_) => Err(ConfigError::Invalid {
+        AnyRobot::StateSpace(_) | AnyRobot::Modal(_) | AnyRobot::Chain(_) => Err(ConfigError::Invalid {
             field: "kind".into(),
-            reason: "the simulator builds its robots from a link: give a gantry or rotary robot (`flexstate model`, `placement` and `design` take modal robots too, and the service runs them)".into(),
+            reason: "the simulator builds its robots from a link: give a gantry or rotary robot (`flexstate model`, `placement` and `design` take modal and chain robots too, and the service runs them)".into(),
         }),
     }
 }

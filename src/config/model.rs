@@ -11,8 +11,8 @@ use utoipa::ToSchema;
 use super::rows;
 use flexstate_core::model::convergence::{TRUNCATION_WARNING, frequency_changes};
 use flexstate_core::model::{
-    DiscreteModel, DriveSpec, ImportedInput, ModalModel, ModalRobot, ModelError, ModelSource,
-    Robot, RotaryInput, SensorSpec,
+    ChainRobot, DiscreteModel, DriveSpec, ImportedInput, ModalModel, ModalRobot, ModelError,
+    ModelSource, Robot, RotaryInput, SensorSpec,
 };
 
 /// Everything the modeling core derives from a robot description.
@@ -20,7 +20,7 @@ use flexstate_core::model::{
 pub struct ModelReport {
     /// Robot name.
     pub robot: String,
-    /// `gantry`, `rotary` or `modal`.
+    /// `gantry`, `rotary`, `modal` or `chain`.
     pub kind: &'static str,
     /// What the input u is, in words.
     pub input: &'static str,
@@ -218,7 +218,24 @@ impl ModelReport {
             ModelSource::Imported(r) => {
                 Self::build_imported(r, value.unwrap_or(source.reference_value()), sample_rate_hz)
             }
+            ModelSource::Chain(r) => Self::build_chain(r, sample_rate_hz),
         }
+    }
+
+    /// The model of a chain at its configured pose and payload (`kind` `chain`, `basis`
+    /// `tmm`: the clamped chain's modes, listed in `clamped_frequencies_hz`).
+    pub fn build_chain(
+        robot: &ChainRobot,
+        sample_rate_hz: Option<f64>,
+    ) -> Result<(Self, ModalModel), ModelError> {
+        let m = robot.model_at(robot.spec().tip.mass_kg)?;
+        let mut report = Self::of_model(&robot.spec().name, &m, robot.sensors(), sample_rate_hz)?;
+        report.kind = "chain";
+        report.input = "belt displacement";
+        report.basis = "tmm";
+        report.basis_functions = robot.spec().modes;
+        report.clamped_frequencies_hz = robot.clamped_frequencies_hz()?;
+        Ok((report, m))
     }
 
     /// The model of an imported robot at `value` of its parameter (`kind` `modal`,

@@ -213,7 +213,7 @@ impl PlacementRequest {
     pub fn to_spec(&self, robot: &ModelSource) -> Result<PlacementSpec, ConfigError> {
         let half_thickness_m = match robot {
             ModelSource::Link(r) => r.link().section.half_thickness_m(),
-            ModelSource::Imported(_) => None,
+            ModelSource::Imported(_) | ModelSource::Chain(_) => None,
         };
         let rule = match self.rule.as_str() {
             "physical" => StateRule::Physical,

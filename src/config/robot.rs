@@ -259,30 +259,7 @@ impl TryFrom<RobotConfig> for Robot {
     type Error = ConfigError;
 
     fn try_from(c: RobotConfig) -> Result<Self, Self::Error> {
-        let l = &c.link;
-        let section = match (l.width_m, l.thickness_m, l.area_m2, l.area_moment_m4) {
-            (Some(width_m), Some(thickness_m), None, None) => Section::Rectangular {
-                width_m,
-                thickness_m,
-            },
-            (None, None, Some(area_m2), Some(area_moment_m4)) => Section::General {
-                area_m2,
-                area_moment_m4,
-            },
-            _ => {
-                return Err(invalid(
-                    "link",
-                    "give either width_m and thickness_m, or area_m2 and area_moment_m4",
-                ));
-            }
-        };
-        let link = LinkSpec {
-            length_m: l.length_m,
-            section,
-            youngs_modulus_pa: l.youngs_modulus_pa,
-            density_kg_m3: l.density_kg_m3,
-            structural_damping_s: l.structural_damping_s,
-        };
+        let link = link_spec(&c.link, "link")?;
         let drive = match c.kind {
             RobotKind::Gantry => {
                 if c.hub.is_some() {
@@ -299,35 +276,7 @@ impl TryFrom<RobotConfig> for Robot {
                     .belt
                     .as_ref()
                     .ok_or_else(|| invalid("belt", "a gantry needs a [belt] section"))?;
-                let belt = match (
-                    belt.stiffness_n_m,
-                    belt.cables,
-                    belt.cable_diameter_m,
-                    belt.cable_modulus_pa,
-                    belt.free_length_m,
-                ) {
-                    (Some(stiffness_n_m), None, None, None, None) => {
-                        BeltSpec::Stiffness { stiffness_n_m }
-                    }
-                    (
-                        None,
-                        Some(count),
-                        Some(diameter_m),
-                        Some(modulus_pa),
-                        Some(free_length_m),
-                    ) => BeltSpec::Cables {
-                        count,
-                        diameter_m,
-                        modulus_pa,
-                        free_length_m,
-                    },
-                    _ => {
-                        return Err(invalid(
-                            "belt",
-                            "give either stiffness_n_m, or cables, cable_diameter_m, cable_modulus_pa and free_length_m",
-                        ));
-                    }
-                };
+                let belt = belt_spec(belt)?;
                 DriveSpec::Gantry {
                     cart_mass_kg: cart.mass_kg,
                     cart_damping_n_s_m: cart.damping_n_s_m,
@@ -394,7 +343,7 @@ impl TryFrom<RobotConfig> for Robot {
                 ));
             }
         };
-        let sensors = sensor_specs(&c.sensors, section.half_thickness_m())?;
+        let sensors = sensor_specs(&c.sensors, link.section.half_thickness_m())?;
         let spec = RobotSpec {
             name: c.name,
             link,
@@ -421,6 +370,58 @@ impl TryFrom<RobotConfig> for Robot {
             _ => spec,
         };
         Ok(Robot::new(spec)?)
+    }
+}
+
+/// A `[link]` table's link (`field` names it in errors: `link`, `links[1]`).
+pub(crate) fn link_spec(l: &LinkConfig, field: &str) -> Result<LinkSpec, ConfigError> {
+    let section = match (l.width_m, l.thickness_m, l.area_m2, l.area_moment_m4) {
+        (Some(width_m), Some(thickness_m), None, None) => Section::Rectangular {
+            width_m,
+            thickness_m,
+        },
+        (None, None, Some(area_m2), Some(area_moment_m4)) => Section::General {
+            area_m2,
+            area_moment_m4,
+        },
+        _ => {
+            return Err(invalid(
+                field,
+                "give either width_m and thickness_m, or area_m2 and area_moment_m4",
+            ));
+        }
+    };
+    Ok(LinkSpec {
+        length_m: l.length_m,
+        section,
+        youngs_modulus_pa: l.youngs_modulus_pa,
+        density_kg_m3: l.density_kg_m3,
+        structural_damping_s: l.structural_damping_s,
+    })
+}
+
+/// A `[belt]` table's belt: its stiffness, or its cables (eq. 105–106).
+pub(crate) fn belt_spec(belt: &BeltConfig) -> Result<BeltSpec, ConfigError> {
+    match (
+        belt.stiffness_n_m,
+        belt.cables,
+        belt.cable_diameter_m,
+        belt.cable_modulus_pa,
+        belt.free_length_m,
+    ) {
+        (Some(stiffness_n_m), None, None, None, None) => Ok(BeltSpec::Stiffness { stiffness_n_m }),
+        (None, Some(count), Some(diameter_m), Some(modulus_pa), Some(free_length_m)) => {
+            Ok(BeltSpec::Cables {
+                count,
+                diameter_m,
+                modulus_pa,
+                free_length_m,
+            })
+        }
+        _ => Err(invalid(
+            "belt",
+            "give either stiffness_n_m, or cables, cable_diameter_m, cable_modulus_pa and free_length_m",
+        )),
     }
 }
 

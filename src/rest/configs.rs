@@ -221,7 +221,7 @@ async fn validate(
             tokio::task::spawn_blocking(move || {
                 // Every listed set of an imported robot builds (a link has one model).
                 let values = match &robot {
-                    ModelSource::Link(_) => vec![None],
+                    ModelSource::Link(_) | ModelSource::Chain(_) => vec![None],
                     ModelSource::Imported(r) => r.values().into_iter().map(Some).collect(),
                 };
                 values

@@ -320,7 +320,7 @@ pub fn belt_stiffness(robot: &ModelSource) -> Option<f64> {
             flexstate_core::model::DriveSpec::Gantry { belt, .. } => Some(belt.stiffness_n_m()),
             flexstate_core::model::DriveSpec::Rotary { .. } => None,
         },
-        ModelSource::Imported(_) => None,
+        ModelSource::Imported(_) | ModelSource::Chain(_) => None,
     }
 }
 

@@ -349,10 +349,10 @@ impl PlacementProblem {
             }
         }
         let residual = match (spec.fitness, source) {
-            (Fitness::ResidualNode, ModelSource::Imported(_)) => {
+            (Fitness::ResidualNode, ModelSource::Imported(_) | ModelSource::Chain(_)) => {
                 return Err(AnalysisError::invalid(
                     "fitness",
-                    "residual-node needs the model with one more beam mode, which an imported robot does not give",
+                    "residual-node needs the model with one more beam mode: only a single link gives it",
                 ));
             }
             (Fitness::ResidualNode, ModelSource::Link(robot)) => {

@@ -337,6 +337,19 @@ impl ChainRobot {
         Ok((PlanarChain::new(elements)?, gammas))
     }
 
+    /// The clamped chain's natural frequencies (the assumed modes), Hz.
+    pub fn clamped_frequencies_hz(&self) -> Result<Vec<f64>> {
+        let (chain, _) = self.clamped_chain()?;
+        Ok(chain
+            .natural_frequencies(
+                self.spec.modes,
+                std::f64::consts::TAU * self.spec.sweep_limit_hz,
+            )?
+            .iter()
+            .map(|w| w / std::f64::consts::TAU)
+            .collect())
+    }
+
     /// The modal model at the configured pose with payload `tip_mass_kg`.
     pub fn model_at(&self, tip_mass_kg: f64) -> Result<ModalModel> {
         let robot = self.with_tip_mass(tip_mass_kg)?;

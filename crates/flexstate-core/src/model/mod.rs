@@ -26,6 +26,7 @@ pub mod tmm;
 
 pub use amm::{MechanicalModel, RigidCoordinate};
 pub use basis::ShapeFunctions;
+pub use chain_amm::{ChainLink, ChainRobot, ChainSpec};
 pub use discrete::DiscreteModel;
 pub use error::{ModelError, Result};
 pub use imported::{ImportedInput, ModalDamping, ModalRobot, ModalRobotSpec, ModalSet, Station};

@@ -1,10 +1,12 @@
 //! Where a robot's models come from: a link built here (TMM mode shapes, assumed modes,
-//! eq. 7–121) or an imported modal robot (`model::imported`). Both give a [`ModalModel`]
-//! and sensors, which is all a bank, a design or a simulator reads.
+//! eq. 7–121), an imported modal robot (`model::imported`) or a chain of links at a pose
+//! (`model::chain_amm`). Each gives a [`ModalModel`] and sensors, which is all a bank, a
+//! design or placement reads.
 //!
 //! A state-space robot (`model::state_space`) is not a source: it has no modal structure
 //! or shapes, so it serves `model` and `design` only.
 
+use super::chain_amm::ChainRobot;
 use super::error::Result;
 use super::imported::ModalRobot;
 use super::modal::ModalModel;
@@ -17,6 +19,8 @@ pub enum ModelSource {
     Link(Robot),
     /// Imported modes at listed parameter values.
     Imported(ModalRobot),
+    /// A chain of links on a cart at its configured pose.
+    Chain(ChainRobot),
 }
 
 impl ModelSource {
@@ -25,6 +29,7 @@ impl ModelSource {
         match self {
             ModelSource::Link(r) => r.sensors(),
             ModelSource::Imported(r) => r.sensors(),
+            ModelSource::Chain(r) => r.sensors(),
         }
     }
 
@@ -33,6 +38,7 @@ impl ModelSource {
         match self {
             ModelSource::Link(r) => &r.spec().name,
             ModelSource::Imported(r) => &r.spec().name,
+            ModelSource::Chain(r) => &r.spec().name,
         }
     }
 }
@@ -44,13 +50,14 @@ impl ModelSource {
         match self {
             ModelSource::Link(r) => ModalModel::new(&r.with_tip_mass(value)?),
             ModelSource::Imported(r) => r.model_at(value),
+            ModelSource::Chain(r) => r.model_at(value),
         }
     }
 
     /// The parameter `model_at` takes: `tip_mass_kg` for a link.
     pub fn parameter(&self) -> &str {
         match self {
-            ModelSource::Link(_) => "tip_mass_kg",
+            ModelSource::Link(_) | ModelSource::Chain(_) => "tip_mass_kg",
             ModelSource::Imported(r) => &r.spec().parameter,
         }
     }
@@ -60,7 +67,9 @@ impl ModelSource {
     pub fn reference_model(&self) -> Result<ModalModel> {
         match self {
             ModelSource::Link(r) => ModalModel::new(r),
-            ModelSource::Imported(r) => r.model_at(self.reference_value()),
+            ModelSource::Imported(_) | ModelSource::Chain(_) => {
+                self.model_at(self.reference_value())
+            }
         }
     }
 
@@ -69,6 +78,7 @@ impl ModelSource {
         match self {
             ModelSource::Link(r) => r.tip().mass_kg,
             ModelSource::Imported(r) => r.values()[0],
+            ModelSource::Chain(r) => r.spec().tip.mass_kg,
         }
     }
 
@@ -77,6 +87,7 @@ impl ModelSource {
     pub fn nominal(&self) -> Option<f64> {
         match self {
             ModelSource::Link(r) => Some(r.tip().mass_kg),
+            ModelSource::Chain(r) => Some(r.spec().tip.mass_kg),
             ModelSource::Imported(r) => match r.values().as_slice() {
                 [only] => Some(*only),
                 _ => None,

@@ -230,6 +230,29 @@ impl BankSpec {
                 })?;
                 Ok((values, index, modal))
             }
+            ModelSource::Chain(robot) => {
+                let [axis] = self.axes.as_slice() else {
+                    return Err(BankError::Unsupported {
+                        key: "bank.axes",
+                        reason: "a chain robot's bank has one axis, tip_mass_kg",
+                    });
+                };
+                if axis.parameter != Parameter::TipMassKg {
+                    return Err(BankError::Unsupported {
+                        key: "bank.axes.parameter",
+                        reason: "a chain robot's bank axis is tip_mass_kg",
+                    });
+                }
+                let k = flat % axis.values.len();
+                let modal =
+                    robot
+                        .model_at(axis.values[k])
+                        .map_err(|source| BankError::Candidate {
+                            values: vec![axis.values[k]],
+                            source,
+                        })?;
+                Ok((vec![axis.values[k]], vec![k], modal))
+            }
             ModelSource::Imported(robot) => {
                 let [axis] = self.axes.as_slice() else {
                     return Err(BankError::Unsupported {
