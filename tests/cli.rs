@@ -10,7 +10,9 @@
 //! - `state_space`: a user's own linear model through `model` and `design`, reproducing
 //!   thesis eq. 225–229, and the commands that refuse it;
 //! - `modal`: FLASHMan exported with `model --export-modal` and read back: the same model
-//!   and design to 1e-9; placement at its stations.
+//!   and design to 1e-9; placement at its stations;
+//! - `chain`: the two-link example through `model`, `placement` and `design`, and bad
+//!   chain files.
 
 mod common;
 
@@ -1245,5 +1247,105 @@ mod modal {
         );
         let o = flexstate(&["model", export.path(), "--export-modal", "0.2"]);
         assert!(stderr(&o).contains("export_modal"), "{}", stderr(&o));
+    }
+}
+
+mod chain {
+    use super::*;
+    use serde_json::Value;
+
+    const TWO_LINK: &str = "examples/chain/two-link.toml";
+
+    fn json(args: &[&str]) -> Value {
+        let o = flexstate(args);
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        serde_json::from_str(&stdout(&o)).expect("JSON report")
+    }
+
+    #[test]
+    fn the_two_link_example_goes_through_model_placement_and_design() {
+        let m = json(&["model", TWO_LINK, "--json"]);
+        assert_eq!(m["kind"], "chain");
+        assert_eq!(
+            m["mode_labels"],
+            serde_json::json!(["beam_1", "beam_2", "drive", "beam_3"])
+        );
+        // The core's FE check at 45° (tests in model::chain_amm): 4.7487, 19.148, 23.827 Hz.
+        let f: Vec<f64> = m["natural_frequencies_hz"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        for (g, w) in f.iter().zip([4.7487, 19.148, 23.827]) {
+            assert!((g / w - 1.0).abs() < 1e-3, "{f:?}");
+        }
+        // Accelerometer rows satisfy C = C_pos·A² (eq. 143) here as on one link.
+        let outputs = m["state_space"]["outputs"].as_array().unwrap();
+        assert_eq!(outputs.len(), 3);
+        let p = json(&["placement", TWO_LINK, "--sensors", "2", "--json"]);
+        let best = p["best_positions_m"].as_array().unwrap();
+        assert!(
+            best.iter()
+                .all(|y| (0.0..=0.45).contains(&y.as_f64().unwrap()))
+        );
+        let d = json(&[
+            "design",
+            TWO_LINK,
+            "--json",
+            "--stability-map",
+            "0.1..0.3:3",
+        ]);
+        assert_eq!(d["lqr"]["k"].as_array().unwrap().len(), 8);
+        let r = d["stability_map"]["spectral_radius"][1][1]
+            .as_f64()
+            .unwrap();
+        assert!(r < 1.0, "a design on its own plant: {r}");
+    }
+
+    #[test]
+    fn bad_chain_files_name_their_key() {
+        let text = std::fs::read_to_string(TWO_LINK).unwrap();
+        let cases = [
+            (text.replace("[links.joint]", "[links.hinge]"), "links[1]"),
+            (
+                text.replace("angle_deg = 45.0", "angle_deg = 45.0\nangle_rad = 0.7"),
+                "angle_deg or angle_rad",
+            ),
+            (
+                text.replace("angle_deg = 45.0", "angle_deg = 400.0"),
+                "links[1].joint.angle_rad",
+            ),
+            (
+                text.replace("stiffness_n_m_rad = 40.0", "stiffness_n_m_rad = -4.0"),
+                "links[1].joint.stiffness_n_m_rad",
+            ),
+            (
+                text.replace("location_m = 0.45", "location_m = 0.5"),
+                "sensors[2].location_m",
+            ),
+            (text.replace("modes = 3 ", "modes = 9 "), "basis.modes"),
+        ];
+        for (i, (bad, key)) in cases.iter().enumerate() {
+            let f = Scratch::new(&format!("chain-bad-{i}.toml"), bad);
+            let o = flexstate(&["model", f.path()]);
+            assert!(!o.status.success(), "case {i} was accepted");
+            assert!(stderr(&o).contains(key), "case {i}: {}", stderr(&o));
+        }
+        // The simulator's plant is a link's: a chain is refused, naming kind.
+        let robot = std::fs::canonicalize(TWO_LINK).unwrap();
+        let scenario = Scratch::new(
+            "chain-scenario.toml",
+            &std::fs::read_to_string("examples/scenarios/closed-loop-pid.toml")
+                .unwrap()
+                .replace("../flashman-table3.toml", robot.to_str().unwrap()),
+        );
+        let o = flexstate(&["simulate", scenario.path()]);
+        assert!(!o.status.success());
+        assert!(
+            stderr(&o).contains("kind") && stderr(&o).contains("gantry or rotary"),
+            "{}",
+            stderr(&o)
+        );
     }
 }
