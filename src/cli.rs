@@ -349,6 +349,13 @@ pub struct PlacementArgs {
     /// robot: values of its parameter, within its sets).
     #[arg(long)]
     pub payloads: Option<String>,
+    /// robust-quality over `payload` (default) or, for a chain, over `pose` (--poses).
+    #[arg(long)]
+    pub robust_over: Option<String>,
+    /// Chain poses for --robust-over pose, joint angles in degrees: LO..HI:COUNT for one
+    /// joint, or poses by `,` and a pose's joints by `;` (`0;30,45;30`).
+    #[arg(long, allow_hyphen_values = true)]
+    pub poses: Option<String>,
     /// Modal robots: the parameter value of the nominal model (required when several sets
     /// are listed). Sensors are placed at the robot's stations.
     #[arg(long)]
@@ -801,6 +808,8 @@ fn run_placement(args: PlacementArgs) -> Result<String, CliError> {
     let request = PlacementRequest {
         fitness: args.fitness,
         payloads: args.payloads,
+        robust_over: args.robust_over,
+        poses: args.poses,
         sensors: args.sensors,
         kind: args.kind,
         distance_from_neutral_axis_m: args.distance_from_neutral_axis_m,
@@ -949,27 +958,45 @@ fn placement_text(o: &PlacementOutput) -> String {
         }
     }
     if let Some(r) = &o.robust {
-        let worst = r
-            .quality_at_best
-            .iter()
-            .copied()
-            .fold(f64::INFINITY, f64::min);
-        let _ = writeln!(
-            s,
-            "robust over {} payloads ({:.3}–{:.3} kg): worst-case Q {:.3e} at the best placement",
-            r.payloads_kg.len(),
-            r.payloads_kg.iter().copied().fold(f64::INFINITY, f64::min),
-            r.payloads_kg
-                .iter()
-                .copied()
-                .fold(f64::NEG_INFINITY, f64::max),
-            worst
-        );
-        if let (Some(y), Some(q)) = (r.nominal_optimum_m, &r.quality_at_nominal_optimum) {
-            let wn = q.iter().copied().fold(f64::INFINITY, f64::min);
+        let worst = r.minimum_quality_at_best;
+        match &r.poses_deg {
+            Some(poses) => {
+                let _ = writeln!(
+                    s,
+                    "robust over {} poses (joint angles {} °): worst-case Q {worst:.3e} at the best placement",
+                    poses.len(),
+                    poses
+                        .iter()
+                        .map(|p| p
+                            .iter()
+                            .map(|a| format!("{a:.1}"))
+                            .collect::<Vec<_>>()
+                            .join(";"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+            }
+            None => {
+                let _ = writeln!(
+                    s,
+                    "robust over {} payloads ({:.3}–{:.3} kg): worst-case Q {worst:.3e} at the best placement",
+                    r.payloads_kg.len(),
+                    r.payloads_kg.iter().copied().fold(f64::INFINITY, f64::min),
+                    r.payloads_kg
+                        .iter()
+                        .copied()
+                        .fold(f64::NEG_INFINITY, f64::max),
+                );
+            }
+        }
+        if let (Some(y), Some(wn)) = (
+            &r.nominal_optimum_positions_m,
+            r.minimum_quality_at_nominal_optimum,
+        ) {
             let _ = writeln!(
                 s,
-                "  the nominal-Q optimum {y:.4} m has worst-case Q {wn:.3e} ({:.1}× lower)",
+                "  the nominal-Q optimum {} m has worst-case Q {wn:.3e} ({:.1}× lower)",
+                m(y),
                 worst / wn.max(f64::MIN_POSITIVE)
             );
         }

@@ -1304,6 +1304,87 @@ mod chain {
     }
 
     #[test]
+    fn robust_placement_over_the_workspace_beats_the_single_pose_optimum() {
+        // Two accelerometers, robust over seven elbow angles 0–150°: the worst pose's Q at
+        // the robust placement is at least the worst over the same poses of the optimum at
+        // the file's pose (45°). Measured: 6.8e-7 against 2.3e-7.
+        let v = json(&[
+            "placement",
+            TWO_LINK,
+            "--json",
+            "--sensors",
+            "2",
+            "--fitness",
+            "robust-quality",
+            "--robust-over",
+            "pose",
+            "--poses",
+            "0..150:7",
+        ]);
+        let r = &v["robust"];
+        assert_eq!(r["poses_deg"].as_array().unwrap().len(), 7);
+        let (best, single) = (
+            r["minimum_quality_at_best"].as_f64().unwrap(),
+            r["minimum_quality_at_nominal_optimum"].as_f64().unwrap(),
+        );
+        assert!(best >= single, "robust {best} < single-pose {single}");
+        let q: Vec<f64> = r["quality_at_best"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert_eq!(best, q.iter().copied().fold(f64::INFINITY, f64::min));
+        for (args, key) in [
+            (
+                vec![
+                    "placement",
+                    TWO_LINK,
+                    "--fitness",
+                    "robust-quality",
+                    "--robust-over",
+                    "pose",
+                ],
+                "poses",
+            ),
+            (
+                vec!["placement", TWO_LINK, "--poses", "0..90:3"],
+                "robust_over",
+            ),
+            (
+                vec![
+                    "placement",
+                    "examples/flashman.toml",
+                    "--fitness",
+                    "robust-quality",
+                    "--robust-over",
+                    "pose",
+                    "--poses",
+                    "0,90",
+                ],
+                "chain",
+            ),
+            (
+                vec![
+                    "placement",
+                    TWO_LINK,
+                    "--fitness",
+                    "robust-quality",
+                    "--robust-over",
+                    "pose",
+                    "--poses",
+                    "0;10",
+                ],
+                "pose (joints)",
+            ),
+        ] {
+            let o = flexstate(&args);
+            assert!(!o.status.success(), "{args:?} was accepted");
+            assert!(stderr(&o).contains(key), "{args:?}: {}", stderr(&o));
+        }
+    }
+
+    #[test]
     fn bad_chain_files_name_their_key() {
         let text = std::fs::read_to_string(TWO_LINK).unwrap();
         let cases = [

@@ -5,12 +5,14 @@
 //! as `state:3` or `0.131..0.431:31` are parsed here, once, into the core's
 //! `PlacementSpec`. The report's field names are a contract (README, "Placement JSON").
 
+use std::sync::atomic::AtomicBool;
+
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use flexstate_core::analysis::placement::{
     Fitness, GaSettings, PayloadSet, PerStateOptima, PlacementProblem, PlacementReport,
-    PlacementSpec,
+    PlacementSpec, evenly_spaced, place_source,
 };
 use flexstate_core::analysis::sweep::{Probe, Sweep, grid, nodal_points, sweep};
 use flexstate_core::analysis::{AnalysisError, GramianKind, StateRule, ellipsoid};
@@ -34,6 +36,11 @@ pub struct PlacementRequest {
     pub fitness: String,
     /// Payload set for `robust-quality`: `lo..hi:count`, `a,b,c` or `gauss:std:count`.
     pub payloads: Option<String>,
+    /// What `robust-quality` is robust over: `payload` (default) or `pose` (a chain).
+    pub robust_over: Option<String>,
+    /// Poses for `robust_over = "pose"`: joint angles in degrees, poses separated by `,` and
+    /// a pose's joints by `;` (`0;30,45;30`), or `lo..hi:count` for a one-joint chain.
+    pub poses: Option<String>,
     /// Number of sensors to place (default 1).
     #[serde(default = "one")]
     pub sensors: usize,
@@ -97,6 +104,8 @@ impl Default for PlacementRequest {
         Self {
             fitness: default_fitness(),
             payloads: None,
+            robust_over: None,
+            poses: None,
             sensors: 1,
             kind: default_kind(),
             distance_from_neutral_axis_m: None,
@@ -135,6 +144,39 @@ fn count(field: &str, s: &str) -> Result<usize, ConfigError> {
     s.trim()
         .parse::<usize>()
         .map_err(|_| invalid(field, format!("'{s}' is not a count")))
+}
+
+/// Largest number of poses a robust placement evaluates.
+pub const MAX_POSES: usize = 101;
+
+/// Poses in degrees: `a;b,c;d` (poses by `,`, a pose's joints by `;`) or `lo..hi:count`
+/// for one joint; returned in radians.
+pub fn parse_poses(s: &str) -> Result<Vec<Vec<f64>>, ConfigError> {
+    const F: &str = "poses";
+    let poses: Vec<Vec<f64>> = if let Some((range, n)) = s.split_once(':') {
+        let (lo, hi) = range
+            .split_once("..")
+            .ok_or_else(|| invalid(F, "expected <lo>..<hi>:<count> or a;b,c;d (degrees)"))?;
+        let (lo, hi, n) = (number(F, lo)?, number(F, hi)?, count(F, n)?);
+        evenly_spaced(lo, hi, n)
+            .into_iter()
+            .map(|a| vec![a])
+            .collect()
+    } else {
+        s.split(',')
+            .map(|p| p.split(';').map(|a| number(F, a)).collect())
+            .collect::<Result<_, _>>()?
+    };
+    if !(1..=MAX_POSES).contains(&poses.len()) {
+        return Err(invalid(
+            F,
+            format!("{} poses; 1 to {MAX_POSES} are evaluated", poses.len()),
+        ));
+    }
+    Ok(poses
+        .into_iter()
+        .map(|p| p.into_iter().map(f64::to_radians).collect())
+        .collect())
 }
 
 /// `lo..hi:count`, `a,b,c` or `gauss:std:count`.
@@ -281,12 +323,47 @@ impl PlacementRequest {
                 })?;
             fixed.push(s.clone());
         }
+        let over_pose = match self.robust_over.as_deref() {
+            None | Some("payload") => false,
+            Some("pose") => true,
+            Some(other) => {
+                return Err(invalid(
+                    "robust_over",
+                    format!("'{other}': expected payload or pose"),
+                ));
+            }
+        };
+        if (over_pose || self.poses.is_some()) && fitness != Fitness::RobustQuality {
+            return Err(invalid(
+                "robust_over",
+                "only used with fitness robust-quality",
+            ));
+        }
+        let poses_rad = match (over_pose, &self.poses) {
+            (true, Some(p)) => parse_poses(p)?,
+            (true, None) => {
+                return Err(invalid(
+                    "poses",
+                    "robust over pose needs the poses, e.g. 0..150:7 (degrees)",
+                ));
+            }
+            (false, Some(_)) => {
+                return Err(invalid("poses", "only used with robust_over = pose"));
+            }
+            (false, None) => Vec::new(),
+        };
         let payloads = match (&self.payloads, fitness) {
+            (Some(_), Fitness::RobustQuality) if over_pose => {
+                return Err(invalid(
+                    "payloads",
+                    "robust over pose keeps the payload: give poses, not payloads",
+                ));
+            }
             (Some(p), Fitness::RobustQuality) => Some(parse_payloads(p, self.seed)?),
             (Some(_), _) => {
                 return Err(invalid("payloads", "only used with fitness robust-quality"));
             }
-            (None, Fitness::RobustQuality) => {
+            (None, Fitness::RobustQuality) if !over_pose => {
                 return Err(invalid(
                     "payloads",
                     "robust-quality needs payloads, e.g. 0.131..0.431:31",
@@ -323,6 +400,7 @@ impl PlacementRequest {
             gramian: parse_gramian(&self.gramian)?,
             noise_weighted: self.noise_weighted,
             payloads,
+            poses_rad,
             ga,
             dense_points: self.dense_points.unwrap_or(DEFAULT_DENSE_POINTS),
         })
@@ -440,14 +518,24 @@ pub struct EllipsoidOutput {
 /// Robust-fitness detail.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct RobustOutput {
-    /// Perturbed payloads, kg.
+    /// Perturbed payloads, kg (empty when robust over poses).
     pub payloads_kg: Vec<f64>,
-    /// Q of each at the best placement.
+    /// Robust over poses: each pose's joint angles, degrees.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub poses_deg: Option<Vec<Vec<f64>>>,
+    /// Q of each perturbed model (payload or pose) at the best placement.
     pub quality_at_best: Vec<f64>,
-    /// Q of each at the nominal-Q optimum of the dense sweep, for comparison.
+    /// Its minimum: what the placement guarantees over the set.
+    pub minimum_quality_at_best: f64,
+    /// Q of each at the nominal model's own optimum (one probe: the dense sweep; several:
+    /// the genetic search and refinement), for comparison.
     pub quality_at_nominal_optimum: Option<Vec<f64>>,
-    /// That nominal optimum, m.
+    /// Its minimum.
+    pub minimum_quality_at_nominal_optimum: Option<f64>,
+    /// That nominal optimum for one probe, m.
     pub nominal_optimum_m: Option<f64>,
+    /// That nominal optimum, m (every probe).
+    pub nominal_optimum_positions_m: Option<Vec<f64>>,
 }
 
 /// A sweep of one sensor along the link (fixed sensors included).
@@ -493,19 +581,39 @@ impl PlacementOutput {
             let nominal_spec = PlacementSpec {
                 fitness: Fitness::Quality,
                 payloads: None,
+                poses_rad: Vec::new(),
                 ..spec.clone()
             };
-            let nominal_problem = PlacementProblem::for_source(robot, at, &nominal_spec)?;
-            let nominal_opt = flexstate_core::analysis::placement::dense_search(
-                &nominal_problem,
-                spec.dense_points,
-            )
-            .map(|d| d.0);
+            // The single-model optimum: the dense sweep for one probe, else the whole search.
+            let nominal_opt: Option<Vec<f64>> = if spec.sensors == 1 {
+                let nominal_problem = PlacementProblem::for_source(robot, at, &nominal_spec)?;
+                flexstate_core::analysis::placement::dense_search(
+                    &nominal_problem,
+                    spec.dense_points,
+                )
+                .map(|d| vec![d.0])
+            } else {
+                let (_, r) = place_source(robot, at, &nominal_spec, &AtomicBool::new(false))?;
+                Some(r.refined_positions_m)
+            };
+            let quality_at_best = problem.perturbed_quality(best);
+            let quality_at_nominal_optimum =
+                nominal_opt.as_ref().map(|y| problem.perturbed_quality(y));
+            let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
             Some(RobustOutput {
                 payloads_kg: problem.perturbed_payloads_kg().to_vec(),
-                quality_at_best: problem.perturbed_quality(best),
-                quality_at_nominal_optimum: nominal_opt.map(|y| problem.perturbed_quality(&[y])),
-                nominal_optimum_m: nominal_opt,
+                poses_deg: (!spec.poses_rad.is_empty()).then(|| {
+                    spec.poses_rad
+                        .iter()
+                        .map(|p| p.iter().map(|a| a.to_degrees()).collect())
+                        .collect()
+                }),
+                minimum_quality_at_best: min(&quality_at_best),
+                minimum_quality_at_nominal_optimum: quality_at_nominal_optimum.as_deref().map(min),
+                quality_at_best,
+                quality_at_nominal_optimum,
+                nominal_optimum_m: nominal_opt.as_ref().filter(|y| y.len() == 1).map(|y| y[0]),
+                nominal_optimum_positions_m: nominal_opt,
             })
         } else {
             None

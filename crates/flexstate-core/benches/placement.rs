@@ -27,6 +27,7 @@ fn spec(fitness: Fitness, payloads: Option<PayloadSet>) -> PlacementSpec {
         gramian: GramianKind::Continuous,
         noise_weighted: false,
         payloads,
+        poses_rad: vec![],
         ga: GaSettings::table4(1),
         dense_points: 2101,
     }

@@ -694,6 +694,7 @@ mod table5 {
             gramian: GramianKind::Continuous,
             noise_weighted: false,
             payloads: None,
+            poses_rad: vec![],
             ga: GaSettings::table4(seed),
             dense_points: 4201,
         }
@@ -804,6 +805,7 @@ mod section_4_6 {
                 hi_kg: 0.431,
                 count: 31,
             }),
+            poses_rad: vec![],
             ga: GaSettings::table4(11),
             dense_points: 2101,
         }

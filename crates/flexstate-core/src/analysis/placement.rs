@@ -263,8 +263,11 @@ pub struct PlacementSpec {
     pub gramian: GramianKind,
     /// Weight outputs by their inverse noise density (eq. 170).
     pub noise_weighted: bool,
-    /// Perturbed payloads (required for `RobustQuality`).
+    /// Perturbed payloads (`RobustQuality` needs these or `poses_rad`).
     pub payloads: Option<PayloadSet>,
+    /// `RobustQuality` over a chain's workspace: its joint configurations (one angle per
+    /// joint, rad), instead of payloads.
+    pub poses_rad: Vec<Vec<f64>>,
     /// Genetic-search settings.
     pub ga: GaSettings,
     /// Points of the dense comparison sweep (single probe).
@@ -339,14 +342,42 @@ impl PlacementProblem {
         };
         let mut payloads_kg = vec![nominal_value];
         let mut setups = vec![setup(nominal.clone())?];
-        if spec.fitness == Fitness::RobustQuality {
-            let set = spec.payloads.as_ref().ok_or_else(|| {
-                AnalysisError::invalid("payloads", "robust-quality needs a set of payloads")
-            })?;
-            for m in set.masses(nominal_value)? {
-                setups.push(setup(source.model_at(m)?)?);
-                payloads_kg.push(m);
+        match (
+            spec.fitness,
+            spec.payloads.as_ref(),
+            spec.poses_rad.as_slice(),
+            source,
+        ) {
+            (Fitness::RobustQuality, Some(_), [_, ..], _) => {
+                return Err(AnalysisError::invalid(
+                    "poses",
+                    "robust-quality runs over payloads or over poses, not both",
+                ));
             }
+            (Fitness::RobustQuality, None, [], _) => {
+                return Err(AnalysisError::invalid(
+                    "payloads",
+                    "robust-quality needs a set of payloads (or, for a chain, of poses)",
+                ));
+            }
+            (Fitness::RobustQuality, Some(set), [], _) => {
+                for m in set.masses(nominal_value)? {
+                    setups.push(setup(source.model_at(m)?)?);
+                    payloads_kg.push(m);
+                }
+            }
+            (Fitness::RobustQuality, None, poses, ModelSource::Chain(chain)) => {
+                for pose in poses {
+                    setups.push(setup(chain.with_pose(pose)?.model_at(nominal_value)?)?);
+                }
+            }
+            (Fitness::RobustQuality, None, _, _) => {
+                return Err(AnalysisError::invalid(
+                    "poses",
+                    "robust-quality over poses needs a chain robot (its joints set the pose)",
+                ));
+            }
+            _ => {}
         }
         let residual = match (spec.fitness, source) {
             (Fitness::ResidualNode, ModelSource::Imported(_) | ModelSource::Chain(_)) => {
@@ -422,7 +453,8 @@ impl PlacementProblem {
         &self.setups[0]
     }
 
-    /// Payloads of the perturbed models (robust fitness), kg, without the nominal.
+    /// Payloads of the perturbed models (robust fitness over payloads), kg, without the
+    /// nominal; empty over poses.
     pub fn perturbed_payloads_kg(&self) -> &[f64] {
         &self.payloads_kg[1..]
     }

@@ -15,6 +15,7 @@ fn accel_spec(fitness: Fitness, seed: u64, dense_points: usize) -> PlacementSpec
         gramian: GramianKind::Continuous,
         noise_weighted: false,
         payloads: None,
+        poses_rad: vec![],
         ga: GaSettings::table4(seed),
         dense_points,
     }
