@@ -170,11 +170,7 @@ pub fn run_design(args: DesignArgs) -> Result<String, CliError> {
         _ => req.stability_payloads_kg,
     };
     let report = DesignReport::build(&source, value, &req).map_err(config)?;
-    Ok(if args.json {
-        serde_json::to_string_pretty(&report)? + "\n"
-    } else {
-        design_text(&report)
-    })
+    printed(args.json, &report, design_text)
 }
 
 /// `design` on a state-space robot.
@@ -218,10 +214,19 @@ fn design_state_space(
         controller_on: args.stability_controller,
     };
     let report = LinearDesignReport::build(r, &req).map_err(config)?;
-    Ok(if args.json {
-        serde_json::to_string_pretty(&report)? + "\n"
+    printed(args.json, &report, linear_design_text)
+}
+
+/// The report as JSON or as the readable `text`.
+fn printed<T: serde::Serialize>(
+    json: bool,
+    report: &T,
+    text: impl FnOnce(&T) -> String,
+) -> Result<String, CliError> {
+    Ok(if json {
+        serde_json::to_string_pretty(report)? + "\n"
     } else {
-        linear_design_text(&report)
+        text(report)
     })
 }
 
@@ -349,31 +354,51 @@ fn linear_design_text(d: &LinearDesignReport) -> String {
         } else {
             1.0
         };
-        let _ = write!(s, "{:>10}", "");
-        for t in &m.true_values {
-            let _ = write!(s, "{t:>10.4}");
-        }
-        let _ = writeln!(s);
-        for (dv, row) in m.designed_values.iter().zip(&m.value) {
-            let _ = write!(s, "{dv:>10.4}");
-            for v in row {
-                let cell = v.map_or_else(
-                    || "—".to_string(),
-                    |x| {
-                        if x >= limit {
-                            format!("{x:.4}!")
-                        } else {
-                            format!("{x:.4}")
-                        }
-                    },
-                );
-                let _ = write!(s, "{cell:>10}");
-            }
-            let _ = writeln!(s);
-        }
+        map_grid(
+            &mut s,
+            &m.true_values,
+            &m.designed_values,
+            &m.value,
+            limit,
+            10,
+        );
         let _ = writeln!(s, "(! = unstable; --json lists every cell's eigenvalues)");
     }
     s
+}
+
+/// A stability map's grid: the true values as a header, then per designed value its cells,
+/// marked `!` at or past `limit` (unstable), `—` where the design failed.
+fn map_grid(
+    s: &mut String,
+    columns: &[f64],
+    rows: &[f64],
+    cells: &[Vec<Option<f64>>],
+    limit: f64,
+    width: usize,
+) {
+    let _ = write!(s, "{:>width$}", "");
+    for t in columns {
+        let _ = write!(s, "{t:>width$.4}");
+    }
+    let _ = writeln!(s);
+    for (r, row) in rows.iter().zip(cells) {
+        let _ = write!(s, "{r:>width$.4}");
+        for v in row {
+            let cell = v.map_or_else(
+                || "—".to_string(),
+                |x| {
+                    if x >= limit {
+                        format!("{x:.4}!")
+                    } else {
+                        format!("{x:.4}")
+                    }
+                },
+            );
+            let _ = write!(s, "{cell:>width$}");
+        }
+        let _ = writeln!(s);
+    }
 }
 
 fn design_text(d: &DesignReport) -> String {
@@ -426,28 +451,14 @@ fn design_text(d: &DesignReport) -> String {
             "\nstability map: spectral radius of the coupled loop (rows: designed {p}, columns: true {p})",
             p = m.parameter
         );
-        let _ = write!(s, "{:>9}", "");
-        for t in &m.true_payloads_kg {
-            let _ = write!(s, "{t:>9.3}");
-        }
-        let _ = writeln!(s);
-        for (dp, row) in m.designed_payloads_kg.iter().zip(&m.spectral_radius) {
-            let _ = write!(s, "{dp:>9.3}");
-            for v in row {
-                let cell = v.map_or_else(
-                    || "—".to_string(),
-                    |x| {
-                        if x >= 1.0 {
-                            format!("{x:.4}!")
-                        } else {
-                            format!("{x:.4}")
-                        }
-                    },
-                );
-                let _ = write!(s, "{cell:>9}");
-            }
-            let _ = writeln!(s);
-        }
+        map_grid(
+            &mut s,
+            &m.true_payloads_kg,
+            &m.designed_payloads_kg,
+            &m.spectral_radius,
+            1.0,
+            9,
+        );
         let _ = writeln!(s, "(! = unstable)");
     }
     let _ = writeln!(

@@ -29,6 +29,13 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// The JSON a successful command prints.
+fn json(args: &[&str]) -> serde_json::Value {
+    let o = flexstate(args);
+    assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+    serde_json::from_str(&stdout(&o)).expect("a JSON report")
+}
+
 /// A scratch file under the target directory, removed on drop.
 struct Scratch(PathBuf);
 
@@ -199,12 +206,6 @@ mod placement {
     use serde_json::Value;
 
     const TABLE3: &str = "examples/flashman-table3.toml";
-
-    fn json(args: &[&str]) -> Value {
-        let o = flexstate(args);
-        assert!(o.status.success(), "{}", stderr(&o));
-        serde_json::from_str(&stdout(&o)).expect("valid JSON")
-    }
 
     fn f(v: &Value) -> f64 {
         v.as_f64().expect("number")
@@ -892,12 +893,6 @@ mod state_space {
 
     const THESIS: &str = "examples/state-space/thesis-mass-spring.toml";
 
-    fn json(args: &[&str]) -> Value {
-        let o = flexstate(args);
-        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
-        serde_json::from_str(&stdout(&o)).expect("JSON report")
-    }
-
     fn complex(v: &Value) -> Vec<(f64, f64)> {
         v.as_array()
             .expect("eigenvalue list")
@@ -1073,12 +1068,6 @@ mod modal {
     use super::*;
     use serde_json::Value;
 
-    fn json(args: &[&str]) -> Value {
-        let o = flexstate(args);
-        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
-        serde_json::from_str(&stdout(&o)).expect("JSON report")
-    }
-
     /// Every number in `a` against the same place in `b`, relative to the largest |b| of
     /// the array it sits in (recursing through objects and arrays).
     fn assert_close(a: &Value, b: &Value, tol: f64, path: &str) {
@@ -1252,15 +1241,8 @@ mod modal {
 
 mod chain {
     use super::*;
-    use serde_json::Value;
 
     const TWO_LINK: &str = "examples/chain/two-link.toml";
-
-    fn json(args: &[&str]) -> Value {
-        let o = flexstate(args);
-        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
-        serde_json::from_str(&stdout(&o)).expect("JSON report")
-    }
 
     #[test]
     fn the_two_link_example_goes_through_model_placement_and_design() {

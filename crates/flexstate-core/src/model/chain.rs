@@ -24,7 +24,7 @@
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 
 use super::error::{ModelError, Result};
-use super::tmm::{BeamSegment, ROOT_REL_TOL};
+use super::tmm::{BeamSegment, ROOT_REL_TOL, element_out_of_range};
 use crate::linalg::{brent, sign_change_brackets};
 
 /// Sweep step in summed β; roots are ≈ π apart per beam.
@@ -115,13 +115,7 @@ impl ChainElement {
     }
 
     fn check(&self, index: usize) -> Result<()> {
-        let bad = |what: &str, value: f64| {
-            Err(ModelError::OutOfRange {
-                field: format!("chain element {index}: {what}"),
-                value,
-                allowed: "a finite value in the physical range".into(),
-            })
-        };
+        let bad = |what: &str, value: f64| Err(element_out_of_range(index, what, value));
         let pos = |v: f64| v.is_finite() && v > 0.0;
         let nonneg = |v: f64| v.is_finite() && v >= 0.0;
         match *self {

@@ -31,7 +31,7 @@ use super::amm::{MechanicalModel, RigidCoordinate};
 use super::chain::{ChainElement, PlanarChain};
 use super::error::{Bound, ModelError, Result, check_count, check_range};
 use super::modal::ModalModel;
-use super::robot::{LinkSpec, MAX_SENSORS, SensorKind, SensorSpec, TipSpec, check_sensor_id};
+use super::robot::{LinkSpec, MAX_SENSORS, SensorSpec, TipSpec, check_sensor};
 use super::tmm::BeamSegment;
 use crate::linalg::GaussLegendre;
 
@@ -219,33 +219,7 @@ impl ChainRobot {
         let length: f64 = spec.links.iter().map(|l| l.link.length_m).sum();
         check_count("sensors (count)", spec.sensors.len(), 0, MAX_SENSORS)?;
         for (i, s) in spec.sensors.iter().enumerate() {
-            let f = |k: &str| format!("sensors[{i}].{k}");
-            check_sensor_id(&f("id"), &s.id, spec.sensors[..i].iter().map(|o| &o.id))?;
-            if !(s.location_m.is_finite() && (0.0..=length).contains(&s.location_m)) {
-                return Err(ModelError::SensorOffLink {
-                    field: f("location_m"),
-                    location_m: s.location_m,
-                    length_m: length,
-                });
-            }
-            check_range(
-                &f("noise_density"),
-                s.noise_density,
-                Bound::Open(0.0),
-                Bound::Closed(1e3),
-                "unit/√Hz",
-            )?;
-            if let SensorKind::Strain {
-                distance_from_neutral_axis_m,
-            } = s.kind
-            {
-                positive(
-                    &f("distance_from_neutral_axis_m"),
-                    distance_from_neutral_axis_m,
-                    1.0,
-                    "m",
-                )?;
-            }
+            check_sensor(i, s, &spec.sensors[..i], length)?;
         }
         Ok(Self { spec })
     }

@@ -6,7 +6,7 @@
 //! cart damper makes it), the modal input gain ΦᵀQ, and the mode shape's value, slope and
 //! curvature at stations along the link from the base (0) to the tip. From these the modal
 //! state space is eq. 120 and every sensor row is eq. 121/134/143–144, exactly as for a
-//! link built here ([`ModalModel::from_stations`]); the shapes must be mass-normalised
+//! link built here (`ModalModel::from_stations`); the shapes must be mass-normalised
 //! (ΦᵀMΦ = I), which is what makes Γ = ΦᵀQ and ω² the model's own coefficients.
 //!
 //! Between two stations a shape's value is the cubic Hermite interpolant of the values and
@@ -27,7 +27,7 @@ use nalgebra::{DMatrix, DVector, RowDVector};
 use super::amm::RigidCoordinate;
 use super::error::{Bound, ModelError, Result, check_count, check_range};
 use super::modal::{ModalModel, ModalParts, ModeLabel};
-use super::robot::{MAX_SENSORS, SensorKind, SensorSpec, check_sensor_id};
+use super::robot::{MAX_SENSORS, SensorSpec, check_sensor};
 
 /// Largest number of modes of an imported model.
 pub const MAX_IMPORTED_MODES: usize = 12;
@@ -379,38 +379,18 @@ impl ModalRobot {
         let tip = stations[stations.len() - 1];
         check_count("sensors (count)", spec.sensors.len(), 0, MAX_SENSORS)?;
         for (i, s) in spec.sensors.iter().enumerate() {
-            let field = |f: &str| format!("sensors[{i}].{f}");
-            check_sensor_id(&field("id"), &s.id, spec.sensors[..i].iter().map(|o| &o.id))?;
+            check_sensor(i, s, &spec.sensors[..i], tip)?;
             if !stations
                 .iter()
                 .any(|&x| (x - s.location_m).abs() <= STATION_TOLERANCE_M)
             {
                 return Err(ModelError::inconsistent(
-                    &field("location_m"),
+                    &format!("sensors[{i}].location_m"),
                     format!(
                         "{} m is not a station; shapes are given at {stations:?} m",
                         s.location_m
                     ),
                 ));
-            }
-            check_range(
-                &field("noise_density"),
-                s.noise_density,
-                Bound::Open(0.0),
-                Bound::Closed(1e3),
-                "unit/√Hz",
-            )?;
-            if let SensorKind::Strain {
-                distance_from_neutral_axis_m,
-            } = s.kind
-            {
-                check_range(
-                    &field("distance_from_neutral_axis_m"),
-                    distance_from_neutral_axis_m,
-                    Bound::Open(0.0),
-                    Bound::Closed(1.0),
-                    "m",
-                )?;
             }
         }
         let labels = match spec.labels.take() {
@@ -431,7 +411,6 @@ impl ModalRobot {
             let (done, rest) = spec.sets.split_at_mut(k);
             sign_like(&mut rest[0], &done[k - 1]);
         }
-        debug_assert!(tip > 0.0);
         Ok(Self { spec, labels })
     }
 
@@ -641,6 +620,7 @@ fn export_set(model: &ModalModel, value: f64, stations_m: &[f64]) -> ModalSet {
 mod tests {
     use super::*;
     use crate::model::Robot;
+    use crate::model::SensorKind;
     use crate::model::presets::{flashman_table10, with_accelerometers};
 
     /// FLASHMan (Table 10, cart/middle/tip accelerometers and a strain gauge) and its

@@ -515,43 +515,7 @@ impl Robot {
         }
         check_count("sensors (count)", spec.sensors.len(), 0, MAX_SENSORS)?;
         for (i, s) in spec.sensors.iter().enumerate() {
-            let field = |f: &str| format!("sensors[{i}].{f}");
-            check_sensor_id(&field("id"), &s.id, spec.sensors[..i].iter().map(|o| &o.id))?;
-            if !s.location_m.is_finite() {
-                return Err(ModelError::NotFinite {
-                    field: field("location_m"),
-                    value: s.location_m,
-                });
-            }
-            if !(0.0..=l.length_m).contains(&s.location_m) {
-                return Err(ModelError::SensorOffLink {
-                    field: field("location_m"),
-                    location_m: s.location_m,
-                    length_m: l.length_m,
-                });
-            }
-            check_range(
-                &field("noise_density"),
-                s.noise_density,
-                Open(0.0),
-                Closed(1e3),
-                "unit/√Hz",
-            )?;
-            if let Some(range) = s.range {
-                check_range(&field("range"), range, Open(0.0), Closed(1e9), "unit")?;
-            }
-            if let SensorKind::Strain {
-                distance_from_neutral_axis_m,
-            } = s.kind
-            {
-                check_range(
-                    &field("distance_from_neutral_axis_m"),
-                    distance_from_neutral_axis_m,
-                    Open(0.0),
-                    Closed(1.0),
-                    "m",
-                )?;
-            }
+            check_sensor(i, s, &spec.sensors[..i], l.length_m)?;
         }
         Ok(Self { spec })
     }
@@ -603,6 +567,62 @@ impl Robot {
         }
         Self::new(spec)
     }
+}
+
+/// What every robot kind checks of sensor `i` (`sensors[i].…`): its id against the
+/// `earlier` sensors', its place in [0, `length_m`] along the link or chain, its noise
+/// density, range and a strain gauge's distance from the neutral axis. (An imported robot
+/// also needs it at a station.)
+pub(crate) fn check_sensor(
+    i: usize,
+    s: &SensorSpec,
+    earlier: &[SensorSpec],
+    length_m: f64,
+) -> Result<()> {
+    let field = |f: &str| format!("sensors[{i}].{f}");
+    check_sensor_id(&field("id"), &s.id, earlier.iter().map(|o| &o.id))?;
+    if !s.location_m.is_finite() {
+        return Err(ModelError::NotFinite {
+            field: field("location_m"),
+            value: s.location_m,
+        });
+    }
+    if !(0.0..=length_m).contains(&s.location_m) {
+        return Err(ModelError::SensorOffLink {
+            field: field("location_m"),
+            location_m: s.location_m,
+            length_m,
+        });
+    }
+    check_range(
+        &field("noise_density"),
+        s.noise_density,
+        Bound::Open(0.0),
+        Bound::Closed(1e3),
+        "unit/√Hz",
+    )?;
+    if let Some(range) = s.range {
+        check_range(
+            &field("range"),
+            range,
+            Bound::Open(0.0),
+            Bound::Closed(1e9),
+            "unit",
+        )?;
+    }
+    if let SensorKind::Strain {
+        distance_from_neutral_axis_m,
+    } = s.kind
+    {
+        check_range(
+            &field("distance_from_neutral_axis_m"),
+            distance_from_neutral_axis_m,
+            Bound::Open(0.0),
+            Bound::Closed(1.0),
+            "m",
+        )?;
+    }
+    Ok(())
 }
 
 /// A sensor id is 1 to 64 characters and not one of the `earlier` ids (which are the

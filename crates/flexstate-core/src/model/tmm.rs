@@ -154,6 +154,15 @@ pub enum Element {
     },
 }
 
+/// The error for chain element `index` whose `what` (a key and its rule) is `value`.
+pub(crate) fn element_out_of_range(index: usize, what: &str, value: f64) -> ModelError {
+    ModelError::OutOfRange {
+        field: format!("chain element {index}: {what}"),
+        value,
+        allowed: "a finite value in the physical range".into(),
+    }
+}
+
 /// Transfer matrix of a massless rigid link of length d.
 fn rigid_link(d: f64) -> Matrix4<f64> {
     #[rustfmt::skip]
@@ -237,13 +246,7 @@ impl Element {
     }
 
     fn validate(&self, index: usize) -> Result<()> {
-        let bad = |what: &str, value: f64| {
-            Err(ModelError::OutOfRange {
-                field: format!("chain element {index}: {what}"),
-                value,
-                allowed: "a finite value in the physical range".into(),
-            })
-        };
+        let bad = |what: &str, value: f64| Err(element_out_of_range(index, what, value));
         let pos = |v: f64| v.is_finite() && v > 0.0;
         let nonneg = |v: f64| v.is_finite() && v >= 0.0;
         match *self {
