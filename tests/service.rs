@@ -1412,3 +1412,46 @@ async fn an_imported_modal_robot_runs_like_the_link_it_was_exported_from() {
     assert!(r.text().await.unwrap().contains("kind"));
     s.stop();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_chain_robot_is_stored_modelled_and_gets_a_scheduled_bank_over_rest() {
+    // The two-link example over REST: stored as TOML, its model (kind chain), its placement
+    // sweep along the arc, and the scheduled bank designed on it, every candidate's closed
+    // loop inside the bound (Appendix A).
+    let db = temp_db("chain-rest");
+    let s = Server::start(&db, &[]);
+    let text = std::fs::read_to_string("examples/chain/two-link.toml").unwrap();
+    let r = post_as(&s, "/api/v1/robots?id=arm", "application/toml", &text).await;
+    assert_eq!(r.status().as_u16(), 201, "{}", r.text().await.unwrap());
+    let (st, m) = get(&s, "/api/v1/robots/arm/model").await;
+    assert_eq!(st, 200, "{m}");
+    assert_eq!(m["kind"], "chain");
+    assert_eq!(m["natural_frequencies_hz"].as_array().unwrap().len(), 4);
+    let (st, _) = post(
+        &s,
+        "/api/v1/banks?id=scheduled",
+        r#"{"candidates": "0.1..0.3:5", "selection": "switching", "scheduling": {}}"#,
+    )
+    .await;
+    assert_eq!(st, 201);
+    let (st, d) = get(&s, "/api/v1/banks/scheduled/design?robot=arm").await;
+    assert_eq!(st, 200, "{d}");
+    let bound = d["radius_bound"].as_f64().unwrap();
+    let candidates = d["candidates"].as_array().unwrap();
+    assert_eq!(candidates.len(), 5);
+    for c in candidates {
+        let r = c["closed_loop_radius"].as_f64().unwrap();
+        assert!(r < bound, "{c}");
+    }
+    // A bad chain is refused with the key named.
+    let bad = text.replace("stiffness_n_m_rad = 40.0", "stiffness_n_m_rad = 0.0");
+    let r = post_as(&s, "/api/v1/robots?id=bad", "application/toml", &bad).await;
+    assert_eq!(r.status().as_u16(), 422);
+    assert!(
+        r.text()
+            .await
+            .unwrap()
+            .contains("links[1].joint.stiffness_n_m_rad")
+    );
+    s.stop();
+}
