@@ -192,6 +192,10 @@ pub enum Command {
         /// With --export-modal: stations between base and tip besides the sensors'.
         #[arg(long, default_value_t = 8)]
         stations: usize,
+        /// Chain robots: the modes at each of these poses instead, joint angles in degrees
+        /// (LO..HI:COUNT for one joint, or poses by `,` and joints by `;`).
+        #[arg(long, value_name = "POSES", allow_hyphen_values = true)]
+        over_pose: Option<String>,
     },
     /// Run the estimation service: gRPC run streams and the REST API on one store (a SQLite
     /// file, or a PostgreSQL database several nodes share).
@@ -499,6 +503,31 @@ pub fn load_any_robot(path: &PathBuf) -> Result<files::AnyRobot, CliError> {
     })
 }
 
+/// `flexstate model CHAIN --over-pose POSES`: the modes at each pose.
+fn run_pose_sweep(path: &PathBuf, json: bool, poses: &str) -> Result<String, CliError> {
+    let config = |cause| CliError::Config {
+        path: path.clone(),
+        cause,
+    };
+    let files::AnyRobot::Chain(robot) = load_any_robot(path)? else {
+        return Err(config(ConfigError::Invalid {
+            field: "over_pose".into(),
+            reason: "sweeps a chain robot's joint angles (this robot has none)".into(),
+        }));
+    };
+    let poses = files::placement::parse_poses(poses).map_err(config)?;
+    let report =
+        files::chain::PoseSweepReport::build(&robot, &poses).map_err(|cause| CliError::Model {
+            path: path.clone(),
+            cause,
+        })?;
+    Ok(if json {
+        serde_json::to_string_pretty(&report)? + "\n"
+    } else {
+        report.table()
+    })
+}
+
 /// `flexstate model`: the report of any robot kind, or a link robot's modal export.
 fn run_model(
     path: &PathBuf,
@@ -636,14 +665,18 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
             at,
             export_modal,
             stations,
-        } => run_model(
-            &robot,
-            json,
-            sample_rate_hz,
-            at,
-            export_modal.as_deref(),
-            stations,
-        ),
+            over_pose,
+        } => match over_pose {
+            Some(poses) => run_pose_sweep(&robot, json, &poses),
+            None => run_model(
+                &robot,
+                json,
+                sample_rate_hz,
+                at,
+                export_modal.as_deref(),
+                stations,
+            ),
+        },
         Command::Placement(args) => run_placement(args),
         Command::Serve(_)
         | Command::Demo(_)

@@ -1367,6 +1367,22 @@ mod chain {
     }
 
     #[test]
+    fn the_modes_against_the_elbow_angle_cross_where_the_forearm_swings() {
+        // model --over-pose: the first mode from 4.451 Hz straight to 7.924 Hz at 150° (the
+        // FE check's figures), and the drive mode and the second beam mode trading places
+        // between 0° and 50°.
+        let v = json(&["model", TWO_LINK, "--json", "--over-pose", "0..150:7"]);
+        let poses = v["poses"].as_array().unwrap();
+        assert_eq!(poses.len(), 7);
+        let f = |i: usize, k: usize| poses[i]["natural_frequencies_hz"][k].as_f64().unwrap();
+        assert!((f(0, 0) - 4.4514).abs() < 1e-3 && (f(6, 0) - 7.9239).abs() < 1e-3);
+        assert_eq!(poses[0]["mode_labels"][1], "drive");
+        assert_eq!(poses[2]["mode_labels"][2], "drive");
+        let o = flexstate(&["model", "examples/flashman.toml", "--over-pose", "0..90:2"]);
+        assert!(stderr(&o).contains("over_pose"), "{}", stderr(&o));
+    }
+
+    #[test]
     fn bad_chain_files_name_their_key() {
         let text = std::fs::read_to_string(TWO_LINK).unwrap();
         let cases = [

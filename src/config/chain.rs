@@ -6,9 +6,9 @@
 //! at its base (its angle at the configured pose, stiffness and motor mass). A sensor's
 //! `location_m` is its arc length from the cart along the chain.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
-use flexstate_core::model::{ChainLink, ChainRobot, ChainSpec, TipSpec};
+use flexstate_core::model::{ChainLink, ChainRobot, ChainSpec, ModelError, TipSpec};
 
 use super::ConfigError;
 use super::robot::{
@@ -203,5 +203,70 @@ impl TryFrom<ChainConfig> for ChainRobot {
             sweep_limit_hz: c.basis.sweep_limit_hz,
             sensors: sensor_specs(&c.sensors, half_thickness)?,
         })?)
+    }
+}
+
+/// `flexstate model CHAIN --over-pose …`: the modes at each of a grid of poses.
+#[derive(Debug, Clone, Serialize)]
+pub struct PoseSweepReport {
+    /// Robot name.
+    pub robot: String,
+    /// Per pose, base to tip.
+    pub poses: Vec<PoseModes>,
+}
+
+/// The modes at one pose.
+#[derive(Debug, Clone, Serialize)]
+pub struct PoseModes {
+    /// Joint angles, degrees.
+    pub pose_deg: Vec<f64>,
+    /// Undamped natural frequencies, Hz, ascending.
+    pub natural_frequencies_hz: Vec<f64>,
+    /// Damping ratios.
+    pub damping_ratios: Vec<Option<f64>>,
+    /// `drive`, `beam_1`, … in the same order.
+    pub mode_labels: Vec<String>,
+}
+
+impl PoseSweepReport {
+    /// The model of `robot` at each pose (joint angles, rad).
+    pub fn build(robot: &ChainRobot, poses_rad: &[Vec<f64>]) -> Result<Self, ModelError> {
+        let poses = poses_rad
+            .iter()
+            .map(|p| {
+                let r = robot.with_pose(p)?;
+                let m = r.model_at(r.spec().tip.mass_kg)?;
+                Ok(PoseModes {
+                    pose_deg: p.iter().map(|a| a.to_degrees()).collect(),
+                    natural_frequencies_hz: m.frequencies().iter().map(|f| f.undamped_hz).collect(),
+                    damping_ratios: m.frequencies().iter().map(|f| f.damping_ratio).collect(),
+                    mode_labels: m.frequencies().iter().map(|f| f.label.key()).collect(),
+                })
+            })
+            .collect::<Result<_, ModelError>>()?;
+        Ok(Self {
+            robot: robot.spec().name.clone(),
+            poses,
+        })
+    }
+
+    /// The readable table: one row per pose, each mode's frequency and label.
+    pub fn table(&self) -> String {
+        use std::fmt::Write as _;
+        let mut s = format!("{} — modes against the pose (Hz)\n", self.robot);
+        for p in &self.poses {
+            let pose = p
+                .pose_deg
+                .iter()
+                .map(|a| format!("{a:.1}°"))
+                .collect::<Vec<_>>()
+                .join(";");
+            let _ = write!(s, "{pose:>12}");
+            for (f, l) in p.natural_frequencies_hz.iter().zip(&p.mode_labels) {
+                let _ = write!(s, "  {f:>10.4} {l:<7}");
+            }
+            let _ = writeln!(s);
+        }
+        s
     }
 }

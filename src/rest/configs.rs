@@ -329,7 +329,7 @@ async fn delete(
 }
 
 /// Creates a robot (body: a robot description in JSON, as `flexstate model` reads it).
-#[utoipa::path(post, path = "/api/v1/robots", params(CreateQuery), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads", content((crate::config::robot::RobotConfig = "application/json"), (crate::config::robot::RobotConfig = "application/toml"))),
+#[utoipa::path(post, path = "/api/v1/robots", params(CreateQuery), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads: a gantry or rotary link (this schema), or a `kind = \"modal\"` or `kind = \"chain\"` file (README, \"Robot files\")", content((crate::config::robot::RobotConfig = "application/json"), (crate::config::robot::RobotConfig = "application/toml"))),
     responses((status = 201, body = ConfigDocument), (status = 409, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
 pub async fn create_robot(
     State(s): State<AppState>,
@@ -362,7 +362,7 @@ pub async fn get_robot(
 }
 
 /// Adds a revision (If-Match: the ETag of the latest).
-#[utoipa::path(put, path = "/api/v1/robots/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads", content((crate::config::robot::RobotConfig = "application/json"), (crate::config::robot::RobotConfig = "application/toml"))),
+#[utoipa::path(put, path = "/api/v1/robots/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads: a gantry or rotary link (this schema), or a `kind = \"modal\"` or `kind = \"chain\"` file (README, \"Robot files\")", content((crate::config::robot::RobotConfig = "application/json"), (crate::config::robot::RobotConfig = "application/toml"))),
     responses((status = 200, body = ConfigDocument), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn update_robot(
     State(s): State<AppState>,
