@@ -12,6 +12,7 @@ pub mod basis;
 pub mod chain;
 pub mod chain_amm;
 mod chain_fe;
+pub mod chain_lpv;
 pub mod convergence;
 pub mod discrete;
 pub mod error;

@@ -1,0 +1,153 @@
+//! Tests of the pose-independent chain coordinates: against the independent frame FE model
+//! at every pose, the pose entering M alone, and the accelerometer identity.
+
+use super::*;
+use crate::model::chain_fe::{FeBase, FeLink, frequencies};
+use crate::model::modal::generalized_eigen;
+use crate::model::{ChainLink, ChainSpec, LinkSpec, Section, SensorSpec};
+
+fn link(length_m: f64) -> LinkSpec {
+    LinkSpec {
+        length_m,
+        section: Section::Rectangular {
+            width_m: 0.0381,
+            thickness_m: 0.00317,
+        },
+        youngs_modulus_pa: 7e10,
+        density_kg_m3: 2700.0,
+        structural_damping_s: 0.0005,
+    }
+}
+
+/// The two-link arm of `model::chain_amm`'s tests (and `examples/chain/two-link.toml`).
+fn two_link(elbow_rad: f64) -> ChainRobot {
+    let accel = |id: &str, at: f64| SensorSpec {
+        id: id.into(),
+        kind: SensorKind::Accelerometer,
+        location_m: at,
+        noise_density: crate::model::ADXL325_NOISE_DENSITY,
+        range: None,
+    };
+    ChainRobot::new(ChainSpec {
+        name: "two-link".into(),
+        cart_mass_kg: 10.0,
+        cart_damping_n_s_m: 100.0,
+        belt_stiffness_n_m: 2.1814e5,
+        links: vec![
+            ChainLink {
+                link: link(0.25),
+                rigid: false,
+                joint_angle_rad: 0.0,
+                joint_stiffness_n_m_rad: 1.0,
+                joint_mass_kg: 0.0,
+            },
+            ChainLink {
+                link: link(0.2),
+                rigid: false,
+                joint_angle_rad: elbow_rad,
+                joint_stiffness_n_m_rad: 40.0,
+                joint_mass_kg: 0.1,
+            },
+        ],
+        tip: TipSpec {
+            mass_kg: 0.2,
+            rotary_inertia_kg_m2: 0.0,
+        },
+        modes: 3,
+        sweep_limit_hz: 2000.0,
+        sensors: vec![accel("cart", 0.0), accel("elbow", 0.25), accel("tip", 0.45)],
+    })
+    .unwrap()
+}
+
+fn undamped_hz(m: &MechanicalModel) -> Vec<f64> {
+    let (w2, _) = generalized_eigen(&m.mass, &m.stiffness).unwrap();
+    w2.iter()
+        .map(|x| x.max(0.0).sqrt() / std::f64::consts::TAU)
+        .collect()
+}
+
+#[test]
+fn one_set_of_coordinates_gives_every_poses_frequencies_within_one_percent_of_fe() {
+    // Three modes per link, fixed at the file's pose and payload, then M(θ) at each elbow
+    // angle against the frame FE model (40 elements per link, real EA): the lowest four
+    // within 1 %. Measured: the first three within 4e-5 and the fourth (≈ 190 Hz) within
+    // 1.1e-3 at every pose, about as close as each pose's own clamped chain modes
+    // (`model::chain_amm`); with the outboard mass lumped without its inertia the first two
+    // were 1–2 % off at ±90°.
+    let lpv = ChainLpv::new(&two_link(0.0), 3).unwrap();
+    assert_eq!(lpv.dof(), 1 + 3 + 1 + 3);
+    let ea = 7e10 * 0.0381 * 0.00317;
+    for deg in [-90.0f64, 0.0, 45.0, 90.0, 135.0, 150.0] {
+        let elbow = deg.to_radians();
+        let got = undamped_hz(&lpv.mechanical(&[elbow], 0.2).unwrap());
+        let fe_link = |l: LinkSpec, angle: f64, mass: f64| FeLink {
+            length_m: l.length_m,
+            mass_per_length_kg_m: l.mass_per_length_kg_m(),
+            flexural_rigidity_n_m2: l.flexural_rigidity_n_m2(),
+            axial_rigidity_n: ea,
+            joint_angle_rad: angle,
+            joint_stiffness_n_m_rad: 40.0,
+            joint_mass_kg: mass,
+        };
+        let fe: Vec<f64> = frequencies(
+            &[
+                fe_link(link(0.25), 0.0, 0.0),
+                fe_link(link(0.2), elbow, 0.1),
+            ],
+            FeBase::Cart {
+                mass_kg: 10.0,
+                belt_n_m: 2.1814e5,
+            },
+            BASE_ANGLE_RAD,
+            0.2,
+            0.0,
+            40,
+            4,
+        )
+        .iter()
+        .map(|w| w / std::f64::consts::TAU)
+        .collect();
+        for (g, f) in got.iter().zip(&fe) {
+            assert!((g / f - 1.0).abs() < 1e-2, "{deg}°: {got:?} FE {fe:?}");
+        }
+    }
+}
+
+#[test]
+fn the_pose_enters_the_mass_matrix_alone() {
+    // K, C and Q do not depend on the pose; M does, smoothly (its change over 1e-4 rad is
+    // first order), and is symmetric positive definite.
+    let lpv = ChainLpv::new(&two_link(0.3), 3).unwrap();
+    let a = lpv.mechanical(&[0.3], 0.2).unwrap();
+    let b = lpv.mechanical(&[1.7], 0.2).unwrap();
+    assert_eq!(a.stiffness, b.stiffness);
+    assert_eq!(a.damping, b.damping);
+    assert_eq!(a.input, b.input);
+    assert!((&a.mass - &b.mass).amax() > 1e-3);
+    let c = lpv.mechanical(&[0.3 + 1e-4], 0.2).unwrap();
+    assert!((&a.mass - &c.mass).amax() < 1e-3 * (&a.mass - &b.mass).amax());
+    assert!((&a.mass - a.mass.transpose()).amax() < 1e-14 * a.mass.amax());
+    assert!(a.mass.clone().cholesky().is_some());
+}
+
+#[test]
+fn accelerometer_rows_are_the_position_rows_through_a_squared() {
+    // C_acc = C_pos·A², D_acc = C_pos·A·B (eq. 143–144's identity), at two poses.
+    let lpv = ChainLpv::new(&two_link(0.8), 2).unwrap();
+    for elbow in [0.8, 2.0] {
+        let m = lpv.linear_model(&[elbow], 0.2).unwrap();
+        let n = lpv.dof();
+        for (i, s) in [0.0, 0.25, 0.45].iter().enumerate() {
+            let r = lpv.point_rows(&[elbow], *s);
+            let mut pos = RowDVector::zeros(2 * n);
+            pos.columns_mut(0, n)
+                .copy_from(&(&r.g[0] * r.normal[0] + &r.g[1] * r.normal[1]));
+            let c2 = &pos * &m.a * &m.a;
+            let d2 = (&pos * &m.a * &m.b)[0];
+            let row = m.outputs.c.row(i);
+            assert!((row - &c2).amax() <= 1e-9 * c2.amax(), "{elbow} {s}");
+            assert!((m.outputs.d[(i, 0)] - d2).abs() <= 1e-9 * d2.abs().max(1.0));
+        }
+    }
+}
