@@ -29,6 +29,7 @@ pub mod fault;
 pub mod kalman;
 pub mod observer;
 pub mod packed;
+pub mod scheduled;
 
 pub(crate) mod fixtures;
 

@@ -208,6 +208,43 @@ impl LinearObserver {
         Ok(())
     }
 
+    /// Replaces the model and gain in place (same shapes, finite), keeping the estimate: a
+    /// model scheduled on a measured parameter (`estimate::scheduled`). Allocation-free.
+    pub fn set_model(
+        &mut self,
+        ad: &DMatrix<f64>,
+        bd: &DVector<f64>,
+        c: &DMatrix<f64>,
+        d: &DVector<f64>,
+        l: &DMatrix<f64>,
+    ) -> Result<(), ObserverError> {
+        let same = ad.shape() == self.ad.shape()
+            && bd.len() == self.bd.len()
+            && c.shape() == self.c.shape()
+            && d.len() == self.d.len()
+            && l.shape() == self.l.shape();
+        let finite = [
+            ad.as_slice(),
+            bd.as_slice(),
+            c.as_slice(),
+            d.as_slice(),
+            l.as_slice(),
+        ]
+        .iter()
+        .all(|m| m.iter().all(|x| x.is_finite()));
+        if !(same && finite) {
+            return Err(ObserverError::Dimension(
+                "a scheduled model must keep the observer's shapes and be finite".into(),
+            ));
+        }
+        self.ad.copy_from(ad);
+        self.bd.copy_from(bd);
+        self.c.copy_from(c);
+        self.d.copy_from(d);
+        self.l.copy_from(l);
+        Ok(())
+    }
+
     /// Current state estimate.
     pub fn state(&self) -> &DVector<f64> {
         &self.z

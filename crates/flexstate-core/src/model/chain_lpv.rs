@@ -271,6 +271,17 @@ impl ChainLpv {
         unreachable!("a chain has at least two links")
     }
 
+    /// The row of the displacement along the local link's normal at arc length `s_m`, in
+    /// z = [q, q̇] (the tip's: `s_m` = the chain's length).
+    pub fn position_row(&self, pose_rad: &[f64], s_m: f64) -> RowDVector<f64> {
+        let n = self.dof;
+        let r = self.point_rows(pose_rad, s_m);
+        let mut row = RowDVector::zeros(2 * n);
+        row.columns_mut(0, n)
+            .copy_from(&(&r.g[0] * r.normal[0] + &r.g[1] * r.normal[1]));
+        row
+    }
+
     /// The state-space model in z = [q, q̇] at `pose_rad` with payload `tip_mass_kg`, its
     /// sensors' rows (an accelerometer measures along its link's normal).
     pub fn linear_model(&self, pose_rad: &[f64], tip_mass_kg: f64) -> Result<LinearModel> {

@@ -1,0 +1,195 @@
+//! An observer scheduled on a measured joint angle: models and Kalman gains designed on a
+//! grid of poses, blended entry by entry between the two grid poses around the measured
+//! one at every sample (the pose-scheduled models; thesis §7.2.2's limitation of a
+//! single model set).
+//!
+//! Blending is only meaningful when every grid pose's model is in the same coordinates: the
+//! grid is built on `model::chain_lpv`, whose state [q, q̇] means the same at every pose.
+//! The blend of two current-form Kalman gains is not itself a Kalman gain; the grid's
+//! spacing bounds how far it can be from one, and the tests measure the result.
+//!
+//! Not here: a bank of such observers over payloads (`estimate::bank` holds fixed models),
+//! chains with more than one joint (the grid is one-dimensional), and the pose's own rate
+//! (the model neglects the velocity terms of a moving joint).
+
+use nalgebra::{DMatrix, DVector};
+use thiserror::Error;
+
+use super::design::{KalmanDesign, NoiseModel};
+use super::observer::{LinearObserver, ObserverError, ObserverForm};
+use crate::linalg::RiccatiError;
+use crate::model::ModelError;
+use crate::model::chain_lpv::ChainLpv;
+
+/// Why a pose grid could not be built or stepped.
+#[derive(Debug, Error)]
+pub enum ScheduleError {
+    /// The grid's poses are not usable.
+    #[error("poses: {0}")]
+    Grid(String),
+    /// A grid pose's model could not be built.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// A grid pose's Kalman design failed.
+    #[error("the Kalman design at {pose_deg:.1}°: {source}")]
+    Riccati {
+        /// The pose, degrees.
+        pose_deg: f64,
+        /// Why.
+        source: RiccatiError,
+    },
+    /// The observer refused a sample or a model.
+    #[error(transparent)]
+    Observer(#[from] ObserverError),
+}
+
+/// One pose's sampled model and current-form gain.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GridModel {
+    /// Ad.
+    pub ad: DMatrix<f64>,
+    /// Bd.
+    pub bd: DVector<f64>,
+    /// C.
+    pub c: DMatrix<f64>,
+    /// D.
+    pub d: DVector<f64>,
+    /// L (current form).
+    pub l: DMatrix<f64>,
+}
+
+impl GridModel {
+    /// (1 − t)·a + t·b into `self`, allocation-free.
+    fn blend(&mut self, a: &GridModel, b: &GridModel, t: f64) {
+        let mix = |out: &mut [f64], x: &[f64], y: &[f64]| {
+            for ((o, x), y) in out.iter_mut().zip(x).zip(y) {
+                *o = (1.0 - t) * x + t * y;
+            }
+        };
+        mix(self.ad.as_mut_slice(), a.ad.as_slice(), b.ad.as_slice());
+        mix(self.bd.as_mut_slice(), a.bd.as_slice(), b.bd.as_slice());
+        mix(self.c.as_mut_slice(), a.c.as_slice(), b.c.as_slice());
+        mix(self.d.as_mut_slice(), a.d.as_slice(), b.d.as_slice());
+        mix(self.l.as_mut_slice(), a.l.as_slice(), b.l.as_slice());
+    }
+}
+
+/// Models and gains on a grid of one joint's angle.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseGrid {
+    poses_rad: Vec<f64>,
+    models: Vec<GridModel>,
+}
+
+impl PoseGrid {
+    /// The grid of `chain` at `poses_rad` (ascending, two or more) with payload
+    /// `tip_mass_kg`, sampled at `sample_rate_hz`, each with its steady-state Kalman gain.
+    pub fn new(
+        chain: &ChainLpv,
+        poses_rad: &[f64],
+        tip_mass_kg: f64,
+        sample_rate_hz: f64,
+        noise: &NoiseModel,
+    ) -> Result<Self, ScheduleError> {
+        let ascending = poses_rad.windows(2).all(|w| w[1] > w[0]);
+        if poses_rad.len() < 2 || !ascending || poses_rad.iter().any(|p| !p.is_finite()) {
+            return Err(ScheduleError::Grid(
+                "two or more joint angles, strictly ascending".into(),
+            ));
+        }
+        let mut models = Vec::with_capacity(poses_rad.len());
+        for &p in poses_rad {
+            let dm = chain
+                .linear_model(&[p], tip_mass_kg)?
+                .discretise(sample_rate_hz)?;
+            let l = KalmanDesign {
+                noise: noise.clone(),
+            }
+            .gains(&dm)
+            .map_err(|source| ScheduleError::Riccati {
+                pose_deg: p.to_degrees(),
+                source,
+            })?
+            .current;
+            models.push(GridModel {
+                bd: dm.bd.column(0).into_owned(),
+                ad: dm.ad,
+                d: dm.outputs.d.column(0).into_owned(),
+                c: dm.outputs.c,
+                l,
+            });
+        }
+        Ok(Self {
+            poses_rad: poses_rad.to_vec(),
+            models,
+        })
+    }
+
+    /// The grid poses, rad.
+    pub fn poses_rad(&self) -> &[f64] {
+        &self.poses_rad
+    }
+
+    /// The model of grid pose `i`.
+    pub fn model(&self, i: usize) -> &GridModel {
+        &self.models[i]
+    }
+
+    /// The blend at `pose_rad` (held at the grid's ends) into `out`, allocation-free.
+    pub fn blend_into(&self, pose_rad: f64, out: &mut GridModel) {
+        let p = &self.poses_rad;
+        let x = pose_rad.clamp(p[0], p[p.len() - 1]);
+        let i = p.partition_point(|&v| v <= x).clamp(1, p.len() - 1) - 1;
+        let t = ((x - p[i]) / (p[i + 1] - p[i])).clamp(0.0, 1.0);
+        out.blend(&self.models[i], &self.models[i + 1], t);
+    }
+}
+
+/// A current-form observer whose model and gain follow the measured pose.
+#[derive(Debug, Clone)]
+pub struct ScheduledObserver {
+    grid: PoseGrid,
+    blended: GridModel,
+    observer: LinearObserver,
+}
+
+impl ScheduledObserver {
+    /// Starts at rest (ẑ = 0) with the grid's first model.
+    pub fn new(grid: PoseGrid) -> Result<Self, ScheduleError> {
+        let first = grid.models[0].clone();
+        let dm = crate::model::DiscreteModel {
+            sample_rate_hz: 1.0,
+            ad: first.ad.clone(),
+            bd: DMatrix::from_column_slice(first.bd.len(), 1, first.bd.as_slice()),
+            outputs: crate::model::OutputModel {
+                ids: (0..first.c.nrows()).map(|i| format!("y{i}")).collect(),
+                c: first.c.clone(),
+                d: DMatrix::from_column_slice(first.d.len(), 1, first.d.as_slice()),
+                noise_density: vec![1.0; first.c.nrows()],
+            },
+        };
+        let observer = LinearObserver::new(&dm, first.l.clone(), ObserverForm::Current)?;
+        Ok(Self {
+            grid,
+            blended: first,
+            observer,
+        })
+    }
+
+    /// One sample at the measured pose: blend the model there, then step (allocation-free).
+    pub fn step(&mut self, pose_rad: f64, u: f64, y: &[f64]) -> Result<(), ScheduleError> {
+        self.grid.blend_into(pose_rad, &mut self.blended);
+        let m = &self.blended;
+        self.observer.set_model(&m.ad, &m.bd, &m.c, &m.d, &m.l)?;
+        self.observer.step(u, y)?;
+        Ok(())
+    }
+
+    /// The estimate ẑ(k|k) in [q, q̇].
+    pub fn state(&self) -> &DVector<f64> {
+        self.observer.state()
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,201 @@
+//! The two-link arm moving through its workspace: an observer scheduled on the measured
+//! elbow angle against observers fixed at one pose.
+
+use nalgebra::DVector;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::*;
+use crate::linalg::zoh;
+use crate::model::chain_lpv::ChainLpv;
+use crate::model::{
+    ChainLink, ChainRobot, ChainSpec, LinkSpec, Section, SensorKind, SensorSpec, TipSpec,
+};
+use crate::sim::plant::standard_normal;
+
+fn link(length_m: f64) -> LinkSpec {
+    LinkSpec {
+        length_m,
+        section: Section::Rectangular {
+            width_m: 0.0381,
+            thickness_m: 0.00317,
+        },
+        youngs_modulus_pa: 7e10,
+        density_kg_m3: 2700.0,
+        structural_damping_s: 0.0005,
+    }
+}
+
+/// `examples/chain/two-link.toml`'s arm.
+fn arm() -> ChainRobot {
+    let accel = |id: &str, at: f64| SensorSpec {
+        id: id.into(),
+        kind: SensorKind::Accelerometer,
+        location_m: at,
+        noise_density: crate::model::ADXL325_NOISE_DENSITY,
+        range: None,
+    };
+    let joint = |l: LinkSpec, angle: f64, k: f64, m: f64| ChainLink {
+        link: l,
+        rigid: false,
+        joint_angle_rad: angle,
+        joint_stiffness_n_m_rad: k,
+        joint_mass_kg: m,
+    };
+    ChainRobot::new(ChainSpec {
+        name: "two-link".into(),
+        cart_mass_kg: 10.0,
+        cart_damping_n_s_m: 100.0,
+        belt_stiffness_n_m: 2.1814e5,
+        links: vec![
+            joint(link(0.25), 0.0, 1.0, 0.0),
+            joint(link(0.2), 0.0, 40.0, 0.1),
+        ],
+        tip: TipSpec {
+            mass_kg: 0.2,
+            rotary_inertia_kg_m2: 0.0,
+        },
+        modes: 3,
+        sweep_limit_hz: 2000.0,
+        sensors: vec![accel("cart", 0.0), accel("elbow", 0.25), accel("tip", 0.45)],
+    })
+    .unwrap()
+}
+
+/// The elbow from 0° to 150° and back over 8 s (a cosine profile), and the belt moving
+/// the cart ±0.1 m four times (each a 1-cos ramp over 0.5 s and a 1.5 s dwell).
+fn elbow(t: f64) -> f64 {
+    150f64.to_radians() * 0.5 * (1.0 - (std::f64::consts::TAU * t / 8.0).cos())
+}
+
+fn belt(t: f64) -> f64 {
+    let k = (t / 2.0).floor();
+    let s = (t - 2.0 * k).min(0.5) / 0.5;
+    let from = if k as i64 % 2 == 0 { 0.0 } else { 0.1 };
+    let to = 0.1 - from;
+    from + (to - from) * 0.5 * (1.0 - (std::f64::consts::PI * s).cos())
+}
+
+#[test]
+fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
+    // Truth: the arm in its pose-independent coordinates with four modes per link, its
+    // hold recomputed at every sample's elbow angle, accelerometer noise of the ADXL325.
+    // Observers (three modes per link, Kalman gains on a 15° grid): the scheduled one,
+    // blending the grid at the measured angle, against each grid pose's fixed observer.
+    // Over the 8 s run the scheduled tip estimate's RMS error is at most half of the best
+    // fixed one's. Measured: 0.065 mm against 1.21 mm for the best fixed pose (30°) and up
+    // to 1.73 mm (150°). The truth is the same family of model with one more mode per link,
+    // not an independent one (the family is checked against the FE model in
+    // `model::chain_lpv`).
+    let fs = 1000.0;
+    let robot = arm();
+    let truth = ChainLpv::new(&robot, 4).unwrap();
+    let model = ChainLpv::new(&robot, 3).unwrap();
+    let noise = NoiseModel {
+        input_std: 1e-4,
+        state_variance: 1e-12,
+    };
+    let grid_poses: Vec<f64> = (0..=10).map(|k| (15.0 * k as f64).to_radians()).collect();
+    let grid = PoseGrid::new(&model, &grid_poses, 0.2, fs, &noise).unwrap();
+    let mut scheduled = ScheduledObserver::new(grid.clone()).unwrap();
+    let mut fixed: Vec<LinearObserver> = (0..grid_poses.len())
+        .map(|i| {
+            let g = grid.model(i);
+            let dm = crate::model::DiscreteModel {
+                sample_rate_hz: fs,
+                ad: g.ad.clone(),
+                bd: nalgebra::DMatrix::from_column_slice(g.bd.len(), 1, g.bd.as_slice()),
+                outputs: crate::model::OutputModel {
+                    ids: vec!["cart".into(), "elbow".into(), "tip".into()],
+                    c: g.c.clone(),
+                    d: nalgebra::DMatrix::from_column_slice(3, 1, g.d.as_slice()),
+                    noise_density: vec![crate::model::ADXL325_NOISE_DENSITY; 3],
+                },
+            };
+            LinearObserver::new(&dm, g.l.clone(), ObserverForm::Current).unwrap()
+        })
+        .collect();
+    let tip = robot
+        .spec()
+        .links
+        .iter()
+        .map(|l| l.link.length_m)
+        .sum::<f64>();
+    let sigma = crate::model::ADXL325_NOISE_DENSITY * (fs / 2.0).sqrt();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut z = DVector::zeros(2 * truth.dof());
+    let (mut err_sched, mut err_fixed) = (0.0f64, vec![0.0f64; fixed.len()]);
+    let steps = (8.0 * fs) as usize;
+    let mut y = vec![0.0; 3];
+    for k in 0..steps {
+        let t = k as f64 / fs;
+        let (pose, u) = (elbow(t), belt(t));
+        let lm = truth.linear_model(&[pose], 0.2).unwrap();
+        let yt = &lm.outputs.c * &z + &lm.outputs.d * u;
+        for (v, w) in y.iter_mut().zip(yt.iter()) {
+            *v = w + sigma * standard_normal(&mut rng);
+        }
+        scheduled.step(pose, u, &y).unwrap();
+        let tip_true = (truth.position_row(&[pose], tip) * &z)[0];
+        let tip_sched = (model.position_row(&[pose], tip) * scheduled.state())[0];
+        err_sched += (tip_sched - tip_true).powi(2);
+        for (i, o) in fixed.iter_mut().enumerate() {
+            o.step(u, &y).unwrap();
+            // The same coordinates at every pose: a fixed observer's q is read at the
+            // measured pose too, so the gap is its wrong model, not a wrong projection.
+            let est = (model.position_row(&[pose], tip) * o.state())[0];
+            err_fixed[i] += (est - tip_true).powi(2);
+        }
+        let (ad, bd) = zoh(&lm.a, &lm.b, 1.0 / fs);
+        z = &ad * &z + bd.column(0) * u;
+    }
+    let rms = |e: f64| (e / steps as f64).sqrt();
+    let best = err_fixed
+        .iter()
+        .copied()
+        .map(rms)
+        .fold(f64::INFINITY, f64::min);
+    let sched = rms(err_sched);
+    assert!(
+        sched <= 0.5 * best,
+        "tip RMS error: scheduled {sched:.3e} m, best fixed {best:.3e} m (all fixed: {:?})",
+        err_fixed.iter().copied().map(rms).collect::<Vec<_>>()
+    );
+}
+
+#[test]
+fn the_blend_is_each_grid_model_at_its_own_pose_and_refuses_a_bad_grid() {
+    let robot = arm();
+    let model = ChainLpv::new(&robot, 2).unwrap();
+    let noise = NoiseModel {
+        input_std: 1e-4,
+        state_variance: 1e-12,
+    };
+    let poses = [0.0, 0.5, 1.0];
+    let grid = PoseGrid::new(&model, &poses, 0.2, 1000.0, &noise).unwrap();
+    let mut out = grid.model(0).clone();
+    for (i, &p) in poses.iter().enumerate() {
+        grid.blend_into(p, &mut out);
+        assert_eq!(&out, grid.model(i));
+    }
+    // Halfway, every entry is the mean of its neighbours.
+    grid.blend_into(0.25, &mut out);
+    let (a, b) = (grid.model(0), grid.model(1));
+    assert!((&out.ad - (&a.ad + &b.ad) * 0.5).amax() < 1e-15);
+    assert!((&out.l - (&a.l + &b.l) * 0.5).amax() < 1e-12 * a.l.amax());
+    assert!(PoseGrid::new(&model, &[0.5, 0.5], 0.2, 1000.0, &noise).is_err());
+    assert!(PoseGrid::new(&model, &[0.5], 0.2, 1000.0, &noise).is_err());
+    assert!(PoseGrid::new(&model, &[0.0, f64::NAN], 0.2, 1000.0, &noise).is_err());
+    // A scheduled step allocates nothing; a bad sample is refused.
+    let mut obs = ScheduledObserver::new(grid).unwrap();
+    let count = allocation_counter::measure(|| {
+        for k in 0..100 {
+            obs.step(0.01 * k as f64, 1e-4, &[0.01, 0.02, 0.03])
+                .unwrap();
+        }
+    })
+    .count_total;
+    assert_eq!(count, 0);
+    assert!(obs.step(0.3, 0.0, &[0.0, f64::NAN, 0.0]).is_err());
+    assert!(obs.step(0.3, 0.0, &[0.0, 0.0]).is_err());
+}
