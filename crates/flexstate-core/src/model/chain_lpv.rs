@@ -126,6 +126,16 @@ impl ChainLpv {
         self.dof
     }
 
+    /// The chain's arc length, m.
+    pub fn length_m(&self) -> f64 {
+        self.robot
+            .spec()
+            .links
+            .iter()
+            .map(|l| l.link.length_m)
+            .sum()
+    }
+
     /// Each link's frame at `pose_rad`: its base's displacement rows, its base rotation row
     /// and its normal (the recursion of the module doc).
     fn frames(&self, pose_rad: &[f64]) -> Vec<Frame> {

@@ -85,17 +85,32 @@ impl Bank {
                 reason: "a bank needs at least one sensor",
             });
         }
-        let axis_len: Vec<usize> = spec.axes.iter().map(|a| a.values.len()).collect();
-        let total: usize = axis_len.iter().product();
         let recipe = Recipe {
             source,
             spec: &spec,
             sample_rate_hz,
             u0,
         };
+        let build = |i| recipe.build(i);
+        Self::from_candidates(source, &spec, sample_rate_hz, u0, pool, build)
+    }
+
+    /// The bank of the candidates `build` makes (flat index, first axis fastest), packed in
+    /// order; `source` is kept for a moving bank's rebuild.
+    pub(super) fn from_candidates(
+        source: &ModelSource,
+        spec: &BankSpec,
+        sample_rate_hz: f64,
+        u0: f64,
+        pool: Option<Arc<rayon::ThreadPool>>,
+        build: impl Fn(usize) -> Result<Built, BankError> + Sync,
+    ) -> Result<Self, BankError> {
+        let spec = spec.clone();
+        let axis_len: Vec<usize> = spec.axes.iter().map(|a| a.values.len()).collect();
+        let total: usize = axis_len.iter().product();
         // The first candidate fixes the dimensions, checked against the caps before the
         // rest is built.
-        let first = recipe.build(0)?;
+        let first = build(0)?;
         let mut packed = Packed {
             observers: Observers::allocate(spec.engine, &spec.scoring, total, &first.dm, u0)?,
             candidates: Vec::with_capacity(total),
@@ -111,8 +126,8 @@ impl Bank {
             let range = next..(next + BUILD_CHUNK).min(total);
             next = range.end;
             let chunk: Vec<Result<Built, BankError>> = match pool.as_deref() {
-                Some(p) => p.install(|| range.into_par_iter().map(|i| recipe.build(i)).collect()),
-                None => range.map(|i| recipe.build(i)).collect(),
+                Some(p) => p.install(|| range.into_par_iter().map(&build).collect()),
+                None => range.map(&build).collect(),
             };
             for built in chunk {
                 packed.push(built?, &spec, u0)?;
@@ -162,6 +177,7 @@ impl Bank {
             source: source.clone(),
             sample_rate_hz,
             edge_samples: 0,
+            schedule: None,
         })
     }
 }

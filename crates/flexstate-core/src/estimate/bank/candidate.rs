@@ -102,17 +102,7 @@ impl Recipe<'_> {
                 source,
             },
         )?;
-        let (high, low) = kalman_pair(spec, &dm, &values)?;
-        let (s_inv, log_det_s) = innovation_statistics(&high, &dm, &values)?;
-        if ![&high.current, &low.current, &s_inv]
-            .iter()
-            .all(|m| m.iter().all(|x| x.is_finite()))
-        {
-            return Err(BankError::Degenerate {
-                values,
-                what: "non-finite observer gains",
-            });
-        }
+        let filters = filters(spec, &dm, &values)?;
         let lqr = match spec.scheduling {
             Some(sch) => Some(super::scheduling::scheduled_lqr(
                 &sch, &modal, &dm, &values,
@@ -146,10 +136,10 @@ impl Recipe<'_> {
             tip_row: modal.tip_position().c.transpose(),
             tip_velocity_row: modal.tip_velocity().c.transpose(),
             dm,
-            l_high: high.current,
-            l_low: low.current,
-            s_inv,
-            log_det_s,
+            l_high: filters.l_high,
+            l_low: filters.l_low,
+            s_inv: filters.s_inv,
+            log_det_s: filters.log_det_s,
             lqr,
             values,
             index,
@@ -200,6 +190,40 @@ impl Recipe<'_> {
         }
         Ok((subsets, without))
     }
+}
+
+/// A candidate's two current-form gains and its innovation statistics.
+pub(super) struct Filters {
+    pub l_high: DMatrix<f64>,
+    pub l_low: DMatrix<f64>,
+    pub s_inv: DMatrix<f64>,
+    pub log_det_s: f64,
+}
+
+/// The high- and low-gain Kalman filters of `dm` and the high-gain filter's innovation
+/// statistics, all finite.
+pub(super) fn filters(
+    spec: &BankSpec,
+    dm: &DiscreteModel,
+    values: &[f64],
+) -> Result<Filters, BankError> {
+    let (high, low) = kalman_pair(spec, dm, values)?;
+    let (s_inv, log_det_s) = innovation_statistics(&high, dm, values)?;
+    if ![&high.current, &low.current, &s_inv]
+        .iter()
+        .all(|m| m.iter().all(|x| x.is_finite()))
+    {
+        return Err(BankError::Degenerate {
+            values: values.to_vec(),
+            what: "non-finite observer gains",
+        });
+    }
+    Ok(Filters {
+        l_high: high.current,
+        l_low: low.current,
+        s_inv,
+        log_det_s,
+    })
 }
 
 /// The high-gain (state) Kalman design and the low-gain (scoring) one: the same design

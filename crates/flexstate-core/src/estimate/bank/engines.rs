@@ -11,6 +11,7 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::candidate::Built;
+use super::pose::CandidateAt;
 use super::spec::{Engine, Scoring};
 use super::{BankError, MAX_BANK_BYTES};
 use crate::estimate::compact::{CompactBank, CompactModel};
@@ -205,6 +206,43 @@ impl Observers {
             }
         }
         Ok(())
+    }
+
+    /// Replaces candidate `i`'s model and filters in place, keeping its states (a
+    /// pose-scheduled bank; not the compact engine, which `Bank::pose_scheduled` refuses).
+    /// Allocation-free.
+    pub fn set_candidate(&mut self, i: usize, m: &CandidateAt, scoring: &Scoring) {
+        match self {
+            Observers::Packed(p) => {
+                let second = match scoring {
+                    Scoring::Bayesian { .. } => &m.s_inv,
+                    _ => &m.l_low,
+                };
+                p.set_model(
+                    i,
+                    &PackedModel {
+                        ad: &m.ad,
+                        bd: &m.bd,
+                        c: &m.c,
+                        d: &m.d,
+                        l_high: &m.l_high,
+                        second,
+                        log_det_s: m.log_det_s,
+                    },
+                );
+            }
+            Observers::Reference(r) => {
+                let pair = &mut r.pairs[i];
+                // Same shapes and finite by construction (the grid's own designs).
+                let _ = pair.high.set_model(&m.ad, &m.bd, &m.c, &m.d, &m.l_high);
+                let _ = pair.low.set_model(&m.ad, &m.bd, &m.c, &m.d, &m.l_low);
+                pair.s_inv.copy_from(&m.s_inv);
+                pair.log_det_s = m.log_det_s;
+            }
+            Observers::Compact(_) => {
+                unreachable!("Bank::pose_scheduled refuses the compact engine")
+            }
+        }
     }
 
     /// The engine stepping the observers.

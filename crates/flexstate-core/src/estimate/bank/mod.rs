@@ -51,6 +51,7 @@ mod build;
 mod candidate;
 mod engines;
 mod error;
+mod pose;
 pub mod recentre;
 mod scheduling;
 mod select;
@@ -161,6 +162,8 @@ pub struct Bank {
     sample_rate_hz: f64,
     /// Consecutive excited samples with the best candidate on the grid's edge.
     edge_samples: usize,
+    /// A pose-scheduled bank's grid of models over the elbow angle ([`Bank::set_pose`]).
+    schedule: Option<Box<pose::PoseSchedule>>,
 }
 
 impl std::fmt::Debug for Bank {

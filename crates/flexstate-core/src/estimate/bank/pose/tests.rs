@@ -1,0 +1,199 @@
+//! The two-link arm moving through its workspace with a payload pick: the pose-scheduled
+//! bank against banks fixed at one pose.
+
+use nalgebra::DVector;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::*;
+use crate::estimate::bank::{Axis, Selection};
+use crate::estimate::fixtures::table11_bank;
+use crate::linalg::zoh;
+use crate::model::{
+    ADXL325_NOISE_DENSITY, ChainLink, ChainSpec, LinkSpec, Section, SensorKind, SensorSpec, TipSpec,
+};
+use crate::sim::plant::standard_normal;
+
+fn link(length_m: f64) -> LinkSpec {
+    LinkSpec {
+        length_m,
+        section: Section::Rectangular {
+            width_m: 0.0381,
+            thickness_m: 0.00317,
+        },
+        youngs_modulus_pa: 7e10,
+        density_kg_m3: 2700.0,
+        structural_damping_s: 0.0005,
+    }
+}
+
+/// `examples/chain/two-link.toml`'s arm.
+fn arm() -> ChainRobot {
+    let accel = |id: &str, at: f64| SensorSpec {
+        id: id.into(),
+        kind: SensorKind::Accelerometer,
+        location_m: at,
+        noise_density: ADXL325_NOISE_DENSITY,
+        range: None,
+    };
+    let joint = |l: LinkSpec, k: f64, m: f64| ChainLink {
+        link: l,
+        rigid: false,
+        joint_angle_rad: 0.0,
+        joint_stiffness_n_m_rad: k,
+        joint_mass_kg: m,
+    };
+    ChainRobot::new(ChainSpec {
+        name: "two-link".into(),
+        cart_mass_kg: 10.0,
+        cart_damping_n_s_m: 100.0,
+        belt_stiffness_n_m: 2.1814e5,
+        links: vec![joint(link(0.25), 1.0, 0.0), joint(link(0.2), 40.0, 0.1)],
+        tip: TipSpec {
+            mass_kg: 0.2,
+            rotary_inertia_kg_m2: 0.0,
+        },
+        modes: 3,
+        sweep_limit_hz: 2000.0,
+        sensors: vec![accel("cart", 0.0), accel("elbow", 0.25), accel("tip", 0.45)],
+    })
+    .unwrap()
+}
+
+fn elbow(t: f64) -> f64 {
+    150f64.to_radians() * 0.5 * (1.0 - (std::f64::consts::TAU * t / 10.0).cos())
+}
+
+fn belt(t: f64) -> f64 {
+    let k = (t / 2.0).floor();
+    let s = (t - 2.0 * k).min(0.5) / 0.5;
+    let from = if k as i64 % 2 == 0 { 0.0 } else { 0.1 };
+    from + (0.1 - 2.0 * from) * 0.5 * (1.0 - (std::f64::consts::PI * s).cos())
+}
+
+fn spec() -> BankSpec {
+    BankSpec {
+        axes: vec![Axis {
+            parameter: Parameter::TipMassKg,
+            values: (0..7).map(|k| 0.1 + 0.05 * k as f64).collect(),
+        }],
+        ..table11_bank(Selection::Switching { hysteresis: 0.05 })
+    }
+}
+
+#[test]
+fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip_error() {
+    // Truth: the arm in its pose-independent coordinates with four modes per link, the
+    // elbow swinging 0° → 150° → 0° over 10 s while the cart moves 0.1 m every 2 s, a
+    // 0.15 kg payload until the pick at 3 s and 0.35 kg after, ADXL325 noise. Banks: seven
+    // payloads 0.10–0.40 kg on models with three modes per link; the scheduled one on a
+    // 15° grid, blended at the measured angle, against each grid pose's fixed bank. The
+    // scheduled bank holds the payload within one candidate step (0.05 kg) before and after
+    // the pick, and its tip estimate's RMS error is at most half of the best fixed bank's.
+    // Measured: 0.15 and 0.35 kg exactly; 0.38 mm against 1.08 mm (the 15° bank; up to
+    // 2.1 mm), while the fixed banks end anywhere from 0.10 to 0.40 kg. The truth is the
+    // same family of model with one more mode per link (`model::chain_lpv` checks the
+    // family against the FE model).
+    let fs = 1000.0;
+    let robot = arm();
+    let truth = ChainLpv::new(&robot, 4).unwrap();
+    let model = ChainLpv::new(&robot, 3).unwrap();
+    let poses: Vec<f64> = (0..=10).map(|k| (15.0 * k as f64).to_radians()).collect();
+    let mut scheduled = Bank::pose_scheduled(&robot, 3, spec(), &poses, fs).unwrap();
+    let mut fixed: Vec<Bank> = poses
+        .iter()
+        .map(|&p| Bank::pose_scheduled(&robot, 3, spec(), &[p], fs).unwrap())
+        .collect();
+    let tip = model.length_m();
+    let sigma = ADXL325_NOISE_DENSITY * (fs / 2.0).sqrt();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut z = DVector::zeros(2 * truth.dof());
+    let mut est = scheduled.new_estimate();
+    let mut fixed_est: Vec<_> = fixed.iter().map(Bank::new_estimate).collect();
+    let (mut err_sched, mut err_fixed) = (0.0f64, vec![0.0f64; fixed.len()]);
+    let mut before_pick = f64::NAN;
+    let steps = (10.0 * fs) as usize;
+    let mut y = vec![0.0; 3];
+    for k in 0..steps {
+        let t = k as f64 / fs;
+        let (pose, u) = (elbow(t), belt(t));
+        let payload = if t < 3.0 { 0.15 } else { 0.35 };
+        let lm = truth.linear_model(&[pose], payload).unwrap();
+        let yt = &lm.outputs.c * &z + &lm.outputs.d * u;
+        for (v, w) in y.iter_mut().zip(yt.iter()) {
+            *v = w + sigma * standard_normal(&mut rng);
+        }
+        let tip_true = (truth.position_row(&[pose], tip) * &z)[0];
+        let row = model.position_row(&[pose], tip);
+        scheduled.set_pose(pose).unwrap();
+        scheduled.step(u, &y, &mut est).unwrap();
+        err_sched += ((&row * &est.state)[0] - tip_true).powi(2);
+        for (b, e) in fixed.iter_mut().zip(fixed_est.iter_mut()) {
+            b.step(u, &y, e).unwrap();
+        }
+        for (i, e) in fixed_est.iter().enumerate() {
+            // The same coordinates at every pose: read at the measured pose too.
+            err_fixed[i] += ((&row * &e.state)[0] - tip_true).powi(2);
+        }
+        if k + 1 == (3.0 * fs) as usize {
+            before_pick = est.parameters[0];
+        }
+        let (ad, bd) = zoh(&lm.a, &lm.b, 1.0 / fs);
+        z = &ad * &z + bd.column(0) * u;
+    }
+    let rms = |e: f64| (e / steps as f64).sqrt();
+    let best = err_fixed
+        .iter()
+        .copied()
+        .map(rms)
+        .fold(f64::INFINITY, f64::min);
+    let sched = rms(err_sched);
+    let after = est.parameters[0];
+    let fixed_payloads: Vec<f64> = fixed_est.iter().map(|e| e.parameters[0]).collect();
+    assert!(
+        (before_pick - 0.15).abs() <= 0.05 + 1e-9 && (after - 0.35).abs() <= 0.05 + 1e-9,
+        "payload {before_pick} before the pick (0.15), {after} after (0.35)"
+    );
+    assert!(
+        sched <= 0.5 * best,
+        "tip RMS scheduled {sched:.3e} m, best fixed {best:.3e} m; fixed payloads {fixed_payloads:?}"
+    );
+}
+
+#[test]
+fn a_pose_scheduled_bank_refuses_what_it_cannot_schedule_and_steps_without_allocating() {
+    let robot = arm();
+    let poses = [0.0, 0.5];
+    let mut s = spec();
+    s.engine = Engine::Compact;
+    let e = Bank::pose_scheduled(&robot, 2, s, &poses, 1000.0).unwrap_err();
+    assert!(e.to_string().contains("bank.engine"), "{e}");
+    let mut s = spec();
+    s.axes[0].parameter = Parameter::BeltStiffnessNM;
+    s.axes[0].values = vec![2e5];
+    let e = Bank::pose_scheduled(&robot, 2, s, &poses, 1000.0).unwrap_err();
+    assert!(e.to_string().contains("bank.axes.parameter"), "{e}");
+    let e = Bank::pose_scheduled(&robot, 2, spec(), &[0.5, 0.1], 1000.0).unwrap_err();
+    assert!(e.to_string().contains("poses"), "{e}");
+    let mut bank = Bank::pose_scheduled(&robot, 2, spec(), &poses, 1000.0).unwrap();
+    assert!(bank.set_pose(f64::NAN).is_err());
+    let mut est = bank.new_estimate();
+    let count = allocation_counter::measure(|| {
+        for k in 0..100 {
+            bank.set_pose(0.005 * k as f64).unwrap();
+            bank.step(1e-4 * k as f64, &[0.01, 0.02, 0.03], &mut est)
+                .unwrap();
+        }
+    })
+    .count_total;
+    assert_eq!(count, 0);
+    // A fixed-grid bank has no pose to set.
+    let mut plain = Bank::new(
+        &crate::estimate::fixtures::robot_with_three_accelerometers(0.25),
+        table11_bank(Selection::WeightedAverage),
+        1000.0,
+        0.0,
+    )
+    .unwrap();
+    assert!(plain.set_pose(0.1).is_err());
+}
