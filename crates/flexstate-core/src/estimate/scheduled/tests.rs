@@ -1,6 +1,8 @@
 //! The two-link arm moving through its workspace: an observer scheduled on the measured
 //! elbow angle against observers fixed at one pose.
 
+#![cfg(test)]
+
 use nalgebra::DVector;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

@@ -1,6 +1,8 @@
 //! The two-link arm moving through its workspace with a payload pick: the pose-scheduled
 //! bank against banks fixed at one pose.
 
+#![cfg(test)]
+
 use nalgebra::DVector;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
