@@ -270,3 +270,21 @@ impl PoseSweepReport {
         s
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{AnyRobot, Format, parse_any_robot};
+    use flexstate_core::model::presets::two_link_arm;
+
+    #[test]
+    fn the_example_file_is_the_core_preset() {
+        let text = include_str!("../../examples/chain/two-link.toml");
+        let AnyRobot::Chain(r) = parse_any_robot(text, Format::Toml).unwrap() else {
+            panic!("not a chain");
+        };
+        let mut want = two_link_arm(45f64.to_radians());
+        want.sweep_limit_hz = DEFAULT_SWEEP_LIMIT_HZ;
+        assert_eq!(r.spec(), ChainRobot::new(want).unwrap().spec());
+    }
+}

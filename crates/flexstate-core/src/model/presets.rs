@@ -4,11 +4,13 @@
 //!
 //! - [`flashman_table1`]: Table 1 / Appendix B (payload 0.281 kg, γ = 0.0025);
 //! - [`flashman_table3`]: Table 3, the sensor-placement study (payload 0.291 kg, γ = 0.0005);
-//! - [`flashman_table10`]: Table 10, the Chapter VI bank plant (payload 0.281 kg, γ = 0.0005).
+//! - [`flashman_table10`]: Table 10, the Chapter VI bank plant (payload 0.281 kg, γ = 0.0005);
+//! - [`two_link_arm`]: `examples/chain/two-link.toml`'s chain on Table 10's cart.
 //!
 //! Each has one tip accelerometer (ADXL325 noise) and two TMM beam modes;
 //! [`with_accelerometers`] swaps in another set (e.g. Table 12's cart, 0.239 m and tip).
 
+use super::chain_amm::{ChainLink, ChainSpec};
 use super::robot::{
     ADXL325_NOISE_DENSITY, BasisSpec, BeltSpec, DriveSpec, LinkSpec, RobotSpec, Section,
     SensorKind, SensorSpec, TipSpec,
@@ -90,4 +92,50 @@ pub fn with_accelerometers(mut spec: RobotSpec, sensors: &[(&str, f64)]) -> Robo
         })
         .collect();
     spec
+}
+
+/// FLASHMan's link (Table 1's section and material, Table 10's γ) cut to `length_m`.
+pub fn flashman_link(length_m: f64) -> LinkSpec {
+    LinkSpec {
+        length_m,
+        ..flashman_table10().link
+    }
+}
+
+/// `examples/chain/two-link.toml`'s arm at elbow angle `elbow_rad`: Table 10's cart and
+/// belt, a 0.25 m upper link and a 0.2 m forearm of FLASHMan's link on a 40 N·m/rad elbow
+/// with a 0.1 kg motor, a 0.2 kg payload, three chain modes, accelerometers at the cart, the
+/// elbow and the tip.
+pub fn two_link_arm(elbow_rad: f64) -> ChainSpec {
+    let link = |length_m: f64, angle: f64, k: f64, m: f64| ChainLink {
+        link: flashman_link(length_m),
+        rigid: false,
+        joint_angle_rad: angle,
+        joint_stiffness_n_m_rad: k,
+        joint_mass_kg: m,
+    };
+    let accel = |id: &str, at: f64| SensorSpec {
+        id: id.into(),
+        kind: SensorKind::Accelerometer,
+        location_m: at,
+        noise_density: ADXL325_NOISE_DENSITY,
+        range: None,
+    };
+    ChainSpec {
+        name: "two-link arm".into(),
+        cart_mass_kg: 10.0,
+        cart_damping_n_s_m: 100.0,
+        belt_stiffness_n_m: 2.1814e5,
+        links: vec![
+            link(0.25, 0.0, f64::INFINITY, 0.0),
+            link(0.2, elbow_rad, 40.0, 0.1),
+        ],
+        tip: TipSpec {
+            mass_kg: 0.2,
+            rotary_inertia_kg_m2: 0.0,
+        },
+        modes: 3,
+        sweep_limit_hz: 2000.0,
+        sensors: vec![accel("cart", 0.0), accel("elbow", 0.25), accel("tip", 0.45)],
+    }
 }

@@ -9,60 +9,10 @@ use rand_chacha::ChaCha8Rng;
 
 use super::*;
 use crate::linalg::zoh;
+use crate::model::ChainRobot;
 use crate::model::chain_lpv::ChainLpv;
-use crate::model::{
-    ChainLink, ChainRobot, ChainSpec, LinkSpec, Section, SensorKind, SensorSpec, TipSpec,
-};
+use crate::model::presets::two_link_arm;
 use crate::sim::plant::standard_normal;
-
-fn link(length_m: f64) -> LinkSpec {
-    LinkSpec {
-        length_m,
-        section: Section::Rectangular {
-            width_m: 0.0381,
-            thickness_m: 0.00317,
-        },
-        youngs_modulus_pa: 7e10,
-        density_kg_m3: 2700.0,
-        structural_damping_s: 0.0005,
-    }
-}
-
-/// `examples/chain/two-link.toml`'s arm.
-fn arm() -> ChainRobot {
-    let accel = |id: &str, at: f64| SensorSpec {
-        id: id.into(),
-        kind: SensorKind::Accelerometer,
-        location_m: at,
-        noise_density: crate::model::ADXL325_NOISE_DENSITY,
-        range: None,
-    };
-    let joint = |l: LinkSpec, angle: f64, k: f64, m: f64| ChainLink {
-        link: l,
-        rigid: false,
-        joint_angle_rad: angle,
-        joint_stiffness_n_m_rad: k,
-        joint_mass_kg: m,
-    };
-    ChainRobot::new(ChainSpec {
-        name: "two-link".into(),
-        cart_mass_kg: 10.0,
-        cart_damping_n_s_m: 100.0,
-        belt_stiffness_n_m: 2.1814e5,
-        links: vec![
-            joint(link(0.25), 0.0, 1.0, 0.0),
-            joint(link(0.2), 0.0, 40.0, 0.1),
-        ],
-        tip: TipSpec {
-            mass_kg: 0.2,
-            rotary_inertia_kg_m2: 0.0,
-        },
-        modes: 3,
-        sweep_limit_hz: 2000.0,
-        sensors: vec![accel("cart", 0.0), accel("elbow", 0.25), accel("tip", 0.45)],
-    })
-    .unwrap()
-}
 
 /// The elbow from 0° to 150° and back over 8 s (a cosine profile), and the belt moving
 /// the cart ±0.1 m four times (each a 1-cos ramp over 0.5 s and a 1.5 s dwell).
@@ -200,4 +150,9 @@ fn the_blend_is_each_grid_model_at_its_own_pose_and_refuses_a_bad_grid() {
     assert_eq!(count, 0);
     assert!(obs.step(0.3, 0.0, &[0.0, f64::NAN, 0.0]).is_err());
     assert!(obs.step(0.3, 0.0, &[0.0, 0.0]).is_err());
+}
+
+/// The example's arm, its model built at the straight pose.
+fn arm() -> ChainRobot {
+    ChainRobot::new(two_link_arm(0.0)).unwrap()
 }

@@ -3,49 +3,14 @@
 
 use super::*;
 use crate::model::chain_fe::{FeBase, FeLink, frequencies};
-use crate::model::presets::flashman_table10;
-use crate::model::{BasisSpec, Robot, Section};
+use crate::model::presets::{flashman_link as link, flashman_table10, two_link_arm};
+use crate::model::{BasisSpec, Robot};
 
-/// FLASHMan's link section and material (Table 1, γ of Table 10) at `length_m`.
-fn link(length_m: f64) -> LinkSpec {
-    LinkSpec {
-        length_m,
-        section: Section::Rectangular {
-            width_m: 0.0381,
-            thickness_m: 0.00317,
-        },
-        youngs_modulus_pa: 7e10,
-        density_kg_m3: 2700.0,
-        structural_damping_s: 0.0005,
-    }
-}
-
-/// Table 10's cart and belt with two links (0.25 m and 0.2 m) joined at `elbow_rad` by a
-/// 40 N·m/rad joint with a 0.1 kg motor, a 0.2 kg payload, `modes` chain modes.
+/// The example's arm (`presets::two_link_arm`) at `elbow_rad` with `modes` chain modes.
 fn two_link(elbow_rad: f64, modes: usize) -> ChainRobot {
-    let joint = |angle: f64, k: f64, m: f64, l: LinkSpec| ChainLink {
-        link: l,
-        rigid: false,
-        joint_angle_rad: angle,
-        joint_stiffness_n_m_rad: k,
-        joint_mass_kg: m,
-    };
     ChainRobot::new(ChainSpec {
-        name: "two-link".into(),
-        cart_mass_kg: 10.0,
-        cart_damping_n_s_m: 100.0,
-        belt_stiffness_n_m: 2.1814e5,
-        links: vec![
-            joint(0.0, 1.0, 0.0, link(0.25)),
-            joint(elbow_rad, 40.0, 0.1, link(0.2)),
-        ],
-        tip: TipSpec {
-            mass_kg: 0.2,
-            rotary_inertia_kg_m2: 0.0,
-        },
         modes,
-        sweep_limit_hz: 2000.0,
-        sensors: vec![],
+        ..two_link_arm(elbow_rad)
     })
     .unwrap()
 }

@@ -2,63 +2,10 @@
 //! at every pose, the pose entering M alone, and the accelerometer identity.
 
 use super::*;
+use crate::model::LinkSpec;
 use crate::model::chain_fe::{FeBase, FeLink, frequencies};
 use crate::model::modal::generalized_eigen;
-use crate::model::{ChainLink, ChainSpec, LinkSpec, Section, SensorSpec};
-
-fn link(length_m: f64) -> LinkSpec {
-    LinkSpec {
-        length_m,
-        section: Section::Rectangular {
-            width_m: 0.0381,
-            thickness_m: 0.00317,
-        },
-        youngs_modulus_pa: 7e10,
-        density_kg_m3: 2700.0,
-        structural_damping_s: 0.0005,
-    }
-}
-
-/// The two-link arm of `model::chain_amm`'s tests (and `examples/chain/two-link.toml`).
-fn two_link(elbow_rad: f64) -> ChainRobot {
-    let accel = |id: &str, at: f64| SensorSpec {
-        id: id.into(),
-        kind: SensorKind::Accelerometer,
-        location_m: at,
-        noise_density: crate::model::ADXL325_NOISE_DENSITY,
-        range: None,
-    };
-    ChainRobot::new(ChainSpec {
-        name: "two-link".into(),
-        cart_mass_kg: 10.0,
-        cart_damping_n_s_m: 100.0,
-        belt_stiffness_n_m: 2.1814e5,
-        links: vec![
-            ChainLink {
-                link: link(0.25),
-                rigid: false,
-                joint_angle_rad: 0.0,
-                joint_stiffness_n_m_rad: 1.0,
-                joint_mass_kg: 0.0,
-            },
-            ChainLink {
-                link: link(0.2),
-                rigid: false,
-                joint_angle_rad: elbow_rad,
-                joint_stiffness_n_m_rad: 40.0,
-                joint_mass_kg: 0.1,
-            },
-        ],
-        tip: TipSpec {
-            mass_kg: 0.2,
-            rotary_inertia_kg_m2: 0.0,
-        },
-        modes: 3,
-        sweep_limit_hz: 2000.0,
-        sensors: vec![accel("cart", 0.0), accel("elbow", 0.25), accel("tip", 0.45)],
-    })
-    .unwrap()
-}
+use crate::model::presets::{flashman_link as link, two_link_arm};
 
 fn undamped_hz(m: &MechanicalModel) -> Vec<f64> {
     let (w2, _) = generalized_eigen(&m.mass, &m.stiffness).unwrap();
@@ -150,4 +97,9 @@ fn accelerometer_rows_are_the_position_rows_through_a_squared() {
             assert!((m.outputs.d[(i, 0)] - d2).abs() <= 1e-9 * d2.abs().max(1.0));
         }
     }
+}
+
+/// The example's arm at `elbow_rad`.
+fn two_link(elbow_rad: f64) -> ChainRobot {
+    ChainRobot::new(two_link_arm(elbow_rad)).unwrap()
 }

@@ -11,56 +11,9 @@ use super::*;
 use crate::estimate::bank::{Axis, Selection};
 use crate::estimate::fixtures::table11_bank;
 use crate::linalg::zoh;
-use crate::model::{
-    ADXL325_NOISE_DENSITY, ChainLink, ChainSpec, LinkSpec, Section, SensorKind, SensorSpec, TipSpec,
-};
+use crate::model::ADXL325_NOISE_DENSITY;
+use crate::model::presets::two_link_arm;
 use crate::sim::plant::standard_normal;
-
-fn link(length_m: f64) -> LinkSpec {
-    LinkSpec {
-        length_m,
-        section: Section::Rectangular {
-            width_m: 0.0381,
-            thickness_m: 0.00317,
-        },
-        youngs_modulus_pa: 7e10,
-        density_kg_m3: 2700.0,
-        structural_damping_s: 0.0005,
-    }
-}
-
-/// `examples/chain/two-link.toml`'s arm.
-fn arm() -> ChainRobot {
-    let accel = |id: &str, at: f64| SensorSpec {
-        id: id.into(),
-        kind: SensorKind::Accelerometer,
-        location_m: at,
-        noise_density: ADXL325_NOISE_DENSITY,
-        range: None,
-    };
-    let joint = |l: LinkSpec, k: f64, m: f64| ChainLink {
-        link: l,
-        rigid: false,
-        joint_angle_rad: 0.0,
-        joint_stiffness_n_m_rad: k,
-        joint_mass_kg: m,
-    };
-    ChainRobot::new(ChainSpec {
-        name: "two-link".into(),
-        cart_mass_kg: 10.0,
-        cart_damping_n_s_m: 100.0,
-        belt_stiffness_n_m: 2.1814e5,
-        links: vec![joint(link(0.25), 1.0, 0.0), joint(link(0.2), 40.0, 0.1)],
-        tip: TipSpec {
-            mass_kg: 0.2,
-            rotary_inertia_kg_m2: 0.0,
-        },
-        modes: 3,
-        sweep_limit_hz: 2000.0,
-        sensors: vec![accel("cart", 0.0), accel("elbow", 0.25), accel("tip", 0.45)],
-    })
-    .unwrap()
-}
 
 fn elbow(t: f64) -> f64 {
     150f64.to_radians() * 0.5 * (1.0 - (std::f64::consts::TAU * t / 10.0).cos())
@@ -198,4 +151,9 @@ fn a_pose_scheduled_bank_refuses_what_it_cannot_schedule_and_steps_without_alloc
     )
     .unwrap();
     assert!(plain.set_pose(0.1).is_err());
+}
+
+/// The example's arm, its model built at the straight pose.
+fn arm() -> ChainRobot {
+    ChainRobot::new(two_link_arm(0.0)).unwrap()
 }
