@@ -31,8 +31,8 @@ use super::amm::{MechanicalModel, RigidCoordinate};
 use super::basis::{ShapeFunctions, clamped_link_chain};
 use super::chain_amm::ChainRobot;
 use super::error::{ModelError, Result, check_count};
-use super::output::OutputModel;
-use super::robot::{SensorKind, TipSpec};
+use super::output::{Measurement, OutputModel, OutputRow};
+use super::robot::TipSpec;
 use super::state_space::LinearModel;
 use crate::linalg::GaussLegendre;
 
@@ -295,41 +295,21 @@ impl ChainLpv {
     /// The state-space model in z = [q, q̇] at `pose_rad` with payload `tip_mass_kg`, its
     /// sensors' rows (an accelerometer measures along its link's normal).
     pub fn linear_model(&self, pose_rad: &[f64], tip_mass_kg: f64) -> Result<LinearModel> {
-        let m = self.mechanical(pose_rad, tip_mass_kg)?;
+        let dynamics = self.dynamics(pose_rad, tip_mass_kg)?;
         let n = self.dof;
-        let chol = m
-            .mass
-            .clone()
-            .cholesky()
-            .ok_or_else(|| ModelError::Numerical("M(θ) is not positive definite".into()))?;
-        let minv_k = chol.solve(&m.stiffness);
-        let minv_c = chol.solve(&m.damping);
-        let minv_q = chol.solve(&m.input);
         let mut a = DMatrix::zeros(2 * n, 2 * n);
         a.view_mut((0, n), (n, n)).fill_with_identity();
-        a.view_mut((n, 0), (n, n)).copy_from(&(-&minv_k));
-        a.view_mut((n, n), (n, n)).copy_from(&(-&minv_c));
+        a.view_mut((n, 0), (n, n)).copy_from(&(-&dynamics.minv_k));
+        a.view_mut((n, n), (n, n)).copy_from(&(-&dynamics.minv_c));
         let mut b = DMatrix::zeros(2 * n, 1);
-        b.view_mut((n, 0), (n, 1)).copy_from(&minv_q);
+        b.view_mut((n, 0), (n, 1)).copy_from(&dynamics.minv_q);
         let sensors = self.robot.sensors();
         let mut c = DMatrix::zeros(sensors.len(), 2 * n);
         let mut d = DMatrix::zeros(sensors.len(), 1);
         for (i, s) in sensors.iter().enumerate() {
-            let r = self.point_rows(pose_rad, s.location_m);
-            let along = &r.g[0] * r.normal[0] + &r.g[1] * r.normal[1];
-            match s.kind {
-                SensorKind::Accelerometer => {
-                    c.view_mut((i, 0), (1, n)).copy_from(&(-(&along * &minv_k)));
-                    c.view_mut((i, n), (1, n)).copy_from(&(-(&along * &minv_c)));
-                    d[(i, 0)] = (&along * &minv_q)[0];
-                }
-                SensorKind::Position => c.view_mut((i, 0), (1, n)).copy_from(&along),
-                SensorKind::Strain {
-                    distance_from_neutral_axis_m,
-                } => c
-                    .view_mut((i, 0), (1, n))
-                    .copy_from(&(&r.kappa * -distance_from_neutral_axis_m)),
-            }
+            let row = self.row(pose_rad, &dynamics, s.kind.into(), s.location_m);
+            c.set_row(i, &row.c);
+            d[(i, 0)] = row.d;
         }
         Ok(LinearModel {
             parameter_value: tip_mass_kg,
@@ -343,6 +323,92 @@ impl ChainLpv {
             },
         })
     }
+
+    /// The output row of `measurement` at arc length `s_m` (along the local link's normal)
+    /// at `pose_rad` with payload `tip_mass_kg`: an LQR's penalised outputs, a sensor
+    /// that is not on the robot.
+    pub fn output_row(
+        &self,
+        pose_rad: &[f64],
+        tip_mass_kg: f64,
+        measurement: Measurement,
+        s_m: f64,
+    ) -> Result<OutputRow> {
+        let dynamics = self.dynamics(pose_rad, tip_mass_kg)?;
+        Ok(self.row(pose_rad, &dynamics, measurement, s_m))
+    }
+
+    /// The static equilibrium under a unit input: [K⁻¹Q; 0] (K and Q do not depend on the
+    /// pose or the payload).
+    pub fn equilibrium_per_unit_input(&self) -> Result<DVector<f64>> {
+        let m = self.mechanical(
+            &vec![0.0; self.robot.spec().links.len() - 1],
+            self.robot.spec().tip.mass_kg,
+        )?;
+        let q = m
+            .stiffness
+            .clone()
+            .lu()
+            .solve(&m.input)
+            .ok_or_else(|| ModelError::Numerical("the chain's stiffness is singular".into()))?;
+        let mut z = DVector::zeros(2 * self.dof);
+        z.rows_mut(0, self.dof).copy_from(&q);
+        Ok(z)
+    }
+
+    /// M⁻¹K, M⁻¹C and M⁻¹Q at a pose and payload.
+    fn dynamics(&self, pose_rad: &[f64], tip_mass_kg: f64) -> Result<Dynamics> {
+        let m = self.mechanical(pose_rad, tip_mass_kg)?;
+        let chol = m
+            .mass
+            .clone()
+            .cholesky()
+            .ok_or_else(|| ModelError::Numerical("M(θ) is not positive definite".into()))?;
+        Ok(Dynamics {
+            minv_k: chol.solve(&m.stiffness),
+            minv_c: chol.solve(&m.damping),
+            minv_q: chol.solve(&m.input),
+        })
+    }
+
+    /// y = c·z + d·u of `measurement` at `s_m` (eq. 121/134/143–144 in q).
+    fn row(
+        &self,
+        pose_rad: &[f64],
+        dynamics: &Dynamics,
+        measurement: Measurement,
+        s_m: f64,
+    ) -> OutputRow {
+        let n = self.dof;
+        let r = self.point_rows(pose_rad, s_m);
+        let along = &r.g[0] * r.normal[0] + &r.g[1] * r.normal[1];
+        let mut c = RowDVector::zeros(2 * n);
+        let mut d = 0.0;
+        match measurement {
+            Measurement::Position => c.columns_mut(0, n).copy_from(&along),
+            Measurement::Velocity => c.columns_mut(n, n).copy_from(&along),
+            Measurement::Acceleration => {
+                c.columns_mut(0, n)
+                    .copy_from(&(-(&along * &dynamics.minv_k)));
+                c.columns_mut(n, n)
+                    .copy_from(&(-(&along * &dynamics.minv_c)));
+                d = (&along * &dynamics.minv_q)[0];
+            }
+            Measurement::Strain {
+                distance_from_neutral_axis_m,
+            } => c
+                .columns_mut(0, n)
+                .copy_from(&(&r.kappa * -distance_from_neutral_axis_m)),
+        }
+        OutputRow { c, d }
+    }
+}
+
+/// M⁻¹K, M⁻¹C and M⁻¹Q.
+struct Dynamics {
+    minv_k: DMatrix<f64>,
+    minv_c: DMatrix<f64>,
+    minv_q: DVector<f64>,
 }
 
 #[cfg(test)]

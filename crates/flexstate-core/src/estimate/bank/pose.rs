@@ -5,17 +5,29 @@
 //! same at every pose; the selection, scores and everything else of the bank are as for a
 //! fixed grid.
 //!
-//! Refused (naming the key): the compact engine (its modal form would be rebuilt at every
-//! pose), state-difference scoring, scheduled LQR (gains over the pose grid: not yet),
-//! fault detection and a moving grid.
+//! With scheduling, every grid point (pose × payload) gets its own output-weighted LQR
+//! (§6.7), checked against |λ| ≤ 1 − 2ε (eq. 306); the gains are blended like the models,
+//! and Appendix A's δ (eq. 307) is the largest ‖Ã‖ step between neighbours in payload or in
+//! pose. Refused (naming the key): the compact engine (its modal form would be rebuilt at
+//! every pose), state-difference scoring, fault detection and a moving grid.
 
 use nalgebra::{DMatrix, DVector};
 
 use super::candidate::{Built, filters};
-use super::spec::{BankSpec, Engine, Parameter, Scoring};
+use super::scheduling::BuiltLqr;
+use super::spec::{BankSpec, Engine, Parameter, Scheduling, Scoring};
 use super::{Bank, BankError};
+use crate::control::{Lqr, OutputPenalty};
 use crate::model::chain_lpv::ChainLpv;
-use crate::model::{ChainRobot, ModelSource};
+use crate::model::{ChainRobot, DiscreteModel, Measurement, ModelSource};
+
+/// Largest |λ|.
+fn spectral_radius(m: &DMatrix<f64>) -> f64 {
+    m.complex_eigenvalues()
+        .iter()
+        .map(|l| l.norm())
+        .fold(0.0, f64::max)
+}
 
 /// One candidate's model and filters at a pose (or blended between two).
 #[derive(Debug, Clone, PartialEq)]
@@ -30,6 +42,8 @@ pub(super) struct CandidateAt {
     pub log_det_s: f64,
     pub tip_row: DVector<f64>,
     pub tip_velocity_row: DVector<f64>,
+    /// Scheduled LQR (scheduling only): the gain and its closed loop Ad − Bd·K.
+    pub lqr: Option<(DVector<f64>, DMatrix<f64>)>,
 }
 
 impl CandidateAt {
@@ -75,6 +89,9 @@ impl CandidateAt {
             b.tip_velocity_row.as_slice(),
             t,
         );
+        if let (Some((k, _)), Some((ka, _)), Some((kb, _))) = (&mut self.lqr, &a.lqr, &b.lqr) {
+            mix(k.as_mut_slice(), ka.as_slice(), kb.as_slice(), t);
+        }
     }
 }
 
@@ -108,7 +125,58 @@ fn unsupported(key: &'static str, reason: &'static str) -> BankError {
     BankError::Unsupported { key, reason }
 }
 
-/// Candidate `values`' model and filters at `pose`.
+/// The output-weighted LQR of §6.7 at `pose` (the tip's acceleration and the cart's
+/// position penalised), refused unless |λ(Ad − Bd·K)| ≤ 1 − 2ε (eq. 306).
+fn scheduled_lqr_at(
+    chain: &ChainLpv,
+    sch: &Scheduling,
+    dm: &DiscreteModel,
+    pose: f64,
+    payload_kg: f64,
+) -> Result<(DVector<f64>, DMatrix<f64>), BankError> {
+    let values = vec![payload_kg];
+    let row = |m, s| {
+        chain
+            .output_row(&[pose], payload_kg, m, s)
+            .map_err(|source| BankError::Candidate {
+                values: values.clone(),
+                source,
+            })
+    };
+    let design = Lqr::output_weighted(
+        dm,
+        &[
+            OutputPenalty {
+                row: row(Measurement::Acceleration, chain.length_m())?,
+                weight: sch.tip_acceleration_weight,
+            },
+            OutputPenalty {
+                row: row(Measurement::Position, 0.0)?,
+                weight: sch.drive_position_weight,
+            },
+        ],
+        sch.input_weight,
+    )
+    .map_err(|source| BankError::Lqr {
+        values: values.clone(),
+        source,
+    })?;
+    let radius = design.closed_loop_radius();
+    let bound = 1.0 - 2.0 * sch.margin;
+    if radius > bound {
+        return Err(BankError::Unstable {
+            values,
+            radius,
+            bound,
+        });
+    }
+    Ok((
+        design.gain.row(0).transpose(),
+        &dm.ad - &dm.bd * &design.gain,
+    ))
+}
+
+/// Candidate `values`' model and filters (and scheduled LQR) at `pose`.
 fn candidate_at(
     chain: &ChainLpv,
     spec: &BankSpec,
@@ -126,6 +194,10 @@ fn candidate_at(
         .and_then(|m| m.discretise(sample_rate_hz))
         .map_err(model)?;
     let f = filters(spec, &dm, &values)?;
+    let lqr = match &spec.scheduling {
+        Some(sch) => Some(scheduled_lqr_at(chain, sch, &dm, pose, payload_kg)?),
+        None => None,
+    };
     let n = dm.ad.nrows();
     let tip = chain.length_m();
     let tip_row = chain.position_row(&[pose], tip).transpose();
@@ -145,6 +217,7 @@ fn candidate_at(
         log_det_s: f.log_det_s,
         tip_row,
         tip_velocity_row,
+        lqr,
     })
 }
 
@@ -191,12 +264,6 @@ impl Bank {
                 "state-difference scoring has no pose-scheduled design",
             ));
         }
-        if spec.scheduling.is_some() {
-            return Err(unsupported(
-                "bank.scheduling",
-                "LQR gains scheduled over the pose are not designed yet",
-            ));
-        }
         if spec.fault_detection.is_some() || spec.moving_dwell_s.is_some() {
             return Err(unsupported(
                 "bank.fault_detection",
@@ -221,6 +288,7 @@ impl Bank {
             );
         }
         let first = &grid[0];
+        let z_unit = chain.equilibrium_per_unit_input()?;
         let build = |i: usize| -> Result<Built, BankError> {
             let c = &first[i];
             Ok(Built {
@@ -244,7 +312,12 @@ impl Bank {
                 l_low: c.l_low.clone(),
                 s_inv: c.s_inv.clone(),
                 log_det_s: c.log_det_s,
-                lqr: None,
+                lqr: c.lqr.as_ref().map(|(gain, closed)| BuiltLqr {
+                    closed: closed.clone(),
+                    radius: 0.0, // the grid's worst, set below
+                    gain: gain.clone(),
+                    z_unit: z_unit.clone(),
+                }),
                 diff: None,
                 fault: None,
                 compact: None,
@@ -252,6 +325,30 @@ impl Bank {
         };
         let source = ModelSource::Chain(robot.clone());
         let mut bank = Self::from_candidates(&source, &spec, sample_rate_hz, 0.0, None, build)?;
+        if spec.scheduling.is_some() {
+            // Appendix A over the whole grid: each candidate's worst closed-loop radius over
+            // the poses, and δ between neighbours in payload and in pose.
+            let closed = |p: usize, k: usize| &grid[p][k].lqr.as_ref().expect("designed").1;
+            bank.closed_loop_radii = (0..axis.values.len())
+                .map(|k| {
+                    (0..poses_rad.len())
+                        .map(|p| spectral_radius(closed(p, k)))
+                        .fold(0.0, f64::max)
+                })
+                .collect();
+            let mut delta: f64 = 0.0;
+            for p in 0..poses_rad.len() {
+                for k in 0..axis.values.len() {
+                    if k + 1 < axis.values.len() {
+                        delta = delta.max((closed(p, k) - closed(p, k + 1)).norm());
+                    }
+                    if p + 1 < poses_rad.len() {
+                        delta = delta.max((closed(p, k) - closed(p + 1, k)).norm());
+                    }
+                }
+            }
+            bank.closed_loop_variation = Some(delta);
+        }
         bank.schedule = Some(Box::new(PoseSchedule {
             poses_rad: poses_rad.to_vec(),
             work: grid[0].clone(),
@@ -283,6 +380,9 @@ impl Bank {
             self.candidates[i]
                 .tip_velocity_row
                 .copy_from(&w.tip_velocity_row);
+            if let (Some((k, _)), Some((gain, _))) = (&mut self.candidates[i].lqr, &w.lqr) {
+                k.copy_from(gain);
+            }
         }
         Ok(())
     }

@@ -116,6 +116,70 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
 }
 
 #[test]
+fn scheduled_lqr_over_the_pose_damps_the_moving_arm_within_appendix_as_bounds() {
+    // The same run, the belt now driven by the scheduled command u = r − K(ẑ − z_ref) with
+    // §6.7's weights (tip acceleration 1, cart position 1e4, input 1e2) and the gains
+    // blended at the measured elbow angle: every grid point's closed loop is inside 1 − 2ε,
+    // Appendix A's δ is reported, and the forearm tip's vibration (its motion less the
+    // cart's rigid share, x·cos θ along its normal) is at most half of open loop's.
+    // Measured: 0.61 mm against 2.11 mm RMS; δ = 1.9e3 (in [q, q̇], whose scale is not the
+    // modal one's).
+    let fs = 1000.0;
+    let robot = arm();
+    let truth = ChainLpv::new(&robot, 4).unwrap();
+    let poses: Vec<f64> = (0..=10).map(|k| (15.0 * k as f64).to_radians()).collect();
+    let mut s = spec();
+    s.scheduling = Some(crate::estimate::bank::Scheduling {
+        tip_acceleration_weight: 1.0,
+        drive_position_weight: 1e4,
+        input_weight: 1e2,
+        margin: 1e-4,
+    });
+    let bank = Bank::pose_scheduled(&robot, 3, s, &poses, fs).unwrap();
+    let bound = 1.0 - 2.0 * 1e-4;
+    assert!(bank.closed_loop_radii().iter().all(|r| *r < bound));
+    let delta = bank.closed_loop_variation().unwrap();
+    assert!(delta.is_finite() && delta > 0.0);
+    let tip = truth.length_m();
+    let sigma = ADXL325_NOISE_DENSITY * (fs / 2.0).sqrt();
+    let mut deviation = [0.0f64; 2];
+    for (run, closed) in [false, true].into_iter().enumerate() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut z = DVector::zeros(2 * truth.dof());
+        let mut est = bank.new_estimate();
+        let mut y = vec![0.0; 3];
+        let mut b = bank.clone();
+        for k in 0..(10.0 * fs) as usize {
+            let t = k as f64 / fs;
+            let (pose, r) = (elbow(t), belt(t));
+            let payload = if t < 3.0 { 0.15 } else { 0.35 };
+            let lm = truth.linear_model(&[pose], payload).unwrap();
+            b.set_pose(pose).unwrap();
+            let u = if closed {
+                b.command(r, &est.weights).unwrap()
+            } else {
+                r
+            };
+            let yt = &lm.outputs.c * &z + &lm.outputs.d * u;
+            for (v, w) in y.iter_mut().zip(yt.iter()) {
+                *v = w + sigma * standard_normal(&mut rng);
+            }
+            b.step(u, &y, &mut est).unwrap();
+            let tip_true = (truth.position_row(&[pose], tip) * &z)[0];
+            // The forearm tip's vibration: its motion less the cart's rigid share.
+            deviation[run] += (tip_true - z[0] * pose.cos()).powi(2);
+            let (ad, bd) = zoh(&lm.a, &lm.b, 1.0 / fs);
+            z = &ad * &z + bd.column(0) * u;
+        }
+    }
+    let (open, closed) = ((deviation[0] / 1e4).sqrt(), (deviation[1] / 1e4).sqrt());
+    assert!(
+        closed.is_finite() && closed <= 0.5 * open,
+        "forearm tip vibration RMS: scheduled LQR {closed:.3e} m, open loop {open:.3e} m; δ = {delta:.3e}"
+    );
+}
+
+#[test]
 fn a_pose_scheduled_bank_refuses_what_it_cannot_schedule_and_steps_without_allocating() {
     let robot = arm();
     let poses = [0.0, 0.5];
