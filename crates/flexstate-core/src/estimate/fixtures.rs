@@ -179,3 +179,23 @@ pub(crate) fn relative_gap(a: &[f64], b: &[f64]) -> f64 {
         .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
     if scale == 0.0 { gap } else { gap / scale }
 }
+
+/// The moving two-link arm of the pose-scheduling tests: `examples/chain/two-link.toml`'s
+/// arm (its model at the straight pose) ...
+pub(crate) fn moving_arm() -> crate::model::ChainRobot {
+    crate::model::ChainRobot::new(crate::model::presets::two_link_arm(0.0)).unwrap()
+}
+
+/// ... its elbow swinging 0° → 150° → 0° over `period_s` (a cosine profile) ...
+pub(crate) fn swinging_elbow(t: f64, period_s: f64) -> f64 {
+    150f64.to_radians() * 0.5 * (1.0 - (std::f64::consts::TAU * t / period_s).cos())
+}
+
+/// ... while the belt moves the cart between 0 and 0.1 m every 2 s (a 1 − cos ramp over
+/// 0.5 s, then a 1.5 s dwell).
+pub(crate) fn belt_moves(t: f64) -> f64 {
+    let k = (t / 2.0).floor();
+    let s = (t - 2.0 * k).min(0.5) / 0.5;
+    let from = if k as i64 % 2 == 0 { 0.0 } else { 0.1 };
+    from + (0.1 - 2.0 * from) * 0.5 * (1.0 - (std::f64::consts::PI * s).cos())
+}

@@ -14,10 +14,9 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::candidate::{Built, filters};
-use super::scheduling::BuiltLqr;
+use super::scheduling::{BuiltLqr, lqr_on_rows};
 use super::spec::{BankSpec, Engine, Parameter, Scheduling, Scoring};
 use super::{Bank, BankError};
-use crate::control::{Lqr, OutputPenalty};
 use crate::model::chain_lpv::ChainLpv;
 use crate::model::{ChainRobot, DiscreteModel, Measurement, ModelSource};
 
@@ -126,7 +125,7 @@ fn unsupported(key: &'static str, reason: &'static str) -> BankError {
 }
 
 /// The output-weighted LQR of §6.7 at `pose` (the tip's acceleration and the cart's
-/// position penalised), refused unless |λ(Ad − Bd·K)| ≤ 1 − 2ε (eq. 306).
+/// position penalised): its gain and closed loop.
 fn scheduled_lqr_at(
     chain: &ChainLpv,
     sch: &Scheduling,
@@ -134,46 +133,23 @@ fn scheduled_lqr_at(
     pose: f64,
     payload_kg: f64,
 ) -> Result<(DVector<f64>, DMatrix<f64>), BankError> {
-    let values = vec![payload_kg];
+    let values = [payload_kg];
     let row = |m, s| {
         chain
             .output_row(&[pose], payload_kg, m, s)
             .map_err(|source| BankError::Candidate {
-                values: values.clone(),
+                values: values.to_vec(),
                 source,
             })
     };
-    let design = Lqr::output_weighted(
+    let (gain, closed, _) = lqr_on_rows(
+        sch,
         dm,
-        &[
-            OutputPenalty {
-                row: row(Measurement::Acceleration, chain.length_m())?,
-                weight: sch.tip_acceleration_weight,
-            },
-            OutputPenalty {
-                row: row(Measurement::Position, 0.0)?,
-                weight: sch.drive_position_weight,
-            },
-        ],
-        sch.input_weight,
-    )
-    .map_err(|source| BankError::Lqr {
-        values: values.clone(),
-        source,
-    })?;
-    let radius = design.closed_loop_radius();
-    let bound = 1.0 - 2.0 * sch.margin;
-    if radius > bound {
-        return Err(BankError::Unstable {
-            values,
-            radius,
-            bound,
-        });
-    }
-    Ok((
-        design.gain.row(0).transpose(),
-        &dm.ad - &dm.bd * &design.gain,
-    ))
+        row(Measurement::Acceleration, chain.length_m())?,
+        row(Measurement::Position, 0.0)?,
+        &values,
+    )?;
+    Ok((gain, closed))
 }
 
 /// Candidate `values`' model and filters (and scheduled LQR) at `pose`.

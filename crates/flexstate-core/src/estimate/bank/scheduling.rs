@@ -12,7 +12,7 @@ use nalgebra::{DMatrix, DVector};
 use super::spec::{Scheduling, Selection};
 use super::{Bank, BankError};
 use crate::control::{Lqr, OutputPenalty};
-use crate::model::{DiscreteModel, Measurement, ModalModel};
+use crate::model::{DiscreteModel, Measurement, ModalModel, OutputRow};
 
 /// A candidate's scheduled LQR as built.
 pub(super) struct BuiltLqr {
@@ -31,15 +31,40 @@ pub(super) fn scheduled_lqr(
     values: &[f64],
 ) -> Result<BuiltLqr, BankError> {
     let l = modal.link_length_m();
+    let (gain, closed, radius) = lqr_on_rows(
+        sch,
+        dm,
+        modal.output_row(Measurement::Acceleration, l),
+        modal.output_row(Measurement::Position, 0.0),
+        values,
+    )?;
+    Ok(BuiltLqr {
+        closed,
+        radius,
+        gain,
+        z_unit: modal.equilibrium(1.0),
+    })
+}
+
+/// The output-weighted LQR of `dm` penalising `tip_acceleration` and `drive_position`
+/// (§6.7) with `sch`'s weights: its gain, closed loop Ad − Bd·K and spectral radius, refused
+/// unless the radius is within 1 − 2ε (eq. 306).
+pub(super) fn lqr_on_rows(
+    sch: &Scheduling,
+    dm: &DiscreteModel,
+    tip_acceleration: OutputRow,
+    drive_position: OutputRow,
+    values: &[f64],
+) -> Result<(DVector<f64>, DMatrix<f64>, f64), BankError> {
     let design = Lqr::output_weighted(
         dm,
         &[
             OutputPenalty {
-                row: modal.output_row(Measurement::Acceleration, l),
+                row: tip_acceleration,
                 weight: sch.tip_acceleration_weight,
             },
             OutputPenalty {
-                row: modal.output_row(Measurement::Position, 0.0),
+                row: drive_position,
                 weight: sch.drive_position_weight,
             },
         ],
@@ -58,12 +83,11 @@ pub(super) fn scheduled_lqr(
             bound,
         });
     }
-    Ok(BuiltLqr {
-        closed: &dm.ad - &dm.bd * &design.gain,
+    Ok((
+        design.gain.row(0).transpose(),
+        &dm.ad - &dm.bd * &design.gain,
         radius,
-        gain: design.gain.row(0).transpose(),
-        z_unit: modal.equilibrium(1.0),
-    })
+    ))
 }
 
 /// Appendix A: the scheduled loop is exponentially stable if the closed-loop matrices vary

@@ -8,25 +8,10 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::*;
+use crate::estimate::fixtures::{belt_moves, moving_arm, swinging_elbow};
 use crate::linalg::zoh;
-use crate::model::ChainRobot;
 use crate::model::chain_lpv::ChainLpv;
-use crate::model::presets::two_link_arm;
 use crate::sim::plant::standard_normal;
-
-/// The elbow from 0° to 150° and back over 8 s (a cosine profile), and the belt moving
-/// the cart ±0.1 m four times (each a 1-cos ramp over 0.5 s and a 1.5 s dwell).
-fn elbow(t: f64) -> f64 {
-    150f64.to_radians() * 0.5 * (1.0 - (std::f64::consts::TAU * t / 8.0).cos())
-}
-
-fn belt(t: f64) -> f64 {
-    let k = (t / 2.0).floor();
-    let s = (t - 2.0 * k).min(0.5) / 0.5;
-    let from = if k as i64 % 2 == 0 { 0.0 } else { 0.1 };
-    let to = 0.1 - from;
-    from + (to - from) * 0.5 * (1.0 - (std::f64::consts::PI * s).cos())
-}
 
 #[test]
 fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
@@ -40,7 +25,7 @@ fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
     // not an independent one (the family is checked against the FE model in
     // `model::chain_lpv`).
     let fs = 1000.0;
-    let robot = arm();
+    let robot = moving_arm();
     let truth = ChainLpv::new(&robot, 4).unwrap();
     let model = ChainLpv::new(&robot, 3).unwrap();
     let noise = NoiseModel {
@@ -81,7 +66,7 @@ fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
     let mut y = vec![0.0; 3];
     for k in 0..steps {
         let t = k as f64 / fs;
-        let (pose, u) = (elbow(t), belt(t));
+        let (pose, u) = (swinging_elbow(t, 8.0), belt_moves(t));
         let lm = truth.linear_model(&[pose], 0.2).unwrap();
         let yt = &lm.outputs.c * &z + &lm.outputs.d * u;
         for (v, w) in y.iter_mut().zip(yt.iter()) {
@@ -117,7 +102,7 @@ fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
 
 #[test]
 fn the_blend_is_each_grid_model_at_its_own_pose_and_refuses_a_bad_grid() {
-    let robot = arm();
+    let robot = moving_arm();
     let model = ChainLpv::new(&robot, 2).unwrap();
     let noise = NoiseModel {
         input_std: 1e-4,
@@ -150,9 +135,4 @@ fn the_blend_is_each_grid_model_at_its_own_pose_and_refuses_a_bad_grid() {
     assert_eq!(count, 0);
     assert!(obs.step(0.3, 0.0, &[0.0, f64::NAN, 0.0]).is_err());
     assert!(obs.step(0.3, 0.0, &[0.0, 0.0]).is_err());
-}
-
-/// The example's arm, its model built at the straight pose.
-fn arm() -> ChainRobot {
-    ChainRobot::new(two_link_arm(0.0)).unwrap()
 }

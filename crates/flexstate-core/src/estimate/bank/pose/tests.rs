@@ -10,21 +10,10 @@ use rand_chacha::ChaCha8Rng;
 use super::*;
 use crate::estimate::bank::{Axis, Selection};
 use crate::estimate::fixtures::table11_bank;
+use crate::estimate::fixtures::{belt_moves, moving_arm, swinging_elbow};
 use crate::linalg::zoh;
 use crate::model::ADXL325_NOISE_DENSITY;
-use crate::model::presets::two_link_arm;
 use crate::sim::plant::standard_normal;
-
-fn elbow(t: f64) -> f64 {
-    150f64.to_radians() * 0.5 * (1.0 - (std::f64::consts::TAU * t / 10.0).cos())
-}
-
-fn belt(t: f64) -> f64 {
-    let k = (t / 2.0).floor();
-    let s = (t - 2.0 * k).min(0.5) / 0.5;
-    let from = if k as i64 % 2 == 0 { 0.0 } else { 0.1 };
-    from + (0.1 - 2.0 * from) * 0.5 * (1.0 - (std::f64::consts::PI * s).cos())
-}
 
 fn spec() -> BankSpec {
     BankSpec {
@@ -50,7 +39,7 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
     // same family of model with one more mode per link (`model::chain_lpv` checks the
     // family against the FE model).
     let fs = 1000.0;
-    let robot = arm();
+    let robot = moving_arm();
     let truth = ChainLpv::new(&robot, 4).unwrap();
     let model = ChainLpv::new(&robot, 3).unwrap();
     let poses: Vec<f64> = (0..=10).map(|k| (15.0 * k as f64).to_radians()).collect();
@@ -71,7 +60,7 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
     let mut y = vec![0.0; 3];
     for k in 0..steps {
         let t = k as f64 / fs;
-        let (pose, u) = (elbow(t), belt(t));
+        let (pose, u) = (swinging_elbow(t, 10.0), belt_moves(t));
         let payload = if t < 3.0 { 0.15 } else { 0.35 };
         let lm = truth.linear_model(&[pose], payload).unwrap();
         let yt = &lm.outputs.c * &z + &lm.outputs.d * u;
@@ -125,7 +114,7 @@ fn scheduled_lqr_over_the_pose_damps_the_moving_arm_within_appendix_as_bounds() 
     // Measured: 0.61 mm against 2.11 mm RMS; δ = 1.9e3 (in [q, q̇], whose scale is not the
     // modal one's).
     let fs = 1000.0;
-    let robot = arm();
+    let robot = moving_arm();
     let truth = ChainLpv::new(&robot, 4).unwrap();
     let poses: Vec<f64> = (0..=10).map(|k| (15.0 * k as f64).to_radians()).collect();
     let mut s = spec();
@@ -151,7 +140,7 @@ fn scheduled_lqr_over_the_pose_damps_the_moving_arm_within_appendix_as_bounds() 
         let mut b = bank.clone();
         for k in 0..(10.0 * fs) as usize {
             let t = k as f64 / fs;
-            let (pose, r) = (elbow(t), belt(t));
+            let (pose, r) = (swinging_elbow(t, 10.0), belt_moves(t));
             let payload = if t < 3.0 { 0.15 } else { 0.35 };
             let lm = truth.linear_model(&[pose], payload).unwrap();
             b.set_pose(pose).unwrap();
@@ -181,7 +170,7 @@ fn scheduled_lqr_over_the_pose_damps_the_moving_arm_within_appendix_as_bounds() 
 
 #[test]
 fn a_pose_scheduled_bank_refuses_what_it_cannot_schedule_and_steps_without_allocating() {
-    let robot = arm();
+    let robot = moving_arm();
     let poses = [0.0, 0.5];
     let mut s = spec();
     s.engine = Engine::Compact;
@@ -215,9 +204,4 @@ fn a_pose_scheduled_bank_refuses_what_it_cannot_schedule_and_steps_without_alloc
     )
     .unwrap();
     assert!(plain.set_pose(0.1).is_err());
-}
-
-/// The example's arm, its model built at the straight pose.
-fn arm() -> ChainRobot {
-    ChainRobot::new(two_link_arm(0.0)).unwrap()
 }
