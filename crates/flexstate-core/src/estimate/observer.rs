@@ -212,35 +212,27 @@ impl LinearObserver {
     /// model scheduled on a measured parameter (`estimate::scheduled`). Allocation-free.
     pub fn set_model(
         &mut self,
-        ad: &DMatrix<f64>,
-        bd: &DVector<f64>,
-        c: &DMatrix<f64>,
-        d: &DVector<f64>,
+        model: &DiscreteModel,
         l: &DMatrix<f64>,
     ) -> Result<(), ObserverError> {
-        let same = ad.shape() == self.ad.shape()
-            && bd.len() == self.bd.len()
+        let (c, d) = (&model.outputs.c, &model.outputs.d);
+        let same = model.ad.shape() == self.ad.shape()
+            && model.bd.shape() == (self.bd.len(), 1)
             && c.shape() == self.c.shape()
-            && d.len() == self.d.len()
+            && d.shape() == (self.d.len(), 1)
             && l.shape() == self.l.shape();
-        let finite = [
-            ad.as_slice(),
-            bd.as_slice(),
-            c.as_slice(),
-            d.as_slice(),
-            l.as_slice(),
-        ]
-        .iter()
-        .all(|m| m.iter().all(|x| x.is_finite()));
+        let finite = [&model.ad, &model.bd, c, d, l]
+            .iter()
+            .all(|m| m.iter().all(|x| x.is_finite()));
         if !(same && finite) {
             return Err(ObserverError::Dimension(
                 "a scheduled model must keep the observer's shapes and be finite".into(),
             ));
         }
-        self.ad.copy_from(ad);
-        self.bd.copy_from(bd);
+        self.ad.copy_from(&model.ad);
+        self.bd.copy_from(&model.bd.column(0));
         self.c.copy_from(c);
-        self.d.copy_from(d);
+        self.d.copy_from(&d.column(0));
         self.l.copy_from(l);
         Ok(())
     }

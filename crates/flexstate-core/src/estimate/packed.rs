@@ -103,9 +103,9 @@ impl Layout {
 /// One model's matrices, as the packed bank takes them.
 pub(crate) struct PackedModel<'a> {
     pub ad: &'a DMatrix<f64>,
-    pub bd: &'a DVector<f64>,
+    pub bd: &'a [f64],
     pub c: &'a DMatrix<f64>,
-    pub d: &'a DVector<f64>,
+    pub d: &'a [f64],
     /// High-gain (state) observer gain, n × p.
     pub l_high: &'a DMatrix<f64>,
     /// Low-gain observer gain n × p (residual scoring) or S⁻¹ p × p (likelihood).
@@ -191,7 +191,7 @@ impl PackedBank {
         }
     }
 
-    fn put_vector(&mut self, i: usize, at: usize, v: &DVector<f64>) {
+    fn put_vector(&mut self, i: usize, at: usize, v: &[f64]) {
         let (base, lane) = self.slot(i);
         for (k, x) in v.iter().enumerate() {
             self.data[base + at + k].0[lane] = *x;
@@ -233,9 +233,9 @@ impl PackedBank {
     pub fn reset_model(&mut self, i: usize, z0: &DVector<f64>) {
         let o = self.layout;
         for k in self.with_padding(i) {
-            self.put_vector(k, o.zh, z0);
+            self.put_vector(k, o.zh, z0.as_slice());
             if self.scoring == PackedScoring::LowGainResidual {
-                self.put_vector(k, o.zl, z0);
+                self.put_vector(k, o.zl, z0.as_slice());
             }
             let (base, lane) = self.slot(k);
             self.data[base + o.score].0[lane] = 0.0;

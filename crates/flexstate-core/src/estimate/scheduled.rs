@@ -17,9 +17,9 @@ use thiserror::Error;
 
 use super::design::{KalmanDesign, NoiseModel};
 use super::observer::{LinearObserver, ObserverError, ObserverForm};
-use crate::linalg::RiccatiError;
-use crate::model::ModelError;
+use crate::linalg::{RiccatiError, bracket};
 use crate::model::chain_lpv::ChainLpv;
+use crate::model::{DiscreteModel, ModelError};
 
 /// Why a pose grid could not be built or stepped.
 #[derive(Debug, Error)]
@@ -46,32 +46,27 @@ pub enum ScheduleError {
 /// One pose's sampled model and current-form gain.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GridModel {
-    /// Ad.
-    pub ad: DMatrix<f64>,
-    /// Bd.
-    pub bd: DVector<f64>,
-    /// C.
-    pub c: DMatrix<f64>,
-    /// D.
-    pub d: DVector<f64>,
+    /// Ad, Bd and the sensors' C, D.
+    pub model: DiscreteModel,
     /// L (current form).
     pub l: DMatrix<f64>,
 }
 
-impl GridModel {
-    /// (1 − t)·a + t·b into `self`, allocation-free.
-    fn blend(&mut self, a: &GridModel, b: &GridModel, t: f64) {
-        let mix = |out: &mut [f64], x: &[f64], y: &[f64]| {
-            for ((o, x), y) in out.iter_mut().zip(x).zip(y) {
-                *o = (1.0 - t) * x + t * y;
-            }
-        };
-        mix(self.ad.as_mut_slice(), a.ad.as_slice(), b.ad.as_slice());
-        mix(self.bd.as_mut_slice(), a.bd.as_slice(), b.bd.as_slice());
-        mix(self.c.as_mut_slice(), a.c.as_slice(), b.c.as_slice());
-        mix(self.d.as_mut_slice(), a.d.as_slice(), b.d.as_slice());
-        mix(self.l.as_mut_slice(), a.l.as_slice(), b.l.as_slice());
+/// (1 − t)·a + t·b entry by entry into `out` (same lengths), allocation-free.
+pub(crate) fn blend_slices(out: &mut [f64], a: &[f64], b: &[f64], t: f64) {
+    for ((o, x), y) in out.iter_mut().zip(a).zip(b) {
+        *o = (1.0 - t) * x + t * y;
     }
+}
+
+/// The blend of two sampled models' Ad, Bd, C and D into `out` (same shapes; the
+/// sensors' ids and noise stay `out`'s), allocation-free.
+pub(crate) fn blend_model(out: &mut DiscreteModel, a: &DiscreteModel, b: &DiscreteModel, t: f64) {
+    blend_slices(out.ad.as_mut_slice(), a.ad.as_slice(), b.ad.as_slice(), t);
+    blend_slices(out.bd.as_mut_slice(), a.bd.as_slice(), b.bd.as_slice(), t);
+    let (o, a, b) = (&mut out.outputs, &a.outputs, &b.outputs);
+    blend_slices(o.c.as_mut_slice(), a.c.as_slice(), b.c.as_slice(), t);
+    blend_slices(o.d.as_mut_slice(), a.d.as_slice(), b.d.as_slice(), t);
 }
 
 /// Models and gains on a grid of one joint's angle.
@@ -111,13 +106,7 @@ impl PoseGrid {
                 source,
             })?
             .current;
-            models.push(GridModel {
-                bd: dm.bd.column(0).into_owned(),
-                ad: dm.ad,
-                d: dm.outputs.d.column(0).into_owned(),
-                c: dm.outputs.c,
-                l,
-            });
+            models.push(GridModel { model: dm, l });
         }
         Ok(Self {
             poses_rad: poses_rad.to_vec(),
@@ -137,11 +126,10 @@ impl PoseGrid {
 
     /// The blend at `pose_rad` (held at the grid's ends) into `out`, allocation-free.
     pub fn blend_into(&self, pose_rad: f64, out: &mut GridModel) {
-        let p = &self.poses_rad;
-        let x = pose_rad.clamp(p[0], p[p.len() - 1]);
-        let i = p.partition_point(|&v| v <= x).clamp(1, p.len() - 1) - 1;
-        let t = ((x - p[i]) / (p[i + 1] - p[i])).clamp(0.0, 1.0);
-        out.blend(&self.models[i], &self.models[i + 1], t);
+        let (i, t) = bracket(&self.poses_rad, pose_rad);
+        let (a, b) = (&self.models[i], &self.models[i + 1]);
+        blend_model(&mut out.model, &a.model, &b.model, t);
+        blend_slices(out.l.as_mut_slice(), a.l.as_slice(), b.l.as_slice(), t);
     }
 }
 
@@ -157,18 +145,7 @@ impl ScheduledObserver {
     /// Starts at rest (ẑ = 0) with the grid's first model.
     pub fn new(grid: PoseGrid) -> Result<Self, ScheduleError> {
         let first = grid.models[0].clone();
-        let dm = crate::model::DiscreteModel {
-            sample_rate_hz: 1.0,
-            ad: first.ad.clone(),
-            bd: DMatrix::from_column_slice(first.bd.len(), 1, first.bd.as_slice()),
-            outputs: crate::model::OutputModel {
-                ids: (0..first.c.nrows()).map(|i| format!("y{i}")).collect(),
-                c: first.c.clone(),
-                d: DMatrix::from_column_slice(first.d.len(), 1, first.d.as_slice()),
-                noise_density: vec![1.0; first.c.nrows()],
-            },
-        };
-        let observer = LinearObserver::new(&dm, first.l.clone(), ObserverForm::Current)?;
+        let observer = LinearObserver::new(&first.model, first.l.clone(), ObserverForm::Current)?;
         Ok(Self {
             grid,
             blended: first,
@@ -179,8 +156,8 @@ impl ScheduledObserver {
     /// One sample at the measured pose: blend the model there, then step (allocation-free).
     pub fn step(&mut self, pose_rad: f64, u: f64, y: &[f64]) -> Result<(), ScheduleError> {
         self.grid.blend_into(pose_rad, &mut self.blended);
-        let m = &self.blended;
-        self.observer.set_model(&m.ad, &m.bd, &m.c, &m.d, &m.l)?;
+        self.observer
+            .set_model(&self.blended.model, &self.blended.l)?;
         self.observer.step(u, y)?;
         Ok(())
     }

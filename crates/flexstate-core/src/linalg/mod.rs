@@ -1,9 +1,10 @@
 //! Numerical building blocks the crates lack or that we want under our own tests:
-//! quadrature, scalar root finding and minimisation, zero-order-hold discretization,
+//! quadrature, scalar root finding and minimisation, grid brackets for interpolation, zero-order-hold discretization,
 //! Lyapunov/Stein equations, the real block-diagonal (modal) form and the discrete and continuous algebraic Riccati equations.
 //! Nothing in this module knows about robots.
 
 pub mod block_diagonal;
+pub mod bracket;
 pub(crate) mod dense;
 pub mod lyapunov;
 pub mod optimize;
@@ -13,6 +14,7 @@ pub mod roots;
 pub mod zoh;
 
 pub use block_diagonal::{BlockDiagonal, block_diagonalize};
+pub use bracket::{bracket, neighbours};
 pub use lyapunov::{
     LinalgError, LyapunovKind, LyapunovSolution, LyapunovSolver, lyapunov_continuous, stein,
 };

@@ -28,6 +28,7 @@ use super::amm::RigidCoordinate;
 use super::error::{Bound, ModelError, Result, check_count, check_range};
 use super::modal::{ModalModel, ModalParts, ModeLabel};
 use super::robot::{MAX_SENSORS, SensorSpec, check_sensor};
+use crate::linalg::{bracket, neighbours};
 
 /// Largest number of modes of an imported model.
 pub const MAX_IMPORTED_MODES: usize = 12;
@@ -150,22 +151,11 @@ impl StationShapes {
         &self.locations_m
     }
 
-    /// The interval [i, i+1] holding y (clamped to the stations) and the position in it.
-    fn locate(&self, y_m: f64) -> (usize, f64) {
-        let locs = &self.locations_m;
-        let y = y_m.clamp(locs[0], self.tip_m());
-        let i = locs.partition_point(|&x| x <= y).clamp(1, locs.len() - 1) - 1;
-        let h = locs[i + 1] - locs[i];
-        (i, ((y - locs[i]) / h).clamp(0.0, 1.0))
-    }
-
     /// Displacement per unit modal coordinate at y: the station's row, or the cubic
     /// Hermite interpolant of the neighbouring values and slopes.
     pub fn value_row(&self, y_m: f64) -> RowDVector<f64> {
-        if self.locations_m.len() == 1 {
-            return self.value.row(0).into_owned();
-        }
-        let (i, t) = self.locate(y_m);
+        // Two or more stations (`ModalRobot::new` checks).
+        let (i, t) = bracket(&self.locations_m, y_m);
         let h = self.locations_m[i + 1] - self.locations_m[i];
         let (t2, t3) = (t * t, t * t * t);
         let h00 = 2.0 * t3 - 3.0 * t2 + 1.0;
@@ -181,10 +171,8 @@ impl StationShapes {
     /// Slope per unit modal coordinate at y: the station's row, or the Hermite
     /// interpolant's derivative.
     pub fn slope_row(&self, y_m: f64) -> RowDVector<f64> {
-        if self.locations_m.len() == 1 {
-            return self.slope.row(0).into_owned();
-        }
-        let (i, t) = self.locate(y_m);
+        // Two or more stations (`ModalRobot::new` checks).
+        let (i, t) = bracket(&self.locations_m, y_m);
         let h = self.locations_m[i + 1] - self.locations_m[i];
         let t2 = t * t;
         let d00 = (6.0 * t2 - 6.0 * t) / h;
@@ -199,10 +187,8 @@ impl StationShapes {
 
     /// Curvature per unit modal coordinate at y: the station's row, or linear between.
     pub fn curvature_row(&self, y_m: f64) -> RowDVector<f64> {
-        if self.locations_m.len() == 1 {
-            return self.curvature.row(0).into_owned();
-        }
-        let (i, t) = self.locate(y_m);
+        // Two or more stations (`ModalRobot::new` checks).
+        let (i, t) = bracket(&self.locations_m, y_m);
         self.curvature.row(i) * (1.0 - t) + self.curvature.row(i + 1) * t
     }
 }
@@ -446,17 +432,8 @@ impl ModalRobot {
             Bound::Closed(hi),
             "(the listed sets)",
         )?;
-        let upper = sets
-            .partition_point(|s| s.value < value)
-            .min(sets.len() - 1);
-        let (below, above, t) = if sets[upper].value == value || upper == 0 {
-            (&sets[upper], &sets[upper], 0.0)
-        } else {
-            let below = &sets[upper - 1];
-            let t = (value - below.value) / (sets[upper].value - below.value);
-            (below, &sets[upper], t)
-        };
-        self.build(below, above, t)
+        let (below, above, t) = neighbours(&self.values(), value);
+        self.build(&sets[below], &sets[above], t)
     }
 
     /// The model of (1 − t)·below + t·above.

@@ -20,6 +20,7 @@ use super::discrete::DiscreteModel;
 use super::error::{Bound, ModelError, Result, check_count, check_range};
 use super::output::OutputModel;
 use super::robot::{MAX_SENSORS, check_sensor_id};
+use crate::linalg::neighbours;
 
 /// Largest state dimension of an imported linear model.
 pub const MAX_STATES: usize = 32;
@@ -192,15 +193,11 @@ impl StateSpaceRobot {
             Bound::Closed(hi),
             "(the listed sets)",
         )?;
-        let upper = sets
-            .partition_point(|s| s.value < value)
-            .min(sets.len() - 1);
-        let set = &sets[upper];
-        let (a, b, c, d) = if set.value == value || upper == 0 {
+        let (below, above, t) = neighbours(&self.values(), value);
+        let (below, set) = (&sets[below], &sets[above]);
+        let (a, b, c, d) = if t == 0.0 {
             (set.a.clone(), set.b.clone(), set.c.clone(), set.d.clone())
         } else {
-            let below = &sets[upper - 1];
-            let t = (value - below.value) / (set.value - below.value);
             let mix = |x: &DMatrix<f64>, y: &DMatrix<f64>| x * (1.0 - t) + y * t;
             (
                 mix(&below.a, &set.a),

@@ -193,6 +193,7 @@ impl Recipe<'_> {
 }
 
 /// A candidate's two current-form gains and its innovation statistics.
+#[derive(Debug, Clone, PartialEq)]
 pub(super) struct Filters {
     pub l_high: DMatrix<f64>,
     pub l_low: DMatrix<f64>,

@@ -155,9 +155,9 @@ impl Observers {
                     flat,
                     &PackedModel {
                         ad: &b.dm.ad,
-                        bd,
+                        bd: bd.as_slice(),
                         c: &b.dm.outputs.c,
-                        d,
+                        d: d.as_slice(),
                         l_high: &b.l_high,
                         second,
                         log_det_s: b.log_det_s,
@@ -212,32 +212,33 @@ impl Observers {
     /// pose-scheduled bank; not the compact engine, which `Bank::pose_scheduled` refuses).
     /// Allocation-free.
     pub fn set_candidate(&mut self, i: usize, m: &CandidateAt, scoring: &Scoring) {
+        let (dm, f) = (&m.model, &m.filters);
         match self {
             Observers::Packed(p) => {
                 let second = match scoring {
-                    Scoring::Bayesian { .. } => &m.s_inv,
-                    _ => &m.l_low,
+                    Scoring::Bayesian { .. } => &f.s_inv,
+                    _ => &f.l_low,
                 };
                 p.set_model(
                     i,
                     &PackedModel {
-                        ad: &m.ad,
-                        bd: &m.bd,
-                        c: &m.c,
-                        d: &m.d,
-                        l_high: &m.l_high,
+                        ad: &dm.ad,
+                        bd: dm.bd.as_slice(),
+                        c: &dm.outputs.c,
+                        d: dm.outputs.d.as_slice(),
+                        l_high: &f.l_high,
                         second,
-                        log_det_s: m.log_det_s,
+                        log_det_s: f.log_det_s,
                     },
                 );
             }
             Observers::Reference(r) => {
                 let pair = &mut r.pairs[i];
                 // Same shapes and finite by construction (the grid's own designs).
-                let _ = pair.high.set_model(&m.ad, &m.bd, &m.c, &m.d, &m.l_high);
-                let _ = pair.low.set_model(&m.ad, &m.bd, &m.c, &m.d, &m.l_low);
-                pair.s_inv.copy_from(&m.s_inv);
-                pair.log_det_s = m.log_det_s;
+                let _ = pair.high.set_model(dm, &f.l_high);
+                let _ = pair.low.set_model(dm, &f.l_low);
+                pair.s_inv.copy_from(&f.s_inv);
+                pair.log_det_s = f.log_det_s;
             }
             Observers::Compact(_) => {
                 unreachable!("Bank::pose_scheduled refuses the compact engine")

@@ -13,85 +13,67 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::candidate::{Built, filters};
+use super::candidate::{Built, Filters, filters};
 use super::scheduling::{BuiltLqr, lqr_on_rows};
 use super::spec::{BankSpec, Engine, Parameter, Scheduling, Scoring};
 use super::{Bank, BankError};
+use crate::estimate::scheduled::{blend_model, blend_slices};
+use crate::linalg::neighbours;
 use crate::model::chain_lpv::ChainLpv;
 use crate::model::{ChainRobot, DiscreteModel, Measurement, ModelSource};
 
-/// Largest |λ|.
-fn spectral_radius(m: &DMatrix<f64>) -> f64 {
-    m.complex_eigenvalues()
-        .iter()
-        .map(|l| l.norm())
-        .fold(0.0, f64::max)
-}
-
-/// One candidate's model and filters at a pose (or blended between two).
+/// One candidate's model, filters, tip row and scheduled LQR gain at a pose (or blended
+/// between two).
 #[derive(Debug, Clone, PartialEq)]
 pub(super) struct CandidateAt {
-    pub ad: DMatrix<f64>,
-    pub bd: DVector<f64>,
-    pub c: DMatrix<f64>,
-    pub d: DVector<f64>,
-    pub l_high: DMatrix<f64>,
-    pub l_low: DMatrix<f64>,
-    pub s_inv: DMatrix<f64>,
-    pub log_det_s: f64,
+    pub model: DiscreteModel,
+    pub filters: Filters,
+    /// The tip's position row (its velocity row is the same in the q̇ block).
     pub tip_row: DVector<f64>,
-    pub tip_velocity_row: DVector<f64>,
-    /// Scheduled LQR (scheduling only): the gain and its closed loop Ad − Bd·K.
-    pub lqr: Option<(DVector<f64>, DMatrix<f64>)>,
+    /// Scheduled LQR gain (scheduling only).
+    pub lqr_gain: Option<DVector<f64>>,
 }
 
 impl CandidateAt {
     /// (1 − t)·a + t·b into `self`, allocation-free.
     fn blend(&mut self, a: &CandidateAt, b: &CandidateAt, t: f64) {
-        fn mix(out: &mut [f64], x: &[f64], y: &[f64], t: f64) {
-            for ((o, x), y) in out.iter_mut().zip(x).zip(y) {
-                *o = (1.0 - t) * x + t * y;
-            }
-        }
-        mix(self.ad.as_mut_slice(), a.ad.as_slice(), b.ad.as_slice(), t);
-        mix(self.bd.as_mut_slice(), a.bd.as_slice(), b.bd.as_slice(), t);
-        mix(self.c.as_mut_slice(), a.c.as_slice(), b.c.as_slice(), t);
-        mix(self.d.as_mut_slice(), a.d.as_slice(), b.d.as_slice(), t);
-        mix(
-            self.l_high.as_mut_slice(),
-            a.l_high.as_slice(),
-            b.l_high.as_slice(),
+        blend_model(&mut self.model, &a.model, &b.model, t);
+        let (f, fa, fb) = (&mut self.filters, &a.filters, &b.filters);
+        blend_slices(
+            f.l_high.as_mut_slice(),
+            fa.l_high.as_slice(),
+            fb.l_high.as_slice(),
             t,
         );
-        mix(
-            self.l_low.as_mut_slice(),
-            a.l_low.as_slice(),
-            b.l_low.as_slice(),
+        blend_slices(
+            f.l_low.as_mut_slice(),
+            fa.l_low.as_slice(),
+            fb.l_low.as_slice(),
             t,
         );
-        mix(
-            self.s_inv.as_mut_slice(),
-            a.s_inv.as_slice(),
-            b.s_inv.as_slice(),
+        blend_slices(
+            f.s_inv.as_mut_slice(),
+            fa.s_inv.as_slice(),
+            fb.s_inv.as_slice(),
             t,
         );
-        self.log_det_s = (1.0 - t) * a.log_det_s + t * b.log_det_s;
-        mix(
+        f.log_det_s = (1.0 - t) * fa.log_det_s + t * fb.log_det_s;
+        blend_slices(
             self.tip_row.as_mut_slice(),
             a.tip_row.as_slice(),
             b.tip_row.as_slice(),
             t,
         );
-        mix(
-            self.tip_velocity_row.as_mut_slice(),
-            a.tip_velocity_row.as_slice(),
-            b.tip_velocity_row.as_slice(),
-            t,
-        );
-        if let (Some((k, _)), Some((ka, _)), Some((kb, _))) = (&mut self.lqr, &a.lqr, &b.lqr) {
-            mix(k.as_mut_slice(), ka.as_slice(), kb.as_slice(), t);
+        if let (Some(k), Some(ka), Some(kb)) = (&mut self.lqr_gain, &a.lqr_gain, &b.lqr_gain) {
+            blend_slices(k.as_mut_slice(), ka.as_slice(), kb.as_slice(), t);
         }
     }
+}
+
+/// A point's velocity row: its position row moved to the q̇ block, into `out`.
+fn velocity_row_into(position: &DVector<f64>, out: &mut DVector<f64>) {
+    let n = position.len() / 2;
+    out.rows_mut(n, n).copy_from(&position.rows(0, n));
 }
 
 /// The grid of poses and each candidate's model at each.
@@ -102,37 +84,44 @@ pub(super) struct PoseSchedule {
     grid: Vec<Vec<CandidateAt>>,
     /// The blend at the last pose set, per candidate.
     pub work: Vec<CandidateAt>,
+    /// The (clamped) pose `work` was blended at; NaN before the first.
+    blended_at: f64,
 }
 
 impl PoseSchedule {
-    /// Blends every candidate at `pose_rad` (held at the grid's ends) into `work`.
-    pub fn blend(&mut self, pose_rad: f64) {
+    /// Blends every candidate at `pose_rad` (held at the grid's ends) into `work`; false
+    /// when `work` is already there (the pose did not move).
+    pub fn blend(&mut self, pose_rad: f64) -> bool {
         let p = &self.poses_rad;
-        if p.len() == 1 {
-            return; // one pose: `work` is it
-        }
         let x = pose_rad.clamp(p[0], p[p.len() - 1]);
-        let i = p.partition_point(|&v| v <= x).clamp(1, p.len() - 1) - 1;
-        let t = ((x - p[i]) / (p[i + 1] - p[i])).clamp(0.0, 1.0);
-        for (k, w) in self.work.iter_mut().enumerate() {
-            w.blend(&self.grid[i][k], &self.grid[i + 1][k], t);
+        if x == self.blended_at {
+            return false;
         }
+        self.blended_at = x;
+        let (i, j, t) = neighbours(p, x);
+        for (k, w) in self.work.iter_mut().enumerate() {
+            w.blend(&self.grid[i][k], &self.grid[j][k], t);
+        }
+        true
     }
 }
+
+/// A scheduled LQR's closed loop Ad − Bd·K and its spectral radius.
+type ClosedLoop = (DMatrix<f64>, f64);
 
 fn unsupported(key: &'static str, reason: &'static str) -> BankError {
     BankError::Unsupported { key, reason }
 }
 
 /// The output-weighted LQR of §6.7 at `pose` (the tip's acceleration and the cart's
-/// position penalised): its gain and closed loop.
+/// position penalised): its gain, closed loop and spectral radius.
 fn scheduled_lqr_at(
     chain: &ChainLpv,
     sch: &Scheduling,
     dm: &DiscreteModel,
     pose: f64,
     payload_kg: f64,
-) -> Result<(DVector<f64>, DMatrix<f64>), BankError> {
+) -> Result<(DVector<f64>, DMatrix<f64>, f64), BankError> {
     let values = [payload_kg];
     let row = |m, s| {
         chain
@@ -142,59 +131,50 @@ fn scheduled_lqr_at(
                 source,
             })
     };
-    let (gain, closed, _) = lqr_on_rows(
+    lqr_on_rows(
         sch,
         dm,
         row(Measurement::Acceleration, chain.length_m())?,
         row(Measurement::Position, 0.0)?,
         &values,
-    )?;
-    Ok((gain, closed))
+    )
 }
 
-/// Candidate `values`' model and filters (and scheduled LQR) at `pose`.
+/// Candidate `values`' model and filters at `pose`, and its scheduled LQR's closed loop
+/// and radius (for Appendix A's checks over the grid).
 fn candidate_at(
     chain: &ChainLpv,
     spec: &BankSpec,
     pose: f64,
     payload_kg: f64,
     sample_rate_hz: f64,
-) -> Result<CandidateAt, BankError> {
+) -> Result<(CandidateAt, Option<ClosedLoop>), BankError> {
     let values = [payload_kg];
-    let model = |source| BankError::Candidate {
-        values: values.to_vec(),
-        source,
-    };
     let dm = chain
         .linear_model(&[pose], payload_kg)
         .and_then(|m| m.discretise(sample_rate_hz))
-        .map_err(model)?;
-    let f = filters(spec, &dm, &values)?;
-    let lqr = match &spec.scheduling {
-        Some(sch) => Some(scheduled_lqr_at(chain, sch, &dm, pose, payload_kg)?),
-        None => None,
+        .map_err(|source| BankError::Candidate {
+            values: values.to_vec(),
+            source,
+        })?;
+    let filters = filters(spec, &dm, &values)?;
+    let (lqr_gain, closed) = match &spec.scheduling {
+        Some(sch) => {
+            let (gain, closed, radius) = scheduled_lqr_at(chain, sch, &dm, pose, payload_kg)?;
+            (Some(gain), Some((closed, radius)))
+        }
+        None => (None, None),
     };
-    let n = dm.ad.nrows();
-    let tip = chain.length_m();
-    let tip_row = chain.position_row(&[pose], tip).transpose();
-    let mut tip_velocity_row = DVector::zeros(n);
-    // The velocity of a point is its position row moved to the q̇ block.
-    tip_velocity_row
-        .rows_mut(n / 2, n / 2)
-        .copy_from(&tip_row.rows(0, n / 2));
-    Ok(CandidateAt {
-        bd: dm.bd.column(0).into_owned(),
-        d: dm.outputs.d.column(0).into_owned(),
-        ad: dm.ad,
-        c: dm.outputs.c,
-        l_high: f.l_high,
-        l_low: f.l_low,
-        s_inv: f.s_inv,
-        log_det_s: f.log_det_s,
-        tip_row,
-        tip_velocity_row,
-        lqr,
-    })
+    let tip_row = chain.position_row(&[pose], chain.length_m()).transpose();
+    Ok((
+        CandidateAt {
+            model: dm,
+            filters,
+            tip_row,
+            lqr_gain,
+        },
+        closed,
+    ))
 }
 
 impl Bank {
@@ -255,45 +235,43 @@ impl Bank {
         }
         let chain = ChainLpv::new(robot, modes_per_link)?;
         let mut grid = Vec::with_capacity(poses_rad.len());
+        // Each grid point's scheduled closed loop and its radius (scheduling only).
+        let mut loops = Vec::with_capacity(poses_rad.len());
         for &p in poses_rad {
-            grid.push(
-                axis.values
-                    .iter()
-                    .map(|&m| candidate_at(&chain, &spec, p, m, sample_rate_hz))
-                    .collect::<Result<Vec<_>, _>>()?,
-            );
+            let (at, closed): (Vec<_>, Vec<_>) = axis
+                .values
+                .iter()
+                .map(|&m| candidate_at(&chain, &spec, p, m, sample_rate_hz))
+                .collect::<Result<Vec<_>, _>>()?
+                .into_iter()
+                .unzip();
+            grid.push(at);
+            loops.push(closed);
         }
-        let first = &grid[0];
         let z_unit = chain.equilibrium_per_unit_input()?;
         let build = |i: usize| -> Result<Built, BankError> {
-            let c = &first[i];
+            let c = &grid[0][i];
+            let mut tip_velocity_row = DVector::zeros(c.tip_row.len());
+            velocity_row_into(&c.tip_row, &mut tip_velocity_row);
             Ok(Built {
                 values: vec![axis.values[i]],
                 index: vec![i],
-                z0: DVector::zeros(c.ad.nrows()),
+                z0: DVector::zeros(c.model.ad.nrows()),
                 tip_row: c.tip_row.clone(),
-                tip_velocity_row: c.tip_velocity_row.clone(),
-                dm: crate::model::DiscreteModel {
-                    sample_rate_hz,
-                    ad: c.ad.clone(),
-                    bd: DMatrix::from_column_slice(c.bd.len(), 1, c.bd.as_slice()),
-                    outputs: crate::model::OutputModel {
-                        ids: robot.sensors().iter().map(|s| s.id.clone()).collect(),
-                        c: c.c.clone(),
-                        d: DMatrix::from_column_slice(c.d.len(), 1, c.d.as_slice()),
-                        noise_density: robot.sensors().iter().map(|s| s.noise_density).collect(),
+                tip_velocity_row,
+                dm: c.model.clone(),
+                l_high: c.filters.l_high.clone(),
+                l_low: c.filters.l_low.clone(),
+                s_inv: c.filters.s_inv.clone(),
+                log_det_s: c.filters.log_det_s,
+                lqr: c.lqr_gain.as_ref().zip(loops[0][i].as_ref()).map(
+                    |(gain, (closed, radius))| BuiltLqr {
+                        closed: closed.clone(),
+                        radius: *radius,
+                        gain: gain.clone(),
+                        z_unit: z_unit.clone(),
                     },
-                },
-                l_high: c.l_high.clone(),
-                l_low: c.l_low.clone(),
-                s_inv: c.s_inv.clone(),
-                log_det_s: c.log_det_s,
-                lqr: c.lqr.as_ref().map(|(gain, closed)| BuiltLqr {
-                    closed: closed.clone(),
-                    radius: 0.0, // the grid's worst, set below
-                    gain: gain.clone(),
-                    z_unit: z_unit.clone(),
-                }),
+                ),
                 diff: None,
                 fault: None,
                 compact: None,
@@ -304,11 +282,11 @@ impl Bank {
         if spec.scheduling.is_some() {
             // Appendix A over the whole grid: each candidate's worst closed-loop radius over
             // the poses, and δ between neighbours in payload and in pose.
-            let closed = |p: usize, k: usize| &grid[p][k].lqr.as_ref().expect("designed").1;
+            let closed = |p: usize, k: usize| loops[p][k].as_ref().expect("designed");
             bank.closed_loop_radii = (0..axis.values.len())
                 .map(|k| {
                     (0..poses_rad.len())
-                        .map(|p| spectral_radius(closed(p, k)))
+                        .map(|p| closed(p, k).1)
                         .fold(0.0, f64::max)
                 })
                 .collect();
@@ -316,10 +294,10 @@ impl Bank {
             for p in 0..poses_rad.len() {
                 for k in 0..axis.values.len() {
                     if k + 1 < axis.values.len() {
-                        delta = delta.max((closed(p, k) - closed(p, k + 1)).norm());
+                        delta = delta.max((&closed(p, k).0 - &closed(p, k + 1).0).norm());
                     }
                     if p + 1 < poses_rad.len() {
-                        delta = delta.max((closed(p, k) - closed(p + 1, k)).norm());
+                        delta = delta.max((&closed(p, k).0 - &closed(p + 1, k).0).norm());
                     }
                 }
             }
@@ -329,6 +307,7 @@ impl Bank {
             poses_rad: poses_rad.to_vec(),
             work: grid[0].clone(),
             grid,
+            blended_at: poses_rad[0],
         }));
         Ok(bank)
     }
@@ -349,14 +328,19 @@ impl Bank {
                 "the measured joint angle is not finite",
             ));
         }
-        schedule.blend(pose_rad);
-        for (i, w) in schedule.work.iter().enumerate() {
+        if !schedule.blend(pose_rad) {
+            return Ok(()); // the models are already at this pose
+        }
+        for (i, (w, c)) in schedule
+            .work
+            .iter()
+            .zip(self.candidates.iter_mut())
+            .enumerate()
+        {
             self.observers.set_candidate(i, w, &self.spec.scoring);
-            self.candidates[i].tip_row.copy_from(&w.tip_row);
-            self.candidates[i]
-                .tip_velocity_row
-                .copy_from(&w.tip_velocity_row);
-            if let (Some((k, _)), Some((gain, _))) = (&mut self.candidates[i].lqr, &w.lqr) {
+            c.tip_row.copy_from(&w.tip_row);
+            velocity_row_into(&w.tip_row, &mut c.tip_velocity_row);
+            if let (Some((k, _)), Some(gain)) = (&mut c.lqr, &w.lqr_gain) {
                 k.copy_from(gain);
             }
         }

@@ -38,26 +38,10 @@ fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
     let mut fixed: Vec<LinearObserver> = (0..grid_poses.len())
         .map(|i| {
             let g = grid.model(i);
-            let dm = crate::model::DiscreteModel {
-                sample_rate_hz: fs,
-                ad: g.ad.clone(),
-                bd: nalgebra::DMatrix::from_column_slice(g.bd.len(), 1, g.bd.as_slice()),
-                outputs: crate::model::OutputModel {
-                    ids: vec!["cart".into(), "elbow".into(), "tip".into()],
-                    c: g.c.clone(),
-                    d: nalgebra::DMatrix::from_column_slice(3, 1, g.d.as_slice()),
-                    noise_density: vec![crate::model::ADXL325_NOISE_DENSITY; 3],
-                },
-            };
-            LinearObserver::new(&dm, g.l.clone(), ObserverForm::Current).unwrap()
+            LinearObserver::new(&g.model, g.l.clone(), ObserverForm::Current).unwrap()
         })
         .collect();
-    let tip = robot
-        .spec()
-        .links
-        .iter()
-        .map(|l| l.link.length_m)
-        .sum::<f64>();
+    let tip = model.length_m();
     let sigma = crate::model::ADXL325_NOISE_DENSITY * (fs / 2.0).sqrt();
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let mut z = DVector::zeros(2 * truth.dof());
@@ -118,7 +102,7 @@ fn the_blend_is_each_grid_model_at_its_own_pose_and_refuses_a_bad_grid() {
     // Halfway, every entry is the mean of its neighbours.
     grid.blend_into(0.25, &mut out);
     let (a, b) = (grid.model(0), grid.model(1));
-    assert!((&out.ad - (&a.ad + &b.ad) * 0.5).amax() < 1e-15);
+    assert!((&out.model.ad - (&a.model.ad + &b.model.ad) * 0.5).amax() < 1e-15);
     assert!((&out.l - (&a.l + &b.l) * 0.5).amax() < 1e-12 * a.l.amax());
     assert!(PoseGrid::new(&model, &[0.5, 0.5], 0.2, 1000.0, &noise).is_err());
     assert!(PoseGrid::new(&model, &[0.5], 0.2, 1000.0, &noise).is_err());
