@@ -162,13 +162,7 @@ pub fn run_design(args: DesignArgs) -> Result<String, CliError> {
             ))
         })?,
     };
-    let mut req = link_request(&args, poles, &source).map_err(config)?;
-    req.stability_payloads_kg = match (&args.stability_map, &source) {
-        (Some(t), ModelSource::Imported(r)) => {
-            Some(stability_values(t, &r.values()).map_err(config)?)
-        }
-        _ => req.stability_payloads_kg,
-    };
+    let req = link_request(&args, poles, &source).map_err(config)?;
     let report = DesignReport::build(&source, value, &req).map_err(config)?;
     printed(args.json, &report, design_text)
 }
@@ -244,8 +238,9 @@ fn link_request(
         ));
     }
     let stability_payloads_kg = match (&args.stability_map, source) {
-        // An imported robot's map takes its listed values too (`run_design`).
-        (_, ModelSource::Imported(_)) | (None, _) => None,
+        (None, _) => None,
+        // An imported robot's map takes its listed values too.
+        (Some(text), ModelSource::Imported(r)) => Some(stability_values(text, &r.values())?),
         (Some(text), ModelSource::Link(_) | ModelSource::Chain(_)) => {
             match files::placement::parse_payloads(text, 0)? {
                 PayloadSet::Range {

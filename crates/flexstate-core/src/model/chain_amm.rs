@@ -350,7 +350,7 @@ impl ChainRobot {
             omegas: omegas.clone(),
             bases: raw.clone(),
         };
-        let (chain_mass, _, _, _) = integrals(&unscaled, &gammas);
+        let (chain_mass, _, _) = integrals(&unscaled, &gammas);
         let bases = raw
             .iter()
             .enumerate()
@@ -361,7 +361,7 @@ impl ChainRobot {
             omegas,
             bases,
         };
-        let (mut mass, mut stiffness, mut damping, _) = integrals(&shapes, &gammas);
+        let (mut mass, mut stiffness, mut damping) = integrals(&shapes, &gammas);
         mass[(0, 0)] += self.spec.cart_mass_kg;
         stiffness[(0, 0)] += self.spec.belt_stiffness_n_m;
         damping[(0, 0)] += self.spec.cart_damping_n_s_m;
@@ -385,12 +385,8 @@ impl ChainRobot {
     }
 }
 
-/// The chain's own M, K and C in [x, η…] (no cart mass, belt or cart damper) and, last, the
-/// clamped modes' ω² for the orthogonality check.
-fn integrals(
-    shapes: &ChainShapes,
-    gammas: &[f64],
-) -> (DMatrix<f64>, DMatrix<f64>, DMatrix<f64>, Vec<f64>) {
+/// The chain's own M, K and C in [x, η…] (no cart mass, belt or cart damper).
+fn integrals(shapes: &ChainShapes, gammas: &[f64]) -> (DMatrix<f64>, DMatrix<f64>, DMatrix<f64>) {
     let m = shapes.omegas.len();
     let n = m + 1;
     let (mut mass, mut stiff, mut damp) = (
@@ -470,8 +466,7 @@ fn integrals(
         }
         s0 += e.length_m();
     }
-    let w2 = shapes.omegas.iter().map(|w| w * w).collect();
-    (mass, stiff, damp, w2)
+    (mass, stiff, damp)
 }
 
 #[cfg(test)]

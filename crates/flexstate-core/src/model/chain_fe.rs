@@ -13,6 +13,7 @@
 
 use nalgebra::{DMatrix, SMatrix};
 
+use super::chain_amm::ChainSpec;
 use super::modal::generalized_eigen;
 
 /// One link: length, μ, EI, EA, and the joint before it (angle to the previous link,
@@ -31,7 +32,6 @@ pub struct FeLink {
 
 /// The base of the chain.
 #[derive(Debug, Clone, Copy)]
-#[allow(dead_code)] // `Cart` checks the assumed-modes model with its drive
 pub enum FeBase {
     Clamped,
     /// A cart moving along X, on a belt spring to ground.
@@ -198,4 +198,34 @@ pub fn frequencies(
     let mr = m.select_rows(&keep).select_columns(&keep);
     let (w2, _) = generalized_eigen(&mr, &kr).expect("FE eigenproblem");
     w2.iter().take(count).map(|x| x.max(0.0).sqrt()).collect()
+}
+
+/// The lowest `count` natural frequencies, rad/s, of `spec`'s chain on its cart and belt
+/// (40 elements per link with each link's real EA), link 1 along `base_angle_rad`.
+pub fn chain_on_cart(spec: &ChainSpec, base_angle_rad: f64, count: usize) -> Vec<f64> {
+    let links: Vec<FeLink> = spec
+        .links
+        .iter()
+        .map(|l| FeLink {
+            length_m: l.link.length_m,
+            mass_per_length_kg_m: l.link.mass_per_length_kg_m(),
+            flexural_rigidity_n_m2: l.link.flexural_rigidity_n_m2(),
+            axial_rigidity_n: l.link.youngs_modulus_pa * l.link.section.area_m2(),
+            joint_angle_rad: l.joint_angle_rad,
+            joint_stiffness_n_m_rad: l.joint_stiffness_n_m_rad,
+            joint_mass_kg: l.joint_mass_kg,
+        })
+        .collect();
+    frequencies(
+        &links,
+        FeBase::Cart {
+            mass_kg: spec.cart_mass_kg,
+            belt_n_m: spec.belt_stiffness_n_m,
+        },
+        base_angle_rad,
+        spec.tip.mass_kg,
+        spec.tip.rotary_inertia_kg_m2,
+        40,
+        count,
+    )
 }

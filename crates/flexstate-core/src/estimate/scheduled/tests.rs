@@ -3,15 +3,9 @@
 
 #![cfg(test)]
 
-use nalgebra::DVector;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-
 use super::*;
-use crate::estimate::fixtures::{belt_moves, moving_arm, swinging_elbow};
-use crate::linalg::zoh;
+use crate::estimate::fixtures::{ArmTruth, belt_moves, moving_arm, swinging_elbow};
 use crate::model::chain_lpv::ChainLpv;
-use crate::sim::plant::standard_normal;
 
 #[test]
 fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
@@ -26,7 +20,7 @@ fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
     // `model::chain_lpv`).
     let fs = 1000.0;
     let robot = moving_arm();
-    let truth = ChainLpv::new(&robot, 4).unwrap();
+    let mut truth = ArmTruth::new(5);
     let model = ChainLpv::new(&robot, 3).unwrap();
     let noise = NoiseModel {
         input_std: 1e-4,
@@ -42,22 +36,14 @@ fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
         })
         .collect();
     let tip = model.length_m();
-    let sigma = crate::model::ADXL325_NOISE_DENSITY * (fs / 2.0).sqrt();
-    let mut rng = ChaCha8Rng::seed_from_u64(5);
-    let mut z = DVector::zeros(2 * truth.dof());
     let (mut err_sched, mut err_fixed) = (0.0f64, vec![0.0f64; fixed.len()]);
     let steps = (8.0 * fs) as usize;
-    let mut y = vec![0.0; 3];
     for k in 0..steps {
         let t = k as f64 / fs;
         let (pose, u) = (swinging_elbow(t, 8.0), belt_moves(t));
-        let lm = truth.linear_model(&[pose], 0.2).unwrap();
-        let yt = &lm.outputs.c * &z + &lm.outputs.d * u;
-        for (v, w) in y.iter_mut().zip(yt.iter()) {
-            *v = w + sigma * standard_normal(&mut rng);
-        }
+        let y = truth.measure(pose, 0.2, u).to_vec();
         scheduled.step(pose, u, &y).unwrap();
-        let tip_true = (truth.position_row(&[pose], tip) * &z)[0];
+        let tip_true = truth.tip_m(pose);
         let tip_sched = (model.position_row(&[pose], tip) * scheduled.state())[0];
         err_sched += (tip_sched - tip_true).powi(2);
         for (i, o) in fixed.iter_mut().enumerate() {
@@ -67,8 +53,7 @@ fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
             let est = (model.position_row(&[pose], tip) * o.state())[0];
             err_fixed[i] += (est - tip_true).powi(2);
         }
-        let (ad, bd) = zoh(&lm.a, &lm.b, 1.0 / fs);
-        z = &ad * &z + bd.column(0) * u;
+        truth.step(u);
     }
     let rms = |e: f64| (e / steps as f64).sqrt();
     let best = err_fixed

@@ -2,7 +2,7 @@
 //! orthogonality, and an independent frame FE model of the whole system.
 
 use super::*;
-use crate::model::chain_fe::{FeBase, FeLink, frequencies};
+use crate::model::chain_fe::chain_on_cart;
 use crate::model::presets::{flashman_link as link, flashman_table10, two_link_arm};
 use crate::model::{BasisSpec, Robot};
 
@@ -73,7 +73,8 @@ fn clamped_modes_are_orthogonal_in_the_chains_mass_and_stiffness() {
         let robot = two_link(elbow, 4);
         let (_, gammas) = robot.clamped_chain().unwrap();
         let (_, shapes) = robot.assumed_modes().unwrap();
-        let (mass, stiff, _, w2) = integrals(&shapes, &gammas);
+        let (mass, stiff, _) = integrals(&shapes, &gammas);
+        let w2: Vec<f64> = shapes.omegas.iter().map(|w| w * w).collect();
         for i in 0..4 {
             assert!((mass[(i + 1, i + 1)] - 1.0).abs() < 1e-9, "unit modal mass");
             for k in 0..4 {
@@ -96,35 +97,11 @@ fn the_two_link_arm_on_its_cart_matches_an_independent_fe_model_within_one_perce
     // three within 4e-5 and the fourth (≈ 190 Hz) within 4e-4 (the FE's finite EA); the
     // first runs from 4.45 Hz straight to 7.92 Hz folded at 150°, the drive mode stays near
     // 23.6 Hz, and ±90° agree.
-    let section_ea = 7e10 * 0.0381 * 0.00317;
     for deg in [-90.0f64, 0.0, 45.0, 90.0, 135.0, 150.0] {
         let elbow = deg.to_radians();
         let robot = two_link(elbow, 4);
         let model = robot.model_at(0.2).unwrap();
-        let fe_link = |l: LinkSpec, angle: f64, mass: f64| FeLink {
-            length_m: l.length_m,
-            mass_per_length_kg_m: l.mass_per_length_kg_m(),
-            flexural_rigidity_n_m2: l.flexural_rigidity_n_m2(),
-            axial_rigidity_n: section_ea,
-            joint_angle_rad: angle,
-            joint_stiffness_n_m_rad: 40.0,
-            joint_mass_kg: mass,
-        };
-        let fe = frequencies(
-            &[
-                fe_link(link(0.25), 0.0, 0.0),
-                fe_link(link(0.2), elbow, 0.1),
-            ],
-            FeBase::Cart {
-                mass_kg: 10.0,
-                belt_n_m: 2.1814e5,
-            },
-            BASE_ANGLE_RAD,
-            0.2,
-            0.0,
-            40,
-            4,
-        );
+        let fe = chain_on_cart(robot.spec(), BASE_ANGLE_RAD, 4);
         let mut amm: Vec<f64> = model
             .frequencies()
             .iter()

@@ -2,10 +2,9 @@
 //! at every pose, the pose entering M alone, and the accelerometer identity.
 
 use super::*;
-use crate::model::LinkSpec;
-use crate::model::chain_fe::{FeBase, FeLink, frequencies};
+use crate::model::chain_fe::chain_on_cart;
 use crate::model::modal::generalized_eigen;
-use crate::model::presets::{flashman_link as link, two_link_arm};
+use crate::model::presets::two_link_arm;
 
 fn undamped_hz(m: &MechanicalModel) -> Vec<f64> {
     let (w2, _) = generalized_eigen(&m.mass, &m.stiffness).unwrap();
@@ -24,37 +23,13 @@ fn one_set_of_coordinates_gives_every_poses_frequencies_within_one_percent_of_fe
     // were 1–2 % off at ±90°.
     let lpv = ChainLpv::new(&two_link(0.0), 3).unwrap();
     assert_eq!(lpv.dof(), 1 + 3 + 1 + 3);
-    let ea = 7e10 * 0.0381 * 0.00317;
     for deg in [-90.0f64, 0.0, 45.0, 90.0, 135.0, 150.0] {
         let elbow = deg.to_radians();
         let got = undamped_hz(&lpv.mechanical(&[elbow], 0.2).unwrap());
-        let fe_link = |l: LinkSpec, angle: f64, mass: f64| FeLink {
-            length_m: l.length_m,
-            mass_per_length_kg_m: l.mass_per_length_kg_m(),
-            flexural_rigidity_n_m2: l.flexural_rigidity_n_m2(),
-            axial_rigidity_n: ea,
-            joint_angle_rad: angle,
-            joint_stiffness_n_m_rad: 40.0,
-            joint_mass_kg: mass,
-        };
-        let fe: Vec<f64> = frequencies(
-            &[
-                fe_link(link(0.25), 0.0, 0.0),
-                fe_link(link(0.2), elbow, 0.1),
-            ],
-            FeBase::Cart {
-                mass_kg: 10.0,
-                belt_n_m: 2.1814e5,
-            },
-            BASE_ANGLE_RAD,
-            0.2,
-            0.0,
-            40,
-            4,
-        )
-        .iter()
-        .map(|w| w / std::f64::consts::TAU)
-        .collect();
+        let fe: Vec<f64> = chain_on_cart(&two_link_arm(elbow), BASE_ANGLE_RAD, 4)
+            .iter()
+            .map(|w| w / std::f64::consts::TAU)
+            .collect();
         for (g, f) in got.iter().zip(&fe) {
             assert!((g / f - 1.0).abs() < 1e-2, "{deg}°: {got:?} FE {fe:?}");
         }

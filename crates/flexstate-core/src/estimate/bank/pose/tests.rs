@@ -3,17 +3,10 @@
 
 #![cfg(test)]
 
-use nalgebra::DVector;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-
 use super::*;
 use crate::estimate::bank::{Axis, Selection};
 use crate::estimate::fixtures::table11_bank;
-use crate::estimate::fixtures::{belt_moves, moving_arm, swinging_elbow};
-use crate::linalg::zoh;
-use crate::model::ADXL325_NOISE_DENSITY;
-use crate::sim::plant::standard_normal;
+use crate::estimate::fixtures::{ArmTruth, belt_moves, moving_arm, swinging_elbow};
 
 fn spec() -> BankSpec {
     BankSpec {
@@ -40,7 +33,7 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
     // family against the FE model).
     let fs = 1000.0;
     let robot = moving_arm();
-    let truth = ChainLpv::new(&robot, 4).unwrap();
+    let mut truth = ArmTruth::new(3);
     let model = ChainLpv::new(&robot, 3).unwrap();
     let poses: Vec<f64> = (0..=10).map(|k| (15.0 * k as f64).to_radians()).collect();
     let mut scheduled = Bank::pose_scheduled(&robot, 3, spec(), &poses, fs).unwrap();
@@ -49,25 +42,17 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
         .map(|&p| Bank::pose_scheduled(&robot, 3, spec(), &[p], fs).unwrap())
         .collect();
     let tip = model.length_m();
-    let sigma = ADXL325_NOISE_DENSITY * (fs / 2.0).sqrt();
-    let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let mut z = DVector::zeros(2 * truth.dof());
     let mut est = scheduled.new_estimate();
     let mut fixed_est: Vec<_> = fixed.iter().map(Bank::new_estimate).collect();
     let (mut err_sched, mut err_fixed) = (0.0f64, vec![0.0f64; fixed.len()]);
     let mut before_pick = f64::NAN;
     let steps = (10.0 * fs) as usize;
-    let mut y = vec![0.0; 3];
     for k in 0..steps {
         let t = k as f64 / fs;
         let (pose, u) = (swinging_elbow(t, 10.0), belt_moves(t));
         let payload = if t < 3.0 { 0.15 } else { 0.35 };
-        let lm = truth.linear_model(&[pose], payload).unwrap();
-        let yt = &lm.outputs.c * &z + &lm.outputs.d * u;
-        for (v, w) in y.iter_mut().zip(yt.iter()) {
-            *v = w + sigma * standard_normal(&mut rng);
-        }
-        let tip_true = (truth.position_row(&[pose], tip) * &z)[0];
+        let y = truth.measure(pose, payload, u).to_vec();
+        let tip_true = truth.tip_m(pose);
         let row = model.position_row(&[pose], tip);
         scheduled.set_pose(pose).unwrap();
         scheduled.step(u, &y, &mut est).unwrap();
@@ -82,8 +67,7 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
         if k + 1 == (3.0 * fs) as usize {
             before_pick = est.parameters[0];
         }
-        let (ad, bd) = zoh(&lm.a, &lm.b, 1.0 / fs);
-        z = &ad * &z + bd.column(0) * u;
+        truth.step(u);
     }
     let rms = |e: f64| (e / steps as f64).sqrt();
     let best = err_fixed
@@ -115,7 +99,6 @@ fn scheduled_lqr_over_the_pose_damps_the_moving_arm_within_appendix_as_bounds() 
     // modal one's).
     let fs = 1000.0;
     let robot = moving_arm();
-    let truth = ChainLpv::new(&robot, 4).unwrap();
     let poses: Vec<f64> = (0..=10).map(|k| (15.0 * k as f64).to_radians()).collect();
     let mut s = spec();
     s.scheduling = Some(crate::estimate::bank::Scheduling {
@@ -129,36 +112,26 @@ fn scheduled_lqr_over_the_pose_damps_the_moving_arm_within_appendix_as_bounds() 
     assert!(bank.closed_loop_radii().iter().all(|r| *r < bound));
     let delta = bank.closed_loop_variation().unwrap();
     assert!(delta.is_finite() && delta > 0.0);
-    let tip = truth.length_m();
-    let sigma = ADXL325_NOISE_DENSITY * (fs / 2.0).sqrt();
     let mut deviation = [0.0f64; 2];
     for (run, closed) in [false, true].into_iter().enumerate() {
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let mut z = DVector::zeros(2 * truth.dof());
+        let mut truth = ArmTruth::new(3);
         let mut est = bank.new_estimate();
-        let mut y = vec![0.0; 3];
         let mut b = bank.clone();
         for k in 0..(10.0 * fs) as usize {
             let t = k as f64 / fs;
             let (pose, r) = (swinging_elbow(t, 10.0), belt_moves(t));
             let payload = if t < 3.0 { 0.15 } else { 0.35 };
-            let lm = truth.linear_model(&[pose], payload).unwrap();
             b.set_pose(pose).unwrap();
             let u = if closed {
                 b.command(r, &est.weights).unwrap()
             } else {
                 r
             };
-            let yt = &lm.outputs.c * &z + &lm.outputs.d * u;
-            for (v, w) in y.iter_mut().zip(yt.iter()) {
-                *v = w + sigma * standard_normal(&mut rng);
-            }
+            let y = truth.measure(pose, payload, u).to_vec();
             b.step(u, &y, &mut est).unwrap();
-            let tip_true = (truth.position_row(&[pose], tip) * &z)[0];
             // The forearm tip's vibration: its motion less the cart's rigid share.
-            deviation[run] += (tip_true - z[0] * pose.cos()).powi(2);
-            let (ad, bd) = zoh(&lm.a, &lm.b, 1.0 / fs);
-            z = &ad * &z + bd.column(0) * u;
+            deviation[run] += (truth.tip_m(pose) - truth.cart_m() * pose.cos()).powi(2);
+            truth.step(u);
         }
     }
     let (open, closed) = ((deviation[0] / 1e4).sqrt(), (deviation[1] / 1e4).sqrt());
