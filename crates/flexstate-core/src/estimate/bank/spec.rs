@@ -231,46 +231,43 @@ impl BankSpec {
                 Ok((values, index, modal))
             }
             ModelSource::Chain(robot) => {
-                let [axis] = self.axes.as_slice() else {
-                    return Err(BankError::Unsupported {
-                        key: "bank.axes",
-                        reason: "a chain robot's bank has one axis, tip_mass_kg",
-                    });
-                };
-                if axis.parameter != Parameter::TipMassKg {
-                    return Err(BankError::Unsupported {
-                        key: "bank.axes.parameter",
-                        reason: "a chain robot's bank axis is tip_mass_kg",
-                    });
-                }
-                let k = flat % axis.values.len();
-                let modal =
-                    robot
-                        .model_at(axis.values[k])
-                        .map_err(|source| BankError::Candidate {
-                            values: vec![axis.values[k]],
-                            source,
-                        })?;
-                Ok((vec![axis.values[k]], vec![k], modal))
+                let (value, k) = self.single_axis_point(source, flat)?;
+                let modal = robot
+                    .model_at(value)
+                    .map_err(|source| BankError::Candidate {
+                        values: vec![value],
+                        source,
+                    })?;
+                Ok((vec![value], vec![k], modal))
             }
             ModelSource::Imported(robot) => {
-                let [axis] = self.axes.as_slice() else {
-                    return Err(BankError::Unsupported {
-                        key: "bank.axes",
-                        reason: "an imported robot's bank has one axis, its parameter",
-                    });
-                };
-                if axis.parameter.key() != robot.spec().parameter {
-                    return Err(BankError::Unsupported {
-                        key: "bank.axes.parameter",
-                        reason: "an imported robot's bank axis is the parameter its sets are listed by",
-                    });
-                }
-                let value = axis.values[flat % axis.values.len()];
-                let modal = robot.model_at(value)?;
-                Ok((vec![value], vec![flat % axis.values.len()], modal))
+                let (value, k) = self.single_axis_point(source, flat)?;
+                Ok((vec![value], vec![k], robot.model_at(value)?))
             }
         }
+    }
+
+    /// An imported or chain robot's bank has one axis, the parameter its models are given
+    /// over (`ModelSource::parameter`): candidate `flat`'s value there and its index.
+    fn single_axis_point(
+        &self,
+        source: &ModelSource,
+        flat: usize,
+    ) -> Result<(f64, usize), BankError> {
+        let [axis] = self.axes.as_slice() else {
+            return Err(BankError::Unsupported {
+                key: "bank.axes",
+                reason: "an imported or chain robot's bank has one axis, its parameter",
+            });
+        };
+        if axis.parameter.key() != source.parameter() {
+            return Err(BankError::Unsupported {
+                key: "bank.axes.parameter",
+                reason: "an imported or chain robot's bank axis is the parameter its models are given over",
+            });
+        }
+        let k = flat % axis.values.len();
+        Ok((axis.values[k], k))
     }
 
     /// Everything about the spec that holds whatever the robot: the grid (1 to 3 axes of
