@@ -298,6 +298,15 @@ fn stability_values(text: &str, listed: &[f64]) -> Result<Vec<f64>, ConfigError>
     Ok(values)
 }
 
+/// The outputs' sensor ids, comma separated.
+fn sensor_list(outputs: &[crate::config::design::DesignOutput]) -> String {
+    outputs
+        .iter()
+        .map(|o| o.sensor.as_str())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 fn eig(v: &[[f64; 2]]) -> String {
     v.iter()
         .map(|[re, im]| format!("{re:.6}{im:+.6}i"))
@@ -317,11 +326,7 @@ fn linear_design_text(d: &LinearDesignReport) -> String {
         d.sample_rate_hz
             .map_or_else(String::new, |r| format!(" at {r} Hz")),
         d.a.len(),
-        d.outputs
-            .iter()
-            .map(|o| o.sensor.as_str())
-            .collect::<Vec<_>>()
-            .join(", ")
+        sensor_list(&d.outputs)
     );
     let _ = writeln!(
         s,
@@ -398,23 +403,13 @@ fn map_grid(
 
 fn design_text(d: &DesignReport) -> String {
     let mut s = String::new();
-    let eig = |v: &[[f64; 2]]| {
-        v.iter()
-            .map(|[re, im]| format!("{re:.6}{im:+.6}i"))
-            .collect::<Vec<_>>()
-            .join(", ")
-    };
     let _ = writeln!(
         s,
         "{} at {} Hz: {} states, sensors {}",
         d.robot,
         d.sample_rate_hz,
         d.ad.len(),
-        d.outputs
-            .iter()
-            .map(|o| o.sensor.as_str())
-            .collect::<Vec<_>>()
-            .join(", ")
+        sensor_list(&d.outputs)
     );
     let _ = writeln!(
         s,

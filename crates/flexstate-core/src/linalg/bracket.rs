@@ -3,7 +3,7 @@
 //! parameter sets, an imported robot's stations, a pose grid).
 
 /// For ascending `grid` (two or more points) and `x` clamped to its ends: the index i of
-/// the interval [grid[i], grid[i+1]] holding x and the position t ∈ [0, 1] in it, so that
+/// the interval `[grid[i], grid[i+1]]` holding x and the position t ∈ [0, 1] in it, so that
 /// a value is (1 − t)·v_i + t·v_{i+1}. At a grid point t is 0 (or 1 at the last).
 pub fn bracket(grid: &[f64], x: f64) -> (usize, f64) {
     debug_assert!(grid.len() >= 2, "a bracket needs two grid points");
