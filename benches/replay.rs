@@ -44,6 +44,7 @@ async fn store_source(store: &Store, id: &str, samples: u64) {
             label: "replay bench source".into(),
             sample_rate_hz: 1000.0,
             sensor_layout: layout.clone(),
+            joint_count: 0,
             state_dim: 6,
             reply_every: 1,
             source_run_id: None,
@@ -70,6 +71,7 @@ async fn store_source(store: &Store, id: &str, samples: u64) {
                 m.drive_position_m,
                 m.setpoint_m,
                 &m.accelerations_m_s2,
+                &m.joint_angles_rad,
             );
             (lo, hi) = (lo.min(m.t_ns), hi.max(m.t_ns));
             if let Some(e) = s.event {

@@ -38,6 +38,7 @@ fn chunk(first: u64) -> Chunk {
             x.sin(),
             Some(x.sin()),
             &[x.cos(); SENSORS],
+            &[],
         );
         let head = EstimateHead {
             seq,
@@ -51,7 +52,16 @@ fn chunk(first: u64) -> Chunk {
         };
         codec::put_estimate(&mut estimates, &head, &[x; STATES]);
     }
-    let overview = codec::overview(&samples, &estimates, CHUNK as u32).unwrap_or_default();
+    let overview = codec::overview(
+        &samples,
+        &estimates,
+        CHUNK as u32,
+        codec::SampleShape {
+            sensors: SENSORS,
+            joints: 0,
+        },
+    )
+    .unwrap_or_default();
     Chunk {
         first_seq: first,
         count: CHUNK as u32,
@@ -83,6 +93,7 @@ async fn measure(url: &DatabaseUrl, runs: usize, seconds: f64) -> (f64, f64) {
                 label: "store_write".into(),
                 sample_rate_hz: 1000.0,
                 sensor_layout: (0..SENSORS).map(|k| format!("s{k}")).collect(),
+                joint_count: 0,
                 state_dim: STATES,
                 reply_every: 1,
                 source_run_id: None,

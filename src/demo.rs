@@ -186,6 +186,7 @@ impl SimulatedCell {
             drive_position_m: self.plant.measured_input(u),
             accelerations_m_s2: self.y.clone(),
             setpoint_m: Some(r),
+            joint_angles_rad: Vec::new(),
         };
         self.plant.step(u);
         self.k += 1;

@@ -367,6 +367,7 @@ fn machine() -> RunMachine {
         sample_rate_hz: 1000.0,
         ranges: vec![40.0; sensor_ids.len()],
         sensor_ids,
+        joint_count: 0,
         reply_every: 1,
         report_weights: false,
         chunk_samples: 100,

@@ -25,6 +25,7 @@ fn rest_sample(seq: u64, k: i64) -> proto::Sample {
         drive_position_m: 0.0,
         accelerations_m_s2: vec![0.0; 3],
         setpoint_m: None,
+        joint_angles_rad: Vec::new(),
     }
 }
 

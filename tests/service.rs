@@ -14,7 +14,6 @@ use serde_json::{Value, json};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;
-use tonic_types::StatusExt;
 
 mod common;
 use common::*;
@@ -258,6 +257,7 @@ async fn bad_frames_get_the_documented_status_and_keep_earlier_data() {
         drive_position_m: 0.0,
         accelerations_m_s2: acc,
         setpoint_m: None,
+        joint_angles_rad: Vec::new(),
     };
 
     // Samples before Start.
@@ -415,10 +415,7 @@ async fn an_interrupted_run_resumes_gap_free() {
     let r = exchange(&s, vec![resume_frame(&run_id, 1_500)]).await;
     let e = r.error.expect("an error");
     assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
-    let subject = e
-        .get_details_precondition_failure()
-        .and_then(|p| p.violations.first().map(|v| v.subject.clone()));
-    assert_eq!(subject.as_deref(), Some("resume.last_acked_seq"), "{e:?}");
+    assert_eq!(field_of(&e), "resume.last_acked_seq", "{e:?}");
     let (_, durable) = get(&s, &format!("/api/v1/runs/{run_id}")).await;
     let durable = durable["durable_seq"].as_u64().unwrap();
     assert!(durable >= 999, "{durable}");

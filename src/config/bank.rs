@@ -9,10 +9,11 @@ use utoipa::ToSchema;
 use flexstate_core::analysis::placement::{PayloadSet, evenly_spaced};
 use flexstate_core::estimate::NoiseModel;
 use flexstate_core::estimate::bank::{
-    Axis, BankSpec, Engine, INTERPOLATING_SHARPNESS, MAX_MODELS, Parameter, Scheduling, Scoring,
-    Selection, StateDifference,
+    Axis, BankSpec, Engine, INTERPOLATING_SHARPNESS, MAX_MODELS, Parameter, PosePlan, Scheduling,
+    Scoring, Selection, StateDifference,
 };
 use flexstate_core::estimate::fault::FaultDetection;
+use flexstate_core::model::chain_lpv::MAX_MODES_PER_LINK;
 
 use super::ConfigError;
 
@@ -89,7 +90,21 @@ pub struct BankConfig {
     /// Send the candidate weights with every estimate (default false: they are N numbers).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub report_weights: bool,
+    /// A two-link chain robot's pose schedule: the elbow angles, deg, at which every
+    /// candidate (and its scheduled LQR) is designed, `LO..HI:COUNT` or `A,B,C`; a run's
+    /// bank then moves its models to each sample's `joint_angles_rad[0]` (held at the
+    /// grid's ends). Without it a chain's bank is fixed at the robot file's pose.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub poses_deg: Option<String>,
+    /// Pose schedule: assumed modes per link of the pose-independent coordinates (default
+    /// 3; 1 to 6).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub modes_per_link: Option<usize>,
 }
+
+/// Default modes per link of a pose-scheduled bank: three per link reproduce the two-link
+/// arm's first three modes within 4e-5 of the FE model at every pose (`model::chain_lpv`).
+pub const DEFAULT_MODES_PER_LINK: usize = 3;
 
 /// A parameter a bank can identify.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
@@ -215,6 +230,56 @@ pub fn parse_candidates(text: &str, field: &str, max: usize) -> Result<Vec<f64>,
     Ok(values)
 }
 
+impl BankConfig {
+    /// The pose schedule `poses_deg` and `modes_per_link` name, if any; errors name those
+    /// keys through `field`.
+    pub fn pose_plan(
+        &self,
+        field: &dyn Fn(&str) -> String,
+    ) -> Result<Option<PosePlan>, ConfigError> {
+        let Some(text) = &self.poses_deg else {
+            if self.modes_per_link.is_some() {
+                return Err(invalid(
+                    field("modes_per_link"),
+                    "applies to a pose schedule only: set poses_deg too",
+                ));
+            }
+            return Ok(None);
+        };
+        let poses = super::placement::parse_poses(text).map_err(|e| match e {
+            ConfigError::Invalid { reason, .. } => invalid(field("poses_deg"), reason),
+            other => other,
+        })?;
+        let poses_rad = poses
+            .iter()
+            .map(|p| match p.as_slice() {
+                [a] => Ok(*a),
+                _ => Err(invalid(
+                    field("poses_deg"),
+                    "one elbow angle per pose (the schedule has one joint)",
+                )),
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        if !poses_rad.windows(2).all(|w| w[1] > w[0]) {
+            return Err(invalid(
+                field("poses_deg"),
+                "the angles must be strictly ascending",
+            ));
+        }
+        let modes_per_link = self.modes_per_link.unwrap_or(DEFAULT_MODES_PER_LINK);
+        if !(1..=MAX_MODES_PER_LINK).contains(&modes_per_link) {
+            return Err(invalid(
+                field("modes_per_link"),
+                format!("{modes_per_link}: allowed 1 to {MAX_MODES_PER_LINK}"),
+            ));
+        }
+        Ok(Some(PosePlan {
+            poses_rad,
+            modes_per_link,
+        }))
+    }
+}
+
 /// The default measurement-noise inflation of the low-gain (scoring) filter. Thesis
 /// §6.5.2.1: a gain too low "prevents phase synchronization of the oscillatory estimates
 /// and true system", so the weights follow the estimator's state and not the parametric
@@ -230,6 +295,7 @@ impl BankConfig {
     /// sensors, `usize::MAX` before a robot is known), errors naming this file's keys.
     pub fn checked_spec(&self, sensors: usize, max_models: usize) -> Result<BankSpec, ConfigError> {
         let spec = self.to_spec(sensors, max_models, &|f| f.to_owned())?;
+        self.pose_plan(&|f| f.to_owned())?;
         spec.check(sensors).map_err(|e| {
             let core = e.key().unwrap_or("bank");
             let core = core.strip_prefix("bank.").unwrap_or(core);

@@ -50,6 +50,7 @@ mod tests {
                     drive_position_m: 0.01,
                     accelerations_m_s2: vec![0.1, -0.2, 0.3],
                     setpoint_m: Some(0.2),
+                    joint_angles_rad: vec![0.785],
                 }],
             })),
         };

@@ -209,8 +209,15 @@ pub async fn bank_design(
             f.to_owned()
         })
         .map_err(|e| ServiceError::config("", e))?;
+    let plan = bank
+        .pose_plan(&|f| f.to_owned())
+        .map_err(|e| ServiceError::config("", e))?;
     let count: usize = spec.axes.iter().map(|a| a.values.len()).product();
     s.limits.check_models("candidates", count)?;
+    if let Some(p) = &plan {
+        s.limits
+            .check_models("poses_deg", count.saturating_mul(p.poses_rad.len()))?;
+    }
     let axes = spec
         .axes
         .iter()
@@ -222,7 +229,9 @@ pub async fn bank_design(
     let bound = spec.scheduling.map(|sch| 1.0 - 2.0 * sch.margin);
     let subject = format!("bank '{id}' on robot '{}'", q.robot);
     let built = s
-        .expensive(move |_| Bank::from_source(&robot, spec, fs, 0.0).map_err(|e| e.to_string()))
+        .expensive(move |_| {
+            Bank::from_plan(&robot, spec, plan.as_ref(), fs).map_err(|e| e.to_string())
+        })
         .await?
         .map_err(|e| ServiceError::precondition(subject, e))?;
     let radii = built.closed_loop_radii();

@@ -412,6 +412,9 @@ pub async fn run_csv(
     for id in &run.sensor_layout {
         let _ = write!(head, ",acc_{}_m_s2", id.replace([',', '"', '\n'], "_"));
     }
+    for k in 1..=run.joint_count {
+        let _ = write!(head, ",joint_{k}_angle_rad");
+    }
     head.push_str(",tip_position_m,tip_velocity_m_s,payload_kg,selected,command_m,flags\n");
     let end = to.min(run.durable_seq.unwrap_or(0));
     let empty = run.durable_seq.is_none() || end < from;
@@ -465,7 +468,7 @@ fn csv_row(out: &mut String, smp: &SampleRecord, est: &EstimateRecord) {
         smp.drive_position_m,
         smp.setpoint_m.map(|v| v.to_string()).unwrap_or_default()
     );
-    for a in &smp.accelerations_m_s2 {
+    for a in smp.accelerations_m_s2.iter().chain(&smp.joint_angles_rad) {
         let _ = write!(out, ",{a}");
     }
     let _ = writeln!(

@@ -50,6 +50,9 @@ pub struct RunJson {
     pub sample_rate_hz: f64,
     /// Sensor ids in sample order.
     pub sensor_layout: Vec<String>,
+    /// Joint angles per sample: a chain robot's joints, from the cart outward (absent: 0).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub joint_count: usize,
     /// State entries per estimate.
     pub state_dim: usize,
     /// Estimates go out for every k-th sample.
@@ -90,6 +93,7 @@ impl From<RunRow> for RunJson {
             label: r.label,
             sample_rate_hz: r.sample_rate_hz,
             sensor_layout: r.sensor_layout,
+            joint_count: r.joint_count,
             state_dim: r.state_dim,
             reply_every: r.reply_every,
             status: r.status.into(),
@@ -191,11 +195,19 @@ pub struct SampleJson {
     /// `range_m_s2`), as indices into the run's `sensor_layout`; empty for almost every
     /// sample.
     pub unusable: Vec<usize>,
+    /// Joint angles, rad, from the cart outward (a chain robot's run; absent otherwise).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub joint_angles_rad: Vec<f64>,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl From<SampleRecord> for SampleJson {
     fn from(s: SampleRecord) -> Self {
         Self {
+            joint_angles_rad: s.joint_angles_rad,
             seq: s.seq,
             t_ns: s.t_ns,
             drive_position_m: s.drive_position_m,

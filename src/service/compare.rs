@@ -583,6 +583,7 @@ mod tests {
                 label: String::new(),
                 sample_rate_hz: 1000.0,
                 sensor_layout: vec![],
+                joint_count: 0,
                 state_dim: 0,
                 reply_every: 1,
                 status: RunStatus::Finished,

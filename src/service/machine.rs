@@ -53,10 +53,13 @@ pub trait WireSample {
     fn setpoint_m(&self) -> Option<f64>;
     /// One acceleration per sensor of the run's layout, m/s².
     fn accelerations_m_s2(&self) -> &[f64];
+    /// One angle per joint of a chain robot, rad (empty for other robots).
+    fn joint_angles_rad(&self) -> &[f64];
 }
 
 /// Implements [`WireSample`] for a struct whose fields are named as its methods
-/// (`seq`, `t_ns`, `drive_position_m`, `setpoint_m`, `accelerations_m_s2`): the proto
+/// (`seq`, `t_ns`, `drive_position_m`, `setpoint_m`, `accelerations_m_s2`,
+/// `joint_angles_rad`): the proto
 /// message, a stored sample a replay sends through again, a test's sample.
 #[macro_export]
 macro_rules! wire_sample_by_fields {
@@ -76,6 +79,9 @@ macro_rules! wire_sample_by_fields {
             }
             fn accelerations_m_s2(&self) -> &[f64] {
                 &self.accelerations_m_s2
+            }
+            fn joint_angles_rad(&self) -> &[f64] {
+                &self.joint_angles_rad
             }
         }
     };
@@ -114,6 +120,9 @@ pub struct MachineSettings {
     pub sample_rate_hz: f64,
     /// Sensor ids, in sample order.
     pub sensor_ids: Vec<String>,
+    /// Joint angles per sample (a chain robot's joints, from the cart outward; 0 for other
+    /// robots).
+    pub joint_count: usize,
     /// Answer every k-th seq (≥ 1).
     pub reply_every: u64,
     /// Include the candidate weights in the answers.
@@ -129,6 +138,16 @@ pub struct MachineSettings {
     /// Per sensor, in sample order: its full scale (a reading at or past ± it is
     /// saturated, unusable); `f64::INFINITY` when the robot gives none.
     pub ranges: Vec<f64>,
+}
+
+impl MachineSettings {
+    /// What the run's sample records hold.
+    pub fn sample_shape(&self) -> codec::SampleShape {
+        codec::SampleShape {
+            sensors: self.sensor_ids.len(),
+            joints: self.joint_count,
+        }
+    }
 }
 
 /// The estimates a frame produced, in seq order, kept flat (one buffer of heads, one of
@@ -298,7 +317,7 @@ impl RunMachine {
     fn empty_chunk(&self) -> Chunk {
         let cap = self.s.chunk_samples;
         Chunk {
-            samples: Vec::with_capacity(cap * codec::sample_stride(self.s.sensor_ids.len())),
+            samples: Vec::with_capacity(cap * self.s.sample_shape().stride()),
             estimates: Vec::with_capacity(cap * codec::estimate_stride(self.state_len())),
             ..Chunk::default()
         }
@@ -357,16 +376,12 @@ impl RunMachine {
     /// Steps the bank through stored samples (a resumed run) without answering or storing.
     pub fn replay(&mut self, samples: &[SampleRecord]) -> Result<(), ServiceError> {
         for r in samples {
-            self.step(r.drive_position_m, &r.accelerations_m_s2)?;
-            self.resent.record(
-                r.seq,
-                sample_digest(
-                    r.t_ns,
-                    r.drive_position_m,
-                    r.setpoint_m,
-                    &r.accelerations_m_s2,
-                ),
-            );
+            self.step(
+                r.drive_position_m,
+                &r.accelerations_m_s2,
+                &r.joint_angles_rad,
+            )?;
+            self.resent.record(r.seq, sample_digest(r));
             self.last_seq = Some(r.seq);
             self.last_t_ns = Some(r.t_ns);
         }
@@ -388,9 +403,10 @@ impl RunMachine {
         (after_ack.max(floor), durable)
     }
 
-    /// Steps the bank on one sample; returns the sensors whose readings it could not use
-    /// (non-finite, or at or past the sensor's range), bit k for sensor k.
-    fn step(&mut self, u: f64, y: &[f64]) -> Result<u64, ServiceError> {
+    /// Steps the bank on one sample (a pose-scheduled bank first moved to its joint angles);
+    /// returns the sensors whose readings it could not use (non-finite, or at or past the
+    /// sensor's range), bit k for sensor k.
+    fn step(&mut self, u: f64, y: &[f64], joints_rad: &[f64]) -> Result<u64, ServiceError> {
         let (mut mask, mut any) = (0u64, false);
         for (k, ((bad, v), range)) in self
             .unusable
@@ -405,7 +421,7 @@ impl RunMachine {
                 mask |= 1u64.checked_shl(k as u32).unwrap_or(0);
             }
         }
-        self.own.advance(u, y, &self.unusable, any)?;
+        self.own.advance(u, y, joints_rad, &self.unusable, any)?;
         self.stepped += 1;
         Ok(mask)
     }
@@ -447,9 +463,10 @@ impl RunMachine {
         let drive_m = smp.drive_position_m();
         let setpoint_m = smp.setpoint_m();
         let acc = smp.accelerations_m_s2();
+        let joints = smp.joint_angles_rad();
         let mut flags = self.gap_flags(seq, t_ns);
         let started = Instant::now();
-        let unusable = self.step(drive_m, acc)?;
+        let unusable = self.step(drive_m, acc, joints)?;
         let r = setpoint_m.unwrap_or(drive_m);
         let command = self.own.command(r);
         if !self.shadows.is_empty() {
@@ -463,6 +480,7 @@ impl RunMachine {
                 seq,
                 u: drive_m,
                 y: acc,
+                joints_rad: joints,
                 r,
                 unusable: &self.unusable,
                 any: unusable != 0,
@@ -491,12 +509,19 @@ impl RunMachine {
         if self.chunk.count == 0 {
             self.chunk.first_seq = seq;
         }
-        codec::put_sample(&mut self.chunk.samples, seq, t_ns, drive_m, setpoint_m, acc);
+        codec::put_sample(
+            &mut self.chunk.samples,
+            seq,
+            t_ns,
+            drive_m,
+            setpoint_m,
+            acc,
+            joints,
+        );
         let est = self.own.est();
         codec::put_estimate(&mut self.chunk.estimates, &head, est.state.as_slice());
         self.chunk.count += 1;
-        self.resent
-            .record(seq, sample_digest(t_ns, drive_m, setpoint_m, acc));
+        self.resent.record(seq, sample_digest(smp));
         self.last_seq = Some(seq);
         self.last_t_ns = Some(t_ns);
         if seq.is_multiple_of(self.s.reply_every) {
@@ -610,14 +635,14 @@ impl RunMachine {
         let fresh = self.empty_chunk();
         let mut chunk = std::mem::replace(&mut self.chunk, fresh);
         chunk.last_seq = self.last_seq;
-        chunk.t_range_ns =
-            codec::t_range_ns(&chunk.samples, self.s.sensor_ids.len()).unwrap_or((0, 0));
-        chunk.overview =
-            codec::overview(&chunk.samples, &chunk.estimates, chunk.count).unwrap_or_default();
+        let shape = self.s.sample_shape();
+        chunk.t_range_ns = codec::t_range_ns(&chunk.samples, shape).unwrap_or((0, 0));
+        chunk.overview = codec::overview(&chunk.samples, &chunk.estimates, chunk.count, shape)
+            .unwrap_or_default();
         for lane in &mut self.shadows {
             let estimates = lane.take();
             let overview =
-                codec::overview(&chunk.samples, &estimates, chunk.count).unwrap_or_default();
+                codec::overview(&chunk.samples, &estimates, chunk.count, shape).unwrap_or_default();
             chunk.shadows.push(ShadowEstimates {
                 estimates,
                 overview,

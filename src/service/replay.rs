@@ -173,6 +173,7 @@ pub async fn prepare(
             .unwrap_or_else(|| format!("replay of {}", source.id)),
         sample_rate_hz: source.sample_rate_hz,
         sensor_layout: source.sensor_layout.clone(),
+        joint_count: source.joint_count,
         state_dim: built.new_estimate().state.len(),
         reply_every: source.reply_every,
         source_run_id: Some(source.id.clone()),

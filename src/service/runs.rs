@@ -149,6 +149,7 @@ pub fn machine_settings(
     MachineSettings {
         sample_rate_hz: fs,
         sensor_ids: run.sensor_layout.clone(),
+        joint_count: run.joint_count,
         reply_every: run.reply_every.max(1),
         report_weights: bank.report_weights,
         // At most 100 ms of samples per chunk.
@@ -188,18 +189,35 @@ pub async fn build_bank(
     bank: &BankConfig,
     fs: f64,
 ) -> Result<Bank, ServiceError> {
+    let field = |f: &str| format!("bank.{f}");
+    let precondition = |e| match e {
+        crate::config::ConfigError::Invalid { field, reason } => {
+            ServiceError::precondition(field, reason)
+        }
+        other => ServiceError::precondition("bank", other.to_string()),
+    };
     let spec = bank
-        .to_spec(robot.sensors().len(), MAX_MODELS, &|f| format!("bank.{f}"))
-        .map_err(|e| match e {
-            crate::config::ConfigError::Invalid { field, reason } => {
-                ServiceError::precondition(field, reason)
-            }
-            other => ServiceError::precondition("bank", other.to_string()),
-        })?;
+        .to_spec(robot.sensors().len(), MAX_MODELS, &field)
+        .map_err(precondition)?;
+    let plan = bank.pose_plan(&field).map_err(precondition)?;
     let count: usize = spec.axes.iter().map(|a| a.values.len()).product();
     limits.check_models("bank.candidates", count)?;
+    if let Some(p) = &plan {
+        if !matches!(robot, ModelSource::Chain(_)) {
+            return Err(ServiceError::precondition(
+                "bank.poses_deg",
+                format!(
+                    "robot '{}' has no joints: a bank is scheduled over pose on a chain robot only",
+                    robot.name()
+                ),
+            ));
+        }
+        // Every grid point (pose × candidate) is designed: the server's model cap bounds
+        // them.
+        limits.check_models("bank.poses_deg", count.saturating_mul(p.poses_rad.len()))?;
+    }
     let robot = robot.clone();
-    tokio::task::spawn_blocking(move || Bank::from_source(&robot, spec, fs, 0.0))
+    tokio::task::spawn_blocking(move || Bank::from_plan(&robot, spec, plan.as_ref(), fs))
         .await
         .map_err(|e| ServiceError::Internal(e.to_string()))?
         .map_err(|e| ServiceError::precondition("bank", format!("does not fit the robot: {e}")))
@@ -286,6 +304,7 @@ pub async fn start(
             label: s.label,
             sample_rate_hz: s.sample_rate_hz,
             sensor_layout: s.sensor_layout,
+            joint_count: robot.joints(),
             state_dim: n,
             reply_every: s.reply_every.max(1),
             source_run_id: None,

@@ -255,6 +255,10 @@ impl OutputPredictor {
 mod tests {
     use super::*;
     use crate::store::codec::EstimateHead;
+    const ONE_SENSOR: codec::SampleShape = codec::SampleShape {
+        sensors: 1,
+        joints: 0,
+    };
 
     fn sample(seq: u64, acc: f64) -> SampleRecord {
         SampleRecord {
@@ -263,6 +267,7 @@ mod tests {
             drive_position_m: seq as f64,
             setpoint_m: None,
             accelerations_m_s2: vec![acc],
+            joint_angles_rad: Vec::new(),
             unusable: 0,
         }
     }
@@ -388,12 +393,14 @@ mod tests {
                     s.drive_position_m,
                     None,
                     &s.accelerations_m_s2,
+                    &[],
                 );
                 codec::put_estimate(&mut eb, &e.head, &e.state);
                 raw.push(&s, &e, &[f64::NAN]);
             }
             let (flags, pairs) =
-                codec::decode_overview(&codec::overview(&sb, &eb, 100).unwrap()).unwrap();
+                codec::decode_overview(&codec::overview(&sb, &eb, 100, ONE_SENSOR).unwrap())
+                    .unwrap();
             ov.push_overview(first, 100, flags, &pairs);
         }
         // Chunks align with the buckets here, so the two agree exactly (NaN, the missing

@@ -190,6 +190,7 @@ pub async fn create(
                 label: format!("shadow of {}", run.id),
                 sample_rate_hz: run.sample_rate_hz,
                 sensor_layout: run.sensor_layout.clone(),
+                joint_count: run.joint_count,
                 state_dim: p.bank.new_estimate().state.len(),
                 reply_every: run.reply_every,
                 source_run_id: Some(run.id.clone()),

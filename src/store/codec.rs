@@ -2,7 +2,8 @@
 //! little-endian records, so a chunk of 50 samples of a 3-accelerometer robot is 2.8 kB.
 //!
 //! - sample: seq u64, t_ns i64, drive_position_m f64, setpoint_m f64 (NaN: none), then one
-//!   f64 per sensor (32 + 8p bytes); which readings were unusable is a separate list per
+//!   f64 per sensor, then one f64 per joint angle of a chain robot's run (`runs.joint_count`;
+//!   none for other robots): 32 + 8(p + j) bytes ([`SampleShape`]); which readings were unusable is a separate list per
 //!   chunk (`put_unusable`), empty for almost every chunk;
 //! - estimate: seq u64, tip_position_m, tip_velocity_m_s, payload_kg, payload_spread_kg,
 //!   command_m (f64 each), selected u32, flags u32 (`FLAG_*`, excluded sensor index + 1 in
@@ -23,6 +24,8 @@ pub struct SampleRecord {
     pub setpoint_m: Option<f64>,
     /// Sensor readings in the run's layout order, as they came (a glitch stays NaN).
     pub accelerations_m_s2: Vec<f64>,
+    /// Joint angles, rad, from the cart outward (a chain robot's run; empty otherwise).
+    pub joint_angles_rad: Vec<f64>,
     /// The readings the bank could not use (bit k: sensor k; non-finite or saturated).
     pub unusable: u64,
 }
@@ -94,9 +97,21 @@ pub fn excluded_sensor(flags: u32) -> Option<usize> {
     ((flags >> 16) as usize).checked_sub(1)
 }
 
-/// Bytes per sample record for `p` sensors.
-pub fn sample_stride(p: usize) -> usize {
-    32 + 8 * p
+/// What a run's sample records hold past their fixed part: its sensors' readings and its
+/// joints' angles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SampleShape {
+    /// Sensors in the run's layout.
+    pub sensors: usize,
+    /// Joint angles per sample (a chain robot's joints; 0 otherwise).
+    pub joints: usize,
+}
+
+impl SampleShape {
+    /// Bytes per sample record.
+    pub fn stride(self) -> usize {
+        32 + 8 * (self.sensors + self.joints)
+    }
 }
 
 /// Bytes per estimate record for `n` states.
@@ -112,19 +127,20 @@ pub fn put_sample(
     drive_m: f64,
     setpoint_m: Option<f64>,
     acc: &[f64],
+    joints_rad: &[f64],
 ) {
     buf.extend_from_slice(&seq.to_le_bytes());
     buf.extend_from_slice(&t_ns.to_le_bytes());
     buf.extend_from_slice(&drive_m.to_le_bytes());
     buf.extend_from_slice(&setpoint_m.unwrap_or(f64::NAN).to_le_bytes());
-    for a in acc {
+    for a in acc.iter().chain(joints_rad) {
         buf.extend_from_slice(&a.to_le_bytes());
     }
 }
 
-/// Earliest and latest `t_ns` of a chunk of `p`-sensor samples; `None` if empty or corrupt.
-pub fn t_range_ns(data: &[u8], p: usize) -> Option<(i64, i64)> {
-    let stride = sample_stride(p);
+/// Earliest and latest `t_ns` of a chunk of samples; `None` if empty or corrupt.
+pub fn t_range_ns(data: &[u8], shape: SampleShape) -> Option<(i64, i64)> {
+    let stride = shape.stride();
     if data.is_empty() || !data.len().is_multiple_of(stride) {
         return None;
     }
@@ -190,10 +206,11 @@ fn u32_at(b: &[u8], at: usize) -> u32 {
     u32::from_le_bytes(a)
 }
 
-/// Decodes a sample chunk of `p` sensors; `None` if its length is not a whole number of
-/// records (a corrupt row).
-pub fn decode_samples(data: &[u8], p: usize) -> Option<Vec<SampleRecord>> {
-    let stride = sample_stride(p);
+/// Decodes a sample chunk; `None` if its length is not a whole number of records (a
+/// corrupt row).
+pub fn decode_samples(data: &[u8], shape: SampleShape) -> Option<Vec<SampleRecord>> {
+    let SampleShape { sensors: p, joints } = shape;
+    let stride = shape.stride();
     if !data.len().is_multiple_of(stride) {
         return None;
     }
@@ -207,6 +224,7 @@ pub fn decode_samples(data: &[u8], p: usize) -> Option<Vec<SampleRecord>> {
                     drive_position_m: f64_at(r, 16),
                     setpoint_m: (!sp.is_nan()).then_some(sp),
                     accelerations_m_s2: (0..p).map(|i| f64_at(r, 32 + 8 * i)).collect(),
+                    joint_angles_rad: (p..p + joints).map(|i| f64_at(r, 32 + 8 * i)).collect(),
                     unusable: 0,
                 }
             })
@@ -277,16 +295,21 @@ pub fn signal_values(
 /// A chunk's overview (`chunk_overviews.overview`): the union of its estimates' flags (u32),
 /// then for each signal of [`signal_values`] its minimum and maximum over the chunk (f64
 /// each; NaN where no sample had a finite value), little-endian. Built from the chunk's
-/// encoded samples and estimates; `None` if they do not decode as `count` records each.
-pub fn overview(samples: &[u8], estimates: &[u8], count: u32) -> Option<Vec<u8>> {
+/// encoded samples (of `shape`; the joint angles are not plotted signals) and estimates;
+/// `None` if they do not decode as `count` records each.
+pub fn overview(
+    samples: &[u8],
+    estimates: &[u8],
+    count: u32,
+    shape: SampleShape,
+) -> Option<Vec<u8>> {
     let count = count as usize;
-    if count == 0 || !samples.len().is_multiple_of(count) || !estimates.len().is_multiple_of(count)
-    {
+    if count == 0 || !estimates.len().is_multiple_of(count) {
         return None;
     }
-    let p = (samples.len() / count).checked_sub(32)? / 8;
+    let p = shape.sensors;
     let n = (estimates.len() / count).checked_sub(56)? / 8;
-    if sample_stride(p) * count != samples.len() || estimate_stride(n) * count != estimates.len() {
+    if shape.stride() * count != samples.len() || estimate_stride(n) * count != estimates.len() {
         return None;
     }
     let k = FIXED_SIGNALS + p;
@@ -295,7 +318,7 @@ pub fn overview(samples: &[u8], estimates: &[u8], count: u32) -> Option<Vec<u8>>
     let mut acc = vec![0.0; p];
     let mut flags = 0u32;
     for (s, e) in samples
-        .chunks_exact(sample_stride(p))
+        .chunks_exact(shape.stride())
         .zip(estimates.chunks_exact(estimate_stride(n)))
     {
         let head = head_at(e);
@@ -350,21 +373,30 @@ pub(crate) mod tests {
         }
     }
 
+    const ONE_SENSOR: SampleShape = SampleShape {
+        sensors: 1,
+        joints: 0,
+    };
+
     #[test]
     fn a_chunks_time_range_is_its_min_and_max() {
         let mut b = Vec::new();
         for t in [5, -2, 9, 7] {
-            put_sample(&mut b, 0, t, 0.0, None, &[0.0]);
+            put_sample(&mut b, 0, t, 0.0, None, &[0.0], &[]);
         }
-        assert_eq!(t_range_ns(&b, 1), Some((-2, 9)));
-        assert_eq!(t_range_ns(&b[..10], 1), None);
-        assert_eq!(t_range_ns(&[], 1), None);
+        assert_eq!(t_range_ns(&b, ONE_SENSOR), Some((-2, 9)));
+        assert_eq!(t_range_ns(&b[..10], ONE_SENSOR), None);
+        assert_eq!(t_range_ns(&[], ONE_SENSOR), None);
     }
 
     #[test]
     fn records_round_trip() {
         let mut b = Vec::new();
-        put_sample(&mut b, 7, -3, 0.25, None, &[1.0, -2.0, 3.5]);
+        let shape = SampleShape {
+            sensors: 3,
+            joints: 1,
+        };
+        put_sample(&mut b, 7, -3, 0.25, None, &[1.0, -2.0, 3.5], &[0.5]);
         put_sample(
             &mut b,
             8,
@@ -372,15 +404,20 @@ pub(crate) mod tests {
             0.26,
             Some(0.3),
             &[0.0, 0.0, f64::MIN_POSITIVE],
+            &[-1.25],
         );
-        assert_eq!(b.len(), 2 * sample_stride(3));
-        let s = decode_samples(&b, 3).unwrap();
+        assert_eq!(b.len(), 2 * (32 + 8 * 4));
+        let s = decode_samples(&b, shape).unwrap();
         assert_eq!(s[0].seq, 7);
         assert_eq!(s[0].t_ns, -3);
         assert_eq!(s[0].setpoint_m, None);
         assert_eq!(s[1].setpoint_m, Some(0.3));
-        assert_eq!(s[1].accelerations_m_s2[2], f64::MIN_POSITIVE);
-        assert!(decode_samples(&b[1..], 3).is_none());
+        assert_eq!(s[1].accelerations_m_s2, [0.0, 0.0, f64::MIN_POSITIVE]);
+        assert_eq!(s[0].joint_angles_rad, [0.5]);
+        assert_eq!(s[1].joint_angles_rad, [-1.25]);
+        assert!(decode_samples(&b[1..], shape).is_none());
+        // Read without its joint the chunk is not whole records.
+        assert!(decode_samples(&b, SampleShape { joints: 0, ..shape }).is_none());
         let mut e = Vec::new();
         let h = EstimateHead {
             seq: 9,
@@ -406,13 +443,25 @@ pub(crate) mod tests {
         for seq in 0..50u64 {
             let acc = [seq as f64, if seq == 17 { f64::NAN } else { -(seq as f64) }];
             let setpoint = (seq > 10).then_some(0.25);
-            put_sample(&mut samples, seq, 0, seq as f64 * 0.01, setpoint, &acc);
+            put_sample(
+                &mut samples,
+                seq,
+                0,
+                seq as f64 * 0.01,
+                setpoint,
+                &acc,
+                &[0.3],
+            );
             let mut h = head_at_rest(seq);
             h.flags = if seq == 30 { FLAG_LOW_EXCITATION } else { 0 };
             h.selected = (seq % 4) as u32;
             put_estimate(&mut estimates, &h, &[0.0, 0.0]);
         }
-        let ov = overview(&samples, &estimates, 50).unwrap();
+        let shape = SampleShape {
+            sensors: 2,
+            joints: 1,
+        };
+        let ov = overview(&samples, &estimates, 50, shape).unwrap();
         let (flags, pairs) = decode_overview(&ov).unwrap();
         assert_eq!(flags, FLAG_LOW_EXCITATION);
         assert_eq!(pairs.len(), FIXED_SIGNALS + 2);
@@ -429,8 +478,8 @@ pub(crate) mod tests {
             (-49.0, 0.0),
             "a NaN reading is left out"
         );
-        assert!(overview(&samples, &estimates, 49).is_none());
-        assert!(overview(&samples[..10], &estimates, 50).is_none());
+        assert!(overview(&samples, &estimates, 49, shape).is_none());
+        assert!(overview(&samples[..10], &estimates, 50, shape).is_none());
         assert!(decode_overview(&ov[..ov.len() - 1]).is_none());
     }
 }
@@ -452,9 +501,14 @@ pub struct CycleColumns {
 }
 
 impl CycleColumns {
-    /// Appends the samples of a chunk of `p` sensors, taking sensor `tip`; `None` if corrupt.
-    pub fn push_samples(&mut self, data: &[u8], p: usize, tip: Option<usize>) -> Option<()> {
-        let stride = sample_stride(p);
+    /// Appends the samples of a chunk, taking sensor `tip`; `None` if corrupt.
+    pub fn push_samples(
+        &mut self,
+        data: &[u8],
+        shape: SampleShape,
+        tip: Option<usize>,
+    ) -> Option<()> {
+        let stride = shape.stride();
         if !data.len().is_multiple_of(stride) {
             return None;
         }

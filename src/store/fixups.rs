@@ -61,7 +61,7 @@ fn consecutive_runs(data: &[u8], stride: usize) -> Vec<(u64, std::ops::Range<usi
 /// many were split.
 async fn split_seq_jumps(pool: &AnyPool) -> Result<u64, StoreError> {
     let candidates = sqlx::query(
-        "SELECT c.run_id, c.first_seq, json_array_length(r.sensor_layout) AS p, r.state_dim \
+        "SELECT c.run_id, c.first_seq, json_array_length(r.sensor_layout) AS p, r.joint_count AS j, r.state_dim \
          FROM (SELECT run_id, first_seq, count, \
                lead(first_seq) OVER (PARTITION BY run_id ORDER BY first_seq) AS next \
                FROM sample_chunks) c JOIN runs r ON r.id = c.run_id \
@@ -74,7 +74,10 @@ async fn split_seq_jumps(pool: &AnyPool) -> Result<u64, StoreError> {
     for c in &candidates {
         let run_id: String = c.try_get("run_id")?;
         let first: i64 = c.try_get("first_seq")?;
-        let p = usize::try_from(c.try_get::<i64, _>("p")?).unwrap_or(0);
+        let shape = codec::SampleShape {
+            sensors: usize::try_from(c.try_get::<i64, _>("p")?).unwrap_or(0),
+            joints: usize::try_from(c.try_get::<i64, _>("j")?).unwrap_or(0),
+        };
         let n = usize::try_from(c.try_get::<i64, _>("state_dim")?).unwrap_or(0);
         let mut tx = pool.begin().await?;
         let samples: Option<Vec<u8>> = sqlx::query_scalar(
@@ -85,7 +88,7 @@ async fn split_seq_jumps(pool: &AnyPool) -> Result<u64, StoreError> {
         .fetch_optional(&mut *tx)
         .await?;
         let Some(samples) = samples else { continue };
-        let stride = codec::sample_stride(p);
+        let stride = shape.stride();
         if samples.is_empty() || !samples.len().is_multiple_of(stride) {
             tracing::warn!(run = %run_id, first_seq = first, "sample chunk does not decode; left as it is");
             continue;
@@ -113,7 +116,7 @@ async fn split_seq_jumps(pool: &AnyPool) -> Result<u64, StoreError> {
         }
         for (seq, range) in pieces {
             let data = &samples[range];
-            let (lo, hi) = codec::t_range_ns(data, p).unwrap_or((i64::MIN, i64::MAX));
+            let (lo, hi) = codec::t_range_ns(data, shape).unwrap_or((i64::MIN, i64::MAX));
             sqlx::query(
                 "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES ($1, $2, $3, $4, $5, $6)",
             )

@@ -226,6 +226,8 @@ pub struct RunRow {
     pub sample_rate_hz: f64,
     /// Sensor ids in sample order.
     pub sensor_layout: Vec<String>,
+    /// Joint angles per sample (a chain robot's joints; 0 otherwise).
+    pub joint_count: usize,
     /// State entries per estimate.
     pub state_dim: usize,
     /// Estimates go out for every k-th sample.
@@ -259,6 +261,16 @@ pub struct RunRow {
     pub bank_body: Option<String>,
 }
 
+impl RunRow {
+    /// What its sample records hold.
+    pub fn sample_shape(&self) -> codec::SampleShape {
+        codec::SampleShape {
+            sensors: self.sensor_layout.len(),
+            joints: self.joint_count,
+        }
+    }
+}
+
 /// A new run.
 #[derive(Debug, Clone)]
 pub struct NewRun {
@@ -278,6 +290,8 @@ pub struct NewRun {
     pub sample_rate_hz: f64,
     /// Sensor ids.
     pub sensor_layout: Vec<String>,
+    /// Joint angles per sample.
+    pub joint_count: usize,
     /// State entries per estimate.
     pub state_dim: usize,
     /// Estimates go out for every k-th sample (≥ 1).
@@ -405,7 +419,7 @@ async fn insert_revision(
 async fn fill_chunk_times(pool: &AnyPool) -> Result<(), StoreError> {
     loop {
         let rows = sqlx::query(
-            "SELECT c.run_id, c.first_seq, c.data, json_array_length(r.sensor_layout) AS p \
+            "SELECT c.run_id, c.first_seq, c.data, json_array_length(r.sensor_layout) AS p, r.joint_count AS j \
              FROM sample_chunks c JOIN runs r ON r.id = c.run_id WHERE c.t_min_ns IS NULL LIMIT 1000",
         )
         .fetch_all(pool)
@@ -417,10 +431,14 @@ async fn fill_chunk_times(pool: &AnyPool) -> Result<(), StoreError> {
         for r in &rows {
             let data: Vec<u8> = col(r, "data")?;
             let p: i64 = col(r, "p")?;
+            let j: i64 = col(r, "j")?;
             let run_id: String = col(r, "run_id")?;
             let times = usize::try_from(p)
                 .ok()
-                .and_then(|p| codec::t_range_ns(&data, p));
+                .zip(usize::try_from(j).ok())
+                .and_then(|(sensors, joints)| {
+                    codec::t_range_ns(&data, codec::SampleShape { sensors, joints })
+                });
             let (lo, hi) = times.unwrap_or_else(|| {
                 tracing::warn!(run = %run_id, "sample chunk does not decode");
                 (i64::MIN, i64::MAX)
@@ -737,8 +755,8 @@ impl Store {
     pub async fn create_run(&self, run: &NewRun) -> Result<(), StoreError> {
         let sql = format!(
             "INSERT INTO runs (id, robot_id, robot_revision, bank_id, bank_revision, label, sample_rate_hz, sensor_layout, state_dim, reply_every, status, started_at_ms, \
-             lease_node, lease_epoch, lease_expires_ms, source_run_id, bank_body) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'open', $11, $12, 1, {} + $13, $14, $15)",
+             lease_node, lease_epoch, lease_expires_ms, source_run_id, bank_body, joint_count) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'open', $11, $12, 1, {} + $13, $14, $15, $16)",
             self.backend.now_ms()
         );
         sqlx::query(sqlx::AssertSqlSafe(sql))
@@ -757,6 +775,7 @@ impl Store {
             .bind(self.node.period_ms())
             .bind(run.source_run_id.as_deref())
             .bind(run.bank_body.as_deref())
+            .bind(run.joint_count as i64)
             .execute(&self.pool)
             .await?;
         Ok(())
@@ -833,6 +852,7 @@ impl Store {
             sample_rate_hz: col(r, "sample_rate_hz")?,
             sensor_layout: serde_json::from_str(&layout)
                 .map_err(|e| StoreError::Corrupt(format!("runs.sensor_layout: {e}")))?,
+            joint_count: usize::try_from(col::<i64, _>(r, "joint_count")?).unwrap_or(0),
             state_dim: usize::try_from(col::<i64, _>(r, "state_dim")?).unwrap_or(0),
             reply_every: to_u64(col(r, "reply_every")?).max(1),
             status: {
@@ -937,7 +957,7 @@ impl Store {
         from: u64,
         to: u64,
     ) -> Result<Vec<SampleRecord>, StoreError> {
-        let p = run.sensor_layout.len();
+        let shape = run.sample_shape();
         let rows: Vec<(Vec<u8>, Option<Vec<u8>>)> = self
             .overlapping(
                 overlapping!("SELECT data, unusable FROM sample_chunks"),
@@ -949,7 +969,7 @@ impl Store {
         let corrupt = || StoreError::Corrupt(format!("sample chunk of run {}", run.id));
         let mut out = Vec::new();
         for (data, unusable) in rows {
-            let mut recs = codec::decode_samples(&data, p).ok_or_else(corrupt)?;
+            let mut recs = codec::decode_samples(&data, shape).ok_or_else(corrupt)?;
             if let Some(list) = unusable {
                 codec::apply_unusable(&mut recs, &list).ok_or_else(corrupt)?;
             }
@@ -1035,7 +1055,7 @@ impl Store {
             .fetch_optional(&self.pool)
             .await?;
         data.map(|d| {
-            codec::decode_samples(&d, run.sensor_layout.len())
+            codec::decode_samples(&d, run.sample_shape())
                 .ok_or_else(|| StoreError::Corrupt(format!("sample chunk of run {}", run.id)))
         })
         .transpose()
@@ -1192,7 +1212,7 @@ impl Store {
         run: &RunRow,
         tip: Option<usize>,
     ) -> Result<codec::CycleColumns, StoreError> {
-        let p = run.sensor_layout.len();
+        let shape = run.sample_shape();
         let mut out = codec::CycleColumns::default();
         let mut rows = sqlx::query_scalar::<_, Vec<u8>>(
             "SELECT data FROM sample_chunks WHERE run_id = $1 ORDER BY first_seq",
@@ -1200,7 +1220,7 @@ impl Store {
         .bind(&run.id)
         .fetch(&self.pool);
         while let Some(data) = futures_util::TryStreamExt::try_next(&mut rows).await? {
-            out.push_samples(&data, p, tip)
+            out.push_samples(&data, shape, tip)
                 .ok_or_else(|| StoreError::Corrupt(format!("sample chunk of run {}", run.id)))?;
         }
         drop(rows);
@@ -1367,6 +1387,7 @@ pub(crate) mod tests {
             label: String::new(),
             sample_rate_hz: 1000.0,
             sensor_layout: vec!["tip".into()],
+            joint_count: 0,
             state_dim: 2,
             reply_every: 1,
             source_run_id: None,
@@ -1410,7 +1431,7 @@ pub(crate) mod tests {
         let seqs: Vec<u64> = (1..=50).chain(1_000_000..1_000_050).collect();
         let (mut samples, mut estimates) = (Vec::new(), Vec::new());
         for (k, seq) in seqs.iter().enumerate() {
-            codec::put_sample(&mut samples, *seq, k as i64, 0.0, None, &[k as f64]);
+            codec::put_sample(&mut samples, *seq, k as i64, 0.0, None, &[k as f64], &[]);
             codec::put_estimate(
                 &mut estimates,
                 &codec::tests::head_at_rest(*seq),
@@ -1418,7 +1439,7 @@ pub(crate) mod tests {
             );
         }
         let mut next = Vec::new();
-        codec::put_sample(&mut next, 2_000_000, 200, 0.0, None, &[0.0]);
+        codec::put_sample(&mut next, 2_000_000, 200, 0.0, None, &[0.0], &[]);
         for (first, data, count) in [(1i64, &samples, 100i64), (2_000_000, &next, 1)] {
             sqlx::query(
                 "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES ('r1', $1, $2, $3, 0, 200)",
@@ -1501,7 +1522,7 @@ pub(crate) mod tests {
                 } else {
                     seq as i64 * 1_000_000
                 };
-                codec::put_sample(&mut data, seq, t, 0.0, None, &[0.0]);
+                codec::put_sample(&mut data, seq, t, 0.0, None, &[0.0], &[]);
             }
             sqlx::query(
                 "INSERT INTO sample_chunks (run_id, first_seq, count, data) VALUES ('r1', $1, 10, $2)",

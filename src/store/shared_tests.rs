@@ -185,7 +185,7 @@ async fn runs_and_counts(store: Store, _url: DatabaseUrl) {
     for (first, count) in [(0u64, 10u32), (100, 5)] {
         let mut data = Vec::new();
         for seq in first..first + u64::from(count) {
-            codec::put_sample(&mut data, seq, seq as i64, 0.0, None, &[0.0]);
+            codec::put_sample(&mut data, seq, seq as i64, 0.0, None, &[0.0], &[]);
         }
         sqlx::query(
             "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES ('r1', $1, $2, $3, $4, $5)",
@@ -296,7 +296,7 @@ on_both_backends!(a_run_lease_fences_the_node_that_lost_it, leases);
 async fn schema(store: Store, url: DatabaseUrl) {
     let (applied, known) = store.schema_versions().await.unwrap();
     assert_eq!(applied, known);
-    assert_eq!(known, 13);
+    assert_eq!(known, 14);
     sqlx::query(
         "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time) \
          VALUES (99, 'from the future', TRUE, $1, 0)",

@@ -514,7 +514,7 @@ mod tests {
         let mut samples = Vec::new();
         let mut estimates = Vec::new();
         for seq in first..first + u64::from(count) {
-            codec::put_sample(&mut samples, seq, seq as i64, 0.0, None, &[0.0]);
+            codec::put_sample(&mut samples, seq, seq as i64, 0.0, None, &[0.0], &[]);
             codec::put_estimate(
                 &mut estimates,
                 &codec::tests::head_at_rest(seq),

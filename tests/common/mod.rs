@@ -318,10 +318,16 @@ pub fn cell_samples(n: u64) -> (Vec<proto::Sample>, Vec<String>) {
     (samples, layout)
 }
 
+/// The key an error names: its bad request's field, or its failed precondition's subject.
 pub fn field_of(status: &tonic::Status) -> String {
     status
         .get_details_bad_request()
         .and_then(|b| b.field_violations.first().map(|v| v.field.clone()))
+        .or_else(|| {
+            status
+                .get_details_precondition_failure()
+                .and_then(|p| p.violations.first().map(|v| v.subject.clone()))
+        })
         .unwrap_or_default()
 }
 

@@ -19,6 +19,7 @@ pub struct BankLane {
     bank: Bank,
     est: BankEstimate,
     scheduled: bool,
+    pose_scheduled: bool,
     payload_axis: Option<usize>,
     recentring: Recentring,
     warmup_samples: u64,
@@ -36,6 +37,7 @@ impl BankLane {
     ) -> Self {
         Self {
             scheduled: bank.closed_loop_radius().is_some(),
+            pose_scheduled: bank.scheduled_poses_rad().is_some(),
             payload_axis: bank.payload_axis(),
             est: bank.new_estimate(),
             bank,
@@ -55,14 +57,23 @@ impl BankLane {
     }
 
     /// Steps the bank on one sample, without the unusable readings when there are any
-    /// (`any`), then lets a moving bank re-centre.
+    /// (`any`), then lets a moving bank re-centre. A pose-scheduled bank is first moved to
+    /// the sample's first joint angle (the machine checked the count and that they are
+    /// finite).
     pub(super) fn advance(
         &mut self,
         u: f64,
         y: &[f64],
+        joints_rad: &[f64],
         unusable: &[bool],
         any: bool,
     ) -> Result<(), ServiceError> {
+        if self.pose_scheduled {
+            let pose = joints_rad.first().copied().unwrap_or(f64::NAN);
+            self.bank
+                .set_pose(pose)
+                .map_err(|e| ServiceError::invalid("samples", e.to_string()))?;
+        }
         let stepped = if !any {
             self.bank.step(u, y, &mut self.est)
         } else {
@@ -145,6 +156,7 @@ pub(super) struct SampleContext<'a> {
     pub seq: u64,
     pub u: f64,
     pub y: &'a [f64],
+    pub joints_rad: &'a [f64],
     /// The reference the command follows (set point, or the drive position).
     pub r: f64,
     /// Per sensor: unusable reading; `any` if one is.
@@ -175,7 +187,8 @@ impl ShadowLane {
 
     /// Steps the bank on the sample and appends its estimate.
     pub(super) fn step(&mut self, s: &SampleContext) -> Result<(), ServiceError> {
-        self.lane.advance(s.u, s.y, s.unusable, s.any)?;
+        self.lane
+            .advance(s.u, s.y, s.joints_rad, s.unusable, s.any)?;
         let command = self.lane.command(s.r);
         let flags = s.sample_flags | self.lane.flags(s.stepped, s.gap_pending);
         let head = self.lane.head(s.seq, command, flags);

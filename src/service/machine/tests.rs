@@ -18,6 +18,7 @@ struct Sent {
     drive_position_m: f64,
     accelerations_m_s2: Vec<f64>,
     setpoint_m: Option<f64>,
+    joint_angles_rad: Vec<f64>,
 }
 
 /// The same sample, bit for bit (a resent NaN reading is the same NaN), as the machine's
@@ -29,6 +30,7 @@ impl PartialEq for Sent {
             == (o.seq, o.t_ns, o.drive_position_m.to_bits())
             && self.setpoint_m.map(f64::to_bits) == o.setpoint_m.map(f64::to_bits)
             && bits(&self.accelerations_m_s2) == bits(&o.accelerations_m_s2)
+            && bits(&self.joint_angles_rad) == bits(&o.joint_angles_rad)
     }
 }
 
@@ -89,6 +91,7 @@ fn build(frames: &[Frame], sensors: usize) -> Vec<SentFrame> {
                     drive_position_m: seq as f64 * 1e-4,
                     accelerations_m_s2: (0..sensors).map(|k| acceleration(seq, k)).collect(),
                     setpoint_m: seq.is_multiple_of(2).then_some(seq as f64 * 1e-4),
+                    joint_angles_rad: Vec::new(),
                 })
                 .collect();
             let last = samples.last_mut().expect("len ≥ 1");
@@ -163,6 +166,7 @@ fn machine(chunk_samples: usize) -> RunMachine {
     let settings = MachineSettings {
         sample_rate_hz: 1000.0,
         sensor_ids,
+        joint_count: 0,
         reply_every: 1,
         report_weights: true,
         chunk_samples,
@@ -221,7 +225,7 @@ proptest! {
         let mut samples = Vec::new();
         let mut estimates = Vec::new();
         for c in &out.chunks {
-            let mut s = codec::decode_samples(&c.samples, p).unwrap();
+            let mut s = codec::decode_samples(&c.samples, m.settings().sample_shape()).unwrap();
             codec::apply_unusable(&mut s, &c.unusable).unwrap();
             prop_assert_eq!(codec::unusable_entries(&c.unusable), s.iter().filter(|r| r.unusable != 0).count());
             let e = codec::decode_estimates(&c.estimates, n).unwrap();
@@ -287,7 +291,7 @@ fn a_replayed_machine_continues_exactly() {
     let records: Vec<SampleRecord> = stored
         .chunks
         .iter()
-        .flat_map(|c| codec::decode_samples(&c.samples, 3).unwrap())
+        .flat_map(|c| codec::decode_samples(&c.samples, live.settings().sample_shape()).unwrap())
         .collect();
     let mut resumed = machine(100);
     resumed.replay(&records).unwrap();

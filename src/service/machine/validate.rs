@@ -1,5 +1,5 @@
 //! The checks a `Samples` frame passes before any of it is used (sizes, seq bounds and
-//! order, sensor count, finite values, resends against the accepted copies), and the
+//! order, sensor and joint counts, finite values, resends against the accepted copies), and the
 //! resend log they check against: a ring of sample digests over the resend window.
 //!
 //! What it does not do: change the machine. A refused frame leaves it as it was.
@@ -92,6 +92,31 @@ impl RunMachine {
                 ),
             ));
         }
+        let joints = s.joint_angles_rad();
+        if joints.len() != self.s.joint_count {
+            return Err(self.reject(
+                "joint_count",
+                ServiceError::invalid(
+                    f("joint_angles_rad"),
+                    match self.s.joint_count {
+                        0 => format!(
+                            "{} values; the run's robot has no joints (only a chain robot's samples carry joint angles)",
+                            joints.len()
+                        ),
+                        j => format!(
+                            "{} values; the run's robot is a chain with {j} joint(s): one angle per joint, rad, from the cart outward",
+                            joints.len()
+                        ),
+                    },
+                ),
+            ));
+        }
+        if let Some(k) = joints.iter().position(|a| !a.is_finite()) {
+            return Err(self.reject(
+                "not_finite",
+                ServiceError::invalid(format!("{}[{k}]", f("joint_angles_rad")), "must be finite"),
+            ));
+        }
         if !s.drive_position_m().is_finite() {
             return Err(self.reject(
                 "not_finite",
@@ -112,13 +137,13 @@ impl RunMachine {
             return Ok(());
         };
         match self.resent.get(seq) {
-            Some(d) if d == wire_digest(s) => Ok(()),
+            Some(d) if d == sample_digest(s) => Ok(()),
             Some(_) => Err(self.reject(
                 "resend_differs",
                 ServiceError::invalid(
                     format!("samples.samples[{i}]"),
                     format!(
-                        "seq {seq} was accepted before with other values; a resend must repeat the sample exactly (t_ns, drive_position_m, setpoint_m, accelerations_m_s2)"
+                        "seq {seq} was accepted before with other values; a resend must repeat the sample exactly (t_ns, drive_position_m, setpoint_m, accelerations_m_s2, joint_angles_rad)"
                     ),
                 ),
             )),
@@ -165,24 +190,15 @@ impl ResendLog {
     }
 }
 
-/// [`sample_digest`] of a sample as received.
-fn wire_digest<S: WireSample>(s: &S) -> u64 {
-    sample_digest(
-        s.t_ns(),
-        s.drive_position_m(),
-        s.setpoint_m(),
-        s.accelerations_m_s2(),
-    )
-}
-
-/// A digest of a sample's values, bit for bit (a stored sample decodes to the same bits).
-pub(super) fn sample_digest(t_ns: i64, drive_m: f64, setpoint_m: Option<f64>, acc: &[f64]) -> u64 {
+/// A digest of a sample's values but its seq, bit for bit (a stored sample decodes to the
+/// same bits as the one received).
+pub(super) fn sample_digest<S: WireSample>(s: &S) -> u64 {
     use std::hash::Hasher;
     let mut h = std::hash::DefaultHasher::new();
-    h.write_i64(t_ns);
-    h.write_u64(drive_m.to_bits());
-    h.write_u64(setpoint_m.map_or(u64::MAX, f64::to_bits));
-    for a in acc {
+    h.write_i64(s.t_ns());
+    h.write_u64(s.drive_position_m().to_bits());
+    h.write_u64(s.setpoint_m().map_or(u64::MAX, f64::to_bits));
+    for a in s.accelerations_m_s2().iter().chain(s.joint_angles_rad()) {
         h.write_u64(a.to_bits());
     }
     h.finish()

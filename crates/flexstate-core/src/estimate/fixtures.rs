@@ -200,58 +200,46 @@ pub(crate) fn belt_moves(t: f64) -> f64 {
     from + (0.1 - 2.0 * from) * 0.5 * (1.0 - (std::f64::consts::PI * s).cos())
 }
 
-/// ... and the truth they run against: the moving arm in its pose-independent coordinates
-/// with four modes per link (`model::chain_lpv`), ADXL325 noise on its three
-/// accelerometers, sampled at 1 kHz with the hold recomputed at each sample's pose.
+/// ... and the truth they run against: the moving arm simulated with four modes per link
+/// (`sim::ChainPlant`), ADXL325 noise on its three accelerometers, sampled at 1 kHz.
 pub(crate) struct ArmTruth {
-    chain: crate::model::chain_lpv::ChainLpv,
-    z: nalgebra::DVector<f64>,
-    rng: rand_chacha::ChaCha8Rng,
-    sigma: f64,
-    model: Option<crate::model::LinearModel>,
+    plant: crate::sim::ChainPlant,
     y: Vec<f64>,
 }
 
 impl ArmTruth {
     /// At rest, its noise seeded with `seed`.
     pub(crate) fn new(seed: u64) -> Self {
-        use rand::SeedableRng;
-        let chain = crate::model::chain_lpv::ChainLpv::new(&moving_arm(), 4).unwrap();
+        let noise = crate::sim::SensorNoise {
+            enabled: true,
+            encoder_resolution: None,
+            seed,
+        };
         Self {
-            z: nalgebra::DVector::zeros(2 * chain.dof()),
-            chain,
-            rng: rand_chacha::ChaCha8Rng::seed_from_u64(seed),
-            sigma: crate::model::ADXL325_NOISE_DENSITY * (1000.0f64 / 2.0).sqrt(),
-            model: None,
-            y: vec![0.0; 3],
+            plant: crate::sim::ChainPlant::new(&moving_arm(), 4, 1000.0, noise).unwrap(),
+            y: Vec::with_capacity(3),
         }
     }
 
     /// The accelerometers' readings at `pose_rad` with `payload_kg` under input `u`.
     pub(crate) fn measure(&mut self, pose_rad: f64, payload_kg: f64, u: f64) -> &[f64] {
-        let lm = self.chain.linear_model(&[pose_rad], payload_kg).unwrap();
-        let yt = &lm.outputs.c * &self.z + &lm.outputs.d * u;
-        for (v, w) in self.y.iter_mut().zip(yt.iter()) {
-            *v = w + self.sigma * crate::sim::plant::standard_normal(&mut self.rng);
-        }
-        self.model = Some(lm);
+        self.plant.set(&[pose_rad], payload_kg).unwrap();
+        self.plant.measure(u, &mut self.y);
         &self.y
     }
 
-    /// The forearm tip's displacement along its normal at `pose_rad`, m.
-    pub(crate) fn tip_m(&self, pose_rad: f64) -> f64 {
-        (self.chain.position_row(&[pose_rad], self.chain.length_m()) * &self.z)[0]
+    /// The forearm tip's displacement along its normal at the pose measured last, m.
+    pub(crate) fn tip_m(&self) -> f64 {
+        self.plant.tip_position_m()
     }
 
     /// The cart's position, m.
     pub(crate) fn cart_m(&self) -> f64 {
-        self.z[0]
+        self.plant.drive_position_m()
     }
 
-    /// One sample under `u` on the model of the last [`ArmTruth::measure`].
+    /// One sample under `u` at the pose measured last.
     pub(crate) fn step(&mut self, u: f64) {
-        let lm = self.model.as_ref().expect("measured first");
-        let (ad, bd) = crate::linalg::zoh(&lm.a, &lm.b, 1e-3);
-        self.z = &ad * &self.z + bd.column(0) * u;
+        self.plant.step(u);
     }
 }

@@ -55,6 +55,20 @@ pub struct ChainLpv {
     dof: usize,
 }
 
+/// The first `count` natural frequencies of one link's clamped-free chain, rad/s. A link
+/// alone is stiffer than the chain, so its modes can lie past the robot's sweep limit
+/// (`limit_rad_s`, chosen for the chain's modes): the sweep widens, doubling, up to 64
+/// times it before the missing roots are an error.
+fn link_frequencies(chain: &super::tmm::Chain, count: usize, limit_rad_s: f64) -> Result<Vec<f64>> {
+    let mut limit = limit_rad_s;
+    loop {
+        match chain.natural_frequencies(count, limit) {
+            Err(ModelError::TooFewRoots { .. }) if limit < 64.0 * limit_rad_s => limit *= 2.0,
+            found => return found,
+        }
+    }
+}
+
 /// A link's frame at a pose: the rows of its base's displacement (x, y) and rotation in q,
 /// and its normal.
 struct Frame {
@@ -109,7 +123,7 @@ impl ChainLpv {
                 rotary_inertia_kg_m2: inertia,
             };
             let chain = clamped_link_chain(&l.link, &tip)?;
-            let w = chain.natural_frequencies(modes_per_link, limit)?;
+            let w = link_frequencies(&chain, modes_per_link, limit)?;
             links.push((Some(ShapeFunctions::tmm(&chain, &w)?), next));
             next += modes_per_link;
         }

@@ -33,6 +33,15 @@ impl ModelSource {
         }
     }
 
+    /// Its revolute joints (a chain's, from the cart outward; none for other robots): how
+    /// many angles each measured sample carries.
+    pub fn joints(&self) -> usize {
+        match self {
+            ModelSource::Chain(r) => r.spec().links.len().saturating_sub(1),
+            ModelSource::Link(_) | ModelSource::Imported(_) => 0,
+        }
+    }
+
     /// The robot's name.
     pub fn name(&self) -> &str {
         match self {

@@ -4,11 +4,14 @@
 //!
 //! - [`plant`]: the truth plant in generalised coordinates, payload pick/drop, noise and
 //!   quantisation;
+//! - [`chain_plant`]: a chain robot's truth plant, its joints following given angles;
 //! - [`scenario`]: a run — reference cycle (optionally shaped), open loop or LQR/PID control,
 //!   several estimators side by side — and its metrics (tip estimation error, settle times,
 //!   residual vibration, cycle time, log-decrement damping).
 
+pub mod chain_plant;
 pub mod plant;
 pub mod scenario;
 
+pub use chain_plant::ChainPlant;
 pub use plant::{Plant, SensorNoise};

@@ -64,6 +64,7 @@ use crate::model::{ModelSource, Robot};
 use candidate::GainPair;
 use engines::Observers;
 pub use error::BankError;
+pub use pose::PosePlan;
 pub use recentre::{BankBuilder, BuildWhenDue, PendingBank, RecentrePlan, Recentring};
 pub use select::INTERPOLATING_SHARPNESS;
 pub use spec::{

@@ -177,7 +177,37 @@ fn candidate_at(
     ))
 }
 
+/// The pose schedule a chain robot's bank is designed on: the elbow angles and the assumed
+/// modes per link of the pose-independent coordinates.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PosePlan {
+    /// Elbow angles, rad, strictly ascending.
+    pub poses_rad: Vec<f64>,
+    /// Modes per link (1 to `chain_lpv::MAX_MODES_PER_LINK`).
+    pub modes_per_link: usize,
+}
+
 impl Bank {
+    /// `source`'s bank: scheduled over `plan`'s poses when there is one (a chain robot's
+    /// only, refused naming `poses` otherwise), else [`Bank::from_source`] at rest.
+    pub fn from_plan(
+        source: &ModelSource,
+        spec: BankSpec,
+        plan: Option<&PosePlan>,
+        sample_rate_hz: f64,
+    ) -> Result<Self, BankError> {
+        match (plan, source) {
+            (None, _) => Self::from_source(source, spec, sample_rate_hz, 0.0),
+            (Some(p), ModelSource::Chain(robot)) => {
+                Self::pose_scheduled(robot, p.modes_per_link, spec, &p.poses_rad, sample_rate_hz)
+            }
+            (Some(_), _) => Err(unsupported(
+                "poses",
+                "a bank is scheduled over pose on a chain robot only",
+            )),
+        }
+    }
+
     /// A bank over `robot`'s payloads (`spec`'s one `tip_mass_kg` axis) scheduled over its
     /// elbow angle: models in the pose-independent coordinates with `modes_per_link` modes,
     /// designed at `poses_rad` (ascending; one pose gives a bank fixed there), starting at
@@ -310,6 +340,11 @@ impl Bank {
             blended_at: poses_rad[0],
         }));
         Ok(bank)
+    }
+
+    /// The elbow angles a pose-scheduled bank was designed at (`None` for any other bank).
+    pub fn scheduled_poses_rad(&self) -> Option<&[f64]> {
+        self.schedule.as_deref().map(|s| s.poses_rad.as_slice())
     }
 
     /// Moves a pose-scheduled bank's models to the measured elbow angle (held at the grid's

@@ -43,7 +43,7 @@ fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
         let (pose, u) = (swinging_elbow(t, 8.0), belt_moves(t));
         let y = truth.measure(pose, 0.2, u).to_vec();
         scheduled.step(pose, u, &y).unwrap();
-        let tip_true = truth.tip_m(pose);
+        let tip_true = truth.tip_m();
         let tip_sched = (model.position_row(&[pose], tip) * scheduled.state())[0];
         err_sched += (tip_sched - tip_true).powi(2);
         for (i, o) in fixed.iter_mut().enumerate() {

@@ -52,7 +52,7 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
         let (pose, u) = (swinging_elbow(t, 10.0), belt_moves(t));
         let payload = if t < 3.0 { 0.15 } else { 0.35 };
         let y = truth.measure(pose, payload, u).to_vec();
-        let tip_true = truth.tip_m(pose);
+        let tip_true = truth.tip_m();
         let row = model.position_row(&[pose], tip);
         scheduled.set_pose(pose).unwrap();
         scheduled.step(u, &y, &mut est).unwrap();
@@ -130,7 +130,7 @@ fn scheduled_lqr_over_the_pose_damps_the_moving_arm_within_appendix_as_bounds() 
             let y = truth.measure(pose, payload, u).to_vec();
             b.step(u, &y, &mut est).unwrap();
             // The forearm tip's vibration: its motion less the cart's rigid share.
-            deviation[run] += (truth.tip_m(pose) - truth.cart_m() * pose.cos()).powi(2);
+            deviation[run] += (truth.tip_m() - truth.cart_m() * pose.cos()).powi(2);
             truth.step(u);
         }
     }
