@@ -29,6 +29,7 @@ use crate::grpc::proto;
 use crate::grpc::proto::client_frame::Frame as In;
 use crate::metrics::Metrics;
 use crate::service::machine::{MachineSettings, RunMachine};
+use flexstate_core::model::ModelSource;
 
 /// SplitMix64: a small, good-enough generator with a seed per iteration.
 struct Rng(u64);
@@ -338,7 +339,15 @@ fn bank_parser_never_panics() {
 
 #[test]
 fn scenario_parser_never_panics() {
-    let base = parse_robot(crate::demo::DEMO_ROBOT_TOML, Format::Toml).unwrap();
+    // Every scenario against a link, an imported modal and a chain robot.
+    let bases: Vec<ModelSource> = [
+        crate::demo::DEMO_ROBOT_TOML.to_owned(),
+        std::fs::read_to_string("examples/modal/flashman-table10-modal.toml").unwrap(),
+        std::fs::read_to_string("examples/chain/two-link.toml").unwrap(),
+    ]
+    .iter()
+    .map(|t| crate::config::parse_model_source(t, Format::Toml).unwrap())
+    .collect();
     fuzz(
         "scenario",
         &with_json(examples("examples/scenarios", "toml")),
@@ -346,7 +355,9 @@ fn scenario_parser_never_panics() {
             let Ok(c) = parse_document::<ScenarioConfig>(&text(input), format_of(input)) else {
                 return false;
             };
-            let _ = scenario_spec(&c, &base);
+            for base in &bases {
+                let _ = scenario_spec(&c, base);
+            }
             true
         },
     );

@@ -19,7 +19,7 @@ mod common;
 use std::path::PathBuf;
 use std::process::Output;
 
-use common::flexstate;
+use common::{assert_close, flexstate};
 
 fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
@@ -746,6 +746,128 @@ mod simulate {
             assert!(!stderr(&o).contains("panicked"));
         }
     }
+
+    #[test]
+    fn an_imported_modal_robot_simulates_like_the_link_it_was_exported_from() {
+        // §6.4.1 on FLASHMan's modal export, the truth interpolated at 0.281 kg between its
+        // 0.275 and 0.3 kg sets: the bank selects 0.275 kg as on the link robot, and its tip
+        // error is the link run's within 5 % (measured: 2.334 against 2.326 mm; the link's
+        // truth has its own basis, the export's is the bank's model family).
+        let modal = run("examples/scenarios/modal-bank-payload.toml");
+        let link = run("examples/scenarios/bank-payload.toml");
+        assert_eq!(
+            modal["estimators"][0]["final_payload_kg"].as_f64(),
+            Some(0.275)
+        );
+        let (a, b) = (rms_error(&modal, "mmsae"), rms_error(&link, "mmsae"));
+        assert!((a - b).abs() < 0.05 * b, "{a} against {b}");
+        assert!(
+            rms_error(&modal, "kalman-0.25") > 2.0 * a,
+            "a wrong model is worse"
+        );
+        assert_eq!(modal["truth_payload_kg"].as_f64(), Some(0.281));
+        assert_eq!(
+            modal["estimators"][1]["model_payload_kg"].as_f64(),
+            Some(0.25)
+        );
+    }
+
+    #[test]
+    fn a_chain_simulates_with_its_elbow_moving_and_the_pose_scheduled_bank_follows() {
+        // The two-link arm through its workspace with a pick at 3 s: the pose-scheduled bank
+        // holds 0.15 kg before the pick and 0.35 kg after, its tip within 1 mm RMS (measured
+        // 0.68 mm); the bank fixed at 45° reads the tip along the 45° forearm and ends on a
+        // grid edge.
+        let v = run("examples/scenarios/chain-pose-bank.toml");
+        let est = &v["estimators"][0];
+        assert_eq!(est["name"], "pose-scheduled");
+        assert_eq!(
+            est["final_payload_kg"].as_f64().map(|m| (m * 1e3).round()),
+            Some(350.0)
+        );
+        let before = v["payload_estimate_kg"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .rfind(|p| p[0].as_f64().unwrap() < 3.0)
+            .unwrap()[1]
+            .as_f64()
+            .unwrap();
+        assert!((before - 0.15).abs() < 1e-9, "before the pick: {before} kg");
+        let scheduled = rms_error(&v, "pose-scheduled");
+        assert!(scheduled < 1e-3, "{scheduled} m");
+        assert!(rms_error(&v, "fixed-45") > 10.0 * scheduled);
+        assert_eq!(v["stable"], true);
+    }
+
+    #[test]
+    fn the_new_robot_kinds_refuse_what_they_cannot_simulate_naming_the_key() {
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios");
+        let modal = std::fs::read_to_string(dir.join("modal-bank-payload.toml")).unwrap();
+        let chain = std::fs::read_to_string(dir.join("chain-pose-bank.toml")).unwrap();
+        for (text, expect) in [
+            // A state-space robot has no tip or sensors to simulate against.
+            (
+                modal.replace(
+                    "../modal/flashman-table10-modal.toml",
+                    "../state-space/thesis-mass-spring.toml",
+                ),
+                "kind",
+            ),
+            // An imported robot's sets have their own coordinates: no pick.
+            (
+                modal.clone() + "\n[[events]]\nt_s = 1.0\ntip_mass_kg = 0.3\n",
+                "events",
+            ),
+            (
+                modal.replace("value = 0.281", "tip_mass_kg = 0.281"),
+                "truth.tip_mass_kg",
+            ),
+            (modal.replace("value = 0.281", "value = 7.0"), "truth.value"),
+            (
+                modal.replace("model_value = 0.25", "model_tip_mass_kg = 0.25"),
+                "estimators[1].model_tip_mass_kg",
+            ),
+            (
+                modal.replace("selection = \"switching\"", "poses_deg = \"0,10\""),
+                "poses_deg",
+            ),
+            (
+                modal.replace("[truth]", "[truth]\nelbow_deg = 10.0"),
+                "truth.elbow_deg",
+            ),
+            (
+                chain.replace("elbow_period_s = 8.0", ""),
+                "truth.elbow_period_s",
+            ),
+            (
+                chain.replace("tip_mass_kg = 0.15", "value = 0.15"),
+                "truth.value",
+            ),
+            (
+                chain.replace("[truth]", "[truth]\nmodes_per_link = 9"),
+                "modes_per_link",
+            ),
+            // The payload EKF differentiates a link's model.
+            (
+                chain[..chain.find("[[estimators]]\nname = \"fixed-45\"").unwrap()].to_owned()
+                    + "[[estimators]]\nname = \"ekf\"\nobserver = \"payload_ekf\"\n",
+                "estimators[1].observer",
+            ),
+        ] {
+            let path = dir.join(format!(
+                ".bad-kind-{}-{}.toml",
+                std::process::id(),
+                expect.len()
+            ));
+            std::fs::write(&path, &text).unwrap();
+            let o = flexstate(&["simulate", path.to_str().unwrap()]);
+            let _ = std::fs::remove_file(&path);
+            assert!(!o.status.success(), "{expect}: accepted");
+            assert!(stderr(&o).contains(expect), "{expect}: {}", stderr(&o));
+            assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+        }
+    }
 }
 
 mod design {
@@ -1068,42 +1190,6 @@ mod modal {
     use super::*;
     use serde_json::Value;
 
-    /// Every number in `a` against the same place in `b`, relative to the largest |b| of
-    /// the array it sits in (recursing through objects and arrays).
-    fn assert_close(a: &Value, b: &Value, tol: f64, path: &str) {
-        match (a, b) {
-            (Value::Array(x), Value::Array(y)) => {
-                assert_eq!(x.len(), y.len(), "{path}");
-                let scale = y
-                    .iter()
-                    .filter_map(Value::as_f64)
-                    .fold(0.0f64, |m, v| m.max(v.abs()));
-                for (i, (p, q)) in x.iter().zip(y).enumerate() {
-                    match (p.as_f64(), q.as_f64()) {
-                        (Some(p), Some(q)) => assert!(
-                            (p - q).abs() <= tol * scale.max(q.abs()).max(1e-300),
-                            "{path}[{i}]: {p} vs {q}"
-                        ),
-                        _ => assert_close(p, q, tol, &format!("{path}[{i}]")),
-                    }
-                }
-            }
-            (Value::Object(x), Value::Object(_)) => {
-                for (k, v) in x {
-                    assert_close(v, &b[k], tol, &format!("{path}.{k}"));
-                }
-            }
-            (Value::Number(p), Value::Number(q)) => {
-                let (p, q) = (p.as_f64().unwrap(), q.as_f64().unwrap());
-                assert!(
-                    (p - q).abs() <= tol * q.abs().max(1e-300),
-                    "{path}: {p} vs {q}"
-                );
-            }
-            _ => {}
-        }
-    }
-
     #[test]
     fn flashman_exported_and_read_back_gives_the_same_model_and_design() {
         let link = "examples/flashman-table10.toml";
@@ -1411,20 +1497,21 @@ mod chain {
             assert!(!o.status.success(), "case {i} was accepted");
             assert!(stderr(&o).contains(key), "case {i}: {}", stderr(&o));
         }
-        // The simulator's plant is a link's: a chain is refused, naming kind.
+        // A link's scenario runs on the chain too (its PID loop on the cart, a Kalman filter
+        // on the chain's model at its pose), stable; a link-only key is refused by name.
         let robot = std::fs::canonicalize(TWO_LINK).unwrap();
-        let scenario = Scratch::new(
-            "chain-scenario.toml",
-            &std::fs::read_to_string("examples/scenarios/closed-loop-pid.toml")
-                .unwrap()
-                .replace("../flashman-table3.toml", robot.to_str().unwrap()),
+        let pid = std::fs::read_to_string("examples/scenarios/closed-loop-pid.toml")
+            .unwrap()
+            .replace("../flashman-table3.toml", robot.to_str().unwrap());
+        let scenario = Scratch::new("chain-scenario.toml", &pid);
+        let v = json(&["simulate", scenario.path(), "--json"]);
+        assert_eq!(v["stable"], true, "{v}");
+        let ekf = Scratch::new(
+            "chain-ekf.toml",
+            &(pid + "\n[[estimators]]\nname = \"ekf\"\nobserver = \"payload_ekf\"\n"),
         );
-        let o = flexstate(&["simulate", scenario.path()]);
+        let o = flexstate(&["simulate", ekf.path()]);
         assert!(!o.status.success());
-        assert!(
-            stderr(&o).contains("kind") && stderr(&o).contains("gantry or rotary"),
-            "{}",
-            stderr(&o)
-        );
+        assert!(stderr(&o).contains("observer"), "{}", stderr(&o));
     }
 }

@@ -155,7 +155,7 @@ async fn a_pose_scheduled_run_follows_the_elbow_through_the_service() {
     let spec = config.checked_spec(3, 1000).unwrap();
     let plan = config.pose_plan(&|f| f.to_owned()).unwrap();
     let mut bank =
-        Bank::from_plan(&ModelSource::Chain(arm()), spec, plan.as_ref(), 1000.0).unwrap();
+        Bank::from_plan(&ModelSource::Chain(arm()), spec, plan.as_ref(), 1000.0, 0.0).unwrap();
     let mut est = bank.new_estimate();
     for (smp, got) in samples.iter().zip(&run.estimates) {
         bank.set_pose(smp.joint_angles_rad[0]).unwrap();

@@ -1019,24 +1019,51 @@ async fn a_scenario_runs_server_side_like_the_cli() {
     let s = Server::start(&db, &[]);
     let (st, _) = post(&s, "/api/v1/robots?id=flashman-table10", &robot_json()).await;
     assert_eq!(st, 201);
-    let scenario = std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios/bank-payload.toml"),
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    // A link, an imported modal and a chain robot stored over REST, each with its scenario.
+    for (id, file) in [
+        ("modal", "examples/modal/flashman-table10-modal.toml"),
+        ("arm", "examples/chain/two-link.toml"),
+    ] {
+        let text = std::fs::read_to_string(root.join(file)).unwrap();
+        let r = post_as(
+            &s,
+            &format!("/api/v1/robots?id={id}"),
+            "application/toml",
+            &text,
+        )
+        .await;
+        assert_eq!(r.status().as_u16(), 201, "{}", r.text().await.unwrap());
+    }
+    for (robot, scenario) in [
+        ("flashman-table10", "bank-payload.toml"),
+        ("modal", "modal-bank-payload.toml"),
+        ("arm", "chain-pose-bank.toml"),
+    ] {
+        let path = root.join("examples/scenarios").join(scenario);
+        let text = std::fs::read_to_string(&path).unwrap();
+        let mut v: Value = toml::from_str::<toml::Value>(&text)
+            .map(|t| serde_json::to_value(t).unwrap())
+            .unwrap();
+        v["robot"] = json!(robot);
+        let (st, report) = post(&s, "/api/v1/simulations", &v.to_string()).await;
+        assert_eq!(st, 200, "{scenario}: {}", report["detail"]);
+        let cli = Command::new(env!("CARGO_BIN_EXE_flexstate"))
+            .args(["simulate", "--json"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        let cli: Value = serde_json::from_slice(&cli.stdout).unwrap();
+        // A stored robot is parsed from its stored document: the same numbers up to the
+        // last bits of a modal robot's normalised sets.
+        assert_close(&report["estimators"], &cli["estimators"], 1e-12, scenario);
+        assert_eq!(report["samples"], cli["samples"], "{scenario}");
+    }
+    let mut v: Value = toml::from_str::<toml::Value>(
+        &std::fs::read_to_string(root.join("examples/scenarios/bank-payload.toml")).unwrap(),
     )
+    .map(|t| serde_json::to_value(t).unwrap())
     .unwrap();
-    let mut v: Value = toml::from_str::<toml::Value>(&scenario)
-        .map(|t| serde_json::to_value(t).unwrap())
-        .unwrap();
-    v["robot"] = json!("flashman-table10");
-    let (st, report) = post(&s, "/api/v1/simulations", &v.to_string()).await;
-    assert_eq!(st, 200, "{}", report["detail"]);
-    let cli = Command::new(env!("CARGO_BIN_EXE_flexstate"))
-        .args(["simulate", "--json"])
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios/bank-payload.toml"))
-        .output()
-        .unwrap();
-    let cli: Value = serde_json::from_slice(&cli.stdout).unwrap();
-    assert_eq!(report["estimators"], cli["estimators"]);
-    assert_eq!(report["samples"], cli["samples"]);
     // Unknown robot and too long a run.
     v["robot"] = json!("nope");
     let (st, _) = post(&s, "/api/v1/simulations", &v.to_string()).await;

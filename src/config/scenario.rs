@@ -15,15 +15,15 @@ use flexstate_core::analysis::cycle::THESIS_SETTLE_TOLERANCE_M_S2;
 use flexstate_core::control::{Cycle, InputShaper, Leg, ShaperKind};
 use flexstate_core::estimate::ObserverForm;
 use flexstate_core::estimate::bank::MAX_MODELS;
-use flexstate_core::model::{ModalModel, ModeLabel, Robot};
-use flexstate_core::sim::SensorNoise;
+use flexstate_core::model::{ChainRobot, ModalRobot, ModeLabel, ModelSource, Robot, SensorSpec};
 use flexstate_core::sim::scenario::{
     Controller, EstimatorSpec, ObserverDesign, PayloadEvent, RunResult, RunSpec, SensorFault,
     SensorFaultKind,
 };
+use flexstate_core::sim::{JointMotion, SensorNoise, Truth};
 
 use super::bank::{BankConfig, SchedulingConfig};
-use super::{ConfigError, Format, parse_document, parse_robot};
+use super::{ConfigError, Format, parse_document, parse_model_source};
 
 /// A scenario file.
 #[derive(Debug, Clone, Deserialize, ToSchema)]
@@ -77,10 +77,22 @@ fn default_substeps() -> usize {
 #[derive(Debug, Clone, Default, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TruthConfig {
-    /// True payload, kg (default: the robot file's).
+    /// True payload, kg (link and chain robots; default: the robot file's).
     pub tip_mass_kg: Option<f64>,
-    /// True cart damping, N·s/m (gantry; default: the robot file's).
+    /// True cart damping, N·s/m (gantry and chain; default: the robot file's).
     pub cart_damping_n_s_m: Option<f64>,
+    /// An imported modal robot's true value of its parameter (default: its lowest set's).
+    pub value: Option<f64>,
+    /// A chain's elbow angle at the start, deg (default: the robot file's).
+    pub elbow_deg: Option<f64>,
+    /// A chain's elbow swings from `elbow_deg` to this and back every `elbow_period_s`
+    /// (a 1 − cos profile); without it the elbow holds still.
+    pub elbow_to_deg: Option<f64>,
+    /// The swing's period, s (required with `elbow_to_deg`).
+    pub elbow_period_s: Option<f64>,
+    /// A chain truth's modes per link (default 4: one more than a bank's default, so the
+    /// truth is not the estimators' model).
+    pub modes_per_link: Option<usize>,
 }
 
 /// `[noise]`.
@@ -247,8 +259,10 @@ impl Default for ControllerConfig {
 pub struct EstimatorConfig {
     /// Name.
     pub name: String,
-    /// Modelled payload, kg (default: the truth payload).
+    /// Modelled payload, kg (link and chain robots; default: the truth payload).
     pub model_tip_mass_kg: Option<f64>,
+    /// An imported modal robot's modelled value of its parameter (default: the truth's).
+    pub model_value: Option<f64>,
     /// The observer (default `kalman`).
     #[serde(default)]
     pub observer: ObserverKind,
@@ -431,31 +445,190 @@ pub fn parse_scenario(
     let path = base_dir.join(&c.robot);
     let robot_text = std::fs::read_to_string(&path)
         .map_err(|e| invalid("robot", format!("cannot read {}: {e}", path.display())))?;
-    let base = parse_robot(&robot_text, Format::from_path(&path))?;
+    let base = parse_model_source(&robot_text, Format::from_path(&path)).map_err(|e| match e {
+        ConfigError::Invalid { field, .. } if field == "kind" => invalid(
+            "kind",
+            "the simulator takes gantry, rotary, modal and chain robots: a state_space robot has no tip or sensor geometry to simulate against (`flexstate design` computes its closed loop)",
+        ),
+        other => other,
+    })?;
     let spec = scenario_spec(&c, &base)?;
     Ok((c, spec))
 }
 
-/// The run of scenario `c` on robot `base` (the scenario's `robot` already resolved: a file
-/// for the CLI, a stored robot for `POST /api/v1/simulations`).
-pub fn scenario_spec(c: &ScenarioConfig, base: &Robot) -> Result<RunSpec, ConfigError> {
+/// `sensors` of the robot's, by id, in the scenario's order (all when none are named).
+fn chosen_sensors(known: &[SensorSpec], ids: &[String]) -> Result<Vec<SensorSpec>, ConfigError> {
+    if ids.is_empty() {
+        return Ok(known.to_vec());
+    }
+    ids.iter()
+        .map(|id| {
+            known.iter().find(|s| &s.id == id).cloned().ok_or_else(|| {
+                let names: Vec<&str> = known.iter().map(|s| s.id.as_str()).collect();
+                invalid(
+                    "sensors",
+                    format!(
+                        "no sensor '{id}' on the robot (known: {})",
+                        names.join(", ")
+                    ),
+                )
+            })
+        })
+        .collect()
+}
+
+/// Refuses the `[truth]` keys a robot kind does not have.
+fn refuse_keys(given: &[(bool, &str)], kind: &str) -> Result<(), ConfigError> {
+    match given.iter().find(|(g, _)| *g) {
+        Some((_, key)) => Err(invalid(
+            &format!("truth.{key}"),
+            format!("not for a {kind} robot"),
+        )),
+        None => Ok(()),
+    }
+}
+
+/// The truth of scenario `c` on robot `base`: its sensors, payload or value, damping and,
+/// for a chain, its elbow.
+fn truth_of(c: &ScenarioConfig, base: &ModelSource) -> Result<Truth, ConfigError> {
+    let t = &c.truth;
     let sensor_ids = c.sensors.clone().unwrap_or_default();
-    let mut truth = robot_with(base, c.truth.tip_mass_kg, &sensor_ids)?;
-    if let Some(d) = c.truth.cart_damping_n_s_m {
-        let mut s = truth.spec().clone();
-        match &mut s.drive {
-            flexstate_core::model::DriveSpec::Gantry {
-                cart_damping_n_s_m, ..
-            } => *cart_damping_n_s_m = d,
-            flexstate_core::model::DriveSpec::Rotary { .. } => {
+    let chain_keys = [
+        (t.elbow_deg.is_some(), "elbow_deg"),
+        (t.elbow_to_deg.is_some(), "elbow_to_deg"),
+        (t.elbow_period_s.is_some(), "elbow_period_s"),
+        (t.modes_per_link.is_some(), "modes_per_link"),
+    ];
+    match base {
+        ModelSource::Link(robot) => {
+            refuse_keys(&chain_keys, "link")?;
+            refuse_keys(
+                &[(t.value.is_some(), "value")],
+                "link (its truth is tip_mass_kg)",
+            )?;
+            let mut truth = robot_with(robot, t.tip_mass_kg, &sensor_ids)?;
+            if let Some(d) = t.cart_damping_n_s_m {
+                let mut s = truth.spec().clone();
+                match &mut s.drive {
+                    flexstate_core::model::DriveSpec::Gantry {
+                        cart_damping_n_s_m, ..
+                    } => *cart_damping_n_s_m = d,
+                    flexstate_core::model::DriveSpec::Rotary { .. } => {
+                        return Err(invalid(
+                            "truth.cart_damping_n_s_m",
+                            "only a gantry has a cart",
+                        ));
+                    }
+                }
+                truth = Robot::new(s)?;
+            }
+            Ok(Truth::Link(truth))
+        }
+        ModelSource::Imported(robot) => {
+            refuse_keys(&chain_keys, "modal")?;
+            refuse_keys(
+                &[
+                    (t.tip_mass_kg.is_some(), "tip_mass_kg"),
+                    (t.cart_damping_n_s_m.is_some(), "cart_damping_n_s_m"),
+                ],
+                "modal (its truth is `value` of its parameter)",
+            )?;
+            if !c.events.is_empty() {
                 return Err(invalid(
-                    "truth.cart_damping_n_s_m",
-                    "only a gantry has a cart",
+                    "events",
+                    "an imported modal robot's sets have their own modal coordinates, so a payload change cannot carry its state over",
                 ));
             }
+            let mut spec = robot.spec().clone();
+            spec.sensors = chosen_sensors(robot.sensors(), &sensor_ids)?;
+            let robot = ModalRobot::new(spec)?;
+            let value = t
+                .value
+                .unwrap_or_else(|| ModelSource::Imported(robot.clone()).reference_value());
+            robot
+                .model_at(value)
+                .map_err(|e| invalid("truth.value", e.to_string()))?;
+            Ok(Truth::Imported { robot, value })
         }
-        truth = Robot::new(s)?;
+        ModelSource::Chain(robot) => {
+            refuse_keys(
+                &[(t.value.is_some(), "value")],
+                "chain (its truth is tip_mass_kg)",
+            )?;
+            let mut spec = robot.spec().clone();
+            spec.sensors = chosen_sensors(robot.sensors(), &sensor_ids)?;
+            if let Some(m) = t.tip_mass_kg {
+                spec.tip.mass_kg = m;
+            }
+            if let Some(d) = t.cart_damping_n_s_m {
+                spec.cart_damping_n_s_m = d;
+            }
+            let robot = ChainRobot::new(spec)?;
+            let from_rad = match t.elbow_deg {
+                Some(d) => d.to_radians(),
+                None => robot.pose_rad().first().copied().unwrap_or(0.0),
+            };
+            let period_s = match (t.elbow_to_deg, t.elbow_period_s) {
+                (None, None) => None,
+                (Some(_), Some(p)) if p.is_finite() && p > 0.0 => Some(p),
+                (Some(_), Some(_)) => {
+                    return Err(invalid("truth.elbow_period_s", "must be positive"));
+                }
+                (Some(_), None) => {
+                    return Err(invalid(
+                        "truth.elbow_period_s",
+                        "required with elbow_to_deg",
+                    ));
+                }
+                (None, Some(_)) => {
+                    return Err(invalid(
+                        "truth.elbow_to_deg",
+                        "required with elbow_period_s",
+                    ));
+                }
+            };
+            let to_rad = t.elbow_to_deg.map_or(from_rad, f64::to_radians);
+            if !(from_rad.is_finite() && to_rad.is_finite()) {
+                return Err(invalid("truth.elbow_deg", "must be finite"));
+            }
+            Ok(Truth::Chain {
+                robot,
+                modes_per_link: t.modes_per_link.unwrap_or(4),
+                elbow: JointMotion {
+                    from_rad,
+                    to_rad,
+                    period_s,
+                },
+            })
+        }
     }
+}
+
+/// The parameter value estimator `e` believes: a payload for a link or chain, an imported
+/// robot's `model_value`; the truth's by default.
+fn model_value(e: &EstimatorConfig, truth: &Truth, field: &str) -> Result<f64, ConfigError> {
+    let (given, other, other_key) = match truth {
+        Truth::Imported { .. } => (e.model_value, e.model_tip_mass_kg, "model_tip_mass_kg"),
+        _ => (e.model_tip_mass_kg, e.model_value, "model_value"),
+    };
+    if other.is_some() {
+        return Err(invalid(
+            &format!("{field}.{other_key}"),
+            match truth {
+                Truth::Imported { .. } => {
+                    "an imported robot's estimator believes model_value of its parameter"
+                }
+                _ => "a link or chain robot's estimator believes model_tip_mass_kg",
+            },
+        ));
+    }
+    Ok(given.unwrap_or_else(|| truth.value()))
+}
+
+/// The run of scenario `c` on robot `base` (the scenario's `robot` already resolved: a file
+/// for the CLI, a stored robot for `POST /api/v1/simulations`).
+pub fn scenario_spec(c: &ScenarioConfig, base: &ModelSource) -> Result<RunSpec, ConfigError> {
+    let truth = truth_of(c, base)?;
     if truth.sensors().is_empty() {
         return Err(invalid("sensors", "the run needs at least one sensor"));
     }
@@ -480,11 +653,7 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &Robot) -> Result<RunSpec, Config
     let mut estimators = Vec::with_capacity(c.estimators.len());
     for (i, e) in c.estimators.iter().enumerate() {
         let field = |f: &str| format!("estimators[{i}].{f}");
-        let model = robot_with(
-            &truth,
-            e.model_tip_mass_kg.or(Some(truth.tip().mass_kg)),
-            &[],
-        )?;
+        let value = model_value(e, &truth, &format!("estimators[{i}]"))?;
         let input_std = e.input_std.unwrap_or(1e-4);
         let state_variance = e.state_variance.unwrap_or(1e-12);
         if e.bank.is_some() != (e.observer == ObserverKind::Bank) {
@@ -539,10 +708,19 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &Robot) -> Result<RunSpec, Config
                     drive_position_weight: c.controller.drive_position_weight,
                     input_weight: c.controller.input_weight,
                 });
-                let spec = bank.to_spec(truth.sensors().len(), MAX_MODELS, &|f| {
-                    field(&format!("bank.{f}"))
-                })?;
-                ObserverDesign::Bank(Box::new(spec))
+                let bank_field = |f: &str| field(&format!("bank.{f}"));
+                let spec = bank.to_spec(truth.sensors().len(), MAX_MODELS, &bank_field)?;
+                let poses = bank.pose_plan(&bank_field)?;
+                if poses.is_some() && !matches!(truth, Truth::Chain { .. }) {
+                    return Err(invalid(
+                        &bank_field("poses_deg"),
+                        "a bank is scheduled over pose on a chain robot only",
+                    ));
+                }
+                ObserverDesign::Bank {
+                    spec: Box::new(spec),
+                    poses,
+                }
             }
             ObserverKind::PayloadEkf => ObserverDesign::PayloadEkf {
                 input_std: e.input_std.unwrap_or(1e-5),
@@ -556,7 +734,8 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &Robot) -> Result<RunSpec, Config
         };
         estimators.push(EstimatorSpec {
             name: e.name.clone(),
-            model,
+            model: truth.source(),
+            value,
             design,
             form,
         });
@@ -599,8 +778,10 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &Robot) -> Result<RunSpec, Config
                 ShaperName::Zvd => ShaperKind::Zvd,
                 ShaperName::Ei => ShaperKind::Ei,
             };
-            let model_robot = estimators.first().map_or(&truth, |e| &e.model);
-            let modal = ModalModel::new(model_robot)?;
+            let modal = match estimators.first() {
+                Some(e) => e.model.model_at(e.value)?,
+                None => truth.source().model_at(truth.value())?,
+            };
             let mode = modal
                 .frequencies()
                 .iter()
@@ -769,7 +950,7 @@ impl SimulationReport {
             .position(|p| !p.is_empty());
         Self {
             scenario: c.name.clone(),
-            truth_payload_kg: spec.truth.tip().mass_kg,
+            truth_payload_kg: spec.truth.value(),
             controller: c.controller.kind,
             estimators: result
                 .estimators
@@ -778,7 +959,7 @@ impl SimulationReport {
                 .zip(&spec.estimators)
                 .map(|((m, ec), es)| EstimatorReport {
                     name: m.name.clone(),
-                    model_payload_kg: es.model.tip().mass_kg,
+                    model_payload_kg: es.value,
                     observer: ec.observer,
                     tip_rms_error_m: m.tip_rms_error_m,
                     tip_peak_error_m: m.tip_peak_error_m,

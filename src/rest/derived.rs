@@ -230,7 +230,7 @@ pub async fn bank_design(
     let subject = format!("bank '{id}' on robot '{}'", q.robot);
     let built = s
         .expensive(move |_| {
-            Bank::from_plan(&robot, spec, plan.as_ref(), fs).map_err(|e| e.to_string())
+            Bank::from_plan(&robot, spec, plan.as_ref(), fs, 0.0).map_err(|e| e.to_string())
         })
         .await?
         .map_err(|e| ServiceError::precondition(subject, e))?;

@@ -9,8 +9,6 @@ use axum::extract::{Query, State};
 use serde::Deserialize;
 use utoipa::IntoParams;
 
-use flexstate_core::model::ModelSource;
-
 use super::{body, query};
 use crate::config::scenario::{ScenarioConfig, SimulationReport, scenario_spec};
 use crate::error::{Problem, ServiceError};
@@ -41,12 +39,6 @@ pub async fn simulate(
     let q = query(q)?;
     let c: ScenarioConfig = body(&headers, b)?.parse()?;
     let (_, robot) = s.robot(&c.robot, q.robot_revision).await?;
-    let ModelSource::Link(robot) = robot else {
-        return Err(ServiceError::precondition(
-            format!("robot '{}'", c.robot),
-            "is an imported modal robot: simulations build their plant from a link (gantry or rotary)",
-        ));
-    };
     let spec = scenario_spec(&c, &robot).map_err(|e| ServiceError::config("", e))?;
     let samples = spec.motion.duration_s() * spec.sample_rate_hz;
     if !(samples.is_finite() && samples <= MAX_SIMULATION_SAMPLES) {

@@ -217,7 +217,7 @@ pub async fn build_bank(
         limits.check_models("bank.poses_deg", count.saturating_mul(p.poses_rad.len()))?;
     }
     let robot = robot.clone();
-    tokio::task::spawn_blocking(move || Bank::from_plan(&robot, spec, plan.as_ref(), fs))
+    tokio::task::spawn_blocking(move || Bank::from_plan(&robot, spec, plan.as_ref(), fs, 0.0))
         .await
         .map_err(|e| ServiceError::Internal(e.to_string()))?
         .map_err(|e| ServiceError::precondition("bank", format!("does not fit the robot: {e}")))

@@ -471,3 +471,39 @@ pub async fn stream_then_vanish(
     assert_eq!(status, "interrupted");
     run_id
 }
+
+/// Every number in `a` against the same place in `b`, relative to the largest |b| of
+/// the array it sits in (recursing through objects and arrays).
+pub fn assert_close(a: &Value, b: &Value, tol: f64, path: &str) {
+    match (a, b) {
+        (Value::Array(x), Value::Array(y)) => {
+            assert_eq!(x.len(), y.len(), "{path}");
+            let scale = y
+                .iter()
+                .filter_map(Value::as_f64)
+                .fold(0.0f64, |m, v| m.max(v.abs()));
+            for (i, (p, q)) in x.iter().zip(y).enumerate() {
+                match (p.as_f64(), q.as_f64()) {
+                    (Some(p), Some(q)) => assert!(
+                        (p - q).abs() <= tol * scale.max(q.abs()).max(1e-300),
+                        "{path}[{i}]: {p} vs {q}"
+                    ),
+                    _ => assert_close(p, q, tol, &format!("{path}[{i}]")),
+                }
+            }
+        }
+        (Value::Object(x), Value::Object(_)) => {
+            for (k, v) in x {
+                assert_close(v, &b[k], tol, &format!("{path}.{k}"));
+            }
+        }
+        (Value::Number(p), Value::Number(q)) => {
+            let (p, q) = (p.as_f64().unwrap(), q.as_f64().unwrap());
+            assert!(
+                (p - q).abs() <= tol * q.abs().max(1e-300),
+                "{path}: {p} vs {q}"
+            );
+        }
+        _ => {}
+    }
+}

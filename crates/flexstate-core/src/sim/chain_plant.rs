@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use super::plant::{SensorNoise, standard_normal};
 use crate::linalg::zoh;
 use crate::model::chain_lpv::ChainLpv;
-use crate::model::{ChainRobot, LinearModel, ModelError};
+use crate::model::{ChainRobot, LinearModel, Measurement, ModelError, OutputRow};
 
 /// A simulated chain robot.
 #[derive(Debug, Clone)]
@@ -28,10 +28,12 @@ pub struct ChainPlant {
     z: DVector<f64>,
     pose_rad: Vec<f64>,
     tip_mass_kg: f64,
-    /// The model at `pose_rad` and `tip_mass_kg`, and its hold over one sample.
+    /// The model at `pose_rad` and `tip_mass_kg`, its hold over one sample and its tip
+    /// acceleration row.
     model: LinearModel,
     ad: DMatrix<f64>,
     bd: DMatrix<f64>,
+    tip_acceleration: OutputRow,
 }
 
 impl ChainPlant {
@@ -49,7 +51,14 @@ impl ChainPlant {
         let tip_mass_kg = robot.spec().tip.mass_kg;
         let model = chain.linear_model(&pose_rad, tip_mass_kg)?;
         let (ad, bd) = zoh(&model.a, &model.b, 1.0 / sample_rate_hz);
+        let tip_acceleration = chain.output_row(
+            &pose_rad,
+            tip_mass_kg,
+            Measurement::Acceleration,
+            chain.length_m(),
+        )?;
         Ok(Self {
+            tip_acceleration,
             z: DVector::zeros(2 * chain.dof()),
             chain,
             sample_rate_hz,
@@ -80,6 +89,12 @@ impl ChainPlant {
             return Ok(());
         }
         let model = self.chain.linear_model(pose_rad, tip_mass_kg)?;
+        self.tip_acceleration = self.chain.output_row(
+            pose_rad,
+            tip_mass_kg,
+            Measurement::Acceleration,
+            self.chain.length_m(),
+        )?;
         (self.ad, self.bd) = zoh(&model.a, &model.b, 1.0 / self.sample_rate_hz);
         self.model = model;
         self.pose_rad.clear();
@@ -101,6 +116,18 @@ impl ChainPlant {
                 clean
             });
         }
+    }
+
+    /// Puts the arm at rest at its static equilibrium under a held input `u` (the same at
+    /// every pose and payload: K and Q do not depend on them).
+    pub fn settle_at(&mut self, u: f64) -> Result<(), ModelError> {
+        self.z = self.chain.equilibrium_per_unit_input()? * u;
+        Ok(())
+    }
+
+    /// The end of the chain's acceleration along its last link's normal under `u`, m/s².
+    pub fn tip_acceleration_m_s2(&self, u: f64) -> f64 {
+        (&self.tip_acceleration.c * &self.z)[0] + self.tip_acceleration.d * u
     }
 
     /// One sample under the held input `u`.

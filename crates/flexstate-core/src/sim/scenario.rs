@@ -20,11 +20,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use nalgebra::DVector;
 
-use super::plant::{Plant, SensorNoise};
+use super::plant::SensorNoise;
+use super::truth::{Truth, TruthPlant};
 use crate::control::{ControlError, Cycle, InputShaper, Lqr, OutputPenalty};
 use crate::estimate::ObserverForm;
-use crate::estimate::bank::BankSpec;
-use crate::model::{Measurement, ModelError, Robot};
+use crate::estimate::bank::{BankSpec, PosePlan};
+use crate::model::{Measurement, ModelError, ModelSource};
 
 mod estimators;
 mod metrics;
@@ -57,8 +58,15 @@ pub enum ObserverDesign {
         /// Initial payload standard deviation, kg.
         initial_mass_std_kg: f64,
     },
-    /// A multiple-model bank (`estimate::bank`) around the estimator's model.
-    Bank(Box<BankSpec>),
+    /// A multiple-model bank (`estimate::bank`) over the estimator's model source; a chain's
+    /// scheduled over its elbow angle when `poses` is given (it then moves to the truth's
+    /// angle before every sample).
+    Bank {
+        /// The bank.
+        spec: Box<BankSpec>,
+        /// A chain's pose schedule.
+        poses: Option<PosePlan>,
+    },
     /// The Kalman gain plus a Walcott–Zak switching term (eq. 267–268).
     SlidingMode {
         /// Input disturbance of the underlying Kalman design.
@@ -82,9 +90,12 @@ pub enum ObserverDesign {
 pub struct EstimatorSpec {
     /// Name in reports.
     pub name: String,
-    /// The model it believes (e.g. the truth robot with another payload); its sensors must be
-    /// the run's sensors.
-    pub model: Robot,
+    /// The robot it believes (e.g. the truth's description); its sensors must be the run's
+    /// sensors.
+    pub model: ModelSource,
+    /// The parameter value it believes (a payload, kg, or an imported robot's parameter):
+    /// its model is `model.model_at(value)` (a bank's candidates are its own).
+    pub value: f64,
     /// Gain design.
     pub design: ObserverDesign,
     /// Observer form.
@@ -173,7 +184,7 @@ impl SensorFault {
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunSpec {
     /// The truth plant (its sensors are what is measured).
-    pub truth: Robot,
+    pub truth: Truth,
     /// Sample rate, Hz.
     pub sample_rate_hz: f64,
     /// Internal plant sub-steps per sample.
@@ -227,7 +238,10 @@ impl EstimatorSpec {
     /// Observer models it steps per sample: a bank's candidates, or one.
     pub fn models(&self) -> usize {
         match &self.design {
-            ObserverDesign::Bank(b) => b.axes.iter().map(|a| a.values.len()).product(),
+            ObserverDesign::Bank { spec, poses } => {
+                let candidates: usize = spec.axes.iter().map(|a| a.values.len()).product();
+                candidates * poses.as_ref().map_or(1, |p| p.poses_rad.len())
+            }
             _ => 1,
         }
     }
@@ -385,7 +399,7 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
             ));
         }
     }
-    let mut plant = Plant::new(&spec.truth, fs, spec.substeps, spec.noise)?;
+    let mut plant = TruthPlant::new(&spec.truth, fs, spec.substeps, spec.noise)?;
     let start = spec.motion.at(0.0).0;
     plant.settle_at(start)?;
     let shaper_time = spec.shaper.as_ref().map_or(0.0, InputShaper::duration_s);
@@ -491,6 +505,14 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
             plant.set_tip_mass(events[next_event].tip_mass_kg)?;
             next_event += 1;
         }
+        // A chain's elbow moves before the sample; its angle is measured with it, so the
+        // pose-scheduled banks move to it before the command and the step.
+        if let Some(pose) = plant.move_joints(t)? {
+            for est in &mut estimators {
+                est.set_pose(pose)
+                    .map_err(|e| invalid("truth.elbow", e.to_string()))?;
+            }
+        }
         let r = reference(t);
         let u = match (&spec.controller, &lqr_gain) {
             (Controller::Lqr { .. }, Some(kvec)) => {
@@ -507,7 +529,7 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
                 _ => r,
             },
             (Controller::Pid { kp, ki, kd }, _) => {
-                let e = r - plant.measured_input(plant.drive_position());
+                let e = r - plant.measured_input(plant.drive_position(), &spec.noise);
                 integral += e / fs;
                 let de = if k == 0 { 0.0 } else { (e - prev_err) * fs };
                 prev_err = e;
@@ -520,7 +542,7 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
         for f in &spec.sensor_faults {
             f.apply(t, &mut y);
         }
-        let u_meas = plant.measured_input(u);
+        let u_meas = plant.measured_input(u, &spec.noise);
         let tip_true = plant.tip_position();
         for (i, est) in estimators.iter_mut().enumerate() {
             let before = est.tip();
@@ -552,7 +574,7 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
         trace.command.push(u);
         trace.tip_true_m.push(tip_true);
         trace.tip_acceleration_m_s2.push(acc);
-        trace.payload_kg.push(plant.robot().tip().mass_kg);
+        trace.payload_kg.push(plant.value());
         if !stable {
             break;
         }

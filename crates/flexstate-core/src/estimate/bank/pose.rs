@@ -189,18 +189,25 @@ pub struct PosePlan {
 
 impl Bank {
     /// `source`'s bank: scheduled over `plan`'s poses when there is one (a chain robot's
-    /// only, refused naming `poses` otherwise), else [`Bank::from_source`] at rest.
+    /// only, refused naming `poses` otherwise), else [`Bank::from_source`]; at rest under
+    /// the input `u0`.
     pub fn from_plan(
         source: &ModelSource,
         spec: BankSpec,
         plan: Option<&PosePlan>,
         sample_rate_hz: f64,
+        u0: f64,
     ) -> Result<Self, BankError> {
         match (plan, source) {
-            (None, _) => Self::from_source(source, spec, sample_rate_hz, 0.0),
-            (Some(p), ModelSource::Chain(robot)) => {
-                Self::pose_scheduled(robot, p.modes_per_link, spec, &p.poses_rad, sample_rate_hz)
-            }
+            (None, _) => Self::from_source(source, spec, sample_rate_hz, u0),
+            (Some(p), ModelSource::Chain(robot)) => Self::pose_scheduled(
+                robot,
+                p.modes_per_link,
+                spec,
+                &p.poses_rad,
+                sample_rate_hz,
+                u0,
+            ),
             (Some(_), _) => Err(unsupported(
                 "poses",
                 "a bank is scheduled over pose on a chain robot only",
@@ -211,13 +218,14 @@ impl Bank {
     /// A bank over `robot`'s payloads (`spec`'s one `tip_mass_kg` axis) scheduled over its
     /// elbow angle: models in the pose-independent coordinates with `modes_per_link` modes,
     /// designed at `poses_rad` (ascending; one pose gives a bank fixed there), starting at
-    /// rest at the first pose.
+    /// the first pose at rest under the input `u0` (K⁻¹Q·u0: the same at every pose).
     pub fn pose_scheduled(
         robot: &ChainRobot,
         modes_per_link: usize,
         spec: BankSpec,
         poses_rad: &[f64],
         sample_rate_hz: f64,
+        u0: f64,
     ) -> Result<Self, BankError> {
         spec.check(robot.sensors().len())?;
         if robot.spec().links.len() != 2 {
@@ -286,7 +294,7 @@ impl Bank {
             Ok(Built {
                 values: vec![axis.values[i]],
                 index: vec![i],
-                z0: DVector::zeros(c.model.ad.nrows()),
+                z0: &z_unit * u0,
                 tip_row: c.tip_row.clone(),
                 tip_velocity_row,
                 dm: c.model.clone(),
@@ -308,7 +316,7 @@ impl Bank {
             })
         };
         let source = ModelSource::Chain(robot.clone());
-        let mut bank = Self::from_candidates(&source, &spec, sample_rate_hz, 0.0, None, build)?;
+        let mut bank = Self::from_candidates(&source, &spec, sample_rate_hz, u0, None, build)?;
         if spec.scheduling.is_some() {
             // Appendix A over the whole grid: each candidate's worst closed-loop radius over
             // the poses, and δ between neighbours in payload and in pose.

@@ -7,12 +7,12 @@
 use nalgebra::DVector;
 
 use super::{EstimatorSpec, ObserverDesign, RunError, RunSpec, invalid};
-use crate::estimate::bank::{Bank, BankEstimate, BuildWhenDue, Recentring};
+use crate::estimate::bank::{Bank, BankError, BankEstimate, BuildWhenDue, Recentring};
 use crate::estimate::{
     EkfNoise, KalmanDesign, LinearObserver, NoiseModel, ObserverError, ObserverForm, PayloadEkf,
     StateObserver, Switching, pole_placement_gain, sliding_mode_gain,
 };
-use crate::model::{DiscreteModel, ModalModel};
+use crate::model::{DiscreteModel, ModalModel, ModelSource};
 
 /// The observer of one estimator.
 pub(super) enum Filter {
@@ -63,6 +63,15 @@ impl Estimator {
         }
     }
 
+    /// Moves a pose-scheduled bank to the measured elbow angle (every other estimator keeps
+    /// its model).
+    pub(super) fn set_pose(&mut self, pose_rad: f64) -> Result<(), BankError> {
+        match &mut self.filter {
+            Filter::Bank(b, _, _) if b.scheduled_poses_rad().is_some() => b.set_pose(pose_rad),
+            _ => Ok(()),
+        }
+    }
+
     pub(super) fn is_prediction_form(&self) -> bool {
         matches!(&self.filter, Filter::Linear(o, _) if o.form() == ObserverForm::Prediction)
     }
@@ -106,7 +115,7 @@ pub(super) fn build_estimator(
     if ids.is_empty() {
         return Err(invalid("sensors", "a run needs at least one sensor"));
     }
-    let modal = ModalModel::new(&spec.model)?;
+    let modal = spec.model.model_at(spec.value)?;
     let dm = DiscreteModel::new(
         &modal,
         run.sample_rate_hz,
@@ -137,7 +146,14 @@ pub(super) fn build_estimator(
                 mass_std_per_sqrt_s: *mass_std_per_sqrt_s,
                 initial_mass_std_kg: *initial_mass_std_kg,
             };
-            let ekf = PayloadEkf::new(&spec.model, run.sample_rate_hz, noise, start)
+            let ModelSource::Link(robot) = &spec.model else {
+                return Err(invalid(
+                    field("observer"),
+                    "the payload EKF differentiates a link's model in its payload: a link robot only",
+                ));
+            };
+            let robot = robot.with_tip_mass(spec.value)?;
+            let ekf = PayloadEkf::new(&robot, run.sample_rate_hz, noise, start)
                 .map_err(|e| invalid(field("design"), e.to_string()))?;
             return Ok((
                 Estimator {
@@ -151,10 +167,14 @@ pub(super) fn build_estimator(
                 dm,
             ));
         }
-        ObserverDesign::Bank(bank_spec) => {
-            let bank = Bank::new(
+        ObserverDesign::Bank {
+            spec: bank_spec,
+            poses,
+        } => {
+            let bank = Bank::from_plan(
                 &spec.model,
                 (**bank_spec).clone(),
+                poses.as_ref(),
                 run.sample_rate_hz,
                 start,
             )

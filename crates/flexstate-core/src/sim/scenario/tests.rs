@@ -3,8 +3,8 @@
 use super::*;
 use crate::analysis::cycle::THESIS_SETTLE_TOLERANCE_M_S2;
 use crate::control::Leg;
-use crate::model::ModalModel;
 use crate::model::presets::flashman_table10;
+use crate::model::{ModalModel, Robot};
 
 fn robot(payload: f64) -> Robot {
     let mut s = flashman_table10();
@@ -36,7 +36,7 @@ pub(crate) fn table8_run(
         },
     ];
     RunSpec {
-        truth: robot(truth),
+        truth: Truth::Link(robot(truth)),
         sample_rate_hz: 1000.0,
         substeps: 2,
         noise: SensorNoise {
@@ -51,7 +51,8 @@ pub(crate) fn table8_run(
             .iter()
             .map(|(name, m, d)| EstimatorSpec {
                 name: name.clone(),
-                model: robot(*m),
+                model: ModelSource::Link(robot(*m)),
+                value: *m,
                 design: d.clone(),
                 form: ObserverForm::Current,
             })
@@ -72,7 +73,7 @@ fn a_zvd_shaper_on_the_first_beam_mode_cuts_residual_vibration() {
         false,
         Controller::OpenLoop,
     );
-    let m = ModalModel::new(&plain.truth).unwrap();
+    let m = ModalModel::new(&robot(0.281)).unwrap();
     let beam1 = m.frequencies()[0];
     let mut shaped = plain.clone();
     shaped.shaper = Some(

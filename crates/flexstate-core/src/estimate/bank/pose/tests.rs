@@ -36,10 +36,10 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
     let mut truth = ArmTruth::new(3);
     let model = ChainLpv::new(&robot, 3).unwrap();
     let poses: Vec<f64> = (0..=10).map(|k| (15.0 * k as f64).to_radians()).collect();
-    let mut scheduled = Bank::pose_scheduled(&robot, 3, spec(), &poses, fs).unwrap();
+    let mut scheduled = Bank::pose_scheduled(&robot, 3, spec(), &poses, fs, 0.0).unwrap();
     let mut fixed: Vec<Bank> = poses
         .iter()
-        .map(|&p| Bank::pose_scheduled(&robot, 3, spec(), &[p], fs).unwrap())
+        .map(|&p| Bank::pose_scheduled(&robot, 3, spec(), &[p], fs, 0.0).unwrap())
         .collect();
     let tip = model.length_m();
     let mut est = scheduled.new_estimate();
@@ -107,7 +107,7 @@ fn scheduled_lqr_over_the_pose_damps_the_moving_arm_within_appendix_as_bounds() 
         input_weight: 1e2,
         margin: 1e-4,
     });
-    let bank = Bank::pose_scheduled(&robot, 3, s, &poses, fs).unwrap();
+    let bank = Bank::pose_scheduled(&robot, 3, s, &poses, fs, 0.0).unwrap();
     let bound = 1.0 - 2.0 * 1e-4;
     assert!(bank.closed_loop_radii().iter().all(|r| *r < bound));
     let delta = bank.closed_loop_variation().unwrap();
@@ -147,16 +147,16 @@ fn a_pose_scheduled_bank_refuses_what_it_cannot_schedule_and_steps_without_alloc
     let poses = [0.0, 0.5];
     let mut s = spec();
     s.engine = Engine::Compact;
-    let e = Bank::pose_scheduled(&robot, 2, s, &poses, 1000.0).unwrap_err();
+    let e = Bank::pose_scheduled(&robot, 2, s, &poses, 1000.0, 0.0).unwrap_err();
     assert!(e.to_string().contains("bank.engine"), "{e}");
     let mut s = spec();
     s.axes[0].parameter = Parameter::BeltStiffnessNM;
     s.axes[0].values = vec![2e5];
-    let e = Bank::pose_scheduled(&robot, 2, s, &poses, 1000.0).unwrap_err();
+    let e = Bank::pose_scheduled(&robot, 2, s, &poses, 1000.0, 0.0).unwrap_err();
     assert!(e.to_string().contains("bank.axes.parameter"), "{e}");
-    let e = Bank::pose_scheduled(&robot, 2, spec(), &[0.5, 0.1], 1000.0).unwrap_err();
+    let e = Bank::pose_scheduled(&robot, 2, spec(), &[0.5, 0.1], 1000.0, 0.0).unwrap_err();
     assert!(e.to_string().contains("poses"), "{e}");
-    let mut bank = Bank::pose_scheduled(&robot, 2, spec(), &poses, 1000.0).unwrap();
+    let mut bank = Bank::pose_scheduled(&robot, 2, spec(), &poses, 1000.0, 0.0).unwrap();
     assert!(bank.set_pose(f64::NAN).is_err());
     let mut est = bank.new_estimate();
     let count = allocation_counter::measure(|| {

@@ -1,0 +1,299 @@
+//! The truth a simulated run measures, for each robot kind a model source can be
+//! (`model::ModelSource`):
+//!
+//! - a link: [`Plant`], its own generalised coordinates and basis (§5.5.2);
+//! - an imported modal robot: its own modal model at the truth's parameter value, sampled
+//!   exactly with the input held. An imported model is all that is known of such a robot,
+//!   so the truth is the estimators' model family (their error is the parameter, the noise
+//!   and the design, not unmodelled dynamics), and a payload event is refused: the modal
+//!   coordinates of two sets are not the same coordinates, so the state cannot carry over;
+//! - a chain: [`ChainPlant`] (pose-independent coordinates, more modes per link than the
+//!   estimators'), its elbow following a [`JointMotion`].
+//!
+//! Noise is each sensor's density over the Nyquist band for every kind; the encoder's
+//! resolution quantises the measured input (and a link's position sensors).
+//!
+//! Not here: a state-space robot (no tip, stations or sensor geometry to simulate against).
+
+use nalgebra::DVector;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::chain_plant::ChainPlant;
+use super::plant::{Plant, SensorNoise, standard_normal};
+use crate::model::{
+    ChainRobot, DiscreteModel, Measurement, ModalModel, ModalRobot, ModelError, ModelSource,
+    OutputRow, Robot, SensorSpec,
+};
+
+/// A chain's elbow during a run: held at `from_rad`, or, with a period, swinging from it to
+/// `to_rad` and back over each `period_s` (a 1 − cos profile).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JointMotion {
+    /// Angle at the start (and the end of each period), rad.
+    pub from_rad: f64,
+    /// Angle at the middle of each period, rad.
+    pub to_rad: f64,
+    /// Period of the swing, s; `None`: held.
+    pub period_s: Option<f64>,
+}
+
+impl JointMotion {
+    /// The angle at `t_s`.
+    pub fn at(&self, t_s: f64) -> f64 {
+        match self.period_s {
+            None => self.from_rad,
+            Some(p) => {
+                let s = 0.5 * (1.0 - (std::f64::consts::TAU * t_s / p).cos());
+                self.from_rad + (self.to_rad - self.from_rad) * s
+            }
+        }
+    }
+}
+
+/// The truth of a run.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Truth {
+    /// A gantry or rotary link, at its description's payload.
+    Link(Robot),
+    /// An imported modal robot at `value` of its parameter.
+    Imported {
+        /// The robot.
+        robot: ModalRobot,
+        /// The truth's parameter value (within the robot's sets).
+        value: f64,
+    },
+    /// A chain robot at its description's payload, simulated with `modes_per_link` modes
+    /// per link, its elbow following `elbow`.
+    Chain {
+        /// The robot.
+        robot: ChainRobot,
+        /// Modes per link of the truth (`model::chain_lpv`).
+        modes_per_link: usize,
+        /// The elbow angle over the run.
+        elbow: JointMotion,
+    },
+}
+
+impl Truth {
+    /// The sensors measured, in order.
+    pub fn sensors(&self) -> &[SensorSpec] {
+        match self {
+            Truth::Link(r) => r.sensors(),
+            Truth::Imported { robot, .. } => robot.sensors(),
+            Truth::Chain { robot, .. } => robot.sensors(),
+        }
+    }
+
+    /// The truth's parameter value at the start: the payload, or an imported robot's value.
+    pub fn value(&self) -> f64 {
+        match self {
+            Truth::Link(r) => r.tip().mass_kg,
+            Truth::Imported { value, .. } => *value,
+            Truth::Chain { robot, .. } => robot.spec().tip.mass_kg,
+        }
+    }
+
+    /// The model source an estimator of this truth builds on (its own description).
+    pub fn source(&self) -> ModelSource {
+        match self {
+            Truth::Link(r) => ModelSource::Link(r.clone()),
+            Truth::Imported { robot, .. } => ModelSource::Imported(robot.clone()),
+            Truth::Chain { robot, .. } => ModelSource::Chain(robot.clone()),
+        }
+    }
+}
+
+/// An imported robot's modal model simulated at one parameter value.
+#[derive(Debug, Clone)]
+pub(super) struct ModalPlant {
+    value: f64,
+    model: ModalModel,
+    sampled: DiscreteModel,
+    tip: OutputRow,
+    tip_acceleration: OutputRow,
+    base: OutputRow,
+    z: DVector<f64>,
+    band_hz: f64,
+    noise: SensorNoise,
+    rng: ChaCha8Rng,
+}
+
+impl ModalPlant {
+    fn new(
+        robot: &ModalRobot,
+        value: f64,
+        sample_rate_hz: f64,
+        noise: SensorNoise,
+    ) -> Result<Self, ModelError> {
+        let model = robot.model_at(value)?;
+        let sampled = DiscreteModel::new(&model, sample_rate_hz, model.outputs(robot.sensors()))?;
+        let l = model.link_length_m();
+        Ok(Self {
+            tip: model.output_row(Measurement::Position, l),
+            tip_acceleration: model.output_row(Measurement::Acceleration, l),
+            base: model.output_row(Measurement::Position, 0.0),
+            z: DVector::zeros(model.state_dim()),
+            value,
+            model,
+            sampled,
+            band_hz: sample_rate_hz / 2.0,
+            noise,
+            rng: ChaCha8Rng::seed_from_u64(noise.seed),
+        })
+    }
+
+    fn row(r: &OutputRow, z: &DVector<f64>, u: f64) -> f64 {
+        (&r.c * z)[0] + r.d * u
+    }
+
+    fn measure(&mut self, u: f64, out: &mut Vec<f64>) {
+        let o = &self.sampled.outputs;
+        out.clear();
+        for i in 0..o.c.nrows() {
+            let clean = (o.c.row(i) * &self.z)[0] + o.d[(i, 0)] * u;
+            out.push(if self.noise.enabled {
+                clean + o.noise_density[i] * self.band_hz.sqrt() * standard_normal(&mut self.rng)
+            } else {
+                clean
+            });
+        }
+    }
+}
+
+/// The simulated truth of a run, built from a [`Truth`].
+#[derive(Debug, Clone)]
+pub(super) enum TruthPlant {
+    Link(Box<Plant>),
+    Modal(Box<ModalPlant>),
+    Chain(Box<ChainPlant>, JointMotion),
+}
+
+impl TruthPlant {
+    pub(super) fn new(
+        truth: &Truth,
+        sample_rate_hz: f64,
+        substeps: usize,
+        noise: SensorNoise,
+    ) -> Result<Self, ModelError> {
+        Ok(match truth {
+            Truth::Link(r) => Self::Link(Box::new(Plant::new(r, sample_rate_hz, substeps, noise)?)),
+            Truth::Imported { robot, value } => Self::Modal(Box::new(ModalPlant::new(
+                robot,
+                *value,
+                sample_rate_hz,
+                noise,
+            )?)),
+            Truth::Chain {
+                robot,
+                modes_per_link,
+                elbow,
+            } => {
+                let mut plant = ChainPlant::new(robot, *modes_per_link, sample_rate_hz, noise)?;
+                plant.set(&[elbow.at(0.0)], robot.spec().tip.mass_kg)?;
+                Self::Chain(Box::new(plant), *elbow)
+            }
+        })
+    }
+
+    /// The elbow angle at `t_s` (a chain's; `None` for other kinds), the plant moved there.
+    pub(super) fn move_joints(&mut self, t_s: f64) -> Result<Option<f64>, ModelError> {
+        match self {
+            Self::Chain(p, elbow) => {
+                let pose = elbow.at(t_s);
+                let payload = p.tip_mass_kg();
+                p.set(&[pose], payload)?;
+                Ok(Some(pose))
+            }
+            _ => Ok(None),
+        }
+    }
+
+    pub(super) fn settle_at(&mut self, u: f64) -> Result<(), ModelError> {
+        match self {
+            Self::Link(p) => p.settle_at(u),
+            Self::Modal(p) => {
+                p.z = p.model.equilibrium(u);
+                Ok(())
+            }
+            Self::Chain(p, _) => p.settle_at(u),
+        }
+    }
+
+    /// Changes the payload; refused for an imported robot (see the module doc).
+    pub(super) fn set_tip_mass(&mut self, mass_kg: f64) -> Result<(), ModelError> {
+        match self {
+            Self::Link(p) => p.set_tip_mass(mass_kg),
+            Self::Modal(_) => Err(ModelError::OutOfRange {
+                field: "events".into(),
+                value: mass_kg,
+                allowed: "none for an imported modal robot (its sets' modal coordinates differ, so a state cannot carry over)".into(),
+            }),
+            Self::Chain(p, _) => {
+                let pose = p.pose_rad().to_vec();
+                p.set(&pose, mass_kg)
+            }
+        }
+    }
+
+    /// The truth's parameter value now.
+    pub(super) fn value(&self) -> f64 {
+        match self {
+            Self::Link(p) => p.robot().tip().mass_kg,
+            Self::Modal(p) => p.value,
+            Self::Chain(p, _) => p.tip_mass_kg(),
+        }
+    }
+
+    pub(super) fn measure(&mut self, sensors: &[SensorSpec], u: f64, out: &mut Vec<f64>) {
+        match self {
+            Self::Link(p) => p.measure(sensors, u, out),
+            Self::Modal(p) => p.measure(u, out),
+            Self::Chain(p, _) => p.measure(u, out),
+        }
+    }
+
+    /// The input as the encoder reports it.
+    pub(super) fn measured_input(&self, u: f64, noise: &SensorNoise) -> f64 {
+        match (self, noise.encoder_resolution) {
+            (Self::Link(p), _) => p.measured_input(u),
+            (_, Some(r)) => (u / r).round() * r,
+            (_, None) => u,
+        }
+    }
+
+    pub(super) fn tip_position(&self) -> f64 {
+        match self {
+            Self::Link(p) => p.tip_position(),
+            Self::Modal(p) => ModalPlant::row(&p.tip, &p.z, 0.0),
+            Self::Chain(p, _) => p.tip_position_m(),
+        }
+    }
+
+    pub(super) fn tip_acceleration(&self, u: f64) -> f64 {
+        match self {
+            Self::Link(p) => p.tip_acceleration(u),
+            Self::Modal(p) => ModalPlant::row(&p.tip_acceleration, &p.z, u),
+            Self::Chain(p, _) => p.tip_acceleration_m_s2(u),
+        }
+    }
+
+    pub(super) fn drive_position(&self) -> f64 {
+        match self {
+            Self::Link(p) => p.drive_position(),
+            Self::Modal(p) => ModalPlant::row(&p.base, &p.z, 0.0),
+            Self::Chain(p, _) => p.drive_position_m(),
+        }
+    }
+
+    pub(super) fn step(&mut self, u: f64) {
+        match self {
+            Self::Link(p) => p.step(u),
+            Self::Modal(p) => {
+                let s = &p.sampled;
+                p.z = &s.ad * &p.z + s.bd.column(0) * u;
+            }
+            Self::Chain(p, _) => p.step(u),
+        }
+    }
+}
