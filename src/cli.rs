@@ -812,21 +812,67 @@ fn run_simulate(
     Ok(s)
 }
 
+/// `flexstate placement` on a state-space robot: the best `--sensors` of its listed outputs
+/// (`--fixed` ones in every subset) by the worst gramian quality over its sets (or `--at`).
+/// The options that search positions along a link are refused by name.
+fn run_output_placement(
+    args: &PlacementArgs,
+    robot: &flexstate_core::model::StateSpaceRobot,
+) -> Result<String, CliError> {
+    let config = |cause| CliError::Config {
+        path: args.robot.clone(),
+        cause,
+    };
+    let positional = [
+        (
+            !matches!(args.fitness.as_str(), "quality" | "robust-quality"),
+            "fitness",
+        ),
+        (args.payloads.is_some(), "payloads"),
+        (args.robust_over.is_some(), "robust_over"),
+        (args.poses.is_some(), "poses"),
+        (args.kind != "accelerometer", "kind"),
+        (
+            args.distance_from_neutral_axis_m.is_some(),
+            "distance_from_neutral_axis_m",
+        ),
+        (args.population.is_some(), "population"),
+        (args.generations.is_some(), "generations"),
+        (args.stall.is_some(), "stall"),
+        (args.dense_points.is_some(), "dense_points"),
+        (args.sweep_points.is_some(), "sweep_points"),
+        (args.svg.is_some(), "svg"),
+    ];
+    if let Some((_, key)) = positional.iter().find(|(given, _)| *given) {
+        return Err(config(ConfigError::Invalid {
+            field: (*key).into(),
+            reason: "searches positions along a link: a state_space robot's placement picks among its listed outputs (--sensors, --fixed, --at, --gramian, --noise-weighted)".into(),
+        }));
+    }
+    let gramian = files::placement::parse_gramian(&args.gramian).map_err(config)?;
+    let report = files::output_placement::OutputPlacementReport::build(
+        robot,
+        args.sensors,
+        &args.fixed,
+        args.at,
+        gramian,
+        args.noise_weighted,
+    )
+    .map_err(config)?;
+    Ok(if args.json {
+        serde_json::to_string_pretty(&report)? + "\n"
+    } else {
+        report.table()
+    })
+}
+
 fn run_placement(args: PlacementArgs) -> Result<String, CliError> {
     let path = args.robot.clone();
     let robot = match load_any_robot(&path)? {
         files::AnyRobot::Link(r) => ModelSource::Link(r),
         files::AnyRobot::Modal(r) => ModelSource::Imported(r),
         files::AnyRobot::Chain(r) => ModelSource::Chain(r),
-        files::AnyRobot::StateSpace(_) => {
-            return Err(CliError::Config {
-                path,
-                cause: ConfigError::Invalid {
-                    field: "kind".into(),
-                    reason: "placement chooses positions along a link: a state_space robot has none (a modal robot with shapes at stations can be placed)".into(),
-                },
-            });
-        }
+        files::AnyRobot::StateSpace(r) => return run_output_placement(&args, &r),
     };
     if args.at.is_some() && matches!(robot, ModelSource::Link(_)) {
         return Err(CliError::Config {

@@ -1136,6 +1136,67 @@ mod state_space {
     }
 
     #[test]
+    fn placement_ranks_the_listed_outputs_by_their_worst_quality_over_the_sets() {
+        // The lumped two-mass gantry: its three candidate sensors scored at each payload
+        // set, the worst Q the score. One sensor: the payload's accelerometer (2.46e-6)
+        // far ahead of the cart's encoder and accelerometer; two, noise-weighted: both
+        // accelerometers; with the encoder fixed, the payload's accelerometer joins it.
+        let file = "examples/state-space/two-mass.toml";
+        let one = json(&["placement", file, "--json"]);
+        assert_eq!(one["kind"], "state_space");
+        assert_eq!(one["values"], serde_json::json!([0.2, 0.3, 0.4]));
+        assert_eq!(one["subsets"], 3);
+        assert_eq!(one["ranked"][0]["sensors"], serde_json::json!(["tip_acc"]));
+        for c in one["ranked"].as_array().unwrap() {
+            let q: Vec<f64> = c["quality"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let worst = q.iter().copied().fold(f64::INFINITY, f64::min);
+            assert_eq!(c["worst_quality"].as_f64(), Some(worst));
+        }
+        let two = json(&[
+            "placement",
+            file,
+            "--sensors",
+            "2",
+            "--noise-weighted",
+            "--json",
+        ]);
+        assert_eq!(
+            two["ranked"][0]["sensors"],
+            serde_json::json!(["cart_acc", "tip_acc"])
+        );
+        let fixed = json(&[
+            "placement",
+            file,
+            "--sensors",
+            "2",
+            "--noise-weighted",
+            "--fixed",
+            "cart_pos",
+            "--json",
+        ]);
+        assert_eq!(fixed["subsets"], 2);
+        assert_eq!(
+            fixed["ranked"][0]["sensors"],
+            serde_json::json!(["tip_acc", "cart_pos"])
+        );
+        // At one value; and the undamped thesis model over a finite horizon.
+        let at = json(&["placement", file, "--at", "0.25", "--json"]);
+        assert_eq!(at["values"], serde_json::json!([0.25]));
+        let finite = json(&["placement", THESIS, "--gramian", "finite:100:500", "--json"]);
+        assert!(finite["ranked"][0]["worst_quality"].as_f64().unwrap() > 0.0);
+        let table = stdout(&flexstate(&["placement", file]));
+        assert!(
+            table.contains("tip_acc") && table.contains("worst Q"),
+            "{table}"
+        );
+    }
+
+    #[test]
     fn bad_files_and_flags_are_refused_naming_the_key() {
         let text = std::fs::read_to_string(THESIS).unwrap();
         let ragged = Scratch::new(
@@ -1145,13 +1206,28 @@ mod state_space {
         let o = flexstate(&["model", ragged.path()]);
         assert!(!o.status.success());
         assert!(stderr(&o).contains("sets[0].a[1]"), "{}", stderr(&o));
-        let o = flexstate(&["placement", THESIS, "--fitness", "quality"]);
+        // The undamped mass-spring has no continuous gramian: the error names the key and
+        // the gramian that exists; positional options are refused by name.
+        let o = flexstate(&["placement", THESIS]);
         assert!(!o.status.success());
         assert!(
-            stderr(&o).contains("kind") && stderr(&o).contains("state_space"),
+            stderr(&o).contains("gramian") && stderr(&o).contains("finite"),
             "{}",
             stderr(&o)
         );
+        for (flag, value) in [
+            ("--poses", "0..90:3"),
+            ("--kind", "strain"),
+            ("--population", "5"),
+        ] {
+            let o = flexstate(&["placement", THESIS, flag, value]);
+            assert!(!o.status.success());
+            assert!(stderr(&o).contains(&flag[2..]), "{flag}: {}", stderr(&o));
+        }
+        let o = flexstate(&["placement", THESIS, "--sensors", "2"]);
+        assert!(stderr(&o).contains("sensors"), "{}", stderr(&o));
+        let o = flexstate(&["placement", THESIS, "--fixed", "gyro"]);
+        assert!(stderr(&o).contains("fixed"), "{}", stderr(&o));
         // Several sets need --at; a continuous design needs placed observer poles.
         let o = flexstate(&["design", THESIS, "--controller-poles=-1±1i"]);
         assert!(stderr(&o).contains("--at"), "{}", stderr(&o));

@@ -10,6 +10,7 @@ pub mod design;
 pub mod linear_design;
 pub mod modal;
 pub mod model;
+pub mod output_placement;
 pub mod placement;
 pub mod robot;
 pub mod scenario;

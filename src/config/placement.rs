@@ -158,6 +158,13 @@ pub fn parse_poses(s: &str) -> Result<Vec<Vec<f64>>, ConfigError> {
             .split_once("..")
             .ok_or_else(|| invalid(F, "expected <lo>..<hi>:<count> or a;b,c;d (degrees)"))?;
         let (lo, hi, n) = (number(F, lo)?, number(F, hi)?, count(F, n)?);
+        // The count is checked before anything is allocated.
+        if !(1..=MAX_POSES).contains(&n) {
+            return Err(invalid(
+                F,
+                format!("{n} poses; 1 to {MAX_POSES} are evaluated"),
+            ));
+        }
         evenly_spaced(lo, hi, n)
             .into_iter()
             .map(|a| vec![a])
@@ -230,7 +237,8 @@ fn parse_fitness(s: &str, rule: StateRule) -> Result<Fitness, ConfigError> {
     }
 }
 
-fn parse_gramian(s: &str) -> Result<GramianKind, ConfigError> {
+/// `continuous`, `discrete:HZ` or `finite:HZ:SAMPLES`.
+pub fn parse_gramian(s: &str) -> Result<GramianKind, ConfigError> {
     const F: &str = "gramian";
     let parts: Vec<&str> = s.split(':').collect();
     match parts.as_slice() {

@@ -35,6 +35,9 @@ pub struct StateSpaceConfig {
     pub sensors: Vec<SensorConfig>,
     /// The matrix sets.
     pub sets: Vec<SetConfig>,
+    /// The tip's position as a row over the states (what `simulate` compares estimates
+    /// with; required there).
+    pub tip_position: Option<Vec<f64>>,
 }
 
 fn default_input_unit() -> String {
@@ -116,6 +119,7 @@ impl TryFrom<StateSpaceConfig> for StateSpaceRobot {
                 })
                 .collect(),
             sets,
+            tip_position: c.tip_position,
         })?)
     }
 }

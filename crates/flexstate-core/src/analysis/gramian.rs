@@ -102,8 +102,21 @@ fn check_rate(sample_rate_hz: f64) -> Result<()> {
 impl GramianSolver {
     /// Prepares gramians of `kind` for the model; checks that the gramian exists.
     pub fn new(model: &ModalModel, kind: GramianKind) -> Result<Self> {
-        let a_c = model.a();
-        let eig = model.eigenvalues();
+        Self::for_dynamics(model.a(), model.eigenvalues(), kind)
+    }
+
+    /// As [`GramianSolver::new`] for any continuous dynamics matrix `a_c` (a state-space
+    /// robot's A), its eigenvalues computed here.
+    pub fn for_matrix(a_c: &DMatrix<f64>, kind: GramianKind) -> Result<Self> {
+        let eig: Vec<nalgebra::Complex<f64>> = a_c.complex_eigenvalues().iter().copied().collect();
+        Self::for_dynamics(a_c, &eig, kind)
+    }
+
+    fn for_dynamics(
+        a_c: &DMatrix<f64>,
+        eig: &[nalgebra::Complex<f64>],
+        kind: GramianKind,
+    ) -> Result<Self> {
         let scale = eig.iter().map(|l| l.norm()).fold(0.0, f64::max).max(1.0);
         match kind {
             GramianKind::Continuous => {

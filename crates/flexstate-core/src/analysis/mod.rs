@@ -10,6 +10,7 @@
 //! - [`placement`]: fitness functions (Q, a state's σ, robust Q over perturbed payloads,
 //!   residual-mode nodes), a seeded genetic search with the settings of Table 4, bounded
 //!   Brent refinement and the dense-sweep comparison;
+//! - [`output_selection`]: a state-space robot's best subset of its listed outputs;
 //! - [`cycle`]: moves, settle times and residual vibration of a recorded run (§6.6.1).
 //!
 //! Nothing here reads files or prints; plots are drawn by the service from these numbers.
@@ -21,6 +22,7 @@ pub mod error;
 pub mod gramian;
 pub mod modal_fit;
 pub mod observability;
+pub mod output_selection;
 pub mod placement;
 pub mod quality;
 pub mod sweep;

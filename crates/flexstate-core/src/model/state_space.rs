@@ -68,6 +68,9 @@ pub struct StateSpaceSpec {
     pub sensors: Vec<StateSpaceSensor>,
     /// The matrix sets, in any order.
     pub sets: Vec<StateSpaceSet>,
+    /// The tip's position as a row over the states (what a simulation compares estimates
+    /// with); `None`: the robot names no tip.
+    pub tip_position: Option<Vec<f64>>,
 }
 
 /// A validated state-space robot; its sets are sorted by parameter value.
@@ -135,6 +138,20 @@ impl StateSpaceRobot {
                 Bound::Closed(1e3),
                 "unit/√Hz",
             )?;
+        }
+        if let Some(row) = &spec.tip_position {
+            if row.len() != n {
+                return Err(ModelError::inconsistent(
+                    "tip_position",
+                    format!("{} entries: one per state ({n})", row.len()),
+                ));
+            }
+            if let Some(k) = row.iter().position(|v| !v.is_finite()) {
+                return Err(ModelError::NotFinite {
+                    field: format!("tip_position[{k}]"),
+                    value: row[k],
+                });
+            }
         }
         for (i, set) in spec.sets.iter().enumerate() {
             let field = |f: &str| format!("sets[{i}].{f}");
@@ -268,6 +285,7 @@ pub(crate) mod tests {
                 set(1.0, -1.0, 1.0, [1.0, 1.0], 1.0),
                 set(0.8, -1.25, 1.25, [1.25, 1.0], 0.75),
             ],
+            tip_position: Some(vec![1.0, 0.0]),
         }
     }
 
