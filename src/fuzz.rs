@@ -29,7 +29,6 @@ use crate::grpc::proto;
 use crate::grpc::proto::client_frame::Frame as In;
 use crate::metrics::Metrics;
 use crate::service::machine::{MachineSettings, RunMachine};
-use flexstate_core::model::ModelSource;
 
 /// SplitMix64: a small, good-enough generator with a seed per iteration.
 struct Rng(u64);
@@ -339,14 +338,15 @@ fn bank_parser_never_panics() {
 
 #[test]
 fn scenario_parser_never_panics() {
-    // Every scenario against a link, an imported modal and a chain robot.
-    let bases: Vec<ModelSource> = [
+    // Every scenario against a link, an imported modal, a chain and a state-space robot.
+    let bases: Vec<crate::config::AnyRobot> = [
         crate::demo::DEMO_ROBOT_TOML.to_owned(),
         std::fs::read_to_string("examples/modal/flashman-table10-modal.toml").unwrap(),
         std::fs::read_to_string("examples/chain/two-link.toml").unwrap(),
+        std::fs::read_to_string("examples/state-space/two-mass.toml").unwrap(),
     ]
     .iter()
-    .map(|t| crate::config::parse_model_source(t, Format::Toml).unwrap())
+    .map(|t| crate::config::parse_any_robot(t, Format::Toml).unwrap())
     .collect();
     fuzz(
         "scenario",

@@ -801,10 +801,47 @@ mod simulate {
     }
 
     #[test]
+    fn a_state_space_robot_simulates_with_its_own_matrices_as_the_truth() {
+        // The two-mass gantry at 0.3 kg: the Kalman filter on the right set tracks the
+        // payload's displacement within 0.01 mm RMS (measured 0.005), the one on the 0.2 kg
+        // set more than 100 times worse (1.26 mm); with two of its three outputs too.
+        let v = run("examples/scenarios/state-space-observers.toml");
+        let (right, wrong) = (rms_error(&v, "kalman-0.3"), rms_error(&v, "kalman-0.2"));
+        assert!(right < 1e-5, "{right} m");
+        assert!(wrong > 100.0 * right, "{wrong} against {right}");
+        assert!(rms_error(&v, "poles-0.3") < 1e-4);
+        assert_eq!(v["stable"], true);
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios");
+        let text = std::fs::read_to_string(dir.join("state-space-observers.toml")).unwrap();
+        let two = Scratch::new(
+            "ss-two.toml",
+            &text
+                .replace("[truth]", "sensors = [\"cart_acc\", \"tip_acc\"]\n[truth]")
+                .replace(
+                    "../state-space/two-mass.toml",
+                    dir.join("../state-space/two-mass.toml").to_str().unwrap(),
+                ),
+        );
+        let v = json(&["simulate", two.path(), "--json"]);
+        assert!(rms_error(&v, "kalman-0.3") < 1e-4);
+    }
+
+    #[test]
     fn the_new_robot_kinds_refuse_what_they_cannot_simulate_naming_the_key() {
         let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios");
         let modal = std::fs::read_to_string(dir.join("modal-bank-payload.toml")).unwrap();
         let chain = std::fs::read_to_string(dir.join("chain-pose-bank.toml")).unwrap();
+        let ss = std::fs::read_to_string(dir.join("state-space-observers.toml")).unwrap();
+        // The two-mass robot without its tip row, beside the examples for the relative path.
+        let no_tip_name = format!(".no-tip-{}.toml", std::process::id());
+        let no_tip = dir.join("../state-space").join(&no_tip_name);
+        std::fs::write(
+            &no_tip,
+            std::fs::read_to_string(dir.join("../state-space/two-mass.toml"))
+                .unwrap()
+                .replace("tip_position = [0.0, 1.0, 0.0, 0.0]", ""),
+        )
+        .unwrap();
         for (text, expect) in [
             // A state-space robot has no tip or sensors to simulate against.
             (
@@ -824,6 +861,25 @@ mod simulate {
                 "truth.tip_mass_kg",
             ),
             (modal.replace("value = 0.281", "value = 7.0"), "truth.value"),
+            // A state-space robot: no drive for PID, no modal model for a bank, the LQR or
+            // a shaper, no payload events, and its tip must be named.
+            (ss.replace("[truth]", "[controller]\nkind = \"pid\"\nkp = 0.1\n[truth]"), "controller.kind"),
+            (ss.replace("[truth]", "[controller]\nkind = \"lqr\"\n[truth]"), "controller.kind"),
+            (
+                ss.replace("name = \"kalman-0.2\"", "name = \"bank\"\nobserver = \"bank\"\n[estimators.bank]\ncandidates = \"0.2,0.3\"\n[[estimators]]\nname = \"k2\""),
+                "estimators[1].observer",
+            ),
+            (ss.replace("acceleration = 5.0", "acceleration = 5.0\nshaper = { kind = \"zv\", mode = \"beam_1\" }"), "motion.shaper"),
+            (ss.clone() + "\n[[events]]\nt_s = 1.0\ntip_mass_kg = 0.2\n", "events"),
+            (ss.replace("value = 0.3", "tip_mass_kg = 0.3"), "truth.tip_mass_kg"),
+            (ss.replace("[truth]", "sensors = [\"gyro\"]\n[truth]"), "gyro"),
+            (
+                ss.replace(
+                    "../state-space/two-mass.toml",
+                    &format!("../state-space/{no_tip_name}"),
+                ),
+                "tip_position",
+            ),
             (
                 modal.replace("model_value = 0.25", "model_tip_mass_kg = 0.25"),
                 "estimators[1].model_tip_mass_kg",
@@ -867,6 +923,7 @@ mod simulate {
             assert!(stderr(&o).contains(expect), "{expect}: {}", stderr(&o));
             assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
         }
+        let _ = std::fs::remove_file(&no_tip);
     }
 }
 

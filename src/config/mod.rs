@@ -108,6 +108,16 @@ pub enum AnyRobot {
     StateSpace(StateSpaceRobot),
 }
 
+impl From<ModelSource> for AnyRobot {
+    fn from(s: ModelSource) -> Self {
+        match s {
+            ModelSource::Link(r) => AnyRobot::Link(r),
+            ModelSource::Imported(r) => AnyRobot::Modal(r),
+            ModelSource::Chain(r) => AnyRobot::Chain(r),
+        }
+    }
+}
+
 /// Just the `kind` key of a robot file.
 #[derive(serde::Deserialize)]
 struct KindOnly {

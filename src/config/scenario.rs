@@ -20,10 +20,10 @@ use flexstate_core::sim::scenario::{
     Controller, EstimatorSpec, ObserverDesign, PayloadEvent, RunResult, RunSpec, SensorFault,
     SensorFaultKind,
 };
-use flexstate_core::sim::{JointMotion, SensorNoise, Truth};
+use flexstate_core::sim::{Description, JointMotion, SensorNoise, Truth};
 
 use super::bank::{BankConfig, SchedulingConfig};
-use super::{ConfigError, Format, parse_document, parse_model_source};
+use super::{AnyRobot, ConfigError, Format, parse_any_robot, parse_document};
 
 /// A scenario file.
 #[derive(Debug, Clone, Deserialize, ToSchema)]
@@ -445,13 +445,7 @@ pub fn parse_scenario(
     let path = base_dir.join(&c.robot);
     let robot_text = std::fs::read_to_string(&path)
         .map_err(|e| invalid("robot", format!("cannot read {}: {e}", path.display())))?;
-    let base = parse_model_source(&robot_text, Format::from_path(&path)).map_err(|e| match e {
-        ConfigError::Invalid { field, .. } if field == "kind" => invalid(
-            "kind",
-            "the simulator takes gantry, rotary, modal and chain robots: a state_space robot has no tip or sensor geometry to simulate against (`flexstate design` computes its closed loop)",
-        ),
-        other => other,
-    })?;
+    let base = parse_any_robot(&robot_text, Format::from_path(&path))?;
     let spec = scenario_spec(&c, &base)?;
     Ok((c, spec))
 }
@@ -490,7 +484,7 @@ fn refuse_keys(given: &[(bool, &str)], kind: &str) -> Result<(), ConfigError> {
 
 /// The truth of scenario `c` on robot `base`: its sensors, payload or value, damping and,
 /// for a chain, its elbow.
-fn truth_of(c: &ScenarioConfig, base: &ModelSource) -> Result<Truth, ConfigError> {
+fn truth_of(c: &ScenarioConfig, base: &AnyRobot) -> Result<Truth, ConfigError> {
     let t = &c.truth;
     let sensor_ids = c.sensors.clone().unwrap_or_default();
     let chain_keys = [
@@ -500,7 +494,41 @@ fn truth_of(c: &ScenarioConfig, base: &ModelSource) -> Result<Truth, ConfigError
         (t.modes_per_link.is_some(), "modes_per_link"),
     ];
     match base {
-        ModelSource::Link(robot) => {
+        AnyRobot::StateSpace(robot) => {
+            refuse_keys(&chain_keys, "state_space")?;
+            refuse_keys(
+                &[
+                    (t.tip_mass_kg.is_some(), "tip_mass_kg"),
+                    (t.cart_damping_n_s_m.is_some(), "cart_damping_n_s_m"),
+                ],
+                "state_space (its truth is `value` of its parameter)",
+            )?;
+            if !c.events.is_empty() {
+                return Err(invalid(
+                    "events",
+                    "a state-space robot's parameter stays at [truth] value for the run",
+                ));
+            }
+            let robot = if sensor_ids.is_empty() {
+                robot.clone()
+            } else {
+                robot
+                    .with_outputs(&sensor_ids)
+                    .map_err(|e| invalid("sensors", e.to_string()))?
+            };
+            if robot.spec().tip_position.is_none() {
+                return Err(invalid(
+                    "robot",
+                    "a state-space robot needs its tip_position (a row over the states) to be simulated",
+                ));
+            }
+            let value = t.value.unwrap_or(robot.values()[0]);
+            robot
+                .at(value)
+                .map_err(|e| invalid("truth.value", e.to_string()))?;
+            Ok(Truth::StateSpace { robot, value })
+        }
+        AnyRobot::Link(robot) => {
             refuse_keys(&chain_keys, "link")?;
             refuse_keys(
                 &[(t.value.is_some(), "value")],
@@ -524,7 +552,7 @@ fn truth_of(c: &ScenarioConfig, base: &ModelSource) -> Result<Truth, ConfigError
             }
             Ok(Truth::Link(truth))
         }
-        ModelSource::Imported(robot) => {
+        AnyRobot::Modal(robot) => {
             refuse_keys(&chain_keys, "modal")?;
             refuse_keys(
                 &[
@@ -550,7 +578,7 @@ fn truth_of(c: &ScenarioConfig, base: &ModelSource) -> Result<Truth, ConfigError
                 .map_err(|e| invalid("truth.value", e.to_string()))?;
             Ok(Truth::Imported { robot, value })
         }
-        ModelSource::Chain(robot) => {
+        AnyRobot::Chain(robot) => {
             refuse_keys(
                 &[(t.value.is_some(), "value")],
                 "chain (its truth is tip_mass_kg)",
@@ -607,18 +635,19 @@ fn truth_of(c: &ScenarioConfig, base: &ModelSource) -> Result<Truth, ConfigError
 /// The parameter value estimator `e` believes: a payload for a link or chain, an imported
 /// robot's `model_value`; the truth's by default.
 fn model_value(e: &EstimatorConfig, truth: &Truth, field: &str) -> Result<f64, ConfigError> {
-    let (given, other, other_key) = match truth {
-        Truth::Imported { .. } => (e.model_value, e.model_tip_mass_kg, "model_tip_mass_kg"),
-        _ => (e.model_tip_mass_kg, e.model_value, "model_value"),
+    let by_value = matches!(truth, Truth::Imported { .. } | Truth::StateSpace { .. });
+    let (given, other, other_key) = if by_value {
+        (e.model_value, e.model_tip_mass_kg, "model_tip_mass_kg")
+    } else {
+        (e.model_tip_mass_kg, e.model_value, "model_value")
     };
     if other.is_some() {
         return Err(invalid(
             &format!("{field}.{other_key}"),
-            match truth {
-                Truth::Imported { .. } => {
-                    "an imported robot's estimator believes model_value of its parameter"
-                }
-                _ => "a link or chain robot's estimator believes model_tip_mass_kg",
+            if by_value {
+                "an imported or state-space robot's estimator believes model_value of its parameter"
+            } else {
+                "a link or chain robot's estimator believes model_tip_mass_kg"
             },
         ));
     }
@@ -627,9 +656,9 @@ fn model_value(e: &EstimatorConfig, truth: &Truth, field: &str) -> Result<f64, C
 
 /// The run of scenario `c` on robot `base` (the scenario's `robot` already resolved: a file
 /// for the CLI, a stored robot for `POST /api/v1/simulations`).
-pub fn scenario_spec(c: &ScenarioConfig, base: &ModelSource) -> Result<RunSpec, ConfigError> {
+pub fn scenario_spec(c: &ScenarioConfig, base: &AnyRobot) -> Result<RunSpec, ConfigError> {
     let truth = truth_of(c, base)?;
-    if truth.sensors().is_empty() {
+    if truth.sensor_ids().is_empty() {
         return Err(invalid("sensors", "the run needs at least one sensor"));
     }
     if !(1..=100).contains(&c.motion.repeat) {
@@ -709,7 +738,7 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &ModelSource) -> Result<RunSpec, 
                     input_weight: c.controller.input_weight,
                 });
                 let bank_field = |f: &str| field(&format!("bank.{f}"));
-                let spec = bank.to_spec(truth.sensors().len(), MAX_MODELS, &bank_field)?;
+                let spec = bank.to_spec(truth.sensor_ids().len(), MAX_MODELS, &bank_field)?;
                 let poses = bank.pose_plan(&bank_field)?;
                 if poses.is_some() && !matches!(truth, Truth::Chain { .. }) {
                     return Err(invalid(
@@ -734,7 +763,7 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &ModelSource) -> Result<RunSpec, 
         };
         estimators.push(EstimatorSpec {
             name: e.name.clone(),
-            model: truth.source(),
+            model: truth.description(),
             value,
             design,
             form,
@@ -778,10 +807,15 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &ModelSource) -> Result<RunSpec, 
                 ShaperName::Zvd => ShaperKind::Zvd,
                 ShaperName::Ei => ShaperKind::Ei,
             };
-            let modal = match estimators.first() {
-                Some(e) => e.model.model_at(e.value)?,
-                None => truth.source().model_at(truth.value())?,
+            let (Some(first), Description::Modal(source)) =
+                (estimators.first(), truth.description())
+            else {
+                return Err(invalid(
+                    "motion.shaper",
+                    "shapes the reference for a modal model's mode: a state-space robot has no labelled modes",
+                ));
             };
+            let modal = source.model_at(first.value)?;
             let mode = modal
                 .frequencies()
                 .iter()
@@ -806,9 +840,9 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &ModelSource) -> Result<RunSpec, 
     for (i, f) in c.sensor_faults.iter().enumerate() {
         let field = |name: &str| format!("sensor_faults[{i}].{name}");
         let sensor = truth
-            .sensors()
+            .sensor_ids()
             .iter()
-            .position(|s| s.id == f.sensor)
+            .position(|s| *s == f.sensor)
             .ok_or_else(|| {
                 invalid(
                     &field("sensor"),
@@ -972,7 +1006,7 @@ impl SimulationReport {
                         .collect(),
                     excluded_sensor: m
                         .excluded_sensor
-                        .map(|k| spec.truth.sensors()[k].id.clone()),
+                        .map(|k| spec.truth.sensor_ids()[k].to_owned()),
                     regrids: m.regrids,
                 })
                 .collect(),

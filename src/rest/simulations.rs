@@ -39,7 +39,7 @@ pub async fn simulate(
     let q = query(q)?;
     let c: ScenarioConfig = body(&headers, b)?.parse()?;
     let (_, robot) = s.robot(&c.robot, q.robot_revision).await?;
-    let spec = scenario_spec(&c, &robot).map_err(|e| ServiceError::config("", e))?;
+    let spec = scenario_spec(&c, &robot.into()).map_err(|e| ServiceError::config("", e))?;
     let samples = spec.motion.duration_s() * spec.sample_rate_hz;
     if !(samples.is_finite() && samples <= MAX_SIMULATION_SAMPLES) {
         return Err(ServiceError::exhausted(

@@ -188,6 +188,31 @@ impl StateSpaceRobot {
         Ok(Self { spec })
     }
 
+    /// The robot observed through the outputs `ids` only, in that order (C's and D's rows
+    /// picked from every set); an unknown id is refused, naming it.
+    pub fn with_outputs(&self, ids: &[String]) -> Result<Self> {
+        let sensors = &self.spec.sensors;
+        let rows = ids
+            .iter()
+            .map(|id| {
+                sensors.iter().position(|s| &s.id == id).ok_or_else(|| {
+                    let known: Vec<&str> = sensors.iter().map(|s| s.id.as_str()).collect();
+                    ModelError::inconsistent(
+                        "sensors",
+                        format!("no output '{id}' (known: {})", known.join(", ")),
+                    )
+                })
+            })
+            .collect::<Result<Vec<usize>>>()?;
+        let mut spec = self.spec.clone();
+        spec.sensors = rows.iter().map(|&k| sensors[k].clone()).collect();
+        for set in &mut spec.sets {
+            set.c = set.c.select_rows(rows.iter());
+            set.d = set.d.select_rows(rows.iter());
+        }
+        Self::new(spec)
+    }
+
     /// The validated description (sets ascending by value).
     pub fn spec(&self) -> &StateSpaceSpec {
         &self.spec

@@ -21,11 +21,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use nalgebra::DVector;
 
 use super::plant::SensorNoise;
-use super::truth::{Truth, TruthPlant};
+use super::truth::{Description, Truth, TruthPlant};
 use crate::control::{ControlError, Cycle, InputShaper, Lqr, OutputPenalty};
 use crate::estimate::ObserverForm;
 use crate::estimate::bank::{BankSpec, PosePlan};
-use crate::model::{Measurement, ModelError, ModelSource};
+use crate::model::{Measurement, ModelError};
 
 mod estimators;
 mod metrics;
@@ -92,7 +92,7 @@ pub struct EstimatorSpec {
     pub name: String,
     /// The robot it believes (e.g. the truth's description); its sensors must be the run's
     /// sensors.
-    pub model: ModelSource,
+    pub model: Description,
     /// The parameter value it believes (a payload, kg, or an imported robot's parameter):
     /// its model is `model.model_at(value)` (a bank's candidates are its own).
     pub value: f64,
@@ -378,13 +378,13 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
         }
     }
     for (i, f) in spec.sensor_faults.iter().enumerate() {
-        if f.sensor >= spec.truth.sensors().len() {
+        if f.sensor >= spec.truth.sensor_ids().len() {
             return Err(invalid(
                 format!("sensor_faults[{i}].sensor"),
                 format!(
                     "{} is not a sensor index (the run has {})",
                     f.sensor,
-                    spec.truth.sensors().len()
+                    spec.truth.sensor_ids().len()
                 ),
             ));
         }
@@ -400,6 +400,12 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
         }
     }
     let mut plant = TruthPlant::new(&spec.truth, fs, spec.substeps, spec.noise)?;
+    if matches!(spec.controller, Controller::Pid { .. }) && plant.drive_position().is_none() {
+        return Err(invalid(
+            "controller.kind",
+            "PID closes a loop on the drive's position: a state-space robot names none",
+        ));
+    }
     let start = spec.motion.at(0.0).0;
     plant.settle_at(start)?;
     let shaper_time = spec.shaper.as_ref().map_or(0.0, InputShaper::duration_s);
@@ -450,6 +456,12 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
             let (modal, dm) = models.get(*estimator).ok_or_else(|| {
                 invalid("controller.estimator", format!("no estimator {estimator}"))
             })?;
+            let modal = modal.as_ref().ok_or_else(|| {
+                invalid(
+                    "controller.kind",
+                    "the LQR penalises a link's tip acceleration and drive position: a state-space robot's estimator has neither",
+                )
+            })?;
             let l = modal.link_length_m();
             let penalties = [
                 OutputPenalty {
@@ -471,8 +483,7 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
         Some(s) => s.apply(|tt| spec.motion.at(tt).0, t),
         None => spec.motion.at(t).0,
     };
-    let sensors = spec.truth.sensors().to_vec();
-    let mut y = Vec::with_capacity(sensors.len());
+    let mut y = Vec::with_capacity(spec.truth.sensor_ids().len());
     let mut trace = Trace {
         tip_estimate_m: vec![Vec::with_capacity(samples); estimators.len()],
         payload_estimate_kg: vec![Vec::new(); estimators.len()],
@@ -490,7 +501,7 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
         _ => None,
     };
     let mut stable = true;
-    let mut z_pred = DVector::zeros(models[ctrl_index].0.state_dim());
+    let mut z_pred = DVector::zeros(models[ctrl_index].1.ad.nrows());
     let span = (0..samples)
         .step_by(10)
         .map(|k| (reference(k as f64 / fs) - start).abs())
@@ -516,7 +527,11 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
         let r = reference(t);
         let u = match (&spec.controller, &lqr_gain) {
             (Controller::Lqr { .. }, Some(kvec)) => {
-                let z_ref = models[ctrl_index].0.equilibrium(r);
+                // The LQR's estimator is modal (checked at its design).
+                let z_ref = models[ctrl_index]
+                    .0
+                    .as_ref()
+                    .map_or_else(|| DVector::zeros(0), |m| m.equilibrium(r));
                 // `run` refused an EKF as the LQR's estimator before the loop.
                 if let Filter::Linear(o, _) = &estimators[ctrl_index].filter {
                     o.predict(&mut z_pred);
@@ -529,7 +544,9 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
                 _ => r,
             },
             (Controller::Pid { kp, ki, kd }, _) => {
-                let e = r - plant.measured_input(plant.drive_position(), &spec.noise);
+                // PID was refused above for a truth without a drive position.
+                let x = plant.drive_position().unwrap_or(r);
+                let e = r - plant.measured_input(x, &spec.noise);
                 integral += e / fs;
                 let de = if k == 0 { 0.0 } else { (e - prev_err) * fs };
                 prev_err = e;
@@ -538,7 +555,7 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
             _ => r,
         };
         let u = if u.is_finite() { u } else { 0.0 };
-        plant.measure(&sensors, u, &mut y);
+        plant.measure(u, &mut y);
         for f in &spec.sensor_faults {
             f.apply(t, &mut y);
         }

@@ -8,12 +8,14 @@
 //!   and the design, not unmodelled dynamics), and a payload event is refused: the modal
 //!   coordinates of two sets are not the same coordinates, so the state cannot carry over;
 //! - a chain: [`ChainPlant`] (pose-independent coordinates, more modes per link than the
-//!   estimators'), its elbow following a [`JointMotion`].
+//!   estimators'), its elbow following a [`JointMotion`];
+//! - a state-space robot: its own A, B, C, D at the truth's value (the user's model is the
+//!   truth, as for an import), its tip the file's `tip_position` row; a parameter event
+//!   moves to another value with the state kept (the sets share their coordinates: the
+//!   premise of interpolating them).
 //!
 //! Noise is each sensor's density over the Nyquist band for every kind; the encoder's
 //! resolution quantises the measured input (and a link's position sensors).
-//!
-//! Not here: a state-space robot (no tip, stations or sensor geometry to simulate against).
 
 use nalgebra::DVector;
 use rand::SeedableRng;
@@ -23,7 +25,7 @@ use super::chain_plant::ChainPlant;
 use super::plant::{Plant, SensorNoise, standard_normal};
 use crate::model::{
     ChainRobot, DiscreteModel, Measurement, ModalModel, ModalRobot, ModelError, ModelSource,
-    OutputRow, Robot, SensorSpec,
+    OutputModel, OutputRow, Robot, SensorSpec, StateSpaceRobot,
 };
 
 /// A chain's elbow during a run: held at `from_rad`, or, with a period, swinging from it to
@@ -73,15 +75,28 @@ pub enum Truth {
         /// The elbow angle over the run.
         elbow: JointMotion,
     },
+    /// A state-space robot at `value` of its parameter (it must name `tip_position`).
+    StateSpace {
+        /// The robot.
+        robot: StateSpaceRobot,
+        /// The truth's parameter value (within the robot's sets).
+        value: f64,
+    },
 }
 
 impl Truth {
-    /// The sensors measured, in order.
-    pub fn sensors(&self) -> &[SensorSpec] {
+    /// The ids of the sensors measured, in order.
+    pub fn sensor_ids(&self) -> Vec<&str> {
+        fn ids(s: &[SensorSpec]) -> Vec<&str> {
+            s.iter().map(|s| s.id.as_str()).collect()
+        }
         match self {
-            Truth::Link(r) => r.sensors(),
-            Truth::Imported { robot, .. } => robot.sensors(),
-            Truth::Chain { robot, .. } => robot.sensors(),
+            Truth::Link(r) => ids(r.sensors()),
+            Truth::Imported { robot, .. } => ids(robot.sensors()),
+            Truth::Chain { robot, .. } => ids(robot.sensors()),
+            Truth::StateSpace { robot, .. } => {
+                robot.spec().sensors.iter().map(|s| s.id.as_str()).collect()
+            }
         }
     }
 
@@ -91,16 +106,123 @@ impl Truth {
             Truth::Link(r) => r.tip().mass_kg,
             Truth::Imported { value, .. } => *value,
             Truth::Chain { robot, .. } => robot.spec().tip.mass_kg,
+            Truth::StateSpace { value, .. } => *value,
         }
     }
 
-    /// The model source an estimator of this truth builds on (its own description).
-    pub fn source(&self) -> ModelSource {
+    /// The description an estimator of this truth builds on (its own).
+    pub fn description(&self) -> Description {
         match self {
-            Truth::Link(r) => ModelSource::Link(r.clone()),
-            Truth::Imported { robot, .. } => ModelSource::Imported(robot.clone()),
-            Truth::Chain { robot, .. } => ModelSource::Chain(robot.clone()),
+            Truth::Link(r) => Description::Modal(ModelSource::Link(r.clone())),
+            Truth::Imported { robot, .. } => {
+                Description::Modal(ModelSource::Imported(robot.clone()))
+            }
+            Truth::Chain { robot, .. } => Description::Modal(ModelSource::Chain(robot.clone())),
+            Truth::StateSpace { robot, .. } => Description::StateSpace(robot.clone()),
         }
+    }
+}
+
+/// What an estimator believes the robot is: a modal model source, or a state-space robot
+/// (single-model observers only: a bank and the payload EKF are built on modal models).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Description {
+    /// A link, imported or chain robot.
+    Modal(ModelSource),
+    /// A state-space robot.
+    StateSpace(StateSpaceRobot),
+}
+
+impl Description {
+    /// The ids of its sensors, in order.
+    pub fn sensor_ids(&self) -> Vec<&str> {
+        match self {
+            Description::Modal(s) => s.sensors().iter().map(|s| s.id.as_str()).collect(),
+            Description::StateSpace(r) => r.spec().sensors.iter().map(|s| s.id.as_str()).collect(),
+        }
+    }
+}
+
+/// A state-space robot simulated at one parameter value.
+#[derive(Debug, Clone)]
+pub(super) struct LinearPlant {
+    robot: StateSpaceRobot,
+    value: f64,
+    sample_rate_hz: f64,
+    sampled: DiscreteModel,
+    tip: OutputRow,
+    tip_acceleration: OutputRow,
+    z: DVector<f64>,
+    noise: SensorNoise,
+    rng: ChaCha8Rng,
+}
+
+/// A state-space robot's sampled model at `value`, its tip's position and acceleration rows.
+fn linear_at(
+    robot: &StateSpaceRobot,
+    value: f64,
+    sample_rate_hz: f64,
+) -> Result<(DiscreteModel, OutputRow, OutputRow), ModelError> {
+    let m = robot.at(value)?;
+    let row = robot.spec().tip_position.clone().ok_or_else(|| {
+        ModelError::inconsistent(
+            "tip_position",
+            "a state-space robot needs its tip as a row over the states to be simulated",
+        )
+    })?;
+    let c = nalgebra::RowDVector::from_vec(row);
+    // The tip's acceleration: d²/dt² (c·z) = c·A²·z + c·A·B·u.
+    let acceleration = OutputRow {
+        c: &c * &m.a * &m.a,
+        d: (&c * &m.a * &m.b)[0],
+    };
+    Ok((
+        m.discretise(sample_rate_hz)?,
+        OutputRow { c, d: 0.0 },
+        acceleration,
+    ))
+}
+
+impl LinearPlant {
+    fn new(
+        robot: &StateSpaceRobot,
+        value: f64,
+        sample_rate_hz: f64,
+        noise: SensorNoise,
+    ) -> Result<Self, ModelError> {
+        let (sampled, tip, tip_acceleration) = linear_at(robot, value, sample_rate_hz)?;
+        Ok(Self {
+            robot: robot.clone(),
+            value,
+            sample_rate_hz,
+            z: DVector::zeros(robot.spec().states.len()),
+            sampled,
+            tip,
+            tip_acceleration,
+            noise,
+            rng: ChaCha8Rng::seed_from_u64(noise.seed),
+        })
+    }
+
+    /// Moves to the model at `value`; the state is kept.
+    fn set_value(&mut self, value: f64) -> Result<(), ModelError> {
+        (self.sampled, self.tip, self.tip_acceleration) =
+            linear_at(&self.robot, value, self.sample_rate_hz)?;
+        self.value = value;
+        Ok(())
+    }
+
+    /// At rest under the held input `u`: z = −A⁻¹·B·u.
+    fn settle_at(&mut self, u: f64) -> Result<(), ModelError> {
+        let m = self.robot.at(self.value)?;
+        self.z = m
+            .a
+            .clone()
+            .lu()
+            .solve(&(-&m.b * u))
+            .map(|z| z.column(0).into_owned())
+            .ok_or_else(|| ModelError::Numerical("A is singular: no static equilibrium".into()))?;
+        Ok(())
     }
 }
 
@@ -142,31 +264,43 @@ impl ModalPlant {
             rng: ChaCha8Rng::seed_from_u64(noise.seed),
         })
     }
+}
 
-    fn row(r: &OutputRow, z: &DVector<f64>, u: f64) -> f64 {
-        (&r.c * z)[0] + r.d * u
+/// y = C·z + D·u of `outputs`, with each output's white noise over the Nyquist band when
+/// enabled, into `out`.
+fn measure_outputs(
+    outputs: &OutputModel,
+    z: &DVector<f64>,
+    u: f64,
+    band_hz: f64,
+    noise: &SensorNoise,
+    rng: &mut ChaCha8Rng,
+    out: &mut Vec<f64>,
+) {
+    out.clear();
+    for i in 0..outputs.c.nrows() {
+        let clean = (outputs.c.row(i) * z)[0] + outputs.d[(i, 0)] * u;
+        out.push(if noise.enabled {
+            clean + outputs.noise_density[i] * band_hz.sqrt() * standard_normal(rng)
+        } else {
+            clean
+        });
     }
+}
 
-    fn measure(&mut self, u: f64, out: &mut Vec<f64>) {
-        let o = &self.sampled.outputs;
-        out.clear();
-        for i in 0..o.c.nrows() {
-            let clean = (o.c.row(i) * &self.z)[0] + o.d[(i, 0)] * u;
-            out.push(if self.noise.enabled {
-                clean + o.noise_density[i] * self.band_hz.sqrt() * standard_normal(&mut self.rng)
-            } else {
-                clean
-            });
-        }
-    }
+/// c·z + d·u of one output row.
+fn row(r: &OutputRow, z: &DVector<f64>, u: f64) -> f64 {
+    (&r.c * z)[0] + r.d * u
 }
 
 /// The simulated truth of a run, built from a [`Truth`].
 #[derive(Debug, Clone)]
 pub(super) enum TruthPlant {
-    Link(Box<Plant>),
+    /// The plant and its sensors.
+    Link(Box<Plant>, Vec<SensorSpec>),
     Modal(Box<ModalPlant>),
     Chain(Box<ChainPlant>, JointMotion),
+    StateSpace(Box<LinearPlant>),
 }
 
 impl TruthPlant {
@@ -177,7 +311,10 @@ impl TruthPlant {
         noise: SensorNoise,
     ) -> Result<Self, ModelError> {
         Ok(match truth {
-            Truth::Link(r) => Self::Link(Box::new(Plant::new(r, sample_rate_hz, substeps, noise)?)),
+            Truth::Link(r) => Self::Link(
+                Box::new(Plant::new(r, sample_rate_hz, substeps, noise)?),
+                r.sensors().to_vec(),
+            ),
             Truth::Imported { robot, value } => Self::Modal(Box::new(ModalPlant::new(
                 robot,
                 *value,
@@ -193,6 +330,12 @@ impl TruthPlant {
                 plant.set(&[elbow.at(0.0)], robot.spec().tip.mass_kg)?;
                 Self::Chain(Box::new(plant), *elbow)
             }
+            Truth::StateSpace { robot, value } => Self::StateSpace(Box::new(LinearPlant::new(
+                robot,
+                *value,
+                sample_rate_hz,
+                noise,
+            )?)),
         })
     }
 
@@ -211,19 +354,22 @@ impl TruthPlant {
 
     pub(super) fn settle_at(&mut self, u: f64) -> Result<(), ModelError> {
         match self {
-            Self::Link(p) => p.settle_at(u),
+            Self::Link(p, _) => p.settle_at(u),
             Self::Modal(p) => {
                 p.z = p.model.equilibrium(u);
                 Ok(())
             }
             Self::Chain(p, _) => p.settle_at(u),
+            Self::StateSpace(p) => p.settle_at(u),
         }
     }
 
-    /// Changes the payload; refused for an imported robot (see the module doc).
+    /// Changes the payload (a state-space robot's parameter value); refused for an imported
+    /// robot (see the module doc).
     pub(super) fn set_tip_mass(&mut self, mass_kg: f64) -> Result<(), ModelError> {
         match self {
-            Self::Link(p) => p.set_tip_mass(mass_kg),
+            Self::Link(p, _) => p.set_tip_mass(mass_kg),
+            Self::StateSpace(p) => p.set_value(mass_kg),
             Self::Modal(_) => Err(ModelError::OutOfRange {
                 field: "events".into(),
                 value: mass_kg,
@@ -239,24 +385,32 @@ impl TruthPlant {
     /// The truth's parameter value now.
     pub(super) fn value(&self) -> f64 {
         match self {
-            Self::Link(p) => p.robot().tip().mass_kg,
+            Self::Link(p, _) => p.robot().tip().mass_kg,
             Self::Modal(p) => p.value,
             Self::Chain(p, _) => p.tip_mass_kg(),
+            Self::StateSpace(p) => p.value,
         }
     }
 
-    pub(super) fn measure(&mut self, sensors: &[SensorSpec], u: f64, out: &mut Vec<f64>) {
+    pub(super) fn measure(&mut self, u: f64, out: &mut Vec<f64>) {
         match self {
-            Self::Link(p) => p.measure(sensors, u, out),
-            Self::Modal(p) => p.measure(u, out),
+            Self::Link(p, sensors) => p.measure(sensors, u, out),
+            Self::Modal(p) => {
+                let band = p.band_hz;
+                measure_outputs(&p.sampled.outputs, &p.z, u, band, &p.noise, &mut p.rng, out);
+            }
             Self::Chain(p, _) => p.measure(u, out),
+            Self::StateSpace(p) => {
+                let band = p.sample_rate_hz / 2.0;
+                measure_outputs(&p.sampled.outputs, &p.z, u, band, &p.noise, &mut p.rng, out);
+            }
         }
     }
 
     /// The input as the encoder reports it.
     pub(super) fn measured_input(&self, u: f64, noise: &SensorNoise) -> f64 {
         match (self, noise.encoder_resolution) {
-            (Self::Link(p), _) => p.measured_input(u),
+            (Self::Link(p, _), _) => p.measured_input(u),
             (_, Some(r)) => (u / r).round() * r,
             (_, None) => u,
         }
@@ -264,36 +418,44 @@ impl TruthPlant {
 
     pub(super) fn tip_position(&self) -> f64 {
         match self {
-            Self::Link(p) => p.tip_position(),
-            Self::Modal(p) => ModalPlant::row(&p.tip, &p.z, 0.0),
+            Self::Link(p, _) => p.tip_position(),
+            Self::Modal(p) => row(&p.tip, &p.z, 0.0),
             Self::Chain(p, _) => p.tip_position_m(),
+            Self::StateSpace(p) => row(&p.tip, &p.z, 0.0),
         }
     }
 
     pub(super) fn tip_acceleration(&self, u: f64) -> f64 {
         match self {
-            Self::Link(p) => p.tip_acceleration(u),
-            Self::Modal(p) => ModalPlant::row(&p.tip_acceleration, &p.z, u),
+            Self::Link(p, _) => p.tip_acceleration(u),
+            Self::Modal(p) => row(&p.tip_acceleration, &p.z, u),
             Self::Chain(p, _) => p.tip_acceleration_m_s2(u),
+            Self::StateSpace(p) => row(&p.tip_acceleration, &p.z, u),
         }
     }
 
-    pub(super) fn drive_position(&self) -> f64 {
+    /// The drive's position (`None`: a state-space robot names none).
+    pub(super) fn drive_position(&self) -> Option<f64> {
         match self {
-            Self::Link(p) => p.drive_position(),
-            Self::Modal(p) => ModalPlant::row(&p.base, &p.z, 0.0),
-            Self::Chain(p, _) => p.drive_position_m(),
+            Self::Link(p, _) => Some(p.drive_position()),
+            Self::Modal(p) => Some(row(&p.base, &p.z, 0.0)),
+            Self::Chain(p, _) => Some(p.drive_position_m()),
+            Self::StateSpace(_) => None,
         }
     }
 
     pub(super) fn step(&mut self, u: f64) {
         match self {
-            Self::Link(p) => p.step(u),
+            Self::Link(p, _) => p.step(u),
             Self::Modal(p) => {
                 let s = &p.sampled;
                 p.z = &s.ad * &p.z + s.bd.column(0) * u;
             }
             Self::Chain(p, _) => p.step(u),
+            Self::StateSpace(p) => {
+                let s = &p.sampled;
+                p.z = &s.ad * &p.z + s.bd.column(0) * u;
+            }
         }
     }
 }

@@ -13,6 +13,7 @@ use crate::estimate::{
     StateObserver, Switching, pole_placement_gain, sliding_mode_gain,
 };
 use crate::model::{DiscreteModel, ModalModel, ModelSource};
+use crate::sim::truth::Description;
 
 /// The observer of one estimator.
 pub(super) enum Filter {
@@ -98,14 +99,71 @@ impl Estimator {
     }
 }
 
+/// The model an estimator believes.
+struct Believed {
+    /// Its modal model (a modal description's).
+    modal: Option<ModalModel>,
+    /// Sampled, with the run's outputs.
+    dm: DiscreteModel,
+    /// The tip's position row.
+    tip: DVector<f64>,
+    /// The static state under the start input.
+    z0: DVector<f64>,
+}
+
+/// The model estimator `spec` believes, sampled at `fs`, at rest under `start`.
+fn believed(
+    spec: &EstimatorSpec,
+    fs: f64,
+    start: f64,
+    field: &dyn Fn(&str) -> String,
+) -> Result<Believed, RunError> {
+    match &spec.model {
+        Description::Modal(source) => {
+            let modal = source.model_at(spec.value)?;
+            let dm = DiscreteModel::new(&modal, fs, modal.outputs(source.sensors()))?;
+            let tip = modal.tip_position().c.transpose();
+            let z0 = modal.equilibrium(start);
+            Ok(Believed {
+                modal: Some(modal),
+                dm,
+                tip,
+                z0,
+            })
+        }
+        Description::StateSpace(robot) => {
+            let m = robot.at(spec.value)?;
+            let tip = robot.spec().tip_position.clone().ok_or_else(|| {
+                invalid(
+                    field("model"),
+                    "a state-space robot needs its tip_position (a row over the states) to be simulated",
+                )
+            })?;
+            let z0 = m
+                .a
+                .clone()
+                .lu()
+                .solve(&(-&m.b * start))
+                .map(|z| z.column(0).into_owned())
+                .ok_or_else(|| invalid(field("model"), "A is singular: no static equilibrium"))?;
+            Ok(Believed {
+                modal: None,
+                dm: m.discretise(fs)?,
+                tip: DVector::from_vec(tip),
+                z0,
+            })
+        }
+    }
+}
+
 pub(super) fn build_estimator(
     spec: &EstimatorSpec,
     run: &RunSpec,
     index: usize,
-) -> Result<(Estimator, ModalModel, DiscreteModel), RunError> {
+) -> Result<(Estimator, Option<ModalModel>, DiscreteModel), RunError> {
     let field = |f: &str| format!("estimators[{index}].{f}");
-    let truth_ids: Vec<&str> = run.truth.sensors().iter().map(|s| s.id.as_str()).collect();
-    let ids: Vec<&str> = spec.model.sensors().iter().map(|s| s.id.as_str()).collect();
+    let truth_ids = run.truth.sensor_ids();
+    let ids = spec.model.sensor_ids();
     if ids != truth_ids {
         return Err(invalid(
             field("model"),
@@ -115,12 +173,8 @@ pub(super) fn build_estimator(
     if ids.is_empty() {
         return Err(invalid("sensors", "a run needs at least one sensor"));
     }
-    let modal = spec.model.model_at(spec.value)?;
-    let dm = DiscreteModel::new(
-        &modal,
-        run.sample_rate_hz,
-        modal.outputs(spec.model.sensors()),
-    )?;
+    let start = run.motion.at(0.0).0;
+    let Believed { modal, dm, tip, z0 } = believed(spec, run.sample_rate_hz, start, &field)?;
     let riccati = |e: crate::linalg::RiccatiError| invalid(field("design"), e.to_string());
     let current = spec.form == ObserverForm::Current;
     let kalman = |input_std: f64, state_variance: f64| {
@@ -134,7 +188,6 @@ pub(super) fn build_estimator(
         .map(|g| if current { g.current } else { g.prediction })
         .map_err(riccati)
     };
-    let start = run.motion.at(0.0).0;
     let mut observer = match &spec.design {
         ObserverDesign::PayloadEkf {
             input_std,
@@ -146,7 +199,7 @@ pub(super) fn build_estimator(
                 mass_std_per_sqrt_s: *mass_std_per_sqrt_s,
                 initial_mass_std_kg: *initial_mass_std_kg,
             };
-            let ModelSource::Link(robot) = &spec.model else {
+            let Description::Modal(ModelSource::Link(robot)) = &spec.model else {
                 return Err(invalid(
                     field("observer"),
                     "the payload EKF differentiates a link's model in its payload: a link robot only",
@@ -171,8 +224,14 @@ pub(super) fn build_estimator(
             spec: bank_spec,
             poses,
         } => {
+            let Description::Modal(source) = &spec.model else {
+                return Err(invalid(
+                    field("observer"),
+                    "a bank's kernels are built on modal models: a state-space robot's estimators are single observers (kalman, poles, sliding mode)",
+                ));
+            };
             let bank = Bank::from_plan(
-                &spec.model,
+                source,
                 (**bank_spec).clone(),
                 poses.as_ref(),
                 run.sample_rate_hz,
@@ -252,14 +311,12 @@ pub(super) fn build_estimator(
     }
     .map_err(|e| invalid(field("design"), e.to_string()))?;
     // Start from the static equilibrium of the start position.
-    let z0 = modal.equilibrium(start);
     observer
         .reset(&z0, start)
         .map_err(|e| invalid(field("model"), e.to_string()))?;
-    let tip = modal.tip_position();
     Ok((
         Estimator {
-            filter: Filter::Linear(Box::new(observer), tip.c.transpose()),
+            filter: Filter::Linear(Box::new(observer), tip),
             regrids: 0,
             rejected: 0,
             sum2: 0.0,

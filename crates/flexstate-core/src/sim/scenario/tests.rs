@@ -51,7 +51,7 @@ pub(crate) fn table8_run(
             .iter()
             .map(|(name, m, d)| EstimatorSpec {
                 name: name.clone(),
-                model: ModelSource::Link(robot(*m)),
+                model: Description::Modal(crate::model::ModelSource::Link(robot(*m))),
                 value: *m,
                 design: d.clone(),
                 form: ObserverForm::Current,
