@@ -471,44 +471,70 @@ fn chosen_sensors(known: &[SensorSpec], ids: &[String]) -> Result<Vec<SensorSpec
         .collect()
 }
 
-/// Refuses the `[truth]` keys a robot kind does not have.
-fn refuse_keys(given: &[(bool, &str)], kind: &str) -> Result<(), ConfigError> {
-    match given.iter().find(|(g, _)| *g) {
-        Some((_, key)) => Err(invalid(
-            &format!("truth.{key}"),
-            format!("not for a {kind} robot"),
-        )),
-        None => Ok(()),
-    }
-}
-
 /// The truth of scenario `c` on robot `base`: its sensors, payload or value, damping and,
-/// for a chain, its elbow.
+/// for a chain, its elbow. The `[truth]` keys a kind lacks are refused by name: a link and a
+/// chain take `tip_mass_kg` (and `cart_damping_n_s_m`), an imported or state-space robot
+/// `value` of its parameter, a chain alone its elbow keys and `modes_per_link`.
 fn truth_of(c: &ScenarioConfig, base: &AnyRobot) -> Result<Truth, ConfigError> {
     let t = &c.truth;
     let sensor_ids = c.sensors.clone().unwrap_or_default();
-    let chain_keys = [
-        (t.elbow_deg.is_some(), "elbow_deg"),
-        (t.elbow_to_deg.is_some(), "elbow_to_deg"),
-        (t.elbow_period_s.is_some(), "elbow_period_s"),
-        (t.modes_per_link.is_some(), "modes_per_link"),
+    let (kind, by_value) = match base {
+        AnyRobot::Link(_) => ("link", false),
+        AnyRobot::Modal(_) => ("modal", true),
+        AnyRobot::Chain(_) => ("chain", false),
+        AnyRobot::StateSpace(_) => ("state_space", true),
+    };
+    let chain = matches!(base, AnyRobot::Chain(_));
+    let lacking = [
+        (by_value && t.tip_mass_kg.is_some(), "tip_mass_kg"),
+        (
+            by_value && t.cart_damping_n_s_m.is_some(),
+            "cart_damping_n_s_m",
+        ),
+        (!by_value && t.value.is_some(), "value"),
+        (!chain && t.elbow_deg.is_some(), "elbow_deg"),
+        (!chain && t.elbow_to_deg.is_some(), "elbow_to_deg"),
+        (!chain && t.elbow_period_s.is_some(), "elbow_period_s"),
+        (!chain && t.modes_per_link.is_some(), "modes_per_link"),
     ];
+    if let Some((_, key)) = lacking.iter().find(|(given, _)| *given) {
+        let truth = if by_value {
+            "`value` of its parameter"
+        } else {
+            "tip_mass_kg"
+        };
+        return Err(invalid(
+            &format!("truth.{key}"),
+            format!("not for a {kind} robot (its truth is {truth})"),
+        ));
+    }
+    if by_value && !c.events.is_empty() {
+        return Err(invalid(
+            "events",
+            match base {
+                AnyRobot::Modal(_) => {
+                    "an imported modal robot's sets have their own modal coordinates, so a payload change cannot carry its state over"
+                }
+                _ => "a state-space robot's parameter stays at [truth] value for the run",
+            },
+        ));
+    }
     match base {
+        AnyRobot::Link(robot) => link_truth(t, robot, &sensor_ids),
+        AnyRobot::Modal(robot) => {
+            let mut spec = robot.spec().clone();
+            spec.sensors = chosen_sensors(robot.sensors(), &sensor_ids)?;
+            let robot = ModalRobot::new(spec)?;
+            let value = t
+                .value
+                .unwrap_or_else(|| ModelSource::Imported(robot.clone()).reference_value());
+            robot
+                .model_at(value)
+                .map_err(|e| invalid("truth.value", e.to_string()))?;
+            Ok(Truth::Imported { robot, value })
+        }
+        AnyRobot::Chain(robot) => chain_truth(t, robot, &sensor_ids),
         AnyRobot::StateSpace(robot) => {
-            refuse_keys(&chain_keys, "state_space")?;
-            refuse_keys(
-                &[
-                    (t.tip_mass_kg.is_some(), "tip_mass_kg"),
-                    (t.cart_damping_n_s_m.is_some(), "cart_damping_n_s_m"),
-                ],
-                "state_space (its truth is `value` of its parameter)",
-            )?;
-            if !c.events.is_empty() {
-                return Err(invalid(
-                    "events",
-                    "a state-space robot's parameter stays at [truth] value for the run",
-                ));
-            }
             let robot = if sensor_ids.is_empty() {
                 robot.clone()
             } else {
@@ -528,108 +554,81 @@ fn truth_of(c: &ScenarioConfig, base: &AnyRobot) -> Result<Truth, ConfigError> {
                 .map_err(|e| invalid("truth.value", e.to_string()))?;
             Ok(Truth::StateSpace { robot, value })
         }
-        AnyRobot::Link(robot) => {
-            refuse_keys(&chain_keys, "link")?;
-            refuse_keys(
-                &[(t.value.is_some(), "value")],
-                "link (its truth is tip_mass_kg)",
-            )?;
-            let mut truth = robot_with(robot, t.tip_mass_kg, &sensor_ids)?;
-            if let Some(d) = t.cart_damping_n_s_m {
-                let mut s = truth.spec().clone();
-                match &mut s.drive {
-                    flexstate_core::model::DriveSpec::Gantry {
-                        cart_damping_n_s_m, ..
-                    } => *cart_damping_n_s_m = d,
-                    flexstate_core::model::DriveSpec::Rotary { .. } => {
-                        return Err(invalid(
-                            "truth.cart_damping_n_s_m",
-                            "only a gantry has a cart",
-                        ));
-                    }
-                }
-                truth = Robot::new(s)?;
-            }
-            Ok(Truth::Link(truth))
-        }
-        AnyRobot::Modal(robot) => {
-            refuse_keys(&chain_keys, "modal")?;
-            refuse_keys(
-                &[
-                    (t.tip_mass_kg.is_some(), "tip_mass_kg"),
-                    (t.cart_damping_n_s_m.is_some(), "cart_damping_n_s_m"),
-                ],
-                "modal (its truth is `value` of its parameter)",
-            )?;
-            if !c.events.is_empty() {
+    }
+}
+
+/// A link robot's truth: its payload, sensors and (a gantry's) cart damping.
+fn link_truth(t: &TruthConfig, robot: &Robot, sensor_ids: &[String]) -> Result<Truth, ConfigError> {
+    let mut truth = robot_with(robot, t.tip_mass_kg, sensor_ids)?;
+    if let Some(d) = t.cart_damping_n_s_m {
+        let mut s = truth.spec().clone();
+        match &mut s.drive {
+            flexstate_core::model::DriveSpec::Gantry {
+                cart_damping_n_s_m, ..
+            } => *cart_damping_n_s_m = d,
+            flexstate_core::model::DriveSpec::Rotary { .. } => {
                 return Err(invalid(
-                    "events",
-                    "an imported modal robot's sets have their own modal coordinates, so a payload change cannot carry its state over",
+                    "truth.cart_damping_n_s_m",
+                    "only a gantry has a cart",
                 ));
             }
-            let mut spec = robot.spec().clone();
-            spec.sensors = chosen_sensors(robot.sensors(), &sensor_ids)?;
-            let robot = ModalRobot::new(spec)?;
-            let value = t
-                .value
-                .unwrap_or_else(|| ModelSource::Imported(robot.clone()).reference_value());
-            robot
-                .model_at(value)
-                .map_err(|e| invalid("truth.value", e.to_string()))?;
-            Ok(Truth::Imported { robot, value })
         }
-        AnyRobot::Chain(robot) => {
-            refuse_keys(
-                &[(t.value.is_some(), "value")],
-                "chain (its truth is tip_mass_kg)",
-            )?;
-            let mut spec = robot.spec().clone();
-            spec.sensors = chosen_sensors(robot.sensors(), &sensor_ids)?;
-            if let Some(m) = t.tip_mass_kg {
-                spec.tip.mass_kg = m;
-            }
-            if let Some(d) = t.cart_damping_n_s_m {
-                spec.cart_damping_n_s_m = d;
-            }
-            let robot = ChainRobot::new(spec)?;
-            let from_rad = match t.elbow_deg {
-                Some(d) => d.to_radians(),
-                None => robot.pose_rad().first().copied().unwrap_or(0.0),
-            };
-            let period_s = match (t.elbow_to_deg, t.elbow_period_s) {
-                (None, None) => None,
-                (Some(_), Some(p)) if p.is_finite() && p > 0.0 => Some(p),
-                (Some(_), Some(_)) => {
-                    return Err(invalid("truth.elbow_period_s", "must be positive"));
-                }
-                (Some(_), None) => {
-                    return Err(invalid(
-                        "truth.elbow_period_s",
-                        "required with elbow_to_deg",
-                    ));
-                }
-                (None, Some(_)) => {
-                    return Err(invalid(
-                        "truth.elbow_to_deg",
-                        "required with elbow_period_s",
-                    ));
-                }
-            };
-            let to_rad = t.elbow_to_deg.map_or(from_rad, f64::to_radians);
-            if !(from_rad.is_finite() && to_rad.is_finite()) {
-                return Err(invalid("truth.elbow_deg", "must be finite"));
-            }
-            Ok(Truth::Chain {
-                robot,
-                modes_per_link: t.modes_per_link.unwrap_or(4),
-                elbow: JointMotion {
-                    from_rad,
-                    to_rad,
-                    period_s,
-                },
-            })
-        }
+        truth = Robot::new(s)?;
     }
+    Ok(Truth::Link(truth))
+}
+
+/// A chain's truth: its payload, sensors, cart damping, modes per link and elbow motion.
+fn chain_truth(
+    t: &TruthConfig,
+    robot: &ChainRobot,
+    sensor_ids: &[String],
+) -> Result<Truth, ConfigError> {
+    let mut spec = robot.spec().clone();
+    spec.sensors = chosen_sensors(robot.sensors(), sensor_ids)?;
+    if let Some(m) = t.tip_mass_kg {
+        spec.tip.mass_kg = m;
+    }
+    if let Some(d) = t.cart_damping_n_s_m {
+        spec.cart_damping_n_s_m = d;
+    }
+    let robot = ChainRobot::new(spec)?;
+    let from_rad = match t.elbow_deg {
+        Some(d) => d.to_radians(),
+        None => robot.pose_rad().first().copied().unwrap_or(0.0),
+    };
+    let period_s = match (t.elbow_to_deg, t.elbow_period_s) {
+        (None, None) => None,
+        (Some(_), Some(p)) if p.is_finite() && p > 0.0 => Some(p),
+        (Some(_), Some(_)) => {
+            return Err(invalid("truth.elbow_period_s", "must be positive"));
+        }
+        (Some(_), None) => {
+            return Err(invalid(
+                "truth.elbow_period_s",
+                "required with elbow_to_deg",
+            ));
+        }
+        (None, Some(_)) => {
+            return Err(invalid(
+                "truth.elbow_to_deg",
+                "required with elbow_period_s",
+            ));
+        }
+    };
+    let to_rad = t.elbow_to_deg.map_or(from_rad, f64::to_radians);
+    if !(from_rad.is_finite() && to_rad.is_finite()) {
+        return Err(invalid("truth.elbow_deg", "must be finite"));
+    }
+    Ok(Truth::Chain {
+        robot,
+        modes_per_link: t.modes_per_link.unwrap_or(4),
+        elbow: JointMotion {
+            from_rad,
+            to_rad,
+            period_s,
+        },
+    })
 }
 
 /// The parameter value estimator `e` believes: a payload for a link or chain, an imported
