@@ -10,7 +10,7 @@ use flexstate::config::{AnyRobot, Format, parse_any_robot};
 use flexstate::grpc::proto;
 use flexstate_core::estimate::bank::Bank;
 use flexstate_core::model::ModelSource;
-use flexstate_core::sim::{ChainPlant, SensorNoise};
+use flexstate_core::sim::{ChainPlant, JointMotion, SensorNoise};
 use serde_json::{Value, json};
 use tonic::Code;
 
@@ -37,9 +37,11 @@ fn arm() -> flexstate_core::model::ChainRobot {
 }
 
 /// The elbow 0° → 150° → 0° over the run (a cosine profile).
-fn elbow_rad(t: f64) -> f64 {
-    150f64.to_radians() * 0.5 * (1.0 - (std::f64::consts::TAU * t / SECONDS).cos())
-}
+const ELBOW: JointMotion = JointMotion {
+    from_rad: 0.0,
+    to_rad: 150.0 * std::f64::consts::PI / 180.0,
+    period_s: Some(SECONDS),
+};
 
 /// The cart between 0 and 0.1 m every 2 s (a 1 − cos ramp over 0.5 s, then a dwell).
 fn belt_m(t: f64) -> f64 {
@@ -63,7 +65,7 @@ fn cell() -> (Vec<proto::Sample>, Vec<f64>) {
     let mut y = Vec::new();
     for k in 0..(SECONDS * 1000.0) as u64 {
         let t = k as f64 * 1e-3;
-        let (pose, u) = (elbow_rad(t), belt_m(t));
+        let (pose, u) = (ELBOW.at(t), belt_m(t));
         let payload = if t < PICK_S { 0.15 } else { 0.35 };
         plant.set(&[pose], payload).unwrap();
         plant.measure(u, &mut y);

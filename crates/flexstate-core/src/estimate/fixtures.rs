@@ -188,7 +188,12 @@ pub(crate) fn moving_arm() -> crate::model::ChainRobot {
 
 /// ... its elbow swinging 0° → 150° → 0° over `period_s` (a cosine profile) ...
 pub(crate) fn swinging_elbow(t: f64, period_s: f64) -> f64 {
-    150f64.to_radians() * 0.5 * (1.0 - (std::f64::consts::TAU * t / period_s).cos())
+    crate::sim::JointMotion {
+        from_rad: 0.0,
+        to_rad: 150f64.to_radians(),
+        period_s: Some(period_s),
+    }
+    .at(t)
 }
 
 /// ... while the belt moves the cart between 0 and 0.1 m every 2 s (a 1 − cos ramp over

@@ -14,7 +14,7 @@
 //! needs the continuous model), several inputs (every flexstate controller and bank has one),
 //! and any notion of where a sensor is: a state-space robot has no link to place sensors on.
 
-use nalgebra::{Complex, DMatrix};
+use nalgebra::{Complex, DMatrix, DVector};
 
 use super::discrete::DiscreteModel;
 use super::error::{Bound, ModelError, Result, check_count, check_range};
@@ -273,6 +273,17 @@ impl LinearModel {
         let mut p: Vec<Complex<f64>> = self.a.complex_eigenvalues().iter().copied().collect();
         p.sort_by(|x, y| x.norm().total_cmp(&y.norm()).then(x.im.total_cmp(&y.im)));
         p
+    }
+
+    /// The static state under a held input `u`: z = −A⁻¹·B·u (`None` when A is singular:
+    /// a rigid-body or integrating state has no equilibrium).
+    pub fn equilibrium(&self, u: f64) -> Option<DVector<f64>> {
+        self.a
+            .clone()
+            .lu()
+            .solve(&(-&self.b * u))
+            .map(|z| z.column(0).into_owned())
+            .filter(|z| z.iter().all(|v| v.is_finite()))
     }
 
     /// The zero-order-hold model at `sample_rate_hz`, observed through every sensor.

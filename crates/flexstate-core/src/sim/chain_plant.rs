@@ -13,7 +13,7 @@ use nalgebra::{DMatrix, DVector};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::plant::{SensorNoise, standard_normal};
+use super::plant::{SensorNoise, measure_outputs};
 use crate::linalg::zoh;
 use crate::model::chain_lpv::ChainLpv;
 use crate::model::{ChainRobot, LinearModel, Measurement, ModelError, OutputRow};
@@ -105,17 +105,9 @@ impl ChainPlant {
 
     /// The sensors' readings (the robot's, in order) under input `u`, into `out`.
     pub fn measure(&mut self, u: f64, out: &mut Vec<f64>) {
-        let o = &self.model.outputs;
         let band = self.sample_rate_hz / 2.0;
-        out.clear();
-        for i in 0..o.c.nrows() {
-            let clean = (o.c.row(i) * &self.z)[0] + o.d[(i, 0)] * u;
-            out.push(if self.noise.enabled {
-                clean + o.noise_density[i] * band.sqrt() * standard_normal(&mut self.rng)
-            } else {
-                clean
-            });
-        }
+        let o = &self.model.outputs;
+        measure_outputs(o, &self.z, u, band, &self.noise, &mut self.rng, out);
     }
 
     /// Puts the arm at rest at its static equilibrium under a held input `u` (the same at

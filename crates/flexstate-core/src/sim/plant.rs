@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::linalg::zoh;
 use crate::model::amm::{MechanicalModel, influence};
 use crate::model::basis::ShapeFunctions;
-use crate::model::{Measurement, ModelError, Robot, SensorKind, SensorSpec};
+use crate::model::{Measurement, ModelError, OutputModel, Robot, SensorKind, SensorSpec};
 
 /// How measurements are corrupted.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -236,6 +236,28 @@ impl Plant {
     /// The input as the encoder reports it (quantised).
     pub fn measured_input(&self, u: f64) -> f64 {
         self.quantise(u)
+    }
+}
+
+/// y = C·z + D·u of `outputs`, with each output's white noise over the Nyquist band when
+/// enabled, into `out`.
+pub(crate) fn measure_outputs(
+    outputs: &OutputModel,
+    z: &DVector<f64>,
+    u: f64,
+    band_hz: f64,
+    noise: &SensorNoise,
+    rng: &mut ChaCha8Rng,
+    out: &mut Vec<f64>,
+) {
+    out.clear();
+    for i in 0..outputs.c.nrows() {
+        let clean = (outputs.c.row(i) * z)[0] + outputs.d[(i, 0)] * u;
+        out.push(if noise.enabled {
+            clean + outputs.noise_density[i] * band_hz.sqrt() * standard_normal(rng)
+        } else {
+            clean
+        });
     }
 }
 

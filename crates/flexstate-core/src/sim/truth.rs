@@ -22,10 +22,10 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::chain_plant::ChainPlant;
-use super::plant::{Plant, SensorNoise, standard_normal};
+use super::plant::{Plant, SensorNoise, measure_outputs};
 use crate::model::{
     ChainRobot, DiscreteModel, Measurement, ModalModel, ModalRobot, ModelError, ModelSource,
-    OutputModel, OutputRow, Robot, SensorSpec, StateSpaceRobot,
+    OutputRow, Robot, SensorSpec, StateSpaceRobot,
 };
 
 /// A chain's elbow during a run: held at `from_rad`, or, with a period, swinging from it to
@@ -214,14 +214,10 @@ impl LinearPlant {
 
     /// At rest under the held input `u`: z = −A⁻¹·B·u.
     fn settle_at(&mut self, u: f64) -> Result<(), ModelError> {
-        let m = self.robot.at(self.value)?;
-        self.z = m
-            .a
-            .clone()
-            .lu()
-            .solve(&(-&m.b * u))
-            .map(|z| z.column(0).into_owned())
-            .ok_or_else(|| ModelError::Numerical("A is singular: no static equilibrium".into()))?;
+        self.z =
+            self.robot.at(self.value)?.equilibrium(u).ok_or_else(|| {
+                ModelError::Numerical("A is singular: no static equilibrium".into())
+            })?;
         Ok(())
     }
 }
@@ -263,28 +259,6 @@ impl ModalPlant {
             noise,
             rng: ChaCha8Rng::seed_from_u64(noise.seed),
         })
-    }
-}
-
-/// y = C·z + D·u of `outputs`, with each output's white noise over the Nyquist band when
-/// enabled, into `out`.
-fn measure_outputs(
-    outputs: &OutputModel,
-    z: &DVector<f64>,
-    u: f64,
-    band_hz: f64,
-    noise: &SensorNoise,
-    rng: &mut ChaCha8Rng,
-    out: &mut Vec<f64>,
-) {
-    out.clear();
-    for i in 0..outputs.c.nrows() {
-        let clean = (outputs.c.row(i) * z)[0] + outputs.d[(i, 0)] * u;
-        out.push(if noise.enabled {
-            clean + outputs.noise_density[i] * band_hz.sqrt() * standard_normal(rng)
-        } else {
-            clean
-        });
     }
 }
 

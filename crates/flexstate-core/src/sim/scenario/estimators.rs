@@ -140,11 +140,7 @@ fn believed(
                 )
             })?;
             let z0 = m
-                .a
-                .clone()
-                .lu()
-                .solve(&(-&m.b * start))
-                .map(|z| z.column(0).into_owned())
+                .equilibrium(start)
                 .ok_or_else(|| invalid(field("model"), "A is singular: no static equilibrium"))?;
             Ok(Believed {
                 modal: None,
