@@ -227,6 +227,17 @@ async fn a_pose_scheduled_run_follows_the_elbow_through_the_service() {
         samples[10].joint_angles_rad[0]
     );
 
+    // The run's plots draw (no fixed model predicts a pose-scheduled state, so no
+    // predicted outputs); the tuning report, which judges fixed candidate models, refuses.
+    let (st, series) = get(&s, &format!("/api/v1/runs/{id}/series?width=100")).await;
+    assert_eq!(st, 200, "{series}");
+    let (st, p) = get(&s, &format!("/api/v1/runs/{id}/tuning")).await;
+    assert_eq!(st, 409, "{p}");
+    assert!(
+        p["detail"].as_str().unwrap().contains("pose-scheduled"),
+        "{p}"
+    );
+
     // A replay under the run's own bank moves it through the stored poses: the same
     // estimates, bit for bit (equal JSON values are equal f64s).
     let (st, v) = post(

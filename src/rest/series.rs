@@ -159,6 +159,11 @@ async fn predictor(s: &AppState, run: &RunRow) -> Option<OutputPredictor> {
         .await
         .ok()?;
     let bank = crate::service::run_bank(&s.store, run).await.ok()?;
+    // A pose-scheduled bank's state is in the chain's pose-independent coordinates, not a
+    // candidate's fixed-pose modes: no fixed output model predicts it.
+    if bank.poses_deg.is_some() {
+        return None;
+    }
     let spec = bank
         .to_spec(robot.sensors().len(), s.limits.max_models, &|f| {
             f.to_owned()

@@ -448,6 +448,12 @@ pub async fn tuning(
             "ran a moving grid, whose candidates change as it moves: replay it under a fixed grid around the payload it found, then ask for that replay's report",
         ));
     }
+    if bank.poses_deg.is_some() {
+        return Err(ServiceError::precondition(
+            subject(),
+            "ran a pose-scheduled bank, whose models move with the elbow: the report judges fixed candidate models (not yet scheduled over the stored angles)",
+        ));
+    }
     let moves = store.moves(&run.id).await?;
     let mut tuner = build_tuner(&run, &robot, &spec, &moves, &req)?;
     let end = run.durable_seq.unwrap_or(0);
