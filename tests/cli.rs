@@ -5,10 +5,11 @@
 //!   bad input that must fail with a message naming the field;
 //! - `placement`: `flexstate placement` reproducing Table 5 and §4.6 from the command line,
 //!   the plot, and bad requests;
-//! - `simulate`: the shipped §5.5.2 and closed-loop scenarios, JSON, CSV and bad scenarios;
+//! - `simulate`: the shipped §5.5.2 and closed-loop scenarios, JSON, CSV and bad scenarios,
+//!   and the imported modal, chain and state-space robots' scenarios;
 //! - `design`: gains, eigenvalues and residuals a script can check, and the stability map;
-//! - `state_space`: a user's own linear model through `model` and `design`, reproducing
-//!   thesis eq. 225–229, and the commands that refuse it;
+//! - `state_space`: a user's own linear model through `model`, `design` and `placement`
+//!   (among its outputs), reproducing thesis eq. 225–229, and the flags that refuse it;
 //! - `modal`: FLASHMan exported with `model --export-modal` and read back: the same model
 //!   and design to 1e-9; placement at its stations;
 //! - `chain`: the two-link example through `model`, `placement` and `design`, and bad

@@ -153,6 +153,10 @@ async fn a_pose_scheduled_run_follows_the_elbow_through_the_service() {
     // estimate equal bit for bit (one code path, deterministic).
     let run = stream(&s, "scheduled", &samples).await;
     assert_eq!(run.estimates.len(), n);
+    // The state is the chain's pose-independent coordinates and rates.
+    assert_eq!(run.state_names.len(), run.estimates[0].state.len());
+    assert_eq!(run.state_names[0], "q_1");
+    assert!(run.state_names.last().unwrap().starts_with("q_dot_"));
     let config: flexstate::config::bank::BankConfig = serde_json::from_str(SCHEDULED).unwrap();
     let spec = config.checked_spec(3, 1000).unwrap();
     let plan = config.pose_plan(&|f| f.to_owned()).unwrap();

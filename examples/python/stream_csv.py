@@ -22,8 +22,13 @@ token or a client certificate it knows:
 must exist already).
 
 CSV columns: seq, t_ns, drive_position_m, setpoint_m (may be empty), then one
-acc_<sensor>_m_s2 column per accelerometer in the robot's sensor order (the layout of
-GET /api/v1/runs/{id}/export.csv).
+acc_<sensor>_m_s2 column per accelerometer in the robot's sensor order and, for a chain
+robot, one joint_<k>_angle_rad column per joint from the cart outward (the layout of
+GET /api/v1/runs/{id}/export.csv; its estimate columns are ignored). Another robot and
+bank than FLASHMan's:
+
+    python3 examples/python/stream_csv.py arm-run.csv --robot examples/chain/two-link.toml \
+        --bank '{"candidates": "0.1..0.4:7", "poses_deg": "0..150:11"}' --bank-id arm-poses
 """
 
 import argparse
@@ -31,6 +36,7 @@ import csv
 import json
 import os
 import pathlib
+import re
 import ssl
 import sys
 import tempfile
@@ -123,12 +129,28 @@ def ensure(access, http, kind, ident, body):
             sys.exit(f"POST {kind}: {e.code} {e.read().decode()}")
 
 
+# FLASHMan's Table 13 bank: the state-difference scores of §6.2.
+TABLE13_BANK = {
+    "candidates": "0.35..0.55:5",
+    "scoring": "state_difference",
+    "weight_sharpness": 1e-4,
+}
+ACC = re.compile(r"acc_(.+)_m_s2")
+JOINT = re.compile(r"joint_\d+_angle_rad")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("csv")
     ap.add_argument("--grpc", default="127.0.0.1:50051")
     ap.add_argument("--http", default="http://127.0.0.1:8080")
     ap.add_argument("--batch", type=int, default=20)
+    ap.add_argument("--robot", default=str(ROOT / "examples/flashman-table10.toml"),
+                    help="robot file (TOML) to store and run (default FLASHMan, Table 10)")
+    ap.add_argument("--robot-id", help="its id on the server (default: the file's stem)")
+    ap.add_argument("--bank", default=json.dumps(TABLE13_BANK),
+                    help="bank configuration (JSON) to store and run")
+    ap.add_argument("--bank-id", default="table13-payload")
     ap.add_argument("--ca", help="CA certificate (PEM) to trust: the server speaks TLS")
     ap.add_argument("--cert", help="client certificate (PEM) for mutual TLS")
     ap.add_argument("--key", help="the client certificate's key (PEM)")
@@ -142,31 +164,24 @@ def main():
     access = Access(args)
 
     pb, rpc = load_stubs()
-    robot = tomllib.loads((ROOT / "examples/flashman-table10.toml").read_text())
-    ensure(access, args.http, "robots", "flashman-table10", robot)
-    ensure(
-        access,
-        args.http,
-        "banks",
-        "table13-payload",
-        {
-            "candidates": "0.35..0.55:5",
-            "scoring": "state_difference",
-            "weight_sharpness": 1e-4,
-        },
-    )
+    robot_path = pathlib.Path(args.robot)
+    robot_id = args.robot_id or robot_path.stem
+    ensure(access, args.http, "robots", robot_id, tomllib.loads(robot_path.read_text()))
+    ensure(access, args.http, "banks", args.bank_id, json.loads(args.bank))
 
     with open(args.csv, newline="") as f:
         reader = csv.reader(f)
         header = next(reader)
-        sensors = [h[len("acc_") : -len("_m_s2")] for h in header[4:]]
+        acc = [(i, m.group(1)) for i, h in enumerate(header) if (m := ACC.fullmatch(h))]
+        joints = [i for i, h in enumerate(header) if JOINT.fullmatch(h)]
+        sensors = [name for _, name in acc]
         rows = list(reader)
 
     def frames():
         yield pb.ClientFrame(
             start=pb.Start(
-                robot_id="flashman-table10",
-                bank_id="table13-payload",
+                robot_id=robot_id,
+                bank_id=args.bank_id,
                 sample_rate_hz=1000.0,
                 sensor_layout=sensors,
                 label="python example",
@@ -180,7 +195,8 @@ def main():
                     seq=int(r[0]),
                     t_ns=int(r[1]),
                     drive_position_m=float(r[2]),
-                    accelerations_m_s2=[float(x) for x in r[4:]],
+                    accelerations_m_s2=[float(r[i]) for i, _ in acc],
+                    joint_angles_rad=[float(r[i]) for i in joints],
                 )
                 if r[3] != "":
                     s.setpoint_m = float(r[3])

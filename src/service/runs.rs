@@ -110,14 +110,23 @@ pub(super) fn check_id(field: &str, id: &str) -> Result<(), ServiceError> {
     Ok(())
 }
 
-fn state_names(n: usize) -> Vec<String> {
-    let modes = n / 2;
+/// The names of a run's `n` state entries: modal coordinates and rates (`eta_i`,
+/// `eta_dot_i`), or for a pose-scheduled bank the chain's pose-independent coordinates and
+/// rates (`q_i`, `q_dot_i`; `model::chain_lpv`: the cart, each link's modes, each joint's
+/// deflection).
+fn state_names(n: usize, bank: &BankConfig) -> Vec<String> {
+    let half = n / 2;
+    let (q, rate) = if bank.poses_deg.is_some() {
+        ("q", "q_dot")
+    } else {
+        ("eta", "eta_dot")
+    };
     (0..n)
         .map(|i| {
-            if i < modes {
-                format!("eta_{}", i + 1)
+            if i < half {
+                format!("{q}_{}", i + 1)
             } else {
-                format!("eta_dot_{}", i - modes + 1)
+                format!("{rate}_{}", i - half + 1)
             }
         })
         .collect()
@@ -322,7 +331,7 @@ pub async fn start(
         claim,
         durable: Arc::new(watch::channel(Durable::default()).0),
         models,
-        state_names: state_names(n),
+        state_names: state_names(n, &bank),
         missed: Vec::new(),
         shadows: shadow_runs,
     })
@@ -390,7 +399,7 @@ pub async fn resume(
         .map_err(|e| ServiceError::Internal(e.to_string()))??;
     tracing::info!(run = %run.id, durable = ?run.durable_seq, client_acked = r.last_acked_seq, epoch = run.lease_epoch, "run resumed");
     Ok(OpenRun {
-        state_names: state_names(run.state_dim),
+        state_names: state_names(run.state_dim, &bank),
         durable: Arc::new(
             watch::channel(Durable {
                 seq: run.durable_seq,

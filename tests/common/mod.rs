@@ -247,6 +247,7 @@ pub fn finish_frame() -> proto::ClientFrame {
 #[derive(Default, Debug)]
 pub struct Received {
     pub run_id: String,
+    pub state_names: Vec<String>,
     pub estimates: Vec<proto::Estimate>,
     pub acks: Vec<u64>,
     pub summary: Option<proto::RunSummary>,
@@ -371,7 +372,10 @@ pub fn open_stream_with(
                     let mut out = out.lock().unwrap();
                     match m {
                         Ok(Some(f)) => match f.frame {
-                            Some(Out::Started(st)) => out.run_id = st.run_id,
+                            Some(Out::Started(st)) => {
+                                out.run_id = st.run_id;
+                                out.state_names = st.state_names;
+                            }
                             Some(Out::Estimates(e)) => out.estimates.extend(e.estimates),
                             Some(Out::Ack(a)) => out.acks.push(a.durable_up_to_seq),
                             Some(Out::Finished(f)) => out.summary = f.summary,
