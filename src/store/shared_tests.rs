@@ -220,6 +220,43 @@ async fn runs_and_counts(store: Store, _url: DatabaseUrl) {
 }
 on_both_backends!(runs_list_count_and_page_alike, runs_and_counts);
 
+/// A chain robot's run keeps its joint count, and its samples their angles after the
+/// readings, on both backends.
+async fn joint_angles(store: Store, _url: DatabaseUrl) {
+    let mut run = new_run("arm");
+    run.joint_count = 1;
+    store.create_run(&run).await.unwrap();
+    let mut data = Vec::new();
+    for seq in 0..4u64 {
+        codec::put_sample(
+            &mut data,
+            seq,
+            seq as i64,
+            0.0,
+            None,
+            &[0.5],
+            &[0.1 * seq as f64],
+        );
+    }
+    sqlx::query(
+        "INSERT INTO sample_chunks (run_id, first_seq, count, data, t_min_ns, t_max_ns) VALUES ('arm', 0, 4, $1, 0, 3)",
+    )
+    .bind(data)
+    .execute(store.pool())
+    .await
+    .unwrap();
+    let run = store.get_run("arm").await.unwrap();
+    assert_eq!(run.joint_count, 1);
+    let samples = store.samples(&run, 1, 2).await.unwrap();
+    let angles: Vec<Vec<f64>> = samples.iter().map(|s| s.joint_angles_rad.clone()).collect();
+    assert_eq!(angles, [vec![0.1], vec![0.2]]);
+    assert_eq!(samples[0].accelerations_m_s2, [0.5]);
+}
+on_both_backends!(
+    a_chain_runs_joint_angles_are_stored_with_its_samples,
+    joint_angles
+);
+
 /// A run's lease: another node is refused while it runs (with the time left), takes the
 /// run over once it expired at a new epoch, and then the first node can neither end nor
 /// finish the run.
