@@ -462,22 +462,6 @@ pub enum CliError {
     Json(#[from] serde_json::Error),
 }
 
-/// Reads and validates a link robot file (`gantry` or `rotary`).
-pub fn load_robot(path: &PathBuf) -> Result<Robot, CliError> {
-    match load_any_robot(path)? {
-        files::AnyRobot::Link(r) => Ok(r),
-        files::AnyRobot::StateSpace(_) | files::AnyRobot::Modal(_) | files::AnyRobot::Chain(_) => {
-            Err(CliError::Config {
-                path: path.clone(),
-                cause: ConfigError::Invalid {
-                    field: "kind".into(),
-                    reason: "this command builds its robot from a link: give a gantry or rotary robot (`model`, `placement` and `design` take the other kinds too)".into(),
-                },
-            })
-        }
-    }
-}
-
 /// Reads and validates a robot file of any kind.
 pub fn load_any_robot(path: &PathBuf) -> Result<files::AnyRobot, CliError> {
     let meta = std::fs::metadata(path).map_err(|cause| CliError::Read {

@@ -167,13 +167,13 @@ pub fn parse_model_source(text: &str, format: Format) -> Result<ModelSource, Con
 }
 
 /// Parses and validates the description of a link robot (`gantry` or `rotary`), the kind
-/// the simulator and the demo model; another kind is refused, naming `kind`.
+/// the demo's simulated cell models; another kind is refused, naming `kind`.
 pub fn parse_robot(text: &str, format: Format) -> Result<Robot, ConfigError> {
     match parse_any_robot(text, format)? {
         AnyRobot::Link(r) => Ok(r),
         AnyRobot::StateSpace(_) | AnyRobot::Modal(_) | AnyRobot::Chain(_) => Err(ConfigError::Invalid {
             field: "kind".into(),
-            reason: "the simulator builds its robots from a link: give a gantry or rotary robot (`flexstate model`, `placement` and `design` take modal and chain robots too, and the service runs them)".into(),
+            reason: "a gantry or rotary robot is needed here (`flexstate model`, `placement`, `design` and `simulate` take the other kinds too, and the service runs modal and chain robots)".into(),
         }),
     }
 }
