@@ -1072,5 +1072,7 @@ fn absurd_settings_are_refused_at_start_naming_the_key() {
             !String::from_utf8_lossy(&out.stdout).contains("listening"),
             "{text}: serve started"
         );
+        let _ = std::fs::remove_file(&config);
     }
+    let _ = std::fs::remove_dir_all(db.parent().unwrap());
 }
