@@ -296,6 +296,68 @@ impl LinearModel {
 pub(crate) mod tests {
     use super::*;
 
+    /// Two masses (a cart on a belt and a payload on a spring) with three outputs: the
+    /// cart's acceleration, the payload's, and a position encoder on the cart.
+    pub(crate) fn two_mass(payloads: &[f64]) -> StateSpaceRobot {
+        let (m1, k1, c1, k2, c2) = (10.0, 2.0e5, 100.0, 300.0, 0.2);
+        let set = |m2: f64| {
+            let a = DMatrix::from_row_slice(
+                4,
+                4,
+                &[
+                    0.0,
+                    0.0,
+                    1.0,
+                    0.0, //
+                    0.0,
+                    0.0,
+                    0.0,
+                    1.0, //
+                    -(k1 + k2) / m1,
+                    k2 / m1,
+                    -(c1 + c2) / m1,
+                    c2 / m1, //
+                    k2 / m2,
+                    -k2 / m2,
+                    c2 / m2,
+                    -c2 / m2,
+                ],
+            );
+            let b = DMatrix::from_row_slice(4, 1, &[0.0, 0.0, k1 / m1, 0.0]);
+            let mut c = DMatrix::zeros(3, 4);
+            c.set_row(0, &a.row(2));
+            c.set_row(1, &a.row(3));
+            c[(2, 0)] = 1.0;
+            let d = DMatrix::from_row_slice(3, 1, &[k1 / m1, 0.0, 0.0]);
+            StateSpaceSet {
+                value: m2,
+                a,
+                b,
+                c,
+                d,
+            }
+        };
+        let sensor = |id: &str, noise_density: f64| StateSpaceSensor {
+            id: id.into(),
+            unit: String::new(),
+            noise_density,
+        };
+        StateSpaceRobot::new(StateSpaceSpec {
+            name: "two masses".into(),
+            parameter: "payload_kg".into(),
+            input_unit: "m".into(),
+            states: vec!["x1".into(), "x2".into(), "v1".into(), "v2".into()],
+            sensors: vec![
+                sensor("cart_acc", 2.5e-3),
+                sensor("tip_acc", 2.5e-3),
+                sensor("cart_pos", 1e-6),
+            ],
+            sets: payloads.iter().map(|&m| set(m)).collect(),
+            tip_position: Some(vec![0.0, 1.0, 0.0, 0.0]),
+        })
+        .unwrap()
+    }
+
     /// Thesis §5.1.3 (eq. 223–228) as the matrices that reproduce its printed A_full:
     /// m = 1 (the design model) and m = 0.8 (the truth). Eq. 223–224 as printed
     /// (A₂₁ = +1, C = [1 0]) give neither eq. 225 nor eq. 228; see the README's note.

@@ -92,13 +92,16 @@ impl Bank {
             u0,
         };
         let build = |i| recipe.build(i);
-        Self::from_candidates(source, &spec, sample_rate_hz, u0, pool, build)
+        let noise: Vec<f64> = source.sensors().iter().map(|s| s.noise_density).collect();
+        Self::from_candidates(Some(source), &noise, &spec, sample_rate_hz, u0, pool, build)
     }
 
     /// The bank of the candidates `build` makes (flat index, first axis fastest), packed in
-    /// order; `source` is kept for a moving bank's rebuild.
+    /// order, for outputs of white-noise densities `noise_density`; `source` (a modal
+    /// robot's) is kept for a moving bank's rebuild and the fault monitor's sensors.
     pub(super) fn from_candidates(
-        source: &ModelSource,
+        source: Option<&ModelSource>,
+        noise_density: &[f64],
         spec: &BankSpec,
         sample_rate_hz: f64,
         u0: f64,
@@ -133,24 +136,29 @@ impl Bank {
                 packed.push(built?, &spec, u0)?;
             }
         }
-        let inv_noise_var = source
-            .sensors()
+        let inv_noise_var = noise_density
             .iter()
-            .map(|s| 2.0 / (s.noise_density * s.noise_density * sample_rate_hz))
+            .map(|d| 2.0 / (d * d * sample_rate_hz))
             .collect();
         let alpha = 1.0 - (-1.0 / (spec.weight_time_constant_s * sample_rate_hz)).exp();
         let held_parameters = (0..spec.axes.len()).map(|a| packed.grid[0][a]).collect();
         let closed_loop_variation = (!packed.closed_loops.is_empty())
             .then(|| scheduling::neighbour_variation(&packed.closed_loops, &axis_len));
         let n_states = packed.candidates[0].tip_row.len();
-        let monitor = match spec.fault_detection {
-            Some(fd) => Some(FaultMonitor::new(
+        let monitor = match (spec.fault_detection, source) {
+            (Some(fd), Some(source)) => Some(FaultMonitor::new(
                 packed.monitor_candidates,
                 source.sensors(),
                 fd,
                 sample_rate_hz,
             )?),
-            None => None,
+            (Some(_), None) => {
+                return Err(BankError::Unsupported {
+                    key: "bank.fault_detection",
+                    reason: "fault detection needs a modal robot's sensors",
+                });
+            }
+            (None, _) => None,
         };
         Ok(Self {
             monitor,
@@ -174,7 +182,7 @@ impl Bank {
             closed_loop_radii: packed.radii,
             closed_loop_variation,
             pred: DVector::zeros(n_states),
-            source: source.clone(),
+            source: source.cloned(),
             sample_rate_hz,
             edge_samples: 0,
             schedule: None,

@@ -51,6 +51,7 @@ mod build;
 mod candidate;
 mod engines;
 mod error;
+mod linear;
 mod pose;
 pub mod recentre;
 mod scheduling;
@@ -157,9 +158,9 @@ pub struct Bank {
     /// Each candidate's closed-loop |λ|max, in candidate order (empty without scheduling).
     closed_loop_radii: Vec<f64>,
     pred: DVector<f64>,
-    /// What the bank was built from (the moving bank rebuilds from it).
-    /// Where the candidates' models come from (a moving bank rebuilds from it).
-    source: ModelSource,
+    /// Where the candidates' models come from (a moving bank rebuilds from it); `None` for
+    /// a state-space robot's bank, which cannot move.
+    source: Option<ModelSource>,
     sample_rate_hz: f64,
     /// Consecutive excited samples with the best candidate on the grid's edge.
     edge_samples: usize,

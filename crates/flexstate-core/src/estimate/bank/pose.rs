@@ -316,7 +316,16 @@ impl Bank {
             })
         };
         let source = ModelSource::Chain(robot.clone());
-        let mut bank = Self::from_candidates(&source, &spec, sample_rate_hz, u0, None, build)?;
+        let noise: Vec<f64> = robot.sensors().iter().map(|s| s.noise_density).collect();
+        let mut bank = Self::from_candidates(
+            Some(&source),
+            &noise,
+            &spec,
+            sample_rate_hz,
+            u0,
+            None,
+            build,
+        )?;
         if spec.scheduling.is_some() {
             // Appendix A over the whole grid: each candidate's worst closed-loop radius over
             // the poses, and δ between neighbours in payload and in pose.

@@ -90,7 +90,7 @@ impl Bank {
 /// A moving bank's next grid ([`Bank::recentre_plan`]), to be built anywhere (it owns what
 /// it needs) and then handed the running estimate ([`Bank::hand_over`]).
 pub struct RecentrePlan {
-    source: ModelSource,
+    source: Option<ModelSource>,
     spec: BankSpec,
     sample_rate_hz: f64,
     u0: f64,
@@ -113,13 +113,13 @@ impl RecentrePlan {
 
     /// Builds every model of the re-centred bank (allocates: off the sample path).
     pub fn build(self) -> Result<Bank, BankError> {
-        Bank::build(
-            &self.source,
-            self.spec,
-            self.sample_rate_hz,
-            self.u0,
-            self.pool,
-        )
+        let Some(source) = &self.source else {
+            return Err(BankError::Unsupported {
+                key: "bank.moving",
+                reason: "a state-space robot's bank cannot move",
+            });
+        };
+        Bank::build(source, self.spec, self.sample_rate_hz, self.u0, self.pool)
     }
 }
 
