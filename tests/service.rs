@@ -1429,11 +1429,16 @@ async fn an_imported_modal_robot_runs_like_the_link_it_was_exported_from() {
         worst.iter().all(|w| *w < 1e-9),
         "payload, tip, command gaps {worst:?}"
     );
-    // A state-space robot is refused, naming kind.
+    // A state-space robot is stored too (its runs stream with a bank over its sets; see
+    // a_state_space_robot_streams_a_run_with_a_bank_over_its_sets), and a ragged one is
+    // refused naming the row.
     let ss = std::fs::read_to_string("examples/state-space/thesis-mass-spring.toml").unwrap();
     let r = post_as(&s, "/api/v1/robots?id=ss", "application/toml", &ss).await;
+    assert_eq!(r.status().as_u16(), 201);
+    let ragged = ss.replace("a = [[0.0, 1.0], [-1.0, 0.0]]", "a = [[0.0, 1.0], [-1.0]]");
+    let r = post_as(&s, "/api/v1/robots?id=ss2", "application/toml", &ragged).await;
     assert_eq!(r.status().as_u16(), 422);
-    assert!(r.text().await.unwrap().contains("kind"));
+    assert!(r.text().await.unwrap().contains("sets[0].a[1]"));
     s.stop();
 }
 
@@ -1477,5 +1482,138 @@ async fn a_chain_robot_is_stored_modelled_and_gets_a_scheduled_bank_over_rest() 
             .unwrap()
             .contains("links[1].joint.stiffness_n_m_rad")
     );
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_state_space_robot_streams_a_run_with_a_bank_over_its_sets() {
+    // The two-mass gantry (a user's own A, B, C, D at three payloads) stored over REST, a
+    // bank over 0.2–0.4 kg, and 6 s of the model itself at 0.3 kg (belt moves, no noise)
+    // streamed: the server's estimates are the core's state-space bank's on the same
+    // samples bit for bit, it selects 0.3 kg, its state is named as the file names it, and
+    // a replay under the same bank gives the same estimates. What needs modal models (the
+    // model endpoint, placement, tuning) refuses it, naming the robot.
+    use flexstate::config::{AnyRobot, Format, parse_any_robot};
+    use flexstate_core::estimate::bank::Bank;
+    let db = temp_db("state-space-run");
+    let s = Server::start(&db, &[]);
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/state-space/two-mass.toml");
+    let text = std::fs::read_to_string(&file).unwrap();
+    let r = post_as(&s, "/api/v1/robots?id=two-mass", "application/toml", &text).await;
+    assert_eq!(r.status().as_u16(), 201, "{}", r.text().await.unwrap());
+    let bank_json = r#"{"candidates": "0.2..0.4:5"}"#;
+    let (st, v) = post(&s, "/api/v1/banks?id=sets", bank_json).await;
+    assert_eq!(st, 201, "{v}");
+    let AnyRobot::StateSpace(robot) = parse_any_robot(&text, Format::Toml).unwrap() else {
+        panic!("a state-space file");
+    };
+    // The truth: the 0.3 kg set sampled exactly, moved 0.1 m and back every 3 s.
+    let truth = robot.at(0.3).unwrap().discretise(1000.0).unwrap();
+    let mut z = flexstate_core::nalgebra::DVector::zeros(4);
+    let mut samples = Vec::new();
+    for k in 0..6000u64 {
+        let t = k as f64 * 1e-3;
+        let phase = (t % 3.0) / 1.5;
+        let ramp = |p: f64| 0.05 * (1.0 - (std::f64::consts::PI * (p / 0.2).min(1.0)).cos());
+        let u = if phase < 1.0 {
+            ramp(phase)
+        } else {
+            0.1 - ramp(phase - 1.0)
+        };
+        let y = &truth.outputs.c * &z + &truth.outputs.d * u;
+        samples.push(proto::Sample {
+            seq: k,
+            t_ns: k as i64 * 1_000_000,
+            drive_position_m: u,
+            accelerations_m_s2: y.iter().copied().collect(),
+            setpoint_m: None,
+            joint_angles_rad: Vec::new(),
+        });
+        z = &truth.ad * &z + truth.bd.column(0) * u;
+    }
+    let mut start = start_frame(vec!["cart_acc".into(), "tip_acc".into(), "cart_pos".into()]);
+    if let Some(In::Start(x)) = &mut start.frame {
+        x.robot_id = "two-mass".into();
+        x.bank_id = "sets".into();
+    }
+    let mut frames = vec![start];
+    frames.extend(
+        samples
+            .chunks(100)
+            .map(|c| samples_frame(c[0].seq, c.to_vec())),
+    );
+    frames.push(finish_frame());
+    let run = exchange(&s, frames).await;
+    assert!(run.error.is_none(), "{:?}", run.error);
+    assert_eq!(run.state_names, ["cart_m", "tip_m", "cart_m_s", "tip_m_s"]);
+    let config: flexstate::config::bank::BankConfig = serde_json::from_str(bank_json).unwrap();
+    let spec = config.checked_spec(3, 1000).unwrap();
+    let mut bank = Bank::state_space(&robot, spec, 1000.0, 0.0).unwrap();
+    let mut est = bank.new_estimate();
+    for (smp, got) in samples.iter().zip(&run.estimates) {
+        bank.step(smp.drive_position_m, &smp.accelerations_m_s2, &mut est)
+            .unwrap();
+        assert_eq!(got.state, est.state.as_slice(), "seq {}", smp.seq);
+        assert_eq!(got.tip_position_m, est.tip_position_m, "seq {}", smp.seq);
+    }
+    assert_eq!(run.estimates.len(), samples.len());
+    // The third of 0.2..0.4:5 (evenly spaced: 0.30000000000000004).
+    assert!((run.estimates.last().unwrap().payload_kg - 0.3).abs() < 1e-12);
+    // A replay under its own bank: the same estimates.
+    let id = &run.run_id;
+    let (st, v) = post(
+        &s,
+        &format!("/api/v1/runs/{id}/replays"),
+        &json!({"bank_id": "sets", "bank_revision": 1}).to_string(),
+    )
+    .await;
+    assert_eq!(st, 202, "{v}");
+    let replay = v["id"].as_str().unwrap().to_owned();
+    let mut ended = false;
+    for _ in 0..2_400 {
+        let (_, r) = get(&s, &format!("/api/v1/runs/{id}/replays/{replay}")).await;
+        if !matches!(r["status"].as_str(), Some("queued" | "running")) {
+            assert_eq!(r["status"], "finished", "{r}");
+            ended = true;
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    assert!(ended);
+    let (_, a) = get(&s, &format!("/api/v1/runs/{id}/estimates")).await;
+    let (_, b) = get(&s, &format!("/api/v1/runs/{replay}/estimates")).await;
+    assert_eq!(a["estimates"], b["estimates"]);
+    // What takes modal models refuses it by name; a pose schedule or scheduling too.
+    let (st, p) = get(&s, "/api/v1/robots/two-mass/model").await;
+    assert_eq!(st, 409, "{p}");
+    assert!(p["detail"].as_str().unwrap().contains("state_space"), "{p}");
+    for (i, (body, key)) in [
+        (
+            r#"{"candidates": "0.2,0.3", "scheduling": {}}"#,
+            "bank.scheduling",
+        ),
+        (
+            r#"{"candidates": "0.2,0.3", "poses_deg": "0,10"}"#,
+            "bank.poses_deg",
+        ),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let (st, v) = post(&s, &format!("/api/v1/banks?id=other-{i}"), body).await;
+        assert_eq!(st, 201, "{body}: {v}");
+        let mut f = start_frame(vec!["cart_acc".into(), "tip_acc".into(), "cart_pos".into()]);
+        if let Some(In::Start(x)) = &mut f.frame {
+            x.robot_id = "two-mass".into();
+            x.bank_id = format!("other-{i}");
+        }
+        let r = exchange(&s, vec![f]).await;
+        let e = r.error.expect("refused");
+        assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+        assert!(
+            field_of(&e).contains(key) || e.message().contains(key),
+            "{key}: {e:?}"
+        );
+    }
     s.stop();
 }

@@ -240,7 +240,10 @@ async fn drive(
         }),
     )
     .await;
-    crate::service::health::record_later(&state, run, robot);
+    // Drive health identifies a link's modes and belt; a state-space robot has neither.
+    if let crate::service::StoredRobot::Modal(robot) = robot {
+        crate::service::health::record_later(&state, run, robot);
+    }
     Ok(())
 }
 

@@ -18,7 +18,7 @@ use flexstate_core::model::ModelSource;
 use super::auth::Caller;
 use super::{Document, body, query};
 use crate::config::bank::BankConfig;
-use crate::config::{ModelReport, PlacementOutput, PlacementRequest, parse_model_source};
+use crate::config::{AnyRobot, ModelReport, PlacementOutput, PlacementRequest, parse_any_robot};
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
 use crate::store::audit::Actor;
@@ -216,9 +216,20 @@ async fn validate(
 ) -> Result<String, ServiceError> {
     match kind {
         ConfigKind::Robot => {
-            let robot = parse_model_source(&doc.text, doc.format)
-                .map_err(|e| ServiceError::config("", e))?;
+            let robot =
+                parse_any_robot(&doc.text, doc.format).map_err(|e| ServiceError::config("", e))?;
             tokio::task::spawn_blocking(move || {
+                let robot = match robot {
+                    // Every set of a state-space robot samples at 1 kHz.
+                    AnyRobot::StateSpace(r) => {
+                        return r.values().into_iter().try_for_each(|v| {
+                            r.at(v).and_then(|m| m.discretise(1000.0)).map(|_| ())
+                        });
+                    }
+                    AnyRobot::Link(r) => ModelSource::Link(r),
+                    AnyRobot::Modal(r) => ModelSource::Imported(r),
+                    AnyRobot::Chain(r) => ModelSource::Chain(r),
+                };
                 // Every listed set of an imported robot builds (a link has one model).
                 let values = match &robot {
                     ModelSource::Link(_) | ModelSource::Chain(_) => vec![None],
@@ -329,7 +340,7 @@ async fn delete(
 }
 
 /// Creates a robot (body: a robot description in JSON, as `flexstate model` reads it).
-#[utoipa::path(post, path = "/api/v1/robots", params(CreateQuery), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads: a gantry or rotary link (this schema), or a `kind = \"modal\"` or `kind = \"chain\"` file (README, \"Robot files\")", content((crate::config::robot::RobotConfig = "application/json"), (crate::config::robot::RobotConfig = "application/toml"))),
+#[utoipa::path(post, path = "/api/v1/robots", params(CreateQuery), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads: a gantry or rotary link (this schema), or a `kind = \"modal\"`, `\"chain\"` or `\"state_space\"` file (README, \"Robot files\")", content((crate::config::robot::RobotConfig = "application/json"), (crate::config::robot::RobotConfig = "application/toml"))),
     responses((status = 201, body = ConfigDocument), (status = 409, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem)))]
 pub async fn create_robot(
     State(s): State<AppState>,
@@ -362,7 +373,7 @@ pub async fn get_robot(
 }
 
 /// Adds a revision (If-Match: the ETag of the latest).
-#[utoipa::path(put, path = "/api/v1/robots/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads: a gantry or rotary link (this schema), or a `kind = \"modal\"` or `kind = \"chain\"` file (README, \"Robot files\")", content((crate::config::robot::RobotConfig = "application/json"), (crate::config::robot::RobotConfig = "application/toml"))),
+#[utoipa::path(put, path = "/api/v1/robots/{id}", params(("id" = String, Path), ("If-Match" = String, Header, description = "The ETag of the latest revision, as GET returned it, or `*` for whichever is latest")), request_body(description = "A robot description, as JSON or as the TOML files the CLI reads: a gantry or rotary link (this schema), or a `kind = \"modal\"`, `\"chain\"` or `\"state_space\"` file (README, \"Robot files\")", content((crate::config::robot::RobotConfig = "application/json"), (crate::config::robot::RobotConfig = "application/toml"))),
     responses((status = 200, body = ConfigDocument), (status = 412, body = Problem), (status = 428, body = Problem)))]
 pub async fn update_robot(
     State(s): State<AppState>,

@@ -374,8 +374,12 @@ pub async fn run_events(
 }
 
 async fn cycles_of(s: &AppState, run: &RunRow) -> Result<(Summary, Vec<MoveRow>), ServiceError> {
-    let (_, robot) = s.robot(&run.robot_id, Some(run.robot_revision)).await?;
-    analyse_stored(&s.store, run, tip_sensor(run, &robot)).await
+    let (_, robot) = s
+        .stored_robot(&run.robot_id, Some(run.robot_revision))
+        .await?;
+    // A state-space robot has no accelerometer geometry: no tip signal (as at its finish).
+    let tip = robot.modal().and_then(|m| tip_sensor(run, m));
+    analyse_stored(&s.store, run, tip).await
 }
 
 /// Cycle analysis: moves segmented at the cell's `move` marker events, or else from the

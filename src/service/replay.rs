@@ -23,12 +23,11 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use flexstate_core::estimate::bank::{Bank, BuildWhenDue};
-use flexstate_core::model::ModelSource;
 use tokio::sync::watch;
 
 use super::machine::{Event, EventKind, MAX_BATCH_SAMPLES, Output, RunMachine};
 use super::runs::{RunStatus, build_bank, finish, machine_settings};
-use super::{Limits, load_bank, load_robot};
+use super::{Limits, StoredRobot, load_bank, load_stored_robot};
 use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
@@ -119,7 +118,7 @@ pub struct Prepared {
     pub source: RunRow,
     /// The derived run as created.
     pub derived: RunRow,
-    robot: ModelSource,
+    robot: StoredRobot,
     bank: BankConfig,
     built: Bank,
 }
@@ -148,7 +147,7 @@ pub async fn prepare(
         ));
     }
     let robot_revision = req.robot_revision.unwrap_or(source.robot_revision);
-    let (_, robot) = load_robot(&ctx.store, &source.robot_id, Some(robot_revision)).await?;
+    let (_, robot) = load_stored_robot(&ctx.store, &source.robot_id, Some(robot_revision)).await?;
     check_layout(&source, &robot, robot_revision)?;
     let (bank_id, bank_revision, bank, bank_body) = match req.bank {
         BankChoice::Stored { id, revision } => {
@@ -191,8 +190,8 @@ pub async fn prepare(
 }
 
 /// Refuses a robot revision whose sensors are not the run's layout, in order.
-fn check_layout(source: &RunRow, robot: &ModelSource, revision: u64) -> Result<(), ServiceError> {
-    let ids: Vec<&str> = robot.sensors().iter().map(|s| s.id.as_str()).collect();
+fn check_layout(source: &RunRow, robot: &StoredRobot, revision: u64) -> Result<(), ServiceError> {
+    let ids = robot.sensor_ids();
     if ids
         .iter()
         .copied()

@@ -20,7 +20,7 @@ use super::finalize::{Summary, analyse_stored, tip_sensor};
 use super::machine::{MAX_RESEND_WINDOW, MachineSettings, RunMachine};
 use super::shadows::{self, ShadowRun};
 use super::workers::OnBlockingPool;
-use super::{ActiveRun, AppState, Limits};
+use super::{ActiveRun, AppState, Limits, StoredRobot};
 use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
 use crate::store::codec::EstimateRecord;
@@ -79,7 +79,7 @@ pub struct OpenRun {
     /// Its row as stored when it opened.
     pub run: RunRow,
     /// Its robot revision.
-    pub robot: ModelSource,
+    pub robot: StoredRobot,
     /// Its machine, ready for the next sample (a resumed one has replayed the stored ones).
     pub machine: RunMachine,
     /// No other stream can attach while this is held.
@@ -110,11 +110,14 @@ pub(super) fn check_id(field: &str, id: &str) -> Result<(), ServiceError> {
     Ok(())
 }
 
-/// The names of a run's `n` state entries: modal coordinates and rates (`eta_i`,
-/// `eta_dot_i`), or for a pose-scheduled bank the chain's pose-independent coordinates and
-/// rates (`q_i`, `q_dot_i`; `model::chain_lpv`: the cart, each link's modes, each joint's
-/// deflection).
-fn state_names(n: usize, bank: &BankConfig) -> Vec<String> {
+/// The names of a run's `n` state entries: a state-space robot's own, or modal
+/// coordinates and rates (`eta_i`, `eta_dot_i`), or for a pose-scheduled bank the chain's
+/// pose-independent coordinates and rates (`q_i`, `q_dot_i`; `model::chain_lpv`: the cart,
+/// each link's modes, each joint's deflection).
+fn state_names(robot: &StoredRobot, n: usize, bank: &BankConfig) -> Vec<String> {
+    if let StoredRobot::StateSpace(r) = robot {
+        return r.spec().states.clone();
+    }
     let half = n / 2;
     let (q, rate) = if bank.poses_deg.is_some() {
         ("q", "q_dot")
@@ -137,24 +140,13 @@ fn state_names(n: usize, bank: &BankConfig) -> Vec<String> {
 /// estimates are those of the run it replays.
 pub fn machine_settings(
     run: &RunRow,
-    robot: &ModelSource,
+    robot: &StoredRobot,
     bank: &BankConfig,
     chunk_samples: usize,
 ) -> MachineSettings {
     let fs = run.sample_rate_hz;
     // Each layout sensor's range (`check_layout` found every id on the robot).
-    let ranges = run
-        .sensor_layout
-        .iter()
-        .map(|id| {
-            robot
-                .sensors()
-                .iter()
-                .find(|s| &s.id == id)
-                .and_then(|s| s.range)
-                .unwrap_or(f64::INFINITY)
-        })
-        .collect();
+    let ranges = run.sensor_layout.iter().map(|id| robot.range(id)).collect();
     MachineSettings {
         sample_rate_hz: fs,
         sensor_ids: run.sensor_layout.clone(),
@@ -177,7 +169,7 @@ pub fn machine_settings(
 fn new_machine(
     state: &AppState,
     run: &RunRow,
-    robot: &ModelSource,
+    robot: &StoredRobot,
     bank: &BankConfig,
     built: Bank,
 ) -> RunMachine {
@@ -194,7 +186,7 @@ fn new_machine(
 /// FAILED_PRECONDITION naming the key.
 pub async fn build_bank(
     limits: &Limits,
-    robot: &ModelSource,
+    robot: &StoredRobot,
     bank: &BankConfig,
     fs: f64,
 ) -> Result<Bank, ServiceError> {
@@ -205,20 +197,18 @@ pub async fn build_bank(
         }
         other => ServiceError::precondition("bank", other.to_string()),
     };
+    let sensors = robot.sensor_ids().len();
     let spec = bank
-        .to_spec(robot.sensors().len(), MAX_MODELS, &field)
+        .to_spec(sensors, MAX_MODELS, &field)
         .map_err(precondition)?;
     let plan = bank.pose_plan(&field).map_err(precondition)?;
     let count: usize = spec.axes.iter().map(|a| a.values.len()).product();
     limits.check_models("bank.candidates", count)?;
     if let Some(p) = &plan {
-        if !matches!(robot, ModelSource::Chain(_)) {
+        if !matches!(robot, StoredRobot::Modal(ModelSource::Chain(_))) {
             return Err(ServiceError::precondition(
                 "bank.poses_deg",
-                format!(
-                    "robot '{}' has no joints: a bank is scheduled over pose on a chain robot only",
-                    robot.name()
-                ),
+                "the robot has no joints: a bank is scheduled over pose on a chain robot only",
             ));
         }
         // Every grid point (pose × candidate) is designed: the server's model cap bounds
@@ -226,10 +216,13 @@ pub async fn build_bank(
         limits.check_models("bank.poses_deg", count.saturating_mul(p.poses_rad.len()))?;
     }
     let robot = robot.clone();
-    tokio::task::spawn_blocking(move || Bank::from_plan(&robot, spec, plan.as_ref(), fs, 0.0))
-        .await
-        .map_err(|e| ServiceError::Internal(e.to_string()))?
-        .map_err(|e| ServiceError::precondition("bank", format!("does not fit the robot: {e}")))
+    tokio::task::spawn_blocking(move || match &robot {
+        StoredRobot::Modal(m) => Bank::from_plan(m, spec, plan.as_ref(), fs, 0.0),
+        StoredRobot::StateSpace(r) => Bank::state_space(r, spec, fs, 0.0),
+    })
+    .await
+    .map_err(|e| ServiceError::Internal(e.to_string()))?
+    .map_err(|e| ServiceError::precondition("bank", format!("does not fit the robot: {e}")))
 }
 
 fn check_start(s: &StartRun) -> Result<(), ServiceError> {
@@ -257,10 +250,10 @@ fn check_start(s: &StartRun) -> Result<(), ServiceError> {
 fn check_layout(
     state: &AppState,
     s: &StartRun,
-    robot: &ModelSource,
+    robot: &StoredRobot,
     revision: u64,
 ) -> Result<(), ServiceError> {
-    let configured: Vec<&str> = robot.sensors().iter().map(|x| x.id.as_str()).collect();
+    let configured = robot.sensor_ids();
     if s.sensor_layout
         .iter()
         .map(String::as_str)
@@ -293,7 +286,7 @@ pub async fn start(
     owner: Option<&str>,
 ) -> Result<OpenRun, ServiceError> {
     check_start(&s)?;
-    let (robot_rev, robot) = state.robot(&s.robot_id, s.robot_revision).await?;
+    let (robot_rev, robot) = state.stored_robot(&s.robot_id, s.robot_revision).await?;
     let (bank_rev, bank) = state.bank(&s.bank_id, s.bank_revision).await?;
     check_layout(state, &s, &robot, robot_rev.revision)?;
     let run_id = uuid::Uuid::new_v4().simple().to_string();
@@ -325,13 +318,13 @@ pub async fn start(
     let machine = new_machine(state, &run, &robot, &bank, built).with_shadows(lanes);
     tracing::info!(run = %run_id, robot = %s.robot_id, bank = %s.bank_id, models, shadows = shadow_runs.len(), "run started");
     Ok(OpenRun {
+        state_names: state_names(&robot, n, &bank),
         run,
         robot,
         machine,
         claim,
         durable: Arc::new(watch::channel(Durable::default()).0),
         models,
-        state_names: state_names(n, &bank),
         missed: Vec::new(),
         shadows: shadow_runs,
     })
@@ -377,7 +370,9 @@ pub async fn resume(
     // The lease first: once this node holds the run at a new epoch, no other node can
     // store anything more into it, so what is read below is all there is.
     let run = state.store.acquire_run(&run.id).await?;
-    let (_, robot) = state.robot(&run.robot_id, Some(run.robot_revision)).await?;
+    let (_, robot) = state
+        .stored_robot(&run.robot_id, Some(run.robot_revision))
+        .await?;
     let (_, bank) = state.bank(&run.bank_id, Some(run.bank_revision)).await?;
     let built = build_bank(&state.limits, &robot, &bank, run.sample_rate_hz).await?;
     let models = built.len() as u32;
@@ -399,7 +394,7 @@ pub async fn resume(
         .map_err(|e| ServiceError::Internal(e.to_string()))??;
     tracing::info!(run = %run.id, durable = ?run.durable_seq, client_acked = r.last_acked_seq, epoch = run.lease_epoch, "run resumed");
     Ok(OpenRun {
-        state_names: state_names(run.state_dim, &bank),
+        state_names: state_names(&robot, run.state_dim, &bank),
         durable: Arc::new(
             watch::channel(Durable {
                 seq: run.durable_seq,
@@ -491,10 +486,12 @@ pub async fn settle(
 pub async fn finish(
     store: &Store,
     open: &RunRow,
-    robot: &ModelSource,
+    robot: &StoredRobot,
 ) -> Result<(RunRow, Summary), ServiceError> {
     let run = store.get_run(&open.id).await?;
-    let (summary, moves) = analyse_stored(store, &run, tip_sensor(&run, robot)).await?;
+    // A state-space robot has no accelerometer geometry: its summary has no tip signal.
+    let tip = robot.modal().and_then(|m| tip_sensor(&run, m));
+    let (summary, moves) = analyse_stored(store, &run, tip).await?;
     let json = serde_json::to_value(&summary).map_err(|e| ServiceError::Internal(e.to_string()))?;
     store
         .finalize_run(&run.id, open.lease_epoch, &json, &moves)

@@ -15,13 +15,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use flexstate_core::estimate::bank::Bank;
-use flexstate_core::model::ModelSource;
+
 use tokio::sync::watch;
 
-use super::AppState;
 use super::machine::lane::{BankLane, ShadowLane};
 use super::runs::{StartRun, build_bank, machine_settings};
 use super::workers::{OnBlockingPool, SESSION_OVERHEAD_NS};
+use super::{AppState, StoredRobot};
 use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
 use crate::store::writer::Durable;
@@ -83,7 +83,7 @@ fn measure_step_ns(bank: &Bank, sensors: usize) -> f64 {
 pub async fn prepare(
     state: &AppState,
     s: &StartRun,
-    robot: &ModelSource,
+    robot: &StoredRobot,
     main: &Bank,
 ) -> Result<Vec<PreparedShadow>, ServiceError> {
     if s.shadow_banks.is_empty() {
@@ -121,7 +121,7 @@ pub async fn prepare(
     let banks: Vec<Bank> = std::iter::once(main.clone())
         .chain(prepared.iter().map(|p| p.bank.clone()))
         .collect();
-    let sensors = robot.sensors().len();
+    let sensors = robot.sensor_ids().len();
     let costs = tokio::task::spawn_blocking(move || {
         banks
             .iter()
@@ -172,7 +172,7 @@ fn check_budget(
 pub async fn create(
     state: &AppState,
     run: &RunRow,
-    robot: &ModelSource,
+    robot: &StoredRobot,
     prepared: Vec<PreparedShadow>,
 ) -> Result<(Vec<ShadowLane>, Vec<ShadowRun>), ServiceError> {
     let mut lanes = Vec::with_capacity(prepared.len());
@@ -221,7 +221,7 @@ pub async fn create(
 pub async fn end(
     store: &Store,
     shadows: &[ShadowRun],
-    robot: &ModelSource,
+    robot: &StoredRobot,
     finished: bool,
     last_seq: Option<u64>,
 ) {
