@@ -244,25 +244,7 @@ async fn a_pose_scheduled_run_follows_the_elbow_through_the_service() {
 
     // A replay under the run's own bank moves it through the stored poses: the same
     // estimates, bit for bit (equal JSON values are equal f64s).
-    let (st, v) = post(
-        &s,
-        &format!("/api/v1/runs/{id}/replays"),
-        &json!({"bank_id": "scheduled", "bank_revision": 1}).to_string(),
-    )
-    .await;
-    assert_eq!(st, 202, "{v}");
-    let replay = v["id"].as_str().unwrap().to_owned();
-    let mut ended = false;
-    for _ in 0..2_400 {
-        let (_, r) = get(&s, &format!("/api/v1/runs/{id}/replays/{replay}")).await;
-        if !matches!(r["status"].as_str(), Some("queued" | "running")) {
-            assert_eq!(r["status"], "finished", "{r}");
-            ended = true;
-            break;
-        }
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-    }
-    assert!(ended, "the replay did not end within 120 s");
+    let replay = replay(&s, id, json!({"bank_id": "scheduled", "bank_revision": 1})).await;
     assert_eq!(
         stored_estimates(&s, id).await,
         stored_estimates(&s, &replay).await

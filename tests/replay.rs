@@ -13,30 +13,6 @@ use tonic::Code;
 mod common;
 use common::*;
 
-/// Waits for replay `id` of `run` to end; its last state.
-async fn await_replay(s: &Server, run: &str, id: &str) -> Value {
-    let url = format!("/api/v1/runs/{run}/replays/{id}");
-    for _ in 0..2_400 {
-        let (st, v) = get(s, &url).await;
-        assert_eq!(st, 200, "{v}");
-        if !matches!(v["status"].as_str(), Some("queued" | "running")) {
-            return v;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    panic!("replay {id} did not end within 120 s");
-}
-
-/// Replays `run` under `body`; the replay's id once it finished.
-async fn replay(s: &Server, run: &str, body: Value) -> String {
-    let (st, v) = post(s, &format!("/api/v1/runs/{run}/replays"), &body.to_string()).await;
-    assert_eq!(st, 202, "{v}");
-    let id = v["id"].as_str().unwrap().to_owned();
-    let end = await_replay(s, run, &id).await;
-    assert_eq!(end["status"], "finished", "{end}");
-    id
-}
-
 fn with_bank(
     mut f: flexstate::grpc::proto::ClientFrame,
     bank: &str,

@@ -1561,25 +1561,7 @@ async fn a_state_space_robot_streams_a_run_with_a_bank_over_its_sets() {
     assert!((run.estimates.last().unwrap().payload_kg - 0.3).abs() < 1e-12);
     // A replay under its own bank: the same estimates.
     let id = &run.run_id;
-    let (st, v) = post(
-        &s,
-        &format!("/api/v1/runs/{id}/replays"),
-        &json!({"bank_id": "sets", "bank_revision": 1}).to_string(),
-    )
-    .await;
-    assert_eq!(st, 202, "{v}");
-    let replay = v["id"].as_str().unwrap().to_owned();
-    let mut ended = false;
-    for _ in 0..2_400 {
-        let (_, r) = get(&s, &format!("/api/v1/runs/{id}/replays/{replay}")).await;
-        if !matches!(r["status"].as_str(), Some("queued" | "running")) {
-            assert_eq!(r["status"], "finished", "{r}");
-            ended = true;
-            break;
-        }
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-    }
-    assert!(ended);
+    let replay = replay(&s, id, json!({"bank_id": "sets", "bank_revision": 1})).await;
     let (_, a) = get(&s, &format!("/api/v1/runs/{id}/estimates")).await;
     let (_, b) = get(&s, &format!("/api/v1/runs/{replay}/estimates")).await;
     assert_eq!(a["estimates"], b["estimates"]);

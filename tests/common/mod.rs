@@ -511,3 +511,27 @@ pub fn assert_close(a: &Value, b: &Value, tol: f64, path: &str) {
         _ => {}
     }
 }
+
+/// Waits for replay `id` of `run` to end; its last state.
+pub async fn await_replay(s: &Server, run: &str, id: &str) -> Value {
+    let url = format!("/api/v1/runs/{run}/replays/{id}");
+    for _ in 0..2_400 {
+        let (st, v) = get(s, &url).await;
+        assert_eq!(st, 200, "{v}");
+        if !matches!(v["status"].as_str(), Some("queued" | "running")) {
+            return v;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    panic!("replay {id} did not end within 120 s");
+}
+
+/// Replays `run` under `body`; the replay's id once it finished.
+pub async fn replay(s: &Server, run: &str, body: Value) -> String {
+    let (st, v) = post(s, &format!("/api/v1/runs/{run}/replays"), &body.to_string()).await;
+    assert_eq!(st, 202, "{v}");
+    let id = v["id"].as_str().unwrap().to_owned();
+    let end = await_replay(s, run, &id).await;
+    assert_eq!(end["status"], "finished", "{end}");
+    id
+}
