@@ -186,6 +186,24 @@ pub(crate) fn moving_arm() -> crate::model::ChainRobot {
     crate::model::ChainRobot::new(crate::model::presets::two_link_arm(0.0)).unwrap()
 }
 
+/// ... the elbow grid the scheduled models are designed on: 0° to 150° every 15° ...
+pub(crate) fn elbow_grid_rad() -> Vec<f64> {
+    (0..=10).map(|k| (15.0 * k as f64).to_radians()).collect()
+}
+
+/// ... and the RMS of the scheduled estimate's summed squared tip error over `steps`
+/// samples against the best of the fixed ones' (scheduled, best fixed, every fixed) ...
+pub(crate) fn scheduled_and_best_fixed(
+    err_scheduled: f64,
+    err_fixed: &[f64],
+    steps: usize,
+) -> (f64, f64, Vec<f64>) {
+    let rms = |e: f64| (e / steps as f64).sqrt();
+    let fixed: Vec<f64> = err_fixed.iter().copied().map(rms).collect();
+    let best = fixed.iter().copied().fold(f64::INFINITY, f64::min);
+    (rms(err_scheduled), best, fixed)
+}
+
 /// ... its elbow swinging 0° → 150° → 0° over `period_s` (a cosine profile) ...
 pub(crate) fn swinging_elbow(t: f64, period_s: f64) -> f64 {
     crate::sim::JointMotion {

@@ -569,6 +569,17 @@ impl Robot {
     }
 }
 
+/// A sensor's white-noise density, unit/√Hz: positive, at most 1e3 (every robot kind's).
+pub(crate) fn check_noise_density(field: &str, value: f64) -> Result<()> {
+    check_range(
+        field,
+        value,
+        Bound::Open(0.0),
+        Bound::Closed(1e3),
+        "unit/√Hz",
+    )
+}
+
 /// What every robot kind checks of sensor `i` (`sensors[i].…`): its id against the
 /// `earlier` sensors', its place in [0, `length_m`] along the link or chain, its noise
 /// density, range and a strain gauge's distance from the neutral axis. (An imported robot
@@ -594,13 +605,7 @@ pub(crate) fn check_sensor(
             length_m,
         });
     }
-    check_range(
-        &field("noise_density"),
-        s.noise_density,
-        Bound::Open(0.0),
-        Bound::Closed(1e3),
-        "unit/√Hz",
-    )?;
+    check_noise_density(&field("noise_density"), s.noise_density)?;
     if let Some(range) = s.range {
         check_range(
             &field("range"),

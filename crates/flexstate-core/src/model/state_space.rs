@@ -19,7 +19,7 @@ use nalgebra::{Complex, DMatrix, DVector};
 use super::discrete::DiscreteModel;
 use super::error::{Bound, ModelError, Result, check_count, check_range};
 use super::output::OutputModel;
-use super::robot::{MAX_SENSORS, check_sensor_id};
+use super::robot::{MAX_SENSORS, check_noise_density, check_sensor_id};
 use crate::linalg::neighbours;
 
 /// Largest state dimension of an imported linear model.
@@ -131,13 +131,7 @@ impl StateSpaceRobot {
         for (i, s) in spec.sensors.iter().enumerate() {
             let field = |f: &str| format!("sensors[{i}].{f}");
             check_sensor_id(&field("id"), &s.id, spec.sensors[..i].iter().map(|o| &o.id))?;
-            check_range(
-                &field("noise_density"),
-                s.noise_density,
-                Bound::Open(0.0),
-                Bound::Closed(1e3),
-                "unit/√Hz",
-            )?;
+            check_noise_density(&field("noise_density"), s.noise_density)?;
         }
         if let Some(row) = &spec.tip_position {
             if row.len() != n {

@@ -4,7 +4,9 @@
 #![cfg(test)]
 
 use super::*;
-use crate::estimate::fixtures::{ArmTruth, belt_moves, moving_arm, swinging_elbow};
+use crate::estimate::fixtures::{
+    ArmTruth, belt_moves, elbow_grid_rad, moving_arm, scheduled_and_best_fixed, swinging_elbow,
+};
 use crate::model::chain_lpv::ChainLpv;
 
 #[test]
@@ -26,7 +28,7 @@ fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
         input_std: 1e-4,
         state_variance: 1e-12,
     };
-    let grid_poses: Vec<f64> = (0..=10).map(|k| (15.0 * k as f64).to_radians()).collect();
+    let grid_poses = elbow_grid_rad();
     let grid = PoseGrid::new(&model, &grid_poses, 0.2, fs, &noise).unwrap();
     let mut scheduled = ScheduledObserver::new(grid.clone()).unwrap();
     let mut fixed: Vec<LinearObserver> = (0..grid_poses.len())
@@ -55,17 +57,10 @@ fn an_observer_scheduled_on_the_elbow_halves_the_best_fixed_poses_tip_error() {
         }
         truth.step(u);
     }
-    let rms = |e: f64| (e / steps as f64).sqrt();
-    let best = err_fixed
-        .iter()
-        .copied()
-        .map(rms)
-        .fold(f64::INFINITY, f64::min);
-    let sched = rms(err_sched);
+    let (sched, best, all) = scheduled_and_best_fixed(err_sched, &err_fixed, steps);
     assert!(
         sched <= 0.5 * best,
-        "tip RMS error: scheduled {sched:.3e} m, best fixed {best:.3e} m (all fixed: {:?})",
-        err_fixed.iter().copied().map(rms).collect::<Vec<_>>()
+        "tip RMS error: scheduled {sched:.3e} m, best fixed {best:.3e} m (all fixed: {all:?})"
     );
 }
 

@@ -6,7 +6,9 @@
 use super::*;
 use crate::estimate::bank::{Axis, Selection};
 use crate::estimate::fixtures::table11_bank;
-use crate::estimate::fixtures::{ArmTruth, belt_moves, moving_arm, swinging_elbow};
+use crate::estimate::fixtures::{
+    ArmTruth, belt_moves, elbow_grid_rad, moving_arm, scheduled_and_best_fixed, swinging_elbow,
+};
 
 fn spec() -> BankSpec {
     BankSpec {
@@ -35,7 +37,7 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
     let robot = moving_arm();
     let mut truth = ArmTruth::new(3);
     let model = ChainLpv::new(&robot, 3).unwrap();
-    let poses: Vec<f64> = (0..=10).map(|k| (15.0 * k as f64).to_radians()).collect();
+    let poses = elbow_grid_rad();
     let mut scheduled = Bank::pose_scheduled(&robot, 3, spec(), &poses, fs, 0.0).unwrap();
     let mut fixed: Vec<Bank> = poses
         .iter()
@@ -69,13 +71,7 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
         }
         truth.step(u);
     }
-    let rms = |e: f64| (e / steps as f64).sqrt();
-    let best = err_fixed
-        .iter()
-        .copied()
-        .map(rms)
-        .fold(f64::INFINITY, f64::min);
-    let sched = rms(err_sched);
+    let (sched, best, _) = scheduled_and_best_fixed(err_sched, &err_fixed, steps);
     let after = est.parameters[0];
     let fixed_payloads: Vec<f64> = fixed_est.iter().map(|e| e.parameters[0]).collect();
     assert!(
@@ -99,7 +95,7 @@ fn scheduled_lqr_over_the_pose_damps_the_moving_arm_within_appendix_as_bounds() 
     // modal one's).
     let fs = 1000.0;
     let robot = moving_arm();
-    let poses: Vec<f64> = (0..=10).map(|k| (15.0 * k as f64).to_radians()).collect();
+    let poses = elbow_grid_rad();
     let mut s = spec();
     s.scheduling = Some(crate::estimate::bank::Scheduling {
         tip_acceleration_weight: 1.0,
