@@ -414,6 +414,22 @@ mod simulate {
         serde_json::from_str(&stdout(&o)).expect("valid JSON")
     }
 
+    /// `flexstate simulate` on the scenario `text` (written beside the shipped scenarios,
+    /// whose robot paths are relative to them) fails, its error naming `expect`, with no
+    /// panic.
+    fn assert_refused(text: &str, expect: &str) {
+        static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios");
+        let path = dir.join(format!(".refused-{}-{k}.toml", std::process::id()));
+        std::fs::write(&path, text).unwrap();
+        let o = flexstate(&["simulate", path.to_str().unwrap()]);
+        let _ = std::fs::remove_file(&path);
+        assert!(!o.status.success(), "{expect}: accepted");
+        assert!(stderr(&o).contains(expect), "{expect}: {}", stderr(&o));
+        assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+    }
+
     fn rms_error(v: &Value, name: &str) -> f64 {
         v["estimators"]
             .as_array()
@@ -575,7 +591,6 @@ mod simulate {
             "/examples/scenarios/bank-sensor-fault.toml"
         ))
         .unwrap();
-        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios");
         for (from, to, expect) in [
             (
                 "sensor = \"tip\"",
@@ -593,16 +608,7 @@ mod simulate {
                 "sensor_faults[0].kind",
             ),
         ] {
-            let path = dir.join(format!(
-                ".bad-fault-{}-{}.toml",
-                std::process::id(),
-                to.len()
-            ));
-            std::fs::write(&path, base.replace(from, to)).unwrap();
-            let o = flexstate(&["simulate", path.to_str().unwrap()]);
-            let _ = std::fs::remove_file(&path);
-            assert!(!o.status.success(), "{to} accepted");
-            assert!(stderr(&o).contains(expect), "{to}: {}", stderr(&o));
+            assert_refused(&base.replace(from, to), expect);
         }
     }
 
@@ -717,7 +723,6 @@ mod simulate {
             "/examples/scenarios/observers-correct-model.toml"
         ))
         .unwrap();
-        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios");
         for (from, to, expect) in [
             (
                 "sensors = [\"tip\"]",
@@ -738,13 +743,7 @@ mod simulate {
             ),
         ] {
             assert!(base.contains(from), "{from}");
-            let path = dir.join(format!(".bad-{}-{}.toml", std::process::id(), expect.len()));
-            std::fs::write(&path, base.replace(from, to)).unwrap();
-            let o = flexstate(&["simulate", path.to_str().unwrap()]);
-            let _ = std::fs::remove_file(&path);
-            assert!(!o.status.success(), "{to} accepted");
-            assert!(stderr(&o).contains(expect), "{to}: {}", stderr(&o));
-            assert!(!stderr(&o).contains("panicked"));
+            assert_refused(&base.replace(from, to), expect);
         }
     }
 
@@ -844,13 +843,13 @@ mod simulate {
         )
         .unwrap();
         for (text, expect) in [
-            // A state-space robot has no tip or sensors to simulate against.
+            // The modal scenario's truth value on the thesis mass-spring: outside its sets.
             (
                 modal.replace(
                     "../modal/flashman-table10-modal.toml",
                     "../state-space/thesis-mass-spring.toml",
                 ),
-                "kind",
+                "truth.value",
             ),
             // An imported robot's sets have their own coordinates: no pick.
             (
@@ -912,17 +911,7 @@ mod simulate {
                 "estimators[1].observer",
             ),
         ] {
-            let path = dir.join(format!(
-                ".bad-kind-{}-{}.toml",
-                std::process::id(),
-                expect.len()
-            ));
-            std::fs::write(&path, &text).unwrap();
-            let o = flexstate(&["simulate", path.to_str().unwrap()]);
-            let _ = std::fs::remove_file(&path);
-            assert!(!o.status.success(), "{expect}: accepted");
-            assert!(stderr(&o).contains(expect), "{expect}: {}", stderr(&o));
-            assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+            assert_refused(&text, expect);
         }
         let _ = std::fs::remove_file(&no_tip);
     }
