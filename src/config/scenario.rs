@@ -15,12 +15,14 @@ use flexstate_core::analysis::cycle::THESIS_SETTLE_TOLERANCE_M_S2;
 use flexstate_core::control::{Cycle, InputShaper, Leg, ShaperKind};
 use flexstate_core::estimate::ObserverForm;
 use flexstate_core::estimate::bank::MAX_MODELS;
-use flexstate_core::model::{ChainRobot, ModalRobot, ModeLabel, ModelSource, Robot, SensorSpec};
+use flexstate_core::model::{
+    ChainRobot, Description, ModalRobot, ModeLabel, ModelSource, Robot, SensorSpec,
+};
 use flexstate_core::sim::scenario::{
     Controller, EstimatorSpec, ObserverDesign, PayloadEvent, RunResult, RunSpec, SensorFault,
     SensorFaultKind,
 };
-use flexstate_core::sim::{Description, JointMotion, SensorNoise, Truth};
+use flexstate_core::sim::{JointMotion, SensorNoise, Truth};
 
 use super::bank::{BankConfig, SchedulingConfig};
 use super::{AnyRobot, ConfigError, Format, parse_any_robot, parse_document};

@@ -241,7 +241,7 @@ async fn drive(
     )
     .await;
     // Drive health identifies a link's modes and belt; a state-space robot has neither.
-    if let crate::service::StoredRobot::Modal(robot) = robot {
+    if let flexstate_core::model::Description::Modal(robot) = robot {
         crate::service::health::record_later(&state, run, robot);
     }
     Ok(())

@@ -22,7 +22,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use flexstate_core::model::{ModelSource, StateSpaceRobot};
+use flexstate_core::model::{Description, ModelSource};
 use tokio::sync::watch;
 
 use crate::config::bank::BankConfig;
@@ -303,7 +303,7 @@ impl AppState {
         &self,
         id: &str,
         revision: Option<u64>,
-    ) -> Result<(ConfigRevision, StoredRobot), ServiceError> {
+    ) -> Result<(ConfigRevision, Description), ServiceError> {
         load_stored_robot(&self.store, id, revision).await
     }
 
@@ -326,70 +326,22 @@ impl AppState {
     }
 }
 
-/// A stored robot: a modal model source (a link, an imported modal robot, a chain), or a
-/// state-space robot, whose runs stream with a bank over its sets
-/// (`Bank::state_space`) and which what needs modal models refuses, naming `kind`.
-#[derive(Debug, Clone)]
-pub enum StoredRobot {
-    /// A link, imported or chain robot.
-    Modal(ModelSource),
-    /// A state-space robot.
-    StateSpace(StateSpaceRobot),
-}
-
-impl StoredRobot {
-    /// Its sensor ids, in output order.
-    pub fn sensor_ids(&self) -> Vec<&str> {
-        match self {
-            StoredRobot::Modal(m) => m.sensors().iter().map(|s| s.id.as_str()).collect(),
-            StoredRobot::StateSpace(r) => r.spec().sensors.iter().map(|s| s.id.as_str()).collect(),
-        }
-    }
-
-    /// The full scale of sensor `id` (`f64::INFINITY`: none given, or not a sensor of it).
-    pub fn range(&self, id: &str) -> f64 {
-        match self {
-            StoredRobot::Modal(m) => m
-                .sensors()
-                .iter()
-                .find(|s| s.id == id)
-                .and_then(|s| s.range)
-                .unwrap_or(f64::INFINITY),
-            StoredRobot::StateSpace(_) => f64::INFINITY,
-        }
-    }
-
-    /// Joint angles per sample (a chain's joints; 0 otherwise).
-    pub fn joints(&self) -> usize {
-        match self {
-            StoredRobot::Modal(m) => m.joints(),
-            StoredRobot::StateSpace(_) => 0,
-        }
-    }
-
-    /// The modal source, if it is one.
-    pub fn modal(&self) -> Option<&ModelSource> {
-        match self {
-            StoredRobot::Modal(m) => Some(m),
-            StoredRobot::StateSpace(_) => None,
-        }
-    }
-}
-
-/// Loads and validates a stored robot revision of any kind (`None`: the latest).
+/// Loads and validates a stored robot revision of any kind (`None`: the latest): a
+/// state-space robot's runs stream with a bank over its sets (`Bank::state_space`); what
+/// needs modal models loads through [`load_robot`].
 pub async fn load_stored_robot(
     store: &Store,
     id: &str,
     revision: Option<u64>,
-) -> Result<(ConfigRevision, StoredRobot), ServiceError> {
+) -> Result<(ConfigRevision, Description), ServiceError> {
     let rev = store.get_config(ConfigKind::Robot, id, revision).await?;
     let robot = match parse_any_robot(&rev.body, Format::Json)
         .map_err(|e| ServiceError::Internal(format!("stored robot {id}: {e}")))?
     {
-        AnyRobot::StateSpace(r) => StoredRobot::StateSpace(r),
-        AnyRobot::Link(r) => StoredRobot::Modal(ModelSource::Link(r)),
-        AnyRobot::Modal(r) => StoredRobot::Modal(ModelSource::Imported(r)),
-        AnyRobot::Chain(r) => StoredRobot::Modal(ModelSource::Chain(r)),
+        AnyRobot::StateSpace(r) => Description::StateSpace(r),
+        AnyRobot::Link(r) => Description::Modal(ModelSource::Link(r)),
+        AnyRobot::Modal(r) => Description::Modal(ModelSource::Imported(r)),
+        AnyRobot::Chain(r) => Description::Modal(ModelSource::Chain(r)),
     };
     Ok((rev, robot))
 }
@@ -403,8 +355,8 @@ pub async fn load_robot(
     revision: Option<u64>,
 ) -> Result<(ConfigRevision, ModelSource), ServiceError> {
     match load_stored_robot(store, id, revision).await? {
-        (rev, StoredRobot::Modal(m)) => Ok((rev, m)),
-        (_, StoredRobot::StateSpace(_)) => Err(ServiceError::precondition(
+        (rev, Description::Modal(m)) => Ok((rev, m)),
+        (_, Description::StateSpace(_)) => Err(ServiceError::precondition(
             format!("robot '{id}'"),
             "is a state_space robot: this takes a robot with modal models (gantry, rotary, modal or chain); a state-space robot streams runs, and `flexstate model`, `design`, `placement` and `simulate` take it",
         )),

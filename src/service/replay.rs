@@ -27,13 +27,14 @@ use tokio::sync::watch;
 
 use super::machine::{Event, EventKind, MAX_BATCH_SAMPLES, Output, RunMachine};
 use super::runs::{RunStatus, build_bank, finish, machine_settings};
-use super::{Limits, StoredRobot, load_bank, load_stored_robot};
+use super::{Limits, load_bank, load_stored_robot};
 use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::store::codec::SampleRecord;
 use crate::store::writer::{ChunkWrite, Durable, commit};
 use crate::store::{EventRow, NewRun, RunRow, Store};
+use flexstate_core::model::Description;
 
 /// Seqs read and stepped at a time (one machine frame at most).
 const PAGE_SEQS: u64 = MAX_BATCH_SAMPLES as u64;
@@ -118,7 +119,7 @@ pub struct Prepared {
     pub source: RunRow,
     /// The derived run as created.
     pub derived: RunRow,
-    robot: StoredRobot,
+    robot: Description,
     bank: BankConfig,
     built: Bank,
 }
@@ -190,7 +191,7 @@ pub async fn prepare(
 }
 
 /// Refuses a robot revision whose sensors are not the run's layout, in order.
-fn check_layout(source: &RunRow, robot: &StoredRobot, revision: u64) -> Result<(), ServiceError> {
+fn check_layout(source: &RunRow, robot: &Description, revision: u64) -> Result<(), ServiceError> {
     let ids = robot.sensor_ids();
     if ids
         .iter()

@@ -20,12 +20,13 @@ use super::finalize::{Summary, analyse_stored, tip_sensor};
 use super::machine::{MAX_RESEND_WINDOW, MachineSettings, RunMachine};
 use super::shadows::{self, ShadowRun};
 use super::workers::OnBlockingPool;
-use super::{ActiveRun, AppState, Limits, StoredRobot};
+use super::{ActiveRun, AppState, Limits};
 use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
 use crate::store::codec::EstimateRecord;
 use crate::store::writer::Durable;
 use crate::store::{NewRun, RunRow, Store};
+use flexstate_core::model::Description;
 
 pub use crate::store::RunStatus;
 
@@ -79,7 +80,7 @@ pub struct OpenRun {
     /// Its row as stored when it opened.
     pub run: RunRow,
     /// Its robot revision.
-    pub robot: StoredRobot,
+    pub robot: Description,
     /// Its machine, ready for the next sample (a resumed one has replayed the stored ones).
     pub machine: RunMachine,
     /// No other stream can attach while this is held.
@@ -114,8 +115,8 @@ pub(super) fn check_id(field: &str, id: &str) -> Result<(), ServiceError> {
 /// coordinates and rates (`eta_i`, `eta_dot_i`), or for a pose-scheduled bank the chain's
 /// pose-independent coordinates and rates (`q_i`, `q_dot_i`; `model::chain_lpv`: the cart,
 /// each link's modes, each joint's deflection).
-fn state_names(robot: &StoredRobot, n: usize, bank: &BankConfig) -> Vec<String> {
-    if let StoredRobot::StateSpace(r) = robot {
+fn state_names(robot: &Description, n: usize, bank: &BankConfig) -> Vec<String> {
+    if let Description::StateSpace(r) = robot {
         return r.spec().states.clone();
     }
     let half = n / 2;
@@ -140,7 +141,7 @@ fn state_names(robot: &StoredRobot, n: usize, bank: &BankConfig) -> Vec<String> 
 /// estimates are those of the run it replays.
 pub fn machine_settings(
     run: &RunRow,
-    robot: &StoredRobot,
+    robot: &Description,
     bank: &BankConfig,
     chunk_samples: usize,
 ) -> MachineSettings {
@@ -169,7 +170,7 @@ pub fn machine_settings(
 fn new_machine(
     state: &AppState,
     run: &RunRow,
-    robot: &StoredRobot,
+    robot: &Description,
     bank: &BankConfig,
     built: Bank,
 ) -> RunMachine {
@@ -186,7 +187,7 @@ fn new_machine(
 /// FAILED_PRECONDITION naming the key.
 pub async fn build_bank(
     limits: &Limits,
-    robot: &StoredRobot,
+    robot: &Description,
     bank: &BankConfig,
     fs: f64,
 ) -> Result<Bank, ServiceError> {
@@ -205,7 +206,7 @@ pub async fn build_bank(
     let count: usize = spec.axes.iter().map(|a| a.values.len()).product();
     limits.check_models("bank.candidates", count)?;
     if let Some(p) = &plan {
-        if !matches!(robot, StoredRobot::Modal(ModelSource::Chain(_))) {
+        if !matches!(robot, Description::Modal(ModelSource::Chain(_))) {
             return Err(ServiceError::precondition(
                 "bank.poses_deg",
                 "the robot has no joints: a bank is scheduled over pose on a chain robot only",
@@ -217,8 +218,8 @@ pub async fn build_bank(
     }
     let robot = robot.clone();
     tokio::task::spawn_blocking(move || match &robot {
-        StoredRobot::Modal(m) => Bank::from_plan(m, spec, plan.as_ref(), fs, 0.0),
-        StoredRobot::StateSpace(r) => Bank::state_space(r, spec, fs, 0.0),
+        Description::Modal(m) => Bank::from_plan(m, spec, plan.as_ref(), fs, 0.0),
+        Description::StateSpace(r) => Bank::state_space(r, spec, fs, 0.0),
     })
     .await
     .map_err(|e| ServiceError::Internal(e.to_string()))?
@@ -250,7 +251,7 @@ fn check_start(s: &StartRun) -> Result<(), ServiceError> {
 fn check_layout(
     state: &AppState,
     s: &StartRun,
-    robot: &StoredRobot,
+    robot: &Description,
     revision: u64,
 ) -> Result<(), ServiceError> {
     let configured = robot.sensor_ids();
@@ -486,7 +487,7 @@ pub async fn settle(
 pub async fn finish(
     store: &Store,
     open: &RunRow,
-    robot: &StoredRobot,
+    robot: &Description,
 ) -> Result<(RunRow, Summary), ServiceError> {
     let run = store.get_run(&open.id).await?;
     // A state-space robot has no accelerometer geometry: its summary has no tip signal.

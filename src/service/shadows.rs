@@ -18,14 +18,15 @@ use flexstate_core::estimate::bank::Bank;
 
 use tokio::sync::watch;
 
+use super::AppState;
 use super::machine::lane::{BankLane, ShadowLane};
 use super::runs::{StartRun, build_bank, machine_settings};
 use super::workers::{OnBlockingPool, SESSION_OVERHEAD_NS};
-use super::{AppState, StoredRobot};
 use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
 use crate::store::writer::Durable;
 use crate::store::{NewRun, RunRow, Store};
+use flexstate_core::model::Description;
 
 /// Most shadow banks a run may name.
 pub const MAX_SHADOWS: usize = 4;
@@ -83,7 +84,7 @@ fn measure_step_ns(bank: &Bank, sensors: usize) -> f64 {
 pub async fn prepare(
     state: &AppState,
     s: &StartRun,
-    robot: &StoredRobot,
+    robot: &Description,
     main: &Bank,
 ) -> Result<Vec<PreparedShadow>, ServiceError> {
     if s.shadow_banks.is_empty() {
@@ -172,7 +173,7 @@ fn check_budget(
 pub async fn create(
     state: &AppState,
     run: &RunRow,
-    robot: &StoredRobot,
+    robot: &Description,
     prepared: Vec<PreparedShadow>,
 ) -> Result<(Vec<ShadowLane>, Vec<ShadowRun>), ServiceError> {
     let mut lanes = Vec::with_capacity(prepared.len());
@@ -221,7 +222,7 @@ pub async fn create(
 pub async fn end(
     store: &Store,
     shadows: &[ShadowRun],
-    robot: &StoredRobot,
+    robot: &Description,
     finished: bool,
     last_seq: Option<u64>,
 ) {

@@ -37,7 +37,7 @@ pub use robot::{
     ADXL325_NOISE_DENSITY, BasisSpec, BeltSpec, DriveSpec, LinkSpec, Robot, RobotSpec, RotaryInput,
     Section, SensorKind, SensorSpec, TipSpec,
 };
-pub use source::ModelSource;
+pub use source::{Description, ModelSource};
 pub use state_space::{
     LinearModel, StateSpaceRobot, StateSpaceSensor, StateSpaceSet, StateSpaceSpec,
 };

@@ -11,6 +11,7 @@ use super::error::Result;
 use super::imported::ModalRobot;
 use super::modal::ModalModel;
 use super::robot::{Robot, SensorSpec};
+use super::state_space::StateSpaceRobot;
 
 /// A robot whose models are modal.
 #[derive(Debug, Clone, PartialEq)]
@@ -114,5 +115,53 @@ impl From<Robot> for ModelSource {
 impl From<ModalRobot> for ModelSource {
     fn from(r: ModalRobot) -> Self {
         ModelSource::Imported(r)
+    }
+}
+
+/// Any robot a user describes: one with modal models (a [`ModelSource`]) or a state-space
+/// robot (its own A, B, C, D, no modal structure). What takes either (a streamed run, a
+/// simulation's estimator) holds this; what needs modal models takes the [`ModelSource`]
+/// and refuses the other by name.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Description {
+    /// A link, imported or chain robot.
+    Modal(ModelSource),
+    /// A state-space robot.
+    StateSpace(StateSpaceRobot),
+}
+
+impl Description {
+    /// Its sensor ids, in output order.
+    pub fn sensor_ids(&self) -> Vec<&str> {
+        match self {
+            Description::Modal(s) => s.sensors().iter().map(|s| s.id.as_str()).collect(),
+            Description::StateSpace(r) => r.spec().sensors.iter().map(|s| s.id.as_str()).collect(),
+        }
+    }
+
+    /// The full scale of sensor `id` (`f64::INFINITY`: none given, or not a sensor of it).
+    pub fn range(&self, id: &str) -> f64 {
+        match self {
+            Description::Modal(m) => m
+                .sensors()
+                .iter()
+                .find(|s| s.id == id)
+                .and_then(|s| s.range)
+                .unwrap_or(f64::INFINITY),
+            Description::StateSpace(_) => f64::INFINITY,
+        }
+    }
+
+    /// Joint angles per sample (a chain's joints; 0 otherwise).
+    pub fn joints(&self) -> usize {
+        self.modal().map_or(0, ModelSource::joints)
+    }
+
+    /// The modal source, if it is one.
+    pub fn modal(&self) -> Option<&ModelSource> {
+        match self {
+            Description::Modal(m) => Some(m),
+            Description::StateSpace(_) => None,
+        }
     }
 }

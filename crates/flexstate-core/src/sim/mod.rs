@@ -17,4 +17,4 @@ pub mod truth;
 
 pub use chain_plant::ChainPlant;
 pub use plant::{Plant, SensorNoise};
-pub use truth::{Description, JointMotion, Truth};
+pub use truth::{JointMotion, Truth};

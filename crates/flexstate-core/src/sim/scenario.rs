@@ -21,11 +21,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use nalgebra::DVector;
 
 use super::plant::SensorNoise;
-use super::truth::{Description, Truth, TruthPlant};
+use super::truth::{Truth, TruthPlant};
 use crate::control::{ControlError, Cycle, InputShaper, Lqr, OutputPenalty};
 use crate::estimate::ObserverForm;
 use crate::estimate::bank::{BankSpec, PosePlan};
-use crate::model::{Measurement, ModelError};
+use crate::model::{Description, Measurement, ModelError};
 
 mod estimators;
 mod metrics;

@@ -24,8 +24,8 @@ use rand_chacha::ChaCha8Rng;
 use super::chain_plant::ChainPlant;
 use super::plant::{Plant, SensorNoise, measure_outputs};
 use crate::model::{
-    ChainRobot, DiscreteModel, Measurement, ModalModel, ModalRobot, ModelError, ModelSource,
-    OutputRow, Robot, SensorSpec, StateSpaceRobot,
+    ChainRobot, Description, DiscreteModel, Measurement, ModalModel, ModalRobot, ModelError,
+    ModelSource, OutputRow, Robot, SensorSpec, StateSpaceRobot,
 };
 
 /// A chain's elbow during a run: held at `from_rad`, or, with a period, swinging from it to
@@ -119,26 +119,6 @@ impl Truth {
             }
             Truth::Chain { robot, .. } => Description::Modal(ModelSource::Chain(robot.clone())),
             Truth::StateSpace { robot, .. } => Description::StateSpace(robot.clone()),
-        }
-    }
-}
-
-/// What an estimator believes the robot is: a modal model source, or a state-space robot
-/// (single-model observers only: a bank and the payload EKF are built on modal models).
-#[derive(Debug, Clone, PartialEq)]
-pub enum Description {
-    /// A link, imported or chain robot.
-    Modal(ModelSource),
-    /// A state-space robot.
-    StateSpace(StateSpaceRobot),
-}
-
-impl Description {
-    /// The ids of its sensors, in order.
-    pub fn sensor_ids(&self) -> Vec<&str> {
-        match self {
-            Description::Modal(s) => s.sensors().iter().map(|s| s.id.as_str()).collect(),
-            Description::StateSpace(r) => r.spec().sensors.iter().map(|s| s.id.as_str()).collect(),
         }
     }
 }

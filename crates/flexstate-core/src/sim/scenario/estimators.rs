@@ -12,8 +12,7 @@ use crate::estimate::{
     EkfNoise, KalmanDesign, LinearObserver, NoiseModel, ObserverError, ObserverForm, PayloadEkf,
     StateObserver, Switching, pole_placement_gain, sliding_mode_gain,
 };
-use crate::model::{DiscreteModel, ModalModel, ModelSource};
-use crate::sim::truth::Description;
+use crate::model::{Description, DiscreteModel, ModalModel, ModelSource};
 
 /// The observer of one estimator.
 pub(super) enum Filter {
