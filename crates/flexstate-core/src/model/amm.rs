@@ -22,7 +22,7 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::basis::ShapeFunctions;
-use super::robot::{DriveSpec, LinkSpec, Robot, RotaryInput, TipSpec};
+use super::robot::{LinkSpec, Robot, TipSpec};
 use crate::linalg::GaussLegendre;
 
 /// Quadrature: panels × points per panel (96 points, as the reference vectors use).
@@ -115,33 +115,7 @@ fn link_blocks(
 impl MechanicalModel {
     /// The full drive + link model of a robot (eq. 109–113 or 45–55).
     pub fn assemble(robot: &Robot, basis: &ShapeFunctions) -> Self {
-        let (rigid, m0, c0, k0) = match *robot.drive() {
-            DriveSpec::Gantry {
-                cart_mass_kg,
-                cart_damping_n_s_m,
-                belt,
-            } => (
-                RigidCoordinate::CartTranslation,
-                cart_mass_kg,
-                cart_damping_n_s_m,
-                belt.stiffness_n_m(),
-            ),
-            DriveSpec::Rotary {
-                hub_inertia_kg_m2,
-                joint_damping_n_m_s_rad,
-                input,
-            } => (
-                RigidCoordinate::HubRotation,
-                hub_inertia_kg_m2,
-                joint_damping_n_m_s_rad,
-                match input {
-                    RotaryInput::Torque => 0.0,
-                    RotaryInput::MotorAngle {
-                        joint_stiffness_n_m_rad,
-                    } => joint_stiffness_n_m_rad,
-                },
-            ),
-        };
+        let (rigid, m0, c0, k0) = robot.drive().rigid_terms();
         let (mut mass, k_link) = link_blocks(robot.link(), robot.tip(), basis, Some(rigid));
         mass[(0, 0)] += m0;
         let mut damping = &k_link * robot.link().structural_damping_s;

@@ -174,6 +174,9 @@ pub struct ChainPoint {
     pub arc_m: f64,
     /// The local link's angle to the first link, rad (the sum of the joint angles so far).
     pub angle_rad: f64,
+    /// The point's undeformed position from the base, m, in the chain's frame (the first
+    /// link along +x).
+    pub position_m: [f64; 2],
     /// `[u, w, ψ, M, V, N]` in the local frame.
     pub state: Vector6<f64>,
     /// w″ (curvature), 1/m: M/EI on a beam, 0 elsewhere.
@@ -279,7 +282,10 @@ impl PlanarChain {
         let target = arc_m.clamp(0.0, self.length_m());
         let mut z = *base;
         let mut s = 0.0;
-        let mut angle = 0.0;
+        let mut angle = 0.0f64;
+        let mut position = [0.0, 0.0];
+        let along =
+            |p: [f64; 2], angle: f64, d: f64| [p[0] + d * angle.cos(), p[1] + d * angle.sin()];
         for e in &self.elements {
             let l = e.length_m();
             if l > 0.0 && s + l >= target {
@@ -292,11 +298,13 @@ impl PlanarChain {
                 return ChainPoint {
                     arc_m: target,
                     angle_rad: angle,
+                    position_m: along(position, angle, x),
                     state: z,
                     curvature,
                 };
             }
             z = e.transfer_over(l, omega_rad_s) * z;
+            position = along(position, angle, l);
             if let ChainElement::Joint { angle_rad, .. } = e {
                 angle += angle_rad;
             }
@@ -305,6 +313,7 @@ impl PlanarChain {
         ChainPoint {
             arc_m: target,
             angle_rad: angle,
+            position_m: position,
             state: z,
             curvature: 0.0,
         }

@@ -1,37 +1,40 @@
-//! A serial chain of links on a belt-driven cart, linearised about a joint configuration:
-//! the clamped modes of the chain at that pose (`model::chain`, transfer matrices) as the
-//! assumed modes, with the cart's translation as the rigid coordinate (thesis §3.5's
-//! gantry, eq. 105–113, with the single link replaced by the chain).
+//! A serial chain of links on a belt-driven cart or a hub, linearised about a joint
+//! configuration: the clamped modes of the chain at that pose (`model::chain`, transfer
+//! matrices) as the assumed modes, with the base's rigid coordinate (thesis §3.5's gantry,
+//! eq. 105–113, or §3.2.1's hub, eq. 39–55, with the single link replaced by the chain).
 //!
-//! Coordinates q = [x, η₁…η_m]: every point of the chain moves by x·e_x + Σ η_i·r_i(s), r_i
-//! the i-th clamped mode's displacement vector (u·t + w·n in the local link frame). Then
-//! (eq. 63–113 with the chain's integrals)
+//! Coordinates q = [x, η₁…η_m]: every point of the chain moves by x·g(s) + Σ η_i·r_i(s), r_i
+//! the i-th clamped mode's displacement vector (u·t + w·n in the local link frame) and g the
+//! rigid coordinate's field: e_x for the cart's translation, e_z × p(s) for the hub's angle
+//! (p the point's position from the hub, with every body also turning by x). Then (eq. 63–113
+//! with the chain's integrals; ρ = 0 for the cart, 1 for the hub)
 //!
 //! ```text
-//! M_xx = m_cart + m_chain      M_xi = ∫μ e_x·r_i + Σ m_k e_x·r_i(s_k)
+//! M_xx = m₀ + ∫μ g·g + Σ(m_k g·g + J_k ρ²)    M_xi = ∫μ g·r_i + Σ(m_k g·r_i + J_k ρ ψ_i)(s_k)
 //! M_ij = ∫μ r_i·r_j + Σ (m_k r_i·r_j + J_k ψ_i ψ_j)(s_k)
-//! K_xx = K_belt                K_ij = ∫EI w_i″w_j″ + Σ_joints M_i M_j / k_joint
-//! C_xx = c_cart                C_ij = Σ_links γ ∫EI w_i″w_j″        Q = [K_belt, 0…]
+//! K_xx = k₀                  K_ij = ∫EI w_i″w_j″ + Σ_joints M_i M_j / k_joint
+//! C_xx = c₀                  C_ij = Σ_links γ ∫EI w_i″w_j″        Q = [k₀, 0…]
 //! ```
 //!
-//! with the input u the belt displacement. The clamped modes are K- and M-orthogonal on the
-//! chain alone (K_ij = ω_i²·M_ij without the cart), which a test checks as the quadrature's
-//! accuracy. A sensor's row is the displacement along its link's normal (its sensing axis):
-//! β(s) = [e_x·n(s), w₁(s)…w_m(s)].
+//! with (m₀, c₀, k₀) = (m_cart, c_cart, K_belt) and the input u the belt displacement, or
+//! (J_hub, c_j, k_j) and u the motor angle (a torque drive: k₀ = 0, Q = e₀, a rigid-body
+//! mode). The clamped modes are K- and M-orthogonal on the chain alone (K_ij = ω_i²·M_ij
+//! without the base), which a test checks as the quadrature's accuracy. A sensor's row is the
+//! displacement along its link's normal (its sensing axis): β(s) = [g·n(s), w₁(s)…w_m(s)].
 //!
 //! The elbow joints hold their angles (their motors' position loops are taken as stiff
-//! against the links' modes; the joint's compliance is its stiffness): the cart's belt is
-//! the one input. Not here: a hub base, gravity (the chain moves in a horizontal plane), and
-//! anything that varies the pose during a run (`model::ChainRobot::with_pose` builds the
-//! model at another one).
+//! against the links' modes; the joint's compliance is its stiffness): the base's drive is
+//! the one input. Not here: gravity (the chain moves in a horizontal plane), the hub's
+//! centrifugal stiffening (small angular rates, as in §3.2.1), and anything that varies the
+//! pose during a run (`model::ChainRobot::with_pose` builds the model at another one).
 
 use nalgebra::{DMatrix, DVector, Vector6};
 
 use super::amm::{MechanicalModel, RigidCoordinate};
-use super::chain::{ChainElement, PlanarChain};
+use super::chain::{ChainElement, ChainPoint, PlanarChain};
 use super::error::{Bound, ModelError, Result, check_count, check_range};
 use super::modal::ModalModel;
-use super::robot::{LinkSpec, MAX_SENSORS, SensorSpec, TipSpec, check_sensor};
+use super::robot::{DriveSpec, LinkSpec, MAX_SENSORS, SensorSpec, TipSpec, check_sensor};
 use super::tmm::BeamSegment;
 use crate::linalg::GaussLegendre;
 
@@ -66,12 +69,8 @@ pub struct ChainLink {
 pub struct ChainSpec {
     /// Human-readable name.
     pub name: String,
-    /// Cart mass, kg.
-    pub cart_mass_kg: f64,
-    /// Cart damping to the track, N·s/m.
-    pub cart_damping_n_s_m: f64,
-    /// Belt stiffness, N/m.
-    pub belt_stiffness_n_m: f64,
+    /// What moves the chain's base: a cart on a belt or a hub (the single link's drives).
+    pub drive: DriveSpec,
     /// Links, base to tip.
     pub links: Vec<ChainLink>,
     /// The payload at the tip.
@@ -95,6 +94,8 @@ pub struct ChainRobot {
 #[derive(Debug, Clone, PartialEq)]
 pub struct ChainShapes {
     chain: PlanarChain,
+    /// The base's rigid coordinate: the cart's translation or the hub's rotation.
+    rigid: RigidCoordinate,
     omegas: Vec<f64>,
     /// Each mode's base state, scaled to unit modal mass on the chain.
     bases: Vec<Vector6<f64>>,
@@ -118,13 +119,31 @@ impl ChainShapes {
         for (i, (&w, base)) in self.omegas.iter().zip(&self.bases).enumerate() {
             let p = self.chain.at(w, base, s_m);
             if i == 0 {
-                v[0] = -(BASE_ANGLE_RAD + p.angle_rad).sin(); // e_x · n
+                let (g, rotation) = rigid_field(self.rigid, &p);
+                let a = BASE_ANGLE_RAD + p.angle_rad;
+                v[0] = -a.sin() * g[0] + a.cos() * g[1]; // g · n
+                sl[0] = rotation;
             }
             v[i + 1] = p.state[1];
             sl[i + 1] = p.state[2];
             c[i + 1] = p.curvature;
         }
         (v, sl, c)
+    }
+}
+
+/// The rigid coordinate's displacement vector (global frame) and rotation at a point of the
+/// chain: the cart's e_x and 0; the hub's e_z × p (p the point's position from the hub)
+/// and 1.
+fn rigid_field(rigid: RigidCoordinate, p: &ChainPoint) -> ([f64; 2], f64) {
+    match rigid {
+        RigidCoordinate::CartTranslation => ([1.0, 0.0], 0.0),
+        RigidCoordinate::HubRotation => {
+            let (sb, cb) = BASE_ANGLE_RAD.sin_cos();
+            let [x, y] = p.position_m;
+            let (gx, gy) = (x * cb - y * sb, x * sb + y * cb);
+            ([-gy, gx], 1.0)
+        }
     }
 }
 
@@ -137,15 +156,7 @@ impl ChainRobot {
     pub fn new(spec: ChainSpec) -> Result<Self> {
         check_count("links (count)", spec.links.len(), 2, MAX_LINKS)?;
         check_count("basis.modes", spec.modes, 1, MAX_CHAIN_MODES)?;
-        positive("cart.mass_kg", spec.cart_mass_kg, 1e4, "kg")?;
-        check_range(
-            "cart.damping_n_s_m",
-            spec.cart_damping_n_s_m,
-            Bound::Closed(0.0),
-            Bound::Closed(1e6),
-            "N·s/m",
-        )?;
-        positive("belt.stiffness_n_m", spec.belt_stiffness_n_m, 1e10, "N/m")?;
+        spec.drive.check()?;
         positive("basis.sweep_limit_hz", spec.sweep_limit_hz, 1e5, "Hz")?;
         for (i, l) in spec.links.iter().enumerate() {
             let f = |k: &str| format!("links[{i}].{k}");
@@ -331,8 +342,8 @@ impl ChainRobot {
         ModalModel::from_chain(
             &mechanical,
             self.spec.modes + 1,
-            Some(self.spec.belt_stiffness_n_m),
-            "m",
+            self.spec.drive.drive_stiffness(),
+            self.spec.drive.input_unit(),
             shapes,
         )
     }
@@ -345,8 +356,10 @@ impl ChainRobot {
             chain.natural_frequencies(m, std::f64::consts::TAU * self.spec.sweep_limit_hz)?;
         let raw: Vec<Vector6<f64>> = omegas.iter().map(|&w| chain.base_state(w)).collect();
         // Unit modal mass on the chain: scale each base state by 1/√M_ii.
+        let (rigid, m0, c0, k0) = self.spec.drive.rigid_terms();
         let unscaled = ChainShapes {
             chain: chain.clone(),
+            rigid,
             omegas: omegas.clone(),
             bases: raw.clone(),
         };
@@ -358,15 +371,15 @@ impl ChainRobot {
             .collect();
         let shapes = ChainShapes {
             chain,
+            rigid,
             omegas,
             bases,
         };
         let (mut mass, mut stiffness, mut damping) = integrals(&shapes, &gammas);
-        mass[(0, 0)] += self.spec.cart_mass_kg;
-        stiffness[(0, 0)] += self.spec.belt_stiffness_n_m;
-        damping[(0, 0)] += self.spec.cart_damping_n_s_m;
-        let mut input = DVector::zeros(m + 1);
-        input[0] = self.spec.belt_stiffness_n_m;
+        mass[(0, 0)] += m0;
+        stiffness[(0, 0)] += k0;
+        damping[(0, 0)] += c0;
+        let input = drive_input(&self.spec.drive, m + 1);
         if !mass.iter().chain(stiffness.iter()).all(|x| x.is_finite()) {
             return Err(ModelError::Numerical(
                 "the chain's assumed-modes matrices are not finite".into(),
@@ -378,11 +391,20 @@ impl ChainRobot {
                 damping,
                 stiffness,
                 input,
-                rigid: Some(RigidCoordinate::CartTranslation),
+                rigid: Some(rigid),
             },
             shapes,
         ))
     }
+}
+
+/// Q of the drive in coordinates of length `n` (the rigid coordinate first): K_belt·e₀ for
+/// a belt, k_j·e₀ for a hub's motor angle, e₀ for a hub torque (it acts on the hub alone:
+/// the clamped modes do not rotate the base).
+pub(crate) fn drive_input(drive: &DriveSpec, n: usize) -> DVector<f64> {
+    let mut input = DVector::zeros(n);
+    input[0] = drive.drive_stiffness().unwrap_or(1.0);
+    input
 }
 
 /// The chain's own M, K and C in [x, η…] (no cart mass, belt or cart damper).
@@ -394,7 +416,9 @@ fn integrals(shapes: &ChainShapes, gammas: &[f64]) -> (DMatrix<f64>, DMatrix<f64
         DMatrix::zeros(n, n),
         DMatrix::zeros(n, n),
     );
-    // Per mode at arc s: the global displacement vector, slope, M, curvature.
+    // At arc s: the rigid coordinate's displacement vector and rotation, and per mode the
+    // global displacement vector, slope, M, curvature.
+    let rigid_at = |s: f64| rigid_field(shapes.rigid, &shapes.chain.at(0.0, &Vector6::zeros(), s));
     let sample = |s: f64| -> Vec<([f64; 2], f64, f64, f64)> {
         shapes
             .omegas
@@ -411,12 +435,15 @@ fn integrals(shapes: &ChainShapes, gammas: &[f64]) -> (DMatrix<f64>, DMatrix<f64
             })
             .collect()
     };
+    let dot = |a: [f64; 2], b: [f64; 2]| a[0] * b[0] + a[1] * b[1];
     let add_mass = |mass: &mut DMatrix<f64>, s: f64, kg: f64, j: f64| {
         let pts = sample(s);
-        mass[(0, 0)] += kg;
+        let (g, rot) = rigid_at(s);
+        mass[(0, 0)] += kg * dot(g, g) + j * rot * rot;
         for (i, pi) in pts.iter().enumerate() {
-            mass[(0, i + 1)] += kg * pi.0[0];
-            mass[(i + 1, 0)] += kg * pi.0[0];
+            let coupling = kg * dot(g, pi.0) + j * rot * pi.1;
+            mass[(0, i + 1)] += coupling;
+            mass[(i + 1, 0)] += coupling;
             for (k, pk) in pts.iter().enumerate() {
                 mass[(i + 1, k + 1)] +=
                     kg * (pi.0[0] * pk.0[0] + pi.0[1] * pk.0[1]) + j * pi.1 * pk.1;
@@ -434,12 +461,13 @@ fn integrals(shapes: &ChainShapes, gammas: &[f64]) -> (DMatrix<f64>, DMatrix<f64
                     GaussLegendre::new(QUAD_ORDER).composite(0.0, b.length_m, QUAD_PANELS)
                 {
                     let pts = sample(s0 + x);
+                    let (g, _) = rigid_at(s0 + x);
                     let mu = b.mass_per_length_kg_m * wt;
                     let ei = b.flexural_rigidity_n_m2 * wt;
-                    mass[(0, 0)] += mu;
+                    mass[(0, 0)] += mu * dot(g, g);
                     for (i, pi) in pts.iter().enumerate() {
-                        mass[(0, i + 1)] += mu * pi.0[0];
-                        mass[(i + 1, 0)] += mu * pi.0[0];
+                        mass[(0, i + 1)] += mu * dot(g, pi.0);
+                        mass[(i + 1, 0)] += mu * dot(g, pi.0);
                         for (k, pk) in pts.iter().enumerate() {
                             mass[(i + 1, k + 1)] += mu * (pi.0[0] * pk.0[0] + pi.0[1] * pk.0[1]);
                             stiff[(i + 1, k + 1)] += ei * pi.3 * pk.3;

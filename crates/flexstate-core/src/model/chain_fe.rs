@@ -6,13 +6,14 @@
 //! bending with cubic Hermite shapes and axial bars with linear shapes and the links' real
 //! EA (not axially rigid), consistent mass matrices. A joint's two nodes share X and Y and
 //! have their own rotations tied by the joint spring; a point mass loads X, Y and θ. The base
-//! is clamped, or a cart: X free with the cart mass and the belt spring to ground, Y and θ
-//! held. Natural frequencies from the generalised symmetric eigenproblem (Cholesky).
+//! is clamped, a cart (X free with the cart mass and the belt spring to ground, Y and θ
+//! held) or a hub (θ free with the hub inertia and its joint spring to ground, X and Y held). Natural frequencies from the generalised symmetric eigenproblem (Cholesky).
 
 #![cfg(test)]
 
 use nalgebra::{DMatrix, SMatrix};
 
+use super::amm::RigidCoordinate;
 use super::chain_amm::ChainSpec;
 use super::modal::generalized_eigen;
 
@@ -38,6 +39,12 @@ pub enum FeBase {
     Cart {
         mass_kg: f64,
         belt_n_m: f64,
+    },
+    /// A hub turning about the base node: θ free with the hub's inertia and a spring to
+    /// ground (the joint to a held motor; 0 for a torque drive), X and Y held.
+    Hub {
+        inertia_kg_m2: f64,
+        spring_n_m_rad: f64,
     },
 }
 
@@ -192,6 +199,14 @@ pub fn frequencies(
             m[(base_xy[0], base_xy[0])] += mass_kg;
             k[(base_xy[0], base_xy[0])] += belt_n_m;
         }
+        FeBase::Hub {
+            inertia_kg_m2,
+            spring_n_m_rad,
+        } => {
+            held = vec![base_xy[0], base_xy[1]];
+            m[(base_theta, base_theta)] += inertia_kg_m2;
+            k[(base_theta, base_theta)] += spring_n_m_rad;
+        }
     }
     let keep: Vec<usize> = (0..n).filter(|d| !held.contains(d)).collect();
     let kr = k.select_rows(&keep).select_columns(&keep);
@@ -200,9 +215,10 @@ pub fn frequencies(
     w2.iter().take(count).map(|x| x.max(0.0).sqrt()).collect()
 }
 
-/// The lowest `count` natural frequencies, rad/s, of `spec`'s chain on its cart and belt
-/// (40 elements per link with each link's real EA), link 1 along `base_angle_rad`.
-pub fn chain_on_cart(spec: &ChainSpec, base_angle_rad: f64, count: usize) -> Vec<f64> {
+/// The lowest `count` natural frequencies, rad/s, of `spec`'s chain on its drive (a cart
+/// and belt, or a hub with its joint spring; 40 elements per link with each link's real EA),
+/// link 1 along `base_angle_rad`.
+pub fn chain_on_drive(spec: &ChainSpec, base_angle_rad: f64, count: usize) -> Vec<f64> {
     let links: Vec<FeLink> = spec
         .links
         .iter()
@@ -216,12 +232,20 @@ pub fn chain_on_cart(spec: &ChainSpec, base_angle_rad: f64, count: usize) -> Vec
             joint_mass_kg: l.joint_mass_kg,
         })
         .collect();
+    let (rigid, m0, _, k0) = spec.drive.rigid_terms();
+    let base = match rigid {
+        RigidCoordinate::CartTranslation => FeBase::Cart {
+            mass_kg: m0,
+            belt_n_m: k0,
+        },
+        RigidCoordinate::HubRotation => FeBase::Hub {
+            inertia_kg_m2: m0,
+            spring_n_m_rad: k0,
+        },
+    };
     frequencies(
         &links,
-        FeBase::Cart {
-            mass_kg: spec.cart_mass_kg,
-            belt_n_m: spec.belt_stiffness_n_m,
-        },
+        base,
         base_angle_rad,
         spec.tip.mass_kg,
         spec.tip.rotary_inertia_kg_m2,

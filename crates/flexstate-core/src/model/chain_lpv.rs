@@ -1,4 +1,4 @@
-//! A chain on its cart in coordinates that keep their meaning at every pose: the ground for
+//! A chain on its cart or hub in coordinates that keep their meaning at every pose: the ground for
 //! models scheduled over the joint angles (thesis §7.2.2: one model set no longer fits the
 //! workspace).
 //!
@@ -10,16 +10,17 @@
 //!
 //! ```text
 //! q = [x, a_11…a_1m, φ_2, a_21…a_2m, …]
-//! link 1:  r(s) = x·e_x + w_1(s)·n_1,                      ρ(s) = w_1′(s)
+//! link 1:  r(s) = x·e_x + w_1(s)·n_1,                      ρ(s) = w_1′(s)   (cart)
+//!          r(s) = (x·s + w_1(s))·n_1,                       ρ(s) = x + w_1′(s) (hub)
 //! link j:  r(s) = d_j + (ρ_j·s + w_j(s))·n_j,               ρ(s) = ρ_j + w_j′(s)
 //!          d_{j+1} = r_j(L_j),  ρ_{j+1} = ρ_j(L_j) + φ_{j+1},  w_j = Σ a_ji·W_ji
 //! ```
 //!
 //! (small displacements about the pose; the links axially rigid). The pose enters only
 //! through the normals n_j (n_1·n_2 = cos θ₂), so M(θ) varies and K, C and Q do not:
-//! M = ∫μ gᵀg + Σ(m gᵀg + J ρᵀρ) + m_cart e_x e_xᵀ, K = ∫EI κᵀκ + Σ k_j e_φj e_φjᵀ + K_belt
-//! e_x e_xᵀ, C = Σγ∫EI κᵀκ + c_cart e_x e_xᵀ, Q = K_belt e_x, with g(s), ρ(s), κ(s) the rows
-//! of r, the rotation and w″ in q. The state space is in q itself, z = [q, q̇] (not modal), so
+//! M = ∫μ gᵀg + Σ(m gᵀg + J ρᵀρ) + m₀ e_x e_xᵀ, K = ∫EI κᵀκ + Σ k_j e_φj e_φjᵀ + k₀ e_x e_xᵀ,
+//! C = Σγ∫EI κᵀκ + c₀ e_x e_xᵀ, Q = k₀ e_x (e_x for a hub torque), with g(s), ρ(s), κ(s) the
+//! rows of r, the rotation and w″ in q, and (m₀, c₀, k₀) the drive's (`model::chain_amm`). The state space is in q itself, z = [q, q̇] (not modal), so
 //! models and gains at two poses can be interpolated entry by entry.
 //!
 //! Not here: the velocity terms of a moving joint (the pose is taken to change slowly against
@@ -29,7 +30,7 @@ use nalgebra::{DMatrix, DVector, RowDVector};
 
 use super::amm::{MechanicalModel, RigidCoordinate};
 use super::basis::{ShapeFunctions, clamped_link_chain};
-use super::chain_amm::ChainRobot;
+use super::chain_amm::{ChainRobot, drive_input};
 use super::error::{ModelError, Result, check_count};
 use super::output::{Measurement, OutputModel, OutputRow};
 use super::robot::TipSpec;
@@ -156,8 +157,11 @@ impl ChainLpv {
         let n = self.dof;
         let spec = self.robot.spec();
         let mut d = [RowDVector::zeros(n), RowDVector::zeros(n)];
-        d[0][0] = 1.0; // the cart moves along x
         let mut rho = RowDVector::zeros(n);
+        match spec.drive.rigid_terms().0 {
+            RigidCoordinate::CartTranslation => d[0][0] = 1.0, // the cart moves along x
+            RigidCoordinate::HubRotation => rho[0] = 1.0,      // the hub turns the first link
+        }
         let mut angle = BASE_ANGLE_RAD;
         let mut frames = Vec::with_capacity(spec.links.len());
         for (j, l) in spec.links.iter().enumerate() {
@@ -260,11 +264,11 @@ impl ChainLpv {
                 stiffness[(*k, *k)] += spec.links[j].joint_stiffness_n_m_rad;
             }
         }
-        mass[(0, 0)] += spec.cart_mass_kg;
-        stiffness[(0, 0)] += spec.belt_stiffness_n_m;
-        damping[(0, 0)] += spec.cart_damping_n_s_m;
-        let mut input = DVector::zeros(n);
-        input[0] = spec.belt_stiffness_n_m;
+        let (rigid, m0, c0, k0) = spec.drive.rigid_terms();
+        mass[(0, 0)] += m0;
+        stiffness[(0, 0)] += k0;
+        damping[(0, 0)] += c0;
+        let input = drive_input(&spec.drive, n);
         if !mass.iter().all(|v| v.is_finite()) {
             return Err(ModelError::Numerical(
                 "the chain's mass matrix is not finite".into(),
@@ -275,7 +279,7 @@ impl ChainLpv {
             damping,
             stiffness,
             input,
-            rigid: Some(RigidCoordinate::CartTranslation),
+            rigid: Some(rigid),
         })
     }
 

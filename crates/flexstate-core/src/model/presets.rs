@@ -12,8 +12,8 @@
 
 use super::chain_amm::{ChainLink, ChainSpec};
 use super::robot::{
-    ADXL325_NOISE_DENSITY, BasisSpec, BeltSpec, DriveSpec, LinkSpec, RobotSpec, Section,
-    SensorKind, SensorSpec, TipSpec,
+    ADXL325_NOISE_DENSITY, BasisSpec, BeltSpec, DriveSpec, LinkSpec, RobotSpec, RotaryInput,
+    Section, SensorKind, SensorSpec, TipSpec,
 };
 
 /// Thesis Table 1 (and Appendix B): the nominal FLASHMan.
@@ -123,9 +123,13 @@ pub fn two_link_arm(elbow_rad: f64) -> ChainSpec {
     };
     ChainSpec {
         name: "two-link arm".into(),
-        cart_mass_kg: 10.0,
-        cart_damping_n_s_m: 100.0,
-        belt_stiffness_n_m: 2.1814e5,
+        drive: DriveSpec::Gantry {
+            cart_mass_kg: 10.0,
+            cart_damping_n_s_m: 100.0,
+            belt: BeltSpec::Stiffness {
+                stiffness_n_m: 2.1814e5,
+            },
+        },
         links: vec![
             link(0.25, 0.0, f64::INFINITY, 0.0),
             link(0.2, elbow_rad, 40.0, 0.1),
@@ -138,4 +142,22 @@ pub fn two_link_arm(elbow_rad: f64) -> ChainSpec {
         sweep_limit_hz: 2000.0,
         sensors: vec![accel("cart", 0.0), accel("elbow", 0.25), accel("tip", 0.45)],
     }
+}
+
+/// `examples/chain/two-link-hub.toml`'s arm: [`two_link_arm`]'s links, elbow and payload on
+/// a hub instead of the cart (0.01 kg·m², 0.05 N·m·s/rad, driven by its motor angle through
+/// a 200 N·m/rad joint), accelerometers on the upper link, at the elbow and at the tip.
+pub fn two_link_arm_on_hub(elbow_rad: f64) -> ChainSpec {
+    let mut spec = two_link_arm(elbow_rad);
+    spec.name = "two-link arm on a hub".into();
+    spec.drive = DriveSpec::Rotary {
+        hub_inertia_kg_m2: 0.01,
+        joint_damping_n_m_s_rad: 0.05,
+        input: RotaryInput::MotorAngle {
+            joint_stiffness_n_m_rad: 200.0,
+        },
+    };
+    spec.sensors[0].id = "upper".into();
+    spec.sensors[0].location_m = 0.12;
+    spec
 }

@@ -13,6 +13,7 @@
 //! on a valid description. Units are SI and carried in the field names. This module does no
 //! parsing: the service and CLI convert TOML/JSON into a `RobotSpec`.
 
+use super::amm::RigidCoordinate;
 use super::error::{Bound, ModelError, Result, check_count, check_range};
 
 /// Standard gravity, m/s² (for converting µg noise densities).
@@ -213,6 +214,125 @@ impl DriveSpec {
         }
     }
 
+    /// Checks every value, naming the robot file's key (`cart.*`, `belt.*`, `hub.*`).
+    pub fn check(&self) -> Result<()> {
+        use Bound::{Closed, Open};
+        match *self {
+            DriveSpec::Gantry {
+                cart_mass_kg,
+                cart_damping_n_s_m,
+                belt,
+            } => {
+                check_range("cart.mass_kg", cart_mass_kg, Open(0.0), Closed(1e5), "kg")?;
+                let (lo, hi, unit) = CART_DAMPING_N_S_M;
+                check_range("cart.damping_n_s_m", cart_damping_n_s_m, lo, hi, unit)?;
+                match belt {
+                    BeltSpec::Stiffness { stiffness_n_m } => {
+                        let (lo, hi, unit) = BELT_STIFFNESS_N_M;
+                        check_range("belt.stiffness_n_m", stiffness_n_m, lo, hi, unit)?;
+                    }
+                    BeltSpec::Cables {
+                        count,
+                        diameter_m,
+                        modulus_pa,
+                        free_length_m,
+                    } => {
+                        check_count("belt.cables", count, 1, 1000)?;
+                        check_range(
+                            "belt.cable_diameter_m",
+                            diameter_m,
+                            Open(0.0),
+                            Closed(0.1),
+                            "m",
+                        )?;
+                        check_range(
+                            "belt.cable_modulus_pa",
+                            modulus_pa,
+                            Closed(1e5),
+                            Closed(2e12),
+                            "Pa",
+                        )?;
+                        check_range(
+                            "belt.free_length_m",
+                            free_length_m,
+                            Open(0.0),
+                            Closed(100.0),
+                            "m",
+                        )?;
+                        check_range(
+                            "belt (derived stiffness)",
+                            belt.stiffness_n_m(),
+                            Open(0.0),
+                            Closed(1e10),
+                            "N/m",
+                        )?;
+                    }
+                }
+            }
+            DriveSpec::Rotary {
+                hub_inertia_kg_m2,
+                joint_damping_n_m_s_rad,
+                input,
+            } => {
+                check_range(
+                    "hub.inertia_kg_m2",
+                    hub_inertia_kg_m2,
+                    Open(0.0),
+                    Closed(1e5),
+                    "kg·m²",
+                )?;
+                check_range(
+                    "hub.damping_n_m_s_rad",
+                    joint_damping_n_m_s_rad,
+                    Closed(0.0),
+                    Closed(1e7),
+                    "N·m·s/rad",
+                )?;
+                if let RotaryInput::MotorAngle {
+                    joint_stiffness_n_m_rad,
+                } = input
+                {
+                    check_range(
+                        "hub.joint_stiffness_n_m_rad",
+                        joint_stiffness_n_m_rad,
+                        Open(0.0),
+                        Closed(1e10),
+                        "N·m/rad",
+                    )?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The rigid coordinate it moves and the drive's own terms on it: (coordinate, mass or
+    /// inertia, damping, stiffness to the input) — m_c, c_c, K_belt for a gantry (eq. 109),
+    /// J_j, c_j and k_j (0 for a torque input) for a hub (eq. 45–55).
+    pub fn rigid_terms(&self) -> (RigidCoordinate, f64, f64, f64) {
+        match *self {
+            DriveSpec::Gantry {
+                cart_mass_kg,
+                cart_damping_n_s_m,
+                belt,
+            } => (
+                RigidCoordinate::CartTranslation,
+                cart_mass_kg,
+                cart_damping_n_s_m,
+                belt.stiffness_n_m(),
+            ),
+            DriveSpec::Rotary {
+                hub_inertia_kg_m2,
+                joint_damping_n_m_s_rad,
+                ..
+            } => (
+                RigidCoordinate::HubRotation,
+                hub_inertia_kg_m2,
+                joint_damping_n_m_s_rad,
+                self.drive_stiffness().unwrap_or(0.0),
+            ),
+        }
+    }
+
     /// Unit of the input u, for reports.
     pub fn input_unit(&self) -> &'static str {
         match *self {
@@ -408,91 +528,7 @@ impl Robot {
             Closed(1e4),
             "kg·m²",
         )?;
-        match spec.drive {
-            DriveSpec::Gantry {
-                cart_mass_kg,
-                cart_damping_n_s_m,
-                belt,
-            } => {
-                check_range("cart.mass_kg", cart_mass_kg, Open(0.0), Closed(1e5), "kg")?;
-                let (lo, hi, unit) = CART_DAMPING_N_S_M;
-                check_range("cart.damping_n_s_m", cart_damping_n_s_m, lo, hi, unit)?;
-                match belt {
-                    BeltSpec::Stiffness { stiffness_n_m } => {
-                        let (lo, hi, unit) = BELT_STIFFNESS_N_M;
-                        check_range("belt.stiffness_n_m", stiffness_n_m, lo, hi, unit)?;
-                    }
-                    BeltSpec::Cables {
-                        count,
-                        diameter_m,
-                        modulus_pa,
-                        free_length_m,
-                    } => {
-                        check_count("belt.cables", count, 1, 1000)?;
-                        check_range(
-                            "belt.cable_diameter_m",
-                            diameter_m,
-                            Open(0.0),
-                            Closed(0.1),
-                            "m",
-                        )?;
-                        check_range(
-                            "belt.cable_modulus_pa",
-                            modulus_pa,
-                            Closed(1e5),
-                            Closed(2e12),
-                            "Pa",
-                        )?;
-                        check_range(
-                            "belt.free_length_m",
-                            free_length_m,
-                            Open(0.0),
-                            Closed(100.0),
-                            "m",
-                        )?;
-                        check_range(
-                            "belt (derived stiffness)",
-                            belt.stiffness_n_m(),
-                            Open(0.0),
-                            Closed(1e10),
-                            "N/m",
-                        )?;
-                    }
-                }
-            }
-            DriveSpec::Rotary {
-                hub_inertia_kg_m2,
-                joint_damping_n_m_s_rad,
-                input,
-            } => {
-                check_range(
-                    "hub.inertia_kg_m2",
-                    hub_inertia_kg_m2,
-                    Open(0.0),
-                    Closed(1e5),
-                    "kg·m²",
-                )?;
-                check_range(
-                    "hub.damping_n_m_s_rad",
-                    joint_damping_n_m_s_rad,
-                    Closed(0.0),
-                    Closed(1e7),
-                    "N·m·s/rad",
-                )?;
-                if let RotaryInput::MotorAngle {
-                    joint_stiffness_n_m_rad,
-                } = input
-                {
-                    check_range(
-                        "hub.joint_stiffness_n_m_rad",
-                        joint_stiffness_n_m_rad,
-                        Open(0.0),
-                        Closed(1e10),
-                        "N·m/rad",
-                    )?;
-                }
-            }
-        }
+        spec.drive.check()?;
         check_count("basis.modes", spec.beam_modes, 1, MAX_BEAM_MODES)?;
         check_range(
             "basis.sweep_limit_hz",

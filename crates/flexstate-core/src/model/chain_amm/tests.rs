@@ -1,8 +1,8 @@
-//! Tests of the chain on a cart: against the single-link gantry, the clamped modes'
-//! orthogonality, and an independent frame FE model of the whole system.
+//! Tests of the chain on a cart or a hub: against the single-link gantry and rotary link,
+//! the clamped modes' orthogonality, and an independent frame FE model of the whole system.
 
 use super::*;
-use crate::model::chain_fe::chain_on_cart;
+use crate::model::chain_fe::chain_on_drive;
 use crate::model::presets::{flashman_link as link, flashman_table10, two_link_arm};
 use crate::model::{BasisSpec, Robot};
 
@@ -30,13 +30,14 @@ fn a_straight_locked_chain_on_the_cart_is_flashman() {
     let spec = flashman_table10();
     let chain = ChainRobot::new(ChainSpec {
         name: "straight".into(),
-        cart_mass_kg: 10.0,
-        cart_damping_n_s_m: 100.0,
-        belt_stiffness_n_m: Robot::new(spec.clone())
-            .unwrap()
-            .drive()
-            .drive_stiffness()
-            .unwrap(),
+        drive: DriveSpec::Gantry {
+            cart_mass_kg: 10.0,
+            cart_damping_n_s_m: 100.0,
+            belt: *match spec.drive {
+                DriveSpec::Gantry { ref belt, .. } => belt,
+                _ => unreachable!("FLASHMan is a gantry"),
+            },
+        },
         links: vec![straight(0.0, 0.21), straight(0.0, 0.21)],
         tip: spec.tip,
         modes: 2,
@@ -101,7 +102,7 @@ fn the_two_link_arm_on_its_cart_matches_an_independent_fe_model_within_one_perce
         let elbow = deg.to_radians();
         let robot = two_link(elbow, 4);
         let model = robot.model_at(0.2).unwrap();
-        let fe = chain_on_cart(robot.spec(), BASE_ANGLE_RAD, 4);
+        let fe = chain_on_drive(robot.spec(), BASE_ANGLE_RAD, 4);
         let mut amm: Vec<f64> = model
             .frequencies()
             .iter()
@@ -112,4 +113,100 @@ fn the_two_link_arm_on_its_cart_matches_an_independent_fe_model_within_one_perce
             assert!((a / f - 1.0).abs() < 1e-2, "{deg}°: AMM {amm:?} FE {fe:?}");
         }
     }
+}
+
+#[test]
+fn a_straight_locked_chain_on_a_hub_is_the_rotary_link() {
+    // Two 0.21 m links, a locked straight elbow, on a hub driven by its motor angle: the
+    // rotary single link (§3.2.1, eq. 39–55) with Table 10's 0.42 m link and the same hub,
+    // to 1e-8 (the hub's field e_z × p is the rotary link's r(y) = y).
+    let hub = DriveSpec::Rotary {
+        hub_inertia_kg_m2: 0.02,
+        joint_damping_n_m_s_rad: 0.05,
+        input: crate::model::RotaryInput::MotorAngle {
+            joint_stiffness_n_m_rad: 150.0,
+        },
+    };
+    let straight = |l: f64| ChainLink {
+        link: link(l),
+        rigid: false,
+        joint_angle_rad: 0.0,
+        joint_stiffness_n_m_rad: f64::INFINITY,
+        joint_mass_kg: 0.0,
+    };
+    let mut spec = flashman_table10();
+    spec.drive = hub;
+    let chain = ChainRobot::new(ChainSpec {
+        name: "straight on a hub".into(),
+        drive: hub,
+        links: vec![straight(0.21), straight(0.21)],
+        tip: spec.tip,
+        modes: 2,
+        sweep_limit_hz: 1000.0,
+        sensors: vec![],
+    })
+    .unwrap();
+    let rotary = ModalModel::new(&Robot::new(spec).unwrap()).unwrap();
+    let m = chain.model_at(0.281).unwrap();
+    assert_eq!(m.frequencies().len(), rotary.frequencies().len());
+    for (a, b) in m.frequencies().iter().zip(rotary.frequencies()) {
+        assert_eq!(a.label, b.label);
+        assert!(
+            (a.undamped_hz / b.undamped_hz - 1.0).abs() < 1e-8,
+            "{a:?} {b:?}"
+        );
+    }
+    for y in [0.1, 0.2, 0.42] {
+        let (p, q) = (m.displacement_row(y), rotary.displacement_row(y));
+        assert!((&p - &q).amax() < 1e-8 * q.amax(), "{y}: {p} vs {q}");
+    }
+}
+
+#[test]
+fn the_two_link_arm_on_a_hub_matches_an_independent_fe_model_within_one_percent() {
+    // `presets::two_link_arm_on_hub` with four clamped chain modes against the frame FE
+    // model with the hub's inertia and joint spring (a torque drive: no spring, a zero
+    // frequency on both sides), elbow from −90° to 150°: the lowest four nonzero
+    // frequencies within 1 %. Measured: within 7.1e-4 (the fifth, ≈ 215–237 Hz, is the
+    // FE's finite EA); on the motor-angle hub the lowest runs from 4.03 Hz straight to
+    // 7.93 Hz folded at 150° (less inertia about the hub), and ±90° agree.
+    let mut worst = 0.0f64;
+    for torque in [false, true] {
+        for deg in [-90.0f64, 0.0, 45.0, 90.0, 135.0, 150.0] {
+            let mut spec = crate::model::presets::two_link_arm_on_hub(deg.to_radians());
+            spec.modes = 4;
+            if torque {
+                spec.drive = DriveSpec::Rotary {
+                    hub_inertia_kg_m2: 0.01,
+                    joint_damping_n_m_s_rad: 0.0,
+                    input: crate::model::RotaryInput::Torque,
+                };
+            }
+            let robot = ChainRobot::new(spec).unwrap();
+            let model = robot.model_at(0.2).unwrap();
+            let nonzero = |w: &[f64]| -> Vec<f64> {
+                let mut w: Vec<f64> = w.iter().copied().filter(|w| *w > 1.0).collect();
+                w.sort_by(f64::total_cmp);
+                w
+            };
+            let amm = nonzero(
+                &model
+                    .frequencies()
+                    .iter()
+                    .map(|f| f.undamped_hz * std::f64::consts::TAU)
+                    .collect::<Vec<_>>(),
+            );
+            let fe = nonzero(&chain_on_drive(robot.spec(), BASE_ANGLE_RAD, 5));
+            let count = if torque { 4 } else { 5 };
+            assert_eq!(amm.len(), count, "{deg}°: {amm:?}");
+            for (a, f) in amm.iter().zip(&fe).take(4) {
+                assert!(
+                    (a / f - 1.0).abs() < 1e-2,
+                    "torque {torque} {deg}°: AMM {amm:?} FE {fe:?}"
+                );
+                worst = worst.max((a / f - 1.0).abs());
+            }
+        }
+    }
+    assert!(worst < 1e-2);
 }

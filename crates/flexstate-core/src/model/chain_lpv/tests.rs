@@ -2,9 +2,10 @@
 //! at every pose, the pose entering M alone, and the accelerometer identity.
 
 use super::*;
-use crate::model::chain_fe::chain_on_cart;
+use crate::model::ChainSpec;
+use crate::model::chain_fe::chain_on_drive;
 use crate::model::modal::generalized_eigen;
-use crate::model::presets::two_link_arm;
+use crate::model::presets::{two_link_arm, two_link_arm_on_hub};
 
 fn undamped_hz(m: &MechanicalModel) -> Vec<f64> {
     let (w2, _) = generalized_eigen(&m.mass, &m.stiffness).unwrap();
@@ -21,17 +22,21 @@ fn one_set_of_coordinates_gives_every_poses_frequencies_within_one_percent_of_fe
     // 1.1e-3 at every pose, about as close as each pose's own clamped chain modes
     // (`model::chain_amm`); with the outboard mass lumped without its inertia the first two
     // were 1–2 % off at ±90°.
-    let lpv = ChainLpv::new(&two_link(0.0), 3).unwrap();
-    assert_eq!(lpv.dof(), 1 + 3 + 1 + 3);
-    for deg in [-90.0f64, 0.0, 45.0, 90.0, 135.0, 150.0] {
-        let elbow = deg.to_radians();
-        let got = undamped_hz(&lpv.mechanical(&[elbow], 0.2).unwrap());
-        let fe: Vec<f64> = chain_on_cart(&two_link_arm(elbow), BASE_ANGLE_RAD, 4)
-            .iter()
-            .map(|w| w / std::f64::consts::TAU)
-            .collect();
-        for (g, f) in got.iter().zip(&fe) {
-            assert!((g / f - 1.0).abs() < 1e-2, "{deg}°: {got:?} FE {fe:?}");
+    // The same on the hub (`presets::two_link_arm_on_hub`). Measured there: within 1.1e-3.
+    let drives: [fn(f64) -> ChainSpec; 2] = [two_link_arm, two_link_arm_on_hub];
+    for arm in drives {
+        let lpv = ChainLpv::new(&ChainRobot::new(arm(0.0)).unwrap(), 3).unwrap();
+        assert_eq!(lpv.dof(), 1 + 3 + 1 + 3);
+        for deg in [-90.0f64, 0.0, 45.0, 90.0, 135.0, 150.0] {
+            let elbow = deg.to_radians();
+            let got = undamped_hz(&lpv.mechanical(&[elbow], 0.2).unwrap());
+            let fe: Vec<f64> = chain_on_drive(&arm(elbow), BASE_ANGLE_RAD, 4)
+                .iter()
+                .map(|w| w / std::f64::consts::TAU)
+                .collect();
+            for (g, f) in got.iter().zip(&fe) {
+                assert!((g / f - 1.0).abs() < 1e-2, "{deg}°: {got:?} FE {fe:?}");
+            }
         }
     }
 }
