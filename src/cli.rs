@@ -1092,7 +1092,7 @@ fn model_table(report: &ModelReport, model: &ModalModel) -> String {
         "tmm" if report.kind == "chain" => {
             let _ = writeln!(
                 s,
-                "basis: TMM modes of the chain clamped at the cart, {} functions\n",
+                "basis: TMM modes of the chain clamped at its base, {} functions\n",
                 report.basis_functions
             );
         }
@@ -1143,7 +1143,7 @@ fn model_table(report: &ModelReport, model: &ModalModel) -> String {
     if report.kind == "chain" {
         let _ = writeln!(
             s,
-            "\nclamped chain (cart held, payload on), its assumed modes: TMM {} Hz",
+            "\nclamped chain (base held, payload on), its assumed modes: TMM {} Hz",
             list(&report.clamped_frequencies_hz)
         );
     } else if !report.clamped_frequencies_hz.is_empty() {

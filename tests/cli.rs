@@ -774,30 +774,32 @@ mod simulate {
 
     #[test]
     fn a_chain_simulates_with_its_elbow_moving_and_the_pose_scheduled_bank_follows() {
-        // The two-link arm through its workspace with a pick at 3 s: the pose-scheduled bank
-        // holds 0.15 kg before the pick and 0.35 kg after, its tip within 1 mm RMS (measured
-        // 0.68 mm); the bank fixed at 45° reads the tip along the 45° forearm and ends on a
-        // grid edge.
-        let v = run("examples/scenarios/chain-pose-bank.toml");
-        let est = &v["estimators"][0];
-        assert_eq!(est["name"], "pose-scheduled");
-        assert_eq!(
-            est["final_payload_kg"].as_f64().map(|m| (m * 1e3).round()),
-            Some(350.0)
-        );
-        let before = v["payload_estimate_kg"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .rfind(|p| p[0].as_f64().unwrap() < 3.0)
-            .unwrap()[1]
-            .as_f64()
-            .unwrap();
-        assert!((before - 0.15).abs() < 1e-9, "before the pick: {before} kg");
-        let scheduled = rms_error(&v, "pose-scheduled");
-        assert!(scheduled < 1e-3, "{scheduled} m");
-        assert!(rms_error(&v, "fixed-45") > 10.0 * scheduled);
-        assert_eq!(v["stable"], true);
+        // The two-link arm through its workspace with a pick at 3 s, on its cart and on a
+        // hub: the pose-scheduled bank holds 0.15 kg before the pick and 0.35 kg after, its
+        // tip within 1 mm RMS (measured 0.68 mm on the cart, 0.67 mm on the hub); the bank
+        // fixed at 45° reads the tip along the 45° forearm (57 and 43 mm).
+        for scenario in ["chain-pose-bank.toml", "chain-hub-pose-bank.toml"] {
+            let v = run(&format!("examples/scenarios/{scenario}"));
+            let est = &v["estimators"][0];
+            assert_eq!(est["name"], "pose-scheduled");
+            assert_eq!(
+                est["final_payload_kg"].as_f64().map(|m| (m * 1e3).round()),
+                Some(350.0)
+            );
+            let before = v["payload_estimate_kg"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .rfind(|p| p[0].as_f64().unwrap() < 3.0)
+                .unwrap()[1]
+                .as_f64()
+                .unwrap();
+            assert!((before - 0.15).abs() < 1e-9, "before the pick: {before} kg");
+            let scheduled = rms_error(&v, "pose-scheduled");
+            assert!(scheduled < 1e-3, "{scenario}: {scheduled} m");
+            assert!(rms_error(&v, "fixed-45") > 10.0 * scheduled, "{scenario}");
+            assert_eq!(v["stable"], true);
+        }
     }
 
     #[test]
@@ -1452,6 +1454,7 @@ mod chain {
     use super::*;
 
     const TWO_LINK: &str = "examples/chain/two-link.toml";
+    const HUB: &str = "examples/chain/two-link-hub.toml";
 
     #[test]
     fn the_two_link_example_goes_through_model_placement_and_design() {
@@ -1589,6 +1592,83 @@ mod chain {
         assert_eq!(poses[2]["mode_labels"][2], "drive");
         let o = flexstate(&["model", "examples/flashman.toml", "--over-pose", "0..90:2"]);
         assert!(stderr(&o).contains("over_pose"), "{}", stderr(&o));
+    }
+
+    #[test]
+    fn the_arm_on_a_hub_goes_through_model_placement_and_design() {
+        // examples/chain/two-link-hub.toml: the hub's angle is the rigid coordinate and the
+        // motor angle the input; its modes are the core's FE-checked ones at 45° (4.307,
+        // 16.53, 29.08 Hz: the drive mode, the hub on its joint, above the second beam mode).
+        let m = json(&["model", HUB, "--json"]);
+        assert_eq!(
+            (m["kind"].as_str(), m["input"].as_str()),
+            (Some("chain"), Some("motor angle"))
+        );
+        assert_eq!(
+            m["mode_labels"],
+            serde_json::json!(["beam_1", "beam_2", "drive", "beam_3"])
+        );
+        let f: Vec<f64> = m["natural_frequencies_hz"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        for (g, w) in f.iter().zip([4.3068, 16.527, 29.080]) {
+            assert!((g / w - 1.0).abs() < 1e-3, "{f:?}");
+        }
+        // Robust over the workspace as on the cart (measured 6.8e-7 against 3.0e-7).
+        let v = json(&[
+            "placement",
+            HUB,
+            "--json",
+            "--sensors",
+            "2",
+            "--fitness",
+            "robust-quality",
+            "--robust-over",
+            "pose",
+            "--poses",
+            "0..150:7",
+        ]);
+        let r = &v["robust"];
+        let (best, single) = (
+            r["minimum_quality_at_best"].as_f64().unwrap(),
+            r["minimum_quality_at_nominal_optimum"].as_f64().unwrap(),
+        );
+        assert!(best >= single, "robust {best} < single-pose {single}");
+        let d = json(&["design", HUB, "--json", "--stability-map", "0.1..0.3:3"]);
+        assert_eq!(d["lqr"]["k"].as_array().unwrap().len(), 8);
+        let r = d["stability_map"]["spectral_radius"][1][1]
+            .as_f64()
+            .unwrap();
+        assert!(r < 1.0, "a design on its own plant: {r}");
+        // A hub and a cart together, or neither, or a torque hub with a joint spring: refused
+        // by key.
+        let text = std::fs::read_to_string(HUB).unwrap();
+        let cart = "[cart]\nmass_kg = 10.0\ndamping_n_s_m = 1.0\n\n[belt]\nstiffness_n_m = 1e5\n\n";
+        let hub = text.find("\n[hub]").unwrap() + 1;
+        let after_hub = text.find("[[links]]").unwrap();
+        for (i, (bad, key)) in [
+            (format!("{}{cart}{}", &text[..hub], &text[hub..]), "cart"),
+            (format!("{}{}", &text[..hub], &text[after_hub..]), "cart"),
+            (
+                text.replace("input = \"motor_angle\"", "input = \"torque\""),
+                "hub.joint_stiffness_n_m_rad",
+            ),
+            (
+                text.replace("inertia_kg_m2 = 0.01", "inertia_kg_m2 = -0.01"),
+                "hub.inertia_kg_m2",
+            ),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let f = Scratch::new(&format!("hub-bad-{i}.toml"), bad);
+            let o = flexstate(&["model", f.path()]);
+            assert!(!o.status.success(), "case {i} was accepted");
+            assert!(stderr(&o).contains(key), "case {i}: {}", stderr(&o));
+        }
     }
 
     #[test]

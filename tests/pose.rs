@@ -2,9 +2,10 @@
 //! `examples/chain/two-link.toml` stored over REST, a bank scheduled over its elbow angle
 //! (`poses_deg`), and a simulated cell streaming its accelerometers with the measured
 //! elbow angle in every sample (`Sample.joint_angles_rad`). The server's estimates are the
-//! core bank's on the same samples bit for bit, the angles are stored (samples JSON, CSV)
-//! and a resumed run and a replay move the bank through the same poses; samples without
-//! their angle, or a pose schedule on a robot without joints, are refused naming the key.
+//! core bank's on the same samples bit for bit (also for the same arm on a hub), the angles
+//! are stored (samples JSON, CSV) and a resumed run and a replay move the bank through the
+//! same poses; samples without their angle, or a pose schedule on a robot without joints,
+//! are refused naming the key.
 
 use flexstate::config::{AnyRobot, Format, parse_any_robot};
 use flexstate::grpc::proto;
@@ -28,11 +29,18 @@ fn fixed(pose_deg: f64) -> String {
 const SECONDS: f64 = 8.0;
 const PICK_S: f64 = 3.0;
 
+/// The same arm on a hub (`examples/chain/two-link-hub.toml`).
+const HUB_ARM: &str = "examples/chain/two-link-hub.toml";
+
 fn arm() -> flexstate_core::model::ChainRobot {
-    let text = std::fs::read_to_string(ARM).unwrap();
+    chain_in(ARM)
+}
+
+fn chain_in(file: &str) -> flexstate_core::model::ChainRobot {
+    let text = std::fs::read_to_string(file).unwrap();
     match parse_any_robot(&text, Format::Toml).unwrap() {
         AnyRobot::Chain(r) => r,
-        _ => panic!("{ARM} is a chain"),
+        _ => panic!("{file} is a chain"),
     }
 }
 
@@ -55,17 +63,25 @@ fn belt_m(t: f64) -> f64 {
 /// ADXL325 noise, 0.15 kg until the pick and 0.35 kg after. Its samples, and the true
 /// forearm tip displacement at each.
 fn cell() -> (Vec<proto::Sample>, Vec<f64>) {
+    cell_of(&arm(), belt_m)
+}
+
+/// [`cell`] for `robot`, its drive's input following `drive(t)`.
+fn cell_of(
+    robot: &flexstate_core::model::ChainRobot,
+    drive: fn(f64) -> f64,
+) -> (Vec<proto::Sample>, Vec<f64>) {
     let noise = SensorNoise {
         enabled: true,
         encoder_resolution: None,
         seed: 3,
     };
-    let mut plant = ChainPlant::new(&arm(), 4, 1000.0, noise).unwrap();
+    let mut plant = ChainPlant::new(robot, 4, 1000.0, noise).unwrap();
     let (mut samples, mut tips) = (Vec::new(), Vec::new());
     let mut y = Vec::new();
     for k in 0..(SECONDS * 1000.0) as u64 {
         let t = k as f64 * 1e-3;
-        let (pose, u) = (ELBOW.at(t), belt_m(t));
+        let (pose, u) = (ELBOW.at(t), drive(t));
         let payload = if t < PICK_S { 0.15 } else { 0.35 };
         plant.set(&[pose], payload).unwrap();
         plant.measure(u, &mut y);
@@ -84,9 +100,13 @@ fn cell() -> (Vec<proto::Sample>, Vec<f64>) {
 }
 
 fn start(bank: &str) -> proto::ClientFrame {
-    let mut f = start_frame(vec!["cart".into(), "elbow".into(), "tip".into()]);
+    start_on("arm", &["cart", "elbow", "tip"], bank)
+}
+
+fn start_on(robot: &str, sensors: &[&str], bank: &str) -> proto::ClientFrame {
+    let mut f = start_frame(sensors.iter().map(|s| s.to_string()).collect());
     if let Some(proto::client_frame::Frame::Start(s)) = &mut f.frame {
-        s.robot_id = "arm".into();
+        s.robot_id = robot.into();
         s.bank_id = bank.into();
     }
     f
@@ -100,7 +120,11 @@ fn frames(samples: &[proto::Sample]) -> Vec<proto::ClientFrame> {
 }
 
 async fn stream(s: &Server, bank: &str, samples: &[proto::Sample]) -> Received {
-    let mut all = vec![start(bank)];
+    stream_from(s, start(bank), samples).await
+}
+
+async fn stream_from(s: &Server, start: proto::ClientFrame, samples: &[proto::Sample]) -> Received {
+    let mut all = vec![start];
     all.extend(frames(samples));
     all.push(finish_frame());
     let r = exchange(s, all).await;
@@ -118,7 +142,16 @@ async fn stored_estimates(s: &Server, run: &str) -> Vec<Value> {
 /// the bank's coordinates (the same at every pose, so a bank fixed at one pose is judged
 /// on its model, not on projecting the tip along the wrong normal).
 fn tip_rms_mm(r: &Received, samples: &[proto::Sample], tips: &[f64]) -> f64 {
-    let coords = flexstate_core::model::chain_lpv::ChainLpv::new(&arm(), 3).unwrap();
+    tip_rms_mm_on(&arm(), r, samples, tips)
+}
+
+fn tip_rms_mm_on(
+    robot: &flexstate_core::model::ChainRobot,
+    r: &Received,
+    samples: &[proto::Sample],
+    tips: &[f64],
+) -> f64 {
+    let coords = flexstate_core::model::chain_lpv::ChainLpv::new(robot, 3).unwrap();
     let sum: f64 = r
         .estimates
         .iter()
@@ -262,6 +295,69 @@ async fn a_pose_scheduled_run_follows_the_elbow_through_the_service() {
     assert_eq!(
         stored_estimates(&s, &cut).await,
         stored_estimates(&s, id).await
+    );
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_arm_on_a_hub_streams_a_pose_scheduled_run_like_the_core_bank() {
+    // The same arm turned by a hub (its motor angle 0 → 0.3 rad and back every 2 s): the
+    // server's estimates equal the core bank's bit for bit, the payload within one
+    // candidate step before and after the pick, and the tip at most half the error of the
+    // bank fixed at the file's 45°. Measured: 0.15 then 0.35 kg, tip 0.534 mm against
+    // 2.657 mm.
+    let db = temp_db("pose-hub");
+    let s = Server::start(&db, &[]);
+    let text = std::fs::read_to_string(HUB_ARM).unwrap();
+    let r = post_as(&s, "/api/v1/robots?id=arm-hub", "application/toml", &text).await;
+    assert_eq!(r.status().as_u16(), 201, "{}", r.text().await.unwrap());
+    for (id, bank) in [
+        ("scheduled", SCHEDULED.to_owned()),
+        ("fixed-45", fixed(45.0)),
+    ] {
+        let (st, v) = post(&s, &format!("/api/v1/banks?id={id}"), &bank).await;
+        assert_eq!(st, 201, "{v}");
+    }
+    let robot = chain_in(HUB_ARM);
+    let (samples, tips) = cell_of(&robot, |t| 3.0 * belt_m(t));
+    let sensors = ["upper", "elbow", "tip"];
+    let run = stream_from(&s, start_on("arm-hub", &sensors, "scheduled"), &samples).await;
+    let config: flexstate::config::bank::BankConfig = serde_json::from_str(SCHEDULED).unwrap();
+    let spec = config.checked_spec(3, 1000).unwrap();
+    let plan = config.pose_plan(&|f| f.to_owned()).unwrap();
+    let mut bank = Bank::from_plan(
+        &ModelSource::Chain(robot.clone()),
+        spec,
+        plan.as_ref(),
+        1000.0,
+        0.0,
+    )
+    .unwrap();
+    let mut est = bank.new_estimate();
+    assert_eq!(run.estimates.len(), samples.len());
+    for (smp, got) in samples.iter().zip(&run.estimates) {
+        bank.set_pose(smp.joint_angles_rad[0]).unwrap();
+        bank.step(smp.drive_position_m, &smp.accelerations_m_s2, &mut est)
+            .unwrap();
+        assert_eq!(got.state, est.state.as_slice(), "seq {}", smp.seq);
+        assert_eq!(got.payload_kg, est.parameters[0], "seq {}", smp.seq);
+    }
+    let n = samples.len();
+    let before = run.estimates[(PICK_S * 1000.0) as usize - 1].payload_kg;
+    let after = run.estimates[n - 1].payload_kg;
+    assert!((before - 0.15).abs() <= 0.05, "before the pick {before} kg");
+    assert!((after - 0.35).abs() <= 0.05, "after the pick {after} kg");
+    let fixed = stream_from(&s, start_on("arm-hub", &sensors, "fixed-45"), &samples).await;
+    let (sched_mm, fixed_mm) = (
+        tip_rms_mm_on(&robot, &run, &samples, &tips),
+        tip_rms_mm_on(&robot, &fixed, &samples, &tips),
+    );
+    println!(
+        "hub: {before} then {after} kg, tip {sched_mm:.3} mm against {fixed_mm:.3} mm fixed at 45°"
+    );
+    assert!(
+        sched_mm <= 0.5 * fixed_mm,
+        "{sched_mm} mm against {fixed_mm} mm"
     );
     s.stop();
 }

@@ -1020,10 +1020,12 @@ async fn a_scenario_runs_server_side_like_the_cli() {
     let (st, _) = post(&s, "/api/v1/robots?id=flashman-table10", &robot_json()).await;
     assert_eq!(st, 201);
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    // A link, an imported modal and a chain robot stored over REST, each with its scenario.
+    // A link, an imported modal and a chain robot (on its cart and on a hub) stored over
+    // REST, each with its scenario.
     for (id, file) in [
         ("modal", "examples/modal/flashman-table10-modal.toml"),
         ("arm", "examples/chain/two-link.toml"),
+        ("arm-hub", "examples/chain/two-link-hub.toml"),
     ] {
         let text = std::fs::read_to_string(root.join(file)).unwrap();
         let r = post_as(
@@ -1039,6 +1041,7 @@ async fn a_scenario_runs_server_side_like_the_cli() {
         ("flashman-table10", "bank-payload.toml"),
         ("modal", "modal-bank-payload.toml"),
         ("arm", "chain-pose-bank.toml"),
+        ("arm-hub", "chain-hub-pose-bank.toml"),
     ] {
         let path = root.join("examples/scenarios").join(scenario);
         let text = std::fs::read_to_string(&path).unwrap();

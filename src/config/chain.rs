@@ -1,10 +1,11 @@
-//! The `kind = "chain"` robot file: links in series on a belt-driven cart (README, "Chain
-//! robots"), converted into the core's `ChainRobot`, which checks every value.
+//! The `kind = "chain"` robot file: links in series on a belt-driven cart or a hub (README,
+//! "Chain robots"), converted into the core's `ChainRobot`, which checks every value.
 //!
-//! The cart, belt, tip, basis and sensors tables are a gantry file's; `[[links]]` are its
-//! `[link]` tables in order, each after the first with a `[links.joint]` table for the joint
-//! at its base (its angle at the configured pose, stiffness and motor mass). A sensor's
-//! `location_m` is its arc length from the cart along the chain.
+//! The cart and belt tables (or a rotary file's hub table), tip, basis and sensors are a
+//! link file's; `[[links]]` are its `[link]` tables in order, each after the first with a
+//! `[links.joint]` table for the joint at its base (its angle at the configured pose,
+//! stiffness and motor mass). A sensor's `location_m` is its arc length from the base along
+//! the chain.
 
 use serde::{Deserialize, Serialize};
 
@@ -12,8 +13,8 @@ use flexstate_core::model::{ChainLink, ChainRobot, ChainSpec, ModelError, TipSpe
 
 use super::ConfigError;
 use super::robot::{
-    BeltConfig, CartConfig, DEFAULT_SWEEP_LIMIT_HZ, LinkConfig, SensorConfig, TipConfig, belt_spec,
-    link_spec, sensor_specs,
+    BeltConfig, CartConfig, DEFAULT_SWEEP_LIMIT_HZ, HubConfig, LinkConfig, SensorConfig, TipConfig,
+    drive_spec, link_spec, sensor_specs,
 };
 
 /// Clamped chain modes kept by default.
@@ -27,10 +28,12 @@ pub struct ChainConfig {
     pub name: String,
     /// Always `chain` here.
     pub kind: String,
-    /// The cart.
-    pub cart: CartConfig,
+    /// The cart (with `belt`; or `hub`).
+    pub cart: Option<CartConfig>,
     /// The belt.
-    pub belt: BeltConfig,
+    pub belt: Option<BeltConfig>,
+    /// The hub, for a chain turned about its base instead of carried by a cart.
+    pub hub: Option<HubConfig>,
     /// The links, base to tip (two or more).
     pub links: Vec<ChainLinkConfig>,
     /// The payload at the tip.
@@ -38,7 +41,7 @@ pub struct ChainConfig {
     /// Modes kept and the transfer-matrix sweep.
     #[serde(default)]
     pub basis: ChainBasisConfig,
-    /// Sensors; `location_m` along the chain from the cart.
+    /// Sensors; `location_m` along the chain from the base.
     #[serde(default)]
     pub sensors: Vec<SensorConfig>,
 }
@@ -147,7 +150,7 @@ impl TryFrom<ChainConfig> for ChainRobot {
                 (0, Some(_)) => {
                     return Err(invalid(
                         &format!("{field}.joint"),
-                        "the first link is clamped to the cart: it has no joint",
+                        "the first link is clamped to the cart or hub: it has no joint",
                     ));
                 }
                 (_, None) => {
@@ -178,7 +181,23 @@ impl TryFrom<ChainConfig> for ChainRobot {
                 joint_mass_kg: mass,
             });
         }
-        let belt = belt_spec(&c.belt)?;
+        if c.cart.is_none() && c.belt.is_none() && c.hub.is_none() {
+            return Err(invalid(
+                "cart",
+                "a chain needs [cart] and [belt] (a belt-driven cart) or [hub]",
+            ));
+        }
+        let drive = drive_spec(
+            if c.hub.is_some() {
+                "a chain on a hub"
+            } else {
+                "a chain on a cart"
+            },
+            c.hub.is_some(),
+            c.cart.as_ref(),
+            c.belt.as_ref(),
+            c.hub.as_ref(),
+        )?;
         // A strain gauge's default distance: half the thickness, when every link has the
         // same rectangular section (otherwise each gauge names its own).
         let half_thickness = links
@@ -191,9 +210,7 @@ impl TryFrom<ChainConfig> for ChainRobot {
             });
         Ok(ChainRobot::new(ChainSpec {
             name: c.name,
-            cart_mass_kg: c.cart.mass_kg,
-            cart_damping_n_s_m: c.cart.damping_n_s_m,
-            belt_stiffness_n_m: belt.stiffness_n_m(),
+            drive,
             links,
             tip: TipSpec {
                 mass_kg: c.tip.mass_kg,

@@ -171,14 +171,11 @@ impl ModelReport {
         let basis_functions = m
             .basis()
             .ok_or_else(|| ModelError::Numerical("a link model without its basis".into()))?;
-        (report.kind, report.input) = match robot.drive() {
-            DriveSpec::Gantry { .. } => ("gantry", "belt displacement"),
-            DriveSpec::Rotary {
-                input: RotaryInput::Torque,
-                ..
-            } => ("rotary", "hub torque"),
-            DriveSpec::Rotary { .. } => ("rotary", "motor angle"),
+        report.kind = match robot.drive() {
+            DriveSpec::Gantry { .. } => "gantry",
+            DriveSpec::Rotary { .. } => "rotary",
         };
+        report.input = input_name(robot.drive());
         report.basis = match robot.spec().basis {
             flexstate_core::model::BasisSpec::Tmm { .. } => "tmm",
             flexstate_core::model::BasisSpec::Polynomial { .. } => "polynomial",
@@ -231,7 +228,7 @@ impl ModelReport {
         let m = robot.model_at(robot.spec().tip.mass_kg)?;
         let mut report = Self::of_model(&robot.spec().name, &m, robot.sensors(), sample_rate_hz)?;
         report.kind = "chain";
-        report.input = "belt displacement";
+        report.input = input_name(&robot.spec().drive);
         report.basis = "tmm";
         report.basis_functions = robot.spec().modes;
         report.clamped_frequencies_hz = robot.clamped_frequencies_hz()?;
@@ -256,5 +253,17 @@ impl ModelReport {
         report.basis = "imported";
         report.basis_functions = m.stations().map_or(0, |s| s.locations_m().len());
         Ok((report, m))
+    }
+}
+
+/// What a drive's input u is, for the report.
+fn input_name(drive: &DriveSpec) -> &'static str {
+    match drive {
+        DriveSpec::Gantry { .. } => "belt displacement",
+        DriveSpec::Rotary {
+            input: RotaryInput::Torque,
+            ..
+        } => "hub torque",
+        DriveSpec::Rotary { .. } => "motor angle",
     }
 }

@@ -260,67 +260,17 @@ impl TryFrom<RobotConfig> for Robot {
 
     fn try_from(c: RobotConfig) -> Result<Self, Self::Error> {
         let link = link_spec(&c.link, "link")?;
-        let drive = match c.kind {
-            RobotKind::Gantry => {
-                if c.hub.is_some() {
-                    return Err(invalid(
-                        "hub",
-                        "a gantry has no [hub]; use [cart] and [belt]",
-                    ));
-                }
-                let cart = c
-                    .cart
-                    .as_ref()
-                    .ok_or_else(|| invalid("cart", "a gantry needs a [cart] section"))?;
-                let belt = c
-                    .belt
-                    .as_ref()
-                    .ok_or_else(|| invalid("belt", "a gantry needs a [belt] section"))?;
-                let belt = belt_spec(belt)?;
-                DriveSpec::Gantry {
-                    cart_mass_kg: cart.mass_kg,
-                    cart_damping_n_s_m: cart.damping_n_s_m,
-                    belt,
-                }
-            }
-            RobotKind::Rotary => {
-                if c.cart.is_some() || c.belt.is_some() {
-                    return Err(invalid(
-                        "cart",
-                        "a rotary robot has no [cart] or [belt]; use [hub]",
-                    ));
-                }
-                let hub = c
-                    .hub
-                    .as_ref()
-                    .ok_or_else(|| invalid("hub", "a rotary robot needs a [hub] section"))?;
-                let input = match (hub.input, hub.joint_stiffness_n_m_rad) {
-                    (HubInput::Torque, None) => RotaryInput::Torque,
-                    (HubInput::MotorAngle, Some(joint_stiffness_n_m_rad)) => {
-                        RotaryInput::MotorAngle {
-                            joint_stiffness_n_m_rad,
-                        }
-                    }
-                    (HubInput::Torque, Some(_)) => {
-                        return Err(invalid(
-                            "hub.joint_stiffness_n_m_rad",
-                            "only used with input = \"motor_angle\"",
-                        ));
-                    }
-                    (HubInput::MotorAngle, None) => {
-                        return Err(invalid(
-                            "hub.joint_stiffness_n_m_rad",
-                            "required with input = \"motor_angle\"",
-                        ));
-                    }
-                };
-                DriveSpec::Rotary {
-                    hub_inertia_kg_m2: hub.inertia_kg_m2,
-                    joint_damping_n_m_s_rad: hub.damping_n_m_s_rad,
-                    input,
-                }
-            }
+        let what = match c.kind {
+            RobotKind::Gantry => "a gantry",
+            RobotKind::Rotary => "a rotary robot",
         };
+        let drive = drive_spec(
+            what,
+            c.kind == RobotKind::Rotary,
+            c.cart.as_ref(),
+            c.belt.as_ref(),
+            c.hub.as_ref(),
+        )?;
         let b = &c.basis;
         let basis = match (b.kind, b.series_length) {
             (BasisKind::Tmm, None) => BasisSpec::Tmm {
@@ -397,6 +347,61 @@ pub(crate) fn link_spec(l: &LinkConfig, field: &str) -> Result<LinkSpec, ConfigE
         youngs_modulus_pa: l.youngs_modulus_pa,
         density_kg_m3: l.density_kg_m3,
         structural_damping_s: l.structural_damping_s,
+    })
+}
+/// The drive of a robot file from its tables: `[cart]` and `[belt]` for a belt-driven cart,
+/// `[hub]` for a hub (`rotary`); `what` names the robot in the refusals.
+pub(crate) fn drive_spec(
+    what: &str,
+    rotary: bool,
+    cart: Option<&CartConfig>,
+    belt: Option<&BeltConfig>,
+    hub: Option<&HubConfig>,
+) -> Result<DriveSpec, ConfigError> {
+    if !rotary {
+        if hub.is_some() {
+            return Err(invalid(
+                "hub",
+                format!("{what} has no [hub]; use [cart] and [belt]"),
+            ));
+        }
+        let cart = cart.ok_or_else(|| invalid("cart", format!("{what} needs a [cart] section")))?;
+        let belt = belt.ok_or_else(|| invalid("belt", format!("{what} needs a [belt] section")))?;
+        return Ok(DriveSpec::Gantry {
+            cart_mass_kg: cart.mass_kg,
+            cart_damping_n_s_m: cart.damping_n_s_m,
+            belt: belt_spec(belt)?,
+        });
+    }
+    if cart.is_some() || belt.is_some() {
+        return Err(invalid(
+            "cart",
+            format!("{what} has no [cart] or [belt]; use [hub]"),
+        ));
+    }
+    let hub = hub.ok_or_else(|| invalid("hub", format!("{what} needs a [hub] section")))?;
+    let input = match (hub.input, hub.joint_stiffness_n_m_rad) {
+        (HubInput::Torque, None) => RotaryInput::Torque,
+        (HubInput::MotorAngle, Some(joint_stiffness_n_m_rad)) => RotaryInput::MotorAngle {
+            joint_stiffness_n_m_rad,
+        },
+        (HubInput::Torque, Some(_)) => {
+            return Err(invalid(
+                "hub.joint_stiffness_n_m_rad",
+                "only used with input = \"motor_angle\"",
+            ));
+        }
+        (HubInput::MotorAngle, None) => {
+            return Err(invalid(
+                "hub.joint_stiffness_n_m_rad",
+                "required with input = \"motor_angle\"",
+            ));
+        }
+    };
+    Ok(DriveSpec::Rotary {
+        hub_inertia_kg_m2: hub.inertia_kg_m2,
+        joint_damping_n_m_s_rad: hub.damping_n_m_s_rad,
+        input,
     })
 }
 

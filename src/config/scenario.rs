@@ -564,20 +564,29 @@ fn link_truth(t: &TruthConfig, robot: &Robot, sensor_ids: &[String]) -> Result<T
     let mut truth = robot_with(robot, t.tip_mass_kg, sensor_ids)?;
     if let Some(d) = t.cart_damping_n_s_m {
         let mut s = truth.spec().clone();
-        match &mut s.drive {
-            flexstate_core::model::DriveSpec::Gantry {
-                cart_damping_n_s_m, ..
-            } => *cart_damping_n_s_m = d,
-            flexstate_core::model::DriveSpec::Rotary { .. } => {
-                return Err(invalid(
-                    "truth.cart_damping_n_s_m",
-                    "only a gantry has a cart",
-                ));
-            }
-        }
+        set_cart_damping(&mut s.drive, d)?;
         truth = Robot::new(s)?;
     }
     Ok(Truth::Link(truth))
+}
+
+/// `truth.cart_damping_n_s_m` on a drive: a cart's, refused for a hub.
+fn set_cart_damping(
+    drive: &mut flexstate_core::model::DriveSpec,
+    value: f64,
+) -> Result<(), ConfigError> {
+    match drive {
+        flexstate_core::model::DriveSpec::Gantry {
+            cart_damping_n_s_m, ..
+        } => {
+            *cart_damping_n_s_m = value;
+            Ok(())
+        }
+        flexstate_core::model::DriveSpec::Rotary { .. } => Err(invalid(
+            "truth.cart_damping_n_s_m",
+            "only a robot on a cart has a cart damper",
+        )),
+    }
 }
 
 /// A chain's truth: its payload, sensors, cart damping, modes per link and elbow motion.
@@ -592,7 +601,7 @@ fn chain_truth(
         spec.tip.mass_kg = m;
     }
     if let Some(d) = t.cart_damping_n_s_m {
-        spec.cart_damping_n_s_m = d;
+        set_cart_damping(&mut spec.drive, d)?;
     }
     let robot = ChainRobot::new(spec)?;
     let from_rad = match t.elbow_deg {

@@ -50,7 +50,7 @@ pub struct RunJson {
     pub sample_rate_hz: f64,
     /// Sensor ids in sample order.
     pub sensor_layout: Vec<String>,
-    /// Joint angles per sample: a chain robot's joints, from the cart outward (absent: 0).
+    /// Joint angles per sample: a chain robot's joints, from the base outward (absent: 0).
     #[serde(skip_serializing_if = "is_zero")]
     pub joint_count: usize,
     /// State entries per estimate.
@@ -195,7 +195,7 @@ pub struct SampleJson {
     /// `range_m_s2`), as indices into the run's `sensor_layout`; empty for almost every
     /// sample.
     pub unusable: Vec<usize>,
-    /// Joint angles, rad, from the cart outward (a chain robot's run; absent otherwise).
+    /// Joint angles, rad, from the base outward (a chain robot's run; absent otherwise).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub joint_angles_rad: Vec<f64>,
 }

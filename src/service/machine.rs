@@ -120,7 +120,7 @@ pub struct MachineSettings {
     pub sample_rate_hz: f64,
     /// Sensor ids, in sample order.
     pub sensor_ids: Vec<String>,
-    /// Joint angles per sample (a chain robot's joints, from the cart outward; 0 for other
+    /// Joint angles per sample (a chain robot's joints, from the base outward; 0 for other
     /// robots).
     pub joint_count: usize,
     /// Answer every k-th seq (≥ 1).

@@ -113,7 +113,7 @@ pub(super) fn check_id(field: &str, id: &str) -> Result<(), ServiceError> {
 
 /// The names of a run's `n` state entries: a state-space robot's own, or modal
 /// coordinates and rates (`eta_i`, `eta_dot_i`), or for a pose-scheduled bank the chain's
-/// pose-independent coordinates and rates (`q_i`, `q_dot_i`; `model::chain_lpv`: the cart,
+/// pose-independent coordinates and rates (`q_i`, `q_dot_i`; `model::chain_lpv`: the base,
 /// each link's modes, each joint's deflection).
 fn state_names(robot: &Description, n: usize, bank: &BankConfig) -> Vec<String> {
     if let Description::StateSpace(r) = robot {

@@ -24,7 +24,7 @@ pub struct SampleRecord {
     pub setpoint_m: Option<f64>,
     /// Sensor readings in the run's layout order, as they came (a glitch stays NaN).
     pub accelerations_m_s2: Vec<f64>,
-    /// Joint angles, rad, from the cart outward (a chain robot's run; empty otherwise).
+    /// Joint angles, rad, from the base outward (a chain robot's run; empty otherwise).
     pub joint_angles_rad: Vec<f64>,
     /// The readings the bank could not use (bit k: sensor k; non-finite or saturated).
     pub unusable: u64,

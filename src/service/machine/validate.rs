@@ -104,7 +104,7 @@ impl RunMachine {
                             joints.len()
                         ),
                         j => format!(
-                            "{} values; the run's robot is a chain with {j} joint(s): one angle per joint, rad, from the cart outward",
+                            "{} values; the run's robot is a chain with {j} joint(s): one angle per joint, rad, from the base outward",
                             joints.len()
                         ),
                     },

@@ -34,7 +34,7 @@ impl ModelSource {
         }
     }
 
-    /// Its revolute joints (a chain's, from the cart outward; none for other robots): how
+    /// Its revolute joints (a chain's, from the base outward; none for other robots): how
     /// many angles each measured sample carries.
     pub fn joints(&self) -> usize {
         match self {

@@ -72,7 +72,7 @@ impl ChainPlant {
         })
     }
 
-    /// The joint angles now, rad, from the cart outward.
+    /// The joint angles now, rad, from the base outward.
     pub fn pose_rad(&self) -> &[f64] {
         &self.pose_rad
     }
@@ -135,7 +135,7 @@ impl ChainPlant {
             * &self.z)[0]
     }
 
-    /// The cart's position, m.
+    /// The drive's coordinate: the cart's position, m (a hub's angle, rad).
     pub fn drive_position_m(&self) -> f64 {
         self.z[0]
     }
