@@ -197,7 +197,7 @@ async fn a_pose_scheduled_run_follows_the_elbow_through_the_service() {
         Bank::from_plan(&ModelSource::Chain(arm()), spec, plan.as_ref(), 1000.0, 0.0).unwrap();
     let mut est = bank.new_estimate();
     for (smp, got) in samples.iter().zip(&run.estimates) {
-        bank.set_pose(smp.joint_angles_rad[0]).unwrap();
+        bank.set_pose(&smp.joint_angles_rad).unwrap();
         bank.step(smp.drive_position_m, &smp.accelerations_m_s2, &mut est)
             .unwrap();
         assert_eq!(got.seq, smp.seq);
@@ -336,7 +336,7 @@ async fn the_arm_on_a_hub_streams_a_pose_scheduled_run_like_the_core_bank() {
     let mut est = bank.new_estimate();
     assert_eq!(run.estimates.len(), samples.len());
     for (smp, got) in samples.iter().zip(&run.estimates) {
-        bank.set_pose(smp.joint_angles_rad[0]).unwrap();
+        bank.set_pose(&smp.joint_angles_rad).unwrap();
         bank.step(smp.drive_position_m, &smp.accelerations_m_s2, &mut est)
             .unwrap();
         assert_eq!(got.state, est.state.as_slice(), "seq {}", smp.seq);

@@ -90,16 +90,28 @@ pub struct BankConfig {
     /// Send the candidate weights with every estimate (default false: they are N numbers).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub report_weights: bool,
-    /// A two-link chain robot's pose schedule: the elbow angles, deg, at which every
-    /// candidate (and its scheduled LQR) is designed, `LO..HI:COUNT` or `A,B,C`; a run's
-    /// bank then moves its models to each sample's `joint_angles_rad[0]` (held at the
-    /// grid's ends). Without it a chain's bank is fixed at the robot file's pose.
+    /// A chain robot's pose schedule: the joint angles, deg, at which every candidate (and
+    /// its scheduled LQR) is designed — for one joint `LO..HI:COUNT` or `A,B,C`, for
+    /// several a list of such strings, one per joint from the base outward (the grid is
+    /// their product); a run's bank then moves its models to each sample's
+    /// `joint_angles_rad` (each held at its grid's ends). Without it a chain's bank is
+    /// fixed at the robot file's pose.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub poses_deg: Option<String>,
+    pub poses_deg: Option<PosesDeg>,
     /// Pose schedule: assumed modes per link of the pose-independent coordinates (default
     /// 3; 1 to 6).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub modes_per_link: Option<usize>,
+}
+
+/// `poses_deg`: one joint's grid angles, or one list per joint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum PosesDeg {
+    /// One joint's angles, deg: `LO..HI:COUNT` or `A,B,C`.
+    One(String),
+    /// One such string per joint, base outward.
+    PerJoint(Vec<String>),
 }
 
 /// Default modes per link of a pose-scheduled bank: three per link reproduce the two-link
@@ -246,26 +258,23 @@ impl BankConfig {
             }
             return Ok(None);
         };
-        let poses = super::placement::parse_poses(text).map_err(|e| match e {
-            ConfigError::Invalid { reason, .. } => invalid(field("poses_deg"), reason),
-            other => other,
-        })?;
-        let poses_rad = poses
-            .iter()
-            .map(|p| match p.as_slice() {
-                [a] => Ok(*a),
-                _ => Err(invalid(
-                    field("poses_deg"),
-                    "one elbow angle per pose (the schedule has one joint)",
-                )),
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        if !poses_rad.windows(2).all(|w| w[1] > w[0]) {
+        let axes: Vec<&str> = match text {
+            PosesDeg::One(axis) => vec![axis.as_str()],
+            PosesDeg::PerJoint(axes) => axes.iter().map(String::as_str).collect(),
+        };
+        if !(1..=MAX_JOINTS).contains(&axes.len()) {
             return Err(invalid(
                 field("poses_deg"),
-                "the angles must be strictly ascending",
+                format!(
+                    "{} joint grids: one per joint, 1 to {MAX_JOINTS}",
+                    axes.len()
+                ),
             ));
         }
+        let joints_rad = axes
+            .iter()
+            .map(|axis| joint_axis(axis, &|| field("poses_deg")))
+            .collect::<Result<Vec<_>, _>>()?;
         let modes_per_link = self.modes_per_link.unwrap_or(DEFAULT_MODES_PER_LINK);
         if !(1..=MAX_MODES_PER_LINK).contains(&modes_per_link) {
             return Err(invalid(
@@ -274,10 +283,36 @@ impl BankConfig {
             ));
         }
         Ok(Some(PosePlan {
-            poses_rad,
+            joints_rad,
             modes_per_link,
         }))
     }
+}
+
+/// Most joints a pose schedule spans (a chain's most links, less one).
+const MAX_JOINTS: usize = flexstate_core::model::chain_amm::MAX_LINKS - 1;
+
+/// One joint's grid angles, rad, from `LO..HI:COUNT` or `A,B,C` (deg), strictly
+/// ascending; errors name `field()`.
+fn joint_axis(text: &str, field: &dyn Fn() -> String) -> Result<Vec<f64>, ConfigError> {
+    let poses = super::placement::parse_poses(text).map_err(|e| match e {
+        ConfigError::Invalid { reason, .. } => invalid(field(), reason),
+        other => other,
+    })?;
+    let angles = poses
+        .iter()
+        .map(|p| match p.as_slice() {
+            [a] => Ok(*a),
+            _ => Err(invalid(
+                field(),
+                "one angle per grid point (several joints: one string per joint)",
+            )),
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if !angles.windows(2).all(|w| w[1] > w[0]) {
+        return Err(invalid(field(), "the angles must be strictly ascending"));
+    }
+    Ok(angles)
 }
 
 /// The default measurement-noise inflation of the low-gain (scoring) filter. Thesis

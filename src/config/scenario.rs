@@ -92,9 +92,26 @@ pub struct TruthConfig {
     pub elbow_to_deg: Option<f64>,
     /// The swing's period, s (required with `elbow_to_deg`).
     pub elbow_period_s: Option<f64>,
+    /// A chain's every joint, base outward (`[[truth.joints]]`, one table per joint), in
+    /// place of the `elbow_*` keys (which move the first joint and hold the others at the
+    /// robot file's pose).
+    pub joints: Option<Vec<JointMotionConfig>>,
     /// A chain truth's modes per link (default 4: one more than a bank's default, so the
     /// truth is not the estimators' model).
     pub modes_per_link: Option<usize>,
+}
+
+/// `[[truth.joints]]`: one joint's motion, as the `elbow_*` keys give the first's.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct JointMotionConfig {
+    /// Its angle at the start, deg (default: the robot file's).
+    pub deg: Option<f64>,
+    /// It swings from `deg` to this and back every `period_s` (a 1 − cos profile);
+    /// without it the joint holds still.
+    pub to_deg: Option<f64>,
+    /// The swing's period, s (required with `to_deg`).
+    pub period_s: Option<f64>,
 }
 
 /// `[noise]`.
@@ -497,6 +514,7 @@ fn truth_of(c: &ScenarioConfig, base: &AnyRobot) -> Result<Truth, ConfigError> {
         (!chain && t.elbow_deg.is_some(), "elbow_deg"),
         (!chain && t.elbow_to_deg.is_some(), "elbow_to_deg"),
         (!chain && t.elbow_period_s.is_some(), "elbow_period_s"),
+        (!chain && t.joints.is_some(), "joints"),
         (!chain && t.modes_per_link.is_some(), "modes_per_link"),
     ];
     if let Some((_, key)) = lacking.iter().find(|(given, _)| *given) {
@@ -604,41 +622,88 @@ fn chain_truth(
         set_cart_damping(&mut spec.drive, d)?;
     }
     let robot = ChainRobot::new(spec)?;
-    let from_rad = match t.elbow_deg {
-        Some(d) => d.to_radians(),
-        None => robot.pose_rad().first().copied().unwrap_or(0.0),
-    };
-    let period_s = match (t.elbow_to_deg, t.elbow_period_s) {
-        (None, None) => None,
-        (Some(_), Some(p)) if p.is_finite() && p > 0.0 => Some(p),
-        (Some(_), Some(_)) => {
-            return Err(invalid("truth.elbow_period_s", "must be positive"));
-        }
-        (Some(_), None) => {
+    let file_pose = robot.pose_rad();
+    let elbow_keys =
+        t.elbow_deg.is_some() || t.elbow_to_deg.is_some() || t.elbow_period_s.is_some();
+    let joints = match &t.joints {
+        Some(_) if elbow_keys => {
             return Err(invalid(
-                "truth.elbow_period_s",
-                "required with elbow_to_deg",
+                "truth.joints",
+                "give the elbow_* keys (the first joint) or [[truth.joints]] (every joint), not both",
             ));
         }
-        (None, Some(_)) => {
+        Some(js) if js.len() != file_pose.len() => {
             return Err(invalid(
-                "truth.elbow_to_deg",
-                "required with elbow_period_s",
+                "truth.joints",
+                format!(
+                    "{} tables for a chain with {} joint(s): one per joint, base outward",
+                    js.len(),
+                    file_pose.len()
+                ),
             ));
         }
+        Some(js) => js
+            .iter()
+            .zip(&file_pose)
+            .enumerate()
+            .map(|(i, (j, &file))| {
+                joint_motion(file, j, &|k: &str| format!("truth.joints[{i}].{k}"))
+            })
+            .collect::<Result<Vec<_>, _>>()?,
+        None => {
+            let elbow = JointMotionConfig {
+                deg: t.elbow_deg,
+                to_deg: t.elbow_to_deg,
+                period_s: t.elbow_period_s,
+            };
+            let mut joints: Vec<JointMotion> = file_pose
+                .iter()
+                .map(|&a| JointMotion {
+                    from_rad: a,
+                    to_rad: a,
+                    period_s: None,
+                })
+                .collect();
+            if let (Some(first), Some(&file)) = (joints.first_mut(), file_pose.first()) {
+                *first = joint_motion(file, &elbow, &|k: &str| format!("truth.elbow_{k}"))?;
+            }
+            joints
+        }
     };
-    let to_rad = t.elbow_to_deg.map_or(from_rad, f64::to_radians);
-    if !(from_rad.is_finite() && to_rad.is_finite()) {
-        return Err(invalid("truth.elbow_deg", "must be finite"));
-    }
     Ok(Truth::Chain {
         robot,
         modes_per_link: t.modes_per_link.unwrap_or(4),
-        elbow: JointMotion {
-            from_rad,
-            to_rad,
-            period_s,
-        },
+        joints,
+    })
+}
+
+/// One joint's motion over a run from its keys (named through `key`), starting at the
+/// robot file's angle `file_rad` unless given.
+fn joint_motion(
+    file_rad: f64,
+    j: &JointMotionConfig,
+    key: &dyn Fn(&str) -> String,
+) -> Result<JointMotion, ConfigError> {
+    let from_rad = j.deg.map_or(file_rad, f64::to_radians);
+    let period_s = match (j.to_deg, j.period_s) {
+        (None, None) => None,
+        (Some(_), Some(p)) if p.is_finite() && p > 0.0 => Some(p),
+        (Some(_), Some(_)) => return Err(invalid(&key("period_s"), "must be positive")),
+        (Some(_), None) => {
+            return Err(invalid(&key("period_s"), "required with to_deg"));
+        }
+        (None, Some(_)) => {
+            return Err(invalid(&key("to_deg"), "required with period_s"));
+        }
+    };
+    let to_rad = j.to_deg.map_or(from_rad, f64::to_radians);
+    if !(from_rad.is_finite() && to_rad.is_finite()) {
+        return Err(invalid(&key("deg"), "must be finite"));
+    }
+    Ok(JointMotion {
+        from_rad,
+        to_rad,
+        period_s,
     })
 }
 

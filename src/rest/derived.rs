@@ -216,7 +216,7 @@ pub async fn bank_design(
     s.limits.check_models("candidates", count)?;
     if let Some(p) = &plan {
         s.limits
-            .check_models("poses_deg", count.saturating_mul(p.poses_rad.len()))?;
+            .check_models("poses_deg", count.saturating_mul(p.grid_len()))?;
     }
     let axes = spec
         .axes

@@ -206,15 +206,25 @@ pub async fn build_bank(
     let count: usize = spec.axes.iter().map(|a| a.values.len()).product();
     limits.check_models("bank.candidates", count)?;
     if let Some(p) = &plan {
-        if !matches!(robot, Description::Modal(ModelSource::Chain(_))) {
+        let Description::Modal(ModelSource::Chain(chain)) = robot else {
             return Err(ServiceError::precondition(
                 "bank.poses_deg",
                 "the robot has no joints: a bank is scheduled over pose on a chain robot only",
             ));
+        };
+        let joints = chain.pose_rad().len();
+        if p.joints_rad.len() != joints {
+            return Err(ServiceError::precondition(
+                "bank.poses_deg",
+                format!(
+                    "{} joint grid(s) for a robot with {joints} joint(s): one list of angles per joint",
+                    p.joints_rad.len()
+                ),
+            ));
         }
         // Every grid point (pose × candidate) is designed: the server's model cap bounds
         // them.
-        limits.check_models("bank.poses_deg", count.saturating_mul(p.poses_rad.len()))?;
+        limits.check_models("bank.poses_deg", count.saturating_mul(p.grid_len()))?;
     }
     let robot = robot.clone();
     tokio::task::spawn_blocking(move || match &robot {

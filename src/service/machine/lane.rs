@@ -37,7 +37,7 @@ impl BankLane {
     ) -> Self {
         Self {
             scheduled: bank.closed_loop_radius().is_some(),
-            pose_scheduled: bank.scheduled_poses_rad().is_some(),
+            pose_scheduled: bank.scheduled_joints_rad().is_some(),
             payload_axis: bank.payload_axis(),
             est: bank.new_estimate(),
             bank,
@@ -58,8 +58,7 @@ impl BankLane {
 
     /// Steps the bank on one sample, without the unusable readings when there are any
     /// (`any`), then lets a moving bank re-centre. A pose-scheduled bank is first moved to
-    /// the sample's first joint angle (the machine checked the count and that they are
-    /// finite).
+    /// the sample's joint angles (the machine checked the count and that they are finite).
     pub(super) fn advance(
         &mut self,
         u: f64,
@@ -69,9 +68,8 @@ impl BankLane {
         any: bool,
     ) -> Result<(), ServiceError> {
         if self.pose_scheduled {
-            let pose = joints_rad.first().copied().unwrap_or(f64::NAN);
             self.bank
-                .set_pose(pose)
+                .set_pose(joints_rad)
                 .map_err(|e| ServiceError::invalid("samples", e.to_string()))?;
         }
         let stepped = if !any {

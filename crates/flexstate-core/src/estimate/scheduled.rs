@@ -8,9 +8,9 @@
 //! The blend of two current-form Kalman gains is not itself a Kalman gain; the grid's
 //! spacing bounds how far it can be from one, and the tests measure the result.
 //!
-//! Not here: a bank of such observers over payloads (`estimate::bank` holds fixed models),
-//! chains with more than one joint (the grid is one-dimensional), and the pose's own rate
-//! (the model neglects the velocity terms of a moving joint).
+//! Not here: a bank of such observers over payloads and over several joints
+//! (`estimate/bank/pose.rs`), and the pose's own rate (the model neglects the velocity
+//! terms of a moving joint).
 
 use nalgebra::{DMatrix, DVector};
 use thiserror::Error;
@@ -52,21 +52,35 @@ pub struct GridModel {
     pub l: DMatrix<f64>,
 }
 
+/// `out` ← w·x (`first`) or `out` + w·x, entry by entry (same lengths), allocation-free:
+/// a weighted sum of grid models built one grid point at a time.
+pub(crate) fn accumulate_slices(out: &mut [f64], x: &[f64], w: f64, first: bool) {
+    for (o, x) in out.iter_mut().zip(x) {
+        *o = if first { w * x } else { *o + w * x };
+    }
+}
+
+/// [`accumulate_slices`] on a sampled model's Ad, Bd, C and D (the sensors' ids and noise
+/// stay `out`'s).
+pub(crate) fn accumulate_model(out: &mut DiscreteModel, x: &DiscreteModel, w: f64, first: bool) {
+    accumulate_slices(out.ad.as_mut_slice(), x.ad.as_slice(), w, first);
+    accumulate_slices(out.bd.as_mut_slice(), x.bd.as_slice(), w, first);
+    let (o, x) = (&mut out.outputs, &x.outputs);
+    accumulate_slices(o.c.as_mut_slice(), x.c.as_slice(), w, first);
+    accumulate_slices(o.d.as_mut_slice(), x.d.as_slice(), w, first);
+}
+
 /// (1 − t)·a + t·b entry by entry into `out` (same lengths), allocation-free.
 pub(crate) fn blend_slices(out: &mut [f64], a: &[f64], b: &[f64], t: f64) {
-    for ((o, x), y) in out.iter_mut().zip(a).zip(b) {
-        *o = (1.0 - t) * x + t * y;
-    }
+    accumulate_slices(out, a, 1.0 - t, true);
+    accumulate_slices(out, b, t, false);
 }
 
 /// The blend of two sampled models' Ad, Bd, C and D into `out` (same shapes; the
 /// sensors' ids and noise stay `out`'s), allocation-free.
 pub(crate) fn blend_model(out: &mut DiscreteModel, a: &DiscreteModel, b: &DiscreteModel, t: f64) {
-    blend_slices(out.ad.as_mut_slice(), a.ad.as_slice(), b.ad.as_slice(), t);
-    blend_slices(out.bd.as_mut_slice(), a.bd.as_slice(), b.bd.as_slice(), t);
-    let (o, a, b) = (&mut out.outputs, &a.outputs, &b.outputs);
-    blend_slices(o.c.as_mut_slice(), a.c.as_slice(), b.c.as_slice(), t);
-    blend_slices(o.d.as_mut_slice(), a.d.as_slice(), b.d.as_slice(), t);
+    accumulate_model(out, a, 1.0 - t, true);
+    accumulate_model(out, b, t, false);
 }
 
 /// Models and gains on a grid of one joint's angle.

@@ -144,6 +144,27 @@ pub fn two_link_arm(elbow_rad: f64) -> ChainSpec {
     }
 }
 
+/// `examples/chain/three-link.toml`'s arm at elbow and wrist angles `elbow_rad`, `wrist_rad`:
+/// [`two_link_arm`] with a 0.15 m hand of FLASHMan's link on a 20 N·m/rad wrist carrying a
+/// 0.05 kg motor, accelerometers at the cart, the elbow, the wrist and the tip.
+pub fn three_link_arm(elbow_rad: f64, wrist_rad: f64) -> ChainSpec {
+    let mut spec = two_link_arm(elbow_rad);
+    spec.name = "three-link arm".into();
+    spec.links.push(ChainLink {
+        link: flashman_link(0.15),
+        rigid: false,
+        joint_angle_rad: wrist_rad,
+        joint_stiffness_n_m_rad: 20.0,
+        joint_mass_kg: 0.05,
+    });
+    let mut wrist = spec.sensors[1].clone();
+    wrist.id = "wrist".into();
+    wrist.location_m = 0.45;
+    spec.sensors.insert(2, wrist);
+    spec.sensors[3].location_m = 0.6;
+    spec
+}
+
 /// `examples/chain/two-link-hub.toml`'s arm: [`two_link_arm`]'s links, elbow and payload on
 /// a hub instead of the cart (0.01 kg·m², 0.05 N·m·s/rad, driven by its motor angle through
 /// a 200 N·m/rad joint), accelerometers on the upper link, at the elbow and at the tip.

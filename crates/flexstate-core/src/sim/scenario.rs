@@ -240,7 +240,7 @@ impl EstimatorSpec {
         match &self.design {
             ObserverDesign::Bank { spec, poses } => {
                 let candidates: usize = spec.axes.iter().map(|a| a.values.len()).product();
-                candidates * poses.as_ref().map_or(1, |p| p.poses_rad.len())
+                candidates * poses.as_ref().map_or(1, PosePlan::grid_len)
             }
             _ => 1,
         }
@@ -516,8 +516,8 @@ pub fn run_cancellable(spec: &RunSpec, cancel: &AtomicBool) -> Result<RunResult,
             plant.set_tip_mass(events[next_event].tip_mass_kg)?;
             next_event += 1;
         }
-        // A chain's elbow moves before the sample; its angle is measured with it, so the
-        // pose-scheduled banks move to it before the command and the step.
+        // A chain's joints move before the sample; their angles are measured with it, so the
+        // pose-scheduled banks move to them before the command and the step.
         if let Some(pose) = plant.move_joints(t)? {
             for est in &mut estimators {
                 est.set_pose(pose)

@@ -8,7 +8,7 @@
 //!   and the design, not unmodelled dynamics), and a payload event is refused: the modal
 //!   coordinates of two sets are not the same coordinates, so the state cannot carry over;
 //! - a chain: [`ChainPlant`] (pose-independent coordinates, more modes per link than the
-//!   estimators'), its elbow following a [`JointMotion`];
+//!   estimators'), each joint following its [`JointMotion`];
 //! - a state-space robot: its own A, B, C, D at the truth's value (the user's model is the
 //!   truth, as for an import), its tip the file's `tip_position` row; a parameter event
 //!   moves to another value with the state kept (the sets share their coordinates: the
@@ -28,7 +28,7 @@ use crate::model::{
     ModelSource, OutputRow, Robot, SensorSpec, StateSpaceRobot,
 };
 
-/// A chain's elbow during a run: held at `from_rad`, or, with a period, swinging from it to
+/// A chain's joint during a run: held at `from_rad`, or, with a period, swinging from it to
 /// `to_rad` and back over each `period_s` (a 1 − cos profile).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct JointMotion {
@@ -66,14 +66,14 @@ pub enum Truth {
         value: f64,
     },
     /// A chain robot at its description's payload, simulated with `modes_per_link` modes
-    /// per link, its elbow following `elbow`.
+    /// per link, its joints following `joints`.
     Chain {
         /// The robot.
         robot: ChainRobot,
         /// Modes per link of the truth (`model::chain_lpv`).
         modes_per_link: usize,
-        /// The elbow angle over the run.
-        elbow: JointMotion,
+        /// Each joint's angle over the run, base outward.
+        joints: Vec<JointMotion>,
     },
     /// A state-space robot at `value` of its parameter (it must name `tip_position`).
     StateSpace {
@@ -253,7 +253,8 @@ pub(super) enum TruthPlant {
     /// The plant and its sensors.
     Link(Box<Plant>, Vec<SensorSpec>),
     Modal(Box<ModalPlant>),
-    Chain(Box<ChainPlant>, JointMotion),
+    /// The plant, each joint's motion and the pose buffer it is moved to.
+    Chain(Box<ChainPlant>, Vec<JointMotion>, Vec<f64>),
     StateSpace(Box<LinearPlant>),
 }
 
@@ -278,11 +279,12 @@ impl TruthPlant {
             Truth::Chain {
                 robot,
                 modes_per_link,
-                elbow,
+                joints,
             } => {
                 let mut plant = ChainPlant::new(robot, *modes_per_link, sample_rate_hz, noise)?;
-                plant.set(&[elbow.at(0.0)], robot.spec().tip.mass_kg)?;
-                Self::Chain(Box::new(plant), *elbow)
+                let pose: Vec<f64> = joints.iter().map(|j| j.at(0.0)).collect();
+                plant.set(&pose, robot.spec().tip.mass_kg)?;
+                Self::Chain(Box::new(plant), joints.clone(), pose)
             }
             Truth::StateSpace { robot, value } => Self::StateSpace(Box::new(LinearPlant::new(
                 robot,
@@ -293,13 +295,16 @@ impl TruthPlant {
         })
     }
 
-    /// The elbow angle at `t_s` (a chain's; `None` for other kinds), the plant moved there.
-    pub(super) fn move_joints(&mut self, t_s: f64) -> Result<Option<f64>, ModelError> {
+    /// The joint angles at `t_s` (a chain's, base outward; `None` for other kinds), the
+    /// plant moved there (allocation-free).
+    pub(super) fn move_joints(&mut self, t_s: f64) -> Result<Option<&[f64]>, ModelError> {
         match self {
-            Self::Chain(p, elbow) => {
-                let pose = elbow.at(t_s);
+            Self::Chain(p, joints, pose) => {
+                for (a, j) in pose.iter_mut().zip(joints.iter()) {
+                    *a = j.at(t_s);
+                }
                 let payload = p.tip_mass_kg();
-                p.set(&[pose], payload)?;
+                p.set(pose, payload)?;
                 Ok(Some(pose))
             }
             _ => Ok(None),
@@ -313,7 +318,7 @@ impl TruthPlant {
                 p.z = p.model.equilibrium(u);
                 Ok(())
             }
-            Self::Chain(p, _) => p.settle_at(u),
+            Self::Chain(p, ..) => p.settle_at(u),
             Self::StateSpace(p) => p.settle_at(u),
         }
     }
@@ -329,7 +334,7 @@ impl TruthPlant {
                 value: mass_kg,
                 allowed: "none for an imported modal robot (its sets' modal coordinates differ, so a state cannot carry over)".into(),
             }),
-            Self::Chain(p, _) => {
+            Self::Chain(p, ..) => {
                 let pose = p.pose_rad().to_vec();
                 p.set(&pose, mass_kg)
             }
@@ -341,7 +346,7 @@ impl TruthPlant {
         match self {
             Self::Link(p, _) => p.robot().tip().mass_kg,
             Self::Modal(p) => p.value,
-            Self::Chain(p, _) => p.tip_mass_kg(),
+            Self::Chain(p, ..) => p.tip_mass_kg(),
             Self::StateSpace(p) => p.value,
         }
     }
@@ -353,7 +358,7 @@ impl TruthPlant {
                 let band = p.band_hz;
                 measure_outputs(&p.sampled.outputs, &p.z, u, band, &p.noise, &mut p.rng, out);
             }
-            Self::Chain(p, _) => p.measure(u, out),
+            Self::Chain(p, ..) => p.measure(u, out),
             Self::StateSpace(p) => {
                 let band = p.sample_rate_hz / 2.0;
                 measure_outputs(&p.sampled.outputs, &p.z, u, band, &p.noise, &mut p.rng, out);
@@ -374,7 +379,7 @@ impl TruthPlant {
         match self {
             Self::Link(p, _) => p.tip_position(),
             Self::Modal(p) => row(&p.tip, &p.z, 0.0),
-            Self::Chain(p, _) => p.tip_position_m(),
+            Self::Chain(p, ..) => p.tip_position_m(),
             Self::StateSpace(p) => row(&p.tip, &p.z, 0.0),
         }
     }
@@ -383,7 +388,7 @@ impl TruthPlant {
         match self {
             Self::Link(p, _) => p.tip_acceleration(u),
             Self::Modal(p) => row(&p.tip_acceleration, &p.z, u),
-            Self::Chain(p, _) => p.tip_acceleration_m_s2(u),
+            Self::Chain(p, ..) => p.tip_acceleration_m_s2(u),
             Self::StateSpace(p) => row(&p.tip_acceleration, &p.z, u),
         }
     }
@@ -393,7 +398,7 @@ impl TruthPlant {
         match self {
             Self::Link(p, _) => Some(p.drive_position()),
             Self::Modal(p) => Some(row(&p.base, &p.z, 0.0)),
-            Self::Chain(p, _) => Some(p.drive_position_m()),
+            Self::Chain(p, ..) => Some(p.drive_position_m()),
             Self::StateSpace(_) => None,
         }
     }
@@ -405,7 +410,7 @@ impl TruthPlant {
                 let s = &p.sampled;
                 p.z = &s.ad * &p.z + s.bd.column(0) * u;
             }
-            Self::Chain(p, _) => p.step(u),
+            Self::Chain(p, ..) => p.step(u),
             Self::StateSpace(p) => {
                 let s = &p.sampled;
                 p.z = &s.ad * &p.z + s.bd.column(0) * u;

@@ -63,11 +63,11 @@ impl Estimator {
         }
     }
 
-    /// Moves a pose-scheduled bank to the measured elbow angle (every other estimator keeps
+    /// Moves a pose-scheduled bank to the measured joint angles (every other estimator keeps
     /// its model).
-    pub(super) fn set_pose(&mut self, pose_rad: f64) -> Result<(), BankError> {
+    pub(super) fn set_pose(&mut self, pose_rad: &[f64]) -> Result<(), BankError> {
         match &mut self.filter {
-            Filter::Bank(b, _, _) if b.scheduled_poses_rad().is_some() => b.set_pose(pose_rad),
+            Filter::Bank(b, _, _) if b.scheduled_joints_rad().is_some() => b.set_pose(pose_rad),
             _ => Ok(()),
         }
     }

@@ -38,10 +38,11 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
     let mut truth = ArmTruth::new(3);
     let model = ChainLpv::new(&robot, 3).unwrap();
     let poses = elbow_grid_rad();
-    let mut scheduled = Bank::pose_scheduled(&robot, 3, spec(), &poses, fs, 0.0).unwrap();
+    let mut scheduled =
+        Bank::pose_scheduled(&robot, 3, spec(), std::slice::from_ref(&poses), fs, 0.0).unwrap();
     let mut fixed: Vec<Bank> = poses
         .iter()
-        .map(|&p| Bank::pose_scheduled(&robot, 3, spec(), &[p], fs, 0.0).unwrap())
+        .map(|&p| Bank::pose_scheduled(&robot, 3, spec(), &[vec![p]], fs, 0.0).unwrap())
         .collect();
     let tip = model.length_m();
     let mut est = scheduled.new_estimate();
@@ -56,7 +57,7 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
         let y = truth.measure(pose, payload, u).to_vec();
         let tip_true = truth.tip_m();
         let row = model.position_row(&[pose], tip);
-        scheduled.set_pose(pose).unwrap();
+        scheduled.set_pose(&[pose]).unwrap();
         scheduled.step(u, &y, &mut est).unwrap();
         err_sched += ((&row * &est.state)[0] - tip_true).powi(2);
         for (b, e) in fixed.iter_mut().zip(fixed_est.iter_mut()) {
@@ -103,7 +104,7 @@ fn scheduled_lqr_over_the_pose_damps_the_moving_arm_within_appendix_as_bounds() 
         input_weight: 1e2,
         margin: 1e-4,
     });
-    let bank = Bank::pose_scheduled(&robot, 3, s, &poses, fs, 0.0).unwrap();
+    let bank = Bank::pose_scheduled(&robot, 3, s, std::slice::from_ref(&poses), fs, 0.0).unwrap();
     let bound = 1.0 - 2.0 * 1e-4;
     assert!(bank.closed_loop_radii().iter().all(|r| *r < bound));
     let delta = bank.closed_loop_variation().unwrap();
@@ -117,7 +118,7 @@ fn scheduled_lqr_over_the_pose_damps_the_moving_arm_within_appendix_as_bounds() 
             let t = k as f64 / fs;
             let (pose, r) = (swinging_elbow(t, 10.0), belt_moves(t));
             let payload = if t < 3.0 { 0.15 } else { 0.35 };
-            b.set_pose(pose).unwrap();
+            b.set_pose(&[pose]).unwrap();
             let u = if closed {
                 b.command(r, &est.weights).unwrap()
             } else {
@@ -140,24 +141,32 @@ fn scheduled_lqr_over_the_pose_damps_the_moving_arm_within_appendix_as_bounds() 
 #[test]
 fn a_pose_scheduled_bank_refuses_what_it_cannot_schedule_and_steps_without_allocating() {
     let robot = moving_arm();
-    let poses = [0.0, 0.5];
+    let poses = vec![0.0, 0.5];
     let mut s = spec();
     s.engine = Engine::Compact;
-    let e = Bank::pose_scheduled(&robot, 2, s, &poses, 1000.0, 0.0).unwrap_err();
+    let e =
+        Bank::pose_scheduled(&robot, 2, s, std::slice::from_ref(&poses), 1000.0, 0.0).unwrap_err();
     assert!(e.to_string().contains("bank.engine"), "{e}");
     let mut s = spec();
     s.axes[0].parameter = Parameter::BeltStiffnessNM;
     s.axes[0].values = vec![2e5];
-    let e = Bank::pose_scheduled(&robot, 2, s, &poses, 1000.0, 0.0).unwrap_err();
+    let e =
+        Bank::pose_scheduled(&robot, 2, s, std::slice::from_ref(&poses), 1000.0, 0.0).unwrap_err();
     assert!(e.to_string().contains("bank.axes.parameter"), "{e}");
-    let e = Bank::pose_scheduled(&robot, 2, spec(), &[0.5, 0.1], 1000.0, 0.0).unwrap_err();
+    let e = Bank::pose_scheduled(&robot, 2, spec(), &[vec![0.5, 0.1]], 1000.0, 0.0).unwrap_err();
     assert!(e.to_string().contains("poses"), "{e}");
-    let mut bank = Bank::pose_scheduled(&robot, 2, spec(), &poses, 1000.0, 0.0).unwrap();
-    assert!(bank.set_pose(f64::NAN).is_err());
+    // One list of angles per joint: the arm has one.
+    let two = [poses.clone(), poses.clone()];
+    let e = Bank::pose_scheduled(&robot, 2, spec(), &two, 1000.0, 0.0).unwrap_err();
+    assert!(e.to_string().contains("poses (joints)"), "{e}");
+    let mut bank =
+        Bank::pose_scheduled(&robot, 2, spec(), std::slice::from_ref(&poses), 1000.0, 0.0).unwrap();
+    assert!(bank.set_pose(&[f64::NAN]).is_err());
+    assert!(bank.set_pose(&[0.1, 0.2]).is_err(), "one angle per joint");
     let mut est = bank.new_estimate();
     let count = allocation_counter::measure(|| {
         for k in 0..100 {
-            bank.set_pose(0.005 * k as f64).unwrap();
+            bank.set_pose(&[0.005 * k as f64]).unwrap();
             bank.step(1e-4 * k as f64, &[0.01, 0.02, 0.03], &mut est)
                 .unwrap();
         }
@@ -172,5 +181,118 @@ fn a_pose_scheduled_bank_refuses_what_it_cannot_schedule_and_steps_without_alloc
         0.0,
     )
     .unwrap();
-    assert!(plain.set_pose(0.1).is_err());
+    assert!(plain.set_pose(&[0.1]).is_err());
+}
+
+#[test]
+fn a_bank_scheduled_over_two_joints_follows_a_three_link_arm_through_its_workspace() {
+    // `presets::three_link_arm`: the elbow swinging 0° → 150° → 0° over 10 s and the wrist
+    // −60° → 60° → −60° over 7 s while the cart moves, the pick from 0.15 to 0.35 kg at 3 s.
+    // Truth: the arm in its pose-independent coordinates with three modes per link, ADXL325
+    // noise on four accelerometers. Banks: seven payloads on models with two modes per link;
+    // the scheduled one on the product grid elbow 0°–150° × wrist −60°–60° every 15° (99
+    // poses), blended bilinearly at the measured angles, against the bank fixed at each pose
+    // of the 30° grid (30). The scheduled bank holds the payload within one candidate step
+    // before and after the pick, and its tip error is at most half of the best fixed bank's.
+    // Measured: 0.15 and 0.35 kg; 1.03 mm against 3.17 mm (up to 9.8 mm), the fixed banks
+    // ending anywhere from 0.10 to 0.40 kg; on a 30° scheduled grid 1.55 mm.
+    let fs = 1000.0;
+    let robot = ChainRobot::new(crate::model::presets::three_link_arm(0.0, 0.0)).unwrap();
+    let noise = crate::sim::SensorNoise {
+        enabled: true,
+        encoder_resolution: None,
+        seed: 7,
+    };
+    let mut truth = crate::sim::ChainPlant::new(&robot, 3, fs, noise).unwrap();
+    let model = ChainLpv::new(&robot, 2).unwrap();
+    let grid = vec![
+        (0..11)
+            .map(|k| (15.0 * k as f64).to_radians())
+            .collect::<Vec<_>>(),
+        (0..9)
+            .map(|k| (-60.0 + 15.0 * k as f64).to_radians())
+            .collect(),
+    ];
+    let mut scheduled = Bank::pose_scheduled(&robot, 2, spec(), &grid, fs, 0.0).unwrap();
+    assert_eq!(scheduled.scheduled_joints_rad(), Some(grid.as_slice()));
+    let coarse = vec![
+        (0..6)
+            .map(|k| (30.0 * k as f64).to_radians())
+            .collect::<Vec<_>>(),
+        (0..5)
+            .map(|k| (-60.0 + 30.0 * k as f64).to_radians())
+            .collect(),
+    ];
+    let mut fixed: Vec<Bank> = grid_poses(&coarse)
+        .iter()
+        .map(|p| {
+            let at: Vec<Vec<f64>> = p.iter().map(|a| vec![*a]).collect();
+            Bank::pose_scheduled(&robot, 2, spec(), &at, fs, 0.0).unwrap()
+        })
+        .collect();
+    let elbow = crate::sim::JointMotion {
+        from_rad: 0.0,
+        to_rad: 150f64.to_radians(),
+        period_s: Some(10.0),
+    };
+    let wrist = crate::sim::JointMotion {
+        from_rad: (-60f64).to_radians(),
+        to_rad: 60f64.to_radians(),
+        period_s: Some(7.0),
+    };
+    let tip = model.length_m();
+    let mut est = scheduled.new_estimate();
+    let mut fixed_est: Vec<_> = fixed.iter().map(Bank::new_estimate).collect();
+    let (mut err_sched, mut err_fixed) = (0.0f64, vec![0.0f64; fixed.len()]);
+    let (mut before_pick, mut y) = (f64::NAN, Vec::new());
+    let steps = (10.0 * fs) as usize;
+    for k in 0..steps {
+        let t = k as f64 / fs;
+        let (pose, u) = ([elbow.at(t), wrist.at(t)], belt_moves(t));
+        let payload = if t < 3.0 { 0.15 } else { 0.35 };
+        truth.set(&pose, payload).unwrap();
+        truth.measure(u, &mut y);
+        let tip_true = truth.tip_position_m();
+        let row = model.position_row(&pose, tip);
+        scheduled.set_pose(&pose).unwrap();
+        scheduled.step(u, &y, &mut est).unwrap();
+        err_sched += ((&row * &est.state)[0] - tip_true).powi(2);
+        for (b, e) in fixed.iter_mut().zip(fixed_est.iter_mut()) {
+            b.step(u, &y, e).unwrap();
+        }
+        for (i, e) in fixed_est.iter().enumerate() {
+            err_fixed[i] += ((&row * &e.state)[0] - tip_true).powi(2);
+        }
+        if k + 1 == (3.0 * fs) as usize {
+            before_pick = est.parameters[0];
+        }
+        truth.step(u);
+    }
+    let (sched, best, all) = scheduled_and_best_fixed(err_sched, &err_fixed, steps);
+    let after = est.parameters[0];
+    let worst = all.iter().copied().fold(0.0, f64::max);
+    let fixed_payloads: Vec<f64> = fixed_est.iter().map(|e| e.parameters[0]).collect();
+    let summary = format!(
+        "payload {before_pick} before the pick (0.15), {after} after (0.35); tip RMS scheduled {sched:.3e} m, fixed {best:.3e}…{worst:.3e} m; fixed payloads {fixed_payloads:?}"
+    );
+    assert!(
+        (before_pick - 0.15).abs() <= 0.05 + 1e-9 && (after - 0.35).abs() <= 0.05 + 1e-9,
+        "{summary}"
+    );
+    assert!(sched <= 0.5 * best, "{summary}");
+}
+
+#[test]
+fn grid_poses_are_row_major_and_neighbours_step_one_joint() {
+    let grid = vec![vec![0.0, 1.0, 2.0], vec![10.0, 20.0]];
+    let poses = grid_poses(&grid);
+    assert_eq!(poses.len(), 6);
+    assert_eq!(poses[1], vec![0.0, 20.0]);
+    assert_eq!(poses[2], vec![1.0, 10.0]);
+    // From (1.0, 10.0): one up the elbow is index 4, one up the wrist index 3.
+    let mut up: Vec<usize> = grid_neighbours(&grid, 2).collect();
+    up.sort();
+    assert_eq!(up, vec![3, 4]);
+    assert_eq!(grid_neighbours(&grid, 5).count(), 0);
+    assert_eq!(grid_index([3, 2].into_iter(), [2, 1].into_iter()), 5);
 }
