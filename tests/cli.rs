@@ -778,7 +778,13 @@ mod simulate {
         // hub: the pose-scheduled bank holds 0.15 kg before the pick and 0.35 kg after, its
         // tip within 1 mm RMS (measured 0.68 mm on the cart, 0.67 mm on the hub); the bank
         // fixed at 45° reads the tip along the 45° forearm (57 and 43 mm).
-        for scenario in ["chain-pose-bank.toml", "chain-hub-pose-bank.toml"] {
+        // The three-link arm scheduled over elbow and wrist: the same, 0.53 mm against
+        // 69 mm for the bank fixed at the file's pose.
+        for scenario in [
+            "chain-pose-bank.toml",
+            "chain-hub-pose-bank.toml",
+            "chain-three-link-pose-bank.toml",
+        ] {
             let v = run(&format!("examples/scenarios/{scenario}"));
             let est = &v["estimators"][0];
             assert_eq!(est["name"], "pose-scheduled");
@@ -797,7 +803,8 @@ mod simulate {
             assert!((before - 0.15).abs() < 1e-9, "before the pick: {before} kg");
             let scheduled = rms_error(&v, "pose-scheduled");
             assert!(scheduled < 1e-3, "{scenario}: {scheduled} m");
-            assert!(rms_error(&v, "fixed-45") > 10.0 * scheduled, "{scenario}");
+            let fixed = v["estimators"][1]["name"].as_str().unwrap().to_owned();
+            assert!(rms_error(&v, &fixed) > 10.0 * scheduled, "{scenario}");
             assert_eq!(v["stable"], true);
         }
     }
@@ -905,6 +912,27 @@ mod simulate {
             (
                 chain.replace("[truth]", "[truth]\nmodes_per_link = 9"),
                 "modes_per_link",
+            ),
+            // Every joint's motion, or the elbow keys, not both; one table per joint.
+            (
+                chain.replace("[motion]", "[[truth.joints]]\ndeg = 10.0\n\n[motion]"),
+                "truth.joints",
+            ),
+            (
+                chain
+                    .replace("elbow_deg = 0.0\nelbow_to_deg = 150.0\nelbow_period_s = 8.0", "")
+                    .replace("[motion]", "[[truth.joints]]\ndeg = 10.0\n\n[[truth.joints]]\n\n[motion]"),
+                "truth.joints",
+            ),
+            (
+                chain
+                    .replace("elbow_deg = 0.0\nelbow_to_deg = 150.0\nelbow_period_s = 8.0", "")
+                    .replace("[motion]", "[[truth.joints]]\nto_deg = 10.0\n\n[motion]"),
+                "truth.joints[0].period_s",
+            ),
+            (
+                chain.replace("poses_deg = \"0..150:11\"", "poses_deg = [\"0..150:11\", \"0\"]"),
+                "estimators[0].bank.poses_deg",
             ),
             // The payload EKF differentiates a link's model.
             (

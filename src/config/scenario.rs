@@ -815,11 +815,26 @@ pub fn scenario_spec(c: &ScenarioConfig, base: &AnyRobot) -> Result<RunSpec, Con
                 let bank_field = |f: &str| field(&format!("bank.{f}"));
                 let spec = bank.to_spec(truth.sensor_ids().len(), MAX_MODELS, &bank_field)?;
                 let poses = bank.pose_plan(&bank_field)?;
-                if poses.is_some() && !matches!(truth, Truth::Chain { .. }) {
-                    return Err(invalid(
-                        &bank_field("poses_deg"),
-                        "a bank is scheduled over pose on a chain robot only",
-                    ));
+                match (&poses, &truth) {
+                    (Some(_), t) if !matches!(t, Truth::Chain { .. }) => {
+                        return Err(invalid(
+                            &bank_field("poses_deg"),
+                            "a bank is scheduled over pose on a chain robot only",
+                        ));
+                    }
+                    (Some(p), Truth::Chain { joints, .. })
+                        if p.joints_rad.len() != joints.len() =>
+                    {
+                        return Err(invalid(
+                            &bank_field("poses_deg"),
+                            format!(
+                                "{} joint grid(s) for a chain with {} joint(s): one list of angles per joint",
+                                p.joints_rad.len(),
+                                joints.len()
+                            ),
+                        ));
+                    }
+                    _ => {}
                 }
                 ObserverDesign::Bank {
                     spec: Box::new(spec),
