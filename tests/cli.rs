@@ -1483,6 +1483,7 @@ mod chain {
 
     const TWO_LINK: &str = "examples/chain/two-link.toml";
     const HUB: &str = "examples/chain/two-link-hub.toml";
+    const THREE: &str = "examples/chain/three-link.toml";
 
     #[test]
     fn the_two_link_example_goes_through_model_placement_and_design() {
@@ -1697,6 +1698,44 @@ mod chain {
             assert!(!o.status.success(), "case {i} was accepted");
             assert!(stderr(&o).contains(key), "case {i}: {}", stderr(&o));
         }
+    }
+
+    #[test]
+    fn the_three_link_arm_goes_through_model_and_placement_over_two_joints() {
+        // examples/chain/three-link.toml: elbow and wrist; its modes are the core's
+        // FE-checked ones (first 2.737 Hz at 45°, −30°); `--over-pose` and
+        // `--robust-over pose` take both joints (`;` between a pose's angles). Robust over
+        // five poses at the corners and middle of elbow 0–150° × wrist ±60°, two
+        // accelerometers: worst Q 6.4e-7 against 2.9e-8 at the file pose's optimum.
+        let m = json(&["model", THREE, "--json"]);
+        let f0 = m["natural_frequencies_hz"][0].as_f64().unwrap();
+        assert!((f0 - 2.7368).abs() < 1e-3, "{f0}");
+        let v = json(&["model", THREE, "--json", "--over-pose", "0;-30,90;30"]);
+        assert_eq!(v["poses"].as_array().unwrap().len(), 2);
+        let v = json(&[
+            "placement",
+            THREE,
+            "--json",
+            "--sensors",
+            "2",
+            "--fitness",
+            "robust-quality",
+            "--robust-over",
+            "pose",
+            "--poses",
+            "0;-60,0;60,75;0,150;-60,150;60",
+        ]);
+        let r = &v["robust"];
+        let (best, single) = (
+            r["minimum_quality_at_best"].as_f64().unwrap(),
+            r["minimum_quality_at_nominal_optimum"].as_f64().unwrap(),
+        );
+        assert!(
+            best >= 10.0 * single,
+            "robust {best} against single-pose {single}"
+        );
+        let d = json(&["design", THREE, "--json"]);
+        assert_eq!(d["lqr"]["k"].as_array().unwrap().len(), 10);
     }
 
     #[test]

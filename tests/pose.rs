@@ -63,13 +63,16 @@ fn belt_m(t: f64) -> f64 {
 /// ADXL325 noise, 0.15 kg until the pick and 0.35 kg after. Its samples, and the true
 /// forearm tip displacement at each.
 fn cell() -> (Vec<proto::Sample>, Vec<f64>) {
-    cell_of(&arm(), belt_m)
+    cell_of(&arm(), belt_m, &[ELBOW], SECONDS)
 }
 
-/// [`cell`] for `robot`, its drive's input following `drive(t)`.
+/// [`cell`] for `robot` over `seconds`, its drive's input following `drive(t)` and its
+/// joints `joints`.
 fn cell_of(
     robot: &flexstate_core::model::ChainRobot,
     drive: fn(f64) -> f64,
+    joints: &[JointMotion],
+    seconds: f64,
 ) -> (Vec<proto::Sample>, Vec<f64>) {
     let noise = SensorNoise {
         enabled: true,
@@ -79,11 +82,11 @@ fn cell_of(
     let mut plant = ChainPlant::new(robot, 4, 1000.0, noise).unwrap();
     let (mut samples, mut tips) = (Vec::new(), Vec::new());
     let mut y = Vec::new();
-    for k in 0..(SECONDS * 1000.0) as u64 {
+    for k in 0..(seconds * 1000.0) as u64 {
         let t = k as f64 * 1e-3;
-        let (pose, u) = (ELBOW.at(t), drive(t));
+        let (pose, u): (Vec<f64>, f64) = (joints.iter().map(|j| j.at(t)).collect(), drive(t));
         let payload = if t < PICK_S { 0.15 } else { 0.35 };
-        plant.set(&[pose], payload).unwrap();
+        plant.set(&pose, payload).unwrap();
         plant.measure(u, &mut y);
         tips.push(plant.tip_position_m());
         samples.push(proto::Sample {
@@ -92,7 +95,7 @@ fn cell_of(
             drive_position_m: u,
             accelerations_m_s2: y.clone(),
             setpoint_m: None,
-            joint_angles_rad: vec![pose],
+            joint_angles_rad: pose,
         });
         plant.step(u);
     }
@@ -319,7 +322,7 @@ async fn the_arm_on_a_hub_streams_a_pose_scheduled_run_like_the_core_bank() {
         assert_eq!(st, 201, "{v}");
     }
     let robot = chain_in(HUB_ARM);
-    let (samples, tips) = cell_of(&robot, |t| 3.0 * belt_m(t));
+    let (samples, tips) = cell_of(&robot, |t| 3.0 * belt_m(t), &[ELBOW], SECONDS);
     let sensors = ["upper", "elbow", "tip"];
     let run = stream_from(&s, start_on("arm-hub", &sensors, "scheduled"), &samples).await;
     let config: flexstate::config::bank::BankConfig = serde_json::from_str(SCHEDULED).unwrap();
@@ -359,6 +362,65 @@ async fn the_arm_on_a_hub_streams_a_pose_scheduled_run_like_the_core_bank() {
         sched_mm <= 0.5 * fixed_mm,
         "{sched_mm} mm against {fixed_mm} mm"
     );
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_three_link_run_is_scheduled_over_both_joints() {
+    // examples/chain/three-link.toml with a bank over elbow × wrist (`poses_deg` one string
+    // per joint): 4 s of the cell with both joints swinging, each sample carrying its two
+    // angles. The server's estimates equal the core bank's bit for bit; one grid for the
+    // two joints is refused at the start naming `bank.poses_deg`, and a sample with one
+    // angle naming the sample's `joint_angles_rad`.
+    let db = temp_db("pose-three");
+    let s = Server::start(&db, &[]);
+    let file = "examples/chain/three-link.toml";
+    let text = std::fs::read_to_string(file).unwrap();
+    let r = post_as(&s, "/api/v1/robots?id=three", "application/toml", &text).await;
+    assert_eq!(r.status().as_u16(), 201, "{}", r.text().await.unwrap());
+    let both = r#"{"candidates": "0.1..0.4:7", "poses_deg": ["0..150:6", "-60..60:5"],
+        "modes_per_link": 2, "low_gain_noise_factor": 1e4, "weight_sharpness": 10}"#;
+    let one = both.replace(r#"["0..150:6", "-60..60:5"]"#, r#""0..150:6""#);
+    for (id, bank) in [("both", both), ("one", one.as_str())] {
+        let (st, v) = post(&s, &format!("/api/v1/banks?id={id}"), bank).await;
+        assert_eq!(st, 201, "{v}");
+    }
+    let robot = chain_in(file);
+    let wrist = JointMotion {
+        from_rad: -std::f64::consts::FRAC_PI_3,
+        to_rad: std::f64::consts::FRAC_PI_3,
+        period_s: Some(7.0),
+    };
+    let (samples, _) = cell_of(&robot, belt_m, &[ELBOW, wrist], 4.0);
+    let sensors = ["cart", "elbow", "wrist", "tip"];
+    let run = stream_from(&s, start_on("three", &sensors, "both"), &samples).await;
+    let config: flexstate::config::bank::BankConfig = serde_json::from_str(both).unwrap();
+    let spec = config.checked_spec(4, 1000).unwrap();
+    let plan = config.pose_plan(&|f| f.to_owned()).unwrap();
+    assert_eq!(plan.as_ref().map(|p| p.grid_len()), Some(30));
+    let mut bank =
+        Bank::from_plan(&ModelSource::Chain(robot), spec, plan.as_ref(), 1000.0, 0.0).unwrap();
+    let mut est = bank.new_estimate();
+    assert_eq!(run.estimates.len(), samples.len());
+    for (smp, got) in samples.iter().zip(&run.estimates) {
+        bank.set_pose(&smp.joint_angles_rad).unwrap();
+        bank.step(smp.drive_position_m, &smp.accelerations_m_s2, &mut est)
+            .unwrap();
+        assert_eq!(got.state, est.state.as_slice(), "seq {}", smp.seq);
+        assert_eq!(got.payload_kg, est.parameters[0], "seq {}", smp.seq);
+    }
+    let refused = exchange(&s, vec![start_on("three", &sensors, "one")]).await;
+    let e = refused.error.expect("one grid for two joints");
+    assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+    assert_eq!(field_of(&e), "bank.poses_deg", "{e:?}");
+    let mut short = samples[..10].to_vec();
+    short[5].joint_angles_rad.pop();
+    let mut all = vec![start_on("three", &sensors, "both")];
+    all.extend(frames(&short));
+    let r = exchange(&s, all).await;
+    let e = r.error.expect("a sample with one angle");
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert!(e.message().contains("joint_angles_rad"), "{e:?}");
     s.stop();
 }
 
