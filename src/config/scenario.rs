@@ -85,7 +85,8 @@ pub struct TruthConfig {
     pub cart_damping_n_s_m: Option<f64>,
     /// An imported modal robot's true value of its parameter (default: its lowest set's).
     pub value: Option<f64>,
-    /// A chain's elbow angle at the start, deg (default: the robot file's).
+    /// A chain's elbow (its first joint) angle at the start, deg (default: the robot
+    /// file's).
     pub elbow_deg: Option<f64>,
     /// A chain's elbow swings from `elbow_deg` to this and back every `elbow_period_s`
     /// (a 1 − cos profile); without it the elbow holds still.

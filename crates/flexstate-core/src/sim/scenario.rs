@@ -59,8 +59,8 @@ pub enum ObserverDesign {
         initial_mass_std_kg: f64,
     },
     /// A multiple-model bank (`estimate::bank`) over the estimator's model source; a chain's
-    /// scheduled over its elbow angle when `poses` is given (it then moves to the truth's
-    /// angle before every sample).
+    /// scheduled over its joint angles when `poses` is given (it then moves to the truth's
+    /// angles before every sample).
     Bank {
         /// The bank.
         spec: Box<BankSpec>,

@@ -164,7 +164,7 @@ pub struct Bank {
     sample_rate_hz: f64,
     /// Consecutive excited samples with the best candidate on the grid's edge.
     edge_samples: usize,
-    /// A pose-scheduled bank's grid of models over the elbow angle ([`Bank::set_pose`]).
+    /// A pose-scheduled bank's grid of models over the joint angles ([`Bank::set_pose`]).
     schedule: Option<Box<pose::PoseSchedule>>,
 }
 
