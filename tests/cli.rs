@@ -1485,6 +1485,51 @@ mod chain {
     const HUB: &str = "examples/chain/two-link-hub.toml";
     const THREE: &str = "examples/chain/three-link.toml";
 
+    /// `model --json`'s natural frequencies, Hz.
+    fn frequencies_hz(m: &serde_json::Value) -> Vec<f64> {
+        m["natural_frequencies_hz"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    }
+
+    /// `placement` robust over `poses` with two accelerometers: the worst pose's Q at the
+    /// robust placement and at the optimum of the file's pose, and the report.
+    fn robust_over_poses(robot: &str, poses: &str) -> (f64, f64, serde_json::Value) {
+        let v = json(&[
+            "placement",
+            robot,
+            "--json",
+            "--sensors",
+            "2",
+            "--fitness",
+            "robust-quality",
+            "--robust-over",
+            "pose",
+            "--poses",
+            poses,
+        ]);
+        let r = &v["robust"];
+        let (best, single) = (
+            r["minimum_quality_at_best"].as_f64().unwrap(),
+            r["minimum_quality_at_nominal_optimum"].as_f64().unwrap(),
+        );
+        (best, single, v)
+    }
+
+    /// `design --stability-map` over 0.1–0.3 kg: an LQR gain per state (`states`), and the
+    /// design on its own plant stable.
+    fn assert_design_is_stable_on_its_plant(robot: &str, states: usize) {
+        let d = json(&["design", robot, "--json", "--stability-map", "0.1..0.3:3"]);
+        assert_eq!(d["lqr"]["k"].as_array().unwrap().len(), states);
+        let r = d["stability_map"]["spectral_radius"][1][1]
+            .as_f64()
+            .unwrap();
+        assert!(r < 1.0, "{robot}: a design on its own plant: {r}");
+    }
+
     #[test]
     fn the_two_link_example_goes_through_model_placement_and_design() {
         let m = json(&["model", TWO_LINK, "--json"]);
@@ -1494,12 +1539,7 @@ mod chain {
             serde_json::json!(["beam_1", "beam_2", "drive", "beam_3"])
         );
         // The core's FE check at 45° (tests in model::chain_amm): 4.7487, 19.148, 23.827 Hz.
-        let f: Vec<f64> = m["natural_frequencies_hz"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x.as_f64().unwrap())
-            .collect();
+        let f = frequencies_hz(&m);
         for (g, w) in f.iter().zip([4.7487, 19.148, 23.827]) {
             assert!((g / w - 1.0).abs() < 1e-3, "{f:?}");
         }
@@ -1512,18 +1552,7 @@ mod chain {
             best.iter()
                 .all(|y| (0.0..=0.45).contains(&y.as_f64().unwrap()))
         );
-        let d = json(&[
-            "design",
-            TWO_LINK,
-            "--json",
-            "--stability-map",
-            "0.1..0.3:3",
-        ]);
-        assert_eq!(d["lqr"]["k"].as_array().unwrap().len(), 8);
-        let r = d["stability_map"]["spectral_radius"][1][1]
-            .as_f64()
-            .unwrap();
-        assert!(r < 1.0, "a design on its own plant: {r}");
+        assert_design_is_stable_on_its_plant(TWO_LINK, 8);
     }
 
     #[test]
@@ -1531,25 +1560,9 @@ mod chain {
         // Two accelerometers, robust over seven elbow angles 0–150°: the worst pose's Q at
         // the robust placement is at least the worst over the same poses of the optimum at
         // the file's pose (45°). Measured: 6.8e-7 against 2.3e-7.
-        let v = json(&[
-            "placement",
-            TWO_LINK,
-            "--json",
-            "--sensors",
-            "2",
-            "--fitness",
-            "robust-quality",
-            "--robust-over",
-            "pose",
-            "--poses",
-            "0..150:7",
-        ]);
+        let (best, single, v) = robust_over_poses(TWO_LINK, "0..150:7");
         let r = &v["robust"];
         assert_eq!(r["poses_deg"].as_array().unwrap().len(), 7);
-        let (best, single) = (
-            r["minimum_quality_at_best"].as_f64().unwrap(),
-            r["minimum_quality_at_nominal_optimum"].as_f64().unwrap(),
-        );
         assert!(best >= single, "robust {best} < single-pose {single}");
         let q: Vec<f64> = r["quality_at_best"]
             .as_array()
@@ -1637,41 +1650,14 @@ mod chain {
             m["mode_labels"],
             serde_json::json!(["beam_1", "beam_2", "drive", "beam_3"])
         );
-        let f: Vec<f64> = m["natural_frequencies_hz"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x.as_f64().unwrap())
-            .collect();
+        let f = frequencies_hz(&m);
         for (g, w) in f.iter().zip([4.3068, 16.527, 29.080]) {
             assert!((g / w - 1.0).abs() < 1e-3, "{f:?}");
         }
         // Robust over the workspace as on the cart (measured 6.8e-7 against 3.0e-7).
-        let v = json(&[
-            "placement",
-            HUB,
-            "--json",
-            "--sensors",
-            "2",
-            "--fitness",
-            "robust-quality",
-            "--robust-over",
-            "pose",
-            "--poses",
-            "0..150:7",
-        ]);
-        let r = &v["robust"];
-        let (best, single) = (
-            r["minimum_quality_at_best"].as_f64().unwrap(),
-            r["minimum_quality_at_nominal_optimum"].as_f64().unwrap(),
-        );
+        let (best, single, _) = robust_over_poses(HUB, "0..150:7");
         assert!(best >= single, "robust {best} < single-pose {single}");
-        let d = json(&["design", HUB, "--json", "--stability-map", "0.1..0.3:3"]);
-        assert_eq!(d["lqr"]["k"].as_array().unwrap().len(), 8);
-        let r = d["stability_map"]["spectral_radius"][1][1]
-            .as_f64()
-            .unwrap();
-        assert!(r < 1.0, "a design on its own plant: {r}");
+        assert_design_is_stable_on_its_plant(HUB, 8);
         // A hub and a cart together, or neither, or a torque hub with a joint spring: refused
         // by key.
         let text = std::fs::read_to_string(HUB).unwrap();
@@ -1712,24 +1698,7 @@ mod chain {
         assert!((f0 - 2.7368).abs() < 1e-3, "{f0}");
         let v = json(&["model", THREE, "--json", "--over-pose", "0;-30,90;30"]);
         assert_eq!(v["poses"].as_array().unwrap().len(), 2);
-        let v = json(&[
-            "placement",
-            THREE,
-            "--json",
-            "--sensors",
-            "2",
-            "--fitness",
-            "robust-quality",
-            "--robust-over",
-            "pose",
-            "--poses",
-            "0;-60,0;60,75;0,150;-60,150;60",
-        ]);
-        let r = &v["robust"];
-        let (best, single) = (
-            r["minimum_quality_at_best"].as_f64().unwrap(),
-            r["minimum_quality_at_nominal_optimum"].as_f64().unwrap(),
-        );
+        let (best, single, _) = robust_over_poses(THREE, "0;-60,0;60,75;0,150;-60,150;60");
         assert!(
             best >= 10.0 * single,
             "robust {best} against single-pose {single}"

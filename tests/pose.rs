@@ -168,13 +168,50 @@ fn tip_rms_mm_on(
     1e3 * (sum / r.estimates.len() as f64).sqrt()
 }
 
+/// Asserts that `run`'s estimates are, bit for bit, those of the core bank `bank_json`
+/// builds for `robot` stepped on `samples` at their joint angles (one code path,
+/// deterministic).
+fn assert_core_bank_gives(
+    run: &Received,
+    robot: &flexstate_core::model::ChainRobot,
+    bank_json: &str,
+    samples: &[proto::Sample],
+) {
+    let config: flexstate::config::bank::BankConfig = serde_json::from_str(bank_json).unwrap();
+    let spec = config.checked_spec(robot.sensors().len(), 1000).unwrap();
+    let plan = config.pose_plan(&|f| f.to_owned()).unwrap();
+    let source = ModelSource::Chain(robot.clone());
+    let mut bank = Bank::from_plan(&source, spec, plan.as_ref(), 1000.0, 0.0).unwrap();
+    let mut est = bank.new_estimate();
+    assert_eq!(run.estimates.len(), samples.len());
+    for (smp, got) in samples.iter().zip(&run.estimates) {
+        bank.set_pose(&smp.joint_angles_rad).unwrap();
+        bank.step(smp.drive_position_m, &smp.accelerations_m_s2, &mut est)
+            .unwrap();
+        assert_eq!(got.seq, smp.seq);
+        assert_eq!(got.state, est.state.as_slice(), "seq {}", smp.seq);
+        assert_eq!(got.payload_kg, est.parameters[0], "seq {}", smp.seq);
+    }
+}
+
+/// Stores the robot file `file` as `id` over REST.
+async fn store_robot(s: &Server, id: &str, file: &str) {
+    let text = std::fs::read_to_string(file).unwrap();
+    let r = post_as(
+        s,
+        &format!("/api/v1/robots?id={id}"),
+        "application/toml",
+        &text,
+    )
+    .await;
+    assert_eq!(r.status().as_u16(), 201, "{}", r.text().await.unwrap());
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_pose_scheduled_run_follows_the_elbow_through_the_service() {
     let db = temp_db("pose-run");
     let s = Server::start(&db, &[]);
-    let text = std::fs::read_to_string(ARM).unwrap();
-    let r = post_as(&s, "/api/v1/robots?id=arm", "application/toml", &text).await;
-    assert_eq!(r.status().as_u16(), 201, "{}", r.text().await.unwrap());
+    store_robot(&s, "arm", ARM).await;
     let grid: Vec<f64> = (0..=10).map(|k| 15.0 * k as f64).collect();
     let (st, v) = post(&s, "/api/v1/banks?id=scheduled", SCHEDULED).await;
     assert_eq!(st, 201, "{v}");
@@ -193,20 +230,7 @@ async fn a_pose_scheduled_run_follows_the_elbow_through_the_service() {
     assert_eq!(run.state_names.len(), run.estimates[0].state.len());
     assert_eq!(run.state_names[0], "q_1");
     assert!(run.state_names.last().unwrap().starts_with("q_dot_"));
-    let config: flexstate::config::bank::BankConfig = serde_json::from_str(SCHEDULED).unwrap();
-    let spec = config.checked_spec(3, 1000).unwrap();
-    let plan = config.pose_plan(&|f| f.to_owned()).unwrap();
-    let mut bank =
-        Bank::from_plan(&ModelSource::Chain(arm()), spec, plan.as_ref(), 1000.0, 0.0).unwrap();
-    let mut est = bank.new_estimate();
-    for (smp, got) in samples.iter().zip(&run.estimates) {
-        bank.set_pose(&smp.joint_angles_rad).unwrap();
-        bank.step(smp.drive_position_m, &smp.accelerations_m_s2, &mut est)
-            .unwrap();
-        assert_eq!(got.seq, smp.seq);
-        assert_eq!(got.state, est.state.as_slice(), "seq {}", smp.seq);
-        assert_eq!(got.payload_kg, est.parameters[0], "seq {}", smp.seq);
-    }
+    assert_core_bank_gives(&run, &arm(), SCHEDULED, &samples);
     // The payload within one candidate step (0.05 kg) before and after the pick, and the
     // tip error at most half the best bank fixed at one grid pose (figures in the README).
     let before = run.estimates[(PICK_S * 1000.0) as usize - 1].payload_kg;
@@ -311,9 +335,7 @@ async fn the_arm_on_a_hub_streams_a_pose_scheduled_run_like_the_core_bank() {
     // 2.657 mm.
     let db = temp_db("pose-hub");
     let s = Server::start(&db, &[]);
-    let text = std::fs::read_to_string(HUB_ARM).unwrap();
-    let r = post_as(&s, "/api/v1/robots?id=arm-hub", "application/toml", &text).await;
-    assert_eq!(r.status().as_u16(), 201, "{}", r.text().await.unwrap());
+    store_robot(&s, "arm-hub", HUB_ARM).await;
     for (id, bank) in [
         ("scheduled", SCHEDULED.to_owned()),
         ("fixed-45", fixed(45.0)),
@@ -325,26 +347,7 @@ async fn the_arm_on_a_hub_streams_a_pose_scheduled_run_like_the_core_bank() {
     let (samples, tips) = cell_of(&robot, |t| 3.0 * belt_m(t), &[ELBOW], SECONDS);
     let sensors = ["upper", "elbow", "tip"];
     let run = stream_from(&s, start_on("arm-hub", &sensors, "scheduled"), &samples).await;
-    let config: flexstate::config::bank::BankConfig = serde_json::from_str(SCHEDULED).unwrap();
-    let spec = config.checked_spec(3, 1000).unwrap();
-    let plan = config.pose_plan(&|f| f.to_owned()).unwrap();
-    let mut bank = Bank::from_plan(
-        &ModelSource::Chain(robot.clone()),
-        spec,
-        plan.as_ref(),
-        1000.0,
-        0.0,
-    )
-    .unwrap();
-    let mut est = bank.new_estimate();
-    assert_eq!(run.estimates.len(), samples.len());
-    for (smp, got) in samples.iter().zip(&run.estimates) {
-        bank.set_pose(&smp.joint_angles_rad).unwrap();
-        bank.step(smp.drive_position_m, &smp.accelerations_m_s2, &mut est)
-            .unwrap();
-        assert_eq!(got.state, est.state.as_slice(), "seq {}", smp.seq);
-        assert_eq!(got.payload_kg, est.parameters[0], "seq {}", smp.seq);
-    }
+    assert_core_bank_gives(&run, &robot, SCHEDULED, &samples);
     let n = samples.len();
     let before = run.estimates[(PICK_S * 1000.0) as usize - 1].payload_kg;
     let after = run.estimates[n - 1].payload_kg;
@@ -375,9 +378,7 @@ async fn a_three_link_run_is_scheduled_over_both_joints() {
     let db = temp_db("pose-three");
     let s = Server::start(&db, &[]);
     let file = "examples/chain/three-link.toml";
-    let text = std::fs::read_to_string(file).unwrap();
-    let r = post_as(&s, "/api/v1/robots?id=three", "application/toml", &text).await;
-    assert_eq!(r.status().as_u16(), 201, "{}", r.text().await.unwrap());
+    store_robot(&s, "three", file).await;
     let both = r#"{"candidates": "0.1..0.4:7", "poses_deg": ["0..150:6", "-60..60:5"],
         "modes_per_link": 2, "low_gain_noise_factor": 1e4, "weight_sharpness": 10}"#;
     let one = both.replace(r#"["0..150:6", "-60..60:5"]"#, r#""0..150:6""#);
@@ -395,20 +396,9 @@ async fn a_three_link_run_is_scheduled_over_both_joints() {
     let sensors = ["cart", "elbow", "wrist", "tip"];
     let run = stream_from(&s, start_on("three", &sensors, "both"), &samples).await;
     let config: flexstate::config::bank::BankConfig = serde_json::from_str(both).unwrap();
-    let spec = config.checked_spec(4, 1000).unwrap();
     let plan = config.pose_plan(&|f| f.to_owned()).unwrap();
     assert_eq!(plan.as_ref().map(|p| p.grid_len()), Some(30));
-    let mut bank =
-        Bank::from_plan(&ModelSource::Chain(robot), spec, plan.as_ref(), 1000.0, 0.0).unwrap();
-    let mut est = bank.new_estimate();
-    assert_eq!(run.estimates.len(), samples.len());
-    for (smp, got) in samples.iter().zip(&run.estimates) {
-        bank.set_pose(&smp.joint_angles_rad).unwrap();
-        bank.step(smp.drive_position_m, &smp.accelerations_m_s2, &mut est)
-            .unwrap();
-        assert_eq!(got.state, est.state.as_slice(), "seq {}", smp.seq);
-        assert_eq!(got.payload_kg, est.parameters[0], "seq {}", smp.seq);
-    }
+    assert_core_bank_gives(&run, &robot, both, &samples);
     let refused = exchange(&s, vec![start_on("three", &sensors, "one")]).await;
     let e = refused.error.expect("one grid for two joints");
     assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
@@ -429,9 +419,7 @@ async fn joint_angles_are_required_where_the_robot_has_joints_and_refused_elsewh
     let db = temp_db("pose-refusals");
     let s = Server::start(&db, &[]);
     provision(&s).await;
-    let text = std::fs::read_to_string(ARM).unwrap();
-    let r = post_as(&s, "/api/v1/robots?id=arm", "application/toml", &text).await;
-    assert_eq!(r.status().as_u16(), 201);
+    store_robot(&s, "arm", ARM).await;
     let (st, _) = post(&s, "/api/v1/banks?id=scheduled", SCHEDULED).await;
     assert_eq!(st, 201);
     let (samples, _) = cell();

@@ -3,6 +3,8 @@
 
 #![cfg(test)]
 
+use nalgebra::RowDVector;
+
 use super::*;
 use crate::estimate::bank::{Axis, Selection};
 use crate::estimate::fixtures::table11_bank;
@@ -17,6 +19,64 @@ fn spec() -> BankSpec {
             values: (0..7).map(|k| 0.1 + 0.05 * k as f64).collect(),
         }],
         ..table11_bank(Selection::Switching { hysteresis: 0.05 })
+    }
+}
+
+/// A scheduled bank racing banks fixed at single poses on the same samples, with each
+/// one's summed squared tip error (every state read at the measured pose: the coordinates
+/// are the same at every pose, so a fixed bank is judged on its model).
+struct Race {
+    scheduled: Bank,
+    est: crate::estimate::bank::BankEstimate,
+    fixed: Vec<Bank>,
+    fixed_est: Vec<crate::estimate::bank::BankEstimate>,
+    err_scheduled: f64,
+    err_fixed: Vec<f64>,
+    steps: usize,
+}
+
+impl Race {
+    fn new(scheduled: Bank, fixed: Vec<Bank>) -> Self {
+        Self {
+            est: scheduled.new_estimate(),
+            fixed_est: fixed.iter().map(Bank::new_estimate).collect(),
+            err_fixed: vec![0.0; fixed.len()],
+            scheduled,
+            fixed,
+            err_scheduled: 0.0,
+            steps: 0,
+        }
+    }
+
+    /// One sample at `pose` under `u` with readings `y`; `row` reads the tip from a state,
+    /// `tip_true` is the truth's.
+    fn step(&mut self, pose: &[f64], u: f64, y: &[f64], row: &RowDVector<f64>, tip_true: f64) {
+        self.scheduled.set_pose(pose).unwrap();
+        self.scheduled.step(u, y, &mut self.est).unwrap();
+        self.err_scheduled += ((row * &self.est.state)[0] - tip_true).powi(2);
+        for ((b, e), err) in self
+            .fixed
+            .iter_mut()
+            .zip(self.fixed_est.iter_mut())
+            .zip(self.err_fixed.iter_mut())
+        {
+            b.step(u, y, e).unwrap();
+            *err += ((row * &e.state)[0] - tip_true).powi(2);
+        }
+        self.steps += 1;
+    }
+
+    /// The scheduled bank's payload estimate now.
+    fn payload_kg(&self) -> f64 {
+        self.est.parameters[0]
+    }
+
+    /// (scheduled, best fixed, every fixed) tip RMS, m, and the fixed banks' payloads.
+    fn result(&self) -> (f64, f64, Vec<f64>, Vec<f64>) {
+        let (sched, best, all) =
+            scheduled_and_best_fixed(self.err_scheduled, &self.err_fixed, self.steps);
+        let payloads = self.fixed_est.iter().map(|e| e.parameters[0]).collect();
+        (sched, best, all, payloads)
     }
 }
 
@@ -38,43 +98,29 @@ fn the_pose_scheduled_bank_finds_the_payload_and_halves_the_best_fixed_banks_tip
     let mut truth = ArmTruth::new(3);
     let model = ChainLpv::new(&robot, 3).unwrap();
     let poses = elbow_grid_rad();
-    let mut scheduled =
+    let scheduled =
         Bank::pose_scheduled(&robot, 3, spec(), std::slice::from_ref(&poses), fs, 0.0).unwrap();
-    let mut fixed: Vec<Bank> = poses
+    let fixed: Vec<Bank> = poses
         .iter()
         .map(|&p| Bank::pose_scheduled(&robot, 3, spec(), &[vec![p]], fs, 0.0).unwrap())
         .collect();
+    let mut race = Race::new(scheduled, fixed);
     let tip = model.length_m();
-    let mut est = scheduled.new_estimate();
-    let mut fixed_est: Vec<_> = fixed.iter().map(Bank::new_estimate).collect();
-    let (mut err_sched, mut err_fixed) = (0.0f64, vec![0.0f64; fixed.len()]);
     let mut before_pick = f64::NAN;
-    let steps = (10.0 * fs) as usize;
-    for k in 0..steps {
+    for k in 0..(10.0 * fs) as usize {
         let t = k as f64 / fs;
         let (pose, u) = (swinging_elbow(t, 10.0), belt_moves(t));
         let payload = if t < 3.0 { 0.15 } else { 0.35 };
         let y = truth.measure(pose, payload, u).to_vec();
-        let tip_true = truth.tip_m();
         let row = model.position_row(&[pose], tip);
-        scheduled.set_pose(&[pose]).unwrap();
-        scheduled.step(u, &y, &mut est).unwrap();
-        err_sched += ((&row * &est.state)[0] - tip_true).powi(2);
-        for (b, e) in fixed.iter_mut().zip(fixed_est.iter_mut()) {
-            b.step(u, &y, e).unwrap();
-        }
-        for (i, e) in fixed_est.iter().enumerate() {
-            // The same coordinates at every pose: read at the measured pose too.
-            err_fixed[i] += ((&row * &e.state)[0] - tip_true).powi(2);
-        }
+        race.step(&[pose], u, &y, &row, truth.tip_m());
         if k + 1 == (3.0 * fs) as usize {
-            before_pick = est.parameters[0];
+            before_pick = race.payload_kg();
         }
         truth.step(u);
     }
-    let (sched, best, _) = scheduled_and_best_fixed(err_sched, &err_fixed, steps);
-    let after = est.parameters[0];
-    let fixed_payloads: Vec<f64> = fixed_est.iter().map(|e| e.parameters[0]).collect();
+    let (sched, best, _, fixed_payloads) = race.result();
+    let after = race.payload_kg();
     assert!(
         (before_pick - 0.15).abs() <= 0.05 + 1e-9 && (after - 0.35).abs() <= 0.05 + 1e-9,
         "payload {before_pick} before the pick (0.15), {after} after (0.35)"
@@ -213,7 +259,7 @@ fn a_bank_scheduled_over_two_joints_follows_a_three_link_arm_through_its_workspa
             .map(|k| (-60.0 + 15.0 * k as f64).to_radians())
             .collect(),
     ];
-    let mut scheduled = Bank::pose_scheduled(&robot, 2, spec(), &grid, fs, 0.0).unwrap();
+    let scheduled = Bank::pose_scheduled(&robot, 2, spec(), &grid, fs, 0.0).unwrap();
     assert_eq!(scheduled.scheduled_joints_rad(), Some(grid.as_slice()));
     let coarse = vec![
         (0..6)
@@ -223,7 +269,7 @@ fn a_bank_scheduled_over_two_joints_follows_a_three_link_arm_through_its_workspa
             .map(|k| (-60.0 + 30.0 * k as f64).to_radians())
             .collect(),
     ];
-    let mut fixed: Vec<Bank> = grid_poses(&coarse)
+    let fixed: Vec<Bank> = grid_poses(&coarse)
         .iter()
         .map(|p| {
             let at: Vec<Vec<f64>> = p.iter().map(|a| vec![*a]).collect();
@@ -240,38 +286,25 @@ fn a_bank_scheduled_over_two_joints_follows_a_three_link_arm_through_its_workspa
         to_rad: 60f64.to_radians(),
         period_s: Some(7.0),
     };
+    let mut race = Race::new(scheduled, fixed);
     let tip = model.length_m();
-    let mut est = scheduled.new_estimate();
-    let mut fixed_est: Vec<_> = fixed.iter().map(Bank::new_estimate).collect();
-    let (mut err_sched, mut err_fixed) = (0.0f64, vec![0.0f64; fixed.len()]);
     let (mut before_pick, mut y) = (f64::NAN, Vec::new());
-    let steps = (10.0 * fs) as usize;
-    for k in 0..steps {
+    for k in 0..(10.0 * fs) as usize {
         let t = k as f64 / fs;
         let (pose, u) = ([elbow.at(t), wrist.at(t)], belt_moves(t));
         let payload = if t < 3.0 { 0.15 } else { 0.35 };
         truth.set(&pose, payload).unwrap();
         truth.measure(u, &mut y);
-        let tip_true = truth.tip_position_m();
         let row = model.position_row(&pose, tip);
-        scheduled.set_pose(&pose).unwrap();
-        scheduled.step(u, &y, &mut est).unwrap();
-        err_sched += ((&row * &est.state)[0] - tip_true).powi(2);
-        for (b, e) in fixed.iter_mut().zip(fixed_est.iter_mut()) {
-            b.step(u, &y, e).unwrap();
-        }
-        for (i, e) in fixed_est.iter().enumerate() {
-            err_fixed[i] += ((&row * &e.state)[0] - tip_true).powi(2);
-        }
+        race.step(&pose, u, &y, &row, truth.tip_position_m());
         if k + 1 == (3.0 * fs) as usize {
-            before_pick = est.parameters[0];
+            before_pick = race.payload_kg();
         }
         truth.step(u);
     }
-    let (sched, best, all) = scheduled_and_best_fixed(err_sched, &err_fixed, steps);
-    let after = est.parameters[0];
+    let (sched, best, all, fixed_payloads) = race.result();
+    let after = race.payload_kg();
     let worst = all.iter().copied().fold(0.0, f64::max);
-    let fixed_payloads: Vec<f64> = fixed_est.iter().map(|e| e.parameters[0]).collect();
     let summary = format!(
         "payload {before_pick} before the pick (0.15), {after} after (0.35); tip RMS scheduled {sched:.3e} m, fixed {best:.3e}…{worst:.3e} m; fixed payloads {fixed_payloads:?}"
     );
