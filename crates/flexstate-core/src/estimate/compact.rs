@@ -18,6 +18,10 @@
 //!    rounding (6·10⁻⁸ relative) is a model perturbation far below a grid step; the states'
 //!    rounding is bounded by the observers' contraction.
 //!
+//! A slab past the cache (8 MiB and up) is streamed with prefetch requests a few blocks
+//! ahead of the step (`Prefetch`), which halves a 50 000-model step here; they change no
+//! result.
+//!
 //! T, T⁻¹ and e (f64) stay outside the streamed slab: they are read only where the bank
 //! reads or sets a model's state (the selected or weighted candidates, the scheduled
 //! command, a reset). Operation order is fixed and the same on every ISA, as in the f64
@@ -133,6 +137,7 @@ pub(crate) struct CompactBank {
     /// The input the stored states deviate about (u_h).
     u_held: f64,
     arch: pulp::Arch,
+    prefetch: Prefetch,
 }
 
 impl std::fmt::Debug for CompactBank {
@@ -151,12 +156,14 @@ impl CompactBank {
     pub fn new(len: usize, n: usize, p: usize, u0: f64) -> Self {
         debug_assert!(n <= MAX_STATES && p <= MAX_OUTPUTS && n.is_multiple_of(2) && len > 0);
         let layout = Layout::new(n, p);
+        let lanes = len.div_ceil(LANES) * layout.stride;
         Self {
             n,
             p,
             len,
             layout,
-            data: vec![ZERO; len.div_ceil(LANES) * layout.stride],
+            data: vec![ZERO; lanes],
+            prefetch: Prefetch::for_slab(lanes * std::mem::size_of::<Lanes>()),
             cold: vec![0.0; len * Self::cold_stride(n)],
             u_held: u0,
             arch: pulp::Arch::new(),
@@ -385,6 +392,7 @@ impl CompactBank {
             arch.dispatch(Kernel {
                 data: chunk,
                 shared: &shared,
+                prefetch: self.prefetch,
             })
         });
         self.u_held = u_prev;
@@ -395,6 +403,55 @@ impl CompactBank {
 struct Kernel<'a> {
     data: &'a mut [Lanes],
     shared: &'a Shared,
+    prefetch: Prefetch,
+}
+
+/// Blocks ahead of the one being stepped whose memory is requested, and how often within a
+/// block (every 4 `Lanes`: one request per 128 bytes, the pair of 64-byte lines the cores'
+/// adjacent-line prefetchers fetch together), and the slab size from which it pays. Measured
+/// on this project's 2-core EPYC VM (README, "Large banks"): 50 000 models 0.64–0.86 ms
+/// against 0.85–1.34 ms without, 2–8 blocks ahead within noise of each other; below about
+/// 8 MiB (≈ 22 000 FLASHMan models) the slab stays in cache and the requests cost 5–15 %.
+const PREFETCH_BLOCKS_AHEAD: usize = 4;
+const PREFETCH_EVERY_LANES: usize = 4;
+const PREFETCH_MIN_BYTES: usize = 8 << 20;
+
+/// Asks the cache for memory a few blocks ahead of the step: a large bank streams from
+/// memory, and a block's arithmetic is long enough to hide the fetch of a later one, which
+/// the hardware prefetchers alone did not (the step took about the sum of its arithmetic
+/// and its memory time). Results do not change: a prefetch reads nothing into the program.
+/// A no-op off x86-64 and for slabs that stay in cache.
+#[derive(Debug, Clone, Copy)]
+struct Prefetch {
+    #[cfg(target_arch = "x86_64")]
+    sse: Option<pulp::core_arch::x86::Sse>,
+}
+
+impl Prefetch {
+    /// For a slab of `bytes`.
+    fn for_slab(bytes: usize) -> Self {
+        let wanted = bytes >= PREFETCH_MIN_BYTES;
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = wanted;
+        Self {
+            #[cfg(target_arch = "x86_64")]
+            sse: pulp::core_arch::x86::Sse::try_new().filter(|_| wanted),
+        }
+    }
+
+    /// Requests the memory of `data[from..to]` (clamped to `data`).
+    #[inline(always)]
+    fn request(self, data: &[Lanes], from: usize, to: usize) {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(sse) = self.sse {
+            let lanes = data.get(from..to.min(data.len())).unwrap_or(&[]);
+            for chunk in lanes.chunks(PREFETCH_EVERY_LANES) {
+                sse._mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(chunk.as_ptr().cast::<i8>());
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (data, from, to);
+    }
 }
 
 impl pulp::WithSimd for Kernel<'_> {
@@ -408,16 +465,29 @@ impl pulp::WithSimd for Kernel<'_> {
         macro_rules! sizes {
             ($(($n:literal, $p:literal)),*) => {
                 match (s.n, s.p) {
-                    $(($n, $p) => for block in self.data.chunks_exact_mut(s.layout.stride) {
-                        step_block(block, s, $n, $p);
-                    },)*
-                    (n, p) => for block in self.data.chunks_exact_mut(s.layout.stride) {
-                        step_block(block, s, n, p);
-                    },
+                    $(($n, $p) => step_all(self.data, s.layout.stride, self.prefetch, |b| step_block(b, s, $n, $p)),)*
+                    (n, p) => step_all(self.data, s.layout.stride, self.prefetch, |b| step_block(b, s, n, p)),
                 }
             };
         }
         with_kernel_sizes!(sizes);
+    }
+}
+
+/// Steps every block of `data` with `step`, first requesting the memory of the block
+/// [`PREFETCH_BLOCKS_AHEAD`] later.
+#[inline(always)]
+fn step_all(
+    data: &mut [Lanes],
+    stride: usize,
+    prefetch: Prefetch,
+    mut step: impl FnMut(&mut [Lanes]),
+) {
+    for i in 0..data.len() / stride {
+        let (through, later) = data.split_at_mut((i + 1) * stride);
+        let ahead = (PREFETCH_BLOCKS_AHEAD - 1) * stride;
+        prefetch.request(later, ahead, ahead + stride);
+        step(&mut through[i * stride..]);
     }
 }
 
@@ -497,5 +567,31 @@ fn step_block(b: &mut [Lanes], s: &Shared, n: usize, p: usize) {
     let sc = &mut score[0];
     for l in 0..LANES {
         sc.0[l] = s.alpha.mul_add(e.0[l] - sc.0[l], sc.0[l]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_block_is_stepped_once_in_order_with_requests_past_the_end_harmless() {
+        // Ten blocks of three `Lanes`, the prefetch requests on (as for a large slab) and
+        // reaching past the slab's end for the last blocks: each block stepped once, in
+        // order, and nothing else touched.
+        let stride = 3;
+        let mut data = vec![ZERO; 10 * stride];
+        let mut order = 0.0f32;
+        let prefetch = Prefetch::for_slab(PREFETCH_MIN_BYTES);
+        step_all(&mut data, stride, prefetch, |block| {
+            assert_eq!(block.len(), stride);
+            order += 1.0;
+            block[0].0[0] += order;
+        });
+        for (i, block) in data.chunks(stride).enumerate() {
+            assert_eq!(block[0].0[0], (i + 1) as f32, "block {i}");
+            assert!(block[1..].iter().all(|l| *l == ZERO));
+        }
+        assert_eq!(order, 10.0);
     }
 }
