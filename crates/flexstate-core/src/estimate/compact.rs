@@ -465,8 +465,14 @@ impl pulp::WithSimd for Kernel<'_> {
         macro_rules! sizes {
             ($(($n:literal, $p:literal)),*) => {
                 match (s.n, s.p) {
-                    $(($n, $p) => step_all(self.data, s.layout.stride, self.prefetch, |b| step_block(b, s, $n, $p)),)*
-                    (n, p) => step_all(self.data, s.layout.stride, self.prefetch, |b| step_block(b, s, n, p)),
+                    $(($n, $p) => for i in 0..self.data.len() / s.layout.stride {
+                        let b = block_after_prefetch(self.data, i, s.layout.stride, self.prefetch);
+                        step_block(b, s, $n, $p);
+                    },)*
+                    (n, p) => for i in 0..self.data.len() / s.layout.stride {
+                        let b = block_after_prefetch(self.data, i, s.layout.stride, self.prefetch);
+                        step_block(b, s, n, p);
+                    },
                 }
             };
         }
@@ -474,21 +480,20 @@ impl pulp::WithSimd for Kernel<'_> {
     }
 }
 
-/// Steps every block of `data` with `step`, first requesting the memory of the block
-/// [`PREFETCH_BLOCKS_AHEAD`] later.
+/// Block `i` (`stride` lanes) of `data`, after requesting the memory of the block
+/// [`PREFETCH_BLOCKS_AHEAD`] later. (A plain call in the kernel's loop, not a closure it
+/// passes: a closure is not compiled with the kernel's target features unless inlined.)
 #[inline(always)]
-fn step_all(
+fn block_after_prefetch(
     data: &mut [Lanes],
+    i: usize,
     stride: usize,
     prefetch: Prefetch,
-    mut step: impl FnMut(&mut [Lanes]),
-) {
-    for i in 0..data.len() / stride {
-        let (through, later) = data.split_at_mut((i + 1) * stride);
-        let ahead = (PREFETCH_BLOCKS_AHEAD - 1) * stride;
-        prefetch.request(later, ahead, ahead + stride);
-        step(&mut through[i * stride..]);
-    }
+) -> &mut [Lanes] {
+    let (through, later) = data.split_at_mut((i + 1) * stride);
+    let ahead = (PREFETCH_BLOCKS_AHEAD - 1) * stride;
+    prefetch.request(later, ahead, ahead + stride);
+    &mut through[i * stride..]
 }
 
 /// a·b + c per lane, fused (the same bits on every ISA).
@@ -575,23 +580,21 @@ mod tests {
     use super::*;
 
     #[test]
-    fn every_block_is_stepped_once_in_order_with_requests_past_the_end_harmless() {
+    fn every_block_is_taken_once_in_order_with_requests_past_the_end_harmless() {
         // Ten blocks of three `Lanes`, the prefetch requests on (as for a large slab) and
-        // reaching past the slab's end for the last blocks: each block stepped once, in
-        // order, and nothing else touched.
+        // reaching past the slab's end for the last blocks: each block taken once, whole,
+        // in order, and nothing else touched.
         let stride = 3;
         let mut data = vec![ZERO; 10 * stride];
-        let mut order = 0.0f32;
         let prefetch = Prefetch::for_slab(PREFETCH_MIN_BYTES);
-        step_all(&mut data, stride, prefetch, |block| {
+        for i in 0..data.len() / stride {
+            let block = block_after_prefetch(&mut data, i, stride, prefetch);
             assert_eq!(block.len(), stride);
-            order += 1.0;
-            block[0].0[0] += order;
-        });
+            block[0].0[0] += (i + 1) as f32;
+        }
         for (i, block) in data.chunks(stride).enumerate() {
             assert_eq!(block[0].0[0], (i + 1) as f32, "block {i}");
             assert!(block[1..].iter().all(|l| *l == ZERO));
         }
-        assert_eq!(order, 10.0);
     }
 }
