@@ -841,16 +841,13 @@ mod simulate {
         let modal = std::fs::read_to_string(dir.join("modal-bank-payload.toml")).unwrap();
         let chain = std::fs::read_to_string(dir.join("chain-pose-bank.toml")).unwrap();
         let ss = std::fs::read_to_string(dir.join("state-space-observers.toml")).unwrap();
-        // The two-mass robot without its tip row, beside the examples for the relative path.
-        let no_tip_name = format!(".no-tip-{}.toml", std::process::id());
-        let no_tip = dir.join("../state-space").join(&no_tip_name);
-        std::fs::write(
-            &no_tip,
-            std::fs::read_to_string(dir.join("../state-space/two-mass.toml"))
+        // The two-mass robot without its tip row (a scratch file, named by absolute path).
+        let no_tip = Scratch::new(
+            "no-tip.toml",
+            &std::fs::read_to_string(dir.join("../state-space/two-mass.toml"))
                 .unwrap()
                 .replace("tip_position = [0.0, 1.0, 0.0, 0.0]", ""),
-        )
-        .unwrap();
+        );
         for (text, expect) in [
             // The modal scenario's truth value on the thesis mass-spring: outside its sets.
             (
@@ -883,10 +880,7 @@ mod simulate {
             (ss.replace("value = 0.3", "tip_mass_kg = 0.3"), "truth.tip_mass_kg"),
             (ss.replace("[truth]", "sensors = [\"gyro\"]\n[truth]"), "gyro"),
             (
-                ss.replace(
-                    "../state-space/two-mass.toml",
-                    &format!("../state-space/{no_tip_name}"),
-                ),
+                ss.replace("../state-space/two-mass.toml", no_tip.path()),
                 "tip_position",
             ),
             (
@@ -943,7 +937,6 @@ mod simulate {
         ] {
             assert_refused(&text, expect);
         }
-        let _ = std::fs::remove_file(&no_tip);
     }
 }
 
