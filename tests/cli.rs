@@ -819,6 +819,16 @@ mod simulate {
         assert!(right < 1e-5, "{right} m");
         assert!(wrong > 100.0 * right, "{wrong} against {right}");
         assert!(rms_error(&v, "poles-0.3") < 1e-4);
+        // The bank over the robot's sets, built as the service builds a run's: it settles on
+        // the truth's set and tracks the tip as well as the filter on the right set.
+        let bank = v["estimators"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|e| e["name"] == "bank")
+            .unwrap();
+        assert_eq!(bank["final_payload_kg"].as_f64(), Some(0.3), "{bank}");
+        assert!(rms_error(&v, "bank") < 1e-4, "{bank}");
         assert_eq!(v["stable"], true);
         let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios");
         let text = std::fs::read_to_string(dir.join("state-space-observers.toml")).unwrap();
@@ -867,18 +877,42 @@ mod simulate {
                 "truth.tip_mass_kg",
             ),
             (modal.replace("value = 0.281", "value = 7.0"), "truth.value"),
-            // A state-space robot: no drive for PID, no modal model for a bank, the LQR or
+            // A state-space robot: no drive for PID, no pose grid for a bank, no modal model for the LQR or
             // a shaper, no payload events, and its tip must be named.
-            (ss.replace("[truth]", "[controller]\nkind = \"pid\"\nkp = 0.1\n[truth]"), "controller.kind"),
-            (ss.replace("[truth]", "[controller]\nkind = \"lqr\"\n[truth]"), "controller.kind"),
             (
-                ss.replace("name = \"kalman-0.2\"", "name = \"bank\"\nobserver = \"bank\"\n[estimators.bank]\ncandidates = \"0.2,0.3\"\n[[estimators]]\nname = \"k2\""),
-                "estimators[1].observer",
+                ss.replace("[truth]", "[controller]\nkind = \"pid\"\nkp = 0.1\n[truth]"),
+                "controller.kind",
             ),
-            (ss.replace("acceleration = 5.0", "acceleration = 5.0\nshaper = { kind = \"zv\", mode = \"beam_1\" }"), "motion.shaper"),
-            (ss.clone() + "\n[[events]]\nt_s = 1.0\ntip_mass_kg = 0.2\n", "events"),
-            (ss.replace("value = 0.3", "tip_mass_kg = 0.3"), "truth.tip_mass_kg"),
-            (ss.replace("[truth]", "sensors = [\"gyro\"]\n[truth]"), "gyro"),
+            (
+                ss.replace("[truth]", "[controller]\nkind = \"lqr\"\n[truth]"),
+                "controller.kind",
+            ),
+            (
+                ss.replace(
+                    "candidates = \"0.2,0.3,0.4\"",
+                    "candidates = \"0.2,0.3,0.4\"\nposes_deg = \"0,10\"",
+                ),
+                "poses_deg",
+            ),
+            (
+                ss.replace(
+                    "acceleration = 5.0",
+                    "acceleration = 5.0\nshaper = { kind = \"zv\", mode = \"beam_1\" }",
+                ),
+                "motion.shaper",
+            ),
+            (
+                ss.clone() + "\n[[events]]\nt_s = 1.0\ntip_mass_kg = 0.2\n",
+                "events",
+            ),
+            (
+                ss.replace("value = 0.3", "tip_mass_kg = 0.3"),
+                "truth.tip_mass_kg",
+            ),
+            (
+                ss.replace("[truth]", "sensors = [\"gyro\"]\n[truth]"),
+                "gyro",
+            ),
             (
                 ss.replace("../state-space/two-mass.toml", no_tip.path()),
                 "tip_position",
@@ -914,18 +948,30 @@ mod simulate {
             ),
             (
                 chain
-                    .replace("elbow_deg = 0.0\nelbow_to_deg = 150.0\nelbow_period_s = 8.0", "")
-                    .replace("[motion]", "[[truth.joints]]\ndeg = 10.0\n\n[[truth.joints]]\n\n[motion]"),
+                    .replace(
+                        "elbow_deg = 0.0\nelbow_to_deg = 150.0\nelbow_period_s = 8.0",
+                        "",
+                    )
+                    .replace(
+                        "[motion]",
+                        "[[truth.joints]]\ndeg = 10.0\n\n[[truth.joints]]\n\n[motion]",
+                    ),
                 "truth.joints",
             ),
             (
                 chain
-                    .replace("elbow_deg = 0.0\nelbow_to_deg = 150.0\nelbow_period_s = 8.0", "")
+                    .replace(
+                        "elbow_deg = 0.0\nelbow_to_deg = 150.0\nelbow_period_s = 8.0",
+                        "",
+                    )
                     .replace("[motion]", "[[truth.joints]]\nto_deg = 10.0\n\n[motion]"),
                 "truth.joints[0].period_s",
             ),
             (
-                chain.replace("poses_deg = \"0..150:11\"", "poses_deg = [\"0..150:11\", \"0\"]"),
+                chain.replace(
+                    "poses_deg = \"0..150:11\"",
+                    "poses_deg = [\"0..150:11\", \"0\"]",
+                ),
                 "estimators[0].bank.poses_deg",
             ),
             // The payload EKF differentiates a link's model.

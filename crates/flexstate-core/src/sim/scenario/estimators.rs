@@ -219,19 +219,25 @@ pub(super) fn build_estimator(
             spec: bank_spec,
             poses,
         } => {
-            let Description::Modal(source) = &spec.model else {
-                return Err(invalid(
-                    field("observer"),
-                    "a bank's kernels are built on modal models: a state-space robot's estimators are single observers (kalman, poles, sliding mode)",
-                ));
-            };
-            let bank = Bank::from_plan(
-                source,
-                (**bank_spec).clone(),
-                poses.as_ref(),
-                run.sample_rate_hz,
-                start,
-            )
+            // The same builders as the service's runs (`Bank::from_plan`, `Bank::state_space`).
+            let bank = match &spec.model {
+                Description::Modal(source) => Bank::from_plan(
+                    source,
+                    (**bank_spec).clone(),
+                    poses.as_ref(),
+                    run.sample_rate_hz,
+                    start,
+                ),
+                Description::StateSpace(robot) => {
+                    if poses.is_some() {
+                        return Err(invalid(
+                            field("bank.poses_deg"),
+                            "a state-space robot has no joints: a bank is scheduled over pose on a chain robot only",
+                        ));
+                    }
+                    Bank::state_space(robot, (**bank_spec).clone(), run.sample_rate_hz, start)
+                }
+            }
             .map_err(|e| invalid(field("design"), e.to_string()))?;
             let est = bank.new_estimate();
             return Ok((
