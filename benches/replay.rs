@@ -49,6 +49,7 @@ async fn store_source(store: &Store, id: &str, samples: u64) {
             reply_every: 1,
             source_run_id: None,
             bank_body: None,
+            owner: None,
         })
         .await
         .expect("create the source");

@@ -98,6 +98,7 @@ async fn measure(url: &DatabaseUrl, runs: usize, seconds: f64) -> (f64, f64) {
                 reply_every: 1,
                 source_run_id: None,
                 bank_body: None,
+                owner: None,
             })
             .await
             .expect("create a run");

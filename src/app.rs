@@ -27,19 +27,30 @@ fn default_parallelism() -> usize {
     std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
 }
 
-/// The bind rule: a listener another machine can reach needs authentication (a token in
-/// the store), unless the settings say `insecure_no_auth`.
+/// The listener another machine can reach, if any, and what it is (`grpc`, `http`).
+fn reachable_listener(settings: &ServeSettings) -> Option<(&'static str, SocketAddr)> {
+    [("grpc", settings.grpc_addr), ("http", settings.http_addr)]
+        .into_iter()
+        .find(|(_, addr)| !addr.ip().is_loopback())
+}
+
+/// Whether the bind rule locks this server (`Auth::locked`): a listener another machine
+/// can reach, served without `insecure_no_auth`.
+fn locked_by_bind_rule(settings: &ServeSettings) -> bool {
+    !settings.insecure_no_auth && reachable_listener(settings).is_some()
+}
+
+/// The bind rule at start: a listener another machine can reach needs authentication (a
+/// token in the store, or client identities), unless the settings say `insecure_no_auth`.
 fn check_bind(settings: &ServeSettings, authenticated: bool) -> anyhow::Result<()> {
     if authenticated || settings.insecure_no_auth {
         return Ok(());
     }
-    for (what, addr) in [("grpc", settings.grpc_addr), ("http", settings.http_addr)] {
-        if !addr.ip().is_loopback() {
-            anyhow::bail!(
-                "refusing to listen on {addr} ({what}) without authentication: anyone who reaches it could configure robots and banks, stream into runs and read every run. Create a token first (flexstate token create --database {} --name NAME --role admin), or pass --insecure-no-auth to serve open",
-                settings.database
-            );
-        }
+    if let Some((what, addr)) = reachable_listener(settings) {
+        anyhow::bail!(
+            "refusing to listen on {addr} ({what}) without authentication: anyone who reaches it could configure robots and banks, stream into runs and read every run. Create a token first (flexstate token create --database {} --name NAME --role admin), or pass --insecure-no-auth to serve open",
+            settings.database
+        );
     }
     Ok(())
 }
@@ -144,7 +155,9 @@ impl App {
     /// Opens the store and starts both servers.
     pub async fn start(settings: &ServeSettings) -> anyhow::Result<Self> {
         let limits = settings.limits()?;
-        let (deadline, header_read_timeout) = settings.timeouts()?;
+        let timeouts = settings.timeouts()?;
+        let (deadline, header_read_timeout) = (timeouts.shutdown_deadline, timeouts.header_read);
+        let per_address = settings.max_connections_per_address()?;
         let shard_count = settings.grpc_shards.unwrap_or_else(default_parallelism);
         if shard_count == 0 {
             anyhow::bail!("grpc_shards: must be at least 1");
@@ -154,16 +167,22 @@ impl App {
         let fd_limit = listen::raise_fd_limit();
         let grpc_limit =
             connection_limit("grpc", settings.max_grpc_connections, fd_limit, &metrics)?
-                .with_first_byte_timeout(header_read_timeout);
+                .with_first_byte_timeout(header_read_timeout)
+                .with_idle_timeout(timeouts.idle_connection)
+                .with_per_address(per_address);
         let http_limit =
-            connection_limit("http", settings.max_http_connections, fd_limit, &metrics)?;
+            connection_limit("http", settings.max_http_connections, fd_limit, &metrics)?
+                .with_idle_timeout(timeouts.idle_connection)
+                .with_per_address(per_address)
+                .with_health_slots();
         let node = settings.node_lease()?;
         let (store, recovered_runs) = Store::open(&settings.database, settings.durability, node)
             .await
             .map_err(|e| anyhow::anyhow!("database {}: {e}", settings.database))?;
-        let auth = Auth::new(settings.tls_clients.clone());
+        let credentials = store.token_count().await? > 0 || !settings.tls_clients.is_empty();
+        check_bind(settings, credentials)?;
+        let auth = Auth::new(settings.tls_clients.clone(), locked_by_bind_rule(settings));
         auth.refresh(&store).await?;
-        check_bind(settings, auth.enforced())?;
         let (writer_handle, health, writer) = writer::spawn(
             store.clone(),
             4096,
@@ -228,6 +247,7 @@ impl App {
         // Each shard builds its own server over clones of the same services.
         let make: Arc<crate::shards::MakeServer> = Arc::new(move || {
             tonic::transport::Server::builder()
+                .layer(listen::TrackInFlightLayer)
                 .max_concurrent_streams(Some(max_streams))
                 .http2_keepalive_interval(Some(Duration::from_secs(10)))
                 .http2_keepalive_timeout(Some(Duration::from_secs(20)))
@@ -250,6 +270,7 @@ impl App {
             header_read_timeout,
             max_streams_per_connection: max_streams,
             tls: tls.as_ref().map(|t| t.http.clone()),
+            health: crate::rest::health_router(state.clone()),
         };
         let router = crate::rest::router(state.clone());
         let servers = tokio::spawn(async move {

@@ -13,6 +13,7 @@ pub mod client;
 pub mod config;
 pub mod demo;
 pub mod design_cli;
+pub mod dn;
 pub mod error;
 mod fuzz;
 pub mod grpc;

@@ -1,9 +1,20 @@
 //! The two listeners' connections: each listener holds at most a set number of
-//! connections (a connection past it is closed as soon as it is accepted, so a flood of
-//! idle or half-open sockets can never take the process's file descriptors from the other
-//! listener or the database), the HTTP connections are served by hyper with a header-read
+//! connections, and at most a set number from one client address (a connection past
+//! either is closed as soon as it is accepted, so a flood of idle or half-open sockets can
+//! never take the process's file descriptors from the other listener or the database, nor
+//! one host every slot); the HTTP connections are served by hyper with a header-read
 //! timeout that also closes an idle keep-alive connection, and a gRPC connection that sends
 //! nothing at all is closed after the same time.
+//!
+//! Every connection is also closed once it has had no request or stream open for the idle
+//! timeout (issue 34: an HTTP/2 client that answers PINGs would otherwise hold its slot for
+//! ever). [`TrackInFlight`] marks each request in flight on its connection's [`Activity`]
+//! until its response body is dropped; the connection's reads ([`Limited`]) fail once the
+//! count has stayed at zero for the timeout.
+//!
+//! The HTTP listener keeps [`HEALTH_SLOTS`] connections in reserve for when its slots are
+//! full: a connection accepted into one is served only `/healthz` and `/readyz` (no
+//! keep-alive), so a monitor still sees the server during a flood.
 //!
 //! With TLS configured (`tls`), each accepted connection does its handshake on the task
 //! that will serve it, bounded by the same timeout, so a slow handshake holds up no other
@@ -19,6 +30,11 @@ use std::sync::Arc;
 use std::task::{Context, Poll};
 use std::time::Duration;
 
+use std::collections::HashMap;
+use std::net::{IpAddr, SocketAddr};
+use std::sync::Mutex;
+
+use futures_util::task::AtomicWaker;
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
 use prometheus_client::metrics::counter::Counter;
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
@@ -26,8 +42,13 @@ use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 /// File descriptors kept free of both listeners' connections: the database and its WAL
-/// files, the log, the bank workers, the runtime's own.
+/// files, the log, the bank workers, the runtime's own (and the HTTP listener's
+/// [`HEALTH_SLOTS`]).
 pub const RESERVED_FDS: u64 = 256;
+
+/// Connections the HTTP listener keeps for `/healthz` and `/readyz` when its slots are
+/// full.
+pub const HEALTH_SLOTS: usize = 16;
 
 /// The connection budget of one listener.
 #[derive(Debug, Clone)]
@@ -37,6 +58,119 @@ pub struct ConnectionLimit {
     name: &'static str,
     refused: Counter,
     first_byte_timeout: Option<Duration>,
+    idle_timeout: Option<Duration>,
+    per_address: Option<Arc<AddressCap>>,
+    health: Option<Arc<Semaphore>>,
+}
+
+/// Open connections per client address, at most `max` each.
+#[derive(Debug)]
+struct AddressCap {
+    max: usize,
+    open: Mutex<HashMap<IpAddr, usize>>,
+}
+
+/// One connection's share of its address's cap, given back on drop.
+#[derive(Debug)]
+struct AddressSlot {
+    cap: Arc<AddressCap>,
+    ip: IpAddr,
+}
+
+impl AddressCap {
+    fn take(self: &Arc<Self>, ip: IpAddr) -> Option<AddressSlot> {
+        let mut open = self.open.lock().unwrap_or_else(|p| p.into_inner());
+        let n = open.entry(ip).or_insert(0);
+        if *n >= self.max {
+            return None;
+        }
+        *n += 1;
+        Some(AddressSlot {
+            cap: self.clone(),
+            ip,
+        })
+    }
+}
+
+impl Drop for AddressSlot {
+    fn drop(&mut self) {
+        let mut open = self.cap.open.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(n) = open.get_mut(&self.ip) {
+            *n -= 1;
+            if *n == 0 {
+                open.remove(&self.ip);
+            }
+        }
+    }
+}
+
+/// What an accepted connection holds of its listener's budget, given back when dropped.
+#[derive(Debug)]
+struct Slot {
+    _permit: OwnedSemaphorePermit,
+    _address: Option<AddressSlot>,
+    /// One of the HTTP listener's health slots.
+    health: bool,
+}
+
+/// Whether a connection has a request or stream open, and since when it has had none:
+/// shared by its reads ([`Limited`], which end the connection once it has been idle for
+/// the idle timeout) and its requests ([`TrackInFlight`]).
+#[derive(Debug)]
+pub struct Activity {
+    state: Mutex<ActivityState>,
+    /// The connection's reader, woken when its last request ends (to arm the timer).
+    reader: AtomicWaker,
+}
+
+#[derive(Debug)]
+struct ActivityState {
+    in_flight: usize,
+    idle_since: tokio::time::Instant,
+}
+
+impl Activity {
+    fn new() -> Arc<Self> {
+        Arc::new(Self {
+            state: Mutex::new(ActivityState {
+                in_flight: 0,
+                idle_since: tokio::time::Instant::now(),
+            }),
+            reader: AtomicWaker::new(),
+        })
+    }
+
+    /// Marks a request in flight until the returned guard is dropped.
+    pub fn begin(self: &Arc<Self>) -> InFlight {
+        self.state
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .in_flight += 1;
+        InFlight(self.clone())
+    }
+
+    /// Since when nothing has been in flight (`None` while something is).
+    fn idle_since(&self) -> Option<tokio::time::Instant> {
+        let s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        (s.in_flight == 0).then_some(s.idle_since)
+    }
+}
+
+/// A request in flight on its connection; the connection's idle time starts when the last
+/// one is dropped.
+#[derive(Debug)]
+pub struct InFlight(Arc<Activity>);
+
+impl Drop for InFlight {
+    fn drop(&mut self) {
+        let mut s = self.0.state.lock().unwrap_or_else(|p| p.into_inner());
+        s.in_flight -= 1;
+        if s.in_flight == 0 {
+            s.idle_since = tokio::time::Instant::now();
+            drop(s);
+            self.0.reader.wake();
+        }
+    }
 }
 
 impl ConnectionLimit {
@@ -49,7 +183,32 @@ impl ConnectionLimit {
             name,
             refused,
             first_byte_timeout: None,
+            idle_timeout: None,
+            per_address: None,
+            health: None,
         }
+    }
+
+    /// Closes a connection that has had no request or stream open for `timeout`.
+    pub fn with_idle_timeout(mut self, timeout: Duration) -> Self {
+        self.idle_timeout = Some(timeout);
+        self
+    }
+
+    /// At most `max` open connections from one client address.
+    pub fn with_per_address(mut self, max: usize) -> Self {
+        self.per_address = Some(Arc::new(AddressCap {
+            max,
+            open: Mutex::new(HashMap::new()),
+        }));
+        self
+    }
+
+    /// Keeps [`HEALTH_SLOTS`] connections for the health checks when the others are taken
+    /// (the HTTP listener).
+    pub fn with_health_slots(mut self) -> Self {
+        self.health = Some(Arc::new(Semaphore::new(HEALTH_SLOTS)));
+        self
     }
 
     /// Closes a connection that sends nothing for `timeout` after it is accepted (the gRPC
@@ -87,24 +246,52 @@ pub fn raise_fd_limit() -> u64 {
 #[derive(Debug)]
 pub struct Limited {
     inner: TcpStream,
-    _permit: OwnedSemaphorePermit,
+    slot: Slot,
     /// Until the first byte arrives: a read fails once it has passed.
     first_byte: Option<Pin<Box<tokio::time::Sleep>>>,
+    activity: Arc<Activity>,
+    idle_timeout: Option<Duration>,
+    /// Armed while nothing is in flight: a read fails once it has passed.
+    idle: Option<Pin<Box<tokio::time::Sleep>>>,
 }
 
 impl Limited {
-    /// `inner` holding `permit`, closed if nothing arrives within `first_byte_timeout`
-    /// (timed on the current runtime's clock).
+    /// `inner` holding `slot`, closed if nothing arrives within `first_byte_timeout` or
+    /// nothing is in flight for `idle_timeout` (timed on the current runtime's clock).
     fn new(
         inner: TcpStream,
-        permit: OwnedSemaphorePermit,
+        slot: Slot,
         first_byte_timeout: Option<Duration>,
+        idle_timeout: Option<Duration>,
     ) -> Self {
         Self {
             inner,
-            _permit: permit,
+            slot,
             first_byte: first_byte_timeout.map(|t| Box::pin(tokio::time::sleep(t))),
+            activity: Activity::new(),
+            idle_timeout,
+            idle: None,
         }
+    }
+
+    /// Whether it has been idle for the idle timeout (registering `cx` to be polled again
+    /// when that may change: its timer, or its last request ending).
+    fn idle_overdue(&mut self, cx: &mut Context<'_>) -> bool {
+        let Some(timeout) = self.idle_timeout else {
+            return false;
+        };
+        self.activity.reader.register(cx.waker());
+        let Some(since) = self.activity.idle_since() else {
+            return false;
+        };
+        let deadline = since + timeout;
+        let timer = self
+            .idle
+            .get_or_insert_with(|| Box::pin(tokio::time::sleep_until(deadline)));
+        if timer.deadline() != deadline {
+            timer.as_mut().reset(deadline);
+        }
+        timer.as_mut().poll(cx).is_ready()
     }
 }
 
@@ -131,6 +318,12 @@ impl AsyncRead for Limited {
                     return Poll::Ready(Err(io::Error::new(
                         io::ErrorKind::TimedOut,
                         "the client sent nothing within the first-byte timeout",
+                    )));
+                }
+                if self.idle_overdue(cx) {
+                    return Poll::Ready(Err(io::Error::new(
+                        io::ErrorKind::TimedOut,
+                        "no request or stream open within the idle-connection timeout",
                     )));
                 }
                 Poll::Pending
@@ -177,9 +370,11 @@ pub struct Peer {
     /// The client's address.
     pub addr: Option<std::net::SocketAddr>,
     /// The subject of the client certificate the TLS handshake verified (`tls::subject_of`).
-    pub subject: Option<String>,
+    pub subject: Option<crate::dn::DistinguishedName>,
     /// Whether the connection is TLS (the dashboard's cookie is then `Secure`).
     pub tls: bool,
+    /// Its requests in flight, for its idle timeout ([`TrackInFlight`]).
+    pub activity: Option<Arc<Activity>>,
 }
 
 /// A served connection: plain, or TLS over it.
@@ -192,6 +387,14 @@ pub enum Conn {
 }
 
 impl Conn {
+    /// Whether it holds one of the HTTP listener's health slots.
+    pub fn health_only(&self) -> bool {
+        match self {
+            Conn::Plain(c) => c.slot.health,
+            Conn::Tls(t) => t.get_ref().0.slot.health,
+        }
+    }
+
     /// The client at the other end.
     pub fn peer(&self) -> Peer {
         match self {
@@ -199,6 +402,7 @@ impl Conn {
                 addr: c.inner.peer_addr().ok(),
                 subject: None,
                 tls: false,
+                activity: Some(c.activity.clone()),
             },
             Conn::Tls(t) => {
                 let (c, session) = t.get_ref();
@@ -209,6 +413,7 @@ impl Conn {
                         .and_then(|certs| certs.first())
                         .and_then(|leaf| crate::tls::subject_of(leaf)),
                     tls: true,
+                    activity: Some(c.activity.clone()),
                 }
             }
         }
@@ -298,39 +503,36 @@ impl tonic::transport::server::Connected for Conn {
     }
 }
 
-/// The next connection within the limit, with its permit. One past it is closed at once
-/// (the client sees the connection reset and may retry) and counted; accept errors such as
-/// running out of descriptors are waited out, never returned, so the listener keeps
-/// running.
-async fn accept_permitted(
-    listener: &TcpListener,
-    limit: &ConnectionLimit,
-) -> (TcpStream, OwnedSemaphorePermit) {
+/// The next connection within the limit and its address's, with its slot. One past either
+/// is closed at once (the client sees the connection reset and may retry) and counted;
+/// accept errors such as running out of descriptors are waited out, never returned, so the
+/// listener keeps running.
+async fn accept_permitted(listener: &TcpListener, limit: &ConnectionLimit) -> (TcpStream, Slot) {
     loop {
-        let stream = match listener.accept().await {
-            Ok((stream, _)) => stream,
+        let (stream, addr) = match listener.accept().await {
+            Ok(accepted) => accepted,
             Err(e) => {
                 tracing::warn!(listener = limit.name, error = %e, "accept failed; retrying");
                 tokio::time::sleep(Duration::from_millis(50)).await;
                 continue;
             }
         };
-        match limit.permits.clone().try_acquire_owned() {
-            Ok(permit) => {
+        match take_slot(limit, addr) {
+            Ok(slot) => {
                 // Small replies go out at once (Nagle would hold each one for the client's
                 // next frame to acknowledge the previous).
                 let _ = stream.set_nodelay(true);
-                return (stream, permit);
+                return (stream, slot);
             }
-            Err(_) => {
+            Err(why) => {
                 drop(stream);
                 let n = limit.refused.inc() + 1;
                 if n.is_power_of_two() {
                     tracing::warn!(
                         listener = limit.name,
-                        max = limit.max,
+                        address = %addr.ip(),
                         refused = n,
-                        "connection limit reached; closing new connections"
+                        "{why}; closing new connections"
                     );
                 }
             }
@@ -338,10 +540,44 @@ async fn accept_permitted(
     }
 }
 
+/// A slot for a connection from `addr`: within its address's cap, then one of the
+/// listener's, else one of its health slots.
+fn take_slot(limit: &ConnectionLimit, addr: SocketAddr) -> Result<Slot, String> {
+    let address = match &limit.per_address {
+        None => None,
+        Some(cap) => Some(cap.take(addr.ip()).ok_or_else(|| {
+            format!(
+                "connection limit per address reached ({} from {})",
+                cap.max,
+                addr.ip()
+            )
+        })?),
+    };
+    if let Ok(permit) = limit.permits.clone().try_acquire_owned() {
+        return Ok(Slot {
+            _permit: permit,
+            _address: address,
+            health: false,
+        });
+    }
+    let health = limit
+        .health
+        .as_ref()
+        .and_then(|h| h.clone().try_acquire_owned().ok());
+    match health {
+        Some(permit) => Ok(Slot {
+            _permit: permit,
+            _address: address,
+            health: true,
+        }),
+        None => Err(format!("connection limit reached ({})", limit.max)),
+    }
+}
+
 /// The next connection within the limit (one past it is closed at once and counted).
 pub async fn accept(listener: &TcpListener, limit: &ConnectionLimit) -> Limited {
-    let (inner, permit) = accept_permitted(listener, limit).await;
-    Limited::new(inner, permit, limit.first_byte_timeout)
+    let (inner, slot) = accept_permitted(listener, limit).await;
+    Limited::new(inner, slot, limit.first_byte_timeout, limit.idle_timeout)
 }
 
 /// An accepted connection on its way to the runtime that will serve it: taken off the
@@ -349,8 +585,9 @@ pub async fn accept(listener: &TcpListener, limit: &ConnectionLimit) -> Limited 
 #[derive(Debug)]
 pub struct Handoff {
     stream: std::net::TcpStream,
-    permit: OwnedSemaphorePermit,
+    slot: Slot,
     first_byte_timeout: Option<Duration>,
+    idle_timeout: Option<Duration>,
 }
 
 impl Handoff {
@@ -359,8 +596,9 @@ impl Handoff {
     pub fn adopt(self) -> io::Result<Limited> {
         Ok(Limited::new(
             TcpStream::from_std(self.stream)?,
-            self.permit,
+            self.slot,
             self.first_byte_timeout,
+            self.idle_timeout,
         ))
     }
 }
@@ -368,13 +606,14 @@ impl Handoff {
 /// The next connection within the limit, ready to hand to another runtime.
 pub async fn accept_for_handoff(listener: &TcpListener, limit: &ConnectionLimit) -> Handoff {
     loop {
-        let (stream, permit) = accept_permitted(listener, limit).await;
+        let (stream, slot) = accept_permitted(listener, limit).await;
         match stream.into_std() {
             Ok(stream) => {
                 return Handoff {
                     stream,
-                    permit,
+                    slot,
                     first_byte_timeout: limit.first_byte_timeout,
+                    idle_timeout: limit.idle_timeout,
                 };
             }
             Err(e) => tracing::warn!(error = %e, "cannot hand an accepted connection over"),
@@ -394,6 +633,8 @@ pub struct HttpSettings {
     pub max_streams_per_connection: u32,
     /// TLS, if configured.
     pub tls: Option<tokio_rustls::TlsAcceptor>,
+    /// What a connection in one of the health slots is served: `/healthz` and `/readyz`.
+    pub health: axum::Router,
 }
 
 impl std::fmt::Debug for HttpSettings {
@@ -419,32 +660,30 @@ pub async fn serve_http(
     stop: impl std::future::Future<Output = ()>,
 ) {
     let graceful = hyper_util::server::graceful::GracefulShutdown::new();
-    let mut builder = hyper_util::server::conn::auto::Builder::new(TokioExecutor::new());
-    builder
-        .http1()
-        .timer(TokioTimer::new())
-        .header_read_timeout(settings.header_read_timeout)
-        // A request head (line and headers) beyond this is refused before it is buffered.
-        .max_buf_size(64 << 10);
-    builder
-        .http2()
-        .timer(TokioTimer::new())
-        .keep_alive_interval(Some(Duration::from_secs(10)))
-        .keep_alive_timeout(Duration::from_secs(20))
-        .max_concurrent_streams(settings.max_streams_per_connection);
+    let builder = http_builder(&settings, true);
+    // A health slot serves one request per connection, so a slot is never held between
+    // probes.
+    let health_builder = http_builder(&settings, false);
+    let serve = |c: Conn| {
+        if c.health_only() {
+            serve_http_connection(&health_builder, &graceful, &settings.health, c);
+        } else {
+            serve_http_connection(&builder, &graceful, &router, c);
+        }
+    };
     tokio::pin!(stop);
     let (opened_tx, mut opened) = tokio::sync::mpsc::channel::<Conn>(64);
     loop {
         let conn = tokio::select! {
             c = accept(&listener, &settings.limit) => c,
             Some(c) = opened.recv() => {
-                serve_http_connection(&builder, &graceful, &router, c);
+                serve(c);
                 continue;
             }
             () = &mut stop => break,
         };
         let Some(tls) = settings.tls.clone() else {
-            serve_http_connection(&builder, &graceful, &router, Conn::Plain(conn));
+            serve(Conn::Plain(conn));
             continue;
         };
         // The handshake on a task of its own; the connection comes back here to be served
@@ -463,7 +702,30 @@ pub async fn serve_http(
     graceful.shutdown().await;
 }
 
-/// Serves one established HTTP connection, its [`Peer`] in every request's extensions.
+/// How the HTTP connections are served; `keep_alive` off for the health slots.
+fn http_builder(
+    settings: &HttpSettings,
+    keep_alive: bool,
+) -> hyper_util::server::conn::auto::Builder<TokioExecutor> {
+    let mut builder = hyper_util::server::conn::auto::Builder::new(TokioExecutor::new());
+    builder
+        .http1()
+        .timer(TokioTimer::new())
+        .keep_alive(keep_alive)
+        .header_read_timeout(settings.header_read_timeout)
+        // A request head (line and headers) beyond this is refused before it is buffered.
+        .max_buf_size(64 << 10);
+    builder
+        .http2()
+        .timer(TokioTimer::new())
+        .keep_alive_interval(Some(Duration::from_secs(10)))
+        .keep_alive_timeout(Duration::from_secs(20))
+        .max_concurrent_streams(settings.max_streams_per_connection);
+    builder
+}
+
+/// Serves one established HTTP connection, its [`Peer`] in every request's extensions and
+/// each request counted in flight on it until its response is done.
 fn serve_http_connection(
     builder: &hyper_util::server::conn::auto::Builder<TokioExecutor>,
     graceful: &hyper_util::server::graceful::GracefulShutdown,
@@ -472,13 +734,12 @@ fn serve_http_connection(
 ) {
     use tower::ServiceExt;
     let peer = conn.peer();
-    let service =
-        router
-            .clone()
-            .map_request(move |mut req: axum::http::Request<hyper::body::Incoming>| {
-                req.extensions_mut().insert(peer.clone());
-                req
-            });
+    let service = TrackInFlight::new(router.clone()).map_request(
+        move |mut req: axum::http::Request<hyper::body::Incoming>| {
+            req.extensions_mut().insert(peer.clone());
+            req
+        },
+    );
     let service = hyper_util::service::TowerToHyperService::new(service);
     let conn = builder
         .serve_connection_with_upgrades(TokioIo::new(conn), service)
@@ -489,4 +750,90 @@ fn serve_http_connection(
             tracing::debug!(error = %e, "HTTP connection ended");
         }
     });
+}
+
+/// Counts each request in flight on its connection's [`Activity`] (found in the
+/// request's [`Peer`]) from when it arrives until its response body is dropped — for a
+/// gRPC stream, until the stream ends — so an idle connection can be told from a busy
+/// one.
+#[derive(Debug, Clone)]
+pub struct TrackInFlight<S> {
+    inner: S,
+}
+
+impl<S> TrackInFlight<S> {
+    /// Counts the requests `inner` serves.
+    pub fn new(inner: S) -> Self {
+        Self { inner }
+    }
+}
+
+/// The layer of [`TrackInFlight`] (for tonic's server builder).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TrackInFlightLayer;
+
+impl<S> tower::Layer<S> for TrackInFlightLayer {
+    type Service = TrackInFlight<S>;
+
+    fn layer(&self, inner: S) -> Self::Service {
+        TrackInFlight::new(inner)
+    }
+}
+
+impl<S, ReqBody, ResBody> tower::Service<axum::http::Request<ReqBody>> for TrackInFlight<S>
+where
+    S: tower::Service<axum::http::Request<ReqBody>, Response = axum::http::Response<ResBody>>,
+    S::Future: Send + 'static,
+    ResBody: Send + 'static,
+{
+    type Response = axum::http::Response<Guarded<ResBody>>;
+    type Error = S::Error;
+    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, S::Error>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, req: axum::http::Request<ReqBody>) -> Self::Future {
+        let guard = req
+            .extensions()
+            .get::<Peer>()
+            .and_then(|p| p.activity.as_ref())
+            .map(Activity::begin);
+        let response = self.inner.call(req);
+        Box::pin(async move {
+            let r = response.await?;
+            Ok(r.map(|body| Guarded {
+                body: Box::pin(body),
+                _in_flight: guard,
+            }))
+        })
+    }
+}
+
+/// A response body that holds its request's [`InFlight`] until it is dropped.
+#[derive(Debug)]
+pub struct Guarded<B> {
+    body: Pin<Box<B>>,
+    _in_flight: Option<InFlight>,
+}
+
+impl<B: http_body::Body> http_body::Body for Guarded<B> {
+    type Data = B::Data;
+    type Error = B::Error;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<http_body::Frame<Self::Data>, Self::Error>>> {
+        self.body.as_mut().poll_frame(cx)
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.body.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.body.size_hint()
+    }
 }

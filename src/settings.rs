@@ -116,7 +116,7 @@ settings! {
     /// process crash; the last commits may go on power loss).
     durability: val Durability = Durability::Full,
         env "FLEXSTATE_DURABILITY", default "`full`";
-    /// Open runs at once.
+    /// Open runs at once; each shadow bank counts as one more.
     max_runs: val usize = 256,
         env "FLEXSTATE_MAX_RUNS", default "256";
     /// Candidate models per bank.
@@ -175,6 +175,14 @@ settings! {
     /// a gRPC connection that sends nothing, is closed after it.
     header_read_timeout_s: val f64 = 10.0,
         env "FLEXSTATE_HEADER_READ_TIMEOUT_S", default "10";
+    /// A connection (HTTP/2, gRPC, HTTP/1 keep-alive) with no request or stream open for
+    /// this long, s, is closed, however it keeps itself alive (PINGs).
+    idle_connection_timeout_s: val f64 = 30.0,
+        env "FLEXSTATE_IDLE_CONNECTION_TIMEOUT_S", default "30";
+    /// Open connections one client address may hold on each listener (past it a new one
+    /// is closed at once), so one host cannot take every slot.
+    max_connections_per_address: val usize = 256,
+        env "FLEXSTATE_MAX_CONNECTIONS_PER_ADDRESS", default "256";
     /// The largest REST request body, bytes.
     max_body_bytes: val usize = 1 << 20,
         env "FLEXSTATE_MAX_BODY_BYTES", default "1 MiB";
@@ -226,7 +234,8 @@ settings! {
     tls_clients: val Vec<ClientIdentity> = Vec::new(),
         env "FLEXSTATE_TLS_CLIENTS", default "none",
         clap(value_delimiter = ';');
-    /// Open runs one token (or client certificate) may hold at once.
+    /// Open runs one token (or client certificate) may hold at once; each shadow bank
+    /// counts as one more.
     max_runs_per_token: opt usize = None,
         env "FLEXSTATE_MAX_RUNS_PER_TOKEN", default "a quarter of `max_runs`";
     /// REST requests per second one token, and one client address, may make on average
@@ -438,13 +447,39 @@ impl ServeSettings {
         })
     }
 
-    /// The shutdown deadline and the header-read timeout, checked.
-    pub fn timeouts(&self) -> Result<(Duration, Duration), SettingError> {
-        Ok((
-            duration("shutdown_deadline_s", self.shutdown_deadline_s, "s")?,
-            duration("header_read_timeout_s", self.header_read_timeout_s, "s")?,
-        ))
+    /// The shutdown deadline and the connections' timeouts, checked.
+    pub fn timeouts(&self) -> Result<Timeouts, SettingError> {
+        Ok(Timeouts {
+            shutdown_deadline: duration("shutdown_deadline_s", self.shutdown_deadline_s, "s")?,
+            header_read: duration("header_read_timeout_s", self.header_read_timeout_s, "s")?,
+            idle_connection: duration(
+                "idle_connection_timeout_s",
+                self.idle_connection_timeout_s,
+                "s",
+            )?,
+        })
     }
+
+    /// The connections one client address may hold on each listener, checked.
+    pub fn max_connections_per_address(&self) -> Result<usize, SettingError> {
+        count(
+            "max_connections_per_address",
+            self.max_connections_per_address,
+            1 << 20,
+        )
+    }
+}
+
+/// The timeouts of the process and its connections ([`ServeSettings::timeouts`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Timeouts {
+    /// A graceful shutdown's deadline.
+    pub shutdown_deadline: Duration,
+    /// A request head (and a TLS handshake, and a gRPC connection's first byte) must
+    /// arrive within this.
+    pub header_read: Duration,
+    /// A connection with no request or stream open this long is closed.
+    pub idle_connection: Duration,
 }
 
 /// This host's name (`localhost` when it has none): the default node id.

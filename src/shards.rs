@@ -37,7 +37,10 @@ use crate::listen::{self, Conn, ConnectionLimit, Handoff};
 const HANDOFF_QUEUE: usize = 64;
 
 /// How a shard serves its connections: it builds its own server on its thread.
-pub type MakeServer = dyn Fn() -> tonic::transport::server::Router + Send + Sync;
+pub type MakeServer = dyn Fn() -> tonic::transport::server::Router<
+        tower::layer::util::Stack<crate::listen::TrackInFlightLayer, tower::layer::util::Identity>,
+    > + Send
+    + Sync;
 
 struct Shard {
     conns: mpsc::Sender<Handoff>,

@@ -3,7 +3,8 @@
 //! re-read when they change (checked every second), so a renewed certificate is served to
 //! the next handshake while the connections already open keep the session they have.
 //! Optionally, client certificates signed by a configured CA are asked for (mutual TLS);
-//! a verified certificate's subject is what `service::auth` maps to an identity.
+//! a verified certificate's subject, parsed (`dn`), is what `service::auth` maps to an
+//! identity.
 //!
 //! Also the client side the binary's own clients use (`client::Access`): a rustls client
 //! configuration trusting a given CA.
@@ -233,17 +234,11 @@ impl Tls {
     }
 }
 
-/// The subject of a DER certificate as `CN=cell-3,O=Plant` (attributes in the
-/// certificate's order, joined by commas without spaces), the form client identities are
-/// written in.
-pub fn subject_of(der: &[u8]) -> Option<String> {
+/// The subject of a DER certificate as a parsed name (`dn`), compared with the client
+/// identities' by attribute, never as text.
+pub fn subject_of(der: &[u8]) -> Option<crate::dn::DistinguishedName> {
     let (_, cert) = x509_parser::parse_x509_certificate(der).ok()?;
-    Some(normalise_subject(&cert.subject().to_string()))
-}
-
-/// A subject written by hand (`CN=cell-3, O=Plant`) in the form [`subject_of`] gives.
-pub fn normalise_subject(s: &str) -> String {
-    s.split(',').map(str::trim).collect::<Vec<_>>().join(",")
+    crate::dn::DistinguishedName::of_x509(cert.subject())
 }
 
 /// A rustls client configuration trusting the CAs in `ca` (PEM), for the binary's own

@@ -454,64 +454,6 @@ async fn undecodable_and_oversized_frames_end_the_stream_with_an_error() {
     s.stop();
 }
 
-/// A tmpfs of `size_mb` mounted for the test (root only), unmounted when dropped.
-struct SmallDisk {
-    dir: std::path::PathBuf,
-}
-
-impl SmallDisk {
-    fn mount(name: &str, size_mb: u32) -> Option<Self> {
-        if !is_root() {
-            eprintln!("skipped: mounting a small filesystem needs root (CI runs as root)");
-            return None;
-        }
-        let dir =
-            std::env::temp_dir().join(format!("flexstate-disk-{name}-{}", std::process::id()));
-        let _ = std::process::Command::new("umount").arg(&dir).status();
-        std::fs::create_dir_all(&dir).unwrap();
-        let ok = std::process::Command::new("mount")
-            .args(["-t", "tmpfs", "-o", &format!("size={size_mb}m"), "tmpfs"])
-            .arg(&dir)
-            .status()
-            .unwrap()
-            .success();
-        assert!(ok, "mount -t tmpfs failed (as root)");
-        Some(Self { dir })
-    }
-
-    /// Writes zeros into `filler` until the filesystem is full.
-    fn fill(&self) {
-        use std::io::Write;
-        let mut f = std::fs::File::create(self.dir.join("filler")).unwrap();
-        let block = vec![0u8; 64 << 10];
-        while f.write_all(&block).is_ok() {}
-        let _ = f.sync_all();
-    }
-
-    fn free(&self) {
-        std::fs::remove_file(self.dir.join("filler")).unwrap();
-    }
-}
-
-impl Drop for SmallDisk {
-    fn drop(&mut self) {
-        let _ = std::process::Command::new("umount")
-            .arg("-l")
-            .arg(&self.dir)
-            .status();
-        let _ = std::fs::remove_dir_all(&self.dir);
-    }
-}
-
-fn is_root() -> bool {
-    std::fs::read_to_string("/proc/self/status")
-        .map(|s| {
-            s.lines()
-                .any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"))
-        })
-        .unwrap_or(false)
-}
-
 /// Item 6: with the disk full, the streaming run ends UNAVAILABLE within the failure
 /// timeout (acknowledged samples stored, nothing acknowledged that is not), `/readyz` is
 /// 503 with the reason, new runs and writes are refused with UNAVAILABLE / 503 and
@@ -880,7 +822,9 @@ async fn a_connection_flood_is_bounded_timed_out_and_forgotten() {
     let db = temp_db("faults-flood");
     let config = config_file(
         "flood",
-        "max_http_connections = 1000\nheader_read_timeout_s = 4.0\n",
+        // One address may take every slot here (the per-address cap is tested in
+        // tests/hardening.rs).
+        "max_http_connections = 1000\nmax_connections_per_address = 2000\nheader_read_timeout_s = 4.0\n",
     );
     let s = Server::start(&db, &["--config", &config]);
     provision(&s).await;

@@ -15,36 +15,6 @@ use flexstate::grpc::proto::estimation_service_client::EstimationServiceClient;
 use reqwest::Method;
 use serde_json::Value;
 
-async fn provision_as(s: &Server, admin: &str) {
-    let c = reqwest::Client::new();
-    for (path, body) in [
-        ("/api/v1/robots?id=flashman", robot_json()),
-        (
-            "/api/v1/banks?id=payload",
-            flexstate::demo::DEMO_BANK_JSON.to_owned(),
-        ),
-    ] {
-        let r = request(&c, s, Method::POST, path, Some(admin), Some(&body)).await;
-        assert_eq!(r.status(), 201);
-    }
-}
-
-/// Waits until the stream has started (Some(run id)) or ended with an error (None).
-async fn started(stream: &OpenStream) -> Result<String, tonic::Status> {
-    loop {
-        {
-            let r = stream.received.lock().unwrap();
-            if !r.run_id.is_empty() {
-                return Ok(r.run_id.clone());
-            }
-            if let Some(e) = &r.error {
-                return Err(e.clone());
-            }
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-}
-
 #[tokio::test(flavor = "multi_thread")]
 async fn one_token_opening_300_streams_leaves_room_for_another_tokens_run() {
     let db = temp_db("runs-per-token");
@@ -276,9 +246,9 @@ async fn every_configuration_and_token_change_is_in_the_audit_trail() {
             )
         })
         .collect();
-    let user = std::env::var("USER")
-        .or_else(|_| std::env::var("LOGNAME"))
-        .unwrap_or_else(|_| "unknown".into());
+    // The effective OS user, as `Actor::cli` names it (never `$USER`).
+    let user = std::process::Command::new("id").arg("-un").output().unwrap();
+    let user = String::from_utf8(user.stdout).unwrap().trim().to_owned();
     let who = |a: &str, addr: &str, act: &str, kind: &str, t: &str, rev: Value| {
         (
             a.to_owned(),

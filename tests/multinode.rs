@@ -1,6 +1,7 @@
 //! Several `flexstate serve` nodes on one PostgreSQL store (a throwaway cluster this test
 //! starts, `initdb` into a temporary directory): failover when a node is killed, fencing
-//! of a node that was paused past its lease, and conditional updates racing across nodes.
+//! of a node that was paused past its lease, and conditional updates racing across nodes;
+//! and a node whose PostgreSQL server is restarted or frozen (SIGSTOP) mid-run (issue 34).
 
 mod common;
 
@@ -78,6 +79,11 @@ async fn resume_when_free(s: &Server, run_id: &str, acked: u64) -> (OpenStream, 
 
 /// The run's stored samples: every seq of 0..N exactly once, in order.
 async fn assert_stored_once(s: &Server, run_id: &str) {
+    assert_n_stored_once(s, run_id, N).await;
+}
+
+/// The run's stored samples: every seq of 0..n exactly once, in order.
+async fn assert_n_stored_once(s: &Server, run_id: &str, n: u64) {
     let (st, page) = get(s, &format!("/api/v1/runs/{run_id}/samples")).await;
     assert_eq!(st, 200, "{page}");
     let seqs: Vec<u64> = page["samples"]
@@ -86,7 +92,7 @@ async fn assert_stored_once(s: &Server, run_id: &str) {
         .iter()
         .map(|x| x["seq"].as_u64().unwrap())
         .collect();
-    assert_eq!(seqs, (0..N).collect::<Vec<_>>(), "run {run_id}");
+    assert_eq!(seqs, (0..n).collect::<Vec<_>>(), "run {run_id}");
 }
 
 /// The cycle analysis without what depends on how the samples came (resends).
@@ -356,4 +362,140 @@ async fn racing_updates_on_two_nodes_have_one_winner() {
     }
     a.stop();
     b.stop();
+}
+
+/// What happens to the database mid-run.
+#[derive(Debug, Clone, Copy)]
+enum Outage {
+    /// Stopped (every connection cut) for a while, then started again.
+    Restart,
+    /// Frozen (SIGSTOP) for 30 s: connections stay open and nothing answers.
+    Freeze,
+}
+
+/// A run streams while the database goes away for longer than the failure timeout: the
+/// stream ends UNAVAILABLE after that timeout naming the seq it is stored up to, `/readyz`
+/// is 503 with the reason, the node is ready again by itself once the database is back,
+/// nothing acknowledged is lost and the run resumes gap-free.
+async fn a_store_outage_mid_run_loses_nothing_acknowledged(outage: Outage) {
+    const SAMPLES: u64 = 6_000;
+    let cluster = PgCluster::start(false).unwrap_or_else(|e| panic!("{e}"));
+    let flexstate::store::DatabaseUrl::Postgres(url) = cluster.database().await.unwrap() else {
+        unreachable!()
+    };
+    let name = format!("pg-{outage:?}").to_lowercase();
+    let config = config_file(&name, "store_failure_timeout_s = 1.5\n");
+    let s = Server::start(&url, &["--config", &config]);
+    provision(&s).await;
+    let (frames, layout) = cell_frames(SAMPLES, 20);
+    let stream = open_stream(&s).await;
+    stream.tx.send(start_frame(layout)).await.unwrap();
+    for f in &frames[..100] {
+        stream.tx.send(f.clone()).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    assert!(
+        eventually(Duration::from_secs(5), || async {
+            stream.last_ack() == Some(1_999)
+        })
+        .await
+    );
+    match outage {
+        Outage::Restart => cluster.stop_server().unwrap(),
+        Outage::Freeze => cluster.signal_server("STOP").unwrap(),
+    }
+    let down = Instant::now();
+    // The cell keeps streaming until the server ends the stream.
+    let mut sent = 100;
+    while !stream.ended() && down.elapsed() < Duration::from_secs(20) {
+        if sent < frames.len() {
+            let _ = stream.tx.send(frames[sent].clone()).await;
+            sent += 1;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(stream.ended(), "{outage:?}: the stream kept going");
+    let ended_after = down.elapsed();
+    assert!(
+        ended_after < Duration::from_secs(9),
+        "{outage:?}: ended after {ended_after:?}"
+    );
+    let (run_id, acked, error) = {
+        let r = stream.received.lock().unwrap();
+        (
+            r.run_id.clone(),
+            r.acks.iter().copied().max().unwrap(),
+            r.error.clone(),
+        )
+    };
+    let e = error.expect("ended with an error");
+    assert_eq!(e.code(), Code::Unavailable, "{outage:?}: {e:?}");
+    let named: u64 = e
+        .message()
+        .split("stored up to seq ")
+        .nth(1)
+        .and_then(|t| t.split(|c: char| !c.is_ascii_digit()).next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no durable seq named: {}", e.message()));
+    assert!(named >= acked, "{named} < {acked}");
+    // Not ready while the database is away, with the reason.
+    let r = reqwest::get(s.url("/readyz")).await.unwrap();
+    assert_eq!(r.status().as_u16(), 503);
+    let body: Value = r.json().await.unwrap();
+    let detail = body["detail"].as_str().unwrap().to_owned();
+    assert!(
+        detail.contains("store") || detail.contains("database"),
+        "{body}"
+    );
+
+    match outage {
+        Outage::Restart => {
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            cluster.start_server().unwrap();
+        }
+        Outage::Freeze => {
+            tokio::time::sleep(Duration::from_secs(30).saturating_sub(down.elapsed())).await;
+            cluster.signal_server("CONT").unwrap();
+        }
+    }
+    assert!(
+        eventually(Duration::from_secs(20), || async {
+            get(&s, "/readyz").await.0 == 200
+        })
+        .await,
+        "{outage:?}: not ready again"
+    );
+    let path = format!("/api/v1/runs/{run_id}");
+    assert!(
+        eventually(Duration::from_secs(10), || async {
+            get(&s, &path).await.1["status"] == "interrupted"
+        })
+        .await,
+        "{:?}",
+        get(&s, &path).await
+    );
+    // Everything acknowledged is stored, with no hole (a commit the frozen database held
+    // may have landed when it woke, past the last Ack).
+    let (_, run) = get(&s, &path).await;
+    let durable = run["durable_seq"].as_u64().unwrap();
+    assert!(durable >= acked, "{run}");
+    assert_eq!(run["samples"].as_u64(), Some(durable + 1), "{run}");
+    // The cell resumes from its last Ack and resends the rest: gap-free to the end.
+    let mut rest = vec![resume_frame(&run_id, acked)];
+    rest.extend(frames_from(&frames, acked + 1));
+    rest.push(finish_frame());
+    let r = exchange(&s, rest).await;
+    assert!(r.error.is_none(), "{outage:?}: {:?}", r.error);
+    assert_n_stored_once(&s, &run_id, SAMPLES).await;
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_database_restarted_mid_run_loses_nothing_acknowledged() {
+    a_store_outage_mid_run_loses_nothing_acknowledged(Outage::Restart).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_database_frozen_mid_run_loses_nothing_acknowledged() {
+    a_store_outage_mid_run_loses_nothing_acknowledged(Outage::Freeze).await;
 }

@@ -36,11 +36,18 @@ fn ca(name: &str) -> Ca {
 /// A certificate and key (PEM) signed by `ca`, for `names` (DNS names or IP addresses),
 /// with subject `CN=cn`.
 fn leaf(ca: &Ca, cn: &str, names: &[&str]) -> (String, String) {
+    leaf_with(ca, &[(DnType::CommonName, cn)], names)
+}
+
+/// A certificate and key signed by `ca` whose subject's RDNs are `subject`, in order.
+fn leaf_with(ca: &Ca, subject: &[(DnType, &str)], names: &[&str]) -> (String, String) {
     let key = KeyPair::generate().unwrap();
     let mut params =
         CertificateParams::new(names.iter().map(|n| n.to_string()).collect::<Vec<_>>()).unwrap();
     params.distinguished_name = rcgen::DistinguishedName::new();
-    params.distinguished_name.push(DnType::CommonName, cn);
+    for (kind, value) in subject {
+        params.distinguished_name.push(kind.clone(), *value);
+    }
     let cert = params.signed_by(&key, &ca.issuer).unwrap();
     (cert.pem(), key.serialize_pem())
 }
@@ -341,6 +348,69 @@ async fn a_replaced_certificate_is_served_to_new_handshakes_while_an_open_stream
     s.stop();
 }
 
+/// Issue 34 item 2: a client certificate's subject is compared as a parsed name. A
+/// certificate from the trusted CA whose one CN is `cell-3,O=Plant` is not the identity
+/// of subject `CN=cell-3,O=Plant` (two attributes); the certificate that has those two is.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_comma_inside_a_certificate_name_is_not_a_second_attribute() {
+    let db = temp_db("tls-comma");
+    let dir = db.parent().unwrap().join("tls-comma-pki");
+    std::fs::create_dir_all(&dir).unwrap();
+    let (server_ca, client_ca) = (ca("server CA"), ca("cell CA"));
+    let files = server_files(&dir, &server_ca, &client_ca);
+    let s = start_tls(
+        &db,
+        &files,
+        &["--tls-clients", "cell-3:operator:CN=cell-3, O=Plant"],
+    );
+    let genuine = leaf_with(
+        &client_ca,
+        &[
+            (DnType::CommonName, "cell-3"),
+            (DnType::OrganizationName, "Plant"),
+        ],
+        &[],
+    );
+    let impostor = leaf(&client_ca, "cell-3,O=Plant", &[]);
+    let r = https(&server_ca, Some(&genuine))
+        .get(s.url("/api/v1/runs"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "the configured subject is let in");
+    let r = https(&server_ca, Some(&impostor))
+        .get(s.url("/api/v1/runs"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        r.status(),
+        401,
+        "one CN with a comma in it was taken for two attributes"
+    );
+    let body: serde_json::Value = r.json().await.unwrap();
+    // Named with its escape, so the log and the client see which certificate it was.
+    assert!(
+        body["detail"]
+            .as_str()
+            .unwrap()
+            .contains(r"CN=cell-3\,O\=Plant"),
+        "{body}"
+    );
+    // Over gRPC alike: the impostor cannot open a run.
+    let mut client = channel(&s, &server_ca, Some(&impostor)).await.unwrap();
+    let frames = vec![start_frame(vec!["cart".into(), "mid".into(), "tip".into()])];
+    let code = match client.run(tokio_stream::iter(frames)).await {
+        Err(status) => status.code(),
+        Ok(resp) => match resp.into_inner().message().await {
+            Err(status) => status.code(),
+            Ok(_) => tonic::Code::Ok,
+        },
+    };
+    assert_eq!(code, tonic::Code::Unauthenticated);
+    s.stop();
+}
+
 #[test]
 fn tls_settings_that_cannot_work_stop_the_start_naming_the_setting() {
     let db = temp_db("tls-bad");
@@ -374,6 +444,15 @@ fn tls_settings_that_cannot_work_stop_the_start_naming_the_setting() {
         (
             vec!["--tls-clients", "cell:superuser:CN=cell"],
             "expected reader, operator or admin",
+        ),
+        // A subject that is no distinguished name stops the start, naming it.
+        (
+            vec!["--tls-clients", "cell:operator:CN=a\"b"],
+            "'\"' must be escaped",
+        ),
+        (
+            vec!["--tls-clients", "cell:operator:XX=cell"],
+            "'XX' is not an attribute type",
         ),
     ] {
         let o = serve_command(&db).args(&args).output().unwrap();

@@ -26,7 +26,7 @@ use super::stream::{Driver, DriverParts, FINAL_SEND, ReplyLimits, ShadowTarget, 
 use crate::error::ServiceError;
 use crate::listen::Peer;
 use crate::service::AppState;
-use crate::service::auth::{Credentials, Role, bearer};
+use crate::service::auth::{Caller, Credentials, Role, bearer};
 use crate::service::runs::{self, OpenRun};
 use crate::service::shadows::{self, ShadowRun};
 use crate::store::RunRow;
@@ -71,7 +71,7 @@ impl proto::estimation_service_server::EstimationService for EstimationService {
             .unwrap_or_default();
         let creds = Credentials {
             secret: secret.as_deref(),
-            subject: peer.subject.as_deref(),
+            subject: peer.subject.as_ref(),
         };
         let identity = self
             .state
@@ -81,13 +81,13 @@ impl proto::estimation_service_server::EstimationService for EstimationService {
             .map_err(|e| e.to_status())?;
         // The token the stream runs under is re-checked every second while it is open; a
         // certificate identity lasts as long as the server's settings.
-        let caller = Caller {
+        let caller = StreamCaller {
             token: identity
                 .as_ref()
                 .filter(|i| i.subject.is_none())
                 .and(secret),
             certificate: identity.as_ref().is_some_and(|i| i.subject.is_some()),
-            owner: identity.map(|i| i.name),
+            who: Caller { identity, peer },
         };
         let (tx, rx) = mpsc::channel(OUTBOUND);
         let state = self.state.clone();
@@ -112,21 +112,21 @@ impl proto::estimation_service_server::EstimationService for EstimationService {
 }
 
 /// Who a stream runs for.
-struct Caller {
+struct StreamCaller {
     /// The bearer secret, re-checked while the stream is open (`None`: no token, or a
     /// certificate identity).
     token: Option<String>,
     /// Let in by a client certificate.
     certificate: bool,
-    /// The identity's name, for the per-token run limit.
-    owner: Option<String>,
+    /// The identity and its connection: the run's owner and the per-token run limit.
+    who: Caller,
 }
 
 async fn drive(
     state: AppState,
     mut inbound: Streaming<proto::ClientFrame>,
     tx: Tx,
-    caller: Caller,
+    caller: StreamCaller,
 ) -> Result<(), ServiceError> {
     let mut shutdown = state.shutdown.clone();
     let first = tokio::select! {
@@ -144,8 +144,8 @@ async fn drive(
     state.check_writable()?;
     let resumed = matches!(first, In::Resume(_));
     let open = match first {
-        In::Start(s) => runs::start(&state, convert::start(s), caller.owner.as_deref()).await?,
-        In::Resume(r) => runs::resume(&state, convert::resume(r), caller.owner.as_deref()).await?,
+        In::Start(s) => runs::start(&state, convert::start(s), &caller.who).await?,
+        In::Resume(r) => runs::resume(&state, convert::resume(r), &caller.who).await?,
         In::Samples(_) | In::Event(_) | In::Finish(_) => {
             state.metrics.reject("before_start");
             return Err(ServiceError::precondition(

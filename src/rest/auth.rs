@@ -14,36 +14,8 @@ use axum::response::{IntoResponse, Response};
 use crate::error::ServiceError;
 use crate::listen::Peer;
 use crate::service::AppState;
-use crate::service::auth::{Credentials, Identity, Role, bearer};
-use crate::store::audit::Actor;
-
-/// Who made a request: in the extensions of every request past the token check (the
-/// audit trail's who and from where).
-#[derive(Debug, Clone)]
-pub struct Caller {
-    /// The authenticated identity (`None` while authentication is off).
-    pub identity: Option<Identity>,
-    /// The connection it came on.
-    pub peer: Peer,
-}
-
-impl Caller {
-    /// Who, for the audit trail: the token name or certificate subject, else `anonymous`.
-    pub fn actor(&self) -> &str {
-        self.identity.as_ref().map_or("anonymous", Identity::actor)
-    }
-
-    /// Who and from where, for the audit trail.
-    pub fn audit_actor(&self) -> Actor {
-        Actor {
-            who: self.actor().to_owned(),
-            address: self
-                .peer
-                .addr
-                .map_or_else(|| "unknown".to_owned(), |a| a.ip().to_string()),
-        }
-    }
-}
+pub use crate::service::auth::Caller;
+use crate::service::auth::{Credentials, Role, bearer};
 
 /// The role a request needs, `None` for the open routes.
 pub fn needed_role(method: &Method, path: &str, open_metrics: bool) -> Option<Role> {
@@ -86,7 +58,7 @@ pub async fn require_token(State(s): State<AppState>, mut req: Request, next: Ne
     let peer = req.extensions().get::<Peer>().cloned().unwrap_or_default();
     let creds = Credentials {
         secret: secret.as_deref(),
-        subject: peer.subject.as_deref(),
+        subject: peer.subject.as_ref(),
     };
     match s.auth.check(&s.store, creds, need).await {
         Ok(identity) => {

@@ -411,6 +411,7 @@ pub async fn robot_model(
             .map_err(|e| ServiceError::invalid("sample_rate_hz", e.to_string()))?;
     }
     let (_, robot) = s.robot(&id, q.revision).await?;
+    check_model_at(&robot, q.at)?;
     let report = tokio::task::spawn_blocking(move || {
         ModelReport::of_source(&robot, q.at, q.sample_rate_hz).map(|(r, _)| r)
     })
@@ -420,6 +421,35 @@ pub async fn robot_model(
     Ok(Json(
         serde_json::to_value(report).map_err(|e| ServiceError::Internal(e.to_string()))?,
     ))
+}
+
+/// Refuses an `at` that is no value of the robot's parameter (422 naming `at`): not a
+/// finite number, or outside a modal robot's listed sets. A link or chain robot has no
+/// parameter axis and ignores it.
+fn check_model_at(robot: &ModelSource, at: Option<f64>) -> Result<(), ServiceError> {
+    let Some(at) = at else {
+        return Ok(());
+    };
+    if !at.is_finite() {
+        return Err(ServiceError::invalid(
+            "at",
+            format!("{at} is not a finite number"),
+        ));
+    }
+    if let ModelSource::Imported(r) = robot {
+        let values = r.values();
+        let (lo, hi) = (values[0], values[values.len() - 1]);
+        if !(lo..=hi).contains(&at) {
+            return Err(ServiceError::invalid(
+                "at",
+                format!(
+                    "{at} is outside the listed sets of {}: allowed [{lo}, {hi}]",
+                    r.spec().parameter
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Sensor placement for the robot: the same request keys and JSON as `flexstate placement

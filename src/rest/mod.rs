@@ -101,6 +101,21 @@ pub fn router(state: AppState) -> axum::Router {
         .layer(tower_http::trace::TraceLayer::new_for_http())
 }
 
+/// What a connection in one of the HTTP listener's health slots (`listen::HEALTH_SLOTS`)
+/// is served when every other slot is taken: `/healthz` and `/readyz`, and a 503 naming
+/// why for anything else.
+pub fn health_router(state: AppState) -> axum::Router {
+    axum::Router::new()
+        .route("/healthz", axum::routing::get(healthz))
+        .route("/readyz", axum::routing::get(readyz))
+        .fallback(|| async {
+            ServiceError::Unavailable(
+                "every connection slot of this server is taken; only /healthz and /readyz answer now, retry later".into(),
+            )
+        })
+        .with_state(state)
+}
+
 /// The error responses of every operation, written once instead of on every handler: each
 /// is `application/problem+json` with the `Problem` schema (axum's `Json` would otherwise
 /// document them as `application/json`), and each operation lists the ones the shared
@@ -256,6 +271,9 @@ async fn method_not_allowed(method: axum::http::Method, uri: axum::http::Uri) ->
     }
 }
 
+/// How long `/readyz` waits for the database.
+const READY_PROBE: std::time::Duration = std::time::Duration::from_secs(2);
+
 /// Liveness: the process answers.
 #[utoipa::path(get, path = "/healthz", responses((status = 200, description = "alive: `{\"status\": \"ok\"}`", body = Object)))]
 async fn healthz() -> Json<serde_json::Value> {
@@ -271,14 +289,18 @@ async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, Se
     }
     if let crate::store::writer::StoreHealth::Failed { since } = *s.health.borrow() {
         return Err(ServiceError::Unavailable(format!(
-            "the store has not committed for {:.1} s (a full or read-only disk?); runs are ended and writes refused until it does (the cause is in the server log)",
+            "the store has not committed for {:.1} s (a full or read-only disk, or a database that is down or does not answer?); runs are ended and writes refused until it does (the cause is in the server log)",
             since.elapsed().as_secs_f64()
         )));
     }
-    let Ok((applied, known)) = s.store.schema_versions().await else {
-        return Err(ServiceError::Unavailable(
-            "the database does not answer".into(),
-        ));
+    // A database that hangs (a frozen server, a cut network) is as unready as one that
+    // refuses: the probe is bounded.
+    let versions = tokio::time::timeout(READY_PROBE, s.store.schema_versions()).await;
+    let Ok(Ok((applied, known))) = versions else {
+        return Err(ServiceError::Unavailable(format!(
+            "the database does not answer (within {} s)",
+            READY_PROBE.as_secs()
+        )));
     };
     if applied < known {
         return Err(ServiceError::Unavailable(format!(

@@ -423,29 +423,15 @@ pub async fn run_csv(
     let end = to.min(run.durable_seq.unwrap_or(0));
     let empty = run.durable_seq.is_none() || end < from;
     let filename = format!("attachment; filename=\"run-{}.csv\"", run.id);
-    // (next seq to read, rows seen so far for the decimation); None when done.
-    let start = (!empty).then_some((from, 0usize));
+    let start = if empty {
+        CsvCursor::Done
+    } else {
+        CsvCursor::Next { seq: from, seen: 0 }
+    };
     let store = s.store.clone();
     let pages = futures_util::stream::unfold(start, move |cursor| {
-        let store = store.clone();
-        let run = run.clone();
-        async move {
-            let (next, mut seen) = cursor?;
-            let page = match store.page(&run, next, end, CSV_PAGE).await {
-                Ok(p) => p,
-                Err(e) => return Some((Err(std::io::Error::other(e.to_string())), None)),
-            };
-            let mut out = String::with_capacity(page.samples.len() * 160);
-            for (smp, est) in page.samples.iter().zip(&page.estimates) {
-                seen += 1;
-                if (seen - 1) % every == 0 {
-                    csv_row(&mut out, smp, est);
-                }
-            }
-            let next = page.next;
-            let cursor = next.map(|n| (n, seen));
-            Some((Ok(axum::body::Bytes::from(out)), cursor))
-        }
+        let (store, run) = (store.clone(), run.clone());
+        async move { csv_page(&store, &run, end, every, cursor).await }
     });
     let body = futures_util::StreamExt::chain(
         futures_util::stream::once(async move {
@@ -460,6 +446,62 @@ pub async fn run_csv(
         ],
         axum::body::Body::from_stream(body),
     ))
+}
+
+/// Where a CSV export stands between two pages.
+enum CsvCursor {
+    /// The next seq to read, and the rows seen so far (for the decimation).
+    Next { seq: u64, seen: usize },
+    /// A page failed: its trailer went out, the body is to be aborted.
+    Failed,
+    /// Everything is out.
+    Done,
+}
+
+/// The next piece of a CSV export: a page of rows; or, when the store fails mid-stream,
+/// a trailing `# error` line with an error id (logged with the run and the seqs it could
+/// not read), then an aborted body (the chunked encoding never terminated), so a client
+/// can always tell an incomplete export from a whole one.
+async fn csv_page(
+    store: &crate::store::Store,
+    run: &crate::store::RunRow,
+    end: u64,
+    every: usize,
+    cursor: CsvCursor,
+) -> Option<(std::io::Result<axum::body::Bytes>, CsvCursor)> {
+    let (next, mut seen) = match cursor {
+        CsvCursor::Next { seq, seen } => (seq, seen),
+        CsvCursor::Failed => {
+            // hyper drops what it has not written yet when a body fails: the trailer goes
+            // out first (the connection flushes while this waits).
+            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+            let abort = std::io::Error::other("the CSV export failed mid-stream");
+            return Some((Err(abort), CsvCursor::Done));
+        }
+        CsvCursor::Done => return None,
+    };
+    let page = match store.page(run, next, end, CSV_PAGE).await {
+        Ok(p) => p,
+        Err(e) => {
+            let id = uuid::Uuid::new_v4().simple().to_string();
+            tracing::error!(error_id = %id, run = %run.id, from_seq = next, error = %e, "the CSV export failed mid-stream");
+            let trailer = format!(
+                "# error: export incomplete, rows from seq {next} on are missing (error id {id}; the cause is in the server's log)\n"
+            );
+            return Some((Ok(axum::body::Bytes::from(trailer)), CsvCursor::Failed));
+        }
+    };
+    let mut out = String::with_capacity(page.samples.len() * 160);
+    for (smp, est) in page.samples.iter().zip(&page.estimates) {
+        seen += 1;
+        if (seen - 1) % every == 0 {
+            csv_row(&mut out, smp, est);
+        }
+    }
+    let cursor = page
+        .next
+        .map_or(CsvCursor::Done, |seq| CsvCursor::Next { seq, seen });
+    Some((Ok(axum::body::Bytes::from(out)), cursor))
 }
 
 fn csv_row(out: &mut String, smp: &SampleRecord, est: &EstimateRecord) {

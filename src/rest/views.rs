@@ -80,6 +80,9 @@ pub struct RunJson {
     /// streamed run.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub source_run_id: Option<String>,
+    /// The identity (token or client-certificate name) that started it: only it or an
+    /// admin may resume it. `null`: started with authentication off, or a replay.
+    pub owner: Option<String>,
 }
 
 impl From<RunRow> for RunJson {
@@ -106,6 +109,7 @@ impl From<RunRow> for RunJson {
             unusable_samples: r.unusable_samples,
             summary: r.summary,
             source_run_id: r.source_run_id,
+            owner: r.owner,
         }
     }
 }

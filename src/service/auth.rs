@@ -1,9 +1,14 @@
 //! Who a request comes from and what it may do (issue 17): authentication is on as soon as
 //! the store holds a token, and then every request but the health checks carries one
 //! (`Authorization: Bearer …` over HTTP, the `authorization` metadata over gRPC) whose role
-//! covers what it asks. With no token a loopback server is open, as the quick start needs;
-//! `App::start` refuses a non-loopback listener without tokens unless told
-//! `insecure_no_auth`.
+//! covers what it asks. With no token a loopback server is open, as the quick start needs.
+//!
+//! A server with a listener another machine can reach is *locked* for its whole life (the
+//! bind rule, issue 34): authentication stays on even when the last token is revoked, so
+//! a token rotation (revoke, then create) never opens it, and with no token nothing but
+//! the health checks and the login page answers until one is made on the host
+//! (`flexstate token create`). `App::start` refuses such a listener without tokens unless
+//! told `insecure_no_auth`, the only way to serve it open.
 //!
 //! A client certificate the TLS handshake verified stands in for a token when its subject
 //! is one of the settings' `tls_clients` (`NAME:ROLE:SUBJECT`); those identities turn
@@ -15,8 +20,10 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use crate::dn::DistinguishedName;
 use crate::error::ServiceError;
 use crate::store::Store;
+use crate::store::audit::Actor;
 pub use crate::store::tokens::Role;
 
 /// Who a request comes from, once authenticated.
@@ -37,13 +44,62 @@ impl Identity {
     }
 }
 
+/// Who made a request or opened a stream: in the extensions of every HTTP request past the
+/// token check, and held by every run stream (the audit trail's who and from where, a
+/// run's owner).
+#[derive(Debug, Clone)]
+pub struct Caller {
+    /// The authenticated identity (`None` while authentication is off).
+    pub identity: Option<Identity>,
+    /// The connection it came on.
+    pub peer: crate::listen::Peer,
+}
+
+impl Caller {
+    /// Who, for the audit trail: the token name or certificate subject, else `anonymous`.
+    pub fn actor(&self) -> &str {
+        self.identity.as_ref().map_or("anonymous", Identity::actor)
+    }
+
+    /// Who and from where, for the audit trail.
+    pub fn audit_actor(&self) -> Actor {
+        Actor {
+            who: self.actor().to_owned(),
+            address: self
+                .peer
+                .addr
+                .map_or_else(|| "unknown".to_owned(), |a| a.ip().to_string()),
+        }
+    }
+
+    /// The identity a run it opens is owned by, and its limits are counted for.
+    pub fn owner(&self) -> Option<&str> {
+        self.identity.as_ref().map(|i| i.name.as_str())
+    }
+
+    /// Refuses to let it attach to `run` (resume it, send samples to it, finish it) unless
+    /// the run has no owner, it is the owner, it is an admin, or authentication is off:
+    /// PERMISSION_DENIED naming the run and its owner.
+    pub fn check_owns(&self, run_id: &str, owner: Option<&str>) -> Result<(), ServiceError> {
+        let (Some(owner), Some(me)) = (owner, &self.identity) else {
+            return Ok(());
+        };
+        if me.name == owner || me.role == Role::Admin {
+            return Ok(());
+        }
+        Err(ServiceError::PermissionDenied(format!(
+            "run {run_id} is owned by '{owner}': only its owner or an admin may resume it, stream into it or finish it"
+        )))
+    }
+}
+
 /// What a request presents: a bearer secret, a verified client-certificate subject.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Credentials<'a> {
     /// The `Bearer` secret.
     pub secret: Option<&'a str>,
     /// The verified client certificate's subject.
-    pub subject: Option<&'a str>,
+    pub subject: Option<&'a DistinguishedName>,
 }
 
 /// A client certificate's identity from the settings: `NAME:ROLE:SUBJECT`.
@@ -53,8 +109,8 @@ pub struct ClientIdentity {
     pub name: String,
     /// What it may do.
     pub role: Role,
-    /// The certificate subject, as `tls::normalise_subject` writes it.
-    pub subject: String,
+    /// The certificate subject, compared as a parsed name (`dn`).
+    pub subject: DistinguishedName,
 }
 
 impl std::str::FromStr for ClientIdentity {
@@ -73,12 +129,11 @@ impl std::str::FromStr for ClientIdentity {
                 "'{name}': a name is 1–128 letters, digits, '-', '_' or '.'"
             ));
         }
-        let subject = crate::tls::normalise_subject(subject);
-        if !subject.contains('=') {
-            return Err(format!(
-                "'{subject}': a subject is attributes like CN=cell-3,O=Plant"
-            ));
-        }
+        let subject = subject.parse().map_err(|e| {
+            format!(
+                "'{s}': its subject is not a distinguished name like CN=cell-3,O=Plant (RFC 4514, the certificate's order): {e}"
+            )
+        })?;
         Ok(Self {
             name: name.to_owned(),
             role: role.parse()?,
@@ -106,22 +161,32 @@ impl<'de> serde::Deserialize<'de> for ClientIdentity {
     }
 }
 
-/// Whether authentication is on (the store holds a token, or client identities are
-/// configured), refreshed when tokens change over REST and every second (`flexstate token`
-/// beside a running server).
+/// Whether authentication is on (the server is locked by the bind rule, the store holds a
+/// token, or client identities are configured), refreshed when tokens change over REST and
+/// every second (`flexstate token` beside a running server).
 #[derive(Debug, Clone, Default)]
 pub struct Auth {
     enforced: Arc<AtomicBool>,
+    /// On whatever the store holds (a reachable listener, served without
+    /// `insecure_no_auth`).
+    locked: bool,
     clients: Arc<Vec<ClientIdentity>>,
 }
 
 impl Auth {
-    /// Authentication with these client-certificate identities (which turn it on).
-    pub fn new(clients: Vec<ClientIdentity>) -> Self {
+    /// Authentication with these client-certificate identities (which turn it on); with
+    /// `locked`, on for good, tokens or not.
+    pub fn new(clients: Vec<ClientIdentity>, locked: bool) -> Self {
         Self {
-            enforced: Arc::new(AtomicBool::new(!clients.is_empty())),
+            enforced: Arc::new(AtomicBool::new(locked || !clients.is_empty())),
+            locked,
             clients: Arc::new(clients),
         }
+    }
+
+    /// Whether authentication stays on with no token (the bind rule).
+    pub fn locked(&self) -> bool {
+        self.locked
     }
 
     /// Whether requests must carry a token.
@@ -132,8 +197,10 @@ impl Auth {
     /// Re-reads whether the store holds a token.
     pub async fn refresh(&self, store: &Store) -> Result<(), ServiceError> {
         let n = store.token_count().await?;
-        self.enforced
-            .store(n > 0 || !self.clients.is_empty(), Ordering::Relaxed);
+        self.enforced.store(
+            self.locked || n > 0 || !self.clients.is_empty(),
+            Ordering::Relaxed,
+        );
         Ok(())
     }
 
@@ -160,12 +227,12 @@ impl Auth {
                 (name, role, None)
             }
             (None, Some(subject)) => {
-                let Some(c) = self.clients.iter().find(|c| c.subject == subject) else {
+                let Some(c) = self.clients.iter().find(|c| c.subject == *subject) else {
                     return Err(ServiceError::Unauthenticated(format!(
                         "client certificate '{subject}' is not one of this server's tls_clients; add it, or send a token"
                     )));
                 };
-                (c.name.clone(), c.role, Some(subject.to_owned()))
+                (c.name.clone(), c.role, Some(subject.to_string()))
             }
             (None, None) => {
                 return Err(ServiceError::Unauthenticated(

@@ -599,6 +599,7 @@ mod tests {
                 lease_epoch: 1,
                 source_run_id: None,
                 bank_body: None,
+                owner: None,
             },
             effect: CommandEffect::new(0),
             command_m: None,

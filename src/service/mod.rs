@@ -97,6 +97,9 @@ impl Limits {
     }
 }
 
+/// Longest wait to mark a run interrupted when its stream ends (else a task does it later).
+const INTERRUPT_WAIT: Duration = Duration::from_secs(1);
+
 /// What every request handler shares.
 #[derive(Debug, Clone)]
 pub struct AppState {
@@ -108,7 +111,7 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     /// Limits.
     pub limits: Arc<Limits>,
-    /// Runs with a stream attached, and the identity each runs under (`None`: no token).
+    /// Runs with a stream attached, the identity each runs under and its units.
     pub active: Arc<Mutex<ActiveRuns>>,
     /// Becomes true when the server starts shutting down.
     pub shutdown: watch::Receiver<bool>,
@@ -131,8 +134,18 @@ pub struct AppState {
     pub open_metrics: bool,
 }
 
-/// The runs with a stream attached: run id → the identity it runs under.
-pub type ActiveRuns = HashMap<String, Option<String>>;
+/// The runs with a stream attached: run id → what it holds.
+pub type ActiveRuns = HashMap<String, Held>;
+
+/// What one attached run holds of the run limits.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Held {
+    /// The identity it runs under (`None`: no authentication).
+    pub owner: Option<String>,
+    /// Units of `max_runs` and `max_runs_per_token` it takes: one for the run and one per
+    /// shadow bank, each of which costs a bank's work (issue 34).
+    pub units: usize,
+}
 
 /// A run's claim on its id; released on drop.
 #[derive(Debug)]
@@ -153,9 +166,15 @@ impl Drop for ActiveRun {
 
 impl AppState {
     /// Claims run `id` for a stream running under `owner` (a token or certificate
-    /// identity's name): RESOURCE_EXHAUSTED at the server's run limit or the owner's,
+    /// identity's name) with `shadows` shadow banks: RESOURCE_EXHAUSTED when its units (one
+    /// plus one per shadow) do not fit the server's run limit or the owner's,
     /// FAILED_PRECONDITION if another stream has it.
-    pub fn claim(&self, id: &str, owner: Option<&str>) -> Result<ActiveRun, ServiceError> {
+    pub fn claim(
+        &self,
+        id: &str,
+        owner: Option<&str>,
+        shadows: usize,
+    ) -> Result<ActiveRun, ServiceError> {
         let mut s = self
             .active
             .lock()
@@ -166,29 +185,41 @@ impl AppState {
                 "another stream is attached to it; resume after that stream ends (its idle timeout)",
             ));
         }
-        if s.len() >= self.limits.max_runs {
+        let units = 1 + shadows;
+        let open: usize = s.values().map(|h| h.units).sum();
+        if open + units > self.limits.max_runs {
             return Err(ServiceError::exhausted(
                 "runs",
                 format!(
-                    "{} runs are open; this server takes at most {}",
-                    s.len(),
+                    "{open} run units are open and this one takes {units} (one, and one per shadow bank); this server takes at most {}",
                     self.limits.max_runs
                 ),
             ));
         }
         if let Some(owner) = owner {
-            let held = s.values().filter(|o| o.as_deref() == Some(owner)).count();
-            if held >= self.limits.max_runs_per_token {
+            let held: usize = s
+                .values()
+                .filter(|h| h.owner.as_deref() == Some(owner))
+                .map(|h| h.units)
+                .sum();
+            if held + units > self.limits.max_runs_per_token {
                 self.metrics.reject("runs_per_token");
                 return Err(ServiceError::exhausted(
                     "runs_per_token",
                     format!(
-                        "'{owner}' holds {held} open runs, the most one token may (max_runs_per_token); finish one first"
+                        "'{owner}' holds {held} run units and this one takes {units} (one, and one per shadow bank); one token may hold at most {} (max_runs_per_token): finish one first",
+                        self.limits.max_runs_per_token
                     ),
                 ));
             }
         }
-        s.insert(id.to_owned(), owner.map(str::to_owned));
+        s.insert(
+            id.to_owned(),
+            Held {
+                owner: owner.map(str::to_owned),
+                units,
+            },
+        );
         self.metrics.active_runs.inc();
         Ok(ActiveRun {
             id: id.to_owned(),
@@ -207,11 +238,15 @@ impl AppState {
         Ok(())
     }
 
-    /// Marks run `id` interrupted (resumable). If the store cannot take that now (it is
-    /// failing), a task does it once the store commits again, unless a stream has claimed
-    /// the run by then.
+    /// Marks run `id` interrupted (resumable). If the store cannot take that now (it has
+    /// failed, or does not answer within [`INTERRUPT_WAIT`]), a task does it once the store
+    /// commits again, unless a stream has claimed the run by then: a stream's end never
+    /// waits on a database that hangs.
     pub async fn mark_interrupted(&self, id: &str, epoch: u64) {
-        if self.store.interrupt_run(id, epoch).await.is_ok() {
+        if !self.health.borrow().is_failed()
+            && let Ok(Ok(_)) =
+                tokio::time::timeout(INTERRUPT_WAIT, self.store.interrupt_run(id, epoch)).await
+        {
             return;
         }
         let state = self.clone();
@@ -229,7 +264,7 @@ impl AppState {
                     Err(_) => {}
                 }
                 // Claimed: no stream has the run, and none can take it meanwhile.
-                if let Ok(_claim) = state.claim(&id, None) {
+                if let Ok(_claim) = state.claim(&id, None, 0) {
                     match state.store.interrupt_run(&id, epoch).await {
                         // Done, or not this stream's to do any more (taken over, finished).
                         Ok(_) => return,

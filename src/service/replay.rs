@@ -178,6 +178,8 @@ pub async fn prepare(
         reply_every: source.reply_every,
         source_run_id: Some(source.id.clone()),
         bank_body,
+        // Computed by the server, never streamed: no one resumes it.
+        owner: None,
     };
     ctx.store.create_run(&derived).await?;
     let derived = ctx.store.get_run(&derived.id).await?;

@@ -23,6 +23,8 @@ use super::workers::OnBlockingPool;
 use super::{ActiveRun, AppState, Limits};
 use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
+use crate::service::auth::Caller;
+use crate::store::audit::AuditAction;
 use crate::store::codec::EstimateRecord;
 use crate::store::writer::Durable;
 use crate::store::{NewRun, RunRow, Store};
@@ -290,18 +292,20 @@ fn check_layout(
     ))
 }
 
-/// Opens a new run, held by `owner` (the stream's identity) for its per-token limit.
+/// Opens a new run owned by `caller`'s identity (its per-token limit counts it, with its
+/// shadows), recorded in the audit trail.
 pub async fn start(
     state: &AppState,
     s: StartRun,
-    owner: Option<&str>,
+    caller: &Caller,
 ) -> Result<OpenRun, ServiceError> {
+    let owner = caller.owner();
     check_start(&s)?;
     let (robot_rev, robot) = state.stored_robot(&s.robot_id, s.robot_revision).await?;
     let (bank_rev, bank) = state.bank(&s.bank_id, s.bank_revision).await?;
     check_layout(state, &s, &robot, robot_rev.revision)?;
     let run_id = uuid::Uuid::new_v4().simple().to_string();
-    let claim = state.claim(&run_id, owner)?;
+    let claim = state.claim(&run_id, owner, s.shadow_banks.len())?;
     let built = build_bank(&state.limits, &robot, &bank, s.sample_rate_hz).await?;
     let prepared = shadows::prepare(state, &s, &robot, &built).await?;
     let n = built.new_estimate().state.len();
@@ -322,12 +326,17 @@ pub async fn start(
             reply_every: s.reply_every.max(1),
             source_run_id: None,
             bank_body: None,
+            owner: owner.map(str::to_owned),
         })
+        .await?;
+    state
+        .store
+        .audit_run(&caller.audit_actor(), AuditAction::Start, &run_id)
         .await?;
     let run = state.store.get_run(&run_id).await?;
     let (lanes, shadow_runs) = shadows::create(state, &run, &robot, prepared).await?;
     let machine = new_machine(state, &run, &robot, &bank, built).with_shadows(lanes);
-    tracing::info!(run = %run_id, robot = %s.robot_id, bank = %s.bank_id, models, shadows = shadow_runs.len(), "run started");
+    tracing::info!(run = %run_id, robot = %s.robot_id, bank = %s.bank_id, owner = caller.actor(), models, shadows = shadow_runs.len(), "run started");
     Ok(OpenRun {
         state_names: state_names(&robot, n, &bank),
         run,
@@ -341,14 +350,16 @@ pub async fn start(
     })
 }
 
-/// Reopens an unfinished run where its acknowledged part ended.
+/// Reopens an unfinished run where its acknowledged part ended, for its owner or an admin
+/// (an admin's resume of another's run is in the audit trail).
 pub async fn resume(
     state: &AppState,
     r: ResumeRun,
-    owner: Option<&str>,
+    caller: &Caller,
 ) -> Result<OpenRun, ServiceError> {
     check_id("resume.run_id", &r.run_id)?;
     let run = state.store.get_run(&r.run_id).await?;
+    caller.check_owns(&run.id, run.owner.as_deref())?;
     if let Some(source) = &run.source_run_id {
         return Err(ServiceError::precondition(
             format!("run {}", run.id),
@@ -377,10 +388,16 @@ pub async fn resume(
             ),
         ));
     }
-    let claim = state.claim(&run.id, owner)?;
+    let claim = state.claim(&run.id, caller.owner(), 0)?;
     // The lease first: once this node holds the run at a new epoch, no other node can
     // store anything more into it, so what is read below is all there is.
     let run = state.store.acquire_run(&run.id).await?;
+    if run.owner.is_some() && run.owner.as_deref() != caller.owner() {
+        state
+            .store
+            .audit_run(&caller.audit_actor(), AuditAction::Resume, &run.id)
+            .await?;
+    }
     let (_, robot) = state
         .stored_robot(&run.robot_id, Some(run.robot_revision))
         .await?;

@@ -196,6 +196,7 @@ pub async fn create(
                 reply_every: run.reply_every,
                 source_run_id: Some(run.id.clone()),
                 bank_body: None,
+                owner: run.owner.clone(),
             })
             .await?;
         let row = state.store.get_run(&id).await?;

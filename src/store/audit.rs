@@ -3,8 +3,10 @@
 //! (`record`), so the trail and the configurations cannot disagree; reading it back is
 //! newest first, in pages.
 //!
-//! What it does not do: record reads, run streams (the runs table has those), or expire
-//! old entries.
+//! Runs appear as who started them (`start`) and who resumed one it did not own (an admin's
+//! `resume`); their samples and statuses are in the runs table.
+//!
+//! What it does not do: record reads, or expire old entries.
 
 use serde::Serialize;
 
@@ -14,20 +16,24 @@ use super::{ConfigKind, Store, StoreError, col, now_ms, seq_i64, to_u64};
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Actor {
     /// A token's name, a client certificate's subject, `anonymous` (no authentication) or
-    /// `cli:<user>` (the command line against the database).
+    /// `cli:<user>` (the command line against the database, as its effective OS user).
     pub who: String,
     /// The client's address, or `local`.
     pub address: String,
 }
 
 impl Actor {
-    /// The command line, run by the OS user in `$USER` (or `$LOGNAME`).
+    /// The command line, run by the process's effective user as the operating system
+    /// knows it (`cli:NAME`, or `cli:uid-N` for a uid without a name): never the
+    /// environment's `$USER`, which anyone can set.
     pub fn cli() -> Self {
-        let user = std::env::var("USER")
-            .or_else(|_| std::env::var("LOGNAME"))
-            .unwrap_or_else(|_| "unknown".into());
+        let uid = nix::unistd::geteuid();
+        let who = match nix::unistd::User::from_uid(uid) {
+            Ok(Some(user)) => format!("cli:{}", user.name),
+            _ => format!("cli:uid-{uid}"),
+        };
         Self {
-            who: format!("cli:{user}"),
+            who,
             address: "local".into(),
         }
     }
@@ -45,6 +51,10 @@ pub enum AuditAction {
     Delete,
     /// Revoked a token.
     Revoke,
+    /// Started a run (its owner).
+    Start,
+    /// Resumed a run it does not own (an admin).
+    Resume,
 }
 
 impl AuditAction {
@@ -54,6 +64,8 @@ impl AuditAction {
             Self::Update => "update",
             Self::Delete => "delete",
             Self::Revoke => "revoke",
+            Self::Start => "start",
+            Self::Resume => "resume",
         }
     }
 
@@ -63,6 +75,8 @@ impl AuditAction {
             "update" => Self::Update,
             "delete" => Self::Delete,
             "revoke" => Self::Revoke,
+            "start" => Self::Start,
+            "resume" => Self::Resume,
             other => return Err(StoreError::Corrupt(format!("audit.action: '{other}'"))),
         })
     }
@@ -75,14 +89,17 @@ pub enum AuditKind {
     Config(ConfigKind),
     /// An API token.
     Token,
+    /// A streamed run.
+    Run,
 }
 
 impl AuditKind {
-    /// `robot`, `bank` or `token`.
+    /// `robot`, `bank`, `token` or `run`.
     pub fn as_str(self) -> &'static str {
         match self {
             Self::Config(k) => k.as_str(),
             Self::Token => "token",
+            Self::Run => "run",
         }
     }
 }
@@ -100,7 +117,7 @@ pub struct AuditRow {
     pub address: String,
     /// What was done.
     pub action: AuditAction,
-    /// `robot`, `bank` or `token`.
+    /// `robot`, `bank`, `token` or `run`.
     pub kind: String,
     /// The configuration's id or the token's name.
     pub target: String,
@@ -133,6 +150,20 @@ pub(super) async fn record(
 }
 
 impl Store {
+    /// Records that `actor` started run `run_id` (`AuditAction::Start`), or resumed one it
+    /// does not own (`AuditAction::Resume`).
+    pub async fn audit_run(
+        &self,
+        actor: &Actor,
+        action: AuditAction,
+        run_id: &str,
+    ) -> Result<(), StoreError> {
+        let mut tx = self.pool().begin().await?;
+        record(&mut tx, actor, action, AuditKind::Run, run_id, None).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
     /// Up to `limit` entries, newest first, older than entry `before` when given.
     pub async fn audit(
         &self,

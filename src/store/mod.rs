@@ -45,6 +45,15 @@ macro_rules! overlapping {
     };
 }
 
+/// A stored chunk that does not decode, named by its run and first seq (what the log
+/// line of a failed read says).
+fn corrupt_chunk(kind: &str, run: &RunRow, first_seq: i64) -> StoreError {
+    StoreError::Corrupt(format!(
+        "{kind} chunk of run {} at first_seq {first_seq} does not decode",
+        run.id
+    ))
+}
+
 use audit::{Actor, AuditAction, AuditKind};
 pub use backend::{Backend, DatabaseUrl};
 use codec::{EstimateRecord, SampleRecord};
@@ -259,6 +268,8 @@ pub struct RunRow {
     /// The bank configuration (JSON) of a replay under a bank given inline rather than
     /// stored (`bank_id` then names it, revision 0).
     pub bank_body: Option<String>,
+    /// The identity that started it (`None`: authentication was off, or a replay).
+    pub owner: Option<String>,
 }
 
 impl RunRow {
@@ -300,6 +311,8 @@ pub struct NewRun {
     pub source_run_id: Option<String>,
     /// An inline bank's JSON, for a replay under one.
     pub bank_body: Option<String>,
+    /// The identity starting it (`None`: authentication is off, or a replay).
+    pub owner: Option<String>,
 }
 
 /// A stored event.
@@ -755,8 +768,8 @@ impl Store {
     pub async fn create_run(&self, run: &NewRun) -> Result<(), StoreError> {
         let sql = format!(
             "INSERT INTO runs (id, robot_id, robot_revision, bank_id, bank_revision, label, sample_rate_hz, sensor_layout, state_dim, reply_every, status, started_at_ms, \
-             lease_node, lease_epoch, lease_expires_ms, source_run_id, bank_body, joint_count) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'open', $11, $12, 1, {} + $13, $14, $15, $16)",
+             lease_node, lease_epoch, lease_expires_ms, source_run_id, bank_body, joint_count, owner) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'open', $11, $12, 1, {} + $13, $14, $15, $16, $17)",
             self.backend.now_ms()
         );
         sqlx::query(sqlx::AssertSqlSafe(sql))
@@ -776,6 +789,7 @@ impl Store {
             .bind(run.source_run_id.as_deref())
             .bind(run.bank_body.as_deref())
             .bind(run.joint_count as i64)
+            .bind(run.owner.as_deref())
             .execute(&self.pool)
             .await?;
         Ok(())
@@ -875,6 +889,7 @@ impl Store {
             lease_epoch: to_u64(col(r, "lease_epoch")?),
             source_run_id: col(r, "source_run_id")?,
             bank_body: col(r, "bank_body")?,
+            owner: col(r, "owner")?,
         })
     }
 
@@ -958,17 +973,17 @@ impl Store {
         to: u64,
     ) -> Result<Vec<SampleRecord>, StoreError> {
         let shape = run.sample_shape();
-        let rows: Vec<(Vec<u8>, Option<Vec<u8>>)> = self
+        let rows: Vec<(i64, Vec<u8>, Option<Vec<u8>>)> = self
             .overlapping(
-                overlapping!("SELECT data, unusable FROM sample_chunks"),
+                overlapping!("SELECT first_seq, data, unusable FROM sample_chunks"),
                 &run.id,
                 from,
                 to,
             )
             .await?;
-        let corrupt = || StoreError::Corrupt(format!("sample chunk of run {}", run.id));
         let mut out = Vec::new();
-        for (data, unusable) in rows {
+        for (first, data, unusable) in rows {
+            let corrupt = || corrupt_chunk("sample", run, first);
             let mut recs = codec::decode_samples(&data, shape).ok_or_else(corrupt)?;
             if let Some(list) = unusable {
                 codec::apply_unusable(&mut recs, &list).ok_or_else(corrupt)?;
@@ -985,18 +1000,18 @@ impl Store {
         from: u64,
         to: u64,
     ) -> Result<Vec<EstimateRecord>, StoreError> {
-        let chunks: Vec<(Vec<u8>,)> = self
+        let chunks: Vec<(i64, Vec<u8>)> = self
             .overlapping(
-                overlapping!("SELECT data FROM estimate_chunks"),
+                overlapping!("SELECT first_seq, data FROM estimate_chunks"),
                 &run.id,
                 from,
                 to,
             )
             .await?;
         let mut out = Vec::new();
-        for (data,) in chunks {
+        for (first, data) in chunks {
             let recs = codec::decode_estimates(&data, run.state_dim)
-                .ok_or_else(|| StoreError::Corrupt(format!("estimate chunk of run {}", run.id)))?;
+                .ok_or_else(|| corrupt_chunk("estimate", run, first))?;
             out.extend(
                 recs.into_iter()
                     .filter(|s| s.head.seq >= from && s.head.seq <= to),
@@ -1392,6 +1407,7 @@ pub(crate) mod tests {
             reply_every: 1,
             source_run_id: None,
             bank_body: None,
+            owner: None,
         }
     }
 

@@ -40,6 +40,7 @@ pub struct PgCluster {
     bin: PathBuf,
     port: u16,
     as_postgres: bool,
+    fsync: bool,
     databases: AtomicU32,
 }
 
@@ -101,6 +102,7 @@ impl PgCluster {
             bin,
             port: 0,
             as_postgres,
+            fsync,
             databases: AtomicU32::new(0),
         };
         let dir = c.dir.to_str().unwrap_or_default().to_owned();
@@ -118,28 +120,86 @@ impl PgCluster {
                 "--no-sync",
             ],
         )?;
-        let fsync = if fsync { "on" } else { "off" };
         let mut last = None;
         // A free port can be taken between finding and binding it: try a few.
         for _ in 0..3 {
             c.port = free_port()?;
-            let opts = format!(
-                "-p {} -k {dir} -c listen_addresses=127.0.0.1 -c max_connections=400 -c fsync={fsync}",
-                c.port
-            );
-            let log = format!("{dir}/server.log");
-            match c.run(
-                "pg_ctl start",
-                "pg_ctl",
-                &[
-                    "-D", &dir, "-o", &opts, "-l", &log, "-w", "-t", "60", "start",
-                ],
-            ) {
+            match c.start_server() {
                 Ok(()) => return Ok(c),
                 Err(e) => last = Some(e),
             }
         }
         Err(last.unwrap_or(PgClusterError::NotInstalled))
+    }
+
+    /// Starts the server on its port (`pg_ctl start`, waiting until it takes connections).
+    pub fn start_server(&self) -> Result<(), PgClusterError> {
+        let dir = self.dir.to_str().unwrap_or_default();
+        let opts = format!(
+            "-p {} -k {dir} -c listen_addresses=127.0.0.1 -c max_connections=400 -c fsync={}",
+            self.port,
+            if self.fsync { "on" } else { "off" }
+        );
+        let log = format!("{dir}/server.log");
+        self.run(
+            "pg_ctl start",
+            "pg_ctl",
+            &[
+                "-D", dir, "-o", &opts, "-l", &log, "-w", "-t", "60", "start",
+            ],
+        )
+    }
+
+    /// Stops the server (`pg_ctl stop -m fast`: every connection is cut), keeping its data
+    /// for [`PgCluster::start_server`]: a database restart, for the fault tests.
+    pub fn stop_server(&self) -> Result<(), PgClusterError> {
+        let dir = self.dir.to_str().unwrap_or_default();
+        self.run(
+            "pg_ctl stop",
+            "pg_ctl",
+            &["-D", dir, "-m", "fast", "-w", "stop"],
+        )
+    }
+
+    /// Sends `signal` (`STOP` freezes the server, `CONT` thaws it) to the postmaster and
+    /// every process it started: a database that hangs without closing a connection.
+    pub fn signal_server(&self, signal: &str) -> Result<(), PgClusterError> {
+        let step = |detail: String| PgClusterError::Step {
+            step: "signal the server",
+            detail,
+        };
+        let pid_file = std::fs::read_to_string(self.dir.join("postmaster.pid"))
+            .map_err(|e| step(e.to_string()))?;
+        let postmaster = pid_file
+            .lines()
+            .next()
+            .unwrap_or_default()
+            .trim()
+            .to_owned();
+        let mut pids = vec![postmaster.clone()];
+        for entry in std::fs::read_dir("/proc")
+            .map_err(|e| step(e.to_string()))?
+            .flatten()
+        {
+            let stat = std::fs::read_to_string(entry.path().join("stat")).unwrap_or_default();
+            // `pid (comm) state ppid …`; comm may hold spaces, so read after its ')'.
+            let ppid = stat
+                .rsplit_once(')')
+                .and_then(|(_, rest)| rest.split_whitespace().nth(1));
+            if ppid == Some(postmaster.as_str()) {
+                pids.push(entry.file_name().to_string_lossy().into_owned());
+            }
+        }
+        let out = Command::new("kill")
+            .arg(format!("-{signal}"))
+            .args(&pids)
+            .output()
+            .map_err(|e| step(e.to_string()))?;
+        if out.status.success() {
+            Ok(())
+        } else {
+            Err(step(String::from_utf8_lossy(&out.stderr).into_owned()))
+        }
     }
 
     /// One cluster shared by whoever holds it now (the tests of one binary, which run in
@@ -231,6 +291,8 @@ impl PgCluster {
 
 impl Drop for PgCluster {
     fn drop(&mut self) {
+        // A frozen server would never stop.
+        let _ = self.signal_server("CONT");
         let dir = self.dir.to_str().unwrap_or_default().to_owned();
         let _ = self.run(
             "pg_ctl stop",

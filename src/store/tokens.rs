@@ -168,7 +168,8 @@ impl Store {
         Ok(())
     }
 
-    /// The name and role of the token whose secret this is, if any; notes its use.
+    /// The name and role of the token whose secret this is, if any; notes its use (at most
+    /// once a minute, and only if the store takes the write).
     pub async fn authenticate(&self, secret: &str) -> Result<Option<(String, Role)>, StoreError> {
         if !secret.starts_with(SECRET_PREFIX) || secret.len() > 128 {
             return Ok(None);
@@ -186,12 +187,17 @@ impl Store {
         let role = role_of(&col::<String, _>(&r, "role")?)?;
         let last: Option<i64> = col(&r, "last_used_ms")?;
         let now = now_ms();
-        if last.is_none_or(|t| now - t >= LAST_USE_RESOLUTION_MS) {
-            sqlx::query("UPDATE tokens SET last_used_ms = $1 WHERE secret_sha256 = $2")
-                .bind(now)
-                .bind(&hash)
-                .execute(self.pool())
-                .await?;
+        // Bookkeeping, best-effort: a store that cannot take writes (full, read-only,
+        // failing) must not turn a valid token away, so its error is logged, not returned.
+        if last.is_none_or(|t| now - t >= LAST_USE_RESOLUTION_MS)
+            && let Err(e) =
+                sqlx::query("UPDATE tokens SET last_used_ms = $1 WHERE secret_sha256 = $2")
+                    .bind(now)
+                    .bind(&hash)
+                    .execute(self.pool())
+                    .await
+        {
+            tracing::warn!(token = %name, error = %e, "could not note the token's last use");
         }
         Ok(Some((name, role)))
     }

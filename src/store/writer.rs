@@ -5,7 +5,11 @@
 //! next chunks queue, so the batch grows with the load and latency stays one commit.
 //!
 //! A failing commit (a full or read-only disk) is retried with the same chunks, so a short
-//! failure loses nothing. Once the store has failed for longer than the failure timeout, the
+//! failure loses nothing. A commit that hangs (a frozen or unreachable database) is bounded
+//! by what is left of the failure timeout and then given up, never retried: a retry could
+//! count the same chunks twice if the hung one still commits when the database wakes (the
+//! chunks themselves are idempotent, the run's counters are not). Once the store has
+//! failed for longer than the failure timeout, the
 //! writer gives the batch up: the runs in it are told (`Durable::failed`; their streams end
 //! UNAVAILABLE and may resume), their later chunks are dropped unwritten (a run's stored
 //! samples never have a hole below its durable seq), and [`StoreHealth`] says so, for
@@ -210,7 +214,9 @@ impl Writer {
                     Ok(0) => return,
                     Ok(_) => {}
                     Err(_) => {
-                        if probe(&self.store).await.is_ok() {
+                        // A probe that hangs is a failed one.
+                        let probed = tokio::time::timeout(PROBE_EVERY, probe(&self.store)).await;
+                        if matches!(probed, Ok(Ok(()))) {
                             self.healthy();
                         }
                         continue;
@@ -234,28 +240,53 @@ impl Writer {
     async fn commit_or_give_up(&self, batch: &mut [ChunkWrite]) {
         loop {
             let start = Instant::now();
-            let result = commit(&self.store, batch).await;
+            // What is left of the failure timeout bounds this attempt.
+            let budget = match *self.health.borrow() {
+                StoreHealth::Failing { since } => {
+                    self.failure_timeout.saturating_sub(since.elapsed())
+                }
+                _ => self.failure_timeout,
+            };
+            let result = tokio::time::timeout(budget, commit(&self.store, batch)).await;
             self.metrics
                 .commit_seconds
                 .observe(start.elapsed().as_secs_f64());
             match result {
-                Ok(lost) => {
+                Ok(Ok(lost)) => {
                     self.metrics.commit_chunks.observe(batch.len() as f64);
                     publish(batch, &lost);
                     self.healthy();
                     return;
                 }
-                Err(e) => {
+                Ok(Err(e)) => {
                     if self.failing(&e) {
-                        for c in batch.iter() {
-                            c.durable.send_modify(|d| d.failed = true);
-                        }
+                        give_up(batch);
                         return;
                     }
                     tokio::time::sleep(RETRY_AFTER).await;
                 }
+                Err(_) => {
+                    self.hung(start);
+                    give_up(batch);
+                    return;
+                }
             }
         }
+    }
+
+    /// Notes a commit that did not finish within the failure timeout (it started at
+    /// `start`): the store has failed.
+    fn hung(&self, start: Instant) {
+        self.metrics.commit_failures.inc();
+        let since = match *self.health.borrow() {
+            StoreHealth::Failing { since } | StoreHealth::Failed { since } => since,
+            StoreHealth::Ok => start,
+        };
+        tracing::error!(
+            after_s = start.elapsed().as_secs_f64(),
+            "store commit did not finish within the failure timeout (the database does not answer): ending the runs waiting on it, refusing new runs and writes"
+        );
+        self.health.send_replace(StoreHealth::Failed { since });
     }
 
     /// Notes a failed commit; true once the store has failed for longer than the timeout.
@@ -288,6 +319,13 @@ impl Writer {
             *h = StoreHealth::Ok;
             true
         });
+    }
+}
+
+/// Tells each run in `batch` that its chunks are given up (its stream ends UNAVAILABLE).
+fn give_up(batch: &[ChunkWrite]) {
+    for c in batch {
+        c.durable.send_modify(|d| d.failed = true);
     }
 }
 

@@ -27,6 +27,17 @@ pub struct Server {
 impl Server {
     /// `serve` on `db` (a SQLite path or a PostgreSQL URL) with `extra` flags.
     pub fn start(db: impl AsRef<std::ffi::OsStr>, extra: &[&str]) -> Self {
+        Self::start_with(db, ("127.0.0.1:0", "127.0.0.1:0"), extra, None)
+    }
+
+    /// `serve` on `db` listening on `(grpc, http)` (a wildcard address is reached through
+    /// loopback), with `extra` flags, its log (stderr) written to `log` if given.
+    pub fn start_with(
+        db: impl AsRef<std::ffi::OsStr>,
+        (grpc, http): (&str, &str),
+        extra: &[&str],
+        log: Option<&Path>,
+    ) -> Self {
         // The HTTP client (reqwest on rustls without a built-in provider) needs one.
         flexstate::tls::install_default_provider();
         let scheme = if extra.contains(&"--tls-cert") {
@@ -34,11 +45,18 @@ impl Server {
         } else {
             "http"
         };
-        let mut child = serve_command(db)
+        let stderr = match log {
+            Some(p) => Stdio::from(std::fs::File::create(p).unwrap()),
+            None => Stdio::inherit(),
+        };
+        let mut child = Command::new(env!("CARGO_BIN_EXE_flexstate"))
+            .args(["serve", "--grpc-addr", grpc, "--http-addr", http])
+            .arg("--database")
+            .arg(db)
             .args(extra)
             .env("RUST_LOG", "warn")
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
+            .stderr(stderr)
             .spawn()
             .expect("start flexstate serve");
         let mut line = String::new();
@@ -49,7 +67,7 @@ impl Server {
             line.split_whitespace()
                 .find_map(|w| w.strip_prefix(k))
                 .unwrap_or_else(|| panic!("no {k} in {line:?}"))
-                .to_owned()
+                .replace("0.0.0.0:", "127.0.0.1:")
         };
         Server {
             grpc: format!("{scheme}://{}", field("grpc=")),
@@ -201,6 +219,37 @@ pub async fn provision(s: &Server) {
     assert_eq!(st, 201);
     let (st, _) = post(s, "/api/v1/banks?id=payload", DEMO_BANK_JSON).await;
     assert_eq!(st, 201);
+}
+
+/// [`provision`] with `admin`'s token.
+pub async fn provision_as(s: &Server, admin: &str) {
+    let c = reqwest::Client::new();
+    for (path, body) in [
+        ("/api/v1/robots?id=flashman", robot_json()),
+        (
+            "/api/v1/banks?id=payload",
+            flexstate::demo::DEMO_BANK_JSON.to_owned(),
+        ),
+    ] {
+        let r = request(&c, s, reqwest::Method::POST, path, Some(admin), Some(&body)).await;
+        assert_eq!(r.status(), 201);
+    }
+}
+
+/// Waits until the stream has started (Some(run id)) or ended with an error (None).
+pub async fn started(stream: &OpenStream) -> Result<String, tonic::Status> {
+    loop {
+        {
+            let r = stream.received.lock().unwrap();
+            if !r.run_id.is_empty() {
+                return Ok(r.run_id.clone());
+            }
+            if let Some(e) = &r.error {
+                return Err(e.clone());
+            }
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
 }
 
 pub fn start_frame(layout: Vec<String>) -> proto::ClientFrame {
@@ -534,4 +583,62 @@ pub async fn replay(s: &Server, run: &str, body: Value) -> String {
     let end = await_replay(s, run, &id).await;
     assert_eq!(end["status"], "finished", "{end}");
     id
+}
+
+/// A tmpfs of `size_mb` mounted for the test (root only), unmounted when dropped.
+pub struct SmallDisk {
+    pub dir: std::path::PathBuf,
+}
+
+impl SmallDisk {
+    pub fn mount(name: &str, size_mb: u32) -> Option<Self> {
+        if !is_root() {
+            eprintln!("skipped: mounting a small filesystem needs root (CI runs as root)");
+            return None;
+        }
+        let dir =
+            std::env::temp_dir().join(format!("flexstate-disk-{name}-{}", std::process::id()));
+        let _ = std::process::Command::new("umount").arg(&dir).status();
+        std::fs::create_dir_all(&dir).unwrap();
+        let ok = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size_mb}m"), "tmpfs"])
+            .arg(&dir)
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "mount -t tmpfs failed (as root)");
+        Some(Self { dir })
+    }
+
+    /// Writes zeros into `filler` until the filesystem is full.
+    pub fn fill(&self) {
+        use std::io::Write;
+        let mut f = std::fs::File::create(self.dir.join("filler")).unwrap();
+        let block = vec![0u8; 64 << 10];
+        while f.write_all(&block).is_ok() {}
+        let _ = f.sync_all();
+    }
+
+    pub fn free(&self) {
+        std::fs::remove_file(self.dir.join("filler")).unwrap();
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg("-l")
+            .arg(&self.dir)
+            .status();
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+pub fn is_root() -> bool {
+    std::fs::read_to_string("/proc/self/status")
+        .map(|s| {
+            s.lines()
+                .any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"))
+        })
+        .unwrap_or(false)
 }
