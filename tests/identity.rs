@@ -247,7 +247,10 @@ async fn every_configuration_and_token_change_is_in_the_audit_trail() {
         })
         .collect();
     // The effective OS user, as `Actor::cli` names it (never `$USER`).
-    let user = std::process::Command::new("id").arg("-un").output().unwrap();
+    let user = std::process::Command::new("id")
+        .arg("-un")
+        .output()
+        .unwrap();
     let user = String::from_utf8(user.stdout).unwrap().trim().to_owned();
     let who = |a: &str, addr: &str, act: &str, kind: &str, t: &str, rev: Value| {
         (

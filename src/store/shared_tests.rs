@@ -259,10 +259,15 @@ on_both_backends!(
 
 /// A run's lease: another node is refused while it runs (with the time left), takes the
 /// run over once it expired at a new epoch, and then the first node can neither end nor
-/// finish the run.
+/// finish the run. A takeover keeps the run's owner.
 async fn leases(a: Store, url: DatabaseUrl) {
     let b = node(&url, "node-b").await;
-    a.create_run(&new_run("r1")).await.unwrap();
+    a.create_run(&NewRun {
+        owner: Some("cell-3".into()),
+        ..new_run("r1")
+    })
+    .await
+    .unwrap();
     match b.acquire_run("r1").await {
         Err(StoreError::Lease(LeaseError::Held {
             node,
@@ -284,7 +289,9 @@ async fn leases(a: Store, url: DatabaseUrl) {
     tokio::time::sleep(std::time::Duration::from_millis(200)).await;
     assert!(b.acquire_run("r1").await.is_err(), "renewed 200 ms ago");
     tokio::time::sleep(std::time::Duration::from_millis(250)).await;
-    assert_eq!(b.acquire_run("r1").await.unwrap().lease_epoch, 2);
+    let taken = b.acquire_run("r1").await.unwrap();
+    assert_eq!(taken.lease_epoch, 2);
+    assert_eq!(taken.owner.as_deref(), Some("cell-3"), "the owner stays");
     // An expired lease is not revived by the old holder's heartbeat.
     assert_eq!(a.renew_leases().await.unwrap(), 0);
     assert!(!a.interrupt_run("r1", 1).await.unwrap());
@@ -333,7 +340,7 @@ on_both_backends!(a_run_lease_fences_the_node_that_lost_it, leases);
 async fn schema(store: Store, url: DatabaseUrl) {
     let (applied, known) = store.schema_versions().await.unwrap();
     assert_eq!(applied, known);
-    assert_eq!(known, 14);
+    assert_eq!(known, 15);
     sqlx::query(
         "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time) \
          VALUES (99, 'from the future', TRUE, $1, 0)",
