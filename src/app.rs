@@ -13,12 +13,12 @@ use std::time::{Duration, Instant};
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 
+use crate::auth::Auth;
 use crate::grpc::proto;
 use crate::grpc::run::EstimationService;
 use crate::listen;
 use crate::metrics::Metrics;
 use crate::service::AppState;
-use crate::service::auth::Auth;
 use crate::settings::ServeSettings;
 use crate::store::{Store, writer};
 
@@ -213,7 +213,10 @@ impl App {
             expensive,
             health_identifier: Arc::new(tokio::sync::Semaphore::new(1)),
             auth,
-            rate: Arc::new(crate::rest::limits::RateLimits::new(&limits)),
+            rate: Arc::new(crate::auth::limits::RateLimits::new(
+                limits.rate_limit_per_s,
+                limits.rate_limit_burst,
+            )),
             open_metrics: settings.open_metrics,
         };
         if let Some(tls) = &tls {

@@ -8,11 +8,11 @@
 //! `flexstate-core` and never see a file, a socket or a clock.
 
 pub mod app;
+pub mod auth;
 pub mod cli;
 pub mod client;
 pub mod config;
 pub mod demo;
-pub mod design_cli;
 pub mod dn;
 pub mod error;
 mod fuzz;
@@ -22,7 +22,6 @@ pub mod loadgen;
 pub mod metrics;
 pub mod report;
 pub mod rest;
-pub mod runs_cli;
 pub mod service;
 pub mod settings;
 pub mod shards;

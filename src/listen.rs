@@ -21,7 +21,7 @@
 //! connection. Either way a served connection is a [`Conn`], and its [`Peer`] (address,
 //! verified client-certificate subject) is in every request's extensions.
 //!
-//! What it does not do: rate limiting per client (`rest::limits`, `service::runs`).
+//! What it does not do: rate limiting per client (`auth::limits`, `service::runs`).
 
 use std::future::Future;
 use std::io;

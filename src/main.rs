@@ -141,15 +141,15 @@ fn service(command: Command) -> anyhow::Result<()> {
             Command::Replay(args) => {
                 // Its own line says what it did; the log only what went wrong.
                 init_tracing_at("text", "warn");
-                flexstate::runs_cli::replay(args).await
+                flexstate::cli::runs::replay(args).await
             }
             Command::Tune(args) => {
                 init_tracing_at("text", "warn");
-                flexstate::runs_cli::tune(args).await
+                flexstate::cli::runs::tune(args).await
             }
             Command::Health(args) => {
                 init_tracing_at("text", "warn");
-                flexstate::runs_cli::health(args).await
+                flexstate::cli::runs::health(args).await
             }
             _ => Ok(()),
         }

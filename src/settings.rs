@@ -15,8 +15,8 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
+use crate::auth::ClientIdentity;
 use crate::service::Limits;
-use crate::service::auth::ClientIdentity;
 use crate::store::{DatabaseUrl, Durability, NodeLease};
 
 /// A field's resolved type: `val T` is a `T` with a default, `opt T` an `Option<T>` whose

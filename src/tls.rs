@@ -3,7 +3,7 @@
 //! re-read when they change (checked every second), so a renewed certificate is served to
 //! the next handshake while the connections already open keep the session they have.
 //! Optionally, client certificates signed by a configured CA are asked for (mutual TLS);
-//! a verified certificate's subject, parsed (`dn`), is what `service::auth` maps to an
+//! a verified certificate's subject, parsed (`dn`), is what `auth` maps to an
 //! identity.
 //!
 //! Also the client side the binary's own clients use (`client::Access`): a rustls client

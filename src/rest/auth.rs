@@ -1,7 +1,8 @@
 //! The token check of every HTTP request (issue 17): which role a route needs, and the
-//! middleware that asks `service::auth` before the handler runs. `/healthz`, `/readyz` and
-//! `/openapi.json` stay open, and so do the dashboard's login and its static assets (a page
-//! asked for without a token redirects to the login form); every GET (and `/metrics`) needs a reader; simulations,
+//! middleware that asks `auth` before the handler runs: [`require_token`] on the API (401
+//! problem+json), [`require_login`] on the dashboard's pages (a page asked for without a
+//! token redirects to the login form). `/healthz`, `/readyz` and
+//! `/openapi.json` stay open, and so do the dashboard's login and its static assets; every GET (and `/metrics`) needs a reader; simulations,
 //! placements and other computations an operator; writes to robots and banks, everything
 //! about tokens and the audit trail, an admin. `/metrics` is open with `open_metrics`.
 //! A request past the check carries its [`Caller`] and has passed the rate limits.
@@ -11,11 +12,10 @@ use axum::http::{Method, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 
+use crate::auth::{Caller, Credentials, Role, bearer};
 use crate::error::ServiceError;
 use crate::listen::Peer;
 use crate::service::AppState;
-pub use crate::service::auth::Caller;
-use crate::service::auth::{Credentials, Role, bearer};
 
 /// The role a request needs, `None` for the open routes.
 pub fn needed_role(method: &Method, path: &str, open_metrics: bool) -> Option<Role> {
@@ -41,9 +41,20 @@ pub fn needed_role(method: &Method, path: &str, open_metrics: bool) -> Option<Ro
     }
 }
 
-/// Refuses a request whose token does not cover its route (401 with `WWW-Authenticate`,
-/// or 403).
-pub async fn require_token(State(s): State<AppState>, mut req: Request, next: Next) -> Response {
+/// Refuses an API request whose token does not cover its route (401 with
+/// `WWW-Authenticate`, or 403).
+pub async fn require_token(State(s): State<AppState>, req: Request, next: Next) -> Response {
+    check(&s, req, next, false).await
+}
+
+/// [`require_token`] for the dashboard's pages: a page asked for without a token
+/// redirects to the login form.
+pub async fn require_login(State(s): State<AppState>, req: Request, next: Next) -> Response {
+    check(&s, req, next, true).await
+}
+
+/// The token check; `page`: answer an unauthenticated request with the login form.
+async fn check(s: &AppState, mut req: Request, next: Next, page: bool) -> Response {
     let Some(need) = needed_role(req.method(), req.uri().path(), s.open_metrics) else {
         return next.run(req).await;
     };
@@ -53,7 +64,7 @@ pub async fn require_token(State(s): State<AppState>, mut req: Request, next: Ne
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
         .and_then(bearer)
-        .or_else(|| crate::web::session_secret(req.headers()))
+        .or_else(|| crate::auth::cookie::session_secret(req.headers()))
         .map(str::to_owned);
     let peer = req.extensions().get::<Peer>().cloned().unwrap_or_default();
     let creds = Credentials {
@@ -70,7 +81,7 @@ pub async fn require_token(State(s): State<AppState>, mut req: Request, next: Ne
             next.run(req).await
         }
         // A page asked for without a token: the login form.
-        Err(ServiceError::Unauthenticated(_)) if crate::web::is_page(req.uri().path()) => {
+        Err(ServiceError::Unauthenticated(_)) if page => {
             axum::response::Redirect::to("/login").into_response()
         }
         // Guessing tokens costs the address's bucket.

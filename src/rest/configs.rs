@@ -15,8 +15,8 @@ use utoipa::{IntoParams, ToSchema};
 use flexstate_core::analysis::placement::place_source;
 use flexstate_core::model::ModelSource;
 
-use super::auth::Caller;
 use super::{Document, body, query};
+use crate::auth::Caller;
 use crate::config::bank::BankConfig;
 use crate::config::{AnyRobot, ModelReport, PlacementOutput, PlacementRequest, parse_any_robot};
 use crate::error::{Problem, ServiceError};

@@ -10,7 +10,6 @@ pub mod auth;
 mod configs;
 mod derived;
 mod health;
-pub mod limits;
 mod replays;
 mod runs;
 mod series;
@@ -88,14 +87,16 @@ pub fn router(state: AppState) -> axum::Router {
                 ([(header::CONTENT_TYPE, "application/json")], doc.clone())
             }),
         )
-        .merge(crate::web::router().with_state(state.clone()))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
-        .layer(DefaultBodyLimit::max(limit))
         .layer(axum::middleware::from_fn_with_state(
-            state,
+            state.clone(),
             auth::require_token,
         ))
+        .merge(crate::web::router().with_state(state.clone()).layer(
+            axum::middleware::from_fn_with_state(state, auth::require_login),
+        ))
+        .layer(DefaultBodyLimit::max(limit))
         .layer(axum::middleware::from_fn(uri_limit))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(panicked))
         .layer(tower_http::trace::TraceLayer::new_for_http())

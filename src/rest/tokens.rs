@@ -10,12 +10,12 @@ use axum::http::{HeaderMap, StatusCode};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::auth::Caller;
 use super::body;
 use super::configs::check_id;
+use crate::auth::Caller;
+use crate::auth::Role;
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
-use crate::service::auth::Role;
 use crate::store::tokens::TokenRow;
 
 /// What a token may do.

@@ -4,7 +4,6 @@
 //! ends). Nothing here knows the transport: the stream is `crate::grpc`, REST
 //! `crate::rest`.
 
-pub mod auth;
 pub mod compare;
 pub mod finalize;
 pub mod health;
@@ -127,9 +126,9 @@ pub struct AppState {
     /// The replays of stored runs (`Limits::max_replays` at once).
     pub replays: Arc<replay_jobs::ReplayJobs>,
     /// Whether requests must carry a token, and the client-certificate identities.
-    pub auth: auth::Auth,
+    pub auth: crate::auth::Auth,
     /// REST request-rate buckets per token and per client address.
-    pub rate: Arc<crate::rest::limits::RateLimits>,
+    pub rate: Arc<crate::auth::limits::RateLimits>,
     /// `/metrics` without a token.
     pub open_metrics: bool,
 }
@@ -239,7 +238,7 @@ impl AppState {
     }
 
     /// Marks run `id` interrupted (resumable). If the store cannot take that now (it has
-    /// failed, or does not answer within [`INTERRUPT_WAIT`]), a task does it once the store
+    /// failed, or does not answer within a second), a task does it once the store
     /// commits again, unless a stream has claimed the run by then: a stream's end never
     /// waits on a database that hangs.
     pub async fn mark_interrupted(&self, id: &str, epoch: u64) {

@@ -2,7 +2,7 @@
 //! store keeps only its SHA-256, the name it is known by, its role, and when it was made
 //! and last used. Revoking deletes the row, so the next request with it is refused.
 //!
-//! Not here: what a role may do (`service::auth`), or how a secret travels (the edges).
+//! Not here: what a role may do (`auth`), or how a secret travels (the edges).
 
 use sha2::{Digest, Sha256};
 

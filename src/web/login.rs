@@ -1,6 +1,6 @@
 //! The dashboard's login: a form that takes a token once and keeps it in an HttpOnly,
 //! SameSite=Strict cookie (Secure over TLS), so the pages' scripts never hold it and it is
-//! never in a URL. `rest::auth` reads the cookie when a request has no `Authorization`
+//! never in a URL. `rest::auth` reads the cookie (`auth::cookie`) when a request has no `Authorization`
 //! header; a cross-site request does not carry it.
 //!
 //! Not here: sessions of our own. The cookie is the token itself: revoking the token logs
@@ -8,30 +8,15 @@
 
 use axum::Form;
 use axum::extract::State;
-use axum::http::{HeaderMap, StatusCode, header};
+use axum::http::{StatusCode, header};
 use axum::response::{Html, IntoResponse, Response};
 use serde::Deserialize;
 
 use super::escape;
+use crate::auth::cookie::SESSION_COOKIE;
+use crate::auth::{Credentials, Role};
 use crate::listen::Peer;
 use crate::service::AppState;
-use crate::service::auth::{Credentials, Role};
-
-/// The cookie holding the dashboard's token.
-pub const SESSION_COOKIE: &str = "flexstate_token";
-
-/// The token in a request's `Cookie` header, if any.
-pub fn session_secret(headers: &HeaderMap) -> Option<&str> {
-    headers
-        .get_all(header::COOKIE)
-        .iter()
-        .filter_map(|v| v.to_str().ok())
-        .flat_map(|v| v.split(';'))
-        .filter_map(|kv| kv.trim().split_once('='))
-        .find(|(k, _)| *k == SESSION_COOKIE)
-        .map(|(_, v)| v.trim())
-        .filter(|v| !v.is_empty())
-}
 
 /// The login form's fields.
 #[derive(Debug, Deserialize)]
@@ -97,7 +82,7 @@ pub async fn login(
         Ok(_) => form_page(Some("That is not a token."), StatusCode::UNAUTHORIZED),
         Err(e) => {
             // Guessing tokens here costs the address's bucket, as on the API.
-            let anonymous = crate::rest::auth::Caller {
+            let anonymous = crate::auth::Caller {
                 identity: None,
                 peer,
             };
@@ -125,23 +110,4 @@ fn see_other(to: &str, cookie: Option<String>) -> Response {
         r.headers_mut().insert(header::SET_COOKIE, v);
     }
     r
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_session_cookie_is_found_among_others() {
-        let mut h = HeaderMap::new();
-        h.append(
-            header::COOKIE,
-            "a=1; flexstate_token=abc ; b=2".parse().unwrap(),
-        );
-        assert_eq!(session_secret(&h), Some("abc"));
-        let mut h = HeaderMap::new();
-        h.append(header::COOKIE, "flexstate_token=".parse().unwrap());
-        assert_eq!(session_secret(&h), None);
-        assert_eq!(session_secret(&HeaderMap::new()), None);
-    }
 }

@@ -17,9 +17,7 @@ use axum::routing::{get, post};
 
 use crate::service::AppState;
 
-pub use login::{SESSION_COOKIE, session_secret};
-
-/// The dashboard's routes, merged into the REST router (inside its token check).
+/// The dashboard's routes, merged into the REST router (behind `rest::auth::require_login`).
 pub fn router() -> Router<AppState> {
     Router::new()
         .route("/", get(runs_page))
@@ -33,16 +31,6 @@ pub fn router() -> Router<AppState> {
         .route("/login", get(login::form).post(login::login))
         .route("/logout", post(login::logout))
         .route("/assets/{file}", get(asset))
-}
-
-/// Whether `path` is one of the dashboard's pages (not an asset, not the login): a caller
-/// without a token is sent to the login form instead of getting a 401 document.
-pub fn is_page(path: &str) -> bool {
-    path == "/"
-        || path == "/compare"
-        || ["/runs/", "/robots", "/banks"]
-            .iter()
-            .any(|p| path.starts_with(p))
 }
 
 /// The files the pages load, compiled in.

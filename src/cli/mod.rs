@@ -7,7 +7,8 @@
 //!   runtime; see `app` and `demo`).
 //!
 //! Parses arguments (clap), reads the file, calls the core and prints either readable text
-//! or the JSON reports of `config`.
+//! or the JSON reports of `config`. Its submodules are the commands with more to them:
+//! [`design`] and [`runs`] (`replay`, `tune`, `health` on stored runs).
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -23,6 +24,9 @@ use crate::config::{
     self as files, ConfigError, Format, ModelReport, PlacementOutput, PlacementRequest,
 };
 use crate::report::plot::{PlotError, placement_svg};
+
+pub mod design;
+pub mod runs;
 
 /// `serve` settings: flags, then `FLEXSTATE_*` environment variables, then the TOML file,
 /// then the defaults (`settings`).
@@ -252,7 +256,7 @@ pub enum Command {
     Placement(PlacementArgs),
     /// Design an observer and an LQR on the discrete model and print what is needed to check
     /// them (gains, eigenvalues, Riccati residuals), optionally a payload stability map.
-    Design(crate::design_cli::DesignArgs),
+    Design(design::DesignArgs),
     /// Simulate a scenario: a truth plant through a move cycle, estimators side by side, open
     /// loop or LQR/PID control; prints estimation errors, settle and cycle times.
     Simulate {
@@ -678,7 +682,7 @@ pub fn run(cli: Cli) -> Result<String, CliError> {
             json,
             csv,
         } => run_simulate(&scenario, json, csv.as_deref()),
-        Command::Design(args) => crate::design_cli::run_design(args),
+        Command::Design(args) => design::run_design(args),
     }
 }
 

@@ -1,7 +1,9 @@
-//! Who a request comes from and what it may do (issue 17): authentication is on as soon as
-//! the store holds a token, and then every request but the health checks carries one
-//! (`Authorization: Bearer …` over HTTP, the `authorization` metadata over gRPC) whose role
-//! covers what it asks. With no token a loopback server is open, as the quick start needs.
+//! Who a request comes from and what it may do, in one room that REST, the dashboard's pages
+//! and gRPC all call (issues 17, 34): authentication is on as soon as the store holds a
+//! token, and then every request but the health checks carries one (`Authorization: Bearer
+//! …` over HTTP, the `authorization` metadata over gRPC, the dashboard's cookie,
+//! [`cookie`]) whose role covers what it asks. With no token a loopback server is open, as
+//! the quick start needs.
 //!
 //! A server with a listener another machine can reach is *locked* for its whole life (the
 //! bind rule, issue 34): authentication stays on even when the last token is revoked, so
@@ -11,11 +13,16 @@
 //! told `insecure_no_auth`, the only way to serve it open.
 //!
 //! A client certificate the TLS handshake verified stands in for a token when its subject
-//! is one of the settings' `tls_clients` (`NAME:ROLE:SUBJECT`); those identities turn
-//! authentication on by themselves, and cannot be revoked without a restart.
+//! is one of the settings' `tls_clients` (`NAME:ROLE:SUBJECT`, compared as parsed names,
+//! `dn`); those identities turn authentication on by themselves, and cannot be revoked
+//! without a restart. [`limits`] holds the REST request-rate buckets per identity.
 //!
-//! Not here: which role an HTTP route needs (`rest::auth`), the TLS handshake (`tls`), or
-//! per-identity limits (`service::claim`, `rest::limits`).
+//! Not here: which role an HTTP route needs and the middleware asking (`rest::auth`), the
+//! TLS handshake (`tls`), the tokens' storage (`store::tokens`), or the per-identity run
+//! limit (`AppState::claim`).
+
+pub mod cookie;
+pub mod limits;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};

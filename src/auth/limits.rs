@@ -17,9 +17,8 @@ use governor::clock::{Clock, DefaultClock};
 use governor::state::keyed::DefaultKeyedStateStore;
 use governor::{Quota, RateLimiter};
 
-use super::auth::Caller;
+use super::Caller;
 use crate::error::ServiceError;
-use crate::service::Limits;
 
 type Keyed<K> = RateLimiter<K, DefaultKeyedStateStore<K>, DefaultClock>;
 
@@ -32,12 +31,12 @@ pub struct RateLimits {
 }
 
 impl RateLimits {
-    /// Buckets of `limits.rate_limit_per_s` on average and `limits.rate_limit_burst` at
-    /// once.
-    pub fn new(limits: &Limits) -> Self {
-        let period = Duration::from_secs_f64(1.0 / limits.rate_limit_per_s);
-        let burst = NonZeroU32::new(u32::try_from(limits.rate_limit_burst).unwrap_or(u32::MAX))
-            .unwrap_or(NonZeroU32::MIN);
+    /// Buckets of `per_s` requests per second on average and `burst` at once (the
+    /// settings' `rate_limit_per_s` and `rate_limit_burst`, checked).
+    pub fn new(per_s: f64, burst: usize) -> Self {
+        let period = Duration::from_secs_f64(1.0 / per_s);
+        let burst =
+            NonZeroU32::new(u32::try_from(burst).unwrap_or(u32::MAX)).unwrap_or(NonZeroU32::MIN);
         let quota = Quota::with_period(period)
             .unwrap_or_else(|| Quota::per_second(NonZeroU32::MAX))
             .allow_burst(burst);
