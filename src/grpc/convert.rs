@@ -8,7 +8,8 @@ use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::service::finalize::Summary;
 use crate::service::machine::{Event, EventKind, Replies};
-use crate::service::runs::{ResumeRun, StartRun};
+use crate::service::runs::ResumeRun;
+use crate::service::setup::StartRun;
 use crate::store::codec::{self, EstimateHead};
 
 crate::wire_sample_by_fields!(proto::Sample);

@@ -232,7 +232,7 @@ async fn drive(
     if !finished {
         return Ok(());
     }
-    let (run, summary) = runs::finish(&state.store, &run, &robot).await?;
+    let (run, summary) = crate::service::finalize::finish(&state.store, &run, &robot).await?;
     send_final(
         &tx,
         Out::Finished(proto::Finished {

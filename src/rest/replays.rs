@@ -19,7 +19,7 @@ use crate::service::AppState;
 use crate::service::compare::{ReplayComparison, compare};
 use crate::service::replay::{BankChoice, ReplayRequest};
 use crate::service::replay_jobs::ReplayView;
-use crate::service::runs::MAX_LABEL_BYTES;
+use crate::service::setup::MAX_LABEL_BYTES;
 use crate::service::tuning::{TuningReport, TuningRequest, tuning};
 use crate::store::RunFilter;
 

@@ -13,6 +13,7 @@ use serde::Serialize;
 use crate::error::ServiceError;
 use crate::store::codec::CycleColumns;
 use crate::store::{EventRow, MoveRow, RunRow, Store};
+use flexstate_core::model::Description;
 
 /// A run's summary as stored and sent in `Finished`.
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
@@ -182,4 +183,23 @@ pub async fn analyse_stored(
     })
     .await
     .map_err(|e| ServiceError::Internal(e.to_string()))?
+}
+
+/// Finishes a settled run (a streamed one, or a replay's derived run): the cycle analysis
+/// of its stored samples, then its summary and moves stored and the status `finished`,
+/// under the lease `open` holds.
+pub async fn finish(
+    store: &Store,
+    open: &RunRow,
+    robot: &Description,
+) -> Result<(RunRow, Summary), ServiceError> {
+    let run = store.get_run(&open.id).await?;
+    // A state-space robot has no accelerometer geometry: its summary has no tip signal.
+    let tip = robot.modal().and_then(|m| tip_sensor(&run, m));
+    let (summary, moves) = analyse_stored(store, &run, tip).await?;
+    let json = serde_json::to_value(&summary).map_err(|e| ServiceError::Internal(e.to_string()))?;
+    store
+        .finalize_run(&run.id, open.lease_epoch, &json, &moves)
+        .await?;
+    Ok((run, summary))
 }

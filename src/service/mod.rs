@@ -12,6 +12,7 @@ pub mod replay;
 pub mod replay_jobs;
 pub mod runs;
 pub mod series;
+pub mod setup;
 pub mod shadows;
 pub mod tuning;
 pub mod workers;

@@ -4,7 +4,7 @@
 //! estimates, commands, flags, moves and summary.
 //!
 //! It goes through the same [`RunMachine`] as a streamed run, with the settings the run
-//! had (`runs::machine_settings`), page by page in seq order; a seq jump starts a new frame,
+//! had (`setup::machine_settings`), page by page in seq order; a seq jump starts a new frame,
 //! as it started a new chunk when the run was streamed. The bank is deterministic and a
 //! moving grid re-centres at fixed samples whoever builds it ([`BuildWhenDue`] here), so
 //! a replay under the configuration the run ran with reproduces every stored estimate bit
@@ -25,12 +25,14 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use flexstate_core::estimate::bank::{Bank, BuildWhenDue};
 use tokio::sync::watch;
 
+use super::finalize::finish;
 use super::machine::{Event, EventKind, MAX_BATCH_SAMPLES, Output, RunMachine};
-use super::runs::{RunStatus, build_bank, finish, machine_settings};
+use super::setup::{build_bank, machine_settings};
 use super::{Limits, load_bank, load_stored_robot};
 use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
+use crate::store::RunStatus;
 use crate::store::codec::SampleRecord;
 use crate::store::writer::{ChunkWrite, Durable, commit};
 use crate::store::{EventRow, NewRun, RunRow, Store};

@@ -20,7 +20,7 @@ use tokio::sync::watch;
 
 use super::AppState;
 use super::machine::lane::{BankLane, ShadowLane};
-use super::runs::{StartRun, build_bank, machine_settings};
+use super::setup::{StartRun, build_bank, check_id, machine_settings};
 use super::workers::{OnBlockingPool, SESSION_OVERHEAD_NS};
 use crate::config::bank::BankConfig;
 use crate::error::ServiceError;
@@ -102,7 +102,7 @@ pub async fn prepare(
     let mut prepared = Vec::with_capacity(s.shadow_banks.len());
     for (i, (id, revision)) in s.shadow_banks.iter().enumerate() {
         let field = format!("start.shadow_banks[{i}]");
-        super::runs::check_id(&format!("{field}.bank_id"), id)?;
+        check_id(&format!("{field}.bank_id"), id)?;
         let (rev, config) = state.bank(id, *revision).await?;
         let bank = build_bank(&state.limits, robot, &config, s.sample_rate_hz)
             .await
@@ -238,7 +238,9 @@ pub async fn end(
             .await
             .is_ok_and(|r| r.is_ok_and(|d| !d.ended()));
         let outcome = if complete {
-            super::runs::finish(store, &sh.row, robot).await.map(|_| ())
+            super::finalize::finish(store, &sh.row, robot)
+                .await
+                .map(|_| ())
         } else {
             store
                 .discard_replay(id, sh.row.lease_epoch)
