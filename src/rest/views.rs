@@ -138,7 +138,9 @@ impl From<EventRow> for EventJson {
     }
 }
 
-/// A move of the cycle analysis.
+/// A move of the cycle analysis, as REST answers it: `store::MoveRow`'s fields with their
+/// serde and OpenAPI derives (the names are the API's contract; the store's rows carry
+/// none, the core's `MoveAnalysis` is in sample indices).
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct MoveJson {
     /// 0-based index in the run.

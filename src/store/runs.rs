@@ -148,7 +148,10 @@ pub struct EventRow {
     pub text: Option<String>,
 }
 
-/// A stored move of the cycle analysis.
+/// A stored move of the cycle analysis: the core's `MoveAnalysis` with its sample indices
+/// turned into the run's seqs (a run's samples are addressed by seq, across seq jumps).
+/// Kept apart from the REST answer (`rest::views::MoveJson`, the same fields) because the
+/// store's rows carry no wire or schema derives: the JSON names are the edge's contract.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MoveRow {
     /// 0-based index in the run.

@@ -61,6 +61,10 @@ impl Default for CycleRule {
 }
 
 /// One move of a recorded run.
+///
+/// One of three shapes of a move, each on purpose: this one is in sample indices into the
+/// analysed signals (the core knows no seqs, no store and no wire); the service stores it
+/// as `store::MoveRow` (seqs) and answers it as `rest::views::MoveJson`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MoveAnalysis {
     /// First sample of the motion.
