@@ -22,9 +22,10 @@ use super::runs::{RangeQuery, range, storable};
 use crate::error::{Problem, ServiceError};
 use crate::service::AppState;
 use crate::service::runs::RunStatus;
-use crate::service::series::{Decimator, OutputPredictor, signals};
+use crate::service::series::{Decimator, signals};
 use crate::store::RunRow;
 use crate::store::codec;
+use flexstate_core::estimate::bank::OutputPredictor;
 
 /// Seqs read per store page.
 const PAGE_SEQS: u64 = 20_000;
@@ -278,7 +279,7 @@ async fn fold_samples(
         let page = s.store.page(run, at, to, PAGE_SEQS).await?;
         for (smp, est) in page.samples.iter().zip(&page.estimates) {
             let y = match predictor.as_deref_mut() {
-                Some(p) => p.predict(est, smp.drive_position_m),
+                Some(p) => p.predict(est.head.selected, &est.state, smp.drive_position_m),
                 None => &nan,
             };
             d.push(smp, est, y);

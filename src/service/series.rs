@@ -1,17 +1,13 @@
 //! The decimated series of a stored run, for the dashboard's plots: every signal a run
 //! page draws, reduced to at most one bucket per pixel with the minimum and the maximum of
 //! each bucket (so a spike is never hidden), fed page by page from the stored chunks.
-//! Also the accelerometers' output as the estimate predicts it, ŷ = C z + D u
-//! (eq. 121–145 with eq. 143's C = C_pos·A², D = C_pos·A·B: the selected candidate's output
-//! rows at the stored modal state z, u the drive position the bank stepped on).
+//! Its predicted-output signals are the accelerometers' output as the estimate predicts
+//! it, ŷ = C z + D u, computed by the core's `estimate::bank::OutputPredictor` (the selected
+//! candidate's output rows at the stored modal state z, u the drive position the bank
+//! stepped on).
 //!
 //! Not here: reading the store (the caller feeds [`Decimator::push`] one page at a time,
-//! so no request holds a whole run) or any JSON.
-
-use std::collections::HashMap;
-
-use flexstate_core::estimate::bank::BankSpec;
-use flexstate_core::model::{ModelSource, OutputModel};
+//! so no request holds a whole run), the prediction's numerics (the core) or any JSON.
 
 use crate::store::codec::{self, EstimateRecord, SampleRecord};
 
@@ -182,72 +178,6 @@ impl Decimator {
     pub fn finish(mut self) -> Buckets {
         self.close();
         self.out
-    }
-}
-
-/// Most candidates whose output rows one predictor keeps.
-const MAX_MODELS: usize = 64;
-
-/// ŷ = C z + D u of the selected candidate, its rows in the run's sensor layout: the rows
-/// of each candidate built once (its modal model at its grid point) and kept.
-pub struct OutputPredictor {
-    robot: ModelSource,
-    spec: BankSpec,
-    /// For each layout position, the row of the robot's output model.
-    rows: Vec<Option<usize>>,
-    models: HashMap<u32, Option<OutputModel>>,
-    y: Vec<f64>,
-}
-
-impl OutputPredictor {
-    /// A predictor for a run of `robot` under `spec` with sensors `layout`; `None` for a
-    /// moving grid, whose candidate indices name different grid points as it moves.
-    pub fn new(robot: ModelSource, spec: BankSpec, layout: &[String]) -> Option<Self> {
-        if spec.moving_dwell_s.is_some() {
-            return None;
-        }
-        let rows = layout
-            .iter()
-            .map(|id| robot.sensors().iter().position(|s| &s.id == id))
-            .collect();
-        Some(Self {
-            robot,
-            spec,
-            rows,
-            models: HashMap::new(),
-            y: vec![f64::NAN; layout.len()],
-        })
-    }
-
-    /// The outputs the estimate `e` predicts for the drive position `u`, in layout order
-    /// (NaN for a sensor the robot does not describe, or a candidate that cannot be built).
-    pub fn predict(&mut self, e: &EstimateRecord, u: f64) -> &[f64] {
-        self.y.fill(f64::NAN);
-        let i = e.head.selected;
-        if !self.models.contains_key(&i) {
-            if self.models.len() >= MAX_MODELS {
-                return &self.y;
-            }
-            let built = self
-                .spec
-                .candidate_model(&self.robot, i as usize)
-                .ok()
-                .map(|(_, _, m)| m.outputs(self.robot.sensors()));
-            self.models.insert(i, built);
-        }
-        let Some(Some(out)) = self.models.get(&i) else {
-            return &self.y;
-        };
-        if out.c.ncols() != e.state.len() {
-            return &self.y;
-        }
-        for (y, row) in self.y.iter_mut().zip(&self.rows) {
-            if let Some(r) = *row {
-                let cz: f64 = (0..e.state.len()).map(|j| out.c[(r, j)] * e.state[j]).sum();
-                *y = cz + out.d[(r, 0)] * u;
-            }
-        }
-        &self.y
     }
 }
 
