@@ -3,30 +3,22 @@
 //! bank's command; per replay, where its payload estimate diverged from the source's.
 //!
 //! The plant ran under the source's command only, so a replay's residual vibration is a
-//! prediction, by superposition through the linear model (thesis eq. 114–120 with the tip
-//! accelerometer's row, eq. 121–145, discretised by zero-order hold): the drive position is
-//! the model's input, and the command answered for sample k is the drive position for
-//! sample k + 1 (the protocol's `command_m`), so had the drive followed the replay's
-//! commands c′ instead of the positions u it had, the tip acceleration would have been
-//!
-//! ```text
-//! ŷ′[k] = y[k] + Δy[k],   Δz[k+1] = Ad Δz[k] + Bd Δu[k],   Δy[k] = c Δz[k] + d Δu[k],
-//! Δu[k] = c′[k − 1] − u[k],   Δu[0] = 0,   Δz[0] = 0
-//! ```
-//!
-//! with y the measured tip acceleration and (Ad, Bd, c, d) the source bank's candidate
-//! selected at the end of each move (the nominal robot for a moving grid, whose indices
-//! name different points as it moves); Δz carries over from one move's model to the
-//! next. It assumes an ideal drive (position in, position out) and a plant that is linear
-//! about the run, as the bank's own models do. The source's figures are measured.
+//! prediction, by superposition through the linear model (the core's
+//! `analysis::superposition`, where the equations are): the drive position is the model's
+//! input, and the command answered for sample k is the drive position for sample k + 1
+//! (the protocol's `command_m`), so Δu[k] = c′[k − 1] − u[k] with c′ the replay's commands.
+//! The model of each move is the source bank's candidate selected at its end (the nominal
+//! robot for a moving grid, whose indices name different points as it moves), seen through
+//! the tip accelerometer; Δz carries over from one move's model to the next. The source's
+//! figures are measured.
 //!
 //! What it does not do: apply any command to anything, or compare runs of different
 //! samples (`GET /api/v1/runs/compare` compares two runs' summaries).
 
 use std::collections::HashMap;
 
-use flexstate_core::model::{DiscreteModel, ModalModel, ModelSource, OutputRow, SensorSpec};
-use flexstate_core::nalgebra::{DMatrix, DVector};
+use flexstate_core::analysis::superposition::{CommandEffect, EffectModel};
+use flexstate_core::model::{ModalModel, ModelSource};
 use serde::Serialize;
 
 use super::finalize::{move_at, tip_sensor};
@@ -40,63 +32,6 @@ const PAGE_SEQS: u64 = 20_000;
 
 /// Divergent stretches listed per replay at most (all are counted).
 pub const MAX_SPANS: usize = 100;
-
-/// The model through which a command difference moves the tip accelerometer.
-#[derive(Debug, Clone)]
-pub struct EffectModel {
-    ad: DMatrix<f64>,
-    bd: DVector<f64>,
-    row: OutputRow,
-}
-
-impl EffectModel {
-    /// `modal` at `sample_rate_hz`, seen through `tip`.
-    pub fn new(
-        modal: &ModalModel,
-        tip: &SensorSpec,
-        sample_rate_hz: f64,
-    ) -> Result<Self, ServiceError> {
-        let row = modal.sensor_row(tip);
-        let d = DiscreteModel::new(
-            modal,
-            sample_rate_hz,
-            modal.outputs(std::slice::from_ref(tip)),
-        )
-        .map_err(|e| ServiceError::invalid("sample_rate_hz", e.to_string()))?;
-        Ok(Self {
-            bd: d.bd.column(0).into_owned(),
-            ad: d.ad,
-            row,
-        })
-    }
-}
-
-/// Δz of the module doc, stepped through whichever model the move has.
-#[derive(Debug, Clone)]
-pub struct CommandEffect {
-    z: DVector<f64>,
-    next: DVector<f64>,
-}
-
-impl CommandEffect {
-    /// Δz = 0 for `states` states.
-    pub fn new(states: usize) -> Self {
-        Self {
-            z: DVector::zeros(states),
-            next: DVector::zeros(states),
-        }
-    }
-
-    /// Δy of this sample for input difference `du`, then Δz advanced.
-    pub fn step(&mut self, m: &EffectModel, du: f64) -> f64 {
-        let cz: f64 = m.row.c.iter().zip(self.z.iter()).map(|(c, z)| c * z).sum();
-        let dy = cz + m.row.d * du;
-        self.next.gemv(1.0, &m.ad, &self.z, 0.0);
-        self.next.axpy(du, &m.bd, 1.0);
-        std::mem::swap(&mut self.z, &mut self.next);
-        dy
-    }
-}
 
 /// A stretch of seqs, inclusive.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
@@ -286,7 +221,7 @@ pub async fn compare(
     let (_, robot) = load_robot(store, &source.robot_id, Some(source.robot_revision)).await?;
     let moves = store.moves(&source.id).await?;
     let models = effect_models(store, limits, &source, &robot, &moves).await?;
-    let states = models.models[0].ad.nrows();
+    let states = models.models[0].states();
     let mut walks: Vec<Walk> = replays
         .into_iter()
         .map(|run| Walk {
@@ -400,7 +335,11 @@ async fn effect_models(
     let reference = robot
         .reference_model()
         .map_err(|e| ServiceError::invalid("robot", e.to_string()))?;
-    let mut models = vec![EffectModel::new(&reference, &tip, fs)?];
+    let effect_model = |m: &ModalModel| {
+        EffectModel::new(m, &tip, fs)
+            .map_err(|e| ServiceError::invalid("sample_rate_hz", e.to_string()))
+    };
+    let mut models = vec![effect_model(&reference)?];
     let mut index_of: HashMap<u32, usize> = HashMap::new();
     let mut per_move = Vec::with_capacity(moves.len());
     for m in moves {
@@ -415,7 +354,7 @@ async fn effect_models(
                             .candidate_model(robot, i as usize)
                             .map_err(|e| ServiceError::Internal(format!("candidate {i}: {e}")))?
                             .2;
-                        models.push(EffectModel::new(&m, &tip, fs)?);
+                        models.push(effect_model(&m)?);
                         index_of.insert(i, models.len() - 1);
                         models.len() - 1
                     }
@@ -512,64 +451,7 @@ async fn report(
 
 #[cfg(test)]
 mod tests {
-    use flexstate_core::model::{Measurement, SensorKind};
-    use flexstate_core::sim::plant::{Plant, SensorNoise};
-
     use super::*;
-    use crate::config::{Format, parse_robot};
-
-    /// A smooth rest-to-rest move to 0.2 m in `t_move_s`.
-    fn command(t_s: f64, t_move_s: f64) -> f64 {
-        let x = (t_s / t_move_s).clamp(0.0, 1.0);
-        0.2 * x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
-    }
-
-    #[test]
-    fn superposition_predicts_the_truth_plant_under_another_command() {
-        // The truth plant (its own generalised coordinates, integrated by its own hold,
-        // not the modal model) driven by a 0.3 s move and by a 0.2 s one: the first run's
-        // tip acceleration plus the modal model's response to the command difference is
-        // the second run's. Both are linear in the same basis, so they agree to rounding:
-        // 1e-9 of the difference's RMS (measured 5e-13; the difference's RMS is 57 m/s²).
-        let robot = parse_robot(crate::demo::DEMO_ROBOT_TOML, Format::Toml).unwrap();
-        let fs = 1000.0;
-        let tip = robot
-            .sensors()
-            .iter()
-            .filter(|s| matches!(s.kind, SensorKind::Accelerometer))
-            .max_by(|a, b| a.location_m.total_cmp(&b.location_m))
-            .unwrap()
-            .clone();
-        let model = EffectModel::new(&ModalModel::new(&robot).unwrap(), &tip, fs).unwrap();
-        let quiet = SensorNoise {
-            enabled: false,
-            encoder_resolution: None,
-            seed: 1,
-        };
-        let (mut a, mut b) = (
-            Plant::new(&robot, fs, 1, quiet).unwrap(),
-            Plant::new(&robot, fs, 1, quiet).unwrap(),
-        );
-        let mut effect = CommandEffect::new(model.ad.nrows());
-        let (mut err, mut diff) = (0.0, 0.0);
-        for k in 0..2_000 {
-            let t = k as f64 / fs;
-            let (u1, u2) = (command(t, 0.3), command(t, 0.2));
-            let y1 = a.true_output(Measurement::Acceleration, tip.location_m, u1);
-            let y2 = b.true_output(Measurement::Acceleration, tip.location_m, u2);
-            let dy = effect.step(&model, u2 - u1);
-            err += (y1 + dy - y2).powi(2);
-            diff += (y2 - y1).powi(2);
-            a.step(u1);
-            b.step(u2);
-        }
-        let rel = (err / diff).sqrt();
-        assert!(diff > 1.0, "the two moves shake the tip differently");
-        assert!(
-            rel < 1e-9,
-            "prediction error {rel:.2e} of the difference's RMS"
-        );
-    }
 
     #[test]
     fn divergent_seqs_merge_into_spans() {

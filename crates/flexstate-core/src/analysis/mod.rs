@@ -11,7 +11,8 @@
 //!   residual-mode nodes), a seeded genetic search with the settings of Table 4, bounded
 //!   Brent refinement and the dense-sweep comparison;
 //! - [`output_selection`]: a state-space robot's best subset of its listed outputs;
-//! - [`cycle`]: moves, settle times and residual vibration of a recorded run (§6.6.1).
+//! - [`cycle`]: moves, settle times and residual vibration of a recorded run (§6.6.1);
+//! - [`superposition`]: what another command would have done to a recorded run.
 //!
 //! Nothing here reads files or prints; plots are drawn by the service from these numbers.
 
@@ -25,6 +26,7 @@ pub mod observability;
 pub mod output_selection;
 pub mod placement;
 pub mod quality;
+pub mod superposition;
 pub mod sweep;
 
 pub use error::AnalysisError;
