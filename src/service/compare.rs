@@ -6,7 +6,7 @@
 //! prediction, by superposition through the linear model (the core's
 //! `analysis::superposition`, where the equations are): the drive position is the model's
 //! input, and the command answered for sample k is the drive position for sample k + 1
-//! (the protocol's `command_m`), so Δu[k] = c′[k − 1] − u[k] with c′ the replay's commands.
+//! (the protocol's `command_m`), so `Δu[k] = c′[k − 1] − u[k]` with c′ the replay's commands.
 //! The model of each move is the source bank's candidate selected at its end (the nominal
 //! robot for a moving grid, whose indices name different points as it moves), seen through
 //! the tip accelerometer; Δz carries over from one move's model to the next. The source's

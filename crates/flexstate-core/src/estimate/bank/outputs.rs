@@ -49,7 +49,7 @@ impl OutputPredictor {
 
     /// The outputs that state `z` of candidate `selected` predicts for the drive position
     /// `u`, in layout order (NaN for a sensor the robot does not describe, a candidate that
-    /// cannot be built, a state of another length, or past [`MAX_MODELS`] candidates).
+    /// cannot be built, a state of another length, or past 64 candidates kept).
     pub fn predict(&mut self, selected: u32, z: &[f64], u: f64) -> &[f64] {
         self.y.fill(f64::NAN);
         if !self.models.contains_key(&selected) {
