@@ -854,6 +854,7 @@ async fn a_connection_flood_is_bounded_timed_out_and_forgotten() {
     assert!(grpc_serving(&s).await, "gRPC refused during an HTTP flood");
     // Sockets on the gRPC port that never send their preface.
     let grpc_addr = s.grpc.trim_start_matches("http://").to_owned();
+    let muted = tokio::time::Instant::now();
     let mute: Vec<std::net::TcpStream> = (0..50)
         .map(|_| std::net::TcpStream::connect(&grpc_addr).unwrap())
         .collect();
@@ -868,6 +869,9 @@ async fn a_connection_flood_is_bounded_timed_out_and_forgotten() {
         closed, 50,
         "connections left open past the header-read timeout"
     );
+    // Timed from their own start: on a loaded machine they open a second or more after the
+    // flood.
+    tokio::time::sleep(Duration::from_millis(4500).saturating_sub(muted.elapsed())).await;
     let closed = mute.iter().filter(|c| closed_by_server(c)).count();
     assert_eq!(closed, 50, "silent gRPC connections left open");
     drop(mute);
