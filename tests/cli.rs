@@ -877,8 +877,8 @@ mod simulate {
                 "truth.tip_mass_kg",
             ),
             (modal.replace("value = 0.281", "value = 7.0"), "truth.value"),
-            // A state-space robot: no drive for PID, no pose grid for a bank, no modal model for the LQR or
-            // a shaper, no payload events, and its tip must be named.
+            // A state-space robot: no drive for PID, no pose grid for a bank, no modal model
+            // for the LQR or a shaper, no payload events, and its tip must be named.
             (
                 ss.replace("[truth]", "[controller]\nkind = \"pid\"\nkp = 0.1\n[truth]"),
                 "controller.kind",
