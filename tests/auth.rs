@@ -108,16 +108,7 @@ async fn tokens_gate_rest_and_grpc_by_role_and_revoking_takes_effect_at_once() {
     assert_eq!(st, 201, "{p}");
     let mut secrets = std::collections::HashMap::new();
     for (name, role) in [("viewer", "reader"), ("cell-3", "operator")] {
-        let body = format!(r#"{{"name": "{name}", "role": "{role}"}}"#);
-        let (st, _, p) = send(
-            &s,
-            Method::POST,
-            "/api/v1/tokens",
-            Some(&admin),
-            Some(&body),
-        )
-        .await;
-        assert_eq!(st, 201, "{p}");
+        let p = token_over_rest(&s, &admin, name, role).await;
         assert_eq!(p["role"], role);
         secrets.insert(name, p["secret"].as_str().unwrap().to_owned());
     }

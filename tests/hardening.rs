@@ -420,16 +420,7 @@ async fn runs_belong_to_who_started_them_and_shadow_banks_count_against_the_limi
     }
     let mut tokens = Vec::new();
     for name in ["cell-a", "cell-b"] {
-        let body = format!(r#"{{"name": "{name}", "role": "operator"}}"#);
-        let (st, p) = call(
-            &s,
-            Method::POST,
-            "/api/v1/tokens",
-            Some(&admin),
-            Some(&body),
-        )
-        .await;
-        assert_eq!(st, 201, "{p}");
+        let p = token_over_rest(&s, &admin, name, "operator").await;
         tokens.push(p["secret"].as_str().unwrap().to_owned());
     }
     let (a, b) = (tokens[0].as_str(), tokens[1].as_str());

@@ -129,6 +129,25 @@ pub async fn request(
     r.send().await.unwrap()
 }
 
+/// `POST /api/v1/tokens` with `admin`'s token: the answer (201 asserted), its `secret` the
+/// new token's.
+pub async fn token_over_rest(s: &Server, admin: &str, name: &str, role: &str) -> Value {
+    let body = format!(r#"{{"name": "{name}", "role": "{role}"}}"#);
+    let r = request(
+        &reqwest::Client::new(),
+        s,
+        reqwest::Method::POST,
+        "/api/v1/tokens",
+        Some(admin),
+        Some(&body),
+    )
+    .await;
+    let status = r.status().as_u16();
+    let p: Value = r.json().await.unwrap_or(Value::Null);
+    assert_eq!(status, 201, "{p}");
+    p
+}
+
 /// `flexstate token create` against `db`: the secret it prints.
 pub fn create_token(db: &Path, name: &str, role: &str) -> String {
     let o = flexstate(&[
